@@ -1,0 +1,74 @@
+"""``calib-ros <verb>``: argparse subcommands, each a module with ``add_arguments`` and ``run``.
+
+Verbs are imported lazily so that ``calib-ros info`` does not pay for OpenCV or
+rclpy. ``main`` is the only place that turns a :class:`CalibError` into an exit
+code and a one-line ``error: ...`` on stderr: a user never sees a traceback for
+bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from calib_ros import __version__
+from calib_ros.core.errors import CalibError
+
+#: verb -> (module, one-line help). Each module defines add_arguments(parser) and run(args) -> int.
+VERBS: dict[str, tuple[str, str]] = {
+    "info": ("calib_ros.cli.info", "show what a bag holds (topics, sizes, ground truth)"),
+    "synth": ("calib_ros.cli.synth", "render synthetic stereo bags with ground truth"),
+    "calibrate": ("calib_ros.cli.calibrate", "calibrate a camera or a stereo rig"),
+    "calibrate-points": ("calib_ros.cli.calibrate_points",
+                         "calibrate one camera from 3-D/2-D correspondences (CSV)"),
+    "track": ("calib_ros.cli.track", "track rigid bodies in a stereo bag"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="calib-ros",
+        description="Stereo camera calibration and rigid-body tracking for ROS 2 labs.",
+    )
+    parser.add_argument("--version", action="version", version=f"calib_ros {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output on stderr (-vv for debug)")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    for verb, (module_name, help_text) in VERBS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            continue  # verb not built yet
+        p = sub.add_parser(verb, help=help_text, description=help_text)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO,
+        format="%(message)s",
+        stream=sys.stderr,
+    )
+    if not getattr(args, "_run", None):
+        parser.print_help(sys.stderr)
+        return 1
+    try:
+        return int(args._run(args))
+    except CalibError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+__all__ = ["VERBS", "build_parser", "main"]

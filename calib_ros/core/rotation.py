@@ -1,0 +1,124 @@
+"""Rotation parametrizations (METHODS.md section 4): rotation vectors, Gibbs
+(Rodrigues) parameters, unit quaternions, and rotation averaging.
+
+Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
+(well kept, vectorized). Gibbs parameters are not in scipy and are written here:
+
+    A = I + 2 / (1 + g^T g) (g~ + g~ g~)
+    g = vex(A - A^T) / (1 + trace(A))      (the printed source divides by trace(A): wrong)
+
+Gibbs parameters are singular at 180 degrees: :func:`matrix_to_gibbs` raises
+rather than returning NaN or huge values.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from calib_ros.core.errors import DegenerateGeometryError
+
+FloatArray = NDArray[np.float64]
+
+#: Beyond this rotation angle (rad) Gibbs parameters are refused (tan(theta/2) > ~1e4).
+GIBBS_MAX_ANGLE_RAD = np.pi - 2e-4
+
+
+def skew(v: FloatArray) -> FloatArray:
+    """(3, 3) skew matrix v~ with v~ w = v x w."""
+    x, y, z = np.asarray(v, float)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def vex(S: FloatArray) -> FloatArray:
+    """Inverse of :func:`skew`: [S32, S13, S21]."""
+    return np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
+    """(..., 3) rotation vectors (axis * angle, rad) to (..., 3, 3) matrices."""
+    return Rotation.from_rotvec(np.asarray(rotvec, float)).as_matrix()
+
+
+def matrix_to_rotvec(R: FloatArray) -> FloatArray:
+    """(..., 3, 3) rotation matrices to (..., 3) rotation vectors."""
+    return Rotation.from_matrix(np.asarray(R, float)).as_rotvec()
+
+
+def matrix_to_quaternion(R: FloatArray) -> FloatArray:
+    """Rotation matrix to unit quaternion (x, y, z, w), w >= 0 (ROS order)."""
+    return Rotation.from_matrix(np.asarray(R, float)).as_quat(canonical=True)
+
+
+def quaternion_to_matrix(q: FloatArray) -> FloatArray:
+    """Unit quaternion (x, y, z, w) to rotation matrix."""
+    return Rotation.from_quat(np.asarray(q, float)).as_matrix()
+
+
+def gibbs_to_matrix(g: FloatArray) -> FloatArray:
+    """Gibbs parameters g = tan(theta/2) e to a rotation matrix (METHODS.md 4)."""
+    g = np.asarray(g, float)
+    G = skew(g)
+    return np.eye(3) + 2.0 / (1.0 + g @ g) * (G + G @ G)
+
+
+def matrix_to_gibbs(R: FloatArray) -> FloatArray:
+    """Rotation matrix to Gibbs parameters: vex(A - A^T) / (1 + trace(A)).
+
+    Raises:
+        DegenerateGeometryError: for rotations within 2e-4 rad of 180 degrees,
+            where Gibbs parameters are infinite; use a rotation vector or a
+            quaternion there.
+    """
+    R = np.asarray(R, float)
+    angle = np.linalg.norm(matrix_to_rotvec(R))
+    if angle > GIBBS_MAX_ANGLE_RAD:
+        raise DegenerateGeometryError(
+            f"rotation of {np.degrees(angle):.4f} deg is too close to 180 deg for Gibbs "
+            "parameters (they are infinite there); use rotation vectors or quaternions"
+        )
+    return vex(R - R.T) / (1.0 + np.trace(R))
+
+
+def orthonormalize(M: FloatArray) -> FloatArray:
+    """Nearest rotation matrix to M (SVD: U V^T with det = +1)."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, float))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def average_rotations(Rs: FloatArray, weights: FloatArray | None = None) -> FloatArray:
+    """Robust mean of (N, 3, 3) rotations: Markley's quaternion average (scipy)."""
+    return Rotation.from_matrix(np.asarray(Rs, float)).mean(weights=weights).as_matrix()
+
+
+def average_rotations_gibbs(Rs: FloatArray) -> FloatArray:
+    """Mean of rotations by averaging their Gibbs parameters (the paper's merge).
+
+    Only meaningful for nearby rotations; :func:`average_rotations` is the robust one.
+    """
+    g = np.mean([matrix_to_gibbs(R) for R in Rs], axis=0)
+    return gibbs_to_matrix(g)
+
+
+def rotation_angle(R: FloatArray) -> float:
+    """Rotation angle in radians of a rotation matrix (0..pi)."""
+    return float(np.linalg.norm(matrix_to_rotvec(R)))
+
+
+__all__ = [
+    "GIBBS_MAX_ANGLE_RAD",
+    "average_rotations",
+    "average_rotations_gibbs",
+    "gibbs_to_matrix",
+    "matrix_to_gibbs",
+    "matrix_to_quaternion",
+    "matrix_to_rotvec",
+    "orthonormalize",
+    "quaternion_to_matrix",
+    "rotation_angle",
+    "rotvec_to_matrix",
+    "skew",
+    "vex",
+]
