@@ -83,7 +83,7 @@ def _distort_jacobian(xy: FloatArray, D: FloatArray) -> FloatArray:
     dden = k4 + 2.0 * k5 * r2 + 3.0 * k6 * r4
     radial = num / den
     dradial = (dnum * den - num * dden) / (den * den)  # d radial / d r2
-    J = np.empty(x.shape + (2, 2))
+    J = np.empty((*x.shape, 2, 2))
     J[..., 0, 0] = radial + x * dradial * 2 * x + 2 * p1 * y + p2 * 6 * x
     J[..., 0, 1] = x * dradial * 2 * y + 2 * p1 * x + p2 * 2 * y
     J[..., 1, 0] = y * dradial * 2 * x + p1 * 2 * x + 2 * p2 * y
@@ -224,7 +224,8 @@ class CameraModel:
         """(N, 2) pixels to undistorted normalized coordinates (rays z = 1)."""
         return undistort_normalized(self.pixels_to_normalized(np.asarray(uv, float)), self.D)
 
-    def with_params(self, *, K: FloatArray | None = None, D: FloatArray | None = None) -> CameraModel:
+    def with_params(self, *, K: FloatArray | None = None,
+                    D: FloatArray | None = None) -> CameraModel:
         """Copy with another K and/or D."""
         return CameraModel(self.image_size, self.K if K is None else K,
                            self.D if D is None else D, self.distortion_model)

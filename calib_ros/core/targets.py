@@ -284,8 +284,8 @@ def target_from_description(d: dict[str, object]) -> Target:
 
 __all__ = [
     "BOARD_TYPES",
-    "ChessboardPattern",
     "CharucoPattern",
+    "ChessboardPattern",
     "Face",
     "Pattern",
     "Target",

@@ -1,0 +1,27 @@
+"""Test-wide settings: ROS 2 stays on localhost with its own domain id per test process."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+BAGS = ROOT / "bags"
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# One domain per test process (ids above 232 fail); tests that spawn a second process pass it on.
+os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_shm.xml"))
+
+
+@pytest.fixture(scope="session")
+def bags_dir() -> Path:
+    """The committed sample bags."""
+    return BAGS
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return ROOT
