@@ -45,6 +45,14 @@ class NotEnoughViewsError(RefusedError):
     """Too few views (or points) to determine the requested parameters."""
 
 
+class NotEnoughPointsError(NotEnoughViewsError):
+    """Too few usable points (e.g. fewer than 3 for a rigid-body pose)."""
+
+
+class NotEnoughSamplesError(NotEnoughViewsError):
+    """Too few stamped samples in a time window to estimate derivatives."""
+
+
 class DegenerateGeometryError(RefusedError):
     """The geometry cannot determine the parameters (e.g. fronto-parallel views)."""
 
@@ -75,6 +83,8 @@ __all__ = [
     "DegenerateGeometryError",
     "ImageFormatError",
     "InputError",
+    "NotEnoughPointsError",
+    "NotEnoughSamplesError",
     "NotEnoughViewsError",
     "QualityGateError",
     "RefusedError",
