@@ -1,0 +1,348 @@
+"""Maximum-likelihood refinement of cameras and target poses (METHODS.md sections 3, 8).
+
+One problem class serves the mono and the stereo case: camera 0 sees the target at
+pose (rvec_v, tvec_v) per view; camera 1 (stereo) sees it through the rig
+transform x_1 = R_rig x_0 + T_rig. All intrinsics, distortion, view poses and the
+rig are refined jointly with ``scipy.optimize.least_squares`` (trust-region
+reflective, adaptive damping — not the fixed-mu LM of the thesis), on a flat
+parameter vector with a residual vectorized over all observations. The Jacobian is
+computed by finite differences grouped by the problem's sparsity (each view's pose
+touches only that view's residuals), which keeps a 40-view stereo solve at a few
+tens of function evaluations per iteration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.optimize._numdiff import approx_derivative, group_columns
+from scipy.sparse import csc_matrix, lil_matrix
+
+from calib_ros.core.camera import CameraModel, distort
+from calib_ros.core.errors import InputError, NotEnoughViewsError, SolverError
+from calib_ros.core.rotation import rotvec_to_matrix
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "skew")
+DISTORTION_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+
+
+@dataclass(frozen=True, slots=True)
+class ParameterMask:
+    """Which intrinsic parameters are held fixed during refinement.
+
+    Attributes:
+        fix_skew: keep skew at its initial value (0 by default; cameras have none).
+        equal_focal: estimate one focal length (fx = fy).
+        fix_principal_point: keep cx, cy.
+        fix_distortion: names of distortion coefficients kept at their initial
+            value (``k3`` by default: with k1, k2 it is rarely observable).
+    """
+
+    fix_skew: bool = True
+    equal_focal: bool = False
+    fix_principal_point: bool = False
+    fix_distortion: tuple[str, ...] = ("k3",)
+
+    def free_indices(self, n_dist: int) -> list[int]:
+        """Indices into [fx, fy, cx, cy, skew, D...] that are estimated."""
+        unknown = set(self.fix_distortion) - set(DISTORTION_NAMES)
+        if unknown:
+            raise InputError(f"unknown distortion coefficient(s) {sorted(unknown)}; "
+                             f"use names from {DISTORTION_NAMES}")
+        free = [0]
+        if not self.equal_focal:
+            free.append(1)
+        if not self.fix_principal_point:
+            free += [2, 3]
+        if not self.fix_skew:
+            free.append(4)
+        free += [5 + i for i, name in enumerate(DISTORTION_NAMES[:n_dist])
+                 if name not in self.fix_distortion]
+        return free
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ViewData:
+    """Observations of the target in one view by camera 0.
+
+    Attributes:
+        object_points: (N, 3) target points (m, target frame).
+        image_points: (N, 2) their images (px).
+        rvec0, tvec0: initial pose of the target in camera 0 (x_cam = R x_target + t).
+    """
+
+    object_points: FloatArray
+    image_points: FloatArray
+    rvec0: FloatArray
+    tvec0: FloatArray
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class BundleResult:
+    """Outcome of a refinement.
+
+    Attributes:
+        cameras: refined camera(s) (one for mono, two for stereo).
+        rvecs, tvecs: (V, 3) refined target poses in camera 0.
+        rig_rvec, rig_T: camera 1 from camera 0 (stereo only, else None).
+        residuals: per camera, (M, 2) residuals (px) of its observations, in input order.
+        view_index: per camera, (M,) view of each residual row.
+        covariance: (n, n) covariance of the free parameters (residual variance scaled).
+        sigma: per camera, standard deviation by parameter name (fixed ones absent).
+        sigma_rig: (6,) standard deviations of (rig_rvec, rig_T), stereo only.
+        cov_rig: (6, 6) covariance of (rig_rvec, rig_T), stereo only.
+        rms_px: RMS residual over all observations.
+        nfev: function evaluations used.
+    """
+
+    cameras: tuple[CameraModel, ...]
+    rvecs: FloatArray
+    tvecs: FloatArray
+    rig_rvec: FloatArray | None
+    rig_T: FloatArray | None
+    residuals: tuple[FloatArray, ...]
+    view_index: tuple[IntArray, ...]
+    covariance: FloatArray
+    sigma: tuple[dict[str, float], ...]
+    sigma_rig: FloatArray | None
+    cov_rig: FloatArray | None
+    rms_px: float
+    nfev: int
+
+
+def _intrinsic_vector(camera: CameraModel) -> FloatArray:
+    K = camera.K
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], camera.D])
+
+
+def _project(intr: FloatArray, Xc: FloatArray) -> FloatArray:
+    """Pixels of camera-frame points for an intrinsic vector [fx fy cx cy s D...]."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = Xc[:, :2] / Xc[:, 2:3]
+    d = distort(xy, intr[5:])
+    u = intr[0] * d[:, 0] + intr[4] * d[:, 1] + intr[2]
+    v = intr[1] * d[:, 1] + intr[3]
+    return np.column_stack([u, v])
+
+
+class _Problem:
+    """Flat parameter vector [intr0_free, intr1_free, rig(6), poses(6V)] and residuals."""
+
+    def __init__(self, cameras: Sequence[CameraModel], observations: Sequence[Sequence[
+            tuple[int, FloatArray, FloatArray]]], n_views: int, mask: ParameterMask) -> None:
+        self.cameras = tuple(cameras)
+        self.n_cam = len(cameras)
+        self.n_views = n_views
+        self.full0 = [_intrinsic_vector(c) for c in cameras]
+        self.free = [mask.free_indices(len(c.D)) for c in cameras]
+        self.equal_focal = mask.equal_focal
+        self.view_idx: list[IntArray] = []
+        self.obj: list[FloatArray] = []
+        self.img: list[FloatArray] = []
+        for obs in observations:
+            if obs:
+                self.view_idx.append(np.concatenate(
+                    [np.full(len(o), v, dtype=np.int64) for v, o, _ in obs]))
+                self.obj.append(np.concatenate([o for _, o, _ in obs]))
+                self.img.append(np.concatenate([i for _, _, i in obs]))
+            else:
+                self.view_idx.append(np.zeros(0, np.int64))
+                self.obj.append(np.zeros((0, 3)))
+                self.img.append(np.zeros((0, 2)))
+        sizes = [len(f) for f in self.free]
+        self.intr_slices = []
+        start = 0
+        for s in sizes:
+            self.intr_slices.append(slice(start, start + s))
+            start += s
+        self.rig_slice = slice(start, start + 6) if self.n_cam == 2 else slice(start, start)
+        start = self.rig_slice.stop
+        self.pose_start = start
+        self.n_params = start + 6 * n_views
+        self.n_res = [2 * len(v) for v in self.view_idx]
+
+    def pack(self, rig: FloatArray | None, rvecs: FloatArray, tvecs: FloatArray) -> FloatArray:
+        x = np.zeros(self.n_params)
+        for c in range(self.n_cam):
+            x[self.intr_slices[c]] = self.full0[c][self.free[c]]
+        if self.n_cam == 2 and rig is not None:
+            x[self.rig_slice] = rig
+        x[self.pose_start:] = np.column_stack([rvecs, tvecs]).ravel()
+        return x
+
+    def intrinsics(self, x: FloatArray, c: int) -> FloatArray:
+        full = self.full0[c].copy()
+        full[self.free[c]] = x[self.intr_slices[c]]
+        if self.equal_focal:
+            full[1] = full[0]
+        return full
+
+    def poses(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        p = x[self.pose_start:].reshape(self.n_views, 6)
+        return p[:, :3], p[:, 3:]
+
+    def camera_residuals(self, x: FloatArray, c: int) -> FloatArray:
+        rv, tv = self.poses(x)
+        R = rotvec_to_matrix(rv)
+        t = tv
+        if c == 1:
+            Rr = rotvec_to_matrix(x[self.rig_slice][:3])
+            R = Rr @ R
+            t = tv @ Rr.T + x[self.rig_slice][3:]
+        vi = self.view_idx[c]
+        Xc = np.einsum("nij,nj->ni", R[vi], self.obj[c]) + t[vi]
+        return _project(self.intrinsics(x, c), Xc) - self.img[c]
+
+    def residuals(self, x: FloatArray) -> FloatArray:
+        return np.concatenate([self.camera_residuals(x, c).ravel() for c in range(self.n_cam)])
+
+    def sparsity(self) -> lil_matrix:
+        A = lil_matrix((sum(self.n_res), self.n_params), dtype=np.int8)
+        row0 = 0
+        for c in range(self.n_cam):
+            n = self.n_res[c]
+            rows = np.arange(row0, row0 + n)
+            A[row0:row0 + n, self.intr_slices[c]] = 1
+            if c == 1:
+                A[row0:row0 + n, self.rig_slice] = 1
+            views = np.repeat(self.view_idx[c], 2)
+            for k in range(6):
+                A[rows, self.pose_start + 6 * views + k] = 1
+            row0 += n
+        return A
+
+    def param_names(self, c: int) -> list[str]:
+        names = INTRINSIC_NAMES + DISTORTION_NAMES
+        return [names[i] for i in self.free[c]]
+
+
+def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
+           max_nfev: int) -> tuple[FloatArray, csc_matrix, int]:
+    """Run least_squares; return (x, sparse central-difference Jacobian at x, nfev)."""
+    A = problem.sparsity().tocsc()
+    groups = group_columns(A)
+    r0 = problem.residuals(x0)
+    if not np.isfinite(r0).all():
+        raise SolverError("initial guess projects points behind the camera or to infinity; "
+                          "the closed-form initialization failed for some views")
+    try:
+        # Sparse Jacobian by grouped finite differences; LSMR trust-region steps with tight
+        # tolerances converge in as many iterations as the dense solver at a tenth of the cost.
+        sol = least_squares(problem.residuals, x0, jac_sparsity=A, method="trf",
+                            tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12},
+                            x_scale="jac", loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
+                            xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    except (ValueError, np.linalg.LinAlgError) as err:
+        raise SolverError(f"bundle adjustment failed: {err}") from err
+    if not np.isfinite(sol.x).all():
+        raise SolverError("bundle adjustment diverged to non-finite parameters")
+    J = approx_derivative(problem.residuals, sol.x, method="3-point", sparsity=(A, groups))
+    return sol.x, J, int(sol.nfev)
+
+
+def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
+           right_observations: Sequence[tuple[int, FloatArray, FloatArray]] | None = None,
+           rig_rvec0: FloatArray | None = None, rig_T0: FloatArray | None = None,
+           mask: ParameterMask = ParameterMask(), loss: str = "linear",
+           f_scale_px: float = 1.0, max_nfev: int = 200) -> BundleResult:
+    """Jointly refine intrinsics, distortion, view poses (and the stereo rig).
+
+    Minimizes sum ||m_ij - proj(K, D, R_i, t_i, M_j)||^2 (METHODS.md section 3,
+    maximum likelihood) with an adaptive-damping trust-region solver.
+
+    Args:
+        cameras: initial camera 0 (and camera 1 for stereo).
+        views: camera 0 observations and initial poses, one per view.
+        right_observations: stereo only: (view index, object points (N,3), image
+            points (N,2)) of camera 1 for the views it saw.
+        rig_rvec0, rig_T0: initial camera 1 from camera 0 transform.
+        mask: parameters held fixed (same for both cameras).
+        loss: scipy loss ("linear", "huber", "soft_l1", "cauchy").
+        f_scale_px: inlier scale of the robust loss (px).
+        max_nfev: function evaluation budget.
+
+    Raises:
+        NotEnoughViewsError: fewer equations than parameters.
+        SolverError: the solver failed or diverged.
+    """
+    obs0 = [(v, np.asarray(vd.object_points, float), np.asarray(vd.image_points, float))
+            for v, vd in enumerate(views)]
+    stereo = right_observations is not None
+    if stereo and (len(cameras) != 2 or rig_rvec0 is None or rig_T0 is None):
+        raise InputError("stereo refinement needs two cameras and an initial rig transform")
+    observations = [obs0] + ([list(right_observations or [])] if stereo else [])
+    problem = _Problem(cameras[: 2 if stereo else 1], observations, len(views), mask)
+    n_res = sum(problem.n_res)
+    if n_res <= problem.n_params:
+        raise NotEnoughViewsError(
+            f"{n_res // 2} image points cannot determine {problem.n_params} parameters; "
+            "collect more views")
+    rvecs0 = np.array([vd.rvec0 for vd in views], float).reshape(-1, 3)
+    tvecs0 = np.array([vd.tvec0 for vd in views], float).reshape(-1, 3)
+    rig0 = np.concatenate([rig_rvec0, rig_T0]) if stereo else None  # type: ignore[list-item]
+    x, J, nfev = _solve(problem, problem.pack(rig0, rvecs0, tvecs0), loss=loss,
+                        f_scale_px=f_scale_px, max_nfev=max_nfev)
+
+    res = [problem.camera_residuals(x, c) for c in range(problem.n_cam)]
+    sq = float(sum(np.sum(r**2) for r in res))
+    dof = max(n_res - problem.n_params, 1)
+    sigma2 = sq / dof
+    JtJ = (J.T @ J).toarray()
+    try:
+        cov = np.linalg.inv(JtJ) * sigma2
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(JtJ) * sigma2
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+    cams = []
+    sig = []
+    for c in range(problem.n_cam):
+        full = problem.intrinsics(x, c)
+        K = np.array([[full[0], full[4], full[2]], [0.0, full[1], full[3]], [0.0, 0.0, 1.0]])
+        base = problem.cameras[c]
+        try:
+            cams.append(CameraModel(base.image_size, K, full[5:], base.distortion_model))
+        except InputError as err:
+            raise SolverError(f"refinement produced an invalid camera: {err}") from err
+        names = problem.param_names(c)
+        s = dict(zip(names, std[problem.intr_slices[c]].tolist(), strict=True))
+        if problem.equal_focal:
+            s["fy"] = s["fx"]
+        sig.append(s)
+    rv, tv = problem.poses(x)
+    rig_rvec = x[problem.rig_slice][:3].copy() if stereo else None
+    rig_T = x[problem.rig_slice][3:].copy() if stereo else None
+    cov_rig = cov[problem.rig_slice, problem.rig_slice].copy() if stereo else None
+    return BundleResult(
+        cameras=tuple(cams), rvecs=rv.copy(), tvecs=tv.copy(), rig_rvec=rig_rvec, rig_T=rig_T,
+        residuals=tuple(res), view_index=tuple(problem.view_idx), covariance=cov,
+        sigma=tuple(sig), sigma_rig=std[problem.rig_slice].copy() if stereo else None,
+        cov_rig=cov_rig, rms_px=float(np.sqrt(sq / max(n_res // 2, 1))), nfev=nfev)
+
+
+def refine_mono(camera0: CameraModel, views: Sequence[ViewData], *,
+                mask: ParameterMask = ParameterMask(), loss: str = "linear",
+                f_scale_px: float = 1.0, max_nfev: int = 200) -> BundleResult:
+    """Mono refinement: :func:`refine` with one camera."""
+    if not views:
+        raise NotEnoughViewsError("no views to refine")
+    return refine([camera0], views, mask=mask, loss=loss, f_scale_px=f_scale_px,
+                  max_nfev=max_nfev)
+
+
+__all__ = [
+    "DISTORTION_NAMES",
+    "INTRINSIC_NAMES",
+    "BundleResult",
+    "ParameterMask",
+    "ViewData",
+    "refine",
+    "refine_mono",
+]
