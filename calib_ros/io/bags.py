@@ -195,7 +195,8 @@ def _resolve(path: Path | str) -> Path:
 
 
 def _corrupt(path: Path, err: BaseException) -> BagError:
-    detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    text = str(err).strip()
+    detail = text.splitlines()[0].rstrip(".") if text else type(err).__name__
     return BagError(f"cannot read bag {path}: {detail}; the file is truncated or corrupt "
                     "(re-record or re-copy it)")
 
@@ -231,7 +232,8 @@ def _info(reader: AnyReader, path: Path) -> BagInfo:
         count = int(conn.msgcount) + (old.count if old else 0)
         topics[conn.topic] = TopicInfo(conn.msgtype, count)
     total = sum(t.count for t in topics.values())
-    start, end = (int(reader.start_time), int(reader.end_time)) if total else (0, 0)
+    # rosbags reports end_time one past the last message.
+    start, end = (int(reader.start_time), int(reader.end_time) - 1) if total else (0, 0)
     storage = "sqlite3" if any(Path(p).suffix == ".db3" for p in _storage_files(path)) \
         else "mcap"
     return BagInfo(path=path, storage=storage, topics=topics, start_ns=start, end_ns=end)
