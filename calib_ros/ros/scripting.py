@@ -1,0 +1,161 @@
+"""Compose nodes in one Python process without launch files (there is no launch wheel here).
+
+Example::
+
+    from calib_ros.ros.scripting import ros_session
+    from calib_ros.ros.player import BagPlayer
+    from calib_ros.ros.calibrator_node import CalibratorNode
+
+    with ros_session() as s:
+        calib = s.add(CalibratorNode, namespace="/stereo",
+                      parameters={"board": "chessboard", "cols": 9, "rows": 6, "square": 0.025})
+        s.add(BagPlayer, bag="bags/stereo_chessboard", ready=calib.ready_for)
+        s.spin_until(lambda: calib.calibration is not None, timeout_s=60)
+        print(calib.calibration.baseline_m)
+
+Each session has its own ``rclpy.Context`` (so sessions, tests and threads do not
+share global state) and one ``SingleThreadedExecutor``: two nodes in one
+single-threaded executor moved 2300-2800 frames/s here, while the multi-threaded
+executor was 2.5-3x slower and once stalled (ROS_FACTS.md). Closing destroys the
+nodes (newest first), shuts the executor down and calls ``try_shutdown`` on the
+context, also after an exception or a SIGTERM (which shuts the context early).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, TypeVar
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from calib_ros.core.errors import InputError
+
+N = TypeVar("N", bound=Node)
+
+
+class RosSession:
+    """Nodes sharing one context and one single-threaded executor (see module docstring).
+
+    Args:
+        domain_id: ROS domain id (0..232); None = ``ROS_DOMAIN_ID`` or 0.
+        args: ROS command-line arguments for the context (e.g.
+            ``["--ros-args", "--params-file", "config/calibrator.yaml"]``).
+
+    Raises:
+        InputError: a domain id outside 0..232 (larger ids fail in Fast DDS).
+    """
+
+    def __init__(self, *, domain_id: int | None = None,
+                 args: Sequence[str] | None = None) -> None:
+        if domain_id is not None and not 0 <= int(domain_id) <= 232:
+            raise InputError(f"domain id {domain_id} is outside 0..232; pick one in that range")
+        self.context = Context()
+        init_kwargs: dict[str, Any] = {"context": self.context,
+                                       "args": list(args) if args is not None else []}
+        if domain_id is not None:
+            init_kwargs["domain_id"] = int(domain_id)
+        rclpy.init(**init_kwargs)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.nodes: list[Node] = []
+        self._closed = False
+
+    def add(self, factory: Callable[..., N], /, **kwargs: Any) -> N:
+        """Create a node in this session and add it to the executor.
+
+        Args:
+            factory: a Node subclass (or function) accepting ``context=`` and ``kwargs``.
+            **kwargs: passed on to ``factory``.
+
+        Returns:
+            The node.
+        """
+        node = factory(context=self.context, **kwargs)
+        self.executor.add_node(node)
+        self.nodes.append(node)
+        return node
+
+    def node(self, name: str, **kwargs: Any) -> Node:
+        """A plain helper node (for ad-hoc publishers, subscriptions, clients)."""
+        return self.add(Node, node_name=name, **kwargs)
+
+    @property
+    def ok(self) -> bool:
+        """False once the context was shut down (close, SIGTERM, Ctrl-C)."""
+        return not self._closed and self.context.ok()
+
+    def spin_once(self, timeout_s: float = 0.01) -> None:
+        """Run at most one ready callback (waits up to ``timeout_s``)."""
+        self.executor.spin_once(timeout_sec=timeout_s)
+
+    def spin_for(self, duration_s: float) -> None:
+        """Spin for ``duration_s`` seconds (returns early if the context shuts down)."""
+        end = time.monotonic() + duration_s
+        while self.ok and time.monotonic() < end:
+            self._spin_step(min(0.05, max(0.0, end - time.monotonic())))
+
+    def spin_until(self, condition: Callable[[], bool], *, timeout_s: float,
+                   poll_s: float = 0.05) -> bool:
+        """Spin until ``condition()`` holds, the timeout passes or the context shuts down.
+
+        Args:
+            condition: checked after each callback (and every ``poll_s`` when idle).
+            timeout_s: seconds to wait at most.
+            poll_s: longest wait for a callback between checks.
+
+        Returns:
+            Whether the condition held.
+        """
+        end = time.monotonic() + timeout_s
+        while True:
+            if condition():
+                return True
+            remaining = end - time.monotonic()
+            if remaining <= 0 or not self.ok:
+                return False
+            self._spin_step(min(poll_s, remaining))
+
+    def _spin_step(self, timeout_s: float) -> None:
+        try:
+            self.executor.spin_once(timeout_sec=timeout_s)
+        except ExternalShutdownException:
+            self._closed = True
+
+    def close(self) -> None:
+        """Destroy the nodes (newest first), shut down executor and context. Idempotent."""
+        if self._closed and not self.nodes:
+            return
+        self._closed = True
+        try:
+            while self.nodes:
+                node = self.nodes.pop()
+                with contextlib.suppress(Exception):
+                    self.executor.remove_node(node)
+                node.destroy_node()
+            self.executor.shutdown(timeout_sec=1.0)
+        finally:
+            self.context.try_shutdown()
+
+    def __enter__(self) -> RosSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@contextlib.contextmanager
+def ros_session(*, domain_id: int | None = None,
+                args: Sequence[str] | None = None) -> Iterator[RosSession]:
+    """A :class:`RosSession` that is closed on exit (also on exceptions)."""
+    session = RosSession(domain_id=domain_id, args=args)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+__all__ = ["RosSession", "ros_session"]
