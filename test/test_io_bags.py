@@ -15,6 +15,7 @@ import pytest
 
 from calib_ros.cli.main import main
 from calib_ros.core.errors import BagError, InputError
+from calib_ros.io.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
 from calib_ros.io.bags import (
     IMAGE_TYPE,
     TYPESTORE,
@@ -193,6 +194,28 @@ def test_existing_output_is_refused_or_replaced(tmp_path: Path) -> None:
 def test_bad_extra_file_name_is_refused(tmp_path: Path) -> None:
     with pytest.raises(BagError, match=r"extra file name 'metadata\.yaml' is not allowed"):
         write_image_bag(tmp_path / "x", stereo_records(1), extra_files={"metadata.yaml": ""})
+
+
+def test_atomic_file_write_replaces_whole_and_cleans_up(tmp_path: Path) -> None:
+    target = tmp_path / "truth.yaml"
+    atomic_write_text(target, "old\n")
+    atomic_write_bytes(target, b"new\n")
+    assert target.read_bytes() == b"new\n"
+    with pytest.raises(TypeError):
+        atomic_write_bytes(target, "not bytes")  # type: ignore[arg-type]
+    assert target.read_bytes() == b"new\n" and os.listdir(tmp_path) == ["truth.yaml"]
+    with pytest.raises(InputError, match=r"cannot write .*nodir/x\.yaml: parent folder does not"):
+        atomic_write_text(tmp_path / "nodir" / "x.yaml", "x")
+
+
+def test_atomic_directory_removes_its_temp_on_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="boom"), atomic_directory(tmp_path / "d") as tmp:
+        (tmp / "f").write_text("x")
+        raise ValueError("boom")
+    assert os.listdir(tmp_path) == []
+    with atomic_directory(tmp_path / "d") as tmp:
+        (tmp / "f").write_text("x")
+    assert (tmp_path / "d" / "f").read_text() == "x"
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -207,7 +207,10 @@ class _Reader:
     def __init__(self, path: Path | str) -> None:
         self.given = Path(path)
         self.resolved = _resolve(path)
-        self.reader = AnyReader([self.resolved], default_typestore=TYPESTORE)
+        try:
+            self.reader = AnyReader([self.resolved], default_typestore=TYPESTORE)
+        except Exception as err:
+            raise _corrupt(self.given, err) from err
 
     def __enter__(self) -> AnyReader:
         try:
