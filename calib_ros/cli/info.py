@@ -1,10 +1,11 @@
 """``calib-ros info PATH [--json]``: what a bag holds.
 
-Topics with type, message count, rate and (for image topics, from the first
-message) size and encoding; the bag's duration; and, when a ``truth.yaml`` lies
-in or beside the bag, its summary (board, camera matrix of each side, baseline).
-truth.yaml is read with ``yaml.safe_load`` directly, tolerant of its layout, so
-this verb does not depend on the renderer's reader.
+Topics with type, message count, rate ((count - 1) / bag duration, from log
+times) and (for image topics, from the first message) size and encoding; the
+bag's duration; and, when a ``truth.yaml`` lies in or beside the bag, its
+summary (board, camera matrix of each side, baseline). truth.yaml is read with
+``yaml.safe_load`` directly, tolerant of its layout, so this verb does not
+depend on the renderer's reader.
 """
 
 from __future__ import annotations
