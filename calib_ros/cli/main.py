@@ -69,6 +69,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `calib-ros info BAG | head`
+        sys.stderr.close()
+        return 0
 
 
 __all__ = ["VERBS", "build_parser", "main"]

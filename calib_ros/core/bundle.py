@@ -224,7 +224,7 @@ class _Problem:
 
 
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
-           max_nfev: int) -> tuple[FloatArray, csc_matrix, int]:
+           max_nfev: int, covariance: bool) -> tuple[FloatArray, csc_matrix | None, int]:
     """Run least_squares; return (x, sparse central-difference Jacobian at x, nfev)."""
     A = problem.sparsity().tocsc()
     groups = group_columns(A)
@@ -243,6 +243,8 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
         raise SolverError(f"bundle adjustment failed: {err}") from err
     if not np.isfinite(sol.x).all():
         raise SolverError("bundle adjustment diverged to non-finite parameters")
+    if not covariance:
+        return sol.x, None, int(sol.nfev)
     J = approx_derivative(problem.residuals, sol.x, method="3-point", sparsity=(A, groups))
     return sol.x, J, int(sol.nfev)
 
@@ -251,7 +253,8 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
            right_observations: Sequence[tuple[int, FloatArray, FloatArray]] | None = None,
            rig_rvec0: FloatArray | None = None, rig_T0: FloatArray | None = None,
            mask: ParameterMask = ParameterMask(), loss: str = "linear",
-           f_scale_px: float = 1.0, max_nfev: int = 200) -> BundleResult:
+           f_scale_px: float = 1.0, max_nfev: int = 200,
+           covariance: bool = True) -> BundleResult:
     """Jointly refine intrinsics, distortion, view poses (and the stereo rig).
 
     Minimizes sum ||m_ij - proj(K, D, R_i, t_i, M_j)||^2 (METHODS.md section 3,
@@ -267,6 +270,8 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
         loss: scipy loss ("linear", "huber", "soft_l1", "cauchy").
         f_scale_px: inlier scale of the robust loss (px).
         max_nfev: function evaluation budget.
+        covariance: compute the parameter covariance (skip it for intermediate fits;
+            ``covariance`` and ``sigma`` are then NaN).
 
     Raises:
         NotEnoughViewsError: fewer equations than parameters.
@@ -288,18 +293,21 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
     tvecs0 = np.array([vd.tvec0 for vd in views], float).reshape(-1, 3)
     rig0 = np.concatenate([rig_rvec0, rig_T0]) if stereo else None  # type: ignore[list-item]
     x, J, nfev = _solve(problem, problem.pack(rig0, rvecs0, tvecs0), loss=loss,
-                        f_scale_px=f_scale_px, max_nfev=max_nfev)
+                        f_scale_px=f_scale_px, max_nfev=max_nfev, covariance=covariance)
 
     res = [problem.camera_residuals(x, c) for c in range(problem.n_cam)]
     sq = float(sum(np.sum(r**2) for r in res))
     dof = max(n_res - problem.n_params, 1)
     sigma2 = sq / dof
-    JtJ = (J.T @ J).toarray()
-    try:
-        cov = np.linalg.inv(JtJ) * sigma2
-    except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(JtJ) * sigma2
-    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    if J is None:
+        cov = np.full((problem.n_params, problem.n_params), np.nan)
+    else:
+        JtJ = (J.T @ J).toarray()
+        try:
+            cov = np.linalg.inv(JtJ) * sigma2
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(JtJ) * sigma2
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))  # NaN stays NaN
 
     cams = []
     sig = []
@@ -329,12 +337,13 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
 
 def refine_mono(camera0: CameraModel, views: Sequence[ViewData], *,
                 mask: ParameterMask = ParameterMask(), loss: str = "linear",
-                f_scale_px: float = 1.0, max_nfev: int = 200) -> BundleResult:
+                f_scale_px: float = 1.0, max_nfev: int = 200,
+                covariance: bool = True) -> BundleResult:
     """Mono refinement: :func:`refine` with one camera."""
     if not views:
         raise NotEnoughViewsError("no views to refine")
     return refine([camera0], views, mask=mask, loss=loss, f_scale_px=f_scale_px,
-                  max_nfev=max_nfev)
+                  max_nfev=max_nfev, covariance=covariance)
 
 
 __all__ = [

@@ -63,13 +63,15 @@ class QualityGateError(RefusedError):
     Attributes:
         reasons: one human sentence per failed criterion, with the remedy.
         measures: the measured values the gate looked at.
+        result: the calibration that was refused (for reports and diagnosis).
     """
 
     def __init__(self, message: str, *, reasons: tuple[str, ...] = (),
-                 measures: dict[str, float] | None = None) -> None:
+                 measures: dict[str, float] | None = None, result: object = None) -> None:
         super().__init__(message)
         self.reasons = reasons
         self.measures = dict(measures or {})
+        self.result = result  # the refused calibration, for reports; never to be used
 
 
 class SolverError(RefusedError):

@@ -74,7 +74,7 @@ def dlt_homography(plane_xy: FloatArray, image_uv: FloatArray) -> FloatArray:
     L[1::2, 5] = -1.0
     L[1::2, 6:8] = u[:, 1:2] * X
     L[1::2, 8] = u[:, 1]
-    _, sv, Vt = np.linalg.svd(L)
+    _, sv, Vt = np.linalg.svd(L, full_matrices=False)
     if sv[-2] < 1e-12 * sv[0]:
         raise DegenerateGeometryError("points are collinear; the homography is undetermined")
     Hn = Vt[-1].reshape(3, 3)

@@ -1,0 +1,433 @@
+"""The public calibration API: detections in, calibrated cameras out.
+
+``calibrate_mono`` and ``calibrate_stereo`` chain the closed form (homographies,
+METHODS.md 2; Zhang, METHODS.md 3), the maximum-likelihood bundle adjustment
+(:mod:`calib_ros.core.bundle`), robust outlier rejection, stereo rectification and
+the quality gate. Everything is ROS-free; results are frozen dataclasses.
+
+Robust mode (default): a least-squares fit, then a soft-L1 fit with its scale set
+from the residuals' median absolute deviation (MAD), then points whose residual
+exceeds ``outlier_sigma`` robust standard deviations (and at least
+``outlier_floor_px``) are dropped and reported, and a final least-squares fit on the
+inliers gives the estimate and its covariance.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.bundle import BundleResult, ParameterMask, ViewData, refine
+from calib_ros.core.camera import CameraModel, distortion_size
+from calib_ros.core.coverage import Coverage, coverage
+from calib_ros.core.errors import (
+    CalibError,
+    DegenerateGeometryError,
+    InputError,
+    NotEnoughViewsError,
+    QualityGateError,
+    SolverError,
+)
+from calib_ros.core.homography import fit_homography
+from calib_ros.core.observations import Detection
+from calib_ros.core.results import MonoCalibration, StereoCalibration
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from calib_ros.core.stereo import epipolar_error, rectify, rig_from_poses
+from calib_ros.core.targets import Target
+from calib_ros.core.zhang import extrinsics_from_homography, intrinsics_from_homographies
+
+FloatArray = NDArray[np.float64]
+_log = logging.getLogger(__name__)
+
+MIN_POINTS_PER_VIEW = 6
+
+
+@dataclass(frozen=True, slots=True)
+class QualityGate:
+    """Thresholds a calibration must meet to be published or written.
+
+    Attributes:
+        enabled: False turns the gate off (results are still measured).
+        min_views: fewest views accepted.
+        max_rms_px: largest RMS reprojection error accepted.
+        max_epipolar_px: largest mean epipolar error accepted (stereo).
+        min_tilt_deg: the most tilted view must be tilted at least this much, or
+            the focal length is unobservable (fronto-parallel views).
+        min_coverage: least coverage progress per axis (x, y, size, skew), 0..1, as
+            ROS camera_calibration's bars.
+        max_rel_sigma_focal: largest sigma(fx) / fx accepted.
+        max_sigma_principal_px: largest sigma of cx, cy accepted.
+    """
+
+    enabled: bool = True
+    min_views: int = 8
+    max_rms_px: float = 1.0
+    max_epipolar_px: float = 1.0
+    min_tilt_deg: float = 15.0
+    min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
+    max_rel_sigma_focal: float = 0.02
+    max_sigma_principal_px: float = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationOptions:
+    """Options of :func:`calibrate_mono` and :func:`calibrate_stereo` (keyword-only use).
+
+    Attributes:
+        model: distortion model, ``plumb_bob`` or ``rational_polynomial``.
+        mask: parameters held fixed.
+        robust: robust loss and explicit outlier rejection.
+        outlier_sigma: outlier threshold in robust standard deviations.
+        outlier_floor_px: residuals below this are never outliers.
+        gate: the quality gate.
+    """
+
+    model: str = "plumb_bob"
+    mask: ParameterMask = field(default_factory=ParameterMask)
+    robust: bool = True
+    outlier_sigma: float = 5.0
+    outlier_floor_px: float = 0.5
+    gate: QualityGate = field(default_factory=QualityGate)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _MonoFit:
+    """Internal: a mono fit with its inlier masks, for the stereo stage."""
+
+    bundle: BundleResult
+    views: tuple[ViewData, ...]
+    inliers: tuple[NDArray[np.bool_], ...]
+    init_method: str
+    n_outliers: int
+
+
+def _image_size(detections: Sequence[Detection]) -> tuple[int, int]:
+    sizes = {d.image_size for d in detections}
+    if len(sizes) != 1:
+        raise InputError(f"detections come from images of different sizes {sorted(sizes)}; "
+                         "calibrate one camera resolution at a time")
+    return sizes.pop()
+
+
+def _initial_intrinsics(homographies: list[FloatArray], image_size: tuple[int, int],
+                        mask: ParameterMask) -> tuple[FloatArray, str]:
+    """Zhang's closed form, or a field-of-view guess when it is ill-conditioned."""
+    w, h = image_size
+    try:
+        K = intrinsics_from_homographies(homographies, image_size=image_size,
+                                         zero_skew=mask.fix_skew or len(homographies) == 2)
+        f = 0.5 * (K[0, 0] + K[1, 1])
+        ok = (0.2 * max(w, h) < f < 20 * max(w, h) and 0 < K[0, 2] < w and 0 < K[1, 2] < h
+              and 0.5 < K[0, 0] / K[1, 1] < 2)
+        if ok:
+            if mask.fix_skew:
+                K[0, 1] = 0.0
+            return K, "zhang"
+        _log.debug("Zhang's closed form gave an implausible K %s; using a guess", K.tolist())
+    except CalibError as err:
+        _log.debug("Zhang's closed form failed (%s); using a guess", err)
+    f = float(max(w, h))  # a ~53 degree horizontal field of view
+    return np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]), "fov_guess"
+
+
+def _build_views(detections: Sequence[Detection], target: Target,
+                 K: FloatArray | None,
+                 mask: ParameterMask) -> tuple[list[ViewData], FloatArray, str]:
+    """Homography per view, closed-form K (unless given), per-view poses."""
+    if not target.is_planar:
+        raise InputError(f"target {target.name!r} is not planar; use the trihedral or DLT method")
+    image_size = _image_size(detections)
+    obj = []
+    hs = []
+    for d in detections:
+        if len(d) < MIN_POINTS_PER_VIEW:
+            raise NotEnoughViewsError(
+                f"a view has {len(d)} corners; at least {MIN_POINTS_PER_VIEW} are needed")
+        o = target.points_for_ids(d.point_ids)
+        obj.append(o)
+        hs.append(fit_homography(o[:, :2], d.image_points).H)
+    method = "given"
+    if K is None:
+        K, method = _initial_intrinsics(hs, image_size, mask)
+    views = []
+    for d, o, H in zip(detections, obj, hs, strict=True):
+        R, t = extrinsics_from_homography(K, H)
+        views.append(ViewData(o, d.image_points, matrix_to_rotvec(R), t))
+    return views, K, method
+
+
+def _robust_sigma(residuals: FloatArray) -> float:
+    """1.4826 * MAD of residual coordinates (px): a standard deviation robust to outliers."""
+    r = np.asarray(residuals).ravel()
+    return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
+
+
+def _split(values: FloatArray, lengths: Sequence[int]) -> list[FloatArray]:
+    return np.split(values, np.cumsum(lengths)[:-1]) if lengths else []
+
+
+def _outlier_masks(bundle: BundleResult, camera: int, lengths: Sequence[int],
+                   options: CalibrationOptions) -> list[NDArray[np.bool_]]:
+    r = bundle.residuals[camera]
+    sigma = _robust_sigma(r)
+    thr = max(options.outlier_sigma * sigma, options.outlier_floor_px)
+    inl = np.linalg.norm(r, axis=1) <= thr
+    return _split(inl, lengths)
+
+
+def _fit_mono(detections: Sequence[Detection], target: Target,
+              options: CalibrationOptions, *, final: bool = True) -> _MonoFit:
+    """Closed form, refinement and outlier rejection of one camera.
+
+    ``final=False`` (the mono stage of a stereo calibration) skips the covariance.
+    """
+    n_dist = distortion_size(options.model)
+    views, K0, init = _build_views(detections, target, None, options.mask)
+    cam0 = CameraModel(_image_size(detections), K0, np.zeros(n_dist), options.model)
+    mask = options.mask
+    fit = refine([cam0], views, mask=mask, covariance=not options.robust and final)
+    lengths = [len(v.image_points) for v in views]
+    inliers = [np.ones(n, bool) for n in lengths]
+    n_out = 0
+    if options.robust:
+        sigma = max(_robust_sigma(fit.residuals[0]), 1e-3)
+        views = _with_poses(views, fit.rvecs, fit.tvecs)
+        fit = refine(fit.cameras, views, mask=mask, loss="soft_l1", f_scale_px=2.0 * sigma,
+                     covariance=False)
+        inliers = _outlier_masks(fit, 0, lengths, options)
+        n_out = int(sum((~m).sum() for m in inliers))
+        if n_out:
+            _log.debug("dropping %d outlier corners of %d", n_out, sum(lengths))
+        views = [ViewData(v.object_points[m], v.image_points[m], rv, tv)
+                 for v, m, rv, tv in zip(views, inliers, fit.rvecs, fit.tvecs, strict=True)]
+        fit = refine(fit.cameras, views, mask=mask, covariance=final)
+    return _MonoFit(fit, tuple(views), tuple(inliers), init, n_out)
+
+
+def _with_poses(views: Sequence[ViewData], rvecs: FloatArray, tvecs: FloatArray) -> list[ViewData]:
+    return [ViewData(v.object_points, v.image_points, rv, tv)
+            for v, rv, tv in zip(views, rvecs, tvecs, strict=True)]
+
+
+def _per_view_rms(residuals: FloatArray, lengths: Sequence[int]) -> FloatArray:
+    return np.array([np.sqrt(np.mean(np.sum(r**2, axis=1))) if len(r) else np.nan
+                     for r in _split(residuals, lengths)])
+
+
+def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvecs: FloatArray,
+                 tvecs: FloatArray, stamps: Sequence[int], init: str,
+                 n_out: int) -> MonoCalibration:
+    lengths = [len(v.image_points) for v in views]
+    res = fit.residuals[camera]
+    return MonoCalibration(
+        camera=fit.cameras[camera],
+        rms_px=float(np.sqrt(np.mean(np.sum(res**2, axis=1)))),
+        sigma=dict(fit.sigma[camera]),
+        per_view_rms_px=_per_view_rms(res, lengths),
+        rvecs=np.asarray(rvecs), tvecs=np.asarray(tvecs), outliers=n_out,
+        n_points=int(sum(lengths)), view_stamps_ns=tuple(int(s) for s in stamps),
+        init_method=init)
+
+
+def max_tilt_deg(rvecs: FloatArray) -> float:
+    """Largest angle between a view's board normal and the optical axis (deg)."""
+    R = rotvec_to_matrix(np.asarray(rvecs, float).reshape(-1, 3))
+    return float(np.degrees(np.arccos(np.clip(np.abs(R[:, 2, 2]), 0.0, 1.0))).max())
+
+
+def _coverage(detections: Sequence[Detection], target: Target) -> Coverage:
+    return coverage(detections, target)
+
+
+def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
+          detections: Sequence[Sequence[Detection]], target: Target,
+          epipolar_px: float | None, result: object) -> dict[str, float]:
+    """Measure and, when enabled, enforce the quality gate. Returns the measures."""
+    measures: dict[str, float] = {}
+    reasons: list[str] = []
+    for (name, cal), dets in zip(cameras, detections, strict=True):
+        p = f"{name}_" if len(cameras) > 1 else ""
+        cam = cal.camera
+        measures[f"{p}views"] = cal.n_views
+        measures[f"{p}rms_px"] = cal.rms_px
+        measures[f"{p}max_tilt_deg"] = max_tilt_deg(cal.rvecs)
+        measures[f"{p}rel_sigma_fx"] = cal.sigma.get("fx", 0.0) / cam.fx
+        measures[f"{p}sigma_cx_px"] = cal.sigma.get("cx", 0.0)
+        measures[f"{p}sigma_cy_px"] = cal.sigma.get("cy", 0.0)
+        cover = _coverage(dets, target)
+        cov = {f"{p}coverage_{axis}": v
+               for axis, v in zip(("x", "y", "size", "skew"), cover.progress, strict=True)}
+        cov[f"{p}coverage_cells"] = cover.cell_fraction
+        measures.update(cov)
+        who = f"{name} camera: " if len(cameras) > 1 else ""
+        if cal.n_views < gate.min_views:
+            reasons.append(f"{who}only {cal.n_views} views (need {gate.min_views}); "
+                           "collect more views")
+        if measures[f"{p}max_tilt_deg"] < gate.min_tilt_deg:
+            reasons.append(
+                f"{who}all views are within {measures[f'{p}max_tilt_deg']:.1f} deg of "
+                f"fronto-parallel (need {gate.min_tilt_deg:.0f}): the focal length is "
+                "unobservable; tilt the board 20-45 deg left/right and up/down")
+        weak = [f"{axis} {cov[f'{p}coverage_{axis}']:.2f} (need {thr:.2f})"
+                for axis, thr in zip(("x", "y", "size", "skew"), gate.min_coverage, strict=True)
+                if cov[f"{p}coverage_{axis}"] < thr]
+        if weak:
+            reasons.append(f"{who}poor coverage: {', '.join(weak)}; "
+                           + "; ".join(cover.hints()))
+        if cal.rms_px > gate.max_rms_px:
+            reasons.append(f"{who}RMS reprojection error {cal.rms_px:.3f} px exceeds "
+                           f"{gate.max_rms_px} px: check the board dimensions and focus")
+        if measures[f"{p}rel_sigma_fx"] > gate.max_rel_sigma_focal:
+            reasons.append(f"{who}focal length uncertain ({100 * measures[f'{p}rel_sigma_fx']:.1f}"
+                           "%): add tilted views near and far")
+        if max(cal.sigma.get("cx", 0.0), cal.sigma.get("cy", 0.0)) > gate.max_sigma_principal_px:
+            reasons.append(f"{who}principal point uncertain: add views covering the corners "
+                           "of the image")
+    if epipolar_px is not None:
+        measures["epipolar_px"] = epipolar_px
+        if epipolar_px > gate.max_epipolar_px:
+            reasons.append(f"epipolar error {epipolar_px:.3f} px exceeds "
+                           f"{gate.max_epipolar_px} px: check the cameras are synchronized")
+    if gate.enabled and reasons:
+        raise QualityGateError("calibration refused by the quality gate: " + "; ".join(reasons),
+                               reasons=tuple(reasons), measures=measures, result=result)
+    return measures
+
+
+def calibrate_mono(detections: Sequence[Detection], target: Target, *,
+                   options: CalibrationOptions | None = None) -> MonoCalibration:
+    """Calibrate one camera from detections of a planar target.
+
+    Args:
+        detections: one per view, all from images of the same size.
+        target: the planar target detected.
+        options: model, fixed parameters, robustness, quality gate.
+
+    Raises:
+        NotEnoughViewsError, DegenerateGeometryError, SolverError, QualityGateError.
+    """
+    options = options or CalibrationOptions()
+    if len(detections) < 3:
+        raise NotEnoughViewsError(f"{len(detections)} views cannot calibrate a camera; "
+                                  "collect at least 3 (10 or more is good practice)")
+    fit = _fit_mono(detections, target, options)
+    b = fit.bundle
+    cal = _mono_result(b, 0, fit.views, b.rvecs, b.tvecs, [d.stamp_ns for d in detections],
+                       fit.init_method, fit.n_outliers)
+    _gate(options.gate, cameras=[("camera", cal)], detections=[detections], target=target,
+          epipolar_px=None, result=cal)
+    return cal
+
+
+def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Target, *,
+                     options: CalibrationOptions | None = None) -> StereoCalibration:
+    """Calibrate both cameras and the rig jointly from synchronized detections.
+
+    Args:
+        pairs: (left, right) detections of the same target pose.
+        target: the planar target.
+        options: model, fixed parameters, robustness, quality gate.
+
+    Returns:
+        The joint estimate; ``R, T`` map left to right (x_right = R x_left + T).
+    """
+    options = options or CalibrationOptions()
+    if len(pairs) < 3:
+        raise NotEnoughViewsError(f"{len(pairs)} stereo views cannot calibrate a rig; "
+                                  "collect at least 3 (10 or more is good practice)")
+    left = [p[0] for p in pairs]
+    right = [p[1] for p in pairs]
+    fl = _fit_mono(left, target, options, final=False)
+    fr = _fit_mono(right, target, options, final=False)
+    R0, T0 = rig_from_poses(fl.bundle.rvecs, fl.bundle.tvecs, fr.bundle.rvecs, fr.bundle.tvecs)
+    right_obs = [(v, vr.object_points, vr.image_points) for v, vr in enumerate(fr.views)]
+    views = list(fl.views)
+    joint = refine([fl.bundle.cameras[0], fr.bundle.cameras[0]], views,
+                   right_observations=right_obs, rig_rvec0=matrix_to_rotvec(R0), rig_T0=T0,
+                   mask=options.mask, covariance=False)
+    inl_l = list(fl.inliers)
+    inl_r = list(fr.inliers)
+    n_out_l, n_out_r = fl.n_outliers, fr.n_outliers
+    if options.robust:  # one more pass: the joint fit may reveal points bad in one camera only
+        ml = _outlier_masks(joint, 0, [len(v.image_points) for v in views], options)
+        mr = _outlier_masks(joint, 1, [len(o[2]) for o in right_obs], options)
+        n_out_l += int(sum((~m).sum() for m in ml))
+        n_out_r += int(sum((~m).sum() for m in mr))
+        views = [ViewData(v.object_points[m], v.image_points[m], rv, tv)
+                 for v, m, rv, tv in zip(views, ml, joint.rvecs, joint.tvecs, strict=True)]
+        right_obs = [(v, o[m], i[m]) for (v, o, i), m in zip(right_obs, mr, strict=True)]
+        inl_l = [_merge_mask(a, b) for a, b in zip(inl_l, ml, strict=True)]
+        inl_r = [_merge_mask(a, b) for a, b in zip(inl_r, mr, strict=True)]
+    else:
+        views = _with_poses(views, joint.rvecs, joint.tvecs)
+    joint = refine(joint.cameras, views, right_observations=right_obs, rig_rvec0=joint.rig_rvec,
+                   rig_T0=joint.rig_T, mask=options.mask)
+    if joint.rig_rvec is None or joint.rig_T is None or joint.cov_rig is None:
+        raise SolverError("stereo refinement returned no rig transform")
+    R = rotvec_to_matrix(joint.rig_rvec)
+    T = joint.rig_T
+    Rl = rotvec_to_matrix(joint.rvecs)
+    rv_r = matrix_to_rotvec(np.einsum("ij,njk->nik", R, Rl))
+    tv_r = joint.tvecs @ R.T + T
+    stamps_l = [d.stamp_ns for d in left]
+    cal_l = _mono_result(joint, 0, views, joint.rvecs, joint.tvecs, stamps_l, fl.init_method,
+                         n_out_l)
+    right_views = [ViewData(o, i, np.zeros(3), np.zeros(3)) for _, o, i in right_obs]
+    cal_r = _mono_result(joint, 1, right_views, rv_r, tv_r, [d.stamp_ns for d in right],
+                         fr.init_method, n_out_r)
+    cam_l, cam_r = joint.cameras
+    rect = rectify(cam_l, cam_r, R, T)
+    common = []
+    for dl, dr, ml_, mr_ in zip(left, right, inl_l, inl_r, strict=True):
+        ids_l = dl.point_ids[ml_]
+        ids_r = dr.point_ids[mr_]
+        _both, il, ir = np.intersect1d(ids_l, ids_r, return_indices=True)
+        common.append((dl.image_points[ml_][il], dr.image_points[mr_][ir]))
+    epi = epipolar_error(cam_l, cam_r, rect, common)
+    u = T / np.linalg.norm(T)
+    sigma_baseline = float(np.sqrt(u @ joint.cov_rig[3:, 3:] @ u))
+    all_res = np.concatenate(joint.residuals)
+    result = StereoCalibration(
+        left=cal_l, right=cal_r, R=R, T=T,
+        rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
+        sigma_baseline_m=sigma_baseline, sigma_rotation_rad=np.asarray(joint.sigma_rig)[:3],
+        sigma_T_m=np.asarray(joint.sigma_rig)[3:], R1=rect.R1, R2=rect.R2, P1=rect.P1,
+        P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
+        per_view_epipolar_px=epi.per_view_px)
+    _gate(options.gate, cameras=[("left", cal_l), ("right", cal_r)], detections=[left, right],
+          target=target, epipolar_px=epi.mean_px, result=result)
+    return result
+
+
+def _merge_mask(first: NDArray[np.bool_], second: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Combine a mask over all points with a mask over the points the first kept."""
+    out = first.copy()
+    out[np.flatnonzero(first)] = second
+    return out
+
+
+def gate_measures(result: StereoCalibration | MonoCalibration,
+                  detections: Sequence[Sequence[Detection]], target: Target) -> dict[str, float]:
+    """The quality-gate measures of an existing result, without enforcing the gate."""
+    gate = QualityGate(enabled=False)
+    if isinstance(result, StereoCalibration):
+        return _gate(gate, cameras=[("left", result.left), ("right", result.right)],
+                     detections=detections, target=target, epipolar_px=result.epipolar_px,
+                     result=result)
+    return _gate(gate, cameras=[("camera", result)], detections=detections, target=target,
+                 epipolar_px=None, result=result)
+
+
+__all__ = [
+    "CalibrationOptions",
+    "DegenerateGeometryError",
+    "QualityGate",
+    "calibrate_mono",
+    "calibrate_stereo",
+    "gate_measures",
+    "max_tilt_deg",
+]
