@@ -109,7 +109,7 @@ class BagPlayer(Node):
                            f"{', '.join(sorted(info.topics)) or 'no topics'}")
         remap = dict(remap or {})
         qos = qos or player_qos()
-        self._publishers: dict[str, Publisher] = {
+        self._topic_pubs: dict[str, Publisher] = {
             t: self.create_publisher(message_class(info.topics[t].msgtype), remap.get(t, t), qos)
             for t in self._topics}
         self._clock_pub = self.create_publisher(Clock, "/clock", CLOCK_QOS) \
@@ -138,12 +138,12 @@ class BagPlayer(Node):
 
     def _subscribers_matched(self) -> bool:
         return all(p.get_subscription_count() >= self._wait_for
-                   for p in self._publishers.values())
+                   for p in self._topic_pubs.values())
 
     def _publish(self, message: RawMessage) -> None:
         if self._clock_pub is not None:
             self._clock_pub.publish(Clock(clock=ns_to_time(message.log_time_ns)))
-        self._publishers[message.topic].publish(message.data)
+        self._topic_pubs[message.topic].publish(message.data)
         self.published += 1
 
     def _advance(self) -> None:

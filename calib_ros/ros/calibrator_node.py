@@ -1,0 +1,663 @@
+"""``calibrator_node``: live stereo calibration from two image topics.
+
+Run standalone::
+
+    calibrator_node --ros-args -r __ns:=/stereo --params-file config/calibrator.yaml
+
+or compose it in Python (:mod:`calib_ros.ros.scripting`). Graph, relative to the
+node's namespace:
+
+- subscribes ``left/image_raw``, ``right/image_raw`` (sensor_msgs/Image, or
+  CompressedImage when the topic ends in ``/compressed``), best-effort QoS so
+  both best-effort and reliable publishers are received;
+- publishes, once calibrated, ``left/camera_info``, ``right/camera_info``
+  (sensor_msgs/CameraInfo) and ``stereo/extrinsics`` (geometry_msgs/TransformStamped,
+  parent = left optical frame, child = right optical frame), all latched
+  (reliable + transient local); ``/tf_static`` too when tf2_msgs is installed;
+- publishes a diagnostic_msgs/DiagnosticArray on ``/diagnostics`` every second;
+- serves ``calibrate``, ``reset``, ``save`` (std_srvs/Trigger) and
+  ``left/set_camera_info``, ``right/set_camera_info`` (sensor_msgs/SetCameraInfo).
+
+Threads: subscription callbacks only validate, pair (StereoSynchronizer) and hand
+the pair to one worker thread through a latest-frame-wins slot; detection and the
+automatic solve run on the worker, so the executor never waits on them. The
+``calibrate`` service waits for its solve (up to ``solve_timeout_s``): while it
+runs this node's callbacks pause and best-effort images are dropped by DDS.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TransformStamped
+from numpy.typing import NDArray
+from rclpy.client import Client
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.srv import SetCameraInfo
+from std_srvs.srv import Trigger
+
+from calib_ros.core.calibrate import QualityGate
+from calib_ros.core.detection import DetectorOptions
+from calib_ros.core.errors import CalibError, ImageFormatError, InputError, QualityGateError
+from calib_ros.core.results import CameraInfoData, StereoCalibration
+from calib_ros.core.targets import make_target
+from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
+from calib_ros.io.pairing import Pair, StereoSynchronizer
+from calib_ros.ros.calibrator_config import CalibratorConfig, declare_config
+from calib_ros.ros.collector import Progress, ViewCollector
+from calib_ros.ros.convert import (
+    camera_info_from_msg,
+    camera_info_to_msg,
+    compressed_msg_to_array,
+    extrinsics_to_transform,
+    time_to_ns,
+)
+from calib_ros.ros.output import save_outputs
+from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
+from calib_ros.ros.worker import FrameWorker
+
+try:  # not a dependency: /tf_static only when the wheel happens to be installed
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - depends on the environment
+    TFMessage = None
+
+SIDES = ("left", "right")
+
+#: Kinds of bad messages, counted and logged once each.
+BAD_KINDS = ("encoding", "empty", "malformed", "size_change", "mismatched_sizes", "decode",
+             "camera_info_invalid")
+
+
+@dataclass(slots=True, eq=False)
+class Frame:
+    """One received image, validated but not yet converted to gray.
+
+    Attributes:
+        stamp_ns: header stamp, ns.
+        array: (H, W[, C]) pixel view of a raw Image; None for a CompressedImage.
+        encoding: the Image encoding ("" for compressed).
+        compressed: the CompressedImage message, decoded on the worker.
+    """
+
+    stamp_ns: int
+    array: NDArray[Any] | None
+    encoding: str
+    compressed: CompressedImage | None = None
+
+
+@dataclass(slots=True)
+class IngestTiming:
+    """Seconds spent per stage on the worker (sums; see bench/bench_node.py).
+
+    Attributes:
+        convert_s: decoding and conversion to gray.
+        detect_s: target detection in both images.
+        select_s: view selection and coverage.
+        solve_s: calibration solves.
+        frames: frames processed.
+    """
+
+    convert_s: float = 0.0
+    detect_s: float = 0.0
+    select_s: float = 0.0
+    solve_s: float = 0.0
+    frames: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class CalibratorStatus:
+    """A snapshot of what the node did (what the status topic reports).
+
+    Attributes:
+        progress: coverage of the kept views.
+        images_received: image messages received (both sides, bad ones included).
+        pairs: stereo pairs formed.
+        processed: pairs the worker processed.
+        dropped: pairs replaced in the queue before processing (load).
+        unmatched_left, unmatched_right: images that found no partner within the slop.
+        bad: bad messages by kind.
+        gate: last quality-gate verdict ("not run", "passed", "refused: ...").
+        calibrated: a calibration is published.
+    """
+
+    progress: Progress
+    images_received: int
+    pairs: int
+    processed: int
+    dropped: int
+    unmatched_left: int
+    unmatched_right: int
+    bad: dict[str, int] = field(default_factory=dict)
+    gate: str = "not run"
+    calibrated: bool = False
+
+
+class _BadMessages:
+    """Counts bad messages by kind; logs the first of each kind (thread-safe)."""
+
+    def __init__(self, node: Node) -> None:
+        self._node = node
+        self._lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+
+    def report(self, kind: str, detail: str) -> None:
+        with self._lock:
+            n = self.counts.get(kind, 0) + 1
+            self.counts[kind] = n
+        if n == 1:
+            self._node.get_logger().warning(
+                f"skipping bad message ({kind}): {detail}; further '{kind}' messages are "
+                "counted in the status, not logged")
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
+
+
+class CalibratorNode(Node):
+    """Live stereo calibrator (module docstring lists topics, services, parameters).
+
+    Args:
+        node_name: node name (default ``calibrator``).
+        namespace: e.g. ``/stereo``; topics and services are relative to it.
+        context: rclpy context (one per session or test).
+        parameters: parameter values (names of :class:`CalibratorConfig`), taking
+            precedence over ``--params-file`` values.
+        **kwargs: passed to ``rclpy.node.Node``.
+
+    Attributes:
+        config: the frozen parameters.
+        calibration: the last published stereo calibration (None until then).
+        timing: worker time per stage.
+
+    Raises:
+        InputError: invalid parameters (all problems in one message).
+    """
+
+    def __init__(self, *, node_name: str = "calibrator", namespace: str | None = None,
+                 context: Context | None = None, parameters: Mapping[str, Any] | None = None,
+                 **kwargs: Any) -> None:
+        overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
+        super().__init__(node_name, namespace=namespace, context=context,
+                         parameter_overrides=overrides, **kwargs)
+        try:
+            self.config: CalibratorConfig = declare_config(self)
+            cfg = self.config
+            target = make_target(cfg.board, cfg.cols, cfg.rows, cfg.square, marker=cfg.marker,
+                                 dictionary=cfg.dictionary)
+            gate = QualityGate(min_views=cfg.min_views, max_rms_px=cfg.gate_max_rms_px,
+                               max_epipolar_px=cfg.gate_max_epipolar_px,
+                               min_tilt_deg=cfg.gate_min_tilt_deg,
+                               min_coverage=cfg.min_coverage)
+            self.collector = ViewCollector(
+                target, detector=DetectorOptions(method=cfg.detector,
+                                                 coarse_scale=cfg.coarse_scale),
+                calibration=ViewCollector.options_from(model=cfg.model, robust=cfg.robust,
+                                                       gate=gate),
+                min_views=cfg.min_views, max_views=cfg.max_views)
+        except CalibError:
+            super().destroy_node()
+            raise
+        self.calibration: StereoCalibration | None = None
+        self.camera_infos: dict[str, CameraInfo] = {}
+        self.timing = IngestTiming()
+        self.images_received = 0
+        self._bad = _BadMessages(self)
+        self._sync: StereoSynchronizer[Frame] = StereoSynchronizer(
+            slop_ns=cfg.slop_ns, max_pending=cfg.max_pending)
+        self._sizes: dict[int, tuple[int, int]] = {}
+        self._pairs = 0
+        self._gate_verdict = "not run"
+        self._views_at_last_attempt = 0
+        self._solve_lock = threading.Lock()
+        self._pending_result: StereoCalibration | None = None
+        self._result_lock = threading.Lock()
+        self._last_log = time.monotonic()
+
+        # Publications (latched results, status).
+        self._info_pubs = {s: self.create_publisher(CameraInfo, f"{s}/camera_info", LATCHED_QOS)
+                           for s in SIDES}
+        self._extrinsics_pub = self.create_publisher(TransformStamped, "stereo/extrinsics",
+                                                     LATCHED_QOS)
+        self._tf_pub = self.create_publisher(TFMessage, "/tf_static", LATCHED_QOS) \
+            if TFMessage is not None and cfg.publish_tf_static else None
+        self._status_pub = self.create_publisher(DiagnosticArray, cfg.status_topic, 10)
+
+        # Image subscriptions: callbacks stay light, the worker does the rest.
+        for side, topic in enumerate((cfg.left_topic, cfg.right_topic)):
+            resolved = self.resolve_topic_name(topic)
+            if resolved.endswith("/compressed"):
+                self.create_subscription(CompressedImage, topic,
+                                         lambda m, s=side: self._on_compressed(s, m), IMAGE_QOS)
+            else:
+                self.create_subscription(Image, topic, lambda m, s=side: self._on_image(s, m),
+                                         IMAGE_QOS)
+
+        # Services.
+        self.create_service(Trigger, "calibrate", self._on_calibrate)
+        self.create_service(Trigger, "reset", self._on_reset)
+        self.create_service(Trigger, "save", self._on_save)
+        for side in SIDES:
+            self.create_service(SetCameraInfo, f"{side}/set_camera_info",
+                                lambda req, resp, s=side: self._on_set_camera_info(s, req, resp))
+        self._driver_clients: dict[str, Client] = {}
+        if cfg.commit_to_driver:
+            self._driver_clients = {
+                "left": self.create_client(SetCameraInfo, cfg.driver_left_service),
+                "right": self.create_client(SetCameraInfo, cfg.driver_right_service)}
+        self.commit_results: dict[str, str] = {}
+
+        self._result_guard = self.create_guard_condition(self._publish_pending)
+        self.create_timer(cfg.status_period_s, self._on_status_timer)
+        self._worker: FrameWorker[Pair[Frame]] = FrameWorker(
+            self._process_pair, capacity=cfg.queue_size, name=f"{node_name}-detector",
+            on_error=self._on_worker_error)
+        self.get_logger().info(
+            f"calibrating {cfg.board} {cfg.cols}x{cfg.rows} square {cfg.square} m, model "
+            f"{cfg.model}; images {self.resolve_topic_name(cfg.left_topic)} + "
+            f"{self.resolve_topic_name(cfg.right_topic)}, slop {cfg.slop} s; auto_calibrate "
+            f"{cfg.auto_calibrate}")
+
+    # ------------------------------------------------------------------ ingest (executor)
+
+    def _check_size(self, side: int, size: tuple[int, int]) -> bool:
+        known = self._sizes.get(side)
+        if known is None:
+            self._sizes[side] = size
+            return True
+        if known != size:
+            self._bad.report("size_change", f"{SIDES[side]} image is {size[0]}x{size[1]} but "
+                             f"the stream started at {known[0]}x{known[1]}; call reset after "
+                             "changing the camera resolution")
+            return False
+        return True
+
+    def _on_image(self, side: int, msg: Image) -> None:
+        self.images_received += 1
+        if len(msg.data) == 0 or msg.width == 0 or msg.height == 0:
+            self._bad.report("empty", f"{SIDES[side]} image {msg.width}x{msg.height} has "
+                             f"{len(msg.data)} bytes of data")
+            return
+        if msg.encoding not in ENCODINGS:
+            self._bad.report("encoding", f"{SIDES[side]} image encoding {msg.encoding!r} is "
+                             f"not supported (use one of {', '.join(ENCODINGS)})")
+            return
+        try:
+            array = image_to_array(msg)  # a zero-copy view: microseconds
+        except ImageFormatError as err:
+            self._bad.report("malformed", f"{SIDES[side]} image: {err}")
+            return
+        if not self._check_size(side, (int(msg.width), int(msg.height))):
+            return
+        self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
+
+    def _on_compressed(self, side: int, msg: CompressedImage) -> None:
+        self.images_received += 1
+        if len(msg.data) == 0:
+            self._bad.report("empty", f"{SIDES[side]} compressed image holds no data")
+            return
+        self._add(side, Frame(time_to_ns(msg.header.stamp), None, "", msg))
+
+    def _add(self, side: int, frame: Frame) -> None:
+        add = self._sync.add_left if side == 0 else self._sync.add_right
+        for pair in add(frame.stamp_ns, frame):
+            left, right = pair.left.array, pair.right.array
+            if left is not None and right is not None and left.shape[:2] != right.shape[:2]:
+                self._bad.report("mismatched_sizes",
+                                 f"left image is {left.shape[1]}x{left.shape[0]} but right is "
+                                 f"{right.shape[1]}x{right.shape[0]}; both cameras must "
+                                 "stream the same resolution")
+                continue
+            self._pairs += 1
+            self._worker.submit(pair)
+
+    def ready_for(self, published: int) -> bool:
+        """For a lock-step :class:`~calib_ros.ros.player.BagPlayer`: all ``published``
+        images were received and the worker has nothing left to do."""
+        return self.images_received >= published and self._worker.idle
+
+    @property
+    def idle(self) -> bool:
+        """The worker has no frame or job waiting or running."""
+        return self._worker.idle
+
+    # ------------------------------------------------------------------ worker thread
+
+    def _gray(self, side: int, frame: Frame) -> NDArray[np.uint8] | None:
+        if frame.compressed is not None:
+            try:
+                array = compressed_msg_to_array(frame.compressed)
+            except ImageFormatError as err:
+                self._bad.report("decode", f"{SIDES[side]} compressed image: {err}")
+                return None
+            if not self._check_size(side, (int(array.shape[1]), int(array.shape[0]))):
+                return None
+            return to_gray8(array, compressed_encoding(array, frame.compressed.format))
+        if frame.array is None:  # a Frame always has one of the two
+            return None
+        return to_gray8(frame.array, frame.encoding)
+
+    def _process_pair(self, pair: Pair[Frame]) -> None:
+        t0 = time.perf_counter()
+        gray_l = self._gray(0, pair.left)
+        gray_r = self._gray(1, pair.right)
+        t1 = time.perf_counter()
+        self.timing.convert_s += t1 - t0
+        if gray_l is None or gray_r is None:
+            return
+        if gray_l.shape != gray_r.shape:
+            self._bad.report("mismatched_sizes", f"left image is {gray_l.shape[::-1]} but "
+                             f"right is {gray_r.shape[::-1]}; both cameras must stream the "
+                             "same resolution")
+            return
+        det_l, det_r = self.collector.detect_pair(gray_l, gray_r,
+                                                  stamp_left_ns=pair.left_stamp_ns,
+                                                  stamp_right_ns=pair.right_stamp_ns)
+        t2 = time.perf_counter()
+        outcome = self.collector.offer(det_l, det_r)
+        t3 = time.perf_counter()
+        self.timing.detect_s += t2 - t1
+        self.timing.select_s += t3 - t2
+        self.timing.frames += 1
+        if outcome.kept and self._auto_due():
+            self._solve("auto")
+
+    def _auto_due(self) -> bool:
+        cfg = self.config
+        if not cfg.auto_calibrate or self.calibration is not None or \
+                self._pending_result is not None:
+            return False
+        progress = self.collector.progress()
+        if not progress.ready:
+            return False
+        first = self._views_at_last_attempt == 0
+        return first or progress.views >= self._views_at_last_attempt + cfg.auto_retry_views
+
+    def _solve(self, source: str) -> tuple[bool, str]:
+        """Solve from the kept views (worker thread); queue a success for publication."""
+        with self._solve_lock:
+            views = self.collector.views()
+            self._views_at_last_attempt = max(len(views), 1)
+            t0 = time.perf_counter()
+            try:
+                result = self.collector.solve(views)
+            except QualityGateError as err:
+                self._gate_verdict = "refused: " + " | ".join(err.reasons)
+                self.get_logger().warning(
+                    f"{source} calibration from {len(views)} views refused by the quality "
+                    f"gate: {'; '.join(err.reasons)}; collecting more views")
+                return False, str(err)
+            except CalibError as err:
+                self._gate_verdict = f"refused: {err}"
+                self.get_logger().warning(f"{source} calibration from {len(views)} views "
+                                          f"failed: {err}")
+                return False, str(err)
+            finally:
+                self.timing.solve_s += time.perf_counter() - t0
+            self._gate_verdict = "passed"
+            with self._result_lock:
+                self._pending_result = result
+        self.get_logger().info(
+            f"{source} calibration from {len(views)} views: RMS {result.rms_px:.3f} px, "
+            f"epipolar {result.epipolar_px:.3f} px, baseline {result.baseline_m:.4f} m")
+        self._result_guard.trigger()  # publish on the executor thread
+        return True, (f"calibrated from {len(views)} views: RMS {result.rms_px:.3f} px, "
+                      f"epipolar {result.epipolar_px:.3f} px, baseline "
+                      f"{result.baseline_m:.4f} m")
+
+    def _on_worker_error(self, err: BaseException) -> None:
+        self.get_logger().error(f"detector thread: {type(err).__name__}: {err}")
+
+    # ------------------------------------------------------------------ results (executor)
+
+    def _publish_pending(self) -> None:
+        with self._result_lock:
+            result, self._pending_result = self._pending_result, None
+        if result is not None:
+            self._publish_calibration(result)
+
+    def _publish_calibration(self, result: StereoCalibration) -> None:
+        cfg = self.config
+        stamp = self.get_clock().now().nanoseconds
+        frames = {"left": cfg.left_frame_id, "right": cfg.right_frame_id}
+        names = {"left": cfg.left_camera_name, "right": cfg.right_camera_name}
+        for side in SIDES:
+            info = result.camera_info(side, names[side])
+            msg = camera_info_to_msg(info, frame_id=frames[side], stamp_ns=max(stamp, 0))
+            self.camera_infos[side] = msg
+            self._info_pubs[side].publish(msg)
+        tf = extrinsics_to_transform(result.R, result.T, parent_frame=cfg.left_frame_id,
+                                     child_frame=cfg.right_frame_id, stamp_ns=max(stamp, 0))
+        self._extrinsics_pub.publish(tf)
+        if self._tf_pub is not None and TFMessage is not None:
+            self._tf_pub.publish(TFMessage(transforms=[tf]))
+        self.calibration = result
+        if cfg.commit_to_driver:
+            self._commit_to_driver()
+
+    def _commit_to_driver(self) -> None:
+        """Send the CameraInfo to the driver without blocking (a timer waits for it)."""
+        deadline = time.monotonic() + self.config.driver_timeout_s
+        todo = dict(self._driver_clients)
+
+        def attempt() -> None:
+            for side, client in list(todo.items()):
+                if client.service_is_ready():
+                    del todo[side]
+                    future = client.call_async(
+                        SetCameraInfo.Request(camera_info=self.camera_infos[side]))
+                    future.add_done_callback(lambda f, s=side, c=client: self._committed(s, c, f))
+            if not todo:
+                timer.cancel()
+            elif time.monotonic() > deadline:
+                for side, client in todo.items():
+                    self.commit_results[side] = "no service"
+                    self.get_logger().warning(
+                        f"commit_to_driver: service {client.srv_name} did not appear within "
+                        f"{self.config.driver_timeout_s} s; the {side} calibration was not "
+                        "sent to the driver (use the save service to keep it)")
+                todo.clear()
+                timer.cancel()
+
+        timer = self.create_timer(0.1, attempt)
+
+    def _committed(self, side: str, client: Client, future: Any) -> None:
+        response = future.result()
+        if response is not None and response.success:
+            self.commit_results[side] = "ok"
+            self.get_logger().info(f"commit_to_driver: {client.srv_name} accepted the "
+                                   f"{side} calibration")
+        else:
+            why = response.status_message if response is not None else "no response"
+            self.commit_results[side] = f"refused: {why}"
+            self.get_logger().warning(f"commit_to_driver: {client.srv_name} refused the "
+                                      f"{side} calibration: {why}")
+
+    # ------------------------------------------------------------------ services (executor)
+
+    def _on_calibrate(self, _request: Trigger.Request, response: Trigger.Response,
+                      ) -> Trigger.Response:
+        done = threading.Event()
+        box: dict[str, tuple[bool, str]] = {}
+
+        def job() -> None:
+            try:
+                box["out"] = self._solve("requested")
+            finally:
+                done.set()
+
+        self._worker.run_job(job)
+        if not done.wait(self.config.solve_timeout_s):
+            response.success = False
+            response.message = (f"the solve did not finish within {self.config.solve_timeout_s}"
+                                " s; raise solve_timeout_s or collect fewer views")
+            return response
+        response.success, response.message = box.get("out", (False, "the solve failed"))
+        self._publish_pending()  # before responding: a caller may subscribe right away
+        return response
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response,
+                  ) -> Trigger.Response:
+        done = threading.Event()
+
+        def job() -> None:
+            self._worker.clear()
+            self.collector.reset()
+            self._sizes.clear()
+            self._views_at_last_attempt = 0
+            self._gate_verdict = "not run"
+            done.set()
+
+        self._worker.run_job(job)
+        done.wait(self.config.solve_timeout_s)
+        self._sync = StereoSynchronizer(slop_ns=self.config.slop_ns,
+                                        max_pending=self.config.max_pending)
+        response.success = done.is_set()
+        response.message = "views cleared; the published calibration stays until a new one"
+        return response
+
+    def _on_save(self, _request: Trigger.Request, response: Trigger.Response,
+                 ) -> Trigger.Response:
+        cfg = self.config
+        if self.calibration is None:
+            response.success = False
+            response.message = "nothing to save: not calibrated yet (call calibrate first)"
+            return response
+        if not cfg.output_dir:
+            response.success = False
+            response.message = "parameter output_dir is empty; set it to a folder to save into"
+            return response
+        try:
+            written = save_outputs(cfg.output_dir, self.calibration,
+                                   views=self.collector.views(), target=self.collector.target,
+                                   left_name=cfg.left_camera_name,
+                                   right_name=cfg.right_camera_name)
+        except CalibError as err:
+            response.success = False
+            response.message = str(err)
+            return response
+        response.success = True
+        response.message = "wrote " + ", ".join(str(p) for p in written)
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_set_camera_info(self, side: str, request: SetCameraInfo.Request,
+                            response: SetCameraInfo.Response) -> SetCameraInfo.Response:
+        if not self.config.allow_remote_set_camera_info:
+            response.success = False
+            response.status_message = ("refused: parameter allow_remote_set_camera_info is "
+                                       "false")
+            return response
+        try:
+            info: CameraInfoData = camera_info_from_msg(request.camera_info, camera_name=side)
+        except InputError as err:
+            self._bad.report("camera_info_invalid", f"{side}/set_camera_info: {err}")
+            response.success = False
+            response.status_message = str(err)
+            return response
+        frame = self.config.left_frame_id if side == "left" else self.config.right_frame_id
+        msg = camera_info_to_msg(info, frame_id=request.camera_info.header.frame_id or frame,
+                                 stamp_ns=max(self.get_clock().now().nanoseconds, 0))
+        self.camera_infos[side] = msg
+        self._info_pubs[side].publish(msg)
+        response.success = True
+        response.status_message = f"published on {self._info_pubs[side].topic_name}"
+        return response
+
+    # ------------------------------------------------------------------ status
+
+    def status(self) -> CalibratorStatus:
+        """What the node did so far."""
+        stats = self._sync.stats
+        return CalibratorStatus(
+            progress=self.collector.progress(), images_received=self.images_received,
+            pairs=self._pairs, processed=self._worker.processed,
+            dropped=self._worker.slot.dropped, unmatched_left=stats.unmatched_left,
+            unmatched_right=stats.unmatched_right, bad=self._bad.snapshot(),
+            gate=self._gate_verdict, calibrated=self.calibration is not None)
+
+    def _on_status_timer(self) -> None:
+        st = self.status()
+        p = st.progress
+        values = {
+            "views": p.views, "coverage_x": f"{p.x:.3f}", "coverage_y": f"{p.y:.3f}",
+            "coverage_size": f"{p.size:.3f}", "coverage_skew": f"{p.skew:.3f}",
+            "sharpness": f"{p.sharpness:.4f}", "ready": p.ready,
+            "images_received": st.images_received, "pairs": st.pairs,
+            "processed": st.processed, "dropped_frames": st.dropped,
+            "unmatched_left": st.unmatched_left, "unmatched_right": st.unmatched_right,
+            "gate": st.gate, "calibrated": st.calibrated, "hints": "; ".join(p.hints)}
+        values.update({f"bad_{k}": v for k, v in st.bad.items()})
+        if self.calibration is not None:
+            values.update(rms_px=f"{self.calibration.rms_px:.4f}",
+                          epipolar_px=f"{self.calibration.epipolar_px:.4f}",
+                          baseline_m=f"{self.calibration.baseline_m:.5f}")
+        level = DiagnosticStatus.OK if st.calibrated or not st.gate.startswith("refused") \
+            else DiagnosticStatus.WARN
+        summary = ("calibrated" if st.calibrated else
+                   f"collecting: {p.views} views" + (", gate refused" if level else ""))
+        status = DiagnosticStatus(level=level, name=self.get_fully_qualified_name(),
+                                  message=summary, hardware_id="stereo",
+                                  values=[KeyValue(key=k, value=str(v))
+                                          for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._status_pub.publish(array)
+        now = time.monotonic()
+        if now - self._last_log >= self.config.log_period_s:
+            self._last_log = now
+            bad = sum(st.bad.values())
+            self.get_logger().info(
+                f"views {p.views}/{self.config.min_views} | x {p.x:.2f} y {p.y:.2f} size "
+                f"{p.size:.2f} skew {p.skew:.2f} | pairs {st.pairs} dropped {st.dropped} "
+                f"unmatched {st.unmatched_left}+{st.unmatched_right} bad {bad} | gate: "
+                f"{st.gate}" + (f" | next: {p.hints[0]}" if p.hints and not st.calibrated
+                                else ""))
+
+    def destroy_node(self) -> None:
+        """Stop the detector thread, then destroy the node."""
+        worker = getattr(self, "_worker", None)
+        if worker is not None:
+            worker.stop()
+        super().destroy_node()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Console script ``calibrator_node``: spin one CalibratorNode until shut down."""
+    argv = list(sys.argv if args is None else args)
+    context = Context()
+    rclpy.init(args=argv, context=context)
+    node: CalibratorNode | None = None
+    try:
+        try:
+            node = CalibratorNode(context=context)
+        except CalibError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return err.exit_code
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        context.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

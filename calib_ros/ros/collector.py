@@ -1,0 +1,176 @@
+"""The ROS-free state of the live calibrator: detect, keep views, measure progress, solve.
+
+The node owns the ROS side (messages, threads, services); this class owns the
+calibration side, so it can be tested and benchmarked without a graph. It only
+composes the core: :func:`calib_ros.core.detection.detect`,
+:class:`calib_ros.core.selection.ViewSelector`, :mod:`calib_ros.core.coverage`
+and :func:`calib_ros.core.calibrate.calibrate_stereo`. Thread safety: one lock
+guards the kept views; detection runs outside it.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core import coverage as coverage_mod
+from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
+from calib_ros.core.detection import DetectorOptions, detect
+from calib_ros.core.observations import Detection
+from calib_ros.core.results import StereoCalibration
+from calib_ros.core.selection import ViewSelector
+from calib_ros.core.targets import Target
+
+StereoView = tuple[Detection, Detection]
+
+
+@dataclass(frozen=True, slots=True)
+class Progress:
+    """Coverage of the kept views (ROS camera_calibration's four bars).
+
+    Attributes:
+        views: stereo views kept.
+        x, y, size, skew: coverage progress per axis, 0..1 (the worse camera's).
+        sharpness: median sharpness of the kept views (NaN when none), 1/px.
+        ready: enough views and every axis at its threshold.
+        hints: what to do next (one short sentence each).
+    """
+
+    views: int
+    x: float
+    y: float
+    size: float
+    skew: float
+    sharpness: float
+    ready: bool
+    hints: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class FrameOutcome:
+    """What one stereo frame gave.
+
+    Attributes:
+        found_left, found_right: the target was detected in that image.
+        kept: the pair was kept as a view.
+        reason: why it was not kept ("" when kept).
+    """
+
+    found_left: bool
+    found_right: bool
+    kept: bool
+    reason: str = ""
+
+
+_AXES = ("x", "y", "size", "skew")
+
+_HINTS = {
+    "x": "move the board across the whole image width",
+    "y": "move the board across the whole image height",
+    "size": "move the board nearer and farther",
+    "skew": "tilt the board more (20-45 deg)",
+}
+
+
+class ViewCollector:
+    """Collects stereo views and calibrates from them.
+
+    Args:
+        target: the calibration target.
+        detector: detector options.
+        calibration: solver options (model, robust, quality gate).
+        min_views: views needed before :attr:`Progress.ready`.
+        max_views: views kept at most (the selector decides which).
+    """
+
+    def __init__(self, target: Target, *, detector: DetectorOptions,
+                 calibration: CalibrationOptions, min_views: int, max_views: int) -> None:
+        self.target = target
+        self.detector = detector
+        self.options = calibration
+        self.min_views = int(min_views)
+        self.max_views = int(max_views)
+        self._lock = threading.Lock()
+        self._selector = ViewSelector(target)
+        self._views: list[StereoView] = []
+        self._progress = self._measure([])
+
+    @staticmethod
+    def options_from(*, model: str, robust: bool, gate: QualityGate) -> CalibrationOptions:
+        """CalibrationOptions for the node's parameters."""
+        return CalibrationOptions(model=model, robust=robust, gate=gate)
+
+    def detect_pair(self, gray_left: NDArray[np.uint8], gray_right: NDArray[np.uint8], *,
+                    stamp_left_ns: int, stamp_right_ns: int,
+                    ) -> tuple[Detection | None, Detection | None]:
+        """Detect the target in both images (no lock: safe alongside :meth:`progress`)."""
+        det_l = detect(gray_left, self.target, options=self.detector, stamp_ns=stamp_left_ns)
+        if det_l is None:  # no view without both: skip the second (costly) search
+            return None, None
+        det_r = detect(gray_right, self.target, options=self.detector, stamp_ns=stamp_right_ns)
+        return det_l, det_r
+
+    def offer(self, det_left: Detection | None, det_right: Detection | None) -> FrameOutcome:
+        """Keep the pair if the selector finds it new enough."""
+        if det_left is None or det_right is None:
+            return FrameOutcome(det_left is not None, det_right is not None, False,
+                                "target not found in both images")
+        with self._lock:
+            verdict = self._selector.offer(det_left, det_right)
+            if not verdict.accepted:
+                return FrameOutcome(True, True, False, verdict.reason)
+            self._views = list(self._selector.select(self.max_views))
+            self._progress = self._measure(self._views)
+        return FrameOutcome(True, True, True)
+
+    def _measure(self, views: Sequence[StereoView]) -> Progress:
+        if not views:
+            return Progress(0, 0.0, 0.0, 0.0, 0.0, float("nan"), False,
+                            ("show the board to both cameras",))
+        per_side = [coverage_mod.coverage([v[side] for v in views], self.target)
+                    for side in (0, 1)]
+        axes = {a: min(c.progress[i] for c in per_side) for i, a in enumerate(_AXES)}
+        thresholds = dict(zip(_AXES, self.options.gate.min_coverage, strict=True))
+        hints: list[str] = []
+        if any(axes[a] < thresholds[a] for a in _AXES):
+            worst = min(per_side, key=lambda c: min(c.progress))
+            hints = list(worst.hints()) or [_HINTS[a] for a in _AXES if axes[a] < thresholds[a]]
+        if len(views) < self.min_views:
+            hints.insert(0, f"collect {self.min_views - len(views)} more views")
+        sharp = [v[0].sharpness for v in views if np.isfinite(v[0].sharpness)]
+        return Progress(len(views), axes["x"], axes["y"], axes["size"], axes["skew"],
+                        float(np.median(sharp)) if sharp else float("nan"), not hints,
+                        tuple(hints))
+
+    def progress(self) -> Progress:
+        """Progress of the kept views."""
+        with self._lock:
+            return self._progress
+
+    def views(self) -> list[StereoView]:
+        """A copy of the kept views."""
+        with self._lock:
+            return list(self._views)
+
+    def solve(self, views: Sequence[StereoView] | None = None) -> StereoCalibration:
+        """Calibrate from ``views`` (default: the kept views).
+
+        Raises:
+            RefusedError: too few views, degenerate geometry, or the quality gate.
+        """
+        return calibrate_stereo(self.views() if views is None else list(views), self.target,
+                                options=self.options)
+
+    def reset(self) -> None:
+        """Forget every view."""
+        with self._lock:
+            self._selector = ViewSelector(self.target)
+            self._views = []
+            self._progress = self._measure([])
+
+
+__all__ = ["FrameOutcome", "Progress", "StereoView", "ViewCollector"]
