@@ -1,0 +1,228 @@
+"""Calibration files: camera_info_manager YAML per camera and a stereo YAML.
+
+The per-camera layout is the one ROS camera_calibration writes and
+camera_info_manager / camera_calibration_parsers read (image_width, image_height,
+camera_name, camera_matrix, distortion_model, distortion_coefficients,
+rectification_matrix, projection_matrix; matrices as rows/cols/data), so drivers
+load our files unchanged. What produced a file (package version, board, model,
+number of views, RMS, date) is written as leading ``#`` comments, which those
+parsers ignore. Every write is atomic (temporary file + rename).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros import __version__
+from calib_ros.core.camera import DISTORTION_SIZES
+from calib_ros.core.errors import CalibrationFileError, InputError
+from calib_ros.core.results import CameraInfoData, StereoCalibration
+from calib_ros.io.atomic import atomic_write_text
+from calib_ros.io.yaml_util import load_yaml_file, load_yaml_text
+
+FloatArray = NDArray[np.float64]
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_./-]*$")
+
+
+def check_camera_name(name: str) -> str:
+    """A camera name safe to write in YAML and to use in file names (no ``..``, no ``/`` start)."""
+    if not _NAME_RE.match(name) or ".." in name.split("/"):
+        raise InputError(f"camera name {name!r} is not allowed: use letters, digits, '_', '-', "
+                         "'.', and '/' between parts (no '..', no leading '/')")
+    return name
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def _matrix(name: str, M: FloatArray, rows: int, cols: int) -> str:
+    data = ", ".join(_fmt(v) for v in np.asarray(M, float).ravel())
+    return f"{name}:\n  rows: {rows}\n  cols: {cols}\n  data: [{data}]\n"
+
+
+def _provenance(extra: Mapping[str, Any] | None) -> str:
+    items: dict[str, Any] = {"generator": f"calib_ros {__version__}",
+                             "date": _dt.datetime.now(_dt.timezone.utc).isoformat(
+                                 timespec="seconds")}
+    items.update(extra or {})
+    return "".join(f"# {k}: {v}\n" for k, v in items.items())
+
+
+def camera_info_to_yaml(info: CameraInfoData, *,
+                        provenance: Mapping[str, Any] | None = None) -> str:
+    """camera_info_manager YAML text of one camera."""
+    check_camera_name(info.camera_name)
+    n = len(info.D)
+    return (_provenance(provenance)
+            + f"image_width: {int(info.width)}\n"
+            + f"image_height: {int(info.height)}\n"
+            + f"camera_name: {info.camera_name}\n"
+            + _matrix("camera_matrix", info.K, 3, 3)
+            + f"distortion_model: {info.distortion_model}\n"
+            + _matrix("distortion_coefficients", info.D, 1, n)
+            + _matrix("rectification_matrix", info.R, 3, 3)
+            + _matrix("projection_matrix", info.P, 3, 4))
+
+
+def _read_matrix(doc: Mapping[str, Any], key: str, rows: int | None, cols: int | None,
+                 source: str) -> FloatArray:
+    node = doc.get(key)
+    if not isinstance(node, Mapping) or "data" not in node:
+        raise CalibrationFileError(f"{source}: {key} is missing or has no 'data' list")
+    try:
+        data = np.array(node["data"], dtype=float).ravel()
+        r = int(node.get("rows", rows if rows is not None else 1))
+        c = int(node.get("cols", cols if cols is not None else len(data)))
+    except (TypeError, ValueError):
+        raise CalibrationFileError(f"{source}: {key} holds non-numeric values") from None
+    if (rows is not None and r != rows) or (cols is not None and c != cols) or r * c != len(data):
+        raise CalibrationFileError(
+            f"{source}: {key} must be {rows or r} x {cols or c} with {(rows or r) * (cols or c)} "
+            f"numbers, found rows={r}, cols={c} and {len(data)} numbers")
+    if not np.isfinite(data).all():
+        raise CalibrationFileError(f"{source}: {key} contains NaN or Inf; recalibrate")
+    return data.reshape(r, c)
+
+
+def camera_info_from_yaml(text: str, *, source: str = "<yaml>") -> CameraInfoData:
+    """Parse a camera_info_manager YAML text (strictly: shapes, finiteness, model)."""
+    doc = load_yaml_text(text, source=source, error=CalibrationFileError)
+    if not isinstance(doc, Mapping):
+        raise CalibrationFileError(f"{source}: not a camera calibration file (no mapping)")
+    try:
+        width = int(doc["image_width"])
+        height = int(doc["image_height"])
+    except (KeyError, TypeError, ValueError):
+        raise CalibrationFileError(
+            f"{source}: image_width and image_height must be integers") from None
+    model = str(doc.get("distortion_model", "plumb_bob"))
+    if model not in DISTORTION_SIZES:
+        raise CalibrationFileError(f"{source}: distortion_model {model!r} is not supported; "
+                                   f"use one of {sorted(DISTORTION_SIZES)}")
+    K = _read_matrix(doc, "camera_matrix", 3, 3, source)
+    D = _read_matrix(doc, "distortion_coefficients", 1, None, source).ravel()
+    if len(D) > DISTORTION_SIZES[model]:
+        raise CalibrationFileError(f"{source}: {len(D)} distortion coefficients for {model}")
+    R = _read_matrix(doc, "rectification_matrix", 3, 3, source) if "rectification_matrix" in doc \
+        else np.eye(3)
+    P = _read_matrix(doc, "projection_matrix", 3, 4, source) if "projection_matrix" in doc \
+        else np.hstack([K, np.zeros((3, 1))])
+    name = str(doc.get("camera_name", "camera"))
+    info = CameraInfoData(width, height, model, D, K, R, P, name)
+    try:
+        info.camera  # noqa: B018  (validates K, D, size)
+    except InputError as err:
+        raise CalibrationFileError(f"{source}: {err}") from None
+    return info
+
+
+def read_camera_yaml(path: str | Path) -> CameraInfoData:
+    p = Path(path)
+    doc_text = _read_text(p)
+    return camera_info_from_yaml(doc_text, source=str(p))
+
+
+def _read_text(p: Path) -> str:
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CalibrationFileError(f"{p}: no such calibration file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CalibrationFileError(f"{p}: cannot read ({err})") from None
+
+
+def stereo_to_yaml(stereo: StereoCalibration, *, left_name: str = "left",
+                   right_name: str = "right",
+                   provenance: Mapping[str, Any] | None = None) -> str:
+    """Stereo YAML: rig R, T (x_right = R x_left + T), baseline, errors and uncertainties."""
+    def sig(d: Mapping[str, float]) -> str:
+        return "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in d.items()) + "}"
+
+    return (_provenance(provenance)
+            + f"left_camera_name: {check_camera_name(left_name)}\n"
+            + f"right_camera_name: {check_camera_name(right_name)}\n"
+            + "# x_right = R x_left + T (metres)\n"
+            + _matrix("R", stereo.R, 3, 3)
+            + _matrix("T", stereo.T, 3, 1)
+            + f"baseline_m: {_fmt(stereo.baseline_m)}\n"
+            + _matrix("E", stereo.E, 3, 3)
+            + _matrix("F", stereo.F, 3, 3)
+            + f"rms_px: {_fmt(stereo.rms_px)}\n"
+            + f"left_rms_px: {_fmt(stereo.left.rms_px)}\n"
+            + f"right_rms_px: {_fmt(stereo.right.rms_px)}\n"
+            + f"epipolar_px: {_fmt(stereo.epipolar_px)}\n"
+            + f"epipolar_rms_px: {_fmt(stereo.epipolar_rms_px)}\n"
+            + f"views: {stereo.left.n_views}\n"
+            + "sigma:\n"
+            + f"  baseline_m: {_fmt(stereo.sigma_baseline_m)}\n"
+            + f"  T_m: [{', '.join(_fmt(v) for v in stereo.sigma_T_m)}]\n"
+            + f"  rotation_rad: [{', '.join(_fmt(v) for v in stereo.sigma_rotation_rad)}]\n"
+            + f"  left: {sig(stereo.left.sigma)}\n"
+            + f"  right: {sig(stereo.right.sigma)}\n")
+
+
+def read_stereo_yaml(path: str | Path) -> tuple[FloatArray, FloatArray]:
+    """(R, T) of a stereo YAML written by :func:`stereo_to_yaml`."""
+    p = Path(path)
+    doc = load_yaml_file(p, error=CalibrationFileError)
+    if not isinstance(doc, Mapping):
+        raise CalibrationFileError(f"{p}: not a stereo calibration file")
+    R = _read_matrix(doc, "R", 3, 3, str(p))
+    T = _read_matrix(doc, "T", 3, 1, str(p)).ravel()
+    if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
+        raise CalibrationFileError(f"{p}: R is not a rotation matrix")
+    return R, T
+
+
+def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
+                          left_name: str = "left", right_name: str = "right",
+                          provenance: Mapping[str, Any] | None = None) -> list[Path]:
+    """Write left.yaml, right.yaml and stereo.yaml into ``out_dir`` (each atomically)."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"cannot create output folder {out}: {err.strerror}; "
+                         "choose another --out") from None
+    files = {
+        "left.yaml": camera_info_to_yaml(stereo.camera_info("left", left_name),
+                                         provenance=provenance),
+        "right.yaml": camera_info_to_yaml(stereo.camera_info("right", right_name),
+                                          provenance=provenance),
+        "stereo.yaml": stereo_to_yaml(stereo, left_name=left_name, right_name=right_name,
+                                      provenance=provenance),
+    }
+    paths = []
+    for name, text in files.items():
+        atomic_write_text(out / name, text)
+        paths.append(out / name)
+    return paths
+
+
+def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
+                      provenance: Mapping[str, Any] | None = None) -> Path:
+    """Write one camera YAML atomically."""
+    p = Path(path)
+    atomic_write_text(p, camera_info_to_yaml(info, provenance=provenance))
+    return p
+
+
+__all__ = [
+    "camera_info_from_yaml",
+    "camera_info_to_yaml",
+    "check_camera_name",
+    "read_camera_yaml",
+    "read_stereo_yaml",
+    "stereo_to_yaml",
+    "write_calibration_dir",
+    "write_camera_yaml",
+]
