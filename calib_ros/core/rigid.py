@@ -1,0 +1,339 @@
+"""Rigid-body pose from triangulated points (METHODS.md section 7, tracking).
+
+:func:`fit_rigid` finds the body pose (R_world_body, t_world_body) with
+x_world = R_world_body x_body + t_world_body that best maps the body's model points onto
+the measured (triangulated) points:
+
+1. weighted Kabsch/Horn: centroids, the weighted cross-covariance H = sum w (x - x0)(y - y0)^T,
+   its SVD H = U S V^T and R = V diag(1, 1, det(V U^T)) U^T (the det fix keeps a rotation,
+   never a reflection). Written here rather than with ``Rotation.align_vectors`` (which
+   does the same weighted Kabsch without the translation) because it is ~5x faster for a
+   handful of points; the tests check both agree.
+2. with per-point covariances (triangulated points are elongated along the viewing ray),
+   Gauss-Newton on the Mahalanobis cost sum e_i^T C_i^-1 e_i, e_i = y_i - R x_i - t, over
+   a pose perturbation R <- exp(rho^) R, t <- t + tau: the maximum-likelihood pose.
+3. covariance of (tau, rho) from the normal equations, (J^T W J)^-1.
+
+:func:`fit_rigid_robust` adds outlier rejection: points whose residual exceeds k sigma
+are dropped one at a time (worst first) and reported.
+
+The pose covariance uses the order of ``geometry_msgs/PoseWithCovariance``:
+(x, y, z, rot_x, rot_y, rot_z): the translation of the body origin in world and a small
+rotation about the body origin, about the fixed world axes (R <- exp(rho^) R), m and rad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2, norm
+
+from calib_ros.core.errors import (
+    DegenerateGeometryError,
+    InputError,
+    NotEnoughPointsError,
+    SolverError,
+)
+from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+#: Smallest ratio of the second to the first singular value of the centred model points.
+COLLINEAR_RATIO = 1e-6
+#: Median of the chi distribution with 3 degrees of freedom (|e| / sigma of a 3-D residual).
+_CHI3_MEDIAN = float(np.sqrt(chi2.ppf(0.5, 3)))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RigidFit:
+    """A rigid body pose fitted to measured points.
+
+    Attributes:
+        R_world_body: (3, 3) rotation body to world.
+        t_world_body: (3,) body origin in world (m).
+        rms_m: RMS of the inliers' residual distances (m).
+        residuals_m: (N, 3) y_i - (R x_i + t) of every input point, dropped ones included (m).
+        covariance: (6, 6) covariance of (x, y, z, rot_x, rot_y, rot_z) (m, rad), see the
+            module docstring; from the given point covariances, or with the noise level
+            estimated from the residuals when none are given.
+        inliers: (N,) True for the points used in the fit.
+        dropped: indices of the points rejected as outliers (empty for :func:`fit_rigid`).
+        normalized_residuals: (N,) residual of each point in units of its sigma (Mahalanobis
+            distance with covariances, |e| / sigma otherwise).
+    """
+
+    R_world_body: FloatArray
+    t_world_body: FloatArray
+    rms_m: float
+    residuals_m: FloatArray
+    covariance: FloatArray
+    inliers: BoolArray
+    dropped: tuple[int, ...] = ()
+    normalized_residuals: FloatArray | None = None
+
+    @property
+    def quaternion(self) -> FloatArray:
+        """(4,) orientation as unit quaternion (x, y, z, w), w >= 0."""
+        return matrix_to_quaternion(self.R_world_body)
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    def transform(self, points_body: FloatArray) -> FloatArray:
+        """(N, 3) body-frame points to world (m)."""
+        return np.asarray(points_body, float) @ self.R_world_body.T + self.t_world_body
+
+
+def _skew_rows(v: FloatArray) -> FloatArray:
+    """(N, 3, 3) skew matrices of (N, 3) vectors."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
+def _check_inputs(model_points: FloatArray, measured: FloatArray,
+                  weights: FloatArray | None, covariances: FloatArray | None
+                  ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray | None]:
+    x = np.asarray(model_points, float)
+    y = np.asarray(measured, float)
+    if x.ndim != 2 or x.shape[1] != 3 or x.shape != y.shape:
+        raise InputError(f"model_points and measured must both be (N, 3), got {x.shape} and "
+                         f"{y.shape}")
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        raise InputError("model_points or measured contain NaN or Inf; drop those points")
+    if weights is not None and covariances is not None:
+        raise InputError("give weights or covariances, not both")
+    w = None
+    if weights is not None:
+        w = np.asarray(weights, float).reshape(-1)
+        if w.shape != (len(x),) or not (np.isfinite(w).all() and (w > 0).all()):
+            raise InputError(f"weights must be {len(x)} positive finite numbers")
+    C = None
+    if covariances is not None:
+        C = np.asarray(covariances, float)
+        if C.shape != (len(x), 3, 3) or not np.isfinite(C).all():
+            raise InputError(f"covariances must be finite and (N, 3, 3) = ({len(x)}, 3, 3), "
+                             f"got {C.shape}")
+    return x, y, w, C
+
+
+def _kabsch(x: FloatArray, y: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Weighted Kabsch/Horn with the det fix; raises for collinear model points."""
+    ws = w / w.sum()
+    x0 = ws @ x
+    y0 = ws @ y
+    xc = x - x0
+    H = (xc * ws[:, None]).T @ (y - y0)
+    sx = np.linalg.svd(xc * np.sqrt(ws)[:, None], compute_uv=False)
+    if not sx[0] > 0 or sx[1] < COLLINEAR_RATIO * sx[0]:
+        raise DegenerateGeometryError(
+            f"the {len(x)} model points are collinear or coincident (spread singular values "
+            f"{np.round(sx, 9).tolist()} m): rotation about their line is undetermined; "
+            "a pose needs at least 3 non-collinear markers"
+        )
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, y0 - R @ x0
+
+
+def fit_rigid(model_points: FloatArray, measured: FloatArray, *,
+              weights: FloatArray | None = None, covariances: FloatArray | None = None,
+              max_iterations: int = 20) -> RigidFit:
+    """Weighted least-squares rigid fit of body model points to measured points.
+
+    Args:
+        model_points: (N, 3) marker positions in the body frame (m).
+        measured: (N, 3) the same markers measured in the world frame (m), same order.
+        weights: (N,) relative weights (isotropic); the noise level is then estimated from
+            the residuals (needs N > 3 for a non-zero estimate).
+        covariances: (N, 3, 3) measurement covariances (m^2), e.g.
+            ``TriangulatedPoints.covariance``; gives the maximum-likelihood pose and an
+            absolute pose covariance.
+        max_iterations: Gauss-Newton iterations with covariances.
+
+    Returns:
+        RigidFit (all points inliers).
+
+    Raises:
+        NotEnoughPointsError: fewer than 3 points.
+        DegenerateGeometryError: collinear model points.
+        InputError: malformed arrays.
+    """
+    x, y, w, C = _check_inputs(model_points, measured, weights, covariances)
+    return _fit(x, y, w, C, np.ones(len(x), bool), max_iterations)
+
+
+def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | None,
+         inliers: BoolArray, max_iterations: int, dropped: tuple[int, ...] = (),
+         *, strict: bool = True) -> RigidFit:
+    n = int(inliers.sum())
+    if n < 3:
+        raise NotEnoughPointsError(
+            f"a rigid pose needs at least 3 non-collinear points, got {n} usable of {len(x)}"
+            + (f" ({len(dropped)} dropped as outliers: {list(dropped)})" if dropped else ""))
+    xi, yi = x[inliers], y[inliers]
+    info = None
+    if C is not None:
+        try:
+            info = np.linalg.inv(C[inliers])
+        except np.linalg.LinAlgError as err:
+            raise InputError("a point covariance is singular; give positive definite "
+                             "covariances") from err
+        wi = 3.0 / np.trace(C[inliers], axis1=1, axis2=2)
+    else:
+        wi = np.ones(n) if w is None else w[inliers]
+    R, t = _kabsch(xi, yi, wi)
+    if info is not None:
+        def cost(R: FloatArray, t: FloatArray) -> float:
+            e = yi - xi @ R.T - t
+            return float(np.einsum("ni,nij,nj->", e, info, e))
+
+        # Gauss-Newton with step halving (the residuals can be large while outliers are in).
+        f = cost(R, t)
+        step2 = np.inf
+        for _ in range(max_iterations):
+            Rx = xi @ R.T
+            e = yi - Rx - t
+            J = np.concatenate([np.broadcast_to(-np.eye(3), (n, 3, 3)), _skew_rows(Rx)], axis=2)
+            JtW = J.transpose(0, 2, 1) @ info
+            A = np.sum(JtW @ J, axis=0)
+            g = np.sum(JtW @ e[..., None], axis=0)[:, 0]
+            step = -np.linalg.solve(A, g)
+            step2 = float(step @ A @ step)  # squared step length in standard deviations
+            for _ in range(30):
+                R_new, t_new = rotvec_to_matrix(step[3:]) @ R, t + step[:3]
+                f_new = cost(R_new, t_new)
+                if f_new <= f:
+                    break
+                step = step / 2.0
+            else:
+                break  # no decrease along the Gauss-Newton direction: at the minimum
+            R, t, f = R_new, t_new, f_new
+            if step2 < 1e-12:
+                break
+        else:
+            if strict and step2 > 1e-2:
+                raise SolverError(f"rigid fit did not converge in {max_iterations} iterations "
+                                  f"(last step {np.sqrt(step2):.3g} sigma); check the points")
+    residuals = y - x @ R.T - t
+    e = residuals[inliers]
+    Rx = xi @ R.T
+    J = np.concatenate([np.broadcast_to(-np.eye(3), (n, 3, 3)), _skew_rows(Rx)], axis=2)
+    if info is not None:
+        cov = np.linalg.inv(np.sum(J.transpose(0, 2, 1) @ info @ J, axis=0))
+        normalized = np.sqrt(np.einsum("ni,nij,nj->n", residuals, np.linalg.inv(C), residuals))
+    else:
+        dof = 3 * n - 6
+        s2 = float(np.sum(wi * np.sum(e**2, axis=1)) / dof) if dof > 0 else 0.0
+        cov = np.linalg.inv(np.sum(wi[:, None, None] * (J.transpose(0, 2, 1) @ J), axis=0)) * s2
+        w_all = np.ones(len(x)) if w is None else w
+        sigma = np.maximum(np.sqrt(s2 / w_all), 1e-300)  # per point, m
+        normalized = np.linalg.norm(residuals, axis=1) / sigma
+    rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    return RigidFit(R, t, rms, residuals, cov, inliers.copy(), dropped, normalized)
+
+
+def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
+                     weights: FloatArray | None = None, covariances: FloatArray | None = None,
+                     k_sigma: float = 3.0, min_points: int = 3,
+                     sigma_floor_m: float = 1e-6) -> RigidFit:
+    """:func:`fit_rigid` with outlier rejection: drop points off by more than k sigma.
+
+    Each round fits the current inliers and normalizes every inlier's residual by its
+    sigma; if one exceeds the threshold, the point whose removal leaves the smallest fit
+    cost is dropped (the largest deletion residual), until no residual exceeds it. The
+    threshold is the 3-D equivalent of a k-sigma 1-D deviation: the Mahalanobis radius
+    with the same tail probability, sqrt(chi2_3.ppf(1 - 2 (1 - Phi(k)))) (3.76 for
+    k = 3), so that a good point is dropped as rarely as a 1-D k-sigma outlier occurs.
+
+    Sigma: with ``covariances`` the residual's Mahalanobis distance; otherwise a robust
+    scale from the median absolute residual, sigma = median |e_i| / median(chi_3) *
+    sqrt(3n / (3n - 6)) (the last factor undoes the shrinking of residuals by the 6
+    fitted parameters), floored at ``sigma_floor_m`` so that noise-free data drop nothing.
+
+    Args:
+        model_points, measured, weights, covariances: as :func:`fit_rigid`.
+        k_sigma: rejection threshold in (1-D equivalent) standard deviations.
+        min_points: never drop below this many points (at least 3).
+        sigma_floor_m: smallest residual scale without covariances (m).
+
+    Returns:
+        RigidFit with ``inliers`` and ``dropped`` (input indices, in dropping order).
+
+    Raises:
+        NotEnoughPointsError: fewer than 3 points, or the ``min_points`` left are still
+            inconsistent (an outlier cannot be identified).
+        DegenerateGeometryError: the points are collinear.
+    """
+    x, y, w, C = _check_inputs(model_points, measured, weights, covariances)
+    if not k_sigma > 0:
+        raise InputError(f"k_sigma must be positive, got {k_sigma}")
+    min_points = max(3, int(min_points))
+    threshold = float(np.sqrt(chi2.ppf(1.0 - 2.0 * norm.sf(k_sigma), 3)))
+    inliers = np.ones(len(x), bool)
+    dropped: list[int] = []
+    while True:
+        fit = _fit(x, y, w, C, inliers, 20, tuple(dropped))
+        n = int(inliers.sum())
+        if C is not None:
+            d = fit.normalized_residuals
+        else:
+            dist = np.linalg.norm(fit.residuals_m, axis=1)
+            if w is not None:
+                dist = dist * np.sqrt(w / np.mean(w[inliers]))
+            sigma = np.median(dist[inliers]) / _CHI3_MEDIAN * np.sqrt(3 * n / (3 * n - 6))
+            d = dist / max(float(sigma), sigma_floor_m)
+        if np.max(d[inliers]) <= threshold:
+            return RigidFit(fit.R_world_body, fit.t_world_body, fit.rms_m, fit.residuals_m,
+                            fit.covariance, fit.inliers, fit.dropped, d)
+        if n <= min_points:
+            # Never return a pose from inconsistent points with a small covariance.
+            raise NotEnoughPointsError(
+                f"the {n} points left (dropped {dropped}) are still inconsistent with the "
+                f"body model (largest residual {np.max(d[inliers]):.1f} sigma > "
+                f"{threshold:.2f}); check the marker matching and the body definition")
+        # Which point to drop: the one whose removal leaves the most consistent fit (the
+        # smallest remaining cost; equivalently the largest deletion residual). With few
+        # points the largest plain residual is often a good point dragged by the outlier.
+        candidates = np.flatnonzero(inliers)
+        costs = np.full(len(candidates), np.inf)
+        for j, i in enumerate(candidates):
+            trial = inliers.copy()
+            trial[i] = False
+            try:
+                costs[j] = _cost(_fit(x, y, w, C, trial, 20, strict=False), x, y, w, C, trial)
+            except DegenerateGeometryError:
+                continue  # removing this point leaves a collinear set: keep it
+        if not np.isfinite(costs).any():
+            raise DegenerateGeometryError(
+                f"points {candidates.tolist()} include an outlier (residual "
+                f"{np.max(d[inliers]):.1f} sigma) but removing any one leaves collinear "
+                "points; check the marker matching")
+        worst = int(candidates[np.argmin(costs)])
+        inliers[worst] = False
+        dropped.append(worst)
+
+
+def _cost(fit: RigidFit, x: FloatArray, y: FloatArray, w: FloatArray | None,
+          C: FloatArray | None, mask: BoolArray) -> float:
+    """Fit cost over the masked points: Mahalanobis chi^2, or the weighted RSS."""
+    e = fit.residuals_m[mask]
+    if C is not None:
+        return float(np.einsum("ni,nij,nj->", e, np.linalg.inv(C[mask]), e))
+    wi = np.ones(len(e)) if w is None else w[mask]
+    return float(np.sum(wi * np.sum(e**2, axis=1)))
+
+
+__all__ = [
+    "COLLINEAR_RATIO",
+    "RigidFit",
+    "fit_rigid",
+    "fit_rigid_robust",
+]
