@@ -1,0 +1,343 @@
+"""Which frames of a 30 Hz stream to keep for calibration, and which subset to solve with.
+
+:class:`ViewSelector` is offered every detected frame (mono, or a stereo pair) and keeps
+the ones that can add information: it drops frames where the board was not found, seen by
+one camera only, has too few corners, is blurred (``Detection.sharpness``, see
+``detection.sharpness``), moved fast since the neighbouring frame (mean corner
+displacement; motion blur and stereo de-synchronization), or duplicates a kept view (close
+in ROS's (x, y, size, skew) measures *and* in corner positions). It stores corners only,
+at most ``max_pool`` views, and costs O(pool size) per frame.
+
+:meth:`ViewSelector.select` then picks the final subset by greedy farthest-point sampling
+in the measure space, each measure normalized by its ROS span, plus a bonus for image grid
+cells not yet covered: a spread of positions, sizes and tilts rather than the first N.
+
+:func:`similar_to_previous` is a cheaper test still, on thumbnails, to skip the detector on
+near-identical consecutive frames of a bag.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.coverage import ROS_SPANS, ViewMeasures, grid_cells, view_measures
+from calib_ros.core.detection import as_gray
+from calib_ros.core.errors import InputError
+from calib_ros.core.observations import Detection
+from calib_ros.core.targets import Target
+
+FloatArray = NDArray[np.float64]
+
+#: Motion is expressed per frame at this rate when both stamps are known.
+REFERENCE_RATE_HZ = 30.0
+
+
+class DropReason(enum.Enum):
+    """Why a frame was not kept."""
+
+    NOT_FOUND = "board not found"
+    ONE_CAMERA_ONLY = "board seen by one camera only"
+    TOO_FEW_CORNERS = "too few corners"
+    BLURRED = "image blurred"
+    MOVING = "board moving fast"
+    DUPLICATE = "too similar to a kept view"
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """The selector's answer for one offered frame.
+
+    Attributes:
+        index: running number of the offer (0-based), the id :meth:`ViewSelector.select`
+            returns.
+        kept: whether the frame is now in the pool.
+        reason: why it was dropped (None when kept).
+        measures: (x, y, size, skew) of the left/mono view, None when not measured.
+        motion_px: mean corner displacement from the neighbouring frame, px per frame at
+            30 Hz; NaN when unknown.
+    """
+
+    index: int
+    kept: bool
+    reason: DropReason | None
+    measures: ViewMeasures | None = None
+    motion_px: float = float("nan")
+
+
+@dataclass(slots=True)
+class _View:
+    index: int
+    left: Detection
+    right: Detection | None
+    features: FloatArray  # (4,) or (8,) measures
+    cells: NDArray[np.bool_]  # flattened grid cells of left (and right)
+
+
+def _mean_displacement(a: Detection, b: Detection) -> tuple[float, int]:
+    """(mean distance of common ids in px, number of common ids)."""
+    common, ia, ib = np.intersect1d(a.point_ids, b.point_ids, assume_unique=True,
+                                    return_indices=True)
+    if len(common) == 0:
+        return float("inf"), 0
+    d = np.linalg.norm(a.image_points[ia] - b.image_points[ib], axis=1)
+    return float(d.mean()), len(common)
+
+
+class ViewSelector:
+    """Keeps informative views of a stream and selects a well-spread subset.
+
+    Args:
+        target: the target seen.
+        stereo: frames are stereo pairs (a missing right detection is ONE_CAMERA_ONLY).
+        max_views: default size of :meth:`select`'s subset.
+        min_sharpness: drop views whose ``sharpness`` (1/px) is lower; 0.1 is a Gaussian
+            blur of about 4 px (NaN sharpness is not judged).
+        max_motion_px: drop views whose corners moved more than this (px per frame at 30
+            Hz) since the neighbouring frame.
+        novelty: L1 distance in (x, y, size, skew) below which a view may be a duplicate
+            (ROS uses 0.2 as its only test; here the corners must also be close).
+        novelty_px: mean corner distance (px) below which a view close in measures is a
+            duplicate; default 2 % of the image diagonal.
+        min_corners: fewest corners per view (common to both cameras in stereo).
+        max_pool: most views stored; beyond, the most redundant view is evicted.
+        spans: ROS spans of (x, y, size, skew) that normalize the measures.
+        grid: (cols, rows) image grid for cell coverage.
+        max_gap_ns: a neighbouring frame older than this is not used for motion.
+    """
+
+    def __init__(self, target: Target, *, stereo: bool = False, max_views: int = 60,
+                 min_sharpness: float = 0.1, max_motion_px: float = 2.0,
+                 novelty: float = 0.1, novelty_px: float | None = None,
+                 min_corners: int = 6, max_pool: int = 500,
+                 spans: Sequence[float] = ROS_SPANS, grid: tuple[int, int] = (8, 6),
+                 max_gap_ns: int = 500_000_000) -> None:
+        if max_views < 1 or max_pool < max_views:
+            raise InputError(
+                f"max_views {max_views} must be >= 1 and max_pool {max_pool} >= max_views"
+            )
+        if min_corners < 4:
+            raise InputError(f"min_corners {min_corners} must be at least 4")
+        if not max_motion_px > 0 or not novelty >= 0:
+            raise InputError(
+                f"max_motion_px {max_motion_px} must be > 0 and novelty {novelty} >= 0"
+            )
+        if len(spans) != 4 or min(spans) <= 0:
+            raise InputError(f"spans {spans!r} must be 4 positive numbers (x, y, size, skew)")
+        self.target = target
+        self.stereo = stereo
+        self.max_views = max_views
+        self.min_sharpness = float(min_sharpness)
+        self.max_motion_px = float(max_motion_px)
+        self.novelty = float(novelty)
+        self.novelty_px = novelty_px
+        self.min_corners = min_corners
+        self.max_pool = max_pool
+        self.grid = grid
+        self.max_gap_ns = max_gap_ns
+        self._scale = np.tile(1.0 / np.asarray(spans, float), 2 if stereo else 1)
+        self._pool: list[_View] = []
+        self._features = np.zeros((0, 8 if stereo else 4))
+        self._counts: dict[DropReason, int] = dict.fromkeys(DropReason, 0)
+        self._n_offered = 0
+        self._last: Detection | None = None
+
+    # ----------------------------------------------------------------- bookkeeping
+
+    @property
+    def n_offered(self) -> int:
+        return self._n_offered
+
+    @property
+    def n_kept(self) -> int:
+        return len(self._pool)
+
+    def counts(self) -> Mapping[DropReason, int]:
+        """Number of dropped frames per reason (read-only view)."""
+        return MappingProxyType(self._counts)
+
+    def kept_indices(self) -> list[int]:
+        """Offer indices of the views in the pool, in offer order."""
+        return [v.index for v in self._pool]
+
+    def views(self, indices: Sequence[int]) -> list[tuple[Detection, Detection | None]]:
+        """(left, right) detections of pooled views by offer index."""
+        by_index = {v.index: v for v in self._pool}
+        try:
+            return [(by_index[i].left, by_index[i].right) for i in indices]
+        except KeyError as err:
+            raise InputError(f"offer {err.args[0]} is not a kept view") from None
+
+    def _drop(self, index: int, reason: DropReason, measures: ViewMeasures | None = None,
+              motion: float = float("nan")) -> Verdict:
+        self._counts[reason] += 1
+        return Verdict(index, False, reason, measures, motion)
+
+    # ----------------------------------------------------------------- offer
+
+    def _motion(self, det: Detection, previous: Detection | None) -> float:
+        if previous is None:
+            return float("nan")
+        dt = det.stamp_ns - previous.stamp_ns
+        if det.stamp_ns and previous.stamp_ns and (dt <= 0 or dt > self.max_gap_ns):
+            return float("nan")
+        disp, n = _mean_displacement(det, previous)
+        if n == 0:
+            return float("nan")
+        if det.stamp_ns and previous.stamp_ns:
+            disp *= 1e9 / (REFERENCE_RATE_HZ * dt)
+        return disp
+
+    def offer(self, detection_left: Detection | None, detection_right: Detection | None = None,
+              *, previous: Detection | None = None) -> Verdict:
+        """Judge one frame (mono: ``detection_right`` None) and keep it if it adds information.
+
+        Args:
+            detection_left: the left (or only) camera's detection, None when not found.
+            detection_right: the right camera's detection (stereo only).
+            previous: the left detection of the neighbouring frame for the motion test;
+                default the last offered left detection.
+        """
+        index = self._n_offered
+        self._n_offered += 1
+        left, right = detection_left, detection_right
+        prev = previous if previous is not None else self._last
+        self._last = left
+        if left is None and right is None:
+            return self._drop(index, DropReason.NOT_FOUND)
+        if self.stereo and (left is None or right is None):
+            return self._drop(index, DropReason.ONE_CAMERA_ONLY)
+        if left is None:
+            raise InputError("a mono selector got only a right detection; pass it as the left")
+        if not self.stereo and right is not None:
+            raise InputError("a mono selector got two detections; construct it with stereo=True")
+        n = len(left)
+        if right is not None:
+            n = min(n, len(np.intersect1d(left.point_ids, right.point_ids)))
+        if n < self.min_corners:
+            return self._drop(index, DropReason.TOO_FEW_CORNERS)
+        m_left = view_measures(left, self.target)
+        sharp = [d.sharpness for d in (left, right) if d is not None]
+        if any(np.isfinite(s) and s < self.min_sharpness for s in sharp):
+            return self._drop(index, DropReason.BLURRED, m_left)
+        motion = self._motion(left, prev)
+        if np.isfinite(motion) and motion > self.max_motion_px:
+            return self._drop(index, DropReason.MOVING, m_left, motion)
+        feats = [m_left.as_array()]
+        cells = [grid_cells(left, grid=self.grid).ravel()]
+        if right is not None:
+            feats.append(view_measures(right, self.target).as_array())
+            cells.append(grid_cells(right, grid=self.grid).ravel())
+        f = np.concatenate(feats)
+        if self._is_duplicate(left, f):
+            return self._drop(index, DropReason.DUPLICATE, m_left, motion)
+        view = _View(index, left, right, f, np.concatenate(cells))
+        if len(self._pool) >= self.max_pool and not self._evict_for(f):
+            return self._drop(index, DropReason.DUPLICATE, m_left, motion)
+        self._pool.append(view)
+        self._features = np.vstack([self._features, f])
+        return Verdict(index, True, None, m_left, motion)
+
+    def _is_duplicate(self, left: Detection, f: FloatArray) -> bool:
+        if not len(self._pool):
+            return False
+        d = np.abs(self._features[:, :4] - f[:4]).sum(axis=1)
+        close = np.flatnonzero(d < self.novelty)
+        if not len(close):
+            return False
+        w, h = left.image_size
+        tol = self.novelty_px if self.novelty_px is not None else 0.02 * float(np.hypot(w, h))
+        for k in close[np.argsort(d[close])]:
+            disp, n = _mean_displacement(left, self._pool[k].left)
+            if n >= self.min_corners and disp < tol:
+                return True
+        return False
+
+    def _evict_for(self, f: FloatArray) -> bool:
+        """Pool full: replace its most redundant view by ``f``'s unless ``f`` is the one."""
+        F = np.vstack([self._features, f]) * self._scale
+        D = np.abs(F[:, None, :] - F[None, :, :]).sum(axis=2)
+        np.fill_diagonal(D, np.inf)
+        worst = int(np.argmin(D.min(axis=1)))
+        if worst == len(F) - 1:
+            return False
+        del self._pool[worst]
+        self._features = np.delete(self._features, worst, axis=0)
+        return True
+
+    # ----------------------------------------------------------------- select
+
+    def select(self, max_views: int | None = None, *, cell_weight: float = 2.0) -> list[int]:
+        """Offer indices (sorted) of a well-spread subset of the kept views.
+
+        Greedy farthest-point selection: start from the view farthest from the pool's mean
+        in normalized (x, y, size, skew) (each measure divided by its span; both cameras in
+        stereo), then repeatedly add the view maximizing (Euclidean distance to the nearest
+        chosen view) + ``cell_weight`` x (fraction of image grid cells it newly covers).
+
+        Args:
+            max_views: subset size (default the selector's ``max_views``).
+            cell_weight: weight of new grid cells relative to measure distance.
+        """
+        k = self.max_views if max_views is None else int(max_views)
+        if k < 1:
+            raise InputError(f"max_views {k} must be at least 1")
+        n = len(self._pool)
+        if n <= k:
+            return self.kept_indices()
+        F = self._features * self._scale
+        C = np.array([v.cells for v in self._pool])
+        first = int(np.argmax(np.linalg.norm(F - F.mean(axis=0), axis=1)))
+        chosen = [first]
+        dmin = np.linalg.norm(F - F[first], axis=1)
+        covered = C[first].copy()
+        n_cells = C.shape[1]
+        for _ in range(k - 1):
+            gain = (C & ~covered).sum(axis=1) / n_cells
+            score = dmin + cell_weight * gain
+            score[chosen] = -np.inf
+            j = int(np.argmax(score))
+            chosen.append(j)
+            dmin = np.minimum(dmin, np.linalg.norm(F - F[j], axis=1))
+            covered |= C[j]
+        return sorted(self._pool[j].index for j in chosen)
+
+
+def thumbnail(image: np.ndarray, *, size: tuple[int, int] = (80, 60)) -> NDArray[np.float32]:
+    """Downscaled (area average) grayscale copy, (size[1], size[0]) float32 grey levels."""
+    return cv2.resize(as_gray(image), size, interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def similar_to_previous(gray_small_a: np.ndarray, gray_small_b: np.ndarray, *,
+                        max_mean_abs_diff: float = 1.5) -> bool:
+    """True when two thumbnails (:func:`thumbnail`) differ by less than a mean abs difference.
+
+    Compare a frame with the last frame that was *processed* (not merely the previous
+    one), so a slow drift is not skipped forever. Sensor noise of sigma grey levels adds
+    about 0.8 sigma / sqrt(pixels averaged per thumbnail pixel) to the difference.
+
+    Args:
+        gray_small_a, gray_small_b: equal-shape thumbnails, grey levels.
+        max_mean_abs_diff: threshold in grey levels.
+    """
+    a = np.asarray(gray_small_a, np.float32)
+    b = np.asarray(gray_small_b, np.float32)
+    if a.shape != b.shape:
+        raise InputError(f"thumbnails of shapes {a.shape} and {b.shape} cannot be compared")
+    return float(np.mean(np.abs(a - b))) < max_mean_abs_diff
+
+
+__all__ = [
+    "REFERENCE_RATE_HZ",
+    "DropReason",
+    "Verdict",
+    "ViewSelector",
+    "similar_to_previous",
+    "thumbnail",
+]
