@@ -28,6 +28,8 @@
     min_views: 15
     max_views: 40
     auto_retry_views: 5          # new views before another automatic attempt
+    max_motion_px: 2.0           # drop views moving faster (px per frame at 30 Hz)
+    min_sharpness: 0.1           # drop blurred views (0 = off)
     # Quality gate.
     gate_max_rms_px: 1.0
     gate_max_epipolar_px: 1.0

@@ -41,6 +41,9 @@ class CalibratorConfig:
         auto_calibrate: solve when coverage suffices; keep collecting if refused.
         min_views, max_views: views needed before solving / kept at most.
         auto_retry_views: new views needed before another automatic attempt.
+        max_motion_px: drop views whose corners moved more than this since the previous
+            frame (px per frame at 30 Hz; motion blur, unsynchronized cameras).
+        min_sharpness: drop views less sharp than this (1/px; see core.detection).
         gate_max_rms_px, gate_max_epipolar_px: quality-gate thresholds, px.
         gate_min_tilt_deg: the most tilted view must be tilted this much, deg.
         gate_min_coverage_x, _y, _size, _skew: least coverage progress per axis (0..1);
@@ -78,6 +81,8 @@ class CalibratorConfig:
     min_views: int = 15
     max_views: int = 40
     auto_retry_views: int = 5
+    max_motion_px: float = 2.0
+    min_sharpness: float = 0.1
     gate_max_rms_px: float = 1.0
     gate_max_epipolar_px: float = 1.0
     gate_min_tilt_deg: float = 15.0
@@ -123,7 +128,9 @@ class CalibratorConfig:
         if self.min_views > self.max_views:
             problems.append(f"min_views = {self.min_views} > max_views = {self.max_views}; "
                             "raise max_views")
-        for name in ("gate_max_rms_px", "gate_max_epipolar_px", "driver_timeout_s",
+        if not (math.isfinite(self.min_sharpness) and self.min_sharpness >= 0):
+            problems.append(f"min_sharpness = {self.min_sharpness}; pass 0 (off) or more")
+        for name in ("max_motion_px", "gate_max_rms_px", "gate_max_epipolar_px", "driver_timeout_s",
                      "status_period_s", "log_period_s", "solve_timeout_s", "coarse_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

@@ -206,7 +206,8 @@ class CalibratorNode(Node):
                                                  coarse_scale=cfg.coarse_scale),
                 calibration=ViewCollector.options_from(model=cfg.model, robust=cfg.robust,
                                                        gate=gate),
-                min_views=cfg.min_views, max_views=cfg.max_views)
+                min_views=cfg.min_views, max_views=cfg.max_views,
+                max_motion_px=cfg.max_motion_px, min_sharpness=cfg.min_sharpness)
         except CalibError:
             super().destroy_node()
             raise
@@ -543,7 +544,13 @@ class CalibratorNode(Node):
             written = save_outputs(cfg.output_dir, self.calibration,
                                    views=self.collector.views(), target=self.collector.target,
                                    left_name=cfg.left_camera_name,
-                                   right_name=cfg.right_camera_name)
+                                   right_name=cfg.right_camera_name,
+                                   source={"node": self.get_fully_qualified_name(),
+                                           "topics": [self.resolve_topic_name(cfg.left_topic),
+                                                      self.resolve_topic_name(cfg.right_topic)]},
+                                   detector={"method": cfg.detector,
+                                             "coarse_scale": cfg.coarse_scale},
+                                   stats=self.collector.drop_counts())
         except CalibError as err:
             response.success = False
             response.message = str(err)

@@ -67,6 +67,7 @@ class FrameOutcome:
 
 
 _AXES = ("x", "y", "size", "skew")
+_GRID = (8, 6)  # (cols, rows) of the coverage grid, as the selector's
 
 _HINTS = {
     "x": "move the board across the whole image width",
@@ -79,25 +80,32 @@ _HINTS = {
 class ViewCollector:
     """Collects stereo views and calibrates from them.
 
+    The selector keeps every informative pair in its pool; progress is measured on
+    the pool incrementally (per kept view: its (x, y, size, skew) and grid cells per
+    camera, then ``Coverage.from_parts``), and a solve uses the selector's
+    well-spread subset of ``max_views``.
+
     Args:
         target: the calibration target.
         detector: detector options.
         calibration: solver options (model, robust, quality gate).
         min_views: views needed before :attr:`Progress.ready`.
-        max_views: views kept at most (the selector decides which).
+        max_views: views a solve uses at most (the selector picks which).
+        max_motion_px, min_sharpness: the selector's motion and blur limits.
     """
 
     def __init__(self, target: Target, *, detector: DetectorOptions,
-                 calibration: CalibrationOptions, min_views: int, max_views: int) -> None:
+                 calibration: CalibrationOptions, min_views: int, max_views: int,
+                 max_motion_px: float = 2.0, min_sharpness: float = 0.1) -> None:
         self.target = target
+        self.max_motion_px = float(max_motion_px)
+        self.min_sharpness = float(min_sharpness)
         self.detector = detector
         self.options = calibration
         self.min_views = int(min_views)
         self.max_views = int(max_views)
         self._lock = threading.Lock()
-        self._selector = ViewSelector(target)
-        self._views: list[StereoView] = []
-        self._progress = self._measure([])
+        self.reset()
 
     @staticmethod
     def options_from(*, model: str, robust: bool, gate: QualityGate) -> CalibrationOptions:
@@ -109,41 +117,43 @@ class ViewCollector:
                     ) -> tuple[Detection | None, Detection | None]:
         """Detect the target in both images (no lock: safe alongside :meth:`progress`)."""
         det_l = detect(gray_left, self.target, options=self.detector, stamp_ns=stamp_left_ns)
-        if det_l is None:  # no view without both: skip the second (costly) search
-            return None, None
         det_r = detect(gray_right, self.target, options=self.detector, stamp_ns=stamp_right_ns)
         return det_l, det_r
 
     def offer(self, det_left: Detection | None, det_right: Detection | None) -> FrameOutcome:
-        """Keep the pair if the selector finds it new enough."""
-        if det_left is None or det_right is None:
-            return FrameOutcome(det_left is not None, det_right is not None, False,
-                                "target not found in both images")
+        """Offer a pair to the selector; kept pairs update the progress."""
         with self._lock:
             verdict = self._selector.offer(det_left, det_right)
-            if not verdict.accepted:
-                return FrameOutcome(True, True, False, verdict.reason)
-            self._views = list(self._selector.select(self.max_views))
-            self._progress = self._measure(self._views)
-        return FrameOutcome(True, True, True)
+            found = (det_left is not None, det_right is not None)
+            if not verdict.kept or det_left is None or det_right is None:
+                reason = verdict.reason.value if verdict.reason is not None else ""
+                return FrameOutcome(*found, False, reason)
+            for side, det in enumerate((det_left, det_right)):
+                self._measures[side].append(coverage_mod.view_measures(det, self.target)
+                                            .as_array())
+                self._cells[side] |= coverage_mod.grid_cells(det, grid=_GRID)
+                if np.isfinite(det.sharpness):
+                    self._sharpness.append(det.sharpness)
+            self._progress = self._measure()
+        return FrameOutcome(*found, True)
 
-    def _measure(self, views: Sequence[StereoView]) -> Progress:
-        if not views:
+    def _measure(self) -> Progress:
+        n = self._selector.n_kept
+        if n == 0:
             return Progress(0, 0.0, 0.0, 0.0, 0.0, float("nan"), False,
                             ("show the board to both cameras",))
-        per_side = [coverage_mod.coverage([v[side] for v in views], self.target)
-                    for side in (0, 1)]
+        per_side = [coverage_mod.Coverage.from_parts(np.array(self._measures[side]),
+                                                     self._cells[side]) for side in (0, 1)]
         axes = {a: min(c.progress[i] for c in per_side) for i, a in enumerate(_AXES)}
         thresholds = dict(zip(_AXES, self.options.gate.min_coverage, strict=True))
         hints: list[str] = []
         if any(axes[a] < thresholds[a] for a in _AXES):
             worst = min(per_side, key=lambda c: min(c.progress))
             hints = list(worst.hints()) or [_HINTS[a] for a in _AXES if axes[a] < thresholds[a]]
-        if len(views) < self.min_views:
-            hints.insert(0, f"collect {self.min_views - len(views)} more views")
-        sharp = [v[0].sharpness for v in views if np.isfinite(v[0].sharpness)]
-        return Progress(len(views), axes["x"], axes["y"], axes["size"], axes["skew"],
-                        float(np.median(sharp)) if sharp else float("nan"), not hints,
+        if n < self.min_views:
+            hints.insert(0, f"collect {self.min_views - n} more views")
+        sharp = float(np.median(self._sharpness)) if self._sharpness else float("nan")
+        return Progress(n, axes["x"], axes["y"], axes["size"], axes["skew"], sharp, not hints,
                         tuple(hints))
 
     def progress(self) -> Progress:
@@ -152,12 +162,18 @@ class ViewCollector:
             return self._progress
 
     def views(self) -> list[StereoView]:
-        """A copy of the kept views."""
+        """The well-spread subset (at most ``max_views``) a solve would use."""
         with self._lock:
-            return list(self._views)
+            chosen = self._selector.views(self._selector.select(self.max_views))
+        return [(left, right) for left, right in chosen if right is not None]
+
+    def drop_counts(self) -> dict[str, int]:
+        """Frames the selector did not keep, by reason."""
+        with self._lock:
+            return {reason.value: n for reason, n in self._selector.counts().items() if n}
 
     def solve(self, views: Sequence[StereoView] | None = None) -> StereoCalibration:
-        """Calibrate from ``views`` (default: the kept views).
+        """Calibrate from ``views`` (default: :meth:`views`).
 
         Raises:
             RefusedError: too few views, degenerate geometry, or the quality gate.
@@ -168,9 +184,13 @@ class ViewCollector:
     def reset(self) -> None:
         """Forget every view."""
         with self._lock:
-            self._selector = ViewSelector(self.target)
-            self._views = []
-            self._progress = self._measure([])
+            self._selector = ViewSelector(self.target, stereo=True, max_views=self.max_views,
+                                          max_motion_px=self.max_motion_px,
+                                          min_sharpness=self.min_sharpness)
+            self._measures: tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]] = ([], [])
+            self._cells = [np.zeros(_GRID[::-1], bool), np.zeros(_GRID[::-1], bool)]
+            self._sharpness: list[float] = []
+            self._progress = self._measure()
 
 
 __all__ = ["FrameOutcome", "Progress", "StereoView", "ViewCollector"]
