@@ -38,6 +38,10 @@ FloatArray = NDArray[np.float64]
 #: Motion is expressed per frame at this rate when both stamps are known.
 REFERENCE_RATE_HZ = 30.0
 
+#: Corner displacement between neighbouring frames above this fraction of the image
+#: diagonal is treated as a cut in the stream, not as motion.
+CUT_FRACTION = 0.15
+
 
 class DropReason(enum.Enum):
     """Why a frame was not kept."""
@@ -189,6 +193,11 @@ class ViewSelector:
             return float("nan")
         disp, n = _mean_displacement(det, previous)
         if n == 0:
+            return float("nan")
+        w, h = det.image_size
+        if disp > CUT_FRACTION * float(np.hypot(w, h)):
+            # A jump this large between neighbouring frames is a cut (a dropped stretch of
+            # the stream, a synthetic key-frame sequence), not motion: nothing to judge.
             return float("nan")
         if det.stamp_ns and previous.stamp_ns:
             disp *= 1e9 / (REFERENCE_RATE_HZ * dt)

@@ -281,11 +281,15 @@ def _check_topics(info: BagInfo, topics: Collection[str], *, images: bool) -> No
 # ----------------------------------------------------------------------------- reading
 
 
-def iter_raw(path: Path | str, topics: Collection[str] | None = None) -> Iterator[RawMessage]:
+def iter_raw(path: Path | str, topics: Collection[str] | None = None, *,
+             start_ns: int | None = None, stop_ns: int | None = None) -> Iterator[RawMessage]:
     """The stored messages of ``topics`` (all when None) in log-time order, undecoded.
 
     Raw bytes are what crosses process boundaries (the bag player, the process
     pool of the offline calibrator); decode them with :func:`decode_image`.
+    ``start_ns`` (inclusive) and ``stop_ns`` (exclusive) select a log-time window;
+    the reader seeks through the bag's chunk index, so workers can read disjoint
+    windows of one bag in parallel.
 
     Raises:
         BagError: bad path, a topic not in the bag (the message lists the
@@ -301,7 +305,7 @@ def iter_raw(path: Path | str, topics: Collection[str] | None = None) -> Iterato
             conns = list(reader.connections)
         if not conns:
             return
-        messages = reader.messages(connections=conns)
+        messages = reader.messages(connections=conns, start=start_ns, stop=stop_ns)
         while True:
             try:
                 conn, log_time, data = next(messages)

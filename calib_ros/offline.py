@@ -1,0 +1,372 @@
+"""Offline calibration straight from a bag: parallel detection, view selection, solve.
+
+The bag is split into log-time segments; a process pool reads each segment itself
+(the rosbags reader seeks through the chunk index), decodes, pairs left/right by
+header stamp (:class:`calib_ros.io.pairing.StereoSynchronizer`), skips pairs whose
+thumbnail barely differs from the last processed pair (consecutive 30 Hz frames are
+nearly identical), runs the detector on the rest and sends back corners only: no
+image crosses a process boundary except one sample pair for the report. Memory is
+bounded whatever the bag length. A pair whose two messages straddle a segment
+boundary in log time is lost (at most one per segment).
+
+The main process then offers the detected pairs in stamp order to the
+:class:`calib_ros.core.selection.ViewSelector` and solves with its well-spread subset.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import multiprocessing as mp
+import os
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.detection import DetectorOptions, detect
+from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughViewsError
+from calib_ros.core.observations import Detection
+from calib_ros.core.selection import DropReason, ViewSelector, similar_to_previous, thumbnail
+from calib_ros.core.targets import Target, target_from_description
+from calib_ros.io.bags import decode_image, iter_raw, open_bag
+from calib_ros.io.images import to_gray8
+from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
+
+_log = logging.getLogger(__name__)
+
+DEFAULT_LEFT_TOPIC = "/stereo/left/image_raw"
+DEFAULT_RIGHT_TOPIC = "/stereo/right/image_raw"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OfflineOptions:
+    """How frames are read and filtered before the solve.
+
+    Attributes:
+        left_topic, right_topic: image topics (right None: mono calibration).
+        slop_ns: stereo pairing tolerance; None = half the frame period.
+        detector: detector options (coarse search at half resolution by default).
+        workers: processes for detection (default: the machine's cores).
+        segment_s: log-time length of one unit of work.
+        skip_similar: skip the detector on pairs whose thumbnails differ from the last
+            processed pair by less than ``similar_gray_levels``...
+        similar_gray_levels: ...mean absolute difference, grey levels.
+        max_skip_s: ...but never skip for longer than this.
+        max_views: views used by the solve, chosen for coverage and tilt diversity.
+        min_sharpness, max_motion_px: the selector's blur and motion thresholds.
+    """
+
+    left_topic: str = DEFAULT_LEFT_TOPIC
+    right_topic: str | None = DEFAULT_RIGHT_TOPIC
+    slop_ns: int | None = None
+    detector: DetectorOptions = field(default_factory=lambda: DetectorOptions(coarse_scale=0.5))
+    workers: int | None = None
+    segment_s: float = 2.0
+    skip_similar: bool = True
+    similar_gray_levels: float = 1.5
+    max_skip_s: float = 0.5
+    max_views: int = 60
+    min_sharpness: float = 0.1
+    max_motion_px: float = 2.0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CollectedViews:
+    """What the bag gave.
+
+    Attributes:
+        pairs: the selected (left, right) detections (right None for mono), stamp order.
+        stats: counts: frames, pairs, skipped_similar, and per drop reason.
+        image_size_left, image_size_right: image sizes (right None for mono).
+        duration_s: recorded duration of the bag.
+        slop_ns: the pairing tolerance used.
+        sample: one raw (left, right) image pair for the report's rectified view.
+        all_kept: number of views the selector kept before the final subset.
+    """
+
+    pairs: tuple[tuple[Detection, Detection | None], ...]
+    stats: dict[str, int]
+    image_size_left: tuple[int, int]
+    image_size_right: tuple[int, int] | None
+    duration_s: float
+    slop_ns: int
+    sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
+    all_kept: int
+
+
+@dataclass(frozen=True, slots=True)
+class _Job:
+    path: str
+    left_topic: str
+    right_topic: str | None
+    start_ns: int
+    stop_ns: int
+    slop_ns: int
+    board: dict
+    detector: DetectorOptions
+    skip_similar: bool
+    similar_gray_levels: float
+    max_skip_ns: int
+    want_sample: bool
+
+
+@dataclass(frozen=True, slots=True)
+class _PairResult:
+    stamp_ns: int
+    left: Detection | None
+    right: Detection | None
+    skipped: bool
+
+
+@dataclass(frozen=True, slots=True)
+class _SegmentResult:
+    results: tuple[_PairResult, ...]
+    frames: dict[str, int]
+    sizes: dict[str, tuple[tuple[int, int], ...]]
+    unmatched: int
+    sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
+
+
+def _process_segment(job: _Job) -> _SegmentResult:
+    """Worker: read one log-time window, pair, skip near-duplicates, detect."""
+    target = target_from_description(job.board)
+    topics = [job.left_topic] + ([job.right_topic] if job.right_topic else [])
+    frames: Counter[str] = Counter()
+    sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in topics}
+    sync: StereoSynchronizer[NDArray[np.uint8]] = StereoSynchronizer(slop_ns=job.slop_ns)
+    results: list[_PairResult] = []
+    last_thumb: NDArray[np.float32] | None = None
+    last_stamp = -(1 << 62)
+    sample = None
+
+    def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
+        nonlocal last_thumb, last_stamp, sample
+        thumb = thumbnail(left)
+        if (job.skip_similar and last_thumb is not None
+                and stamp_ns - last_stamp < job.max_skip_ns
+                and similar_to_previous(thumb, last_thumb,
+                                        max_mean_abs_diff=job.similar_gray_levels)):
+            results.append(_PairResult(stamp_ns, None, None, True))
+            return
+        last_thumb, last_stamp = thumb, stamp_ns
+        dl = detect(left, target, options=job.detector, stamp_ns=stamp_ns)
+        dr = None
+        if right is not None and dl is not None:
+            dr = detect(right, target, options=job.detector, stamp_ns=stamp_ns)
+        both = dl is not None and (right is None or dr is not None)
+        if job.want_sample and sample is None and both:
+            sample = (left.copy(), None if right is None else right.copy())
+        results.append(_PairResult(stamp_ns, dl, dr, False))
+
+    for raw in iter_raw(job.path, topics, start_ns=job.start_ns, stop_ns=job.stop_ns):
+        img = decode_image(raw.data, raw.msgtype)
+        frames[raw.topic] += 1
+        sizes[raw.topic].add(img.image_size)
+        gray = to_gray8(img.array, img.encoding)
+        if job.right_topic is None:
+            handle(img.stamp_ns, gray, None)
+            continue
+        add = sync.add_left if raw.topic == job.left_topic else sync.add_right
+        for pair in add(img.stamp_ns, gray):
+            handle(pair.left_stamp_ns, pair.left, pair.right)
+    for pair in sync.flush():
+        handle(pair.left_stamp_ns, pair.left, pair.right)
+    st = sync.stats
+    return _SegmentResult(tuple(results), dict(frames),
+                          {t: tuple(sorted(s)) for t, s in sizes.items()},
+                          st.unmatched_left + st.unmatched_right, sample)
+
+
+def _segments(start_ns: int, end_ns: int, segment_ns: int) -> list[tuple[int, int]]:
+    n = max(1, int(np.ceil((end_ns + 1 - start_ns) / segment_ns)))
+    edges = [start_ns + k * segment_ns for k in range(n)] + [end_ns + 1]
+    return list(itertools.pairwise(edges))
+
+
+def _estimate_slop(path: Path, topic: str) -> int:
+    stamps = []
+    for raw in iter_raw(path, [topic]):
+        stamps.append(decode_image(raw.data, raw.msgtype).stamp_ns)
+        if len(stamps) >= 16:
+            break
+    if len(stamps) < 2:
+        return 5_000_000
+    return default_slop_ns(stamps)
+
+
+def _run_jobs(jobs: Sequence[_Job], workers: int) -> Iterator[_SegmentResult]:
+    if workers <= 1 or len(jobs) == 1:
+        for job in jobs:
+            yield _process_segment(job)
+        return
+    # "spawn" avoids forking a process that may hold rclpy/DDS threads.
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        yield from pool.map(_process_segment, jobs)
+
+
+def collect_views(path: str | Path, target: Target, *, options: OfflineOptions | None = None,
+                  progress: Callable[[dict[str, float]], None] | None = None) -> CollectedViews:
+    """Read a bag and select the views to calibrate with.
+
+    Args:
+        path: rosbag2 folder, bare .mcap, or .db3 folder.
+        target: the calibration target.
+        options: topics, detector, filters.
+        progress: called after each segment with running counts (frames, boards,
+            kept, coverage...) for a progress bar.
+
+    Raises:
+        BagError: unreadable bag, missing topics, size mismatches.
+        NotEnoughViewsError: the board was never found in both images.
+    """
+    options = options or OfflineOptions()
+    p = Path(path)
+    info = open_bag(p)
+    topics = [options.left_topic] + ([options.right_topic] if options.right_topic else [])
+    for t in topics:
+        if t not in info.topics:
+            have = ", ".join(info.image_topics) or "none"
+            raise BagError(f"bag {p} has no topic {t!r}; its image topics are: {have}. "
+                           "Pass --left-topic/--right-topic")
+        if info.topics[t].count == 0:
+            raise BagError(f"topic {t!r} in bag {p} has no messages")
+    slop = options.slop_ns if options.slop_ns is not None else _estimate_slop(p, topics[0])
+    segs = _segments(info.start_ns, info.end_ns, max(int(options.segment_s * 1e9), 1))
+    workers = options.workers or min(os.cpu_count() or 1, len(segs))
+    jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
+                 options.detector, options.skip_similar, options.similar_gray_levels,
+                 int(options.max_skip_s * 1e9), k == len(segs) // 2)
+            for k, (a, b) in enumerate(segs)]
+    stereo = options.right_topic is not None
+    selector = ViewSelector(target, stereo=stereo, max_views=options.max_views,
+                            min_sharpness=options.min_sharpness,
+                            max_motion_px=options.max_motion_px)
+    stats: Counter[str] = Counter()
+    sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in topics}
+    sample = None
+    previous: Detection | None = None
+    for seg in _run_jobs(jobs, workers):
+        stats["frames"] += sum(seg.frames.values())
+        stats["unmatched_frames"] += seg.unmatched
+        for t, s in seg.sizes.items():
+            sizes[t].update(s)
+            if len(sizes[t]) > 1:
+                raise BagError(f"the image size of topic {t!r} changes within bag {p} "
+                               f"({sorted(sizes[t])}); calibrate each resolution separately")
+        if seg.sample is not None and sample is None:
+            sample = seg.sample
+        for r in seg.results:
+            stats["pairs"] += 1
+            if r.skipped:
+                stats["skipped_similar"] += 1
+                previous = None  # the neighbour was not detected: no motion test
+                continue
+            stats["detected"] += 1
+            stats["boards_found"] += int(r.left is not None and (not stereo or r.right is not None))
+            selector.offer(r.left, r.right, previous=previous)
+            previous = r.left
+        if progress is not None:
+            progress({"frames": stats["frames"], "boards": stats["boards_found"],
+                      "kept": selector.n_kept, "segments": 1})
+    size_l = next(iter(sizes[topics[0]]), None)
+    size_r = next(iter(sizes[topics[1]]), None) if stereo else None
+    if size_l is None or (stereo and size_r is None):
+        raise BagError(f"bag {p} holds no image on {', '.join(topics)}")
+    if stereo and size_l != size_r:
+        raise BagError(f"left images are {size_l[0]}x{size_l[1]} but right images are "
+                       f"{size_r[0]}x{size_r[1]}; both cameras must have one resolution")  # type: ignore[index]
+    if stereo and stats["pairs"] == 0:
+        raise BagError(f"no left/right pair of bag {p} matches within the slop of "
+                       f"{slop / 1e6:.1f} ms; check the topics or pass a larger --slop-ms")
+    for reason, n in selector.counts().items():
+        stats[f"dropped_{reason.name.lower()}"] = n
+    stats["kept"] = selector.n_kept
+    if selector.n_kept == 0:
+        found = stats["boards_found"]
+        raise NotEnoughViewsError(
+            f"the board ({_describe(target)}) was found in {found} of {stats['detected']} "
+            f"examined {'stereo pairs' if stereo else 'frames'} and no view was usable "
+            f"({_drop_summary(selector)}); check --board/--cols/--rows (inner corners)")
+    chosen = selector.select(options.max_views)
+    pairs = selector.views(chosen)
+    stats["used"] = len(pairs)
+    return CollectedViews(tuple(pairs), dict(stats), size_l, size_r,
+                          info.duration_ns / 1e9, slop, sample, selector.n_kept)
+
+
+def _describe(target: Target) -> str:
+    d = target.describe()
+    return f"{d['type']} {d['cols']}x{d['rows']} inner corners"
+
+
+def _drop_summary(selector: ViewSelector) -> str:
+    parts = [f"{n} {r.value}" for r, n in selector.counts().items() if n]
+    return ", ".join(parts) or "none offered"
+
+
+def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] | None,
+                        target: Target, *, detector: DetectorOptions | None = None,
+                        max_views: int = 60) -> CollectedViews:
+    """The same selection from image files (pairs by sorted order)."""
+    import cv2
+
+    detector = detector or DetectorOptions()
+
+    if right_paths is not None and len(left_paths) != len(right_paths):
+        raise InputError(f"{len(left_paths)} left images but {len(right_paths)} right images; "
+                         "the folders must pair one to one (sorted by name)")
+    if not left_paths:
+        raise InputError("no image matches the given pattern; check the glob (quote it)")
+    stereo = right_paths is not None
+    selector = ViewSelector(target, stereo=stereo, max_views=max_views, max_motion_px=1e9)
+    stats: Counter[str] = Counter()
+    sizes: set[tuple[int, int]] = set()
+    sample = None
+    for k, lp in enumerate(left_paths):
+        imgs = []
+        for path in [lp] + ([right_paths[k]] if right_paths is not None else []):
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise InputError(f"cannot read image {path} (missing or not an image)")
+            sizes.add((img.shape[1], img.shape[0]))
+            imgs.append(img)
+        if len(sizes) > 1:
+            raise InputError(f"images have different sizes {sorted(sizes)} (at {lp}); "
+                             "calibrate one resolution at a time")
+        stats["frames"] += len(imgs)
+        stats["pairs"] += 1
+        dl = detect(imgs[0], target, options=detector, stamp_ns=k)
+        dr = detect(imgs[1], target, options=detector, stamp_ns=k) if stereo and dl else None
+        stats["boards_found"] += int(dl is not None and (not stereo or dr is not None))
+        if sample is None and dl is not None and (not stereo or dr is not None):
+            sample = (imgs[0], imgs[1] if stereo else None)
+        selector.offer(dl, dr)
+    for reason, n in selector.counts().items():
+        stats[f"dropped_{reason.name.lower()}"] = n
+    stats["kept"] = selector.n_kept
+    if selector.n_kept == 0:
+        raise NotEnoughViewsError(f"the board ({_describe(target)}) was not usable in any image "
+                                  f"({_drop_summary(selector)})")
+    pairs = selector.views(selector.select(max_views))
+    stats["used"] = len(pairs)
+    size = sizes.pop()
+    return CollectedViews(tuple(pairs), dict(stats), size, size if stereo else None, 0.0, 0,
+                          sample, selector.n_kept)
+
+
+__all__ = [
+    "DEFAULT_LEFT_TOPIC",
+    "DEFAULT_RIGHT_TOPIC",
+    "CalibError",
+    "CollectedViews",
+    "DropReason",
+    "OfflineOptions",
+    "collect_from_images",
+    "collect_views",
+]
