@@ -1,0 +1,240 @@
+"""Kinematics for inverse dynamics: local polynomial fits on SO(3) against analytic motion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calib_ros.core.errors import InputError, NotEnoughSamplesError
+from calib_ros.core.kinematics import (
+    KinematicsEstimator,
+    estimate_trajectory,
+    left_jacobian,
+    left_jacobian_rate,
+)
+from calib_ros.core.rotation import rotvec_to_matrix
+
+AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+R0 = rotvec_to_matrix([0.3, -0.2, 0.5])
+A_RAD, W_PEND = 0.8, 2 * np.pi * 0.7  # pendulum theta(t) = A sin(w t)
+HELIX_R, HELIX_W, HELIX_C = 0.3, 2 * np.pi * 0.5, 0.1
+
+
+def _stamps(rng: np.random.Generator, seconds: float = 4.0, rate_hz: float = 30.0,
+            drop: float = 0.12) -> np.ndarray:
+    """30 Hz with +-3 ms jitter and ~12 % dropped frames (ns)."""
+    t = np.arange(0.0, seconds, 1.0 / rate_hz)
+    t = t + rng.uniform(-3e-3, 3e-3, len(t))
+    t = t[rng.uniform(size=len(t)) > drop]
+    return np.round(t * 1e9).astype(np.int64)
+
+
+def _pendulum_helix(t: np.ndarray) -> dict[str, np.ndarray]:
+    th = A_RAD * np.sin(W_PEND * t)
+    thd = A_RAD * W_PEND * np.cos(W_PEND * t)
+    thdd = -A_RAD * W_PEND**2 * np.sin(W_PEND * t)
+    R = Rotation.from_rotvec(th[:, None] * AXIS).as_matrix() @ R0
+    c, s = np.cos(HELIX_W * t), np.sin(HELIX_W * t)
+    p = np.c_[HELIX_R * c, HELIX_R * s, HELIX_C * t]
+    v = np.c_[-HELIX_R * HELIX_W * s, HELIX_R * HELIX_W * c, np.full_like(t, HELIX_C)]
+    a = np.c_[-HELIX_R * HELIX_W**2 * c, -HELIX_R * HELIX_W**2 * s, np.zeros_like(t)]
+    return {"R": R, "p": p, "v": v, "a": a, "w": thd[:, None] * AXIS,
+            "al": thdd[:, None] * AXIS}
+
+
+def _spinner(t: np.ndarray) -> dict[str, np.ndarray]:
+    """R = Rz(a) Rx(b), a = 3 t + 0.5 t^2 (turns through 180 deg), b = 0.5 sin(2 t)."""
+    a, ad, add = 3 * t + 0.5 * t**2, 3 + t, np.ones_like(t)
+    b, bd, bdd = 0.5 * np.sin(2 * t), np.cos(2 * t), -2 * np.sin(2 * t)
+    Rz = Rotation.from_rotvec(a[:, None] * [0, 0, 1.0])
+    R = (Rz * Rotation.from_rotvec(b[:, None] * [1.0, 0, 0])).as_matrix()
+    ex = Rz.apply([1.0, 0, 0])
+    ez = np.array([0, 0, 1.0])
+    w = ad[:, None] * ez + bd[:, None] * ex
+    al = add[:, None] * ez + bdd[:, None] * ex + (bd * ad)[:, None] * np.cross(ez, ex)
+    return {"R": R, "w": w, "al": al}
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
+def test_left_jacobian_and_its_rate_match_finite_differences() -> None:
+    rng = np.random.default_rng(0)
+    for phi in (rng.normal(size=3), 1e-4 * rng.normal(size=3), np.array([0.0, 0.0, 3.0])):
+        phid = rng.normal(size=3)
+        h = 1e-6
+        # omega^ = d/dt exp(phi^) exp(-phi^) at phi(t) = phi + t phid
+        dexp = (rotvec_to_matrix(phi + h * phid) - rotvec_to_matrix(phi - h * phid)) / (2 * h)
+        W = dexp @ rotvec_to_matrix(phi).T
+        assert np.allclose([W[2, 1], W[0, 2], W[1, 0]], left_jacobian(phi) @ phid, atol=1e-8)
+        dJ = (left_jacobian(phi + h * phid) - left_jacobian(phi - h * phid)) / (2 * h)
+        assert np.allclose(left_jacobian_rate(phi, phid), dJ, atol=1e-8)
+
+
+def test_noise_free_pendulum_on_helix_matches_analytic_derivatives() -> None:
+    rng = np.random.default_rng(1)
+    st = _stamps(rng)
+    truth = _pendulum_helix(st * 1e-9)
+    # Polynomial truncation error, centered degree 2 over 0.2 s (h = 0.1 s): bias of the rate
+    # ~ y^(3) h^2 / 10 (~1 % of the amplitude, up to 2 % with irregular stamps); of the
+    # acceleration ~ y^(4) h^2 / 14 (~1 %) on a symmetric window, but a dropped frame makes
+    # the window lopsided and the cubic term leaks in: ~ y^(3) h * skew, up to ~6 %.
+    traj = estimate_trajectory(st, truth["R"], truth["p"], window_s=0.2, degree=2,
+                               mode="centered")
+    # Refused: the ends and the few stamps next to double drops (lopsided windows).
+    assert len(traj.stamps_ns) > 0.8 * len(st)
+    assert all("window_s / 4" in reason for _, reason in traj.skipped)
+    idx = np.searchsorted(st, traj.stamps_ns)
+    vmax, amax = HELIX_R * HELIX_W, HELIX_R * HELIX_W**2
+    wmax, almax = A_RAD * W_PEND, A_RAD * W_PEND**2
+    assert np.max(np.abs(traj.positions - truth["p"][idx])) < 1e-3 * HELIX_R
+    assert np.max(np.linalg.norm(traj.velocities - truth["v"][idx], axis=1)) < 0.02 * vmax
+    assert np.max(np.linalg.norm(traj.accelerations - truth["a"][idx], axis=1)) < 0.07 * amax
+    assert np.max(np.linalg.norm(traj.angular_velocities - truth["w"][idx], axis=1)) < \
+        0.035 * wmax  # the pendulum's y^(3) h^2 / 10 is 2 % of its amplitude
+    assert np.max(np.linalg.norm(traj.angular_accelerations - truth["al"][idx], axis=1)) < \
+        0.09 * almax
+    # Body-frame angular velocity is R^T omega.
+    k = KinematicsEstimator(window_s=0.2, mode="centered")
+    for s, R, p in zip(st[:20], truth["R"][:20], truth["p"][:20], strict=True):
+        k.add(int(s), R, p)
+    j = int(np.searchsorted(st, traj.stamps_ns[5]))
+    est = k.estimate(int(st[j]))
+    assert np.allclose(est.angular_velocity_body, truth["R"][j].T @ truth["w"][j],
+                       atol=0.035 * wmax)
+    assert np.array_equal(est.angular_velocity, traj.angular_velocities[5])
+    # Degree 3 removes most of the truncation error of the rate.
+    cubic = estimate_trajectory(st, truth["R"], truth["p"], window_s=0.2, degree=3)
+    idx3 = np.searchsorted(st, cubic.stamps_ns)
+    assert _rmse(cubic.velocities, truth["v"][idx3]) < 0.2 * _rmse(traj.velocities,
+                                                                    truth["v"][idx])
+    assert np.max(np.linalg.norm(cubic.accelerations - truth["a"][idx3], axis=1)) < 0.015 * amax
+    assert np.max(np.linalg.norm(cubic.angular_velocities - truth["w"][idx3], axis=1)) < \
+        0.003 * wmax
+    assert np.max(np.linalg.norm(cubic.angular_accelerations - truth["al"][idx3], axis=1)) < \
+        0.025 * almax
+
+
+def test_rotation_through_180_degrees_with_quaternion_sign_flips() -> None:
+    rng = np.random.default_rng(2)
+    st = _stamps(rng, seconds=3.0)
+    truth = _spinner(st * 1e-9)
+    q = Rotation.from_matrix(truth["R"]).as_quat()
+    q *= np.where(rng.uniform(size=len(q)) < 0.5, -1.0, 1.0)[:, None]  # random sign flips
+    # Wide window: the body turns ~180 degrees within it, exercising the unwrapping.
+    for window in (0.2, 0.8):
+        traj = estimate_trajectory(st, q, np.zeros((len(st), 3)), window_s=window, degree=3)
+        idx = np.searchsorted(st, traj.stamps_ns)
+        wmax = np.max(np.linalg.norm(truth["w"], axis=1))
+        err_w = np.linalg.norm(traj.angular_velocities - truth["w"][idx], axis=1)
+        err_al = np.linalg.norm(traj.angular_accelerations - truth["al"][idx], axis=1)
+        assert np.max(err_w) < (0.003 if window == 0.2 else 0.06) * wmax
+        assert np.max(err_al) < (0.05 if window == 0.2 else 0.5) * 4.0
+        assert np.all(np.isfinite(traj.angular_accelerations))
+        # Orientation itself, and output quaternions are sign-continuous.
+        dR = Rotation.from_matrix(traj.rotations) * Rotation.from_matrix(truth["R"][idx]).inv()
+        assert np.max(dR.magnitude()) < (1e-3 if window == 0.2 else 0.02)
+        assert np.all(np.sum(traj.quaternions[1:] * traj.quaternions[:-1], axis=1) > 0)
+
+
+def test_smoothing_beats_finite_differences_under_noise() -> None:
+    rng = np.random.default_rng(3)
+    st = _stamps(rng, seconds=6.0)
+    t = st * 1e-9
+    truth = _pendulum_helix(t)
+    sigma_p, sigma_r = 1e-3, np.radians(0.3)
+    p = truth["p"] + rng.normal(0, sigma_p, truth["p"].shape)
+    R = Rotation.from_rotvec(rng.normal(0, sigma_r, (len(t), 3))).as_matrix() @ truth["R"]
+    # Degree 3 over 0.5 s: the cubic term removes the y^(3) h^2 / 10 rate bias that limits a
+    # degree-2 fit on this fast motion (0.7 Hz, 3.5 rad/s), so the window can be wide.
+    traj = estimate_trajectory(st, R, p, window_s=0.5, degree=3, mode="centered")
+    idx = np.searchsorted(st, traj.stamps_ns)
+    inner = (idx > 0) & (idx < len(st) - 1)
+    i = idx[inner]
+    # Raw central finite differences on the irregular stamps.
+    dt = t[i + 1] - t[i - 1]
+    v_fd = (p[i + 1] - p[i - 1]) / dt[:, None]
+    a_fd = 2 * ((p[i + 1] - p[i]) / (t[i + 1] - t[i])[:, None]
+                - (p[i] - p[i - 1]) / (t[i] - t[i - 1])[:, None]) / dt[:, None]
+    rel = Rotation.from_matrix(R[i + 1]) * Rotation.from_matrix(R[i - 1]).inv()
+    w_fd = rel.as_rotvec() / dt[:, None]
+    v_err = _rmse(traj.velocities[inner], truth["v"][i])
+    a_err = _rmse(traj.accelerations[inner], truth["a"][i])
+    w_err = _rmse(traj.angular_velocities[inner], truth["w"][i])
+    al_err = _rmse(traj.angular_accelerations[inner], truth["al"][i])
+    assert v_err < _rmse(v_fd, truth["v"][i]) / 3
+    assert a_err < _rmse(a_fd, truth["a"][i]) / 10
+    assert w_err < _rmse(w_fd, truth["w"][i]) / 3
+    # Absolute accuracy with 1 mm / 0.3 deg noise at 30 Hz (stated figures).
+    assert v_err < 0.012  # m/s (amplitude 0.94)
+    assert a_err < 0.3  # m/s^2 (amplitude 3.0)
+    assert w_err < 0.07  # rad/s (amplitude 3.5)
+    assert al_err < 1.5  # rad/s^2 (amplitude 15.5)
+
+
+def test_causal_mode_uses_no_future_and_centered_mode_is_more_accurate() -> None:
+    rng = np.random.default_rng(4)
+    st = _stamps(rng)
+    truth = _pendulum_helix(st * 1e-9)
+    causal = KinematicsEstimator(window_s=0.25, mode="causal")
+    other = KinematicsEstimator(window_s=0.25, mode="causal")
+    n = 60
+    for j in range(45):
+        causal.add(int(st[j]), truth["R"][j], truth["p"][j])
+        # Same past, different future: cannot change a causal estimate at st[40].
+        p = truth["p"][j] + (0.05 if j > 40 else 0.0)
+        other.add(int(st[j]), truth["R"][j], p)
+    a = causal.estimate(int(st[40]))
+    b = other.estimate(int(st[40]))
+    assert np.array_equal(a.velocity, b.velocity) and np.array_equal(a.acceleration,
+                                                                     b.acceleration)
+    for j in range(45, n):
+        causal.add(int(st[j]), truth["R"][j], truth["p"][j])
+    # Default query times: causal at the latest pose, centered window_s / 2 earlier.
+    assert causal.estimate().stamp_ns == st[n - 1]
+    centered = KinematicsEstimator(window_s=0.25, mode="centered")
+    for j in range(n):
+        centered.add(int(st[j]), truth["R"][j], truth["p"][j])
+    assert centered.estimate().stamp_ns == st[n - 1] - 125_000_000
+    with pytest.raises(NotEnoughSamplesError, match="both sides"):
+        centered.estimate(int(st[n - 1]))
+    # Over the trajectory the causal (extrapolating) fit has the larger truncation error.
+    tc = estimate_trajectory(st, truth["R"], truth["p"], window_s=0.25, mode="causal")
+    tz = estimate_trajectory(st, truth["R"], truth["p"], window_s=0.25, mode="centered")
+    common = np.intersect1d(tc.stamps_ns, tz.stamps_ns)
+    ic = np.searchsorted(tc.stamps_ns, common)
+    iz = np.searchsorted(tz.stamps_ns, common)
+    it = np.searchsorted(st, common)
+    assert _rmse(tz.accelerations[iz], truth["a"][it]) < 0.5 * _rmse(tc.accelerations[ic],
+                                                                      truth["a"][it])
+    assert _rmse(tz.velocities[iz], truth["v"][it]) < 0.5 * _rmse(tc.velocities[ic],
+                                                                   truth["v"][it])
+
+
+def test_not_enough_samples_and_lost_body_are_reported_not_extrapolated() -> None:
+    k = KinematicsEstimator(window_s=0.25, degree=2)
+    with pytest.raises(NotEnoughSamplesError, match="no poses yet"):
+        k.estimate()
+    k.add(0, np.eye(3), np.zeros(3))
+    k.add(33_000_000, np.eye(3), np.zeros(3))
+    with pytest.raises(NotEnoughSamplesError, match="2 poses in the window, 4 needed"):
+        k.estimate()
+    for j in range(2, 8):
+        k.add(j * 33_000_000, np.eye(3), np.full(3, j * 0.01))
+    assert k.estimate().n_samples == 8
+    with pytest.raises(NotEnoughSamplesError, match="body lost"):
+        k.estimate(7 * 33_000_000 + 200_000_000)
+    with pytest.raises(InputError, match="not after the previous"):
+        k.add(7 * 33_000_000, np.eye(3), np.zeros(3))
+    with pytest.raises(InputError, match="rotation matrix"):
+        k.add(10**9, 2 * np.eye(3), np.zeros(3))
+    with pytest.raises(InputError, match="degree must be 2 or 3"):
+        KinematicsEstimator(degree=1)
+    with pytest.raises(InputError, match="mode must be"):
+        estimate_trajectory([0, 1], np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3)),
+                            mode="future")
+    traj = estimate_trajectory([0, 10**9, 2 * 10**9], np.tile(np.eye(3), (3, 1, 1)),
+                               np.zeros((3, 3)), window_s=0.25)
+    assert len(traj.stamps_ns) == 0 and len(traj.skipped) == 3
