@@ -11,9 +11,15 @@ same initial corners (``findChessboardCorners``, unrefined) are refined by
 printed per distance bin (mean square pixel size of the board in the image) and over all.
 
 Rules: fixed half-windows 2, 3, 5, 8, 11 px; ROS camera_calibration's
-``ceil(min spacing / 2)``; and the adaptive rule ``clip(round(k d), 2, 11)`` with ``d``
+``ceil(min spacing / 2)``; and the adaptive rule ``clip(ceil(k d), 2, cap)`` with ``d``
 the local spacing of each corner, for several k. All use the same termination criteria
-(``detection.SUBPIX_CRITERIA``), so only the window differs.
+(``detection.SUBPIX_CRITERIA``), so only the window differs. Images the classic detector
+misses start from the sb detector's corners rounded to whole pixels; corners whose start
+is more than a third of a square off (detector failures) are left out and counted.
+
+Result (3 seeds, chosen rule k = 0.4, cap 11; the full table is in
+``calib_ros/core/detection.py``): RMS over all three conditions ROS d/2 0.154 px,
+adaptive 0.062 px, best fixed (3 px) 0.173 px; about 100 s on one core.
 """
 
 from __future__ import annotations
