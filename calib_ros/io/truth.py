@@ -1,0 +1,325 @@
+"""``truth.yaml``: ground truth of a synthetic bag (cameras, stereo pose, board, poses, corners).
+
+Layout (all numbers at full float precision, so a file reproduces its render)::
+
+    version: 1
+    left:   {width, height, distortion_model, K: [9, row-major], D: [...], frame_id}
+    right:  {... same ...}
+    stereo: {R: [9, row-major], T: [3, m], baseline: m}    # x_right = R x_left + T
+    board:  Target.describe(): {type, cols, rows, square[, marker, dictionary]}
+    rate_hz, seed, sequence, encoding
+    topics: {left, right}
+    render: the renderer options (calib_ros.synth.render.RenderOptions)
+    frames:
+      - {index, stamp_ns, right_stamp_ns, rvec_left_target: [3], t_left_target: [3, m],
+         left: {ids: [...], uv: [[u, v], ...]}, right: {ids, uv}}
+
+``rvec_left_target``/``t_left_target`` give the target in the left optical frame:
+x_left = R(rvec) x_target + t. ``uv`` are exact projections (METHODS.md eq. 1) of the
+visible corners, pixel (0, 0) = centre of the top-left pixel. The ``left``,
+``right``, ``stereo`` and ``board`` keys double as a rig config for
+``calib-ros synth calibration --config``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import InputError
+from calib_ros.core.targets import Target, target_from_description
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+TRUTH_VERSION = 1
+
+_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # the C loader is ~10x faster, still safe
+_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CornerTruth:
+    """Visible true corners of one image: ``ids`` (N,) and ``uv`` (N, 2) pixels."""
+
+    ids: IntArray
+    uv: FloatArray
+
+    def __post_init__(self) -> None:
+        ids = np.asarray(self.ids, dtype=np.int64).ravel()
+        uv = np.asarray(self.uv, dtype=float).reshape(-1, 2)
+        if len(ids) != len(uv):
+            raise InputError(f"{len(ids)} corner ids but {len(uv)} uv rows")
+        object.__setattr__(self, "ids", ids)
+        object.__setattr__(self, "uv", uv)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FrameTruth:
+    """One stereo frame: stamps (ns), target pose in the left camera, visible corners."""
+
+    index: int
+    stamp_ns: int
+    right_stamp_ns: int
+    rvec_left_target: FloatArray
+    t_left_target: FloatArray
+    left: CornerTruth
+    right: CornerTruth
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Truth:
+    """Ground truth of a synthetic stereo bag.
+
+    Attributes:
+        left, right: the camera models.
+        left_frame_id, right_frame_id: optical frame ids.
+        R: (3, 3), T: (3,) m, x_right = R x_left + T.
+        board: ``Target.describe()`` of the target.
+        rate_hz: frame rate of the left stream.
+        seed: the render seed.
+        sequence: sequence name (good, fronto, corner).
+        frames: per-frame truth.
+        encoding: image encoding (mono8, bgr8).
+        topics: {"left": topic, "right": topic}.
+        render: renderer options (see ``calib_ros.synth.render.RenderOptions``).
+    """
+
+    left: CameraModel
+    right: CameraModel
+    R: FloatArray
+    T: FloatArray
+    board: dict[str, Any]
+    rate_hz: float
+    seed: int
+    sequence: str
+    frames: tuple[FrameTruth, ...]
+    left_frame_id: str = "left_camera_optical_frame"
+    right_frame_id: str = "right_camera_optical_frame"
+    encoding: str = "mono8"
+    topics: dict[str, str] = field(default_factory=lambda: {
+        "left": "/stereo/left/image_raw", "right": "/stereo/right/image_raw"})
+    render: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def baseline(self) -> float:
+        """Distance between the optical centres (m)."""
+        return float(np.linalg.norm(self.T))
+
+    def target(self) -> Target:
+        """The target of ``board``."""
+        return target_from_description(self.board)
+
+
+def _floats(values: object, n: int | None, what: str) -> list[float]:
+    try:
+        out = [float(v) for v in np.asarray(values, dtype=float).ravel()]
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{what} must be numbers, got {values!r}") from err
+    if n is not None and len(out) != n:
+        raise InputError(f"{what} must have {n} numbers, got {len(out)}")
+    return out
+
+
+def camera_to_mapping(camera: CameraModel, frame_id: str) -> dict[str, Any]:
+    """The truth.yaml / rig config form of a camera."""
+    w, h = camera.image_size
+    return {"width": w, "height": h, "distortion_model": camera.distortion_model,
+            "K": [float(v) for v in camera.K.ravel()], "D": [float(v) for v in camera.D],
+            "frame_id": frame_id}
+
+
+def camera_from_mapping(d: object, *, key: str, base: CameraModel | None = None,
+                        base_frame_id: str = "") -> tuple[CameraModel, str]:
+    """Camera and frame id from a mapping; missing keys come from ``base``.
+
+    Args:
+        d: mapping with width, height, distortion_model, K (9), D, frame_id.
+        key: its name in the file (for messages), e.g. "left".
+        base: defaults for missing keys; None requires all of width, height, K.
+        base_frame_id: default frame id.
+
+    Raises:
+        InputError: malformed values, naming ``key``.
+    """
+    if not isinstance(d, Mapping):
+        raise InputError(f"'{key}' must be a mapping of camera keys (width, height, K, D, ...), "
+                         f"got {d!r}")
+    try:
+        if base is None and not {"width", "height", "K"} <= set(d):
+            raise InputError("a camera needs width, height and K")
+        w = int(d["width"]) if "width" in d else base.image_size[0]  # type: ignore[union-attr]
+        h = int(d["height"]) if "height" in d else base.image_size[1]  # type: ignore[union-attr]
+        K = _floats(d["K"], 9, f"{key}.K") if "K" in d else base.K  # type: ignore[union-attr]
+        model = str(d.get("distortion_model", base.distortion_model if base else "plumb_bob"))
+        if "D" in d:
+            D = _floats(d["D"], None, f"{key}.D")
+        elif base is not None and model == base.distortion_model:
+            D = base.D
+        else:
+            D = []
+        camera = CameraModel((w, h), np.reshape(K, (3, 3)), D, model)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"'{key}' has a malformed value: {err}") from None
+    except InputError as err:
+        raise InputError(f"'{key}': {err}") from None
+    return camera, str(d.get("frame_id", base_frame_id))
+
+
+def _corners_to_mapping(c: CornerTruth) -> dict[str, Any]:
+    return {"ids": [int(i) for i in c.ids], "uv": [[float(u), float(v)] for u, v in c.uv]}
+
+
+def truth_to_mapping(truth: Truth) -> dict[str, Any]:
+    """Plain-data form of a :class:`Truth` (what :func:`write_truth` dumps)."""
+    return {
+        "version": TRUTH_VERSION,
+        "left": camera_to_mapping(truth.left, truth.left_frame_id),
+        "right": camera_to_mapping(truth.right, truth.right_frame_id),
+        "stereo": {"R": [float(v) for v in np.asarray(truth.R).ravel()],
+                   "T": [float(v) for v in np.asarray(truth.T).ravel()],
+                   "baseline": truth.baseline},
+        "board": dict(truth.board),
+        "rate_hz": float(truth.rate_hz),
+        "seed": int(truth.seed),
+        "sequence": truth.sequence,
+        "encoding": truth.encoding,
+        "topics": dict(truth.topics),
+        "render": dict(truth.render),
+        "frames": [{
+            "index": int(f.index), "stamp_ns": int(f.stamp_ns),
+            "right_stamp_ns": int(f.right_stamp_ns),
+            "rvec_left_target": [float(v) for v in f.rvec_left_target],
+            "t_left_target": [float(v) for v in f.t_left_target],
+            "left": _corners_to_mapping(f.left), "right": _corners_to_mapping(f.right),
+        } for f in truth.frames],
+    }
+
+
+def write_truth(truth: Truth) -> str:
+    """The YAML text of a truth file (floats written with repr: exact round trip)."""
+    return yaml.dump(truth_to_mapping(truth), Dumper=_Dumper, default_flow_style=None,
+                     sort_keys=False, width=100)
+
+
+def _need(d: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in d:
+        raise InputError(f"{where} lacks the key {key!r}; regenerate it with "
+                         "`calib-ros synth calibration`")
+    return d[key]
+
+
+def _corners(d: object, where: str) -> CornerTruth:
+    if not isinstance(d, Mapping):
+        raise InputError(f"{where} must be a mapping with ids and uv, got {d!r}")
+    ids = _need(d, "ids", where) or []
+    uv = _need(d, "uv", where) or []
+    try:
+        return CornerTruth(np.asarray(ids, dtype=np.int64), np.asarray(uv, dtype=float))
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{where} has malformed ids/uv: {err}") from None
+
+
+def truth_from_mapping(data: object, *, source: str = "truth") -> Truth:
+    """Inverse of :func:`truth_to_mapping`.
+
+    Raises:
+        InputError: a missing key or malformed value, naming it and ``source``.
+    """
+    if not isinstance(data, Mapping):
+        raise InputError(f"{source} is not a YAML mapping of truth keys")
+    left, left_id = camera_from_mapping(_need(data, "left", source), key=f"{source}: left")
+    right, right_id = camera_from_mapping(_need(data, "right", source), key=f"{source}: right")
+    stereo = _need(data, "stereo", source)
+    if not isinstance(stereo, Mapping):
+        raise InputError(f"{source}: 'stereo' must be a mapping with R and T")
+    R = np.reshape(_floats(_need(stereo, "R", f"{source}: stereo"), 9, "stereo.R"), (3, 3))
+    T = np.array(_floats(_need(stereo, "T", f"{source}: stereo"), 3, "stereo.T"))
+    board = _need(data, "board", source)
+    if not isinstance(board, Mapping):
+        raise InputError(f"{source}: 'board' must be a mapping (type, cols, rows, square)")
+    target_from_description(dict(board))  # validates
+    frames_raw = _need(data, "frames", source)
+    if not isinstance(frames_raw, list):
+        raise InputError(f"{source}: 'frames' must be a list")
+    frames = []
+    for k, f in enumerate(frames_raw):
+        where = f"{source}: frames[{k}]"
+        if not isinstance(f, Mapping):
+            raise InputError(f"{where} must be a mapping")
+        try:
+            frames.append(FrameTruth(
+                int(_need(f, "index", where)), int(_need(f, "stamp_ns", where)),
+                int(f.get("right_stamp_ns", f["stamp_ns"])),
+                np.array(_floats(_need(f, "rvec_left_target", where), 3,
+                                 f"{where}.rvec_left_target")),
+                np.array(_floats(_need(f, "t_left_target", where), 3, f"{where}.t_left_target")),
+                _corners(_need(f, "left", where), f"{where}.left"),
+                _corners(_need(f, "right", where), f"{where}.right")))
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{where} has a malformed value: {err}") from None
+    try:
+        topics = dict(data.get("topics") or {})
+        render = dict(data.get("render") or {})
+        return Truth(left, right, R, T, dict(board), float(_need(data, "rate_hz", source)),
+                     int(_need(data, "seed", source)), str(_need(data, "sequence", source)),
+                     tuple(frames), left_id, right_id, str(data.get("encoding", "mono8")),
+                     {"left": str(topics.get("left", "/stereo/left/image_raw")),
+                      "right": str(topics.get("right", "/stereo/right/image_raw"))},
+                     render)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{source} has a malformed value: {err}") from None
+
+
+def load_yaml_mapping(path: Path | str) -> dict[str, Any]:
+    """Read a YAML file that must hold a mapping (safe loader).
+
+    Raises:
+        InputError: missing/unreadable file, invalid YAML, or not a mapping.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise InputError(f"cannot read {p}: {err.strerror}") from err
+    try:
+        data = yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as err:
+        raise InputError(f"{p} is not valid YAML: {str(err).splitlines()[0]}") from err
+    if not isinstance(data, dict):
+        raise InputError(f"{p} must hold a YAML mapping, got {type(data).__name__}")
+    return data
+
+
+def read_truth(path: Path | str) -> Truth:
+    """Read a truth.yaml (a file, or a bag folder holding one).
+
+    Raises:
+        InputError: missing file, invalid YAML, missing keys or malformed values.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "truth.yaml"
+    return truth_from_mapping(load_yaml_mapping(p), source=str(p))
+
+
+__all__ = [
+    "TRUTH_VERSION",
+    "CornerTruth",
+    "FrameTruth",
+    "Truth",
+    "camera_from_mapping",
+    "camera_to_mapping",
+    "load_yaml_mapping",
+    "read_truth",
+    "truth_from_mapping",
+    "truth_to_mapping",
+    "write_truth",
+]
