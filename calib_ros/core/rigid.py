@@ -25,6 +25,7 @@ rotation about the body origin, about the fixed world axes (R <- exp(rho^) R), m
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -276,7 +277,7 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
     if not k_sigma > 0:
         raise InputError(f"k_sigma must be positive, got {k_sigma}")
     min_points = max(3, int(min_points))
-    threshold = float(np.sqrt(chi2.ppf(1.0 - 2.0 * norm.sf(k_sigma), 3)))
+    threshold = _threshold(float(k_sigma))
     inliers = np.ones(len(x), bool)
     dropped: list[int] = []
     while True:
@@ -319,6 +320,12 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
         worst = int(candidates[np.argmin(costs)])
         inliers[worst] = False
         dropped.append(worst)
+
+
+@lru_cache(maxsize=32)
+def _threshold(k_sigma: float) -> float:
+    """3-D Mahalanobis radius with the tail probability of a 1-D k-sigma deviation."""
+    return float(np.sqrt(chi2.ppf(1.0 - 2.0 * norm.sf(k_sigma), 3)))
 
 
 def _cost(fit: RigidFit, x: FloatArray, y: FloatArray, w: FloatArray | None,
