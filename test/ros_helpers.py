@@ -29,8 +29,12 @@ def sample_bag(tmp_factory: pytest.TempPathFactory) -> Path:
     from calib_ros.synth.rig import default_rig
     from calib_ros.synth.scenes import calibration_scene
 
+    cached = tmp_factory.getbasetemp() / "rendered_sample" / "stereo_chessboard"
+    if (cached / "truth.yaml").exists():  # rendered by another module of this run
+        return cached
+    cached.parent.mkdir(exist_ok=True)
     scene = calibration_scene(default_rig(), chessboard(9, 6, 0.025), n_frames=60, seed=1)
-    return write_image_bag(tmp_factory.mktemp("bag") / "stereo_chessboard", scene.records(),
+    return write_image_bag(cached, scene.records(),
                            extra_files={"truth.yaml": write_truth(scene.truth())})
 
 

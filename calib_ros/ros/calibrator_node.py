@@ -34,7 +34,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TransformStamped
@@ -218,7 +217,8 @@ class CalibratorNode(Node):
         self._bad = _BadMessages(self)
         self._sync: StereoSynchronizer[Frame] = StereoSynchronizer(
             slop_ns=cfg.slop_ns, max_pending=cfg.max_pending)
-        self._sizes: dict[int, tuple[int, int]] = {}
+        self._size: tuple[int, int] | None = None
+        self._size_lock = threading.Lock()
         self._pairs = 0
         self._gate_verdict = "not run"
         self._views_at_last_attempt = 0
@@ -273,17 +273,35 @@ class CalibratorNode(Node):
 
     # ------------------------------------------------------------------ ingest (executor)
 
-    def _check_size(self, side: int, size: tuple[int, int]) -> bool:
-        known = self._sizes.get(side)
-        if known is None:
-            self._sizes[side] = size
-            return True
+    def _check_size(self, size: tuple[int, int]) -> bool:
+        """One resolution per run: the first good pair fixes it (reset to change it)."""
+        with self._size_lock:
+            if self._size is None:
+                self._size = size
+                return True
+            known = self._size
         if known != size:
-            self._bad.report("size_change", f"{SIDES[side]} image is {size[0]}x{size[1]} but "
-                             f"the stream started at {known[0]}x{known[1]}; call reset after "
-                             "changing the camera resolution")
+            self._bad.report("size_change", f"images are {size[0]}x{size[1]} but the stream "
+                             f"started at {known[0]}x{known[1]}; call reset after changing the "
+                             "camera resolution")
             return False
         return True
+
+    def _check_pair(self, left_size: tuple[int, int], right_size: tuple[int, int]) -> bool:
+        if left_size != right_size:
+            known = self._size
+            if known is not None and (left_size == known) != (right_size == known):
+                side, size = ("right", right_size) if left_size == known else ("left", left_size)
+                self._bad.report("size_change", f"{side} image is {size[0]}x{size[1]} but the "
+                                 f"stream started at {known[0]}x{known[1]}; call reset after "
+                                 "changing the camera resolution")
+            else:
+                self._bad.report("mismatched_sizes",
+                                 f"left image is {left_size[0]}x{left_size[1]} but right is "
+                                 f"{right_size[0]}x{right_size[1]}; both cameras must stream "
+                                 "the same resolution")
+            return False
+        return self._check_size(left_size)
 
     def _on_image(self, side: int, msg: Image) -> None:
         self.images_received += 1
@@ -300,8 +318,6 @@ class CalibratorNode(Node):
         except ImageFormatError as err:
             self._bad.report("malformed", f"{SIDES[side]} image: {err}")
             return
-        if not self._check_size(side, (int(msg.width), int(msg.height))):
-            return
         self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
 
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
@@ -315,11 +331,8 @@ class CalibratorNode(Node):
         add = self._sync.add_left if side == 0 else self._sync.add_right
         for pair in add(frame.stamp_ns, frame):
             left, right = pair.left.array, pair.right.array
-            if left is not None and right is not None and left.shape[:2] != right.shape[:2]:
-                self._bad.report("mismatched_sizes",
-                                 f"left image is {left.shape[1]}x{left.shape[0]} but right is "
-                                 f"{right.shape[1]}x{right.shape[0]}; both cameras must "
-                                 "stream the same resolution")
+            if left is not None and right is not None and not self._check_pair(
+                    (left.shape[1], left.shape[0]), (right.shape[1], right.shape[0])):
                 continue
             self._pairs += 1
             self._worker.submit(pair)
@@ -336,33 +349,30 @@ class CalibratorNode(Node):
 
     # ------------------------------------------------------------------ worker thread
 
-    def _gray(self, side: int, frame: Frame) -> NDArray[np.uint8] | None:
-        if frame.compressed is not None:
-            try:
-                array = compressed_msg_to_array(frame.compressed)
-            except ImageFormatError as err:
-                self._bad.report("decode", f"{SIDES[side]} compressed image: {err}")
-                return None
-            if not self._check_size(side, (int(array.shape[1]), int(array.shape[0]))):
-                return None
-            return to_gray8(array, compressed_encoding(array, frame.compressed.format))
-        if frame.array is None:  # a Frame always has one of the two
+    def _decoded(self, side: int, frame: Frame) -> tuple[NDArray[Any], str] | None:
+        if frame.compressed is None:
+            return (frame.array, frame.encoding) if frame.array is not None else None
+        try:
+            array = compressed_msg_to_array(frame.compressed)
+        except ImageFormatError as err:
+            self._bad.report("decode", f"{SIDES[side]} compressed image: {err}")
             return None
-        return to_gray8(frame.array, frame.encoding)
+        return array, compressed_encoding(array, frame.compressed.format)
 
     def _process_pair(self, pair: Pair[Frame]) -> None:
         t0 = time.perf_counter()
-        gray_l = self._gray(0, pair.left)
-        gray_r = self._gray(1, pair.right)
+        left = self._decoded(0, pair.left)
+        right = self._decoded(1, pair.right)
+        if left is None or right is None:
+            return
+        compressed = pair.left.compressed is not None or pair.right.compressed is not None
+        if compressed and not self._check_pair((left[0].shape[1], left[0].shape[0]),
+                                               (right[0].shape[1], right[0].shape[0])):
+            return  # raw pairs were checked before queueing
+        gray_l = to_gray8(*left)
+        gray_r = to_gray8(*right)
         t1 = time.perf_counter()
         self.timing.convert_s += t1 - t0
-        if gray_l is None or gray_r is None:
-            return
-        if gray_l.shape != gray_r.shape:
-            self._bad.report("mismatched_sizes", f"left image is {gray_l.shape[::-1]} but "
-                             f"right is {gray_r.shape[::-1]}; both cameras must stream the "
-                             "same resolution")
-            return
         det_l, det_r = self.collector.detect_pair(gray_l, gray_r,
                                                   stamp_left_ns=pair.left_stamp_ns,
                                                   stamp_right_ns=pair.right_stamp_ns)
@@ -516,7 +526,8 @@ class CalibratorNode(Node):
         def job() -> None:
             self._worker.clear()
             self.collector.reset()
-            self._sizes.clear()
+            with self._size_lock:
+                self._size = None
             self._views_at_last_attempt = 0
             self._gate_verdict = "not run"
             done.set()
