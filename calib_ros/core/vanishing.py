@@ -562,14 +562,19 @@ class StereoRefinement:
 def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
                            grids_left: Sequence[FloatArray], grids_right: Sequence[FloatArray],
                            square: float, R0: FloatArray, T0: FloatArray, *,
-                           distance_weight: float = 1.0, max_nfev: int = 200
+                           distance_weight: float = 0.1, max_nfev: int = 200
                            ) -> StereoRefinement:
     """Refine a stereo rig (METHODS.md 6.5): minimize, over R_B and T_B, the reprojection
     error of the linearly triangulated corners in both images and the difference between
     the triangulated distance of adjacent corners and the true square size.
 
-    The distance residuals are converted to pixels by f / Z (mean focal length over mean
-    depth) and multiplied by ``distance_weight``; they fix the scale of T_B.
+    The distance residuals are converted to pixels by f / Z (estimated as the mean
+    image spacing of adjacent left corners divided by the square size) and multiplied by
+    ``distance_weight``; they fix the scale of T_B. The default 0.1 reflects their noise:
+    a triangulated distance carries the depth noise of two points (about 1 mm, i.e.
+    1.3 px equivalent, for a 0.12 m baseline at 0.6 m and 0.2 px corner noise), several
+    times the reprojection noise; at weight 1 they pull the rig off (measured on
+    synthetic rigs: 5-8 mm baseline error instead of about 1 mm).
 
     Args:
         K_left, K_right: (3, 3) camera matrices (corners undistorted).
@@ -589,43 +594,41 @@ def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
     uv_r = [g.reshape(-1, 2) for g in gr]
     shapes = [g.shape[:2] for g in gl]
     P_l = np.hstack([K_left, np.zeros((3, 1))])
-    f_mean = float(np.mean([K_left[0, 0], K_left[1, 1], K_right[0, 0], K_right[1, 1]]))
 
     def unpack(x: FloatArray) -> tuple[FloatArray, FloatArray]:
         return rotvec_to_matrix(x[:3]), x[3:]
 
-    def parts(x: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    def parts(x: FloatArray) -> tuple[FloatArray, FloatArray]:
         R, T = unpack(x)
         P_r = K_right @ np.column_stack([R, T])
         reproj, dist = [], []
-        z_all = []
         for (nr, nc), a, b in zip(shapes, uv_l, uv_r, strict=True):
             X = triangulate_linear([P_l, P_r], [a, b], min_parallax_rad=0.0)
-            for P, uv, Xc in ((P_l, a, X), (P_r, b, X @ R.T + T)):
-                Kc = P[:, :3]
-                p = Xc @ Kc.T
+            for Kc, uv, Xc in ((K_left, a, X), (K_right, b, X @ R.T + T)):
+                p = Xc @ np.asarray(Kc, float).T
                 reproj.append((p[:, :2] / p[:, 2:3] - uv).ravel())
             G = X.reshape(nr, nc, 3)
             dist.append((np.linalg.norm(np.diff(G, axis=1), axis=2) - square).ravel())
             dist.append((np.linalg.norm(np.diff(G, axis=0), axis=2) - square).ravel())
-            z_all.append(X[:, 2])
-        return np.concatenate(reproj), np.concatenate(dist), float(np.mean(np.concatenate(z_all)))
+        return np.concatenate(reproj), np.concatenate(dist)
 
-    _, _, z0 = parts(np.concatenate([matrix_to_rotvec(R0), T0]))
-    to_px = distance_weight * f_mean / max(z0, 1e-12)
+    # Metres to pixels: f / Z ~ the mean image spacing of adjacent corners per square
+    # (from the data, so the objective does not depend on the starting point).
+    spacing = float(np.mean([np.linalg.norm(np.diff(g, axis=1), axis=2).mean() for g in gl]))
+    to_px = distance_weight * spacing / square
 
     def residuals(x: FloatArray) -> FloatArray:
-        r, d, _ = parts(x)
+        r, d = parts(x)
         return np.concatenate([r, d * to_px])
 
     x0 = np.concatenate([matrix_to_rotvec(np.asarray(R0, float)), np.asarray(T0, float)])
     try:
-        sol = least_squares(residuals, x0, method="trf", x_scale="jac", xtol=1e-12,
+        sol = least_squares(residuals, x0, method="trf", jac="3-point", xtol=1e-12,
                             ftol=1e-12, gtol=1e-12, max_nfev=max_nfev)
     except (ValueError, np.linalg.LinAlgError, DegenerateGeometryError) as err:
         raise SolverError(f"stereo refinement failed: {err}") from err
     R, T = unpack(sol.x)
-    r, d, _ = parts(sol.x)
+    r, d = parts(sol.x)
     return StereoRefinement(R, T.copy(), np.asarray(R0, float), np.asarray(T0, float),
                             float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2)),
                             float(np.sqrt(np.mean(d**2))), int(sol.nfev))
