@@ -111,7 +111,6 @@ def test_near_vertical_lines_are_handled() -> None:
     # Tilt about the image x axis only: every column is (near) vertical in the image and
     # the middle one is exactly vertical; v = a u + b could not represent it.
     R, t = centred_pose([0.4, 0.0, 0.0], rows=7, cols=9)
-    t = t + np.array([-(R @ [4 * SQUARE, 0, 0])[0] + 0.0, 0.0, 0.0]) * 0
     g = board_grid(R, t)
     middle = g[:, 4]
     assert np.ptp(middle[:, 0]) < 1e-9
