@@ -25,6 +25,7 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.results import CameraInfoData
 from calib_ros.core.trihedral import MERGE_METHODS, PointCalibration, calibrate_trihedral
 from calib_ros.io.atomic import atomic_write_text
+from calib_ros.io.camera_yaml import camera_info_to_yaml, check_camera_name
 from calib_ros.io.points_csv import check_trihedral_labels, read_points_csv
 
 _LOG = logging.getLogger(__name__)
@@ -51,28 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for camera.yaml and calibration.json (created)")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object on stdout instead of the summary")
-
-
-def _camera_yaml(info: CameraInfoData) -> str:
-    """camera_info_manager YAML (hand-written until calib_ros.io.camera_yaml exists)."""
-    try:
-        from calib_ros.io.camera_yaml import camera_info_to_yaml  # type: ignore[import-not-found]
-    except ImportError:
-        pass
-    else:
-        return str(camera_info_to_yaml(info))
-
-    def matrix(name: str, M: np.ndarray, rows: int, cols: int) -> str:
-        data = ", ".join(repr(float(x)) for x in np.asarray(M, float).ravel())
-        return f"{name}:\n  rows: {rows}\n  cols: {cols}\n  data: [{data}]\n"
-
-    return (f"image_width: {info.width}\nimage_height: {info.height}\n"
-            f"camera_name: {info.camera_name}\n"
-            + matrix("camera_matrix", info.K, 3, 3)
-            + f"distortion_model: {info.distortion_model}\n"
-            + matrix("distortion_coefficients", info.D, 1, len(info.D))
-            + matrix("rectification_matrix", info.R, 3, 3)
-            + matrix("projection_matrix", info.P, 3, 4))
 
 
 def result_to_dict(result: PointCalibration, *, image_size_given: bool) -> dict[str, Any]:
@@ -126,6 +105,7 @@ def _summary(result: PointCalibration) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_camera_name(args.camera_name)
     points = read_points_csv(args.file)
     size = tuple(args.image_size) if args.image_size else None
     if size is not None and (size[0] <= 0 or size[1] <= 0):
@@ -151,7 +131,9 @@ def run(args: argparse.Namespace) -> int:
     except OSError as err:
         raise InputError(f"cannot create output folder {out}: {err}") from err
     info = CameraInfoData.from_camera(result.camera, camera_name=args.camera_name)
-    atomic_write_text(out / "camera.yaml", _camera_yaml(info))
+    provenance = {"method": result.method, "source": str(args.file),
+                  "rms_px": f"{result.rms_px:.4f}"}
+    atomic_write_text(out / "camera.yaml", camera_info_to_yaml(info, provenance=provenance))
     atomic_write_text(out / "calibration.json", json.dumps(payload, indent=2) + "\n")
     if args.json:
         print(json.dumps(payload))
