@@ -43,6 +43,7 @@ from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
@@ -656,7 +657,8 @@ def main(args: Sequence[str] | None = None) -> int:
     """Console script ``calibrator_node``: spin one CalibratorNode until shut down."""
     argv = list(sys.argv if args is None else args)
     context = Context()
-    rclpy.init(args=argv, context=context)
+    # Own context, but the process's signals: SIGINT/SIGTERM shut it down and spin returns.
+    rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.ALL)
     node: CalibratorNode | None = None
     try:
         try:
