@@ -265,10 +265,12 @@ def _read_document(path: Path) -> dict[str, Any]:
     except IsADirectoryError:
         raise SessionError(f"{path} is a folder, not a session file; pass the .json file "
                            "written by --save-session") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise SessionError(f"{path}: cannot read the session file ({reason}); check the path "
-                           "and its permissions") from None
+    except UnicodeDecodeError:
+        raise SessionError(f"{path} is truncated or not a calib_ros session (not UTF-8 text); "
+                           f"{_RESAVE}") from None
+    except OSError as err:
+        raise SessionError(f"{path}: cannot read the session file ({err.strerror or err}); "
+                           "check the path and its permissions") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as err:
