@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from calib_ros.core.errors import InputError
@@ -88,6 +89,14 @@ def _target(args: argparse.Namespace, config: dict[str, object]) -> Target:
                        dictionary=str(d.get("dictionary", "DICT_5X5_100")))
 
 
+def _timing(pair_s: list[float]) -> str:
+    """First pair (builds the per-camera ray grids) and the median of the others."""
+    if len(pair_s) < 2:
+        return f"{1e3 * sum(pair_s):.0f} ms per stereo pair"
+    return (f"{1e3 * float(np.median(pair_s[1:])):.1f} ms per stereo pair "
+            f"(first pair {1e3 * pair_s[0]:.0f} ms incl. the ray-grid cache)")
+
+
 def run_calibration(args: argparse.Namespace) -> int:
     """Render the bag; prints a one-line summary on stdout."""
     from calib_ros.synth.scenes import calibration_scene
@@ -106,10 +115,9 @@ def run_calibration(args: argparse.Namespace) -> int:
     text = write_truth(truth)
     bar = tqdm(total=len(scene), unit="pair", desc=f"rendering {args.out.name}",
                file=sys.stderr, disable=args.no_progress)
-    render_s = 0.0
+    pair_s: list[float] = []
 
     def records():  # type: ignore[no-untyped-def]
-        nonlocal render_s
         it = scene.records()
         while True:
             t0 = time.perf_counter()
@@ -118,7 +126,7 @@ def run_calibration(args: argparse.Namespace) -> int:
                 second = next(it)
             except StopIteration:
                 return
-            render_s += time.perf_counter() - t0
+            pair_s.append(time.perf_counter() - t0)
             bar.update(1)
             yield first
             yield second
@@ -138,7 +146,7 @@ def run_calibration(args: argparse.Namespace) -> int:
           f"{rig.left.image_size[1]} {args.encoding}, {target.name} "
           f"{target.describe()['cols']}x{target.describe()['rows']}, sequence {args.sequence}, "
           f"{full}/{n} frames with all corners in both images, {size / 1e6:.2f} MB; "
-          f"render {1e3 * render_s / max(n, 1):.1f} ms per stereo pair, total {total:.1f} s")
+          f"render {_timing(pair_s)}, total {total:.1f} s")
     return 0
 
 

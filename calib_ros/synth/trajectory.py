@@ -6,7 +6,10 @@ frames (slerp of the rotation, linear motion of the centre, eased so that the
 target dwells near each keyframe like a person holding a board). Every frame is
 then *fitted*: the target is pushed back along its line of sight (the smallest
 factor, by bisection) until its printed area lies inside the wanted region of
-BOTH images, because OpenCV's chessboard detector needs the whole board.
+BOTH images, because OpenCV's chessboard detector needs the whole board; but
+never beyond the depth where its squares get too small to detect
+(:func:`max_detectable_depth`): a ChArUco board, whose markers need more pixels,
+is left partly outside the image near the image corners instead.
 
 Sequences:
 - ``good``: sweeps the field of view (left, right, top, bottom, centre), near and
@@ -170,18 +173,25 @@ def fits(rig: StereoRig, target: Target, R_left_target: FloatArray, t_left_targe
 
 
 def _fit_depth(rig: StereoRig, target: Target, R: FloatArray, centre_cam: FloatArray,
-               centre_target: FloatArray, region: Region, margin_px: float) -> FloatArray:
-    """Smallest push-back factor k >= 1 of the centre so that the target fits; returns t."""
+               centre_target: FloatArray, region: Region, margin_px: float,
+               max_depth_m: float) -> FloatArray:
+    """Push the centre back by the smallest factor that makes the target fit; returns t.
+
+    The depth of the centre stays at most ``max_depth_m``: there the target is left
+    partly outside the images rather than made too small to detect.
+    """
     def t_of(k: float) -> FloatArray:
         return k * centre_cam - R @ centre_target
 
-    if fits(rig, target, R, t_of(1.0), region=region, margin_px=margin_px):
-        return t_of(1.0)
-    lo, hi = 1.0, 2.0
+    k_max = max_depth_m / float(centre_cam[2])
+    lo = min(1.0, k_max)
+    if fits(rig, target, R, t_of(lo), region=region, margin_px=margin_px):
+        return t_of(lo)
+    hi = min(2.0 * lo, k_max)
     while not fits(rig, target, R, t_of(hi), region=region, margin_px=margin_px):
-        lo, hi = hi, hi * 2.0
-        if hi > 64:  # cannot fit (region too small for this centre): keep the wish
-            return t_of(1.0)
+        if hi >= k_max:  # cannot fit within the depth limit: partial view at the limit
+            return t_of(k_max)
+        lo, hi = hi, min(2.0 * hi, k_max)
     for _ in range(14):  # 2^-14 relative: far below a pixel
         mid = 0.5 * (lo + hi)
         if fits(rig, target, R, t_of(mid), region=region, margin_px=margin_px):
@@ -189,6 +199,22 @@ def _fit_depth(rig: StereoRig, target: Target, R: FloatArray, centre_cam: FloatA
         else:
             lo = mid
     return t_of(hi)
+
+
+def max_detectable_depth(camera: CameraModel, target: Target, *,
+                         min_square_px: float | None = None) -> float:
+    """Depth (m) at which the target's smallest square spans ``min_square_px`` pixels.
+
+    Defaults: 14 px for chessboards, 30 px for ChArUco boards (OpenCV needs about 4 px
+    per marker bit to decode them, measured on this renderer with mild blur and noise).
+    """
+    from calib_ros.core.targets import CharucoPattern
+
+    patterns = [f.pattern for f in target.faces]
+    if min_square_px is None:
+        min_square_px = 30.0 if any(isinstance(p, CharucoPattern) for p in patterns) else 14.0
+    square = min(float(p.square) for p in patterns)
+    return min(camera.fx, camera.fy) * square / float(min_square_px)
 
 
 def _keyframe_rotation(k: Keyframe) -> Rotation:
@@ -200,7 +226,8 @@ def _keyframe_rotation(k: Keyframe) -> Rotation:
 
 def keyframe_trajectory(name: str, keyframes: Sequence[Keyframe], rig: StereoRig, target: Target,
                         n_frames: int, *, region: Region = FULL_IMAGE, margin_px: float = 4.0,
-                        seed: int | None = None, jitter: float = 0.0) -> Trajectory:
+                        seed: int | None = None, jitter: float = 0.0,
+                        max_depth_m: float | None = None) -> Trajectory:
     """Interpolate keyframes over ``n_frames`` frames and fit every frame into both images.
 
     Args:
@@ -214,6 +241,9 @@ def keyframe_trajectory(name: str, keyframes: Sequence[Keyframe], rig: StereoRig
         seed: perturbs the keyframes (different seeds give different, similar sequences);
             None keeps them exact.
         jitter: size of that perturbation (1 = +-4 degrees, +-2 % of the image, +-5 % depth).
+        max_depth_m: farthest depth of the target centre (default
+            :func:`max_detectable_depth`); beyond it the target is left partly outside
+            the images instead (ChArUco boards are detected from partial views).
 
     Returns:
         The trajectory.
@@ -255,8 +285,10 @@ def keyframe_trajectory(name: str, keyframes: Sequence[Keyframe], rig: StereoRig
         R_frames = Rotation.concatenate([rots] * n_frames)
         c_frames = np.repeat(centres, n_frames, axis=0)
     Rm = R_frames.as_matrix().reshape(-1, 3, 3)
-    tvecs = np.array([_fit_depth(rig, target, Rm[i], c_frames[i], centre_target, region, margin_px)
-                      for i in range(n_frames)])
+    if max_depth_m is None:
+        max_depth_m = max_detectable_depth(rig.left, target)
+    tvecs = np.array([_fit_depth(rig, target, Rm[i], c_frames[i], centre_target, region,
+                                 margin_px, max_depth_m) for i in range(n_frames)])
     rvecs = R_frames.as_rotvec().reshape(-1, 3)
     return Trajectory(name, rvecs, tvecs)
 
@@ -278,7 +310,8 @@ def corner_sequence(rig: StereoRig, target: Target, n_frames: int, *,
                     seed: int | None = None) -> Trajectory:
     """A small board that stays in the top-left quadrant of both images."""
     return keyframe_trajectory("corner", CORNER_KEYFRAMES, rig, target, n_frames,
-                               region=TOP_LEFT_QUADRANT, margin_px=6.0, seed=seed, jitter=0.5)
+                               region=TOP_LEFT_QUADRANT, margin_px=6.0, seed=seed, jitter=0.5,
+                               max_depth_m=np.inf)  # small is the point of this sequence
 
 
 SEQUENCES: dict[str, Callable[..., Trajectory]] = {
@@ -314,4 +347,5 @@ __all__ = [
     "good_sequence",
     "keyframe_trajectory",
     "make_sequence",
+    "max_detectable_depth",
 ]

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Regenerates the committed sample bags (rosbag2 folders: metadata.yaml + .mcap (zstd) + truth.yaml).
+# Deterministic: the same command gives identical pixels. Run from anywhere:
+#   bags/generate.sh            (uses the repository's .venv when present)
+# Sizes: image noise is incompressible, so the committed bags use a low noise (sigma 0.5 grey
+# levels) and 36 / 16 frames to stay under 25 MB in total; render longer or noisier bags with
+# `calib-ros synth calibration` (defaults: 40 frames, noise 1.5, blur 0.6).
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+py="${PYTHON:-$here/../.venv/bin/python}"
+[ -x "$py" ] || py=python3
+synth() { "$py" -m calib_ros synth calibration --force --no-progress --noise 0.5 --blur 0.6 "$@"; }
+
+synth --out "$here/stereo_chessboard" --board chessboard --sequence good --frames 36 --seed 1
+synth --out "$here/stereo_charuco" --board charuco --sequence good --frames 36 --seed 2
+synth --out "$here/fronto_chessboard" --board chessboard --sequence fronto --frames 16 --seed 3
+synth --out "$here/corner_chessboard" --board chessboard --sequence corner --frames 16 --seed 4
+du -sh "$here"/stereo_chessboard "$here"/stereo_charuco "$here"/fronto_chessboard \
+    "$here"/corner_chessboard
