@@ -23,6 +23,7 @@ from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
 from calib_ros.core.rotation import rotation_angle
+from calib_ros.io.session import load_session
 from calib_ros.io.truth import Truth
 from calib_ros.ros.calibrator_node import CalibratorNode
 from calib_ros.ros.convert import camera_info_from_msg, transform_to_extrinsics
@@ -147,6 +148,8 @@ def test_save_service_writes_camera_yaml(replay: Replay) -> None:
     K = np.array(left["camera_matrix"]["data"]).reshape(3, 3)
     np.testing.assert_allclose(K, replay.calibrator.calibration.left.camera.K, rtol=1e-6)
     assert (replay.out_dir / "right.yaml").exists() and (replay.out_dir / "stereo.yaml").exists()
+    session = load_session(replay.out_dir / "session.json")
+    assert len(session.pairs) == len(replay.calibrator.calibration_views) >= 12
 
 
 def test_status_topic_reports_views_coverage_and_verdict(replay: Replay) -> None:

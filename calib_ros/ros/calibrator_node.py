@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -56,7 +56,7 @@ from calib_ros.core.targets import make_target
 from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
 from calib_ros.io.pairing import Pair, StereoSynchronizer
 from calib_ros.ros.calibrator_config import CalibratorConfig, declare_config
-from calib_ros.ros.collector import Progress, ViewCollector
+from calib_ros.ros.collector import Progress, StereoView, ViewCollector
 from calib_ros.ros.convert import (
     camera_info_from_msg,
     camera_info_to_msg,
@@ -99,9 +99,10 @@ class Frame:
 
 @dataclass(slots=True)
 class IngestTiming:
-    """Seconds spent per stage on the worker (sums; see bench/bench_node.py).
+    """Seconds spent per stage (sums; see bench/bench_node.py).
 
     Attributes:
+        callback_s: image callbacks on the executor (validation, pairing, queueing).
         convert_s: decoding and conversion to gray.
         detect_s: target detection in both images.
         select_s: view selection and coverage.
@@ -109,6 +110,7 @@ class IngestTiming:
         frames: frames processed.
     """
 
+    callback_s: float = 0.0
     convert_s: float = 0.0
     detect_s: float = 0.0
     select_s: float = 0.0
@@ -142,6 +144,13 @@ class CalibratorStatus:
     bad: dict[str, int] = field(default_factory=dict)
     gate: str = "not run"
     calibrated: bool = False
+
+
+class Outcome(NamedTuple):
+    """Result of a calibrate/reset/save request: success and a sentence for the caller."""
+
+    ok: bool
+    message: str
 
 
 class _BadMessages:
@@ -180,6 +189,9 @@ class CalibratorNode(Node):
     Attributes:
         config: the frozen parameters.
         calibration: the last published stereo calibration (None until then).
+        calibration_views: the (left, right) detections it was solved from.
+        camera_infos: the last CameraInfo published per side ("left", "right").
+        commit_results: per side, what the driver said ("ok", "refused: ...", "no service").
         timing: worker time per stage.
 
     Raises:
@@ -225,6 +237,8 @@ class CalibratorNode(Node):
         self._views_at_last_attempt = 0
         self._solve_lock = threading.Lock()
         self._pending_result: StereoCalibration | None = None
+        self._pending_views: list[StereoView] = []
+        self.calibration_views: list[StereoView] = []
         self._result_lock = threading.Lock()
         self._last_log = time.monotonic()
 
@@ -305,6 +319,13 @@ class CalibratorNode(Node):
         return self._check_size(left_size)
 
     def _on_image(self, side: int, msg: Image) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._ingest_image(side, msg)
+        finally:
+            self.timing.callback_s += time.perf_counter() - t0
+
+    def _ingest_image(self, side: int, msg: Image) -> None:
         self.images_received += 1
         if len(msg.data) == 0 or msg.width == 0 or msg.height == 0:
             self._bad.report("empty", f"{SIDES[side]} image {msg.width}x{msg.height} has "
@@ -322,11 +343,13 @@ class CalibratorNode(Node):
         self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
 
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
+        t0 = time.perf_counter()
         self.images_received += 1
         if len(msg.data) == 0:
             self._bad.report("empty", f"{SIDES[side]} compressed image holds no data")
             return
         self._add(side, Frame(time_to_ns(msg.header.stamp), None, "", msg))
+        self.timing.callback_s += time.perf_counter() - t0
 
     def _add(self, side: int, frame: Frame) -> None:
         add = self._sync.add_left if side == 0 else self._sync.add_right
@@ -342,6 +365,11 @@ class CalibratorNode(Node):
         """For a lock-step :class:`~calib_ros.ros.player.BagPlayer`: all ``published``
         images were received and the worker has nothing left to do."""
         return self.images_received >= published and self._worker.idle
+
+    @property
+    def frames_waiting(self) -> int:
+        """Stereo frames queued for the detector (at most ``queue_size``)."""
+        return len(self._worker.slot)
 
     @property
     def idle(self) -> bool:
@@ -421,6 +449,7 @@ class CalibratorNode(Node):
             self._gate_verdict = "passed"
             with self._result_lock:
                 self._pending_result = result
+                self._pending_views = views
         self.get_logger().info(
             f"{source} calibration from {len(views)} views: RMS {result.rms_px:.3f} px, "
             f"epipolar {result.epipolar_px:.3f} px, baseline {result.baseline_m:.4f} m")
@@ -437,7 +466,9 @@ class CalibratorNode(Node):
     def _publish_pending(self) -> None:
         with self._result_lock:
             result, self._pending_result = self._pending_result, None
+            views = self._pending_views
         if result is not None:
+            self.calibration_views = views
             self._publish_calibration(result)
 
     def _publish_calibration(self, result: StereoCalibration) -> None:
@@ -499,8 +530,12 @@ class CalibratorNode(Node):
 
     # ------------------------------------------------------------------ services (executor)
 
-    def _on_calibrate(self, _request: Trigger.Request, response: Trigger.Response,
-                      ) -> Trigger.Response:
+    def calibrate(self) -> Outcome:
+        """Solve now with the views collected (the ``calibrate`` service).
+
+        Runs on the worker thread (after the frame it is on) and waits for it, up to
+        ``solve_timeout_s``; a success is published before this returns.
+        """
         done = threading.Event()
         box: dict[str, tuple[bool, str]] = {}
 
@@ -512,16 +547,17 @@ class CalibratorNode(Node):
 
         self._worker.run_job(job)
         if not done.wait(self.config.solve_timeout_s):
-            response.success = False
-            response.message = (f"the solve did not finish within {self.config.solve_timeout_s}"
-                                " s; raise solve_timeout_s or collect fewer views")
-            return response
-        response.success, response.message = box.get("out", (False, "the solve failed"))
-        self._publish_pending()  # before responding: a caller may subscribe right away
-        return response
+            return Outcome(False, f"the solve did not finish within "
+                                  f"{self.config.solve_timeout_s} s; raise solve_timeout_s")
+        ok, message = box.get("out", (False, "the solve failed (see the log)"))
+        self._publish_pending()  # before answering: a caller may subscribe right away
+        return Outcome(ok, message)
 
-    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response,
-                  ) -> Trigger.Response:
+    def reset(self) -> Outcome:
+        """Forget the collected views and the resolution (the ``reset`` service).
+
+        The published calibration stays (latched) until a new one replaces it.
+        """
         done = threading.Event()
 
         def job() -> None:
@@ -534,43 +570,57 @@ class CalibratorNode(Node):
             done.set()
 
         self._worker.run_job(job)
-        done.wait(self.config.solve_timeout_s)
+        if not done.wait(self.config.solve_timeout_s):
+            return Outcome(False, "the worker is still solving; try again")
         self._sync = StereoSynchronizer(slop_ns=self.config.slop_ns,
                                         max_pending=self.config.max_pending)
-        response.success = done.is_set()
-        response.message = "views cleared; the published calibration stays until a new one"
+        return Outcome(True, "views cleared; the published calibration stays until a new one")
+
+    def save(self, out_dir: str | None = None) -> Outcome:
+        """Write left.yaml, right.yaml, stereo.yaml and session.json (the ``save`` service).
+
+        Args:
+            out_dir: folder; default the ``output_dir`` parameter.
+        """
+        cfg = self.config
+        folder = cfg.output_dir if out_dir is None else out_dir
+        if self.calibration is None:
+            return Outcome(False, "nothing to save: not calibrated yet (call calibrate first)")
+        if not folder:
+            return Outcome(False, "parameter output_dir is empty; set it to a folder to save "
+                                  "into")
+        try:
+            written = save_outputs(
+                folder, self.calibration, views=self.calibration_views,
+                target=self.collector.target, left_name=cfg.left_camera_name,
+                right_name=cfg.right_camera_name,
+                source={"node": self.get_fully_qualified_name(),
+                        "topics": [self.resolve_topic_name(cfg.left_topic),
+                                   self.resolve_topic_name(cfg.right_topic)]},
+                detector={"method": cfg.detector, "coarse_scale": cfg.coarse_scale},
+                stats=self.collector.drop_counts())
+        except CalibError as err:
+            return Outcome(False, str(err))
+        message = "wrote " + ", ".join(str(p) for p in written)
+        self.get_logger().info(message)
+        return Outcome(True, message)
+
+    @staticmethod
+    def _answer(outcome: Outcome, response: Trigger.Response) -> Trigger.Response:
+        response.success, response.message = outcome.ok, outcome.message
         return response
+
+    def _on_calibrate(self, _request: Trigger.Request, response: Trigger.Response,
+                      ) -> Trigger.Response:
+        return self._answer(self.calibrate(), response)
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response,
+                  ) -> Trigger.Response:
+        return self._answer(self.reset(), response)
 
     def _on_save(self, _request: Trigger.Request, response: Trigger.Response,
                  ) -> Trigger.Response:
-        cfg = self.config
-        if self.calibration is None:
-            response.success = False
-            response.message = "nothing to save: not calibrated yet (call calibrate first)"
-            return response
-        if not cfg.output_dir:
-            response.success = False
-            response.message = "parameter output_dir is empty; set it to a folder to save into"
-            return response
-        try:
-            written = save_outputs(cfg.output_dir, self.calibration,
-                                   views=self.collector.views(), target=self.collector.target,
-                                   left_name=cfg.left_camera_name,
-                                   right_name=cfg.right_camera_name,
-                                   source={"node": self.get_fully_qualified_name(),
-                                           "topics": [self.resolve_topic_name(cfg.left_topic),
-                                                      self.resolve_topic_name(cfg.right_topic)]},
-                                   detector={"method": cfg.detector,
-                                             "coarse_scale": cfg.coarse_scale},
-                                   stats=self.collector.drop_counts())
-        except CalibError as err:
-            response.success = False
-            response.message = str(err)
-            return response
-        response.success = True
-        response.message = "wrote " + ", ".join(str(p) for p in written)
-        self.get_logger().info(response.message)
-        return response
+        return self._answer(self.save(), response)
 
     def _on_set_camera_info(self, side: str, request: SetCameraInfo.Request,
                             response: SetCameraInfo.Response) -> SetCameraInfo.Response:

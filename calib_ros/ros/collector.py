@@ -129,8 +129,10 @@ class ViewCollector:
                 reason = verdict.reason.value if verdict.reason is not None else ""
                 return FrameOutcome(*found, False, reason)
             for side, det in enumerate((det_left, det_right)):
-                self._measures[side].append(coverage_mod.view_measures(det, self.target)
-                                            .as_array())
+                # The selector measured the left view already (verdict.measures).
+                m = verdict.measures if side == 0 and verdict.measures is not None else \
+                    coverage_mod.view_measures(det, self.target)
+                self._measures[side].append(m.as_array())
                 self._cells[side] |= coverage_mod.grid_cells(det, grid=_GRID)
                 if np.isfinite(det.sharpness):
                     self._sharpness.append(det.sharpness)
