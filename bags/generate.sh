@@ -9,7 +9,9 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 py="${PYTHON:-$here/../.venv/bin/python}"
 [ -x "$py" ] || py=python3
-synth() { "$py" -m calib_ros synth calibration --force --no-progress --noise 0.5 --blur 0.6 "$@"; }
+# --rate 1: the samples are stills (one board pose per second, as captured by hand); smooth
+# 30 Hz streams, where the selector's motion test matters, come from `synth --frames 600`.
+synth() { "$py" -m calib_ros synth calibration --force --no-progress --noise 0.5 --blur 0.6 --rate 1 "$@"; }
 
 synth --out "$here/stereo_chessboard" --board chessboard --sequence good --frames 36 --seed 1
 synth --out "$here/stereo_charuco" --board charuco --sequence good --frames 36 --seed 2

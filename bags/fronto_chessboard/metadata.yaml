@@ -3,10 +3,10 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 500000000
+    nanoseconds: 15000000000
   files:
   - duration:
-      nanoseconds: 500000000
+      nanoseconds: 15000000000
     message_count: 32
     path: fronto_chessboard.mcap
     starting_time:

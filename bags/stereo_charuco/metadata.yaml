@@ -3,10 +3,10 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 1166666667
+    nanoseconds: 35000000000
   files:
   - duration:
-      nanoseconds: 1166666667
+      nanoseconds: 35000000000
     message_count: 72
     path: stereo_charuco.mcap
     starting_time:

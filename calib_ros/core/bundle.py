@@ -233,10 +233,14 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
         raise SolverError("initial guess projects points behind the camera or to infinity; "
                           "the closed-form initialization failed for some views")
     try:
-        # Sparse Jacobian by grouped finite differences; LSMR trust-region steps with tight
-        # tolerances converge in as many iterations as the dense solver at a tenth of the cost.
+        # Sparse Jacobian by grouped finite differences; unregularized LSMR trust-region
+        # steps with tight tolerances take as few iterations as the dense SVD solver (7-9
+        # from Zhang's closed form) at a fraction of its cost on large problems; LSMR's
+        # default regularization made it take 30-150.
         sol = least_squares(problem.residuals, x0, jac_sparsity=A, method="trf",
-                            tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12},
+                            tr_solver="lsmr",
+                            tr_options={"regularize": False, "atol": 1e-14, "btol": 1e-14,
+                                        "maxiter": 4 * problem.n_params},
                             x_scale="jac", loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as err:

@@ -1,0 +1,154 @@
+"""calibrate_mono / calibrate_stereo against ground truth and against OpenCV."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from _scenes import BOARD, LEFT, R_RIG, RIGHT, T_RIG, stereo_views
+
+from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_mono, calibrate_stereo
+from calib_ros.core.errors import DegenerateGeometryError, NotEnoughViewsError, QualityGateError
+from calib_ros.core.observations import Detection
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+
+NO_GATE = CalibrationOptions(gate=QualityGate(enabled=False))
+
+
+def _intrinsic_errors(K: np.ndarray, true_K: np.ndarray) -> np.ndarray:
+    return np.abs(np.array([K[0, 0] - true_K[0, 0], K[1, 1] - true_K[1, 1],
+                            K[0, 2] - true_K[0, 2], K[1, 2] - true_K[1, 2]]))
+
+
+def _opencv_stereo(pairs: list[tuple[Detection, Detection]]):
+    obj = [BOARD.points_for_ids(a.point_ids).astype(np.float32) for a, _ in pairs]
+    il = [a.image_points.astype(np.float32) for a, _ in pairs]
+    ir = [b.image_points.astype(np.float32) for _, b in pairs]
+    flags = cv2.CALIB_FIX_K3
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, (640, 480), None, None, flags=flags,
+                                          criteria=crit)
+    _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, (640, 480), None, None, flags=flags,
+                                          criteria=crit)
+    out = cv2.stereoCalibrate(obj, il, ir, K1, D1, K2, D2, (640, 480),
+                              flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS, criteria=crit)
+    _, K1, D1, K2, D2, R, T = out[:7]
+    return K1, D1.ravel(), K2, D2.ravel(), R, T.ravel()
+
+
+def test_stereo_recovers_truth_within_3_sigma_and_matches_opencv() -> None:
+    pairs = stereo_views(seed=11, n=25, noise_px=0.2)
+    st = calibrate_stereo(pairs, BOARD, options=NO_GATE)
+    for cal, true in ((st.left, LEFT), (st.right, RIGHT)):
+        cam = cal.camera
+        for name, est, tv in (("fx", cam.fx, true.fx), ("fy", cam.fy, true.fy),
+                              ("cx", cam.cx, true.cx), ("cy", cam.cy, true.cy),
+                              ("k1", cam.D[0], true.D[0]), ("k2", cam.D[1], true.D[1])):
+            assert abs(est - tv) < 3 * cal.sigma[name], (name, est, tv, cal.sigma[name])
+    assert abs(st.baseline_m - np.linalg.norm(T_RIG)) < 3 * st.sigma_baseline_m
+    rot_err = matrix_to_rotvec(st.R @ R_RIG.T)
+    assert np.all(np.abs(rot_err) < 3 * st.sigma_rotation_rad + 1e-6), (rot_err,
+                                                                         st.sigma_rotation_rad)
+    assert 0.2 < st.rms_px < 0.35  # sqrt(2) * noise
+    # The same corners through OpenCV's calibrateCamera x2 + stereoCalibrate (joint).
+    K1, _, K2, _, R, T = _opencv_stereo(pairs)
+    ours = _intrinsic_errors(st.left.camera.K, LEFT.K).sum() + _intrinsic_errors(
+        st.right.camera.K, RIGHT.K).sum()
+    theirs = _intrinsic_errors(K1, LEFT.K).sum() + _intrinsic_errors(K2, RIGHT.K).sum()
+    assert ours <= 1.05 * theirs + 1e-3, (ours, theirs)
+    assert abs(st.baseline_m - np.linalg.norm(T_RIG)) <= 1.05 * abs(
+        np.linalg.norm(T) - np.linalg.norm(T_RIG)) + 2e-5
+
+
+def test_rectified_projections_follow_rep_104() -> None:
+    st = calibrate_stereo(stereo_views(seed=3, n=15), BOARD, options=NO_GATE)
+    assert st.P1[0, 3] == 0.0
+    assert st.P2[0, 3] == pytest.approx(-st.P2[0, 0] * st.baseline_m, rel=1e-6)
+    info = st.camera_info("right")
+    assert info.P[0, 3] < 0 and info.R.shape == (3, 3)
+    assert st.epipolar_px < 0.2 and st.epipolar_rms_px < 0.2
+
+
+def test_robust_mode_resists_outliers_that_bend_least_squares() -> None:
+    clean = calibrate_stereo(stereo_views(seed=5, n=25, noise_px=0.15), BOARD, options=NO_GATE)
+    dirty_pairs = stereo_views(seed=5, n=25, noise_px=0.15, outlier_fraction=0.03)
+    robust = calibrate_stereo(dirty_pairs, BOARD, options=NO_GATE)
+    plain = calibrate_stereo(dirty_pairs, BOARD, options=CalibrationOptions(
+        robust=False, gate=QualityGate(enabled=False)))
+
+    def err(st) -> float:
+        return float(_intrinsic_errors(st.left.camera.K, LEFT.K).sum()
+                     + _intrinsic_errors(st.right.camera.K, RIGHT.K).sum())
+
+    assert err(robust) <= 1.5 * err(clean) + 0.05
+    assert err(plain) > 3 * err(clean)
+    # About 3% of 54 x 25 corners per camera were displaced: most must be reported.
+    n_displaced = 0.03 * 54 * 25
+    assert 0.6 * n_displaced < robust.left.outliers < 2 * n_displaced
+    assert 0.6 * n_displaced < robust.right.outliers < 2 * n_displaced
+
+
+@pytest.mark.timeout(240)
+def test_uncertainty_is_honest_over_seeded_runs() -> None:
+    hits = {"fx": 0, "cx": 0, "baseline": 0}
+    runs = 20
+    for seed in range(runs):
+        st = calibrate_stereo(stereo_views(seed=100 + seed, n=12, noise_px=0.3), BOARD,
+                              options=NO_GATE)
+        hits["fx"] += abs(st.left.camera.fx - LEFT.fx) < 2 * st.left.sigma["fx"]
+        hits["cx"] += abs(st.left.camera.cx - LEFT.cx) < 2 * st.left.sigma["cx"]
+        hits["baseline"] += abs(st.baseline_m - np.linalg.norm(T_RIG)) < 2 * st.sigma_baseline_m
+    for name, h in hits.items():
+        assert h / runs >= 0.85, (name, h)
+
+
+def test_mono_calibration_recovers_intrinsics() -> None:
+    left = [a for a, _ in stereo_views(seed=21, n=20, noise_px=0.1)]
+    cal = calibrate_mono(left, BOARD, options=NO_GATE)
+    cam = cal.camera
+    for name, est, tv in (("fx", cam.fx, LEFT.fx), ("fy", cam.fy, LEFT.fy),
+                          ("cx", cam.cx, LEFT.cx), ("cy", cam.cy, LEFT.cy)):
+        assert abs(est - tv) < 3 * cal.sigma[name], (name, est, tv, cal.sigma[name])
+        assert cal.sigma[name] < 1.0
+    assert cal.n_views == 20 and cal.init_method == "zhang"
+    assert np.all(np.isfinite(cal.per_view_rms_px))
+
+
+def _fronto_views(n: int) -> list[Detection]:
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(n):
+        t = np.array([rng.uniform(-0.15, 0.0), rng.uniform(-0.1, 0.0), rng.uniform(0.5, 0.7)])
+        R = rotvec_to_matrix(rng.normal(0, 0.01, 3))
+        uv = LEFT.project_world(R, t, BOARD.object_points) + rng.normal(0, 0.1, (54, 2))
+        out.append(Detection(uv, BOARD.point_ids, (640, 480)))
+    return out
+
+
+def test_quality_gate_refuses_fronto_parallel_views_with_a_remedy() -> None:
+    with pytest.raises((QualityGateError, DegenerateGeometryError), match="tilt the board"):
+        calibrate_mono(_fronto_views(15), BOARD)
+
+
+def test_quality_gate_refuses_views_in_one_image_corner() -> None:
+    rng = np.random.default_rng(2)
+    views = []
+    for _ in range(15):
+        R = rotvec_to_matrix(rng.normal(0, 0.4, 3))
+        t = np.array([-0.22 + rng.normal(0, 0.01), -0.16 + rng.normal(0, 0.01), 0.9])
+        uv = LEFT.project_world(R, t, BOARD.object_points) + rng.normal(0, 0.1, (54, 2))
+        views.append(Detection(uv, BOARD.point_ids, (640, 480)))
+    with pytest.raises(QualityGateError, match="coverage") as info:
+        calibrate_mono(views, BOARD)
+    assert info.value.measures["coverage_x"] < 0.5
+    assert info.value.result is not None
+
+
+def test_quality_gate_accepts_a_good_sequence() -> None:
+    st = calibrate_stereo(stereo_views(seed=8, n=30), BOARD)
+    assert st.left.n_views == 30
+
+
+def test_too_few_views_is_a_clear_error() -> None:
+    with pytest.raises(NotEnoughViewsError, match="at least 3"):
+        calibrate_stereo(stereo_views(seed=1, n=2), BOARD)
