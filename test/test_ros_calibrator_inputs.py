@@ -12,14 +12,19 @@ import pytest
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import board_parameters, call, image_frames, sample_bag, truth_of
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
 from calib_ros.core.errors import InputError
 from calib_ros.io.truth import Truth
 from calib_ros.ros.calibrator_node import CalibratorNode
-from calib_ros.ros.convert import ns_to_time, time_to_ns
+from calib_ros.ros.convert import (
+    array_to_compressed_msg,
+    image_msg_to_array,
+    ns_to_time,
+    time_to_ns,
+)
 from calib_ros.ros.qos import LATCHED_QOS
 from calib_ros.ros.scripting import RosSession, ros_session
 
@@ -132,7 +137,8 @@ def test_storm_of_bad_messages_is_counted_and_the_node_still_calibrates(
         data: tuple[Truth, list[tuple[Image, Image]]]) -> None:
     truth, frames = data
     with ros_session() as s:
-        calib = _calibrator(s, truth)
+        # commit_to_driver with no driver: never blocks, reports "no service".
+        calib = _calibrator(s, truth, commit_to_driver=True, driver_timeout_s=0.5)
         feed = Feeder(s, calib)
         for i, (left, right) in enumerate(frames):
             if i == 0:  # before any good pair: the two cameras disagree on the resolution
@@ -167,6 +173,51 @@ def test_storm_of_bad_messages_is_counted_and_the_node_still_calibrates(
         assert calib.calibration is not None
         fx = calib.calibration.left.camera.fx
         assert fx == pytest.approx(truth.left.fx, rel=5e-3)
+        assert s.spin_until(lambda: len(calib.commit_results) == 2, timeout_s=5)
+        assert calib.commit_results == {"left": "no service", "right": "no service"}
+
+
+def test_auto_mode_keeps_collecting_when_the_gate_refuses(
+        data: tuple[Truth, list[tuple[Image, Image]]]) -> None:
+    truth, frames = data
+    with ros_session() as s:
+        calib = _calibrator(s, truth, auto_calibrate=True, gate_max_rms_px=1e-4,
+                            auto_retry_views=1000)
+        feed = Feeder(s, calib)
+        for left, right in frames:
+            feed.pair(left, right)
+        st = calib.status()
+        assert calib.calibration is None
+        assert st.gate.startswith("refused") and "RMS reprojection error" in st.gate, st.gate
+        assert st.processed == st.pairs == len(frames)  # frames after the refusal still processed
+        assert calib.timing.solve_s > 0
+
+
+def test_compressed_topics_are_decoded_and_corrupt_data_is_counted(
+        data: tuple[Truth, list[tuple[Image, Image]]]) -> None:
+    truth, frames = data
+    with ros_session() as s:
+        calib = _calibrator(s, truth, left_topic="left/image_raw/compressed",
+                            right_topic="right/image_raw/compressed")
+        node = s.node("compressed_feeder")
+        pubs = {side: node.create_publisher(CompressedImage, f"{NS}/{side}/image_raw/compressed",
+                                            10) for side in ("left", "right")}
+        assert s.spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()),
+                            timeout_s=5)
+        sent = 0
+        for i, (left, right) in enumerate(frames[:6]):
+            for side, msg in (("left", left), ("right", right)):
+                out = array_to_compressed_msg(image_msg_to_array(msg), msg.encoding, fmt="png",
+                                              stamp_ns=time_to_ns(msg.header.stamp))
+                if i == 3 and side == "right":
+                    out.data = b"not a png at all"
+                pubs[side].publish(out)
+                sent += 1
+                assert s.spin_until(lambda sent=sent: calib.ready_for(sent), timeout_s=20)
+        st = calib.status()
+    assert st.pairs == 6 and st.processed == 6
+    assert st.bad == {"decode": 1}
+    assert st.progress.views >= 1
 
 
 def test_services_refuse_clearly_before_calibration_and_reset_clears_views(
