@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from _scenes import BOARD, LEFT, R_RIG, RIGHT, T_RIG, stereo_views
 
-from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_mono, calibrate_stereo
+from calib_ros.core.calibrate import (
+    CalibrationOptions,
+    QualityGate,
+    calibrate_mono,
+    calibrate_stereo,
+)
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughViewsError, QualityGateError
 from calib_ros.core.observations import Detection
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
@@ -51,7 +56,7 @@ def test_stereo_recovers_truth_within_3_sigma_and_matches_opencv() -> None:
                                                                          st.sigma_rotation_rad)
     assert 0.2 < st.rms_px < 0.35  # sqrt(2) * noise
     # The same corners through OpenCV's calibrateCamera x2 + stereoCalibrate (joint).
-    K1, _, K2, _, R, T = _opencv_stereo(pairs)
+    K1, _, K2, _, _, T = _opencv_stereo(pairs)
     ours = _intrinsic_errors(st.left.camera.K, LEFT.K).sum() + _intrinsic_errors(
         st.right.camera.K, RIGHT.K).sum()
     theirs = _intrinsic_errors(K1, LEFT.K).sum() + _intrinsic_errors(K2, RIGHT.K).sum()

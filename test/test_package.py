@@ -52,7 +52,8 @@ def test_console_scripts_are_declared_and_importable() -> None:
 
     for target in names.values():
         module, func = target.split(":")
-        if module.endswith("tracker_node") and not (ROOT / "calib_ros/ros/tracker_node.py").exists():
+        tracker = ROOT / "calib_ros" / "ros" / "tracker_node.py"
+        if module.endswith("tracker_node") and not tracker.exists():
             continue  # the tracker node lands with its issue
         assert callable(getattr(importlib.import_module(module), func))
 
