@@ -29,7 +29,7 @@ from calib_ros.core.calibrate import (
     gate_measures,
 )
 from calib_ros.core.detection import DetectorOptions
-from calib_ros.core.errors import InputError, QualityGateError
+from calib_ros.core.errors import CalibError, InputError, QualityGateError
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import rotation_angle
 from calib_ros.core.targets import BOARD_TYPES, Target, make_target
@@ -274,6 +274,17 @@ def _print_summary(result: StereoCalibration | MonoCalibration, views: Collected
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except CalibError as err:
+        if args.json:  # stdout still carries one JSON object
+            print(json.dumps({"error": str(err), "exit_code": err.exit_code,
+                              "reasons": list(getattr(err, "reasons", ()) or [str(err)]),
+                              "measures": getattr(err, "measures", {})}, default=float))
+        raise
+
+
+def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     truth_path = _truth_path(args)
     truth_board = None
@@ -289,7 +300,9 @@ def run(args: argparse.Namespace) -> int:
     if args.session is not None:
         from calib_ros.io.session import load_session
 
-        session = load_session(args.session)
+        given = args.board is not None or args.cols is not None
+        session = load_session(args.session,
+                               expect_target=_target(args, None) if given else None)
         target = session.target
         pairs = list(session.pairs)
         stats = dict(session.stats)

@@ -240,7 +240,7 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
         sol = least_squares(problem.residuals, x0, jac_sparsity=A, method="trf",
                             tr_solver="lsmr",
                             tr_options={"regularize": False, "atol": 1e-14, "btol": 1e-14,
-                                        "maxiter": 4 * problem.n_params},
+                                        "maxiter": 2 * problem.n_params},
                             x_scale="jac", loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as err:
@@ -257,7 +257,7 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
            right_observations: Sequence[tuple[int, FloatArray, FloatArray]] | None = None,
            rig_rvec0: FloatArray | None = None, rig_T0: FloatArray | None = None,
            mask: ParameterMask = ParameterMask(), loss: str = "linear",
-           f_scale_px: float = 1.0, max_nfev: int = 200,
+           f_scale_px: float = 1.0, max_nfev: int = 100,
            covariance: bool = True) -> BundleResult:
     """Jointly refine intrinsics, distortion, view poses (and the stereo rig).
 
@@ -341,7 +341,7 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
 
 def refine_mono(camera0: CameraModel, views: Sequence[ViewData], *,
                 mask: ParameterMask = ParameterMask(), loss: str = "linear",
-                f_scale_px: float = 1.0, max_nfev: int = 200,
+                f_scale_px: float = 1.0, max_nfev: int = 100,
                 covariance: bool = True) -> BundleResult:
     """Mono refinement: :func:`refine` with one camera."""
     if not views:

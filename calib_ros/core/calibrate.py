@@ -187,6 +187,15 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     """
     n_dist = distortion_size(options.model)
     views, K0, init = _build_views(detections, target, None, options.mask)
+    if options.gate.enabled:
+        # Refuse fronto-parallel sequences before the refinement: their focal length is
+        # unobservable, and a bundle adjustment of a rank-deficient problem only wanders.
+        tilt = max_tilt_deg(np.array([v.rvec0 for v in views]))
+        if tilt < options.gate.min_tilt_deg:
+            raise DegenerateGeometryError(
+                f"all {len(views)} views are within {tilt:.1f} deg of fronto-parallel (need "
+                f"{options.gate.min_tilt_deg:.0f}): the focal length is unobservable; tilt the "
+                "board 20-45 deg left/right and up/down")
     cam0 = CameraModel(_image_size(detections), K0, np.zeros(n_dist), options.model)
     mask = options.mask
     fit = refine([cam0], views, mask=mask, covariance=not options.robust and final)

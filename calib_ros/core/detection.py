@@ -105,7 +105,8 @@ class DetectorOptions:
         sb_subpix: also run ``cornerSubPix`` after the sb detector.
         sb_accuracy: pass ``CALIB_CB_ACCURACY`` to the sb detector (slower, finer).
         coarse_scale: search on the image resized by this factor (0 < s <= 1, e.g. 0.5
-            for 30 Hz bags), then refine at full resolution.
+            for 30 Hz bags), then refine at full resolution; when the coarse search finds
+            nothing, search again at full resolution (small boards).
         min_charuco_corners: fewest ChArUco corners per face for a detection (>= 4).
         charuco_min_markers: adjacent markers needed to interpolate a ChArUco corner
             (OpenCV ``CharucoParameters.minMarkers``, 1 or 2).
@@ -332,12 +333,16 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     if s < 1.0:
         search = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
     found = _find_chessboard(search, pattern, options)
+    if found is not None and s < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
+        corners, _ = found
+        found = ((corners + 0.5) / s - 0.5, False)
+    elif found is None and s < 1.0:
+        # Small boards (squares of a few px after downscaling) are only found at full
+        # resolution: the coarse search is a speed-up, never a loss of views.
+        found = _find_chessboard(gray, pattern, options)
     if found is None:
         return None
     corners, subpixel = found
-    if s < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
-        corners = (corners + 0.5) / s - 0.5
-        subpixel = False
     grid = corners.reshape(pattern.rows, pattern.cols, 2)
     if not subpixel or options.sb_subpix:
         grid = _refine_grid(gray, grid, options)
