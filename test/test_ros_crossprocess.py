@@ -3,6 +3,7 @@ services and latched topics across processes over DDS, and a clean exit on SIGTE
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import subprocess
@@ -19,6 +20,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_msgs.msg import String
 
+from calib_ros.ros.convert import ns_to_time, time_to_ns
 from calib_ros.ros.qos import LATCHED_QOS
 from calib_ros.ros.scripting import RosSession, ros_session
 
@@ -89,15 +91,33 @@ def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
                     for side in ("left", "right")]
             assert s.spin_until(lambda: all(p.get_subscription_count() for p in pubs),
                                 timeout_s=10)
+            # Warm-up: a reliable writer may see the reader before the reader has matched
+            # the writer, and a sample sent in that window is lost; resend distinct
+            # warm-up pairs until one arrives, then count from there.
+            t0 = time_to_ns(frames[0][0].header.stamp) - 1_000_000_000
+            for k in range(50):
+                stamp = ns_to_time(t0 + k * 1_000_000)
+                for pub, msg in zip(pubs, frames[0], strict=True):
+                    warm = copy.copy(msg)
+                    warm.header = copy.copy(msg.header)
+                    warm.header.stamp = stamp
+                    pub.publish(warm)
+                if s.spin_until(lambda: int(status[-1]["images_received"]) >= 2, timeout_s=0.5):
+                    break
+            s.spin_for(0.6)  # late warm-up copies arrive, the status catches up
+            base = status[-1]
+            received0, pairs0 = int(base["images_received"]), int(base["pairs"])
+            assert received0 >= 2, "no image reached the calibrator process"
             for i, (left, right) in enumerate(frames):
                 pubs[0].publish(left)
                 pubs[1].publish(right)
                 assert s.spin_until(
-                    lambda i=i: int(status[-1]["images_received"]) >= 2 * (i + 1), timeout_s=10)
-            assert s.spin_until(lambda: int(status[-1]["processed"]) == len(frames),
+                    lambda i=i: int(status[-1]["images_received"]) >= received0 + 2 * (i + 1),
+                    timeout_s=10), f"frame {i} did not arrive"
+            assert s.spin_until(lambda: int(status[-1]["processed"]) == pairs0 + len(frames),
                                 timeout_s=10), status[-1]
             last = status[-1]
-            assert int(last["pairs"]) == len(frames) and last["dropped_frames"] == "0"
+            assert int(last["pairs"]) == pairs0 + len(frames) and last["dropped_frames"] == "0"
             assert int(last["views"]) >= 1
 
             # A service call and a latched topic across processes.

@@ -31,11 +31,11 @@ import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from numpy.typing import NDArray
 from rclpy.client import Client
@@ -56,7 +56,14 @@ from calib_ros.core.targets import make_target
 from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
 from calib_ros.io.pairing import Pair, StereoSynchronizer
 from calib_ros.ros.calibrator_config import CalibratorConfig, declare_config
-from calib_ros.ros.collector import Progress, StereoView, ViewCollector
+from calib_ros.ros.calibrator_status import (
+    BadMessageLog,
+    CalibratorStatus,
+    IngestTiming,
+    diagnostic_status,
+    status_line,
+)
+from calib_ros.ros.collector import StereoView, ViewCollector
 from calib_ros.ros.convert import (
     camera_info_from_msg,
     camera_info_to_msg,
@@ -64,6 +71,7 @@ from calib_ros.ros.convert import (
     extrinsics_to_transform,
     time_to_ns,
 )
+from calib_ros.ros.driver import commit_camera_info
 from calib_ros.ros.output import save_outputs
 from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.worker import FrameWorker
@@ -97,82 +105,11 @@ class Frame:
     compressed: CompressedImage | None = None
 
 
-@dataclass(slots=True)
-class IngestTiming:
-    """Seconds spent per stage (sums; see bench/bench_node.py).
-
-    Attributes:
-        callback_s: image callbacks on the executor (validation, pairing, queueing).
-        convert_s: decoding and conversion to gray.
-        detect_s: target detection in both images.
-        select_s: view selection and coverage.
-        solve_s: calibration solves.
-        frames: frames processed.
-    """
-
-    callback_s: float = 0.0
-    convert_s: float = 0.0
-    detect_s: float = 0.0
-    select_s: float = 0.0
-    solve_s: float = 0.0
-    frames: int = 0
-
-
-@dataclass(frozen=True, slots=True)
-class CalibratorStatus:
-    """A snapshot of what the node did (what the status topic reports).
-
-    Attributes:
-        progress: coverage of the kept views.
-        images_received: image messages received (both sides, bad ones included).
-        pairs: stereo pairs formed.
-        processed: pairs the worker processed.
-        dropped: pairs replaced in the queue before processing (load).
-        unmatched_left, unmatched_right: images that found no partner within the slop.
-        bad: bad messages by kind.
-        gate: last quality-gate verdict ("not run", "passed", "refused: ...").
-        calibrated: a calibration is published.
-    """
-
-    progress: Progress
-    images_received: int
-    pairs: int
-    processed: int
-    dropped: int
-    unmatched_left: int
-    unmatched_right: int
-    bad: dict[str, int] = field(default_factory=dict)
-    gate: str = "not run"
-    calibrated: bool = False
-
-
 class Outcome(NamedTuple):
     """Result of a calibrate/reset/save request: success and a sentence for the caller."""
 
     ok: bool
     message: str
-
-
-class _BadMessages:
-    """Counts bad messages by kind; logs the first of each kind (thread-safe)."""
-
-    def __init__(self, node: Node) -> None:
-        self._node = node
-        self._lock = threading.Lock()
-        self.counts: dict[str, int] = {}
-
-    def report(self, kind: str, detail: str) -> None:
-        with self._lock:
-            n = self.counts.get(kind, 0) + 1
-            self.counts[kind] = n
-        if n == 1:
-            self._node.get_logger().warning(
-                f"skipping bad message ({kind}): {detail}; further '{kind}' messages are "
-                "counted in the status, not logged")
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self.counts)
 
 
 class CalibratorNode(Node):
@@ -227,7 +164,7 @@ class CalibratorNode(Node):
         self.camera_infos: dict[str, CameraInfo] = {}
         self.timing = IngestTiming()
         self.images_received = 0
-        self._bad = _BadMessages(self)
+        self._bad = BadMessageLog(self.get_logger())
         self._sync: StereoSynchronizer[Frame] = StereoSynchronizer(
             slop_ns=cfg.slop_ns, max_pending=cfg.max_pending)
         self._size: tuple[int, int] | None = None
@@ -491,42 +428,10 @@ class CalibratorNode(Node):
             self._commit_to_driver()
 
     def _commit_to_driver(self) -> None:
-        """Send the CameraInfo to the driver without blocking (a timer waits for it)."""
-        deadline = time.monotonic() + self.config.driver_timeout_s
-        todo = dict(self._driver_clients)
-
-        def attempt() -> None:
-            for side, client in list(todo.items()):
-                if client.service_is_ready():
-                    del todo[side]
-                    future = client.call_async(
-                        SetCameraInfo.Request(camera_info=self.camera_infos[side]))
-                    future.add_done_callback(lambda f, s=side, c=client: self._committed(s, c, f))
-            if not todo:
-                timer.cancel()
-            elif time.monotonic() > deadline:
-                for side, client in todo.items():
-                    self.commit_results[side] = "no service"
-                    self.get_logger().warning(
-                        f"commit_to_driver: service {client.srv_name} did not appear within "
-                        f"{self.config.driver_timeout_s} s; the {side} calibration was not "
-                        "sent to the driver (use the save service to keep it)")
-                todo.clear()
-                timer.cancel()
-
-        timer = self.create_timer(0.1, attempt)
-
-    def _committed(self, side: str, client: Client, future: Any) -> None:
-        response = future.result()
-        if response is not None and response.success:
-            self.commit_results[side] = "ok"
-            self.get_logger().info(f"commit_to_driver: {client.srv_name} accepted the "
-                                   f"{side} calibration")
-        else:
-            why = response.status_message if response is not None else "no response"
-            self.commit_results[side] = f"refused: {why}"
-            self.get_logger().warning(f"commit_to_driver: {client.srv_name} refused the "
-                                      f"{side} calibration: {why}")
+        """Send the CameraInfo to the driver without blocking (see :mod:`.driver`)."""
+        commit_camera_info(self, self._driver_clients, dict(self.camera_infos),
+                           timeout_s=self.config.driver_timeout_s,
+                           on_result=self.commit_results.__setitem__)
 
     # ------------------------------------------------------------------ services (executor)
 
@@ -659,41 +564,14 @@ class CalibratorNode(Node):
 
     def _on_status_timer(self) -> None:
         st = self.status()
-        p = st.progress
-        values = {
-            "views": p.views, "coverage_x": f"{p.x:.3f}", "coverage_y": f"{p.y:.3f}",
-            "coverage_size": f"{p.size:.3f}", "coverage_skew": f"{p.skew:.3f}",
-            "sharpness": f"{p.sharpness:.4f}", "ready": p.ready,
-            "images_received": st.images_received, "pairs": st.pairs,
-            "processed": st.processed, "dropped_frames": st.dropped,
-            "unmatched_left": st.unmatched_left, "unmatched_right": st.unmatched_right,
-            "gate": st.gate, "calibrated": st.calibrated, "hints": "; ".join(p.hints)}
-        values.update({f"bad_{k}": v for k, v in st.bad.items()})
-        if self.calibration is not None:
-            values.update(rms_px=f"{self.calibration.rms_px:.4f}",
-                          epipolar_px=f"{self.calibration.epipolar_px:.4f}",
-                          baseline_m=f"{self.calibration.baseline_m:.5f}")
-        level = DiagnosticStatus.OK if st.calibrated or not st.gate.startswith("refused") \
-            else DiagnosticStatus.WARN
-        summary = ("calibrated" if st.calibrated else
-                   f"collecting: {p.views} views" + (", gate refused" if level else ""))
-        status = DiagnosticStatus(level=level, name=self.get_fully_qualified_name(),
-                                  message=summary, hardware_id="stereo",
-                                  values=[KeyValue(key=k, value=str(v))
-                                          for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
+        array = DiagnosticArray(status=[diagnostic_status(
+            st, name=self.get_fully_qualified_name(), calibration=self.calibration)])
         array.header.stamp = self.get_clock().now().to_msg()
         self._status_pub.publish(array)
         now = time.monotonic()
         if now - self._last_log >= self.config.log_period_s:
             self._last_log = now
-            bad = sum(st.bad.values())
-            self.get_logger().info(
-                f"views {p.views}/{self.config.min_views} | x {p.x:.2f} y {p.y:.2f} size "
-                f"{p.size:.2f} skew {p.skew:.2f} | pairs {st.pairs} dropped {st.dropped} "
-                f"unmatched {st.unmatched_left}+{st.unmatched_right} bad {bad} | gate: "
-                f"{st.gate}" + (f" | next: {p.hints[0]}" if p.hints and not st.calibrated
-                                else ""))
+            self.get_logger().info(status_line(st, min_views=self.config.min_views))
 
     def destroy_node(self) -> None:
         """Stop the detector thread, then destroy the node."""
