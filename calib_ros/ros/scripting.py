@@ -8,10 +8,11 @@ Example::
 
     with ros_session() as s:
         calib = s.add(CalibratorNode, namespace="/stereo",
-                      parameters={"board": "chessboard", "cols": 9, "rows": 6, "square": 0.025})
-        s.add(BagPlayer, bag="bags/stereo_chessboard", ready=calib.ready_for)
-        s.spin_until(lambda: calib.calibration is not None, timeout_s=60)
-        print(calib.calibration.baseline_m)
+                      parameters={"cols": 9, "rows": 6, "square": 0.03, "max_motion_px": 50.0})
+        player = s.add(BagPlayer, bag="bags/stereo_chessboard", ready=calib.ready_for)
+        s.spin_until(lambda: calib.calibration is not None or (player.finished and calib.idle),
+                     timeout_s=60)
+        print(calib.calibration.baseline_m if calib.calibration else calib.status().gate)
 
 Each session has its own ``rclpy.Context`` (so sessions, tests and threads do not
 share global state) and one ``SingleThreadedExecutor``: two nodes in one
