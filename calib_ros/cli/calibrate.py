@@ -25,13 +25,16 @@ from calib_ros.core.calibrate import (
     CalibrationOptions,
     QualityGate,
     calibrate_mono,
+    calibrate_mono_trihedral,
     calibrate_stereo,
+    calibrate_stereo_trihedral,
+    chessboard_grids,
     gate_measures,
 )
 from calib_ros.core.detection import DetectorOptions
 from calib_ros.core.errors import CalibError, InputError, QualityGateError
 from calib_ros.core.results import MonoCalibration, StereoCalibration
-from calib_ros.core.rotation import rotation_angle
+from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
 from calib_ros.core.targets import BOARD_TYPES, Target, make_target
 from calib_ros.io.camera_yaml import check_camera_name, write_calibration_dir, write_camera_yaml
 from calib_ros.offline import (
@@ -66,7 +69,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     b.add_argument("--square", type=float)
     b.add_argument("--marker", type=float, default=0.0, help="ChArUco marker side (m)")
     b.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco dictionary")
+    b.add_argument("--face-board", choices=("charuco", "chessboard"), default="charuco",
+                   help="pattern of the three trihedral faces")
     m = p.add_argument_group("model")
+    m.add_argument("--method", choices=("zhang", "vanishing"), default="zhang",
+                   help="zhang: full calibration (trihedral boards: one image is enough); "
+                   "vanishing: report the Caprile-Torre intrinsics estimate of chessboard views")
     m.add_argument("--model", choices=("plumb_bob", "rational_polynomial"), default="plumb_bob")
     m.add_argument("--fix", nargs="*", default=None, metavar="COEF",
                    help="distortion coefficients held at 0 "
@@ -102,10 +110,11 @@ def _target(args: argparse.Namespace, truth_board: dict[str, Any] | None) -> Tar
         from calib_ros.core.targets import target_from_description
         return target_from_description(truth_board)
     board = args.board or "chessboard"
-    defaults = {"chessboard": (9, 6, 0.03), "charuco": (8, 5, 0.04)}[board]
+    defaults = {"chessboard": (9, 6, 0.03), "charuco": (8, 5, 0.04),
+                "trihedral": (5, 4, 0.04)}[board]
     return make_target(board, args.cols or defaults[0], args.rows or defaults[1],
                        args.square or defaults[2], marker=args.marker,
-                       dictionary=args.dictionary)
+                       dictionary=args.dictionary, face_board=args.face_board)
 
 
 def _truth_path(args: argparse.Namespace) -> Path | None:
@@ -201,6 +210,51 @@ def _stereo_json(st: StereoCalibration) -> dict[str, Any]:
             "baseline": st.baseline_m, "sigma_baseline": st.sigma_baseline_m,
             "sigma_rotation_rad": st.sigma_rotation_rad.tolist(),
             "epipolar_px": st.epipolar_px, "epipolar_rms_px": st.epipolar_rms_px}
+
+
+def _calibrate_trihedral(views: CollectedViews, target: Target, options: CalibrationOptions,
+                         stereo: bool) -> tuple[StereoCalibration | MonoCalibration,
+                                                CollectedViews]:
+    """One image (pair) is enough: use the view with the most corners seen by both cameras."""
+    def common(pair: tuple[Any, Any]) -> int:
+        a, b = pair
+        return len(a) if b is None else len(np.intersect1d(a.point_ids, b.point_ids))
+
+    best = max(views.pairs, key=common)
+    _log.info("trihedral calibration from the view at stamp %d (%d corners)",
+              best[0].stamp_ns, common(best))
+    used = CollectedViews((best,), views.stats, views.image_size_left, views.image_size_right,
+                          views.duration_s, views.slop_ns, views.sample, views.all_kept)
+    if stereo and best[1] is not None:
+        return calibrate_stereo_trihedral(best[0], best[1], target, options=options), used
+    return calibrate_mono_trihedral(best[0], target, options=options), used
+
+
+def _report_vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) -> int:
+    """--method vanishing: Caprile-Torre intrinsics of each camera (METHODS.md 5, 6)."""
+    from calib_ros.core.vanishing import intrinsics_from_vanishing
+
+    if target.name != "chessboard":
+        raise InputError("--method vanishing needs a chessboard (rows, columns and diagonals "
+                         "of corners); use --board chessboard")
+    out: dict[str, Any] = {"method": "vanishing"}
+    sides = [("left", 0), ("right", 1)] if views.image_size_right is not None else [
+        ("camera", 0)]
+    for name, k in sides:
+        dets = [p[k] for p in views.pairs if p[k] is not None]
+        grids = chessboard_grids(dets, target)
+        if not grids:
+            raise InputError(f"no complete chessboard view in the {name} camera")
+        res = intrinsics_from_vanishing(grids, views.image_size_left)
+        out[name] = {"f_px": res.f_px, "u0": res.u0, "v0": res.v0,
+                     "K": np.asarray(res.K).ravel().tolist(), "images": len(grids),
+                     "fixed_principal_point": res.fixed_principal_point}
+        if not args.json:
+            print(f"{name}: f {res.f_px:.2f} px, principal point ({res.u0:.2f}, {res.v0:.2f}) "
+                  f"from {len(grids)} board images", file=sys.stderr)
+    if args.json:
+        print(json.dumps(out))
+    return 0
 
 
 def truth_errors(result: StereoCalibration | MonoCalibration, truth_path: Path) -> dict[str, Any]:
@@ -317,9 +371,13 @@ def _run(args: argparse.Namespace) -> int:
     stereo = views.image_size_right is not None
     options = _options(args)
     refused: QualityGateError | None = None
+    if args.method == "vanishing":
+        return _report_vanishing(args, views, target)
     t1 = time.perf_counter()
     try:
-        if stereo:
+        if target.name == "trihedral":
+            result, views = _calibrate_trihedral(views, target, options, stereo)
+        elif stereo:
             result: StereoCalibration | MonoCalibration = calibrate_stereo(
                 [(a, b) for a, b in views.pairs if b is not None], target, options=options)
         else:
@@ -396,6 +454,11 @@ def _run(args: argparse.Namespace) -> int:
                     "written": written})
         if errors is not None:
             out["truth_errors"] = errors
+        if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex
+            cal = result.left if isinstance(result, StereoCalibration) else result
+            R_cw = rotvec_to_matrix(cal.rvecs[0])
+            out["world"] = {"frame": "trihedral vertex", "A_cam": R_cw.T.ravel().tolist(),
+                            "r_cam": (-R_cw.T @ cal.tvecs[0]).tolist()}
         if refused is not None:
             out["error"] = str(refused)
             out["reasons"] = list(refused.reasons)

@@ -113,23 +113,55 @@ def _image_size(detections: Sequence[Detection]) -> tuple[int, int]:
     return sizes.pop()
 
 
+def chessboard_grids(detections: Sequence[Detection], target: Target) -> list[FloatArray]:
+    """(rows, cols, 2) corner grids of the complete chessboard detections (for vanishing points)."""
+    pattern = target.faces[0].pattern
+    n = pattern.cols * pattern.rows
+    grids = []
+    for d in detections:
+        if len(d) == n and np.array_equal(d.point_ids, np.arange(n)):
+            grids.append(d.image_points.reshape(pattern.rows, pattern.cols, 2))
+    return grids
+
+
+def _plausible(K: FloatArray, image_size: tuple[int, int]) -> bool:
+    w, h = image_size
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    return bool(0.2 * max(w, h) < f < 20 * max(w, h) and 0 < K[0, 2] < w and 0 < K[1, 2] < h
+                and 0.5 < K[0, 0] / K[1, 1] < 2)
+
+
 def _initial_intrinsics(homographies: list[FloatArray], image_size: tuple[int, int],
-                        mask: ParameterMask) -> tuple[FloatArray, str]:
-    """Zhang's closed form, or a field-of-view guess when it is ill-conditioned."""
+                        mask: ParameterMask, *, grids: Sequence[FloatArray] = ()
+                        ) -> tuple[FloatArray, str]:
+    """Zhang's closed form; else Caprile-Torre vanishing points; else a field-of-view guess.
+
+    Zhang's closed form is ill-conditioned with few or similar views; the vanishing-point
+    intrinsics (METHODS.md 5, 6) need only one tilted chessboard. The method used is
+    returned (and logged) so the result states how it was seeded.
+    """
     w, h = image_size
     try:
         K = intrinsics_from_homographies(homographies, image_size=image_size,
                                          zero_skew=mask.fix_skew or len(homographies) == 2)
-        f = 0.5 * (K[0, 0] + K[1, 1])
-        ok = (0.2 * max(w, h) < f < 20 * max(w, h) and 0 < K[0, 2] < w and 0 < K[1, 2] < h
-              and 0.5 < K[0, 0] / K[1, 1] < 2)
-        if ok:
+        if _plausible(K, image_size):
             if mask.fix_skew:
                 K[0, 1] = 0.0
             return K, "zhang"
-        _log.debug("Zhang's closed form gave an implausible K %s; using a guess", K.tolist())
+        _log.debug("Zhang's closed form gave an implausible K %s", K.tolist())
     except CalibError as err:
-        _log.debug("Zhang's closed form failed (%s); using a guess", err)
+        _log.debug("Zhang's closed form failed (%s)", err)
+    if grids:
+        from calib_ros.core.vanishing import intrinsics_from_vanishing
+
+        try:
+            K = intrinsics_from_vanishing(list(grids), image_size).K
+            if _plausible(K, image_size):
+                _log.info("initial intrinsics from vanishing points (Zhang ill-conditioned)")
+                return np.array(K, float), "vanishing"
+        except CalibError as err:
+            _log.debug("vanishing-point intrinsics failed (%s)", err)
+    _log.info("initial intrinsics from a field-of-view guess (closed forms ill-conditioned)")
     f = float(max(w, h))  # a ~53 degree horizontal field of view
     return np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]), "fov_guess"
 
@@ -152,7 +184,8 @@ def _build_views(detections: Sequence[Detection], target: Target,
         hs.append(fit_homography(o[:, :2], d.image_points).H)
     method = "given"
     if K is None:
-        K, method = _initial_intrinsics(hs, image_size, mask)
+        grids = chessboard_grids(detections, target) if target.name == "chessboard" else []
+        K, method = _initial_intrinsics(hs, image_size, mask, grids=grids)
     views = []
     for d, o, H in zip(detections, obj, hs, strict=True):
         R, t = extrinsics_from_homography(K, H)
@@ -436,7 +469,120 @@ __all__ = [
     "DegenerateGeometryError",
     "QualityGate",
     "calibrate_mono",
+    "calibrate_mono_trihedral",
     "calibrate_stereo",
+    "calibrate_stereo_trihedral",
+    "chessboard_grids",
     "gate_measures",
     "max_tilt_deg",
 ]
+
+
+def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target, *,
+                               options: CalibrationOptions | None = None) -> StereoCalibration:
+    """Calibrate a stereo rig from ONE stereo pair of a trihedral target (METHODS.md 4).
+
+    Each camera is calibrated by :func:`calib_ros.core.trihedral.calibrate_trihedral`
+    (three homographies, closed-form K, merged pose, refinement); the rig follows from
+    the two poses (R = R_r R_l^T, T = t_r - R t_l) and both cameras, k1, k2 and the rig
+    are then refined jointly on all points. The poses in the result (``left.rvecs``,
+    ``left.tvecs``) are the world (trihedral vertex) frame seen from each camera.
+    """
+    from calib_ros.core.trihedral import calibrate_trihedral
+
+    options = options or CalibrationOptions()
+    if target.name != "trihedral":
+        raise InputError(f"target {target.name!r} is not a trihedral target")
+    fits = []
+    for det in (left, right):
+        obj = target.points_for_ids(det.point_ids)
+        fits.append((obj, det, calibrate_trihedral(
+            obj, det.image_points, target.face_labels(det.point_ids),
+            image_size=det.image_size, fix_skew=options.mask.fix_skew)))
+    (obj_l, det_l, cal_l0), (obj_r, det_r, cal_r0) = fits
+    R0 = cal_r0.R @ cal_l0.R.T
+    T0 = cal_r0.t - R0 @ cal_l0.t
+    n_dist = distortion_size(options.model)
+    cams = [CameraModel(d.image_size, c.camera.K, np.zeros(n_dist), options.model)
+            for d, c in ((det_l, cal_l0), (det_r, cal_r0))]
+    enough = min(len(det_l), len(det_r)) >= 30
+    mask = ParameterMask(fix_skew=options.mask.fix_skew, equal_focal=options.mask.equal_focal,
+                         fix_distortion=tuple(n for n in ("k1", "k2", "p1", "p2", "k3", "k4",
+                                                          "k5", "k6")
+                                              if not (enough and n in ("k1", "k2"))))
+    views = [ViewData(obj_l, det_l.image_points, matrix_to_rotvec(cal_l0.R), cal_l0.t)]
+    joint = refine(cams, views, right_observations=[(0, obj_r, det_r.image_points)],
+                   rig_rvec0=matrix_to_rotvec(R0), rig_T0=T0, mask=mask)
+    if joint.rig_rvec is None or joint.rig_T is None or joint.cov_rig is None:
+        raise SolverError("stereo refinement returned no rig transform")
+    R = rotvec_to_matrix(joint.rig_rvec)
+    T = joint.rig_T
+    rv_r = matrix_to_rotvec(R @ rotvec_to_matrix(joint.rvecs[0]))[None, :]
+    tv_r = (R @ joint.tvecs[0] + T)[None, :]
+    cal_l = _mono_result(joint, 0, views, joint.rvecs, joint.tvecs, [left.stamp_ns],
+                         "trihedral", 0)
+    cal_r = _mono_result(joint, 1, [ViewData(obj_r, det_r.image_points, rv_r[0], tv_r[0])],
+                         rv_r, tv_r, [right.stamp_ns], "trihedral", 0)
+    cam_l, cam_r = joint.cameras
+    rect = rectify(cam_l, cam_r, R, T)
+    _, il, ir = np.intersect1d(left.point_ids, right.point_ids, return_indices=True)
+    epi = epipolar_error(cam_l, cam_r, rect,
+                         [(left.image_points[il], right.image_points[ir])])
+    u = T / np.linalg.norm(T)
+    all_res = np.concatenate(joint.residuals)
+    result = StereoCalibration(
+        left=cal_l, right=cal_r, R=R, T=T,
+        rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
+        sigma_baseline_m=float(np.sqrt(u @ joint.cov_rig[3:, 3:] @ u)),
+        sigma_rotation_rad=np.asarray(joint.sigma_rig)[:3],
+        sigma_T_m=np.asarray(joint.sigma_rig)[3:], R1=rect.R1, R2=rect.R2, P1=rect.P1,
+        P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
+        per_view_epipolar_px=epi.per_view_px)
+    gate = options.gate
+    if gate.enabled and result.rms_px > gate.max_rms_px:
+        raise QualityGateError(
+            f"calibration refused by the quality gate: RMS reprojection error "
+            f"{result.rms_px:.3f} px exceeds {gate.max_rms_px} px: check the target "
+            "dimensions and that all three boards are flat and square to each other",
+            reasons=(f"RMS {result.rms_px:.3f} px > {gate.max_rms_px} px",),
+            measures={"rms_px": result.rms_px}, result=result)
+    return result
+
+
+def calibrate_mono_trihedral(detection: Detection, target: Target, *,
+                             options: CalibrationOptions | None = None) -> MonoCalibration:
+    """One camera from ONE image of a trihedral target (METHODS.md 4).
+
+    The pose (``rvecs[0]``, ``tvecs[0]``) maps the world frame of the trihedral vertex to
+    the camera. k1, k2 are estimated when the image holds at least 30 corners.
+    """
+    from calib_ros.core.trihedral import calibrate_trihedral
+
+    options = options or CalibrationOptions()
+    if target.name != "trihedral":
+        raise InputError(f"target {target.name!r} is not a trihedral target")
+    obj = target.points_for_ids(detection.point_ids)
+    free = ("k1", "k2") if len(detection) >= 30 else ()
+    labels = target.face_labels(detection.point_ids)
+    cal = calibrate_trihedral(obj, detection.image_points, labels,
+                              image_size=detection.image_size, fix_skew=options.mask.fix_skew,
+                              free_distortion=free)
+    n_dist = distortion_size(options.model)
+    D = np.zeros(n_dist)
+    D[: min(n_dist, len(cal.camera.D))] = cal.camera.D[:n_dist]
+    camera = CameraModel(detection.image_size, cal.camera.K, D, options.model)
+    result = MonoCalibration(
+        camera=camera, rms_px=cal.rms_px,
+        sigma={k: v for k, v in cal.sigma.items() if k in ("fx", "fy", "cx", "cy", "skew",
+                                                          "k1", "k2")},
+        per_view_rms_px=np.array([cal.rms_px]), rvecs=matrix_to_rotvec(cal.R)[None, :],
+        tvecs=np.asarray(cal.t, float)[None, :], outliers=0, n_points=cal.n_points,
+        view_stamps_ns=(detection.stamp_ns,), init_method="trihedral")
+    gate = options.gate
+    if gate.enabled and result.rms_px > gate.max_rms_px:
+        raise QualityGateError(
+            f"calibration refused by the quality gate: RMS reprojection error "
+            f"{result.rms_px:.3f} px exceeds {gate.max_rms_px} px: check the target dimensions",
+            reasons=(f"RMS {result.rms_px:.3f} px > {gate.max_rms_px} px",),
+            measures={"rms_px": result.rms_px}, result=result)
+    return result

@@ -35,7 +35,7 @@ from calib_ros.core.errors import InputError
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-BOARD_TYPES = ("chessboard", "charuco")
+BOARD_TYPES = ("chessboard", "charuco", "trihedral")
 
 
 class Pattern(Protocol):
@@ -241,14 +241,26 @@ class Target:
         return self.object_points[idx]
 
     def describe(self) -> dict[str, object]:
-        """The board keys of truth/session files (type, cols, rows, square, ...)."""
+        """The board keys of truth/session files (type, cols, rows, square, ...).
+
+        A trihedral target adds ``board`` (the pattern type of its three faces).
+        """
         p = self.faces[0].pattern
         d: dict[str, object] = {"type": self.name, "cols": p.cols, "rows": p.rows,
                                 "square": float(p.square)}
+        if self.name == "trihedral":
+            d["board"] = "charuco" if isinstance(p, CharucoPattern) else "chessboard"
         if isinstance(p, CharucoPattern):
             d["marker"] = float(p.marker)
             d["dictionary"] = p.dictionary
         return d
+
+    def face_labels(self, ids: IntArray) -> list[str]:
+        """Upper-case face name of each point id (``XY``, ``XZ``, ``YZ`` for a trihedral)."""
+        names = [f.name.upper() for f in self.faces]
+        lookup = {int(i): names[f] for i, f in zip(self.point_ids, self.face_of_point,
+                                                   strict=True)}
+        return [lookup[int(i)] for i in ids]
 
 
 def chessboard(cols: int, rows: int, square: float) -> Target:
@@ -262,13 +274,61 @@ def charuco(cols: int, rows: int, square: float, *, marker: float = 0.0,
     return Target("charuco", (Face(CharucoPattern(cols, rows, square, marker, dictionary)),))
 
 
+def trihedral(cols: int = 5, rows: int = 4, square: float = 0.03, *, board: str = "charuco",
+              marker: float = 0.0, dictionary: str = "DICT_5X5_100") -> Target:
+    """Three boards on the inside of a rectangular corner (METHODS.md section 4).
+
+    The vertex is the target origin; the faces lie on the planes X-Y (Z = 0),
+    X-Z (Y = 0) and Y-Z (X = 0), each board's printed area (incl. its white margin)
+    starting at the vertex and extending along the positive axes. The printed
+    sides face the inside of the corner (the octant X, Y, Z > 0, where the camera
+    must be). Point ids are disjoint (``Face.id_offset``), and so are ChArUco
+    marker ids (``first_marker_id``): a detector tells the faces apart.
+
+    Args:
+        cols, rows: inner corners of each board.
+        square: square size (m).
+        board: ``charuco`` (detectable) or ``chessboard`` (rendering only: three identical
+            chessboards cannot be told apart by a detector).
+        marker: ChArUco marker side (m; default 0.75 square).
+        dictionary: ArUco dictionary for ChArUco faces (must hold 3 boards' markers).
+
+    Returns:
+        A Target named "trihedral" with faces "xy", "xz", "yz".
+    """
+    # Face axes (a, b) and normal a x b; the printed side faces -z of the face frame
+    # (the renderer's convention), so a x b points out of the inside octant: -Z, -Y, -X.
+    axes = {"xy": (np.array([0.0, 1, 0]), np.array([1.0, 0, 0])),
+            "xz": (np.array([1.0, 0, 0]), np.array([0.0, 0, 1])),
+            "yz": (np.array([0.0, 0, 1]), np.array([0.0, 1, 0]))}
+    faces = []
+    n_points = cols * rows
+    for k, (name, (a, b)) in enumerate(axes.items()):
+        if board == "charuco":
+            probe = CharucoPattern(cols, rows, square, marker, dictionary=dictionary)
+            pattern: ChessboardPattern | CharucoPattern = CharucoPattern(
+                cols, rows, square, marker, dictionary=dictionary,
+                first_marker_id=k * probe.n_markers)
+        elif board == "chessboard":
+            pattern = ChessboardPattern(cols, rows, square)
+        else:
+            raise InputError(f"unknown trihedral board {board!r}; use charuco or chessboard")
+        R = np.column_stack([a, b, np.cross(a, b)])
+        a0, _, b0, _ = pattern.bounds
+        faces.append(Face(pattern, R, -a0 * a - b0 * b, name, k * n_points))
+    return Target("trihedral", tuple(faces))
+
+
 def make_target(board: str, cols: int, rows: int, square: float, *, marker: float = 0.0,
-                dictionary: str = "DICT_5X5_100") -> Target:
+                dictionary: str = "DICT_5X5_100", face_board: str = "charuco") -> Target:
     """Target from the CLI/parameter names; raises for an unknown board type."""
     if board == "chessboard":
         return chessboard(cols, rows, square)
     if board == "charuco":
         return charuco(cols, rows, square, marker=marker, dictionary=dictionary)
+    if board == "trihedral":
+        return trihedral(cols, rows, square, board=face_board, marker=marker,
+                         dictionary=dictionary)
     raise InputError(f"unknown board type {board!r}; use one of {', '.join(BOARD_TYPES)}")
 
 
@@ -277,7 +337,8 @@ def target_from_description(d: dict[str, object]) -> Target:
     try:
         return make_target(str(d["type"]), int(d["cols"]), int(d["rows"]),  # type: ignore[arg-type]
                            float(d["square"]), marker=float(d.get("marker", 0.0)),  # type: ignore[arg-type]
-                           dictionary=str(d.get("dictionary", "DICT_5X5_100")))
+                           dictionary=str(d.get("dictionary", "DICT_5X5_100")),
+                           face_board=str(d.get("board", "charuco")))
     except (KeyError, TypeError, ValueError) as err:
         raise InputError(f"board description {d!r} is incomplete: {err}") from None
 
@@ -294,4 +355,5 @@ __all__ = [
     "chessboard",
     "make_target",
     "target_from_description",
+    "trihedral",
 ]

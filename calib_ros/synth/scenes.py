@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import rotvec_to_matrix
-from calib_ros.core.targets import CharucoPattern, ChessboardPattern, Face, Target
+from calib_ros.core.targets import Target, trihedral
 from calib_ros.io.bags import ImageRecord
 from calib_ros.io.truth import CornerTruth, FrameTruth, Truth
 from calib_ros.synth.render import RenderOptions, render_view, visible_corners
@@ -34,49 +34,6 @@ IntArray = NDArray[np.int64]
 START_NS = 1_700_000_000_000_000_000
 LEFT_TOPIC = "/stereo/left/image_raw"
 RIGHT_TOPIC = "/stereo/right/image_raw"
-
-
-def trihedral(cols: int = 5, rows: int = 4, square: float = 0.03, *, board: str = "charuco",
-              dictionary: str = "DICT_5X5_100") -> Target:
-    """Three boards on the inside of a rectangular corner (METHODS.md section 4).
-
-    The vertex is the target origin; the faces lie on the planes X-Y (Z = 0),
-    X-Z (Y = 0) and Y-Z (X = 0), each board's printed area (incl. its white margin)
-    starting at the vertex and extending along the positive axes. The printed
-    sides face the inside of the corner (the octant X, Y, Z > 0, where the camera
-    must be). Point ids are disjoint (``Face.id_offset``), and so are ChArUco
-    marker ids (``first_marker_id``).
-
-    Args:
-        cols, rows: inner corners of each board.
-        square: square size (m).
-        board: ``charuco`` or ``chessboard``.
-        dictionary: ArUco dictionary for ChArUco faces (must hold 3 boards' markers).
-
-    Returns:
-        A Target named "trihedral" with faces "xy", "xz", "yz".
-    """
-    # Face axes (a, b) and normal a x b; the printed side faces -z of the face frame
-    # (render.py), so a x b must point out of the inside octant: -Z, -Y, -X.
-    axes = {"xy": (np.array([0.0, 1, 0]), np.array([1.0, 0, 0])),
-            "xz": (np.array([1.0, 0, 0]), np.array([0.0, 0, 1])),
-            "yz": (np.array([0.0, 0, 1]), np.array([0.0, 1, 0]))}
-    faces = []
-    n_points = cols * rows
-    for k, (name, (a, b)) in enumerate(axes.items()):
-        if board == "charuco":
-            probe = CharucoPattern(cols, rows, square, dictionary=dictionary)
-            pattern: ChessboardPattern | CharucoPattern = CharucoPattern(
-                cols, rows, square, dictionary=dictionary,
-                first_marker_id=k * probe.n_markers)
-        elif board == "chessboard":
-            pattern = ChessboardPattern(cols, rows, square)
-        else:
-            raise InputError(f"unknown trihedral board {board!r}; use charuco or chessboard")
-        R = np.column_stack([a, b, np.cross(a, b)])
-        a0, _, b0, _ = pattern.bounds
-        faces.append(Face(pattern, R, -a0 * a - b0 * b, name, k * n_points))
-    return Target("trihedral", tuple(faces))
 
 
 def frame_rng(seed: int, index: int, camera: int) -> np.random.Generator:
