@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="brightness loss at the image corners, fraction (default 0.12)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    from calib_ros.cli.track import add_synth_arguments  # the tracking scene (issue 7)
+
+    add_synth_arguments(sub)
     parser.set_defaults(_synth_parser=parser)
 
 
@@ -154,6 +157,10 @@ def run(args: argparse.Namespace) -> int:
     """Dispatch ``calib-ros synth SCENE``."""
     if getattr(args, "scene", None) == "calibration":
         return run_calibration(args)
+    if getattr(args, "scene", None) == "tracking":
+        from calib_ros.cli.track import run_synth
+
+        return run_synth(args)
     args._synth_parser.print_help(sys.stderr)
     return 1
 

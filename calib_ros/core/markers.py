@@ -1,0 +1,414 @@
+"""Marker detection and stereo correspondence for the tracker (METHODS.md section 7).
+
+Two kinds of markers:
+
+- Fiducials (ArUco and AprilTag dictionaries of ``cv2.aruco``): :func:`detect_fiducials`
+  runs ``cv2.aruco.ArucoDetector`` with sub-pixel corner refinement; the id of a marker
+  gives its left/right correspondence and its body.
+- Dots (bright or dark discs/spheres): :func:`detect_dots` finds blobs by a threshold and
+  connected components and returns intensity-weighted centroids (sub-pixel; hand-written:
+  OpenCV's SimpleBlobDetector returns contour centroids of a binary image, which are
+  quantized). Dots have no identity: :class:`EpipolarMatcher` pairs left and right dots
+  whose rectified rows agree within a tolerance with positive disparity (every candidate,
+  ambiguities included), and :func:`label_dots` assigns triangulated candidates to bodies
+  by their known inter-marker distances (an interpretation-tree search with pruning; each
+  left and each right dot is used at most once).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import ImageFormatError, InputError
+from calib_ros.core.stereo import rectify, rectify_points
+from calib_ros.core.targets import aruco_dictionary
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Median of the chi-square distribution with 1 degree of freedom.
+CHI2_1_MEDIAN = 0.454936
+
+
+def _gray(image: NDArray[np.generic]) -> NDArray[np.uint8]:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if img.ndim != 2:
+        raise ImageFormatError(f"expected a grey (H, W) or colour (H, W, 3) image, got shape "
+                               f"{img.shape}")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.dtype != np.uint8:
+        raise ImageFormatError(f"expected uint8 or uint16 pixels, got {img.dtype}")
+    return np.ascontiguousarray(img)
+
+
+# ----------------------------------------------------------------------------- fiducials
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FiducialDetections:
+    """Fiducials found in one image.
+
+    Attributes:
+        ids: (M,) marker ids (ascending; ids seen twice in one image are dropped).
+        corners: (M, 4, 2) corner pixels (OpenCV order: top-left, top-right, bottom-right,
+            bottom-left of the printed marker), sub-pixel refined.
+        duplicates: ids seen more than once in the image (ambiguous, dropped).
+    """
+
+    ids: IntArray
+    corners: FloatArray
+    duplicates: tuple[int, ...] = ()
+
+    @property
+    def centers(self) -> FloatArray:
+        """(M, 2) marker centres: the intersection of the diagonals (px).
+
+        The projective image of the centre (exact for a planar square without lens
+        distortion, whose effect over one marker is negligible); the inward bias of
+        refined L-shaped corners cancels along each diagonal.
+        """
+        if not len(self.ids):
+            return np.zeros((0, 2))
+        h = np.concatenate([self.corners, np.ones((*self.corners.shape[:2], 1))], axis=2)
+        d1 = np.cross(h[:, 0], h[:, 2])
+        d2 = np.cross(h[:, 1], h[:, 3])
+        c = np.cross(d1, d2)
+        return c[:, :2] / c[:, 2:3]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@lru_cache(maxsize=16)
+def _aruco_detector(dictionary: str, refine_win_px: int) -> cv2.aruco.ArucoDetector:
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    params.cornerRefinementWinSize = int(refine_win_px)
+    # OpenCV >= 4.8 caps the window at relativeCornerRefinmentWinSize x the marker's cell
+    # size (default 0.3: a 1-px window on small markers, 0.5 px RMS corner error measured on
+    # rendered 28-px markers); 1.0 lets refine_win_px rule (0.2 px RMS, centres 0.05 px).
+    params.relativeCornerRefinmentWinSize = 1.0
+    params.cornerRefinementMaxIterations = 50
+    params.cornerRefinementMinAccuracy = 0.005
+    return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+
+
+def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
+                     refine_win_px: int = 3) -> FiducialDetections:
+    """Detect ArUco/AprilTag markers of one dictionary with sub-pixel corners.
+
+    Args:
+        image: (H, W) grey or (H, W, 3) BGR image, uint8 (uint16 is shifted to 8 bits).
+        dictionary: cv2.aruco dictionary name (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``...).
+        refine_win_px: half size of the corner refinement window (px); keep it below the
+            marker's cell size in pixels.
+
+    Returns:
+        FiducialDetections (empty when none).
+
+    Raises:
+        InputError: unknown dictionary. ImageFormatError: unusable image.
+    """
+    gray = _gray(image)
+    try:
+        corners, ids, _ = _aruco_detector(dictionary, int(refine_win_px)).detectMarkers(gray)
+    except cv2.error as err:
+        raise InputError(f"ArUco detection failed on a {gray.shape} image: {err}") from err
+    if ids is None or len(ids) == 0:
+        return FiducialDetections(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
+    ids_a = np.asarray(ids, np.int64).reshape(-1)
+    c = np.stack([np.asarray(k, float).reshape(4, 2) for k in corners])
+    uniq, counts = np.unique(ids_a, return_counts=True)
+    dup = tuple(int(i) for i in uniq[counts > 1])
+    keep = ~np.isin(ids_a, dup)
+    order = np.argsort(ids_a[keep], kind="stable")
+    return FiducialDetections(ids_a[keep][order], c[keep][order], dup)
+
+
+# ----------------------------------------------------------------------------- dots
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DotDetections:
+    """Dots found in one image.
+
+    Attributes:
+        centers: (N, 2) intensity-weighted centroids (px, (0, 0) = centre of the top-left pixel).
+        areas_px: (N,) blob areas above the threshold (px).
+        threshold: the grey level used (on the inverted image for dark dots).
+    """
+
+    centers: FloatArray
+    areas_px: FloatArray
+    threshold: float = 0.0
+
+    def __len__(self) -> int:
+        return len(self.centers)
+
+
+def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
+                min_area_px: int = 4, max_area_px: int = 5000, min_contrast: float = 40.0,
+                threshold: float | None = None, min_fill: float = 0.45,
+                max_aspect: float = 2.5) -> DotDetections:
+    """Bright (or dark) round blobs with sub-pixel centroids.
+
+    The threshold (default) is halfway between the image's median grey level (the scene)
+    and its brightest pixel; blobs are 8-connected components above it whose area, fill
+    ratio (area / bounding box) and aspect ratio look like a dot. The centre is the
+    centroid weighted by (I - t) over the blob's bounding box grown by one pixel, which is
+    unbiased for a symmetric blob and uses the anti-aliased edge pixels.
+
+    Args:
+        image: grey or BGR image (uint8).
+        polarity: ``bright`` (light dots on darker surroundings) or ``dark``.
+        min_area_px, max_area_px: accepted blob areas (px).
+        min_contrast: no dots when the brightest pixel is less than this above the median
+            (an empty image gives no false dots).
+        threshold: fixed grey level instead of the automatic one.
+        min_fill: smallest area / bounding-box area (a disc is pi / 4).
+        max_aspect: largest bounding-box aspect ratio.
+
+    Returns:
+        DotDetections sorted by row then column.
+    """
+    if polarity not in ("bright", "dark"):
+        raise InputError(f"polarity must be 'bright' or 'dark', got {polarity!r}")
+    gray = _gray(image)
+    if polarity == "dark":
+        gray = 255 - gray
+    med = float(np.median(gray[::8, ::8]))
+    peak = float(gray.max())
+    if threshold is None:
+        if peak - med < min_contrast:
+            return DotDetections(np.zeros((0, 2)), np.zeros(0), peak)
+        t = 0.5 * (med + peak)
+    else:
+        t = float(threshold)
+    mask = (gray > t).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    h_img, w_img = gray.shape
+    centers, areas = [], []
+    for k in range(1, n):
+        x, y, w, h, area = (int(v) for v in stats[k])
+        if not min_area_px <= area <= max_area_px:
+            continue
+        if area < min_fill * w * h or max(w, h) > max_aspect * min(w, h):
+            continue
+        x0, y0 = max(x - 1, 0), max(y - 1, 0)
+        x1, y1 = min(x + w + 1, w_img), min(y + h + 1, h_img)
+        patch = gray[y0:y1, x0:x1].astype(np.float64) - t
+        np.maximum(patch, 0.0, out=patch)
+        s = patch.sum()
+        if not s > 0:
+            continue
+        ys, xs = np.mgrid[y0:y1, x0:x1]
+        centers.append(((patch * xs).sum() / s, (patch * ys).sum() / s))
+        areas.append(area)
+    if not centers:
+        return DotDetections(np.zeros((0, 2)), np.zeros(0), t)
+    c = np.array(centers)
+    order = np.lexsort((c[:, 0], c[:, 1]))
+    return DotDetections(c[order], np.asarray(areas, float)[order], t)
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StereoCandidates:
+    """Left/right dot pairs compatible with the epipolar geometry.
+
+    Attributes:
+        left: (K,) index into the left dots.
+        right: (K,) index into the right dots.
+        dy_px: (K,) rectified row difference (px).
+        disparity_px: (K,) rectified x_left - x_right (px), positive.
+    """
+
+    left: IntArray
+    right: IntArray
+    dy_px: FloatArray
+    disparity_px: FloatArray
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+
+class EpipolarMatcher:
+    """Pairs left and right points along epipolar lines (rectified rows).
+
+    Args:
+        left, right: camera models.
+        R, T: x_right = R x_left + T (m).
+        tol_px: largest |y_left - y_right| after rectification (px).
+        min_disparity_px: smallest disparity (px); points in front of the rig have a
+            positive one (CALIB_ZERO_DISPARITY rectification).
+        max_disparity_px: largest disparity (px), e.g. from the nearest working depth
+            (f B / Z_min); None: no limit.
+    """
+
+    def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray, *,
+                 tol_px: float = 2.0, min_disparity_px: float = 0.5,
+                 max_disparity_px: float | None = None) -> None:
+        if not tol_px > 0:
+            raise InputError(f"epipolar tolerance must be > 0 px, got {tol_px}")
+        self.left, self.right = left, right
+        self.rect = rectify(left, right, R, T, alpha=1.0)
+        self.tol_px = float(tol_px)
+        self.min_disparity_px = float(min_disparity_px)
+        self.max_disparity_px = None if max_disparity_px is None else float(max_disparity_px)
+
+    def rectified(self, uv_left: FloatArray, uv_right: FloatArray
+                  ) -> tuple[FloatArray, FloatArray]:
+        """(N, 2) and (M, 2) raw pixels to rectified pixels."""
+        rl = rectify_points(self.left, self.rect.R1, self.rect.P1, np.reshape(uv_left, (-1, 2))) \
+            if len(uv_left) else np.zeros((0, 2))
+        rr = rectify_points(self.right, self.rect.R2, self.rect.P2,
+                            np.reshape(uv_right, (-1, 2))) if len(uv_right) else np.zeros((0, 2))
+        return rl, rr
+
+    def candidates(self, uv_left: FloatArray, uv_right: FloatArray) -> StereoCandidates:
+        """Every left/right pair within the row tolerance and disparity range."""
+        rl, rr = self.rectified(uv_left, uv_right)
+        if not len(rl) or not len(rr):
+            z = np.zeros(0, np.int64)
+            return StereoCandidates(z, z.copy(), np.zeros(0), np.zeros(0))
+        dy = rl[:, None, 1] - rr[None, :, 1]
+        disp = rl[:, None, 0] - rr[None, :, 0]
+        ok = (np.abs(dy) <= self.tol_px) & (disp >= self.min_disparity_px)
+        ok &= np.isfinite(dy) & np.isfinite(disp)
+        if self.max_disparity_px is not None:
+            ok &= disp <= self.max_disparity_px
+        i, j = np.nonzero(ok)
+        return StereoCandidates(i.astype(np.int64), j.astype(np.int64), dy[i, j], disp[i, j])
+
+
+# ----------------------------------------------------------------------------- labelling
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DotLabelling:
+    """Assignment of triangulated candidates to one body's model points.
+
+    Attributes:
+        body_index: index of the body in the list given to :func:`label_dots`.
+        model_index: (k,) model point indices (the body's dot ids).
+        point_index: (k,) indices into the candidate points, same order.
+        rms_m: RMS of the distance mismatches |d_measured - d_model| over the used pairs.
+    """
+
+    body_index: int
+    model_index: IntArray
+    point_index: IntArray
+    rms_m: float
+
+
+def _best_assignment(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
+                     left: IntArray, right: IntArray, available: NDArray[np.bool_],
+                     min_points: int, max_nodes: int) -> tuple[list[tuple[int, int]], float]:
+    """Interpretation tree: model point k -> candidate i or none, distances within tol."""
+    N = len(D_model)
+    best: list[tuple[int, int]] = []
+    best_key = (0, -np.inf)
+    nodes = 0
+    cand = np.flatnonzero(available)
+
+    def rec(k: int, assigned: list[tuple[int, int]], sse: float) -> None:
+        nonlocal best, best_key, nodes
+        nodes += 1
+        if nodes > max_nodes:
+            return
+        if len(assigned) + (N - k) < max(min_points, best_key[0]):
+            return  # cannot beat the best (or reach min_points)
+        if k == N:
+            key = (len(assigned), -sse)
+            if len(assigned) >= min_points and key > best_key:
+                best, best_key = list(assigned), key
+            return
+        ok = np.ones(len(cand), bool)
+        for (j, i) in assigned:
+            ok &= np.abs(D_meas[i, cand] - D_model[k, j]) <= tol[i, cand]
+            ok &= (left[cand] != left[i]) & (right[cand] != right[i])
+        for i in cand[ok]:
+            e = sum((D_meas[i, m] - D_model[k, j]) ** 2 for (j, m) in assigned)
+            assigned.append((k, int(i)))
+            rec(k + 1, assigned, sse + e)
+            assigned.pop()
+        rec(k + 1, assigned, sse)  # model point k not seen
+
+    rec(0, [], 0.0)
+    n_pairs = len(best) * (len(best) - 1) / 2
+    rms = float(np.sqrt(-best_key[1] / n_pairs)) if n_pairs else 0.0
+    return best, rms
+
+
+def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArray,
+               right: IntArray, tol_m: float | FloatArray, min_points: int = 3,
+               max_nodes: int = 20000) -> list[DotLabelling]:
+    """Label triangulated dot candidates with bodies by their inter-marker distances.
+
+    Bodies are labelled best first (most points, then smallest distance error); the
+    candidates (and their left and right dots) a body takes are not offered to the others.
+
+    Args:
+        points: (P, 3) triangulated candidates (m).
+        models: per body its (N_b, 3) model points (m).
+        left, right: (P,) left and right dot index of each candidate (a dot is used once).
+        tol_m: tolerance on a distance (m): a number, or a (P, P) matrix per candidate pair
+            (e.g. k sigma of the distance from the point covariances).
+        min_points: a body needs at least this many labelled dots.
+        max_nodes: search budget per body (a guard against pathological scenes).
+
+    Returns:
+        One DotLabelling per body that could be labelled (in body order).
+    """
+    P = len(points)
+    pts = np.asarray(points, float).reshape(-1, 3)
+    D_meas = np.linalg.norm(pts[:, None] - pts[None], axis=2) if P else np.zeros((0, 0))
+    tol = np.broadcast_to(np.asarray(tol_m, float), (P, P))
+    available = np.ones(P, bool)
+    left = np.asarray(left, np.int64)
+    right = np.asarray(right, np.int64)
+    todo = list(range(len(models)))
+    out: list[DotLabelling] = []
+    D_models = [np.linalg.norm(m[:, None] - m[None], axis=2) for m in models]
+    while todo and available.sum() >= min_points:
+        results = []
+        for b in todo:
+            assign, rms = _best_assignment(D_models[b], D_meas, tol, left, right, available,
+                                           min_points, max_nodes)
+            if assign:
+                results.append(((-len(assign), rms), b, assign, rms))
+        if not results:
+            break
+        _, b, assign, rms = min(results, key=lambda r: r[0])
+        mi = np.array([k for k, _ in assign], np.int64)
+        pi = np.array([i for _, i in assign], np.int64)
+        out.append(DotLabelling(b, mi, pi, rms))
+        todo.remove(b)
+        used_l, used_r = set(left[pi].tolist()), set(right[pi].tolist())
+        available &= ~np.isin(left, list(used_l)) & ~np.isin(right, list(used_r))
+    return sorted(out, key=lambda lab: lab.body_index)
+
+
+__all__ = [
+    "CHI2_1_MEDIAN",
+    "DotDetections",
+    "DotLabelling",
+    "EpipolarMatcher",
+    "FiducialDetections",
+    "StereoCandidates",
+    "detect_dots",
+    "detect_fiducials",
+    "label_dots",
+]

@@ -1,0 +1,708 @@
+"""The ROS-free tracking pipeline: stereo images to body poses, covariances and kinematics.
+
+One :class:`Tracker` per stereo rig; :meth:`Tracker.process` takes one synchronized
+pair and returns a :class:`FrameResult`. The tracker node and ``calib-ros track`` both
+call it, so live and offline results are the same. Per frame (METHODS.md section 7):
+
+1. detection: fiducials of every dictionary in use (``core.markers.detect_fiducials``),
+   dots of every polarity in use (``detect_dots``), in both images;
+2. matching: fiducials by id (a marker seen in one camera only is counted and named
+   in the body's reason); dots by the epipolar constraint (every candidate pair);
+3. triangulation: all points at once (``core.triangulate.triangulate_stereo``: eq. 3 then
+   the ML refinement, per-point covariance from the pixel noise); points whose
+   reprojection error exceeds k sigma are rejected; dot candidates are then labelled to
+   bodies by their inter-marker distances (``core.markers.label_dots``);
+4. fitting: per body the ML rigid fit with outlier rejection
+   (``core.rigid.fit_rigid_robust``) and its 6x6 covariance, then a consistency gate (the
+   fit's chi-square must be plausible and the position sigma bounded): an inconsistent or
+   undetermined pose is reported as *lost* with the reason, never published with a small
+   covariance;
+5. kinematics: per body a ``core.kinematics.KinematicsEstimator`` (causal or centered).
+   A lost body gets no kinematics (never extrapolated); it is reacquired as soon as it is
+   seen again.
+
+Pixel noise: ``TrackerOptions.sigma_px`` fixes it; by default (None) it is estimated
+online from the triangulation residuals. With two cameras the ML point leaves one degree of
+freedom per point (the distance to the epipolar line): 2 rms^2 / sigma^2 ~ chi2(1), so
+sigma^2 ~ median(2 rms^2) / 0.455, smoothed over frames. The point covariances (and so
+the pose covariances) use the current estimate.
+
+Frames: points and poses are in the world frame: the left optical frame, or a world
+frame given by its pose in the left camera (:class:`WorldFrame`, e.g. the trihedral
+vertex found by calibration). Every result states its ``frame_id``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from calib_ros.core.bodies import Body, bodies_from_mapping, check_bodies, dot_distance_separation
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import (
+    CalibError,
+    CalibrationFileError,
+    DegenerateGeometryError,
+    InputError,
+    NotEnoughPointsError,
+    NotEnoughSamplesError,
+)
+from calib_ros.core.kinematics import MODES, BodyKinematics, KinematicsEstimator
+from calib_ros.core.markers import (
+    CHI2_1_MEDIAN,
+    DotDetections,
+    EpipolarMatcher,
+    FiducialDetections,
+    _gray,
+    detect_dots,
+    detect_fiducials,
+    label_dots,
+)
+from calib_ros.core.rigid import fit_rigid_robust
+from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
+from calib_ros.core.triangulate import triangulate_stereo
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+TRACKED = "tracked"
+LOST = "lost"
+DEFAULT_FRAME_ID = "left_camera_optical_frame"
+#: Online pixel-noise estimate: weight of the initial value and memory, in points.
+_NOISE_PRIOR = 4.0
+_NOISE_MEMORY = 400.0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class WorldFrame:
+    """The world frame given as its pose in the left camera: x_left = R x_world + t.
+
+    Attributes:
+        frame_id: name of the world frame in messages.
+        R_left_world: (3, 3). t_left_world: (3,) m.
+    """
+
+    frame_id: str
+    R_left_world: FloatArray = field(default_factory=lambda: np.eye(3))
+    t_left_world: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        R = np.asarray(self.R_left_world, float).reshape(3, 3)
+        t = np.asarray(self.t_left_world, float).reshape(3)
+        if not (np.isfinite(R).all() and np.isfinite(t).all()) or \
+                np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise InputError(f"world frame {self.frame_id!r}: R must be a rotation matrix and "
+                             "t 3 finite numbers")
+        if not self.frame_id:
+            raise InputError("world frame needs a non-empty frame_id")
+        object.__setattr__(self, "R_left_world", R)
+        object.__setattr__(self, "t_left_world", t)
+
+
+@dataclass(frozen=True, slots=True)
+class TrackerOptions:
+    """Options of :class:`Tracker` (all keyword, with defaults for a 640x480 lab rig).
+
+    Attributes:
+        sigma_px: pixel noise of detected points (px); None: estimated online.
+        initial_sigma_px: starting value of the online estimate (px).
+        k_sigma: outlier threshold (1-D equivalent sigmas) for points and fit residuals.
+        consistency_p: a fit whose chi-square has a tail probability below this is
+            inconsistent: the body is reported lost.
+        max_position_sigma_m: a pose whose largest position sigma exceeds this is
+            undetermined: reported lost.
+        window_s, degree, mode: kinematics estimator (``causal`` live, ``centered``
+            delayed by window_s / 2).
+        epipolar_tol_px: dot matching tolerance on rectified rows (px).
+        min_depth_m: nearest working depth (bounds the dot disparity search).
+        dot_distance_tol_m: floor of the distance tolerance when labelling dots (m); the
+            tolerance is the larger of this and k_sigma sigmas of each distance.
+        refine_win_px: fiducial corner refinement half window (px).
+        dot_min_area_px, dot_max_area_px: accepted dot blob areas (px).
+        world: world frame (None: the left optical frame).
+        left_frame_id: name of the left optical frame (the default world frame).
+    """
+
+    sigma_px: float | None = None
+    initial_sigma_px: float = 0.3
+    k_sigma: float = 3.0
+    consistency_p: float = 1e-4
+    max_position_sigma_m: float = 0.05
+    window_s: float = 0.25
+    degree: int = 2
+    mode: str = "causal"
+    epipolar_tol_px: float = 2.0
+    min_depth_m: float = 0.2
+    dot_distance_tol_m: float = 0.002
+    refine_win_px: int = 3
+    dot_min_area_px: int = 4
+    dot_max_area_px: int = 5000
+    world: WorldFrame | None = None
+    left_frame_id: str = DEFAULT_FRAME_ID
+
+    def __post_init__(self) -> None:
+        if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise InputError(f"sigma_px must be a positive number of pixels, got {self.sigma_px}")
+        if not self.k_sigma > 0:
+            raise InputError(f"k_sigma must be > 0, got {self.k_sigma}")
+        if self.mode not in MODES:
+            raise InputError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not 0 < self.consistency_p < 1:
+            raise InputError(f"consistency_p must be in (0, 1), got {self.consistency_p}")
+
+    @property
+    def frame_id(self) -> str:
+        """The world frame id of every result."""
+        return self.world.frame_id if self.world is not None else self.left_frame_id
+
+
+@dataclass(frozen=True, slots=True)
+class StageTimings:
+    """Wall time of each stage of one frame (ms)."""
+
+    detection_ms: float = 0.0
+    matching_ms: float = 0.0
+    triangulation_ms: float = 0.0
+    fitting_ms: float = 0.0
+    kinematics_ms: float = 0.0
+
+    @property
+    def total_ms(self) -> float:
+        return (self.detection_ms + self.matching_ms + self.triangulation_ms + self.fitting_ms
+                + self.kinematics_ms)
+
+
+@dataclass(frozen=True, slots=True)
+class FrameCounters:
+    """What one frame saw.
+
+    Attributes:
+        fiducials_left, fiducials_right: fiducials detected per image (all dictionaries).
+        fiducials_left_only, fiducials_right_only: body markers seen in one camera only.
+        fiducials_unknown: detected ids that belong to no body.
+        dots_left, dots_right: dots detected per image.
+        dot_candidates: epipolar-compatible left/right dot pairs.
+        points_triangulated: points triangulated (fiducial points + dot candidates).
+        points_rejected: points rejected (degenerate rays, reprojection error above k
+            sigma, rigid-fit outliers).
+        dots_unlabelled: dot candidates assigned to no body (ghost pairs, stray blobs).
+    """
+
+    fiducials_left: int = 0
+    fiducials_right: int = 0
+    fiducials_left_only: int = 0
+    fiducials_right_only: int = 0
+    fiducials_unknown: int = 0
+    dots_left: int = 0
+    dots_right: int = 0
+    dot_candidates: int = 0
+    points_triangulated: int = 0
+    points_rejected: int = 0
+    dots_unlabelled: int = 0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class BodyResult:
+    """One body in one frame.
+
+    Attributes:
+        name: body name.
+        status: ``tracked`` or ``lost``.
+        reason: why the body is lost ("" when tracked).
+        R_world_body: (3, 3) orientation, body to world (None when lost).
+        t_world_body: (3,) body origin in the world frame (m) (None when lost).
+        covariance: (6, 6) pose covariance, order (x, y, z, rot_x, rot_y, rot_z) as
+            geometry_msgs/PoseWithCovariance (m, rad; rotation about the fixed world axes).
+        n_points: model points used in the fit.
+        rejected_ids: model point ids rejected as outliers by the fit.
+        rms_m: RMS of the fit residuals (m), 0 when lost.
+        chi2: the fit's chi-square (Mahalanobis, over the inliers), 0 when lost.
+        kinematics: velocities and accelerations (world frame) or None; in centered mode
+            they are for ``kinematics.stamp_ns`` (window_s / 2 earlier than the frame).
+        kinematics_reason: why ``kinematics`` is None ("" otherwise).
+    """
+
+    name: str
+    status: str
+    reason: str = ""
+    R_world_body: FloatArray | None = None
+    t_world_body: FloatArray | None = None
+    covariance: FloatArray | None = None
+    n_points: int = 0
+    rejected_ids: tuple[int, ...] = ()
+    rms_m: float = 0.0
+    chi2: float = 0.0
+    kinematics: BodyKinematics | None = None
+    kinematics_reason: str = ""
+
+    @property
+    def tracked(self) -> bool:
+        return self.status == TRACKED
+
+    @property
+    def quaternion(self) -> FloatArray | None:
+        """(4,) orientation (x, y, z, w), w >= 0, or None when lost."""
+        return None if self.R_world_body is None else matrix_to_quaternion(self.R_world_body)
+
+    @property
+    def position_sigma_m(self) -> FloatArray | None:
+        """(3,) standard deviations of x, y, z (m), or None when lost."""
+        return None if self.covariance is None else np.sqrt(np.diag(self.covariance)[:3])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FrameResult:
+    """Everything one stereo frame gave.
+
+    Attributes:
+        stamp_ns: the left image stamp (exposure time), ns.
+        frame_id: world frame of every pose, point and kinematic quantity.
+        bodies: one BodyResult per body, in the tracker's body order.
+        points: (K, 3) accepted triangulated points, world frame (m).
+        point_covariances: (K, 3, 3) their covariances (m^2).
+        point_body: (K,) body index of each point (-1: an unlabelled dot candidate).
+        point_ids: (K,) model point id within its body (-1 when unlabelled).
+        sigma_px: pixel noise used for the covariances (px).
+        timings: per-stage wall times.
+        counters: detections, rejections.
+    """
+
+    stamp_ns: int
+    frame_id: str
+    bodies: tuple[BodyResult, ...]
+    points: FloatArray
+    point_covariances: FloatArray
+    point_body: IntArray
+    point_ids: IntArray
+    sigma_px: float
+    timings: StageTimings
+    counters: FrameCounters
+
+    def body(self, name: str) -> BodyResult:
+        """The result of the body called ``name``.
+
+        Raises:
+            InputError: no such body.
+        """
+        for b in self.bodies:
+            if b.name == name:
+                return b
+        raise InputError(f"no body {name!r}; bodies are {[b.name for b in self.bodies]}")
+
+    @property
+    def n_tracked(self) -> int:
+        return sum(b.tracked for b in self.bodies)
+
+
+class _Points:
+    """Per-frame accumulator of matched 2-D points before triangulation."""
+
+    def __init__(self) -> None:
+        self.uv_l: list[FloatArray] = []
+        self.uv_r: list[FloatArray] = []
+        self.body: list[IntArray] = []
+        self.pid: list[IntArray] = []
+        self.dot_l: list[IntArray] = []  # dot candidates: global left/right dot keys
+        self.dot_r: list[IntArray] = []
+
+    def add(self, uv_l: FloatArray, uv_r: FloatArray, body: IntArray, pid: IntArray,
+            dot_l: IntArray | None = None, dot_r: IntArray | None = None) -> None:
+        n = len(uv_l)
+        self.uv_l.append(np.reshape(uv_l, (-1, 2)))
+        self.uv_r.append(np.reshape(uv_r, (-1, 2)))
+        self.body.append(np.asarray(body, np.int64).reshape(n))
+        self.pid.append(np.asarray(pid, np.int64).reshape(n))
+        self.dot_l.append(np.full(n, -1, np.int64) if dot_l is None else dot_l)
+        self.dot_r.append(np.full(n, -1, np.int64) if dot_r is None else dot_r)
+
+    def stacked(self) -> tuple[FloatArray, ...]:
+        if not self.uv_l:
+            z = np.zeros(0, np.int64)
+            return np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z
+        return (np.concatenate(self.uv_l), np.concatenate(self.uv_r), np.concatenate(self.body),
+                np.concatenate(self.pid), np.concatenate(self.dot_l), np.concatenate(self.dot_r))
+
+
+class Tracker:
+    """Stereo rigid-body tracker (see the module docstring).
+
+    Args:
+        left, right: camera models (raw, distorted images).
+        R, T: stereo extrinsics, x_right = R x_left + T (m).
+        bodies: the bodies to track (unique names and fiducial ids).
+        options: :class:`TrackerOptions`.
+
+    Raises:
+        InputError: invalid bodies or options (e.g. a dot body whose inter-marker distances
+            are too alike to be labelled).
+    """
+
+    def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
+                 bodies: Sequence[Body], *, options: TrackerOptions | None = None) -> None:
+        self.options = options or TrackerOptions()
+        self.left, self.right = left, right
+        self.R = np.asarray(R, float).reshape(3, 3)
+        self.T = np.asarray(T, float).reshape(3)
+        if left.image_size != right.image_size:
+            raise InputError(f"left and right calibrations are for different image sizes "
+                             f"{left.image_size} and {right.image_size}")
+        self.bodies = tuple(bodies)
+        check_bodies(self.bodies)
+        o = self.options
+        for b in self.bodies:
+            if b.kind == "dots":
+                sep = dot_distance_separation(b)
+                if sep < 2 * o.dot_distance_tol_m:
+                    raise InputError(
+                        f"body {b.name!r}: two of its inter-marker distances differ by only "
+                        f"{sep * 1e3:.1f} mm (< 2 x dot_distance_tol_m = "
+                        f"{2e3 * o.dot_distance_tol_m:.1f} mm): its dots cannot be told apart; "
+                        "move a dot so that all distances differ")
+        self._dictionaries = sorted({b.dictionary for b in self.bodies if b.kind == "aruco"})
+        self._polarities = sorted({b.polarity for b in self.bodies if b.kind == "dots"})
+        self._dot_bodies = [k for k, b in enumerate(self.bodies) if b.kind == "dots"]
+        # fiducial id -> (body index, model row(s)) per dictionary
+        self._fid_owner: dict[tuple[str, int], int] = {}
+        for k, b in enumerate(self.bodies):
+            for mid in b.marker_ids:
+                self._fid_owner[(b.dictionary, mid)] = k
+        self._row_of = [{int(p): i for i, p in enumerate(b.point_ids)} for b in self.bodies]
+        baseline = float(np.linalg.norm(self.T))
+        self._matcher = EpipolarMatcher(
+            left, right, self.R, self.T, tol_px=o.epipolar_tol_px,
+            max_disparity_px=1.5 * left.fx * baseline / o.min_depth_m) \
+            if self._dot_bodies else None
+        if o.world is not None:
+            self._R_wl = o.world.R_left_world.T
+            self._t_wl = -self._R_wl @ o.world.t_left_world
+        else:
+            self._R_wl, self._t_wl = np.eye(3), np.zeros(3)
+        self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
+        self._sigma2_weight = _NOISE_PRIOR
+        self._estimators = [KinematicsEstimator(window_s=o.window_s, degree=o.degree,
+                                                mode=o.mode) for _ in self.bodies]
+        self._chi2_limit: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ public
+
+    @property
+    def frame_id(self) -> str:
+        """World frame id of every result."""
+        return self.options.frame_id
+
+    @property
+    def sigma_px(self) -> float:
+        """The pixel noise currently used (px)."""
+        return float(np.sqrt(self._sigma2))
+
+    def reset(self) -> None:
+        """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
+        for e in self._estimators:
+            e.clear()
+
+    def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
+                right_gray: NDArray[np.generic]) -> FrameResult:
+        """Track the bodies in one synchronized stereo pair.
+
+        Args:
+            stamp_ns: the pair's stamp (left image header stamp, ns).
+            left_gray, right_gray: (H, W) grey images (uint8; BGR and uint16 are converted).
+
+        Returns:
+            FrameResult; bodies that cannot be posed are ``lost`` with a reason.
+
+        Raises:
+            InputError: an image whose size differs from the calibration's.
+            ImageFormatError: an image that is not (H, W) / (H, W, 3) uint8/uint16.
+        """
+        o = self.options
+        t0 = time.perf_counter()
+        gl, gr = _gray(left_gray), _gray(right_gray)
+        for side, g, cam in (("left", gl, self.left), ("right", gr, self.right)):
+            if (g.shape[1], g.shape[0]) != cam.image_size:
+                raise InputError(
+                    f"{side} image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
+                    f"{cam.image_size[0]}x{cam.image_size[1]}; use the calibration of this "
+                    "camera at this resolution")
+        fid = {d: (detect_fiducials(gl, d, refine_win_px=o.refine_win_px),
+                   detect_fiducials(gr, d, refine_win_px=o.refine_win_px))
+               for d in self._dictionaries}
+        dots = {p: (detect_dots(gl, polarity=p, min_area_px=o.dot_min_area_px,
+                                max_area_px=o.dot_max_area_px),
+                    detect_dots(gr, polarity=p, min_area_px=o.dot_min_area_px,
+                                max_area_px=o.dot_max_area_px))
+                for p in self._polarities}
+        t1 = time.perf_counter()
+        acc = _Points()
+        one_camera: dict[int, list[str]] = {}
+        counts = self._match_fiducials(fid, acc, one_camera)
+        n_cand = self._match_dots(dots, acc)
+        t2 = time.perf_counter()
+        uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
+        X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r)
+        t3 = time.perf_counter()
+        body_of, pid = body_of[keep_rows], pid[keep_rows]
+        dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
+        unlabelled = self._label(X, C, body_of, pid, dot_l, dot_r)
+        t3b = time.perf_counter()
+        results: list[BodyResult] = []
+        fits: list[tuple[int, BodyResult]] = []
+        for k, b in enumerate(self.bodies):
+            sel = np.flatnonzero(body_of == k)
+            r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
+            n_rejected += len(r.rejected_ids)
+            fits.append((k, r))
+        t4 = time.perf_counter()
+        for k, r in fits:
+            results.append(self._kinematics(k, r, int(stamp_ns)))
+        t5 = time.perf_counter()
+        counters = FrameCounters(
+            counts[0], counts[1], counts[2], counts[3], counts[4],
+            sum(len(d[0]) for d in dots.values()), sum(len(d[1]) for d in dots.values()),
+            n_cand, len(uv_l), n_rejected, unlabelled)
+        timings = StageTimings(1e3 * (t1 - t0), 1e3 * ((t2 - t1) + (t3b - t3)),
+                               1e3 * (t3 - t2), 1e3 * (t4 - t3b), 1e3 * (t5 - t4))
+        return FrameResult(int(stamp_ns), self.frame_id, tuple(results), X, C, body_of, pid,
+                           self.sigma_px, timings, counters)
+
+    # ------------------------------------------------------------------ stages
+
+    def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
+                         acc: _Points, one_camera: dict[int, list[str]]) -> tuple[int, ...]:
+        n_l = n_r = only_l = only_r = unknown = 0
+        for d, (L, R) in fid.items():
+            n_l += len(L)
+            n_r += len(R)
+            ids_l, ids_r = set(L.ids.tolist()), set(R.ids.tolist())
+            for side, only in (("left", ids_l - ids_r), ("right", ids_r - ids_l)):
+                for mid in sorted(only):
+                    k = self._fid_owner.get((d, mid))
+                    if k is None:
+                        unknown += 1
+                        continue
+                    one_camera.setdefault(k, []).append(f"{mid} ({side})")
+                    if side == "left":
+                        only_l += 1
+                    else:
+                        only_r += 1
+            unknown += sum(1 for mid in ids_l & ids_r if (d, mid) not in self._fid_owner)
+            both = sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner)
+            if not both:
+                continue
+            il = np.searchsorted(L.ids, both)
+            ir = np.searchsorted(R.ids, both)
+            cl, cr = L.centers, R.centers
+            for mid, a, c in zip(both, il, ir, strict=True):
+                k = self._fid_owner[(d, mid)]
+                body = self.bodies[k]
+                if body.point_mode == "corners":
+                    acc.add(L.corners[a], R.corners[c], np.full(4, k),
+                            4 * mid + np.arange(4))
+                else:
+                    acc.add(cl[a:a + 1], cr[c:c + 1], np.array([k]), np.array([mid]))
+        return n_l, n_r, only_l, only_r, unknown
+
+    def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
+                    acc: _Points) -> int:
+        if self._matcher is None:
+            return 0
+        n = 0
+        offset = 0
+        for _, (L, R) in dots.items():
+            cand = self._matcher.candidates(L.centers, R.centers)
+            if len(cand):
+                acc.add(L.centers[cand.left], R.centers[cand.right], np.full(len(cand), -1),
+                        np.full(len(cand), -1), cand.left + offset, cand.right + offset)
+            offset += max(len(L), len(R)) + 1
+            n += len(cand)
+        return n
+
+    def _triangulate(self, uv_l: FloatArray, uv_r: FloatArray
+                     ) -> tuple[FloatArray, FloatArray, IntArray, int]:
+        """ML points (world frame), covariances, kept input rows, number rejected."""
+        o = self.options
+        if not len(uv_l):
+            return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64), 0
+        tri = triangulate_stereo(self.left, self.right, self.R, self.T, uv_l, uv_r,
+                                 sigma_px=1.0, drop_degenerate=True)
+        rms = tri.reprojection_rms_px
+        if o.sigma_px is None and len(rms):
+            # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
+            s2 = float(np.median(2.0 * rms**2) / CHI2_1_MEDIAN)
+            s2 = float(np.clip(s2, 0.02**2, 5.0**2))
+            # Running mean weighted by points, forgetting beyond ~_NOISE_MEMORY points.
+            n = float(len(rms))
+            w = min(self._sigma2_weight, max(_NOISE_MEMORY - n, 0.0))
+            self._sigma2 = (w * self._sigma2 + n * s2) / (w + n)
+            self._sigma2_weight = w + n
+        sigma = np.sqrt(self._sigma2)
+        ok = np.sqrt(2.0) * rms <= o.k_sigma * sigma
+        rows = tri.indices[ok]
+        X = tri.points[ok] @ self._R_wl.T + self._t_wl
+        C = self._sigma2 * tri.covariance[ok]
+        if self.options.world is not None:
+            C = self._R_wl @ C @ self._R_wl.T
+        rejected = len(tri.dropped) + int((~ok).sum())
+        return X, C, rows, rejected
+
+    def _label(self, X: FloatArray, C: FloatArray, body_of: IntArray, pid: IntArray,
+               dot_l: IntArray, dot_r: IntArray) -> int:
+        """Label dot candidates in place (body_of, pid); returns the unlabelled count."""
+        cand = np.flatnonzero(body_of == -1)
+        if not len(cand) or not self._dot_bodies:
+            return len(cand)
+        Xc, Cc = X[cand], C[cand]
+        diff = Xc[:, None] - Xc[None]
+        dist = np.linalg.norm(diff, axis=2)
+        u = diff / np.maximum(dist, 1e-12)[..., None]
+        var = np.einsum("ijk,ijkl,ijl->ij", u, Cc[:, None] + Cc[None], u)
+        tol = np.maximum(self.options.dot_distance_tol_m,
+                         self.options.k_sigma * np.sqrt(np.maximum(var, 0.0)))
+        labs = label_dots(Xc, [self.bodies[k].points for k in self._dot_bodies],
+                          left=dot_l[cand], right=dot_r[cand], tol_m=tol)
+        for lab in labs:
+            rows = cand[lab.point_index]
+            body_of[rows] = self._dot_bodies[lab.body_index]
+            pid[rows] = self.bodies[self._dot_bodies[lab.body_index]].point_ids[lab.model_index]
+        return int((body_of[cand] == -1).sum())
+
+    def _chi2_max(self, dof: int) -> float:
+        v = self._chi2_limit.get(dof)
+        if v is None:
+            v = float(chi2.ppf(1.0 - self.options.consistency_p, dof))
+            self._chi2_limit[dof] = v
+        return v
+
+    def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
+                  one_camera: list[str]) -> BodyResult:
+        o = self.options
+        n_min = 3
+        if len(X) < n_min:
+            parts = [f"{len(X)} of {len(body)} points seen in both cameras ({n_min} needed)"]
+            if one_camera:
+                parts.append(f"markers seen in one camera only: {', '.join(one_camera)}")
+            return BodyResult(body.name, LOST, "; ".join(parts))
+        rows = np.array([self._row_of[k][int(p)] for p in pid])
+        model = body.points[rows]
+        try:
+            fit = fit_rigid_robust(model, X, covariances=C, k_sigma=o.k_sigma)
+        except (NotEnoughPointsError, DegenerateGeometryError) as err:
+            return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
+        except CalibError as err:  # solver failure: never a pose
+            return BodyResult(body.name, LOST, f"fit failed: {err}")
+        d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
+        chi = float(np.sum(d[fit.inliers] ** 2))
+        dof = 3 * fit.n_inliers - 6
+        if dof > 0 and chi > self._chi2_max(dof):
+            return BodyResult(body.name, LOST,
+                              f"inconsistent fit: chi-square {chi:.1f} for {dof} degrees of "
+                              f"freedom (p < {o.consistency_p:g}); wrong calibration or "
+                              "marker matching?")
+        sig = np.sqrt(np.max(np.linalg.eigvalsh(fit.covariance[:3, :3])))
+        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
+                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
+        rejected = tuple(int(pid[i]) for i in fit.dropped)
+        return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
+                          fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
+
+    def _kinematics(self, k: int, r: BodyResult, stamp_ns: int) -> BodyResult:
+        est = self._estimators[k]
+        if r.tracked:
+            try:
+                est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+            except InputError:
+                est.clear()  # time went backwards (bag loop, clock reset): start over
+                est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+        elif self.options.mode == "causal":
+            return _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
+        try:
+            kin = est.estimate(stamp_ns if self.options.mode == "causal" else None)
+        except NotEnoughSamplesError as err:
+            return _with_kinematics(r, None, str(err))
+        return _with_kinematics(r, kin, "")
+
+
+def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
+    return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
+                      r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason)
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def load_bodies(path: Path | str) -> tuple[Body, ...]:
+    """Bodies of a ``bodies.yaml`` (strict YAML: duplicate keys are errors).
+
+    Raises:
+        InputError: unreadable file or invalid bodies (the message names file and body).
+    """
+    from calib_ros.io.yaml_util import load_yaml_file
+
+    p = Path(path)
+    return bodies_from_mapping(load_yaml_file(p), source=str(p))
+
+
+def load_stereo_calibration(folder: Path | str
+                            ) -> tuple[CameraModel, CameraModel, FloatArray, FloatArray]:
+    """(left, right, R, T) from ``left.yaml``, ``right.yaml``, ``stereo.yaml`` in ``folder``.
+
+    Raises:
+        CalibrationFileError: a missing or malformed file.
+    """
+    from calib_ros.io.camera_yaml import read_camera_yaml, read_stereo_yaml
+
+    d = Path(folder)
+    if not d.is_dir():
+        raise CalibrationFileError(f"{d} is not a folder; --calibration takes the folder "
+                                   "holding left.yaml, right.yaml and stereo.yaml")
+    left = read_camera_yaml(d / "left.yaml").camera
+    right = read_camera_yaml(d / "right.yaml").camera
+    R, T = read_stereo_yaml(d / "stereo.yaml")
+    return left, right, R, T
+
+
+def load_world_frame(path: Path | str) -> WorldFrame:
+    """A world frame YAML: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3):
+    the pose of the world in the left camera, x_left = R x_world + t.
+
+    Raises:
+        InputError: unreadable or malformed.
+    """
+    from calib_ros.io.yaml_util import load_yaml_file
+
+    p = Path(path)
+    d = load_yaml_file(p)
+    if not isinstance(d, dict) or "t" not in d or ("R" not in d and "rvec" not in d):
+        raise InputError(f"{p}: a world frame needs frame_id, t (3 numbers, m) and R (9 "
+                         "numbers) or rvec (3 numbers): the pose of the world in the left camera")
+    try:
+        R = np.array(d["R"], float).reshape(3, 3) if "R" in d else \
+            rotvec_to_matrix(np.array(d["rvec"], float).reshape(3))
+        t = np.array(d["t"], float).reshape(3)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{p}: malformed world pose ({err})") from None
+    return WorldFrame(str(d.get("frame_id", "world")), R, t)
+
+
+__all__ = [
+    "DEFAULT_FRAME_ID",
+    "LOST",
+    "TRACKED",
+    "BodyResult",
+    "FrameCounters",
+    "FrameResult",
+    "StageTimings",
+    "Tracker",
+    "TrackerOptions",
+    "WorldFrame",
+    "load_bodies",
+    "load_stereo_calibration",
+    "load_world_frame",
+]
