@@ -1,0 +1,372 @@
+"""End-to-end offline calibration of a long 30 Hz bag against a plain detect-every-frame baseline.
+
+Run: ``.venv/bin/python bench/bench_offline.py [--duration 20] [--rate 30] [--workers N]
+[--seed 0] [--baseline-max-views 0] [--baseline-window 11] [--small-solve 60] [--no-skip-run]
+[--with-report]``
+
+Renders (or reuses: cached in ``bench/_data/`` by its arguments) a stereo chessboard bag
+with ``calib-ros synth calibration --sequence good`` (smooth motion across the view,
+640 x 480 mono8, ``duration * rate`` frames), then in one run:
+
+1. ``calib-ros calibrate --bag BAG --out TMP --json --compare-truth --no-report
+   --no-progress [--workers N]`` as a user runs it: a subprocess, wall clock from spawn
+   to exit (interpreter start and imports included), the JSON's own timing split, its
+   errors against truth.yaml (exit code 2, a quality-gate refusal, still carries the
+   result and is reported as such), and its memory: peak RSS of the largest single process of
+   its tree (``os.wait4`` rusage; the detection workers are reaped by it and count) and
+   the peak sum over the tree, sampled from /proc every 20 ms.
+2. Optionally (``--no-skip-run``) the same with ``--no-skip`` (the detector on every
+   frame), to show what skipping near-identical frames costs in accuracy.
+3. The plain baseline, in this process, single-threaded Python as most scripts are:
+   ``read_stereo`` of every frame, ``cv2.findChessboardCorners`` (default flags) +
+   ``cornerSubPix`` (11, 11) (OpenCV's tutorial recipe) on every image of both
+   cameras, then ``cv2.calibrateCamera`` x 2 + ``cv2.stereoCalibrate``
+   (``CALIB_USE_INTRINSIC_GUESS``, k3 fixed, explicit criteria) on all pairs found in
+   both images, or on at most ``--baseline-max-views`` evenly spaced ones (0 = all;
+   all 576 pairs of the default bag take OpenCV's solver ~100 s: slow, not unbearable).
+   The same detections are also solved on ``--small-solve`` (60) evenly spaced pairs, a
+   second baseline column that costs little. OpenCV's corner order is fixed against the
+   truth (a relabelling only, see ``bench_calibration.py``).
+
+Printed: recorded duration / processing time (the real-time factor) of each, |error|
+against truth (fx, fy, cx, cy per camera, baseline, rotation), RMS and epipolar error,
+views used, times split, memory, and ours/baseline ratios. The bag is read from the page
+cache by both (it was just written or read). Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_calibration import (  # noqa: E402
+    TUTORIAL_SUBPIX,
+    Detected,
+    Solution,
+    epipolar_ros,
+    label_by_truth,
+    solve_cv,
+)
+
+from calib_ros.core.observations import Detection  # noqa: E402
+from calib_ros.core.rotation import rotation_angle  # noqa: E402
+from calib_ros.io.bags import open_bag, read_stereo  # noqa: E402
+from calib_ros.io.images import to_gray8  # noqa: E402
+from calib_ros.io.truth import Truth, read_truth  # noqa: E402
+
+DATA = ROOT / "bench" / "_data"
+CAMERA_KEYS = ("fx", "fy", "cx", "cy")
+
+
+def bag_path(args: argparse.Namespace) -> Path:
+    """The rendered bag, cached by its arguments."""
+    frames = round(args.duration * args.rate)
+    out = DATA / f"offline_d{args.duration:g}_r{args.rate:g}_s{args.seed}"
+    if (out / "truth.yaml").exists() and (out / "metadata.yaml").exists():
+        return out
+    DATA.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "calib_ros", "synth", "calibration", "--out", str(out),
+           "--frames", str(frames), "--rate", str(args.rate), "--seed", str(args.seed),
+           "--board", "chessboard", "--sequence", "good", "--force", "--no-progress"]
+    print(f"rendering {out.name} ({frames} stereo frames) ...", file=sys.stderr)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    print(f"  rendered in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return out
+
+
+# ----------------------------------------------------------------------------- memory
+
+
+def _tree_pids(pid: int) -> list[int]:
+    """pid and all its descendants (Linux /proc children lists)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as fh:
+                    todo += [int(c) for c in fh.read().split()]
+        except OSError:
+            continue
+    return out
+
+
+def _rss_kb(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+class TreeRssSampler(threading.Thread):
+    """Peak of the summed RSS of a process tree, sampled every ``period_s``."""
+
+    def __init__(self, pid: int, period_s: float = 0.02) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.period_s, self.peak_kb = pid, period_s, 0
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            self.peak_kb = max(self.peak_kb, sum(_rss_kb(p) for p in _tree_pids(self.pid)))
+            self.done.wait(self.period_s)
+
+
+# ----------------------------------------------------------------------------- ours
+
+
+def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict[str, Any]:
+    """``calib-ros calibrate --bag`` in a subprocess: JSON, wall time, memory."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "calib_ros", "calibrate", "--bag", str(bag), "--out",
+               str(Path(tmp) / "out"), "--json", "--compare-truth", "--no-progress"]
+        if not args.with_report:
+            cmd.append("--no-report")
+        if args.workers:
+            cmd += ["--workers", str(args.workers)]
+        if no_skip:
+            cmd.append("--no-skip")
+        stdout = Path(tmp) / "stdout.json"
+        with stdout.open("wb") as out, open(Path(tmp) / "stderr.txt", "wb") as err:
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=err)
+            sampler = TreeRssSampler(proc.pid)
+            sampler.start()
+            _, status, usage = os.wait4(proc.pid, 0)
+            wall = time.perf_counter() - t0
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            sampler.done.set()
+            sampler.join()
+        text = stdout.read_text()
+        result = json.loads(text) if text.strip() else {}
+        if proc.returncode not in (0, 2) or "stereo" not in result:
+            raise SystemExit(f"calibrate exited {proc.returncode} (a short bag may hold too few "
+                             f"usable views: try a longer --duration): "
+                             f"{(Path(tmp) / 'stderr.txt').read_text()[-2000:]}")
+    result["_wall_s"] = wall
+    result["_maxrss_mb"] = usage.ru_maxrss / 1024
+    result["_tree_rss_mb"] = sampler.peak_kb / 1024
+    result["_cpu_s"] = usage.ru_utime + usage.ru_stime
+    result["_exit"] = proc.returncode
+    return result
+
+
+def ours_metrics(res: dict[str, Any], duration_s: float) -> dict[str, float]:
+    te = res["truth_errors"]
+    m: dict[str, float] = {}
+    for side, key in (("L", "left"), ("R", "right")):
+        for n in CAMERA_KEYS:
+            m[f"{side} {n}"] = abs(te[key][n]["error"])
+    m["intrinsics_sum"] = sum(m[f"{s} {n}"] for s in "LR" for n in CAMERA_KEYS)
+    m["baseline_mm"] = 1000 * abs(te["baseline"]["error"])
+    m["rotation_deg"] = te["rotation_error_deg"]
+    m["rms_px"] = res["stereo"]["rms_px"]
+    m["epipolar_px"] = res["stereo"]["epipolar_px"]
+    st = res["stats"]
+    m["frames"] = st.get("frames", 0) / 2
+    m["examined"] = st.get("detected", 0)
+    m["found"] = st.get("boards_found", 0)
+    m["used"] = res["views_used"]
+    m["time_s"] = res["_wall_s"]
+    m["rtf"] = duration_s / res["_wall_s"]
+    m["maxrss_mb"] = res["_maxrss_mb"]
+    m["tree_rss_mb"] = res["_tree_rss_mb"]
+    m["cpu_s"] = res["_cpu_s"]
+    return m
+
+
+# ----------------------------------------------------------------------------- baseline
+
+
+def detect_baseline(bag: Path, truth: Truth, half_window: int) -> tuple[list, dict[str, float]]:
+    """read_stereo + findChessboardCorners/cornerSubPix on every image of both cameras."""
+    target = truth.target()
+    pattern = target.faces[0].pattern
+    size = truth.left.image_size
+    pat = (pattern.cols, pattern.rows)
+    win = (half_window, half_window)
+    true_uv = {f.stamp_ns: ({int(i): uv for i, uv in zip(f.left.ids, f.left.uv, strict=True)},
+                            {int(i): uv for i, uv in zip(f.right.ids, f.right.uv, strict=True)})
+               for f in truth.frames}  # built before the clock starts
+    t0 = time.perf_counter()
+    t_read = 0.0
+    raw: list[tuple[int, Any, Any]] = []
+    tr = time.perf_counter()
+    for fr in read_stereo(bag):
+        left = to_gray8(fr.left.array, fr.left.encoding)
+        right = to_gray8(fr.right.array, fr.right.encoding)
+        t_read += time.perf_counter() - tr
+        found = []
+        for gray in (left, right):
+            ok, corners = cv2.findChessboardCorners(gray, pat)  # default flags
+            if ok and corners is not None:
+                corners = cv2.cornerSubPix(gray, corners, win, (-1, -1), TUTORIAL_SUBPIX)
+                found.append(np.asarray(corners, float).reshape(-1, 2))
+            else:
+                found.append(None)
+        raw.append((fr.stamp_ns, found[0], found[1]))
+        tr = time.perf_counter()
+    t_detect = time.perf_counter() - t0
+    # Corner order against the truth: a relabelling, not timed (see bench_calibration.py).
+    pairs = []
+    for stamp, cl, cr in raw:
+        if cl is None or cr is None:
+            continue
+        dets = [Detection(label_by_truth(pattern, c, true_uv[stamp][k])[0], np.arange(len(c)),
+                          size, stamp_ns=stamp) for k, c in enumerate((cl, cr))]
+        pairs.append((dets[0], dets[1]))
+    return pairs, {"frames": len(raw), "examined": len(raw), "found": len(pairs),
+                   "read_s": t_read, "detect_s": t_detect - t_read, "read_detect_s": t_detect}
+
+
+def solve_baseline(pairs: list, truth: Truth, max_views: int,
+                   timing: dict[str, float]) -> tuple[dict[str, float], str]:
+    """calibrateCamera x 2 + stereoCalibrate on all (or max_views evenly spaced) pairs."""
+    target = truth.target()
+    size = truth.left.image_size
+    note = f"all {len(pairs)} found pairs"
+    if max_views and len(pairs) > max_views:
+        idx = np.unique(np.linspace(0, len(pairs) - 1, max_views).round().astype(int))
+        note = f"{len(idx)} evenly spaced of {len(pairs)} found pairs"
+        pairs = [pairs[i] for i in idx]
+    sol: Solution = solve_cv(pairs, target, size)
+    det = Detected(pairs, timing["read_detect_s"], 0, 0, float("nan"), 0)
+    m: dict[str, float] = dict(timing)
+    for side, K, cam in (("L", sol.K1, truth.left), ("R", sol.K2, truth.right)):
+        for n, est, tv in (("fx", K[0, 0], cam.fx), ("fy", K[1, 1], cam.fy),
+                           ("cx", K[0, 2], cam.cx), ("cy", K[1, 2], cam.cy)):
+            m[f"{side} {n}"] = abs(float(est) - float(tv))
+    m["intrinsics_sum"] = sum(m[f"{s} {n}"] for s in "LR" for n in CAMERA_KEYS)
+    m["baseline_mm"] = 1000 * abs(float(np.linalg.norm(sol.T)) - truth.baseline)
+    m["rotation_deg"] = float(np.degrees(rotation_angle(sol.R @ truth.R.T)))
+    m["rms_px"] = sol.rms_px
+    m["epipolar_px"] = epipolar_ros(sol, det.pairs, size)
+    m["used"] = len(pairs)
+    m["solve_s"] = sol.time_s
+    m["time_s"] = timing["read_detect_s"] + sol.time_s
+    return m, note
+
+
+# ----------------------------------------------------------------------------- report
+
+ROWS = [("time_s", "processing time (s)", 2), ("rtf", "real-time factor (x)", 1),
+        ("frames", "stereo frames read", 0), ("examined", "pairs run through the detector", 0),
+        ("found", "pairs with the board in both", 0), ("used", "views used by the solve", 0)] + [
+    (f"{s} {n}", f"|err| {n} {'left' if s == 'L' else 'right'} (px)", 3)
+    for s in ("L", "R") for n in CAMERA_KEYS] + [
+    ("intrinsics_sum", "sum of the 8 |err| (px)", 3), ("baseline_mm", "|err| baseline (mm)", 4),
+    ("rotation_deg", "err rotation (deg)", 4), ("rms_px", "RMS reprojection (px)", 3),
+    ("epipolar_px", "epipolar error (px)", 4)]
+
+
+def print_report(cols: list[tuple[str, dict[str, float]]], duration_s: float, bag: Path,
+                 extra: list[str]) -> None:
+    base = cols[-1][1]
+    w = 20
+    print(f"\nbag {bag.name}: {duration_s:.2f} s recorded, "
+          f"{cols[0][1]['frames']:.0f} stereo frames 640x480")
+    print(f"{'':32s}" + "".join(f"{h:>{w}s}" for h, _ in cols) + f"{'ours/baseline':>15s}")
+    for key, label, prec in ROWS:
+        cells = [f"{m[key]:.{prec}f}" if key in m else "-" for _, m in cols]
+        a, b = cols[0][1].get(key), base.get(key)
+        ratio = f"{a / b:.2f}" if a is not None and b else "-"
+        print(f"{label:32s}" + "".join(f"{c:>{w}s}" for c in cells) + f"{ratio:>15s}")
+    for line in extra:
+        print(line)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=20.0, help="recorded seconds")
+    p.add_argument("--rate", type=float, default=30.0, help="frame rate, Hz")
+    p.add_argument("--workers", type=int, help="calibrate --workers (default: all cores)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--baseline-max-views", type=int, default=0,
+                   help="solve the baseline on at most N evenly spaced found pairs (0 = all)")
+    p.add_argument("--baseline-window", type=int, default=11,
+                   help="baseline cornerSubPix half-window (default 11, the customary one)")
+    p.add_argument("--small-solve", type=int, default=60,
+                   help="also solve the baseline on N evenly spaced pairs (0: off)")
+    p.add_argument("--no-skip-run", action="store_true",
+                   help="also run calibrate --no-skip (detector on every frame)")
+    p.add_argument("--with-report", action="store_true",
+                   help="let calibrate write its HTML report (default --no-report)")
+    args = p.parse_args()
+    bag = bag_path(args)
+    info = open_bag(bag)
+    duration_s = info.duration_ns / 1e9
+    truth = read_truth(bag / "truth.yaml")
+
+    print("calib-ros calibrate --bag ...", file=sys.stderr)
+    res = run_calibrate(bag, args, no_skip=False)
+    cols = [("calibrate --bag", ours_metrics(res, duration_s))]
+    t = res["timing_s"]
+    extra = [f"calibrate's own split: detect (open, decode, detect, select) {t['detect']:.2f} s,"
+             f" solve {t['solve']:.2f} s, write {t['write']:.2f} s, total {t['total']:.2f} s "
+             f"in-process (+{res['_wall_s'] - t['total']:.2f} s interpreter start and imports);"
+             f" CPU {res['_cpu_s']:.1f} s over the tree",
+             f"calibrate memory: peak RSS {res['_maxrss_mb']:.0f} MB (largest process), "
+             f"{res['_tree_rss_mb']:.0f} MB summed over its process tree (sampled)",
+             "calibrate stats: " + ", ".join(f"{k} {v}" for k, v in res["stats"].items())]
+    if res["_exit"] == 2:
+        extra.append(f"calibrate exit code 2, its quality gate refused: {res.get('error')}")
+    if args.no_skip_run:
+        print("calib-ros calibrate --bag ... --no-skip", file=sys.stderr)
+        res2 = run_calibrate(bag, args, no_skip=True)
+        cols.append(("calibrate --no-skip", ours_metrics(res2, duration_s)))
+        t2 = res2["timing_s"]
+        extra.append(f"--no-skip split: detect {t2['detect']:.2f} s, solve {t2['solve']:.2f} s;"
+                     f" peak RSS {res2['_maxrss_mb']:.0f} MB, tree {res2['_tree_rss_mb']:.0f} MB")
+    print("baseline: read_stereo + findChessboardCorners on every image + stereoCalibrate",
+          file=sys.stderr)
+    pairs, timing = detect_baseline(bag, truth, args.baseline_window)
+    base, note = solve_baseline(pairs, truth, args.baseline_max_views, timing)
+    base["rtf"] = duration_s / base["time_s"]
+    cols.append(("plain OpenCV", base))
+    extra.append(f"baseline: findChessboardCorners (default flags) + cornerSubPix "
+                 f"({args.baseline_window}, {args.baseline_window}) on every image; split: "
+                 f"read+decode {base['read_s']:.2f} s, detect {base['detect_s']:.2f} s, "
+                 f"calibrateCamera x2 + stereoCalibrate {base['solve_s']:.2f} s on {note}")
+    if args.small_solve and len(pairs) > args.small_solve:
+        small, note2 = solve_baseline(pairs, truth, args.small_solve, timing)
+        small["rtf"] = duration_s / small["time_s"]
+        cols.insert(-1, (f"OpenCV {small['used']:.0f} views", small))
+        extra.append(f"'OpenCV {small['used']:.0f} views': the same detections, solved on "
+                     f"{note2} ({small['solve_s']:.2f} s)")
+    extra.append(f"ours epipolar: the engine's own (Newton undistortion, inliers); baseline's: "
+                 f"stereoRectify + undistortPoints (ROS way). OpenCV {cv2.__version__}, "
+                 f"{cv2.getNumThreads()} threads; wall times on a shared 2-core machine")
+    rtf = cols[0][1]["rtf"]
+    acc_ok = cols[0][1]["intrinsics_sum"] <= base["intrinsics_sum"]
+    extra.append(f"target (issue 4): >= 20x real time end to end: {rtf:.1f}x -> "
+                 f"{'met' if rtf >= 20 else 'NOT met'}; accuracy vs detecting every frame "
+                 f"(intrinsics sum ours {cols[0][1]['intrinsics_sum']:.3f} px, baseline "
+                 f"{base['intrinsics_sum']:.3f} px) -> "
+                 f"{'met' if acc_ok else 'NOT met'}")
+    print_report(cols, duration_s, bag, extra)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
