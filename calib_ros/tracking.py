@@ -141,7 +141,7 @@ class TrackerOptions:
     min_depth_m: float = 0.2
     dot_distance_tol_m: float = 0.002
     refine_win_px: int = 3
-    dot_min_area_px: int = 4
+    dot_min_area_px: int = 6
     dot_max_area_px: int = 5000
     world: WorldFrame | None = None
     left_frame_id: str = DEFAULT_FRAME_ID

@@ -146,20 +146,23 @@ class DotDetections:
         centers: (N, 2) intensity-weighted centroids (px, (0, 0) = centre of the top-left pixel).
         areas_px: (N,) blob areas above the threshold (px).
         threshold: the grey level used (on the inverted image for dark dots).
+        overflow: more blobs than ``max_dots`` were found (a noise-like image): none are
+            returned.
     """
 
     centers: FloatArray
     areas_px: FloatArray
     threshold: float = 0.0
+    overflow: bool = False
 
     def __len__(self) -> int:
         return len(self.centers)
 
 
 def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
-                min_area_px: int = 4, max_area_px: int = 5000, min_contrast: float = 40.0,
+                min_area_px: int = 6, max_area_px: int = 5000, min_contrast: float = 40.0,
                 threshold: float | None = None, min_fill: float = 0.45,
-                max_aspect: float = 2.5) -> DotDetections:
+                max_aspect: float = 2.5, max_dots: int = 200) -> DotDetections:
     """Bright (or dark) round blobs with sub-pixel centroids.
 
     The threshold (default) is halfway between the image's median grey level (the scene)
@@ -177,6 +180,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
         threshold: fixed grey level instead of the automatic one.
         min_fill: smallest area / bounding-box area (a disc is pi / 4).
         max_aspect: largest bounding-box aspect ratio.
+        max_dots: more accepted blobs than this means a noise-like image (no dots are
+            returned, ``overflow`` is set): matching them would be quadratic in their number.
 
     Returns:
         DotDetections sorted by row then column.
@@ -214,6 +219,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
         ys, xs = np.mgrid[y0:y1, x0:x1]
         centers.append(((patch * xs).sum() / s, (patch * ys).sum() / s))
         areas.append(area)
+        if len(centers) > max_dots:
+            return DotDetections(np.zeros((0, 2)), np.zeros(0), t, True)
     if not centers:
         return DotDetections(np.zeros((0, 2)), np.zeros(0), t)
     c = np.array(centers)

@@ -1,0 +1,120 @@
+"""Marker detection and stereo correspondence on rendered images against exact projections."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib_ros.core.markers import EpipolarMatcher, detect_dots, detect_fiducials, label_dots
+from calib_ros.synth.render import RenderOptions
+from calib_ros.synth.tracking import tracking_scene
+
+
+@pytest.fixture(scope="module")
+def aruco_frame() -> tuple:
+    scene = tracking_scene(markers="aruco", n_frames=12, n_bodies=2)
+    return scene, 11, scene.render_frame(11)
+
+
+@pytest.fixture(scope="module")
+def dots_frame() -> tuple:
+    scene = tracking_scene(markers="dots", n_frames=12, n_bodies=2)
+    return scene, 11, scene.render_frame(11)
+
+
+def _true_uv(scene, index: int, camera: int) -> list[tuple[int, np.ndarray]]:
+    out = []
+    for b, body in enumerate(scene.bodies):
+        s = scene.state(index, b)
+        X = body.points @ s.R.T + s.position
+        if camera == 1:
+            X = X @ scene.rig.R.T + scene.rig.T
+        cam = scene.rig.left if camera == 0 else scene.rig.right
+        out.append((b, cam.project(X)))
+    return out
+
+
+def test_fiducial_centres_match_exact_projections(aruco_frame) -> None:
+    scene, i, (left, right) = aruco_frame
+    for camera, img in ((0, left), (1, right)):
+        det = detect_fiducials(img, "DICT_4X4_50")
+        assert det.ids.tolist() == list(range(8))
+        truth = np.concatenate([uv for _, uv in _true_uv(scene, i, camera)])
+        err = det.centers - truth  # body b's centre points have ids 4b..4b+3, in id order
+        # measured: about 0.05 px RMS with noise 1.5 grey levels and blur 0.6 px
+        assert np.sqrt(np.mean(err**2)) < 0.15
+        assert np.abs(err).max() < 0.4
+
+
+def test_empty_and_noise_images_give_no_fiducials_or_dots() -> None:
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 256, (480, 640)).astype(np.uint8)
+    for img in (np.zeros((480, 640), np.uint8), np.full((480, 640), 128, np.uint8), noise):
+        assert len(detect_fiducials(img, "DICT_4X4_50")) == 0
+    for img in (np.zeros((480, 640), np.uint8), np.full((480, 640), 128, np.uint8)):
+        assert len(detect_dots(img)) == 0  # below min_contrast: no false dots
+    # white noise: thousands of specks would make matching quadratic: flagged, none returned
+    det = detect_dots(noise)
+    assert len(det) == 0 and det.overflow
+
+
+def test_dot_centroids_are_subpixel(dots_frame) -> None:
+    scene, i, (left, _) = dots_frame
+    det = detect_dots(left)
+    truth = np.concatenate([uv for _, uv in _true_uv(scene, i, 0)])
+    assert len(det) == len(truth) == 8
+    d = np.linalg.norm(det.centers[:, None] - truth[None], axis=2).min(axis=1)
+    assert d.max() < 0.2  # measured 0.01 to 0.08 px
+
+
+def test_dark_dots_are_found_with_dark_polarity() -> None:
+    img = np.full((100, 120), 200, np.uint8)
+    yy, xx = np.mgrid[0:100, 0:120]
+    img[(xx - 40.3) ** 2 + (yy - 50.6) ** 2 < 25] = 20
+    det = detect_dots(img, polarity="dark")
+    assert len(det) == 1
+    np.testing.assert_allclose(det.centers[0], [40.3, 50.6], atol=0.15)
+    assert len(detect_dots(img, polarity="bright")) == 0
+
+
+def test_epipolar_matching_and_labelling_recover_true_pairs(dots_frame) -> None:
+    from calib_ros.core.triangulate import triangulate_stereo
+
+    scene, _, (left, right) = dots_frame
+    rig = scene.rig
+    dl, dr = detect_dots(left), detect_dots(right)
+    matcher = EpipolarMatcher(rig.left, rig.right, rig.R, rig.T, tol_px=2.0)
+    cand = matcher.candidates(dl.centers, dr.centers)
+    assert np.all(cand.disparity_px > 0) and np.all(np.abs(cand.dy_px) <= 2.0)
+    tri = triangulate_stereo(rig.left, rig.right, rig.R, rig.T, dl.centers[cand.left],
+                             dr.centers[cand.right], sigma_px=0.1, drop_degenerate=True)
+    labs = label_dots(tri.points, [b.points for b in scene.bodies],
+                      left=cand.left[tri.indices], right=cand.right[tri.indices], tol_m=0.004)
+    assert [lab.body_index for lab in labs] == [0, 1]
+    for lab in labs:
+        assert sorted(lab.model_index.tolist()) == [0, 1, 2, 3]
+        s = scene.state(11, lab.body_index)
+        true = scene.bodies[lab.body_index].points[lab.model_index] @ s.R.T + s.position
+        assert np.abs(tri.points[lab.point_index] - true).max() < 0.005
+
+
+def test_labelling_refuses_points_that_fit_no_body() -> None:
+    model = np.array([[0, 0, 0], [0.118, 0, 0], [-0.016, 0.078, 0], [0.023, 0.091, -0.033]])
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.5, 0.5, (6, 3)) + np.array([0.0, 0.0, 1.0])
+    idx = np.arange(6)
+    assert label_dots(pts, [model], left=idx, right=idx, tol_m=0.002) == []
+
+
+def test_clean_render_corner_refinement_is_subpixel() -> None:
+    scene = tracking_scene(markers="aruco", n_frames=1, n_bodies=1, options=RenderOptions())
+    left, _ = scene.render_frame(0)
+    det = detect_fiducials(left, "DICT_4X4_50")
+    from calib_ros.core.bodies import marker_corners
+
+    s = scene.state(0, 0)
+    body = scene.bodies[0]
+    for k, m in enumerate(body.markers):
+        X = marker_corners(body.marker_size_m) @ m.R_body_marker.T + m.position
+        uv = scene.rig.left.project((X - body.origin_offset_m) @ s.R.T + s.position)
+        assert np.abs(det.corners[k] - uv).max() < 0.5  # refined corners, biased inwards

@@ -1,0 +1,271 @@
+"""The tracking pipeline (calib_ros.tracking.Tracker) against analytic truth, and bad input.
+
+Error bounds come from the pixel noise: the position error of each tracked pose, divided by
+the standard deviation its published covariance predicts, must have an RMS below 1.5 per
+axis; velocities and accelerations must lie within the noise propagated through the
+local-polynomial fit plus its truncation bias (from the truth's higher derivatives).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib_ros.core.bodies import make_fiducial_body
+from calib_ros.core.errors import InputError
+from calib_ros.core.kinematics import estimate_trajectory
+from calib_ros.core.rotation import rotation_angle
+from calib_ros.io.bags import read_stereo
+from calib_ros.io.yaml_util import load_yaml_file
+from calib_ros.synth.tracking import (
+    HelixMotion,
+    PendulumMotion,
+    tracking_scene,
+    tracking_truth_from_mapping,
+)
+from calib_ros.tracking import (
+    FrameResult,
+    Tracker,
+    TrackerOptions,
+    WorldFrame,
+    load_bodies,
+    load_stereo_calibration,
+)
+
+WINDOW_S = 0.25
+
+
+@pytest.fixture(scope="module")
+def sample(bags_dir: Path) -> tuple:
+    """The committed sample bag through the tracker (causal), with its truth."""
+    bag = bags_dir / "tracking_aruco"
+    left, right, R, T = load_stereo_calibration(bag)
+    bodies = load_bodies(bag / "bodies.yaml")
+    tracker = Tracker(left, right, R, T, bodies, options=TrackerOptions(window_s=WINDOW_S))
+    results = [tracker.process(f.stamp_ns, f.left.array, f.right.array) for f in read_stereo(bag)]
+    truth = tracking_truth_from_mapping(load_yaml_file(bag / "truth.yaml"))
+    return bodies, results, truth
+
+
+@pytest.fixture(scope="module")
+def dots_scene() -> tuple:
+    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3)
+    frames = [scene.render_frame(i) for i in range(len(scene))]
+    return scene, frames
+
+
+def _z_rms(results: list[FrameResult], k: int, true_pos: np.ndarray) -> np.ndarray:
+    z = [(r.bodies[k].t_world_body - true_pos[i]) / r.bodies[k].position_sigma_m
+         for i, r in enumerate(results) if r.bodies[k].tracked]
+    return np.sqrt(np.mean(np.square(z), axis=0))
+
+
+def test_analytic_motions_have_consistent_derivatives() -> None:
+    h = 1e-5
+    motions = [PendulumMotion(np.array([0.0, -0.4, 1.0]), np.array([0.0, 0.6, 0.8]),
+                              np.array([0.0, 0.0, 1.0]), np.eye(3), 0.4, 0.7, 0.3),
+               HelixMotion(np.array([0.2, 0.0, 1.0]), 0.07, 2.8, 0.05, np.eye(3),
+                           np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]),
+                           0.35, 0.25, 0.6, 0.9)]
+    for m in motions:
+        for t in (0.1, 0.77):
+            a, s, b = m.state(t - h), m.state(t), m.state(t + h)
+            np.testing.assert_allclose((b.position - a.position) / (2 * h), s.velocity, atol=1e-8)
+            np.testing.assert_allclose((b.velocity - a.velocity) / (2 * h), s.acceleration,
+                                       atol=1e-7)
+            W = (b.R - a.R) / (2 * h) @ s.R.T  # R_dot R^T = omega^
+            np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], s.angular_velocity,
+                                       atol=1e-8)
+            np.testing.assert_allclose((b.angular_velocity - a.angular_velocity) / (2 * h),
+                                       s.angular_acceleration, atol=1e-7)
+
+
+def test_sample_bag_poses_within_published_covariance(sample) -> None:
+    bodies, results, truth = sample
+    assert len(results) == 30
+    for k, b in enumerate(bodies):
+        st = truth.states[b.name]
+        assert all(r.bodies[k].tracked for r in results), [r.bodies[k].reason for r in results]
+        z = _z_rms(results, k, st["position"])
+        assert np.all(z < 1.5), (b.name, z)  # measured 0.6 to 0.9
+        rot = [np.degrees(rotation_angle(r.bodies[k].R_world_body @ st["R"][i].T))
+               for i, r in enumerate(results)]
+        assert np.sqrt(np.mean(np.square(rot))) < 1.0  # measured 0.36 deg
+        assert all(r.frame_id == "left_camera_optical_frame" for r in results)
+
+
+def test_sample_bag_kinematics_within_noise_and_bias_bounds(sample) -> None:
+    bodies, results, truth = sample
+    stamps = np.array([r.stamp_ns for r in results])
+    dt = np.diff(truth.stamps_ns).mean() * 1e-9
+    h = WINDOW_S / 2
+    n = int(WINDOW_S / dt) + 1
+    for k, b in enumerate(bodies):
+        st = truth.states[b.name]
+        tr = estimate_trajectory(stamps, np.array([r.bodies[k].R_world_body for r in results]),
+                                 np.array([r.bodies[k].t_world_body for r in results]),
+                                 window_s=WINDOW_S, mode="centered")
+        idx = np.searchsorted(truth.stamps_ns, tr.stamps_ns)
+        var_p = np.mean([np.trace(r.bodies[k].covariance[:3, :3]) for r in results])
+        # Centered quadratic on n uniform samples over [-h, h]: var(slope) = 12 var / (n W^2),
+        # var(2 c2) = 45 var / (n h^4); truncation bias h^2 jerk / 10 (velocity).
+        jerk = np.abs(np.diff(st["acceleration"], axis=0) / dt).max()
+        snap = np.abs(np.diff(st["acceleration"], 2, axis=0) / dt**2).max()
+        v_bound = np.sqrt(12 * var_p / (n * WINDOW_S**2) + (h**2 * jerk / 10) ** 2)
+        a_bound = np.sqrt(45 * var_p / (n * h**4) + (h**2 * snap / 6) ** 2)
+        v_rmse = np.sqrt(np.mean(np.sum((tr.velocities - st["velocity"][idx]) ** 2, axis=1)))
+        a_rmse = np.sqrt(np.mean(np.sum((tr.accelerations - st["acceleration"][idx]) ** 2,
+                                        axis=1)))
+        assert v_rmse < 1.5 * v_bound, (b.name, v_rmse, v_bound)
+        assert a_rmse < 1.5 * a_bound, (b.name, a_rmse, a_bound)
+        w_rmse = np.sqrt(np.mean(np.sum((tr.angular_velocities - st["angular_velocity"][idx])
+                                        ** 2, axis=1)))
+        w_true = np.sqrt(np.mean(np.sum(st["angular_velocity"] ** 2, axis=1)))
+        assert w_rmse < 0.25 * w_true, (b.name, w_rmse, w_true)  # measured 0.03 to 0.05 rad/s
+
+
+def test_causal_kinematics_come_with_every_tracked_frame_after_warmup(sample) -> None:
+    bodies, results, truth = sample
+    later = results[10:]
+    for k in range(len(bodies)):
+        assert all(r.bodies[k].kinematics is not None for r in later)
+        st = truth.states[bodies[k].name]
+        e = [r.bodies[k].kinematics.velocity - st["velocity"][10 + i] for i, r in enumerate(later)]
+        assert np.sqrt(np.mean(np.sum(np.square(e), axis=1))) < 0.1  # causal: lag bias
+    r = results[-1]
+    t = r.timings
+    assert t.total_ms > 0 and t.triangulation_ms > 0 and t.fitting_ms > 0
+    assert r.counters.fiducials_left == r.counters.fiducials_right == 8
+
+
+def test_dots_are_matched_labelled_and_posed(dots_scene) -> None:
+    scene, frames = dots_scene
+    tracker = Tracker(scene.rig.left, scene.rig.right, scene.rig.R, scene.rig.T, scene.bodies)
+    results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
+    for k in range(len(scene.bodies)):
+        assert all(r.bodies[k].tracked for r in results)
+        true = np.array([scene.state(i, k).position for i in range(len(scene))])
+        assert np.all(_z_rms(results, k, true) < 1.5)
+    labelled = results[-1].point_body >= 0
+    assert labelled.sum() == 8  # 2 bodies x 4 dots; ghost pairs, if any, stay unlabelled
+    assert results[-1].counters.dots_unlabelled == int((~labelled).sum())
+
+
+def test_world_frame_moves_poses_and_is_named(dots_scene) -> None:
+    scene, frames = dots_scene
+    R_lw = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    t_lw = np.array([0.1, -0.2, 0.9])
+    world = WorldFrame("lab", R_lw, t_lw)
+    tracker = Tracker(scene.rig.left, scene.rig.right, scene.rig.R, scene.rig.T, scene.bodies,
+                      options=TrackerOptions(world=world))
+    r = tracker.process(int(scene.left_stamps_ns[0]), *frames[0])
+    assert r.frame_id == "lab"
+    s = scene.state(0, 0)
+    np.testing.assert_allclose(r.bodies[0].t_world_body, R_lw.T @ (s.position - t_lw), atol=3e-3)
+    np.testing.assert_allclose(r.bodies[0].R_world_body, R_lw.T @ s.R, atol=0.02)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture(scope="module")
+def aruco_frames() -> tuple:
+    scene = tracking_scene(markers="aruco", n_frames=3, n_bodies=2)
+    return scene, [scene.render_frame(i) for i in range(3)]
+
+
+def _tracker(scene, bodies=None, **kw) -> Tracker:
+    return Tracker(scene.rig.left, scene.rig.right, scene.rig.R, scene.rig.T,
+                   bodies or scene.bodies, options=TrackerOptions(**kw))
+
+
+def test_markers_seen_in_one_camera_only_are_reported_lost(aruco_frames) -> None:
+    scene, frames = aruco_frames
+    left, right = frames[0]
+    blank = np.full_like(right, 110)
+    r = _tracker(scene).process(int(scene.left_stamps_ns[0]), left, blank)
+    assert r.counters.fiducials_left_only == 8 and r.counters.fiducials_right == 0
+    for b in r.bodies:
+        assert not b.tracked and b.R_world_body is None and b.covariance is None
+        assert "markers seen in one camera only" in b.reason and "(left)" in b.reason
+        assert b.kinematics is None
+
+
+def test_body_with_one_visible_marker_is_lost_with_reason(aruco_frames) -> None:
+    scene, frames = aruco_frames
+    from calib_ros.core.bodies import FiducialMarker
+
+    # Ids 40 and 41 are not in the scene: only marker 0 of this body is visible.
+    body = make_fiducial_body("sparse", [FiducialMarker(0, np.zeros(3)),
+                                         FiducialMarker(40, np.array([0.06, 0.0, 0.0])),
+                                         FiducialMarker(41, np.array([0.0, 0.06, 0.0]))],
+                              dictionary="DICT_4X4_50", marker_size_m=0.045)
+    r = _tracker(scene, [body, scene.bodies[1]]).process(int(scene.left_stamps_ns[0]),
+                                                         *frames[0])
+    assert r.bodies[0].status == "lost"
+    assert "1 of 3 points seen in both cameras (3 needed)" in r.bodies[0].reason
+    assert r.bodies[1].tracked  # the other body is unaffected
+
+
+def test_wrong_body_model_is_lost_not_a_confident_wrong_pose(aruco_frames) -> None:
+    scene, frames = aruco_frames
+    from calib_ros.core.bodies import FiducialMarker
+
+    good = scene.bodies[0]
+    scaled = make_fiducial_body(  # the model 25 % too large: no rigid motion fits it
+        good.name, [FiducialMarker(m.marker_id, 1.25 * m.position, m.R_body_marker)
+                    for m in good.markers], dictionary=good.dictionary,
+        marker_size_m=good.marker_size_m)
+    tracker = _tracker(scene, [scaled, scene.bodies[1]], sigma_px=0.1)
+    for i, f in enumerate(frames):
+        r = tracker.process(int(scene.left_stamps_ns[i]), *f)
+        b = r.bodies[0]
+        assert b.status == "lost" and "inconsistent" in b.reason, b.reason
+        assert r.bodies[1].tracked
+
+
+def test_storm_of_empty_images_loses_everything_then_reacquires(aruco_frames) -> None:
+    scene, frames = aruco_frames
+    tracker = _tracker(scene)
+    rng = np.random.default_rng(1)
+    t0 = int(scene.left_stamps_ns[0])
+    period = int(1e9 / 30)
+    storm = [np.zeros((480, 640), np.uint8), np.full((480, 640), 255, np.uint8),
+             rng.integers(0, 256, (480, 640)).astype(np.uint8)] * 4
+    for i, img in enumerate(storm):
+        r = tracker.process(t0 + i * period, img, img)
+        assert r.n_tracked == 0 and len(r.points) == 0
+        assert all(b.reason and b.kinematics is None for b in r.bodies)
+    r = tracker.process(t0 + 20 * period, *frames[0])  # automatic reacquisition
+    assert r.n_tracked == 2
+    assert all(b.kinematics is None for b in r.bodies)  # one pose: no derivatives yet
+
+
+def test_dot_tracker_survives_noise_storm(dots_scene) -> None:
+    scene, _ = dots_scene
+    tracker = _tracker(scene)
+    rng = np.random.default_rng(2)
+    for i in range(4):
+        img = rng.integers(0, 256, (480, 640)).astype(np.uint8)
+        r = tracker.process(int(scene.left_stamps_ns[i]), img, img)
+        assert r.n_tracked == 0
+
+
+def test_image_size_not_matching_calibration_is_an_input_error(aruco_frames) -> None:
+    scene, _ = aruco_frames
+    img = np.zeros((720, 1280), np.uint8)
+    with pytest.raises(InputError, match=r"left image is 1280x720 but the calibration is for "
+                                         r"640x480"):
+        _tracker(scene).process(0, img, img)
+
+
+def test_ambiguous_dot_body_is_refused(dots_scene) -> None:
+    scene, _ = dots_scene
+    from calib_ros.core.bodies import make_dot_body
+
+    square = make_dot_body("square", np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0],
+                                               [0, 0.1, 0.0]]))
+    with pytest.raises(InputError, match="cannot be told apart"):
+        _tracker(scene, [square])
