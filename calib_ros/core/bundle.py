@@ -218,9 +218,33 @@ class _Problem:
             row0 += n
         return A
 
+    def blocks(self) -> list[slice]:
+        """Parameter blocks: intrinsics per camera, the rig, one pose per view."""
+        out = [*self.intr_slices, self.rig_slice]
+        out += [slice(self.pose_start + 6 * v, self.pose_start + 6 * v + 6)
+                for v in range(self.n_views)]
+        return out
+
     def param_names(self, c: int) -> list[str]:
         names = INTRINSIC_NAMES + DISTORTION_NAMES
         return [names[i] for i in self.free[c]]
+
+
+def _block_preconditioner(J: csc_matrix, blocks: Sequence[slice]) -> csc_matrix:
+    """Block-diagonal P with P_b^T (J_b^T J_b) P_b = I for each parameter block."""
+    JtJ = (J.T @ J).tocsc()
+    P = lil_matrix((J.shape[1], J.shape[1]))
+    for b in blocks:
+        if b.stop <= b.start:
+            continue
+        H = JtJ[b, b].toarray()
+        H += np.eye(len(H)) * (1e-12 * max(np.trace(H), 1e-300) + 1e-300)
+        try:
+            L = np.linalg.cholesky(H)
+            P[b, b] = np.linalg.inv(L).T
+        except np.linalg.LinAlgError:  # a parameter without effect: leave it unscaled
+            P[b, b] = np.eye(len(H))
+    return P.tocsc()
 
 
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
@@ -232,19 +256,29 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
     if not np.isfinite(r0).all():
         raise SolverError("initial guess projects points behind the camera or to infinity; "
                           "the closed-form initialization failed for some views")
+    # Block-Jacobi preconditioning (our own; scipy's LSMR takes no preconditioner): solve
+    # for z with x = x0 + P z, P block-diagonal (intrinsics of each camera, the rig, each
+    # view's pose) with P_b^T (J_b^T J_b) P_b = I at x0. The whitened Jacobian J P is far
+    # better conditioned, so each trust-region step needs few LSMR iterations; the
+    # minimizer is the same, since P is a fixed invertible change of variables.
+    J0 = approx_derivative(problem.residuals, x0, f0=r0, method="2-point", sparsity=(A, groups))
+    # Scaled so that a unit step in z is ~1000 noise sigmas: the trust region starts at
+    # radius 1 in z and would otherwise creep up from a noise-sized first step.
+    P = _block_preconditioner(J0, problem.blocks()) * 1e3
+
+    def fun(z: FloatArray) -> FloatArray:
+        return problem.residuals(x0 + P @ z)
+
     try:
-        # Sparse Jacobian by grouped finite differences; unregularized LSMR trust-region
-        # steps with tight tolerances take as few iterations as the dense SVD solver (7-9
-        # from Zhang's closed form) at a fraction of its cost on large problems; LSMR's
-        # default regularization made it take 30-150.
-        sol = least_squares(problem.residuals, x0, jac_sparsity=A, method="trf",
+        sol = least_squares(fun, np.zeros_like(x0), jac_sparsity=A, method="trf",
                             tr_solver="lsmr",
-                            tr_options={"regularize": False, "atol": 1e-14, "btol": 1e-14,
+                            tr_options={"regularize": False, "atol": 1e-12, "btol": 1e-12,
                                         "maxiter": 2 * problem.n_params},
-                            x_scale="jac", loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
+                            x_scale=1.0, loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as err:
         raise SolverError(f"bundle adjustment failed: {err}") from err
+    sol.x = x0 + P @ sol.x
     if not np.isfinite(sol.x).all():
         raise SolverError("bundle adjustment diverged to non-finite parameters")
     if not covariance:

@@ -108,11 +108,25 @@ def fit_homography(plane_xy: FloatArray, image_uv: FloatArray, *,
         Hn0 = Ti @ H0 @ np.linalg.inv(Tw)
         Hn0 = Hn0 / np.linalg.norm(Hn0)
 
+        Xh = np.column_stack([Xn, np.ones(len(Xn))])
+
         def residual(h: FloatArray) -> FloatArray:
             return (_apply(h.reshape(3, 3), Xn) - un).ravel()
 
-        sol = least_squares(residual, Hn0.ravel(), method="lm", xtol=1e-15, ftol=1e-15,
-                            gtol=1e-15, max_nfev=200)
+        def jacobian(h: FloatArray) -> FloatArray:
+            # u = (h1 . X) / (h3 . X), v = (h2 . X) / (h3 . X), X = [x, y, 1]
+            H = h.reshape(3, 3)
+            w = Xh @ H[2]
+            p = _apply(H, Xn)
+            J = np.zeros((2 * len(Xn), 9))
+            J[0::2, 0:3] = Xh / w[:, None]
+            J[0::2, 6:9] = -p[:, :1] * Xh / w[:, None]
+            J[1::2, 3:6] = Xh / w[:, None]
+            J[1::2, 6:9] = -p[:, 1:2] * Xh / w[:, None]
+            return J
+
+        sol = least_squares(residual, Hn0.ravel(), jac=jacobian, method="lm", xtol=1e-12,
+                            ftol=1e-12, gtol=1e-12, max_nfev=100)
         H0 = _normalize(np.linalg.inv(Ti) @ sol.x.reshape(3, 3) @ Tw)
     err = _apply(H0, plane_xy) - image_uv
     return Homography(H0, float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
