@@ -1,6 +1,7 @@
 """Our calibration engine against OpenCV's best recipe, on the very same frames.
 
-Run: ``.venv/bin/python bench/bench_calibration.py [--seeds 3] [--frames 40] [--bag DIR ...]``
+Run: ``.venv/bin/python bench/bench_calibration.py [--seeds 3] [--frames 40] [--repeat 2]
+[--bag DIR ...]``
 
 For each seed a stereo chessboard bag is rendered with ``calib-ros synth calibration``
 (``--frames 40 --rate 1``: stills, one board pose a second; cached in ``bench/_data/`` by
@@ -32,7 +33,8 @@ value, all points), epipolar error computed the ROS way for every combination
 (``stereoRectify`` with zero disparity, ``undistortPoints(R=R1, P=P1)``, per-view RMS of
 y_left - y_right, mean over views; ours' own Newton-undistorted figure too), |error|
 against truth of fx, fy, cx, cy per camera, baseline (mm) and rig rotation (deg),
-corner RMS against the true projections, wall times, ours/OpenCV ratios (mean ± sample
+corner RMS against the true projections, wall times (best of ``--repeat`` runs: the
+machine is shared), ours/OpenCV ratios (mean ± sample
 standard deviation over seeds), and whether the target of issue 3 is met: accuracy equal
 or better than OpenCV's best recipe at no more than 1.5x its time. Not a test.
 """
@@ -182,13 +184,14 @@ def _corner_sq_errors(det: Detection, true_uv: dict[int, FloatArray]) -> FloatAr
     return np.sum((det.image_points - ref) ** 2, axis=1)
 
 
-def run_cv_recipe(frames: Frames, pattern: ChessboardPattern, finder: Finder) -> Detected:
-    """Time one OpenCV recipe over all images; label its corners afterwards (untimed)."""
-    raw: list[tuple[FloatArray | None, FloatArray | None, int]] = []
-    t0 = time.perf_counter()
-    for left, right, stamp in frames.images:
-        raw.append((finder(left), finder(right), stamp))
-    elapsed = time.perf_counter() - t0
+def run_cv_recipe(frames: Frames, pattern: ChessboardPattern, finder: Finder,
+                  repeat: int = 1) -> Detected:
+    """Time one OpenCV recipe over all images (best of ``repeat``); label afterwards."""
+    elapsed = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        raw = [(finder(left), finder(right), stamp) for left, right, stamp in frames.images]
+        elapsed = min(elapsed, time.perf_counter() - t0)
     size = frames.truth.left.image_size
     pairs: list[Pair] = []
     sq: list[FloatArray] = []
@@ -213,12 +216,14 @@ def run_cv_recipe(frames: Frames, pattern: ChessboardPattern, finder: Finder) ->
                     relabelled)
 
 
-def run_ours(frames: Frames, target: Target) -> Detected:
+def run_ours(frames: Frames, target: Target, repeat: int = 1) -> Detected:
     options = DetectorOptions()
-    t0 = time.perf_counter()
-    raw = [(detect(l, target, options=options, stamp_ns=s),
-            detect(r, target, options=options, stamp_ns=s)) for l, r, s in frames.images]
-    elapsed = time.perf_counter() - t0
+    elapsed = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        raw = [(detect(l, target, options=options, stamp_ns=s),
+                detect(r, target, options=options, stamp_ns=s)) for l, r, s in frames.images]
+        elapsed = min(elapsed, time.perf_counter() - t0)
     sq = [_corner_sq_errors(d, frames.true_uv[d.stamp_ns][k])
           for dl, dr in raw for k, d in enumerate((dl, dr)) if d is not None]
     found = sum((dl is not None) + (dr is not None) for dl, dr in raw)
@@ -243,28 +248,33 @@ class Solution:
     time_s: float
 
 
-def solve_ours(pairs: Sequence[Pair], target: Target) -> Solution:
+def solve_ours(pairs: Sequence[Pair], target: Target, repeat: int = 1) -> Solution:
     options = CalibrationOptions(gate=QualityGate(enabled=False))
-    t0 = time.perf_counter()
-    st = calibrate_stereo(list(pairs), target, options=options)
-    elapsed = time.perf_counter() - t0
+    elapsed = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        st = calibrate_stereo(list(pairs), target, options=options)
+        elapsed = min(elapsed, time.perf_counter() - t0)
     return Solution(st.left.camera.K, st.left.camera.D, st.right.camera.K, st.right.camera.D,
                     st.R, st.T, st.rms_px, st.epipolar_px, elapsed)
 
 
-def solve_cv(pairs: Sequence[Pair], target: Target, size: tuple[int, int]) -> Solution:
+def solve_cv(pairs: Sequence[Pair], target: Target, size: tuple[int, int],
+             repeat: int = 1) -> Solution:
     obj = [target.points_for_ids(a.point_ids).astype(np.float32) for a, _ in pairs]
     il = [a.image_points.astype(np.float32).reshape(-1, 1, 2) for a, _ in pairs]
     ir = [b.image_points.astype(np.float32).reshape(-1, 1, 2) for _, b in pairs]
-    t0 = time.perf_counter()
-    _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, size, None, None, flags=CV_FLAGS,
-                                          criteria=CV_CRITERIA)
-    _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, size, None, None, flags=CV_FLAGS,
-                                          criteria=CV_CRITERIA)
-    out = cv2.stereoCalibrate(obj, il, ir, K1, D1, K2, D2, size,
-                              flags=CV_FLAGS | cv2.CALIB_USE_INTRINSIC_GUESS,
-                              criteria=CV_CRITERIA)
-    elapsed = time.perf_counter() - t0
+    elapsed = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, size, None, None, flags=CV_FLAGS,
+                                              criteria=CV_CRITERIA)
+        _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, size, None, None, flags=CV_FLAGS,
+                                              criteria=CV_CRITERIA)
+        out = cv2.stereoCalibrate(obj, il, ir, K1, D1, K2, D2, size,
+                                  flags=CV_FLAGS | cv2.CALIB_USE_INTRINSIC_GUESS,
+                                  criteria=CV_CRITERIA)
+        elapsed = min(elapsed, time.perf_counter() - t0)
     rms, K1, D1, K2, D2, R, T = out[:7]
     return Solution(K1, D1.ravel(), K2, D2.ravel(), R, T.ravel(), float(rms), float("nan"),
                     elapsed)
@@ -326,24 +336,26 @@ def warm_up(frames: Frames, target: Target, pattern: ChessboardPattern) -> None:
         f(left)
 
 
-def bench_bag(frames: Frames) -> dict[str, dict[str, float]]:
-    """All combinations on one bag: {combination: metrics}."""
+def bench_bag(frames: Frames, repeat: int = 1) -> dict[str, dict[str, float]]:
+    """All combinations on one bag: {combination: metrics}; times are best of ``repeat``."""
     target = frames.truth.target()
     pattern = target.faces[0].pattern
     size = frames.truth.left.image_size
     warm_up(frames, target, pattern)
-    ours = run_ours(frames, target)
-    cv = {name: run_cv_recipe(frames, pattern, f) for name, f in finders(pattern).items()}
+    rp = repeat
+    ours = run_ours(frames, target, rp)
+    cv = {name: run_cv_recipe(frames, pattern, f, rp) for name, f in finders(pattern).items()}
     out: dict[str, dict[str, float]] = {}
-    out["ours"] = metrics(solve_ours(ours.pairs, target), ours, frames.truth, size, ours.time_s)
-    out["cv solver on ours"] = metrics(solve_cv(ours.pairs, target, size), ours, frames.truth,
-                                       size, ours.time_s)
+    out["ours"] = metrics(solve_ours(ours.pairs, target, rp), ours, frames.truth, size,
+                          ours.time_s)
+    out["cv solver on ours"] = metrics(solve_cv(ours.pairs, target, size, rp), ours,
+                                       frames.truth, size, ours.time_s)
     for name, det in cv.items():
-        m = metrics(solve_cv(det.pairs, target, size), det, frames.truth, size, det.time_s)
+        m = metrics(solve_cv(det.pairs, target, size, rp), det, frames.truth, size, det.time_s)
         m["relabelled"] = float(det.relabelled)
         m["found"] = float(det.images_found)
         out[f"cv {name}"] = m
-        out[f"ours solver on {name}"] = metrics(solve_ours(det.pairs, target), det,
+        out[f"ours solver on {name}"] = metrics(solve_ours(det.pairs, target, rp), det,
                                                 frames.truth, size, det.time_s)
     out["ours"]["found"] = float(ours.images_found)
     out["ours"]["images"] = float(ours.images)
@@ -453,13 +465,15 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=1.0)
     p.add_argument("--noise", type=float, default=1.5, help="grey levels (synth default)")
     p.add_argument("--blur", type=float, default=0.6, help="px (synth default)")
+    p.add_argument("--repeat", type=int, default=2, help="times are the best of N runs "
+                   "(the machine is shared; results are deterministic)")
     args = p.parse_args()
     bags = args.bag or [bag_for_seed(s, args) for s in range(args.seeds)]
     runs = []
     for bag in bags:
         frames = load_frames(bag)
         t0 = time.perf_counter()
-        r = bench_bag(frames)
+        r = bench_bag(frames, max(1, args.repeat))
         o, c = r["ours"], r["cv classic+sp11"]
         print(f"{bag.name}: {len(frames.images)} frames; ours {o['pairs']:.0f} pairs, "
               f"{o['total_s']:.2f} s, intr sum {o['intrinsics_sum']:.3f} px; cv classic+sp11 "

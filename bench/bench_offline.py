@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python bench/bench_offline.py [--duration 20] [--rate 30] [--workers N]
 [--seed 0] [--baseline-max-views 0] [--baseline-window 11] [--small-solve 60] [--no-skip-run]
-[--with-report]``
+[--repeat 1] [--with-report]``
 
 Renders (or reuses: cached in ``bench/_data/`` by its arguments) a stereo chessboard bag
 with ``calib-ros synth calibration --sequence good`` (smooth motion across the view,
@@ -172,6 +172,15 @@ def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict
     return result
 
 
+def best_of(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict[str, Any]:
+    """The fastest of ``args.repeat`` calibrate runs (results are deterministic)."""
+    runs = [run_calibrate(bag, args, no_skip=no_skip) for _ in range(max(1, args.repeat))]
+    walls = ", ".join(f"{r['_wall_s']:.1f}" for r in runs)
+    best = min(runs, key=lambda r: r["_wall_s"])
+    best["_walls"] = walls
+    return best
+
+
 def ours_metrics(res: dict[str, Any], duration_s: float) -> dict[str, float]:
     te = res["truth_errors"]
     m: dict[str, float] = {}
@@ -310,6 +319,8 @@ def main() -> int:
                    help="also solve the baseline on N evenly spaced pairs (0: off)")
     p.add_argument("--no-skip-run", action="store_true",
                    help="also run calibrate --no-skip (detector on every frame)")
+    p.add_argument("--repeat", type=int, default=1, help="run calibrate N times, report the "
+                   "fastest (the machine is shared); the baseline runs once")
     p.add_argument("--with-report", action="store_true",
                    help="let calibrate write its HTML report (default --no-report)")
     args = p.parse_args()
@@ -319,13 +330,13 @@ def main() -> int:
     truth = read_truth(bag / "truth.yaml")
 
     print("calib-ros calibrate --bag ...", file=sys.stderr)
-    res = run_calibrate(bag, args, no_skip=False)
+    res = best_of(bag, args, no_skip=False)
     cols = [("calibrate --bag", ours_metrics(res, duration_s))]
     t = res["timing_s"]
     extra = [f"calibrate's own split: detect (open, decode, detect, select) {t['detect']:.2f} s,"
              f" solve {t['solve']:.2f} s, write {t['write']:.2f} s, total {t['total']:.2f} s "
              f"in-process (+{res['_wall_s'] - t['total']:.2f} s interpreter start and imports);"
-             f" CPU {res['_cpu_s']:.1f} s over the tree",
+             f" CPU {res['_cpu_s']:.1f} s over the tree; wall of each run {res['_walls']} s",
              f"calibrate memory: peak RSS {res['_maxrss_mb']:.0f} MB (largest process), "
              f"{res['_tree_rss_mb']:.0f} MB summed over its process tree (sampled)",
              "calibrate stats: " + ", ".join(f"{k} {v}" for k, v in res["stats"].items())]
@@ -333,7 +344,7 @@ def main() -> int:
         extra.append(f"calibrate exit code 2, its quality gate refused: {res.get('error')}")
     if args.no_skip_run:
         print("calib-ros calibrate --bag ... --no-skip", file=sys.stderr)
-        res2 = run_calibrate(bag, args, no_skip=True)
+        res2 = best_of(bag, args, no_skip=True)
         cols.append(("calibrate --no-skip", ours_metrics(res2, duration_s)))
         t2 = res2["timing_s"]
         extra.append(f"--no-skip split: detect {t2['detect']:.2f} s, solve {t2['solve']:.2f} s;"
