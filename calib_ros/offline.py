@@ -19,12 +19,14 @@ import itertools
 import logging
 import multiprocessing as mp
 import os
+import sys
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -57,6 +59,8 @@ class OfflineOptions:
             processed pair by less than ``similar_gray_levels``...
         similar_gray_levels: ...mean absolute difference, grey levels.
         max_skip_s: ...but never skip for longer than this.
+        min_interval_s: run the detector at most once per this interval of stamps (30 Hz
+            neighbours hold the same pose; 0 examines every pair).
         max_views: views used by the solve, chosen for coverage and tilt diversity.
         min_sharpness, max_motion_px: the selector's blur and motion thresholds.
     """
@@ -70,6 +74,7 @@ class OfflineOptions:
     skip_similar: bool = True
     similar_gray_levels: float = 1.5
     max_skip_s: float = 0.5
+    min_interval_s: float = 0.2
     max_views: int = 60
     min_sharpness: float = 0.1
     max_motion_px: float = 2.0
@@ -112,6 +117,7 @@ class _Job:
     skip_similar: bool
     similar_gray_levels: float
     max_skip_ns: int
+    min_interval_ns: int
     want_sample: bool
 
 
@@ -120,7 +126,8 @@ class _PairResult:
     stamp_ns: int
     left: Detection | None
     right: Detection | None
-    skipped: bool
+    skipped: str | None  # None: examined; "interval" or "similar": detector not run
+    previous: Detection | None = None  # left corners tracked into the preceding frame
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,14 +151,20 @@ def _process_segment(job: _Job) -> _SegmentResult:
     last_stamp = -(1 << 62)
     sample = None
 
+    prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
+
     def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
-        nonlocal last_thumb, last_stamp, sample
+        nonlocal last_thumb, last_stamp, sample, prev
+        before, prev = prev, (stamp_ns, left)
+        if stamp_ns - last_stamp < job.min_interval_ns:
+            results.append(_PairResult(stamp_ns, None, None, "interval"))
+            return
         thumb = thumbnail(left)
         if (job.skip_similar and last_thumb is not None
                 and stamp_ns - last_stamp < job.max_skip_ns
                 and similar_to_previous(thumb, last_thumb,
                                         max_mean_abs_diff=job.similar_gray_levels)):
-            results.append(_PairResult(stamp_ns, None, None, True))
+            results.append(_PairResult(stamp_ns, None, None, "similar"))
             return
         last_thumb, last_stamp = thumb, stamp_ns
         dl = detect(left, target, options=job.detector, stamp_ns=stamp_ns)
@@ -161,7 +174,8 @@ def _process_segment(job: _Job) -> _SegmentResult:
         both = dl is not None and (right is None or dr is not None)
         if job.want_sample and sample is None and both:
             sample = (left.copy(), None if right is None else right.copy())
-        results.append(_PairResult(stamp_ns, dl, dr, False))
+        moved = _track_back(left, before, dl) if dl is not None else None
+        results.append(_PairResult(stamp_ns, dl, dr, None, moved))
 
     for raw in iter_raw(job.path, topics, start_ns=job.start_ns, stop_ns=job.stop_ns):
         img = decode_image(raw.data, raw.msgtype)
@@ -180,6 +194,26 @@ def _process_segment(job: _Job) -> _SegmentResult:
     return _SegmentResult(tuple(results), dict(frames),
                           {t: tuple(sorted(s)) for t, s in sizes.items()},
                           st.unmatched_left + st.unmatched_right, sample)
+
+
+def _track_back(gray: NDArray[np.uint8], before: tuple[int, NDArray[np.uint8]] | None,
+                det: Detection) -> Detection | None:
+    """The detection's corners followed into the preceding frame (pyramidal Lucas-Kanade).
+
+    A cheap stand-in for detecting the neighbour: the selector's motion test compares
+    the two (board moving fast = motion blur and stereo de-synchronization).
+    """
+    if before is None or before[1].shape != gray.shape:
+        return None
+    pts = det.image_points.astype(np.float32).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
+    back, status, _ = cv2.calcOpticalFlowPyrLK(gray, before[1], pts, None, winSize=(15, 15),
+                                               maxLevel=3, criteria=crit)
+    ok = status.ravel() == 1
+    if ok.sum() < 4:
+        return None
+    return Detection(back.reshape(-1, 2)[ok].astype(float), det.point_ids[ok], det.image_size,
+                     stamp_ns=before[0])
 
 
 def _segments(start_ns: int, end_ns: int, segment_ns: int) -> list[tuple[int, int]]:
@@ -204,8 +238,10 @@ def _run_jobs(jobs: Sequence[_Job], workers: int) -> Iterator[_SegmentResult]:
         for job in jobs:
             yield _process_segment(job)
         return
-    # "spawn" avoids forking a process that may hold rclpy/DDS threads.
-    ctx = mp.get_context("spawn")
+    # Fork starts workers in milliseconds with everything imported; "spawn" when this
+    # process may hold rclpy/DDS threads (forking those is unsafe) or on other platforms.
+    method = "fork" if (sys.platform == "linux" and "rclpy" not in sys.modules) else "spawn"
+    ctx = mp.get_context(method)
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         yield from pool.map(_process_segment, jobs)
 
@@ -241,7 +277,8 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     workers = options.workers or min(os.cpu_count() or 1, len(segs))
     jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
                  options.detector, options.skip_similar, options.similar_gray_levels,
-                 int(options.max_skip_s * 1e9), k == len(segs) // 2)
+                 int(options.max_skip_s * 1e9), int(options.min_interval_s * 1e9),
+                 k == len(segs) // 2)
             for k, (a, b) in enumerate(segs)]
     stereo = options.right_topic is not None
     selector = ViewSelector(target, stereo=stereo, max_views=options.max_views,
@@ -250,7 +287,6 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     stats: Counter[str] = Counter()
     sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in topics}
     sample = None
-    previous: Detection | None = None
     for seg in _run_jobs(jobs, workers):
         stats["frames"] += sum(seg.frames.values())
         stats["unmatched_frames"] += seg.unmatched
@@ -264,13 +300,11 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         for r in seg.results:
             stats["pairs"] += 1
             if r.skipped:
-                stats["skipped_similar"] += 1
-                previous = None  # the neighbour was not detected: no motion test
+                stats[f"skipped_{r.skipped}"] += 1
                 continue
             stats["detected"] += 1
             stats["boards_found"] += int(r.left is not None and (not stereo or r.right is not None))
-            selector.offer(r.left, r.right, previous=previous)
-            previous = r.left
+            selector.offer(r.left, r.right, previous=r.previous)
         if progress is not None:
             progress({"frames": stats["frames"], "boards": stats["boards_found"],
                       "kept": selector.n_kept, "segments": 1})

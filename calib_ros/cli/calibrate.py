@@ -449,7 +449,7 @@ def _run(args: argparse.Namespace) -> int:
             out["camera"] = _camera_json(result)
         out.update({"views_used": len(views.pairs),
                     "views_rejected": {k: v for k, v in views.stats.items()
-                                       if k.startswith("dropped_") or k == "skipped_similar"},
+                                       if k.startswith(("dropped_", "skipped_"))},
                     "stats": views.stats, "measures": measures, "timing_s": timing,
                     "written": written})
         if errors is not None:

@@ -304,18 +304,29 @@ def _canonical_grid(gray: NDArray[np.uint8], grid: FloatArray) -> FloatArray:
 
 
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
-                     options: DetectorOptions) -> tuple[FloatArray, bool] | None:
-    """Run the OpenCV detector(s); returns ((N, 2) corners, already_subpixel) or None."""
+                     options: DetectorOptions, *, scale: float = 1.0,
+                     methods: tuple[str, ...] | None = None) -> tuple[FloatArray, bool] | None:
+    """Run the OpenCV detector(s) on ``gray`` downscaled by ``scale``.
+
+    Returns ((N, 2) corners in full-resolution pixels, already_subpixel) or None.
+    """
     size = (pattern.cols, pattern.rows)
     flags = _cv_flags(options)
-    if options.method in ("classic", "auto"):
-        found, corners = cv2.findChessboardCorners(gray, size, flags=flags.classic)
+    search = gray
+    if scale < 1.0:
+        search = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    wanted = methods if methods is not None else {
+        "classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[options.method]
+    for method in wanted:
+        if method == "classic":
+            found, corners = cv2.findChessboardCorners(search, size, flags=flags.classic)
+        else:
+            found, corners = cv2.findChessboardCornersSB(search, size, flags=flags.sb)
         if found and corners is not None:
-            return np.asarray(corners, float).reshape(-1, 2), False
-    if options.method in ("sb", "auto"):
-        found, corners = cv2.findChessboardCornersSB(gray, size, flags=flags.sb)
-        if found and corners is not None:
-            return np.asarray(corners, float).reshape(-1, 2), True
+            pts = np.asarray(corners, float).reshape(-1, 2)
+            if scale < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
+                return (pts + 0.5) / scale - 0.5, False
+            return pts, method == "sb"
     return None
 
 
@@ -329,16 +340,16 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
             "cols != rows and cols + rows odd (e.g. 9 x 6)"
         )
     s = options.coarse_scale
-    search = gray
     if s < 1.0:
-        search = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-    found = _find_chessboard(search, pattern, options)
-    if found is not None and s < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
-        corners, _ = found
-        found = ((corners + 0.5) / s - 0.5, False)
-    elif found is None and s < 1.0:
-        # Small boards (squares of a few px after downscaling) are only found at full
-        # resolution: the coarse search is a speed-up, never a loss of views.
+        # Cheapest first: the classic detector on the downscaled image (about 1 ms at
+        # 320 x 240), then at full resolution (small boards: squares of a few px after
+        # downscaling), then the slower sector-based detector: the coarse search is a
+        # speed-up, never a loss of views.
+        classic = ("classic",) if options.method in ("classic", "auto") else ()
+        found = _find_chessboard(gray, pattern, options, scale=s, methods=classic)
+        if found is None:
+            found = _find_chessboard(gray, pattern, options)
+    else:
         found = _find_chessboard(gray, pattern, options)
     if found is None:
         return None
