@@ -17,5 +17,7 @@ synth --out "$here/stereo_chessboard" --board chessboard --sequence good --frame
 synth --out "$here/stereo_charuco" --board charuco --sequence good --frames 36 --seed 2
 synth --out "$here/fronto_chessboard" --board chessboard --sequence fronto --frames 16 --seed 3
 synth --out "$here/corner_chessboard" --board chessboard --sequence corner --frames 16 --seed 4
+"$py" -m calib_ros synth tracking --out "$here/tracking_aruco" --frames 30 --noise 0.5 --seed 7 \
+    --force --no-progress
 du -sh "$here"/stereo_chessboard "$here"/stereo_charuco "$here"/fronto_chessboard \
-    "$here"/corner_chessboard
+    "$here"/corner_chessboard "$here"/tracking_aruco
