@@ -35,6 +35,7 @@ vertex found by calibration). Every result states its ``frame_id``.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +78,8 @@ DEFAULT_FRAME_ID = "left_camera_optical_frame"
 #: Online pixel-noise estimate: weight of the initial value and memory, in points.
 _NOISE_PRIOR = 4.0
 _NOISE_MEMORY = 400.0
+#: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
+_STAMP_MEMORY = 1024
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -224,7 +227,8 @@ class BodyResult:
         rms_m: RMS of the fit residuals (m), 0 when lost.
         chi2: the fit's chi-square (Mahalanobis, over the inliers), 0 when lost.
         kinematics: velocities and accelerations (world frame) or None; in centered mode
-            they are for ``kinematics.stamp_ns`` (window_s / 2 earlier than the frame).
+            they are for ``kinematics.stamp_ns``: the newest earlier frame at least
+            window_s / 2 before this one (an image stamp, not an interpolated time).
         kinematics_reason: why ``kinematics`` is None ("" otherwise).
     """
 
@@ -387,6 +391,7 @@ class Tracker:
         self._sigma2_weight = _NOISE_PRIOR
         self._estimators = [KinematicsEstimator(window_s=o.window_s, degree=o.degree,
                                                 mode=o.mode) for _ in self.bodies]
+        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
         self._chi2_limit: dict[int, float] = {}
 
     # ------------------------------------------------------------------ public
@@ -405,6 +410,7 @@ class Tracker:
         """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
         for e in self._estimators:
             e.clear()
+        self._frame_stamps.clear()
 
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic]) -> FrameResult:
@@ -459,6 +465,9 @@ class Tracker:
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = time.perf_counter()
+        if self._frame_stamps and int(stamp_ns) < self._frame_stamps[-1]:
+            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
+        self._frame_stamps.append(int(stamp_ns))
         for k, r in fits:
             results.append(self._kinematics(k, r, int(stamp_ns)))
         t5 = time.perf_counter()
@@ -622,11 +631,27 @@ class Tracker:
                 est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
         elif self.options.mode == "causal":
             return _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
+        query = self._query_stamp(stamp_ns)
+        if query is None:
+            return _with_kinematics(r, None, f"centered: no frame {self.options.window_s / 2:g} "
+                                    "s old yet")
         try:
-            kin = est.estimate(stamp_ns if self.options.mode == "causal" else None)
+            kin = est.estimate(query)
         except NotEnoughSamplesError as err:
             return _with_kinematics(r, None, str(err))
         return _with_kinematics(r, kin, "")
+
+
+    def _query_stamp(self, stamp_ns: int) -> int | None:
+        """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
+        least window_s / 2 older (centered), so every estimate is stamped with an image time."""
+        if self.options.mode == "causal":
+            return stamp_ns
+        limit = stamp_ns - int(5e8 * self.options.window_s)
+        for s in reversed(self._frame_stamps):
+            if s <= limit:
+                return s
+        return None
 
 
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
