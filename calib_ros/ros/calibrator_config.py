@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
@@ -20,6 +21,8 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.targets import BOARD_TYPES
 
 MODELS = ("plumb_bob", "rational_polynomial")
+
+C = TypeVar("C")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -195,20 +198,30 @@ def _coerce(name: str, default: Any, value: Any) -> Any:
                      f"it must be a {kind.__name__} (default {default!r})")
 
 
+def declare_fields(node: Node, config_type: type[C], descriptions: Mapping[str, str]) -> C:
+    """Declare every field of the frozen dataclass ``config_type`` as a read-only parameter
+    of the same name (default = the field's default) and build the config from the values.
+
+    Raises:
+        InputError: a value of the wrong type, or the dataclass's own validation.
+    """
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(config_type):  # type: ignore[arg-type]
+        default = f.default
+        descriptor = ParameterDescriptor(description=descriptions.get(f.name, f.name),
+                                         read_only=True, dynamic_typing=True)
+        param = node.declare_parameter(f.name, default, descriptor)
+        values[f.name] = _coerce(f.name, default, param.value)
+    return config_type(**values)
+
+
 def declare_config(node: Node) -> CalibratorConfig:
     """Declare every :class:`CalibratorConfig` field as a read-only parameter and read it.
 
     Raises:
         InputError: a value of the wrong type or out of range (all problems in one message).
     """
-    values: dict[str, Any] = {}
-    for f in dataclasses.fields(CalibratorConfig):
-        default = f.default
-        descriptor = ParameterDescriptor(description=_DESCRIPTIONS.get(f.name, f.name),
-                                         read_only=True, dynamic_typing=True)
-        param = node.declare_parameter(f.name, default, descriptor)
-        values[f.name] = _coerce(f.name, default, param.value)
-    return CalibratorConfig(**values)
+    return declare_fields(node, CalibratorConfig, _DESCRIPTIONS)
 
 
-__all__ = ["MODELS", "CalibratorConfig", "declare_config"]
+__all__ = ["MODELS", "CalibratorConfig", "declare_config", "declare_fields"]
