@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +35,24 @@ IntArray = NDArray[np.int64]
 START_NS = 1_700_000_000_000_000_000
 LEFT_TOPIC = "/stereo/left/image_raw"
 RIGHT_TOPIC = "/stereo/right/image_raw"
+
+
+def stereo_records(scene: CalibrationScene | Any) -> Iterator[ImageRecord]:
+    """Bag records of a stereo scene in log-time order (left then right of each frame).
+
+    ``scene`` has ``len``, ``render_frame(i) -> (left, right)``, ``left_stamps_ns``,
+    ``right_stamps_ns``, ``rig`` (frame ids), ``topics`` and ``options.encoding``; frames
+    are rendered lazily, one at a time.
+    """
+    enc = scene.options.encoding
+    for i in range(len(scene)):
+        left, right = scene.render_frame(i)
+        pair = [ImageRecord(scene.topics["left"], int(scene.left_stamps_ns[i]),
+                            scene.rig.left_frame_id, left, enc),
+                ImageRecord(scene.topics["right"], int(scene.right_stamps_ns[i]),
+                            scene.rig.right_frame_id, right, enc)]
+        pair.sort(key=lambda r: r.stamp_ns)
+        yield from pair
 
 
 def frame_rng(seed: int, index: int, camera: int) -> np.random.Generator:
@@ -129,15 +148,7 @@ class CalibrationScene:
 
     def records(self) -> Iterator[ImageRecord]:
         """Bag records in log-time order (left then right of each frame), rendered lazily."""
-        enc = self.options.encoding
-        for i in range(len(self)):
-            left, right = self.render_frame(i)
-            pair = [ImageRecord(self.topics["left"], int(self.left_stamps_ns[i]),
-                                self.rig.left_frame_id, left, enc),
-                    ImageRecord(self.topics["right"], int(self.right_stamps_ns[i]),
-                                self.rig.right_frame_id, right, enc)]
-            pair.sort(key=lambda r: r.stamp_ns)
-            yield from pair
+        return stereo_records(self)
 
 
 def scene_from_truth(truth: Truth) -> CalibrationScene:
@@ -184,5 +195,6 @@ __all__ = [
     "frame_rng",
     "frame_stamps",
     "scene_from_truth",
+    "stereo_records",
     "trihedral",
 ]

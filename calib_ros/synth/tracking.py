@@ -40,7 +40,13 @@ from calib_ros.core.targets import Face, Target, aruco_dictionary
 from calib_ros.io.bags import ImageRecord
 from calib_ros.synth.render import RenderOptions, render_view
 from calib_ros.synth.rig import StereoRig
-from calib_ros.synth.scenes import LEFT_TOPIC, RIGHT_TOPIC, frame_rng, frame_stamps
+from calib_ros.synth.scenes import (
+    LEFT_TOPIC,
+    RIGHT_TOPIC,
+    frame_rng,
+    frame_stamps,
+    stereo_records,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -377,15 +383,7 @@ class TrackingScene:
 
     def records(self) -> Iterator[ImageRecord]:
         """Bag records in log-time order (left then right of each frame), rendered lazily."""
-        enc = self.options.encoding
-        for i in range(len(self)):
-            left, right = self.render_frame(i)
-            pair = [ImageRecord(self.topics["left"], int(self.left_stamps_ns[i]),
-                                self.rig.left_frame_id, left, enc),
-                    ImageRecord(self.topics["right"], int(self.right_stamps_ns[i]),
-                                self.rig.right_frame_id, right, enc)]
-            pair.sort(key=lambda r: r.stamp_ns)
-            yield from pair
+        return stereo_records(self)
 
     def truth_mapping(self) -> dict[str, Any]:
         """The truth.yaml content (see :func:`tracking_truth_from_mapping`)."""
