@@ -8,11 +8,14 @@ Renders (or reuses: cached in ``bench/_data/`` by its arguments) a stereo chessb
 with ``calib-ros synth calibration --sequence good`` (smooth motion across the view,
 640 x 480 mono8, ``duration * rate`` frames), then in one run:
 
-1. ``calib-ros calibrate --bag BAG --out TMP --json --compare-truth --no-report
-   --no-progress [--workers N]`` as a user runs it: a subprocess, wall clock from spawn
-   to exit (interpreter start and imports included), the JSON's own timing split, its
-   errors against truth.yaml (exit code 2, a quality-gate refusal, still carries the
-   result and is reported as such), and its memory: peak RSS of the largest single process of
+1. ``calib-ros calibrate --bag BAG --out TMP --json --no-report --no-progress --board
+   chessboard --cols 9 --rows 6 --square 0.03 [--workers N]`` as a user runs it: a
+   subprocess on the bag's files without truth.yaml (symlinks; calibrate would otherwise
+   parse the multi-MB truth.yaml for the board, and again for --compare-truth: the time
+   is printed), wall clock from spawn to exit (interpreter start and imports included),
+   the JSON's own timing split, its result's errors against truth.yaml computed here
+   (exit code 2, a quality-gate refusal, still carries the result and is reported as
+   such), and its memory: peak RSS of the largest single process of
    its tree (``os.wait4`` rusage; the detection workers are reaped by it and count) and
    the peak sum over the tree, sampled from /proc every 20 ms.
 2. Optionally (``--no-skip-run``) the same with ``--no-skip`` (the detector on every
@@ -136,11 +139,24 @@ class TreeRssSampler(threading.Thread):
 # ----------------------------------------------------------------------------- ours
 
 
+def user_bag(bag: Path, tmp: Path) -> Path:
+    """The bag as a user has it: the same files (symlinked) without truth.yaml."""
+    out = tmp / bag.name
+    out.mkdir()
+    for f in bag.iterdir():
+        if f.name != "truth.yaml":
+            (out / f.name).symlink_to(f.resolve())
+    return out
+
+
 def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict[str, Any]:
     """``calib-ros calibrate --bag`` in a subprocess: JSON, wall time, memory."""
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "calib_ros", "calibrate", "--bag", str(bag), "--out",
-               str(Path(tmp) / "out"), "--json", "--compare-truth", "--no-progress"]
+        board = read_truth_board(bag)
+        cmd = [sys.executable, "-m", "calib_ros", "calibrate", "--bag",
+               str(user_bag(bag, Path(tmp))), "--out", str(Path(tmp) / "out"), "--json",
+               "--no-progress", "--board", str(board["type"]), "--cols", str(board["cols"]),
+               "--rows", str(board["rows"]), "--square", str(board["square"])]
         if not args.with_report:
             cmd.append("--no-report")
         if args.workers:
@@ -181,15 +197,28 @@ def best_of(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict[str, 
     return best
 
 
-def ours_metrics(res: dict[str, Any], duration_s: float) -> dict[str, float]:
-    te = res["truth_errors"]
+_BOARDS: dict[Path, dict[str, Any]] = {}
+
+
+def read_truth_board(bag: Path) -> dict[str, Any]:
+    if bag not in _BOARDS:
+        _BOARDS[bag] = read_truth(bag / "truth.yaml").board
+    return _BOARDS[bag]
+
+
+def ours_metrics(res: dict[str, Any], truth: Truth, duration_s: float) -> dict[str, float]:
+    """Errors of calibrate's JSON result against the truth (computed here, as for OpenCV)."""
     m: dict[str, float] = {}
-    for side, key in (("L", "left"), ("R", "right")):
-        for n in CAMERA_KEYS:
-            m[f"{side} {n}"] = abs(te[key][n]["error"])
+    for side, key, cam in (("L", "left", truth.left), ("R", "right", truth.right)):
+        K = np.asarray(res[key]["K"], float).reshape(3, 3)
+        for n, est, tv in (("fx", K[0, 0], cam.fx), ("fy", K[1, 1], cam.fy),
+                           ("cx", K[0, 2], cam.cx), ("cy", K[1, 2], cam.cy)):
+            m[f"{side} {n}"] = abs(float(est) - float(tv))
     m["intrinsics_sum"] = sum(m[f"{s} {n}"] for s in "LR" for n in CAMERA_KEYS)
-    m["baseline_mm"] = 1000 * abs(te["baseline"]["error"])
-    m["rotation_deg"] = te["rotation_error_deg"]
+    R = np.asarray(res["stereo"]["R"], float).reshape(3, 3)
+    T = np.asarray(res["stereo"]["T"], float)
+    m["baseline_mm"] = 1000 * abs(float(np.linalg.norm(T)) - truth.baseline)
+    m["rotation_deg"] = float(np.degrees(rotation_angle(R @ truth.R.T)))
     m["rms_px"] = res["stereo"]["rms_px"]
     m["epipolar_px"] = res["stereo"]["epipolar_px"]
     st = res["stats"]
@@ -327,11 +356,13 @@ def main() -> int:
     bag = bag_path(args)
     info = open_bag(bag)
     duration_s = info.duration_ns / 1e9
+    t0 = time.perf_counter()
     truth = read_truth(bag / "truth.yaml")
+    t_truth = time.perf_counter() - t0
 
     print("calib-ros calibrate --bag ...", file=sys.stderr)
     res = best_of(bag, args, no_skip=False)
-    cols = [("calibrate --bag", ours_metrics(res, duration_s))]
+    cols = [("calibrate --bag", ours_metrics(res, truth, duration_s))]
     t = res["timing_s"]
     extra = [f"calibrate's own split: detect (open, decode, detect, select) {t['detect']:.2f} s,"
              f" solve {t['solve']:.2f} s, write {t['write']:.2f} s, total {t['total']:.2f} s "
@@ -345,8 +376,14 @@ def main() -> int:
     if args.no_skip_run:
         print("calib-ros calibrate --bag ... --no-skip", file=sys.stderr)
         res2 = best_of(bag, args, no_skip=True)
-        cols.append(("calibrate --no-skip", ours_metrics(res2, duration_s)))
+        cols.append(("calibrate --no-skip", ours_metrics(res2, truth, duration_s)))
         t2 = res2["timing_s"]
+        st2 = res2["stats"]
+        if st2.get("detected", 0) < st2.get("pairs", 0):
+            extra.append(f"note: --no-skip still left {st2['pairs'] - st2['detected']} of "
+                         f"{st2['pairs']} pairs undetected ("
+                         + ", ".join(f"{k} {v}" for k, v in st2.items()
+                                     if k.startswith("skipped_")) + ")")
         extra.append(f"--no-skip split: detect {t2['detect']:.2f} s, solve {t2['solve']:.2f} s;"
                      f" peak RSS {res2['_maxrss_mb']:.0f} MB, tree {res2['_tree_rss_mb']:.0f} MB")
     print("baseline: read_stereo + findChessboardCorners on every image + stereoCalibrate",
@@ -368,6 +405,10 @@ def main() -> int:
     extra.append(f"ours epipolar: the engine's own (Newton undistortion, inliers); baseline's: "
                  f"stereoRectify + undistortPoints (ROS way). OpenCV {cv2.__version__}, "
                  f"{cv2.getNumThreads()} threads; wall times on a shared 2-core machine")
+    extra.append(f"calibrate ran on the bag's files without truth.yaml (as a user's bag), "
+                 f"board given on the command line; parsing this truth.yaml takes "
+                 f"{t_truth:.2f} s, which calibrate pays once when truth.yaml sits in the bag "
+                 f"folder and once more with --compare-truth")
     rtf = cols[0][1]["rtf"]
     acc_ok = cols[0][1]["intrinsics_sum"] <= base["intrinsics_sum"]
     extra.append(f"target (issue 4): >= 20x real time end to end: {rtf:.1f}x -> "
