@@ -217,7 +217,7 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
             else:
                 break  # no decrease along the Gauss-Newton direction: at the minimum
             R, t, f = R_new, t_new, f_new
-            if step2 < 1e-12:
+            if step2 < 1e-8:  # a step of 1e-4 standard deviations: converged
                 break
         else:
             if strict and step2 > 1e-2:
