@@ -42,6 +42,7 @@ The mapping form (``bodies_from_mapping``) is what ``config/bodies.yaml`` holds:
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +62,8 @@ POINT_MODES = ("corners", "center")
 POLARITIES = ("bright", "dark")
 #: Smallest ratio of the 2nd to the 1st singular value of a body's centred model points.
 MIN_SPREAD_RATIO = 1e-3
+#: Allowed body names (file name and ROS topic token).
+_BODY_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
 def marker_corners(size_m: float) -> FloatArray:
@@ -266,6 +269,11 @@ def body_from_mapping(d: object, *, where: str = "body") -> Body:
     if not isinstance(d, Mapping):
         raise InputError(f"{where} must be a mapping with name, kind and markers, got {d!r}")
     name = str(_need(d, "name", where))
+    # The name becomes a file name (track --csv DIR/<name>.csv) and a ROS topic token
+    # (/tracker/<name>/pose): letters, digits and '_' only, so it can never leave DIR.
+    if not _BODY_NAME.fullmatch(name):
+        raise InputError(f"{where}: body name {name!r} is not allowed; use letters, digits and "
+                         "'_' (starting with a letter or '_'), e.g. 'pendulum_1'")
     where = f"{where} ({name})"
     kind = str(_need(d, "kind", where))
     known = {"name", "kind", "markers", "origin_offset", "dictionary", "marker_size", "points",

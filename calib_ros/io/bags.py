@@ -6,28 +6,44 @@ processes that only receive raw CDR bytes (:func:`iter_raw`). Every failure of
 the bag libraries, including those on corrupt data, becomes one
 :class:`~calib_ros.core.errors.BagError` naming the file and the remedy.
 
-Writing uses rosbags' ``Writer(version=9, storage_plugin=MCAP)`` with zstd chunk
-compression, inside :func:`~calib_ros.io.atomic.atomic_directory`, so a failure
-never leaves a half bag. Note: rosbags writes MCAP CRCs as 0, so a flipped byte
-in a file written here reads back as wrong data with no error (ROS_FACTS.md); a
-later hardening step may switch to the mcap library's writer, which computes them.
+Hostile or broken files: before a bag is read, the chunk index of each MCAP file
+is checked (no chunk may claim more than :data:`MAX_CHUNK_BYTES` uncompressed, or
+lie outside the file), and chunk decompression is bounded by the size the chunk
+declares, so a decompression bomb is refused before anything large is allocated.
+A chunk whose CRC does not match (a flipped byte) is reported with its offset.
+
+Writing uses rosbags' ``Writer(version=9)`` for the rosbag2 folder layout and its
+metadata.yaml, with the MCAP storage file written by the mcap library's writer
+(:class:`_CrcMcapStorage`) so that chunk CRCs and the data-section CRC are real
+(rosbags writes them as 0). Everything is built inside
+:func:`~calib_ros.io.atomic.atomic_directory`, so a failure never leaves a half bag.
 """
 
 from __future__ import annotations
 
+import io
 import itertools
 import os
+import struct
+import zlib
 from collections.abc import Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import lz4.frame
 import numpy as np
+import zstandard
+from mcap.reader import SeekingReader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapLibWriter
 from numpy.typing import NDArray
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+from rosbags.rosbag2 import storage_mcap as _rosbags_mcap
 from rosbags.typesys import Stores, get_typestore
 
+from calib_ros import __version__
 from calib_ros.core.errors import BagError, CalibError, ImageFormatError
 from calib_ros.io.atomic import atomic_directory
 from calib_ros.io.images import (
@@ -45,6 +61,256 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
+
+
+#: Largest uncompressed MCAP chunk accepted, bytes. A chunk holds at least one message;
+#: the largest images of a lab (4K, 16-bit colour: 50 MB) fit many times over.
+MAX_CHUNK_BYTES = 512 * 2**20
+
+
+# ----------------------------------------------------------------------------- hardening
+
+
+def _bomb(declared: int) -> BagError:
+    return BagError(f"an MCAP chunk claims {declared} bytes uncompressed (limit "
+                    f"{MAX_CHUNK_BYTES}); the file is corrupt or hostile (decompression bomb); "
+                    "re-record or re-copy it")
+
+
+def _bounded(read: Any, declared: int) -> bytes:
+    """Read at most ``declared + 1`` decompressed bytes: more means the chunk lies."""
+    if declared < 0 or declared > MAX_CHUNK_BYTES:
+        raise _bomb(declared)
+    out = read(declared + 1)
+    if len(out) > declared:
+        raise BagError(f"an MCAP chunk decompresses to more than the {declared} bytes it "
+                       "declares; the file is corrupt or hostile; re-record or re-copy it")
+    return out
+
+
+def _zstd_bounded(data: bytes, declared: int) -> bytes:
+    # zstandard.decompress() would allocate what the frame header claims; a stream
+    # reader with an explicit read size allocates at most what we ask for.
+    reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data), read_across_frames=True)
+    return _bounded(lambda n: reader.read(n), declared)
+
+
+def _lz4_bounded(data: bytes, declared: int) -> bytes:
+    dec = lz4.frame.LZ4FrameDecompressor()
+    return _bounded(lambda n: dec.decompress(data, max_length=n), declared)
+
+
+def _plain_bounded(data: bytes, declared: int) -> bytes:
+    if declared < 0 or declared > MAX_CHUNK_BYTES:
+        raise _bomb(declared)
+    return data
+
+
+# rosbags decompresses MCAP chunks through this table with the size each chunk declares
+# (rosbags.rosbag2.storage_mcap.decompress); its own entries are unbounded.
+_rosbags_mcap.DECOMPRESSORS.update({"": _plain_bounded, "zstd": _zstd_bounded,
+                                    "lz4": _lz4_bounded})
+_DECOMPRESS = {"": _plain_bounded, "zstd": _zstd_bounded, "lz4": _lz4_bounded}
+
+
+def _mcap_summary(file: Path) -> Any:
+    """The summary section of an MCAP file, or None when the mcap library cannot read it."""
+    try:
+        with file.open("rb") as fh:
+            return SeekingReader(fh, record_size_limit=MAX_CHUNK_BYTES).get_summary()
+    except Exception:  # unreadable summaries are left to rosbags, which reports them clearly
+        return None
+
+
+def _check_chunk_index(file: Path) -> None:
+    """Refuse chunks that claim sizes beyond :data:`MAX_CHUNK_BYTES` or outside the file."""
+    summary = _mcap_summary(file)
+    if summary is None:
+        return
+    size = file.stat().st_size
+    for ci in summary.chunk_indexes:
+        if ci.uncompressed_size > MAX_CHUNK_BYTES:
+            raise BagError(f"bag {file}: the chunk at offset {ci.chunk_start_offset} claims "
+                           f"{ci.uncompressed_size} bytes uncompressed (limit "
+                           f"{MAX_CHUNK_BYTES}); the file is corrupt or hostile "
+                           "(decompression bomb); re-record or re-copy it")
+        if ci.chunk_start_offset + ci.chunk_length > size or ci.compressed_size > ci.chunk_length:
+            raise BagError(f"bag {file}: the chunk at offset {ci.chunk_start_offset} extends "
+                           f"past the end of the file ({size} bytes); the file is truncated or "
+                           "corrupt (re-record or re-copy it)")
+
+
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+
+
+def _read_chunk(fh: Any, offset: int, length: int) -> tuple[int, int, bytes] | None:
+    """(declared size, crc, uncompressed records) of the chunk record at ``offset``."""
+    fh.seek(offset)
+    head = fh.read(_CHUNK_HEAD.size)
+    if len(head) < _CHUNK_HEAD.size:
+        return None
+    op, _rec_len, _t0, _t1, declared, crc = _CHUNK_HEAD.unpack(head)
+    if op != 0x06:
+        return None
+    (n,) = struct.unpack("<I", fh.read(4))
+    compression = fh.read(min(n, 64)).decode("ascii", "replace")
+    (csize,) = struct.unpack("<Q", fh.read(8))
+    if csize > length:
+        return None
+    data = fh.read(csize)
+    return declared, crc, _DECOMPRESS.get(compression, _plain_bounded)(data, declared)
+
+
+def find_corrupt_chunk(file: Path | str) -> int | None:
+    """Offset of the first MCAP chunk whose data fail to decompress or mismatch their CRC.
+
+    Chunks with CRC 0 (rosbags-written files) are checked for decompression only.
+
+    Args:
+        file: an .mcap file with a chunk index.
+
+    Returns:
+        The byte offset of the chunk record, or None when every chunk checks out
+        (or the file has no readable chunk index).
+    """
+    path = Path(file)
+    summary = _mcap_summary(path)
+    if summary is None:
+        return None
+    with path.open("rb") as fh:
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            try:
+                got = _read_chunk(fh, ci.chunk_start_offset, ci.chunk_length)
+            except Exception:
+                return int(ci.chunk_start_offset)
+            if got is None:
+                return int(ci.chunk_start_offset)
+            declared, crc, raw = got
+            if len(raw) != declared or (crc and zlib.crc32(raw) != crc):
+                return int(ci.chunk_start_offset)
+    return None
+
+
+_FOOTER = struct.Struct("<BQQQI")  # opcode 0x02, length 20, summary start, offsets start, crc
+_DATA_END = struct.Struct("<BQI")  # opcode 0x0F, length 4, data section crc
+_VERIFIED: set[tuple[str, int, int]] = set()
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _crc_of(fh: Any, start: int, stop: int) -> int:
+    fh.seek(start)
+    crc, left = 0, stop - start
+    while left > 0:
+        block = fh.read(min(left, 4 * 2**20))
+        if not block:
+            break
+        crc = zlib.crc32(block, crc)
+        left -= len(block)
+    return crc
+
+
+def _mismatch(file: Path, where: str) -> BagError:
+    return BagError(f"cannot read bag {file}: checksum mismatch in {where}: the file is "
+                    "truncated or corrupt (re-copy it)")
+
+
+def verify_mcap_crcs(file: Path | str) -> None:
+    """Check the summary and data-section CRCs of an MCAP file (when it has them).
+
+    Files written here carry them (:class:`_CrcMcapStorage`); rosbags-written files
+    have CRC 0 and pass unchecked. The data check reads the whole file once
+    (about 1 GB/s); a file verified before in this process (same size and
+    modification time) is not read again. Chunk CRCs are checked by rosbags as it
+    decompresses each chunk.
+
+    Raises:
+        BagError: a CRC does not match (naming the chunk's offset when one chunk
+            is at fault): the file is corrupt.
+    """
+    path = Path(file)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key in _VERIFIED:
+        return
+    size = st.st_size
+    with path.open("rb") as fh:
+        tail_at = size - 8 - _FOOTER.size
+        if tail_at < 8 or fh.read(8) != _MAGIC:
+            return  # too short or not an MCAP file: rosbags reports it
+        fh.seek(size - 8)
+        if fh.read(8) != _MAGIC:
+            return
+        fh.seek(tail_at)
+        op, length, summary_start, _offsets, summary_crc = _FOOTER.unpack(fh.read(_FOOTER.size))
+        if op != 0x02 or length != 20 or summary_start > tail_at:
+            return  # not a well-formed footer: rosbags reports it
+        if summary_start and summary_crc and \
+                _crc_of(fh, summary_start, tail_at + 1 + 8 + 8 + 8) != summary_crc:
+            raise _mismatch(path, "the summary section (the index)")
+        data_end = (summary_start or tail_at) - _DATA_END.size
+        if data_end < 8:
+            return
+        fh.seek(data_end)
+        op, length, data_crc = _DATA_END.unpack(fh.read(_DATA_END.size))
+        if op != 0x0F or length != 4:
+            return
+        if data_crc and _crc_of(fh, 0, data_end) != data_crc:
+            offset = find_corrupt_chunk(path)
+            raise _mismatch(path, f"chunk at offset {offset}" if offset is not None else
+                            f"the data section (bytes 0 to {data_end})")
+    _VERIFIED.add(key)
+
+
+class _CrcMcapStorage:
+    """rosbags storage plugin writing the .mcap with the mcap library (real CRCs).
+
+    Implements rosbags' ``StorageWriter`` protocol (rosbags.rosbag2.writer) so that
+    rosbags keeps producing the folder and metadata.yaml exactly as for its own
+    MCAP storage; the file holds the same records rosbags writes (profile ros2,
+    ros2msg schemas from the typestore, cdr channels with ``offered_qos_profiles``
+    metadata, a ``rosbag2`` metadata record), plus chunk and data CRCs.
+    """
+
+    def __init__(self, path: Path, compression: CompressionMode) -> None:
+        self.path = path / f"{path.name}.mcap"
+        self._fh = self.path.open("xb")
+        kind = CompressionType.ZSTD if compression == CompressionMode.STORAGE \
+            else CompressionType.NONE
+        self._writer = McapLibWriter(self._fh, chunk_size=2**20, compression=kind,
+                                     enable_crcs=True, enable_data_crcs=True)
+        self._writer.start(profile="ros2", library=f"calib_ros-{__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[int, int] = {}
+
+    def add_msgtype(self, connection: Any) -> None:
+        fmt = "ros2msg" if connection.msgdef.format.name == "MSG" else "ros2idl"
+        self._schemas[connection.msgtype] = self._writer.register_schema(
+            name=connection.msgtype, encoding=fmt, data=connection.msgdef.data.encode())
+
+    def add_connection(self, connection: Any, offered_qos_profiles: str) -> None:
+        self._channels[connection.id] = self._writer.register_channel(
+            topic=connection.topic, message_encoding=connection.ext.serialization_format,
+            schema_id=self._schemas[connection.msgtype],
+            metadata={"offered_qos_profiles": offered_qos_profiles})
+
+    def write(self, connection: Any, timestamp: int, data: bytes | memoryview) -> None:
+        self._writer.add_message(self._channels[connection.id], log_time=timestamp,
+                                 data=bytes(data), publish_time=timestamp)
+
+    def close(self, version: int, metadata: str) -> None:
+        del version  # in metadata already
+        self._writer.add_metadata("rosbag2", {"serialized_metadata": metadata})
+        self._writer.finish()
+        self._fh.close()
+
+    def abort(self) -> None:
+        self._fh.close()
+
+
+class _CrcWriter(Writer):
+    """rosbags' rosbag2 Writer with the CRC-writing MCAP storage."""
+
+    STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: _CrcMcapStorage}
 
 
 # ----------------------------------------------------------------------------- records
@@ -195,6 +461,12 @@ def _resolve(path: Path | str) -> Path:
 
 
 def _corrupt(path: Path, err: BaseException) -> BagError:
+    if "checksum mismatch" in str(err).lower() or "chunk size mismatch" in str(err).lower() or \
+            "decompress" in str(err).lower() or "zstd" in str(err).lower():
+        for file in _storage_files(path):
+            offset = find_corrupt_chunk(file) if file.suffix == ".mcap" else None
+            if offset is not None:
+                return _mismatch(path, f"chunk at offset {offset} of {file.name}")
     text = str(err).strip()
     detail = text.splitlines()[0].rstrip(".") if text else type(err).__name__
     return BagError(f"cannot read bag {path}: {detail}; the file is truncated or corrupt "
@@ -207,6 +479,10 @@ class _Reader:
     def __init__(self, path: Path | str) -> None:
         self.given = Path(path)
         self.resolved = _resolve(path)
+        for file in _storage_files(self.resolved):
+            if file.suffix == ".mcap":
+                _check_chunk_index(file)
+                verify_mcap_crcs(file)
         try:
             self.reader = AnyReader([self.resolved], default_typestore=TYPESTORE)
         except Exception as err:
@@ -533,7 +809,7 @@ def write_messages_bag(out_dir: Path | str, messages: Iterable[RawMessage], *,
     with atomic_directory(out, overwrite=overwrite) as tmp:
         inner = tmp / out.name  # rosbags names the storage file after its folder
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-        writer = Writer(inner, version=9, storage_plugin=plugin)
+        writer = _CrcWriter(inner, version=9, storage_plugin=plugin)
         if compression == "zstd":
             mode = CompressionMode.STORAGE if storage == "mcap" else CompressionMode.MESSAGE
             writer.set_compression(mode, CompressionFormat.ZSTD)
@@ -569,8 +845,8 @@ def write_image_bag(out_dir: Path | str, records: Iterable[ImageRecord], *,
     ``record.compressed`` is set) with log time = header stamp. Records are
     streamed, so a generator keeps memory bounded; give them in time order.
     Atomic as :func:`write_messages_bag` (temp folder + rename, ``extra_files``
-    such as truth.yaml placed inside before the rename). CRCs are written as 0
-    (rosbags), see the module docstring.
+    such as truth.yaml placed inside before the rename). MCAP chunk and data CRCs
+    are written (see the module docstring).
 
     Args:
         out_dir: the bag folder to create.
@@ -596,6 +872,7 @@ __all__ = [
     "COMPRESSED_TYPE",
     "IMAGE_TYPE",
     "IMAGE_TYPES",
+    "MAX_CHUNK_BYTES",
     "TYPESTORE",
     "BagInfo",
     "DecodedImage",
@@ -605,10 +882,12 @@ __all__ = [
     "StereoStream",
     "TopicInfo",
     "decode_image",
+    "find_corrupt_chunk",
     "iter_raw",
     "open_bag",
     "read_images",
     "read_stereo",
+    "verify_mcap_crcs",
     "write_image_bag",
     "write_messages_bag",
 ]
