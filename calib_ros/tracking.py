@@ -65,6 +65,7 @@ from calib_ros.core.markers import (
     detect_fiducials,
     label_dots,
 )
+from calib_ros.core.monocular import pose_from_points
 from calib_ros.core.rigid import fit_rigid_robust
 from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
 from calib_ros.core.triangulate import triangulate_stereo
@@ -230,6 +231,7 @@ class BodyResult:
             they are for ``kinematics.stamp_ns``: the newest earlier frame at least
             window_s / 2 before this one (an image stamp, not an interpolated time).
         kinematics_reason: why ``kinematics`` is None ("" otherwise).
+        single_camera: the pose comes from one camera (PnP), not from triangulation.
     """
 
     name: str
@@ -244,6 +246,7 @@ class BodyResult:
     chi2: float = 0.0
     kinematics: BodyKinematics | None = None
     kinematics_reason: str = ""
+    single_camera: bool = False
 
     @property
     def tracked(self) -> bool:
@@ -656,7 +659,98 @@ class Tracker:
 
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
     return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
-                      r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason)
+                      r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
+
+
+class MonocularTracker(Tracker):
+    """Single-camera mode (METHODS.md 7): fiducial bodies posed by PnP from one camera.
+
+    For a lab with one camera: each body needs at least 4 visible model points (one
+    fiducial in ``corners`` mode, or 4 fiducials in ``center`` mode). Results carry
+    ``single_camera=True``; depth is much less certain than with a stereo pair, and the
+    covariance says so. Kinematics, world frame, lost/reacquired logic are the stereo
+    tracker's. Dot bodies need a second camera (they are labelled by 3-D distances).
+    """
+
+    def __init__(self, camera: CameraModel, bodies: Sequence[Body], *,
+                 options: TrackerOptions | None = None) -> None:
+        bodies = tuple(bodies)
+        dots = [b.name for b in bodies if b.kind != "aruco"]
+        if dots:
+            raise InputError(f"bodies {dots} use dot markers, which need two cameras (they are "
+                             "labelled by 3-D distances); use fiducials for one camera")
+        # A rig transform is never used in this mode; a unit baseline keeps the base valid.
+        super().__init__(camera, camera, np.eye(3), np.array([-1.0, 0.0, 0.0]), bodies,
+                         options=options)
+
+    def process(self, stamp_ns: int, left_gray: NDArray[np.generic],  # type: ignore[override]
+                right_gray: NDArray[np.generic] | None = None) -> FrameResult:
+        """Track the bodies in one image (``right_gray`` is ignored)."""
+        o = self.options
+        t0 = time.perf_counter()
+        g = _gray(left_gray)
+        if (g.shape[1], g.shape[0]) != self.left.image_size:
+            raise InputError(
+                f"image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
+                f"{self.left.image_size[0]}x{self.left.image_size[1]}; use the calibration of "
+                "this camera at this resolution")
+        fid = {d: detect_fiducials(g, d, refine_win_px=o.refine_win_px)
+               for d in self._dictionaries}
+        t1 = time.perf_counter()
+        sigma = o.sigma_px if o.sigma_px is not None else o.initial_sigma_px
+        fits: list[tuple[int, BodyResult]] = []
+        for k, body in enumerate(self.bodies):
+            det = fid[body.dictionary]
+            ids = [m for m in body.marker_ids if m in set(det.ids.tolist())]
+            idx = np.searchsorted(det.ids, ids)
+            if body.point_mode == "corners":
+                pids = np.concatenate([4 * m + np.arange(4) for m in ids]) if ids else []
+                uv = det.corners[idx].reshape(-1, 2)
+            else:
+                pids = np.array(ids)
+                uv = det.centers[idx]
+            rows = [self._row_of[k][int(p)] for p in pids]
+            if len(rows) < 4:
+                fits.append((k, BodyResult(body.name, LOST, f"single camera: {len(rows)} of "
+                                           f"{len(body)} points seen (4 needed)",
+                                           single_camera=True)))
+                continue
+            try:
+                pose = pose_from_points(self.left, body.points[rows], uv, sigma_px=sigma)
+            except CalibError as err:
+                fits.append((k, BodyResult(body.name, LOST, f"single camera: {err}",
+                                           single_camera=True)))
+                continue
+            if pose.rms_px > max(o.k_sigma * sigma, 1.0):
+                fits.append((k, BodyResult(body.name, LOST, f"single camera: inconsistent fit "
+                                           f"(reprojection RMS {pose.rms_px:.2f} px)",
+                                           single_camera=True)))
+                continue
+            Rw, tw = self._R_wl, self._t_wl
+            B = np.zeros((6, 6))
+            B[:3, :3] = B[3:, 3:] = Rw
+            cov = B @ pose.covariance @ B.T
+            sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
+            if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+                fits.append((k, BodyResult(body.name, LOST, f"single camera: position sigma "
+                                           f"{sig:.3g} m > {o.max_position_sigma_m} m",
+                                           single_camera=True)))
+                continue
+            fits.append((k, BodyResult(body.name, TRACKED, "", Rw @ pose.R_cam_body,
+                                       Rw @ pose.t_cam_body + tw, cov, pose.n_points, (),
+                                       0.0, 0.0, single_camera=True)))
+        t2 = time.perf_counter()
+        if self._frame_stamps and int(stamp_ns) < self._frame_stamps[-1]:
+            self._frame_stamps.clear()
+        self._frame_stamps.append(int(stamp_ns))
+        results = tuple(self._kinematics(k, r, int(stamp_ns)) for k, r in fits)
+        t3 = time.perf_counter()
+        n = sum(len(d) for d in fid.values())
+        counters = FrameCounters(n, 0, n, 0, 0, 0, 0, 0, 0, 0, 0)
+        timings = StageTimings(1e3 * (t1 - t0), 0.0, 0.0, 1e3 * (t2 - t1), 1e3 * (t3 - t2))
+        return FrameResult(int(stamp_ns), self.frame_id, results, np.zeros((0, 3)),
+                           np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                           sigma, timings, counters)
 
 
 # ----------------------------------------------------------------------------- files
@@ -723,6 +817,7 @@ __all__ = [
     "BodyResult",
     "FrameCounters",
     "FrameResult",
+    "MonocularTracker",
     "StageTimings",
     "Tracker",
     "TrackerOptions",
