@@ -139,3 +139,17 @@ def test_unsynced_stamps_are_refused(tmp_path: Path, capsys: pytest.CaptureFixtu
     for n in ("left.yaml", "right.yaml", "stereo.yaml", "bodies.yaml"):
         shutil.copy(scene_dir / n, bag / n)
     _bad(capsys, _track(bag), "no stereo pair in")
+
+
+def test_single_camera_mode_tracks_the_sample_bag_and_says_so(capsys) -> None:
+    from calib_ros.cli.main import main as cli_main
+
+    bag = Path(__file__).resolve().parent.parent / "bags" / "tracking_aruco"
+    code = cli_main(["track", "--bag", str(bag), "--calibration", str(bag), "--bodies",
+                     str(bag / "bodies.yaml"), "--json", "--single-camera", "--no-progress"])
+    assert code == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["cameras"] == "single"
+    for body in res["bodies"].values():
+        assert body["tracked"] == body["frames"] == 30
+        assert body["position_rmse_m"] < 0.005

@@ -29,6 +29,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,7 @@ from calib_ros.core.kinematics import MODES, KinematicsTrajectory, estimate_traj
 from calib_ros.core.rotation import matrix_to_gibbs
 from calib_ros.tracking import (
     FrameResult,
+    MonocularTracker,
     Tracker,
     TrackerOptions,
     load_bodies,
@@ -77,6 +79,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="world frame YAML (frame_id, t, R or rvec: the world's pose in the "
                         "left camera); default: the left optical frame")
     p.add_argument("--sigma-px", type=float, help="pixel noise (default: estimated online)")
+    p.add_argument("--single-camera", action="store_true",
+                   help="use the left camera only (fiducial bodies by PnP; flagged, depth "
+                   "much less certain)")
     p.add_argument("--left-topic", default=DEFAULT_LEFT_TOPIC)
     p.add_argument("--right-topic", default=DEFAULT_RIGHT_TOPIC)
     p.add_argument("--slop-ms", type=float, help="stereo pairing tolerance (default half a frame)")
@@ -109,7 +114,12 @@ def track_bag(args: argparse.Namespace, bodies: tuple[Body, ...]) -> tuple[list[
     world = load_world_frame(args.world) if args.world else None
     options = TrackerOptions(sigma_px=args.sigma_px, window_s=args.window_s,
                              degree=args.degree, mode="causal", world=world)
-    tracker = Tracker(left, right, R, T, bodies, options=options)
+    if args.single_camera:
+        if args.sigma_px is None:  # no stereo residuals to estimate it from
+            options = replace(options, sigma_px=options.initial_sigma_px)
+        tracker: Tracker = MonocularTracker(left, bodies, options=options)
+    else:
+        tracker = Tracker(left, right, R, T, bodies, options=options)
     stream, total = _frames(args)
     results: list[FrameResult] = []
     with tqdm(total=total, unit="pair", desc="tracking", file=sys.stderr,
@@ -371,6 +381,7 @@ def run(args: argparse.Namespace) -> int:
             d["first_lost_reason"] = lost[0]
         d.update(errors.get(b.name, {}))
         summary["bodies"][b.name] = d
+    summary["cameras"] = "single" if args.single_camera else "stereo"
     summary["seconds"] = time.perf_counter() - t_start
     if args.json:
         print(json.dumps(summary, indent=2))
