@@ -16,7 +16,20 @@ from calib_ros.core.errors import InputError
 
 
 class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that rejects duplicate mapping keys."""
+    """SafeLoader that rejects duplicate mapping keys and aliases.
+
+    Aliases (``*name``) are refused because nested ones expand exponentially (a 1 kB
+    "billion laughs" file becomes 10^9 numbers when a matrix is read); none of our
+    files needs them.
+    """
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(
+                None, None, f"alias *{event.anchor} is not allowed (write the values out)",
+                event.start_mark)
+        return super().compose_node(parent, index)
 
 
 def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
@@ -36,7 +49,7 @@ _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _c
 
 def load_yaml_text(text: str, *, source: str = "<text>",
                    error: type[InputError] = InputError) -> Any:
-    """Parse YAML safely; duplicate keys and Python object tags are errors."""
+    """Parse YAML safely; duplicate keys, aliases and Python object tags are errors."""
     try:
         return yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass: no objects
     except yaml.YAMLError as err:
