@@ -86,7 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s = p.add_argument_group("view selection and quality gate")
     s.add_argument("--max-views", type=int, default=60, help="views used by the solve")
     s.add_argument("--workers", type=int, help="detection processes (default: all cores)")
-    s.add_argument("--no-skip", action="store_true", help="run the detector on every frame")
+    s.add_argument("--no-skip", action="store_true", help="run the detector on every frame "
+                   "(no similarity skip, no minimum interval)")
     s.add_argument("--min-views", type=int, default=_GATE.min_views)
     s.add_argument("--max-rms", type=float, default=_GATE.max_rms_px, help="px")
     s.add_argument("--max-epipolar", type=float, default=_GATE.max_epipolar_px, help="px")
@@ -161,6 +162,7 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
             right_topic=args.right_topic if stereo else None,
             slop_ns=None if args.slop_ms is None else int(args.slop_ms * 1e6),
             detector=detector, workers=args.workers, skip_similar=not args.no_skip,
+            min_interval_s=0.0 if args.no_skip else OfflineOptions().min_interval_s,
             max_views=args.max_views)
         info = open_bag(args.bag)
         n_seg = max(1, int(np.ceil((info.duration_ns + 1) / (opts.segment_s * 1e9))))
@@ -257,11 +259,12 @@ def _report_vanishing(args: argparse.Namespace, views: CollectedViews, target: T
     return 0
 
 
-def truth_errors(result: StereoCalibration | MonoCalibration, truth_path: Path) -> dict[str, Any]:
+def truth_errors(result: StereoCalibration | MonoCalibration,
+                 truth_mapping: dict[str, Any]) -> dict[str, Any]:
     """Errors of a result against a synthetic bag's truth.yaml (value and in sigmas)."""
-    from calib_ros.io.truth import read_truth
+    from calib_ros.io.truth import truth_from_mapping
 
-    truth = read_truth(truth_path)
+    truth = truth_from_mapping(truth_mapping)
 
     def cam_err(cal: MonoCalibration, true: Any) -> dict[str, Any]:
         est = cal.camera
@@ -341,10 +344,14 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     truth_path = _truth_path(args)
-    truth_board = None
-    if truth_path is not None:
+    truth_map: dict[str, Any] | None = None
+    board_given = args.board is not None or args.cols is not None
+    if truth_path is not None and (args.compare_truth or not board_given):
+        # A synthetic bag's truth.yaml holds every frame's corners (MBs): read it once, and
+        # only when it is used (the board when none is given, or --compare-truth).
         from calib_ros.io.truth import load_yaml_mapping
-        truth_board = load_yaml_mapping(truth_path).get("board")
+        truth_map = load_yaml_mapping(truth_path)
+    truth_board = truth_map.get("board") if truth_map is not None else None
     if args.compare_truth and truth_path is None:
         raise InputError("--compare-truth needs a truth.yaml in or beside the bag")
     if args.left_name:
@@ -391,8 +398,8 @@ def _run(args: argparse.Namespace) -> int:
     detections = ([[a for a, _ in views.pairs], [b for _, b in views.pairs if b is not None]]
                   if stereo else [[a for a, _ in views.pairs]])
     measures = refused.measures if refused else gate_measures(result, detections, target)
-    errors = truth_errors(result, truth_path) if (truth_path is not None and
-                                                  args.compare_truth) else None
+    errors = truth_errors(result, truth_map) if (truth_map is not None and
+                                                 args.compare_truth) else None
     provenance = {"board": target.describe(), "model": options.model,
                   "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
                   "source": source}

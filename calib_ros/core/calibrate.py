@@ -314,7 +314,7 @@ def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
                 f"{who}all views are within {measures[f'{p}max_tilt_deg']:.1f} deg of "
                 f"fronto-parallel (need {gate.min_tilt_deg:.0f}): the focal length is "
                 "unobservable; tilt the board 20-45 deg left/right and up/down")
-        weak = [f"{axis} {cov[f'{p}coverage_{axis}']:.2f} (need {thr:.2f})"
+        weak = [f"{axis} {cov[f'{p}coverage_{axis}']:.3f} (need {thr:.2f})"
                 for axis, thr in zip(("x", "y", "size", "skew"), gate.min_coverage, strict=True)
                 if cov[f"{p}coverage_{axis}"] < thr]
         if weak:
