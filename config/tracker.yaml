@@ -1,0 +1,37 @@
+# Parameters of tracker_node (calib_ros.ros.tracker_node); defaults shown unless noted.
+#   tracker_node --ros-args -r __ns:=/stereo --params-file config/tracker.yaml
+# The /** wildcard applies them to the node whatever its name and namespace.
+# Values are read once at start-up (read-only afterwards: restart to change).
+# Relative file paths are relative to the working directory of the node.
+/**:
+  ros__parameters:
+    # Calibration: exactly one of calibration_dir or use_camera_info.
+    calibration_dir: ""          # folder with left.yaml, right.yaml, stereo.yaml (calibrator `save`)
+    use_camera_info: true        # (default false) take left/right camera_info + stereo/extrinsics
+    left_camera_info_topic: "left/camera_info"      # latched, as calibrator_node publishes them
+    right_camera_info_topic: "right/camera_info"
+    extrinsics_topic: "stereo/extrinsics"           # TransformStamped: right optical frame in left
+    # Bodies and frames.
+    bodies_file: "config/bodies.yaml"   # (required; default "")
+    world_file: ""               # world frame YAML (frame_id, t, R or rvec); "" = left optical frame
+    left_frame_id: "left_camera_optical_frame"      # world frame id without world_file
+    # Inputs: relative to the node namespace; a topic ending in /compressed
+    # subscribes sensor_msgs/CompressedImage. Remapping works too (-r left/image_raw:=...).
+    left_topic: "left/image_raw"
+    right_topic: "right/image_raw"
+    slop: 0.005                  # s, largest left/right stamp difference (0 = exact)
+    max_pending: 30              # unpaired images kept per side
+    queue_size: 1                # stereo frames waiting for the tracker (1 = latest wins)
+    # Estimation.
+    sigma_px: 0.0                # pixel noise, px (0 = estimated online)
+    k_sigma: 3.0                 # outlier threshold, sigmas
+    max_position_sigma_m: 0.05   # a less certain pose is reported lost
+    window_s: 0.25               # kinematics window, s
+    degree: 2                    # local polynomial degree (2 or 3)
+    mode: "causal"               # causal (live, no delay) | centered (twist/accel delayed window_s/2)
+    # Outputs: <topic_prefix>/<body>/{pose,pose_cov,twist,accel}, <topic_prefix>/points.
+    topic_prefix: "tracker"
+    publish_points: true
+    status_topic: "/diagnostics"
+    status_period_s: 1.0
+    log_period_s: 5.0
