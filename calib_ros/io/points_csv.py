@@ -74,7 +74,14 @@ def parse_points_csv(text: str, *, source: str = "<text>") -> PointCorrespondenc
     rows: list[list[float]] = []
     lines: list[int] = []
     seen_data = False
-    for lineno, fields in enumerate(csv.reader(io.StringIO(text)), start=1):
+    # newline="": the csv module handles \r, \r\n and \n itself (a bare \r raised csv.Error).
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        records = list(reader)
+    except csv.Error as err:
+        raise InputError(f"{source} line {reader.line_num}: not valid CSV ({err}); save it "
+                         "as plain comma-separated text") from None
+    for lineno, fields in enumerate(records, start=1):
         if not fields or not "".join(fields).strip() or fields[0].lstrip().startswith("#"):
             continue
         if not seen_data:
