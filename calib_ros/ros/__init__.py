@@ -3,10 +3,12 @@
 Modules (imported on use, so ``import calib_ros.ros.qos`` stays light):
 
 - :mod:`~calib_ros.ros.calibrator_node`: ``CalibratorNode`` and the ``calibrator_node`` script.
+- :mod:`~calib_ros.ros.tracker_node`: ``TrackerNode`` and the ``tracker_node`` script.
 - :mod:`~calib_ros.ros.player`: ``BagPlayer``, a bag replayed as raw CDR (fast / recorded pace).
 - :mod:`~calib_ros.ros.scripting`: ``ros_session()``, nodes composed in one process.
 - :mod:`~calib_ros.ros.convert`: Image / CameraInfo / TransformStamped / Time conversions.
 - :mod:`~calib_ros.ros.qos`: the image (best-effort) and latched QoS profiles.
 - helpers of the node: ``calibrator_config``, ``calibrator_status``, ``collector``,
-  ``worker``, ``driver``, ``output``.
+  ``worker``, ``driver``, ``output``; of the tracker: ``tracker_config``,
+  ``tracker_status``.
 """
