@@ -302,10 +302,13 @@ def test_status_topic_reports_rate_bodies_and_counts(centered: Replay) -> None:
 class Feeder:
     """Publishes Image messages to the tracker and waits until it has taken each one."""
 
-    def __init__(self, session: RosSession, node: TrackerNode) -> None:
+    def __init__(self, session: RosSession, node: TrackerNode, *,
+                 best_effort: bool = False) -> None:
         self.session, self.node = session, node
         helper = session.node(f"feeder_{len(session.nodes)}")
-        self.pubs = {side: helper.create_publisher(Image, f"{NS}/{side}/image_raw", 10)
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT if best_effort
+                         else ReliabilityPolicy.RELIABLE)
+        self.pubs = {side: helper.create_publisher(Image, f"{NS}/{side}/image_raw", qos)
                      for side in ("left", "right")}
         assert session.spin_until(
             lambda: all(p.get_subscription_count() for p in self.pubs.values()), timeout_s=5)
@@ -364,7 +367,7 @@ def test_markers_seen_in_one_camera_only_publish_no_pose_then_reacquire(
     with ros_session() as s:
         node = s.add(TrackerNode, namespace=NS, parameters=_params())
         out = _listen(s)
-        feed = Feeder(s, node)
+        feed = Feeder(s, node, best_effort=True)  # a best-effort camera driver is received
         for i, (left, right) in enumerate(frames[:12]):
             if i in (3, 4, 5):  # right camera sees nothing
                 feed.pair(left, _with(right, data=blank))
