@@ -218,3 +218,15 @@ def test_command_line_has_no_traceback_on_bad_input(tmp_path: Path) -> None:
                           timeout=120)
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: ")
+
+
+def test_mono_calibration_from_one_bag_topic(tmp_path: Path, capsys) -> None:
+    code, res, err = _run(["--bag", str(BAGS / "stereo_chessboard"), "--topic", L, "--json",
+                           "--compare-truth", "--out", str(tmp_path / "m"), "--no-report"],
+                          capsys)
+    assert code == 0, err
+    assert set(res) >= {"camera", "views_used", "timing_s"} and "stereo" not in res
+    for p in ("fx", "fy", "cx", "cy"):
+        e = res["truth_errors"]["camera"][p]
+        assert abs(e["error"]) < 3 * e["sigma"], (p, e)
+    assert (tmp_path / "m" / "camera.yaml").is_file()

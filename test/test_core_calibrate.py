@@ -157,3 +157,22 @@ def test_quality_gate_accepts_a_good_sequence() -> None:
 def test_too_few_views_is_a_clear_error() -> None:
     with pytest.raises(NotEnoughViewsError, match="at least 3"):
         calibrate_stereo(stereo_views(seed=1, n=2), BOARD)
+
+
+def test_rational_polynomial_model_and_equal_focal_mask() -> None:
+    from calib_ros.core.bundle import ParameterMask
+
+    pairs = stereo_views(seed=31, n=25, noise_px=0.1)
+    left = [a for a, _ in pairs]
+    rat = calibrate_mono(left, BOARD, options=CalibrationOptions(
+        model="rational_polynomial", mask=ParameterMask(fix_distortion=("k4", "k5", "k6")),
+        gate=QualityGate(enabled=False)))
+    assert rat.camera.distortion_model == "rational_polynomial" and len(rat.camera.D) == 8
+    assert abs(rat.camera.fx - LEFT.fx) < 3 * rat.sigma["fx"]
+    assert "k3" in rat.sigma and "k4" not in rat.sigma
+    eq = calibrate_mono(left, BOARD, options=CalibrationOptions(
+        mask=ParameterMask(equal_focal=True), gate=QualityGate(enabled=False)))
+    assert eq.camera.fx == eq.camera.fy and eq.sigma["fy"] == eq.sigma["fx"]
+    # The true fx and fy differ by 5 px: the tied model must fit visibly worse.
+    free = calibrate_mono(left, BOARD, options=NO_GATE)
+    assert eq.rms_px > 1.5 * free.rms_px
