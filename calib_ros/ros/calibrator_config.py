@@ -19,6 +19,7 @@ from rclpy.node import Node
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.targets import BOARD_TYPES
+from calib_ros.io.camera_yaml import check_camera_name
 
 MODELS = ("plumb_bob", "rational_polynomial")
 
@@ -150,6 +151,11 @@ class CalibratorConfig:
         if self.left_frame_id == self.right_frame_id:
             problems.append(f"left_frame_id and right_frame_id are both {self.left_frame_id!r}; "
                             "give each camera its own optical frame")
+        for name in ("left_camera_name", "right_camera_name"):
+            try:  # the names are written into files under output_dir: refuse '..', '/x'
+                check_camera_name(getattr(self, name))
+            except InputError as err:
+                problems.append(f"{name}: {err}")
         if problems:
             raise InputError("calibrator parameters: " + "; ".join(problems))
 
