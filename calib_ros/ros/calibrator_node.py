@@ -560,7 +560,8 @@ class CalibratorNode(Node):
             pairs=self._pairs, processed=self._worker.processed,
             dropped=self._worker.slot.dropped, unmatched_left=stats.unmatched_left,
             unmatched_right=stats.unmatched_right, bad=self._bad.snapshot(),
-            gate=self._gate_verdict, calibrated=self.calibration is not None)
+            gate=self._gate_verdict, calibrated=self.calibration is not None,
+            unpaired_dropped=stats.dropped)
 
     def _on_status_timer(self) -> None:
         st = self.status()

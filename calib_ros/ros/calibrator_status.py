@@ -48,6 +48,8 @@ class CalibratorStatus:
         bad: bad messages by kind.
         gate: last quality-gate verdict ("not run", "passed", "refused: ...").
         calibrated: a calibration is published.
+        unpaired_dropped: images dropped unpaired because a pairing queue was full
+            (``max_pending``: e.g. one camera stopped).
     """
 
     progress: Progress
@@ -60,6 +62,12 @@ class CalibratorStatus:
     bad: dict[str, int] = field(default_factory=dict)
     gate: str = "not run"
     calibrated: bool = False
+    unpaired_dropped: int = 0
+
+    @property
+    def drop_rate(self) -> float:
+        """Pairs dropped before detection (load) / pairs formed; 0 before any pair."""
+        return self.dropped / self.pairs if self.pairs else 0.0
 
 
 class BadMessageLog:
@@ -99,6 +107,7 @@ def diagnostic_status(st: CalibratorStatus, *, name: str,
         "sharpness": f"{p.sharpness:.4f}", "ready": p.ready,
         "images_received": st.images_received, "pairs": st.pairs,
         "processed": st.processed, "dropped_frames": st.dropped,
+        "drop_rate": f"{st.drop_rate:.4f}", "unpaired_dropped": st.unpaired_dropped,
         "unmatched_left": st.unmatched_left, "unmatched_right": st.unmatched_right,
         "gate": st.gate, "calibrated": st.calibrated, "hints": "; ".join(p.hints)}
     values.update({f"bad_{k}": v for k, v in st.bad.items()})
