@@ -476,13 +476,14 @@ def _corrupt(path: Path, err: BaseException) -> BagError:
 class _Reader:
     """AnyReader opened on a resolved path, with errors turned into BagError."""
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, *, verify_crcs: bool = True) -> None:
         self.given = Path(path)
         self.resolved = _resolve(path)
         for file in _storage_files(self.resolved):
             if file.suffix == ".mcap":
                 _check_chunk_index(file)
-                verify_mcap_crcs(file)
+                if verify_crcs:
+                    verify_mcap_crcs(file)
         try:
             self.reader = AnyReader([self.resolved], default_typestore=TYPESTORE)
         except Exception as err:
@@ -572,7 +573,10 @@ def iter_raw(path: Path | str, topics: Collection[str] | None = None, *,
             topics), or corrupt data met while reading.
     """
     given = Path(path)
-    with _Reader(path) as reader:
+    # A window read (a worker's segment) skips the whole-file data CRC: the caller's
+    # open_bag verified it; chunk CRCs are still checked as each chunk is decompressed.
+    whole = start_ns is None and stop_ns is None
+    with _Reader(path, verify_crcs=whole) as reader:
         info = _info(reader, given)
         if topics is not None:
             _check_topics(info, topics, images=False)
