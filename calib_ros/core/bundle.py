@@ -6,9 +6,9 @@ transform x_1 = R_rig x_0 + T_rig. All intrinsics, distortion, view poses and th
 rig are refined jointly with ``scipy.optimize.least_squares`` (trust-region
 reflective, adaptive damping — not the fixed-mu LM of the thesis), on a flat
 parameter vector with a residual vectorized over all observations. The Jacobian is
-computed by finite differences grouped by the problem's sparsity (each view's pose
-touches only that view's residuals), which keeps a 40-view stereo solve at a few
-tens of function evaluations per iteration.
+analytic and sparse (each view's pose touches only that view's residuals; the
+intrinsics of a camera only its residuals); the trust-region steps are solved by LSMR
+on the block-Jacobi preconditioned Jacobian, so a fit takes 4-8 evaluations.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.optimize._numdiff import approx_derivative, group_columns
-from scipy.sparse import csc_matrix, lil_matrix
+from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, lil_matrix
 
-from calib_ros.core.camera import CameraModel, distort
+from calib_ros.core.camera import CameraModel, _distort_jacobian, distort
 from calib_ros.core.errors import InputError, NotEnoughViewsError, SolverError
 from calib_ros.core.rotation import rotvec_to_matrix
 
@@ -122,6 +122,44 @@ def _intrinsic_vector(camera: CameraModel) -> FloatArray:
     return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], camera.D])
 
 
+def _rotations_and_derivatives(rvecs: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(V, 3, 3) rotations and (V, 3, 3, 3) derivatives dR/d(rvec_i) (OpenCV's Rodrigues)."""
+    V = len(rvecs)
+    R = np.empty((V, 3, 3))
+    dR = np.empty((V, 3, 3, 3))
+    for v in range(V):
+        Rv, J = cv2.Rodrigues(np.ascontiguousarray(rvecs[v], dtype=float))
+        R[v] = Rv
+        dR[v] = J.reshape(3, 3, 3)  # J[i, 3 r + c] = dR[r, c] / d rvec_i
+    return R, dR
+
+
+def _distortion_derivatives(xy: FloatArray, D: FloatArray) -> FloatArray:
+    """(N, 2, n) derivatives of the distorted normalized point by each coefficient of D."""
+    n = len(D)
+    k = np.zeros(8)
+    k[:n] = D
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    num = 1.0 + k[0] * r2 + k[1] * r4 + k[4] * r6
+    den = 1.0 + k[5] * r2 + k[6] * r4 + k[7] * r6
+    out = np.zeros((len(x), 2, 8))
+    for j, rp in ((0, r2), (1, r4), (4, r6)):  # k1, k2, k3
+        out[:, 0, j] = x * rp / den
+        out[:, 1, j] = y * rp / den
+    for j, rp in ((5, r2), (6, r4), (7, r6)):  # k4, k5, k6
+        g = -num * rp / (den * den)
+        out[:, 0, j] = x * g
+        out[:, 1, j] = y * g
+    out[:, 0, 2] = 2 * x * y  # p1
+    out[:, 1, 2] = r2 + 2 * y * y
+    out[:, 0, 3] = r2 + 2 * x * x  # p2
+    out[:, 1, 3] = 2 * x * y
+    return out[:, :, :n]
+
+
 def _project(intr: FloatArray, Xc: FloatArray) -> FloatArray:
     """Pixels of camera-frame points for an intrinsic vector [fx fy cx cy s D...]."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -203,20 +241,82 @@ class _Problem:
     def residuals(self, x: FloatArray) -> FloatArray:
         return np.concatenate([self.camera_residuals(x, c).ravel() for c in range(self.n_cam)])
 
-    def sparsity(self) -> lil_matrix:
-        A = lil_matrix((sum(self.n_res), self.n_params), dtype=np.int8)
+    def jacobian(self, x: FloatArray) -> csr_matrix:
+        """Analytic sparse Jacobian of :meth:`residuals` (2 rows per observation).
+
+        Hand-written (chain rule through the projection, the lens model and the pose
+        compositions; dR/d(rvec) from OpenCV's Rodrigues) because scipy offers only finite
+        differences; a test checks it against them.
+        """
+        rv, tv = self.poses(x)
+        R, dR = _rotations_and_derivatives(rv)
+        if self.n_cam == 2:
+            rig = x[self.rig_slice]
+            Rr_all, dRr_all = _rotations_and_derivatives(rig[None, :3])
+            Rr, dRr, Tr = Rr_all[0], dRr_all[0], rig[3:]
+        rows: list[IntArray] = []
+        cols: list[IntArray] = []
+        vals: list[FloatArray] = []
         row0 = 0
+
+        def put(block: FloatArray, col: IntArray) -> None:
+            # block: (N, 2, m) derivatives; col: (N, m) or (m,) column indices
+            N, _, m = block.shape
+            r = row0 + 2 * np.arange(N)[:, None, None] + np.arange(2)[None, :, None]
+            c = np.broadcast_to(col if col.ndim == 2 else col[None, :], (N, m))[:, None, :]
+            rows.append(np.broadcast_to(r, block.shape).ravel())
+            cols.append(np.broadcast_to(c, block.shape).ravel())
+            vals.append(block.ravel())
+
         for c in range(self.n_cam):
-            n = self.n_res[c]
-            rows = np.arange(row0, row0 + n)
-            A[row0:row0 + n, self.intr_slices[c]] = 1
+            vi = self.view_idx[c]
+            X = self.obj[c]
+            Y = np.einsum("nij,nj->ni", R[vi], X) + tv[vi]
+            dY_dw = np.einsum("nirc,nc->nri", dR[vi], X)  # (N, 3, 3): d Y_r / d w_i
             if c == 1:
-                A[row0:row0 + n, self.rig_slice] = 1
-            views = np.repeat(self.view_idx[c], 2)
-            for k in range(6):
-                A[rows, self.pose_start + 6 * views + k] = 1
-            row0 += n
-        return A
+                Xc = Y @ Rr.T + Tr
+                dX_dw = np.einsum("rk,nki->nri", Rr, dY_dw)
+                dX_dt = np.broadcast_to(Rr, (len(vi), 3, 3))
+                dX_dwr = np.einsum("irc,nc->nri", dRr, Y)
+            else:
+                Xc = Y
+                dX_dw = dY_dw
+                dX_dt = np.broadcast_to(np.eye(3), (len(vi), 3, 3))
+            intr = self.intrinsics(x, c)
+            fx, fy, s = intr[0], intr[1], intr[4]
+            Z = Xc[:, 2]
+            xy = Xc[:, :2] / Z[:, None]
+            dxy_dX = np.zeros((len(vi), 2, 3))
+            dxy_dX[:, 0, 0] = 1.0 / Z
+            dxy_dX[:, 1, 1] = 1.0 / Z
+            dxy_dX[:, :, 2] = -xy / Z[:, None]
+            xd = distort(xy, intr[5:])
+            Kc = np.array([[fx, s], [0.0, fy]])
+            duv_dxy = np.einsum("ab,nbc->nac", Kc, _distort_jacobian(xy, intr[5:]))
+            duv_dX = duv_dxy @ dxy_dX
+            # intrinsics [fx, fy, cx, cy, s, D...]
+            n_d = len(intr) - 5
+            dI = np.zeros((len(vi), 2, 5 + n_d))
+            dI[:, 0, 0] = xd[:, 0]
+            dI[:, 1, 1] = xd[:, 1]
+            dI[:, 0, 2] = 1.0
+            dI[:, 1, 3] = 1.0
+            dI[:, 0, 4] = xd[:, 1]
+            dI[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, _distortion_derivatives(xy, intr[5:]))
+            if self.equal_focal:
+                dI[:, :, 0] += dI[:, :, 1]
+            free = self.free[c]
+            if free:
+                put(dI[:, :, free], np.arange(self.intr_slices[c].start,
+                                              self.intr_slices[c].stop))
+            pose_cols = self.pose_start + 6 * vi[:, None] + np.arange(6)[None, :]
+            put(np.concatenate([duv_dX @ dX_dw, duv_dX @ dX_dt], axis=2), pose_cols)
+            if c == 1:
+                rig_cols = np.arange(self.rig_slice.start, self.rig_slice.stop)
+                put(np.concatenate([duv_dX @ dX_dwr, duv_dX], axis=2), rig_cols)
+            row0 += self.n_res[c]
+        return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(row0, self.n_params)).tocsr()
 
     def blocks(self) -> list[slice]:
         """Parameter blocks: intrinsics per camera, the rig, one pose per view."""
@@ -248,10 +348,8 @@ def _block_preconditioner(J: csc_matrix, blocks: Sequence[slice]) -> csc_matrix:
 
 
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
-           max_nfev: int, covariance: bool) -> tuple[FloatArray, csc_matrix | None, int]:
-    """Run least_squares; return (x, sparse central-difference Jacobian at x, nfev)."""
-    A = problem.sparsity().tocsc()
-    groups = group_columns(A)
+           max_nfev: int, covariance: bool) -> tuple[FloatArray, csr_matrix | None, int]:
+    """Run least_squares; return (x, sparse analytic Jacobian at x, nfev)."""
     r0 = problem.residuals(x0)
     if not np.isfinite(r0).all():
         raise SolverError("initial guess projects points behind the camera or to infinity; "
@@ -261,30 +359,30 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
     # view's pose) with P_b^T (J_b^T J_b) P_b = I at x0. The whitened Jacobian J P is far
     # better conditioned, so each trust-region step needs few LSMR iterations; the
     # minimizer is the same, since P is a fixed invertible change of variables.
-    J0 = approx_derivative(problem.residuals, x0, f0=r0, method="2-point", sparsity=(A, groups))
     # Scaled so that a unit step in z is ~1000 noise sigmas: the trust region starts at
     # radius 1 in z and would otherwise creep up from a noise-sized first step.
-    P = _block_preconditioner(J0, problem.blocks()) * 1e3
+    P = _block_preconditioner(problem.jacobian(x0), problem.blocks()) * 1e3
 
     def fun(z: FloatArray) -> FloatArray:
         return problem.residuals(x0 + P @ z)
 
+    def jac(z: FloatArray) -> csr_matrix:
+        return problem.jacobian(x0 + P @ z) @ P
+
     try:
-        sol = least_squares(fun, np.zeros_like(x0), jac_sparsity=A, method="trf",
-                            tr_solver="lsmr",
+        sol = least_squares(fun, np.zeros_like(x0), jac=jac, method="trf", tr_solver="lsmr",
                             tr_options={"regularize": False, "atol": 1e-12, "btol": 1e-12,
                                         "maxiter": 2 * problem.n_params},
                             x_scale=1.0, loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as err:
         raise SolverError(f"bundle adjustment failed: {err}") from err
-    sol.x = x0 + P @ sol.x
-    if not np.isfinite(sol.x).all():
+    x = x0 + P @ sol.x
+    if not np.isfinite(x).all():
         raise SolverError("bundle adjustment diverged to non-finite parameters")
     if not covariance:
-        return sol.x, None, int(sol.nfev)
-    J = approx_derivative(problem.residuals, sol.x, method="3-point", sparsity=(A, groups))
-    return sol.x, J, int(sol.nfev)
+        return x, None, int(sol.nfev)
+    return x, problem.jacobian(x), int(sol.nfev)
 
 
 def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
@@ -296,7 +394,8 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
     """Jointly refine intrinsics, distortion, view poses (and the stereo rig).
 
     Minimizes sum ||m_ij - proj(K, D, R_i, t_i, M_j)||^2 (METHODS.md section 3,
-    maximum likelihood) with an adaptive-damping trust-region solver.
+    maximum likelihood) with an adaptive-damping trust-region solver and the analytic
+    sparse Jacobian (:meth:`_Problem.jacobian`).
 
     Args:
         cameras: initial camera 0 (and camera 1 for stereo).

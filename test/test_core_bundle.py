@@ -1,0 +1,48 @@
+"""The bundle adjustment's analytic Jacobian against finite differences, and its fits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _scenes import BOARD, LEFT, RIGHT, stereo_views
+from scipy.optimize._numdiff import approx_derivative
+
+from calib_ros.core import bundle as B
+from calib_ros.core.camera import CameraModel
+
+
+@pytest.mark.parametrize("model", ["plumb_bob", "rational_polynomial"])
+@pytest.mark.parametrize("mask", [B.ParameterMask(), B.ParameterMask(
+    fix_skew=False, equal_focal=True, fix_distortion=())], ids=["default", "all-free-tied-f"])
+def test_analytic_jacobian_matches_central_differences(model: str, mask: B.ParameterMask) -> None:
+    pairs = stereo_views(seed=1, n=4)
+    obs0 = [(v, BOARD.object_points, a.image_points) for v, (a, _) in enumerate(pairs)]
+    obs1 = [(v, BOARD.object_points, b.image_points) for v, (_, b) in enumerate(pairs)]
+    D = LEFT.D if model == "plumb_bob" else np.r_[LEFT.D, 0.01, -0.02, 0.003]
+    cams = [CameraModel((640, 480), LEFT.K, D, model), CameraModel((640, 480), RIGHT.K, D, model)]
+    problem = B._Problem(cams, [obs0, obs1], 4, mask)
+    rng = np.random.default_rng(0)
+    x = problem.pack(np.r_[0.01, -0.02, 0.005, -0.12, 0.001, 0.002],
+                     rng.normal(0, 0.3, (4, 3)), np.tile([0.0, 0.0, 0.6], (4, 1)))
+    Ja = problem.jacobian(x).toarray()
+    Jn = approx_derivative(problem.residuals, x, method="3-point")
+    assert np.abs(Ja - Jn).max() < 1e-6 * np.abs(Jn).max()
+
+
+def test_refine_converges_in_few_evaluations_to_the_truth_on_exact_data() -> None:
+    pairs = stereo_views(seed=2, n=10, noise_px=0.0)
+    views = [B.ViewData(BOARD.object_points, a.image_points, np.zeros(3) + 0.01,
+                        np.array([0.0, 0.0, 0.6])) for a, _ in pairs]
+    start = CameraModel((640, 480), [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    # Closed-form-like start: poses from the true camera are not known; use refine_mono from
+    # a rough start and check it reaches the exact intrinsics.
+    from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_mono
+
+    cal = calibrate_mono([a for a, _ in pairs], BOARD, options=CalibrationOptions(
+        robust=False, gate=QualityGate(enabled=False)))
+    assert np.allclose(cal.camera.K, LEFT.K, atol=1e-6)
+    assert np.allclose(cal.camera.D[:4], LEFT.D[:4], atol=1e-8)
+    assert cal.rms_px < 1e-6
+    fit = B.refine_mono(start, [B.ViewData(v.object_points, v.image_points, rv, tv)
+                                for v, rv, tv in zip(views, cal.rvecs, cal.tvecs, strict=True)])
+    assert fit.nfev <= 30 and fit.rms_px < 1e-6
