@@ -230,3 +230,37 @@ def test_mono_calibration_from_one_bag_topic(tmp_path: Path, capsys) -> None:
         e = res["truth_errors"]["camera"][p]
         assert abs(e["error"]) < 3 * e["sigma"], (p, e)
     assert (tmp_path / "m" / "camera.yaml").is_file()
+
+
+@pytest.mark.parametrize(("flags", "match"), [
+    (["--cols", "0"], "at least 2 x 2 inner corners"),
+    (["--square", "0"], "positive length"),
+    (["--square", "-0.03"], "positive length"),
+])
+def test_board_flags_are_validated_not_replaced(flags: list[str], match: str, capsys) -> None:
+    code, _, err = _run(["--bag", str(BAGS / "stereo_chessboard"), *flags], capsys)
+    assert code == 1 and match in err
+
+
+def test_a_board_flag_alone_overrides_the_truth_board(capsys) -> None:
+    """--square alone must be honoured on a bag with truth.yaml (the rig scales with it)."""
+    code, res, err = _run(["--bag", str(BAGS / "stereo_chessboard"), "--square", "0.06",
+                           "--json", "--no-report", "--no-gate"], capsys)
+    assert code == 0, err
+    assert res["stereo"]["baseline"] == pytest.approx(0.24, rel=0.01)  # 2 x 0.12 m
+
+
+def test_outputs_that_cannot_be_created_are_clear_errors(tmp_path: Path, capsys) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    code, _, err = _run(["--bag", str(BAGS / "stereo_chessboard"), "--topic", L, "--out",
+                         str(blocker), "--no-report"], capsys)
+    assert code == 1 and "cannot create output folder" in err
+    report = tmp_path / "taken"
+    report.mkdir()
+    (report / "precious.txt").write_text("keep me")
+    out = tmp_path / "calib"
+    code, _, err = _run(["--bag", str(BAGS / "stereo_chessboard"), "--out", str(out),
+                         "--report", str(report)], capsys)
+    assert code == 1 and "not a calib_ros report" in err
+    assert not out.exists() and (report / "precious.txt").read_text() == "keep me"

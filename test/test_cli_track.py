@@ -153,3 +153,17 @@ def test_single_camera_mode_tracks_the_sample_bag_and_says_so(capsys) -> None:
     for body in res["bodies"].values():
         assert body["tracked"] == body["frames"] == 30
         assert body["position_rmse_m"] < 0.005
+
+
+def test_track_outputs_that_cannot_be_created_are_clear_errors(tmp_path, capsys) -> None:
+    from calib_ros.cli.main import main as cli_main
+
+    bag = Path(__file__).resolve().parent.parent / "bags" / "tracking_aruco"
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    base = ["track", "--bag", str(bag), "--calibration", str(bag), "--bodies",
+            str(bag / "bodies.yaml"), "--no-progress"]
+    assert cli_main([*base, "--csv", str(blocker)]) == 1
+    assert "cannot create the CSV folder" in capsys.readouterr().err
+    assert cli_main([*base, "--out", str(tmp_path / "missing" / "poses.mcap")]) == 1
+    assert "does not exist" in capsys.readouterr().err

@@ -102,3 +102,22 @@ def test_engine_falls_back_to_vanishing_points_when_zhang_fails(monkeypatch) -> 
         gate=calibrate_module.QualityGate(enabled=False)))
     assert cal.init_method == "vanishing"
     assert abs(cal.camera.fx - LEFT.fx) < 3 * cal.sigma["fx"]
+
+
+def test_trihedral_paths_respect_the_parameter_mask(scene, capsys) -> None:
+    out, _, _ = scene
+    code = main(["calibrate", "--left-images", str(out / "l.png"), "--right-images",
+                 str(out / "r.png"), "--board", "trihedral", "--json", "--no-report",
+                 "--fix", "k1", "k2", "p1", "p2", "k3", "--equal-focal"])
+    assert code == 0
+    res = _json(capsys)
+    for side in ("left", "right"):
+        K = np.array(res[side]["K"]).reshape(3, 3)
+        assert K[0, 0] == K[1, 1]
+        assert res[side]["D"] == [0.0] * 5
+        assert "k1" not in res[side]["sigma"] and "k2" not in res[side]["sigma"]
+    code = main(["calibrate", "--images", str(out / "l.png"), "--board", "trihedral",
+                 "--json", "--no-report", "--fix", "k1", "k2", "p1", "p2", "k3"])
+    assert code == 0
+    res = _json(capsys)
+    assert res["camera"]["D"] == [0.0] * 5 and "k1" not in res["camera"]["sigma"]

@@ -107,15 +107,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _target(args: argparse.Namespace, truth_board: dict[str, Any] | None) -> Target:
-    if truth_board is not None and args.board is None and args.cols is None:
+    if truth_board is not None and not _board_given(args):
         from calib_ros.core.targets import target_from_description
         return target_from_description(truth_board)
     board = args.board or "chessboard"
     defaults = {"chessboard": (9, 6, 0.03), "charuco": (8, 5, 0.04),
                 "trihedral": (5, 4, 0.04)}[board]
-    return make_target(board, args.cols or defaults[0], args.rows or defaults[1],
-                       args.square or defaults[2], marker=args.marker,
+    def pick(value: Any, default: Any) -> Any:
+        return default if value is None else value
+
+    return make_target(board, pick(args.cols, defaults[0]), pick(args.rows, defaults[1]),
+                       pick(args.square, defaults[2]), marker=args.marker,
                        dictionary=args.dictionary, face_board=args.face_board)
+
+
+def _make_dir(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"cannot create output folder {path}: {err.strerror}; choose another "
+                         "--out") from None
+
+
+def _board_given(args: argparse.Namespace) -> bool:
+    """Any board option on the command line (then a truth.yaml's board is not used)."""
+    return any(v is not None for v in (args.board, args.cols, args.rows, args.square))
 
 
 def _truth_path(args: argparse.Namespace) -> Path | None:
@@ -345,8 +361,7 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     truth_path = _truth_path(args)
     truth_map: dict[str, Any] | None = None
-    board_given = args.board is not None or args.cols is not None
-    if truth_path is not None and (args.compare_truth or not board_given):
+    if truth_path is not None and (args.compare_truth or not _board_given(args)):
         # A synthetic bag's truth.yaml holds every frame's corners (MBs): read it once, and
         # only when it is used (the board when none is given, or --compare-truth).
         from calib_ros.io.truth import load_yaml_mapping
@@ -361,9 +376,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.session is not None:
         from calib_ros.io.session import load_session
 
-        given = args.board is not None or args.cols is not None
         session = load_session(args.session,
-                               expect_target=_target(args, None) if given else None)
+                               expect_target=_target(args, None) if _board_given(args) else None)
         target = session.target
         pairs = list(session.pairs)
         stats = dict(session.stats)
@@ -403,6 +417,13 @@ def _run(args: argparse.Namespace) -> int:
     provenance = {"board": target.describe(), "model": options.model,
                   "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
                   "source": source}
+    report_dir = args.report or (args.out / "report" if args.out is not None else None)
+    if report_dir is not None and not args.no_report and report_dir.exists() and (
+            not report_dir.is_dir() or (any(report_dir.iterdir())
+                                        and not (report_dir / "report.html").exists())):
+        # Checked before anything is written: never YAML files without the report asked for.
+        raise InputError(f"report folder {report_dir} exists and is not a calib_ros report; "
+                         "choose another --report (or --no-report)")
     t2 = time.perf_counter()
     written: list[str] = []
     if args.save_session is not None:
@@ -420,11 +441,10 @@ def _run(args: argparse.Namespace) -> int:
                 args.out, result, left_name=args.left_name, right_name=args.right_name,
                 provenance=provenance)]
         else:
-            args.out.mkdir(parents=True, exist_ok=True)
+            _make_dir(args.out)
             written.append(str(write_camera_yaml(args.out / "camera.yaml",
                                                  result.camera_info(args.left_name),
                                                  provenance=provenance)))
-    report_dir = args.report or (args.out / "report" if args.out is not None else None)
     if report_dir is not None and not args.no_report:
         from calib_ros.io.report import write_report
 

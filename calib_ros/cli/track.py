@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import shutil
+import os
 import sys
 import tempfile
 import time
@@ -222,10 +222,15 @@ def write_mcap(out: Path, results: list[FrameResult], bodies: tuple[Body, ...],
         return write_messages_bag(out, msgs, overwrite=overwrite)
     if out.exists() and not overwrite:
         raise InputError(f"{out} exists; pass --force to replace it")
-    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
-        folder = write_messages_bag(Path(tmp) / out.stem, msgs)
-        inner = folder / f"{out.stem}.mcap"
-        shutil.move(str(inner), str(out))  # same file system: an atomic rename
+    if not out.parent.is_dir():
+        raise InputError(f"the folder of {out} does not exist; create it or choose another --out")
+    try:
+        # In the destination folder: the final move is a same-file-system atomic rename.
+        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+            folder = write_messages_bag(Path(tmp) / out.stem, msgs)
+            os.replace(folder / f"{out.stem}.mcap", out)
+    except OSError as err:
+        raise InputError(f"cannot write {out}: {err.strerror}; choose another --out") from None
     return out
 
 
@@ -238,7 +243,11 @@ def _csv_paths(target: Path, bodies: tuple[Body, ...]) -> dict[str, Path]:
         if len(bodies) == 1:
             return {bodies[0].name: target}
         return {b.name: target.with_name(f"{target.stem}_{b.name}.csv") for b in bodies}
-    target.mkdir(parents=True, exist_ok=True)
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"cannot create the CSV folder {target}: {err.strerror}; choose "
+                         "another --csv (a FILE.csv or a folder)") from None
     return {b.name: target / f"{b.name}.csv" for b in bodies}
 
 
@@ -328,7 +337,8 @@ def truth_errors(bag: Path, results: list[FrameResult], bodies: tuple[Body, ...]
                              "position_error_over_sigma_rms": np.sqrt(np.mean(
                                  np.square(z), axis=0)).tolist() if z else None}
         tr = traj.get(b.name)
-        rows = [(j, index[int(s)]) for j, s in enumerate(tr.stamps_ns)] if tr is not None else []
+        rows = ([(j, index.get(int(s))) for j, s in enumerate(tr.stamps_ns)]
+                if tr is not None else [])
         rows = [(j, i) for j, i in rows if i is not None]
         for key, est, true in (("velocity_rmse_mps", "velocities", "velocity"),
                                ("angular_velocity_rmse_radps", "angular_velocities",

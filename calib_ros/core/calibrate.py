@@ -16,12 +16,18 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.bundle import BundleResult, ParameterMask, ViewData, refine
+from calib_ros.core.bundle import (
+    DISTORTION_NAMES,
+    BundleResult,
+    ParameterMask,
+    ViewData,
+    refine,
+)
 from calib_ros.core.camera import CameraModel, distortion_size
 from calib_ros.core.coverage import Coverage, coverage
 from calib_ros.core.errors import (
@@ -478,6 +484,24 @@ __all__ = [
 ]
 
 
+def _single_image_gate(gate: QualityGate, result: MonoCalibration | StereoCalibration) -> None:
+    """The quality gate of a one-image calibration: coverage and view counts do not apply."""
+    if gate.enabled and result.rms_px > gate.max_rms_px:
+        raise QualityGateError(
+            f"calibration refused by the quality gate: RMS reprojection error "
+            f"{result.rms_px:.3f} px exceeds {gate.max_rms_px} px: check the target "
+            "dimensions and that all three boards are flat and square to each other",
+            reasons=(f"RMS {result.rms_px:.3f} px > {gate.max_rms_px} px",),
+            measures={"rms_px": result.rms_px}, result=result)
+
+
+def _single_image_mask(mask: ParameterMask, n_points: int) -> ParameterMask:
+    """The user's mask for a one-image calibration: at most k1, k2 free, and only with 30 or
+    more points (one image constrains little distortion); the rest of the mask is kept."""
+    free = {"k1", "k2"} - set(mask.fix_distortion) if n_points >= 30 else set()
+    return replace(mask, fix_distortion=tuple(n for n in DISTORTION_NAMES if n not in free))
+
+
 def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target, *,
                                options: CalibrationOptions | None = None) -> StereoCalibration:
     """Calibrate a stereo rig from ONE stereo pair of a trihedral target (METHODS.md 4).
@@ -500,16 +524,12 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
             obj, det.image_points, target.face_labels(det.point_ids),
             image_size=det.image_size, fix_skew=options.mask.fix_skew)))
     (obj_l, det_l, cal_l0), (obj_r, det_r, cal_r0) = fits
-    R0 = cal_r0.R @ cal_l0.R.T
-    T0 = cal_r0.t - R0 @ cal_l0.t
+    R0, T0 = rig_from_poses(matrix_to_rotvec(cal_l0.R)[None], cal_l0.t[None],
+                            matrix_to_rotvec(cal_r0.R)[None], cal_r0.t[None])
     n_dist = distortion_size(options.model)
     cams = [CameraModel(d.image_size, c.camera.K, np.zeros(n_dist), options.model)
             for d, c in ((det_l, cal_l0), (det_r, cal_r0))]
-    enough = min(len(det_l), len(det_r)) >= 30
-    mask = ParameterMask(fix_skew=options.mask.fix_skew, equal_focal=options.mask.equal_focal,
-                         fix_distortion=tuple(n for n in ("k1", "k2", "p1", "p2", "k3", "k4",
-                                                          "k5", "k6")
-                                              if not (enough and n in ("k1", "k2"))))
+    mask = _single_image_mask(options.mask, min(len(det_l), len(det_r)))
     views = [ViewData(obj_l, det_l.image_points, matrix_to_rotvec(cal_l0.R), cal_l0.t)]
     joint = refine(cams, views, right_observations=[(0, obj_r, det_r.image_points)],
                    rig_rvec0=matrix_to_rotvec(R0), rig_T0=T0, mask=mask)
@@ -538,14 +558,7 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
         sigma_T_m=np.asarray(joint.sigma_rig)[3:], R1=rect.R1, R2=rect.R2, P1=rect.P1,
         P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
         per_view_epipolar_px=epi.per_view_px)
-    gate = options.gate
-    if gate.enabled and result.rms_px > gate.max_rms_px:
-        raise QualityGateError(
-            f"calibration refused by the quality gate: RMS reprojection error "
-            f"{result.rms_px:.3f} px exceeds {gate.max_rms_px} px: check the target "
-            "dimensions and that all three boards are flat and square to each other",
-            reasons=(f"RMS {result.rms_px:.3f} px > {gate.max_rms_px} px",),
-            measures={"rms_px": result.rms_px}, result=result)
+    _single_image_gate(options.gate, result)
     return result
 
 
@@ -562,27 +575,15 @@ def calibrate_mono_trihedral(detection: Detection, target: Target, *,
     if target.name != "trihedral":
         raise InputError(f"target {target.name!r} is not a trihedral target")
     obj = target.points_for_ids(detection.point_ids)
-    free = ("k1", "k2") if len(detection) >= 30 else ()
     labels = target.face_labels(detection.point_ids)
+    # Closed form and the paper's refinement (no distortion), then the user's mask.
     cal = calibrate_trihedral(obj, detection.image_points, labels,
-                              image_size=detection.image_size, fix_skew=options.mask.fix_skew,
-                              free_distortion=free)
+                              image_size=detection.image_size, fix_skew=options.mask.fix_skew)
     n_dist = distortion_size(options.model)
-    D = np.zeros(n_dist)
-    D[: min(n_dist, len(cal.camera.D))] = cal.camera.D[:n_dist]
-    camera = CameraModel(detection.image_size, cal.camera.K, D, options.model)
-    result = MonoCalibration(
-        camera=camera, rms_px=cal.rms_px,
-        sigma={k: v for k, v in cal.sigma.items() if k in ("fx", "fy", "cx", "cy", "skew",
-                                                          "k1", "k2")},
-        per_view_rms_px=np.array([cal.rms_px]), rvecs=matrix_to_rotvec(cal.R)[None, :],
-        tvecs=np.asarray(cal.t, float)[None, :], outliers=0, n_points=cal.n_points,
-        view_stamps_ns=(detection.stamp_ns,), init_method="trihedral")
-    gate = options.gate
-    if gate.enabled and result.rms_px > gate.max_rms_px:
-        raise QualityGateError(
-            f"calibration refused by the quality gate: RMS reprojection error "
-            f"{result.rms_px:.3f} px exceeds {gate.max_rms_px} px: check the target dimensions",
-            reasons=(f"RMS {result.rms_px:.3f} px > {gate.max_rms_px} px",),
-            measures={"rms_px": result.rms_px}, result=result)
+    cam0 = CameraModel(detection.image_size, cal.camera.K, np.zeros(n_dist), options.model)
+    view = ViewData(obj, detection.image_points, matrix_to_rotvec(cal.R), cal.t)
+    fit = refine([cam0], [view], mask=_single_image_mask(options.mask, len(detection)))
+    result = _mono_result(fit, 0, [view], fit.rvecs, fit.tvecs, [detection.stamp_ns],
+                          "trihedral", 0)
+    _single_image_gate(options.gate, result)
     return result

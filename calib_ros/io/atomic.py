@@ -13,7 +13,7 @@ import errno
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 from calib_ros.core.errors import InputError
@@ -56,26 +56,50 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
             (the message names ``path``); no temporary file is left.
     """
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
+    atomic_write_files(path.parent if str(path.parent) else Path("."), {path.name: data})
+
+
+def atomic_write_files(folder: Path | str, files: Mapping[str, bytes]) -> None:
+    """Write a set of files into ``folder``: every file is either old or complete.
+
+    All contents are written and synced to temporary files first; only then are they
+    renamed into place, one after the other. A failure while writing (full disk, a kill)
+    leaves every old file untouched and no temporary behind; the renames themselves take
+    microseconds, so a set (e.g. left.yaml, right.yaml, stereo.yaml) is never left with a
+    mix of old and new files except by a crash inside that window.
+
+    Raises:
+        InputError: the folder is missing or read-only, or the disk is full.
+    """
+    folder = Path(folder)
+    temps: list[tuple[Path, Path]] = []
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as err:
-        raise _input_error(path, err) from err
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise _input_error(path, err) from err
+        for name, data in files.items():
+            path = folder / name
+            try:
+                fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp",
+                                                dir=folder)
+            except OSError as err:
+                raise _input_error(path, err) from err
+            tmp = Path(tmp_name)
+            temps.append((tmp, path))
+            try:
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.chmod(tmp, 0o644)
+            except OSError as err:
+                raise _input_error(path, err) from err
+        for tmp, path in temps:
+            try:
+                os.replace(tmp, path)
+            except OSError as err:
+                raise _input_error(path, err) from err
     except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+        for tmp, _ in temps:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
         raise
     _fsync_dir(folder)
 
@@ -142,4 +166,4 @@ def atomic_directory(final: Path | str, *, overwrite: bool = False) -> Iterator[
         raise
     _fsync_dir(final.parent)
 
-__all__ = ["atomic_directory", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["atomic_directory", "atomic_write_bytes", "atomic_write_files", "atomic_write_text"]

@@ -24,7 +24,7 @@ from calib_ros import __version__
 from calib_ros.core.camera import DISTORTION_SIZES
 from calib_ros.core.errors import CalibrationFileError, InputError
 from calib_ros.core.results import CameraInfoData, StereoCalibration
-from calib_ros.io.atomic import atomic_write_text
+from calib_ros.io.atomic import atomic_write_files, atomic_write_text
 from calib_ros.io.yaml_util import load_yaml_file, load_yaml_text
 
 FloatArray = NDArray[np.float64]
@@ -186,7 +186,12 @@ def read_stereo_yaml(path: str | Path) -> tuple[FloatArray, FloatArray]:
 def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
                           left_name: str = "left", right_name: str = "right",
                           provenance: Mapping[str, Any] | None = None) -> list[Path]:
-    """Write left.yaml, right.yaml and stereo.yaml into ``out_dir`` (each atomically)."""
+    """Write left.yaml, right.yaml and stereo.yaml into ``out_dir`` as one set.
+
+    All three are written in full before any is renamed into place
+    (:func:`calib_ros.io.atomic.atomic_write_files`): a failure never leaves a new
+    left.yaml beside an old stereo.yaml.
+    """
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -201,11 +206,8 @@ def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
         "stereo.yaml": stereo_to_yaml(stereo, left_name=left_name, right_name=right_name,
                                       provenance=provenance),
     }
-    paths = []
-    for name, text in files.items():
-        atomic_write_text(out / name, text)
-        paths.append(out / name)
-    return paths
+    atomic_write_files(out, {name: text.encode("utf-8") for name, text in files.items()})
+    return [out / name for name in files]
 
 
 def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
