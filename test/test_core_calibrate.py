@@ -150,8 +150,19 @@ def test_quality_gate_refuses_views_in_one_image_corner() -> None:
 
 
 def test_quality_gate_accepts_a_good_sequence() -> None:
-    st = calibrate_stereo(stereo_views(seed=8, n=30), BOARD)
-    assert st.left.n_views == 30
+    from calib_ros.core.calibrate import gate_measures
+
+    pairs = stereo_views(seed=8, n=30)
+    st = calibrate_stereo(pairs, BOARD)  # the default gate is on: this must not raise
+    m = gate_measures(st, [[a for a, _ in pairs], [b for _, b in pairs]], BOARD)
+    gate = QualityGate()
+    for side in ("left", "right"):
+        assert m[f"{side}_views"] == 30
+        assert m[f"{side}_max_tilt_deg"] >= gate.min_tilt_deg
+        for axis, thr in zip(("x", "y", "size", "skew"), gate.min_coverage, strict=True):
+            assert m[f"{side}_coverage_{axis}"] >= thr
+        assert m[f"{side}_rms_px"] <= gate.max_rms_px
+    assert m["epipolar_px"] <= gate.max_epipolar_px
 
 
 def test_too_few_views_is_a_clear_error() -> None:
@@ -170,6 +181,7 @@ def test_rational_polynomial_model_and_equal_focal_mask() -> None:
     assert rat.camera.distortion_model == "rational_polynomial" and len(rat.camera.D) == 8
     assert abs(rat.camera.fx - LEFT.fx) < 3 * rat.sigma["fx"]
     assert "k3" in rat.sigma and "k4" not in rat.sigma
+    assert np.all(rat.camera.D[5:] == 0.0)  # k4..k6 held at their value
     eq = calibrate_mono(left, BOARD, options=CalibrationOptions(
         mask=ParameterMask(equal_focal=True), gate=QualityGate(enabled=False)))
     assert eq.camera.fx == eq.camera.fy and eq.sigma["fy"] == eq.sigma["fx"]

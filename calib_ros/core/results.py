@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import skew
 
 FloatArray = NDArray[np.float64]
 
@@ -44,7 +45,7 @@ class CameraInfoData:
     @staticmethod
     def from_camera(camera: CameraModel, *, R: FloatArray | None = None,
                     P: FloatArray | None = None, camera_name: str = "camera") -> CameraInfoData:
-        """Mono camera: R = I and P = [K' | 0] with K' the (skew-free) camera matrix."""
+        """Mono camera: R = I and P = [K | 0] (the camera matrix as estimated)."""
         if P is None:
             P = np.hstack([camera.K, np.zeros((3, 1))])
         return CameraInfoData(camera.image_size[0], camera.image_size[1],
@@ -135,9 +136,7 @@ class StereoCalibration:
     @property
     def E(self) -> FloatArray:
         """Essential matrix: x_right^T E x_left = 0 for normalized rays."""
-        t = self.T
-        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-        return tx @ self.R
+        return skew(self.T) @ self.R
 
     @property
     def F(self) -> FloatArray:
