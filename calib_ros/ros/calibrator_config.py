@@ -34,7 +34,8 @@ class CalibratorConfig:
         board, cols, rows, square, marker, dictionary: the target (as ``calib-ros
             calibrate``: inner corners, square and marker side in metres).
         model: distortion model, ``plumb_bob`` or ``rational_polynomial``.
-        robust: robust fit: soft-L1 loss, outliers dropped and reported, then least squares on the inliers.
+        robust: robust fit: soft-L1 loss, outliers dropped and reported, then least
+            squares on the inliers.
         detector: chessboard detector ``auto``, ``classic`` or ``sb``.
         coarse_scale: detect on the image scaled by this factor first (0.05..1).
         left_topic, right_topic: image topics (relative to the namespace; a name
