@@ -106,3 +106,8 @@ def test_colcon_builds_the_package_with_console_scripts(tmp_path: Path) -> None:
     assert (share / "calib_ros" / "package.xml").is_file()
     assert (share / "ament_index" / "resource_index" / "packages" / "calib_ros").is_file()
     assert list((share / "calib_ros" / "config").glob("*.yaml"))
+
+
+def test_committed_sample_bags_stay_under_25_mb() -> None:
+    total = sum(p.stat().st_size for p in (ROOT / "bags").rglob("*") if p.is_file())
+    assert total < 25 * 1024 * 1024, f"bags/ holds {total / 2**20:.1f} MiB"

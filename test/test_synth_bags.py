@@ -14,9 +14,9 @@ from calib_ros.synth.scenes import scene_from_truth
 
 BAGS = {  # name: (sequence, board type, frames)
     "stereo_chessboard": ("good", "chessboard", 36),
-    "stereo_charuco": ("good", "charuco", 36),
-    "fronto_chessboard": ("fronto", "chessboard", 16),
-    "corner_chessboard": ("corner", "chessboard", 16),
+    "stereo_charuco": ("good", "charuco", 26),
+    "fronto_chessboard": ("fronto", "chessboard", 12),
+    "corner_chessboard": ("corner", "chessboard", 12),
 }
 
 

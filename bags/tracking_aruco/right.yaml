@@ -1,5 +1,5 @@
 # generator: calib_ros 0.1.0
-# date: 2026-12-13T16:04:32+00:00
+# date: 2026-12-13T16:33:58+00:00
 # source: synthetic ground truth (calib-ros synth tracking)
 image_width: 640
 image_height: 480
