@@ -24,6 +24,8 @@ setup(
         "PyYAML",
         "rosbags",
         "mcap",
+        "zstandard",
+        "lz4",
         "tqdm",
         "matplotlib",
     ],
