@@ -121,3 +121,18 @@ def test_trihedral_paths_respect_the_parameter_mask(scene, capsys) -> None:
     assert code == 0
     res = _json(capsys)
     assert res["camera"]["D"] == [0.0] * 5 and "k1" not in res["camera"]["sigma"]
+
+
+def test_trihedral_calibration_writes_the_world_frame_the_tracker_reads(scene, capsys) -> None:
+    from calib_ros.tracking import load_world_frame
+
+    out, _, r_cam = scene
+    code = main(["calibrate", "--left-images", str(out / "l.png"), "--right-images",
+                 str(out / "r.png"), "--board", "trihedral", "--out", str(out / "w"),
+                 "--no-report"])
+    assert code == 0
+    capsys.readouterr()
+    world = load_world_frame(out / "w" / "world.yaml")
+    assert world.frame_id == "trihedral"
+    # x_left = R x_world + t: the camera centre in the world is -R^T t.
+    assert np.linalg.norm(-world.R_left_world.T @ world.t_left_world - r_cam) < 0.005

@@ -121,6 +121,24 @@ def _target(args: argparse.Namespace, truth_board: dict[str, Any] | None) -> Tar
                        dictionary=args.dictionary, face_board=args.face_board)
 
 
+def _write_world_frame(out: Path, result: StereoCalibration | MonoCalibration) -> Path:
+    """``world.yaml``: the trihedral vertex frame seen from the (left) camera, x_left =
+    R x_world + t, the file ``calib-ros track --world`` and the tracker node read."""
+    from calib_ros.io.atomic import atomic_write_text
+
+    cal = result.left if isinstance(result, StereoCalibration) else result
+    R = rotvec_to_matrix(cal.rvecs[0])
+    t = cal.tvecs[0]
+    _make_dir(out)
+    path = out / "world.yaml"
+    atomic_write_text(path, "# world frame = the trihedral vertex (METHODS.md 4); "
+                      "x_left = R x_world + t\n"
+                      "frame_id: trihedral\n"
+                      f"R: [{', '.join(repr(float(v)) for v in R.ravel())}]\n"
+                      f"t: [{', '.join(repr(float(v)) for v in t)}]\n")
+    return path
+
+
 def _make_dir(path: Path) -> None:
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -445,6 +463,8 @@ def _run(args: argparse.Namespace) -> int:
             written.append(str(write_camera_yaml(args.out / "camera.yaml",
                                                  result.camera_info(args.left_name),
                                                  provenance=provenance)))
+        if target.name == "trihedral":
+            written.append(str(_write_world_frame(args.out, result)))
     if report_dir is not None and not args.no_report:
         from calib_ros.io.report import write_report
 
