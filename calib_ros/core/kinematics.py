@@ -34,6 +34,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -186,6 +187,28 @@ def _check_options(window_s: float, degree: int, mode: str) -> None:
         raise InputError(f"window_s must be a positive number of seconds, got {window_s!r}")
 
 
+def _log_batch(M: FloatArray) -> FloatArray:
+    """(n, 3) rotation vectors of (n, 3, 3) rotations (SO(3) log map).
+
+    Closed form theta / (2 sin theta) vex(M - M^T), with its series near 0; the rare
+    rotations within 1e-3 rad of 180 degrees (where the closed form loses digits) go to
+    scipy. Written out because scipy's validating conversion dominated the per-frame cost
+    of the tracker's kinematics.
+    """
+    tr = np.trace(M, axis1=1, axis2=2)
+    theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+    v = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]],
+                 axis=1)
+    small = theta < 1e-4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.sin(theta)))
+    phi = v * k[:, None]
+    near_pi = theta > np.pi - 1e-3
+    if near_pi.any():
+        phi[near_pi] = Rotation.from_matrix(M[near_pi]).as_rotvec()
+    return phi
+
+
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
     """Local polynomial fit of one window; returns position, R, v, a, omega, alpha."""
@@ -202,7 +225,7 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
     V = s[:, None] ** np.arange(degree + 1)[None, :]
     ref = int(np.argmin(np.abs(tau)))
     R_ref = Rs[ref]
-    phi = Rotation.from_matrix(Rs @ R_ref.T).as_rotvec()
+    phi = _log_batch(Rs @ R_ref.T)
     if np.max(np.linalg.norm(phi, axis=1)) > 0.75 * np.pi:  # rare: > 135 deg in a window
         phi = _unwrap_rotvecs(phi, np.arange(ref, n))
         phi = _unwrap_rotvecs(phi, np.arange(ref, -1, -1))
@@ -216,7 +239,7 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
     rate = coef[1] / h
     accel = 2.0 * coef[2] / h**2
     phi0, phi_d, phi_dd = value[3:], rate[3:], accel[3:]
-    R = Rotation.from_rotvec(phi0).as_matrix() @ R_ref
+    R = cv2.Rodrigues(np.ascontiguousarray(phi0))[0] @ R_ref
     Jl = left_jacobian(phi0)
     omega = Jl @ phi_d
     alpha = Jl @ phi_dd + left_jacobian_rate(phi0, phi_d) @ phi_d
