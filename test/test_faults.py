@@ -1,4 +1,5 @@
-"""Fault injection on the calibrator node (real rclpy, own context) and a short soak.
+"""Fault injection on the calibrator node (real rclpy, own context) and short soaks of the
+calibrator and the tracker node (bench/bench_soak.py).
 
 The node must keep running through every fault, count it in its status, keep its
 queues bounded, and still calibrate correctly; writes must never leave a half file.
@@ -254,6 +255,32 @@ def test_short_soak_memory_stays_flat_and_frames_are_counted_not_queued() -> Non
     assert r.received >= 0.9 * r.published
     assert r.rss_end_mb - r.rss_start_mb < 30, (r.rss_start_mb, r.rss_end_mb)
     assert r.max_waiting <= 1  # queue_size 1: latest frame wins
-    assert r.pairs - 1 <= r.processed + r.dropped <= r.pairs  # every pair accounted for
+    # Every pair accounted for, except at most one waiting and one being detected.
+    assert r.pairs - 2 <= r.processed + r.dropped <= r.pairs
     assert r.calibrated, r.message
     assert abs(r.fx_error_rel) < 0.005 and abs(r.baseline_error_rel) < 0.01
+
+
+def test_short_tracker_soak_overloaded_drops_are_counted_memory_flat_tracking_correct() -> None:
+    # 30 Hz does not overload the tracker (about 6 ms per 1280x720 pair here), so this
+    # streams at 300 Hz per camera (the bench runs the 30 Hz soak for 10 minutes): the
+    # worker must drop frames (latest-frame-wins), count them, and still track correctly.
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_soak import soak_tracker
+
+    r = soak_tracker(10.0, rate_hz=300.0, warmup_s=2.0, last_n=30)
+    assert r.received >= 0.9 * r.published
+    assert r.rss_end_mb - r.rss_start_mb < 30, (r.rss_start_mb, r.rss_end_mb)
+    assert r.max_waiting <= 1  # queue_size 1: latest frame wins
+    # While streaming: at most one pair waiting and one being tracked are not yet counted;
+    # once idle, every pair is either processed or counted as dropped.
+    assert r.pairs - 2 <= r.processed + r.dropped <= r.pairs
+    assert r.settled_processed + r.settled_dropped == r.settled_pairs >= r.pairs
+    assert r.dropped > 0.1 * r.pairs, (r.pairs, r.processed, r.dropped)  # overloaded
+    assert r.tracked_frames >= r.processed - 1  # none refused (the last may be in flight)
+    for body, n in r.bodies_tracked_frames.items():  # both bodies tracked in every frame
+        assert n >= 0.99 * r.tracked_frames, (body, n, r.tracked_frames)
+    # The last 30 poses per body vs truth: error / published sigma per axis.
+    assert r.last_frame_all_tracked and r.frames_checked == 30
+    assert r.z_rms < 2.0 and r.z_max < 5.0, (r.z_rms, r.z_max)
+    assert r.error_max_mm < 5.0, r.error_max_mm
