@@ -373,7 +373,7 @@ def soak_tracker(seconds: float, *, rate_hz: float = 30.0, size: tuple[int, int]
                                          QoSProfile(depth=50,
                                                     reliability=ReliabilityPolicy.RELIABLE))
         stream = _Streamer(s, lambda k: frames[pingpong(k, n)], rate_hz=rate_hz, size=size,
-                           waiting=lambda: len(node._worker.slot))  # no public accessor
+                           waiting=lambda: node.frames_waiting)
 
         def line(_t: float) -> str:
             st = node.status()

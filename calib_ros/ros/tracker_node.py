@@ -354,6 +354,11 @@ class TrackerNode(Node):
         return self._worker.idle
 
     @property
+    def frames_waiting(self) -> int:
+        """Stereo frames queued for the tracker (at most ``queue_size``)."""
+        return len(self._worker.slot)
+
+    @property
     def published_counts(self) -> dict[str, tuple[int, int]]:
         """Per body (poses published, twist/accel pairs published) so far."""
         return {b.name: (o.poses_published, o.kinematics_published)
