@@ -34,16 +34,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from numpy.typing import NDArray
 from rclpy.client import Client
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
@@ -584,28 +581,9 @@ class CalibratorNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Console script ``calibrator_node``: spin one CalibratorNode until shut down."""
-    argv = list(sys.argv if args is None else args)
-    context = Context()
-    # Own context, but the process's signals: SIGINT/SIGTERM shut it down and spin returns.
-    rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.ALL)
-    node: CalibratorNode | None = None
-    try:
-        try:
-            node = CalibratorNode(context=context)
-        except CalibError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return err.exit_code
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
+    from calib_ros.ros.scripting import run_node_main
+
+    return run_node_main(lambda context: CalibratorNode(context=context), args)
 
 
 if __name__ == "__main__":

@@ -159,4 +159,41 @@ def ros_session(*, domain_id: int | None = None,
         session.close()
 
 
-__all__ = ["RosSession", "ros_session"]
+def run_node_main(make_node: Callable[[Context], Node], args: Sequence[str] | None) -> int:
+    """The body of a node's console script (``calibrator_node``, ``tracker_node``).
+
+    ROS arguments (``--ros-args -r __ns:=/stereo --params-file f.yaml``) are read from
+    ``args`` (default ``sys.argv``); the node runs in its own context with the process's
+    signals, so SIGINT/SIGTERM shut it down and the function returns 0; a configuration
+    error (:class:`CalibError`) is one ``error: ...`` line and its exit code.
+    """
+    import sys
+
+    from rclpy.signals import SignalHandlerOptions
+
+    from calib_ros.core.errors import CalibError
+
+    argv = list(sys.argv if args is None else args)
+    context = Context()
+    rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.ALL)
+    node: Node | None = None
+    try:
+        try:
+            node = make_node(context)
+        except CalibError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return err.exit_code
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        context.try_shutdown()
+
+
+__all__ = ["RosSession", "ros_session", "run_node_main"]

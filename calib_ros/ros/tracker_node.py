@@ -53,7 +53,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import (
     Accel,
@@ -71,11 +70,9 @@ from geometry_msgs.msg import (
 )
 from numpy.typing import NDArray
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -516,28 +513,9 @@ class TrackerNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Console script ``tracker_node``: spin one TrackerNode until shut down."""
-    argv = list(sys.argv if args is None else args)
-    context = Context()
-    # Own context, but the process's signals: SIGINT/SIGTERM shut it down and spin returns.
-    rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.ALL)
-    node: TrackerNode | None = None
-    try:
-        try:
-            node = TrackerNode(context=context)
-        except CalibError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return err.exit_code
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
+    from calib_ros.ros.scripting import run_node_main
+
+    return run_node_main(lambda context: TrackerNode(context=context), args)
 
 
 if __name__ == "__main__":
