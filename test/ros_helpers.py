@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 
@@ -80,3 +81,31 @@ def feed(session: RosSession, publish: Callable[[], None], received: Callable[[]
     """Publish, then spin until ``expected`` messages arrived and the consumer is idle."""
     publish()
     session.spin_until(lambda: received() >= expected and idle(), timeout_s=timeout_s)
+
+
+class Feeder:
+    """Publishes Image messages to a node (calibrator or tracker) under ``namespace`` and
+    waits until it has taken each one (``node.ready_for(count)``)."""
+
+    def __init__(self, session: RosSession, node: Any, *, best_effort: bool = False,
+                 namespace: str = "/stereo", depth: int = 10, timeout_s: float = 20.0) -> None:
+        self.session, self.node, self.timeout_s = session, node, timeout_s
+        helper = session.node(f"feeder_{len(session.nodes)}")
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT if best_effort
+                         else ReliabilityPolicy.RELIABLE)
+        self.pubs = {side: helper.create_publisher(Image, f"{namespace}/{side}/image_raw", qos)
+                     for side in ("left", "right")}
+        assert session.spin_until(
+            lambda: all(p.get_subscription_count() for p in self.pubs.values()), timeout_s=5)
+        self.sent = 0
+
+    def send(self, side: str, msg: Image) -> None:
+        self.pubs[side].publish(msg)
+        self.sent += 1
+        assert self.session.spin_until(lambda: self.node.ready_for(self.sent),
+                                       timeout_s=self.timeout_s), \
+            f"message {self.sent} never arrived"
+
+    def pair(self, left: Image, right: Image) -> None:
+        self.send("left", left)
+        self.send("right", right)

@@ -10,8 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import board_parameters, call, image_frames, sample_bag, truth_of
+from ros_helpers import Feeder, board_parameters, call, image_frames, sample_bag, truth_of
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
@@ -39,33 +38,6 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Truth, list[tuple[Im
     bag = sample_bag(tmp_path_factory)
     truth = truth_of(bag)
     return truth, image_frames(bag, truth)
-
-
-class Feeder:
-    """Publishes Image messages to a calibrator and waits until it has taken each one."""
-
-    def __init__(self, session: RosSession, calib: CalibratorNode, *,
-                 best_effort: bool = False) -> None:
-        self.session = session
-        self.calib = calib
-        node = session.node(f"feeder_{len(session.nodes)}")
-        qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT if best_effort
-                         else ReliabilityPolicy.RELIABLE)
-        self.pubs = {side: node.create_publisher(Image, f"{NS}/{side}/image_raw", qos)
-                     for side in ("left", "right")}
-        assert session.spin_until(
-            lambda: all(p.get_subscription_count() for p in self.pubs.values()), timeout_s=5)
-        self.sent = 0
-
-    def send(self, side: str, msg: Image) -> None:
-        self.pubs[side].publish(msg)
-        self.sent += 1
-        assert self.session.spin_until(lambda: self.calib.ready_for(self.sent), timeout_s=20), \
-            f"message {self.sent} never arrived"
-
-    def pair(self, left: Image, right: Image) -> None:
-        self.send("left", left)
-        self.send("right", right)
 
 
 def _calibrator(s: RosSession, truth: Truth, **params: Any) -> CalibratorNode:

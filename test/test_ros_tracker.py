@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+import ros_helpers
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import (
     AccelStamped,
@@ -299,30 +300,8 @@ def test_status_topic_reports_rate_bodies_and_counts(centered: Replay) -> None:
 # ----------------------------------------------------------------------------- bad input
 
 
-class Feeder:
-    """Publishes Image messages to the tracker and waits until it has taken each one."""
-
-    def __init__(self, session: RosSession, node: TrackerNode, *,
-                 best_effort: bool = False) -> None:
-        self.session, self.node = session, node
-        helper = session.node(f"feeder_{len(session.nodes)}")
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT if best_effort
-                         else ReliabilityPolicy.RELIABLE)
-        self.pubs = {side: helper.create_publisher(Image, f"{NS}/{side}/image_raw", qos)
-                     for side in ("left", "right")}
-        assert session.spin_until(
-            lambda: all(p.get_subscription_count() for p in self.pubs.values()), timeout_s=5)
-        self.sent = 0
-
-    def send(self, side: str, msg: Image) -> None:
-        self.pubs[side].publish(msg)
-        self.sent += 1
-        assert self.session.spin_until(lambda: self.node.ready_for(self.sent), timeout_s=10), \
-            f"message {self.sent} never arrived"
-
-    def pair(self, left: Image, right: Image) -> None:
-        self.send("left", left)
-        self.send("right", right)
+class Feeder(ros_helpers.Feeder):
+    """The shared feeder, plus waiting for the node's outputs to be complete."""
 
     def settle(self, out: Outputs) -> None:
         assert self.session.spin_until(lambda: out.complete(self.node), timeout_s=5)

@@ -39,7 +39,6 @@ from geometry_msgs.msg import TransformStamped
 from numpy.typing import NDArray
 from rclpy.client import Client
 from rclpy.context import Context
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
@@ -69,6 +68,7 @@ from calib_ros.ros.convert import (
     time_to_ns,
 )
 from calib_ros.ros.driver import commit_camera_info
+from calib_ros.ros.node_base import WorkerStatusNode
 from calib_ros.ros.output import save_outputs
 from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.worker import FrameWorker
@@ -109,7 +109,7 @@ class Outcome(NamedTuple):
     message: str
 
 
-class CalibratorNode(Node):
+class CalibratorNode(WorkerStatusNode):
     """Live stereo calibrator (module docstring lists topics, services, parameters).
 
     Args:
@@ -562,21 +562,9 @@ class CalibratorNode(Node):
 
     def _on_status_timer(self) -> None:
         st = self.status()
-        array = DiagnosticArray(status=[diagnostic_status(
-            st, name=self.get_fully_qualified_name(), calibration=self.calibration)])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._status_pub.publish(array)
-        now = time.monotonic()
-        if now - self._last_log >= self.config.log_period_s:
-            self._last_log = now
-            self.get_logger().info(status_line(st, min_views=self.config.min_views))
-
-    def destroy_node(self) -> None:
-        """Stop the detector thread, then destroy the node."""
-        worker = getattr(self, "_worker", None)
-        if worker is not None:
-            worker.stop()
-        super().destroy_node()
+        self._publish_status(diagnostic_status(st, name=self.get_fully_qualified_name(),
+                                               calibration=self.calibration),
+                             status_line(st, min_views=self.config.min_views))
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -89,6 +89,7 @@ from calib_ros.ros.convert import (
     time_to_ns,
     transform_to_extrinsics,
 )
+from calib_ros.ros.node_base import WorkerStatusNode
 from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.tracker_config import TrackerConfig, declare_tracker_config
 from calib_ros.ros.tracker_status import (
@@ -157,7 +158,7 @@ class _BodyOutputs:
         self.tracked_stamps: collections.deque[int] = collections.deque(maxlen=_TRACKED_MEMORY)
 
 
-class TrackerNode(Node):
+class TrackerNode(WorkerStatusNode):
     """Live stereo rigid-body tracker (module docstring lists topics; parameters in
     :class:`~calib_ros.ros.tracker_config.TrackerConfig`).
 
@@ -494,21 +495,8 @@ class TrackerNode(Node):
 
     def _on_status_timer(self) -> None:
         st = self.status()
-        array = DiagnosticArray(status=[diagnostic_status(
-            st, name=self.get_fully_qualified_name())])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._status_pub.publish(array)
-        now = time.monotonic()
-        if now - self._last_log >= self.config.log_period_s:
-            self._last_log = now
-            self.get_logger().info(status_line(st))
-
-    def destroy_node(self) -> None:
-        """Stop the tracker thread, then destroy the node."""
-        worker = getattr(self, "_worker", None)
-        if worker is not None:
-            worker.stop()
-        super().destroy_node()
+        self._publish_status(diagnostic_status(st, name=self.get_fully_qualified_name()),
+                             status_line(st))
 
 
 def main(args: Sequence[str] | None = None) -> int:
