@@ -30,12 +30,20 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.detection import DetectorOptions, detect
+from calib_ros.core.detection import DetectionHint, DetectorOptions, detect, detect_next
 from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughViewsError
 from calib_ros.core.observations import Detection
-from calib_ros.core.selection import DropReason, ViewSelector, similar_to_previous, thumbnail
+from calib_ros.core.selection import (
+    REFERENCE_RATE_HZ,
+    DropReason,
+    ViewSelector,
+    apparent_motion_px,
+    motion_thumbnail,
+    similar_to_previous,
+    thumbnail,
+)
 from calib_ros.core.targets import Target, target_from_description
-from calib_ros.io.bags import decode_image, iter_raw, open_bag
+from calib_ros.io.bags import BagWindows, decode_image, iter_raw, open_bag
 from calib_ros.io.images import to_gray8
 from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
 
@@ -43,6 +51,10 @@ _log = logging.getLogger(__name__)
 
 DEFAULT_LEFT_TOPIC = "/stereo/left/image_raw"
 DEFAULT_RIGHT_TOPIC = "/stereo/right/image_raw"
+
+#: The pre-detection motion test compares a frame with its predecessor only when they are
+#: at most this far apart: the brightness-constancy estimate holds for small motions.
+MOTION_GATE_MAX_GAP_NS = 100_000_000
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -59,6 +71,10 @@ class OfflineOptions:
             processed pair by less than ``similar_gray_levels``...
         similar_gray_levels: ...mean absolute difference, grey levels.
         max_skip_s: ...but never skip for longer than this.
+        skip_moving: skip the detector on pairs whose left image moved, by
+            :func:`~calib_ros.core.selection.apparent_motion_px` against the preceding
+            frame, more than ``max_motion_px`` (the selector would drop them), and look at
+            the next pair instead; never for longer than ``max_skip_s``.
         min_interval_s: run the detector at most once per this interval of stamps (30 Hz
             neighbours hold the same pose; 0 examines every pair).
         max_views: views used by the solve, chosen for coverage and tilt diversity.
@@ -73,7 +89,8 @@ class OfflineOptions:
     segment_s: float = 2.0
     skip_similar: bool = True
     similar_gray_levels: float = 1.5
-    max_skip_s: float = 0.5
+    max_skip_s: float = 1.0
+    skip_moving: bool = True
     min_interval_s: float = 0.2
     max_views: int = 60
     min_sharpness: float = 0.1
@@ -119,6 +136,12 @@ class _Job:
     max_skip_ns: int
     min_interval_ns: int
     want_sample: bool
+    skip_moving: bool
+    max_motion_px: float
+
+    @property
+    def topics(self) -> tuple[str, ...]:
+        return (self.left_topic,) + ((self.right_topic,) if self.right_topic else ())
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,7 +149,7 @@ class _PairResult:
     stamp_ns: int
     left: Detection | None
     right: Detection | None
-    skipped: str | None  # None: examined; "interval" or "similar": detector not run
+    skipped: str | None  # None: examined; "interval", "similar", "moving": detector not run
     previous: Detection | None = None  # left corners tracked into the preceding frame
 
 
@@ -139,12 +162,27 @@ class _SegmentResult:
     sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
 
 
-def _process_segment(job: _Job) -> _SegmentResult:
+#: The bag each worker process keeps open across its segments (path -> reader).
+_WORKER_BAGS: dict[tuple[str, tuple[str, ...]], BagWindows] = {}
+
+
+def _segment_in_worker(job: _Job) -> _SegmentResult:
+    """Pool entry point: :func:`_process_segment` on this process's open bag."""
+    key = (job.path, job.topics)
+    bag = _WORKER_BAGS.get(key)
+    if bag is None:
+        for old in _WORKER_BAGS.values():
+            old.close()
+        _WORKER_BAGS.clear()
+        bag = _WORKER_BAGS[key] = BagWindows(job.path, job.topics, verify_crcs=False)
+    return _process_segment(job, bag)
+
+
+def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     """Worker: read one log-time window, pair, skip near-duplicates, detect."""
     target = target_from_description(job.board)
-    topics = [job.left_topic] + ([job.right_topic] if job.right_topic else [])
     frames: Counter[str] = Counter()
-    sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in topics}
+    sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in job.topics}
     sync: StereoSynchronizer[NDArray[np.uint8]] = StereoSynchronizer(slop_ns=job.slop_ns)
     results: list[_PairResult] = []
     last_thumb: NDArray[np.float32] | None = None
@@ -152,12 +190,38 @@ def _process_segment(job: _Job) -> _SegmentResult:
     sample = None
 
     prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
+    last_motion: tuple[int, NDArray[np.float32]] | None = None  # newest motion thumbnail
+    hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
+
+    def moving(stamp_ns: int, left: NDArray[np.uint8],
+               before: tuple[int, NDArray[np.uint8]] | None) -> bool:
+        nonlocal last_motion
+        if (before is None or before[1].shape != left.shape
+                or not 0 < stamp_ns - before[0] <= MOTION_GATE_MAX_GAP_NS
+                or stamp_ns - last_stamp >= job.max_skip_ns):
+            return False  # no close predecessor (stills, a gap), or skipped too long
+        if last_motion is not None and last_motion[0] == before[0]:
+            then = last_motion[1]  # scanning consecutive frames: reuse the thumbnail
+        else:
+            then = motion_thumbnail(before[1])
+        now = motion_thumbnail(left)
+        last_motion = (stamp_ns, now)
+        m = apparent_motion_px(now, then, left.shape[1])
+        return m * 1e9 / (REFERENCE_RATE_HZ * (stamp_ns - before[0])) > job.max_motion_px
+
+    def find(image: NDArray[np.uint8], cam: int, stamp_ns: int) -> Detection | None:
+        det, hints[cam] = detect_next(image, target, hints[cam], options=job.detector,
+                                      stamp_ns=stamp_ns)
+        return det
 
     def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
         nonlocal last_thumb, last_stamp, sample, prev
         before, prev = prev, (stamp_ns, left)
         if stamp_ns - last_stamp < job.min_interval_ns:
             results.append(_PairResult(stamp_ns, None, None, "interval"))
+            return
+        if job.skip_moving and moving(stamp_ns, left, before):
+            results.append(_PairResult(stamp_ns, None, None, "moving"))
             return
         thumb = thumbnail(left)
         if (job.skip_similar and last_thumb is not None
@@ -167,33 +231,68 @@ def _process_segment(job: _Job) -> _SegmentResult:
             results.append(_PairResult(stamp_ns, None, None, "similar"))
             return
         last_thumb, last_stamp = thumb, stamp_ns
-        dl = detect(left, target, options=job.detector, stamp_ns=stamp_ns)
+        dl = find(left, 0, stamp_ns)
         dr = None
         if right is not None and dl is not None:
-            dr = detect(right, target, options=job.detector, stamp_ns=stamp_ns)
+            dr = find(right, 1, stamp_ns)
         both = dl is not None and (right is None or dr is not None)
         if job.want_sample and sample is None and both:
             sample = (left.copy(), None if right is None else right.copy())
         moved = _track_back(left, before, dl) if dl is not None else None
         results.append(_PairResult(stamp_ns, dl, dr, None, moved))
 
-    for raw in iter_raw(job.path, topics, start_ns=job.start_ns, stop_ns=job.stop_ns):
-        img = decode_image(raw.data, raw.msgtype)
-        frames[raw.topic] += 1
-        sizes[raw.topic].add(img.image_size)
-        gray = to_gray8(img.array, img.encoding)
-        if job.right_topic is None:
-            handle(img.stamp_ns, gray, None)
-            continue
-        add = sync.add_left if raw.topic == job.left_topic else sync.add_right
-        for pair in add(img.stamp_ns, gray):
-            handle(pair.left_stamp_ns, pair.left, pair.right)
-    for pair in sync.flush():
-        handle(pair.left_stamp_ns, pair.left, pair.right)
+    # Read the window; after each examined pair, skip ahead in log time to just before the
+    # next pair the interval allows (chunks in between are not even decompressed). Stamps
+    # map to log times by the smallest (log - stamp) offset seen, frames by the longest
+    # recent frame period; resuming two periods early brings back the preceding frame the
+    # motion tests compare with.
+    unmatched = 0
+    start = job.start_ns
+    offset: int | None = None  # min(log time - stamp) seen
+    periods: list[int] = []  # recent left stamp steps
+    last_left: int | None = None
+    while True:
+        resume = None
+        for raw in bag.messages(start, job.stop_ns):
+            img = decode_image(raw.data, raw.msgtype)
+            frames[raw.topic] += 1
+            sizes[raw.topic].add(img.image_size)
+            lag = raw.log_time_ns - img.stamp_ns
+            offset = lag if offset is None else min(offset, lag)
+            if raw.topic == job.left_topic:
+                if last_left is not None and img.stamp_ns > last_left:
+                    periods = [*periods[-4:], img.stamp_ns - last_left]
+                last_left = img.stamp_ns
+            gray = to_gray8(img.array, img.encoding)
+            if job.right_topic is None:
+                handle(img.stamp_ns, gray, None)
+            else:
+                add = sync.add_left if raw.topic == job.left_topic else sync.add_right
+                for pair in add(img.stamp_ns, gray):
+                    handle(pair.left_stamp_ns, pair.left, pair.right)
+            if job.min_interval_ns and periods and offset is not None:
+                period = max(periods)
+                due = last_stamp + job.min_interval_ns - 2 * period + offset
+                if due > raw.log_time_ns + period:
+                    resume = due
+                    break
+        if resume is None:  # the end of the window
+            for pair in sync.flush():
+                handle(pair.left_stamp_ns, pair.left, pair.right)
+            break
+        # Frames read past the last pair are dropped with this synchronizer, not counted
+        # as unmatched: their partners were skipped, not lost.
+        st = sync.stats
+        unmatched += st.unmatched_left + st.unmatched_right
+        sync = StereoSynchronizer(slop_ns=job.slop_ns)
+        prev = last_left = None
+        if resume >= job.stop_ns:
+            break
+        start = resume
     st = sync.stats
     return _SegmentResult(tuple(results), dict(frames),
                           {t: tuple(sorted(s)) for t, s in sizes.items()},
-                          st.unmatched_left + st.unmatched_right, sample)
+                          unmatched + st.unmatched_left + st.unmatched_right, sample)
 
 
 def _track_back(gray: NDArray[np.uint8], before: tuple[int, NDArray[np.uint8]] | None,
@@ -233,21 +332,29 @@ def _estimate_slop(path: Path, topic: str) -> int:
     return default_slop_ns(stamps)
 
 
-def _run_jobs(jobs: Sequence[_Job], workers: int) -> Iterator[_SegmentResult]:
+def _run_jobs(jobs: Sequence[_Job], workers: int,
+              prepare: Callable[[], object] | None = None) -> Iterator[_SegmentResult]:
     if workers <= 1 or len(jobs) == 1:
-        for job in jobs:
-            yield _process_segment(job)
+        if prepare is not None:
+            prepare()
+        with BagWindows(jobs[0].path, jobs[0].topics, verify_crcs=False) as bag:
+            for job in jobs:
+                yield _process_segment(job, bag)
         return
     # Fork starts workers in milliseconds with everything imported; "spawn" when this
     # process may hold rclpy/DDS threads (forking those is unsafe) or on other platforms.
     method = "fork" if (sys.platform == "linux" and "rclpy" not in sys.modules) else "spawn"
     ctx = mp.get_context(method)
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        yield from pool.map(_process_segment, jobs)
+        results = pool.map(_segment_in_worker, jobs)  # submits every job now
+        if prepare is not None:
+            prepare()
+        yield from results
 
 
 def collect_views(path: str | Path, target: Target, *, options: OfflineOptions | None = None,
-                  progress: Callable[[dict[str, float]], None] | None = None) -> CollectedViews:
+                  progress: Callable[[dict[str, float]], None] | None = None,
+                  prepare: Callable[[], object] | None = None) -> CollectedViews:
     """Read a bag and select the views to calibrate with.
 
     Args:
@@ -256,6 +363,8 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         options: topics, detector, filters.
         progress: called after each segment with running counts (frames, boards,
             kept, coverage...) for a progress bar.
+        prepare: called once in this process after the workers have started, e.g. to
+            import the solver while they detect (its import then costs no wall time).
 
     Raises:
         BagError: unreadable bag, missing topics, size mismatches.
@@ -278,7 +387,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
                  options.detector, options.skip_similar, options.similar_gray_levels,
                  int(options.max_skip_s * 1e9), int(options.min_interval_s * 1e9),
-                 k == len(segs) // 2)
+                 k == len(segs) // 2, options.skip_moving, options.max_motion_px)
             for k, (a, b) in enumerate(segs)]
     stereo = options.right_topic is not None
     selector = ViewSelector(target, stereo=stereo, max_views=options.max_views,
@@ -287,7 +396,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     stats: Counter[str] = Counter()
     sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in topics}
     sample = None
-    for seg in _run_jobs(jobs, workers):
+    for seg in _run_jobs(jobs, workers, prepare):
         stats["frames"] += sum(seg.frames.values())
         stats["unmatched_frames"] += seg.unmatched
         for t, s in seg.sizes.items():

@@ -4,35 +4,31 @@ folders or a saved session; write camera_info YAML files, a session and a report
 stdout carries only the result (``--json``: one JSON object); progress and
 human-readable summaries go to stderr. Exit codes: 0 success, 1 bad input, 2 the
 quality gate refused the calibration (the JSON then holds ``error`` and the measures).
+
+The solver (:mod:`calib_ros.core.calibrate`, scipy) and the report (matplotlib) are
+imported inside the functions that use them: ``--bag`` starts its detection workers first
+and imports them while the workers run (``collect_views(prepare=...)``).
 """
 
 from __future__ import annotations
 
 import argparse
 import glob
+import importlib
 import json
 import logging
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from calib_ros import __version__
-from calib_ros.core.bundle import DISTORTION_NAMES, ParameterMask
-from calib_ros.core.calibrate import (
-    CalibrationOptions,
-    QualityGate,
-    calibrate_mono,
-    calibrate_mono_trihedral,
-    calibrate_stereo,
-    calibrate_stereo_trihedral,
-    chessboard_grids,
-    gate_measures,
-)
+from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask
 from calib_ros.core.detection import DetectorOptions
 from calib_ros.core.errors import CalibError, InputError, QualityGateError
+from calib_ros.core.gate import QualityGate
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
 from calib_ros.core.targets import BOARD_TYPES, Target, make_target
@@ -45,6 +41,9 @@ from calib_ros.offline import (
     collect_from_images,
     collect_views,
 )
+
+if TYPE_CHECKING:
+    from calib_ros.core.calibrate import CalibrationOptions
 
 _log = logging.getLogger("calib_ros.cli")
 _GATE = QualityGate()
@@ -184,6 +183,13 @@ class _Progress:
             self.bar.close()
 
 
+def _import_solver(report: bool) -> None:
+    """Import the solver (scipy) and, when a report will be written, matplotlib."""
+    importlib.import_module("calib_ros.core.calibrate")
+    if report:
+        importlib.import_module("calib_ros.io.report")
+
+
 def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, dict[str, Any]]:
     """Gather detections from the chosen input; return them and a description of the source."""
     detector = DetectorOptions(coarse_scale=0.5)
@@ -202,7 +208,8 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
         n_seg = max(1, int(np.ceil((info.duration_ns + 1) / (opts.segment_s * 1e9))))
         bar = _Progress(n_seg, not args.no_progress and sys.stderr.isatty())
         try:
-            views = collect_views(args.bag, target, options=opts, progress=bar)
+            views = collect_views(args.bag, target, options=opts, progress=bar,
+                                  prepare=lambda: _import_solver(not args.no_report))
         finally:
             bar.close()
         source = {"bag": str(args.bag), "left_topic": opts.left_topic,
@@ -223,6 +230,8 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
 
 
 def _options(args: argparse.Namespace) -> CalibrationOptions:
+    from calib_ros.core.calibrate import CalibrationOptions
+
     fix = ("k3",) if args.fix is None else tuple(args.fix)
     if args.model == "rational_polynomial" and args.fix is None:
         fix = ()
@@ -252,6 +261,8 @@ def _calibrate_trihedral(views: CollectedViews, target: Target, options: Calibra
                          stereo: bool) -> tuple[StereoCalibration | MonoCalibration,
                                                 CollectedViews]:
     """One image (pair) is enough: use the view with the most corners seen by both cameras."""
+    from calib_ros.core.calibrate import calibrate_mono_trihedral, calibrate_stereo_trihedral
+
     def common(pair: tuple[Any, Any]) -> int:
         a, b = pair
         return len(a) if b is None else len(np.intersect1d(a.point_ids, b.point_ids))
@@ -268,6 +279,7 @@ def _calibrate_trihedral(views: CollectedViews, target: Target, options: Calibra
 
 def _report_vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) -> int:
     """--method vanishing: Caprile-Torre intrinsics of each camera (METHODS.md 5, 6)."""
+    from calib_ros.core.calibrate import chessboard_grids
     from calib_ros.core.vanishing import intrinsics_from_vanishing
 
     if target.name != "chessboard":
@@ -412,6 +424,8 @@ def _run(args: argparse.Namespace) -> int:
     refused: QualityGateError | None = None
     if args.method == "vanishing":
         return _report_vanishing(args, views, target)
+    from calib_ros.core.calibrate import calibrate_mono, calibrate_stereo, gate_measures
+
     t1 = time.perf_counter()
     try:
         if target.name == "trihedral":

@@ -21,14 +21,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.bundle import (
-    DISTORTION_NAMES,
-    BundleResult,
-    ParameterMask,
-    ViewData,
-    refine,
-)
-from calib_ros.core.camera import CameraModel, distortion_size
+from calib_ros.core.bundle import BundleResult, ViewData, refine
+from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask, distortion_size
 from calib_ros.core.coverage import Coverage, coverage
 from calib_ros.core.errors import (
     CalibError,
@@ -38,6 +32,7 @@ from calib_ros.core.errors import (
     QualityGateError,
     SolverError,
 )
+from calib_ros.core.gate import QualityGate
 from calib_ros.core.homography import fit_homography
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration
@@ -50,33 +45,6 @@ FloatArray = NDArray[np.float64]
 _log = logging.getLogger(__name__)
 
 MIN_POINTS_PER_VIEW = 6
-
-
-@dataclass(frozen=True, slots=True)
-class QualityGate:
-    """Thresholds a calibration must meet to be published or written.
-
-    Attributes:
-        enabled: False turns the gate off (results are still measured).
-        min_views: fewest views accepted.
-        max_rms_px: largest RMS reprojection error accepted.
-        max_epipolar_px: largest mean epipolar error accepted (stereo).
-        min_tilt_deg: the most tilted view must be tilted at least this much, or
-            the focal length is unobservable (fronto-parallel views).
-        min_coverage: least coverage progress per axis (x, y, size, skew), 0..1, as
-            ROS camera_calibration's bars.
-        max_rel_sigma_focal: largest sigma(fx) / fx accepted.
-        max_sigma_principal_px: largest sigma of cx, cy accepted.
-    """
-
-    enabled: bool = True
-    min_views: int = 8
-    max_rms_px: float = 1.0
-    max_epipolar_px: float = 1.0
-    min_tilt_deg: float = 15.0
-    min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
-    max_rel_sigma_focal: float = 0.02
-    max_sigma_principal_px: float = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -252,7 +220,8 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
             _log.debug("dropping %d outlier corners of %d", n_out, sum(lengths))
         views = [ViewData(v.object_points[m], v.image_points[m], rv, tv)
                  for v, m, rv, tv in zip(views, inliers, fit.rvecs, fit.tvecs, strict=True)]
-        fit = refine(fit.cameras, views, mask=mask, covariance=final)
+        if final:  # (a stereo calibration refines the inliers jointly next)
+            fit = refine(fit.cameras, views, mask=mask)
     return _MonoFit(fit, tuple(views), tuple(inliers), init, n_out)
 
 

@@ -25,6 +25,44 @@ FloatArray = NDArray[np.float64]
 
 DISTORTION_SIZES: dict[str, int] = {"plumb_bob": 5, "rational_polynomial": 8}
 
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "skew")
+DISTORTION_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+
+
+@dataclass(frozen=True, slots=True)
+class ParameterMask:
+    """Which intrinsic parameters are held fixed during refinement.
+
+    Attributes:
+        fix_skew: keep skew at its initial value (0 by default; cameras have none).
+        equal_focal: estimate one focal length (fx = fy).
+        fix_principal_point: keep cx, cy.
+        fix_distortion: names of distortion coefficients kept at their initial
+            value (``k3`` by default: with k1, k2 it is rarely observable).
+    """
+
+    fix_skew: bool = True
+    equal_focal: bool = False
+    fix_principal_point: bool = False
+    fix_distortion: tuple[str, ...] = ("k3",)
+
+    def free_indices(self, n_dist: int) -> list[int]:
+        """Indices into [fx, fy, cx, cy, skew, D...] that are estimated."""
+        unknown = set(self.fix_distortion) - set(DISTORTION_NAMES)
+        if unknown:
+            raise InputError(f"unknown distortion coefficient(s) {sorted(unknown)}; "
+                             f"use names from {DISTORTION_NAMES}")
+        free = [0]
+        if not self.equal_focal:
+            free.append(1)
+        if not self.fix_principal_point:
+            free += [2, 3]
+        if not self.fix_skew:
+            free.append(4)
+        free += [5 + i for i, name in enumerate(DISTORTION_NAMES[:n_dist])
+                 if name not in self.fix_distortion]
+        return free
+
 
 def distortion_size(model: str) -> int:
     """Number of coefficients of a distortion model name.
@@ -232,8 +270,11 @@ class CameraModel:
 
 
 __all__ = [
+    "DISTORTION_NAMES",
     "DISTORTION_SIZES",
+    "INTRINSIC_NAMES",
     "CameraModel",
+    "ParameterMask",
     "distort",
     "distortion_size",
     "undistort_normalized",

@@ -68,7 +68,6 @@ from functools import lru_cache
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
@@ -86,6 +85,12 @@ ADAPTIVE_K = 0.4
 #: Bounds of the sub-pixel half-window, px.
 MIN_HALF_WINDOW = 2
 MAX_HALF_WINDOW = 11
+
+#: Fewest px between neighbouring corners at which the coarse (downscaled) search is tried
+#: when the caller knows the board's apparent size: the classic detector found 9 x 6 boards
+#: of 12 px squares at half resolution in about half the frames of the bench bag and of
+#: 14 px and more in nearly all.
+MIN_COARSE_SPACING_PX = 14.0
 
 #: Explicit termination criteria for every OpenCV refinement (never the library default).
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
@@ -303,21 +308,41 @@ def _canonical_grid(gray: NDArray[np.uint8], grid: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------- chessboard
 
 
+@dataclass(frozen=True, slots=True)
+class DetectionHint:
+    """What the last detection in a stream of one camera says about the next frame.
+
+    A speed hint for :func:`detect_next`: a wrong one costs time, never the board (every
+    search of the options still runs when the preferred ones fail).
+
+    Attributes:
+        spacing_px: corner spacing of the last detection (:func:`corner_spacing_px`).
+            Below :data:`MIN_COARSE_SPACING_PX` at the coarse scale, the coarse search
+            is skipped (it would fail on squares that small).
+        method: the OpenCV detector that last found the board at full resolution
+            (``"classic"`` or ``"sb"``), tried first next time. On small or strongly
+            tilted boards the classic detector can grind for 200 ms before failing where
+            ``findChessboardCornersSB`` succeeds in 20 ms (measured on the bench bag of
+            ``bench/bench_offline.py``), and such frames come in runs.
+    """
+
+    spacing_px: float | None = None
+    method: str | None = None
+
+
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                      options: DetectorOptions, *, scale: float = 1.0,
-                     methods: tuple[str, ...] | None = None) -> tuple[FloatArray, bool] | None:
-    """Run the OpenCV detector(s) on ``gray`` downscaled by ``scale``.
+                     methods: tuple[str, ...]) -> tuple[FloatArray, str] | None:
+    """Run the OpenCV detector(s) in order on ``gray`` downscaled by ``scale``.
 
-    Returns ((N, 2) corners in full-resolution pixels, already_subpixel) or None.
+    Returns ((N, 2) corners in full-resolution pixels, the detector that found them).
     """
     size = (pattern.cols, pattern.rows)
     flags = _cv_flags(options)
     search = gray
     if scale < 1.0:
         search = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    wanted = methods if methods is not None else {
-        "classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[options.method]
-    for method in wanted:
+    for method in methods:
         if method == "classic":
             found, corners = cv2.findChessboardCorners(search, size, flags=flags.classic)
         else:
@@ -325,39 +350,43 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         if found and corners is not None:
             pts = np.asarray(corners, float).reshape(-1, 2)
             if scale < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
-                return (pts + 0.5) / scale - 0.5, False
-            return pts, method == "sb"
+                return (pts + 0.5) / scale - 0.5, "coarse"
+            return pts, method
     return None
 
 
 def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
-                       options: DetectorOptions) -> FloatArray | None:
-    """(cols * rows, 2) refined corners in canonical id order, or None."""
+                       options: DetectorOptions, hint: DetectionHint,
+                       ) -> tuple[FloatArray, str] | None:
+    """((cols * rows, 2) refined corners in canonical id order, detector used), or None."""
     if pattern.cols == pattern.rows:
         raise InputError(
             f"a square {pattern.cols} x {pattern.rows} chessboard is ambiguous by 90 degrees, "
             "so its corner ids cannot be made consistent between views; use a board with "
             "cols != rows and cols + rows odd (e.g. 9 x 6)"
         )
+    full = {"classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[options.method]
+    if hint.method == "sb" and options.method == "auto":
+        full = ("sb", "classic")
     s = options.coarse_scale
-    if s < 1.0:
+    if hint.spacing_px is not None and hint.spacing_px * s < MIN_COARSE_SPACING_PX:
+        s = 1.0  # a small board: the coarse search would fail, go straight to full size
+    found = None
+    if s < 1.0 and options.method in ("classic", "auto"):
         # Cheapest first: the classic detector on the downscaled image (about 1 ms at
         # 320 x 240), then at full resolution (small boards: squares of a few px after
         # downscaling), then the slower sector-based detector: the coarse search is a
         # speed-up, never a loss of views.
-        classic = ("classic",) if options.method in ("classic", "auto") else ()
-        found = _find_chessboard(gray, pattern, options, scale=s, methods=classic)
-        if found is None:
-            found = _find_chessboard(gray, pattern, options)
-    else:
-        found = _find_chessboard(gray, pattern, options)
+        found = _find_chessboard(gray, pattern, options, scale=s, methods=("classic",))
+    if found is None:
+        found = _find_chessboard(gray, pattern, options, methods=full)
     if found is None:
         return None
-    corners, subpixel = found
+    corners, method = found
     grid = corners.reshape(pattern.rows, pattern.cols, 2)
-    if not subpixel or options.sb_subpix:
+    if method != "sb" or options.sb_subpix:
         grid = _refine_grid(gray, grid, options)
-    return _canonical_grid(gray, grid).reshape(-1, 2)
+    return _canonical_grid(gray, grid).reshape(-1, 2), method
 
 
 # --------------------------------------------------------------------------- charuco
@@ -418,6 +447,18 @@ def detect(image: np.ndarray, target: Target, *,
     Raises:
         InputError: unusable image, a square chessboard, or a multi-face chessboard target.
     """
+    return detect_next(image, target, DetectionHint(), options=options, stamp_ns=stamp_ns)[0]
+
+
+def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
+                options: DetectorOptions = DetectorOptions(),
+                stamp_ns: int = 0) -> tuple[Detection | None, DetectionHint]:
+    """:func:`detect` on the next frame of a stream, with the hint of the previous one.
+
+    Returns:
+        (the detection or None, the hint for the frame after: updated when the board
+        was found, else unchanged).
+    """
     gray = as_gray(image)
     all_pts: list[FloatArray] = []
     all_ids: list[IntArray] = []
@@ -429,23 +470,53 @@ def detect(image: np.ndarray, target: Target, *,
                     f"target {target.name!r} has {len(target.faces)} chessboard faces, which a "
                     "detector cannot tell apart; use ChArUco faces with disjoint marker ids"
                 )
-            pts = _detect_chessboard(gray, pattern, options)
-            if pts is None:
-                continue
-            ids = np.arange(len(pts), dtype=np.int64)
-        else:
-            found = _detect_charuco(gray, pattern, options)
+            found = _detect_chessboard(gray, pattern, options, hint)
             if found is None:
                 continue
-            pts, ids = found
+            pts, method = found
+            hint = DetectionHint(corner_spacing_px(pts),
+                                 hint.method if method == "coarse" else method)
+            ids = np.arange(len(pts), dtype=np.int64)
+        else:
+            charuco = _detect_charuco(gray, pattern, options)
+            if charuco is None:
+                continue
+            pts, ids = charuco
         all_pts.append(pts)
         all_ids.append(ids + face.id_offset)
     if not all_pts:
-        return None
+        return None, hint
     pts = np.concatenate(all_pts)
     ids = np.concatenate(all_ids)
     h, w = gray.shape
-    return Detection(pts, ids, (w, h), sharpness=sharpness(gray, pts), stamp_ns=stamp_ns)
+    return Detection(pts, ids, (w, h), sharpness=sharpness(gray, pts), stamp_ns=stamp_ns), hint
+
+
+def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
+    """(distance to, index of) each point's nearest other point; (N, 2) points, N >= 2.
+
+    Brute force in blocks of rows: a board has tens to a few thousand corners, for which
+    this beats building a k-d tree, and it keeps scipy.spatial (0.14 s to import) out of
+    the detection workers' start-up.
+    """
+    n = len(pts)
+    dist = np.empty(n)
+    idx = np.empty(n, np.int64)
+    for a in range(0, n, 512):
+        block = pts[a:a + 512]
+        d2 = ((block[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2)
+        d2[np.arange(len(block)), np.arange(a, a + len(block))] = np.inf
+        idx[a:a + len(block)] = np.argmin(d2, axis=1)
+        dist[a:a + len(block)] = np.sqrt(d2[np.arange(len(block)), idx[a:a + len(block)]])
+    return dist, idx
+
+
+def corner_spacing_px(points: FloatArray) -> float:
+    """Median distance from each detected corner to its nearest neighbour, px (NaN if < 2)."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    if len(pts) < 2:
+        return float("nan")
+    return float(np.median(_nearest_neighbours(pts)[0]))
 
 
 def sharpness(gray: np.ndarray, points: FloatArray) -> float:
@@ -485,8 +556,8 @@ def sharpness(gray: np.ndarray, points: FloatArray) -> float:
     gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
     mag = cv2.magnitude(gx, gy)
-    _, nn = cKDTree(pts).query(pts, k=2)
-    mid = 0.5 * (pts + pts[nn[:, 1]]) - np.array([x0, y0], float)
+    _, nn = _nearest_neighbours(pts)
+    mid = 0.5 * (pts + pts[nn]) - np.array([x0, y0], float)
     p = mid.astype(np.float32).reshape(1, -1, 2)
     vals = cv2.remap(mag, p[..., 0], p[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return float(np.median(vals) / contrast)
@@ -496,12 +567,16 @@ __all__ = [
     "ADAPTIVE_K",
     "MAX_HALF_WINDOW",
     "METHODS",
+    "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
     "SUBPIX_CRITERIA",
+    "DetectionHint",
     "DetectorOptions",
     "adaptive_half_window",
     "as_gray",
+    "corner_spacing_px",
     "detect",
+    "detect_next",
     "refine_corners",
     "ros_half_window",
     "sharpness",

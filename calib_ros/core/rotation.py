@@ -9,21 +9,38 @@ Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
 
 Gibbs parameters are singular at 180 degrees: :func:`matrix_to_gibbs` raises
 rather than returning NaN or huge values.
+
+scipy's ``Rotation`` is imported on first use: ``scipy.spatial.transform`` takes about
+0.13 s to import, which every command-line verb would otherwise pay at start-up (and
+``calib-ros calibrate --bag`` pays while its detection workers run instead).
 """
 
 from __future__ import annotations
 
+from functools import cache
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import DegenerateGeometryError
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
 
 #: Beyond this rotation angle (rad) Gibbs parameters are refused (tan(theta/2) > ~1e4).
 GIBBS_MAX_ANGLE_RAD = np.pi - 2e-4
+
+
+@cache
+def _rotation() -> type[Rotation]:
+    """``scipy.spatial.transform.Rotation``, imported on the first call."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 
 def skew(v: FloatArray) -> FloatArray:
@@ -46,22 +63,22 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     r = np.asarray(rotvec, float)
     if r.shape == (3,):
         return cv2.Rodrigues(np.ascontiguousarray(r))[0]
-    return Rotation.from_rotvec(r).as_matrix()
+    return _rotation().from_rotvec(r).as_matrix()
 
 
 def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     """(..., 3, 3) rotation matrices to (..., 3) rotation vectors."""
-    return Rotation.from_matrix(np.asarray(R, float)).as_rotvec()
+    return _rotation().from_matrix(np.asarray(R, float)).as_rotvec()
 
 
 def matrix_to_quaternion(R: FloatArray) -> FloatArray:
     """Rotation matrix to unit quaternion (x, y, z, w), w >= 0 (ROS order)."""
-    return Rotation.from_matrix(np.asarray(R, float)).as_quat(canonical=True)
+    return _rotation().from_matrix(np.asarray(R, float)).as_quat(canonical=True)
 
 
 def quaternion_to_matrix(q: FloatArray) -> FloatArray:
     """Unit quaternion (x, y, z, w) to rotation matrix."""
-    return Rotation.from_quat(np.asarray(q, float)).as_matrix()
+    return _rotation().from_quat(np.asarray(q, float)).as_matrix()
 
 
 def gibbs_to_matrix(g: FloatArray) -> FloatArray:
@@ -98,7 +115,7 @@ def orthonormalize(M: FloatArray) -> FloatArray:
 
 def average_rotations(Rs: FloatArray, weights: FloatArray | None = None) -> FloatArray:
     """Robust mean of (N, 3, 3) rotations: Markley's quaternion average (scipy)."""
-    return Rotation.from_matrix(np.asarray(Rs, float)).mean(weights=weights).as_matrix()
+    return _rotation().from_matrix(np.asarray(Rs, float)).mean(weights=weights).as_matrix()
 
 
 def average_rotations_gibbs(Rs: FloatArray) -> FloatArray:

@@ -13,7 +13,9 @@ in the measure space, each measure normalized by its ROS span, plus a bonus for 
 cells not yet covered: a spread of positions, sizes and tilts rather than the first N.
 
 :func:`similar_to_previous` is a cheaper test still, on thumbnails, to skip the detector on
-near-identical consecutive frames of a bag.
+near-identical consecutive frames of a bag, and :func:`apparent_motion_px` estimates, from
+two consecutive thumbnails and before any detection, whether the board is moving too fast
+to be kept (so the detector is not run on frames the motion test would drop).
 """
 
 from __future__ import annotations
@@ -342,11 +344,74 @@ def similar_to_previous(gray_small_a: np.ndarray, gray_small_b: np.ndarray, *,
     return float(np.mean(np.abs(a - b))) < max_mean_abs_diff
 
 
+#: Width of the thumbnails of :func:`motion_thumbnail`, px.
+MOTION_THUMB_WIDTH = 160
+
+
+def motion_thumbnail(image: np.ndarray, *,
+                     width: int = MOTION_THUMB_WIDTH) -> NDArray[np.float32]:
+    """Area-averaged grayscale copy about ``width`` px wide for :func:`apparent_motion_px`.
+
+    The factor is an integer (640 -> 160, 1280 -> 160, 752 -> 188), so one thumbnail
+    pixel is a whole block of image pixels and the estimate stays in image pixels.
+    """
+    gray = as_gray(image)
+    f = max(1, round(gray.shape[1] / width))
+    size = (max(1, gray.shape[1] // f), max(1, gray.shape[0] // f))
+    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int, *,
+                       edge_quantile: float = 0.9) -> float:
+    """How far the strongest edges moved between two frames, full-resolution px.
+
+    Written here because OpenCV has no cheap global "how much moved" measure (dense
+    optical flow costs ~50x more). Brightness constancy gives, at each pixel, the
+    *normal* flow ``|I_t - I_{t-1}| / |grad I|`` (the motion across the local edge).
+    Over the strongest edges of the thumbnail (gradient above its ``edge_quantile``:
+    the board's square edges when a board is in view) the ratio of summed absolute
+    differences to summed gradient magnitudes is a gradient-weighted mean normal flow;
+    times the thumbnail's block size it is in image px. For a translation of ``v`` px it
+    reads about ``(2 / pi) |v|`` (edges of all orientations) and less when static edges
+    share the quantile, so it underestimates: measured on the bench bag
+    (``bench/bench_offline.py``'s 20 s stream), the median of estimate / corner motion
+    (detection + Lucas-Kanade) is 0.75, and a threshold equal to the selector's
+    ``max_motion_px`` skipped 68 % of the frames and 1 of 168 frames the selector keeps.
+    Sensor noise adds about ``noise / edge slope`` (0.05 px at 2 grey levels).
+
+    Args:
+        thumb, previous: two :func:`motion_thumbnail` results of equal shape.
+        image_width: width of the full-resolution images, px.
+        edge_quantile: share of the thumbnail's pixels below the edge threshold.
+
+    Returns:
+        The estimate (px per frame pair); 0 when the thumbnail has no edges.
+    """
+    a = np.asarray(thumb, np.float32)
+    b = np.asarray(previous, np.float32)
+    if a.shape != b.shape:
+        raise InputError(f"thumbnails of shapes {a.shape} and {b.shape} cannot be compared")
+    gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    grad = cv2.magnitude(gx, gy)
+    sample = grad.ravel()[::4]  # the quantile of every 4th pixel: as good, 4x cheaper
+    k = min(int(edge_quantile * len(sample)), len(sample) - 1)
+    edges = grad > np.partition(sample, k)[k]
+    total = float(grad[edges].sum())
+    if total <= 0.0:
+        return 0.0
+    diff = cv2.absdiff(a, b)
+    return float(diff[edges].sum()) / total * (image_width / a.shape[1])
+
+
 __all__ = [
+    "MOTION_THUMB_WIDTH",
     "REFERENCE_RATE_HZ",
     "DropReason",
     "Verdict",
     "ViewSelector",
+    "apparent_motion_px",
+    "motion_thumbnail",
     "similar_to_previous",
     "thumbnail",
 ]

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.bundle import DISTORTION_NAMES, ParameterMask, ViewData, refine_mono
-from calib_ros.core.camera import CameraModel
+from calib_ros.core.bundle import ViewData, refine_mono
+from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask
 from calib_ros.core.errors import (
     DegenerateGeometryError,
     InputError,

@@ -558,34 +558,50 @@ def _check_topics(info: BagInfo, topics: Collection[str], *, images: bool) -> No
 # ----------------------------------------------------------------------------- reading
 
 
-def iter_raw(path: Path | str, topics: Collection[str] | None = None, *,
-             start_ns: int | None = None, stop_ns: int | None = None) -> Iterator[RawMessage]:
-    """The stored messages of ``topics`` (all when None) in log-time order, undecoded.
+class BagWindows:
+    """One open bag read in many log-time windows (a worker's segments, with jumps).
 
-    Raw bytes are what crosses process boundaries (the bag player, the process
-    pool of the offline calibrator); decode them with :func:`decode_image`.
-    ``start_ns`` (inclusive) and ``stop_ns`` (exclusive) select a log-time window;
-    the reader seeks through the bag's chunk index, so workers can read disjoint
-    windows of one bag in parallel.
+    Opening a bag (metadata, chunk index) costs ~20 ms; a worker that reads several
+    windows, or skips ahead within one (``messages`` again from a later start), pays it
+    once. Use as a context manager, or call :meth:`close`.
+
+    Args:
+        path: the bag (see :func:`open_bag`).
+        topics: topics to read (all when None).
+        verify_crcs: check the whole-file data CRC on opening (a window read of a bag
+            that :func:`open_bag` verified skips it; chunk CRCs are always checked).
 
     Raises:
-        BagError: bad path, a topic not in the bag (the message lists the
-            topics), or corrupt data met while reading.
+        BagError: bad path, a topic not in the bag, or corrupt data.
     """
-    given = Path(path)
-    # A window read (a worker's segment) skips the whole-file data CRC: the caller's
-    # open_bag verified it; chunk CRCs are still checked as each chunk is decompressed.
-    whole = start_ns is None and stop_ns is None
-    with _Reader(path, verify_crcs=whole) as reader:
-        info = _info(reader, given)
-        if topics is not None:
-            _check_topics(info, topics, images=False)
-            conns = [c for c in reader.connections if c.topic in set(topics)]
-        else:
-            conns = list(reader.connections)
-        if not conns:
+
+    def __init__(self, path: Path | str, topics: Collection[str] | None = None, *,
+                 verify_crcs: bool = True) -> None:
+        self.path = Path(path)
+        self._opened = _Reader(path, verify_crcs=verify_crcs)
+        self._reader = self._opened.__enter__()
+        try:
+            info = _info(self._reader, self.path)
+            if topics is not None:
+                _check_topics(info, topics, images=False)
+                self._conns = [c for c in self._reader.connections if c.topic in set(topics)]
+            else:
+                self._conns = list(self._reader.connections)
+        except BaseException:
+            self.close()
+            raise
+
+    def messages(self, start_ns: int | None = None,
+                 stop_ns: int | None = None) -> Iterator[RawMessage]:
+        """Messages with ``start_ns <= log time < stop_ns`` in log-time order, undecoded.
+
+        The reader seeks through the chunk index: chunks wholly outside the window are
+        neither read nor decompressed.
+        """
+        if not self._conns:
             return
-        messages = reader.messages(connections=conns, start=start_ns, stop=stop_ns)
+        messages = self._reader.messages(connections=self._conns, start=start_ns,
+                                         stop=stop_ns)
         while True:
             try:
                 conn, log_time, data = next(messages)
@@ -594,9 +610,39 @@ def iter_raw(path: Path | str, topics: Collection[str] | None = None, *,
             except CalibError:
                 raise
             except Exception as err:
-                raise _corrupt(given, err) from err
+                raise _corrupt(self.path, err) from err
             yield RawMessage(conn.topic, conn.msgtype, int(log_time),
                              data if isinstance(data, bytes) else bytes(data))
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        self._opened.__exit__(None, None, None)
+
+    def __enter__(self) -> BagWindows:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def iter_raw(path: Path | str, topics: Collection[str] | None = None, *,
+             start_ns: int | None = None, stop_ns: int | None = None) -> Iterator[RawMessage]:
+    """The stored messages of ``topics`` (all when None) in log-time order, undecoded.
+
+    Raw bytes are what crosses process boundaries (the bag player, the process
+    pool of the offline calibrator); decode them with :func:`decode_image`.
+    ``start_ns`` (inclusive) and ``stop_ns`` (exclusive) select a log-time window
+    (see :class:`BagWindows` to read many windows of one bag).
+
+    Raises:
+        BagError: bad path, a topic not in the bag (the message lists the
+            topics), or corrupt data met while reading.
+    """
+    # A window read (a worker's segment) skips the whole-file data CRC: the caller's
+    # open_bag verified it; chunk CRCs are still checked as each chunk is decompressed.
+    whole = start_ns is None and stop_ns is None
+    with BagWindows(path, topics, verify_crcs=whole) as bag:
+        yield from bag.messages(start_ns, stop_ns)
 
 
 def decode_image(data: bytes, msgtype: str) -> DecodedImage:
@@ -879,6 +925,7 @@ __all__ = [
     "MAX_CHUNK_BYTES",
     "TYPESTORE",
     "BagInfo",
+    "BagWindows",
     "DecodedImage",
     "ImageRecord",
     "RawMessage",

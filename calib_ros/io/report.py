@@ -38,8 +38,7 @@ from matplotlib.patches import Rectangle
 from numpy.typing import NDArray
 
 from calib_ros import __version__
-from calib_ros.core.bundle import DISTORTION_NAMES, INTRINSIC_NAMES
-from calib_ros.core.camera import CameraModel, distort
+from calib_ros.core.camera import DISTORTION_NAMES, INTRINSIC_NAMES, CameraModel, distort
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration

@@ -1,0 +1,40 @@
+"""The quality gate's thresholds: what a calibration must meet to be published or written.
+
+Kept apart from :mod:`calib_ros.core.calibrate` (which evaluates the gate and re-exports
+:class:`QualityGate`) so that command-line defaults can be read without importing the
+solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection workers run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class QualityGate:
+    """Thresholds a calibration must meet to be published or written.
+
+    Attributes:
+        enabled: False turns the gate off (results are still measured).
+        min_views: fewest views accepted.
+        max_rms_px: largest RMS reprojection error accepted.
+        max_epipolar_px: largest mean epipolar error accepted (stereo).
+        min_tilt_deg: the most tilted view must be tilted at least this much, or
+            the focal length is unobservable (fronto-parallel views).
+        min_coverage: least coverage progress per axis (x, y, size, skew), 0..1, as
+            ROS camera_calibration's bars.
+        max_rel_sigma_focal: largest sigma(fx) / fx accepted.
+        max_sigma_principal_px: largest sigma of cx, cy accepted.
+    """
+
+    enabled: bool = True
+    min_views: int = 8
+    max_rms_px: float = 1.0
+    max_epipolar_px: float = 1.0
+    min_tilt_deg: float = 15.0
+    min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
+    max_rel_sigma_focal: float = 0.02
+    max_sigma_principal_px: float = 10.0
+
+
+__all__ = ["QualityGate"]
