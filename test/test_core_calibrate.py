@@ -171,7 +171,7 @@ def test_too_few_views_is_a_clear_error() -> None:
 
 
 def test_rational_polynomial_model_and_equal_focal_mask() -> None:
-    from calib_ros.core.bundle import ParameterMask
+    from calib_ros.core.camera import ParameterMask
 
     pairs = stereo_views(seed=31, n=25, noise_px=0.1)
     left = [a for a, _ in pairs]
