@@ -43,7 +43,7 @@ from calib_ros.core.selection import (
     thumbnail,
 )
 from calib_ros.core.targets import Target, target_from_description
-from calib_ros.io.bags import BagWindows, decode_image, iter_raw, open_bag
+from calib_ros.io.bags import BagWindows, decode_image
 from calib_ros.io.images import to_gray8
 from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
 
@@ -74,7 +74,9 @@ class OfflineOptions:
         skip_moving: skip the detector on pairs whose left image moved, by
             :func:`~calib_ros.core.selection.apparent_motion_px` against the preceding
             frame, more than ``max_motion_px`` (the selector would drop them), and look at
-            the next pair instead; never for longer than ``max_skip_s``.
+            a later pair instead; never for longer than ``max_skip_s``.
+        moving_stride_s: ...the first pair at least this much later (frames in between
+            are not even read: a board moving at one instant moves at the next).
         min_interval_s: run the detector at most once per this interval of stamps (30 Hz
             neighbours hold the same pose; 0 examines every pair).
         max_views: views used by the solve, chosen for coverage and tilt diversity.
@@ -91,6 +93,7 @@ class OfflineOptions:
     similar_gray_levels: float = 1.5
     max_skip_s: float = 1.0
     skip_moving: bool = True
+    moving_stride_s: float = 0.2
     min_interval_s: float = 0.2
     max_views: int = 60
     min_sharpness: float = 0.1
@@ -138,6 +141,7 @@ class _Job:
     want_sample: bool
     skip_moving: bool
     max_motion_px: float
+    moving_stride_ns: int
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -186,7 +190,8 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     sync: StereoSynchronizer[NDArray[np.uint8]] = StereoSynchronizer(slop_ns=job.slop_ns)
     results: list[_PairResult] = []
     last_thumb: NDArray[np.float32] | None = None
-    last_stamp = -(1 << 62)
+    last_stamp = -(1 << 62)  # stamp of the last pair run through the detector
+    due = -(1 << 62)  # pairs stamped before this are not examined
     sample = None
 
     prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
@@ -215,13 +220,14 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
         return det
 
     def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
-        nonlocal last_thumb, last_stamp, sample, prev
+        nonlocal last_thumb, last_stamp, due, sample, prev
         before, prev = prev, (stamp_ns, left)
-        if stamp_ns - last_stamp < job.min_interval_ns:
+        if stamp_ns < due:
             results.append(_PairResult(stamp_ns, None, None, "interval"))
             return
         if job.skip_moving and moving(stamp_ns, left, before):
             results.append(_PairResult(stamp_ns, None, None, "moving"))
+            due = stamp_ns + job.moving_stride_ns
             return
         thumb = thumbnail(left)
         if (job.skip_similar and last_thumb is not None
@@ -231,6 +237,7 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
             results.append(_PairResult(stamp_ns, None, None, "similar"))
             return
         last_thumb, last_stamp = thumb, stamp_ns
+        due = stamp_ns + job.min_interval_ns
         dl = find(left, 0, stamp_ns)
         dr = None
         if right is not None and dl is not None:
@@ -270,11 +277,11 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
                 add = sync.add_left if raw.topic == job.left_topic else sync.add_right
                 for pair in add(img.stamp_ns, gray):
                     handle(pair.left_stamp_ns, pair.left, pair.right)
-            if job.min_interval_ns and periods and offset is not None:
+            if periods and offset is not None:
                 period = max(periods)
-                due = last_stamp + job.min_interval_ns - 2 * period + offset
-                if due > raw.log_time_ns + period:
-                    resume = due
+                due_log = due - 2 * period + offset
+                if due_log > raw.log_time_ns + period:
+                    resume = due_log
                     break
         if resume is None:  # the end of the window
             for pair in sync.flush():
@@ -321,9 +328,9 @@ def _segments(start_ns: int, end_ns: int, segment_ns: int) -> list[tuple[int, in
     return list(itertools.pairwise(edges))
 
 
-def _estimate_slop(path: Path, topic: str) -> int:
+def _estimate_slop(bag: BagWindows, topic: str) -> int:
     stamps = []
-    for raw in iter_raw(path, [topic]):
+    for raw in bag.messages(topics=[topic]):
         stamps.append(decode_image(raw.data, raw.msgtype).stamp_ns)
         if len(stamps) >= 16:
             break
@@ -361,8 +368,10 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         path: rosbag2 folder, bare .mcap, or .db3 folder.
         target: the calibration target.
         options: topics, detector, filters.
-        progress: called after each segment with running counts (frames, boards,
-            kept, coverage...) for a progress bar.
+        progress: called once before reading (all counts 0) and after each segment with
+            running counts for a progress bar: ``frames`` (read), ``boards`` (pairs with
+            the board in both images), ``kept`` (views kept), ``segments`` (done) and
+            ``segments_total``.
         prepare: called once in this process after the workers have started, e.g. to
             import the solver while they detect (its import then costs no wall time).
 
@@ -372,22 +381,25 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     """
     options = options or OfflineOptions()
     p = Path(path)
-    info = open_bag(p)
     topics = [options.left_topic] + ([options.right_topic] if options.right_topic else [])
-    for t in topics:
-        if t not in info.topics:
-            have = ", ".join(info.image_topics) or "none"
-            raise BagError(f"bag {p} has no topic {t!r}; its image topics are: {have}. "
-                           "Pass --left-topic/--right-topic")
-        if info.topics[t].count == 0:
-            raise BagError(f"topic {t!r} in bag {p} has no messages")
-    slop = options.slop_ns if options.slop_ns is not None else _estimate_slop(p, topics[0])
+    with BagWindows(p) as bag:
+        info = bag.info
+        for t in topics:
+            if t not in info.topics:
+                have = ", ".join(info.image_topics) or "none"
+                raise BagError(f"bag {p} has no topic {t!r}; its image topics are: {have}. "
+                               "Pass --left-topic/--right-topic")
+            if info.topics[t].count == 0:
+                raise BagError(f"topic {t!r} in bag {p} has no messages")
+        slop = options.slop_ns if options.slop_ns is not None else _estimate_slop(bag,
+                                                                                    topics[0])
     segs = _segments(info.start_ns, info.end_ns, max(int(options.segment_s * 1e9), 1))
     workers = options.workers or min(os.cpu_count() or 1, len(segs))
     jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
                  options.detector, options.skip_similar, options.similar_gray_levels,
                  int(options.max_skip_s * 1e9), int(options.min_interval_s * 1e9),
-                 k == len(segs) // 2, options.skip_moving, options.max_motion_px)
+                 k == len(segs) // 2, options.skip_moving, options.max_motion_px,
+                 int(options.moving_stride_s * 1e9))
             for k, (a, b) in enumerate(segs)]
     stereo = options.right_topic is not None
     selector = ViewSelector(target, stereo=stereo, max_views=options.max_views,
@@ -396,6 +408,10 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     stats: Counter[str] = Counter()
     sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in topics}
     sample = None
+    done = 0
+    if progress is not None:
+        progress({"frames": 0, "boards": 0, "kept": 0, "segments": 0,
+                  "segments_total": len(jobs)})
     for seg in _run_jobs(jobs, workers, prepare):
         stats["frames"] += sum(seg.frames.values())
         stats["unmatched_frames"] += seg.unmatched
@@ -414,9 +430,10 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
             stats["detected"] += 1
             stats["boards_found"] += int(r.left is not None and (not stereo or r.right is not None))
             selector.offer(r.left, r.right, previous=r.previous)
+        done += 1
         if progress is not None:
             progress({"frames": stats["frames"], "boards": stats["boards_found"],
-                      "kept": selector.n_kept, "segments": 1})
+                      "kept": selector.n_kept, "segments": done, "segments_total": len(jobs)})
     size_l = next(iter(sizes[topics[0]]), None)
     size_r = next(iter(sizes[topics[1]]), None) if stereo else None
     if size_l is None or (stereo and size_r is None):

@@ -163,20 +163,23 @@ def _glob(pattern: str) -> list[Path]:
 
 
 class _Progress:
-    """tqdm bar on stderr over bag segments."""
+    """tqdm bar on stderr over bag segments (created at the first report, which gives the
+    number of segments)."""
 
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-            self.bar = tqdm(total=total, unit="seg", file=sys.stderr, desc="reading bag",
-                            leave=False)
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.bar: Any = None
 
     def __call__(self, counts: dict[str, float]) -> None:
-        if self.bar is not None:
-            self.bar.update(1)
-            self.bar.set_postfix(frames=counts["frames"], boards=counts["boards"],
-                                 kept=counts["kept"])
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+            self.bar = tqdm(total=int(counts["segments_total"]), unit="seg", file=sys.stderr,
+                            desc="reading bag", leave=False)
+        self.bar.update(int(counts["segments"]) - self.bar.n)
+        self.bar.set_postfix(frames=counts["frames"], boards=counts["boards"],
+                             kept=counts["kept"])
 
     def close(self) -> None:
         if self.bar is not None:
@@ -194,8 +197,6 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
     """Gather detections from the chosen input; return them and a description of the source."""
     detector = DetectorOptions(coarse_scale=0.5)
     if args.bag is not None:
-        from calib_ros.io.bags import open_bag
-
         stereo = args.topic is None
         opts = OfflineOptions(
             left_topic=args.topic or args.left_topic,
@@ -204,9 +205,7 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
             detector=detector, workers=args.workers, skip_similar=not args.no_skip,
             min_interval_s=0.0 if args.no_skip else OfflineOptions().min_interval_s,
             max_views=args.max_views)
-        info = open_bag(args.bag)
-        n_seg = max(1, int(np.ceil((info.duration_ns + 1) / (opts.segment_s * 1e9))))
-        bar = _Progress(n_seg, not args.no_progress and sys.stderr.isatty())
+        bar = _Progress(not args.no_progress and sys.stderr.isatty())
         try:
             views = collect_views(args.bag, target, options=opts, progress=bar,
                                   prepare=lambda: _import_solver(not args.no_report))

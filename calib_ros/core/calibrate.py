@@ -155,7 +155,11 @@ def _build_views(detections: Sequence[Detection], target: Target,
                 f"a view has {len(d)} corners; at least {MIN_POINTS_PER_VIEW} are needed")
         o = target.points_for_ids(d.point_ids)
         obj.append(o)
-        hs.append(fit_homography(o[:, :2], d.image_points).H)
+        # The normalized DLT alone (METHODS.md 2 without its refinement): these homographies
+        # only seed Zhang's closed form, which the bundle adjustment then refines by
+        # maximum likelihood. On the bench bag's 22 stereo views the refined ones moved the
+        # initial fx by 1 px and saved no bundle iteration, at 13 LM steps per view.
+        hs.append(fit_homography(o[:, :2], d.image_points, refine=False).H)
     method = "given"
     if K is None:
         grids = chessboard_grids(detections, target) if target.name == "chessboard" else []

@@ -534,8 +534,8 @@ def open_bag(path: Path | str) -> BagInfo:
     Raises:
         BagError: missing path, no bag there, or an unreadable/corrupt file.
     """
-    with _Reader(path) as reader:
-        return _info(reader, Path(path))
+    with BagWindows(path) as bag:
+        return bag.info
 
 
 def _describe(topics: Mapping[str, TopicInfo], *, images_only: bool) -> str:
@@ -563,7 +563,8 @@ class BagWindows:
 
     Opening a bag (metadata, chunk index) costs ~20 ms; a worker that reads several
     windows, or skips ahead within one (``messages`` again from a later start), pays it
-    once. Use as a context manager, or call :meth:`close`.
+    once. Use as a context manager, or call :meth:`close`. ``info`` is the bag's summary
+    (as :func:`open_bag` returns it).
 
     Args:
         path: the bag (see :func:`open_bag`).
@@ -581,7 +582,7 @@ class BagWindows:
         self._opened = _Reader(path, verify_crcs=verify_crcs)
         self._reader = self._opened.__enter__()
         try:
-            info = _info(self._reader, self.path)
+            self.info = info = _info(self._reader, self.path)
             if topics is not None:
                 _check_topics(info, topics, images=False)
                 self._conns = [c for c in self._reader.connections if c.topic in set(topics)]
@@ -591,17 +592,18 @@ class BagWindows:
             self.close()
             raise
 
-    def messages(self, start_ns: int | None = None,
-                 stop_ns: int | None = None) -> Iterator[RawMessage]:
+    def messages(self, start_ns: int | None = None, stop_ns: int | None = None, *,
+                 topics: Collection[str] | None = None) -> Iterator[RawMessage]:
         """Messages with ``start_ns <= log time < stop_ns`` in log-time order, undecoded.
 
         The reader seeks through the chunk index: chunks wholly outside the window are
-        neither read nor decompressed.
+        neither read nor decompressed. ``topics`` narrows the topics given on opening.
         """
-        if not self._conns:
+        conns = self._conns if topics is None else [c for c in self._conns
+                                                     if c.topic in set(topics)]
+        if not conns:
             return
-        messages = self._reader.messages(connections=self._conns, start=start_ns,
-                                         stop=stop_ns)
+        messages = self._reader.messages(connections=conns, start=start_ns, stop=stop_ns)
         while True:
             try:
                 conn, log_time, data = next(messages)
