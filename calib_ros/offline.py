@@ -1,13 +1,25 @@
 """Offline calibration straight from a bag: parallel detection, view selection, solve.
 
-The bag is split into log-time segments; a process pool reads each segment itself
-(the rosbags reader seeks through the chunk index), decodes, pairs left/right by
-header stamp (:class:`calib_ros.io.pairing.StereoSynchronizer`), skips pairs whose
-thumbnail barely differs from the last processed pair (consecutive 30 Hz frames are
-nearly identical), runs the detector on the rest and sends back corners only: no
-image crosses a process boundary except one sample pair for the report. Memory is
-bounded whatever the bag length. A pair whose two messages straddle a segment
-boundary in log time is lost (at most one per segment).
+The bag is split into log-time segments; a process pool reads them (each worker keeps one
+:class:`~calib_ros.io.bags.BagWindows` open and seeks through the chunk index), decodes,
+pairs left/right by header stamp (:class:`calib_ros.io.pairing.StereoSynchronizer`) and
+decides per pair, cheapest test first, whether to run the detector:
+
+1. interval: at most one examined pair per ``min_interval_s`` of stamps (30 Hz
+   neighbours hold the same pose). After each examined pair the worker *skips ahead* in
+   log time to just before the next pair it may examine: the frames in between are never
+   decompressed nor decoded (so they are not checked either; a size change that persists
+   is caught at the next frame read).
+2. moving: :func:`~calib_ros.core.selection.apparent_motion_px` against the preceding
+   frame, on thumbnails; a board moving faster than the selector accepts is not detected,
+   and the next look is ``moving_stride_s`` later.
+3. similar: a thumbnail that barely differs from the last examined pair.
+
+The detector then runs with the stream's :class:`~calib_ros.core.detection.DetectionHint`
+(coarse search only for boards large enough, the OpenCV detector that last worked first).
+Only corners cross process boundaries (and one sample pair for the report); memory is
+bounded whatever the bag length. A pair whose two messages straddle a segment boundary in
+log time is lost (at most one per segment). ``bench/bench_offline.py`` measures it all.
 
 The main process then offers the detected pairs in stamp order to the
 :class:`calib_ros.core.selection.ViewSelector` and solves with its well-spread subset.

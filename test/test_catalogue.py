@@ -302,7 +302,9 @@ def test_unknown_message_type_on_the_image_topic(tmp_path: Path,
 def test_bad_image_fields_in_a_bag(tmp_path: Path, fields: dict[str, Any],
                                    patterns: tuple[str, ...],
                                    capsys: pytest.CaptureFixture[str]) -> None:
-    bag = stereo_bag(tmp_path / "bad", {3: fields})
+    # From frame 3 on: calibrate reads frames sparsely (it skips ahead between the pairs
+    # it examines), so a size change is caught at the next frame read after it.
+    bag = stereo_bag(tmp_path / "bad", {k: fields for k in range(3, 6)})
     code, err = calibrate_bag(bag, tmp_path / "out", capsys)
     assert_error(code, err, 1, *patterns)
     no_output(tmp_path / "out")
