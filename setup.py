@@ -52,7 +52,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "calib-ros = calib_ros.cli.main:main",
+            "calib-ros = calib_ros.cli.main:entry",
             "calibrator_node = calib_ros.ros.calibrator_node:main",
             "tracker_node = calib_ros.ros.tracker_node:main",
         ],

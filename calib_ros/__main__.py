@@ -1,7 +1,5 @@
 """``python -m calib_ros`` is the ``calib-ros`` command."""
 
-import sys
+from calib_ros.cli.main import entry
 
-from calib_ros.cli.main import main
-
-sys.exit(main())
+entry()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -58,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # Import only the verb that runs (start-up time matters for offline calibration).
     verb = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(verb if verb in VERBS else None)
+    parser = build_parser(verb if verb in VERBS else "")  # "": no verb module (--help)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO,
@@ -81,4 +82,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
 
-__all__ = ["VERBS", "build_parser", "main"]
+def entry() -> None:
+    """The ``calib-ros`` console script: :func:`main`, then exit without the teardown.
+
+    Finalizing the interpreter (freeing the state of scipy, OpenCV and numpy) takes about
+    50 ms after the work is done: 5 % of calibrating a 20 s bag. By then every file has
+    been written and closed, so the streams are flushed and the process ends at once
+    (``os._exit``, as mypy does). In-process callers (tests, scripts) use :func:`main`.
+    """
+    code = main()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more to say
+            pass
+    os._exit(code)
+
+
+__all__ = ["VERBS", "build_parser", "entry", "main"]
