@@ -31,9 +31,9 @@ from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.targets import chessboard
 from calib_ros.io.bags import (
     IMAGE_TYPE,
-    TYPESTORE,
     ImageRecord,
     RawMessage,
+    jazzy_typestore,
     write_image_bag,
     write_messages_bag,
 )
@@ -84,14 +84,15 @@ def image_raw(topic: str, stamp_ns: int, *, height: int = 48, width: int = 64,
     step = width if step is None else step
     data = bytes(np.tile(np.arange(width, dtype=np.uint8), height)[: height * step]) \
         if data is None else data
-    types = TYPESTORE.types
+    types = jazzy_typestore().types
     sec, nsec = divmod(stamp_ns, 1_000_000_000)
     msg = types[IMAGE_TYPE](
         header=types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](
             sec=sec, nanosec=nsec), frame_id="cam"),
         height=height, width=width, encoding=encoding, is_bigendian=0, step=step,
         data=np.frombuffer(data, np.uint8))
-    return RawMessage(topic, IMAGE_TYPE, stamp_ns, bytes(TYPESTORE.serialize_cdr(msg, IMAGE_TYPE)))
+    data = bytes(jazzy_typestore().serialize_cdr(msg, IMAGE_TYPE))
+    return RawMessage(topic, IMAGE_TYPE, stamp_ns, data)
 
 
 def stereo_bag(path: Path, bad: dict[int, dict[str, Any]] | None = None, n: int = 6) -> Path:
@@ -223,7 +224,7 @@ def _lying_bomb(path: Path, zeros: int) -> Path:
     writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     with writer:
         writer.storage.compressor = bomb  # type: ignore[union-attr]
-        conns = {t: writer.add_connection(t, IMAGE_TYPE, typestore=TYPESTORE)
+        conns = {t: writer.add_connection(t, IMAGE_TYPE, typestore=jazzy_typestore())
                  for t in (LEFT, RIGHT)}
         for k in range(4):
             for t in (LEFT, RIGHT):
@@ -283,9 +284,9 @@ def test_bags_written_here_carry_verifiable_crcs(good_bag: Path) -> None:
 
 def test_unknown_message_type_on_the_image_topic(tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    string = TYPESTORE.types["std_msgs/msg/String"](data="not an image")
+    string = jazzy_typestore().types["std_msgs/msg/String"](data="not an image")
     msgs = [RawMessage(LEFT, "std_msgs/msg/String", T0,
-                       bytes(TYPESTORE.serialize_cdr(string, "std_msgs/msg/String"))),
+                       bytes(jazzy_typestore().serialize_cdr(string, "std_msgs/msg/String"))),
             image_raw(RIGHT, T0)]
     bag = write_messages_bag(tmp_path / "typ", msgs)
     code, err = calibrate_bag(bag, tmp_path / "out", capsys)

@@ -13,7 +13,7 @@ from rosbags.highlevel import AnyReader
 
 from calib_ros.cli.main import main
 from calib_ros.cli.track import CSV_COLUMNS
-from calib_ros.io.bags import TYPESTORE, ImageRecord, write_image_bag
+from calib_ros.io.bags import ImageRecord, jazzy_typestore, write_image_bag
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_track_json_csv_and_mcap(scene_dir: Path, tmp_path: Path,
     assert float(mid["qw"]) > 0 and mid["gibbs_1"] != "" and mid["vx_mps"] != ""
     # MCAP: pose, pose_cov, twist, accel per body, stamps = image stamps, frame_id = world
     counts: dict[str, int] = {}
-    with AnyReader([out], default_typestore=TYPESTORE) as reader:
+    with AnyReader([out], default_typestore=jazzy_typestore()) as reader:
         for conn, t, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
             counts[conn.topic] = counts.get(conn.topic, 0) + 1

@@ -18,11 +18,11 @@ from calib_ros.core.errors import BagError, InputError
 from calib_ros.io.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
 from calib_ros.io.bags import (
     IMAGE_TYPE,
-    TYPESTORE,
     ImageRecord,
     RawMessage,
     decode_image,
     iter_raw,
+    jazzy_typestore,
     open_bag,
     read_images,
     read_stereo,
@@ -122,14 +122,48 @@ def test_iter_raw_is_in_log_time_order_and_decodes(encoding_bags: dict[str, Path
 
 def hand_made_image(*, encoding: str, height: int, width: int, step: int, data: bytes,
                     big: int = 0, stamp_ns: int = T0) -> RawMessage:
-    types = TYPESTORE.types
+    types = jazzy_typestore().types
     header = types["std_msgs/msg/Header"](
         stamp=types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
         frame_id="hand")
     msg = types[IMAGE_TYPE](header=header, height=height, width=width, encoding=encoding,
                             is_bigendian=big, step=step, data=np.frombuffer(data, np.uint8))
-    data = bytes(TYPESTORE.serialize_cdr(msg, IMAGE_TYPE))
+    data = bytes(jazzy_typestore().serialize_cdr(msg, IMAGE_TYPE))
     return RawMessage("/hand", IMAGE_TYPE, stamp_ns, data)
+
+
+def test_image_definitions_match_jazzy() -> None:
+    """The four hand-written image definitions hash (RIHS01) exactly as Jazzy's own."""
+    from calib_ros.io.bags import _IMAGE_STORE, IMAGE_MSG_DEFINITIONS
+
+    jazzy = jazzy_typestore()
+    for name in IMAGE_MSG_DEFINITIONS:
+        assert _IMAGE_STORE.hash_rihs01(name) == jazzy.hash_rihs01(name), name
+
+
+def test_bag_without_definitions_opens_with_the_jazzy_store(tmp_path: Path) -> None:
+    """A rosbag2 MCAP whose channels carry no schema text still reads (old recorders)."""
+    from mcap.writer import Writer as McapWriter
+
+    path = tmp_path / "nodefs.mcap"
+    msg = jazzy_typestore().types[IMAGE_TYPE](
+        header=jazzy_typestore().types["std_msgs/msg/Header"](
+            stamp=jazzy_typestore().types["builtin_interfaces/msg/Time"](sec=5, nanosec=7),
+            frame_id="cam"),
+        height=2, width=3, encoding="mono8", is_bigendian=0, step=3,
+        data=np.arange(6, dtype=np.uint8))
+    with path.open("wb") as fh:
+        w = McapWriter(fh)
+        w.start(profile="ros2", library="test")
+        schema = w.register_schema(name=IMAGE_TYPE, encoding="ros2msg", data=b"")
+        chan = w.register_channel(topic="/cam", message_encoding="cdr", schema_id=schema)
+        w.add_message(chan, log_time=T0, publish_time=T0, sequence=0,
+                      data=bytes(jazzy_typestore().serialize_cdr(msg, IMAGE_TYPE)))
+        w.finish()
+    [raw] = list(iter_raw(path, ["/cam"]))
+    img = decode_image(raw.data, raw.msgtype)
+    assert img.stamp_ns == 5_000_000_007
+    assert img.array.tolist() == [[0, 1, 2], [3, 4, 5]]
 
 
 @pytest.mark.parametrize("big", [0, 1])
@@ -225,8 +259,9 @@ def test_atomic_directory_removes_its_temp_on_error(tmp_path: Path) -> None:
 def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("small")
     string_type = "std_msgs/msg/String"
-    text = TYPESTORE.types[string_type](data="hello")
-    note = RawMessage("/note", string_type, T0, bytes(TYPESTORE.serialize_cdr(text, string_type)))
+    text = jazzy_typestore().types[string_type](data="hello")
+    note = RawMessage("/note", string_type, T0,
+                      bytes(jazzy_typestore().serialize_cdr(text, string_type)))
     gradient = np.tile(np.arange(64, dtype=np.uint8), (48, 1))  # compressible: real zstd chunks
     images = [hand_made_image(encoding="mono8", height=48, width=64, step=64,
                               data=gradient.tobytes(), stamp_ns=T0 + k * PERIOD)

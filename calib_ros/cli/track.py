@@ -161,9 +161,10 @@ def _time_msg(types: Any, stamp_ns: int) -> Any:
 
 def _messages(results: list[FrameResult], bodies: tuple[Body, ...],
               traj: dict[str, KinematicsTrajectory | None], frame_id: str) -> Iterator[Any]:
-    from calib_ros.io.bags import TYPESTORE, RawMessage
+    from calib_ros.io.bags import RawMessage, jazzy_typestore
 
-    ty = TYPESTORE.types
+    store = jazzy_typestore()
+    ty = store.types
     Header, Pose = ty["std_msgs/msg/Header"], ty["geometry_msgs/msg/Pose"]
     Point, Quat = ty["geometry_msgs/msg/Point"], ty["geometry_msgs/msg/Quaternion"]
     Vec = ty["geometry_msgs/msg/Vector3"]
@@ -174,7 +175,7 @@ def _messages(results: list[FrameResult], bodies: tuple[Body, ...],
                 kin_at[(name, int(s))] = i
 
     def ser(msg: Any, msgtype: str, topic: str, stamp: int) -> RawMessage:
-        return RawMessage(topic, msgtype, stamp, bytes(TYPESTORE.serialize_cdr(msg, msgtype)))
+        return RawMessage(topic, msgtype, stamp, bytes(store.serialize_cdr(msg, msgtype)))
 
     for r in results:
         header = Header(stamp=_time_msg(ty, r.stamp_ns), frame_id=frame_id)

@@ -1,8 +1,12 @@
 """Read rosbag2 folders, bare .mcap files and sqlite3 (.db3) bags; write MCAP rosbag2 folders.
 
-Reading uses rosbags' ``AnyReader``; (de)serialization the module-level Jazzy
-typestore :data:`TYPESTORE`, so :func:`decode_image` also works in worker
-processes that only receive raw CDR bytes (:func:`iter_raw`). Every failure of
+Reading uses rosbags' ``AnyReader``; (de)serialization the Jazzy typestore
+:func:`jazzy_typestore`, so :func:`decode_image` also works in worker processes that only
+receive raw CDR bytes (:func:`iter_raw`). Building that store of every Jazzy message
+costs about 40 ms, so it is built on first use: images decode with a store of the four
+types they need (:data:`IMAGE_MSG_DEFINITIONS`, checked against Jazzy's hashes by the
+tests), and a bag is opened with the message definitions it carries (the full store only
+for bags without them). Every failure of
 the bag libraries, including those on corrupt data, becomes one
 :class:`~calib_ros.core.errors.BagError` naming the file and the remedy.
 
@@ -38,10 +42,11 @@ from mcap.reader import SeekingReader
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapLibWriter
 from numpy.typing import NDArray
-from rosbags.highlevel import AnyReader
+from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.rosbag2 import storage_mcap as _rosbags_mcap
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
 
 from calib_ros import __version__
 from calib_ros.core.errors import BagError, CalibError, ImageFormatError
@@ -55,12 +60,36 @@ from calib_ros.io.images import (
 )
 from calib_ros.io.pairing import PairingStats, StereoSynchronizer, default_slop_ns
 
-#: Message definitions used to write and to decode raw bytes (sensor_msgs of Jazzy).
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
 IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
+
+#: The ROS 2 Jazzy definitions of the image messages and the types they use.
+IMAGE_MSG_DEFINITIONS: dict[str, str] = {
+    "builtin_interfaces/msg/Time": "int32 sec\nuint32 nanosec\n",
+    "std_msgs/msg/Header": "builtin_interfaces/Time stamp\nstring frame_id\n",
+    IMAGE_TYPE: ("std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+                 "uint8 is_bigendian\nuint32 step\nuint8[] data\n"),
+    COMPRESSED_TYPE: "std_msgs/Header header\nstring format\nuint8[] data\n",
+}
+
+
+def _image_typestore() -> Typestore:
+    store = get_typestore(Stores.EMPTY)
+    for name, text in IMAGE_MSG_DEFINITIONS.items():
+        store.register(get_types_from_msg(text, name))
+    return store
+
+
+_IMAGE_STORE = _image_typestore()
+_FULL_STORE: list[Typestore] = []
+
+
+def jazzy_typestore() -> Typestore:
+    """Every ROS 2 Jazzy message type (built on the first call, ~40 ms)."""
+    if not _FULL_STORE:
+        _FULL_STORE.append(get_typestore(Stores.ROS2_JAZZY))
+    return _FULL_STORE[0]
 
 
 #: Largest uncompressed MCAP chunk accepted, bytes. A chunk holds at least one message;
@@ -484,14 +513,24 @@ class _Reader:
                 _check_chunk_index(file)
                 if verify_crcs:
                     verify_mcap_crcs(file)
+        self.reader = self._any_reader(None)
+
+    def _any_reader(self, default: Typestore | None) -> AnyReader:
         try:
-            self.reader = AnyReader([self.resolved], default_typestore=TYPESTORE)
+            return AnyReader([self.resolved], default_typestore=default)
         except Exception as err:
             raise _corrupt(self.given, err) from err
 
     def __enter__(self) -> AnyReader:
         try:
-            self.reader.open()
+            try:
+                self.reader.open()
+            except AnyReaderError as err:
+                if "no type definitions" not in str(err):
+                    raise
+                # An old bag without message definitions: Jazzy's (built now, once).
+                self.reader = self._any_reader(jazzy_typestore())
+                self.reader.open()
         except CalibError:
             raise
         except Exception as err:
@@ -662,7 +701,7 @@ def decode_image(data: bytes, msgtype: str) -> DecodedImage:
         raise BagError(f"message type {msgtype} is not an image; pass an Image or "
                        "CompressedImage topic")
     try:
-        msg = TYPESTORE.deserialize_cdr(data, msgtype)
+        msg = _IMAGE_STORE.deserialize_cdr(data, msgtype)
     except Exception as err:
         raise BagError(f"cannot deserialize a {msgtype} message ({len(data)} bytes): {err}; "
                        "the bag is corrupt") from err
@@ -798,7 +837,7 @@ def _image_message(record: ImageRecord) -> RawMessage:
         raise BagError(f"record stamp {record.stamp_ns} ns on {record.topic} is negative; "
                        "stamps are ns since the epoch")
     sec, nanosec = divmod(int(record.stamp_ns), 1_000_000_000)
-    types = TYPESTORE.types
+    types = jazzy_typestore().types
     header = types["std_msgs/msg/Header"](
         stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
         frame_id=record.frame_id)
@@ -817,7 +856,7 @@ def _image_message(record: ImageRecord) -> RawMessage:
     except ImageFormatError as err:
         raise BagError(f"cannot write image on {record.topic}: {err}") from err
     return RawMessage(record.topic, msgtype, int(record.stamp_ns),
-                      bytes(TYPESTORE.serialize_cdr(msg, msgtype)))
+                      bytes(jazzy_typestore().serialize_cdr(msg, msgtype)))
 
 
 def write_messages_bag(out_dir: Path | str, messages: Iterable[RawMessage], *,
@@ -830,7 +869,7 @@ def write_messages_bag(out_dir: Path | str, messages: Iterable[RawMessage], *,
     ``.db3``), plus ``extra_files`` (name -> text or bytes, e.g. "truth.yaml"),
     all written under a temporary name and renamed into place at the end: an
     exception leaves nothing. Messages are streamed (memory bounded). Message
-    types must be known to :data:`TYPESTORE` (Jazzy standard messages).
+    types must be known to :func:`jazzy_typestore` (Jazzy standard messages).
 
     Args:
         out_dir: the bag folder to create.
@@ -871,11 +910,11 @@ def write_messages_bag(out_dir: Path | str, messages: Iterable[RawMessage], *,
                 key = (message.topic, message.msgtype)
                 conn = conns.get(key)
                 if conn is None:
-                    if message.msgtype not in TYPESTORE.types:
+                    if message.msgtype not in jazzy_typestore().types:
                         raise BagError(f"message type {message.msgtype} on {message.topic} "
                                        "is not a ROS 2 Jazzy standard type; cannot write it")
                     conn = writer.add_connection(message.topic, message.msgtype,
-                                                 typestore=TYPESTORE)
+                                                 typestore=jazzy_typestore())
                     conns[key] = conn
                 writer.write(conn, int(message.log_time_ns), message.data)
         for child in inner.iterdir():
@@ -922,10 +961,10 @@ def write_image_bag(out_dir: Path | str, records: Iterable[ImageRecord], *,
 
 __all__ = [
     "COMPRESSED_TYPE",
+    "IMAGE_MSG_DEFINITIONS",
     "IMAGE_TYPE",
     "IMAGE_TYPES",
     "MAX_CHUNK_BYTES",
-    "TYPESTORE",
     "BagInfo",
     "BagWindows",
     "DecodedImage",
@@ -937,6 +976,7 @@ __all__ = [
     "decode_image",
     "find_corrupt_chunk",
     "iter_raw",
+    "jazzy_typestore",
     "open_bag",
     "read_images",
     "read_stereo",
