@@ -50,6 +50,7 @@ from calib_ros.core.selection import (
     DropReason,
     ViewSelector,
     apparent_motion_px,
+    corner_motion_px,
     motion_thumbnail,
     similar_to_previous,
     thumbnail,
@@ -201,7 +202,7 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in job.topics}
     sync: StereoSynchronizer[NDArray[np.uint8]] = StereoSynchronizer(slop_ns=job.slop_ns)
     results: list[_PairResult] = []
-    last_thumb: NDArray[np.float32] | None = None
+    last_thumb: tuple[int, NDArray[np.float32]] | None = None  # last still examined pair
     last_stamp = -(1 << 62)  # stamp of the last pair run through the detector
     due = -(1 << 62)  # pairs stamped before this are not examined
     sample = None
@@ -243,12 +244,12 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
             return
         thumb = thumbnail(left)
         if (job.skip_similar and last_thumb is not None
-                and stamp_ns - last_stamp < job.max_skip_ns
-                and similar_to_previous(thumb, last_thumb,
+                and stamp_ns - last_thumb[0] < job.max_skip_ns
+                and similar_to_previous(thumb, last_thumb[1],
                                         max_mean_abs_diff=job.similar_gray_levels)):
             results.append(_PairResult(stamp_ns, None, None, "similar"))
             return
-        last_thumb, last_stamp = thumb, stamp_ns
+        last_stamp = stamp_ns
         due = stamp_ns + job.min_interval_ns
         dl = find(left, 0, stamp_ns)
         dr = None
@@ -258,6 +259,11 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
         if job.want_sample and sample is None and both:
             sample = (left.copy(), None if right is None else right.copy())
         moved = _track_back(left, before, dl) if dl is not None else None
+        if dl is None or not corner_motion_px(dl, moved) > job.max_motion_px:
+            # Later pairs are compared with this one; not with a board the selector will
+            # drop as moving (the first frame of a hold after a fast move would otherwise
+            # hide the whole hold as "similar").
+            last_thumb = (stamp_ns, thumb)
         results.append(_PairResult(stamp_ns, dl, dr, None, moved))
 
     # Read the window; after each examined pair, skip ahead in log time to just before the
@@ -266,13 +272,20 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     # recent frame period; resuming two periods early brings back the preceding frame the
     # motion tests compare with.
     unmatched = 0
-    start = job.start_ns
+    # Start a little early: the frame before the window is the first pair's neighbour for
+    # the motion tests (it is not paired or counted: the previous segment owns it).
+    start = max(job.start_ns - MOTION_GATE_MAX_GAP_NS, 0)
     offset: int | None = None  # min(log time - stamp) seen
     periods: list[int] = []  # recent left stamp steps
     last_left: int | None = None
     while True:
         resume = None
         for raw in bag.messages(start, job.stop_ns):
+            if raw.log_time_ns < job.start_ns:
+                if raw.topic == job.left_topic:
+                    img = decode_image(raw.data, raw.msgtype)
+                    prev = (img.stamp_ns, to_gray8(img.array, img.encoding))
+                continue
             img = decode_image(raw.data, raw.msgtype)
             frames[raw.topic] += 1
             sizes[raw.topic].add(img.image_size)

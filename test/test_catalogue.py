@@ -237,12 +237,13 @@ def test_chunk_that_decompresses_beyond_its_declared_size_is_refused_without_all
         tmp_path: Path) -> None:
     bag = _lying_bomb(tmp_path / "lying", 1024 * 2**20)  # 1 GiB of zeros in ~40 kB
     assert sum(f.stat().st_size for f in bag.iterdir()) < 2**20
-    # A fresh process, so that its peak RSS tells whether the gigabyte was allocated.
-    code = ("import resource, sys\nfrom calib_ros.cli.main import main\n"
+    # A fresh process, so that its peak RSS tells whether the gigabyte was allocated. Its
+    # VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the forking parent (this
+    # pytest process, large after the rendering tests) across exec.
+    code = ("import re, sys\nfrom calib_ros.cli.main import main\n"
             f"rc = main(['calibrate', '--bag', {str(bag)!r}, '--workers', '1', '--no-progress',"
             " '--no-report'])\n"
-            "peak = max(resource.getrusage(w).ru_maxrss for w in "
-            "(resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))\n"
+            "peak = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1])\n"
             "print(f'PEAK_KB {peak}', file=sys.stderr)\nsys.exit(rc)\n")
     proc = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=90)
     assert_error(proc.returncode, proc.stderr, 1, r"decompresses to more than the \d+ bytes",

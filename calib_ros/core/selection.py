@@ -96,6 +96,34 @@ def _mean_displacement(a: Detection, b: Detection) -> tuple[float, int]:
     return float(d.mean()), len(common)
 
 
+def corner_motion_px(det: Detection, previous: Detection | None, *,
+                     max_gap_ns: int = 500_000_000) -> float:
+    """Mean displacement of the common corners of two neighbouring frames, px per frame.
+
+    Scaled to :data:`REFERENCE_RATE_HZ` when both stamps are known. NaN when it cannot
+    be judged: no neighbour, no common corner, stamps out of order or more than
+    ``max_gap_ns`` apart, or a jump beyond :data:`CUT_FRACTION` of the image diagonal
+    (a cut in the stream, not motion). The selector drops views above its
+    ``max_motion_px``.
+    """
+    if previous is None:
+        return float("nan")
+    dt = det.stamp_ns - previous.stamp_ns
+    if det.stamp_ns and previous.stamp_ns and (dt <= 0 or dt > max_gap_ns):
+        return float("nan")
+    disp, n = _mean_displacement(det, previous)
+    if n == 0:
+        return float("nan")
+    w, h = det.image_size
+    if disp > CUT_FRACTION * float(np.hypot(w, h)):
+        # A jump this large between neighbouring frames is a cut (a dropped stretch of
+        # the stream, a synthetic key-frame sequence), not motion: nothing to judge.
+        return float("nan")
+    if det.stamp_ns and previous.stamp_ns:
+        disp *= 1e9 / (REFERENCE_RATE_HZ * dt)
+    return disp
+
+
 class ViewSelector:
     """Keeps informative views of a stream and selects a well-spread subset.
 
@@ -188,22 +216,7 @@ class ViewSelector:
     # ----------------------------------------------------------------- offer
 
     def _motion(self, det: Detection, previous: Detection | None) -> float:
-        if previous is None:
-            return float("nan")
-        dt = det.stamp_ns - previous.stamp_ns
-        if det.stamp_ns and previous.stamp_ns and (dt <= 0 or dt > self.max_gap_ns):
-            return float("nan")
-        disp, n = _mean_displacement(det, previous)
-        if n == 0:
-            return float("nan")
-        w, h = det.image_size
-        if disp > CUT_FRACTION * float(np.hypot(w, h)):
-            # A jump this large between neighbouring frames is a cut (a dropped stretch of
-            # the stream, a synthetic key-frame sequence), not motion: nothing to judge.
-            return float("nan")
-        if det.stamp_ns and previous.stamp_ns:
-            disp *= 1e9 / (REFERENCE_RATE_HZ * dt)
-        return disp
+        return corner_motion_px(det, previous, max_gap_ns=self.max_gap_ns)
 
     def offer(self, detection_left: Detection | None, detection_right: Detection | None = None,
               *, previous: Detection | None = None) -> Verdict:
@@ -352,7 +365,7 @@ def motion_thumbnail(image: np.ndarray, *,
                      width: int = MOTION_THUMB_WIDTH) -> NDArray[np.float32]:
     """Area-averaged grayscale copy about ``width`` px wide for :func:`apparent_motion_px`.
 
-    The factor is an integer (640 -> 160, 1280 -> 160, 752 -> 188), so one thumbnail
+    The factor is an integer (640 -> 160, 1280 -> 160, 752 -> 150), so one thumbnail
     pixel is a whole block of image pixels and the estimate stays in image pixels.
     """
     gray = as_gray(image)
@@ -377,7 +390,10 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
     (``bench/bench_offline.py``'s 20 s stream), the median of estimate / corner motion
     (detection + Lucas-Kanade) is 0.75, and a threshold equal to the selector's
     ``max_motion_px`` skipped 68 % of the frames and 1 of 168 frames the selector keeps.
-    Sensor noise adds about ``noise / edge slope`` (0.05 px at 2 grey levels).
+    Sensor noise adds about ``noise / edge slope`` (0.05 px at 2 grey levels). The
+    linearization holds up to about one thumbnail block: larger shifts read less than
+    they are (a 23 px shift of a 640 px image reads 4.5 px), which errs on the side of
+    running the detector; the selector's corner-based test then decides.
 
     Args:
         thumb, previous: two :func:`motion_thumbnail` results of equal shape.
@@ -411,6 +427,7 @@ __all__ = [
     "Verdict",
     "ViewSelector",
     "apparent_motion_px",
+    "corner_motion_px",
     "motion_thumbnail",
     "similar_to_previous",
     "thumbnail",
