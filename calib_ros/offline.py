@@ -179,24 +179,35 @@ class _SegmentResult:
     sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
 
 
-#: The bag each worker process keeps open across its segments (path -> reader).
-_WORKER_BAGS: dict[tuple[str, tuple[str, ...]], BagWindows] = {}
+@dataclass(slots=True, eq=False)
+class _Reader:
+    """What a worker keeps from one segment to the next: the open bag, and each camera's
+    detection hint (its next segment is the next stretch of the same stream)."""
+
+    bag: BagWindows
+    hints: list[DetectionHint] = field(default_factory=lambda: [DetectionHint()] * 2)
+
+
+#: The reader of this worker process (its key: bag path and topics).
+_WORKER_READER: dict[tuple[str, tuple[str, ...]], _Reader] = {}
 
 
 def _segment_in_worker(job: _Job) -> _SegmentResult:
-    """Pool entry point: :func:`_process_segment` on this process's open bag."""
+    """Pool entry point: :func:`_process_segment` with this process's reader."""
     key = (job.path, job.topics)
-    bag = _WORKER_BAGS.get(key)
-    if bag is None:
-        for old in _WORKER_BAGS.values():
-            old.close()
-        _WORKER_BAGS.clear()
-        bag = _WORKER_BAGS[key] = BagWindows(job.path, job.topics, verify_crcs=False)
-    return _process_segment(job, bag)
+    reader = _WORKER_READER.get(key)
+    if reader is None:
+        for old in _WORKER_READER.values():
+            old.bag.close()
+        _WORKER_READER.clear()
+        reader = _WORKER_READER[key] = _Reader(BagWindows(job.path, job.topics,
+                                                          verify_crcs=False))
+    return _process_segment(job, reader)
 
 
-def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
+def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
     """Worker: read one log-time window, pair, skip near-duplicates, detect."""
+    bag, hints = reader.bag, reader.hints
     target = target_from_description(job.board)
     frames: Counter[str] = Counter()
     sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in job.topics}
@@ -209,7 +220,6 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
 
     prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
     last_motion: tuple[int, NDArray[np.float32]] | None = None  # newest motion thumbnail
-    hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
 
     def moving(stamp_ns: int, left: NDArray[np.uint8],
                before: tuple[int, NDArray[np.uint8]] | None) -> bool:
@@ -370,8 +380,9 @@ def _run_jobs(jobs: Sequence[_Job], workers: int,
         if prepare is not None:
             prepare()
         with BagWindows(jobs[0].path, jobs[0].topics, verify_crcs=False) as bag:
+            reader = _Reader(bag)
             for job in jobs:
-                yield _process_segment(job, bag)
+                yield _process_segment(job, reader)
         return
     # Fork starts workers in milliseconds with everything imported; "spawn" when this
     # process may hold rclpy/DDS threads (forking those is unsafe) or on other platforms.

@@ -22,6 +22,7 @@ from calib_ros.core import detection as det
 from calib_ros.core.calibrate import calibrate_stereo
 from calib_ros.core.detection import (
     MIN_COARSE_SPACING_PX,
+    SB_FIRST_MAX_SPACING_PX,
     DetectionHint,
     DetectorOptions,
     corner_spacing_px,
@@ -285,7 +286,13 @@ def test_method_hint_orders_the_full_size_detectors(near_board: Rendered,
     log = SearchLog(monkeypatch)
     cases = [(DetectorOptions(), DetectionHint(), ("classic", "sb"), "classic"),
              (DetectorOptions(), DetectionHint(method="classic"), ("classic", "sb"), "classic"),
-             (DetectorOptions(), DetectionHint(method="sb"), ("sb", "classic"), "sb"),
+             # sb first only after an sb success on a small board ...
+             (DetectorOptions(), DetectionHint(spacing_px=SB_FIRST_MAX_SPACING_PX - 0.5,
+                                               method="sb"), ("sb", "classic"), "sb"),
+             # ... and classic first again once the board is large, or its size unknown
+             (DetectorOptions(), DetectionHint(spacing_px=SB_FIRST_MAX_SPACING_PX,
+                                               method="sb"), ("classic", "sb"), "classic"),
+             (DetectorOptions(), DetectionHint(method="sb"), ("classic", "sb"), "classic"),
              (DetectorOptions(method="classic"), DetectionHint(method="sb"), ("classic",),
               "classic"),
              (DetectorOptions(method="sb"), DetectionHint(method="classic"), ("sb",), "sb")]
@@ -471,8 +478,8 @@ def _record_segments(monkeypatch: pytest.MonkeyPatch) -> list[offline._SegmentRe
     got: list[offline._SegmentResult] = []
     original = offline._process_segment
 
-    def process(job: offline._Job, bag: BagWindows) -> offline._SegmentResult:
-        out = original(job, bag)
+    def process(job: offline._Job, reader: offline._Reader) -> offline._SegmentResult:
+        out = original(job, reader)
         got.append(out)
         return out
 

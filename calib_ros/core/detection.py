@@ -92,6 +92,13 @@ MAX_HALF_WINDOW = 11
 #: 14 px and more in nearly all.
 MIN_COARSE_SPACING_PX = 14.0
 
+#: A stream whose last board was found by the sector-based detector (after the classic one
+#: failed) tries it first while the board's corners stay closer than this, px. The classic
+#: detector succeeds in ~2 ms on larger boards but can grind for ~200 ms before failing on
+#: small tilted ones, where findChessboardCornersSB takes ~18 ms (the bench bag of
+#: ``bench/bench_offline.py``: failures at 6.5 to 8.6 px spacing).
+SB_FIRST_MAX_SPACING_PX = 12.0
+
 #: Explicit termination criteria for every OpenCV refinement (never the library default).
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 
@@ -320,10 +327,11 @@ class DetectionHint:
             Below :data:`MIN_COARSE_SPACING_PX` at the coarse scale, the coarse search
             is skipped (it would fail on squares that small).
         method: the OpenCV detector that last found the board at full resolution
-            (``"classic"`` or ``"sb"``), tried first next time. On small or strongly
-            tilted boards the classic detector can grind for 200 ms before failing where
-            ``findChessboardCornersSB`` succeeds in 20 ms (measured on the bench bag of
-            ``bench/bench_offline.py``), and such frames come in runs.
+            (``"classic"`` or ``"sb"``). After ``"sb"`` (the classic one had failed) the
+            sector-based detector is tried first while the board stays small
+            (:data:`SB_FIRST_MAX_SPACING_PX`): on small tilted boards the classic detector
+            can grind for 200 ms before failing where ``findChessboardCornersSB``
+            succeeds in 20 ms, and such frames come in runs.
     """
 
     spacing_px: float | None = None
@@ -366,7 +374,8 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
             "cols != rows and cols + rows odd (e.g. 9 x 6)"
         )
     full = {"classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[options.method]
-    if hint.method == "sb" and options.method == "auto":
+    if (hint.method == "sb" and options.method == "auto" and hint.spacing_px is not None
+            and hint.spacing_px < SB_FIRST_MAX_SPACING_PX):
         full = ("sb", "classic")
     s = options.coarse_scale
     if hint.spacing_px is not None and hint.spacing_px * s < MIN_COARSE_SPACING_PX:
@@ -569,6 +578,7 @@ __all__ = [
     "METHODS",
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
+    "SB_FIRST_MAX_SPACING_PX",
     "SUBPIX_CRITERIA",
     "DetectionHint",
     "DetectorOptions",
