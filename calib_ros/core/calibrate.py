@@ -213,7 +213,7 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     lengths = [len(v.image_points) for v in views]
     inliers = [np.ones(n, bool) for n in lengths]
     n_out = 0
-    if options.robust:
+    if options.robust and _has_outliers(fit, lengths, options):
         sigma = max(_robust_sigma(fit.residuals[0]), 1e-3)
         views = _with_poses(views, fit.rvecs, fit.tvecs)
         fit = refine(fit.cameras, views, mask=mask, loss="soft_l1", f_scale_px=2.0 * sigma,
@@ -226,7 +226,17 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
                  for v, m, rv, tv in zip(views, inliers, fit.rvecs, fit.tvecs, strict=True)]
         if final:  # (a stereo calibration refines the inliers jointly next)
             fit = refine(fit.cameras, views, mask=mask)
+    elif options.robust:  # no residual beyond the outlier threshold: the LS fit stands
+        views = _with_poses(views, fit.rvecs, fit.tvecs)
+        if final:
+            fit = refine(fit.cameras, views, mask=mask)  # (for the covariance)
     return _MonoFit(fit, tuple(views), tuple(inliers), init, n_out)
+
+
+def _has_outliers(fit: BundleResult, lengths: Sequence[int],
+                  options: CalibrationOptions) -> bool:
+    """Any residual of camera 0 beyond the outlier threshold (then the robust pass runs)."""
+    return not all(m.all() for m in _outlier_masks(fit, 0, lengths, options))
 
 
 def _with_poses(views: Sequence[ViewData], rvecs: FloatArray, tvecs: FloatArray) -> list[ViewData]:
@@ -369,24 +379,23 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
     views = list(fl.views)
     joint = refine([fl.bundle.cameras[0], fr.bundle.cameras[0]], views,
                    right_observations=right_obs, rig_rvec0=matrix_to_rotvec(R0), rig_T0=T0,
-                   mask=options.mask, covariance=False)
+                   mask=options.mask)
     inl_l = list(fl.inliers)
     inl_r = list(fr.inliers)
     n_out_l, n_out_r = fl.n_outliers, fr.n_outliers
     if options.robust:  # one more pass: the joint fit may reveal points bad in one camera only
         ml = _outlier_masks(joint, 0, [len(v.image_points) for v in views], options)
         mr = _outlier_masks(joint, 1, [len(o[2]) for o in right_obs], options)
-        n_out_l += int(sum((~m).sum() for m in ml))
-        n_out_r += int(sum((~m).sum() for m in mr))
-        views = [ViewData(v.object_points[m], v.image_points[m], rv, tv)
-                 for v, m, rv, tv in zip(views, ml, joint.rvecs, joint.tvecs, strict=True)]
-        right_obs = [(v, o[m], i[m]) for (v, o, i), m in zip(right_obs, mr, strict=True)]
-        inl_l = [_merge_mask(a, b) for a, b in zip(inl_l, ml, strict=True)]
-        inl_r = [_merge_mask(a, b) for a, b in zip(inl_r, mr, strict=True)]
-    else:
-        views = _with_poses(views, joint.rvecs, joint.tvecs)
-    joint = refine(joint.cameras, views, right_observations=right_obs, rig_rvec0=joint.rig_rvec,
-                   rig_T0=joint.rig_T, mask=options.mask)
+        if not all(m.all() for m in ml + mr):  # else the joint fit stands
+            n_out_l += int(sum((~m).sum() for m in ml))
+            n_out_r += int(sum((~m).sum() for m in mr))
+            views = [ViewData(v.object_points[m], v.image_points[m], rv, tv)
+                     for v, m, rv, tv in zip(views, ml, joint.rvecs, joint.tvecs, strict=True)]
+            right_obs = [(v, o[m], i[m]) for (v, o, i), m in zip(right_obs, mr, strict=True)]
+            inl_l = [_merge_mask(a, b) for a, b in zip(inl_l, ml, strict=True)]
+            inl_r = [_merge_mask(a, b) for a, b in zip(inl_r, mr, strict=True)]
+            joint = refine(joint.cameras, views, right_observations=right_obs,
+                           rig_rvec0=joint.rig_rvec, rig_T0=joint.rig_T, mask=options.mask)
     if joint.rig_rvec is None or joint.rig_T is None or joint.cov_rig is None:
         raise SolverError("stereo refinement returned no rig transform")
     R = rotvec_to_matrix(joint.rig_rvec)
