@@ -27,6 +27,7 @@ The main process then offers the detected pairs in stamp order to the
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import logging
 import multiprocessing as mp
@@ -243,9 +244,11 @@ def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
         return det
 
     def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
-        nonlocal last_thumb, last_stamp, due, sample, prev
+        nonlocal last_thumb, last_stamp, due, sample, prev, need_neighbour
         before, prev = prev, (stamp_ns, left)
-        if stamp_ns < due:
+        if stamp_ns < due or (need_neighbour and before is None):
+            # (after a skip ahead, the first pair read is the next one's neighbour only)
+            need_neighbour = False
             results.append(_PairResult(stamp_ns, None, None, "interval"))
             return
         if job.skip_moving and moving(stamp_ns, left, before):
@@ -288,6 +291,8 @@ def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
     offset: int | None = None  # min(log time - stamp) seen
     periods: list[int] = []  # recent left stamp steps
     last_left: int | None = None
+    need_neighbour = False  # set on skipping ahead in a fast stream
+    chunks = bag.chunk_starts_ns
     while True:
         resume = None
         for raw in bag.messages(start, job.stop_ns):
@@ -316,7 +321,11 @@ def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
                 period = max(periods)
                 due_log = due - 2 * period + offset
                 if due_log > raw.log_time_ns + period:
-                    resume = due_log
+                    # When the pair due starts a chunk, resume there rather than in the
+                    # chunk before (for its neighbour): the next pair is examined instead,
+                    # one period later, and one chunk fewer is decompressed.
+                    k = bisect.bisect_right(chunks, due + offset) - 1
+                    resume = max(due_log, chunks[k]) if k >= 0 else due_log
                     break
         if resume is None:  # the end of the window
             for pair in sync.flush():
@@ -328,6 +337,7 @@ def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
         unmatched += st.unmatched_left + st.unmatched_right
         sync = StereoSynchronizer(slop_ns=job.slop_ns)
         prev = last_left = None
+        need_neighbour = max(periods) <= MOTION_GATE_MAX_GAP_NS
         if resume >= job.stop_ns:
             break
         start = resume

@@ -119,6 +119,12 @@ class DetectorOptions:
         coarse_scale: search on the image resized by this factor (0 < s <= 1, e.g. 0.5
             for 30 Hz bags), then refine at full resolution; when the coarse search finds
             nothing, search again at full resolution (small boards).
+        max_cross_ratio_error: largest deviation from 4/3 of the cross ratio of four
+            consecutive corners of a row or column (:func:`grid_cross_ratio_error`) of a
+            refined chessboard; a grid beyond it is mis-assembled (OpenCV's classic
+            detector sometimes takes border corners of the board for inner ones): the
+            sector-based detector is tried instead, and the board is reported not found
+            rather than with wrong corners. 0 turns the check off.
         min_charuco_corners: fewest ChArUco corners per face for a detection (>= 4).
         charuco_min_markers: adjacent markers needed to interpolate a ChArUco corner
             (OpenCV ``CharucoParameters.minMarkers``, 1 or 2).
@@ -133,6 +139,7 @@ class DetectorOptions:
     sb_subpix: bool = True
     sb_accuracy: bool = False
     coarse_scale: float = 1.0
+    max_cross_ratio_error: float = 0.1
     min_charuco_corners: int = 6
     charuco_min_markers: int = 2
     charuco_subpix: bool = False
@@ -152,6 +159,9 @@ class DetectorOptions:
             raise InputError(
                 f"coarse_scale {self.coarse_scale} must be in [0.05, 1] (1 = full resolution)"
             )
+        if not (np.isfinite(self.max_cross_ratio_error) and self.max_cross_ratio_error >= 0):
+            raise InputError(f"max_cross_ratio_error {self.max_cross_ratio_error} must be >= 0 "
+                             "(0: no check)")
         if self.min_charuco_corners < 4:
             raise InputError(
                 f"min_charuco_corners {self.min_charuco_corners} must be at least 4 "
@@ -391,11 +401,57 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         found = _find_chessboard(gray, pattern, options, methods=full)
     if found is None:
         return None
-    corners, method = found
+    refined = _refined_grid(gray, pattern, options, *found)
+    if refined is None and found[1] != "sb" and options.method == "auto":
+        # A mis-assembled classic grid: the sector-based detector, which finds the
+        # board by its squares' corners as a whole, is the second opinion.
+        again = _find_chessboard(gray, pattern, options, methods=("sb",))
+        refined = None if again is None else _refined_grid(gray, pattern, options, *again)
+    return refined
+
+
+def _refined_grid(gray: NDArray[np.uint8], pattern: ChessboardPattern,
+                  options: DetectorOptions, corners: FloatArray,
+                  method: str) -> tuple[FloatArray, str] | None:
+    """Refined corners in canonical order, or None when the grid fails the cross-ratio test."""
     grid = corners.reshape(pattern.rows, pattern.cols, 2)
     if method != "sb" or options.sb_subpix:
         grid = _refine_grid(gray, grid, options)
+    if options.max_cross_ratio_error > 0:
+        err = grid_cross_ratio_error(grid)
+        if err > options.max_cross_ratio_error:
+            _log.debug("%s chessboard grid refused: cross-ratio error %.3f", method, err)
+            return None
     return _canonical_grid(gray, grid).reshape(-1, 2), method
+
+
+def grid_cross_ratio_error(grid: FloatArray) -> float:
+    """Largest deviation from 4/3 of the cross ratio of 4 consecutive corners of a grid.
+
+    Four equally spaced points of a line have the cross ratio (AC * BD) / (BC * AD) = 4/3,
+    and a perspective projection preserves it: along every row and column of a correctly
+    assembled chessboard grid it stays 4/3 however the board is tilted, up to lens
+    distortion and noise (refined corners of the bench bag and the sample bags: at most
+    0.028; OpenCV's classic detector's mis-assembled grids there: 0.165 and more). Not in
+    OpenCV, hence written here.
+
+    Args:
+        grid: (R, C, 2) corners (R or C below 4: no 4-point run, returns 0).
+    """
+    g = np.asarray(grid, float)
+
+    def err(a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray) -> float:
+        if a.size == 0:
+            return 0.0
+        n = np.linalg.norm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cr = n(a - c, axis=-1) * n(b - d, axis=-1) / (n(b - c, axis=-1) * n(a - d, axis=-1))
+        dev = np.abs(cr - 4.0 / 3.0)
+        return float(np.max(np.where(np.isfinite(dev), dev, np.inf)))
+
+    rows = err(g[:, :-3], g[:, 1:-2], g[:, 2:-1], g[:, 3:]) if g.shape[1] >= 4 else 0.0
+    cols = err(g[:-3], g[1:-2], g[2:-1], g[3:]) if g.shape[0] >= 4 else 0.0
+    return max(rows, cols)
 
 
 # --------------------------------------------------------------------------- charuco
@@ -587,6 +643,7 @@ __all__ = [
     "corner_spacing_px",
     "detect",
     "detect_next",
+    "grid_cross_ratio_error",
     "refine_corners",
     "ros_half_window",
     "sharpness",

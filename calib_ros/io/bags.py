@@ -151,11 +151,14 @@ def _mcap_summary(file: Path) -> Any:
         return None
 
 
-def _check_chunk_index(file: Path) -> None:
-    """Refuse chunks that claim sizes beyond :data:`MAX_CHUNK_BYTES` or outside the file."""
+def _check_chunk_index(file: Path) -> list[int]:
+    """Refuse chunks that claim sizes beyond :data:`MAX_CHUNK_BYTES` or outside the file.
+
+    Returns the log time of each chunk's first message (empty without a chunk index).
+    """
     summary = _mcap_summary(file)
     if summary is None:
-        return
+        return []
     size = file.stat().st_size
     for ci in summary.chunk_indexes:
         if ci.uncompressed_size > MAX_CHUNK_BYTES:
@@ -167,6 +170,7 @@ def _check_chunk_index(file: Path) -> None:
             raise BagError(f"bag {file}: the chunk at offset {ci.chunk_start_offset} extends "
                            f"past the end of the file ({size} bytes); the file is truncated or "
                            "corrupt (re-record or re-copy it)")
+    return [int(ci.message_start_time) for ci in summary.chunk_indexes]
 
 
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
@@ -508,11 +512,13 @@ class _Reader:
     def __init__(self, path: Path | str, *, verify_crcs: bool = True) -> None:
         self.given = Path(path)
         self.resolved = _resolve(path)
+        starts: list[int] = []
         for file in _storage_files(self.resolved):
             if file.suffix == ".mcap":
-                _check_chunk_index(file)
+                starts += _check_chunk_index(file)
                 if verify_crcs:
                     verify_mcap_crcs(file)
+        self.chunk_starts_ns = tuple(sorted(starts))
         self.reader = self._any_reader(None)
 
     def _any_reader(self, default: Typestore | None) -> AnyReader:
@@ -603,7 +609,9 @@ class BagWindows:
     Opening a bag (metadata, chunk index) costs ~20 ms; a worker that reads several
     windows, or skips ahead within one (``messages`` again from a later start), pays it
     once. Use as a context manager, or call :meth:`close`. ``info`` is the bag's summary
-    (as :func:`open_bag` returns it).
+    (as :func:`open_bag` returns it); ``chunk_starts_ns`` the log time of the first message
+    of each MCAP chunk, sorted (empty for sqlite3 bags): a reader that skips ahead can
+    start where a chunk starts and decompress one chunk fewer.
 
     Args:
         path: the bag (see :func:`open_bag`).
@@ -620,6 +628,7 @@ class BagWindows:
         self.path = Path(path)
         self._opened = _Reader(path, verify_crcs=verify_crcs)
         self._reader = self._opened.__enter__()
+        self.chunk_starts_ns = self._opened.chunk_starts_ns
         try:
             self.info = info = _info(self._reader, self.path)
             if topics is not None:
