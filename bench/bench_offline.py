@@ -31,9 +31,11 @@ with ``calib-ros synth calibration --sequence good`` (smooth motion across the v
    second baseline column that costs little. OpenCV's corner order is fixed against the
    truth (a relabelling only, see ``bench_calibration.py``).
 
-Printed: recorded duration / processing time (the real-time factor) of each, |error|
-against truth (fx, fy, cx, cy per camera, baseline, rotation), RMS and epipolar error,
-views used, times split, memory, and ours/baseline ratios. The bag is read from the page
+Printed: recorded duration / processing time (the real-time factor) of each, stereo
+frames read (calibrate skips ahead between the pairs it examines: it never decompresses
+most frames), pairs run through the detector, |error| against truth (fx, fy, cx, cy per
+camera, baseline, rotation), RMS and epipolar error, views used, times split, memory, and
+ours/baseline ratios. The bag is read from the page
 cache by both (it was just written or read). Not a test.
 """
 
@@ -323,7 +325,7 @@ def print_report(cols: list[tuple[str, dict[str, float]]], duration_s: float, ba
     base = cols[-1][1]
     w = 20
     print(f"\nbag {bag.name}: {duration_s:.2f} s recorded, "
-          f"{cols[0][1]['frames']:.0f} stereo frames 640x480")
+          f"{cols[-1][1]['frames']:.0f} stereo frames 640x480")
     print(f"{'':32s}" + "".join(f"{h:>{w}s}" for h, _ in cols) + f"{'ours/baseline':>15s}")
     for key, label, prec in ROWS:
         cells = [f"{m[key]:.{prec}f}" if key in m else "-" for _, m in cols]
