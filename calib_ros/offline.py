@@ -416,8 +416,9 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         options: topics, detector, filters.
         progress: called once before reading (all counts 0) and after each segment with
             running counts for a progress bar: ``frames`` (read), ``boards`` (pairs with
-            the board in both images), ``kept`` (views kept), ``segments`` (done) and
-            ``segments_total``.
+            the board in both images), ``kept`` (views kept), ``coverage`` (the least of
+            ROS's x, y, size and skew progress of the kept left views, 0..1),
+            ``segments`` (done) and ``segments_total``.
         prepare: called once in this process after the workers have started, e.g. to
             import the solver while they detect (its import then costs no wall time).
 
@@ -456,7 +457,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     sample = None
     done = 0
     if progress is not None:
-        progress({"frames": 0, "boards": 0, "kept": 0, "segments": 0,
+        progress({"frames": 0, "boards": 0, "kept": 0, "coverage": 0.0, "segments": 0,
                   "segments_total": len(jobs)})
     for seg in _run_jobs(jobs, workers, prepare):
         stats["frames"] += sum(seg.frames.values())
@@ -478,8 +479,10 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
             selector.offer(r.left, r.right, previous=r.previous)
         done += 1
         if progress is not None:
+            cov = selector.coverage().progress if selector.n_kept else (0.0,) * 4
             progress({"frames": stats["frames"], "boards": stats["boards_found"],
-                      "kept": selector.n_kept, "segments": done, "segments_total": len(jobs)})
+                      "kept": selector.n_kept, "coverage": min(cov), "segments": done,
+                      "segments_total": len(jobs)})
     size_l = next(iter(sizes[topics[0]]), None)
     size_r = next(iter(sizes[topics[1]]), None) if stereo else None
     if size_l is None or (stereo and size_r is None):

@@ -177,9 +177,10 @@ class _Progress:
             from tqdm import tqdm
             self.bar = tqdm(total=int(counts["segments_total"]), unit="seg", file=sys.stderr,
                             desc="reading bag", leave=False)
-        self.bar.update(int(counts["segments"]) - self.bar.n)
         self.bar.set_postfix(frames=counts["frames"], boards=counts["boards"],
-                             kept=counts["kept"])
+                             kept=counts["kept"], coverage=f"{100 * counts['coverage']:.0f}%",
+                             refresh=False)
+        self.bar.update(int(counts["segments"]) - self.bar.n)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -29,7 +29,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.coverage import ROS_SPANS, ViewMeasures, grid_cells, view_measures
+from calib_ros.core.coverage import (
+    ROS_SPANS,
+    Coverage,
+    ViewMeasures,
+    grid_cells,
+    view_measures,
+)
 from calib_ros.core.detection import as_gray
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
@@ -174,6 +180,7 @@ class ViewSelector:
         self.min_corners = min_corners
         self.max_pool = max_pool
         self.grid = grid
+        self.spans = tuple(float(x) for x in spans)
         self.max_gap_ns = max_gap_ns
         self._scale = np.tile(1.0 / np.asarray(spans, float), 2 if stereo else 1)
         self._pool: list[_View] = []
@@ -195,6 +202,13 @@ class ViewSelector:
     def counts(self) -> Mapping[DropReason, int]:
         """Number of dropped frames per reason (read-only view)."""
         return MappingProxyType(self._counts)
+
+    def coverage(self) -> Coverage:
+        """ROS's four coverage measures (x, y, size, skew) of the left views kept so far."""
+        cells = np.zeros((self.grid[1], self.grid[0]), bool)
+        for v in self._pool:
+            cells |= v.cells[:cells.size].reshape(cells.shape)
+        return Coverage.from_parts(self._features[:, :4], cells, spans=self.spans)
 
     def kept_indices(self) -> list[int]:
         """Offer indices of the views in the pool, in offer order."""
