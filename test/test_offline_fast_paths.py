@@ -1,5 +1,9 @@
 """Offline fast paths: motion gate, detector hints, windowed bag reads, and the gate end to end.
 
+Also the guards of those fast paths: the cross-ratio test of refined chessboard grids (with
+the sector-based detector as second opinion), resuming a skip ahead at a chunk start with
+the first pair read as its neighbour, and the robust passes run only when needed.
+
 Images are rendered with :mod:`calib_ros.synth` (supersampled, exact corner truth); the
 30 Hz bag of the end-to-end tests is a board held still at three poses with fast moves
 in between, so that for every frame the true corner motion is known.
@@ -7,19 +11,30 @@ in between, so that for every frame the true corner motion is known.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import bisect
+import itertools
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import _scenes
+import cv2
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
+import calib_ros.core.calibrate as calibrate_module
 import calib_ros.offline as offline
 from calib_ros.core import detection as det
-from calib_ros.core.calibrate import calibrate_stereo
+from calib_ros.core.calibrate import (
+    CalibrationOptions,
+    QualityGate,
+    calibrate_mono,
+    calibrate_stereo,
+)
 from calib_ros.core.detection import (
     MIN_COARSE_SPACING_PX,
     SB_FIRST_MAX_SPACING_PX,
@@ -30,9 +45,17 @@ from calib_ros.core.detection import (
     detect_next,
 )
 from calib_ros.core.errors import BagError, InputError
+from calib_ros.core.observations import Detection
 from calib_ros.core.selection import apparent_motion_px, motion_thumbnail
 from calib_ros.core.targets import chessboard
-from calib_ros.io.bags import BagWindows, ImageRecord, RawMessage, iter_raw, write_image_bag
+from calib_ros.io.bags import (
+    BagWindows,
+    ImageRecord,
+    RawMessage,
+    iter_raw,
+    write_image_bag,
+    write_messages_bag,
+)
 from calib_ros.io.truth import read_truth
 from calib_ros.offline import MOTION_GATE_MAX_GAP_NS, OfflineOptions, collect_views
 from calib_ros.synth.render import RenderOptions, render_view, visible_corners
@@ -587,3 +610,433 @@ def test_stills_are_never_gated_and_calibrate_identically() -> None:
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.T, b.T)
     assert np.linalg.norm(a.T) == pytest.approx(np.linalg.norm(truth.T), rel=0.01)
+
+
+# --------------------------------------------------------------------------- cross ratio
+
+#: Pinhole of the cross-ratio tests (640 x 480) and its plumb_bob barrel distortion.
+K_GRID = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+BARREL = np.array([-0.25, 0.0, 0.0, 0.0, 0.0])
+#: The board's corners in its own frame, (rows, cols, 3), ids row by row.
+GRID_OBJ = BOARD.object_points.reshape(6, 9, 3)
+HALF_SQUARE = 0.015  # m
+
+
+@dataclass(frozen=True)
+class GridPose:
+    """A board pose for cv2.projectPoints and its tilt (rotation angle) in degrees."""
+
+    rvec: NDArray[np.float64]
+    tvec: NDArray[np.float64]
+    tilt_deg: float
+
+
+def _project(obj: NDArray[np.float64], pose: GridPose,
+             dist: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """cv2.projectPoints of (..., 3) board points: (..., 2) px."""
+    uv, _ = cv2.projectPoints(obj.reshape(-1, 3), pose.rvec, pose.tvec, K_GRID,
+                              np.zeros(5) if dist is None else dist)
+    return uv.reshape(*obj.shape[:-1], 2)
+
+
+def _grid_poses(n: int, seed: int) -> list[GridPose]:
+    """Boards turned 0..70 deg about random axes, 0.45-0.8 m away, whole in the image (with
+    the barrel distortion: beyond the image the k1 = -0.25 model folds back)."""
+    rng = np.random.default_rng(seed)
+    poses: list[GridPose] = []
+    while len(poses) < n:
+        angle = rng.uniform(0.0, 70.0)
+        axis = rng.normal(size=3)
+        rot = Rotation.from_rotvec(np.radians(angle) * axis / np.linalg.norm(axis))
+        centre = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08),
+                           rng.uniform(0.45, 0.8)])
+        pose = GridPose(rot.as_rotvec(), centre - rot.as_matrix() @ BOARD_CENTRE, angle)
+        uv = _project(GRID_OBJ, pose, BARREL)
+        if (uv > 0).all() and (uv < [640, 480]).all():
+            poses.append(pose)
+    return poses
+
+
+POSES = _grid_poses(40, seed=0)
+
+
+def test_projected_grids_keep_the_cross_ratio_four_thirds() -> None:
+    assert max(p.tilt_deg for p in POSES) > 60 and min(p.tilt_deg for p in POSES) < 10
+    for pose in POSES:
+        ideal = _project(GRID_OBJ, pose, None)
+        assert det.grid_cross_ratio_error(ideal) < 1e-9, pose.tilt_deg
+        # The transposed grid (columns as rows) reads the same.
+        assert det.grid_cross_ratio_error(ideal.transpose(1, 0, 2)) < 1e-9
+        assert det.grid_cross_ratio_error(_project(GRID_OBJ, pose, BARREL)) < 0.03, pose.tilt_deg
+
+
+def test_swapped_or_displaced_corners_break_the_cross_ratio() -> None:
+    for pose in POSES[:12]:
+        grid = _project(GRID_OBJ, pose, BARREL)
+        assert det.grid_cross_ratio_error(grid) < 0.03
+        for r in range(6):
+            for c in range(9):
+                if c < 8:  # two neighbours of a row swapped
+                    q = grid.copy()
+                    q[r, [c, c + 1]] = q[r, [c + 1, c]]
+                    assert det.grid_cross_ratio_error(q) > 0.1, (r, c)
+                if r < 5:  # two neighbours of a column swapped
+                    q = grid.copy()
+                    q[[r, r + 1], c] = q[[r + 1, r], c]
+                    assert det.grid_cross_ratio_error(q) > 0.1, (r, c)
+        # One corner moved by half a square (on the board) along its row or its column.
+        # Not asserted: a row's (column's) end corner moved outward along it, the cross
+        # ratio's blind spot: (-1/2, 1, 2, 3) has 10/7, only 0.095 from 4/3.
+        for axis, last in ((0, 8), (1, 5)):
+            for sign in (-1.0, 1.0):
+                shift = np.zeros(3)
+                shift[axis] = sign * HALF_SQUARE
+                moved = _project(GRID_OBJ + shift, pose, BARREL)
+                for r in range(6):
+                    for c in range(9):
+                        k = c if axis == 0 else r
+                        if (k == 0 and sign < 0) or (k == last and sign > 0):
+                            continue
+                        q = grid.copy()
+                        q[r, c] = moved[r, c]
+                        assert det.grid_cross_ratio_error(q) > 0.1, (r, c, axis, sign)
+
+
+def test_short_grids_and_degenerate_corners() -> None:
+    grid = _project(GRID_OBJ, POSES[1], None)
+    # A row slid along its own line keeps its cross ratio but breaks every column through it.
+    slid = grid.copy()
+    slid[1] += grid[1, 1] - grid[1, 0]
+    assert det.grid_cross_ratio_error(slid[:3]) < 1e-9  # 3 rows: no column has 4 corners
+    assert det.grid_cross_ratio_error(slid[:4]) > 0.1  # 4 rows: the columns count
+    slid = grid.copy()
+    slid[:, 1] += grid[1, 1] - grid[0, 1]  # a column slid along itself
+    assert det.grid_cross_ratio_error(slid[:, :3]) < 1e-9
+    assert det.grid_cross_ratio_error(slid[:, :4]) > 0.1
+    # No run of 4 in either direction: 0 whatever the points.
+    rng = np.random.default_rng(4)
+    for shape in [(3, 3, 2), (2, 3, 2), (3, 1, 2), (1, 1, 2), (0, 0, 2), (0, 9, 2), (9, 0, 2)]:
+        assert det.grid_cross_ratio_error(rng.uniform(0, 640, shape)) == 0.0, shape
+    # A missing (NaN) corner, coincident consecutive corners (a zero distance in the
+    # denominator) and a collapsed grid (0 / 0) read inf: the grid is refused, no crash.
+    nan = grid.copy()
+    nan[2, 4] = np.nan
+    assert det.grid_cross_ratio_error(nan) == np.inf
+    assert det.grid_cross_ratio_error(np.full((6, 9, 2), np.nan)) == np.inf
+    same = grid.copy()
+    same[2, 5] = same[2, 4]
+    assert det.grid_cross_ratio_error(same) == np.inf
+    assert det.grid_cross_ratio_error(np.zeros((6, 9, 2))) == np.inf
+    # A corner on top of its next-but-one neighbour: cross ratio 0, a finite error >= 4/3.
+    skip = grid.copy()
+    skip[2, 4] = skip[2, 6]
+    err = det.grid_cross_ratio_error(skip)
+    assert np.isfinite(err) and err >= 4.0 / 3.0 - 1e-9
+
+
+def test_max_cross_ratio_error_is_checked() -> None:
+    assert DetectorOptions().max_cross_ratio_error == 0.1
+    DetectorOptions(max_cross_ratio_error=0.0)  # 0: no check
+    DetectorOptions(max_cross_ratio_error=0.5)
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="max_cross_ratio_error"):
+            DetectorOptions(max_cross_ratio_error=bad)
+
+
+def _misassembled(grid: NDArray[np.float64], kind: str) -> NDArray[np.float64]:
+    """(6, 9, 2) corners with two rows (2, 3) or two columns (4, 5) swapped."""
+    out = grid.copy()
+    if kind == "rows":
+        out[[2, 3]] = out[[3, 2]]
+    else:
+        out[:, [4, 5]] = out[:, [5, 4]]
+    return out
+
+
+class FakeFinder:
+    """Stands in for an OpenCV chessboard finder: always "finds" the given full-resolution
+    (6, 9, 2) grid, scaled to the image searched (640 px wide at full resolution)."""
+
+    def __init__(self, grid: NDArray[np.float64]) -> None:
+        self.grid = grid
+        self.widths: list[int] = []  # width of each image searched
+
+    def __call__(self, image: NDArray[np.uint8], pattern_size: tuple[int, int],
+                 flags: int = 0) -> tuple[bool, NDArray[np.float32]]:
+        assert pattern_size == (9, 6)
+        self.widths.append(image.shape[1])
+        s = image.shape[1] / 640
+        return True, ((self.grid + 0.5) * s - 0.5).reshape(-1, 1, 2).astype(np.float32)
+
+
+@pytest.mark.parametrize("coarse", [1.0, 0.5])
+@pytest.mark.parametrize("kind", ["rows", "columns"])
+def test_a_misassembled_classic_grid_gets_the_sb_second_opinion(
+        near_board: Rendered, monkeypatch: pytest.MonkeyPatch, kind: str, coarse: float) -> None:
+    np.testing.assert_array_equal(near_board.ids, np.arange(54))
+    wrong = _misassembled(near_board.uv.reshape(6, 9, 2), kind)
+    assert det.grid_cross_ratio_error(wrong) > 0.5
+    classic = FakeFinder(wrong)
+    monkeypatch.setattr(det.cv2, "findChessboardCorners", classic)
+    # auto: the classic grid is refused, the sector-based detector finds the true corners.
+    found, hint = detect_next(near_board.image, BOARD, DetectionHint(),
+                              options=DetectorOptions(coarse_scale=coarse))
+    assert classic.widths[:1] == [round(640 * coarse)]  # the wrong grid was offered first
+    assert found is not None and hint.method == "sb"
+    np.testing.assert_array_equal(found.point_ids, near_board.ids)
+    assert np.abs(found.image_points - near_board.uv).max() < 0.1
+    # classic only: no second opinion, so not found (never the wrong corners).
+    assert detect(near_board.image, BOARD,
+                  options=DetectorOptions(method="classic", coarse_scale=coarse)) is None
+    # Without the check the mis-assembled grid comes out, refined in its wrong order.
+    off = detect(near_board.image, BOARD,
+                 options=DetectorOptions(max_cross_ratio_error=0.0, coarse_scale=coarse))
+    assert off is not None
+    assert np.abs(off.image_points - wrong.reshape(-1, 2)).max() < 0.1
+    assert np.abs(off.image_points - near_board.uv).max() > 10.0
+
+
+def test_without_a_good_second_opinion_the_board_is_not_found(
+        near_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
+    wrong = _misassembled(near_board.uv.reshape(6, 9, 2), "rows")
+    monkeypatch.setattr(det.cv2, "findChessboardCorners", FakeFinder(wrong))
+    monkeypatch.setattr(det.cv2, "findChessboardCornersSB",
+                        lambda image, pattern_size, flags=0: (False, None))
+    assert detect(near_board.image, BOARD) is None
+    hint = DetectionHint(20.0, "classic")
+    found, after = detect_next(near_board.image, BOARD, hint)
+    assert found is None and after == hint
+    # The sector-based detector's grid passes the same test: mis-assembled, it is refused.
+    sb = FakeFinder(wrong)
+    monkeypatch.setattr(det.cv2, "findChessboardCornersSB", sb)
+    assert detect(near_board.image, BOARD) is None
+    assert detect(near_board.image, BOARD, options=DetectorOptions(method="sb")) is None
+    assert len(sb.widths) == 2
+
+
+# --------------------------------------------------------------------------- chunk starts
+
+
+def test_chunk_starts_are_the_first_log_times_of_the_chunks(small_bag: Path) -> None:
+    (file,) = small_bag.glob("*.mcap")
+    with file.open("rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(chunks) >= 3  # 1 MB chunks of 2.3 MB of incompressible frames
+    times = [m.log_time_ns for m in iter_raw(small_bag)]
+    with BagWindows(small_bag) as bag:
+        starts = bag.chunk_starts_ns
+    assert isinstance(starts, tuple) and len(starts) == len(chunks)
+    assert list(starts) == sorted(starts) and len(set(starts)) == len(starts)
+    assert starts[0] == times[0]
+    assert set(starts) <= set(times)
+    assert list(starts) == sorted(c.message_start_time for c in chunks)
+    # Each chunk ends just before the next one starts: a chunk start is where reading
+    # from the chunk index begins.
+    for c in chunks:
+        later = [t for t in times if t > c.message_end_time]
+        assert not later or min(later) in starts
+    # A property of the file, whatever topics are read.
+    with BagWindows(small_bag, [RIGHT]) as bag:
+        assert bag.chunk_starts_ns == starts
+
+
+def test_a_db3_bag_has_no_chunk_starts(tmp_path: Path) -> None:
+    records = list(itertools.islice(_small_records(), 6))
+    path = write_image_bag(tmp_path / "db3", records, storage="sqlite3")
+    with BagWindows(path) as bag:
+        assert bag.info.storage == "sqlite3"
+        assert bag.chunk_starts_ns == ()
+        assert [m.log_time_ns for m in bag.messages()] == [r.stamp_ns for r in records]
+
+
+# --------------------------------------------------------------------------- resume, neighbour
+
+
+@pytest.fixture(scope="module")
+def moving_db3(moving_bag: MovingBag, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The moving bag's messages in a sqlite3 bag: no chunk index, so every skip ahead
+    resumes two frame periods before the pair due."""
+    return write_messages_bag(tmp_path_factory.mktemp("moving_db3") / "holds",
+                              iter_raw(moving_bag.path), storage="sqlite3", compression="none")
+
+
+def _record_windows(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int | None, int | None]]:
+    """The (start, stop) of every window the segment workers read (in-process only)."""
+    got: list[tuple[int | None, int | None]] = []
+    original = BagWindows.messages
+
+    def messages(self: BagWindows, start_ns: int | None = None, stop_ns: int | None = None, *,
+                 topics: Collection[str] | None = None) -> Iterator[RawMessage]:
+        if topics is None:  # (the slop estimate reads one topic from the start)
+            got.append((start_ns, stop_ns))
+        return original(self, start_ns, stop_ns, topics=topics)
+
+    monkeypatch.setattr(BagWindows, "messages", messages)
+    return got
+
+
+@pytest.mark.parametrize("segment_s", [2.0, 0.5])
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_after_a_skip_ahead_every_examined_pair_has_its_neighbour(
+        moving_bag: MovingBag, moving_db3: Path, storage: str, segment_s: float,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    path = moving_bag.path if storage == "mcap" else moving_db3
+    options = OfflineOptions(workers=1, segment_s=segment_s)
+    segments = _record_segments(monkeypatch)
+    windows = _record_windows(monkeypatch)
+    views = collect_views(path, BOARD, options=options)
+    with BagWindows(path) as bag:
+        chunks, info = bag.chunk_starts_ns, bag.info
+    assert (len(chunks) > 20) == (storage == "mcap")  # 2 frames per chunk
+    jobs = offline._segments(info.start_ns, info.end_ns, int(segment_s * 1e9))
+    assert len(segments) == len(jobs) == (1 if segment_s == 2.0 else 4)
+    stamps = moving_bag.stamps  # = log times in this bag
+    period = int(np.diff(stamps).max())
+    examined = resumes = 0
+    for (a, b), seg in zip(jobs, segments, strict=True):
+        for r in seg.results:
+            if r.skipped is not None or r.left is None:
+                continue
+            examined += 1
+            i = moving_bag.frame(r.stamp_ns)
+            if i == 0:  # the bag's first pair has no predecessor
+                continue
+            assert r.previous is not None, (storage, i)
+            assert r.previous.stamp_ns == stamps[i - 1]
+            # The detection's corners tracked into the preceding frame: where they were.
+            err = np.linalg.norm(r.previous.image_points
+                                 - moving_bag.uv_left[i - 1][r.previous.point_ids], axis=1)
+            assert len(err) >= 50 and np.median(err) < 0.2, (i, np.median(err))
+        starts = [s for s, stop in windows if stop == b]
+        assert starts[0] == a - MOTION_GATE_MAX_GAP_NS
+        for s in starts[1:]:  # the skips ahead: s is a log time (= stamp here)
+            assert s is not None
+            resumes += 1
+            before = [r for r in seg.results if r.stamp_ns < s]
+            after = [r for r in seg.results if r.stamp_ns >= s]
+            setter = before[-1]  # the pair that set the next one due
+            assert setter.skipped in (None, "moving")
+            wait_s = options.min_interval_s if setter.skipped is None else options.moving_stride_s
+            due = setter.stamp_ns + int(wait_s * 1e9)
+            # Never past the pair due nor more than its neighbour's neighbour before it ...
+            assert due - 2 * period <= s <= due
+            # ... and never in the chunk before the one holding it (MCAP).
+            assert bisect.bisect_right(chunks, s) == bisect.bisect_right(chunks, due)
+            if storage == "sqlite3":
+                assert due - s >= 2 * period - 2  # no chunk to start at: two periods early
+            if not after:
+                continue
+            # The first pair read is only the neighbour of the next one examined ...
+            assert after[0].skipped == "interval"
+            nxt = next((r for r in after if r.skipped != "interval"), None)
+            if nxt is not None:  # ... which is the pair due, or the one after it.
+                j = int(np.searchsorted(stamps, due))
+                assert moving_bag.frame(nxt.stamp_ns) in (j, j + 1), (s, due, nxt.stamp_ns)
+    assert resumes >= 4 and examined >= 3
+    assert examined == views.stats["boards_found"]
+
+
+def test_one_or_two_workers_select_the_same_views(moving_bag: MovingBag) -> None:
+    def run(workers: int) -> offline.CollectedViews:
+        return collect_views(moving_bag.path, BOARD,
+                             options=OfflineOptions(workers=workers, segment_s=0.5))
+
+    one, two = run(1), run(2)
+    assert one.stats == two.stats
+    assert one.stats["detected"] >= 4 and one.stats["used"] >= 3
+    assert len(one.pairs) == len(two.pairs)
+    for (l1, r1), (l2, r2) in zip(one.pairs, two.pairs, strict=True):
+        assert r1 is not None and r2 is not None
+        assert (l1.stamp_ns, r1.stamp_ns) == (l2.stamp_ns, r2.stamp_ns)
+        np.testing.assert_allclose(l1.image_points, l2.image_points, atol=0.05)
+        np.testing.assert_allclose(r1.image_points, r2.image_points, atol=0.05)
+
+
+# --------------------------------------------------------------------------- robust passes
+
+NO_GATE = CalibrationOptions(gate=QualityGate(enabled=False))
+PLAIN = CalibrationOptions(robust=False, gate=QualityGate(enabled=False))
+
+
+def _record_losses(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The loss of every bundle adjustment calibrate_* runs ("linear" or "soft_l1")."""
+    got: list[str] = []
+    original = calibrate_module.refine
+
+    def refine(*args: object, **kwargs: object) -> object:
+        got.append(str(kwargs.get("loss", "linear")))
+        return original(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(calibrate_module, "refine", refine)
+    return got
+
+
+def _stereo_pairs() -> list[tuple[Detection, Detection]]:
+    """15 synthetic stereo views (test/_scenes.py), 0.2 px noise."""
+    return _scenes.stereo_views(seed=1, n=15, noise_px=0.2)
+
+
+def test_robust_passes_are_skipped_on_clean_data(monkeypatch: pytest.MonkeyPatch) -> None:
+    pairs = _stereo_pairs()
+    losses = _record_losses(monkeypatch)
+    robust = calibrate_stereo(pairs, BOARD, options=NO_GATE)
+    robust_losses = list(losses)
+    losses.clear()
+    plain = calibrate_stereo(pairs, BOARD, options=PLAIN)
+    # Two mono fits and the joint one each way: no soft-L1 pass, no refit on inliers.
+    assert robust_losses == losses == ["linear"] * 3
+    assert robust.left.outliers == robust.right.outliers == 0
+    assert robust.left.n_points == robust.right.n_points == 15 * 54
+    # The same minimum. Not bit-identical: the robust path starts the joint fit from the
+    # mono-refined poses, the plain one from the closed-form poses, so the solver stops
+    # within its tolerance of the minimum (measured: 1e-8 relative on K, 1e-6 sigma).
+    assert robust.rms_px == pytest.approx(plain.rms_px, rel=1e-12)
+    for a, b in ((robust.left, plain.left), (robust.right, plain.right)):
+        for name in ("fx", "fy", "cx", "cy"):
+            assert abs(getattr(a.camera, name) - getattr(b.camera, name)) < 1e-4 * a.sigma[name]
+        np.testing.assert_allclose(a.camera.D, b.camera.D, rtol=1e-4, atol=1e-7)
+        assert a.sigma == pytest.approx(b.sigma, rel=1e-6)
+    assert abs(robust.baseline_m - plain.baseline_m) < 1e-4 * robust.sigma_baseline_m
+    np.testing.assert_allclose(robust.R, plain.R, atol=1e-7)
+    # Mono: the least-squares fit, then one refit for the covariance; no soft-L1 pass.
+    losses.clear()
+    mono = calibrate_mono([p[0] for p in pairs], BOARD, options=NO_GATE)
+    assert losses == ["linear", "linear"]
+    mono_plain = calibrate_mono([p[0] for p in pairs], BOARD, options=PLAIN)
+    assert mono.outliers == 0
+    assert mono.rms_px == pytest.approx(mono_plain.rms_px, rel=1e-12)
+    assert abs(mono.camera.fx - mono_plain.camera.fx) < 1e-4 * mono.sigma["fx"]
+
+
+def test_gross_outliers_in_one_right_view_are_dropped(monkeypatch: pytest.MonkeyPatch) -> None:
+    pairs = _stereo_pairs()
+    clean = calibrate_stereo(pairs, BOARD, options=NO_GATE)
+    rng = np.random.default_rng(51)
+    left, right = pairs[7]
+    uv = right.image_points.copy()
+    bad = rng.choice(len(uv), 3, replace=False)
+    uv[bad] += rng.uniform(5.0, 10.0, (3, 2)) * rng.choice([-1.0, 1.0], (3, 2))
+    dirty = [*pairs[:7], (left, Detection(uv, right.point_ids, right.image_size)), *pairs[8:]]
+    losses = _record_losses(monkeypatch)
+    robust = calibrate_stereo(dirty, BOARD, options=NO_GATE)
+    assert losses.count("soft_l1") == 1  # the right camera's robust pass; the left one skips it
+    plain = calibrate_stereo(dirty, BOARD, options=PLAIN)
+    assert 3 <= robust.right.outliers <= 4 and robust.left.outliers == 0
+    assert robust.right.n_points == 15 * 54 - robust.right.outliers
+    assert plain.right.outliers == 0
+    true_baseline = float(np.linalg.norm(_scenes.T_RIG))
+    assert abs(robust.right.camera.fx - _scenes.RIGHT.fx) < 3 * robust.right.sigma["fx"]
+    assert abs(robust.baseline_m - true_baseline) < 3 * robust.sigma_baseline_m
+    # Least squares is bent by the three points: it moves away from the outlier-free fit
+    # (in its standard deviations) many times more than the robust fit does, and its RMS
+    # doubles. (Against the truth 3 of 810 points hide within the noise of 15 views.)
+    estimates = {"right fx": (robust.right.camera.fx, plain.right.camera.fx,
+                              clean.right.camera.fx, clean.right.sigma["fx"]),
+                 "baseline": (robust.baseline_m, plain.baseline_m, clean.baseline_m,
+                              clean.sigma_baseline_m)}
+    for name, (with_robust, with_plain, outlier_free, sigma) in estimates.items():
+        dev_robust = abs(with_robust - outlier_free) / sigma
+        dev_plain = abs(with_plain - outlier_free) / sigma
+        assert dev_robust < 0.1 and dev_plain > 0.3 and dev_plain > 5 * dev_robust, name
+    assert robust.rms_px == pytest.approx(clean.rms_px, rel=0.01)
+    assert plain.rms_px > 1.5 * clean.rms_px
