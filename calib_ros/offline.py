@@ -245,6 +245,9 @@ def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
 
     def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
         nonlocal last_thumb, last_stamp, due, sample, prev, need_neighbour
+        if stamp_ns < last_stamp:  # the stamps went back (a clock reset): start afresh
+            last_stamp = due = -(1 << 62)
+            last_thumb = prev = None
         before, prev = prev, (stamp_ns, left)
         if stamp_ns < due or (need_neighbour and before is None):
             # (after a skip ahead, the first pair read is the next one's neighbour only)
