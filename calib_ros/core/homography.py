@@ -125,8 +125,8 @@ def fit_homography(plane_xy: FloatArray, image_uv: FloatArray, *,
             J[1::2, 6:9] = -p[:, 1:2] * Xh / w[:, None]
             return J
 
-        sol = least_squares(residual, Hn0.ravel(), jac=jacobian, method="lm", xtol=1e-12,
-                            ftol=1e-12, gtol=1e-12, max_nfev=200)
+        sol = least_squares(residual, Hn0.ravel(), jac=jacobian, method="lm", xtol=1e-15,
+                            ftol=1e-15, gtol=1e-15, max_nfev=200)
         H0 = _normalize(np.linalg.inv(Ti) @ sol.x.reshape(3, 3) @ Tw)
     err = _apply(H0, plane_xy) - image_uv
     return Homography(H0, float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
