@@ -180,35 +180,29 @@ class _SegmentResult:
     sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
 
 
-@dataclass(slots=True, eq=False)
-class _Reader:
-    """What a worker keeps from one segment to the next: the open bag, and each camera's
-    detection hint (its next segment is the next stretch of the same stream)."""
-
-    bag: BagWindows
-    hints: list[DetectionHint] = field(default_factory=lambda: [DetectionHint()] * 2)
-
-
-#: The reader of this worker process (its key: bag path and topics).
-_WORKER_READER: dict[tuple[str, tuple[str, ...]], _Reader] = {}
+#: The bag each worker process keeps open across its segments (key: path and topics).
+_WORKER_BAGS: dict[tuple[str, tuple[str, ...]], BagWindows] = {}
 
 
 def _segment_in_worker(job: _Job) -> _SegmentResult:
-    """Pool entry point: :func:`_process_segment` with this process's reader."""
+    """Pool entry point: :func:`_process_segment` on this process's open bag."""
     key = (job.path, job.topics)
-    reader = _WORKER_READER.get(key)
-    if reader is None:
-        for old in _WORKER_READER.values():
-            old.bag.close()
-        _WORKER_READER.clear()
-        reader = _WORKER_READER[key] = _Reader(BagWindows(job.path, job.topics,
-                                                          verify_crcs=False))
-    return _process_segment(job, reader)
+    bag = _WORKER_BAGS.get(key)
+    if bag is None:
+        for old in _WORKER_BAGS.values():
+            old.close()
+        _WORKER_BAGS.clear()
+        bag = _WORKER_BAGS[key] = BagWindows(job.path, job.topics, verify_crcs=False)
+    return _process_segment(job, bag)
 
 
-def _process_segment(job: _Job, reader: _Reader) -> _SegmentResult:
-    """Worker: read one log-time window, pair, skip near-duplicates, detect."""
-    bag, hints = reader.bag, reader.hints
+def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
+    """Worker: read one log-time window, pair, skip near-duplicates, detect.
+
+    The result depends on the window only (the detection hints start afresh in each
+    segment), so any number of workers, in any order, gives the same calibration.
+    """
+    hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
     target = target_from_description(job.board)
     frames: Counter[str] = Counter()
     sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in job.topics}
@@ -393,9 +387,8 @@ def _run_jobs(jobs: Sequence[_Job], workers: int,
         if prepare is not None:
             prepare()
         with BagWindows(jobs[0].path, jobs[0].topics, verify_crcs=False) as bag:
-            reader = _Reader(bag)
             for job in jobs:
-                yield _process_segment(job, reader)
+                yield _process_segment(job, bag)
         return
     # Fork starts workers in milliseconds with everything imported; "spawn" when this
     # process may hold rclpy/DDS threads (forking those is unsafe) or on other platforms.

@@ -501,8 +501,8 @@ def _record_segments(monkeypatch: pytest.MonkeyPatch) -> list[offline._SegmentRe
     got: list[offline._SegmentResult] = []
     original = offline._process_segment
 
-    def process(job: offline._Job, reader: offline._Reader) -> offline._SegmentResult:
-        out = original(job, reader)
+    def process(job: offline._Job, bag: BagWindows) -> offline._SegmentResult:
+        out = original(job, bag)
         got.append(out)
         return out
 
