@@ -941,15 +941,19 @@ def test_one_or_two_workers_select_the_same_views(moving_bag: MovingBag) -> None
         return collect_views(moving_bag.path, BOARD,
                              options=OfflineOptions(workers=workers, segment_s=0.5))
 
-    one, two = run(1), run(2)
-    assert one.stats == two.stats
+    # Bit-identical: a segment's result depends on its window only (hints start afresh in
+    # each segment), whatever worker processes it and in whatever order.
+    one, two, again = run(1), run(2), run(2)
+    assert one.stats == two.stats == again.stats
     assert one.stats["detected"] >= 4 and one.stats["used"] >= 3
-    assert len(one.pairs) == len(two.pairs)
-    for (l1, r1), (l2, r2) in zip(one.pairs, two.pairs, strict=True):
-        assert r1 is not None and r2 is not None
-        assert (l1.stamp_ns, r1.stamp_ns) == (l2.stamp_ns, r2.stamp_ns)
-        np.testing.assert_allclose(l1.image_points, l2.image_points, atol=0.05)
-        np.testing.assert_allclose(r1.image_points, r2.image_points, atol=0.05)
+    assert len(one.pairs) == len(two.pairs) == len(again.pairs)
+    for (l1, r1), (l2, r2), (l3, r3) in zip(one.pairs, two.pairs, again.pairs, strict=True):
+        assert r1 is not None and r2 is not None and r3 is not None
+        assert (l1.stamp_ns, r1.stamp_ns) == (l2.stamp_ns, r2.stamp_ns) == (l3.stamp_ns,
+                                                                             r3.stamp_ns)
+        for a, b, c in ((l1, l2, l3), (r1, r2, r3)):
+            np.testing.assert_array_equal(a.image_points, b.image_points)
+            np.testing.assert_array_equal(a.image_points, c.image_points)
 
 
 # --------------------------------------------------------------------------- robust passes
