@@ -86,7 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--max-views", type=int, default=60, help="views used by the solve")
     s.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     s.add_argument("--no-skip", action="store_true", help="run the detector on every frame "
-                   "(no similarity skip, no minimum interval)")
+                   "(no similarity or motion skip, no minimum interval)")
     s.add_argument("--min-views", type=int, default=_GATE.min_views)
     s.add_argument("--max-rms", type=float, default=_GATE.max_rms_px, help="px")
     s.add_argument("--max-epipolar", type=float, default=_GATE.max_epipolar_px, help="px")
@@ -204,6 +204,7 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
             right_topic=args.right_topic if stereo else None,
             slop_ns=None if args.slop_ms is None else int(args.slop_ms * 1e6),
             detector=detector, workers=args.workers, skip_similar=not args.no_skip,
+            skip_moving=not args.no_skip,
             min_interval_s=0.0 if args.no_skip else OfflineOptions().min_interval_s,
             max_views=args.max_views)
         bar = _Progress(not args.no_progress and sys.stderr.isatty())
