@@ -9,6 +9,9 @@ from scipy.spatial.transform import Rotation
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
 from calib_ros.core.kinematics import (
     KinematicsEstimator,
+    _angular_rates,
+    _fit_window,
+    _quaternion,
     estimate_trajectory,
     left_jacobian,
     left_jacobian_rate,
@@ -71,6 +74,47 @@ def test_left_jacobian_and_its_rate_match_finite_differences() -> None:
         assert np.allclose([W[2, 1], W[0, 2], W[1, 0]], left_jacobian(phi) @ phid, atol=1e-8)
         dJ = (left_jacobian(phi + h * phid) - left_jacobian(phi - h * phid)) / (2 * h)
         assert np.allclose(left_jacobian_rate(phi, phid), dJ, atol=1e-8)
+
+
+def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
+    """The per-frame shortcuts (cross products, closed-form quaternion, cached lstsq operator)
+    give the reference forms' results to rounding."""
+    rng = np.random.default_rng(5)
+    # omega, alpha as cross products vs the left Jacobian and its rate, on both sides of
+    # both series thresholds (theta^2 = 1e-6 and 1e-4).
+    for theta2 in (0.0, 1e-9, 5e-7, 2e-6, 5e-5, 2e-4, 0.3, 9.0):
+        phi = rng.normal(size=3)
+        phi *= np.sqrt(theta2) / np.linalg.norm(phi)
+        phid, phidd = rng.normal(size=3), rng.normal(size=3)
+        omega, alpha = _angular_rates(phi, phid, phidd)
+        Jl = left_jacobian(phi)
+        assert np.allclose(omega, Jl @ phid, rtol=0, atol=1e-14)
+        assert np.allclose(alpha, Jl @ phidd + left_jacobian_rate(phi, phid) @ phid, rtol=0,
+                           atol=1e-14)
+    # Quaternion: every branch of Markley's choice (identity, 180 deg about x, y, z, random),
+    # same sign as scipy; a matrix off orthonormal by 1e-8 takes scipy's orthogonalization.
+    Rs = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+          np.diag([-1.0, -1.0, 1.0]), *Rotation.random(200, random_state=6).as_matrix()]
+    for R in Rs:
+        assert np.allclose(_quaternion(R), Rotation.from_matrix(R).as_quat(), rtol=0,
+                           atol=1e-15)
+    skewed = Rs[-1] + 1e-8 * rng.normal(size=(3, 3))
+    assert np.allclose(_quaternion(skewed), Rotation.from_matrix(skewed).as_quat(), rtol=0,
+                       atol=1e-15)
+    # The cached least-squares operator vs lstsq, with a repeated stamp pattern (cache hit).
+    t_s = np.array([-0.2, -0.166, -0.133, -0.1, -0.066, -0.033, 0.0])
+    Rs7 = Rotation.from_rotvec(np.outer(t_s, [1.0, -2.0, 0.5])).as_matrix()
+    ts7 = rng.normal(size=(7, 3))
+    for _ in range(2):
+        p, _, v, a, _, _ = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
+        V = (t_s / 0.2)[:, None] ** np.arange(3)
+        coef = np.linalg.lstsq(V, ts7, rcond=None)[0]
+        assert np.allclose(p, coef[0], rtol=0, atol=1e-13)
+        assert np.allclose(v, coef[1] / 0.2, rtol=0, atol=1e-12)
+        assert np.allclose(a, 2 * coef[2] / 0.04, rtol=0, atol=1e-11)
+    with pytest.raises(NotEnoughSamplesError, match="too clustered"):
+        _fit_window(np.array([-0.2, -0.2 + 1e-9, -0.2 + 2e-9, 0.0]), Rs7[:4], ts7[:4], 0.0,
+                    3, 4)
 
 
 def test_noise_free_pendulum_on_helix_matches_analytic_derivatives() -> None:

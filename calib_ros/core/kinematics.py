@@ -30,9 +30,11 @@ for a multibody code).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -117,16 +119,32 @@ def _hat(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def _jl_coefficients(theta2: float) -> tuple[float, float]:
+    """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6)."""
+    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
+        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0)
+    theta = math.sqrt(theta2)
+    return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+
+
+def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
+    """a, b, a'/theta, b'/theta of :func:`left_jacobian_rate` (series below theta^2 = 1e-4)."""
+    if theta2 < 1e-4:  # series: the closed forms cancel catastrophically near 0
+        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0,
+                -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
+                -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0)
+    theta = math.sqrt(theta2)
+    s, c = math.sin(theta), math.cos(theta)
+    return ((1.0 - c) / theta2, (theta - s) / (theta2 * theta),
+            (theta * s - 2.0 * (1.0 - c)) / theta2**2,
+            (theta * (1.0 - c) - 3.0 * (theta - s)) / (theta2**2 * theta))
+
+
 def left_jacobian(phi: FloatArray) -> FloatArray:
     """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^)."""
-    theta2 = float(phi @ phi)
-    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
-        a = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-        b = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
-    else:
-        theta = np.sqrt(theta2)
-        a = (1.0 - np.cos(theta)) / theta2
-        b = (theta - np.sin(theta)) / (theta2 * theta)
+    a, b = _jl_coefficients(float(phi @ phi))
     P = _hat(phi)
     return np.eye(3) + a * P + b * (P @ P)
 
@@ -139,23 +157,47 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
     a'/theta = (theta sin theta - 2 (1 - cos theta)) / theta^4,
     b'/theta = (theta (1 - cos theta) - 3 (theta - sin theta)) / theta^5.
     """
-    theta2 = float(phi @ phi)
-    if theta2 < 1e-4:  # series: the closed forms cancel catastrophically near 0
-        a = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-        b = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
-        da = -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0
-        db = -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0
-    else:
-        theta = np.sqrt(theta2)
-        s, c = np.sin(theta), np.cos(theta)
-        a = (1.0 - c) / theta2
-        b = (theta - s) / (theta2 * theta)
-        da = (theta * s - 2.0 * (1.0 - c)) / theta2**2
-        db = (theta * (1.0 - c) - 3.0 * (theta - s)) / (theta2**2 * theta)
+    a, b, da, db = _jl_rate_coefficients(float(phi @ phi))
     P = _hat(phi)
     Pd = _hat(phi_dot)
     pd = float(phi @ phi_dot)
     return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _cross(u: Vec3, v: Vec3) -> Vec3:
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
+                   ) -> tuple[FloatArray, FloatArray]:
+    """omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l) phi_dot.
+
+    The same coefficients as :func:`left_jacobian` and :func:`left_jacobian_rate`, applied
+    as cross products (phi^ v = phi x v) on Python floats: saves the ~15 us of building
+    and multiplying five small numpy matrices per estimate (the tracker's per-frame path).
+    """
+    p: Vec3 = tuple(phi.tolist())  # type: ignore[assignment]
+    pdot: Vec3 = tuple(phi_d.tolist())  # type: ignore[assignment]
+    pdd: Vec3 = tuple(phi_dd.tolist())  # type: ignore[assignment]
+    theta2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
+    a, b = _jl_coefficients(theta2)
+    p_d = _cross(p, pdot)
+    pp_d = _cross(p, p_d)
+    p_dd = _cross(p, pdd)
+    pp_dd = _cross(p, p_dd)
+    omega = [pdot[i] + a * p_d[i] + b * pp_d[i] for i in range(3)]
+    jl_dd = [pdd[i] + a * p_dd[i] + b * pp_dd[i] for i in range(3)]
+    # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
+    #   + b phid x (phi x v), v = phi_dot: the terms a phid x v and b phi x (phid x v) of
+    #   left_jacobian_rate vanish for v = phi_dot.
+    _, rb, da, db = _jl_rate_coefficients(theta2)
+    pd = p[0] * pdot[0] + p[1] * pdot[1] + p[2] * pdot[2]
+    d_p_d = _cross(pdot, p_d)
+    alpha = [jl_dd[i] + da * pd * p_d[i] + db * pd * pp_d[i] + rb * d_p_d[i] for i in range(3)]
+    return np.array(omega), np.array(alpha)
 
 
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
@@ -195,18 +237,48 @@ def _log_batch(M: FloatArray) -> FloatArray:
     scipy. Written out because scipy's validating conversion dominated the per-frame cost
     of the tracker's kinematics.
     """
-    tr = np.trace(M, axis1=1, axis2=2)
+    tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
     theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
-    v = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]],
-                 axis=1)
+    # vex(M - M^T) by one fancy index (saves a stack of three differences).
+    v = (M - M.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]
     small = theta < 1e-4
-    with np.errstate(divide="ignore", invalid="ignore"):
-        k = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.sin(theta)))
+    # sin(theta) replaced by 1 where the series is used: no 0 / 0, so no np.errstate
+    # context (which cost as much as the arithmetic here).
+    k = np.where(small, 0.5 + theta**2 / 12.0,
+                 theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
     phi = v * k[:, None]
     near_pi = theta > np.pi - 1e-3
     if near_pi.any():
         phi[near_pi] = Rotation.from_matrix(M[near_pi]).as_rotvec()
     return phi
+
+
+#: Index of vex(S) = [S21, S02, S10] in a (3, 3) matrix.
+_VEX_ROWS, _VEX_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
+
+
+@lru_cache(maxsize=64)
+def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float]:
+    """Least-squares operator of the window's polynomial fit, cached per stamp pattern.
+
+    The design matrix V_ij = (tau_i / h)^j depends only on the time offsets tau (s) of
+    the window's stamps from the query, which repeat frame after frame at a steady frame
+    rate: caching saves building V and its SVD (lstsq) per body and frame. Returns
+    (V^+, h, ratio): the pseudo-inverse (degree + 1, n), the scale h = max |tau| and the
+    ratio of the smallest to the largest singular value of V.
+    """
+    tau = np.frombuffer(tau_bytes, np.float64)
+    h = float(np.max(np.abs(tau)))
+    if not h > 0:
+        return np.zeros((degree + 1, len(tau))), h, 0.0
+    V = (tau / h)[:, None] ** np.arange(degree + 1)[None, :]
+    U, sv, Wt = np.linalg.svd(V, full_matrices=False)
+    ratio = float(sv[-1] / sv[0])
+    if not ratio > 0:
+        return np.zeros((degree + 1, len(tau))), h, ratio
+    pinv = (Wt.T / sv) @ U.T
+    pinv.setflags(write=False)
+    return pinv, h, ratio
 
 
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
@@ -217,33 +289,36 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
         raise NotEnoughSamplesError(
             f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
             "widen window_s, lower the degree, or wait for more frames")
-    tau = t_s - t_query_s
-    h = float(np.max(np.abs(tau)))
+    tau = np.ascontiguousarray(t_s - t_query_s, dtype=np.float64)
+    pinv, h, ratio = _design(tau.tobytes(), degree)
     if not h > 0:
         raise NotEnoughSamplesError("all poses in the window have the same stamp")
-    s = tau / h
-    V = s[:, None] ** np.arange(degree + 1)[None, :]
-    ref = int(np.argmin(np.abs(tau)))
-    R_ref = Rs[ref]
-    phi = _log_batch(Rs @ R_ref.T)
-    if np.max(np.linalg.norm(phi, axis=1)) > 0.75 * np.pi:  # rare: > 135 deg in a window
-        phi = _unwrap_rotvecs(phi, np.arange(ref, n))
-        phi = _unwrap_rotvecs(phi, np.arange(ref, -1, -1))
-    Y = np.concatenate([ts, phi], axis=1)  # (n, 6)
-    coef, _, rank, sv = np.linalg.lstsq(V, Y, rcond=None)
-    if rank < degree + 1 or sv[-1] < 1e-6 * sv[0]:
+    # rank < degree + 1 (lstsq's rcond) implies a ratio below 1e-6 for any practical n.
+    if ratio < 1e-6:
         raise NotEnoughSamplesError(
             f"the {n} stamps in the window do not determine a degree-{degree} polynomial "
             "(too clustered); widen window_s or lower the degree")
+    ref = int(np.argmin(np.abs(tau)))
+    R_ref = Rs[ref]
+    phi = _log_batch(Rs @ R_ref.T)
+    if np.max(np.einsum("ij,ij->i", phi, phi)) > (0.75 * np.pi) ** 2:  # rare: > 135 deg
+        phi = _unwrap_rotvecs(phi, np.arange(ref, n))
+        phi = _unwrap_rotvecs(phi, np.arange(ref, -1, -1))
+    Y = np.concatenate([ts, phi], axis=1)  # (n, 6)
+    coef = pinv @ Y  # the least-squares solution of V coef = Y (lstsq, without its SVD)
     value = coef[0]
     rate = coef[1] / h
     accel = 2.0 * coef[2] / h**2
     phi0, phi_d, phi_dd = value[3:], rate[3:], accel[3:]
     R = cv2.Rodrigues(np.ascontiguousarray(phi0))[0] @ R_ref
-    Jl = left_jacobian(phi0)
-    omega = Jl @ phi_d
-    alpha = Jl @ phi_dd + left_jacobian_rate(phi0, phi_d) @ phi_d
+    omega, alpha = _angular_rates(phi0, phi_d, phi_dd)
     return value[:3], R, rate[:3], accel[:3], omega, alpha
+
+
+def _det3(a: FloatArray) -> float:
+    """Determinant of a (3, 3) matrix by the rule of Sarrus (a third of np.linalg.det's cost)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = a.tolist()
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
 
 
 def _as_matrix(R_or_q: FloatArray) -> FloatArray:
@@ -253,15 +328,45 @@ def _as_matrix(R_or_q: FloatArray) -> FloatArray:
             raise InputError(f"quaternion {a.tolist()} is not a finite non-zero (x, y, z, w)")
         return Rotation.from_quat(a).as_matrix()
     if a.shape == (3, 3):
-        if not np.isfinite(a).all() or abs(np.linalg.det(a) - 1.0) > 1e-6:
+        if not np.isfinite(a).all() or abs(_det3(a) - 1.0) > 1e-6:
             raise InputError("orientation must be a rotation matrix (det +1) or an (x, y, z, "
                              f"w) quaternion, got det {np.linalg.det(a):.6g}")
         return a
     raise InputError(f"orientation must be (3, 3) or a (4,) quaternion, got shape {a.shape}")
 
 
+def _quaternion(R: FloatArray) -> FloatArray:
+    """(x, y, z, w) of a rotation matrix: scipy's ``Rotation.from_matrix(R).as_quat()``.
+
+    The same algorithm (Markley 2008: the largest of the diagonal and the trace picks the
+    formula; the same sign) on Python floats, for a matrix orthonormal to 1e-13 (scipy
+    then skips its orthogonalization too); any other goes to scipy. Saves ~25 us of
+    scipy's validation per estimate.
+    """
+    m = R.tolist()
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    for i in range(3):
+        for j in range(i, 3):
+            g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
+            if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
+                return Rotation.from_matrix(R).as_quat()
+    tr = m00 + m11 + m22
+    decision = [m00, m11, m22, tr]
+    choice = decision.index(max(decision))
+    if choice == 0:
+        q = [1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12]
+    elif choice == 1:
+        q = [m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20]
+    elif choice == 2:
+        q = [m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01]
+    else:
+        q = [m21 - m12, m02 - m20, m10 - m01, 1.0 + tr]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array(q) / norm
+
+
 def _continuous_quaternion(R: FloatArray, previous: FloatArray | None) -> FloatArray:
-    q = Rotation.from_matrix(R).as_quat()
+    q = _quaternion(R)
     if previous is not None and q @ previous < 0:
         q = -q
     return q
