@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
-from calib_ros.core.rigid import fit_rigid, fit_rigid_robust
+from calib_ros.core.rigid import _jacobian, _skew_rows, fit_rigid, fit_rigid_robust
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 
 BODY = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.01], [0.0, 0.09, -0.02], [0.05, 0.04, 0.08],
@@ -58,6 +58,27 @@ def test_weighted_kabsch_agrees_with_scipy_align_vectors() -> None:
     ref, _ = Rotation.align_vectors(Y - wn @ Y, BODY - wn @ BODY, weights=w)
     assert np.max(np.abs(fit.R_world_body - ref.as_matrix())) < 1e-12
     assert np.linalg.det(fit.R_world_body) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_fast_jacobian_and_single_inversion_change_nothing() -> None:
+    """The per-frame shortcuts: the Jacobian built by one product is [-I | (R x)^] exactly,
+    and fit_rigid_robust (one inversion of the covariances for all its trial fits, the
+    fit returned as is) gives fit_rigid's pose bit for bit on clean data."""
+    rng = np.random.default_rng(8)
+    Rx = rng.normal(size=(5, 3))
+    J = _jacobian(Rx)
+    assert np.array_equal(J[:, :, :3], np.broadcast_to(-np.eye(3), (5, 3, 3)))
+    assert np.array_equal(J[:, :, 3:], _skew_rows(Rx))
+    assert np.allclose(J[:, :, 3:] @ np.array([1.0, 2.0, 3.0]),
+                       np.cross(Rx, [1.0, 2.0, 3.0]), rtol=0, atol=1e-15)
+    C = _ray_covariances(rng, 8)
+    Y = _noisy(rng, BODY @ R_TRUE.T + T_TRUE, C)
+    plain, robust = fit_rigid(BODY, Y, covariances=C), fit_rigid_robust(BODY, Y, covariances=C)
+    assert robust.dropped == () and robust.inliers.all()
+    assert np.array_equal(plain.R_world_body, robust.R_world_body)
+    assert np.array_equal(plain.t_world_body, robust.t_world_body)
+    assert np.array_equal(plain.covariance, robust.covariance)
+    assert np.array_equal(plain.normalized_residuals, robust.normalized_residuals)
 
 
 def test_planar_noisy_points_never_give_a_reflection() -> None:

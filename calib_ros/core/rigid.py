@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2, norm
@@ -37,7 +38,7 @@ from calib_ros.core.errors import (
     NotEnoughPointsError,
     SolverError,
 )
-from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
+from calib_ros.core.rotation import matrix_to_quaternion
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -98,6 +99,28 @@ def _skew_rows(v: FloatArray) -> FloatArray:
     return S
 
 
+def _jacobian_basis() -> tuple[FloatArray, FloatArray]:
+    """(3, 18) map and (18,) offset with (Rx @ map + offset).reshape(N, 3, 6) = [-I | Rx^].
+
+    The Jacobian of e = y - R x - t in (tau, rho) in two numpy calls instead of building
+    and concatenating blocks (exact: every entry is one +-1 times a coordinate plus zeros).
+    """
+    S = _skew_rows(np.eye(3))  # S[k] = skew(e_k), skew(v) = sum_k v_k S[k]
+    basis = np.zeros((3, 3, 6))
+    basis[:, :, 3:] = S
+    offset = np.zeros((3, 6))
+    offset[:, :3] = -np.eye(3)
+    return basis.reshape(3, 18), offset.reshape(18)
+
+
+_J_BASIS, _J_OFFSET = _jacobian_basis()
+
+
+def _jacobian(Rx: FloatArray) -> FloatArray:
+    """(N, 3, 6) Jacobian [-I | (R x)^] of the residuals y - R x - t in (tau, rho)."""
+    return (Rx @ _J_BASIS + _J_OFFSET).reshape(len(Rx), 3, 6)
+
+
 def _check_inputs(model_points: FloatArray, measured: FloatArray,
                   weights: FloatArray | None, covariances: FloatArray | None
                   ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray | None]:
@@ -139,9 +162,22 @@ def _kabsch(x: FloatArray, y: FloatArray, w: FloatArray) -> tuple[FloatArray, Fl
             "a pose needs at least 3 non-collinear markers"
         )
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    V = Vt.T
+    # det(V U^T) = det(V) det(U) = +-1: its sign by the rule of Sarrus, and the diag(1, 1, d)
+    # as a column sign (both exact; save a 3x3 det and two matrix products).
+    if _det3(V) * _det3(U) < 0:
+        V = V * _FLIP_LAST
+    R = V @ U.T
     return R, y0 - R @ x0
+
+
+_FLIP_LAST = np.array([1.0, 1.0, -1.0])
+
+
+def _det3(a: FloatArray) -> float:
+    """Determinant of a (3, 3) matrix (rule of Sarrus, on Python floats)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = a.tolist()
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
 
 
 def fit_rigid(model_points: FloatArray, measured: FloatArray, *,
@@ -173,64 +209,71 @@ def fit_rigid(model_points: FloatArray, measured: FloatArray, *,
 
 def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | None,
          inliers: BoolArray, max_iterations: int, dropped: tuple[int, ...] = (),
-         *, strict: bool = True) -> RigidFit:
+         *, strict: bool = True, info_all: FloatArray | None = None) -> RigidFit:
+    """The fit on the inliers; ``info_all``: inv(C) of all points when already computed
+    (fit_rigid_robust inverts once for all its trial fits)."""
     n = int(inliers.sum())
     if n < 3:
         raise NotEnoughPointsError(
             f"a rigid pose needs at least 3 non-collinear points, got {n} usable of {len(x)}"
             + (f" ({len(dropped)} dropped as outliers: {list(dropped)})" if dropped else ""))
-    xi, yi = x[inliers], y[inliers]
+    every = n == len(x)
+    xi, yi = (x, y) if every else (x[inliers], y[inliers])  # no copies when all are in
     info = None
     if C is not None:
-        try:
-            info = np.linalg.inv(C[inliers])
-        except np.linalg.LinAlgError as err:
-            raise InputError("a point covariance is singular; give positive definite "
-                             "covariances") from err
-        wi = 3.0 / np.trace(C[inliers], axis1=1, axis2=2)
+        if info_all is None:
+            info_all = _information(C)
+        info = info_all if every else info_all[inliers]
+        Ci = C if every else C[inliers]
+        wi = 3.0 / (Ci[:, 0, 0] + Ci[:, 1, 1] + Ci[:, 2, 2])
     else:
         wi = np.ones(n) if w is None else w[inliers]
     R, t = _kabsch(xi, yi, wi)
     if info is not None:
-        def cost(R: FloatArray, t: FloatArray) -> float:
-            e = yi - xi @ R.T - t
-            return float(np.einsum("ni,nij,nj->", e, info, e))
-
-        # Gauss-Newton with step halving (the residuals can be large while outliers are in).
-        f = cost(R, t)
-        step2 = np.inf
-        for _ in range(max_iterations):
+        def cost(R: FloatArray, t: FloatArray) -> tuple[float, FloatArray, FloatArray]:
+            """Mahalanobis cost, R x and the residuals (reused by the next iteration)."""
             Rx = xi @ R.T
             e = yi - Rx - t
-            J = np.concatenate([np.broadcast_to(-np.eye(3), (n, 3, 3)), _skew_rows(Rx)], axis=2)
+            return float(np.einsum("ni,nij,nj->", e, info, e)), Rx, e
+
+        # Gauss-Newton with step halving (the residuals can be large while outliers are in).
+        f, Rx, e = cost(R, t)
+        step2 = np.inf
+        for _ in range(max_iterations):
+            J = _jacobian(Rx)
             JtW = J.transpose(0, 2, 1) @ info
-            A = np.sum(JtW @ J, axis=0)
-            g = np.sum(JtW @ e[..., None], axis=0)[:, 0]
+            # np.add.reduce is np.sum without its dispatch layer (same sums, same order: the
+            # accept/reject test below compares costs that differ at rounding level near the
+            # minimum, so this loop must reproduce its arithmetic exactly).
+            A = np.add.reduce(JtW @ J, axis=0)
+            g = np.add.reduce(JtW @ e[..., None], axis=0)[:, 0]
             step = -np.linalg.solve(A, g)
             step2 = float(step @ A @ step)  # squared step length in standard deviations
             for _ in range(30):
-                R_new, t_new = rotvec_to_matrix(step[3:]) @ R, t + step[:3]
-                f_new = cost(R_new, t_new)
+                # cv2.Rodrigues: rotvec_to_matrix's own single-vector path, minus its checks.
+                R_new, t_new = cv2.Rodrigues(step[3:])[0] @ R, t + step[:3]
+                f_new, Rx_new, e_new = cost(R_new, t_new)
                 if f_new <= f:
                     break
                 step = step / 2.0
             else:
                 break  # no decrease along the Gauss-Newton direction: at the minimum
-            R, t, f = R_new, t_new, f_new
+            R, t, f, Rx, e = R_new, t_new, f_new, Rx_new, e_new
             if step2 < 1e-8:  # a step of 1e-4 standard deviations: converged
                 break
         else:
             if strict and step2 > 1e-2:
                 raise SolverError(f"rigid fit did not converge in {max_iterations} iterations "
                                   f"(last step {np.sqrt(step2):.3g} sigma); check the points")
-    residuals = y - x @ R.T - t
-    e = residuals[inliers]
-    Rx = xi @ R.T
-    J = np.concatenate([np.broadcast_to(-np.eye(3), (n, 3, 3)), _skew_rows(Rx)], axis=2)
-    if info is not None:
-        cov = np.linalg.inv(np.sum(J.transpose(0, 2, 1) @ info @ J, axis=0))
-        normalized = np.sqrt(np.einsum("ni,nij,nj->n", residuals, np.linalg.inv(C), residuals))
+        # Residuals of every point (the inliers' are e already when all are in).
+        residuals = e if every else y - x @ R.T - t
+        J = _jacobian(Rx)
+        cov = np.linalg.inv(np.add.reduce(J.transpose(0, 2, 1) @ info @ J, axis=0))
+        normalized = np.sqrt(np.einsum("ni,nij,nj->n", residuals, info_all, residuals))
     else:
+        residuals = y - x @ R.T - t
+        e = residuals[inliers]
+        J = _jacobian(xi @ R.T)
         dof = 3 * n - 6
         s2 = float(np.sum(wi * np.sum(e**2, axis=1)) / dof) if dof > 0 else 0.0
         cov = np.linalg.inv(np.sum(wi[:, None, None] * (J.transpose(0, 2, 1) @ J), axis=0)) * s2
@@ -239,6 +282,15 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
         normalized = np.linalg.norm(residuals, axis=1) / sigma
     rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
     return RigidFit(R, t, rms, residuals, cov, inliers.copy(), dropped, normalized)
+
+
+def _information(C: FloatArray) -> FloatArray:
+    """(N, 3, 3) inverses of the point covariances, with a clear error when singular."""
+    try:
+        return np.linalg.inv(C)
+    except np.linalg.LinAlgError as err:
+        raise InputError("a point covariance is singular; give positive definite "
+                         "covariances") from err
 
 
 def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
@@ -280,8 +332,9 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
     threshold = _threshold(float(k_sigma))
     inliers = np.ones(len(x), bool)
     dropped: list[int] = []
+    info = None if C is None else _information(C)  # inverted once for every trial fit
     while True:
-        fit = _fit(x, y, w, C, inliers, 20, tuple(dropped))
+        fit = _fit(x, y, w, C, inliers, 20, tuple(dropped), info_all=info)
         n = int(inliers.sum())
         if C is not None:
             d = fit.normalized_residuals
@@ -292,6 +345,8 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
             sigma = np.median(dist[inliers]) / _CHI3_MEDIAN * np.sqrt(3 * n / (3 * n - 6))
             d = dist / max(float(sigma), sigma_floor_m)
         if np.max(d[inliers]) <= threshold:
+            if C is not None:
+                return fit  # d is fit.normalized_residuals: the same result, not rebuilt
             return RigidFit(fit.R_world_body, fit.t_world_body, fit.rms_m, fit.residuals_m,
                             fit.covariance, fit.inliers, fit.dropped, d)
         if n <= min_points:
@@ -309,7 +364,8 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
             trial = inliers.copy()
             trial[i] = False
             try:
-                costs[j] = _cost(_fit(x, y, w, C, trial, 20, strict=False), x, y, w, C, trial)
+                trial_fit = _fit(x, y, w, C, trial, 20, strict=False, info_all=info)
+                costs[j] = _cost(trial_fit, w, info, trial)
             except DegenerateGeometryError:
                 continue  # removing this point leaves a collinear set: keep it
         if not np.isfinite(costs).any():
@@ -328,12 +384,13 @@ def _threshold(k_sigma: float) -> float:
     return float(np.sqrt(chi2.ppf(1.0 - 2.0 * norm.sf(k_sigma), 3)))
 
 
-def _cost(fit: RigidFit, x: FloatArray, y: FloatArray, w: FloatArray | None,
-          C: FloatArray | None, mask: BoolArray) -> float:
-    """Fit cost over the masked points: Mahalanobis chi^2, or the weighted RSS."""
+def _cost(fit: RigidFit, w: FloatArray | None, info: FloatArray | None,
+          mask: BoolArray) -> float:
+    """Fit cost over the masked points: Mahalanobis chi^2 (``info`` = inv(C)), or the
+    weighted RSS."""
     e = fit.residuals_m[mask]
-    if C is not None:
-        return float(np.einsum("ni,nij,nj->", e, np.linalg.inv(C[mask]), e))
+    if info is not None:
+        return float(np.einsum("ni,nij,nj->", e, info[mask], e))
     wi = np.ones(len(e)) if w is None else w[mask]
     return float(np.sum(wi * np.sum(e**2, axis=1)))
 
