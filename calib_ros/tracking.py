@@ -8,7 +8,7 @@ call it, so live and offline results are the same. Per frame (METHODS.md section
    dots of every polarity in use (``detect_dots``), in both images;
 2. matching: fiducials by id (a marker seen in one camera only is counted and named
    in the body's reason); dots by the epipolar constraint (every candidate pair);
-3. triangulation: all points at once (``core.triangulate.triangulate_stereo``: eq. 3 then
+3. triangulation: all points at once (``core.triangulate.stereo_triangulator``: eq. 3 then
    the ML refinement, per-point covariance from the pixel noise); points whose
    reprojection error exceeds k sigma are rejected; dot candidates are then labelled to
    bodies by their inter-marker distances (``core.markers.label_dots``);
@@ -68,7 +68,7 @@ from calib_ros.core.markers import (
 from calib_ros.core.monocular import pose_from_points
 from calib_ros.core.rigid import fit_rigid_robust
 from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
-from calib_ros.core.triangulate import triangulate_stereo
+from calib_ros.core.triangulate import stereo_triangulator
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -380,6 +380,8 @@ class Tracker:
             for mid in b.marker_ids:
                 self._fid_owner[(b.dictionary, mid)] = k
         self._row_of = [{int(p): i for i, p in enumerate(b.point_ids)} for b in self.bodies]
+        # The rig's constant matrices once, not per frame (triangulate_stereo's bits).
+        self._triangulator = stereo_triangulator(left, right, self.R, self.T)
         baseline = float(np.linalg.norm(self.T))
         self._matcher = EpipolarMatcher(
             left, right, self.R, self.T, tol_px=o.epipolar_tol_px,
@@ -541,8 +543,7 @@ class Tracker:
         o = self.options
         if not len(uv_l):
             return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64), 0
-        tri = triangulate_stereo(self.left, self.right, self.R, self.T, uv_l, uv_r,
-                                 sigma_px=1.0, drop_degenerate=True)
+        tri = self._triangulator([uv_l, uv_r], sigma_px=1.0, drop_degenerate=True)
         rms = tri.reprojection_rms_px
         if o.sigma_px is None and len(rms):
             # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
@@ -556,9 +557,10 @@ class Tracker:
         sigma = np.sqrt(self._sigma2)
         ok = np.sqrt(2.0) * rms <= o.k_sigma * sigma
         rows = tri.indices[ok]
-        X = tri.points[ok] @ self._R_wl.T + self._t_wl
+        X = tri.points[ok]
         C = self._sigma2 * tri.covariance[ok]
-        if self.options.world is not None:
+        if self.options.world is not None:  # (the identity transform would change no bit)
+            X = X @ self._R_wl.T + self._t_wl
             C = self._R_wl @ C @ self._R_wl.T
         rejected = len(tri.dropped) + int((~ok).sum())
         return X, C, rows, rejected

@@ -9,12 +9,15 @@ from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, InputError
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.triangulate import (
+    Triangulator,
     _residuals_and_jacobian,
     _stack_cameras,
+    _undistort_init,
     intersect_plane,
     parallax_angles,
     projection_matrix,
     refine_points,
+    stereo_triangulator,
     triangulate_dlt,
     triangulate_linear,
     triangulate_points,
@@ -158,6 +161,57 @@ def test_fused_projection_matches_camera_model_and_jacobian_matches_finite_diffe
         rp, _ = _residuals_and_jacobian(rig, uv, X + dX)
         rm, _ = _residuals_and_jacobian(rig, uv, X - dX)
         assert np.allclose((rp - rm) / (2 * h), J[..., i], rtol=1e-6, atol=1e-4)
+
+
+def test_reused_triangulator_equals_the_step_by_step_pipeline() -> None:
+    """The tracker's per-rig Triangulator (constants computed once, called every frame)
+    gives what the public steps give: undistort, triangulate_linear (eq. 3 built from
+    scratch), refine_points (its own lens stack); a second call is unaffected by the first."""
+    rng = np.random.default_rng(12)
+    cams, poses = _three_cameras()
+    tri = Triangulator(cams, poses)
+    P_norm = [projection_matrix(np.eye(3), R, t) for R, t in poses]
+    for n, sigma in ((9, 1.0), (23, 0.5), (9, 1.0)):
+        X = _points(rng, n)
+        uv = [u + rng.normal(0, 0.3, u.shape) for u in _project(cams, poses, X)]
+        got = tri(uv, sigma_px=sigma)
+        undist = [_undistort_init(c, u) for c, u in zip(cams, uv, strict=True)]
+        X0 = triangulate_linear(P_norm, undist)
+        ref = refine_points(cams, poses, uv, X0, sigma_px=sigma)
+        assert np.allclose(got.points, ref.points, rtol=0, atol=1e-12)
+        assert np.allclose(got.covariance, ref.covariance, rtol=1e-10, atol=0)
+        assert np.allclose(got.reprojection_rms_px, ref.reprojection_rms_px, rtol=0, atol=1e-9)
+        assert got.iterations == ref.iterations and got.dropped == ()
+        again = triangulate_points(cams, poses, uv, sigma_px=sigma)
+        assert np.array_equal(got.points, again.points)
+        assert np.array_equal(got.covariance, again.covariance)
+    # Stereo: the kept triangulator drops exactly what triangulate_stereo drops.
+    X = _points(rng, 5)
+    uv_l, uv_r = _project([LEFT, RIGHT], POSES, X)
+    uv_r[3] += np.array([150.0, 0.0])  # behind the cameras
+    kept = stereo_triangulator(LEFT, RIGHT, R_LR, T_LR)([uv_l, uv_r], drop_degenerate=True)
+    once = triangulate_stereo(LEFT, RIGHT, R_LR, T_LR, uv_l, uv_r, drop_degenerate=True)
+    assert kept.dropped == once.dropped == (3,)
+    assert np.array_equal(kept.points, once.points)
+    assert np.allclose(kept.points, X[[0, 1, 2, 4]], atol=1e-9)
+
+
+def test_parallax_matches_the_angle_between_rays() -> None:
+    """Hand-written cross products and precomputed ray matrices vs arccos of unit rays."""
+    rng = np.random.default_rng(13)
+    cams, poses = _three_cameras()
+    P = [projection_matrix(c.K, R, t) for c, (R, t) in zip(cams, poses, strict=True)]
+    X = _points(rng, 50)
+    uv = [(Pk @ np.c_[X, np.ones(50)].T).T for Pk in P]
+    uv = [u[:, :2] / u[:, 2:] for u in uv]
+    centres = [-R.T @ t for R, t in poses]
+    rays = [(X - c) / np.linalg.norm(X - c, axis=1, keepdims=True) for c in centres]
+    best = np.zeros(50)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            cos = np.abs(np.sum(rays[i] * rays[j], axis=1))
+            best = np.maximum(best, np.arccos(np.clip(cos, 0.0, 1.0)))
+    assert np.allclose(parallax_angles(P, uv), best, rtol=1e-7, atol=1e-9)
 
 
 def test_point_near_baseline_is_finite_with_large_covariance_and_on_baseline_is_refused() -> None:

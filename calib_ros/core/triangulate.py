@@ -107,13 +107,22 @@ def projection_matrix(K: FloatArray, R: FloatArray, t: FloatArray) -> FloatArray
 def _check_views(P_list: Sequence[FloatArray], uv_list: Sequence[FloatArray]
                  ) -> tuple[FloatArray, FloatArray]:
     """Stack (M, 3, 4) projection matrices and (M, N, 2) pixels, with clear errors."""
-    if len(P_list) != len(uv_list):
-        raise InputError(f"{len(P_list)} projection matrices but {len(uv_list)} point arrays; "
-                         "give one (N, 2) array per camera")
-    if len(P_list) < 2:
-        raise InputError(f"triangulation needs at least 2 cameras, got {len(P_list)}; "
-                         "for one camera use intersect_plane with a known plane")
+    _check_counts(len(P_list), len(uv_list))
     P = np.stack([np.asarray(p, float).reshape(3, 4) for p in P_list])
+    return P, _stack_pixels(uv_list)
+
+
+def _check_counts(n_views: int, n_arrays: int) -> None:
+    if n_views != n_arrays:
+        raise InputError(f"{n_views} projection matrices but {n_arrays} point arrays; "
+                         "give one (N, 2) array per camera")
+    if n_views < 2:
+        raise InputError(f"triangulation needs at least 2 cameras, got {n_views}; "
+                         "for one camera use intersect_plane with a known plane")
+
+
+def _stack_pixels(uv_list: Sequence[FloatArray]) -> FloatArray:
+    """(M, N, 2) pixels of M cameras, checked: same point count, finite."""
     uv = [np.asarray(u, float).reshape(-1, 2) for u in uv_list]
     n = {len(u) for u in uv}
     if len(n) != 1:
@@ -124,7 +133,7 @@ def _check_views(P_list: Sequence[FloatArray], uv_list: Sequence[FloatArray]
         bad = np.flatnonzero(~np.isfinite(uv_arr).all(axis=(0, 2)))
         raise InputError(f"pixel coordinates of points {bad[:10].tolist()} are not finite "
                          "(points outside the lens model's valid field?); drop them first")
-    return P, uv_arr
+    return uv_arr
 
 
 def parallax_angles(P_list: Sequence[FloatArray], uv_list: Sequence[FloatArray]) -> FloatArray:
@@ -144,17 +153,30 @@ def parallax_angles(P_list: Sequence[FloatArray], uv_list: Sequence[FloatArray])
     return _parallax(P, uv)
 
 
-def _parallax(P: FloatArray, uv: FloatArray) -> FloatArray:
-    n_h = np.concatenate([uv, np.ones((*uv.shape[:2], 1))], axis=2)  # (M, N, 3)
-    d = np.linalg.solve(P[:, None, :, :3], n_h[..., None])[..., 0]  # rays M^-1 n, world
-    d /= np.linalg.norm(d, axis=2, keepdims=True)
+def _parallax(P: FloatArray, uv: FloatArray, P_inv: FloatArray | None = None) -> FloatArray:
+    """Largest pairwise ray angle per point; ``P_inv``: inv(P[:, :, :3]) if precomputed.
+
+    Rays d = M^-1 [u; v; 1] by a precomputed inverse and cross products written out: the
+    values feed only the degeneracy threshold, and np.linalg.solve / np.cross on a handful
+    of points cost more than the arithmetic.
+    """
+    if P_inv is None:
+        P_inv = np.linalg.inv(P[:, :, :3])
+    d = uv @ P_inv[:, :, :2].transpose(0, 2, 1) + P_inv[:, None, :, 2]  # (M, N, 3) world
+    d /= np.sqrt(np.einsum("mni,mni->mn", d, d))[..., None]
     best = np.zeros(uv.shape[1])
     for i in range(len(P)):
         for j in range(i + 1, len(P)):
-            cross = np.linalg.norm(np.cross(d[i], d[j]), axis=1)
-            dot = np.abs(np.einsum("ni,ni->n", d[i], d[j]))
-            best = np.maximum(best, np.arctan2(cross, dot))
+            a, b = d[i], d[j]
+            cross = a[:, _CYC1] * b[:, _CYC2] - a[:, _CYC2] * b[:, _CYC1]
+            cross_norm = np.sqrt(np.einsum("ni,ni->n", cross, cross))
+            dot = np.abs(np.einsum("ni,ni->n", a, b))
+            best = np.maximum(best, np.arctan2(cross_norm, dot))
     return best
+
+
+#: Cyclic index shifts for a x b = a[1, 2, 0] * b[2, 0, 1] - a[2, 0, 1] * b[1, 2, 0].
+_CYC1, _CYC2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _refuse_degenerate(parallax: FloatArray, min_parallax_rad: float) -> None:
@@ -189,17 +211,34 @@ def triangulate_linear(P_list: Sequence[FloatArray], uv_list: Sequence[FloatArra
     return _linear(P, uv)
 
 
-def _linear(P: FloatArray, uv: FloatArray) -> FloatArray:
-    """Eq. (3) on stacked (M, 3, 4) projection matrices and (M, N, 2) pixels."""
-    M, N = uv.shape[:2]
-    # Per point: A x = b, x = [r (3); c_1..c_M], rows c_k n_k - P_k[:, :3] r = P_k[:, 3].
-    A = np.zeros((N, 3 * M, 3 + M))
-    b = np.empty((N, 3 * M))
+def _linear_blocks(P: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The point-independent parts of eq. (3): A's -P_k[:, :3] blocks (zeros elsewhere) and b."""
+    M = len(P)
+    A0 = np.zeros((3 * M, 3 + M))
+    b0 = np.empty(3 * M)
     for k in range(M):
-        rows = slice(3 * k, 3 * k + 3)
-        A[:, rows, :3] = -P[k, :, :3]
-        A[:, rows, 3 + k] = np.concatenate([uv[k], np.ones((N, 1))], axis=1)
-        b[:, rows] = P[k, :, 3]
+        A0[3 * k:3 * k + 3, :3] = -P[k, :, :3]
+        b0[3 * k:3 * k + 3] = P[k, :, 3]
+    return A0, b0
+
+
+def _linear(P: FloatArray, uv: FloatArray,
+            blocks: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
+    """Eq. (3) on stacked (M, 3, 4) projection matrices and (M, N, 2) pixels.
+
+    ``blocks``: :func:`_linear_blocks` of P, when precomputed (Triangulator).
+    """
+    M, N = uv.shape[:2]
+    A0, b0 = _linear_blocks(P) if blocks is None else blocks
+    # Per point: A x = b, x = [r (3); c_1..c_M], rows c_k n_k - P_k[:, :3] r = P_k[:, 3];
+    # the constant blocks are copied in, only the n_k = [u, v, 1] columns are per point.
+    A = np.empty((N, 3 * M, 3 + M))
+    A[:] = A0
+    for k in range(M):
+        A[:, 3 * k:3 * k + 2, 3 + k] = uv[k]
+        A[:, 3 * k + 2, 3 + k] = 1.0
+    b = np.empty((N, 3 * M))
+    b[:] = b0
     # Column equilibration (exact: the solution is unscaled afterwards), then batched QR.
     scale = np.linalg.norm(A, axis=1, keepdims=True)
     Q, Rq = np.linalg.qr(A / scale)
@@ -257,6 +296,13 @@ class _Rig(NamedTuple):
     R: FloatArray  # (M, 3, 3)
     Rt: FloatArray  # (M, 3, 3) transposes
     t: FloatArray  # (M, 1, 3)
+    # Products of coefficients that _residuals_and_jacobian forms first (2.0 * p1 * xy is
+    # (2.0 * p1) * xy): the same values, computed once per rig instead of per evaluation.
+    two_k2: FloatArray
+    two_p1: FloatArray
+    two_p2: FloatArray
+    six_p1: FloatArray
+    six_p2: FloatArray
 
 
 def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Rig:
@@ -265,9 +311,11 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
         D[k, : len(cam.D)] = cam.D[:8]
     K = np.stack([c.K for c in cameras])
     R = np.stack([R for R, _ in poses])
+    k = tuple(D[:, i, None] for i in range(8))
     return _Rig(K[:, 0, 0, None], K[:, 0, 1, None], K[:, 0, 2, None], K[:, 1, 1, None],
-                K[:, 1, 2, None], tuple(D[:, i, None] for i in range(8)), bool(D[:, 5:].any()),
-                R, R.transpose(0, 2, 1), np.stack([t for _, t in poses])[:, None, :])
+                K[:, 1, 2, None], k, bool(D[:, 5:].any()),
+                R, R.transpose(0, 2, 1), np.stack([t for _, t in poses])[:, None, :],
+                2.0 * k[1], 2.0 * k[2], 2.0 * k[3], 6.0 * k[2], 6.0 * k[3])
 
 
 def _residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
@@ -283,29 +331,30 @@ def _residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
     """
     Xc = X @ rig.Rt + rig.t  # (M, N, 3)
     z = Xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_z = 1.0 / np.where(z > 0, z, np.nan)
+    # 1 / NaN raises no floating-point flag, so no np.errstate context is needed here.
+    inv_z = 1.0 / np.where(z > 0, z, np.nan)
     x = Xc[..., 0] * inv_z
     y = Xc[..., 1] * inv_z
     k1, k2, p1, p2, k3, k4, k5, k6 = rig.k
     xx, yy, xy = x * x, y * y, x * y
+    xx2, yy2 = 2.0 * xx, 2.0 * yy  # each used twice below
     r2 = xx + yy
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)  # d radial / d r2
+    dradial = k1 + r2 * (rig.two_k2 + 3.0 * r2 * k3)  # d radial / d r2
     if rig.rational:
         den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
         dden = k4 + r2 * (2.0 * k5 + 3.0 * r2 * k6)
         dradial = (dradial * den - radial * dden) / (den * den)
         radial = radial / den
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    xd = x * radial + rig.two_p1 * xy + p2 * (r2 + xx2)
+    yd = y * radial + p1 * (r2 + yy2) + rig.two_p2 * xy
     r = np.empty((*x.shape, 2))
     r[..., 0] = rig.fx * xd + rig.s * yd + rig.cx - uv[..., 0]
     r[..., 1] = rig.fy * yd + rig.cy - uv[..., 1]
     # d(xd, yd)/d(x, y) = [[a, b], [b, d]]
-    a = radial + 2.0 * xx * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-    b = 2.0 * xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-    d = radial + 2.0 * yy * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+    a = radial + xx2 * dradial + rig.two_p1 * y + rig.six_p2 * x
+    b = 2.0 * xy * dradial + rig.two_p1 * x + rig.two_p2 * y
+    d = radial + yy2 * dradial + rig.six_p1 * y + rig.two_p2 * x
     # d(u, v)/d(x, y) = [[fx, s], [0, fy]] @ [[a, b], [b, d]];  d(x, y)/dX = (R[:2] -
     # [x; y] R[2]) / z, so d(u, v)/dX = Juv @ that, written out row by row.
     R0, R1, R2 = rig.R[:, None, 0, :], rig.R[:, None, 1, :], rig.R[:, None, 2, :]
@@ -355,14 +404,23 @@ def refine_points(cameras: Sequence[CameraModel], poses: Sequence[Pose],
     if uv.shape[0] != M or uv.shape[1] != len(X):
         raise InputError(f"uv_list must hold {M} arrays of {len(X)} points, got shape "
                          f"{uv.shape[:2]}")
-    N = len(X)
     w = 1.0 / _sigmas(sigma_px, M)  # whitening per camera
-    rig = _stack_cameras(cameras, poses_)
+    return _refine(_stack_cameras(cameras, poses_), uv, X, w, max_iterations, step_tol, xtol)
+
+
+def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterations: int,
+            step_tol: float, xtol: float) -> TriangulatedPoints:
+    """:func:`refine_points` on a stacked rig, (M, N, 2) pixels, (N, 3) X0 (not modified)
+    and the (M,) whitening weights 1 / sigma."""
+    M, N = uv.shape[:2]
+    # Unit weights (the tracker's sigma_px = 1) leave r and J as they are: skip the products.
+    unit = bool(np.all(w == 1.0))
 
     def evaluate(X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         r, J = _residuals_and_jacobian(rig, uv, X)
-        f = (r * w[:, None, None]).transpose(1, 0, 2).reshape(N, 2 * M)
-        Jw = (J * w[:, None, None, None]).transpose(1, 0, 2, 3).reshape(N, 2 * M, 3)
+        rw, Jw = (r, J) if unit else (r * w[:, None, None], J * w[:, None, None, None])
+        f = rw.transpose(1, 0, 2).reshape(N, 2 * M)
+        Jw = Jw.transpose(1, 0, 2, 3).reshape(N, 2 * M, 3)
         return r, f, Jw
 
     r, f, Jw = evaluate(X)
@@ -425,6 +483,64 @@ def _undistort_init(camera: CameraModel, uv: FloatArray) -> FloatArray:
     return xy.reshape(-1, 2)
 
 
+class Triangulator:
+    """:func:`triangulate_points` for fixed cameras and poses, the per-rig work done once.
+
+    The projection matrices, the ray matrices of the degeneracy test, the constant blocks
+    of eq. (3) and the stacked lens models are computed here instead of on every call
+    (the tracker keeps one per rig and calls it every frame). triangulate_points and
+    triangulate_stereo build one per call: both paths give the same bits.
+
+    Args:
+        cameras: M >= 2 camera models.
+        poses: M ``(R_cam_world, t_cam_world)``.
+    """
+
+    def __init__(self, cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> None:
+        self.cameras = tuple(cameras)
+        self.poses = _check_poses(self.cameras, poses)
+        # Eq. (3) in normalized coordinates: P = [R | t], n = undistorted K^-1 [u; v; 1].
+        self.P = np.array([projection_matrix(np.eye(3), R, t) for R, t in self.poses]
+                          ).reshape(-1, 3, 4)
+        if len(self.P) < 2:
+            return  # refused with the usual message when called
+        self._P_inv = np.linalg.inv(self.P[:, :, :3])
+        self._blocks = _linear_blocks(self.P)
+        self._rig = _stack_cameras(self.cameras, self.poses)
+
+    def __call__(self, uv_list: Sequence[FloatArray], *,
+                 sigma_px: float | Sequence[float] = 0.5,
+                 min_parallax_rad: float = MIN_PARALLAX_RAD,
+                 drop_degenerate: bool = False) -> TriangulatedPoints:
+        """Triangulate: as :func:`triangulate_points` with this rig's cameras and poses."""
+        _check_counts(len(self.P), len(uv_list))
+        uv = _stack_pixels(uv_list)
+        undist = np.stack([_undistort_init(c, u) for c, u in zip(self.cameras, uv, strict=True)])
+        N = uv.shape[1]
+        par = _parallax(self.P, undist, self._P_inv)
+        if not drop_degenerate:
+            _refuse_degenerate(par, min_parallax_rad)
+        idx = np.flatnonzero(par >= min_parallax_rad)
+        every = len(idx) == N  # no copies of the pixel arrays when nothing is dropped
+        X0 = _linear(self.P, undist if every else undist[:, idx], self._blocks)
+        in_front = np.ones(len(idx), bool)
+        for R, t in self.poses:
+            in_front &= (X0 @ R[2] + t[2]) > 0
+        if not in_front.all():
+            if not drop_degenerate:
+                raise DegenerateGeometryError(
+                    f"points {idx[~in_front][:10].tolist()} triangulate at or behind a camera "
+                    "(wrong correspondence?); drop them or pass drop_degenerate=True")
+            idx, X0 = idx[in_front], X0[in_front]
+            every = False
+        w = 1.0 / _sigmas(sigma_px, len(self.P))  # whitening per camera
+        refined = _refine(self._rig, uv if every else uv[:, idx], X0, w, 20, 1e-3, 1e-12)
+        dropped = () if every else tuple(int(i) for i in np.setdiff1d(np.arange(N), idx))
+        return TriangulatedPoints(refined.points, refined.covariance,
+                                  refined.reprojection_rms_px, idx, dropped,
+                                  refined.iterations)
+
+
 def triangulate_points(cameras: Sequence[CameraModel], poses: Sequence[Pose],
                        uv_list: Sequence[FloatArray], *, sigma_px: float | Sequence[float] = 0.5,
                        min_parallax_rad: float = MIN_PARALLAX_RAD,
@@ -446,29 +562,21 @@ def triangulate_points(cameras: Sequence[CameraModel], poses: Sequence[Pose],
     Raises:
         DegenerateGeometryError: a degenerate point and ``drop_degenerate`` is False.
     """
-    poses_ = _check_poses(cameras, poses)
-    # Eq. (3) in normalized coordinates: P = [R | t], n = undistorted K^-1 [u; v; 1].
-    P, uv = _check_views([projection_matrix(np.eye(3), R, t) for R, t in poses_], uv_list)
-    undist = np.stack([_undistort_init(c, u) for c, u in zip(cameras, uv, strict=True)])
-    idx = np.arange(uv.shape[1])
-    par = _parallax(P, undist)
-    if not drop_degenerate:
-        _refuse_degenerate(par, min_parallax_rad)
-    idx = idx[par >= min_parallax_rad]
-    X0 = _linear(P, undist[:, idx])
-    in_front = np.ones(len(idx), bool)
-    for R, t in poses_:
-        in_front &= (X0 @ R[2] + t[2]) > 0
-    if not in_front.all():
-        if not drop_degenerate:
-            raise DegenerateGeometryError(
-                f"points {idx[~in_front][:10].tolist()} triangulate at or behind a camera "
-                "(wrong correspondence?); drop them or pass drop_degenerate=True")
-        idx, X0 = idx[in_front], X0[in_front]
-    refined = refine_points(cameras, poses_, uv[:, idx], X0, sigma_px=sigma_px)
-    dropped = tuple(int(i) for i in np.setdiff1d(np.arange(uv.shape[1]), idx))
-    return TriangulatedPoints(refined.points, refined.covariance, refined.reprojection_rms_px,
-                              idx, dropped, refined.iterations)
+    return Triangulator(cameras, poses)(uv_list, sigma_px=sigma_px,
+                                        min_parallax_rad=min_parallax_rad,
+                                        drop_degenerate=drop_degenerate)
+
+
+def stereo_triangulator(left: CameraModel, right: CameraModel, R: FloatArray,
+                        T: FloatArray) -> Triangulator:
+    """The :class:`Triangulator` of a stereo pair, in the left camera's optical frame.
+
+    Args:
+        left, right: camera models.
+        R, T: stereo extrinsics, x_right = R x_left + T (T in m).
+    """
+    poses = [(np.eye(3), np.zeros(3)), (np.asarray(R, float), np.asarray(T, float))]
+    return Triangulator([left, right], poses)
 
 
 def triangulate_stereo(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
@@ -487,10 +595,9 @@ def triangulate_stereo(left: CameraModel, right: CameraModel, R: FloatArray, T: 
     Returns:
         TriangulatedPoints in the left optical frame (m).
     """
-    poses = [(np.eye(3), np.zeros(3)), (np.asarray(R, float), np.asarray(T, float))]
-    return triangulate_points([left, right], poses, [uv_left, uv_right], sigma_px=sigma_px,
-                              min_parallax_rad=min_parallax_rad,
-                              drop_degenerate=drop_degenerate)
+    return stereo_triangulator(left, right, R, T)([uv_left, uv_right], sigma_px=sigma_px,
+                                                  min_parallax_rad=min_parallax_rad,
+                                                  drop_degenerate=drop_degenerate)
 
 
 def intersect_plane(P: FloatArray, uv: FloatArray, plane: FloatArray) -> FloatArray:
@@ -544,10 +651,12 @@ def intersect_plane(P: FloatArray, uv: FloatArray, plane: FloatArray) -> FloatAr
 __all__ = [
     "MIN_PARALLAX_RAD",
     "TriangulatedPoints",
+    "Triangulator",
     "intersect_plane",
     "parallax_angles",
     "projection_matrix",
     "refine_points",
+    "stereo_triangulator",
     "triangulate_dlt",
     "triangulate_linear",
     "triangulate_points",
