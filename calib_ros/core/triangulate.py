@@ -457,8 +457,10 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
         # Converged: every accepted step moved its point by less than step_tol standard
         # deviations (h^T H h is the step's squared Mahalanobis length), or below xtol.
         step2 = np.einsum("ni,nij,nj->n", h, H, h)
-        small = (step2 <= step_tol**2) | (
-            np.linalg.norm(h, axis=1) <= xtol * (np.linalg.norm(X, axis=1) + xtol))
+        small = step2 <= step_tol**2
+        if np.all(small):  # the common exit: the xtol test below cannot change it
+            break
+        small |= np.linalg.norm(h, axis=1) <= xtol * (np.linalg.norm(X, axis=1) + xtol)
         if np.all(small):
             break
     covariance = np.linalg.inv(H)
