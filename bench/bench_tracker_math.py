@@ -12,7 +12,7 @@ from calib_ros.core.camera import CameraModel
 from calib_ros.core.kinematics import KinematicsEstimator
 from calib_ros.core.rigid import fit_rigid, fit_rigid_robust
 from calib_ros.core.rotation import rotvec_to_matrix
-from calib_ros.core.triangulate import triangulate_stereo
+from calib_ros.core.triangulate import stereo_triangulator, triangulate_stereo
 
 
 def best_ms(fn: Callable[[], object], n: int = 200, repeats: int = 7) -> float:
@@ -38,6 +38,9 @@ def main() -> None:
         ms = best_ms(lambda: triangulate_stereo(cam, cam, R, T, uv_l, uv_r))  # noqa: B023
         print(f"triangulate_stereo {n_points:3d} points (undistort, eq. 3, ML refine, "
               f"covariance): {ms:.3f} ms")
+        tri = stereo_triangulator(cam, cam, R, T)
+        ms = best_ms(lambda: tri([uv_l, uv_r], sigma_px=1.0, drop_degenerate=True))  # noqa: B023
+        print(f"Triangulator kept per rig (the tracker's call) {n_points:3d} points: {ms:.3f} ms")
     body = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.08, 0], [0.03, 0.03, 0.06]])
     Rb, tb = rotvec_to_matrix([0.3, 0.2, -0.4]), np.array([0.1, 0.0, 1.2])
     meas = body @ Rb.T + tb + rng.normal(0, 1e-3, (4, 3))
