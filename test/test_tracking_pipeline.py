@@ -167,6 +167,36 @@ def test_world_frame_moves_poses_and_is_named(dots_scene) -> None:
     np.testing.assert_allclose(r.bodies[0].R_world_body, R_lw.T @ s.R, atol=0.02)
 
 
+def test_per_frame_fast_paths_publish_what_the_plain_calls_give(dots_scene) -> None:
+    """The tracker's kept triangulator and its skipped identity world transform change no
+    bit: an identity WorldFrame gives the same points and poses as none; each published
+    pose is fit_rigid_robust on the frame's own points, bit for bit."""
+    from calib_ros.core.rigid import fit_rigid_robust
+
+    scene, frames = dots_scene
+    plain = _tracker(scene)
+    identity = _tracker(scene, world=WorldFrame("same", np.eye(3), np.zeros(3)))
+    for i in range(4):
+        stamp = int(scene.left_stamps_ns[i])
+        a, b = plain.process(stamp, *frames[i]), identity.process(stamp, *frames[i])
+        assert np.array_equal(a.points, b.points)
+        assert np.array_equal(a.point_covariances, b.point_covariances)
+        for k, (ra, rb) in enumerate(zip(a.bodies, b.bodies, strict=True)):
+            assert ra.tracked and rb.tracked
+            assert np.array_equal(ra.t_world_body, rb.t_world_body)
+            assert np.array_equal(ra.covariance, rb.covariance)
+            sel = np.flatnonzero(a.point_body == k)
+            body = scene.bodies[k]
+            rows = [list(body.point_ids).index(p) for p in a.point_ids[sel]]
+            fit = fit_rigid_robust(body.points[rows], a.points[sel],
+                                   covariances=a.point_covariances[sel])
+            assert np.array_equal(fit.R_world_body, ra.R_world_body)
+            assert np.array_equal(fit.t_world_body, ra.t_world_body)
+            assert np.array_equal(fit.covariance, ra.covariance)
+            truth = scene.state(i, k).position
+            assert np.linalg.norm(ra.t_world_body - truth) < 5 * np.max(ra.position_sigma_m)
+
+
 # ----------------------------------------------------------------------------- bad input
 
 
