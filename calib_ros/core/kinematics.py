@@ -35,6 +35,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import islice
 
 import cv2
 import numpy as np
@@ -478,11 +479,18 @@ def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatA
             f"sides of it (start/end of the data, or a gap); wait {window_s / 2:.3f} s or "
             "use mode='causal'")
     t_s = (sel - stamp_ns).astype(float) * 1e-9
-    R_win = np.stack([Rs[i] for i in range(i0, i1)])
-    t_win = np.stack([ts[i] for i in range(i0, i1)])
+    R_win, t_win = _window(Rs, i0, i1), _window(ts, i0, i1)
     p, R, v, a, omega, alpha = _fit_window(t_s, R_win, t_win, 0.0, degree, min_samples)
     return BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, last_q), v, a,
                           omega, alpha, len(sel), mode)
+
+
+def _window(items: Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
+    """items[i0:i1] stacked: a slice of an array (trajectory), or the estimator's deque read
+    once from its start (islice; indexing a deque element by element costs more)."""
+    if isinstance(items, np.ndarray):
+        return items[i0:i1]
+    return np.array(list(islice(items, i0, i1)))
 
 
 def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts: FloatArray,
