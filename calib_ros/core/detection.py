@@ -86,17 +86,19 @@ ADAPTIVE_K = 0.4
 MIN_HALF_WINDOW = 2
 MAX_HALF_WINDOW = 11
 
-#: Fewest px between neighbouring corners at which the coarse (downscaled) search is tried
-#: when the caller knows the board's apparent size: the classic detector found 9 x 6 boards
-#: of 12 px squares at half resolution in about half the frames of the bench bag and of
-#: 14 px and more in nearly all.
-MIN_COARSE_SPACING_PX = 14.0
+#: Fewest px between neighbouring corners, at the coarse scale, at which the coarse search
+#: is tried when the caller knows the board's apparent size. ``bench/bench_fast_paths.py``
+#: (the classic detector at half resolution, by full-resolution spacing): found 6 % of
+#: the boards below 16 px, 30 % at 16-20, 71 % at 20-24 and all from 24 px on; a coarse try
+#: costs about 1 ms and a full-resolution search 2.2 ms, so it pays from 20 px (10 px at
+#: half resolution) on.
+MIN_COARSE_SPACING_PX = 10.0
 
 #: A stream whose last board was found by the sector-based detector (after the classic one
-#: failed) tries it first while the board's corners stay closer than this, px. The classic
-#: detector succeeds in ~2 ms on larger boards but can grind for ~200 ms before failing on
-#: small tilted ones, where findChessboardCornersSB takes ~18 ms (the bench bag of
-#: ``bench/bench_offline.py``: failures at 6.5 to 8.6 px spacing).
+#: failed) tries it first while the board's corners stay closer than this, px.
+#: ``bench/bench_fast_paths.py``: on boards below 12 px the classic detector found 104 of
+#: 156 in 18.9 ms on average (its failures took 52 ms; single ones up to 200 ms) where
+#: findChessboardCornersSB found all in 18.1 ms; on larger boards it found all in 2.2 ms.
 SB_FIRST_MAX_SPACING_PX = 12.0
 
 #: Explicit termination criteria for every OpenCV refinement (never the library default).
@@ -431,9 +433,10 @@ def grid_cross_ratio_error(grid: FloatArray) -> float:
     Four equally spaced points of a line have the cross ratio (AC * BD) / (BC * AD) = 4/3,
     and a perspective projection preserves it: along every row and column of a correctly
     assembled chessboard grid it stays 4/3 however the board is tilted, up to lens
-    distortion and noise (refined corners of the bench bag and the sample bags: at most
-    0.028; OpenCV's classic detector's mis-assembled grids there: 0.165 and more). Not in
-    OpenCV, hence written here.
+    distortion and noise (``bench/bench_fast_paths.py``: refined grids of the bench bag at
+    most 0.028, the one mis-assembled classic grid among them 0.165). A grid shifted by a
+    whole row or column of squares (border corners taken for inner ones) is still an exact
+    projective grid and passes. Not in OpenCV, hence written here.
 
     Args:
         grid: (R, C, 2) corners (R or C below 4: no 4-point run, returns 0).

@@ -392,18 +392,19 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
                        edge_quantile: float = 0.9) -> float:
     """How far the strongest edges moved between two frames, full-resolution px.
 
-    Written here because OpenCV has no cheap global "how much moved" measure (dense
-    optical flow costs ~50x more). Brightness constancy gives, at each pixel, the
-    *normal* flow ``|I_t - I_{t-1}| / |grad I|`` (the motion across the local edge).
+    Written here because OpenCV has no global "how much moved" measure this cheap (a few
+    thumbnail operations; dense optical flow is far costlier). Brightness constancy gives,
+    at each pixel, the *normal* flow ``|I_t - I_{t-1}| / |grad I|`` (the motion across the
+    local edge).
     Over the strongest edges of the thumbnail (gradient above its ``edge_quantile``:
     the board's square edges when a board is in view) the ratio of summed absolute
     differences to summed gradient magnitudes is a gradient-weighted mean normal flow;
     times the thumbnail's block size it is in image px. For a translation of ``v`` px it
     reads about ``(2 / pi) |v|`` (edges of all orientations) and less when static edges
-    share the quantile, so it underestimates: measured on the bench bag
-    (``bench/bench_offline.py``'s 20 s stream), the median of estimate / corner motion
-    (detection + Lucas-Kanade) is 0.75, and a threshold equal to the selector's
-    ``max_motion_px`` skipped 68 % of the frames and 1 of 168 frames the selector keeps.
+    share the quantile, so it underestimates: ``bench/bench_fast_paths.py`` (the 20 s
+    stream of ``bench/bench_offline.py``) prints the median of estimate / corner motion
+    (detection + Lucas-Kanade), 0.75, and at a threshold equal to the selector's
+    ``max_motion_px`` the gate skipped 68 % of the frames and 1 of the 168 the selector keeps.
     Sensor noise adds about ``noise / edge slope`` (0.05 px at 2 grey levels). The
     linearization holds up to about one thumbnail block: larger shifts read less than
     they are (a 23 px shift of a 640 px image reads 4.5 px), which errs on the side of
