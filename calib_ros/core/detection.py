@@ -343,7 +343,8 @@ class DetectionHint:
             sector-based detector is tried first while the board stays small
             (:data:`SB_FIRST_MAX_SPACING_PX`): on small tilted boards the classic detector
             can grind for 200 ms before failing where ``findChessboardCornersSB``
-            succeeds in 20 ms, and such frames come in runs.
+            succeeds in 18 ms (``bench/bench_fast_paths.py``), and such frames come in
+            runs.
     """
 
     spacing_px: float | None = None
@@ -564,8 +565,8 @@ def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
     """(distance to, index of) each point's nearest other point; (N, 2) points, N >= 2.
 
     Brute force in blocks of rows: a board has tens to a few thousand corners, for which
-    this beats building a k-d tree, and it keeps scipy.spatial (0.14 s to import) out of
-    the detection workers' start-up.
+    this beats building a k-d tree, and it keeps scipy.spatial (0.14 s to import, ``python
+    -X importtime``) out of the detection workers' start-up.
     """
     n = len(pts)
     dist = np.empty(n)

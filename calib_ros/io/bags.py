@@ -2,13 +2,13 @@
 
 Reading uses rosbags' ``AnyReader``; (de)serialization the Jazzy typestore
 :func:`jazzy_typestore`, so :func:`decode_image` also works in worker processes that only
-receive raw CDR bytes (:func:`iter_raw`). Building that store of every Jazzy message
-costs about 40 ms, so it is built on first use: images decode with a store of the four
-types they need (:data:`IMAGE_MSG_DEFINITIONS`, checked against Jazzy's hashes by the
-tests), and a bag is opened with the message definitions it carries (the full store only
-for bags without them). Every failure of
-the bag libraries, including those on corrupt data, becomes one
-:class:`~calib_ros.core.errors.BagError` naming the file and the remedy.
+receive raw CDR bytes (:func:`iter_raw`). Building that store of every Jazzy message costs
+about 40 ms (``python -X importtime``), so it is built on first use: images decode with a
+store of the four types they need (:data:`IMAGE_MSG_DEFINITIONS`, checked against Jazzy's
+hashes by the tests), and a bag is opened with the message definitions it carries (the full
+store only for bags without them). Every failure of the bag libraries, including those on
+corrupt data, becomes one :class:`~calib_ros.core.errors.BagError` naming the file and the
+remedy.
 
 Hostile or broken files: before a bag is read, the chunk index of each MCAP file
 is checked (no chunk may claim more than :data:`MAX_CHUNK_BYTES` uncompressed, or
@@ -606,12 +606,12 @@ def _check_topics(info: BagInfo, topics: Collection[str], *, images: bool) -> No
 class BagWindows:
     """One open bag read in many log-time windows (a worker's segments, with jumps).
 
-    Opening a bag (metadata, chunk index) costs ~20 ms; a worker that reads several
-    windows, or skips ahead within one (``messages`` again from a later start), pays it
-    once. Use as a context manager, or call :meth:`close`. ``info`` is the bag's summary
-    (as :func:`open_bag` returns it); ``chunk_starts_ns`` the log time of the first message
-    of each MCAP chunk, sorted (empty for sqlite3 bags): a reader that skips ahead can
-    start where a chunk starts and decompress one chunk fewer.
+    Opening a bag (metadata, chunk index, message definitions) costs 5-10 ms; a worker that
+    reads several windows, or skips ahead within one (``messages`` again from a later
+    start), pays it once. Use as a context manager, or call :meth:`close`. ``info`` is the
+    bag's summary (as :func:`open_bag` returns it); ``chunk_starts_ns`` the log time of the
+    first message of each MCAP chunk, sorted (empty for sqlite3 bags): a reader that skips
+    ahead can start where a chunk starts and decompress one chunk fewer.
 
     Args:
         path: the bag (see :func:`open_bag`).
