@@ -565,8 +565,8 @@ def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
     """(distance to, index of) each point's nearest other point; (N, 2) points, N >= 2.
 
     Brute force in blocks of rows: a board has tens to a few thousand corners, for which
-    this beats building a k-d tree, and it keeps scipy.spatial (0.14 s to import, ``python
-    -X importtime``) out of the detection workers' start-up.
+    this beats building a k-d tree, and it keeps scipy.spatial (0.14 s to import by
+    ``python -X importtime``) out of the detection workers' start-up.
     """
     n = len(pts)
     dist = np.empty(n)

@@ -10,9 +10,9 @@ Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
 Gibbs parameters are singular at 180 degrees: :func:`matrix_to_gibbs` raises
 rather than returning NaN or huge values.
 
-scipy's ``Rotation`` is imported on first use: ``scipy.spatial.transform`` takes about 0.13
-s to import (``python -X importtime``), which every command-line verb would otherwise pay at
-start-up (and ``calib-ros calibrate --bag`` pays while its detection workers run instead).
+scipy's ``Rotation`` is imported on first use: ``scipy.spatial.transform`` takes about
+0.13 s to import (``python -X importtime``), which every command-line verb would otherwise
+pay at start-up (and ``calib-ros calibrate --bag`` pays while its detection workers run).
 """
 
 from __future__ import annotations
