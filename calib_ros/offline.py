@@ -156,6 +156,7 @@ class _Job:
     skip_moving: bool
     max_motion_px: float
     moving_stride_ns: int
+    log_time_stamps: bool  # header stamps do not advance: pair and time by log time
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -296,23 +297,25 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
             if raw.log_time_ns < job.start_ns:
                 if raw.topic == job.left_topic:
                     img = decode_image(raw.data, raw.msgtype)
-                    prev = (img.stamp_ns, to_gray8(img.array, img.encoding))
+                    stamp = raw.log_time_ns if job.log_time_stamps else img.stamp_ns
+                    prev = (stamp, to_gray8(img.array, img.encoding))
                 continue
             img = decode_image(raw.data, raw.msgtype)
+            stamp = raw.log_time_ns if job.log_time_stamps else img.stamp_ns
             frames[raw.topic] += 1
             sizes[raw.topic].add(img.image_size)
-            lag = raw.log_time_ns - img.stamp_ns
+            lag = raw.log_time_ns - stamp
             offset = lag if offset is None else min(offset, lag)
             if raw.topic == job.left_topic:
-                if last_left is not None and img.stamp_ns > last_left:
-                    periods = [*periods[-4:], img.stamp_ns - last_left]
-                last_left = img.stamp_ns
+                if last_left is not None and stamp > last_left:
+                    periods = [*periods[-4:], stamp - last_left]
+                last_left = stamp
             gray = to_gray8(img.array, img.encoding)
             if job.right_topic is None:
-                handle(img.stamp_ns, gray, None)
+                handle(stamp, gray, None)
             else:
                 add = sync.add_left if raw.topic == job.left_topic else sync.add_right
-                for pair in add(img.stamp_ns, gray):
+                for pair in add(stamp, gray):
                     handle(pair.left_stamp_ns, pair.left, pair.right)
             if periods and offset is not None:
                 period = max(periods)
@@ -370,15 +373,26 @@ def _segments(start_ns: int, end_ns: int, segment_ns: int) -> list[tuple[int, in
     return list(itertools.pairwise(edges))
 
 
-def _estimate_slop(bag: BagWindows, topic: str) -> int:
-    stamps = []
+def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
+    """(pairing tolerance, whether to use log times) from the first frames of ``topic``.
+
+    Header stamps that do not advance (a driver that leaves them 0) cannot pair or time
+    frames: the bag's log times (receive times) then stand in for them.
+    """
+    stamps, logs = [], []
     for raw in bag.messages(topics=[topic]):
         stamps.append(decode_image(raw.data, raw.msgtype).stamp_ns)
+        logs.append(raw.log_time_ns)
         if len(stamps) >= 16:
             break
     if len(stamps) < 2:
-        return 5_000_000
-    return default_slop_ns(stamps)
+        return 5_000_000, False
+    if len(set(stamps)) == 1:
+        _log.warning("the header stamps of %s do not advance (all %d ns): frames are paired "
+                     "and timed by the bag's log times; fix the camera driver's stamps",
+                     topic, stamps[0])
+        return default_slop_ns(logs), True
+    return default_slop_ns(stamps), False
 
 
 def _run_jobs(jobs: Sequence[_Job], workers: int,
@@ -434,15 +448,15 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
                                "Pass --left-topic/--right-topic")
             if info.topics[t].count == 0:
                 raise BagError(f"topic {t!r} in bag {p} has no messages")
-        slop = options.slop_ns if options.slop_ns is not None else _estimate_slop(bag,
-                                                                                    topics[0])
+        slop, log_times = _estimate_slop(bag, topics[0])
+        slop = options.slop_ns if options.slop_ns is not None else slop
     segs = _segments(info.start_ns, info.end_ns, max(int(options.segment_s * 1e9), 1))
     workers = options.workers or min(os.cpu_count() or 1, len(segs))
     jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
                  options.detector, options.skip_similar, options.similar_gray_levels,
                  int(options.max_skip_s * 1e9), int(options.min_interval_s * 1e9),
                  k == len(segs) // 2, options.skip_moving, options.max_motion_px,
-                 int(options.moving_stride_s * 1e9))
+                 int(options.moving_stride_s * 1e9), log_times)
             for k, (a, b) in enumerate(segs)]
     stereo = options.right_topic is not None
     selector = ViewSelector(target, stereo=stereo, max_views=options.max_views,

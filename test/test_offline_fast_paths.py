@@ -53,6 +53,7 @@ from calib_ros.io.bags import (
     ImageRecord,
     RawMessage,
     iter_raw,
+    jazzy_typestore,
     write_image_bag,
     write_messages_bag,
 )
@@ -1044,3 +1045,34 @@ def test_gross_outliers_in_one_right_view_are_dropped(monkeypatch: pytest.Monkey
         assert dev_robust < 0.1 and dev_plain > 0.3 and dev_plain > 5 * dev_robust, name
     assert robust.rms_px == pytest.approx(clean.rms_px, rel=0.01)
     assert plain.rms_px > 1.5 * clean.rms_px
+
+
+# --------------------------------------------------------------------------- zero stamps
+
+
+def test_header_stamps_that_never_advance_fall_back_to_log_times(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A driver that leaves every header stamp 0: pairing and the detection interval use the
+    bag's log times, so every still of the sample bag is used as with real stamps."""
+    src = ROOT / "bags" / "stereo_chessboard"
+    store = jazzy_typestore()
+    msgs = []
+    for raw in iter_raw(src, [LEFT, RIGHT]):
+        m = store.deserialize_cdr(raw.data, raw.msgtype)
+        m.header.stamp.sec = 0
+        m.header.stamp.nanosec = 0
+        msgs.append(RawMessage(raw.topic, raw.msgtype, raw.log_time_ns,
+                               bytes(store.serialize_cdr(m, raw.msgtype))))
+    zero = write_messages_bag(tmp_path / "zero", msgs)
+    target = read_truth(src).target()
+    real = collect_views(src, target)
+    with caplog.at_level("WARNING", logger="calib_ros.offline"):
+        fixed = collect_views(zero, target)
+    assert any("do not advance" in r.getMessage() for r in caplog.records)
+    assert fixed.stats["pairs"] == real.stats["pairs"] == 36
+    assert fixed.stats["detected"] == real.stats["detected"]
+    assert len(fixed.pairs) == len(real.pairs) >= 30
+    for (fl, fr), (rl, rr) in zip(fixed.pairs, real.pairs, strict=True):
+        assert fr is not None and rr is not None
+        np.testing.assert_array_equal(fl.image_points, rl.image_points)
+        np.testing.assert_array_equal(fr.image_points, rr.image_points)
