@@ -11,15 +11,18 @@ decides per pair, cheapest test first, whether to run the detector:
    decompressed nor decoded (so they are not checked either; a size change that persists
    is caught at the next frame read).
 2. moving: :func:`~calib_ros.core.selection.apparent_motion_px` against the preceding
-   frame, on thumbnails; a board moving faster than the selector accepts is not detected,
-   and the next look is ``moving_stride_s`` later.
+   frame, on thumbnails, around where the last board was (motion elsewhere in view and
+   changes of exposure do not count); a board moving faster than the selector accepts is
+   not detected, and the next look is ``moving_stride_s`` later.
 3. similar: a thumbnail that barely differs from the last examined pair.
 
 The detector then runs with the stream's :class:`~calib_ros.core.detection.DetectionHint`
 (coarse search only for boards large enough, the OpenCV detector that last worked first).
 Only corners cross process boundaries (and one sample pair for the report); memory is
 bounded whatever the bag length. A pair whose two messages straddle a segment boundary in
-log time is lost (at most one per segment). ``bench/bench_offline.py`` measures it all.
+log time is lost (one per segment when the cameras are logged together; more when one
+camera's messages are logged much later than the other's), and counted as unmatched.
+``bench/bench_offline.py`` measures it all.
 
 The main process then offers the detected pairs in stamp order to the
 :class:`calib_ros.core.selection.ViewSelector` and solves with its well-spread subset.
@@ -216,6 +219,7 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
 
     prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
     last_motion: tuple[int, NDArray[np.float32]] | None = None  # newest motion thumbnail
+    board_box: tuple[float, float, float, float] | None = None  # where the gate looks
 
     def moving(stamp_ns: int, left: NDArray[np.uint8],
                before: tuple[int, NDArray[np.uint8]] | None) -> bool:
@@ -230,7 +234,7 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
             then = motion_thumbnail(before[1])
         now = motion_thumbnail(left)
         last_motion = (stamp_ns, now)
-        m = apparent_motion_px(now, then, left.shape[1])
+        m = apparent_motion_px(now, then, left.shape[1], region=board_box)
         return m * 1e9 / (REFERENCE_RATE_HZ * (stamp_ns - before[0])) > job.max_motion_px
 
     def find(image: NDArray[np.uint8], cam: int, stamp_ns: int) -> Detection | None:
@@ -239,7 +243,7 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
         return det
 
     def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
-        nonlocal last_thumb, last_stamp, due, sample, prev, need_neighbour
+        nonlocal last_thumb, last_stamp, due, sample, prev, need_neighbour, board_box
         if stamp_ns < last_stamp:  # the stamps went back (a clock reset): start afresh
             last_stamp = due = -(1 << 62)
             last_thumb = prev = None
@@ -270,6 +274,8 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
         if job.want_sample and sample is None and both:
             sample = (left.copy(), None if right is None else right.copy())
         moved = _track_back(left, before, dl) if dl is not None else None
+        if dl is not None:
+            board_box = _grown_box(dl.image_points)
         if dl is None or not corner_motion_px(dl, moved) > job.max_motion_px:
             # Later pairs are compared with this one; not with a board the selector will
             # drop as moving (the first frame of a hold after a fast move would otherwise
@@ -345,6 +351,15 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     return _SegmentResult(tuple(results), dict(frames),
                           {t: tuple(sorted(s)) for t, s in sizes.items()},
                           unmatched + st.unmatched_left + st.unmatched_right, sample)
+
+
+def _grown_box(points: NDArray[np.float64]) -> tuple[float, float, float, float]:
+    """The corners' bounding box grown by half its size on each side: where the motion gate
+    looks next (the board moves between looks; motion elsewhere in view is not its own)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    pad = 0.5 * (hi - lo) + 16.0
+    return (float(lo[0] - pad[0]), float(lo[1] - pad[1]), float(hi[0] + pad[0]),
+            float(hi[1] + pad[1]))
 
 
 def _track_back(gray: NDArray[np.uint8], before: tuple[int, NDArray[np.uint8]] | None,

@@ -1076,3 +1076,83 @@ def test_header_stamps_that_never_advance_fall_back_to_log_times(
         assert fr is not None and rr is not None
         np.testing.assert_array_equal(fl.image_points, rl.image_points)
         np.testing.assert_array_equal(fr.image_points, rr.image_points)
+
+
+# --------------------------------------------------------------------------- review fixes
+
+
+def _still_board(z: float) -> tuple[np.ndarray, object]:
+    from scipy.spatial.transform import Rotation
+
+    from calib_ros.synth.render import RenderOptions, render_view
+    from calib_ros.synth.rig import default_left_camera
+
+    board = chessboard(9, 6, 0.03)
+    R = Rotation.from_euler("xyz", (10, -15, 0), degrees=True).as_matrix()
+    t = np.array([-0.1, 0.0, z]) - R @ np.array([4 * 0.03, 2.5 * 0.03, 0.0])
+    img = render_view(default_left_camera(), board, R, t,
+                      options=RenderOptions(blur_sigma_px=0.6, noise_sigma=1.0),
+                      rng=np.random.default_rng(0))
+    return img, board
+
+
+@pytest.mark.parametrize("z", [0.6, 1.2])
+def test_the_motion_gate_ignores_exposure_changes_and_motion_away_from_the_board(
+        z: float) -> None:
+    img, board = _still_board(z)
+    base = motion_thumbnail(img)
+    found = detect(img, board)
+    assert found is not None
+    box = offline._grown_box(found.image_points)
+    # Exposure: a gain is taken out (x 1.3 saturates the white squares: not a pure gain,
+    # which the board's region still absorbs; the whole image read 0.77 px at 1.2 m).
+    for gain, region, limit in ((1.1, None, 0.1), (1.3, box, 0.3)):
+        brighter = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        assert apparent_motion_px(motion_thumbnail(brighter), base, 640,
+                                  region=region) < limit, (gain, region)
+
+    def with_stripes(shift: int) -> np.ndarray:
+        a = img.copy()
+        x = np.arange(640)
+        a[:, 440:] = (128 + 100 * np.sign(np.sin((x + shift) / 6.0)))[None, 440:]
+        return a
+
+    now, then = motion_thumbnail(with_stripes(4)), motion_thumbnail(with_stripes(0))
+    assert apparent_motion_px(now, then, 640) > 2.0  # the whole image: "moving"
+    assert apparent_motion_px(now, then, 640, region=box) < 2.0  # around the board: still
+    # A region off the image, or too small, falls back to the whole image.
+    assert apparent_motion_px(now, then, 640, region=(-500, -500, -400, -400)) == \
+        apparent_motion_px(now, then, 640)
+
+
+def test_small_noisy_boards_pass_the_scaled_cross_ratio_limit() -> None:
+    """Corner noise moves a cross ratio by noise / spacing: far boards (corners 3.5-6 px
+    apart, noise 6 grey levels) read up to ~0.26 while within 1 px of the truth."""
+    from scipy.spatial.transform import Rotation
+
+    from calib_ros.synth.render import RenderOptions, render_view, visible_corners
+    from calib_ros.synth.rig import default_left_camera
+
+    board, cam = chessboard(9, 6, 0.03), default_left_camera()
+    accurate = refused = 0
+    for seed in range(24):
+        rng = np.random.default_rng(seed)
+        R = Rotation.from_euler("xyz", (rng.uniform(-50, 50), rng.uniform(-50, 50),
+                                        rng.uniform(-30, 30)), degrees=True).as_matrix()
+        t = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2),
+                      rng.uniform(2.3, 3.3)]) - R @ np.array([0.12, 0.075, 0.0])
+        vis = visible_corners(cam, board, R, t)
+        if len(vis.ids) != 54:
+            continue
+        img = render_view(cam, board, R, t, options=RenderOptions(blur_sigma_px=1.2,
+                                                                  noise_sigma=6.0), rng=rng)
+        unchecked = detect(img, board, options=DetectorOptions(max_cross_ratio_error=0))
+        if unchecked is None:
+            continue
+        uv = vis.uv[np.argsort(vis.ids)]
+        if np.abs(unchecked.image_points - uv).max() > 1.0:
+            continue
+        accurate += 1
+        refused += detect(img, board) is None
+    assert accurate >= 10
+    assert refused == 0

@@ -101,6 +101,11 @@ MIN_COARSE_SPACING_PX = 10.0
 #: findChessboardCornersSB found all in 18.1 ms; on larger boards it found all in 2.2 ms.
 SB_FIRST_MAX_SPACING_PX = 12.0
 
+#: Corner spacing, px, down to which ``DetectorOptions.max_cross_ratio_error`` applies as
+#: is; closer corners scale it by this / spacing (noisy renders of far boards, 3.5-6 px
+#: spacing, read up to 0.26 while within 1 px of the truth).
+CROSS_RATIO_SPACING_PX = 12.0
+
 #: Explicit termination criteria for every OpenCV refinement (never the library default).
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 
@@ -126,7 +131,8 @@ class DetectorOptions:
             refined chessboard; a grid beyond it is mis-assembled (OpenCV's classic
             detector sometimes takes border corners of the board for inner ones): the
             sector-based detector is tried instead, and the board is reported not found
-            rather than with wrong corners. 0 turns the check off.
+            rather than with wrong corners. Scaled up for boards whose corners are closer
+            than :data:`CROSS_RATIO_SPACING_PX`. 0 turns the check off.
         min_charuco_corners: fewest ChArUco corners per face for a detection (>= 4).
         charuco_min_markers: adjacent markers needed to interpolate a ChArUco corner
             (OpenCV ``CharucoParameters.minMarkers``, 1 or 2).
@@ -422,8 +428,13 @@ def _refined_grid(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         grid = _refine_grid(gray, grid, options)
     if options.max_cross_ratio_error > 0:
         err = grid_cross_ratio_error(grid)
-        if err > options.max_cross_ratio_error:
-            _log.debug("%s chessboard grid refused: cross-ratio error %.3f", method, err)
+        # Corner noise moves a cross ratio in proportion to noise / spacing: on boards whose
+        # corners are closer than CROSS_RATIO_SPACING_PX the limit grows accordingly.
+        closest = float(np.nanmin(_grid_spacing(grid)))
+        limit = options.max_cross_ratio_error * max(1.0, CROSS_RATIO_SPACING_PX / closest)
+        if err > limit:
+            _log.debug("%s chessboard grid refused: cross-ratio error %.3f > %.3f", method,
+                       err, limit)
             return None
     return _canonical_grid(gray, grid).reshape(-1, 2), method
 
@@ -634,6 +645,7 @@ def sharpness(gray: np.ndarray, points: FloatArray) -> float:
 
 __all__ = [
     "ADAPTIVE_K",
+    "CROSS_RATIO_SPACING_PX",
     "MAX_HALF_WINDOW",
     "METHODS",
     "MIN_COARSE_SPACING_PX",

@@ -389,7 +389,8 @@ def motion_thumbnail(image: np.ndarray, *,
 
 
 def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int, *,
-                       edge_quantile: float = 0.9) -> float:
+                       edge_quantile: float = 0.9,
+                       region: tuple[float, float, float, float] | None = None) -> float:
     """How far the strongest edges moved between two frames, full-resolution px.
 
     Written here because OpenCV has no global "how much moved" measure this cheap (a few
@@ -410,10 +411,16 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
     they are (a 23 px shift of a 640 px image reads 4.5 px), which errs on the side of
     running the detector; the selector's corner-based test then decides.
 
+    A global change of brightness (auto exposure) is taken out first: ``previous`` is
+    scaled to the mean of ``thumb``. Anything else that moves in view (people, a robot
+    arm) counts as motion; ``region`` limits the measure to where the board is expected.
+
     Args:
         thumb, previous: two :func:`motion_thumbnail` results of equal shape.
         image_width: width of the full-resolution images, px.
         edge_quantile: share of the thumbnail's pixels below the edge threshold.
+        region: (x0, y0, x1, y1) in full-resolution px (e.g. the last detection's corners,
+            grown): only edges there count. None: the whole image.
 
     Returns:
         The estimate (px per frame pair); 0 when the thumbnail has no edges.
@@ -422,6 +429,16 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
     b = np.asarray(previous, np.float32)
     if a.shape != b.shape:
         raise InputError(f"thumbnails of shapes {a.shape} and {b.shape} cannot be compared")
+    block = image_width / a.shape[1]
+    if region is not None:
+        x0, y0 = max(int(np.floor(region[0] / block)), 0), max(int(np.floor(region[1] / block)), 0)
+        x1 = min(int(np.ceil(region[2] / block)), a.shape[1])
+        y1 = min(int(np.ceil(region[3] / block)), a.shape[0])
+        if x1 - x0 >= 8 and y1 - y0 >= 8:  # else (off the image, tiny): the whole image
+            a, b = a[y0:y1, x0:x1], b[y0:y1, x0:x1]
+    mean_b = float(b.mean())
+    if mean_b > 1.0:
+        b = b * (float(a.mean()) / mean_b)
     gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
     grad = cv2.magnitude(gx, gy)
@@ -432,7 +449,7 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
     if total <= 0.0:
         return 0.0
     diff = cv2.absdiff(a, b)
-    return float(diff[edges].sum()) / total * (image_width / a.shape[1])
+    return float(diff[edges].sum()) / total * block
 
 
 __all__ = [
