@@ -157,8 +157,8 @@ def _build_views(detections: Sequence[Detection], target: Target,
         obj.append(o)
         # The normalized DLT alone (METHODS.md 2 without its refinement): these homographies
         # only seed Zhang's closed form, which the bundle adjustment then refines by
-        # maximum likelihood. On the bench bag's 22 stereo views the refined ones moved the
-        # initial fx by 1 px and saved no bundle iteration, at 13 LM steps per view.
+        # maximum likelihood: refining each H first (an LM run per view) moves the seed a
+        # little and the bundle's optimum not at all.
         hs.append(fit_homography(o[:, :2], d.image_points, refine=False).H)
     method = "given"
     if K is None:
