@@ -85,9 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def entry() -> None:
     """The ``calib-ros`` console script: :func:`main`, then exit without the teardown.
 
-    Finalizing the interpreter (freeing the state of scipy, OpenCV and numpy) takes about
-    50 ms after the work is done (wall time of ``bench/bench_offline.py``'s calibrate run
-    with and without it): 5 % of calibrating a 20 s bag. By then every file has
+    Finalizing the interpreter (freeing the state of scipy, OpenCV and numpy) takes tens
+    of ms after the work is done, a few % of calibrating a 20 s bag. By then every file has
     been written and closed, so the streams are flushed and the process ends at once
     (``os._exit``, as mypy does). In-process callers (tests, scripts) use :func:`main`.
     """

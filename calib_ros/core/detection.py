@@ -102,8 +102,9 @@ MIN_COARSE_SPACING_PX = 10.0
 SB_FIRST_MAX_SPACING_PX = 12.0
 
 #: Corner spacing, px, down to which ``DetectorOptions.max_cross_ratio_error`` applies as
-#: is; closer corners scale it by this / spacing (noisy renders of far boards, 3.5-6 px
-#: spacing, read up to 0.26 while within 1 px of the truth).
+#: is; closer corners scale it by this / spacing (noisy renders of far boards, corners 3.5-6
+#: px apart, exceed 0.1 while within 1 px of the truth:
+#: ``test_small_noisy_boards_pass_the_scaled_cross_ratio_limit``).
 CROSS_RATIO_SPACING_PX = 12.0
 
 #: Explicit termination criteria for every OpenCV refinement (never the library default).

@@ -408,8 +408,8 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
     ``max_motion_px`` the gate skipped 68 % of the frames and 1 of the 168 the selector keeps.
     Sensor noise adds about ``noise / edge slope`` (0.05 px at 2 grey levels). The
     linearization holds up to about one thumbnail block: larger shifts read less than
-    they are (a 23 px shift of a 640 px image reads 4.5 px), which errs on the side of
-    running the detector; the selector's corner-based test then decides.
+    they are, which errs on the side of running the detector; the selector's
+    corner-based test then decides.
 
     A global change of brightness (auto exposure) is taken out first: ``previous`` is
     scaled to the mean of ``thumb``. Anything else that moves in view (people, a robot

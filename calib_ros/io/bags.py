@@ -606,7 +606,7 @@ def _check_topics(info: BagInfo, topics: Collection[str], *, images: bool) -> No
 class BagWindows:
     """One open bag read in many log-time windows (a worker's segments, with jumps).
 
-    Opening a bag (metadata, chunk index, message definitions) costs 5-10 ms; a worker that
+    Opening a bag (metadata, chunk index, message definitions) costs a few ms; a worker that
     reads several windows, or skips ahead within one (``messages`` again from a later
     start), pays it once. Use as a context manager, or call :meth:`close`. ``info`` is the
     bag's summary (as :func:`open_bag` returns it); ``chunk_starts_ns`` the log time of the
