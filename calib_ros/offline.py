@@ -123,7 +123,9 @@ class CollectedViews:
 
     Attributes:
         pairs: the selected (left, right) detections (right None for mono), stamp order.
-        stats: counts: frames, pairs, skipped_similar, and per drop reason.
+        stats: counts: frames (read), pairs (formed from them), detected, boards_found,
+            skipped_interval / _moving / _similar (detector not run), and per drop
+            reason of the selector.
         image_size_left, image_size_right: image sizes (right None for mono).
         duration_s: recorded duration of the bag.
         slop_ns: the pairing tolerance used.

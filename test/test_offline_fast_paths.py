@@ -1003,10 +1003,11 @@ def test_robust_passes_are_skipped_on_clean_data(monkeypatch: pytest.MonkeyPatch
         assert a.sigma == pytest.approx(b.sigma, rel=1e-6)
     assert abs(robust.baseline_m - plain.baseline_m) < 1e-4 * robust.sigma_baseline_m
     np.testing.assert_allclose(robust.R, plain.R, atol=1e-7)
-    # Mono: the least-squares fit, then one refit for the covariance; no soft-L1 pass.
+    # Mono: one least-squares fit (with its covariance), no soft-L1 pass, no refit.
     losses.clear()
     mono = calibrate_mono([p[0] for p in pairs], BOARD, options=NO_GATE)
-    assert losses == ["linear", "linear"]
+    assert losses == ["linear"]
+    assert np.isfinite(mono.sigma["fx"]) and mono.sigma["fx"] > 0
     mono_plain = calibrate_mono([p[0] for p in pairs], BOARD, options=PLAIN)
     assert mono.outliers == 0
     assert mono.rms_px == pytest.approx(mono_plain.rms_px, rel=1e-12)

@@ -209,7 +209,8 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
                 "board 20-45 deg left/right and up/down")
     cam0 = CameraModel(_image_size(detections), K0, np.zeros(n_dist), options.model)
     mask = options.mask
-    fit = refine([cam0], views, mask=mask, covariance=not options.robust and final)
+    # The covariance now, for when this fit stands (no outliers): cheaper than solving again.
+    fit = refine([cam0], views, mask=mask, covariance=final)
     lengths = [len(v.image_points) for v in views]
     inliers = [np.ones(n, bool) for n in lengths]
     n_out = 0
@@ -228,8 +229,6 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
             fit = refine(fit.cameras, views, mask=mask)
     elif options.robust:  # no residual beyond the outlier threshold: the LS fit stands
         views = _with_poses(views, fit.rvecs, fit.tvecs)
-        if final:
-            fit = refine(fit.cameras, views, mask=mask)  # (for the covariance)
     return _MonoFit(fit, tuple(views), tuple(inliers), init, n_out)
 
 

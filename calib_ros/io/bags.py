@@ -32,6 +32,7 @@ import struct
 import zlib
 from collections.abc import Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -82,14 +83,10 @@ def _image_typestore() -> Typestore:
 
 
 _IMAGE_STORE = _image_typestore()
-_FULL_STORE: list[Typestore] = []
-
-
+@cache
 def jazzy_typestore() -> Typestore:
     """Every ROS 2 Jazzy message type (built on the first call, ~40 ms)."""
-    if not _FULL_STORE:
-        _FULL_STORE.append(get_typestore(Stores.ROS2_JAZZY))
-    return _FULL_STORE[0]
+    return get_typestore(Stores.ROS2_JAZZY)
 
 
 #: Largest uncompressed MCAP chunk accepted, bytes. A chunk holds at least one message;
