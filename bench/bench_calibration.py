@@ -8,7 +8,7 @@ For each seed a stereo chessboard bag is rendered with ``calib-ros synth calibra
 its arguments) or the bags given by ``--bag`` are used (e.g. ``bags/stereo_chessboard``).
 All frames are decoded once into memory (not timed), then, single process:
 
-- ours: ``calib_ros.core.detection.detect`` (default options) on every image, then
+- ours: ``calib_ros.calibration.detection.detect`` (default options) on every image, then
   ``calibrate_stereo`` (plumb_bob, k3 fixed, zero skew, robust; quality gate off).
 - OpenCV, four detection recipes, each followed by OpenCV's solver
   (``calibrateCamera`` per camera, then ``stereoCalibrate`` with
@@ -56,8 +56,8 @@ from numpy.typing import NDArray
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_stereo  # noqa: E402
-from calib_ros.core.detection import DetectorOptions, detect  # noqa: E402
+from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_stereo  # noqa: E402
+from calib_ros.calibration.detection import DetectorOptions, detect  # noqa: E402
 from calib_ros.core.observations import Detection  # noqa: E402
 from calib_ros.core.rotation import rotation_angle  # noqa: E402
 from calib_ros.core.targets import ChessboardPattern, Target  # noqa: E402

@@ -3,8 +3,8 @@
 Run: ``.venv/bin/python bench/bench_fast_paths.py [--duration 20] [--rate 30] [--seed 0]``
 
 Uses (or renders, as ``bench_offline.py`` does) the 20 s, 30 Hz, 640 x 480 stereo bag and
-prints, for every constant the docstrings of ``calib_ros/core/selection.py`` and
-``calib_ros/core/detection.py`` justify with it:
+prints, for every constant the docstrings of ``calib_ros/calibration/selection.py`` and
+``calib_ros/calibration/detection.py`` justify with it:
 
 1. The pre-detection motion gate (``apparent_motion_px``) against the corner motion the
    view selector measures (detection + Lucas-Kanade into the preceding frame), over every
@@ -39,15 +39,15 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_offline import bag_path  # noqa: E402
 
-from calib_ros.core import detection as det  # noqa: E402
-from calib_ros.core.selection import (  # noqa: E402
+from calib_ros.calibration import detection as det  # noqa: E402
+from calib_ros.calibration.selection import (  # noqa: E402
     apparent_motion_px,
     corner_motion_px,
     motion_thumbnail,
 )
+from calib_ros.calibration.views import _track_back  # noqa: E402
 from calib_ros.io.bags import decode_image, iter_raw  # noqa: E402
 from calib_ros.io.truth import read_truth  # noqa: E402
-from calib_ros.offline import _track_back  # noqa: E402
 
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
 

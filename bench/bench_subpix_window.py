@@ -18,7 +18,7 @@ misses start from the sb detector's corners rounded to whole pixels; corners who
 is more than a third of a square off (detector failures) are left out and counted.
 
 Result (3 seeds, chosen rule k = 0.4, cap 11; the full table is in
-``calib_ros/core/detection.py``): RMS over all three conditions ROS d/2 0.154 px,
+``calib_ros/calibration/detection.py``): RMS over all three conditions ROS d/2 0.154 px,
 adaptive 0.062 px, best fixed (3 px) 0.173 px; about 100 s on one core.
 """
 
@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from calib_ros.core import detection as det
+from calib_ros.calibration import detection as det
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.targets import CharucoPattern, ChessboardPattern
 

@@ -1,4 +1,4 @@
-"""Per-stereo-frame cost of the tracking pipeline (calib_ros.tracking.Tracker) and its accuracy.
+"""Per-stereo-frame cost of the tracking pipeline (tracking.tracker.Tracker) and its accuracy.
 
 Renders 4 bodies of 4 markers (ArUco centres, then dots) moving on pendulums and helices,
 at 640x480 and 1280x720, runs the tracker (causal kinematics, as live) and prints per
@@ -19,7 +19,7 @@ import numpy as np
 from calib_ros.core.camera import CameraModel
 from calib_ros.synth.rig import StereoRig, default_rig, stereo_extrinsics
 from calib_ros.synth.tracking import tracking_scene
-from calib_ros.tracking import Tracker, TrackerOptions
+from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 STAGES = ("detection", "matching", "triangulation", "fitting", "kinematics")
 

@@ -9,10 +9,10 @@ from collections.abc import Callable
 import numpy as np
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.kinematics import KinematicsEstimator
-from calib_ros.core.rigid import fit_rigid, fit_rigid_robust
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.triangulate import stereo_triangulator, triangulate_stereo
+from calib_ros.tracking.kinematics import KinematicsEstimator
+from calib_ros.tracking.rigid import fit_rigid, fit_rigid_robust
 
 
 def best_ms(fn: Callable[[], object], n: int = 200, repeats: int = 7) -> float:

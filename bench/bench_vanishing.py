@@ -5,9 +5,9 @@ Run: ``.venv/bin/python bench/bench_vanishing.py [--seed 0] [--noise 0.5] [--tau
 A synthetic 9 x 7 chessboard seen by an 800 px camera (640 x 480) with a tilt that puts
 the row and column vanishing points a few thousand pixels away; its corners get
 Gaussian pixel noise. A total-least-squares line is fitted to every row and every
-column (:func:`calib_ros.core.vanishing.fit_line`). On those same lines, each family's
+column (:func:`calib_ros.calibration.vanishing.fit_line`). On those same lines, each family's
 vanishing point p (pixels) minimizes F(p) = sum_i d_i(p)^2, d_i the distance of p to
-line i (:func:`calib_ros.core.vanishing.line_distances_px`), with three solvers started
+line i (:func:`calib_ros.calibration.vanishing.line_distances_px`), with three solvers started
 from the image centre:
 
 (a) Levenberg-Marquardt with a *fixed* damping mu = tau * max(diag(J^T J)) and a
@@ -37,8 +37,8 @@ from scipy.optimize import least_squares, minimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from calib_ros.calibration.vanishing import fit_line, grid_families, line_distances_px
 from calib_ros.core.rotation import rotvec_to_matrix
-from calib_ros.core.vanishing import fit_line, grid_families, line_distances_px
 
 FloatArray = NDArray[np.float64]
 

@@ -1,4 +1,4 @@
-# Rigid bodies for `calib-ros track` and the tracker node (calib_ros/core/bodies.py).
+# Rigid bodies for `calib-ros track` and the tracker node (calib_ros/tracking/bodies.py).
 # Lengths in metres, angles in radians. Each body: name (topics /tracker/<name>/...), kind
 # (aruco: ArUco/AprilTag fiducials of a cv2.aruco dictionary; dots: bright or dark dots told
 # apart by their inter-marker distances, which must all differ), markers in the body's frame,

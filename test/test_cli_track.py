@@ -33,7 +33,7 @@ def test_synth_writes_bag_truth_calibration_and_bodies(scene_dir: Path) -> None:
     names = {p.name for p in scene_dir.iterdir()}
     assert {"metadata.yaml", "scene.mcap", "truth.yaml", "left.yaml", "right.yaml",
             "stereo.yaml", "bodies.yaml"} <= names
-    from calib_ros.tracking import load_bodies, load_stereo_calibration
+    from calib_ros.tracking.tracker import load_bodies, load_stereo_calibration
 
     left, _, _, T = load_stereo_calibration(scene_dir)
     assert left.image_size == (640, 480)

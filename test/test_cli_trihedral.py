@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
+from calib_ros.calibration import calibrate as calibrate_module
 from calib_ros.cli.main import main
-from calib_ros.core import calibrate as calibrate_module
 from calib_ros.core.errors import DegenerateGeometryError
 from calib_ros.core.targets import trihedral
 from calib_ros.synth.render import RenderOptions, render_view
@@ -124,7 +124,7 @@ def test_trihedral_paths_respect_the_parameter_mask(scene, capsys) -> None:
 
 
 def test_trihedral_calibration_writes_the_world_frame_the_tracker_reads(scene, capsys) -> None:
-    from calib_ros.tracking import load_world_frame
+    from calib_ros.tracking.tracker import load_world_frame
 
     out, _, r_cam = scene
     code = main(["calibrate", "--left-images", str(out / "l.png"), "--right-images",

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib_ros.core.bodies import (
+from calib_ros.core.errors import InputError
+from calib_ros.core.rotation import rotvec_to_matrix
+from calib_ros.tracking.bodies import (
     FiducialMarker,
     bodies_from_mapping,
     bodies_to_mapping,
@@ -13,9 +15,7 @@ from calib_ros.core.bodies import (
     make_dot_body,
     make_fiducial_body,
 )
-from calib_ros.core.errors import InputError
-from calib_ros.core.rotation import rotvec_to_matrix
-from calib_ros.tracking import load_bodies
+from calib_ros.tracking.tracker import load_bodies
 
 
 def _aruco(ids: list[int], *, dictionary: str = "DICT_4X4_50", points: str = "center") -> dict:

@@ -7,7 +7,7 @@ import pytest
 from _scenes import BOARD, LEFT, RIGHT, stereo_views
 from scipy.optimize._numdiff import approx_derivative
 
-from calib_ros.core import bundle as B
+from calib_ros.calibration import bundle as B
 from calib_ros.core.camera import CameraModel
 
 
@@ -36,7 +36,7 @@ def test_refine_converges_in_few_evaluations_to_the_truth_on_exact_data() -> Non
     start = CameraModel((640, 480), [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
     # Closed-form-like start: poses from the true camera are not known; use refine_mono from
     # a rough start and check it reaches the exact intrinsics.
-    from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_mono
+    from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_mono
 
     cal = calibrate_mono([a for a, _ in pairs], BOARD, options=CalibrationOptions(
         robust=False, gate=QualityGate(enabled=False)))

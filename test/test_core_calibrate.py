@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from _scenes import BOARD, LEFT, R_RIG, RIGHT, T_RIG, stereo_views
 
-from calib_ros.core.calibrate import (
+from calib_ros.calibration.calibrate import (
     CalibrationOptions,
     QualityGate,
     calibrate_mono,
@@ -150,7 +150,7 @@ def test_quality_gate_refuses_views_in_one_image_corner() -> None:
 
 
 def test_quality_gate_accepts_a_good_sequence() -> None:
-    from calib_ros.core.calibrate import gate_measures
+    from calib_ros.calibration.calibrate import gate_measures
 
     pairs = stereo_views(seed=8, n=30)
     st = calibrate_stereo(pairs, BOARD)  # the default gate is on: this must not raise

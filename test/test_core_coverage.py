@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from calib_ros.calibration.coverage import Coverage, coverage, outer_corners, view_measures
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.coverage import Coverage, coverage, outer_corners, view_measures
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import charuco, chessboard

@@ -8,7 +8,7 @@ import pytest
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from calib_ros.core import detection as det
+from calib_ros.calibration import detection as det
 from calib_ros.core.errors import InputError
 from calib_ros.core.targets import CharucoPattern, Face, Target, charuco, chessboard
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from test_core_trihedral import SIZE, scene
 
-from calib_ros.core.dlt import calibrate_dlt, decompose_projection, dlt_projection
+from calib_ros.calibration.dlt import calibrate_dlt, decompose_projection, dlt_projection
+from calib_ros.calibration.trihedral import calibrate_trihedral
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
-from calib_ros.core.trihedral import calibrate_trihedral
 
 K = np.array([[900.0, 1.5, 310.0], [0.0, 880.0, 250.0], [0.0, 0.0, 1.0]])
 

@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
-from calib_ros.core.kinematics import (
+from calib_ros.core.rotation import rotvec_to_matrix
+from calib_ros.tracking.kinematics import (
     KinematicsEstimator,
     _angular_rates,
     _fit_window,
@@ -16,7 +17,6 @@ from calib_ros.core.kinematics import (
     left_jacobian,
     left_jacobian_rate,
 )
-from calib_ros.core.rotation import rotvec_to_matrix
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib_ros.core.markers import EpipolarMatcher, detect_dots, detect_fiducials, label_dots
 from calib_ros.synth.render import RenderOptions
 from calib_ros.synth.tracking import tracking_scene
+from calib_ros.tracking.markers import EpipolarMatcher, detect_dots, detect_fiducials, label_dots
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_clean_render_corner_refinement_is_subpixel() -> None:
     scene = tracking_scene(markers="aruco", n_frames=1, n_bodies=1, options=RenderOptions())
     left, _ = scene.render_frame(0)
     det = detect_fiducials(left, "DICT_4X4_50")
-    from calib_ros.core.bodies import marker_corners
+    from calib_ros.tracking.bodies import marker_corners
 
     s = scene.state(0, 0)
     body = scene.bodies[0]

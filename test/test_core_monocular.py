@@ -10,12 +10,12 @@ import pytest
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
-from calib_ros.core.monocular import points_on_plane, pose_from_points
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.io.bags import read_stereo
 from calib_ros.io.yaml_util import load_yaml_file
 from calib_ros.synth.tracking import tracking_truth_from_mapping
-from calib_ros.tracking import (
+from calib_ros.tracking.monocular import points_on_plane, pose_from_points
+from calib_ros.tracking.tracker import (
     MonocularTracker,
     TrackerOptions,
     load_bodies,
@@ -87,7 +87,7 @@ def test_monocular_tracker_follows_the_sample_bag_within_its_covariance() -> Non
 
 
 def test_monocular_tracker_refuses_dot_bodies() -> None:
-    from calib_ros.core.bodies import make_dot_body
+    from calib_ros.tracking.bodies import make_dot_body
 
     body = make_dot_body("d", np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.07, 0],
                                         [0.02, 0.03, 0.04]]))

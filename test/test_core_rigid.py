@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
-from calib_ros.core.rigid import _jacobian, _skew_rows, fit_rigid, fit_rigid_robust
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from calib_ros.tracking.rigid import _jacobian, _skew_rows, fit_rigid, fit_rigid_robust
 
 BODY = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.01], [0.0, 0.09, -0.02], [0.05, 0.04, 0.08],
                  [-0.07, 0.03, 0.02], [0.03, -0.08, 0.05], [0.1, 0.1, 0.0], [-0.05, -0.05, -0.05]])

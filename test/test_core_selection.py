@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from calib_ros.calibration.coverage import coverage
+from calib_ros.calibration.selection import DropReason, ViewSelector, similar_to_previous, thumbnail
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.coverage import coverage
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
-from calib_ros.core.selection import DropReason, ViewSelector, similar_to_previous, thumbnail
 from calib_ros.core.targets import chessboard
 
 CAM = CameraModel((640, 480), np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]))

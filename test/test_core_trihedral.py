@@ -5,10 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib_ros.core.camera import CameraModel
-from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
-from calib_ros.core.rotation import rotation_angle
-from calib_ros.core.trihedral import (
+from calib_ros.calibration.trihedral import (
     PLANES,
     calibrate_trihedral,
     fit_plane_homographies,
@@ -16,6 +13,9 @@ from calib_ros.core.trihedral import (
     pose_from_plane,
     refine_single_image,
 )
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
+from calib_ros.core.rotation import rotation_angle
 
 K_TRUE = np.array([[820.0, 0.0, 318.0], [0.0, 805.0, 243.0], [0.0, 0.0, 1.0]])
 SIZE = (640, 480)

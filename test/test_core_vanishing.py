@@ -9,9 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError
-from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
-from calib_ros.core.vanishing import (
+from calib_ros.calibration.vanishing import (
     board_vanishing_points,
     fit_line,
     focal_from_orthogonal_pair,
@@ -23,6 +21,8 @@ from calib_ros.core.vanishing import (
     stereo_from_poses,
     vanishing_point,
 )
+from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError
+from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
 
 K = np.array([[800.0, 0.0, 330.0], [0.0, 800.0, 235.0], [0.0, 0.0, 1.0]])
 SIZE = (640, 480)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib_ros.core.errors import DegenerateGeometryError, NotEnoughViewsError
-from calib_ros.core.homography import dlt_homography, fit_homography
-from calib_ros.core.rotation import rotvec_to_matrix
-from calib_ros.core.zhang import (
+from calib_ros.calibration.homography import dlt_homography, fit_homography
+from calib_ros.calibration.zhang import (
     extrinsics_from_homography,
     intrinsics_from_b,
     intrinsics_from_homographies,
 )
+from calib_ros.core.errors import DegenerateGeometryError, NotEnoughViewsError
+from calib_ros.core.rotation import rotvec_to_matrix
 
 K_TRUE = np.array([[620.0, 1.5, 330.0], [0.0, 610.0, 235.0], [0.0, 0.0, 1.0]])
 

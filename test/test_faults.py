@@ -199,9 +199,9 @@ def test_calibrate_and_save_called_concurrently(tmp_path_factory: pytest.TempPat
 _SAVER = """
 import sys
 from pathlib import Path
-from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
+from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
 from calib_ros.io.session import load_session
-from calib_ros.ros.output import save_outputs
+from calib_ros.io.outputs import save_outputs
 session = load_session(sys.argv[1])
 views = [(a, b) for a, b in session.pairs]
 cal = calibrate_stereo(views, session.target,

@@ -20,6 +20,7 @@ import numpy as np
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from calib_ros.calibration.homography import fit_homography
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import (
     CalibrationFileError,
@@ -28,7 +29,6 @@ from calib_ros.core.errors import (
     InputError,
     SessionError,
 )
-from calib_ros.core.homography import fit_homography
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import CameraInfoData
 from calib_ros.core.rotation import (

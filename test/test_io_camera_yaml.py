@@ -9,7 +9,7 @@ import pytest
 import yaml
 from _scenes import BOARD, stereo_views
 
-from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
+from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
 from calib_ros.core.errors import CalibrationFileError, InputError
 from calib_ros.core.results import CameraInfoData
 from calib_ros.io.camera_yaml import (

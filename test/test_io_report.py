@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib_ros.core.calibrate import (
+from calib_ros.calibration.calibrate import (
     CalibrationOptions,
     QualityGate,
     calibrate_mono,

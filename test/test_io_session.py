@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
+from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import SessionError
 from calib_ros.core.observations import Detection

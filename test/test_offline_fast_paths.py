@@ -26,16 +26,16 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
-import calib_ros.core.calibrate as calibrate_module
-import calib_ros.offline as offline
-from calib_ros.core import detection as det
-from calib_ros.core.calibrate import (
+import calib_ros.calibration.calibrate as calibrate_module
+import calib_ros.calibration.views as offline
+from calib_ros.calibration import detection as det
+from calib_ros.calibration.calibrate import (
     CalibrationOptions,
     QualityGate,
     calibrate_mono,
     calibrate_stereo,
 )
-from calib_ros.core.detection import (
+from calib_ros.calibration.detection import (
     MIN_COARSE_SPACING_PX,
     SB_FIRST_MAX_SPACING_PX,
     DetectionHint,
@@ -44,9 +44,10 @@ from calib_ros.core.detection import (
     detect,
     detect_next,
 )
+from calib_ros.calibration.selection import apparent_motion_px, motion_thumbnail
+from calib_ros.calibration.views import MOTION_GATE_MAX_GAP_NS, OfflineOptions, collect_views
 from calib_ros.core.errors import BagError, InputError
 from calib_ros.core.observations import Detection
-from calib_ros.core.selection import apparent_motion_px, motion_thumbnail
 from calib_ros.core.targets import chessboard
 from calib_ros.io.bags import (
     BagWindows,
@@ -58,7 +59,6 @@ from calib_ros.io.bags import (
     write_messages_bag,
 )
 from calib_ros.io.truth import read_truth
-from calib_ros.offline import MOTION_GATE_MAX_GAP_NS, OfflineOptions, collect_views
 from calib_ros.synth.render import RenderOptions, render_view, visible_corners
 from calib_ros.synth.rig import default_left_camera, default_rig
 from calib_ros.synth.scenes import CalibrationScene, frame_stamps
@@ -222,7 +222,7 @@ def test_spacing_of_a_regular_grid_is_its_pitch(pitch: float) -> None:
 
 
 class SearchLog:
-    """Records the OpenCV searches :mod:`calib_ros.core.detection` runs: (scale, methods)."""
+    """Records the OpenCV searches :mod:`calib_ros.calibration.detection` runs: (scale, methods)."""
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
         self.calls: list[tuple[float, tuple[str, ...], bool]] = []
@@ -1067,7 +1067,7 @@ def test_header_stamps_that_never_advance_fall_back_to_log_times(
     zero = write_messages_bag(tmp_path / "zero", msgs)
     target = read_truth(src).target()
     real = collect_views(src, target)
-    with caplog.at_level("WARNING", logger="calib_ros.offline"):
+    with caplog.at_level("WARNING", logger="calib_ros.calibration.views"):
         fixed = collect_views(zero, target)
     assert any("do not advance" in r.getMessage() for r in caplog.records)
     assert fixed.stats["pairs"] == real.stats["pairs"] == 36

@@ -59,10 +59,12 @@ def test_console_scripts_are_declared_and_importable() -> None:
 
 
 def test_core_never_imports_ros() -> None:
-    """The math is ROS-free: no rclpy or message package anywhere in calib_ros/core."""
+    """The math is ROS-free: no rclpy or message package in core, calibration or tracking."""
     forbidden = ("rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "builtin_interfaces",
                  "rosbags", "stereo_msgs", "diagnostic_msgs")
-    for path in sorted((ROOT / "calib_ros" / "core").glob("*.py")):
+    paths = [p for sub in ("core", "calibration", "tracking")
+             for p in sorted((ROOT / "calib_ros" / sub).glob("*.py"))]
+    for path in paths:
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             names = []

@@ -157,13 +157,22 @@ def test_status_topic_reports_views_coverage_and_verdict(replay: Replay) -> None
     got: list[DiagnosticArray] = []
     listener = s.node(f"diag_{len(s.nodes)}")
     listener.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
-    assert s.spin_until(lambda: bool(got), timeout_s=5)
+
+    def values_of(msg: DiagnosticArray) -> dict[str, str]:
+        return {kv.key: kv.value for kv in msg.status[0].values}
+
+    def settled() -> bool:  # the last pair may still be in the worker: wait until it is counted
+        if not got:
+            return False
+        v = values_of(got[-1])
+        return int(v["pairs"]) == int(v["processed"]) + int(v["dropped_frames"])
+
+    assert s.spin_until(settled, timeout_s=10), values_of(got[-1]) if got else "no status"
     status = got[-1].status[0]
-    values = {kv.key: kv.value for kv in status.values}
+    values = values_of(got[-1])
     assert status.name == "/stereo/calibrator"
     assert int(values["views"]) >= 12
     assert values["calibrated"] == "True" and values["gate"] == "passed"
     for axis in ("x", "y", "size", "skew"):
         assert 0.0 < float(values[f"coverage_{axis}"]) <= 1.0
-    assert int(values["pairs"]) == int(values["processed"]) + int(values["dropped_frames"])
     assert values["unmatched_left"] == "0" and float(values["baseline_m"]) > 0

@@ -36,7 +36,6 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from calib_ros.core.errors import InputError
-from calib_ros.core.kinematics import estimate_trajectory
 from calib_ros.core.rotation import quaternion_to_matrix, rotation_angle
 from calib_ros.io.bags import iter_raw
 from calib_ros.io.camera_yaml import read_camera_yaml
@@ -53,7 +52,8 @@ from calib_ros.ros.scripting import RosSession, ros_session
 from calib_ros.ros.tracker_node import TrackerNode
 from calib_ros.ros.tracker_status import diagnostic_status
 from calib_ros.synth.tracking import TrackingTruth, tracking_truth_from_mapping
-from calib_ros.tracking import load_bodies, load_stereo_calibration
+from calib_ros.tracking.kinematics import estimate_trajectory
+from calib_ros.tracking.tracker import load_bodies, load_stereo_calibration
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -1,4 +1,4 @@
-"""The tracking pipeline (calib_ros.tracking.Tracker) against analytic truth, and bad input.
+"""The tracking pipeline (calib_ros.tracking.tracker.Tracker) against analytic truth, and bad input.
 
 Error bounds come from the pixel noise: the position error of each tracked pose, divided by
 the standard deviation its published covariance predicts, must have an RMS below 1.5 per
@@ -13,9 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib_ros.core.bodies import make_fiducial_body
 from calib_ros.core.errors import InputError
-from calib_ros.core.kinematics import estimate_trajectory
 from calib_ros.core.rotation import rotation_angle
 from calib_ros.io.bags import read_stereo
 from calib_ros.io.yaml_util import load_yaml_file
@@ -25,7 +23,9 @@ from calib_ros.synth.tracking import (
     tracking_scene,
     tracking_truth_from_mapping,
 )
-from calib_ros.tracking import (
+from calib_ros.tracking.bodies import make_fiducial_body
+from calib_ros.tracking.kinematics import estimate_trajectory
+from calib_ros.tracking.tracker import (
     FrameResult,
     Tracker,
     TrackerOptions,
@@ -171,7 +171,7 @@ def test_per_frame_fast_paths_publish_what_the_plain_calls_give(dots_scene) -> N
     """The tracker's kept triangulator and its skipped identity world transform change no
     bit: an identity WorldFrame gives the same points and poses as none; each published
     pose is fit_rigid_robust on the frame's own points, bit for bit."""
-    from calib_ros.core.rigid import fit_rigid_robust
+    from calib_ros.tracking.rigid import fit_rigid_robust
 
     scene, frames = dots_scene
     plain = _tracker(scene)
@@ -225,7 +225,7 @@ def test_markers_seen_in_one_camera_only_are_reported_lost(aruco_frames) -> None
 
 def test_body_with_one_visible_marker_is_lost_with_reason(aruco_frames) -> None:
     scene, frames = aruco_frames
-    from calib_ros.core.bodies import FiducialMarker
+    from calib_ros.tracking.bodies import FiducialMarker
 
     # Ids 40 and 41 are not in the scene: only marker 0 of this body is visible.
     body = make_fiducial_body("sparse", [FiducialMarker(0, np.zeros(3)),
@@ -241,7 +241,7 @@ def test_body_with_one_visible_marker_is_lost_with_reason(aruco_frames) -> None:
 
 def test_wrong_body_model_is_lost_not_a_confident_wrong_pose(aruco_frames) -> None:
     scene, frames = aruco_frames
-    from calib_ros.core.bodies import FiducialMarker
+    from calib_ros.tracking.bodies import FiducialMarker
 
     good = scene.bodies[0]
     scaled = make_fiducial_body(  # the model 25 % too large: no rigid motion fits it
@@ -293,7 +293,7 @@ def test_image_size_not_matching_calibration_is_an_input_error(aruco_frames) -> 
 
 def test_ambiguous_dot_body_is_refused(dots_scene) -> None:
     scene, _ = dots_scene
-    from calib_ros.core.bodies import make_dot_body
+    from calib_ros.tracking.bodies import make_dot_body
 
     square = make_dot_body("square", np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0],
                                                [0, 0.1, 0.0]]))

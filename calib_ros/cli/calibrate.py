@@ -5,7 +5,7 @@ stdout carries only the result (``--json``: one JSON object); progress and
 human-readable summaries go to stderr. Exit codes: 0 success, 1 bad input, 2 the
 quality gate refused the calibration (the JSON then holds ``error`` and the measures).
 
-The solver (:mod:`calib_ros.core.calibrate`, scipy) and the report (matplotlib) are
+The solver (:mod:`calib_ros.calibration.calibrate`, scipy) and the report (matplotlib) are
 imported inside the functions that use them: ``--bag`` starts its detection workers first
 and imports them while the workers run (``collect_views(prepare=...)``).
 """
@@ -25,15 +25,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from calib_ros import __version__
-from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask
-from calib_ros.core.detection import DetectorOptions
-from calib_ros.core.errors import CalibError, InputError, QualityGateError
-from calib_ros.core.gate import QualityGate
-from calib_ros.core.results import MonoCalibration, StereoCalibration
-from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
-from calib_ros.core.targets import BOARD_TYPES, Target, make_target
-from calib_ros.io.camera_yaml import check_camera_name, write_calibration_dir, write_camera_yaml
-from calib_ros.offline import (
+from calib_ros.calibration.detection import DetectorOptions
+from calib_ros.calibration.gate import QualityGate
+from calib_ros.calibration.views import (
     DEFAULT_LEFT_TOPIC,
     DEFAULT_RIGHT_TOPIC,
     CollectedViews,
@@ -41,9 +35,15 @@ from calib_ros.offline import (
     collect_from_images,
     collect_views,
 )
+from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask
+from calib_ros.core.errors import CalibError, InputError, QualityGateError
+from calib_ros.core.results import MonoCalibration, StereoCalibration
+from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
+from calib_ros.core.targets import BOARD_TYPES, Target, make_target
+from calib_ros.io.camera_yaml import check_camera_name, write_calibration_dir, write_camera_yaml
 
 if TYPE_CHECKING:
-    from calib_ros.core.calibrate import CalibrationOptions
+    from calib_ros.calibration.calibrate import CalibrationOptions
 
 _log = logging.getLogger("calib_ros.cli")
 _GATE = QualityGate()
@@ -189,7 +189,7 @@ class _Progress:
 
 def _import_solver(report: bool) -> None:
     """Import the solver (scipy) and, when a report will be written, matplotlib."""
-    importlib.import_module("calib_ros.core.calibrate")
+    importlib.import_module("calib_ros.calibration.calibrate")
     if report:
         importlib.import_module("calib_ros.io.report")
 
@@ -231,7 +231,7 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
 
 
 def _options(args: argparse.Namespace) -> CalibrationOptions:
-    from calib_ros.core.calibrate import CalibrationOptions
+    from calib_ros.calibration.calibrate import CalibrationOptions
 
     fix = ("k3",) if args.fix is None else tuple(args.fix)
     if args.model == "rational_polynomial" and args.fix is None:
@@ -262,7 +262,7 @@ def _calibrate_trihedral(views: CollectedViews, target: Target, options: Calibra
                          stereo: bool) -> tuple[StereoCalibration | MonoCalibration,
                                                 CollectedViews]:
     """One image (pair) is enough: use the view with the most corners seen by both cameras."""
-    from calib_ros.core.calibrate import calibrate_mono_trihedral, calibrate_stereo_trihedral
+    from calib_ros.calibration.calibrate import calibrate_mono_trihedral, calibrate_stereo_trihedral
 
     def common(pair: tuple[Any, Any]) -> int:
         a, b = pair
@@ -280,8 +280,8 @@ def _calibrate_trihedral(views: CollectedViews, target: Target, options: Calibra
 
 def _report_vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) -> int:
     """--method vanishing: Caprile-Torre intrinsics of each camera (METHODS.md 5, 6)."""
-    from calib_ros.core.calibrate import chessboard_grids
-    from calib_ros.core.vanishing import intrinsics_from_vanishing
+    from calib_ros.calibration.calibrate import chessboard_grids
+    from calib_ros.calibration.vanishing import intrinsics_from_vanishing
 
     if target.name != "chessboard":
         raise InputError("--method vanishing needs a chessboard (rows, columns and diagonals "
@@ -425,7 +425,7 @@ def _run(args: argparse.Namespace) -> int:
     refused: QualityGateError | None = None
     if args.method == "vanishing":
         return _report_vanishing(args, views, target)
-    from calib_ros.core.calibrate import calibrate_mono, calibrate_stereo, gate_measures
+    from calib_ros.calibration.calibrate import calibrate_mono, calibrate_stereo, gate_measures
 
     t1 = time.perf_counter()
     try:

@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from calib_ros.core.dlt import calibrate_dlt
+from calib_ros.calibration.dlt import calibrate_dlt
+from calib_ros.calibration.trihedral import MERGE_METHODS, PointCalibration, calibrate_trihedral
 from calib_ros.core.errors import InputError
 from calib_ros.core.results import CameraInfoData
-from calib_ros.core.trihedral import MERGE_METHODS, PointCalibration, calibrate_trihedral
 from calib_ros.io.atomic import atomic_write_text
 from calib_ros.io.camera_yaml import camera_info_to_yaml, check_camera_name
 from calib_ros.io.points_csv import check_trihedral_labels, read_points_csv

@@ -1,6 +1,6 @@
 """``calib-ros track``: track rigid bodies through a stereo bag; ``calib-ros synth tracking``.
 
-``track`` runs :class:`calib_ros.tracking.Tracker` (the pipeline the tracker node uses)
+``track`` runs :class:`calib_ros.tracking.tracker.Tracker` (the pipeline the tracker node uses)
 over every stereo pair of a bag, then estimates the kinematics of each body over its
 whole pose history (``core.kinematics.estimate_trajectory``: ``centered`` by default,
 the best offline estimate; ``causal`` reproduces the live node), and writes:
@@ -36,11 +36,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from calib_ros.core.bodies import Body
 from calib_ros.core.errors import BagError, DegenerateGeometryError, InputError
-from calib_ros.core.kinematics import MODES, KinematicsTrajectory, estimate_trajectory
 from calib_ros.core.rotation import matrix_to_gibbs
-from calib_ros.tracking import (
+from calib_ros.tracking.bodies import Body
+from calib_ros.tracking.kinematics import MODES, KinematicsTrajectory, estimate_trajectory
+from calib_ros.tracking.tracker import (
     FrameResult,
     MonocularTracker,
     Tracker,
@@ -456,10 +456,10 @@ def run_synth(args: argparse.Namespace) -> int:
     """Render the tracking bag; prints a one-line summary on stdout."""
     import yaml
 
-    from calib_ros.core.bodies import bodies_to_mapping
     from calib_ros.io.bags import write_image_bag
     from calib_ros.synth.render import RenderOptions
     from calib_ros.synth.tracking import tracking_scene
+    from calib_ros.tracking.bodies import bodies_to_mapping
 
     if args.out.exists() and not args.force:
         raise InputError(f"{args.out} exists; pass --force to replace it")

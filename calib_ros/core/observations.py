@@ -23,7 +23,7 @@ class Detection:
         point_ids: (N,) ids of the target points (``Target.point_ids``), unique.
         image_size: (width, height) of the image, px.
         sharpness: a focus measure of the board region (larger = sharper; see
-            ``calib_ros.core.detection``); NaN when not measured.
+            ``calib_ros.calibration.detection``); NaN when not measured.
         stamp_ns: header stamp of the image (ns since epoch), 0 when unknown.
     """
 

@@ -8,7 +8,7 @@ Modules (imported on use, so ``import calib_ros.ros.qos`` stays light):
 - :mod:`~calib_ros.ros.scripting`: ``ros_session()``, nodes composed in one process.
 - :mod:`~calib_ros.ros.convert`: Image / CameraInfo / TransformStamped / Time conversions.
 - :mod:`~calib_ros.ros.qos`: the image (best-effort) and latched QoS profiles.
-- helpers of the node: ``calibrator_config``, ``calibrator_status``, ``collector``,
-  ``worker``, ``driver``, ``output``; of the tracker: ``tracker_config``,
+- helpers of the node: ``calibrator_config``, ``calibrator_status``,
+  ``worker``, ``driver``; of the tracker: ``tracker_config``,
   ``tracker_status``.
 """

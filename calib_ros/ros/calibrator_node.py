@@ -44,12 +44,14 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
-from calib_ros.core.calibrate import QualityGate
-from calib_ros.core.detection import DetectorOptions
+from calib_ros.calibration.calibrate import QualityGate
+from calib_ros.calibration.collector import StereoView, ViewCollector
+from calib_ros.calibration.detection import DetectorOptions
 from calib_ros.core.errors import CalibError, ImageFormatError, InputError, QualityGateError
 from calib_ros.core.results import CameraInfoData, StereoCalibration
 from calib_ros.core.targets import make_target
 from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
+from calib_ros.io.outputs import save_outputs
 from calib_ros.io.pairing import Pair, StereoSynchronizer
 from calib_ros.ros.calibrator_config import CalibratorConfig, declare_config
 from calib_ros.ros.calibrator_status import (
@@ -59,7 +61,6 @@ from calib_ros.ros.calibrator_status import (
     diagnostic_status,
     status_line,
 )
-from calib_ros.ros.collector import StereoView, ViewCollector
 from calib_ros.ros.convert import (
     camera_info_from_msg,
     camera_info_to_msg,
@@ -69,7 +70,6 @@ from calib_ros.ros.convert import (
 )
 from calib_ros.ros.driver import commit_camera_info
 from calib_ros.ros.node_base import WorkerStatusNode
-from calib_ros.ros.output import save_outputs
 from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.worker import FrameWorker
 

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.impl.rcutils_logger import RcutilsLogger
 
+from calib_ros.calibration.collector import Progress
 from calib_ros.core.results import StereoCalibration
-from calib_ros.ros.collector import Progress
 
 
 @dataclass(slots=True)

@@ -16,8 +16,8 @@ from pathlib import Path
 from rclpy.node import Node
 
 from calib_ros.core.errors import InputError
-from calib_ros.core.kinematics import MODES
 from calib_ros.ros.calibrator_config import declare_fields
+from calib_ros.tracking.kinematics import MODES
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

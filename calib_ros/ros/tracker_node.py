@@ -5,7 +5,7 @@ Run standalone::
     tracker_node --ros-args -r __ns:=/stereo --params-file config/tracker.yaml
 
 or compose it in Python (:mod:`calib_ros.ros.scripting`). A thin adapter over the ROS-free
-:class:`calib_ros.tracking.Tracker` (the pipeline ``calib-ros track`` runs offline), so live
+:class:`calib_ros.tracking.tracker.Tracker` (the pipeline ``calib-ros track`` runs offline), so live
 and offline results agree. Graph, relative to the node's namespace (``tracker`` =
 parameter ``topic_prefix``):
 
@@ -76,7 +76,6 @@ from rclpy.publisher import Publisher
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
-from calib_ros.core.bodies import Body
 from calib_ros.core.errors import CalibError, ImageFormatError, InputError
 from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
 from calib_ros.io.pairing import Pair, StereoSynchronizer
@@ -99,7 +98,8 @@ from calib_ros.ros.tracker_status import (
     status_line,
 )
 from calib_ros.ros.worker import FrameWorker
-from calib_ros.tracking import (
+from calib_ros.tracking.bodies import Body
+from calib_ros.tracking.tracker import (
     FrameResult,
     Tracker,
     TrackerOptions,

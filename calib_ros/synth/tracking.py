@@ -16,7 +16,7 @@ accelerations, angular velocities and angular accelerations are known exactly:
   alpha = a1 th1'' + Rot(a1, th1) a2 th2'' + th1' a1 x (Rot(a1, th1) a2) th2'.
 
 All quantities are in the world frame = the left camera's optical frame; angular
-velocity is omega with R_dot R^T = omega^ (as in :mod:`calib_ros.core.kinematics`).
+velocity is omega with R_dot R^T = omega^ (as in :mod:`calib_ros.tracking.kinematics`).
 A frame's image is rendered by :func:`calib_ros.synth.render.render_view` with a
 :class:`~calib_ros.core.targets.Target` made of all markers of all bodies in that frame;
 frame ``i`` of camera ``c`` draws its noise from ``np.random.default_rng([seed, i, c])``.
@@ -33,7 +33,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.bodies import Body, FiducialMarker, make_dot_body, make_fiducial_body
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import Face, Target, aruco_dictionary
@@ -47,6 +46,7 @@ from calib_ros.synth.scenes import (
     frame_stamps,
     stereo_records,
 )
+from calib_ros.tracking.bodies import Body, FiducialMarker, make_dot_body, make_fiducial_body
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -387,8 +387,8 @@ class TrackingScene:
 
     def truth_mapping(self) -> dict[str, Any]:
         """The truth.yaml content (see :func:`tracking_truth_from_mapping`)."""
-        from calib_ros.core.bodies import bodies_to_mapping
         from calib_ros.io.truth import camera_to_mapping
+        from calib_ros.tracking.bodies import bodies_to_mapping
 
         frames = []
         for i in range(len(self)):

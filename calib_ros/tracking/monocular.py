@@ -22,9 +22,9 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError, SolverError
-from calib_ros.core.kinematics import left_jacobian
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.triangulate import intersect_plane, projection_matrix
+from calib_ros.tracking.kinematics import left_jacobian
 
 FloatArray = NDArray[np.float64]
 

@@ -5,7 +5,7 @@ correspondences (each point gives two rows in the 12 entries of P), with Hartley
 normalization of both point sets; RQ decomposition of P's left 3x3 into K R
 (``scipy.linalg.rq``) with the signs fixed so that alpha, beta > 0 and det R = +1;
 t = K^-1 p4; then the same refinement as the trihedral method
-(:func:`calib_ros.core.trihedral.refine_single_image`).
+(:func:`calib_ros.calibration.trihedral.refine_single_image`).
 
 The DLT itself is hand-written (a few lines, and OpenCV's ``calibrateCamera`` does not
 expose it for non-planar targets without an initial K).
@@ -19,16 +19,16 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel
-from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
-from calib_ros.core.homography import hartley_normalization
-from calib_ros.core.trihedral import (
+from calib_ros.calibration.homography import hartley_normalization
+from calib_ros.calibration.trihedral import (
     PointCalibration,
     check_correspondences,
     clean_camera_matrix,
     image_size_from_points,
     refine_single_image,
 )
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
 
 FloatArray = NDArray[np.float64]
 

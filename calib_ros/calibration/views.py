@@ -10,13 +10,13 @@ decides per pair, cheapest test first, whether to run the detector:
    log time to just before the next pair it may examine: the frames in between are never
    decompressed nor decoded (so they are not checked either; a size change that persists
    is caught at the next frame read).
-2. moving: :func:`~calib_ros.core.selection.apparent_motion_px` against the preceding
+2. moving: :func:`~calib_ros.calibration.selection.apparent_motion_px` against the preceding
    frame, on thumbnails, around where the last board was (motion elsewhere in view and
    changes of exposure do not count); a board moving faster than the selector accepts is
    not detected, and the next look is ``moving_stride_s`` later.
 3. similar: a thumbnail that barely differs from the last examined pair.
 
-The detector then runs with the stream's :class:`~calib_ros.core.detection.DetectionHint`
+The detector then runs with the stream's :class:`~calib_ros.calibration.detection.DetectionHint`
 (coarse search only for boards large enough, the OpenCV detector that last worked first).
 Only corners cross process boundaries (and one sample pair for the report); memory is
 bounded whatever the bag length. A pair whose two messages straddle a segment boundary in
@@ -25,7 +25,7 @@ camera's messages are logged much later than the other's), and counted as unmatc
 ``bench/bench_offline.py`` measures it all.
 
 The main process then offers the detected pairs in stamp order to the
-:class:`calib_ros.core.selection.ViewSelector` and solves with its well-spread subset.
+:class:`calib_ros.calibration.selection.ViewSelector` and solves with its well-spread subset.
 """
 
 from __future__ import annotations
@@ -46,10 +46,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.detection import DetectionHint, DetectorOptions, detect, detect_next
-from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughViewsError
-from calib_ros.core.observations import Detection
-from calib_ros.core.selection import (
+from calib_ros.calibration.detection import DetectionHint, DetectorOptions, detect, detect_next
+from calib_ros.calibration.selection import (
     REFERENCE_RATE_HZ,
     DropReason,
     ViewSelector,
@@ -59,6 +57,8 @@ from calib_ros.core.selection import (
     similar_to_previous,
     thumbnail,
 )
+from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughViewsError
+from calib_ros.core.observations import Detection
 from calib_ros.core.targets import Target, target_from_description
 from calib_ros.io.bags import BagWindows, decode_image
 from calib_ros.io.images import to_gray8
@@ -89,7 +89,7 @@ class OfflineOptions:
         similar_gray_levels: ...mean absolute difference, grey levels.
         max_skip_s: ...but never skip for longer than this.
         skip_moving: skip the detector on pairs whose left image moved, by
-            :func:`~calib_ros.core.selection.apparent_motion_px` against the preceding
+            :func:`~calib_ros.calibration.selection.apparent_motion_px` against the preceding
             frame, more than ``max_motion_px`` (the selector would drop them), and look at
             a later pair instead; never for longer than ``max_skip_s``.
         moving_stride_s: ...the first pair at least this much later (frames in between

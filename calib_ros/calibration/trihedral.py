@@ -7,13 +7,13 @@ image determines K (Zhang's closed form with 6 equations on b, METHODS.md eq. 2)
 and the pose. Steps, as in the tracking paper:
 
 1. H_XY from (X, Y), H_XZ from (X, Z), H_YZ from (Y, Z) (:func:`fit_plane_homographies`).
-2. K from the 6 rows of eq. (2) (:func:`calib_ros.core.zhang.intrinsics_from_homographies`).
+2. K from the 6 rows of eq. (2) (:func:`calib_ros.calibration.zhang.intrinsics_from_homographies`).
 3. One pose per plane with its axis-assignment rule (:func:`pose_from_plane`; the
    printed YZ case defines k twice, i = j x k is meant).
 4. The three poses merged (:func:`merge_poses`): Gibbs parameters averaged as the
    paper does, or quaternion averaging (Markley, robust; the default).
 5. All parameters refined by minimizing the reprojection error
-   (:func:`refine_single_image`, i.e. :func:`calib_ros.core.bundle.refine_mono` with
+   (:func:`refine_single_image`, i.e. :func:`calib_ros.calibration.bundle.refine_mono` with
    one view): the paper's 11 parameters alpha, beta, gamma, u0, v0, rotation,
    translation; optionally gamma = 0 and free distortion coefficients.
 
@@ -31,14 +31,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.bundle import ViewData, refine_mono
+from calib_ros.calibration.bundle import ViewData, refine_mono
+from calib_ros.calibration.homography import Homography, fit_homography
+from calib_ros.calibration.zhang import intrinsics_from_homographies
 from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask
 from calib_ros.core.errors import (
     DegenerateGeometryError,
     InputError,
     NotEnoughPointsError,
 )
-from calib_ros.core.homography import Homography, fit_homography
 from calib_ros.core.rotation import (
     average_rotations,
     average_rotations_gibbs,
@@ -46,7 +47,6 @@ from calib_ros.core.rotation import (
     orthonormalize,
     rotvec_to_matrix,
 )
-from calib_ros.core.zhang import intrinsics_from_homographies
 
 FloatArray = NDArray[np.float64]
 
@@ -326,7 +326,7 @@ def refine_single_image(camera0: CameraModel, object_points: FloatArray,
                         K_initial: FloatArray | None = None) -> PointCalibration:
     """Refine intrinsics and the pose of one image by minimizing the reprojection error.
 
-    :func:`calib_ros.core.bundle.refine_mono` with a single view (METHODS.md sections 3
+    :func:`calib_ros.calibration.bundle.refine_mono` with a single view (METHODS.md sections 3
     and 8): alpha, beta, gamma (unless ``fix_skew``), u0, v0, rotation, translation,
     and the named distortion coefficients.
 

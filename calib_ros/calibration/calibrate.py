@@ -2,7 +2,7 @@
 
 ``calibrate_mono`` and ``calibrate_stereo`` chain the closed form (homographies,
 METHODS.md 2; Zhang, METHODS.md 3), the maximum-likelihood bundle adjustment
-(:mod:`calib_ros.core.bundle`), robust outlier rejection, stereo rectification and
+(:mod:`calib_ros.calibration.bundle`), robust outlier rejection, stereo rectification and
 the quality gate. Everything is ROS-free; results are frozen dataclasses.
 
 Robust mode (default): a least-squares fit, then a soft-L1 fit with its scale set
@@ -21,9 +21,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.bundle import BundleResult, ViewData, refine
+from calib_ros.calibration.bundle import BundleResult, ViewData, refine
+from calib_ros.calibration.coverage import Coverage, coverage
+from calib_ros.calibration.gate import QualityGate
+from calib_ros.calibration.homography import fit_homography
+from calib_ros.calibration.zhang import extrinsics_from_homography, intrinsics_from_homographies
 from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask, distortion_size
-from calib_ros.core.coverage import Coverage, coverage
 from calib_ros.core.errors import (
     CalibError,
     DegenerateGeometryError,
@@ -32,14 +35,11 @@ from calib_ros.core.errors import (
     QualityGateError,
     SolverError,
 )
-from calib_ros.core.gate import QualityGate
-from calib_ros.core.homography import fit_homography
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.stereo import epipolar_error, rectify, rig_from_poses
 from calib_ros.core.targets import Target
-from calib_ros.core.zhang import extrinsics_from_homography, intrinsics_from_homographies
 
 FloatArray = NDArray[np.float64]
 _log = logging.getLogger(__name__)
@@ -126,7 +126,7 @@ def _initial_intrinsics(homographies: list[FloatArray], image_size: tuple[int, i
     except CalibError as err:
         _log.debug("Zhang's closed form failed (%s)", err)
     if grids:
-        from calib_ros.core.vanishing import intrinsics_from_vanishing
+        from calib_ros.calibration.vanishing import intrinsics_from_vanishing
 
         try:
             K = intrinsics_from_vanishing(list(grids), image_size).K
@@ -487,13 +487,13 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
                                options: CalibrationOptions | None = None) -> StereoCalibration:
     """Calibrate a stereo rig from ONE stereo pair of a trihedral target (METHODS.md 4).
 
-    Each camera is calibrated by :func:`calib_ros.core.trihedral.calibrate_trihedral`
+    Each camera is calibrated by :func:`calib_ros.calibration.trihedral.calibrate_trihedral`
     (three homographies, closed-form K, merged pose, refinement); the rig follows from
     the two poses (R = R_r R_l^T, T = t_r - R t_l) and both cameras, k1, k2 and the rig
     are then refined jointly on all points. The poses in the result (``left.rvecs``,
     ``left.tvecs``) are the world (trihedral vertex) frame seen from each camera.
     """
-    from calib_ros.core.trihedral import calibrate_trihedral
+    from calib_ros.calibration.trihedral import calibrate_trihedral
 
     options = options or CalibrationOptions()
     if target.name != "trihedral":
@@ -550,7 +550,7 @@ def calibrate_mono_trihedral(detection: Detection, target: Target, *,
     The pose (``rvecs[0]``, ``tvecs[0]``) maps the world frame of the trihedral vertex to
     the camera. k1, k2 are estimated when the image holds at least 30 corners.
     """
-    from calib_ros.core.trihedral import calibrate_trihedral
+    from calib_ros.calibration.trihedral import calibrate_trihedral
 
     options = options or CalibrationOptions()
     if target.name != "trihedral":

@@ -2,9 +2,9 @@
 
 The node owns the ROS side (messages, threads, services); this class owns the
 calibration side, so it can be tested and benchmarked without a graph. It only
-composes the core: :func:`calib_ros.core.detection.detect`,
-:class:`calib_ros.core.selection.ViewSelector`, :mod:`calib_ros.core.coverage`
-and :func:`calib_ros.core.calibrate.calibrate_stereo`. Thread safety: one lock
+composes the core: :func:`calib_ros.calibration.detection.detect`,
+:class:`calib_ros.calibration.selection.ViewSelector`, :mod:`calib_ros.calibration.coverage`
+and :func:`calib_ros.calibration.calibrate.calibrate_stereo`. Thread safety: one lock
 guards the kept views; detection runs outside it.
 """
 
@@ -17,12 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core import coverage as coverage_mod
-from calib_ros.core.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
-from calib_ros.core.detection import DetectorOptions, detect
+from calib_ros.calibration import coverage as coverage_mod
+from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_stereo
+from calib_ros.calibration.detection import DetectorOptions, detect
+from calib_ros.calibration.selection import ViewSelector
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import StereoCalibration
-from calib_ros.core.selection import ViewSelector
 from calib_ros.core.targets import Target
 
 StereoView = tuple[Detection, Detection]

@@ -44,7 +44,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from calib_ros.core.bodies import Body, bodies_from_mapping, check_bodies, dot_distance_separation
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import (
     CalibError,
@@ -54,8 +53,16 @@ from calib_ros.core.errors import (
     NotEnoughPointsError,
     NotEnoughSamplesError,
 )
-from calib_ros.core.kinematics import MODES, BodyKinematics, KinematicsEstimator
-from calib_ros.core.markers import (
+from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
+from calib_ros.core.triangulate import stereo_triangulator
+from calib_ros.tracking.bodies import (
+    Body,
+    bodies_from_mapping,
+    check_bodies,
+    dot_distance_separation,
+)
+from calib_ros.tracking.kinematics import MODES, BodyKinematics, KinematicsEstimator
+from calib_ros.tracking.markers import (
     CHI2_1_MEDIAN,
     DotDetections,
     EpipolarMatcher,
@@ -65,10 +72,8 @@ from calib_ros.core.markers import (
     detect_fiducials,
     label_dots,
 )
-from calib_ros.core.monocular import pose_from_points
-from calib_ros.core.rigid import fit_rigid_robust
-from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
-from calib_ros.core.triangulate import stereo_triangulator
+from calib_ros.tracking.monocular import pose_from_points
+from calib_ros.tracking.rigid import fit_rigid_robust
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

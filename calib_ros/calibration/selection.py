@@ -29,14 +29,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.coverage import (
+from calib_ros.calibration.coverage import (
     ROS_SPANS,
     Coverage,
     ViewMeasures,
     grid_cells,
     view_measures,
 )
-from calib_ros.core.detection import as_gray
+from calib_ros.calibration.detection import as_gray
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import Target

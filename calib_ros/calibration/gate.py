@@ -1,6 +1,6 @@
 """The quality gate's thresholds: what a calibration must meet to be published or written.
 
-Kept apart from :mod:`calib_ros.core.calibrate` (which evaluates the gate and re-exports
+Kept apart from :mod:`calib_ros.calibration.calibrate` (which evaluates the gate and re-exports
 :class:`QualityGate`) so that command-line defaults can be read without importing the
 solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection workers run.
 """
