@@ -11,6 +11,8 @@ ROOT = Path(__file__).resolve().parent.parent
 BAGS = ROOT / "bags"
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # as the CLI sets
+    os.environ.setdefault(_var, "1")
 # One domain per test process (ids above 232 fail); tests that spawn a second process pass it on.
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_shm.xml"))

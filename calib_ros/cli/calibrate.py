@@ -1,51 +1,46 @@
 """``calib-ros calibrate``: calibrate a stereo rig (or one camera) from a bag, image
 folders or a saved session; write camera_info YAML files, a session and a report.
 
+Argument parsing and printing around one call of :mod:`calib_ros.calibration.api`.
 stdout carries only the result (``--json``: one JSON object); progress and
 human-readable summaries go to stderr. Exit codes: 0 success, 1 bad input, 2 the
 quality gate refused the calibration (the JSON then holds ``error`` and the measures).
-
-The solver (:mod:`calib_ros.calibration.calibrate`, scipy) and the report (matplotlib) are
-imported inside the functions that use them: ``--bag`` starts its detection workers first
-and imports them while the workers run (``collect_views(prepare=...)``).
 """
 
 from __future__ import annotations
 
 import argparse
-import glob
 import importlib
 import json
-import logging
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from calib_ros import __version__
-from calib_ros.calibration.detection import DetectorOptions
-from calib_ros.calibration.gate import QualityGate
-from calib_ros.calibration.views import (
-    DEFAULT_LEFT_TOPIC,
-    DEFAULT_RIGHT_TOPIC,
-    CollectedViews,
-    OfflineOptions,
-    collect_from_images,
-    collect_views,
+from calib_ros.calibration.api import (
+    CalibrationRun,
+    CollectedInput,
+    SolveSettings,
+    check_report_dir,
+    collect_bag,
+    collect_images,
+    collect_session,
+    estimate_vanishing,
+    run_json,
+    solve,
+    truth_path_of,
+    write_run,
 )
-from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask
-from calib_ros.core.errors import CalibError, InputError, QualityGateError
-from calib_ros.core.results import MonoCalibration, StereoCalibration
-from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
+from calib_ros.calibration.gate import QualityGate
+from calib_ros.calibration.views import DEFAULT_LEFT_TOPIC, DEFAULT_RIGHT_TOPIC, CollectedViews
+from calib_ros.core.camera import DISTORTION_NAMES
+from calib_ros.core.errors import CalibError, InputError
+from calib_ros.core.results import StereoCalibration
 from calib_ros.core.targets import BOARD_TYPES, Target, make_target
-from calib_ros.io.camera_yaml import check_camera_name, write_calibration_dir, write_camera_yaml
+from calib_ros.io.camera_yaml import check_camera_name
 
-if TYPE_CHECKING:
-    from calib_ros.calibration.calibrate import CalibrationOptions
-
-_log = logging.getLogger("calib_ros.cli")
 _GATE = QualityGate()
 
 
@@ -105,13 +100,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     o.add_argument("--no-progress", action="store_true")
 
 
-def _target(args: argparse.Namespace, truth_board: dict[str, Any] | None) -> Target:
-    if truth_board is not None and not _board_given(args):
-        from calib_ros.core.targets import target_from_description
-        return target_from_description(truth_board)
+def _board_given(args: argparse.Namespace) -> bool:
+    """Any board option on the command line (then a truth.yaml's board is not used)."""
+    return any(v is not None for v in (args.board, args.cols, args.rows, args.square))
+
+
+def _target(args: argparse.Namespace) -> Target | None:
+    """The board of the command line; None when none is given and the bag has a truth.yaml
+    (the library then takes the truth's board)."""
+    if not _board_given(args) and (args.session is not None or (
+            args.bag is not None and truth_path_of(args.bag) is not None)):
+        return None
     board = args.board or "chessboard"
     defaults = {"chessboard": (9, 6, 0.03), "charuco": (8, 5, 0.04),
                 "trihedral": (5, 4, 0.04)}[board]
+
     def pick(value: Any, default: Any) -> Any:
         return default if value is None else value
 
@@ -120,46 +123,12 @@ def _target(args: argparse.Namespace, truth_board: dict[str, Any] | None) -> Tar
                        dictionary=args.dictionary, face_board=args.face_board)
 
 
-def _write_world_frame(out: Path, result: StereoCalibration | MonoCalibration) -> Path:
-    """``world.yaml``: the trihedral vertex frame seen from the (left) camera, x_left =
-    R x_world + t, the file ``calib-ros track --world`` and the tracker node read."""
-    from calib_ros.io.atomic import atomic_write_text
-
-    cal = result.left if isinstance(result, StereoCalibration) else result
-    R = rotvec_to_matrix(cal.rvecs[0])
-    t = cal.tvecs[0]
-    _make_dir(out)
-    path = out / "world.yaml"
-    atomic_write_text(path, "# world frame = the trihedral vertex (METHODS.md 4); "
-                      "x_left = R x_world + t\n"
-                      "frame_id: trihedral\n"
-                      f"R: [{', '.join(repr(float(v)) for v in R.ravel())}]\n"
-                      f"t: [{', '.join(repr(float(v)) for v in t)}]\n")
-    return path
-
-
-def _make_dir(path: Path) -> None:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"cannot create output folder {path}: {err.strerror}; choose another "
-                         "--out") from None
-
-
-def _board_given(args: argparse.Namespace) -> bool:
-    """Any board option on the command line (then a truth.yaml's board is not used)."""
-    return any(v is not None for v in (args.board, args.cols, args.rows, args.square))
-
-
-def _truth_path(args: argparse.Namespace) -> Path | None:
-    if args.bag is None:
-        return None
-    cand = args.bag / "truth.yaml" if args.bag.is_dir() else args.bag.parent / "truth.yaml"
-    return cand if cand.exists() else None
-
-
-def _glob(pattern: str) -> list[Path]:
-    return [Path(p) for p in sorted(glob.glob(pattern))]
+def _settings(args: argparse.Namespace) -> SolveSettings:
+    gate = QualityGate(enabled=not args.no_gate, min_views=args.min_views,
+                       max_rms_px=args.max_rms, max_epipolar_px=args.max_epipolar)
+    return SolveSettings(model=args.model, fix=None if args.fix is None else tuple(args.fix),
+                         free_skew=args.free_skew, equal_focal=args.equal_focal,
+                         robust=not args.no_robust, gate=gate, max_views=args.max_views)
 
 
 class _Progress:
@@ -187,164 +156,62 @@ class _Progress:
             self.bar.close()
 
 
-def _import_solver(report: bool) -> None:
-    """Import the solver (scipy) and, when a report will be written, matplotlib."""
-    importlib.import_module("calib_ros.calibration.calibrate")
-    if report:
-        importlib.import_module("calib_ros.io.report")
-
-
-def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, dict[str, Any]]:
-    """Gather detections from the chosen input; return them and a description of the source."""
-    detector = DetectorOptions(coarse_scale=0.5)
+def _collect(args: argparse.Namespace, settings: SolveSettings) -> CollectedInput:
+    """The views of the chosen input."""
+    board = _target(args)
+    if args.session is not None:
+        return collect_session(args.session, board=board,
+                               truth_of=args.bag if args.compare_truth else None)
     if args.bag is not None:
-        stereo = args.topic is None
-        opts = OfflineOptions(
-            left_topic=args.topic or args.left_topic,
-            right_topic=args.right_topic if stereo else None,
-            slop_ns=None if args.slop_ms is None else int(args.slop_ms * 1e6),
-            detector=detector, workers=args.workers, skip_similar=not args.no_skip,
-            skip_moving=not args.no_skip,
-            min_interval_s=0.0 if args.no_skip else OfflineOptions().min_interval_s,
-            max_views=args.max_views)
         bar = _Progress(not args.no_progress and sys.stderr.isatty())
+        report = not args.no_report and (args.report is not None or args.out is not None)
         try:
-            views = collect_views(args.bag, target, options=opts, progress=bar,
-                                  prepare=lambda: _import_solver(not args.no_report))
+            return collect_bag(
+                args.bag, board=board, left_topic=args.topic or args.left_topic,
+                right_topic=None if args.topic else args.right_topic,
+                slop_s=None if args.slop_ms is None else args.slop_ms / 1000.0,
+                max_views=settings.max_views, workers=args.workers, skip=not args.no_skip,
+                compare_truth=args.compare_truth, progress=bar,
+                prepare=(lambda: importlib.import_module("calib_ros.io.report"))
+                if report else None)
         finally:
             bar.close()
-        source = {"bag": str(args.bag), "left_topic": opts.left_topic,
-                  "right_topic": opts.right_topic}
-        return views, source
+    if args.compare_truth:
+        raise InputError("--compare-truth needs a bag with a truth.yaml (--bag)")
+    if board is None:
+        raise InputError("give the board: --board, --cols, --rows, --square")
     if args.left_images or args.right_images:
         if not (args.left_images and args.right_images):
             raise InputError("--left-images and --right-images go together")
-        views = collect_from_images(_glob(args.left_images), _glob(args.right_images), target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
-        return views, {"left_images": args.left_images, "right_images": args.right_images}
+        return collect_images(args.left_images, args.right_images, board=board,
+                              max_views=settings.max_views)
     if args.images:
-        views = collect_from_images(_glob(args.images), None, target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
-        return views, {"images": args.images}
+        return collect_images(args.images, None, board=board, max_views=settings.max_views)
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
 
 
-def _options(args: argparse.Namespace) -> CalibrationOptions:
-    from calib_ros.calibration.calibrate import CalibrationOptions
-
-    fix = ("k3",) if args.fix is None else tuple(args.fix)
-    if args.model == "rational_polynomial" and args.fix is None:
-        fix = ()
-    gate = QualityGate(enabled=not args.no_gate, min_views=args.min_views,
-                       max_rms_px=args.max_rms, max_epipolar_px=args.max_epipolar)
-    return CalibrationOptions(model=args.model, mask=ParameterMask(
-        fix_skew=not args.free_skew, equal_focal=args.equal_focal, fix_distortion=fix),
-        robust=not args.no_robust, gate=gate)
-
-
-def _camera_json(cal: MonoCalibration) -> dict[str, Any]:
-    cam = cal.camera
-    return {"rms_px": cal.rms_px, "K": cam.K.ravel().tolist(), "D": cam.D.tolist(),
-            "distortion_model": cam.distortion_model, "width": cam.image_size[0],
-            "height": cam.image_size[1], "sigma": cal.sigma, "outliers": cal.outliers,
-            "views": cal.n_views, "init": cal.init_method}
-
-
-def _stereo_json(st: StereoCalibration) -> dict[str, Any]:
-    return {"rms_px": st.rms_px, "R": st.R.ravel().tolist(), "T": st.T.tolist(),
-            "baseline": st.baseline_m, "sigma_baseline": st.sigma_baseline_m,
-            "sigma_rotation_rad": st.sigma_rotation_rad.tolist(),
-            "epipolar_px": st.epipolar_px, "epipolar_rms_px": st.epipolar_rms_px}
-
-
-def _calibrate_trihedral(views: CollectedViews, target: Target, options: CalibrationOptions,
-                         stereo: bool) -> tuple[StereoCalibration | MonoCalibration,
-                                                CollectedViews]:
-    """One image (pair) is enough: use the view with the most corners seen by both cameras."""
-    from calib_ros.calibration.calibrate import calibrate_mono_trihedral, calibrate_stereo_trihedral
-
-    def common(pair: tuple[Any, Any]) -> int:
-        a, b = pair
-        return len(a) if b is None else len(np.intersect1d(a.point_ids, b.point_ids))
-
-    best = max(views.pairs, key=common)
-    _log.info("trihedral calibration from the view at stamp %d (%d corners)",
-              best[0].stamp_ns, common(best))
-    used = CollectedViews((best,), views.stats, views.image_size_left, views.image_size_right,
-                          views.duration_s, views.slop_ns, views.sample, views.all_kept)
-    if stereo and best[1] is not None:
-        return calibrate_stereo_trihedral(best[0], best[1], target, options=options), used
-    return calibrate_mono_trihedral(best[0], target, options=options), used
-
-
-def _report_vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) -> int:
-    """--method vanishing: Caprile-Torre intrinsics of each camera (METHODS.md 5, 6)."""
-    from calib_ros.calibration.calibrate import chessboard_grids
-    from calib_ros.calibration.vanishing import intrinsics_from_vanishing
-
-    if target.name != "chessboard":
-        raise InputError("--method vanishing needs a chessboard (rows, columns and diagonals "
-                         "of corners); use --board chessboard")
-    out: dict[str, Any] = {"method": "vanishing"}
-    sides = [("left", 0), ("right", 1)] if views.image_size_right is not None else [
-        ("camera", 0)]
-    for name, k in sides:
-        dets = [p[k] for p in views.pairs if p[k] is not None]
-        grids = chessboard_grids(dets, target)
-        if not grids:
-            raise InputError(f"no complete chessboard view in the {name} camera")
-        res = intrinsics_from_vanishing(grids, views.image_size_left)
-        out[name] = {"f_px": res.f_px, "u0": res.u0, "v0": res.v0,
-                     "K": np.asarray(res.K).ravel().tolist(), "images": len(grids),
-                     "fixed_principal_point": res.fixed_principal_point}
-        if not args.json:
-            print(f"{name}: f {res.f_px:.2f} px, principal point ({res.u0:.2f}, {res.v0:.2f}) "
-                  f"from {len(grids)} board images", file=sys.stderr)
+def _vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) -> int:
+    """--method vanishing: print the Caprile-Torre intrinsics of each camera."""
+    estimates = estimate_vanishing(views, target)
     if args.json:
+        out: dict[str, Any] = {"method": "vanishing"}
+        for name, e in estimates.items():
+            out[name] = {"f_px": e.f_px, "u0": e.u0, "v0": e.v0, "K": list(e.K),
+                         "images": e.images, "fixed_principal_point": e.fixed_principal_point}
         print(json.dumps(out))
+        return 0
+    for name, e in estimates.items():
+        print(f"{name}: f {e.f_px:.2f} px, principal point ({e.u0:.2f}, {e.v0:.2f}) "
+              f"from {e.images} board images", file=sys.stderr)
     return 0
 
 
-def truth_errors(result: StereoCalibration | MonoCalibration,
-                 truth_mapping: dict[str, Any]) -> dict[str, Any]:
-    """Errors of a result against a synthetic bag's truth.yaml (value and in sigmas)."""
-    from calib_ros.io.truth import truth_from_mapping
-
-    truth = truth_from_mapping(truth_mapping)
-
-    def cam_err(cal: MonoCalibration, true: Any) -> dict[str, Any]:
-        est = cal.camera
-        out: dict[str, Any] = {}
-        for name, a, b in (("fx", est.fx, true.fx), ("fy", est.fy, true.fy),
-                           ("cx", est.cx, true.cx), ("cy", est.cy, true.cy)):
-            s = cal.sigma.get(name, float("nan"))
-            out[name] = {"error": a - b, "sigma": s, "error_sigmas": (a - b) / s if s else None}
-        for k, name in enumerate(DISTORTION_NAMES[:len(est.D)]):
-            tv = true.D[k] if k < len(true.D) else 0.0
-            s = cal.sigma.get(name)
-            out[name] = {"error": float(est.D[k] - tv), "sigma": s,
-                         "error_sigmas": float(est.D[k] - tv) / s if s else None}
-        return out
-
-    if isinstance(result, StereoCalibration):
-        R_err = rotation_angle(result.R @ truth.R.T)
-        return {"left": cam_err(result.left, truth.left), "right": cam_err(result.right,
-                                                                           truth.right),
-                "baseline": {"error": result.baseline_m - truth.baseline,
-                             "sigma": result.sigma_baseline_m,
-                             "error_sigmas": (result.baseline_m - truth.baseline)
-                             / result.sigma_baseline_m},
-                "T_error_m": float(np.linalg.norm(result.T - truth.T)),
-                "rotation_error_deg": float(np.degrees(R_err))}
-    return {"camera": cam_err(result, truth.left)}
-
-
-def _print_summary(result: StereoCalibration | MonoCalibration, views: CollectedViews,
-                   errors: dict[str, Any] | None, timing: dict[str, float]) -> None:
+def _print_summary(run: CalibrationRun, timing: dict[str, float]) -> None:
     def line(s: str = "") -> None:
         print(s, file=sys.stderr)
 
+    result, views, errors = run.result, run.views, run.truth_errors
     st = views.stats
     line(f"frames read {st.get('frames', 0)}, boards found {st.get('boards_found', 0)}, "
          f"views kept {views.all_kept}, used {len(views.pairs)}")
@@ -390,139 +257,36 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    truth_path = _truth_path(args)
-    truth_map: dict[str, Any] | None = None
-    if truth_path is not None and (args.compare_truth or not _board_given(args)):
-        # A synthetic bag's truth.yaml holds every frame's corners (MBs): read it once, and
-        # only when it is used (the board when none is given, or --compare-truth).
-        from calib_ros.io.truth import load_yaml_mapping
-        truth_map = load_yaml_mapping(truth_path)
-    truth_board = truth_map.get("board") if truth_map is not None else None
-    if args.compare_truth and truth_path is None:
-        raise InputError("--compare-truth needs a truth.yaml in or beside the bag")
-    if args.left_name:
-        check_camera_name(args.left_name)
-        check_camera_name(args.right_name)
-    sample = None
-    if args.session is not None:
-        from calib_ros.io.session import load_session
-
-        session = load_session(args.session,
-                               expect_target=_target(args, None) if _board_given(args) else None)
-        target = session.target
-        pairs = list(session.pairs)
-        stats = dict(session.stats)
-        source = dict(session.source)
-        views = CollectedViews(tuple(pairs), stats, session.image_size_left,
-                               session.image_size_right, 0.0, 0, None, len(pairs))
-    else:
-        target = _target(args, truth_board)
-        views, source = _collect(args, target)
-        sample = views.sample
-    t_detect = time.perf_counter() - t0
-    stereo = views.image_size_right is not None
-    options = _options(args)
-    refused: QualityGateError | None = None
+    check_camera_name(args.left_name)
+    check_camera_name(args.right_name)
+    report_dir = None if args.no_report else (
+        args.report or (args.out / "report" if args.out is not None else None))
+    if report_dir is not None:
+        check_report_dir(report_dir)  # before the run: never a long run, then a refusal
+    settings = _settings(args)
+    collected = _collect(args, settings)
     if args.method == "vanishing":
-        return _report_vanishing(args, views, target)
-    from calib_ros.calibration.calibrate import calibrate_mono, calibrate_stereo, gate_measures
-
-    t1 = time.perf_counter()
-    try:
-        if target.name == "trihedral":
-            result, views = _calibrate_trihedral(views, target, options, stereo)
-        elif stereo:
-            result: StereoCalibration | MonoCalibration = calibrate_stereo(
-                [(a, b) for a, b in views.pairs if b is not None], target, options=options)
-        else:
-            result = calibrate_mono([a for a, _ in views.pairs], target, options=options)
-    except QualityGateError as err:
-        refused = err
-        result = err.result  # type: ignore[assignment]
-        if result is None:
-            raise
-    t_solve = time.perf_counter() - t1
-    detections = ([[a for a, _ in views.pairs], [b for _, b in views.pairs if b is not None]]
-                  if stereo else [[a for a, _ in views.pairs]])
-    measures = refused.measures if refused else gate_measures(result, detections, target)
-    errors = truth_errors(result, truth_map) if (truth_map is not None and
-                                                 args.compare_truth) else None
-    provenance = {"board": target.describe(), "model": options.model,
-                  "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
-                  "source": source}
-    report_dir = args.report or (args.out / "report" if args.out is not None else None)
-    if report_dir is not None and not args.no_report and report_dir.exists() and (
-            not report_dir.is_dir() or (any(report_dir.iterdir())
-                                        and not (report_dir / "report.html").exists())):
-        # Checked before anything is written: never YAML files without the report asked for.
-        raise InputError(f"report folder {report_dir} exists and is not a calib_ros report; "
-                         "choose another --report (or --no-report)")
-    t2 = time.perf_counter()
-    written: list[str] = []
-    if args.save_session is not None:
-        from calib_ros.io.session import Session, save_session
-
-        save_session(args.save_session, Session(
-            target=target, image_size_left=views.image_size_left,
-            image_size_right=views.image_size_right, pairs=tuple(views.pairs), source=source,
-            detector={"coarse_scale": 0.5}, stats=dict(views.stats),
-            created=time.strftime("%Y-%m-%dT%H:%M:%S"), version=1))
-        written.append(str(args.save_session))
-    if args.out is not None and refused is None:
-        if isinstance(result, StereoCalibration):
-            written += [str(p) for p in write_calibration_dir(
-                args.out, result, left_name=args.left_name, right_name=args.right_name,
-                provenance=provenance)]
-        else:
-            _make_dir(args.out)
-            written.append(str(write_camera_yaml(args.out / "camera.yaml",
-                                                 result.camera_info(args.left_name),
-                                                 provenance=provenance)))
-        if target.name == "trihedral":
-            written.append(str(_write_world_frame(args.out, result)))
-    if report_dir is not None and not args.no_report:
-        from calib_ros.io.report import write_report
-
-        verdict = {"verdict": "refused" if refused else "accepted",
-                   "reasons": list(refused.reasons) if refused else [], "measures": measures}
-        summary = {"stats": views.stats, "truth_errors": errors, "version": __version__}
-        written.append(str(write_report(report_dir, result, pairs=list(views.pairs),
-                                        target=target, gate=verdict, summary=summary,
-                                        sample_images=sample if stereo else None)))
-    t_write = time.perf_counter() - t2
-    timing = {"detect": t_detect, "solve": t_solve, "write": t_write,
-              "total": time.perf_counter() - t0}
-    if views.duration_s > 0:
-        timing["realtime_factor"] = views.duration_s / timing["total"]
+        return _vanishing(args, collected.views, collected.target)
+    calibration = solve(collected, settings)
+    t_write = time.perf_counter()
+    written = write_run(calibration, out=args.out, report=report_dir,
+                        save_session=args.save_session, left_name=args.left_name,
+                        right_name=args.right_name)
+    timing = {"detect": calibration.timing_s["detect"], "solve": calibration.timing_s["solve"],
+              "write": time.perf_counter() - t_write, "total": time.perf_counter() - t0}
+    if calibration.views.duration_s > 0:
+        timing["realtime_factor"] = calibration.views.duration_s / timing["total"]
     if not args.json:
-        _print_summary(result, views, errors, timing)
-    if refused is not None:
-        print(f"error: {refused}", file=sys.stderr)
+        _print_summary(calibration, timing)
+    if calibration.refused is not None:
+        print(f"error: {calibration.refused}", file=sys.stderr)
     else:
         for w in written:
             print(f"wrote {w}", file=sys.stderr)
     if args.json:
-        out: dict[str, Any] = {}
-        if isinstance(result, StereoCalibration):
-            out["left"] = _camera_json(result.left)
-            out["right"] = _camera_json(result.right)
-            out["stereo"] = _stereo_json(result)
-        else:
-            out["camera"] = _camera_json(result)
-        out.update({"views_used": len(views.pairs),
-                    "views_rejected": {k: v for k, v in views.stats.items()
-                                       if k.startswith(("dropped_", "skipped_"))},
-                    "stats": views.stats, "measures": measures, "timing_s": timing,
-                    "written": written})
-        if errors is not None:
-            out["truth_errors"] = errors
-        if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex
-            cal = result.left if isinstance(result, StereoCalibration) else result
-            R_cw = rotvec_to_matrix(cal.rvecs[0])
-            out["world"] = {"frame": "trihedral vertex", "A_cam": R_cw.T.ravel().tolist(),
-                            "r_cam": (-R_cw.T @ cal.tvecs[0]).tolist()}
-        if refused is not None:
-            out["error"] = str(refused)
-            out["reasons"] = list(refused.reasons)
+        out = run_json(calibration)
+        out["timing_s"] = timing
+        out["written"] = [str(w) for w in written]
         print(json.dumps(out, default=float))
-    return refused.exit_code if refused is not None else 0
+    return calibration.refused.exit_code if calibration.refused is not None else 0
+
