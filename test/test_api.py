@@ -79,7 +79,7 @@ def test_missing_board_names_the_argument(tmp_path: Path) -> None:
     for f in BAG.iterdir():
         if f.name != "truth.yaml":
             (bag / f.name).symlink_to(f)
-    with pytest.raises(InputError, match=r"board=make_target"):
+    with pytest.raises(InputError, match=r"pass `board` = make_target"):
         calib_ros.calibrate_bag(bag)
 
 

@@ -179,10 +179,10 @@ def _bad_bags(tmp: Path, frames) -> dict[str, tuple[Path, list[str], str]]:
         rec(L, (k + 1) * 10**9, "l", noise[2 * k], "mono8"),
         rec(R, (k + 1) * 10**9, "r", noise[2 * k + 1], "mono8"))])
     return {
-        "one_topic": (one, [], "no topic '/stereo/right/image_raw'"),
+        "one_topic": (one, [], "Pass --left-topic / --right-topic"),
         "sizes": (sizes, [], "640x480 but right images are 320x240"),
         "change": (change, [], "changes"),
-        "nomatch": (nomatch, ["--slop-ms", "5"], "no left/right pair"),
+        "nomatch": (nomatch, ["--slop-ms", "5"], "pass a larger --slop-ms"),
         "noboard": (noboard, [], "was found in 0"),
     }
 

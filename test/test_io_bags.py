@@ -217,7 +217,7 @@ def test_bad_record_leaves_nothing(tmp_path: Path) -> None:
 
 def test_existing_output_is_refused_or_replaced(tmp_path: Path) -> None:
     bag = write_image_bag(tmp_path / "b", stereo_records(2))
-    with pytest.raises(InputError, match=r"b exists; pass --force or choose another --out"):
+    with pytest.raises(InputError, match=r"b exists; set `overwrite` or choose another `out`"):
         write_image_bag(bag, stereo_records(3))
     assert open_bag(bag).topics[LEFT].count == 2
     write_image_bag(bag, stereo_records(5), overwrite=True)

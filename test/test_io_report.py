@@ -237,7 +237,7 @@ def test_an_unrelated_existing_folder_is_not_replaced(
     keep = tmp_path / "home"
     keep.mkdir()
     (keep / "thesis.tex").write_text("precious")
-    with pytest.raises(InputError, match="home exists; pass --force"):
+    with pytest.raises(InputError, match="home exists; set `overwrite`"):
         write_report(keep, result, pairs=pairs, target=TARGET, gate={}, summary={})
     assert (keep / "thesis.tex").read_text() == "precious"
     with pytest.raises(InputError, match="no views to report"):

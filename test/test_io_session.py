@@ -151,7 +151,7 @@ def test_loaded_session_reproduces_the_calibration_exactly(tmp_path: Path) -> No
 
 
 def test_missing_file(tmp_path: Path) -> None:
-    with pytest.raises(SessionError, match=r"nope\.json: no such session file.*--save-session"):
+    with pytest.raises(SessionError, match=r"nope\.json: no such session file.*`save_session`"):
         load_session(tmp_path / "nope.json")
 
 
@@ -166,7 +166,7 @@ def test_truncated_file(saved: tuple[Path, Session]) -> None:
     path.write_text(text[: len(text) // 2])
     with pytest.raises(SessionError,
                        match=r"session\.json is truncated or not a calib_ros session.*"
-                             r"re-run with --save-session"):
+                             r"re-run with `save_session`"):
         load_session(path)
 
 
@@ -189,7 +189,7 @@ def test_wrong_format(saved: tuple[Path, Session], tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("version", "words"), [
     (SESSION_VERSION + 1, r"version 2 is newer than .*reads version 1\).*upgrade calib_ros"),
-    (0, r"version 0 is older than .*reads version 1\); re-run with --save-session"),
+    (0, r"version 0 is older than .*reads version 1\); re-run with `save_session`"),
 ])
 def test_other_version(saved: tuple[Path, Session], tmp_path: Path, version: int,
                        words: str) -> None:

@@ -133,7 +133,7 @@ def _load_truth(bag: Path | None, board: Target | None,
     """The truth mapping when it is used: for the board when none is given, or to compare."""
     path = truth_path_of(bag) if bag is not None else None
     if compare_truth and path is None:
-        raise InputError("compare_truth needs a truth.yaml in or beside the bag")
+        raise InputError("`compare_truth` needs a truth.yaml in or beside the bag")
     if path is None or not (compare_truth or board is None):
         return None
     # A synthetic bag's truth.yaml holds every frame's corners (MBs): read once, when used.
@@ -147,7 +147,7 @@ def _board(board: Target | None, truth: Mapping[str, Any] | None) -> Target:
     if truth is not None and truth.get("board") is not None:
         from calib_ros.core.targets import target_from_description
         return target_from_description(truth["board"])
-    raise InputError("no calibration target given: pass board=make_target('chessboard', "
+    raise InputError("no calibration target given: pass `board` = make_target('chessboard', "
                      "cols, rows, square) (cols x rows count inner corners, square in metres)")
 
 
@@ -470,7 +470,7 @@ def check_report_dir(report_dir: Path) -> None:
     if report_dir.exists() and (not report_dir.is_dir() or (
             any(report_dir.iterdir()) and not (report_dir / "report.html").exists())):
         raise InputError(f"report folder {report_dir} exists and is not a calib_ros report; "
-                         "choose another report folder (or no report)")
+                         "choose another `report` folder (or no report)")
 
 
 def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | None = None,
@@ -547,7 +547,7 @@ def make_dir(path: Path) -> None:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create output folder {path}: {err.strerror}; choose another "
-                         "output folder") from None
+                         "`out`") from None
 
 
 def write_world_frame(out: Path, result: Calibration) -> Path:

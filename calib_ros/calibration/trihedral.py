@@ -417,7 +417,7 @@ def calibrate_trihedral(object_points: FloatArray, image_points: FloatArray,
         missing = next(p for p in PLANES if p not in present)
         raise DegenerateGeometryError(
             f"points only on planes {present[0]} and {present[1]}: two planes determine K "
-            f"only with zero skew; pass fix_skew (--fix-skew) or add points on {missing}")
+            f"only with zero skew; pass `fix_skew` or add points on {missing}")
     size = image_size if image_size is not None else image_size_from_points(img)
     Hs = [f.homography.H for f in fits]
     try:

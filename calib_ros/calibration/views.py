@@ -462,7 +462,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
             if t not in info.topics:
                 have = ", ".join(info.image_topics) or "none"
                 raise BagError(f"bag {p} has no topic {t!r}; its image topics are: {have}. "
-                               "Pass --left-topic/--right-topic")
+                               "Pass `left_topic` / `right_topic`")
             if info.topics[t].count == 0:
                 raise BagError(f"topic {t!r} in bag {p} has no messages")
         slop, log_times = _estimate_slop(bag, topics[0])
@@ -519,7 +519,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
                        f"{size_r[0]}x{size_r[1]}; both cameras must have one resolution")  # type: ignore[index]
     if stereo and stats["pairs"] == 0:
         raise BagError(f"no left/right pair of bag {p} matches within the slop of "
-                       f"{slop / 1e6:.1f} ms; check the topics or pass a larger --slop-ms")
+                       f"{slop / 1e6:.1f} ms; check the topics or pass a larger `slop`")
     for reason, n in selector.counts().items():
         stats[f"dropped_{reason.name.lower()}"] = n
     stats["kept"] = selector.n_kept
@@ -528,7 +528,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         raise NotEnoughViewsError(
             f"the board ({_describe(target)}) was found in {found} of {stats['detected']} "
             f"examined {'stereo pairs' if stereo else 'frames'} and no view was usable "
-            f"({_drop_summary(selector)}); check --board/--cols/--rows (inner corners)")
+            f"({_drop_summary(selector)}); check the `board` (cols x rows count inner corners)")
     chosen = selector.select(options.max_views)
     pairs = selector.views(chosen)
     stats["used"] = len(pairs)

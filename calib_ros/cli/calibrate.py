@@ -35,6 +35,7 @@ from calib_ros.calibration.api import (
 )
 from calib_ros.calibration.gate import QualityGate
 from calib_ros.calibration.views import DEFAULT_LEFT_TOPIC, DEFAULT_RIGHT_TOPIC, CollectedViews
+from calib_ros.cli.main import cli_message
 from calib_ros.core.camera import DISTORTION_NAMES
 from calib_ros.core.errors import CalibError, InputError
 from calib_ros.core.results import StereoCalibration
@@ -249,8 +250,10 @@ def run(args: argparse.Namespace) -> int:
         return _run(args)
     except CalibError as err:
         if args.json:  # stdout still carries one JSON object
-            print(json.dumps({"error": str(err), "exit_code": err.exit_code,
-                              "reasons": list(getattr(err, "reasons", ()) or [str(err)]),
+            message = cli_message(str(err))
+            print(json.dumps({"error": message, "exit_code": err.exit_code,
+                              "reasons": [cli_message(r) for r in getattr(err, "reasons", ())]
+                              or [message],
                               "measures": getattr(err, "measures", {})}, default=float))
         raise
 

@@ -12,6 +12,7 @@ import argparse
 import importlib
 import logging
 import os
+import re
 import sys
 from collections.abc import Sequence
 
@@ -27,6 +28,30 @@ VERBS: dict[str, tuple[str, str]] = {
                          "calibrate one camera from 3-D/2-D correspondences (CSV)"),
     "track": ("calib_ros.cli.track", "track rigid bodies in a stereo bag"),
 }
+
+
+#: Library errors name the keyword argument (or node parameter) to change, in backticks;
+#: on the command line the message names the flag instead (one table for every verb).
+FLAGS: dict[str, str] = {
+    "board": "--board/--cols/--rows/--square",
+    "calibration": "--calibration",
+    "compare_truth": "--compare-truth",
+    "fix_skew": "--fix-skew",
+    "frames": "--frames",
+    "left_topic": "--left-topic",
+    "method": "--method",
+    "out": "--out",
+    "overwrite": "--force",
+    "report": "--report",
+    "right_topic": "--right-topic",
+    "save_session": "--save-session",
+    "slop": "--slop-ms",
+}
+
+
+def cli_message(message: str) -> str:
+    """A library error message as the command line says it: `name` becomes its flag."""
+    return re.sub(r"`([a-z_]+)`", lambda m: FLAGS.get(m.group(1), m.group(1)), message)
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -72,7 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args._run(args))
     except CalibError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {cli_message(str(err))}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -100,4 +125,4 @@ def entry() -> None:
     os._exit(code)
 
 
-__all__ = ["VERBS", "build_parser", "entry", "main"]
+__all__ = ["FLAGS", "VERBS", "build_parser", "cli_message", "entry", "main"]

@@ -131,7 +131,7 @@ def atomic_directory(final: Path | str, *, overwrite: bool = False) -> Iterator[
     """
     final = Path(final)
     if final.exists() and not overwrite:
-        raise InputError(f"{final} exists; pass --force or choose another --out")
+        raise InputError(f"{final} exists; set `overwrite` or choose another `out`")
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial",
@@ -146,7 +146,7 @@ def atomic_directory(final: Path | str, *, overwrite: bool = False) -> Iterator[
     try:
         if final.exists():
             if not overwrite:  # appeared while we were writing
-                raise InputError(f"{final} exists; pass --force or choose another --out")
+                raise InputError(f"{final} exists; set `overwrite` or choose another `out`")
             old = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".old",
                                         dir=final.parent))
             os.replace(final, old / final.name)

@@ -197,7 +197,7 @@ def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create output folder {out}: {err.strerror}; "
-                         "choose another --out") from None
+                         "choose another `out`") from None
     files = {
         "left.yaml": camera_info_to_yaml(stereo.camera_info("left", left_name),
                                          provenance=provenance),

@@ -142,7 +142,7 @@ def check_trihedral_labels(points: PointCorrespondences) -> None:
         if plane not in TRIHEDRAL_PLANES:
             shown = repr(plane) if plane else "an empty label"
             raise InputError(f"{points.source} line {line}: unknown plane label {shown}; the "
-                             "trihedral method needs XY, XZ or YZ (use --method dlt for a "
+                             "trihedral method needs XY, XZ or YZ (use `method` dlt for a "
                              "general 3-D target)")
         axis = _ZERO_AXIS[plane]
         value = points.object_points[k, axis]

@@ -37,7 +37,7 @@ SESSION_VERSION = 1
 #: Versions this build reads.
 SUPPORTED_VERSIONS: tuple[int, ...] = (1,)
 
-_RESAVE = "re-run with --save-session"
+_RESAVE = "re-run with `save_session`"
 
 Pair = tuple[Detection, Detection | None]
 
@@ -261,10 +261,10 @@ def _read_document(path: Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise SessionError(f"{path}: no such session file; pass the file written by "
-                           "--save-session") from None
+                           "`save_session`") from None
     except IsADirectoryError:
         raise SessionError(f"{path} is a folder, not a session file; pass the .json file "
-                           "written by --save-session") from None
+                           "written by `save_session`") from None
     except UnicodeDecodeError:
         raise SessionError(f"{path} is truncated or not a calib_ros session (not UTF-8 text); "
                            f"{_RESAVE}") from None
@@ -356,7 +356,7 @@ def load_session(path: Path | str, *, expect_target: Target | None = None,
                 raise SessionError(
                     f"{path}: the {name} camera's images are {got[0]}x{got[1]} but "
                     f"{want[0]}x{want[1]} is expected; use a session recorded at this "
-                    "resolution or re-detect with --save-session")
+                    "resolution or re-detect with `save_session`")
 
     views = doc.get("views")
     if not isinstance(views, list):

@@ -179,7 +179,7 @@ def calibration_scene(rig: StereoRig, target: Target, *, sequence: str = "good",
     from calib_ros.synth.trajectory import make_sequence
 
     if n_frames < 1:
-        raise InputError(f"--frames must be at least 1, got {n_frames}")
+        raise InputError(f"`frames` must be at least 1, got {n_frames}")
     traj = make_sequence(sequence, rig, target, n_frames, seed=seed)
     left, right = frame_stamps(n_frames, rate_hz, seed=seed, jitter_ms=jitter_ms)
     return CalibrationScene(rig, target, target.describe(), traj, options or RenderOptions(),

@@ -436,7 +436,7 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
     from calib_ros.synth.rig import default_rig
 
     if n_frames < 1:
-        raise InputError(f"--frames must be at least 1, got {n_frames}")
+        raise InputError(f"`frames` must be at least 1, got {n_frames}")
     if not 1 <= n_bodies <= 4:
         raise InputError(f"n_bodies must be 1 to 4, got {n_bodies}")
     bodies = scene_bodies(markers, n_bodies)

@@ -786,7 +786,7 @@ def load_stereo_calibration(folder: Path | str
 
     d = Path(folder)
     if not d.is_dir():
-        raise CalibrationFileError(f"{d} is not a folder; --calibration takes the folder "
+        raise CalibrationFileError(f"{d} is not a folder; `calibration` takes the folder "
                                    "holding left.yaml, right.yaml and stereo.yaml")
     left = read_camera_yaml(d / "left.yaml").camera
     right = read_camera_yaml(d / "right.yaml").camera
