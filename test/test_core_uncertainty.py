@@ -1,0 +1,100 @@
+"""Projection uncertainty (calibration/uncertainty.py, METHODS.md eq. 11.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib_ros.calibration.uncertainty import (
+    PARAMETER_NAMES,
+    intrinsics_vector,
+    projection_jacobian,
+    projection_sigma_grid,
+)
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import InputError
+
+
+def _camera() -> CameraModel:
+    K = np.array([[520.0, 0.0, 322.0], [0.0, 518.0, 241.0], [0.0, 0.0, 1.0]])
+    return CameraModel((640, 480), K, np.array([-0.28, 0.11, 0.001, -0.0007, 0.0]))
+
+
+def _covariance(rng: np.random.Generator, n: int) -> np.ndarray:
+    scale = np.array([1.5, 1.5, 1.0, 1.0, 0.01, 2e-3, 5e-3, 2e-4, 2e-4, 1e-3])[:n]
+    A = rng.normal(size=(n, n))
+    corr = A @ A.T + n * np.eye(n)
+    d = np.sqrt(np.diag(corr))
+    return corr / np.outer(d, d) * np.outer(scale, scale)
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    cam = _camera()
+    xy = np.array([[-0.55, -0.42], [0.1, 0.05], [0.6, 0.45]])
+    J = projection_jacobian(cam, xy)
+    p0 = intrinsics_vector(cam)
+    for k in range(len(p0)):
+        h = 1e-6 * max(1.0, abs(p0[k]))
+        out = []
+        for s in (h, -h):
+            p = p0.copy()
+            p[k] += s
+            K = np.array([[p[0], p[4], p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]])
+            out.append(cam.with_params(K=K, D=p[5:]).project(np.column_stack([xy, np.ones(3)])))
+        np.testing.assert_allclose(J[:, :, k], (out[0] - out[1]) / (2 * h), rtol=1e-6,
+                                   atol=1e-6)
+
+
+def test_grid_sigma_matches_monte_carlo() -> None:
+    """Resample the intrinsics from their covariance; reproject the grid's 3-D points."""
+    rng = np.random.default_rng(3)
+    cam = _camera()
+    names = [n for n in PARAMETER_NAMES[:10] if n not in ("skew", "k3")]
+    C = _covariance(rng, 10)
+    keep = [PARAMETER_NAMES.index(n) for n in names]
+    C = C[np.ix_(keep, keep)]
+    ps = projection_sigma_grid(cam, C, names, grid=(5, 4), depth_m=2.5)
+    assert ps.sigma_px.shape == (4, 5)
+    assert ps.u[0] == 0 and ps.u[-1] == 639 and ps.v[0] == 0 and ps.v[-1] == 479
+    uu, vv = np.meshgrid(ps.u, ps.v)
+    q = np.column_stack([uu.ravel(), vv.ravel()])
+    X = 2.5 * np.column_stack([cam.undistort_points(q), np.ones(len(q))])
+    p0 = intrinsics_vector(cam)
+    draws = rng.multivariate_normal(np.zeros(len(names)), C, size=4000)
+    proj = np.empty((len(draws), len(q), 2))
+    for i, dp in enumerate(draws):
+        p = p0.copy()
+        p[keep] += dp
+        K = np.array([[p[0], p[4], p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]])
+        proj[i] = cam.with_params(K=K, D=p[5:]).project(X)
+    mc = np.empty(len(q))
+    for j in range(len(q)):
+        mc[j] = np.sqrt(np.linalg.eigvalsh(np.cov(proj[:, j].T))[-1])
+    # 4000 draws: the sampled sigma is within ~3 % of the true one
+    np.testing.assert_allclose(ps.sigma_px.ravel(), mc, rtol=0.06)
+    assert ps.worst_px == pytest.approx(mc.max(), rel=0.06)
+    assert ps.median_px == pytest.approx(np.median(mc), rel=0.06)
+    # the corners, far from the centre, are the least certain
+    assert np.argmax(ps.sigma_px.ravel()) in (0, 4, 15, 19)
+
+
+def test_depth_does_not_matter_for_intrinsics_only() -> None:
+    rng = np.random.default_rng(4)
+    cam = _camera()
+    names = list(PARAMETER_NAMES[:4])
+    C = _covariance(rng, 4)
+    a = projection_sigma_grid(cam, C, names, depth_m=0.5)
+    b = projection_sigma_grid(cam, C, names, depth_m=8.0)
+    np.testing.assert_allclose(a.sigma_px, b.sigma_px, rtol=1e-9)
+
+
+def test_bad_inputs_name_the_problem() -> None:
+    cam = _camera()
+    with pytest.raises(InputError, match="not intrinsics"):
+        projection_sigma_grid(cam, np.eye(1), ["k7"])
+    with pytest.raises(InputError, match="does not match"):
+        projection_sigma_grid(cam, np.eye(2), ["fx"])
+    with pytest.raises(InputError, match="2 x 2"):
+        projection_sigma_grid(cam, np.eye(1), ["fx"], grid=(1, 5))
+    with pytest.raises(InputError, match="positive"):
+        projection_sigma_grid(cam, np.eye(1), ["fx"], depth_m=0.0)
