@@ -143,9 +143,14 @@ def test_quality_gate_refuses_views_in_one_image_corner() -> None:
         t = np.array([-0.22 + rng.normal(0, 0.01), -0.16 + rng.normal(0, 0.01), 0.9])
         uv = LEFT.project_world(R, t, BOARD.object_points) + rng.normal(0, 0.1, (54, 2))
         views.append(Detection(uv, BOARD.point_ids, (640, 480)))
-    with pytest.raises(QualityGateError, match="coverage") as info:
+    # refused by the evidence (the projection is uncertain far from the views), with the
+    # coverage hints as remedies
+    with pytest.raises(QualityGateError, match="projection uncertainty") as info:
         calibrate_mono(views, BOARD)
-    assert info.value.measures["coverage_x"] < 0.5
+    m = info.value.measures
+    assert m["projection_sigma_worst_px"] > m["projection_sigma_worst_px_limit"]
+    assert "right edge" in str(info.value)
+    assert m["coverage_x"] < 0.5
     assert info.value.result is not None
 
 

@@ -75,7 +75,9 @@ def test_progress_of_a_sweep_and_hints_name_the_weak_axes():
     cov = coverage(views, BOARD)
     px, py, psize, pskew = cov.progress
     assert px == 1.0 and py == 1.0
-    assert psize < 0.05 and pskew < 0.05
+    # ROS's scoring: size and skew by their maximum (a small board is not rewarded)
+    assert psize == pytest.approx(cov.high[2] / 0.4) and psize < 0.9
+    assert pskew < 0.05
     hints = cov.hints()
     assert any("tilt" in h for h in hints)
     assert any("closer" in h for h in hints)

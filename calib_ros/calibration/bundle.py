@@ -62,12 +62,19 @@ class BundleResult:
         rig_rvec, rig_T: camera 1 from camera 0 (stereo only, else None).
         residuals: per camera, (M, 2) residuals (px) of its observations, in input order.
         view_index: per camera, (M,) view of each residual row.
-        covariance: (n, n) covariance of the free parameters (residual variance scaled).
+        covariance: (n, n) covariance of the free parameters, robust to errors shared
+            within a view (METHODS.md eq. 11.2).
         sigma: per camera, standard deviation by parameter name (fixed ones absent).
         sigma_rig: (6,) standard deviations of (rig_rvec, rig_T), stereo only.
         cov_rig: (6, 6) covariance of (rig_rvec, rig_T), stereo only.
         rms_px: RMS residual over all observations.
         nfev: function evaluations used.
+        covariance_model: (n, n) white-noise covariance sigma^2 (J^T J)^-1 (METHODS 8);
+            ``covariance`` is the view-clustered one of eq. 11.2, never smaller.
+        sigma_model: per camera, standard deviations from ``covariance_model``.
+        cov_rig_model: (6, 6) rig block of ``covariance_model``, stereo only.
+        intrinsics_covariance: per camera, (names, (k, k) block of ``covariance``) of its
+            free intrinsics (fy repeats fx when they are estimated as one).
     """
 
     cameras: tuple[CameraModel, ...]
@@ -83,6 +90,10 @@ class BundleResult:
     cov_rig: FloatArray | None
     rms_px: float
     nfev: int
+    covariance_model: FloatArray | None = None
+    sigma_model: tuple[dict[str, float], ...] = ()
+    cov_rig_model: FloatArray | None = None
+    intrinsics_covariance: tuple[tuple[tuple[str, ...], FloatArray], ...] = ()
 
 
 def _intrinsic_vector(camera: CameraModel) -> FloatArray:
@@ -405,17 +416,27 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
     dof = max(n_res - problem.n_params, 1)
     sigma2 = sq / dof
     if J is None:
-        cov = np.full((problem.n_params, problem.n_params), np.nan)
+        cov_model = np.full((problem.n_params, problem.n_params), np.nan)
+        cov = cov_model
     else:
+        from calib_ros.calibration.uncertainty import view_clustered_covariance
+
         JtJ = (J.T @ J).toarray()
         try:
-            cov = np.linalg.inv(JtJ) * sigma2
+            cov_model = np.linalg.inv(JtJ) * sigma2
         except np.linalg.LinAlgError:
-            cov = np.linalg.pinv(JtJ) * sigma2
+            cov_model = np.linalg.pinv(JtJ) * sigma2
+        # The reported covariance: robust to errors shared within a view (METHODS.md 11.2).
+        rows_view = np.concatenate([np.repeat(v, 2) for v in problem.view_idx])
+        cov = view_clustered_covariance(J, np.concatenate([r.ravel() for r in res]),
+                                        rows_view, problem.n_views, cov_model)
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))  # NaN stays NaN
+    std_model = np.sqrt(np.clip(np.diag(cov_model), 0.0, None))
 
     cams = []
     sig = []
+    sig_model = []
+    cov_intr = []
     for c in range(problem.n_cam):
         full = problem.intrinsics(x, c)
         K = np.array([[full[0], full[4], full[2]], [0.0, full[1], full[3]], [0.0, 0.0, 1.0]])
@@ -425,10 +446,13 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
         except InputError as err:
             raise SolverError(f"refinement produced an invalid camera: {err}") from err
         names = problem.param_names(c)
-        s = dict(zip(names, std[problem.intr_slices[c]].tolist(), strict=True))
-        if problem.equal_focal:
-            s["fy"] = s["fx"]
-        sig.append(s)
+        for out, sd in ((sig, std), (sig_model, std_model)):
+            s = dict(zip(names, sd[problem.intr_slices[c]].tolist(), strict=True))
+            if problem.equal_focal:
+                s["fy"] = s["fx"]
+            out.append(s)
+        cov_intr.append(_named_covariance(cov, problem.intr_slices[c], names,
+                                          problem.equal_focal))
     rv, tv = problem.poses(x)
     rig_rvec = x[problem.rig_slice][:3].copy() if stereo else None
     rig_T = x[problem.rig_slice][3:].copy() if stereo else None
@@ -437,7 +461,23 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
         cameras=tuple(cams), rvecs=rv.copy(), tvecs=tv.copy(), rig_rvec=rig_rvec, rig_T=rig_T,
         residuals=tuple(res), view_index=tuple(problem.view_idx), covariance=cov,
         sigma=tuple(sig), sigma_rig=std[problem.rig_slice].copy() if stereo else None,
-        cov_rig=cov_rig, rms_px=float(np.sqrt(sq / max(n_res // 2, 1))), nfev=nfev)
+        cov_rig=cov_rig, rms_px=float(np.sqrt(sq / max(n_res // 2, 1))), nfev=nfev,
+        covariance_model=cov_model, sigma_model=tuple(sig_model),
+        cov_rig_model=cov_model[problem.rig_slice, problem.rig_slice].copy() if stereo else None,
+        intrinsics_covariance=tuple(cov_intr))
+
+
+def _named_covariance(cov: FloatArray, block: slice, names: Sequence[str],
+                      equal_focal: bool) -> tuple[tuple[str, ...], FloatArray]:
+    """(names, covariance) of one camera's free intrinsics; fy duplicates fx when equal."""
+    C = cov[block, block].copy()
+    names = list(names)
+    if equal_focal:  # fy = fx exactly: the same row and column
+        i = names.index("fx")
+        keep = [*range(len(names)), i]
+        C = C[np.ix_(keep, keep)]
+        names.append("fy")
+    return tuple(names), C
 
 
 def refine_mono(camera0: CameraModel, views: Sequence[ViewData], *,

@@ -25,6 +25,7 @@ from calib_ros.calibration.bundle import BundleResult, ViewData, refine
 from calib_ros.calibration.coverage import Coverage, coverage
 from calib_ros.calibration.gate import QualityGate
 from calib_ros.calibration.homography import fit_homography
+from calib_ros.calibration.uncertainty import ProjectionSigma, projection_sigma_grid
 from calib_ros.calibration.zhang import extrinsics_from_homography, intrinsics_from_homographies
 from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask, distortion_size
 from calib_ros.core.errors import (
@@ -253,6 +254,8 @@ def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvec
                  n_out: int) -> MonoCalibration:
     lengths = [len(v.image_points) for v in views]
     res = fit.residuals[camera]
+    names, cov = (fit.intrinsics_covariance[camera] if fit.intrinsics_covariance
+                  else ((), None))
     return MonoCalibration(
         camera=fit.cameras[camera],
         rms_px=float(np.sqrt(np.mean(np.sum(res**2, axis=1)))),
@@ -260,7 +263,23 @@ def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvec
         per_view_rms_px=_per_view_rms(res, lengths),
         rvecs=np.asarray(rvecs), tvecs=np.asarray(tvecs), outliers=n_out,
         n_points=int(sum(lengths)), view_stamps_ns=tuple(int(s) for s in stamps),
-        init_method=init)
+        init_method=init,
+        sigma_model=dict(fit.sigma_model[camera]) if fit.sigma_model else {},
+        covariance_names=tuple(names),
+        covariance=None if cov is None or not np.isfinite(cov).all() else cov)
+
+
+def _rig_sigmas(joint: BundleResult, T: FloatArray) -> dict[str, object]:
+    """Baseline and rotation sigmas of a stereo fit: view-clustered and white-noise ones."""
+    u = T / np.linalg.norm(T)
+    out: dict[str, object] = {}
+    for suffix, cov in (("", joint.cov_rig), ("_model", joint.cov_rig_model)):
+        if cov is None:
+            continue
+        out[f"sigma_baseline{suffix}_m"] = float(np.sqrt(max(u @ cov[3:, 3:] @ u, 0.0)))
+        out[f"sigma_rotation{suffix}_rad"] = np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
+    out["sigma_T_m"] = np.sqrt(np.clip(np.diag(joint.cov_rig)[3:], 0.0, None))
+    return out
 
 
 def max_tilt_deg(rvecs: FloatArray) -> float:
@@ -273,59 +292,138 @@ def _coverage(detections: Sequence[Detection], target: Target) -> Coverage:
     return coverage(detections, target)
 
 
+def _where(ps: ProjectionSigma) -> str:
+    """Where in the image the projection sigma is largest: a corner, an edge or the centre."""
+    r, c = np.unravel_index(int(np.nanargmax(ps.sigma_px)), ps.sigma_px.shape)
+    nv, nu = ps.sigma_px.shape
+    row = "top" if r < nv / 3 else ("bottom" if r >= 2 * nv / 3 else "")
+    col = "left" if c < nu / 3 else ("right" if c >= 2 * nu / 3 else "")
+    if row and col:
+        return f"{row}-{col} corner"
+    return f"{row or col} edge" if (row or col) else "centre"
+
+
+def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None
+                     ) -> ProjectionSigma | None:
+    """Projection uncertainty of a calibrated camera over its image (METHODS.md eq. 11.1).
+
+    The reference depth is the median distance of the board in the views used (m);
+    None when the calibration carries no covariance.
+    """
+    if cal.covariance is None or not cal.covariance_names:
+        return None
+    grid = (gate or QualityGate()).projection_grid
+    depth = float(np.median(np.asarray(cal.tvecs, float).reshape(-1, 3)[:, 2]))
+    return projection_sigma_grid(cal.camera, cal.covariance, cal.covariance_names, grid=grid,
+                                 depth_m=depth if depth > 0 else 1.0)
+
+
+def _put(measures: dict[str, float], key: str, value: float, limit: float | None = None) -> None:
+    """A measure, and its threshold beside it (key ``<key>_limit``) when the gate judges it."""
+    measures[key] = value
+    if limit is not None:
+        measures[f"{key}_limit"] = limit
+
+
 def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
           detections: Sequence[Sequence[Detection]], target: Target,
           epipolar_px: float | None, result: object) -> dict[str, float]:
-    """Measure and, when enabled, enforce the quality gate. Returns the measures."""
+    """Measure and, when enabled, enforce the quality gate. Returns the measures.
+
+    Refused: too few views, no tilted view, RMS or epipolar error too large, projection
+    uncertainty too large over the image (eq. 11.1), stereo baseline or rotation sigma
+    too large. Coverage is measured for advice only (:func:`gate_advice`).
+    """
     measures: dict[str, float] = {}
     reasons: list[str] = []
     for (name, cal), dets in zip(cameras, detections, strict=True):
         p = f"{name}_" if len(cameras) > 1 else ""
-        cam = cal.camera
-        measures[f"{p}views"] = cal.n_views
-        measures[f"{p}rms_px"] = cal.rms_px
-        measures[f"{p}max_tilt_deg"] = max_tilt_deg(cal.rvecs)
-        measures[f"{p}rel_sigma_fx"] = cal.sigma.get("fx", 0.0) / cam.fx
-        measures[f"{p}sigma_cx_px"] = cal.sigma.get("cx", 0.0)
-        measures[f"{p}sigma_cy_px"] = cal.sigma.get("cy", 0.0)
-        cover = _coverage(dets, target)
-        cov = {f"{p}coverage_{axis}": v
-               for axis, v in zip(("x", "y", "size", "skew"), cover.progress, strict=True)}
-        cov[f"{p}coverage_cells"] = cover.cell_fraction
-        measures.update(cov)
         who = f"{name} camera: " if len(cameras) > 1 else ""
+        cam = cal.camera
+        _put(measures, f"{p}views", cal.n_views, gate.min_views)
+        _put(measures, f"{p}rms_px", cal.rms_px, gate.max_rms_px)
+        tilt = max_tilt_deg(cal.rvecs)
+        _put(measures, f"{p}max_tilt_deg", tilt, gate.min_tilt_deg)
+        ps = projection_sigma(cal, gate=gate)
+        if ps is not None:
+            _put(measures, f"{p}projection_sigma_median_px", ps.median_px,
+                 gate.max_projection_sigma_median_px)
+            _put(measures, f"{p}projection_sigma_worst_px", ps.worst_px,
+                 gate.max_projection_sigma_px)
+        _put(measures, f"{p}rel_sigma_fx", cal.sigma.get("fx", 0.0) / cam.fx)
+        _put(measures, f"{p}sigma_cx_px", cal.sigma.get("cx", 0.0))
+        _put(measures, f"{p}sigma_cy_px", cal.sigma.get("cy", 0.0))
+        cover = _coverage(dets, target)
+        for axis, v, thr in zip(("x", "y", "size", "skew"), cover.progress, gate.min_coverage,
+                                strict=True):
+            _put(measures, f"{p}coverage_{axis}", v, thr)  # advice thresholds
+        measures[f"{p}coverage_cells"] = cover.cell_fraction
         if cal.n_views < gate.min_views:
             reasons.append(f"{who}only {cal.n_views} views (need {gate.min_views}); "
                            "collect more views")
-        if measures[f"{p}max_tilt_deg"] < gate.min_tilt_deg:
+        if tilt < gate.min_tilt_deg:
             reasons.append(
-                f"{who}all views are within {measures[f'{p}max_tilt_deg']:.1f} deg of "
-                f"fronto-parallel (need {gate.min_tilt_deg:.0f}): the focal length is "
-                "unobservable; tilt the board 20-45 deg left/right and up/down")
-        weak = [f"{axis} {cov[f'{p}coverage_{axis}']:.3f} (need {thr:.2f})"
-                for axis, thr in zip(("x", "y", "size", "skew"), gate.min_coverage, strict=True)
-                if cov[f"{p}coverage_{axis}"] < thr]
-        if weak:
-            reasons.append(f"{who}poor coverage: {', '.join(weak)}; "
-                           + "; ".join(cover.hints()))
+                f"{who}all views are within {tilt:.1f} deg of fronto-parallel (need "
+                f"{gate.min_tilt_deg:.0f}): the focal length is unobservable; tilt the board "
+                "20-45 deg left/right and up/down")
         if cal.rms_px > gate.max_rms_px:
             reasons.append(f"{who}RMS reprojection error {cal.rms_px:.3f} px exceeds "
                            f"{gate.max_rms_px} px: check the board dimensions and focus")
-        if measures[f"{p}rel_sigma_fx"] > gate.max_rel_sigma_focal:
-            reasons.append(f"{who}focal length uncertain ({100 * measures[f'{p}rel_sigma_fx']:.1f}"
-                           "%): add tilted views near and far")
-        if max(cal.sigma.get("cx", 0.0), cal.sigma.get("cy", 0.0)) > gate.max_sigma_principal_px:
-            reasons.append(f"{who}principal point uncertain: add views covering the corners "
-                           "of the image")
+        if ps is not None and (ps.worst_px > gate.max_projection_sigma_px
+                               or ps.median_px > gate.max_projection_sigma_median_px):
+            hints = "; ".join(cover.hints()) or "add tilted views near and far"
+            reasons.append(
+                f"{who}projection uncertainty too large: sigma {ps.worst_px:.2f} px at the "
+                f"{_where(ps)} of the image (need <= {gate.max_projection_sigma_px:g}), median "
+                f"{ps.median_px:.2f} px (need <= {gate.max_projection_sigma_median_px:g}); "
+                f"show the board near the {_where(ps)}; {hints}")
     if epipolar_px is not None:
-        measures["epipolar_px"] = epipolar_px
+        _put(measures, "epipolar_px", epipolar_px, gate.max_epipolar_px)
         if epipolar_px > gate.max_epipolar_px:
             reasons.append(f"epipolar error {epipolar_px:.3f} px exceeds "
                            f"{gate.max_epipolar_px} px: check the cameras are synchronized")
+    if isinstance(result, StereoCalibration):
+        rel = result.sigma_baseline_m / max(result.baseline_m, 1e-12)
+        rot = float(np.degrees(np.max(result.sigma_rotation_rad)))
+        _put(measures, "rel_sigma_baseline", rel, gate.max_rel_sigma_baseline)
+        _put(measures, "sigma_rotation_deg", rot, gate.max_sigma_rotation_deg)
+        if rel > gate.max_rel_sigma_baseline:
+            reasons.append(f"baseline uncertain: sigma {100 * rel:.2f} % of "
+                           f"{1000 * result.baseline_m:.2f} mm (need <= "
+                           f"{100 * gate.max_rel_sigma_baseline:g} %): add views seen by both "
+                           "cameras at several distances, tilted")
+        if rot > gate.max_sigma_rotation_deg:
+            reasons.append(f"rig rotation uncertain: sigma {rot:.3f} deg (need <= "
+                           f"{gate.max_sigma_rotation_deg:g}): add views seen by both "
+                           "cameras across the whole image")
     if gate.enabled and reasons:
         raise QualityGateError("calibration refused by the quality gate: " + "; ".join(reasons),
                                reasons=tuple(reasons), measures=measures, result=result)
     return measures
+
+
+def gate_advice(detections: Sequence[Sequence[Detection]], target: Target, *,
+                gate: QualityGate | None = None,
+                names: Sequence[str] = ("left", "right")) -> tuple[str, ...]:
+    """Coverage advice with remedies (never a refusal): the axes below ``gate.min_coverage``.
+
+    Args:
+        detections: per camera, the detections used.
+        target: the target seen.
+        gate: thresholds of the advice (default :class:`QualityGate`).
+        names: camera names (used when there are several cameras).
+    """
+    gate = gate or QualityGate()
+    out: list[str] = []
+    for name, dets in zip(names, detections, strict=False):
+        cover = _coverage(dets, target)
+        weak = [f"{axis} {v:.2f} (advised {thr:.2f})"
+                for axis, v, thr in zip(("x", "y", "size", "skew"), cover.progress,
+                                        gate.min_coverage, strict=True) if v < thr]
+        if weak:
+            who = f"{name} camera: " if len(detections) > 1 else ""
+            out.append(f"{who}coverage {', '.join(weak)}: " + "; ".join(cover.hints()))
+    return tuple(out)
 
 
 def calibrate_mono(detections: Sequence[Detection], target: Target, *,
@@ -417,16 +515,13 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
         _both, il, ir = np.intersect1d(ids_l, ids_r, return_indices=True)
         common.append((dl.image_points[ml_][il], dr.image_points[mr_][ir]))
     epi = epipolar_error(cam_l, cam_r, rect, common)
-    u = T / np.linalg.norm(T)
-    sigma_baseline = float(np.sqrt(u @ joint.cov_rig[3:, 3:] @ u))
     all_res = np.concatenate(joint.residuals)
     result = StereoCalibration(
         left=cal_l, right=cal_r, R=R, T=T,
         rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
-        sigma_baseline_m=sigma_baseline, sigma_rotation_rad=np.asarray(joint.sigma_rig)[:3],
-        sigma_T_m=np.asarray(joint.sigma_rig)[3:], R1=rect.R1, R2=rect.R2, P1=rect.P1,
+        R1=rect.R1, R2=rect.R2, P1=rect.P1,
         P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
-        per_view_epipolar_px=epi.per_view_px)
+        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
     _gate(options.gate, cameras=[("left", cal_l), ("right", cal_r)], detections=[left, right],
           target=target, epipolar_px=epi.mean_px, result=result)
     return result
@@ -460,8 +555,10 @@ __all__ = [
     "calibrate_stereo",
     "calibrate_stereo_trihedral",
     "chessboard_grids",
+    "gate_advice",
     "gate_measures",
     "max_tilt_deg",
+    "projection_sigma",
 ]
 
 
@@ -529,16 +626,13 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
     _, il, ir = np.intersect1d(left.point_ids, right.point_ids, return_indices=True)
     epi = epipolar_error(cam_l, cam_r, rect,
                          [(left.image_points[il], right.image_points[ir])])
-    u = T / np.linalg.norm(T)
     all_res = np.concatenate(joint.residuals)
     result = StereoCalibration(
         left=cal_l, right=cal_r, R=R, T=T,
         rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
-        sigma_baseline_m=float(np.sqrt(u @ joint.cov_rig[3:, 3:] @ u)),
-        sigma_rotation_rad=np.asarray(joint.sigma_rig)[:3],
-        sigma_T_m=np.asarray(joint.sigma_rig)[3:], R1=rect.R1, R2=rect.R2, P1=rect.P1,
+        R1=rect.R1, R2=rect.R2, P1=rect.P1,
         P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
-        per_view_epipolar_px=epi.per_view_px)
+        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
     _single_image_gate(options.gate, result)
     return result
 

@@ -16,10 +16,13 @@ For a partial ChArUco view the outer corners are those of the largest grid-align
 rectangle of detected ids (ROS ``_get_largest_rectangle_corners``); for a multi-face target
 the face with the most detected corners is measured.
 
-Over a set of views (:func:`coverage`): the progress of each measure is its range
-(max - min) over the views divided by a target span (ROS ``param_ranges``: 0.7, 0.7, 0.4,
-0.5), clipped to 1, plus an image grid (default 8 x 6 cells) of cells that hold at least
-one detected corner.
+Over a set of views (:func:`coverage`): the progress of x and y is their range
+(max - min) over the views, that of size and skew their maximum ("don't reward small
+size or skew", ROS ``compute_goodenough``, which sets their minimum to 0), each divided
+by a target span (ROS ``param_ranges``: 0.7, 0.7, 0.4, 0.5) and clipped to 1; plus an
+image grid (default 8 x 6 cells) of cells that hold at least one detected corner.
+Coverage is advice (what to show the camera next), not a verdict: the quality gate
+judges the calibration by its propagated uncertainty (METHODS.md section 11).
 """
 
 from __future__ import annotations
@@ -169,7 +172,8 @@ class Coverage:
 
     Attributes:
         n_views: number of views.
-        progress: (x, y, size, skew) progress, each in [0, 1] (range / span, clipped).
+        progress: (x, y, size, skew) progress, each in [0, 1], clipped: range / span
+            for x and y, max / span for size and skew (ROS's scoring).
         low, high: (4,) minimum and maximum of each measure over the views.
         spans: target span of each measure.
         cells: (rows, cols) image grid cells that hold a detected corner.
@@ -194,7 +198,8 @@ class Coverage:
             low = high = np.zeros(4)
         else:
             low, high = m.min(axis=0), m.max(axis=0)
-        prog = np.minimum((high - low) / np.array(sp), 1.0)
+        scored_low = np.array([low[0], low[1], 0.0, 0.0])  # ROS: don't reward small size/skew
+        prog = np.minimum((high - scored_low) / np.array(sp), 1.0) if len(m) else np.zeros(4)
         return cls(len(m), tuple(float(v) for v in prog), low, high, sp,  # type: ignore[arg-type]
                    np.asarray(cells, bool))
 

@@ -1,5 +1,12 @@
 """The quality gate's thresholds: what a calibration must meet to be published or written.
 
+The gate judges evidence, not heuristics (METHODS.md section 11): it refuses degenerate
+geometry (too few views, no tilted view), a fit that does not fit (RMS, epipolar error),
+and a calibration whose propagated uncertainty is too large where the image is used (the
+sigma of the projected pixel over the whole image, eq. 11.1, from the view-clustered
+covariance, eq. 11.2; the stereo baseline and rotation sigmas). Coverage of x, y, size and
+skew is advice with remedies, never a refusal.
+
 Kept apart from :mod:`calib_ros.calibration.calibrate` (which evaluates the gate and re-exports
 :class:`QualityGate`) so that command-line defaults can be read without importing the
 solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection workers run.
@@ -14,6 +21,12 @@ from dataclasses import dataclass
 class QualityGate:
     """Thresholds a calibration must meet to be published or written.
 
+    Defaults: every real and rendered set the project has that OpenCV calibrates to
+    < 0.3 px passes (the shared real stereo set, its halves of 14 views, the sample
+    bags), the shipped poor sequences (``bags/fronto_chessboard``,
+    ``bags/corner_chessboard``) are refused; ``bench/bench_uncertainty.py`` prints
+    the measures of each beside these limits.
+
     Attributes:
         enabled: False turns the gate off (results are still measured).
         min_views: fewest views accepted.
@@ -21,10 +34,16 @@ class QualityGate:
         max_epipolar_px: largest mean epipolar error accepted (stereo).
         min_tilt_deg: the most tilted view must be tilted at least this much, or
             the focal length is unobservable (fronto-parallel views).
-        min_coverage: least coverage progress per axis (x, y, size, skew), 0..1, as
-            ROS camera_calibration's bars.
-        max_rel_sigma_focal: largest sigma(fx) / fx accepted.
-        max_sigma_principal_px: largest sigma of cx, cy accepted.
+        max_projection_sigma_px: largest worst-over-the-image sigma of the projected
+            pixel accepted (eq. 11.1), per camera.
+        max_projection_sigma_median_px: largest median-over-the-image sigma of the
+            projected pixel accepted, per camera.
+        max_rel_sigma_baseline: largest sigma(|T|) / |T| accepted (stereo).
+        max_sigma_rotation_deg: largest sigma of the rig rotation about any axis
+            accepted (stereo, degrees).
+        min_coverage: coverage progress per axis (x, y, size, skew), 0..1, below which
+            advice is given (ROS camera_calibration's bars); never a refusal.
+        projection_grid: (nu, nv) grid of the projection sigma over the image.
     """
 
     enabled: bool = True
@@ -32,9 +51,12 @@ class QualityGate:
     max_rms_px: float = 1.0
     max_epipolar_px: float = 1.0
     min_tilt_deg: float = 15.0
+    max_projection_sigma_px: float = 6.0
+    max_projection_sigma_median_px: float = 3.0
+    max_rel_sigma_baseline: float = 0.01
+    max_sigma_rotation_deg: float = 0.5
     min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
-    max_rel_sigma_focal: float = 0.02
-    max_sigma_principal_px: float = 10.0
+    projection_grid: tuple[int, int] = (16, 12)
 
 
 __all__ = ["QualityGate"]

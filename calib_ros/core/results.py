@@ -74,6 +74,11 @@ class MonoCalibration:
         n_points: number of image points used.
         view_stamps_ns: (V,) stamps of the views used.
         init_method: the closed form that seeded the refinement (``zhang``, ...).
+        sigma_model: standard deviations under white pixel noise alone (METHODS.md 8);
+            ``sigma`` is the view-clustered one (eq. 11.2), never smaller.
+        covariance_names: names of the intrinsics that ``covariance`` covers.
+        covariance: (k, k) covariance of those intrinsics (eq. 11.2; units as ``sigma``
+            squared), None when not computed.
     """
 
     camera: CameraModel
@@ -86,6 +91,9 @@ class MonoCalibration:
     n_points: int = 0
     view_stamps_ns: tuple[int, ...] = ()
     init_method: str = "zhang"
+    sigma_model: dict[str, float] = field(default_factory=dict)
+    covariance_names: tuple[str, ...] = ()
+    covariance: FloatArray | None = None
 
     @property
     def n_views(self) -> int:
@@ -111,6 +119,8 @@ class StereoCalibration:
             rectification (ROS camera_calibration's definition).
         epipolar_rms_px: RMS of y_left - y_right over all points.
         per_view_epipolar_px: (V,) per-view epipolar RMS.
+        sigma_baseline_model_m, sigma_rotation_model_rad: the same under white pixel
+            noise alone (METHODS.md 8); the fields above are view-clustered (eq. 11.2).
     """
 
     left: MonoCalibration
@@ -128,6 +138,8 @@ class StereoCalibration:
     epipolar_px: float
     epipolar_rms_px: float
     per_view_epipolar_px: FloatArray = field(default_factory=lambda: np.zeros(0))
+    sigma_baseline_model_m: float = float("nan")
+    sigma_rotation_model_rad: FloatArray = field(default_factory=lambda: np.full(3, np.nan))
 
     @property
     def baseline_m(self) -> float:
