@@ -417,12 +417,24 @@ def test_session_from_another_version(session_file: Path, tmp_path: Path, versio
 
 def test_quality_gate_refusal_exits_2_and_writes_nothing(session_file: Path, tmp_path: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    # The synthetic views leave the right image's right edge uncovered.
+    # 14 views, fewer than the 20 asked for
+    code, _out, err = cli(["calibrate", "--session", str(session_file), "--min-views", "20",
+                           "--out", str(tmp_path / "out"), "--no-report"], capsys)
+    assert_error(code, err, 2, r"refused by the quality gate", "only 14 views",
+                 "collect more views")
+    no_output(tmp_path / "out")
+
+
+def test_poor_coverage_is_advice_not_a_refusal(session_file: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    # The synthetic views leave the right image's right edge uncovered: the projection
+    # uncertainty there is still small, so the calibration is written, with the advice.
     code, _out, err = cli(["calibrate", "--session", str(session_file),
                            "--out", str(tmp_path / "out"), "--no-report"], capsys)
-    assert_error(code, err, 2, r"refused by the quality gate", "poor coverage",
-                 "cover the right edge")
-    no_output(tmp_path / "out")
+    assert code == 0, err
+    advice = [line for line in err.splitlines() if line.startswith("advice: ")]
+    assert any("right camera" in a and "cover the right edge" in a for a in advice), err
+    assert (tmp_path / "out" / "right.yaml").exists()
 
 
 def test_too_few_views_is_refused_with_exit_code_2(tmp_path: Path,

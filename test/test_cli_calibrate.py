@@ -106,7 +106,7 @@ def test_sample_charuco_bag_calibrates(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.parametrize(("bag", "reason"), [("fronto_chessboard", "tilt"),
-                                             ("corner_chessboard", "coverage")])
+                                             ("corner_chessboard", "projection uncertainty")])
 def test_quality_gate_refuses_poor_sequences(bag: str, reason: str, tmp_path: Path,
                                              capsys) -> None:
     code, res, err = _run(["--bag", str(BAGS / bag), "--json", "--out", str(tmp_path / "o"),

@@ -258,6 +258,40 @@ def _stereo_json(st: StereoCalibration) -> dict[str, Any]:
             "epipolar_px": st.epipolar_px, "epipolar_rms_px": st.epipolar_rms_px}
 
 
+def _uncertainty_json(result: StereoCalibration | MonoCalibration,
+                      detections: list[list[Any]], target: Target,
+                      options: CalibrationOptions) -> dict[str, Any]:
+    """Projection sigma per camera (METHODS.md eq. 11.1), white-noise sigmas, coverage advice."""
+    from calib_ros.calibration.calibrate import gate_advice, projection_sigma
+
+    cams = ([("left", result.left), ("right", result.right)]
+            if isinstance(result, StereoCalibration) else [("camera", result)])
+    proj: dict[str, Any] = {}
+    for name, cal in cams:
+        ps = projection_sigma(cal, gate=options.gate)
+        if ps is not None:
+            proj[name] = {"median": ps.median_px, "worst": ps.worst_px, "depth_m": ps.depth_m}
+    out: dict[str, Any] = {"projection_sigma_px": proj,
+                           "sigma_model": {name: cal.sigma_model for name, cal in cams}}
+    if isinstance(result, StereoCalibration):
+        out["sigma_model"]["baseline"] = result.sigma_baseline_model_m
+        out["sigma_model"]["rotation_rad"] = np.asarray(result.sigma_rotation_model_rad).tolist()
+    if target.name != "trihedral":
+        out["advice"] = list(gate_advice(detections, target, gate=options.gate))
+    return out
+
+
+def _print_advice(detections: list[list[Any]], target: Target,
+                  options: CalibrationOptions) -> None:
+    """Coverage advice (never a refusal) on stderr."""
+    if target.name == "trihedral":
+        return
+    from calib_ros.calibration.calibrate import gate_advice
+
+    for a in gate_advice(detections, target, gate=options.gate):
+        print(f"advice: {a}", file=sys.stderr)
+
+
 def _calibrate_trihedral(views: CollectedViews, target: Target, options: CalibrationOptions,
                          stereo: bool) -> tuple[StereoCalibration | MonoCalibration,
                                                 CollectedViews]:
@@ -496,6 +530,7 @@ def _run(args: argparse.Namespace) -> int:
         timing["realtime_factor"] = views.duration_s / timing["total"]
     if not args.json:
         _print_summary(result, views, errors, timing)
+    _print_advice(detections, target, options)
     if refused is not None:
         print(f"error: {refused}", file=sys.stderr)
     else:
@@ -514,6 +549,7 @@ def _run(args: argparse.Namespace) -> int:
                                        if k.startswith(("dropped_", "skipped_"))},
                     "stats": views.stats, "measures": measures, "timing_s": timing,
                     "written": written})
+        out.update(_uncertainty_json(result, detections, target, options))
         if errors is not None:
             out["truth_errors"] = errors
         if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex
