@@ -70,7 +70,7 @@ class BundleResult:
         rms_px: RMS residual over all observations.
         nfev: function evaluations used.
         covariance_model: (n, n) white-noise covariance sigma^2 (J^T J)^-1 (METHODS 8);
-            ``covariance`` is the view-clustered one of eq. 11.2, never smaller.
+            ``covariance`` is the view-clustered one of eq. 11.2.
         sigma_model: per camera, standard deviations from ``covariance_model``.
         cov_rig_model: (6, 6) rig block of ``covariance_model``, stereo only.
         intrinsics_covariance: per camera, (names, (k, k) block of ``covariance``) of its

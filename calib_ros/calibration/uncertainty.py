@@ -169,28 +169,33 @@ def projection_sigma_grid(camera: CameraModel, covariance: FloatArray,
         depth_m=float(depth_m))
 
 
+#: Pseudo-views of the white-noise model in the shrinkage of eq. 11.2.
+PSEUDO_VIEWS = 3.0
+
+
 def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
                               clusters: IntArray, n_clusters: int,
-                              covariance_model: FloatArray) -> FloatArray:
+                              covariance_model: FloatArray, *,
+                              pseudo_views: float = PSEUDO_VIEWS) -> FloatArray:
     """Parameter covariance robust to errors shared within a view (METHODS.md eq. 11.2).
 
     White pixel noise is not what real captures have: a board that is not flat, a lens
     that the model does not fit exactly and corner biases give residuals that are
     correlated within each view. The cluster-robust (sandwich) estimator with the views
-    as clusters,
+    as clusters (Liang & Zeger 1986, with the usual small-sample factors),
 
         C_s = V / (V - 1) * M / (M - n) * H^-1 (sum_v g_v g_v^T) H^-1,
         H = J^T J,  g_v = J_v^T r_v,
 
     measures the scatter of the estimate from the scatter of the per-view scores
-    (V views, M residuals, n parameters). With few views C_s is itself uncertain (its
-    rank is at most V), so it is floored by the model covariance C_m = sigma^2 H^-1 in
-    the Loewner order: with C_m = L L^T and L^-1 C_s L^-T = Q diag(lambda) Q^T,
+    (V views, M residuals, n parameters). Its rank is at most V, so it is shrunk
+    towards the model covariance C_m = sigma^2 H^-1 as if k more views had scattered
+    exactly as white noise predicts:
 
-        C = L Q diag(max(lambda, 1)) Q^T L^T,                                   (11.2)
+        C = (V C_s + k C_m) / (V + k),   k = ``pseudo_views``                   (11.2)
 
-    the smallest covariance not below either: C_m where the views agree with white
-    noise, C_s where they scatter more than it allows.
+    which is positive definite, about C_m on white noise and about C_s when the views
+    scatter more than white noise allows (``bench/bench_uncertainty.py`` measures it).
 
     Args:
         jacobian: (M, n) Jacobian of the residuals at the solution (px per unit).
@@ -198,14 +203,16 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
         clusters: (M,) view index of each residual row, in 0 .. n_clusters - 1.
         n_clusters: number of views V.
         covariance_model: (n, n) model covariance sigma^2 (J^T J)^-1.
+        pseudo_views: k of eq. 11.2 (>= 0).
 
     Returns:
         (n, n) covariance C of eq. 11.2; ``covariance_model`` itself when there are
-        fewer than 2 views.
+        fewer than 2 views or no more residuals than parameters.
     """
     M, n = jacobian.shape
+    Cm = np.asarray(covariance_model, float)
     if n_clusters < 2 or M <= n:
-        return np.array(covariance_model, float)
+        return Cm.copy()
     J = csr_matrix(jacobian)
     r = np.asarray(residuals, float).ravel()
     S = csr_matrix((np.ones(M), (np.arange(M), np.asarray(clusters, np.int64))),
@@ -213,19 +220,17 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
     G = np.asarray((J.multiply(r[:, None]).T @ S).todense())  # (n, V) scores g_v
     try:
         Hi = np.linalg.inv((J.T @ J).toarray())
-        L = np.linalg.cholesky(0.5 * (covariance_model + covariance_model.T))
     except np.linalg.LinAlgError:  # a parameter without effect: keep the model covariance
-        return np.array(covariance_model, float)
-    scale = n_clusters / (n_clusters - 1) * M / (M - n)
-    B = np.linalg.solve(L, Hi @ G) * np.sqrt(scale)  # L^-1 H^-1 G: C_s = L (B B^T) L^T
-    lam, Q = np.linalg.eigh(B @ B.T)
-    A = (Q * np.maximum(lam, 1.0)) @ Q.T
-    C = L @ A @ L.T
+        return Cm.copy()
+    B = Hi @ G
+    Cs = (B @ B.T) * (n_clusters / (n_clusters - 1) * M / (M - n))
+    C = (n_clusters * Cs + pseudo_views * Cm) / (n_clusters + pseudo_views)
     return 0.5 * (C + C.T)
 
 
 __all__ = [
     "PARAMETER_NAMES",
+    "PSEUDO_VIEWS",
     "ProjectionSigma",
     "intrinsics_vector",
     "projection_jacobian",

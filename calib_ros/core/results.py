@@ -75,7 +75,7 @@ class MonoCalibration:
         view_stamps_ns: (V,) stamps of the views used.
         init_method: the closed form that seeded the refinement (``zhang``, ...).
         sigma_model: standard deviations under white pixel noise alone (METHODS.md 8);
-            ``sigma`` is the view-clustered one (eq. 11.2), never smaller.
+            ``sigma`` is the view-clustered one (eq. 11.2).
         covariance_names: names of the intrinsics that ``covariance`` covers.
         covariance: (k, k) covariance of those intrinsics (eq. 11.2; units as ``sigma``
             squared), None when not computed.
