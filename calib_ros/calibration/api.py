@@ -97,6 +97,7 @@ class CalibrationRun:
         truth_errors: errors against a synthetic bag's truth.yaml (``compare_truth``).
         timing_s: ``detect``, ``solve`` (and ``total``) wall times.
         settings: the solve settings used.
+        advice: coverage advice with remedies (never a refusal), e.g. "cover the left edge".
     """
 
     result: Calibration
@@ -108,6 +109,7 @@ class CalibrationRun:
     truth_errors: dict[str, Any] | None
     timing_s: dict[str, float]
     settings: SolveSettings
+    advice: tuple[str, ...] = ()
 
     @property
     def accepted(self) -> bool:
@@ -324,7 +326,12 @@ def resolve_session(session: str | Path, *, board: Target | None = None,
 def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> CalibrationRun:
     """Calibrate gathered views (Zhang + bundle adjustment, or the trihedral method for a
     trihedral target) and apply the quality gate."""
-    from calib_ros.calibration.calibrate import calibrate_mono, calibrate_stereo, gate_measures
+    from calib_ros.calibration.calibrate import (
+        calibrate_mono,
+        calibrate_stereo,
+        gate_advice,
+        gate_measures,
+    )
 
     settings = settings or SolveSettings()
     views, target = collected.views, collected.target
@@ -350,13 +357,15 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
         measures = refused.measures
     else:
         measures = gate_measures(result, detections_of(views), target)
+    advice = () if target.name == "trihedral" else tuple(
+        gate_advice(detections_of(views), target, gate=options.gate))
     truth = collected.truth
     errors = truth_errors(result, truth) if truth is not None else None
     timing = {"detect": collected.elapsed_s, "solve": t_solve,
               "total": collected.elapsed_s + time.perf_counter() - t1}
     return CalibrationRun(result=result, views=views, target=target, source=collected.source,
                           measures=measures, refused=refused, truth_errors=errors,
-                          timing_s=timing, settings=settings)
+                          timing_s=timing, settings=settings, advice=advice)
 
 
 def detections_of(views: CollectedViews) -> list[list[Any]]:
@@ -571,6 +580,28 @@ def write_world_frame(out: Path, result: Calibration) -> Path:
 # --------------------------------------------------------------------------- JSON
 
 
+def uncertainty_json(run: CalibrationRun) -> dict[str, Any]:
+    """Projection sigma per camera (METHODS.md eq. 11.1), white-noise sigmas, advice."""
+    from calib_ros.calibration.calibrate import projection_sigma
+
+    result = run.result
+    cams = ([("left", result.left), ("right", result.right)]
+            if isinstance(result, StereoCalibration) else [("camera", result)])
+    proj: dict[str, Any] = {}
+    for name, cal in cams:
+        ps = projection_sigma(cal, gate=run.settings.gate)
+        if ps is not None:
+            proj[name] = {"median": ps.median_px, "worst": ps.worst_px, "depth_m": ps.depth_m}
+    sigma_model: dict[str, Any] = {name: cal.sigma_model for name, cal in cams}
+    if isinstance(result, StereoCalibration):
+        sigma_model["baseline"] = result.sigma_baseline_model_m
+        sigma_model["rotation_rad"] = np.asarray(result.sigma_rotation_model_rad).tolist()
+    out: dict[str, Any] = {"projection_sigma_px": proj, "sigma_model": sigma_model}
+    if run.target.name != "trihedral":
+        out["advice"] = list(run.advice)
+    return out
+
+
 def camera_json(cal: MonoCalibration) -> dict[str, Any]:
     """One camera's result as JSON-able values."""
     cam = cal.camera
@@ -595,6 +626,7 @@ def run_json(run: CalibrationRun) -> dict[str, Any]:
                          "epipolar_rms_px": result.epipolar_rms_px}
     else:
         out["camera"] = camera_json(result)
+    out.update(uncertainty_json(run))
     stats = run.views.stats
     out.update({"views_used": len(run.views.pairs),
                 "views_rejected": {k: v for k, v in stats.items()
@@ -633,6 +665,7 @@ __all__ = [
     "solve",
     "truth_errors",
     "truth_path_of",
+    "uncertainty_json",
     "write_run",
     "write_world_frame",
 ]

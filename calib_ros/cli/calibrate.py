@@ -281,6 +281,8 @@ def _run(args: argparse.Namespace) -> int:
         timing["realtime_factor"] = calibration.views.duration_s / timing["total"]
     if not args.json:
         _print_summary(calibration, timing)
+    for advice in calibration.advice:  # coverage advice, never a refusal
+        print(f"advice: {advice}", file=sys.stderr)
     if calibration.refused is not None:
         print(f"error: {calibration.refused}", file=sys.stderr)
     else:
