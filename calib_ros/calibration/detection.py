@@ -62,7 +62,7 @@ multi-face target is its own board (disjoint marker ids); face ids are offset by
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -141,6 +141,12 @@ class DetectorOptions:
             default: the markers' edges (a gap of (square - marker) / 2 from the corner)
             enter that window and pulled corners 0.5 px off in tests; OpenCV's own
             per-corner refinement is kept.
+        thorough: when the fast searches fail, retry with the fuller flag combinations
+            of :data:`THOROUGH_STEPS` (the classic detector without FAST_CHECK, SB with
+            flags 0, SB EXHAUSTIVE). For stills (image folders), where every board counts;
+            streams keep it off: on a frame without a board the fuller searches cost tens
+            of times the FAST_CHECK rejection (``bench/bench_real.py --flags`` prints the
+            time of each step), and a stream has the neighbouring frames.
     """
 
     method: str = "auto"
@@ -152,6 +158,7 @@ class DetectorOptions:
     min_charuco_corners: int = 6
     charuco_min_markers: int = 2
     charuco_subpix: bool = False
+    thorough: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -184,14 +191,35 @@ class DetectorOptions:
 class _CvFlags:
     classic: int
     sb: int
+    classic_full: int
+    sb_plain: int
+    sb_exhaustive: int
 
 
 def _cv_flags(options: DetectorOptions) -> _CvFlags:
-    """The one place where options become OpenCV bit flags."""
-    classic = (cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-               | cv2.CALIB_CB_FAST_CHECK)
-    sb = cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_ACCURACY if options.sb_accuracy else 0)
-    return _CvFlags(classic=classic, sb=sb)
+    """The one place where options become OpenCV bit flags (one per search step)."""
+    acc = cv2.CALIB_CB_ACCURACY if options.sb_accuracy else 0
+    full = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    return _CvFlags(classic=full | cv2.CALIB_CB_FAST_CHECK,
+                    sb=cv2.CALIB_CB_NORMALIZE_IMAGE | acc,
+                    classic_full=full,
+                    sb_plain=acc,
+                    sb_exhaustive=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE | acc)
+
+
+#: Search steps of each method, in order, when ``DetectorOptions.thorough`` (stills). The
+#: first step of each is the stream fast path; the others run only when it fails.
+#: ``classic`` = ADAPTIVE_THRESH | NORMALIZE_IMAGE | FAST_CHECK, ``classic_full`` the same
+#: without FAST_CHECK, ``sb`` = SB with NORMALIZE_IMAGE, ``sb_plain`` = SB with flags 0,
+#: ``sb_exhaustive`` = SB with EXHAUSTIVE | NORMALIZE_IMAGE (``CALIB_CB_ACCURACY`` added to
+#: the SB steps with ``sb_accuracy``). Which flags find which real board is printed by
+#: ``bench/bench_real.py --flags`` (the shared real set: FAST_CHECK loses a dark
+#: low-contrast board that the classic detector without it finds; SB with NORMALIZE_IMAGE
+#: or flags 0 loses one that the classic detector and SB EXHAUSTIVE | NORMALIZE find).
+THOROUGH_STEPS: dict[str, tuple[str, ...]] = {
+    "classic": ("classic", "classic_full"),
+    "sb": ("sb", "sb_plain", "sb_exhaustive"),
+}
 
 
 def as_gray(image: np.ndarray) -> NDArray[np.uint8]:
@@ -370,16 +398,21 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     search = gray
     if scale < 1.0:
         search = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    for method in methods:
-        if method == "classic":
-            found, corners = cv2.findChessboardCorners(search, size, flags=flags.classic)
+    steps = [step for method in methods
+             for step in (THOROUGH_STEPS[method] if options.thorough else (method,))]
+    for step in steps:
+        if step.startswith("classic"):
+            found, corners = cv2.findChessboardCorners(search, size, flags=getattr(flags, step))
         else:
-            found, corners = cv2.findChessboardCornersSB(search, size, flags=flags.sb)
+            found, corners = cv2.findChessboardCornersSB(search, size,
+                                                         flags=getattr(flags, step))
         if found and corners is not None:
             pts = np.asarray(corners, float).reshape(-1, 2)
             if scale < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
                 return (pts + 0.5) / scale - 0.5, "coarse"
-            return pts, method
+            if step != steps[0]:
+                _log.debug("chessboard found by the %s search step", step)
+            return pts, "classic" if step.startswith("classic") else "sb"
     return None
 
 
@@ -406,7 +439,8 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         # 320 x 240), then at full resolution (small boards: squares of a few px after
         # downscaling), then the slower sector-based detector: the coarse search is a
         # speed-up, never a loss of views.
-        found = _find_chessboard(gray, pattern, options, scale=s, methods=("classic",))
+        found = _find_chessboard(gray, pattern, replace(options, thorough=False), scale=s,
+                                 methods=("classic",))
     if found is None:
         found = _find_chessboard(gray, pattern, options, methods=full)
     if found is None:
@@ -653,6 +687,7 @@ __all__ = [
     "MIN_HALF_WINDOW",
     "SB_FIRST_MAX_SPACING_PX",
     "SUBPIX_CRITERIA",
+    "THOROUGH_STEPS",
     "DetectionHint",
     "DetectorOptions",
     "adaptive_half_window",

@@ -150,6 +150,10 @@ class ViewSelector:
         spans: ROS spans of (x, y, size, skew) that normalize the measures.
         grid: (cols, rows) image grid for cell coverage.
         max_gap_ns: a neighbouring frame older than this is not used for motion.
+        stills: the frames are stills without real stamps (image files, a session): no
+            motion test (``max_motion_px`` is not used; ``Verdict.motion_px`` is NaN).
+            Their order says nothing about time, so two files' corner displacement is
+            not motion.
     """
 
     def __init__(self, target: Target, *, stereo: bool = False, max_views: int = 60,
@@ -157,7 +161,7 @@ class ViewSelector:
                  novelty: float = 0.1, novelty_px: float | None = None,
                  min_corners: int = 6, max_pool: int = 500,
                  spans: Sequence[float] = ROS_SPANS, grid: tuple[int, int] = (8, 6),
-                 max_gap_ns: int = 500_000_000) -> None:
+                 max_gap_ns: int = 500_000_000, stills: bool = False) -> None:
         if max_views < 1 or max_pool < max_views:
             raise InputError(
                 f"max_views {max_views} must be >= 1 and max_pool {max_pool} >= max_views"
@@ -182,6 +186,7 @@ class ViewSelector:
         self.grid = grid
         self.spans = tuple(float(x) for x in spans)
         self.max_gap_ns = max_gap_ns
+        self.stills = bool(stills)
         self._scale = np.tile(1.0 / np.asarray(spans, float), 2 if stereo else 1)
         self._pool: list[_View] = []
         self._features = np.zeros((0, 8 if stereo else 4))
@@ -264,7 +269,7 @@ class ViewSelector:
         sharp = [d.sharpness for d in (left, right) if d is not None]
         if any(np.isfinite(s) and s < self.min_sharpness for s in sharp):
             return self._drop(index, DropReason.BLURRED, m_left)
-        motion = self._motion(left, prev)
+        motion = float("nan") if self.stills else self._motion(left, prev)
         if np.isfinite(motion) and motion > self.max_motion_px:
             return self._drop(index, DropReason.MOVING, m_left, motion)
         feats = [m_left.as_array()]

@@ -41,6 +41,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -50,6 +51,7 @@ from calib_ros.calibration.detection import DetectionHint, DetectorOptions, dete
 from calib_ros.calibration.selection import (
     REFERENCE_RATE_HZ,
     DropReason,
+    Verdict,
     ViewSelector,
     apparent_motion_px,
     corner_motion_px,
@@ -131,6 +133,9 @@ class CollectedViews:
         slop_ns: the pairing tolerance used.
         sample: one raw (left, right) image pair for the report's rectified view.
         all_kept: number of views the selector kept before the final subset.
+        verdicts: for image files, one ``{"files": [left, right], "verdict": ...}`` per
+            offered image (pair) in offer order: ``"used"``, ``"kept"`` (pooled but not in
+            the final subset) or the selector's drop reason. Empty for bags.
     """
 
     pairs: tuple[tuple[Detection, Detection | None], ...]
@@ -141,6 +146,7 @@ class CollectedViews:
     slop_ns: int
     sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
     all_kept: int
+    verdicts: tuple[dict[str, Any], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -549,10 +555,16 @@ def _drop_summary(selector: ViewSelector) -> str:
 def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] | None,
                         target: Target, *, detector: DetectorOptions | None = None,
                         max_views: int = 60) -> CollectedViews:
-    """The same selection from image files (pairs by sorted order)."""
+    """The same selection from image files (pairs by sorted order).
+
+    Stills have no stamps: each detection's ``stamp_ns`` is the file's index (an order,
+    not a time), and the selector runs without its motion test (``stills=True``). The
+    default detector is thorough (:attr:`DetectorOptions.thorough`); the verdict of
+    every file is in ``CollectedViews.verdicts``.
+    """
     import cv2
 
-    detector = detector or DetectorOptions()
+    detector = detector or DetectorOptions(thorough=True)
 
     if right_paths is not None and len(left_paths) != len(right_paths):
         raise InputError(f"{len(left_paths)} left images but {len(right_paths)} right images; "
@@ -560,7 +572,8 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
     if not left_paths:
         raise InputError("no image matches the given pattern; check the glob (quote it)")
     stereo = right_paths is not None
-    selector = ViewSelector(target, stereo=stereo, max_views=max_views, max_motion_px=1e9)
+    selector = ViewSelector(target, stereo=stereo, max_views=max_views, stills=True)
+    offered: list[tuple[list[str], Verdict]] = []
     stats: Counter[str] = Counter()
     sizes: set[tuple[int, int]] = set()
     sample = None
@@ -582,18 +595,25 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
         stats["boards_found"] += int(dl is not None and (not stereo or dr is not None))
         if sample is None and dl is not None and (not stereo or dr is not None):
             sample = (imgs[0], imgs[1] if stereo else None)
-        selector.offer(dl, dr)
+        names = [lp.name] + ([right_paths[k].name] if right_paths is not None else [])
+        offered.append((names, selector.offer(dl, dr)))
     for reason, n in selector.counts().items():
         stats[f"dropped_{reason.name.lower()}"] = n
     stats["kept"] = selector.n_kept
     if selector.n_kept == 0:
         raise NotEnoughViewsError(f"the board ({_describe(target)}) was not usable in any image "
                                   f"({_drop_summary(selector)})")
-    pairs = selector.views(selector.select(max_views))
+    chosen = selector.select(max_views)
+    pairs = selector.views(chosen)
     stats["used"] = len(pairs)
     size = sizes.pop()
+    used = set(chosen)
+    verdicts = tuple(
+        {"files": names, "verdict": ("used" if v.index in used else "kept") if v.kept
+         else v.reason.value if v.reason is not None else "dropped"}
+        for names, v in offered)
     return CollectedViews(tuple(pairs), dict(stats), size, size if stereo else None, 0.0, 0,
-                          sample, selector.n_kept)
+                          sample, selector.n_kept, verdicts)
 
 
 __all__ = [

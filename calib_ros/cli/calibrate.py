@@ -220,11 +220,13 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
         if not (args.left_images and args.right_images):
             raise InputError("--left-images and --right-images go together")
         views = collect_from_images(_glob(args.left_images), _glob(args.right_images), target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+                                    detector=DetectorOptions(thorough=True),
+                                    max_views=args.max_views)
         return views, {"left_images": args.left_images, "right_images": args.right_images}
     if args.images:
         views = collect_from_images(_glob(args.images), None, target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+                                    detector=DetectorOptions(thorough=True),
+                                    max_views=args.max_views)
         return views, {"images": args.images}
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
@@ -348,6 +350,7 @@ def _print_summary(result: StereoCalibration | MonoCalibration, views: Collected
     st = views.stats
     line(f"frames read {st.get('frames', 0)}, boards found {st.get('boards_found', 0)}, "
          f"views kept {views.all_kept}, used {len(views.pairs)}")
+    _print_verdicts(views)
     cams = [("left", result.left), ("right", result.right)] if isinstance(
         result, StereoCalibration) else [("camera", result)]
     for name, cal in cams:
@@ -375,6 +378,13 @@ def _print_summary(result: StereoCalibration | MonoCalibration, views: Collected
                  f"({b['error_sigmas']:+.1f}σ), rotation {errors['rotation_error_deg']:.4f} deg")
     line("time " + ", ".join(f"{k} {v:.2f}" + ("x" if k == "realtime_factor" else " s")
                              for k, v in timing.items()))
+
+
+def _print_verdicts(views: CollectedViews) -> None:
+    """Image inputs: every file not used, with the selector's reason, on stderr."""
+    for v in views.verdicts:
+        if v["verdict"] != "used":
+            print(f"  not used: {' + '.join(v['files'])}: {v['verdict']}", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -514,6 +524,8 @@ def _run(args: argparse.Namespace) -> int:
                                        if k.startswith(("dropped_", "skipped_"))},
                     "stats": views.stats, "measures": measures, "timing_s": timing,
                     "written": written})
+        if views.verdicts:
+            out["image_verdicts"] = list(views.verdicts)
         if errors is not None:
             out["truth_errors"] = errors
         if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex
