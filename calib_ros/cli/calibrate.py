@@ -92,6 +92,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--max-epipolar", type=float, default=_GATE.max_epipolar_px, help="px")
     s.add_argument("--no-gate", action="store_true", help="write the result even if the "
                    "quality gate refuses it")
+    s.add_argument("--folds", type=int, help="k-fold cross-validation of the result "
+                   "(default 5 from 10 views on, else off)")
+    s.add_argument("--no-cross-validation", action="store_true",
+                   help="skip the out-of-sample figures (k-fold cross-validation, halves)")
     o = p.add_argument_group("output")
     o.add_argument("--out", type=Path, help="folder for left.yaml, right.yaml, stereo.yaml")
     o.add_argument("--left-name", default="left", help="camera_name in left.yaml")
@@ -380,6 +384,47 @@ def _print_summary(result: StereoCalibration | MonoCalibration, views: Collected
                              for k, v in timing.items()))
 
 
+def _cross_validate(args: argparse.Namespace, views: CollectedViews, target: Target,
+                    result: StereoCalibration | MonoCalibration,
+                    options: CalibrationOptions) -> dict[str, Any] | None:
+    """k-fold cross-validation (and halves) of the result, as ``--json``'s
+    ``cross_validation``; None when off (``--no-cross-validation``, fewer than 10 views
+    without ``--folds``, a one-image trihedral calibration)."""
+    from calib_ros.calibration import crossval
+
+    n = len(views.pairs)
+    folds = crossval.default_folds(n) if args.folds is None else args.folds
+    if args.no_cross_validation or folds == 0 or target.name == "trihedral":
+        return None
+    if isinstance(result, StereoCalibration):
+        pairs = [(a, b) for a, b in views.pairs if b is not None]
+        cv = crossval.cross_validate_stereo(pairs, target, result, options=options, folds=folds)
+    else:
+        cv = crossval.cross_validate_mono([a for a, _ in views.pairs], target, result,
+                                          options=options, folds=folds)
+    return cv.to_json()
+
+
+def _print_cross_validation(result: StereoCalibration | MonoCalibration,
+                            cv: dict[str, Any] | None) -> None:
+    """The out-of-sample figures beside the in-sample ones, on stderr."""
+    if cv is None:
+        return
+    epi = ""
+    if isinstance(result, StereoCalibration):
+        epi = (f", epipolar {cv['epipolar_px']:.3f} px (in-sample "
+               f"{result.epipolar_px:.3f})")
+    print(f"out-of-sample ({cv['folds']}-fold cross-validation, held-out views): "
+          f"reprojection {cv['reprojection_px']:.3f} px (in-sample rms {result.rms_px:.3f})"
+          f"{epi}", file=sys.stderr)
+    h = cv.get("halves")
+    if h:
+        worst = max(h["z"], key=lambda k: abs(h["z"][k]) if np.isfinite(h["z"][k]) else -1)
+        print(f"halves ({h['views'][0]} + {h['views'][1]} views calibrated apart): |z| <= 2 "
+              f"for {100 * h['fraction_within_2']:.0f} % of "
+              f"{', '.join(h['z'])}; largest {worst} {h['z'][worst]:+.2f}", file=sys.stderr)
+
+
 def _print_verdicts(views: CollectedViews) -> None:
     """Image inputs: every file not used, with the selector's reason, on stderr."""
     for v in views.verdicts:
@@ -452,6 +497,9 @@ def _run(args: argparse.Namespace) -> int:
         if result is None:
             raise
     t_solve = time.perf_counter() - t1
+    t_cv = time.perf_counter()
+    cross_validation = _cross_validate(args, views, target, result, options)
+    t_cv = time.perf_counter() - t_cv
     detections = ([[a for a, _ in views.pairs], [b for _, b in views.pairs if b is not None]]
                   if stereo else [[a for a, _ in views.pairs]])
     measures = refused.measures if refused else gate_measures(result, detections, target)
@@ -502,10 +550,13 @@ def _run(args: argparse.Namespace) -> int:
     t_write = time.perf_counter() - t2
     timing = {"detect": t_detect, "solve": t_solve, "write": t_write,
               "total": time.perf_counter() - t0}
+    if cross_validation is not None:
+        timing["cross_validation"] = t_cv
     if views.duration_s > 0:
         timing["realtime_factor"] = views.duration_s / timing["total"]
     if not args.json:
         _print_summary(result, views, errors, timing)
+        _print_cross_validation(result, cross_validation)
     if refused is not None:
         print(f"error: {refused}", file=sys.stderr)
     else:
@@ -526,6 +577,8 @@ def _run(args: argparse.Namespace) -> int:
                     "written": written})
         if views.verdicts:
             out["image_verdicts"] = list(views.verdicts)
+        if cross_validation is not None:
+            out["cross_validation"] = cross_validation
         if errors is not None:
             out["truth_errors"] = errors
         if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex

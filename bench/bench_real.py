@@ -1,0 +1,353 @@
+"""Real captures: views used, out-of-sample accuracy of ours vs OpenCV's best recipe, halves.
+
+Run: ``.venv/bin/python bench/bench_real.py [SET ...] [--folds 5] [--flags] [--charuco DIR]``
+
+Each SET is ``FOLDER:LEFT_GLOB:RIGHT_GLOB:COLSxROWS:SQUARE_M`` (a stereo chessboard set of
+stills paired by sorted name); default the in-repo copy of the shared real set,
+``test/data/real/stereo_usb_640x480/images:leftPic*.jpg:rightPic*.jpg:8x11:0.012``.
+For each set, single process:
+
+- ours: :func:`calib_ros.calibration.views.collect_from_images` (the CLI's folder path:
+  thorough detection, no motion test for stills), :func:`calibrate_stereo` with the default
+  options (gate off, so a refused set is still measured), and
+  :func:`calib_ros.calibration.crossval.cross_validate_stereo`;
+- OpenCV's best recipe (as ``bench/bench_calibration.py``): ``findChessboardCorners``
+  (default flags) + ``cornerSubPix`` half-window (5, 5), ``calibrateCamera`` per camera, then
+  ``stereoCalibrate`` with ``CALIB_USE_INTRINSIC_GUESS`` (all with ``CALIB_FIX_K3``);
+- the judge, a third detector: ``findChessboardCornersSB`` with
+  ``EXHAUSTIVE | ACCURACY | NORMALIZE_IMAGE`` on the image cropped around the board.
+
+Both are cross-validated on the same views (those where ours used the pair and OpenCV and
+the judge found both boards) with the same folds (view ``i`` in fold ``i mod k``), and
+scored on the judge's corners of the held-out views with the same functions
+(``held_out_reprojection``, ``held_out_epipolar``). Printed: views used (ours, OpenCV),
+cross-validated epipolar and reprojection errors and ours/OpenCV ratios, baselines, and
+the halves |z| table of ours (:func:`calib_ros.calibration.crossval.halves_check`).
+
+``--flags``: which chessboard flag combinations find which image, and their time per image.
+``--charuco DIR``: the 4-camera ChArUco MP4 set (cam_0, cam_1; frames decoded with
+``cv2.VideoCapture``, grey image inverted): frames where our detector and
+``cv2.aruco.CharucoDetector`` find at least 6 corners. Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from calib_ros.calibration import detection as det  # noqa: E402
+from calib_ros.calibration.calibrate import (  # noqa: E402
+    CalibrationOptions,
+    QualityGate,
+    calibrate_stereo,
+)
+from calib_ros.calibration.crossval import (  # noqa: E402
+    cross_validate_stereo,
+    fold_indices,
+    halves_check,
+    held_out_epipolar,
+    held_out_reprojection,
+)
+from calib_ros.calibration.views import collect_from_images  # noqa: E402
+from calib_ros.core.camera import CameraModel  # noqa: E402
+from calib_ros.core.observations import Detection  # noqa: E402
+from calib_ros.core.targets import ChessboardPattern, Target, chessboard  # noqa: E402
+
+FloatArray = NDArray[np.float64]
+Gray = NDArray[np.uint8]
+Pair = tuple[Detection, Detection]
+
+DEFAULT_SET = ("test/data/real/stereo_usb_640x480/images:leftPic*.jpg:rightPic*.jpg:"
+               "8x11:0.012")
+CV_FLAGS = cv2.CALIB_FIX_K3
+CV_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+TUTORIAL_SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
+JUDGE_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
+
+
+@dataclass(frozen=True, slots=True)
+class StereoSet:
+    """A stereo chessboard set of stills."""
+
+    folder: Path
+    left_glob: str
+    right_glob: str
+    target: Target
+
+    @classmethod
+    def parse(cls, spec: str) -> StereoSet:
+        folder, lg, rg, size, square = spec.split(":")
+        cols, rows = (int(v) for v in size.lower().split("x"))
+        return cls(Path(folder), lg, rg, chessboard(cols, rows, float(square)))
+
+    def paths(self) -> tuple[list[Path], list[Path]]:
+        return sorted(self.folder.glob(self.left_glob)), sorted(self.folder.glob(self.right_glob))
+
+
+def _labelled(gray: Gray, pattern: ChessboardPattern, corners: FloatArray) -> Detection:
+    """OpenCV corners in the target's canonical id order (the same rule as ours)."""
+    grid = det._canonical_grid(gray, corners.reshape(pattern.rows, pattern.cols, 2))
+    h, w = gray.shape
+    return Detection(grid.reshape(-1, 2), np.arange(pattern.cols * pattern.rows), (w, h))
+
+
+def opencv_corners(gray: Gray, pattern: ChessboardPattern) -> Detection | None:
+    """OpenCV's best recipe's detector: default-flag classic detection + cornerSubPix 5 x 5."""
+    found, corners = cv2.findChessboardCorners(gray, (pattern.cols, pattern.rows))
+    if not found or corners is None:
+        return None
+    corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), TUTORIAL_SUBPIX)
+    return _labelled(gray, pattern, np.asarray(corners, float).reshape(-1, 2))
+
+
+def judge_corners(gray: Gray, pattern: ChessboardPattern,
+                  near: Detection | None) -> Detection | None:
+    """The third detector: SB with EXHAUSTIVE | ACCURACY | NORMALIZE_IMAGE.
+
+    Run on the image cropped to the board's box (``near``'s corners grown by two square
+    spacings) when a detection is given: the same search in a fraction of the time.
+    """
+    x0 = y0 = 0
+    search = gray
+    if near is not None:
+        pad = 2.0 * det.corner_spacing_px(near.image_points)
+        lo = np.floor(near.image_points.min(axis=0) - pad).astype(int)
+        hi = np.ceil(near.image_points.max(axis=0) + pad).astype(int)
+        x0, y0 = max(lo[0], 0), max(lo[1], 0)
+        search = np.ascontiguousarray(gray[y0:min(hi[1], gray.shape[0]),
+                                           x0:min(hi[0], gray.shape[1])])
+    found, corners = cv2.findChessboardCornersSB(search, (pattern.cols, pattern.rows),
+                                                 flags=JUDGE_FLAGS)
+    if not found or corners is None:
+        return None
+    pts = np.asarray(corners, float).reshape(-1, 2) + np.array([x0, y0], float)
+    return _labelled(gray, pattern, pts)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CvFit:
+    left: CameraModel
+    right: CameraModel
+    R: FloatArray
+    T: FloatArray
+
+
+def opencv_stereo(pairs: Sequence[Pair], target: Target, size: tuple[int, int]) -> CvFit:
+    """OpenCV's best recipe's solve: calibrateCamera x 2, then stereoCalibrate (guess)."""
+    obj = [target.points_for_ids(a.point_ids).astype(np.float32) for a, _ in pairs]
+    il = [a.image_points.astype(np.float32).reshape(-1, 1, 2) for a, _ in pairs]
+    ir = [b.image_points.astype(np.float32).reshape(-1, 1, 2) for _, b in pairs]
+    _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, size, None, None, flags=CV_FLAGS,
+                                          criteria=CV_CRITERIA)
+    _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, size, None, None, flags=CV_FLAGS,
+                                          criteria=CV_CRITERIA)
+    out = cv2.stereoCalibrate(obj, il, ir, K1, D1, K2, D2, size,
+                              flags=CV_FLAGS | cv2.CALIB_USE_INTRINSIC_GUESS,
+                              criteria=CV_CRITERIA)
+    _, K1, D1, K2, D2, R, T = out[:7]
+    return CvFit(CameraModel(size, K1, D1.ravel()), CameraModel(size, K2, D2.ravel()),
+                 np.asarray(R, float), np.asarray(T, float).ravel())
+
+
+def opencv_cross_validation(pairs: Sequence[Pair], judge: Sequence[Pair], target: Target,
+                            size: tuple[int, int], folds: int) -> tuple[float, float]:
+    """(epipolar px, reprojection px) of OpenCV's recipe, k-fold, scored on ``judge``."""
+    epi, res = [], []
+    n = len(pairs)
+    for test in fold_indices(n, folds):
+        train = np.setdiff1d(np.arange(n), test)
+        fit = opencv_stereo([pairs[i] for i in train], target, size)
+        held = [judge[i] for i in test]
+        epi.append(held_out_epipolar(fit.left, fit.right, fit.R, fit.T, held))
+        res += [held_out_reprojection(fit.left, [p[0] for p in held], target),
+                held_out_reprojection(fit.right, [p[1] for p in held], target)]
+    r = np.concatenate(res)
+    return float(np.mean(np.concatenate(epi))), float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Comparison:
+    """Everything one real stereo set gives (see the module docstring)."""
+
+    pairs_opencv: int  # pairs where OpenCV's recipe finds both boards
+    used_ours: int
+    common: int  # views cross-validated (ours used, OpenCV and judge found both)
+    lost: list[str]  # files of pairs OpenCV finds that ours does not use
+    ours_epipolar_px: float
+    ours_reprojection_px: float
+    cv_epipolar_px: float
+    cv_reprojection_px: float
+    baseline_ours_m: float
+    sigma_baseline_ours_m: float
+    baseline_cv_m: float
+    folds: int
+
+
+def compare(stereo_set: StereoSet, *, folds: int = 5,
+            options: CalibrationOptions | None = None) -> Comparison:
+    """Ours vs OpenCV's best recipe on one set, the same views and folds (module docstring)."""
+    options = options or CalibrationOptions(gate=QualityGate(enabled=False))
+    target = stereo_set.target
+    pattern = target.faces[0].pattern
+    assert isinstance(pattern, ChessboardPattern)
+    lp, rp = stereo_set.paths()
+    views = collect_from_images(lp, rp, target)
+    ours = {int(a.stamp_ns): (a, b) for a, b in views.pairs if b is not None}
+    cv_pairs: dict[int, Pair] = {}
+    judge: dict[int, Pair] = {}
+    size = views.image_size_left
+    for k, (a, b) in enumerate(zip(lp, rp, strict=True)):
+        ga, gb = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (a, b))
+        ca, cb = opencv_corners(ga, pattern), opencv_corners(gb, pattern)
+        if ca is None or cb is None:
+            continue
+        cv_pairs[k] = (ca, cb)
+        ja, jb = judge_corners(ga, pattern, ca), judge_corners(gb, pattern, cb)
+        if ja is not None and jb is not None:
+            judge[k] = (ja, jb)
+    lost = [lp[k].name for k in sorted(cv_pairs) if k not in ours]
+    common = sorted(set(ours) & set(cv_pairs) & set(judge))
+    our_pairs = [ours[k] for k in common]
+    full = calibrate_stereo(our_pairs, target, options=options)
+    cv = cross_validate_stereo(our_pairs, target, full, options=options, folds=folds,
+                               judge=[judge[k] for k in common], halves=False)
+    cv_epi, cv_rep = opencv_cross_validation([cv_pairs[k] for k in common],
+                                             [judge[k] for k in common], target, size, folds)
+    cv_full = opencv_stereo([cv_pairs[k] for k in sorted(cv_pairs)], target, size)
+    return Comparison(len(cv_pairs), len(views.pairs), len(common), lost,
+                      float(cv.epipolar_px or np.nan), cv.reprojection_px, cv_epi, cv_rep,
+                      full.baseline_m, full.sigma_baseline_m,
+                      float(np.linalg.norm(cv_full.T)), folds)
+
+
+# ----------------------------------------------------------------------------- reports
+
+
+FLAG_STEPS = {
+    "classic AT|NI|FC": ("c", cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+                         | cv2.CALIB_CB_FAST_CHECK),
+    "classic AT|NI": ("c", cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE),
+    "classic 0": ("c", 0),
+    "SB NI": ("s", cv2.CALIB_CB_NORMALIZE_IMAGE),
+    "SB 0": ("s", 0),
+    "SB EX|NI": ("s", cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE),
+    "SB ACC|NI": ("s", cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE),
+}
+
+
+def print_flags(stereo_set: StereoSet) -> None:
+    """Which flag combination finds which image (and ours), time per image."""
+    pattern = stereo_set.target.faces[0].pattern
+    assert isinstance(pattern, ChessboardPattern)
+    size = (pattern.cols, pattern.rows)
+    lp, rp = stereo_set.paths()
+    paths = lp + rp
+    imgs = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
+    finders = {name: (lambda g, m=m, f=f: (cv2.findChessboardCorners(g, size, flags=f)
+                                          if m == "c" else
+                                          cv2.findChessboardCornersSB(g, size, flags=f))[0])
+               for name, (m, f) in FLAG_STEPS.items()}
+    for name, opts in (("ours (streams)", det.DetectorOptions()),
+                       ("ours (stills, thorough)", det.DetectorOptions(thorough=True))):
+        finders[name] = lambda g, o=opts: det.detect(g, stereo_set.target, options=o) is not None
+    print(f"{'detector':24s} {'found':>7s} {'ms/img':>7s}  missed")
+    for name, find in finders.items():
+        t0 = time.perf_counter()
+        missed = [p.name for p, g in zip(paths, imgs, strict=True) if not find(g)]
+        ms = 1000 * (time.perf_counter() - t0) / len(imgs)
+        print(f"{name:24s} {len(imgs) - len(missed):3d}/{len(imgs):<3d} {ms:7.1f}  "
+              f"{' '.join(missed)}")
+
+
+def print_comparison(name: str, c: Comparison) -> None:
+    print(f"\n== {name}")
+    print(f"views used: ours {c.used_ours}, OpenCV {c.pairs_opencv} (pairs with both boards); "
+          f"OpenCV's pairs ours does not use: {c.lost or 'none'}")
+    print(f"{c.folds}-fold cross-validation on {c.common} common views, judged on SB "
+          "EXHAUSTIVE|ACCURACY corners:")
+    print(f"  {'':14s} {'ours':>8s} {'OpenCV':>8s} {'ratio':>7s}")
+    print(f"  {'epipolar px':14s} {c.ours_epipolar_px:8.4f} {c.cv_epipolar_px:8.4f} "
+          f"{c.ours_epipolar_px / c.cv_epipolar_px:7.3f}")
+    print(f"  {'reproj px':14s} {c.ours_reprojection_px:8.4f} {c.cv_reprojection_px:8.4f} "
+          f"{c.ours_reprojection_px / c.cv_reprojection_px:7.3f}")
+    print(f"baseline: ours {1000 * c.baseline_ours_m:.3f} ± {1000 * c.sigma_baseline_ours_m:.3f}"
+          f" mm, OpenCV {1000 * c.baseline_cv_m:.3f} mm")
+
+
+def print_halves(name: str, stereo_set: StereoSet) -> None:
+    lp, rp = stereo_set.paths()
+    views = collect_from_images(lp, rp, stereo_set.target)
+    pairs = [(a, b) for a, b in views.pairs if b is not None]
+    h = halves_check(pairs, stereo_set.target,
+                     options=CalibrationOptions(gate=QualityGate(enabled=False)))
+    print(f"halves ({h.views[0]} + {h.views[1]} views, even/odd): "
+          f"|z| <= 2 for {100 * h.fraction_within_2:.0f} %, max |z| {h.max_abs_z:.2f}")
+    for k, z in h.z.items():
+        a, b = h.values[k]
+        print(f"  {k:10s} {a:12.5g} {b:12.5g}  z {z:+6.2f}")
+
+
+def charuco_frames(path: Path, *, invert: bool = True) -> list[Gray]:
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        g = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        frames.append(255 - g if invert else g)
+    cap.release()
+    return frames
+
+
+def print_charuco(folder: Path) -> None:
+    """Our ChArUco detector vs cv2.aruco.CharucoDetector on cam_0 and cam_1 of the set."""
+    from calib_ros.core.targets import charuco
+
+    # charuco.toml: 4 x 5 squares (3 x 4 inner corners), DICT_4X4_1000, 54 mm, markers 0.75.
+    target = charuco(3, 4, 0.054, 0.75 * 0.054, dictionary="DICT_4X4_1000")
+    board = target.faces[0].pattern.cv_board
+    ref = cv2.aruco.CharucoDetector(board)
+    print(f"\n== ChArUco {folder} (inverted print; frames with >= 6 corners)")
+    for cam in ("cam_0", "cam_1"):
+        frames = charuco_frames(folder / "calibration" / "extrinsic" / f"{cam}.mp4")
+        ours = sum(det.detect(g, target) is not None for g in frames)
+        theirs = 0
+        for g in frames:
+            _, ids, _, _ = ref.detectBoard(g)
+            theirs += ids is not None and len(ids) >= 6
+        print(f"  {cam}: {len(frames)} frames, ours {ours}, cv2.aruco.CharucoDetector {theirs}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("sets", nargs="*", default=[DEFAULT_SET],
+                   help="FOLDER:LEFT_GLOB:RIGHT_GLOB:COLSxROWS:SQUARE_M")
+    p.add_argument("--folds", type=int, default=5)
+    p.add_argument("--flags", action="store_true", help="print the flag table")
+    p.add_argument("--charuco", type=Path, help="the 4-camera ChArUco MP4 folder")
+    args = p.parse_args()
+    for spec in args.sets:
+        s = StereoSet.parse(spec)
+        if args.flags:
+            print_flags(s)
+        print_comparison(spec, compare(s, folds=args.folds))
+        print_halves(spec, s)
+    if args.charuco is not None:
+        print_charuco(args.charuco)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

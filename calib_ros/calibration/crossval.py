@@ -1,0 +1,427 @@
+"""Out-of-sample figures of a calibration: k-fold cross-validation and a halves check.
+
+The RMS and epipolar error of a fit are measured on the views it used (after outlier
+rejection), so they always look better than the calibration is. Here (METHODS.md 9):
+
+- **k-fold cross-validation** (:func:`cross_validate_stereo`, :func:`cross_validate_mono`):
+  view ``i`` goes to fold ``i mod k``; each fold is held out in turn, the cameras (and rig)
+  are fitted on the other ``k - 1`` folds, and the held-out views are scored:
+
+  * reprojection error: each held-out board pose is fitted with the fold's intrinsics
+    fixed (``cv2.solvePnP``, iterative: homography start + Levenberg-Marquardt), and the
+    RMS of the corner residuals over all held-out corners (both cameras) is reported;
+  * epipolar error (stereo): the held-out pairs are rectified with the fold's rig, and the
+    mean over pairs of the per-pair RMS of y_left - y_right is reported, ROS
+    camera_calibration's definition (:func:`calib_ros.core.stereo.epipolar_error`).
+
+  The held-out views may be scored on corners of another detector (``judge``): a judge
+  that is not the detector under test does not reward a detector's own biases.
+
+  A fold fit starts from the full fit's parameters (cameras, rig, view poses) and runs one
+  plain least-squares refinement (:func:`calib_ros.calibration.bundle.refine`, no
+  covariance) on its training views, without the corners the full fit's outlier rule
+  rejects (robust mode only): the full pipeline's soft-L1 pass is not repeated.
+
+- **halves check** (:func:`halves_check`): two disjoint halves of the views (even and odd
+  positions) are calibrated each with the full pipeline, and ``z = (a - b) / sqrt(sa^2 +
+  sb^2)`` is formed for fx, fy, cx, cy of each camera (and the stereo baseline). With
+  honest sigmas about 95 % of ``|z|`` are at most 2.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.calibration.bundle import ViewData, refine
+from calib_ros.calibration.calibrate import CalibrationOptions, calibrate_mono, calibrate_stereo
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import CalibError, InputError
+from calib_ros.core.observations import Detection
+from calib_ros.core.results import MonoCalibration, StereoCalibration
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from calib_ros.core.stereo import epipolar_error, rectify
+from calib_ros.core.targets import Target
+
+FloatArray = NDArray[np.float64]
+
+#: Views at and above which the command line cross-validates by default.
+MIN_VIEWS_DEFAULT = 10
+#: Default number of folds.
+DEFAULT_FOLDS = 5
+#: Fewest views per half for the halves check.
+MIN_VIEWS_PER_HALF = 5
+#: Function evaluations of a fold's warm-started refinement.
+FOLD_MAX_NFEV = 30
+#: The parameters compared by the halves check (per camera; plus the baseline in stereo).
+HALVES_PARAMETERS = ("fx", "fy", "cx", "cy")
+
+
+@dataclass(frozen=True, slots=True)
+class HalvesCheck:
+    """Two disjoint halves calibrated and compared (METHODS.md eq. 9.3).
+
+    Attributes:
+        views: (views of the first half, views of the second half).
+        z: difference over combined sigma by name (``left_fx`` ..., ``baseline``; mono:
+            ``fx`` ...); NaN where a sigma is missing.
+        values: (value of the first half, value of the second half) by name (px; m for
+            the baseline).
+    """
+
+    views: tuple[int, int]
+    z: dict[str, float]
+    values: dict[str, tuple[float, float]]
+
+    @property
+    def fraction_within_2(self) -> float:
+        """Share of finite |z| at most 2."""
+        z = np.array([v for v in self.z.values() if np.isfinite(v)])
+        return float(np.mean(np.abs(z) <= 2.0)) if len(z) else float("nan")
+
+    @property
+    def max_abs_z(self) -> float:
+        z = np.array([abs(v) for v in self.z.values() if np.isfinite(v)])
+        return float(z.max()) if len(z) else float("nan")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"views": list(self.views), "z": dict(self.z),
+                "fraction_within_2": self.fraction_within_2, "max_abs_z": self.max_abs_z}
+
+
+@dataclass(frozen=True, slots=True)
+class CrossValidation:
+    """Out-of-sample figures (METHODS.md 9).
+
+    Attributes:
+        folds: number of folds k.
+        reprojection_px: RMS of the held-out corner residuals (poses refitted with the
+            fold's intrinsics fixed), all folds and cameras pooled, px.
+        epipolar_px: mean over held-out pairs of the per-pair RMS of rectified
+            y_left - y_right, px (None for mono).
+        per_fold_reprojection_px: (k,) the same per fold.
+        per_fold_epipolar_px: (k,) the same per fold (empty for mono).
+        halves: the halves check, None when not computed.
+    """
+
+    folds: int
+    reprojection_px: float
+    epipolar_px: float | None
+    per_fold_reprojection_px: tuple[float, ...]
+    per_fold_epipolar_px: tuple[float, ...]
+    halves: HalvesCheck | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """``{folds, reprojection_px, epipolar_px[, halves]}`` for ``--json``."""
+        out: dict[str, Any] = {"folds": self.folds, "reprojection_px": self.reprojection_px,
+                               "epipolar_px": self.epipolar_px,
+                               "per_fold_reprojection_px": list(self.per_fold_reprojection_px),
+                               "per_fold_epipolar_px": list(self.per_fold_epipolar_px)}
+        if self.halves is not None:
+            out["halves"] = self.halves.to_json()
+        return out
+
+
+def default_folds(n_views: int) -> int:
+    """:data:`DEFAULT_FOLDS` from :data:`MIN_VIEWS_DEFAULT` views on, else 0 (off)."""
+    return DEFAULT_FOLDS if n_views >= MIN_VIEWS_DEFAULT else 0
+
+
+def fold_indices(n_views: int, folds: int) -> list[NDArray[np.int64]]:
+    """Held-out view indices of each fold: view ``i`` is in fold ``i mod folds``.
+
+    Raises:
+        InputError: fewer than 2 folds, or fewer than 3 training views in a fold.
+    """
+    if folds < 2:
+        raise InputError(f"cross-validation needs at least 2 folds, got {folds}")
+    if n_views - -(-n_views // folds) < 3:
+        raise InputError(f"{n_views} views cannot be cross-validated with {folds} folds (each "
+                         "fold must keep at least 3 views to fit); use fewer folds or "
+                         "--no-cross-validation")
+    return [np.arange(f, n_views, folds, dtype=np.int64) for f in range(folds)]
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def _pose_residuals(camera: CameraModel, object_points: FloatArray,
+                    image_points: FloatArray) -> FloatArray:
+    """(N, 2) residuals of one view after fitting its pose with the intrinsics fixed."""
+    obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(image_points, np.float64).reshape(-1, 1, 2)
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.D, flags=cv2.SOLVEPNP_ITERATIVE)
+    except cv2.error as err:
+        raise CalibError(f"held-out pose fit failed: {err}") from err
+    if not ok:
+        return np.full((len(object_points), 2), np.nan)
+    uv = camera.project_world(rotvec_to_matrix(rvec.ravel()), tvec.ravel(), object_points)
+    return uv - np.asarray(image_points, float)
+
+
+def held_out_reprojection(camera: CameraModel, detections: Sequence[Detection],
+                          target: Target) -> FloatArray:
+    """(M, 2) corner residuals of views the camera was not fitted on (METHODS.md eq. 9.1).
+
+    Each view's board pose is fitted by ``cv2.solvePnP`` with the camera fixed.
+
+    Args:
+        camera: the fitted camera.
+        detections: the held-out views (at least 4 corners each; others are skipped).
+        target: the planar target.
+    """
+    out = [_pose_residuals(camera, target.points_for_ids(d.point_ids), d.image_points)
+           for d in detections if len(d) >= 4]
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def held_out_epipolar(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
+                      pairs: Sequence[tuple[Detection, Detection]]) -> FloatArray:
+    """(V,) per-pair RMS of rectified y_left - y_right of held-out pairs (METHODS.md eq. 9.2).
+
+    Args:
+        left, right: the fitted cameras; R, T: right from left (x_r = R x_l + T, m).
+        pairs: held-out (left, right) detections; their common ids are compared.
+    """
+    rect = rectify(left, right, R, T)
+    views = []
+    for dl, dr in pairs:
+        _, il, ir = np.intersect1d(dl.point_ids, dr.point_ids, return_indices=True)
+        if len(il):
+            views.append((dl.image_points[il], dr.image_points[ir]))
+    if not views:
+        return np.zeros(0)
+    return np.asarray(epipolar_error(left, right, rect, views).per_view_px, float)
+
+
+def _rms(residuals: FloatArray) -> float:
+    r = np.asarray(residuals, float).reshape(-1, 2)
+    r = r[np.isfinite(r).all(axis=1)]
+    return float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if len(r) else float("nan")
+
+
+# --------------------------------------------------------------------------- fold fits
+
+
+def _inlier_mask(camera: CameraModel, R: FloatArray, t: FloatArray, obj: FloatArray,
+                 img: FloatArray, threshold_px: float) -> NDArray[np.bool_]:
+    r = camera.project_world(R, t, obj) - img
+    return np.linalg.norm(r, axis=1) <= threshold_px
+
+
+def _outlier_threshold(residuals: FloatArray, options: CalibrationOptions) -> float:
+    """The pipeline's rule: outlier_sigma robust sigmas (1.4826 MAD), at least the floor."""
+    r = np.asarray(residuals).ravel()
+    r = r[np.isfinite(r)]
+    sigma = float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
+    return max(options.outlier_sigma * sigma, options.outlier_floor_px)
+
+
+def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArray[np.int64],
+                     target: Target, full: StereoCalibration,
+                     options: CalibrationOptions) -> tuple[CameraModel, CameraModel,
+                                                           FloatArray, FloatArray]:
+    """Warm-started joint refinement on the training views: (left, right, R, T)."""
+    cl, cr = full.left.camera, full.right.camera
+    Rl = rotvec_to_matrix(full.left.rvecs)
+    tl = np.asarray(full.left.tvecs)
+    items = []
+    for i in train:
+        dl, dr = pairs[i]
+        ol, or_ = target.points_for_ids(dl.point_ids), target.points_for_ids(dr.point_ids)
+        Rr, tr = full.R @ Rl[i], full.R @ tl[i] + full.T
+        items.append((dl, dr, ol, or_, Rl[i], tl[i], Rr, tr))
+    keep_l = [np.ones(len(it[0]), bool) for it in items]
+    keep_r = [np.ones(len(it[1]), bool) for it in items]
+    if options.robust:
+        res_l = np.concatenate([cl.project_world(it[4], it[5], it[2]) - it[0].image_points
+                                for it in items])
+        res_r = np.concatenate([cr.project_world(it[6], it[7], it[3]) - it[1].image_points
+                                for it in items])
+        thr_l, thr_r = _outlier_threshold(res_l, options), _outlier_threshold(res_r, options)
+        keep_l = [_inlier_mask(cl, it[4], it[5], it[2], it[0].image_points, thr_l)
+                  for it in items]
+        keep_r = [_inlier_mask(cr, it[6], it[7], it[3], it[1].image_points, thr_r)
+                  for it in items]
+    views = [ViewData(it[2][m], it[0].image_points[m], matrix_to_rotvec(it[4]), it[5])
+             for it, m in zip(items, keep_l, strict=True)]
+    right = [(v, it[3][m], it[1].image_points[m])
+             for v, (it, m) in enumerate(zip(items, keep_r, strict=True))]
+    fit = refine([cl, cr], views, right_observations=right,
+                 rig_rvec0=matrix_to_rotvec(full.R), rig_T0=np.asarray(full.T, float),
+                 mask=options.mask, max_nfev=FOLD_MAX_NFEV, covariance=False)
+    if fit.rig_rvec is None or fit.rig_T is None:
+        raise CalibError("a cross-validation fold returned no rig transform")
+    return fit.cameras[0], fit.cameras[1], rotvec_to_matrix(fit.rig_rvec), fit.rig_T
+
+
+def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], target: Target,
+                   full: MonoCalibration, options: CalibrationOptions) -> CameraModel:
+    cam = full.camera
+    R = rotvec_to_matrix(full.rvecs)
+    t = np.asarray(full.tvecs)
+    objs = [target.points_for_ids(detections[i].point_ids) for i in train]
+    masks = [np.ones(len(o), bool) for o in objs]
+    if options.robust:
+        res = np.concatenate([cam.project_world(R[i], t[i], o) - detections[i].image_points
+                              for i, o in zip(train, objs, strict=True)])
+        thr = _outlier_threshold(res, options)
+        masks = [_inlier_mask(cam, R[i], t[i], o, detections[i].image_points, thr)
+                 for i, o in zip(train, objs, strict=True)]
+    views = [ViewData(o[m], detections[i].image_points[m], matrix_to_rotvec(R[i]), t[i])
+             for i, o, m in zip(train, objs, masks, strict=True)]
+    return refine([cam], views, mask=options.mask, max_nfev=FOLD_MAX_NFEV,
+                  covariance=False).cameras[0]
+
+
+def _check_judge(judge: Sequence[Any] | None, n: int) -> None:
+    if judge is not None and len(judge) != n:
+        raise InputError(f"{len(judge)} judge views for {n} calibration views; give one per "
+                         "view, in the same order")
+
+
+def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Target,
+                          full: StereoCalibration, *, options: CalibrationOptions | None = None,
+                          folds: int = DEFAULT_FOLDS,
+                          judge: Sequence[tuple[Detection, Detection]] | None = None,
+                          halves: bool = True) -> CrossValidation:
+    """k-fold cross-validated reprojection and epipolar errors of a stereo calibration.
+
+    Args:
+        pairs: the (left, right) detections ``full`` was fitted on, in its view order.
+        target: the planar target.
+        full: the calibration of all ``pairs`` (its parameters start every fold's fit).
+        options: the options ``full`` was fitted with (mask, robust rule).
+        folds: number of folds (view ``i`` is held out in fold ``i mod folds``).
+        judge: optional (left, right) detections of the same views by another detector,
+            on which the held-out views are scored (default: ``pairs``).
+        halves: also run :func:`halves_check` when there are enough views.
+
+    Raises:
+        InputError: too few views for the folds, or a judge of another length.
+    """
+    options = options or CalibrationOptions()
+    if len(full.left.rvecs) != len(pairs):
+        raise InputError(f"the calibration has {len(full.left.rvecs)} views but {len(pairs)} "
+                         "pairs were given; pass the pairs it was fitted on")
+    _check_judge(judge, len(pairs))
+    scored = judge if judge is not None else pairs
+    all_res: list[FloatArray] = []
+    all_epi: list[FloatArray] = []
+    fold_rep: list[float] = []
+    fold_epi: list[float] = []
+    n = len(pairs)
+    for test in fold_indices(n, folds):
+        train = np.setdiff1d(np.arange(n), test)
+        cl, cr, R, T = _fit_fold_stereo(pairs, train, target, full, options)
+        held = [scored[i] for i in test]
+        res = np.concatenate([held_out_reprojection(cl, [p[0] for p in held], target),
+                              held_out_reprojection(cr, [p[1] for p in held], target)])
+        epi = held_out_epipolar(cl, cr, R, T, held)
+        all_res.append(res)
+        all_epi.append(epi)
+        fold_rep.append(_rms(res))
+        fold_epi.append(float(np.mean(epi)) if len(epi) else float("nan"))
+    epis = np.concatenate(all_epi)
+    check = None
+    if halves and n >= 2 * MIN_VIEWS_PER_HALF:
+        check = halves_check(pairs, target, options=options)
+    return CrossValidation(folds, _rms(np.concatenate(all_res)),
+                           float(np.mean(epis)) if len(epis) else float("nan"),
+                           tuple(fold_rep), tuple(fold_epi), check)
+
+
+def cross_validate_mono(detections: Sequence[Detection], target: Target,
+                        full: MonoCalibration, *, options: CalibrationOptions | None = None,
+                        folds: int = DEFAULT_FOLDS, judge: Sequence[Detection] | None = None,
+                        halves: bool = True) -> CrossValidation:
+    """k-fold cross-validated reprojection error of one camera (see
+    :func:`cross_validate_stereo`; ``epipolar_px`` is None)."""
+    options = options or CalibrationOptions()
+    if len(full.rvecs) != len(detections):
+        raise InputError(f"the calibration has {len(full.rvecs)} views but {len(detections)} "
+                         "detections were given; pass the detections it was fitted on")
+    _check_judge(judge, len(detections))
+    scored = judge if judge is not None else detections
+    n = len(detections)
+    all_res: list[FloatArray] = []
+    fold_rep: list[float] = []
+    for test in fold_indices(n, folds):
+        train = np.setdiff1d(np.arange(n), test)
+        cam = _fit_fold_mono(detections, train, target, full, options)
+        res = held_out_reprojection(cam, [scored[i] for i in test], target)
+        all_res.append(res)
+        fold_rep.append(_rms(res))
+    check = None
+    if halves and n >= 2 * MIN_VIEWS_PER_HALF:
+        check = halves_check([(d, None) for d in detections], target, options=options)
+    return CrossValidation(folds, _rms(np.concatenate(all_res)), None, tuple(fold_rep), (),
+                           check)
+
+
+# --------------------------------------------------------------------------- halves
+
+
+def _camera_values(cal: MonoCalibration, prefix: str) -> dict[str, tuple[float, float]]:
+    cam = cal.camera
+    vals = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+    return {f"{prefix}{k}": (float(vals[k]), float(cal.sigma.get(k, float("nan"))))
+            for k in HALVES_PARAMETERS}
+
+
+def halves_check(pairs: Sequence[tuple[Detection, Detection | None]], target: Target, *,
+                 options: CalibrationOptions | None = None) -> HalvesCheck:
+    """Calibrate the even- and the odd-position views apart and compare (METHODS.md eq. 9.3).
+
+    Each half runs the full pipeline (:func:`calibrate_stereo`, or :func:`calibrate_mono`
+    when the right detections are None) with the quality gate off, so the sigmas compared
+    are the ones a user is shown.
+
+    Raises:
+        InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half.
+    """
+    options = options or CalibrationOptions()
+    if len(pairs) < 2 * MIN_VIEWS_PER_HALF:
+        raise InputError(f"{len(pairs)} views are too few for a halves check (need "
+                         f"{2 * MIN_VIEWS_PER_HALF})")
+    opts = replace(options, gate=replace(options.gate, enabled=False))
+    stereo = all(p[1] is not None for p in pairs)
+    halves = [list(pairs[0::2]), list(pairs[1::2])]
+    values: list[dict[str, tuple[float, float]]] = []
+    for half in halves:
+        if stereo:
+            st = calibrate_stereo([(a, b) for a, b in half if b is not None], target,
+                                  options=opts)
+            v = {**_camera_values(st.left, "left_"), **_camera_values(st.right, "right_"),
+                 "baseline": (st.baseline_m, st.sigma_baseline_m)}
+        else:
+            v = _camera_values(calibrate_mono([a for a, _ in half], target, options=opts), "")
+        values.append(v)
+    z = {}
+    for name, (a, sa) in values[0].items():
+        b, sb = values[1][name]
+        s = float(np.hypot(sa, sb))
+        z[name] = (a - b) / s if np.isfinite(s) and s > 0 else float("nan")
+    return HalvesCheck((len(halves[0]), len(halves[1])), z,
+                       {k: (values[0][k][0], values[1][k][0]) for k in values[0]})
+
+
+__all__ = [
+    "DEFAULT_FOLDS",
+    "MIN_VIEWS_DEFAULT",
+    "CrossValidation",
+    "HalvesCheck",
+    "cross_validate_mono",
+    "cross_validate_stereo",
+    "default_folds",
+    "fold_indices",
+    "halves_check",
+    "held_out_epipolar",
+    "held_out_reprojection",
+]
