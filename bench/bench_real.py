@@ -111,9 +111,9 @@ def opencv_corners(gray: Gray, pattern: ChessboardPattern) -> Detection | None:
     return _labelled(gray, pattern, np.asarray(corners, float).reshape(-1, 2))
 
 
-def judge_corners(gray: Gray, pattern: ChessboardPattern,
-                  near: Detection | None) -> Detection | None:
-    """The third detector: SB with EXHAUSTIVE | ACCURACY | NORMALIZE_IMAGE.
+def judge_corners(gray: Gray, pattern: ChessboardPattern, near: Detection | None, *,
+                  flags: int = JUDGE_FLAGS) -> Detection | None:
+    """The third detector: SB with ``flags`` (default EXHAUSTIVE | ACCURACY | NORMALIZE_IMAGE).
 
     Run on the image cropped to the board's box (``near``'s corners grown by two square
     spacings) when a detection is given: the same search in a fraction of the time.
@@ -128,7 +128,7 @@ def judge_corners(gray: Gray, pattern: ChessboardPattern,
         search = np.ascontiguousarray(gray[y0:min(hi[1], gray.shape[0]),
                                            x0:min(hi[0], gray.shape[1])])
     found, corners = cv2.findChessboardCornersSB(search, (pattern.cols, pattern.rows),
-                                                 flags=JUDGE_FLAGS)
+                                                 flags=flags)
     if not found or corners is None:
         return None
     pts = np.asarray(corners, float).reshape(-1, 2) + np.array([x0, y0], float)
@@ -195,25 +195,35 @@ class Comparison:
 
 
 def compare(stereo_set: StereoSet, *, folds: int = 5,
-            options: CalibrationOptions | None = None) -> Comparison:
-    """Ours vs OpenCV's best recipe on one set, the same views and folds (module docstring)."""
+            options: CalibrationOptions | None = None,
+            ours: dict[int, Pair] | None = None,
+            judge_flags: int = JUDGE_FLAGS) -> Comparison:
+    """Ours vs OpenCV's best recipe on one set, the same views and folds (module docstring).
+
+    Args:
+        ours: the pairs ours used, by file index (their ``stamp_ns``, e.g. from a session
+            the CLI saved); default: :func:`collect_from_images` here.
+        judge_flags: the judge's SB flags (:func:`judge_corners`).
+    """
     options = options or CalibrationOptions(gate=QualityGate(enabled=False))
     target = stereo_set.target
     pattern = target.faces[0].pattern
     assert isinstance(pattern, ChessboardPattern)
     lp, rp = stereo_set.paths()
-    views = collect_from_images(lp, rp, target)
-    ours = {int(a.stamp_ns): (a, b) for a, b in views.pairs if b is not None}
+    if ours is None:
+        views = collect_from_images(lp, rp, target)
+        ours = {int(a.stamp_ns): (a, b) for a, b in views.pairs if b is not None}
     cv_pairs: dict[int, Pair] = {}
     judge: dict[int, Pair] = {}
-    size = views.image_size_left
+    size = next(iter(ours.values()))[0].image_size
     for k, (a, b) in enumerate(zip(lp, rp, strict=True)):
         ga, gb = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (a, b))
         ca, cb = opencv_corners(ga, pattern), opencv_corners(gb, pattern)
         if ca is None or cb is None:
             continue
         cv_pairs[k] = (ca, cb)
-        ja, jb = judge_corners(ga, pattern, ca), judge_corners(gb, pattern, cb)
+        ja = judge_corners(ga, pattern, ca, flags=judge_flags)
+        jb = judge_corners(gb, pattern, cb, flags=judge_flags)
         if ja is not None and jb is not None:
             judge[k] = (ja, jb)
     lost = [lp[k].name for k in sorted(cv_pairs) if k not in ours]
@@ -225,7 +235,7 @@ def compare(stereo_set: StereoSet, *, folds: int = 5,
     cv_epi, cv_rep = opencv_cross_validation([cv_pairs[k] for k in common],
                                              [judge[k] for k in common], target, size, folds)
     cv_full = opencv_stereo([cv_pairs[k] for k in sorted(cv_pairs)], target, size)
-    return Comparison(len(cv_pairs), len(views.pairs), len(common), lost,
+    return Comparison(len(cv_pairs), len(ours), len(common), lost,
                       float(cv.epipolar_px or np.nan), cv.reprojection_px, cv_epi, cv_rep,
                       full.baseline_m, full.sigma_baseline_m,
                       float(np.linalg.norm(cv_full.T)), folds)
