@@ -253,3 +253,41 @@ def test_adaptive_window_beats_ros_half_spacing_rule():
     rms_ros = np.sqrt(np.mean(np.concatenate(err_ros)))
     assert rms_ad < 0.06
     assert rms_ad < 0.5 * rms_ros
+
+
+def test_thorough_search_finds_dark_low_contrast_jpeg_boards_fast_check_rejects() -> None:
+    """A render imitating the real failure of FAST_CHECK (test_real_stereo_usb.py's
+    leftPic17): dark (exposure 0.5), low contrast (paper white 0.5), vignetting, blur,
+    noise and JPEG quality 60. The classic detector with FAST_CHECK rejects most such
+    boards, without it finds them; the thorough search does so, at the true corners."""
+    from calib_ros.core.camera import CameraModel
+    from calib_ros.synth.render import RenderOptions, render_view, visible_corners
+
+    cam = CameraModel((640, 480), np.array([[390.0, 0, 320], [0, 390.0, 240], [0, 0, 1]]),
+                      np.zeros(5))
+    board = chessboard(8, 11, 0.012)
+    opts = RenderOptions(exposure=0.5, white_level=0.5, noise_sigma=2.0, blur_sigma_px=1.0,
+                         vignetting=0.3, supersample=2)
+    rng = np.random.default_rng(0)
+    fast = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    rejected = found_fast = found = 0
+    for _ in range(6):
+        R = Rotation.from_euler("xyz", [*rng.uniform(-40, 40, 2), rng.uniform(-30, 30)],
+                                degrees=True).as_matrix()
+        t = (np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03),
+                       rng.uniform(0.22, 0.35)]) - R @ board.object_points.mean(axis=0))
+        _, buf = cv2.imencode(".jpg", render_view(cam, board, R, t, options=opts, rng=rng),
+                              [cv2.IMWRITE_JPEG_QUALITY, 60])
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        rejected += not cv2.findChessboardCorners(img, (8, 11), flags=fast)[0]
+        found_fast += det.detect(img, board, options=det.DetectorOptions(method="classic")) \
+            is not None
+        d = det.detect(img, board, options=det.DetectorOptions(method="classic", thorough=True))
+        if d is not None:
+            found += 1
+            truth = visible_corners(cam, board, R, t)
+            ref = dict(zip(truth.ids.tolist(), truth.uv, strict=True))
+            err = d.image_points - np.array([ref[int(i)] for i in d.point_ids])
+            assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.3
+    assert rejected >= 4 and found_fast == 6 - rejected
+    assert found == 6
