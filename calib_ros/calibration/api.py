@@ -60,6 +60,9 @@ class SolveSettings:
         robust: outlier rejection (soft-L1 pass, views and corners dropped).
         gate: quality gate thresholds; ``QualityGate(enabled=False)`` keeps every result.
         max_views: views kept for the solve (a well-spread subset).
+        folds: k of the k-fold cross-validation (None: 5 from 10 views on, else off;
+            0: off).
+        cross_validation: compute the out-of-sample figures (cross-validation, halves).
     """
 
     model: str = "plumb_bob"
@@ -69,6 +72,8 @@ class SolveSettings:
     robust: bool = True
     gate: QualityGate = field(default_factory=QualityGate)
     max_views: int = 60
+    folds: int | None = None
+    cross_validation: bool = True
 
     def options(self) -> CalibrationOptions:
         """The engine's options (imports the solver)."""
@@ -98,6 +103,8 @@ class CalibrationRun:
         timing_s: ``detect``, ``solve`` (and ``total``) wall times.
         settings: the solve settings used.
         advice: coverage advice with remedies (never a refusal), e.g. "cover the left edge".
+        cross_validation: out-of-sample figures (``folds``, ``reprojection_px``,
+            ``epipolar_px``, ``halves``), None when off or too few views.
     """
 
     result: Calibration
@@ -110,6 +117,7 @@ class CalibrationRun:
     timing_s: dict[str, float]
     settings: SolveSettings
     advice: tuple[str, ...] = ()
+    cross_validation: dict[str, Any] | None = None
 
     @property
     def accepted(self) -> bool:
@@ -224,8 +232,8 @@ def collect_images(left: str | Sequence[str | Path],
     t0 = time.perf_counter()
     left_paths = _paths(left)
     right_paths = _paths(right) if right is not None else None
-    views = collect_from_images(left_paths, right_paths, board, detector=DetectorOptions(),
-                                max_views=max_views)
+    views = collect_from_images(left_paths, right_paths, board,
+                                detector=DetectorOptions(thorough=True), max_views=max_views)
     source: dict[str, Any] = {"left_images": left if isinstance(left, str) else
                               [str(p) for p in left_paths]}
     if right is not None:
@@ -353,6 +361,9 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
             raise
         refused, result = err, err.result
     t_solve = time.perf_counter() - t1
+    t_cv = time.perf_counter()
+    cross_validation = _cross_validate(views, target, result, options, settings)
+    t_cv = time.perf_counter() - t_cv
     if refused is not None:
         measures = refused.measures
     else:
@@ -363,9 +374,32 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
     errors = truth_errors(result, truth) if truth is not None else None
     timing = {"detect": collected.elapsed_s, "solve": t_solve,
               "total": collected.elapsed_s + time.perf_counter() - t1}
+    if cross_validation is not None:
+        timing["cross_validation"] = t_cv
     return CalibrationRun(result=result, views=views, target=target, source=collected.source,
                           measures=measures, refused=refused, truth_errors=errors,
-                          timing_s=timing, settings=settings, advice=advice)
+                          timing_s=timing, settings=settings, advice=advice,
+                          cross_validation=cross_validation)
+
+
+def _cross_validate(views: CollectedViews, target: Target, result: Calibration,
+                    options: CalibrationOptions,
+                    settings: SolveSettings) -> dict[str, Any] | None:
+    """k-fold cross-validation (and halves) of the result; None when off (``folds`` 0,
+    ``cross_validation`` False, fewer than 10 views without ``folds``, a trihedral)."""
+    from calib_ros.calibration import crossval
+
+    folds = crossval.default_folds(len(views.pairs)) if settings.folds is None else (
+        settings.folds)
+    if not settings.cross_validation or folds == 0 or target.name == "trihedral":
+        return None
+    if isinstance(result, StereoCalibration):
+        pairs = [(a, b) for a, b in views.pairs if b is not None]
+        cv = crossval.cross_validate_stereo(pairs, target, result, options=options, folds=folds)
+    else:
+        cv = crossval.cross_validate_mono([a for a, _ in views.pairs], target, result,
+                                          options=options, folds=folds)
+    return cv.to_json()
 
 
 def detections_of(views: CollectedViews) -> list[list[Any]]:
@@ -632,6 +666,10 @@ def run_json(run: CalibrationRun) -> dict[str, Any]:
                 "views_rejected": {k: v for k, v in stats.items()
                                    if k.startswith(("dropped_", "skipped_"))},
                 "stats": stats, "measures": run.measures, "timing_s": dict(run.timing_s)})
+    if run.views.verdicts:
+        out["image_verdicts"] = list(run.views.verdicts)
+    if run.cross_validation is not None:
+        out["cross_validation"] = run.cross_validation
     if run.truth_errors is not None:
         out["truth_errors"] = run.truth_errors
     if run.target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex

@@ -88,6 +88,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--max-epipolar", type=float, default=_GATE.max_epipolar_px, help="px")
     s.add_argument("--no-gate", action="store_true", help="write the result even if the "
                    "quality gate refuses it")
+    s.add_argument("--folds", type=int, help="k-fold cross-validation of the result "
+                   "(default 5 from 10 views on, else off)")
+    s.add_argument("--no-cross-validation", action="store_true",
+                   help="skip the out-of-sample figures (k-fold cross-validation, halves)")
     o = p.add_argument_group("output")
     o.add_argument("--out", type=Path, help="folder for left.yaml, right.yaml, stereo.yaml")
     o.add_argument("--left-name", default="left", help="camera_name in left.yaml")
@@ -129,7 +133,8 @@ def _settings(args: argparse.Namespace) -> SolveSettings:
                        max_rms_px=args.max_rms, max_epipolar_px=args.max_epipolar)
     return SolveSettings(model=args.model, fix=None if args.fix is None else tuple(args.fix),
                          free_skew=args.free_skew, equal_focal=args.equal_focal,
-                         robust=not args.no_robust, gate=gate, max_views=args.max_views)
+                         robust=not args.no_robust, gate=gate, max_views=args.max_views,
+                         folds=args.folds, cross_validation=not args.no_cross_validation)
 
 
 class _Progress:
@@ -216,6 +221,9 @@ def _print_summary(run: CalibrationRun, timing: dict[str, float]) -> None:
     st = views.stats
     line(f"frames read {st.get('frames', 0)}, boards found {st.get('boards_found', 0)}, "
          f"views kept {views.all_kept}, used {len(views.pairs)}")
+    for v in views.verdicts:  # image inputs: every file not used, with the reason
+        if v["verdict"] != "used":
+            line(f"  not used: {' + '.join(v['files'])}: {v['verdict']}")
     cams = [("left", result.left), ("right", result.right)] if isinstance(
         result, StereoCalibration) else [("camera", result)]
     for name, cal in cams:
@@ -241,6 +249,19 @@ def _print_summary(run: CalibrationRun, timing: dict[str, float]) -> None:
             b = errors["baseline"]
             line(f"       vs truth: baseline {1000 * b['error']:+.3f} mm "
                  f"({b['error_sigmas']:+.1f}σ), rotation {errors['rotation_error_deg']:.4f} deg")
+    cv = run.cross_validation
+    if cv is not None:
+        epi = (f", epipolar {cv['epipolar_px']:.3f} px (in-sample {result.epipolar_px:.3f})"
+               if isinstance(result, StereoCalibration) else "")
+        line(f"out-of-sample ({cv['folds']}-fold cross-validation, held-out views): "
+             f"reprojection {cv['reprojection_px']:.3f} px (in-sample rms {result.rms_px:.3f})"
+             f"{epi}")
+        h = cv.get("halves")
+        if h:
+            worst = max(h["z"], key=lambda k: abs(h["z"][k]) if np.isfinite(h["z"][k]) else -1)
+            line(f"halves ({h['views'][0]} + {h['views'][1]} views calibrated apart): |z| <= 2 "
+                 f"for {100 * h['fraction_within_2']:.0f} % of {', '.join(h['z'])}; "
+                 f"largest {worst} {h['z'][worst]:+.2f}")
     line("time " + ", ".join(f"{k} {v:.2f}" + ("x" if k == "realtime_factor" else " s")
                              for k, v in timing.items()))
 
@@ -275,8 +296,8 @@ def _run(args: argparse.Namespace) -> int:
     written = write_run(calibration, out=args.out, report=report_dir,
                         save_session=args.save_session, left_name=args.left_name,
                         right_name=args.right_name)
-    timing = {"detect": calibration.timing_s["detect"], "solve": calibration.timing_s["solve"],
-              "write": time.perf_counter() - t_write, "total": time.perf_counter() - t0}
+    timing = {k: v for k, v in calibration.timing_s.items() if k != "total"}
+    timing.update({"write": time.perf_counter() - t_write, "total": time.perf_counter() - t0})
     if calibration.views.duration_s > 0:
         timing["realtime_factor"] = calibration.views.duration_s / timing["total"]
     if not args.json:
