@@ -23,12 +23,14 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, lil_matrix
 
 from calib_ros.core.camera import (
-    DISTORTION_NAMES,
+    EQUIDISTANT,
     INTRINSIC_NAMES,
     CameraModel,
     ParameterMask,
     _distort_jacobian,
+    _fisheye_jacobians,
     distort,
+    distortion_names,
 )
 from calib_ros.core.errors import InputError, NotEnoughViewsError, SolverError
 from calib_ros.core.rotation import rotvec_to_matrix
@@ -128,11 +130,15 @@ def _distortion_derivatives(xy: FloatArray, D: FloatArray) -> FloatArray:
     return out[:, :, :n]
 
 
-def _project(intr: FloatArray, Xc: FloatArray) -> FloatArray:
-    """Pixels of camera-frame points for an intrinsic vector [fx fy cx cy s D...]."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = Xc[:, :2] / Xc[:, 2:3]
-    d = distort(xy, intr[5:])
+def _project(intr: FloatArray, Xc: FloatArray, fisheye: bool = False) -> FloatArray:
+    """Pixels of camera-frame points for an intrinsic vector [fx fy cx cy s D...]
+    (eq. 1, or eq. 1f when ``fisheye``)."""
+    if fisheye:
+        d = _fisheye_jacobians(Xc, intr[5:], jacobians=False)[0]
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = Xc[:, :2] / Xc[:, 2:3]
+        d = distort(xy, intr[5:])
     u = intr[0] * d[:, 0] + intr[4] * d[:, 1] + intr[2]
     v = intr[1] * d[:, 1] + intr[3]
     return np.column_stack([u, v])
@@ -147,7 +153,10 @@ class _Problem:
         self.n_cam = len(cameras)
         self.n_views = n_views
         self.full0 = [_intrinsic_vector(c) for c in cameras]
-        self.free = [mask.free_indices(len(c.D)) for c in cameras]
+        self.names = [distortion_names(c.distortion_model) for c in cameras]
+        self.fisheye = [c.distortion_model == EQUIDISTANT for c in cameras]
+        self.free = [mask.free_indices(len(c.D), n) for c, n in zip(cameras, self.names,
+                                                                     strict=True)]
         self.equal_focal = mask.equal_focal
         self.view_idx: list[IntArray] = []
         self.obj: list[FloatArray] = []
@@ -204,7 +213,7 @@ class _Problem:
             t = tv @ Rr.T + x[self.rig_slice][3:]
         vi = self.view_idx[c]
         Xc = np.einsum("nij,nj->ni", R[vi], self.obj[c]) + t[vi]
-        return _project(self.intrinsics(x, c), Xc) - self.img[c]
+        return _project(self.intrinsics(x, c), Xc, self.fisheye[c]) - self.img[c]
 
     def residuals(self, x: FloatArray) -> FloatArray:
         return np.concatenate([self.camera_residuals(x, c).ravel() for c in range(self.n_cam)])
@@ -252,16 +261,21 @@ class _Problem:
                 dX_dt = np.broadcast_to(np.eye(3), (len(vi), 3, 3))
             intr = self.intrinsics(x, c)
             fx, fy, s = intr[0], intr[1], intr[4]
-            Z = Xc[:, 2]
-            xy = Xc[:, :2] / Z[:, None]
-            dxy_dX = np.zeros((len(vi), 2, 3))
-            dxy_dX[:, 0, 0] = 1.0 / Z
-            dxy_dX[:, 1, 1] = 1.0 / Z
-            dxy_dX[:, :, 2] = -xy / Z[:, None]
-            xd = distort(xy, intr[5:])
             Kc = np.array([[fx, s], [0.0, fy]])
-            duv_dxy = np.einsum("ab,nbc->nac", Kc, _distort_jacobian(xy, intr[5:]))
-            duv_dX = duv_dxy @ dxy_dX
+            if self.fisheye[c]:  # eq. 1f: x_d and its derivatives straight from X
+                xd, dxd_dX, dxd_dD = _fisheye_jacobians(Xc, intr[5:])
+                duv_dX = np.einsum("ab,nbc->nac", Kc, dxd_dX)
+            else:
+                Z = Xc[:, 2]
+                xy = Xc[:, :2] / Z[:, None]
+                dxy_dX = np.zeros((len(vi), 2, 3))
+                dxy_dX[:, 0, 0] = 1.0 / Z
+                dxy_dX[:, 1, 1] = 1.0 / Z
+                dxy_dX[:, :, 2] = -xy / Z[:, None]
+                xd = distort(xy, intr[5:])
+                duv_dxy = np.einsum("ab,nbc->nac", Kc, _distort_jacobian(xy, intr[5:]))
+                duv_dX = duv_dxy @ dxy_dX
+                dxd_dD = _distortion_derivatives(xy, intr[5:])
             # intrinsics [fx, fy, cx, cy, s, D...]
             n_d = len(intr) - 5
             dI = np.zeros((len(vi), 2, 5 + n_d))
@@ -270,7 +284,7 @@ class _Problem:
             dI[:, 0, 2] = 1.0
             dI[:, 1, 3] = 1.0
             dI[:, 0, 4] = xd[:, 1]
-            dI[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, _distortion_derivatives(xy, intr[5:]))
+            dI[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, dxd_dD)
             if self.equal_focal:
                 dI[:, :, 0] += dI[:, :, 1]
             free = self.free[c]
@@ -294,7 +308,7 @@ class _Problem:
         return out
 
     def param_names(self, c: int) -> list[str]:
-        names = INTRINSIC_NAMES + DISTORTION_NAMES
+        names = INTRINSIC_NAMES + self.names[c]
         return [names[i] for i in self.free[c]]
 
 

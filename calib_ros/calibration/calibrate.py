@@ -26,7 +26,13 @@ from calib_ros.calibration.coverage import Coverage, coverage
 from calib_ros.calibration.gate import QualityGate
 from calib_ros.calibration.homography import fit_homography
 from calib_ros.calibration.zhang import extrinsics_from_homography, intrinsics_from_homographies
-from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask, distortion_size
+from calib_ros.core.camera import (
+    DISTORTION_NAMES,
+    EQUIDISTANT,
+    CameraModel,
+    ParameterMask,
+    distortion_size,
+)
 from calib_ros.core.errors import (
     CalibError,
     DegenerateGeometryError,
@@ -52,7 +58,8 @@ class CalibrationOptions:
     """Options of :func:`calibrate_mono` and :func:`calibrate_stereo` (keyword-only use).
 
     Attributes:
-        model: distortion model, ``plumb_bob`` or ``rational_polynomial``.
+        model: distortion model, ``plumb_bob``, ``rational_polynomial`` or ``equidistant``
+            (fisheye, k1..k4: fix none of them with ``mask.fix_distortion=()``).
         mask: parameters held fixed.
         robust: robust loss and explicit outlier rejection.
         outlier_sigma: outlier threshold in robust standard deviations.
@@ -142,11 +149,19 @@ def _initial_intrinsics(homographies: list[FloatArray], image_size: tuple[int, i
 
 def _build_views(detections: Sequence[Detection], target: Target,
                  K: FloatArray | None,
-                 mask: ParameterMask) -> tuple[list[ViewData], FloatArray, str]:
-    """Homography per view, closed-form K (unless given), per-view poses."""
+                 mask: ParameterMask, model: str = "plumb_bob",
+                 ) -> tuple[list[ViewData], FloatArray, str]:
+    """Homography per view, closed-form K (unless given), per-view poses.
+
+    An ``equidistant`` (fisheye) model is seeded by
+    :func:`calib_ros.calibration.fisheye.initial_fisheye` instead (its images are not
+    homographies of the board).
+    """
     if not target.is_planar:
         raise InputError(f"target {target.name!r} is not planar; use the trihedral or DLT method")
     image_size = _image_size(detections)
+    if model == EQUIDISTANT and K is None:
+        return _build_fisheye_views(detections, target, image_size)
     obj = []
     hs = []
     for d in detections:
@@ -169,6 +184,24 @@ def _build_views(detections: Sequence[Detection], target: Target,
         R, t = extrinsics_from_homography(K, H)
         views.append(ViewData(o, d.image_points, matrix_to_rotvec(R), t))
     return views, K, method
+
+
+def _build_fisheye_views(detections: Sequence[Detection], target: Target,
+                         image_size: tuple[int, int]) -> tuple[list[ViewData], FloatArray, str]:
+    """Views of a fisheye camera seeded by the focal search on unprojected corners."""
+    from calib_ros.calibration.fisheye import initial_fisheye
+
+    obj = []
+    for d in detections:
+        if len(d) < MIN_POINTS_PER_VIEW:
+            raise NotEnoughViewsError(
+                f"a view has {len(d)} corners; at least {MIN_POINTS_PER_VIEW} are needed")
+        obj.append(target.points_for_ids(d.point_ids))
+    K, poses = initial_fisheye(image_size, [(o[:, :2], d.image_points)
+                                            for o, d in zip(obj, detections, strict=True)])
+    views = [ViewData(o, d.image_points, matrix_to_rotvec(R), t)
+             for o, d, (R, t) in zip(obj, detections, poses, strict=True)]
+    return views, K, "fisheye_focal_search"
 
 
 def _robust_sigma(residuals: FloatArray) -> float:
@@ -197,7 +230,7 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     ``final=False`` (the mono stage of a stereo calibration) skips the covariance.
     """
     n_dist = distortion_size(options.model)
-    views, K0, init = _build_views(detections, target, None, options.mask)
+    views, K0, init = _build_views(detections, target, None, options.mask, options.model)
     if options.gate.enabled:
         # Refuse fronto-parallel sequences before the refinement: their focal length is
         # unobservable, and a bundle adjustment of a rank-deficient problem only wanders.

@@ -4,7 +4,10 @@ Conventions (REP 103 optical frame, OpenCV pixel grid): x right, y down, z
 forward; pixel (0, 0) is the centre of the top-left pixel; ``image_size`` is
 ``(width, height)``.  Distortion acts on normalized coordinates
 ``(x, y) = (X/Z, Y/Z)`` in OpenCV/ROS order: ``plumb_bob`` = (k1, k2, p1, p2, k3),
-``rational_polynomial`` = (k1, k2, p1, p2, k3, k4, k5, k6).
+``rational_polynomial`` = (k1, k2, p1, p2, k3, k4, k5, k6).  ``equidistant``
+(REP 104's name for the Kannala-Brandt / ``cv2.fisheye`` model, METHODS.md eq. 1f)
+= (k1, k2, k3, k4) acts on the angle theta = atan2(r, Z) of the ray to the optical
+axis, so it also projects rays at and beyond 90 degrees (Z <= 0) of a fisheye lens.
 
 The projection is written here in numpy (not ``cv2.projectPoints``) because the
 model carries a skew term that OpenCV ignores, and because the bundle adjustment
@@ -23,10 +26,14 @@ from calib_ros.core.errors import InputError
 
 FloatArray = NDArray[np.float64]
 
-DISTORTION_SIZES: dict[str, int] = {"plumb_bob": 5, "rational_polynomial": 8}
+DISTORTION_SIZES: dict[str, int] = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4}
+
+#: REP 104 name of the fisheye (Kannala-Brandt, ``cv2.fisheye``) model.
+EQUIDISTANT = "equidistant"
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "skew")
 DISTORTION_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+FISHEYE_NAMES = ("k1", "k2", "k3", "k4")
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,8 +53,13 @@ class ParameterMask:
     fix_principal_point: bool = False
     fix_distortion: tuple[str, ...] = ("k3",)
 
-    def free_indices(self, n_dist: int) -> list[int]:
-        """Indices into [fx, fy, cx, cy, skew, D...] that are estimated."""
+    def free_indices(self, n_dist: int, names: tuple[str, ...] = DISTORTION_NAMES) -> list[int]:
+        """Indices into [fx, fy, cx, cy, skew, D...] that are estimated.
+
+        Args:
+            n_dist: number of distortion coefficients of the model.
+            names: the model's coefficient names (:func:`distortion_names`).
+        """
         unknown = set(self.fix_distortion) - set(DISTORTION_NAMES)
         if unknown:
             raise InputError(f"unknown distortion coefficient(s) {sorted(unknown)}; "
@@ -59,7 +71,7 @@ class ParameterMask:
             free += [2, 3]
         if not self.fix_skew:
             free.append(4)
-        free += [5 + i for i, name in enumerate(DISTORTION_NAMES[:n_dist])
+        free += [5 + i for i, name in enumerate(names[:n_dist])
                  if name not in self.fix_distortion]
         return free
 
@@ -76,6 +88,16 @@ def distortion_size(model: str) -> int:
         raise InputError(
             f"unknown distortion model {model!r}; use one of {sorted(DISTORTION_SIZES)}"
         ) from None
+
+
+def distortion_names(model: str) -> tuple[str, ...]:
+    """Names of a model's distortion coefficients, in the order of ``D``.
+
+    Raises:
+        InputError: for an unknown model name.
+    """
+    n = distortion_size(model)
+    return FISHEYE_NAMES if model == EQUIDISTANT else DISTORTION_NAMES[:n]
 
 
 def _full_coefficients(D: FloatArray) -> FloatArray:
@@ -161,6 +183,148 @@ def undistort_normalized(xy_d: FloatArray, D: FloatArray, *, iterations: int = 2
     return xy
 
 
+def _fisheye_poly(theta: FloatArray, D: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """theta_d(theta) of eq. 1f and its derivative d theta_d / d theta."""
+    k1, k2, k3, k4 = (float(v) for v in np.asarray(D, float)[:4])
+    t2 = theta * theta
+    theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    slope = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+    return theta_d, slope
+
+
+def fisheye_max_theta(D: FloatArray) -> float:
+    """Largest off-axis angle (rad) where the equidistant model is valid (eq. 1f).
+
+    theta_d(theta) must increase for the lens to be invertible: the range ends at the
+    first positive root of d theta_d / d theta (a polynomial in theta^2), and at pi.
+
+    Args:
+        D: (4,) coefficients k1..k4.
+
+    Returns:
+        theta_max in (0, pi] (rad).
+    """
+    k1, k2, k3, k4 = (float(v) for v in np.asarray(D, float)[:4])
+    coeffs = np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0])  # in u = theta^2, highest first
+    nz = np.flatnonzero(np.abs(coeffs) > 0)
+    roots = np.roots(coeffs[nz[0]:]) if nz[0] < 4 else np.array([])
+    u = [r.real for r in roots if abs(r.imag) < 1e-12 * max(1.0, abs(r)) and r.real > 0]
+    return float(min([np.pi, *np.sqrt(u)]))
+
+
+def fisheye_distort(points_cam: FloatArray, D: FloatArray) -> FloatArray:
+    """Distorted normalized coordinates of camera-frame points, equidistant model (eq. 1f).
+
+    x_d = theta_d (X, Y) / r with r = sqrt(X^2 + Y^2), theta = atan2(r, Z): defined for
+    every direction but the optical axis' back (theta = pi), including Z <= 0.
+
+    Args:
+        points_cam: (N, 3) points in the camera frame (m, any Z).
+        D: (4,) coefficients k1..k4.
+
+    Returns:
+        (N, 2) distorted normalized coordinates (pixels = K [x_d, 1]); NaN beyond
+        :func:`fisheye_max_theta` and at the origin.
+    """
+    return _fisheye_jacobians(points_cam, D, jacobians=False)[0]
+
+
+def _fisheye_jacobians(points_cam: FloatArray, D: FloatArray, *, jacobians: bool = True
+                       ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """x_d of eq. 1f, d x_d / d X (N, 2, 3) and d x_d / d (k1..k4) (N, 2, 4).
+
+    Hand-written chain rule (OpenCV's fisheye Jacobians exclude skew-free ray angles
+    beyond 90 degrees). With g = theta_d / r, x_d = g (X, Y) and
+    d g / d(X, Y) = (X, Y) h, h = theta_d' Z / (r^2 rho^2) - theta_d / r^3,
+    d g / d Z = -theta_d' / rho^2 (rho^2 = r^2 + Z^2); near the axis (r < 1e-6 rho)
+    the series g = 1/Z + (k1 - 1/3) r^2 / Z^3 gives h = 2 (k1 - 1/3) / Z^3.
+    """
+    P = np.asarray(points_cam, float).reshape(-1, 3)
+    D = np.asarray(D, float)
+    X, Y, Z = P[:, 0], P[:, 1], P[:, 2]
+    r2 = X * X + Y * Y
+    r = np.sqrt(r2)
+    rho2 = r2 + Z * Z
+    theta = np.arctan2(r, Z)
+    theta_d, slope = _fisheye_poly(theta, D)
+    near = r < 1e-6 * np.sqrt(rho2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(near, 1.0 / Z, theta_d / np.where(near, 1.0, r))
+    bad = (theta > fisheye_max_theta(D)) | ~(rho2 > 0) | (near & ~(Z > 0))
+    g = np.where(bad, np.nan, g)
+    xd = np.stack([g * X, g * Y], axis=-1)
+    if not jacobians:
+        return xd, np.empty((0, 2, 3)), np.empty((0, 2, 4))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rs = np.where(near, 1.0, r)
+        h = np.where(near, 2.0 * (float(D[0]) - 1.0 / 3.0) / Z**3,
+                     slope * Z / (rs * rs * rho2) - theta_d / rs**3)
+        gz = -slope / rho2
+    J = np.empty((len(P), 2, 3))
+    J[:, 0, 0] = g + X * X * h
+    J[:, 0, 1] = X * Y * h
+    J[:, 1, 0] = X * Y * h
+    J[:, 1, 1] = g + Y * Y * h
+    J[:, 0, 2] = X * gz
+    J[:, 1, 2] = Y * gz
+    # d theta_d / d k_i = theta^(2i+1); d x_d / d k_i = (X, Y) / r theta^(2i+1)
+    # near the axis (X, Y) / r theta = (X, Y) / Z to first order
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = np.where(near[:, None], P[:, :2] / Z[:, None], P[:, :2] * (theta / rs)[:, None])
+    t2 = theta * theta
+    powers = np.stack([t2, t2**2, t2**3, t2**4], axis=-1)  # (N, 4)
+    dD = unit[:, :, None] * powers[:, None, :]
+    J[bad] = np.nan
+    dD[bad] = np.nan
+    return xd, J, dD
+
+
+def fisheye_unproject(xy_d: FloatArray, D: FloatArray, *, iterations: int = 30) -> FloatArray:
+    """Unit rays of distorted normalized coordinates, equidistant model (inverse of eq. 1f).
+
+    Solves theta_d(theta) = |x_d| for theta in [0, theta_max] by Newton's method kept
+    inside a shrinking bracket (bisection when a step leaves it; theta_d is increasing
+    there, so the root is unique); the ray is (sin theta x_d / |x_d|, cos theta), so rays
+    beyond 90 degrees (Z < 0) come out as well.
+
+    Args:
+        xy_d: (N, 2) distorted normalized coordinates.
+        D: (4,) coefficients k1..k4.
+        iterations: maximum Newton steps.
+
+    Returns:
+        (N, 3) unit rays in the camera frame; NaN where |x_d| exceeds theta_d(theta_max)
+        (outside the model's range).
+    """
+    xy_d = np.asarray(xy_d, float).reshape(-1, 2)
+    D = np.asarray(D, float)
+    rd = np.hypot(xy_d[:, 0], xy_d[:, 1])
+    t_max = fisheye_max_theta(D)
+    rd_max = float(_fisheye_poly(np.array(t_max), D)[0])
+    inside = rd <= rd_max
+    lo = np.zeros_like(rd)
+    hi = np.full_like(rd, t_max)
+    theta = np.clip(rd, 0.0, t_max)
+    for _ in range(iterations):
+        f, slope = _fisheye_poly(theta, D)
+        err = f - rd
+        lo = np.where(err < 0, theta, lo)
+        hi = np.where(err > 0, theta, hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = theta - err / slope
+        ok = (step >= lo) & (step <= hi) & np.isfinite(step)
+        theta = np.where(ok, step, 0.5 * (lo + hi))
+        if np.nanmax(np.abs(err[inside]), initial=0.0) < 1e-15:
+            break
+    f, _ = _fisheye_poly(theta, D)
+    inside &= np.abs(f - rd) < 1e-10
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(rd > 0, np.sin(theta) / np.where(rd > 0, rd, 1.0), 1.0)
+    rays = np.column_stack([xy_d * s[:, None], np.cos(theta)])
+    rays[~inside] = np.nan
+    return rays
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class CameraModel:
     """Intrinsics of one camera.
@@ -169,7 +333,7 @@ class CameraModel:
         image_size: (width, height) in pixels.
         K: (3, 3) camera matrix [[fx, skew, cx], [0, fy, cy], [0, 0, 1]] (px).
         D: distortion coefficients, length given by ``distortion_model``.
-        distortion_model: ``plumb_bob`` or ``rational_polynomial``.
+        distortion_model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant``.
     """
 
     image_size: tuple[int, int]
@@ -237,16 +401,33 @@ class CameraModel:
         x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
         return np.stack([x, y], axis=-1)
 
+    @property
+    def is_fisheye(self) -> bool:
+        """True for the ``equidistant`` (fisheye) model, whose rays may have Z <= 0."""
+        return self.distortion_model == EQUIDISTANT
+
+    @property
+    def max_theta_rad(self) -> float:
+        """Largest angle to the optical axis the model images (rad): pi/2 for the
+        pinhole models, :func:`fisheye_max_theta` for ``equidistant``."""
+        return fisheye_max_theta(self.D) if self.is_fisheye else 0.5 * np.pi
+
     def project(self, points_cam: FloatArray) -> FloatArray:
-        """Project points given in this camera's optical frame (eq. 1).
+        """Project points given in this camera's optical frame (eq. 1, eq. 1f).
 
         Args:
-            points_cam: (N, 3) points in metres, camera frame, Z > 0.
+            points_cam: (N, 3) points in metres, camera frame; Z > 0 for the pinhole
+                models, any direction up to :attr:`max_theta_rad` for ``equidistant``.
 
         Returns:
-            (N, 2) pixel coordinates; NaN for points at or behind the camera.
+            (N, 2) pixel coordinates; NaN for points the model does not image (at or
+            behind the camera plane for a pinhole, beyond theta_max for a fisheye).
         """
         P = np.asarray(points_cam, float)
+        if self.is_fisheye:
+            shape = P.shape[:-1]
+            xd = fisheye_distort(P.reshape(-1, 3), self.D)
+            return self.normalized_to_pixels(xd).reshape(*shape, 2)
         z = P[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = P[..., :2] / np.where(z > 0, z, np.nan)[..., None]
@@ -259,8 +440,33 @@ class CameraModel:
         return self.project(P)
 
     def undistort_points(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to undistorted normalized coordinates (rays z = 1)."""
-        return undistort_normalized(self.pixels_to_normalized(np.asarray(uv, float)), self.D)
+        """(N, 2) pixels to undistorted normalized coordinates (rays z = 1).
+
+        NaN where the lens model is not invertible and, for a fisheye, for rays at or
+        beyond 90 degrees (they have no z = 1 point: use :meth:`unproject`).
+        """
+        uv = np.asarray(uv, float)
+        if self.is_fisheye:
+            rays = self.unproject(uv)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = np.where(rays[..., 2] > 1e-12, rays[..., 2], np.nan)
+                return rays[..., :2] / z[..., None]
+        return undistort_normalized(self.pixels_to_normalized(uv), self.D)
+
+    def unproject(self, uv: FloatArray) -> FloatArray:
+        """(N, 2) pixels to (N, 3) unit rays in the camera frame (inverse of :meth:`project`).
+
+        The one back-projection for every model: for a fisheye it returns rays beyond
+        90 degrees (Z < 0) too. NaN where the model is not invertible.
+        """
+        uv = np.asarray(uv, float)
+        shape = uv.shape[:-1]
+        xd = self.pixels_to_normalized(uv.reshape(-1, 2))
+        if self.is_fisheye:
+            return fisheye_unproject(xd, self.D).reshape(*shape, 3)
+        xy = undistort_normalized(xd, self.D)
+        rays = np.column_stack([xy, np.ones(len(xy))])
+        return (rays / np.linalg.norm(rays, axis=1, keepdims=True)).reshape(*shape, 3)
 
     def with_params(self, *, K: FloatArray | None = None,
                     D: FloatArray | None = None) -> CameraModel:
@@ -272,10 +478,16 @@ class CameraModel:
 __all__ = [
     "DISTORTION_NAMES",
     "DISTORTION_SIZES",
+    "EQUIDISTANT",
+    "FISHEYE_NAMES",
     "INTRINSIC_NAMES",
     "CameraModel",
     "ParameterMask",
     "distort",
+    "distortion_names",
     "distortion_size",
+    "fisheye_distort",
+    "fisheye_max_theta",
+    "fisheye_unproject",
     "undistort_normalized",
 ]

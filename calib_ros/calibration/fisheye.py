@@ -1,0 +1,157 @@
+"""Closed-form-free initialization of an equidistant (fisheye) camera (METHODS.md 1f.2).
+
+Zhang's closed form (METHODS.md 3) assumes straight lines stay straight; on a fisheye
+image a board is strongly curved and its homographies mean nothing. Instead, for a
+candidate focal f (principal point at the image centre, no distortion) every corner is
+unprojected with the equidistant model (eq. 1f) onto the plane z = 1, where a planar
+board IS a homography of its plane; the homography fitted there (normalized DLT,
+METHODS.md 2) is projected back through the same model, and its pixel residual measures
+how wrong f is (a wrong f bends the unprojected grid). The residual is minimized over f
+by a log-spaced scan and a golden-section refinement; the board poses follow from the
+homographies with K = I (METHODS.md 3, eq. of the extrinsics). The bundle adjustment
+then estimates everything, distortion included, from this start.
+
+Hand-written: OpenCV's ``cv2.fisheye.calibrate`` initializes from the pinhole closed form
+and often fails on a >= 175 degree lens unless given ``CALIB_USE_INTRINSIC_GUESS``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.calibration.homography import dlt_homography
+from calib_ros.calibration.zhang import extrinsics_from_homography
+from calib_ros.core.camera import EQUIDISTANT, CameraModel
+from calib_ros.core.errors import CalibError, NotEnoughViewsError
+from calib_ros.core.rotation import rotvec_to_matrix
+
+FloatArray = NDArray[np.float64]
+
+#: Corners farther than this from the optical axis do not enter the initial homographies
+#: (their z = 1 images are far away and dominate the DLT); the bundle uses them all.
+MAX_INIT_THETA_DEG = 75.0
+
+
+def _camera(f: float, image_size: tuple[int, int]) -> CameraModel:
+    w, h = image_size
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    return CameraModel(image_size, K, np.zeros(4), EQUIDISTANT)
+
+
+def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray
+                     ) -> tuple[FloatArray, float, int] | None:
+    """(H plane -> z = 1, sum of squared pixel residuals, points used), or None."""
+    rays = camera.unproject(uv)
+    use = np.isfinite(rays).all(axis=1) & (rays[:, 2] > np.cos(np.radians(MAX_INIT_THETA_DEG)))
+    if use.sum() < 6:
+        return None
+    xy = rays[use, :2] / rays[use, 2:3]
+    try:
+        H = dlt_homography(plane_xy[use], xy)
+    except (CalibError, np.linalg.LinAlgError):
+        return None
+    p = np.column_stack([plane_xy[use], np.ones(int(use.sum()))]) @ H.T
+    if not (np.all(p[:, 2] > 0) or np.all(p[:, 2] < 0)):
+        return None
+    pred = camera.project(p * np.sign(p[:, 2:3]))
+    r2 = np.sum((pred - uv[use]) ** 2, axis=1)
+    if not np.isfinite(r2).all():
+        return None
+    return H, float(r2.sum()), int(use.sum())
+
+
+def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArray, FloatArray]]
+          ) -> float:
+    """Mean squared pixel residual of the per-view homographies on z = 1 for focal f."""
+    camera = _camera(f, image_size)
+    sq = 0.0
+    n = 0
+    for plane_xy, uv in views:
+        out = _view_homography(camera, plane_xy, uv)
+        if out is not None:
+            sq += out[1]
+            n += out[2]
+    return sq / n if n >= 6 * max(1, len(views) // 2) else np.inf
+
+
+def initial_fisheye(image_size: tuple[int, int],
+                    views: Sequence[tuple[FloatArray, FloatArray]]
+                    ) -> tuple[FloatArray, list[tuple[FloatArray, FloatArray]]]:
+    """Initial K and board poses of an equidistant camera without a user guess.
+
+    Args:
+        image_size: (width, height) px.
+        views: per view, (plane points (N, 2) of the board in its own plane (m),
+            image points (N, 2) px).
+
+    Returns:
+        (K (3, 3), per view (R_cam_target (3, 3), t_cam_target (3,))).
+
+    Raises:
+        NotEnoughViewsError: no focal length lets the views be fitted (too few corners
+            within MAX_INIT_THETA_DEG of the axis).
+    """
+    w, h = image_size
+    scale = float(max(w, h))
+    grid = np.geomspace(0.08 * scale, 2.0 * scale, 17)
+    costs = np.array([_cost(f, image_size, views) for f in grid])
+    if not np.isfinite(costs).any():
+        raise NotEnoughViewsError(
+            "no fisheye focal length fits the corners: each view needs 6 or more corners "
+            f"within {MAX_INIT_THETA_DEG:.0f} deg of the optical axis")
+    i = int(np.argmin(costs))
+    lo, hi = np.log(grid[max(i - 1, 0)]), np.log(grid[min(i + 1, len(grid) - 1)])
+    g = (np.sqrt(5.0) - 1.0) / 2.0  # golden-section search on log f
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    ca, cb = _cost(np.exp(a), image_size, views), _cost(np.exp(b), image_size, views)
+    for _ in range(12):
+        if ca < cb:
+            hi, b, cb = b, a, ca
+            a = hi - g * (hi - lo)
+            ca = _cost(np.exp(a), image_size, views)
+        else:
+            lo, a, ca = a, b, cb
+            b = lo + g * (hi - lo)
+            cb = _cost(np.exp(b), image_size, views)
+    f = float(np.exp(0.5 * (lo + hi)))
+    camera = _camera(f, image_size)
+    return camera.K.copy(), [_view_pose(camera, plane_xy, uv) for plane_xy, uv in views]
+
+
+def _view_pose(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray
+               ) -> tuple[FloatArray, FloatArray]:
+    """Board pose of one view: of the homography's and IPPE's two candidates (a small or
+    distant board has two nearly equally good poses), the one whose fisheye reprojection
+    of all corners is best."""
+    out = _view_homography(camera, plane_xy, uv)
+    if out is None:
+        raise NotEnoughViewsError(
+            f"a view has fewer than 6 corners within {MAX_INIT_THETA_DEG:.0f} deg of the "
+            "optical axis: its board pose cannot be initialized; drop it or add corners")
+    candidates = [extrinsics_from_homography(np.eye(3), out[0])]
+    rays = camera.unproject(uv)
+    use = np.isfinite(rays).all(axis=1) & (rays[:, 2] > np.cos(np.radians(MAX_INIT_THETA_DEG)))
+    obj = np.column_stack([plane_xy[use], np.zeros(int(use.sum()))])
+    try:
+        _, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+            obj, np.ascontiguousarray(rays[use, :2] / rays[use, 2:3]), np.eye(3), None,
+            flags=cv2.SOLVEPNP_IPPE)
+        candidates += [(rotvec_to_matrix(np.ravel(r)), np.ravel(t).astype(float))
+                       for r, t in zip(rvecs, tvecs, strict=True)]
+    except cv2.error:
+        pass
+    obj_all = np.column_stack([plane_xy, np.zeros(len(plane_xy))])
+
+    def cost(pose: tuple[FloatArray, FloatArray]) -> float:
+        pred = camera.project(obj_all @ pose[0].T + pose[1])
+        r2 = np.sum((pred - uv) ** 2, axis=1)
+        return float(np.mean(r2)) if np.isfinite(r2).all() else np.inf
+
+    return min(candidates, key=cost)
+
+
+__all__ = ["MAX_INIT_THETA_DEG", "initial_fisheye"]
