@@ -73,6 +73,9 @@ class CalibrationOptions:
     outlier_sigma: float = 5.0
     outlier_floor_px: float = 0.5
     gate: QualityGate = field(default_factory=QualityGate)
+    #: fisheye stereo: half field of view (deg) the rectified pinhole keeps across the width
+    #: (:func:`calib_ros.core.stereo.rectify`)
+    rect_half_fov_deg: float = 65.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -442,7 +445,7 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
     cal_r = _mono_result(joint, 1, right_views, rv_r, tv_r, [d.stamp_ns for d in right],
                          fr.init_method, n_out_r)
     cam_l, cam_r = joint.cameras
-    rect = rectify(cam_l, cam_r, R, T)
+    rect = rectify(cam_l, cam_r, R, T, rect_half_fov_deg=options.rect_half_fov_deg)
     common = []
     for dl, dr, ml_, mr_ in zip(left, right, inl_l, inl_r, strict=True):
         ids_l = dl.point_ids[ml_]

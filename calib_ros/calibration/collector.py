@@ -109,7 +109,12 @@ class ViewCollector:
 
     @staticmethod
     def options_from(*, model: str, robust: bool, gate: QualityGate) -> CalibrationOptions:
-        """CalibrationOptions for the node's parameters."""
+        """CalibrationOptions for the node's parameters (a fisheye estimates all of k1..k4)."""
+        if model == "equidistant":
+            from calib_ros.core.camera import ParameterMask
+
+            return CalibrationOptions(model=model, robust=robust, gate=gate,
+                                      mask=ParameterMask(fix_distortion=()))
         return CalibrationOptions(model=model, robust=robust, gate=gate)
 
     def detect_pair(self, gray_left: NDArray[np.uint8], gray_right: NDArray[np.uint8], *,

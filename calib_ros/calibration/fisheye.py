@@ -18,11 +18,13 @@ and often fails on a >= 175 degree lens unless given ``CALIB_USE_INTRINSIC_GUESS
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from calib_ros.calibration.detection import DetectorOptions
 from calib_ros.calibration.homography import dlt_homography
 from calib_ros.calibration.zhang import extrinsics_from_homography
 from calib_ros.core.camera import EQUIDISTANT, CameraModel
@@ -76,6 +78,16 @@ def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArra
             sq += out[1]
             n += out[2]
     return sq / n if n >= 6 * max(1, len(views) // 2) else np.inf
+
+
+def fisheye_detector(options: DetectorOptions) -> DetectorOptions:
+    """Detector options for fisheye images: OpenCV's sector-based detector (sb).
+
+    Measured by ``bench/bench_fisheye.py`` (detection section) on rendered 150 and 190
+    degree lenses: the classic detector loses boards near the edge of the field and
+    mis-refines some strongly curved grids, sb finds them with truth-level accuracy.
+    """
+    return replace(options, method="sb")
 
 
 def initial_fisheye(image_size: tuple[int, int],
@@ -154,4 +166,4 @@ def _view_pose(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray
     return min(candidates, key=cost)
 
 
-__all__ = ["MAX_INIT_THETA_DEG", "initial_fisheye"]
+__all__ = ["MAX_INIT_THETA_DEG", "fisheye_detector", "initial_fisheye"]

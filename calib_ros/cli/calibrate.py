@@ -35,7 +35,7 @@ from calib_ros.calibration.views import (
     collect_from_images,
     collect_views,
 )
-from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask
+from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask, distortion_names
 from calib_ros.core.errors import CalibError, InputError, QualityGateError
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
@@ -74,7 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--method", choices=("zhang", "vanishing"), default="zhang",
                    help="zhang: full calibration (trihedral boards: one image is enough); "
                    "vanishing: report the Caprile-Torre intrinsics estimate of chessboard views")
-    m.add_argument("--model", choices=("plumb_bob", "rational_polynomial"), default="plumb_bob")
+    m.add_argument("--model", choices=("plumb_bob", "rational_polynomial", "equidistant"),
+                   default="plumb_bob",
+                   help="lens model (equidistant: fisheye / wide-angle beyond ~120 deg, k1..k4)")
     m.add_argument("--fix", nargs="*", default=None, metavar="COEF",
                    help="distortion coefficients held at 0 "
                    f"(default: k3; names {DISTORTION_NAMES})")
@@ -197,6 +199,10 @@ def _import_solver(report: bool) -> None:
 def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, dict[str, Any]]:
     """Gather detections from the chosen input; return them and a description of the source."""
     detector = DetectorOptions(coarse_scale=0.5)
+    if args.model == "equidistant":  # bench/bench_fisheye.py: sb finds curved boards best
+        from calib_ros.calibration.fisheye import fisheye_detector
+
+        detector = fisheye_detector(detector)
     if args.bag is not None:
         stereo = args.topic is None
         opts = OfflineOptions(
@@ -220,21 +226,30 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
         if not (args.left_images and args.right_images):
             raise InputError("--left-images and --right-images go together")
         views = collect_from_images(_glob(args.left_images), _glob(args.right_images), target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+                                    detector=_image_detector(args), max_views=args.max_views)
         return views, {"left_images": args.left_images, "right_images": args.right_images}
     if args.images:
         views = collect_from_images(_glob(args.images), None, target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+                                    detector=_image_detector(args), max_views=args.max_views)
         return views, {"images": args.images}
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
+
+
+def _image_detector(args: argparse.Namespace) -> DetectorOptions:
+    """Detector of image folders: the default, or the fisheye one for ``equidistant``."""
+    if args.model == "equidistant":
+        from calib_ros.calibration.fisheye import fisheye_detector
+
+        return fisheye_detector(DetectorOptions())
+    return DetectorOptions()
 
 
 def _options(args: argparse.Namespace) -> CalibrationOptions:
     from calib_ros.calibration.calibrate import CalibrationOptions
 
     fix = ("k3",) if args.fix is None else tuple(args.fix)
-    if args.model == "rational_polynomial" and args.fix is None:
+    if args.model in ("rational_polynomial", "equidistant") and args.fix is None:
         fix = ()
     gate = QualityGate(enabled=not args.no_gate, min_views=args.min_views,
                        max_rms_px=args.max_rms, max_epipolar_px=args.max_epipolar)
@@ -320,7 +335,7 @@ def truth_errors(result: StereoCalibration | MonoCalibration,
                            ("cx", est.cx, true.cx), ("cy", est.cy, true.cy)):
             s = cal.sigma.get(name, float("nan"))
             out[name] = {"error": a - b, "sigma": s, "error_sigmas": (a - b) / s if s else None}
-        for k, name in enumerate(DISTORTION_NAMES[:len(est.D)]):
+        for k, name in enumerate(distortion_names(est.distortion_model)):
             tv = true.D[k] if k < len(true.D) else 0.0
             s = cal.sigma.get(name)
             out[name] = {"error": float(est.D[k] - tv), "sigma": s,

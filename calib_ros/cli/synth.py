@@ -23,7 +23,7 @@ from calib_ros.core.targets import BOARD_TYPES, Target, make_target, target_from
 from calib_ros.io.bags import write_image_bag
 from calib_ros.io.truth import load_yaml_mapping, write_truth
 from calib_ros.synth.render import ENCODINGS, RenderOptions
-from calib_ros.synth.rig import default_rig, rig_from_config
+from calib_ros.synth.rig import default_rig, fisheye_rig, rig_from_config
 from calib_ros.synth.trajectory import SEQUENCES
 
 #: Board defaults per type: (cols, rows, square m, extra).
@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="brightness loss at the image corners, fraction (default 0.12)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--lens", choices=("pinhole", "equidistant"), default="pinhole",
+                   help="pinhole (plumb_bob USB stereo, default) or equidistant (fisheye rig, "
+                        "--config cameras still override)")
+    p.add_argument("--fov", type=float, default=150.0,
+                   help="horizontal field of view of --lens equidistant in degrees "
+                        "(default 150)")
     from calib_ros.cli.track import add_synth_arguments  # the tracking scene (issue 7)
 
     add_synth_arguments(sub)
@@ -105,7 +111,8 @@ def run_calibration(args: argparse.Namespace) -> int:
     from calib_ros.synth.scenes import calibration_scene
 
     config = load_yaml_mapping(args.config) if args.config else {}
-    rig = rig_from_config(config) if config else default_rig()
+    base = fisheye_rig(args.fov) if args.lens == "equidistant" else default_rig()
+    rig = rig_from_config(config, base=base) if config else base
     target = _target(args, config)
     options = RenderOptions(noise_sigma=args.noise, blur_sigma_px=args.blur,
                             vignetting=args.vignetting, encoding=args.encoding)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.errors import NotEnoughViewsError, SolverError
+from calib_ros.core.errors import InputError, NotEnoughViewsError, SolverError
 from calib_ros.core.rotation import average_rotations, rotvec_to_matrix
 
 FloatArray = NDArray[np.float64]
@@ -58,13 +58,32 @@ class Rectification:
     Q: FloatArray
 
 
+#: Default half field of view (deg) kept across the width of a rectified fisheye image.
+RECT_HALF_FOV_DEG = 65.0
+
+
 def rectify(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray, *,
-            alpha: float = 0.0) -> Rectification:
+            alpha: float = 0.0, rect_half_fov_deg: float = RECT_HALF_FOV_DEG) -> Rectification:
     """``cv2.stereoRectify`` with zero disparity at infinity.
+
+    Fisheye (``equidistant``) cameras: the rectifying rotations R1, R2 are those of
+    ``cv2.stereoRectify`` (they depend on R and T only), and the rectified pinhole P1, P2
+    has the focal f' = (w / 2) / tan(phi) that maps the half field
+    phi = min(rect_half_fov_deg, the narrower camera's horizontal half field) to the image
+    edges, with the principal point at the image centre (a pinhole cannot keep 90 degrees
+    or more, and ``alpha`` has no meaning there); P2[0, 3] = f' Tx (REP 104).
 
     Args:
         alpha: 0 keeps only valid pixels (ROS camera_calibration's default), 1 keeps all.
+        rect_half_fov_deg: fisheye only: the half field (deg, 1 to 85) kept across the
+            rectified width; larger keeps more of the view at a lower rectified resolution.
+
+    Raises:
+        InputError: ``rect_half_fov_deg`` outside [1, 85].
+        SolverError: OpenCV failed.
     """
+    if left.is_fisheye or right.is_fisheye:
+        return _rectify_fisheye(left, right, R, T, rect_half_fov_deg)
     try:
         R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
             left.K, left.D, right.K, right.D, left.image_size, np.asarray(R, float),
@@ -74,13 +93,50 @@ def rectify(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
     return Rectification(R1, R2, P1, P2, Q)
 
 
+def _rectify_fisheye(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
+                     rect_half_fov_deg: float) -> Rectification:
+    """REP 104 rectification of fisheye cameras (see :func:`rectify`)."""
+    if not (np.isfinite(rect_half_fov_deg) and 1.0 <= rect_half_fov_deg <= 85.0):
+        raise InputError(f"rectified half field of view {rect_half_fov_deg} deg must be in "
+                         "[1, 85] (a pinhole image cannot keep 90 degrees)")
+    w, h = left.image_size
+    try:
+        R1, R2, _, _, _, _, _ = cv2.stereoRectify(
+            np.eye(3), np.zeros(5), np.eye(3), np.zeros(5), (w, h), np.asarray(R, float),
+            np.asarray(T, float).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0.0)
+    except cv2.error as err:
+        raise SolverError(f"stereo rectification failed: {err}") from err
+    half = np.radians(rect_half_fov_deg)
+    for cam in (left, right):
+        cw = cam.image_size[0]
+        edges = cam.unproject(np.array([[0.0, cam.cy], [cw - 1.0, cam.cy]]))
+        if np.isfinite(edges).all():
+            half = min(half, float(np.arccos(np.clip(edges[:, 2], -1, 1)).min()))
+    f = (w / 2) / np.tan(half)
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    P1 = np.array([[f, 0.0, cx, 0.0], [0.0, f, cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    P2 = P1.copy()
+    Tx = float((R2 @ np.asarray(T, float).reshape(3))[0])
+    P2[0, 3] = f * Tx
+    Q = np.array([[1.0, 0.0, 0.0, -cx], [0.0, 1.0, 0.0, -cy], [0.0, 0.0, 0.0, f],
+                  [0.0, 0.0, -1.0 / Tx, 0.0]])
+    return Rectification(R1, R2, P1, P2, Q)
+
+
 def rectify_points(camera: CameraModel, R_rect: FloatArray, P_rect: FloatArray,
                    uv: FloatArray) -> FloatArray:
-    """(N, 2) raw pixels to rectified pixels: undistort, rotate by R_rect, project by P_rect."""
-    xy = camera.undistort_points(np.asarray(uv, float))
-    rays = np.column_stack([xy, np.ones(len(xy))]) @ np.asarray(R_rect).T
+    """(N, 2) raw pixels to rectified pixels: undistort, rotate by R_rect, project by P_rect.
+
+    NaN for points whose ray is at or behind the rectified camera's plane (fisheye).
+    """
+    if camera.is_fisheye:
+        rays = camera.unproject(np.asarray(uv, float)) @ np.asarray(R_rect).T
+    else:
+        xy = camera.undistort_points(np.asarray(uv, float))
+        rays = np.column_stack([xy, np.ones(len(xy))]) @ np.asarray(R_rect).T
     p = rays @ np.asarray(P_rect)[:, :3].T
-    return p[:, :2] / p[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[:, :2] / np.where(p[:, 2:3] > 0, p[:, 2:3], np.nan)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -125,6 +181,7 @@ def epipolar_error(left: CameraModel, right: CameraModel, rect: Rectification,
 
 
 __all__ = [
+    "RECT_HALF_FOV_DEG",
     "EpipolarError",
     "Rectification",
     "epipolar_error",

@@ -303,6 +303,9 @@ class _Rig(NamedTuple):
     two_p2: FloatArray
     six_p1: FloatArray
     six_p2: FloatArray
+    #: the cameras when any is a fisheye (``equidistant``): then the projection goes
+    #: through :func:`calib_ros.core.camera.fisheye_distort`'s model camera by camera
+    fisheye_cameras: tuple[CameraModel, ...] = ()
 
 
 def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Rig:
@@ -315,7 +318,36 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
     return _Rig(K[:, 0, 0, None], K[:, 0, 1, None], K[:, 0, 2, None], K[:, 1, 1, None],
                 K[:, 1, 2, None], k, bool(D[:, 5:].any()),
                 R, R.transpose(0, 2, 1), np.stack([t for _, t in poses])[:, None, :],
-                2.0 * k[1], 2.0 * k[2], 2.0 * k[3], 6.0 * k[2], 6.0 * k[3])
+                2.0 * k[1], 2.0 * k[2], 2.0 * k[3], 6.0 * k[2], 6.0 * k[3],
+                tuple(cameras) if any(c.is_fisheye for c in cameras) else ())
+
+
+def _per_camera_residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
+                                       ) -> tuple[FloatArray, FloatArray]:
+    """:func:`_residuals_and_jacobian` camera by camera, for rigs with a fisheye camera
+    (eq. 1f and its Jacobian from :mod:`calib_ros.core.camera`; pinhole cameras of the rig
+    through eq. 1). NaN where a point is not imaged (beyond theta_max, or behind a pinhole).
+    """
+    from calib_ros.core.camera import _distort_jacobian, _fisheye_jacobians, distort
+
+    Xc = X @ rig.Rt + rig.t  # (M, N, 3)
+    r = np.empty((*Xc.shape[:2], 2))
+    J = np.empty((*Xc.shape[:2], 2, 3))
+    for k, cam in enumerate(rig.fisheye_cameras):
+        P = Xc[k]
+        if cam.is_fisheye:
+            xd, dxd, _ = _fisheye_jacobians(P, cam.D)
+        else:
+            z = np.where(P[:, 2] > 0, P[:, 2], np.nan)
+            xy = P[:, :2] / z[:, None]
+            xd = distort(xy, cam.D)
+            dxy = np.zeros((len(P), 2, 3))
+            dxy[:, 0, 0] = dxy[:, 1, 1] = 1.0 / z
+            dxy[:, :, 2] = -xy / z[:, None]
+            dxd = _distort_jacobian(xy, cam.D) @ dxy
+        r[k] = cam.normalized_to_pixels(xd) - uv[k]
+        J[k] = np.asarray(cam.K[:2, :2]) @ dxd @ rig.R[k]
+    return r, J
 
 
 def _residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
@@ -329,6 +361,8 @@ def _residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
     (x, y) = (X_c / Z_c, Y_c / Z_c) <- X_c = R X + t. NaN where a point is at or behind
     a camera.
     """
+    if rig.fisheye_cameras:
+        return _per_camera_residuals_and_jacobian(rig, uv, X)
     Xc = X @ rig.Rt + rig.t  # (M, N, 3)
     z = Xc[..., 2]
     # 1 / NaN raises no floating-point flag, so no np.errstate context is needed here.
@@ -479,6 +513,8 @@ def _undistort_init(camera: CameraModel, uv: FloatArray) -> FloatArray:
     it only seeds :func:`refine_points`, which fits the raw distorted pixels. K (with its
     skew) is applied here, OpenCV sees only the distortion.
     """
+    if camera.is_fisheye:  # eq. 1f inverted (rays beyond 90 degrees come out NaN)
+        return camera.undistort_points(uv)
     xy_d = camera.pixels_to_normalized(uv)
     xy = cv2.undistortPoints(xy_d.reshape(-1, 1, 2), np.eye(3), np.asarray(camera.D),
                              criteria=_UNDISTORT_CRITERIA)

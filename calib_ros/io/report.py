@@ -38,7 +38,7 @@ from matplotlib.patches import Rectangle
 from numpy.typing import NDArray
 
 from calib_ros import __version__
-from calib_ros.core.camera import DISTORTION_NAMES, INTRINSIC_NAMES, CameraModel, distort
+from calib_ros.core.camera import INTRINSIC_NAMES, CameraModel, distort, distortion_names
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration
@@ -94,7 +94,9 @@ def distortion_displacement(camera: CameraModel, *, step_px: float = 20.0
     """Displacement of ideal (distortion-free) pixels by the lens model, on a grid.
 
     An ideal pixel u = K x (x normalized) is imaged at K distort(x) (METHODS.md eq. 1);
-    the displacement is the difference.
+    the displacement is the difference. For an ``equidistant`` (fisheye) camera the ideal
+    lens is the pure equidistant one (theta_d = theta, METHODS.md eq. 1f): the field shows
+    what k1..k4 add to it, not the (huge) difference from a pinhole.
 
     Returns:
         (u, v, d): (Gv, Gu) grids of pixel coordinates and (Gv, Gu, 2) displacement, px.
@@ -103,6 +105,12 @@ def distortion_displacement(camera: CameraModel, *, step_px: float = 20.0
     u, v = np.meshgrid(np.linspace(0, w - 1, max(2, int(w / step_px) + 1)),
                        np.linspace(0, h - 1, max(2, int(h / step_px) + 1)))
     uv = np.stack([u, v], axis=-1)
+    if camera.is_fisheye:
+        from calib_ros.core.camera import fisheye_distort, fisheye_unproject
+
+        rays = fisheye_unproject(camera.pixels_to_normalized(uv).reshape(-1, 2), np.zeros(4))
+        moved = camera.normalized_to_pixels(fisheye_distort(rays, camera.D)).reshape(uv.shape)
+        return u, v, moved - uv
     moved = camera.normalized_to_pixels(distort(camera.pixels_to_normalized(uv), camera.D))
     return u, v, moved - uv
 
@@ -327,7 +335,8 @@ def _camera_rows(cal: MonoCalibration) -> list[tuple[str, str, str]]:
     cam = cal.camera
     values = dict(zip(INTRINSIC_NAMES, (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew),
                       strict=True))
-    values.update(zip(DISTORTION_NAMES, (float(v) for v in cam.D), strict=False))
+    values.update(zip(distortion_names(cam.distortion_model), (float(v) for v in cam.D),
+                      strict=False))
     rows = []
     for key, val in values.items():
         unit = " px" if key in INTRINSIC_NAMES else ""

@@ -21,7 +21,7 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.targets import BOARD_TYPES
 from calib_ros.io.camera_yaml import check_camera_name
 
-MODELS = ("plumb_bob", "rational_polynomial")
+MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
 
 C = TypeVar("C")
 
@@ -33,7 +33,8 @@ class CalibratorConfig:
     Attributes (each is also the ROS parameter name):
         board, cols, rows, square, marker, dictionary: the target (as ``calib-ros
             calibrate``: inner corners, square and marker side in metres).
-        model: distortion model, ``plumb_bob`` or ``rational_polynomial``.
+        model: distortion model, ``plumb_bob``, ``rational_polynomial`` or ``equidistant``
+            (fisheye).
         robust: robust fit: soft-L1 loss, outliers dropped and reported, then least
             squares on the inliers.
         detector: chessboard detector ``auto``, ``classic`` or ``sb``.
@@ -179,7 +180,7 @@ _DESCRIPTIONS = {
     "square": "square side, m",
     "marker": "ChArUco marker side, m",
     "dictionary": "ChArUco ArUco dictionary name",
-    "model": "distortion model: plumb_bob or rational_polynomial",
+    "model": "distortion model: plumb_bob, rational_polynomial or equidistant (fisheye)",
     "slop": "largest left/right stamp difference of a pair, s (0 = exact)",
     "auto_calibrate": "solve when coverage suffices; keep collecting if the gate refuses",
     "output_dir": "folder for the save service (YAML files and session)",

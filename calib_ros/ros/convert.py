@@ -139,9 +139,12 @@ def camera_info_from_msg(msg: CameraInfo, *, camera_name: str = "camera") -> Cam
         raise InputError(f"CameraInfo.k has focal lengths fx={K[0, 0]}, fy={K[1, 1]}; "
                          "they must be positive (an uncalibrated camera sends zeros)")
     model = str(msg.distortion_model) or "plumb_bob"
-    if model not in ("plumb_bob", "rational_polynomial"):
+    if model not in ("plumb_bob", "rational_polynomial", "equidistant"):
         raise InputError(f"CameraInfo distortion model {model!r} is not supported; "
-                         "use plumb_bob or rational_polynomial")
+                         "use plumb_bob, rational_polynomial or equidistant")
+    if model == "equidistant" and len(D) != 4:
+        raise InputError(f"CameraInfo distortion model equidistant needs exactly 4 "
+                         f"coefficients (k1..k4), got {len(D)}")
     return CameraInfoData(int(msg.width), int(msg.height), model, D, K, R, P, camera_name)
 
 

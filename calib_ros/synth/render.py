@@ -122,6 +122,8 @@ class _RayGrid(NamedTuple):
     x: NDArray[np.float32]  # (H*S, W*S) ray x/z, NaN outside the invertible field
     y: NDArray[np.float32]
     tile_bounds: NDArray[np.float64]  # (tiles_y, tiles_x, 4) xmin, xmax, ymin, ymax
+    #: fisheye only: x, y, z are then the unit ray (rays beyond 90 degrees have z <= 0)
+    z: NDArray[np.float32] | None = None
 
 
 _RAY_CACHE: dict[tuple[object, ...], _RayGrid] = {}
@@ -157,6 +159,12 @@ def _ray_grid(camera: CameraModel, S: int) -> _RayGrid:
     U = np.arange(w, dtype=float)[None, None, :, None] + dx[None, :, None, :]
     V = np.arange(h, dtype=float)[:, None, None, None] + dy[None, :, None, :]
     U, V = np.broadcast_arrays(U, V)  # (h, S, w, S): row-major (h*S, w*S) sub-pixel layout
+    if camera.is_fisheye:  # unit rays (METHODS.md eq. 1f inverted), any direction
+        rays = camera.unproject(np.stack([U.ravel(), V.ravel()], axis=1)).astype(np.float32)
+        grid = _RayGrid(rays[:, 0].reshape(h * S, w * S), rays[:, 1].reshape(h * S, w * S),
+                        np.zeros((0, 0, 4)), rays[:, 2].reshape(h * S, w * S))
+        _remember(_RAY_CACHE, key, grid)
+        return grid
     xy = camera.undistort_points(np.stack([U.ravel(), V.ravel()], axis=1))
     x = xy[:, 0].reshape(h * S, w * S)
     y = xy[:, 1].reshape(h * S, w * S)
@@ -246,6 +254,29 @@ def _faces_in_camera(target: Target, R_cam_target: FloatArray,
     return out
 
 
+def _fisheye_window(camera: CameraModel, grid: _RayGrid, corners_cam: FloatArray,
+                    S: int) -> tuple[slice, slice] | None:
+    """Sub-pixel window of a face seen by a fisheye: the bounding box of the projection of
+    its densely sampled outline (the projection maps the face's cone of rays onto the
+    region the outline's image encloses), plus a margin; all rows/cols when some outline
+    point is beyond the lens's range."""
+    shape = grid.x.shape
+    s = np.linspace(0.0, 1.0, 65)[:-1, None]
+    outline = np.concatenate([(1 - s) * corners_cam[i] + s * corners_cam[(i + 1) % 4]
+                              for i in range(4)])
+    uv = camera.project(outline)
+    if not np.isfinite(uv).all():
+        return slice(0, shape[0]), slice(0, shape[1])
+    span = uv.max(axis=0) - uv.min(axis=0)
+    lo = (uv.min(axis=0) - 0.05 * span - 3.0 + 0.5) * S
+    hi = (uv.max(axis=0) + 0.05 * span + 3.0 + 0.5) * S
+    r0, r1 = max(int(lo[1]), 0), min(int(np.ceil(hi[1])), shape[0])
+    c0, c1 = max(int(lo[0]), 0), min(int(np.ceil(hi[0])), shape[1])
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return slice(r0, r1), slice(c0, c1)
+
+
 def _window(grid: _RayGrid, corners_cam: FloatArray) -> tuple[slice, slice] | None:
     """Sub-pixel rows/cols whose rays may hit a face (conservative), None when none can."""
     z = corners_cam[:, 2]
@@ -267,16 +298,23 @@ def _window(grid: _RayGrid, corners_cam: FloatArray) -> tuple[slice, slice] | No
 
 
 def _intersect(fc: _FaceInCamera, x: NDArray[np.floating], y: NDArray[np.floating],
+               rz: NDArray[np.floating] | None = None,
                ) -> tuple[NDArray[np.floating], NDArray[np.floating], NDArray[np.floating],
                           NDArray[np.bool_]]:
-    """Face coordinates (a, b), depth z (m) and 'inside the printed area' for rays (x, y, 1)."""
+    """Face coordinates (a, b), depth z (m) and 'inside the printed area' for rays (x, y, 1)
+    (or rays (x, y, rz) of a fisheye: z is then the distance along the unit ray)."""
     G = fc.G
     # Element-wise (not a matmul) so the result does not depend on the BLAS build.
-    w = G[2, 0] * x + G[2, 1] * y + G[2, 2]
+    if rz is None:
+        w = G[2, 0] * x + G[2, 1] * y + G[2, 2]
+        c0, c1 = G[0, 2], G[1, 2]
+    else:
+        w = G[2, 0] * x + G[2, 1] * y + G[2, 2] * rz
+        c0, c1 = G[0, 2] * rz, G[1, 2] * rz
     with np.errstate(divide="ignore", invalid="ignore"):
         z = 1.0 / w
-        a = (G[0, 0] * x + G[0, 1] * y + G[0, 2]) * z
-        b = (G[1, 0] * x + G[1, 1] * y + G[1, 2]) * z
+        a = (G[0, 0] * x + G[0, 1] * y + c0) * z
+        b = (G[1, 0] * x + G[1, 1] * y + c1) * z
         a0, a1, b0, b1 = fc.face.pattern.bounds
         inside = (w > 0) & (a >= a0) & (a < a1) & (b >= b0) & (b < b1)
     return a, b, z, inside
@@ -304,10 +342,12 @@ def render_radiance(camera: CameraModel, target: Target, R_cam_target: FloatArra
     t = np.asarray(t_cam_target, float).reshape(3)
     lo, span = options.black_level, options.white_level - options.black_level
     for fc in _faces_in_camera(target, R, t):
-        win = _window(grid, fc.corners_cam)
+        win = (_fisheye_window(camera, grid, fc.corners_cam, S) if grid.z is not None
+               else _window(grid, fc.corners_cam))
         if win is None:
             continue
-        a, b, z, hit = _intersect(fc, grid.x[win], grid.y[win])
+        a, b, z, hit = _intersect(fc, grid.x[win], grid.y[win],
+                                  None if grid.z is None else grid.z[win])
         d = depth[win]
         hit &= z < d
         if not hit.any():
@@ -400,11 +440,17 @@ def visible_corners(camera: CameraModel, target: Target, R_cam_target: FloatArra
     P = target.object_points @ R.T + t
     uv = camera.project(P)
     w, h = camera.image_size
-    ok = np.isfinite(uv).all(axis=1) & (P[:, 2] > 0)
+    fisheye = camera.is_fisheye
+    ok = np.isfinite(uv).all(axis=1) & (fisheye | (P[:, 2] > 0))
     ok &= (uv[:, 0] >= border_px) & (uv[:, 0] <= w - 1 - border_px)
     ok &= (uv[:, 1] >= border_px) & (uv[:, 1] <= h - 1 - border_px)
     idx = np.flatnonzero(ok)
-    if len(idx):
+    if len(idx) and fisheye:
+        ray = P[idx] / np.linalg.norm(P[idx], axis=1, keepdims=True)
+        back = camera.unproject(uv[idx])
+        real = np.isfinite(back).all(axis=1) & (np.abs(back - ray).max(axis=1) < 1e-7)
+        idx = idx[real]
+    elif len(idx):
         ray = P[idx, :2] / P[idx, 2:3]
         back = camera.undistort_points(uv[idx])
         real = np.isfinite(back).all(axis=1) & (np.abs(back - ray).max(axis=1) < 1e-7)
@@ -417,14 +463,19 @@ def visible_corners(camera: CameraModel, target: Target, R_cam_target: FloatArra
         fc = by_face.get(id(own))
         if fc is None or not fc.front:
             continue
-        x = np.array([P[i, 0] / P[i, 2]])
-        y = np.array([P[i, 1] / P[i, 2]])
+        if fisheye:
+            n = float(np.linalg.norm(P[i]))
+            x, y, rz, depth = (np.array([P[i, 0] / n]), np.array([P[i, 1] / n]),
+                               np.array([P[i, 2] / n]), n)
+        else:
+            x, y, rz, depth = (np.array([P[i, 0] / P[i, 2]]), np.array([P[i, 1] / P[i, 2]]),
+                               None, P[i, 2])
         hidden = False
         for other in faces:
             if other.face is own:
                 continue
-            _, _, z, inside = _intersect(other, x, y)
-            if inside[0] and z[0] < P[i, 2] * (1 - 1e-9):
+            _, _, z, inside = _intersect(other, x, y, rz)
+            if inside[0] and z[0] < depth * (1 - 1e-9):
                 hidden = True
                 break
         if not hidden:

@@ -92,6 +92,46 @@ def default_right_camera() -> CameraModel:
                        [-0.243, 0.095, -0.00038, 0.00051, 0.0], "plumb_bob")
 
 
+def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
+                   D: tuple[float, float, float, float] = (0.012, -0.006, 0.0015, -0.0002),
+                   offset_px: tuple[float, float] = (3.2, -2.1)) -> CameraModel:
+    """An ``equidistant`` (fisheye) camera whose horizontal field is ``fov_deg``.
+
+    The focal is f = (w / 2) / theta_d(fov / 2) (METHODS.md eq. 1f), so the lens's image
+    circle of that field spans the image width and is cut by the top and bottom edges
+    (the corners see up to (diagonal / width) x fov / 2 off axis).
+
+    Raises:
+        InputError: a field outside (0, 360) degrees, or one the coefficients cannot image
+            (the image corners beyond the model's theta_max).
+    """
+    from calib_ros.core.camera import _fisheye_poly, fisheye_max_theta
+
+    if not (np.isfinite(fov_deg) and 0 < fov_deg < 360):
+        raise InputError(f"--fov must be a field of view in degrees in (0, 360), got {fov_deg}")
+    w, h = image_size
+    half = np.radians(fov_deg) / 2
+    t_max = fisheye_max_theta(np.asarray(D, float))
+    corner = half * np.hypot(w, h) / w
+    if corner > t_max:
+        raise InputError(
+            f"a {fov_deg:g} deg fisheye on {w}x{h} sees {np.degrees(corner):.0f} deg off axis "
+            f"in the image corners, beyond the model's range of {np.degrees(t_max):.0f} deg "
+            "(theta_d must increase): use a smaller --fov")
+    f = (w / 2) / float(_fisheye_poly(np.array(half), np.asarray(D, float))[0])
+    K = [[f, 0.0, (w - 1) / 2 + offset_px[0]], [0.0, 1.002 * f, (h - 1) / 2 + offset_px[1]],
+         [0.0, 0.0, 1.0]]
+    return CameraModel(image_size, K, D, "equidistant")
+
+
+def fisheye_rig(fov_deg: float, *, baseline_m: float = 0.12) -> StereoRig:
+    """Two fisheye cameras (:func:`fisheye_camera`, slightly different) ``baseline_m`` apart."""
+    left = fisheye_camera(fov_deg)
+    right = fisheye_camera(fov_deg, D=(0.010, -0.005, 0.0012, -0.00015), offset_px=(-2.4, 1.7))
+    R, T = stereo_extrinsics(baseline_m=baseline_m)
+    return StereoRig(left, right, R, T)
+
+
 def stereo_extrinsics(*, baseline_m: float = 0.12,
                       rotvec_rad: tuple[float, float, float] = (0.004, -0.015, 0.006),
                       ) -> tuple[FloatArray, FloatArray]:
@@ -163,6 +203,8 @@ __all__ = [
     "default_left_camera",
     "default_rig",
     "default_right_camera",
+    "fisheye_camera",
+    "fisheye_rig",
     "rig_from_config",
     "stereo_extrinsics",
 ]

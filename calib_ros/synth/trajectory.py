@@ -149,13 +149,20 @@ def _centre_and_size(target: Target) -> tuple[FloatArray, float]:
 
 def _inside(camera: CameraModel, P_cam: FloatArray, region: Region, margin_px: float) -> bool:
     w, h = camera.image_size
-    if np.any(P_cam[:, 2] <= 0):
-        return False
-    uv = camera.project(P_cam)
-    # Points the lens model folds back into the image are not really seen: check the ray.
-    back = camera.undistort_points(uv)
-    if not np.allclose(back, P_cam[:, :2] / P_cam[:, 2:3], atol=1e-7, equal_nan=False):
-        return False
+    if camera.is_fisheye:  # any direction the lens images (eq. 1f), beyond 90 degrees too
+        uv = camera.project(P_cam)
+        back = camera.unproject(uv)
+        unit = P_cam / np.linalg.norm(P_cam, axis=1, keepdims=True)
+        if not np.allclose(back, unit, atol=1e-7, equal_nan=False):
+            return False
+    else:
+        if np.any(P_cam[:, 2] <= 0):
+            return False
+        uv = camera.project(P_cam)
+        # Points the lens model folds back into the image are not really seen: check the ray.
+        back = camera.undistort_points(uv)
+        if not np.allclose(back, P_cam[:, :2] / P_cam[:, 2:3], atol=1e-7, equal_nan=False):
+            return False
     u0, u1, v0, v1 = region
     u, v = uv[:, 0], uv[:, 1]
     return bool(np.all((u >= u0 * (w - 1) + margin_px) & (u <= u1 * (w - 1) - margin_px)
@@ -183,7 +190,9 @@ def _fit_depth(rig: StereoRig, target: Target, R: FloatArray, centre_cam: FloatA
     def t_of(k: float) -> FloatArray:
         return k * centre_cam - R @ centre_target
 
-    k_max = max_depth_m / float(centre_cam[2])
+    # (a fisheye's boards may sit beyond 90 degrees: there the distance is the depth)
+    reach = float(np.linalg.norm(centre_cam)) if rig.left.is_fisheye else float(centre_cam[2])
+    k_max = max_depth_m / reach
     lo = min(1.0, k_max)
     if fits(rig, target, R, t_of(lo), region=region, margin_px=margin_px):
         return t_of(lo)
@@ -215,6 +224,16 @@ def max_detectable_depth(camera: CameraModel, target: Target, *,
         min_square_px = 30.0 if any(isinstance(p, CharucoPattern) for p in patterns) else 14.0
     square = min(float(p.square) for p in patterns)
     return min(camera.fx, camera.fy) * square / float(min_square_px)
+
+
+def _facing(ray: FloatArray) -> Rotation:
+    """Rotation turning the optical axis (0, 0, 1) onto the unit ``ray`` (shortest arc)."""
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z, ray)
+    n = float(np.linalg.norm(axis))
+    if n < 1e-12:
+        return Rotation.identity()
+    return Rotation.from_rotvec(axis / n * np.arctan2(n, float(ray @ z)))
 
 
 def _keyframe_rotation(k: Keyframe) -> Rotation:
@@ -265,9 +284,17 @@ def keyframe_trajectory(name: str, keyframes: Sequence[Keyframe], rig: StereoRig
     rots = Rotation.concatenate([_keyframe_rotation(k) for k in kf])
     w, h = rig.left.image_size
     pix = np.array([[k.u * (w - 1), k.v * (h - 1)] for k in kf])
-    rays = rig.left.undistort_points(pix)
     depths = np.array([k.depth * size for k in kf])
-    centres = np.column_stack([rays, np.ones(len(kf))]) * depths[:, None]
+    if rig.left.is_fisheye:
+        # A fisheye sees boards far off axis: place the centre at the keyframe's distance
+        # along its ray and turn the board to face the camera (the keyframe's tilts are then
+        # relative to that ray), so boards near the edge of the field stay detectable.
+        rays = rig.left.unproject(pix)
+        centres = rays * depths[:, None]
+        rots = Rotation.concatenate([_facing(r) * q for r, q in zip(rays, rots, strict=True)])
+    else:
+        rays = rig.left.undistort_points(pix)
+        centres = np.column_stack([rays, np.ones(len(kf))]) * depths[:, None]
     K = len(kf)
     if K == 1:
         s = np.zeros(n_frames)
