@@ -158,17 +158,27 @@ def epipolar_error(left: CameraModel, right: CameraModel, rect: Rectification,
                    views: Sequence[tuple[FloatArray, FloatArray]]) -> EpipolarError:
     """Epipolar error of corresponding points (same target points) in each stereo view.
 
+    Fisheye cameras: only points that land inside both rectified images count (a fisheye
+    sees far beyond the rectified pinhole's field, where its rows stretch without bound).
+
     Args:
         views: per view, (uv_left (N, 2), uv_right (N, 2)) of the same N points.
     """
     per_view = []
     all_dy = []
+    fisheye = left.is_fisheye or right.is_fisheye
+    w, h = left.image_size
     for uv_l, uv_r in views:
         if len(uv_l) == 0:
             continue
-        yl = rectify_points(left, rect.R1, rect.P1, uv_l)[:, 1]
-        yr = rectify_points(right, rect.R2, rect.P2, uv_r)[:, 1]
-        dy = yl - yr
+        pl = rectify_points(left, rect.R1, rect.P1, uv_l)
+        pr = rectify_points(right, rect.R2, rect.P2, uv_r)
+        dy = pl[:, 1] - pr[:, 1]
+        if fisheye:
+            inside = np.ones(len(dy), bool)
+            for p in (pl, pr):
+                inside &= (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+            dy = dy[inside]
         dy = dy[np.isfinite(dy)]
         if len(dy):
             per_view.append(float(np.sqrt(np.mean(dy**2))))

@@ -110,12 +110,12 @@ def camera_info_from_yaml(text: str, *, source: str = "<yaml>") -> CameraInfoDat
                                    f"use one of {sorted(DISTORTION_SIZES)}")
     K = _read_matrix(doc, "camera_matrix", 3, 3, source)
     D = _read_matrix(doc, "distortion_coefficients", 1, None, source).ravel()
-    if len(D) > DISTORTION_SIZES[model]:
-        raise CalibrationFileError(f"{source}: {len(D)} distortion coefficients for {model}")
     if model == "equidistant" and len(D) != 4:  # REP 104: exactly k1..k4, no padding
         raise CalibrationFileError(
             f"{source}: distortion_model equidistant needs exactly 4 distortion coefficients "
             f"(k1, k2, k3, k4), got {len(D)}; write all four (0 for unused ones)")
+    if len(D) > DISTORTION_SIZES[model]:
+        raise CalibrationFileError(f"{source}: {len(D)} distortion coefficients for {model}")
     R = _read_matrix(doc, "rectification_matrix", 3, 3, source) if "rectification_matrix" in doc \
         else np.eye(3)
     P = _read_matrix(doc, "projection_matrix", 3, 4, source) if "projection_matrix" in doc \

@@ -226,6 +226,11 @@ def max_detectable_depth(camera: CameraModel, target: Target, *,
     return min(camera.fx, camera.fy) * square / float(min_square_px)
 
 
+#: Fisheye keyframes bring the board closer than a pinhole's (by this factor): the wide
+#: field makes a board small, and the coverage gate wants it to fill part of the image.
+FISHEYE_DEPTH_SCALE = 0.6
+
+
 def _facing(ray: FloatArray) -> Rotation:
     """Rotation turning the optical axis (0, 0, 1) onto the unit ``ray`` (shortest arc)."""
     z = np.array([0.0, 0.0, 1.0])
@@ -290,7 +295,7 @@ def keyframe_trajectory(name: str, keyframes: Sequence[Keyframe], rig: StereoRig
         # along its ray and turn the board to face the camera (the keyframe's tilts are then
         # relative to that ray), so boards near the edge of the field stay detectable.
         rays = rig.left.unproject(pix)
-        centres = rays * depths[:, None]
+        centres = rays * (FISHEYE_DEPTH_SCALE * depths)[:, None]
         rots = Rotation.concatenate([_facing(r) * q for r, q in zip(rays, rots, strict=True)])
     else:
         rays = rig.left.undistort_points(pix)
