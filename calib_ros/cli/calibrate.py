@@ -80,6 +80,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--fix", nargs="*", default=None, metavar="COEF",
                    help="distortion coefficients held at 0 "
                    f"(default: k3; names {DISTORTION_NAMES})")
+    m.add_argument("--rect-half-fov", type=float, default=65.0, metavar="DEG",
+                   help="equidistant stereo: half field of view kept across the width of the "
+                   "rectified images (P1, P2 focal = (w/2) / tan(DEG); default 65, at most 85)")
     m.add_argument("--free-skew", action="store_true", help="estimate skew (default 0)")
     m.add_argument("--equal-focal", action="store_true", help="estimate one focal length fx = fy")
     m.add_argument("--no-robust", action="store_true", help="plain least squares, no outlier "
@@ -255,7 +258,7 @@ def _options(args: argparse.Namespace) -> CalibrationOptions:
                        max_rms_px=args.max_rms, max_epipolar_px=args.max_epipolar)
     return CalibrationOptions(model=args.model, mask=ParameterMask(
         fix_skew=not args.free_skew, equal_focal=args.equal_focal, fix_distortion=fix),
-        robust=not args.no_robust, gate=gate)
+        robust=not args.no_robust, gate=gate, rect_half_fov_deg=args.rect_half_fov)
 
 
 def _camera_json(cal: MonoCalibration) -> dict[str, Any]:
