@@ -1,0 +1,230 @@
+"""Fisheye (equidistant) calibration on rendered 150 and 190 degree lenses, beside OpenCV.
+
+Run: ``.venv/bin/python bench/bench_fisheye.py [--fov 150,190] [--seeds 10] [--frames 24]
+[--folds 5] [--noise 1.0]``
+
+For each field of view (``calib_ros.synth.rig.fisheye_camera``: the image circle of that
+horizontal field spans the 640-px width, so it is cut by the top and bottom edges) and each
+seed, a still sequence of the 9 x 6 chessboard (``calibration_scene`` ``good`` keyframes,
+boards facing the camera up to the edge of the field) is rendered for the left camera
+(supersampled ray casting, blur 0.6 px, noise ``--noise`` grey levels) and measured:
+
+1. Detection: ``findChessboardCorners`` (classic) and ``findChessboardCornersSB`` (sb),
+   both through ``calib_ros.calibration.detection.detect``: boards found, and the RMS
+   distance of their corners to the true projections (``visible_corners``).
+2. Our calibration (``calibrate_mono``, ``model="equidistant"``, k1..k4 free, no guess,
+   the gate off) on the sb detections: |error| / sigma of fx, fy, cx, cy, k1..k4 against
+   truth; the fraction of them <= 2 over all seeds (the issue asks >= 90 % over >= 10 seeds)
+   and the largest.
+3. Held-out reprojection error, k-fold (``--folds``): the intrinsics are fitted on the
+   other folds, each held-out view's board pose is refitted with them fixed (the same
+   least-squares pose fit, ``scipy.optimize.least_squares`` on the 6 pose parameters from
+   the best of the homography/IPPE candidates, for both), and the RMS of its residuals over
+   all held-out corners is printed for ours and for ``cv2.fisheye.calibrate`` (flags
+   RECOMPUTE_EXTRINSIC | FIX_SKEW, no intrinsic guess; when it raises, once more with
+   CALIB_USE_INTRINSIC_GUESS from f = (w / 2) / (fov / 2)), with the solve time of both.
+   OpenCV's model cannot image corners at 90 degrees or more (it takes atan(r / z)); such
+   corners are counted.
+
+No real fisheye images are in the repository or in /work/shared/real, so only rendered
+sets are measured. Not a test; about 4 minutes for the defaults on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_mono
+from calib_ros.calibration.detection import DetectorOptions, detect
+from calib_ros.calibration.fisheye import _view_pose
+from calib_ros.core.camera import CameraModel, ParameterMask
+from calib_ros.core.errors import CalibError
+from calib_ros.core.observations import Detection
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from calib_ros.core.targets import chessboard
+from calib_ros.synth.render import RenderOptions, render_view, visible_corners
+from calib_ros.synth.rig import fisheye_rig
+from calib_ros.synth.scenes import calibration_scene, frame_rng
+
+FloatArray = NDArray[np.float64]
+BOARD = chessboard(9, 6, 0.03)
+PARAMS = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
+FREE = ParameterMask(fix_distortion=())
+
+
+def _params(cam: CameraModel) -> dict[str, float]:
+    return dict(zip(PARAMS, (cam.fx, cam.fy, cam.cx, cam.cy, *cam.D), strict=True))
+
+
+def render_set(fov: float, seed: int, frames: int, noise: float):  # type: ignore[no-untyped-def]
+    """(camera, images, truths): left-camera stills of a fisheye calibration scene."""
+    rig = fisheye_rig(fov)
+    options = RenderOptions(noise_sigma=noise, blur_sigma_px=0.6)
+    scene = calibration_scene(rig, BOARD, n_frames=frames, rate_hz=1.0, seed=seed,
+                              options=options)
+    images, truths = [], []
+    for i in range(frames):
+        (R, t), _ = scene.poses(i)
+        images.append(render_view(rig.left, BOARD, R, t, options=options,
+                                  rng=frame_rng(seed, i, 0)))
+        truths.append(visible_corners(rig.left, BOARD, R, t))
+    return rig.left, images, truths
+
+
+def detection_errors(images, truths, method: str) -> tuple[list[Detection], list[float]]:  # type: ignore[no-untyped-def]
+    """Detections found by ``method`` and their RMS distance to the truth (px)."""
+    found, rms = [], []
+    for img, tr in zip(images, truths, strict=True):
+        d = detect(img, BOARD, options=DetectorOptions(method=method))
+        if d is None:
+            continue
+        found.append(d)
+        truth = dict(zip(tr.ids.tolist(), tr.uv, strict=True))
+        if all(i in truth for i in d.point_ids.tolist()):
+            ref = np.array([truth[i] for i in d.point_ids.tolist()])
+            rms.append(float(np.sqrt(np.mean(np.sum((d.image_points - ref) ** 2, axis=1)))))
+    return found, rms
+
+
+def refit_pose_rms(camera: CameraModel, det: Detection) -> tuple[float, int]:
+    """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed."""
+    obj = BOARD.points_for_ids(det.point_ids)
+    R0, t0 = _view_pose(camera, obj[:, :2], det.image_points)
+
+    def fun(p: FloatArray) -> FloatArray:
+        uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
+        r = (uv - det.image_points).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
+
+    sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
+    return float(np.sum(sol.fun**2)), len(obj)
+
+
+def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
+                ) -> tuple[CameraModel | None, str, float]:
+    """cv2.fisheye.calibrate without a guess (then with one when it raises)."""
+    obj = [BOARD.points_for_ids(d.point_ids).reshape(1, -1, 3).astype(np.float64) for d in dets]
+    img = [d.image_points.reshape(1, -1, 2).astype(np.float64) for d in dets]
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+    w, h = image_size
+    f0 = (w / 2) / np.radians(fov / 2)
+    t0 = time.perf_counter()
+    failed = ""
+    for how, extra, K0 in (("no guess", 0, np.eye(3)),
+                           ("guess", cv2.fisheye.CALIB_USE_INTRINSIC_GUESS,
+                            np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1]]))):
+        try:
+            _, K, D, _, _ = cv2.fisheye.calibrate(obj, img, image_size, K0.copy(), np.zeros(4),
+                                                  flags=flags | extra, criteria=crit)
+            return (CameraModel(image_size, K, D.ravel(), "equidistant"),
+                    f"{how} after no guess failed" if failed else how,
+                    time.perf_counter() - t0)
+        except (cv2.error, CalibError) as err:
+            failed = f"{how} failed ({str(err).strip().splitlines()[-1][:60]})"
+    return None, failed, time.perf_counter() - t0
+
+
+def ours(dets: list[Detection]) -> tuple[object, float]:
+    t0 = time.perf_counter()
+    cal = calibrate_mono(dets, BOARD, options=CalibrationOptions(
+        model="equidistant", mask=FREE, gate=QualityGate(enabled=False)))
+    return cal, time.perf_counter() - t0
+
+
+def held_out(dets: list[Detection], fov: float, folds: int):  # type: ignore[no-untyped-def]
+    """k-fold held-out RMS (px) and solve times of ours and OpenCV's."""
+    idx = np.arange(len(dets))
+    sq = {"ours": 0.0, "cv2": 0.0}
+    n = {"ours": 0, "cv2": 0}
+    times = {"ours": 0.0, "cv2": 0.0}
+    how = set()
+    for k in range(folds):
+        test = idx[k::folds]
+        train = [dets[i] for i in idx if i not in set(test)]
+        cal, t_ours = ours(train)
+        times["ours"] += t_ours
+        cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov)
+        times["cv2"] += t_cv
+        how.add(h)
+        for i in test:
+            s, m = refit_pose_rms(cal.camera, dets[i])  # type: ignore[attr-defined]
+            sq["ours"] += s
+            n["ours"] += m
+            if cam_cv is not None:
+                s, m = refit_pose_rms(cam_cv, dets[i])
+                sq["cv2"] += s
+                n["cv2"] += m
+    rms = {k: float(np.sqrt(sq[k] / n[k])) if n[k] else float("nan") for k in sq}
+    return rms, times, sorted(how)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fov", default="150,190")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--noise", type=float, default=1.0)
+    args = ap.parse_args()
+    for fov in (float(v) for v in args.fov.split(",")):
+        print(f"== {fov:g} deg equidistant lens, 640x480, {args.frames} stills x {args.seeds} "
+              f"seeds, noise {args.noise} grey levels")
+        z_all = []
+        det_stats = {"classic": [0, 0, []], "sb": [0, 0, []]}
+        ho_rows = []
+        beyond90 = 0
+        for seed in range(args.seeds):
+            cam, images, truths = render_set(fov, seed, args.frames, args.noise)
+            sb = None
+            for method in ("classic", "sb"):
+                found, rms = detection_errors(images, truths, method)
+                det_stats[method][0] += len(found)
+                det_stats[method][1] += len(images)
+                det_stats[method][2] += rms
+                if method == "sb":
+                    sb = found
+            assert sb is not None
+            for d in sb:
+                rays = cam.unproject(d.image_points)
+                beyond90 += int((rays[:, 2] <= 0).sum())
+            cal, _ = ours(sb)
+            est, true = _params(cal.camera), _params(cam)
+            z = [(est[k] - true[k]) / cal.sigma[k] for k in PARAMS]
+            z_all.append(z)
+            rms, times, how = held_out(sb, fov, args.folds)
+            ho_rows.append((rms, times, how))
+            print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, init "
+                  f"{cal.init_method}, |err|/sigma max {np.max(np.abs(z)):.2f}; held-out "
+                  f"ours {rms['ours']:.4f} px ({times['ours']:.2f} s) cv2.fisheye "
+                  f"{rms['cv2']:.4f} px ({times['cv2']:.2f} s, {', '.join(how)})", flush=True)
+        for method, (nf, ni, r) in det_stats.items():
+            print(f"  detection {method:7s}: {nf}/{ni} boards, corner RMS vs truth median "
+                  f"{np.median(r):.3f} px, max {np.max(r):.3f} px")
+        za = np.abs(np.array(z_all))
+        per = dict(zip(PARAMS, np.round(100 * (za <= 2).mean(axis=0)).tolist(), strict=True))
+        print(f"  |error|/sigma <= 2: {100 * (za <= 2).mean():.1f} % of {za.size} "
+              f"(per parameter {per}), "
+              f"<= 3: {100 * (za <= 3).mean():.1f} %, max {za.max():.2f}")
+        o = np.array([r[0]["ours"] for r in ho_rows])
+        c = np.array([r[0]["cv2"] for r in ho_rows])
+        print(f"  held-out RMS: ours median {np.median(o):.4f} px, cv2.fisheye median "
+              f"{np.nanmedian(c):.4f} px, ratio ours/cv2 median {np.nanmedian(o / c):.3f}; "
+              f"solve time ours {np.mean([r[1]['ours'] for r in ho_rows]):.2f} s, cv2 "
+              f"{np.mean([r[1]['cv2'] for r in ho_rows]):.2f} s per {args.folds} folds; "
+              f"sb corners at >= 90 deg: {beyond90}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
