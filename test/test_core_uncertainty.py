@@ -98,3 +98,32 @@ def test_bad_inputs_name_the_problem() -> None:
         projection_sigma_grid(cam, np.eye(1), ["fx"], grid=(1, 5))
     with pytest.raises(InputError, match="positive"):
         projection_sigma_grid(cam, np.eye(1), ["fx"], depth_m=0.0)
+
+
+def test_fisheye_jacobian_matches_finite_differences_beyond_90_degrees() -> None:
+    """Equidistant model (eq. 1f): rays up to 100 degrees off axis, Z < 0 included."""
+    K = np.array([[300.0, 0.0, 640.0], [0.0, 301.0, 480.0], [0.0, 0.0, 1.0]])
+    cam = CameraModel((1280, 960), K, np.array([0.02, -0.01, 0.003, -0.0005]),
+                      distortion_model="equidistant")
+    theta = np.radians([5.0, 60.0, 100.0])
+    rays = np.column_stack([np.sin(theta) * 0.6, np.sin(theta) * 0.8, np.cos(theta)])
+    J = projection_jacobian(cam, rays)
+    p0 = intrinsics_vector(cam)
+    for k in range(len(p0)):
+        h = 1e-6 * max(1.0, abs(p0[k]))
+        out = []
+        for s in (h, -h):
+            p = p0.copy()
+            p[k] += s
+            Kp = np.array([[p[0], p[4], p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]])
+            out.append(cam.with_params(K=Kp, D=p[5:]).project(rays))
+        np.testing.assert_allclose(J[:, :, k], (out[0] - out[1]) / (2 * h), rtol=1e-5,
+                                   atol=1e-5)
+    names = ["fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"]
+    C = np.diag([1.0, 1.0, 0.5, 0.5, 1e-6, 1e-6, 1e-7, 1e-8])
+    ps = projection_sigma_grid(cam, C, names)
+    uu, vv = np.meshgrid(ps.u, ps.v)
+    inside = np.isfinite(cam.unproject(np.stack([uu, vv], axis=-1))).all(axis=-1)
+    assert inside.mean() > 0.5  # the corners lie outside the image circle
+    np.testing.assert_array_equal(np.isfinite(ps.sigma_px), inside)
+    assert ps.worst_px >= ps.median_px > 0

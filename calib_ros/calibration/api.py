@@ -34,7 +34,7 @@ from calib_ros.calibration.views import (
     collect_from_images,
     collect_views,
 )
-from calib_ros.core.camera import DISTORTION_NAMES, ParameterMask
+from calib_ros.core.camera import ParameterMask, distortion_names
 from calib_ros.core.errors import InputError, QualityGateError
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
@@ -52,14 +52,17 @@ class SolveSettings:
     """How to solve (the same for every input).
 
     Attributes:
-        model: ``plumb_bob`` or ``rational_polynomial`` (REP 104 names).
-        fix: distortion coefficients held at 0 (None: ``k3`` for plumb_bob, none for
-            rational_polynomial).
+        model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant`` (fisheye), the
+            REP 104 names.
+        fix: distortion coefficients held at 0 (None: ``k3`` for plumb_bob, none for the
+            others).
         free_skew: estimate the skew (default held at 0).
         equal_focal: estimate one focal length fx = fy.
         robust: outlier rejection (soft-L1 pass, views and corners dropped).
         gate: quality gate thresholds; ``QualityGate(enabled=False)`` keeps every result.
         max_views: views kept for the solve (a well-spread subset).
+        rect_half_fov_deg: equidistant stereo: half field of view kept across the width of
+            the rectified images (P focal = (w/2) / tan(rect_half_fov_deg)).
         folds: k of the k-fold cross-validation (None: 5 from 10 views on, else off;
             0: off).
         cross_validation: compute the out-of-sample figures (cross-validation, halves).
@@ -72,6 +75,7 @@ class SolveSettings:
     robust: bool = True
     gate: QualityGate = field(default_factory=QualityGate)
     max_views: int = 60
+    rect_half_fov_deg: float = 65.0
     folds: int | None = None
     cross_validation: bool = True
 
@@ -80,10 +84,22 @@ class SolveSettings:
         from calib_ros.calibration.calibrate import CalibrationOptions
 
         fix = self.fix if self.fix is not None else (
-            () if self.model == "rational_polynomial" else ("k3",))
+            ("k3",) if self.model == "plumb_bob" else ())
         return CalibrationOptions(model=self.model, mask=ParameterMask(
             fix_skew=not self.free_skew, equal_focal=self.equal_focal,
-            fix_distortion=tuple(fix)), robust=self.robust, gate=self.gate)
+            fix_distortion=tuple(fix)), robust=self.robust, gate=self.gate,
+            rect_half_fov_deg=self.rect_half_fov_deg)
+
+    def detector(self, *, stills: bool) -> DetectorOptions:
+        """The detector for this lens model: image files (``stills``) get the thorough
+        search, streams the coarse-to-fine one; fisheye lenses the sector-based detector
+        (:func:`~calib_ros.calibration.fisheye.fisheye_detector`)."""
+        options = DetectorOptions(thorough=True) if stills else DetectorOptions(
+            coarse_scale=0.5)
+        if self.model == "equidistant":
+            from calib_ros.calibration.fisheye import fisheye_detector
+            return fisheye_detector(options)
+        return options
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -198,8 +214,10 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
                 right_topic: str | None = DEFAULT_RIGHT_TOPIC, slop_s: float | None = None,
                 max_views: int = 60, workers: int | None = None, skip: bool = True,
                 compare_truth: bool = False, progress: ProgressCallback | None = None,
-                prepare: Callable[[], object] | None = None) -> CollectedInput:
-    """Read a bag and select its views (arguments as for :func:`calibrate_bag`)."""
+                prepare: Callable[[], object] | None = None,
+                detector: DetectorOptions | None = None) -> CollectedInput:
+    """Read a bag and select its views (arguments as for :func:`calibrate_bag`;
+    ``detector``: None for :meth:`SolveSettings.detector` of the default model)."""
     t0 = time.perf_counter()
     path = Path(bag)
     truth = _load_truth(path, board, compare_truth)
@@ -207,7 +225,8 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
     opts = OfflineOptions(
         left_topic=left_topic, right_topic=right_topic,
         slop_ns=None if slop_s is None else int(slop_s * 1e9),
-        detector=DetectorOptions(coarse_scale=0.5), workers=workers, skip_similar=skip,
+        detector=detector or SolveSettings().detector(stills=False), workers=workers,
+        skip_similar=skip,
         skip_moving=skip, min_interval_s=OfflineOptions().min_interval_s if skip else 0.0,
         max_views=max_views)
 
@@ -226,14 +245,17 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
 
 def collect_images(left: str | Sequence[str | Path],
                    right: str | Sequence[str | Path] | None = None, *, board: Target,
-                   max_views: int = 60) -> CollectedInput:
+                   max_views: int = 60,
+                   detector: DetectorOptions | None = None) -> CollectedInput:
     """Detect the board in image files and select the views (arguments as for
-    :func:`calibrate_images`)."""
+    :func:`calibrate_images`; ``detector``: None for :meth:`SolveSettings.detector` of the
+    default model)."""
     t0 = time.perf_counter()
     left_paths = _paths(left)
     right_paths = _paths(right) if right is not None else None
     views = collect_from_images(left_paths, right_paths, board,
-                                detector=DetectorOptions(thorough=True), max_views=max_views)
+                                detector=detector or SolveSettings().detector(stills=True),
+                                max_views=max_views)
     source: dict[str, Any] = {"left_images": left if isinstance(left, str) else
                               [str(p) for p in left_paths]}
     if right is not None:
@@ -293,7 +315,7 @@ def calibrate_bag(bag: str | Path, *, board: Target | None = None,
     collected = collect_bag(bag, board=board, left_topic=left_topic, right_topic=right_topic,
                             slop_s=slop_s, max_views=settings.max_views, workers=workers,
                             skip=skip, compare_truth=compare_truth, progress=progress,
-                            prepare=prepare)
+                            prepare=prepare, detector=settings.detector(stills=False))
     return solve(collected, settings)
 
 
@@ -311,8 +333,8 @@ def calibrate_images(left: str | Sequence[str | Path],
         InputError: no file matches, unreadable image, unequal counts or sizes.
     """
     settings = settings or SolveSettings()
-    return solve(collect_images(left, right, board=board, max_views=settings.max_views),
-                 settings)
+    return solve(collect_images(left, right, board=board, max_views=settings.max_views,
+                                detector=settings.detector(stills=True)), settings)
 
 
 def resolve_session(session: str | Path, *, board: Target | None = None,
@@ -484,7 +506,7 @@ def truth_errors(result: Calibration, truth_mapping: Mapping[str, Any]) -> dict[
                            ("cx", est.cx, true.cx), ("cy", est.cy, true.cy)):
             s = cal.sigma.get(name, float("nan"))
             out[name] = {"error": a - b, "sigma": s, "error_sigmas": (a - b) / s if s else None}
-        for k, name in enumerate(DISTORTION_NAMES[:len(est.D)]):
+        for k, name in enumerate(distortion_names(est.distortion_model)):
             tv = true.D[k] if k < len(true.D) else 0.0
             s = cal.sigma.get(name)
             out[name] = {"error": float(est.D[k] - tv), "sigma": s,

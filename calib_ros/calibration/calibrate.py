@@ -27,7 +27,13 @@ from calib_ros.calibration.gate import QualityGate
 from calib_ros.calibration.homography import fit_homography
 from calib_ros.calibration.uncertainty import ProjectionSigma, projection_sigma_grid
 from calib_ros.calibration.zhang import extrinsics_from_homography, intrinsics_from_homographies
-from calib_ros.core.camera import DISTORTION_NAMES, CameraModel, ParameterMask, distortion_size
+from calib_ros.core.camera import (
+    DISTORTION_NAMES,
+    EQUIDISTANT,
+    CameraModel,
+    ParameterMask,
+    distortion_size,
+)
 from calib_ros.core.errors import (
     CalibError,
     DegenerateGeometryError,
@@ -53,7 +59,8 @@ class CalibrationOptions:
     """Options of :func:`calibrate_mono` and :func:`calibrate_stereo` (keyword-only use).
 
     Attributes:
-        model: distortion model, ``plumb_bob`` or ``rational_polynomial``.
+        model: distortion model, ``plumb_bob``, ``rational_polynomial`` or ``equidistant``
+            (fisheye, k1..k4: fix none of them with ``mask.fix_distortion=()``).
         mask: parameters held fixed.
         robust: robust loss and explicit outlier rejection.
         outlier_sigma: outlier threshold in robust standard deviations.
@@ -67,6 +74,9 @@ class CalibrationOptions:
     outlier_sigma: float = 5.0
     outlier_floor_px: float = 0.5
     gate: QualityGate = field(default_factory=QualityGate)
+    #: fisheye stereo: half field of view (deg) the rectified pinhole keeps across the width
+    #: (:func:`calib_ros.core.stereo.rectify`)
+    rect_half_fov_deg: float = 65.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -143,11 +153,19 @@ def _initial_intrinsics(homographies: list[FloatArray], image_size: tuple[int, i
 
 def _build_views(detections: Sequence[Detection], target: Target,
                  K: FloatArray | None,
-                 mask: ParameterMask) -> tuple[list[ViewData], FloatArray, str]:
-    """Homography per view, closed-form K (unless given), per-view poses."""
+                 mask: ParameterMask, model: str = "plumb_bob",
+                 ) -> tuple[list[ViewData], FloatArray, str]:
+    """Homography per view, closed-form K (unless given), per-view poses.
+
+    An ``equidistant`` (fisheye) model is seeded by
+    :func:`calib_ros.calibration.fisheye.initial_fisheye` instead (its images are not
+    homographies of the board).
+    """
     if not target.is_planar:
         raise InputError(f"target {target.name!r} is not planar; use the trihedral or DLT method")
     image_size = _image_size(detections)
+    if model == EQUIDISTANT and K is None:
+        return _build_fisheye_views(detections, target, image_size)
     obj = []
     hs = []
     for d in detections:
@@ -170,6 +188,24 @@ def _build_views(detections: Sequence[Detection], target: Target,
         R, t = extrinsics_from_homography(K, H)
         views.append(ViewData(o, d.image_points, matrix_to_rotvec(R), t))
     return views, K, method
+
+
+def _build_fisheye_views(detections: Sequence[Detection], target: Target,
+                         image_size: tuple[int, int]) -> tuple[list[ViewData], FloatArray, str]:
+    """Views of a fisheye camera seeded by the focal search on unprojected corners."""
+    from calib_ros.calibration.fisheye import initial_fisheye
+
+    obj = []
+    for d in detections:
+        if len(d) < MIN_POINTS_PER_VIEW:
+            raise NotEnoughViewsError(
+                f"a view has {len(d)} corners; at least {MIN_POINTS_PER_VIEW} are needed")
+        obj.append(target.points_for_ids(d.point_ids))
+    K, poses = initial_fisheye(image_size, [(o[:, :2], d.image_points)
+                                            for o, d in zip(obj, detections, strict=True)])
+    views = [ViewData(o, d.image_points, matrix_to_rotvec(R), t)
+             for o, d, (R, t) in zip(obj, detections, poses, strict=True)]
+    return views, K, "fisheye_focal_search"
 
 
 def _robust_sigma(residuals: FloatArray) -> float:
@@ -198,7 +234,7 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     ``final=False`` (the mono stage of a stereo calibration) skips the covariance.
     """
     n_dist = distortion_size(options.model)
-    views, K0, init = _build_views(detections, target, None, options.mask)
+    views, K0, init = _build_views(detections, target, None, options.mask, options.model)
     if options.gate.enabled:
         # Refuse fronto-parallel sequences before the refinement: their focal length is
         # unobservable, and a bundle adjustment of a rank-deficient problem only wanders.
@@ -507,7 +543,7 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
     cal_r = _mono_result(joint, 1, right_views, rv_r, tv_r, [d.stamp_ns for d in right],
                          fr.init_method, n_out_r)
     cam_l, cam_r = joint.cameras
-    rect = rectify(cam_l, cam_r, R, T)
+    rect = rectify(cam_l, cam_r, R, T, rect_half_fov_deg=options.rect_half_fov_deg)
     common = []
     for dl, dr, ml_, mr_ in zip(left, right, inl_l, inl_r, strict=True):
         ids_l = dl.point_ids[ml_]

@@ -34,7 +34,9 @@ from calib_ros.core.camera import (
     DISTORTION_NAMES,
     INTRINSIC_NAMES,
     CameraModel,
+    _fisheye_jacobians,
     distort,
+    distortion_names,
 )
 from calib_ros.core.errors import InputError
 
@@ -73,35 +75,44 @@ def intrinsics_vector(camera: CameraModel) -> FloatArray:
     return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], camera.D])
 
 
-def projection_jacobian(camera: CameraModel, xy: FloatArray) -> FloatArray:
-    """Derivatives of the pixel of normalized points by the intrinsics (J_p of eq. 11.1).
+def projection_jacobian(camera: CameraModel, points: FloatArray) -> FloatArray:
+    """Derivatives of the pixel of camera-frame points by the intrinsics (J_p of eq. 11.1).
 
     Hand-written chain rule (the same as the bundle adjustment's intrinsics block):
-    u = fx x_d + s y_d + cx, v = fy y_d + cy with (x_d, y_d) = distort(x, y; D).
+    u = fx x_d + s y_d + cx, v = fy y_d + cy with (x_d, y_d) the distorted normalized
+    coordinates of the model (eq. 1 for the pinhole models, eq. 1f for ``equidistant``).
 
     Args:
         camera: the camera whose intrinsics are differentiated.
-        xy: (N, 2) undistorted normalized coordinates X/Z, Y/Z of the points.
+        points: (N, 2) undistorted normalized coordinates X/Z, Y/Z, or (N, 3) camera-frame
+            points / rays (needed for fisheye rays at or beyond 90 degrees).
 
     Returns:
         (N, 2, 5 + n) d(u, v) / d[fx, fy, cx, cy, skew, D...] (px per unit of each).
     """
-    xy = np.asarray(xy, float).reshape(-1, 2)
+    P = np.asarray(points, float)
+    P = P.reshape(-1, P.shape[-1])
     D = np.asarray(camera.D, float)
-    xd = distort(xy, D)
+    if camera.is_fisheye:
+        rays = P if P.shape[1] == 3 else np.column_stack([P, np.ones(len(P))])
+        xd, _, dxd_dD = _fisheye_jacobians(rays, D)
+    else:
+        xy = P if P.shape[1] == 2 else P[:, :2] / P[:, 2:3]
+        xd = distort(xy, D)
+        dxd_dD = _distortion_derivatives(xy, D)
     Kc = np.array([[camera.fx, camera.skew], [0.0, camera.fy]])
-    J = np.zeros((len(xy), 2, 5 + len(D)))
+    J = np.zeros((len(P), 2, 5 + len(D)))
     J[:, 0, 0] = xd[:, 0]
     J[:, 1, 1] = xd[:, 1]
     J[:, 0, 2] = 1.0
     J[:, 1, 3] = 1.0
     J[:, 0, 4] = xd[:, 1]
-    J[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, _distortion_derivatives(xy, D))
+    J[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, dxd_dD)
     return J
 
 
-def _parameter_index(names: Sequence[str], n_dist: int) -> list[int]:
-    known = list(PARAMETER_NAMES[: 5 + n_dist])
+def _parameter_index(names: Sequence[str], camera: CameraModel) -> list[int]:
+    known = list(INTRINSIC_NAMES + distortion_names(camera.distortion_model))
     bad = [n for n in names if n not in known]
     if bad:
         raise InputError(f"covariance parameter(s) {bad} are not intrinsics of this camera; "
@@ -136,7 +147,7 @@ def projection_sigma_grid(camera: CameraModel, covariance: FloatArray,
             grid smaller than 2 x 2 or a non-positive depth.
     """
     C = np.asarray(covariance, float)
-    idx = _parameter_index(list(names), len(camera.D))
+    idx = _parameter_index(list(names), camera)
     if C.shape != (len(idx), len(idx)) or not np.isfinite(C).all():
         raise InputError(f"covariance of shape {C.shape} does not match the {len(idx)} "
                          "parameter names, or is not finite; pass the calibration's "
@@ -151,12 +162,11 @@ def projection_sigma_grid(camera: CameraModel, covariance: FloatArray,
     v = np.linspace(0.0, h - 1.0, nv)
     uu, vv = np.meshgrid(u, v)
     q = np.column_stack([uu.ravel(), vv.ravel()])
-    xy = camera.undistort_points(q)  # NaN where the lens model is not invertible
-    X = depth_m * np.column_stack([xy, np.ones(len(xy))])
+    X = depth_m * camera.unproject(q)  # NaN where the lens model is not invertible
     ok = np.isfinite(X).all(axis=1)
     sigma = np.full(len(q), np.nan)
     if ok.any():
-        J = projection_jacobian(camera, X[ok, :2] / X[ok, 2:3])[:, :, idx]  # (N, 2, n)
+        J = projection_jacobian(camera, X[ok])[:, :, idx]  # (N, 2, n)
         S = np.einsum("nai,ij,nbj->nab", J, C, J)  # (N, 2, 2): eq. 11.1
         lam = np.linalg.eigvalsh(0.5 * (S + np.transpose(S, (0, 2, 1))))[:, -1]
         sigma[ok] = np.sqrt(np.clip(lam, 0.0, None))

@@ -70,10 +70,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--method", choices=("zhang", "vanishing"), default="zhang",
                    help="zhang: full calibration (trihedral boards: one image is enough); "
                    "vanishing: report the Caprile-Torre intrinsics estimate of chessboard views")
-    m.add_argument("--model", choices=("plumb_bob", "rational_polynomial"), default="plumb_bob")
+    m.add_argument("--model", choices=("plumb_bob", "rational_polynomial", "equidistant"),
+                   default="plumb_bob",
+                   help="lens model (equidistant: fisheye / wide-angle beyond ~120 deg, k1..k4)")
     m.add_argument("--fix", nargs="*", default=None, metavar="COEF",
                    help="distortion coefficients held at 0 "
-                   f"(default: k3; names {DISTORTION_NAMES})")
+                   f"(default: k3 for plumb_bob; names {DISTORTION_NAMES})")
+    m.add_argument("--rect-half-fov", type=float, default=65.0, metavar="DEG",
+                   help="equidistant stereo: half field of view kept across the width of the "
+                   "rectified images (P1, P2 focal = (w/2) / tan(DEG); default 65, at most 85)")
     m.add_argument("--free-skew", action="store_true", help="estimate skew (default 0)")
     m.add_argument("--equal-focal", action="store_true", help="estimate one focal length fx = fy")
     m.add_argument("--no-robust", action="store_true", help="plain least squares, no outlier "
@@ -134,7 +139,8 @@ def _settings(args: argparse.Namespace) -> SolveSettings:
     return SolveSettings(model=args.model, fix=None if args.fix is None else tuple(args.fix),
                          free_skew=args.free_skew, equal_focal=args.equal_focal,
                          robust=not args.no_robust, gate=gate, max_views=args.max_views,
-                         folds=args.folds, cross_validation=not args.no_cross_validation)
+                         folds=args.folds, cross_validation=not args.no_cross_validation,
+                         rect_half_fov_deg=args.rect_half_fov)
 
 
 class _Progress:
@@ -179,7 +185,7 @@ def _collect(args: argparse.Namespace, settings: SolveSettings) -> CollectedInpu
                 max_views=settings.max_views, workers=args.workers, skip=not args.no_skip,
                 compare_truth=args.compare_truth, progress=bar,
                 prepare=(lambda: importlib.import_module("calib_ros.io.report"))
-                if report else None)
+                if report else None, detector=settings.detector(stills=False))
         finally:
             bar.close()
     if args.compare_truth:
@@ -190,9 +196,11 @@ def _collect(args: argparse.Namespace, settings: SolveSettings) -> CollectedInpu
         if not (args.left_images and args.right_images):
             raise InputError("--left-images and --right-images go together")
         return collect_images(args.left_images, args.right_images, board=board,
-                              max_views=settings.max_views)
+                              max_views=settings.max_views,
+                              detector=settings.detector(stills=True))
     if args.images:
-        return collect_images(args.images, None, board=board, max_views=settings.max_views)
+        return collect_images(args.images, None, board=board, max_views=settings.max_views,
+                              detector=settings.detector(stills=True))
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
 
