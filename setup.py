@@ -28,6 +28,7 @@ setup(
         "lz4",
         "tqdm",
         "matplotlib",
+        "plotly",  # its plotly.js bundle draws the report's figures in the browser
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],

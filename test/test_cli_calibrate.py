@@ -133,12 +133,17 @@ def test_session_resolve_reproduces_and_is_fast(chessboard_run, capsys) -> None:
 def test_report_references_existing_plots(chessboard_run) -> None:
     _, out = chessboard_run
     html = (out / "calib" / "report" / "report.html").read_text()
-    imgs = re.findall(r'<img src="([^"]+)"', html)
-    assert len(imgs) >= 8
+    imgs = re.findall(r'<img src="([^"]+)"', html) + re.findall(r'<script src="([^"]+)"', html)
+    assert "rectified.jpg" in imgs and "plotly.min.js" in imgs
     for name in imgs:
         p = out / "calib" / "report" / name
         assert p.is_file() and p.stat().st_size > 1000, name
-    assert "ACCEPTED" in html
+    figures = json.loads(re.search(r'<script id="figure-data" type="application/json">(.*?)'
+                                   r"</script>", html, re.S).group(1))
+    placed = re.findall(r'data-figure="([^"]+)"', html)
+    assert sorted(placed) == sorted(figures) and len(figures) >= 14
+    assert {"uncertainty_left", "uncertainty_right", "poses_3d", "epipolar"} <= set(figures)
+    assert "ACCEPTED" in html and "&lt;= 1 px" in html  # the gate's limits beside the measures
 
 
 # ----------------------------------------------------------------------------- bad inputs

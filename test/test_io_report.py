@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import cv2
@@ -16,6 +20,7 @@ from calib_ros.calibration.calibrate import (
     calibrate_stereo,
     gate_measures,
 )
+from calib_ros.calibration.uncertainty import projection_sigma_grid
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import InputError, QualityGateError
 from calib_ros.core.observations import Detection
@@ -24,10 +29,11 @@ from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.targets import chessboard
 from calib_ros.io import report
 from calib_ros.io.report import distortion_displacement, view_residuals, write_report
+from calib_ros.io.report.images import THUMBNAIL_WIDTH_PX
+from calib_ros.io.report.measures import gate_thresholds
 
 SIZE = (640, 480)
 TARGET = chessboard(9, 6, 0.03)
-PLOT_SHAPE = (round(report.FIG_SIZE_IN[1] * report.DPI), round(report.FIG_SIZE_IN[0] * report.DPI))
 LEFT = CameraModel(SIZE, [[600, 0, 320], [0, 605, 240], [0, 0, 1]], [-0.2, 0.05, 0.001, -0.001, 0])
 RIGHT = CameraModel(SIZE, [[610, 0, 315], [0, 612, 245], [0, 0, 1]], [-0.18, 0.04, 0, 0.001, 0])
 R_RIG = rotvec_to_matrix(np.array([0.01, -0.02, 0.005]))
@@ -68,8 +74,9 @@ def calibrated() -> tuple[StereoCalibration, Pairs]:
 def _gate(result: StereoCalibration, pairs: Pairs, verdict: str = "accepted",
           reasons: tuple[str, ...] = ()) -> dict:
     dets = [[p[0] for p in pairs], [p[1] for p in pairs]]
-    return {"measures": gate_measures(result, dets, TARGET), "verdict": verdict,  # type: ignore[arg-type]
-            "reasons": list(reasons)}
+    measures = gate_measures(result, dets, TARGET)  # type: ignore[arg-type]
+    return {"measures": measures, "verdict": verdict, "reasons": list(reasons),
+            "thresholds": gate_thresholds(measures, QualityGate())}
 
 
 def _blob_images(pairs: Pairs) -> tuple[np.ndarray, np.ndarray]:
@@ -88,28 +95,88 @@ def _img_sources(html: str) -> list[str]:
     return re.findall(r'<img src="([^"]+)"', html)
 
 
-def test_report_has_real_plots_and_states_the_numbers(
+def check_report(page: Path) -> dict[str, dict]:
+    """The pure-Python check of a report page: every <img> and script resolves to a real
+    file, every figure placeholder has a specification with data and vice versa.
+
+    Returns:
+        The figure specifications by name.
+    """
+    folder = page.parent
+    html = page.read_text(encoding="utf-8")
+    for src in _img_sources(html):
+        img = cv2.imread(str(folder / src))
+        assert img is not None and img.size > 0 and float(img.std()) > 2.0, f"{src} is blank"
+    for src in re.findall(r'<script src="([^"]+)"', html):
+        assert (folder / src).stat().st_size > 1_000_000, src  # the plotly.js bundle
+    placed = re.findall(r'<div class="plot" id="fig-([^"]+)" data-figure="\1">', html)
+    data = re.search(r'<script id="figure-data" type="application/json">(.*?)</script>', html,
+                     re.S)
+    assert data is not None
+    specs = json.loads(data.group(1))
+    assert sorted(placed) == sorted(specs) and len(placed) == len(set(placed))
+    for name, spec in specs.items():
+        assert spec["data"] and spec["layout"]["title"]["text"], name
+        assert any(len(t.get("x") or t.get("z") or []) > 0 for t in spec["data"]), name
+    return specs
+
+
+def _trace(spec: dict, kind: str, k: int = 0) -> dict:
+    return [t for t in spec["data"] if t["type"] == kind][k]
+
+
+def test_report_has_real_figures_and_states_the_numbers(
         calibrated: tuple[StereoCalibration, Pairs], tmp_path: Path) -> None:
     result, pairs = calibrated
     out = tmp_path / "report"
-    page = write_report(out, result, pairs=pairs, target=TARGET, gate=_gate(result, pairs),
-                        summary={"timings": {"detect_s": 1.25}, "counts": {"blurred": 7}},
+    gate = _gate(result, pairs)
+    page = write_report(out, result, pairs=pairs, target=TARGET, gate=gate,
+                        summary={"timing_s": {"detect": 1.25},
+                                 "stats": {"frames": 40, "dropped_blurred": 7}},
                         sample_images=_blob_images(pairs))
     assert page == out / "report.html" and page.is_file()
+    specs = check_report(page)
+    expected = {f"{kind}_{cam}" for cam in ("left", "right")
+                for kind in ("coverage", "residuals", "residual_hist", "view_rms", "distortion",
+                             "uncertainty")}
+    assert set(specs) == expected | {"epipolar", "poses_3d"}
     html = page.read_text(encoding="utf-8")
-    sources = _img_sources(html)
-    expected = {f"{kind}_{cam}.png" for cam in ("left", "right")
-                for kind in ("coverage", "residuals", "residual_hist", "view_rms", "distortion")}
-    assert set(sources) == expected | {"epipolar.png", "rectified.png"}
-    for src in sources:
-        png = out / src
-        assert png.is_file() and png.stat().st_size > 1000, src
-        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", src
-        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-        shape = (SIZE[1], 2 * SIZE[0]) if src == "rectified.png" else PLOT_SHAPE
-        assert img.shape == shape, src
-        assert float(img.std()) > (8.0 if src != "rectified.png" else 2.0), f"{src} is blank"
-    assert sorted(p.name for p in out.iterdir()) == sorted([*sources, "report.html"])
+    assert _img_sources(html) == ["rectified.jpg"]
+    assert sorted(p.name for p in out.iterdir()) == ["plotly.min.js", "rectified.jpg",
+                                                     "report.html"]
+    for cam, cal, dets in (("left", result.left, [p[0] for p in pairs]),
+                           ("right", result.right, [p[1] for p in pairs])):
+        # coverage: every detected corner counted once
+        z = np.array(_trace(specs[f"coverage_{cam}"], "heatmap")["z"], dtype=float)
+        assert np.nansum(z) == sum(len(d) for d in dets)  # type: ignore[arg-type]
+        # residual arrows: from each corner, scale x its recomputed residual
+        res = np.concatenate(view_residuals(cal.camera, cal.rvecs, cal.tvecs, dets, TARGET))  # type: ignore[arg-type]
+        lines = _trace(specs[f"residuals_{cam}"], "scatter")
+        xy = np.array([lines["x"], lines["y"]], dtype=float).T.reshape(-1, 3, 2)
+        uv = np.concatenate([d.image_points for d in dets])  # type: ignore[union-attr]
+        np.testing.assert_allclose(xy[:, 0], uv, atol=0.006)
+        scale = float(re.search(r"arrows x([0-9.e+]+)", specs[f"residuals_{cam}"]["layout"]
+                                ["title"]["text"]).group(1))  # type: ignore[union-attr]
+        np.testing.assert_allclose((xy[:, 1] - xy[:, 0]) / scale, res, atol=0.011 / scale)
+        # per-view bars are the result's per-view RMS
+        bars = _trace(specs[f"view_rms_{cam}"], "bar")["y"]
+        np.testing.assert_allclose(bars, cal.per_view_rms_px, atol=1e-5)
+        # the uncertainty map is the propagation of eq. 11.1 from the sigmas
+        sig = np.array(_trace(specs[f"uncertainty_{cam}"], "heatmap")["z"], dtype=float)
+        names = [n for n in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2") if cal.sigma.get(n)]
+        want = projection_sigma_grid(cal.camera, np.diag([cal.sigma[n] ** 2 for n in names]),
+                                     names, grid=(33, 25))
+        np.testing.assert_allclose(sig, want.sigma_px, atol=1e-4)
+        assert f"median {want.median_px:.3f} px" in specs[f"uncertainty_{cam}"]["layout"][
+            "title"]["text"]
+    # 3-D view: one outline per view, the right camera at -R^T T
+    rig = specs["poses_3d"]["data"]
+    boards = np.array([rig[0]["x"], rig[0]["y"], rig[0]["z"]], dtype=float).T
+    assert int(np.isnan(boards[:, 0]).sum()) == len(pairs)
+    np.testing.assert_allclose(boards[0], result.left.tvecs[0] + rotvec_to_matrix(
+        result.left.rvecs[0]) @ TARGET.object_points.min(axis=0), atol=2e-4)
+    right = np.array([rig[2]["x"][0], rig[2]["y"][0], rig[2]["z"][0]], dtype=float)
+    np.testing.assert_allclose(right, -np.asarray(result.R).T @ result.T, atol=1e-4)
     assert "ACCEPTED" in html and "REFUSED" not in html
     assert f"{result.rms_px:.4f} px" in html
     assert f"{result.left.rms_px:.4f} px" in html and f"{result.right.rms_px:.4f} px" in html
@@ -117,16 +184,85 @@ def test_report_has_real_plots_and_states_the_numbers(
     assert f"{1000 * result.baseline_m:.4f} mm" in html
     assert f"± {1000 * result.sigma_baseline_m:.3g} mm (1σ)" in html
     assert f"± {result.left.sigma['fx']:.3g} px (1σ)" in html
-    assert "detect_s" in html and "blurred" in html
+    # the gate's limits beside the measures, and the run summary in words
+    rms = f"{gate['measures']['left_rms_px']:.6g}"
+    assert f"<td>left rms px</td><td>{rms}</td><td>&lt;= 1 px</td><td>pass</td>" in html
+    assert "<td>views</td>" not in html and "&gt;= 8</td>" in html
+    assert "<td>dropped: blurred</td><td>7</td>" in html and "<td>images read</td>" in html
     assert not list(tmp_path.glob(".report.*"))  # no temporary left next to it
 
 
-def test_rectified_pair_puts_one_point_on_one_row(
+def test_a_failing_measure_is_marked_beside_its_limit(
         calibrated: tuple[StereoCalibration, Pairs], tmp_path: Path) -> None:
     result, pairs = calibrated
-    write_report(tmp_path / "r", result, pairs=pairs, target=TARGET, gate=_gate(result, pairs),
-                 summary={}, sample_images=_blob_images(pairs))
-    pair = cv2.imread(str(tmp_path / "r" / "rectified.png"))
+    gate = _gate(result, pairs, "refused", ("too strict",))
+    gate["thresholds"] = gate_thresholds(gate["measures"], QualityGate(max_rms_px=0.01))
+    html = write_report(tmp_path / "r", result, pairs=pairs, target=TARGET, gate=gate,
+                        summary={}).read_text(encoding="utf-8")
+    assert re.search(r'<tr class="fail"><td>left rms px</td><td>[0-9.e-]+</td>'
+                     r"<td>&lt;= 0.01 px</td><td>FAIL</td>", html)
+
+
+def test_worst_views_get_thumbnails_with_their_detections(
+        calibrated: tuple[StereoCalibration, Pairs], tmp_path: Path) -> None:
+    result, pairs = calibrated
+    worst = int(np.argmax(np.maximum(result.left.per_view_rms_px, result.right.per_view_rms_px)))
+    asked: list[int] = []
+
+    def images(i: int) -> tuple[np.ndarray, np.ndarray]:
+        asked.append(i)
+        return np.full(SIZE[::-1], 90, np.uint8), np.full(SIZE[::-1], 90, np.uint8)
+
+    files = [(f"left{i:02d}.png", f"right{i:02d}.png") for i in range(len(pairs))]
+    page = write_report(tmp_path / "r", result, pairs=pairs, target=TARGET,
+                        gate=_gate(result, pairs), summary={}, view_files=files,
+                        view_images=images)
+    check_report(page)
+    html = page.read_text(encoding="utf-8")
+    assert asked[0] == worst and len(asked) == report.N_WORST_VIEWS
+    thumb = cv2.imread(str(tmp_path / "r" / f"view{worst:03d}_left.jpg"))
+    s = THUMBNAIL_WIDTH_PX / SIZE[0]
+    assert thumb.shape[:2] == (round(SIZE[1] * s), THUMBNAIL_WIDTH_PX)
+    for u, v in pairs[worst][0].image_points:  # a green ring drawn around every corner
+        x, y = round((u + 0.5) * s - 0.5), round((v + 0.5) * s - 0.5)
+        ring = thumb[max(0, y - 4):y + 5, max(0, x - 4):x + 5].astype(int)
+        assert (ring[:, :, 1] - ring[:, :, 0] > 40).any(), (u, v)
+        assert (ring[:, :, 2] - ring[:, :, 1] > 40).any(), (u, v)  # and the red dot
+    assert f"left{worst:02d}.png" in html and "right file" in html  # file names shown
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(_chromium() is None, reason="chromium is not installed (./dev test installs "
+                    "Debian's package when run as root; otherwise apt-get install chromium)")
+@pytest.mark.timeout(180)
+def test_report_draws_every_figure_in_a_headless_browser(
+        calibrated: tuple[StereoCalibration, Pairs], tmp_path: Path) -> None:
+    result, pairs = calibrated
+    page = write_report(tmp_path / "r", result, pairs=pairs, target=TARGET,
+                        gate=_gate(result, pairs), summary={},
+                        sample_images=_blob_images(pairs))
+    specs = check_report(page)
+    cmd = [str(_chromium()), "--headless", "--no-sandbox", "--disable-dev-shm-usage",
+           "--enable-unsafe-swiftshader", "--use-angle=swiftshader", f"--user-data-dir="
+           f"{tmp_path / 'profile'}", "--virtual-time-budget=30000", "--dump-dom",
+           page.as_uri()]
+    env = {**os.environ, "HOME": str(tmp_path)}
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env,
+                         check=True).stdout
+    drawn = set(re.findall(r'data-figure="([^"]+)"[^>]*data-drawn="1"', dom))
+    assert drawn == set(specs), f"not drawn: {sorted(set(specs) - drawn)}"
+    assert dom.count('class="main-svg"') >= len(specs)  # plotly's rendered SVG layers
+    assert "gl-container" in dom  # the 3-D view got a WebGL canvas
+    assert "WebGL is not supported" not in dom
+
+
+def test_rectified_pair_puts_one_point_on_one_row(
+        calibrated: tuple[StereoCalibration, Pairs]) -> None:
+    result, pairs = calibrated
+    pair = report.images.rectified_pair(result, _blob_images(pairs))
     step = report.RECTIFIED_LINE_STEP_PX
     assert (pair[step, :, 1] == 200).all() and (pair[step, :, 2] == 0).all()  # green lines
     rows = []
@@ -135,8 +271,6 @@ def test_rectified_pair_puts_one_point_on_one_row(
         assert len(v) > 20
         rows.append(v.mean())
     assert abs(rows[0] - rows[1]) < 1.0  # the same board corner lands on the same row
-
-
 def test_residuals_are_recomputed_for_each_camera_in_view_order(
         calibrated: tuple[StereoCalibration, Pairs]) -> None:
     result, pairs = calibrated
@@ -178,8 +312,7 @@ def test_refused_calibration_gets_a_refused_report(tmp_path: Path) -> None:
     assert "exceeds 0.05 px" in html  # the reason, in words
     assert "Remedy:" in html and "--session" in html
     assert "No sample images were given" in html
-    for src in _img_sources(html):
-        assert (tmp_path / "refused" / src).stat().st_size > 1000
+    check_report(page)
 
 
 def test_mono_result_and_no_result(calibrated: tuple[StereoCalibration, Pairs],
@@ -190,15 +323,16 @@ def test_mono_result_and_no_result(calibrated: tuple[StereoCalibration, Pairs],
                          options=CalibrationOptions(gate=QualityGate(enabled=False)))
     html = write_report(tmp_path / "mono", cal, pairs=mono, target=TARGET,
                         gate={"verdict": "accepted"}, summary={}).read_text(encoding="utf-8")
-    assert set(_img_sources(html)) == {f"{k}_camera.png" for k in
-                                       ("coverage", "residuals", "residual_hist", "view_rms",
-                                        "distortion")}
+    assert set(check_report(tmp_path / "mono" / "report.html")) == {
+        f"{k}_camera" for k in ("coverage", "residuals", "residual_hist", "view_rms",
+                                "distortion", "uncertainty")} | {"poses_3d"}
     assert f"{cal.rms_px:.4f} px" in html
-    none = write_report(tmp_path / "none", None, pairs=pairs, target=TARGET,
+    page = write_report(tmp_path / "none", None, pairs=pairs, target=TARGET,
                         gate={"verdict": "refused", "reasons": ["only 2 views (need 8)"]},
-                        summary={}).read_text(encoding="utf-8")
+                        summary={})
+    none = page.read_text(encoding="utf-8")
     assert "<b>FAILED</b>" in none and "only 2 views (need 8)" in none
-    assert set(_img_sources(none)) == {"coverage_left.png", "coverage_right.png"}
+    assert set(check_report(page)) == {"coverage_left", "coverage_right"}
 
 
 def test_failure_while_plotting_leaves_no_partial_output(
@@ -209,7 +343,7 @@ def test_failure_while_plotting_leaves_no_partial_output(
     def boom(*_args: object, **_kwargs: object) -> float:
         raise RuntimeError("plotting failed")
 
-    monkeypatch.setattr(report, "plot_distortion", boom)
+    monkeypatch.setattr(report.F, "distortion", boom)
     with pytest.raises(RuntimeError, match="plotting failed"):
         write_report(tmp_path / "rep", result, pairs=pairs, target=TARGET,
                      gate=_gate(result, pairs), summary={})
@@ -223,7 +357,7 @@ def test_failed_rewrite_keeps_the_previous_report(
     page = write_report(tmp_path / "rep", result, pairs=pairs, target=TARGET,
                         gate={"verdict": "accepted"}, summary={})
     before = page.read_text()
-    monkeypatch.setattr(report, "plot_per_view", lambda *a, **k: 1 / 0)
+    monkeypatch.setattr(report.F, "per_view", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         write_report(tmp_path / "rep", result, pairs=pairs, target=TARGET,
                      gate={"verdict": "accepted"}, summary={})

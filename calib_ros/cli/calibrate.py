@@ -5,7 +5,7 @@ stdout carries only the result (``--json``: one JSON object); progress and
 human-readable summaries go to stderr. Exit codes: 0 success, 1 bad input, 2 the
 quality gate refused the calibration (the JSON then holds ``error`` and the measures).
 
-The solver (:mod:`calib_ros.calibration.calibrate`, scipy) and the report (matplotlib) are
+The solver (:mod:`calib_ros.calibration.calibrate`, scipy) and the report are
 imported inside the functions that use them: ``--bag`` starts its detection workers first
 and imports them while the workers run (``collect_views(prepare=...)``).
 """
@@ -188,10 +188,32 @@ class _Progress:
 
 
 def _import_solver(report: bool) -> None:
-    """Import the solver (scipy) and, when a report will be written, matplotlib."""
+    """Import the solver (scipy) and, when a report will be written, the report writer."""
     importlib.import_module("calib_ros.calibration.calibrate")
     if report:
         importlib.import_module("calib_ros.io.report")
+
+
+def _view_files(args: argparse.Namespace, views: CollectedViews
+                ) -> tuple[list[tuple[str, str | None]] | None, Any]:
+    """Image inputs: each view's (left, right) file names and a reader of its images again
+    (views from image files carry the index of their file as stamp); (None, None) else."""
+    if args.session is not None or not (args.images or args.left_images):
+        return None, None
+    lefts = _glob(args.images or args.left_images)
+    rights = _glob(args.right_images) if args.left_images else None
+    if not all(0 <= a.stamp_ns < len(lefts) for a, _ in views.pairs):
+        return None, None
+    paths = [(lefts[a.stamp_ns], rights[a.stamp_ns] if rights else None)
+             for a, _ in views.pairs]
+
+    def read(i: int) -> tuple[Any, Any] | None:
+        import cv2
+
+        imgs = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if p else None for p in paths[i]]
+        return None if imgs[0] is None else (imgs[0], imgs[1])
+
+    return [(p.name, q.name if q else None) for p, q in paths], read
 
 
 def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, dict[str, Any]]:
@@ -485,10 +507,17 @@ def _run(args: argparse.Namespace) -> int:
 
         verdict = {"verdict": "refused" if refused else "accepted",
                    "reasons": list(refused.reasons) if refused else [], "measures": measures}
-        summary = {"stats": views.stats, "truth_errors": errors, "version": __version__}
+        from calib_ros.io.report.measures import gate_thresholds
+
+        verdict["thresholds"] = gate_thresholds(measures, options.gate)
+        summary = {"source": source, "stats": views.stats, "truth_errors": errors,
+                   "timing_s": {"detect": round(t_detect, 3), "solve": round(t_solve, 3)},
+                   "version": __version__}
+        files, images = _view_files(args, views)
         written.append(str(write_report(report_dir, result, pairs=list(views.pairs),
                                         target=target, gate=verdict, summary=summary,
-                                        sample_images=sample if stereo else None)))
+                                        sample_images=sample if stereo else None,
+                                        view_files=files, view_images=images)))
     t_write = time.perf_counter() - t2
     timing = {"detect": t_detect, "solve": t_solve, "write": t_write,
               "total": time.perf_counter() - t0}

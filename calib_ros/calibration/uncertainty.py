@@ -1,0 +1,176 @@
+"""Projection uncertainty: how far a pixel may move under the calibration's uncertainty.
+
+A calibration is judged where the image is used, not by its parameters one at a time
+(METHODS.md section 11, eq. 11.1; mrcal calls this *projection uncertainty*): a pixel q
+of the image is unprojected with the estimated intrinsics p to the 3-D point
+X = d * [x, y, 1] at a reference depth d (camera frame, metres), and X is projected again
+with the intrinsics perturbed within their covariance Sigma_p. To first order the
+projected pixel has the (2, 2) covariance
+
+    Sigma_q = J_p Sigma_p J_p^T,   J_p = d q(X; p) / d p,                  (11.1)
+
+and its sigma is the standard deviation along its worst direction, sqrt(lambda_max(Sigma_q))
+(px; mrcal's ``worstdirection-stdev``). Evaluated over a grid that covers the whole image,
+corners and edges included, the median and the worst of these sigmas say how well the
+calibration is known where the image is used, also where no board was ever seen.
+
+With the point fixed in the camera frame, only the intrinsics move it, so sigma does not
+depend on d; the intrinsics covariance is the marginal one of the bundle adjustment (the
+view poses already integrated out), which makes sigma an upper bound of mrcal's, whose
+point is fixed in the board frames instead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.calibration.bundle import _distortion_derivatives
+from calib_ros.core.camera import (
+    DISTORTION_NAMES,
+    INTRINSIC_NAMES,
+    CameraModel,
+    distort,
+)
+from calib_ros.core.errors import InputError
+
+FloatArray = NDArray[np.float64]
+
+#: Parameter names in the order of the intrinsic vector [fx, fy, cx, cy, skew, D...].
+PARAMETER_NAMES = INTRINSIC_NAMES + DISTORTION_NAMES
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ProjectionSigma:
+    """Sigma of the projected pixel over an image grid (eq. 11.1).
+
+    Attributes:
+        u: (nu,) pixel columns of the grid, from 0 to width - 1 (px).
+        v: (nv,) pixel rows of the grid, from 0 to height - 1 (px).
+        sigma_px: (nv, nu) worst-direction standard deviation of the projection of each
+            grid pixel (px); NaN where the lens model cannot be inverted.
+        median_px: median of ``sigma_px`` over the grid (px).
+        worst_px: largest of ``sigma_px`` over the grid (px), usually at a corner.
+        depth_m: reference depth of the unprojected points (m).
+    """
+
+    u: FloatArray
+    v: FloatArray
+    sigma_px: FloatArray
+    median_px: float
+    worst_px: float
+    depth_m: float
+
+
+def intrinsics_vector(camera: CameraModel) -> FloatArray:
+    """(5 + n,) intrinsic vector [fx, fy, cx, cy, skew, D...] of a camera."""
+    K = camera.K
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], camera.D])
+
+
+def projection_jacobian(camera: CameraModel, xy: FloatArray) -> FloatArray:
+    """Derivatives of the pixel of normalized points by the intrinsics (J_p of eq. 11.1).
+
+    Hand-written chain rule (the same as the bundle adjustment's intrinsics block):
+    u = fx x_d + s y_d + cx, v = fy y_d + cy with (x_d, y_d) = distort(x, y; D).
+
+    Args:
+        camera: the camera whose intrinsics are differentiated.
+        xy: (N, 2) undistorted normalized coordinates X/Z, Y/Z of the points.
+
+    Returns:
+        (N, 2, 5 + n) d(u, v) / d[fx, fy, cx, cy, skew, D...] (px per unit of each).
+    """
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    D = np.asarray(camera.D, float)
+    xd = distort(xy, D)
+    Kc = np.array([[camera.fx, camera.skew], [0.0, camera.fy]])
+    J = np.zeros((len(xy), 2, 5 + len(D)))
+    J[:, 0, 0] = xd[:, 0]
+    J[:, 1, 1] = xd[:, 1]
+    J[:, 0, 2] = 1.0
+    J[:, 1, 3] = 1.0
+    J[:, 0, 4] = xd[:, 1]
+    J[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, _distortion_derivatives(xy, D))
+    return J
+
+
+def _parameter_index(names: Sequence[str], n_dist: int) -> list[int]:
+    known = list(PARAMETER_NAMES[: 5 + n_dist])
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise InputError(f"covariance parameter(s) {bad} are not intrinsics of this camera; "
+                         f"use names from {tuple(known)}")
+    if len(set(names)) != len(names):
+        raise InputError(f"covariance parameter names {tuple(names)} repeat a name")
+    return [known.index(n) for n in names]
+
+
+def projection_sigma_grid(camera: CameraModel, covariance: FloatArray,
+                          names: Sequence[str], *, grid: tuple[int, int] = (16, 12),
+                          depth_m: float = 1.0) -> ProjectionSigma:
+    """Sigma (px) of the projected pixel over a grid covering the whole image (eq. 11.1).
+
+    Args:
+        camera: the calibrated camera (intrinsics p).
+        covariance: (n, n) covariance of the intrinsics named by ``names`` (units of
+            each parameter: px for fx, fy, cx, cy, skew; unitless for D). Parameters
+            absent from ``names`` are treated as exactly known (held fixed).
+        names: the n parameter names of ``covariance``, from
+            ``fx, fy, cx, cy, skew, k1, k2, p1, p2, k3, k4, k5, k6``.
+        grid: (nu, nv) grid points along the width and the height, both >= 2; the
+            first and last points are the image's edge pixels, so the four corners
+            are included.
+        depth_m: reference depth of the unprojected 3-D points (m, > 0).
+
+    Returns:
+        The sigma map with its median and worst value.
+
+    Raises:
+        InputError: a covariance of the wrong shape or not finite, unknown names, a
+            grid smaller than 2 x 2 or a non-positive depth.
+    """
+    C = np.asarray(covariance, float)
+    idx = _parameter_index(list(names), len(camera.D))
+    if C.shape != (len(idx), len(idx)) or not np.isfinite(C).all():
+        raise InputError(f"covariance of shape {C.shape} does not match the {len(idx)} "
+                         "parameter names, or is not finite; pass the calibration's "
+                         "intrinsics covariance")
+    nu, nv = (int(g) for g in grid)
+    if nu < 2 or nv < 2:
+        raise InputError(f"projection grid {grid} must have at least 2 x 2 points")
+    if not depth_m > 0:
+        raise InputError(f"reference depth {depth_m} m must be positive")
+    w, h = camera.image_size
+    u = np.linspace(0.0, w - 1.0, nu)
+    v = np.linspace(0.0, h - 1.0, nv)
+    uu, vv = np.meshgrid(u, v)
+    q = np.column_stack([uu.ravel(), vv.ravel()])
+    xy = camera.undistort_points(q)  # NaN where the lens model is not invertible
+    X = depth_m * np.column_stack([xy, np.ones(len(xy))])
+    ok = np.isfinite(X).all(axis=1)
+    sigma = np.full(len(q), np.nan)
+    if ok.any():
+        J = projection_jacobian(camera, X[ok, :2] / X[ok, 2:3])[:, :, idx]  # (N, 2, n)
+        S = np.einsum("nai,ij,nbj->nab", J, C, J)  # (N, 2, 2): eq. 11.1
+        lam = np.linalg.eigvalsh(0.5 * (S + np.transpose(S, (0, 2, 1))))[:, -1]
+        sigma[ok] = np.sqrt(np.clip(lam, 0.0, None))
+    sigma_map = sigma.reshape(nv, nu)
+    finite = sigma[np.isfinite(sigma)]
+    return ProjectionSigma(
+        u=u, v=v, sigma_px=sigma_map,
+        median_px=float(np.median(finite)) if len(finite) else float("nan"),
+        worst_px=float(finite.max()) if len(finite) else float("nan"),
+        depth_m=float(depth_m))
+
+
+__all__ = [
+    "PARAMETER_NAMES",
+    "ProjectionSigma",
+    "intrinsics_vector",
+    "projection_jacobian",
+    "projection_sigma_grid",
+]

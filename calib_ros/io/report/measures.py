@@ -1,0 +1,168 @@
+"""The numbers behind the report's figures and tables (ROS-free, no plotting).
+
+Residuals are not stored in the result types: they are recomputed here from the result's
+camera, its per-view poses (``rvecs``/``tvecs``, in the order of the views passed to the
+solver) and the detections, over all detected points (including the points the robust fit
+rejected as outliers, which the result's RMS excludes).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.calibration.gate import QualityGate
+from calib_ros.calibration.uncertainty import ProjectionSigma, projection_sigma_grid
+from calib_ros.core.camera import DISTORTION_NAMES, INTRINSIC_NAMES, CameraModel, distort
+from calib_ros.core.errors import InputError
+from calib_ros.core.observations import Detection
+from calib_ros.core.results import MonoCalibration
+from calib_ros.core.rotation import rotvec_to_matrix
+from calib_ros.core.targets import Target
+
+FloatArray = NDArray[np.float64]
+
+#: Views whose RMS exceeds this multiple of the median are highlighted.
+OUTLIER_VIEW_FACTOR = 2.0
+
+
+def view_residuals(camera: CameraModel, rvecs: FloatArray, tvecs: FloatArray,
+                   detections: Sequence[Detection], target: Target) -> list[FloatArray]:
+    """Reprojection residuals (observed - projected) of every detected point, per view.
+
+    Args:
+        camera: the calibrated camera.
+        rvecs, tvecs: (V, 3) target poses in the camera (x_cam = R(rvec) x_target + tvec, m).
+        detections: V detections, in the order of the poses.
+        target: the target detected.
+
+    Returns:
+        V arrays of shape (N_v, 2), px.
+
+    Raises:
+        InputError: the number of poses and detections differ.
+    """
+    if len(rvecs) != len(detections) or len(tvecs) != len(detections):
+        raise InputError(f"{len(rvecs)} poses for {len(detections)} views: pass the pairs in "
+                         "the order given to the solver")
+    out = []
+    for rv, tv, det in zip(rvecs, tvecs, detections, strict=True):
+        pts = target.points_for_ids(det.point_ids)
+        out.append(det.image_points - camera.project_world(rotvec_to_matrix(rv), tv, pts))
+    return out
+
+
+def distortion_displacement(camera: CameraModel, *, step_px: float = 20.0
+                            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Displacement of ideal (distortion-free) pixels by the lens model, on a grid.
+
+    An ideal pixel u = K x (x normalized) is imaged at K distort(x) (METHODS.md eq. 1);
+    the displacement is the difference.
+
+    Returns:
+        (u, v, d): (Gv, Gu) grids of pixel coordinates and (Gv, Gu, 2) displacement, px.
+    """
+    w, h = camera.image_size
+    u, v = np.meshgrid(np.linspace(0, w - 1, max(2, int(w / step_px) + 1)),
+                       np.linspace(0, h - 1, max(2, int(h / step_px) + 1)))
+    uv = np.stack([u, v], axis=-1)
+    moved = camera.normalized_to_pixels(distort(camera.pixels_to_normalized(uv), camera.D))
+    return u, v, moved - uv
+
+
+def projection_sigma(cal: MonoCalibration, *, grid: tuple[int, int] = (33, 25)
+                     ) -> tuple[ProjectionSigma, bool] | None:
+    """Sigma of the projected pixel over the image (METHODS.md eq. 11.1) of a calibration.
+
+    Uses the calibration's intrinsics covariance when it carries one (attributes
+    ``covariance`` and ``covariance_names``); otherwise the diagonal covariance of its
+    per-parameter sigmas (correlations ignored).
+
+    Returns:
+        (sigma map, True when the full covariance was used), or None when the
+        calibration holds no uncertainty of any intrinsic.
+    """
+    cov = getattr(cal, "covariance", None)
+    names = getattr(cal, "covariance_names", None)
+    full = cov is not None and names is not None
+    if not full:
+        known = INTRINSIC_NAMES + DISTORTION_NAMES[: len(cal.camera.D)]
+        names = [n for n in known if cal.sigma.get(n)]
+        if not names:
+            return None
+        cov = np.diag([float(cal.sigma[n]) ** 2 for n in names])
+    return projection_sigma_grid(cal.camera, np.asarray(cov, float), list(names),
+                                 grid=grid), full
+
+
+def outlier_views(values: FloatArray) -> NDArray[np.bool_]:
+    """Views above :data:`OUTLIER_VIEW_FACTOR` times the median of ``values``."""
+    values = np.asarray(values, float)
+    finite = values[np.isfinite(values)]
+    med = float(np.median(finite)) if len(finite) else 0.0
+    return np.isfinite(values) & (values > OUTLIER_VIEW_FACTOR * med)
+
+
+def worst_views(values: FloatArray, n: int) -> list[int]:
+    """Indices of the ``n`` views with the largest finite ``values``, worst first."""
+    values = np.asarray(values, float)
+    order = [int(i) for i in np.argsort(-np.nan_to_num(values, nan=-np.inf))]
+    return [i for i in order if np.isfinite(values[i])][:n]
+
+
+def nice(x: float) -> float:
+    """The 1-2-5 number nearest below ``x`` (> 0); 1 for anything else."""
+    if not (x > 0 and math.isfinite(x)):
+        return 1.0
+    e = math.floor(math.log10(x))
+    m = x / 10**e
+    return (5.0 if m >= 5 else 2.0 if m >= 2 else 1.0) * 10**e
+
+
+def gate_thresholds(measures: Mapping[str, Any], gate: QualityGate) -> dict[str, str]:
+    """The quality gate's limit of each measure, as text (``>= 8``, ``<= 1 px``).
+
+    Measures the gate does not judge (e.g. ``coverage_cells``) get no entry.
+    """
+    lo = {"views": (gate.min_views, ""), "max_tilt_deg": (gate.min_tilt_deg, " deg")}
+    lo.update({f"coverage_{a}": (t, "") for a, t in
+               zip(("x", "y", "size", "skew"), gate.min_coverage, strict=True)})
+    hi = {"rms_px": (gate.max_rms_px, " px"), "rel_sigma_fx": (gate.max_rel_sigma_focal, ""),
+          "sigma_cx_px": (gate.max_sigma_principal_px, " px"),
+          "sigma_cy_px": (gate.max_sigma_principal_px, " px"),
+          "epipolar_px": (gate.max_epipolar_px, " px")}
+    out: dict[str, str] = {}
+    for key in measures:
+        base = key.split("_", 1)[1] if key.startswith(("left_", "right_")) else key
+        if base in lo:
+            out[key] = f">= {lo[base][0]:g}{lo[base][1]}"
+        elif base in hi:
+            out[key] = f"<= {hi[base][0]:g}{hi[base][1]}"
+    return out
+
+
+def gate_passes(value: object, threshold: str) -> bool | None:
+    """Whether ``value`` meets a :func:`gate_thresholds` text; None if not comparable."""
+    try:
+        op, num = threshold.split()[:2]
+        v, t = float(value), float(num)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return v >= t if op == ">=" else v <= t
+
+
+__all__ = [
+    "OUTLIER_VIEW_FACTOR",
+    "distortion_displacement",
+    "gate_passes",
+    "gate_thresholds",
+    "nice",
+    "outlier_views",
+    "projection_sigma",
+    "view_residuals",
+    "worst_views",
+]
