@@ -1,15 +1,21 @@
 """End-to-end offline calibration of a long 30 Hz bag against a plain detect-every-frame baseline.
 
-Run: ``.venv/bin/python bench/bench_offline.py [--duration 20] [--rate 30] [--workers N]
-[--seed 0] [--baseline-max-views 0] [--baseline-window 11] [--small-solve 60] [--no-skip-run]
-[--repeat 1] [--with-report]``
+Run: ``.venv/bin/python bench/bench_offline.py [--duration 20] [--resolution 640x480]
+[--rate 30] [--workers N] [--seed 0] [--baseline-max-views 0] [--baseline-window 11]
+[--small-solve 60] [--no-skip-run] [--repeat 1] [--render-seconds 20]``, or
+``... --durations 20 60 180 [--resolution 1280x720]`` for the cost per second of recording.
 
-Renders (or reuses: cached in ``bench/_data/`` by its arguments) a stereo chessboard bag
-with ``calib-ros synth calibration --sequence good`` (smooth motion across the view,
-640 x 480 mono8, ``duration * rate`` frames), then in one run:
+Renders (or reuses: cached outside the repository in ``~/.cache/calib_ros_bench``, or
+``$CALIB_ROS_BENCH_CACHE``, by its arguments) a stereo chessboard bag with ``calib-ros synth
+calibration --sequence good`` (smooth motion across the view, mono8, 640 x 480 with synth's
+default rig or 1280 x 720 with ``bench/rig_1280x720.yaml``, ``duration * rate`` frames).
+A bag longer than ``--render-seconds`` is that render repeated with every header stamp and
+log time shifted by one period per copy (the cheap way to a long recording; calibrate
+cannot tell). Then in one run:
 
-1. ``calib-ros calibrate --bag BAG --out TMP --json --no-report --no-progress --board
-   chessboard --cols 9 --rows 6 --square 0.03 [--workers N]`` as a user runs it: a
+1. ``calib-ros calibrate --bag BAG --out TMP --json --no-progress --board chessboard
+   --cols 9 --rows 6 --square 0.03 [--workers N]`` as a user runs it (report on), and the
+   same with ``--no-report`` (the report's cost is the difference): a
    subprocess on the bag's files without truth.yaml (symlinks; calibrate would otherwise
    parse the multi-MB truth.yaml for the board, and again for --compare-truth: the time
    is printed), wall clock from spawn to exit (interpreter start and imports included),
@@ -43,7 +49,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import struct
 import subprocess
 import sys
 import tempfile
@@ -70,28 +78,83 @@ from bench_calibration import (  # noqa: E402
 
 from calib_ros.core.observations import Detection  # noqa: E402
 from calib_ros.core.rotation import rotation_angle  # noqa: E402
-from calib_ros.io.bags import open_bag, read_stereo  # noqa: E402
+from calib_ros.io.bags import (  # noqa: E402
+    RawMessage,
+    iter_raw,
+    open_bag,
+    read_stereo,
+    write_messages_bag,
+)
 from calib_ros.io.images import to_gray8  # noqa: E402
 from calib_ros.io.truth import Truth, read_truth  # noqa: E402
 
-DATA = ROOT / "bench" / "_data"
+#: Rendered bags are cached outside the repository (they are 200 MB per 20 s at 640x480).
+DATA = Path(os.environ.get("CALIB_ROS_BENCH_CACHE", "~/.cache/calib_ros_bench")).expanduser()
 CAMERA_KEYS = ("fx", "fy", "cx", "cy")
+#: Rig of the 1280x720 bags (a rig no sample uses); 640x480 is synth's default rig.
+RIGS = {"640x480": None, "1280x720": ROOT / "bench" / "rig_1280x720.yaml"}
 
 
-def bag_path(args: argparse.Namespace) -> Path:
-    """The rendered bag, cached by its arguments."""
-    frames = round(args.duration * args.rate)
-    out = DATA / f"offline_d{args.duration:g}_r{args.rate:g}_s{args.seed}"
+def _rendered(args: argparse.Namespace, seconds: float) -> Path:
+    """A bag rendered by ``synth calibration`` (cached by its arguments)."""
+    frames = round(seconds * args.rate)
+    res = "" if args.resolution == "640x480" else f"{args.resolution}_"
+    out = DATA / f"offline_{res}d{seconds:g}_r{args.rate:g}_s{args.seed}"
     if (out / "truth.yaml").exists() and (out / "metadata.yaml").exists():
         return out
     DATA.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "calib_ros", "synth", "calibration", "--out", str(out),
            "--frames", str(frames), "--rate", str(args.rate), "--seed", str(args.seed),
            "--board", "chessboard", "--sequence", "good", "--force", "--no-progress"]
+    if RIGS[args.resolution] is not None:
+        cmd += ["--config", str(RIGS[args.resolution])]
     print(f"rendering {out.name} ({frames} stereo frames) ...", file=sys.stderr)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
     print(f"  rendered in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return out
+
+
+def _shift_stamp(cdr: bytes, shift_ns: int) -> bytes:
+    """A sensor_msgs/Image CDR message with its header stamp moved by ``shift_ns``.
+
+    The stamp is the message's first field (int32 sec, uint32 nanosec, little-endian
+    after the 4-byte encapsulation header); nothing else changes.
+    """
+    if cdr[:2] != b"\x00\x01":
+        raise SystemExit("only little-endian CDR bags can be concatenated")
+    sec, nsec = struct.unpack_from("<iI", cdr, 4)
+    total = sec * 1_000_000_000 + nsec + shift_ns
+    return cdr[:4] + struct.pack("<iI", total // 1_000_000_000, total % 1_000_000_000) + cdr[12:]
+
+
+def bag_path(args: argparse.Namespace, duration: float | None = None) -> Path:
+    """The bench bag of ``duration`` seconds (default ``args.duration``), cached.
+
+    Up to ``--render-seconds`` it is rendered; longer bags are that render repeated with
+    every stamp shifted by a whole period per copy (header stamps and log times): the
+    documented cheap way to a long recording. Their truth.yaml is the render's (the rig
+    and the board; its per-frame corners are those of the first period).
+    """
+    duration = args.duration if duration is None else duration
+    if duration <= args.render_seconds:
+        return _rendered(args, duration)
+    base = _rendered(args, args.render_seconds)
+    copies = math.ceil(duration / args.render_seconds - 1e-9)
+    out = base.parent / f"{base.name}_x{copies}"
+    if (out / "truth.yaml").exists() and (out / "metadata.yaml").exists():
+        return out
+    period_ns = round(args.render_seconds * 1e9)
+    print(f"concatenating {copies} copies of {base.name} -> {out.name} ...", file=sys.stderr)
+
+    def messages() -> Any:
+        for k in range(copies):
+            for m in iter_raw(base):
+                yield RawMessage(m.topic, m.msgtype, m.log_time_ns + k * period_ns,
+                                 _shift_stamp(m.data, k * period_ns))
+
+    write_messages_bag(out, messages(), overwrite=True,
+                       extra_files={"truth.yaml": (base / "truth.yaml").read_bytes()})
     return out
 
 
@@ -151,7 +214,8 @@ def user_bag(bag: Path, tmp: Path) -> Path:
     return out
 
 
-def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict[str, Any]:
+def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool,
+                  report: bool = True) -> dict[str, Any]:
     """``calib-ros calibrate --bag`` in a subprocess: JSON, wall time, memory."""
     with tempfile.TemporaryDirectory() as tmp:
         board = read_truth_board(bag)
@@ -159,7 +223,7 @@ def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict
                str(user_bag(bag, Path(tmp))), "--out", str(Path(tmp) / "out"), "--json",
                "--no-progress", "--board", str(board["type"]), "--cols", str(board["cols"]),
                "--rows", str(board["rows"]), "--square", str(board["square"])]
-        if not args.with_report:
+        if not report:
             cmd.append("--no-report")
         if args.workers:
             cmd += ["--workers", str(args.workers)]
@@ -190,9 +254,11 @@ def run_calibrate(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict
     return result
 
 
-def best_of(bag: Path, args: argparse.Namespace, *, no_skip: bool) -> dict[str, Any]:
+def best_of(bag: Path, args: argparse.Namespace, *, no_skip: bool,
+            report: bool = True) -> dict[str, Any]:
     """The fastest of ``args.repeat`` calibrate runs (results are deterministic)."""
-    runs = [run_calibrate(bag, args, no_skip=no_skip) for _ in range(max(1, args.repeat))]
+    runs = [run_calibrate(bag, args, no_skip=no_skip, report=report)
+            for _ in range(max(1, args.repeat))]
     walls = ", ".join(f"{r['_wall_s']:.1f}" for r in runs)
     best = min(runs, key=lambda r: r["_wall_s"])
     best["_walls"] = walls
@@ -239,8 +305,12 @@ def ours_metrics(res: dict[str, Any], truth: Truth, duration_s: float) -> dict[s
 # ----------------------------------------------------------------------------- baseline
 
 
-def detect_baseline(bag: Path, truth: Truth, half_window: int) -> tuple[list, dict[str, float]]:
-    """read_stereo + findChessboardCorners/cornerSubPix on every image of both cameras."""
+def detect_baseline(bag: Path, truth: Truth, half_window: int,
+                    period_ns: int | None = None) -> tuple[list, dict[str, float]]:
+    """read_stereo + findChessboardCorners/cornerSubPix on every image of both cameras.
+
+    ``period_ns``: the stamp shift between the copies of a concatenated bag (the truth's
+    corners are those of the first copy)."""
     target = truth.target()
     pattern = target.faces[0].pattern
     size = truth.left.image_size
@@ -269,10 +339,13 @@ def detect_baseline(bag: Path, truth: Truth, half_window: int) -> tuple[list, di
         tr = time.perf_counter()
     t_detect = time.perf_counter() - t0
     # Corner order against the truth: a relabelling, not timed (see bench_calibration.py).
+    first = min(true_uv)
     pairs = []
     for stamp, cl, cr in raw:
         if cl is None or cr is None:
             continue
+        if stamp not in true_uv and period_ns:
+            stamp = first + (stamp - first) % period_ns
         dets = [Detection(label_by_truth(pattern, c, true_uv[stamp][k])[0], np.arange(len(c)),
                           size, stamp_ns=stamp) for k, c in enumerate((cl, cr))]
         pairs.append((dets[0], dets[1]))
@@ -321,11 +394,11 @@ ROWS = [("time_s", "processing time (s)", 2), ("rtf", "real-time factor (x)", 1)
 
 
 def print_report(cols: list[tuple[str, dict[str, float]]], duration_s: float, bag: Path,
-                 extra: list[str]) -> None:
+                 extra: list[str], resolution: str = "640x480") -> None:
     base = cols[-1][1]
     w = 20
     print(f"\nbag {bag.name}: {duration_s:.2f} s recorded, "
-          f"{cols[-1][1]['frames']:.0f} stereo frames 640x480")
+          f"{cols[-1][1]['frames']:.0f} stereo frames {resolution}")
     print(f"{'':32s}" + "".join(f"{h:>{w}s}" for h, _ in cols) + f"{'ours/baseline':>15s}")
     for key, label, prec in ROWS:
         cells = [f"{m[key]:.{prec}f}" if key in m else "-" for _, m in cols]
@@ -336,9 +409,49 @@ def print_report(cols: list[tuple[str, dict[str, float]]], duration_s: float, ba
         print(line)
 
 
+def scaling(args: argparse.Namespace) -> int:
+    """``--durations``: calibrate (report on) on bags of each duration; cost per second."""
+    rows = []
+    for d in args.durations:
+        bag = bag_path(args, d)
+        truth = read_truth(bag / "truth.yaml")
+        dur = open_bag(bag).duration_ns / 1e9
+        print(f"calib-ros calibrate --bag {bag.name} ...", file=sys.stderr)
+        res = best_of(bag, args, no_skip=False)
+        m = ours_metrics(res, truth, dur)
+        rows.append((bag.name, dur, m, res))
+    print(f"\ncalibrate --bag as a user runs it (report on), {args.resolution}, fastest of "
+          f"{max(1, args.repeat)}")
+    print(f"{'bag':34s}{'recorded s':>11s}{'wall s':>8s}{'s per s':>9s}{'x real time':>12s}"
+          f"{'CPU s':>7s}{'read':>6s}{'detected':>9s}{'used':>6s}{'intr sum px':>12s}"
+          f"{'base mm':>9s}{'rot deg':>9s}")
+    for name, dur, m, _res in rows:
+        print(f"{name:34s}{dur:11.1f}{m['time_s']:8.2f}{m['time_s'] / dur:9.4f}{m['rtf']:12.1f}"
+              f"{m['cpu_s']:7.1f}{m['frames']:6.0f}{m['examined']:9.0f}{m['used']:6.0f}"
+              f"{m['intrinsics_sum']:12.3f}{m['baseline_mm']:9.4f}{m['rotation_deg']:9.4f}")
+    for name, _, _, res in rows:
+        t = res["timing_s"]
+        print(f"{name}: detect {t['detect']:.2f} s, solve {t['solve']:.2f} s, write "
+              f"{t['write']:.2f} s, start-up {res['_wall_s'] - t['total']:.2f} s; walls "
+              f"{res['_walls']} s")
+    targets = {"640x480": {20: 20, 180: 60}, "1280x720": {60: 20}}[args.resolution]
+    for name, dur, m, _ in rows:
+        want = targets.get(round(dur / 10) * 10)
+        if want:
+            print(f"target (issue 16) {name}: >= {want}x real time: {m['rtf']:.1f}x -> "
+                  f"{'met' if m['rtf'] >= want else 'NOT met'}")
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=20.0, help="recorded seconds")
+    p.add_argument("--durations", type=float, nargs="+",
+                   help="instead: calibrate (report on) on bags of these durations and print "
+                   "the cost per second of recording (no baseline)")
+    p.add_argument("--render-seconds", type=float, default=20.0,
+                   help="longer bags repeat a render of this many seconds with shifted stamps")
+    p.add_argument("--resolution", choices=sorted(RIGS), default="640x480")
     p.add_argument("--rate", type=float, default=30.0, help="frame rate, Hz")
     p.add_argument("--workers", type=int, help="calibrate --workers (default: all cores)")
     p.add_argument("--seed", type=int, default=0)
@@ -352,9 +465,9 @@ def main() -> int:
                    help="also run calibrate --no-skip (detector on every frame)")
     p.add_argument("--repeat", type=int, default=1, help="run calibrate N times, report the "
                    "fastest (the machine is shared); the baseline runs once")
-    p.add_argument("--with-report", action="store_true",
-                   help="let calibrate write its HTML report (default --no-report)")
     args = p.parse_args()
+    if args.durations:
+        return scaling(args)
     bag = bag_path(args)
     info = open_bag(bag)
     duration_s = info.duration_ns / 1e9
@@ -362,14 +475,23 @@ def main() -> int:
     truth = read_truth(bag / "truth.yaml")
     t_truth = time.perf_counter() - t0
 
-    print("calib-ros calibrate --bag ...", file=sys.stderr)
+    print("calib-ros calibrate --bag ... (report on, then --no-report)", file=sys.stderr)
     res = best_of(bag, args, no_skip=False)
-    cols = [("calibrate --bag", ours_metrics(res, truth, duration_s))]
+    res_nr = best_of(bag, args, no_skip=False, report=False)
+    cols = [("calibrate --bag", ours_metrics(res, truth, duration_s)),
+            ("--no-report", ours_metrics(res_nr, truth, duration_s))]
     t = res["timing_s"]
     extra = [f"calibrate's own split: detect (open, decode, detect, select) {t['detect']:.2f} s,"
              f" solve {t['solve']:.2f} s, write {t['write']:.2f} s, total {t['total']:.2f} s "
              f"in-process (+{res['_wall_s'] - t['total']:.2f} s interpreter start and imports);"
              f" CPU {res['_cpu_s']:.1f} s over the tree; wall of each run {res['_walls']} s",
+             f"the report's cost: {res['_wall_s'] - res_nr['_wall_s']:+.2f} s wall (whole "
+             f"processes: {res['_wall_s']:.2f} s vs {res_nr['_wall_s']:.2f} s with "
+             f"--no-report; target <= 0.25 s), {res['_cpu_s'] - res_nr['_cpu_s']:+.2f} s CPU; "
+             f"write step {t['write']:.2f} s vs {res_nr['timing_s']['write']:.2f} s; "
+             f"--no-report walls {res_nr['_walls']} s",
+             f"seconds of processing per second of bag: {res['_wall_s'] / duration_s:.4f} "
+             f"(report on), {res_nr['_wall_s'] / duration_s:.4f} (--no-report)",
              f"calibrate memory: peak RSS {res['_maxrss_mb']:.0f} MB (largest process), "
              f"{res['_tree_rss_mb']:.0f} MB summed over its process tree (sampled)",
              "calibrate stats: " + ", ".join(f"{k} {v}" for k, v in res["stats"].items())]
@@ -390,7 +512,8 @@ def main() -> int:
                      f" peak RSS {res2['_maxrss_mb']:.0f} MB, tree {res2['_tree_rss_mb']:.0f} MB")
     print("baseline: read_stereo + findChessboardCorners on every image + stereoCalibrate",
           file=sys.stderr)
-    pairs, timing = detect_baseline(bag, truth, args.baseline_window)
+    period = round(args.render_seconds * 1e9) if args.duration > args.render_seconds else None
+    pairs, timing = detect_baseline(bag, truth, args.baseline_window, period)
     base, note = solve_baseline(pairs, truth, args.baseline_max_views, timing)
     base["rtf"] = duration_s / base["time_s"]
     cols.append(("plain OpenCV", base))
@@ -413,12 +536,12 @@ def main() -> int:
                  f"folder and once more with --compare-truth")
     rtf = cols[0][1]["rtf"]
     acc_ok = cols[0][1]["intrinsics_sum"] <= base["intrinsics_sum"]
-    extra.append(f"target (issue 4): >= 20x real time end to end: {rtf:.1f}x -> "
+    extra.append(f"target (issue 16): >= 20x real time end to end, report on: {rtf:.1f}x -> "
                  f"{'met' if rtf >= 20 else 'NOT met'}; accuracy vs detecting every frame "
                  f"(intrinsics sum ours {cols[0][1]['intrinsics_sum']:.3f} px, baseline "
                  f"{base['intrinsics_sum']:.3f} px) -> "
                  f"{'met' if acc_ok else 'NOT met'}")
-    print_report(cols, duration_s, bag, extra)
+    print_report(cols, duration_s, bag, extra, args.resolution)
     return 0
 
 

@@ -38,7 +38,7 @@ import os
 import sys
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -564,21 +564,31 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
     stats: Counter[str] = Counter()
     sizes: set[tuple[int, int]] = set()
     sample = None
-    for k, lp in enumerate(left_paths):
+
+    def load_and_detect(k: int) -> tuple[list[NDArray[np.uint8]], Detection | None,
+                                         Detection | None]:
         imgs = []
-        for path in [lp] + ([right_paths[k]] if right_paths is not None else []):
+        for path in [left_paths[k]] + ([right_paths[k]] if right_paths is not None else []):
             img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 raise InputError(f"cannot read image {path} (missing or not an image)")
-            sizes.add((img.shape[1], img.shape[0]))
             imgs.append(img)
+        dl = detect(imgs[0], target, options=detector, stamp_ns=k)
+        dr = detect(imgs[1], target, options=detector, stamp_ns=k) if stereo and dl else None
+        return imgs, dl, dr
+
+    # Threads, not processes: OpenCV releases the GIL while it decodes and detects, so a
+    # few dozen images need no worker start-up; results are taken in file order.
+    with ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 4))) as pool:
+        loaded = list(pool.map(load_and_detect, range(len(left_paths))))
+    for k, (imgs, dl, dr) in enumerate(loaded):
+        lp = left_paths[k]
+        sizes.update((img.shape[1], img.shape[0]) for img in imgs)
         if len(sizes) > 1:
             raise InputError(f"images have different sizes {sorted(sizes)} (at {lp}); "
                              "calibrate one resolution at a time")
         stats["frames"] += len(imgs)
         stats["pairs"] += 1
-        dl = detect(imgs[0], target, options=detector, stamp_ns=k)
-        dr = detect(imgs[1], target, options=detector, stamp_ns=k) if stereo and dl else None
         stats["boards_found"] += int(dl is not None and (not stereo or dr is not None))
         if sample is None and dl is not None and (not stereo or dr is not None):
             sample = (imgs[0], imgs[1] if stereo else None)

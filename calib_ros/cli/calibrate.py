@@ -13,12 +13,15 @@ and imports them while the workers run (``collect_views(prepare=...)``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import glob
 import importlib
 import json
 import logging
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -194,6 +197,18 @@ def _import_solver(report: bool) -> None:
         importlib.import_module("calib_ros.io.report")
 
 
+@contextlib.contextmanager
+def _importing_solver(report: bool) -> Iterator[None]:
+    """Import the solver (and the report writer) in a thread while the block runs: image
+    decoding and detection release the GIL, so the import costs little wall time."""
+    thread = threading.Thread(target=_import_solver, args=(report,), daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        thread.join()
+
+
 def _view_files(args: argparse.Namespace, views: CollectedViews
                 ) -> tuple[list[tuple[str, str | None]] | None, Any]:
     """Image inputs: each view's (left, right) file names and a reader of its images again
@@ -241,12 +256,15 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
     if args.left_images or args.right_images:
         if not (args.left_images and args.right_images):
             raise InputError("--left-images and --right-images go together")
-        views = collect_from_images(_glob(args.left_images), _glob(args.right_images), target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+        with _importing_solver(not args.no_report):
+            views = collect_from_images(_glob(args.left_images), _glob(args.right_images),
+                                        target, detector=DetectorOptions(),
+                                        max_views=args.max_views)
         return views, {"left_images": args.left_images, "right_images": args.right_images}
     if args.images:
-        views = collect_from_images(_glob(args.images), None, target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+        with _importing_solver(not args.no_report):
+            views = collect_from_images(_glob(args.images), None, target,
+                                        detector=DetectorOptions(), max_views=args.max_views)
         return views, {"images": args.images}
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
