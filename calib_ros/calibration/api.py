@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import glob
 import importlib
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -121,6 +122,8 @@ class CalibrationRun:
         advice: coverage advice with remedies (never a refusal), e.g. "cover the left edge".
         cross_validation: out-of-sample figures (``folds``, ``reprojection_px``,
             ``epipolar_px``, ``halves``), None when off or too few views.
+        image_paths: image inputs: the (left, right) files of every input pair, indexed
+            by the views' ``stamp_ns``; None for bags and sessions.
     """
 
     result: Calibration
@@ -134,6 +137,7 @@ class CalibrationRun:
     settings: SolveSettings
     advice: tuple[str, ...] = ()
     cross_validation: dict[str, Any] | None = None
+    image_paths: tuple[tuple[Path, Path | None], ...] | None = None
 
     @property
     def accepted(self) -> bool:
@@ -187,6 +191,13 @@ def _import_solver() -> None:
     importlib.import_module("calib_ros.calibration.calibrate")
 
 
+def _warm(prepare: Callable[[], object] | None) -> None:
+    """Import what the solve needs (and what ``prepare`` imports) ahead of time."""
+    _import_solver()
+    if prepare is not None:
+        prepare()
+
+
 # --------------------------------------------------------------------------- pipelines
 
 
@@ -200,6 +211,8 @@ class CollectedInput:
         source: where the views came from (JSON-able).
         truth: the bag's truth.yaml mapping, when it was asked for (``compare_truth``).
         elapsed_s: wall time spent gathering.
+        image_paths: image inputs: the (left, right) files of every input pair, indexed by
+            the views' ``stamp_ns`` (image files get their index as stamp).
     """
 
     views: CollectedViews
@@ -207,6 +220,7 @@ class CollectedInput:
     source: dict[str, Any]
     truth: Mapping[str, Any] | None = None
     elapsed_s: float = 0.0
+    image_paths: tuple[tuple[Path, Path | None], ...] | None = None
 
 
 def collect_bag(bag: str | Path, *, board: Target | None = None,
@@ -230,12 +244,8 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
         skip_moving=skip, min_interval_s=OfflineOptions().min_interval_s if skip else 0.0,
         max_views=max_views)
 
-    def warm() -> None:
-        _import_solver()
-        if prepare is not None:
-            prepare()
-
-    views = collect_views(path, target, options=opts, progress=progress, prepare=warm)
+    views = collect_views(path, target, options=opts, progress=progress,
+                          prepare=lambda: _warm(prepare))
     return CollectedInput(views=views, target=target,
                           source={"bag": str(path), "left_topic": left_topic,
                                   "right_topic": right_topic},
@@ -245,24 +255,32 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
 
 def collect_images(left: str | Sequence[str | Path],
                    right: str | Sequence[str | Path] | None = None, *, board: Target,
-                   max_views: int = 60,
-                   detector: DetectorOptions | None = None) -> CollectedInput:
+                   max_views: int = 60, detector: DetectorOptions | None = None,
+                   prepare: Callable[[], object] | None = None) -> CollectedInput:
     """Detect the board in image files and select the views (arguments as for
     :func:`calibrate_images`; ``detector``: None for :meth:`SolveSettings.detector` of the
-    default model)."""
+    default model; ``prepare``: called in a thread while the images are decoded)."""
     t0 = time.perf_counter()
     left_paths = _paths(left)
     right_paths = _paths(right) if right is not None else None
-    views = collect_from_images(left_paths, right_paths, board,
-                                detector=detector or SolveSettings().detector(stills=True),
-                                max_views=max_views)
+    # Decoding and detection release the GIL: the solver (scipy) is imported meanwhile.
+    warm = threading.Thread(target=_warm, args=(prepare,), daemon=True)
+    warm.start()
+    try:
+        views = collect_from_images(left_paths, right_paths, board,
+                                    detector=detector or SolveSettings().detector(stills=True),
+                                    max_views=max_views)
+    finally:
+        warm.join()
     source: dict[str, Any] = {"left_images": left if isinstance(left, str) else
                               [str(p) for p in left_paths]}
     if right is not None:
         source["right_images"] = right if isinstance(right, str) else [
             str(p) for p in right_paths or []]
+    paths = tuple(zip(left_paths, right_paths if right_paths is not None
+                      else [None] * len(left_paths), strict=True))
     return CollectedInput(views=views, target=board, source=source,
-                          elapsed_s=time.perf_counter() - t0)
+                          elapsed_s=time.perf_counter() - t0, image_paths=paths)
 
 
 def collect_session(session: str | Path, *, board: Target | None = None,
@@ -401,7 +419,8 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
     return CalibrationRun(result=result, views=views, target=target, source=collected.source,
                           measures=measures, refused=refused, truth_errors=errors,
                           timing_s=timing, settings=settings, advice=advice,
-                          cross_validation=cross_validation)
+                          cross_validation=cross_validation,
+                          image_paths=collected.image_paths)
 
 
 def _cross_validate(views: CollectedViews, target: Target, result: Calibration,
@@ -594,16 +613,41 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
             written.append(write_world_frame(out, result))
     if report is not None:
         from calib_ros.io.report import write_report
+        from calib_ros.io.report.measures import gate_thresholds
 
         verdict = {"verdict": "refused" if run.refused else "accepted",
                    "reasons": list(run.refused.reasons) if run.refused else [],
-                   "measures": run.measures}
-        summary = {"stats": views.stats, "truth_errors": run.truth_errors,
+                   "measures": run.measures,
+                   "thresholds": gate_thresholds(run.measures, run.settings.gate)}
+        summary = {"source": run.source, "stats": views.stats,
+                   "truth_errors": run.truth_errors,
+                   "timing_s": {k: round(v, 3) for k, v in run.timing_s.items()},
                    "version": __version__}
+        files, images = _view_files(run)
         written.append(Path(write_report(report, result, pairs=list(views.pairs),
                                          target=target, gate=verdict, summary=summary,
-                                         sample_images=views.sample if run.stereo else None)))
+                                         sample_images=views.sample if run.stereo else None,
+                                         view_files=files, view_images=images)))
     return written
+
+
+def _view_files(run: CalibrationRun) -> tuple[list[tuple[str, str | None]] | None, Any]:
+    """Image inputs: each view's (left, right) file names and a reader of its images
+    again (for the report's thumbnails); (None, None) for bags and sessions."""
+    paths_all = run.image_paths
+    if paths_all is None or not all(0 <= a.stamp_ns < len(paths_all)
+                                    for a, _ in run.views.pairs):
+        return None, None
+    paths = [paths_all[a.stamp_ns] for a, _ in run.views.pairs]
+
+    def read(i: int) -> tuple[Any, Any] | None:
+        import cv2
+
+        imgs = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if p is not None else None
+                for p in paths[i]]
+        return None if imgs[0] is None else (imgs[0], imgs[1])
+
+    return [(p.name, q.name if q is not None else None) for p, q in paths], read
 
 
 def make_dir(path: Path) -> None:
