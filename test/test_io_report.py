@@ -237,8 +237,9 @@ def test_an_unrelated_existing_folder_is_not_replaced(
     keep = tmp_path / "home"
     keep.mkdir()
     (keep / "thesis.tex").write_text("precious")
-    with pytest.raises(InputError, match="home exists; pass --force"):
-        write_report(keep, result, pairs=pairs, target=TARGET, gate={}, summary={})
+    # The report is merged into the folder; the user's files stay (issue 18).
+    page = write_report(keep, result, pairs=pairs, target=TARGET, gate={}, summary={})
+    assert page == keep / "report.html" and page.is_file()
     assert (keep / "thesis.tex").read_text() == "precious"
     with pytest.raises(InputError, match="no views to report"):
         write_report(tmp_path / "x", result, pairs=[], target=TARGET, gate={}, summary={})

@@ -23,10 +23,12 @@ to close, nothing that needs a display.
 
 from __future__ import annotations
 
+import contextlib
 import html
 import logging
 import math
-from collections.abc import Mapping, Sequence
+import os
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +46,13 @@ from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import Target
-from calib_ros.io.atomic import atomic_directory, atomic_write_text
+from calib_ros.io.atomic import (
+    atomic_directory,
+    atomic_merge,
+    atomic_write_text,
+    check_replaceable_folder,
+    umask_mode,
+)
 
 FloatArray = NDArray[np.float64]
 Pair = tuple[Detection, Detection | None]
@@ -484,13 +492,10 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
     if not pairs:
         raise InputError("no views to report; the board was never detected")
     out_dir = Path(out_dir)
-    if out_dir.is_dir() and not overwrite:
-        overwrite = (out_dir / "report.html").is_file() or not any(out_dir.iterdir())
     cams = _cameras(result, pairs)
     figures: list[str] = []
     notes: list[str] = []
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
-        tmp.chmod(0o755)  # mkdtemp makes it private; a report is meant to be shared
+    with _report_folder(out_dir, overwrite=overwrite) as tmp:
         for name, cal, dets in cams:
             figures.append(f"<h3>{_e(name)} camera</h3>")
             plot_coverage(tmp / f"coverage_{name}.png", name, dets)
@@ -535,8 +540,59 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
                 notes.append("No sample images were given: the rectified pair is not shown.")
         word, verdict = _verdict_html(result, gate)
         text = _page(word, verdict, cams, result, pairs, target, gate, summary, figures, notes)
-        atomic_write_text(tmp / "report.html", text)
+        names = sorted(p.name for p in tmp.iterdir())
+        atomic_write_text(tmp / "report.html", text + _owned_line(names))
     return out_dir / "report.html"
+
+
+_OWNED = "<!-- calib_ros report files: "
+
+
+def _owned_line(names: Sequence[str]) -> str:
+    """The comment naming the files a report wrote (read back by :func:`_owned_files`)."""
+    return f"{_OWNED}{' '.join(names)} -->\n"
+
+
+def _owned_files(folder: Path) -> set[str] | None:
+    """The files an earlier report in ``folder`` wrote (with report.html), or None."""
+    page = folder / "report.html"
+    try:
+        if not page.is_file() or page.stat().st_size > 64 * 2**20:
+            return None
+        tail = page.read_bytes()[-65536:].decode("utf-8", "replace")
+    except OSError:
+        return None
+    at = tail.rfind(_OWNED)
+    if at < 0:
+        return None
+    names = tail[at + len(_OWNED):].split("-->")[0].split()
+    return {n for n in names if "/" not in n and n not in (".", "..")} | {"report.html"}
+
+
+@contextlib.contextmanager
+def _report_folder(out_dir: Path, *, overwrite: bool) -> Iterator[Path]:
+    """Where a report is built: replaced whole when the folder is new, empty or holds only
+    an earlier report's files; otherwise the report's files are merged into it and nothing
+    else there is touched (so ``--report .`` or a folder of the user's keeps its files)."""
+    ours = _owned_files(out_dir) if out_dir.is_dir() else None
+    if out_dir.is_dir() and not out_dir.is_symlink():
+        entries = {e.name for e in os.scandir(out_dir)}
+        whole = not entries or (ours is not None and entries <= ours)
+        if whole:
+            try:
+                check_replaceable_folder(out_dir)
+            except InputError:
+                whole = False
+    else:
+        whole = True
+    if whole:
+        with atomic_directory(out_dir, overwrite=True) as tmp:
+            tmp.chmod(umask_mode(0o777))  # mkdtemp makes it private; a report is shared
+            yield tmp
+    else:
+        with atomic_merge(out_dir, ours=ours or (), overwrite=overwrite,
+                          last="report.html") as tmp:
+            yield tmp
 
 
 def _page(word: str, verdict: str,
