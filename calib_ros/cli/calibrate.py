@@ -388,8 +388,24 @@ def run(args: argparse.Namespace) -> int:
         raise
 
 
+def _check_outputs_early(args: argparse.Namespace) -> None:
+    """Refuse output paths that cannot work before the (long) run, not after it."""
+    from calib_ros.io.atomic import check_replaceable
+
+    if args.save_session is not None:
+        parent = args.save_session.parent
+        if not parent.is_dir():
+            raise InputError(f"--save-session {args.save_session}: folder {parent} does not "
+                             "exist; create it or choose another path")
+        check_replaceable(args.save_session)
+    for flag, path in (("--out", args.out), ("--report", args.report)):
+        if path is not None and path.exists() and not path.is_dir():
+            raise InputError(f"{flag} {path} exists and is not a folder; choose another path")
+
+
 def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    _check_outputs_early(args)
     truth_path = _truth_path(args)
     truth_map: dict[str, Any] | None = None
     if truth_path is not None and (args.compare_truth or not _board_given(args)):
@@ -451,12 +467,10 @@ def _run(args: argparse.Namespace) -> int:
                   "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
                   "source": source}
     report_dir = args.report or (args.out / "report" if args.out is not None else None)
-    if report_dir is not None and not args.no_report and report_dir.exists() and (
-            not report_dir.is_dir() or (any(report_dir.iterdir())
-                                        and not (report_dir / "report.html").exists())):
+    if report_dir is not None and not args.no_report:
         # Checked before anything is written: never YAML files without the report asked for.
-        raise InputError(f"report folder {report_dir} exists and is not a calib_ros report; "
-                         "choose another --report (or --no-report)")
+        from calib_ros.io.atomic import check_writable_folder
+        check_writable_folder(report_dir, what="report folder")
     t2 = time.perf_counter()
     written: list[str] = []
     if args.save_session is not None:

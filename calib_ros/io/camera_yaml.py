@@ -34,10 +34,81 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_./-]*$")
 
 def check_camera_name(name: str) -> str:
     """A camera name safe to write in YAML and to use in file names (no ``..``, no ``/`` start)."""
-    if not _NAME_RE.match(name) or ".." in name.split("/"):
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or ".." in name.split("/") \
+            or not _round_trips(name):
         raise InputError(f"camera name {name!r} is not allowed: use letters, digits, '_', '-', "
-                         "'.', and '/' between parts (no '..', no leading '/')")
+                         "'.', and '/' between parts (no '..', no leading '/', not a YAML number, "
+                         "boolean or null such as '0.10' or 'null')")
     return name
+
+
+def _round_trips(name: str) -> bool:
+    """The name reads back from YAML as the same string (not a number, bool or null)."""
+    return load_yaml_text(name) == name
+
+
+#: Largest focal length or image side accepted from a file or message (px). Real lenses
+#: give focal lengths of tens to tens of thousands of pixels.
+MAX_FOCAL_PX = 1e7
+MIN_FOCAL_PX = 1e-2
+MAX_SIDE_PX = 65535
+
+
+def check_camera_info(info: CameraInfoData, *, source: str = "camera_info",
+                      error: type[InputError] = InputError) -> CameraInfoData:
+    """Refuse a calibration no camera can have: one rule for files, messages and services.
+
+    The rules of :class:`~calib_ros.core.camera.CameraModel` (finite K and D, K of the
+    form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0, positive size), plus:
+    exactly the number of distortion coefficients the model has (a shorter vector is
+    refused, not zero-padded), ``MIN_FOCAL_PX <= fx, fy <= MAX_FOCAL_PX``, ``|skew| <=
+    max(fx, fy)``, image sides of at most ``MAX_SIDE_PX``, R a rotation (R R^T = I,
+    det R = 1, to 1e-6) and P finite with P[2] = [0, 0, 1, 0] and positive focal lengths.
+
+    Args:
+        info: the calibration.
+        source: names the file or message in the error.
+        error: the InputError subclass raised.
+
+    Returns:
+        ``info`` unchanged.
+
+    Raises:
+        error: the first rule broken, naming ``source``.
+    """
+    def bad(text: str) -> InputError:
+        return error(f"{source}: {text}; send or write a valid calibration")
+
+    n = DISTORTION_SIZES.get(info.distortion_model)
+    if n is None:
+        raise bad(f"distortion_model {info.distortion_model!r} is not supported (use one of "
+                  f"{sorted(DISTORTION_SIZES)})")
+    D = np.asarray(info.D, float).ravel()
+    if len(D) != n:
+        raise bad(f"{len(D)} distortion coefficients for {info.distortion_model}, which has "
+                  f"exactly {n}")
+    if not (0 < int(info.width) <= MAX_SIDE_PX and 0 < int(info.height) <= MAX_SIDE_PX):
+        raise bad(f"image size {info.width}x{info.height} is outside 1..{MAX_SIDE_PX} px")
+    try:
+        cam = info.camera
+    except InputError as err:
+        raise bad(str(err)) from None
+    for name, f in (("fx", cam.fx), ("fy", cam.fy)):
+        if not MIN_FOCAL_PX <= f <= MAX_FOCAL_PX:
+            raise bad(f"{name} = {f:g} px is outside {MIN_FOCAL_PX:g}..{MAX_FOCAL_PX:g} px")
+    if abs(cam.skew) > max(cam.fx, cam.fy):
+        raise bad(f"skew {cam.skew:g} exceeds the focal length")
+    R = np.asarray(info.R, float)
+    P = np.asarray(info.P, float)
+    if R.shape != (3, 3) or P.shape != (3, 4) or not (np.isfinite(R).all()
+                                                      and np.isfinite(P).all()):
+        raise bad("R must be a finite 3 x 3 and P a finite 3 x 4 matrix")
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1) < 1e-6):
+        raise bad("R is not a rotation matrix (R R^T = I, det R = 1)")
+    if not np.array_equal(P[2], [0.0, 0.0, 1.0, 0.0]) or P[0, 0] <= 0 or P[1, 1] <= 0:
+        raise bad("P must be [[fx', 0, cx', Tx], [0, fy', cy', Ty], [0, 0, 1, 0]] with "
+                  "fx', fy' > 0")
+    return info
 
 
 def _fmt(x: float) -> str:
@@ -110,19 +181,13 @@ def camera_info_from_yaml(text: str, *, source: str = "<yaml>") -> CameraInfoDat
                                    f"use one of {sorted(DISTORTION_SIZES)}")
     K = _read_matrix(doc, "camera_matrix", 3, 3, source)
     D = _read_matrix(doc, "distortion_coefficients", 1, None, source).ravel()
-    if len(D) > DISTORTION_SIZES[model]:
-        raise CalibrationFileError(f"{source}: {len(D)} distortion coefficients for {model}")
     R = _read_matrix(doc, "rectification_matrix", 3, 3, source) if "rectification_matrix" in doc \
         else np.eye(3)
     P = _read_matrix(doc, "projection_matrix", 3, 4, source) if "projection_matrix" in doc \
         else np.hstack([K, np.zeros((3, 1))])
     name = str(doc.get("camera_name", "camera"))
     info = CameraInfoData(width, height, model, D, K, R, P, name)
-    try:
-        info.camera  # noqa: B018  (validates K, D, size)
-    except InputError as err:
-        raise CalibrationFileError(f"{source}: {err}") from None
-    return info
+    return check_camera_info(info, source=source, error=CalibrationFileError)
 
 
 def read_camera_yaml(path: str | Path) -> CameraInfoData:
@@ -221,6 +286,7 @@ def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
 __all__ = [
     "camera_info_from_yaml",
     "camera_info_to_yaml",
+    "check_camera_info",
     "check_camera_name",
     "read_camera_yaml",
     "read_stereo_yaml",

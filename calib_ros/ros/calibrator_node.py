@@ -27,6 +27,7 @@ runs this node's callbacks pause and best-effort images are dropped by DDS.
 
 from __future__ import annotations
 
+import re
 import sys
 import threading
 import time
@@ -69,7 +70,12 @@ from calib_ros.ros.convert import (
     time_to_ns,
 )
 from calib_ros.ros.driver import commit_camera_info
-from calib_ros.ros.node_base import WorkerStatusNode
+from calib_ros.ros.node_base import (
+    WorkerStatusNode,
+    guarded_callback,
+    guarded_service,
+    service_qos,
+)
 from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.worker import FrameWorker
 
@@ -81,6 +87,13 @@ except ImportError:  # pragma: no cover - depends on the environment
 SIDES = ("left", "right")
 
 #: Kinds of bad messages, counted and logged once each.
+#: Pairs of one new image size that replace the size fixed by the first pair while no
+#: view has been collected yet.
+SIZE_CONFIRM_PAIRS = 3
+
+#: A frame id a caller of set_camera_info may give (ROS names: letters, digits, _ and /).
+_FRAME_ID_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_/]{0,255}")
+
 BAD_KINDS = ("encoding", "empty", "malformed", "size_change", "mismatched_sizes", "decode",
              "camera_info_invalid")
 
@@ -165,6 +178,7 @@ class CalibratorNode(WorkerStatusNode):
         self._sync: StereoSynchronizer[Frame] = StereoSynchronizer(
             slop_ns=cfg.slop_ns, max_pending=cfg.max_pending)
         self._size: tuple[int, int] | None = None
+        self._other_sizes: dict[tuple[int, int], int] = {}
         self._size_lock = threading.Lock()
         self._pairs = 0
         self._gate_verdict = "not run"
@@ -196,12 +210,13 @@ class CalibratorNode(WorkerStatusNode):
                                          IMAGE_QOS)
 
         # Services.
-        self.create_service(Trigger, "calibrate", self._on_calibrate)
-        self.create_service(Trigger, "reset", self._on_reset)
-        self.create_service(Trigger, "save", self._on_save)
+        self.create_service(Trigger, "calibrate", self._on_calibrate, qos_profile=service_qos())
+        self.create_service(Trigger, "reset", self._on_reset, qos_profile=service_qos())
+        self.create_service(Trigger, "save", self._on_save, qos_profile=service_qos())
         for side in SIDES:
             self.create_service(SetCameraInfo, f"{side}/set_camera_info",
-                                lambda req, resp, s=side: self._on_set_camera_info(s, req, resp))
+                                lambda req, resp, s=side: self._on_set_camera_info(s, req, resp),
+                                qos_profile=service_qos())
         self._driver_clients: dict[str, Client] = {}
         if cfg.commit_to_driver:
             self._driver_clients = {
@@ -229,6 +244,18 @@ class CalibratorNode(WorkerStatusNode):
                 self._size = size
                 return True
             known = self._size
+            if known != size and self.collector.progress().views == 0:
+                # Nothing collected at the size fixed so far (a stray pair from anyone on
+                # the domain, issue 18): a new size that persists for SIZE_CONFIRM_PAIRS
+                # pairs replaces it.
+                seen = self._other_sizes
+                seen[size] = seen.get(size, 0) + 1
+                if len(seen) > 8:
+                    seen.clear()
+                if seen.get(size, 0) >= SIZE_CONFIRM_PAIRS:
+                    self._size = size
+                    seen.clear()
+                    return True
         if known != size:
             self._bad.report("size_change", f"images are {size[0]}x{size[1]} but the stream "
                              f"started at {known[0]}x{known[1]}; call reset after changing the "
@@ -252,6 +279,7 @@ class CalibratorNode(WorkerStatusNode):
             return False
         return self._check_size(left_size)
 
+    @guarded_callback()
     def _on_image(self, side: int, msg: Image) -> None:
         t0 = time.perf_counter()
         try:
@@ -276,6 +304,7 @@ class CalibratorNode(WorkerStatusNode):
             return
         self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
 
+    @guarded_callback()
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
         t0 = time.perf_counter()
         self.images_received += 1
@@ -467,6 +496,7 @@ class CalibratorNode(WorkerStatusNode):
             self.collector.reset()
             with self._size_lock:
                 self._size = None
+                self._other_sizes.clear()
             self._views_at_last_attempt = 0
             self._gate_verdict = "not run"
             done.set()
@@ -512,18 +542,22 @@ class CalibratorNode(WorkerStatusNode):
         response.success, response.message = outcome.ok, outcome.message
         return response
 
+    @guarded_service
     def _on_calibrate(self, _request: Trigger.Request, response: Trigger.Response,
                       ) -> Trigger.Response:
         return self._answer(self.calibrate(), response)
 
+    @guarded_service
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response,
                   ) -> Trigger.Response:
         return self._answer(self.reset(), response)
 
+    @guarded_service
     def _on_save(self, _request: Trigger.Request, response: Trigger.Response,
                  ) -> Trigger.Response:
         return self._answer(self.save(), response)
 
+    @guarded_service
     def _on_set_camera_info(self, side: str, request: SetCameraInfo.Request,
                             response: SetCameraInfo.Response) -> SetCameraInfo.Response:
         if not self.config.allow_remote_set_camera_info:
@@ -539,6 +573,14 @@ class CalibratorNode(WorkerStatusNode):
             response.status_message = str(err)
             return response
         frame = self.config.left_frame_id if side == "left" else self.config.right_frame_id
+        given = str(request.camera_info.header.frame_id)
+        if given and not _FRAME_ID_RE.fullmatch(given):
+            response.success = False
+            response.status_message = (f"frame_id {given[:80]!r} is not a ROS frame name "
+                                       "(letters, digits, '_' and '/'); send a valid frame_id")
+            self._bad.report("camera_info_invalid", f"{side}/set_camera_info: "
+                             f"{response.status_message}")
+            return response
         msg = camera_info_to_msg(info, frame_id=request.camera_info.header.frame_id or frame,
                                  stamp_ns=max(self.get_clock().now().nanoseconds, 0))
         self.camera_infos[side] = msg
@@ -560,6 +602,7 @@ class CalibratorNode(WorkerStatusNode):
             gate=self._gate_verdict, calibrated=self.calibration is not None,
             unpaired_dropped=stats.dropped)
 
+    @guarded_callback()
     def _on_status_timer(self) -> None:
         st = self.status()
         self._publish_status(diagnostic_status(st, name=self.get_fully_qualified_name(),

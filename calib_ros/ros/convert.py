@@ -25,6 +25,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from calib_ros.core.errors import ImageFormatError, InputError
 from calib_ros.core.results import CameraInfoData
 from calib_ros.core.rotation import matrix_to_quaternion, quaternion_to_matrix
+from calib_ros.io.camera_yaml import check_camera_info
 from calib_ros.io.images import (
     array_to_compressed_fields,
     array_to_image_fields,
@@ -142,7 +143,9 @@ def camera_info_from_msg(msg: CameraInfo, *, camera_name: str = "camera") -> Cam
     if model not in ("plumb_bob", "rational_polynomial"):
         raise InputError(f"CameraInfo distortion model {model!r} is not supported; "
                          "use plumb_bob or rational_polynomial")
-    return CameraInfoData(int(msg.width), int(msg.height), model, D, K, R, P, camera_name)
+    return check_camera_info(  # the rules of files and CameraModel (issue 18)
+        CameraInfoData(int(msg.width), int(msg.height), model, D, K, R, P, camera_name),
+        source="CameraInfo")
 
 
 def extrinsics_to_transform(R: FloatArray, T: FloatArray, *, parent_frame: str,

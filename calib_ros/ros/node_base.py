@@ -3,8 +3,10 @@ and the status published on /diagnostics with a throttled log line."""
 
 from __future__ import annotations
 
+import functools
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
@@ -40,4 +42,62 @@ class WorkerStatusNode(Node):
         super().destroy_node()
 
 
-__all__ = ["WorkerStatusNode"]
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def guarded_callback(kind: str = "callback_error") -> Callable[[_F], _F]:
+    """Decorate a subscription callback method so that no exception leaves it.
+
+    An exception escaping an rclpy callback ends ``spin`` and so the node; here it is
+    counted as a bad message of ``kind`` in ``self._bad`` (shown as ``bad_<kind>`` on
+    /diagnostics) and logged once, and the node keeps running.
+    """
+    def wrap(fn: _F) -> _F:
+        @functools.wraps(fn)
+        def inner(self: Any, *args: Any, **kwargs: Any) -> Any:
+            try:
+                return fn(self, *args, **kwargs)
+            except Exception as err:  # the node must survive any message
+                self._bad.report(kind, f"{fn.__name__}: {type(err).__name__}: {err}")
+                return None
+        return inner  # type: ignore[return-value]
+    return wrap
+
+
+def guarded_service(fn: _F) -> _F:
+    """Decorate a service callback ``(self, ..., request, response)`` so that every call is
+    answered: an exception becomes ``success = False`` with the reason (``message`` for
+    std_srvs/Trigger, ``status_message`` for SetCameraInfo) instead of a caller waiting
+    forever."""
+    @functools.wraps(fn)
+    def inner(self: Any, *args: Any) -> Any:
+        try:
+            return fn(self, *args)
+        except Exception as err:  # answer the caller whatever happened
+            response = args[-1]
+            response.success = False
+            text = f"refused: {type(err).__name__}: {err}"
+            for field in ("message", "status_message"):
+                if hasattr(response, field):
+                    setattr(response, field, text)
+            self._bad.report("service_error", f"{fn.__name__}: {text}")
+            return response
+    return inner  # type: ignore[return-value]
+
+
+def service_qos() -> Any:
+    """QoS of the state-changing services: reliable, with a request queue deep enough
+    that a burst of parallel calls is queued and answered, not dropped (the default
+    depth of 10 lets the middleware discard requests, whose callers then wait forever)."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SERVICE_QUEUE_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+#: Requests a service queues before the middleware drops the oldest.
+SERVICE_QUEUE_DEPTH = 1000
+
+
+__all__ = ["SERVICE_QUEUE_DEPTH", "WorkerStatusNode", "guarded_callback", "guarded_service",
+           "service_qos"]

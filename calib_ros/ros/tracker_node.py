@@ -88,7 +88,7 @@ from calib_ros.ros.convert import (
     time_to_ns,
     transform_to_extrinsics,
 )
-from calib_ros.ros.node_base import WorkerStatusNode
+from calib_ros.ros.node_base import WorkerStatusNode, guarded_callback
 from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.tracker_config import TrackerConfig, declare_tracker_config
 from calib_ros.ros.tracker_status import (
@@ -259,6 +259,7 @@ class TrackerNode(WorkerStatusNode):
 
     # ------------------------------------------------------------------ ingest (executor)
 
+    @guarded_callback()
     def _on_image(self, side: int, msg: Image) -> None:
         self.images_received += 1
         if len(msg.data) == 0 or msg.width == 0 or msg.height == 0:
@@ -276,6 +277,7 @@ class TrackerNode(WorkerStatusNode):
             return
         self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
 
+    @guarded_callback()
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
         self.images_received += 1
         if len(msg.data) == 0:
@@ -289,6 +291,7 @@ class TrackerNode(WorkerStatusNode):
             self._pairs += 1
             self._worker.submit(pair)
 
+    @guarded_callback()
     def _on_camera_info(self, side: str, msg: CameraInfo) -> None:
         try:
             camera_info_from_msg(msg, camera_name=side)
@@ -298,6 +301,7 @@ class TrackerNode(WorkerStatusNode):
         self._infos[side] = msg
         self._maybe_install_calibration()
 
+    @guarded_callback()
     def _on_extrinsics(self, msg: TransformStamped) -> None:
         try:
             transform_to_extrinsics(msg)
@@ -312,9 +316,13 @@ class TrackerNode(WorkerStatusNode):
         whenever one of them changes (the worker swaps it in before its next frame)."""
         if len(self._infos) < 2 or self._extrinsics is None:
             return
-        left = camera_info_from_msg(self._infos["left"], camera_name="left").camera
-        right = camera_info_from_msg(self._infos["right"], camera_name="right").camera
-        R, T = transform_to_extrinsics(self._extrinsics)
+        try:  # a hostile latched CameraInfo must not end the node (issue 18)
+            left = camera_info_from_msg(self._infos["left"], camera_name="left").camera
+            right = camera_info_from_msg(self._infos["right"], camera_name="right").camera
+            R, T = transform_to_extrinsics(self._extrinsics)
+        except (InputError, ValueError, np.linalg.LinAlgError) as err:
+            self._bad.report("camera_info_invalid", f"calibration from topics: {err}")
+            return
         key = tuple(np.asarray(a, float).tobytes() for a in
                     (left.K, left.D, right.K, right.D, R, T, left.image_size, right.image_size))
         if key == self._calibration_key:
@@ -323,7 +331,7 @@ class TrackerNode(WorkerStatusNode):
         options = dataclasses.replace(self._options, left_frame_id=frame)
         try:
             tracker = Tracker(left, right, R, T, self.bodies, options=options)
-        except InputError as err:
+        except (InputError, ValueError, np.linalg.LinAlgError) as err:
             self._bad.report("camera_info_invalid", f"calibration from topics: {err}")
             return
         self._calibration_key = key
@@ -493,6 +501,7 @@ class TrackerNode(WorkerStatusNode):
                 processing_ms=float(np.mean([t[2] for t in recent])) if recent else None)
         return st
 
+    @guarded_callback()
     def _on_status_timer(self) -> None:
         st = self.status()
         self._publish_status(diagnostic_status(st, name=self.get_fully_qualified_name()),
