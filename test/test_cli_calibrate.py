@@ -262,5 +262,6 @@ def test_outputs_that_cannot_be_created_are_clear_errors(tmp_path: Path, capsys)
     out = tmp_path / "calib"
     code, _, err = _run(["--bag", str(BAGS / "stereo_chessboard"), "--out", str(out),
                          "--report", str(report)], capsys)
-    assert code == 1 and "not a calib_ros report" in err
-    assert not out.exists() and (report / "precious.txt").read_text() == "keep me"
+    # A folder of the user's receives the report beside its files (issue 18: never deleted).
+    assert code == 0, err
+    assert (report / "report.html").is_file() and (report / "precious.txt").read_text() == "keep me"

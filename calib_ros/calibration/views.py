@@ -61,7 +61,7 @@ from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughVie
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import Target, target_from_description
 from calib_ros.io.bags import BagWindows, decode_image
-from calib_ros.io.images import to_gray8
+from calib_ros.io.images import read_image_file, to_gray8
 from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
 
 _log = logging.getLogger(__name__)
@@ -550,7 +550,6 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
                         target: Target, *, detector: DetectorOptions | None = None,
                         max_views: int = 60) -> CollectedViews:
     """The same selection from image files (pairs by sorted order)."""
-    import cv2
 
     detector = detector or DetectorOptions()
 
@@ -567,9 +566,7 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
     for k, lp in enumerate(left_paths):
         imgs = []
         for path in [lp] + ([right_paths[k]] if right_paths is not None else []):
-            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise InputError(f"cannot read image {path} (missing or not an image)")
+            img = read_image_file(path)  # the one image intake (limits, grey rule)
             sizes.add((img.shape[1], img.shape[0]))
             imgs.append(img)
         if len(sizes) > 1:

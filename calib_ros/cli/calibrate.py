@@ -400,7 +400,8 @@ def _check_outputs_early(args: argparse.Namespace) -> None:
         check_replaceable(args.save_session)
     for flag, path in (("--out", args.out), ("--report", args.report)):
         if path is not None and path.exists() and not path.is_dir():
-            raise InputError(f"{flag} {path} exists and is not a folder; choose another path")
+            raise InputError(f"cannot create output folder {path}: it exists and is not a "
+                             f"folder; choose another {flag}")
 
 
 def _run(args: argparse.Namespace) -> int:

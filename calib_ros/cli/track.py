@@ -125,7 +125,7 @@ def track_bag(args: argparse.Namespace, bodies: tuple[Body, ...]) -> tuple[list[
     with tqdm(total=total, unit="pair", desc="tracking", file=sys.stderr,
               disable=args.no_progress) as bar:
         for frame in stream:
-            results.append(tracker.process(frame.stamp_ns, frame.left.array, frame.right.array))
+            results.append(tracker.process(frame.stamp_ns, frame.left.grey(), frame.right.grey()))
             bar.update(1)
     if not results:
         st = stream.stats

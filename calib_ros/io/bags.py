@@ -28,6 +28,7 @@ from __future__ import annotations
 import io
 import itertools
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Collection, Iterable, Iterator, Mapping
@@ -55,11 +56,16 @@ from calib_ros.io.atomic import atomic_directory
 from calib_ros.io.images import (
     array_to_compressed_fields,
     array_to_image_fields,
+    cdr_image_size,
+    check_pixels,
     compressed_encoding,
     compressed_to_array,
     image_to_array,
+    stamp_to_ns,
+    to_gray8,
 )
 from calib_ros.io.pairing import PairingStats, StereoSynchronizer, default_slop_ns
+from calib_ros.io.yaml_util import load_yaml_file
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -420,6 +426,11 @@ class DecodedImage:
         """(width, height), px."""
         return (int(self.array.shape[1]), int(self.array.shape[0]))
 
+    def grey(self) -> NDArray[np.uint8]:
+        """The image as (H, W) uint8 grey, by the one rule of every image path
+        (:func:`calib_ros.io.images.to_gray8`)."""
+        return to_gray8(self.array, self.encoding)
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class StereoFrame:
@@ -469,7 +480,17 @@ def _resolve(path: Path | str) -> Path:
     if not p.exists():
         raise BagError(f"bag {p} does not exist; check the path")
     if p.is_dir():
-        if (p / "metadata.yaml").is_file():
+        meta = p / "metadata.yaml"
+        if meta.exists() and not meta.is_file():
+            raise BagError(f"{meta} is not a regular file (a FIFO, device or folder); pass a "
+                           "recorded bag")
+        if meta.is_file():
+            mcaps = sorted(p.glob("*.mcap"))
+            if len(mcaps) == 1:
+                # The MCAP's own index (counts, time range) is read, never metadata.yaml's
+                # copy of it: a wrong duration or count there silently dropped frames.
+                return _resolve(mcaps[0])
+            load_yaml_file(meta, error=BagError)  # checked with the one safe YAML loader
             return p
         mcaps = sorted(p.glob("*.mcap"))
         if len(mcaps) == 1:
@@ -480,6 +501,7 @@ def _resolve(path: Path | str) -> Path:
         raise BagError(f"folder {p} holds no bag (no metadata.yaml, .mcap or .db3 with "
                        "metadata); pass a rosbag2 folder or an .mcap file")
     if p.suffix == ".mcap":
+        _check_readable(p)
         if p.stat().st_size == 0:
             raise BagError(f"bag {p} is an empty (zero-byte) file; re-record or re-copy it")
         return p
@@ -563,7 +585,28 @@ def _info(reader: AnyReader, path: Path) -> BagInfo:
 
 def _storage_files(path: Path) -> list[Path]:
     p = _resolve(path)
-    return [p] if p.is_file() else sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap"))
+    files = [p] if not p.is_dir() else sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap"))
+    for file in files:
+        _check_readable(file)
+    return files
+
+
+def _check_readable(file: Path) -> None:
+    """Refuse a storage file that is not a regular, readable file before it is opened
+    (a FIFO would block the reader forever; an unreadable file gave a traceback)."""
+    try:
+        st = os.stat(file)
+    except OSError as err:
+        raise BagError(f"cannot read bag {file}: {err.strerror or err}; check the path") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise BagError(f"bag file {file} is not a regular file (a FIFO, device or folder); "
+                       "pass a recorded bag")
+    try:
+        with open(file, "rb"):
+            pass
+    except OSError as err:
+        raise BagError(f"cannot read bag {file}: {err.strerror or err}; check its permissions "
+                       "(chmod +r) or copy it") from None
 
 
 def open_bag(path: Path | str) -> BagInfo:
@@ -706,12 +749,16 @@ def decode_image(data: bytes, msgtype: str) -> DecodedImage:
     if msgtype not in IMAGE_TYPES:
         raise BagError(f"message type {msgtype} is not an image; pass an Image or "
                        "CompressedImage topic")
+    if msgtype == IMAGE_TYPE:
+        size = cdr_image_size(data)  # refused before the pixels are copied
+        if size is not None:
+            check_pixels(*size)
     try:
         msg = _IMAGE_STORE.deserialize_cdr(data, msgtype)
     except Exception as err:
         raise BagError(f"cannot deserialize a {msgtype} message ({len(data)} bytes): {err}; "
                        "the bag is corrupt") from err
-    stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    stamp = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
     if msgtype == IMAGE_TYPE:
         return DecodedImage(stamp, str(msg.header.frame_id), str(msg.encoding),
                             image_to_array(msg))

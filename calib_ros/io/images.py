@@ -9,18 +9,94 @@ it (little-endian or 8-bit data); rows padded beyond ``width * channels``
 
 Array conventions: (H, W) for one channel, (H, W, C) otherwise; channel order as
 the encoding says (bgr8 is B, G, R); mono16 is native-endian uint16.
+
+The one image intake of the package (nodes, bags, image files): :func:`decode_grey`
+(an Image or CompressedImage message) and :func:`read_image_file` decode with one size
+limit, :data:`MAX_PIXELS` (``CALIB_ROS_MAX_PIXELS`` in the environment), checked before
+any pixel buffer is allocated (raw Image: ``width * height`` and ``height * step``;
+PNG/JPEG: the size in the header, read before ``cv2.imdecode``); :func:`to_gray8` is the
+one grey rule for every encoding.
 """
 
 from __future__ import annotations
 
+import os
+import stat
+import struct
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.errors import ImageFormatError
+from calib_ros.core.errors import ImageFormatError, InputError
+
+#: Default largest image accepted, pixels (64 Mpx: an 8K camera is 33 Mpx).
+DEFAULT_MAX_PIXELS = 64 * 2**20
+
+
+def max_pixels() -> int:
+    """The pixel-count limit of every image path: ``CALIB_ROS_MAX_PIXELS`` from the
+    environment (read at each call, so worker processes inherit it), else
+    :data:`DEFAULT_MAX_PIXELS`."""
+    text = os.environ.get("CALIB_ROS_MAX_PIXELS", "")
+    try:
+        value = int(text) if text else DEFAULT_MAX_PIXELS
+    except ValueError:
+        raise InputError(f"CALIB_ROS_MAX_PIXELS={text!r} is not an integer; set a pixel "
+                         "count such as 67108864") from None
+    return value if value > 0 else DEFAULT_MAX_PIXELS
+
+
+def check_pixels(width: int, height: int, *, what: str = "image") -> None:
+    """Refuse an image of more than :func:`max_pixels` pixels (before it is allocated).
+
+    Raises:
+        ImageFormatError: naming the size, the limit and how to raise it.
+    """
+    limit = max_pixels()
+    if int(width) * int(height) > limit:
+        raise ImageFormatError(
+            f"{what} of {int(width)}x{int(height)} = {int(width) * int(height)} px exceeds the "
+            f"limit of {limit} px; the data are hostile or corrupt (a larger camera: set "
+            "CALIB_ROS_MAX_PIXELS)")
+
+
+def encoded_size(data: bytes | memoryview | NDArray[np.uint8]) -> tuple[int, int] | None:
+    """(width, height) from a PNG or JPEG header, without decoding; None for other data.
+
+    Hand-written: OpenCV offers no header-only read. PNG: the IHDR chunk (bytes 16..24);
+    JPEG: the first SOFn marker segment, found by walking the marker segments.
+    """
+    buf = bytes(memoryview(data)[:16]) if not isinstance(data, bytes) else data[:16]
+    mv = memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data)
+    if buf.startswith(b"\x89PNG\r\n\x1a\n") and len(mv) >= 24:
+        return struct.unpack(">II", bytes(mv[16:24]))
+    if buf.startswith(b"\xff\xd8"):
+        i, n = 2, len(mv)
+        while i + 4 <= n:
+            if mv[i] != 0xFF:
+                return None
+            marker = mv[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            (length,) = struct.unpack(">H", bytes(mv[i + 2:i + 4]))
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB,
+                          0xCD, 0xCE, 0xCF):
+                if i + 9 > n:
+                    return None
+                h, w = struct.unpack(">HH", bytes(mv[i + 5:i + 9]))
+                return int(w), int(h)
+            if marker == 0xDA or length < 2:  # scan data before any frame header
+                return None
+            i += 2 + length
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,8 +202,9 @@ def image_to_array(msg: ImageFields) -> NDArray[Any]:
         (H, W) for one-channel encodings, (H, W, C) otherwise; uint8 or uint16.
 
     Raises:
-        ImageFormatError: unsupported encoding, zero size, ``step`` shorter than
-            a row, or ``data`` length not ``height * step``.
+        ImageFormatError: unsupported encoding, zero size, more than
+            :func:`max_pixels` pixels, ``step`` shorter than a row, or ``data``
+            length not ``height * step``.
     """
     info = encoding_info(str(msg.encoding))
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
@@ -136,6 +213,11 @@ def image_to_array(msg: ImageFields) -> NDArray[Any]:
     if height <= 0 or width <= 0:
         raise ImageFormatError(
             f"image of zero size ({width}x{height}); the publisher sent an empty image")
+    check_pixels(width, height)
+    if height * step > max_pixels() * 8:  # 8 bytes: the widest pixel (16-bit, 4 channels)
+        raise ImageFormatError(
+            f"image step {step} x height {height} = {height * step} bytes exceeds the limit of "
+            f"{max_pixels() * 8} bytes; fix the publisher's step field")
     if step < row_bytes:
         raise ImageFormatError(
             f"image step {step} is shorter than a row of {width} px {msg.encoding} "
@@ -212,12 +294,19 @@ def compressed_to_array(msg: CompressedFields) -> NDArray[Any]:
         put back in that order.
 
     Raises:
-        ImageFormatError: empty or undecodable data.
+        ImageFormatError: empty or undecodable data, not PNG/JPEG, or a header size
+            beyond :func:`max_pixels` (refused before decoding).
     """
     buf = _as_uint8(msg.data)
     fmt = str(msg.format)
     if buf.size == 0:
         raise ImageFormatError(f"compressed image (format {fmt!r}) holds no data")
+    size = encoded_size(buf)
+    if size is None:
+        raise ImageFormatError(
+            f"cannot decode compressed image (format {fmt!r}, {buf.size} bytes): neither PNG "
+            "nor JPEG (or its header is damaged); publish png or jpeg compression")
+    check_pixels(*size, what="compressed image")
     try:
         image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     except cv2.error as err:
@@ -316,16 +405,114 @@ def to_gray8(array: NDArray[Any], encoding: str, *, shift: int | None = None) ->
     return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    """A header stamp as ns since the epoch, refusing ``nanosec`` outside 0..999999999.
+
+    Raises:
+        ImageFormatError: a nanosec field that no clock produces.
+    """
+    if not 0 <= int(nanosec) < 1_000_000_000:
+        raise ImageFormatError(f"header stamp nanosec = {int(nanosec)} is not in 0..999999999; "
+                               "fix the publisher's clock conversion")
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+def cdr_image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) of a CDR-serialized sensor_msgs/msg/Image, read without deserializing.
+
+    Hand-written (no library reads one field of a CDR message): the layout is the 4-byte
+    encapsulation header, ``int32 sec, uint32 nanosec``, ``string frame_id`` (uint32 length
+    with its NUL, the bytes, padding to 4), then ``uint32 height, uint32 width``. Little-
+    and big-endian CDR are read; None when the bytes are too short to hold the fields.
+    """
+    if len(data) < 16:
+        return None
+    endian = "<" if data[1] & 1 else ">"
+    (n,) = struct.unpack_from(endian + "I", data, 12)
+    at = 16 + n
+    at += (-at + 4) % 4  # CDR alignment is relative to the byte after the 4-byte header
+    if at + 8 > len(data):
+        return None
+    height, width = struct.unpack_from(endian + "II", data, at)
+    return int(width), int(height)
+
+
+def decode_grey(msg: ImageFields | CompressedFields) -> NDArray[np.uint8]:
+    """The one intake of an image message: decoded, size-checked, converted to grey.
+
+    An object with a ``format`` field is a CompressedImage (:func:`compressed_to_array`),
+    anything else an Image (:func:`image_to_array`); the grey rule is :func:`to_gray8`.
+
+    Returns:
+        (H, W) uint8.
+
+    Raises:
+        ImageFormatError: as :func:`image_to_array` / :func:`compressed_to_array`.
+    """
+    if hasattr(msg, "format"):
+        array = compressed_to_array(msg)  # type: ignore[arg-type]
+        return to_gray8(array, compressed_encoding(array, str(msg.format)))  # type: ignore[union-attr]
+    return to_gray8(image_to_array(msg), str(msg.encoding))  # type: ignore[arg-type, union-attr]
+
+
+def read_image_file(path: Path | str) -> NDArray[np.uint8]:
+    """Read an image file (PNG or JPEG) as grey, with the limits of every other image path.
+
+    The path must be a regular file (a FIFO or device would block or never end); the
+    size in its header is checked against :func:`max_pixels` before decoding, and the
+    grey rule is :func:`to_gray8`, as for messages.
+
+    Returns:
+        (H, W) uint8.
+
+    Raises:
+        InputError: missing, not a regular file, unreadable, not PNG/JPEG, too large,
+            or undecodable (the message names the file).
+    """
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except OSError as err:
+        raise InputError(f"cannot read image {p}: {err.strerror or err}; check the path") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"image {p} is not a regular file (a FIFO, device or folder); "
+                         "pass image files")
+    try:
+        data = p.read_bytes()
+    except OSError as err:
+        raise InputError(f"cannot read image {p}: {err.strerror or err}") from None
+    try:
+        return decode_grey(_FileImage(data))
+    except ImageFormatError as err:
+        raise InputError(f"image {p}: {err}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class _FileImage:
+    """The bytes of an image file seen as a CompressedImage."""
+
+    data: bytes
+    format: str = "file"
+
+
 __all__ = [
+    "DEFAULT_MAX_PIXELS",
     "ENCODINGS",
     "CompressedFields",
     "EncodingInfo",
     "ImageFields",
     "array_to_compressed_fields",
     "array_to_image_fields",
+    "cdr_image_size",
+    "check_pixels",
     "compressed_encoding",
     "compressed_to_array",
+    "decode_grey",
+    "encoded_size",
     "encoding_info",
     "image_to_array",
+    "max_pixels",
+    "read_image_file",
+    "stamp_to_ns",
     "to_gray8",
 ]

@@ -31,6 +31,7 @@ from calib_ros.io.images import (
     array_to_image_fields,
     compressed_to_array,
     image_to_array,
+    stamp_to_ns,
 )
 
 FloatArray = NDArray[np.float64]
@@ -51,8 +52,12 @@ def ns_to_time(stamp_ns: int) -> Time:
 
 
 def time_to_ns(stamp: Any) -> int:
-    """``builtin_interfaces/Time`` (or anything with ``sec``, ``nanosec``) to ns."""
-    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+    """``builtin_interfaces/Time`` (or anything with ``sec``, ``nanosec``) to ns.
+
+    Raises:
+        ImageFormatError: ``nanosec`` outside 0..999999999 (:func:`stamp_to_ns`).
+    """
+    return stamp_to_ns(stamp.sec, stamp.nanosec)
 
 
 def image_msg_to_array(msg: Image) -> NDArray[Any]:

@@ -11,6 +11,8 @@ from typing import Any, TypeVar
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 
+from calib_ros.core.errors import ImageFormatError
+
 
 class WorkerStatusNode(Node):
     """A Node with ``self._worker`` (a FrameWorker) and a DiagnosticArray status topic.
@@ -57,6 +59,9 @@ def guarded_callback(kind: str = "callback_error") -> Callable[[_F], _F]:
         def inner(self: Any, *args: Any, **kwargs: Any) -> Any:
             try:
                 return fn(self, *args, **kwargs)
+            except ImageFormatError as err:  # e.g. a stamp with nanosec >= 1e9
+                self._bad.report("malformed", f"{fn.__name__}: {err}")
+                return None
             except Exception as err:  # the node must survive any message
                 self._bad.report(kind, f"{fn.__name__}: {type(err).__name__}: {err}")
                 return None
