@@ -4,8 +4,8 @@ Topics with type, message count, rate ((count - 1) / bag duration, from log
 times) and (for image topics, from the first message) size and encoding; the
 bag's duration; and, when a ``truth.yaml`` lies in or beside the bag, its
 summary (board, camera matrix of each side, baseline). truth.yaml is read with
-``yaml.safe_load`` directly, tolerant of its layout, so this verb does not
-depend on the renderer's reader.
+the package's one safe YAML loader (``io.yaml_util``), tolerant of its layout, so this
+verb does not depend on the renderer's reader.
 """
 
 from __future__ import annotations
@@ -85,10 +85,9 @@ def truth_summary(bag_path: Path) -> dict[str, Any] | None:
     path = folder / "truth.yaml"
     if not path.is_file():
         return None
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError) as err:
-        raise BagError(f"cannot read {path}: {str(err).splitlines()[0]}; fix or remove it") from err
+    from calib_ros.io.yaml_util import load_yaml_file
+
+    data = load_yaml_file(path, error=BagError)  # the one safe loader (no alias bombs)
     summary: dict[str, Any] = {"file": str(path)}
     if not isinstance(data, dict):
         return summary

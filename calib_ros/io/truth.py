@@ -35,13 +35,13 @@ from numpy.typing import NDArray
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import InputError
 from calib_ros.core.targets import Target, target_from_description
+from calib_ros.io.yaml_util import load_yaml_file
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 TRUTH_VERSION = 1
 
-_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # the C loader is ~10x faster, still safe
 _Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 
@@ -285,14 +285,7 @@ def load_yaml_mapping(path: Path | str) -> dict[str, Any]:
         InputError: missing/unreadable file, invalid YAML, or not a mapping.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise InputError(f"cannot read {p}: {err.strerror}") from err
-    try:
-        data = yaml.load(text, Loader=_Loader)
-    except yaml.YAMLError as err:
-        raise InputError(f"{p} is not valid YAML: {str(err).splitlines()[0]}") from err
+    data = load_yaml_file(p)  # the one safe loader: no aliases, no duplicates, size bound
     if not isinstance(data, dict):
         raise InputError(f"{p} must hold a YAML mapping, got {type(data).__name__}")
     return data

@@ -1,12 +1,25 @@
-"""Strict, safe YAML loading shared by every file reader of calib_ros.
+"""Strict, safe YAML loading: the one loader of every YAML file calib_ros reads.
 
-``yaml.safe_load`` never constructs Python objects, but it silently keeps the last
-of two duplicate keys; calibration files with duplicate keys are ambiguous, so the
-loader here refuses them. Errors are :class:`InputError` subclasses naming the file.
+Calibration files, bodies, world frames, truth.yaml, ``synth --config`` and a bag's
+metadata.yaml all go through :func:`load_yaml_file` / :func:`load_yaml_text`:
+
+- a safe loader (never constructs Python objects: ``!!python/...`` tags are refused);
+- duplicate keys refused (``yaml.safe_load`` silently keeps the last one);
+- aliases refused (``*name``: nested ones expand exponentially, a 1 kB "billion laughs"
+  file becomes 10^9 numbers; none of our files needs them);
+- at most :data:`MAX_YAML_BYTES` bytes, and only regular files (a FIFO would block).
+
+Text without ``&`` or ``*`` (so without anchors or aliases) is parsed by libyaml's C
+parser when PyYAML has it (about 10 times faster, which matters for a truth.yaml of
+megabytes); any other text by the pure-Python parser, which refuses aliases as it meets
+them. Both use the same duplicate-refusing constructor. Errors are
+:class:`InputError` subclasses naming the file.
 """
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -46,21 +59,46 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool
 
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
+_CBase = getattr(yaml, "CSafeLoader", None)
+
+
+class _FastLoader(_CBase or yaml.SafeLoader):  # type: ignore[misc]
+    """libyaml's safe loader with the duplicate-refusing constructor (text without anchors)."""
+
+
+_FastLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+#: Largest YAML file or text read, bytes (a truth.yaml of a long synthetic bag is MBs).
+MAX_YAML_BYTES = 256 * 2**20
+
 
 def load_yaml_text(text: str, *, source: str = "<text>",
                    error: type[InputError] = InputError) -> Any:
     """Parse YAML safely; duplicate keys, aliases and Python object tags are errors."""
+    if len(text) > MAX_YAML_BYTES:
+        raise error(f"{source}: {len(text)} characters of YAML exceed the limit of "
+                    f"{MAX_YAML_BYTES}; the file is not a calib_ros input")
+    loader = _StrictLoader if ("&" in text or "*" in text) else _FastLoader
     try:
-        return yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass: no objects
+        return yaml.load(text, Loader=loader)  # SafeLoader subclasses: no objects
     except yaml.YAMLError as err:
         msg = str(err).replace("\n", " ")
         raise error(f"{source}: invalid YAML ({msg}); fix or regenerate the file") from None
+    except RecursionError:
+        raise error(f"{source}: invalid YAML (nested too deeply); fix or regenerate the "
+                    "file") from None
 
 
 def load_yaml_file(path: str | Path, *, error: type[InputError] = InputError) -> Any:
-    """Read and parse a YAML file (see :func:`load_yaml_text`)."""
+    """Read and parse a YAML file (see :func:`load_yaml_text`); regular files only."""
     p = Path(path)
     try:
+        st = os.stat(p)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{p}: not a regular file (a FIFO, device or folder); pass a YAML file")
+        if st.st_size > MAX_YAML_BYTES:
+            raise error(f"{p}: {st.st_size} bytes exceed the YAML size limit of "
+                        f"{MAX_YAML_BYTES}; the file is not a calib_ros input")
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise error(f"{p}: no such file") from None
@@ -69,4 +107,4 @@ def load_yaml_file(path: str | Path, *, error: type[InputError] = InputError) ->
     return load_yaml_text(text, source=str(p), error=error)
 
 
-__all__ = ["load_yaml_file", "load_yaml_text"]
+__all__ = ["MAX_YAML_BYTES", "load_yaml_file", "load_yaml_text"]
