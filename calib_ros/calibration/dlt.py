@@ -42,7 +42,11 @@ def _normalization_3d(points: FloatArray) -> FloatArray:
     """(4, 4) similarity moving (N, 3) points to zero mean, mean distance sqrt(3)."""
     mean = points.mean(axis=0)
     dist = np.linalg.norm(points - mean, axis=1).mean()
-    s = np.sqrt(3.0) / dist
+    s = np.sqrt(3.0) / dist if dist > 0 else np.inf
+    if not np.isfinite(s) or not np.isfinite(mean).all():
+        raise DegenerateGeometryError(
+            f"the 3-D points span {dist:g} m (coordinates from {points.min():g} to "
+            f"{points.max():g}): too small or too large to normalize; give them in metres")
     T = np.eye(4) * s
     T[3, 3] = 1.0
     T[:3, 3] = -s * mean
@@ -97,7 +101,11 @@ def dlt_projection(object_points: FloatArray, image_points: FloatArray) -> Float
     L[0::2, 8:12] = -u[:, :1] * Xh
     L[1::2, 4:8] = Xh
     L[1::2, 8:12] = -u[:, 1:2] * Xh
-    _, sv, Vt = np.linalg.svd(L)
+    try:  # economy SVD: Vt is 12 x 12 whatever N (the full U would be 2N x 2N)
+        _, sv, Vt = np.linalg.svd(L, full_matrices=False)
+    except np.linalg.LinAlgError as err:
+        raise DegenerateGeometryError(f"the DLT system cannot be solved ({err}); check that "
+                                      "the coordinates are finite and of sensible size") from None
     if sv[-2] < 1e-10 * sv[0]:
         raise DegenerateGeometryError(
             "the point configuration does not determine P (a one-parameter family fits): "

@@ -7,7 +7,10 @@ solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+from calib_ros.core.errors import InputError
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,6 +38,18 @@ class QualityGate:
     min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
     max_rel_sigma_focal: float = 0.02
     max_sigma_principal_px: float = 10.0
+
+    def __post_init__(self) -> None:
+        # A NaN threshold makes every comparison false: the check it guards would vanish.
+        values = {"min_views": self.min_views, "max_rms_px": self.max_rms_px,
+                  "max_epipolar_px": self.max_epipolar_px, "min_tilt_deg": self.min_tilt_deg,
+                  "max_rel_sigma_focal": self.max_rel_sigma_focal,
+                  "max_sigma_principal_px": self.max_sigma_principal_px,
+                  **{f"min_coverage[{i}]": v for i, v in enumerate(self.min_coverage)}}
+        for name, value in values.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise InputError(f"quality gate threshold {name} = {value!r} must be a finite "
+                                 "number >= 0; give a number (or turn the gate off)")
 
 
 __all__ = ["QualityGate"]

@@ -38,6 +38,9 @@ def hartley_normalization(points: FloatArray) -> FloatArray:
     if not dist > 0:
         raise DegenerateGeometryError("all points coincide; a homography needs spread points")
     s = np.sqrt(2.0) / dist
+    if not (np.isfinite(s) and np.isfinite(mean).all()):
+        raise DegenerateGeometryError(f"the points span {dist:g} (coordinates too small or "
+                                      "too large to normalize); give them in pixels")
     return np.array([[s, 0.0, -s * mean[0]], [0.0, s, -s * mean[1]], [0.0, 0.0, 1.0]])
 
 

@@ -388,6 +388,17 @@ def run(args: argparse.Namespace) -> int:
         raise
 
 
+def _select_session_views(pairs: list[Any], target: Target, max_views: int, *,
+                          stereo: bool) -> list[Any]:
+    """At most ``max_views`` well-spread views of a session, chosen as for a bag."""
+    from calib_ros.calibration.selection import ViewSelector
+
+    selector = ViewSelector(target, stereo=stereo, max_views=max_views, max_motion_px=1e9)
+    for left, right in pairs:
+        selector.offer(left, right if stereo else None, previous=None)
+    return list(selector.views(selector.select(max_views)))
+
+
 def _check_outputs_early(args: argparse.Namespace) -> None:
     """Refuse output paths that cannot work before the (long) run, not after it."""
     from calib_ros.io.atomic import check_replaceable
@@ -428,6 +439,9 @@ def _run(args: argparse.Namespace) -> int:
                                expect_target=_target(args, None) if _board_given(args) else None)
         target = session.target
         pairs = list(session.pairs)
+        if len(pairs) > args.max_views:  # the solve's cost grows with the views (issue 18)
+            pairs = _select_session_views(pairs, target, args.max_views,
+                                          stereo=session.image_size_right is not None)
         stats = dict(session.stats)
         source = dict(session.source)
         views = CollectedViews(tuple(pairs), stats, session.image_size_left,

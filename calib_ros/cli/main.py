@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import math
 import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from calib_ros import __version__
 from calib_ros.core.errors import CalibError
@@ -29,9 +31,29 @@ VERBS: dict[str, tuple[str, str]] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors on one line and exit code 1 (bad input): the README
+    keeps exit code 2 for a refusal by the quality gate."""
+
+    def error(self, message: str) -> NoReturn:
+        hint = ""
+        if "unrecognized arguments" in message:
+            hint = ("; a glob such as --images 'left/*.png' must be quoted, or the shell "
+                    "expands it into many arguments")
+        self.exit(1, f"error: {message}{hint} (see {self.prog} --help)\n")
+
+
+def _non_finite_option(args: argparse.Namespace) -> str | None:
+    """The first float option given as nan or inf (argparse's float() accepts them)."""
+    for name, value in vars(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"--{name.replace('_', '-')} {value} is not a finite number; give a number"
+    return None
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``only`` a verb name, only that verb's module is imported."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="calib-ros",
         description="Stereo camera calibration and rigid-body tracking for ROS 2 labs.",
     )
@@ -68,6 +90,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if not getattr(args, "_run", None):
         parser.print_help(sys.stderr)
+        return 1
+    bad = _non_finite_option(args)
+    if bad is not None:
+        print(f"error: {bad}", file=sys.stderr)
         return 1
     try:
         return int(args._run(args))

@@ -66,6 +66,10 @@ MIN_SPREAD_RATIO = 1e-3
 _BODY_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
+#: Most markers one body may carry (its N x N inter-marker distances are held in memory).
+MAX_MARKERS_PER_BODY = 256
+
+
 def marker_corners(size_m: float) -> FloatArray:
     """(4, 3) corners of a square marker of side ``size_m`` in its own frame (OpenCV order)."""
     h = 0.5 * float(size_m)
@@ -284,6 +288,9 @@ def body_from_mapping(d: object, *, where: str = "body") -> Body:
     markers = _need(d, "markers", where)
     if not isinstance(markers, list):
         raise InputError(f"{where}: markers must be a list")
+    if len(markers) > MAX_MARKERS_PER_BODY:  # N x N distances are computed per body
+        raise InputError(f"{where}: {len(markers)} markers exceed the limit of "
+                         f"{MAX_MARKERS_PER_BODY} per body; a rigid body needs a few")
     offset = d.get("origin_offset")
     try:
         if kind == "aruco":
