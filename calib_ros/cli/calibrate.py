@@ -481,6 +481,11 @@ def _run(args: argparse.Namespace) -> int:
     provenance = {"board": target.describe(), "model": options.model,
                   "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
                   "source": source}
+    gate_state = "off (--no-gate): the result was not checked" if args.no_gate else "passed"
+    provenance["quality_gate"] = gate_state
+    if args.no_gate:
+        print("warning: --no-gate: the quality gate is off; the files written record it "
+              "(quality_gate: off)", file=sys.stderr)
     report_dir = args.report or (args.out / "report" if args.out is not None else None)
     if report_dir is not None and not args.no_report:
         # Checked before anything is written: never YAML files without the report asked for.
@@ -542,7 +547,9 @@ def _run(args: argparse.Namespace) -> int:
                     "views_rejected": {k: v for k, v in views.stats.items()
                                        if k.startswith(("dropped_", "skipped_"))},
                     "stats": views.stats, "measures": measures, "timing_s": timing,
-                    "written": written})
+                    "written": written,
+                    "quality_gate": "off" if args.no_gate else
+                    ("refused" if refused is not None else "passed")})
         if errors is not None:
             out["truth_errors"] = errors
         if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex

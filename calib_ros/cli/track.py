@@ -356,10 +356,22 @@ def truth_errors(bag: Path, results: list[FrameResult], bodies: tuple[Body, ...]
     return out
 
 
+def _check_out_early(args: argparse.Namespace) -> None:
+    """Refuse an existing --out (without --force) or a missing folder before tracking."""
+    out = args.out
+    if out is None:
+        return
+    if out.exists() and not args.force:
+        raise InputError(f"{out} exists; pass --force to replace it")
+    if out.suffix == ".mcap" and not out.parent.is_dir():
+        raise InputError(f"the folder of {out} does not exist; create it or choose another --out")
+
+
 def run(args: argparse.Namespace) -> int:
     """Track, write the outputs, print the summary."""
     t_start = time.perf_counter()
     bodies = load_bodies(args.bodies)
+    _check_out_early(args)
     results, tracker = track_bag(args, bodies)
     traj = _trajectories(results, bodies, mode=args.mode, window_s=args.window_s,
                          degree=args.degree)

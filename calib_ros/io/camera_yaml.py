@@ -245,7 +245,29 @@ def read_stereo_yaml(path: str | Path) -> tuple[FloatArray, FloatArray]:
     T = _read_matrix(doc, "T", 3, 1, str(p)).ravel()
     if abs(np.linalg.det(R) - 1.0) > 1e-6 or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
         raise CalibrationFileError(f"{p}: R is not a rotation matrix")
+    check_baseline(T, source=str(p), error=CalibrationFileError)
     return R, T
+
+
+#: Baselines accepted from a file or message, m (a stereo rig is mm to tens of m wide).
+MIN_BASELINE_M = 1e-4
+MAX_BASELINE_M = 1e3
+
+
+def check_baseline(T: FloatArray, *, source: str = "stereo extrinsics",
+                   error: type[InputError] = InputError) -> None:
+    """Refuse a stereo translation of zero, non-finite or absurd length.
+
+    A zero baseline triangulates nothing (every frame lost with a misleading reason);
+    1e300 m overflows. Accepted: ``MIN_BASELINE_M <= |T| <= MAX_BASELINE_M``.
+
+    Raises:
+        error: naming ``source`` and the length.
+    """
+    b = float(np.linalg.norm(np.asarray(T, float)))
+    if not (np.isfinite(b) and MIN_BASELINE_M <= b <= MAX_BASELINE_M):
+        raise error(f"{source}: baseline |T| = {b:g} m is outside {MIN_BASELINE_M:g}.."
+                    f"{MAX_BASELINE_M:g} m; recalibrate the stereo rig")
 
 
 def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
@@ -286,6 +308,7 @@ def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
 __all__ = [
     "camera_info_from_yaml",
     "camera_info_to_yaml",
+    "check_baseline",
     "check_camera_info",
     "check_camera_name",
     "read_camera_yaml",

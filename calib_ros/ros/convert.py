@@ -25,7 +25,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from calib_ros.core.errors import ImageFormatError, InputError
 from calib_ros.core.results import CameraInfoData
 from calib_ros.core.rotation import matrix_to_quaternion, quaternion_to_matrix
-from calib_ros.io.camera_yaml import check_camera_info
+from calib_ros.io.camera_yaml import check_baseline, check_camera_info
 from calib_ros.io.images import (
     array_to_compressed_fields,
     array_to_image_fields,
@@ -195,7 +195,9 @@ def transform_to_extrinsics(msg: TransformStamped) -> tuple[FloatArray, FloatArr
     R_pc = quaternion_to_matrix(q / np.linalg.norm(q))
     t_pc = np.array([t.x, t.y, t.z], float)
     R = R_pc.T
-    return R, -R @ t_pc
+    T = -R @ t_pc
+    check_baseline(T, source="stereo extrinsics transform")  # the rule of stereo.yaml
+    return R, T
 
 
 __all__ = [
