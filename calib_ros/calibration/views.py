@@ -39,6 +39,7 @@ import sys
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -429,7 +430,11 @@ def _run_jobs(jobs: Sequence[_Job], workers: int,
         results = pool.map(_segment_in_worker, jobs)  # submits every job now
         if prepare is not None:
             prepare()
-        yield from results
+        try:
+            yield from results
+        except BrokenProcessPool:
+            raise CalibError("a detection worker process died (killed by the out-of-memory "
+                             "killer or a signal); free memory or pass --workers 1") from None
 
 
 def collect_views(path: str | Path, target: Target, *, options: OfflineOptions | None = None,
@@ -548,8 +553,12 @@ def _drop_summary(selector: ViewSelector) -> str:
 
 def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] | None,
                         target: Target, *, detector: DetectorOptions | None = None,
-                        max_views: int = 60) -> CollectedViews:
-    """The same selection from image files (pairs by sorted order)."""
+                        max_views: int = 60,
+                        progress: Callable[[int, int], None] | None = None) -> CollectedViews:
+    """The same selection from image files (pairs by sorted order).
+
+    ``progress(done, total)`` is called after each pair (e.g. for a progress bar).
+    """
 
     detector = detector or DetectorOptions()
 
@@ -580,6 +589,8 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
         if sample is None and dl is not None and (not stereo or dr is not None):
             sample = (imgs[0], imgs[1] if stereo else None)
         selector.offer(dl, dr)
+        if progress is not None:
+            progress(k + 1, len(left_paths))
     for reason, n in selector.counts().items():
         stats[f"dropped_{reason.name.lower()}"] = n
     stats["kept"] = selector.n_kept

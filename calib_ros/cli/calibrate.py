@@ -220,14 +220,34 @@ def _collect(args: argparse.Namespace, target: Target) -> tuple[CollectedViews, 
         if not (args.left_images and args.right_images):
             raise InputError("--left-images and --right-images go together")
         views = collect_from_images(_glob(args.left_images), _glob(args.right_images), target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+                                    detector=DetectorOptions(), max_views=args.max_views,
+                                    progress=_image_progress(args))
         return views, {"left_images": args.left_images, "right_images": args.right_images}
     if args.images:
         views = collect_from_images(_glob(args.images), None, target,
-                                    detector=DetectorOptions(), max_views=args.max_views)
+                                    detector=DetectorOptions(), max_views=args.max_views,
+                                    progress=_image_progress(args))
         return views, {"images": args.images}
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
+
+
+def _image_progress(args: argparse.Namespace) -> Any:
+    """A progress callback (done, total) drawing a tqdm bar on a terminal, else None."""
+    if args.no_progress or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bar: list[Any] = []
+
+    def update(done: int, total: int) -> None:
+        if not bar:
+            bar.append(tqdm(total=total, unit="image", file=sys.stderr, desc="detecting"))
+        bar[0].update(done - bar[0].n)
+        if done == total:
+            bar[0].close()
+
+    return update
 
 
 def _options(args: argparse.Namespace) -> CalibrationOptions:
