@@ -285,7 +285,17 @@ def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
     except OSError as err:
         raise InputError(f"cannot create output folder {out}: {err.strerror}; "
                          "choose another --out") from None
-    files = {
+    files = calibration_files(stereo, left_name=left_name, right_name=right_name,
+                              provenance=provenance)
+    atomic_write_files(out, {name: text.encode("utf-8") for name, text in files.items()})
+    return [out / name for name in files]
+
+
+def calibration_files(stereo: StereoCalibration, *, left_name: str = "left",
+                      right_name: str = "right",
+                      provenance: Mapping[str, Any] | None = None) -> dict[str, str]:
+    """The texts of left.yaml, right.yaml and stereo.yaml (name -> text), not written."""
+    return {
         "left.yaml": camera_info_to_yaml(stereo.camera_info("left", left_name),
                                          provenance=provenance),
         "right.yaml": camera_info_to_yaml(stereo.camera_info("right", right_name),
@@ -293,8 +303,6 @@ def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
         "stereo.yaml": stereo_to_yaml(stereo, left_name=left_name, right_name=right_name,
                                       provenance=provenance),
     }
-    atomic_write_files(out, {name: text.encode("utf-8") for name, text in files.items()})
-    return [out / name for name in files]
 
 
 def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
@@ -306,6 +314,7 @@ def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
 
 
 __all__ = [
+    "calibration_files",
     "camera_info_from_yaml",
     "camera_info_to_yaml",
     "check_baseline",

@@ -1,9 +1,9 @@
 """What the calibrator's ``save`` service writes: camera YAML files and the session.
 
-A thin layer over :func:`calib_ros.io.camera_yaml.write_calibration_dir` (left.yaml,
-right.yaml, stereo.yaml, written atomically) and
-:func:`calib_ros.io.session.save_session` (session.json: the corners
-of the views used), so the node has one call to make.
+left.yaml, right.yaml, stereo.yaml (:func:`calib_ros.io.camera_yaml.calibration_files`)
+and session.json (:func:`calib_ros.io.session.session_to_json`: the corners of the views
+used) are written as one atomic set (:func:`calib_ros.io.atomic.atomic_write_files`), so
+the node has one call to make and a failure leaves the old set whole.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ from typing import Any
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import StereoCalibration
 from calib_ros.core.targets import Target
-from calib_ros.io.camera_yaml import write_calibration_dir
-from calib_ros.io.session import Session, save_session
+from calib_ros.io.atomic import atomic_write_files, check_writable_folder
+from calib_ros.io.camera_yaml import calibration_files
+from calib_ros.io.session import Session, session_to_json
 
 
 def save_outputs(out_dir: Path | str, calibration: StereoCalibration, *,
@@ -41,19 +42,18 @@ def save_outputs(out_dir: Path | str, calibration: StereoCalibration, *,
     Raises:
         InputError: the folder cannot be written (message names the path and reason).
     """
-    out = Path(out_dir)
-    paths = [Path(p) for p in write_calibration_dir(out, calibration, left_name=left_name,
-                                                     right_name=right_name)]
+    out = check_writable_folder(out_dir)
+    files = calibration_files(calibration, left_name=left_name, right_name=right_name)
     if views:
-        session_path = out / "session.json"
         session = Session(target=target, image_size_left=views[0][0].image_size,
                           image_size_right=views[0][1].image_size,
                           pairs=tuple((left, right) for left, right in views),
                           source=dict(source or {}), detector=dict(detector or {}),
                           stats=dict(stats or {}))
-        save_session(session_path, session)
-        paths.append(session_path)
-    return paths
+        files["session.json"] = session_to_json(session)
+    # One set: a full disk leaves all four old files, never new YAML beside an old session.
+    atomic_write_files(out, {name: text.encode("utf-8") for name, text in files.items()})
+    return [out / name for name in files]
 
 
 __all__ = ["save_outputs"]
