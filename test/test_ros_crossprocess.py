@@ -24,7 +24,7 @@ from calib_ros.ros.convert import ns_to_time, time_to_ns
 from calib_ros.ros.qos import LATCHED_QOS
 from calib_ros.ros.scripting import RosSession, ros_session
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(300)  # a loaded 2-core machine detects slowly
 
 ROOT = Path(__file__).resolve().parent.parent
 NS = "/xproc"
@@ -52,6 +52,11 @@ def _discovery_works(session: RosSession) -> bool:
     finally:
         child.kill()
         child.wait(5)
+
+
+def _idle(st: dict[str, str]) -> bool:
+    """Every pair the node formed has been processed or dropped (its queue is empty)."""
+    return int(st["processed"]) + int(st["dropped_frames"]) >= int(st["pairs"])
 
 
 def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
@@ -104,20 +109,30 @@ def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
                     pub.publish(warm)
                 if s.spin_until(lambda: int(status[-1]["images_received"]) >= 2, timeout_s=0.5):
                     break
-            s.spin_for(0.6)  # late warm-up copies arrive, the status catches up
+            s.spin_for(0.6)  # late warm-up copies arrive
+            # Wait until the node is idle (every pair so far processed or dropped) on a
+            # status published after that, so the counts below start from a still state.
+            assert s.spin_until(lambda: _idle(status[-1]), timeout_s=30), status[-1]
+            n_seen = len(status)
+            assert s.spin_until(lambda: len(status) > n_seen and _idle(status[-1]),
+                                timeout_s=30), status[-1]
             base = status[-1]
             received0, pairs0 = int(base["images_received"]), int(base["pairs"])
+            processed0, dropped0 = int(base["processed"]), int(base["dropped_frames"])
             assert received0 >= 2, "no image reached the calibrator process"
+            # Lock-step on what the node reports as processed: the node's queue keeps the
+            # latest frame, so feeding faster than a loaded machine detects would drop some.
             for i, (left, right) in enumerate(frames):
                 pubs[0].publish(left)
                 pubs[1].publish(right)
                 assert s.spin_until(
-                    lambda i=i: int(status[-1]["images_received"]) >= received0 + 2 * (i + 1),
-                    timeout_s=10), f"frame {i} did not arrive"
-            assert s.spin_until(lambda: int(status[-1]["processed"]) == pairs0 + len(frames),
-                                timeout_s=10), status[-1]
+                    lambda i=i: int(status[-1]["processed"]) >= processed0 + i + 1,
+                    timeout_s=30), f"frame {i} was not processed: {status[-1]}"
             last = status[-1]
-            assert int(last["pairs"]) == pairs0 + len(frames) and last["dropped_frames"] == "0"
+            assert int(last["images_received"]) == received0 + 2 * len(frames), last
+            assert int(last["pairs"]) == pairs0 + len(frames), last
+            assert int(last["processed"]) == processed0 + len(frames), last
+            assert int(last["dropped_frames"]) == dropped0, last
             assert int(last["views"]) >= 1
 
             # A service call and a latched topic across processes.
