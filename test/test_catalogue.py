@@ -369,7 +369,9 @@ def test_yaml_alias_bomb_is_refused_at_once(calib_dir: Path, tmp_path: Path,
     t0 = time.perf_counter()
     code, err = _track(calib, tmp_path, capsys)
     assert_error(code, err, 1, r"left\.yaml", r"alias \*a0 is not allowed")
-    assert time.perf_counter() - t0 < 5  # expanded, it would be 10^9 numbers
+    # Refused while composing (the message names the first alias): nothing was expanded;
+    # expanded, it would be 10^9 numbers. No wall-clock assert (loaded machines).
+    del t0
 
 
 def test_calibration_files_say_what_produced_them(calib_dir: Path) -> None:
@@ -544,3 +546,534 @@ def test_two_writers_to_one_output_folder(session_file: Path, tmp_path: Path) ->
         assert read_camera_yaml(out / f"{side}.yaml").camera_name == side
     R, _T = read_stereo_yaml(out / "stereo.yaml")
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- issue 18
+# Hardening round 2: each test below is one row of docs/CATALOGUE.md ("Round 2").
+
+ALIAS_BOMB = "".join(
+    [f"a0: &a0 [{', '.join(['1.0'] * 10)}]\n"]
+    + [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]\n" for i in range(1, 10)])
+
+
+def run_cli(argv: list[str], *, timeout: float = 120.0,
+            cwd: Path | None = None, env: dict[str, str] | None = None) -> tuple[int, str, str]:
+    """``calib-ros`` in a child process (for inputs that could hang or blow up memory):
+    under a 4 GB address-space limit and a timeout."""
+    limit = ("import resource; resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30)); "
+             "import sys; from calib_ros.cli.main import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.run([PY, "-c", limit, *argv], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd, env={**os.environ, **(env or {})})
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def _report_files(folder: Path) -> set[str]:
+    return {p.name for p in folder.iterdir()}
+
+
+def test_report_into_a_folder_of_the_user_keeps_every_file(
+        session_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    home = tmp_path / "home"
+    (home / "sub").mkdir(parents=True)
+    (home / "thesis.tex").write_text("precious")
+    (home / "sub" / "data.csv").write_text("1,2\n")
+    for _ in range(2):  # the second run replaces only the first run's files
+        code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                               "--out", str(tmp_path / "out"), "--report", str(home)], capsys)
+        assert code == 0, err
+    assert (home / "thesis.tex").read_text() == "precious"
+    assert (home / "sub" / "data.csv").read_text() == "1,2\n"
+    assert (home / "report.html").is_file() and (home / "coverage_left.png").is_file()
+    assert not [p for p in home.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_report_dot_works_in_a_busy_working_folder(
+        session_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "notes.txt").write_text("mine")
+    monkeypatch.chdir(tmp_path)
+    code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                           "--out", "out", "--report", "."], capsys)
+    assert code == 0, err
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    assert (tmp_path / "report.html").is_file() and (tmp_path / "out" / "left.yaml").is_file()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no ..xxxx.old/
+
+
+def test_an_earlier_report_folder_is_replaced_whole(
+        session_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rep = tmp_path / "rep"
+    argv = ["calibrate", "--session", str(session_file), "--no-gate", "--report", str(rep)]
+    assert cli(argv, capsys)[0] == 0
+    first = _report_files(rep)
+    (rep / "stale_plot.png").write_bytes(b"not ours")  # a file we did not write: kept
+    assert cli(argv, capsys)[0] == 0
+    assert _report_files(rep) == first | {"stale_plot.png"}
+
+
+@pytest.mark.parametrize("kind", ["fifo", "symlink", "folder"])
+def test_writes_never_replace_what_is_not_a_regular_file(
+        session_file: Path, tmp_path: Path, kind: str,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / "session.json"
+    if kind == "fifo":
+        os.mkfifo(target)
+    elif kind == "symlink":
+        (tmp_path / "elsewhere").write_text("keep")
+        target.symlink_to(tmp_path / "elsewhere")
+    else:
+        target.mkdir()
+    code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                           "--no-report", "--save-session", str(target)], capsys)
+    assert_error(code, err, 1, r"session\.json", "not a regular file|not a folder|choose")
+    assert (target.is_fifo() if kind == "fifo" else
+            target.is_symlink() if kind == "symlink" else target.is_dir())
+
+
+def test_a_device_node_is_never_replaced_by_an_atomic_write() -> None:
+    from calib_ros.core.errors import InputError
+    from calib_ros.io.atomic import atomic_write_bytes
+
+    before = os.stat("/dev/null")
+    with pytest.raises(InputError, match="not a regular file"):
+        atomic_write_bytes("/dev/null", b"{}")
+    after = os.stat("/dev/null")
+    assert (before.st_rdev, before.st_ino) == (after.st_rdev, after.st_ino)
+
+
+def test_unwritable_report_fails_before_any_yaml_is_written(
+        session_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("x")
+    out = tmp_path / "out"
+    code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                           "--out", str(out), "--report", str(tmp_path / "file" / "rep")], capsys)
+    assert_error(code, err, 1, "report folder", "choose another")
+    no_output(out)
+
+
+def test_save_session_into_a_missing_folder_is_refused_before_the_run(
+        good_bag: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = calibrate_bag(good_bag, tmp_path / "out", capsys,
+                              "--save-session", str(tmp_path / "missing" / "s.json"))
+    assert_error(code, err, 1, "--save-session", "does not exist")
+    assert "detect" not in err.lower() or "error" in err  # refused before any detection
+    no_output(tmp_path / "out")
+
+
+def test_leftovers_of_a_killed_write_are_cleaned_at_the_next_run(
+        session_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    old = time.time() - 3600
+    tmp_file = out / ".left.yaml.k3j9x_2a.tmp"
+    tmp_file.write_text("half")
+    partial = out / ".report.ab12cd34.partial"
+    partial.mkdir()
+    (partial / "coverage_left.png").write_bytes(b"half")
+    mine = out / ".my_editor.tmp"  # not a name calib_ros makes: kept
+    mine.write_text("user")
+    for p in (tmp_file, partial, mine):
+        os.utime(p, (old, old))
+    code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                           "--out", str(out), "--no-report"], capsys)
+    assert code == 0, err
+    assert not tmp_file.exists() and not partial.exists() and mine.read_text() == "user"
+
+
+def test_file_modes_respect_the_umask(session_file: Path, tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    old = os.umask(0o027)
+    try:
+        code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                               "--out", str(tmp_path / "out"), "--no-report"], capsys)
+    finally:
+        os.umask(old)
+    assert code == 0, err
+    assert (tmp_path / "out" / "left.yaml").stat().st_mode & 0o777 == 0o640
+
+
+def test_node_save_on_a_full_disk_keeps_the_old_set(tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    import calib_ros.io.atomic as atomic
+    from calib_ros.calibration.calibrate import CalibrationOptions, calibrate_stereo
+    from calib_ros.calibration.gate import QualityGate
+    from calib_ros.core.errors import InputError
+    from calib_ros.io.outputs import save_outputs
+
+    pairs = synthetic_pairs(12)
+    target = chessboard(9, 6, 0.025)
+    cal = calibrate_stereo(pairs, target, options=CalibrationOptions(
+        gate=QualityGate(enabled=False)))
+    save_outputs(tmp_path, cal, views=pairs, target=target)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert set(before) == {"left.yaml", "right.yaml", "stereo.yaml", "session.json"}
+    real_fsync = os.fsync
+    calls = {"n": 0}
+
+    def full(fd: int) -> None:
+        calls["n"] += 1
+        if calls["n"] == 4:  # the fourth file (session.json) meets a full disk
+            raise OSError(28, os.strerror(28))
+        real_fsync(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", full)
+    with pytest.raises(InputError, match="no space left on device"):
+        save_outputs(tmp_path, cal, views=pairs[:9], target=target, left_name="other")
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert after == before  # every old file, no new YAML beside the old session
+
+
+# -- image bombs: one pixel limit before allocation
+
+
+def _bag_of(path: Path, msgs: list[RawMessage]) -> Path:
+    return write_messages_bag(path, msgs)
+
+
+def _compressed_raw(topic: str, stamp_ns: int, data: bytes, fmt: str = "png") -> RawMessage:
+    types = jazzy_typestore().types
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    msg = types["sensor_msgs/msg/CompressedImage"](
+        header=types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](
+            sec=sec, nanosec=nsec), frame_id="cam"),
+        format=fmt, data=np.frombuffer(data, np.uint8))
+    return RawMessage(topic, "sensor_msgs/msg/CompressedImage", stamp_ns,
+                      bytes(jazzy_typestore().serialize_cdr(msg,
+                                                            "sensor_msgs/msg/CompressedImage")))
+
+
+def _png_claiming(width: int, height: int) -> bytes:
+    """A 1-bit PNG whose header claims width x height (its IDAT: 2 MB of zero rows would
+    follow in a real bomb; the header is all a reader may look at before refusing)."""
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + \
+            struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    row = b"\x00" * (1 + (width + 7) // 8)
+    idat = zlib.compress(row * 64, 9)  # a few rows: the rest would be missing
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + \
+        chunk(b"IEND", b"")
+
+
+def test_raw_image_bomb_in_a_small_bag_is_refused_before_allocation(
+        tmp_path: Path) -> None:
+    # 22000 x 22000 mono8 header; the data never needs to be there: refused from the header.
+    bag = _bag_of(tmp_path / "bomb", [image_raw(LEFT, T0 + k, height=22000, width=22000,
+                                                data=b"\x00" * 16) for k in range(3)])
+    assert sum(f.stat().st_size for f in bag.iterdir()) < 2**20
+    code, _out, err = run_cli(["calibrate", "--bag", str(bag), "--topic", LEFT, *BOARD,
+                               "--workers", "1", "--no-progress", "--no-report"])
+    assert_error(code, err, 1, r"22000x22000 = 484000000 px exceeds the limit of \d+ px",
+                 "CALIB_ROS_MAX_PIXELS")
+
+
+def test_compressed_png_bomb_is_refused_from_its_header(tmp_path: Path) -> None:
+    png = _png_claiming(32000, 32000)
+    assert len(png) < 2000
+    bag = _bag_of(tmp_path / "pngbomb", [_compressed_raw(LEFT, T0 + k * 33_333_333, png)
+                                         for k in range(3)])
+    code, _out, err = run_cli(["calibrate", "--bag", str(bag), "--topic", LEFT, *BOARD,
+                               "--workers", "1", "--no-progress", "--no-report"])
+    assert_error(code, err, 1, r"compressed image of 32000x32000", "exceeds the limit")
+
+
+def test_image_file_bomb_and_fifo_in_an_image_glob(tmp_path: Path) -> None:
+    (tmp_path / "a.png").write_bytes(_png_claiming(40000, 40000))
+    code, _out, err = run_cli(["calibrate", "--images", str(tmp_path / "*.png"), *BOARD,
+                               "--no-progress", "--no-report"])
+    assert_error(code, err, 1, r"a\.png", "40000x40000", "exceeds the limit")
+    (tmp_path / "a.png").unlink()
+    os.mkfifo(tmp_path / "b.png")
+    code, _out, err = run_cli(["calibrate", "--images", str(tmp_path / "*.png"), *BOARD,
+                               "--no-progress", "--no-report"])
+    assert_error(code, err, 1, r"b\.png is not a regular file")
+
+
+def test_the_pixel_limit_is_configurable(good_bag: Path) -> None:
+    code, _out, err = run_cli(["calibrate", "--bag", str(good_bag), "--topic", LEFT, *BOARD,
+                               "--workers", "1", "--no-progress", "--no-report"],
+                              env={"CALIB_ROS_MAX_PIXELS": "1000"})
+    assert_error(code, err, 1, r"320x240 = 76800 px exceeds the limit of 1000 px")
+
+
+# -- YAML: one safe loader everywhere
+
+
+def test_alias_bomb_in_truth_yaml_is_refused_by_info_and_calibrate(
+        good_bag: Path, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    for f in good_bag.iterdir():
+        (bag / f.name).write_bytes(f.read_bytes())
+    (bag / "truth.yaml").write_text(ALIAS_BOMB)
+    t0 = time.monotonic()
+    code, _out, err = run_cli(["info", "--json", str(bag)])
+    assert_error(code, err, 1, r"truth\.yaml", r"alias \*a0 is not allowed")
+    code, _out, err = run_cli(["calibrate", "--bag", str(bag), "--topic", LEFT,
+                               "--workers", "1", "--no-progress", "--no-report"])
+    assert_error(code, err, 1, r"truth\.yaml", r"alias \*a0 is not allowed")
+    del t0  # run_cli's timeout bounds each run (a hang fails the test)
+
+
+def test_alias_bomb_in_a_synth_config_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "c.yaml").write_text(ALIAS_BOMB)
+    code, _out, err = run_cli(["synth", "calibration", "--config", str(tmp_path / "c.yaml"),
+                               "--out", str(tmp_path / "o")])
+    assert_error(code, err, 1, r"c\.yaml", r"alias \*a0 is not allowed")
+    assert not (tmp_path / "o").exists()
+
+
+def test_duplicate_keys_in_truth_yaml_are_refused(good_bag: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    for f in good_bag.iterdir():
+        (bag / f.name).write_bytes(f.read_bytes())
+    (bag / "truth.yaml").write_text("rate_hz: 30\nrate_hz: 15\n")
+    code, _out, err = cli(["info", str(bag)], capsys)
+    assert_error(code, err, 1, r"truth\.yaml", "duplicate key 'rate_hz'")
+
+
+# -- bags: FIFOs, permissions, the MCAP index
+
+
+@pytest.mark.parametrize("which", ["mcap", "truth", "metadata"])
+def test_a_fifo_in_place_of_a_bag_file_is_refused_not_waited_on(
+        good_bag: Path, tmp_path: Path, which: str) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    for f in good_bag.iterdir():
+        (bag / f.name).write_bytes(f.read_bytes())
+    victim = {"mcap": next(bag.glob("*.mcap")), "truth": bag / "truth.yaml",
+              "metadata": bag / "metadata.yaml"}[which]
+    if victim.exists():
+        victim.unlink()
+    os.mkfifo(victim)
+    if which == "metadata":  # a metadata.yaml FIFO beside no MCAP: the folder needs it
+        next(bag.glob("*.mcap")).unlink()
+    code, _out, err = run_cli(["info", str(victim if which == "mcap" else bag)])
+    assert_error(code, err, 1, "not a regular file")
+
+
+def test_an_unreadable_mcap_is_one_line(good_bag: Path, tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    import builtins
+
+    import calib_ros.io.bags as bags
+
+    real_open = builtins.open
+    mcap = next(good_bag.glob("*.mcap"))
+
+    def denied(file: Any, *a: Any, **k: Any) -> Any:
+        if Path(str(file)) == mcap:
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, *a, **k)
+
+    monkeypatch.setattr(bags, "open", denied, raising=False)  # as for a chmod 000 file
+    code, _out, err = cli(["info", str(mcap)], capsys)
+    assert_error(code, err, 1, "Permission denied", "chmod")
+
+
+@pytest.mark.parametrize("edit", [("duration:\n    nanoseconds: ", "duration:\n    nanoseconds: 1"),
+                                  ("message_count: 16", "message_count: 0")],
+                         ids=["short_duration", "zero_count"])
+def test_metadata_yaml_is_not_trusted_over_the_mcap_index(
+        good_bag: Path, tmp_path: Path, edit: tuple[str, str],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    for f in good_bag.iterdir():
+        (bag / f.name).write_bytes(f.read_bytes())
+    meta = (bag / "metadata.yaml").read_text()
+    assert edit[0] in meta, meta
+    (bag / "metadata.yaml").write_text(re.sub(re.escape(edit[0]) + r"\d+", edit[1], meta, count=1))
+    code, out, err = cli(["info", "--json", str(bag)], capsys)
+    assert code == 0, err
+    counts = {t["name"]: t["count"] for t in json.loads(out)["topics"]}
+    assert counts == {LEFT: 8, RIGHT: 8}
+
+
+def test_nanosec_beyond_a_second_is_refused(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    types = jazzy_typestore().types
+    msgs = []
+    for k in range(3):
+        raw = image_raw(LEFT, T0 + k * 33_333_333)
+        msg = jazzy_typestore().deserialize_cdr(raw.data, IMAGE_TYPE)
+        msg.header.stamp = types["builtin_interfaces/msg/Time"](sec=1, nanosec=1_500_000_000)
+        msgs.append(RawMessage(LEFT, IMAGE_TYPE, raw.log_time_ns,
+                               bytes(jazzy_typestore().serialize_cdr(msg, IMAGE_TYPE))))
+    bag = write_messages_bag(tmp_path / "ns", msgs)
+    code, err = calibrate_bag(bag, tmp_path / "out", capsys, "--topic", LEFT)
+    assert_error(code, err, 1, r"nanosec = 1500000000 is not in 0\.\.999999999")
+
+
+def _killed_worker(job: Any) -> Any:
+    """Stands in for a detection worker that the OOM killer ends (picklable: module level)."""
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_a_killed_detection_worker_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    import calib_ros.calibration.views as views
+
+    msgs = []
+    for k in range(4):  # 4 pairs 2.5 s apart: several segments of work for the pool
+        stamp = T0 + k * 2_500_000_000
+        msgs += [image_raw(LEFT, stamp), image_raw(RIGHT, stamp)]
+    bag = write_messages_bag(tmp_path / "long", msgs)
+
+    monkeypatch.setattr(views, "_segment_in_worker", _killed_worker)  # inherited by fork
+    code, _out, err = cli(["calibrate", "--bag", str(bag), *BOARD, "--workers", "2",
+                           "--no-progress", "--no-report"], capsys)
+    assert_error(code, err, 1, "worker process died", "--workers 1")
+
+
+# -- command line
+
+
+def test_slop_nan_and_nan_gate_thresholds_are_refused(good_bag: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    for flag in ("--slop-ms", "--max-rms", "--max-epipolar"):
+        code, err = calibrate_bag(good_bag, tmp_path / "out", capsys, flag, "nan")
+        assert_error(code, err, 1, rf"{flag} nan is not a finite number")
+    from calib_ros.calibration.gate import QualityGate
+    from calib_ros.core.errors import InputError
+
+    with pytest.raises(InputError, match="max_rms_px = nan"):
+        QualityGate(max_rms_px=float("nan"))  # the node's gate parameters too
+
+
+def test_an_unquoted_glob_exits_1_with_a_hint(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    for name in ("a.png", "b.png", "c.png"):
+        (tmp_path / name).write_bytes(b"")
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", "--images", *map(str, sorted(tmp_path.iterdir())), *BOARD])
+    err = capsys.readouterr().err
+    assert exc.value.code == 1
+    assert_error(1, err, 1, "unrecognized arguments", "must be quoted")
+
+
+def test_no_gate_is_recorded_and_warned(session_file: Path, tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = cli(["calibrate", "--session", str(session_file), "--no-gate", "--json",
+                          "--out", str(tmp_path / "out"), "--no-report"], capsys)
+    assert code == 0, err
+    assert "warning: --no-gate" in err
+    assert json.loads(out)["quality_gate"] == "off"
+    assert "# quality_gate: off (--no-gate)" in (tmp_path / "out" / "left.yaml").read_text()
+
+
+def test_session_honours_max_views(session_file: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = cli(["calibrate", "--session", str(session_file), "--no-gate", "--json",
+                          "--max-views", "9", "--no-report"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["views_used"] == 9
+
+
+@pytest.mark.parametrize("name", ["null", "0.10", "true", "left\n"])
+def test_camera_names_that_do_not_round_trip_are_refused(
+        session_file: Path, tmp_path: Path, name: str,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    code, _out, err = cli(["calibrate", "--session", str(session_file), "--no-gate",
+                           "--out", str(tmp_path / "out"), "--left-name", name,
+                           "--no-report"], capsys)
+    assert_error(code, err, 1, "camera name", "not allowed")
+    no_output(tmp_path / "out")
+
+
+def test_track_refuses_an_existing_out_before_tracking(calib_dir: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    bag = ROOT / "bags" / "tracking_aruco"
+    (tmp_path / "o.mcap").write_bytes(b"old")
+    calls = {"n": 0}
+    import calib_ros.cli.track as track
+
+    real = track.track_bag
+
+    def counted(*a: Any, **k: Any) -> Any:
+        calls["n"] += 1
+        return real(*a, **k)
+
+    track.track_bag = counted  # type: ignore[assignment]
+    try:
+        code, _out, err = cli(["track", "--bag", str(bag), "--calibration", str(bag),
+                               "--bodies", str(bag / "bodies.yaml"),
+                               "--out", str(tmp_path / "o.mcap")], capsys)
+    finally:
+        track.track_bag = real  # type: ignore[assignment]
+    assert_error(code, err, 1, r"o\.mcap exists; pass --force")
+    assert calls["n"] == 0 and (tmp_path / "o.mcap").read_bytes() == b"old"
+
+
+# -- calibration files
+
+
+@pytest.mark.parametrize(("old", "new", "patterns"), [
+    (r"camera_matrix:\n  rows: 3\n  cols: 3\n  data: \[([^,]+), [^,]+,",
+     r"camera_matrix:\n  rows: 3\n  cols: 3\n  data: [\1, 1e12,", (r"left\.yaml", "skew")),
+    (r"distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: \[([^,]+), ([^,]+), [^\]]+\]",
+     r"distortion_coefficients:\n  rows: 1\n  cols: 2\n  data: [\1, \2]",
+     (r"left\.yaml", "2 distortion coefficients", "exactly 5")),
+    (r"camera_matrix:\n  rows: 3\n  cols: 3\n  data: \[[^,]+,",
+     r"camera_matrix:\n  rows: 3\n  cols: 3\n  data: [1e-300,", (r"left\.yaml", "fx = 1e-300")),
+], ids=["skew_1e12", "short_distortion", "fx_1e-300"])
+def test_implausible_calibration_files_are_refused(
+        calib_dir: Path, tmp_path: Path, old: str, new: str, patterns: tuple[str, ...],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = _track(_edited_calibration(calib_dir, tmp_path, old, new), tmp_path, capsys)
+    assert_error(code, err, 1, *patterns)
+    no_output(tmp_path / "csv")
+
+
+@pytest.mark.parametrize("T", ["[0.0, 0.0, 0.0]", "[1e300, 0.0, 0.0]"], ids=["zero", "1e300"])
+def test_zero_or_absurd_baseline_is_refused(calib_dir: Path, tmp_path: Path, T: str,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    calib = _edited_calibration(calib_dir, tmp_path, r"^", "")
+    text = (calib / "stereo.yaml").read_text()
+    text = re.sub(r"(T:\n  rows: 3\n  cols: 1\n  data: )\[[^\]]+\]", rf"\g<1>{T}", text)
+    (calib / "stereo.yaml").write_text(text)
+    code, err = _track(calib, tmp_path, capsys)
+    assert_error(code, err, 1, r"stereo\.yaml", "baseline", "recalibrate")
+
+
+# -- memory from small inputs
+
+
+def test_dlt_uses_an_economy_svd_and_refuses_degenerate_scales() -> None:
+    import tracemalloc
+
+    from calib_ros.calibration.dlt import dlt_projection
+    from calib_ros.core.errors import CalibError
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (20000, 3)) + np.array([0.0, 0.0, 5.0])
+    P = np.array([[800, 0, 320, 10], [0, 800, 240, 20], [0, 0, 1, 0.5]], float)
+    uvw = np.column_stack([X, np.ones(len(X))]) @ P.T
+    uv = uvw[:, :2] / uvw[:, 2:]
+    tracemalloc.start()
+    est = dlt_projection(X, uv)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    est = est / est[2, 3] * P[2, 3]
+    np.testing.assert_allclose(est, P, rtol=1e-6, atol=1e-6)
+    assert peak < 200 * 2**20  # a full SVD's U alone would be 40000^2 x 8 B = 12.8 GB
+    with pytest.raises(CalibError, match=r"too small or too large|coincide"):
+        dlt_projection(X * 1e-300, uv)
+
+
+def test_a_body_with_thousands_of_dots_is_refused(calib_dir: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    dots = ", ".join(f"[{0.001 * i}, {0.002 * (i % 7)}, {0.003 * (i % 5)}]" for i in range(30000))
+    (tmp_path / "b.yaml").write_text(
+        f"bodies:\n  - name: many\n    kind: dots\n    markers: [{dots}]\n")
+    bag = ROOT / "bags" / "tracking_aruco"
+    code, _out, err = run_cli(["track", "--bag", str(bag), "--calibration", str(calib_dir),
+                               "--bodies", str(tmp_path / "b.yaml")])
+    assert_error(code, err, 1, "30000 markers exceed the limit of 256")

@@ -83,8 +83,8 @@ def truth_summary(bag_path: Path) -> dict[str, Any] | None:
     """
     folder = bag_path if bag_path.is_dir() else bag_path.parent
     path = folder / "truth.yaml"
-    if not path.is_file():
-        return None
+    if not path.exists():
+        return None  # (a FIFO or folder there is refused by the loader, never waited on)
     from calib_ros.io.yaml_util import load_yaml_file
 
     data = load_yaml_file(path, error=BagError)  # the one safe loader (no alias bombs)
