@@ -284,3 +284,131 @@ def test_short_tracker_soak_overloaded_drops_are_counted_memory_flat_tracking_co
     assert r.last_frame_all_tracked and r.frames_checked == 30
     assert r.z_rms < 2.0 and r.z_max < 5.0, (r.z_rms, r.z_max)
     assert r.error_max_mm < 5.0, r.error_max_mm
+
+
+# ----------------------------------------------------------------------------- issue 18
+
+
+TRACKING_BAG = ROOT / "bags" / "tracking_aruco"
+
+
+def _hostile_infos() -> list[CameraInfo]:
+    """CameraInfos no camera can have: each broke a node or was published before."""
+    from calib_ros.io.camera_yaml import read_camera_yaml as read
+    from calib_ros.ros.convert import camera_info_to_msg
+
+    good = camera_info_to_msg(read(TRACKING_BAG / "left.yaml"), frame_id="left")
+    out = []
+    for edit in ("d1000", "k22_zero", "fx_tiny", "r_zero", "size_2_32"):
+        msg = CameraInfo()
+        msg.header = good.header
+        msg.width, msg.height = good.width, good.height
+        msg.distortion_model = good.distortion_model
+        msg.d, msg.k, msg.r, msg.p = list(good.d), list(good.k), list(good.r), list(good.p)
+        if edit == "d1000":
+            msg.d = [0.0] * 1000
+        elif edit == "k22_zero":
+            msg.k = [*good.k[:8], 0.0]
+        elif edit == "fx_tiny":
+            msg.k = [1e-300, *good.k[1:]]
+        elif edit == "r_zero":
+            msg.r = [0.0] * 9
+        else:
+            msg.width = msg.height = 2**32 - 1
+        out.append(msg)
+    return out
+
+
+def test_tracker_survives_a_hostile_latched_camera_info_and_reports_it() -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import TransformStamped
+
+    from calib_ros.io.camera_yaml import read_camera_yaml as read
+    from calib_ros.ros.convert import camera_info_to_msg, extrinsics_to_transform
+    from calib_ros.ros.qos import LATCHED_QOS
+    from calib_ros.ros.tracker_node import TrackerNode
+
+    with ros_session() as s:
+        tracker = s.add(TrackerNode, namespace=NS, parameters={
+            "use_camera_info": True, "bodies_file": str(TRACKING_BAG / "bodies.yaml"),
+            "status_period_s": 0.2})
+        diags: list[dict[str, str]] = []
+        listener = s.node("diag_listener")
+        listener.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diags.extend({kv.key: kv.value for kv in st.values} for st in m.status
+                                   if st.name == tracker.get_fully_qualified_name()), 10)
+        pub_node = s.node("hostile_calibrator")
+        pubs = {side: pub_node.create_publisher(CameraInfo, f"{NS}/{side}/camera_info",
+                                                LATCHED_QOS) for side in ("left", "right")}
+        ext = pub_node.create_publisher(TransformStamped, f"{NS}/stereo/extrinsics", LATCHED_QOS)
+        R, T = read_stereo_yaml(TRACKING_BAG / "stereo.yaml")
+        ext.publish(extrinsics_to_transform(R, T, parent_frame="left", child_frame="right"))
+        good_right = camera_info_to_msg(read(TRACKING_BAG / "right.yaml"), frame_id="right")
+        pubs["right"].publish(good_right)
+        hostile = _hostile_infos()
+        for k, msg in enumerate(hostile):
+            pubs["left"].publish(msg)  # latched: the last one stays for every late joiner
+            assert s.spin_until(lambda k=k: tracker.status().bad.get(
+                "camera_info_invalid", 0) >= k + 1, timeout_s=10), tracker.status()
+        assert not tracker.status().calibrated
+        assert s.spin_until(lambda: any(int(d.get("bad_camera_info_invalid", 0)) >= len(hostile)
+                                        for d in diags), timeout_s=10)
+        # Still alive: a valid calibration is taken at once.
+        pubs["left"].publish(camera_info_to_msg(read(TRACKING_BAG / "left.yaml"),
+                                                frame_id="left"))
+        assert s.spin_until(lambda: tracker.status().calibrated and tracker.idle, timeout_s=10)
+
+
+def test_set_camera_info_refuses_what_camera_model_refuses() -> None:
+    with ros_session() as s:
+        calib = s.add(CalibratorNode, namespace=NS, parameters={"auto_calibrate": False})
+        del calib
+        helper = s.node("setter")
+        client = helper.create_client(SetCameraInfo, f"{NS}/left/set_camera_info")
+        assert s.spin_until(client.service_is_ready, timeout_s=10)
+        bad_frame = _hostile_infos()[0]
+        bad_frame.d = [0.0] * 5
+        bad_frame.header.frame_id = "evil frame\n; rm -rf"
+        for msg in [*_hostile_infos(), bad_frame]:
+            future = client.call_async(SetCameraInfo.Request(camera_info=msg))
+            assert s.spin_until(future.done, timeout_s=10)
+            assert not future.result().success, msg
+            assert future.result().status_message
+
+
+def test_a_stray_small_pair_does_not_lock_the_calibrator_out(
+        tmp_path_factory: pytest.TempPathFactory) -> None:
+    bag = sample_bag(tmp_path_factory)
+    truth = truth_of(bag)
+    frames = image_frames(bag, truth)[:8]
+    with ros_session() as s:
+        calib = s.add(CalibratorNode, namespace=NS, parameters={
+            **board_parameters(truth), "auto_calibrate": False, "max_motion_px": 50.0})
+        cam = Camera(s, calib)
+        cam.send("left", _image(T0, height=16, width=16))  # from anyone on the domain
+        cam.send("right", _image(T0, height=16, width=16))
+        for left, right in frames:
+            cam.send("left", left)
+            cam.send("right", right)
+        st = calib.status()
+        # The first real pairs are refused while the new size is confirmed, then taken.
+        assert 1 <= st.bad.get("size_change", 0) < len(frames), st
+        assert st.progress.views >= 1, st
+
+
+def test_every_parallel_service_call_is_answered() -> None:
+    with ros_session() as s:
+        s.add(CalibratorNode, namespace=NS, parameters={"auto_calibrate": False})
+        helper = s.node("flooder")
+        names = ("reset", "calibrate", "save")
+        clients = {n: helper.create_client(Trigger, f"{NS}/{n}") for n in names}
+        assert s.spin_until(lambda: all(c.service_is_ready() for c in clients.values()),
+                            timeout_s=10)
+        futures = [clients[names[k % 3]].call_async(Trigger.Request()) for k in range(90)]
+        assert s.spin_until(lambda: all(f.done() for f in futures), timeout_s=60), \
+            sum(f.done() for f in futures)
+        answers = [f.result() for f in futures]
+        assert all(a.message for a in answers)
+        assert all(a.success for k, a in enumerate(answers) if k % 3 == 0)  # reset
+        assert not any(a.success for k, a in enumerate(answers) if k % 3 == 2)  # nothing yet
