@@ -1077,3 +1077,89 @@ def test_a_body_with_thousands_of_dots_is_refused(calib_dir: Path, tmp_path: Pat
     code, _out, err = run_cli(["track", "--bag", str(bag), "--calibration", str(calib_dir),
                                "--bodies", str(tmp_path / "b.yaml")])
     assert_error(code, err, 1, "30000 markers exceed the limit of 256")
+
+
+# -- one image intake: the node and the CLI see the same grey pixels
+
+
+@pytest.mark.parametrize(("encoding", "compressed"), [
+    ("mono8", None), ("mono16", None), ("bgr8", None), ("rgb8", None), ("bgra8", None),
+    ("rgba8", None), ("bgr8", "png"), ("rgb8", "jpeg"), ("mono16", "png")])
+def test_node_and_cli_paths_give_bit_identical_grey_images(
+        tmp_path: Path, encoding: str, compressed: str | None) -> None:
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CompressedImage, Image
+
+    from calib_ros.io.bags import iter_raw, read_stereo
+    from calib_ros.io.images import decode_grey, to_gray8
+    from calib_ros.ros.convert import compressed_msg_to_array, image_msg_to_array
+
+    rng = np.random.default_rng(7)
+    channels = {"mono8": 1, "mono16": 1, "bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4}[encoding]
+    shape = (48, 64) if channels == 1 else (48, 64, channels)
+    if encoding == "mono16":  # a 12-bit camera: the rule scales by the true bit depth
+        image = rng.integers(0, 4096, shape, dtype=np.uint16)
+    else:
+        image = rng.integers(0, 256, shape, dtype=np.uint8)
+        image[..., 0] = 255  # a saturated channel tells the channel orders apart
+    recs = [ImageRecord(t, T0 + k * 33_333_333, "cam", image, encoding, compressed)
+            for k in range(2) for t in (LEFT, RIGHT)]
+    bag = write_image_bag(tmp_path / "b", recs)
+    cli_grey = [frame.left.grey() for frame in read_stereo(bag)]  # what `track` feeds
+    node_grey = []
+    for raw in iter_raw(bag, [LEFT]):  # what the nodes receive from rclpy, and convert
+        if compressed is None:
+            msg = deserialize_message(raw.data, Image)
+            node_grey.append(to_gray8(image_msg_to_array(msg), msg.encoding))
+        else:
+            cmsg = deserialize_message(raw.data, CompressedImage)
+            from calib_ros.io.images import compressed_encoding
+            array = compressed_msg_to_array(cmsg)
+            node_grey.append(to_gray8(array, compressed_encoding(array, cmsg.format)))
+            assert np.array_equal(node_grey[-1], decode_grey(cmsg))
+    assert len(cli_grey) == len(node_grey) == 2
+    for a, b in zip(cli_grey, node_grey, strict=True):
+        assert a.dtype == b.dtype == np.uint8 and a.shape == (48, 64)
+        assert np.array_equal(a, b)
+    if encoding == "mono16":  # 12-bit data fill the 8-bit range (>> 4), not 0..15
+        assert cli_grey[0].max() > 200
+    if encoding == "rgb8" and compressed is None:  # red = 255: ITU-R 601 weight 0.299
+        expect = to_gray8(image, "rgb8")
+        assert np.array_equal(cli_grey[0], expect)
+        assert not np.array_equal(expect, to_gray8(image[..., ::-1].copy(), "rgb8"))
+
+
+def test_track_feeds_the_tracker_the_grey_image_a_node_makes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Image
+
+    from calib_ros.io.bags import iter_raw, read_stereo
+    from calib_ros.io.images import decode_grey
+    from calib_ros.tracking.tracker import Tracker
+
+    src = ROOT / "bags" / "tracking_aruco"
+    recs = []
+    for k, frame in enumerate(read_stereo(src)):  # the sample as a 12-bit mono16 camera
+        if k == 3:
+            break
+        for topic, img in ((LEFT, frame.left), (RIGHT, frame.right)):
+            recs.append(ImageRecord(topic, frame.stamp_ns, "cam",
+                                    img.grey().astype(np.uint16) << 4, "mono16"))
+    bag = write_image_bag(tmp_path / "b16", recs)
+    seen: list[np.ndarray] = []
+    real = Tracker.process
+
+    def spy(self: Any, stamp_ns: int, left: Any, right: Any) -> Any:
+        seen.append(np.array(left))
+        return real(self, stamp_ns, left, right)
+
+    monkeypatch.setattr(Tracker, "process", spy)
+    code, _out, err = cli(["track", "--bag", str(bag), "--calibration", str(src),
+                           "--bodies", str(src / "bodies.yaml"), "--no-progress"], capsys)
+    assert code == 0, err
+    node = [decode_grey(deserialize_message(r.data, Image)) for r in iter_raw(bag, [LEFT])]
+    assert len(seen) == len(node) == 3
+    for a, b in zip(seen, node, strict=True):
+        assert a.dtype == np.uint8 and np.array_equal(a, b)  # was >> 8 (peak 15) in the CLI
