@@ -256,10 +256,12 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
 def collect_images(left: str | Sequence[str | Path],
                    right: str | Sequence[str | Path] | None = None, *, board: Target,
                    max_views: int = 60, detector: DetectorOptions | None = None,
-                   prepare: Callable[[], object] | None = None) -> CollectedInput:
+                   prepare: Callable[[], object] | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> CollectedInput:
     """Detect the board in image files and select the views (arguments as for
     :func:`calibrate_images`; ``detector``: None for :meth:`SolveSettings.detector` of the
-    default model; ``prepare``: called in a thread while the images are decoded)."""
+    default model; ``prepare``: called in a thread while the images are decoded;
+    ``progress(done, total)``: called as image pairs are detected)."""
     t0 = time.perf_counter()
     left_paths = _paths(left)
     right_paths = _paths(right) if right is not None else None
@@ -269,7 +271,7 @@ def collect_images(left: str | Sequence[str | Path],
     try:
         views = collect_from_images(left_paths, right_paths, board,
                                     detector=detector or SolveSettings().detector(stills=True),
-                                    max_views=max_views)
+                                    max_views=max_views, progress=progress)
     finally:
         warm.join()
     source: dict[str, Any] = {"left_images": left if isinstance(left, str) else
@@ -284,15 +286,25 @@ def collect_images(left: str | Sequence[str | Path],
 
 
 def collect_session(session: str | Path, *, board: Target | None = None,
-                    truth_of: str | Path | None = None) -> CollectedInput:
+                    truth_of: str | Path | None = None, max_views: int = 60) -> CollectedInput:
     """The views of a saved session file (arguments as for :func:`resolve_session`);
-    ``truth_of``: a bag whose truth.yaml the result is compared with."""
+    ``truth_of``: a bag whose truth.yaml the result is compared with; at most
+    ``max_views`` well-spread views are kept, chosen as for a bag (the solve's cost grows
+    with the views)."""
     from calib_ros.io.session import load_session
 
     t0 = time.perf_counter()
     truth = _load_truth(Path(truth_of), None, True) if truth_of is not None else None
     loaded = load_session(session, expect_target=board)
     pairs = tuple(loaded.pairs)
+    if len(pairs) > max_views:
+        from calib_ros.calibration.selection import ViewSelector
+
+        stereo = loaded.image_size_right is not None
+        selector = ViewSelector(loaded.target, stereo=stereo, max_views=max_views, stills=True)
+        for left, right in pairs:
+            selector.offer(left, right if stereo else None)
+        pairs = tuple(selector.views(selector.select(max_views)))
     views = CollectedViews(pairs, dict(loaded.stats), loaded.image_size_left,
                            loaded.image_size_right, 0.0, 0, None, len(pairs))
     return CollectedInput(views=views, target=loaded.target, source=dict(loaded.source),
@@ -367,8 +379,9 @@ def resolve_session(session: str | Path, *, board: Target | None = None,
         settings: model, fixed coefficients, robustness, gate, views kept.
         truth_of: a synthetic bag whose truth.yaml fills ``truth_errors``.
     """
-    return solve(collect_session(session, board=board, truth_of=truth_of),
-                 settings or SolveSettings())
+    settings = settings or SolveSettings()
+    return solve(collect_session(session, board=board, truth_of=truth_of,
+                                 max_views=settings.max_views), settings)
 
 
 def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> CalibrationRun:
@@ -548,13 +561,26 @@ def truth_errors(result: Calibration, truth_mapping: Mapping[str, Any]) -> dict[
 # --------------------------------------------------------------------------- outputs
 
 
-def check_report_dir(report_dir: Path) -> None:
-    """Refuse a report folder that exists and is not a calib_ros report (checked before any
-    file is written, so there are never YAML files without the report asked for)."""
-    if report_dir.exists() and (not report_dir.is_dir() or (
-            any(report_dir.iterdir()) and not (report_dir / "report.html").exists())):
-        raise InputError(f"report folder {report_dir} exists and is not a calib_ros report; "
-                         "choose another `report` folder (or no report)")
+def check_outputs(*, out: Path | None = None, report: Path | None = None,
+                  save_session: Path | None = None, create: bool = False) -> None:
+    """Refuse output paths that cannot work: a missing session folder, a session path that
+    is not a regular file, an output that is not a folder; with ``create`` (just before
+    the first file is written) also a report folder that cannot be created or written.
+    Without ``create`` nothing is made, so it can run before a long run."""
+    from calib_ros.io.atomic import check_replaceable, check_writable_folder
+
+    if save_session is not None:
+        parent = save_session.parent
+        if not parent.is_dir():
+            raise InputError(f"`save_session` {save_session}: folder {parent} does not exist; "
+                             "create it or choose another path")
+        check_replaceable(save_session)
+    for name, path in (("out", out), ("report", report)):
+        if path is not None and path.exists() and not path.is_dir():
+            raise InputError(f"cannot create output folder {path}: it exists and is not a "
+                             f"folder; choose another `{name}`")
+    if report is not None and create:
+        check_writable_folder(report, what="report folder")
 
 
 def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | None = None,
@@ -582,8 +608,7 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
 
     check_camera_name(left_name)
     check_camera_name(right_name)
-    if report is not None:
-        check_report_dir(report)
+    check_outputs(out=out, report=report, save_session=save_session, create=True)
     result, views, target = run.result, run.views, run.target
     written: list[Path] = []
     if save_session is not None:
@@ -599,7 +624,7 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
     if out is not None and run.accepted:
         provenance = {"board": target.describe(), "model": run.settings.model,
                       "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
-                      "source": run.source}
+                      "source": run.source, "quality_gate": gate_state(run)}
         if isinstance(result, StereoCalibration):
             written += [Path(p) for p in write_calibration_dir(
                 out, result, left_name=left_name, right_name=right_name,
@@ -648,6 +673,13 @@ def _view_files(run: CalibrationRun) -> tuple[list[tuple[str, str | None]] | Non
         return None if imgs[0] is None else (imgs[0], imgs[1])
 
     return [(p.name, q.name if q is not None else None) for p, q in paths], read
+
+
+def gate_state(run: CalibrationRun) -> str:
+    """What the files record of the quality gate: ``passed``, ``refused`` or ``off``."""
+    if not run.settings.gate.enabled:
+        return "off (no quality gate): the result was not checked"
+    return "refused" if run.refused is not None else "passed"
 
 
 def make_dir(path: Path) -> None:
@@ -731,7 +763,8 @@ def run_json(run: CalibrationRun) -> dict[str, Any]:
     out.update({"views_used": len(run.views.pairs),
                 "views_rejected": {k: v for k, v in stats.items()
                                    if k.startswith(("dropped_", "skipped_"))},
-                "stats": stats, "measures": run.measures, "timing_s": dict(run.timing_s)})
+                "stats": stats, "measures": run.measures, "timing_s": dict(run.timing_s),
+                "quality_gate": gate_state(run).split()[0]})
     if run.views.verdicts:
         out["image_verdicts"] = list(run.views.verdicts)
     if run.cross_validation is not None:
@@ -757,12 +790,13 @@ __all__ = [
     "calibrate_bag",
     "calibrate_images",
     "camera_json",
-    "check_report_dir",
+    "check_outputs",
     "collect_bag",
     "collect_images",
     "collect_session",
     "detections_of",
     "estimate_vanishing",
+    "gate_state",
     "make_dir",
     "resolve_session",
     "run_json",

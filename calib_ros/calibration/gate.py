@@ -14,7 +14,10 @@ solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+from calib_ros.core.errors import InputError
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +60,20 @@ class QualityGate:
     max_sigma_rotation_deg: float = 0.5
     min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
     projection_grid: tuple[int, int] = (16, 12)
+
+    def __post_init__(self) -> None:
+        # A NaN threshold makes every comparison false: the check it guards would vanish.
+        values = {"min_views": self.min_views, "max_rms_px": self.max_rms_px,
+                  "max_epipolar_px": self.max_epipolar_px, "min_tilt_deg": self.min_tilt_deg,
+                  "max_projection_sigma_px": self.max_projection_sigma_px,
+                  "max_projection_sigma_median_px": self.max_projection_sigma_median_px,
+                  "max_rel_sigma_baseline": self.max_rel_sigma_baseline,
+                  "max_sigma_rotation_deg": self.max_sigma_rotation_deg,
+                  **{f"min_coverage[{i}]": v for i, v in enumerate(self.min_coverage)}}
+        for name, value in values.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise InputError(f"quality gate threshold {name} = {value!r} must be a finite "
+                                 "number >= 0; give a number (or turn the gate off)")
 
 
 __all__ = ["QualityGate"]

@@ -36,9 +36,11 @@ import logging
 import multiprocessing as mp
 import os
 import sys
+import threading
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,7 +65,7 @@ from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughVie
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import Target, target_from_description
 from calib_ros.io.bags import BagWindows, decode_image
-from calib_ros.io.images import to_gray8
+from calib_ros.io.images import read_image_file, to_gray8
 from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
 
 _log = logging.getLogger(__name__)
@@ -435,7 +437,11 @@ def _run_jobs(jobs: Sequence[_Job], workers: int,
         results = pool.map(_segment_in_worker, jobs)  # submits every job now
         if prepare is not None:
             prepare()
-        yield from results
+        try:
+            yield from results
+        except BrokenProcessPool:
+            raise CalibError("a detection worker process died (killed by the out-of-memory "
+                             "killer or a signal); free memory or pass --workers 1") from None
 
 
 def collect_views(path: str | Path, target: Target, *, options: OfflineOptions | None = None,
@@ -554,15 +560,16 @@ def _drop_summary(selector: ViewSelector) -> str:
 
 def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] | None,
                         target: Target, *, detector: DetectorOptions | None = None,
-                        max_views: int = 60) -> CollectedViews:
+                        max_views: int = 60,
+                        progress: Callable[[int, int], None] | None = None) -> CollectedViews:
     """The same selection from image files (pairs by sorted order).
 
     Stills have no stamps: each detection's ``stamp_ns`` is the file's index (an order,
     not a time), and the selector runs without its motion test (``stills=True``). The
     default detector is thorough (:attr:`DetectorOptions.thorough`); the verdict of
-    every file is in ``CollectedViews.verdicts``.
+    every file is in ``CollectedViews.verdicts``. ``progress(done, total)`` is called as
+    pairs are detected (e.g. for a progress bar).
     """
-    import cv2
 
     detector = detector or DetectorOptions(thorough=True)
 
@@ -578,16 +585,19 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
     sizes: set[tuple[int, int]] = set()
     sample = None
 
+    done, done_lock = [0], threading.Lock()
+
     def load_and_detect(k: int) -> tuple[list[NDArray[np.uint8]], Detection | None,
                                          Detection | None]:
         imgs = []
         for path in [left_paths[k]] + ([right_paths[k]] if right_paths is not None else []):
-            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise InputError(f"cannot read image {path} (missing or not an image)")
-            imgs.append(img)
+            imgs.append(read_image_file(path))  # the one image intake (limits, grey rule)
         dl = detect(imgs[0], target, options=detector, stamp_ns=k)
         dr = detect(imgs[1], target, options=detector, stamp_ns=k) if stereo and dl else None
+        if progress is not None:
+            with done_lock:
+                done[0] += 1
+                progress(done[0], len(left_paths))
         return imgs, dl, dr
 
     # Threads, not processes: OpenCV releases the GIL while it decodes and detects, so a

@@ -23,7 +23,7 @@ from calib_ros.calibration.api import (
     CalibrationRun,
     CollectedInput,
     SolveSettings,
-    check_report_dir,
+    check_outputs,
     collect_bag,
     collect_images,
     collect_session,
@@ -173,7 +173,8 @@ def _collect(args: argparse.Namespace, settings: SolveSettings) -> CollectedInpu
     board = _target(args)
     if args.session is not None:
         return collect_session(args.session, board=board,
-                               truth_of=args.bag if args.compare_truth else None)
+                               truth_of=args.bag if args.compare_truth else None,
+                               max_views=settings.max_views)
     if args.bag is not None:
         bar = _Progress(not args.no_progress and sys.stderr.isatty())
         report = not args.no_report and (args.report is not None or args.out is not None)
@@ -197,12 +198,33 @@ def _collect(args: argparse.Namespace, settings: SolveSettings) -> CollectedInpu
             raise InputError("--left-images and --right-images go together")
         return collect_images(args.left_images, args.right_images, board=board,
                               max_views=settings.max_views,
-                              detector=settings.detector(stills=True))
+                              detector=settings.detector(stills=True),
+                              progress=_image_progress(args))
     if args.images:
         return collect_images(args.images, None, board=board, max_views=settings.max_views,
-                              detector=settings.detector(stills=True))
+                              detector=settings.detector(stills=True),
+                              progress=_image_progress(args))
     raise InputError("give an input: --bag PATH, --left-images/--right-images GLOB, "
                      "--images GLOB or --session FILE")
+
+
+def _image_progress(args: argparse.Namespace) -> Any:
+    """A progress callback (done, total) drawing a tqdm bar on a terminal, else None."""
+    if args.no_progress or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bar: list[Any] = []
+
+    def update(done: int, total: int) -> None:
+        if not bar:
+            bar.append(tqdm(total=total, unit="image", file=sys.stderr, desc="detecting",
+                            leave=False))
+        bar[0].update(done - bar[0].n)
+        if done == total:
+            bar[0].close()
+
+    return update
 
 
 def _vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) -> int:
@@ -293,13 +315,15 @@ def _run(args: argparse.Namespace) -> int:
     check_camera_name(args.right_name)
     report_dir = None if args.no_report else (
         args.report or (args.out / "report" if args.out is not None else None))
-    if report_dir is not None:
-        check_report_dir(report_dir)  # before the run: never a long run, then a refusal
+    check_outputs(out=args.out, report=report_dir, save_session=args.save_session)
     settings = _settings(args)
     collected = _collect(args, settings)
     if args.method == "vanishing":
         return _vanishing(args, collected.views, collected.target)
     calibration = solve(collected, settings)
+    if args.no_gate:
+        print("warning: --no-gate: the quality gate is off; the files written record it "
+              "(quality_gate: off)", file=sys.stderr)
     t_write = time.perf_counter()
     written = write_run(calibration, out=args.out, report=report_dir,
                         save_session=args.save_session, left_name=args.left_name,

@@ -25,11 +25,13 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from calib_ros.core.errors import ImageFormatError, InputError
 from calib_ros.core.results import CameraInfoData
 from calib_ros.core.rotation import matrix_to_quaternion, quaternion_to_matrix
+from calib_ros.io.camera_yaml import check_baseline, check_camera_info
 from calib_ros.io.images import (
     array_to_compressed_fields,
     array_to_image_fields,
     compressed_to_array,
     image_to_array,
+    stamp_to_ns,
 )
 
 FloatArray = NDArray[np.float64]
@@ -50,8 +52,12 @@ def ns_to_time(stamp_ns: int) -> Time:
 
 
 def time_to_ns(stamp: Any) -> int:
-    """``builtin_interfaces/Time`` (or anything with ``sec``, ``nanosec``) to ns."""
-    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+    """``builtin_interfaces/Time`` (or anything with ``sec``, ``nanosec``) to ns.
+
+    Raises:
+        ImageFormatError: ``nanosec`` outside 0..999999999 (:func:`stamp_to_ns`).
+    """
+    return stamp_to_ns(stamp.sec, stamp.nanosec)
 
 
 def image_msg_to_array(msg: Image) -> NDArray[Any]:
@@ -145,7 +151,9 @@ def camera_info_from_msg(msg: CameraInfo, *, camera_name: str = "camera") -> Cam
     if model == "equidistant" and len(D) != 4:
         raise InputError(f"CameraInfo distortion model equidistant needs exactly 4 "
                          f"coefficients (k1..k4), got {len(D)}")
-    return CameraInfoData(int(msg.width), int(msg.height), model, D, K, R, P, camera_name)
+    return check_camera_info(  # the rules of files and CameraModel
+        CameraInfoData(int(msg.width), int(msg.height), model, D, K, R, P, camera_name),
+        source="CameraInfo")
 
 
 def extrinsics_to_transform(R: FloatArray, T: FloatArray, *, parent_frame: str,
@@ -190,7 +198,9 @@ def transform_to_extrinsics(msg: TransformStamped) -> tuple[FloatArray, FloatArr
     R_pc = quaternion_to_matrix(q / np.linalg.norm(q))
     t_pc = np.array([t.x, t.y, t.z], float)
     R = R_pc.T
-    return R, -R @ t_pc
+    T = -R @ t_pc
+    check_baseline(T, source="stereo extrinsics transform")  # the rule of stereo.yaml
+    return R, T
 
 
 __all__ = [
