@@ -242,7 +242,7 @@ def test_chunk_that_decompresses_beyond_its_declared_size_is_refused_without_all
     # pytest process, large after the rendering tests) across exec.
     code = ("import re, sys\nfrom calib_ros.cli.main import main\n"
             f"rc = main(['calibrate', '--bag', {str(bag)!r}, '--workers', '1', '--no-progress',"
-            " '--no-report'])\n"
+            f" '--no-report', *{BOARD!r}])\n"
             "peak = int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())[1])\n"
             "print(f'PEAK_KB {peak}', file=sys.stderr)\nsys.exit(rc)\n")
     proc = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=90)

@@ -192,7 +192,8 @@ def test_bad_bags_give_one_clear_error_and_write_nothing(case: str, frames, tmp_
                                                          capsys) -> None:
     bag, extra, match = _bad_bags(tmp_path, frames)[case]
     out = tmp_path / "out"
-    code, res, err = _run(["--bag", str(bag), "--out", str(out), *extra], capsys)
+    code, res, err = _run(["--bag", str(bag), "--out", str(out), "--cols", "9", "--rows", "6",
+                           "--square", "0.025", *extra], capsys)
     assert code in (1, 2)
     assert res is None
     lines = [x for x in err.strip().splitlines() if x]

@@ -60,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--right-topic", default=DEFAULT_RIGHT_TOPIC)
     p.add_argument("--topic", help="one image topic: mono calibration from a bag")
     p.add_argument("--slop-ms", type=float, help="stereo pairing tolerance (default half a frame)")
+    p.add_argument("--swap", action="store_true",
+                   help="the left inputs come from the right camera: exchange left and right "
+                        "(a rig whose right camera is not at +x of the left one is refused)")
     b = p.add_argument_group("target (cols x rows count INNER corners; lengths in metres)")
     b.add_argument("--board", choices=BOARD_TYPES, help="default: from the bag's truth.yaml, "
                    "else chessboard")
@@ -106,18 +109,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _target(args: argparse.Namespace, truth_board: dict[str, Any] | None) -> Target:
+    """The board from the options, completed from a truth.yaml's board; no silent default
+    for chessboard and ChArUco (the trihedral target has fixed defaults)."""
     if truth_board is not None and not _board_given(args):
         from calib_ros.core.targets import target_from_description
         return target_from_description(truth_board)
-    board = args.board or "chessboard"
-    defaults = {"chessboard": (9, 6, 0.03), "charuco": (8, 5, 0.04),
-                "trihedral": (5, 4, 0.04)}[board]
-    def pick(value: Any, default: Any) -> Any:
-        return default if value is None else value
+    board = args.board or (str(truth_board["type"]) if truth_board and "type" in truth_board
+                           else "chessboard")
+    known: dict[str, Any] = dict(truth_board) if truth_board and \
+        truth_board.get("type", board) == board else {}
+    if board == "trihedral":
+        known = {"cols": 5, "rows": 4, "square": 0.04, **known}
+    values = {k: getattr(args, k) if getattr(args, k) is not None else known.get(k)
+              for k in ("cols", "rows", "square")}
+    missing = [f"--{k}" for k, v in values.items() if v is None]
+    if missing:
+        raise InputError(f"the board is not fully given: pass {' '.join(missing)} (--cols and "
+                         "--rows count inner corners, --square is the square side in metres, "
+                         "e.g. --cols 9 --rows 6 --square 0.025); only a bag's truth.yaml or "
+                         "--session supplies them")
+    marker = args.marker or float(known.get("marker", 0.0))
+    return make_target(board, int(values["cols"]), int(values["rows"]), float(values["square"]),
+                       marker=marker, dictionary=args.dictionary, face_board=args.face_board)
 
-    return make_target(board, pick(args.cols, defaults[0]), pick(args.rows, defaults[1]),
-                       pick(args.square, defaults[2]), marker=args.marker,
-                       dictionary=args.dictionary, face_board=args.face_board)
+
+def _swap_inputs(args: argparse.Namespace) -> None:
+    """``--swap``: exchange the left and right topics / image globs in place."""
+    if args.swap:
+        args.left_topic, args.right_topic = args.right_topic, args.left_topic
+        args.left_images, args.right_images = args.right_images, args.left_images
+
+
+def _check_rig(result: StereoCalibration, target: Target) -> None:
+    """Refuse a swapped rig (remedy: --swap); warn about implausible sizes."""
+    from calib_ros.calibration.rig_check import check_rig
+
+    for warning in check_rig(result.R, result.T, square_m=target.faces[0].pattern.square,
+                             swap_remedy="pass --swap"):
+        print(f"warning: {warning}", file=sys.stderr)
 
 
 def _write_world_frame(out: Path, result: StereoCalibration | MonoCalibration) -> Path:
@@ -149,6 +178,11 @@ def _make_dir(path: Path) -> None:
 def _board_given(args: argparse.Namespace) -> bool:
     """Any board option on the command line (then a truth.yaml's board is not used)."""
     return any(v is not None for v in (args.board, args.cols, args.rows, args.square))
+
+
+def _board_complete(args: argparse.Namespace) -> bool:
+    """--cols, --rows and --square all given (a truth.yaml is then not needed for the board)."""
+    return all(v is not None for v in (args.cols, args.rows, args.square))
 
 
 def _truth_path(args: argparse.Namespace) -> Path | None:
@@ -390,9 +424,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    _swap_inputs(args)
     truth_path = _truth_path(args)
     truth_map: dict[str, Any] | None = None
-    if truth_path is not None and (args.compare_truth or not _board_given(args)):
+    if truth_path is not None and (args.compare_truth or not _board_complete(args)):
         # A synthetic bag's truth.yaml holds every frame's corners (MBs): read it once, and
         # only when it is used (the board when none is given, or --compare-truth).
         from calib_ros.io.truth import load_yaml_mapping
@@ -442,6 +477,8 @@ def _run(args: argparse.Namespace) -> int:
         if result is None:
             raise
     t_solve = time.perf_counter() - t1
+    if isinstance(result, StereoCalibration) and target.name != "trihedral":
+        _check_rig(result, target)
     detections = ([[a for a, _ in views.pairs], [b for _, b in views.pairs if b is not None]]
                   if stereo else [[a for a, _ in views.pairs]])
     measures = refused.measures if refused else gate_measures(result, detections, target)
