@@ -20,6 +20,7 @@
     # subscribes sensor_msgs/CompressedImage. Remapping works too (-r left/image_raw:=...).
     left_topic: "left/image_raw"
     right_topic: "right/image_raw"
+    swap: false                  # true: the left_topic images come from the right camera
     slop: 0.005                  # s, largest left/right stamp difference (0 = exact)
     max_pending: 30              # unpaired images kept per side
     queue_size: 1                # stereo frames waiting for the detector (1 = latest wins)
@@ -40,17 +41,20 @@
     gate_min_coverage_skew: 0.3
     # Outputs.
     output_dir: ""               # folder for the `save` service ("" = refuse to save)
-    left_frame_id: "left_camera_optical_frame"
-    right_frame_id: "right_camera_optical_frame"
+    left_frame_id: ""            # "" = the images' header.frame_id
+    right_frame_id: ""
     left_camera_name: "left"
     right_camera_name: "right"
-    publish_tf_static: true      # only when tf2_msgs is installed
-    # Driver hand-off (optional, asynchronous).
+    publish_tf_static: true      # extrinsics on /tf_static (tf2_msgs/TFMessage)
+    annotate_rate_hz: 5.0        # ~/left/annotated, ~/right/annotated while subscribed
+    # Results are published under the node's own name (~/left/camera_info,
+    # ~/right/camera_info, ~/extrinsics): never on the driver's topics.
+    # Driver hand-off (optional, asynchronous), as ROS camera_calibration's commit.
     commit_to_driver: false
-    driver_left_service: "left_camera/set_camera_info"
-    driver_right_service: "right_camera/set_camera_info"
+    driver_left_service: "left/set_camera_info"     # the driver's camera_info_manager services
+    driver_right_service: "right/set_camera_info"
     driver_timeout_s: 5.0
-    allow_remote_set_camera_info: true
+    serve_set_camera_info: false # true: serve ~/left/set_camera_info, ~/right/set_camera_info
     # Status.
     status_topic: "/diagnostics"
     status_period_s: 1.0

@@ -8,9 +8,9 @@
     # Calibration: exactly one of calibration_dir or use_camera_info.
     calibration_dir: ""          # folder with left.yaml, right.yaml, stereo.yaml (calibrator `save`)
     use_camera_info: true        # (default false) take left/right camera_info + stereo/extrinsics
-    left_camera_info_topic: "left/camera_info"      # latched, as calibrator_node publishes them
-    right_camera_info_topic: "right/camera_info"
-    extrinsics_topic: "stereo/extrinsics"           # TransformStamped: right optical frame in left
+    left_camera_info_topic: "calibrator/left/camera_info"   # latched, as calibrator_node publishes them
+    right_camera_info_topic: "calibrator/right/camera_info"
+    extrinsics_topic: "calibrator/extrinsics"     # TransformStamped: right optical frame in left
     # Bodies and frames.
     bodies_file: "config/bodies.yaml"   # (required; default "")
     world_file: ""               # world frame YAML (frame_id, t, R or rvec); "" = left optical frame

@@ -85,7 +85,8 @@ def test_node_survives_publisher_loss_one_camera_stopping_stamp_jumps_and_a_corr
     with ros_session() as s:
         calib = s.add(CalibratorNode, namespace=NS, parameters={
             "cols": 9, "rows": 6, "square": 0.025, "auto_calibrate": False,
-            "max_pending": 10, "output_dir": str(tmp_path / "file" / "out")})
+            "max_pending": 10, "output_dir": str(tmp_path / "file" / "out"),
+            "serve_set_camera_info": True})
         cam = Camera(s, calib, depth=1000)
         k = 0
         for _ in range(5):
@@ -134,7 +135,7 @@ def test_node_survives_publisher_loss_one_camera_stopping_stamp_jumps_and_a_corr
 
         # A CameraInfo with Inf pushed remotely is refused and counted.
         helper = s.node("helper")
-        client = helper.create_client(SetCameraInfo, f"{NS}/left/set_camera_info")
+        client = helper.create_client(SetCameraInfo, f"{NS}/calibrator/left/set_camera_info")
         assert s.spin_until(client.service_is_ready, timeout_s=5)
         info = CameraInfo(width=64, height=48, distortion_model="plumb_bob", d=[0.0] * 5,
                           k=[float("inf"), 0, 32, 0, 100, 24, 0, 0, 1])
@@ -177,7 +178,8 @@ def test_calibrate_and_save_called_concurrently(tmp_path_factory: pytest.TempPat
                 sent += 1
                 assert s.spin_until(lambda n=sent: calib.ready_for(n), timeout_s=20)
         helper = s.node("caller")
-        clients = {n: helper.create_client(Trigger, f"{NS}/{n}") for n in ("calibrate", "save")}
+        clients = {n: helper.create_client(Trigger, f"{NS}/calibrator/{n}")
+                   for n in ("calibrate", "save")}
         assert s.spin_until(lambda: all(c.service_is_ready() for c in clients.values()),
                             timeout_s=5)
         futures = [(n, clients[n].call_async(Trigger.Request()))

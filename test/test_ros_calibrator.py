@@ -1,9 +1,12 @@
 """The calibrator node with real rclpy nodes: the sample bag replayed through BagPlayer.
 
 One module-scoped session replays the sample calibration bag (lock-step) into a
-CalibratorNode in automatic mode with ``commit_to_driver`` pointing at a fake
-driver node that serves set_camera_info; the tests then check what was published
-against truth.yaml, what the driver received, the save service and the status.
+CalibratorNode in automatic mode with ``commit_to_driver``, beside a fake camera driver
+with camera_info_manager's behaviour in the same namespace (it publishes
+``left/camera_info`` and ``right/camera_info`` and serves ``left/set_camera_info`` and
+``right/set_camera_info``); the tests then check that no topic or service has two owners,
+what was published against truth.yaml, what the driver received, /tf_static, the save
+service and the status.
 """
 
 from __future__ import annotations
@@ -17,16 +20,19 @@ import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from ros_helpers import board_parameters, call, sample_bag, truth_of
 from sensor_msgs.msg import CameraInfo
 from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
+from tf2_msgs.msg import TFMessage
 
 from calib_ros.core.rotation import rotation_angle
 from calib_ros.io.session import load_session
 from calib_ros.io.truth import Truth
 from calib_ros.ros.calibrator_node import CalibratorNode
-from calib_ros.ros.convert import camera_info_from_msg, transform_to_extrinsics
+from calib_ros.ros.convert import camera_info_from_msg, time_to_ns, transform_to_extrinsics
 from calib_ros.ros.player import BagPlayer
 from calib_ros.ros.qos import LATCHED_QOS
 from calib_ros.ros.scripting import RosSession, ros_session
@@ -34,6 +40,38 @@ from calib_ros.ros.scripting import RosSession, ros_session
 pytestmark = pytest.mark.timeout(120)
 
 NS = "/stereo"
+#: Topics every node publishes by design (one per node, not a collision).
+_EVERY_NODE = {"/rosout", "/parameter_events"}
+
+
+class FakeDriver:
+    """A stereo camera driver with camera_info_manager's behaviour, in namespace ``NS``:
+    publishes its current CameraInfo on ``left/camera_info`` and ``right/camera_info``
+    (volatile, as drivers do with each image) and stores what ``left/set_camera_info``
+    and ``right/set_camera_info`` receive (then publishes that)."""
+
+    def __init__(self, session: RosSession) -> None:
+        self.node: Node = session.node("stereo_driver", namespace=NS)
+        self.got: dict[str, CameraInfo] = {}
+        self.current = {side: CameraInfo(width=640, height=480) for side in ("left", "right")}
+        self.pubs = {side: self.node.create_publisher(CameraInfo, f"{side}/camera_info",
+                                                      QoSProfile(depth=10))
+                     for side in ("left", "right")}
+        for side in ("left", "right"):
+            self.node.create_service(SetCameraInfo, f"{side}/set_camera_info",
+                                     lambda req, resp, side=side: self._set(side, req, resp))
+        self.node.create_timer(0.1, self._publish)
+
+    def _set(self, side: str, req: SetCameraInfo.Request,
+             resp: SetCameraInfo.Response) -> SetCameraInfo.Response:
+        self.got[side] = req.camera_info
+        self.current[side] = req.camera_info
+        resp.success, resp.status_message = True, "stored"
+        return resp
+
+    def _publish(self) -> None:
+        for side, pub in self.pubs.items():
+            pub.publish(self.current[side])
 
 
 @dataclass
@@ -43,7 +81,12 @@ class Replay:
     player: BagPlayer
     truth: Truth
     out_dir: Path
-    driver_got: dict[str, CameraInfo] = field(default_factory=dict)
+    driver: FakeDriver
+    image_stamps_ns: set[int] = field(default_factory=set)
+
+    @property
+    def driver_got(self) -> dict[str, CameraInfo]:
+        return self.driver.got
 
 
 @pytest.fixture(scope="module")
@@ -52,27 +95,61 @@ def replay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Replay]:
     truth = truth_of(bag)
     out_dir = tmp_path_factory.mktemp("calibration")
     with ros_session() as s:
-        driver_got: dict[str, CameraInfo] = {}
-        driver = s.node("fake_driver", namespace=NS)
-        for side in ("left", "right"):
-            def serve(req: SetCameraInfo.Request, resp: SetCameraInfo.Response,
-                      side: str = side) -> SetCameraInfo.Response:
-                driver_got[side] = req.camera_info
-                resp.success = True
-                resp.status_message = "stored"
-                return resp
-            driver.create_service(SetCameraInfo, f"{side}_camera/set_camera_info", serve)
+        driver = FakeDriver(s)
         calib = s.add(CalibratorNode, namespace=NS, parameters={
             **board_parameters(truth), "min_views": 12, "max_views": 25, "max_motion_px": 50.0,
-            "auto_calibrate": True, "commit_to_driver": True, "output_dir": str(out_dir),
-            "left_frame_id": truth.left_frame_id, "right_frame_id": truth.right_frame_id})
+            "auto_calibrate": True, "commit_to_driver": True, "output_dir": str(out_dir)})
         player = s.add(BagPlayer, bag=bag, topics=[truth.topics["left"], truth.topics["right"]],
                        ready=calib.ready_for)
         assert s.spin_until(lambda: calib.calibration is not None or
                             (player.finished and calib.idle), timeout_s=90)
         assert calib.calibration is not None, f"no calibration: {calib.status()}"
         assert s.spin_until(lambda: len(calib.commit_results) == 2, timeout_s=10)
-        yield Replay(s, calib, player, truth, out_dir, driver_got)
+        from calib_ros.io.bags import iter_raw
+        stamps = {raw.log_time_ns for raw in iter_raw(bag, [truth.topics["left"]])}
+        yield Replay(s, calib, player, truth, out_dir, driver, stamps)
+
+
+def test_no_topic_or_service_has_two_owners_beside_a_driver(replay: Replay) -> None:
+    node = replay.driver.node
+    for topic, _types in node.get_topic_names_and_types():
+        if topic in _EVERY_NODE:
+            continue
+        owners = [f"{i.node_namespace}/{i.node_name}"
+                  for i in node.get_publishers_info_by_topic(topic)]
+        assert len(owners) <= 1, f"{topic} has publishers {owners}"
+    served: dict[str, list[str]] = {}
+    for name, ns in node.get_node_names_and_namespaces():
+        for srv, _types in node.get_service_names_and_types_by_node(name, ns):
+            served.setdefault(srv, []).append(f"{ns}/{name}")
+    assert {k: v for k, v in served.items() if len(v) > 1} == {}
+    assert served[f"{NS}/left/set_camera_info"] == [f"{NS}/stereo_driver"]
+    assert served[f"{NS}/calibrator/calibrate"] == [f"{NS}/calibrator"]
+    publishers = node.get_publishers_info_by_topic(f"{NS}/left/camera_info")
+    assert [p.node_name for p in publishers] == ["stereo_driver"]
+
+
+def test_camera_info_stamp_and_frame_follow_the_images(replay: Replay) -> None:
+    infos, tf = _latched(replay)
+    for side, frame in (("left", replay.truth.left_frame_id),
+                        ("right", replay.truth.right_frame_id)):
+        assert infos[side].header.frame_id == frame  # from the image headers
+        assert time_to_ns(infos[side].header.stamp) in replay.image_stamps_ns
+    assert time_to_ns(tf.header.stamp) == time_to_ns(infos["left"].header.stamp)
+
+
+def test_tf_static_carries_the_rig_as_tf2_msgs_tfmessage(replay: Replay) -> None:
+    s = replay.session
+    got: list[TFMessage] = []
+    late = s.node(f"tf_listener_{len(s.nodes)}")
+    late.create_subscription(TFMessage, "/tf_static", got.append, LATCHED_QOS)
+    assert s.spin_until(lambda: bool(got), timeout_s=10), "nothing on /tf_static"
+    (tf,) = got[-1].transforms
+    truth = replay.truth
+    assert (tf.header.frame_id, tf.child_frame_id) == (truth.left_frame_id, truth.right_frame_id)
+    R, T = transform_to_extrinsics(tf)
+    assert np.degrees(rotation_angle(R @ truth.R.T)) < 0.2
+    assert np.linalg.norm(T - truth.T) < 0.003  # m
 
 
 def _latched(replay: Replay) -> tuple[dict[str, CameraInfo], TransformStamped]:
@@ -82,9 +159,9 @@ def _latched(replay: Replay) -> tuple[dict[str, CameraInfo], TransformStamped]:
     infos: dict[str, CameraInfo] = {}
     tfs: list[TransformStamped] = []
     for side in ("left", "right"):
-        late.create_subscription(CameraInfo, f"{side}/camera_info",
+        late.create_subscription(CameraInfo, f"calibrator/{side}/camera_info",
                                  lambda m, side=side: infos.__setitem__(side, m), LATCHED_QOS)
-    late.create_subscription(TransformStamped, "stereo/extrinsics", tfs.append, LATCHED_QOS)
+    late.create_subscription(TransformStamped, "calibrator/extrinsics", tfs.append, LATCHED_QOS)
     assert s.spin_until(lambda: len(infos) == 2 and tfs, timeout_s=10), \
         "a late subscriber got no latched CameraInfo/extrinsics"
     return infos, tfs[-1]
@@ -142,7 +219,7 @@ def test_commit_to_driver_sent_the_published_camera_info(replay: Replay) -> None
 def test_save_service_writes_camera_yaml(replay: Replay) -> None:
     s = replay.session
     client_node = s.node(f"saver_{len(s.nodes)}")
-    resp = call(s, client_node, Trigger, f"{NS}/save", Trigger.Request())
+    resp = call(s, client_node, Trigger, f"{NS}/calibrator/save", Trigger.Request())
     assert resp.success, resp.message
     left = yaml.safe_load((replay.out_dir / "left.yaml").read_text())
     K = np.array(left["camera_matrix"]["data"]).reshape(3, 3)

@@ -43,7 +43,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Truth, list[tuple[Im
 def _calibrator(s: RosSession, truth: Truth, **params: Any) -> CalibratorNode:
     return s.add(CalibratorNode, namespace=NS, parameters={
         **board_parameters(truth), "auto_calibrate": False, "min_views": 8,
-        "max_motion_px": 50.0, **params})
+        "max_motion_px": 50.0, "serve_set_camera_info": True, **params})
 
 
 def _restamp(msg: Image, stamp_ns: int) -> Image:
@@ -130,7 +130,7 @@ def test_storm_of_bad_messages_is_counted_and_the_node_still_calibrates(
         helper = s.node("nan_pusher")
         bad_info = CameraInfo(width=640, height=480, distortion_model="plumb_bob",
                               d=[0.0] * 5, k=[float("nan")] + [0.0] * 8)
-        resp = call(s, helper, SetCameraInfo, f"{NS}/left/set_camera_info",
+        resp = call(s, helper, SetCameraInfo, f"{NS}/calibrator/left/set_camera_info",
                     SetCameraInfo.Request(camera_info=bad_info))
         assert not resp.success and "NaN" in resp.status_message
         st = calib.status()
@@ -140,7 +140,7 @@ def test_storm_of_bad_messages_is_counted_and_the_node_still_calibrates(
         assert st.bad["size_change"] >= 2  # the odd right image and the small pair
         assert st.bad["encoding"] == len(range(3, len(frames), 3))
         assert st.bad["mismatched_sizes"] == 1
-        resp = call(s, helper, Trigger, f"{NS}/calibrate", Trigger.Request())
+        resp = call(s, helper, Trigger, f"{NS}/calibrator/calibrate", Trigger.Request())
         assert resp.success, resp.message
         assert calib.calibration is not None
         fx = calib.calibration.left.camera.fx
@@ -198,15 +198,15 @@ def test_services_refuse_clearly_before_calibration_and_reset_clears_views(
     with ros_session() as s:
         calib = _calibrator(s, truth, output_dir=str(tmp_path))
         helper = s.node("caller")
-        resp = call(s, helper, Trigger, f"{NS}/calibrate", Trigger.Request())
+        resp = call(s, helper, Trigger, f"{NS}/calibrator/calibrate", Trigger.Request())
         assert not resp.success and "views" in resp.message
-        resp = call(s, helper, Trigger, f"{NS}/save", Trigger.Request())
+        resp = call(s, helper, Trigger, f"{NS}/calibrator/save", Trigger.Request())
         assert not resp.success and "not calibrated" in resp.message
         feed = Feeder(s, calib)
         for left, right in frames[:10]:
             feed.pair(left, right)
         assert calib.status().progress.views >= 1
-        resp = call(s, helper, Trigger, f"{NS}/reset", Trigger.Request())
+        resp = call(s, helper, Trigger, f"{NS}/calibrator/reset", Trigger.Request())
         assert resp.success
         assert calib.status().progress.views == 0
         assert calib.calibration is None
@@ -223,26 +223,27 @@ def _camera_info(truth: Truth) -> CameraInfo:
     return msg
 
 
-def test_set_camera_info_publishes_latched_or_refuses_when_disabled(
+def test_set_camera_info_is_opt_in_under_the_node_name_and_publishes_latched(
         data: tuple[Truth, list[tuple[Image, Image]]]) -> None:
     truth, _ = data
     with ros_session() as s:
         _calibrator(s, truth)
-        s.add(CalibratorNode, namespace="/locked", parameters={
-            **board_parameters(truth), "allow_remote_set_camera_info": False})
+        default = s.add(CalibratorNode, namespace="/plain", parameters=board_parameters(truth))
         helper = s.node("pusher")
-        resp = call(s, helper, SetCameraInfo, f"{NS}/left/set_camera_info",
+        resp = call(s, helper, SetCameraInfo, f"{NS}/calibrator/left/set_camera_info",
                     SetCameraInfo.Request(camera_info=_camera_info(truth)))
         assert resp.success, resp.status_message
         got: list[CameraInfo] = []
         late: Node = s.node("late_info")
-        late.create_subscription(CameraInfo, f"{NS}/left/camera_info", got.append, LATCHED_QOS)
+        late.create_subscription(CameraInfo, f"{NS}/calibrator/left/camera_info", got.append,
+                                 LATCHED_QOS)
         assert s.spin_until(lambda: bool(got), timeout_s=5)
         np.testing.assert_allclose(np.asarray(got[0].k).reshape(3, 3), truth.left.K)
         assert got[0].header.frame_id == "pushed_frame"
-        resp = call(s, helper, SetCameraInfo, "/locked/left/set_camera_info",
-                    SetCameraInfo.Request(camera_info=_camera_info(truth)))
-        assert not resp.success and "allow_remote_set_camera_info" in resp.status_message
+        # By default the node serves no SetCameraInfo at all (the driver's names stay free).
+        served = default.get_service_names_and_types_by_node("calibrator", "/plain")
+        assert [n for n, types in served if "sensor_msgs/srv/SetCameraInfo" in types] == []
+        assert "/plain/calibrator/calibrate" in [n for n, _ in served]
 
 
 def test_invalid_parameters_raise_one_clear_error() -> None:

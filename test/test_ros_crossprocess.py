@@ -63,6 +63,7 @@ def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
     args = [sys.executable, "-m", "calib_ros.ros.calibrator_node", "--ros-args",
             "-r", f"__ns:={NS}", "--params-file", str(ROOT / "config" / "calibrator.yaml"),
             "-p", "auto_calibrate:=false", "-p", "status_period_s:=0.2",
+            "-p", "serve_set_camera_info:=true",
             *[x for k, v in board.items() for x in ("-p", f"{k}:={v}")]]
     log = tmp_path / "calibrator.log"
     with ros_session() as s, log.open("w") as log_file:
@@ -126,11 +127,11 @@ def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
                               distortion_model="plumb_bob", d=[float(v) for v in cam.D],
                               k=cam.K.ravel(), r=np.eye(3).ravel(),
                               p=np.hstack([cam.K, np.zeros((3, 1))]).ravel())
-            resp = call(s, node, SetCameraInfo, f"{NS}/right/set_camera_info",
+            resp = call(s, node, SetCameraInfo, f"{NS}/calibrator/right/set_camera_info",
                         SetCameraInfo.Request(camera_info=info), timeout_s=10)
             assert resp.success, resp.status_message
             got: list[CameraInfo] = []
-            node.create_subscription(CameraInfo, f"{NS}/right/camera_info", got.append,
+            node.create_subscription(CameraInfo, f"{NS}/calibrator/right/camera_info", got.append,
                                      LATCHED_QOS)
             assert s.spin_until(lambda: bool(got), timeout_s=10)
             np.testing.assert_allclose(np.asarray(got[0].k).reshape(3, 3), cam.K)

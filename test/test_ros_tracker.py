@@ -476,10 +476,10 @@ def test_calibration_from_latched_camera_info_and_extrinsics_topics(
             feed.pair(left, right)
         assert node.status().waiting_for_calibration == 2
         assert "waiting for the calibration" in diagnostic_status(node.status(), name="t").message
-        pub_node = s.node("calibrator_stand_in", namespace=NS)
-        pubs = {side: pub_node.create_publisher(CameraInfo, f"{side}/camera_info", LATCHED_QOS)
-                for side in ("left", "right")}
-        ext = pub_node.create_publisher(TransformStamped, "stereo/extrinsics", LATCHED_QOS)
+        pub_node = s.node("calibrator", namespace=NS)  # publishes as calibrator_node does
+        pubs = {side: pub_node.create_publisher(CameraInfo, f"~/{side}/camera_info",
+                                                LATCHED_QOS) for side in ("left", "right")}
+        ext = pub_node.create_publisher(TransformStamped, "~/extrinsics", LATCHED_QOS)
         bad = camera_info_to_msg(left_info, frame_id="cam_left")
         bad.k = np.full(9, np.nan)
         pubs["left"].publish(bad)  # refused and counted

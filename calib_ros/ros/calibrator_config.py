@@ -40,6 +40,8 @@ class CalibratorConfig:
         coarse_scale: detect on the image scaled by this factor first (0.05..1).
         left_topic, right_topic: image topics (relative to the namespace; a name
             ending in ``/compressed`` subscribes sensor_msgs/CompressedImage).
+        swap: the ``left_topic`` images come from the right camera: exchange the two
+            topics (a rig whose right camera is not at +x of the left one is refused).
         slop: largest left/right stamp difference of a pair, s (0 = exact).
         max_pending: unpaired images kept per side.
         queue_size: stereo frames waiting for the detector (1 = latest-frame-wins).
@@ -54,14 +56,24 @@ class CalibratorConfig:
         gate_min_coverage_x, _y, _size, _skew: least coverage progress per axis (0..1);
             also what ``auto_calibrate`` waits for.
         output_dir: where ``save`` writes YAML files and the session ("" = refuse).
-        left_frame_id, right_frame_id: optical frames for headers and extrinsics.
+        left_frame_id, right_frame_id: optical frames for headers and extrinsics;
+            "" = the images' header.frame_id (``left_camera_optical_frame`` /
+            ``right_camera_optical_frame`` when the images carry none).
         left_camera_name, right_camera_name: names written into YAML files.
         commit_to_driver: after a successful calibration, call the driver's
-            set_camera_info services (asynchronously, never required).
-        driver_left_service, driver_right_service: those services' names.
+            set_camera_info services (asynchronously, never required), as ROS
+            camera_calibration does on commit.
+        driver_left_service, driver_right_service: those services' names (relative to
+            the namespace: a camera_info_manager driver in the same namespace serves
+            ``left/set_camera_info`` and ``right/set_camera_info``).
         driver_timeout_s: how long to wait for a driver service to appear.
-        allow_remote_set_camera_info: accept our own set_camera_info requests.
-        publish_tf_static: also publish the extrinsics on /tf_static (if tf2_msgs exists).
+        serve_set_camera_info: serve ``~/left/set_camera_info`` and
+            ``~/right/set_camera_info`` ourselves (driver-less setups; private names, so
+            they cannot collide with a driver's); off by default.
+        publish_tf_static: also publish the extrinsics on /tf_static (tf2_msgs/TFMessage).
+        annotate_rate_hz: most annotated images per second and side (by image stamps),
+            published on ``~/left/annotated`` and ``~/right/annotated`` only while
+            subscribed.
         status_topic: DiagnosticArray topic.
         status_period_s, log_period_s: status publication and log line periods, s.
         solve_timeout_s: how long the ``calibrate`` service waits for the solve, s.
@@ -79,6 +91,7 @@ class CalibratorConfig:
     coarse_scale: float = 1.0
     left_topic: str = "left/image_raw"
     right_topic: str = "right/image_raw"
+    swap: bool = False
     slop: float = 0.005
     max_pending: int = 30
     queue_size: int = 1
@@ -96,16 +109,17 @@ class CalibratorConfig:
     gate_min_coverage_size: float = 0.2
     gate_min_coverage_skew: float = 0.3
     output_dir: str = ""
-    left_frame_id: str = "left_camera_optical_frame"
-    right_frame_id: str = "right_camera_optical_frame"
+    left_frame_id: str = ""
+    right_frame_id: str = ""
     left_camera_name: str = "left"
     right_camera_name: str = "right"
     commit_to_driver: bool = False
-    driver_left_service: str = "left_camera/set_camera_info"
-    driver_right_service: str = "right_camera/set_camera_info"
+    driver_left_service: str = "left/set_camera_info"
+    driver_right_service: str = "right/set_camera_info"
     driver_timeout_s: float = 5.0
-    allow_remote_set_camera_info: bool = True
+    serve_set_camera_info: bool = False
     publish_tf_static: bool = True
+    annotate_rate_hz: float = 5.0
     status_topic: str = "/diagnostics"
     status_period_s: float = 1.0
     log_period_s: float = 5.0
@@ -136,7 +150,8 @@ class CalibratorConfig:
         if not (math.isfinite(self.min_sharpness) and self.min_sharpness >= 0):
             problems.append(f"min_sharpness = {self.min_sharpness}; pass 0 (off) or more")
         for name in ("max_motion_px", "gate_max_rms_px", "gate_max_epipolar_px", "driver_timeout_s",
-                     "status_period_s", "log_period_s", "solve_timeout_s", "coarse_scale"):
+                     "status_period_s", "log_period_s", "solve_timeout_s", "coarse_scale",
+                     "annotate_rate_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 problems.append(f"{name} = {v}; pass a positive number")
@@ -147,9 +162,7 @@ class CalibratorConfig:
                 problems.append(f"{name} = {v}; coverage thresholds are in 0..1")
         if not (math.isfinite(self.gate_min_tilt_deg) and 0 <= self.gate_min_tilt_deg < 90):
             problems.append(f"gate_min_tilt_deg = {self.gate_min_tilt_deg}; pass 0..90 deg")
-        if not (self.left_frame_id and self.right_frame_id):
-            problems.append("left_frame_id and right_frame_id must not be empty")
-        if self.left_frame_id == self.right_frame_id:
+        if self.left_frame_id and self.left_frame_id == self.right_frame_id:
             problems.append(f"left_frame_id and right_frame_id are both {self.left_frame_id!r}; "
                             "give each camera its own optical frame")
         for name in ("left_camera_name", "right_camera_name"):
@@ -165,6 +178,12 @@ class CalibratorConfig:
         """(x, y, size, skew) coverage thresholds."""
         return (self.gate_min_coverage_x, self.gate_min_coverage_y, self.gate_min_coverage_size,
                 self.gate_min_coverage_skew)
+
+    @property
+    def image_topics(self) -> tuple[str, str]:
+        """(left, right) image topics, exchanged when ``swap``."""
+        pair = (self.left_topic, self.right_topic)
+        return (pair[1], pair[0]) if self.swap else pair
 
     @property
     def slop_ns(self) -> int:
@@ -184,6 +203,11 @@ _DESCRIPTIONS = {
     "auto_calibrate": "solve when coverage suffices; keep collecting if the gate refuses",
     "output_dir": "folder for the save service (YAML files and session)",
     "commit_to_driver": "call the driver's set_camera_info after a successful calibration",
+    "swap": "the left_topic images come from the right camera: exchange the topics",
+    "left_frame_id": "left optical frame ('' = the images' header.frame_id)",
+    "right_frame_id": "right optical frame ('' = the images' header.frame_id)",
+    "serve_set_camera_info": "serve ~/left/set_camera_info and ~/right/set_camera_info",
+    "annotate_rate_hz": "annotated images per second and side, while subscribed",
 }
 
 

@@ -9,14 +9,26 @@ node's namespace:
 
 - subscribes ``left/image_raw``, ``right/image_raw`` (sensor_msgs/Image, or
   CompressedImage when the topic ends in ``/compressed``), best-effort QoS so
-  both best-effort and reliable publishers are received;
-- publishes, once calibrated, ``left/camera_info``, ``right/camera_info``
-  (sensor_msgs/CameraInfo) and ``stereo/extrinsics`` (geometry_msgs/TransformStamped,
+  both best-effort and reliable publishers are received (``swap:=true`` exchanges
+  them);
+- publishes, once calibrated, under its own name so that it never shares a topic
+  with the camera driver: ``~/left/camera_info``, ``~/right/camera_info``
+  (sensor_msgs/CameraInfo) and ``~/extrinsics`` (geometry_msgs/TransformStamped,
   parent = left optical frame, child = right optical frame), all latched
-  (reliable + transient local); ``/tf_static`` too when tf2_msgs is installed;
+  (reliable + transient local), and the extrinsics on ``/tf_static``
+  (tf2_msgs/TFMessage; without tf2_msgs a start-up line says why not and what to
+  install). Stamps and frame ids follow the images: the stamp of the newest image
+  of the solve, the images' header.frame_id unless ``left_frame_id`` /
+  ``right_frame_id`` override it;
+- publishes ``~/left/annotated`` and ``~/right/annotated`` (sensor_msgs/Image bgr8:
+  corners, kept/dropped verdict and reason, coverage bars) at most
+  ``annotate_rate_hz`` per image-stamp second, only while someone subscribes;
 - publishes a diagnostic_msgs/DiagnosticArray on ``/diagnostics`` every second;
-- serves ``calibrate``, ``reset``, ``save`` (std_srvs/Trigger) and
-  ``left/set_camera_info``, ``right/set_camera_info`` (sensor_msgs/SetCameraInfo).
+- serves ``~/calibrate``, ``~/reset``, ``~/save`` (std_srvs/Trigger); never the
+  driver's ``set_camera_info``: ``commit_to_driver`` calls the driver's
+  ``left/set_camera_info`` and ``right/set_camera_info`` instead, as ROS
+  camera_calibration does on commit; ``serve_set_camera_info:=true`` (driver-less
+  setups) serves ``~/left/set_camera_info`` and ``~/right/set_camera_info``.
 
 Threads: subscription callbacks only validate, pair (StereoSynchronizer) and hand
 the pair to one worker thread through a latest-frame-wins slot; detection and the
@@ -34,6 +46,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from numpy.typing import NDArray
@@ -45,13 +58,16 @@ from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
 from calib_ros.calibration.calibrate import QualityGate
-from calib_ros.calibration.collector import StereoView, ViewCollector
+from calib_ros.calibration.collector import FrameOutcome, StereoView, ViewCollector
 from calib_ros.calibration.detection import DetectorOptions
+from calib_ros.calibration.rig_check import check_rig
 from calib_ros.core.errors import CalibError, ImageFormatError, InputError, QualityGateError
+from calib_ros.core.observations import Detection
 from calib_ros.core.results import CameraInfoData, StereoCalibration
 from calib_ros.core.targets import make_target
 from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
 from calib_ros.io.outputs import save_outputs
+from calib_ros.io.overlay import draw_calibration
 from calib_ros.io.pairing import Pair, StereoSynchronizer
 from calib_ros.ros.calibrator_config import CalibratorConfig, declare_config
 from calib_ros.ros.calibrator_status import (
@@ -62,6 +78,7 @@ from calib_ros.ros.calibrator_status import (
     status_line,
 )
 from calib_ros.ros.convert import (
+    array_to_image_msg,
     camera_info_from_msg,
     camera_info_to_msg,
     compressed_msg_to_array,
@@ -70,13 +87,9 @@ from calib_ros.ros.convert import (
 )
 from calib_ros.ros.driver import commit_camera_info
 from calib_ros.ros.node_base import WorkerStatusNode
-from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
+from calib_ros.ros.qos import ANNOTATED_QOS, IMAGE_QOS, LATCHED_QOS
+from calib_ros.ros.tf import TF_MISSING, TFMessage
 from calib_ros.ros.worker import FrameWorker
-
-try:  # not a dependency: /tf_static only when the wheel happens to be installed
-    from tf2_msgs.msg import TFMessage
-except ImportError:  # pragma: no cover - depends on the environment
-    TFMessage = None
 
 SIDES = ("left", "right")
 
@@ -94,12 +107,14 @@ class Frame:
         array: (H, W[, C]) pixel view of a raw Image; None for a CompressedImage.
         encoding: the Image encoding ("" for compressed).
         compressed: the CompressedImage message, decoded on the worker.
+        frame_id: header frame id.
     """
 
     stamp_ns: int
     array: NDArray[Any] | None
     encoding: str
     compressed: CompressedImage | None = None
+    frame_id: str = ""
 
 
 class Outcome(NamedTuple):
@@ -175,18 +190,26 @@ class CalibratorNode(WorkerStatusNode):
         self.calibration_views: list[StereoView] = []
         self._result_lock = threading.Lock()
         self._last_log = time.monotonic()
+        #: Per side: (stamp ns, header frame id) of the newest processed image.
+        self._image_header: dict[str, tuple[int, str]] = {}
+        self._annotated_stamp: dict[str, int] = {}
+        self.annotated_published = 0
 
-        # Publications (latched results, status).
-        self._info_pubs = {s: self.create_publisher(CameraInfo, f"{s}/camera_info", LATCHED_QOS)
-                           for s in SIDES}
-        self._extrinsics_pub = self.create_publisher(TransformStamped, "stereo/extrinsics",
+        # Publications under our own name (latched results, annotated images, status).
+        self._info_pubs = {s: self.create_publisher(CameraInfo, f"~/{s}/camera_info",
+                                                    LATCHED_QOS) for s in SIDES}
+        self._extrinsics_pub = self.create_publisher(TransformStamped, "~/extrinsics",
                                                      LATCHED_QOS)
         self._tf_pub = self.create_publisher(TFMessage, "/tf_static", LATCHED_QOS) \
             if TFMessage is not None and cfg.publish_tf_static else None
+        if TFMessage is None and cfg.publish_tf_static:
+            self.get_logger().warning(f"/tf_static is off: {TF_MISSING}")
+        self._annotated_pubs = {s: self.create_publisher(Image, f"~/{s}/annotated",
+                                                         ANNOTATED_QOS) for s in SIDES}
         self._status_pub = self.create_publisher(DiagnosticArray, cfg.status_topic, 10)
 
         # Image subscriptions: callbacks stay light, the worker does the rest.
-        for side, topic in enumerate((cfg.left_topic, cfg.right_topic)):
+        for side, topic in enumerate(cfg.image_topics):
             resolved = self.resolve_topic_name(topic)
             if resolved.endswith("/compressed"):
                 self.create_subscription(CompressedImage, topic,
@@ -195,13 +218,15 @@ class CalibratorNode(WorkerStatusNode):
                 self.create_subscription(Image, topic, lambda m, s=side: self._on_image(s, m),
                                          IMAGE_QOS)
 
-        # Services.
-        self.create_service(Trigger, "calibrate", self._on_calibrate)
-        self.create_service(Trigger, "reset", self._on_reset)
-        self.create_service(Trigger, "save", self._on_save)
-        for side in SIDES:
-            self.create_service(SetCameraInfo, f"{side}/set_camera_info",
-                                lambda req, resp, s=side: self._on_set_camera_info(s, req, resp))
+        # Services, all under our own name.
+        self.create_service(Trigger, "~/calibrate", self._on_calibrate)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_service(Trigger, "~/save", self._on_save)
+        if cfg.serve_set_camera_info:
+            for side in SIDES:
+                self.create_service(
+                    SetCameraInfo, f"~/{side}/set_camera_info",
+                    lambda req, resp, s=side: self._on_set_camera_info(s, req, resp))
         self._driver_clients: dict[str, Client] = {}
         if cfg.commit_to_driver:
             self._driver_clients = {
@@ -216,9 +241,15 @@ class CalibratorNode(WorkerStatusNode):
             on_error=self._on_worker_error)
         self.get_logger().info(
             f"calibrating {cfg.board} {cfg.cols}x{cfg.rows} square {cfg.square} m, model "
-            f"{cfg.model}; images {self.resolve_topic_name(cfg.left_topic)} + "
-            f"{self.resolve_topic_name(cfg.right_topic)}, slop {cfg.slop} s; auto_calibrate "
-            f"{cfg.auto_calibrate}")
+            f"{cfg.model}; images {self.resolve_topic_name(cfg.image_topics[0])} + "
+            f"{self.resolve_topic_name(cfg.image_topics[1])}"
+            f"{' (swapped)' if cfg.swap else ''}, slop {cfg.slop} s; auto_calibrate "
+            f"{cfg.auto_calibrate}; results on {self._info_pubs['left'].topic_name}, "
+            f"{self._info_pubs['right'].topic_name}, {self._extrinsics_pub.topic_name}")
+        if cfg.square > 0.5:
+            self.get_logger().warning(
+                f"square = {cfg.square} m is implausible for a printed board: was it given in "
+                f"millimetres? {cfg.square:g} mm is {cfg.square / 1000:g} m")
 
     # ------------------------------------------------------------------ ingest (executor)
 
@@ -274,7 +305,8 @@ class CalibratorNode(WorkerStatusNode):
         except ImageFormatError as err:
             self._bad.report("malformed", f"{SIDES[side]} image: {err}")
             return
-        self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
+        self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding),
+                              frame_id=str(msg.header.frame_id)))
 
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
         t0 = time.perf_counter()
@@ -282,7 +314,8 @@ class CalibratorNode(WorkerStatusNode):
         if len(msg.data) == 0:
             self._bad.report("empty", f"{SIDES[side]} compressed image holds no data")
             return
-        self._add(side, Frame(time_to_ns(msg.header.stamp), None, "", msg))
+        self._add(side, Frame(time_to_ns(msg.header.stamp), None, "", msg,
+                              frame_id=str(msg.header.frame_id)))
         self.timing.callback_s += time.perf_counter() - t0
 
     def _add(self, side: int, frame: Frame) -> None:
@@ -345,6 +378,10 @@ class CalibratorNode(WorkerStatusNode):
         self.timing.detect_s += t2 - t1
         self.timing.select_s += t3 - t2
         self.timing.frames += 1
+        self._image_header = {"left": (pair.left_stamp_ns, pair.left.frame_id),
+                              "right": (pair.right_stamp_ns, pair.right.frame_id)}
+        self._annotate(((gray_l, det_l, pair.left_stamp_ns, pair.left.frame_id),
+                        (gray_r, det_r, pair.right_stamp_ns, pair.right.frame_id)), outcome)
         if outcome.kept and self._auto_due():
             self._solve("auto")
 
@@ -380,6 +417,14 @@ class CalibratorNode(WorkerStatusNode):
                 return False, str(err)
             finally:
                 self.timing.solve_s += time.perf_counter() - t0
+            try:
+                for warning in check_rig(result.R, result.T, square_m=self.config.square,
+                                         swap_remedy="set the parameter swap:=true"):
+                    self.get_logger().warning(f"{source} calibration: {warning}")
+            except CalibError as err:
+                self._gate_verdict = f"refused: {err}"
+                self.get_logger().error(f"{source} calibration refused: {err}")
+                return False, str(err)
             self._gate_verdict = "passed"
             with self._result_lock:
                 self._pending_result = result
@@ -405,24 +450,61 @@ class CalibratorNode(WorkerStatusNode):
             self.calibration_views = views
             self._publish_calibration(result)
 
+    def frame_id(self, side: str) -> str:
+        """The optical frame of ``side``: the parameter, else the images' header.frame_id,
+        else ``<side>_camera_optical_frame``."""
+        given = self.config.left_frame_id if side == "left" else self.config.right_frame_id
+        return given or self._image_header.get(side, (0, ""))[1] or \
+            f"{side}_camera_optical_frame"
+
     def _publish_calibration(self, result: StereoCalibration) -> None:
         cfg = self.config
-        stamp = self.get_clock().now().nanoseconds
-        frames = {"left": cfg.left_frame_id, "right": cfg.right_frame_id}
+        now = max(self.get_clock().now().nanoseconds, 0)
+        stamps = {s: self._image_header.get(s, (now, ""))[0] for s in SIDES}
+        frames = {s: self.frame_id(s) for s in SIDES}
         names = {"left": cfg.left_camera_name, "right": cfg.right_camera_name}
         for side in SIDES:
             info = result.camera_info(side, names[side])
-            msg = camera_info_to_msg(info, frame_id=frames[side], stamp_ns=max(stamp, 0))
+            msg = camera_info_to_msg(info, frame_id=frames[side], stamp_ns=stamps[side])
             self.camera_infos[side] = msg
             self._info_pubs[side].publish(msg)
-        tf = extrinsics_to_transform(result.R, result.T, parent_frame=cfg.left_frame_id,
-                                     child_frame=cfg.right_frame_id, stamp_ns=max(stamp, 0))
+        tf = extrinsics_to_transform(result.R, result.T, parent_frame=frames["left"],
+                                     child_frame=frames["right"], stamp_ns=stamps["left"])
         self._extrinsics_pub.publish(tf)
         if self._tf_pub is not None and TFMessage is not None:
             self._tf_pub.publish(TFMessage(transforms=[tf]))
         self.calibration = result
         if cfg.commit_to_driver:
             self._commit_to_driver()
+
+    def _annotate(self, sides: tuple[tuple[NDArray[np.uint8], Detection | None, int, str], ...],
+                  outcome: FrameOutcome) -> None:
+        """Publish the annotated images (worker thread): only while subscribed, at most
+        ``annotate_rate_hz`` per second of image stamps (a stamp going back restarts)."""
+        period_ns = round(1e9 / self.config.annotate_rate_hz)
+        progress = None
+        for name, (gray, det, stamp_ns, frame_id) in zip(SIDES, sides, strict=True):
+            pub = self._annotated_pubs[name]
+            if pub.get_subscription_count() == 0:
+                continue
+            last = self._annotated_stamp.get(name)
+            if last is not None and last <= stamp_ns < last + period_ns:
+                continue
+            self._annotated_stamp[name] = stamp_ns
+            if progress is None:
+                progress = self.collector.progress()
+            cfg = self.config
+            coverage = (("x", progress.x, cfg.gate_min_coverage_x),
+                        ("y", progress.y, cfg.gate_min_coverage_y),
+                        ("size", progress.size, cfg.gate_min_coverage_size),
+                        ("skew", progress.skew, cfg.gate_min_coverage_skew))
+            image = draw_calibration(gray, None if det is None else det.image_points,
+                                     kept=outcome.kept, reason=outcome.reason,
+                                     coverage=coverage, views=progress.views)
+            pub.publish(array_to_image_msg(image, "bgr8", stamp_ns=stamp_ns,
+                                           frame_id=self.frame_id(name) if frame_id == ""
+                                           else frame_id))
+            self.annotated_published += 1
 
     def _commit_to_driver(self) -> None:
         """Send the CameraInfo to the driver without blocking (see :mod:`.driver`)."""
@@ -526,11 +608,6 @@ class CalibratorNode(WorkerStatusNode):
 
     def _on_set_camera_info(self, side: str, request: SetCameraInfo.Request,
                             response: SetCameraInfo.Response) -> SetCameraInfo.Response:
-        if not self.config.allow_remote_set_camera_info:
-            response.success = False
-            response.status_message = ("refused: parameter allow_remote_set_camera_info is "
-                                       "false")
-            return response
         try:
             info: CameraInfoData = camera_info_from_msg(request.camera_info, camera_name=side)
         except InputError as err:
@@ -538,8 +615,8 @@ class CalibratorNode(WorkerStatusNode):
             response.success = False
             response.status_message = str(err)
             return response
-        frame = self.config.left_frame_id if side == "left" else self.config.right_frame_id
-        msg = camera_info_to_msg(info, frame_id=request.camera_info.header.frame_id or frame,
+        msg = camera_info_to_msg(info, frame_id=request.camera_info.header.frame_id or
+                                 self.frame_id(side),
                                  stamp_ns=max(self.get_clock().now().nanoseconds, 0))
         self.camera_infos[side] = msg
         self._info_pubs[side].publish(msg)

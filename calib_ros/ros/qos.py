@@ -3,7 +3,7 @@
 - :data:`IMAGE_QOS` (subscriptions to images): BEST_EFFORT, KEEP_LAST, small depth.
   A best-effort subscription matches both best-effort and reliable publishers; a
   reliable one silently receives nothing from a best-effort camera driver (the
-  classic failure of ROS camera_calibration; measured in ROS_FACTS.md). A small
+  classic failure of ROS camera_calibration; measured in docs/ROS_FACTS.md). A small
   depth keeps the newest frames: old frames are worth nothing to a calibrator.
 - :data:`LATCHED_QOS` (camera_info and extrinsics we publish once): RELIABLE +
   TRANSIENT_LOCAL, depth 1, so a subscriber created later still receives the last
@@ -33,6 +33,15 @@ LATCHED_QOS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
+#: Publications of annotated images for people: reliable (rqt_image_view and Foxglove
+#: subscribe reliable or best effort), newest only.
+ANNOTATED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
 #: Publisher of /clock (rosgraph_msgs/Clock) for use_sim_time consumers.
 CLOCK_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -52,4 +61,4 @@ def player_qos(depth: int = 10, *, best_effort: bool = False) -> QoSProfile:
     )
 
 
-__all__ = ["CLOCK_QOS", "IMAGE_QOS", "LATCHED_QOS", "player_qos"]
+__all__ = ["ANNOTATED_QOS", "CLOCK_QOS", "IMAGE_QOS", "LATCHED_QOS", "player_qos"]

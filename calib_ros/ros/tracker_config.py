@@ -30,7 +30,8 @@ class TrackerConfig:
         use_camera_info: take the calibration from the ``left_camera_info_topic``,
             ``right_camera_info_topic`` (sensor_msgs/CameraInfo) and ``extrinsics_topic``
             (geometry_msgs/TransformStamped, pose of the right optical frame in the left
-            one) topics, latched, as the calibrator publishes them; a new calibration
+            one) topics, latched, as a calibrator node named ``calibrator`` in the same
+            namespace publishes them (``calibrator/left/camera_info``, ...); a new calibration
             replaces the old one (the pose histories restart).
         bodies_file: bodies YAML (``config/bodies.yaml``); required.
         world_file: world frame YAML (frame_id, t, R or rvec: the world's pose in the left
@@ -63,9 +64,9 @@ class TrackerConfig:
     world_file: str = ""
     left_topic: str = "left/image_raw"
     right_topic: str = "right/image_raw"
-    left_camera_info_topic: str = "left/camera_info"
-    right_camera_info_topic: str = "right/camera_info"
-    extrinsics_topic: str = "stereo/extrinsics"
+    left_camera_info_topic: str = "calibrator/left/camera_info"
+    right_camera_info_topic: str = "calibrator/right/camera_info"
+    extrinsics_topic: str = "calibrator/extrinsics"
     slop: float = 0.005
     max_pending: int = 30
     queue_size: int = 1
