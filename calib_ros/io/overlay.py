@@ -58,11 +58,6 @@ def draw_calibration(gray: NDArray[np.uint8], corners: NDArray[np.float64] | Non
     img = to_bgr(gray)
     h, w = img.shape[:2]
     scale = max(0.4, min(1.0, w / 1280))
-    if corners is not None and len(corners):
-        colour = KEPT_COLOUR if kept else DROPPED_COLOUR
-        pts = np.rint(np.asarray(corners, float).reshape(-1, 2)).astype(int)
-        for u, v in pts:
-            cv2.circle(img, (int(u), int(v)), CORNER_RADIUS, colour, -1, cv2.LINE_8)
     if corners is None:
         verdict = "no target found"
     elif kept:
@@ -86,6 +81,12 @@ def draw_calibration(gray: NDArray[np.uint8], corners: NDArray[np.float64] | Non
         tick = x0 + round(np.clip(threshold, 0.0, 1.0) * bar_w)
         cv2.line(img, (tick, y0 - 2), (tick, y1), _TEXT, 1)
         _label(img, f"{name} {value:.2f}", (x0 + 2, y0 - 4), scale * 0.45)
+    # Corners last: nothing hides them.
+    if corners is not None and len(corners):
+        colour = KEPT_COLOUR if kept else DROPPED_COLOUR
+        pts = np.rint(np.asarray(corners, float).reshape(-1, 2)).astype(int)
+        for u, v in pts:
+            cv2.circle(img, (int(u), int(v)), CORNER_RADIUS, colour, -1, cv2.LINE_8)
     return img
 
 
