@@ -54,6 +54,13 @@ class TrackerConfig:
         topic_prefix: outputs are ``<topic_prefix>/<body>/pose`` etc. and
             ``<topic_prefix>/points``.
         publish_points: publish all triangulated points as sensor_msgs/PointCloud2.
+        publish_tf: publish one transform per tracked body on /tf (tf2_msgs/TFMessage,
+            child frame ``<body_frame_prefix><body>``) and the left optical frame in the
+            world frame on /tf_static (when a world frame is given).
+        body_frame_prefix: prefix of the bodies' tf frame names.
+        annotate_rate_hz: most ``~/annotated`` images (left image with points, ids and
+            body axes) per second of image stamps, only while subscribed; the bodies'
+            visualization_msgs/MarkerArray goes on ``~/markers`` at the same rate.
         status_topic: DiagnosticArray topic.
         status_period_s, log_period_s: status publication and log line periods, s.
     """
@@ -79,6 +86,9 @@ class TrackerConfig:
     left_frame_id: str = "left_camera_optical_frame"
     topic_prefix: str = "tracker"
     publish_points: bool = True
+    publish_tf: bool = True
+    body_frame_prefix: str = ""
+    annotate_rate_hz: float = 5.0
     status_topic: str = "/diagnostics"
     status_period_s: float = 1.0
     log_period_s: float = 5.0
@@ -113,7 +123,7 @@ class TrackerConfig:
             if getattr(self, name) < 1:
                 problems.append(f"{name} = {getattr(self, name)}; pass at least 1")
         for name in ("window_s", "k_sigma", "max_position_sigma_m", "status_period_s",
-                     "log_period_s"):
+                     "log_period_s", "annotate_rate_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 problems.append(f"{name} = {v}; pass a positive number")

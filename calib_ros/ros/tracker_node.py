@@ -23,7 +23,14 @@ parameter ``topic_prefix``):
   ``tracker/points`` (sensor_msgs/PointCloud2, fields x, y, z float32, m): every
   accepted triangulated point of the frame;
 - publishes a diagnostic_msgs/DiagnosticArray on ``/diagnostics`` every
-  ``status_period_s`` (:mod:`calib_ros.ros.tracker_status`).
+  ``status_period_s`` (:mod:`calib_ros.ros.tracker_status`);
+- with ``publish_tf``: one transform per tracked body on ``/tf`` (tf2_msgs/TFMessage,
+  world frame -> ``<body_frame_prefix><body>``, as mocap drivers publish them) and, with
+  a world frame, the left optical frame in it on ``/tf_static``; without tf2_msgs a
+  start-up line says why not and what to install;
+- while subscribed, at most ``annotate_rate_hz`` per second of image stamps:
+  ``~/annotated`` (sensor_msgs/Image bgr8: the left image with the points, their body
+  and id, and the body axes) and ``~/markers`` (visualization_msgs/MarkerArray).
 
 Stamps and frames: every header stamp is an image stamp (the left image's exposure time),
 never the processing time; ``frame_id`` is the tracker's world frame (``world_file``'s, else
@@ -75,6 +82,7 @@ from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
+from visualization_msgs.msg import MarkerArray
 
 from calib_ros.core.errors import CalibError, ImageFormatError, InputError
 from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
@@ -82,6 +90,7 @@ from calib_ros.io.pairing import Pair, StereoSynchronizer
 from calib_ros.ros.calibrator_node import Frame
 from calib_ros.ros.calibrator_status import BadMessageLog
 from calib_ros.ros.convert import (
+    array_to_image_msg,
     camera_info_from_msg,
     compressed_msg_to_array,
     ns_to_time,
@@ -89,13 +98,20 @@ from calib_ros.ros.convert import (
     transform_to_extrinsics,
 )
 from calib_ros.ros.node_base import WorkerStatusNode
-from calib_ros.ros.qos import IMAGE_QOS, LATCHED_QOS
+from calib_ros.ros.qos import ANNOTATED_QOS, IMAGE_QOS, LATCHED_QOS
+from calib_ros.ros.tf import TF_MISSING, TFMessage
 from calib_ros.ros.tracker_config import TrackerConfig, declare_tracker_config
 from calib_ros.ros.tracker_status import (
     BodyState,
     TrackerStatus,
     diagnostic_status,
     status_line,
+)
+from calib_ros.ros.tracker_viz import (
+    annotated_left,
+    body_markers,
+    body_transforms,
+    camera_transform,
 )
 from calib_ros.ros.worker import FrameWorker
 from calib_ros.tracking.bodies import Body
@@ -227,6 +243,17 @@ class TrackerNode(WorkerStatusNode):
             PointCloud2, f"{cfg.topic_prefix}/points", _OUTPUT_DEPTH) \
             if cfg.publish_points else None
         self._status_pub = self.create_publisher(DiagnosticArray, cfg.status_topic, 10)
+        tf_on = cfg.publish_tf and TFMessage is not None
+        if cfg.publish_tf and TFMessage is None:
+            self.get_logger().warning(f"/tf is off: {TF_MISSING}")
+        self._tf_pub = self.create_publisher(TFMessage, "/tf", 100) if tf_on else None
+        self._tf_static_pub = self.create_publisher(TFMessage, "/tf_static", LATCHED_QOS) \
+            if tf_on else None
+        self._camera_tf_frame: str | None = None
+        self._annotated_pub = self.create_publisher(Image, "~/annotated", ANNOTATED_QOS)
+        self._markers_pub = self.create_publisher(MarkerArray, "~/markers", ANNOTATED_QOS)
+        self._annotated_stamp: int | None = None
+        self.annotated_published = 0
         for side, topic in enumerate((cfg.left_topic, cfg.right_topic)):
             if self.resolve_topic_name(topic).endswith("/compressed"):
                 self.create_subscription(CompressedImage, topic,
@@ -405,7 +432,40 @@ class TrackerNode(WorkerStatusNode):
             return
         now_ns = self.get_clock().now().nanoseconds
         self._publish(result)
+        self._publish_views(result, gray_l, tracker)
         self._record(result, now_ns)
+
+    def _publish_views(self, result: FrameResult, gray_left: NDArray[np.uint8],
+                       tracker: Tracker) -> None:
+        """tf of the bodies (and once the camera's), then the throttled annotated image
+        and markers when someone subscribes (worker thread)."""
+        if self._tf_pub is not None and TFMessage is not None:
+            transforms = body_transforms(result, self.config.body_frame_prefix)
+            if transforms:
+                self._tf_pub.publish(TFMessage(transforms=transforms))
+            left_frame = tracker.options.left_frame_id
+            if self._tf_static_pub is not None and self._camera_tf_frame != left_frame:
+                self._camera_tf_frame = left_frame
+                cam = camera_transform(tracker.options.world, left_frame, result.stamp_ns)
+                if cam is not None:
+                    self._tf_static_pub.publish(TFMessage(transforms=[cam]))
+        wanted = self._annotated_pub.get_subscription_count() > 0
+        markers = self._markers_pub.get_subscription_count() > 0
+        if not (wanted or markers):
+            return
+        last, period = self._annotated_stamp, round(1e9 / self.config.annotate_rate_hz)
+        if last is not None and last <= result.stamp_ns < last + period:
+            return
+        self._annotated_stamp = result.stamp_ns
+        if markers:
+            self._markers_pub.publish(body_markers(result, self.config.body_frame_prefix))
+        if wanted:
+            image = annotated_left(gray_left, result, tracker.left, tracker.options.world,
+                                   [b.name for b in self.bodies])
+            self._annotated_pub.publish(array_to_image_msg(
+                image, "bgr8", stamp_ns=result.stamp_ns,
+                frame_id=tracker.options.left_frame_id))
+            self.annotated_published += 1
 
     def _publish(self, result: FrameResult) -> None:
         header = Header(stamp=ns_to_time(result.stamp_ns), frame_id=result.frame_id)
