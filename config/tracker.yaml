@@ -2,7 +2,8 @@
 #   tracker_node --ros-args -r __ns:=/stereo --params-file config/tracker.yaml
 # The /** wildcard applies them to the node whatever its name and namespace.
 # Values are read once at start-up (read-only afterwards: restart to change).
-# Relative file paths are relative to the working directory of the node.
+# File paths: package://<pkg>/<path> (the package share folder), absolute, or relative
+# to the working directory, else to this file's folder.
 /**:
   ros__parameters:
     # Calibration: exactly one of calibration_dir or use_camera_info.
@@ -12,7 +13,7 @@
     right_camera_info_topic: "calibrator/right/camera_info"
     extrinsics_topic: "calibrator/extrinsics"     # TransformStamped: right optical frame in left
     # Bodies and frames.
-    bodies_file: "config/bodies.yaml"   # (required; default "")
+    bodies_file: "package://calib_ros/config/bodies.yaml"   # (required; default "")
     world_file: ""               # world frame YAML (frame_id, t, R or rvec); "" = left optical frame
     left_frame_id: "left_camera_optical_frame"      # world frame id without world_file
     # Inputs: relative to the node namespace; a topic ending in /compressed

@@ -1,6 +1,6 @@
 """sensor_msgs Image / CompressedImage fields <-> numpy arrays.
 
-Hand-written because cv_bridge is not available as a wheel here (ROS_FACTS.md).
+Hand-written because cv_bridge is not available as a wheel here (docs/ROS_FACTS.md).
 Works on any object with the Image fields (``height, width, encoding,
 is_bigendian, step, data``): a rosbags message, an rclpy message or a small
 dataclass. Reading is a zero-copy ``np.frombuffer`` view where the layout allows

@@ -1,7 +1,7 @@
 """Pair left and right images by header stamp, incrementally.
 
 Hand-written because message_filters is not available as a wheel here
-(ROS_FACTS.md). The same :class:`StereoSynchronizer` serves the offline bag
+(docs/ROS_FACTS.md). The same :class:`StereoSynchronizer` serves the offline bag
 readers and the live nodes, so it is incremental: each ``add_*`` returns the
 pairs that became final.
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -229,9 +229,11 @@ def _coerce(name: str, default: Any, value: Any) -> Any:
                      f"it must be a {kind.__name__} (default {default!r})")
 
 
-def declare_fields(node: Node, config_type: type[C], descriptions: Mapping[str, str]) -> C:
+def declare_fields(node: Node, config_type: type[C], descriptions: Mapping[str, str], *,
+                   prepare: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> C:
     """Declare every field of the frozen dataclass ``config_type`` as a read-only parameter
-    of the same name (default = the field's default) and build the config from the values.
+    of the same name (default = the field's default) and build the config from the values
+    (passed through ``prepare`` first, e.g. to resolve file paths).
 
     Raises:
         InputError: a value of the wrong type, or the dataclass's own validation.
@@ -243,7 +245,16 @@ def declare_fields(node: Node, config_type: type[C], descriptions: Mapping[str, 
                                          read_only=True, dynamic_typing=True)
         param = node.declare_parameter(f.name, default, descriptor)
         values[f.name] = _coerce(f.name, default, param.value)
-    return config_type(**values)
+    return config_type(**(prepare(values) if prepare is not None else values))
+
+
+def parameter_help(config_type: type[Any], descriptions: Mapping[str, str]) -> str:
+    """One line per parameter of ``config_type``: name, default, description."""
+    lines = []
+    for f in dataclasses.fields(config_type):
+        text = descriptions.get(f.name, "")
+        lines.append(f"  {f.name} (default {f.default!r})" + (f": {text}" if text else ""))
+    return "\n".join(lines)
 
 
 def declare_config(node: Node) -> CalibratorConfig:
@@ -255,4 +266,4 @@ def declare_config(node: Node) -> CalibratorConfig:
     return declare_fields(node, CalibratorConfig, _DESCRIPTIONS)
 
 
-__all__ = ["MODELS", "CalibratorConfig", "declare_config", "declare_fields"]
+__all__ = ["MODELS", "CalibratorConfig", "declare_config", "declare_fields", "parameter_help"]

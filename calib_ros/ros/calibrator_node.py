@@ -646,9 +646,12 @@ class CalibratorNode(WorkerStatusNode):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Console script ``calibrator_node``: spin one CalibratorNode until shut down."""
+    from calib_ros.ros.calibrator_config import _DESCRIPTIONS, parameter_help
     from calib_ros.ros.scripting import run_node_main
 
-    return run_node_main(lambda context: CalibratorNode(context=context), args)
+    usage = (__doc__ or "") + "\nParameters (--ros-args -p name:=value, or --params-file):\n" + \
+        parameter_help(CalibratorConfig, _DESCRIPTIONS)
+    return run_node_main(lambda context: CalibratorNode(context=context), args, usage)
 
 
 if __name__ == "__main__":

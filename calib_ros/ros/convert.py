@@ -3,7 +3,7 @@
 The pixel work is in :mod:`calib_ros.io.images` (no cv_bridge here); this module
 only builds and reads rclpy message objects. ``Image.data`` is filled with
 ``bytes`` (``arr.tobytes()``): assigning a numpy array or a memoryview makes rclpy
-copy element by element (15 to 185 ms per frame, ROS_FACTS.md).
+copy element by element (15 to 185 ms per frame, docs/ROS_FACTS.md).
 
 Frames: a ``geometry_msgs/TransformStamped`` with ``header.frame_id = parent`` and
 ``child_frame_id = child`` holds the pose of the child in the parent, i.e. it maps

@@ -17,7 +17,7 @@ Example::
 Each session has its own ``rclpy.Context`` (so sessions, tests and threads do not
 share global state) and one ``SingleThreadedExecutor``: two nodes in one
 single-threaded executor moved 2300-2800 frames/s here, while the multi-threaded
-executor was 2.5-3x slower and once stalled (ROS_FACTS.md). Closing destroys the
+executor was 2.5-3x slower and once stalled (docs/ROS_FACTS.md). Closing destroys the
 nodes (newest first), shuts the executor down and calls ``try_shutdown`` on the
 context, also after an exception or a SIGTERM (which shuts the context early).
 """
@@ -61,6 +61,7 @@ class RosSession:
         if domain_id is not None:
             init_kwargs["domain_id"] = int(domain_id)
         rclpy.init(**init_kwargs)
+        self.context.calib_ros_args = list(init_kwargs["args"])  # type: ignore[attr-defined]
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes: list[Node] = []
         self._closed = False
@@ -159,23 +160,36 @@ def ros_session(*, domain_id: int | None = None,
         session.close()
 
 
-def run_node_main(make_node: Callable[[Context], Node], args: Sequence[str] | None) -> int:
+def run_node_main(make_node: Callable[[Context], Node], args: Sequence[str] | None,
+                  help_text: str = "") -> int:
     """The body of a node's console script (``calibrator_node``, ``tracker_node``).
 
     ROS arguments (``--ros-args -r __ns:=/stereo --params-file f.yaml``) are read from
-    ``args`` (default ``sys.argv``); the node runs in its own context with the process's
-    signals, so SIGINT/SIGTERM shut it down and the function returns 0; a configuration
-    error (:class:`CalibError`) is one ``error: ...`` line and its exit code.
+    ``args`` (default ``sys.argv``); ``-h``/``--help`` outside the ROS arguments prints
+    ``help_text`` and returns 0 without starting a node; the node runs in its own context
+    with the process's signals, so SIGINT/SIGTERM shut it down and the function returns 0;
+    a configuration error (:class:`CalibError`) is one ``error: ...`` line and its exit
+    code.
     """
     import sys
 
     from rclpy.signals import SignalHandlerOptions
+    from rclpy.utilities import remove_ros_args
 
     from calib_ros.core.errors import CalibError
 
     argv = list(sys.argv if args is None else args)
+    own = remove_ros_args(args=argv)[1:]
+    if any(a in ("-h", "--help") for a in own):
+        print(help_text.strip() or "see the module documentation")
+        return 0
+    if own:
+        print(f"error: unknown argument(s) {' '.join(own)}; node options are ROS parameters: "
+              "--ros-args -p name:=value or --params-file FILE (see --help)", file=sys.stderr)
+        return 1
     context = Context()
     rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.ALL)
+    context.calib_ros_args = argv  # type: ignore[attr-defined]  # for file parameters
     node: Node | None = None
     try:
         try:

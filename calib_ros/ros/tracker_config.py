@@ -2,7 +2,9 @@
 
 Every field is a ROS parameter of the same name, read once at start-up and read-only
 afterwards (restart the node to change one), as for the calibrator
-(:func:`calib_ros.ros.calibrator_config.declare_fields`). ROS parameters cannot be None,
+(:func:`calib_ros.ros.calibrator_config.declare_fields`). File parameters may be
+``package://calib_ros/config/bodies.yaml`` or relative to the params file
+(:mod:`calib_ros.ros.paths`). ROS parameters cannot be None,
 so two fields use an empty or zero value for "not given": ``world_file = ""`` (the left
 optical frame is the world) and ``sigma_px = 0.0`` (pixel noise estimated online).
 """
@@ -10,13 +12,16 @@ optical frame is the world) and ``sigma_px = 0.0`` (pixel noise estimated online
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from rclpy.node import Node
 
 from calib_ros.core.errors import InputError
 from calib_ros.ros.calibrator_config import declare_fields
+from calib_ros.ros.paths import params_file_dirs, resolve_file
 from calib_ros.tracking.kinematics import MODES
 
 
@@ -161,7 +166,15 @@ def declare_tracker_config(node: Node) -> TrackerConfig:
     Raises:
         InputError: a value of the wrong type or out of range (all problems in one message).
     """
-    return declare_fields(node, TrackerConfig, _DESCRIPTIONS)
+    argv = getattr(node.context, "calib_ros_args", None)
+    dirs = params_file_dirs(sys.argv if argv is None else argv)
+
+    def resolve(values: dict[str, Any]) -> dict[str, Any]:
+        for name in ("calibration_dir", "bodies_file", "world_file"):
+            values[name] = resolve_file(values[name], dirs)
+        return values
+
+    return declare_fields(node, TrackerConfig, _DESCRIPTIONS, prepare=resolve)
 
 
 __all__ = ["TrackerConfig", "declare_tracker_config"]

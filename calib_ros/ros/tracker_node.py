@@ -561,9 +561,13 @@ class TrackerNode(WorkerStatusNode):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Console script ``tracker_node``: spin one TrackerNode until shut down."""
+    from calib_ros.ros.calibrator_config import parameter_help
     from calib_ros.ros.scripting import run_node_main
+    from calib_ros.ros.tracker_config import _DESCRIPTIONS
 
-    return run_node_main(lambda context: TrackerNode(context=context), args)
+    usage = (__doc__ or "") + "\nParameters (--ros-args -p name:=value, or --params-file):\n" + \
+        parameter_help(TrackerConfig, _DESCRIPTIONS)
+    return run_node_main(lambda context: TrackerNode(context=context), args, usage)
 
 
 if __name__ == "__main__":
