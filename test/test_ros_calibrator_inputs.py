@@ -264,3 +264,20 @@ def test_params_file_and_command_line_overrides_are_read() -> None:
         assert calib.config.cols == 7 and calib.config.rows == 6
         assert calib.config.square == 1.0  # an integer on the command line is accepted
         assert calib.get_fully_qualified_name() == "/stereo/calibrator"
+
+
+def test_status_reports_lost_frames_as_lost() -> None:
+    from calib_ros.calibration.collector import Progress
+    from calib_ros.ros.calibrator_status import CalibratorStatus, diagnostic_status, status_line
+
+    progress = Progress(views=3, x=0.2, y=0.3, size=0.1, skew=0.0, sharpness=1.0, ready=False,
+                        hints=("move the board across the whole image width",))
+    st = CalibratorStatus(progress=progress, images_received=16, pairs=8, processed=5,
+                          dropped=3, unmatched_left=2, unmatched_right=1)
+    line = status_line(st, min_views=15)
+    assert "lost: 3 of 8 stereo frames skipped while the detector was busy" in line
+    assert "3 images without their partner" in line and "ready=" in line
+    assert "frames lost" in diagnostic_status(st, name="c", calibration=None).message
+    clean = CalibratorStatus(progress=progress, images_received=16, pairs=8, processed=8,
+                             dropped=0, unmatched_left=0, unmatched_right=0)
+    assert "lost" not in status_line(clean, min_views=15)

@@ -108,3 +108,10 @@ def test_session_timeout_and_domain_check() -> None:
         assert s.ok
     assert not s.ok
     s.close()  # idempotent
+
+
+def test_player_without_ready_paces_at_the_bag_rate(small_bag: Path) -> None:
+    with ros_session() as s:
+        assert s.add(BagPlayer, bag=small_bag).pace == "recorded"
+        assert s.add(BagPlayer, bag=small_bag, node_name="p2", ready=lambda n: True).pace == \
+            "fast"

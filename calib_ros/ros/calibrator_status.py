@@ -118,6 +118,10 @@ def diagnostic_status(st: CalibratorStatus, *, name: str,
     refused = not st.calibrated and st.gate.startswith("refused")
     summary = "calibrated" if st.calibrated else \
         f"collecting: {p.views} views" + (", gate refused" if refused else "")
+    lost = lost_frames(st)
+    if lost:
+        values["lost"] = lost
+        summary += f"; frames lost: {lost}"
     return DiagnosticStatus(level=DiagnosticStatus.WARN if refused else DiagnosticStatus.OK,
                             name=name, message=summary, hardware_id="stereo",
                             values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
@@ -130,10 +134,30 @@ def status_line(st: CalibratorStatus, *, min_views: int) -> str:
             f"{p.skew:.2f} | pairs {st.pairs} dropped {st.dropped} unmatched "
             f"{st.unmatched_left}+{st.unmatched_right} bad {sum(st.bad.values())} | gate: "
             f"{st.gate}")
+    lost = lost_frames(st)
+    if lost:
+        line += f" | lost: {lost}"
     if p.hints and not st.calibrated:
         line += f" | next: {p.hints[0]}"
     return line
 
 
+def lost_frames(st: CalibratorStatus) -> str:
+    """What was lost before detection, as a sentence ("" when nothing was): frames the
+    busy detector skipped, and images whose partner never arrived (lost on the way)."""
+    parts = []
+    if st.dropped:
+        parts.append(f"{st.dropped} of {st.pairs} stereo frames skipped while the detector "
+                     "was busy")
+    unmatched = st.unmatched_left + st.unmatched_right + st.unpaired_dropped
+    if unmatched:
+        parts.append(f"{unmatched} images without their partner (lost in transport or "
+                     "out of sync)")
+    if not parts:
+        return ""
+    return "; ".join(parts) + " (slow the source down: a bag player with ready= or pace " \
+        "'recorded', or a lower camera rate)"
+
+
 __all__ = ["BadMessageLog", "CalibratorStatus", "IngestTiming", "diagnostic_status",
-           "status_line"]
+           "lost_frames", "status_line"]

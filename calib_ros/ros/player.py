@@ -1,7 +1,10 @@
 """Publish a bag's messages into a running ROS graph (no ``ros2 bag`` here).
 
 Messages are published as the raw CDR bytes stored in the bag
-(``publisher.publish(bytes)``): no deserialize/serialize round trip. Two paces:
+(``publisher.publish(bytes)``): no deserialize/serialize round trip. Flow control is on
+by default: with a ``ready`` callable the player goes in lock-step with the consumer
+(``"fast"``), without one it paces at the bag's own rate (``"recorded"``), so a consumer
+is never flooded (a flood of best-effort images is lost in DDS, not queued). Two paces:
 
 - ``"fast"``: as fast as the consumers take them. Publishing starts once every
   topic has ``wait_for_subscribers`` matched subscriptions; then one message per
@@ -64,7 +67,9 @@ class BagPlayer(Node):
         bag: rosbag2 folder, bare .mcap or .db3 file.
         topics: topics to publish (all when None).
         remap: bag topic -> published topic name (others keep their names).
-        pace: ``"fast"`` or ``"recorded"`` (module docstring).
+        pace: ``"fast"`` or ``"recorded"`` (module docstring); None (default) = ``"fast"``
+            with ``ready``, else ``"recorded"``. ``"fast"`` without ``ready`` publishes
+            as fast as DDS takes the messages (a warning says frames may be lost).
         rate: speed factor for ``"recorded"`` (> 0; 2.0 = twice as fast).
         max_rate_hz: upper bound on messages per second for ``"fast"`` (None = no bound).
         ready: for ``"fast"``: called with the number of messages published so far;
@@ -86,11 +91,14 @@ class BagPlayer(Node):
     """
 
     def __init__(self, bag: Path | str, *, topics: Collection[str] | None = None,
-                 remap: Mapping[str, str] | None = None, pace: str = "fast", rate: float = 1.0,
+                 remap: Mapping[str, str] | None = None, pace: str | None = None,
+                 rate: float = 1.0,
                  max_rate_hz: float | None = None, ready: Callable[[int], bool] | None = None,
                  wait_for_subscribers: int = 1, publish_clock: bool = False, loop: bool = False,
                  qos: QoSProfile | None = None, node_name: str = "bag_player",
                  namespace: str | None = None, context: Context | None = None) -> None:
+        if pace is None:
+            pace = "fast" if ready is not None else "recorded"
         if pace not in PACES:
             raise InputError(f"unknown pace {pace!r}; use one of {', '.join(PACES)}")
         if not rate > 0:
@@ -115,6 +123,10 @@ class BagPlayer(Node):
         self._clock_pub = self.create_publisher(Clock, "/clock", CLOCK_QOS) \
             if publish_clock else None
         self._pace = pace
+        if pace == "fast" and ready is None and max_rate_hz is None:
+            self.get_logger().warning(
+                "pace 'fast' without ready= or max_rate_hz: a consumer slower than the "
+                "replay loses frames; pass ready=<node>.ready_for or pace='recorded'")
         self._rate = float(rate)
         self._min_interval_s = 0.0 if max_rate_hz is None else 1.0 / max_rate_hz
         self._ready = ready
@@ -130,6 +142,11 @@ class BagPlayer(Node):
         self.finished = self._next is None
         # One timer drives everything: 1 ms steps keep the executor free for consumers.
         self._timer = self.create_timer(0.001, self._step)
+
+    @property
+    def pace(self) -> str:
+        """The pace in use: ``"fast"`` (lock-step with ``ready``) or ``"recorded"``."""
+        return self._pace
 
     @property
     def topics(self) -> list[str]:
