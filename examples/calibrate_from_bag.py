@@ -1,7 +1,7 @@
 """Replay a stereo bag into a live calibrator node, all in one Python process (no launch).
 
     .venv/bin/python examples/calibrate_from_bag.py bags/stereo_chessboard \
-        --cols 9 --rows 6 --square 0.025
+        --cols 9 --rows 6 --square 0.03
     .venv/bin/python examples/calibrate_from_bag.py bags/stereo_charuco --board charuco \
         --cols 8 --rows 5 --square 0.04 --marker 0.03
 

@@ -197,6 +197,8 @@ def run_node_main(make_node: Callable[[Context], Node], args: Sequence[str] | No
         except CalibError as err:
             print(f"error: {err}", file=sys.stderr)
             return err.exit_code
+        except KeyboardInterrupt:  # Ctrl-C while starting: stop as cleanly as while spinning
+            return 0
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:
