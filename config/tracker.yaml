@@ -8,7 +8,7 @@
   ros__parameters:
     # Calibration: exactly one of calibration_dir or use_camera_info.
     calibration_dir: ""          # folder with left.yaml, right.yaml, stereo.yaml (calibrator `save`)
-    use_camera_info: true        # (default false) take left/right camera_info + stereo/extrinsics
+    use_camera_info: true        # (default false) take the calibrator's camera_info + extrinsics
     left_camera_info_topic: "calibrator/left/camera_info"   # latched, as calibrator_node publishes them
     right_camera_info_topic: "calibrator/right/camera_info"
     extrinsics_topic: "calibrator/extrinsics"     # TransformStamped: right optical frame in left

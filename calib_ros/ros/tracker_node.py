@@ -12,9 +12,9 @@ parameter ``topic_prefix``):
 - subscribes ``left/image_raw``, ``right/image_raw`` (sensor_msgs/Image, or
   CompressedImage when the topic ends in ``/compressed``), best-effort QoS so both
   best-effort and reliable publishers are received; with ``use_camera_info`` also
-  ``left/camera_info``, ``right/camera_info`` (sensor_msgs/CameraInfo) and
-  ``stereo/extrinsics`` (geometry_msgs/TransformStamped), latched, as the calibrator
-  publishes them;
+  ``calibrator/left/camera_info``, ``calibrator/right/camera_info``
+  (sensor_msgs/CameraInfo) and ``calibrator/extrinsics`` (geometry_msgs/TransformStamped),
+  latched, as a calibrator node named ``calibrator`` publishes them;
 - publishes per body ``tracker/<body>/pose`` (geometry_msgs/PoseStamped),
   ``tracker/<body>/pose_cov`` (PoseWithCovarianceStamped; 6x6 covariance in m and rad,
   order x, y, z, rotation about the fixed world x, y, z), ``tracker/<body>/twist``
