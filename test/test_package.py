@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -36,9 +37,18 @@ def test_package_xml_is_format_3_ament_python_and_matches_setup_py() -> None:
     version_node = kwargs["version"]
     assert isinstance(version_node, ast.Constant) and version_node.value == pkg.version
     execs = {d.name for d in pkg.exec_depends}
-    for dep in ("rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "std_srvs", "stereo_msgs",
-                "diagnostic_msgs", "python3-numpy", "python3-scipy", "python3-opencv"):
+    for dep in ("rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "std_srvs", "tf2_msgs",
+                "visualization_msgs", "diagnostic_msgs", "python3-numpy", "python3-scipy",
+                "python3-opencv", "python3-zstandard", "python3-lz4"):
         assert dep in execs, dep
+    # Every ROS interface package the code imports is a dependency, and no unused one is.
+    imported = set()
+    for path in (ROOT / "calib_ros").rglob("*.py"):
+        imported |= set(re.findall(r"^\s*from (\w+_(?:msgs|srvs|interfaces))\.",
+                                   path.read_text(), re.M))
+    declared = {d for d in execs if d.endswith(("_msgs", "_srvs", "_interfaces"))}
+    assert imported - declared == set(), imported - declared
+    assert declared - imported == set(), declared - imported
     assert "python3-pytest" in {d.name for d in pkg.test_depends}
     assert (ROOT / "resource" / "calib_ros").is_file()
 

@@ -44,6 +44,7 @@ def test_relative_file_parameters_are_found_beside_the_params_file(
     monkeypatch.chdir(elsewhere)
     args = ["--ros-args", "--params-file", str(params)]
     assert params_file_dirs(args) == [conf.resolve()]
+    assert params_file_dirs([]) == params_file_dirs(["--params-file"]) == []
     with ros_session(args=args) as s:
         node = s.add(TrackerNode, namespace="/stereo")
         assert Path(node.config.bodies_file) == conf.resolve() / "my_bodies.yaml"

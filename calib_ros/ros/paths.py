@@ -25,9 +25,10 @@ _SCHEME = "package://"
 def params_file_dirs(argv: Sequence[str]) -> list[Path]:
     """Folders of the ``--params-file FILE`` arguments in ``argv`` (ROS arguments)."""
     dirs: list[Path] = []
-    for flag, value in zip(argv, [*argv[1:], ""], strict=True):
-        if flag == "--params-file" and value:
-            dirs.append(Path(value).resolve().parent)
+    args = list(argv)
+    for k, flag in enumerate(args[:-1]):
+        if flag == "--params-file" and args[k + 1]:
+            dirs.append(Path(args[k + 1]).resolve().parent)
     return dirs
 
 
