@@ -227,6 +227,11 @@ def test_save_service_writes_camera_yaml(replay: Replay) -> None:
     assert (replay.out_dir / "right.yaml").exists() and (replay.out_dir / "stereo.yaml").exists()
     session = load_session(replay.out_dir / "session.json")
     assert len(session.pairs) == len(replay.calibrator.calibration_views) >= 12
+    stream = session.source["stream"]  # what the node saw, for the report
+    assert 2 * len(session.pairs) <= stream["images_received"] <= replay.player.published
+    assert stream["lost"] == "" and stream["skipped_busy"] == 0
+    assert session.source["frames"] == {"left": replay.truth.left_frame_id,
+                                        "right": replay.truth.right_frame_id}
 
 
 def test_status_topic_reports_views_coverage_and_verdict(replay: Replay) -> None:

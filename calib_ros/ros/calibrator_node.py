@@ -75,6 +75,7 @@ from calib_ros.ros.calibrator_status import (
     CalibratorStatus,
     IngestTiming,
     diagnostic_status,
+    lost_frames,
     status_line,
 )
 from calib_ros.ros.convert import (
@@ -579,8 +580,10 @@ class CalibratorNode(WorkerStatusNode):
                 target=self.collector.target, left_name=cfg.left_camera_name,
                 right_name=cfg.right_camera_name,
                 source={"node": self.get_fully_qualified_name(),
-                        "topics": [self.resolve_topic_name(cfg.left_topic),
-                                   self.resolve_topic_name(cfg.right_topic)]},
+                        "topics": [self.resolve_topic_name(t) for t in cfg.image_topics],
+                        "swapped": cfg.swap,
+                        "frames": {s: self.frame_id(s) for s in SIDES},
+                        "stream": self._stream_summary()},
                 detector={"method": cfg.detector, "coarse_scale": cfg.coarse_scale},
                 stats=self.collector.drop_counts())
         except CalibError as err:
@@ -588,6 +591,15 @@ class CalibratorNode(WorkerStatusNode):
         message = "wrote " + ", ".join(str(p) for p in written)
         self.get_logger().info(message)
         return Outcome(True, message)
+
+    def _stream_summary(self) -> dict[str, Any]:
+        """What the node saw of the image streams (saved with the session for the report)."""
+        st = self.status()
+        return {"images_received": st.images_received, "pairs": st.pairs,
+                "processed": st.processed, "skipped_busy": st.dropped,
+                "unmatched_left": st.unmatched_left, "unmatched_right": st.unmatched_right,
+                "unpaired_dropped": st.unpaired_dropped, "bad": dict(st.bad),
+                "lost": lost_frames(st), "annotated_published": self.annotated_published}
 
     @staticmethod
     def _answer(outcome: Outcome, response: Trigger.Response) -> Trigger.Response:
