@@ -2,17 +2,18 @@
 #   tracker_node --ros-args -r __ns:=/stereo --params-file config/tracker.yaml
 # The /** wildcard applies them to the node whatever its name and namespace.
 # Values are read once at start-up (read-only afterwards: restart to change).
-# Relative file paths are relative to the working directory of the node.
+# File paths: package://<pkg>/<path> (the package share folder), absolute, or relative
+# to the working directory, else to this file's folder.
 /**:
   ros__parameters:
     # Calibration: exactly one of calibration_dir or use_camera_info.
     calibration_dir: ""          # folder with left.yaml, right.yaml, stereo.yaml (calibrator `save`)
-    use_camera_info: true        # (default false) take left/right camera_info + stereo/extrinsics
-    left_camera_info_topic: "left/camera_info"      # latched, as calibrator_node publishes them
-    right_camera_info_topic: "right/camera_info"
-    extrinsics_topic: "stereo/extrinsics"           # TransformStamped: right optical frame in left
+    use_camera_info: true        # (default false) take the calibrator's camera_info + extrinsics
+    left_camera_info_topic: "calibrator/left/camera_info"   # latched, as calibrator_node publishes them
+    right_camera_info_topic: "calibrator/right/camera_info"
+    extrinsics_topic: "calibrator/extrinsics"     # TransformStamped: right optical frame in left
     # Bodies and frames.
-    bodies_file: "config/bodies.yaml"   # (required; default "")
+    bodies_file: "package://calib_ros/config/bodies.yaml"   # (required; default "")
     world_file: ""               # world frame YAML (frame_id, t, R or rvec); "" = left optical frame
     left_frame_id: "left_camera_optical_frame"      # world frame id without world_file
     # Inputs: relative to the node namespace; a topic ending in /compressed

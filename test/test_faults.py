@@ -85,7 +85,8 @@ def test_node_survives_publisher_loss_one_camera_stopping_stamp_jumps_and_a_corr
     with ros_session() as s:
         calib = s.add(CalibratorNode, namespace=NS, parameters={
             "cols": 9, "rows": 6, "square": 0.025, "auto_calibrate": False,
-            "max_pending": 10, "output_dir": str(tmp_path / "file" / "out")})
+            "max_pending": 10, "output_dir": str(tmp_path / "file" / "out"),
+            "serve_set_camera_info": True})
         cam = Camera(s, calib, depth=1000)
         k = 0
         for _ in range(5):
@@ -134,7 +135,7 @@ def test_node_survives_publisher_loss_one_camera_stopping_stamp_jumps_and_a_corr
 
         # A CameraInfo with Inf pushed remotely is refused and counted.
         helper = s.node("helper")
-        client = helper.create_client(SetCameraInfo, f"{NS}/left/set_camera_info")
+        client = helper.create_client(SetCameraInfo, f"{NS}/calibrator/left/set_camera_info")
         assert s.spin_until(client.service_is_ready, timeout_s=5)
         info = CameraInfo(width=64, height=48, distortion_model="plumb_bob", d=[0.0] * 5,
                           k=[float("inf"), 0, 32, 0, 100, 24, 0, 0, 1])
@@ -177,7 +178,8 @@ def test_calibrate_and_save_called_concurrently(tmp_path_factory: pytest.TempPat
                 sent += 1
                 assert s.spin_until(lambda n=sent: calib.ready_for(n), timeout_s=20)
         helper = s.node("caller")
-        clients = {n: helper.create_client(Trigger, f"{NS}/{n}") for n in ("calibrate", "save")}
+        clients = {n: helper.create_client(Trigger, f"{NS}/calibrator/{n}")
+                   for n in ("calibrate", "save")}
         assert s.spin_until(lambda: all(c.service_is_ready() for c in clients.values()),
                             timeout_s=5)
         futures = [(n, clients[n].call_async(Trigger.Request()))
@@ -339,9 +341,12 @@ def test_tracker_survives_a_hostile_latched_camera_info_and_reports_it() -> None
             lambda m: diags.extend({kv.key: kv.value for kv in st.values} for st in m.status
                                    if st.name == tracker.get_fully_qualified_name()), 10)
         pub_node = s.node("hostile_calibrator")
-        pubs = {side: pub_node.create_publisher(CameraInfo, f"{NS}/{side}/camera_info",
-                                                LATCHED_QOS) for side in ("left", "right")}
-        ext = pub_node.create_publisher(TransformStamped, f"{NS}/stereo/extrinsics", LATCHED_QOS)
+        # the tracker reads the calibrator's own topic names (TrackerConfig defaults)
+        pubs = {side: pub_node.create_publisher(
+            CameraInfo, f"{NS}/calibrator/{side}/camera_info", LATCHED_QOS)
+            for side in ("left", "right")}
+        ext = pub_node.create_publisher(TransformStamped, f"{NS}/calibrator/extrinsics",
+                                        LATCHED_QOS)
         R, T = read_stereo_yaml(TRACKING_BAG / "stereo.yaml")
         ext.publish(extrinsics_to_transform(R, T, parent_frame="left", child_frame="right"))
         good_right = camera_info_to_msg(read(TRACKING_BAG / "right.yaml"), frame_id="right")
@@ -362,10 +367,11 @@ def test_tracker_survives_a_hostile_latched_camera_info_and_reports_it() -> None
 
 def test_set_camera_info_refuses_what_camera_model_refuses() -> None:
     with ros_session() as s:
-        calib = s.add(CalibratorNode, namespace=NS, parameters={"auto_calibrate": False})
+        calib = s.add(CalibratorNode, namespace=NS, parameters={"auto_calibrate": False,
+                                                                "serve_set_camera_info": True})
         del calib
         helper = s.node("setter")
-        client = helper.create_client(SetCameraInfo, f"{NS}/left/set_camera_info")
+        client = helper.create_client(SetCameraInfo, f"{NS}/calibrator/left/set_camera_info")
         assert s.spin_until(client.service_is_ready, timeout_s=10)
         bad_frame = _hostile_infos()[0]
         bad_frame.d = [0.0] * 5
@@ -402,7 +408,7 @@ def test_every_parallel_service_call_is_answered() -> None:
         s.add(CalibratorNode, namespace=NS, parameters={"auto_calibrate": False})
         helper = s.node("flooder")
         names = ("reset", "calibrate", "save")
-        clients = {n: helper.create_client(Trigger, f"{NS}/{n}") for n in names}
+        clients = {n: helper.create_client(Trigger, f"{NS}/calibrator/{n}") for n in names}
         assert s.spin_until(lambda: all(c.service_is_ready() for c in clients.values()),
                             timeout_s=10)
         futures = [clients[names[k % 3]].call_async(Trigger.Request()) for k in range(90)]

@@ -124,6 +124,8 @@ class CalibrationRun:
             ``epipolar_px``, ``halves``), None when off or too few views.
         image_paths: image inputs: the (left, right) files of every input pair, indexed
             by the views' ``stamp_ns``; None for bags and sessions.
+        warnings: what looks implausible but is not refused (e.g. a baseline of 8 m, a
+            square given in millimetres).
     """
 
     result: Calibration
@@ -138,6 +140,7 @@ class CalibrationRun:
     advice: tuple[str, ...] = ()
     cross_validation: dict[str, Any] | None = None
     image_paths: tuple[tuple[Path, Path | None], ...] | None = None
+    warnings: tuple[str, ...] = ()
 
     @property
     def accepted(self) -> bool:
@@ -414,6 +417,13 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
             raise
         refused, result = err, err.result
     t_solve = time.perf_counter() - t1
+    warnings: tuple[str, ...] = ()
+    if isinstance(result, StereoCalibration) and target.name != "trihedral":
+        from calib_ros.calibration.rig_check import check_rig
+
+        # A swapped rig (the right camera not at +x of the left one) is refused here.
+        warnings = check_rig(result.R, result.T, square_m=target.faces[0].pattern.square,
+                             swap_remedy="set `swap` (exchange the left and right inputs)")
     t_cv = time.perf_counter()
     cross_validation = _cross_validate(views, target, result, options, settings)
     t_cv = time.perf_counter() - t_cv
@@ -433,7 +443,7 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
                           measures=measures, refused=refused, truth_errors=errors,
                           timing_s=timing, settings=settings, advice=advice,
                           cross_validation=cross_validation,
-                          image_paths=collected.image_paths)
+                          image_paths=collected.image_paths, warnings=warnings)
 
 
 def _cross_validate(views: CollectedViews, target: Target, result: Calibration,
@@ -765,6 +775,8 @@ def run_json(run: CalibrationRun) -> dict[str, Any]:
                                    if k.startswith(("dropped_", "skipped_"))},
                 "stats": stats, "measures": run.measures, "timing_s": dict(run.timing_s),
                 "quality_gate": gate_state(run).split()[0]})
+    if run.warnings:
+        out["warnings"] = list(run.warnings)
     if run.views.verdicts:
         out["image_verdicts"] = list(run.views.verdicts)
     if run.cross_validation is not None:

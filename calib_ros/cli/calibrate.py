@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--right-topic", default=DEFAULT_RIGHT_TOPIC)
     p.add_argument("--topic", help="one image topic: mono calibration from a bag")
     p.add_argument("--slop-ms", type=float, help="stereo pairing tolerance (default half a frame)")
+    p.add_argument("--swap", action="store_true",
+                   help="the left inputs come from the right camera: exchange left and right "
+                        "(a rig whose right camera is not at +x of the left one is refused)")
     b = p.add_argument_group("target (cols x rows count INNER corners; lengths in metres)")
     b.add_argument("--board", choices=BOARD_TYPES, help="default: from the bag's truth.yaml, "
                    "else chessboard")
@@ -115,22 +118,39 @@ def _board_given(args: argparse.Namespace) -> bool:
     return any(v is not None for v in (args.board, args.cols, args.rows, args.square))
 
 
+def _board_complete(args: argparse.Namespace) -> bool:
+    """--cols, --rows and --square all given (a truth.yaml is then not needed)."""
+    return all(v is not None for v in (args.cols, args.rows, args.square))
+
+
 def _target(args: argparse.Namespace) -> Target | None:
-    """The board of the command line; None when none is given and the bag has a truth.yaml
-    (the library then takes the truth's board)."""
-    if not _board_given(args) and (args.session is not None or (
-            args.bag is not None and truth_path_of(args.bag) is not None)):
+    """The board of the command line, completed from a bag's truth.yaml; None when none is
+    given and a session or a truth.yaml supplies it (the library then reads it). No silent
+    default for chessboard and ChArUco (the trihedral target has fixed defaults)."""
+    truth = truth_path_of(args.bag) if args.bag is not None else None
+    if not _board_given(args) and (args.session is not None or truth is not None):
         return None
-    board = args.board or "chessboard"
-    defaults = {"chessboard": (9, 6, 0.03), "charuco": (8, 5, 0.04),
-                "trihedral": (5, 4, 0.04)}[board]
+    known: dict[str, Any] = {}
+    if truth is not None and not _board_complete(args):
+        from calib_ros.io.truth import load_yaml_mapping
 
-    def pick(value: Any, default: Any) -> Any:
-        return default if value is None else value
-
-    return make_target(board, pick(args.cols, defaults[0]), pick(args.rows, defaults[1]),
-                       pick(args.square, defaults[2]), marker=args.marker,
-                       dictionary=args.dictionary, face_board=args.face_board)
+        known = dict(load_yaml_mapping(truth).get("board") or {})
+    board = args.board or str(known.get("type", "chessboard"))
+    if known.get("type", board) != board:
+        known = {}
+    if board == "trihedral":
+        known = {"cols": 5, "rows": 4, "square": 0.04, **known}
+    values = {k: getattr(args, k) if getattr(args, k) is not None else known.get(k)
+              for k in ("cols", "rows", "square")}
+    missing = [f"--{k}" for k, v in values.items() if v is None]
+    if missing:
+        raise InputError(f"the board is not fully given: pass {' '.join(missing)} (--cols and "
+                         "--rows count inner corners, --square is the square side in metres, "
+                         "e.g. --cols 9 --rows 6 --square 0.025); only a bag's truth.yaml or "
+                         "--session supplies them")
+    marker = args.marker or float(known.get("marker", 0.0))
+    return make_target(board, int(values["cols"]), int(values["rows"]), float(values["square"]),
+                       marker=marker, dictionary=args.dictionary, face_board=args.face_board)
 
 
 def _settings(args: argparse.Namespace) -> SolveSettings:
@@ -311,6 +331,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    if args.swap:  # the left inputs come from the right camera
+        args.left_topic, args.right_topic = args.right_topic, args.left_topic
+        args.left_images, args.right_images = args.right_images, args.left_images
     check_camera_name(args.left_name)
     check_camera_name(args.right_name)
     report_dir = None if args.no_report else (
@@ -334,6 +357,8 @@ def _run(args: argparse.Namespace) -> int:
         timing["realtime_factor"] = calibration.views.duration_s / timing["total"]
     if not args.json:
         _print_summary(calibration, timing)
+    for warning in calibration.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     for advice in calibration.advice:  # coverage advice, never a refusal
         print(f"advice: {advice}", file=sys.stderr)
     if calibration.refused is not None:

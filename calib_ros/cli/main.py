@@ -48,6 +48,7 @@ FLAGS: dict[str, str] = {
     "right_topic": "--right-topic",
     "save_session": "--save-session",
     "slop": "--slop-ms",
+    "swap": "--swap",
 }
 
 

@@ -2,7 +2,9 @@
 
 Every field is a ROS parameter of the same name, read once at start-up and read-only
 afterwards (restart the node to change one), as for the calibrator
-(:func:`calib_ros.ros.calibrator_config.declare_fields`). ROS parameters cannot be None,
+(:func:`calib_ros.ros.calibrator_config.declare_fields`). File parameters may be
+``package://calib_ros/config/bodies.yaml`` or relative to the params file
+(:mod:`calib_ros.ros.paths`). ROS parameters cannot be None,
 so two fields use an empty or zero value for "not given": ``world_file = ""`` (the left
 optical frame is the world) and ``sigma_px = 0.0`` (pixel noise estimated online).
 """
@@ -10,13 +12,16 @@ optical frame is the world) and ``sigma_px = 0.0`` (pixel noise estimated online
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from rclpy.node import Node
 
 from calib_ros.core.errors import InputError
 from calib_ros.ros.calibrator_config import declare_fields
+from calib_ros.ros.paths import params_file_dirs, resolve_file
 from calib_ros.tracking.kinematics import MODES
 
 
@@ -30,7 +35,8 @@ class TrackerConfig:
         use_camera_info: take the calibration from the ``left_camera_info_topic``,
             ``right_camera_info_topic`` (sensor_msgs/CameraInfo) and ``extrinsics_topic``
             (geometry_msgs/TransformStamped, pose of the right optical frame in the left
-            one) topics, latched, as the calibrator publishes them; a new calibration
+            one) topics, latched, as a calibrator node named ``calibrator`` in the same
+            namespace publishes them (``calibrator/left/camera_info``, ...); a new calibration
             replaces the old one (the pose histories restart).
         bodies_file: bodies YAML (``config/bodies.yaml``); required.
         world_file: world frame YAML (frame_id, t, R or rvec: the world's pose in the left
@@ -53,6 +59,13 @@ class TrackerConfig:
         topic_prefix: outputs are ``<topic_prefix>/<body>/pose`` etc. and
             ``<topic_prefix>/points``.
         publish_points: publish all triangulated points as sensor_msgs/PointCloud2.
+        publish_tf: publish one transform per tracked body on /tf (tf2_msgs/TFMessage,
+            child frame ``<body_frame_prefix><body>``) and the left optical frame in the
+            world frame on /tf_static (when a world frame is given).
+        body_frame_prefix: prefix of the bodies' tf frame names.
+        annotate_rate_hz: most ``~/annotated`` images (left image with points, ids and
+            body axes) per second of image stamps, only while subscribed; the bodies'
+            visualization_msgs/MarkerArray goes on ``~/markers`` at the same rate.
         status_topic: DiagnosticArray topic.
         status_period_s, log_period_s: status publication and log line periods, s.
     """
@@ -63,9 +76,9 @@ class TrackerConfig:
     world_file: str = ""
     left_topic: str = "left/image_raw"
     right_topic: str = "right/image_raw"
-    left_camera_info_topic: str = "left/camera_info"
-    right_camera_info_topic: str = "right/camera_info"
-    extrinsics_topic: str = "stereo/extrinsics"
+    left_camera_info_topic: str = "calibrator/left/camera_info"
+    right_camera_info_topic: str = "calibrator/right/camera_info"
+    extrinsics_topic: str = "calibrator/extrinsics"
     slop: float = 0.005
     max_pending: int = 30
     queue_size: int = 1
@@ -78,6 +91,9 @@ class TrackerConfig:
     left_frame_id: str = "left_camera_optical_frame"
     topic_prefix: str = "tracker"
     publish_points: bool = True
+    publish_tf: bool = True
+    body_frame_prefix: str = ""
+    annotate_rate_hz: float = 5.0
     status_topic: str = "/diagnostics"
     status_period_s: float = 1.0
     log_period_s: float = 5.0
@@ -112,7 +128,7 @@ class TrackerConfig:
             if getattr(self, name) < 1:
                 problems.append(f"{name} = {getattr(self, name)}; pass at least 1")
         for name in ("window_s", "k_sigma", "max_position_sigma_m", "status_period_s",
-                     "log_period_s"):
+                     "log_period_s", "annotate_rate_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 problems.append(f"{name} = {v}; pass a positive number")
@@ -150,7 +166,15 @@ def declare_tracker_config(node: Node) -> TrackerConfig:
     Raises:
         InputError: a value of the wrong type or out of range (all problems in one message).
     """
-    return declare_fields(node, TrackerConfig, _DESCRIPTIONS)
+    argv = getattr(node.context, "calib_ros_args", None)
+    dirs = params_file_dirs(sys.argv if argv is None else argv)
+
+    def resolve(values: dict[str, Any]) -> dict[str, Any]:
+        for name in ("calibration_dir", "bodies_file", "world_file"):
+            values[name] = resolve_file(values[name], dirs)
+        return values
+
+    return declare_fields(node, TrackerConfig, _DESCRIPTIONS, prepare=resolve)
 
 
 __all__ = ["TrackerConfig", "declare_tracker_config"]
