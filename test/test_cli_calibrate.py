@@ -264,3 +264,24 @@ def test_outputs_that_cannot_be_created_are_clear_errors(tmp_path: Path, capsys)
                          "--report", str(report)], capsys)
     assert code == 1 and "not a calib_ros report" in err
     assert not out.exists() and (report / "precious.txt").read_text() == "keep me"
+
+
+def test_cross_validation_is_reported_and_can_be_turned_off(chessboard_run, capsys) -> None:
+    _, out = chessboard_run
+    session = ["--session", str(out / "session.json"), "--json", "--no-report"]
+    code, res, _ = _run([*session, "--folds", "3"], capsys)
+    assert code == 0
+    cv = res["cross_validation"]
+    assert cv["folds"] == 3 and len(cv["per_fold_reprojection_px"]) == 3
+    # of the order of the in-sample figures on a clean render (held-out poses are refitted
+    # per camera, free of the rig, so the reprojection figure may come out a little lower)
+    assert 0.5 * res["stereo"]["rms_px"] < cv["reprojection_px"] < 3 * res["stereo"]["rms_px"]
+    assert res["stereo"]["epipolar_px"] < cv["epipolar_px"] < 3 * res["stereo"]["epipolar_px"]
+    assert "halves" in cv and "cross_validation" in res["timing_s"]
+    code, res, _ = _run([*session, "--no-cross-validation"], capsys)
+    assert code == 0 and "cross_validation" not in res
+    assert "cross_validation" not in res["timing_s"]
+    code, res, err = _run([*session, "--folds", "1"], capsys)
+    assert code == 1 and "at least 2 folds" in res["error"]
+    code, _, err = _run([*session[:2], "--no-report"], capsys)
+    assert code == 0 and "out-of-sample" in err and "halves" in err

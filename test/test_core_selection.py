@@ -121,3 +121,16 @@ def test_similar_to_previous_on_thumbnails():
     assert not similar_to_previous(a, c)
     with pytest.raises(InputError, match="cannot be compared"):
         similar_to_previous(a, a[:10])
+
+
+def test_stills_are_never_dropped_as_moving() -> None:
+    # Image files are numbered, not timed: consecutive stills whose boards sit 30-120 px
+    # apart were dropped as "moving" when the file index served as a stamp.
+    streams = ViewSelector(BOARD, max_motion_px=2.0)
+    stills = ViewSelector(BOARD, max_motion_px=2.0, stills=True)
+    for k, x in enumerate((0.0, 0.05, 0.10, 0.15)):  # ~37 px steps
+        a = streams.offer(view(x=x, stamp_ns=(k + 1) * FRAME_NS))
+        b = stills.offer(view(x=x, stamp_ns=k))
+        assert b.kept and np.isnan(b.motion_px)
+        assert k == 0 or a.reason is DropReason.MOVING
+    assert stills.n_kept == 4 and stills.counts()[DropReason.MOVING] == 0
