@@ -326,7 +326,7 @@ def print_charuco(folder: Path) -> None:
     from calib_ros.core.targets import charuco
 
     # charuco.toml: 4 x 5 squares (3 x 4 inner corners), DICT_4X4_1000, 54 mm, markers 0.75.
-    target = charuco(3, 4, 0.054, 0.75 * 0.054, dictionary="DICT_4X4_1000")
+    target = charuco(3, 4, 0.054, marker=0.75 * 0.054, dictionary="DICT_4X4_1000")
     board = target.faces[0].pattern.cv_board
     ref = cv2.aruco.CharucoDetector(board)
     print(f"\n== ChArUco {folder} (inverted print; frames with >= 6 corners)")
