@@ -299,8 +299,9 @@ def print_halves(name: str, stereo_set: StereoSet) -> None:
     lp, rp = stereo_set.paths()
     views = collect_from_images(lp, rp, stereo_set.target)
     pairs = [(a, b) for a, b in views.pairs if b is not None]
-    h = halves_check(pairs, stereo_set.target,
-                     options=CalibrationOptions(gate=QualityGate(enabled=False)))
+    options = CalibrationOptions(gate=QualityGate(enabled=False))
+    full = calibrate_stereo(pairs, stereo_set.target, options=options)
+    h = halves_check(pairs, stereo_set.target, full, options=options)
     print(f"halves ({h.views[0]} + {h.views[1]} views, even/odd): "
           f"|z| <= 2 for {100 * h.fraction_within_2:.0f} %, max |z| {h.max_abs_z:.2f}")
     for k, z in h.z.items():

@@ -23,23 +23,23 @@ rejection), so they always look better than the calibration is. Here (METHODS.md
   rejects (robust mode only): the full pipeline's soft-L1 pass is not repeated.
 
 - **halves check** (:func:`halves_check`): two disjoint halves of the views (even and odd
-  positions) are calibrated each with the full pipeline, and ``z = (a - b) / sqrt(sa^2 +
-  sb^2)`` is formed for fx, fy, cx, cy of each camera (and the stereo baseline). With
-  honest sigmas about 95 % of ``|z|`` are at most 2.
+  positions) are refined apart (from the full fit's parameters, as a fold), and
+  ``z = (a - b) / sqrt(sa^2 + sb^2)`` is formed for fx, fy, cx, cy of each camera (and the
+  stereo baseline). With honest sigmas about 95 % of ``|z|`` are at most 2.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.calibration.bundle import ViewData, refine
-from calib_ros.calibration.calibrate import CalibrationOptions, calibrate_mono, calibrate_stereo
+from calib_ros.calibration.bundle import BundleResult, ViewData, refine
+from calib_ros.calibration.calibrate import CalibrationOptions
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, InputError
 from calib_ros.core.observations import Detection
@@ -56,8 +56,9 @@ MIN_VIEWS_DEFAULT = 10
 DEFAULT_FOLDS = 5
 #: Fewest views per half for the halves check.
 MIN_VIEWS_PER_HALF = 5
-#: Function evaluations of a fold's warm-started refinement.
-FOLD_MAX_NFEV = 30
+#: Function evaluations of a fold's warm-started refinement: from the full fit, Gauss-Newton
+#: steps converge fast (test_warm_started_folds_reach_the_cold_fit_of_the_training_views).
+FOLD_MAX_NFEV = 3
 #: The parameters compared by the halves check (per camera; plus the baseline in stereo).
 HALVES_PARAMETERS = ("fx", "fy", "cx", "cy")
 
@@ -224,10 +225,9 @@ def _outlier_threshold(residuals: FloatArray, options: CalibrationOptions) -> fl
 
 
 def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArray[np.int64],
-                     target: Target, full: StereoCalibration,
-                     options: CalibrationOptions) -> tuple[CameraModel, CameraModel,
-                                                           FloatArray, FloatArray]:
-    """Warm-started joint refinement on the training views: (left, right, R, T)."""
+                     target: Target, full: StereoCalibration, options: CalibrationOptions, *,
+                     covariance: bool = False) -> BundleResult:
+    """Warm-started joint refinement on the training views (rig in ``rig_rvec, rig_T``)."""
     cl, cr = full.left.camera, full.right.camera
     Rl = rotvec_to_matrix(full.left.rvecs)
     tl = np.asarray(full.left.tvecs)
@@ -255,14 +255,15 @@ def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArra
              for v, (it, m) in enumerate(zip(items, keep_r, strict=True))]
     fit = refine([cl, cr], views, right_observations=right,
                  rig_rvec0=matrix_to_rotvec(full.R), rig_T0=np.asarray(full.T, float),
-                 mask=options.mask, max_nfev=FOLD_MAX_NFEV, covariance=False)
-    if fit.rig_rvec is None or fit.rig_T is None:
+                 mask=options.mask, max_nfev=FOLD_MAX_NFEV, covariance=covariance)
+    if fit.rig_rvec is None or fit.rig_T is None or fit.cov_rig is None:
         raise CalibError("a cross-validation fold returned no rig transform")
-    return fit.cameras[0], fit.cameras[1], rotvec_to_matrix(fit.rig_rvec), fit.rig_T
+    return fit
 
 
 def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], target: Target,
-                   full: MonoCalibration, options: CalibrationOptions) -> CameraModel:
+                   full: MonoCalibration, options: CalibrationOptions, *,
+                   covariance: bool = False) -> BundleResult:
     cam = full.camera
     R = rotvec_to_matrix(full.rvecs)
     t = np.asarray(full.tvecs)
@@ -277,7 +278,7 @@ def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], ta
     views = [ViewData(o[m], detections[i].image_points[m], matrix_to_rotvec(R[i]), t[i])
              for i, o, m in zip(train, objs, masks, strict=True)]
     return refine([cam], views, mask=options.mask, max_nfev=FOLD_MAX_NFEV,
-                  covariance=False).cameras[0]
+                  covariance=covariance)
 
 
 def _check_judge(judge: Sequence[Any] | None, n: int) -> None:
@@ -319,7 +320,9 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
     n = len(pairs)
     for test in fold_indices(n, folds):
         train = np.setdiff1d(np.arange(n), test)
-        cl, cr, R, T = _fit_fold_stereo(pairs, train, target, full, options)
+        fit = _fit_fold_stereo(pairs, train, target, full, options)
+        cl, cr = fit.cameras
+        R, T = rotvec_to_matrix(fit.rig_rvec), np.asarray(fit.rig_T)
         held = [scored[i] for i in test]
         res = np.concatenate([held_out_reprojection(cl, [p[0] for p in held], target),
                               held_out_reprojection(cr, [p[1] for p in held], target)])
@@ -331,7 +334,7 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
     epis = np.concatenate(all_epi)
     check = None
     if halves and n >= 2 * MIN_VIEWS_PER_HALF:
-        check = halves_check(pairs, target, options=options)
+        check = halves_check(pairs, target, full, options=options)
     return CrossValidation(folds, _rms(np.concatenate(all_res)),
                            float(np.mean(epis)) if len(epis) else float("nan"),
                            tuple(fold_rep), tuple(fold_epi), check)
@@ -354,13 +357,13 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
     fold_rep: list[float] = []
     for test in fold_indices(n, folds):
         train = np.setdiff1d(np.arange(n), test)
-        cam = _fit_fold_mono(detections, train, target, full, options)
+        cam = _fit_fold_mono(detections, train, target, full, options).cameras[0]
         res = held_out_reprojection(cam, [scored[i] for i in test], target)
         all_res.append(res)
         fold_rep.append(_rms(res))
     check = None
     if halves and n >= 2 * MIN_VIEWS_PER_HALF:
-        check = halves_check([(d, None) for d in detections], target, options=options)
+        check = halves_check(detections, target, full, options=options)
     return CrossValidation(folds, _rms(np.concatenate(all_res)), None, tuple(fold_rep), (),
                            check)
 
@@ -368,40 +371,52 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
 # --------------------------------------------------------------------------- halves
 
 
-def _camera_values(cal: MonoCalibration, prefix: str) -> dict[str, tuple[float, float]]:
-    cam = cal.camera
-    vals = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
-    return {f"{prefix}{k}": (float(vals[k]), float(cal.sigma.get(k, float("nan"))))
+def _camera_values(camera: CameraModel, sigma: dict[str, float],
+                   prefix: str) -> dict[str, tuple[float, float]]:
+    vals = {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}
+    return {f"{prefix}{k}": (float(vals[k]), float(sigma.get(k, float("nan"))))
             for k in HALVES_PARAMETERS}
 
 
-def halves_check(pairs: Sequence[tuple[Detection, Detection | None]], target: Target, *,
+def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection],
+                 target: Target, full: StereoCalibration | MonoCalibration, *,
                  options: CalibrationOptions | None = None) -> HalvesCheck:
     """Calibrate the even- and the odd-position views apart and compare (METHODS.md eq. 9.3).
 
-    Each half runs the full pipeline (:func:`calibrate_stereo`, or :func:`calibrate_mono`
-    when the right detections are None) with the quality gate off, so the sigmas compared
-    are the ones a user is shown.
+    Each half is refined on its own views from the full fit's parameters (as a fold,
+    with the covariance): the same optimum as a cold calibration of the half, at the cost
+    of one refinement. The sigmas are the bundle's (those the full pipeline reports).
+
+    Args:
+        views: the (left, right) pairs (stereo) or detections (mono) ``full`` was fitted on.
+        target: the planar target.
+        full: the calibration of all ``views``.
+        options: the options ``full`` was fitted with.
 
     Raises:
         InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half.
     """
     options = options or CalibrationOptions()
-    if len(pairs) < 2 * MIN_VIEWS_PER_HALF:
-        raise InputError(f"{len(pairs)} views are too few for a halves check (need "
+    n = len(views)
+    if n < 2 * MIN_VIEWS_PER_HALF:
+        raise InputError(f"{n} views are too few for a halves check (need "
                          f"{2 * MIN_VIEWS_PER_HALF})")
-    opts = replace(options, gate=replace(options.gate, enabled=False))
-    stereo = all(p[1] is not None for p in pairs)
-    halves = [list(pairs[0::2]), list(pairs[1::2])]
+    halves = [np.arange(0, n, 2), np.arange(1, n, 2)]
     values: list[dict[str, tuple[float, float]]] = []
     for half in halves:
-        if stereo:
-            st = calibrate_stereo([(a, b) for a, b in half if b is not None], target,
-                                  options=opts)
-            v = {**_camera_values(st.left, "left_"), **_camera_values(st.right, "right_"),
-                 "baseline": (st.baseline_m, st.sigma_baseline_m)}
+        if isinstance(full, StereoCalibration):
+            fit = _fit_fold_stereo(views, half, target, full, options,  # type: ignore[arg-type]
+                                   covariance=True)
+            T = np.asarray(fit.rig_T)
+            u = T / np.linalg.norm(T)
+            v = {**_camera_values(fit.cameras[0], fit.sigma[0], "left_"),
+                 **_camera_values(fit.cameras[1], fit.sigma[1], "right_"),
+                 "baseline": (float(np.linalg.norm(T)), float(np.sqrt(u @ fit.cov_rig[3:, 3:]
+                                                                      @ u)))}
         else:
-            v = _camera_values(calibrate_mono([a for a, _ in half], target, options=opts), "")
+            fit = _fit_fold_mono(views, half, target, full, options,  # type: ignore[arg-type]
+                                 covariance=True)
+            v = _camera_values(fit.cameras[0], fit.sigma[0], "")
         values.append(v)
     z = {}
     for name, (a, sa) in values[0].items():
