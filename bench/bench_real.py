@@ -45,6 +45,9 @@ from numpy.typing import NDArray
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_calibration import TUTORIAL_SUBPIX, solve_cv  # noqa: E402
 
 from calib_ros.calibration import detection as det  # noqa: E402
 from calib_ros.calibration.calibrate import (  # noqa: E402
@@ -70,9 +73,6 @@ Pair = tuple[Detection, Detection]
 
 DEFAULT_SET = ("test/data/real/stereo_usb_640x480/images:leftPic*.jpg:rightPic*.jpg:"
                "8x11:0.012")
-CV_FLAGS = cv2.CALIB_FIX_K3
-CV_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10)
-TUTORIAL_SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
 JUDGE_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
 
 
@@ -144,20 +144,11 @@ class CvFit:
 
 
 def opencv_stereo(pairs: Sequence[Pair], target: Target, size: tuple[int, int]) -> CvFit:
-    """OpenCV's best recipe's solve: calibrateCamera x 2, then stereoCalibrate (guess)."""
-    obj = [target.points_for_ids(a.point_ids).astype(np.float32) for a, _ in pairs]
-    il = [a.image_points.astype(np.float32).reshape(-1, 1, 2) for a, _ in pairs]
-    ir = [b.image_points.astype(np.float32).reshape(-1, 1, 2) for _, b in pairs]
-    _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, size, None, None, flags=CV_FLAGS,
-                                          criteria=CV_CRITERIA)
-    _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, size, None, None, flags=CV_FLAGS,
-                                          criteria=CV_CRITERIA)
-    out = cv2.stereoCalibrate(obj, il, ir, K1, D1, K2, D2, size,
-                              flags=CV_FLAGS | cv2.CALIB_USE_INTRINSIC_GUESS,
-                              criteria=CV_CRITERIA)
-    _, K1, D1, K2, D2, R, T = out[:7]
-    return CvFit(CameraModel(size, K1, D1.ravel()), CameraModel(size, K2, D2.ravel()),
-                 np.asarray(R, float), np.asarray(T, float).ravel())
+    """OpenCV's best recipe's solve (``bench_calibration.solve_cv``: calibrateCamera x 2,
+    then stereoCalibrate with CALIB_USE_INTRINSIC_GUESS, k3 fixed)."""
+    sol = solve_cv(pairs, target, size)
+    return CvFit(CameraModel(size, sol.K1, sol.D1), CameraModel(size, sol.K2, sol.D2),
+                 np.asarray(sol.R, float), np.asarray(sol.T, float).ravel())
 
 
 def opencv_cross_validation(pairs: Sequence[Pair], judge: Sequence[Pair], target: Target,
