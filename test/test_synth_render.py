@@ -229,7 +229,7 @@ def test_truth_file_round_trip_is_exact_and_errors_are_clear(tmp_path: Path) -> 
     with pytest.raises(InputError, match="rate_hz"):
         read_truth(path)
     path.write_text("left: [1, 2\n")
-    with pytest.raises(InputError, match="not valid YAML"):
+    with pytest.raises(InputError, match="invalid YAML"):
         read_truth(path)
     with pytest.raises(InputError, match="K must have 9"):
         rig_from_config({"left": {"K": [1, 2, 3]}})
