@@ -28,7 +28,6 @@ from __future__ import annotations
 import io
 import itertools
 import os
-import stat
 import struct
 import zlib
 from collections.abc import Collection, Iterable, Iterator, Mapping
@@ -65,6 +64,7 @@ from calib_ros.io.images import (
     to_gray8,
 )
 from calib_ros.io.pairing import PairingStats, StereoSynchronizer, default_slop_ns
+from calib_ros.io.paths import check_regular_file
 from calib_ros.io.yaml_util import load_yaml_file
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
@@ -481,10 +481,8 @@ def _resolve(path: Path | str) -> Path:
         raise BagError(f"bag {p} does not exist; check the path")
     if p.is_dir():
         meta = p / "metadata.yaml"
-        if meta.exists() and not meta.is_file():
-            raise BagError(f"{meta} is not a regular file (a FIFO, device or folder); pass a "
-                           "recorded bag")
-        if meta.is_file():
+        if meta.exists():
+            check_regular_file(meta, what="bag metadata", error=BagError)
             mcaps = sorted(p.glob("*.mcap"))
             if len(mcaps) == 1:
                 # The MCAP's own index (counts, time range) is read, never metadata.yaml's
@@ -594,13 +592,7 @@ def _storage_files(path: Path) -> list[Path]:
 def _check_readable(file: Path) -> None:
     """Refuse a storage file that is not a regular, readable file before it is opened
     (a FIFO would block the reader forever; an unreadable file gave a traceback)."""
-    try:
-        st = os.stat(file)
-    except OSError as err:
-        raise BagError(f"cannot read bag {file}: {err.strerror or err}; check the path") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise BagError(f"bag file {file} is not a regular file (a FIFO, device or folder); "
-                       "pass a recorded bag")
+    check_regular_file(file, what="bag file", error=BagError)
     try:
         with open(file, "rb"):
             pass

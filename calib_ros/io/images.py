@@ -21,7 +21,6 @@ one grey rule for every encoding.
 from __future__ import annotations
 
 import os
-import stat
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import ImageFormatError, InputError
+from calib_ros.io.paths import check_regular_file
 
 #: Default largest image accepted, pixels (64 Mpx: an 8K camera is 33 Mpx).
 DEFAULT_MAX_PIXELS = 64 * 2**20
@@ -470,13 +470,7 @@ def read_image_file(path: Path | str) -> NDArray[np.uint8]:
             or undecodable (the message names the file).
     """
     p = Path(path)
-    try:
-        st = os.stat(p)
-    except OSError as err:
-        raise InputError(f"cannot read image {p}: {err.strerror or err}; check the path") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"image {p} is not a regular file (a FIFO, device or folder); "
-                         "pass image files")
+    check_regular_file(p, what="image")
     try:
         data = p.read_bytes()
     except OSError as err:

@@ -18,14 +18,13 @@ them. Both use the same duplicate-refusing constructor. Errors are
 
 from __future__ import annotations
 
-import os
-import stat
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from calib_ros.core.errors import InputError
+from calib_ros.io.paths import check_regular_file
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -92,10 +91,10 @@ def load_yaml_text(text: str, *, source: str = "<text>",
 def load_yaml_file(path: str | Path, *, error: type[InputError] = InputError) -> Any:
     """Read and parse a YAML file (see :func:`load_yaml_text`); regular files only."""
     p = Path(path)
+    if not p.exists():
+        raise error(f"{p}: no such file")
+    st = check_regular_file(p, what="YAML file", error=error)
     try:
-        st = os.stat(p)
-        if not stat.S_ISREG(st.st_mode):
-            raise error(f"{p}: not a regular file (a FIFO, device or folder); pass a YAML file")
         if st.st_size > MAX_YAML_BYTES:
             raise error(f"{p}: {st.st_size} bytes exceed the YAML size limit of "
                         f"{MAX_YAML_BYTES}; the file is not a calib_ros input")
