@@ -106,19 +106,28 @@ def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
                 if s.spin_until(lambda: int(status[-1]["images_received"]) >= 2, timeout_s=0.5):
                     break
             s.spin_for(0.6)  # late warm-up copies arrive, the status catches up
+            assert s.spin_until(  # the warm-up pairs are all processed or dropped
+                lambda: int(status[-1]["processed"]) + int(status[-1]["dropped_frames"])
+                == int(status[-1]["pairs"]), timeout_s=10)
             base = status[-1]
             received0, pairs0 = int(base["images_received"]), int(base["pairs"])
+            processed0, dropped0 = int(base["processed"]), int(base["dropped_frames"])
             assert received0 >= 2, "no image reached the calibrator process"
             for i, (left, right) in enumerate(frames):
                 pubs[0].publish(left)
                 pubs[1].publish(right)
+                # Lock-step on processing (not only arrival): the child's detector keeps
+                # the latest frame only, so a frame sent while it is busy would replace one.
                 assert s.spin_until(
-                    lambda i=i: int(status[-1]["images_received"]) >= received0 + 2 * (i + 1),
-                    timeout_s=10), f"frame {i} did not arrive"
-            assert s.spin_until(lambda: int(status[-1]["processed"]) == pairs0 + len(frames),
-                                timeout_s=10), status[-1]
+                    lambda i=i: int(status[-1]["images_received"]) >= received0 + 2 * (i + 1)
+                    and int(status[-1]["processed"]) >= processed0 + i + 1,
+                    timeout_s=10), f"frame {i} did not arrive or was not processed"
+            assert s.spin_until(
+                lambda: int(status[-1]["processed"]) == processed0 + len(frames),
+                timeout_s=10), status[-1]
             last = status[-1]
-            assert int(last["pairs"]) == pairs0 + len(frames) and last["dropped_frames"] == "0"
+            assert int(last["pairs"]) == pairs0 + len(frames)
+            assert int(last["dropped_frames"]) == dropped0
             assert int(last["views"]) >= 1
 
             # A service call and a latched topic across processes.
