@@ -57,11 +57,15 @@ def test_session_round_trip_gives_the_same_calibration(tmp_path: Path) -> None:
     solve, same result; the truth of the bag is within the reported sigmas."""
     run = calib_ros.calibrate_bag(BAG, compare_truth=True)
     assert run.accepted and run.stereo
+    assert run.cross_validation is None  # bags: only when folds are asked for
     session = tmp_path / "session.json"
     written = calib_ros.write_run(run, save_session=session)
     assert written == [session]
     again = calib_ros.resolve_session(session, settings=run.settings, truth_of=BAG)
     assert len(again.views.pairs) == len(run.views.pairs)
+    cv = again.cross_validation  # sessions (and image files): on by default
+    assert cv is not None and cv["folds"] == 5
+    assert 0.5 * run.result.rms_px < cv["reprojection_px"] < 3 * run.result.rms_px
     np.testing.assert_allclose(again.result.left.camera.K, run.result.left.camera.K,
                                rtol=1e-9)
     np.testing.assert_allclose(again.result.T, run.result.T, atol=1e-12)

@@ -66,7 +66,9 @@ class SolveSettings:
             the rectified images (P focal = (w/2) / tan(rect_half_fov_deg)).
         folds: k of the k-fold cross-validation (None: 5 from 10 views on, else off;
             0: off).
-        cross_validation: compute the out-of-sample figures (cross-validation, halves).
+        cross_validation: compute the out-of-sample figures (cross-validation, halves);
+            None: for image files and sessions, and for bags only when ``folds`` is given
+            (on a long recording the k re-solves would cost more than the whole rest).
     """
 
     model: str = "plumb_bob"
@@ -78,7 +80,7 @@ class SolveSettings:
     max_views: int = 60
     rect_half_fov_deg: float = 65.0
     folds: int | None = None
-    cross_validation: bool = True
+    cross_validation: bool | None = None
 
     def options(self) -> CalibrationOptions:
         """The engine's options (imports the solver)."""
@@ -455,7 +457,10 @@ def _cross_validate(views: CollectedViews, target: Target, result: Calibration,
 
     folds = crossval.default_folds(len(views.pairs)) if settings.folds is None else (
         settings.folds)
-    if not settings.cross_validation or folds == 0 or target.name == "trihedral":
+    wanted = settings.cross_validation
+    if wanted is None:  # auto: stills and sessions, bags when folds are asked for
+        wanted = views.duration_s <= 0 or settings.folds is not None
+    if not wanted or folds == 0 or target.name == "trihedral":
         return None
     if isinstance(result, StereoCalibration):
         pairs = [(a, b) for a, b in views.pairs if b is not None]

@@ -97,7 +97,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--no-gate", action="store_true", help="write the result even if the "
                    "quality gate refuses it")
     s.add_argument("--folds", type=int, help="k-fold cross-validation of the result "
-                   "(default 5 from 10 views on, else off)")
+                   "(default 5 from 10 views on for image files and sessions; bags only "
+                   "when --folds is given)")
     s.add_argument("--no-cross-validation", action="store_true",
                    help="skip the out-of-sample figures (k-fold cross-validation, halves)")
     o = p.add_argument_group("output")
@@ -159,7 +160,8 @@ def _settings(args: argparse.Namespace) -> SolveSettings:
     return SolveSettings(model=args.model, fix=None if args.fix is None else tuple(args.fix),
                          free_skew=args.free_skew, equal_focal=args.equal_focal,
                          robust=not args.no_robust, gate=gate, max_views=args.max_views,
-                         folds=args.folds, cross_validation=not args.no_cross_validation,
+                         folds=args.folds,
+                         cross_validation=False if args.no_cross_validation else None,
                          rect_half_fov_deg=args.rect_half_fov)
 
 
