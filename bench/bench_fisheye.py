@@ -96,18 +96,26 @@ def detection_errors(images, truths, method: str) -> tuple[list[Detection], list
     return found, rms
 
 
-def refit_pose_rms(camera: CameraModel, det: Detection) -> tuple[float, int]:
-    """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed."""
+def refit_pose_rms(camera: CameraModel, det: Detection,
+                   starts: list[CameraModel]) -> tuple[float, int]:
+    """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed,
+    best of the starts given by each camera of ``starts`` (both methods get the same)."""
     obj = BOARD.points_for_ids(det.point_ids)
-    R0, t0 = _view_pose(camera, obj[:, :2], det.image_points)
 
     def fun(p: FloatArray) -> FloatArray:
         uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
         r = (uv - det.image_points).ravel()
         return np.where(np.isfinite(r), r, 1e3)
 
-    sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
-    return float(np.sum(sol.fun**2)), len(obj)
+    best = np.inf
+    for cam0 in starts:
+        try:
+            R0, t0 = _view_pose(cam0, obj[:, :2], det.image_points)
+        except CalibError:
+            continue
+        sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
+        best = min(best, float(np.sum(sol.fun**2)))
+    return best, len(obj)
 
 
 def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
@@ -157,12 +165,13 @@ def held_out(dets: list[Detection], fov: float, folds: int):  # type: ignore[no-
         cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov)
         times["cv2"] += t_cv
         how.add(h)
+        starts = [cal.camera] + ([cam_cv] if cam_cv is not None else [])  # type: ignore[attr-defined]
         for i in test:
-            s, m = refit_pose_rms(cal.camera, dets[i])  # type: ignore[attr-defined]
+            s, m = refit_pose_rms(cal.camera, dets[i], starts)  # type: ignore[attr-defined]
             sq["ours"] += s
             n["ours"] += m
             if cam_cv is not None:
-                s, m = refit_pose_rms(cam_cv, dets[i])
+                s, m = refit_pose_rms(cam_cv, dets[i], starts)
                 sq["cv2"] += s
                 n["cv2"] += m
     rms = {k: float(np.sqrt(sq[k] / n[k])) if n[k] else float("nan") for k in sq}
