@@ -210,3 +210,21 @@ def test_camera_yaml_keeps_4_coefficients_and_refuses_another_count() -> None:
         doc["distortion_coefficients"] = {"rows": 1, "cols": n, "data": [0.01] * n}
         with pytest.raises(CalibrationFileError, match=r"equidistant needs exactly 4|5 distortion"):
             camera_info_from_yaml(yaml.safe_dump(doc))
+
+
+def test_rectification_map_matches_cv2_fisheye_and_rectifies_corresponding_points() -> None:
+    from calib_ros.core.stereo import rectify_map
+
+    rig = fisheye_rig(170.0)
+    rect = rectify(rig.left, rig.right, rig.R, rig.T)
+    mx, my = rectify_map(rig.left, rect.R1, rect.P1)
+    cx, cy = cv2.fisheye.initUndistortRectifyMap(rig.left.K, rig.left.D, rect.R1, rect.P1,
+                                                 rig.left.image_size, cv2.CV_32FC1)
+    assert np.abs(mx - cx).max() < 1e-3 and np.abs(my - cy).max() < 1e-3
+    # a raw pixel sent through rectify_points lands where the map reads it from
+    uv = np.array([[230.0, 170.0], [320.0, 240.0], [420.0, 300.0]])  # inside the rectified view
+    p = rectify_points(rig.left, rect.R1, rect.P1, uv)
+    back = np.column_stack([cv2.remap(m, p[:, :1].astype(np.float32),
+                                      p[:, 1:].astype(np.float32), cv2.INTER_LINEAR).ravel()
+                            for m in (mx, my)])
+    assert np.abs(back - uv).max() < 0.05

@@ -139,6 +139,27 @@ def rectify_points(camera: CameraModel, R_rect: FloatArray, P_rect: FloatArray,
         return p[:, :2] / np.where(p[:, 2:3] > 0, p[:, 2:3], np.nan)
 
 
+def rectify_map(camera: CameraModel, R_rect: FloatArray, P_rect: FloatArray
+                ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Raw-image coordinates of every rectified pixel, for ``cv2.remap`` (any lens model).
+
+    A rectified pixel (u, v) is the ray R_rect^T P_rect[:, :3]^-1 [u, v, 1] of the raw camera,
+    projected by :meth:`CameraModel.project` (eq. 1 or eq. 1f): what ROS's image_proc computes
+    (``cv2.initUndistortRectifyMap`` / ``cv2.fisheye.initUndistortRectifyMap``), written here
+    so a fisheye's rays beyond 90 degrees and the skew term are exact.
+
+    Returns:
+        (map_x, map_y): (H, W) float32, -1 where the ray is not imaged.
+    """
+    w, h = camera.image_size
+    U, V = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    pix = np.stack([U.ravel(), V.ravel(), np.ones(U.size)], axis=1)
+    rays = pix @ np.linalg.inv(np.asarray(P_rect)[:, :3]).T @ np.asarray(R_rect)
+    uv = camera.project(rays)
+    uv = np.where(np.isfinite(uv), uv, -1.0).astype(np.float32)
+    return uv[:, 0].reshape(h, w), uv[:, 1].reshape(h, w)
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class EpipolarError:
     """Vertical disparity after rectification.
@@ -196,6 +217,7 @@ __all__ = [
     "Rectification",
     "epipolar_error",
     "rectify",
+    "rectify_map",
     "rectify_points",
     "rig_from_poses",
 ]

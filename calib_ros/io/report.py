@@ -277,6 +277,12 @@ def write_rectified_pair(path: Path, result: StereoCalibration,
             img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        if cam.is_fisheye:  # (OpenCV's map would read D as plumb_bob)
+            from calib_ros.core.stereo import rectify_map
+
+            mx, my = rectify_map(cam, Rr, Pr)
+            out.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR))
+            continue
         # OpenCV's map ignores the skew term of K (held at 0 by default: ParameterMask).
         m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.D, Rr, Pr, cam.image_size, cv2.CV_16SC2)
         out.append(cv2.remap(img, m1, m2, cv2.INTER_LINEAR))
