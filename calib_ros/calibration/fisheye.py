@@ -44,10 +44,14 @@ def _camera(f: float, image_size: tuple[int, int]) -> CameraModel:
     return CameraModel(image_size, K, np.zeros(4), EQUIDISTANT)
 
 
-def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray
-                     ) -> tuple[FloatArray, float, int] | None:
-    """(H plane -> z = 1, sum of squared pixel residuals, points used), or None."""
-    rays = camera.unproject(uv)
+def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray,
+                     rays: FloatArray | None = None) -> tuple[FloatArray, float, int] | None:
+    """(H plane -> z = 1, sum of squared pixel residuals, points used), or None.
+
+    ``rays``: the unit rays of ``uv`` when already computed (``camera.unproject(uv)``).
+    """
+    if rays is None:
+        rays = camera.unproject(uv)
     use = np.isfinite(rays).all(axis=1) & (rays[:, 2] > np.cos(np.radians(MAX_INIT_THETA_DEG)))
     if use.sum() < 6:
         return None
@@ -72,8 +76,11 @@ def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArra
     camera = _camera(f, image_size)
     sq = 0.0
     n = 0
-    for plane_xy, uv in views:
-        out = _view_homography(camera, plane_xy, uv)
+    # one unprojection of all corners of all views (cheaper than one call per view)
+    all_rays = np.split(camera.unproject(np.concatenate([uv for _, uv in views])),
+                        np.cumsum([len(uv) for _, uv in views])[:-1])
+    for (plane_xy, uv), rays in zip(views, all_rays, strict=True):
+        out = _view_homography(camera, plane_xy, uv, rays)
         if out is not None:
             sq += out[1]
             n += out[2]

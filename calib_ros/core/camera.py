@@ -302,6 +302,13 @@ def fisheye_unproject(xy_d: FloatArray, D: FloatArray, *, iterations: int = 30) 
     t_max = fisheye_max_theta(D)
     rd_max = float(_fisheye_poly(np.array(t_max), D)[0])
     inside = rd <= rd_max
+    if not np.any(D):  # the ideal equidistant lens: theta = |x_d|
+        theta = np.where(inside, rd, np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(rd > 0, np.sin(theta) / np.where(rd > 0, rd, 1.0), 1.0)
+        rays = np.column_stack([xy_d * s[:, None], np.cos(theta)])
+        rays[~inside] = np.nan
+        return rays
     lo = np.zeros_like(rd)
     hi = np.full_like(rd, t_max)
     theta = np.clip(rd, 0.0, t_max)
