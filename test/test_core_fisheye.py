@@ -228,3 +228,16 @@ def test_rectification_map_matches_cv2_fisheye_and_rectifies_corresponding_point
                                       p[:, 1:].astype(np.float32), cv2.INTER_LINEAR).ravel()
                             for m in (mx, my)])
     assert np.abs(back - uv).max() < 0.05
+
+
+def test_node_configuration_accepts_equidistant_and_frees_all_four_coefficients() -> None:
+    from calib_ros.calibration.collector import ViewCollector
+    from calib_ros.ros.calibrator_config import CalibratorConfig
+
+    assert CalibratorConfig(model="equidistant").model == "equidistant"
+    with pytest.raises(InputError):
+        CalibratorConfig(model="fisheye")
+    opts = ViewCollector.options_from(model="equidistant", robust=True, gate=QualityGate())
+    assert opts.model == "equidistant" and opts.mask.fix_distortion == ()
+    assert ViewCollector.options_from(model="plumb_bob", robust=True,
+                                      gate=QualityGate()).mask.fix_distortion == ("k3",)
