@@ -25,6 +25,8 @@ boards facing the camera up to the edge of the field) is rendered for the left c
    CALIB_USE_INTRINSIC_GUESS from f = (w / 2) / (fov / 2)), with the solve time of both.
    OpenCV's model cannot image corners at 90 degrees or more (it takes atan(r / z)); such
    corners are counted.
+4. Control: the same views calibrated from the true corners plus Gaussian noise of the
+   detections' RMS (|error| / sigma as in 2): what the detector's own error costs.
 
 No real fisheye images are in the repository or in /work/shared/real, so only rendered
 sets are measured. Not a test; about 4 minutes for the defaults on one core.
@@ -185,11 +187,13 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--noise", type=float, default=1.0)
+    ap.add_argument("--no-heldout", action="store_true", help="skip the k-fold comparison")
     args = ap.parse_args()
     for fov in (float(v) for v in args.fov.split(",")):
         print(f"== {fov:g} deg equidistant lens, 640x480, {args.frames} stills x {args.seeds} "
               f"seeds, noise {args.noise} grey levels")
         z_all = []
+        z_exact = []
         det_stats = {"classic": [0, 0, []], "sb": [0, 0, []]}
         ho_rows = []
         beyond90 = 0
@@ -211,6 +215,20 @@ def main() -> int:
             est, true = _params(cal.camera), _params(cam)
             z = [(est[k] - true[k]) / cal.sigma[k] for k in PARAMS]
             z_all.append(z)
+            # control: the same views with the true corners plus Gaussian noise of the same
+            # RMS as the detections' residuals (isolates the detector's systematic error)
+            rng = np.random.default_rng(seed)
+            sd = cal.rms_px / np.sqrt(2)
+            exact = [Detection(tr.uv + rng.normal(0, sd, tr.uv.shape), tr.ids, cam.image_size)
+                     for tr in truths if len(tr.ids) >= 20]
+            cal_x, _ = ours(exact)
+            est_x = _params(cal_x.camera)  # type: ignore[attr-defined]
+            z_exact.append([(est_x[k] - true[k]) / cal_x.sigma[k] for k in PARAMS])  # type: ignore[attr-defined]
+            if args.no_heldout:
+                print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, |err|/sigma max "
+                      f"{np.max(np.abs(z)):.2f} (exact corners + noise: "
+                      f"{np.max(np.abs(z_exact[-1])):.2f})", flush=True)
+                continue
             rms, times, how = held_out(sb, fov, args.folds)
             ho_rows.append((rms, times, how))
             print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, init "
@@ -225,6 +243,11 @@ def main() -> int:
         print(f"  |error|/sigma <= 2: {100 * (za <= 2).mean():.1f} % of {za.size} "
               f"(per parameter {per}), "
               f"<= 3: {100 * (za <= 3).mean():.1f} %, max {za.max():.2f}")
+        zx = np.abs(np.array(z_exact))
+        print(f"  control, true corners + Gaussian noise: |error|/sigma <= 2: "
+              f"{100 * (zx <= 2).mean():.1f} %, max {zx.max():.2f}")
+        if not ho_rows:
+            continue
         o = np.array([r[0]["ours"] for r in ho_rows])
         c = np.array([r[0]["cv2"] for r in ho_rows])
         print(f"  held-out RMS: ours median {np.median(o):.4f} px, cv2.fisheye median "
