@@ -25,6 +25,8 @@ boards facing the camera up to the edge of the field) is rendered for the left c
    CALIB_USE_INTRINSIC_GUESS from f = (w / 2) / (fov / 2)), with the solve time of both.
    OpenCV's model cannot image corners at 90 degrees or more (it takes atan(r / z)); such
    corners are counted.
+4. Control: the same views calibrated from the true corners plus Gaussian noise of the
+   detections' RMS (|error| / sigma as in 2): what the detector's own error costs.
 
 No real fisheye images are in the repository or in /work/shared/real, so only rendered
 sets are measured. Not a test; about 4 minutes for the defaults on one core.
@@ -96,18 +98,26 @@ def detection_errors(images, truths, method: str) -> tuple[list[Detection], list
     return found, rms
 
 
-def refit_pose_rms(camera: CameraModel, det: Detection) -> tuple[float, int]:
-    """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed."""
+def refit_pose_rms(camera: CameraModel, det: Detection,
+                   starts: list[CameraModel]) -> tuple[float, int]:
+    """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed,
+    best of the starts given by each camera of ``starts`` (both methods get the same)."""
     obj = BOARD.points_for_ids(det.point_ids)
-    R0, t0 = _view_pose(camera, obj[:, :2], det.image_points)
 
     def fun(p: FloatArray) -> FloatArray:
         uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
         r = (uv - det.image_points).ravel()
         return np.where(np.isfinite(r), r, 1e3)
 
-    sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
-    return float(np.sum(sol.fun**2)), len(obj)
+    best = np.inf
+    for cam0 in starts:
+        try:
+            R0, t0 = _view_pose(cam0, obj[:, :2], det.image_points)
+        except CalibError:
+            continue
+        sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
+        best = min(best, float(np.sum(sol.fun**2)))
+    return best, len(obj)
 
 
 def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
@@ -157,12 +167,13 @@ def held_out(dets: list[Detection], fov: float, folds: int):  # type: ignore[no-
         cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov)
         times["cv2"] += t_cv
         how.add(h)
+        starts = [cal.camera] + ([cam_cv] if cam_cv is not None else [])  # type: ignore[attr-defined]
         for i in test:
-            s, m = refit_pose_rms(cal.camera, dets[i])  # type: ignore[attr-defined]
+            s, m = refit_pose_rms(cal.camera, dets[i], starts)  # type: ignore[attr-defined]
             sq["ours"] += s
             n["ours"] += m
             if cam_cv is not None:
-                s, m = refit_pose_rms(cam_cv, dets[i])
+                s, m = refit_pose_rms(cam_cv, dets[i], starts)
                 sq["cv2"] += s
                 n["cv2"] += m
     rms = {k: float(np.sqrt(sq[k] / n[k])) if n[k] else float("nan") for k in sq}
@@ -176,11 +187,13 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--noise", type=float, default=1.0)
+    ap.add_argument("--no-heldout", action="store_true", help="skip the k-fold comparison")
     args = ap.parse_args()
     for fov in (float(v) for v in args.fov.split(",")):
         print(f"== {fov:g} deg equidistant lens, 640x480, {args.frames} stills x {args.seeds} "
               f"seeds, noise {args.noise} grey levels")
         z_all = []
+        z_exact = []
         det_stats = {"classic": [0, 0, []], "sb": [0, 0, []]}
         ho_rows = []
         beyond90 = 0
@@ -202,6 +215,20 @@ def main() -> int:
             est, true = _params(cal.camera), _params(cam)
             z = [(est[k] - true[k]) / cal.sigma[k] for k in PARAMS]
             z_all.append(z)
+            # control: the same views with the true corners plus Gaussian noise of the same
+            # RMS as the detections' residuals (isolates the detector's systematic error)
+            rng = np.random.default_rng(seed)
+            sd = cal.rms_px / np.sqrt(2)
+            exact = [Detection(tr.uv + rng.normal(0, sd, tr.uv.shape), tr.ids, cam.image_size)
+                     for tr in truths if len(tr.ids) >= 20]
+            cal_x, _ = ours(exact)
+            est_x = _params(cal_x.camera)  # type: ignore[attr-defined]
+            z_exact.append([(est_x[k] - true[k]) / cal_x.sigma[k] for k in PARAMS])  # type: ignore[attr-defined]
+            if args.no_heldout:
+                print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, |err|/sigma max "
+                      f"{np.max(np.abs(z)):.2f} (exact corners + noise: "
+                      f"{np.max(np.abs(z_exact[-1])):.2f})", flush=True)
+                continue
             rms, times, how = held_out(sb, fov, args.folds)
             ho_rows.append((rms, times, how))
             print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, init "
@@ -216,6 +243,11 @@ def main() -> int:
         print(f"  |error|/sigma <= 2: {100 * (za <= 2).mean():.1f} % of {za.size} "
               f"(per parameter {per}), "
               f"<= 3: {100 * (za <= 3).mean():.1f} %, max {za.max():.2f}")
+        zx = np.abs(np.array(z_exact))
+        print(f"  control, true corners + Gaussian noise: |error|/sigma <= 2: "
+              f"{100 * (zx <= 2).mean():.1f} %, max {zx.max():.2f}")
+        if not ho_rows:
+            continue
         o = np.array([r[0]["ours"] for r in ho_rows])
         c = np.array([r[0]["cv2"] for r in ho_rows])
         print(f"  held-out RMS: ours median {np.median(o):.4f} px, cv2.fisheye median "

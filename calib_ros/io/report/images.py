@@ -54,6 +54,12 @@ def rectified_pair(result: StereoCalibration,
     for img, cam, Rr, Pr in ((images[0], result.left.camera, result.R1, result.P1),
                              (images[1], result.right.camera, result.R2, result.P2)):
         img = _bgr8(img, cam)
+        if cam.is_fisheye:  # (OpenCV's map would read D as plumb_bob)
+            from calib_ros.core.stereo import rectify_map
+
+            mx, my = rectify_map(cam, Rr, Pr)
+            out.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR))
+            continue
         # OpenCV's map ignores the skew term of K (held at 0 by default: ParameterMask).
         m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.D, Rr, Pr, cam.image_size, cv2.CV_16SC2)
         out.append(cv2.remap(img, m1, m2, cv2.INTER_LINEAR))
