@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -106,12 +108,19 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
     Rs7 = Rotation.from_rotvec(np.outer(t_s, [1.0, -2.0, 0.5])).as_matrix()
     ts7 = rng.normal(size=(7, 3))
     for _ in range(2):
-        p, _, v, a, _, _ = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
+        p, _, v, a, _, _, var, s2 = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
         V = (t_s / 0.2)[:, None] ** np.arange(3)
         coef = np.linalg.lstsq(V, ts7, rcond=None)[0]
         assert np.allclose(p, coef[0], rtol=0, atol=1e-13)
         assert np.allclose(v, coef[1] / 0.2, rtol=0, atol=1e-12)
         assert np.allclose(a, 2 * coef[2] / 0.04, rtol=0, atol=1e-11)
+        # variances: residual variance x diag((V^T V)^-1), scaled to rate and acceleration
+        rss = np.sum((ts7 - V @ coef) ** 2, axis=0) / (7 - 3)
+        np.testing.assert_allclose(s2[:3], rss, rtol=1e-10)
+        g = np.diag(np.linalg.inv(V.T @ V))
+        np.testing.assert_allclose(var[0], rss * g[0], rtol=1e-9)
+        np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2, rtol=1e-9)
+        np.testing.assert_allclose(var[3], rss * 4 * g[2] / 0.2**4, rtol=1e-9)
     with pytest.raises(NotEnoughSamplesError, match="too clustered"):
         _fit_window(np.array([-0.2, -0.2 + 1e-9, -0.2 + 2e-9, 0.0]), Rs7[:4], ts7[:4], 0.0,
                     3, 4)
@@ -129,9 +138,22 @@ def test_noise_free_pendulum_on_helix_matches_analytic_derivatives() -> None:
                                mode="centered")
     # Refused: the ends and the few stamps next to double drops (lopsided windows).
     assert len(traj.stamps_ns) > 0.8 * len(st)
-    assert all("window_s / 4" in reason for _, reason in traj.skipped)
-    idx = np.searchsorted(st, traj.stamps_ns)
+    assert all("window_s / 8" in reason for _, reason in traj.skipped)
+    idx_all = np.searchsorted(st, traj.stamps_ns)
     vmax, amax = HELIX_R * HELIX_W, HELIX_R * HELIX_W**2
+    # Windows with poses only window_s / 8 to window_s / 4 on one side (beside a double
+    # drop) are lopsided: the cubic term leaks in, bounded but larger.
+    assert np.max(np.linalg.norm(traj.accelerations - truth["a"][idx_all], axis=1)) < \
+        0.15 * amax
+    w4 = int(0.2e9) // 4
+    sym = np.array([np.any((st >= s - 2 * w4) & (st <= s - w4)) and
+                    np.any((st <= s + 2 * w4) & (st >= s + w4)) for s in traj.stamps_ns])
+    assert sym.mean() > 0.8
+    keep = np.flatnonzero(sym)
+    traj = replace(traj, **{f: getattr(traj, f)[keep] for f in (
+        "stamps_ns", "positions", "rotations", "quaternions", "velocities", "accelerations",
+        "angular_velocities", "angular_accelerations", "n_samples")})
+    idx = idx_all[keep]
     wmax, almax = A_RAD * W_PEND, A_RAD * W_PEND**2
     assert np.max(np.abs(traj.positions - truth["p"][idx])) < 1e-3 * HELIX_R
     assert np.max(np.linalg.norm(traj.velocities - truth["v"][idx], axis=1)) < 0.02 * vmax

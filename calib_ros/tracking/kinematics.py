@@ -65,6 +65,13 @@ class BodyKinematics:
         angular_acceleration: (3,) d omega / dt in the world frame, rad/s^2.
         n_samples: number of poses in the window.
         mode: ``causal`` or ``centered``.
+        variances: (6, 3) variances of position (m^2), rotation (rad^2, small rotation
+            about the world axes), velocity, acceleration, angular velocity and angular
+            acceleration, per world axis: the least-squares coefficient variances of the
+            window fit, sigma_j^2 (V^T V)^-1, with sigma_j^2 the residual variance of
+            component j (RSS / (n - degree - 1)); NaN where n = degree + 1 (no residual).
+        residual_variances: (6,) those sigma_j^2 (position x, y, z in m^2, rotation
+            vector x, y, z in rad^2).
     """
 
     stamp_ns: int
@@ -77,6 +84,8 @@ class BodyKinematics:
     angular_acceleration: FloatArray
     n_samples: int
     mode: str
+    variances: FloatArray | None = None
+    residual_variances: FloatArray | None = None
 
     @property
     def angular_velocity_body(self) -> FloatArray:
@@ -101,6 +110,9 @@ class KinematicsTrajectory:
         angular_velocities, angular_accelerations: (M, 3) world frame, rad/s, rad/s^2.
         n_samples: (M,) poses used per estimate.
         skipped: (stamp_ns, reason) of the query stamps where no estimate was possible.
+        variances: (M, 6, 3) as :attr:`BodyKinematics.variances`, the residual variance
+            pooled over the estimates within one window of each (more degrees of freedom
+            than one window gives, for the same noise level).
     """
 
     stamps_ns: IntArray
@@ -113,6 +125,14 @@ class KinematicsTrajectory:
     angular_accelerations: FloatArray
     n_samples: IntArray
     skipped: tuple[tuple[int, str], ...] = ()
+    variances: FloatArray | None = None
+
+    @property
+    def sigmas(self) -> FloatArray:
+        """(M, 6, 3) standard deviations (square roots of :attr:`variances`; NaN if none)."""
+        if self.variances is None:
+            return np.full((len(self.stamps_ns), 6, 3), np.nan)
+        return np.sqrt(self.variances)
 
 
 def _hat(v: FloatArray) -> FloatArray:
@@ -259,39 +279,53 @@ _VEX_ROWS, _VEX_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
 
 
 @lru_cache(maxsize=64)
-def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float]:
+def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, FloatArray]:
     """Least-squares operator of the window's polynomial fit, cached per stamp pattern.
 
     The design matrix V_ij = (tau_i / h)^j depends only on the time offsets tau (s) of
     the window's stamps from the query, which repeat frame after frame at a steady frame
     rate: caching saves building V and its SVD (lstsq) per body and frame. Returns
-    (V^+, h, ratio): the pseudo-inverse (degree + 1, n), the scale h = max |tau| and the
-    ratio of the smallest to the largest singular value of V.
+    (V^+, h, ratio, g): the pseudo-inverse (degree + 1, n), the scale h = max |tau|, the
+    ratio of the smallest to the largest singular value of V and g = diag((V^T V)^-1)
+    (degree + 1,), the coefficient variances per unit residual variance.
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     h = float(np.max(np.abs(tau)))
+    zero = np.zeros((degree + 1, len(tau)))
     if not h > 0:
-        return np.zeros((degree + 1, len(tau))), h, 0.0
+        return zero, h, 0.0, np.zeros(degree + 1)
     V = (tau / h)[:, None] ** np.arange(degree + 1)[None, :]
     U, sv, Wt = np.linalg.svd(V, full_matrices=False)
     ratio = float(sv[-1] / sv[0])
     if not ratio > 0:
-        return np.zeros((degree + 1, len(tau))), h, ratio
+        return zero, h, ratio, np.zeros(degree + 1)
     pinv = (Wt.T / sv) @ U.T
-    pinv.setflags(write=False)
-    return pinv, h, ratio
+    g = np.sum(pinv**2, axis=1)  # diag(V^+ V^+T) = diag((V^T V)^-1)
+    # The residual maker I - V V^+ rides along in pinv's cache slot: stacked below it.
+    resid = np.eye(len(tau)) - V @ pinv
+    both = np.concatenate([pinv, resid])
+    both.setflags(write=False)
+    g.setflags(write=False)
+    return both, h, ratio, g
 
 
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
-    """Local polynomial fit of one window; returns position, R, v, a, omega, alpha."""
+    """Local polynomial fit of one window; position, R, v, a, omega, alpha, variances.
+
+    The variances (6, 3) are those of :attr:`BodyKinematics.variances`; the rotation rows
+    take J_l(phi0) ~ I (phi0 is the offset from the sample nearest the query: one frame's
+    rotation at most), so rates of phi stand for omega and alpha in their uncertainty.
+    """
     n = len(t_s)
     if n < min_samples:
         raise NotEnoughSamplesError(
             f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
             "widen window_s, lower the degree, or wait for more frames")
     tau = np.ascontiguousarray(t_s - t_query_s, dtype=np.float64)
-    pinv, h, ratio = _design(tau.tobytes(), degree)
+    both, h, ratio, g = _design(tau.tobytes(), degree)
+    p = degree + 1
+    pinv, resid_op = both[:p], both[p:]
     if not h > 0:
         raise NotEnoughSamplesError("all poses in the window have the same stamp")
     # rank < degree + 1 (lstsq's rcond) implies a ratio below 1e-6 for any practical n.
@@ -313,7 +347,16 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
     phi0, phi_d, phi_dd = value[3:], rate[3:], accel[3:]
     R = cv2.Rodrigues(np.ascontiguousarray(phi0))[0] @ R_ref
     omega, alpha = _angular_rates(phi0, phi_d, phi_dd)
-    return value[:3], R, rate[:3], accel[:3], omega, alpha
+    if n > p:
+        res = resid_op @ Y
+        s2 = np.einsum("ij,ij->j", res, res) / (n - p)  # (6,) residual variance
+    else:
+        s2 = np.full(6, np.nan)
+    var = np.empty((6, 3))
+    var[0], var[1] = s2[:3] * g[0], s2[3:] * g[0]
+    var[2], var[4] = s2[:3] * g[1] / h**2, s2[3:] * g[1] / h**2
+    var[3], var[5] = s2[:3] * 4.0 * g[2] / h**4, s2[3:] * 4.0 * g[2] / h**4
+    return value[:3], R, rate[:3], accel[:3], omega, alpha, var, s2
 
 
 def _det3(a: FloatArray) -> float:
@@ -471,18 +514,21 @@ def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatA
         raise NotEnoughSamplesError(
             f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet "
             "seen); not extrapolating")
-    if mode == "centered" and not (sel[0] <= stamp_ns - w_ns // 4
-                                   and sel[-1] >= stamp_ns + w_ns // 4):
+    if mode == "centered" and not (sel[0] <= stamp_ns - w_ns // 8
+                                   and sel[-1] >= stamp_ns + w_ns // 8):
         # A lopsided "centered" fit extrapolates (larger bias); say so rather than guess.
+        # A gap inside the window is fine: the fit uses the samples there are, and its
+        # variances grow as the samples thin out.
         raise NotEnoughSamplesError(
-            f"centered window at {stamp_ns} ns needs poses at least window_s / 4 on both "
+            f"centered window at {stamp_ns} ns needs poses at least window_s / 8 on both "
             f"sides of it (start/end of the data, or a gap); wait {window_s / 2:.3f} s or "
             "use mode='causal'")
     t_s = (sel - stamp_ns).astype(float) * 1e-9
     R_win, t_win = _window(Rs, i0, i1), _window(ts, i0, i1)
-    p, R, v, a, omega, alpha = _fit_window(t_s, R_win, t_win, 0.0, degree, min_samples)
+    p, R, v, a, omega, alpha, var, s2 = _fit_window(t_s, R_win, t_win, 0.0, degree,
+                                                    min_samples)
     return BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, last_q), v, a,
-                          omega, alpha, len(sel), mode)
+                          omega, alpha, len(sel), mode, var, s2)
 
 
 def _window(items: Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
@@ -542,11 +588,44 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
     def col(name: str, shape: tuple[int, ...]) -> FloatArray:
         return np.array([getattr(k, name) for k in out]).reshape(len(out), *shape)
 
+    out_stamps = np.array([k.stamp_ns for k in out], np.int64)
     return KinematicsTrajectory(
-        np.array([k.stamp_ns for k in out], np.int64), col("position", (3,)), col("R", (3, 3)),
+        out_stamps, col("position", (3,)), col("R", (3, 3)),
         col("quaternion", (4,)), col("velocity", (3,)), col("acceleration", (3,)),
         col("angular_velocity", (3,)), col("angular_acceleration", (3,)),
-        np.array([k.n_samples for k in out], np.int64), tuple(skipped))
+        np.array([k.n_samples for k in out], np.int64), tuple(skipped),
+        _pooled_variances(out_stamps, col("variances", (6, 3)),
+                          col("residual_variances", (6,)), window_s))
+
+
+def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
+                      window_s: float) -> FloatArray:
+    """Per estimate, the variances with the residual variance pooled over +- window_s.
+
+    Each window's residual variance s2 has only n - degree - 1 degrees of freedom; the
+    noise level changes slowly along a trajectory, so the mean s2 of the estimates within
+    one window of each replaces its own: var * mean(s2) / s2 (var = s2 x the estimate's
+    design factor, which stays its own).
+
+    Args:
+        stamps: (M,) estimate stamps (ns). var: (M, 6, 3). s2: (M, 6) residual variances
+            (position x, y, z, rotation x, y, z).
+    """
+    if not len(stamps):
+        return var
+    w = round(window_s * 1e9)
+    lo = np.searchsorted(stamps, stamps - w, "left")
+    hi = np.searchsorted(stamps, stamps + w, "right")
+    finite = np.isfinite(s2) & (s2 > 0)
+    csum = np.concatenate([np.zeros((1, 6)), np.cumsum(np.where(finite, s2, 0.0), axis=0)])
+    ccnt = np.concatenate([np.zeros((1, 6)), np.cumsum(finite, axis=0)])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = (csum[hi] - csum[lo]) / (ccnt[hi] - ccnt[lo]) / s2  # (M, 6)
+    scale = np.where(np.isfinite(scale), scale, 1.0)
+    out = var.copy()
+    out[:, (0, 2, 3)] *= scale[:, None, :3]
+    out[:, (1, 4, 5)] *= scale[:, None, 3:]
+    return out
 
 
 __all__ = [
