@@ -12,7 +12,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from calib_ros.cli.main import main
-from calib_ros.cli.track import CSV_COLUMNS
+from calib_ros.io.poses import CSV_COLUMNS
 from calib_ros.io.bags import ImageRecord, jazzy_typestore, write_image_bag
 
 
@@ -63,7 +63,9 @@ def test_track_json_csv_and_mcap(scene_dir: Path, tmp_path: Path,
     first = dict(zip(rows[0], rows[1], strict=True))
     assert first["status"] == "tracked" and first["vx_mps"] == ""  # centered: edge frames
     mid = dict(zip(rows[0], rows[6], strict=True))
-    assert float(mid["qw"]) > 0 and mid["gibbs_1"] != "" and mid["vx_mps"] != ""
+    assert mid["raw_qw"] != "" and mid["e0"] != "" and mid["vx_mps"] != ""
+    assert mid["sigma_wx_radps"] != "" and float(mid["sigma_wx_radps"]) > 0
+    assert mid["gx"] == ""  # no gravity given
     # MCAP: pose, pose_cov, twist, accel per body, stamps = image stamps, frame_id = world
     counts: dict[str, int] = {}
     with AnyReader([out], default_typestore=jazzy_typestore()) as reader:
@@ -75,8 +77,13 @@ def test_track_json_csv_and_mcap(scene_dir: Path, tmp_path: Path,
             if conn.topic.endswith("pose_cov"):
                 cov = np.asarray(msg.pose.covariance).reshape(6, 6)
                 assert np.all(np.linalg.eigvalsh(cov) > 0)
+            if conn.topic.endswith("twist_cov"):
+                cov = np.asarray(msg.twist.covariance).reshape(6, 6)
+                assert cov[0, 0] == -1 or np.all(np.diag(cov) > 0)
     assert counts["/tracker/pendulum/pose"] == counts["/tracker/helix/pose_cov"] == 12
     assert 0 < counts["/tracker/pendulum/twist"] == counts["/tracker/pendulum/accel"] < 12
+    assert counts["/tracker/pendulum/twist"] == counts["/tracker/pendulum/twist_cov"] == \
+        counts["/tracker/pendulum/accel_cov"] == counts["/tracker/pendulum/pose_smoothed"]
 
 
 def test_track_causal_text_output(scene_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:

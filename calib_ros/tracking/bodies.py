@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -103,6 +103,7 @@ class Body:
         dot_diameter_m: dot diameter (m), 0 for fiducials.
         polarity: ``bright`` or ``dark`` dots.
         origin_offset_m: (3,) the body origin in the marker coordinates (m).
+        center_of_mass_m: (3,) the centre of mass in the body frame (m), or None.
     """
 
     name: str
@@ -116,6 +117,7 @@ class Body:
     dot_diameter_m: float = 0.0
     polarity: str = "bright"
     origin_offset_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    center_of_mass_m: FloatArray | None = None
 
     @property
     def marker_ids(self) -> tuple[int, ...]:
@@ -141,6 +143,8 @@ class Body:
                                   for p in self.points]})
         if np.any(self.origin_offset_m):
             d["origin_offset"] = [float(v) for v in self.origin_offset_m]
+        if self.center_of_mass_m is not None:
+            d["center_of_mass"] = [float(v) for v in self.center_of_mass_m + self.origin_offset_m]
         return d
 
 
@@ -266,6 +270,15 @@ def body_from_mapping(d: object, *, where: str = "body") -> Body:
     Raises:
         InputError: missing keys, malformed values, or an invalid body (naming ``where``).
     """
+    body = _body_from_mapping(d, where=where)
+    com = d.get("center_of_mass") if isinstance(d, Mapping) else None
+    if com is None:
+        return body
+    c = _vector(com, f"{where} ({body.name}): center_of_mass")
+    return replace(body, center_of_mass_m=c - body.origin_offset_m)
+
+
+def _body_from_mapping(d: object, *, where: str) -> Body:
     if not isinstance(d, Mapping):
         raise InputError(f"{where} must be a mapping with name, kind and markers, got {d!r}")
     name = str(_need(d, "name", where))
@@ -277,7 +290,7 @@ def body_from_mapping(d: object, *, where: str = "body") -> Body:
     where = f"{where} ({name})"
     kind = str(_need(d, "kind", where))
     known = {"name", "kind", "markers", "origin_offset", "dictionary", "marker_size", "points",
-             "diameter", "polarity"}
+             "diameter", "polarity", "center_of_mass"}
     unknown = sorted(set(d) - known)
     if unknown:
         raise InputError(f"{where}: unknown keys {unknown}; known: {sorted(known)}")

@@ -72,7 +72,6 @@ from calib_ros.tracking.markers import (
     detect_fiducials,
     label_dots,
 )
-from calib_ros.tracking.monocular import pose_from_points
 from calib_ros.tracking.rigid import fit_rigid_robust
 
 FloatArray = NDArray[np.float64]
@@ -95,11 +94,13 @@ class WorldFrame:
     Attributes:
         frame_id: name of the world frame in messages.
         R_left_world: (3, 3). t_left_world: (3,) m.
+        gravity: (3,) unit direction of gravity in the world frame, or None (unknown).
     """
 
     frame_id: str
     R_left_world: FloatArray = field(default_factory=lambda: np.eye(3))
     t_left_world: FloatArray = field(default_factory=lambda: np.zeros(3))
+    gravity: FloatArray | None = None
 
     def __post_init__(self) -> None:
         R = np.asarray(self.R_left_world, float).reshape(3, 3)
@@ -110,6 +111,12 @@ class WorldFrame:
                              "t 3 finite numbers")
         if not self.frame_id:
             raise InputError("world frame needs a non-empty frame_id")
+        if self.gravity is not None:
+            g = np.asarray(self.gravity, float).reshape(-1)
+            if g.shape != (3,) or not np.isfinite(g).all() or not np.linalg.norm(g) > 0:
+                raise InputError(f"world frame {self.frame_id!r}: gravity must be 3 finite "
+                                 "numbers, not all zero (its direction in the world frame)")
+            object.__setattr__(self, "gravity", g / np.linalg.norm(g))
         object.__setattr__(self, "R_left_world", R)
         object.__setattr__(self, "t_left_world", t)
 
@@ -392,16 +399,10 @@ class Tracker:
             left, right, self.R, self.T, tol_px=o.epipolar_tol_px,
             max_disparity_px=1.5 * left.fx * baseline / o.min_depth_m) \
             if self._dot_bodies else None
-        if o.world is not None:
-            self._R_wl = o.world.R_left_world.T
-            self._t_wl = -self._R_wl @ o.world.t_left_world
-        else:
-            self._R_wl, self._t_wl = np.eye(3), np.zeros(3)
+        self._R_wl, self._t_wl = left_to_world(o.world)
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._sigma2_weight = _NOISE_PRIOR
-        self._estimators = [KinematicsEstimator(window_s=o.window_s, degree=o.degree,
-                                                mode=o.mode) for _ in self.bodies]
-        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
+        self._kin = KinematicsStage(len(self.bodies), o)
         self._chi2_limit: dict[int, float] = {}
 
     # ------------------------------------------------------------------ public
@@ -418,9 +419,7 @@ class Tracker:
 
     def reset(self) -> None:
         """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
-        for e in self._estimators:
-            e.clear()
-        self._frame_stamps.clear()
+        self._kin.reset()
 
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic]) -> FrameResult:
@@ -475,11 +474,7 @@ class Tracker:
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = time.perf_counter()
-        if self._frame_stamps and int(stamp_ns) < self._frame_stamps[-1]:
-            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
-        self._frame_stamps.append(int(stamp_ns))
-        for k, r in fits:
-            results.append(self._kinematics(k, r, int(stamp_ns)))
+        results.extend(self._kin.step(int(stamp_ns), [r for _, r in fits]))
         t5 = time.perf_counter()
         counters = FrameCounters(
             counts[0], counts[1], counts[2], counts[3], counts[4],
@@ -631,6 +626,44 @@ class Tracker:
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
                           fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
 
+def left_to_world(world: WorldFrame | None) -> tuple[FloatArray, FloatArray]:
+    """(R, t) with x_world = R x_left + t (the identity without a world frame)."""
+    if world is None:
+        return np.eye(3), np.zeros(3)
+    R = world.R_left_world.T
+    return R, -R @ world.t_left_world
+
+
+class KinematicsStage:
+    """The kinematics stage of a tracker: one estimator per body and the frame stamps.
+
+    Shared by :class:`Tracker` and :class:`~calib_ros.tracking.monocular.MonocularTracker`
+    (step 5 of the module docstring).
+
+    Args:
+        n_bodies: bodies tracked. options: the tracker's options (window_s, degree, mode).
+    """
+
+    def __init__(self, n_bodies: int, options: TrackerOptions) -> None:
+        self.options = options
+        self._estimators = [KinematicsEstimator(window_s=options.window_s,
+                                                degree=options.degree, mode=options.mode)
+                            for _ in range(n_bodies)]
+        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
+
+    def reset(self) -> None:
+        """Forget the pose histories."""
+        for e in self._estimators:
+            e.clear()
+        self._frame_stamps.clear()
+
+    def step(self, stamp_ns: int, fits: Sequence[BodyResult]) -> list[BodyResult]:
+        """The frame's body results (tracker order) with their kinematics attached."""
+        if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
+            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
+        self._frame_stamps.append(stamp_ns)
+        return [self._kinematics(k, r, stamp_ns) for k, r in enumerate(fits)]
+
     def _kinematics(self, k: int, r: BodyResult, stamp_ns: int) -> BodyResult:
         est = self._estimators[k]
         if r.tracked:
@@ -651,7 +684,6 @@ class Tracker:
             return _with_kinematics(r, None, str(err))
         return _with_kinematics(r, kin, "")
 
-
     def _query_stamp(self, stamp_ns: int) -> int | None:
         """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
         least window_s / 2 older (centered), so every estimate is stamped with an image time."""
@@ -667,97 +699,6 @@ class Tracker:
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
     return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
                       r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
-
-
-class MonocularTracker(Tracker):
-    """Single-camera mode (METHODS.md 7): fiducial bodies posed by PnP from one camera.
-
-    For a lab with one camera: each body needs at least 4 visible model points (one
-    fiducial in ``corners`` mode, or 4 fiducials in ``center`` mode). Results carry
-    ``single_camera=True``; depth is much less certain than with a stereo pair, and the
-    covariance says so. Kinematics, world frame, lost/reacquired logic are the stereo
-    tracker's. Dot bodies need a second camera (they are labelled by 3-D distances).
-    """
-
-    def __init__(self, camera: CameraModel, bodies: Sequence[Body], *,
-                 options: TrackerOptions | None = None) -> None:
-        bodies = tuple(bodies)
-        dots = [b.name for b in bodies if b.kind != "aruco"]
-        if dots:
-            raise InputError(f"bodies {dots} use dot markers, which need two cameras (they are "
-                             "labelled by 3-D distances); use fiducials for one camera")
-        # A rig transform is never used in this mode; a unit baseline keeps the base valid.
-        super().__init__(camera, camera, np.eye(3), np.array([-1.0, 0.0, 0.0]), bodies,
-                         options=options)
-
-    def process(self, stamp_ns: int, left_gray: NDArray[np.generic],  # type: ignore[override]
-                right_gray: NDArray[np.generic] | None = None) -> FrameResult:
-        """Track the bodies in one image (``right_gray`` is ignored)."""
-        o = self.options
-        t0 = time.perf_counter()
-        g = _gray(left_gray)
-        if (g.shape[1], g.shape[0]) != self.left.image_size:
-            raise InputError(
-                f"image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
-                f"{self.left.image_size[0]}x{self.left.image_size[1]}; use the calibration of "
-                "this camera at this resolution")
-        fid = {d: detect_fiducials(g, d, refine_win_px=o.refine_win_px)
-               for d in self._dictionaries}
-        t1 = time.perf_counter()
-        sigma = o.sigma_px if o.sigma_px is not None else o.initial_sigma_px
-        fits: list[tuple[int, BodyResult]] = []
-        for k, body in enumerate(self.bodies):
-            det = fid[body.dictionary]
-            ids = [m for m in body.marker_ids if m in set(det.ids.tolist())]
-            idx = np.searchsorted(det.ids, ids)
-            if body.point_mode == "corners":
-                pids = np.concatenate([4 * m + np.arange(4) for m in ids]) if ids else []
-                uv = det.corners[idx].reshape(-1, 2)
-            else:
-                pids = np.array(ids)
-                uv = det.centers[idx]
-            rows = [self._row_of[k][int(p)] for p in pids]
-            if len(rows) < 4:
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: {len(rows)} of "
-                                           f"{len(body)} points seen (4 needed)",
-                                           single_camera=True)))
-                continue
-            try:
-                pose = pose_from_points(self.left, body.points[rows], uv, sigma_px=sigma)
-            except CalibError as err:
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: {err}",
-                                           single_camera=True)))
-                continue
-            if pose.rms_px > max(o.k_sigma * sigma, 1.0):
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: inconsistent fit "
-                                           f"(reprojection RMS {pose.rms_px:.2f} px)",
-                                           single_camera=True)))
-                continue
-            Rw, tw = self._R_wl, self._t_wl
-            B = np.zeros((6, 6))
-            B[:3, :3] = B[3:, 3:] = Rw
-            cov = B @ pose.covariance @ B.T
-            sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
-            if not np.isfinite(sig) or sig > o.max_position_sigma_m:
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: position sigma "
-                                           f"{sig:.3g} m > {o.max_position_sigma_m} m",
-                                           single_camera=True)))
-                continue
-            fits.append((k, BodyResult(body.name, TRACKED, "", Rw @ pose.R_cam_body,
-                                       Rw @ pose.t_cam_body + tw, cov, pose.n_points, (),
-                                       0.0, 0.0, single_camera=True)))
-        t2 = time.perf_counter()
-        if self._frame_stamps and int(stamp_ns) < self._frame_stamps[-1]:
-            self._frame_stamps.clear()
-        self._frame_stamps.append(int(stamp_ns))
-        results = tuple(self._kinematics(k, r, int(stamp_ns)) for k, r in fits)
-        t3 = time.perf_counter()
-        n = sum(len(d) for d in fid.values())
-        counters = FrameCounters(n, 0, n, 0, 0, 0, 0, 0, 0, 0, 0)
-        timings = StageTimings(1e3 * (t1 - t0), 0.0, 0.0, 1e3 * (t2 - t1), 1e3 * (t3 - t2))
-        return FrameResult(int(stamp_ns), self.frame_id, results, np.zeros((0, 3)),
-                           np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                           sigma, timings, counters)
 
 
 # ----------------------------------------------------------------------------- files
@@ -796,7 +737,8 @@ def load_stereo_calibration(folder: Path | str
 
 def load_world_frame(path: Path | str) -> WorldFrame:
     """A world frame YAML: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3):
-    the pose of the world in the left camera, x_left = R x_world + t.
+    the pose of the world in the left camera, x_left = R x_world + t; optional ``gravity``
+    (3 numbers: its direction in the world frame, any length).
 
     Raises:
         InputError: unreadable or malformed.
@@ -812,9 +754,13 @@ def load_world_frame(path: Path | str) -> WorldFrame:
         R = np.array(d["R"], float).reshape(3, 3) if "R" in d else \
             rotvec_to_matrix(np.array(d["rvec"], float).reshape(3))
         t = np.array(d["t"], float).reshape(3)
+        g = None if d.get("gravity") is None else np.array(d["gravity"], float).reshape(3)
     except (TypeError, ValueError) as err:
         raise InputError(f"{p}: malformed world pose ({err})") from None
-    return WorldFrame(str(d.get("frame_id", "world")), R, t)
+    try:
+        return WorldFrame(str(d.get("frame_id", "world")), R, t, g)
+    except InputError as err:
+        raise InputError(f"{p}: {err}") from None
 
 
 __all__ = [
@@ -824,11 +770,12 @@ __all__ = [
     "BodyResult",
     "FrameCounters",
     "FrameResult",
-    "MonocularTracker",
+    "KinematicsStage",
     "StageTimings",
     "Tracker",
     "TrackerOptions",
     "WorldFrame",
+    "left_to_world",
     "load_bodies",
     "load_stereo_calibration",
     "load_world_frame",
