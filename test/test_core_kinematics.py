@@ -108,7 +108,8 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
     Rs7 = Rotation.from_rotvec(np.outer(t_s, [1.0, -2.0, 0.5])).as_matrix()
     ts7 = rng.normal(size=(7, 3))
     for _ in range(2):
-        p, _, v, a, _, _, var, s2 = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
+        p, _, v, a, _, _, var, s2b = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
+        s2 = s2b[0]
         V = (t_s / 0.2)[:, None] ** np.arange(3)
         coef = np.linalg.lstsq(V, ts7, rcond=None)[0]
         assert np.allclose(p, coef[0], rtol=0, atol=1e-13)
@@ -119,7 +120,11 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         np.testing.assert_allclose(s2[:3], rss, rtol=1e-10)
         g = np.diag(np.linalg.inv(V.T @ V))
         np.testing.assert_allclose(var[0], rss * g[0], rtol=1e-9)
-        np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2, rtol=1e-9)
+        coef3 = np.linalg.lstsq((t_s / 0.2)[:, None] ** np.arange(4), ts7,
+                                rcond=None)[0]
+        bias2 = (coef3[1] / 0.2 - coef[1] / 0.2) ** 2  # rate bias: vs one degree more
+        np.testing.assert_allclose(s2b[1][:3], bias2, rtol=1e-8)
+        np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + bias2, rtol=1e-9)
         np.testing.assert_allclose(var[3], rss * 4 * g[2] / 0.2**4, rtol=1e-9)
     with pytest.raises(NotEnoughSamplesError, match="too clustered"):
         _fit_window(np.array([-0.2, -0.2 + 1e-9, -0.2 + 2e-9, 0.0]), Rs7[:4], ts7[:4], 0.0,

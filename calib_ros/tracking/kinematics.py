@@ -70,8 +70,11 @@ class BodyKinematics:
             acceleration, per world axis: the least-squares coefficient variances of the
             window fit, sigma_j^2 (V^T V)^-1, with sigma_j^2 the residual variance of
             component j (RSS / (n - degree - 1)); NaN where n = degree + 1 (no residual).
-        residual_variances: (6,) those sigma_j^2 (position x, y, z in m^2, rotation
-            vector x, y, z in rad^2).
+        residual_variances: (2, 6): row 0 those sigma_j^2 (position x, y, z in m^2,
+            rotation vector x, y, z in rad^2); row 1 the squared truncation bias of the
+            rates (velocity, rotation-vector rate) estimated by the difference with a fit
+            of one degree more (0 when the window is too small for it), added to the
+            velocity and angular velocity variances.
     """
 
     stamp_ns: int
@@ -352,11 +355,19 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
         s2 = np.einsum("ij,ij->j", res, res) / (n - p)  # (6,) residual variance
     else:
         s2 = np.full(6, np.nan)
+    # Truncation bias of the rates (the next odd term, y''' h^2 / 10 on a symmetric
+    # window, which the residual variance does not show): estimated by the difference with
+    # the rate of a fit one degree higher, its square added to the rate variance.
+    b2 = np.zeros(6)
+    if n > p + 1:
+        both_hi, h_hi, ratio_hi, _ = _design(tau.tobytes(), degree + 1)
+        if ratio_hi >= 1e-6:
+            b2 = ((both_hi[1] @ Y) / h_hi - rate) ** 2
     var = np.empty((6, 3))
     var[0], var[1] = s2[:3] * g[0], s2[3:] * g[0]
-    var[2], var[4] = s2[:3] * g[1] / h**2, s2[3:] * g[1] / h**2
+    var[2], var[4] = s2[:3] * g[1] / h**2 + b2[:3], s2[3:] * g[1] / h**2 + b2[3:]
     var[3], var[5] = s2[:3] * 4.0 * g[2] / h**4, s2[3:] * 4.0 * g[2] / h**4
-    return value[:3], R, rate[:3], accel[:3], omega, alpha, var, s2
+    return value[:3], R, rate[:3], accel[:3], omega, alpha, var, np.stack([s2, b2])
 
 
 def _det3(a: FloatArray) -> float:
@@ -595,7 +606,7 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
         col("angular_velocity", (3,)), col("angular_acceleration", (3,)),
         np.array([k.n_samples for k in out], np.int64), tuple(skipped),
         _pooled_variances(out_stamps, col("variances", (6, 3)),
-                          col("residual_variances", (6,)), window_s))
+                          col("residual_variances", (2, 6)), window_s))
 
 
 def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
@@ -608,11 +619,16 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     design factor, which stays its own).
 
     Args:
-        stamps: (M,) estimate stamps (ns). var: (M, 6, 3). s2: (M, 6) residual variances
-            (position x, y, z, rotation x, y, z).
+        stamps: (M,) estimate stamps (ns). var: (M, 6, 3). s2: (M, 2, 6) residual
+            variances and rate biases (:attr:`BodyKinematics.residual_variances`); the
+            bias terms stay each estimate's own.
     """
     if not len(stamps):
         return var
+    s2, b2 = s2[:, 0], s2[:, 1]
+    var = var.copy()
+    var[:, 2] -= b2[:, :3]  # the bias terms are the window's own, not pooled
+    var[:, 4] -= b2[:, 3:]
     w = round(window_s * 1e9)
     lo = np.searchsorted(stamps, stamps - w, "left")
     hi = np.searchsorted(stamps, stamps + w, "right")
@@ -625,6 +641,8 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     out = var.copy()
     out[:, (0, 2, 3)] *= scale[:, None, :3]
     out[:, (1, 4, 5)] *= scale[:, None, 3:]
+    out[:, 2] += b2[:, :3]
+    out[:, 4] += b2[:, 3:]
     return out
 
 
