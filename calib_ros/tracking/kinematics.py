@@ -22,10 +22,10 @@ no SO(3) Jacobians). Body-frame rates are R^T omega and R^T alpha.
 
 Modes: ``causal`` (window [t_q - W, t_q], for live use: no delay, more variance) and
 ``centered`` (window [t_q - W/2, t_q + W/2], for offline export, or live with a delay of
-W/2; it needs poses at least W/4 before and after t_q, else it refuses: a lopsided fit
-extrapolates like a causal one). Input orientations may be rotation matrices or
-quaternions of either sign; output quaternions are kept sign-continuous (Euler parameters
-for a multibody code).
+W/2; a side with no pose beyond W/8 of t_q, a gap, stretches to 3W/4; with still no pose
+beyond W/8 on both sides it refuses: a lopsided fit extrapolates like a causal one).
+Input orientations may be rotation matrices or quaternions of either sign; output
+quaternions are kept sign-continuous (Euler parameters for a multibody code).
 """
 
 from __future__ import annotations
@@ -521,6 +521,14 @@ def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatA
     i0 = int(np.searchsorted(stamps, lo, "left"))
     i1 = int(np.searchsorted(stamps, hi, "right"))
     sel = stamps[i0:i1]
+    if mode == "centered" and len(sel):
+        # A gap on one side: that side of the window stretches to 3/4 window_s, so a
+        # window straddling a short occlusion still has poses past it.
+        if sel[0] > stamp_ns - w_ns // 8:
+            i0 = int(np.searchsorted(stamps, stamp_ns - 3 * w_ns // 4, "left"))
+        if sel[-1] < stamp_ns + w_ns // 8:
+            i1 = int(np.searchsorted(stamps, stamp_ns + 3 * w_ns // 4, "right"))
+        sel = stamps[i0:i1]
     if len(sel) == 0 or np.min(np.abs(sel - stamp_ns)) > max_gap_s * 1e9:
         raise NotEnoughSamplesError(
             f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet "
