@@ -247,10 +247,10 @@ def test_centered_twist_and_accel_match_truth_and_lag_half_a_window(
         centered: Replay, truth: TrackingTruth) -> None:
     for body in BODIES:
         q = [_stamp(t) for t in centered.out.twist[body]]
-        # Frames 0..29 at 30 Hz: a centered estimate needs poses window_s / 4 on each side,
-        # so the first is for frame 2; the last is for the newest frame window_s / 2 (4
+        # Frames 0..29 at 30 Hz: a centered estimate needs poses window_s / 8 on each side,
+        # so the first is for frame 1; the last is for the newest frame window_s / 2 (4
         # frames) before the last image; all frames in between get one.
-        assert q == [int(v) for v in truth.stamps_ns[2:-4]]
+        assert q == [int(v) for v in truth.stamps_ns[1:-4]]
     _check_kinematics(centered, truth, "centered")
 
 

@@ -1,0 +1,213 @@
+"""Body pose by maximum likelihood on every 2-D observation of a calibrated stereo pair.
+
+The triangulate-then-fit path (``core.triangulate`` + ``tracking.rigid``) needs each model
+point in both images. Here the pose minimizes the reprojection error of every observed
+model point in either camera (METHODS.md section 7, the ML criterion on image points):
+
+    min_{R, t}  sum_c sum_i |pi_c(R X_i + t) - u_ci|^2 / s^2,   s^2 = sigma_px^2 + b^2
+
+with pi_left the left camera's projection (distortion included), pi_right(x) =
+pi(R_rl x + T), X_i the model points (body frame) and b the detector's bias floor (px): a
+systematic error of refined corners (about 0.2 px inwards on small rendered markers) that
+the online noise estimate cannot see; without it a clean fit would fail the chi-square gate
+and the covariance would be too small. A marker seen by one camera still contributes its
+points. Gauss-Newton on a left-multiplicative update x = exp(dtheta^) R X + t + dt (a
+hand-written solver: a few 6x6 normal-equation steps per body and frame, where
+scipy.optimize.least_squares' per-call overhead would exceed the whole frame budget),
+with ``cv2.projectPoints`` for the projection and its Jacobian d u / d x_cam; then points
+beyond the k-sigma circle (chi-square 2 dof) are rejected and the fit repeated (a
+mislabelled marker, a reflection).
+
+Covariance: s^2 (J^T J)^-1 in (dt, dtheta) order, i.e. (x, y, z, rot_x, rot_y, rot_z)
+of geometry_msgs/PoseWithCovariance about the left camera's axes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StereoObservations:
+    """The 2-D observations of one body in one frame.
+
+    Attributes:
+        model_left, uv_left: (N_l, 3) model points (body frame, m) seen in the left image
+            and their pixels (N_l, 2).
+        model_right, uv_right: the same for the right image.
+    """
+
+    model_left: FloatArray
+    uv_left: FloatArray
+    model_right: FloatArray
+    uv_right: FloatArray
+
+    @property
+    def n(self) -> int:
+        """Observations (image points) in both images."""
+        return len(self.uv_left) + len(self.uv_right)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ReprojectionPose:
+    """The ML pose of a body in the left camera frame.
+
+    Attributes:
+        R, t: x_left = R x_body + t (m).
+        covariance: (6, 6), order (x, y, z, rot_x, rot_y, rot_z) about the left axes.
+        chi2: sum of squared normalized residuals over the inliers.
+        dof: 2 x inliers - 6.
+        inliers_left, inliers_right: (N_l,), (N_r,) kept observations.
+        rms_px: RMS reprojection error of the inliers (px).
+    """
+
+    R: FloatArray
+    t: FloatArray
+    covariance: FloatArray
+    chi2: float
+    dof: int
+    inliers_left: BoolArray
+    inliers_right: BoolArray
+    rms_px: float
+
+    @property
+    def n_inliers(self) -> int:
+        """Image points kept."""
+        return int(self.inliers_left.sum() + self.inliers_right.sum())
+
+
+def _hat_rows(p: FloatArray) -> FloatArray:
+    """(N, 3, 3) skew matrices of (N, 3) vectors."""
+    z = np.zeros(len(p))
+    return np.stack([np.stack([z, -p[:, 2], p[:, 1]], 1), np.stack([p[:, 2], z, -p[:, 0]], 1),
+                     np.stack([-p[:, 1], p[:, 0], z], 1)], 1)
+
+
+class StereoReprojection:
+    """The rig's constant parts for :meth:`fit` (built once per tracker).
+
+    Args:
+        left, right: camera models (raw, distorted pixels; zero skew).
+        R, T: x_right = R x_left + T.
+    """
+
+    def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
+                 T: FloatArray) -> None:
+        if left.skew != 0.0 or right.skew != 0.0:
+            raise DegenerateGeometryError("the reprojection fit needs zero-skew camera models")
+        self._K = (np.asarray(left.K, float), np.asarray(right.K, float))
+        self._D = (np.asarray(left.D, float), np.asarray(right.D, float))
+        self._R = np.asarray(R, float).reshape(3, 3)
+        self._T = np.asarray(T, float).reshape(3)
+        self._rvec_rl = cv2.Rodrigues(self._R)[0]
+        self._zero = np.zeros(3)
+
+    def _camera_terms(self, cam: int, X: FloatArray, uv: FloatArray, R: FloatArray,
+                      t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(N, 2) residuals and (N, 2, 6) Jacobians w.r.t. (dt, dtheta) for one camera."""
+        RX = X @ R.T
+        xl = RX + t
+        if cam == 0:
+            xc, A = xl, None
+        else:
+            xc, A = xl @ self._R.T + self._T, self._R
+        proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam], self._D[cam])
+        res = proj.reshape(-1, 2) - uv
+        Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
+        if A is not None:
+            Jx = Jx @ A  # d u / d x_left
+        J = np.empty((len(X), 2, 6))
+        J[:, :, :3] = Jx
+        J[:, :, 3:] = -Jx @ _hat_rows(RX)  # d x / d dtheta = -(R X)^
+        return res, J
+
+    def fit(self, obs: StereoObservations, R0: FloatArray, t0: FloatArray, *,
+            sigma_px: float, bias_px: float = 0.0, k_sigma: float = 3.0,
+            iterations: int = 8) -> ReprojectionPose:
+        """ML pose from ``obs`` starting at (R0, t0) (module docstring).
+
+        Args:
+            obs: the body's observations. R0, t0: initial pose, x_left = R0 x_body + t0.
+            sigma_px: pixel noise (px). bias_px: detector bias floor (px).
+            k_sigma: rejection threshold (1-D equivalent sigmas; the 2-D circle is the
+                chi-square(2) quantile of the same tail probability).
+            iterations: Gauss-Newton steps per pass (stops earlier on convergence).
+
+        Raises:
+            NotEnoughPointsError: fewer than 4 image points (8 equations for 6 unknowns).
+            DegenerateGeometryError: the points do not determine the pose.
+        """
+        if obs.n < 4:
+            raise NotEnoughPointsError(f"{obs.n} image points; a pose needs at least 4")
+        s2 = sigma_px**2 + bias_px**2
+        tail = 2.0 * chi2.sf(k_sigma**2, 1)
+        r2_max = float(chi2.isf(tail, 2)) * s2
+        keep = [np.ones(len(obs.uv_left), bool), np.ones(len(obs.uv_right), bool)]
+        data = [(obs.model_left, obs.uv_left), (obs.model_right, obs.uv_right)]
+        R, t = np.array(R0, float), np.array(t0, float)
+        for _ in range(3):  # fit, reject, refit (until the inlier set is stable)
+            R, t, H, res = self._gauss_newton(data, keep, R, t, iterations)
+            new = [np.sum(r**2, axis=1) <= r2_max for r in res]
+            if all(np.array_equal(a, b) for a, b in zip(new, keep, strict=True)):
+                break
+            if sum(int(k.sum()) for k in new) < 4:
+                break
+            keep = new
+        n_in = sum(int(k.sum()) for k in keep)
+        if n_in < 4:
+            raise NotEnoughPointsError(f"{n_in} image points left after outlier rejection")
+        try:
+            cov = np.linalg.inv(H) * s2
+        except np.linalg.LinAlgError as err:
+            raise DegenerateGeometryError("the observations do not determine the pose") \
+                from err
+        rr = np.concatenate([r[k] for r, k in zip(res, keep, strict=True)])
+        chi = float(np.sum(rr**2) / s2)
+        return ReprojectionPose(R, t, cov, chi, 2 * n_in - 6, keep[0], keep[1],
+                                float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))))
+
+    def _gauss_newton(self, data: Sequence[tuple[FloatArray, FloatArray]],
+                      keep: Sequence[BoolArray], R: FloatArray, t: FloatArray,
+                      iterations: int) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                list[FloatArray]]:
+        """Steps on the kept points; returns R, t, J^T J there and all residuals."""
+        for it in range(iterations + 1):
+            H = np.zeros((6, 6))
+            g = np.zeros(6)
+            res_all = []
+            for cam, ((X, uv), k) in enumerate(zip(data, keep, strict=True)):
+                if not len(X):
+                    res_all.append(np.zeros((0, 2)))
+                    continue
+                res, J = self._camera_terms(cam, X, uv, R, t)
+                res_all.append(res)
+                Jk = J[k].reshape(-1, 6)
+                H += Jk.T @ Jk
+                g += Jk.T @ res[k].reshape(-1)
+            if it == iterations:
+                break
+            try:
+                step = -np.linalg.solve(H, g)
+            except np.linalg.LinAlgError as err:
+                raise DegenerateGeometryError("the observations do not determine the pose") \
+                    from err
+            t = t + step[:3]
+            R = cv2.Rodrigues(np.ascontiguousarray(step[3:]))[0] @ R
+            if np.abs(step[:3]).max() < 1e-9 and np.abs(step[3:]).max() < 1e-9:
+                iterations = it + 1  # one more pass for H and residuals at the solution
+        return R, t, H, res_all
+
+
+__all__ = ["ReprojectionPose", "StereoObservations", "StereoReprojection"]
