@@ -325,6 +325,9 @@ class TrackingScene:
         rate_hz: frame rate.
         left_stamps_ns, right_stamps_ns: (N,) header stamps (time 0 = the first left stamp).
         topics: {"left", "right"} image topics.
+        hidden_fraction: probability that a marker is left out of one camera's image of a
+            frame (an occlusion; drawn independently per frame, camera and marker from
+            ``np.random.default_rng([seed, frame, camera, 1])``); the truth is unchanged.
     """
 
     rig: StereoRig
@@ -338,6 +341,7 @@ class TrackingScene:
     right_stamps_ns: IntArray
     topics: dict[str, str] = field(default_factory=lambda: {"left": LEFT_TOPIC,
                                                             "right": RIGHT_TOPIC})
+    hidden_fraction: float = 0.0
 
     def __len__(self) -> int:
         return len(self.left_stamps_ns)
@@ -354,10 +358,19 @@ class TrackingScene:
         """All markers of frame ``index`` as faces in the world frame, for camera 0/1."""
         centre = np.zeros(3) if camera == 0 else -self.rig.R.T @ self.rig.T
         faces = []
+        n_markers = sum(len(b.markers) if b.kind == "aruco" else len(b.points)
+                        for b in self.bodies)
+        hide = (np.random.default_rng([self.seed, index, camera, 1]).random(n_markers)
+                < self.hidden_fraction) if self.hidden_fraction > 0 else np.zeros(n_markers,
+                                                                                    bool)
+        j = -1
         for b, body in enumerate(self.bodies):
             s = self.state(index, b)
             if body.kind == "aruco":
                 for m in body.markers:
+                    j += 1
+                    if hide[j]:
+                        continue
                     R = s.R @ m.R_body_marker
                     t = s.R @ (m.position - body.origin_offset_m) + s.position
                     faces.append(Face(ArucoMarkerPattern(body.dictionary, m.marker_id,  # type: ignore[arg-type]
@@ -365,6 +378,9 @@ class TrackingScene:
                                       f"{body.name}/{m.marker_id}"))
             else:
                 for k, p in enumerate(body.points):
+                    j += 1
+                    if hide[j]:
+                        continue
                     X = s.R @ p + s.position
                     z = _unit(X - centre)  # the disc faces the camera (like a sphere)
                     x = _unit(np.cross([0.0, 1.0, 0.0], z))
@@ -423,7 +439,8 @@ class TrackingScene:
 
 def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float = 30.0,
                    seed: int = 0, n_bodies: int = 2, rig: StereoRig | None = None,
-                   options: RenderOptions | None = None) -> TrackingScene:
+                   options: RenderOptions | None = None,
+                   hidden_fraction: float = 0.0) -> TrackingScene:
     """A tracking sequence: ``n_bodies`` (1 to 4) bodies, pendulums and helices.
 
     Args:
@@ -432,6 +449,7 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
         n_bodies: 1-2 (a pendulum and a helix across the view) or 3-4 (a 2 x 2 grid).
         rig: the stereo rig (default :func:`calib_ros.synth.rig.default_rig`).
         options: render options (default: camera-like noise 1.5, blur 0.6).
+        hidden_fraction: probability of hiding each marker from each camera per frame.
     """
     from calib_ros.synth.rig import default_rig
 
@@ -442,8 +460,11 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
     bodies = scene_bodies(markers, n_bodies)
     left, right = frame_stamps(n_frames, rate_hz, seed=seed)
     opts = options or RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6, vignetting=0.12)
+    if not 0.0 <= hidden_fraction < 1.0:
+        raise InputError(f"hidden_fraction must be in [0, 1), got {hidden_fraction}")
     return TrackingScene(rig or default_rig(), bodies, tuple(_layout(n_bodies)), markers, opts,
-                         int(seed), float(rate_hz), left, right)
+                         int(seed), float(rate_hz), left, right,
+                         hidden_fraction=float(hidden_fraction))
 
 
 # ----------------------------------------------------------------------------- truth

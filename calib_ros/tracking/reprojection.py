@@ -88,11 +88,12 @@ class ReprojectionPose:
         return int(self.inliers_left.sum() + self.inliers_right.sum())
 
 
-def _hat_rows(p: FloatArray) -> FloatArray:
-    """(N, 3, 3) skew matrices of (N, 3) vectors."""
-    z = np.zeros(len(p))
-    return np.stack([np.stack([z, -p[:, 2], p[:, 1]], 1), np.stack([p[:, 2], z, -p[:, 0]], 1),
-                     np.stack([-p[:, 1], p[:, 0], z], 1)], 1)
+def _cross_rows(p: FloatArray, J: FloatArray) -> FloatArray:
+    """(N, 2, 3) rows p_i x J_ir: the product -J (p^) row by row (a (p^) = -(p x a)^T... so
+    -a (p^) = p x a), written out on components (np.cross costs more at this size)."""
+    px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    ax, ay, az = J[:, :, 0], J[:, :, 1], J[:, :, 2]
+    return np.stack([py * az - pz * ay, pz * ax - px * az, px * ay - py * ax], axis=2)
 
 
 class StereoReprojection:
@@ -111,8 +112,8 @@ class StereoReprojection:
         self._D = (np.asarray(left.D, float), np.asarray(right.D, float))
         self._R = np.asarray(R, float).reshape(3, 3)
         self._T = np.asarray(T, float).reshape(3)
-        self._rvec_rl = cv2.Rodrigues(self._R)[0]
         self._zero = np.zeros(3)
+        self._r2_unit: dict[float, float] = {}
 
     def _camera_terms(self, cam: int, X: FloatArray, uv: FloatArray, R: FloatArray,
                       t: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -130,7 +131,7 @@ class StereoReprojection:
             Jx = Jx @ A  # d u / d x_left
         J = np.empty((len(X), 2, 6))
         J[:, :, :3] = Jx
-        J[:, :, 3:] = -Jx @ _hat_rows(RX)  # d x / d dtheta = -(R X)^
+        J[:, :, 3:] = _cross_rows(RX, Jx)  # d u / d dtheta = -Jx (R X)^
         return res, J
 
     def fit(self, obs: StereoObservations, R0: FloatArray, t0: FloatArray, *,
@@ -152,8 +153,11 @@ class StereoReprojection:
         if obs.n < 4:
             raise NotEnoughPointsError(f"{obs.n} image points; a pose needs at least 4")
         s2 = sigma_px**2 + bias_px**2
-        tail = 2.0 * chi2.sf(k_sigma**2, 1)
-        r2_max = float(chi2.isf(tail, 2)) * s2
+        unit = self._r2_unit.get(k_sigma)
+        if unit is None:  # the chi-square(2) quantile of the k-sigma tail, once per k
+            unit = float(chi2.isf(2.0 * chi2.sf(k_sigma**2, 1), 2))
+            self._r2_unit[k_sigma] = unit
+        r2_max = unit * s2
         keep = [np.ones(len(obs.uv_left), bool), np.ones(len(obs.uv_right), bool)]
         data = [(obs.model_left, obs.uv_left), (obs.model_right, obs.uv_right)]
         R, t = np.array(R0, float), np.array(t0, float)
@@ -205,7 +209,7 @@ class StereoReprojection:
                     from err
             t = t + step[:3]
             R = cv2.Rodrigues(np.ascontiguousarray(step[3:]))[0] @ R
-            if np.abs(step[:3]).max() < 1e-9 and np.abs(step[3:]).max() < 1e-9:
+            if np.abs(step).max() < 1e-8:  # m and rad: far below any sigma
                 iterations = it + 1  # one more pass for H and residuals at the solution
         return R, t, H, res_all
 

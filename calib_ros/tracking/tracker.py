@@ -72,6 +72,8 @@ from calib_ros.tracking.markers import (
     detect_fiducials,
     label_dots,
 )
+from calib_ros.tracking.pnp import pose_from_points
+from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
 from calib_ros.tracking.rigid import fit_rigid_robust
 
 FloatArray = NDArray[np.float64]
@@ -79,6 +81,7 @@ IntArray = NDArray[np.int64]
 
 TRACKED = "tracked"
 LOST = "lost"
+POSE_FITS = ("reprojection", "triangulation")
 DEFAULT_FRAME_ID = "left_camera_optical_frame"
 #: Online pixel-noise estimate: weight of the initial value and memory, in points.
 _NOISE_PRIOR = 4.0
@@ -143,6 +146,12 @@ class TrackerOptions:
         dot_min_area_px, dot_max_area_px: accepted dot blob areas (px).
         world: world frame (None: the left optical frame).
         left_frame_id: name of the left optical frame (the default world frame).
+        pose_fit: fiducial bodies: ``reprojection`` (default: the ML pose on every image
+            point of either camera, :mod:`calib_ros.tracking.reprojection`, started from
+            the triangulated rigid fit or a one-camera PnP) or ``triangulation`` (the rigid
+            fit of the points seen by both cameras only). Dot bodies always triangulate.
+        bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
+            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate).
     """
 
     sigma_px: float | None = None
@@ -161,6 +170,8 @@ class TrackerOptions:
     dot_max_area_px: int = 5000
     world: WorldFrame | None = None
     left_frame_id: str = DEFAULT_FRAME_ID
+    pose_fit: str = "reprojection"
+    bias_floor_px: float = 0.1
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
@@ -171,6 +182,10 @@ class TrackerOptions:
             raise InputError(f"mode must be one of {MODES}, got {self.mode!r}")
         if not 0 < self.consistency_p < 1:
             raise InputError(f"consistency_p must be in (0, 1), got {self.consistency_p}")
+        if self.pose_fit not in POSE_FITS:
+            raise InputError(f"pose_fit must be one of {POSE_FITS}, got {self.pose_fit!r}")
+        if not (np.isfinite(self.bias_floor_px) and self.bias_floor_px >= 0):
+            raise InputError(f"bias_floor_px must be >= 0 px, got {self.bias_floor_px}")
 
     @property
     def frame_id(self) -> str:
@@ -400,6 +415,9 @@ class Tracker:
             max_disparity_px=1.5 * left.fx * baseline / o.min_depth_m) \
             if self._dot_bodies else None
         self._R_wl, self._t_wl = left_to_world(o.world)
+        self._reprojection = StereoReprojection(left, right, self.R, self.T) \
+            if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
+            else None
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._sigma2_weight = _NOISE_PRIOR
         self._kin = KinematicsStage(len(self.bodies), o)
@@ -468,9 +486,13 @@ class Tracker:
         t3b = time.perf_counter()
         results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
+        centers = {(d, side): det.centers for d, dets in fid.items()
+                   for side, det in enumerate(dets)} if self._reprojection is not None else {}
         for k, b in enumerate(self.bodies):
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
+            if self._reprojection is not None and b.kind == "aruco":
+                r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r)
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = time.perf_counter()
@@ -592,6 +614,76 @@ class Tracker:
             v = float(chi2.ppf(1.0 - self.options.consistency_p, dof))
             self._chi2_limit[dof] = v
         return v
+
+    def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
+                      ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Model points, pixels and point ids of body ``k``'s fiducials in one image
+        (``centers``: ``det.centers``, computed once per frame)."""
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
+        idx = np.searchsorted(det.ids, ids)
+        if body.point_mode == "corners":
+            pids = (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
+            uv = det.corners[idx].reshape(-1, 2)
+        else:
+            pids = np.asarray(ids, np.int64)
+            uv = centers[idx]
+        rows = [self._row_of[k][int(p)] for p in pids]
+        return body.points[rows], uv, pids
+
+    def _fit_reprojection(self, k: int, body: Body,
+                          centers: dict[tuple[str, int], FloatArray],
+                          fid: tuple[FiducialDetections, FiducialDetections],
+                          tri: BodyResult) -> BodyResult:
+        """The ML pose on every image point (``pose_fit='reprojection'``), started from
+        the triangulated fit ``tri`` when it succeeded, else from a one-camera PnP."""
+        o = self.options
+        assert self._reprojection is not None
+        Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
+        Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
+        obs = StereoObservations(Xl, uvl, Xr, uvr)
+        if obs.n < 4:
+            return tri if not tri.tracked else BodyResult(
+                body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
+        sigma = self.sigma_px
+        if tri.tracked:
+            R0 = self._R_wl.T @ tri.R_world_body
+            t0 = self._R_wl.T @ (tri.t_world_body - self._t_wl)
+        else:
+            try:
+                if len(uvl) >= max(4, len(uvr)):
+                    pnp = pose_from_points(self.left, Xl, uvl, sigma_px=sigma)
+                    R0, t0 = pnp.R_cam_body, pnp.t_cam_body
+                else:
+                    pnp = pose_from_points(self.right, Xr, uvr, sigma_px=sigma)
+                    R0 = self.R.T @ pnp.R_cam_body
+                    t0 = self.R.T @ (pnp.t_cam_body - self.T)
+            except CalibError as err:
+                return BodyResult(body.name, LOST, f"{tri.reason}; one-camera start: {err}")
+        try:
+            fit = self._reprojection.fit(obs, R0, t0, sigma_px=sigma,
+                                         bias_px=o.bias_floor_px, k_sigma=o.k_sigma)
+        except CalibError as err:
+            return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
+        if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
+            return BodyResult(body.name, LOST,
+                              f"inconsistent fit: reprojection chi-square {fit.chi2:.1f} for "
+                              f"{fit.dof} degrees of freedom (p < {o.consistency_p:g}); wrong "
+                              "calibration or marker matching?")
+        B = np.zeros((6, 6))
+        B[:3, :3] = B[3:, 3:] = self._R_wl
+        cov = B @ fit.covariance @ B.T
+        sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
+        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
+                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
+        rejected = tuple(sorted({int(p) for p in np.concatenate(
+            [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
+        return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
+                          self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
+                          tri.rms_m, fit.chi2)
 
     def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
                   one_camera: list[str]) -> BodyResult:

@@ -1,0 +1,179 @@
+"""Tracking accuracy on rendered scenes no test uses, against a careful baseline, same frames.
+
+Renders the pendulum + helix scene (2 bodies x 4 ArUco markers, 640x480, 30 Hz) with seeds
+no test uses, clean and with 30 % of the marker images hidden (each marker left out of each
+camera's image with probability 0.3, per frame), and runs on the same frames:
+
+- ``ours``: ``calib_ros.tracking.track_bag``'s pipeline (the reprojection ML pose on every
+  image point of either camera, centered local-polynomial kinematics);
+- ``triangulation``: the same tracker with ``pose_fit='triangulation'`` (markers seen by
+  both cameras only: the pipeline before the reprojection fit);
+- ``baseline``: the careful independent baseline: the same ArUco detections and sub-pixel
+  settings, the ML stereo rigid fit over the marker centres seen by both cameras, and
+  Savitzky-Golay kinematics (scipy.signal.savgol_filter, window 9 frames, order 2, on the
+  positions and the sign-continuous quaternion; omega = 2 q_dot q*, alpha = 2 q_ddot q*,
+  world frame) over runs of consecutive tracked frames.
+
+Prints per scene and body: frames tracked, frames with velocities, position RMSE (mm),
+rotation RMSE (deg), angular velocity and acceleration RMSE, position NEES and the fraction
+inside the 95 % ellipsoid, and the fraction of angular-rate errors within 2 sigma; then the
+ratios ours / baseline. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
+keeps the frames between runs.
+
+Run: ``.venv/bin/python bench/bench_tracker_baseline.py [--frames 60] [--cache /tmp/bt]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from scipy.signal import savgol_filter
+from scipy.stats import chi2
+
+from calib_ros.core.rotation import matrix_to_quaternion, rotation_angle
+from calib_ros.synth.tracking import TrackingScene, tracking_scene
+from calib_ros.tracking.api import _trajectories
+from calib_ros.tracking.export import euler_parameters
+from calib_ros.tracking.tracker import FrameResult, Tracker, TrackerOptions
+
+SEEDS = (1101, 1102)
+CHI2_95 = float(chi2.ppf(0.95, 3))
+
+
+def frames_of(scene: TrackingScene, cache: Path | None, tag: str) -> list[tuple[np.ndarray,
+                                                                               np.ndarray]]:
+    out = []
+    for i in range(len(scene)):
+        f = cache / f"{tag}_{i:03d}.npz" if cache is not None else None
+        if f is not None and f.is_file():
+            d = np.load(f)
+            out.append((d["left"], d["right"]))
+            continue
+        left, right = scene.render_frame(i)
+        if f is not None:
+            np.savez_compressed(f, left=left, right=right)
+        out.append((left, right))
+    return out
+
+
+def track(scene: TrackingScene, frames: list, pose_fit: str) -> list[FrameResult]:
+    rig = scene.rig
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
+                      options=TrackerOptions(pose_fit=pose_fit))
+    return [tracker.process(int(scene.left_stamps_ns[i]), left, right)
+            for i, (left, right) in enumerate(frames)]
+
+
+def savgol_kinematics(stamps: np.ndarray, R: np.ndarray, t: np.ndarray, dt: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stamps, omega, alpha) by Savitzky-Golay on runs of >= 9 consecutive frames."""
+    keep_s, om, al = [], [], []
+    gaps = np.flatnonzero(np.diff(stamps) > 1.5 * dt * 1e9) + 1
+    for run in np.split(np.arange(len(stamps)), gaps):
+        if len(run) < 9:
+            continue
+        e = euler_parameters(np.array([matrix_to_quaternion(r) for r in R[run]]))
+        e_d = savgol_filter(e, 9, 2, deriv=1, delta=dt, axis=0)
+        e_dd = savgol_filter(e, 9, 2, deriv=2, delta=dt, axis=0)
+        e_s = savgol_filter(e, 9, 2, axis=0)
+        e_s /= np.linalg.norm(e_s, axis=1, keepdims=True)
+        conj = e_s * np.array([1.0, -1.0, -1.0, -1.0])
+        # omega = 2 e_dot (x) e*, alpha = 2 (e_ddot (x) e* + e_dot (x) e_dot*) (vector parts)
+        w = 2.0 * _qmul(e_d, conj)[:, 1:]
+        a = 2.0 * (_qmul(e_dd, conj) + _qmul(e_d, e_d * np.array([1.0, -1, -1, -1])))[:, 1:]
+        edge = slice(4, len(run) - 4)  # the filter's ends extrapolate: left out
+        keep_s.append(stamps[run][edge])
+        om.append(w[edge])
+        al.append(a[edge])
+    if not keep_s:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(keep_s), np.concatenate(om), np.concatenate(al)
+
+
+def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product row by row, scalar first."""
+    w = p[:, 0] * q[:, 0] - np.einsum("ij,ij->i", p[:, 1:], q[:, 1:])
+    v = p[:, :1] * q[:, 1:] + q[:, :1] * p[:, 1:] + np.cross(p[:, 1:], q[:, 1:])
+    return np.concatenate([w[:, None], v], axis=1)
+
+
+def _rmse(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan")
+
+
+def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool
+             ) -> list[dict[str, float]]:
+    rows = []
+    stamps_all = np.asarray(scene.left_stamps_ns)
+    if not savgol:
+        trajs = _trajectories(results, scene.bodies, mode="centered", window_s=0.25, degree=2)
+    for k, body in enumerate(scene.bodies):
+        tr_idx = [i for i, r in enumerate(results) if r.bodies[k].tracked]
+        pos = [results[i].bodies[k].t_world_body - scene.state(i, k).position for i in tr_idx]
+        rot = [rotation_angle(results[i].bodies[k].R_world_body @ scene.state(i, k).R.T)
+               for i in tr_idx]
+        nees = [float(e @ np.linalg.solve(results[i].bodies[k].covariance[:3, :3], e))
+                for e, i in zip(pos, tr_idx, strict=True)]
+        d = {"tracked": len(tr_idx) / len(results), "position_mm": 1e3 * _rmse(np.array(pos)),
+             "rotation_deg": float(np.degrees(np.sqrt(np.mean(np.square(rot))))),
+             "nees": float(np.mean(nees)), "in95": float(np.mean(np.array(nees) <= CHI2_95))}
+        if savgol:
+            st = stamps_all[tr_idx]
+            R = np.array([results[i].bodies[k].R_world_body for i in tr_idx])
+            t = np.array([results[i].bodies[k].t_world_body for i in tr_idx])
+            ks, w, a = savgol_kinematics(st, R, t, 1.0 / scene.rate_hz)
+            idx = np.searchsorted(stamps_all, ks)
+            sig_w = sig_a = None
+        else:
+            tr = trajs[k]
+            idx = np.searchsorted(stamps_all, tr.stamps_ns)
+            w, a = tr.angular_velocities, tr.angular_accelerations
+            sig_w, sig_a = tr.sigmas[:, 4], tr.sigmas[:, 5]
+        tw = np.array([scene.state(i, k).angular_velocity for i in idx])
+        ta = np.array([scene.state(i, k).angular_acceleration for i in idx])
+        d["with_velocity"] = len(idx) / len(results)
+        d["omega"] = _rmse(w - tw)
+        d["alpha"] = _rmse(a - ta)
+        d["omega_2s"] = float(np.mean(np.abs(w - tw) <= 2 * sig_w)) if sig_w is not None \
+            else float("nan")
+        d["alpha_2s"] = float(np.mean(np.abs(a - ta) <= 2 * sig_a)) if sig_a is not None \
+            else float("nan")
+        rows.append(d)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--cache", type=Path, help="folder keeping rendered frames")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    args = parser.parse_args()
+    if args.cache is not None:
+        args.cache.mkdir(parents=True, exist_ok=True)
+    keys = ("tracked", "with_velocity", "position_mm", "rotation_deg", "omega", "alpha",
+            "nees", "in95", "omega_2s", "alpha_2s")
+    print(f"{'scene':22s} {'body':9s} {'method':13s} " + " ".join(f"{k:>9s}" for k in keys))
+    for seed in args.seeds:
+        for hidden in (0.0, 0.3):
+            scene = tracking_scene(n_frames=args.frames, seed=seed, n_bodies=2,
+                                   hidden_fraction=hidden)
+            frames = frames_of(scene, args.cache, f"s{seed}_h{int(100 * hidden)}")
+            res = {m: track(scene, frames, f) for m, f in (("ours", "reprojection"),
+                                                           ("triangulation", "triangulation"))}
+            table = {"ours": evaluate(scene, res["ours"], savgol=False),
+                     "triangulation": evaluate(scene, res["triangulation"], savgol=False),
+                     "baseline": evaluate(scene, res["triangulation"], savgol=True)}
+            name = f"seed {seed}, {int(100 * hidden)}% hidden"
+            for k, body in enumerate(scene.bodies):
+                for m, rows in table.items():
+                    print(f"{name:22s} {body.name:9s} {m:13s} "
+                          + " ".join(f"{rows[k][key]:9.4f}" for key in keys))
+                b, o = table["baseline"][k], table["ours"][k]
+                print(f"{name:22s} {body.name:9s} {'ours/baseline':13s} omega "
+                      f"{o['omega'] / b['omega']:.2f} alpha {o['alpha'] / b['alpha']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
