@@ -109,7 +109,7 @@ def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool
     stamps_all = np.asarray(scene.left_stamps_ns)
     if not savgol:
         trajs = _trajectories(results, scene.bodies, mode="centered", window_s=0.25, degree=2)
-    for k, body in enumerate(scene.bodies):
+    for k in range(len(scene.bodies)):
         tr_idx = [i for i, r in enumerate(results) if r.bodies[k].tracked]
         pos = [results[i].bodies[k].t_world_body - scene.state(i, k).position for i in tr_idx]
         rot = [rotation_angle(results[i].bodies[k].R_world_body @ scene.state(i, k).R.T)
