@@ -100,6 +100,7 @@ def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def _rmse(e: np.ndarray) -> float:
+    e = np.asarray(e, float).reshape(-1, 3)
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan")
 
 
@@ -131,8 +132,8 @@ def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool
             idx = np.searchsorted(stamps_all, tr.stamps_ns)
             w, a = tr.angular_velocities, tr.angular_accelerations
             sig_w, sig_a = tr.sigmas[:, 4], tr.sigmas[:, 5]
-        tw = np.array([scene.state(i, k).angular_velocity for i in idx])
-        ta = np.array([scene.state(i, k).angular_acceleration for i in idx])
+        tw = np.array([scene.state(i, k).angular_velocity for i in idx]).reshape(-1, 3)
+        ta = np.array([scene.state(i, k).angular_acceleration for i in idx]).reshape(-1, 3)
         d["with_velocity"] = len(idx) / len(results)
         d["omega"] = _rmse(w - tw)
         d["alpha"] = _rmse(a - ta)

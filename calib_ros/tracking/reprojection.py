@@ -136,7 +136,7 @@ class StereoReprojection:
 
     def fit(self, obs: StereoObservations, R0: FloatArray, t0: FloatArray, *,
             sigma_px: float, bias_px: float = 0.0, k_sigma: float = 3.0,
-            iterations: int = 8) -> ReprojectionPose:
+            iterations: int = 8, screen_px: float | None = None) -> ReprojectionPose:
         """ML pose from ``obs`` starting at (R0, t0) (module docstring).
 
         Args:
@@ -145,6 +145,10 @@ class StereoReprojection:
             k_sigma: rejection threshold (1-D equivalent sigmas; the 2-D circle is the
                 chi-square(2) quantile of the same tail probability).
             iterations: Gauss-Newton steps per pass (stops earlier on convergence).
+            screen_px: with a start known to be close (e.g. the rigid fit of the points
+                triangulated in both cameras, robust to outliers), image points farther
+                than this from their projection at the start are left out from the first
+                pass (an outlier can otherwise pull a pose of few points onto itself).
 
         Raises:
             NotEnoughPointsError: fewer than 4 image points (8 equations for 6 unknowns).
@@ -161,6 +165,11 @@ class StereoReprojection:
         keep = [np.ones(len(obs.uv_left), bool), np.ones(len(obs.uv_right), bool)]
         data = [(obs.model_left, obs.uv_left), (obs.model_right, obs.uv_right)]
         R, t = np.array(R0, float), np.array(t0, float)
+        if screen_px is not None:
+            near = [np.sum(self._camera_terms(c, X, uv, R, t)[0] ** 2, axis=1) <= screen_px**2
+                    if len(X) else np.zeros(0, bool) for c, (X, uv) in enumerate(data)]
+            if sum(int(k.sum()) for k in near) >= 4:
+                keep = near
         for _ in range(3):  # fit, reject, refit (until the inlier set is stable)
             R, t, H, res = self._gauss_newton(data, keep, R, t, iterations)
             new = [np.sum(r**2, axis=1) <= r2_max for r in res]

@@ -60,6 +60,7 @@ from calib_ros.tracking.bodies import (
     bodies_from_mapping,
     check_bodies,
     dot_distance_separation,
+    marker_corners,
 )
 from calib_ros.tracking.kinematics import MODES, BodyKinematics, KinematicsEstimator
 from calib_ros.tracking.markers import (
@@ -88,6 +89,9 @@ _NOISE_PRIOR = 4.0
 _NOISE_MEMORY = 400.0
 #: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
 _STAMP_MEMORY = 1024
+#: The reprojection fit may start from a body's pose this recent (ns) when nothing else
+#: gives a start (fewer than 3 markers in both cameras and 4 points in one).
+_RESTART_NS = 200_000_000
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -415,6 +419,11 @@ class Tracker:
             max_disparity_px=1.5 * left.fx * baseline / o.min_depth_m) \
             if self._dot_bodies else None
         self._R_wl, self._t_wl = left_to_world(o.world)
+        self._corner_model = [{m.marker_id: marker_corners(b.marker_size_m) @ m.R_body_marker.T
+                               + m.position - b.origin_offset_m for m in b.markers}
+                              for b in self.bodies]
+        self._last_pose: list[tuple[int, FloatArray, FloatArray] | None] = \
+            [None] * len(self.bodies)
         self._reprojection = StereoReprojection(left, right, self.R, self.T) \
             if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
             else None
@@ -438,6 +447,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
         self._kin.reset()
+        self._last_pose = [None] * len(self.bodies)
 
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic]) -> FrameResult:
@@ -492,7 +502,8 @@ class Tracker:
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
             if self._reprojection is not None and b.kind == "aruco":
-                r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r)
+                r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r,
+                                           int(stamp_ns))
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = time.perf_counter()
@@ -636,9 +647,10 @@ class Tracker:
     def _fit_reprojection(self, k: int, body: Body,
                           centers: dict[tuple[str, int], FloatArray],
                           fid: tuple[FiducialDetections, FiducialDetections],
-                          tri: BodyResult) -> BodyResult:
+                          tri: BodyResult, stamp_ns: int) -> BodyResult:
         """The ML pose on every image point (``pose_fit='reprojection'``), started from
-        the triangulated fit ``tri`` when it succeeded, else from a one-camera PnP."""
+        the triangulated fit ``tri`` when it succeeded, else from a one-camera PnP (4
+        points in one image), else from the body's pose of a moment ago."""
         o = self.options
         assert self._reprojection is not None
         Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
@@ -648,23 +660,37 @@ class Tracker:
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = self.sigma_px
+        screen: float | None = None
+        last = self._last_pose[k]
         if tri.tracked:
             R0 = self._R_wl.T @ tri.R_world_body
             t0 = self._R_wl.T @ (tri.t_world_body - self._t_wl)
+            screen = max(5.0 * np.hypot(sigma, o.bias_floor_px), 1.0)
+        elif last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
+            R0, t0 = last[1], last[2]  # the pose a moment ago: Gauss-Newton's basin is wide
         else:
+            # One-camera PnP on the corners of the body's markers in the image that shows
+            # more of them (the corners of one marker suffice for a start).
+            side = 0 if len(uvl) >= len(uvr) else 1
+            det = fid[side]
+            seen = set(det.ids.tolist())
+            ids = [m for m in body.marker_ids if m in seen]
+            if not ids:
+                return tri
+            model = np.concatenate([self._corner_model[k][m] for m in ids])
+            uv = det.corners[np.searchsorted(det.ids, ids)].reshape(-1, 2)
             try:
-                if len(uvl) >= max(4, len(uvr)):
-                    pnp = pose_from_points(self.left, Xl, uvl, sigma_px=sigma)
-                    R0, t0 = pnp.R_cam_body, pnp.t_cam_body
-                else:
-                    pnp = pose_from_points(self.right, Xr, uvr, sigma_px=sigma)
-                    R0 = self.R.T @ pnp.R_cam_body
-                    t0 = self.R.T @ (pnp.t_cam_body - self.T)
+                pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
+                                       sigma_px=sigma)
             except CalibError as err:
                 return BodyResult(body.name, LOST, f"{tri.reason}; one-camera start: {err}")
+            R0, t0 = pnp.R_cam_body, pnp.t_cam_body
+            if side == 1:
+                R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
         try:
             fit = self._reprojection.fit(obs, R0, t0, sigma_px=sigma,
-                                         bias_px=o.bias_floor_px, k_sigma=o.k_sigma)
+                                         bias_px=o.bias_floor_px, k_sigma=o.k_sigma,
+                                         screen_px=screen)
         except CalibError as err:
             return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
@@ -681,6 +707,7 @@ class Tracker:
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(sorted({int(p) for p in np.concatenate(
             [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
+        self._last_pose[k] = (stamp_ns, fit.R, fit.t)
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)
