@@ -4,10 +4,10 @@ Renders the pendulum + helix scene (2 bodies x 4 ArUco markers, 640x480, 30 Hz) 
 no test uses, clean and with 30 % of the marker images hidden (each marker left out of each
 camera's image with probability 0.3, per frame), and runs on the same frames:
 
-- ``ours``: ``calib_ros.tracking.track_bag``'s pipeline (the reprojection ML pose on every
-  image point of either camera, centered local-polynomial kinematics);
-- ``triangulation``: the same tracker with ``pose_fit='triangulation'`` (markers seen by
-  both cameras only: the pipeline before the reprojection fit);
+- ``ours``: ``calib_ros.tracking.track_bag``'s pipeline and defaults (the reprojection ML
+  pose on every image point of either camera; centered local-cubic kinematics over 0.35 s);
+- ``triangulation``: the previous defaults (``pose_fit='triangulation'``: markers seen by
+  both cameras only; centered local-quadratic kinematics over 0.25 s): "today";
 - ``baseline``: the careful independent baseline: the same ArUco detections and sub-pixel
   settings, the ML stereo rigid fit over the marker centres seen by both cameras, and
   Savitzky-Golay kinematics (scipy.signal.savgol_filter, window 9 frames, order 2, on the
@@ -104,12 +104,13 @@ def _rmse(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan")
 
 
-def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool
-             ) -> list[dict[str, float]]:
+def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool,
+             window_s: float = 0.35, degree: int = 3) -> list[dict[str, float]]:
     rows = []
     stamps_all = np.asarray(scene.left_stamps_ns)
     if not savgol:
-        trajs = _trajectories(results, scene.bodies, mode="centered", window_s=0.25, degree=2)
+        trajs = _trajectories(results, scene.bodies, mode="centered", window_s=window_s,
+                              degree=degree)
     for k in range(len(scene.bodies)):
         tr_idx = [i for i, r in enumerate(results) if r.bodies[k].tracked]
         pos = [results[i].bodies[k].t_world_body - scene.state(i, k).position for i in tr_idx]
@@ -163,17 +164,20 @@ def main() -> None:
             frames = frames_of(scene, args.cache, f"s{seed}_h{int(100 * hidden)}")
             res = {m: track(scene, frames, f) for m, f in (("ours", "reprojection"),
                                                            ("triangulation", "triangulation"))}
+            # triangulation: the previous defaults too (rigid fit, 0.25 s quadratic window)
             table = {"ours": evaluate(scene, res["ours"], savgol=False),
-                     "triangulation": evaluate(scene, res["triangulation"], savgol=False),
+                     "triangulation": evaluate(scene, res["triangulation"], savgol=False,
+                                               window_s=0.25, degree=2),
                      "baseline": evaluate(scene, res["triangulation"], savgol=True)}
             name = f"seed {seed}, {int(100 * hidden)}% hidden"
             for k, body in enumerate(scene.bodies):
                 for m, rows in table.items():
                     print(f"{name:22s} {body.name:9s} {m:13s} "
                           + " ".join(f"{rows[k][key]:9.4f}" for key in keys))
-                b, o = table["baseline"][k], table["ours"][k]
-                print(f"{name:22s} {body.name:9s} {'ours/baseline':13s} omega "
-                      f"{o['omega'] / b['omega']:.2f} alpha {o['alpha'] / b['alpha']:.2f}")
+                b, o, t = table["baseline"][k], table["ours"][k], table["triangulation"][k]
+                print(f"{name:22s} {body.name:9s} {'ratios':13s} ours/baseline omega "
+                      f"{o['omega'] / b['omega']:.2f} alpha {o['alpha'] / b['alpha']:.2f}; "
+                      f"ours/today alpha {o['alpha'] / t['alpha']:.2f}")
 
 
 if __name__ == "__main__":

@@ -125,7 +125,9 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         bias2 = (coef3[1] / 0.2 - coef[1] / 0.2) ** 2  # rate bias: vs one degree more
         np.testing.assert_allclose(s2b[1][:3], bias2, rtol=1e-8)
         np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + bias2, rtol=1e-9)
-        np.testing.assert_allclose(var[3], rss * 4 * g[2] / 0.2**4, rtol=1e-9)
+        coef4 = np.linalg.lstsq((t_s / 0.2)[:, None] ** np.arange(5), ts7, rcond=None)[0]
+        abias2 = (2 * coef4[2] / 0.04 - 2 * coef[2] / 0.04) ** 2  # vs the next even degree
+        np.testing.assert_allclose(var[3], rss * 4 * g[2] / 0.2**4 + abias2, rtol=1e-8)
     with pytest.raises(NotEnoughSamplesError, match="too clustered"):
         _fit_window(np.array([-0.2, -0.2 + 1e-9, -0.2 + 2e-9, 0.0]), Rs7[:4], ts7[:4], 0.0,
                     3, 4)

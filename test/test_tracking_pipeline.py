@@ -215,12 +215,22 @@ def test_markers_seen_in_one_camera_only_are_reported_lost(aruco_frames) -> None
     scene, frames = aruco_frames
     left, right = frames[0]
     blank = np.full_like(right, 110)
-    r = _tracker(scene).process(int(scene.left_stamps_ns[0]), left, blank)
+    r = _tracker(scene, pose_fit="triangulation").process(int(scene.left_stamps_ns[0]), left,
+                                                          blank)
     assert r.counters.fiducials_left_only == 8 and r.counters.fiducials_right == 0
     for b in r.bodies:
         assert not b.tracked and b.R_world_body is None and b.covariance is None
         assert "markers seen in one camera only" in b.reason and "(left)" in b.reason
         assert b.kinematics is None
+    # The reprojection fit (default) uses them: a pose from the left image alone, its
+    # covariance telling how much less certain depth is than with both cameras.
+    one = _tracker(scene).process(int(scene.left_stamps_ns[0]), left, blank)
+    both = _tracker(scene).process(int(scene.left_stamps_ns[0]), left, right)
+    for k, (b, s) in enumerate(zip(one.bodies, both.bodies, strict=True)):
+        assert b.tracked and s.tracked
+        assert np.max(b.position_sigma_m) > 1.5 * np.max(s.position_sigma_m)
+        e = b.t_world_body - scene.state(0, k).position
+        assert e @ np.linalg.solve(b.covariance[:3, :3], e) < 16.0  # within 4 sigma
 
 
 def test_body_with_one_visible_marker_is_lost_with_reason(aruco_frames) -> None:
@@ -232,11 +242,22 @@ def test_body_with_one_visible_marker_is_lost_with_reason(aruco_frames) -> None:
                                          FiducialMarker(40, np.array([0.06, 0.0, 0.0])),
                                          FiducialMarker(41, np.array([0.0, 0.06, 0.0]))],
                               dictionary="DICT_4X4_50", marker_size_m=0.045)
-    r = _tracker(scene, [body, scene.bodies[1]]).process(int(scene.left_stamps_ns[0]),
-                                                         *frames[0])
+    r = _tracker(scene, [body, scene.bodies[1]], pose_fit="triangulation").process(
+        int(scene.left_stamps_ns[0]), *frames[0])
     assert r.bodies[0].status == "lost"
     assert "1 of 3 points seen in both cameras (3 needed)" in r.bodies[0].reason
     assert r.bodies[1].tracked  # the other body is unaffected
+    # The reprojection fit poses it from the 4 corners of its one marker in both images:
+    # the pose of marker 0 (this body's origin).
+    r = _tracker(scene, [body, scene.bodies[1]]).process(int(scene.left_stamps_ns[0]),
+                                                         *frames[0])
+    pend, m0 = scene.bodies[0], scene.bodies[0].markers[0]
+    st = scene.state(0, 0)
+    truth = st.R @ (m0.position - pend.origin_offset_m) + st.position
+    b = r.bodies[0]
+    assert b.tracked and r.bodies[1].tracked
+    e = b.t_world_body - truth
+    assert e @ np.linalg.solve(b.covariance[:3, :3], e) < 16.0  # within 4 sigma
 
 
 def test_wrong_body_model_is_lost_not_a_confident_wrong_pose(aruco_frames) -> None:

@@ -45,9 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--mode", choices=MODES, default="centered",
                    help="kinematics: centered (offline, default) or causal (as live)")
-    p.add_argument("--window-s", type=float, default=0.25, help="kinematics window (s)")
-    p.add_argument("--degree", type=int, choices=(2, 3), default=2,
-                   help="local polynomial degree")
+    p.add_argument("--window-s", type=float, default=0.35,
+                   help="kinematics window (s, default 0.35)")
+    p.add_argument("--degree", type=int, choices=(2, 3), default=3,
+                   help="local polynomial degree (default 3)")
     p.add_argument("--world", type=Path,
                    help="world frame YAML (frame_id, t, R or rvec: the world's pose in the "
                         "left camera; optional gravity); default: the left optical frame")

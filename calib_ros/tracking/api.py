@@ -183,7 +183,7 @@ def _resolve_world(world: Path | str | WorldFrame | None) -> WorldFrame | None:
 
 def track_bag(bag: Path | str, *, calibration: Path | str | Calibration,
               bodies: Path | str | Sequence[Body], world: Path | str | WorldFrame | None = None,
-              mode: str = "centered", window_s: float = 0.25, degree: int = 2,
+              mode: str = "centered", window_s: float = 0.35, degree: int = 3,
               sigma_px: float | None = None, single_camera: bool = False,
               left_topic: str = DEFAULT_LEFT_TOPIC, right_topic: str = DEFAULT_RIGHT_TOPIC,
               slop_ms: float | None = None, point: str = "origin",
@@ -198,7 +198,11 @@ def track_bag(bag: Path | str, *, calibration: Path | str | Calibration,
         bodies: a bodies.yaml path or the bodies.
         world: world frame (a world.yaml path or a WorldFrame); None: the left optical frame.
         mode: kinematics fit, ``centered`` (offline) or ``causal`` (as live).
-        window_s: kinematics window (s). degree: local polynomial degree (2 or 3).
+        window_s: kinematics window (s). degree: local polynomial degree (2 or 3). The
+            defaults (0.35 s, cubic) suit the centered offline fit at 30 Hz: on a symmetric
+            window the cubic's acceleration equals the quadratic's and its rates lose the
+            quadratic's truncation bias (``bench/bench_tracker_baseline.py`` prints both);
+            the live node's causal fit keeps 0.25 s, quadratic.
         sigma_px: pixel noise (px); None: estimated online (stereo).
         single_camera: left camera only (fiducial bodies by PnP).
         left_topic, right_topic: image topics. slop_ms: stereo pairing tolerance (ms;

@@ -70,11 +70,12 @@ class BodyKinematics:
             acceleration, per world axis: the least-squares coefficient variances of the
             window fit, sigma_j^2 (V^T V)^-1, with sigma_j^2 the residual variance of
             component j (RSS / (n - degree - 1)); NaN where n = degree + 1 (no residual).
-        residual_variances: (2, 6): row 0 those sigma_j^2 (position x, y, z in m^2,
-            rotation vector x, y, z in rad^2); row 1 the squared truncation bias of the
-            rates (velocity, rotation-vector rate) estimated by the difference with a fit
-            of one degree more (0 when the window is too small for it), added to the
-            velocity and angular velocity variances.
+        residual_variances: (3, 6): row 0 those sigma_j^2 (position x, y, z in m^2,
+            rotation vector x, y, z in rad^2); rows 1 and 2 the squared truncation biases
+            of the rates and of the accelerations, estimated by the difference with a fit
+            of higher degree (the next odd degree for rates, the next even one for
+            accelerations; 0 when the window is too small for it), added to the rate and
+            acceleration variances.
     """
 
     stamp_ns: int
@@ -355,19 +356,29 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
         s2 = np.einsum("ij,ij->j", res, res) / (n - p)  # (6,) residual variance
     else:
         s2 = np.full(6, np.nan)
-    # Truncation bias of the rates (the next odd term, y''' h^2 / 10 on a symmetric
-    # window, which the residual variance does not show): estimated by the difference with
-    # the rate of a fit one degree higher, its square added to the rate variance.
+    # Truncation bias (the first neglected term, which the residual variance does not
+    # show): estimated by the difference with a fit of higher degree whose extra term
+    # reaches the quantity (odd terms bias the rate, even ones the acceleration on a
+    # near-symmetric window), its square added to the variance.
     b2 = np.zeros(6)
-    if n > p + 1:
-        both_hi, h_hi, ratio_hi, _ = _design(tau.tobytes(), degree + 1)
-        if ratio_hi >= 1e-6:
+    c2 = np.zeros(6)
+    for hi, which in ((degree + 1 if degree % 2 == 0 else degree + 2, 1),
+                      (degree + 2 if degree % 2 == 0 else degree + 1, 2)):
+        if n <= hi + 1:
+            continue
+        both_hi, h_hi, ratio_hi, _ = _design(tau.tobytes(), hi)
+        if ratio_hi < 1e-6:
+            continue
+        if which == 1:
             b2 = ((both_hi[1] @ Y) / h_hi - rate) ** 2
+        else:
+            c2 = (2.0 * (both_hi[2] @ Y) / h_hi**2 - accel) ** 2
     var = np.empty((6, 3))
     var[0], var[1] = s2[:3] * g[0], s2[3:] * g[0]
     var[2], var[4] = s2[:3] * g[1] / h**2 + b2[:3], s2[3:] * g[1] / h**2 + b2[3:]
-    var[3], var[5] = s2[:3] * 4.0 * g[2] / h**4, s2[3:] * 4.0 * g[2] / h**4
-    return value[:3], R, rate[:3], accel[:3], omega, alpha, var, np.stack([s2, b2])
+    var[3] = s2[:3] * 4.0 * g[2] / h**4 + c2[:3]
+    var[5] = s2[3:] * 4.0 * g[2] / h**4 + c2[3:]
+    return value[:3], R, rate[:3], accel[:3], omega, alpha, var, np.stack([s2, b2, c2])
 
 
 def _det3(a: FloatArray) -> float:
@@ -614,7 +625,7 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
         col("angular_velocity", (3,)), col("angular_acceleration", (3,)),
         np.array([k.n_samples for k in out], np.int64), tuple(skipped),
         _pooled_variances(out_stamps, col("variances", (6, 3)),
-                          col("residual_variances", (2, 6)), window_s))
+                          col("residual_variances", (3, 6)), window_s))
 
 
 def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
@@ -633,10 +644,12 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     """
     if not len(stamps):
         return var
-    s2, b2 = s2[:, 0], s2[:, 1]
+    s2, b2, c2 = s2[:, 0], s2[:, 1], s2[:, 2]
     var = var.copy()
     var[:, 2] -= b2[:, :3]  # the bias terms are the window's own, not pooled
     var[:, 4] -= b2[:, 3:]
+    var[:, 3] -= c2[:, :3]
+    var[:, 5] -= c2[:, 3:]
     w = round(window_s * 1e9)
     lo = np.searchsorted(stamps, stamps - w, "left")
     hi = np.searchsorted(stamps, stamps + w, "right")
@@ -651,6 +664,8 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     out[:, (1, 4, 5)] *= scale[:, None, 3:]
     out[:, 2] += b2[:, :3]
     out[:, 4] += b2[:, 3:]
+    out[:, 3] += c2[:, :3]
+    out[:, 5] += c2[:, 3:]
     return out
 
 

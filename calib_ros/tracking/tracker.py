@@ -89,6 +89,9 @@ _NOISE_PRIOR = 4.0
 _NOISE_MEMORY = 400.0
 #: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
 _STAMP_MEMORY = 1024
+#: Bias floor of refined fiducial corners (px): the inward bias measured on rendered
+#: 28-px markers (tracking.bodies module docstring).
+_CORNER_BIAS_PX = 0.2
 #: The reprojection fit may start from a body's pose this recent (ns) when nothing else
 #: gives a start (fewer than 3 markers in both cameras and 4 points in one).
 _RESTART_NS = 200_000_000
@@ -175,7 +178,7 @@ class TrackerOptions:
     world: WorldFrame | None = None
     left_frame_id: str = DEFAULT_FRAME_ID
     pose_fit: str = "reprojection"
-    bias_floor_px: float = 0.1
+    bias_floor_px: float = 0.05
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
@@ -644,6 +647,17 @@ class Tracker:
         rows = [self._row_of[k][int(p)] for p in pids]
         return body.points[rows], uv, pids
 
+    def _corner_observations(self, k: int, body: Body, det: FiducialDetections
+                             ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Model corners, their pixels and ids 4 m + c of body ``k``'s markers in one image."""
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
+        model = np.concatenate([self._corner_model[k][m] for m in ids])
+        uv = det.corners[np.searchsorted(det.ids, ids)].reshape(-1, 2)
+        return model, uv, (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
+
     def _fit_reprojection(self, k: int, body: Body,
                           centers: dict[tuple[str, int], FloatArray],
                           fid: tuple[FiducialDetections, FiducialDetections],
@@ -656,43 +670,60 @@ class Tracker:
         Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
         Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
         obs = StereoObservations(Xl, uvl, Xr, uvr)
+        bias = o.bias_floor_px
+        if body.point_mode == "center" and obs.n < 6:
+            # Few markers in view: their corners (4 per marker) constrain the pose where
+            # the centres cannot; corners carry the refined-corner bias (module docstring
+            # of tracking.bodies), so the noise model's floor rises to _CORNER_BIAS_PX.
+            cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
+            obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
+            pl, pr = cl[2], cr[2]
+            bias = max(bias, _CORNER_BIAS_PX)
         if obs.n < 4:
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = self.sigma_px
-        screen: float | None = None
+        starts: list[tuple[FloatArray, FloatArray, float | None]] = []
         last = self._last_pose[k]
         if tri.tracked:
-            R0 = self._R_wl.T @ tri.R_world_body
-            t0 = self._R_wl.T @ (tri.t_world_body - self._t_wl)
-            screen = max(5.0 * np.hypot(sigma, o.bias_floor_px), 1.0)
-        elif last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
-            R0, t0 = last[1], last[2]  # the pose a moment ago: Gauss-Newton's basin is wide
+            starts.append((self._R_wl.T @ tri.R_world_body,
+                           self._R_wl.T @ (tri.t_world_body - self._t_wl),
+                           max(5.0 * np.hypot(sigma, bias), 1.0)))
         else:
-            # One-camera PnP on the corners of the body's markers in the image that shows
-            # more of them (the corners of one marker suffice for a start).
-            side = 0 if len(uvl) >= len(uvr) else 1
-            det = fid[side]
-            seen = set(det.ids.tolist())
-            ids = [m for m in body.marker_ids if m in seen]
-            if not ids:
-                return tri
-            model = np.concatenate([self._corner_model[k][m] for m in ids])
-            uv = det.corners[np.searchsorted(det.ids, ids)].reshape(-1, 2)
+            # Without a triangulated fit, several starts, the best fit kept: the pose of a
+            # moment ago (Gauss-Newton's basin is wide) and a PnP on the corners of the
+            # body's markers in each image (one marker's corners are planar-ambiguous).
+            if last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
+                starts.append((last[1], last[2], None))
+            for side in (0, 1):
+                model, uv, _ = self._corner_observations(k, body, fid[side])
+                if not len(model):
+                    continue
+                try:
+                    pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
+                                           sigma_px=sigma)
+                except CalibError:
+                    continue
+                R0, t0 = pnp.R_cam_body, pnp.t_cam_body
+                if side == 1:
+                    R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
+                starts.append((R0, t0, None))
+        if not starts:
+            return tri
+        fit = None
+        error = ""
+        for R0, t0, screen in starts:
             try:
-                pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
-                                       sigma_px=sigma)
+                f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
+                                           k_sigma=o.k_sigma, screen_px=screen)
             except CalibError as err:
-                return BodyResult(body.name, LOST, f"{tri.reason}; one-camera start: {err}")
-            R0, t0 = pnp.R_cam_body, pnp.t_cam_body
-            if side == 1:
-                R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
-        try:
-            fit = self._reprojection.fit(obs, R0, t0, sigma_px=sigma,
-                                         bias_px=o.bias_floor_px, k_sigma=o.k_sigma,
-                                         screen_px=screen)
-        except CalibError as err:
-            return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
+                error = str(err)
+                continue
+            # fewer rejected points first, then the smaller chi-square
+            if fit is None or (f.n_inliers, -f.chi2) > (fit.n_inliers, -fit.chi2):
+                fit = f
+        if fit is None:
+            return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
             return BodyResult(body.name, LOST,
                               f"inconsistent fit: reprojection chi-square {fit.chi2:.1f} for "
