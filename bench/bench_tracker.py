@@ -7,18 +7,26 @@ kinematics; the achievable frame rate (one core); and the position error against
 analytic truth beside the bound the published covariance predicts (RMS of the predicted
 standard deviations, a Cramer-Rao-style bound for the ML fit at the estimated pixel noise).
 
+For ArUco bodies it also times, on the same frames and detections, a plain Kabsch
+baseline: markers matched by id, centres undistorted and triangulated by
+``cv2.triangulatePoints``, one SVD (Kabsch) fit per body; it prints our time beyond
+detection beside it.
+
 Run: ``.venv/bin/python bench/bench_tracker.py [--frames 24]`` (about 30 s).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 
+import cv2
 import numpy as np
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.synth.rig import StereoRig, default_rig, stereo_extrinsics
 from calib_ros.synth.tracking import tracking_scene
+from calib_ros.tracking.markers import detect_fiducials
 from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 STAGES = ("detection", "matching", "triangulation", "fitting", "kinematics")
@@ -38,6 +46,42 @@ def rig_720p() -> StereoRig:
 
     R, T = stereo_extrinsics()
     return StereoRig(scaled(base.left), scaled(base.right), R, T)
+
+
+def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
+    """Median ms per frame beyond detection of the Kabsch baseline (module docstring)."""
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([rig.R, rig.T.reshape(3, 1)])
+    K1, D1 = np.asarray(rig.left.K), np.asarray(rig.left.D)
+    K2, D2 = np.asarray(rig.right.K), np.asarray(rig.right.D)
+    dets = [(detect_fiducials(left, "DICT_4X4_50"), detect_fiducials(right, "DICT_4X4_50"))
+            for left, right in frames]
+    models = [{m.marker_id: m.position for m in b.markers} for b in bodies]
+    times = []
+    for rep in range(2):
+        for L, R in dets:
+            t0 = time.perf_counter()
+            common = np.intersect1d(L.ids, R.ids)
+            cl = L.centers[np.searchsorted(L.ids, common)]
+            cr = R.centers[np.searchsorted(R.ids, common)]
+            ul = cv2.undistortPoints(cl.reshape(-1, 1, 2), K1, D1).reshape(-1, 2)
+            ur = cv2.undistortPoints(cr.reshape(-1, 1, 2), K2, D2).reshape(-1, 2)
+            X = cv2.triangulatePoints(P1, P2, ul.T, ur.T)
+            X = (X[:3] / X[3]).T
+            for model in models:
+                sel = [i for i, m in enumerate(common) if int(m) in model]
+                if len(sel) < 3:
+                    continue
+                A = np.array([model[int(common[i])] for i in sel])
+                B = X[sel]
+                a0, b0 = A.mean(0), B.mean(0)
+                U, _, Vt = np.linalg.svd((A - a0).T @ (B - b0))
+                d = np.sign(np.linalg.det(Vt.T @ U.T))
+                Rk = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+                _ = b0 - Rk @ a0
+            if rep:
+                times.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(times))
 
 
 def run(markers: str, rig: StereoRig, n_frames: int) -> None:
@@ -72,6 +116,11 @@ def run(markers: str, rig: StereoRig, n_frames: int) -> None:
           f"{1e3 * np.sqrt(np.mean(err2)):.3f} mm vs covariance bound "
           f"{1e3 * np.sqrt(np.mean(pred2)):.3f} mm (pixel noise estimate "
           f"{tracker.sigma_px:.3f} px)")
+    if markers == "aruco":
+        base = kabsch_ms(rig, scene.bodies, frames)
+        beyond = med.sum() - med[0]
+        print(f"      beyond detection: ours {beyond:.2f} ms, Kabsch baseline {base:.2f} ms "
+              f"(ratio {beyond / base:.1f}x; goal <= 1.5 ms)")
 
 
 def main() -> None:

@@ -26,10 +26,12 @@ import ros_helpers
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import (
     AccelStamped,
+    AccelWithCovarianceStamped,
     PoseStamped,
     PoseWithCovarianceStamped,
     TransformStamped,
     TwistStamped,
+    TwistWithCovarianceStamped,
 )
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
@@ -93,13 +95,16 @@ class Outputs:
     pose_cov: dict[str, list[PoseWithCovarianceStamped]] = field(default_factory=dict)
     twist: dict[str, list[TwistStamped]] = field(default_factory=dict)
     accel: dict[str, list[AccelStamped]] = field(default_factory=dict)
+    twist_cov: dict[str, list[TwistWithCovarianceStamped]] = field(default_factory=dict)
+    accel_cov: dict[str, list[AccelWithCovarianceStamped]] = field(default_factory=dict)
     points: list[PointCloud2] = field(default_factory=list)
     diagnostics: list[DiagnosticArray] = field(default_factory=list)
 
     def complete(self, node: TrackerNode) -> bool:
         """Every pose and twist/accel the node published has arrived."""
         return all(len(self.pose[b]) == len(self.pose_cov[b]) == n_pose and
-                   len(self.twist[b]) == len(self.accel[b]) == n_kin
+                   len(self.twist[b]) == len(self.accel[b]) == n_kin ==
+                   len(self.twist_cov[b]) == len(self.accel_cov[b])
                    for b, (n_pose, n_kin) in node.published_counts.items())
 
 
@@ -109,7 +114,9 @@ def _listen(s: RosSession, ns: str = NS) -> Outputs:
     qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
     for body in BODIES:
         for kind, msg_type in (("pose", PoseStamped), ("pose_cov", PoseWithCovarianceStamped),
-                               ("twist", TwistStamped), ("accel", AccelStamped)):
+                               ("twist", TwistStamped), ("accel", AccelStamped),
+                               ("twist_cov", TwistWithCovarianceStamped),
+                               ("accel_cov", AccelWithCovarianceStamped)):
             box: list[Any] = []
             getattr(out, kind)[body] = box
             node.create_subscription(msg_type, f"{ns}/tracker/{body}/{kind}", box.append, qos)
@@ -228,6 +235,15 @@ def _check_kinematics(replay: Replay, truth: TrackingTruth, mode: str) -> dict[s
         assert set(q.tolist()) <= set(pose_stamps)  # stamped with image stamps of posed frames
         assert np.all(np.diff(q) > 0)  # one estimate per frame
         assert all(t.header.frame_id == FRAME for t in twists + accels)
+        # the covariance twins: the same stamps and values, the fit's variances alongside
+        for plain, twin, attr in ((twists, replay.out.twist_cov[body], "twist"),
+                                  (accels, replay.out.accel_cov[body], "accel")):
+            assert [_stamp(m) for m in twin] == q.tolist()
+            for p_msg, c_msg in zip(plain, twin, strict=True):
+                inner = getattr(c_msg, attr)
+                assert getattr(inner, attr) == getattr(p_msg, attr)
+                cov = np.asarray(inner.covariance).reshape(6, 6)
+                assert cov[0, 0] == -1.0 or np.all(np.diag(cov) > 0)
         i = np.searchsorted(truth.stamps_ns, q)
         pred = _predicted_errors(q, truth, body, covs, mode)
         for key, msgs, attr, true in (("v", twists, "twist.linear", "velocity"),

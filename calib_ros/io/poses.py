@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.tracking.api import BodyTrack, TrackRun
+from calib_ros.tracking.export import rate_covariance
 
 FloatArray = NDArray[np.float64]
 
@@ -162,16 +163,6 @@ def _time_msg(types: Any, stamp_ns: int) -> Any:
     return types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
 
 
-def _covariance(var_lin: FloatArray, var_ang: FloatArray) -> FloatArray:
-    """6x6 row-major diagonal covariance (linear, angular); [0] = -1 when unknown."""
-    d = np.concatenate([var_lin, var_ang])
-    if not np.isfinite(d).all():
-        c = np.zeros(36)
-        c[0] = -1.0
-        return c
-    return np.diag(d).ravel()
-
-
 def _messages(run: TrackRun) -> Iterator[Any]:
     from calib_ros.io.bags import RawMessage, jazzy_typestore
 
@@ -226,7 +217,7 @@ def _messages(run: TrackRun) -> Iterator[Any]:
             yield ser(ty["geometry_msgs/msg/TwistStamped"](header=header, twist=twist),
                       "geometry_msgs/msg/TwistStamped", f"{base}/twist", r.stamp_ns)
             twc = ty["geometry_msgs/msg/TwistWithCovariance"](
-                twist=twist, covariance=_covariance(var[2], var[4]))
+                twist=twist, covariance=rate_covariance(var, "twist"))
             yield ser(ty["geometry_msgs/msg/TwistWithCovarianceStamped"](header=header,
                                                                           twist=twc),
                       "geometry_msgs/msg/TwistWithCovarianceStamped", f"{base}/twist_cov",
@@ -236,7 +227,7 @@ def _messages(run: TrackRun) -> Iterator[Any]:
             yield ser(ty["geometry_msgs/msg/AccelStamped"](header=header, accel=accel),
                       "geometry_msgs/msg/AccelStamped", f"{base}/accel", r.stamp_ns)
             awc = ty["geometry_msgs/msg/AccelWithCovariance"](
-                accel=accel, covariance=_covariance(var[3], var[5]))
+                accel=accel, covariance=rate_covariance(var, "accel"))
             yield ser(ty["geometry_msgs/msg/AccelWithCovarianceStamped"](header=header,
                                                                           accel=awc),
                       "geometry_msgs/msg/AccelWithCovarianceStamped", f"{base}/accel_cov",

@@ -19,7 +19,9 @@ parameter ``topic_prefix``):
   ``tracker/<body>/pose_cov`` (PoseWithCovarianceStamped; 6x6 covariance in m and rad,
   order x, y, z, rotation about the fixed world x, y, z), ``tracker/<body>/twist``
   (TwistStamped: linear velocity m/s, angular velocity rad/s) and
-  ``tracker/<body>/accel`` (AccelStamped: m/s^2, rad/s^2), all in the world frame;
+  ``tracker/<body>/accel`` (AccelStamped: m/s^2, rad/s^2), all in the world frame, and
+  ``tracker/<body>/twist_cov``, ``accel_cov`` (the same With Covariance: the kinematics
+  fit's variances on the diagonal, tracking.export.rate_covariance);
   ``tracker/points`` (sensor_msgs/PointCloud2, fields x, y, z float32, m): every
   accepted triangulated point of the frame;
 - publishes a diagnostic_msgs/DiagnosticArray on ``/diagnostics`` every
@@ -57,6 +59,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import (
     Accel,
     AccelStamped,
+    AccelWithCovariance,
+    AccelWithCovarianceStamped,
     Point,
     Pose,
     PoseStamped,
@@ -66,6 +70,8 @@ from geometry_msgs.msg import (
     TransformStamped,
     Twist,
     TwistStamped,
+    TwistWithCovariance,
+    TwistWithCovarianceStamped,
     Vector3,
 )
 from numpy.typing import NDArray
@@ -99,6 +105,7 @@ from calib_ros.ros.tracker_status import (
 )
 from calib_ros.ros.worker import FrameWorker
 from calib_ros.tracking.bodies import Body
+from calib_ros.tracking.export import rate_covariance
 from calib_ros.tracking.tracker import (
     FrameResult,
     Tracker,
@@ -138,7 +145,7 @@ def points_to_cloud(points: NDArray[np.float64], header: Header) -> PointCloud2:
 
 
 class _BodyOutputs:
-    """The four publishers of one body and what was published on them."""
+    """The publishers of one body and what was published on them."""
 
     def __init__(self, node: Node, prefix: str, body: Body) -> None:
         base = f"{prefix}/{body.name}"
@@ -152,6 +159,10 @@ class _BodyOutputs:
                                               _OUTPUT_DEPTH)
         self.twist = node.create_publisher(TwistStamped, f"{base}/twist", _OUTPUT_DEPTH)
         self.accel = node.create_publisher(AccelStamped, f"{base}/accel", _OUTPUT_DEPTH)
+        self.twist_cov = node.create_publisher(TwistWithCovarianceStamped, f"{base}/twist_cov",
+                                               _OUTPUT_DEPTH)
+        self.accel_cov = node.create_publisher(AccelWithCovarianceStamped, f"{base}/accel_cov",
+                                               _OUTPUT_DEPTH)
         self.poses_published = 0
         self.kinematics_published = 0
         self.last_kinematics_ns: int | None = None
@@ -429,11 +440,17 @@ class TrackerNode(WorkerStatusNode):
                 continue
             out.last_kinematics_ns = kin.stamp_ns
             kin_header = Header(stamp=ns_to_time(kin.stamp_ns), frame_id=result.frame_id)
-            out.twist.publish(TwistStamped(header=kin_header, twist=Twist(
-                linear=_vector3(kin.velocity), angular=_vector3(kin.angular_velocity))))
-            out.accel.publish(AccelStamped(header=kin_header, accel=Accel(
-                linear=_vector3(kin.acceleration),
-                angular=_vector3(kin.angular_acceleration))))
+            twist = Twist(linear=_vector3(kin.velocity), angular=_vector3(kin.angular_velocity))
+            accel = Accel(linear=_vector3(kin.acceleration),
+                          angular=_vector3(kin.angular_acceleration))
+            out.twist.publish(TwistStamped(header=kin_header, twist=twist))
+            out.accel.publish(AccelStamped(header=kin_header, accel=accel))
+            out.twist_cov.publish(TwistWithCovarianceStamped(
+                header=kin_header, twist=TwistWithCovariance(
+                    twist=twist, covariance=rate_covariance(kin.variances, "twist"))))
+            out.accel_cov.publish(AccelWithCovarianceStamped(
+                header=kin_header, accel=AccelWithCovariance(
+                    accel=accel, covariance=rate_covariance(kin.variances, "accel"))))
             out.kinematics_published += 1
         if self._points_pub is not None:
             self._points_pub.publish(points_to_cloud(result.points, header))

@@ -179,10 +179,26 @@ def dynamics_export(traj: KinematicsTrajectory, *, point_body: FloatArray | None
         body(vc), body(ac), g, sig)
 
 
+def rate_covariance(variances: FloatArray | None, kind: str) -> FloatArray:
+    """(36,) row-major 6x6 covariance of a geometry_msgs Twist (``kind='twist'``: linear
+    then angular velocity) or Accel (``'accel'``) from (6, 3) kinematics variances
+    (:data:`SIGMA_ROWS` order): diagonal; all zeros but element 0 = -1 (the ROS "unknown"
+    convention) when a variance is unknown.
+    """
+    rows = (2, 4) if kind == "twist" else (3, 5)
+    d = np.full(6, np.nan) if variances is None else np.concatenate(
+        [np.asarray(variances, float)[rows[0]], np.asarray(variances, float)[rows[1]]])
+    if not np.isfinite(d).all():
+        c = np.zeros(36)
+        c[0] = -1.0
+        return c
+    return np.diag(d).ravel()
+
+
 def body_frame_sigma(R: FloatArray, sigma_world: FloatArray) -> FloatArray:
     """(M, 3) standard deviations of a body-frame vector R^T x from per-world-axis ones."""
     return np.sqrt(_to_body_variance(R, np.asarray(sigma_world, float) ** 2))
 
 
 __all__ = ["SIGMA_ROWS", "DynamicsExport", "body_frame_sigma", "dynamics_export",
-           "euler_parameters", "pure_product"]
+           "euler_parameters", "pure_product", "rate_covariance"]

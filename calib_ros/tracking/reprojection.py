@@ -2,7 +2,7 @@
 
 The triangulate-then-fit path (``core.triangulate`` + ``tracking.rigid``) needs each model
 point in both images. Here the pose minimizes the reprojection error of every observed
-model point in either camera (METHODS.md section 7, the ML criterion on image points):
+model point in either camera (METHODS.md section 7, eq. 20):
 
     min_{R, t}  sum_c sum_i |pi_c(R X_i + t) - u_ci|^2 / s^2,   s^2 = sigma_px^2 + b^2
 
