@@ -356,7 +356,7 @@ def _logged(text: str, kind: str) -> int:
     return len(re.findall(rf"skipping bad message \({kind}\)", text))
 
 
-def test_markers_seen_in_one_camera_only_publish_no_pose_then_reacquire(
+def test_markers_seen_in_one_camera_only_still_give_poses_with_wider_covariance(
         frames: list[tuple[Image, Image]], truth: TrackingTruth) -> None:
     blank = bytes([110]) * len(frames[0][1].data)
     with ros_session() as s:
@@ -370,24 +370,24 @@ def test_markers_seen_in_one_camera_only_publish_no_pose_then_reacquire(
                 feed.pair(left, _blank_around(right, "helix", i, truth))
             else:
                 feed.pair(left, right)
-            if i == 5:
+            if i == 5:  # the reprojection fit poses both bodies from the left image alone
                 st = node.status()
-                assert st.n_tracked == 0
-                for b in st.bodies:
-                    assert b.status == "lost" and "markers seen in one camera only" in b.reason
-                    assert "(left)" in b.reason
-                d = diagnostic_status(st, name="t")
-                assert d.level == DiagnosticStatus.WARN and "0/2 bodies" in d.message
+                assert st.n_tracked == 2, [b.reason for b in st.bodies]
         feed.settle(out)
         st = node.status()
     stamps = [int(s) for s in truth.stamps_ns[:12]]
-    assert _stamps(out, "pendulum") == set(stamps) - set(stamps[3:6])
-    assert _stamps(out, "helix") == set(stamps) - set(stamps[3:6]) - {stamps[8]}
-    # No twist either for a frame that was not seen (causal: none, then warm-up again).
     for body in BODIES:
-        assert not {_stamp(t) for t in out.twist[body]} & set(stamps[3:6])
+        assert _stamps(out, body) == set(stamps)
+        cov = {_stamp(c): np.asarray(c.pose.covariance).reshape(6, 6)
+               for c in out.pose_cov[body]}
+        pos = {_stamp(p): _xyz(p.pose.position) for p in out.pose[body]}
+        for i in (3, 4, 5):  # one camera: depth much less certain, and the covariance says so
+            assert np.max(np.diag(cov[stamps[i]])[:3]) > 2.0 * np.max(
+                np.diag(cov[stamps[2]])[:3])
+            e = pos[stamps[i]] - truth.states[body]["position"][i]
+            assert e @ np.linalg.solve(cov[stamps[i]][:3, :3], e) < 16.0  # within 4 sigma
     assert [(b.name, b.status, b.tracked_frames, b.lost_frames) for b in st.bodies] == \
-        [("pendulum", "tracked", 9, 3), ("helix", "tracked", 8, 4)]
+        [("pendulum", "tracked", 12, 0), ("helix", "tracked", 12, 0)]
     assert st.bad == {}
 
 
