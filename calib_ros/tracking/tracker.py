@@ -154,9 +154,11 @@ class TrackerOptions:
         world: world frame (None: the left optical frame).
         left_frame_id: name of the left optical frame (the default world frame).
         pose_fit: fiducial bodies: ``reprojection`` (default: the ML pose on every image
-            point of either camera, :mod:`calib_ros.tracking.reprojection`, started from
-            the triangulated rigid fit or a one-camera PnP) or ``triangulation`` (the rigid
-            fit of the points seen by both cameras only). Dot bodies always triangulate.
+            point of either camera, :mod:`calib_ros.tracking.reprojection`, where a marker
+            is seen by one camera only or the rigid fit fails; started from the rigid fit,
+            the pose of a moment ago or a one-camera PnP; the noise model has the bias
+            floor) or ``triangulation`` (the rigid fit of the points seen by both cameras
+            only, pixel noise only). Dot bodies always triangulate.
         bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
             s^2 = sigma_px^2 + b^2 (covariance and chi-square gate).
     """
@@ -504,9 +506,16 @@ class Tracker:
         for k, b in enumerate(self.bodies):
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
-            if self._reprojection is not None and b.kind == "aruco":
+            # The reprojection fit where it adds information: markers seen by one camera
+            # only, or too few in both for the rigid fit. With every seen marker in both
+            # images the rigid fit of the ML-triangulated points is the same estimate.
+            if self._reprojection is not None and b.kind == "aruco" and \
+                    (not r.tracked or k in one_camera):
                 r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r,
                                            int(stamp_ns))
+            elif self._reprojection is not None and r.tracked:
+                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
+                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = time.perf_counter()
@@ -761,7 +770,10 @@ class Tracker:
         except CalibError as err:  # solver failure: never a pose
             return BodyResult(body.name, LOST, f"fit failed: {err}")
         d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
-        chi = float(np.sum(d[fit.inliers] ** 2))
+        # The noise model with the detector's bias floor (reprojection mode, fiducials):
+        # s^2 = sigma^2 + b^2 instead of sigma^2, for the gate and the covariance alike.
+        inflate = self._bias_factor(body)
+        chi = float(np.sum(d[fit.inliers] ** 2)) / inflate
         dof = 3 * fit.n_inliers - 6
         if dof > 0 and chi > self._chi2_max(dof):
             return BodyResult(body.name, LOST,
@@ -774,7 +786,16 @@ class Tracker:
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(int(pid[i]) for i in fit.dropped)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
-                          fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
+                          fit.covariance * inflate, fit.n_inliers, rejected, fit.rms_m, chi)
+
+    def _bias_factor(self, body: Body) -> float:
+        """(sigma^2 + b^2) / sigma^2 of a fiducial body in reprojection mode, else 1."""
+        if self._reprojection is None or body.kind != "aruco":
+            return 1.0
+        b = self.options.bias_floor_px
+        if body.point_mode == "corners":
+            b = max(b, _CORNER_BIAS_PX)
+        return 1.0 + b**2 / self._sigma2
 
 def left_to_world(world: WorldFrame | None) -> tuple[FloatArray, FloatArray]:
     """(R, t) with x_world = R x_left + t (the identity without a world frame)."""
