@@ -26,10 +26,12 @@ import ros_helpers
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import (
     AccelStamped,
+    AccelWithCovarianceStamped,
     PoseStamped,
     PoseWithCovarianceStamped,
     TransformStamped,
     TwistStamped,
+    TwistWithCovarianceStamped,
 )
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
@@ -93,13 +95,16 @@ class Outputs:
     pose_cov: dict[str, list[PoseWithCovarianceStamped]] = field(default_factory=dict)
     twist: dict[str, list[TwistStamped]] = field(default_factory=dict)
     accel: dict[str, list[AccelStamped]] = field(default_factory=dict)
+    twist_cov: dict[str, list[TwistWithCovarianceStamped]] = field(default_factory=dict)
+    accel_cov: dict[str, list[AccelWithCovarianceStamped]] = field(default_factory=dict)
     points: list[PointCloud2] = field(default_factory=list)
     diagnostics: list[DiagnosticArray] = field(default_factory=list)
 
     def complete(self, node: TrackerNode) -> bool:
         """Every pose and twist/accel the node published has arrived."""
         return all(len(self.pose[b]) == len(self.pose_cov[b]) == n_pose and
-                   len(self.twist[b]) == len(self.accel[b]) == n_kin
+                   len(self.twist[b]) == len(self.accel[b]) == n_kin ==
+                   len(self.twist_cov[b]) == len(self.accel_cov[b])
                    for b, (n_pose, n_kin) in node.published_counts.items())
 
 
@@ -109,7 +114,9 @@ def _listen(s: RosSession, ns: str = NS) -> Outputs:
     qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
     for body in BODIES:
         for kind, msg_type in (("pose", PoseStamped), ("pose_cov", PoseWithCovarianceStamped),
-                               ("twist", TwistStamped), ("accel", AccelStamped)):
+                               ("twist", TwistStamped), ("accel", AccelStamped),
+                               ("twist_cov", TwistWithCovarianceStamped),
+                               ("accel_cov", AccelWithCovarianceStamped)):
             box: list[Any] = []
             getattr(out, kind)[body] = box
             node.create_subscription(msg_type, f"{ns}/tracker/{body}/{kind}", box.append, qos)
@@ -228,6 +235,15 @@ def _check_kinematics(replay: Replay, truth: TrackingTruth, mode: str) -> dict[s
         assert set(q.tolist()) <= set(pose_stamps)  # stamped with image stamps of posed frames
         assert np.all(np.diff(q) > 0)  # one estimate per frame
         assert all(t.header.frame_id == FRAME for t in twists + accels)
+        # the covariance twins: the same stamps and values, the fit's variances alongside
+        for plain, twin, attr in ((twists, replay.out.twist_cov[body], "twist"),
+                                  (accels, replay.out.accel_cov[body], "accel")):
+            assert [_stamp(m) for m in twin] == q.tolist()
+            for p_msg, c_msg in zip(plain, twin, strict=True):
+                inner = getattr(c_msg, attr)
+                assert getattr(inner, attr) == getattr(p_msg, attr)
+                cov = np.asarray(inner.covariance).reshape(6, 6)
+                assert cov[0, 0] == -1.0 or np.all(np.diag(cov) > 0)
         i = np.searchsorted(truth.stamps_ns, q)
         pred = _predicted_errors(q, truth, body, covs, mode)
         for key, msgs, attr, true in (("v", twists, "twist.linear", "velocity"),
@@ -247,10 +263,10 @@ def test_centered_twist_and_accel_match_truth_and_lag_half_a_window(
         centered: Replay, truth: TrackingTruth) -> None:
     for body in BODIES:
         q = [_stamp(t) for t in centered.out.twist[body]]
-        # Frames 0..29 at 30 Hz: a centered estimate needs poses window_s / 4 on each side,
-        # so the first is for frame 2; the last is for the newest frame window_s / 2 (4
+        # Frames 0..29 at 30 Hz: a centered estimate needs poses window_s / 8 on each side,
+        # so the first is for frame 1; the last is for the newest frame window_s / 2 (4
         # frames) before the last image; all frames in between get one.
-        assert q == [int(v) for v in truth.stamps_ns[2:-4]]
+        assert q == [int(v) for v in truth.stamps_ns[1:-4]]
     _check_kinematics(centered, truth, "centered")
 
 
@@ -340,7 +356,7 @@ def _logged(text: str, kind: str) -> int:
     return len(re.findall(rf"skipping bad message \({kind}\)", text))
 
 
-def test_markers_seen_in_one_camera_only_publish_no_pose_then_reacquire(
+def test_markers_seen_in_one_camera_only_still_give_poses_with_wider_covariance(
         frames: list[tuple[Image, Image]], truth: TrackingTruth) -> None:
     blank = bytes([110]) * len(frames[0][1].data)
     with ros_session() as s:
@@ -354,24 +370,24 @@ def test_markers_seen_in_one_camera_only_publish_no_pose_then_reacquire(
                 feed.pair(left, _blank_around(right, "helix", i, truth))
             else:
                 feed.pair(left, right)
-            if i == 5:
+            if i == 5:  # the reprojection fit poses both bodies from the left image alone
                 st = node.status()
-                assert st.n_tracked == 0
-                for b in st.bodies:
-                    assert b.status == "lost" and "markers seen in one camera only" in b.reason
-                    assert "(left)" in b.reason
-                d = diagnostic_status(st, name="t")
-                assert d.level == DiagnosticStatus.WARN and "0/2 bodies" in d.message
+                assert st.n_tracked == 2, [b.reason for b in st.bodies]
         feed.settle(out)
         st = node.status()
     stamps = [int(s) for s in truth.stamps_ns[:12]]
-    assert _stamps(out, "pendulum") == set(stamps) - set(stamps[3:6])
-    assert _stamps(out, "helix") == set(stamps) - set(stamps[3:6]) - {stamps[8]}
-    # No twist either for a frame that was not seen (causal: none, then warm-up again).
     for body in BODIES:
-        assert not {_stamp(t) for t in out.twist[body]} & set(stamps[3:6])
+        assert _stamps(out, body) == set(stamps)
+        cov = {_stamp(c): np.asarray(c.pose.covariance).reshape(6, 6)
+               for c in out.pose_cov[body]}
+        pos = {_stamp(p): _xyz(p.pose.position) for p in out.pose[body]}
+        for i in (3, 4, 5):  # one camera: depth much less certain, and the covariance says so
+            assert np.max(np.diag(cov[stamps[i]])[:3]) > 2.0 * np.max(
+                np.diag(cov[stamps[2]])[:3])
+            e = pos[stamps[i]] - truth.states[body]["position"][i]
+            assert e @ np.linalg.solve(cov[stamps[i]][:3, :3], e) < 16.0  # within 4 sigma
     assert [(b.name, b.status, b.tracked_frames, b.lost_frames) for b in st.bodies] == \
-        [("pendulum", "tracked", 9, 3), ("helix", "tracked", 8, 4)]
+        [("pendulum", "tracked", 12, 0), ("helix", "tracked", 12, 0)]
     assert st.bad == {}
 
 

@@ -1,124 +1,153 @@
 """Single-camera tracking (METHODS.md section 7): a lab with one camera still gets poses.
 
-- Points known to lie on a plane A x + B y + C z + D = 0: one camera is enough; append
-  the plane's row to c [n; 1] - P [r; 1] = 0 (4 equations, 4 unknowns, eq. 18-19), done
-  by :func:`calib_ros.core.triangulate.intersect_plane` on undistorted pixels.
-- A rigid body with at least 4 known model points (e.g. a fiducial's corners): its full
-  pose by PnP. OpenCV's SQPnP gives the global minimum of the algebraic problem and
-  ``solvePnPRefineLM`` the maximum-likelihood pose on the reprojection error (both well
-  kept, used as they are); the covariance (J^T J)^-1 sigma^2 comes from the Jacobian
-  ``cv2.projectPoints`` returns. Depth along the viewing ray is far less certain than the
-  lateral position with one camera: the covariance says so, and results are flagged as
-  single-camera wherever they are published.
+:class:`MonocularTracker` poses fiducial bodies by PnP (:mod:`calib_ros.tracking.pnp`:
+SQPnP then the ML refinement, with the covariance that says how uncertain depth is with
+one camera); results are flagged as single-camera wherever they are published.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from collections.abc import Sequence
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError, SolverError
-from calib_ros.core.rotation import rotvec_to_matrix
-from calib_ros.core.triangulate import intersect_plane, projection_matrix
-from calib_ros.tracking.kinematics import left_jacobian
+from calib_ros.core.errors import CalibError, InputError
+from calib_ros.tracking.bodies import Body, check_bodies
+from calib_ros.tracking.markers import FiducialDetections, _gray, detect_fiducials
+from calib_ros.tracking.pnp import MonocularPose, points_on_plane, pose_from_points
+from calib_ros.tracking.tracker import (
+    LOST,
+    TRACKED,
+    BodyResult,
+    FrameCounters,
+    FrameResult,
+    KinematicsStage,
+    StageTimings,
+    TrackerOptions,
+    left_to_world,
+)
 
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class MonocularPose:
-    """Pose of a body seen by one camera.
+class MonocularTracker:
+    """Single-camera mode (METHODS.md 7): fiducial bodies posed by PnP from one camera.
 
-    Attributes:
-        R_cam_body, t_cam_body: x_cam = R x_body + t (m).
-        covariance: (6, 6) in (x, y, z, rot_x, rot_y, rot_z) order of the camera frame
-            (translation of the body origin, small rotation about the camera axes).
-        rms_px: RMS reprojection error (px).
-        n_points: points used.
-    """
-
-    R_cam_body: FloatArray
-    t_cam_body: FloatArray
-    covariance: FloatArray
-    rms_px: float
-    n_points: int
-
-
-def _opencv_camera(camera: CameraModel) -> tuple[FloatArray, FloatArray]:
-    if camera.skew != 0.0:
-        raise DegenerateGeometryError("single-camera PnP needs a zero-skew camera model")
-    return np.asarray(camera.K, float), np.asarray(camera.D, float)
-
-
-def pose_from_points(camera: CameraModel, model_points: FloatArray, image_points: FloatArray,
-                     *, sigma_px: float = 0.5) -> MonocularPose:
-    """Body pose from >= 4 model points seen by one camera (PnP, then ML refinement).
+    For a lab with one camera: each body needs at least 4 visible model points (one
+    fiducial in ``corners`` mode, or 4 fiducials in ``center`` mode). Results carry
+    ``single_camera=True``; depth is much less certain than with a stereo pair, and the
+    covariance says so. Kinematics (:class:`~calib_ros.tracking.tracker.KinematicsStage`),
+    world frame and lost/reacquired logic are the stereo tracker's. Dot bodies need a
+    second camera (they are labelled by 3-D distances).
 
     Args:
-        camera: the camera (raw, distorted pixels).
-        model_points: (N, 3) points in the body frame (m), N >= 4, not all collinear.
-        image_points: (N, 2) their pixels.
-        sigma_px: pixel noise for the covariance.
+        camera: the camera (raw, distorted images). bodies: fiducial bodies.
+        options: :class:`~calib_ros.tracking.tracker.TrackerOptions` (``sigma_px`` None:
+            ``initial_sigma_px``; one camera has no residual to estimate it from).
 
     Raises:
-        NotEnoughPointsError: fewer than 4 points.
-        DegenerateGeometryError: collinear points.
-        SolverError: OpenCV found no pose.
+        InputError: dot bodies, or invalid bodies.
     """
-    obj = np.asarray(model_points, float).reshape(-1, 3)
-    img = np.asarray(image_points, float).reshape(-1, 2)
-    if len(obj) < 4 or len(img) != len(obj):
-        raise NotEnoughPointsError(
-            f"a single-camera pose needs at least 4 points, got {len(obj)}")
-    centered = obj - obj.mean(axis=0)
-    if np.linalg.svd(centered, compute_uv=False)[1] < 1e-9 * max(
-            float(np.abs(centered).max()), 1e-12):
-        raise DegenerateGeometryError("the model points are collinear: no pose from one camera")
-    K, D = _opencv_camera(camera)
-    try:
-        ok, rvec, tvec = cv2.solvePnP(obj, img, K, D, flags=cv2.SOLVEPNP_SQPNP)
-        if not ok:
-            raise SolverError("PnP found no pose for these points")
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, D, rvec, tvec, criteria=crit)
-        proj, jac = cv2.projectPoints(obj, rvec, tvec, K, D)
-    except cv2.error as err:
-        raise SolverError(f"PnP failed: {err}") from err
-    res = proj.reshape(-1, 2) - img
-    J = jac[:, :6]  # d(u, v) / d(rvec, tvec)
-    try:
-        cov_rt = np.linalg.inv(J.T @ J) * sigma_px**2
-    except np.linalg.LinAlgError as err:
-        raise DegenerateGeometryError("the points do not determine the pose") from err
-    R = rotvec_to_matrix(rvec.ravel())
-    # (rvec, tvec) -> (t, small rotation about the camera axes): the rotation part maps by
-    # the left Jacobian of SO(3); near the solution d(rot) ~ J_l(rvec) d(rvec).
-    Jl = left_jacobian(rvec.ravel())
-    A = np.zeros((6, 6))
-    A[:3, 3:] = np.eye(3)
-    A[3:, :3] = Jl
-    cov = A @ cov_rt @ A.T
-    return MonocularPose(R, tvec.ravel().astype(float), cov,
-                         float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), len(obj))
+
+    def __init__(self, camera: CameraModel, bodies: Sequence[Body], *,
+                 options: TrackerOptions | None = None) -> None:
+        self.options = options or TrackerOptions()
+        self.camera = camera
+        self.bodies = tuple(bodies)
+        dots = [b.name for b in self.bodies if b.kind != "aruco"]
+        if dots:
+            raise InputError(f"bodies {dots} use dot markers, which need two cameras (they are "
+                             "labelled by 3-D distances); use fiducials for one camera")
+        check_bodies(self.bodies)
+        self._dictionaries = sorted({b.dictionary for b in self.bodies})
+        self._row_of = [{int(p): i for i, p in enumerate(b.point_ids)} for b in self.bodies]
+        self._R_wl, self._t_wl = left_to_world(self.options.world)
+        self._kin = KinematicsStage(len(self.bodies), self.options)
+
+    @property
+    def frame_id(self) -> str:
+        """World frame id of every result."""
+        return self.options.frame_id
+
+    @property
+    def sigma_px(self) -> float:
+        """The pixel noise used (px)."""
+        o = self.options
+        return float(o.sigma_px if o.sigma_px is not None else o.initial_sigma_px)
+
+    def reset(self) -> None:
+        """Forget the pose histories."""
+        self._kin.reset()
+
+    def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
+                right_gray: NDArray[np.generic] | None = None) -> FrameResult:
+        """Track the bodies in one image (``right_gray`` is ignored).
+
+        Raises:
+            InputError: an image whose size differs from the calibration's.
+        """
+        o = self.options
+        t0 = time.perf_counter()
+        g = _gray(left_gray)
+        if (g.shape[1], g.shape[0]) != self.camera.image_size:
+            raise InputError(
+                f"image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
+                f"{self.camera.image_size[0]}x{self.camera.image_size[1]}; use the calibration "
+                "of this camera at this resolution")
+        fid = {d: detect_fiducials(g, d, refine_win_px=o.refine_win_px)
+               for d in self._dictionaries}
+        t1 = time.perf_counter()
+        sigma = self.sigma_px
+        fits = [self._fit(k, body, fid, sigma) for k, body in enumerate(self.bodies)]
+        t2 = time.perf_counter()
+        results = tuple(self._kin.step(int(stamp_ns), fits))
+        t3 = time.perf_counter()
+        n = sum(len(d) for d in fid.values())
+        counters = FrameCounters(fiducials_left=n, fiducials_left_only=n)
+        timings = StageTimings(detection_ms=1e3 * (t1 - t0), fitting_ms=1e3 * (t2 - t1),
+                               kinematics_ms=1e3 * (t3 - t2))
+        return FrameResult(int(stamp_ns), self.frame_id, results, np.zeros((0, 3)),
+                           np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                           sigma, timings, counters)
+
+    def _fit(self, k: int, body: Body, fid: dict[str, FiducialDetections],
+             sigma: float) -> BodyResult:
+        o = self.options
+        det = fid[body.dictionary]
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        idx = np.searchsorted(det.ids, ids)
+        if body.point_mode == "corners":
+            pids = np.concatenate([4 * m + np.arange(4) for m in ids]) if ids else []
+            uv = det.corners[idx].reshape(-1, 2)
+        else:
+            pids = np.array(ids)
+            uv = det.centers[idx]
+        rows = [self._row_of[k][int(p)] for p in pids]
+        if len(rows) < 4:
+            return BodyResult(body.name, LOST, f"single camera: {len(rows)} of {len(body)} "
+                              "points seen (4 needed)", single_camera=True)
+        try:
+            pose = pose_from_points(self.camera, body.points[rows], uv, sigma_px=sigma)
+        except CalibError as err:
+            return BodyResult(body.name, LOST, f"single camera: {err}", single_camera=True)
+        if pose.rms_px > max(o.k_sigma * sigma, 1.0):
+            return BodyResult(body.name, LOST, f"single camera: inconsistent fit "
+                              f"(reprojection RMS {pose.rms_px:.2f} px)", single_camera=True)
+        Rw, tw = self._R_wl, self._t_wl
+        B = np.zeros((6, 6))
+        B[:3, :3] = B[3:, 3:] = Rw
+        cov = B @ pose.covariance @ B.T
+        sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
+        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+            return BodyResult(body.name, LOST, f"single camera: position sigma {sig:.3g} m > "
+                              f"{o.max_position_sigma_m} m", single_camera=True)
+        return BodyResult(body.name, TRACKED, "", Rw @ pose.R_cam_body,
+                          Rw @ pose.t_cam_body + tw, cov, pose.n_points, (), 0.0, 0.0,
+                          single_camera=True)
 
 
-def points_on_plane(camera: CameraModel, R_cam_world: FloatArray, t_cam_world: FloatArray,
-                    uv: FloatArray, plane: FloatArray) -> FloatArray:
-    """World points of pixels known to lie on the plane A x + B y + C z + D = 0 (eq. 18-19).
-
-    Args:
-        camera: the camera (raw, distorted pixels).
-        R_cam_world, t_cam_world: the camera pose, x_cam = R x_world + t.
-        uv: (N, 2) pixels.
-        plane: (4,) plane coefficients (A, B, C, D) in the world frame.
-    """
-    xy = camera.undistort_points(np.asarray(uv, float))
-    P = projection_matrix(np.eye(3), R_cam_world, t_cam_world)  # normalized camera
-    return intersect_plane(P, xy, np.asarray(plane, float))
-
-
-__all__ = ["MonocularPose", "points_on_plane", "pose_from_points"]
+__all__ = ["MonocularPose", "MonocularTracker", "points_on_plane", "pose_from_points"]

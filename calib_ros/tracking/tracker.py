@@ -60,6 +60,7 @@ from calib_ros.tracking.bodies import (
     bodies_from_mapping,
     check_bodies,
     dot_distance_separation,
+    marker_corners,
 )
 from calib_ros.tracking.kinematics import MODES, BodyKinematics, KinematicsEstimator
 from calib_ros.tracking.markers import (
@@ -72,7 +73,8 @@ from calib_ros.tracking.markers import (
     detect_fiducials,
     label_dots,
 )
-from calib_ros.tracking.monocular import pose_from_points
+from calib_ros.tracking.pnp import pose_from_points
+from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
 from calib_ros.tracking.rigid import fit_rigid_robust
 
 FloatArray = NDArray[np.float64]
@@ -80,12 +82,19 @@ IntArray = NDArray[np.int64]
 
 TRACKED = "tracked"
 LOST = "lost"
+POSE_FITS = ("reprojection", "triangulation")
 DEFAULT_FRAME_ID = "left_camera_optical_frame"
 #: Online pixel-noise estimate: weight of the initial value and memory, in points.
 _NOISE_PRIOR = 4.0
 _NOISE_MEMORY = 400.0
 #: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
 _STAMP_MEMORY = 1024
+#: Bias floor of refined fiducial corners (px): the inward bias measured on rendered
+#: 28-px markers (tracking.bodies module docstring).
+_CORNER_BIAS_PX = 0.2
+#: The reprojection fit may start from a body's pose this recent (ns) when nothing else
+#: gives a start (fewer than 3 markers in both cameras and 4 points in one).
+_RESTART_NS = 200_000_000
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -95,11 +104,13 @@ class WorldFrame:
     Attributes:
         frame_id: name of the world frame in messages.
         R_left_world: (3, 3). t_left_world: (3,) m.
+        gravity: (3,) unit direction of gravity in the world frame, or None (unknown).
     """
 
     frame_id: str
     R_left_world: FloatArray = field(default_factory=lambda: np.eye(3))
     t_left_world: FloatArray = field(default_factory=lambda: np.zeros(3))
+    gravity: FloatArray | None = None
 
     def __post_init__(self) -> None:
         R = np.asarray(self.R_left_world, float).reshape(3, 3)
@@ -110,6 +121,12 @@ class WorldFrame:
                              "t 3 finite numbers")
         if not self.frame_id:
             raise InputError("world frame needs a non-empty frame_id")
+        if self.gravity is not None:
+            g = np.asarray(self.gravity, float).reshape(-1)
+            if g.shape != (3,) or not np.isfinite(g).all() or not np.linalg.norm(g) > 0:
+                raise InputError(f"world frame {self.frame_id!r}: gravity must be 3 finite "
+                                 "numbers, not all zero (its direction in the world frame)")
+            object.__setattr__(self, "gravity", g / np.linalg.norm(g))
         object.__setattr__(self, "R_left_world", R)
         object.__setattr__(self, "t_left_world", t)
 
@@ -136,6 +153,14 @@ class TrackerOptions:
         dot_min_area_px, dot_max_area_px: accepted dot blob areas (px).
         world: world frame (None: the left optical frame).
         left_frame_id: name of the left optical frame (the default world frame).
+        pose_fit: fiducial bodies: ``reprojection`` (default: the ML pose on every image
+            point of either camera, :mod:`calib_ros.tracking.reprojection`, where a marker
+            is seen by one camera only or the rigid fit fails; started from the rigid fit,
+            the pose of a moment ago or a one-camera PnP; the noise model has the bias
+            floor) or ``triangulation`` (the rigid fit of the points seen by both cameras
+            only, pixel noise only). Dot bodies always triangulate.
+        bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
+            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate).
     """
 
     sigma_px: float | None = None
@@ -154,6 +179,8 @@ class TrackerOptions:
     dot_max_area_px: int = 5000
     world: WorldFrame | None = None
     left_frame_id: str = DEFAULT_FRAME_ID
+    pose_fit: str = "reprojection"
+    bias_floor_px: float = 0.05
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
@@ -164,6 +191,10 @@ class TrackerOptions:
             raise InputError(f"mode must be one of {MODES}, got {self.mode!r}")
         if not 0 < self.consistency_p < 1:
             raise InputError(f"consistency_p must be in (0, 1), got {self.consistency_p}")
+        if self.pose_fit not in POSE_FITS:
+            raise InputError(f"pose_fit must be one of {POSE_FITS}, got {self.pose_fit!r}")
+        if not (np.isfinite(self.bias_floor_px) and self.bias_floor_px >= 0):
+            raise InputError(f"bias_floor_px must be >= 0 px, got {self.bias_floor_px}")
 
     @property
     def frame_id(self) -> str:
@@ -392,16 +423,18 @@ class Tracker:
             left, right, self.R, self.T, tol_px=o.epipolar_tol_px,
             max_disparity_px=1.5 * left.fx * baseline / o.min_depth_m) \
             if self._dot_bodies else None
-        if o.world is not None:
-            self._R_wl = o.world.R_left_world.T
-            self._t_wl = -self._R_wl @ o.world.t_left_world
-        else:
-            self._R_wl, self._t_wl = np.eye(3), np.zeros(3)
+        self._R_wl, self._t_wl = left_to_world(o.world)
+        self._corner_model = [{m.marker_id: marker_corners(b.marker_size_m) @ m.R_body_marker.T
+                               + m.position - b.origin_offset_m for m in b.markers}
+                              for b in self.bodies]
+        self._last_pose: list[tuple[int, FloatArray, FloatArray] | None] = \
+            [None] * len(self.bodies)
+        self._reprojection = StereoReprojection(left, right, self.R, self.T) \
+            if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
+            else None
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._sigma2_weight = _NOISE_PRIOR
-        self._estimators = [KinematicsEstimator(window_s=o.window_s, degree=o.degree,
-                                                mode=o.mode) for _ in self.bodies]
-        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
+        self._kin = KinematicsStage(len(self.bodies), o)
         self._chi2_limit: dict[int, float] = {}
 
     # ------------------------------------------------------------------ public
@@ -418,9 +451,8 @@ class Tracker:
 
     def reset(self) -> None:
         """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
-        for e in self._estimators:
-            e.clear()
-        self._frame_stamps.clear()
+        self._kin.reset()
+        self._last_pose = [None] * len(self.bodies)
 
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic]) -> FrameResult:
@@ -469,17 +501,25 @@ class Tracker:
         t3b = time.perf_counter()
         results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
+        centers = {(d, side): det.centers for d, dets in fid.items()
+                   for side, det in enumerate(dets)} if self._reprojection is not None else {}
         for k, b in enumerate(self.bodies):
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
+            # The reprojection fit where it adds information: markers seen by one camera
+            # only, or too few in both for the rigid fit. With every seen marker in both
+            # images the rigid fit of the ML-triangulated points is the same estimate.
+            if self._reprojection is not None and b.kind == "aruco" and \
+                    (not r.tracked or k in one_camera):
+                r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r,
+                                           int(stamp_ns))
+            elif self._reprojection is not None and r.tracked:
+                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
+                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = time.perf_counter()
-        if self._frame_stamps and int(stamp_ns) < self._frame_stamps[-1]:
-            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
-        self._frame_stamps.append(int(stamp_ns))
-        for k, r in fits:
-            results.append(self._kinematics(k, r, int(stamp_ns)))
+        results.extend(self._kin.step(int(stamp_ns), [r for _, r in fits]))
         t5 = time.perf_counter()
         counters = FrameCounters(
             counts[0], counts[1], counts[2], counts[3], counts[4],
@@ -598,6 +638,120 @@ class Tracker:
             self._chi2_limit[dof] = v
         return v
 
+    def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
+                      ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Model points, pixels and point ids of body ``k``'s fiducials in one image
+        (``centers``: ``det.centers``, computed once per frame)."""
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
+        idx = np.searchsorted(det.ids, ids)
+        if body.point_mode == "corners":
+            pids = (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
+            uv = det.corners[idx].reshape(-1, 2)
+        else:
+            pids = np.asarray(ids, np.int64)
+            uv = centers[idx]
+        rows = [self._row_of[k][int(p)] for p in pids]
+        return body.points[rows], uv, pids
+
+    def _corner_observations(self, k: int, body: Body, det: FiducialDetections
+                             ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Model corners, their pixels and ids 4 m + c of body ``k``'s markers in one image."""
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
+        model = np.concatenate([self._corner_model[k][m] for m in ids])
+        uv = det.corners[np.searchsorted(det.ids, ids)].reshape(-1, 2)
+        return model, uv, (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
+
+    def _fit_reprojection(self, k: int, body: Body,
+                          centers: dict[tuple[str, int], FloatArray],
+                          fid: tuple[FiducialDetections, FiducialDetections],
+                          tri: BodyResult, stamp_ns: int) -> BodyResult:
+        """The ML pose on every image point (``pose_fit='reprojection'``), started from
+        the triangulated fit ``tri`` when it succeeded, else from a one-camera PnP (4
+        points in one image), else from the body's pose of a moment ago."""
+        o = self.options
+        assert self._reprojection is not None
+        Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
+        Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
+        obs = StereoObservations(Xl, uvl, Xr, uvr)
+        bias = o.bias_floor_px
+        if body.point_mode == "center" and obs.n < 6:
+            # Few markers in view: their corners (4 per marker) constrain the pose where
+            # the centres cannot; corners carry the refined-corner bias (module docstring
+            # of tracking.bodies), so the noise model's floor rises to _CORNER_BIAS_PX.
+            cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
+            obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
+            pl, pr = cl[2], cr[2]
+            bias = max(bias, _CORNER_BIAS_PX)
+        if obs.n < 4:
+            return tri if not tri.tracked else BodyResult(
+                body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
+        sigma = self.sigma_px
+        starts: list[tuple[FloatArray, FloatArray, float | None]] = []
+        last = self._last_pose[k]
+        if tri.tracked:
+            starts.append((self._R_wl.T @ tri.R_world_body,
+                           self._R_wl.T @ (tri.t_world_body - self._t_wl),
+                           max(5.0 * np.hypot(sigma, bias), 1.0)))
+        else:
+            # Without a triangulated fit, several starts, the best fit kept: the pose of a
+            # moment ago (Gauss-Newton's basin is wide) and a PnP on the corners of the
+            # body's markers in each image (one marker's corners are planar-ambiguous).
+            if last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
+                starts.append((last[1], last[2], None))
+            for side in (0, 1):
+                model, uv, _ = self._corner_observations(k, body, fid[side])
+                if not len(model):
+                    continue
+                try:
+                    pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
+                                           sigma_px=sigma)
+                except CalibError:
+                    continue
+                R0, t0 = pnp.R_cam_body, pnp.t_cam_body
+                if side == 1:
+                    R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
+                starts.append((R0, t0, None))
+        if not starts:
+            return tri
+        fit = None
+        error = ""
+        for R0, t0, screen in starts:
+            try:
+                f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
+                                           k_sigma=o.k_sigma, screen_px=screen)
+            except CalibError as err:
+                error = str(err)
+                continue
+            # fewer rejected points first, then the smaller chi-square
+            if fit is None or (f.n_inliers, -f.chi2) > (fit.n_inliers, -fit.chi2):
+                fit = f
+        if fit is None:
+            return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
+        if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
+            return BodyResult(body.name, LOST,
+                              f"inconsistent fit: reprojection chi-square {fit.chi2:.1f} for "
+                              f"{fit.dof} degrees of freedom (p < {o.consistency_p:g}); wrong "
+                              "calibration or marker matching?")
+        B = np.zeros((6, 6))
+        B[:3, :3] = B[3:, 3:] = self._R_wl
+        cov = B @ fit.covariance @ B.T
+        sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
+        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
+                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
+        rejected = tuple(sorted({int(p) for p in np.concatenate(
+            [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
+        self._last_pose[k] = (stamp_ns, fit.R, fit.t)
+        return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
+                          self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
+                          tri.rms_m, fit.chi2)
+
     def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
                   one_camera: list[str]) -> BodyResult:
         o = self.options
@@ -616,7 +770,10 @@ class Tracker:
         except CalibError as err:  # solver failure: never a pose
             return BodyResult(body.name, LOST, f"fit failed: {err}")
         d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
-        chi = float(np.sum(d[fit.inliers] ** 2))
+        # The noise model with the detector's bias floor (reprojection mode, fiducials):
+        # s^2 = sigma^2 + b^2 instead of sigma^2, for the gate and the covariance alike.
+        inflate = self._bias_factor(body)
+        chi = float(np.sum(d[fit.inliers] ** 2)) / inflate
         dof = 3 * fit.n_inliers - 6
         if dof > 0 and chi > self._chi2_max(dof):
             return BodyResult(body.name, LOST,
@@ -629,7 +786,54 @@ class Tracker:
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(int(pid[i]) for i in fit.dropped)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
-                          fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
+                          fit.covariance * inflate, fit.n_inliers, rejected, fit.rms_m, chi)
+
+    def _bias_factor(self, body: Body) -> float:
+        """(sigma^2 + b^2) / sigma^2 of a fiducial body in reprojection mode, else 1."""
+        if self._reprojection is None or body.kind != "aruco":
+            return 1.0
+        b = self.options.bias_floor_px
+        if body.point_mode == "corners":
+            b = max(b, _CORNER_BIAS_PX)
+        return 1.0 + b**2 / self._sigma2
+
+def left_to_world(world: WorldFrame | None) -> tuple[FloatArray, FloatArray]:
+    """(R, t) with x_world = R x_left + t (the identity without a world frame)."""
+    if world is None:
+        return np.eye(3), np.zeros(3)
+    R = world.R_left_world.T
+    return R, -R @ world.t_left_world
+
+
+class KinematicsStage:
+    """The kinematics stage of a tracker: one estimator per body and the frame stamps.
+
+    Shared by :class:`Tracker` and :class:`~calib_ros.tracking.monocular.MonocularTracker`
+    (step 5 of the module docstring).
+
+    Args:
+        n_bodies: bodies tracked. options: the tracker's options (window_s, degree, mode).
+    """
+
+    def __init__(self, n_bodies: int, options: TrackerOptions) -> None:
+        self.options = options
+        self._estimators = [KinematicsEstimator(window_s=options.window_s,
+                                                degree=options.degree, mode=options.mode)
+                            for _ in range(n_bodies)]
+        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
+
+    def reset(self) -> None:
+        """Forget the pose histories."""
+        for e in self._estimators:
+            e.clear()
+        self._frame_stamps.clear()
+
+    def step(self, stamp_ns: int, fits: Sequence[BodyResult]) -> list[BodyResult]:
+        """The frame's body results (tracker order) with their kinematics attached."""
+        if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
+            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
+        self._frame_stamps.append(stamp_ns)
+        return [self._kinematics(k, r, stamp_ns) for k, r in enumerate(fits)]
 
     def _kinematics(self, k: int, r: BodyResult, stamp_ns: int) -> BodyResult:
         est = self._estimators[k]
@@ -651,7 +855,6 @@ class Tracker:
             return _with_kinematics(r, None, str(err))
         return _with_kinematics(r, kin, "")
 
-
     def _query_stamp(self, stamp_ns: int) -> int | None:
         """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
         least window_s / 2 older (centered), so every estimate is stamped with an image time."""
@@ -667,97 +870,6 @@ class Tracker:
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
     return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
                       r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
-
-
-class MonocularTracker(Tracker):
-    """Single-camera mode (METHODS.md 7): fiducial bodies posed by PnP from one camera.
-
-    For a lab with one camera: each body needs at least 4 visible model points (one
-    fiducial in ``corners`` mode, or 4 fiducials in ``center`` mode). Results carry
-    ``single_camera=True``; depth is much less certain than with a stereo pair, and the
-    covariance says so. Kinematics, world frame, lost/reacquired logic are the stereo
-    tracker's. Dot bodies need a second camera (they are labelled by 3-D distances).
-    """
-
-    def __init__(self, camera: CameraModel, bodies: Sequence[Body], *,
-                 options: TrackerOptions | None = None) -> None:
-        bodies = tuple(bodies)
-        dots = [b.name for b in bodies if b.kind != "aruco"]
-        if dots:
-            raise InputError(f"bodies {dots} use dot markers, which need two cameras (they are "
-                             "labelled by 3-D distances); use fiducials for one camera")
-        # A rig transform is never used in this mode; a unit baseline keeps the base valid.
-        super().__init__(camera, camera, np.eye(3), np.array([-1.0, 0.0, 0.0]), bodies,
-                         options=options)
-
-    def process(self, stamp_ns: int, left_gray: NDArray[np.generic],  # type: ignore[override]
-                right_gray: NDArray[np.generic] | None = None) -> FrameResult:
-        """Track the bodies in one image (``right_gray`` is ignored)."""
-        o = self.options
-        t0 = time.perf_counter()
-        g = _gray(left_gray)
-        if (g.shape[1], g.shape[0]) != self.left.image_size:
-            raise InputError(
-                f"image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
-                f"{self.left.image_size[0]}x{self.left.image_size[1]}; use the calibration of "
-                "this camera at this resolution")
-        fid = {d: detect_fiducials(g, d, refine_win_px=o.refine_win_px)
-               for d in self._dictionaries}
-        t1 = time.perf_counter()
-        sigma = o.sigma_px if o.sigma_px is not None else o.initial_sigma_px
-        fits: list[tuple[int, BodyResult]] = []
-        for k, body in enumerate(self.bodies):
-            det = fid[body.dictionary]
-            ids = [m for m in body.marker_ids if m in set(det.ids.tolist())]
-            idx = np.searchsorted(det.ids, ids)
-            if body.point_mode == "corners":
-                pids = np.concatenate([4 * m + np.arange(4) for m in ids]) if ids else []
-                uv = det.corners[idx].reshape(-1, 2)
-            else:
-                pids = np.array(ids)
-                uv = det.centers[idx]
-            rows = [self._row_of[k][int(p)] for p in pids]
-            if len(rows) < 4:
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: {len(rows)} of "
-                                           f"{len(body)} points seen (4 needed)",
-                                           single_camera=True)))
-                continue
-            try:
-                pose = pose_from_points(self.left, body.points[rows], uv, sigma_px=sigma)
-            except CalibError as err:
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: {err}",
-                                           single_camera=True)))
-                continue
-            if pose.rms_px > max(o.k_sigma * sigma, 1.0):
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: inconsistent fit "
-                                           f"(reprojection RMS {pose.rms_px:.2f} px)",
-                                           single_camera=True)))
-                continue
-            Rw, tw = self._R_wl, self._t_wl
-            B = np.zeros((6, 6))
-            B[:3, :3] = B[3:, 3:] = Rw
-            cov = B @ pose.covariance @ B.T
-            sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
-            if not np.isfinite(sig) or sig > o.max_position_sigma_m:
-                fits.append((k, BodyResult(body.name, LOST, f"single camera: position sigma "
-                                           f"{sig:.3g} m > {o.max_position_sigma_m} m",
-                                           single_camera=True)))
-                continue
-            fits.append((k, BodyResult(body.name, TRACKED, "", Rw @ pose.R_cam_body,
-                                       Rw @ pose.t_cam_body + tw, cov, pose.n_points, (),
-                                       0.0, 0.0, single_camera=True)))
-        t2 = time.perf_counter()
-        if self._frame_stamps and int(stamp_ns) < self._frame_stamps[-1]:
-            self._frame_stamps.clear()
-        self._frame_stamps.append(int(stamp_ns))
-        results = tuple(self._kinematics(k, r, int(stamp_ns)) for k, r in fits)
-        t3 = time.perf_counter()
-        n = sum(len(d) for d in fid.values())
-        counters = FrameCounters(n, 0, n, 0, 0, 0, 0, 0, 0, 0, 0)
-        timings = StageTimings(1e3 * (t1 - t0), 0.0, 0.0, 1e3 * (t2 - t1), 1e3 * (t3 - t2))
-        return FrameResult(int(stamp_ns), self.frame_id, results, np.zeros((0, 3)),
-                           np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                           sigma, timings, counters)
 
 
 # ----------------------------------------------------------------------------- files
@@ -796,7 +908,8 @@ def load_stereo_calibration(folder: Path | str
 
 def load_world_frame(path: Path | str) -> WorldFrame:
     """A world frame YAML: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3):
-    the pose of the world in the left camera, x_left = R x_world + t.
+    the pose of the world in the left camera, x_left = R x_world + t; optional ``gravity``
+    (3 numbers: its direction in the world frame, any length).
 
     Raises:
         InputError: unreadable or malformed.
@@ -812,9 +925,13 @@ def load_world_frame(path: Path | str) -> WorldFrame:
         R = np.array(d["R"], float).reshape(3, 3) if "R" in d else \
             rotvec_to_matrix(np.array(d["rvec"], float).reshape(3))
         t = np.array(d["t"], float).reshape(3)
+        g = None if d.get("gravity") is None else np.array(d["gravity"], float).reshape(3)
     except (TypeError, ValueError) as err:
         raise InputError(f"{p}: malformed world pose ({err})") from None
-    return WorldFrame(str(d.get("frame_id", "world")), R, t)
+    try:
+        return WorldFrame(str(d.get("frame_id", "world")), R, t, g)
+    except InputError as err:
+        raise InputError(f"{p}: {err}") from None
 
 
 __all__ = [
@@ -824,11 +941,12 @@ __all__ = [
     "BodyResult",
     "FrameCounters",
     "FrameResult",
-    "MonocularTracker",
+    "KinematicsStage",
     "StageTimings",
     "Tracker",
     "TrackerOptions",
     "WorldFrame",
+    "left_to_world",
     "load_bodies",
     "load_stereo_calibration",
     "load_world_frame",
