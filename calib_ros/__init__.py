@@ -5,6 +5,7 @@ The library API (ROS-free, typed keyword arguments):
 - :func:`calibrate_bag`, :func:`calibrate_images`, :func:`resolve_session` return a
   :class:`CalibrationRun`; :func:`write_run` writes its YAML files, session and report;
   :func:`make_target` describes the board (:mod:`calib_ros.calibration.api`).
+- :func:`track_bag` returns a :class:`TrackRun` (:mod:`calib_ros.tracking.api`).
 
 Layers: :mod:`calib_ros.core` (shared geometry: camera models, rotations, targets,
 observations, triangulation, errors), :mod:`calib_ros.calibration` and
@@ -30,6 +31,8 @@ _EXPORTS: dict[str, str] = {
     "resolve_session": "calib_ros.calibration.api",
     "write_run": "calib_ros.calibration.api",
     "make_target": "calib_ros.core.targets",
+    "TrackRun": "calib_ros.tracking.api",
+    "track_bag": "calib_ros.tracking.api",
 }
 
 
