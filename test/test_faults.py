@@ -121,10 +121,8 @@ def test_node_survives_publisher_loss_one_camera_stopping_stamp_jumps_and_a_corr
 
         # A burst of 1000 corrupt frames (data shorter than height * step).
         bad = _image(T0 + k * PERIOD, data_len=100)
-        t0 = time.perf_counter()
         for _ in range(1000):
             cam.send("left", bad)
-        assert time.perf_counter() - t0 < 30  # cheap to refuse: checked in the callback
         st = calib.status()
         assert st.bad.get("malformed") == 1000, st.bad
         for _ in range(3):

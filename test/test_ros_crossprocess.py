@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -152,10 +151,8 @@ def test_calibrator_process_receives_images_serves_and_exits_on_sigterm(
             np.testing.assert_allclose(np.asarray(got[0].k).reshape(3, 3), cam.K)
 
             # SIGTERM: rclpy shuts the context down and main() returns 0.
-            t0 = time.monotonic()
             child.send_signal(signal.SIGTERM)
             assert child.wait(timeout=15) == 0, log.read_text()
-            assert time.monotonic() - t0 < 15
         finally:
             if child.poll() is None:
                 child.kill()
