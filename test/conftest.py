@@ -27,3 +27,18 @@ def bags_dir() -> Path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return ROOT
+
+
+#: Whole-process or end-to-end test files: marked ``slow`` (the fast loop skips them).
+_SLOW_FILES = {"test_ros_crossprocess.py", "test_ros_readme.py", "test_ros_example.py",
+               "test_api.py", "test_cli_fisheye.py"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Markers by layer: ``ros`` for node tests, ``slow`` for whole-process runs."""
+    for item in items:
+        name = item.path.name
+        if name.startswith("test_ros_"):
+            item.add_marker(pytest.mark.ros)
+        if name in _SLOW_FILES:
+            item.add_marker(pytest.mark.slow)
