@@ -61,7 +61,8 @@ def test_images_without_a_board_are_a_clear_error_and_write_nothing(tmp_path, ca
         cv2.imwrite(str(tmp_path / f"f{i}.png"), img)
     out = tmp_path / "calib"
     code = main(["calibrate", "--no-progress", "--images", str(tmp_path / "*.png"),
-                 "--model", "equidistant", "--out", str(out)])
+                 "--model", "equidistant", "--cols", "9", "--rows", "6", "--square", "0.03",
+                 "--out", str(out)])
     err = capsys.readouterr().err
     # exit 2 like every "board not found in any view" (README: the data were read, no result)
     assert code == 2
