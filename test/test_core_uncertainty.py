@@ -98,3 +98,54 @@ def test_bad_inputs_name_the_problem() -> None:
         projection_sigma_grid(cam, np.eye(1), ["fx"], grid=(1, 5))
     with pytest.raises(InputError, match="positive"):
         projection_sigma_grid(cam, np.eye(1), ["fx"], depth_m=0.0)
+
+
+def _clustered_regression(rng: np.random.Generator, *, n_views: int, per_view: int,
+                          shared_px: float, noise_px: float) -> tuple:
+    """A linear least-squares problem whose errors share a random part within each view."""
+    from scipy.sparse import csr_matrix
+
+    X = rng.normal(size=(n_views * per_view, 3))
+    X[:, 0] = 1.0
+    views = np.repeat(np.arange(n_views), per_view)
+    beta = np.array([1.0, -2.0, 0.5])
+    slope = rng.normal(0.0, shared_px, (n_views, 3))  # each view's own systematic error
+    y = X @ beta + np.einsum("ij,ij->i", X, slope[views]) + rng.normal(0, noise_px, len(X))
+    b, *_ = np.linalg.lstsq(X, y, rcond=None)
+    r = X @ b - y
+    M, n = X.shape
+    Cm = np.linalg.inv(X.T @ X) * (r @ r / (M - n))
+    return b, csr_matrix(X), r, views, Cm
+
+
+def test_view_clustered_covariance_matches_the_scatter_of_repeated_estimates() -> None:
+    """Monte Carlo: the eq. 11.2 sigma follows the true scatter; the white-noise one does not."""
+    from calib_ros.calibration.uncertainty import view_clustered_covariance
+
+    rng = np.random.default_rng(5)
+    for shared in (0.0, 0.3):
+        est, var_model, var_robust = [], [], []
+        for _ in range(300):
+            b, J, r, views, Cm = _clustered_regression(rng, n_views=25, per_view=40,
+                                                       shared_px=shared, noise_px=0.2)
+            C = view_clustered_covariance(J, r, views, 25, Cm)
+            est.append(b)
+            var_model.append(np.diag(Cm))
+            var_robust.append(np.diag(C))
+        true_var = np.var(np.array(est), axis=0)
+        robust = np.mean(var_robust, axis=0) / true_var
+        model = np.mean(var_model, axis=0) / true_var
+        np.testing.assert_allclose(robust, 1.0, atol=0.25)  # honest in both cases
+        if shared:
+            assert model.max() < 0.2  # white noise alone: far too confident
+        else:
+            np.testing.assert_allclose(model, 1.0, atol=0.2)
+
+
+def test_view_clustered_covariance_falls_back_to_the_model_one() -> None:
+    from calib_ros.calibration.uncertainty import view_clustered_covariance
+
+    rng = np.random.default_rng(6)
+    _b, J, r, views, Cm = _clustered_regression(rng, n_views=1, per_view=40, shared_px=0.1,
+                                                noise_px=0.2)
+    np.testing.assert_array_equal(view_clustered_covariance(J, r, views, 1, Cm), Cm)
