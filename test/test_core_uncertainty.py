@@ -4,15 +4,23 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _scenes import BOARD, LEFT, RIGHT, T_RIG, stereo_views
 
+from calib_ros.calibration.calibrate import calibrate_stereo
+from calib_ros.calibration.detection import detect
 from calib_ros.calibration.uncertainty import (
     PARAMETER_NAMES,
     intrinsics_vector,
     projection_jacobian,
     projection_sigma_grid,
+    view_clustered_covariance,
 )
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import InputError
+from calib_ros.core.results import StereoCalibration
+from calib_ros.core.targets import chessboard
+from calib_ros.synth.rig import default_rig
+from calib_ros.synth.scenes import calibration_scene
 
 
 def _camera() -> CameraModel:
@@ -120,8 +128,6 @@ def _clustered_regression(rng: np.random.Generator, *, n_views: int, per_view: i
 
 def test_view_clustered_covariance_matches_the_scatter_of_repeated_estimates() -> None:
     """Monte Carlo: the eq. 11.2 sigma follows the true scatter; the white-noise one does not."""
-    from calib_ros.calibration.uncertainty import view_clustered_covariance
-
     rng = np.random.default_rng(5)
     for shared in (0.0, 0.3):
         est, var_model, var_robust = [], [], []
@@ -143,9 +149,61 @@ def test_view_clustered_covariance_matches_the_scatter_of_repeated_estimates() -
 
 
 def test_view_clustered_covariance_falls_back_to_the_model_one() -> None:
-    from calib_ros.calibration.uncertainty import view_clustered_covariance
-
     rng = np.random.default_rng(6)
     _b, J, r, views, Cm = _clustered_regression(rng, n_views=1, per_view=40, shared_px=0.1,
                                                 noise_px=0.2)
     np.testing.assert_array_equal(view_clustered_covariance(J, r, views, 1, Cm), Cm)
+
+
+def _z_against_truth(st: StereoCalibration, left: CameraModel, right: CameraModel,
+                     baseline_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(z, sigma / white-noise sigma) of fx, fy, cx, cy of both cameras and the baseline."""
+    z, ratio = [], []
+    for cal, cam in ((st.left, left), (st.right, right)):
+        est = {"fx": cal.camera.fx, "fy": cal.camera.fy, "cx": cal.camera.cx,
+               "cy": cal.camera.cy}
+        true = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+        for p in ("fx", "fy", "cx", "cy"):
+            z.append((est[p] - true[p]) / cal.sigma[p])
+            ratio.append(cal.sigma[p] / cal.sigma_model[p])
+    z.append((st.baseline_m - baseline_m) / st.sigma_baseline_m)
+    ratio.append(st.sigma_baseline_m / st.sigma_baseline_model_m)
+    return np.array(z), np.array(ratio)
+
+
+def test_sigmas_stay_honest_on_white_noise() -> None:
+    """Exact projections plus Gaussian noise over 12 seeds: |z| <= 2 about 95 % of the time."""
+    zs, ratios = [], []
+    for seed in range(12):
+        st = calibrate_stereo(stereo_views(seed=100 + seed, n=20), BOARD)
+        z, r = _z_against_truth(st, LEFT, RIGHT, float(np.linalg.norm(T_RIG)))
+        zs.append(z)
+        ratios.append(r)
+    z = np.abs(np.concatenate(zs))
+    r = np.concatenate(ratios)
+    assert 0.88 <= np.mean(z <= 2) <= 0.99 and z.max() < 4.0, np.round(z, 2)
+    assert 0.6 < np.median(r) < 1.2 and r.max() < 1.5, np.round(r, 2)
+
+
+@pytest.mark.slow
+def test_sigmas_stay_honest_on_renders() -> None:
+    """Rendered images, detected: a good render passes the gate, its sigmas cover the truth."""
+    board = chessboard(9, 6, 0.03)
+    rig = default_rig()
+    zs, ratios = [], []
+    for seed in (0, 1, 2):
+        scene = calibration_scene(rig, board, n_frames=30, rate_hz=1.0, seed=seed)
+        pairs = []
+        for i in range(len(scene)):
+            left, right = scene.render_frame(i)
+            dl, dr = detect(left, board), detect(right, board)
+            if dl is not None and dr is not None:
+                pairs.append((dl, dr))
+        st = calibrate_stereo(pairs, board)  # the default gate: a good render passes
+        z, r = _z_against_truth(st, rig.left, rig.right, float(np.linalg.norm(rig.T)))
+        zs.append(z)
+        ratios.append(r)
+    z = np.abs(np.concatenate(zs))
+    r = np.concatenate(ratios)
+    assert np.mean(z <= 2) >= 0.85 and z.max() < 3.5, np.round(z, 2)
+    assert r.max() < 1.5, np.round(r, 2)
