@@ -376,7 +376,7 @@ def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
                 f"{who}projection uncertainty too large: sigma {ps.worst_px:.2f} px at the "
                 f"{_where(ps)} of the image (need <= {gate.max_projection_sigma_px:g}), median "
                 f"{ps.median_px:.2f} px (need <= {gate.max_projection_sigma_median_px:g}); "
-                f"show the board near the {_where(ps)}; {hints}")
+                f"show the board near the {_where(ps)} and across the image; {hints}")
     if epipolar_px is not None:
         _put(measures, "epipolar_px", epipolar_px, gate.max_epipolar_px)
         if epipolar_px > gate.max_epipolar_px:
