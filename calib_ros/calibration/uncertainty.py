@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.sparse import csr_matrix
 
-from calib_ros.calibration.bundle import _distortion_derivatives
+from calib_ros.calibration.bundle import _distortion_derivatives, _intrinsic_vector
 from calib_ros.core.camera import (
     DISTORTION_NAMES,
     INTRINSIC_NAMES,
@@ -68,9 +68,8 @@ class ProjectionSigma:
 
 
 def intrinsics_vector(camera: CameraModel) -> FloatArray:
-    """(5 + n,) intrinsic vector [fx, fy, cx, cy, skew, D...] of a camera."""
-    K = camera.K
-    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], camera.D])
+    """(5 + n,) intrinsic vector [fx, fy, cx, cy, skew, D...] of a camera (the bundle's)."""
+    return _intrinsic_vector(camera)
 
 
 def projection_jacobian(camera: CameraModel, xy: FloatArray) -> FloatArray:
