@@ -49,6 +49,7 @@ from calib_ros.calibration.calibrate import (  # noqa: E402
     CalibrationOptions,
     QualityGate,
     calibrate_stereo,
+    projection_sigma,
 )
 from calib_ros.calibration.detection import detect  # noqa: E402
 from calib_ros.calibration.uncertainty import view_clustered_covariance  # noqa: E402
@@ -61,6 +62,7 @@ Pair = tuple[Detection, Detection]
 QUANTITIES = ("L fx", "L fy", "L cx", "L cy", "R fx", "R fy", "R cx", "R cy", "baseline")
 PUBLISHED_BASELINE_M = 0.04930
 NO_GATE = CalibrationOptions(gate=QualityGate(enabled=False))
+PROJECTION: list[FloatArray] = []  # (median, worst) left, right of each solve, in order
 
 # The final joint solve's problem, solution and Jacobian, for the candidate estimators.
 _CAPTURED: list[tuple[object, FloatArray, csr_matrix | None]] = []
@@ -107,8 +109,17 @@ def _sigmas(problem, res: StereoCalibration, cov: FloatArray) -> FloatArray:  # 
     return np.array(out)
 
 
+def projection(res: StereoCalibration) -> FloatArray:
+    """(median, worst) projection sigma (px) of the left and the right camera (eq. 11.1)."""
+    out = []
+    for cal in (res.left, res.right):
+        ps = projection_sigma(cal)
+        out += [ps.median_px, ps.worst_px] if ps is not None else [np.nan, np.nan]
+    return np.array(out)
+
+
 def solve(pairs: Sequence[Pair], target: Target) -> tuple[FloatArray, dict[str, FloatArray]]:
-    """Values of the nine quantities and their sigmas per estimator."""
+    """Values of the nine quantities and their sigmas per estimator (and "projection")."""
     _CAPTURED.clear()
     res = calibrate_stereo(list(pairs), target, options=NO_GATE)
     problem, x, J = _CAPTURED[-1]
@@ -123,6 +134,7 @@ def solve(pairs: Sequence[Pair], target: Target) -> tuple[FloatArray, dict[str, 
                                 res.sigma_baseline_m])}
     for name, cov in _candidates(problem, x, J).items():
         sig[name] = _sigmas(problem, res, cov)
+    PROJECTION.append(projection(res))
     return values, sig
 
 
@@ -161,6 +173,12 @@ def real_halves(folder: Path, splits: int) -> None:
         zb = (values[8] - PUBLISHED_BASELINE_M) / sig[name][8]
         print(f"published baseline 49.30 mm: estimate {1000 * values[8]:.3f} mm, "
               f"z = {zb:+.2f} ({name} sigma)")
+    gate = QualityGate()
+    full = PROJECTION[-1]
+    print(f"projection sigma (eq. 11.1) median / worst: left {full[0]:.2f} / {full[1]:.2f} px, "
+          f"right {full[2]:.2f} / {full[3]:.2f} px (limits {gate.max_projection_sigma_median_px:g}"
+          f" / {gate.max_projection_sigma_px:g})")
+    PROJECTION.clear()
     rng = np.random.default_rng(0)
     z: dict[str, list[FloatArray]] = {}
     for _ in range(splits):
@@ -172,6 +190,10 @@ def real_halves(folder: Path, splits: int) -> None:
             z.setdefault(name, []).append((a[0] - b[0]) / np.hypot(a[1][name], b[1][name]))
     table(f"real halves: {splits} random splits x 9 quantities, z = (a - b) / "
           "sqrt(sa^2 + sb^2)", z)
+    if PROJECTION:
+        p = np.array(PROJECTION)
+        print(f"halves' largest projection sigma median / worst: "
+              f"{np.nanmax(p[:, [0, 2]]):.2f} / {np.nanmax(p[:, [1, 3]]):.2f} px")
 
 
 def renders(seeds: int, frames: int) -> None:
