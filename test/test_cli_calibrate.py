@@ -58,6 +58,24 @@ def test_sample_chessboard_bag_recovers_truth_within_reported_sigma(chessboard_r
                                   "epipolar_rms_px"}
 
 
+def test_json_gives_projection_sigma_and_each_measure_beside_its_limit(chessboard_run,
+                                                                       capsys) -> None:
+    _, out = chessboard_run
+    code, res, _ = _run(["--session", str(out / "session.json"), "--json", "--no-report"],
+                        capsys)
+    assert code == 0
+    m = res["measures"]
+    for side in ("left", "right"):
+        ps = res["projection_sigma_px"][side]
+        assert 0 < ps["median"] < ps["worst"] < m[f"{side}_projection_sigma_worst_px_limit"]
+        assert ps["worst"] == pytest.approx(m[f"{side}_projection_sigma_worst_px"])
+        for p in ("fx", "cx"):  # renders: the reported sigma is near the white-noise one
+            assert 0.5 < res[side]["sigma"][p] / res["sigma_model"][side][p] < 1.5
+    for key in ("rel_sigma_baseline", "sigma_rotation_deg", "epipolar_px", "left_rms_px"):
+        assert m[key] <= m[f"{key}_limit"], key
+    assert 0 < res["sigma_model"]["baseline"] and res["advice"] == []
+
+
 def test_no_worse_than_opencv_on_the_same_detected_corners(chessboard_run) -> None:
     """Issue 3: our errors are no worse than calibrateCamera + stereoCalibrate (joint)."""
     _, out = chessboard_run
