@@ -201,7 +201,8 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
         residuals: (M,) residuals at the solution (px).
         clusters: (M,) view index of each residual row, in 0 .. n_clusters - 1.
         n_clusters: number of views V.
-        covariance_model: (n, n) model covariance sigma^2 (J^T J)^-1.
+        covariance_model: (n, n) model covariance sigma^2 (J^T J)^-1 with
+            sigma^2 = |r|^2 / (M - n) (H^-1 is taken from it).
         pseudo_views: k of eq. 11.2 (>= 0).
 
     Returns:
@@ -217,10 +218,10 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
     S = csr_matrix((np.ones(M), (np.arange(M), np.asarray(clusters, np.int64))),
                    shape=(M, n_clusters))
     G = np.asarray((J.multiply(r[:, None]).T @ S).todense())  # (n, V) scores g_v
-    try:
-        Hi = np.linalg.inv((J.T @ J).toarray())
-    except np.linalg.LinAlgError:  # a parameter without effect: keep the model covariance
+    s2 = float(r @ r) / (M - n)
+    if not s2 > 0:
         return Cm.copy()
+    Hi = Cm / s2  # H^-1, as C_m = sigma^2 H^-1 with sigma^2 = |r|^2 / (M - n)
     B = Hi @ G
     Cs = (B @ B.T) * (n_clusters / (n_clusters - 1) * M / (M - n))
     C = (n_clusters * Cs + pseudo_views * Cm) / (n_clusters + pseudo_views)
