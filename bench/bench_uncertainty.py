@@ -233,9 +233,10 @@ def bags() -> None:
         if p.returncode != 0:
             print(f"{bag}: exit {p.returncode}: {p.stderr.strip().splitlines()[-1]}")
             continue
-        m = json.loads(p.stdout)["measures"]
-        shown = [f"{k} {m[k]:.4g} (limit {m[k + '_limit']:g})" for k in m
-                 if k + "_limit" in m and "coverage" not in k]
+        doc = json.loads(p.stdout)
+        m, lim = doc["measures"], doc["measure_limits"]
+        shown = [f"{k} {m[k]:.4g} ({'>=' if lim[k]['kind'] == 'min' else '<='} {lim[k]['limit']:g})"
+                 for k in lim if lim[k]["kind"] != "advised_min"]
         print(f"{bag}: " + "; ".join(shown))
 
 

@@ -64,15 +64,17 @@ def test_json_gives_projection_sigma_and_each_measure_beside_its_limit(chessboar
     code, res, _ = _run(["--session", str(out / "session.json"), "--json", "--no-report"],
                         capsys)
     assert code == 0
-    m = res["measures"]
+    m, lim = res["measures"], res["measure_limits"]
     for side in ("left", "right"):
         ps = res["projection_sigma_px"][side]
-        assert 0 < ps["median"] < ps["worst"] < m[f"{side}_projection_sigma_worst_px_limit"]
+        assert 0 < ps["median"] < ps["worst"] < lim[f"{side}_projection_sigma_worst_px"]["limit"]
         assert ps["worst"] == pytest.approx(m[f"{side}_projection_sigma_worst_px"])
         for p in ("fx", "cx"):  # renders: the reported sigma is near the white-noise one
             assert 0.5 < res[side]["sigma"][p] / res["sigma_model"][side][p] < 1.5
     for key in ("rel_sigma_baseline", "sigma_rotation_deg", "epipolar_px", "left_rms_px"):
-        assert m[key] <= m[f"{key}_limit"], key
+        assert m[key] <= lim[key]["limit"] and lim[key]["kind"] == "max", key
+    assert lim["left_views"] == {"limit": 8, "kind": "min"}
+    assert lim["left_coverage_x"]["kind"] == "advised_min" and "left_sigma_cx_px" not in lim
     assert 0 < res["sigma_model"]["baseline"] and res["advice"] == []
 
 

@@ -148,7 +148,7 @@ def test_quality_gate_refuses_views_in_one_image_corner() -> None:
     with pytest.raises(QualityGateError, match="projection uncertainty") as info:
         calibrate_mono(views, BOARD)
     m = info.value.measures
-    assert m["projection_sigma_worst_px"] > m["projection_sigma_worst_px_limit"]
+    assert m["projection_sigma_worst_px"] > QualityGate().max_projection_sigma_px
     assert "right edge" in str(info.value)
     assert m["coverage_x"] < 0.5
     assert info.value.result is not None

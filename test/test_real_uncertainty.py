@@ -54,7 +54,9 @@ def test_real_set_passes_the_default_gate_with_its_measures_beside_the_limits() 
     for side in ("left", "right"):
         worst = m[f"{side}_projection_sigma_worst_px"]
         median = m[f"{side}_projection_sigma_median_px"]
-        assert m[f"{side}_projection_sigma_worst_px_limit"] == gate.max_projection_sigma_px
+        limits = gate.limits(m)
+        assert limits[f"{side}_projection_sigma_worst_px"] == {
+            "limit": gate.max_projection_sigma_px, "kind": "max"}
         assert 0 < median < worst < gate.max_projection_sigma_px / 2, (side, median, worst)
     assert m["rel_sigma_baseline"] < gate.max_rel_sigma_baseline / 10
     assert m["sigma_rotation_deg"] < gate.max_sigma_rotation_deg / 5

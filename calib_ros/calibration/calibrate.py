@@ -318,13 +318,6 @@ def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None
                                  depth_m=depth if depth > 0 else 1.0)
 
 
-def _put(measures: dict[str, float], key: str, value: float, limit: float | None = None) -> None:
-    """A measure, and its threshold beside it (key ``<key>_limit``) when the gate judges it."""
-    measures[key] = value
-    if limit is not None:
-        measures[f"{key}_limit"] = limit
-
-
 def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
           detections: Sequence[Sequence[Detection]], target: Target,
           epipolar_px: float | None, result: object) -> dict[str, float]:
@@ -340,23 +333,20 @@ def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
         p = f"{name}_" if len(cameras) > 1 else ""
         who = f"{name} camera: " if len(cameras) > 1 else ""
         cam = cal.camera
-        _put(measures, f"{p}views", cal.n_views, gate.min_views)
-        _put(measures, f"{p}rms_px", cal.rms_px, gate.max_rms_px)
+        measures[f"{p}views"] = cal.n_views
+        measures[f"{p}rms_px"] = cal.rms_px
         tilt = max_tilt_deg(cal.rvecs)
-        _put(measures, f"{p}max_tilt_deg", tilt, gate.min_tilt_deg)
+        measures[f"{p}max_tilt_deg"] = tilt
         ps = projection_sigma(cal, gate=gate)
         if ps is not None:
-            _put(measures, f"{p}projection_sigma_median_px", ps.median_px,
-                 gate.max_projection_sigma_median_px)
-            _put(measures, f"{p}projection_sigma_worst_px", ps.worst_px,
-                 gate.max_projection_sigma_px)
-        _put(measures, f"{p}rel_sigma_fx", cal.sigma.get("fx", 0.0) / cam.fx)
-        _put(measures, f"{p}sigma_cx_px", cal.sigma.get("cx", 0.0))
-        _put(measures, f"{p}sigma_cy_px", cal.sigma.get("cy", 0.0))
+            measures[f"{p}projection_sigma_median_px"] = ps.median_px
+            measures[f"{p}projection_sigma_worst_px"] = ps.worst_px
+        measures[f"{p}rel_sigma_fx"] = cal.sigma.get("fx", 0.0) / cam.fx
+        measures[f"{p}sigma_cx_px"] = cal.sigma.get("cx", 0.0)
+        measures[f"{p}sigma_cy_px"] = cal.sigma.get("cy", 0.0)
         cover = _coverage(dets, target)
-        for axis, v, thr in zip(("x", "y", "size", "skew"), cover.progress, gate.min_coverage,
-                                strict=True):
-            _put(measures, f"{p}coverage_{axis}", v, thr)  # advice thresholds
+        for axis, v in zip(("x", "y", "size", "skew"), cover.progress, strict=True):
+            measures[f"{p}coverage_{axis}"] = v  # advice only
         measures[f"{p}coverage_cells"] = cover.cell_fraction
         if cal.n_views < gate.min_views:
             reasons.append(f"{who}only {cal.n_views} views (need {gate.min_views}); "
@@ -378,15 +368,15 @@ def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
                 f"{ps.median_px:.2f} px (need <= {gate.max_projection_sigma_median_px:g}); "
                 f"show the board near the {_where(ps)} and across the image; {hints}")
     if epipolar_px is not None:
-        _put(measures, "epipolar_px", epipolar_px, gate.max_epipolar_px)
+        measures["epipolar_px"] = epipolar_px
         if epipolar_px > gate.max_epipolar_px:
             reasons.append(f"epipolar error {epipolar_px:.3f} px exceeds "
                            f"{gate.max_epipolar_px} px: check the cameras are synchronized")
     if isinstance(result, StereoCalibration):
         rel = result.sigma_baseline_m / max(result.baseline_m, 1e-12)
         rot = float(np.degrees(np.max(result.sigma_rotation_rad)))
-        _put(measures, "rel_sigma_baseline", rel, gate.max_rel_sigma_baseline)
-        _put(measures, "sigma_rotation_deg", rot, gate.max_sigma_rotation_deg)
+        measures["rel_sigma_baseline"] = rel
+        measures["sigma_rotation_deg"] = rot
         if rel > gate.max_rel_sigma_baseline:
             reasons.append(f"baseline uncertain: sigma {100 * rel:.2f} % of "
                            f"{1000 * result.baseline_m:.2f} mm (need <= "

@@ -14,6 +14,7 @@ solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 
@@ -57,6 +58,33 @@ class QualityGate:
     max_sigma_rotation_deg: float = 0.5
     min_coverage: tuple[float, float, float, float] = (0.5, 0.5, 0.2, 0.3)
     projection_grid: tuple[int, int] = (16, 12)
+
+    def limits(self, measures: Iterable[str]) -> dict[str, dict[str, float | str]]:
+        """The limit of each named measure the gate judges or advises on.
+
+        Args:
+            measures: measure names, as :func:`calib_ros.calibration.calibrate.gate_measures`
+                gives them (``left_`` / ``right_`` prefixed per camera in stereo).
+
+        Returns:
+            ``{name: {"limit": value, "kind": "min" | "max" | "advised_min"}}``; measures
+            the gate does not judge (e.g. ``coverage_cells``, ``sigma_cx_px``) are absent.
+        """
+        table: dict[str, tuple[float, str]] = {
+            "views": (self.min_views, "min"), "max_tilt_deg": (self.min_tilt_deg, "min"),
+            "rms_px": (self.max_rms_px, "max"), "epipolar_px": (self.max_epipolar_px, "max"),
+            "projection_sigma_median_px": (self.max_projection_sigma_median_px, "max"),
+            "projection_sigma_worst_px": (self.max_projection_sigma_px, "max"),
+            "rel_sigma_baseline": (self.max_rel_sigma_baseline, "max"),
+            "sigma_rotation_deg": (self.max_sigma_rotation_deg, "max")}
+        for axis, thr in zip(("x", "y", "size", "skew"), self.min_coverage, strict=True):
+            table[f"coverage_{axis}"] = (thr, "advised_min")
+        out: dict[str, dict[str, float | str]] = {}
+        for key in measures:
+            base = key.split("_", 1)[1] if key.startswith(("left_", "right_")) else key
+            if base in table:
+                out[key] = {"limit": float(table[base][0]), "kind": table[base][1]}
+        return out
 
 
 __all__ = ["QualityGate"]

@@ -550,6 +550,7 @@ def _run(args: argparse.Namespace) -> int:
                     "stats": views.stats, "measures": measures, "timing_s": timing,
                     "written": written})
         out.update(_uncertainty_json(result, detections, target, options))
+        out["measure_limits"] = options.gate.limits(measures)
         if errors is not None:
             out["truth_errors"] = errors
         if target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex
