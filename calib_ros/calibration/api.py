@@ -778,7 +778,9 @@ def run_json(run: CalibrationRun) -> dict[str, Any]:
     out.update({"views_used": len(run.views.pairs),
                 "views_rejected": {k: v for k, v in stats.items()
                                    if k.startswith(("dropped_", "skipped_"))},
-                "stats": stats, "measures": run.measures, "timing_s": dict(run.timing_s),
+                "stats": stats, "measures": run.measures,
+                "measure_limits": run.settings.gate.limits(run.measures),
+                "timing_s": dict(run.timing_s),
                 "quality_gate": gate_state(run).split()[0]})
     if run.warnings:
         out["warnings"] = list(run.warnings)

@@ -132,28 +132,16 @@ def nice(x: float) -> float:
 
 
 def gate_thresholds(measures: Mapping[str, Any], gate: QualityGate) -> dict[str, str]:
-    """The quality gate's limit of each measure, as text (``>= 8``, ``<= 1 px``).
-
-    Coverage limits are advice (``advised >= 0.5``), never a refusal; measures the gate
-    does not judge (e.g. ``coverage_cells``, ``sigma_cx_px``) get no entry.
-    """
-    lo = {"views": (gate.min_views, ""), "max_tilt_deg": (gate.min_tilt_deg, " deg")}
-    advice = {f"coverage_{a}": (t, "") for a, t in
-              zip(("x", "y", "size", "skew"), gate.min_coverage, strict=True)}
-    hi = {"rms_px": (gate.max_rms_px, " px"), "epipolar_px": (gate.max_epipolar_px, " px"),
-          "projection_sigma_median_px": (gate.max_projection_sigma_median_px, " px"),
-          "projection_sigma_worst_px": (gate.max_projection_sigma_px, " px"),
-          "rel_sigma_baseline": (gate.max_rel_sigma_baseline, ""),
-          "sigma_rotation_deg": (gate.max_sigma_rotation_deg, " deg")}
+    """The quality gate's limit of each measure as text (``>= 8``, ``<= 1 px``), from
+    :meth:`QualityGate.limits`; coverage limits are advice (``advised >= 0.5``)."""
+    units = {"max_tilt_deg": " deg", "rms_px": " px", "epipolar_px": " px",
+             "projection_sigma_median_px": " px", "projection_sigma_worst_px": " px",
+             "sigma_rotation_deg": " deg"}
+    ops = {"min": ">=", "max": "<=", "advised_min": "advised >="}
     out: dict[str, str] = {}
-    for key in measures:
+    for key, lim in gate.limits(measures).items():
         base = key.split("_", 1)[1] if key.startswith(("left_", "right_")) else key
-        if base in lo:
-            out[key] = f">= {lo[base][0]:g}{lo[base][1]}"
-        elif base in hi:
-            out[key] = f"<= {hi[base][0]:g}{hi[base][1]}"
-        elif base in advice:
-            out[key] = f"advised >= {advice[base][0]:g}"
+        out[key] = f"{ops[str(lim['kind'])]} {float(lim['limit']):g}{units.get(base, '')}"
     return out
 
 
