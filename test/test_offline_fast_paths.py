@@ -12,6 +12,7 @@ in between, so that for every frame the true corner motion is known.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import itertools
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass
@@ -549,6 +550,25 @@ def test_the_gate_skips_moving_pairs_and_keeps_every_hold(moving_bag: MovingBag,
         err = np.linalg.norm(left.image_points - moving_bag.uv_left[i], axis=1)
         assert np.sqrt(np.mean(err**2)) < 0.1
     assert all(h is not None for h in _holds_of(moving_bag, slow))
+
+
+def test_a_long_recording_is_examined_at_most_max_examined_times(
+        moving_bag: MovingBag, monkeypatch: pytest.MonkeyPatch) -> None:
+    default = collect_views(moving_bag.path, BOARD)
+    unlimited = collect_views(moving_bag.path, BOARD, options=OfflineOptions(max_examined=0))
+    assert default.stats == unlimited.stats  # a short bag: the budget changes nothing
+    every = OfflineOptions(skip_moving=False, skip_similar=False)  # the interval alone
+    many = collect_views(moving_bag.path, BOARD, options=every)
+    segments = _record_segments(monkeypatch)
+    budget = 2
+    few = collect_views(moving_bag.path, BOARD,
+                        options=dataclasses.replace(every, max_examined=budget))
+    span_ns = (moving_bag.n_frames - 1) * 1e9 / RATE_HZ
+    examined = [r.stamp_ns for seg in segments for r in seg.results if r.skipped is None]
+    assert few.stats["detected"] == len(examined) <= budget + 1
+    assert few.stats["detected"] < many.stats["detected"]
+    assert min(np.diff(examined)) >= span_ns / budget - 1  # spread over the whole bag
+    assert few.stats["frames"] < many.stats["frames"]  # and the frames between not read
 
 
 def test_no_skipping_reads_and_examines_every_frame(moving_bag: MovingBag) -> None:

@@ -87,7 +87,8 @@ class OfflineOptions:
         skip_similar: skip the detector on pairs whose thumbnails differ from the last
             processed pair by less than ``similar_gray_levels``...
         similar_gray_levels: ...mean absolute difference, grey levels.
-        max_skip_s: ...but never skip for longer than this.
+        max_skip_s: ...but never skip for longer than this (or twice the detection
+            interval, when ``max_examined`` makes that longer).
         skip_moving: skip the detector on pairs whose left image moved, by
             :func:`~calib_ros.calibration.selection.apparent_motion_px` against the preceding
             frame, more than ``max_motion_px`` (the selector would drop them), and look at
@@ -96,6 +97,10 @@ class OfflineOptions:
             are not even read: a board moving at one instant moves at the next).
         min_interval_s: run the detector at most once per this interval of stamps (30 Hz
             neighbours hold the same pose; 0 examines every pair).
+        max_examined: ...and, in a long recording, at most about this many times over
+            the whole bag: the interval grows to duration / max_examined, so the cost
+            per second of recording falls as bags grow while the examined pairs still
+            spread over all of it (0: no such limit; ignored when min_interval_s is 0).
         max_views: views used by the solve, chosen for coverage and tilt diversity.
         min_sharpness, max_motion_px: the selector's blur and motion thresholds.
     """
@@ -112,6 +117,7 @@ class OfflineOptions:
     skip_moving: bool = True
     moving_stride_s: float = 0.2
     min_interval_s: float = 0.2
+    max_examined: int = 150
     max_views: int = 60
     min_sharpness: float = 0.1
     max_motion_px: float = 2.0
@@ -469,9 +475,12 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         slop = options.slop_ns if options.slop_ns is not None else slop
     segs = _segments(info.start_ns, info.end_ns, max(int(options.segment_s * 1e9), 1))
     workers = options.workers or min(os.cpu_count() or 1, len(segs))
+    interval_ns = int(options.min_interval_s * 1e9)
+    if interval_ns > 0 and options.max_examined > 0:
+        interval_ns = max(interval_ns, (info.end_ns - info.start_ns) // options.max_examined)
     jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
                  options.detector, options.skip_similar, options.similar_gray_levels,
-                 int(options.max_skip_s * 1e9), int(options.min_interval_s * 1e9),
+                 max(int(options.max_skip_s * 1e9), 2 * interval_ns), interval_ns,
                  k == len(segs) // 2, options.skip_moving, options.max_motion_px,
                  int(options.moving_stride_s * 1e9), log_times)
             for k, (a, b) in enumerate(segs)]

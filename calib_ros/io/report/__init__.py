@@ -24,6 +24,7 @@ import html
 import importlib.util
 import json
 import logging
+import os
 import shutil
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -405,7 +406,10 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
     notes: list[str] = []
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         tmp.chmod(0o755)  # mkdtemp makes it private; a report is meant to be shared
-        shutil.copyfile(plotly_js, tmp / PLOTLY_JS)
+        try:  # a hard link when on the same filesystem: the bundle is 4.8 MB
+            os.link(plotly_js, tmp / PLOTLY_JS)
+        except OSError:
+            shutil.copyfile(plotly_js, tmp / PLOTLY_JS)
         for name, cal, dets in cams:
             body.append(f"<h3>{_e(name)} camera</h3>")
             specs[f"coverage_{name}"], cap = F.coverage(name, dets)
