@@ -84,7 +84,7 @@ class OfflineOptions:
         detector: detector options (coarse search at half resolution by default).
         workers: processes for detection (default: the machine's cores).
         segment_s: log-time length of one unit of work (at least five detection
-            intervals).
+            intervals when ``max_examined`` lengthens them).
         skip_similar: skip the detector on pairs whose thumbnails differ from the last
             processed pair by less than ``similar_gray_levels``...
         similar_gray_levels: ...mean absolute difference, grey levels.
@@ -475,11 +475,13 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         slop, log_times = _estimate_slop(bag, topics[0])
         slop = options.slop_ns if options.slop_ns is not None else slop
     interval_ns = int(options.min_interval_s * 1e9)
+    segment_ns = int(options.segment_s * 1e9)
     if interval_ns > 0 and options.max_examined > 0:
-        interval_ns = max(interval_ns, (info.end_ns - info.start_ns) // options.max_examined)
-    # A segment examines its first pair afresh: hold several intervals in each.
-    segs = _segments(info.start_ns, info.end_ns,
-                     max(int(options.segment_s * 1e9), 5 * interval_ns, 1))
+        longer = (info.end_ns - info.start_ns) // options.max_examined
+        if longer > interval_ns:
+            # A segment examines its first pair afresh: hold several intervals in each.
+            interval_ns, segment_ns = longer, max(segment_ns, 5 * longer)
+    segs = _segments(info.start_ns, info.end_ns, max(segment_ns, 1))
     workers = options.workers or min(os.cpu_count() or 1, len(segs))
     jobs = [_Job(str(p), options.left_topic, options.right_topic, a, b, slop, target.describe(),
                  options.detector, options.skip_similar, options.similar_gray_levels,
