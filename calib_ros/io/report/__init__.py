@@ -411,7 +411,10 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
     body: list[str] = []
     notes: list[str] = []
     with _report_folder(out_dir, overwrite=overwrite) as tmp:
-        shutil.copyfile(plotly_js, tmp / PLOTLY_JS)
+        try:  # a hard link when on the same filesystem: the bundle is 4.8 MB
+            os.link(plotly_js, tmp / PLOTLY_JS)
+        except OSError:
+            shutil.copyfile(plotly_js, tmp / PLOTLY_JS)
         for name, cal, dets in cams:
             body.append(f"<h3>{_e(name)} camera</h3>")
             specs[f"coverage_{name}"], cap = F.coverage(name, dets)
