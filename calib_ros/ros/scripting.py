@@ -199,9 +199,9 @@ def run_node_main(make_node: Callable[[Context], Node], args: Sequence[str] | No
             return err.exit_code
         except KeyboardInterrupt:  # Ctrl-C while starting: stop as cleanly as while spinning
             return 0
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
+        try:  # Ctrl-C may also land while the executor is being made
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
             executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
