@@ -54,13 +54,12 @@ from sensor_msgs.msg import Image  # noqa: E402
 from calib_ros.core.results import CameraInfoData  # noqa: E402
 from calib_ros.io.bags import read_stereo  # noqa: E402
 from calib_ros.io.camera_yaml import read_camera_yaml, write_camera_yaml  # noqa: E402
-from calib_ros.io.truth import read_truth  # noqa: E402
+from calib_ros.io.truth import read_truth, tracking_truth_from_mapping  # noqa: E402
 from calib_ros.io.yaml_util import load_yaml_file  # noqa: E402
 from calib_ros.ros.calibrator_node import CalibratorNode  # noqa: E402
 from calib_ros.ros.convert import ns_to_time, time_to_ns  # noqa: E402
 from calib_ros.ros.scripting import RosSession, ros_session  # noqa: E402
 from calib_ros.ros.tracker_node import TrackerNode  # noqa: E402
-from calib_ros.synth.tracking import tracking_truth_from_mapping  # noqa: E402
 
 BAG = ROOT / "bags" / "stereo_chessboard"
 TRACKING_BAG = ROOT / "bags" / "tracking_aruco"

@@ -7,7 +7,7 @@ would: the bag folder holds the calibration (left.yaml, right.yaml, stereo.yaml)
 bodies.yaml, as ``calib-ros synth tracking`` writes them. Prints, per body, the frames
 tracked and with kinematics, the first lost reason, and the errors against a tracking
 truth.yaml when the bag has one; ``--csv`` writes the inverse-dynamics export
-(``calib_ros.io.poses``), one CSV per body.
+(``calib_ros.tracking.poses``), one CSV per body.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from calib_ros.io.poses import write_poses_csv
 from calib_ros.tracking import track_bag
+from calib_ros.tracking.poses import write_poses_csv
 
 
 def main(argv: Sequence[str] | None = None) -> int:

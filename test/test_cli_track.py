@@ -13,7 +13,7 @@ from rosbags.highlevel import AnyReader
 
 from calib_ros.cli.main import main
 from calib_ros.io.bags import ImageRecord, jazzy_typestore, write_image_bag
-from calib_ros.io.poses import CSV_COLUMNS
+from calib_ros.tracking.poses import CSV_COLUMNS
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.io.bags import read_stereo
+from calib_ros.io.truth import tracking_truth_from_mapping
 from calib_ros.io.yaml_util import load_yaml_file
-from calib_ros.synth.tracking import tracking_truth_from_mapping
 from calib_ros.tracking.monocular import MonocularTracker, points_on_plane, pose_from_points
 from calib_ros.tracking.tracker import (
     TrackerOptions,

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from calib_ros.calibration import report
 from calib_ros.calibration.calibrate import (
     CalibrationOptions,
     QualityGate,
@@ -20,6 +21,9 @@ from calib_ros.calibration.calibrate import (
     calibrate_stereo,
     gate_measures,
 )
+from calib_ros.calibration.report import distortion_displacement, view_residuals, write_report
+from calib_ros.calibration.report.images import THUMBNAIL_WIDTH_PX
+from calib_ros.calibration.report.measures import gate_thresholds
 from calib_ros.calibration.uncertainty import projection_sigma_grid
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import InputError, QualityGateError
@@ -27,10 +31,6 @@ from calib_ros.core.observations import Detection
 from calib_ros.core.results import StereoCalibration
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.targets import chessboard
-from calib_ros.io import report
-from calib_ros.io.report import distortion_displacement, view_residuals, write_report
-from calib_ros.io.report.images import THUMBNAIL_WIDTH_PX
-from calib_ros.io.report.measures import gate_thresholds
 
 SIZE = (640, 480)
 TARGET = chessboard(9, 6, 0.03)

@@ -123,3 +123,36 @@ def test_colcon_builds_the_package_with_console_scripts(tmp_path: Path) -> None:
 def test_committed_sample_bags_stay_under_25_mb() -> None:
     total = sum(p.stat().st_size for p in (ROOT / "bags").rglob("*") if p.is_file())
     assert total < 25 * 1024 * 1024, f"bags/ holds {total / 2**20:.1f} MiB"
+
+
+#: Which calib_ros packages each package may import (docs/ARCHITECTURE.md): imports point
+#: down only, so the graph has no cycle.
+_LAYERS: dict[str, set[str]] = {
+    "core": set(),
+    "io": {"core"},
+    "calibration": {"core", "io"},
+    "tracking": {"core", "io"},
+    "synth": {"core", "io", "calibration", "tracking"},
+    "ros": {"core", "io", "calibration", "tracking"},
+    "cli": {"core", "io", "calibration", "tracking", "synth"},
+}
+
+
+def test_import_graph_points_down_only() -> None:
+    """core <- io <- calibration, tracking <- synth, ros, cli: no arrow back, no cycle."""
+    bad = []
+    for path in sorted((ROOT / "calib_ros").rglob("*.py")):
+        parts = path.relative_to(ROOT / "calib_ros").parts
+        if len(parts) < 2:
+            continue  # the package's own __init__ / __main__
+        pkg = parts[0]
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for n in names:
+                if n.startswith("calib_ros.") and n.split(".")[1] not in ({pkg} | _LAYERS[pkg]):
+                    bad.append(f"{path.relative_to(ROOT)} imports {n}")
+    assert not bad, "\n".join(bad)

@@ -41,6 +41,7 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import quaternion_to_matrix, rotation_angle
 from calib_ros.io.bags import iter_raw
 from calib_ros.io.camera_yaml import read_camera_yaml
+from calib_ros.io.truth import TrackingTruth, tracking_truth_from_mapping
 from calib_ros.io.yaml_util import load_yaml_file
 from calib_ros.ros.convert import (
     camera_info_to_msg,
@@ -53,7 +54,6 @@ from calib_ros.ros.qos import LATCHED_QOS
 from calib_ros.ros.scripting import RosSession, ros_session
 from calib_ros.ros.tracker_node import TrackerNode
 from calib_ros.ros.tracker_status import diagnostic_status
-from calib_ros.synth.tracking import TrackingTruth, tracking_truth_from_mapping
 from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.tracker import load_bodies, load_stereo_calibration
 

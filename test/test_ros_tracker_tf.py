@@ -21,12 +21,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 from calib_ros.core.rotation import quaternion_to_matrix, rotvec_to_matrix
 from calib_ros.io.bags import iter_raw
 from calib_ros.io.images import image_to_array
+from calib_ros.io.truth import tracking_truth_from_mapping
 from calib_ros.io.yaml_util import load_yaml_file
 from calib_ros.ros.convert import time_to_ns
 from calib_ros.ros.qos import ANNOTATED_QOS, LATCHED_QOS
 from calib_ros.ros.scripting import ros_session
 from calib_ros.ros.tracker_node import TrackerNode
-from calib_ros.synth.tracking import tracking_truth_from_mapping
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -14,11 +14,12 @@ import yaml
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
-from calib_ros.io.poses import CSV_COLUMNS, write_poses_csv
-from calib_ros.synth.tracking import HelixMotion, PendulumMotion, tracking_truth_from_mapping
+from calib_ros.io.truth import tracking_truth_from_mapping
+from calib_ros.synth.tracking import HelixMotion, PendulumMotion
 from calib_ros.tracking import TrackRun, track_bag
 from calib_ros.tracking.export import dynamics_export, euler_parameters
 from calib_ros.tracking.kinematics import estimate_trajectory
+from calib_ros.tracking.poses import CSV_COLUMNS, write_poses_csv
 
 ROOT = Path(__file__).resolve().parent.parent
 BAG = ROOT / "bags" / "tracking_aruco"

@@ -652,8 +652,8 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
         if target.name == "trihedral":
             written.append(write_world_frame(out, result))
     if report is not None:
-        from calib_ros.io.report import write_report
-        from calib_ros.io.report.measures import gate_thresholds
+        from calib_ros.calibration.report import write_report
+        from calib_ros.calibration.report.measures import gate_thresholds
 
         verdict = {"verdict": "refused" if run.refused else "accepted",
                    "reasons": list(run.refused.reasons) if run.refused else [],

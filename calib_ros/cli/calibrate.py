@@ -207,7 +207,7 @@ def _collect(args: argparse.Namespace, settings: SolveSettings) -> CollectedInpu
                 slop_s=None if args.slop_ms is None else args.slop_ms / 1000.0,
                 max_views=settings.max_views, workers=args.workers, skip=not args.no_skip,
                 compare_truth=args.compare_truth, progress=bar,
-                prepare=(lambda: importlib.import_module("calib_ros.io.report"))
+                prepare=(lambda: importlib.import_module("calib_ros.calibration.report"))
                 if report else None, detector=settings.detector(stills=False))
         finally:
             bar.close()

@@ -1,13 +1,13 @@
 """``calib-ros track``: track rigid bodies through a stereo bag; ``calib-ros synth tracking``.
 
 ``track`` is argparse, one call of the library (:func:`calib_ros.tracking.api.track_bag`),
-the writers of :mod:`calib_ros.io.poses` and printing:
+the writers of :mod:`calib_ros.tracking.poses` and printing:
 
 - ``--out FILE.mcap``: the pose, smoothed pose, twist and accel messages per body, with
   and without covariance (a path ending in ``.mcap`` is one MCAP file, Foxglove opens it;
   any other path becomes a rosbag2 folder);
 - ``--csv FILE_OR_DIR``: one CSV per body for a dynamics code (columns in
-  :data:`calib_ros.io.poses.CSV_COLUMNS`, documented in the README);
+  :data:`calib_ros.tracking.poses.CSV_COLUMNS`, documented in the README);
 - ``--json``: a summary on stdout; with a tracking ``truth.yaml`` in the bag folder, the
   errors against the truth.
 
@@ -29,9 +29,9 @@ import numpy as np
 from tqdm import tqdm
 
 from calib_ros.core.errors import InputError
-from calib_ros.io.poses import CSV_COLUMNS, write_poses_csv, write_poses_mcap
 from calib_ros.tracking.api import DEFAULT_LEFT_TOPIC, DEFAULT_RIGHT_TOPIC, POINTS, track_bag
 from calib_ros.tracking.kinematics import MODES
+from calib_ros.tracking.poses import CSV_COLUMNS, write_poses_csv, write_poses_mcap
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

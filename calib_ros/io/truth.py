@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import InputError
+from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.targets import Target, target_from_description
 from calib_ros.io.yaml_util import load_yaml_file
 
@@ -303,15 +304,67 @@ def read_truth(path: Path | str) -> Truth:
     return truth_from_mapping(load_yaml_mapping(p), source=str(p))
 
 
+# ----------------------------------------------------------------------------- tracking truth
+
+#: ``kind`` of a tracking scene's truth.yaml (``calib-ros synth tracking``).
+TRACKING_TRUTH_KIND = "tracking"
+
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TrackingTruth:
+    """Per-body exact trajectories of a tracking truth.yaml (world = left optical frame).
+
+    Attributes:
+        stamps_ns: (N,) left stamps.
+        world_frame_id: frame of every quantity.
+        states: body name -> dict of (N, 3) arrays ``position``, ``velocity``,
+            ``acceleration``, ``angular_velocity``, ``angular_acceleration``, (N, 4)
+            ``quaternion`` (x, y, z, w) and (N, 3, 3) ``R``.
+    """
+
+    stamps_ns: IntArray
+    world_frame_id: str
+    states: dict[str, dict[str, FloatArray]]
+
+
+def tracking_truth_from_mapping(data: object, *, source: str = "truth.yaml") -> TrackingTruth:
+    """Parse the ``frames`` of a tracking truth.yaml.
+
+    Raises:
+        InputError: not a tracking truth file, or malformed.
+    """
+    if not isinstance(data, dict) or data.get("kind") != TRACKING_TRUTH_KIND:
+        raise InputError(f"{source} is not a tracking truth file (kind: {TRACKING_TRUTH_KIND})")
+    try:
+        frames = data["frames"]
+        stamps = np.array([int(f["stamp_ns"]) for f in frames], np.int64)
+        names = list(frames[0]["bodies"]) if frames else []
+        keys = ("position", "velocity", "acceleration", "angular_velocity",
+                "angular_acceleration", "quaternion")
+        states: dict[str, dict[str, FloatArray]] = {}
+        for n in names:
+            d = {k: np.array([f["bodies"][n][k] for f in frames], float) for k in keys}
+            d["R"] = np.array([rotvec_to_matrix(f["bodies"][n]["rvec"]) for f in frames])
+            states[n] = d
+        return TrackingTruth(stamps, str(data.get("world_frame_id", "")), states)
+    except (KeyError, TypeError, ValueError, IndexError) as err:
+        raise InputError(f"{source}: malformed tracking truth ({err!r}); regenerate it with "
+                         "`calib-ros synth tracking`") from None
+
+
 __all__ = [
+    "TRACKING_TRUTH_KIND",
     "TRUTH_VERSION",
     "CornerTruth",
     "FrameTruth",
+    "TrackingTruth",
     "Truth",
     "camera_from_mapping",
     "camera_to_mapping",
     "load_yaml_mapping",
     "read_truth",
+    "tracking_truth_from_mapping",
     "truth_from_mapping",
     "truth_to_mapping",
     "write_truth",

@@ -37,6 +37,7 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import Face, Target, aruco_dictionary
 from calib_ros.io.bags import ImageRecord
+from calib_ros.io.truth import TRACKING_TRUTH_KIND
 from calib_ros.synth.render import RenderOptions, render_view
 from calib_ros.synth.rig import StereoRig
 from calib_ros.synth.scenes import (
@@ -52,7 +53,6 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 MARKER_KINDS = ("aruco", "dots")
-TRUTH_KIND = "tracking"
 DEFAULT_DICTIONARY = "DICT_4X4_50"
 
 
@@ -402,7 +402,7 @@ class TrackingScene:
         return stereo_records(self)
 
     def truth_mapping(self) -> dict[str, Any]:
-        """The truth.yaml content (see :func:`tracking_truth_from_mapping`)."""
+        """The truth.yaml content (see :func:`calib_ros.io.truth.tracking_truth_from_mapping`)."""
         from calib_ros.io.truth import camera_to_mapping
         from calib_ros.tracking.bodies import bodies_to_mapping
 
@@ -421,7 +421,7 @@ class TrackingScene:
             frames.append({"index": i, "stamp_ns": int(self.left_stamps_ns[i]),
                            "right_stamp_ns": int(self.right_stamps_ns[i]), "bodies": states})
         return {
-            "version": 1, "kind": TRUTH_KIND,
+            "version": 1, "kind": TRACKING_TRUTH_KIND,
             "left": camera_to_mapping(self.rig.left, self.rig.left_frame_id),
             "right": camera_to_mapping(self.rig.right, self.rig.right_frame_id),
             "stereo": {"R": self.rig.R.ravel().tolist(), "T": self.rig.T.tolist(),
@@ -467,54 +467,8 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
                          hidden_fraction=float(hidden_fraction))
 
 
-# ----------------------------------------------------------------------------- truth
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class TrackingTruth:
-    """Per-body exact trajectories of a tracking truth.yaml (world = left optical frame).
-
-    Attributes:
-        stamps_ns: (N,) left stamps.
-        world_frame_id: frame of every quantity.
-        states: body name -> dict of (N, 3) arrays ``position``, ``velocity``,
-            ``acceleration``, ``angular_velocity``, ``angular_acceleration``, (N, 4)
-            ``quaternion`` (x, y, z, w) and (N, 3, 3) ``R``.
-    """
-
-    stamps_ns: IntArray
-    world_frame_id: str
-    states: dict[str, dict[str, FloatArray]]
-
-
-def tracking_truth_from_mapping(data: object, *, source: str = "truth.yaml") -> TrackingTruth:
-    """Parse the ``frames`` of a tracking truth.yaml.
-
-    Raises:
-        InputError: not a tracking truth file, or malformed.
-    """
-    if not isinstance(data, dict) or data.get("kind") != TRUTH_KIND:
-        raise InputError(f"{source} is not a tracking truth file (kind: {TRUTH_KIND})")
-    try:
-        frames = data["frames"]
-        stamps = np.array([int(f["stamp_ns"]) for f in frames], np.int64)
-        names = list(frames[0]["bodies"]) if frames else []
-        keys = ("position", "velocity", "acceleration", "angular_velocity",
-                "angular_acceleration", "quaternion")
-        states: dict[str, dict[str, FloatArray]] = {}
-        for n in names:
-            d = {k: np.array([f["bodies"][n][k] for f in frames], float) for k in keys}
-            d["R"] = np.array([rotvec_to_matrix(f["bodies"][n]["rvec"]) for f in frames])
-            states[n] = d
-        return TrackingTruth(stamps, str(data.get("world_frame_id", "")), states)
-    except (KeyError, TypeError, ValueError, IndexError) as err:
-        raise InputError(f"{source}: malformed tracking truth ({err!r}); regenerate it with "
-                         "`calib-ros synth tracking`") from None
-
-
 __all__ = [
     "MARKER_KINDS",
-    "TRUTH_KIND",
     "ArucoMarkerPattern",
     "BodyState",
     "DotPattern",
@@ -522,10 +476,8 @@ __all__ = [
     "Motion",
     "PendulumMotion",
     "TrackingScene",
-    "TrackingTruth",
     "dot_wand",
     "fiducial_plate",
     "scene_bodies",
     "tracking_scene",
-    "tracking_truth_from_mapping",
 ]

@@ -9,7 +9,7 @@ best offline estimate; ``causal`` reproduces the live node) at every frame stamp
 ``window_s / 4`` of a tracked pose (so a short occlusion still gets velocities, flagged
 ``lost`` with the fit's variances), and derives the inverse-dynamics export
 (:mod:`calib_ros.tracking.export`). With a tracking ``truth.yaml`` beside the bag, the
-record carries the errors against it. Writers of the record: :mod:`calib_ros.io.poses`.
+record carries the errors against it. Writers of the record: :mod:`calib_ros.tracking.poses`.
 
 No argparse and no ROS here: a notebook or a lab pipeline calls ``track_bag`` directly::
 
@@ -325,8 +325,9 @@ def _trajectories(frames: Sequence[FrameResult], bodies: Sequence[Body], *, mode
 
 
 def _load_truth(bag: Path, truth: Path | str | bool) -> Any:
+    from calib_ros.io.truth import TRACKING_TRUTH_KIND as TRUTH_KIND
+    from calib_ros.io.truth import tracking_truth_from_mapping
     from calib_ros.io.yaml_util import load_yaml_file
-    from calib_ros.synth.tracking import TRUTH_KIND, tracking_truth_from_mapping
 
     if truth is False:
         return None
@@ -350,7 +351,7 @@ def _rmse(e: FloatArray) -> float | None:
 
 def truth_errors(truth: Any, frames: Sequence[FrameResult], k: int,
                  track: BodyTrack) -> dict[str, Any]:
-    """Errors of body ``k`` against a :class:`~calib_ros.synth.tracking.TrackingTruth`.
+    """Errors of body ``k`` against a :class:`~calib_ros.io.truth.TrackingTruth`.
 
     Keys: ``position_rmse_m``, ``rotation_rmse_deg`` (the per-frame poses);
     ``position_nees`` (mean e^T C^-1 e of the per-frame position over its covariance, 3

@@ -5,7 +5,7 @@ from the ``plotly`` wheel: the page works offline) and a few OpenCV-drawn images
 atomically: the folder is built under a temporary name next to its destination and
 renamed into place only when complete, so a failure never leaves a half report.
 
-The figures (:mod:`calib_ros.io.report.figures`) are embedded as plotly.js
+The figures (:mod:`calib_ros.calibration.report.figures`) are embedded as plotly.js
 specifications and drawn by the browser when the page is opened, so writing a report
 costs milliseconds, not the seconds a rasterizing plot library takes. Per camera: the
 coverage of the image by detected corners, the reprojection residual vectors and their
@@ -35,6 +35,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros import __version__
+from calib_ros.calibration.report import figures as F
+from calib_ros.calibration.report.images import (
+    RECTIFIED_LINE_STEP_PX,
+    write_rectified_pair,
+    write_thumbnail,
+)
+from calib_ros.calibration.report.measures import (
+    OUTLIER_VIEW_FACTOR,
+    distortion_displacement,
+    gate_passes,
+    outlier_views,
+    projection_sigma,
+    view_residuals,
+    worst_views,
+)
 from calib_ros.core.camera import INTRINSIC_NAMES, distortion_names
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
@@ -47,21 +62,6 @@ from calib_ros.io.atomic import (
     atomic_write_text,
     check_replaceable_folder,
     umask_mode,
-)
-from calib_ros.io.report import figures as F
-from calib_ros.io.report.images import (
-    RECTIFIED_LINE_STEP_PX,
-    write_rectified_pair,
-    write_thumbnail,
-)
-from calib_ros.io.report.measures import (
-    OUTLIER_VIEW_FACTOR,
-    distortion_displacement,
-    gate_passes,
-    outlier_views,
-    projection_sigma,
-    view_residuals,
-    worst_views,
 )
 
 Pair = tuple[Detection, Detection | None]
@@ -383,7 +383,7 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
             right None for a mono calibration.
         target: the target detected.
         gate: ``measures`` (dict name -> value), ``thresholds`` (dict name -> limit text,
-            :func:`~calib_ros.io.report.measures.gate_thresholds`), ``verdict``
+            :func:`~calib_ros.calibration.report.measures.gate_thresholds`), ``verdict``
             (``accepted``/``refused``; anything else is shown as given) and ``reasons``
             (sentences with the remedy); an optional ``remedy`` overrides the advice.
         summary: nested mapping shown as tables in words (``stats``: the run's counters,

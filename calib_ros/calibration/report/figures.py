@@ -5,7 +5,7 @@ numbers, drawn by the browser with plotly.js (shipped inside the ``plotly`` whee
 copied beside the report), so writing a report costs milliseconds and every figure can be
 zoomed and hovered; the 3-D view of the rig and the board poses can be turned. Images
 (the rectified pair, thumbnails of the worst views) are drawn with OpenCV in
-:mod:`calib_ros.io.report.images`.
+:mod:`calib_ros.calibration.report.images`.
 
 Image axes follow the image: u to the right, v downwards, one pixel as long on both axes.
 """
@@ -18,18 +18,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calib_ros.calibration.report.measures import (
+    OUTLIER_VIEW_FACTOR,
+    distortion_displacement,
+    nice,
+    outlier_views,
+)
 from calib_ros.calibration.uncertainty import ProjectionSigma
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.targets import Target
-from calib_ros.io.report.measures import (
-    OUTLIER_VIEW_FACTOR,
-    distortion_displacement,
-    nice,
-    outlier_views,
-)
 
 FloatArray = NDArray[np.float64]
 Spec = dict[str, Any]
