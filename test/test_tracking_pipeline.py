@@ -16,12 +16,12 @@ import pytest
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import rotation_angle
 from calib_ros.io.bags import read_stereo
+from calib_ros.io.truth import tracking_truth_from_mapping
 from calib_ros.io.yaml_util import load_yaml_file
 from calib_ros.synth.tracking import (
     HelixMotion,
     PendulumMotion,
     tracking_scene,
-    tracking_truth_from_mapping,
 )
 from calib_ros.tracking.bodies import make_fiducial_body
 from calib_ros.tracking.kinematics import estimate_trajectory
