@@ -20,7 +20,14 @@ BENCH = Path(__file__).resolve().parent
 #: (name, script, arguments): the commands the README and bench/README.md quote.
 RUNS: list[tuple[str, str, list[str]]] = [
     ("calibration", "bench_calibration.py", ["--seeds", "3", "--repeat", "2"]),
-    ("offline", "bench_offline.py", ["--no-skip-run", "--repeat", "3"]),
+    ("offline", "bench_offline.py", ["--durations", "20", "60", "180", "--repeat", "3"]),
+    ("offline_720p", "bench_offline.py", ["--durations", "20", "60", "--resolution",
+                                          "1280x720", "--repeat", "2"]),
+    ("folder", "bench_folder.py", ["--repeat", "3"]),
+    ("real", "bench_real.py", []),
+    ("uncertainty", "bench_uncertainty.py", ["--splits", "10", "--seeds", "10", "--bags"]),
+    ("fisheye", "bench_fisheye.py", []),
+    ("tracker_baseline", "bench_tracker_baseline.py", ["--frames", "45"]),
     ("fast_paths", "bench_fast_paths.py", []),
     ("tracker", "bench_tracker.py", []),
     ("tracker_math", "bench_tracker_math.py", []),
