@@ -681,11 +681,10 @@ def _view_files(run: CalibrationRun) -> tuple[list[tuple[str, str | None]] | Non
     paths = [paths_all[a.stamp_ns] for a, _ in run.views.pairs]
 
     def read(i: int) -> tuple[Any, Any] | None:
-        import cv2
+        from calib_ros.io.images import read_image_file  # the one image intake
 
-        imgs = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if p is not None else None
-                for p in paths[i]]
-        return None if imgs[0] is None else (imgs[0], imgs[1])
+        left, right = paths[i]
+        return read_image_file(left), read_image_file(right) if right is not None else None
 
     return [(p.name, q.name if q is not None else None) for p, q in paths], read
 

@@ -45,7 +45,13 @@ from calib_ros.core.errors import (
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
-from calib_ros.core.stereo import epipolar_error, rectify, rig_from_poses
+from calib_ros.core.stereo import (
+    EpipolarError,
+    Rectification,
+    epipolar_error,
+    rectify,
+    rig_from_poses,
+)
 from calib_ros.core.targets import Target
 
 FloatArray = NDArray[np.float64]
@@ -339,16 +345,30 @@ def _where(ps: ProjectionSigma) -> str:
     return f"{row or col} edge" if (row or col) else "centre"
 
 
-def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None
-                     ) -> ProjectionSigma | None:
+def _stereo_result(cal_l: MonoCalibration, cal_r: MonoCalibration, R: FloatArray,
+                   T: FloatArray, rect: Rectification, epi: EpipolarError,
+                   joint: BundleResult) -> StereoCalibration:
+    """The stereo record of a joint refinement, its rectification and epipolar error."""
+    all_res = np.concatenate(joint.residuals)
+    return StereoCalibration(
+        left=cal_l, right=cal_r, R=R, T=T,
+        rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
+        R1=rect.R1, R2=rect.R2, P1=rect.P1,
+        P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
+        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
+
+
+def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None,
+                     grid: tuple[int, int] | None = None) -> ProjectionSigma | None:
     """Projection uncertainty of a calibrated camera over its image (METHODS.md eq. 11.1).
 
-    The reference depth is the median distance of the board in the views used (m);
-    None when the calibration carries no covariance.
+    The reference depth is the median distance of the board in the views used (m); the
+    grid is ``grid``, else the gate's ``projection_grid``. None when the calibration
+    carries no covariance.
     """
     if cal.covariance is None or not cal.covariance_names:
         return None
-    grid = (gate or QualityGate()).projection_grid
+    grid = grid or (gate or QualityGate()).projection_grid
     depth = float(np.median(np.asarray(cal.tvecs, float).reshape(-1, 3)[:, 2]))
     return projection_sigma_grid(cal.camera, cal.covariance, cal.covariance_names, grid=grid,
                                  depth_m=depth if depth > 0 else 1.0)
@@ -541,13 +561,7 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
         _both, il, ir = np.intersect1d(ids_l, ids_r, return_indices=True)
         common.append((dl.image_points[ml_][il], dr.image_points[mr_][ir]))
     epi = epipolar_error(cam_l, cam_r, rect, common)
-    all_res = np.concatenate(joint.residuals)
-    result = StereoCalibration(
-        left=cal_l, right=cal_r, R=R, T=T,
-        rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
-        R1=rect.R1, R2=rect.R2, P1=rect.P1,
-        P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
-        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
+    result = _stereo_result(cal_l, cal_r, R, T, rect, epi, joint)
     _gate(options.gate, cameras=[("left", cal_l), ("right", cal_r)], detections=[left, right],
           target=target, epipolar_px=epi.mean_px, result=result)
     return result
@@ -652,13 +666,7 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
     _, il, ir = np.intersect1d(left.point_ids, right.point_ids, return_indices=True)
     epi = epipolar_error(cam_l, cam_r, rect,
                          [(left.image_points[il], right.image_points[ir])])
-    all_res = np.concatenate(joint.residuals)
-    result = StereoCalibration(
-        left=cal_l, right=cal_r, R=R, T=T,
-        rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
-        R1=rect.R1, R2=rect.R2, P1=rect.P1,
-        P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
-        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
+    result = _stereo_result(cal_l, cal_r, R, T, rect, epi, joint)
     _single_image_gate(options.gate, result)
     return result
 

@@ -94,17 +94,17 @@ def projection_sigma(cal: MonoCalibration, *, grid: tuple[int, int] = (33, 25)
         (sigma map, True when the full covariance was used), or None when the
         calibration holds no uncertainty of any intrinsic.
     """
-    cov = getattr(cal, "covariance", None)
-    names = getattr(cal, "covariance_names", None)
-    full = cov is not None and names is not None
-    if not full:
-        known = INTRINSIC_NAMES + distortion_names(cal.camera.distortion_model)
-        names = [n for n in known if cal.sigma.get(n)]
-        if not names:
-            return None
-        cov = np.diag([float(cal.sigma[n]) ** 2 for n in names])
-    return projection_sigma_grid(cal.camera, np.asarray(cov, float), list(names),
-                                 grid=grid), full
+    from calib_ros.calibration.calibrate import projection_sigma as from_covariance
+
+    full = from_covariance(cal, grid=grid)  # the gate's own computation
+    if full is not None:
+        return full, True
+    known = INTRINSIC_NAMES + distortion_names(cal.camera.distortion_model)
+    names = [n for n in known if cal.sigma.get(n)]
+    if not names:
+        return None
+    cov = np.diag([float(cal.sigma[n]) ** 2 for n in names])
+    return projection_sigma_grid(cal.camera, cov, names, grid=grid), False
 
 
 def outlier_views(values: FloatArray) -> NDArray[np.bool_]:
