@@ -20,7 +20,7 @@ the most frames ever waiting, then checks the node is still correct at the end:
   of the last frames (pose_cov topics) must lie within a few of their published sigmas of
   the truth and every body must be tracked in the last frame.
 
-``test/test_faults.py`` runs the calibrator soak for 15 s at 30 Hz, and the tracker soak
+``test/system/test_faults.py`` runs the calibrator soak for 15 s at 30 Hz, and the tracker soak
 for 10 s at 300 Hz per camera: 30 Hz does not overload the tracker (about 6 ms per pair
 here), 300 Hz does, so that test also sees frames dropped and counted.
 """

@@ -1,4 +1,4 @@
-"""A long fuzz run: the properties of test/test_fuzz.py with random seeds, for minutes.
+"""A long fuzz run: the properties of test/system/test_fuzz.py with random seeds, for minutes.
 
     .venv/bin/python bench/fuzz_long.py --minutes 10 [--only yaml,session] [--batch 2000]
 

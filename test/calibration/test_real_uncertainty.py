@@ -24,7 +24,7 @@ from calib_ros.calibration.detection import detect
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import chessboard
 
-REAL = Path(__file__).resolve().parent / "data" / "real" / "stereo_usb_640x480" / "images"
+REAL = Path(__file__).resolve().parents[1] / "data" / "real" / "stereo_usb_640x480" / "images"
 BOARD = chessboard(8, 11, 0.012)
 PUBLISHED_BASELINE_M = 0.04930
 

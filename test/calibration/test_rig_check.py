@@ -14,7 +14,7 @@ from calib_ros.cli.main import main
 from calib_ros.core.errors import RefusedError
 from calib_ros.core.rotation import rotvec_to_matrix
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 REAL = ROOT / "test" / "data" / "real" / "stereo_usb_640x480" / "images"
 #: Published baseline of the real set (reference/stereo_params.yml: |T| = 49.30 mm).
 REAL_BASELINE_M = 0.04930

@@ -13,7 +13,7 @@ from ros_helpers import sample_bag, truth_of
 
 pytestmark = pytest.mark.timeout(120)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_example_calibrates_the_sample_bag(tmp_path_factory: pytest.TempPathFactory,

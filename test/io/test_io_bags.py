@@ -34,7 +34,7 @@ from calib_ros.io.images import ENCODINGS
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
 PERIOD = 33_333_333
 T0 = 1_700_000_000_000_000_000
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def image_for(encoding: str, seed: int, h: int = 6, w: int = 10) -> np.ndarray:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from catkin_pkg.package import parse_package
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 VENV_BIN = Path(sys.executable).parent
 
 

@@ -65,7 +65,7 @@ from calib_ros.synth.rig import default_left_camera, default_rig
 from calib_ros.synth.scenes import CalibrationScene, frame_stamps
 from calib_ros.synth.trajectory import Trajectory
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BOARD = chessboard(9, 6, 0.03)
 #: The board's centre in its own frame (9 x 6 inner corners, 3 cm apart).
 BOARD_CENTRE = np.array([4 * 0.03, 2.5 * 0.03, 0.0])

@@ -29,7 +29,7 @@ from calib_ros.ros.scripting import RosSession, ros_session
 
 pytestmark = pytest.mark.timeout(120)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 NS = "/stereo"
 
 

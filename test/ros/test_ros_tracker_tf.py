@@ -30,7 +30,7 @@ from calib_ros.ros.tracker_node import TrackerNode
 
 pytestmark = pytest.mark.timeout(120)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "tracking_aruco"
 NS = "/stereo"
 R_LW = rotvec_to_matrix(np.array([0.3, -0.2, 0.1]))

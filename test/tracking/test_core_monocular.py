@@ -21,7 +21,7 @@ from calib_ros.tracking.tracker import (
     load_stereo_calibration,
 )
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 CAM = CameraModel((640, 480), [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]],
                   [-0.2, 0.05, 0.0, 0.0, 0.0])
 MODEL = np.array([[-0.03, -0.03, 0], [0.03, -0.03, 0.01], [0.03, 0.03, 0], [-0.03, 0.03, 0.01],

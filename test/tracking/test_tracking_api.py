@@ -21,7 +21,7 @@ from calib_ros.tracking.export import dynamics_export, euler_parameters
 from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.poses import CSV_COLUMNS, write_poses_csv
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "tracking_aruco"
 
 

@@ -59,7 +59,7 @@ from calib_ros.tracking.tracker import load_bodies, load_stereo_calibration
 
 pytestmark = pytest.mark.timeout(60)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "tracking_aruco"
 NS = "/stereo"
 WINDOW_S = 0.25

@@ -15,7 +15,7 @@ import calib_ros
 from calib_ros.core.errors import InputError
 from calib_ros.io.truth import read_truth
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "stereo_chessboard"
 
 # Run before the example: any import of ROS (rclpy, message packages, rosidl) fails, as in a

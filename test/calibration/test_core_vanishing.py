@@ -222,7 +222,7 @@ def test_stereo_from_vanishing_and_adjacent_corner_refinement() -> None:
 
 
 def test_bench_adaptive_lm_reaches_lowest_objective_in_fewest_iterations() -> None:
-    path = Path(__file__).resolve().parent.parent / "bench" / "bench_vanishing.py"
+    path = Path(__file__).resolve().parents[2] / "bench" / "bench_vanishing.py"
     spec = importlib.util.spec_from_file_location("bench_vanishing", path)
     assert spec is not None and spec.loader is not None
     bench = importlib.util.module_from_spec(spec)

@@ -42,7 +42,7 @@ from calib_ros.io.session import save_session, session_from_pairs
 
 pytestmark = pytest.mark.timeout(120)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
 T0 = 1_700_000_000_000_000_000

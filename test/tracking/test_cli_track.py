@@ -151,7 +151,7 @@ def test_unsynced_stamps_are_refused(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_single_camera_mode_tracks_the_sample_bag_and_says_so(capsys) -> None:
     from calib_ros.cli.main import main as cli_main
 
-    bag = Path(__file__).resolve().parent.parent / "bags" / "tracking_aruco"
+    bag = Path(__file__).resolve().parents[2] / "bags" / "tracking_aruco"
     code = cli_main(["track", "--bag", str(bag), "--calibration", str(bag), "--bodies",
                      str(bag / "bodies.yaml"), "--json", "--single-camera", "--no-progress"])
     assert code == 0
@@ -165,7 +165,7 @@ def test_single_camera_mode_tracks_the_sample_bag_and_says_so(capsys) -> None:
 def test_track_outputs_that_cannot_be_created_are_clear_errors(tmp_path, capsys) -> None:
     from calib_ros.cli.main import main as cli_main
 
-    bag = Path(__file__).resolve().parent.parent / "bags" / "tracking_aruco"
+    bag = Path(__file__).resolve().parents[2] / "bags" / "tracking_aruco"
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     base = ["track", "--bag", str(bag), "--calibration", str(bag), "--bodies",

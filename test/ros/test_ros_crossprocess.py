@@ -25,7 +25,7 @@ from calib_ros.ros.scripting import RosSession, ros_session
 
 pytestmark = pytest.mark.timeout(300)  # a loaded 2-core machine detects slowly
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 NS = "/xproc"
 PROBE = """
 import rclpy, time

@@ -17,7 +17,7 @@ from calib_ros.cli.main import main
 from calib_ros.core.targets import chessboard
 from calib_ros.io.session import load_session
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 IMAGES = ROOT / "test" / "data" / "real" / "stereo_usb_640x480" / "images"
 BOARD = chessboard(8, 11, 0.012)
 PATTERN = BOARD.faces[0].pattern

@@ -17,7 +17,7 @@ from calib_ros.core.targets import trihedral
 from calib_ros.synth.render import RenderOptions, render_view
 from calib_ros.synth.rig import default_rig
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from calib_ros.io.bags import ImageRecord, read_stereo, write_image_bag
 from calib_ros.io.session import load_session
 from calib_ros.io.truth import read_truth
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAGS = ROOT / "bags"
 
 

@@ -22,7 +22,7 @@ from ros_helpers import truth_of
 
 pytestmark = pytest.mark.timeout(300)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
 _BLOCK = re.compile(r"(?:<!-- readme-test: (\w+) -->\n)?```(\w*)\n(.*?)```", re.S)
 _EXECUTABLES = ("calib-ros", "calibrator_node", "tracker_node")

@@ -17,7 +17,7 @@ from calib_ros.ros.tracker_node import TrackerNode
 
 pytestmark = pytest.mark.timeout(60)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BAG = ROOT / "bags" / "tracking_aruco"
 
 
