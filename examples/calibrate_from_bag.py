@@ -69,6 +69,10 @@ def _run(args: argparse.Namespace) -> int:
             # Bag over without an automatic solve: ask for one with what was collected.
             calibrator.get_logger().info("bag finished; calling calibrate")
             print(calibrator.calibrate().message, file=sys.stderr)
+        # Images published just before the loop ended may still be in flight: wait for them
+        # (bounded) before calling the rest lost.
+        session.spin_until(lambda: calibrator.images_received >= player.published,
+                           timeout_s=10.0)
         result = calibrator.calibration
         lost = player.published - calibrator.images_received
         if lost > 0:

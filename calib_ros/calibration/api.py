@@ -18,15 +18,25 @@ import importlib
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from calib_ros import __version__
 from calib_ros.calibration.detection import DetectorOptions
-from calib_ros.calibration.gate import QualityGate
+from calib_ros.calibration.export import (
+    camera_json,
+    check_outputs,
+    gate_state,
+    make_dir,
+    run_json,
+    truth_errors,
+    uncertainty_json,
+    write_run,
+    write_world_frame,
+)
+from calib_ros.calibration.run import Calibration, CalibrationRun, CollectedInput, SolveSettings
 from calib_ros.calibration.views import (
     DEFAULT_LEFT_TOPIC,
     DEFAULT_RIGHT_TOPIC,
@@ -35,123 +45,14 @@ from calib_ros.calibration.views import (
     collect_from_images,
     collect_views,
 )
-from calib_ros.core.camera import ParameterMask, distortion_names
 from calib_ros.core.errors import InputError, QualityGateError
 from calib_ros.core.results import MonoCalibration, StereoCalibration
-from calib_ros.core.rotation import rotation_angle, rotvec_to_matrix
 from calib_ros.core.targets import Target
 
 if TYPE_CHECKING:
     from calib_ros.calibration.calibrate import CalibrationOptions
 
-Calibration = StereoCalibration | MonoCalibration
 ProgressCallback = Callable[[dict[str, float]], None]
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class SolveSettings:
-    """How to solve (the same for every input).
-
-    Attributes:
-        model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant`` (fisheye), the
-            REP 104 names.
-        fix: distortion coefficients held at 0 (None: ``k3`` for plumb_bob, none for the
-            others).
-        free_skew: estimate the skew (default held at 0).
-        equal_focal: estimate one focal length fx = fy.
-        robust: outlier rejection (soft-L1 pass, views and corners dropped).
-        gate: quality gate thresholds; ``QualityGate(enabled=False)`` keeps every result.
-        max_views: views kept for the solve (a well-spread subset).
-        rect_half_fov_deg: equidistant stereo: half field of view kept across the width of
-            the rectified images (P focal = (w/2) / tan(rect_half_fov_deg)).
-        folds: k of the k-fold cross-validation (None: 5 from 10 views on, else off;
-            0: off).
-        cross_validation: compute the out-of-sample figures (cross-validation, halves);
-            None: for image files and sessions, and for bags only when ``folds`` is given
-            (on a long recording the k re-solves would cost more than the whole rest).
-    """
-
-    model: str = "plumb_bob"
-    fix: tuple[str, ...] | None = None
-    free_skew: bool = False
-    equal_focal: bool = False
-    robust: bool = True
-    gate: QualityGate = field(default_factory=QualityGate)
-    max_views: int = 60
-    rect_half_fov_deg: float = 65.0
-    folds: int | None = None
-    cross_validation: bool | None = None
-
-    def options(self) -> CalibrationOptions:
-        """The engine's options (imports the solver)."""
-        from calib_ros.calibration.calibrate import CalibrationOptions
-
-        fix = self.fix if self.fix is not None else (
-            ("k3",) if self.model == "plumb_bob" else ())
-        return CalibrationOptions(model=self.model, mask=ParameterMask(
-            fix_skew=not self.free_skew, equal_focal=self.equal_focal,
-            fix_distortion=tuple(fix)), robust=self.robust, gate=self.gate,
-            rect_half_fov_deg=self.rect_half_fov_deg)
-
-    def detector(self, *, stills: bool) -> DetectorOptions:
-        """The detector for this lens model: image files (``stills``) get the thorough
-        search, streams the coarse-to-fine one; fisheye lenses the sector-based detector
-        (:func:`~calib_ros.calibration.fisheye.fisheye_detector`)."""
-        options = DetectorOptions(thorough=True) if stills else DetectorOptions(
-            coarse_scale=0.5)
-        if self.model == "equidistant":
-            from calib_ros.calibration.fisheye import fisheye_detector
-            return fisheye_detector(options)
-        return options
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class CalibrationRun:
-    """One run of the pipeline.
-
-    Attributes:
-        result: the calibration (stereo, or one camera). When ``refused`` is set it failed
-            the quality gate: inspect it, do not use it.
-        views: the views the solve used (``views.stats`` counts what was read, detected,
-            kept and dropped, per reason).
-        target: the calibration target.
-        source: where the views came from (JSON-able).
-        measures: what the quality gate measured.
-        refused: the gate's refusal (reasons with remedies), None when accepted.
-        truth_errors: errors against a synthetic bag's truth.yaml (``compare_truth``).
-        timing_s: ``detect``, ``solve`` (and ``total``) wall times.
-        settings: the solve settings used.
-        advice: coverage advice with remedies (never a refusal), e.g. "cover the left edge".
-        cross_validation: out-of-sample figures (``folds``, ``reprojection_px``,
-            ``epipolar_px``, ``halves``), None when off or too few views.
-        image_paths: image inputs: the (left, right) files of every input pair, indexed
-            by the views' ``stamp_ns``; None for bags and sessions.
-        warnings: what looks implausible but is not refused (e.g. a baseline of 8 m, a
-            square given in millimetres).
-    """
-
-    result: Calibration
-    views: CollectedViews
-    target: Target
-    source: dict[str, Any]
-    measures: dict[str, Any]
-    refused: QualityGateError | None
-    truth_errors: dict[str, Any] | None
-    timing_s: dict[str, float]
-    settings: SolveSettings
-    advice: tuple[str, ...] = ()
-    cross_validation: dict[str, Any] | None = None
-    image_paths: tuple[tuple[Path, Path | None], ...] | None = None
-    warnings: tuple[str, ...] = ()
-
-    @property
-    def accepted(self) -> bool:
-        """The quality gate accepted the result (or was disabled)."""
-        return self.refused is None
-
-    @property
-    def stereo(self) -> bool:
-        return isinstance(self.result, StereoCalibration)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -204,28 +105,6 @@ def _warm(prepare: Callable[[], object] | None) -> None:
 
 
 # --------------------------------------------------------------------------- pipelines
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class CollectedInput:
-    """Views gathered from an input, before the solve.
-
-    Attributes:
-        views: the selected views and the counts of what was read, kept and dropped.
-        target: the calibration target.
-        source: where the views came from (JSON-able).
-        truth: the bag's truth.yaml mapping, when it was asked for (``compare_truth``).
-        elapsed_s: wall time spent gathering.
-        image_paths: image inputs: the (left, right) files of every input pair, indexed by
-            the views' ``stamp_ns`` (image files get their index as stamp).
-    """
-
-    views: CollectedViews
-    target: Target
-    source: dict[str, Any]
-    truth: Mapping[str, Any] | None = None
-    elapsed_s: float = 0.0
-    image_paths: tuple[tuple[Path, Path | None], ...] | None = None
 
 
 def collect_bag(bag: str | Path, *, board: Target | None = None,
@@ -534,269 +413,6 @@ def estimate_vanishing(views: CollectedViews, target: Target) -> dict[str, Vanis
         out[name] = VanishingEstimate(res.f_px, res.u0, res.v0,
                                       tuple(np.asarray(res.K).ravel().tolist()), len(grids),
                                       res.fixed_principal_point)
-    return out
-
-
-# --------------------------------------------------------------------------- truth
-
-
-def truth_errors(result: Calibration, truth_mapping: Mapping[str, Any]) -> dict[str, Any]:
-    """Errors of a result against a synthetic bag's truth.yaml (value and in sigmas)."""
-    from calib_ros.io.truth import truth_from_mapping
-
-    truth = truth_from_mapping(dict(truth_mapping))
-
-    def cam_err(cal: MonoCalibration, true: Any) -> dict[str, Any]:
-        est = cal.camera
-        out: dict[str, Any] = {}
-        for name, a, b in (("fx", est.fx, true.fx), ("fy", est.fy, true.fy),
-                           ("cx", est.cx, true.cx), ("cy", est.cy, true.cy)):
-            s = cal.sigma.get(name, float("nan"))
-            out[name] = {"error": a - b, "sigma": s, "error_sigmas": (a - b) / s if s else None}
-        for k, name in enumerate(distortion_names(est.distortion_model)):
-            tv = true.D[k] if k < len(true.D) else 0.0
-            s = cal.sigma.get(name)
-            out[name] = {"error": float(est.D[k] - tv), "sigma": s,
-                         "error_sigmas": float(est.D[k] - tv) / s if s else None}
-        return out
-
-    if isinstance(result, StereoCalibration):
-        R_err = rotation_angle(result.R @ truth.R.T)
-        return {"left": cam_err(result.left, truth.left),
-                "right": cam_err(result.right, truth.right),
-                "baseline": {"error": result.baseline_m - truth.baseline,
-                             "sigma": result.sigma_baseline_m,
-                             "error_sigmas": (result.baseline_m - truth.baseline)
-                             / result.sigma_baseline_m},
-                "T_error_m": float(np.linalg.norm(result.T - truth.T)),
-                "rotation_error_deg": float(np.degrees(R_err))}
-    return {"camera": cam_err(result, truth.left)}
-
-
-# --------------------------------------------------------------------------- outputs
-
-
-def check_outputs(*, out: Path | None = None, report: Path | None = None,
-                  save_session: Path | None = None, create: bool = False) -> None:
-    """Refuse output paths that cannot work: a missing session folder, a session path that
-    is not a regular file, an output that is not a folder; with ``create`` (just before
-    the first file is written) also a report folder that cannot be created or written.
-    Without ``create`` nothing is made, so it can run before a long run."""
-    from calib_ros.io.atomic import check_replaceable, check_writable_folder
-
-    if save_session is not None:
-        parent = save_session.parent
-        if not parent.is_dir():
-            raise InputError(f"`save_session` {save_session}: folder {parent} does not exist; "
-                             "create it or choose another path")
-        check_replaceable(save_session)
-    for name, path in (("out", out), ("report", report)):
-        if path is not None and path.exists() and not path.is_dir():
-            raise InputError(f"cannot create output folder {path}: it exists and is not a "
-                             f"folder; choose another `{name}`")
-    if report is not None and create:
-        check_writable_folder(report, what="report folder")
-
-
-def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | None = None,
-              save_session: Path | None = None, left_name: str = "left",
-              right_name: str = "right") -> list[Path]:
-    """Write what a run produced; returns the paths written.
-
-    Args:
-        run: the run.
-        out: folder for ``left.yaml``, ``right.yaml``, ``stereo.yaml`` (or ``camera.yaml``),
-            and ``world.yaml`` for a trihedral; not written when the gate refused the run.
-        report: folder of the HTML report (written for refused runs too: it shows why).
-        save_session: session JSON with the detected corners (re-solve with
-            :func:`resolve_session`).
-        left_name, right_name: ``camera_name`` in the YAML files.
-
-    Raises:
-        InputError: a folder cannot be written (message names the path).
-    """
-    from calib_ros.io.camera_yaml import (
-        check_camera_name,
-        write_calibration_dir,
-        write_camera_yaml,
-    )
-
-    check_camera_name(left_name)
-    check_camera_name(right_name)
-    check_outputs(out=out, report=report, save_session=save_session, create=True)
-    result, views, target = run.result, run.views, run.target
-    written: list[Path] = []
-    if save_session is not None:
-        from calib_ros.io.session import Session
-        from calib_ros.io.session import save_session as save
-
-        save(save_session, Session(
-            target=target, image_size_left=views.image_size_left,
-            image_size_right=views.image_size_right, pairs=tuple(views.pairs),
-            source=run.source, detector={"coarse_scale": 0.5}, stats=dict(views.stats),
-            created=time.strftime("%Y-%m-%dT%H:%M:%S"), version=1))
-        written.append(save_session)
-    if out is not None and run.accepted:
-        provenance = {"board": target.describe(), "model": run.settings.model,
-                      "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
-                      "source": run.source, "quality_gate": gate_state(run)}
-        if isinstance(result, StereoCalibration):
-            written += [Path(p) for p in write_calibration_dir(
-                out, result, left_name=left_name, right_name=right_name,
-                provenance=provenance)]
-        else:
-            make_dir(out)
-            written.append(Path(write_camera_yaml(out / "camera.yaml",
-                                                  result.camera_info(left_name),
-                                                  provenance=provenance)))
-        if target.name == "trihedral":
-            written.append(write_world_frame(out, result))
-    if report is not None:
-        from calib_ros.calibration.report import write_report
-        from calib_ros.calibration.report.measures import gate_thresholds
-
-        verdict = {"verdict": "refused" if run.refused else "accepted",
-                   "reasons": list(run.refused.reasons) if run.refused else [],
-                   "measures": run.measures,
-                   "thresholds": gate_thresholds(run.measures, run.settings.gate)}
-        summary = {"source": run.source, "stats": views.stats,
-                   "truth_errors": run.truth_errors,
-                   "timing_s": {k: round(v, 3) for k, v in run.timing_s.items()},
-                   "version": __version__}
-        files, images = _view_files(run)
-        written.append(Path(write_report(report, result, pairs=list(views.pairs),
-                                         target=target, gate=verdict, summary=summary,
-                                         sample_images=views.sample if run.stereo else None,
-                                         view_files=files, view_images=images)))
-    return written
-
-
-def _view_files(run: CalibrationRun) -> tuple[list[tuple[str, str | None]] | None, Any]:
-    """Image inputs: each view's (left, right) file names and a reader of its images
-    again (for the report's thumbnails); (None, None) for bags and sessions."""
-    paths_all = run.image_paths
-    if paths_all is None or not all(0 <= a.stamp_ns < len(paths_all)
-                                    for a, _ in run.views.pairs):
-        return None, None
-    paths = [paths_all[a.stamp_ns] for a, _ in run.views.pairs]
-
-    def read(i: int) -> tuple[Any, Any] | None:
-        from calib_ros.io.images import read_image_file  # the one image intake
-
-        left, right = paths[i]
-        return read_image_file(left), read_image_file(right) if right is not None else None
-
-    return [(p.name, q.name if q is not None else None) for p, q in paths], read
-
-
-def gate_state(run: CalibrationRun) -> str:
-    """What the files record of the quality gate: ``passed``, ``refused`` or ``off``."""
-    if not run.settings.gate.enabled:
-        return "off (no quality gate): the result was not checked"
-    return "refused" if run.refused is not None else "passed"
-
-
-def make_dir(path: Path) -> None:
-    """Create an output folder, or say which one cannot be created and why."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"cannot create output folder {path}: {err.strerror}; choose another "
-                         "`out`") from None
-
-
-def write_world_frame(out: Path, result: Calibration) -> Path:
-    """``world.yaml``: the trihedral vertex frame seen from the (left) camera, x_left =
-    R x_world + t, the file ``calib-ros track --world`` and the tracker node read."""
-    from calib_ros.io.atomic import atomic_write_text
-
-    cal = result.left if isinstance(result, StereoCalibration) else result
-    R = rotvec_to_matrix(cal.rvecs[0])
-    t = cal.tvecs[0]
-    make_dir(out)
-    path = out / "world.yaml"
-    atomic_write_text(path, "# world frame = the trihedral vertex (METHODS.md 4); "
-                      "x_left = R x_world + t\n"
-                      "frame_id: trihedral\n"
-                      f"R: [{', '.join(repr(float(v)) for v in R.ravel())}]\n"
-                      f"t: [{', '.join(repr(float(v)) for v in t)}]\n")
-    return path
-
-
-# --------------------------------------------------------------------------- JSON
-
-
-def uncertainty_json(run: CalibrationRun) -> dict[str, Any]:
-    """Projection sigma per camera (METHODS.md eq. 11.1), white-noise sigmas, advice."""
-    from calib_ros.calibration.calibrate import projection_sigma
-
-    result = run.result
-    cams = ([("left", result.left), ("right", result.right)]
-            if isinstance(result, StereoCalibration) else [("camera", result)])
-    proj: dict[str, Any] = {}
-    for name, cal in cams:
-        ps = projection_sigma(cal, gate=run.settings.gate)
-        if ps is not None:
-            proj[name] = {"median": ps.median_px, "worst": ps.worst_px, "depth_m": ps.depth_m}
-    sigma_model: dict[str, Any] = {name: cal.sigma_model for name, cal in cams}
-    if isinstance(result, StereoCalibration):
-        sigma_model["baseline"] = result.sigma_baseline_model_m
-        sigma_model["rotation_rad"] = np.asarray(result.sigma_rotation_model_rad).tolist()
-    out: dict[str, Any] = {"projection_sigma_px": proj, "sigma_model": sigma_model}
-    if run.target.name != "trihedral":
-        out["advice"] = list(run.advice)
-    return out
-
-
-def camera_json(cal: MonoCalibration) -> dict[str, Any]:
-    """One camera's result as JSON-able values."""
-    cam = cal.camera
-    return {"rms_px": cal.rms_px, "K": cam.K.ravel().tolist(), "D": cam.D.tolist(),
-            "distortion_model": cam.distortion_model, "width": cam.image_size[0],
-            "height": cam.image_size[1], "sigma": cal.sigma, "outliers": cal.outliers,
-            "views": cal.n_views, "init": cal.init_method}
-
-
-def run_json(run: CalibrationRun) -> dict[str, Any]:
-    """The run as one JSON-able mapping (what ``calib-ros calibrate --json`` prints)."""
-    result = run.result
-    out: dict[str, Any] = {}
-    if isinstance(result, StereoCalibration):
-        out["left"] = camera_json(result.left)
-        out["right"] = camera_json(result.right)
-        out["stereo"] = {"rms_px": result.rms_px, "R": result.R.ravel().tolist(),
-                         "T": result.T.tolist(), "baseline": result.baseline_m,
-                         "sigma_baseline": result.sigma_baseline_m,
-                         "sigma_rotation_rad": result.sigma_rotation_rad.tolist(),
-                         "epipolar_px": result.epipolar_px,
-                         "epipolar_rms_px": result.epipolar_rms_px}
-    else:
-        out["camera"] = camera_json(result)
-    out.update(uncertainty_json(run))
-    stats = run.views.stats
-    out.update({"views_used": len(run.views.pairs),
-                "views_rejected": {k: v for k, v in stats.items()
-                                   if k.startswith(("dropped_", "skipped_"))},
-                "stats": stats, "measures": run.measures,
-                "measure_limits": run.settings.gate.limits(run.measures),
-                "timing_s": dict(run.timing_s),
-                "quality_gate": gate_state(run).split()[0]})
-    if run.warnings:
-        out["warnings"] = list(run.warnings)
-    if run.views.verdicts:
-        out["image_verdicts"] = list(run.views.verdicts)
-    if run.cross_validation is not None:
-        out["cross_validation"] = run.cross_validation
-    if run.truth_errors is not None:
-        out["truth_errors"] = run.truth_errors
-    if run.target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex
-        cal = result.left if isinstance(result, StereoCalibration) else result
-        R_cw = rotvec_to_matrix(cal.rvecs[0])
-        out["world"] = {"frame": "trihedral vertex", "A_cam": R_cw.T.ravel().tolist(),
-                        "r_cam": (-R_cw.T @ cal.tvecs[0]).tolist()}
-    if run.refused is not None:
-        out["error"] = str(run.refused)
-        out["reasons"] = list(run.refused.reasons)
     return out
 
 
