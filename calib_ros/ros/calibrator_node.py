@@ -44,7 +44,6 @@ import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -62,14 +61,14 @@ from calib_ros.calibration.calibrate import QualityGate
 from calib_ros.calibration.collector import FrameOutcome, StereoView, ViewCollector
 from calib_ros.calibration.detection import DetectorOptions
 from calib_ros.calibration.rig_check import check_rig
-from calib_ros.core.errors import CalibError, ImageFormatError, InputError, QualityGateError
+from calib_ros.core.errors import CalibError, InputError, QualityGateError
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import CameraInfoData, StereoCalibration
 from calib_ros.core.targets import make_target
-from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
+from calib_ros.io.images import to_gray8
 from calib_ros.io.outputs import save_outputs
 from calib_ros.io.overlay import draw_calibration
-from calib_ros.io.pairing import Pair, StereoSynchronizer
+from calib_ros.io.pairing import Pair
 from calib_ros.ros.calibrator_config import CalibratorConfig, declare_config
 from calib_ros.ros.calibrator_status import (
     BadMessageLog,
@@ -83,11 +82,10 @@ from calib_ros.ros.convert import (
     array_to_image_msg,
     camera_info_from_msg,
     camera_info_to_msg,
-    compressed_msg_to_array,
     extrinsics_to_transform,
-    time_to_ns,
 )
 from calib_ros.ros.driver import commit_camera_info
+from calib_ros.ros.ingest import SIDES, Frame, SizeGuard, StereoIngest
 from calib_ros.ros.node_base import (
     WorkerStatusNode,
     guarded_callback,
@@ -98,37 +96,11 @@ from calib_ros.ros.qos import ANNOTATED_QOS, IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.tf import TF_MISSING, TFMessage
 from calib_ros.ros.worker import FrameWorker
 
-SIDES = ("left", "right")
-
-#: Kinds of bad messages, counted and logged once each.
-#: Pairs of one new image size that replace the size fixed by the first pair while no
-#: view has been collected yet.
-SIZE_CONFIRM_PAIRS = 3
-
 #: A frame id a caller of set_camera_info may give (ROS names: letters, digits, _ and /).
 _FRAME_ID_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_/]{0,255}")
 
 BAD_KINDS = ("encoding", "empty", "malformed", "size_change", "mismatched_sizes", "decode",
              "camera_info_invalid")
-
-
-@dataclass(slots=True, eq=False)
-class Frame:
-    """One received image, validated but not yet converted to gray.
-
-    Attributes:
-        stamp_ns: header stamp, ns.
-        array: (H, W[, C]) pixel view of a raw Image; None for a CompressedImage.
-        encoding: the Image encoding ("" for compressed).
-        compressed: the CompressedImage message, decoded on the worker.
-        frame_id: header frame id.
-    """
-
-    stamp_ns: int
-    array: NDArray[Any] | None
-    encoding: str
-    compressed: CompressedImage | None = None
-    frame_id: str = ""
 
 
 class Outcome(NamedTuple):
@@ -189,14 +161,15 @@ class CalibratorNode(WorkerStatusNode):
         self.calibration: StereoCalibration | None = None
         self.camera_infos: dict[str, CameraInfo] = {}
         self.timing = IngestTiming()
-        self.images_received = 0
         self._bad = BadMessageLog(self.get_logger())
-        self._sync: StereoSynchronizer[Frame] = StereoSynchronizer(
-            slop_ns=cfg.slop_ns, max_pending=cfg.max_pending)
-        self._size: tuple[int, int] | None = None
-        self._other_sizes: dict[tuple[int, int], int] = {}
-        self._size_lock = threading.Lock()
-        self._pairs = 0
+        # Nothing collected at the size fixed so far (a stray pair from anyone on the
+        # domain): a new size that persists replaces it.
+        self._size_guard = SizeGuard(self._bad,
+                                     may_replace=lambda: self.collector.progress().views == 0)
+        self._ingest = StereoIngest(bad=self._bad, slop_ns=cfg.slop_ns,
+                                    max_pending=cfg.max_pending,
+                                    submit=lambda pair: self._worker.submit(pair),
+                                    size_guard=self._size_guard)
         self._gate_verdict = "not run"
         self._views_at_last_attempt = 0
         self._solve_lock = threading.Lock()
@@ -269,94 +242,26 @@ class CalibratorNode(WorkerStatusNode):
 
     # ------------------------------------------------------------------ ingest (executor)
 
-    def _check_size(self, size: tuple[int, int]) -> bool:
-        """One resolution per run: the first good pair fixes it (reset to change it)."""
-        with self._size_lock:
-            if self._size is None:
-                self._size = size
-                return True
-            known = self._size
-            if known != size and self.collector.progress().views == 0:
-                # Nothing collected at the size fixed so far (a stray pair from anyone on
-                # the domain, issue 18): a new size that persists for SIZE_CONFIRM_PAIRS
-                # pairs replaces it.
-                seen = self._other_sizes
-                seen[size] = seen.get(size, 0) + 1
-                if len(seen) > 8:
-                    seen.clear()
-                if seen.get(size, 0) >= SIZE_CONFIRM_PAIRS:
-                    self._size = size
-                    seen.clear()
-                    return True
-        if known != size:
-            self._bad.report("size_change", f"images are {size[0]}x{size[1]} but the stream "
-                             f"started at {known[0]}x{known[1]}; call reset after changing the "
-                             "camera resolution")
-            return False
-        return True
-
-    def _check_pair(self, left_size: tuple[int, int], right_size: tuple[int, int]) -> bool:
-        if left_size != right_size:
-            known = self._size
-            if known is not None and (left_size == known) != (right_size == known):
-                side, size = ("right", right_size) if left_size == known else ("left", left_size)
-                self._bad.report("size_change", f"{side} image is {size[0]}x{size[1]} but the "
-                                 f"stream started at {known[0]}x{known[1]}; call reset after "
-                                 "changing the camera resolution")
-            else:
-                self._bad.report("mismatched_sizes",
-                                 f"left image is {left_size[0]}x{left_size[1]} but right is "
-                                 f"{right_size[0]}x{right_size[1]}; both cameras must stream "
-                                 "the same resolution")
-            return False
-        return self._check_size(left_size)
-
     @guarded_callback()
     def _on_image(self, side: int, msg: Image) -> None:
         t0 = time.perf_counter()
         try:
-            self._ingest_image(side, msg)
+            self._ingest.on_image(side, msg)
         finally:
             self.timing.callback_s += time.perf_counter() - t0
-
-    def _ingest_image(self, side: int, msg: Image) -> None:
-        self.images_received += 1
-        if len(msg.data) == 0 or msg.width == 0 or msg.height == 0:
-            self._bad.report("empty", f"{SIDES[side]} image {msg.width}x{msg.height} has "
-                             f"{len(msg.data)} bytes of data")
-            return
-        if msg.encoding not in ENCODINGS:
-            self._bad.report("encoding", f"{SIDES[side]} image encoding {msg.encoding!r} is "
-                             f"not supported (use one of {', '.join(ENCODINGS)})")
-            return
-        try:
-            array = image_to_array(msg)  # a zero-copy view: microseconds
-        except ImageFormatError as err:
-            self._bad.report("malformed", f"{SIDES[side]} image: {err}")
-            return
-        self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding),
-                              frame_id=str(msg.header.frame_id)))
 
     @guarded_callback()
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
         t0 = time.perf_counter()
-        self.images_received += 1
-        if len(msg.data) == 0:
-            self._bad.report("empty", f"{SIDES[side]} compressed image holds no data")
-            return
-        self._add(side, Frame(time_to_ns(msg.header.stamp), None, "", msg,
-                              frame_id=str(msg.header.frame_id)))
-        self.timing.callback_s += time.perf_counter() - t0
+        try:
+            self._ingest.on_compressed(side, msg)
+        finally:
+            self.timing.callback_s += time.perf_counter() - t0
 
-    def _add(self, side: int, frame: Frame) -> None:
-        add = self._sync.add_left if side == 0 else self._sync.add_right
-        for pair in add(frame.stamp_ns, frame):
-            left, right = pair.left.array, pair.right.array
-            if left is not None and right is not None and not self._check_pair(
-                    (left.shape[1], left.shape[0]), (right.shape[1], right.shape[0])):
-                continue
-            self._pairs += 1
-            self._worker.submit(pair)
+    @property
+    def images_received(self) -> int:
+        """Images received on either topic (bad ones included)."""
+        return self._ingest.images_received
 
     def ready_for(self, published: int) -> bool:
         """For a lock-step :class:`~calib_ros.ros.player.BagPlayer`: all ``published``
@@ -375,24 +280,14 @@ class CalibratorNode(WorkerStatusNode):
 
     # ------------------------------------------------------------------ worker thread
 
-    def _decoded(self, side: int, frame: Frame) -> tuple[NDArray[Any], str] | None:
-        if frame.compressed is None:
-            return (frame.array, frame.encoding) if frame.array is not None else None
-        try:
-            array = compressed_msg_to_array(frame.compressed)
-        except ImageFormatError as err:
-            self._bad.report("decode", f"{SIDES[side]} compressed image: {err}")
-            return None
-        return array, compressed_encoding(array, frame.compressed.format)
-
     def _process_pair(self, pair: Pair[Frame]) -> None:
         t0 = time.perf_counter()
-        left = self._decoded(0, pair.left)
-        right = self._decoded(1, pair.right)
+        left = self._ingest.decoded(0, pair.left)
+        right = self._ingest.decoded(1, pair.right)
         if left is None or right is None:
             return
         compressed = pair.left.compressed is not None or pair.right.compressed is not None
-        if compressed and not self._check_pair((left[0].shape[1], left[0].shape[0]),
+        if compressed and not self._size_guard.check_pair((left[0].shape[1], left[0].shape[0]),
                                                (right[0].shape[1], right[0].shape[0])):
             return  # raw pairs were checked before queueing
         gray_l = to_gray8(*left)
@@ -577,9 +472,6 @@ class CalibratorNode(WorkerStatusNode):
         def job() -> None:
             self._worker.clear()
             self.collector.reset()
-            with self._size_lock:
-                self._size = None
-                self._other_sizes.clear()
             self._views_at_last_attempt = 0
             self._gate_verdict = "not run"
             done.set()
@@ -587,8 +479,7 @@ class CalibratorNode(WorkerStatusNode):
         self._worker.run_job(job)
         if not done.wait(self.config.solve_timeout_s):
             return Outcome(False, "the worker is still solving; try again")
-        self._sync = StereoSynchronizer(slop_ns=self.config.slop_ns,
-                                        max_pending=self.config.max_pending)
+        self._ingest.reset()
         return Outcome(True, "views cleared; the published calibration stays until a new one")
 
     def save(self, out_dir: str | None = None) -> Outcome:
@@ -682,10 +573,10 @@ class CalibratorNode(WorkerStatusNode):
 
     def status(self) -> CalibratorStatus:
         """What the node did so far."""
-        stats = self._sync.stats
+        stats = self._ingest.synchronizer.stats
         return CalibratorStatus(
             progress=self.collector.progress(), images_received=self.images_received,
-            pairs=self._pairs, processed=self._worker.processed,
+            pairs=self._ingest.pairs, processed=self._worker.processed,
             dropped=self._worker.slot.dropped, unmatched_left=stats.unmatched_left,
             unmatched_right=stats.unmatched_right, bad=self._bad.snapshot(),
             gate=self._gate_verdict, calibrated=self.calibration is not None,

@@ -91,18 +91,16 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from calib_ros.core.errors import CalibError, ImageFormatError, InputError
-from calib_ros.io.images import ENCODINGS, compressed_encoding, image_to_array, to_gray8
-from calib_ros.io.pairing import Pair, StereoSynchronizer
-from calib_ros.ros.calibrator_node import Frame
+from calib_ros.io.images import to_gray8
+from calib_ros.io.pairing import Pair
 from calib_ros.ros.calibrator_status import BadMessageLog
 from calib_ros.ros.convert import (
     array_to_image_msg,
     camera_info_from_msg,
-    compressed_msg_to_array,
     ns_to_time,
-    time_to_ns,
     transform_to_extrinsics,
 )
+from calib_ros.ros.ingest import Frame, StereoIngest
 from calib_ros.ros.node_base import WorkerStatusNode, guarded_callback
 from calib_ros.ros.qos import ANNOTATED_QOS, IMAGE_QOS, LATCHED_QOS
 from calib_ros.ros.tf import TF_MISSING, TFMessage
@@ -130,8 +128,6 @@ from calib_ros.tracking.tracker import (
     load_stereo_calibration,
     load_world_frame,
 )
-
-SIDES = ("left", "right")
 
 #: Kinds of bad messages, counted and logged once each.
 BAD_KINDS = ("empty", "encoding", "malformed", "decode", "size_mismatch",
@@ -231,11 +227,11 @@ class TrackerNode(WorkerStatusNode):
             super().destroy_node()
             raise
         self.last_result: FrameResult | None = None
-        self.images_received = 0
         self._bad = BadMessageLog(self.get_logger())
-        self._sync: StereoSynchronizer[Frame] = StereoSynchronizer(
-            slop_ns=cfg.slop_ns, max_pending=cfg.max_pending)
-        self._pairs = 0
+        # Image sizes are checked against the calibration, per pair, on the worker.
+        self._ingest = StereoIngest(bad=self._bad, slop_ns=cfg.slop_ns,
+                                    max_pending=cfg.max_pending,
+                                    submit=lambda pair: self._worker.submit(pair))
         self._lock = threading.Lock()  # worker-written state read by the status timer
         self._tracked_frames = 0
         self._waiting = 0
@@ -299,35 +295,16 @@ class TrackerNode(WorkerStatusNode):
 
     @guarded_callback()
     def _on_image(self, side: int, msg: Image) -> None:
-        self.images_received += 1
-        if len(msg.data) == 0 or msg.width == 0 or msg.height == 0:
-            self._bad.report("empty", f"{SIDES[side]} image {msg.width}x{msg.height} has "
-                             f"{len(msg.data)} bytes of data")
-            return
-        if msg.encoding not in ENCODINGS:
-            self._bad.report("encoding", f"{SIDES[side]} image encoding {msg.encoding!r} is "
-                             f"not supported (use one of {', '.join(ENCODINGS)})")
-            return
-        try:
-            array = image_to_array(msg)  # a zero-copy view
-        except ImageFormatError as err:
-            self._bad.report("malformed", f"{SIDES[side]} image: {err}")
-            return
-        self._add(side, Frame(time_to_ns(msg.header.stamp), array, str(msg.encoding)))
+        self._ingest.on_image(side, msg)
 
     @guarded_callback()
     def _on_compressed(self, side: int, msg: CompressedImage) -> None:
-        self.images_received += 1
-        if len(msg.data) == 0:
-            self._bad.report("empty", f"{SIDES[side]} compressed image holds no data")
-            return
-        self._add(side, Frame(time_to_ns(msg.header.stamp), None, "", msg))
+        self._ingest.on_compressed(side, msg)
 
-    def _add(self, side: int, frame: Frame) -> None:
-        add = self._sync.add_left if side == 0 else self._sync.add_right
-        for pair in add(frame.stamp_ns, frame):
-            self._pairs += 1
-            self._worker.submit(pair)
+    @property
+    def images_received(self) -> int:
+        """Images received on either topic (bad ones included)."""
+        return self._ingest.images_received
 
     @guarded_callback()
     def _on_camera_info(self, side: str, msg: CameraInfo) -> None:
@@ -416,16 +393,6 @@ class TrackerNode(WorkerStatusNode):
 
     # ------------------------------------------------------------------ worker thread
 
-    def _decoded(self, side: int, frame: Frame) -> tuple[NDArray[Any], str] | None:
-        if frame.compressed is None:
-            return (frame.array, frame.encoding) if frame.array is not None else None
-        try:
-            array = compressed_msg_to_array(frame.compressed)
-        except ImageFormatError as err:
-            self._bad.report("decode", f"{SIDES[side]} compressed image: {err}")
-            return None
-        return array, compressed_encoding(array, frame.compressed.format)
-
     def _process_pair(self, pair: Pair[Frame]) -> None:
         tracker = self._tracker
         if tracker is None:
@@ -434,8 +401,8 @@ class TrackerNode(WorkerStatusNode):
             self.get_logger().info("stereo pairs arrive but no calibration yet (waiting for "
                                    "camera_info and extrinsics)", once=True)
             return
-        left = self._decoded(0, pair.left)
-        right = self._decoded(1, pair.right)
+        left = self._ingest.decoded(0, pair.left)
+        right = self._ingest.decoded(1, pair.right)
         if left is None or right is None:
             return
         try:
@@ -556,7 +523,7 @@ class TrackerNode(WorkerStatusNode):
     def status(self) -> TrackerStatus:
         """What the node did so far (rate, latency and processing time over the last
         ``status_period_s``)."""
-        stats = self._sync.stats
+        stats = self._ingest.synchronizer.stats
         horizon = time.monotonic() - self.config.status_period_s
         with self._lock:
             recent = [t for t in self._timings if t[0] >= horizon]
@@ -564,7 +531,7 @@ class TrackerNode(WorkerStatusNode):
             result = self.last_result
             st = TrackerStatus(
                 calibrated=self._tracker is not None, frame_id=self.frame_id,
-                images_received=self.images_received, pairs=self._pairs,
+                images_received=self.images_received, pairs=self._ingest.pairs,
                 processed=self._worker.processed, tracked_frames=self._tracked_frames,
                 dropped=self._worker.slot.dropped, waiting_for_calibration=self._waiting,
                 unmatched_left=stats.unmatched_left, unmatched_right=stats.unmatched_right,
