@@ -268,8 +268,16 @@ def scaled_camera(info: CameraInfoData, dst: tuple[int, int]) -> CameraInfoData:
     """
     s, px, py = fit_transform((info.width, info.height), dst)
     A = np.array([[s, 0.0, 0.5 * s - 0.5 + px], [0.0, s, 0.5 * s - 0.5 + py], [0, 0, 1]])
-    return CameraInfoData(dst[0], dst[1], info.distortion_model, np.array(info.D),
-                          A @ info.K, np.array(info.R), A @ info.P, info.camera_name)
+    return CameraInfoData(
+        width=dst[0],
+        height=dst[1],
+        distortion_model=info.distortion_model,
+        D=np.array(info.D),
+        K=A @ info.K,
+        R=np.array(info.R),
+        P=A @ info.P,
+        camera_name=info.camera_name,
+    )
 
 
 def write_scaled_calibration(src: Path, out: Path, dst: tuple[int, int]) -> Path:
@@ -277,8 +285,9 @@ def write_scaled_calibration(src: Path, out: Path, dst: tuple[int, int]) -> Path
     the rig's 3-D geometry does not depend on the image size) from ``src`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     for side in ("left", "right"):
-        write_camera_yaml(out / f"{side}.yaml",
-                          scaled_camera(read_camera_yaml(src / f"{side}.yaml"), dst))
+        write_camera_yaml(
+            out / f"{side}.yaml", scaled_camera(read_camera_yaml(src / f"{side}.yaml"), dst)
+        )
     (out / "stereo.yaml").write_bytes((src / "stereo.yaml").read_bytes())
     return out
 
@@ -338,60 +347,94 @@ class TrackerSoakResult:
     def correct(self) -> bool:
         """Every body tracked in the last frame, and the last poses within a few sigma of
         the truth (RMS of error / sigma < 2, none beyond 5 sigma)."""
-        return (self.last_frame_all_tracked and self.frames_checked > 0 and
-                self.z_rms < 2.0 and self.z_max < 5.0)
+        return (
+            self.last_frame_all_tracked
+            and self.frames_checked > 0
+            and self.z_rms < 2.0
+            and self.z_max < 5.0
+        )
 
 
-def soak_tracker(seconds: float, *, rate_hz: float = 30.0, size: tuple[int, int] = SIZE,
-                 warmup_s: float = 3.0, last_n: int = 30, progress: bool = False
-                 ) -> TrackerSoakResult:
+def soak_tracker(
+    seconds: float,
+    *,
+    rate_hz: float = 30.0,
+    size: tuple[int, int] = SIZE,
+    warmup_s: float = 3.0,
+    last_n: int = 30,
+    progress: bool = False,
+) -> TrackerSoakResult:
     """The tracker node: stream for ``seconds`` (after ``warmup_s``), then compare the poses
     of the last ``last_n`` tracked frames with the truth; see the module docstring."""
     data = load_yaml_file(TRACKING_BAG / "truth.yaml")
     truth = tracking_truth_from_mapping(data, source=str(TRACKING_BAG / "truth.yaml"))
-    frames = [tuple(scaled_image(im.array, size).tobytes() for im in (f.left, f.right))
-              for f in read_stereo(TRACKING_BAG)]
+    frames = [
+        tuple(scaled_image(im.array, size).tobytes() for im in (f.left, f.right))
+        for f in read_stereo(TRACKING_BAG)
+    ]
     if len(frames) != len(truth.stamps_ns):
-        raise RuntimeError(f"{TRACKING_BAG}: {len(frames)} stereo frames but "
-                           f"{len(truth.stamps_ns)} truth frames")
+        raise RuntimeError(
+            f"{TRACKING_BAG}: {len(frames)} stereo frames but {len(truth.stamps_ns)} truth frames"
+        )
     n = len(frames)
     with tempfile.TemporaryDirectory(prefix="soak_tracker_") as tmp, ros_session() as s:
         calibration = write_scaled_calibration(TRACKING_BAG, Path(tmp), size)
-        node = s.add(TrackerNode, namespace="/stereo", parameters={
-            "calibration_dir": str(calibration),
-            "bodies_file": str(TRACKING_BAG / "bodies.yaml"), "log_period_s": 1e6})
+        node = s.add(
+            TrackerNode,
+            namespace="/stereo",
+            parameters={
+                "calibration_dir": str(calibration),
+                "bodies_file": str(TRACKING_BAG / "bodies.yaml"),
+                "log_period_s": 1e6,
+            },
+        )
         names = [b.name for b in node.bodies]
         # Bounded: the soak must not make memory grow by itself.
         poses: dict[str, deque[PoseWithCovarianceStamped]] = {
-            b: deque(maxlen=last_n) for b in names}
+            b: deque(maxlen=last_n) for b in names
+        }
         listener = s.node("soak_listener")
         for b in names:
-            listener.create_subscription(PoseWithCovarianceStamped,
-                                         f"/stereo/tracker/{b}/pose_cov",
-                                         lambda m, box=poses[b]: box.append(m),
-                                         QoSProfile(depth=50,
-                                                    reliability=ReliabilityPolicy.RELIABLE))
-        stream = _Streamer(s, lambda k: frames[pingpong(k, n)], rate_hz=rate_hz, size=size,
-                           waiting=lambda: node.frames_waiting)
+            listener.create_subscription(
+                PoseWithCovarianceStamped,
+                f"/stereo/tracker/{b}/pose_cov",
+                lambda m, box=poses[b]: box.append(m),
+                QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE),
+            )
+        stream = _Streamer(
+            s,
+            lambda k: frames[pingpong(k, n)],
+            rate_hz=rate_hz,
+            size=size,
+            waiting=lambda: node.frames_waiting,
+        )
 
         def line(_t: float) -> str:
             st = node.status()
-            return (f"received {st.images_received}  processed {st.processed}  "
-                    f"dropped {st.dropped}  {st.rate_hz:.1f} Hz  "
-                    f"{st.processing_ms or 0.0:.1f} ms/frame  tracked {st.n_tracked}/"
-                    f"{len(st.bodies)}")
+            return (
+                f"received {st.images_received}  processed {st.processed}  "
+                f"dropped {st.dropped}  {st.rate_hz:.1f} Hz  "
+                f"{st.processing_ms or 0.0:.1f} ms/frame  tracked {st.n_tracked}/"
+                f"{len(st.bodies)}"
+            )
 
         run = stream.run(seconds, warmup_s=warmup_s, progress=line if progress else None)
         st = node.status()
         stream.stop()
-        s.spin_until(lambda: node.idle and node.images_received >= stream.published,
-                     timeout_s=10)
+        s.spin_until(lambda: node.idle and node.images_received >= stream.published, timeout_s=10)
         final = node.status()
         counts = node.published_counts
-        s.spin_until(lambda: all(len(poses[b]) >= min(last_n, counts[b][0]) and
-                                 (not poses[b] or time_to_ns(poses[b][-1].header.stamp) ==
-                                  node.last_result.stamp_ns)
-                                 for b in names), timeout_s=5)
+        s.spin_until(
+            lambda: all(
+                len(poses[b]) >= min(last_n, counts[b][0])
+                and (
+                    not poses[b]
+                    or time_to_ns(poses[b][-1].header.stamp) == node.last_result.stamp_ns
+                )
+                for b in names
+            ),
+            timeout_s=5,
+        )
         last = node.last_result
         z: list[NDArray[np.float64]] = []
         errors: list[float] = []
@@ -405,28 +448,47 @@ def soak_tracker(seconds: float, *, rate_hz: float = 30.0, size: tuple[int, int]
                 errors.append(float(np.linalg.norm(e)))
         zs = np.array(z).reshape(-1, 3)
         return TrackerSoakResult(
-            run.seconds, run.rss_start_mb, run.rss_end_mb, run.peak_start_mb, run.peak_end_mb,
-            run.published, st.images_received, st.pairs, st.processed, st.tracked_frames,
-            st.dropped, run.max_waiting, st.rate_hz, st.processing_ms, final.pairs,
-            final.processed, final.dropped,
+            run.seconds,
+            run.rss_start_mb,
+            run.rss_end_mb,
+            run.peak_start_mb,
+            run.peak_end_mb,
+            run.published,
+            st.images_received,
+            st.pairs,
+            st.processed,
+            st.tracked_frames,
+            st.dropped,
+            run.max_waiting,
+            st.rate_hz,
+            st.processing_ms,
+            final.pairs,
+            final.processed,
+            final.dropped,
             {bs.name: bs.tracked_frames for bs in final.bodies},
             last is not None and all(br.tracked for br in last.bodies),
             min(len(poses[b]) for b in names),
             float(np.sqrt(np.mean(zs**2))) if len(zs) else float("nan"),
             float(np.abs(zs).max()) if len(zs) else float("nan"),
-            1e3 * max(errors) if errors else float("nan"), dict(final.bad))
+            1e3 * max(errors) if errors else float("nan"),
+            dict(final.bad),
+        )
 
 
 # ----------------------------------------------------------------------------- main
 
 
 def _print_common(r: SoakResult | TrackerSoakResult) -> None:
-    print(f"RSS start {r.rss_start_mb:.1f} MB (peak {r.peak_start_mb:.1f}), end "
-          f"{r.rss_end_mb:.1f} MB (peak {r.peak_end_mb:.1f}); growth "
-          f"{r.rss_end_mb - r.rss_start_mb:+.1f} MB over {r.seconds:.0f} s")
-    print(f"published {r.published} images, received {r.received}, pairs {r.pairs}, "
-          f"processed {r.processed}, dropped {r.dropped} (drop rate {100 * r.drop_rate:.1f} % "
-          f"of pairs), most frames waiting {r.max_waiting}")
+    print(
+        f"RSS start {r.rss_start_mb:.1f} MB (peak {r.peak_start_mb:.1f}), end "
+        f"{r.rss_end_mb:.1f} MB (peak {r.peak_end_mb:.1f}); growth "
+        f"{r.rss_end_mb - r.rss_start_mb:+.1f} MB over {r.seconds:.0f} s"
+    )
+    print(
+        f"published {r.published} images, received {r.received}, pairs {r.pairs}, "
+        f"processed {r.processed}, dropped {r.dropped} (drop rate {100 * r.drop_rate:.1f} % "
+        f"of pairs), most frames waiting {r.max_waiting}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -437,29 +499,40 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     good = True
     for which in NODES if args.node == "both" else (args.node,):
-        print(f"{which}: streaming 2 x {args.rate:g} Hz {SIZE[0]}x{SIZE[1]} mono8 for "
-              f"{args.minutes:g} min", flush=True)
+        print(
+            f"{which}: streaming 2 x {args.rate:g} Hz {SIZE[0]}x{SIZE[1]} mono8 for "
+            f"{args.minutes:g} min",
+            flush=True,
+        )
         if which == "calibrator":
             r = soak(60 * args.minutes, rate_hz=args.rate, progress=True)
             _print_common(r)
             print(f"calibrate: {r.message}")
             if r.calibrated:
-                print(f"vs truth: fx {100 * r.fx_error_rel:+.3f} %, "
-                      f"fy {100 * r.fy_error_rel:+.3f} %, "
-                      f"baseline {100 * r.baseline_error_rel:+.3f} %")
+                print(
+                    f"vs truth: fx {100 * r.fx_error_rel:+.3f} %, "
+                    f"fy {100 * r.fy_error_rel:+.3f} %, "
+                    f"baseline {100 * r.baseline_error_rel:+.3f} %"
+                )
         else:
             t = soak_tracker(60 * args.minutes, rate_hz=args.rate, progress=True)
             r = t
             _print_common(t)
             per_body = ", ".join(f"{b} {k}" for b, k in t.bodies_tracked_frames.items())
             ms = "?" if t.processing_ms is None else f"{t.processing_ms:.1f}"
-            print(f"tracked frames {t.tracked_frames} (per body: {per_body}); last status "
-                  f"period {t.rate_hz:.1f} Hz, {ms} ms/frame; bad messages {t.bad or 'none'}")
-            print(f"last {t.frames_checked} poses per body vs truth: error / sigma RMS "
-                  f"{t.z_rms:.2f}, max {t.z_max:.2f}; largest error {t.error_max_mm:.2f} mm; "
-                  f"every body tracked in the last frame: {t.last_frame_all_tracked}")
-        print(f"{which}: " + ("correct at the end" if r.correct else "NOT correct at the end"),
-              flush=True)
+            print(
+                f"tracked frames {t.tracked_frames} (per body: {per_body}); last status "
+                f"period {t.rate_hz:.1f} Hz, {ms} ms/frame; bad messages {t.bad or 'none'}"
+            )
+            print(
+                f"last {t.frames_checked} poses per body vs truth: error / sigma RMS "
+                f"{t.z_rms:.2f}, max {t.z_max:.2f}; largest error {t.error_max_mm:.2f} mm; "
+                f"every body tracked in the last frame: {t.last_frame_all_tracked}"
+            )
+        print(
+            f"{which}: " + ("correct at the end" if r.correct else "NOT correct at the end"),
+            flush=True,
+        )
         good = good and r.correct
     return 0 if good else 1
 

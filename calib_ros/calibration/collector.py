@@ -28,7 +28,7 @@ from calib_ros.core.targets import Target
 StereoView = tuple[Detection, Detection]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Progress:
     """Coverage of the kept views (ROS camera_calibration's four bars).
 
@@ -147,10 +147,20 @@ class ViewCollector:
     def _measure(self) -> Progress:
         n = self._selector.n_kept
         if n == 0:
-            return Progress(0, 0.0, 0.0, 0.0, 0.0, float("nan"), False,
-                            ("show the board to both cameras",))
-        per_side = [coverage_mod.Coverage.from_parts(np.array(self._measures[side]),
-                                                     self._cells[side]) for side in (0, 1)]
+            return Progress(
+                views=0,
+                x=0.0,
+                y=0.0,
+                size=0.0,
+                skew=0.0,
+                sharpness=float("nan"),
+                ready=False,
+                hints=("show the board to both cameras",),
+            )
+        per_side = [
+            coverage_mod.Coverage.from_parts(np.array(self._measures[side]), self._cells[side])
+            for side in (0, 1)
+        ]
         axes = {a: min(c.progress[i] for c in per_side) for i, a in enumerate(_AXES)}
         thresholds = dict(zip(_AXES, self.options.gate.min_coverage, strict=True))
         hints: list[str] = []
@@ -160,8 +170,16 @@ class ViewCollector:
         if n < self.min_views:
             hints.insert(0, f"collect {self.min_views - n} more views")
         sharp = float(np.median(self._sharpness)) if self._sharpness else float("nan")
-        return Progress(n, axes["x"], axes["y"], axes["size"], axes["skew"], sharp, not hints,
-                        tuple(hints))
+        return Progress(
+            views=n,
+            x=axes["x"],
+            y=axes["y"],
+            size=axes["size"],
+            skew=axes["skew"],
+            sharpness=sharp,
+            ready=not hints,
+            hints=tuple(hints),
+        )
 
     def progress(self) -> Progress:
         """Progress of the kept views."""
@@ -185,15 +203,20 @@ class ViewCollector:
         Raises:
             RefusedError: too few views, degenerate geometry, or the quality gate.
         """
-        return calibrate_stereo(self.views() if views is None else list(views), self.target,
-                                options=self.options)
+        return calibrate_stereo(
+            self.views() if views is None else list(views), self.target, options=self.options
+        )
 
     def reset(self) -> None:
         """Forget every view."""
         with self._lock:
-            self._selector = ViewSelector(self.target, stereo=True, max_views=self.max_views,
-                                          max_motion_px=self.max_motion_px,
-                                          min_sharpness=self.min_sharpness)
+            self._selector = ViewSelector(
+                self.target,
+                stereo=True,
+                max_views=self.max_views,
+                max_motion_px=self.max_motion_px,
+                min_sharpness=self.min_sharpness,
+            )
             self._measures: tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]] = ([], [])
             self._cells = [np.zeros(_GRID[::-1], bool), np.zeros(_GRID[::-1], bool)]
             self._sharpness: list[float] = []

@@ -178,11 +178,33 @@ def calibrate_dlt(object_points: FloatArray, image_points: FloatArray, *,
         resid = camera0.project_world(R0, t0, obj) - img
         err = np.linalg.norm(resid, axis=1)
         rms = float(np.sqrt(np.mean(err**2)))
-        return PointCalibration("dlt", camera0, R0, t0, rms, float(err.max()), {"all": rms},
-                                {}, resid, K0, R0, t0, len(obj))
-    return refine_single_image(camera0, obj, img, R0, t0, method="dlt", labels=labels,
-                               fix_skew=fix_skew, free_distortion=free_distortion,
-                               K_initial=K0)
+        return PointCalibration(
+            method="dlt",
+            camera=camera0,
+            R=R0,
+            t=t0,
+            rms_px=rms,
+            max_px=float(err.max()),
+            per_plane_rms_px={"all": rms},
+            sigma={},
+            residuals_px=resid,
+            K_initial=K0,
+            R_initial=R0,
+            t_initial=t0,
+            n_points=len(obj),
+        )
+    return refine_single_image(
+        camera0,
+        obj,
+        img,
+        R0,
+        t0,
+        method="dlt",
+        labels=labels,
+        fix_skew=fix_skew,
+        free_distortion=free_distortion,
+        K_initial=K0,
+    )
 
 
 __all__ = [

@@ -79,7 +79,7 @@ class PlaneHomography:
     n_points: int
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class PointCalibration:
     """A camera calibrated from one image of known 3-D points.
 
@@ -449,9 +449,21 @@ def _unrefined(camera: CameraModel, obj: FloatArray, img: FloatArray, R: FloatAr
     labels = np.array([str(p).strip().upper() for p in planes])
     per_plane = {p: float(np.sqrt(np.mean(err[labels == p] ** 2)))
                  for p in PLANES if np.any(labels == p)}
-    return PointCalibration("trihedral", camera, R, t, float(np.sqrt(np.mean(err**2))),
-                            float(err.max()), per_plane, {}, resid, camera.K.copy(), R, t,
-                            len(obj))
+    return PointCalibration(
+        method="trihedral",
+        camera=camera,
+        R=R,
+        t=t,
+        rms_px=float(np.sqrt(np.mean(err**2))),
+        max_px=float(err.max()),
+        per_plane_rms_px=per_plane,
+        sigma={},
+        residuals_px=resid,
+        K_initial=camera.K.copy(),
+        R_initial=R,
+        t_initial=t,
+        n_points=len(obj),
+    )
 
 
 __all__ = [

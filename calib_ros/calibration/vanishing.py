@@ -353,7 +353,7 @@ def focal_from_orthogonal_pair(v1: FloatArray, v2: FloatArray,
     return float(np.sqrt(f2))
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class VanishingResult:
     """Intrinsics from vanishing points (square pixels, zero skew).
 
@@ -459,15 +459,23 @@ def intrinsics_from_vanishing(grids: Sequence[FloatArray], image_size: tuple[int
             f"the orthogonality constraints give f^2 = {f2 * s * s:.4g} px^2 <= 0: the board "
             "views are too close to fronto-parallel or the corners are wrong")
     pp = centre + s * c
-    return VanishingResult(float(s * np.sqrt(f2)), pp, (w, h), boards, len(A),
-                           bool(fix_principal_point), float(np.sqrt(np.mean(resid**2))))
+    return VanishingResult(
+        f_px=float(s * np.sqrt(f2)),
+        principal_point=pp,
+        image_size=(w, h),
+        per_image=boards,
+        n_constraints=len(A),
+        fixed_principal_point=bool(fix_principal_point),
+        rms_constraint=float(np.sqrt(np.mean(resid**2))),
+    )
 
 
 # ----------------------------------------------------------------------- extrinsics
 
 
-def _signed_direction(Kinv: FloatArray, v: FloatArray, p_start: FloatArray,
-                      p_end: FloatArray) -> FloatArray:
+def _signed_direction(
+    Kinv: FloatArray, v: FloatArray, p_start: FloatArray, p_end: FloatArray
+) -> FloatArray:
     """Unit direction K^-1 v with the sign pointing from the corner p_start to p_end.
 
     With rays x0, x1 of the two corners and X1 - X0 = mu d, crossing with x0 gives
@@ -483,9 +491,9 @@ def _signed_direction(Kinv: FloatArray, v: FloatArray, p_start: FloatArray,
     return d
 
 
-def pose_from_vanishing(K: FloatArray, grid: FloatArray, square: float, *,
-                        vanishing: BoardVanishing | None = None
-                        ) -> tuple[FloatArray, FloatArray]:
+def pose_from_vanishing(
+    K: FloatArray, grid: FloatArray, square: float, *, vanishing: BoardVanishing | None = None
+) -> tuple[FloatArray, FloatArray]:
     """Board pose from its vanishing points and the known square size (METHODS.md 5, 6.4).
 
     r1 = K^-1 v_rows and r2 = K^-1 v_columns (normalized, signs along increasing column
@@ -522,13 +530,15 @@ def pose_from_vanishing(K: FloatArray, grid: FloatArray, square: float, *,
     rhs = -np.einsum("nij,nj->ni", X, B @ R.T)
     t = np.linalg.lstsq(X.reshape(-1, 3), rhs.ravel(), rcond=None)[0]
     if t[2] < 0:
-        raise DegenerateGeometryError("the board comes out behind the camera: the corner "
-                                      "grid order does not match the board")
+        raise DegenerateGeometryError(
+            "the board comes out behind the camera: the corner grid order does not match the board"
+        )
     return R, t
 
 
-def stereo_from_poses(R_left: FloatArray, t_left: FloatArray, R_right: FloatArray,
-                      t_right: FloatArray) -> tuple[FloatArray, FloatArray]:
+def stereo_from_poses(
+    R_left: FloatArray, t_left: FloatArray, R_right: FloatArray, t_right: FloatArray
+) -> tuple[FloatArray, FloatArray]:
     """Rig transform from one board pose in each camera (METHODS.md 6.5).
 
     Returns:
@@ -538,7 +548,7 @@ def stereo_from_poses(R_left: FloatArray, t_left: FloatArray, R_right: FloatArra
     return R_B, np.asarray(t_right, float) - R_B @ np.asarray(t_left, float)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class StereoRefinement:
     """Rig refined by reprojection and the adjacent-corner distance criterion.
 
@@ -559,11 +569,18 @@ class StereoRefinement:
     nfev: int
 
 
-def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
-                           grids_left: Sequence[FloatArray], grids_right: Sequence[FloatArray],
-                           square: float, R0: FloatArray, T0: FloatArray, *,
-                           distance_weight: float = 0.1, max_nfev: int = 200
-                           ) -> StereoRefinement:
+def refine_stereo_adjacent(
+    K_left: FloatArray,
+    K_right: FloatArray,
+    grids_left: Sequence[FloatArray],
+    grids_right: Sequence[FloatArray],
+    square: float,
+    R0: FloatArray,
+    T0: FloatArray,
+    *,
+    distance_weight: float = 0.1,
+    max_nfev: int = 200,
+) -> StereoRefinement:
     """Refine a stereo rig (METHODS.md 6.5): minimize, over R_B and T_B, the reprojection
     error of the linearly triangulated corners in both images and the difference between
     the triangulated distance of adjacent corners and the true square size.
@@ -583,8 +600,10 @@ def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
         R0, T0: initial rig.
     """
     if len(grids_left) != len(grids_right) or not grids_left:
-        raise InputError(f"need the same number (>= 1) of left and right grids, got "
-                         f"{len(grids_left)} and {len(grids_right)}")
+        raise InputError(
+            f"need the same number (>= 1) of left and right grids, got "
+            f"{len(grids_left)} and {len(grids_right)}"
+        )
     gl = [check_grid(g) for g in grids_left]
     gr = [check_grid(g) for g in grids_right]
     for a, b in zip(gl, gr, strict=True):
@@ -623,15 +642,29 @@ def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
 
     x0 = np.concatenate([matrix_to_rotvec(np.asarray(R0, float)), np.asarray(T0, float)])
     try:
-        sol = least_squares(residuals, x0, method="trf", jac="3-point", xtol=1e-12,
-                            ftol=1e-12, gtol=1e-12, max_nfev=max_nfev)
+        sol = least_squares(
+            residuals,
+            x0,
+            method="trf",
+            jac="3-point",
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=max_nfev,
+        )
     except (ValueError, np.linalg.LinAlgError, DegenerateGeometryError) as err:
         raise SolverError(f"stereo refinement failed: {err}") from err
     R, T = unpack(sol.x)
     r, d = parts(sol.x)
-    return StereoRefinement(R, T.copy(), np.asarray(R0, float), np.asarray(T0, float),
-                            float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2)),
-                            float(np.sqrt(np.mean(d**2))), int(sol.nfev))
+    return StereoRefinement(
+        R=R,
+        T=T.copy(),
+        R_initial=np.asarray(R0, float),
+        T_initial=np.asarray(T0, float),
+        rms_px=float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2)),
+        rms_distance=float(np.sqrt(np.mean(d**2))),
+        nfev=int(sol.nfev),
+    )
 
 
 __all__ = [

@@ -139,16 +139,38 @@ def calibration_files(rig: Any) -> dict[str, str]:
     rect = rectify(rig.left, rig.right, rig.R, rig.T)
 
     def mono(cam: Any) -> MonoCalibration:
-        return MonoCalibration(cam, 0.0, {}, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
-                               init_method="synthetic ground truth")
+        return MonoCalibration(
+            camera=cam,
+            rms_px=0.0,
+            sigma={},
+            per_view_rms_px=np.zeros(0),
+            rvecs=np.zeros((0, 3)),
+            tvecs=np.zeros((0, 3)),
+            init_method="synthetic ground truth",
+        )
 
-    stereo = StereoCalibration(mono(rig.left), mono(rig.right), rig.R, rig.T, 0.0, 0.0,
-                               np.zeros(3), np.zeros(3), rect.R1, rect.R2, rect.P1, rect.P2,
-                               0.0, 0.0)
+    stereo = StereoCalibration(
+        left=mono(rig.left),
+        right=mono(rig.right),
+        R=rig.R,
+        T=rig.T,
+        rms_px=0.0,
+        sigma_baseline_m=0.0,
+        sigma_rotation_rad=np.zeros(3),
+        sigma_T_m=np.zeros(3),
+        R1=rect.R1,
+        R2=rect.R2,
+        P1=rect.P1,
+        P2=rect.P2,
+        epipolar_px=0.0,
+        epipolar_rms_px=0.0,
+    )
     prov = {"source": "synthetic ground truth (calib-ros synth tracking)"}
-    return {"left.yaml": camera_info_to_yaml(stereo.camera_info("left"), provenance=prov),
-            "right.yaml": camera_info_to_yaml(stereo.camera_info("right"), provenance=prov),
-            "stereo.yaml": stereo_to_yaml(stereo, provenance=prov)}
+    return {
+        "left.yaml": camera_info_to_yaml(stereo.camera_info("left"), provenance=prov),
+        "right.yaml": camera_info_to_yaml(stereo.camera_info("right"), provenance=prov),
+        "stereo.yaml": stereo_to_yaml(stereo, provenance=prov),
+    }
 
 
 def run_synth(args: argparse.Namespace) -> int:
@@ -163,17 +185,33 @@ def run_synth(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise InputError(f"{args.out} exists; pass --force to replace it")
     options = RenderOptions(noise_sigma=args.noise, blur_sigma_px=args.blur, vignetting=0.12)
-    scene = tracking_scene(markers=args.markers, n_frames=args.frames, rate_hz=args.rate,
-                           seed=args.seed, n_bodies=args.bodies, options=options)
-    extra = {"truth.yaml": yaml.safe_dump(scene.truth_mapping(), sort_keys=False,
-                                          default_flow_style=None, width=100),
-             "bodies.yaml": "# bodies of `calib-ros synth tracking` (see config/bodies.yaml)\n"
-             + yaml.safe_dump(bodies_to_mapping(scene.bodies), sort_keys=False,
-                              default_flow_style=None, width=100),
-             **calibration_files(scene.rig)}
+    scene = tracking_scene(
+        markers=args.markers,
+        n_frames=args.frames,
+        rate_hz=args.rate,
+        seed=args.seed,
+        n_bodies=args.bodies,
+        options=options,
+    )
+    extra = {
+        "truth.yaml": yaml.safe_dump(
+            scene.truth_mapping(), sort_keys=False, default_flow_style=None, width=100
+        ),
+        "bodies.yaml": "# bodies of `calib-ros synth tracking` (see config/bodies.yaml)\n"
+        + yaml.safe_dump(
+            bodies_to_mapping(scene.bodies), sort_keys=False, default_flow_style=None, width=100
+        ),
+        **calibration_files(scene.rig),
+    }
     t0 = time.perf_counter()
-    with tqdm(total=len(scene), unit="pair", desc=f"rendering {args.out.name}",
-              file=sys.stderr, disable=args.no_progress) as bar:
+    with tqdm(
+        total=len(scene),
+        unit="pair",
+        desc=f"rendering {args.out.name}",
+        file=sys.stderr,
+        disable=args.no_progress,
+    ) as bar:
+
         def records() -> Iterator[Any]:
             for k, rec in enumerate(scene.records()):
                 if k % 2:
@@ -182,10 +220,18 @@ def run_synth(args: argparse.Namespace) -> int:
 
         write_image_bag(args.out, records(), extra_files=extra, overwrite=args.force)
     size = sum(p.stat().st_size for p in args.out.iterdir())
-    print(f"wrote {args.out}: {len(scene)} stereo frames, {len(scene.bodies)} bodies with "
-          f"{args.markers} markers, {size / 1e6:.2f} MB in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"wrote {args.out}: {len(scene)} stereo frames, {len(scene.bodies)} bodies with "
+        f"{args.markers} markers, {size / 1e6:.2f} MB in {time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 
-__all__ = ["CSV_COLUMNS", "add_arguments", "add_synth_arguments", "calibration_files", "run",
-           "run_synth"]
+__all__ = [
+    "CSV_COLUMNS",
+    "add_arguments",
+    "add_synth_arguments",
+    "calibration_files",
+    "run",
+    "run_synth",
+]

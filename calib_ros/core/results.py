@@ -18,7 +18,7 @@ from calib_ros.core.rotation import skew
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class CameraInfoData:
     """Everything ``sensor_msgs/CameraInfo`` holds about a calibrated camera.
 
@@ -48,17 +48,23 @@ class CameraInfoData:
         """Mono camera: R = I and P = [K | 0] (the camera matrix as estimated)."""
         if P is None:
             P = np.hstack([camera.K, np.zeros((3, 1))])
-        return CameraInfoData(camera.image_size[0], camera.image_size[1],
-                              camera.distortion_model, np.array(camera.D), np.array(camera.K),
-                              np.eye(3) if R is None else np.asarray(R, float),
-                              np.asarray(P, float), camera_name)
+        return CameraInfoData(
+            width=camera.image_size[0],
+            height=camera.image_size[1],
+            distortion_model=camera.distortion_model,
+            D=np.array(camera.D),
+            K=np.array(camera.K),
+            R=np.eye(3) if R is None else np.asarray(R, float),
+            P=np.asarray(P, float),
+            camera_name=camera_name,
+        )
 
     @property
     def camera(self) -> CameraModel:
         return CameraModel((self.width, self.height), self.K, self.D, self.distortion_model)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class MonoCalibration:
     """One calibrated camera.
 
@@ -103,7 +109,7 @@ class MonoCalibration:
         return CameraInfoData.from_camera(self.camera, camera_name=camera_name)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class StereoCalibration:
     """A calibrated stereo rig.
 
@@ -159,11 +165,13 @@ class StereoCalibration:
     def camera_info(self, side: str, camera_name: str | None = None) -> CameraInfoData:
         """CameraInfoData of ``left`` or ``right`` with the rectification R and P."""
         if side == "left":
-            return CameraInfoData.from_camera(self.left.camera, R=self.R1, P=self.P1,
-                                              camera_name=camera_name or "left")
+            return CameraInfoData.from_camera(
+                self.left.camera, R=self.R1, P=self.P1, camera_name=camera_name or "left"
+            )
         if side == "right":
-            return CameraInfoData.from_camera(self.right.camera, R=self.R2, P=self.P2,
-                                              camera_name=camera_name or "right")
+            return CameraInfoData.from_camera(
+                self.right.camera, R=self.R2, P=self.P2, camera_name=camera_name or "right"
+            )
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
 
 

@@ -190,7 +190,8 @@ def camera_info_from_yaml(text: str, *, source: str = "<yaml>") -> CameraInfoDat
     P = _read_matrix(doc, "projection_matrix", 3, 4, source) if "projection_matrix" in doc \
         else np.hstack([K, np.zeros((3, 1))])
     name = str(doc.get("camera_name", "camera"))
-    info = CameraInfoData(width, height, model, D, K, R, P, name)
+    info = CameraInfoData(width=width, height=height, distortion_model=model, D=D, K=K, R=R,
+                          P=P, camera_name=name)
     return check_camera_info(info, source=source, error=CalibrationFileError)
 
 
@@ -209,34 +210,41 @@ def _read_text(p: Path) -> str:
         raise CalibrationFileError(f"{p}: cannot read ({err})") from None
 
 
-def stereo_to_yaml(stereo: StereoCalibration, *, left_name: str = "left",
-                   right_name: str = "right",
-                   provenance: Mapping[str, Any] | None = None) -> str:
+def stereo_to_yaml(
+    stereo: StereoCalibration,
+    *,
+    left_name: str = "left",
+    right_name: str = "right",
+    provenance: Mapping[str, Any] | None = None,
+) -> str:
     """Stereo YAML: rig R, T (x_right = R x_left + T), baseline, errors and uncertainties."""
+
     def sig(d: Mapping[str, float]) -> str:
         return "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in d.items()) + "}"
 
-    return (_provenance(provenance)
-            + f"left_camera_name: {check_camera_name(left_name)}\n"
-            + f"right_camera_name: {check_camera_name(right_name)}\n"
-            + "# x_right = R x_left + T (metres)\n"
-            + _matrix("R", stereo.R, 3, 3)
-            + _matrix("T", stereo.T, 3, 1)
-            + f"baseline_m: {_fmt(stereo.baseline_m)}\n"
-            + _matrix("E", stereo.E, 3, 3)
-            + _matrix("F", stereo.F, 3, 3)
-            + f"rms_px: {_fmt(stereo.rms_px)}\n"
-            + f"left_rms_px: {_fmt(stereo.left.rms_px)}\n"
-            + f"right_rms_px: {_fmt(stereo.right.rms_px)}\n"
-            + f"epipolar_px: {_fmt(stereo.epipolar_px)}\n"
-            + f"epipolar_rms_px: {_fmt(stereo.epipolar_rms_px)}\n"
-            + f"views: {stereo.left.n_views}\n"
-            + "sigma:\n"
-            + f"  baseline_m: {_fmt(stereo.sigma_baseline_m)}\n"
-            + f"  T_m: [{', '.join(_fmt(v) for v in stereo.sigma_T_m)}]\n"
-            + f"  rotation_rad: [{', '.join(_fmt(v) for v in stereo.sigma_rotation_rad)}]\n"
-            + f"  left: {sig(stereo.left.sigma)}\n"
-            + f"  right: {sig(stereo.right.sigma)}\n")
+    return (
+        _provenance(provenance)
+        + f"left_camera_name: {check_camera_name(left_name)}\n"
+        + f"right_camera_name: {check_camera_name(right_name)}\n"
+        + "# x_right = R x_left + T (metres)\n"
+        + _matrix("R", stereo.R, 3, 3)
+        + _matrix("T", stereo.T, 3, 1)
+        + f"baseline_m: {_fmt(stereo.baseline_m)}\n"
+        + _matrix("E", stereo.E, 3, 3)
+        + _matrix("F", stereo.F, 3, 3)
+        + f"rms_px: {_fmt(stereo.rms_px)}\n"
+        + f"left_rms_px: {_fmt(stereo.left.rms_px)}\n"
+        + f"right_rms_px: {_fmt(stereo.right.rms_px)}\n"
+        + f"epipolar_px: {_fmt(stereo.epipolar_px)}\n"
+        + f"epipolar_rms_px: {_fmt(stereo.epipolar_rms_px)}\n"
+        + f"views: {stereo.left.n_views}\n"
+        + "sigma:\n"
+        + f"  baseline_m: {_fmt(stereo.sigma_baseline_m)}\n"
+        + f"  T_m: [{', '.join(_fmt(v) for v in stereo.sigma_T_m)}]\n"
+        + f"  rotation_rad: [{', '.join(_fmt(v) for v in stereo.sigma_rotation_rad)}]\n"
+        + f"  left: {sig(stereo.left.sigma)}\n"
+        + f"  right: {sig(stereo.right.sigma)}\n"
+    )
 
 
 def read_stereo_yaml(path: str | Path) -> tuple[FloatArray, FloatArray]:
@@ -258,8 +266,9 @@ MIN_BASELINE_M = 1e-4
 MAX_BASELINE_M = 1e3
 
 
-def check_baseline(T: FloatArray, *, source: str = "stereo extrinsics",
-                   error: type[InputError] = InputError) -> None:
+def check_baseline(
+    T: FloatArray, *, source: str = "stereo extrinsics", error: type[InputError] = InputError
+) -> None:
     """Refuse a stereo translation of zero, non-finite or absurd length.
 
     A zero baseline triangulates nothing (every frame lost with a misleading reason);
@@ -270,13 +279,20 @@ def check_baseline(T: FloatArray, *, source: str = "stereo extrinsics",
     """
     b = float(np.linalg.norm(np.asarray(T, float)))
     if not (np.isfinite(b) and MIN_BASELINE_M <= b <= MAX_BASELINE_M):
-        raise error(f"{source}: baseline |T| = {b:g} m is outside {MIN_BASELINE_M:g}.."
-                    f"{MAX_BASELINE_M:g} m; recalibrate the stereo rig")
+        raise error(
+            f"{source}: baseline |T| = {b:g} m is outside {MIN_BASELINE_M:g}.."
+            f"{MAX_BASELINE_M:g} m; recalibrate the stereo rig"
+        )
 
 
-def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
-                          left_name: str = "left", right_name: str = "right",
-                          provenance: Mapping[str, Any] | None = None) -> list[Path]:
+def write_calibration_dir(
+    out_dir: str | Path,
+    stereo: StereoCalibration,
+    *,
+    left_name: str = "left",
+    right_name: str = "right",
+    provenance: Mapping[str, Any] | None = None,
+) -> list[Path]:
     """Write left.yaml, right.yaml and stereo.yaml into ``out_dir`` as one set.
 
     All three are written in full before any is renamed into place
@@ -287,30 +303,40 @@ def write_calibration_dir(out_dir: str | Path, stereo: StereoCalibration, *,
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise InputError(f"cannot create output folder {out}: {err.strerror}; "
-                         "choose another `out`") from None
-    files = calibration_files(stereo, left_name=left_name, right_name=right_name,
-                              provenance=provenance)
+        raise InputError(
+            f"cannot create output folder {out}: {err.strerror}; choose another `out`"
+        ) from None
+    files = calibration_files(
+        stereo, left_name=left_name, right_name=right_name, provenance=provenance
+    )
     atomic_write_files(out, {name: text.encode("utf-8") for name, text in files.items()})
     return [out / name for name in files]
 
 
-def calibration_files(stereo: StereoCalibration, *, left_name: str = "left",
-                      right_name: str = "right",
-                      provenance: Mapping[str, Any] | None = None) -> dict[str, str]:
+def calibration_files(
+    stereo: StereoCalibration,
+    *,
+    left_name: str = "left",
+    right_name: str = "right",
+    provenance: Mapping[str, Any] | None = None,
+) -> dict[str, str]:
     """The texts of left.yaml, right.yaml and stereo.yaml (name -> text), not written."""
     return {
-        "left.yaml": camera_info_to_yaml(stereo.camera_info("left", left_name),
-                                         provenance=provenance),
-        "right.yaml": camera_info_to_yaml(stereo.camera_info("right", right_name),
-                                          provenance=provenance),
-        "stereo.yaml": stereo_to_yaml(stereo, left_name=left_name, right_name=right_name,
-                                      provenance=provenance),
+        "left.yaml": camera_info_to_yaml(
+            stereo.camera_info("left", left_name), provenance=provenance
+        ),
+        "right.yaml": camera_info_to_yaml(
+            stereo.camera_info("right", right_name), provenance=provenance
+        ),
+        "stereo.yaml": stereo_to_yaml(
+            stereo, left_name=left_name, right_name=right_name, provenance=provenance
+        ),
     }
 
 
-def write_camera_yaml(path: str | Path, info: CameraInfoData, *,
-                      provenance: Mapping[str, Any] | None = None) -> Path:
+def write_camera_yaml(
+    path: str | Path, info: CameraInfoData, *, provenance: Mapping[str, Any] | None = None
+) -> Path:
     """Write one camera YAML atomically."""
     p = Path(path)
     atomic_write_text(p, camera_info_to_yaml(info, provenance=provenance))

@@ -62,7 +62,7 @@ class CornerTruth:
         object.__setattr__(self, "uv", uv)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class FrameTruth:
     """One stereo frame: stamps (ns), target pose in the left camera, visible corners."""
 
@@ -75,7 +75,7 @@ class FrameTruth:
     right: CornerTruth
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class Truth:
     """Ground truth of a synthetic stereo bag.
 
@@ -256,25 +256,45 @@ def truth_from_mapping(data: object, *, source: str = "truth") -> Truth:
         if not isinstance(f, Mapping):
             raise InputError(f"{where} must be a mapping")
         try:
-            frames.append(FrameTruth(
-                int(_need(f, "index", where)), int(_need(f, "stamp_ns", where)),
-                int(f.get("right_stamp_ns", f["stamp_ns"])),
-                np.array(_floats(_need(f, "rvec_left_target", where), 3,
-                                 f"{where}.rvec_left_target")),
-                np.array(_floats(_need(f, "t_left_target", where), 3, f"{where}.t_left_target")),
-                _corners(_need(f, "left", where), f"{where}.left"),
-                _corners(_need(f, "right", where), f"{where}.right")))
+            frames.append(
+                FrameTruth(
+                    index=int(_need(f, "index", where)),
+                    stamp_ns=int(_need(f, "stamp_ns", where)),
+                    right_stamp_ns=int(f.get("right_stamp_ns", f["stamp_ns"])),
+                    rvec_left_target=np.array(
+                        _floats(_need(f, "rvec_left_target", where), 3, f"{where}.rvec_left_target")
+                    ),
+                    t_left_target=np.array(
+                        _floats(_need(f, "t_left_target", where), 3, f"{where}.t_left_target")
+                    ),
+                    left=_corners(_need(f, "left", where), f"{where}.left"),
+                    right=_corners(_need(f, "right", where), f"{where}.right"),
+                )
+            )
         except (TypeError, ValueError) as err:
             raise InputError(f"{where} has a malformed value: {err}") from None
     try:
         topics = dict(data.get("topics") or {})
         render = dict(data.get("render") or {})
-        return Truth(left, right, R, T, dict(board), float(_need(data, "rate_hz", source)),
-                     int(_need(data, "seed", source)), str(_need(data, "sequence", source)),
-                     tuple(frames), left_id, right_id, str(data.get("encoding", "mono8")),
-                     {"left": str(topics.get("left", "/stereo/left/image_raw")),
-                      "right": str(topics.get("right", "/stereo/right/image_raw"))},
-                     render)
+        return Truth(
+            left=left,
+            right=right,
+            R=R,
+            T=T,
+            board=dict(board),
+            rate_hz=float(_need(data, "rate_hz", source)),
+            seed=int(_need(data, "seed", source)),
+            sequence=str(_need(data, "sequence", source)),
+            frames=tuple(frames),
+            left_frame_id=left_id,
+            right_frame_id=right_id,
+            encoding=str(data.get("encoding", "mono8")),
+            topics={
+                "left": str(topics.get("left", "/stereo/left/image_raw")),
+                "right": str(topics.get("right", "/stereo/right/image_raw")),
+            },
+            render=render,
+        )
     except (TypeError, ValueError) as err:
         raise InputError(f"{source} has a malformed value: {err}") from None
 
@@ -310,7 +330,6 @@ def read_truth(path: Path | str) -> Truth:
 TRACKING_TRUTH_KIND = "tracking"
 
 
-
 @dataclass(frozen=True, slots=True, eq=False)
 class TrackingTruth:
     """Per-body exact trajectories of a tracking truth.yaml (world = left optical frame).
@@ -340,8 +359,14 @@ def tracking_truth_from_mapping(data: object, *, source: str = "truth.yaml") -> 
         frames = data["frames"]
         stamps = np.array([int(f["stamp_ns"]) for f in frames], np.int64)
         names = list(frames[0]["bodies"]) if frames else []
-        keys = ("position", "velocity", "acceleration", "angular_velocity",
-                "angular_acceleration", "quaternion")
+        keys = (
+            "position",
+            "velocity",
+            "acceleration",
+            "angular_velocity",
+            "angular_acceleration",
+            "quaternion",
+        )
         states: dict[str, dict[str, FloatArray]] = {}
         for n in names:
             d = {k: np.array([f["bodies"][n][k] for f in frames], float) for k in keys}
@@ -349,8 +374,10 @@ def tracking_truth_from_mapping(data: object, *, source: str = "truth.yaml") -> 
             states[n] = d
         return TrackingTruth(stamps, str(data.get("world_frame_id", "")), states)
     except (KeyError, TypeError, ValueError, IndexError) as err:
-        raise InputError(f"{source}: malformed tracking truth ({err!r}); regenerate it with "
-                         "`calib-ros synth tracking`") from None
+        raise InputError(
+            f"{source}: malformed tracking truth ({err!r}); regenerate it with "
+            "`calib-ros synth tracking`"
+        ) from None
 
 
 __all__ = [

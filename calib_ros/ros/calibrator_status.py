@@ -34,7 +34,7 @@ class IngestTiming:
     frames: int = 0
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class CalibratorStatus:
     """A snapshot of what the node did (what the status topic reports).
 

@@ -152,12 +152,23 @@ def camera_info_from_msg(msg: CameraInfo, *, camera_name: str = "camera") -> Cam
         raise InputError(f"CameraInfo distortion model equidistant needs exactly 4 "
                          f"coefficients (k1..k4), got {len(D)}")
     return check_camera_info(  # the rules of files and CameraModel
-        CameraInfoData(int(msg.width), int(msg.height), model, D, K, R, P, camera_name),
-        source="CameraInfo")
+        CameraInfoData(
+            width=int(msg.width),
+            height=int(msg.height),
+            distortion_model=model,
+            D=D,
+            K=K,
+            R=R,
+            P=P,
+            camera_name=camera_name,
+        ),
+        source="CameraInfo",
+    )
 
 
-def extrinsics_to_transform(R: FloatArray, T: FloatArray, *, parent_frame: str,
-                            child_frame: str, stamp_ns: int = 0) -> TransformStamped:
+def extrinsics_to_transform(
+    R: FloatArray, T: FloatArray, *, parent_frame: str, child_frame: str, stamp_ns: int = 0
+) -> TransformStamped:
     """Stereo extrinsics x_right = R x_left + T as the pose of right in left.
 
     Args:
@@ -182,9 +193,14 @@ def extrinsics_to_transform(R: FloatArray, T: FloatArray, *, parent_frame: str,
     msg.header.frame_id = parent_frame
     msg.child_frame_id = child_frame
     msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (
-        float(v) for v in t_lr)
-    (msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z,
-     msg.transform.rotation.w) = (float(v) for v in q)
+        float(v) for v in t_lr
+    )
+    (
+        msg.transform.rotation.x,
+        msg.transform.rotation.y,
+        msg.transform.rotation.z,
+        msg.transform.rotation.w,
+    ) = (float(v) for v in q)
     return msg
 
 

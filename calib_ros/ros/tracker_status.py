@@ -31,7 +31,7 @@ class BodyState:
     kinematics_reason: str = ""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class TrackerStatus:
     """A snapshot of what the node did (what the status topic reports).
 

@@ -80,7 +80,7 @@ def frame_stamps(n_frames: int, rate_hz: float, *, seed: int, jitter_ms: float =
     return left, right
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
 class CalibrationScene:
     """A stereo calibration sequence: everything needed to render frames and write truth.
 
@@ -132,19 +132,30 @@ class CalibrationScene:
         (Rl, tl), (Rr, tr) = self.poses(index)
         vl = visible_corners(self.rig.left, self.target, Rl, tl)
         vr = visible_corners(self.rig.right, self.target, Rr, tr)
-        return FrameTruth(index, int(self.left_stamps_ns[index]),
-                          int(self.right_stamps_ns[index]),
-                          np.asarray(self.trajectory.rvecs[index], float).copy(),
-                          np.asarray(self.trajectory.tvecs[index], float).copy(),
-                          CornerTruth(vl.ids, vl.uv), CornerTruth(vr.ids, vr.uv))
+        return FrameTruth(index=index, stamp_ns=int(self.left_stamps_ns[index]),
+                          right_stamp_ns=int(self.right_stamps_ns[index]),
+                          rvec_left_target=np.asarray(self.trajectory.rvecs[index], float).copy(),
+                          t_left_target=np.asarray(self.trajectory.tvecs[index], float).copy(),
+                          left=CornerTruth(vl.ids, vl.uv), right=CornerTruth(vr.ids, vr.uv))
 
     def truth(self) -> Truth:
         """The whole ground truth (no rendering needed)."""
-        return Truth(self.rig.left, self.rig.right, self.rig.R, self.rig.T, dict(self.board),
-                     float(self.rate_hz), int(self.seed), self.trajectory.name,
-                     tuple(self.frame_truth(i) for i in range(len(self))),
-                     self.rig.left_frame_id, self.rig.right_frame_id, self.options.encoding,
-                     dict(self.topics), self.options.to_mapping())
+        return Truth(
+            left=self.rig.left,
+            right=self.rig.right,
+            R=self.rig.R,
+            T=self.rig.T,
+            board=dict(self.board),
+            rate_hz=float(self.rate_hz),
+            seed=int(self.seed),
+            sequence=self.trajectory.name,
+            frames=tuple(self.frame_truth(i) for i in range(len(self))),
+            left_frame_id=self.rig.left_frame_id,
+            right_frame_id=self.rig.right_frame_id,
+            encoding=self.options.encoding,
+            topics=dict(self.topics),
+            render=self.options.to_mapping(),
+        )
 
     def records(self) -> Iterator[ImageRecord]:
         """Bag records in log-time order (left then right of each frame), rendered lazily."""
@@ -155,22 +166,40 @@ def scene_from_truth(truth: Truth) -> CalibrationScene:
     """The scene a truth file describes (to re-render its frames)."""
     from calib_ros.synth.rig import StereoRig
 
-    rig = StereoRig(truth.left, truth.right, truth.R, truth.T, truth.left_frame_id,
-                    truth.right_frame_id)
-    traj = Trajectory(truth.sequence,
-                      np.array([f.rvec_left_target for f in truth.frames]).reshape(-1, 3),
-                      np.array([f.t_left_target for f in truth.frames]).reshape(-1, 3))
+    rig = StereoRig(
+        truth.left, truth.right, truth.R, truth.T, truth.left_frame_id, truth.right_frame_id
+    )
+    traj = Trajectory(
+        truth.sequence,
+        np.array([f.rvec_left_target for f in truth.frames]).reshape(-1, 3),
+        np.array([f.t_left_target for f in truth.frames]).reshape(-1, 3),
+    )
     options = RenderOptions.from_mapping({**truth.render, "encoding": truth.encoding})
     return CalibrationScene(
-        rig, truth.target(), dict(truth.board), traj, options, truth.seed, truth.rate_hz,
-        np.array([f.stamp_ns for f in truth.frames], dtype=np.int64),
-        np.array([f.right_stamp_ns for f in truth.frames], dtype=np.int64), dict(truth.topics))
+        rig=rig,
+        target=truth.target(),
+        board=dict(truth.board),
+        trajectory=traj,
+        options=options,
+        seed=truth.seed,
+        rate_hz=truth.rate_hz,
+        left_stamps_ns=np.array([f.stamp_ns for f in truth.frames], dtype=np.int64),
+        right_stamps_ns=np.array([f.right_stamp_ns for f in truth.frames], dtype=np.int64),
+        topics=dict(truth.topics),
+    )
 
 
-def calibration_scene(rig: StereoRig, target: Target, *, sequence: str = "good",
-                      n_frames: int = 40, rate_hz: float = 30.0, seed: int = 0,
-                      jitter_ms: float = 0.0, options: RenderOptions | None = None,
-                      ) -> CalibrationScene:
+def calibration_scene(
+    rig: StereoRig,
+    target: Target,
+    *,
+    sequence: str = "good",
+    n_frames: int = 40,
+    rate_hz: float = 30.0,
+    seed: int = 0,
+    jitter_ms: float = 0.0,
+    options: RenderOptions | None = None,
+) -> CalibrationScene:
     """A calibration sequence (``good``, ``fronto``, ``corner``) of ``n_frames`` frames.
 
     The seed perturbs the keyframes of the ``good`` and ``corner`` motions slightly,
@@ -182,8 +211,17 @@ def calibration_scene(rig: StereoRig, target: Target, *, sequence: str = "good",
         raise InputError(f"`frames` must be at least 1, got {n_frames}")
     traj = make_sequence(sequence, rig, target, n_frames, seed=seed)
     left, right = frame_stamps(n_frames, rate_hz, seed=seed, jitter_ms=jitter_ms)
-    return CalibrationScene(rig, target, target.describe(), traj, options or RenderOptions(),
-                            int(seed), float(rate_hz), left, right)
+    return CalibrationScene(
+        rig=rig,
+        target=target,
+        board=target.describe(),
+        trajectory=traj,
+        options=options or RenderOptions(),
+        seed=int(seed),
+        rate_hz=float(rate_hz),
+        left_stamps_ns=left,
+        right_stamps_ns=right,
+    )
 
 
 __all__ = [

@@ -482,18 +482,26 @@ def moving_bag(tmp_path_factory: pytest.TempPathFactory) -> MovingBag:
     tvecs = np.array([c - R[i].as_matrix() @ BOARD_CENTRE for i, c in enumerate(centres)])
     n = len(R)
     left, right = frame_stamps(n, RATE_HZ, seed=0)
-    scene = CalibrationScene(rig, BOARD, BOARD.describe(),
-                             Trajectory("holds", R.as_rotvec(), tvecs),
-                             RenderOptions(supersample=2, blur_sigma_px=0.6, noise_sigma=0.5),
-                             0, RATE_HZ, left, right)
+    scene = CalibrationScene(
+        rig=rig,
+        target=BOARD,
+        board=BOARD.describe(),
+        trajectory=Trajectory("holds", R.as_rotvec(), tvecs),
+        options=RenderOptions(supersample=2, blur_sigma_px=0.6, noise_sigma=0.5),
+        seed=0,
+        rate_hz=RATE_HZ,
+        left_stamps_ns=left,
+        right_stamps_ns=right,
+    )
     uv = []
     for i in range(n):
         (Rl, tl), (Rr, tr) = scene.poses(i)
         vl, vr = visible_corners(rig.left, BOARD, Rl, tl), visible_corners(rig.right, BOARD, Rr, tr)
         assert len(vl.ids) == len(vr.ids) == len(BOARD.point_ids)  # whole board in both views
         uv.append(vl.uv)
-    motion = np.array([np.nan] + [float(np.linalg.norm(uv[i] - uv[i - 1], axis=1).mean())
-                                  for i in range(1, n)])
+    motion = np.array(
+        [np.nan] + [float(np.linalg.norm(uv[i] - uv[i - 1], axis=1).mean()) for i in range(1, n)]
+    )
     path = write_image_bag(tmp_path_factory.mktemp("moving") / "holds", scene.records())
     return MovingBag(path, n, hold, motion, uv, left)
 
@@ -516,14 +524,16 @@ def _holds_of(bag: MovingBag, views: offline.CollectedViews) -> list[int | None]
     return [bag.hold[bag.frame(left.stamp_ns)] for left, _ in views.pairs]
 
 
-def test_the_gate_skips_moving_pairs_and_keeps_every_hold(moving_bag: MovingBag,
-                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_gate_skips_moving_pairs_and_keeps_every_hold(
+    moving_bag: MovingBag, monkeypatch: pytest.MonkeyPatch
+) -> None:
     assert moving_bag.n_frames / RATE_HZ < OfflineOptions().segment_s  # one in-process segment
     segments = _record_segments(monkeypatch)
     fast = collect_views(moving_bag.path, BOARD)
     assert len(segments) == 1
-    slow = collect_views(moving_bag.path, BOARD,
-                         options=OfflineOptions(skip_moving=False, min_interval_s=0.2))
+    slow = collect_views(
+        moving_bag.path, BOARD, options=OfflineOptions(skip_moving=False, min_interval_s=0.2)
+    )
     assert fast.stats["skipped_moving"] > 0
     assert slow.stats.get("skipped_moving", 0) == 0
     assert fast.stats["detected"] < slow.stats["detected"]
@@ -553,7 +563,8 @@ def test_the_gate_skips_moving_pairs_and_keeps_every_hold(moving_bag: MovingBag,
 
 
 def test_a_long_recording_is_examined_at_most_max_examined_times(
-        moving_bag: MovingBag, monkeypatch: pytest.MonkeyPatch) -> None:
+    moving_bag: MovingBag, monkeypatch: pytest.MonkeyPatch
+) -> None:
     default = collect_views(moving_bag.path, BOARD)
     unlimited = collect_views(moving_bag.path, BOARD, options=OfflineOptions(max_examined=0))
     assert default.stats == unlimited.stats  # a short bag: the budget changes nothing
@@ -561,8 +572,9 @@ def test_a_long_recording_is_examined_at_most_max_examined_times(
     many = collect_views(moving_bag.path, BOARD, options=every)
     segments = _record_segments(monkeypatch)
     budget = 2
-    few = collect_views(moving_bag.path, BOARD,
-                        options=dataclasses.replace(every, max_examined=budget))
+    few = collect_views(
+        moving_bag.path, BOARD, options=dataclasses.replace(every, max_examined=budget)
+    )
     span_ns = (moving_bag.n_frames - 1) * 1e9 / RATE_HZ
     examined = [r.stamp_ns for seg in segments for r in seg.results if r.skipped is None]
     assert few.stats["detected"] == len(examined) <= budget + 1
@@ -572,9 +584,11 @@ def test_a_long_recording_is_examined_at_most_max_examined_times(
 
 
 def test_no_skipping_reads_and_examines_every_frame(moving_bag: MovingBag) -> None:
-    views = collect_views(moving_bag.path, BOARD,
-                          options=OfflineOptions(skip_moving=False, skip_similar=False,
-                                                 min_interval_s=0.0))
+    views = collect_views(
+        moving_bag.path,
+        BOARD,
+        options=OfflineOptions(skip_moving=False, skip_similar=False, min_interval_s=0.0),
+    )
     assert views.stats["frames"] == 2 * moving_bag.n_frames
     assert views.stats["pairs"] == views.stats["detected"] == moving_bag.n_frames
     assert views.stats["boards_found"] == moving_bag.n_frames
@@ -587,8 +601,9 @@ def test_no_skipping_reads_and_examines_every_frame(moving_bag: MovingBag) -> No
 def test_the_gate_in_worker_processes(moving_bag: MovingBag) -> None:
     """Short segments on two processes, each keeping its bag open across segments."""
     segment_ns = 500_000_000
-    views = collect_views(moving_bag.path, BOARD,
-                          options=OfflineOptions(workers=2, segment_s=segment_ns / 1e9))
+    views = collect_views(
+        moving_bag.path, BOARD, options=OfflineOptions(workers=2, segment_s=segment_ns / 1e9)
+    )
     assert views.stats["skipped_moving"] > 0
     assert views.stats["frames"] < 2 * moving_bag.n_frames
     assert set(_holds_of(moving_bag, views)) >= set(range(len(HOLDS)))
@@ -607,8 +622,7 @@ def test_stills_are_never_gated_and_calibrate_identically() -> None:
     assert np.diff(stamps).min() > MOTION_GATE_MAX_GAP_NS  # 1 Hz stills
     target = truth.target()
     fast = collect_views(bag, target)
-    slow = collect_views(bag, target, options=OfflineOptions(skip_moving=False,
-                                                             min_interval_s=0.2))
+    slow = collect_views(bag, target, options=OfflineOptions(skip_moving=False, min_interval_s=0.2))
     assert fast.stats.get("skipped_moving", 0) == 0
     assert fast.stats == slow.stats
     # Also when max_skip_s does not end the skipping first: stills never look like motion.
@@ -626,8 +640,9 @@ def test_stills_are_never_gated_and_calibrate_identically() -> None:
     for cal_a, cal_b, true in ((a.left, b.left, truth.left), (a.right, b.right, truth.right)):
         np.testing.assert_array_equal(cal_a.camera.K, cal_b.camera.K)
         np.testing.assert_array_equal(cal_a.camera.D, cal_b.camera.D)
-        np.testing.assert_allclose(cal_a.camera.K[[0, 1], [0, 1]], true.K[[0, 1], [0, 1]],
-                                   rtol=0.01)
+        np.testing.assert_allclose(
+            cal_a.camera.K[[0, 1], [0, 1]], true.K[[0, 1], [0, 1]], rtol=0.01
+        )
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.T, b.T)
     assert np.linalg.norm(a.T) == pytest.approx(np.linalg.norm(truth.T), rel=0.01)
@@ -652,11 +667,13 @@ class GridPose:
     tilt_deg: float
 
 
-def _project(obj: NDArray[np.float64], pose: GridPose,
-             dist: NDArray[np.float64] | None) -> NDArray[np.float64]:
+def _project(
+    obj: NDArray[np.float64], pose: GridPose, dist: NDArray[np.float64] | None
+) -> NDArray[np.float64]:
     """cv2.projectPoints of (..., 3) board points: (..., 2) px."""
-    uv, _ = cv2.projectPoints(obj.reshape(-1, 3), pose.rvec, pose.tvec, K_GRID,
-                              np.zeros(5) if dist is None else dist)
+    uv, _ = cv2.projectPoints(
+        obj.reshape(-1, 3), pose.rvec, pose.tvec, K_GRID, np.zeros(5) if dist is None else dist
+    )
     return uv.reshape(*obj.shape[:-1], 2)
 
 
@@ -669,8 +686,9 @@ def _grid_poses(n: int, seed: int) -> list[GridPose]:
         angle = rng.uniform(0.0, 70.0)
         axis = rng.normal(size=3)
         rot = Rotation.from_rotvec(np.radians(angle) * axis / np.linalg.norm(axis))
-        centre = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08),
-                           rng.uniform(0.45, 0.8)])
+        centre = np.array(
+            [rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(0.45, 0.8)]
+        )
         pose = GridPose(rot.as_rotvec(), centre - rot.as_matrix() @ BOARD_CENTRE, angle)
         uv = _project(GRID_OBJ, pose, BARREL)
         if (uv > 0).all() and (uv < [640, 480]).all():
@@ -782,8 +800,9 @@ class FakeFinder:
         self.grid = grid
         self.widths: list[int] = []  # width of each image searched
 
-    def __call__(self, image: NDArray[np.uint8], pattern_size: tuple[int, int],
-                 flags: int = 0) -> tuple[bool, NDArray[np.float32]]:
+    def __call__(
+        self, image: NDArray[np.uint8], pattern_size: tuple[int, int], flags: int = 0
+    ) -> tuple[bool, NDArray[np.float32]]:
         assert pattern_size == (9, 6)
         self.widths.append(image.shape[1])
         s = image.shape[1] / 640
@@ -793,36 +812,47 @@ class FakeFinder:
 @pytest.mark.parametrize("coarse", [1.0, 0.5])
 @pytest.mark.parametrize("kind", ["rows", "columns"])
 def test_a_misassembled_classic_grid_gets_the_sb_second_opinion(
-        near_board: Rendered, monkeypatch: pytest.MonkeyPatch, kind: str, coarse: float) -> None:
+    near_board: Rendered, monkeypatch: pytest.MonkeyPatch, kind: str, coarse: float
+) -> None:
     np.testing.assert_array_equal(near_board.ids, np.arange(54))
     wrong = _misassembled(near_board.uv.reshape(6, 9, 2), kind)
     assert det.grid_cross_ratio_error(wrong) > 0.5
     classic = FakeFinder(wrong)
     monkeypatch.setattr(det.cv2, "findChessboardCorners", classic)
     # auto: the classic grid is refused, the sector-based detector finds the true corners.
-    found, hint = detect_next(near_board.image, BOARD, DetectionHint(),
-                              options=DetectorOptions(coarse_scale=coarse))
+    found, hint = detect_next(
+        near_board.image, BOARD, DetectionHint(), options=DetectorOptions(coarse_scale=coarse)
+    )
     assert classic.widths[:1] == [round(640 * coarse)]  # the wrong grid was offered first
     assert found is not None and hint.method == "sb"
     np.testing.assert_array_equal(found.point_ids, near_board.ids)
     assert np.abs(found.image_points - near_board.uv).max() < 0.1
     # classic only: no second opinion, so not found (never the wrong corners).
-    assert detect(near_board.image, BOARD,
-                  options=DetectorOptions(method="classic", coarse_scale=coarse)) is None
+    assert (
+        detect(
+            near_board.image, BOARD, options=DetectorOptions(method="classic", coarse_scale=coarse)
+        )
+        is None
+    )
     # Without the check the mis-assembled grid comes out, refined in its wrong order.
-    off = detect(near_board.image, BOARD,
-                 options=DetectorOptions(max_cross_ratio_error=0.0, coarse_scale=coarse))
+    off = detect(
+        near_board.image,
+        BOARD,
+        options=DetectorOptions(max_cross_ratio_error=0.0, coarse_scale=coarse),
+    )
     assert off is not None
     assert np.abs(off.image_points - wrong.reshape(-1, 2)).max() < 0.1
     assert np.abs(off.image_points - near_board.uv).max() > 10.0
 
 
 def test_without_a_good_second_opinion_the_board_is_not_found(
-        near_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
+    near_board: Rendered, monkeypatch: pytest.MonkeyPatch
+) -> None:
     wrong = _misassembled(near_board.uv.reshape(6, 9, 2), "rows")
     monkeypatch.setattr(det.cv2, "findChessboardCorners", FakeFinder(wrong))
-    monkeypatch.setattr(det.cv2, "findChessboardCornersSB",
-                        lambda image, pattern_size, flags=0: (False, None))
+    monkeypatch.setattr(
+        det.cv2, "findChessboardCornersSB", lambda image, pattern_size, flags=0: (False, None)
+    )
     assert detect(near_board.image, BOARD) is None
     hint = DetectionHint(20.0, "classic")
     found, after = detect_next(near_board.image, BOARD, hint)
@@ -877,8 +907,12 @@ def test_a_db3_bag_has_no_chunk_starts(tmp_path: Path) -> None:
 def moving_db3(moving_bag: MovingBag, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The moving bag's messages in a sqlite3 bag: no chunk index, so every skip ahead
     resumes two frame periods before the pair due."""
-    return write_messages_bag(tmp_path_factory.mktemp("moving_db3") / "holds",
-                              iter_raw(moving_bag.path), storage="sqlite3", compression="none")
+    return write_messages_bag(
+        tmp_path_factory.mktemp("moving_db3") / "holds",
+        iter_raw(moving_bag.path),
+        storage="sqlite3",
+        compression="none",
+    )
 
 
 def _record_windows(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int | None, int | None]]:
@@ -886,8 +920,13 @@ def _record_windows(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int | None, i
     got: list[tuple[int | None, int | None]] = []
     original = BagWindows.messages
 
-    def messages(self: BagWindows, start_ns: int | None = None, stop_ns: int | None = None, *,
-                 topics: Collection[str] | None = None) -> Iterator[RawMessage]:
+    def messages(
+        self: BagWindows,
+        start_ns: int | None = None,
+        stop_ns: int | None = None,
+        *,
+        topics: Collection[str] | None = None,
+    ) -> Iterator[RawMessage]:
         if topics is None:  # (the slop estimate reads one topic from the start)
             got.append((start_ns, stop_ns))
         return original(self, start_ns, stop_ns, topics=topics)
@@ -899,8 +938,12 @@ def _record_windows(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int | None, i
 @pytest.mark.parametrize("segment_s", [2.0, 0.5])
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_after_a_skip_ahead_every_examined_pair_has_its_neighbour(
-        moving_bag: MovingBag, moving_db3: Path, storage: str, segment_s: float,
-        monkeypatch: pytest.MonkeyPatch) -> None:
+    moving_bag: MovingBag,
+    moving_db3: Path,
+    storage: str,
+    segment_s: float,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     path = moving_bag.path if storage == "mcap" else moving_db3
     options = OfflineOptions(workers=1, segment_s=segment_s)
     segments = _record_segments(monkeypatch)
@@ -925,8 +968,9 @@ def test_after_a_skip_ahead_every_examined_pair_has_its_neighbour(
             assert r.previous is not None, (storage, i)
             assert r.previous.stamp_ns == stamps[i - 1]
             # The detection's corners tracked into the preceding frame: where they were.
-            err = np.linalg.norm(r.previous.image_points
-                                 - moving_bag.uv_left[i - 1][r.previous.point_ids], axis=1)
+            err = np.linalg.norm(
+                r.previous.image_points - moving_bag.uv_left[i - 1][r.previous.point_ids], axis=1
+            )
             assert len(err) >= 50 and np.median(err) < 0.2, (i, np.median(err))
         starts = [s for s, stop in windows if stop == b]
         assert starts[0] == a - MOTION_GATE_MAX_GAP_NS
@@ -959,8 +1003,9 @@ def test_after_a_skip_ahead_every_examined_pair_has_its_neighbour(
 
 def test_one_or_two_workers_select_the_same_views(moving_bag: MovingBag) -> None:
     def run(workers: int) -> offline.CollectedViews:
-        return collect_views(moving_bag.path, BOARD,
-                             options=OfflineOptions(workers=workers, segment_s=0.5))
+        return collect_views(
+            moving_bag.path, BOARD, options=OfflineOptions(workers=workers, segment_s=0.5)
+        )
 
     # Bit-identical: a segment's result depends on its window only (hints start afresh in
     # each segment), whatever worker processes it and in whatever order.
@@ -970,8 +1015,9 @@ def test_one_or_two_workers_select_the_same_views(moving_bag: MovingBag) -> None
     assert len(one.pairs) == len(two.pairs) == len(again.pairs)
     for (l1, r1), (l2, r2), (l3, r3) in zip(one.pairs, two.pairs, again.pairs, strict=True):
         assert r1 is not None and r2 is not None and r3 is not None
-        assert (l1.stamp_ns, r1.stamp_ns) == (l2.stamp_ns, r2.stamp_ns) == (l3.stamp_ns,
-                                                                             r3.stamp_ns)
+        assert (
+            (l1.stamp_ns, r1.stamp_ns) == (l2.stamp_ns, r2.stamp_ns) == (l3.stamp_ns, r3.stamp_ns)
+        )
         for a, b, c in ((l1, l2, l3), (r1, r2, r3)):
             np.testing.assert_array_equal(a.image_points, b.image_points)
             np.testing.assert_array_equal(a.image_points, c.image_points)
@@ -1056,10 +1102,15 @@ def test_gross_outliers_in_one_right_view_are_dropped(monkeypatch: pytest.Monkey
     # Least squares is bent by the three points: it moves away from the outlier-free fit
     # (in its standard deviations) many times more than the robust fit does, and its RMS
     # doubles. (Against the truth 3 of 810 points hide within the noise of 15 views.)
-    estimates = {"right fx": (robust.right.camera.fx, plain.right.camera.fx,
-                              clean.right.camera.fx, clean.right.sigma["fx"]),
-                 "baseline": (robust.baseline_m, plain.baseline_m, clean.baseline_m,
-                              clean.sigma_baseline_m)}
+    estimates = {
+        "right fx": (
+            robust.right.camera.fx,
+            plain.right.camera.fx,
+            clean.right.camera.fx,
+            clean.right.sigma["fx"],
+        ),
+        "baseline": (robust.baseline_m, plain.baseline_m, clean.baseline_m, clean.sigma_baseline_m),
+    }
     for name, (with_robust, with_plain, outlier_free, sigma) in estimates.items():
         dev_robust = abs(with_robust - outlier_free) / sigma
         dev_plain = abs(with_plain - outlier_free) / sigma
@@ -1072,7 +1123,8 @@ def test_gross_outliers_in_one_right_view_are_dropped(monkeypatch: pytest.Monkey
 
 
 def test_header_stamps_that_never_advance_fall_back_to_log_times(
-        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     """A driver that leaves every header stamp 0: pairing and the detection interval use the
     bag's log times, so every still of the sample bag is used as with real stamps."""
     src = ROOT / "bags" / "stereo_chessboard"
@@ -1082,8 +1134,11 @@ def test_header_stamps_that_never_advance_fall_back_to_log_times(
         m = store.deserialize_cdr(raw.data, raw.msgtype)
         m.header.stamp.sec = 0
         m.header.stamp.nanosec = 0
-        msgs.append(RawMessage(raw.topic, raw.msgtype, raw.log_time_ns,
-                               bytes(store.serialize_cdr(m, raw.msgtype))))
+        msgs.append(
+            RawMessage(
+                raw.topic, raw.msgtype, raw.log_time_ns, bytes(store.serialize_cdr(m, raw.msgtype))
+            )
+        )
     zero = write_messages_bag(tmp_path / "zero", msgs)
     target = read_truth(src).target()
     real = collect_views(src, target)
@@ -1111,15 +1166,19 @@ def _still_board(z: float) -> tuple[np.ndarray, object]:
     board = chessboard(9, 6, 0.03)
     R = Rotation.from_euler("xyz", (10, -15, 0), degrees=True).as_matrix()
     t = np.array([-0.1, 0.0, z]) - R @ np.array([4 * 0.03, 2.5 * 0.03, 0.0])
-    img = render_view(default_left_camera(), board, R, t,
-                      options=RenderOptions(blur_sigma_px=0.6, noise_sigma=1.0),
-                      rng=np.random.default_rng(0))
+    img = render_view(
+        default_left_camera(),
+        board,
+        R,
+        t,
+        options=RenderOptions(blur_sigma_px=0.6, noise_sigma=1.0),
+        rng=np.random.default_rng(0),
+    )
     return img, board
 
 
 @pytest.mark.parametrize("z", [0.6, 1.2])
-def test_the_motion_gate_ignores_exposure_changes_and_motion_away_from_the_board(
-        z: float) -> None:
+def test_the_motion_gate_ignores_exposure_changes_and_motion_away_from_the_board(z: float) -> None:
     img, board = _still_board(z)
     base = motion_thumbnail(img)
     found = detect(img, board)
@@ -1129,8 +1188,10 @@ def test_the_motion_gate_ignores_exposure_changes_and_motion_away_from_the_board
     # which the board's region still absorbs; the whole image read 0.77 px at 1.2 m).
     for gain, region, limit in ((1.1, None, 0.1), (1.3, box, 0.3)):
         brighter = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
-        assert apparent_motion_px(motion_thumbnail(brighter), base, 640,
-                                  region=region) < limit, (gain, region)
+        assert apparent_motion_px(motion_thumbnail(brighter), base, 640, region=region) < limit, (
+            gain,
+            region,
+        )
 
     def with_stripes(shift: int) -> np.ndarray:
         a = img.copy()
@@ -1142,8 +1203,9 @@ def test_the_motion_gate_ignores_exposure_changes_and_motion_away_from_the_board
     assert apparent_motion_px(now, then, 640) > 2.0  # the whole image: "moving"
     assert apparent_motion_px(now, then, 640, region=box) < 2.0  # around the board: still
     # A region off the image, or too small, falls back to the whole image.
-    assert apparent_motion_px(now, then, 640, region=(-500, -500, -400, -400)) == \
-        apparent_motion_px(now, then, 640)
+    assert apparent_motion_px(
+        now, then, 640, region=(-500, -500, -400, -400)
+    ) == apparent_motion_px(now, then, 640)
 
 
 def test_small_noisy_boards_pass_the_scaled_cross_ratio_limit() -> None:
@@ -1158,15 +1220,18 @@ def test_small_noisy_boards_pass_the_scaled_cross_ratio_limit() -> None:
     accurate = refused = 0
     for seed in range(24):
         rng = np.random.default_rng(seed)
-        R = Rotation.from_euler("xyz", (rng.uniform(-50, 50), rng.uniform(-50, 50),
-                                        rng.uniform(-30, 30)), degrees=True).as_matrix()
-        t = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2),
-                      rng.uniform(2.3, 3.3)]) - R @ np.array([0.12, 0.075, 0.0])
+        R = Rotation.from_euler(
+            "xyz", (rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-30, 30)), degrees=True
+        ).as_matrix()
+        t = np.array(
+            [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(2.3, 3.3)]
+        ) - R @ np.array([0.12, 0.075, 0.0])
         vis = visible_corners(cam, board, R, t)
         if len(vis.ids) != 54:
             continue
-        img = render_view(cam, board, R, t, options=RenderOptions(blur_sigma_px=1.2,
-                                                                  noise_sigma=6.0), rng=rng)
+        img = render_view(
+            cam, board, R, t, options=RenderOptions(blur_sigma_px=1.2, noise_sigma=6.0), rng=rng
+        )
         unchecked = detect(img, board, options=DetectorOptions(max_cross_ratio_error=0))
         if unchecked is None:
             continue

@@ -63,9 +63,9 @@ def test_round_trip_is_exact(stereo, tmp_path: Path) -> None:
 
 
 def _good_text() -> str:
-    info = CameraInfoData(640, 480, "plumb_bob", np.zeros(5),
-                          np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]]), np.eye(3),
-                          np.hstack([np.eye(3), np.zeros((3, 1))]), "cam")
+    info = CameraInfoData(width=640, height=480, distortion_model="plumb_bob", D=np.zeros(5),
+                          K=np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]]), R=np.eye(3),
+                          P=np.hstack([np.eye(3), np.zeros((3, 1))]), camera_name="cam")
     return camera_info_to_yaml(info)
 
 
@@ -85,8 +85,16 @@ def test_bad_files_give_clear_errors(edit, match: str) -> None:
 
 
 def test_camera_names_cannot_escape_the_output_folder() -> None:
-    info = CameraInfoData(640, 480, "plumb_bob", np.zeros(5), np.eye(3) * [600, 600, 1],
-                          np.eye(3), np.zeros((3, 4)), "../../etc/passwd")
+    info = CameraInfoData(
+        width=640,
+        height=480,
+        distortion_model="plumb_bob",
+        D=np.zeros(5),
+        K=np.eye(3) * [600, 600, 1],
+        R=np.eye(3),
+        P=np.zeros((3, 4)),
+        camera_name="../../etc/passwd",
+    )
     with pytest.raises(InputError, match="not allowed"):
         camera_info_to_yaml(info)
 

@@ -25,8 +25,16 @@ from calib_ros.ros.convert import (
 def _info() -> CameraInfoData:
     K = np.array([[600.0, 0.0, 320.5], [0.0, 601.0, 240.25], [0.0, 0.0, 1.0]])
     P = np.hstack([K, np.array([[-600.0 * 0.12], [0.0], [0.0]])])
-    return CameraInfoData(640, 480, "plumb_bob", np.array([-0.2, 0.05, 1e-3, -2e-4, 0.01]), K,
-                          rotvec_to_matrix(np.array([0.01, -0.02, 0.003])), P, "right")
+    return CameraInfoData(
+        width=640,
+        height=480,
+        distortion_model="plumb_bob",
+        D=np.array([-0.2, 0.05, 1e-3, -2e-4, 0.01]),
+        K=K,
+        R=rotvec_to_matrix(np.array([0.01, -0.02, 0.003])),
+        P=P,
+        camera_name="right",
+    )
 
 
 def test_stamp_round_trip_keeps_nanoseconds() -> None:
@@ -38,9 +46,14 @@ def test_stamp_round_trip_keeps_nanoseconds() -> None:
         ns_to_time(-5)
 
 
-@pytest.mark.parametrize(("encoding", "shape", "dtype"), [
-    ("mono8", (48, 64), np.uint8), ("bgr8", (48, 64, 3), np.uint8),
-    ("mono16", (48, 64), np.uint16)])
+@pytest.mark.parametrize(
+    ("encoding", "shape", "dtype"),
+    [
+        ("mono8", (48, 64), np.uint8),
+        ("bgr8", (48, 64, 3), np.uint8),
+        ("mono16", (48, 64), np.uint16),
+    ],
+)
 def test_image_round_trip_is_exact(encoding: str, shape: tuple[int, ...], dtype: type) -> None:
     rng = np.random.default_rng(3)
     arr = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype)
@@ -96,8 +109,9 @@ def test_uncalibrated_camera_info_is_refused() -> None:
 def test_extrinsics_transform_is_pose_of_right_in_left() -> None:
     R = rotvec_to_matrix(np.array([0.02, -0.05, 0.01]))
     T = np.array([-0.12, 0.003, -0.001])  # right camera 12 cm along +x of the left
-    msg = extrinsics_to_transform(R, T, parent_frame="left_opt", child_frame="right_opt",
-                                  stamp_ns=5)
+    msg = extrinsics_to_transform(
+        R, T, parent_frame="left_opt", child_frame="right_opt", stamp_ns=5
+    )
     assert (msg.header.frame_id, msg.child_frame_id) == ("left_opt", "right_opt")
     # The right camera's origin in left coordinates: x_left = -R^T T.
     t = msg.transform.translation

@@ -107,7 +107,7 @@ def test_node_survives_publisher_loss_one_camera_stopping_stamp_jumps_and_a_corr
         for _ in range(40):
             cam.send("left", _image(T0 + k * PERIOD))
             k += 1
-            assert max(calib._sync.pending) <= 10  # max_pending
+            assert max(calib._ingest.synchronizer.pending) <= 10  # max_pending
         for _ in range(5):
             cam.pair(T0 + k * PERIOD)
             k += 1

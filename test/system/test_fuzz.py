@@ -96,9 +96,15 @@ def mutate(text: str, edits: list[tuple[float, str, str, str, int]]) -> str:
 # ----------------------------------------------------------------------------- camera YAML
 
 _INFO = CameraInfoData(
-    640, 480, "plumb_bob", np.array([-0.2, 0.05, 0.001, -0.001, 0.0]),
-    np.array([[600.0, 0, 320], [0, 605, 240], [0, 0, 1]]), np.eye(3),
-    np.array([[600.0, 0, 320, 0], [0, 605, 240, 0], [0, 0, 1, 0]]), "left")
+    width=640,
+    height=480,
+    distortion_model="plumb_bob",
+    D=np.array([-0.2, 0.05, 0.001, -0.001, 0.0]),
+    K=np.array([[600.0, 0, 320], [0, 605, 240], [0, 0, 1]]),
+    R=np.eye(3),
+    P=np.array([[600.0, 0, 320, 0], [0, 605, 240, 0], [0, 0, 1, 0]]),
+    camera_name="left",
+)
 VALID_YAML = camera_info_to_yaml(_INFO, provenance={"board": "chessboard 9x6 0.025 m"})
 
 
@@ -121,7 +127,8 @@ def test_camera_yaml_arbitrary_text_is_a_calibration_file_error_or_a_camera(text
 
 @prop(800, edits=EDITS)
 def test_camera_yaml_mutated_valid_file_is_a_calibration_file_error_or_a_camera(
-        edits: list[Any]) -> None:
+    edits: list[Any],
+) -> None:
     _check_yaml(mutate(VALID_YAML, edits))
 
 
@@ -129,8 +136,10 @@ def test_camera_yaml_mutated_valid_file_is_a_calibration_file_error_or_a_camera(
 
 VALID_CSV = "plane,u,v,X,Y,Z\n" + "".join(
     f"{p},{100 + 7 * k:.3f},{200 - 3 * k:.3f},{x},{y},{z}\n"
-    for k, (p, x, y, z) in enumerate([("XY", 0.1, 0.2, 0), ("XY", 0.2, 0.1, 0),
-                                      ("XZ", 0.1, 0, 0.2), ("YZ", 0, 0.1, 0.3)]))
+    for k, (p, x, y, z) in enumerate(
+        [("XY", 0.1, 0.2, 0), ("XY", 0.2, 0.1, 0), ("XZ", 0.1, 0, 0.2), ("YZ", 0, 0.1, 0.3)]
+    )
+)
 
 
 def _check_csv(text: str) -> None:
@@ -150,8 +159,7 @@ def test_points_csv_arbitrary_text_is_an_input_error_or_finite_points(text: str)
 
 
 @prop(600, edits=EDITS)
-def test_points_csv_mutated_valid_file_is_an_input_error_or_finite_points(
-        edits: list[Any]) -> None:
+def test_points_csv_mutated_valid_file_is_an_input_error_or_finite_points(edits: list[Any]) -> None:
     _check_csv(mutate(VALID_CSV, edits))
 
 
@@ -164,9 +172,13 @@ _TARGET = chessboard(5, 4, 0.03)
 def _valid_session_text() -> str:
     ids = _TARGET.point_ids
     uv = np.column_stack([np.linspace(50, 400, len(ids)), np.linspace(60, 300, len(ids))])
-    pairs = [(Detection(uv + k, ids, (640, 480), 12.5, 1_700_000_000 + k),
-              Detection(uv - k, ids, (640, 480), float("nan"), 1_700_000_000 + k))
-             for k in range(2)]
+    pairs = [
+        (
+            Detection(uv + k, ids, (640, 480), 12.5, 1_700_000_000 + k),
+            Detection(uv - k, ids, (640, 480), float("nan"), 1_700_000_000 + k),
+        )
+        for k in range(2)
+    ]
     path = _TMP / "valid.json"
     save_session(path, session_from_pairs(pairs, _TARGET, stats={"kept": 2}))
     return path.read_text(encoding="utf-8")
@@ -191,21 +203,27 @@ def _check_session(text: str) -> None:
 
 
 @prop(600, edits=EDITS)
-def test_session_mutated_valid_file_is_a_session_error_or_a_valid_session(
-        edits: list[Any]) -> None:
+def test_session_mutated_valid_file_is_a_session_error_or_a_valid_session(edits: list[Any]) -> None:
     _check_session(mutate(VALID_SESSION, edits))
 
 
-_JSON = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
-                     lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c,
-                                                                         max_size=4),
-                     max_leaves=12)
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4),
+    max_leaves=12,
+)
 
 
-@prop(400, key=st.sampled_from(("format", "version", "board", "image_size", "views", "stats",
-                                "source", "detector")), value=_JSON)
+@prop(
+    400,
+    key=st.sampled_from(
+        ("format", "version", "board", "image_size", "views", "stats", "source", "detector")
+    ),
+    value=_JSON,
+)
 def test_session_with_any_json_value_in_a_field_is_a_session_error_or_valid(
-        key: str, value: Any) -> None:
+    key: str, value: Any
+) -> None:
     doc = json.loads(VALID_SESSION)
     doc[key] = value
     _check_session(json.dumps(doc))
@@ -214,12 +232,19 @@ def test_session_with_any_json_value_in_a_field_is_a_session_error_or_valid(
 # ----------------------------------------------------------------------------- images
 
 
-@prop(1000, encoding=st.sampled_from((*ENCODINGS, "yuv422", "", "MONO8", "8UC1x")),
-      height=st.integers(-2, 12), width=st.integers(-2, 12), pad=st.integers(-8, 8),
-      extra=st.integers(-6, 6), big=st.booleans(), seed=st.integers(0, 2**16))
+@prop(
+    1000,
+    encoding=st.sampled_from((*ENCODINGS, "yuv422", "", "MONO8", "8UC1x")),
+    height=st.integers(-2, 12),
+    width=st.integers(-2, 12),
+    pad=st.integers(-8, 8),
+    extra=st.integers(-6, 6),
+    big=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
 def test_image_to_array_is_an_image_format_error_or_the_right_pixels(
-        encoding: str, height: int, width: int, pad: int, extra: int, big: bool,
-        seed: int) -> None:
+    encoding: str, height: int, width: int, pad: int, extra: int, big: bool, seed: int
+) -> None:
     try:
         info = encoding_info(encoding)
     except ImageFormatError:
@@ -239,14 +264,16 @@ def test_image_to_array_is_an_image_format_error_or_the_right_pixels(
     try:
         array = image_to_array(msg)
     except ImageFormatError:
-        valid = (info is not None and height > 0 and width > 0 and pad >= 0 and extra == 0)
+        valid = info is not None and height > 0 and width > 0 and pad >= 0 and extra == 0
         assert not valid, "a well-formed image was refused"
         return
     assert info is not None and pad >= 0 and extra == 0
     # Reference: row by row, pixel by pixel, from the raw bytes.
     dt = np.dtype(info.dtype).newbyteorder(">" if big and item > 1 else "<")
-    rows = [np.frombuffer(data[r * step: r * step + width * channels * item], dtype=dt)
-            for r in range(height)]
+    rows = [
+        np.frombuffer(data[r * step : r * step + width * channels * item], dtype=dt)
+        for r in range(height)
+    ]
     expected = np.stack(rows).astype(info.dtype).reshape(array.shape)
     assert array.shape[:2] == (height, width)
     assert np.array_equal(array, expected)
@@ -259,7 +286,8 @@ STREAM = st.lists(st.tuples(st.sampled_from((0, 1)), st.integers(0, 400)), max_s
 
 @prop(600, events=STREAM, slop=st.integers(0, 20), max_pending=st.integers(1, 8))
 def test_pairing_pairs_within_slop_uses_each_message_once_and_stays_bounded(
-        events: list[tuple[int, int]], slop: int, max_pending: int) -> None:
+    events: list[tuple[int, int]], slop: int, max_pending: int
+) -> None:
     sync: StereoSynchronizer[int] = StereoSynchronizer(slop_ns=slop, max_pending=max_pending)
     pairs = []
     for k, (side, stamp) in enumerate(events):
@@ -278,8 +306,9 @@ def test_pairing_pairs_within_slop_uses_each_message_once_and_stays_bounded(
     n_right = len(events) - n_left
     # Every message is accounted for: paired, unmatched, or dropped from a full queue.
     assert st_.matched == len(pairs)
-    assert 2 * st_.matched + st_.unmatched_left + st_.unmatched_right + st_.dropped \
-        == n_left + n_right
+    assert (
+        2 * st_.matched + st_.unmatched_left + st_.unmatched_right + st_.dropped == n_left + n_right
+    )
 
 
 # ----------------------------------------------------------------------------- math
@@ -287,14 +316,28 @@ def test_pairing_pairs_within_slop_uses_each_message_once_and_stays_bounded(
 FINITE = {"allow_nan": False, "allow_infinity": False}
 
 
-@prop(500, f=st.floats(200, 2000), aspect=st.floats(0.9, 1.1), k1=st.floats(-0.3, 0.3),
-      k2=st.floats(-0.1, 0.1), p=st.tuples(st.floats(-0.002, 0.002), st.floats(-0.002, 0.002)),
-      xy=st.tuples(st.floats(-0.5, 0.5), st.floats(-0.4, 0.4)), z=st.floats(0.2, 20))
-def test_projection_then_unprojection_returns_the_ray(f: float, aspect: float, k1: float,
-                                                       k2: float, p: tuple[float, float],
-                                                       xy: tuple[float, float], z: float) -> None:
-    cam = CameraModel((1280, 720), [[f, 0, 640], [0, f * aspect, 360], [0, 0, 1]],
-                      [k1, k2, p[0], p[1], 0.0])
+@prop(
+    500,
+    f=st.floats(200, 2000),
+    aspect=st.floats(0.9, 1.1),
+    k1=st.floats(-0.3, 0.3),
+    k2=st.floats(-0.1, 0.1),
+    p=st.tuples(st.floats(-0.002, 0.002), st.floats(-0.002, 0.002)),
+    xy=st.tuples(st.floats(-0.5, 0.5), st.floats(-0.4, 0.4)),
+    z=st.floats(0.2, 20),
+)
+def test_projection_then_unprojection_returns_the_ray(
+    f: float,
+    aspect: float,
+    k1: float,
+    k2: float,
+    p: tuple[float, float],
+    xy: tuple[float, float],
+    z: float,
+) -> None:
+    cam = CameraModel(
+        (1280, 720), [[f, 0, 640], [0, f * aspect, 360], [0, 0, 1]], [k1, k2, p[0], p[1], 0.0]
+    )
     X = np.array([[xy[0] * z, xy[1] * z, z]])
     # Only where the distortion is monotonic along the ray (a real lens' valid field).
     r = np.linspace(0, np.hypot(*xy), 50)
@@ -310,8 +353,9 @@ ROTVEC = st.tuples(*[st.floats(-1, 1, **FINITE)] * 3).filter(lambda v: np.linalg
 
 
 @prop(500, axis=ROTVEC, angle=st.floats(0.0, np.pi - 1e-3))
-def test_rotation_parametrizations_round_trip(axis: tuple[float, float, float],
-                                              angle: float) -> None:
+def test_rotation_parametrizations_round_trip(
+    axis: tuple[float, float, float], angle: float
+) -> None:
     v = np.asarray(axis) / np.linalg.norm(axis) * angle
     R = rotvec_to_matrix(v)
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1)
@@ -331,10 +375,15 @@ def test_rotation_parametrizations_round_trip(axis: tuple[float, float, float],
 
 
 @example(seed=33868, scale=0.01, shift=(8.0, 0.0))  # found by bench/fuzz_long.py
-@prop(200, seed=st.integers(0, 2**16), scale=st.floats(0.01, 100),
-      shift=st.tuples(st.floats(-10, 10), st.floats(-10, 10)))
+@prop(
+    200,
+    seed=st.integers(0, 2**16),
+    scale=st.floats(0.01, 100),
+    shift=st.tuples(st.floats(-10, 10), st.floats(-10, 10)),
+)
 def test_homography_fit_is_invariant_to_scaling_and_translating_the_plane(
-        seed: int, scale: float, shift: tuple[float, float]) -> None:
+    seed: int, scale: float, shift: tuple[float, float]
+) -> None:
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-0.2, 0.2, (12, 2))
     R = rotvec_to_matrix(rng.uniform(-0.5, 0.5, 3))
@@ -358,24 +407,35 @@ def test_homography_fit_is_invariant_to_scaling_and_translating_the_plane(
     # log10(|shift| / (0.4 scale)) digits of double precision before any normalization
     # can act (fuzz_long found 4.6e-6 px at scale 0.01, shift 8): allow for that.
     digits_lost = 1.0 + float(np.hypot(*shift)) / (0.4 * scale)
-    assert np.allclose(apply(H1, probe), apply(H2, probe * scale + np.asarray(shift)),
-                       atol=1e-7 * digits_lost)
+    assert np.allclose(
+        apply(H1, probe), apply(H2, probe * scale + np.asarray(shift)), atol=1e-7 * digits_lost
+    )
     H2_back = H2 @ S
-    assert np.allclose(H2_back / np.linalg.norm(H2_back) * np.sign(H2_back[2, 2]),
-                       H1 / np.linalg.norm(H1) * np.sign(H1[2, 2]), atol=1e-8 * digits_lost)
+    assert np.allclose(
+        H2_back / np.linalg.norm(H2_back) * np.sign(H2_back[2, 2]),
+        H1 / np.linalg.norm(H1) * np.sign(H1[2, 2]),
+        atol=1e-8 * digits_lost,
+    )
 
 
-@prop(150, seed=st.integers(0, 2**16), rv=st.tuples(*[st.floats(-3, 3, **FINITE)] * 3),
-      shift=st.tuples(*[st.floats(-5, 5, **FINITE)] * 3))
+@prop(
+    150,
+    seed=st.integers(0, 2**16),
+    rv=st.tuples(*[st.floats(-3, 3, **FINITE)] * 3),
+    shift=st.tuples(*[st.floats(-5, 5, **FINITE)] * 3),
+)
 def test_triangulation_moves_with_a_rigid_motion_of_the_world(
-        seed: int, rv: tuple[float, float, float], shift: tuple[float, float, float]) -> None:
+    seed: int, rv: tuple[float, float, float], shift: tuple[float, float, float]
+) -> None:
     rng = np.random.default_rng(seed)
-    cam = CameraModel((640, 480), [[600, 0, 320], [0, 600, 240], [0, 0, 1]],
-                      [-0.1, 0.02, 0, 0, 0])
-    poses = [(np.eye(3), np.zeros(3)),
-             (rotvec_to_matrix(np.array([0.0, -0.1, 0.0])), np.array([-0.2, 0.0, 0.01]))]
-    X = np.column_stack([rng.uniform(-0.2, 0.2, 8), rng.uniform(-0.15, 0.15, 8),
-                         rng.uniform(0.8, 2.0, 8)])
+    cam = CameraModel((640, 480), [[600, 0, 320], [0, 600, 240], [0, 0, 1]], [-0.1, 0.02, 0, 0, 0])
+    poses = [
+        (np.eye(3), np.zeros(3)),
+        (rotvec_to_matrix(np.array([0.0, -0.1, 0.0])), np.array([-0.2, 0.0, 0.01])),
+    ]
+    X = np.column_stack(
+        [rng.uniform(-0.2, 0.2, 8), rng.uniform(-0.15, 0.15, 8), rng.uniform(0.8, 2.0, 8)]
+    )
     uv = [cam.project_world(R, t, X) + rng.normal(0, 0.2, (8, 2)) for R, t in poses]
     # World moved by x' = M x + s: camera poses become (R M^T, t - R M^T s).
     M = rotvec_to_matrix(np.asarray(rv))
