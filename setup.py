@@ -37,6 +37,7 @@ setup(
             "pytest-timeout",
             "hypothesis",
             "ruff",
+            "mypy",
             "mcap-ros2-support",
             "catkin_pkg",
             "colcon-core",
