@@ -176,9 +176,9 @@ def calibrate_dlt(object_points: FloatArray, image_points: FloatArray, *,
         raise InputError(f"{len(labels)} labels for {len(obj)} points")
     if not refine:
         resid = camera0.project_world(R0, t0, obj) - img
-        err = np.linalg.norm(resid, axis=1)
-        rms = float(np.sqrt(np.mean(err**2)))
-        return PointCalibration("dlt", camera0, R0, t0, rms, float(err.max()), {"all": rms},
+        dist = np.linalg.norm(resid, axis=1)
+        rms = float(np.sqrt(np.mean(dist**2)))
+        return PointCalibration("dlt", camera0, R0, t0, rms, float(dist.max()), {"all": rms},
                                 {}, resid, K0, R0, t0, len(obj))
     return refine_single_image(camera0, obj, img, R0, t0, method="dlt", labels=labels,
                                fix_skew=fix_skew, free_distortion=free_distortion,

@@ -112,7 +112,7 @@ class GridFamilies:
     def family(self, name: str) -> tuple[FloatArray, ...]:
         if name not in FAMILIES:
             raise InputError(f"unknown line family {name!r}; use one of {FAMILIES}")
-        return getattr(self, name)  # type: ignore[no-any-return]
+        return getattr(self, name)
 
 
 def check_grid(grid: FloatArray) -> FloatArray:
@@ -291,7 +291,7 @@ def vanishing_point(lines_points: Sequence[FloatArray], *, refine: bool = True,
     v_c = sphere(delta)[0]
     scale = 1.0 / T[0, 0]
     rms = float(np.sqrt(np.mean(residuals(delta) ** 2)) * scale)
-    v = _canonical(np.linalg.solve(T, v_c))
+    v = _canonical(np.asarray(np.linalg.solve(T, v_c), dtype=np.float64))
     return VanishingPoint(v, rms, len(seqs), nfev)
 
 
@@ -506,7 +506,7 @@ def pose_from_vanishing(K: FloatArray, grid: FloatArray, square: float, *,
     if not (np.isfinite(square) and square > 0):
         raise InputError(f"square size must be a positive length, got {square}")
     vp = vanishing if vanishing is not None else board_vanishing_points(g)
-    Kinv = np.linalg.inv(K)
+    Kinv = np.asarray(np.linalg.inv(K), dtype=np.float64)
     R_, C_ = g.shape[:2]
     r1 = _signed_direction(Kinv, vp.rows.homogeneous, g[R_ // 2, 0], g[R_ // 2, -1])
     r2 = _signed_direction(Kinv, vp.columns.homogeneous, g[0, C_ // 2], g[-1, C_ // 2])

@@ -141,7 +141,7 @@ def _target(args: argparse.Namespace) -> Target | None:
         known = {}
     if board == "trihedral":
         known = {"cols": 5, "rows": 4, "square": 0.04, **known}
-    values = {k: getattr(args, k) if getattr(args, k) is not None else known.get(k)
+    values: dict[str, Any] = {k: getattr(args, k) if getattr(args, k) is not None else known.get(k)
               for k in ("cols", "rows", "square")}
     missing = [f"--{k}" for k, v in values.items() if v is None]
     if missing:

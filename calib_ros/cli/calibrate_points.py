@@ -114,12 +114,12 @@ def run(args: argparse.Namespace) -> int:
     if args.method == "trihedral":
         check_trihedral_labels(points)
         result = calibrate_trihedral(points.object_points, points.image_points, points.planes,
-                                     image_size=size, fix_skew=args.fix_skew,  # type: ignore[arg-type]
+                                     image_size=size, fix_skew=args.fix_skew,
                                      free_distortion=free, merge=args.merge)
     else:
         labels = points.planes if any(points.planes) else None
         result = calibrate_dlt(points.object_points, points.image_points,
-                               image_size=size, fix_skew=args.fix_skew,  # type: ignore[arg-type]
+                               image_size=size, fix_skew=args.fix_skew,
                                free_distortion=free, labels=labels)
     if size is None:
         _LOG.warning("image size not given; using %d x %d (centred on the principal point): pass "

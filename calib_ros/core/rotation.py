@@ -62,7 +62,7 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     """
     r = np.asarray(rotvec, float)
     if r.shape == (3,):
-        return cv2.Rodrigues(np.ascontiguousarray(r))[0]
+        return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     return _rotation().from_rotvec(r).as_matrix()
 
 

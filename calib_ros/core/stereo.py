@@ -90,7 +90,7 @@ def rectify(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
             np.asarray(T, float).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
     except cv2.error as err:
         raise SolverError(f"stereo rectification failed: {err}") from err
-    return Rectification(R1, R2, P1, P2, Q)
+    return Rectification(*(np.asarray(m, dtype=np.float64) for m in (R1, R2, P1, P2, Q)))
 
 
 def _rectify_fisheye(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
@@ -120,7 +120,7 @@ def _rectify_fisheye(left: CameraModel, right: CameraModel, R: FloatArray, T: Fl
     P2[0, 3] = f * Tx
     Q = np.array([[1.0, 0.0, 0.0, -cx], [0.0, 1.0, 0.0, -cy], [0.0, 0.0, 0.0, f],
                   [0.0, 0.0, -1.0 / Tx, 0.0]])
-    return Rectification(R1, R2, P1, P2, Q)
+    return Rectification(*(np.asarray(m, dtype=np.float64) for m in (R1, R2, P1, P2, Q)))
 
 
 def rectify_points(camera: CameraModel, R_rect: FloatArray, P_rect: FloatArray,
@@ -156,8 +156,8 @@ def rectify_map(camera: CameraModel, R_rect: FloatArray, P_rect: FloatArray
     pix = np.stack([U.ravel(), V.ravel(), np.ones(U.size)], axis=1)
     rays = pix @ np.linalg.inv(np.asarray(P_rect)[:, :3]).T @ np.asarray(R_rect)
     uv = camera.project(rays)
-    uv = np.where(np.isfinite(uv), uv, -1.0).astype(np.float32)
-    return uv[:, 0].reshape(h, w), uv[:, 1].reshape(h, w)
+    uv32 = np.where(np.isfinite(uv), uv, -1.0).astype(np.float32)
+    return uv32[:, 0].reshape(h, w), uv32[:, 1].reshape(h, w)
 
 
 @dataclass(frozen=True, slots=True, eq=False)

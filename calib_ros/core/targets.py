@@ -22,9 +22,10 @@ Conventions:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -78,7 +79,7 @@ class ChessboardPattern:
     @cached_property
     def points_2d(self) -> FloatArray:
         c, r = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
-        return np.stack([c.ravel(), r.ravel()], axis=1) * float(self.square)
+        return np.stack([c.ravel(), r.ravel()], axis=1, dtype=np.float64) * float(self.square)
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -172,7 +173,8 @@ class CharucoPattern:
     def _texture(self) -> NDArray[np.uint8]:
         n = self.texture_px_per_square
         size = ((self.cols + 1) * n, (self.rows + 1) * n)
-        return self.cv_board.generateImage(size, marginSize=0, borderBits=1)
+        return np.asarray(self.cv_board.generateImage(size, marginSize=0, borderBits=1),
+                          dtype=np.uint8)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
         tex = self._texture
@@ -332,11 +334,11 @@ def make_target(board: str, cols: int, rows: int, square: float, *, marker: floa
     raise InputError(f"unknown board type {board!r}; use one of {', '.join(BOARD_TYPES)}")
 
 
-def target_from_description(d: dict[str, object]) -> Target:
+def target_from_description(d: Mapping[str, Any]) -> Target:
     """Inverse of :meth:`Target.describe`."""
     try:
-        return make_target(str(d["type"]), int(d["cols"]), int(d["rows"]),  # type: ignore[arg-type]
-                           float(d["square"]), marker=float(d.get("marker", 0.0)),  # type: ignore[arg-type]
+        return make_target(str(d["type"]), int(d["cols"]), int(d["rows"]),
+                           float(d["square"]), marker=float(d.get("marker", 0.0)),
                            dictionary=str(d.get("dictionary", "DICT_5X5_100")),
                            face_board=str(d.get("board", "charuco")))
     except (KeyError, TypeError, ValueError) as err:

@@ -160,9 +160,8 @@ def _parallax(P: FloatArray, uv: FloatArray, P_inv: FloatArray | None = None) ->
     values feed only the degeneracy threshold, and np.linalg.solve / np.cross on a handful
     of points cost more than the arithmetic.
     """
-    if P_inv is None:
-        P_inv = np.linalg.inv(P[:, :, :3])
-    d = uv @ P_inv[:, :, :2].transpose(0, 2, 1) + P_inv[:, None, :, 2]  # (M, N, 3) world
+    M_inv = np.linalg.inv(P[:, :, :3]) if P_inv is None else P_inv
+    d = uv @ M_inv[:, :, :2].transpose(0, 2, 1) + M_inv[:, None, :, 2]  # (M, N, 3) world
     d /= np.sqrt(np.einsum("mni,mni->mn", d, d))[..., None]
     best = np.zeros(uv.shape[1])
     for i in range(len(P)):
@@ -310,8 +309,8 @@ class _Rig(NamedTuple):
 
 def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Rig:
     D = np.zeros((len(cameras), 8))
-    for k, cam in enumerate(cameras):
-        D[k, : len(cam.D)] = cam.D[:8]
+    for j, cam in enumerate(cameras):
+        D[j, : len(cam.D)] = cam.D[:8]
     K = np.stack([c.K for c in cameras])
     R = np.stack([R for R, _ in poses])
     k = tuple(D[:, i, None] for i in range(8))
@@ -518,7 +517,7 @@ def _undistort_init(camera: CameraModel, uv: FloatArray) -> FloatArray:
     xy_d = camera.pixels_to_normalized(uv)
     xy = cv2.undistortPoints(xy_d.reshape(-1, 1, 2), np.eye(3), np.asarray(camera.D),
                              criteria=_UNDISTORT_CRITERIA)
-    return xy.reshape(-1, 2)
+    return np.asarray(xy, dtype=np.float64).reshape(-1, 2)
 
 
 class Triangulator:

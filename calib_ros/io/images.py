@@ -24,7 +24,7 @@ import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import cv2
 import numpy as np
@@ -70,8 +70,11 @@ def encoded_size(data: bytes | memoryview | NDArray[np.uint8]) -> tuple[int, int
     Hand-written: OpenCV offers no header-only read. PNG: the IHDR chunk (bytes 16..24);
     JPEG: the first SOFn marker segment, found by walking the marker segments.
     """
-    buf = bytes(memoryview(data)[:16]) if not isinstance(data, bytes) else data[:16]
-    mv = memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data)
+    if isinstance(data, bytes):
+        mv = memoryview(data)
+    else:  # an array's buffer: ndarray.data (numpy's stubs give it no buffer protocol)
+        mv = (data.data if isinstance(data, np.ndarray) else data).cast("B")
+    buf = bytes(mv[:16])
     if buf.startswith(b"\x89PNG\r\n\x1a\n") and len(mv) >= 24:
         return struct.unpack(">II", bytes(mv[16:24]))
     if buf.startswith(b"\xff\xd8"):
@@ -401,7 +404,8 @@ def to_gray8(array: NDArray[Any], encoding: str, *, shift: int | None = None) ->
             shift = max(0, peak.bit_length() - 8)
         return np.ascontiguousarray((values >> np.uint16(shift)).astype(np.uint8))
     if encoding in _TO_GRAY:
-        return cv2.cvtColor(np.ascontiguousarray(arr), _TO_GRAY[encoding])
+        return np.asarray(cv2.cvtColor(np.ascontiguousarray(arr), _TO_GRAY[encoding]),
+                          dtype=np.uint8)
     return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
@@ -450,9 +454,10 @@ def decode_grey(msg: ImageFields | CompressedFields) -> NDArray[np.uint8]:
         ImageFormatError: as :func:`image_to_array` / :func:`compressed_to_array`.
     """
     if hasattr(msg, "format"):
-        array = compressed_to_array(msg)  # type: ignore[arg-type]
-        return to_gray8(array, compressed_encoding(array, str(msg.format)))  # type: ignore[union-attr]
-    return to_gray8(image_to_array(msg), str(msg.encoding))  # type: ignore[arg-type, union-attr]
+        compressed = cast(CompressedFields, msg)  # the test above is the type's definition
+        array = compressed_to_array(compressed)
+        return to_gray8(array, compressed_encoding(array, str(compressed.format)))
+    return to_gray8(image_to_array(msg), str(msg.encoding))
 
 
 def read_image_file(path: Path | str) -> NDArray[np.uint8]:
@@ -481,9 +486,9 @@ def read_image_file(path: Path | str) -> NDArray[np.uint8]:
         raise InputError(f"image {p}: {err}") from None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class _FileImage:
-    """The bytes of an image file seen as a CompressedImage."""
+    """The bytes of an image file seen as a CompressedImage (fields settable, as a message's)."""
 
     data: bytes
     format: str = "file"

@@ -30,7 +30,7 @@ def to_bgr(gray: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """(H, W) mono8 or (H, W, 3) bgr8 -> a new (H, W, 3) bgr8 image to draw on."""
     img = np.asarray(gray)
     if img.ndim == 2:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
     return np.ascontiguousarray(img[:, :, :3]).copy()
 
 

@@ -193,11 +193,10 @@ def _fail(path: Path, what: str, fix: str = _RESAVE) -> SessionError:
 
 
 def _size(value: object, path: Path, name: str) -> tuple[int, int]:
-    ok = (isinstance(value, list) and len(value) == 2
-          and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value))
-    if not ok:
+    if not (isinstance(value, list) and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)):
         raise _fail(path, f"image_size.{name} is {value!r}, expected [width, height] in pixels")
-    return int(value[0]), int(value[1])  # type: ignore[index]
+    return int(value[0]), int(value[1])
 
 
 def _detection(entry: object, *, path: Path, where: str, size: tuple[int, int],

@@ -154,18 +154,24 @@ def camera_from_mapping(d: object, *, key: str, base: CameraModel | None = None,
         raise InputError(f"'{key}' must be a mapping of camera keys (width, height, K, D, ...), "
                          f"got {d!r}")
     try:
-        if base is None and not {"width", "height", "K"} <= set(d):
-            raise InputError("a camera needs width, height and K")
-        w = int(d["width"]) if "width" in d else base.image_size[0]  # type: ignore[union-attr]
-        h = int(d["height"]) if "height" in d else base.image_size[1]  # type: ignore[union-attr]
-        K = _floats(d["K"], 9, f"{key}.K") if "K" in d else base.K  # type: ignore[union-attr]
+        if base is None:
+            if not {"width", "height", "K"} <= set(d):
+                raise InputError("a camera needs width, height and K")
+            w, h = int(d["width"]), int(d["height"])
+            K = np.asarray(_floats(d["K"], 9, f"{key}.K"), dtype=np.float64)
+        else:
+            w = int(d["width"]) if "width" in d else base.image_size[0]
+            h = int(d["height"]) if "height" in d else base.image_size[1]
+            K = np.asarray(_floats(d["K"], 9, f"{key}.K") if "K" in d else base.K,
+                           dtype=np.float64)
         model = str(d.get("distortion_model", base.distortion_model if base else "plumb_bob"))
+        D: NDArray[np.float64]
         if "D" in d:
-            D = _floats(d["D"], None, f"{key}.D")
+            D = np.asarray(_floats(d["D"], None, f"{key}.D"), dtype=np.float64)
         elif base is not None and model == base.distortion_model:
             D = base.D
         else:
-            D = []
+            D = np.zeros(0)
         camera = CameraModel((w, h), np.reshape(K, (3, 3)), D, model)
     except (TypeError, ValueError) as err:
         raise InputError(f"'{key}' has a malformed value: {err}") from None

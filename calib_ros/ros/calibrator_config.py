@@ -12,7 +12,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
@@ -23,7 +23,10 @@ from calib_ros.io.camera_yaml import check_camera_name
 
 MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
 
-C = TypeVar("C")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+C = TypeVar("C", bound="DataclassInstance")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -240,7 +243,7 @@ def declare_fields(node: Node, config_type: type[C], descriptions: Mapping[str, 
         InputError: a value of the wrong type, or the dataclass's own validation.
     """
     values: dict[str, Any] = {}
-    for f in dataclasses.fields(config_type):  # type: ignore[arg-type]
+    for f in dataclasses.fields(config_type):
         default = f.default
         descriptor = ParameterDescriptor(description=descriptions.get(f.name, f.name),
                                          read_only=True, dynamic_typing=True)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Concatenate, ParamSpec, TypeVar, cast
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
@@ -45,18 +45,21 @@ class WorkerStatusNode(Node):
 
 
 _F = TypeVar("_F", bound=Callable[..., Any])
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
 
 
-def guarded_callback(kind: str = "callback_error") -> Callable[[_F], _F]:
+def guarded_callback(kind: str = "callback_error") -> Callable[
+        [Callable[Concatenate[Any, _P], _R]], Callable[Concatenate[Any, _P], _R | None]]:
     """Decorate a subscription callback method so that no exception leaves it.
 
     An exception escaping an rclpy callback ends ``spin`` and so the node; here it is
     counted as a bad message of ``kind`` in ``self._bad`` (shown as ``bad_<kind>`` on
     /diagnostics) and logged once, and the node keeps running.
     """
-    def wrap(fn: _F) -> _F:
+    def wrap(fn: Callable[Concatenate[Any, _P], _R]) -> Callable[Concatenate[Any, _P], _R | None]:
         @functools.wraps(fn)
-        def inner(self: Any, *args: Any, **kwargs: Any) -> Any:
+        def inner(self: Any, *args: _P.args, **kwargs: _P.kwargs) -> _R | None:
             try:
                 return fn(self, *args, **kwargs)
             except ImageFormatError as err:  # e.g. a stamp with nanosec >= 1e9
@@ -65,7 +68,7 @@ def guarded_callback(kind: str = "callback_error") -> Callable[[_F], _F]:
             except Exception as err:  # the node must survive any message
                 self._bad.report(kind, f"{fn.__name__}: {type(err).__name__}: {err}")
                 return None
-        return inner  # type: ignore[return-value]
+        return inner
     return wrap
 
 
@@ -87,7 +90,7 @@ def guarded_service(fn: _F) -> _F:
                     setattr(response, field, text)
             self._bad.report("service_error", f"{fn.__name__}: {text}")
             return response
-    return inner  # type: ignore[return-value]
+    return cast(_F, inner)  # functools.wraps keeps fn's signature; mypy cannot see it
 
 
 def service_qos() -> Any:

@@ -53,7 +53,7 @@ def message_class(msgtype: str) -> type[Any]:
         raise BagError(f"message type {msgtype!r} is not of the form pkg/msg/Name")
     pkg, kind, name = parts
     try:
-        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)  # type: ignore[no-any-return]
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
     except (ImportError, AttributeError) as err:
         raise BagError(f"message type {msgtype} is not installed in this Python "
                        f"({err}); install the ros-jazzy-{pkg.replace('_', '-')} wheel or "

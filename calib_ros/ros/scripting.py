@@ -61,7 +61,7 @@ class RosSession:
         if domain_id is not None:
             init_kwargs["domain_id"] = int(domain_id)
         rclpy.init(**init_kwargs)
-        self.context.calib_ros_args = list(init_kwargs["args"])  # type: ignore[attr-defined]
+        self.context.calib_ros_args = list(init_kwargs["args"])  # type: ignore[attr-defined]  # ours, on rclpy's Context
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes: list[Node] = []
         self._closed = False

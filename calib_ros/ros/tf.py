@@ -8,9 +8,6 @@ start-up and publish no /tf or /tf_static.
 
 from __future__ import annotations
 
-from typing import Any
-
-TFMessage: Any
 try:
     from tf2_msgs.msg import TFMessage
 except ImportError:  # depends on the environment: see TF_MISSING
