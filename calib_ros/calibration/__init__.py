@@ -1,0 +1,1 @@
+"""Camera calibration: detection, closed-form initial values, bundle adjustment, gate."""

@@ -83,7 +83,8 @@ def check_rig(R: NDArray[np.float64], T: NDArray[np.float64], *, square_m: float
     """Refuse a swapped rig; return the size warnings.
 
     Args:
-        R, T: the rig, x_right = R x_left + T (T in m).
+        R: (3, 3) rig rotation, x_right = R x_left + T.
+        T: (3,) rig translation, m.
         square_m: board square side, m (None: not checked).
         swap_remedy: how the caller's user exchanges the inputs (e.g. ``"pass --swap"``).
         max_baseline_m: warn above this baseline, m.

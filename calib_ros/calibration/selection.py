@@ -198,10 +198,12 @@ class ViewSelector:
 
     @property
     def n_offered(self) -> int:
+        """Frames offered to the selector so far."""
         return self._n_offered
 
     @property
     def n_kept(self) -> int:
+        """Frames held in the pool."""
         return len(self._pool)
 
     def counts(self) -> Mapping[DropReason, int]:
@@ -366,8 +368,12 @@ def similar_to_previous(gray_small_a: np.ndarray, gray_small_b: np.ndarray, *,
     about 0.8 sigma / sqrt(pixels averaged per thumbnail pixel) to the difference.
 
     Args:
-        gray_small_a, gray_small_b: equal-shape thumbnails, grey levels.
+        gray_small_a: a thumbnail, grey levels.
+        gray_small_b: a thumbnail of the same shape, grey levels.
         max_mean_abs_diff: threshold in grey levels.
+
+    Returns:
+        Whether the mean absolute difference is below ``max_mean_abs_diff``.
     """
     a = np.asarray(gray_small_a, np.float32)
     b = np.asarray(gray_small_b, np.float32)
@@ -421,7 +427,8 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
     arm) counts as motion; ``region`` limits the measure to where the board is expected.
 
     Args:
-        thumb, previous: two :func:`motion_thumbnail` results of equal shape.
+        thumb: the current frame's :func:`motion_thumbnail`.
+        previous: the earlier frame's :func:`motion_thumbnail`, of the same shape.
         image_width: width of the full-resolution images, px.
         edge_quantile: share of the thumbnail's pixels below the edge threshold.
         region: (x0, y0, x1, y1) in full-resolution px (e.g. the last detection's corners,

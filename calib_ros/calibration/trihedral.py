@@ -118,6 +118,7 @@ class PointCalibration:
 
     @property
     def K(self) -> FloatArray:
+        """(3, 3) camera matrix of the fitted camera."""
         return self.camera.K
 
     @property
@@ -279,8 +280,11 @@ def merge_poses(rotations: Sequence[FloatArray], translations: Sequence[FloatArr
 
 def image_size_from_points(image_points: FloatArray,
                            K: FloatArray | None = None) -> tuple[int, int]:
-    """Image size guessed when it is not given: it holds all points and, given K, has
-    its centre at the principal point (width = 2 u0 + 1, height = 2 v0 + 1)."""
+    """Image size guessed when it is not given.
+
+    It holds all points and, given K, has its centre at the principal point
+    (width = 2 u0 + 1, height = 2 v0 + 1).
+    """
     w = int(np.ceil(max(image_points[:, 0].max(), 1.0))) + 1
     h = int(np.ceil(max(image_points[:, 1].max(), 1.0))) + 1
     if K is not None and np.isfinite(K).all():
@@ -332,8 +336,10 @@ def refine_single_image(camera0: CameraModel, object_points: FloatArray,
 
     Args:
         camera0: initial camera (its K and D).
-        object_points: (N, 3) world points; image_points: (N, 2) pixels.
-        R0, t0: initial world-to-camera pose.
+        object_points: (N, 3) world points.
+        image_points: (N, 2) pixels.
+        R0: (3, 3) initial world-to-camera rotation.
+        t0: (3,) initial world-to-camera translation.
         method: name recorded in the result.
         labels: (N,) plane labels for per-plane RMS (None: one group ``all``).
         fix_skew: hold gamma at its initial value (set it to 0 in ``camera0``).

@@ -1,5 +1,6 @@
-"""Vanishing points of chessboard corner grids and Caprile & Torre calibration
-(METHODS.md sections 5 and 6).
+"""Vanishing points of chessboard corner grids and Caprile & Torre calibration.
+
+METHODS.md sections 5 and 6.
 
 1. :func:`fit_line`: total-least-squares lines l = (a, b, c), a^2 + b^2 = 1, through
    each row, column, diagonal and anti-diagonal of a corner grid (not v = a u + b,
@@ -110,6 +111,7 @@ class GridFamilies:
     antidiagonals: tuple[FloatArray, ...]
 
     def family(self, name: str) -> tuple[FloatArray, ...]:
+        """The lines of family ``name`` (one of :data:`FAMILIES`); InputError for another."""
         if name not in FAMILIES:
             raise InputError(f"unknown line family {name!r}; use one of {FAMILIES}")
         return getattr(self, name)
@@ -180,6 +182,7 @@ class VanishingPoint:
 
     @property
     def at_infinity(self) -> bool:
+        """True when the point is at infinity (the lines are parallel in the image)."""
         x, y, w = self.homogeneous
         return bool(abs(w) <= INFINITY_RATIO * np.hypot(x, y))
 
@@ -343,7 +346,7 @@ def orthocenter(v1: FloatArray, v2: FloatArray, v3: FloatArray) -> FloatArray:
 
 def focal_from_orthogonal_pair(v1: FloatArray, v2: FloatArray,
                                principal_point: FloatArray) -> float:
-    """f = sqrt(-(v1 - c) . (v2 - c)) for vanishing points of orthogonal directions (px)."""
+    """Focal f = sqrt(-(v1 - c) . (v2 - c)) for vanishing points of orthogonal directions (px)."""
     c = np.asarray(principal_point, float)
     f2 = -float((np.asarray(v1, float) - c) @ (np.asarray(v2, float) - c))
     if not f2 > 0:
@@ -377,18 +380,22 @@ class VanishingResult:
 
     @property
     def u0(self) -> float:
+        """Principal point u0, px."""
         return float(self.principal_point[0])
 
     @property
     def v0(self) -> float:
+        """Principal point v0, px."""
         return float(self.principal_point[1])
 
     @property
     def K(self) -> FloatArray:
+        """(3, 3) camera matrix: focal f_px (no skew, unit aspect), principal point."""
         return np.array([[self.f_px, 0.0, self.u0], [0.0, self.f_px, self.v0], [0, 0, 1.0]])
 
     @property
     def camera(self) -> CameraModel:
+        """The distortion-free camera of these intrinsics."""
         return CameraModel(self.image_size, self.K)
 
 
@@ -564,9 +571,11 @@ def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
                            square: float, R0: FloatArray, T0: FloatArray, *,
                            distance_weight: float = 0.1, max_nfev: int = 200
                            ) -> StereoRefinement:
-    """Refine a stereo rig (METHODS.md 6.5): minimize, over R_B and T_B, the reprojection
-    error of the linearly triangulated corners in both images and the difference between
-    the triangulated distance of adjacent corners and the true square size.
+    """Refine a stereo rig from adjacent-corner distances (METHODS.md 6.5).
+
+    Minimizes, over R_B and T_B, the reprojection error of the linearly triangulated
+    corners in both images and the difference between the triangulated distance of
+    adjacent corners and the true square size.
 
     The distance residuals are converted to pixels by f / Z (estimated as the mean
     image spacing of adjacent left corners divided by the square size) and multiplied by
@@ -577,10 +586,22 @@ def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
     synthetic rigs: 5-8 mm baseline error instead of about 1 mm).
 
     Args:
-        K_left, K_right: (3, 3) camera matrices (corners undistorted).
-        grids_left, grids_right: (rows, cols, 2) corners of the same board poses.
+        K_left: (3, 3) left camera matrix (corners undistorted).
+        K_right: (3, 3) right camera matrix (corners undistorted).
+        grids_left: per board pose, (rows, cols, 2) left corners.
+        grids_right: the same board poses' (rows, cols, 2) right corners.
         square: square size (m).
-        R0, T0: initial rig.
+        R0: (3, 3) initial rig rotation, x_right = R x_left + T.
+        T0: (3,) initial rig translation (m).
+        distance_weight: weight of the distance residuals (see above).
+        max_nfev: evaluation budget of the least-squares solver.
+
+    Returns:
+        The refined rig and its fit measures.
+
+    Raises:
+        InputError: grids of different numbers or shapes.
+        SolverError: the least-squares solver failed.
     """
     if len(grids_left) != len(grids_right) or not grids_left:
         raise InputError(f"need the same number (>= 1) of left and right grids, got "

@@ -71,7 +71,7 @@ def intrinsics_from_b(b: FloatArray) -> FloatArray:
 
 
 def solve_b(rows: FloatArray, *, zero_skew: bool = False) -> FloatArray:
-    """b = right singular vector of V for its smallest singular value (eq. 2)."""
+    """Vector b: the right singular vector of V for its smallest singular value (eq. 2)."""
     V = np.asarray(rows, float)
     if zero_skew:
         V = np.vstack([V, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])

@@ -1,5 +1,7 @@
-"""``calib-ros calibrate``: calibrate a stereo rig (or one camera) from a bag, image
-folders or a saved session; write camera_info YAML files, a session and a report.
+"""``calib-ros calibrate``: calibrate a stereo rig (or one camera).
+
+From a bag, image folders or a saved session; writes camera_info YAML files, a session
+and a report.
 
 Argument parsing and printing around one call of :mod:`calib_ros.calibration.api`.
 stdout carries only the result (``--json``: one JSON object); progress and
@@ -46,6 +48,11 @@ _GATE = QualityGate()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the ``calibrate`` verb's options to its sub-parser.
+
+    Args:
+        p: the verb's argparse sub-parser.
+    """
     src = p.add_argument_group("input (one of)")
     src.add_argument("--bag", type=Path, help="rosbag2 folder, bare .mcap or .db3 folder")
     src.add_argument("--left-images", help="glob of left images (quote it), paired by sorted name")
@@ -125,9 +132,21 @@ def _board_complete(args: argparse.Namespace) -> bool:
 
 
 def _target(args: argparse.Namespace) -> Target | None:
-    """The board of the command line, completed from a bag's truth.yaml; None when none is
-    given and a session or a truth.yaml supplies it (the library then reads it). No silent
-    default for chessboard and ChArUco (the trihedral target has fixed defaults)."""
+    """The board of the command line, completed from a bag's truth.yaml.
+
+    None when none is given and a session or a truth.yaml supplies it (the library then
+    reads it). No silent default for chessboard and ChArUco (the trihedral target has
+    fixed defaults).
+
+    Args:
+        args: the parsed command line.
+
+    Returns:
+        The target, or None when the library reads it from the session or truth.yaml.
+
+    Raises:
+        InputError: the board is only partly given.
+    """
     truth = truth_path_of(args.bag) if args.bag is not None else None
     if not _board_given(args) and (args.session is not None or truth is not None):
         return None
@@ -166,8 +185,10 @@ def _settings(args: argparse.Namespace) -> SolveSettings:
 
 
 class _Progress:
-    """tqdm bar on stderr over bag segments (created at the first report, which gives the
-    number of segments)."""
+    """tqdm bar on stderr over bag segments.
+
+    Created at the first report, which gives the number of segments.
+    """
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
@@ -319,6 +340,17 @@ def _print_summary(run: CalibrationRun, timing: dict[str, float]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``calib-ros calibrate``; with ``--json`` an error is also printed as JSON.
+
+    Args:
+        args: the parsed command line.
+
+    Returns:
+        The exit code (0: calibrated and written).
+
+    Raises:
+        CalibError: bad input (exit code 1) or a refusal by the quality gate (2).
+    """
     try:
         return _run(args)
     except CalibError as err:

@@ -33,6 +33,11 @@ METHODS = ("trihedral", "dlt")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``calibrate-points`` verb's options to its sub-parser.
+
+    Args:
+        parser: the verb's argparse sub-parser.
+    """
     parser.add_argument("file", type=Path, help="CSV of plane,u,v,X,Y,Z lines")
     parser.add_argument("--method", choices=METHODS, default="trihedral",
                         help="trihedral (three labelled planes XY, XZ, YZ) or dlt "
@@ -105,6 +110,17 @@ def _summary(result: PointCalibration) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``calib-ros calibrate-points``: one camera from 2-D/3-D point pairs of a CSV.
+
+    Args:
+        args: the parsed command line.
+
+    Returns:
+        The exit code (0: calibrated and written).
+
+    Raises:
+        InputError: malformed points, image size or camera name.
+    """
     check_camera_name(args.camera_name)
     points = read_points_csv(args.file)
     size = tuple(args.image_size) if args.image_size else None

@@ -58,8 +58,10 @@ def cli_message(message: str) -> str:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with usage errors on one line and exit code 1 (bad input): the README
-    keeps exit code 2 for a refusal by the quality gate."""
+    """Argparse with usage errors on one line and exit code 1 (bad input).
+
+    The README keeps exit code 2 for a refusal by the quality gate.
+    """
 
     def error(self, message: str) -> NoReturn:
         hint = ""
@@ -104,6 +106,15 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``calib-ros`` command: parse ``argv``, run the verb, map errors to exit codes.
+
+    Args:
+        argv: the arguments after the program name (default ``sys.argv[1:]``).
+
+    Returns:
+        The exit code: 0 success, 1 bad input, 2 refused by the quality gate, 130
+        interrupted.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     # Import only the verb that runs (start-up time matters for offline calibration).
     verb = next((a for a in argv if not a.startswith("-")), None)

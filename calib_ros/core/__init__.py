@@ -1,0 +1,1 @@
+"""Shared geometry of both pipelines: cameras, rotations, targets, stereo, triangulation."""

@@ -55,6 +55,7 @@ class CameraInfoData:
 
     @property
     def camera(self) -> CameraModel:
+        """The camera model of this camera_info."""
         return CameraModel((self.width, self.height), self.K, self.D, self.distortion_model)
 
 
@@ -97,9 +98,11 @@ class MonoCalibration:
 
     @property
     def n_views(self) -> int:
+        """Number of views of the calibration."""
         return len(self.per_view_rms_px)
 
     def camera_info(self, camera_name: str = "camera") -> CameraInfoData:
+        """The camera_info record of the calibrated camera, named ``camera_name``."""
         return CameraInfoData.from_camera(self.camera, camera_name=camera_name)
 
 
@@ -143,6 +146,7 @@ class StereoCalibration:
 
     @property
     def baseline_m(self) -> float:
+        """Baseline length |T|, m."""
         return float(np.linalg.norm(self.T))
 
     @property

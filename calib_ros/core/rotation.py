@@ -1,5 +1,6 @@
-"""Rotation parametrizations (METHODS.md section 4): rotation vectors, Gibbs
-(Rodrigues) parameters, unit quaternions, and rotation averaging.
+"""Rotation parametrizations (METHODS.md section 4).
+
+Rotation vectors, Gibbs (Rodrigues) parameters, unit quaternions, and rotation averaging.
 
 Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
 (well kept, vectorized). Gibbs parameters are not in scipy and are written here:

@@ -1,5 +1,7 @@
-"""Stereo rig: initial extrinsics from per-view poses, rectification (REP 104) and
-the epipolar error as ROS camera_calibration reports it.
+"""Stereo rig geometry.
+
+Initial extrinsics from per-view poses, rectification (REP 104) and the epipolar error
+as ROS camera_calibration reports it.
 
 Rectification is OpenCV's ``stereoRectify`` with ``CALIB_ZERO_DISPARITY``
 (well kept, and what ROS drivers expect); corners are undistorted with our own
@@ -30,8 +32,10 @@ def rig_from_poses(rvecs_left: FloatArray, tvecs_left: FloatArray, rvecs_right: 
     Per view R_B = R_r R_l^T and T_B = T_r - R_B T_l.
 
     Args:
-        rvecs_left, tvecs_left: (V, 3) target poses in the left camera.
-        rvecs_right, tvecs_right: (V, 3) target poses in the right camera, same views.
+        rvecs_left: (V, 3) target rotation vectors in the left camera.
+        tvecs_left: (V, 3) target translations in the left camera.
+        rvecs_right: (V, 3) target rotation vectors in the right camera, same views.
+        tvecs_right: (V, 3) target translations in the right camera, same views.
 
     Returns:
         (R, T): x_right = R x_left + T. Rotation: quaternion (Markley) mean; translation:
@@ -74,9 +78,16 @@ def rectify(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray,
     or more, and ``alpha`` has no meaning there); P2[0, 3] = f' Tx (REP 104).
 
     Args:
+        left: left camera.
+        right: right camera.
+        R: (3, 3) rig rotation, x_right = R x_left + T.
+        T: (3,) rig translation.
         alpha: 0 keeps only valid pixels (ROS camera_calibration's default), 1 keeps all.
         rect_half_fov_deg: fisheye only: the half field (deg, 1 to 85) kept across the
             rectified width; larger keeps more of the view at a lower rectified resolution.
+
+    Returns:
+        The rectifying rotations, projections and Q.
 
     Raises:
         InputError: ``rect_half_fov_deg`` outside [1, 85].
@@ -183,7 +194,13 @@ def epipolar_error(left: CameraModel, right: CameraModel, rect: Rectification,
     sees far beyond the rectified pinhole's field, where its rows stretch without bound).
 
     Args:
+        left: left camera.
+        right: right camera.
+        rect: their rectification (:func:`rectify`).
         views: per view, (uv_left (N, 2), uv_right (N, 2)) of the same N points.
+
+    Returns:
+        Per-view and overall epipolar errors, px.
     """
     per_view = []
     all_dy = []

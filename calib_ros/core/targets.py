@@ -78,15 +78,18 @@ class ChessboardPattern:
 
     @cached_property
     def points_2d(self) -> FloatArray:
+        """(N, 2) inner-corner positions on the face (m), row-major from the first corner."""
         c, r = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
         return np.stack([c.ravel(), r.ravel()], axis=1, dtype=np.float64) * float(self.square)
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(a_min, a_max, b_min, b_max) of the printed area incl. margin (m)."""
         s = self.square
         return (-2 * s, (self.cols + 1) * s, -2 * s, (self.rows + 1) * s)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Reflectance in {0, 1} at face coordinates (a, b) in metres (1 = white)."""
         s = self.square
         i = np.floor(a / s)
         j = np.floor(b / s)
@@ -150,10 +153,12 @@ class CharucoPattern:
 
     @property
     def n_markers(self) -> int:
+        """Number of ArUco markers on the board."""
         return ((self.cols + 1) * (self.rows + 1)) // 2
 
     @cached_property
     def cv_board(self) -> cv2.aruco.CharucoBoard:
+        """OpenCV's CharucoBoard of this pattern (marker ids from ``first_marker_id``)."""
         ids = np.arange(self.first_marker_id, self.first_marker_id + self.n_markers, dtype=np.int32)
         return cv2.aruco.CharucoBoard(
             (self.cols + 1, self.rows + 1), float(self.square), float(self.marker),
@@ -162,10 +167,12 @@ class CharucoPattern:
 
     @cached_property
     def points_2d(self) -> FloatArray:
+        """(N, 2) ChArUco corner positions on the face (m), in OpenCV's id order."""
         return np.asarray(self.cv_board.getChessboardCorners(), float).reshape(-1, 3)[:, :2]
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(a_min, a_max, b_min, b_max) of the printed area incl. margin (m)."""
         s = self.square
         return (-s, (self.cols + 2) * s, -s, (self.rows + 2) * s)
 
@@ -177,6 +184,7 @@ class CharucoPattern:
                           dtype=np.uint8)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Reflectance in [0, 1] at face coordinates (a, b) in metres, from the board image."""
         tex = self._texture
         n = self.texture_px_per_square / self.square
         col = np.floor(a * n).astype(np.int64)
@@ -199,6 +207,7 @@ class Face:
 
     @property
     def object_points(self) -> FloatArray:
+        """(N, 3) corners of the face in the target frame (m), by local id."""
         p = self.pattern.points_2d
         local = np.column_stack([p, np.zeros(len(p))])
         return local @ np.asarray(self.R_target_face).T + np.asarray(self.t_target_face)
@@ -218,6 +227,7 @@ class Target:
 
     @cached_property
     def point_ids(self) -> IntArray:
+        """(N,) id of each object point (``face.id_offset + local id``)."""
         return np.concatenate(
             [f.id_offset + np.arange(len(f.pattern.points_2d)) for f in self.faces]
         ).astype(np.int64)
@@ -231,6 +241,7 @@ class Target:
 
     @property
     def is_planar(self) -> bool:
+        """True for a single-face (planar) target."""
         return len(self.faces) == 1
 
     def points_for_ids(self, ids: IntArray) -> FloatArray:
@@ -288,7 +299,8 @@ def trihedral(cols: int = 5, rows: int = 4, square: float = 0.03, *, board: str 
     marker ids (``first_marker_id``): a detector tells the faces apart.
 
     Args:
-        cols, rows: inner corners of each board.
+        cols: inner corners of each board along its width.
+        rows: inner corners of each board along its height.
         square: square size (m).
         board: ``charuco`` (detectable) or ``chessboard`` (rendering only: three identical
             chessboards cannot be told apart by a detector).

@@ -323,9 +323,10 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
 
 def _per_camera_residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
                                        ) -> tuple[FloatArray, FloatArray]:
-    """:func:`_residuals_and_jacobian` camera by camera, for rigs with a fisheye camera
-    (eq. 1f and its Jacobian from :mod:`calib_ros.core.camera`; pinhole cameras of the rig
-    through eq. 1). NaN where a point is not imaged (beyond theta_max, or behind a pinhole).
+    """:func:`_residuals_and_jacobian` camera by camera, for rigs with a fisheye camera.
+
+    Eq. 1f and its Jacobian from :mod:`calib_ros.core.camera`; pinhole cameras of the rig
+    through eq. 1. NaN where a point is not imaged (beyond theta_max, or behind a pinhole).
     """
     from calib_ros.core.camera import _distort_jacobian, _fisheye_jacobians, distort
 
@@ -443,8 +444,11 @@ def refine_points(cameras: Sequence[CameraModel], poses: Sequence[Pose],
 
 def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterations: int,
             step_tol: float, xtol: float) -> TriangulatedPoints:
-    """:func:`refine_points` on a stacked rig, (M, N, 2) pixels, (N, 3) X0 (not modified)
-    and the (M,) whitening weights 1 / sigma."""
+    """:func:`refine_points` on a stacked rig.
+
+    Takes (M, N, 2) pixels, (N, 3) X0 (not modified) and the (M,) whitening weights
+    1 / sigma.
+    """
     M, N = uv.shape[:2]
     # Unit weights (the tracker's sigma_px = 1) leave r and J as they are: skip the products.
     unit = bool(np.all(w == 1.0))
@@ -609,8 +613,13 @@ def stereo_triangulator(left: CameraModel, right: CameraModel, R: FloatArray,
     """The :class:`Triangulator` of a stereo pair, in the left camera's optical frame.
 
     Args:
-        left, right: camera models.
-        R, T: stereo extrinsics, x_right = R x_left + T (T in m).
+        left: left camera model.
+        right: right camera model.
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
+
+    Returns:
+        The triangulator of the two cameras.
     """
     poses = [(np.eye(3), np.zeros(3)), (np.asarray(R, float), np.asarray(T, float))]
     return Triangulator([left, right], poses)
@@ -623,11 +632,15 @@ def triangulate_stereo(left: CameraModel, right: CameraModel, R: FloatArray, T: 
     """Stereo triangulation in the left camera's optical frame.
 
     Args:
-        left, right: camera models.
-        R, T: stereo extrinsics, x_right = R x_left + T (T in m).
-        uv_left, uv_right: (N, 2) distorted pixels of the same points, same order.
+        left: left camera model.
+        right: right camera model.
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
+        uv_left: (N, 2) distorted left pixels.
+        uv_right: (N, 2) distorted right pixels of the same points, same order.
         sigma_px: pixel noise of both cameras (px).
-        min_parallax_rad, drop_degenerate: as :func:`triangulate_points`.
+        min_parallax_rad: as :func:`triangulate_points`.
+        drop_degenerate: as :func:`triangulate_points`.
 
     Returns:
         TriangulatedPoints in the left optical frame (m).

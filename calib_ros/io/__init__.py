@@ -1,0 +1,1 @@
+"""Files in and out: bags, images, camera YAML, sessions, truth, pairing, outputs."""

@@ -195,6 +195,17 @@ def camera_info_from_yaml(text: str, *, source: str = "<yaml>") -> CameraInfoDat
 
 
 def read_camera_yaml(path: str | Path) -> CameraInfoData:
+    """Read a camera_info YAML file (the ROS camera_calibration format).
+
+    Args:
+        path: the YAML file.
+
+    Returns:
+        Its camera_info record.
+
+    Raises:
+        CalibrationFileError: the file is missing, unreadable or malformed.
+    """
     p = Path(path)
     doc_text = _read_text(p)
     return camera_info_from_yaml(doc_text, source=str(p))

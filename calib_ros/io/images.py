@@ -38,9 +38,17 @@ DEFAULT_MAX_PIXELS = 64 * 2**20
 
 
 def max_pixels() -> int:
-    """The pixel-count limit of every image path: ``CALIB_ROS_MAX_PIXELS`` from the
-    environment (read at each call, so worker processes inherit it), else
-    :data:`DEFAULT_MAX_PIXELS`."""
+    """The pixel-count limit of every image path.
+
+    ``CALIB_ROS_MAX_PIXELS`` from the environment (read at each call, so worker processes
+    inherit it), else :data:`DEFAULT_MAX_PIXELS`.
+
+    Returns:
+        The limit, pixels.
+
+    Raises:
+        InputError: the variable is set but not an integer.
+    """
     text = os.environ.get("CALIB_ROS_MAX_PIXELS", "")
     try:
         value = int(text) if text else DEFAULT_MAX_PIXELS

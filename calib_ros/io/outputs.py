@@ -33,8 +33,11 @@ def save_outputs(out_dir: Path | str, calibration: StereoCalibration, *,
         calibration: the published stereo calibration.
         views: the stereo views it was computed from (saved in the session).
         target: the target seen.
-        left_name, right_name: camera names written into the YAML files.
-        source, detector, stats: provenance written into the session (JSON-able).
+        left_name: left camera name written into its YAML file.
+        right_name: right camera name written into its YAML file.
+        source: where the images came from, written into the session (JSON-able).
+        detector: detector settings, written into the session (JSON-able).
+        stats: counts of views kept and dropped, written into the session.
 
     Returns:
         The paths written.

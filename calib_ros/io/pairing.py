@@ -227,10 +227,14 @@ def pair_stamps(left_stamps_ns: Sequence[int] | NDArray[np.int64],
     first on equal stamps).
 
     Args:
-        left_stamps_ns, right_stamps_ns: (N,), (M,) header stamps, ns.
+        left_stamps_ns: (N,) left header stamps, ns.
+        right_stamps_ns: (M,) right header stamps, ns.
         slop_ns: largest difference of a pair; default :func:`default_slop_ns` of
             the left stamps.
         max_pending: as for :class:`StereoSynchronizer`.
+
+    Returns:
+        The pair indices, the counts and the slop used.
     """
     left = np.asarray(left_stamps_ns, dtype=np.int64).ravel()
     right = np.asarray(right_stamps_ns, dtype=np.int64).ravel()

@@ -329,7 +329,24 @@ def load_session(path: Path | str, *, expect_target: Target | None = None,
     path = Path(path)
     doc = _read_document(path)
     version = _check_header(doc, path)
+    target = _session_target(doc, path, expect_target)
+    size_l, size_r = _session_sizes(doc, path, expect_image_size)
+    pairs = _session_pairs(doc, path, target, size_l, size_r)
+    source, detector, stats = doc.get("source", {}), doc.get("detector", {}), doc.get("stats", {})
+    for name, value in (("source", source), ("detector", detector), ("stats", stats)):
+        if not isinstance(value, dict):
+            raise _fail(path, f"'{name}' is {type(value).__name__}, expected an object")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in stats.values()):
+        raise _fail(path, "'stats' must map each reason to an integer count")
+    created = doc.get("created", "")
+    return Session(target=target, image_size_left=size_l, image_size_right=size_r,
+                   pairs=tuple(pairs), source=source, detector=detector, stats=dict(stats),
+                   created=str(created), version=version,
+                   package_version=str(doc.get("package_version", "unknown")))
 
+
+def _session_target(doc: dict[str, Any], path: Path, expect_target: Target | None) -> Target:
+    """The session's board, checked against ``expect_target`` (see :func:`load_session`)."""
     board = doc.get("board")
     if not isinstance(board, dict):
         raise _fail(path, "the session has no 'board' object")
@@ -342,7 +359,12 @@ def load_session(path: Path | str, *, expect_target: Target | None = None,
             f"{path} was recorded with board [{_describe(board)}] but the requested board is "
             f"[{_describe(expect_target.describe())}]; pass the session's board options or "
             "the session of this board")
+    return target
 
+
+def _session_sizes(doc: dict[str, Any], path: Path, expect_image_size: tuple[int, int] | None
+                   ) -> tuple[tuple[int, int], tuple[int, int] | None]:
+    """(left, right or None) image sizes, checked against ``expect_image_size``."""
     sizes = doc.get("image_size")
     if not isinstance(sizes, dict) or "left" not in sizes:
         raise _fail(path, "the session has no 'image_size' object with a 'left' entry")
@@ -356,7 +378,12 @@ def load_session(path: Path | str, *, expect_target: Target | None = None,
                     f"{path}: the {name} camera's images are {got[0]}x{got[1]} but "
                     f"{want[0]}x{want[1]} is expected; use a session recorded at this "
                     "resolution or re-detect with `save_session`")
+    return size_l, size_r
 
+
+def _session_pairs(doc: dict[str, Any], path: Path, target: Target, size_l: tuple[int, int],
+                   size_r: tuple[int, int] | None) -> list[Pair]:
+    """The views of the session as (left, right or None) detections, validated."""
     views = doc.get("views")
     if not isinstance(views, list):
         raise _fail(path, "the session has no 'views' list")
@@ -382,18 +409,7 @@ def load_session(path: Path | str, *, expect_target: Target | None = None,
             raise _fail(path, f"view {k} has a 'right' detection but image_size has no "
                               "'right' camera")
         pairs.append((left, right))
-
-    source, detector, stats = doc.get("source", {}), doc.get("detector", {}), doc.get("stats", {})
-    for name, value in (("source", source), ("detector", detector), ("stats", stats)):
-        if not isinstance(value, dict):
-            raise _fail(path, f"'{name}' is {type(value).__name__}, expected an object")
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in stats.values()):
-        raise _fail(path, "'stats' must map each reason to an integer count")
-    created = doc.get("created", "")
-    return Session(target=target, image_size_left=size_l, image_size_right=size_r,
-                   pairs=tuple(pairs), source=source, detector=detector, stats=dict(stats),
-                   created=str(created), version=version,
-                   package_version=str(doc.get("package_version", "unknown")))
+    return pairs
 
 
 def session_from_pairs(pairs: Sequence[Pair], target: Target, *,

@@ -130,6 +130,12 @@ class CalibratorConfig:
     solve_timeout_s: float = 300.0
 
     def __post_init__(self) -> None:
+        problems = [*self._target_problems(), *self._number_problems(), *self._name_problems()]
+        if problems:
+            raise InputError("calibrator parameters: " + "; ".join(problems))
+
+    def _target_problems(self) -> list[str]:
+        """What is wrong with the board and lens model parameters."""
         problems: list[str] = []
         if self.board not in BOARD_TYPES:
             problems.append(f"board {self.board!r} is unknown; use one of {', '.join(BOARD_TYPES)}")
@@ -143,6 +149,11 @@ class CalibratorConfig:
                             f"(0, square = {self.square}) metres")
         if self.model not in MODELS:
             problems.append(f"model {self.model!r} is unknown; use one of {', '.join(MODELS)}")
+        return problems
+
+    def _number_problems(self) -> list[str]:
+        """What is wrong with the numeric parameters (counts, thresholds, periods)."""
+        problems: list[str] = []
         if not (math.isfinite(self.slop) and self.slop >= 0):
             problems.append(f"slop = {self.slop} s; pass 0 (exact stamps) or a positive time")
         for name in ("max_pending", "queue_size", "min_views", "max_views", "auto_retry_views"):
@@ -166,6 +177,11 @@ class CalibratorConfig:
                 problems.append(f"{name} = {v}; coverage thresholds are in 0..1")
         if not (math.isfinite(self.gate_min_tilt_deg) and 0 <= self.gate_min_tilt_deg < 90):
             problems.append(f"gate_min_tilt_deg = {self.gate_min_tilt_deg}; pass 0..90 deg")
+        return problems
+
+    def _name_problems(self) -> list[str]:
+        """What is wrong with the frame ids and camera names."""
+        problems: list[str] = []
         if self.left_frame_id and self.left_frame_id == self.right_frame_id:
             problems.append(f"left_frame_id and right_frame_id are both {self.left_frame_id!r}; "
                             "give each camera its own optical frame")
@@ -174,8 +190,7 @@ class CalibratorConfig:
                 check_camera_name(getattr(self, name))
             except InputError as err:
                 problems.append(f"{name}: {err}")
-        if problems:
-            raise InputError("calibrator parameters: " + "; ".join(problems))
+        return problems
 
     @property
     def min_coverage(self) -> tuple[float, float, float, float]:
@@ -235,9 +250,20 @@ def _coerce(name: str, default: Any, value: Any) -> Any:
 
 def declare_fields(node: Node, config_type: type[C], descriptions: Mapping[str, str], *,
                    prepare: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> C:
-    """Declare every field of the frozen dataclass ``config_type`` as a read-only parameter
-    of the same name (default = the field's default) and build the config from the values
-    (passed through ``prepare`` first, e.g. to resolve file paths).
+    """Declare a frozen dataclass's fields as ROS parameters and build it from their values.
+
+    Every field of ``config_type`` becomes a read-only parameter of the same name
+    (default = the field's default); the values pass through ``prepare`` first (e.g. to
+    resolve file paths).
+
+    Args:
+        node: the node that declares the parameters.
+        config_type: the frozen dataclass.
+        descriptions: parameter name -> description (the name when missing).
+        prepare: optional transformation of the values before construction.
+
+    Returns:
+        The config built from the parameter values.
 
     Raises:
         InputError: a value of the wrong type, or the dataclass's own validation.

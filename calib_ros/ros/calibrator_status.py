@@ -1,5 +1,8 @@
-"""What the calibrator node reports: stage timings, a status snapshot, bad-message counts,
-and their DiagnosticArray and log-line forms (kept out of the node so it stays readable)."""
+"""What the calibrator node reports.
+
+Stage timings, a status snapshot, bad-message counts, and their DiagnosticArray and
+log-line forms (kept out of the node so it stays readable).
+"""
 
 from __future__ import annotations
 
@@ -143,8 +146,11 @@ def status_line(st: CalibratorStatus, *, min_views: int) -> str:
 
 
 def lost_frames(st: CalibratorStatus) -> str:
-    """What was lost before detection, as a sentence ("" when nothing was): frames the
-    busy detector skipped, and images whose partner never arrived (lost on the way)."""
+    """What was lost before detection, as a sentence ("" when nothing was).
+
+    Frames the busy detector skipped, and images whose partner never arrived (lost on the
+    way).
+    """
     parts = []
     if st.dropped:
         parts.append(f"{st.dropped} of {st.pairs} stereo frames skipped while the detector "

@@ -1,5 +1,8 @@
-"""What the calibrator and tracker nodes share: a worker thread stopped on destruction,
-and the status published on /diagnostics with a throttled log line."""
+"""What the calibrator and tracker nodes share.
+
+A worker thread stopped on destruction, and the status published on /diagnostics with a
+throttled log line.
+"""
 
 from __future__ import annotations
 
@@ -73,10 +76,18 @@ def guarded_callback(kind: str = "callback_error") -> Callable[
 
 
 def guarded_service(fn: _F) -> _F:
-    """Decorate a service callback ``(self, ..., request, response)`` so that every call is
-    answered: an exception becomes ``success = False`` with the reason (``message`` for
+    """Decorate a service callback ``(self, ..., request, response)`` so every call is answered.
+
+    An exception becomes ``success = False`` with the reason (``message`` for
     std_srvs/Trigger, ``status_message`` for SetCameraInfo) instead of a caller waiting
-    forever."""
+    forever.
+
+    Args:
+        fn: the service callback method.
+
+    Returns:
+        The wrapped callback, of the same signature.
+    """
     @functools.wraps(fn)
     def inner(self: Any, *args: Any) -> Any:
         try:
@@ -94,9 +105,15 @@ def guarded_service(fn: _F) -> _F:
 
 
 def service_qos() -> Any:
-    """QoS of the state-changing services: reliable, with a request queue deep enough
-    that a burst of parallel calls is queued and answered, not dropped (the default
-    depth of 10 lets the middleware discard requests, whose callers then wait forever)."""
+    """QoS of the state-changing services.
+
+    Reliable, with a request queue deep enough that a burst of parallel calls is queued
+    and answered, not dropped (the default depth of 10 lets the middleware discard
+    requests, whose callers then wait forever).
+
+    Returns:
+        The rclpy QoSProfile.
+    """
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SERVICE_QUEUE_DEPTH,

@@ -99,6 +99,12 @@ class TrackerConfig:
     log_period_s: float = 5.0
 
     def __post_init__(self) -> None:
+        problems = [*self._file_problems(), *self._setting_problems()]
+        if problems:
+            raise InputError("tracker parameters: " + "; ".join(problems))
+
+    def _file_problems(self) -> list[str]:
+        """What is wrong with the calibration source, bodies and world files."""
         problems: list[str] = []
         if bool(self.calibration_dir) == self.use_camera_info:
             problems.append(
@@ -115,6 +121,11 @@ class TrackerConfig:
         if self.world_file and not Path(self.world_file).is_file():
             problems.append(f"world_file {self.world_file!r} does not exist ('' = left "
                             "optical frame)")
+        return problems
+
+    def _setting_problems(self) -> list[str]:
+        """What is wrong with the mode, numeric settings and names."""
+        problems: list[str] = []
         if self.mode not in MODES:
             problems.append(f"mode {self.mode!r} is unknown; use one of {', '.join(MODES)}")
         if self.degree not in (2, 3):
@@ -136,8 +147,7 @@ class TrackerConfig:
             problems.append("left_frame_id must not be empty")
         if not self.topic_prefix:
             problems.append("topic_prefix must not be empty")
-        if problems:
-            raise InputError("tracker parameters: " + "; ".join(problems))
+        return problems
 
     @property
     def slop_ns(self) -> int:

@@ -1,5 +1,8 @@
-"""What the tracker node reports: per-body state, a status snapshot, and its DiagnosticArray
-and log-line forms (kept out of the node, as :mod:`calib_ros.ros.calibrator_status`)."""
+"""What the tracker node reports.
+
+Per-body state, a status snapshot, and its DiagnosticArray and log-line forms (kept out
+of the node, as :mod:`calib_ros.ros.calibrator_status`).
+"""
 
 from __future__ import annotations
 
