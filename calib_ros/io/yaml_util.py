@@ -61,7 +61,7 @@ _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _c
 _CBase = getattr(yaml, "CSafeLoader", None)
 
 
-class _FastLoader(_CBase or yaml.SafeLoader):  # type: ignore[misc]
+class _FastLoader(_CBase or yaml.SafeLoader):  # type: ignore[misc]  # base chosen at run time
     """libyaml's safe loader with the duplicate-refusing constructor (text without anchors)."""
 
 
