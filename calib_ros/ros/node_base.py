@@ -59,6 +59,13 @@ def guarded_callback(kind: str = "callback_error") -> Callable[
     An exception escaping an rclpy callback ends ``spin`` and so the node; here it is
     counted as a bad message of ``kind`` in ``self._bad`` (shown as ``bad_<kind>`` on
     /diagnostics) and logged once, and the node keeps running.
+
+    Args:
+        kind: the bad-message count an exception other than ImageFormatError goes to
+            (an ImageFormatError counts as ``malformed``).
+
+    Returns:
+        The decorator; the decorated method returns None after an exception.
     """
     def wrap(fn: Callable[Concatenate[Any, _P], _R]) -> Callable[Concatenate[Any, _P], _R | None]:
         @functools.wraps(fn)
