@@ -406,7 +406,8 @@ def estimate_vanishing(views: CollectedViews, target: Target) -> dict[str, Vanis
         ("camera", 0)]
     out: dict[str, VanishingEstimate] = {}
     for name, k in sides:
-        grids = chessboard_grids([p[k] for p in views.pairs if p[k] is not None], target)
+        seen = [d for d in (p[k] for p in views.pairs) if d is not None]
+        grids = chessboard_grids(seen, target)
         if not grids:
             raise InputError(f"no complete chessboard view in the {name} camera")
         res = intrinsics_from_vanishing(grids, views.image_size_left)

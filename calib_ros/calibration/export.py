@@ -1,5 +1,7 @@
-"""What a calibration run leaves behind: its files (camera YAML, world.yaml, session,
-report), its JSON (``calib-ros calibrate --json``) and its errors against a synthetic truth.
+"""What a calibration run leaves behind: files, JSON and errors against a truth.
+
+The files are the camera YAML, world.yaml, the session and the report; the JSON is what
+``calib-ros calibrate --json`` prints.
 
 :func:`write_run` and :func:`run_json` take the :class:`~calib_ros.calibration.run.CalibrationRun`
 that :mod:`calib_ros.calibration.api` returns; the CLI, the examples and Python users call them.
@@ -13,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calib_ros import __version__
 from calib_ros.calibration.run import Calibration, CalibrationRun
@@ -39,9 +42,9 @@ def truth_errors(result: Calibration, truth_mapping: Mapping[str, Any]) -> dict[
             out[name] = {"error": a - b, "sigma": s, "error_sigmas": (a - b) / s if s else None}
         for k, name in enumerate(distortion_names(est.distortion_model)):
             tv = true.D[k] if k < len(true.D) else 0.0
-            s = cal.sigma.get(name)
-            out[name] = {"error": float(est.D[k] - tv), "sigma": s,
-                         "error_sigmas": float(est.D[k] - tv) / s if s else None}
+            sd = cal.sigma.get(name)
+            out[name] = {"error": float(est.D[k] - tv), "sigma": sd,
+                         "error_sigmas": float(est.D[k] - tv) / sd if sd else None}
         return out
 
     if isinstance(result, StereoCalibration):
@@ -62,10 +65,22 @@ def truth_errors(result: Calibration, truth_mapping: Mapping[str, Any]) -> dict[
 
 def check_outputs(*, out: Path | None = None, report: Path | None = None,
                   save_session: Path | None = None, create: bool = False) -> None:
-    """Refuse output paths that cannot work: a missing session folder, a session path that
-    is not a regular file, an output that is not a folder; with ``create`` (just before
-    the first file is written) also a report folder that cannot be created or written.
-    Without ``create`` nothing is made, so it can run before a long run."""
+    """Refuse output paths that cannot work, before anything is written.
+
+    Refused: a missing session folder, a session path that is not a regular file, an
+    output that is not a folder; with ``create`` (just before the first file is written)
+    also a report folder that cannot be created or written. Without ``create`` nothing is
+    made, so it can run before a long run.
+
+    Args:
+        out: the calibration folder.
+        report: the report folder.
+        save_session: the session JSON path.
+        create: also check (and create) the report folder.
+
+    Raises:
+        InputError: a path that cannot work (the message names the argument).
+    """
     from calib_ros.io.atomic import check_replaceable, check_writable_folder
 
     if save_session is not None:
@@ -94,7 +109,8 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
         report: folder of the HTML report (written for refused runs too: it shows why).
         save_session: session JSON with the detected corners (re-solve with
             :func:`resolve_session`).
-        left_name, right_name: ``camera_name`` in the YAML files.
+        left_name: ``camera_name`` of the left (or only) camera in the YAML files.
+        right_name: ``camera_name`` of the right camera.
 
     Raises:
         InputError: a folder cannot be written (message names the path).
@@ -148,16 +164,27 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
                    "timing_s": {k: round(v, 3) for k, v in run.timing_s.items()},
                    "version": __version__}
         files, images = _view_files(run)
+        sample = _stereo_sample(views.sample) if run.stereo else None
         written.append(Path(write_report(report, result, pairs=list(views.pairs),
                                          target=target, gate=verdict, summary=summary,
-                                         sample_images=views.sample if run.stereo else None,
+                                         sample_images=sample,
                                          view_files=files, view_images=images)))
     return written
 
 
+def _stereo_sample(sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None
+                   ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]] | None:
+    """The sample pair of a stereo input (None unless both images are there)."""
+    if sample is None or sample[1] is None:
+        return None
+    return sample[0], sample[1]
+
+
 def _view_files(run: CalibrationRun) -> tuple[list[tuple[str, str | None]] | None, Any]:
-    """Image inputs: each view's (left, right) file names and a reader of its images
-    again (for the report's thumbnails); (None, None) for bags and sessions."""
+    """Image inputs: each view's (left, right) file names and a reader of its images.
+
+    The reader gives the report's thumbnails; (None, None) for bags and sessions.
+    """
     paths_all = run.image_paths
     if paths_all is None or not all(0 <= a.stamp_ns < len(paths_all)
                                     for a, _ in run.views.pairs):
@@ -190,8 +217,10 @@ def make_dir(path: Path) -> None:
 
 
 def write_world_frame(out: Path, result: Calibration) -> Path:
-    """``world.yaml``: the trihedral vertex frame seen from the (left) camera, x_left =
-    R x_world + t, the file ``calib-ros track --world`` and the tracker node read."""
+    """Write ``world.yaml``: the trihedral vertex frame seen from the (left) camera.
+
+    x_left = R x_world + t; ``calib-ros track --world`` and the tracker node read it.
+    """
     from calib_ros.io.atomic import atomic_write_text
 
     cal = result.left if isinstance(result, StereoCalibration) else result

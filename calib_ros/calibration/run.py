@@ -1,7 +1,8 @@
-"""The records of a calibration run: how to solve (:class:`SolveSettings`), the views
-gathered from an input (:class:`CollectedInput`) and what a run produced
-(:class:`CalibrationRun`). :mod:`calib_ros.calibration.api` makes them;
-:mod:`calib_ros.calibration.export` writes them.
+"""The records of a calibration run.
+
+How to solve (:class:`SolveSettings`), the views gathered from an input
+(:class:`CollectedInput`) and what a run produced (:class:`CalibrationRun`).
+:mod:`calib_ros.calibration.api` makes them; :mod:`calib_ros.calibration.export` writes them.
 """
 
 from __future__ import annotations
@@ -71,9 +72,18 @@ class SolveSettings:
             rect_half_fov_deg=self.rect_half_fov_deg)
 
     def detector(self, *, stills: bool) -> DetectorOptions:
-        """The detector for this lens model: image files (``stills``) get the thorough
-        search, streams the coarse-to-fine one; fisheye lenses the sector-based detector
-        (:func:`~calib_ros.calibration.fisheye.fisheye_detector`)."""
+        """The detector for this lens model.
+
+        Image files (``stills``) get the thorough search, streams the coarse-to-fine one;
+        fisheye lenses the sector-based detector
+        (:func:`~calib_ros.calibration.fisheye.fisheye_detector`).
+
+        Args:
+            stills: the input is image files (no motion, no stream hints).
+
+        Returns:
+            The detector options.
+        """
         options = DetectorOptions(thorough=True) if stills else DetectorOptions(
             coarse_scale=0.5)
         if self.model == "equidistant":
@@ -128,6 +138,7 @@ class CalibrationRun:
 
     @property
     def stereo(self) -> bool:
+        """The result is a stereo calibration."""
         return isinstance(self.result, StereoCalibration)
 
 

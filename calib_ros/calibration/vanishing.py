@@ -1,5 +1,6 @@
-"""Vanishing points of chessboard corner grids and Caprile & Torre calibration
-(METHODS.md sections 5 and 6).
+"""Vanishing points of chessboard corner grids and Caprile & Torre calibration.
+
+METHODS.md sections 5 and 6.
 
 1. :func:`fit_line`: total-least-squares lines l = (a, b, c), a^2 + b^2 = 1, through
    each row, column, diagonal and anti-diagonal of a corner grid (not v = a u + b,
@@ -110,9 +111,10 @@ class GridFamilies:
     antidiagonals: tuple[FloatArray, ...]
 
     def family(self, name: str) -> tuple[FloatArray, ...]:
+        """The lines of family ``name`` (one of :data:`FAMILIES`); InputError for another."""
         if name not in FAMILIES:
             raise InputError(f"unknown line family {name!r}; use one of {FAMILIES}")
-        return getattr(self, name)  # type: ignore[no-any-return]
+        return getattr(self, name)
 
 
 def check_grid(grid: FloatArray) -> FloatArray:
@@ -180,6 +182,7 @@ class VanishingPoint:
 
     @property
     def at_infinity(self) -> bool:
+        """True when the point is at infinity (the lines are parallel in the image)."""
         x, y, w = self.homogeneous
         return bool(abs(w) <= INFINITY_RATIO * np.hypot(x, y))
 
@@ -291,7 +294,7 @@ def vanishing_point(lines_points: Sequence[FloatArray], *, refine: bool = True,
     v_c = sphere(delta)[0]
     scale = 1.0 / T[0, 0]
     rms = float(np.sqrt(np.mean(residuals(delta) ** 2)) * scale)
-    v = _canonical(np.linalg.solve(T, v_c))
+    v = _canonical(np.asarray(np.linalg.solve(T, v_c), dtype=np.float64))
     return VanishingPoint(v, rms, len(seqs), nfev)
 
 
@@ -343,7 +346,7 @@ def orthocenter(v1: FloatArray, v2: FloatArray, v3: FloatArray) -> FloatArray:
 
 def focal_from_orthogonal_pair(v1: FloatArray, v2: FloatArray,
                                principal_point: FloatArray) -> float:
-    """f = sqrt(-(v1 - c) . (v2 - c)) for vanishing points of orthogonal directions (px)."""
+    """Focal f = sqrt(-(v1 - c) . (v2 - c)) for vanishing points of orthogonal directions (px)."""
     c = np.asarray(principal_point, float)
     f2 = -float((np.asarray(v1, float) - c) @ (np.asarray(v2, float) - c))
     if not f2 > 0:
@@ -353,7 +356,7 @@ def focal_from_orthogonal_pair(v1: FloatArray, v2: FloatArray,
     return float(np.sqrt(f2))
 
 
-@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class VanishingResult:
     """Intrinsics from vanishing points (square pixels, zero skew).
 
@@ -377,18 +380,22 @@ class VanishingResult:
 
     @property
     def u0(self) -> float:
+        """Principal point u0, px."""
         return float(self.principal_point[0])
 
     @property
     def v0(self) -> float:
+        """Principal point v0, px."""
         return float(self.principal_point[1])
 
     @property
     def K(self) -> FloatArray:
+        """(3, 3) camera matrix: focal f_px (no skew, unit aspect), principal point."""
         return np.array([[self.f_px, 0.0, self.u0], [0.0, self.f_px, self.v0], [0, 0, 1.0]])
 
     @property
     def camera(self) -> CameraModel:
+        """The distortion-free camera of these intrinsics."""
         return CameraModel(self.image_size, self.K)
 
 
@@ -459,23 +466,17 @@ def intrinsics_from_vanishing(grids: Sequence[FloatArray], image_size: tuple[int
             f"the orthogonality constraints give f^2 = {f2 * s * s:.4g} px^2 <= 0: the board "
             "views are too close to fronto-parallel or the corners are wrong")
     pp = centre + s * c
-    return VanishingResult(
-        f_px=float(s * np.sqrt(f2)),
-        principal_point=pp,
-        image_size=(w, h),
-        per_image=boards,
-        n_constraints=len(A),
-        fixed_principal_point=bool(fix_principal_point),
-        rms_constraint=float(np.sqrt(np.mean(resid**2))),
-    )
+    return VanishingResult(f_px=float(s * np.sqrt(f2)), principal_point=pp, image_size=(w, h),
+                           per_image=boards, n_constraints=len(A),
+                           fixed_principal_point=bool(fix_principal_point),
+                           rms_constraint=float(np.sqrt(np.mean(resid**2))))
 
 
 # ----------------------------------------------------------------------- extrinsics
 
 
-def _signed_direction(
-    Kinv: FloatArray, v: FloatArray, p_start: FloatArray, p_end: FloatArray
-) -> FloatArray:
+def _signed_direction(Kinv: FloatArray, v: FloatArray, p_start: FloatArray,
+                      p_end: FloatArray) -> FloatArray:
     """Unit direction K^-1 v with the sign pointing from the corner p_start to p_end.
 
     With rays x0, x1 of the two corners and X1 - X0 = mu d, crossing with x0 gives
@@ -491,9 +492,9 @@ def _signed_direction(
     return d
 
 
-def pose_from_vanishing(
-    K: FloatArray, grid: FloatArray, square: float, *, vanishing: BoardVanishing | None = None
-) -> tuple[FloatArray, FloatArray]:
+def pose_from_vanishing(K: FloatArray, grid: FloatArray, square: float, *,
+                        vanishing: BoardVanishing | None = None
+                        ) -> tuple[FloatArray, FloatArray]:
     """Board pose from its vanishing points and the known square size (METHODS.md 5, 6.4).
 
     r1 = K^-1 v_rows and r2 = K^-1 v_columns (normalized, signs along increasing column
@@ -514,7 +515,7 @@ def pose_from_vanishing(
     if not (np.isfinite(square) and square > 0):
         raise InputError(f"square size must be a positive length, got {square}")
     vp = vanishing if vanishing is not None else board_vanishing_points(g)
-    Kinv = np.linalg.inv(K)
+    Kinv = np.asarray(np.linalg.inv(K), dtype=np.float64)
     R_, C_ = g.shape[:2]
     r1 = _signed_direction(Kinv, vp.rows.homogeneous, g[R_ // 2, 0], g[R_ // 2, -1])
     r2 = _signed_direction(Kinv, vp.columns.homogeneous, g[0, C_ // 2], g[-1, C_ // 2])
@@ -530,15 +531,13 @@ def pose_from_vanishing(
     rhs = -np.einsum("nij,nj->ni", X, B @ R.T)
     t = np.linalg.lstsq(X.reshape(-1, 3), rhs.ravel(), rcond=None)[0]
     if t[2] < 0:
-        raise DegenerateGeometryError(
-            "the board comes out behind the camera: the corner grid order does not match the board"
-        )
+        raise DegenerateGeometryError("the board comes out behind the camera: the corner "
+                                      "grid order does not match the board")
     return R, t
 
 
-def stereo_from_poses(
-    R_left: FloatArray, t_left: FloatArray, R_right: FloatArray, t_right: FloatArray
-) -> tuple[FloatArray, FloatArray]:
+def stereo_from_poses(R_left: FloatArray, t_left: FloatArray, R_right: FloatArray,
+                      t_right: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Rig transform from one board pose in each camera (METHODS.md 6.5).
 
     Returns:
@@ -548,7 +547,7 @@ def stereo_from_poses(
     return R_B, np.asarray(t_right, float) - R_B @ np.asarray(t_left, float)
 
 
-@dataclass(frozen=True, slots=True, eq=False, kw_only=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class StereoRefinement:
     """Rig refined by reprojection and the adjacent-corner distance criterion.
 
@@ -569,21 +568,16 @@ class StereoRefinement:
     nfev: int
 
 
-def refine_stereo_adjacent(
-    K_left: FloatArray,
-    K_right: FloatArray,
-    grids_left: Sequence[FloatArray],
-    grids_right: Sequence[FloatArray],
-    square: float,
-    R0: FloatArray,
-    T0: FloatArray,
-    *,
-    distance_weight: float = 0.1,
-    max_nfev: int = 200,
-) -> StereoRefinement:
-    """Refine a stereo rig (METHODS.md 6.5): minimize, over R_B and T_B, the reprojection
-    error of the linearly triangulated corners in both images and the difference between
-    the triangulated distance of adjacent corners and the true square size.
+def refine_stereo_adjacent(K_left: FloatArray, K_right: FloatArray,
+                           grids_left: Sequence[FloatArray], grids_right: Sequence[FloatArray],
+                           square: float, R0: FloatArray, T0: FloatArray, *,
+                           distance_weight: float = 0.1, max_nfev: int = 200
+                           ) -> StereoRefinement:
+    """Refine a stereo rig from adjacent-corner distances (METHODS.md 6.5).
+
+    Minimizes, over R_B and T_B, the reprojection error of the linearly triangulated
+    corners in both images and the difference between the triangulated distance of
+    adjacent corners and the true square size.
 
     The distance residuals are converted to pixels by f / Z (estimated as the mean
     image spacing of adjacent left corners divided by the square size) and multiplied by
@@ -594,16 +588,26 @@ def refine_stereo_adjacent(
     synthetic rigs: 5-8 mm baseline error instead of about 1 mm).
 
     Args:
-        K_left, K_right: (3, 3) camera matrices (corners undistorted).
-        grids_left, grids_right: (rows, cols, 2) corners of the same board poses.
+        K_left: (3, 3) left camera matrix (corners undistorted).
+        K_right: (3, 3) right camera matrix (corners undistorted).
+        grids_left: per board pose, (rows, cols, 2) left corners.
+        grids_right: the same board poses' (rows, cols, 2) right corners.
         square: square size (m).
-        R0, T0: initial rig.
+        R0: (3, 3) initial rig rotation, x_right = R x_left + T.
+        T0: (3,) initial rig translation (m).
+        distance_weight: weight of the distance residuals (see above).
+        max_nfev: evaluation budget of the least-squares solver.
+
+    Returns:
+        The refined rig and its fit measures.
+
+    Raises:
+        InputError: grids of different numbers or shapes.
+        SolverError: the least-squares solver failed.
     """
     if len(grids_left) != len(grids_right) or not grids_left:
-        raise InputError(
-            f"need the same number (>= 1) of left and right grids, got "
-            f"{len(grids_left)} and {len(grids_right)}"
-        )
+        raise InputError(f"need the same number (>= 1) of left and right grids, got "
+                         f"{len(grids_left)} and {len(grids_right)}")
     gl = [check_grid(g) for g in grids_left]
     gr = [check_grid(g) for g in grids_right]
     for a, b in zip(gl, gr, strict=True):
@@ -642,29 +646,16 @@ def refine_stereo_adjacent(
 
     x0 = np.concatenate([matrix_to_rotvec(np.asarray(R0, float)), np.asarray(T0, float)])
     try:
-        sol = least_squares(
-            residuals,
-            x0,
-            method="trf",
-            jac="3-point",
-            xtol=1e-12,
-            ftol=1e-12,
-            gtol=1e-12,
-            max_nfev=max_nfev,
-        )
+        sol = least_squares(residuals, x0, method="trf", jac="3-point", xtol=1e-12,
+                            ftol=1e-12, gtol=1e-12, max_nfev=max_nfev)
     except (ValueError, np.linalg.LinAlgError, DegenerateGeometryError) as err:
         raise SolverError(f"stereo refinement failed: {err}") from err
     R, T = unpack(sol.x)
     r, d = parts(sol.x)
-    return StereoRefinement(
-        R=R,
-        T=T.copy(),
-        R_initial=np.asarray(R0, float),
-        T_initial=np.asarray(T0, float),
-        rms_px=float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2)),
-        rms_distance=float(np.sqrt(np.mean(d**2))),
-        nfev=int(sol.nfev),
-    )
+    return StereoRefinement(R=R, T=T.copy(), R_initial=np.asarray(R0, float),
+                            T_initial=np.asarray(T0, float),
+                            rms_px=float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2)),
+                            rms_distance=float(np.sqrt(np.mean(d**2))), nfev=int(sol.nfev))
 
 
 __all__ = [

@@ -1,5 +1,6 @@
-"""Rotation parametrizations (METHODS.md section 4): rotation vectors, Gibbs
-(Rodrigues) parameters, unit quaternions, and rotation averaging.
+"""Rotation parametrizations (METHODS.md section 4).
+
+Rotation vectors, Gibbs (Rodrigues) parameters, unit quaternions, and rotation averaging.
 
 Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
 (well kept, vectorized). Gibbs parameters are not in scipy and are written here:
@@ -62,7 +63,7 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     """
     r = np.asarray(rotvec, float)
     if r.shape == (3,):
-        return cv2.Rodrigues(np.ascontiguousarray(r))[0]
+        return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     return _rotation().from_rotvec(r).as_matrix()
 
 

@@ -160,9 +160,8 @@ def _parallax(P: FloatArray, uv: FloatArray, P_inv: FloatArray | None = None) ->
     values feed only the degeneracy threshold, and np.linalg.solve / np.cross on a handful
     of points cost more than the arithmetic.
     """
-    if P_inv is None:
-        P_inv = np.linalg.inv(P[:, :, :3])
-    d = uv @ P_inv[:, :, :2].transpose(0, 2, 1) + P_inv[:, None, :, 2]  # (M, N, 3) world
+    M_inv = np.linalg.inv(P[:, :, :3]) if P_inv is None else P_inv
+    d = uv @ M_inv[:, :, :2].transpose(0, 2, 1) + M_inv[:, None, :, 2]  # (M, N, 3) world
     d /= np.sqrt(np.einsum("mni,mni->mn", d, d))[..., None]
     best = np.zeros(uv.shape[1])
     for i in range(len(P)):
@@ -310,8 +309,8 @@ class _Rig(NamedTuple):
 
 def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Rig:
     D = np.zeros((len(cameras), 8))
-    for k, cam in enumerate(cameras):
-        D[k, : len(cam.D)] = cam.D[:8]
+    for j, cam in enumerate(cameras):
+        D[j, : len(cam.D)] = cam.D[:8]
     K = np.stack([c.K for c in cameras])
     R = np.stack([R for R, _ in poses])
     k = tuple(D[:, i, None] for i in range(8))
@@ -324,9 +323,10 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
 
 def _per_camera_residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
                                        ) -> tuple[FloatArray, FloatArray]:
-    """:func:`_residuals_and_jacobian` camera by camera, for rigs with a fisheye camera
-    (eq. 1f and its Jacobian from :mod:`calib_ros.core.camera`; pinhole cameras of the rig
-    through eq. 1). NaN where a point is not imaged (beyond theta_max, or behind a pinhole).
+    """:func:`_residuals_and_jacobian` camera by camera, for rigs with a fisheye camera.
+
+    Eq. 1f and its Jacobian from :mod:`calib_ros.core.camera`; pinhole cameras of the rig
+    through eq. 1. NaN where a point is not imaged (beyond theta_max, or behind a pinhole).
     """
     from calib_ros.core.camera import _distort_jacobian, _fisheye_jacobians, distort
 
@@ -444,8 +444,11 @@ def refine_points(cameras: Sequence[CameraModel], poses: Sequence[Pose],
 
 def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterations: int,
             step_tol: float, xtol: float) -> TriangulatedPoints:
-    """:func:`refine_points` on a stacked rig, (M, N, 2) pixels, (N, 3) X0 (not modified)
-    and the (M,) whitening weights 1 / sigma."""
+    """:func:`refine_points` on a stacked rig.
+
+    Takes (M, N, 2) pixels, (N, 3) X0 (not modified) and the (M,) whitening weights
+    1 / sigma.
+    """
     M, N = uv.shape[:2]
     # Unit weights (the tracker's sigma_px = 1) leave r and J as they are: skip the products.
     unit = bool(np.all(w == 1.0))
@@ -518,7 +521,7 @@ def _undistort_init(camera: CameraModel, uv: FloatArray) -> FloatArray:
     xy_d = camera.pixels_to_normalized(uv)
     xy = cv2.undistortPoints(xy_d.reshape(-1, 1, 2), np.eye(3), np.asarray(camera.D),
                              criteria=_UNDISTORT_CRITERIA)
-    return xy.reshape(-1, 2)
+    return np.asarray(xy, dtype=np.float64).reshape(-1, 2)
 
 
 class Triangulator:
@@ -610,8 +613,13 @@ def stereo_triangulator(left: CameraModel, right: CameraModel, R: FloatArray,
     """The :class:`Triangulator` of a stereo pair, in the left camera's optical frame.
 
     Args:
-        left, right: camera models.
-        R, T: stereo extrinsics, x_right = R x_left + T (T in m).
+        left: left camera model.
+        right: right camera model.
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
+
+    Returns:
+        The triangulator of the two cameras.
     """
     poses = [(np.eye(3), np.zeros(3)), (np.asarray(R, float), np.asarray(T, float))]
     return Triangulator([left, right], poses)
@@ -624,11 +632,15 @@ def triangulate_stereo(left: CameraModel, right: CameraModel, R: FloatArray, T: 
     """Stereo triangulation in the left camera's optical frame.
 
     Args:
-        left, right: camera models.
-        R, T: stereo extrinsics, x_right = R x_left + T (T in m).
-        uv_left, uv_right: (N, 2) distorted pixels of the same points, same order.
+        left: left camera model.
+        right: right camera model.
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
+        uv_left: (N, 2) distorted left pixels.
+        uv_right: (N, 2) distorted right pixels of the same points, same order.
         sigma_px: pixel noise of both cameras (px).
-        min_parallax_rad, drop_degenerate: as :func:`triangulate_points`.
+        min_parallax_rad: as :func:`triangulate_points`.
+        drop_degenerate: as :func:`triangulate_points`.
 
     Returns:
         TriangulatedPoints in the left optical frame (m).

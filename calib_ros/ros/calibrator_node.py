@@ -39,6 +39,7 @@ runs this node's callbacks pause and best-effort images are dropped by DDS.
 
 from __future__ import annotations
 
+import functools
 import re
 import sys
 import threading
@@ -168,7 +169,7 @@ class CalibratorNode(WorkerStatusNode):
                                      may_replace=lambda: self.collector.progress().views == 0)
         self._ingest = StereoIngest(bad=self._bad, slop_ns=cfg.slop_ns,
                                     max_pending=cfg.max_pending,
-                                    submit=lambda pair: self._worker.submit(pair),
+                                    submit=self._submit,
                                     size_guard=self._size_guard)
         self._gate_verdict = "not run"
         self._views_at_last_attempt = 0
@@ -197,25 +198,18 @@ class CalibratorNode(WorkerStatusNode):
         self._status_pub = self.create_publisher(DiagnosticArray, cfg.status_topic, 10)
 
         # Image subscriptions: callbacks stay light, the worker does the rest.
-        for side, topic in enumerate(cfg.image_topics):
-            resolved = self.resolve_topic_name(topic)
-            if resolved.endswith("/compressed"):
-                self.create_subscription(CompressedImage, topic,
-                                         lambda m, s=side: self._on_compressed(s, m), IMAGE_QOS)
-            else:
-                self.create_subscription(Image, topic, lambda m, s=side: self._on_image(s, m),
-                                         IMAGE_QOS)
+        for index, topic in enumerate(cfg.image_topics):
+            self._subscribe_images(index, topic)
 
         # Services, all under our own name.
         self.create_service(Trigger, "~/calibrate", self._on_calibrate, qos_profile=service_qos())
         self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=service_qos())
         self.create_service(Trigger, "~/save", self._on_save, qos_profile=service_qos())
         if cfg.serve_set_camera_info:
-            for side in SIDES:
-                self.create_service(
-                    SetCameraInfo, f"~/{side}/set_camera_info",
-                    lambda req, resp, s=side: self._on_set_camera_info(s, req, resp),
-                    qos_profile=service_qos())
+            for name in SIDES:
+                self.create_service(SetCameraInfo, f"~/{name}/set_camera_info",
+                                    functools.partial(self._on_set_camera_info, name),
+                                    qos_profile=service_qos())
         self._driver_clients: dict[str, Client] = {}
         if cfg.commit_to_driver:
             self._driver_clients = {
@@ -257,6 +251,18 @@ class CalibratorNode(WorkerStatusNode):
             self._ingest.on_compressed(side, msg)
         finally:
             self.timing.callback_s += time.perf_counter() - t0
+
+    def _subscribe_images(self, side: int, topic: str) -> None:
+        """Subscribe camera ``side`` (0 left, 1 right) to ``topic`` (raw or compressed)."""
+        if self.resolve_topic_name(topic).endswith("/compressed"):
+            self.create_subscription(CompressedImage, topic,
+                                     functools.partial(self._on_compressed, side), IMAGE_QOS)
+        else:
+            self.create_subscription(Image, topic, functools.partial(self._on_image, side),
+                                     IMAGE_QOS)
+
+    def _submit(self, pair: Pair[Frame]) -> None:
+        self._worker.submit(pair)
 
     @property
     def images_received(self) -> int:

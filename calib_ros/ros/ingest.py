@@ -1,5 +1,4 @@
-"""The one image intake of the nodes: Image / CompressedImage messages in, stereo pairs of
-validated frames out.
+"""The one image intake of the nodes: Image / CompressedImage in, stereo pairs out.
 
 Both the calibrator and the tracker node subscribe through :class:`StereoIngest`: it
 counts what arrives, refuses empty, unsupported or malformed messages (counted and logged
@@ -211,8 +210,15 @@ class StereoIngest:
             self._submit(pair)
 
     def decoded(self, side: int, frame: Frame) -> tuple[NDArray[Any], str] | None:
-        """The frame's pixels and encoding (a compressed one decoded now); None when it
-        cannot be decoded (counted as ``decode``)."""
+        """The frame's pixels and encoding (a compressed one decoded now).
+
+        Args:
+            side: 0 left, 1 right (for the message of a failure).
+            frame: the frame.
+
+        Returns:
+            (pixels, encoding), or None when it cannot be decoded (counted as ``decode``).
+        """
         if frame.compressed is None:
             return (frame.array, frame.encoding) if frame.array is not None else None
         try:

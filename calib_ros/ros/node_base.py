@@ -1,12 +1,15 @@
-"""What the calibrator and tracker nodes share: a worker thread stopped on destruction,
-and the status published on /diagnostics with a throttled log line."""
+"""What the calibrator and tracker nodes share.
+
+A worker thread stopped on destruction, and the status published on /diagnostics with a
+throttled log line.
+"""
 
 from __future__ import annotations
 
 import functools
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Concatenate, ParamSpec, TypeVar, cast
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
@@ -45,18 +48,28 @@ class WorkerStatusNode(Node):
 
 
 _F = TypeVar("_F", bound=Callable[..., Any])
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
 
 
-def guarded_callback(kind: str = "callback_error") -> Callable[[_F], _F]:
+def guarded_callback(kind: str = "callback_error") -> Callable[
+        [Callable[Concatenate[Any, _P], _R]], Callable[Concatenate[Any, _P], _R | None]]:
     """Decorate a subscription callback method so that no exception leaves it.
 
     An exception escaping an rclpy callback ends ``spin`` and so the node; here it is
     counted as a bad message of ``kind`` in ``self._bad`` (shown as ``bad_<kind>`` on
     /diagnostics) and logged once, and the node keeps running.
+
+    Args:
+        kind: the bad-message count an exception other than ImageFormatError goes to
+            (an ImageFormatError counts as ``malformed``).
+
+    Returns:
+        The decorator; the decorated method returns None after an exception.
     """
-    def wrap(fn: _F) -> _F:
+    def wrap(fn: Callable[Concatenate[Any, _P], _R]) -> Callable[Concatenate[Any, _P], _R | None]:
         @functools.wraps(fn)
-        def inner(self: Any, *args: Any, **kwargs: Any) -> Any:
+        def inner(self: Any, *args: _P.args, **kwargs: _P.kwargs) -> _R | None:
             try:
                 return fn(self, *args, **kwargs)
             except ImageFormatError as err:  # e.g. a stamp with nanosec >= 1e9
@@ -65,15 +78,23 @@ def guarded_callback(kind: str = "callback_error") -> Callable[[_F], _F]:
             except Exception as err:  # the node must survive any message
                 self._bad.report(kind, f"{fn.__name__}: {type(err).__name__}: {err}")
                 return None
-        return inner  # type: ignore[return-value]
+        return inner
     return wrap
 
 
 def guarded_service(fn: _F) -> _F:
-    """Decorate a service callback ``(self, ..., request, response)`` so that every call is
-    answered: an exception becomes ``success = False`` with the reason (``message`` for
+    """Decorate a service callback ``(self, ..., request, response)`` so every call is answered.
+
+    An exception becomes ``success = False`` with the reason (``message`` for
     std_srvs/Trigger, ``status_message`` for SetCameraInfo) instead of a caller waiting
-    forever."""
+    forever.
+
+    Args:
+        fn: the service callback method.
+
+    Returns:
+        The wrapped callback, of the same signature.
+    """
     @functools.wraps(fn)
     def inner(self: Any, *args: Any) -> Any:
         try:
@@ -87,13 +108,19 @@ def guarded_service(fn: _F) -> _F:
                     setattr(response, field, text)
             self._bad.report("service_error", f"{fn.__name__}: {text}")
             return response
-    return inner  # type: ignore[return-value]
+    return cast(_F, inner)  # functools.wraps keeps fn's signature; mypy cannot see it
 
 
 def service_qos() -> Any:
-    """QoS of the state-changing services: reliable, with a request queue deep enough
-    that a burst of parallel calls is queued and answered, not dropped (the default
-    depth of 10 lets the middleware discard requests, whose callers then wait forever)."""
+    """QoS of the state-changing services.
+
+    Reliable, with a request queue deep enough that a burst of parallel calls is queued
+    and answered, not dropped (the default depth of 10 lets the middleware discard
+    requests, whose callers then wait forever).
+
+    Returns:
+        The rclpy QoSProfile.
+    """
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SERVICE_QUEUE_DEPTH,
