@@ -1,5 +1,6 @@
-"""The calibration pipeline as one library call: bag, image folders or saved session in,
-a :class:`CalibrationRun` out.
+"""The calibration pipeline as one library call.
+
+Bag, image folders or saved session in, a :class:`CalibrationRun` out.
 
 ``calib-ros calibrate``, the examples and Python users (notebooks, lab pipelines) all call
 :func:`calibrate_bag`, :func:`calibrate_images` or :func:`resolve_session`, then
@@ -114,8 +115,11 @@ def collect_bag(bag: str | Path, *, board: Target | None = None,
                 compare_truth: bool = False, progress: ProgressCallback | None = None,
                 prepare: Callable[[], object] | None = None,
                 detector: DetectorOptions | None = None) -> CollectedInput:
-    """Read a bag and select its views (arguments as for :func:`calibrate_bag`;
-    ``detector``: None for :meth:`SolveSettings.detector` of the default model)."""
+    """Read a bag and select its views.
+
+    Arguments as for :func:`calibrate_bag`; ``detector``: None for
+    :meth:`SolveSettings.detector` of the default model.
+    """
     t0 = time.perf_counter()
     path = Path(bag)
     truth = _load_truth(path, board, compare_truth)
@@ -142,10 +146,12 @@ def collect_images(left: str | Sequence[str | Path],
                    max_views: int = 60, detector: DetectorOptions | None = None,
                    prepare: Callable[[], object] | None = None,
                    progress: Callable[[int, int], None] | None = None) -> CollectedInput:
-    """Detect the board in image files and select the views (arguments as for
-    :func:`calibrate_images`; ``detector``: None for :meth:`SolveSettings.detector` of the
-    default model; ``prepare``: called in a thread while the images are decoded;
-    ``progress(done, total)``: called as image pairs are detected)."""
+    """Detect the board in image files and select the views.
+
+    Arguments as for :func:`calibrate_images`; ``detector``: None for
+    :meth:`SolveSettings.detector` of the default model; ``prepare``: called in a thread while
+    the images are decoded; ``progress(done, total)``: called as image pairs are detected.
+    """
     t0 = time.perf_counter()
     left_paths = _paths(left)
     right_paths = _paths(right) if right is not None else None
@@ -171,10 +177,12 @@ def collect_images(left: str | Sequence[str | Path],
 
 def collect_session(session: str | Path, *, board: Target | None = None,
                     truth_of: str | Path | None = None, max_views: int = 60) -> CollectedInput:
-    """The views of a saved session file (arguments as for :func:`resolve_session`);
-    ``truth_of``: a bag whose truth.yaml the result is compared with; at most
-    ``max_views`` well-spread views are kept, chosen as for a bag (the solve's cost grows
-    with the views)."""
+    """The views of a saved session file.
+
+    Arguments as for :func:`resolve_session`; ``truth_of``: a bag whose truth.yaml the result
+    is compared with; at most ``max_views`` well-spread views are kept, chosen as for a bag
+    (the solve's cost grows with the views).
+    """
     from calib_ros.io.session import load_session
 
     t0 = time.perf_counter()
@@ -207,7 +215,8 @@ def calibrate_bag(bag: str | Path, *, board: Target | None = None,
     Args:
         bag: rosbag2 folder (MCAP or sqlite3) or bare ``.mcap``.
         board: the target; None takes it from the bag's truth.yaml (synthetic bags).
-        left_topic, right_topic: image topics (right None: mono calibration of left_topic).
+        left_topic: the left (or only) camera's image topic.
+        right_topic: the right camera's image topic; None: mono calibration of left_topic.
         slop_s: stereo pairing tolerance (None: half a frame interval).
         settings: model, fixed coefficients, robustness, gate, views kept.
         workers: detection processes (None: one per core).
@@ -239,7 +248,8 @@ def calibrate_images(left: str | Sequence[str | Path],
     """Calibrate from image files: stereo when ``right`` is given (paired by sorted name).
 
     Args:
-        left, right: a glob pattern or a list of image paths per camera.
+        left: a glob pattern or a list of the left (or only) camera's image paths.
+        right: the same for the right camera; None: mono calibration.
         board: the target.
         settings: model, fixed coefficients, robustness, gate, views kept.
 
@@ -269,8 +279,17 @@ def resolve_session(session: str | Path, *, board: Target | None = None,
 
 
 def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> CalibrationRun:
-    """Calibrate gathered views (Zhang + bundle adjustment, or the trihedral method for a
-    trihedral target) and apply the quality gate."""
+    """Calibrate gathered views and apply the quality gate.
+
+    Zhang + bundle adjustment, or the trihedral method for a trihedral target.
+
+    Args:
+        collected: the views and target (from a ``collect_*`` function).
+        settings: how to solve (default :class:`SolveSettings`).
+
+    Returns:
+        The run (refused runs too: see ``CalibrationRun.refused``).
+    """
     from calib_ros.calibration.calibrate import (
         calibrate_mono,
         calibrate_stereo,
@@ -330,8 +349,11 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
 def _cross_validate(views: CollectedViews, target: Target, result: Calibration,
                     options: CalibrationOptions,
                     settings: SolveSettings) -> dict[str, Any] | None:
-    """k-fold cross-validation (and halves) of the result; None when off (``folds`` 0,
-    ``cross_validation`` False, fewer than 10 views without ``folds``, a trihedral)."""
+    """k-fold cross-validation (and halves) of the result.
+
+    None when off (``folds`` 0, ``cross_validation`` False, fewer than 10 views without
+    ``folds``, a trihedral).
+    """
     from calib_ros.calibration import crossval
 
     folds = crossval.default_folds(len(views.pairs)) if settings.folds is None else (

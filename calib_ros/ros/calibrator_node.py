@@ -270,8 +270,10 @@ class CalibratorNode(WorkerStatusNode):
         return self._ingest.images_received
 
     def ready_for(self, published: int) -> bool:
-        """For a lock-step :class:`~calib_ros.ros.player.BagPlayer`: all ``published``
-        images were received and the worker has nothing left to do."""
+        """For a lock-step :class:`~calib_ros.ros.player.BagPlayer`.
+
+        All ``published`` images were received and the worker has nothing left to do.
+        """
         return self.images_received >= published and self._worker.idle
 
     @property
@@ -382,8 +384,11 @@ class CalibratorNode(WorkerStatusNode):
             self._publish_calibration(result)
 
     def frame_id(self, side: str) -> str:
-        """The optical frame of ``side``: the parameter, else the images' header.frame_id,
-        else ``<side>_camera_optical_frame``."""
+        """The optical frame of ``side``.
+
+        The parameter, else the images' header.frame_id, else
+        ``<side>_camera_optical_frame``.
+        """
         given = self.config.left_frame_id if side == "left" else self.config.right_frame_id
         return given or self._image_header.get(side, (0, ""))[1] or \
             f"{side}_camera_optical_frame"
@@ -410,8 +415,11 @@ class CalibratorNode(WorkerStatusNode):
 
     def _annotate(self, sides: tuple[tuple[NDArray[np.uint8], Detection | None, int, str], ...],
                   outcome: FrameOutcome) -> None:
-        """Publish the annotated images (worker thread): only while subscribed, at most
-        ``annotate_rate_hz`` per second of image stamps (a stamp going back restarts)."""
+        """Publish the annotated images (worker thread).
+
+        Only while subscribed, at most ``annotate_rate_hz`` per second of image stamps (a
+        stamp going back restarts).
+        """
         period_ns = round(1e9 / self.config.annotate_rate_hz)
         progress = None
         for name, (gray, det, stamp_ns, frame_id) in zip(SIDES, sides, strict=True):
