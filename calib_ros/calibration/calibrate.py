@@ -7,9 +7,9 @@ the quality gate. Everything is ROS-free; results are frozen dataclasses.
 
 Robust mode (default): a least-squares fit, then a soft-L1 fit with its scale set
 from the residuals' median absolute deviation (MAD), then points whose residual
-exceeds ``outlier_sigma`` robust standard deviations (and at least
-``outlier_floor_px``) are dropped and reported, and a final least-squares fit on the
-inliers gives the estimate and its covariance.
+exceeds ``outlier_sigma`` robust standard deviations of their own view and board point
+(METHODS.md eq. 12.1; and at least ``outlier_floor_px``) are dropped and reported, and
+a final least-squares fit on the inliers gives the estimate and its covariance.
 """
 
 from __future__ import annotations
@@ -224,13 +224,82 @@ def _split(values: FloatArray, lengths: Sequence[int]) -> list[FloatArray]:
     return np.split(values, np.cumsum(lengths)[:-1]) if lengths else []
 
 
+#: A view's or a board point's own residual scale counts up to this many times the
+#: global one (METHODS.md eq. 12.1): a group noisier than that is itself suspect.
+LOCAL_SCALE_CAP = 3.0
+#: Groups (views, board points) with fewer corners than this keep the global scale.
+MIN_GROUP_CORNERS = 4
+
+
+def _group_scales(residuals: FloatArray, groups: NDArray[np.int64]) -> FloatArray:
+    """Per row, :func:`_robust_sigma` of the rows sharing its group (0 in small groups)."""
+    out = np.zeros(len(residuals))
+    order = np.argsort(groups, kind="stable")
+    _, starts = np.unique(groups[order], return_index=True)
+    for idx in np.split(order, starts[1:]):
+        if len(idx) >= MIN_GROUP_CORNERS:
+            out[idx] = _robust_sigma(residuals[idx])
+    return out
+
+
+def corner_scales(residuals: FloatArray, lengths: Sequence[int],
+                  point_ids: NDArray[np.int64]) -> FloatArray:
+    """Robust residual scale of each corner (METHODS.md eq. 12.1).
+
+    Real corners are heteroscedastic: blur, distance and contrast change the noise from
+    view to view, and a board that is not flat biases the same board point in every view.
+    The scale of a corner is the largest of the global robust scale (1.4826 MAD), its
+    view's and its board point's, capped at ``LOCAL_SCALE_CAP`` global scales.
+
+    Args:
+        residuals: (M, 2) residuals (px), views concatenated in order.
+        lengths: corners per view (they sum to M).
+        point_ids: (M,) board point id of each residual row.
+
+    Returns:
+        (M,) scales (px).
+    """
+    r = np.asarray(residuals, float).reshape(-1, 2)
+    g = _robust_sigma(r)
+    views = np.repeat(np.arange(len(lengths)), lengths)
+    s = np.maximum(g, np.maximum(_group_scales(r, views),
+                                 _group_scales(r, np.asarray(point_ids, np.int64))))
+    return np.minimum(s, LOCAL_SCALE_CAP * g)
+
+
+def inlier_masks(residuals: Sequence[FloatArray], point_ids: Sequence[NDArray[np.integer]],
+                 options: CalibrationOptions) -> list[NDArray[np.bool_]]:
+    """The robust mode's outlier rule (METHODS.md eq. 12.1): per view, the corners kept.
+
+    A corner is an outlier when its residual exceeds ``options.outlier_sigma`` times its
+    :func:`corner_scales` scale and ``options.outlier_floor_px``; a non-finite residual
+    always is.
+
+    Args:
+        residuals: per view, (N_v, 2) residuals (px) of one camera.
+        point_ids: per view, (N_v,) board point ids of those residuals.
+        options: ``outlier_sigma`` and ``outlier_floor_px``.
+
+    Returns:
+        Per view, (N_v,) True for the inliers.
+    """
+    lengths = [len(r) for r in residuals]
+    if not sum(lengths):
+        return [np.ones(0, bool) for _ in lengths]
+    r = np.concatenate([np.asarray(v, float).reshape(-1, 2) for v in residuals])
+    r = np.where(np.isfinite(r), r, 1e6)  # non-finite: the farthest of outliers
+    ids = np.concatenate([np.asarray(i, np.int64) for i in point_ids])
+    thr = np.maximum(options.outlier_sigma * corner_scales(r, lengths, ids),
+                     options.outlier_floor_px)
+    return _split(np.linalg.norm(r, axis=1) <= thr, lengths)
+
+
 def _outlier_masks(bundle: BundleResult, camera: int, lengths: Sequence[int],
+                   point_ids: NDArray[np.int64],
                    options: CalibrationOptions) -> list[NDArray[np.bool_]]:
-    r = bundle.residuals[camera]
-    sigma = _robust_sigma(r)
-    thr = max(options.outlier_sigma * sigma, options.outlier_floor_px)
-    inl = np.linalg.norm(r, axis=1) <= thr
-    return _split(inl, lengths)
+    """Per view, the corners of ``camera`` within the outlier threshold (eq. 12.1)."""
+    return inlier_masks(_split(bundle.residuals[camera], lengths), _split(point_ids, lengths),
+                        options)
 
 
 def _fit_mono(detections: Sequence[Detection], target: Target,
@@ -255,14 +324,15 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     # The covariance now, for when this fit stands (no outliers): cheaper than solving again.
     fit = refine([cam0], views, mask=mask, covariance=final)
     lengths = [len(v.image_points) for v in views]
+    ids = np.concatenate([d.point_ids for d in detections]).astype(np.int64)
     inliers = [np.ones(n, bool) for n in lengths]
     n_out = 0
-    if options.robust and _has_outliers(fit, lengths, options):
+    if options.robust and _has_outliers(fit, lengths, ids, options):
         sigma = max(_robust_sigma(fit.residuals[0]), 1e-3)
         views = _with_poses(views, fit.rvecs, fit.tvecs)
         fit = refine(fit.cameras, views, mask=mask, loss="soft_l1", f_scale_px=2.0 * sigma,
                      covariance=False)
-        inliers = _outlier_masks(fit, 0, lengths, options)
+        inliers = _outlier_masks(fit, 0, lengths, ids, options)
         n_out = int(sum((~m).sum() for m in inliers))
         if n_out:
             _log.debug("dropping %d outlier corners of %d", n_out, sum(lengths))
@@ -275,10 +345,10 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     return _MonoFit(fit, tuple(views), tuple(inliers), init, n_out)
 
 
-def _has_outliers(fit: BundleResult, lengths: Sequence[int],
+def _has_outliers(fit: BundleResult, lengths: Sequence[int], point_ids: NDArray[np.int64],
                   options: CalibrationOptions) -> bool:
     """Any residual of camera 0 beyond the outlier threshold (then the robust pass runs)."""
-    return not all(m.all() for m in _outlier_masks(fit, 0, lengths, options))
+    return not all(m.all() for m in _outlier_masks(fit, 0, lengths, point_ids, options))
 
 
 def _with_poses(views: Sequence[ViewData], rvecs: FloatArray, tvecs: FloatArray) -> list[ViewData]:
@@ -527,8 +597,12 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
     inl_r = list(fr.inliers)
     n_out_l, n_out_r = fl.n_outliers, fr.n_outliers
     if options.robust:  # one more pass: the joint fit may reveal points bad in one camera only
-        ml = _outlier_masks(joint, 0, [len(v.image_points) for v in views], options)
-        mr = _outlier_masks(joint, 1, [len(o[2]) for o in right_obs], options)
+        ids_l = np.concatenate([d.point_ids[m] for d, m in zip(left, inl_l, strict=True)])
+        ids_r = np.concatenate([d.point_ids[m] for d, m in zip(right, inl_r, strict=True)])
+        ml = _outlier_masks(joint, 0, [len(v.image_points) for v in views],
+                            ids_l.astype(np.int64), options)
+        mr = _outlier_masks(joint, 1, [len(o[2]) for o in right_obs], ids_r.astype(np.int64),
+                            options)
         if not all(m.all() for m in ml + mr):  # else the joint fit stands
             n_out_l += int(sum((~m).sum() for m in ml))
             n_out_r += int(sum((~m).sum() for m in mr))
@@ -595,8 +669,10 @@ __all__ = [
     "calibrate_stereo",
     "calibrate_stereo_trihedral",
     "chessboard_grids",
+    "corner_scales",
     "gate_advice",
     "gate_measures",
+    "inlier_masks",
     "max_tilt_deg",
     "projection_sigma",
 ]

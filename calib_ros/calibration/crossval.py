@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.calibration.bundle import BundleResult, ViewData, refine
-from calib_ros.calibration.calibrate import CalibrationOptions
+from calib_ros.calibration.calibrate import CalibrationOptions, inlier_masks
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, InputError
 from calib_ros.core.observations import Detection
@@ -210,18 +210,10 @@ def _rms(residuals: FloatArray) -> float:
 # --------------------------------------------------------------------------- fold fits
 
 
-def _inlier_mask(camera: CameraModel, R: FloatArray, t: FloatArray, obj: FloatArray,
-                 img: FloatArray, threshold_px: float) -> NDArray[np.bool_]:
-    r = camera.project_world(R, t, obj) - img
-    return np.linalg.norm(r, axis=1) <= threshold_px
-
-
-def _outlier_threshold(residuals: FloatArray, options: CalibrationOptions) -> float:
-    """The pipeline's rule: outlier_sigma robust sigmas (1.4826 MAD), at least the floor."""
-    r = np.asarray(residuals).ravel()
-    r = r[np.isfinite(r)]
-    sigma = float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
-    return max(options.outlier_sigma * sigma, options.outlier_floor_px)
+def _kept(residuals: Sequence[FloatArray], detections: Sequence[Detection],
+          options: CalibrationOptions) -> list[NDArray[np.bool_]]:
+    """The pipeline's outlier rule (:func:`calib_ros.calibration.calibrate.inlier_masks`)."""
+    return inlier_masks(residuals, [d.point_ids for d in detections], options)
 
 
 def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArray[np.int64],
@@ -240,15 +232,10 @@ def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArra
     keep_l = [np.ones(len(it[0]), bool) for it in items]
     keep_r = [np.ones(len(it[1]), bool) for it in items]
     if options.robust:
-        res_l = np.concatenate([cl.project_world(it[4], it[5], it[2]) - it[0].image_points
-                                for it in items])
-        res_r = np.concatenate([cr.project_world(it[6], it[7], it[3]) - it[1].image_points
-                                for it in items])
-        thr_l, thr_r = _outlier_threshold(res_l, options), _outlier_threshold(res_r, options)
-        keep_l = [_inlier_mask(cl, it[4], it[5], it[2], it[0].image_points, thr_l)
-                  for it in items]
-        keep_r = [_inlier_mask(cr, it[6], it[7], it[3], it[1].image_points, thr_r)
-                  for it in items]
+        keep_l = _kept([cl.project_world(it[4], it[5], it[2]) - it[0].image_points
+                        for it in items], [it[0] for it in items], options)
+        keep_r = _kept([cr.project_world(it[6], it[7], it[3]) - it[1].image_points
+                        for it in items], [it[1] for it in items], options)
     views = [ViewData(it[2][m], it[0].image_points[m], matrix_to_rotvec(it[4]), it[5])
              for it, m in zip(items, keep_l, strict=True)]
     right = [(v, it[3][m], it[1].image_points[m])
@@ -270,11 +257,9 @@ def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], ta
     objs = [target.points_for_ids(detections[i].point_ids) for i in train]
     masks = [np.ones(len(o), bool) for o in objs]
     if options.robust:
-        res = np.concatenate([cam.project_world(R[i], t[i], o) - detections[i].image_points
-                              for i, o in zip(train, objs, strict=True)])
-        thr = _outlier_threshold(res, options)
-        masks = [_inlier_mask(cam, R[i], t[i], o, detections[i].image_points, thr)
-                 for i, o in zip(train, objs, strict=True)]
+        masks = _kept([cam.project_world(R[i], t[i], o) - detections[i].image_points
+                       for i, o in zip(train, objs, strict=True)],
+                      [detections[i] for i in train], options)
     views = [ViewData(o[m], detections[i].image_points[m], matrix_to_rotvec(R[i]), t[i])
              for i, o, m in zip(train, objs, masks, strict=True)]
     return refine([cam], views, mask=options.mask, max_nfev=FOLD_MAX_NFEV,

@@ -12,6 +12,8 @@ from calib_ros.calibration.calibrate import (
     QualityGate,
     calibrate_mono,
     calibrate_stereo,
+    corner_scales,
+    inlier_masks,
 )
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughViewsError, QualityGateError
 from calib_ros.core.observations import Detection
@@ -91,6 +93,31 @@ def test_robust_mode_resists_outliers_that_bend_least_squares() -> None:
     n_displaced = 0.03 * 54 * 25
     assert 0.6 * n_displaced < robust.left.outliers < 2 * n_displaced
     assert 0.6 * n_displaced < robust.right.outliers < 2 * n_displaced
+
+
+def test_outlier_rule_keeps_a_noisy_view_and_a_biased_board_point_drops_gross_errors() -> None:
+    # Real corners are heteroscedastic (test/calibration/test_real_uncertainty.py): views
+    # differ in noise, and a board that is not flat biases one board point in every view.
+    rng = np.random.default_rng(7)
+    n_views, n_pts = 12, 54
+    res = [rng.normal(0.0, 0.1, (n_pts, 2)) for _ in range(n_views)]
+    res[3] = rng.normal(0.0, 0.25, (n_pts, 2))  # a blurred view
+    for r in res:
+        r[0] += rng.normal(0.0, 0.25, 2)  # board point 0: a bent corner of the board
+    res[5][20] += [4.0, -3.0]  # gross errors: a mislabelled corner ...
+    res[8] = rng.normal(0.0, 3.0, (n_pts, 2))  # ... and a whole view gone wrong
+    ids = [np.arange(n_pts) for _ in range(n_views)]
+    keep = inlier_masks(res, ids, CalibrationOptions())
+    dropped = {(v, int(j)) for v, m in enumerate(keep) for j in np.flatnonzero(~m)}
+    assert (5, 20) in dropped
+    assert sum(v == 8 for v, _ in dropped) > 0.8 * n_pts  # the local scale is capped
+    assert not {d for d in dropped if d[0] not in (5, 8)}, dropped
+    # one global scale would cut the tails of the noisy view and of the biased point
+    g = 1.4826 * np.median(np.abs(np.concatenate([r for i, r in enumerate(res) if i != 8])))
+    assert any(np.linalg.norm(res[3], axis=1) > 5 * g)
+    scales = corner_scales(np.concatenate(res), [n_pts] * n_views,
+                           np.concatenate(ids)).reshape(n_views, n_pts)
+    assert scales[3].min() > 2 * np.median(scales) and scales[:, 0].min() > np.median(scales)
 
 
 @pytest.mark.timeout(240)

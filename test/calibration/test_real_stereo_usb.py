@@ -118,6 +118,9 @@ def test_real_set_uses_every_pair_opencv_finds_and_matches_opencv(cli_run, capsy
     baseline = res["stereo"]["baseline"]
     assert abs(baseline / c.baseline_cv_m - 1) < 0.01
     assert abs(baseline / PUBLISHED_BASELINE_M - 1) < 0.01
+    # ... and the published baseline within 2 of our sigmas
+    sigma = res["stereo"]["sigma_baseline"]
+    assert abs(baseline - PUBLISHED_BASELINE_M) <= 2 * sigma, (baseline, sigma)
     # out-of-sample figures in the JSON, beside the in-sample ones
     cv = res["cross_validation"]
     assert cv["folds"] == 5 and len(cv["per_fold_epipolar_px"]) == 5

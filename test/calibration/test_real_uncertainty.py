@@ -71,10 +71,32 @@ def test_real_set_sigmas_exceed_white_noise_and_cover_the_published_baseline() -
             assert cal.sigma[p] > 2 * cal.sigma_model[p], (p, cal.sigma, cal.sigma_model)
     assert st.sigma_baseline_m > st.sigma_baseline_model_m
     z = (st.baseline_m - PUBLISHED_BASELINE_M) / st.sigma_baseline_m
-    # 2.1 sigma today (bench/bench_uncertainty.py prints it); the published figure is
-    # OpenCV's estimate from the same images with another detector, not the truth.
-    assert abs(z) < 3.0, (st.baseline_m, st.sigma_baseline_m)
+    # The published figure is OpenCV's estimate from the same images with another
+    # detector, not the truth; bench/bench_uncertainty.py prints z.
+    assert abs(z) <= 2.0, (st.baseline_m, st.sigma_baseline_m)
     assert abs(st.baseline_m - PUBLISHED_BASELINE_M) < 0.001 * PUBLISHED_BASELINE_M
+
+
+def test_outlier_rule_keeps_every_real_corner_and_drops_a_planted_gross_error() -> None:
+    # Real residuals are heteroscedastic (views 0.10-0.35 px RMS, the board's first column
+    # twice the RMS of the middle ones in both cameras: the board is not flat). One global
+    # MAD scale cut 36 + 29 real corners of up to 1.05 px, biasing the baseline by +0.8
+    # sigma; the scale of each corner's own view and board point (METHODS.md eq. 12.1)
+    # keeps them all.
+    st = full_calibration()
+    assert st.left.outliers == st.right.outliers == 0
+    pairs = list(real_pairs())
+    left, right = pairs[4]
+    uv = right.image_points.copy()
+    uv[40] += [2.5, -2.0]
+    pairs[4] = (left, Detection(uv, right.point_ids, right.image_size))
+    planted = calibrate_stereo(pairs, BOARD, options=CalibrationOptions(
+        gate=QualityGate(enabled=False)))
+    # the planted corner goes (it alone would raise the right RMS by 5 %), and at most one
+    # real corner with it (the robust pass re-solves with a soft-L1 loss first)
+    assert 1 <= planted.right.outliers <= 2 and planted.left.outliers == 0
+    assert planted.right.rms_px < 1.01 * st.right.rms_px
+    assert abs(planted.baseline_m - st.baseline_m) < 0.1 * st.sigma_baseline_m
 
 
 @pytest.mark.slow
