@@ -94,6 +94,13 @@ class StereoSet:
     def paths(self) -> tuple[list[Path], list[Path]]:
         return sorted(self.folder.glob(self.left_glob)), sorted(self.folder.glob(self.right_glob))
 
+    def board_args(self) -> list[str]:
+        """The CLI's board arguments of this set."""
+        pattern = self.target.faces[0].pattern
+        assert isinstance(pattern, ChessboardPattern)
+        return ["--board", "chessboard", "--cols", str(pattern.cols), "--rows",
+                str(pattern.rows), "--square", str(pattern.square)]
+
 
 def _labelled(gray: Gray, pattern: ChessboardPattern, corners: FloatArray) -> Detection:
     """OpenCV corners in the target's canonical id order (the same rule as ours)."""
@@ -183,6 +190,7 @@ class Comparison:
     sigma_baseline_ours_m: float
     baseline_cv_m: float
     folds: int
+    our_pairs: tuple[Pair, ...] = ()  # every pair ours used (for the halves check)
 
 
 def compare(stereo_set: StereoSet, *, folds: int = 5,
@@ -217,7 +225,16 @@ def compare(stereo_set: StereoSet, *, folds: int = 5,
         jb = judge_corners(gb, pattern, cb, flags=judge_flags)
         if ja is not None and jb is not None:
             judge[k] = (ja, jb)
-    lost = [lp[k].name for k in sorted(cv_pairs) if k not in ours]
+    return _compare_pairs([p.name for p in lp], ours, cv_pairs, judge, target, size, folds,
+                          options=options)
+
+
+def _compare_pairs(names: Sequence[str], ours: dict[int, Pair], cv_pairs: dict[int, Pair],
+                   judge: dict[int, Pair], target: Target, size: tuple[int, int], folds: int,
+                   *, options: CalibrationOptions | None = None) -> Comparison:
+    """The comparison once ours, OpenCV's and the judge's pairs are known (by file index)."""
+    options = options or CalibrationOptions(gate=QualityGate(enabled=False))
+    lost = [names[k] for k in sorted(cv_pairs) if k not in ours]
     common = sorted(set(ours) & set(cv_pairs) & set(judge))
     our_pairs = [ours[k] for k in common]
     full = calibrate_stereo(our_pairs, target, options=options)
@@ -229,7 +246,8 @@ def compare(stereo_set: StereoSet, *, folds: int = 5,
     return Comparison(len(cv_pairs), len(ours), len(common), lost,
                       float(cv.epipolar_px or np.nan), cv.reprojection_px, cv_epi, cv_rep,
                       full.baseline_m, full.sigma_baseline_m,
-                      float(np.linalg.norm(cv_full.T)), folds)
+                      float(np.linalg.norm(cv_full.T)), folds,
+                      tuple(ours[k] for k in sorted(ours)))
 
 
 # ----------------------------------------------------------------------------- reports
@@ -286,18 +304,17 @@ def print_comparison(name: str, c: Comparison) -> None:
           f" mm, OpenCV {1000 * c.baseline_cv_m:.3f} mm")
 
 
-def print_halves(name: str, stereo_set: StereoSet) -> None:
-    lp, rp = stereo_set.paths()
-    views = collect_from_images(lp, rp, stereo_set.target)
-    pairs = [(a, b) for a, b in views.pairs if b is not None]
+def print_halves_pairs(pairs: Sequence[Pair], target: Target) -> list[float]:
+    """The halves table of ours on ``pairs`` (even/odd views); returns the z values."""
     options = CalibrationOptions(gate=QualityGate(enabled=False))
-    full = calibrate_stereo(pairs, stereo_set.target, options=options)
-    h = halves_check(pairs, stereo_set.target, full, options=options)
+    full = calibrate_stereo(list(pairs), target, options=options)
+    h = halves_check(list(pairs), target, full, options=options)
     print(f"halves ({h.views[0]} + {h.views[1]} views, even/odd): "
           f"|z| <= 2 for {100 * h.fraction_within_2:.0f} %, max |z| {h.max_abs_z:.2f}")
     for k, z in h.z.items():
         a, b = h.values[k]
         print(f"  {k:10s} {a:12.5g} {b:12.5g}  z {z:+6.2f}")
+    return [float(z) for z in h.z.values()]
 
 
 def charuco_frames(path: Path, *, invert: bool = True) -> list[Gray]:
@@ -313,23 +330,117 @@ def charuco_frames(path: Path, *, invert: bool = True) -> list[Gray]:
     return frames
 
 
-def print_charuco(folder: Path) -> None:
-    """Our ChArUco detector vs cv2.aruco.CharucoDetector on cam_0 and cam_1 of the set."""
+CACHE = Path.home() / ".cache" / "calib_ros_real"
+CHARUCO_CAMS = ("cam_1", "cam_0")  # (left, right): cam_0's centre is at +x of cam_1
+
+
+def charuco_target() -> Target:
+    """The set's board (charuco.toml): 4 x 5 squares (3 x 4 inner corners), DICT_4X4_1000,
+    54 mm squares, markers 0.75 of the square."""
     from calib_ros.core.targets import charuco
 
-    # charuco.toml: 4 x 5 squares (3 x 4 inner corners), DICT_4X4_1000, 54 mm, markers 0.75.
-    target = charuco(3, 4, 0.054, marker=0.75 * 0.054, dictionary="DICT_4X4_1000")
-    board = target.faces[0].pattern.cv_board
-    ref = cv2.aruco.CharucoDetector(board)
-    print(f"\n== ChArUco {folder} (inverted print; frames with >= 6 corners)")
-    for cam in ("cam_0", "cam_1"):
-        frames = charuco_frames(folder / "calibration" / "extrinsic" / f"{cam}.mp4")
-        ours = sum(det.detect(g, target) is not None for g in frames)
-        theirs = 0
-        for g in frames:
-            _, ids, _, _ = ref.detectBoard(g)
-            theirs += ids is not None and len(ids) >= 6
-        print(f"  {cam}: {len(frames)} frames, ours {ours}, cv2.aruco.CharucoDetector {theirs}")
+    return charuco(3, 4, 0.054, marker=0.75 * 0.054, dictionary="DICT_4X4_1000")
+
+
+def extract_charuco_frames(folder: Path, cache: Path = CACHE / "charuco_4cam") -> list[list[Path]]:
+    """Decode cam_1 and cam_0 (``cv2.VideoCapture``), invert, write ``frame_NNN.png`` once.
+
+    The videos are synchronised frame by frame (calibration/extrinsic/timestamps.csv: the
+    same sync index is the same frame index in every camera), so frame k of one camera
+    pairs with frame k of the other. Returns the (left, right) frame paths.
+    """
+    out = []
+    for cam in CHARUCO_CAMS:
+        d = cache / cam
+        paths = sorted(d.glob("frame_*.png"))
+        if not paths:
+            d.mkdir(parents=True, exist_ok=True)
+            for k, g in enumerate(charuco_frames(folder / "calibration" / "extrinsic"
+                                                 / f"{cam}.mp4")):
+                cv2.imwrite(str(d / f"frame_{k:03d}.png"), g)
+            paths = sorted(d.glob("frame_*.png"))
+        out.append(paths)
+    return out
+
+
+def opencv_charuco(gray: Gray, target: Target, min_corners: int = 6) -> Detection | None:
+    """cv2.aruco.CharucoDetector on the (inverted) grey frame, at least ``min_corners``."""
+    board = target.faces[0].pattern.cv_board  # type: ignore[union-attr]
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(gray)
+    if ids is None or len(ids) < min_corners:
+        return None
+    h, w = gray.shape
+    return Detection(np.asarray(corners, float).reshape(-1, 2), np.asarray(ids).ravel(),
+                     (w, h))
+
+
+def _common_ids(pair: Pair) -> Pair:
+    """Both detections restricted to their common ids (OpenCV's stereoCalibrate needs them)."""
+    a, b = pair
+    _, ia, ib = np.intersect1d(a.point_ids, b.point_ids, return_indices=True)
+    return (Detection(a.image_points[ia], a.point_ids[ia], a.image_size),
+            Detection(b.image_points[ib], b.point_ids[ib], b.image_size))
+
+
+def compare_charuco(folder: Path, *, folds: int = 5) -> tuple[Comparison, int, int, int]:
+    """Ours (the CLI's image path on the extracted frames) vs OpenCV on cam_1 + cam_0.
+
+    OpenCV: ``CharucoDetector`` corners, pairs with at least 6 common corners, the best
+    recipe's solve (:func:`opencv_stereo`) on the common corners. Both cross-validated on
+    the common views with the same folds, judged on OpenCV's corners (no third ChArUco
+    detector: the judge favours OpenCV). Returns the comparison, the frames where
+    CharucoDetector finds each camera's board, and the default command's exit code.
+    """
+    target = charuco_target()
+    lp, rp = extract_charuco_frames(folder)
+    views = collect_from_images(lp, rp, target)
+    ours = {int(a.stamp_ns): (a, b) for a, b in views.pairs if b is not None}
+    cv_pairs: dict[int, Pair] = {}
+    found = [0, 0]
+    for k, (a, b) in enumerate(zip(lp, rp, strict=True)):
+        da, db = (opencv_charuco(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), target)
+                  for p in (a, b))
+        found[0] += da is not None
+        found[1] += db is not None
+        if da is not None and db is not None:
+            pair = _common_ids((da, db))
+            if len(pair[0]) >= 6:
+                cv_pairs[k] = pair
+    size = next(iter(cv_pairs.values()))[0].image_size
+    c = _compare_pairs([p.name for p in lp], ours, cv_pairs, cv_pairs, target, size, folds)
+    board = ["--board", "charuco", "--cols", "3", "--rows", "4", "--square", "0.054",
+             "--marker", "0.0405", "--dictionary", "DICT_4X4_1000"]
+    code = _default_command_code(str(lp[0].parent / "frame_*.png"),
+                                 str(rp[0].parent / "frame_*.png"), board)
+    return c, found[0], found[1], code
+
+
+def _default_command_code(left_glob: str, right_glob: str, board: Sequence[str]) -> int:
+    """Exit code of the default ``calib-ros calibrate`` on the two globs' files."""
+    from calib_ros.cli.main import main as cli_main
+
+    argv = ["calibrate", "--no-progress", "--left-images", left_glob,
+            "--right-images", right_glob, *board, "--no-report",
+            "--out", str(CACHE / "out"), "--json"]
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        return int(cli_main(argv))
+
+
+def print_charuco(folder: Path, *, folds: int = 5) -> list[float]:
+    """Our pipeline vs OpenCV on cam_1 (left) + cam_0 (right) of the ChArUco set.
+
+    Returns our halves z values (for the pooled table).
+    """
+    c, found_l, found_r, code = compare_charuco(folder, folds=folds)
+    print(f"\n== ChArUco {folder} (cam_1 left, cam_0 right; inverted print)")
+    print(f"CharucoDetector finds the board in {found_l} (cam_1) and {found_r} (cam_0) of "
+          "111 frames")
+    print(f"default command exit code {code}")
+    print_comparison("ChArUco (judge: CharucoDetector corners)", c)
+    return print_halves_pairs(c.our_pairs, charuco_target())
 
 
 def main() -> int:
@@ -340,14 +451,23 @@ def main() -> int:
     p.add_argument("--flags", action="store_true", help="print the flag table")
     p.add_argument("--charuco", type=Path, help="the 4-camera ChArUco MP4 folder")
     args = p.parse_args()
+    pooled: list[float] = []
     for spec in args.sets:
         s = StereoSet.parse(spec)
         if args.flags:
             print_flags(s)
-        print_comparison(spec, compare(s, folds=args.folds))
-        print_halves(spec, s)
+        c = compare(s, folds=args.folds)
+        print_comparison(spec, c)
+        code = _default_command_code(str(s.folder / s.left_glob), str(s.folder / s.right_glob),
+                                     s.board_args())
+        print(f"default command exit code {code}")
+        pooled += print_halves_pairs(c.our_pairs, s.target)
     if args.charuco is not None:
-        print_charuco(args.charuco)
+        pooled += print_charuco(args.charuco, folds=args.folds)
+    z = np.abs(np.array(pooled))
+    print(f"\npooled halves over {len(args.sets) + (args.charuco is not None)} sets: "
+          f"{len(z)} values, |z| <= 2 for {100 * np.mean(z <= 2):.1f} % (aim >= 85 %), "
+          f"max |z| {z.max():.2f} (aim <= 3.5)")
     return 0
 
 

@@ -153,7 +153,8 @@ class ViewSelector:
         stills: the frames are stills without real stamps (image files, a session): no
             motion test (``max_motion_px`` is not used; ``Verdict.motion_px`` is NaN).
             Their order says nothing about time, so two files' corner displacement is
-            not motion.
+            not motion. Nor are near-duplicate stills dropped (only the pool size and
+            :meth:`select` thin them).
     """
 
     def __init__(self, target: Target, *, stereo: bool = False, max_views: int = 60,
@@ -278,7 +279,10 @@ class ViewSelector:
             feats.append(view_measures(right, self.target).as_array())
             cells.append(grid_cells(right, grid=self.grid).ravel())
         f = np.concatenate(feats)
-        if self._is_duplicate(left, f):
+        # Stills are photographs the user chose, each with its own corner noise: a near
+        # duplicate is kept (select() still spreads the views when there are more than
+        # max_views). On streams, consecutive frames repeat one another.
+        if not self.stills and self._is_duplicate(left, f):
             return self._drop(index, DropReason.DUPLICATE, m_left, motion)
         view = _View(index, left, right, f, np.concatenate(cells))
         if len(self._pool) >= self.max_pool and not self._evict_for(f):
