@@ -1,6 +1,7 @@
 """Real captures: views used, out-of-sample accuracy of ours vs OpenCV's best recipe, halves.
 
-Run: ``.venv/bin/python bench/bench_real.py [SET ...] [--folds 5] [--flags] [--charuco DIR]``
+Run: ``.venv/bin/python bench/bench_real.py [SET ...] [--folds 5] [--flags] [--charuco DIR]
+[--fetch-help]``
 
 Each SET is ``FOLDER:LEFT_GLOB:RIGHT_GLOB:COLSxROWS:SQUARE_M`` (a stereo chessboard set of
 stills paired by sorted name); default the in-repo copy of the shared real set,
@@ -25,9 +26,13 @@ cross-validated epipolar and reprojection errors and ours/OpenCV ratios, baselin
 the halves |z| table of ours (:func:`calib_ros.calibration.crossval.halves_check`).
 
 ``--flags``: which chessboard flag combinations find which image, and their time per image.
-``--charuco DIR``: the 4-camera ChArUco MP4 set (cam_0, cam_1; frames decoded with
-``cv2.VideoCapture``, grey image inverted): frames where our detector and
-``cv2.aruco.CharucoDetector`` find at least 6 corners. Not a test.
+``--charuco DIR``: the 4-camera ChArUco MP4 set (cam_1 left, cam_0 right; frames decoded
+with ``cv2.VideoCapture``, grey image inverted, written once as PNG under
+``~/.cache/calib_ros_real/charuco_4cam``): ours through the CLI's image path vs
+``cv2.aruco.CharucoDetector`` + OpenCV's recipe on the common corners, judged on
+CharucoDetector's corners. For every set: the default command's exit code, OpenCV's stereo
+RMS, and at the end the halves |z| pooled over all sets. ``--fetch-help``: how to get
+OpenCV's own stereo samples. Not a test.
 """
 
 from __future__ import annotations
@@ -148,6 +153,7 @@ class CvFit:
     right: CameraModel
     R: FloatArray
     T: FloatArray
+    rms_px: float = float("nan")  # stereoCalibrate's RMS
 
 
 def opencv_stereo(pairs: Sequence[Pair], target: Target, size: tuple[int, int]) -> CvFit:
@@ -155,7 +161,7 @@ def opencv_stereo(pairs: Sequence[Pair], target: Target, size: tuple[int, int]) 
     then stereoCalibrate with CALIB_USE_INTRINSIC_GUESS, k3 fixed)."""
     sol = solve_cv(pairs, target, size)
     return CvFit(CameraModel(size, sol.K1, sol.D1), CameraModel(size, sol.K2, sol.D2),
-                 np.asarray(sol.R, float), np.asarray(sol.T, float).ravel())
+                 np.asarray(sol.R, float), np.asarray(sol.T, float).ravel(), sol.rms_px)
 
 
 def opencv_cross_validation(pairs: Sequence[Pair], judge: Sequence[Pair], target: Target,
@@ -191,6 +197,7 @@ class Comparison:
     baseline_cv_m: float
     folds: int
     our_pairs: tuple[Pair, ...] = ()  # every pair ours used (for the halves check)
+    cv_rms_px: float = float("nan")  # OpenCV's stereo RMS on all its pairs
 
 
 def compare(stereo_set: StereoSet, *, folds: int = 5,
@@ -247,7 +254,7 @@ def _compare_pairs(names: Sequence[str], ours: dict[int, Pair], cv_pairs: dict[i
                       float(cv.epipolar_px or np.nan), cv.reprojection_px, cv_epi, cv_rep,
                       full.baseline_m, full.sigma_baseline_m,
                       float(np.linalg.norm(cv_full.T)), folds,
-                      tuple(ours[k] for k in sorted(ours)))
+                      tuple(ours[k] for k in sorted(ours)), cv_full.rms_px)
 
 
 # ----------------------------------------------------------------------------- reports
@@ -301,7 +308,10 @@ def print_comparison(name: str, c: Comparison) -> None:
     print(f"  {'reproj px':14s} {c.ours_reprojection_px:8.4f} {c.cv_reprojection_px:8.4f} "
           f"{c.ours_reprojection_px / c.cv_reprojection_px:7.3f}")
     print(f"baseline: ours {1000 * c.baseline_ours_m:.3f} ± {1000 * c.sigma_baseline_ours_m:.3f}"
-          f" mm, OpenCV {1000 * c.baseline_cv_m:.3f} mm")
+          f" mm, OpenCV {1000 * c.baseline_cv_m:.3f} mm (ours / OpenCV - 1 = "
+          f"{100 * (c.baseline_ours_m / c.baseline_cv_m - 1):+.2f} %, aim within 1 %)")
+    print(f"OpenCV's stereo RMS on its {c.pairs_opencv} pairs: {c.cv_rms_px:.3f} px (the default "
+          "command must exit 0 where it is < 0.3 px)")
 
 
 def print_halves_pairs(pairs: Sequence[Pair], target: Target) -> list[float]:
@@ -443,6 +453,19 @@ def print_charuco(folder: Path, *, folds: int = 5) -> list[float]:
     return print_halves_pairs(c.our_pairs, charuco_target())
 
 
+FETCH_HELP = f"""OpenCV's real stereo samples (samples/data/left01..14.jpg, right01..14.jpg, 9 x 6
+inner corners, square size unknown: 1.0 unit, baselines in units; BSD/Apache licence, do
+not commit them) into {CACHE / "opencv_stereo"}:
+  git clone --depth 1 --filter=blob:none --sparse https://github.com/opencv/opencv /tmp/opencv
+  git -C /tmp/opencv sparse-checkout set samples/data
+  mkdir -p {CACHE / "opencv_stereo"}
+  cp /tmp/opencv/samples/data/left[0-9][0-9].jpg /tmp/opencv/samples/data/right[0-9][0-9].jpg \\
+     {CACHE / "opencv_stereo"}/
+(from a bare mirror: git --git-dir=MIRROR show HEAD:samples/data/left01.jpg > left01.jpg, ...)
+then: .venv/bin/python bench/bench_real.py {DEFAULT_SET} \\
+  '{CACHE / "opencv_stereo"}:left[0-9][0-9].jpg:right[0-9][0-9].jpg:9x6:1.0'"""
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("sets", nargs="*", default=[DEFAULT_SET],
@@ -450,7 +473,12 @@ def main() -> int:
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--flags", action="store_true", help="print the flag table")
     p.add_argument("--charuco", type=Path, help="the 4-camera ChArUco MP4 folder")
+    p.add_argument("--fetch-help", action="store_true",
+                   help="how to get OpenCV's own stereo samples (not committed)")
     args = p.parse_args()
+    if args.fetch_help:
+        print(FETCH_HELP)
+        return 0
     pooled: list[float] = []
     for spec in args.sets:
         s = StereoSet.parse(spec)
