@@ -667,7 +667,8 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
         written.append(Path(write_report(report, result, pairs=list(views.pairs),
                                          target=target, gate=verdict, summary=summary,
                                          sample_images=views.sample if run.stereo else None,
-                                         view_files=files, view_images=images)))
+                                         view_files=files, view_images=images,
+                                         cross_validation=run.cross_validation)))
     return written
 
 

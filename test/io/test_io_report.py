@@ -381,3 +381,39 @@ def test_an_unrelated_existing_folder_is_not_replaced(
     assert (keep / "thesis.tex").read_text() == "precious"
     with pytest.raises(InputError, match="no views to report"):
         write_report(tmp_path / "x", result, pairs=[], target=TARGET, gate={}, summary={})
+
+
+def test_cross_validation_figures_appear_beside_the_in_sample_ones(
+        calibrated: tuple[StereoCalibration, Pairs], tmp_path: Path) -> None:
+    from calib_ros.calibration.crossval import cross_validate_stereo
+
+    result, pairs = calibrated
+    options = CalibrationOptions(gate=QualityGate(enabled=False))
+    cv = cross_validate_stereo(pairs, TARGET, result, options=options,  # type: ignore[arg-type]
+                               folds=5).to_json()
+    assert cv["halves"] is not None
+    page = write_report(tmp_path / "r", result, pairs=pairs, target=TARGET,
+                        gate=_gate(result, pairs), summary={}, cross_validation=cv)
+    specs = check_report(page)
+    html = page.read_text(encoding="utf-8")
+    # the plots: per-fold bars of both figures, the in-sample ones as dashed lines
+    bars = [t for t in specs["cross_validation"]["data"] if t["type"] == "bar"]
+    assert [t["name"] for t in bars] == ["reprojection: out of sample", "epipolar: out of sample"]
+    np.testing.assert_allclose(bars[0]["y"], cv["per_fold_reprojection_px"], atol=1e-5)
+    np.testing.assert_allclose(bars[1]["y"], cv["per_fold_epipolar_px"], atol=1e-5)
+    lines = [s["y0"] for s in specs["cross_validation"]["layout"]["shapes"]]
+    np.testing.assert_allclose(lines, [result.rms_px, result.epipolar_px], rtol=1e-9)
+    halves = _trace(specs["halves"], "bar")
+    assert halves["x"] == list(cv["halves"]["z"])
+    np.testing.assert_allclose(halves["y"], list(cv["halves"]["z"].values()), atol=1e-3)
+    # in words and in the table, labelled in sample vs out of sample
+    assert "<th>in sample</th><th>out of sample (5-fold)</th>" in html
+    assert (f"<td>RMS reprojection error</td><td>{result.rms_px:.4f} px</td>"
+            f"<td>{cv['reprojection_px']:.4f} px</td>") in html
+    assert f"<td>{result.epipolar_px:.4f} px</td><td>{cv['epipolar_px']:.4f} px</td>" in html
+    assert "Halves check" in html and f"{100 * cv['halves']['fraction_within_2']:.0f} %" in html
+    # the measures table: out-of-sample rows, not judged by the gate
+    value = f"{cv['reprojection_px']:.6g}"
+    assert (f"<td>out of sample reprojection px</td><td>{value}</td><td>not judged</td>"
+            in html)
+    assert "<td>halves max abs z</td>" in html

@@ -372,7 +372,8 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
                  sample_images: tuple[NDArray[Any], NDArray[Any]] | None = None,
                  view_files: Sequence[Sequence[str | None]] | None = None,
                  view_images: ViewImages | None = None,
-                 overwrite: bool = False) -> Path:
+                 overwrite: bool = False,
+                 cross_validation: Mapping[str, Any] | None = None) -> Path:
     """Write ``report.html``, ``plotly.min.js`` and the images into ``out_dir``, atomically.
 
     Args:
@@ -394,6 +395,10 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
         overwrite: replace any existing ``out_dir``; without it only an empty folder or
             an earlier report (a folder holding ``report.html``) is replaced, anything
             else is an error.
+        cross_validation: the out-of-sample figures of the run
+            (:meth:`calib_ros.calibration.crossval.CrossValidation.to_json`: ``folds``,
+            ``reprojection_px``, ``epipolar_px``, per-fold lists, optional ``halves``),
+            shown beside the in-sample ones in words, in the measures table and as plots.
 
     Returns:
         The path of ``report.html`` inside ``out_dir``.
@@ -459,6 +464,15 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
                                       "same features."))
             else:
                 notes.append("No sample images were given: the rectified pair is not shown.")
+        if cross_validation and result is not None:
+            body.append("<h3>out of sample</h3>")
+            specs["cross_validation"], cap = F.cross_validation(
+                *_cv_series(cross_validation, result))
+            body.append(_plot_html("cross_validation", cap, wide=True))
+            h = cross_validation.get("halves")
+            if h and h.get("z"):
+                specs["halves"], cap = F.halves(h["z"])
+                body.append(_plot_html("halves", cap, wide=True))
         if view_images is not None and result is not None:
             thumbs = _thumbnails(tmp, cams, target, view_images, view_files)
             if thumbs:
@@ -469,11 +483,82 @@ def write_report(out_dir: Path | str, result: StereoCalibration | MonoCalibratio
             notes.append("Thumbnails of the worst views need the images again: shown for "
                          "image-file inputs.")
         word, verdict = _verdict_html(result, gate)
+        if cross_validation and result is not None:
+            gate = {**gate, "measures": {**(gate.get("measures") or {}),
+                                         **out_of_sample_measures(cross_validation)}}
         text = _page(word, verdict, cams, result, pairs, target, gate, summary, body, notes,
-                     specs, view_files)
+                     specs, view_files, _cv_html(cross_validation, result))
         names = sorted(p.name for p in tmp.iterdir())
         atomic_write_text(tmp / "report.html", text + _owned_line(names))
     return out_dir / "report.html"
+
+
+def _in_sample(result: StereoCalibration | MonoCalibration) -> dict[str, float]:
+    """The full fit's own figures on the views it used (px)."""
+    out = {"reprojection": float(result.rms_px)}
+    if isinstance(result, StereoCalibration):
+        out["epipolar"] = float(result.epipolar_px)
+    return out
+
+
+def _cv_series(cv: Mapping[str, Any], result: StereoCalibration | MonoCalibration
+               ) -> tuple[dict[str, list[float]], dict[str, float]]:
+    """(per-fold values by measure, in-sample values by measure) for the plot."""
+    per_fold = {"reprojection": [float(v) for v in cv.get("per_fold_reprojection_px", [])]}
+    if cv.get("per_fold_epipolar_px"):
+        per_fold["epipolar"] = [float(v) for v in cv["per_fold_epipolar_px"]]
+    return per_fold, _in_sample(result)
+
+
+def out_of_sample_measures(cv: Mapping[str, Any]) -> dict[str, float]:
+    """The measures-table rows of a run's cross-validation (not judged by the gate).
+
+    Args:
+        cv: ``CrossValidation.to_json()`` of the run.
+
+    Returns:
+        Measure name -> value; names say ``out_of_sample`` (k-fold) or ``halves``.
+    """
+    out = {"out_of_sample_reprojection_px": float(cv["reprojection_px"])}
+    if cv.get("epipolar_px") is not None:
+        out["out_of_sample_epipolar_px"] = float(cv["epipolar_px"])
+    h = cv.get("halves")
+    if h:
+        out["halves_fraction_abs_z_within_2"] = float(h["fraction_within_2"])
+        out["halves_max_abs_z"] = float(h["max_abs_z"])
+    return out
+
+
+def _cv_html(cv: Mapping[str, Any] | None,
+             result: StereoCalibration | MonoCalibration | None) -> str:
+    """The in-sample vs out-of-sample table and the halves check, in words."""
+    if not cv or result is None:
+        return ""
+    k = int(cv.get("folds", 0))
+    ins = _in_sample(result)
+    rows = [("RMS reprojection error", f"{ins['reprojection']:.4f} px",
+             f"{float(cv['reprojection_px']):.4f} px")]
+    if "epipolar" in ins and cv.get("epipolar_px") is not None:
+        rows.append(("epipolar error (mean of per-view RMS)", f"{ins['epipolar']:.4f} px",
+                     f"{float(cv['epipolar_px']):.4f} px"))
+    words = (f"<p>In sample: the full fit measured on the views it used, after outlier "
+             f"rejection; it always looks better than the calibration is. Out of sample: "
+             f"{k}-fold cross-validation, each fold fitted without its views and scored on "
+             "them (board poses refitted with the fold's cameras; METHODS.md 9). The "
+             "out-of-sample figures are what to expect on new images.</p>")
+    out = [words, _table(rows, ("measure", "in sample", f"out of sample ({k}-fold)"))]
+    h = cv.get("halves")
+    if h:
+        views = h.get("views", ("?", "?"))
+        frac = 100 * float(h["fraction_within_2"])
+        verdict = ("the reported uncertainties are consistent with the data" if frac >= 85
+                   and float(h["max_abs_z"]) <= 3.5 else
+                   "the halves disagree more than the reported uncertainties allow: add views, "
+                   "check the board is flat and the cameras fixed")
+        out.append(f"<p>Halves check: the even and odd views ({views[0]} + {views[1]}) "
+                   f"calibrated apart agree within 2 combined sigmas for {frac:.0f} % of the "
+                   f"parameters (largest |z| {float(h['max_abs_z']):.2f}): {_e(verdict)}.</p>")
+    return "\n".join(out)
 
 
 _OWNED = "<!-- calib_ros report files: "
@@ -530,7 +615,8 @@ def _page(word: str, verdict: str,
           cams: Sequence[tuple[str, MonoCalibration | None, list[Detection]]],
           result: object, pairs: Sequence[Pair], target: Target, gate: Mapping[str, Any],
           summary: Mapping[str, Any], body: Sequence[str], notes: Sequence[str],
-          specs: Mapping[str, Any], view_files: Sequence[Sequence[str | None]] | None) -> str:
+          specs: Mapping[str, Any], view_files: Sequence[Sequence[str | None]] | None,
+          out_of_sample: str = "") -> str:
     board = ", ".join(f"{k}={v}" for k, v in target.describe().items())
     data = json.dumps(specs, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     parts = [
@@ -553,6 +639,8 @@ def _page(word: str, verdict: str,
             parts.append(_camera_html(name, cal))
     if result is None:
         parts.append("<p>No calibration result.</p>")
+    if out_of_sample:
+        parts += ["<h2>In sample and out of sample</h2>", out_of_sample]
     if summary:
         parts += ["<h2>Run summary</h2>", _summary_html(summary)]
     parts += ["<h2>Plots</h2>", "<noscript>The plots need JavaScript.</noscript>", *body]
@@ -569,6 +657,7 @@ __all__ = [
     "PLOTLY_JS",
     "RECTIFIED_LINE_STEP_PX",
     "distortion_displacement",
+    "out_of_sample_measures",
     "plotly_js_path",
     "view_residuals",
     "write_rectified_pair",

@@ -12,7 +12,7 @@ Image axes follow the image: u to the right, v downwards, one pixel as long on b
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -164,6 +164,54 @@ def per_view(title: str, vals: FloatArray, ylabel: str) -> tuple[Spec, int]:
                          "range": [-1, n]},
                   yaxis={"title": {"text": ylabel}}, shapes=lines)
     return {"data": data, "layout": lay}, int(bad.sum())
+
+
+def cross_validation(per_fold: Mapping[str, Sequence[float]],
+                     in_sample: Mapping[str, float]) -> tuple[Spec, str]:
+    """Out-of-sample figure per fold (bars) beside the in-sample one (dashed line).
+
+    Args:
+        per_fold: measure label -> its k-fold values (px), e.g. reprojection, epipolar.
+        in_sample: measure label -> the in-sample value of the full fit (px).
+
+    Returns:
+        The plotly spec and its caption.
+    """
+    colors = ("#1f77b4", "#ff7f0e")
+    data: list[dict[str, Any]] = []
+    shapes = []
+    n = max((len(v) for v in per_fold.values()), default=0)
+    for (label, vals), color in zip(per_fold.items(), colors, strict=False):
+        data.append({"type": "bar", "name": f"{label}: out of sample",
+                     "x": [f"fold {i + 1}" for i in range(len(vals))],
+                     "y": values(np.asarray(vals, float), 5), "marker": {"color": color}})
+        if label in in_sample:
+            y = float(in_sample[label])
+            shapes.append({"type": "line", "xref": "paper", "x0": 0, "x1": 1, "y0": y, "y1": y,
+                           "line": {"color": color, "width": 2, "dash": "dash"}})
+    lay = _layout(f"k-fold cross-validation ({n} folds): held-out views (bars) vs the "
+                  "in-sample figure of the full fit (dashed)",
+                  barmode="group", showlegend=True, shapes=shapes,
+                  yaxis={"title": {"text": "px"}})
+    return ({"data": data, "layout": lay},
+            "Out of sample: each fold is fitted without its views and scored on them "
+            "(METHODS.md 9.1, 9.2). In sample (dashed): the full fit on the views it used, "
+            "after outlier rejection; it always looks better than the calibration is.")
+
+
+def halves(z: Mapping[str, float]) -> tuple[Spec, str]:
+    """The halves check: z = (a - b) / sqrt(sigma_a^2 + sigma_b^2) per quantity (eq. 9.3)."""
+    names = list(z)
+    vals = np.asarray([z[k] for k in names], float)
+    colors = ["#d62728" if abs(v) > 2 else "#1f77b4" for v in vals]
+    data = [{"type": "bar", "x": names, "y": values(vals, 3), "marker": {"color": colors}}]
+    shapes = [{"type": "line", "xref": "paper", "x0": 0, "x1": 1, "y0": y, "y1": y,
+               "line": {"color": "#d62728", "width": 1, "dash": "dash"}} for y in (-2, 2)]
+    lay = _layout("halves: even vs odd views, difference in combined sigmas",
+                  shapes=shapes, yaxis={"title": {"text": "z"}})
+    return ({"data": data, "layout": lay},
+            "Two disjoint halves of the views calibrated apart (METHODS.md 9.3): with honest "
+            "sigmas about 95 % of |z| are within 2 (dashed); red beyond.")
 
 
 def distortion(name: str, camera: CameraModel) -> tuple[Spec, float]:
