@@ -384,12 +384,21 @@ class DetectionHint:
 
     spacing_px: float | None = None
     method: str | None = None
+    #: the previous frame of the stream had the board: when the fast searches fail on
+    #: this one, the thorough steps (:data:`THOROUGH_STEPS`) are retried once, since the
+    #: board is most likely still there (a dark or low-contrast frame); after a miss it
+    #: is False, so a stream without the board pays the fast rejection only.
+    found: bool = False
 
 
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                      options: DetectorOptions, *, scale: float = 1.0,
-                     methods: tuple[str, ...]) -> tuple[FloatArray, str] | None:
+                     methods: tuple[str, ...],
+                     retries_only: bool = False) -> tuple[FloatArray, str] | None:
     """Run the OpenCV detector(s) in order on ``gray`` downscaled by ``scale``.
+
+    ``retries_only``: only the thorough steps after each method's fast one (those of
+    :data:`THOROUGH_STEPS` but the first), whatever ``options.thorough``.
 
     Returns ((N, 2) corners in full-resolution pixels, the detector that found them).
     """
@@ -398,8 +407,12 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     search = gray
     if scale < 1.0:
         search = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    steps = [step for method in methods
-             for step in (THOROUGH_STEPS[method] if options.thorough else (method,))]
+    if retries_only:
+        steps = [step for method in methods for step in THOROUGH_STEPS[method][1:]]
+    else:
+        steps = [step for method in methods
+                 for step in (THOROUGH_STEPS[method] if options.thorough else (method,))]
+    first = methods[0] if retries_only else (steps[0] if steps else "")
     for step in steps:
         if step.startswith("classic"):
             found, corners = cv2.findChessboardCorners(search, size, flags=getattr(flags, step))
@@ -410,7 +423,7 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
             pts = np.asarray(corners, float).reshape(-1, 2)
             if scale < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
                 return (pts + 0.5) / scale - 0.5, "coarse"
-            if step != steps[0]:
+            if step != first:
                 _log.debug("chessboard found by the %s search step", step)
             return pts, "classic" if step.startswith("classic") else "sb"
     return None
@@ -443,6 +456,9 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                                  methods=("classic",))
     if found is None:
         found = _find_chessboard(gray, pattern, options, methods=full)
+    if found is None and hint.found and not options.thorough:
+        # The stream's board just vanished: the thorough retry, once (see DetectionHint).
+        found = _find_chessboard(gray, pattern, options, methods=full, retries_only=True)
     if found is None:
         return None
     refined = _refined_grid(gray, pattern, options, *found)
@@ -572,7 +588,7 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
 
     Returns:
         (the detection or None, the hint for the frame after: updated when the board
-        was found, else unchanged).
+        was found, else unchanged but for ``found``, then False).
     """
     gray = as_gray(image)
     all_pts: list[FloatArray] = []
@@ -587,10 +603,11 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
                 )
             found = _detect_chessboard(gray, pattern, options, hint)
             if found is None:
+                hint = replace(hint, found=False)
                 continue
             pts, method = found
             hint = DetectionHint(corner_spacing_px(pts),
-                                 hint.method if method == "coarse" else method)
+                                 hint.method if method == "coarse" else method, found=True)
             ids = np.arange(len(pts), dtype=np.int64)
         else:
             charuco = _detect_charuco(gray, pattern, options)

@@ -227,19 +227,24 @@ class SearchLog:
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
         self.calls: list[tuple[float, tuple[str, ...], bool]] = []
+        self.retries = 0  # thorough retries of a stream that just lost its board
         original = det._find_chessboard
 
         def find(gray: NDArray[np.uint8], pattern: det.ChessboardPattern,
                  options: DetectorOptions, *, scale: float = 1.0,
-                 methods: tuple[str, ...]) -> tuple[NDArray[np.float64], str] | None:
-            out = original(gray, pattern, options, scale=scale, methods=methods)
+                 methods: tuple[str, ...], retries_only: bool = False,
+                 ) -> tuple[NDArray[np.float64], str] | None:
+            out = original(gray, pattern, options, scale=scale, methods=methods,
+                           retries_only=retries_only)
             self.calls.append((float(scale), tuple(methods), out is not None))
+            self.retries += retries_only
             return out
 
         monkeypatch.setattr(det, "_find_chessboard", find)
 
     def clear(self) -> None:
         self.calls.clear()
+        self.retries = 0
 
     @property
     def coarse_tried(self) -> bool:
@@ -355,6 +360,23 @@ def test_the_hint_is_unchanged_when_the_board_is_absent(hint: DetectionHint) -> 
                                    options=DetectorOptions(coarse_scale=coarse))
         assert found is None
         assert after == hint
+
+
+def test_a_stream_retries_thoroughly_once_when_it_loses_the_board(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    R, t = board_pose((0.0, 0.0, 0.0), (3.0, 0.0, 1.0))  # far outside the view
+    empty = render_view(CAMERA, BOARD, R, t, options=RenderOptions(noise_sigma=1.0),
+                        rng=np.random.default_rng(1))
+    log = SearchLog(monkeypatch)
+    hint = DetectionHint(20.0, "classic", found=True)  # the previous frame had the board
+    found, after = detect_next(empty, BOARD, hint)
+    assert found is None and log.retries == 1  # the board just vanished: one retry
+    assert after == DetectionHint(20.0, "classic", found=False)
+    log.clear()
+    for _ in range(3):  # the board stays away: the fast rejection only
+        found, after = detect_next(empty, BOARD, after)
+        assert found is None and log.retries == 0
+    assert after.found is False
 
 
 # --------------------------------------------------------------------------- BagWindows

@@ -70,6 +70,34 @@ def test_sb_with_normalize_or_no_flags_loses_a_board_exhaustive_finds() -> None:
     assert _max_corner_gap(sb, auto) < 1.0
 
 
+def test_a_stream_finds_the_dark_board_after_a_frame_with_the_board() -> None:
+    # The real set served as a stream (stream options, hints chained). A single method's
+    # fast step loses leftPic17 (classic: FAST_CHECK) and rightPic05 (SB: NORMALIZE_IMAGE
+    # only); the thorough retry after a frame that had the board finds both, as the
+    # stills' detector does. (The stream's "auto" finds both already: each board is found
+    # by the other method.)
+    for method, prev, name in (("classic", "leftPic16.jpg", "leftPic17.jpg"),
+                               ("sb", "rightPic04.jpg", "rightPic05.jpg")):
+        stream = det.DetectorOptions(method=method)
+        assert det.detect(gray(name), BOARD, options=stream) is None
+        first, hint = det.detect_next(gray(prev), BOARD, det.DetectionHint(), options=stream)
+        assert first is not None and hint.found
+        found, after = det.detect_next(gray(name), BOARD, hint, options=stream)
+        still = det.detect(gray(name), BOARD,
+                           options=det.DetectorOptions(method=method, thorough=True))
+        assert found is not None and still is not None and after.found
+        assert _max_corner_gap(found, still) < 1e-9
+        # the whole set as one stream per camera: every board the stills' detector finds
+        n = 0
+        for side in ("left", "right"):
+            hint = det.DetectionHint()
+            for k in range(1, 31):
+                got, hint = det.detect_next(gray(f"{side}Pic{k:02d}.jpg"), BOARD, hint,
+                                            options=stream)
+                n += got is not None
+        assert n == 59, method  # leftPic07: no OpenCV detector finds it
+
+
 def test_a_board_no_opencv_detector_finds_is_not_invented() -> None:
     # leftPic07: no flag combination of either OpenCV detector finds it (bench_real --flags).
     g = gray("leftPic07.jpg")
