@@ -425,18 +425,28 @@ def compare_charuco(folder: Path, *, folds: int = 5) -> tuple[Comparison, int, i
     return c, found[0], found[1], code
 
 
-def _default_command_code(left_glob: str, right_glob: str, board: Sequence[str]) -> int:
-    """Exit code of the default ``calib-ros calibrate`` on the two globs' files."""
+def _default_command_code(left_glob: str, right_glob: str, board: Sequence[str]) -> str:
+    """Exit code of the default ``calib-ros calibrate`` on the two globs' files, in words.
+
+    A set whose left and right files are the other way round is refused (exit 2, remedy
+    ``--swap``); then the code with ``--swap`` is given too.
+    """
+    import contextlib
+    import io
+
     from calib_ros.cli.main import main as cli_main
 
     argv = ["calibrate", "--no-progress", "--left-images", left_glob,
             "--right-images", right_glob, *board, "--no-report",
             "--out", str(CACHE / "out"), "--json"]
-    import contextlib
-    import io
-
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        return int(cli_main(argv))
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        code = int(cli_main(argv))
+    if code == 2 and "look swapped" in err.getvalue():
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            swapped = int(cli_main([*argv, "--swap"]))
+        return f"{code} (refused: left and right files swapped), with --swap {swapped}"
+    return str(code)
 
 
 def print_charuco(folder: Path, *, folds: int = 5) -> list[float]:
