@@ -296,12 +296,12 @@ def print_flags(stereo_set: StereoSet) -> None:
               f"{' '.join(missed)}")
 
 
-def print_comparison(name: str, c: Comparison) -> None:
+def print_comparison(name: str, c: Comparison, *,
+                     judge: str = "SB EXHAUSTIVE|ACCURACY corners") -> None:
     print(f"\n== {name}")
     print(f"views used: ours {c.used_ours}, OpenCV {c.pairs_opencv} (pairs with both boards); "
           f"OpenCV's pairs ours does not use: {c.lost or 'none'}")
-    print(f"{c.folds}-fold cross-validation on {c.common} common views, judged on SB "
-          "EXHAUSTIVE|ACCURACY corners:")
+    print(f"{c.folds}-fold cross-validation on {c.common} common views, judged on {judge}:")
     print(f"  {'':14s} {'ours':>8s} {'OpenCV':>8s} {'ratio':>7s}")
     print(f"  {'epipolar px':14s} {c.ours_epipolar_px:8.4f} {c.cv_epipolar_px:8.4f} "
           f"{c.ours_epipolar_px / c.cv_epipolar_px:7.3f}")
@@ -459,7 +459,7 @@ def print_charuco(folder: Path, *, folds: int = 5) -> list[float]:
     print(f"CharucoDetector finds the board in {found_l} (cam_1) and {found_r} (cam_0) of "
           "111 frames")
     print(f"default command exit code {code}")
-    print_comparison("ChArUco (judge: CharucoDetector corners)", c)
+    print_comparison("ChArUco", c, judge="CharucoDetector corners (OpenCV's own: favours it)")
     return print_halves_pairs(c.our_pairs, charuco_target())
 
 
