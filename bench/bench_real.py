@@ -294,6 +294,23 @@ def print_flags(stereo_set: StereoSet) -> None:
         ms = 1000 * (time.perf_counter() - t0) / len(imgs)
         print(f"{name:24s} {len(imgs) - len(missed):3d}/{len(imgs):<3d} {ms:7.1f}  "
               f"{' '.join(missed)}")
+    # Each camera's images served as a stream, hints chained (detect_next): the thorough
+    # retry runs once on the frame after one that had the board.
+    for method in ("classic", "sb", "auto"):
+        opts = det.DetectorOptions(method=method)
+        t0 = time.perf_counter()
+        missed = []
+        for side in (lp, rp):
+            hint = det.DetectionHint()
+            for path in side:
+                found, hint = det.detect_next(imgs[paths.index(path)], stereo_set.target, hint,
+                                              options=opts)
+                if found is None:
+                    missed.append(path.name)
+        ms = 1000 * (time.perf_counter() - t0) / len(imgs)
+        name = f"stream {method} (chained)"
+        print(f"{name:24s} {len(imgs) - len(missed):3d}/{len(imgs):<3d} {ms:7.1f}  "
+              f"{' '.join(missed)}")
 
 
 def print_comparison(name: str, c: Comparison, *,
