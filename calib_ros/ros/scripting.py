@@ -199,12 +199,21 @@ def run_node_main(make_node: Callable[[Context], Node], args: Sequence[str] | No
             return err.exit_code
         except KeyboardInterrupt:  # Ctrl-C while starting: stop as cleanly as while spinning
             return 0
+        except Exception:
+            # SIGINT/SIGTERM shut the context down while the node was being built: its next
+            # rcl call fails with "context is not valid". That is a stop, not a failure.
+            if not context.ok():
+                return 0
+            raise
         try:  # Ctrl-C may also land while the executor is being made
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(node)
             executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except Exception:
+            if context.ok():
+                raise
         return 0
     finally:
         if node is not None:
