@@ -60,7 +60,7 @@ def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
     times = []
     for rep in range(2):
         for L, R in dets:
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             common = np.intersect1d(L.ids, R.ids)
             cl = L.centers[np.searchsorted(L.ids, common)]
             cr = R.centers[np.searchsorted(R.ids, common)]
@@ -80,7 +80,7 @@ def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
                 Rk = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
                 _ = b0 - Rk @ a0
             if rep:
-                times.append(1e3 * (time.perf_counter() - t0))
+                times.append(1e3 * (time.thread_time() - t0))
     return float(np.median(times))
 
 

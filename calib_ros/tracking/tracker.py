@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,6 +55,8 @@ from calib_ros.core.errors import (
 )
 from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
 from calib_ros.core.triangulate import stereo_triangulator
+from calib_ros.core.targets import aruco_dictionary
+from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import (
     Body,
     bodies_from_mapping,
@@ -83,6 +85,7 @@ IntArray = NDArray[np.int64]
 TRACKED = "tracked"
 LOST = "lost"
 POSE_FITS = ("reprojection", "triangulation")
+FIDUCIAL_OBSERVATIONS = ("corners", "model")
 DEFAULT_FRAME_ID = "left_camera_optical_frame"
 #: Online pixel-noise estimate: weight of the initial value and memory, in points.
 _NOISE_PRIOR = 4.0
@@ -161,6 +164,10 @@ class TrackerOptions:
             only, pixel noise only). Dot bodies always triangulate.
         bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
             s^2 = sigma_px^2 + b^2 (covariance and chi-square gate).
+        fiducial_observations: image points of the reprojection fit: ``corners`` (default:
+            the four corners of every fiducial, whatever the body's ``points``; they
+            constrain the orientation better than the centres) or ``model`` (the body's
+            model points: centres or corners).
     """
 
     sigma_px: float | None = None
@@ -181,6 +188,7 @@ class TrackerOptions:
     left_frame_id: str = DEFAULT_FRAME_ID
     pose_fit: str = "reprojection"
     bias_floor_px: float = 0.05
+    fiducial_observations: str = "corners"
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
@@ -193,6 +201,9 @@ class TrackerOptions:
             raise InputError(f"consistency_p must be in (0, 1), got {self.consistency_p}")
         if self.pose_fit not in POSE_FITS:
             raise InputError(f"pose_fit must be one of {POSE_FITS}, got {self.pose_fit!r}")
+        if self.fiducial_observations not in FIDUCIAL_OBSERVATIONS:
+            raise InputError(f"fiducial_observations must be one of {FIDUCIAL_OBSERVATIONS}, "
+                             f"got {self.fiducial_observations!r}")
         if not (np.isfinite(self.bias_floor_px) and self.bias_floor_px >= 0):
             raise InputError(f"bias_floor_px must be >= 0 px, got {self.bias_floor_px}")
 
@@ -432,10 +443,19 @@ class Tracker:
         self._reprojection = StereoReprojection(left, right, self.R, self.T) \
             if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
             else None
+        self._batch = BatchReprojection(left, right, self.R, self.T) \
+            if self._reprojection is not None else None
+        self._init_fiducial_tables()
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._sigma2_weight = _NOISE_PRIOR
+        # corner noise of the batched reprojection fit (its own online estimate)
+        self._corner_s2 = self._sigma2 + _CORNER_BIAS_PX**2
+        self._corner_weight = _NOISE_PRIOR
         self._kin = KinematicsStage(len(self.bodies), o)
         self._chi2_limit: dict[int, float] = {}
+        #: Clock of the stage timings (s): wall time by default; a bench on a shared
+        #: machine may set ``time.thread_time`` (CPU time of the calling thread).
+        self.clock: Callable[[], float] = time.perf_counter
 
     # ------------------------------------------------------------------ public
 
@@ -470,7 +490,8 @@ class Tracker:
             ImageFormatError: an image that is not (H, W) / (H, W, 3) uint8/uint16.
         """
         o = self.options
-        t0 = time.perf_counter()
+        clock = self.clock
+        t0 = clock()
         gl, gr = _gray(left_gray), _gray(right_gray)
         for side, g, cam in (("left", gl, self.left), ("right", gr, self.right)):
             if (g.shape[1], g.shape[0]) != cam.image_size:
@@ -486,24 +507,31 @@ class Tracker:
                     detect_dots(gr, polarity=p, min_area_px=o.dot_min_area_px,
                                 max_area_px=o.dot_max_area_px))
                 for p in self._polarities}
-        t1 = time.perf_counter()
+        t1 = clock()
         acc = _Points()
         one_camera: dict[int, list[str]] = {}
         counts = self._match_fiducials(fid, acc, one_camera)
         n_cand = self._match_dots(dots, acc)
-        t2 = time.perf_counter()
+        t2 = clock()
         uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
         X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r)
-        t3 = time.perf_counter()
+        t3 = clock()
         body_of, pid = body_of[keep_rows], pid[keep_rows]
         dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
         unlabelled = self._label(X, C, body_of, pid, dot_l, dot_r)
-        t3b = time.perf_counter()
+        t3b = clock()
         results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
         centers = {(d, side): det.centers for d, dets in fid.items()
                    for side, det in enumerate(dets)} if self._reprojection is not None else {}
+        fast = self._fit_batch(fid, X, body_of, pid, int(stamp_ns)) if self._batch is not None else {}
         for k, b in enumerate(self.bodies):
+            r = fast.get(k)  # type: ignore[assignment]
+            if r is not None:  # the batched ML pose: consistent, nothing to reject
+                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
+                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
+                fits.append((k, r))
+                continue
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
             # The reprojection fit where it adds information: markers seen by one camera
@@ -518,9 +546,9 @@ class Tracker:
                                       self._R_wl.T @ (r.t_world_body - self._t_wl))
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
-        t4 = time.perf_counter()
+        t4 = clock()
         results.extend(self._kin.step(int(stamp_ns), [r for _, r in fits]))
-        t5 = time.perf_counter()
+        t5 = clock()
         counters = FrameCounters(
             counts[0], counts[1], counts[2], counts[3], counts[4],
             sum(len(d[0]) for d in dots.values()), sum(len(d[1]) for d in dots.values()),
@@ -630,6 +658,179 @@ class Tracker:
             body_of[rows] = self._dot_bodies[lab.body_index]
             pid[rows] = self.bodies[self._dot_bodies[lab.body_index]].point_ids[lab.model_index]
         return int((body_of[cand] == -1).sum())
+
+    def _init_fiducial_tables(self) -> None:
+        """Per dictionary, arrays indexed by marker id: owning body (-1: none), model
+        corners (4, 3) and centre (3,) in the body frame; per body, model row by point id."""
+        o = self.options
+        self._fid_tab: dict[str, tuple[IntArray, FloatArray, FloatArray]] = {}
+        for d in self._dictionaries:
+            size = int(aruco_dictionary(d).bytesList.shape[0])
+            owner = np.full(size, -1, np.int64)
+            corners = np.zeros((size, 4, 3))
+            centres = np.zeros((size, 3))
+            for k, b in enumerate(self.bodies):
+                if b.kind != "aruco" or b.dictionary != d:
+                    continue
+                for m in b.markers:
+                    owner[m.marker_id] = k
+                    corners[m.marker_id] = self._corner_model[k][m.marker_id]
+                    centres[m.marker_id] = m.position - b.origin_offset_m
+            self._fid_tab[d] = (owner, corners, centres)
+        self._obs_corners = np.array([o.fiducial_observations == "corners"
+                                      or b.point_mode == "corners" for b in self.bodies], bool)
+        self._is_fiducial = np.array([b.kind == "aruco" for b in self.bodies] + [False], bool)
+        self._pid_row = []
+        for b in self.bodies:
+            table = np.full(int(b.point_ids.max()) + 1 if len(b.point_ids) else 1, -1, np.int64)
+            table[b.point_ids] = np.arange(len(b.point_ids))
+            self._pid_row.append(table)
+        self._r2_unit = float(chi2.isf(2.0 * chi2.sf(o.k_sigma**2, 1), 2))
+        # The batched fit's floor: the corner inset is a parameter there and the corner
+        # noise sigma_c is estimated from the same residuals, any floor included (adding
+        # b^2 would count it twice); marker centres keep the pixel noise and b^2.
+        self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
+
+    def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
+                   X: FloatArray, body_of: IntArray, pid: IntArray,
+                   stamp_ns: int) -> dict[int, BodyResult]:
+        """The reprojection ML pose (eq. 20, with the corner inset of
+        :mod:`calib_ros.tracking.batch_pose`) of every fiducial body, all at once: started
+        from the batched Kabsch fit of its triangulated points (3 or more), else from its
+        pose of a moment ago. Only consistent poses are returned (the inlier set stable,
+        the chi-square plausible, the position determined); the other bodies go through
+        the robust per-body path."""
+        o = self.options
+        nb = len(self.bodies)
+        R0 = np.zeros((nb, 3, 3))
+        t0 = np.zeros((nb, 3))
+        has_start = np.zeros(nb, bool)
+        span: dict[int, tuple[int, int]] = {}
+        rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
+        rows = rows[np.argsort(body_of[rows], kind="stable")]
+        kb = body_of[rows]
+        model_tri = np.empty((len(rows), 3))
+        if len(rows):
+            ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
+            for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
+                span[k] = (a0, n)
+                model_tri[a0:a0 + n] = self.bodies[k].points[
+                    self._pid_row[k][pid[rows[a0:a0 + n]]]]
+            good = n_tri >= 3
+            if good.any():
+                keep_rows = np.repeat(good, n_tri)
+                starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
+                Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
+                                                 starts)
+                if o.world is not None:  # the fit is in the left camera frame
+                    Rk = self._R_wl.T @ Rk
+                    tk = (tk - self._t_wl) @ self._R_wl
+                kg = ks[good][spread_ok]
+                R0[kg], t0[kg] = Rk[spread_ok], tk[spread_ok]
+                has_start[kg] = True
+        for k, last in enumerate(self._last_pose):
+            if not has_start[k] and last is not None and self._is_fiducial[k] and \
+                    0 <= stamp_ns - last[0] <= _RESTART_NS:
+                R0[k], t0[k] = last[1], last[2]
+                has_start[k] = True
+        if not has_start.any():
+            return {}
+        # every image point of those bodies in either camera
+        models, uvs, inward, sides, owners, pids = [], [], [], [], [], []
+        for d, dets in fid.items():
+            owner, corner_tab, centre_tab = self._fid_tab[d]
+            for side, det in enumerate(dets):
+                if not len(det):
+                    continue
+                own = owner[det.ids]
+                sel = own >= 0
+                sel[sel] = has_start[own[sel]]
+                if not sel.any():
+                    continue
+                use_c = self._obs_corners[own[sel]]
+                ids = det.ids[sel]
+                centres = det.centers[sel]
+                if use_c.any():
+                    c = det.corners[sel][use_c]  # (m, 4, 2)
+                    dirs = centres[use_c][:, None, :] - c
+                    dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
+                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
+                    uvs.append(c.reshape(-1, 2))
+                    inward.append(dirs.reshape(-1, 2))
+                    owners.append(np.repeat(own[sel][use_c], 4))
+                    pids.append((4 * ids[use_c, None] + np.arange(4)).reshape(-1))
+                    sides.append(np.full(4 * int(use_c.sum()), side))
+                if not use_c.all():
+                    models.append(centre_tab[ids[~use_c]])
+                    uvs.append(centres[~use_c])
+                    inward.append(np.zeros((int((~use_c).sum()), 2)))
+                    owners.append(own[sel][~use_c])
+                    pids.append(ids[~use_c])
+                    sides.append(np.full(int((~use_c).sum()), side))
+        if not owners:
+            return {}
+        obs_owner = np.concatenate(owners)
+        n_obs = np.bincount(obs_owner, minlength=nb)
+        ks = np.flatnonzero(has_start & (n_obs >= 4))
+        if not len(ks):
+            return {}
+        slot = np.full(nb, -1, np.int64)
+        slot[ks] = np.arange(len(ks))
+        obs_body = slot[obs_owner]
+        right = np.concatenate(sides)
+        order = np.flatnonzero(obs_body >= 0)
+        order = order[np.argsort(right[order], kind="stable")]  # left rows, then right
+        obs_body = obs_body[order]
+        s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
+        s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
+        assert self._batch is not None
+        fit = self._batch.fit(np.concatenate(models)[order], np.concatenate(uvs)[order],
+                              np.concatenate(inward)[order], obs_body,
+                              int(np.count_nonzero(right[order] == 0)), R0[ks], t0[ks],
+                              s2=s2_b, r2_unit=self._r2_unit)
+        out_pid = np.concatenate(pids)[order]
+        self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
+        out: dict[int, BodyResult] = {}
+        Bw = np.zeros((6, 6))
+        Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
+        for j, k in enumerate(ks.tolist()):
+            dof = int(fit.dof[j])
+            if not fit.consistent[j] or (dof > 0 and fit.chi2[j] > self._chi2_max(dof)):
+                continue
+            cov = Bw @ fit.covariance[j] @ Bw.T
+            sig = float(np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3]))))
+            if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+                continue
+            R_w = self._R_wl @ fit.R[j]
+            t_w = self._R_wl @ fit.t[j] + self._t_wl
+            rms = 0.0
+            if k in span:
+                a0, n = span[k]
+                e = X[rows[a0:a0 + n]] - model_tri[a0:a0 + n] @ R_w.T - t_w
+                rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+            rejected = tuple(sorted({int(p) for p in out_pid[(obs_body == j)
+                                                             & ~fit.inliers]}))
+            out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w, t_w, cov,
+                                int(fit.n_obs[j]), rejected, rms, float(fit.chi2[j]),
+                                single_camera=k not in span)
+        return out
+
+    def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
+                             ) -> None:
+        """Online estimate of the corner noise sigma_c from the batched fits' residuals
+        (rss / dof over the frame's consistent corner bodies), pooled over frames like the
+        pixel noise (module docstring): the corners' noise model s^2 = sigma_c^2."""
+        if self.options.sigma_px is not None:
+            return
+        use = fit.consistent & corners & (fit.dof > 0)
+        if not use.any():
+            return
+        dof = float(fit.dof[use].sum())
+        s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
+        s2_hat = float(np.clip(s2_hat, 0.02**2, 5.0**2))
+        w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))
+        self._corner_s2 = (w * self._corner_s2 + dof * s2_hat) / (w + dof)
+        self._corner_weight = w + dof
 
     def _chi2_max(self, dof: int) -> float:
         v = self._chi2_limit.get(dof)

@@ -1,0 +1,275 @@
+"""ML poses of many fiducial bodies at once: every body of a frame in one set of array calls.
+
+The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection` (METHODS.md
+section 7, eq. 20: the pose minimizing the reprojection error of every observed model
+point of either camera, noise s^2 = sigma^2 + b^2), for all bodies of a frame together:
+the observations of every body are one (P, ...) array sorted by body, the per-body normal
+equations are segment sums (``np.add.reduceat``) and the 6x6 solves one batched
+``np.linalg.solve``. Start: the weighted Kabsch/Horn fit of the body's triangulated points
+(tracking.rigid's step 1, batched over bodies); then Gauss-Newton on the left-multiplicative
+update x = exp(dtheta^) R X + t + dt. Hand-written rather than scipy.optimize.least_squares:
+a few 6x6 steps per body from a start within a fraction of a pixel, where least_squares'
+set-up per call (one per body and frame) would cost more than the whole frame's budget.
+
+Corner inset: refined fiducial corners are biased towards their marker's centre (about
+0.2 px on small rendered markers, the same in both cameras), which the rigid model cannot
+absorb except by moving the body away (a millimetre-level depth bias at 1 m). The model of
+a corner observation therefore has one more parameter per body, the inset beta (px):
+u = pi_c(R X + t) + beta d, d the unit image direction from the observed corner towards
+its marker's observed centre (the intersection of the diagonals, where the inset cancels);
+beta is estimated with the pose and marginalized out of its covariance.
+
+Outliers: observations beyond the k-sigma circle of their body's noise are rejected and
+the fit repeated (a badly refined corner); a body with more than a quarter of its
+observations rejected (a mislabelled marker, a reflection), an unstable inlier set or any
+other doubt is reported inconsistent and left to the robust per-body path of the tracker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import DegenerateGeometryError
+from calib_ros.tracking.reprojection import _cross_rows
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: Smallest ratio of the second to the first singular value of a body's centred
+#: triangulated points for the Kabsch start (collinear points: left to the robust path).
+_SPREAD_RATIO = 1e-3
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class BatchPoses:
+    """Poses of B bodies in the left camera frame (:func:`fit_batch`).
+
+    Attributes:
+        R: (B, 3, 3), t: (B, 3): x_left = R x_body + t (m).
+        covariance: (B, 6, 6) s^2 (J^T J)^-1, order (x, y, z, rot_x, rot_y, rot_z) about
+            the left camera's axes (m, rad).
+        chi2: (B,) sum of squared normalized residuals of the inliers (eq. 20 at the
+            solution).
+        n_obs: (B,) inlier image points per body.
+        dof: (B,) degrees of freedom of the chi-square: 2 n_obs - 6, less one for the
+            inset of a body observed by its corners.
+        consistent: (B,) the inlier set stable (every inlier within the k-sigma circle,
+            every rejected observation outside it), at most a quarter of the body's
+            observations rejected, the normal equations well determined and the steps
+            converged.
+        rms_px: (B,) RMS reprojection error of the inliers (px).
+        inliers: (P,) observations kept (outside the k-sigma circle: rejected).
+        inset_px: (B,) the estimated inward bias beta of the body's corners (px).
+    """
+
+    R: FloatArray
+    t: FloatArray
+    covariance: FloatArray
+    chi2: FloatArray
+    n_obs: IntArray
+    dof: IntArray
+    consistent: BoolArray
+    rms_px: FloatArray
+    inliers: BoolArray
+    inset_px: FloatArray
+
+
+def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
+                 weights: FloatArray | None = None) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """Weighted Kabsch/Horn fits of many bodies at once (tracking.rigid step 1, batched).
+
+    Args:
+        model: (P, 3) model points (body frames, m), grouped by body.
+        measured: (P, 3) the same points measured (m).
+        starts: (B,) index of each body's first row (rows of body b: starts[b] to
+            starts[b + 1]); every body has at least 3 rows.
+        weights: (P,) positive weights (default 1).
+
+    Returns:
+        R (B, 3, 3), t (B, 3) with measured ~ R model + t, and ok (B,): False where the
+        model points are collinear (rotation undetermined).
+    """
+    w = np.ones(len(model)) if weights is None else np.asarray(weights, float)
+    wsum = np.add.reduceat(w, starts)
+    x0 = np.add.reduceat(model * w[:, None], starts) / wsum[:, None]
+    y0 = np.add.reduceat(measured * w[:, None], starts) / wsum[:, None]
+    counts = np.diff(np.append(starts, len(model)))
+    xc = model - np.repeat(x0, counts, axis=0)
+    yc = measured - np.repeat(y0, counts, axis=0)
+    H = np.add.reduceat((xc * w[:, None])[:, :, None] * yc[:, None, :], starts)
+    S = np.add.reduceat((xc * w[:, None])[:, :, None] * xc[:, None, :], starts)
+    ev = np.linalg.eigvalsh(S)  # ascending: the spread of the model points
+    ok = ev[:, 1] > (_SPREAD_RATIO**2) * np.maximum(ev[:, 2], 1e-300)
+    U, _, Vt = np.linalg.svd(H)
+    V = Vt.transpose(0, 2, 1)
+    d = np.sign(np.linalg.det(V) * np.linalg.det(U))
+    V[:, :, 2] *= d[:, None]  # diag(1, 1, det(V U^T)): a rotation, never a reflection
+    R = V @ U.transpose(0, 2, 1)
+    t = y0 - np.einsum("bij,bj->bi", R, x0)
+    return R, t, ok
+
+
+def exp_so3_batch(w: FloatArray) -> FloatArray:
+    """(B, 3, 3) rotations exp(w^) of (B, 3) rotation vectors (Rodrigues' formula, with its
+    series below 1e-8 rad^2; hand-written: cv2.Rodrigues takes one vector per call)."""
+    th2 = np.einsum("bi,bi->b", w, w)
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+class BatchReprojection:
+    """The rig's constant parts for :meth:`fit` (built once per tracker).
+
+    Args:
+        left, right: camera models (raw, distorted pixels; zero skew).
+        R, T: x_right = R x_left + T (m).
+
+    Raises:
+        DegenerateGeometryError: a camera model with skew.
+    """
+
+    def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
+                 T: FloatArray) -> None:
+        if left.skew != 0.0 or right.skew != 0.0:
+            raise DegenerateGeometryError("the reprojection fit needs zero-skew camera models")
+        self._K = (np.asarray(left.K, float), np.asarray(right.K, float))
+        self._D = (np.asarray(left.D, float), np.asarray(right.D, float))
+        self._R = np.asarray(R, float).reshape(3, 3)
+        self._T = np.asarray(T, float).reshape(3)
+        self._zero = np.zeros(3)
+        self._arange = np.arange(0)
+
+    def _rows(self, n: int) -> IntArray:
+        if len(self._arange) < n:
+            self._arange = np.arange(2 * n)
+        return self._arange[:n]
+
+    def _terms(self, model: FloatArray, uv: FloatArray, inward: FloatArray, n_left: int,
+               body: IntArray, R: FloatArray, t: FloatArray, beta: FloatArray
+               ) -> tuple[FloatArray, FloatArray]:
+        """(P, 2) residuals and (P, 2, 7) Jacobians in (dt, dtheta, beta) of every
+        observation (rows [0, n_left) of the left camera, the others of the right one)."""
+        # R_b X for every row: X times every body's R^T side by side, then each row's block
+        RX = (model @ R.transpose(0, 2, 1).transpose(1, 0, 2).reshape(3, -1)).reshape(
+            len(model), -1, 3)[self._rows(len(model)), body]
+        xl = RX + t[body]
+        res = np.empty((len(model), 2))
+        J = np.empty((len(model), 2, 7))
+        Jx = J[:, :, :3]
+        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, len(model)))):
+            if sl.stop <= sl.start:
+                continue
+            xc = xl[sl] if cam == 0 else xl[sl] @ self._R.T + self._T
+            proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
+                                          self._D[cam])
+            res[sl] = proj.reshape(-1, 2) - uv[sl]
+            j = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam (tvec columns at rvec = 0)
+            Jx[sl] = j if cam == 0 else j @ self._R  # d u / d x_left
+        J[:, :, 3:6] = _cross_rows(RX, Jx)  # d u / d dtheta = -Jx (R X)^
+        J[:, :, 6] = inward
+        res += beta[body, None] * inward
+        return res, J
+
+    def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
+            n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
+            iterations: int = 8) -> BatchPoses:
+        """Eq. 20 for every body from (R0, t0) (module docstring).
+
+        Args:
+            model: (P, 3) model points (body frames, m): the ``n_left`` observations of the
+                left camera, then those of the right camera.
+            uv: (P, 2) their observed pixels.
+            inward: (P, 2) unit image direction from a corner towards its marker's centre
+                (zero for observations without the inset, e.g. marker centres).
+            body: (P,) body index 0..B-1 of each row; at least 4 rows per body.
+            n_left: rows of the left camera.
+            R0, t0: (B, 3, 3), (B, 3) starting poses, x_left = R0 x_body + t0.
+            s2: (B,) noise variance s^2 = sigma^2 + b^2 of each body's observations (px^2).
+            r2_unit: squared radius of the k-sigma circle of one observation in units of
+                s^2 (the chi-square(2) quantile of the k-sigma tail).
+            iterations: Gauss-Newton steps at most per pass.
+
+        Returns:
+            BatchPoses; H and the residuals are those of the last evaluation, before a
+            final step shorter than 0.01 standard deviations.
+        """
+        B = len(R0)
+        s2 = np.asarray(s2, float).reshape(B)
+        counts = np.bincount(body, minlength=B)
+        # one-hot rows of the residual vector (2 per observation) per body: the per-body
+        # normal equations J_b^T J_b and J_b^T r_b as one matrix product each
+        onehot = np.zeros((len(body), B))
+        onehot[self._rows(len(body)), body] = 1.0
+        # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
+        prior = np.zeros((B, 7, 7))
+        has_inset = np.bincount(body, weights=np.abs(inward).sum(axis=1), minlength=B) > 0
+        prior[~has_inset, 6, 6] = 1e6
+        R, t = np.array(R0, float), np.array(t0, float)
+        beta = np.zeros(B)
+        inlier = np.ones(len(body), bool)
+        r2_max = r2_unit * s2[body]
+        converged = np.zeros(B, bool)
+        for _ in range(3):  # fit; reject the observations beyond the circle, refit
+            w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
+            converged[:] = False
+            for _ in range(iterations):
+                res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
+                Jf = J.reshape(-1, 7)
+                M = (w * Jf[:, None, :]).reshape(len(Jf), 7 * B).T  # (7B, 2P)
+                H = (M @ Jf).reshape(B, 7, 7) + prior
+                g = (M @ res.reshape(-1)).reshape(B, 7)
+                try:
+                    step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
+                except np.linalg.LinAlgError:
+                    return _inconsistent(R, t, counts, inlier)
+                step[converged] = 0.0
+                # converged: a step below 0.01 standard deviations of the estimate (step^T
+                # H step / s^2 is its squared length in sigmas); that last step is taken
+                converged |= np.einsum("bi,bij,bj->b", step, H, step) < 1e-4 * s2
+                t = t + step[:, :3]
+                R = exp_so3_batch(step[:, 3:6]) @ R
+                beta = beta + step[:, 6]
+                if converged.all():
+                    break
+            r2 = np.einsum("pk,pk->p", res, res)
+            new = r2 <= r2_max
+            if np.array_equal(new, inlier):
+                break
+            inlier = new
+        n_in = np.bincount(body, weights=inlier, minlength=B).astype(np.int64)
+        rss = np.bincount(body, weights=r2 * inlier, minlength=B)
+        stable = np.bincount(body, weights=inlier != (r2 <= r2_max), minlength=B) == 0
+        det = np.linalg.det(H)
+        # at most a quarter of a body's observations rejected (else: the robust path)
+        ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & \
+            np.isfinite(det) & (det > 0)
+        cov = np.full((B, 6, 6), np.nan)
+        if ok.any():  # the pose block of the inverse: beta marginalized out
+            cov[ok] = np.linalg.inv(H[ok])[:, :6, :6] * s2[ok, None, None]
+        dof = 2 * n_in - 6 - has_inset
+        return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
+                          np.sqrt(rss / np.maximum(n_in, 1)), inlier, beta)
+
+
+def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
+                  inlier: BoolArray) -> BatchPoses:
+    """Every body left to the robust path (a singular system somewhere in the batch)."""
+    B = len(counts)
+    return BatchPoses(R, t, np.full((B, 6, 6), np.nan), np.full(B, np.nan), counts,
+                      2 * counts - 7, np.zeros(B, bool), np.full(B, np.nan), inlier,
+                      np.zeros(B))
+
+
+__all__ = ["BatchPoses", "BatchReprojection", "exp_so3_batch", "kabsch_batch"]
