@@ -2,14 +2,15 @@
 
 The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection` (METHODS.md
 section 7, eq. 20: the pose minimizing the reprojection error of every observed model
-point of either camera, noise s^2 = sigma^2 + b^2), for all bodies of a frame together:
-the observations of every body are one (P, ...) array sorted by body, the per-body normal
-equations are segment sums (``np.add.reduceat``) and the 6x6 solves one batched
-``np.linalg.solve``. Start: the weighted Kabsch/Horn fit of the body's triangulated points
-(tracking.rigid's step 1, batched over bodies); then Gauss-Newton on the left-multiplicative
-update x = exp(dtheta^) R X + t + dt. Hand-written rather than scipy.optimize.least_squares:
-a few 6x6 steps per body from a start within a fraction of a pixel, where least_squares'
-set-up per call (one per body and frame) would cost more than the whole frame's budget.
+point of either camera), for all bodies of a frame together: the observations of every
+body are one (P, ...) array, the per-body normal equations one matrix product (one-hot
+rows) and the 7x7 solves one batched ``np.linalg.solve``. Start: the weighted Kabsch/Horn
+fit of the body's triangulated points (tracking.rigid's step 1, batched over bodies) or
+its pose of a moment ago; then Gauss-Newton on the left-multiplicative update
+x = cay(dtheta) R X + t + dt (the Cayley map: a rotation equal to exp(dtheta^) to second
+order). Hand-written rather than scipy.optimize.least_squares: two or three 7x7 steps per
+body from a start within a few standard deviations, where least_squares' set-up per call
+(one per body and frame) would cost more than the whole frame's budget.
 
 Corner inset: refined fiducial corners are biased towards their marker's centre (about
 0.2 px on small rendered markers, the same in both cameras), which the rigid model cannot
@@ -35,11 +36,22 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError
-from calib_ros.tracking.reprojection import _cross_rows
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+def _hat_basis() -> FloatArray:
+    """(3, 9) B with (v @ B).reshape(3, 3) = v^ (the skew matrix of v) for rows v."""
+    B = np.zeros((3, 3, 3))
+    B[0, 2, 1], B[0, 1, 2] = 1.0, -1.0
+    B[1, 0, 2], B[1, 2, 0] = 1.0, -1.0
+    B[2, 1, 0], B[2, 0, 1] = 1.0, -1.0
+    return B.reshape(3, 9)
+
+
+_HAT = _hat_basis()
+_HAT_T = _HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -115,18 +127,17 @@ def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
     return R, t, ok
 
 
-def exp_so3_batch(w: FloatArray) -> FloatArray:
-    """(B, 3, 3) rotations exp(w^) of (B, 3) rotation vectors (Rodrigues' formula, with its
-    series below 1e-8 rad^2; hand-written: cv2.Rodrigues takes one vector per call)."""
-    th2 = np.einsum("bi,bi->b", w, w)
-    small = th2 < 1e-8
-    th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+def cayley_batch(w: FloatArray) -> FloatArray:
+    """(B, 3, 3) rotations of (B, 3) vectors by the Cayley map (I - c^)^-1 (I + c^), c = w/2.
+
+    The retraction of the Gauss-Newton updates: a rotation for any w, equal to exp(w^) to
+    second order (so the steps keep the left-multiplicative Jacobian), and in closed form
+    I + 2 (c^ + c^2) / (1 + |c|^2) (hand-written: no library takes a batch in one call).
+    """
+    c = 0.5 * w
+    C = (c @ _HAT).reshape(-1, 3, 3)
+    k = 2.0 / (1.0 + np.einsum("bi,bi->b", c, c))
+    return np.eye(3) + k[:, None, None] * (C + C @ C)
 
 
 class BatchReprojection:
@@ -177,14 +188,15 @@ class BatchReprojection:
             res[sl] = proj.reshape(-1, 2) - uv[sl]
             j = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam (tvec columns at rvec = 0)
             Jx[sl] = j if cam == 0 else j @ self._R  # d u / d x_left
-        J[:, :, 3:6] = _cross_rows(RX, Jx)  # d u / d dtheta = -Jx (R X)^
+        # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
+        J[:, :, 3:6] = Jx @ (RX @ _HAT_T).reshape(-1, 3, 3)
         J[:, :, 6] = inward
         res += beta[body, None] * inward
         return res, J
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
-            iterations: int = 8) -> BatchPoses:
+            iterations: int = 6) -> BatchPoses:
         """Eq. 20 for every body from (R0, t0) (module docstring).
 
         Args:
@@ -199,11 +211,13 @@ class BatchReprojection:
             s2: (B,) noise variance s^2 = sigma^2 + b^2 of each body's observations (px^2).
             r2_unit: squared radius of the k-sigma circle of one observation in units of
                 s^2 (the chi-square(2) quantile of the k-sigma tail).
-            iterations: Gauss-Newton steps at most per pass.
+            iterations: Gauss-Newton steps per pass at most (at least 2; from a start
+                within a few standard deviations two are enough).
 
         Returns:
-            BatchPoses; H and the residuals are those of the last evaluation, before a
-            final step shorter than 0.01 standard deviations.
+            BatchPoses; H is that of the last evaluation, before the last step, the
+            residuals those after it to first order (converged: the next step predicted
+            below 0.01 standard deviations).
         """
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)
@@ -223,8 +237,8 @@ class BatchReprojection:
         converged = np.zeros(B, bool)
         for _ in range(3):  # fit; reject the observations beyond the circle, refit
             w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
-            converged[:] = False
-            for _ in range(iterations):
+            lengths: list[FloatArray] = []
+            for it in range(iterations):
                 res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
                 Jf = J.reshape(-1, 7)
                 M = (w * Jf[:, None, :]).reshape(len(Jf), 7 * B).T  # (7B, 2P)
@@ -234,15 +248,20 @@ class BatchReprojection:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
                     return _inconsistent(R, t, counts, inlier)
-                step[converged] = 0.0
-                # converged: a step below 0.01 standard deviations of the estimate (step^T
-                # H step / s^2 is its squared length in sigmas); that last step is taken
-                converged |= np.einsum("bi,bij,bj->b", step, H, step) < 1e-4 * s2
                 t = t + step[:, :3]
-                R = exp_so3_batch(step[:, 3:6]) @ R
+                R = cayley_batch(step[:, 3:6]) @ R
                 beta = beta + step[:, 6]
-                if converged.all():
-                    break
+                # squared step length in standard deviations: step^T H step / s^2;
+                # converged: the next step, predicted from the contraction of the last
+                # two (L_next ~ L_last^2 / L_before), below 0.01 standard deviations
+                lengths.append(np.einsum("bi,bij,bj->b", step, H, step) / s2)
+                if it:
+                    nxt = lengths[-1] ** 2 / np.maximum(lengths[-2], 1e-300)
+                    converged = np.minimum(lengths[-1], nxt) < 1e-4
+                    if converged.all():
+                        break
+            # the residuals after the last step, to first order in it
+            res = res + np.einsum("pkj,pj->pk", J, step[body])
             r2 = np.einsum("pk,pk->p", res, res)
             new = r2 <= r2_max
             if np.array_equal(new, inlier):
@@ -272,4 +291,4 @@ def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
                       np.zeros(B))
 
 
-__all__ = ["BatchPoses", "BatchReprojection", "exp_so3_batch", "kabsch_batch"]
+__all__ = ["BatchPoses", "BatchReprojection", "cayley_batch", "kabsch_batch"]

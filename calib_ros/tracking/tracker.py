@@ -54,8 +54,8 @@ from calib_ros.core.errors import (
     NotEnoughSamplesError,
 )
 from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
-from calib_ros.core.triangulate import stereo_triangulator
 from calib_ros.core.targets import aruco_dictionary
+from calib_ros.core.triangulate import stereo_triangulator
 from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import (
     Body,
@@ -81,6 +81,7 @@ from calib_ros.tracking.rigid import fit_rigid_robust
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 TRACKED = "tracked"
 LOST = "lost"
@@ -510,7 +511,10 @@ class Tracker:
         t1 = clock()
         acc = _Points()
         one_camera: dict[int, list[str]] = {}
-        counts = self._match_fiducials(fid, acc, one_camera)
+        # marker centres once per frame (FiducialDetections.centers computes them)
+        centers = {(d, side): det.centers for d, dets in fid.items()
+                   for side, det in enumerate(dets)}
+        counts = self._match_fiducials(fid, centers, acc, one_camera)
         n_cand = self._match_dots(dots, acc)
         t2 = clock()
         uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
@@ -522,9 +526,8 @@ class Tracker:
         t3b = clock()
         results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
-        centers = {(d, side): det.centers for d, dets in fid.items()
-                   for side, det in enumerate(dets)} if self._reprojection is not None else {}
-        fast = self._fit_batch(fid, X, body_of, pid, int(stamp_ns)) if self._batch is not None else {}
+        fast = self._fit_batch(fid, centers, X, body_of, pid, int(stamp_ns)) \
+            if self._batch is not None else {}
         for k, b in enumerate(self.bodies):
             r = fast.get(k)  # type: ignore[assignment]
             if r is not None:  # the batched ML pose: consistent, nothing to reject
@@ -561,7 +564,8 @@ class Tracker:
     # ------------------------------------------------------------------ stages
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                         acc: _Points, one_camera: dict[int, list[str]]) -> tuple[int, ...]:
+                         centers: dict[tuple[str, int], FloatArray], acc: _Points,
+                         one_camera: dict[int, list[str]]) -> tuple[int, ...]:
         n_l = n_r = only_l = only_r = unknown = 0
         for d, (L, R) in fid.items():
             n_l += len(L)
@@ -579,20 +583,32 @@ class Tracker:
                     else:
                         only_r += 1
             unknown += sum(1 for mid in ids_l & ids_r if (d, mid) not in self._fid_owner)
-            both = sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner)
-            if not both:
+            both = np.array(sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner),
+                            np.int64)
+            if not len(both):
                 continue
             il = np.searchsorted(L.ids, both)
             ir = np.searchsorted(R.ids, both)
-            cl, cr = L.centers, R.centers
-            for mid, a, c in zip(both, il, ir, strict=True):
-                k = self._fid_owner[(d, mid)]
-                body = self.bodies[k]
-                if body.point_mode == "corners":
-                    acc.add(L.corners[a], R.corners[c], np.full(4, k),
-                            4 * mid + np.arange(4))
-                else:
-                    acc.add(cl[a:a + 1], cr[c:c + 1], np.array([k]), np.array([mid]))
+            k = self._fid_tab[d][0][both]
+            corner = self._point_corners[k]
+            if not corner.any():  # every marker at its centre: one point each
+                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], k, both)
+                continue
+            # corners (4 points) or the centre (1 point) per marker, in id order
+            n = np.where(corner, 4, 1)
+            first = np.concatenate([[0], np.cumsum(n)[:-1]])
+            uv_l = np.empty((int(n.sum()), 2))
+            uv_r = np.empty_like(uv_l)
+            pid = np.empty(len(uv_l), np.int64)
+            c_rows = (first[corner, None] + np.arange(4)).reshape(-1)
+            uv_l[c_rows] = L.corners[il[corner]].reshape(-1, 2)
+            uv_r[c_rows] = R.corners[ir[corner]].reshape(-1, 2)
+            pid[c_rows] = (4 * both[corner, None] + np.arange(4)).reshape(-1)
+            m_rows = first[~corner]
+            uv_l[m_rows] = centers[(d, 0)][il[~corner]]
+            uv_r[m_rows] = centers[(d, 1)][ir[~corner]]
+            pid[m_rows] = both[~corner]
+            acc.add(uv_l, uv_r, np.repeat(k, n), pid)
         return n_l, n_r, only_l, only_r, unknown
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
@@ -677,6 +693,8 @@ class Tracker:
                     corners[m.marker_id] = self._corner_model[k][m.marker_id]
                     centres[m.marker_id] = m.position - b.origin_offset_m
             self._fid_tab[d] = (owner, corners, centres)
+        self._point_corners = np.array([b.point_mode == "corners" for b in self.bodies]
+                                       + [False], bool)
         self._obs_corners = np.array([o.fiducial_observations == "corners"
                                       or b.point_mode == "corners" for b in self.bodies], bool)
         self._is_fiducial = np.array([b.kind == "aruco" for b in self.bodies] + [False], bool)
@@ -692,8 +710,8 @@ class Tracker:
         self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                   X: FloatArray, body_of: IntArray, pid: IntArray,
-                   stamp_ns: int) -> dict[int, BodyResult]:
+                   centers: dict[tuple[str, int], FloatArray], X: FloatArray,
+                   body_of: IntArray, pid: IntArray, stamp_ns: int) -> dict[int, BodyResult]:
         """The reprojection ML pose (eq. 20, with the corner inset of
         :mod:`calib_ros.tracking.batch_pose`) of every fiducial body, all at once: started
         from the batched Kabsch fit of its triangulated points (3 or more), else from its
@@ -749,7 +767,7 @@ class Tracker:
                     continue
                 use_c = self._obs_corners[own[sel]]
                 ids = det.ids[sel]
-                centres = det.centers[sel]
+                centres = centers[(d, side)][sel]
                 if use_c.any():
                     c = det.corners[sel][use_c]  # (m, 4, 2)
                     dirs = centres[use_c][:, None, :] - c
