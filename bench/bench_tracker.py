@@ -7,12 +7,19 @@ kinematics; the achievable frame rate (one core); and the position error against
 analytic truth beside the bound the published covariance predicts (RMS of the predicted
 standard deviations, a Cramer-Rao-style bound for the ML fit at the estimated pixel noise).
 
+Times are CPU time of the tracking thread (``time.thread_time``: on a shared machine other
+processes do not count; run with ``OPENBLAS_NUM_THREADS=1`` for one core). Stages: pose is
+the ML pose (the batched reprojection fit, and the per-body robust path where needed), gate
+the consistency gate of the batched poses. It prints the position NEES per body and the
+share inside the 95 % ellipsoid.
+
 For ArUco bodies it also times, on the same frames and detections, a plain Kabsch
 baseline: markers matched by id, centres undistorted and triangulated by
 ``cv2.triangulatePoints``, one SVD (Kabsch) fit per body; it prints our time beyond
 detection beside it.
 
-Run: ``.venv/bin/python bench/bench_tracker.py [--frames 24]`` (about 30 s).
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 24]``
+(about a minute, mostly rendering).
 """
 
 from __future__ import annotations
@@ -29,7 +36,8 @@ from calib_ros.synth.tracking import tracking_scene
 from calib_ros.tracking.markers import detect_fiducials
 from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
-STAGES = ("detection", "matching", "triangulation", "fitting", "kinematics")
+STAGES = ("detection", "matching", "triangulation", "pose", "gate", "kinematics")
+CHI2_3_95 = 7.814727903251178  # scipy.stats.chi2.ppf(0.95, 3)
 
 
 def rig_720p() -> StereoRig:
@@ -89,7 +97,9 @@ def run(markers: str, rig: StereoRig, n_frames: int) -> None:
     frames = [scene.render_frame(i) for i in range(n_frames)]
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
                       options=TrackerOptions(mode="causal"))
+    tracker.clock = time.thread_time  # CPU time of this thread: other processes don't count
     times, err2, pred2, tracked = [], [], [], 0
+    nees: list[list[float]] = [[] for _ in scene.bodies]
     for rep in range(2):  # the first pass warms caches; the second is timed
         tracker.reset()
         for i, (left, right) in enumerate(frames):
@@ -99,23 +109,28 @@ def run(markers: str, rig: StereoRig, n_frames: int) -> None:
                 continue
             t = r.timings
             times.append([t.detection_ms, t.matching_ms, t.triangulation_ms, t.fitting_ms,
-                          t.kinematics_ms])
+                          t.gate_ms, t.kinematics_ms])
             for k, b in enumerate(r.bodies):
                 if b.tracked:
                     tracked += 1
-                    err2.append(np.sum((b.t_world_body - scene.state(i, k).position) ** 2))
+                    e = b.t_world_body - scene.state(i, k).position
+                    err2.append(np.sum(e**2))
                     pred2.append(np.trace(b.covariance[:3, :3]))
+                    nees[k].append(float(e @ np.linalg.solve(b.covariance[:3, :3], e)))
     med = np.median(np.array(times), axis=0)
     w, h = rig.left.image_size
     split = ", ".join(f"{s} {v:.3f}" for s, v in zip(STAGES, med, strict=True))
-    math_ms = med[2] + med[3] + med[4]
+    math_ms = med[2] + med[3] + med[4] + med[5]
     print(f"{markers:5s} {w}x{h}, 4 bodies x 4 markers: {split} ms")
     print(f"      total {med.sum():.2f} ms -> {1e3 / med.sum():.0f} frames/s on one core; "
-          f"triangulation + fitting + kinematics {math_ms:.2f} ms (goal < 2 ms)")
+          f"triangulation + pose + gate + kinematics {math_ms:.2f} ms")
     print(f"      tracked {tracked}/{4 * n_frames} body-frames; position error RMS "
           f"{1e3 * np.sqrt(np.mean(err2)):.3f} mm vs covariance bound "
           f"{1e3 * np.sqrt(np.mean(pred2)):.3f} mm (pixel noise estimate "
           f"{tracker.sigma_px:.3f} px)")
+    print("      position NEES per body (goal 2 to 4.5; 3 = honest): "
+          + ", ".join(f"{np.mean(v):.2f}" for v in nees) + "; inside the 95 % ellipsoid: "
+          + ", ".join(f"{np.mean(np.array(v) <= CHI2_3_95):.2f}" for v in nees))
     if markers == "aruco":
         base = kabsch_ms(rig, scene.bodies, frames)
         beyond = med.sum() - med[0]

@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from itertools import islice
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
@@ -315,11 +314,28 @@ def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, Fl
 
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
-    """Local polynomial fit of one window; position, R, v, a, omega, alpha, variances.
+    """Local polynomial fit of one window: :func:`_fit_windows` for one body."""
+    out = _fit_windows(t_s, Rs[None], ts[None], t_query_s, degree, min_samples)
+    return tuple(o[0] for o in out)
 
-    The variances (6, 3) are those of :attr:`BodyKinematics.variances`; the rotation rows
-    take J_l(phi0) ~ I (phi0 is the offset from the sample nearest the query: one frame's
-    rotation at most), so rates of phi stand for omega and alpha in their uncertainty.
+
+def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
+                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
+    """Local polynomial fits of B bodies' windows on the same stamps, at once.
+
+    Args:
+        t_s: (n,) sample times (s). Rs: (B, n, 3, 3) orientations. ts: (B, n, 3) positions.
+        t_query_s: time of the estimate (s). degree, min_samples: as the estimator.
+
+    Returns:
+        (B, ...) arrays: position (3), R (3, 3), v, a, omega, alpha (3), variances (6, 3)
+        and residual variances (3, 6), as :attr:`BodyKinematics.variances` and
+        :attr:`BodyKinematics.residual_variances`. The variances' rotation rows take
+        J_l(phi0) ~ I (phi0 is the offset from the sample nearest the query: one frame's
+        rotation at most), so rates of phi stand for omega and alpha in their uncertainty.
+
+    Raises:
+        NotEnoughSamplesError: too few samples, or stamps that do not determine the fit.
     """
     n = len(t_s)
     if n < min_samples:
@@ -327,7 +343,8 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
             f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
             "widen window_s, lower the degree, or wait for more frames")
     tau = np.ascontiguousarray(t_s - t_query_s, dtype=np.float64)
-    both, h, ratio, g = _design(tau.tobytes(), degree)
+    key = tau.tobytes()
+    both, h, ratio, g = _design(key, degree)
     p = degree + 1
     pinv, resid_op = both[:p], both[p:]
     if not h > 0:
@@ -337,48 +354,55 @@ def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: floa
         raise NotEnoughSamplesError(
             f"the {n} stamps in the window do not determine a degree-{degree} polynomial "
             "(too clustered); widen window_s or lower the degree")
+    B = len(Rs)
     ref = int(np.argmin(np.abs(tau)))
-    R_ref = Rs[ref]
-    phi = _log_batch(Rs @ R_ref.T)
-    if np.max(np.einsum("ij,ij->i", phi, phi)) > (0.75 * np.pi) ** 2:  # rare: > 135 deg
-        phi = _unwrap_rotvecs(phi, np.arange(ref, n))
-        phi = _unwrap_rotvecs(phi, np.arange(ref, -1, -1))
-    Y = np.concatenate([ts, phi], axis=1)  # (n, 6)
-    coef = pinv @ Y  # the least-squares solution of V coef = Y (lstsq, without its SVD)
-    value = coef[0]
-    rate = coef[1] / h
-    accel = 2.0 * coef[2] / h**2
-    phi0, phi_d, phi_dd = value[3:], rate[3:], accel[3:]
-    R = cv2.Rodrigues(np.ascontiguousarray(phi0))[0] @ R_ref
-    omega, alpha = _angular_rates(phi0, phi_d, phi_dd)
+    R_ref = Rs[:, ref]  # (B, 3, 3)
+    phi = _log_batch((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
+                     ).reshape(B, n, 3)
+    far = np.max(np.einsum("bij,bij->bi", phi, phi), axis=1) > (0.75 * np.pi) ** 2
+    for k in np.flatnonzero(far):  # rare: > 135 deg from the reference
+        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, n))
+        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
+    Y = np.concatenate([ts, phi], axis=2)  # (B, n, 6)
+    coef = np.einsum("pn,bnk->bpk", pinv, Y)  # lstsq of V coef = Y, without its SVD
+    value = coef[:, 0]
+    rate = coef[:, 1] / h
+    accel = 2.0 * coef[:, 2] / h**2
+    R = Rotation.from_rotvec(value[:, 3:]).as_matrix() @ R_ref
+    omega = np.empty((B, 3))
+    alpha = np.empty((B, 3))
+    for k in range(B):
+        omega[k], alpha[k] = _angular_rates(value[k, 3:], rate[k, 3:], accel[k, 3:])
     if n > p:
-        res = resid_op @ Y
-        s2 = np.einsum("ij,ij->j", res, res) / (n - p)  # (6,) residual variance
+        res = np.einsum("mn,bnk->bmk", resid_op, Y)
+        s2 = np.einsum("bij,bij->bj", res, res) / (n - p)  # (B, 6) residual variance
     else:
-        s2 = np.full(6, np.nan)
+        s2 = np.full((B, 6), np.nan)
     # Truncation bias (the first neglected term, which the residual variance does not
     # show): estimated by the difference with a fit of higher degree whose extra term
     # reaches the quantity (odd terms bias the rate, even ones the acceleration on a
     # near-symmetric window), its square added to the variance.
-    b2 = np.zeros(6)
-    c2 = np.zeros(6)
+    b2 = np.zeros((B, 6))
+    c2 = np.zeros((B, 6))
     for hi, which in ((degree + 1 if degree % 2 == 0 else degree + 2, 1),
                       (degree + 2 if degree % 2 == 0 else degree + 1, 2)):
         if n <= hi + 1:
             continue
-        both_hi, h_hi, ratio_hi, _ = _design(tau.tobytes(), hi)
+        both_hi, h_hi, ratio_hi, _ = _design(key, hi)
         if ratio_hi < 1e-6:
             continue
         if which == 1:
-            b2 = ((both_hi[1] @ Y) / h_hi - rate) ** 2
+            b2 = (both_hi[1] @ Y / h_hi - rate) ** 2
         else:
             c2 = (2.0 * (both_hi[2] @ Y) / h_hi**2 - accel) ** 2
-    var = np.empty((6, 3))
-    var[0], var[1] = s2[:3] * g[0], s2[3:] * g[0]
-    var[2], var[4] = s2[:3] * g[1] / h**2 + b2[:3], s2[3:] * g[1] / h**2 + b2[3:]
-    var[3] = s2[:3] * 4.0 * g[2] / h**4 + c2[:3]
-    var[5] = s2[3:] * 4.0 * g[2] / h**4 + c2[3:]
-    return value[:3], R, rate[:3], accel[:3], omega, alpha, var, np.stack([s2, b2, c2])
+    var = np.empty((B, 6, 3))
+    var[:, 0], var[:, 1] = s2[:, :3] * g[0], s2[:, 3:] * g[0]
+    var[:, 2] = s2[:, :3] * g[1] / h**2 + b2[:, :3]
+    var[:, 4] = s2[:, 3:] * g[1] / h**2 + b2[:, 3:]
+    var[:, 3] = s2[:, :3] * 4.0 * g[2] / h**4 + c2[:, :3]
+    var[:, 5] = s2[:, 3:] * 4.0 * g[2] / h**4 + c2[:, 3:]
+    return (value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var,
+            np.stack([s2, b2, c2], axis=1))
 
 
 def _det3(a: FloatArray) -> float:
@@ -524,6 +548,22 @@ class KinematicsEstimator:
 def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatArray],
                  stamp_ns: int, window_s: float, degree: int, mode: str, min_samples: int,
                  max_gap_s: float, last_q: FloatArray | None) -> BodyKinematics:
+    i0, i1 = _window_bounds(stamps, stamp_ns, window_s, mode, max_gap_s)
+    t_s = (stamps[i0:i1] - stamp_ns).astype(float) * 1e-9
+    R_win, t_win = _window(Rs, i0, i1), _window(ts, i0, i1)
+    p, R, v, a, omega, alpha, var, s2 = _fit_window(t_s, R_win, t_win, 0.0, degree,
+                                                    min_samples)
+    return BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, last_q), v, a,
+                          omega, alpha, i1 - i0, mode, var, s2)
+
+
+def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
+                   max_gap_s: float) -> tuple[int, int]:
+    """Rows [i0, i1) of the window of an estimate at ``stamp_ns`` (class docstring).
+
+    Raises:
+        NotEnoughSamplesError: no pose near the query, or a lopsided centered window.
+    """
     w_ns = round(window_s * 1e9)
     if mode == "causal":
         lo, hi = stamp_ns - w_ns, stamp_ns
@@ -553,12 +593,56 @@ def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatA
             f"centered window at {stamp_ns} ns needs poses at least window_s / 8 on both "
             f"sides of it (start/end of the data, or a gap); wait {window_s / 2:.3f} s or "
             "use mode='causal'")
-    t_s = (sel - stamp_ns).astype(float) * 1e-9
-    R_win, t_win = _window(Rs, i0, i1), _window(ts, i0, i1)
-    p, R, v, a, omega, alpha, var, s2 = _fit_window(t_s, R_win, t_win, 0.0, degree,
-                                                    min_samples)
-    return BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, last_q), v, a,
-                          omega, alpha, len(sel), mode, var, s2)
+    return i0, i1
+
+
+def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
+                  ) -> list[BodyKinematics | NotEnoughSamplesError]:
+    """:meth:`KinematicsEstimator.estimate` of several bodies at one stamp.
+
+    Bodies whose windows hold the same stamps (bodies tracked in the same frames, the
+    usual case) and the same options are fitted together (:func:`_fit_windows`), one
+    set of array operations for all; the result is the same as one estimate per body.
+
+    Returns:
+        Per estimator, its BodyKinematics or the NotEnoughSamplesError it would raise.
+    """
+    out: list[BodyKinematics | NotEnoughSamplesError] = [NotEnoughSamplesError("")] * \
+        len(estimators)
+    groups: dict[tuple[bytes, float, int, str, int], list[tuple[int, int, int]]] = {}
+    stamp_arrays = []
+    for j, e in enumerate(estimators):
+        stamps = np.fromiter(e._stamps, np.int64, len(e._stamps))
+        stamp_arrays.append(stamps)
+        if not len(stamps):
+            out[j] = NotEnoughSamplesError("no poses yet")
+            continue
+        try:
+            i0, i1 = _window_bounds(stamps, int(stamp_ns), e.window_s, e.mode, e.max_gap_s)
+        except NotEnoughSamplesError as err:
+            out[j] = err
+            continue
+        key = (stamps[i0:i1].tobytes(), e.window_s, e.degree, e.mode, e.min_samples)
+        groups.setdefault(key, []).append((j, i0, i1))
+    for (_, _, degree, mode, min_samples), members in groups.items():
+        j0, i0, i1 = members[0]
+        t_s = (stamp_arrays[j0][i0:i1] - int(stamp_ns)).astype(float) * 1e-9
+        Rs = np.stack([_window(estimators[j]._R, a, b) for j, a, b in members])
+        ts = np.stack([_window(estimators[j]._t, a, b) for j, a, b in members])
+        try:
+            fits = _fit_windows(t_s, Rs, ts, 0.0, degree, min_samples)
+        except NotEnoughSamplesError as err:
+            for j, _, _ in members:
+                out[j] = err
+            continue
+        for m, (j, a, b) in enumerate(members):
+            e = estimators[j]
+            p, R, v, acc, omega, alpha, var, s2 = (f[m] for f in fits)
+            k = BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, e._last_q), v,
+                               acc, omega, alpha, b - a, mode, var, s2)
+            e._last_q = k.quaternion
+            out[j] = k
+    return out
 
 
 def _window(items: Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
@@ -674,6 +758,7 @@ __all__ = [
     "BodyKinematics",
     "KinematicsEstimator",
     "KinematicsTrajectory",
+    "estimate_many",
     "estimate_trajectory",
     "left_jacobian",
     "left_jacobian_rate",

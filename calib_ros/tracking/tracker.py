@@ -64,7 +64,12 @@ from calib_ros.tracking.bodies import (
     dot_distance_separation,
     marker_corners,
 )
-from calib_ros.tracking.kinematics import MODES, BodyKinematics, KinematicsEstimator
+from calib_ros.tracking.kinematics import (
+    MODES,
+    BodyKinematics,
+    KinematicsEstimator,
+    estimate_many,
+)
 from calib_ros.tracking.markers import (
     CHI2_1_MEDIAN,
     DotDetections,
@@ -216,18 +221,22 @@ class TrackerOptions:
 
 @dataclass(frozen=True, slots=True)
 class StageTimings:
-    """Wall time of each stage of one frame (ms)."""
+    """Time of each stage of one frame (ms; wall time unless :attr:`Tracker.clock` says
+    otherwise): ``fitting_ms`` the pose estimation, ``gate_ms`` the consistency gate of the
+    batched poses (chi-square, position sigma, the results built)."""
 
     detection_ms: float = 0.0
     matching_ms: float = 0.0
     triangulation_ms: float = 0.0
     fitting_ms: float = 0.0
     kinematics_ms: float = 0.0
+    gate_ms: float = 0.0
 
     @property
     def total_ms(self) -> float:
+        """The sum of the stages (ms)."""
         return (self.detection_ms + self.matching_ms + self.triangulation_ms + self.fitting_ms
-                + self.kinematics_ms)
+                + self.kinematics_ms + self.gate_ms)
 
 
 @dataclass(frozen=True, slots=True)
@@ -457,6 +466,7 @@ class Tracker:
         #: Clock of the stage timings (s): wall time by default; a bench on a shared
         #: machine may set ``time.thread_time`` (CPU time of the calling thread).
         self.clock: Callable[[], float] = time.perf_counter
+        self._gate_s = 0.0
 
     # ------------------------------------------------------------------ public
 
@@ -526,6 +536,7 @@ class Tracker:
         t3b = clock()
         results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
+        self._gate_s = 0.0
         fast = self._fit_batch(fid, centers, X, body_of, pid, int(stamp_ns)) \
             if self._batch is not None else {}
         for k, b in enumerate(self.bodies):
@@ -556,8 +567,10 @@ class Tracker:
             counts[0], counts[1], counts[2], counts[3], counts[4],
             sum(len(d[0]) for d in dots.values()), sum(len(d[1]) for d in dots.values()),
             n_cand, len(uv_l), n_rejected, unlabelled)
+        gate = self._gate_s
         timings = StageTimings(1e3 * (t1 - t0), 1e3 * ((t2 - t1) + (t3b - t3)),
-                               1e3 * (t3 - t2), 1e3 * (t4 - t3b), 1e3 * (t5 - t4))
+                               1e3 * (t3 - t2), 1e3 * (t4 - t3b - gate), 1e3 * (t5 - t4),
+                               1e3 * gate)
         return FrameResult(int(stamp_ns), self.frame_id, tuple(results), X, C, body_of, pid,
                            self.sigma_px, timings, counters)
 
@@ -807,7 +820,11 @@ class Tracker:
                               int(np.count_nonzero(right[order] == 0)), R0[ks], t0[ks],
                               s2=s2_b, r2_unit=self._r2_unit)
         out_pid = np.concatenate(pids)[order]
+        t_gate = self.clock()
         self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
+        n_left = int(np.count_nonzero(right[order] == 0))
+        seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
+        seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
         out: dict[int, BodyResult] = {}
         Bw = np.zeros((6, 6))
         Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
@@ -830,7 +847,8 @@ class Tracker:
                                                              & ~fit.inliers]}))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w, t_w, cov,
                                 int(fit.n_obs[j]), rejected, rms, float(fit.chi2[j]),
-                                single_camera=k not in span)
+                                single_camera=not (seen_left[j] and seen_right[j]))
+        self._gate_s = self.clock() - t_gate
         return out
 
     def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
@@ -1048,31 +1066,37 @@ class KinematicsStage:
         self._frame_stamps.clear()
 
     def step(self, stamp_ns: int, fits: Sequence[BodyResult]) -> list[BodyResult]:
-        """The frame's body results (tracker order) with their kinematics attached."""
+        """The frame's body results (tracker order) with their kinematics attached (the
+        bodies' fits done together where their windows agree: ``estimate_many``)."""
         if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
             self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
         self._frame_stamps.append(stamp_ns)
-        return [self._kinematics(k, r, stamp_ns) for k, r in enumerate(fits)]
-
-    def _kinematics(self, k: int, r: BodyResult, stamp_ns: int) -> BodyResult:
-        est = self._estimators[k]
-        if r.tracked:
-            try:
-                est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
-            except InputError:
-                est.clear()  # time went backwards (bag loop, clock reset): start over
-                est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
-        elif self.options.mode == "causal":
-            return _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
         query = self._query_stamp(stamp_ns)
-        if query is None:
-            return _with_kinematics(r, None, f"centered: no frame {self.options.window_s / 2:g} "
-                                    "s old yet")
-        try:
-            kin = est.estimate(query)
-        except NotEnoughSamplesError as err:
-            return _with_kinematics(r, None, str(err))
-        return _with_kinematics(r, kin, "")
+        out = list(fits)
+        todo: list[int] = []
+        for k, r in enumerate(fits):
+            est = self._estimators[k]
+            if r.tracked:
+                try:
+                    est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+                except InputError:
+                    est.clear()  # time went backwards (bag loop, clock reset): start over
+                    est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+            elif self.options.mode == "causal":
+                out[k] = _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
+                continue
+            if query is None:
+                out[k] = _with_kinematics(r, None, f"centered: no frame "
+                                          f"{self.options.window_s / 2:g} s old yet")
+                continue
+            todo.append(k)
+        if todo:
+            kins = estimate_many([self._estimators[k] for k in todo], query)
+            for k, kin in zip(todo, kins, strict=True):
+                out[k] = _with_kinematics(fits[k], None, str(kin)) \
+                    if isinstance(kin, NotEnoughSamplesError) else \
+                    _with_kinematics(fits[k], kin, "")
+        return out
 
     def _query_stamp(self, stamp_ns: int) -> int | None:
         """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
