@@ -20,8 +20,9 @@ u = pi_c(R X + t) + beta d, d the unit image direction from the observed corner 
 its marker's observed centre (the intersection of the diagonals, where the inset cancels);
 beta is estimated with the pose and marginalized out of its covariance.
 
-Outliers: observations beyond the k-sigma circle of their body's noise are rejected and
-the fit repeated (a badly refined corner); a body with more than a quarter of its
+Outliers: observations beyond the k-sigma circle of their body's noise and near its worst
+are rejected and the fit repeated, until every inlier is inside and every rejected one
+outside (a badly refined corner); a body with more than a quarter of its
 observations rejected (a mislabelled marker, a reflection), an unstable inlier set or any
 other doubt is reported inconsistent and left to the robust per-body path of the tracker.
 """
@@ -235,14 +236,17 @@ class BatchReprojection:
         inlier = np.ones(len(body), bool)
         r2_max = r2_unit * s2[body]
         converged = np.zeros(B, bool)
-        for _ in range(3):  # fit; reject the observations beyond the circle, refit
+        for _ in range(4):  # fit; reject the worst observations beyond the circle, refit
             w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
+            # a body left with too few observations: kept solvable, reported inconsistent
+            few = (np.bincount(body, weights=inlier, minlength=B) < 4)[:, None, None]
+            prior_p = prior + few * np.eye(7)
             lengths: list[FloatArray] = []
             for it in range(iterations):
                 res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
                 Jf = J.reshape(-1, 7)
                 M = (w * Jf[:, None, :]).reshape(len(Jf), 7 * B).T  # (7B, 2P)
-                H = (M @ Jf).reshape(B, 7, 7) + prior
+                H = (M @ Jf).reshape(B, 7, 7) + prior_p
                 g = (M @ res.reshape(-1)).reshape(B, 7)
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
@@ -263,7 +267,12 @@ class BatchReprojection:
             # the residuals after the last step, to first order in it
             res = res + np.einsum("pkj,pj->pk", J, step[body])
             r2 = np.einsum("pk,pk->p", res, res)
-            new = r2 <= r2_max
+            # beyond the circle and near the body's worst (within 2x in distance): an
+            # outlier drags the fit, so its neighbours' residuals grow too; they are
+            # judged again after the refit without it
+            worst = np.zeros(B)
+            np.maximum.at(worst, body, np.where(inlier, r2, 0.0))
+            new = (r2 <= r2_max) | (inlier & (r2 < 0.25 * worst[body]))
             if np.array_equal(new, inlier):
                 break
             inlier = new

@@ -1,0 +1,188 @@
+"""The batched ML pose of many bodies (tracking.batch_pose): the same estimate as the
+per-body fit, the corner inset recovered, honest covariance, outliers rejected, and the
+tracker's batched path on rendered frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calib_ros.synth.rig import default_rig
+from calib_ros.synth.tracking import tracking_scene
+from calib_ros.tracking.batch_pose import BatchReprojection, cayley_batch, kabsch_batch
+from calib_ros.tracking.bodies import marker_corners
+from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
+from calib_ros.tracking.rigid import fit_rigid
+from calib_ros.tracking.tracker import Tracker
+
+RIG = default_rig()
+#: 3 markers of 45 mm, corners in the body frame (m): (3, 4, 3)
+CENTRES = np.array([[-0.04, -0.03, 0.0], [0.04, -0.03, -0.01], [0.0, 0.04, 0.0]])
+CORNERS = CENTRES[:, None, :] + marker_corners(0.045)[None]
+
+
+def _poses(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    R = Rotation.from_rotvec(rng.normal(0, 0.3, (n, 3))).as_matrix()
+    t = np.column_stack([rng.uniform(-0.15, 0.15, n), rng.uniform(-0.1, 0.1, n),
+                         rng.uniform(0.8, 1.2, n)])
+    return R, t
+
+
+def _observe(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, sigma: float,
+             inset: float) -> tuple[np.ndarray, ...]:
+    """Corner observations of B bodies in both cameras, left rows first, with each corner
+    moved ``inset`` px towards its marker's centre and Gaussian noise ``sigma`` px."""
+    models, uvs, dirs, bodies, right = [], [], [], [], []
+    for cam in (0, 1):
+        camera = RIG.left if cam == 0 else RIG.right
+        for b in range(len(R)):
+            x = CORNERS.reshape(-1, 3) @ R[b].T + t[b]
+            c = CENTRES @ R[b].T + t[b]
+            if cam == 1:
+                x, c = x @ RIG.R.T + RIG.T, c @ RIG.R.T + RIG.T
+            uv = camera.project(x).reshape(3, 4, 2)
+            uc = camera.project(c)
+            d = uc[:, None, :] - uv
+            d /= np.linalg.norm(d, axis=2, keepdims=True)
+            obs = uv + inset * d + rng.normal(0, sigma, uv.shape)
+            models.append(CORNERS.reshape(-1, 3))
+            uvs.append(obs.reshape(-1, 2))
+            dirs.append(d.reshape(-1, 2))
+            bodies.append(np.full(12, b))
+            right.append(np.full(12, cam == 1))
+    return (np.concatenate(models), np.concatenate(uvs), np.concatenate(dirs),
+            np.concatenate(bodies), int(12 * len(R)))
+
+
+def _start(R: np.ndarray, t: np.ndarray, rng: np.random.Generator
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Starting poses a few mm and about a degree off."""
+    dR = Rotation.from_rotvec(rng.normal(0, 0.015, (len(R), 3))).as_matrix()
+    return dR @ R, t + rng.normal(0, 0.004, t.shape)
+
+
+def test_kabsch_batch_is_the_rigid_fit_of_each_body() -> None:
+    rng = np.random.default_rng(21)
+    R, t = _poses(rng, 5)
+    n = [3, 4, 7, 3, 5]
+    model = [rng.normal(0, 0.05, (k, 3)) for k in n]
+    meas = [m @ R[b].T + t[b] + rng.normal(0, 1e-3, m.shape) for b, m in enumerate(model)]
+    starts = np.concatenate([[0], np.cumsum(n)[:-1]])
+    Rb, tb, ok = kabsch_batch(np.concatenate(model), np.concatenate(meas), starts)
+    assert ok.all()
+    for b in range(5):
+        ref = fit_rigid(model[b], meas[b])
+        np.testing.assert_allclose(Rb[b], ref.R_world_body, atol=1e-10)
+        np.testing.assert_allclose(tb[b], ref.t_world_body, atol=1e-10)
+    # collinear model points: flagged, never a rotation about their line
+    line = np.outer(np.arange(4.0), [0.01, 0.02, 0.0])
+    _, _, ok = kabsch_batch(line, line + 0.1, np.array([0]))
+    assert not ok[0]
+
+
+def test_cayley_retraction_is_a_rotation_equal_to_exp_to_second_order() -> None:
+    rng = np.random.default_rng(22)
+    for scale in (1e-2, 1e-3):
+        w = rng.normal(0, scale, (50, 3))
+        C = cayley_batch(w)
+        np.testing.assert_allclose(C @ C.transpose(0, 2, 1), np.broadcast_to(np.eye(3), C.shape),
+                                   atol=1e-12)
+        assert np.allclose(np.linalg.det(C), 1.0)
+        err = np.abs(C - Rotation.from_rotvec(w).as_matrix()).max()
+        assert err < 0.2 * (np.sqrt(3) * 3 * scale) ** 3  # third order in |w|
+
+
+def test_batch_fit_recovers_pose_and_inset_with_an_honest_covariance() -> None:
+    rng = np.random.default_rng(23)
+    B, sigma, inset = 300, 0.1, 0.2
+    R, t = _poses(rng, B)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, sigma, inset)
+    R0, t0 = _start(R, t, rng)
+    fit = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).fit(
+        model, uv, dirs, body, n_left, R0, t0, s2=np.full(B, sigma**2), r2_unit=30.0)
+    assert fit.consistent.all() and fit.inliers.all()
+    assert np.all(fit.dof == 2 * 24 - 7)
+    # the inset is estimated (unbiased over the bodies), not absorbed into the depth
+    assert abs(np.mean(fit.inset_px) - inset) < 0.01
+    dR = fit.R @ R.transpose(0, 2, 1)
+    e = np.concatenate([fit.t - t, Rotation.from_matrix(dR).as_rotvec()], axis=1)
+    nees = np.einsum("bi,bi->b", e, np.linalg.solve(fit.covariance, e[:, :, None])[:, :, 0])
+    # 6 degrees of freedom: mean NEES 6 (+- 3 standard errors of B samples)
+    assert abs(np.mean(nees) - 6.0) < 3 * np.sqrt(12 / B)
+    # chi-square of the residuals: mean dof
+    assert abs(np.mean(fit.chi2) / 41 - 1.0) < 3 * np.sqrt(2 / (41 * B))
+
+
+def test_without_inset_the_batch_fit_is_the_per_body_fit() -> None:
+    rng = np.random.default_rng(24)
+    R, t = _poses(rng, 4)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.2, 0.0)
+    R0, t0 = _start(R, t, rng)
+    fit = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).fit(
+        model, uv, np.zeros_like(dirs), body, n_left, R0, t0, s2=np.full(4, 0.04),
+        r2_unit=30.0)
+    single = StereoReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    for b in range(4):
+        left = np.flatnonzero(body[:n_left] == b)
+        rgt = n_left + np.flatnonzero(body[n_left:] == b)
+        ref = single.fit(StereoObservations(model[left], uv[left], model[rgt], uv[rgt]),
+                         R0[b], t0[b], sigma_px=0.2, k_sigma=5.0)
+        # the same minimum, to the solvers' tolerances (0.01 standard deviations)
+        dR = Rotation.from_matrix(fit.R[b] @ ref.R.T).as_rotvec()
+        e = np.concatenate([fit.t[b] - ref.t, dR])
+        assert e @ np.linalg.solve(ref.covariance, e) < 0.05**2
+        # compared as correlations and sigmas (H is taken before the last, tiny step)
+        d = 1.0 / np.sqrt(np.diag(ref.covariance))
+        np.testing.assert_allclose(d[:, None] * fit.covariance[b] * d, d[:, None] *
+                                   ref.covariance * d, atol=3e-2)
+        assert fit.dof[b] == ref.dof and fit.inset_px[b] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_an_outlying_corner_is_rejected_and_a_mislabelled_marker_is_refused() -> None:
+    rng = np.random.default_rng(25)
+    R, t = _poses(rng, 3)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.1, 0.2)
+    uv[5] += [4.0, -3.0]  # body 0, one corner off by 5 px
+    # body 2, left: all corners of its marker 1 shifted as a mislabelled marker would be,
+    # and its marker 2 too: a third of the body's observations
+    rows = np.flatnonzero(body[:n_left] == 2)[4:12]
+    uv[rows] += [25.0, 10.0]
+    R0, t0 = _start(R, t, rng)
+    fit = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).fit(
+        model, uv, dirs, body, n_left, R0, t0, s2=np.full(3, 0.01), r2_unit=13.8)
+    assert not fit.inliers[5] and fit.inliers[body == 1].all()
+    assert fit.consistent[0] and fit.consistent[1] and not fit.consistent[2]
+    assert np.linalg.norm(fit.t[0] - t[0]) < 1e-3
+
+
+@pytest.fixture(scope="module")
+def rendered() -> tuple:
+    scene = tracking_scene(n_frames=6, seed=77, n_bodies=2)
+    return scene, [scene.render_frame(i) for i in range(len(scene))]
+
+
+def test_tracker_poses_every_body_in_one_batch_from_its_corners(rendered: tuple) -> None:
+    scene, frames = rendered
+    rig = scene.rig
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
+    calls = []
+    fit = tracker._batch.fit  # type: ignore[union-attr]
+
+    def counting(*a: object, **k: object):
+        out = fit(*a, **k)
+        calls.append(out)
+        return out
+
+    tracker._batch.fit = counting  # type: ignore[union-attr,method-assign]
+    for i, (left, right) in enumerate(frames):
+        r = tracker.process(int(scene.left_stamps_ns[i]), left, right)
+        for k, b in enumerate(r.bodies):
+            assert b.tracked and not b.single_camera
+            # every corner of the body's 4 markers in both images (a few may be rejected)
+            assert b.n_points >= 28
+            assert np.linalg.norm(b.t_world_body - scene.state(i, k).position) < 1.5e-3
+    # one batched fit per frame for both bodies, with the refined corners' inward bias
+    assert len(calls) == len(frames) and all(len(c.R) == 2 for c in calls)
+    assert 0.05 < np.median([c.inset_px for c in calls]) < 0.5
+    assert r.timings.gate_ms >= 0 and r.timings.total_ms >= r.timings.fitting_ms
