@@ -736,7 +736,6 @@ class Tracker:
         R0 = np.zeros((nb, 3, 3))
         t0 = np.zeros((nb, 3))
         has_start = np.zeros(nb, bool)
-        span: dict[int, tuple[int, int]] = {}
         rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
         rows = rows[np.argsort(body_of[rows], kind="stable")]
         kb = body_of[rows]
@@ -744,7 +743,6 @@ class Tracker:
         if len(rows):
             ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
             for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
-                span[k] = (a0, n)
                 model_tri[a0:a0 + n] = self.bodies[k].points[
                     self._pid_row[k][pid[rows[a0:a0 + n]]]]
             good = n_tri >= 3
@@ -808,6 +806,7 @@ class Tracker:
         slot = np.full(nb, -1, np.int64)
         slot[ks] = np.arange(len(ks))
         obs_body = slot[obs_owner]
+        slot_of = np.append(slot, -1)  # body_of -1 (unlabelled) maps to -1
         right = np.concatenate(sides)
         order = np.flatnonzero(obs_body >= 0)
         order = order[np.argsort(right[order], kind="stable")]  # left rows, then right
@@ -826,27 +825,36 @@ class Tracker:
         seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
         seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
         out: dict[int, BodyResult] = {}
-        Bw = np.zeros((6, 6))
-        Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
-        for j, k in enumerate(ks.tolist()):
-            dof = int(fit.dof[j])
-            if not fit.consistent[j] or (dof > 0 and fit.chi2[j] > self._chi2_max(dof)):
-                continue
-            cov = Bw @ fit.covariance[j] @ Bw.T
-            sig = float(np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3]))))
-            if not np.isfinite(sig) or sig > o.max_position_sigma_m:
-                continue
-            R_w = self._R_wl @ fit.R[j]
-            t_w = self._R_wl @ fit.t[j] + self._t_wl
-            rms = 0.0
-            if k in span:
-                a0, n = span[k]
-                e = X[rows[a0:a0 + n]] - model_tri[a0:a0 + n] @ R_w.T - t_w
-                rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
-            rejected = tuple(sorted({int(p) for p in out_pid[(obs_body == j)
-                                                             & ~fit.inliers]}))
-            out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w, t_w, cov,
-                                int(fit.n_obs[j]), rejected, rms, float(fit.chi2[j]),
+        dof = fit.dof
+        chi_max = np.array([self._chi2_max(int(d)) if d > 0 else np.inf for d in dof.tolist()])
+        # the largest position sigma (rotation-invariant: the left frame's will do)
+        sig = np.sqrt(np.linalg.eigvalsh(np.where(fit.consistent[:, None, None],
+                                                  fit.covariance[:, :3, :3], 1.0))[:, 2])
+        ok = fit.consistent & (fit.chi2 <= chi_max) & np.isfinite(sig) & \
+            (sig <= o.max_position_sigma_m)
+        R_w, t_w, cov = fit.R, fit.t, fit.covariance
+        if o.world is not None:
+            Bw = np.zeros((6, 6))
+            Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
+            R_w, t_w, cov = self._R_wl @ R_w, t_w @ self._R_wl.T + self._t_wl, Bw @ cov @ Bw.T
+        # RMS of the triangulated points about the fitted model (m), per body
+        rms = np.zeros(len(ks))
+        if len(rows):
+            j_row = slot_of[kb]
+            there = j_row >= 0
+            e = X[rows[there]] - np.einsum("nij,nj->ni", R_w[j_row[there]],
+                                           model_tri[there]) - t_w[j_row[there]]
+            rms = np.sqrt(np.bincount(j_row[there], weights=np.sum(e**2, axis=1),
+                                      minlength=len(ks))
+                          / np.maximum(np.bincount(j_row[there], minlength=len(ks)), 1))
+        bad = np.flatnonzero(~fit.inliers)
+        for j in np.flatnonzero(ok).tolist():
+            k = int(ks[j])
+            rejected = tuple(sorted({int(p) for p in out_pid[bad[obs_body[bad] == j]]})) \
+                if len(bad) else ()
+            out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
+                                int(fit.n_obs[j]), rejected, float(rms[j]),
+                                float(fit.chi2[j]),
                                 single_camera=not (seen_left[j] and seen_right[j]))
         self._gate_s = self.clock() - t_gate
         return out
