@@ -1,0 +1,252 @@
+"""The tracker's batched fiducial path: every fiducial body of a frame posed at once.
+
+:class:`BatchedFiducials` is the part of :class:`~calib_ros.tracking.tracker.Tracker`
+(its base class) that gathers each fiducial body's image points in both cameras (corners
+by default, :attr:`TrackerOptions.fiducial_observations`), starts each body from the
+batched Kabsch fit of its triangulated points or its pose of a moment ago, runs the
+batched reprojection fit (:mod:`calib_ros.tracking.batch_pose`, METHODS.md section 7,
+eq. 20 with the corner inset), estimates the corner noise online and gates the results.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from calib_ros.core.targets import aruco_dictionary
+from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
+from calib_ros.tracking.bodies import Body
+from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
+from calib_ros.tracking.markers import FiducialDetections
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: Online noise estimates: weight of the initial value and memory, in points.
+_NOISE_PRIOR = 4.0
+_NOISE_MEMORY = 400.0
+#: A body's pose this recent (ns) may start its fit when nothing else gives a start.
+_RESTART_NS = 200_000_000
+
+
+class BatchedFiducials:
+    """The batched fiducial path (module docstring); a base class of the tracker, whose
+    ``__init__`` sets the attributes declared here and then calls
+    :meth:`_init_fiducial_tables`."""
+
+    bodies: tuple[Body, ...]
+    options: TrackerOptions
+    clock: Callable[[], float]
+    _dictionaries: list[str]
+    _corner_model: list[dict[int, FloatArray]]
+    _last_pose: list[tuple[int, FloatArray, FloatArray] | None]
+    _R_wl: FloatArray
+    _t_wl: FloatArray
+    _batch: BatchReprojection | None
+    _sigma2: float
+    _corner_s2: float
+    _corner_weight: float
+    _gate_s: float
+    _chi2_limit: dict[int, float]
+
+    def _init_fiducial_tables(self) -> None:
+        """Per dictionary, arrays indexed by marker id: owning body (-1: none), model
+        corners (4, 3) and centre (3,) in the body frame; per body, model row by point id."""
+        o = self.options
+        self._fid_tab: dict[str, tuple[IntArray, FloatArray, FloatArray]] = {}
+        for d in self._dictionaries:
+            size = int(aruco_dictionary(d).bytesList.shape[0])
+            owner = np.full(size, -1, np.int64)
+            corners = np.zeros((size, 4, 3))
+            centres = np.zeros((size, 3))
+            for k, b in enumerate(self.bodies):
+                if b.kind != "aruco" or b.dictionary != d:
+                    continue
+                for m in b.markers:
+                    owner[m.marker_id] = k
+                    corners[m.marker_id] = self._corner_model[k][m.marker_id]
+                    centres[m.marker_id] = m.position - b.origin_offset_m
+            self._fid_tab[d] = (owner, corners, centres)
+        self._point_corners = np.array([b.point_mode == "corners" for b in self.bodies]
+                                       + [False], bool)
+        self._obs_corners = np.array([o.fiducial_observations == "corners"
+                                      or b.point_mode == "corners" for b in self.bodies], bool)
+        self._is_fiducial = np.array([b.kind == "aruco" for b in self.bodies] + [False], bool)
+        self._pid_row = []
+        for b in self.bodies:
+            table = np.full(int(b.point_ids.max()) + 1 if len(b.point_ids) else 1, -1, np.int64)
+            table[b.point_ids] = np.arange(len(b.point_ids))
+            self._pid_row.append(table)
+        self._r2_unit = float(chi2.isf(2.0 * chi2.sf(o.k_sigma**2, 1), 2))
+        # The batched fit's floor: the corner inset is a parameter there and the corner
+        # noise sigma_c is estimated from the same residuals, any floor included (adding
+        # b^2 would count it twice); marker centres keep the pixel noise and b^2.
+        self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
+
+    def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
+                   centers: dict[tuple[str, int], FloatArray], X: FloatArray,
+                   body_of: IntArray, pid: IntArray, stamp_ns: int) -> dict[int, BodyResult]:
+        """The reprojection ML pose (eq. 20, with the corner inset of
+        :mod:`calib_ros.tracking.batch_pose`) of every fiducial body, all at once: started
+        from the batched Kabsch fit of its triangulated points (3 or more), else from its
+        pose of a moment ago. Only consistent poses are returned (the inlier set stable,
+        the chi-square plausible, the position determined); the other bodies go through
+        the robust per-body path."""
+        o = self.options
+        nb = len(self.bodies)
+        R0 = np.zeros((nb, 3, 3))
+        t0 = np.zeros((nb, 3))
+        has_start = np.zeros(nb, bool)
+        rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
+        rows = rows[np.argsort(body_of[rows], kind="stable")]
+        kb = body_of[rows]
+        model_tri = np.empty((len(rows), 3))
+        if len(rows):
+            ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
+            for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
+                model_tri[a0:a0 + n] = self.bodies[k].points[
+                    self._pid_row[k][pid[rows[a0:a0 + n]]]]
+            good = n_tri >= 3
+            if good.any():
+                keep_rows = np.repeat(good, n_tri)
+                starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
+                Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
+                                                 starts)
+                if o.world is not None:  # the fit is in the left camera frame
+                    Rk = self._R_wl.T @ Rk
+                    tk = (tk - self._t_wl) @ self._R_wl
+                kg = ks[good][spread_ok]
+                R0[kg], t0[kg] = Rk[spread_ok], tk[spread_ok]
+                has_start[kg] = True
+        for k, last in enumerate(self._last_pose):
+            if not has_start[k] and last is not None and self._is_fiducial[k] and \
+                    0 <= stamp_ns - last[0] <= _RESTART_NS:
+                R0[k], t0[k] = last[1], last[2]
+                has_start[k] = True
+        if not has_start.any():
+            return {}
+        # every image point of those bodies in either camera
+        models, uvs, inward, sides, owners, pids = [], [], [], [], [], []
+        for d, dets in fid.items():
+            owner, corner_tab, centre_tab = self._fid_tab[d]
+            for side, det in enumerate(dets):
+                if not len(det):
+                    continue
+                own = owner[det.ids]
+                sel = own >= 0
+                sel[sel] = has_start[own[sel]]
+                if not sel.any():
+                    continue
+                use_c = self._obs_corners[own[sel]]
+                ids = det.ids[sel]
+                centres = centers[(d, side)][sel]
+                if use_c.any():
+                    c = det.corners[sel][use_c]  # (m, 4, 2)
+                    dirs = centres[use_c][:, None, :] - c
+                    dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
+                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
+                    uvs.append(c.reshape(-1, 2))
+                    inward.append(dirs.reshape(-1, 2))
+                    owners.append(np.repeat(own[sel][use_c], 4))
+                    pids.append((4 * ids[use_c, None] + np.arange(4)).reshape(-1))
+                    sides.append(np.full(4 * int(use_c.sum()), side))
+                if not use_c.all():
+                    models.append(centre_tab[ids[~use_c]])
+                    uvs.append(centres[~use_c])
+                    inward.append(np.zeros((int((~use_c).sum()), 2)))
+                    owners.append(own[sel][~use_c])
+                    pids.append(ids[~use_c])
+                    sides.append(np.full(int((~use_c).sum()), side))
+        if not owners:
+            return {}
+        obs_owner = np.concatenate(owners)
+        n_obs = np.bincount(obs_owner, minlength=nb)
+        ks = np.flatnonzero(has_start & (n_obs >= 4))
+        if not len(ks):
+            return {}
+        slot = np.full(nb, -1, np.int64)
+        slot[ks] = np.arange(len(ks))
+        obs_body = slot[obs_owner]
+        slot_of = np.append(slot, -1)  # body_of -1 (unlabelled) maps to -1
+        right = np.concatenate(sides)
+        order = np.flatnonzero(obs_body >= 0)
+        order = order[np.argsort(right[order], kind="stable")]  # left rows, then right
+        obs_body = obs_body[order]
+        s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
+        s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
+        assert self._batch is not None
+        fit = self._batch.fit(np.concatenate(models)[order], np.concatenate(uvs)[order],
+                              np.concatenate(inward)[order], obs_body,
+                              int(np.count_nonzero(right[order] == 0)), R0[ks], t0[ks],
+                              s2=s2_b, r2_unit=self._r2_unit)
+        out_pid = np.concatenate(pids)[order]
+        t_gate = self.clock()
+        self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
+        n_left = int(np.count_nonzero(right[order] == 0))
+        seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
+        seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
+        out: dict[int, BodyResult] = {}
+        dof = fit.dof
+        chi_max = np.array([self._chi2_max(int(d)) if d > 0 else np.inf for d in dof.tolist()])
+        # the largest position sigma (rotation-invariant: the left frame's will do)
+        sig = np.sqrt(np.linalg.eigvalsh(np.where(fit.consistent[:, None, None],
+                                                  fit.covariance[:, :3, :3], 1.0))[:, 2])
+        ok = fit.consistent & (fit.chi2 <= chi_max) & np.isfinite(sig) & \
+            (sig <= o.max_position_sigma_m)
+        R_w, t_w, cov = fit.R, fit.t, fit.covariance
+        if o.world is not None:
+            Bw = np.zeros((6, 6))
+            Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
+            R_w, t_w, cov = self._R_wl @ R_w, t_w @ self._R_wl.T + self._t_wl, Bw @ cov @ Bw.T
+        # RMS of the triangulated points about the fitted model (m), per body
+        rms = np.zeros(len(ks))
+        if len(rows):
+            j_row = slot_of[kb]
+            there = j_row >= 0
+            e = X[rows[there]] - np.einsum("nij,nj->ni", R_w[j_row[there]],
+                                           model_tri[there]) - t_w[j_row[there]]
+            rms = np.sqrt(np.bincount(j_row[there], weights=np.sum(e**2, axis=1),
+                                      minlength=len(ks))
+                          / np.maximum(np.bincount(j_row[there], minlength=len(ks)), 1))
+        bad = np.flatnonzero(~fit.inliers)
+        for j in np.flatnonzero(ok).tolist():
+            k = int(ks[j])
+            rejected = tuple(sorted({int(p) for p in out_pid[bad[obs_body[bad] == j]]})) \
+                if len(bad) else ()
+            out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
+                                int(fit.n_obs[j]), rejected, float(rms[j]),
+                                float(fit.chi2[j]),
+                                single_camera=not (seen_left[j] and seen_right[j]))
+        self._gate_s = self.clock() - t_gate
+        return out
+
+    def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
+                             ) -> None:
+        """Online estimate of the corner noise sigma_c from the batched fits' residuals
+        (rss / dof over the frame's consistent corner bodies), pooled over frames like the
+        pixel noise (module docstring): the corners' noise model s^2 = sigma_c^2."""
+        if self.options.sigma_px is not None:
+            return
+        use = fit.consistent & corners & (fit.dof > 0)
+        if not use.any():
+            return
+        dof = float(fit.dof[use].sum())
+        s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
+        s2_hat = float(np.clip(s2_hat, 0.02**2, 5.0**2))
+        w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))
+        self._corner_s2 = (w * self._corner_s2 + dof * s2_hat) / (w + dof)
+        self._corner_weight = w + dof
+
+    def _chi2_max(self, dof: int) -> float:
+        v = self._chi2_limit.get(dof)
+        if v is None:
+            v = float(chi2.ppf(1.0 - self.options.consistency_p, dof))
+            self._chi2_limit[dof] = v
+        return v
+
+
+__all__ = ["BatchedFiducials"]

@@ -1,0 +1,94 @@
+"""The kinematics stage of a tracker: one estimator per body, fitted together per frame.
+
+Shared by :class:`~calib_ros.tracking.tracker.Tracker` and
+:class:`~calib_ros.tracking.monocular.MonocularTracker` (step 5 of the tracker's module
+docstring; the estimator is :mod:`calib_ros.tracking.kinematics`).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+
+from calib_ros.core.errors import InputError, NotEnoughSamplesError
+from calib_ros.tracking.frames import BodyResult, TrackerOptions
+from calib_ros.tracking.kinematics import BodyKinematics, KinematicsEstimator, estimate_many
+
+#: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
+_STAMP_MEMORY = 1024
+
+
+class KinematicsStage:
+    """The kinematics stage of a tracker: one estimator per body and the frame stamps.
+
+    Shared by :class:`Tracker` and :class:`~calib_ros.tracking.monocular.MonocularTracker`
+    (step 5 of the module docstring).
+
+    Args:
+        n_bodies: bodies tracked. options: the tracker's options (window_s, degree, mode).
+    """
+
+    def __init__(self, n_bodies: int, options: TrackerOptions) -> None:
+        self.options = options
+        self._estimators = [KinematicsEstimator(window_s=options.window_s,
+                                                degree=options.degree, mode=options.mode)
+                            for _ in range(n_bodies)]
+        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
+
+    def reset(self) -> None:
+        """Forget the pose histories."""
+        for e in self._estimators:
+            e.clear()
+        self._frame_stamps.clear()
+
+    def step(self, stamp_ns: int, fits: Sequence[BodyResult]) -> list[BodyResult]:
+        """The frame's body results (tracker order) with their kinematics attached (the
+        bodies' fits done together where their windows agree: ``estimate_many``)."""
+        if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
+            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
+        self._frame_stamps.append(stamp_ns)
+        query = self._query_stamp(stamp_ns)
+        out = list(fits)
+        todo: list[int] = []
+        for k, r in enumerate(fits):
+            est = self._estimators[k]
+            if r.tracked:
+                try:
+                    est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+                except InputError:
+                    est.clear()  # time went backwards (bag loop, clock reset): start over
+                    est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+            elif self.options.mode == "causal":
+                out[k] = _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
+                continue
+            if query is None:
+                out[k] = _with_kinematics(r, None, f"centered: no frame "
+                                          f"{self.options.window_s / 2:g} s old yet")
+                continue
+            todo.append(k)
+        if todo:
+            kins = estimate_many([self._estimators[k] for k in todo], query)
+            for k, kin in zip(todo, kins, strict=True):
+                out[k] = _with_kinematics(fits[k], None, str(kin)) \
+                    if isinstance(kin, NotEnoughSamplesError) else \
+                    _with_kinematics(fits[k], kin, "")
+        return out
+
+    def _query_stamp(self, stamp_ns: int) -> int | None:
+        """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
+        least window_s / 2 older (centered), so every estimate is stamped with an image time."""
+        if self.options.mode == "causal":
+            return stamp_ns
+        limit = stamp_ns - int(5e8 * self.options.window_s)
+        for s in reversed(self._frame_stamps):
+            if s <= limit:
+                return s
+        return None
+
+
+def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
+    return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
+                      r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
+
+
+__all__ = ["KinematicsStage"]
