@@ -26,15 +26,16 @@ W/2; a side with no pose beyond W/8 of t_q, a gap, stretches to 3W/4; with still
 beyond W/8 on both sides it refuses: a lopsided fit extrapolates like a causal one).
 Input orientations may be rotation matrices or quaternions of either sign; output
 quaternions are kept sign-continuous (Euler parameters for a multibody code).
+
+The window fit is :mod:`calib_ros.tracking.local_poly`, the SO(3) helpers
+:mod:`calib_ros.tracking.so3`.
 """
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 from itertools import islice
 
 import numpy as np
@@ -42,6 +43,13 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
+from calib_ros.tracking.local_poly import _fit_window, _fit_windows
+from calib_ros.tracking.so3 import (
+    _as_matrix,
+    _continuous_quaternion,
+    left_jacobian,
+    left_jacobian_rate,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -138,111 +146,6 @@ class KinematicsTrajectory:
         return np.sqrt(self.variances)
 
 
-def _hat(v: FloatArray) -> FloatArray:
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-def _jl_coefficients(theta2: float) -> tuple[float, float]:
-    """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6)."""
-    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
-        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
-                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0)
-    theta = math.sqrt(theta2)
-    return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
-
-
-def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
-    """a, b, a'/theta, b'/theta of :func:`left_jacobian_rate` (series below theta^2 = 1e-4)."""
-    if theta2 < 1e-4:  # series: the closed forms cancel catastrophically near 0
-        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
-                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0,
-                -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
-                -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0)
-    theta = math.sqrt(theta2)
-    s, c = math.sin(theta), math.cos(theta)
-    return ((1.0 - c) / theta2, (theta - s) / (theta2 * theta),
-            (theta * s - 2.0 * (1.0 - c)) / theta2**2,
-            (theta * (1.0 - c) - 3.0 * (theta - s)) / (theta2**2 * theta))
-
-
-def left_jacobian(phi: FloatArray) -> FloatArray:
-    """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^)."""
-    a, b = _jl_coefficients(float(phi @ phi))
-    P = _hat(phi)
-    return np.eye(3) + a * P + b * (P @ P)
-
-
-def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
-    """(3, 3) d/dt J_l(phi(t)) for a given phi_dot (hand-written derivative of the closed form).
-
-    dJ/dt = (a'/theta)(phi . phi_dot) phi^ + a phi_dot^ + (b'/theta)(phi . phi_dot) phi^2
-            + b (phi_dot^ phi^ + phi^ phi_dot^),
-    a'/theta = (theta sin theta - 2 (1 - cos theta)) / theta^4,
-    b'/theta = (theta (1 - cos theta) - 3 (theta - sin theta)) / theta^5.
-    """
-    a, b, da, db = _jl_rate_coefficients(float(phi @ phi))
-    P = _hat(phi)
-    Pd = _hat(phi_dot)
-    pd = float(phi @ phi_dot)
-    return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
-
-
-Vec3 = tuple[float, float, float]
-
-
-def _cross(u: Vec3, v: Vec3) -> Vec3:
-    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
-
-
-def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
-                   ) -> tuple[FloatArray, FloatArray]:
-    """omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l) phi_dot.
-
-    The same coefficients as :func:`left_jacobian` and :func:`left_jacobian_rate`, applied
-    as cross products (phi^ v = phi x v) on Python floats: saves the ~15 us of building
-    and multiplying five small numpy matrices per estimate (the tracker's per-frame path).
-    """
-    p: Vec3 = tuple(phi.tolist())  # type: ignore[assignment]
-    pdot: Vec3 = tuple(phi_d.tolist())  # type: ignore[assignment]
-    pdd: Vec3 = tuple(phi_dd.tolist())  # type: ignore[assignment]
-    theta2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
-    a, b = _jl_coefficients(theta2)
-    p_d = _cross(p, pdot)
-    pp_d = _cross(p, p_d)
-    p_dd = _cross(p, pdd)
-    pp_dd = _cross(p, p_dd)
-    omega = [pdot[i] + a * p_d[i] + b * pp_d[i] for i in range(3)]
-    jl_dd = [pdd[i] + a * p_dd[i] + b * pp_dd[i] for i in range(3)]
-    # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
-    #   + b phid x (phi x v), v = phi_dot: the terms a phid x v and b phi x (phid x v) of
-    #   left_jacobian_rate vanish for v = phi_dot.
-    _, rb, da, db = _jl_rate_coefficients(theta2)
-    pd = p[0] * pdot[0] + p[1] * pdot[1] + p[2] * pdot[2]
-    d_p_d = _cross(pdot, p_d)
-    alpha = [jl_dd[i] + da * pd * p_d[i] + db * pd * pp_d[i] + rb * d_p_d[i] for i in range(3)]
-    return np.array(omega), np.array(alpha)
-
-
-def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
-    """Make rotation vectors continuous (add 2 pi k along the axis) visiting ``order``.
-
-    The log map returns angles in [0, pi]; a body turning through 180 degrees relative to
-    the reference would jump from +pi to -pi. Each rotation vector is replaced by the
-    equivalent one (phi (1 + 2 pi k / |phi|)) nearest its predecessor.
-    """
-    out = phi.copy()
-    prev = out[order[0]]
-    for i in order[1:]:
-        theta = np.linalg.norm(out[i])
-        if theta > 1e-12:
-            axis = out[i] / theta
-            cands = [axis * (theta + 2.0 * np.pi * k) for k in (-1, 0, 1)]
-            out[i] = min(cands, key=lambda c: float(np.sum((c - prev) ** 2)))
-        prev = out[i]
-    return out
-
-
 def _check_options(window_s: float, degree: int, mode: str) -> None:
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
@@ -253,213 +156,6 @@ def _check_options(window_s: float, degree: int, mode: str) -> None:
         raise InputError(f"window_s must be a positive number of seconds, got {window_s!r}")
 
 
-def _log_batch(M: FloatArray) -> FloatArray:
-    """(n, 3) rotation vectors of (n, 3, 3) rotations (SO(3) log map).
-
-    Closed form theta / (2 sin theta) vex(M - M^T), with its series near 0; the rare
-    rotations within 1e-3 rad of 180 degrees (where the closed form loses digits) go to
-    scipy. Written out because scipy's validating conversion dominated the per-frame cost
-    of the tracker's kinematics.
-    """
-    tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
-    theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
-    # vex(M - M^T) by one fancy index (saves a stack of three differences).
-    v = (M - M.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]
-    small = theta < 1e-4
-    # sin(theta) replaced by 1 where the series is used: no 0 / 0, so no np.errstate
-    # context (which cost as much as the arithmetic here).
-    k = np.where(small, 0.5 + theta**2 / 12.0,
-                 theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
-    phi = v * k[:, None]
-    near_pi = theta > np.pi - 1e-3
-    if near_pi.any():
-        phi[near_pi] = Rotation.from_matrix(M[near_pi]).as_rotvec()
-    return phi
-
-
-#: Index of vex(S) = [S21, S02, S10] in a (3, 3) matrix.
-_VEX_ROWS, _VEX_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
-
-
-@lru_cache(maxsize=64)
-def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, FloatArray]:
-    """Least-squares operator of the window's polynomial fit, cached per stamp pattern.
-
-    The design matrix V_ij = (tau_i / h)^j depends only on the time offsets tau (s) of
-    the window's stamps from the query, which repeat frame after frame at a steady frame
-    rate: caching saves building V and its SVD (lstsq) per body and frame. Returns
-    (V^+, h, ratio, g): the pseudo-inverse (degree + 1, n), the scale h = max |tau|, the
-    ratio of the smallest to the largest singular value of V and g = diag((V^T V)^-1)
-    (degree + 1,), the coefficient variances per unit residual variance.
-    """
-    tau = np.frombuffer(tau_bytes, np.float64)
-    h = float(np.max(np.abs(tau)))
-    zero = np.zeros((degree + 1, len(tau)))
-    if not h > 0:
-        return zero, h, 0.0, np.zeros(degree + 1)
-    V = (tau / h)[:, None] ** np.arange(degree + 1)[None, :]
-    U, sv, Wt = np.linalg.svd(V, full_matrices=False)
-    ratio = float(sv[-1] / sv[0])
-    if not ratio > 0:
-        return zero, h, ratio, np.zeros(degree + 1)
-    pinv = (Wt.T / sv) @ U.T
-    g = np.sum(pinv**2, axis=1)  # diag(V^+ V^+T) = diag((V^T V)^-1)
-    # The residual maker I - V V^+ rides along in pinv's cache slot: stacked below it.
-    resid = np.eye(len(tau)) - V @ pinv
-    both = np.concatenate([pinv, resid])
-    both.setflags(write=False)
-    g.setflags(write=False)
-    return both, h, ratio, g
-
-
-def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
-                degree: int, min_samples: int) -> tuple[FloatArray, ...]:
-    """Local polynomial fit of one window: :func:`_fit_windows` for one body."""
-    out = _fit_windows(t_s, Rs[None], ts[None], t_query_s, degree, min_samples)
-    return tuple(o[0] for o in out)
-
-
-def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
-                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
-    """Local polynomial fits of B bodies' windows on the same stamps, at once.
-
-    Args:
-        t_s: (n,) sample times (s). Rs: (B, n, 3, 3) orientations. ts: (B, n, 3) positions.
-        t_query_s: time of the estimate (s). degree, min_samples: as the estimator.
-
-    Returns:
-        (B, ...) arrays: position (3), R (3, 3), v, a, omega, alpha (3), variances (6, 3)
-        and residual variances (3, 6), as :attr:`BodyKinematics.variances` and
-        :attr:`BodyKinematics.residual_variances`. The variances' rotation rows take
-        J_l(phi0) ~ I (phi0 is the offset from the sample nearest the query: one frame's
-        rotation at most), so rates of phi stand for omega and alpha in their uncertainty.
-
-    Raises:
-        NotEnoughSamplesError: too few samples, or stamps that do not determine the fit.
-    """
-    n = len(t_s)
-    if n < min_samples:
-        raise NotEnoughSamplesError(
-            f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
-            "widen window_s, lower the degree, or wait for more frames")
-    tau = np.ascontiguousarray(t_s - t_query_s, dtype=np.float64)
-    key = tau.tobytes()
-    both, h, ratio, g = _design(key, degree)
-    p = degree + 1
-    pinv, resid_op = both[:p], both[p:]
-    if not h > 0:
-        raise NotEnoughSamplesError("all poses in the window have the same stamp")
-    # rank < degree + 1 (lstsq's rcond) implies a ratio below 1e-6 for any practical n.
-    if ratio < 1e-6:
-        raise NotEnoughSamplesError(
-            f"the {n} stamps in the window do not determine a degree-{degree} polynomial "
-            "(too clustered); widen window_s or lower the degree")
-    B = len(Rs)
-    ref = int(np.argmin(np.abs(tau)))
-    R_ref = Rs[:, ref]  # (B, 3, 3)
-    phi = _log_batch((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
-                     ).reshape(B, n, 3)
-    far = np.max(np.einsum("bij,bij->bi", phi, phi), axis=1) > (0.75 * np.pi) ** 2
-    for k in np.flatnonzero(far):  # rare: > 135 deg from the reference
-        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, n))
-        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
-    Y = np.concatenate([ts, phi], axis=2)  # (B, n, 6)
-    coef = np.einsum("pn,bnk->bpk", pinv, Y)  # lstsq of V coef = Y, without its SVD
-    value = coef[:, 0]
-    rate = coef[:, 1] / h
-    accel = 2.0 * coef[:, 2] / h**2
-    R = Rotation.from_rotvec(value[:, 3:]).as_matrix() @ R_ref
-    omega = np.empty((B, 3))
-    alpha = np.empty((B, 3))
-    for k in range(B):
-        omega[k], alpha[k] = _angular_rates(value[k, 3:], rate[k, 3:], accel[k, 3:])
-    if n > p:
-        res = np.einsum("mn,bnk->bmk", resid_op, Y)
-        s2 = np.einsum("bij,bij->bj", res, res) / (n - p)  # (B, 6) residual variance
-    else:
-        s2 = np.full((B, 6), np.nan)
-    # Truncation bias (the first neglected term, which the residual variance does not
-    # show): estimated by the difference with a fit of higher degree whose extra term
-    # reaches the quantity (odd terms bias the rate, even ones the acceleration on a
-    # near-symmetric window), its square added to the variance.
-    b2 = np.zeros((B, 6))
-    c2 = np.zeros((B, 6))
-    for hi, which in ((degree + 1 if degree % 2 == 0 else degree + 2, 1),
-                      (degree + 2 if degree % 2 == 0 else degree + 1, 2)):
-        if n <= hi + 1:
-            continue
-        both_hi, h_hi, ratio_hi, _ = _design(key, hi)
-        if ratio_hi < 1e-6:
-            continue
-        if which == 1:
-            b2 = (both_hi[1] @ Y / h_hi - rate) ** 2
-        else:
-            c2 = (2.0 * (both_hi[2] @ Y) / h_hi**2 - accel) ** 2
-    var = np.empty((B, 6, 3))
-    var[:, 0], var[:, 1] = s2[:, :3] * g[0], s2[:, 3:] * g[0]
-    var[:, 2] = s2[:, :3] * g[1] / h**2 + b2[:, :3]
-    var[:, 4] = s2[:, 3:] * g[1] / h**2 + b2[:, 3:]
-    var[:, 3] = s2[:, :3] * 4.0 * g[2] / h**4 + c2[:, :3]
-    var[:, 5] = s2[:, 3:] * 4.0 * g[2] / h**4 + c2[:, 3:]
-    return (value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var,
-            np.stack([s2, b2, c2], axis=1))
-
-
-def _det3(a: FloatArray) -> float:
-    """Determinant of a (3, 3) matrix by the rule of Sarrus (a third of np.linalg.det's cost)."""
-    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = a.tolist()
-    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
-
-
-def _as_matrix(R_or_q: FloatArray) -> FloatArray:
-    a = np.asarray(R_or_q, float)
-    if a.shape == (4,):
-        if not np.isfinite(a).all() or not np.linalg.norm(a) > 0:
-            raise InputError(f"quaternion {a.tolist()} is not a finite non-zero (x, y, z, w)")
-        return Rotation.from_quat(a).as_matrix()
-    if a.shape == (3, 3):
-        if not np.isfinite(a).all() or abs(_det3(a) - 1.0) > 1e-6:
-            raise InputError("orientation must be a rotation matrix (det +1) or an (x, y, z, "
-                             f"w) quaternion, got det {np.linalg.det(a):.6g}")
-        return a
-    raise InputError(f"orientation must be (3, 3) or a (4,) quaternion, got shape {a.shape}")
-
-
-def _quaternion(R: FloatArray) -> FloatArray:
-    """(x, y, z, w) of a rotation matrix: scipy's ``Rotation.from_matrix(R).as_quat()``.
-
-    The same algorithm (Markley 2008: the largest of the diagonal and the trace picks the
-    formula; the same sign) on Python floats, for a matrix orthonormal to 1e-13 (scipy
-    then skips its orthogonalization too); any other goes to scipy. Saves ~25 us of
-    scipy's validation per estimate.
-    """
-    m = R.tolist()
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
-    for i in range(3):
-        for j in range(i, 3):
-            g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
-            if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
-                return Rotation.from_matrix(R).as_quat()
-    tr = m00 + m11 + m22
-    decision = [m00, m11, m22, tr]
-    choice = decision.index(max(decision))
-    if choice == 0:
-        q = [1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12]
-    elif choice == 1:
-        q = [m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20]
-    elif choice == 2:
-        q = [m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01]
-    else:
-        q = [m21 - m12, m02 - m20, m10 - m01, 1.0 + tr]
-    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return np.array(q) / norm
-
-
-def _continuous_quaternion(R: FloatArray, previous: FloatArray | None) -> FloatArray:
-    q = _quaternion(R)
-    if previous is not None and q @ previous < 0:
-        q = -q
-    return q
 
 
 class KinematicsEstimator:

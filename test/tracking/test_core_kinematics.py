@@ -12,13 +12,12 @@ from calib_ros.core.errors import InputError, NotEnoughSamplesError
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.tracking.kinematics import (
     KinematicsEstimator,
-    _angular_rates,
-    _fit_window,
-    _quaternion,
     estimate_trajectory,
     left_jacobian,
     left_jacobian_rate,
 )
+from calib_ros.tracking.local_poly import _fit_window
+from calib_ros.tracking.so3 import _angular_rates, _quaternion
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])

@@ -1,0 +1,214 @@
+"""SO(3) helpers of the kinematics (METHODS.md section 7): the left Jacobian and its rate,
+angular rates from rotation-vector derivatives, the batched log map, quaternions.
+
+J_l(phi) = I + a(theta) phi^ + b(theta) phi^2, a = (1 - cos theta) / theta^2,
+b = (theta - sin theta) / theta^3 (hand-written: scipy has no SO(3) Jacobians);
+omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l(phi)) phi_dot (world
+frame, R_dot R^T = omega^).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from calib_ros.core.errors import InputError
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def _hat(v: FloatArray) -> FloatArray:
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _jl_coefficients(theta2: float) -> tuple[float, float]:
+    """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6)."""
+    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
+        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0)
+    theta = math.sqrt(theta2)
+    return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+
+
+def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
+    """a, b, a'/theta, b'/theta of :func:`left_jacobian_rate` (series below theta^2 = 1e-4)."""
+    if theta2 < 1e-4:  # series: the closed forms cancel catastrophically near 0
+        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0,
+                -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
+                -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0)
+    theta = math.sqrt(theta2)
+    s, c = math.sin(theta), math.cos(theta)
+    return ((1.0 - c) / theta2, (theta - s) / (theta2 * theta),
+            (theta * s - 2.0 * (1.0 - c)) / theta2**2,
+            (theta * (1.0 - c) - 3.0 * (theta - s)) / (theta2**2 * theta))
+
+
+def left_jacobian(phi: FloatArray) -> FloatArray:
+    """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^)."""
+    a, b = _jl_coefficients(float(phi @ phi))
+    P = _hat(phi)
+    return np.eye(3) + a * P + b * (P @ P)
+
+
+def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
+    """(3, 3) d/dt J_l(phi(t)) for a given phi_dot (hand-written derivative of the closed form).
+
+    dJ/dt = (a'/theta)(phi . phi_dot) phi^ + a phi_dot^ + (b'/theta)(phi . phi_dot) phi^2
+            + b (phi_dot^ phi^ + phi^ phi_dot^),
+    a'/theta = (theta sin theta - 2 (1 - cos theta)) / theta^4,
+    b'/theta = (theta (1 - cos theta) - 3 (theta - sin theta)) / theta^5.
+    """
+    a, b, da, db = _jl_rate_coefficients(float(phi @ phi))
+    P = _hat(phi)
+    Pd = _hat(phi_dot)
+    pd = float(phi @ phi_dot)
+    return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
+
+
+Vec3 = tuple[float, float, float]
+
+
+def _cross(u: Vec3, v: Vec3) -> Vec3:
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
+                   ) -> tuple[FloatArray, FloatArray]:
+    """omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l) phi_dot.
+
+    The same coefficients as :func:`left_jacobian` and :func:`left_jacobian_rate`, applied
+    as cross products (phi^ v = phi x v) on Python floats: saves the ~15 us of building
+    and multiplying five small numpy matrices per estimate (the tracker's per-frame path).
+    """
+    p: Vec3 = tuple(phi.tolist())  # type: ignore[assignment]
+    pdot: Vec3 = tuple(phi_d.tolist())  # type: ignore[assignment]
+    pdd: Vec3 = tuple(phi_dd.tolist())  # type: ignore[assignment]
+    theta2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
+    a, b = _jl_coefficients(theta2)
+    p_d = _cross(p, pdot)
+    pp_d = _cross(p, p_d)
+    p_dd = _cross(p, pdd)
+    pp_dd = _cross(p, p_dd)
+    omega = [pdot[i] + a * p_d[i] + b * pp_d[i] for i in range(3)]
+    jl_dd = [pdd[i] + a * p_dd[i] + b * pp_dd[i] for i in range(3)]
+    # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
+    #   + b phid x (phi x v), v = phi_dot: the terms a phid x v and b phi x (phid x v) of
+    #   left_jacobian_rate vanish for v = phi_dot.
+    _, rb, da, db = _jl_rate_coefficients(theta2)
+    pd = p[0] * pdot[0] + p[1] * pdot[1] + p[2] * pdot[2]
+    d_p_d = _cross(pdot, p_d)
+    alpha = [jl_dd[i] + da * pd * p_d[i] + db * pd * pp_d[i] + rb * d_p_d[i] for i in range(3)]
+    return np.array(omega), np.array(alpha)
+
+
+def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
+    """Make rotation vectors continuous (add 2 pi k along the axis) visiting ``order``.
+
+    The log map returns angles in [0, pi]; a body turning through 180 degrees relative to
+    the reference would jump from +pi to -pi. Each rotation vector is replaced by the
+    equivalent one (phi (1 + 2 pi k / |phi|)) nearest its predecessor.
+    """
+    out = phi.copy()
+    prev = out[order[0]]
+    for i in order[1:]:
+        theta = np.linalg.norm(out[i])
+        if theta > 1e-12:
+            axis = out[i] / theta
+            cands = [axis * (theta + 2.0 * np.pi * k) for k in (-1, 0, 1)]
+            out[i] = min(cands, key=lambda c: float(np.sum((c - prev) ** 2)))
+        prev = out[i]
+    return out
+
+
+def _log_batch(M: FloatArray) -> FloatArray:
+    """(n, 3) rotation vectors of (n, 3, 3) rotations (SO(3) log map).
+
+    Closed form theta / (2 sin theta) vex(M - M^T), with its series near 0; the rare
+    rotations within 1e-3 rad of 180 degrees (where the closed form loses digits) go to
+    scipy. Written out because scipy's validating conversion dominated the per-frame cost
+    of the tracker's kinematics.
+    """
+    tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
+    theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+    # vex(M - M^T) by one fancy index (saves a stack of three differences).
+    v = (M - M.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]
+    small = theta < 1e-4
+    # sin(theta) replaced by 1 where the series is used: no 0 / 0, so no np.errstate
+    # context (which cost as much as the arithmetic here).
+    k = np.where(small, 0.5 + theta**2 / 12.0,
+                 theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
+    phi = v * k[:, None]
+    near_pi = theta > np.pi - 1e-3
+    if near_pi.any():
+        phi[near_pi] = Rotation.from_matrix(M[near_pi]).as_rotvec()
+    return phi
+
+
+#: Index of vex(S) = [S21, S02, S10] in a (3, 3) matrix.
+_VEX_ROWS, _VEX_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
+
+
+def _det3(a: FloatArray) -> float:
+    """Determinant of a (3, 3) matrix by the rule of Sarrus (a third of np.linalg.det's cost)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = a.tolist()
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+
+
+def _as_matrix(R_or_q: FloatArray) -> FloatArray:
+    a = np.asarray(R_or_q, float)
+    if a.shape == (4,):
+        if not np.isfinite(a).all() or not np.linalg.norm(a) > 0:
+            raise InputError(f"quaternion {a.tolist()} is not a finite non-zero (x, y, z, w)")
+        return Rotation.from_quat(a).as_matrix()
+    if a.shape == (3, 3):
+        if not np.isfinite(a).all() or abs(_det3(a) - 1.0) > 1e-6:
+            raise InputError("orientation must be a rotation matrix (det +1) or an (x, y, z, "
+                             f"w) quaternion, got det {np.linalg.det(a):.6g}")
+        return a
+    raise InputError(f"orientation must be (3, 3) or a (4,) quaternion, got shape {a.shape}")
+
+
+def _quaternion(R: FloatArray) -> FloatArray:
+    """(x, y, z, w) of a rotation matrix: scipy's ``Rotation.from_matrix(R).as_quat()``.
+
+    The same algorithm (Markley 2008: the largest of the diagonal and the trace picks the
+    formula; the same sign) on Python floats, for a matrix orthonormal to 1e-13 (scipy
+    then skips its orthogonalization too); any other goes to scipy. Saves ~25 us of
+    scipy's validation per estimate.
+    """
+    m = R.tolist()
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    for i in range(3):
+        for j in range(i, 3):
+            g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
+            if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
+                return Rotation.from_matrix(R).as_quat()
+    tr = m00 + m11 + m22
+    decision = [m00, m11, m22, tr]
+    choice = decision.index(max(decision))
+    if choice == 0:
+        q = [1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12]
+    elif choice == 1:
+        q = [m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20]
+    elif choice == 2:
+        q = [m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01]
+    else:
+        q = [m21 - m12, m02 - m20, m10 - m01, 1.0 + tr]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array(q) / norm
+
+
+def _continuous_quaternion(R: FloatArray, previous: FloatArray | None) -> FloatArray:
+    q = _quaternion(R)
+    if previous is not None and q @ previous < 0:
+        q = -q
+    return q
+
+
+__all__ = ["left_jacobian", "left_jacobian_rate"]
