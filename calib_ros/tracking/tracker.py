@@ -477,13 +477,11 @@ class Tracker(BatchedFiducials):
         Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
         obs = StereoObservations(Xl, uvl, Xr, uvr)
         bias = o.bias_floor_px
-        if body.point_mode == "center" and (o.fiducial_observations == "corners"
-                                            or obs.n < 6):
-            # Corners (the default observations), or few markers in view: their corners
-            # (4 per marker) constrain the pose where the centres cannot; corners carry
-            # the refined-corner bias (module docstring of tracking.bodies), which this
-            # fit has no parameter for, so the noise model's floor rises to
-            # _CORNER_BIAS_PX.
+        if body.point_mode == "center" and obs.n < 6:
+            # Few markers in view: their corners (4 per marker) constrain the pose where
+            # the centres cannot; corners carry the refined-corner bias (module docstring
+            # of tracking.bodies), which this fit has no parameter for (the batched one
+            # has), so the noise model's floor rises to _CORNER_BIAS_PX.
             cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
             obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
             pl, pr = cl[2], cr[2]
