@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.errors import DegenerateGeometryError
+from calib_ros.tracking.reprojection import rig_constants
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -154,12 +154,7 @@ class BatchReprojection:
 
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
                  T: FloatArray) -> None:
-        if left.skew != 0.0 or right.skew != 0.0:
-            raise DegenerateGeometryError("the reprojection fit needs zero-skew camera models")
-        self._K = (np.asarray(left.K, float), np.asarray(right.K, float))
-        self._D = (np.asarray(left.D, float), np.asarray(right.D, float))
-        self._R = np.asarray(R, float).reshape(3, 3)
-        self._T = np.asarray(T, float).reshape(3)
+        self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
         self._zero = np.zeros(3)
         self._arange = np.arange(0)
 

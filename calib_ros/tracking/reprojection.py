@@ -96,6 +96,21 @@ def _cross_rows(p: FloatArray, J: FloatArray) -> FloatArray:
     return np.stack([py * az - pz * ay, pz * ax - px * az, px * ay - py * ax], axis=2)
 
 
+def rig_constants(left: CameraModel, right: CameraModel, R: FloatArray, T: FloatArray
+                  ) -> tuple[tuple[FloatArray, FloatArray], tuple[FloatArray, FloatArray],
+                             FloatArray, FloatArray]:
+    """((K_left, K_right), (D_left, D_right), R, T) as ``cv2.projectPoints`` takes them.
+
+    Raises:
+        DegenerateGeometryError: a camera model with skew (projectPoints has none).
+    """
+    if left.skew != 0.0 or right.skew != 0.0:
+        raise DegenerateGeometryError("the reprojection fit needs zero-skew camera models")
+    return ((np.asarray(left.K, float), np.asarray(right.K, float)),
+            (np.asarray(left.D, float), np.asarray(right.D, float)),
+            np.asarray(R, float).reshape(3, 3), np.asarray(T, float).reshape(3))
+
+
 class StereoReprojection:
     """The rig's constant parts for :meth:`fit` (built once per tracker).
 
@@ -106,12 +121,7 @@ class StereoReprojection:
 
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
                  T: FloatArray) -> None:
-        if left.skew != 0.0 or right.skew != 0.0:
-            raise DegenerateGeometryError("the reprojection fit needs zero-skew camera models")
-        self._K = (np.asarray(left.K, float), np.asarray(right.K, float))
-        self._D = (np.asarray(left.D, float), np.asarray(right.D, float))
-        self._R = np.asarray(R, float).reshape(3, 3)
-        self._T = np.asarray(T, float).reshape(3)
+        self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
         self._zero = np.zeros(3)
         self._r2_unit: dict[float, float] = {}
 
