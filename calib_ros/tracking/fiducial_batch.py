@@ -5,7 +5,8 @@
 by default, :attr:`TrackerOptions.fiducial_observations`), starts each body from the
 batched Kabsch fit of its triangulated points or its pose of a moment ago, runs the
 batched reprojection fit (:mod:`calib_ros.tracking.batch_pose`, METHODS.md section 7,
-eq. 20 with the corner inset), estimates the corner noise online and gates the results.
+eq. 20 with the corner inset, eq. 20b), estimates the corner noise online and gates the
+results.
 """
 
 from __future__ import annotations
