@@ -12,20 +12,30 @@ call it, so live and offline results are the same. Per frame (METHODS.md section
    the ML refinement, per-point covariance from the pixel noise); points whose
    reprojection error exceeds k sigma are rejected; dot candidates are then labelled to
    bodies by their inter-marker distances (``core.markers.label_dots``);
-4. fitting: per body the ML rigid fit with outlier rejection
-   (``core.rigid.fit_rigid_robust``) and its 6x6 covariance, then a consistency gate (the
-   fit's chi-square must be plausible and the position sigma bounded): an inconsistent or
-   undetermined pose is reported as *lost* with the reason, never published with a small
-   covariance;
-5. kinematics: per body a ``core.kinematics.KinematicsEstimator`` (causal or centered).
-   A lost body gets no kinematics (never extrapolated); it is reacquired as soon as it is
-   seen again.
+4. fitting: fiducial bodies (``pose_fit='reprojection'``, the default) all at once by
+   the batched ML pose on every image point of either camera, corners with their inset
+   (:mod:`calib_ros.tracking.fiducial_batch`, :mod:`calib_ros.tracking.batch_pose`,
+   METHODS.md eq. 20); a body that path leaves in doubt (too few points, outliers it
+   cannot isolate, an implausible chi-square), and dot bodies, go through the per-body
+   path: the ML rigid fit with outlier rejection (``tracking.rigid.fit_rigid_robust``)
+   and its 6x6 covariance, then for fiducials the per-body reprojection fit
+   (``tracking.reprojection``); then a consistency gate (the fit's chi-square must be
+   plausible and the position sigma bounded): an inconsistent or undetermined pose is
+   reported as *lost* with the reason, never published with a small covariance;
+5. kinematics: per body a ``tracking.kinematics.KinematicsEstimator`` (causal or
+   centered), the bodies with the same window stamps fitted together
+   (:mod:`calib_ros.tracking.stage`). A lost body gets no kinematics (never
+   extrapolated); it is reacquired as soon as it is seen again.
 
 Pixel noise: ``TrackerOptions.sigma_px`` fixes it; by default (None) it is estimated
 online from the triangulation residuals. With two cameras the ML point leaves one degree of
 freedom per point (the distance to the epipolar line): 2 rms^2 / sigma^2 ~ chi2(1), so
 sigma^2 ~ median(2 rms^2) / 0.455, smoothed over frames. The point covariances (and so
-the pose covariances) use the current estimate.
+the pose covariances) use the current estimate. The batched fit's corner noise has its
+own online estimate, from its residuals (``BatchedFiducials._update_corner_noise``).
+
+The data classes live in :mod:`calib_ros.tracking.frames`, the file loaders in
+:mod:`calib_ros.tracking.loaders`; both are re-exported here.
 
 Frames: points and poses are in the world frame: the left optical frame, or a world
 frame given by its pose in the left camera (:class:`WorldFrame`, e.g. the trihedral
@@ -35,34 +45,47 @@ vertex found by calibration). Every result states its ``frame_id``.
 from __future__ import annotations
 
 import time
-from collections import deque
-from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import (
     CalibError,
-    CalibrationFileError,
     DegenerateGeometryError,
     InputError,
     NotEnoughPointsError,
-    NotEnoughSamplesError,
 )
-from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
 from calib_ros.core.triangulate import stereo_triangulator
+from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.bodies import (
     Body,
-    bodies_from_mapping,
     check_bodies,
     dot_distance_separation,
     marker_corners,
 )
-from calib_ros.tracking.kinematics import MODES, BodyKinematics, KinematicsEstimator
+from calib_ros.tracking.fiducial_batch import (
+    _NOISE_MEMORY,
+    _NOISE_PRIOR,
+    _RESTART_NS,
+    BatchedFiducials,
+)
+from calib_ros.tracking.frames import (
+    DEFAULT_FRAME_ID,
+    FIDUCIAL_OBSERVATIONS,
+    LOST,
+    POSE_FITS,
+    TRACKED,
+    BodyResult,
+    FrameCounters,
+    FrameResult,
+    StageTimings,
+    TrackerOptions,
+    WorldFrame,
+    left_to_world,
+)
+from calib_ros.tracking.loaders import load_bodies, load_stereo_calibration, load_world_frame
 from calib_ros.tracking.markers import (
     CHI2_1_MEDIAN,
     DotDetections,
@@ -76,271 +99,16 @@ from calib_ros.tracking.markers import (
 from calib_ros.tracking.pnp import pose_from_points
 from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
 from calib_ros.tracking.rigid import fit_rigid_robust
+from calib_ros.tracking.stage import KinematicsStage
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
-TRACKED = "tracked"
-LOST = "lost"
-POSE_FITS = ("reprojection", "triangulation")
-DEFAULT_FRAME_ID = "left_camera_optical_frame"
-#: Online pixel-noise estimate: weight of the initial value and memory, in points.
-_NOISE_PRIOR = 4.0
-_NOISE_MEMORY = 400.0
-#: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
-_STAMP_MEMORY = 1024
-#: Bias floor of refined fiducial corners (px): the inward bias measured on rendered
-#: 28-px markers (tracking.bodies module docstring).
+#: Bias floor of refined fiducial corners (px) in the per-body reprojection fit (which has
+#: no inset parameter): the inward bias measured on rendered 28-px markers
+#: (tracking.bodies module docstring).
 _CORNER_BIAS_PX = 0.2
-#: The reprojection fit may start from a body's pose this recent (ns) when nothing else
-#: gives a start (fewer than 3 markers in both cameras and 4 points in one).
-_RESTART_NS = 200_000_000
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class WorldFrame:
-    """The world frame given as its pose in the left camera: x_left = R x_world + t.
-
-    Attributes:
-        frame_id: name of the world frame in messages.
-        R_left_world: (3, 3). t_left_world: (3,) m.
-        gravity: (3,) unit direction of gravity in the world frame, or None (unknown).
-    """
-
-    frame_id: str
-    R_left_world: FloatArray = field(default_factory=lambda: np.eye(3))
-    t_left_world: FloatArray = field(default_factory=lambda: np.zeros(3))
-    gravity: FloatArray | None = None
-
-    def __post_init__(self) -> None:
-        R = np.asarray(self.R_left_world, float).reshape(3, 3)
-        t = np.asarray(self.t_left_world, float).reshape(3)
-        if not (np.isfinite(R).all() and np.isfinite(t).all()) or \
-                np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-            raise InputError(f"world frame {self.frame_id!r}: R must be a rotation matrix and "
-                             "t 3 finite numbers")
-        if not self.frame_id:
-            raise InputError("world frame needs a non-empty frame_id")
-        if self.gravity is not None:
-            g = np.asarray(self.gravity, float).reshape(-1)
-            if g.shape != (3,) or not np.isfinite(g).all() or not np.linalg.norm(g) > 0:
-                raise InputError(f"world frame {self.frame_id!r}: gravity must be 3 finite "
-                                 "numbers, not all zero (its direction in the world frame)")
-            object.__setattr__(self, "gravity", g / np.linalg.norm(g))
-        object.__setattr__(self, "R_left_world", R)
-        object.__setattr__(self, "t_left_world", t)
-
-
-@dataclass(frozen=True, slots=True)
-class TrackerOptions:
-    """Options of :class:`Tracker` (all keyword, with defaults for a 640x480 lab rig).
-
-    Attributes:
-        sigma_px: pixel noise of detected points (px); None: estimated online.
-        initial_sigma_px: starting value of the online estimate (px).
-        k_sigma: outlier threshold (1-D equivalent sigmas) for points and fit residuals.
-        consistency_p: a fit whose chi-square has a tail probability below this is
-            inconsistent: the body is reported lost.
-        max_position_sigma_m: a pose whose largest position sigma exceeds this is
-            undetermined: reported lost.
-        window_s, degree, mode: kinematics estimator (``causal`` live, ``centered``
-            delayed by window_s / 2).
-        epipolar_tol_px: dot matching tolerance on rectified rows (px).
-        min_depth_m: nearest working depth (bounds the dot disparity search).
-        dot_distance_tol_m: floor of the distance tolerance when labelling dots (m); the
-            tolerance is the larger of this and k_sigma sigmas of each distance.
-        refine_win_px: fiducial corner refinement half window (px).
-        dot_min_area_px, dot_max_area_px: accepted dot blob areas (px).
-        world: world frame (None: the left optical frame).
-        left_frame_id: name of the left optical frame (the default world frame).
-        pose_fit: fiducial bodies: ``reprojection`` (default: the ML pose on every image
-            point of either camera, :mod:`calib_ros.tracking.reprojection`, where a marker
-            is seen by one camera only or the rigid fit fails; started from the rigid fit,
-            the pose of a moment ago or a one-camera PnP; the noise model has the bias
-            floor) or ``triangulation`` (the rigid fit of the points seen by both cameras
-            only, pixel noise only). Dot bodies always triangulate.
-        bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
-            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate).
-    """
-
-    sigma_px: float | None = None
-    initial_sigma_px: float = 0.3
-    k_sigma: float = 3.0
-    consistency_p: float = 1e-4
-    max_position_sigma_m: float = 0.05
-    window_s: float = 0.25
-    degree: int = 2
-    mode: str = "causal"
-    epipolar_tol_px: float = 2.0
-    min_depth_m: float = 0.2
-    dot_distance_tol_m: float = 0.002
-    refine_win_px: int = 3
-    dot_min_area_px: int = 6
-    dot_max_area_px: int = 5000
-    world: WorldFrame | None = None
-    left_frame_id: str = DEFAULT_FRAME_ID
-    pose_fit: str = "reprojection"
-    bias_floor_px: float = 0.05
-
-    def __post_init__(self) -> None:
-        if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
-            raise InputError(f"sigma_px must be a positive number of pixels, got {self.sigma_px}")
-        if not self.k_sigma > 0:
-            raise InputError(f"k_sigma must be > 0, got {self.k_sigma}")
-        if self.mode not in MODES:
-            raise InputError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if not 0 < self.consistency_p < 1:
-            raise InputError(f"consistency_p must be in (0, 1), got {self.consistency_p}")
-        if self.pose_fit not in POSE_FITS:
-            raise InputError(f"pose_fit must be one of {POSE_FITS}, got {self.pose_fit!r}")
-        if not (np.isfinite(self.bias_floor_px) and self.bias_floor_px >= 0):
-            raise InputError(f"bias_floor_px must be >= 0 px, got {self.bias_floor_px}")
-
-    @property
-    def frame_id(self) -> str:
-        """The world frame id of every result."""
-        return self.world.frame_id if self.world is not None else self.left_frame_id
-
-
-@dataclass(frozen=True, slots=True)
-class StageTimings:
-    """Wall time of each stage of one frame (ms)."""
-
-    detection_ms: float = 0.0
-    matching_ms: float = 0.0
-    triangulation_ms: float = 0.0
-    fitting_ms: float = 0.0
-    kinematics_ms: float = 0.0
-
-    @property
-    def total_ms(self) -> float:
-        return (self.detection_ms + self.matching_ms + self.triangulation_ms + self.fitting_ms
-                + self.kinematics_ms)
-
-
-@dataclass(frozen=True, slots=True)
-class FrameCounters:
-    """What one frame saw.
-
-    Attributes:
-        fiducials_left, fiducials_right: fiducials detected per image (all dictionaries).
-        fiducials_left_only, fiducials_right_only: body markers seen in one camera only.
-        fiducials_unknown: detected ids that belong to no body.
-        dots_left, dots_right: dots detected per image.
-        dot_candidates: epipolar-compatible left/right dot pairs.
-        points_triangulated: points triangulated (fiducial points + dot candidates).
-        points_rejected: points rejected (degenerate rays, reprojection error above k
-            sigma, rigid-fit outliers).
-        dots_unlabelled: dot candidates assigned to no body (ghost pairs, stray blobs).
-    """
-
-    fiducials_left: int = 0
-    fiducials_right: int = 0
-    fiducials_left_only: int = 0
-    fiducials_right_only: int = 0
-    fiducials_unknown: int = 0
-    dots_left: int = 0
-    dots_right: int = 0
-    dot_candidates: int = 0
-    points_triangulated: int = 0
-    points_rejected: int = 0
-    dots_unlabelled: int = 0
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class BodyResult:
-    """One body in one frame.
-
-    Attributes:
-        name: body name.
-        status: ``tracked`` or ``lost``.
-        reason: why the body is lost ("" when tracked).
-        R_world_body: (3, 3) orientation, body to world (None when lost).
-        t_world_body: (3,) body origin in the world frame (m) (None when lost).
-        covariance: (6, 6) pose covariance, order (x, y, z, rot_x, rot_y, rot_z) as
-            geometry_msgs/PoseWithCovariance (m, rad; rotation about the fixed world axes).
-        n_points: model points used in the fit.
-        rejected_ids: model point ids rejected as outliers by the fit.
-        rms_m: RMS of the fit residuals (m), 0 when lost.
-        chi2: the fit's chi-square (Mahalanobis, over the inliers), 0 when lost.
-        kinematics: velocities and accelerations (world frame) or None; in centered mode
-            they are for ``kinematics.stamp_ns``: the newest earlier frame at least
-            window_s / 2 before this one (an image stamp, not an interpolated time).
-        kinematics_reason: why ``kinematics`` is None ("" otherwise).
-        single_camera: the pose comes from one camera (PnP), not from triangulation.
-    """
-
-    name: str
-    status: str
-    reason: str = ""
-    R_world_body: FloatArray | None = None
-    t_world_body: FloatArray | None = None
-    covariance: FloatArray | None = None
-    n_points: int = 0
-    rejected_ids: tuple[int, ...] = ()
-    rms_m: float = 0.0
-    chi2: float = 0.0
-    kinematics: BodyKinematics | None = None
-    kinematics_reason: str = ""
-    single_camera: bool = False
-
-    @property
-    def tracked(self) -> bool:
-        return self.status == TRACKED
-
-    @property
-    def quaternion(self) -> FloatArray | None:
-        """(4,) orientation (x, y, z, w), w >= 0, or None when lost."""
-        return None if self.R_world_body is None else matrix_to_quaternion(self.R_world_body)
-
-    @property
-    def position_sigma_m(self) -> FloatArray | None:
-        """(3,) standard deviations of x, y, z (m), or None when lost."""
-        return None if self.covariance is None else np.sqrt(np.diag(self.covariance)[:3])
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class FrameResult:
-    """Everything one stereo frame gave.
-
-    Attributes:
-        stamp_ns: the left image stamp (exposure time), ns.
-        frame_id: world frame of every pose, point and kinematic quantity.
-        bodies: one BodyResult per body, in the tracker's body order.
-        points: (K, 3) accepted triangulated points, world frame (m).
-        point_covariances: (K, 3, 3) their covariances (m^2).
-        point_body: (K,) body index of each point (-1: an unlabelled dot candidate).
-        point_ids: (K,) model point id within its body (-1 when unlabelled).
-        sigma_px: pixel noise used for the covariances (px).
-        timings: per-stage wall times.
-        counters: detections, rejections.
-    """
-
-    stamp_ns: int
-    frame_id: str
-    bodies: tuple[BodyResult, ...]
-    points: FloatArray
-    point_covariances: FloatArray
-    point_body: IntArray
-    point_ids: IntArray
-    sigma_px: float
-    timings: StageTimings
-    counters: FrameCounters
-
-    def body(self, name: str) -> BodyResult:
-        """The result of the body called ``name``.
-
-        Raises:
-            InputError: no such body.
-        """
-        for b in self.bodies:
-            if b.name == name:
-                return b
-        raise InputError(f"no body {name!r}; bodies are {[b.name for b in self.bodies]}")
-
-    @property
-    def n_tracked(self) -> int:
-        return sum(b.tracked for b in self.bodies)
 
 
 class _Points:
@@ -372,7 +140,7 @@ class _Points:
                 np.concatenate(self.pid), np.concatenate(self.dot_l), np.concatenate(self.dot_r))
 
 
-class Tracker:
+class Tracker(BatchedFiducials):
     """Stereo rigid-body tracker (see the module docstring).
 
     Args:
@@ -432,10 +200,20 @@ class Tracker:
         self._reprojection = StereoReprojection(left, right, self.R, self.T) \
             if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
             else None
+        self._batch = BatchReprojection(left, right, self.R, self.T) \
+            if self._reprojection is not None else None
+        self._init_fiducial_tables()
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._sigma2_weight = _NOISE_PRIOR
+        # corner noise of the batched reprojection fit (its own online estimate)
+        self._corner_s2 = self._sigma2 + _CORNER_BIAS_PX**2
+        self._corner_weight = _NOISE_PRIOR
         self._kin = KinematicsStage(len(self.bodies), o)
         self._chi2_limit: dict[int, float] = {}
+        #: Clock of the stage timings (s): wall time by default; a bench on a shared
+        #: machine may set ``time.thread_time`` (CPU time of the calling thread).
+        self.clock: Callable[[], float] = time.perf_counter
+        self._gate_s = 0.0
 
     # ------------------------------------------------------------------ public
 
@@ -470,7 +248,8 @@ class Tracker:
             ImageFormatError: an image that is not (H, W) / (H, W, 3) uint8/uint16.
         """
         o = self.options
-        t0 = time.perf_counter()
+        clock = self.clock
+        t0 = clock()
         gl, gr = _gray(left_gray), _gray(right_gray)
         for side, g, cam in (("left", gl, self.left), ("right", gr, self.right)):
             if (g.shape[1], g.shape[0]) != cam.image_size:
@@ -486,24 +265,34 @@ class Tracker:
                     detect_dots(gr, polarity=p, min_area_px=o.dot_min_area_px,
                                 max_area_px=o.dot_max_area_px))
                 for p in self._polarities}
-        t1 = time.perf_counter()
+        t1 = clock()
         acc = _Points()
         one_camera: dict[int, list[str]] = {}
-        counts = self._match_fiducials(fid, acc, one_camera)
+        # marker centres once per frame (FiducialDetections.centers computes them)
+        centers = {(d, side): det.centers for d, dets in fid.items()
+                   for side, det in enumerate(dets)}
+        counts = self._match_fiducials(fid, centers, acc, one_camera)
         n_cand = self._match_dots(dots, acc)
-        t2 = time.perf_counter()
+        t2 = clock()
         uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
         X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r)
-        t3 = time.perf_counter()
+        t3 = clock()
         body_of, pid = body_of[keep_rows], pid[keep_rows]
         dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
         unlabelled = self._label(X, C, body_of, pid, dot_l, dot_r)
-        t3b = time.perf_counter()
+        t3b = clock()
         results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
-        centers = {(d, side): det.centers for d, dets in fid.items()
-                   for side, det in enumerate(dets)} if self._reprojection is not None else {}
+        self._gate_s = 0.0
+        fast = self._fit_batch(fid, centers, X, body_of, pid, int(stamp_ns)) \
+            if self._batch is not None else {}
         for k, b in enumerate(self.bodies):
+            r = fast.get(k)  # type: ignore[assignment]
+            if r is not None:  # the batched ML pose: consistent, nothing to reject
+                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
+                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
+                fits.append((k, r))
+                continue
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
             # The reprojection fit where it adds information: markers seen by one camera
@@ -518,22 +307,25 @@ class Tracker:
                                       self._R_wl.T @ (r.t_world_body - self._t_wl))
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
-        t4 = time.perf_counter()
+        t4 = clock()
         results.extend(self._kin.step(int(stamp_ns), [r for _, r in fits]))
-        t5 = time.perf_counter()
+        t5 = clock()
         counters = FrameCounters(
             counts[0], counts[1], counts[2], counts[3], counts[4],
             sum(len(d[0]) for d in dots.values()), sum(len(d[1]) for d in dots.values()),
             n_cand, len(uv_l), n_rejected, unlabelled)
+        gate = self._gate_s
         timings = StageTimings(1e3 * (t1 - t0), 1e3 * ((t2 - t1) + (t3b - t3)),
-                               1e3 * (t3 - t2), 1e3 * (t4 - t3b), 1e3 * (t5 - t4))
+                               1e3 * (t3 - t2), 1e3 * (t4 - t3b - gate), 1e3 * (t5 - t4),
+                               1e3 * gate)
         return FrameResult(int(stamp_ns), self.frame_id, tuple(results), X, C, body_of, pid,
                            self.sigma_px, timings, counters)
 
     # ------------------------------------------------------------------ stages
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                         acc: _Points, one_camera: dict[int, list[str]]) -> tuple[int, ...]:
+                         centers: dict[tuple[str, int], FloatArray], acc: _Points,
+                         one_camera: dict[int, list[str]]) -> tuple[int, ...]:
         n_l = n_r = only_l = only_r = unknown = 0
         for d, (L, R) in fid.items():
             n_l += len(L)
@@ -551,20 +343,32 @@ class Tracker:
                     else:
                         only_r += 1
             unknown += sum(1 for mid in ids_l & ids_r if (d, mid) not in self._fid_owner)
-            both = sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner)
-            if not both:
+            both = np.array(sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner),
+                            np.int64)
+            if not len(both):
                 continue
             il = np.searchsorted(L.ids, both)
             ir = np.searchsorted(R.ids, both)
-            cl, cr = L.centers, R.centers
-            for mid, a, c in zip(both, il, ir, strict=True):
-                k = self._fid_owner[(d, mid)]
-                body = self.bodies[k]
-                if body.point_mode == "corners":
-                    acc.add(L.corners[a], R.corners[c], np.full(4, k),
-                            4 * mid + np.arange(4))
-                else:
-                    acc.add(cl[a:a + 1], cr[c:c + 1], np.array([k]), np.array([mid]))
+            k = self._fid_tab[d][0][both]
+            corner = self._point_corners[k]
+            if not corner.any():  # every marker at its centre: one point each
+                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], k, both)
+                continue
+            # corners (4 points) or the centre (1 point) per marker, in id order
+            n = np.where(corner, 4, 1)
+            first = np.concatenate([[0], np.cumsum(n)[:-1]])
+            uv_l = np.empty((int(n.sum()), 2))
+            uv_r = np.empty_like(uv_l)
+            pid = np.empty(len(uv_l), np.int64)
+            c_rows = (first[corner, None] + np.arange(4)).reshape(-1)
+            uv_l[c_rows] = L.corners[il[corner]].reshape(-1, 2)
+            uv_r[c_rows] = R.corners[ir[corner]].reshape(-1, 2)
+            pid[c_rows] = (4 * both[corner, None] + np.arange(4)).reshape(-1)
+            m_rows = first[~corner]
+            uv_l[m_rows] = centers[(d, 0)][il[~corner]]
+            uv_r[m_rows] = centers[(d, 1)][ir[~corner]]
+            pid[m_rows] = both[~corner]
+            acc.add(uv_l, uv_r, np.repeat(k, n), pid)
         return n_l, n_r, only_l, only_r, unknown
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
@@ -631,13 +435,6 @@ class Tracker:
             pid[rows] = self.bodies[self._dot_bodies[lab.body_index]].point_ids[lab.model_index]
         return int((body_of[cand] == -1).sum())
 
-    def _chi2_max(self, dof: int) -> float:
-        v = self._chi2_limit.get(dof)
-        if v is None:
-            v = float(chi2.ppf(1.0 - self.options.consistency_p, dof))
-            self._chi2_limit[dof] = v
-        return v
-
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
         """Model points, pixels and point ids of body ``k``'s fiducials in one image
@@ -683,7 +480,8 @@ class Tracker:
         if body.point_mode == "center" and obs.n < 6:
             # Few markers in view: their corners (4 per marker) constrain the pose where
             # the centres cannot; corners carry the refined-corner bias (module docstring
-            # of tracking.bodies), so the noise model's floor rises to _CORNER_BIAS_PX.
+            # of tracking.bodies), which this fit has no parameter for (the batched one
+            # has), so the noise model's floor rises to _CORNER_BIAS_PX.
             cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
             obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
             pl, pr = cl[2], cr[2]
@@ -797,146 +595,11 @@ class Tracker:
             b = max(b, _CORNER_BIAS_PX)
         return 1.0 + b**2 / self._sigma2
 
-def left_to_world(world: WorldFrame | None) -> tuple[FloatArray, FloatArray]:
-    """(R, t) with x_world = R x_left + t (the identity without a world frame)."""
-    if world is None:
-        return np.eye(3), np.zeros(3)
-    R = world.R_left_world.T
-    return R, -R @ world.t_left_world
-
-
-class KinematicsStage:
-    """The kinematics stage of a tracker: one estimator per body and the frame stamps.
-
-    Shared by :class:`Tracker` and :class:`~calib_ros.tracking.monocular.MonocularTracker`
-    (step 5 of the module docstring).
-
-    Args:
-        n_bodies: bodies tracked. options: the tracker's options (window_s, degree, mode).
-    """
-
-    def __init__(self, n_bodies: int, options: TrackerOptions) -> None:
-        self.options = options
-        self._estimators = [KinematicsEstimator(window_s=options.window_s,
-                                                degree=options.degree, mode=options.mode)
-                            for _ in range(n_bodies)]
-        self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
-
-    def reset(self) -> None:
-        """Forget the pose histories."""
-        for e in self._estimators:
-            e.clear()
-        self._frame_stamps.clear()
-
-    def step(self, stamp_ns: int, fits: Sequence[BodyResult]) -> list[BodyResult]:
-        """The frame's body results (tracker order) with their kinematics attached."""
-        if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
-            self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
-        self._frame_stamps.append(stamp_ns)
-        return [self._kinematics(k, r, stamp_ns) for k, r in enumerate(fits)]
-
-    def _kinematics(self, k: int, r: BodyResult, stamp_ns: int) -> BodyResult:
-        est = self._estimators[k]
-        if r.tracked:
-            try:
-                est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
-            except InputError:
-                est.clear()  # time went backwards (bag loop, clock reset): start over
-                est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
-        elif self.options.mode == "causal":
-            return _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
-        query = self._query_stamp(stamp_ns)
-        if query is None:
-            return _with_kinematics(r, None, f"centered: no frame {self.options.window_s / 2:g} "
-                                    "s old yet")
-        try:
-            kin = est.estimate(query)
-        except NotEnoughSamplesError as err:
-            return _with_kinematics(r, None, str(err))
-        return _with_kinematics(r, kin, "")
-
-    def _query_stamp(self, stamp_ns: int) -> int | None:
-        """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
-        least window_s / 2 older (centered), so every estimate is stamped with an image time."""
-        if self.options.mode == "causal":
-            return stamp_ns
-        limit = stamp_ns - int(5e8 * self.options.window_s)
-        for s in reversed(self._frame_stamps):
-            if s <= limit:
-                return s
-        return None
-
-
-def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
-    return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
-                      r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
-
-
-# ----------------------------------------------------------------------------- files
-
-
-def load_bodies(path: Path | str) -> tuple[Body, ...]:
-    """Bodies of a ``bodies.yaml`` (strict YAML: duplicate keys are errors).
-
-    Raises:
-        InputError: unreadable file or invalid bodies (the message names file and body).
-    """
-    from calib_ros.io.yaml_util import load_yaml_file
-
-    p = Path(path)
-    return bodies_from_mapping(load_yaml_file(p), source=str(p))
-
-
-def load_stereo_calibration(folder: Path | str
-                            ) -> tuple[CameraModel, CameraModel, FloatArray, FloatArray]:
-    """(left, right, R, T) from ``left.yaml``, ``right.yaml``, ``stereo.yaml`` in ``folder``.
-
-    Raises:
-        CalibrationFileError: a missing or malformed file.
-    """
-    from calib_ros.io.camera_yaml import read_camera_yaml, read_stereo_yaml
-
-    d = Path(folder)
-    if not d.is_dir():
-        raise CalibrationFileError(f"{d} is not a folder; `calibration` takes the folder "
-                                   "holding left.yaml, right.yaml and stereo.yaml")
-    left = read_camera_yaml(d / "left.yaml").camera
-    right = read_camera_yaml(d / "right.yaml").camera
-    R, T = read_stereo_yaml(d / "stereo.yaml")
-    return left, right, R, T
-
-
-def load_world_frame(path: Path | str) -> WorldFrame:
-    """A world frame YAML: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3):
-    the pose of the world in the left camera, x_left = R x_world + t; optional ``gravity``
-    (3 numbers: its direction in the world frame, any length).
-
-    Raises:
-        InputError: unreadable or malformed.
-    """
-    from calib_ros.io.yaml_util import load_yaml_file
-
-    p = Path(path)
-    d = load_yaml_file(p)
-    if not isinstance(d, dict) or "t" not in d or ("R" not in d and "rvec" not in d):
-        raise InputError(f"{p}: a world frame needs frame_id, t (3 numbers, m) and R (9 "
-                         "numbers) or rvec (3 numbers): the pose of the world in the left camera")
-    try:
-        R = np.array(d["R"], float).reshape(3, 3) if "R" in d else \
-            rotvec_to_matrix(np.array(d["rvec"], float).reshape(3))
-        t = np.array(d["t"], float).reshape(3)
-        g = None if d.get("gravity") is None else np.array(d["gravity"], float).reshape(3)
-    except (TypeError, ValueError) as err:
-        raise InputError(f"{p}: malformed world pose ({err})") from None
-    try:
-        return WorldFrame(str(d.get("frame_id", "world")), R, t, g)
-    except InputError as err:
-        raise InputError(f"{p}: {err}") from None
-
-
 __all__ = [
     "DEFAULT_FRAME_ID",
+    "FIDUCIAL_OBSERVATIONS",
     "LOST",
+    "POSE_FITS",
     "TRACKED",
     "BodyResult",
     "FrameCounters",
