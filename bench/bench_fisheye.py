@@ -48,18 +48,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_mono
 from calib_ros.calibration.detection import DetectorOptions, detect
-from calib_ros.calibration.fisheye import _view_pose
+from calib_ros.calibration.fisheye import _view_pose, fisheye_detector
 from calib_ros.core.camera import CameraModel, ParameterMask
 from calib_ros.core.errors import CalibError
 from calib_ros.core.observations import Detection
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
-from calib_ros.core.targets import chessboard
+from calib_ros.core.targets import Target, chessboard
+from calib_ros.io.images import read_image_file
 from calib_ros.synth.render import RenderOptions, render_view, visible_corners
 from calib_ros.synth.rig import fisheye_rig
 from calib_ros.synth.scenes import calibration_scene, frame_rng
 
 FloatArray = NDArray[np.float64]
-BOARD = chessboard(9, 6, 0.03)
+BOARD_COLS, BOARD_ROWS = 9, 6
+BOARD = chessboard(BOARD_COLS, BOARD_ROWS, 0.03)
 PARAMS = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
 FREE = ParameterMask(fix_distortion=())
 
@@ -83,26 +85,37 @@ def render_set(fov: float, seed: int, frames: int, noise: float):  # type: ignor
     return rig.left, images, truths
 
 
-def detection_errors(images, truths, method: str) -> tuple[list[Detection], list[float]]:  # type: ignore[no-untyped-def]
-    """Detections found by ``method`` and their RMS distance to the truth (px)."""
-    found, rms = [], []
+#: ``sb`` is what ``calibrate --model equidistant`` uses (``fisheye_detector``).
+DETECTORS = {"classic": DetectorOptions(method="classic"),
+             "sb": fisheye_detector(DetectorOptions())}
+
+
+def detection_errors(images, truths, method: str, camera: CameraModel  # type: ignore[no-untyped-def]
+                     ) -> tuple[list[Detection], list[float], list[float]]:
+    """Detections found by ``DETECTORS[method]``, their RMS distance to the truth (px) and
+    the mean radial component (outwards from the principal point) of their errors (px)."""
+    found, rms, radial = [], [], []
     for img, tr in zip(images, truths, strict=True):
-        d = detect(img, BOARD, options=DetectorOptions(method=method))
+        d = detect(img, BOARD, options=DETECTORS[method])
         if d is None:
             continue
         found.append(d)
         truth = dict(zip(tr.ids.tolist(), tr.uv, strict=True))
         if all(i in truth for i in d.point_ids.tolist()):
             ref = np.array([truth[i] for i in d.point_ids.tolist()])
-            rms.append(float(np.sqrt(np.mean(np.sum((d.image_points - ref) ** 2, axis=1)))))
-    return found, rms
+            err = d.image_points - ref
+            rms.append(float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
+            out = ref - [camera.cx, camera.cy]
+            out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+            radial.append(float(np.mean(np.sum(err * out, axis=1))))
+    return found, rms, radial
 
 
 def refit_pose_rms(camera: CameraModel, det: Detection,
-                   starts: list[CameraModel]) -> tuple[float, int]:
+                   starts: list[CameraModel], board: Target = BOARD) -> tuple[float, int]:
     """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed,
     best of the starts given by each camera of ``starts`` (both methods get the same)."""
-    obj = BOARD.points_for_ids(det.point_ids)
+    obj = board.points_for_ids(det.point_ids)
 
     def fun(p: FloatArray) -> FloatArray:
         uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
@@ -120,10 +133,10 @@ def refit_pose_rms(camera: CameraModel, det: Detection,
     return best, len(obj)
 
 
-def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
-                ) -> tuple[CameraModel | None, str, float]:
+def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float,
+                board: Target = BOARD) -> tuple[CameraModel | None, str, float]:
     """cv2.fisheye.calibrate without a guess (then with one when it raises)."""
-    obj = [BOARD.points_for_ids(d.point_ids).reshape(1, -1, 3).astype(np.float64) for d in dets]
+    obj = [board.points_for_ids(d.point_ids).reshape(1, -1, 3).astype(np.float64) for d in dets]
     img = [d.image_points.reshape(1, -1, 2).astype(np.float64) for d in dets]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
@@ -145,14 +158,15 @@ def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
     return None, failed, time.perf_counter() - t0
 
 
-def ours(dets: list[Detection]) -> tuple[object, float]:
+def ours(dets: list[Detection], board: Target = BOARD) -> tuple[object, float]:
     t0 = time.perf_counter()
-    cal = calibrate_mono(dets, BOARD, options=CalibrationOptions(
+    cal = calibrate_mono(dets, board, options=CalibrationOptions(
         model="equidistant", mask=FREE, gate=QualityGate(enabled=False)))
     return cal, time.perf_counter() - t0
 
 
-def held_out(dets: list[Detection], fov: float, folds: int):  # type: ignore[no-untyped-def]
+def held_out(dets: list[Detection], fov: float, folds: int,  # type: ignore[no-untyped-def]
+             board: Target = BOARD):
     """k-fold held-out RMS (px) and solve times of ours and OpenCV's."""
     idx = np.arange(len(dets))
     sq = {"ours": 0.0, "cv2": 0.0}
@@ -162,22 +176,81 @@ def held_out(dets: list[Detection], fov: float, folds: int):  # type: ignore[no-
     for k in range(folds):
         test = idx[k::folds]
         train = [dets[i] for i in idx if i not in set(test)]
-        cal, t_ours = ours(train)
+        cal, t_ours = ours(train, board)
         times["ours"] += t_ours
-        cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov)
+        cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov, board)
         times["cv2"] += t_cv
         how.add(h)
         starts = [cal.camera] + ([cam_cv] if cam_cv is not None else [])  # type: ignore[attr-defined]
         for i in test:
-            s, m = refit_pose_rms(cal.camera, dets[i], starts)  # type: ignore[attr-defined]
+            s, m = refit_pose_rms(cal.camera, dets[i], starts, board)  # type: ignore[attr-defined]
             sq["ours"] += s
             n["ours"] += m
             if cam_cv is not None:
-                s, m = refit_pose_rms(cam_cv, dets[i], starts)
+                s, m = refit_pose_rms(cam_cv, dets[i], starts, board)
                 sq["cv2"] += s
                 n["cv2"] += m
     rms = {k: float(np.sqrt(sq[k] / n[k])) if n[k] else float("nan") for k in sq}
     return rms, times, sorted(how)
+
+
+def lens_field_deg(camera: CameraModel) -> tuple[float, float]:
+    """(horizontal, diagonal) field of view (deg) of a calibrated camera: the angle between
+    the rays of the image's left and right edge pixels on the principal point's row, and
+    twice the largest off-axis angle of the four image corners."""
+    w, h = camera.image_size
+    rays = camera.unproject(np.array([[0.0, camera.cy], [w - 1.0, camera.cy],
+                                      [0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0],
+                                      [w - 1.0, h - 1.0]]))
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    horizontal = np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0)))
+    corners = np.degrees(np.arccos(np.clip(rays[2:, 2], -1.0, 1.0)))
+    return float(horizontal), float(2 * np.nanmax(corners))
+
+
+def real_set(spec: str, folds: int) -> None:
+    """``--real DIR:PATTERN:COLSxROWS:SQUARE``: one real fisheye image folder."""
+    try:
+        folder, pattern, grid, square = spec.rsplit(":", 3)
+        cols, rows = (int(v) for v in grid.lower().split("x"))
+        board = chessboard(cols, rows, float(square))
+    except ValueError as err:
+        raise SystemExit(f"--real {spec!r}: expected DIR:PATTERN:COLSxROWS:SQUARE ({err})") from err
+    files = sorted(Path(folder).expanduser().glob(pattern))
+    if not files:
+        raise SystemExit(f"--real: no file matches {pattern!r} in {folder}")
+    options = fisheye_detector(DetectorOptions(thorough=True))
+    t0 = time.perf_counter()
+    dets = []
+    for f in files:
+        d = detect(read_image_file(f), board, options=options)
+        if d is not None:
+            dets.append(d)
+    t_det = time.perf_counter() - t0
+    w, h = dets[0].image_size if dets else (0, 0)
+    print(f"== real: {folder} {pattern}, {cols} x {rows} chessboard, {w}x{h}: boards found in "
+          f"{len(dets)} of {len(files)} images ({t_det:.1f} s)")
+    if len(dets) < 2 * folds:
+        print("  too few boards for the k-fold comparison")
+        return
+    cal, t_ours = ours(dets, board)
+    cam = cal.camera  # type: ignore[attr-defined]
+    hfov, _ = lens_field_deg(cam)
+    print(f"  ours, all views, no guess: init {cal.init_method}, rms {cal.rms_px:.4f} px, "  # type: ignore[attr-defined]
+          f"fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f} "
+          f"k {np.array2string(cam.D, precision=4)} ({t_ours:.2f} s); lens field: "
+          f"{hfov:.0f} deg across the width")
+    cam_cv, how, t_cv = cv2_fisheye(dets, (w, h), 180.0, board)
+    if cam_cv is None:
+        print(f"  cv2.fisheye.calibrate, all views: {how} ({t_cv:.2f} s)")
+    else:
+        print(f"  cv2.fisheye.calibrate, all views: {how}, fx {cam_cv.fx:.2f} fy {cam_cv.fy:.2f}"
+              f" cx {cam_cv.cx:.2f} cy {cam_cv.cy:.2f} k {np.array2string(cam_cv.D, precision=4)}"
+              f" ({t_cv:.2f} s)")
+    rms, times, hows = held_out(dets, 180.0, folds, board)
+    print(f"  held-out ({folds} folds): ours {rms['ours']:.4f} px ({times['ours']:.2f} s), "
+          f"cv2.fisheye {rms['cv2']:.4f} px ({times['cv2']:.2f} s, {', '.join(hows)}); "
+          f"ratio ours/cv2 {rms['ours'] / rms['cv2']:.3f}")
 
 
 def main() -> int:
@@ -188,23 +261,30 @@ def main() -> int:
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--noise", type=float, default=1.0)
     ap.add_argument("--no-heldout", action="store_true", help="skip the k-fold comparison")
+    ap.add_argument("--real", action="append", default=[], metavar="DIR:PATTERN:COLSxROWS:SQUARE",
+                    help="also (or, with --fov '', only) measure a folder of real fisheye "
+                         "images; repeatable")
     args = ap.parse_args()
-    for fov in (float(v) for v in args.fov.split(",")):
+    for spec in args.real:
+        real_set(spec, args.folds)
+    for fov in (float(v) for v in args.fov.split(",") if v.strip()):
         print(f"== {fov:g} deg equidistant lens, 640x480, {args.frames} stills x {args.seeds} "
               f"seeds, noise {args.noise} grey levels")
         z_all = []
         z_exact = []
-        det_stats = {"classic": [0, 0, []], "sb": [0, 0, []]}
+        z_inner = []
+        det_stats: dict[str, list] = {m: [0, 0, [], []] for m in DETECTORS}  # type: ignore[type-arg]
         ho_rows = []
         beyond90 = 0
         for seed in range(args.seeds):
             cam, images, truths = render_set(fov, seed, args.frames, args.noise)
             sb = None
-            for method in ("classic", "sb"):
-                found, rms = detection_errors(images, truths, method)
+            for method in DETECTORS:
+                found, rms, radial = detection_errors(images, truths, method, cam)
                 det_stats[method][0] += len(found)
                 det_stats[method][1] += len(images)
                 det_stats[method][2] += rms
+                det_stats[method][3] += radial
                 if method == "sb":
                     sb = found
             assert sb is not None
@@ -224,6 +304,16 @@ def main() -> int:
             cal_x, _ = ours(exact)
             est_x = _params(cal_x.camera)  # type: ignore[attr-defined]
             z_exact.append([(est_x[k] - true[k]) / cal_x.sigma[k] for k in PARAMS])  # type: ignore[attr-defined]
+            # control: the same detections without the board's outermost row and column
+            # of corners on each side (localizes the detector's systematic error)
+            inner = []
+            for d in sb:
+                col, row = d.point_ids % BOARD_COLS, d.point_ids // BOARD_COLS
+                keep = (col > 0) & (col < BOARD_COLS - 1) & (row > 0) & (row < BOARD_ROWS - 1)
+                inner.append(Detection(d.image_points[keep], d.point_ids[keep], d.image_size))
+            cal_i, _ = ours(inner)
+            est_i = _params(cal_i.camera)  # type: ignore[attr-defined]
+            z_inner.append([(est_i[k] - true[k]) / cal_i.sigma[k] for k in PARAMS])  # type: ignore[attr-defined]
             if args.no_heldout:
                 print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, |err|/sigma max "
                       f"{np.max(np.abs(z)):.2f} (exact corners + noise: "
@@ -235,9 +325,11 @@ def main() -> int:
                   f"{cal.init_method}, |err|/sigma max {np.max(np.abs(z)):.2f}; held-out "
                   f"ours {rms['ours']:.4f} px ({times['ours']:.2f} s) cv2.fisheye "
                   f"{rms['cv2']:.4f} px ({times['cv2']:.2f} s, {', '.join(how)})", flush=True)
-        for method, (nf, ni, r) in det_stats.items():
+        for method, (nf, ni, r, rad) in det_stats.items():
             print(f"  detection {method:7s}: {nf}/{ni} boards, corner RMS vs truth median "
-                  f"{np.median(r):.3f} px, max {np.max(r):.3f} px")
+                  f"{np.median(r):.3f} px, max {np.max(r):.3f} px; radial error (outwards) "
+                  f"mean {np.mean(rad):+.4f} px, views with it > 0: "
+                  f"{100 * np.mean(np.array(rad) > 0):.0f} %")
         za = np.abs(np.array(z_all))
         per = dict(zip(PARAMS, np.round(100 * (za <= 2).mean(axis=0)).tolist(), strict=True))
         print(f"  |error|/sigma <= 2: {100 * (za <= 2).mean():.1f} % of {za.size} "
@@ -246,6 +338,10 @@ def main() -> int:
         zx = np.abs(np.array(z_exact))
         print(f"  control, true corners + Gaussian noise: |error|/sigma <= 2: "
               f"{100 * (zx <= 2).mean():.1f} %, max {zx.max():.2f}")
+        zi = np.abs(np.array(z_inner))
+        per = dict(zip(PARAMS, np.round(100 * (zi <= 2).mean(axis=0)).tolist(), strict=True))
+        print(f"  control, detections without the board's border corners: |error|/sigma <= 2: "
+              f"{100 * (zi <= 2).mean():.1f} % (per parameter {per}), max {zi.max():.2f}")
         if not ho_rows:
             continue
         o = np.array([r[0]["ours"] for r in ho_rows])
