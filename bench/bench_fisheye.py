@@ -1,7 +1,7 @@
 """Fisheye (equidistant) calibration on rendered 150 and 190 degree lenses, beside OpenCV.
 
 Run: ``.venv/bin/python bench/bench_fisheye.py [--fov 150,190] [--seeds 10] [--frames 24]
-[--folds 5] [--noise 1.0]``
+[--folds 5] [--noise 1.0] [--no-heldout] [--real DIR:GLOB:COLSxROWS:SQUARE ...]``
 
 For each field of view (``calib_ros.synth.rig.fisheye_camera``: the image circle of that
 horizontal field spans the 640-px width, so it is cut by the top and bottom edges) and each
@@ -28,8 +28,16 @@ boards facing the camera up to the edge of the field) is rendered for the left c
 4. Control: the same views calibrated from the true corners plus Gaussian noise of the
    detections' RMS (|error| / sigma as in 2): what the detector's own error costs.
 
-No real fisheye images are in the repository or in /work/shared/real, so only rendered
-sets are measured. Not a test; about 4 minutes for the defaults on one core.
+5. Real images, ``--real DIR:GLOB:COLSxROWS:SQUARE`` (repeatable; ``--fov ''`` skips the
+   renders): boards found by the fisheye detector (``thorough``), our calibration of all
+   views (no guess) and the lens's horizontal field from it, ``cv2.fisheye.calibrate`` on all
+   views, and the k-fold held-out error of both as in 3 (with the fallback guess from a
+   180 degree field); the ratio is taken over the folds where OpenCV returned a result.
+   None are in the repository: e.g. the BSD-licensed fisheye sets of ros-perception/
+   image_pipeline (``camera_calibration_fisheye/fiseye_cal_reference/{mono,stereo}``,
+   8 x 6 chessboard), extracted with ``git show`` to ``~/.cache/calib_ros_real``.
+
+Not a test; about 4 minutes for the rendered defaults on one core.
 """
 
 from __future__ import annotations
@@ -169,8 +177,9 @@ def held_out(dets: list[Detection], fov: float, folds: int,  # type: ignore[no-u
              board: Target = BOARD):
     """k-fold held-out RMS (px) and solve times of ours and OpenCV's."""
     idx = np.arange(len(dets))
-    sq = {"ours": 0.0, "cv2": 0.0}
-    n = {"ours": 0, "cv2": 0}
+    sq = {"ours": 0.0, "cv2": 0.0, "ours_common": 0.0}
+    n = {"ours": 0, "cv2": 0, "ours_common": 0}
+    failed = 0
     times = {"ours": 0.0, "cv2": 0.0}
     how = set()
     for k in range(folds):
@@ -181,31 +190,31 @@ def held_out(dets: list[Detection], fov: float, folds: int,  # type: ignore[no-u
         cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov, board)
         times["cv2"] += t_cv
         how.add(h)
+        failed += cam_cv is None
         starts = [cal.camera] + ([cam_cv] if cam_cv is not None else [])  # type: ignore[attr-defined]
         for i in test:
             s, m = refit_pose_rms(cal.camera, dets[i], starts, board)  # type: ignore[attr-defined]
             sq["ours"] += s
             n["ours"] += m
             if cam_cv is not None:
+                sq["ours_common"] += s
+                n["ours_common"] += m
                 s, m = refit_pose_rms(cam_cv, dets[i], starts, board)
                 sq["cv2"] += s
                 n["cv2"] += m
     rms = {k: float(np.sqrt(sq[k] / n[k])) if n[k] else float("nan") for k in sq}
+    if failed:
+        how.add(f"no result in {failed} of {folds} folds")
     return rms, times, sorted(how)
 
 
-def lens_field_deg(camera: CameraModel) -> tuple[float, float]:
-    """(horizontal, diagonal) field of view (deg) of a calibrated camera: the angle between
-    the rays of the image's left and right edge pixels on the principal point's row, and
-    twice the largest off-axis angle of the four image corners."""
-    w, h = camera.image_size
-    rays = camera.unproject(np.array([[0.0, camera.cy], [w - 1.0, camera.cy],
-                                      [0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0],
-                                      [w - 1.0, h - 1.0]]))
+def lens_field_deg(camera: CameraModel) -> float:
+    """Horizontal field of view (deg) of a calibrated camera: the angle between the rays of
+    the image's left and right edge pixels on the principal point's row."""
+    w = camera.image_size[0]
+    rays = camera.unproject(np.array([[0.0, camera.cy], [w - 1.0, camera.cy]]))
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    horizontal = np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0)))
-    corners = np.degrees(np.arccos(np.clip(rays[2:, 2], -1.0, 1.0)))
-    return float(horizontal), float(2 * np.nanmax(corners))
+    return float(np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0))))
 
 
 def real_set(spec: str, folds: int) -> None:
@@ -235,7 +244,7 @@ def real_set(spec: str, folds: int) -> None:
         return
     cal, t_ours = ours(dets, board)
     cam = cal.camera  # type: ignore[attr-defined]
-    hfov, _ = lens_field_deg(cam)
+    hfov = lens_field_deg(cam)
     print(f"  ours, all views, no guess: init {cal.init_method}, rms {cal.rms_px:.4f} px, "  # type: ignore[attr-defined]
           f"fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f} "
           f"k {np.array2string(cam.D, precision=4)} ({t_ours:.2f} s); lens field: "
@@ -250,7 +259,8 @@ def real_set(spec: str, folds: int) -> None:
     rms, times, hows = held_out(dets, 180.0, folds, board)
     print(f"  held-out ({folds} folds): ours {rms['ours']:.4f} px ({times['ours']:.2f} s), "
           f"cv2.fisheye {rms['cv2']:.4f} px ({times['cv2']:.2f} s, {', '.join(hows)}); "
-          f"ratio ours/cv2 {rms['ours'] / rms['cv2']:.3f}")
+          f"on the folds where both have a result: ours {rms['ours_common']:.4f} px, ratio "
+          f"ours/cv2 {rms['ours_common'] / rms['cv2']:.3f}")
 
 
 def main() -> int:
@@ -344,10 +354,11 @@ def main() -> int:
               f"{100 * (zi <= 2).mean():.1f} % (per parameter {per}), max {zi.max():.2f}")
         if not ho_rows:
             continue
-        o = np.array([r[0]["ours"] for r in ho_rows])
+        o = np.array([r[0]["ours_common"] for r in ho_rows])  # folds where cv2 has a result
         c = np.array([r[0]["cv2"] for r in ho_rows])
-        print(f"  held-out RMS: ours median {np.median(o):.4f} px, cv2.fisheye median "
-              f"{np.nanmedian(c):.4f} px, ratio ours/cv2 median {np.nanmedian(o / c):.3f}; "
+        print(f"  held-out RMS (folds where cv2 has a result): ours median "
+              f"{np.nanmedian(o):.4f} px, cv2.fisheye median {np.nanmedian(c):.4f} px, "
+              f"ratio ours/cv2 median {np.nanmedian(o / c):.3f}; "
               f"solve time ours {np.mean([r[1]['ours'] for r in ho_rows]):.2f} s, cv2 "
               f"{np.mean([r[1]['cv2'] for r in ho_rows]):.2f} s per {args.folds} folds; "
               f"sb corners at >= 90 deg: {beyond90}")

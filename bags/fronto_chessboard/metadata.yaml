@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 11000000000
+    nanoseconds: 7000000000
   files:
   - duration:
-      nanoseconds: 11000000000
-    message_count: 24
+      nanoseconds: 7000000000
+    message_count: 16
     path: fronto_chessboard.mcap
     starting_time:
       nanoseconds_since_epoch: 1700000000000000000
-  message_count: 24
+  message_count: 16
   relative_file_paths:
   - fronto_chessboard.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 1700000000000000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 12
+  - message_count: 8
     topic_metadata:
       name: /stereo/left/image_raw
       offered_qos_profiles: []
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/Image
       type_description_hash: 
         RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
-  - message_count: 12
+  - message_count: 8
     topic_metadata:
       name: /stereo/right/image_raw
       offered_qos_profiles: []

@@ -636,7 +636,10 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
     stats["kept"] = selector.n_kept
     if selector.n_kept == 0:
         raise NotEnoughViewsError(f"the board ({_describe(target)}) was not usable in any image "
-                                  f"({_drop_summary(selector)})")
+                                  f"({_drop_summary(selector)}); check that the board type and "
+                                  "--cols x --rows (inner corners) match the printed board and "
+                                  "that the whole board is in view in each image (e.g. inside a "
+                                  "fisheye lens's image circle)")
     chosen = selector.select(max_views)
     pairs = selector.views(chosen)
     stats["used"] = len(pairs)

@@ -1,6 +1,6 @@
 """`calib-ros synth calibration --lens equidistant` then `calib-ros calibrate --model
-equidistant` on the rendered bag (written to tmp_path: bags/ has no room for a fisheye bag),
-against the bag's truth."""
+equidistant` on a rendered 190 degree bag (written to tmp_path) and on the committed 150
+degree sample bag (bags/fisheye_chessboard), against the bags' truth."""
 
 from __future__ import annotations
 
@@ -68,6 +68,8 @@ def test_images_without_a_board_are_a_clear_error_and_write_nothing(tmp_path, ca
     assert code == 2
     assert err.strip().startswith("error:") and "Traceback" not in err
     assert "board" in err
+    # the remedy: the board's inner-corner counts, and the board inside the image circle
+    assert "--cols x --rows" in err and "image circle" in err
     assert not out.exists()
 
 
@@ -95,3 +97,21 @@ def test_tracking_with_a_fisheye_yaml_of_5_coefficients_is_refused(fisheye_run, 
     err = capsys.readouterr().err
     assert code == 1 and "equidistant needs exactly 4" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_committed_fisheye_sample_bag_calibrates_to_its_truth(tmp_path, capsys) -> None:
+    """bags/fisheye_chessboard (bags/generate.sh: 10 stereo stills, 150 deg lens)."""
+    bag = ROOT / "bags" / "fisheye_chessboard"
+    code = main(["calibrate", "--no-progress", "--workers", "2", "--bag", str(bag),
+                 "--model", "equidistant", "--out", str(tmp_path / "calib"), "--no-report",
+                 "--json", "--compare-truth"])
+    res = json.loads(capsys.readouterr().out)
+    assert code == 0, res
+    truth = yaml.safe_load((bag / "truth.yaml").read_text())
+    assert truth["left"]["distortion_model"] == "equidistant"
+    err = res["truth_errors"]
+    for side in ("left", "right"):
+        for name in ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"):
+            assert abs(err[side][name]["error_sigmas"]) < 3.0, (side, name, err[side][name])
+    assert abs(err["baseline"]["error"]) < 0.002 * 0.12
+    assert res["stereo"]["epipolar_px"] < 0.1

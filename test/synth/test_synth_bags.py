@@ -15,8 +15,8 @@ from calib_ros.synth.scenes import scene_from_truth
 BAGS = {  # name: (sequence, board type, frames)
     "stereo_chessboard": ("good", "chessboard", 36),
     "stereo_charuco": ("good", "charuco", 26),
-    "fronto_chessboard": ("fronto", "chessboard", 12),
-    "corner_chessboard": ("corner", "chessboard", 12),
+    "fronto_chessboard": ("fronto", "chessboard", 8),
+    "corner_chessboard": ("corner", "chessboard", 8),
 }
 
 
