@@ -252,7 +252,11 @@ class StereoCandidates:
 
 
 class EpipolarMatcher:
-    """Pairs left and right points along epipolar lines (rectified rows).
+    """Pairs left and right points along epipolar lines (rectified rows), or, with a
+    fisheye (``equidistant``) camera, along epipolar curves: the test is then on the
+    unprojected unit rays (:meth:`CameraModel.unproject`, any angle, beyond 90 degrees too),
+    not on a rectified pinhole image, which loses every ray at or beyond its own 90 degrees
+    and stretches pixel errors by tan towards its edges.
 
     Args:
         left, right: camera models.
@@ -271,6 +275,9 @@ class EpipolarMatcher:
             raise InputError(f"epipolar tolerance must be > 0 px, got {tol_px}")
         self.left, self.right = left, right
         self.rect = rectify(left, right, R, T, alpha=1.0)
+        self.R = np.asarray(R, float).reshape(3, 3)
+        self.T = np.asarray(T, float).reshape(3)
+        self.on_rays = left.is_fisheye or right.is_fisheye
         self.tol_px = float(tol_px)
         self.min_disparity_px = float(min_disparity_px)
         self.max_disparity_px = None if max_disparity_px is None else float(max_disparity_px)
@@ -285,13 +292,61 @@ class EpipolarMatcher:
         return rl, rr
 
     def candidates(self, uv_left: FloatArray, uv_right: FloatArray) -> StereoCandidates:
-        """Every left/right pair within the row tolerance and disparity range."""
+        """Every left/right pair within the row tolerance and disparity range.
+
+        Fisheye cameras: :meth:`ray_offsets` gives ``dy_px`` and ``disparity_px``.
+        """
+        if self.on_rays:
+            dy, disp = self.ray_offsets(uv_left, uv_right)
+            return self._select(dy, disp)
         rl, rr = self.rectified(uv_left, uv_right)
         if not len(rl) or not len(rr):
             z = np.zeros(0, np.int64)
             return StereoCandidates(z, z.copy(), np.zeros(0), np.zeros(0))
         dy = rl[:, None, 1] - rr[None, :, 1]
         disp = rl[:, None, 0] - rr[None, :, 0]
+        return self._select(dy, disp)
+
+    def ray_offsets(self, uv_left: FloatArray, uv_right: FloatArray
+                    ) -> tuple[FloatArray, FloatArray]:
+        """Epipolar offset and parallax of every left/right pair, on unit rays.
+
+        A left ray r_l seen from the right camera (R r_l) and the baseline T span the
+        epipolar plane of normal n = T x R r_l / |T x R r_l| (x_right = R x_left + T, so the
+        left centre is at T in the right frame); a right ray r_r of the same point lies in
+        it (the coplanarity of the two rays and the baseline, r_r . (T x R r_l) = 0: the
+        epipolar constraint on rays instead of pixels). Both angles are given in px at the
+        right camera's focal ``fx`` (the equidistant model's px per radian on the axis).
+
+        Args:
+            uv_left: (N, 2) left pixels.
+            uv_right: (M, 2) right pixels.
+
+        Returns:
+            (dy_px, disparity_px), each (N, M): ``fx * asin(n . r_r)``, the right ray's
+            angle off the plane, and ``fx * angle(R r_l, r_r)`` signed positive for a point
+            in front of both cameras (the right ray turned from R r_l away from T); NaN for
+            pixels that have no ray.
+        """
+        ul, ur = np.reshape(uv_left, (-1, 2)), np.reshape(uv_right, (-1, 2))
+        if not len(ul) or not len(ur):
+            return np.zeros((len(ul), len(ur))), np.zeros((len(ul), len(ur)))
+        rl = self.left.unproject(np.asarray(ul, float))
+        rr = self.right.unproject(np.asarray(ur, float))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = rl @ self.R.T
+            a /= np.linalg.norm(a, axis=1, keepdims=True)
+            rr = rr / np.linalg.norm(rr, axis=1, keepdims=True)
+            n = np.cross(self.T, a)
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            off = n @ rr.T  # (N, M) sine of the right ray's angle off the epipolar plane
+            turn = -np.einsum("nmk,nk->nm", np.cross(a[:, None, :], rr[None, :, :]), n)
+            f = float(self.right.fx)
+            return (f * np.arcsin(np.clip(off, -1.0, 1.0)),
+                    f * np.arctan2(turn, a @ rr.T))
+
+    def _select(self, dy: FloatArray, disp: FloatArray) -> StereoCandidates:
+        """The pairs of (N, M) offsets within the row tolerance and disparity range."""
         ok = (np.abs(dy) <= self.tol_px) & (disp >= self.min_disparity_px)
         ok &= np.isfinite(dy) & np.isfinite(disp)
         if self.max_disparity_px is not None:

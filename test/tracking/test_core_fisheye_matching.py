@@ -1,0 +1,83 @@
+"""Dot matching along epipolar curves of a fisheye (equidistant) stereo pair, against truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calib_ros.core.triangulate import triangulate_stereo
+from calib_ros.synth.rig import default_rig, fisheye_rig
+from calib_ros.tracking.markers import EpipolarMatcher
+
+
+def _points(rng: np.random.Generator, n: int, max_angle_deg: float) -> np.ndarray:
+    """(n, 3) points 0.5-2 m from the left camera, up to max_angle_deg off its axis."""
+    theta = np.radians(rng.uniform(0, max_angle_deg, n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    d = np.column_stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                         np.cos(theta)])
+    return d * rng.uniform(0.5, 2.0, (n, 1))
+
+
+def test_fisheye_dots_match_along_epipolar_curves_up_to_the_edge_of_the_field() -> None:
+    rig = fisheye_rig(190)
+    rng = np.random.default_rng(4)
+    X = _points(rng, 40, 88.0)
+    uv_l = rig.left.project(X)
+    uv_r = rig.right.project(X @ rig.R.T + rig.T)
+    w, h = rig.left.image_size
+    inside = np.all((uv_l >= 0) & (uv_l <= [w - 1, h - 1]) & (uv_r >= 0)
+                    & (uv_r <= [w - 1, h - 1]), axis=1)
+    X, uv_l, uv_r = X[inside], uv_l[inside], uv_r[inside]
+    off_axis = np.degrees(np.arccos(X[:, 2] / np.linalg.norm(X, axis=1)))
+    assert len(X) >= 20 and off_axis.max() > 70  # beyond a rectified pinhole's 65 degrees
+    noisy_l = uv_l + rng.normal(0, 0.2, uv_l.shape)
+    noisy_r = uv_r + rng.normal(0, 0.2, uv_r.shape)
+    matcher = EpipolarMatcher(rig.left, rig.right, rig.R, rig.T, tol_px=1.5)
+    assert matcher.on_rays
+    cand = matcher.candidates(noisy_l, noisy_r)
+    pairs = set(zip(cand.left.tolist(), cand.right.tolist(), strict=True))
+    # every true pair is found, on its curve and in front of the rig
+    assert all((i, i) in pairs for i in range(len(X)))
+    true = cand.left == cand.right
+    assert np.abs(cand.dy_px[true]).max() < 1.5 and (cand.disparity_px[true] > 0).all()
+    # the same pairs on the rectified pinhole rows of the pinhole path: rays near or beyond
+    # its 90 degrees are lost or stretched (tan) far beyond the tolerance
+    rl, rr = matcher.rectified(noisy_l, noisy_r)
+    rows_ok = np.abs(rl[:, 1] - rr[:, 1]) <= 1.5
+    assert rows_ok.sum() <= len(X) - 3  # 6 of the 35 true pairs here
+    # the parallax is f * (angle between the two rays): f B / Z at the axis
+    near_axis = off_axis < 10
+    if near_axis.any():
+        expect = rig.right.fx * np.linalg.norm(rig.T) / X[near_axis, 2]
+        got = cand.disparity_px[true][near_axis[cand.left[true]]]
+        np.testing.assert_allclose(got, expect, rtol=0.1)
+    # the matched pairs triangulate onto the true points
+    tri = triangulate_stereo(rig.left, rig.right, rig.R, rig.T, noisy_l[cand.left[true]],
+                             noisy_r[cand.right[true]], sigma_px=0.2)
+    Xt = X[cand.left[true][tri.indices]]
+    err = np.linalg.norm(tri.points - Xt, axis=1)
+    # range error from the parallax noise: |X|^2 * sigma_angle / (baseline across the ray),
+    # sigma_angle = sqrt(2) * 0.2 px / f
+    r = np.linalg.norm(Xt, axis=1)
+    across = np.linalg.norm(np.cross(rig.T, Xt / r[:, None]), axis=1)
+    expected = r**2 * np.sqrt(2) * 0.2 / rig.left.fx / across
+    assert np.median(err / expected) < 1.5 and (err / expected).max() < 5
+
+
+def test_wrong_pairs_are_off_the_curve() -> None:
+    rig = fisheye_rig(150)
+    rng = np.random.default_rng(5)
+    X = _points(rng, 30, 60.0)
+    uv_l = rig.left.project(X)
+    uv_r = rig.right.project(X @ rig.R.T + rig.T)
+    dy, disp = EpipolarMatcher(rig.left, rig.right, rig.R, rig.T).ray_offsets(uv_l, uv_r)
+    assert dy.shape == disp.shape == (30, 30)
+    assert np.abs(np.diag(dy)).max() < 1e-6 and (np.diag(disp) > 0).all()
+    off = ~np.eye(30, dtype=bool)
+    # a point's own ray is on its curve; the others mostly are not (random scene)
+    assert np.mean(np.abs(dy[off]) > 2.0) > 0.8
+
+
+def test_pinhole_pairs_keep_the_rectified_row_test() -> None:
+    rig = default_rig()
+    assert not EpipolarMatcher(rig.left, rig.right, rig.R, rig.T).on_rays
