@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import least_squares
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError, SolverError
@@ -77,6 +78,9 @@ def pose_from_points(camera: CameraModel, model_points: FloatArray, image_points
     if np.linalg.svd(centered, compute_uv=False)[1] < 1e-9 * max(
             float(np.abs(centered).max()), 1e-12):
         raise DegenerateGeometryError("the model points are collinear: no pose from one camera")
+    if camera.is_fisheye:
+        rvec, tvec, res, J = _fisheye_pnp(camera, obj, img)
+        return _monocular_pose(rvec, tvec, res, J, sigma_px, len(obj))
     K, D = _opencv_camera(camera)
     try:
         ok, rvec, tvec = cv2.solvePnP(obj, img, K, D, flags=cv2.SOLVEPNP_SQPNP)
@@ -88,7 +92,50 @@ def pose_from_points(camera: CameraModel, model_points: FloatArray, image_points
     except cv2.error as err:
         raise SolverError(f"PnP failed: {err}") from err
     res = proj.reshape(-1, 2) - img
-    J = jac[:, :6]  # d(u, v) / d(rvec, tvec)
+    return _monocular_pose(rvec, tvec, res, jac[:, :6], sigma_px, len(obj))
+
+
+def _fisheye_pnp(camera: CameraModel, obj: FloatArray, img: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """(rvec, tvec, residuals (N, 2) px, d(u, v)/d(rvec, tvec) (2N, 6)) of a fisheye camera.
+
+    OpenCV's PnP knows only its pinhole distortion models, so: SQPnP on the unit rays of
+    the pixels (:meth:`CameraModel.unproject`, METHODS.md eq. 1f inverted) brought to the
+    plane z = 1 (rays within 89 degrees of the axis; at least 4), then the maximum-
+    likelihood pose by ``scipy.optimize.least_squares`` on the pixel residuals of
+    :meth:`CameraModel.project` over all points (beyond 90 degrees too).
+    """
+    rays = camera.unproject(img)
+    use = np.isfinite(rays).all(axis=1) & (rays[:, 2] > np.cos(np.radians(89.0)))
+    if use.sum() < 4:
+        raise NotEnoughPointsError(
+            "a single-camera fisheye pose needs at least 4 points within 89 degrees of the "
+            f"optical axis, got {int(use.sum())}")
+    xy = np.ascontiguousarray(rays[use, :2] / rays[use, 2:3])
+    try:
+        ok, rvec0, tvec0 = cv2.solvePnP(obj[use], xy, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error as err:
+        raise SolverError(f"PnP failed: {err}") from err
+    if not ok:
+        raise SolverError("PnP found no pose for these points")
+
+    def fun(p: FloatArray) -> FloatArray:
+        uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
+        r = (uv - img).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
+
+    sol = least_squares(fun, np.r_[np.ravel(rvec0), np.ravel(tvec0)], method="lm",
+                        jac="3-point", xtol=1e-12, ftol=1e-12)
+    if not sol.success or not np.isfinite(sol.x).all():
+        raise SolverError(f"fisheye PnP refinement failed: {sol.message}")
+    return sol.x[:3], sol.x[3:], sol.fun.reshape(-1, 2), sol.jac
+
+
+def _monocular_pose(rvec: FloatArray, tvec: FloatArray, res: FloatArray, J: FloatArray,
+                    sigma_px: float, n_points: int) -> MonocularPose:
+    """The pose and its covariance from the residuals and d(u, v)/d(rvec, tvec) (2N, 6)."""
+    rvec = np.asarray(rvec, float).reshape(3, 1)
+    tvec = np.asarray(tvec, float).reshape(3, 1)
     try:
         cov_rt = np.linalg.inv(J.T @ J) * sigma_px**2
     except np.linalg.LinAlgError as err:
@@ -102,7 +149,7 @@ def pose_from_points(camera: CameraModel, model_points: FloatArray, image_points
     A[3:, :3] = Jl
     cov = A @ cov_rt @ A.T
     return MonocularPose(R, tvec.ravel().astype(float), cov,
-                         float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), len(obj))
+                         float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), n_points)
 
 
 def points_on_plane(camera: CameraModel, R_cam_world: FloatArray, t_cam_world: FloatArray,

@@ -81,3 +81,28 @@ def test_wrong_pairs_are_off_the_curve() -> None:
 def test_pinhole_pairs_keep_the_rectified_row_test() -> None:
     rig = default_rig()
     assert not EpipolarMatcher(rig.left, rig.right, rig.R, rig.T).on_rays
+
+
+def test_single_camera_fisheye_pose_against_truth_with_honest_covariance() -> None:
+    from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+    from calib_ros.tracking.pnp import pose_from_points
+
+    cam = fisheye_rig(190).left
+    body = np.array([[0, 0, 0], [0.08, 0, 0], [0.08, 0.06, 0], [0, 0.06, 0],
+                     [0.04, 0.03, 0.03], [0.02, 0.05, 0.01]], float)
+    rng = np.random.default_rng(6)
+    for off_axis_deg in (0.0, 60.0, 85.0):
+        a = np.radians(off_axis_deg)
+        t = 0.6 * np.array([np.sin(a), 0.0, np.cos(a)])
+        R = rotvec_to_matrix(np.array([0.3, -0.4 - a, 0.2]))  # facing the camera
+        uv = cam.project(body @ R.T + t)
+        assert np.isfinite(uv).all()
+        chi2 = []
+        for _ in range(40):
+            pose = pose_from_points(cam, body, uv + rng.normal(0, 0.3, uv.shape),
+                                    sigma_px=0.3)
+            d = np.r_[pose.t_cam_body - t, matrix_to_rotvec(pose.R_cam_body @ R.T)]
+            assert np.linalg.norm(pose.t_cam_body - t) < 0.03, off_axis_deg
+            chi2.append(d @ np.linalg.solve(pose.covariance, d))
+        # 6 degrees of freedom: mean chi-square 6 when the covariance is honest
+        assert 3.0 < np.mean(chi2) < 10.0, (off_axis_deg, np.mean(chi2))
