@@ -440,6 +440,33 @@ class CameraModel:
             xy = P[..., :2] / np.where(z > 0, z, np.nan)[..., None]
         return self.normalized_to_pixels(distort(xy, self.D))
 
+    def project_jacobian(self, points_cam: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Pixels of camera-frame points and their Jacobian d (u, v) / d (X, Y, Z).
+
+        Eq. 1 / eq. 1f through the chain rule of the model's distortion (``_distort_jacobian``,
+        ``_fisheye_jacobians``) and K (skew included).
+
+        Args:
+            points_cam: (N, 3) points in metres, camera frame (as :meth:`project`).
+
+        Returns:
+            ((N, 2) pixels, (N, 2, 3) Jacobians in px / m); NaN where :meth:`project` is.
+        """
+        P = np.asarray(points_cam, float).reshape(-1, 3)
+        if self.is_fisheye:
+            xd, J, _ = _fisheye_jacobians(P, self.D)
+        else:
+            z = P[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                iz = 1.0 / np.where(z > 0, z, np.nan)
+            xy = P[:, :2] * iz[:, None]
+            dxy = np.zeros((len(P), 2, 3))
+            dxy[:, 0, 0] = dxy[:, 1, 1] = iz
+            dxy[:, :, 2] = -xy * iz[:, None]
+            xd = distort(xy, self.D)
+            J = _distort_jacobian(xy, self.D) @ dxy
+        return self.normalized_to_pixels(xd), self.K[:2, :2] @ J
+
     def project_world(self, R_cam_world: FloatArray, t_cam_world: FloatArray,
                       points_world: FloatArray) -> FloatArray:
         """Project world points seen by a camera at pose (R, t): x_cam = R x_world + t."""

@@ -109,6 +109,8 @@ class StereoReprojection:
         if left.skew != 0.0 or right.skew != 0.0:
             raise DegenerateGeometryError("the reprojection fit needs zero-skew camera models")
         self._K = (np.asarray(left.K, float), np.asarray(right.K, float))
+        # fisheye cameras project through CameraModel (cv2.projectPoints is pinhole-only)
+        self._fisheye = tuple(c if c.is_fisheye else None for c in (left, right))
         self._D = (np.asarray(left.D, float), np.asarray(right.D, float))
         self._R = np.asarray(R, float).reshape(3, 3)
         self._T = np.asarray(T, float).reshape(3)
@@ -124,9 +126,15 @@ class StereoReprojection:
             xc, A = xl, None
         else:
             xc, A = xl @ self._R.T + self._T, self._R
-        proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam], self._D[cam])
-        res = proj.reshape(-1, 2) - uv
-        Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
+        fisheye = self._fisheye[cam]
+        if fisheye is not None:
+            proj, Jx = fisheye.project_jacobian(xc)
+            res = proj - uv
+        else:
+            proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
+                                          self._D[cam])
+            res = proj.reshape(-1, 2) - uv
+            Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
         if A is not None:
             Jx = Jx @ A  # d u / d x_left
         J = np.empty((len(X), 2, 6))

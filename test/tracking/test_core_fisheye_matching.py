@@ -106,3 +106,32 @@ def test_single_camera_fisheye_pose_against_truth_with_honest_covariance() -> No
             chi2.append(d @ np.linalg.solve(pose.covariance, d))
         # 6 degrees of freedom: mean chi-square 6 when the covariance is honest
         assert 3.0 < np.mean(chi2) < 10.0, (off_axis_deg, np.mean(chi2))
+
+
+def test_stereo_reprojection_pose_of_a_body_through_fisheye_cameras() -> None:
+    """The ML pose fit (tracking/reprojection.py) projects fisheye cameras through
+    CameraModel: a body 70 degrees off the axis, against truth and its covariance."""
+    from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+    from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
+
+    rig = fisheye_rig(190)
+    body = np.array([[0, 0, 0], [0.08, 0, 0], [0.08, 0.06, 0], [0, 0.06, 0],
+                     [0.04, 0.03, 0.03], [0.02, 0.05, 0.01]], float)
+    a = np.radians(70.0)
+    t = 0.8 * np.array([np.sin(a), 0.1, np.cos(a)])
+    R = rotvec_to_matrix(np.array([0.2, -0.3 - a, 0.1]))
+    Xl = body @ R.T + t
+    uvl, uvr = rig.left.project(Xl), rig.right.project(Xl @ rig.R.T + rig.T)
+    assert np.isfinite(uvl).all() and np.isfinite(uvr).all()
+    fit = StereoReprojection(rig.left, rig.right, rig.R, rig.T)
+    rng = np.random.default_rng(8)
+    chi2 = []
+    for _ in range(30):
+        obs = StereoObservations(body, uvl + rng.normal(0, 0.3, uvl.shape),
+                                 body, uvr + rng.normal(0, 0.3, uvr.shape))
+        pose = fit.fit(obs, R, t + np.array([0.01, -0.01, 0.02]), sigma_px=0.3)
+        assert len(pose.inliers_left) + len(pose.inliers_right) >= 10
+        d = np.r_[pose.t - t, matrix_to_rotvec(pose.R @ R.T)]
+        assert np.linalg.norm(pose.t - t) < 0.03
+        chi2.append(d @ np.linalg.solve(pose.covariance, d))
+    assert 3.0 < np.mean(chi2) < 10.0, np.mean(chi2)
