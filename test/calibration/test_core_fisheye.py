@@ -241,3 +241,20 @@ def test_node_configuration_accepts_equidistant_and_frees_all_four_coefficients(
     assert opts.model == "equidistant" and opts.mask.fix_distortion == ()
     assert ViewCollector.options_from(model="plumb_bob", robust=True,
                                       gate=QualityGate()).mask.fix_distortion == ("k3",)
+
+
+def test_project_jacobian_matches_central_differences_for_every_model() -> None:
+    from calib_ros.synth.rig import default_rig, fisheye_rig
+
+    rng = np.random.default_rng(11)
+    for cam, z_min in ((fisheye_rig(190).left, -0.05), (default_rig().left, 0.3)):
+        P = rng.uniform(-1, 1, (30, 3))
+        P[:, 2] = np.abs(P[:, 2]) + z_min  # fisheye: some points behind the camera plane
+        uv, J = cam.project_jacobian(P)
+        np.testing.assert_allclose(uv, cam.project(P))
+        e = 1e-6
+        Jn = np.stack([(cam.project(P + e * d) - cam.project(P - e * d)) / (2 * e)
+                       for d in np.eye(3)], axis=-1)
+        ok = np.isfinite(Jn).all(axis=(1, 2))
+        assert ok.sum() >= 25
+        np.testing.assert_allclose(J[ok], Jn[ok], rtol=1e-5, atol=1e-4)
