@@ -1,7 +1,7 @@
 """Fisheye (equidistant) calibration on rendered 150 and 190 degree lenses, beside OpenCV.
 
 Run: ``.venv/bin/python bench/bench_fisheye.py [--fov 150,190] [--seeds 10] [--frames 24]
-[--folds 5] [--noise 1.0]``
+[--folds 5] [--noise 1.0] [--no-heldout] [--real DIR:GLOB:COLSxROWS:SQUARE ...]``
 
 For each field of view (``calib_ros.synth.rig.fisheye_camera``: the image circle of that
 horizontal field spans the 640-px width, so it is cut by the top and bottom edges) and each
@@ -28,8 +28,16 @@ boards facing the camera up to the edge of the field) is rendered for the left c
 4. Control: the same views calibrated from the true corners plus Gaussian noise of the
    detections' RMS (|error| / sigma as in 2): what the detector's own error costs.
 
-No real fisheye images are in the repository or in /work/shared/real, so only rendered
-sets are measured. Not a test; about 4 minutes for the defaults on one core.
+5. Real images, ``--real DIR:GLOB:COLSxROWS:SQUARE`` (repeatable; ``--fov ''`` skips the
+   renders): boards found by the fisheye detector (``thorough``), our calibration of all
+   views (no guess) and the lens's horizontal field from it, ``cv2.fisheye.calibrate`` on all
+   views, and the k-fold held-out error of both as in 3 (with the fallback guess from a
+   180 degree field); the ratio is taken over the folds where OpenCV returned a result.
+   None are in the repository: e.g. the BSD-licensed fisheye sets of ros-perception/
+   image_pipeline (``camera_calibration_fisheye/fiseye_cal_reference/{mono,stereo}``,
+   8 x 6 chessboard), extracted with ``git show`` to ``~/.cache/calib_ros_real``.
+
+Not a test; about 4 minutes for the rendered defaults on one core.
 """
 
 from __future__ import annotations
@@ -48,18 +56,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_mono
 from calib_ros.calibration.detection import DetectorOptions, detect
-from calib_ros.calibration.fisheye import _view_pose
+from calib_ros.calibration.fisheye import _view_pose, fisheye_detector
 from calib_ros.core.camera import CameraModel, ParameterMask
 from calib_ros.core.errors import CalibError
 from calib_ros.core.observations import Detection
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
-from calib_ros.core.targets import chessboard
+from calib_ros.core.targets import Target, chessboard
+from calib_ros.io.images import read_image_file
 from calib_ros.synth.render import RenderOptions, render_view, visible_corners
 from calib_ros.synth.rig import fisheye_rig
 from calib_ros.synth.scenes import calibration_scene, frame_rng
 
 FloatArray = NDArray[np.float64]
-BOARD = chessboard(9, 6, 0.03)
+BOARD_COLS, BOARD_ROWS = 9, 6
+BOARD = chessboard(BOARD_COLS, BOARD_ROWS, 0.03)
 PARAMS = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
 FREE = ParameterMask(fix_distortion=())
 
@@ -83,26 +93,37 @@ def render_set(fov: float, seed: int, frames: int, noise: float):  # type: ignor
     return rig.left, images, truths
 
 
-def detection_errors(images, truths, method: str) -> tuple[list[Detection], list[float]]:  # type: ignore[no-untyped-def]
-    """Detections found by ``method`` and their RMS distance to the truth (px)."""
-    found, rms = [], []
+#: ``sb`` is what ``calibrate --model equidistant`` uses (``fisheye_detector``).
+DETECTORS = {"classic": DetectorOptions(method="classic"),
+             "sb": fisheye_detector(DetectorOptions())}
+
+
+def detection_errors(images, truths, method: str, camera: CameraModel  # type: ignore[no-untyped-def]
+                     ) -> tuple[list[Detection], list[float], list[float]]:
+    """Detections found by ``DETECTORS[method]``, their RMS distance to the truth (px) and
+    the mean radial component (outwards from the principal point) of their errors (px)."""
+    found, rms, radial = [], [], []
     for img, tr in zip(images, truths, strict=True):
-        d = detect(img, BOARD, options=DetectorOptions(method=method))
+        d = detect(img, BOARD, options=DETECTORS[method])
         if d is None:
             continue
         found.append(d)
         truth = dict(zip(tr.ids.tolist(), tr.uv, strict=True))
         if all(i in truth for i in d.point_ids.tolist()):
             ref = np.array([truth[i] for i in d.point_ids.tolist()])
-            rms.append(float(np.sqrt(np.mean(np.sum((d.image_points - ref) ** 2, axis=1)))))
-    return found, rms
+            err = d.image_points - ref
+            rms.append(float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
+            out = ref - [camera.cx, camera.cy]
+            out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+            radial.append(float(np.mean(np.sum(err * out, axis=1))))
+    return found, rms, radial
 
 
 def refit_pose_rms(camera: CameraModel, det: Detection,
-                   starts: list[CameraModel]) -> tuple[float, int]:
+                   starts: list[CameraModel], board: Target = BOARD) -> tuple[float, int]:
     """(sum of squared residuals, corners) of one view's pose refitted with ``camera`` fixed,
     best of the starts given by each camera of ``starts`` (both methods get the same)."""
-    obj = BOARD.points_for_ids(det.point_ids)
+    obj = board.points_for_ids(det.point_ids)
 
     def fun(p: FloatArray) -> FloatArray:
         uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
@@ -120,10 +141,10 @@ def refit_pose_rms(camera: CameraModel, det: Detection,
     return best, len(obj)
 
 
-def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
-                ) -> tuple[CameraModel | None, str, float]:
+def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float,
+                board: Target = BOARD) -> tuple[CameraModel | None, str, float]:
     """cv2.fisheye.calibrate without a guess (then with one when it raises)."""
-    obj = [BOARD.points_for_ids(d.point_ids).reshape(1, -1, 3).astype(np.float64) for d in dets]
+    obj = [board.points_for_ids(d.point_ids).reshape(1, -1, 3).astype(np.float64) for d in dets]
     img = [d.image_points.reshape(1, -1, 2).astype(np.float64) for d in dets]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
@@ -145,39 +166,101 @@ def cv2_fisheye(dets: list[Detection], image_size: tuple[int, int], fov: float
     return None, failed, time.perf_counter() - t0
 
 
-def ours(dets: list[Detection]) -> tuple[object, float]:
+def ours(dets: list[Detection], board: Target = BOARD) -> tuple[object, float]:
     t0 = time.perf_counter()
-    cal = calibrate_mono(dets, BOARD, options=CalibrationOptions(
+    cal = calibrate_mono(dets, board, options=CalibrationOptions(
         model="equidistant", mask=FREE, gate=QualityGate(enabled=False)))
     return cal, time.perf_counter() - t0
 
 
-def held_out(dets: list[Detection], fov: float, folds: int):  # type: ignore[no-untyped-def]
+def held_out(dets: list[Detection], fov: float, folds: int,  # type: ignore[no-untyped-def]
+             board: Target = BOARD):
     """k-fold held-out RMS (px) and solve times of ours and OpenCV's."""
     idx = np.arange(len(dets))
-    sq = {"ours": 0.0, "cv2": 0.0}
-    n = {"ours": 0, "cv2": 0}
+    sq = {"ours": 0.0, "cv2": 0.0, "ours_common": 0.0}
+    n = {"ours": 0, "cv2": 0, "ours_common": 0}
+    failed = 0
     times = {"ours": 0.0, "cv2": 0.0}
     how = set()
     for k in range(folds):
         test = idx[k::folds]
         train = [dets[i] for i in idx if i not in set(test)]
-        cal, t_ours = ours(train)
+        cal, t_ours = ours(train, board)
         times["ours"] += t_ours
-        cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov)
+        cam_cv, h, t_cv = cv2_fisheye(train, dets[0].image_size, fov, board)
         times["cv2"] += t_cv
         how.add(h)
+        failed += cam_cv is None
         starts = [cal.camera] + ([cam_cv] if cam_cv is not None else [])  # type: ignore[attr-defined]
         for i in test:
-            s, m = refit_pose_rms(cal.camera, dets[i], starts)  # type: ignore[attr-defined]
+            s, m = refit_pose_rms(cal.camera, dets[i], starts, board)  # type: ignore[attr-defined]
             sq["ours"] += s
             n["ours"] += m
             if cam_cv is not None:
-                s, m = refit_pose_rms(cam_cv, dets[i], starts)
+                sq["ours_common"] += s
+                n["ours_common"] += m
+                s, m = refit_pose_rms(cam_cv, dets[i], starts, board)
                 sq["cv2"] += s
                 n["cv2"] += m
     rms = {k: float(np.sqrt(sq[k] / n[k])) if n[k] else float("nan") for k in sq}
+    if failed:
+        how.add(f"no result in {failed} of {folds} folds")
     return rms, times, sorted(how)
+
+
+def lens_field_deg(camera: CameraModel) -> float:
+    """Horizontal field of view (deg) of a calibrated camera: the angle between the rays of
+    the image's left and right edge pixels on the principal point's row."""
+    w = camera.image_size[0]
+    rays = camera.unproject(np.array([[0.0, camera.cy], [w - 1.0, camera.cy]]))
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return float(np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0))))
+
+
+def real_set(spec: str, folds: int) -> None:
+    """``--real DIR:PATTERN:COLSxROWS:SQUARE``: one real fisheye image folder."""
+    try:
+        folder, pattern, grid, square = spec.rsplit(":", 3)
+        cols, rows = (int(v) for v in grid.lower().split("x"))
+        board = chessboard(cols, rows, float(square))
+    except ValueError as err:
+        raise SystemExit(f"--real {spec!r}: expected DIR:PATTERN:COLSxROWS:SQUARE ({err})") from err
+    files = sorted(Path(folder).expanduser().glob(pattern))
+    if not files:
+        raise SystemExit(f"--real: no file matches {pattern!r} in {folder}")
+    options = fisheye_detector(DetectorOptions(thorough=True))
+    t0 = time.perf_counter()
+    dets = []
+    for f in files:
+        d = detect(read_image_file(f), board, options=options)
+        if d is not None:
+            dets.append(d)
+    t_det = time.perf_counter() - t0
+    w, h = dets[0].image_size if dets else (0, 0)
+    print(f"== real: {folder} {pattern}, {cols} x {rows} chessboard, {w}x{h}: boards found in "
+          f"{len(dets)} of {len(files)} images ({t_det:.1f} s)")
+    if len(dets) < 2 * folds:
+        print("  too few boards for the k-fold comparison")
+        return
+    cal, t_ours = ours(dets, board)
+    cam = cal.camera  # type: ignore[attr-defined]
+    hfov = lens_field_deg(cam)
+    print(f"  ours, all views, no guess: init {cal.init_method}, rms {cal.rms_px:.4f} px, "  # type: ignore[attr-defined]
+          f"fx {cam.fx:.2f} fy {cam.fy:.2f} cx {cam.cx:.2f} cy {cam.cy:.2f} "
+          f"k {np.array2string(cam.D, precision=4)} ({t_ours:.2f} s); lens field: "
+          f"{hfov:.0f} deg across the width")
+    cam_cv, how, t_cv = cv2_fisheye(dets, (w, h), 180.0, board)
+    if cam_cv is None:
+        print(f"  cv2.fisheye.calibrate, all views: {how} ({t_cv:.2f} s)")
+    else:
+        print(f"  cv2.fisheye.calibrate, all views: {how}, fx {cam_cv.fx:.2f} fy {cam_cv.fy:.2f}"
+              f" cx {cam_cv.cx:.2f} cy {cam_cv.cy:.2f} k {np.array2string(cam_cv.D, precision=4)}"
+              f" ({t_cv:.2f} s)")
+    rms, times, hows = held_out(dets, 180.0, folds, board)
+    print(f"  held-out ({folds} folds): ours {rms['ours']:.4f} px ({times['ours']:.2f} s), "
+          f"cv2.fisheye {rms['cv2']:.4f} px ({times['cv2']:.2f} s, {', '.join(hows)}); "
+          f"on the folds where both have a result: ours {rms['ours_common']:.4f} px, ratio "
+          f"ours/cv2 {rms['ours_common'] / rms['cv2']:.3f}")
 
 
 def main() -> int:
@@ -188,23 +271,30 @@ def main() -> int:
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--noise", type=float, default=1.0)
     ap.add_argument("--no-heldout", action="store_true", help="skip the k-fold comparison")
+    ap.add_argument("--real", action="append", default=[], metavar="DIR:PATTERN:COLSxROWS:SQUARE",
+                    help="also (or, with --fov '', only) measure a folder of real fisheye "
+                         "images; repeatable")
     args = ap.parse_args()
-    for fov in (float(v) for v in args.fov.split(",")):
+    for spec in args.real:
+        real_set(spec, args.folds)
+    for fov in (float(v) for v in args.fov.split(",") if v.strip()):
         print(f"== {fov:g} deg equidistant lens, 640x480, {args.frames} stills x {args.seeds} "
               f"seeds, noise {args.noise} grey levels")
         z_all = []
         z_exact = []
-        det_stats = {"classic": [0, 0, []], "sb": [0, 0, []]}
+        z_inner = []
+        det_stats: dict[str, list] = {m: [0, 0, [], []] for m in DETECTORS}  # type: ignore[type-arg]
         ho_rows = []
         beyond90 = 0
         for seed in range(args.seeds):
             cam, images, truths = render_set(fov, seed, args.frames, args.noise)
             sb = None
-            for method in ("classic", "sb"):
-                found, rms = detection_errors(images, truths, method)
+            for method in DETECTORS:
+                found, rms, radial = detection_errors(images, truths, method, cam)
                 det_stats[method][0] += len(found)
                 det_stats[method][1] += len(images)
                 det_stats[method][2] += rms
+                det_stats[method][3] += radial
                 if method == "sb":
                     sb = found
             assert sb is not None
@@ -224,6 +314,16 @@ def main() -> int:
             cal_x, _ = ours(exact)
             est_x = _params(cal_x.camera)  # type: ignore[attr-defined]
             z_exact.append([(est_x[k] - true[k]) / cal_x.sigma[k] for k in PARAMS])  # type: ignore[attr-defined]
+            # control: the same detections without the board's outermost row and column
+            # of corners on each side (localizes the detector's systematic error)
+            inner = []
+            for d in sb:
+                col, row = d.point_ids % BOARD_COLS, d.point_ids // BOARD_COLS
+                keep = (col > 0) & (col < BOARD_COLS - 1) & (row > 0) & (row < BOARD_ROWS - 1)
+                inner.append(Detection(d.image_points[keep], d.point_ids[keep], d.image_size))
+            cal_i, _ = ours(inner)
+            est_i = _params(cal_i.camera)  # type: ignore[attr-defined]
+            z_inner.append([(est_i[k] - true[k]) / cal_i.sigma[k] for k in PARAMS])  # type: ignore[attr-defined]
             if args.no_heldout:
                 print(f"  seed {seed}: {len(sb)} views, rms {cal.rms_px:.3f} px, |err|/sigma max "
                       f"{np.max(np.abs(z)):.2f} (exact corners + noise: "
@@ -235,9 +335,11 @@ def main() -> int:
                   f"{cal.init_method}, |err|/sigma max {np.max(np.abs(z)):.2f}; held-out "
                   f"ours {rms['ours']:.4f} px ({times['ours']:.2f} s) cv2.fisheye "
                   f"{rms['cv2']:.4f} px ({times['cv2']:.2f} s, {', '.join(how)})", flush=True)
-        for method, (nf, ni, r) in det_stats.items():
+        for method, (nf, ni, r, rad) in det_stats.items():
             print(f"  detection {method:7s}: {nf}/{ni} boards, corner RMS vs truth median "
-                  f"{np.median(r):.3f} px, max {np.max(r):.3f} px")
+                  f"{np.median(r):.3f} px, max {np.max(r):.3f} px; radial error (outwards) "
+                  f"mean {np.mean(rad):+.4f} px, views with it > 0: "
+                  f"{100 * np.mean(np.array(rad) > 0):.0f} %")
         za = np.abs(np.array(z_all))
         per = dict(zip(PARAMS, np.round(100 * (za <= 2).mean(axis=0)).tolist(), strict=True))
         print(f"  |error|/sigma <= 2: {100 * (za <= 2).mean():.1f} % of {za.size} "
@@ -246,12 +348,17 @@ def main() -> int:
         zx = np.abs(np.array(z_exact))
         print(f"  control, true corners + Gaussian noise: |error|/sigma <= 2: "
               f"{100 * (zx <= 2).mean():.1f} %, max {zx.max():.2f}")
+        zi = np.abs(np.array(z_inner))
+        per = dict(zip(PARAMS, np.round(100 * (zi <= 2).mean(axis=0)).tolist(), strict=True))
+        print(f"  control, detections without the board's border corners: |error|/sigma <= 2: "
+              f"{100 * (zi <= 2).mean():.1f} % (per parameter {per}), max {zi.max():.2f}")
         if not ho_rows:
             continue
-        o = np.array([r[0]["ours"] for r in ho_rows])
+        o = np.array([r[0]["ours_common"] for r in ho_rows])  # folds where cv2 has a result
         c = np.array([r[0]["cv2"] for r in ho_rows])
-        print(f"  held-out RMS: ours median {np.median(o):.4f} px, cv2.fisheye median "
-              f"{np.nanmedian(c):.4f} px, ratio ours/cv2 median {np.nanmedian(o / c):.3f}; "
+        print(f"  held-out RMS (folds where cv2 has a result): ours median "
+              f"{np.nanmedian(o):.4f} px, cv2.fisheye median {np.nanmedian(c):.4f} px, "
+              f"ratio ours/cv2 median {np.nanmedian(o / c):.3f}; "
               f"solve time ours {np.mean([r[1]['ours'] for r in ho_rows]):.2f} s, cv2 "
               f"{np.mean([r[1]['cv2'] for r in ho_rows]):.2f} s per {args.folds} folds; "
               f"sb corners at >= 90 deg: {beyond90}")

@@ -122,6 +122,8 @@ class StereoReprojection:
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
                  T: FloatArray) -> None:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
+        # fisheye cameras project through CameraModel (cv2.projectPoints is pinhole-only)
+        self._fisheye = tuple(c if c.is_fisheye else None for c in (left, right))
         self._zero = np.zeros(3)
         self._r2_unit: dict[float, float] = {}
 
@@ -134,9 +136,15 @@ class StereoReprojection:
             xc, A = xl, None
         else:
             xc, A = xl @ self._R.T + self._T, self._R
-        proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam], self._D[cam])
-        res = proj.reshape(-1, 2) - uv
-        Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
+        fisheye = self._fisheye[cam]
+        if fisheye is not None:
+            proj, Jx = fisheye.project_jacobian(xc)
+            res = proj - uv
+        else:
+            proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
+                                          self._D[cam])
+            res = proj.reshape(-1, 2) - uv
+            Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
         if A is not None:
             Jx = Jx @ A  # d u / d x_left
         J = np.empty((len(X), 2, 6))

@@ -200,8 +200,11 @@ class Tracker(BatchedFiducials):
         self._reprojection = StereoReprojection(left, right, self.R, self.T) \
             if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
             else None
+        # The batched fit projects with cv2.projectPoints (pinhole models only): fisheye rigs
+        # take the per-body path, which projects through CameraModel.
+        pinhole = not (left.is_fisheye or right.is_fisheye)
         self._batch = BatchReprojection(left, right, self.R, self.T) \
-            if self._reprojection is not None else None
+            if self._reprojection is not None and pinhole else None
         self._init_fiducial_tables()
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._sigma2_weight = _NOISE_PRIOR
