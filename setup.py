@@ -55,8 +55,8 @@ setup(
     entry_points={
         "console_scripts": [
             "calib-ros = calib_ros.cli.main:entry",
-            "calibrator_node = calib_ros.ros.calibrator_node:main",
-            "tracker_node = calib_ros.ros.tracker_node:main",
+            "calibrator_node = calib_ros.ros.entry:calibrator_main",
+            "tracker_node = calib_ros.ros.entry:tracker_main",
         ],
     },
 )
