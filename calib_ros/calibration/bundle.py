@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, lil_matrix
+from scipy.sparse.linalg import LinearOperator
 
 from calib_ros.core.camera import (
     EQUIDISTANT,
@@ -193,6 +194,9 @@ class _Problem:
         self.pose_start = start
         self.n_params = start + 6 * n_views
         self.n_res = [2 * len(v) for v in self.view_idx]
+        # The Jacobian's sparsity is fixed: its CSR index arrays and the order that puts
+        # the values of :meth:`jacobian` into them are built on the first call.
+        self._csr: tuple[IntArray, IntArray, IntArray] | None = None
 
     def pack(self, rig: FloatArray | None, rvecs: FloatArray, tvecs: FloatArray) -> FloatArray:
         x = np.zeros(self.n_params)
@@ -252,9 +256,10 @@ class _Problem:
             N, _, m = block.shape
             r = row0 + 2 * np.arange(N)[:, None, None] + np.arange(2)[None, :, None]
             c = np.broadcast_to(col if col.ndim == 2 else col[None, :], (N, m))[:, None, :]
-            rows.append(np.broadcast_to(r, block.shape).ravel())
-            cols.append(np.broadcast_to(c, block.shape).ravel())
             vals.append(block.ravel())
+            if self._csr is None:
+                rows.append(np.broadcast_to(r, block.shape).ravel())
+                cols.append(np.broadcast_to(c, block.shape).ravel())
 
         for c in range(self.n_cam):
             vi = self.view_idx[c]
@@ -263,9 +268,9 @@ class _Problem:
             dY_dw = np.einsum("nirc,nc->nri", dR[vi], X)  # (N, 3, 3): d Y_r / d w_i
             if c == 1:
                 Xc = Y @ Rr.T + Tr
-                dX_dw = np.einsum("rk,nki->nri", Rr, dY_dw)
+                dX_dw = Rr @ dY_dw  # (N, 3, 3)
                 dX_dt = np.broadcast_to(Rr, (len(vi), 3, 3))
-                dX_dwr = np.einsum("irc,nc->nri", dRr, Y)
+                dX_dwr = (Y @ dRr.reshape(9, 3).T).reshape(-1, 3, 3).transpose(0, 2, 1)
             else:
                 Xc = Y
                 dX_dw = dY_dw
@@ -275,7 +280,7 @@ class _Problem:
             Kc = np.array([[fx, s], [0.0, fy]])
             if self.fisheye[c]:  # eq. 1f: x_d and its derivatives straight from X
                 xd, dxd_dX, dxd_dD = _fisheye_jacobians(Xc, intr[5:])
-                duv_dX = np.einsum("ab,nbc->nac", Kc, dxd_dX)
+                duv_dX = Kc @ dxd_dX
             else:
                 Z = Xc[:, 2]
                 xy = Xc[:, :2] / Z[:, None]
@@ -284,7 +289,7 @@ class _Problem:
                 dxy_dX[:, 1, 1] = 1.0 / Z
                 dxy_dX[:, :, 2] = -xy / Z[:, None]
                 xd = distort(xy, intr[5:])
-                duv_dxy = np.einsum("ab,nbc->nac", Kc, _distort_jacobian(xy, intr[5:]))
+                duv_dxy = Kc @ _distort_jacobian(xy, intr[5:])
                 duv_dX = duv_dxy @ dxy_dX
                 dxd_dD = _distortion_derivatives(xy, intr[5:])
             # intrinsics [fx, fy, cx, cy, s, D...]
@@ -295,7 +300,7 @@ class _Problem:
             dI[:, 0, 2] = 1.0
             dI[:, 1, 3] = 1.0
             dI[:, 0, 4] = xd[:, 1]
-            dI[:, :, 5:] = np.einsum("ab,nbk->nak", Kc, dxd_dD)
+            dI[:, :, 5:] = Kc @ dxd_dD
             if self.equal_focal:
                 dI[:, :, 0] += dI[:, :, 1]
             free = self.free[c]
@@ -308,8 +313,17 @@ class _Problem:
                 rig_cols = np.arange(self.rig_slice.start, self.rig_slice.stop)
                 put(np.concatenate([duv_dX @ dX_dwr, duv_dX], axis=2), rig_cols)
             row0 += self.n_res[c]
-        return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(row0, self.n_params)).tocsr()
+        shape = (row0, self.n_params)
+        if self._csr is None:
+            r_all, c_all = np.concatenate(rows), np.concatenate(cols)
+            order = coo_matrix((np.arange(len(r_all), dtype=float), (r_all, c_all)),
+                               shape=shape).tocsr()
+            order.sort_indices()
+            if order.nnz != len(r_all):  # (no entry is written twice; checked, not assumed)
+                raise SolverError("internal error: the Jacobian writes an entry twice")
+            self._csr = (order.data.astype(np.int64), order.indices, order.indptr)
+        perm, indices, indptr = self._csr
+        return csr_matrix((np.concatenate(vals)[perm], indices, indptr), shape=shape)
 
     def blocks(self) -> list[slice]:
         """Parameter blocks: intrinsics per camera, the rig, one pose per view."""
@@ -340,6 +354,37 @@ def _block_preconditioner(J: csc_matrix, blocks: Sequence[slice]) -> csc_matrix:
     return P.tocsc()
 
 
+#: Largest parameter count for which the trust-region steps are whitened by the full
+#: Cholesky factor of J^T J (a dense n x n matrix); larger problems keep block Jacobi.
+MAX_DENSE_PRECONDITIONER = 2000
+
+
+def _full_preconditioner(J: csr_matrix) -> FloatArray | None:
+    """Dense P with P^T (J^T J) P = I (Jacobi-scaled Cholesky), or None if J^T J is singular.
+
+    The normal matrix is first scaled to unit diagonal (its condition number then reflects
+    the problem's correlations only, not the units of pixels, metres and radians), then
+    factored L L^T; P = D L^-T. ``J P`` has orthonormal columns at the point J was taken,
+    so LSMR solves each trust-region step there in a few iterations (block Jacobi leaves
+    the coupling of the intrinsics with every view's pose to LSMR: about 100 iterations).
+    """
+    JtJ = (J.T @ J).toarray()
+    d = np.sqrt(np.diag(JtJ))
+    if not (np.isfinite(JtJ).all() and (d > 0).all()):
+        return None
+    inv_d = 1.0 / d
+    H = JtJ * inv_d[:, None] * inv_d[None, :]
+    H[np.diag_indices_from(H)] += 1e-10
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        return None
+    Linv = np.linalg.inv(L)
+    if not np.isfinite(Linv).all():
+        return None
+    return inv_d[:, None] * Linv.T
+
+
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
            max_nfev: int, covariance: bool) -> tuple[FloatArray, csr_matrix | None, int]:
     """Run least_squares; return (x, sparse analytic Jacobian at x, nfev)."""
@@ -347,35 +392,86 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
     if not np.isfinite(r0).all():
         raise SolverError("initial guess projects points behind the camera or to infinity; "
                           "the closed-form initialization failed for some views")
-    # Block-Jacobi preconditioning (our own; scipy's LSMR takes no preconditioner): solve
-    # for z with x = x0 + P z, P block-diagonal (intrinsics of each camera, the rig, each
-    # view's pose) with P_b^T (J_b^T J_b) P_b = I at x0. The whitened Jacobian J P is far
-    # better conditioned, so each trust-region step needs few LSMR iterations; the
-    # minimizer is the same, since P is a fixed invertible change of variables.
+    # Preconditioning (our own; scipy's LSMR takes no preconditioner): solve for z with
+    # x = x_s + P z, P a fixed invertible change of variables (the minimizer is the same)
+    # with P^T (J^T J) P = I at x_s: the full Cholesky factor for problems of up to
+    # MAX_DENSE_PRECONDITIONER parameters (J P is applied as a sparse product and a small
+    # dense one, never formed), else block Jacobi (intrinsics of each camera, the rig,
+    # each view's pose). The whitened Jacobian is far better conditioned, so each
+    # trust-region step needs few LSMR iterations. The closed-form start is rough (zero
+    # distortion, Zhang's intrinsics): as J drifts from J(x_s) the whitening fades and
+    # LSMR needs 50-130 iterations a step, so the first stages are short and restart from
+    # where they stopped with P refreshed there (FIRST_STAGES_NFEV); the last stage runs
+    # to convergence. ``bench/bench_solve.py`` prints the time and the solves' nfev.
     # Scaled so that a unit step in z is ~1000 noise sigmas: the trust region starts at
     # radius 1 in z and would otherwise creep up from a noise-sized first step.
-    P = _block_preconditioner(problem.jacobian(x0), problem.blocks()) * 1e3
+    x = x0
+    nfev = 0
+    stages = list(FIRST_STAGES_NFEV)
+    while True:
+        budget = max_nfev - nfev
+        stage = min(stages.pop(0), budget) if stages else budget
+        x, n_used, converged = _whitened_run(problem, x, loss=loss, f_scale_px=f_scale_px,
+                                             max_nfev=stage)
+        nfev += n_used
+        if converged or nfev >= max_nfev:
+            break
+    if not np.isfinite(x).all():
+        raise SolverError("bundle adjustment diverged to non-finite parameters")
+    if not covariance:
+        return x, None, nfev
+    return x, problem.jacobian(x), nfev
+
+
+#: Evaluation budgets of the first least_squares stages of :func:`_solve`, each of which
+#: refreshes the preconditioner where the previous one stopped; the last runs to the end.
+FIRST_STAGES_NFEV = (3, 3, 3, 3)
+
+
+def _whitened_run(problem: _Problem, xs: FloatArray, *, loss: str, f_scale_px: float,
+                  max_nfev: int) -> tuple[FloatArray, int, bool]:
+    """One least_squares run in variables whitened at ``xs``: (x, nfev, converged)."""
+    Js = problem.jacobian(xs)
+    dense = (_full_preconditioner(Js) if problem.n_params <= MAX_DENSE_PRECONDITIONER
+             else None)
+    n = problem.n_params
+    if dense is not None:
+        Pd = dense * 1e3
+        PdT = np.ascontiguousarray(Pd.T)
+
+        def step(z: FloatArray) -> FloatArray:
+            return Pd @ z
+
+        def jac(z: FloatArray) -> LinearOperator:
+            Jz = Js if not z.any() else problem.jacobian(xs + Pd @ z)
+            JzT = Jz.T  # (CSC: its products need no conversion)
+            return LinearOperator(
+                Jz.shape, dtype=float,
+                matvec=lambda v: Jz @ (Pd @ np.ravel(v)),
+                rmatvec=lambda u: PdT @ (JzT @ np.ravel(u)),
+                matmat=lambda V: Jz @ (Pd @ V),
+                rmatmat=lambda U: PdT @ (JzT @ U))
+    else:
+        Ps = _block_preconditioner(Js, problem.blocks()) * 1e3
+
+        def step(z: FloatArray) -> FloatArray:
+            return Ps @ z
+
+        def jac(z: FloatArray) -> csr_matrix:  # type: ignore[misc]
+            return problem.jacobian(xs + Ps @ z) @ Ps
 
     def fun(z: FloatArray) -> FloatArray:
-        return problem.residuals(x0 + P @ z)
-
-    def jac(z: FloatArray) -> csr_matrix:
-        return problem.jacobian(x0 + P @ z) @ P
+        return problem.residuals(xs + step(z))
 
     try:
-        sol = least_squares(fun, np.zeros_like(x0), jac=jac, method="trf", tr_solver="lsmr",
+        sol = least_squares(fun, np.zeros(n), jac=jac, method="trf", tr_solver="lsmr",
                             tr_options={"regularize": False, "atol": 1e-12, "btol": 1e-12,
-                                        "maxiter": 2 * problem.n_params},
+                                        "maxiter": 2 * n},
                             x_scale=1.0, loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
                             xtol=1e-10, ftol=1e-10, gtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as err:
         raise SolverError(f"bundle adjustment failed: {err}") from err
-    x = x0 + P @ sol.x
-    if not np.isfinite(x).all():
-        raise SolverError("bundle adjustment diverged to non-finite parameters")
-    if not covariance:
-        return x, None, int(sol.nfev)
-    return x, problem.jacobian(x), int(sol.nfev)
+    return xs + step(sol.x), int(sol.nfev), bool(sol.status > 0)
 
 
 def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,

@@ -1,0 +1,111 @@
+"""The stereo solve alone: ``calibrate_stereo`` on 40 detected pairs against OpenCV's solver.
+
+Run: ``.venv/bin/python bench/bench_solve.py [--seeds 0 1 2] [--frames 40] [--repeat 5]``.
+
+Each seed's bag is the one of ``bench_calibration.py`` (``calib-ros synth calibration
+--frames 40 --rate 1``, stills, rendered once into ``bench/_data/``). Our detector finds
+the corners once (not timed); then, alternating in one process so that both see the
+same machine load, ``--repeat`` times each:
+
+- **ours**: ``calibrate_stereo`` (default options: plumb_bob, k3 fixed, robust; the
+  quality gate off), and the count of bundle-adjustment solves and their evaluations;
+- **OpenCV**: ``calibrateCamera`` x 2 + ``stereoCalibrate`` (``CALIB_USE_INTRINSIC_GUESS``,
+  k3 fixed, criteria (COUNT+EPS, 100, 1e-10)) on the same corners.
+
+Printed per seed: the median wall time of each (and ours/OpenCV), the sum of |error| of
+fx, fy, cx, cy of both cameras, |baseline error| and the rotation error against the
+truth, RMS; then the medians over seeds and the verdict on issue 16's target (the
+40-view solve <= 0.3 s). Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_calibration import (  # noqa: E402
+    bag_for_seed,
+    load_frames,
+    metrics,
+    run_ours,
+    solve_cv,
+    solve_ours,
+)
+
+import calib_ros.calibration.bundle as bundle  # noqa: E402
+from calib_ros.core.targets import target_from_description  # noqa: E402
+
+TARGET_S = 0.3
+
+
+def _counted_solves() -> list[int]:
+    """Wrap bundle._solve to record each solve's function evaluations (one list per run)."""
+    log: list[int] = []
+    inner = bundle._solve
+
+    def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
+        out = inner(*args, **kwargs)
+        log.append(out[2])
+        return out
+
+    bundle._solve = counting  # type: ignore[assignment]
+    return log
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--rate", type=float, default=1.0)
+    p.add_argument("--noise", type=float, default=1.5)
+    p.add_argument("--blur", type=float, default=0.6)
+    p.add_argument("--repeat", type=int, default=5)
+    args = p.parse_args()
+    solves = _counted_solves()
+    rows = []
+    for seed in args.seeds:
+        frames = load_frames(bag_for_seed(seed, args))
+        target = target_from_description(frames.truth.board)
+        det = run_ours(frames, target)
+        size = frames.images[0][0].shape[::-1]
+        t_ours, t_cv, nfev = [], [], []
+        sol = sol_cv = None
+        for _ in range(args.repeat):
+            solves.clear()
+            t0 = time.perf_counter()
+            sol = solve_ours(det.pairs, target)
+            t_ours.append(time.perf_counter() - t0)
+            nfev = list(solves)
+            t0 = time.perf_counter()
+            sol_cv = solve_cv(det.pairs, target, size)
+            t_cv.append(time.perf_counter() - t0)
+        assert sol is not None and sol_cv is not None
+        m = metrics(sol, det, frames.truth, size, 0.0)
+        mc = metrics(sol_cv, det, frames.truth, size, 0.0)
+        rows.append((seed, len(det.pairs), statistics.median(t_ours), statistics.median(t_cv),
+                     nfev, m, mc))
+    print(f"calibrate_stereo vs OpenCV's solver on the same corners, median of {args.repeat}")
+    print(f"{'seed':>4s}{'pairs':>6s}{'ours s':>8s}{'cv s':>7s}{'ratio':>7s}  {'solves (nfev)':18s}"
+          f"{'intr sum px':>12s}{'cv':>7s}{'base mm':>9s}{'cv':>8s}{'rot deg':>9s}{'cv':>8s}"
+          f"{'rms px':>8s}")
+    for seed, n, to, tc, nfev, m, mc in rows:
+        print(f"{seed:4d}{n:6d}{to:8.3f}{tc:7.3f}{to / tc:7.2f}  {nfev!s:18s}"
+              f"{m['intrinsics_sum']:12.3f}{mc['intrinsics_sum']:7.3f}{m['baseline_mm']:9.4f}"
+              f"{mc['baseline_mm']:8.4f}{m['rotation_deg']:9.4f}{mc['rotation_deg']:8.4f}"
+              f"{m['rms_px']:8.4f}")
+    med = statistics.median(r[2] for r in rows)
+    med_cv = statistics.median(r[3] for r in rows)
+    print(f"median over seeds: ours {med:.3f} s, OpenCV {med_cv:.3f} s (ratio {med / med_cv:.2f});"
+          f" target (issue 16) <= {TARGET_S} s: {'met' if med <= TARGET_S else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
