@@ -189,11 +189,15 @@ def epipolar_error(left: CameraModel, right: CameraModel, rect: Rectification,
     all_dy = []
     fisheye = left.is_fisheye or right.is_fisheye
     w, h = left.image_size
-    for uv_l, uv_r in views:
-        if len(uv_l) == 0:
-            continue
-        pl = rectify_points(left, rect.R1, rect.P1, uv_l)
-        pr = rectify_points(right, rect.R2, rect.P2, uv_r)
+    views = [(uv_l, uv_r) for uv_l, uv_r in views if len(uv_l)]
+    if views:  # every view's points rectified at once (the same per-point map)
+        pl_all = rectify_points(left, rect.R1, rect.P1, np.concatenate([v[0] for v in views]))
+        pr_all = rectify_points(right, rect.R2, rect.P2, np.concatenate([v[1] for v in views]))
+        ends = np.cumsum([len(v[0]) for v in views])[:-1]
+        rectified = list(zip(np.split(pl_all, ends), np.split(pr_all, ends), strict=True))
+    else:
+        rectified = []
+    for pl, pr in rectified:
         dy = pl[:, 1] - pr[:, 1]
         if fisheye:
             inside = np.ones(len(dy), bool)
