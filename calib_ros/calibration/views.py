@@ -475,7 +475,10 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     options = options or OfflineOptions()
     p = Path(path)
     topics = [options.left_topic] + ([options.right_topic] if options.right_topic else [])
-    with BagWindows(p) as bag:
+    # No whole-file CRC pass (it reads every byte: a second per 1.7 GB): each chunk this
+    # reads is CRC-checked as it is decompressed, and chunks never read cannot affect
+    # the calibration.
+    with BagWindows(p, verify_crcs=False) as bag:
         info = bag.info
         for t in topics:
             if t not in info.topics:
