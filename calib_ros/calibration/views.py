@@ -43,7 +43,7 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -64,9 +64,11 @@ from calib_ros.calibration.selection import (
 from calib_ros.core.errors import BagError, CalibError, InputError, NotEnoughViewsError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import Target, target_from_description
-from calib_ros.io.bags import BagWindows, decode_image
 from calib_ros.io.images import read_image_file, to_gray8
 from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
+
+if TYPE_CHECKING:
+    from calib_ros.io.bags import BagWindows
 
 _log = logging.getLogger(__name__)
 
@@ -207,6 +209,8 @@ _WORKER_BAGS: dict[tuple[str, tuple[str, ...]], BagWindows] = {}
 
 def _segment_in_worker(job: _Job) -> _SegmentResult:
     """Pool entry point: :func:`_process_segment` on this process's open bag."""
+    from calib_ros.io.bags import BagWindows
+
     key = (job.path, job.topics)
     bag = _WORKER_BAGS.get(key)
     if bag is None:
@@ -223,6 +227,8 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     The result depends on the window only (the detection hints start afresh in each
     segment), so any number of workers, in any order, gives the same calibration.
     """
+    from calib_ros.io.bags import decode_image
+
     hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
     target = target_from_description(job.board)
     frames: Counter[str] = Counter()
@@ -411,6 +417,8 @@ def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
     Header stamps that do not advance (a driver that leaves them 0) cannot pair or time
     frames: the bag's log times (receive times) then stand in for them.
     """
+    from calib_ros.io.bags import decode_image
+
     stamps, logs = [], []
     for raw in bag.messages(topics=[topic]):
         stamps.append(decode_image(raw.data, raw.msgtype).stamp_ns)
@@ -429,6 +437,8 @@ def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
 
 def _run_jobs(jobs: Sequence[_Job], workers: int,
               prepare: Callable[[], object] | None = None) -> Iterator[_SegmentResult]:
+    from calib_ros.io.bags import BagWindows
+
     if workers <= 1 or len(jobs) == 1:
         if prepare is not None:
             prepare()
@@ -472,6 +482,9 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         BagError: unreadable bag, missing topics, size mismatches.
         NotEnoughViewsError: the board was never found in both images.
     """
+    # (the bag libraries are imported here, not by the module: image folders never need them)
+    from calib_ros.io.bags import BagWindows
+
     options = options or OfflineOptions()
     p = Path(path)
     topics = [options.left_topic] + ([options.right_topic] if options.right_topic else [])
