@@ -68,7 +68,7 @@ from calib_ros.io.images import read_image_file, to_gray8
 from calib_ros.io.pairing import StereoSynchronizer, default_slop_ns
 
 if TYPE_CHECKING:
-    from calib_ros.io.bags import BagWindows
+    from calib_ros.io.bag_reader import BagWindows
 
 _log = logging.getLogger(__name__)
 
@@ -209,7 +209,7 @@ _WORKER_BAGS: dict[tuple[str, tuple[str, ...]], BagWindows] = {}
 
 def _segment_in_worker(job: _Job) -> _SegmentResult:
     """Pool entry point: :func:`_process_segment` on this process's open bag."""
-    from calib_ros.io.bags import BagWindows
+    from calib_ros.io.bag_reader import BagWindows
 
     key = (job.path, job.topics)
     bag = _WORKER_BAGS.get(key)
@@ -227,7 +227,7 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
     The result depends on the window only (the detection hints start afresh in each
     segment), so any number of workers, in any order, gives the same calibration.
     """
-    from calib_ros.io.bags import decode_image
+    from calib_ros.io.bag_reader import decode_image
 
     hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
     target = target_from_description(job.board)
@@ -417,7 +417,7 @@ def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
     Header stamps that do not advance (a driver that leaves them 0) cannot pair or time
     frames: the bag's log times (receive times) then stand in for them.
     """
-    from calib_ros.io.bags import decode_image
+    from calib_ros.io.bag_reader import decode_image
 
     stamps, logs = [], []
     for raw in bag.messages(topics=[topic]):
@@ -437,7 +437,7 @@ def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
 
 def _run_jobs(jobs: Sequence[_Job], workers: int,
               prepare: Callable[[], object] | None = None) -> Iterator[_SegmentResult]:
-    from calib_ros.io.bags import BagWindows
+    from calib_ros.io.bag_reader import BagWindows
 
     if workers <= 1 or len(jobs) == 1:
         if prepare is not None:
@@ -483,7 +483,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         NotEnoughViewsError: the board was never found in both images.
     """
     # (the bag libraries are imported here, not by the module: image folders never need them)
-    from calib_ros.io.bags import BagWindows
+    from calib_ros.io.bag_reader import BagWindows
 
     options = options or OfflineOptions()
     p = Path(path)

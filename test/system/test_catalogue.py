@@ -873,7 +873,7 @@ def test_an_unreadable_mcap_is_one_line(good_bag: Path, tmp_path: Path,
                                         capsys: pytest.CaptureFixture[str]) -> None:
     import builtins
 
-    import calib_ros.io.bags as bags
+    import calib_ros.io.bag_reader as bags
 
     real_open = builtins.open
     mcap = next(good_bag.glob("*.mcap"))
