@@ -24,6 +24,7 @@ RUNS: list[tuple[str, str, list[str]]] = [
     ("offline_720p", "bench_offline.py", ["--durations", "20", "60", "--resolution",
                                           "1280x720", "--repeat", "2"]),
     ("folder", "bench_folder.py", ["--repeat", "3"]),
+    ("solve", "bench_solve.py", ["--seeds", "0", "1", "2", "--repeat", "5"]),
     ("real", "bench_real.py", []),
     ("uncertainty", "bench_uncertainty.py", ["--splits", "10", "--seeds", "10", "--bags"]),
     ("fisheye", "bench_fisheye.py", []),
