@@ -12,7 +12,9 @@ same machine load, ``--repeat`` times each:
 - **OpenCV**: ``calibrateCamera`` x 2 + ``stereoCalibrate`` (``CALIB_USE_INTRINSIC_GUESS``,
   k3 fixed, criteria (COUNT+EPS, 100, 1e-10)) on the same corners.
 
-Printed per seed: the median wall time of each (and ours/OpenCV), the sum of |error| of
+BLAS runs single-threaded, as the command line runs it. Printed per seed: the median wall
+time of each (and ours/OpenCV) and its CPU time (``time.process_time``: steadier than wall
+time on a shared machine; all threads of the process), the sum of |error| of
 fx, fy, cx, cy of both cameras, |baseline error| and the rotation error against the
 truth, RMS; then the medians over seeds and the verdict on issue 16's target (the
 40-view solve <= 0.3 s). Not a test.
@@ -21,10 +23,16 @@ truth, RMS; then the medians over seeds and the verdict on issue 16's target (th
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
+
+# Single-threaded BLAS, as the command line and the nodes run it (calib_ros/cli/__init__.py);
+# set before numpy loads. The environment wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -75,35 +83,41 @@ def main() -> int:
         target = target_from_description(frames.truth.board)
         det = run_ours(frames, target)
         size = frames.images[0][0].shape[::-1]
-        t_ours, t_cv, nfev = [], [], []
+        t_ours, t_cv, c_ours, c_cv, nfev = [], [], [], [], []
         sol = sol_cv = None
         for _ in range(args.repeat):
             solves.clear()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             sol = solve_ours(det.pairs, target)
             t_ours.append(time.perf_counter() - t0)
+            c_ours.append(time.process_time() - c0)
             nfev = list(solves)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             sol_cv = solve_cv(det.pairs, target, size)
             t_cv.append(time.perf_counter() - t0)
+            c_cv.append(time.process_time() - c0)
         assert sol is not None and sol_cv is not None
         m = metrics(sol, det, frames.truth, size, 0.0)
         mc = metrics(sol_cv, det, frames.truth, size, 0.0)
         rows.append((seed, len(det.pairs), statistics.median(t_ours), statistics.median(t_cv),
-                     nfev, m, mc))
+                     nfev, m, mc, statistics.median(c_ours), statistics.median(c_cv)))
     print(f"calibrate_stereo vs OpenCV's solver on the same corners, median of {args.repeat}")
-    print(f"{'seed':>4s}{'pairs':>6s}{'ours s':>8s}{'cv s':>7s}{'ratio':>7s}  {'solves (nfev)':18s}"
+    print(f"{'seed':>4s}{'pairs':>6s}{'ours s':>8s}{'cv s':>7s}{'ratio':>7s}{'CPU s':>7s}{'cv':>6s}"
+          f"  {'solves (nfev)':18s}"
           f"{'intr sum px':>12s}{'cv':>7s}{'base mm':>9s}{'cv':>8s}{'rot deg':>9s}{'cv':>8s}"
           f"{'rms px':>8s}")
-    for seed, n, to, tc, nfev, m, mc in rows:
-        print(f"{seed:4d}{n:6d}{to:8.3f}{tc:7.3f}{to / tc:7.2f}  {nfev!s:18s}"
+    for seed, n, to, tc, nfev, m, mc, co, cc in rows:
+        print(f"{seed:4d}{n:6d}{to:8.3f}{tc:7.3f}{to / tc:7.2f}{co:7.3f}{cc:6.3f}  {nfev!s:18s}"
               f"{m['intrinsics_sum']:12.3f}{mc['intrinsics_sum']:7.3f}{m['baseline_mm']:9.4f}"
               f"{mc['baseline_mm']:8.4f}{m['rotation_deg']:9.4f}{mc['rotation_deg']:8.4f}"
               f"{m['rms_px']:8.4f}")
     med = statistics.median(r[2] for r in rows)
     med_cv = statistics.median(r[3] for r in rows)
+    cpu = statistics.median(r[7] for r in rows)
+    cpu_cv = statistics.median(r[8] for r in rows)
     print(f"median over seeds: ours {med:.3f} s, OpenCV {med_cv:.3f} s (ratio {med / med_cv:.2f});"
-          f" target (issue 16) <= {TARGET_S} s: {'met' if med <= TARGET_S else 'NOT met'}")
+          f" CPU ours {cpu:.3f} s, OpenCV {cpu_cv:.3f} s (ratio {cpu / cpu_cv:.2f}); target "
+          f"(issue 16) <= {TARGET_S} s wall: {'met' if med <= TARGET_S else 'NOT met'}")
     return 0
 
 
