@@ -46,3 +46,48 @@ def test_refine_converges_in_few_evaluations_to_the_truth_on_exact_data() -> Non
     fit = B.refine_mono(start, [B.ViewData(v.object_points, v.image_points, rv, tv)
                                 for v, rv, tv in zip(views, cal.rvecs, cal.tvecs, strict=True)])
     assert fit.nfev <= 30 and fit.rms_px < 1e-6
+
+
+def _zhang_started_problem(n: int = 12) -> tuple[B._Problem, np.ndarray]:
+    """A mono problem started as calibrate starts it (Zhang's closed form, zero distortion)."""
+    from calib_ros.calibration.calibrate import _build_views
+
+    left = [a for a, _ in stereo_views(seed=3, n=n, noise_px=0.3)]
+    views, K0, _ = _build_views(left, BOARD, None, B.ParameterMask())
+    cam = CameraModel((640, 480), K0, np.zeros(5))
+    problem = B._Problem([cam], [[(v, vd.object_points, vd.image_points)
+                                  for v, vd in enumerate(views)]], n, B.ParameterMask())
+    x = problem.pack(None, np.array([v.rvec0 for v in views]), np.array([v.tvec0 for v in views]))
+    return problem, x
+
+
+def test_the_full_preconditioner_whitens_the_normal_matrix() -> None:
+    problem, x = _zhang_started_problem()
+    J = problem.jacobian(x)
+    P = B._full_preconditioner(J)
+    assert P is not None
+    Pd = np.asarray(P)
+    assert np.allclose(np.tril(Pd, -1), 0.0)  # upper triangular
+    JP = J @ Pd
+    assert np.linalg.cond(J.toarray()) > 1e4  # pixels, metres and radians: badly scaled
+    assert np.linalg.cond(JP) < 1.001  # orthonormal columns up to the tiny ridge
+    # A parameter without effect (a zero column): no factor, block Jacobi takes over.
+    J0 = J.tolil()
+    J0[:, 0] = 0.0
+    assert B._full_preconditioner(J0.tocsr()) is None
+
+
+def test_staged_restarts_reach_the_optimum_of_one_long_run(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    problem, x0 = _zhang_started_problem()
+    staged, _, n_staged = B._solve(problem, x0, loss="linear", f_scale_px=1.0, max_nfev=100,
+                                   covariance=False)
+    monkeypatch.setattr(B, "FIRST_STAGES_NFEV", ())  # one least_squares run, one whitening
+    single, _, n_single = B._solve(problem, x0, loss="linear", f_scale_px=1.0, max_nfev=100,
+                                   covariance=False)
+    cost = [float(np.sum(problem.residuals(v) ** 2)) for v in (staged, single)]
+    assert cost[0] == pytest.approx(cost[1], rel=1e-9)
+    intr = problem.intr_slices[0]
+    assert np.allclose(staged[intr], single[intr], rtol=1e-6, atol=1e-6)  # (sigmas ~1e-3)
+    assert np.abs(staged[intr][:4] - LEFT.K[[0, 1, 0, 1], [0, 1, 2, 2]]).max() < 2.0  # near truth
+    assert n_staged <= 100 and n_single <= 100
