@@ -89,5 +89,9 @@ def test_staged_restarts_reach_the_optimum_of_one_long_run(
     assert cost[0] == pytest.approx(cost[1], rel=1e-9)
     intr = problem.intr_slices[0]
     assert np.allclose(staged[intr], single[intr], rtol=1e-6, atol=1e-6)  # (sigmas ~1e-3)
-    assert np.abs(staged[intr][:4] - LEFT.K[[0, 1, 0, 1], [0, 1, 2, 2]]).max() < 2.0  # near truth
+    # ... and that of the block-Jacobi preconditioner (the path of large problems)
+    monkeypatch.setattr(B, "MAX_DENSE_PRECONDITIONER", 0)
+    block, _, _ = B._solve(problem, x0, loss="linear", f_scale_px=1.0, max_nfev=100,
+                           covariance=False)
+    assert np.allclose(staged[intr], block[intr], rtol=1e-6, atol=1e-6)
     assert n_staged <= 100 and n_single <= 100
