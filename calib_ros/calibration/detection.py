@@ -380,39 +380,10 @@ class DetectionHint:
             can grind for 200 ms before failing where ``findChessboardCornersSB``
             succeeds in 18 ms (``bench/bench_fast_paths.py``), and such frames come in
             runs.
-        box: (u0, v0, u1, v1) bounding box of the last detection's corners, px. The
-            full-resolution search runs first on the image cropped to this box grown by
-            the board's size on each side (:data:`ROI_GROWTH`; the board moves between
-            looks), then, if the board is not there, on the whole image: a small board
-            (whose squares the coarse search cannot see) is found at the cost of its
-            neighbourhood, not of the frame (``findChessboardCornersSB`` costs about
-            the area it searches).
     """
 
     spacing_px: float | None = None
     method: str | None = None
-    box: tuple[float, float, float, float] | None = None
-
-
-#: The region searched first around the last board (:attr:`DetectionHint.box`): the box
-#: grown by this many board sizes on each side, plus :data:`ROI_MARGIN_PX`; used only when
-#: it covers at most :data:`ROI_MAX_FRACTION` of the image.
-ROI_GROWTH = 1.0
-ROI_MARGIN_PX = 24.0
-ROI_MAX_FRACTION = 0.5
-
-
-def _roi(box: tuple[float, float, float, float], width: int, height: int
-         ) -> tuple[int, int, int, int] | None:
-    """Integer crop (x0, y0, x1, y1) around a previous board's box, or None if too large."""
-    u0, v0, u1, v1 = box
-    gu = ROI_GROWTH * (u1 - u0) + ROI_MARGIN_PX
-    gv = ROI_GROWTH * (v1 - v0) + ROI_MARGIN_PX
-    x0, y0 = max(int(u0 - gu), 0), max(int(v0 - gv), 0)
-    x1, y1 = min(int(np.ceil(u1 + gu)), width), min(int(np.ceil(v1 + gv)), height)
-    if x1 - x0 < 16 or y1 - y0 < 16 or (x1 - x0) * (y1 - y0) > ROI_MAX_FRACTION * width * height:
-        return None
-    return x0, y0, x1, y1
 
 
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
@@ -470,19 +441,6 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         # speed-up, never a loss of views.
         found = _find_chessboard(gray, pattern, replace(options, thorough=False), scale=s,
                                  methods=("classic",))
-    if found is None and hint.box is not None:
-        roi = _roi(hint.box, gray.shape[1], gray.shape[0])
-        if roi is not None:
-            x0, y0, x1, y1 = roi
-            crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-            # A crop is mostly board: the classic detector's quick rejection passes and it
-            # grinds on small squares, where SB succeeds (SB_FIRST_MAX_SPACING_PX).
-            small = (options.method == "auto" and hint.spacing_px is not None
-                     and hint.spacing_px < SB_FIRST_MAX_SPACING_PX)
-            in_crop = _find_chessboard(crop, pattern, options,
-                                       methods=("sb", "classic") if small else full)
-            if in_crop is not None:
-                found = (in_crop[0] + np.array([x0, y0], float), in_crop[1])
     if found is None:
         found = _find_chessboard(gray, pattern, options, methods=full)
     if found is None:
@@ -631,10 +589,8 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
             if found is None:
                 continue
             pts, method = found
-            lo, hi = pts.min(axis=0), pts.max(axis=0)
             hint = DetectionHint(corner_spacing_px(pts),
-                                 hint.method if method == "coarse" else method,
-                                 (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
+                                 hint.method if method == "coarse" else method)
             ids = np.arange(len(pts), dtype=np.int64)
         else:
             charuco = _detect_charuco(gray, pattern, options)
@@ -729,9 +685,6 @@ __all__ = [
     "METHODS",
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
-    "ROI_GROWTH",
-    "ROI_MARGIN_PX",
-    "ROI_MAX_FRACTION",
     "SB_FIRST_MAX_SPACING_PX",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",

@@ -227,7 +227,6 @@ class SearchLog:
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
         self.calls: list[tuple[float, tuple[str, ...], bool]] = []
-        self.shapes: list[tuple[int, ...]] = []  # the searched image's shape, per call
         original = det._find_chessboard
 
         def find(gray: NDArray[np.uint8], pattern: det.ChessboardPattern,
@@ -235,14 +234,12 @@ class SearchLog:
                  methods: tuple[str, ...]) -> tuple[NDArray[np.float64], str] | None:
             out = original(gray, pattern, options, scale=scale, methods=methods)
             self.calls.append((float(scale), tuple(methods), out is not None))
-            self.shapes.append(gray.shape)
             return out
 
         monkeypatch.setattr(det, "_find_chessboard", find)
 
     def clear(self) -> None:
         self.calls.clear()
-        self.shapes.clear()
 
     @property
     def coarse_tried(self) -> bool:
@@ -343,45 +340,8 @@ def test_a_small_board_skips_the_coarse_search_from_the_second_frame(
     second, hint2 = detect_next(far_board.image, BOARD, hint, options=options)
     assert second is not None and not log.coarse_tried
     assert log.full_methods == [("classic", "sb")]
-    # (searched in the crop around the first board: the same corners within the
-    # sub-pixel refinement's own tolerance, 1e-3 px)
-    np.testing.assert_allclose(second.image_points, first.image_points, atol=1e-3)
-    assert hint2.method == hint.method
-    assert hint2.spacing_px == pytest.approx(hint.spacing_px, abs=1e-3)
-
-
-def test_a_small_board_is_searched_first_around_the_last_one(
-        far_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
-    options = DetectorOptions(coarse_scale=0.5)
-    first, hint = detect_next(far_board.image, BOARD, DetectionHint(), options=options)
-    assert first is not None and hint.box is not None
-    u0, v0, u1, v1 = hint.box
-    lo, hi = far_board.uv.min(axis=0), far_board.uv.max(axis=0)
-    assert abs(u0 - lo[0]) < 1 and abs(v0 - lo[1]) < 1 and abs(u1 - hi[0]) < 1
-    assert abs(v1 - hi[1]) < 1
-    log = SearchLog(monkeypatch)
-    second, _ = detect_next(far_board.image, BOARD, hint, options=options)
-    h, w = far_board.image.shape
-    assert second is not None
-    assert len(log.shapes) == 1  # found in the crop: the whole image never searched
-    ch, cw = log.shapes[0]
-    assert ch * cw <= det.ROI_MAX_FRACTION * h * w
-    assert np.abs(second.image_points - far_board.uv).max() < 0.3  # against the truth
-
-
-def test_a_stale_box_falls_back_to_the_whole_image(
-        far_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
-    options = DetectorOptions(coarse_scale=0.5)
-    plain, hint = detect_next(far_board.image, BOARD, DetectionHint(), options=options)
-    assert plain is not None
-    stale = DetectionHint(hint.spacing_px, hint.method, (0.0, 0.0, 40.0, 30.0))  # elsewhere
-    log = SearchLog(monkeypatch)
-    found, after = detect_next(far_board.image, BOARD, stale, options=options)
-    assert found is not None
-    assert [c[2] for c in log.calls] == [False, True]  # the crop, then the whole image
-    assert log.shapes[1] == far_board.image.shape
-    np.testing.assert_allclose(found.image_points, plain.image_points, atol=1e-3)
-    assert after.box == pytest.approx(hint.box, abs=1e-2)
+    np.testing.assert_array_equal(second.image_points, first.image_points)
+    assert hint2 == hint
 
 
 @pytest.mark.parametrize("hint", [DetectionHint(), DetectionHint(20.0, "sb"),
