@@ -125,7 +125,8 @@ def gather(path: Path) -> dict[str, Any]:
     images = _first_images(path, info)
     duration_s = info.duration_ns * 1e-9
     topics = []
-    for name, (msgtype, count) in sorted(info.topics.items()):
+    for name, topic in sorted(info.topics.items()):
+        msgtype, count = topic.msgtype, topic.count
         entry: dict[str, Any] = {"name": name, "type": msgtype, "count": count,
                                  "rate_hz": (count - 1) / duration_s if duration_s > 0
                                  and count > 1 else None}

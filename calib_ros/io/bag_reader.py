@@ -19,7 +19,7 @@ from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,7 +78,8 @@ def jazzy_typestore() -> Typestore:
 # ----------------------------------------------------------------------------- records
 
 
-class TopicInfo(NamedTuple):
+@dataclass(frozen=True, slots=True)
+class TopicInfo:
     """One topic of a bag: message type and number of messages."""
 
     msgtype: str
@@ -153,8 +154,10 @@ class DecodedImage:
         return (int(self.array.shape[1]), int(self.array.shape[0]))
 
     def grey(self) -> NDArray[np.uint8]:
-        """The image as (H, W) uint8 grey, by the one rule of every image path
-        (:func:`calib_ros.io.images.to_gray8`)."""
+        """The image as (H, W) uint8 grey.
+
+        By the one rule of every image path (:func:`calib_ros.io.images.to_gray8`).
+        """
         return to_gray8(self.array, self.encoding)
 
 
@@ -298,7 +301,7 @@ def _info(reader: AnyReader, path: Path) -> BagInfo:
     for conn in reader.connections:
         old = topics.get(conn.topic)
         count = int(conn.msgcount) + (old.count if old else 0)
-        topics[conn.topic] = TopicInfo(conn.msgtype, count)
+        topics[conn.topic] = TopicInfo(msgtype=conn.msgtype, count=count)
     total = sum(t.count for t in topics.values())
     # rosbags reports end_time one past the last message.
     start, end = (int(reader.start_time), int(reader.end_time) - 1) if total else (0, 0)
@@ -316,8 +319,10 @@ def _storage_files(path: Path) -> list[Path]:
 
 
 def _check_readable(file: Path) -> None:
-    """Refuse a storage file that is not a regular, readable file before it is opened
-    (a FIFO would block the reader forever; an unreadable file gave a traceback)."""
+    """Refuse a storage file that is not a regular, readable file, before it is opened.
+
+    A FIFO would block the reader forever; an unreadable file would end in a traceback.
+    """
     check_regular_file(file, what="bag file", error=BagError)
     try:
         with open(file, "rb"):
@@ -472,7 +477,7 @@ def decode_image(data: bytes, msgtype: str) -> DecodedImage:
         if size is not None:
             check_pixels(*size)
     try:
-        msg = _IMAGE_STORE.deserialize_cdr(data, msgtype)
+        msg: Any = _IMAGE_STORE.deserialize_cdr(data, msgtype)
     except Exception as err:
         raise BagError(f"cannot deserialize a {msgtype} message ({len(data)} bytes): {err}; "
                        "the bag is corrupt") from err
@@ -586,7 +591,8 @@ def read_stereo(path: Path | str, *, left_topic: str = "/stereo/left/image_raw",
 
     Args:
         path: the bag (see :func:`open_bag`).
-        left_topic, right_topic: Image or CompressedImage topics.
+        left_topic: the left camera's Image or CompressedImage topic.
+        right_topic: the right camera's Image or CompressedImage topic.
         slop_ns: largest stamp difference of a pair, ns; default half the frame
             period of the left topic.
 

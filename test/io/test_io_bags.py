@@ -102,7 +102,7 @@ def test_bag_summary_and_layout(encoding_bags: dict[str, Path]) -> None:
     assert (folder / "truth.yaml").read_text() == "a: 1\n"
     info = open_bag(folder)
     assert info.storage == "mcap" and open_bag(encoding_bags["db3"]).storage == "sqlite3"
-    assert info.topics["/cam/mono8"] == (IMAGE_TYPE, 3)
+    assert (info.topics["/cam/mono8"].msgtype, info.topics["/cam/mono8"].count) == (IMAGE_TYPE, 3)
     assert info.topics["/cam/png"].msgtype == "sensor_msgs/msg/CompressedImage"
     assert info.start_ns == T0
     assert info.end_ns == T0 + 2 * PERIOD + 99
