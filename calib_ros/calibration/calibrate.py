@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +56,7 @@ from calib_ros.core.stereo import (
 from calib_ros.core.targets import Target
 
 FloatArray = NDArray[np.float64]
+_Scalar = TypeVar("_Scalar", bound=np.generic)
 _log = logging.getLogger(__name__)
 
 MIN_POINTS_PER_VIEW = 6
@@ -220,7 +222,16 @@ def _robust_sigma(residuals: FloatArray) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
 
 
-def _split(values: FloatArray, lengths: Sequence[int]) -> list[FloatArray]:
+def _split(values: NDArray[_Scalar], lengths: Sequence[int]) -> list[NDArray[_Scalar]]:
+    """Split ``values`` along its first axis into consecutive runs of ``lengths`` rows.
+
+    Args:
+        values: (sum(lengths), ...) array.
+        lengths: row count of each run.
+
+    Returns:
+        One array per entry of ``lengths`` (empty list when ``lengths`` is).
+    """
     return np.split(values, np.cumsum(lengths)[:-1]) if lengths else []
 
 
@@ -381,16 +392,43 @@ def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvec
         covariance=None if cov is None or not np.isfinite(cov).all() else cov)
 
 
-def _rig_sigmas(joint: BundleResult, T: FloatArray) -> dict[str, object]:
-    """Baseline and rotation sigmas of a stereo fit: view-clustered and white-noise ones."""
+class _RigSigmas(TypedDict, total=False):
+    """The rig sigma fields of :class:`StereoCalibration` (the ``_model`` ones optional)."""
+
+    sigma_baseline_m: float
+    sigma_rotation_rad: FloatArray
+    sigma_T_m: FloatArray
+    sigma_baseline_model_m: float
+    sigma_rotation_model_rad: FloatArray
+
+
+def _rig_sigmas(joint: BundleResult, T: FloatArray) -> _RigSigmas:
+    """Compute the baseline and rotation sigmas of a stereo fit (view-clustered, white-noise).
+
+    Args:
+        joint: the joint stereo refinement (with its rig covariance).
+        T: (3,) rig translation, right from left, m.
+
+    Returns:
+        The sigma fields of :class:`StereoCalibration`; the ``_model`` ones only when
+        ``joint`` has a white-noise rig covariance.
+
+    Raises:
+        CalibError: ``joint`` has no rig covariance (not a stereo refinement).
+    """
+    if joint.cov_rig is None:
+        raise CalibError("the stereo refinement returned no rig covariance")
     u = T / np.linalg.norm(T)
-    out: dict[str, object] = {}
-    for suffix, cov in (("", joint.cov_rig), ("_model", joint.cov_rig_model)):
-        if cov is None:
-            continue
-        out[f"sigma_baseline{suffix}_m"] = float(np.sqrt(max(u @ cov[3:, 3:] @ u, 0.0)))
-        out[f"sigma_rotation{suffix}_rad"] = np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
-    out["sigma_T_m"] = np.sqrt(np.clip(np.diag(joint.cov_rig)[3:], 0.0, None))
+    cov = np.asarray(joint.cov_rig, dtype=float)
+    out: _RigSigmas = {
+        "sigma_baseline_m": float(np.sqrt(max(u @ cov[3:, 3:] @ u, 0.0))),
+        "sigma_rotation_rad": np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None)),
+    }
+    if joint.cov_rig_model is not None:
+        cov_m = np.asarray(joint.cov_rig_model, dtype=float)
+        out["sigma_baseline_model_m"] = float(np.sqrt(max(u @ cov_m[3:, 3:] @ u, 0.0)))
+        out["sigma_rotation_model_rad"] = np.sqrt(np.clip(np.diag(cov_m)[:3], 0.0, None))
+    out["sigma_T_m"] = np.sqrt(np.clip(np.diag(cov)[3:], 0.0, None))
     return out
 
 
@@ -425,7 +463,7 @@ def _stereo_result(cal_l: MonoCalibration, cal_r: MonoCalibration, R: FloatArray
         rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
         R1=rect.R1, R2=rect.R2, P1=rect.P1,
         P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
-        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
+        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))
 
 
 def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None,
@@ -690,8 +728,18 @@ def _single_image_gate(gate: QualityGate, result: MonoCalibration | StereoCalibr
 
 
 def _single_image_mask(mask: ParameterMask, n_points: int) -> ParameterMask:
-    """The user's mask for a one-image calibration: at most k1, k2 free, and only with 30 or
-    more points (one image constrains little distortion); the rest of the mask is kept."""
+    """Restrict the user's mask for a one-image calibration.
+
+    At most k1 and k2 stay free, and only with 30 or more points (one image constrains
+    little distortion); the rest of the mask is kept.
+
+    Args:
+        mask: the user's parameter mask.
+        n_points: number of detected points in the image.
+
+    Returns:
+        ``mask`` with every distortion term but the free k1, k2 fixed.
+    """
     free = {"k1", "k2"} - set(mask.fix_distortion) if n_points >= 30 else set()
     return replace(mask, fix_distortion=tuple(n for n in DISTORTION_NAMES if n not in free))
 

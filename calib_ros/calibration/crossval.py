@@ -87,10 +87,12 @@ class HalvesCheck:
 
     @property
     def max_abs_z(self) -> float:
+        """Largest finite |z|; NaN when there is none."""
         z = np.array([abs(v) for v in self.z.values() if np.isfinite(v)])
         return float(z.max()) if len(z) else float("nan")
 
     def to_json(self) -> dict[str, Any]:
+        """Return the check as a JSON-ready dict (views, z, and the two summaries)."""
         return {"views": list(self.views), "z": dict(self.z),
                 "fraction_within_2": self.fraction_within_2, "max_abs_z": self.max_abs_z}
 
@@ -162,7 +164,8 @@ def _pose_residuals(camera: CameraModel, object_points: FloatArray,
         raise CalibError(f"held-out pose fit failed: {err}") from err
     if not ok:
         return np.full((len(object_points), 2), np.nan)
-    uv = camera.project_world(rotvec_to_matrix(rvec.ravel()), tvec.ravel(), object_points)
+    uv = camera.project_world(rotvec_to_matrix(np.asarray(rvec, dtype=float).ravel()),
+                              np.asarray(tvec, dtype=float).ravel(), object_points)
     return uv - np.asarray(image_points, float)
 
 
@@ -187,8 +190,14 @@ def held_out_epipolar(left: CameraModel, right: CameraModel, R: FloatArray, T: F
     """(V,) per-pair RMS of rectified y_left - y_right of held-out pairs (METHODS.md eq. 9.2).
 
     Args:
-        left, right: the fitted cameras; R, T: right from left (x_r = R x_l + T, m).
+        left: the fitted left camera.
+        right: the fitted right camera.
+        R: (3, 3) rotation of the rig, right from left (x_r = R x_l + T).
+        T: (3,) translation of the rig, right from left, m.
         pairs: held-out (left, right) detections; their common ids are compared.
+
+    Returns:
+        (V,) RMS of y_left - y_right per pair with common ids, px (empty when none).
     """
     rect = rectify(left, right, R, T)
     views = []
@@ -266,7 +275,34 @@ def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], ta
                   covariance=covariance)
 
 
+def _rig(fit: BundleResult) -> tuple[FloatArray, FloatArray]:
+    """Return the rig of a stereo fold fit as (R, T), right from left.
+
+    Args:
+        fit: a stereo refinement.
+
+    Returns:
+        (3, 3) rotation and (3,) translation (m), x_r = R x_l + T.
+
+    Raises:
+        CalibError: ``fit`` has no rig (not a stereo refinement).
+    """
+    if fit.rig_rvec is None or fit.rig_T is None:
+        raise CalibError("the stereo fold refinement returned no rig")
+    return rotvec_to_matrix(np.asarray(fit.rig_rvec, dtype=float)), np.asarray(fit.rig_T,
+                                                                               dtype=float)
+
+
 def _check_judge(judge: Sequence[Any] | None, n: int) -> None:
+    """Check that a judge, when given, has one entry per calibration view.
+
+    Args:
+        judge: the judge views, or None.
+        n: number of calibration views.
+
+    Raises:
+        InputError: ``judge`` has another length.
+    """
     if judge is not None and len(judge) != n:
         raise InputError(f"{len(judge)} judge views for {n} calibration views; give one per "
                          "view, in the same order")
@@ -307,7 +343,7 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
         train = np.setdiff1d(np.arange(n), test)
         fit = _fit_fold_stereo(pairs, train, target, full, options)
         cl, cr = fit.cameras
-        R, T = rotvec_to_matrix(fit.rig_rvec), np.asarray(fit.rig_T)
+        R, T = _rig(fit)
         held = [scored[i] for i in test]
         res = np.concatenate([held_out_reprojection(cl, [p[0] for p in held], target),
                               held_out_reprojection(cr, [p[1] for p in held], target)])
@@ -329,8 +365,26 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
                         full: MonoCalibration, *, options: CalibrationOptions | None = None,
                         folds: int = DEFAULT_FOLDS, judge: Sequence[Detection] | None = None,
                         halves: bool = True) -> CrossValidation:
-    """k-fold cross-validated reprojection error of one camera (see
-    :func:`cross_validate_stereo`; ``epipolar_px`` is None)."""
+    """Cross-validate one camera's calibration by k folds (METHODS.md 9).
+
+    As :func:`cross_validate_stereo` for a single camera; ``epipolar_px`` is None and
+    ``per_fold_epipolar_px`` empty.
+
+    Args:
+        detections: the views ``full`` was fitted on, in its order.
+        target: the planar target.
+        full: the calibration on all views (its mask, model and starting point are reused).
+        options: calibration options of the fold fits (defaults when None).
+        folds: number of folds k.
+        judge: views scored in place of ``detections`` (same length and order), or None.
+        halves: also run :func:`halves_check` when there are enough views.
+
+    Returns:
+        The held-out reprojection figures.
+
+    Raises:
+        InputError: too few views for the folds, or a judge of another length.
+    """
     options = options or CalibrationOptions()
     if len(full.rvecs) != len(detections):
         raise InputError(f"the calibration has {len(full.rvecs)} views but {len(detections)} "
@@ -392,7 +446,9 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
         if isinstance(full, StereoCalibration):
             fit = _fit_fold_stereo(views, half, target, full, options,  # type: ignore[arg-type]
                                    covariance=True)
-            T = np.asarray(fit.rig_T)
+            T = _rig(fit)[1]
+            if fit.cov_rig is None:
+                raise CalibError("the halves' stereo refinement returned no rig covariance")
             u = T / np.linalg.norm(T)
             v = {**_camera_values(fit.cameras[0], fit.sigma[0], "left_"),
                  **_camera_values(fit.cameras[1], fit.sigma[1], "right_"),

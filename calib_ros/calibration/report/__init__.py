@@ -587,9 +587,23 @@ def _owned_files(folder: Path) -> set[str] | None:
 
 @contextlib.contextmanager
 def _report_folder(out_dir: Path, *, overwrite: bool) -> Iterator[Path]:
-    """Where a report is built: replaced whole when the folder is new, empty or holds only
-    an earlier report's files; otherwise the report's files are merged into it and nothing
-    else there is touched (so ``--report .`` or a folder of the user's keeps its files)."""
+    """Yield the folder a report is built in, and put it in place at ``out_dir`` on exit.
+
+    The folder is replaced whole when it is new, empty or holds only an earlier report's
+    files; otherwise the report's files are merged into it and nothing else there is
+    touched (so ``--report .`` or a folder of the user's keeps its files).
+
+    Args:
+        out_dir: the report folder asked for.
+        overwrite: when merging, also replace same-named files no earlier report wrote.
+
+    Yields:
+        The temporary folder to write the report's files into.
+
+    Raises:
+        InputError: a merge would replace a file calib_ros did not write (without
+            ``overwrite``), or a write fails.
+    """
     ours = _owned_files(out_dir) if out_dir.is_dir() else None
     if out_dir.is_dir() and not out_dir.is_symlink():
         entries = {e.name for e in os.scandir(out_dir)}

@@ -25,19 +25,40 @@ JPEG_QUALITY = 85
 
 
 def _bgr8(img: NDArray[Any], camera: CameraModel | None = None) -> NDArray[np.uint8]:
-    img = np.asarray(img)
-    if camera is not None and img.shape[1::-1] != camera.image_size:
-        raise InputError(f"sample image of {img.shape[1]}x{img.shape[0]} px for a camera "
+    """Convert an image to 8-bit BGR (other dtypes are min-max normalized to 0..255).
+
+    Args:
+        img: (H, W) gray or (H, W, 3) BGR image, any dtype.
+        camera: when given, the camera the image must come from (its image size).
+
+    Returns:
+        (H, W, 3) uint8 BGR image.
+
+    Raises:
+        InputError: the image's size is not the camera's.
+    """
+    arr = np.asarray(img)
+    if camera is not None and arr.shape[1::-1] != camera.image_size:
+        raise InputError(f"sample image of {arr.shape[1]}x{arr.shape[0]} px for a camera "
                          f"of {camera.image_size[0]}x{camera.image_size[1]} px; pass frames of "
                          "the calibrated cameras")
-    if img.dtype != np.uint8:
-        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    return img
+    if arr.dtype != np.uint8:
+        arr = cv2.normalize(arr, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    if arr.ndim == 2:
+        arr = cv2.cvtColor(arr, cv2.COLOR_GRAY2BGR)
+    return np.asarray(arr, dtype=np.uint8)
 
 
 def _write(path: Path, img: NDArray[np.uint8]) -> None:
+    """Encode ``img`` by the suffix of ``path`` (JPEG or PNG) and write it there.
+
+    Args:
+        path: the file to write; its suffix picks the format.
+        img: the 8-bit image.
+
+    Raises:
+        InputError: OpenCV cannot encode the image in that format.
+    """
     ext = path.suffix.lower()
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if ext in (".jpg", ".jpeg") else \
         [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -50,7 +71,7 @@ def _write(path: Path, img: NDArray[np.uint8]) -> None:
 def rectified_pair(result: StereoCalibration,
                    images: tuple[NDArray[Any], NDArray[Any]]) -> NDArray[np.uint8]:
     """Both images rectified with R1/P1 and R2/P2, side by side, lines every 40 px (BGR)."""
-    out = []
+    out: list[NDArray[np.uint8]] = []
     for img, cam, Rr, Pr in ((images[0], result.left.camera, result.R1, result.P1),
                              (images[1], result.right.camera, result.R2, result.P2)):
         img = _bgr8(img, cam)
@@ -58,11 +79,11 @@ def rectified_pair(result: StereoCalibration,
             from calib_ros.core.stereo import rectify_map
 
             mx, my = rectify_map(cam, Rr, Pr)
-            out.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR))
+            out.append(np.asarray(cv2.remap(img, mx, my, cv2.INTER_LINEAR), dtype=np.uint8))
             continue
         # OpenCV's map ignores the skew term of K (held at 0 by default: ParameterMask).
         m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.D, Rr, Pr, cam.image_size, cv2.CV_16SC2)
-        out.append(cv2.remap(img, m1, m2, cv2.INTER_LINEAR))
+        out.append(np.asarray(cv2.remap(img, m1, m2, cv2.INTER_LINEAR), dtype=np.uint8))
     pair = np.hstack(out)
     for y in range(RECTIFIED_LINE_STEP_PX, pair.shape[0], RECTIFIED_LINE_STEP_PX):
         cv2.line(pair, (0, y), (pair.shape[1] - 1, y), (0, 200, 0), 1)
@@ -77,12 +98,23 @@ def write_rectified_pair(path: Path, result: StereoCalibration,
 
 def thumbnail(image: NDArray[Any], detection: Detection,
               projected: FloatArray | None = None) -> NDArray[np.uint8]:
-    """A small copy of a view's image with its detected corners (green rings) and, when
-    given, the calibration's reprojections of them (red dots), at true position (BGR)."""
+    """Draw a small copy of a view's image with its corners (BGR).
+
+    Detected corners are green rings and, when given, the calibration's reprojections of
+    them red dots, both at their true (scaled) position.
+
+    Args:
+        image: the view's image (gray or BGR, any dtype; normalized to 8 bits).
+        detection: the view's detected corners, px.
+        projected: (N, 2) reprojected corners, px, or None.
+
+    Returns:
+        (h, THUMBNAIL_WIDTH_PX, 3) uint8 BGR image.
+    """
     img = _bgr8(image)
     s = THUMBNAIL_WIDTH_PX / img.shape[1]
-    small = cv2.resize(img, (THUMBNAIL_WIDTH_PX, max(1, round(img.shape[0] * s))),
-                       interpolation=cv2.INTER_AREA)
+    small = np.asarray(cv2.resize(img, (THUMBNAIL_WIDTH_PX, max(1, round(img.shape[0] * s))),
+                                  interpolation=cv2.INTER_AREA), dtype=np.uint8)
     # detected: green rings (radius 3 px); reprojected: red dots inside them
     for pts, color, radius, thick in ((detection.image_points, (0, 210, 0), 3, 1),
                                       (projected, (0, 0, 230), 1, -1)):

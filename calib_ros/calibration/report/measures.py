@@ -36,7 +36,9 @@ def view_residuals(camera: CameraModel, rvecs: FloatArray, tvecs: FloatArray,
 
     Args:
         camera: the calibrated camera.
-        rvecs, tvecs: (V, 3) target poses in the camera (x_cam = R(rvec) x_target + tvec, m).
+        rvecs: (V, 3) target rotations in the camera, rotation vectors
+            (x_cam = R(rvec) x_target + tvec).
+        tvecs: (V, 3) target translations in the camera, m.
         detections: V detections, in the order of the poses.
         target: the target detected.
 
@@ -132,8 +134,18 @@ def nice(x: float) -> float:
 
 
 def gate_thresholds(measures: Mapping[str, Any], gate: QualityGate) -> dict[str, str]:
-    """The quality gate's limit of each measure as text (``>= 8``, ``<= 1 px``), from
-    :meth:`QualityGate.limits`; coverage limits are advice (``advised >= 0.5``)."""
+    """Format the quality gate's limit of each measure as text (``>= 8``, ``<= 1 px``).
+
+    The limits come from :meth:`QualityGate.limits`; coverage limits are advice
+    (``advised >= 0.5``).
+
+    Args:
+        measures: the calibration's measures by name (as in the report).
+        gate: the quality gate.
+
+    Returns:
+        The limit text by measure name.
+    """
     units = {"max_tilt_deg": " deg", "rms_px": " px", "epipolar_px": " px",
              "projection_sigma_median_px": " px", "projection_sigma_worst_px": " px",
              "sigma_rotation_deg": " deg"}
