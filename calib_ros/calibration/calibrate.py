@@ -107,7 +107,15 @@ def _image_size(detections: Sequence[Detection]) -> tuple[int, int]:
 
 
 def chessboard_grids(detections: Sequence[Detection], target: Target) -> list[FloatArray]:
-    """(rows, cols, 2) corner grids of the complete chessboard detections (for vanishing points)."""
+    """Return the corner grids of the complete chessboard detections (for vanishing points).
+
+    Args:
+        detections: chessboard detections; only those with every corner, in id order, count.
+        target: the chessboard target (its first face's pattern).
+
+    Returns:
+        One (rows, cols, 2) array of image corners (px) per complete detection.
+    """
     pattern = target.faces[0].pattern
     n = pattern.cols * pattern.rows
     grids = []
@@ -433,7 +441,14 @@ def _rig_sigmas(joint: BundleResult, T: FloatArray) -> _RigSigmas:
 
 
 def max_tilt_deg(rvecs: FloatArray) -> float:
-    """Largest angle between a view's board normal and the optical axis (deg)."""
+    """Return the largest angle between a view's board normal and the optical axis.
+
+    Args:
+        rvecs: (V, 3) board rotations in the camera, rotation vectors (rad).
+
+    Returns:
+        The largest tilt over the views, deg.
+    """
     R = rotvec_to_matrix(np.asarray(rvecs, float).reshape(-1, 3))
     return float(np.degrees(np.arccos(np.clip(np.abs(R[:, 2, 2]), 0.0, 1.0))).max())
 
@@ -468,11 +483,19 @@ def _stereo_result(cal_l: MonoCalibration, cal_r: MonoCalibration, R: FloatArray
 
 def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None,
                      grid: tuple[int, int] | None = None) -> ProjectionSigma | None:
-    """Projection uncertainty of a calibrated camera over its image (METHODS.md eq. 11.1).
+    """Compute the projection uncertainty of a calibrated camera over its image.
 
-    The reference depth is the median distance of the board in the views used (m); the
-    grid is ``grid``, else the gate's ``projection_grid``. None when the calibration
-    carries no covariance.
+    METHODS.md eq. 11.1, at a reference depth of the median board distance (z of the
+    views' ``tvecs``; 1 m when that is not positive).
+
+    Args:
+        cal: the camera's calibration (with its intrinsics covariance).
+        gate: the gate whose ``projection_grid`` is used when ``grid`` is None
+            (default :class:`QualityGate`).
+        grid: (columns, rows) of the evaluation grid, or None.
+
+    Returns:
+        The projection sigma over the grid, px; None when ``cal`` carries no covariance.
     """
     if cal.covariance is None or not cal.covariance_names:
         return None
@@ -566,6 +589,9 @@ def gate_advice(detections: Sequence[Sequence[Detection]], target: Target, *,
         target: the target seen.
         gate: thresholds of the advice (default :class:`QualityGate`).
         names: camera names (used when there are several cameras).
+
+    Returns:
+        One advice line per camera with a weak axis (empty when coverage is good).
     """
     gate = gate or QualityGate()
     out: list[str] = []
@@ -589,8 +615,15 @@ def calibrate_mono(detections: Sequence[Detection], target: Target, *,
         target: the planar target detected.
         options: model, fixed parameters, robustness, quality gate.
 
+    Returns:
+        The estimate with its poses, per-view errors, outliers and covariance.
+
     Raises:
-        NotEnoughViewsError, DegenerateGeometryError, SolverError, QualityGateError.
+        InputError: a non-planar target, or images of different sizes.
+        NotEnoughViewsError: fewer than 3 views, or a view with too few corners.
+        DegenerateGeometryError: every view is nearly fronto-parallel (gate enabled).
+        SolverError: the refinement failed.
+        QualityGateError: the result fails the enabled quality gate.
     """
     options = options or CalibrationOptions()
     if len(detections) < 3:
@@ -616,6 +649,13 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
 
     Returns:
         The joint estimate; ``R, T`` map left to right (x_right = R x_left + T).
+
+    Raises:
+        InputError: a non-planar target, or images of different sizes.
+        NotEnoughViewsError: fewer than 3 pairs, or a view with too few corners.
+        DegenerateGeometryError: every view is nearly fronto-parallel (gate enabled).
+        SolverError: the refinement failed or returned no rig.
+        QualityGateError: the result fails the enabled quality gate.
     """
     options = options or CalibrationOptions()
     if len(pairs) < 3:
@@ -688,7 +728,17 @@ def _merge_mask(first: NDArray[np.bool_], second: NDArray[np.bool_]) -> NDArray[
 
 def gate_measures(result: StereoCalibration | MonoCalibration,
                   detections: Sequence[Sequence[Detection]], target: Target) -> dict[str, float]:
-    """The quality-gate measures of an existing result, without enforcing the gate."""
+    """Compute the quality-gate measures of an existing result, without enforcing the gate.
+
+    Args:
+        result: a mono or stereo calibration.
+        detections: per camera (one for mono, left and right for stereo), the detections
+            used, in the result's view order.
+        target: the target detected.
+
+    Returns:
+        The gate's measures by name (as :class:`QualityGateError` reports them).
+    """
     gate = QualityGate(enabled=False)
     if isinstance(result, StereoCalibration):
         return _gate(gate, cameras=[("left", result.left), ("right", result.right)],
@@ -753,6 +803,21 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
     the two poses (R = R_r R_l^T, T = t_r - R t_l) and both cameras, k1, k2 and the rig
     are then refined jointly on all points. The poses in the result (``left.rvecs``,
     ``left.tvecs``) are the world (trihedral vertex) frame seen from each camera.
+
+    Args:
+        left: the left camera's detection of the trihedral target.
+        right: the right camera's detection of the same target pose.
+        target: the trihedral target.
+        options: model, fixed parameters and quality gate (k1, k2 are free only with 30 or
+            more corners in each image; the rest of the distortion stays 0).
+
+    Returns:
+        The joint estimate; ``R, T`` map left to right (x_right = R x_left + T).
+
+    Raises:
+        InputError: ``target`` is not the trihedral target.
+        SolverError: the joint refinement returned no rig.
+        QualityGateError: the RMS exceeds the enabled gate's ``max_rms_px``.
     """
     from calib_ros.calibration.trihedral import calibrate_trihedral
 
@@ -797,10 +862,22 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
 
 def calibrate_mono_trihedral(detection: Detection, target: Target, *,
                              options: CalibrationOptions | None = None) -> MonoCalibration:
-    """One camera from ONE image of a trihedral target (METHODS.md 4).
+    """Calibrate one camera from ONE image of a trihedral target (METHODS.md 4).
 
     The pose (``rvecs[0]``, ``tvecs[0]``) maps the world frame of the trihedral vertex to
     the camera. k1, k2 are estimated when the image holds at least 30 corners.
+
+    Args:
+        detection: the detection of the trihedral target.
+        target: the trihedral target.
+        options: model, fixed parameters and quality gate.
+
+    Returns:
+        The estimate, with one view.
+
+    Raises:
+        InputError: ``target`` is not the trihedral target.
+        QualityGateError: the RMS exceeds the enabled gate's ``max_rms_px``.
     """
     from calib_ros.calibration.trihedral import calibrate_trihedral
 

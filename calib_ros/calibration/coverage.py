@@ -63,7 +63,7 @@ class ViewMeasures:
     skew: float
 
     def as_array(self) -> FloatArray:
-        """(4,) array (x, y, size, skew)."""
+        """Return the measures as a (4,) array (x, y, size, skew)."""
         return np.array([self.x, self.y, self.size, self.skew])
 
 
@@ -83,10 +83,20 @@ def _largest_rectangle(cr: NDArray[np.int64]) -> tuple[int, int, int, int] | Non
 
 
 def outer_corners(detection: Detection, target: Target) -> FloatArray:
-    """(4, 2) outer corners ul, ur, dr, dl of the (largest measurable part of the) board, px.
+    """Find the outer corners of the largest measurable part of the board in one view.
+
+    The face with the most detected corners is used: the largest grid rectangle whose four
+    corners were detected, else (collinear ids) the rotated bounding box of its points.
+
+    Args:
+        detection: the corners of one image.
+        target: the target they belong to.
+
+    Returns:
+        (4, 2) corners ul, ur, dr, dl, px.
 
     Raises:
-        InputError: fewer than 3 detected corners.
+        InputError: fewer than 3 detected corners, or an id not on ``target``.
     """
     if len(detection) < 3:
         raise InputError(
@@ -118,6 +128,7 @@ def outer_corners(detection: Detection, target: Target) -> FloatArray:
 
 
 def _quad_area(q: FloatArray) -> float:
+    """Area of the quadrilateral (4, 2) ul, ur, dr, dl (px^2), ROS's formula."""
     ul, ur, dr, dl = q
     a = ur - ul
     b = dr - ur
@@ -128,6 +139,7 @@ def _quad_area(q: FloatArray) -> float:
 
 
 def _quad_skew(q: FloatArray) -> float:
+    """ROS's skew of the quadrilateral (4, 2) ul, ur, dr, dl: 2 |pi/2 - angle at ur|, <= 1."""
     ul, ur, dr, _ = q
     ab = ul - ur
     cb = dr - ur
@@ -137,11 +149,17 @@ def _quad_skew(q: FloatArray) -> float:
 
 
 def view_measures(detection: Detection, target: Target) -> ViewMeasures:
-    """ROS's (x, y, size, skew) of one view (see the module docstring).
+    """Measure ROS's (x, y, size, skew) of one view (see the module docstring).
 
     Args:
         detection: the corners of one image.
         target: the target they belong to.
+
+    Returns:
+        The four measures, each in [0, 1].
+
+    Raises:
+        InputError: fewer than 3 detected corners, or an id not on ``target``.
     """
     w, h = detection.image_size
     q = outer_corners(detection, target)
@@ -155,7 +173,15 @@ def view_measures(detection: Detection, target: Target) -> ViewMeasures:
 
 
 def grid_cells(detection: Detection, *, grid: tuple[int, int] = (8, 6)) -> BoolArray:
-    """(rows, cols) cells of a ``grid = (cols, rows)`` image grid holding a detected corner."""
+    """Mark the cells of an image grid that hold a detected corner.
+
+    Args:
+        detection: the corners of one image, px.
+        grid: (cols, rows) of the grid over the image.
+
+    Returns:
+        (rows, cols) True where a cell holds a corner.
+    """
     gc, gr = grid
     w, h = detection.image_size
     p = detection.image_points
@@ -189,19 +215,32 @@ class Coverage:
     @classmethod
     def from_parts(cls, measures: FloatArray, cells: BoolArray, *,
                    spans: Sequence[float] = ROS_SPANS) -> Coverage:
-        """Coverage from (V, 4) measures and the union of the views' (rows, cols) cells."""
+        """Build the coverage of a set of views from their measures and grid cells.
+
+        Args:
+            measures: (V, 4) view measures (x, y, size, skew).
+            cells: (rows, cols) union of the views' grid cells holding a corner.
+            spans: target span of (x, y, size, skew).
+
+        Returns:
+            The coverage, with ROS's progress scoring.
+
+        Raises:
+            InputError: ``spans`` is not 4 positive numbers.
+        """
         m = np.asarray(measures, float).reshape(-1, 4)
         sp = tuple(float(s) for s in spans)
         if len(sp) != 4 or min(sp) <= 0:
             raise InputError(f"spans {spans!r} must be 4 positive numbers (x, y, size, skew)")
+        sp4 = (sp[0], sp[1], sp[2], sp[3])
         if len(m) == 0:
             low = high = np.zeros(4)
         else:
             low, high = m.min(axis=0), m.max(axis=0)
         scored_low = np.array([low[0], low[1], 0.0, 0.0])  # ROS: don't reward small size/skew
         prog = np.minimum((high - scored_low) / np.array(sp), 1.0) if len(m) else np.zeros(4)
-        return cls(len(m), tuple(float(v) for v in prog), low, high, sp,  # type: ignore[arg-type]
-                   np.asarray(cells, bool))
+        progress = (float(prog[0]), float(prog[1]), float(prog[2]), float(prog[3]))
+        return cls(len(m), progress, low, high, sp4, np.asarray(cells, bool))
 
     @property
     def cell_fraction(self) -> float:
@@ -222,11 +261,14 @@ class Coverage:
         return (empty, f"cover the {name} edge of the image") if empty > 0 else None
 
     def hints(self, *, max_hints: int = 3, min_cell_fraction: float = 0.8) -> tuple[str, ...]:
-        """Human hints for the weakest axes, weakest first.
+        """Give human hints for the weakest axes, weakest first.
 
         Args:
             max_hints: at most this many hints.
             min_cell_fraction: below this grid coverage the emptiest edge is named.
+
+        Returns:
+            Up to ``max_hints`` hints; one asking for the board when there are no views.
         """
         out: list[tuple[float, str]] = []
         if self.n_views == 0:
@@ -257,13 +299,19 @@ class Coverage:
 def coverage(views: Sequence[Detection], target: Target, *,
              spans: Sequence[float] = ROS_SPANS,
              grid: tuple[int, int] = (8, 6)) -> Coverage:
-    """Coverage of a set of views of one camera.
+    """Measure the coverage of a set of views of one camera.
 
     Args:
         views: detections of one camera (views with fewer than 3 corners are skipped).
         target: the target seen.
         spans: target span of (x, y, size, skew); default ROS's.
         grid: (cols, rows) of the image coverage grid.
+
+    Returns:
+        The coverage of the views.
+
+    Raises:
+        InputError: a grid smaller than 1 x 1, bad ``spans``, or an id not on ``target``.
     """
     gc, gr = grid
     if gc < 1 or gr < 1:

@@ -120,7 +120,12 @@ class CrossValidation:
     halves: HalvesCheck | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """``{folds, reprojection_px, epipolar_px[, halves]}`` for ``--json``."""
+        """Return the figures as a JSON-ready dict (the ``--json`` output).
+
+        Returns:
+            ``folds``, ``reprojection_px``, ``epipolar_px``, the per-fold lists and, when
+            computed, ``halves``.
+        """
         out: dict[str, Any] = {"folds": self.folds, "reprojection_px": self.reprojection_px,
                                "epipolar_px": self.epipolar_px,
                                "per_fold_reprojection_px": list(self.per_fold_reprojection_px),
@@ -131,12 +136,26 @@ class CrossValidation:
 
 
 def default_folds(n_views: int) -> int:
-    """:data:`DEFAULT_FOLDS` from :data:`MIN_VIEWS_DEFAULT` views on, else 0 (off)."""
+    """Choose the default number of folds for a calibration of ``n_views`` views.
+
+    Args:
+        n_views: number of calibration views.
+
+    Returns:
+        :data:`DEFAULT_FOLDS` from :data:`MIN_VIEWS_DEFAULT` views on, else 0 (off).
+    """
     return DEFAULT_FOLDS if n_views >= MIN_VIEWS_DEFAULT else 0
 
 
 def fold_indices(n_views: int, folds: int) -> list[NDArray[np.int64]]:
-    """Held-out view indices of each fold: view ``i`` is in fold ``i mod folds``.
+    """Assign views to folds: view ``i`` is held out in fold ``i mod folds``.
+
+    Args:
+        n_views: number of views.
+        folds: number of folds k.
+
+    Returns:
+        k arrays of the held-out view indices, one per fold.
 
     Raises:
         InputError: fewer than 2 folds, or fewer than 3 training views in a fold.
@@ -179,6 +198,13 @@ def held_out_reprojection(camera: CameraModel, detections: Sequence[Detection],
         camera: the fitted camera.
         detections: the held-out views (at least 4 corners each; others are skipped).
         target: the planar target.
+
+    Returns:
+        (M, 2) observed minus projected corners of all scored views, px (NaN rows for a
+        view whose pose fit fails).
+
+    Raises:
+        CalibError: OpenCV's pose fit raised.
     """
     out = [_pose_residuals(camera, target.points_for_ids(d.point_ids), d.image_points)
            for d in detections if len(d) >= 4]
@@ -325,8 +351,12 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
             on which the held-out views are scored (default: ``pairs``).
         halves: also run :func:`halves_check` when there are enough views.
 
+    Returns:
+        The held-out reprojection and epipolar figures.
+
     Raises:
-        InputError: too few views for the folds, or a judge of another length.
+        InputError: too few views for the folds, a calibration of another view count, or
+            a judge of another length.
     """
     options = options or CalibrationOptions()
     if len(full.left.rvecs) != len(pairs):
@@ -383,7 +413,8 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
         The held-out reprojection figures.
 
     Raises:
-        InputError: too few views for the folds, or a judge of another length.
+        InputError: too few views for the folds, a calibration of another view count, or
+            a judge of another length.
     """
     options = options or CalibrationOptions()
     if len(full.rvecs) != len(detections):
@@ -412,6 +443,10 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
 
 def _camera_values(camera: CameraModel, sigma: dict[str, float],
                    prefix: str) -> dict[str, tuple[float, float]]:
+    """Return (value, sigma) of each :data:`HALVES_PARAMETERS` name, keyed ``prefix + name``.
+
+    A parameter missing from ``sigma`` (fixed) gets a NaN sigma.
+    """
     vals = {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}
     return {f"{prefix}{k}": (float(vals[k]), float(sigma.get(k, float("nan"))))
             for k in HALVES_PARAMETERS}
@@ -423,14 +458,18 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
     """Calibrate the even- and the odd-position views apart and compare (METHODS.md eq. 9.3).
 
     Each half is refined on its own views from the full fit's parameters (as a fold,
-    with the covariance): the same optimum as a cold calibration of the half, at the cost
-    of one refinement. The sigmas are the bundle's (those the full pipeline reports).
+    with the covariance): the same optimum as a cold calibration of the half. The sigmas
+    are the bundle's (those the full pipeline reports).
 
     Args:
         views: the (left, right) pairs (stereo) or detections (mono) ``full`` was fitted on.
         target: the planar target.
         full: the calibration of all ``views``.
         options: the options ``full`` was fitted with.
+
+    Returns:
+        Per parameter (fx, fy, cx, cy of each camera; stereo baseline) the two values and
+        the z of their difference.
 
     Raises:
         InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half.

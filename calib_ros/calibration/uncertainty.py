@@ -70,7 +70,14 @@ class ProjectionSigma:
 
 
 def intrinsics_vector(camera: CameraModel) -> FloatArray:
-    """(5 + n,) intrinsic vector [fx, fy, cx, cy, skew, D...] of a camera (the bundle's)."""
+    """Return a camera's intrinsics in the bundle adjustment's order.
+
+    Args:
+        camera: the camera.
+
+    Returns:
+        (5 + n,) [fx, fy, cx, cy, skew, D...] (px; D unitless).
+    """
     return _intrinsic_vector(camera)
 
 
@@ -111,6 +118,11 @@ def projection_jacobian(camera: CameraModel, points: FloatArray) -> FloatArray:
 
 
 def _parameter_index(names: Sequence[str], camera: CameraModel) -> list[int]:
+    """Positions of ``names`` in the camera's intrinsics vector.
+
+    Raises:
+        InputError: a name is not an intrinsic of the camera's model, or repeats.
+    """
     known = list(INTRINSIC_NAMES + distortion_names(camera.distortion_model))
     bad = [n for n in names if n not in known]
     if bad:

@@ -6,8 +6,8 @@ atomically: the folder is built under a temporary name next to its destination a
 renamed into place only when complete, so a failure never leaves a half report.
 
 The figures (:mod:`calib_ros.calibration.report.figures`) are embedded as plotly.js
-specifications and drawn by the browser when the page is opened, so writing a report
-costs milliseconds, not the seconds a rasterizing plot library takes. Per camera: the
+specifications and drawn by the browser when the page is opened (nothing is rasterized
+in Python). Per camera: the
 coverage of the image by detected corners, the reprojection residual vectors and their
 histogram, the per-view RMS (views above twice the median highlighted), the distortion
 field of the lens model (METHODS.md eq. 1) and the projection-uncertainty map (eq. 11.1).
@@ -77,7 +77,10 @@ _log = logging.getLogger(__name__)
 
 
 def plotly_js_path() -> Path:
-    """The plotly.js bundle shipped inside the ``plotly`` wheel (found without importing it).
+    """Find the plotly.js bundle shipped inside the ``plotly`` wheel (without importing it).
+
+    Returns:
+        The path of ``plotly.min.js``.
 
     Raises:
         InputError: plotly is not installed.

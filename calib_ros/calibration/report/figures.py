@@ -2,8 +2,8 @@
 
 Nothing is rasterized here: the specifications are plain JSON-able dicts of rounded
 numbers, drawn by the browser with plotly.js (shipped inside the ``plotly`` wheel and
-copied beside the report), so writing a report costs milliseconds and every figure can be
-zoomed and hovered; the 3-D view of the rig and the board poses can be turned. Images
+copied beside the report), so every figure can be zoomed and hovered; the 3-D view of
+the rig and the board poses can be turned. Images
 (the rectified pair, thumbnails of the worst views) are drawn with OpenCV in
 :mod:`calib_ros.calibration.report.images`.
 
@@ -41,7 +41,15 @@ DECIMALS = 3
 
 
 def values(a: object, decimals: int = DECIMALS) -> list[Any]:
-    """A numpy array as nested lists of rounded floats, None where not finite (JSON null)."""
+    """Convert an array to nested lists of rounded floats, None where not finite (JSON null).
+
+    Args:
+        a: anything ``np.asarray(a, float)`` accepts.
+        decimals: decimals kept.
+
+    Returns:
+        The nested lists (a float or None for a 0-d input).
+    """
     arr = np.round(np.asarray(a, float), decimals)
     out = arr.astype(object)
     out[~np.isfinite(arr)] = None
@@ -49,6 +57,7 @@ def values(a: object, decimals: int = DECIMALS) -> list[Any]:
 
 
 def _layout(title: str, **extra: Any) -> dict[str, Any]:
+    """The common plotly layout (title, height, margins, no legend), updated by ``extra``."""
     base: dict[str, Any] = {"title": {"text": title, "font": {"size": 13}, "x": 0.01,
                                       "xanchor": "left"},
                             "height": FIG_HEIGHT_PX, "margin": {"l": 60, "r": 20, "t": 40,
@@ -59,6 +68,7 @@ def _layout(title: str, **extra: Any) -> dict[str, Any]:
 
 
 def _image_layout(title: str, size: tuple[int, int], **extra: Any) -> dict[str, Any]:
+    """A layout of image axes for a (width, height) image: v downwards, square pixels, framed."""
     w, h = size
     frame = {"type": "rect", "x0": -0.5, "y0": -0.5, "x1": w - 0.5, "y1": h - 0.5,
              "line": {"color": "black", "width": 1.5}}
@@ -71,7 +81,15 @@ def _image_layout(title: str, size: tuple[int, int], **extra: Any) -> dict[str, 
 
 
 def coverage(name: str, detections: Sequence[Detection]) -> tuple[Spec, str]:
-    """2-D histogram of the detected corners over the image, the gate's 8 x 6 grid dotted."""
+    """Plot the 2-D histogram of the detected corners over the image, the 8 x 6 grid dotted.
+
+    Args:
+        name: the camera's name in the title.
+        detections: the camera's detections (at least one), all of one image size.
+
+    Returns:
+        The plotly spec and its caption.
+    """
     w, h = detections[0].image_size
     uv = np.concatenate([d.image_points for d in detections])
     hist, ye, xe = np.histogram2d(uv[:, 1], uv[:, 0], bins=(24, 32), range=((0, h), (0, w)))
@@ -98,7 +116,16 @@ def coverage(name: str, detections: Sequence[Detection]) -> tuple[Spec, str]:
 
 def residual_vectors(name: str, detections: Sequence[Detection],
                      residuals: Sequence[FloatArray]) -> tuple[Spec, str]:
-    """Residual vectors at the corner positions, magnified by a 1-2-5 factor."""
+    """Plot the residual vectors at the corner positions, magnified by a 1-2-5 factor.
+
+    Args:
+        name: the camera's name in the title.
+        detections: the camera's detections (at least one), in the residuals' order.
+        residuals: per detection, (N_v, 2) observed - projected, px.
+
+    Returns:
+        The plotly spec and its caption.
+    """
     size = detections[0].image_size
     uv = np.concatenate([d.image_points for d in detections])
     r = np.concatenate(residuals)
@@ -125,7 +152,16 @@ def residual_vectors(name: str, detections: Sequence[Detection],
 
 def residual_histogram(name: str, residuals: Sequence[FloatArray],
                        rms_px: float) -> tuple[Spec, str]:
-    """Histogram of the residual components du, dv (the end bins hold what lies beyond)."""
+    """Plot the histogram of the residual components du, dv (end bins hold what lies beyond).
+
+    Args:
+        name: the camera's name in the title.
+        residuals: per view, (N_v, 2) observed - projected, px.
+        rms_px: the calibration's RMS reprojection error (inliers), px.
+
+    Returns:
+        The plotly spec and its caption.
+    """
     r = np.concatenate(residuals)
     lim = max(4.0 * rms_px, float(np.percentile(np.abs(r), 99.5)) if len(r) else 1.0, 1e-3)
     edges = np.linspace(-lim, lim, 61)
@@ -145,7 +181,16 @@ def residual_histogram(name: str, residuals: Sequence[FloatArray],
 
 
 def per_view(title: str, vals: FloatArray, ylabel: str) -> tuple[Spec, int]:
-    """Bars per view, views above twice the median in red; returns the spec and how many."""
+    """Plot one bar per view, views above :data:`OUTLIER_VIEW_FACTOR` x the median in red.
+
+    Args:
+        title: the figure's title (the outlier count is appended).
+        vals: (V,) the per-view measure, px.
+        ylabel: the y axis label.
+
+    Returns:
+        The plotly spec and the number of highlighted views.
+    """
     vals = np.asarray(vals, float)
     bad = outlier_views(vals)
     med = float(np.nanmedian(vals)) if np.isfinite(vals).any() else 0.0
@@ -200,7 +245,14 @@ def cross_validation(per_fold: Mapping[str, Sequence[float]],
 
 
 def halves(z: Mapping[str, float]) -> tuple[Spec, str]:
-    """The halves check: z = (a - b) / sqrt(sigma_a^2 + sigma_b^2) per quantity (eq. 9.3)."""
+    """Plot the halves check: z = (a - b) / sqrt(sigma_a^2 + sigma_b^2) per quantity (eq. 9.3).
+
+    Args:
+        z: the z of each quantity by name.
+
+    Returns:
+        The plotly spec and its caption.
+    """
     names = list(z)
     vals = np.asarray([z[k] for k in names], float)
     colors = ["#d62728" if abs(v) > 2 else "#1f77b4" for v in vals]
@@ -215,7 +267,15 @@ def halves(z: Mapping[str, float]) -> tuple[Spec, str]:
 
 
 def distortion(name: str, camera: CameraModel) -> tuple[Spec, float]:
-    """Contours of the lens displacement magnitude with arrows; returns the maximum (px)."""
+    """Plot contours of the lens displacement magnitude, with arrows (METHODS.md eq. 1).
+
+    Args:
+        name: the camera's name in the title.
+        camera: the calibrated camera.
+
+    Returns:
+        The plotly spec and the largest displacement over the image, px.
+    """
     u, v, d = distortion_displacement(camera)
     mag = np.linalg.norm(d, axis=-1)
     top = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
@@ -248,7 +308,18 @@ def distortion(name: str, camera: CameraModel) -> tuple[Spec, float]:
 
 def uncertainty(name: str, camera: CameraModel, sig: ProjectionSigma, full: bool,
                 detections: Sequence[Detection]) -> tuple[Spec, str]:
-    """Map of the projection sigma (METHODS.md eq. 11.1) with the detected corners' outline."""
+    """Map the projection sigma (METHODS.md eq. 11.1), with the detected corners as dots.
+
+    Args:
+        name: the camera's name in the title.
+        camera: the calibrated camera.
+        sig: its projection sigma over the image grid.
+        full: whether ``sig`` used the full intrinsics covariance (else the diagonal).
+        detections: the camera's detections (at least one).
+
+    Returns:
+        The plotly spec and its caption.
+    """
     data: list[dict[str, Any]] = [
         {"type": "heatmap", "x": values(sig.u, 1), "y": values(sig.v, 1),
          "z": values(sig.sigma_px, 4), "colorscale": "YlOrRd", "reversescale": True,
@@ -300,7 +371,15 @@ def _frustum(R_ref_cam: FloatArray, c_ref: FloatArray, size_m: float,
 
 
 def poses_3d(result: StereoCalibration | MonoCalibration, target: Target) -> tuple[Spec, str]:
-    """3-D view of every board pose and the camera(s), in the (left) camera frame (m)."""
+    """Plot every board pose and the camera(s) in 3-D, in the (left) camera frame (m).
+
+    Args:
+        result: the calibration (its poses; the rig for stereo).
+        target: the target whose face outlines are drawn.
+
+    Returns:
+        The plotly spec and its caption.
+    """
     cal = result.left if isinstance(result, StereoCalibration) else result
     outlines = _face_outlines(target)
     nan = np.full((1, 3), np.nan)
@@ -314,6 +393,7 @@ def poses_3d(result: StereoCalibration | MonoCalibration, target: Target) -> tup
     size = 0.15 * max(depth, 0.1)
 
     def trace(p: FloatArray, name: str, color: str, width: float) -> dict[str, Any]:
+        """A 3-D line trace of the (N, 3) points ``p`` (NaN rows break the line)."""
         return {"type": "scatter3d", "mode": "lines", "name": name, "x": values(p[:, 0], 4),
                 "y": values(p[:, 1], 4), "z": values(p[:, 2], 4),
                 "line": {"color": color, "width": width}}

@@ -70,7 +70,20 @@ def _write(path: Path, img: NDArray[np.uint8]) -> None:
 
 def rectified_pair(result: StereoCalibration,
                    images: tuple[NDArray[Any], NDArray[Any]]) -> NDArray[np.uint8]:
-    """Both images rectified with R1/P1 and R2/P2, side by side, lines every 40 px (BGR)."""
+    """Rectify both images with R1/P1 and R2/P2 and put them side by side (BGR).
+
+    Horizontal lines are drawn every :data:`RECTIFIED_LINE_STEP_PX` px.
+
+    Args:
+        result: the stereo calibration (cameras and rectification).
+        images: (left, right) images of the calibrated cameras' sizes (gray or BGR).
+
+    Returns:
+        (H, 2 W, 3) uint8 BGR image.
+
+    Raises:
+        InputError: an image is not of its camera's size.
+    """
     out: list[NDArray[np.uint8]] = []
     for img, cam, Rr, Pr in ((images[0], result.left.camera, result.R1, result.P1),
                              (images[1], result.right.camera, result.R2, result.P2)):
@@ -92,7 +105,16 @@ def rectified_pair(result: StereoCalibration,
 
 def write_rectified_pair(path: Path, result: StereoCalibration,
                          images: tuple[NDArray[Any], NDArray[Any]]) -> None:
-    """:func:`rectified_pair` written to ``path`` (PNG or JPEG by its suffix)."""
+    """Write :func:`rectified_pair` to ``path`` (PNG or JPEG by its suffix).
+
+    Args:
+        path: the image file to write.
+        result: the stereo calibration.
+        images: (left, right) images of the calibrated cameras' sizes.
+
+    Raises:
+        InputError: an image is not of its camera's size, or cannot be encoded.
+    """
     _write(Path(path), rectified_pair(result, images))
 
 
@@ -129,7 +151,17 @@ def thumbnail(image: NDArray[Any], detection: Detection,
 
 def write_thumbnail(path: Path, image: NDArray[Any], detection: Detection,
                     projected: FloatArray | None = None) -> None:
-    """:func:`thumbnail` written to ``path`` (JPEG or PNG by its suffix)."""
+    """Write :func:`thumbnail` to ``path`` (JPEG or PNG by its suffix).
+
+    Args:
+        path: the image file to write.
+        image: the view's image.
+        detection: the view's detected corners, px.
+        projected: (N, 2) reprojected corners, px, or None.
+
+    Raises:
+        InputError: the image cannot be encoded.
+    """
     _write(Path(path), thumbnail(image, detection, projected))
 
 

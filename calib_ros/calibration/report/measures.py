@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, SupportsFloat
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,6 +67,10 @@ def distortion_displacement(camera: CameraModel, *, step_px: float = 20.0
     lens is the pure equidistant one (theta_d = theta, METHODS.md eq. 1f): the field shows
     what k1..k4 add to it, not the (huge) difference from a pinhole.
 
+    Args:
+        camera: the calibrated camera.
+        step_px: grid spacing over the image (px; at least 2 x 2 points).
+
     Returns:
         (u, v, d): (Gv, Gu) grids of pixel coordinates and (Gv, Gu, 2) displacement, px.
     """
@@ -92,6 +96,10 @@ def projection_sigma(cal: MonoCalibration, *, grid: tuple[int, int] = (33, 25)
     ``covariance`` and ``covariance_names``); otherwise the diagonal covariance of its
     per-parameter sigmas (correlations ignored).
 
+    Args:
+        cal: the camera's calibration.
+        grid: (columns, rows) of the evaluation grid over the image.
+
     Returns:
         (sigma map, True when the full covariance was used), or None when the
         calibration holds no uncertainty of any intrinsic.
@@ -110,7 +118,14 @@ def projection_sigma(cal: MonoCalibration, *, grid: tuple[int, int] = (33, 25)
 
 
 def outlier_views(values: FloatArray) -> NDArray[np.bool_]:
-    """Views above :data:`OUTLIER_VIEW_FACTOR` times the median of ``values``."""
+    """Flag the views above :data:`OUTLIER_VIEW_FACTOR` times the median of ``values``.
+
+    Args:
+        values: (V,) a per-view measure (non-finite entries are ignored and never flagged).
+
+    Returns:
+        (V,) True for the outlier views.
+    """
     values = np.asarray(values, float)
     finite = values[np.isfinite(values)]
     med = float(np.median(finite)) if len(finite) else 0.0
@@ -118,14 +133,29 @@ def outlier_views(values: FloatArray) -> NDArray[np.bool_]:
 
 
 def worst_views(values: FloatArray, n: int) -> list[int]:
-    """Indices of the ``n`` views with the largest finite ``values``, worst first."""
+    """Rank the views by a per-view measure, worst (largest) first.
+
+    Args:
+        values: (V,) a per-view measure (non-finite entries are left out).
+        n: at most this many views.
+
+    Returns:
+        Indices of the ``n`` views with the largest finite ``values``.
+    """
     values = np.asarray(values, float)
     order = [int(i) for i in np.argsort(-np.nan_to_num(values, nan=-np.inf))]
     return [i for i in order if np.isfinite(values[i])][:n]
 
 
 def nice(x: float) -> float:
-    """The 1-2-5 number nearest below ``x`` (> 0); 1 for anything else."""
+    """Round down to a 1-2-5 number (1, 2, 5 times a power of ten).
+
+    Args:
+        x: a positive finite number.
+
+    Returns:
+        The largest 1-2-5 number at most ``x``; 1 for a non-positive or non-finite ``x``.
+    """
     if not (x > 0 and math.isfinite(x)):
         return 1.0
     e = math.floor(math.log10(x))
@@ -157,11 +187,21 @@ def gate_thresholds(measures: Mapping[str, Any], gate: QualityGate) -> dict[str,
     return out
 
 
-def gate_passes(value: object, threshold: str) -> bool | None:
-    """Whether ``value`` meets a :func:`gate_thresholds` text; None if not comparable."""
+def gate_passes(value: SupportsFloat | str | None, threshold: str) -> bool | None:
+    """Check a measure against a :func:`gate_thresholds` text.
+
+    Args:
+        value: the measure (anything ``float`` accepts; other values are not comparable).
+        threshold: a limit text such as ``>= 8``, ``<= 1 px`` or ``advised >= 0.5``.
+
+    Returns:
+        Whether ``value`` meets the limit; None when either is not a number.
+    """
+    if value is None:
+        return None
     try:
         op, num = threshold.removeprefix("advised ").split()[:2]
-        v, t = float(value), float(num)  # type: ignore[arg-type]
+        v, t = float(value), float(num)
     except (TypeError, ValueError):
         return None
     return v >= t if op == ">=" else v <= t
