@@ -99,6 +99,7 @@ class _MonoFit:
 
 
 def _image_size(detections: Sequence[Detection]) -> tuple[int, int]:
+    """The (width, height) shared by all detections; InputError when they differ."""
     sizes = {d.image_size for d in detections}
     if len(sizes) != 1:
         raise InputError(f"detections come from images of different sizes {sorted(sizes)}; "
@@ -126,6 +127,7 @@ def chessboard_grids(detections: Sequence[Detection], target: Target) -> list[Fl
 
 
 def _plausible(K: FloatArray, image_size: tuple[int, int]) -> bool:
+    """Whether a closed-form K is sane: focal, principal point and aspect within loose bounds."""
     w, h = image_size
     f = 0.5 * (K[0, 0] + K[1, 1])
     return bool(0.2 * max(w, h) < f < 20 * max(w, h) and 0 < K[0, 2] < w and 0 < K[1, 2] < h
@@ -371,11 +373,13 @@ def _has_outliers(fit: BundleResult, lengths: Sequence[int], point_ids: NDArray[
 
 
 def _with_poses(views: Sequence[ViewData], rvecs: FloatArray, tvecs: FloatArray) -> list[ViewData]:
+    """The views with their starting poses replaced by (V, 3) ``rvecs``, ``tvecs``."""
     return [ViewData(v.object_points, v.image_points, rv, tv)
             for v, rv, tv in zip(views, rvecs, tvecs, strict=True)]
 
 
 def _per_view_rms(residuals: FloatArray, lengths: Sequence[int]) -> FloatArray:
+    """(V,) RMS of each view's rows of the (M, 2) residuals, px (NaN for an empty view)."""
     return np.array([np.sqrt(np.mean(np.sum(r**2, axis=1))) if len(r) else np.nan
                      for r in _split(residuals, lengths)])
 
@@ -383,6 +387,7 @@ def _per_view_rms(residuals: FloatArray, lengths: Sequence[int]) -> FloatArray:
 def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvecs: FloatArray,
                  tvecs: FloatArray, stamps: Sequence[int], init: str,
                  n_out: int) -> MonoCalibration:
+    """The mono record of camera ``camera`` of a refinement (a non-finite covariance is None)."""
     lengths = [len(v.image_points) for v in views]
     res = fit.residuals[camera]
     names, cov = (fit.intrinsics_covariance[camera] if fit.intrinsics_covariance
@@ -454,6 +459,7 @@ def max_tilt_deg(rvecs: FloatArray) -> float:
 
 
 def _coverage(detections: Sequence[Detection], target: Target) -> Coverage:
+    """The coverage of one camera's views, with ROS's spans and the default grid."""
     return coverage(detections, target)
 
 

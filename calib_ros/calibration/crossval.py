@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeGuard
 
 import cv2
 import numpy as np
@@ -237,6 +237,7 @@ def held_out_epipolar(left: CameraModel, right: CameraModel, R: FloatArray, T: F
 
 
 def _rms(residuals: FloatArray) -> float:
+    """RMS of the finite rows of (M, 2) residuals, px (NaN when there is none)."""
     r = np.asarray(residuals, float).reshape(-1, 2)
     r = r[np.isfinite(r).all(axis=1)]
     return float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if len(r) else float("nan")
@@ -286,6 +287,7 @@ def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArra
 def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], target: Target,
                    full: MonoCalibration, options: CalibrationOptions, *,
                    covariance: bool = False) -> BundleResult:
+    """Warm-started refinement of one camera on the training views ``train``."""
     cam = full.camera
     R = rotvec_to_matrix(full.rvecs)
     t = np.asarray(full.tvecs)
@@ -452,6 +454,41 @@ def _camera_values(camera: CameraModel, sigma: dict[str, float],
             for k in HALVES_PARAMETERS}
 
 
+def _are_pairs(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection]
+               ) -> TypeGuard[Sequence[tuple[Detection, Detection]]]:
+    """Whether ``views`` are (left, right) pairs (no element is a single detection)."""
+    return not any(isinstance(v, Detection) for v in views)
+
+
+def _are_detections(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection]
+                    ) -> TypeGuard[Sequence[Detection]]:
+    """Whether every element of ``views`` is a single detection."""
+    return all(isinstance(v, Detection) for v in views)
+
+
+def _half_values_stereo(pairs: Sequence[tuple[Detection, Detection]], half: NDArray[np.int64],
+                        target: Target, full: StereoCalibration,
+                        options: CalibrationOptions) -> dict[str, tuple[float, float]]:
+    """(value, sigma) of fx, fy, cx, cy of both cameras and the baseline, fitted on ``half``."""
+    fit = _fit_fold_stereo(pairs, half, target, full, options, covariance=True)
+    T = _rig(fit)[1]
+    if fit.cov_rig is None:
+        raise CalibError("the halves' stereo refinement returned no rig covariance")
+    u = T / np.linalg.norm(T)
+    return {**_camera_values(fit.cameras[0], fit.sigma[0], "left_"),
+            **_camera_values(fit.cameras[1], fit.sigma[1], "right_"),
+            "baseline": (float(np.linalg.norm(T)),
+                         float(np.sqrt(u @ fit.cov_rig[3:, 3:] @ u)))}
+
+
+def _half_values_mono(detections: Sequence[Detection], half: NDArray[np.int64],
+                      target: Target, full: MonoCalibration,
+                      options: CalibrationOptions) -> dict[str, tuple[float, float]]:
+    """(value, sigma) of fx, fy, cx, cy of one camera, fitted on the views ``half``."""
+    fit = _fit_fold_mono(detections, half, target, full, options, covariance=True)
+    return _camera_values(fit.cameras[0], fit.sigma[0], "")
+
+
 def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection],
                  target: Target, full: StereoCalibration | MonoCalibration, *,
                  options: CalibrationOptions | None = None) -> HalvesCheck:
@@ -472,7 +509,8 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
         the z of their difference.
 
     Raises:
-        InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half.
+        InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half, or pairs for a
+            mono calibration (single detections for a stereo one).
     """
     options = options or CalibrationOptions()
     n = len(views)
@@ -480,24 +518,16 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
         raise InputError(f"{n} views are too few for a halves check (need "
                          f"{2 * MIN_VIEWS_PER_HALF})")
     halves = [np.arange(0, n, 2), np.arange(1, n, 2)]
-    values: list[dict[str, tuple[float, float]]] = []
-    for half in halves:
-        if isinstance(full, StereoCalibration):
-            fit = _fit_fold_stereo(views, half, target, full, options,  # type: ignore[arg-type]
-                                   covariance=True)
-            T = _rig(fit)[1]
-            if fit.cov_rig is None:
-                raise CalibError("the halves' stereo refinement returned no rig covariance")
-            u = T / np.linalg.norm(T)
-            v = {**_camera_values(fit.cameras[0], fit.sigma[0], "left_"),
-                 **_camera_values(fit.cameras[1], fit.sigma[1], "right_"),
-                 "baseline": (float(np.linalg.norm(T)), float(np.sqrt(u @ fit.cov_rig[3:, 3:]
-                                                                      @ u)))}
-        else:
-            fit = _fit_fold_mono(views, half, target, full, options,  # type: ignore[arg-type]
-                                 covariance=True)
-            v = _camera_values(fit.cameras[0], fit.sigma[0], "")
-        values.append(v)
+    if isinstance(full, StereoCalibration):
+        if not _are_pairs(views):
+            raise InputError("a stereo calibration's halves check needs its (left, right) "
+                             "pairs")
+        values = [_half_values_stereo(views, half, target, full, options) for half in halves]
+    else:
+        if not _are_detections(views):
+            raise InputError("a mono calibration's halves check needs its detections, not "
+                             "pairs")
+        values = [_half_values_mono(views, half, target, full, options) for half in halves]
     z = {}
     for name, (a, sa) in values[0].items():
         b, sb = values[1][name]
