@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +56,7 @@ from calib_ros.core.stereo import (
 from calib_ros.core.targets import Target
 
 FloatArray = NDArray[np.float64]
+_Scalar = TypeVar("_Scalar", bound=np.generic)
 _log = logging.getLogger(__name__)
 
 MIN_POINTS_PER_VIEW = 6
@@ -97,6 +99,7 @@ class _MonoFit:
 
 
 def _image_size(detections: Sequence[Detection]) -> tuple[int, int]:
+    """The (width, height) shared by all detections; InputError when they differ."""
     sizes = {d.image_size for d in detections}
     if len(sizes) != 1:
         raise InputError(f"detections come from images of different sizes {sorted(sizes)}; "
@@ -105,7 +108,15 @@ def _image_size(detections: Sequence[Detection]) -> tuple[int, int]:
 
 
 def chessboard_grids(detections: Sequence[Detection], target: Target) -> list[FloatArray]:
-    """(rows, cols, 2) corner grids of the complete chessboard detections (for vanishing points)."""
+    """Return the corner grids of the complete chessboard detections (for vanishing points).
+
+    Args:
+        detections: chessboard detections; only those with every corner, in id order, count.
+        target: the chessboard target (its first face's pattern).
+
+    Returns:
+        One (rows, cols, 2) array of image corners (px) per complete detection.
+    """
     pattern = target.faces[0].pattern
     n = pattern.cols * pattern.rows
     grids = []
@@ -116,6 +127,7 @@ def chessboard_grids(detections: Sequence[Detection], target: Target) -> list[Fl
 
 
 def _plausible(K: FloatArray, image_size: tuple[int, int]) -> bool:
+    """Whether a closed-form K is sane: focal, principal point and aspect within loose bounds."""
     w, h = image_size
     f = 0.5 * (K[0, 0] + K[1, 1])
     return bool(0.2 * max(w, h) < f < 20 * max(w, h) and 0 < K[0, 2] < w and 0 < K[1, 2] < h
@@ -220,7 +232,16 @@ def _robust_sigma(residuals: FloatArray) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
 
 
-def _split(values: FloatArray, lengths: Sequence[int]) -> list[FloatArray]:
+def _split(values: NDArray[_Scalar], lengths: Sequence[int]) -> list[NDArray[_Scalar]]:
+    """Split ``values`` along its first axis into consecutive runs of ``lengths`` rows.
+
+    Args:
+        values: (sum(lengths), ...) array.
+        lengths: row count of each run.
+
+    Returns:
+        One array per entry of ``lengths`` (empty list when ``lengths`` is).
+    """
     return np.split(values, np.cumsum(lengths)[:-1]) if lengths else []
 
 
@@ -352,11 +373,13 @@ def _has_outliers(fit: BundleResult, lengths: Sequence[int], point_ids: NDArray[
 
 
 def _with_poses(views: Sequence[ViewData], rvecs: FloatArray, tvecs: FloatArray) -> list[ViewData]:
+    """The views with their starting poses replaced by (V, 3) ``rvecs``, ``tvecs``."""
     return [ViewData(v.object_points, v.image_points, rv, tv)
             for v, rv, tv in zip(views, rvecs, tvecs, strict=True)]
 
 
 def _per_view_rms(residuals: FloatArray, lengths: Sequence[int]) -> FloatArray:
+    """(V,) RMS of each view's rows of the (M, 2) residuals, px (NaN for an empty view)."""
     return np.array([np.sqrt(np.mean(np.sum(r**2, axis=1))) if len(r) else np.nan
                      for r in _split(residuals, lengths)])
 
@@ -364,6 +387,7 @@ def _per_view_rms(residuals: FloatArray, lengths: Sequence[int]) -> FloatArray:
 def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvecs: FloatArray,
                  tvecs: FloatArray, stamps: Sequence[int], init: str,
                  n_out: int) -> MonoCalibration:
+    """The mono record of camera ``camera`` of a refinement (a non-finite covariance is None)."""
     lengths = [len(v.image_points) for v in views]
     res = fit.residuals[camera]
     names, cov = (fit.intrinsics_covariance[camera] if fit.intrinsics_covariance
@@ -381,26 +405,61 @@ def _mono_result(fit: BundleResult, camera: int, views: Sequence[ViewData], rvec
         covariance=None if cov is None or not np.isfinite(cov).all() else cov)
 
 
-def _rig_sigmas(joint: BundleResult, T: FloatArray) -> dict[str, object]:
-    """Baseline and rotation sigmas of a stereo fit: view-clustered and white-noise ones."""
+class _RigSigmas(TypedDict, total=False):
+    """The rig sigma fields of :class:`StereoCalibration` (the ``_model`` ones optional)."""
+
+    sigma_baseline_m: float
+    sigma_rotation_rad: FloatArray
+    sigma_T_m: FloatArray
+    sigma_baseline_model_m: float
+    sigma_rotation_model_rad: FloatArray
+
+
+def _rig_sigmas(joint: BundleResult, T: FloatArray) -> _RigSigmas:
+    """Compute the baseline and rotation sigmas of a stereo fit (view-clustered, white-noise).
+
+    Args:
+        joint: the joint stereo refinement (with its rig covariance).
+        T: (3,) rig translation, right from left, m.
+
+    Returns:
+        The sigma fields of :class:`StereoCalibration`; the ``_model`` ones only when
+        ``joint`` has a white-noise rig covariance.
+
+    Raises:
+        CalibError: ``joint`` has no rig covariance (not a stereo refinement).
+    """
+    if joint.cov_rig is None:
+        raise CalibError("the stereo refinement returned no rig covariance")
     u = T / np.linalg.norm(T)
-    out: dict[str, object] = {}
-    for suffix, cov in (("", joint.cov_rig), ("_model", joint.cov_rig_model)):
-        if cov is None:
-            continue
-        out[f"sigma_baseline{suffix}_m"] = float(np.sqrt(max(u @ cov[3:, 3:] @ u, 0.0)))
-        out[f"sigma_rotation{suffix}_rad"] = np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
-    out["sigma_T_m"] = np.sqrt(np.clip(np.diag(joint.cov_rig)[3:], 0.0, None))
+    cov = np.asarray(joint.cov_rig, dtype=float)
+    out: _RigSigmas = {
+        "sigma_baseline_m": float(np.sqrt(max(u @ cov[3:, 3:] @ u, 0.0))),
+        "sigma_rotation_rad": np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None)),
+    }
+    if joint.cov_rig_model is not None:
+        cov_m = np.asarray(joint.cov_rig_model, dtype=float)
+        out["sigma_baseline_model_m"] = float(np.sqrt(max(u @ cov_m[3:, 3:] @ u, 0.0)))
+        out["sigma_rotation_model_rad"] = np.sqrt(np.clip(np.diag(cov_m)[:3], 0.0, None))
+    out["sigma_T_m"] = np.sqrt(np.clip(np.diag(cov)[3:], 0.0, None))
     return out
 
 
 def max_tilt_deg(rvecs: FloatArray) -> float:
-    """Largest angle between a view's board normal and the optical axis (deg)."""
+    """Return the largest angle between a view's board normal and the optical axis.
+
+    Args:
+        rvecs: (V, 3) board rotations in the camera, rotation vectors (rad).
+
+    Returns:
+        The largest tilt over the views, deg.
+    """
     R = rotvec_to_matrix(np.asarray(rvecs, float).reshape(-1, 3))
     return float(np.degrees(np.arccos(np.clip(np.abs(R[:, 2, 2]), 0.0, 1.0))).max())
 
 
 def _coverage(detections: Sequence[Detection], target: Target) -> Coverage:
+    """The coverage of one camera's views, with ROS's spans and the default grid."""
     return coverage(detections, target)
 
 
@@ -425,16 +484,24 @@ def _stereo_result(cal_l: MonoCalibration, cal_r: MonoCalibration, R: FloatArray
         rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))),
         R1=rect.R1, R2=rect.R2, P1=rect.P1,
         P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
-        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))  # type: ignore[arg-type]
+        per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))
 
 
 def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None,
                      grid: tuple[int, int] | None = None) -> ProjectionSigma | None:
-    """Projection uncertainty of a calibrated camera over its image (METHODS.md eq. 11.1).
+    """Compute the projection uncertainty of a calibrated camera over its image.
 
-    The reference depth is the median distance of the board in the views used (m); the
-    grid is ``grid``, else the gate's ``projection_grid``. None when the calibration
-    carries no covariance.
+    METHODS.md eq. 11.1, at a reference depth of the median board distance (z of the
+    views' ``tvecs``; 1 m when that is not positive).
+
+    Args:
+        cal: the camera's calibration (with its intrinsics covariance).
+        gate: the gate whose ``projection_grid`` is used when ``grid`` is None
+            (default :class:`QualityGate`).
+        grid: (columns, rows) of the evaluation grid, or None.
+
+    Returns:
+        The projection sigma over the grid, px; None when ``cal`` carries no covariance.
     """
     if cal.covariance is None or not cal.covariance_names:
         return None
@@ -528,6 +595,9 @@ def gate_advice(detections: Sequence[Sequence[Detection]], target: Target, *,
         target: the target seen.
         gate: thresholds of the advice (default :class:`QualityGate`).
         names: camera names (used when there are several cameras).
+
+    Returns:
+        One advice line per camera with a weak axis (empty when coverage is good).
     """
     gate = gate or QualityGate()
     out: list[str] = []
@@ -551,8 +621,15 @@ def calibrate_mono(detections: Sequence[Detection], target: Target, *,
         target: the planar target detected.
         options: model, fixed parameters, robustness, quality gate.
 
+    Returns:
+        The estimate with its poses, per-view errors, outliers and covariance.
+
     Raises:
-        NotEnoughViewsError, DegenerateGeometryError, SolverError, QualityGateError.
+        InputError: a non-planar target, or images of different sizes.
+        NotEnoughViewsError: fewer than 3 views, or a view with too few corners.
+        DegenerateGeometryError: every view is nearly fronto-parallel (gate enabled).
+        SolverError: the refinement failed.
+        QualityGateError: the result fails the enabled quality gate.
     """
     options = options or CalibrationOptions()
     if len(detections) < 3:
@@ -578,6 +655,13 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
 
     Returns:
         The joint estimate; ``R, T`` map left to right (x_right = R x_left + T).
+
+    Raises:
+        InputError: a non-planar target, or images of different sizes.
+        NotEnoughViewsError: fewer than 3 pairs, or a view with too few corners.
+        DegenerateGeometryError: every view is nearly fronto-parallel (gate enabled).
+        SolverError: the refinement failed or returned no rig.
+        QualityGateError: the result fails the enabled quality gate.
     """
     options = options or CalibrationOptions()
     if len(pairs) < 3:
@@ -650,7 +734,17 @@ def _merge_mask(first: NDArray[np.bool_], second: NDArray[np.bool_]) -> NDArray[
 
 def gate_measures(result: StereoCalibration | MonoCalibration,
                   detections: Sequence[Sequence[Detection]], target: Target) -> dict[str, float]:
-    """The quality-gate measures of an existing result, without enforcing the gate."""
+    """Compute the quality-gate measures of an existing result, without enforcing the gate.
+
+    Args:
+        result: a mono or stereo calibration.
+        detections: per camera (one for mono, left and right for stereo), the detections
+            used, in the result's view order.
+        target: the target detected.
+
+    Returns:
+        The gate's measures by name (as :class:`QualityGateError` reports them).
+    """
     gate = QualityGate(enabled=False)
     if isinstance(result, StereoCalibration):
         return _gate(gate, cameras=[("left", result.left), ("right", result.right)],
@@ -690,8 +784,18 @@ def _single_image_gate(gate: QualityGate, result: MonoCalibration | StereoCalibr
 
 
 def _single_image_mask(mask: ParameterMask, n_points: int) -> ParameterMask:
-    """The user's mask for a one-image calibration: at most k1, k2 free, and only with 30 or
-    more points (one image constrains little distortion); the rest of the mask is kept."""
+    """Restrict the user's mask for a one-image calibration.
+
+    At most k1 and k2 stay free, and only with 30 or more points (one image constrains
+    little distortion); the rest of the mask is kept.
+
+    Args:
+        mask: the user's parameter mask.
+        n_points: number of detected points in the image.
+
+    Returns:
+        ``mask`` with every distortion term but the free k1, k2 fixed.
+    """
     free = {"k1", "k2"} - set(mask.fix_distortion) if n_points >= 30 else set()
     return replace(mask, fix_distortion=tuple(n for n in DISTORTION_NAMES if n not in free))
 
@@ -705,6 +809,21 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
     the two poses (R = R_r R_l^T, T = t_r - R t_l) and both cameras, k1, k2 and the rig
     are then refined jointly on all points. The poses in the result (``left.rvecs``,
     ``left.tvecs``) are the world (trihedral vertex) frame seen from each camera.
+
+    Args:
+        left: the left camera's detection of the trihedral target.
+        right: the right camera's detection of the same target pose.
+        target: the trihedral target.
+        options: model, fixed parameters and quality gate (k1, k2 are free only with 30 or
+            more corners in each image; the rest of the distortion stays 0).
+
+    Returns:
+        The joint estimate; ``R, T`` map left to right (x_right = R x_left + T).
+
+    Raises:
+        InputError: ``target`` is not the trihedral target.
+        SolverError: the joint refinement returned no rig.
+        QualityGateError: the RMS exceeds the enabled gate's ``max_rms_px``.
     """
     from calib_ros.calibration.trihedral import calibrate_trihedral
 
@@ -749,10 +868,22 @@ def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target
 
 def calibrate_mono_trihedral(detection: Detection, target: Target, *,
                              options: CalibrationOptions | None = None) -> MonoCalibration:
-    """One camera from ONE image of a trihedral target (METHODS.md 4).
+    """Calibrate one camera from ONE image of a trihedral target (METHODS.md 4).
 
     The pose (``rvecs[0]``, ``tvecs[0]``) maps the world frame of the trihedral vertex to
     the camera. k1, k2 are estimated when the image holds at least 30 corners.
+
+    Args:
+        detection: the detection of the trihedral target.
+        target: the trihedral target.
+        options: model, fixed parameters and quality gate.
+
+    Returns:
+        The estimate, with one view.
+
+    Raises:
+        InputError: ``target`` is not the trihedral target.
+        QualityGateError: the RMS exceeds the enabled gate's ``max_rms_px``.
     """
     from calib_ros.calibration.trihedral import calibrate_trihedral
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeGuard
 
 import cv2
 import numpy as np
@@ -87,10 +87,12 @@ class HalvesCheck:
 
     @property
     def max_abs_z(self) -> float:
+        """Largest finite |z|; NaN when there is none."""
         z = np.array([abs(v) for v in self.z.values() if np.isfinite(v)])
         return float(z.max()) if len(z) else float("nan")
 
     def to_json(self) -> dict[str, Any]:
+        """Return the check as a JSON-ready dict (views, z, and the two summaries)."""
         return {"views": list(self.views), "z": dict(self.z),
                 "fraction_within_2": self.fraction_within_2, "max_abs_z": self.max_abs_z}
 
@@ -118,7 +120,12 @@ class CrossValidation:
     halves: HalvesCheck | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """``{folds, reprojection_px, epipolar_px[, halves]}`` for ``--json``."""
+        """Return the figures as a JSON-ready dict (the ``--json`` output).
+
+        Returns:
+            ``folds``, ``reprojection_px``, ``epipolar_px``, the per-fold lists and, when
+            computed, ``halves``.
+        """
         out: dict[str, Any] = {"folds": self.folds, "reprojection_px": self.reprojection_px,
                                "epipolar_px": self.epipolar_px,
                                "per_fold_reprojection_px": list(self.per_fold_reprojection_px),
@@ -129,12 +136,26 @@ class CrossValidation:
 
 
 def default_folds(n_views: int) -> int:
-    """:data:`DEFAULT_FOLDS` from :data:`MIN_VIEWS_DEFAULT` views on, else 0 (off)."""
+    """Choose the default number of folds for a calibration of ``n_views`` views.
+
+    Args:
+        n_views: number of calibration views.
+
+    Returns:
+        :data:`DEFAULT_FOLDS` from :data:`MIN_VIEWS_DEFAULT` views on, else 0 (off).
+    """
     return DEFAULT_FOLDS if n_views >= MIN_VIEWS_DEFAULT else 0
 
 
 def fold_indices(n_views: int, folds: int) -> list[NDArray[np.int64]]:
-    """Held-out view indices of each fold: view ``i`` is in fold ``i mod folds``.
+    """Assign views to folds: view ``i`` is held out in fold ``i mod folds``.
+
+    Args:
+        n_views: number of views.
+        folds: number of folds k.
+
+    Returns:
+        k arrays of the held-out view indices, one per fold.
 
     Raises:
         InputError: fewer than 2 folds, or fewer than 3 training views in a fold.
@@ -162,7 +183,8 @@ def _pose_residuals(camera: CameraModel, object_points: FloatArray,
         raise CalibError(f"held-out pose fit failed: {err}") from err
     if not ok:
         return np.full((len(object_points), 2), np.nan)
-    uv = camera.project_world(rotvec_to_matrix(rvec.ravel()), tvec.ravel(), object_points)
+    uv = camera.project_world(rotvec_to_matrix(np.asarray(rvec, dtype=float).ravel()),
+                              np.asarray(tvec, dtype=float).ravel(), object_points)
     return uv - np.asarray(image_points, float)
 
 
@@ -176,6 +198,13 @@ def held_out_reprojection(camera: CameraModel, detections: Sequence[Detection],
         camera: the fitted camera.
         detections: the held-out views (at least 4 corners each; others are skipped).
         target: the planar target.
+
+    Returns:
+        (M, 2) observed minus projected corners of all scored views, px (NaN rows for a
+        view whose pose fit fails).
+
+    Raises:
+        CalibError: OpenCV's pose fit raised.
     """
     out = [_pose_residuals(camera, target.points_for_ids(d.point_ids), d.image_points)
            for d in detections if len(d) >= 4]
@@ -187,8 +216,14 @@ def held_out_epipolar(left: CameraModel, right: CameraModel, R: FloatArray, T: F
     """(V,) per-pair RMS of rectified y_left - y_right of held-out pairs (METHODS.md eq. 9.2).
 
     Args:
-        left, right: the fitted cameras; R, T: right from left (x_r = R x_l + T, m).
+        left: the fitted left camera.
+        right: the fitted right camera.
+        R: (3, 3) rotation of the rig, right from left (x_r = R x_l + T).
+        T: (3,) translation of the rig, right from left, m.
         pairs: held-out (left, right) detections; their common ids are compared.
+
+    Returns:
+        (V,) RMS of y_left - y_right per pair with common ids, px (empty when none).
     """
     rect = rectify(left, right, R, T)
     views = []
@@ -202,6 +237,7 @@ def held_out_epipolar(left: CameraModel, right: CameraModel, R: FloatArray, T: F
 
 
 def _rms(residuals: FloatArray) -> float:
+    """RMS of the finite rows of (M, 2) residuals, px (NaN when there is none)."""
     r = np.asarray(residuals, float).reshape(-1, 2)
     r = r[np.isfinite(r).all(axis=1)]
     return float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if len(r) else float("nan")
@@ -251,6 +287,7 @@ def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArra
 def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], target: Target,
                    full: MonoCalibration, options: CalibrationOptions, *,
                    covariance: bool = False) -> BundleResult:
+    """Warm-started refinement of one camera on the training views ``train``."""
     cam = full.camera
     R = rotvec_to_matrix(full.rvecs)
     t = np.asarray(full.tvecs)
@@ -266,7 +303,34 @@ def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], ta
                   covariance=covariance)
 
 
+def _rig(fit: BundleResult) -> tuple[FloatArray, FloatArray]:
+    """Return the rig of a stereo fold fit as (R, T), right from left.
+
+    Args:
+        fit: a stereo refinement.
+
+    Returns:
+        (3, 3) rotation and (3,) translation (m), x_r = R x_l + T.
+
+    Raises:
+        CalibError: ``fit`` has no rig (not a stereo refinement).
+    """
+    if fit.rig_rvec is None or fit.rig_T is None:
+        raise CalibError("the stereo fold refinement returned no rig")
+    return rotvec_to_matrix(np.asarray(fit.rig_rvec, dtype=float)), np.asarray(fit.rig_T,
+                                                                               dtype=float)
+
+
 def _check_judge(judge: Sequence[Any] | None, n: int) -> None:
+    """Check that a judge, when given, has one entry per calibration view.
+
+    Args:
+        judge: the judge views, or None.
+        n: number of calibration views.
+
+    Raises:
+        InputError: ``judge`` has another length.
+    """
     if judge is not None and len(judge) != n:
         raise InputError(f"{len(judge)} judge views for {n} calibration views; give one per "
                          "view, in the same order")
@@ -289,8 +353,12 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
             on which the held-out views are scored (default: ``pairs``).
         halves: also run :func:`halves_check` when there are enough views.
 
+    Returns:
+        The held-out reprojection and epipolar figures.
+
     Raises:
-        InputError: too few views for the folds, or a judge of another length.
+        InputError: too few views for the folds, a calibration of another view count, or
+            a judge of another length.
     """
     options = options or CalibrationOptions()
     if len(full.left.rvecs) != len(pairs):
@@ -307,7 +375,7 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
         train = np.setdiff1d(np.arange(n), test)
         fit = _fit_fold_stereo(pairs, train, target, full, options)
         cl, cr = fit.cameras
-        R, T = rotvec_to_matrix(fit.rig_rvec), np.asarray(fit.rig_T)
+        R, T = _rig(fit)
         held = [scored[i] for i in test]
         res = np.concatenate([held_out_reprojection(cl, [p[0] for p in held], target),
                               held_out_reprojection(cr, [p[1] for p in held], target)])
@@ -329,8 +397,27 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
                         full: MonoCalibration, *, options: CalibrationOptions | None = None,
                         folds: int = DEFAULT_FOLDS, judge: Sequence[Detection] | None = None,
                         halves: bool = True) -> CrossValidation:
-    """k-fold cross-validated reprojection error of one camera (see
-    :func:`cross_validate_stereo`; ``epipolar_px`` is None)."""
+    """Cross-validate one camera's calibration by k folds (METHODS.md 9).
+
+    As :func:`cross_validate_stereo` for a single camera; ``epipolar_px`` is None and
+    ``per_fold_epipolar_px`` empty.
+
+    Args:
+        detections: the views ``full`` was fitted on, in its order.
+        target: the planar target.
+        full: the calibration on all views (its mask, model and starting point are reused).
+        options: calibration options of the fold fits (defaults when None).
+        folds: number of folds k.
+        judge: views scored in place of ``detections`` (same length and order), or None.
+        halves: also run :func:`halves_check` when there are enough views.
+
+    Returns:
+        The held-out reprojection figures.
+
+    Raises:
+        InputError: too few views for the folds, a calibration of another view count, or
+            a judge of another length.
+    """
     options = options or CalibrationOptions()
     if len(full.rvecs) != len(detections):
         raise InputError(f"the calibration has {len(full.rvecs)} views but {len(detections)} "
@@ -358,9 +445,48 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
 
 def _camera_values(camera: CameraModel, sigma: dict[str, float],
                    prefix: str) -> dict[str, tuple[float, float]]:
+    """Return (value, sigma) of each :data:`HALVES_PARAMETERS` name, keyed ``prefix + name``.
+
+    A parameter missing from ``sigma`` (fixed) gets a NaN sigma.
+    """
     vals = {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}
     return {f"{prefix}{k}": (float(vals[k]), float(sigma.get(k, float("nan"))))
             for k in HALVES_PARAMETERS}
+
+
+def _are_pairs(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection]
+               ) -> TypeGuard[Sequence[tuple[Detection, Detection]]]:
+    """Whether ``views`` are (left, right) pairs (no element is a single detection)."""
+    return not any(isinstance(v, Detection) for v in views)
+
+
+def _are_detections(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection]
+                    ) -> TypeGuard[Sequence[Detection]]:
+    """Whether every element of ``views`` is a single detection."""
+    return all(isinstance(v, Detection) for v in views)
+
+
+def _half_values_stereo(pairs: Sequence[tuple[Detection, Detection]], half: NDArray[np.int64],
+                        target: Target, full: StereoCalibration,
+                        options: CalibrationOptions) -> dict[str, tuple[float, float]]:
+    """(value, sigma) of fx, fy, cx, cy of both cameras and the baseline, fitted on ``half``."""
+    fit = _fit_fold_stereo(pairs, half, target, full, options, covariance=True)
+    T = _rig(fit)[1]
+    if fit.cov_rig is None:
+        raise CalibError("the halves' stereo refinement returned no rig covariance")
+    u = T / np.linalg.norm(T)
+    return {**_camera_values(fit.cameras[0], fit.sigma[0], "left_"),
+            **_camera_values(fit.cameras[1], fit.sigma[1], "right_"),
+            "baseline": (float(np.linalg.norm(T)),
+                         float(np.sqrt(u @ fit.cov_rig[3:, 3:] @ u)))}
+
+
+def _half_values_mono(detections: Sequence[Detection], half: NDArray[np.int64],
+                      target: Target, full: MonoCalibration,
+                      options: CalibrationOptions) -> dict[str, tuple[float, float]]:
+    """(value, sigma) of fx, fy, cx, cy of one camera, fitted on the views ``half``."""
+    fit = _fit_fold_mono(detections, half, target, full, options, covariance=True)
+    return _camera_values(fit.cameras[0], fit.sigma[0], "")
 
 
 def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detection],
@@ -369,8 +495,8 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
     """Calibrate the even- and the odd-position views apart and compare (METHODS.md eq. 9.3).
 
     Each half is refined on its own views from the full fit's parameters (as a fold,
-    with the covariance): the same optimum as a cold calibration of the half, at the cost
-    of one refinement. The sigmas are the bundle's (those the full pipeline reports).
+    with the covariance): the same optimum as a cold calibration of the half. The sigmas
+    are the bundle's (those the full pipeline reports).
 
     Args:
         views: the (left, right) pairs (stereo) or detections (mono) ``full`` was fitted on.
@@ -378,8 +504,13 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
         full: the calibration of all ``views``.
         options: the options ``full`` was fitted with.
 
+    Returns:
+        Per parameter (fx, fy, cx, cy of each camera; stereo baseline) the two values and
+        the z of their difference.
+
     Raises:
-        InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half.
+        InputError: fewer than :data:`MIN_VIEWS_PER_HALF` views per half, or pairs for a
+            mono calibration (single detections for a stereo one).
     """
     options = options or CalibrationOptions()
     n = len(views)
@@ -387,22 +518,16 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
         raise InputError(f"{n} views are too few for a halves check (need "
                          f"{2 * MIN_VIEWS_PER_HALF})")
     halves = [np.arange(0, n, 2), np.arange(1, n, 2)]
-    values: list[dict[str, tuple[float, float]]] = []
-    for half in halves:
-        if isinstance(full, StereoCalibration):
-            fit = _fit_fold_stereo(views, half, target, full, options,  # type: ignore[arg-type]
-                                   covariance=True)
-            T = np.asarray(fit.rig_T)
-            u = T / np.linalg.norm(T)
-            v = {**_camera_values(fit.cameras[0], fit.sigma[0], "left_"),
-                 **_camera_values(fit.cameras[1], fit.sigma[1], "right_"),
-                 "baseline": (float(np.linalg.norm(T)), float(np.sqrt(u @ fit.cov_rig[3:, 3:]
-                                                                      @ u)))}
-        else:
-            fit = _fit_fold_mono(views, half, target, full, options,  # type: ignore[arg-type]
-                                 covariance=True)
-            v = _camera_values(fit.cameras[0], fit.sigma[0], "")
-        values.append(v)
+    if isinstance(full, StereoCalibration):
+        if not _are_pairs(views):
+            raise InputError("a stereo calibration's halves check needs its (left, right) "
+                             "pairs")
+        values = [_half_values_stereo(views, half, target, full, options) for half in halves]
+    else:
+        if not _are_detections(views):
+            raise InputError("a mono calibration's halves check needs its detections, not "
+                             "pairs")
+        values = [_half_values_mono(views, half, target, full, options) for half in halves]
     z = {}
     for name, (a, sa) in values[0].items():
         b, sb = values[1][name]

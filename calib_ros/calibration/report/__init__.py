@@ -6,8 +6,8 @@ atomically: the folder is built under a temporary name next to its destination a
 renamed into place only when complete, so a failure never leaves a half report.
 
 The figures (:mod:`calib_ros.calibration.report.figures`) are embedded as plotly.js
-specifications and drawn by the browser when the page is opened, so writing a report
-costs milliseconds, not the seconds a rasterizing plot library takes. Per camera: the
+specifications and drawn by the browser when the page is opened (nothing is rasterized
+in Python). Per camera: the
 coverage of the image by detected corners, the reprojection residual vectors and their
 histogram, the per-view RMS (views above twice the median highlighted), the distortion
 field of the lens model (METHODS.md eq. 1) and the projection-uncertainty map (eq. 11.1).
@@ -77,7 +77,10 @@ _log = logging.getLogger(__name__)
 
 
 def plotly_js_path() -> Path:
-    """The plotly.js bundle shipped inside the ``plotly`` wheel (found without importing it).
+    """Find the plotly.js bundle shipped inside the ``plotly`` wheel (without importing it).
+
+    Returns:
+        The path of ``plotly.min.js``.
 
     Raises:
         InputError: plotly is not installed.
@@ -587,9 +590,23 @@ def _owned_files(folder: Path) -> set[str] | None:
 
 @contextlib.contextmanager
 def _report_folder(out_dir: Path, *, overwrite: bool) -> Iterator[Path]:
-    """Where a report is built: replaced whole when the folder is new, empty or holds only
-    an earlier report's files; otherwise the report's files are merged into it and nothing
-    else there is touched (so ``--report .`` or a folder of the user's keeps its files)."""
+    """Yield the folder a report is built in, and put it in place at ``out_dir`` on exit.
+
+    The folder is replaced whole when it is new, empty or holds only an earlier report's
+    files; otherwise the report's files are merged into it and nothing else there is
+    touched (so ``--report .`` or a folder of the user's keeps its files).
+
+    Args:
+        out_dir: the report folder asked for.
+        overwrite: when merging, also replace same-named files no earlier report wrote.
+
+    Yields:
+        The temporary folder to write the report's files into.
+
+    Raises:
+        InputError: a merge would replace a file calib_ros did not write (without
+            ``overwrite``), or a write fails.
+    """
     ours = _owned_files(out_dir) if out_dir.is_dir() else None
     if out_dir.is_dir() and not out_dir.is_symlink():
         entries = {e.name for e in os.scandir(out_dir)}
