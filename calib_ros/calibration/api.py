@@ -383,7 +383,7 @@ def detections_of(views: CollectedViews) -> list[list[Any]]:
 def _calibrate_trihedral(views: CollectedViews, target: Target, options: CalibrationOptions,
                          stereo: bool) -> tuple[Calibration, CollectedViews]:
     """One image (pair) is enough: the view with the most corners seen by both cameras."""
-    from calib_ros.calibration.calibrate import (
+    from calib_ros.calibration.single_image import (
         calibrate_mono_trihedral,
         calibrate_stereo_trihedral,
     )

@@ -16,20 +16,33 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.calibration.bundle import BundleResult, ViewData, refine
-from calib_ros.calibration.coverage import Coverage, coverage
 from calib_ros.calibration.gate import QualityGate
 from calib_ros.calibration.homography import fit_homography
-from calib_ros.calibration.uncertainty import ProjectionSigma, projection_sigma_grid
+from calib_ros.calibration.outliers import (
+    _has_outliers,
+    _merge_mask,
+    _outlier_masks,
+    _robust_sigma,
+    _split,
+    corner_scales,
+    inlier_masks,
+)
+from calib_ros.calibration.verdict import (
+    _gate,
+    gate_advice,
+    gate_measures,
+    max_tilt_deg,
+    projection_sigma,
+)
 from calib_ros.calibration.zhang import extrinsics_from_homography, intrinsics_from_homographies
 from calib_ros.core.camera import (
-    DISTORTION_NAMES,
     EQUIDISTANT,
     CameraModel,
     ParameterMask,
@@ -40,7 +53,6 @@ from calib_ros.core.errors import (
     DegenerateGeometryError,
     InputError,
     NotEnoughViewsError,
-    QualityGateError,
     SolverError,
 )
 from calib_ros.core.observations import Detection
@@ -226,103 +238,6 @@ def _build_fisheye_views(detections: Sequence[Detection], target: Target,
     return views, K, "fisheye_focal_search"
 
 
-def _robust_sigma(residuals: FloatArray) -> float:
-    """1.4826 * MAD of residual coordinates (px): a standard deviation robust to outliers."""
-    r = np.asarray(residuals).ravel()
-    return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
-
-
-def _split(values: NDArray[_Scalar], lengths: Sequence[int]) -> list[NDArray[_Scalar]]:
-    """Split ``values`` along its first axis into consecutive runs of ``lengths`` rows.
-
-    Args:
-        values: (sum(lengths), ...) array.
-        lengths: row count of each run.
-
-    Returns:
-        One array per entry of ``lengths`` (empty list when ``lengths`` is).
-    """
-    return np.split(values, np.cumsum(lengths)[:-1]) if lengths else []
-
-
-#: A view's or a board point's own residual scale counts up to this many times the
-#: global one (METHODS.md eq. 12.1): a group noisier than that is itself suspect.
-LOCAL_SCALE_CAP = 3.0
-#: Groups (views, board points) with fewer corners than this keep the global scale.
-MIN_GROUP_CORNERS = 4
-
-
-def _group_scales(residuals: FloatArray, groups: NDArray[np.int64]) -> FloatArray:
-    """Per row, :func:`_robust_sigma` of the rows sharing its group (0 in small groups)."""
-    out = np.zeros(len(residuals))
-    order = np.argsort(groups, kind="stable")
-    _, starts = np.unique(groups[order], return_index=True)
-    for idx in np.split(order, starts[1:]):
-        if len(idx) >= MIN_GROUP_CORNERS:
-            out[idx] = _robust_sigma(residuals[idx])
-    return out
-
-
-def corner_scales(residuals: FloatArray, lengths: Sequence[int],
-                  point_ids: NDArray[np.int64]) -> FloatArray:
-    """Robust residual scale of each corner (METHODS.md eq. 12.1).
-
-    Real corners are heteroscedastic: blur, distance and contrast change the noise from
-    view to view, and a board that is not flat biases the same board point in every view.
-    The scale of a corner is the largest of the global robust scale (1.4826 MAD), its
-    view's and its board point's, capped at ``LOCAL_SCALE_CAP`` global scales.
-
-    Args:
-        residuals: (M, 2) residuals (px), views concatenated in order.
-        lengths: corners per view (they sum to M).
-        point_ids: (M,) board point id of each residual row.
-
-    Returns:
-        (M,) scales (px).
-    """
-    r = np.asarray(residuals, float).reshape(-1, 2)
-    g = _robust_sigma(r)
-    views = np.repeat(np.arange(len(lengths)), lengths)
-    s = np.maximum(g, np.maximum(_group_scales(r, views),
-                                 _group_scales(r, np.asarray(point_ids, np.int64))))
-    return np.minimum(s, LOCAL_SCALE_CAP * g)
-
-
-def inlier_masks(residuals: Sequence[FloatArray], point_ids: Sequence[NDArray[np.integer]],
-                 options: CalibrationOptions) -> list[NDArray[np.bool_]]:
-    """The robust mode's outlier rule (METHODS.md eq. 12.1): per view, the corners kept.
-
-    A corner is an outlier when its residual exceeds ``options.outlier_sigma`` times its
-    :func:`corner_scales` scale and ``options.outlier_floor_px``; a non-finite residual
-    always is.
-
-    Args:
-        residuals: per view, (N_v, 2) residuals (px) of one camera.
-        point_ids: per view, (N_v,) board point ids of those residuals.
-        options: ``outlier_sigma`` and ``outlier_floor_px``.
-
-    Returns:
-        Per view, (N_v,) True for the inliers.
-    """
-    lengths = [len(r) for r in residuals]
-    if not sum(lengths):
-        return [np.ones(0, bool) for _ in lengths]
-    r = np.concatenate([np.asarray(v, float).reshape(-1, 2) for v in residuals])
-    r = np.where(np.isfinite(r), r, 1e6)  # non-finite: the farthest of outliers
-    ids = np.concatenate([np.asarray(i, np.int64) for i in point_ids])
-    thr = np.maximum(options.outlier_sigma * corner_scales(r, lengths, ids),
-                     options.outlier_floor_px)
-    return _split(np.linalg.norm(r, axis=1) <= thr, lengths)
-
-
-def _outlier_masks(bundle: BundleResult, camera: int, lengths: Sequence[int],
-                   point_ids: NDArray[np.int64],
-                   options: CalibrationOptions) -> list[NDArray[np.bool_]]:
-    """Per view, the corners of ``camera`` within the outlier threshold (eq. 12.1)."""
-    return inlier_masks(_split(bundle.residuals[camera], lengths), _split(point_ids, lengths),
-                        options)
-
-
 def _fit_mono(detections: Sequence[Detection], target: Target,
               options: CalibrationOptions, *, final: bool = True) -> _MonoFit:
     """Closed form, refinement and outlier rejection of one camera.
@@ -364,12 +279,6 @@ def _fit_mono(detections: Sequence[Detection], target: Target,
     elif options.robust:  # no residual beyond the outlier threshold: the LS fit stands
         views = _with_poses(views, fit.rvecs, fit.tvecs)
     return _MonoFit(fit, tuple(views), tuple(inliers), init, n_out)
-
-
-def _has_outliers(fit: BundleResult, lengths: Sequence[int], point_ids: NDArray[np.int64],
-                  options: CalibrationOptions) -> bool:
-    """Any residual of camera 0 beyond the outlier threshold (then the robust pass runs)."""
-    return not all(m.all() for m in _outlier_masks(fit, 0, lengths, point_ids, options))
 
 
 def _with_poses(views: Sequence[ViewData], rvecs: FloatArray, tvecs: FloatArray) -> list[ViewData]:
@@ -445,35 +354,6 @@ def _rig_sigmas(joint: BundleResult, T: FloatArray) -> _RigSigmas:
     return out
 
 
-def max_tilt_deg(rvecs: FloatArray) -> float:
-    """Return the largest angle between a view's board normal and the optical axis.
-
-    Args:
-        rvecs: (V, 3) board rotations in the camera, rotation vectors (rad).
-
-    Returns:
-        The largest tilt over the views, deg.
-    """
-    R = rotvec_to_matrix(np.asarray(rvecs, float).reshape(-1, 3))
-    return float(np.degrees(np.arccos(np.clip(np.abs(R[:, 2, 2]), 0.0, 1.0))).max())
-
-
-def _coverage(detections: Sequence[Detection], target: Target) -> Coverage:
-    """The coverage of one camera's views, with ROS's spans and the default grid."""
-    return coverage(detections, target)
-
-
-def _where(ps: ProjectionSigma) -> str:
-    """Where in the image the projection sigma is largest: a corner, an edge or the centre."""
-    r, c = np.unravel_index(int(np.nanargmax(ps.sigma_px)), ps.sigma_px.shape)
-    nv, nu = ps.sigma_px.shape
-    row = "top" if r < nv / 3 else ("bottom" if r >= 2 * nv / 3 else "")
-    col = "left" if c < nu / 3 else ("right" if c >= 2 * nu / 3 else "")
-    if row and col:
-        return f"{row}-{col} corner"
-    return f"{row or col} edge" if (row or col) else "centre"
-
-
 def _stereo_result(cal_l: MonoCalibration, cal_r: MonoCalibration, R: FloatArray,
                    T: FloatArray, rect: Rectification, epi: EpipolarError,
                    joint: BundleResult) -> StereoCalibration:
@@ -485,131 +365,6 @@ def _stereo_result(cal_l: MonoCalibration, cal_r: MonoCalibration, R: FloatArray
         R1=rect.R1, R2=rect.R2, P1=rect.P1,
         P2=rect.P2, epipolar_px=epi.mean_px, epipolar_rms_px=epi.rms_px,
         per_view_epipolar_px=epi.per_view_px, **_rig_sigmas(joint, T))
-
-
-def projection_sigma(cal: MonoCalibration, *, gate: QualityGate | None = None,
-                     grid: tuple[int, int] | None = None) -> ProjectionSigma | None:
-    """Compute the projection uncertainty of a calibrated camera over its image.
-
-    METHODS.md eq. 11.1, at a reference depth of the median board distance (z of the
-    views' ``tvecs``; 1 m when that is not positive).
-
-    Args:
-        cal: the camera's calibration (with its intrinsics covariance).
-        gate: the gate whose ``projection_grid`` is used when ``grid`` is None
-            (default :class:`QualityGate`).
-        grid: (columns, rows) of the evaluation grid, or None.
-
-    Returns:
-        The projection sigma over the grid, px; None when ``cal`` carries no covariance.
-    """
-    if cal.covariance is None or not cal.covariance_names:
-        return None
-    grid = grid or (gate or QualityGate()).projection_grid
-    depth = float(np.median(np.asarray(cal.tvecs, float).reshape(-1, 3)[:, 2]))
-    return projection_sigma_grid(cal.camera, cal.covariance, cal.covariance_names, grid=grid,
-                                 depth_m=depth if depth > 0 else 1.0)
-
-
-def _gate(gate: QualityGate, *, cameras: Sequence[tuple[str, MonoCalibration]],
-          detections: Sequence[Sequence[Detection]], target: Target,
-          epipolar_px: float | None, result: object) -> dict[str, float]:
-    """Measure and, when enabled, enforce the quality gate. Returns the measures.
-
-    Refused: too few views, no tilted view, RMS or epipolar error too large, projection
-    uncertainty too large over the image (eq. 11.1), stereo baseline or rotation sigma
-    too large. Coverage is measured for advice only (:func:`gate_advice`).
-    """
-    measures: dict[str, float] = {}
-    reasons: list[str] = []
-    for (name, cal), dets in zip(cameras, detections, strict=True):
-        p = f"{name}_" if len(cameras) > 1 else ""
-        who = f"{name} camera: " if len(cameras) > 1 else ""
-        cam = cal.camera
-        measures[f"{p}views"] = cal.n_views
-        measures[f"{p}rms_px"] = cal.rms_px
-        tilt = max_tilt_deg(cal.rvecs)
-        measures[f"{p}max_tilt_deg"] = tilt
-        ps = projection_sigma(cal, gate=gate)
-        if ps is not None:
-            measures[f"{p}projection_sigma_median_px"] = ps.median_px
-            measures[f"{p}projection_sigma_worst_px"] = ps.worst_px
-        measures[f"{p}rel_sigma_fx"] = cal.sigma.get("fx", 0.0) / cam.fx
-        measures[f"{p}sigma_cx_px"] = cal.sigma.get("cx", 0.0)
-        measures[f"{p}sigma_cy_px"] = cal.sigma.get("cy", 0.0)
-        cover = _coverage(dets, target)
-        for axis, v in zip(("x", "y", "size", "skew"), cover.progress, strict=True):
-            measures[f"{p}coverage_{axis}"] = v  # advice only
-        measures[f"{p}coverage_cells"] = cover.cell_fraction
-        if cal.n_views < gate.min_views:
-            reasons.append(f"{who}only {cal.n_views} views (need {gate.min_views}); "
-                           "collect more views")
-        if tilt < gate.min_tilt_deg:
-            reasons.append(
-                f"{who}all views are within {tilt:.1f} deg of fronto-parallel (need "
-                f"{gate.min_tilt_deg:.0f}): the focal length is unobservable; tilt the board "
-                "20-45 deg left/right and up/down")
-        if cal.rms_px > gate.max_rms_px:
-            reasons.append(f"{who}RMS reprojection error {cal.rms_px:.3f} px exceeds "
-                           f"{gate.max_rms_px} px: check the board dimensions and focus")
-        if ps is not None and (ps.worst_px > gate.max_projection_sigma_px
-                               or ps.median_px > gate.max_projection_sigma_median_px):
-            hints = "; ".join(cover.hints()) or "add tilted views near and far"
-            reasons.append(
-                f"{who}projection uncertainty too large: sigma {ps.worst_px:.2f} px at the "
-                f"{_where(ps)} of the image (need <= {gate.max_projection_sigma_px:g}), median "
-                f"{ps.median_px:.2f} px (need <= {gate.max_projection_sigma_median_px:g}); "
-                f"show the board near the {_where(ps)} and across the image; {hints}")
-    if epipolar_px is not None:
-        measures["epipolar_px"] = epipolar_px
-        if epipolar_px > gate.max_epipolar_px:
-            reasons.append(f"epipolar error {epipolar_px:.3f} px exceeds "
-                           f"{gate.max_epipolar_px} px: check the cameras are synchronized")
-    if isinstance(result, StereoCalibration):
-        rel = result.sigma_baseline_m / max(result.baseline_m, 1e-12)
-        rot = float(np.degrees(np.max(result.sigma_rotation_rad)))
-        measures["rel_sigma_baseline"] = rel
-        measures["sigma_rotation_deg"] = rot
-        if rel > gate.max_rel_sigma_baseline:
-            reasons.append(f"baseline uncertain: sigma {100 * rel:.2f} % of "
-                           f"{1000 * result.baseline_m:.2f} mm (need <= "
-                           f"{100 * gate.max_rel_sigma_baseline:g} %): add views seen by both "
-                           "cameras at several distances, tilted")
-        if rot > gate.max_sigma_rotation_deg:
-            reasons.append(f"rig rotation uncertain: sigma {rot:.3f} deg (need <= "
-                           f"{gate.max_sigma_rotation_deg:g}): add views seen by both "
-                           "cameras across the whole image")
-    if gate.enabled and reasons:
-        raise QualityGateError("calibration refused by the quality gate: " + "; ".join(reasons),
-                               reasons=tuple(reasons), measures=measures, result=result)
-    return measures
-
-
-def gate_advice(detections: Sequence[Sequence[Detection]], target: Target, *,
-                gate: QualityGate | None = None,
-                names: Sequence[str] = ("left", "right")) -> tuple[str, ...]:
-    """Coverage advice with remedies (never a refusal): the axes below ``gate.min_coverage``.
-
-    Args:
-        detections: per camera, the detections used.
-        target: the target seen.
-        gate: thresholds of the advice (default :class:`QualityGate`).
-        names: camera names (used when there are several cameras).
-
-    Returns:
-        One advice line per camera with a weak axis (empty when coverage is good).
-    """
-    gate = gate or QualityGate()
-    out: list[str] = []
-    for name, dets in zip(names, detections, strict=False):
-        cover = _coverage(dets, target)
-        weak = [f"{axis} {v:.2f} (advised {thr:.2f})"
-                for axis, v, thr in zip(("x", "y", "size", "skew"), cover.progress,
-                                        gate.min_coverage, strict=True) if v < thr]
-        if weak:
-            who = f"{name} camera: " if len(detections) > 1 else ""
-            out.append(f"{who}coverage {', '.join(weak)}: " + "; ".join(cover.hints()))
-    return tuple(out)
 
 
 def calibrate_mono(detections: Sequence[Detection], target: Target, *,
@@ -725,43 +480,12 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
     return result
 
 
-def _merge_mask(first: NDArray[np.bool_], second: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """Combine a mask over all points with a mask over the points the first kept."""
-    out = first.copy()
-    out[np.flatnonzero(first)] = second
-    return out
-
-
-def gate_measures(result: StereoCalibration | MonoCalibration,
-                  detections: Sequence[Sequence[Detection]], target: Target) -> dict[str, float]:
-    """Compute the quality-gate measures of an existing result, without enforcing the gate.
-
-    Args:
-        result: a mono or stereo calibration.
-        detections: per camera (one for mono, left and right for stereo), the detections
-            used, in the result's view order.
-        target: the target detected.
-
-    Returns:
-        The gate's measures by name (as :class:`QualityGateError` reports them).
-    """
-    gate = QualityGate(enabled=False)
-    if isinstance(result, StereoCalibration):
-        return _gate(gate, cameras=[("left", result.left), ("right", result.right)],
-                     detections=detections, target=target, epipolar_px=result.epipolar_px,
-                     result=result)
-    return _gate(gate, cameras=[("camera", result)], detections=detections, target=target,
-                 epipolar_px=None, result=result)
-
-
 __all__ = [
     "CalibrationOptions",
     "DegenerateGeometryError",
     "QualityGate",
     "calibrate_mono",
-    "calibrate_mono_trihedral",
     "calibrate_stereo",
-    "calibrate_stereo_trihedral",
     "chessboard_grids",
     "corner_scales",
     "gate_advice",
@@ -772,134 +496,3 @@ __all__ = [
 ]
 
 
-def _single_image_gate(gate: QualityGate, result: MonoCalibration | StereoCalibration) -> None:
-    """The quality gate of a one-image calibration: coverage and view counts do not apply."""
-    if gate.enabled and result.rms_px > gate.max_rms_px:
-        raise QualityGateError(
-            f"calibration refused by the quality gate: RMS reprojection error "
-            f"{result.rms_px:.3f} px exceeds {gate.max_rms_px} px: check the target "
-            "dimensions and that all three boards are flat and square to each other",
-            reasons=(f"RMS {result.rms_px:.3f} px > {gate.max_rms_px} px",),
-            measures={"rms_px": result.rms_px}, result=result)
-
-
-def _single_image_mask(mask: ParameterMask, n_points: int) -> ParameterMask:
-    """Restrict the user's mask for a one-image calibration.
-
-    At most k1 and k2 stay free, and only with 30 or more points (one image constrains
-    little distortion); the rest of the mask is kept.
-
-    Args:
-        mask: the user's parameter mask.
-        n_points: number of detected points in the image.
-
-    Returns:
-        ``mask`` with every distortion term but the free k1, k2 fixed.
-    """
-    free = {"k1", "k2"} - set(mask.fix_distortion) if n_points >= 30 else set()
-    return replace(mask, fix_distortion=tuple(n for n in DISTORTION_NAMES if n not in free))
-
-
-def calibrate_stereo_trihedral(left: Detection, right: Detection, target: Target, *,
-                               options: CalibrationOptions | None = None) -> StereoCalibration:
-    """Calibrate a stereo rig from ONE stereo pair of a trihedral target (METHODS.md 4).
-
-    Each camera is calibrated by :func:`calib_ros.calibration.trihedral.calibrate_trihedral`
-    (three homographies, closed-form K, merged pose, refinement); the rig follows from
-    the two poses (R = R_r R_l^T, T = t_r - R t_l) and both cameras, k1, k2 and the rig
-    are then refined jointly on all points. The poses in the result (``left.rvecs``,
-    ``left.tvecs``) are the world (trihedral vertex) frame seen from each camera.
-
-    Args:
-        left: the left camera's detection of the trihedral target.
-        right: the right camera's detection of the same target pose.
-        target: the trihedral target.
-        options: model, fixed parameters and quality gate (k1, k2 are free only with 30 or
-            more corners in each image; the rest of the distortion stays 0).
-
-    Returns:
-        The joint estimate; ``R, T`` map left to right (x_right = R x_left + T).
-
-    Raises:
-        InputError: ``target`` is not the trihedral target.
-        SolverError: the joint refinement returned no rig.
-        QualityGateError: the RMS exceeds the enabled gate's ``max_rms_px``.
-    """
-    from calib_ros.calibration.trihedral import calibrate_trihedral
-
-    options = options or CalibrationOptions()
-    if target.name != "trihedral":
-        raise InputError(f"target {target.name!r} is not a trihedral target")
-    fits = []
-    for det in (left, right):
-        obj = target.points_for_ids(det.point_ids)
-        fits.append((obj, det, calibrate_trihedral(
-            obj, det.image_points, target.face_labels(det.point_ids),
-            image_size=det.image_size, fix_skew=options.mask.fix_skew)))
-    (obj_l, det_l, cal_l0), (obj_r, det_r, cal_r0) = fits
-    R0, T0 = rig_from_poses(matrix_to_rotvec(cal_l0.R)[None], cal_l0.t[None],
-                            matrix_to_rotvec(cal_r0.R)[None], cal_r0.t[None])
-    n_dist = distortion_size(options.model)
-    cams = [CameraModel(d.image_size, c.camera.K, np.zeros(n_dist), options.model)
-            for d, c in ((det_l, cal_l0), (det_r, cal_r0))]
-    mask = _single_image_mask(options.mask, min(len(det_l), len(det_r)))
-    views = [ViewData(obj_l, det_l.image_points, matrix_to_rotvec(cal_l0.R), cal_l0.t)]
-    joint = refine(cams, views, right_observations=[(0, obj_r, det_r.image_points)],
-                   rig_rvec0=matrix_to_rotvec(R0), rig_T0=T0, mask=mask)
-    if joint.rig_rvec is None or joint.rig_T is None or joint.cov_rig is None:
-        raise SolverError("stereo refinement returned no rig transform")
-    R = rotvec_to_matrix(joint.rig_rvec)
-    T = joint.rig_T
-    rv_r = matrix_to_rotvec(R @ rotvec_to_matrix(joint.rvecs[0]))[None, :]
-    tv_r = (R @ joint.tvecs[0] + T)[None, :]
-    cal_l = _mono_result(joint, 0, views, joint.rvecs, joint.tvecs, [left.stamp_ns],
-                         "trihedral", 0)
-    cal_r = _mono_result(joint, 1, [ViewData(obj_r, det_r.image_points, rv_r[0], tv_r[0])],
-                         rv_r, tv_r, [right.stamp_ns], "trihedral", 0)
-    cam_l, cam_r = joint.cameras
-    rect = rectify(cam_l, cam_r, R, T)
-    _, il, ir = np.intersect1d(left.point_ids, right.point_ids, return_indices=True)
-    epi = epipolar_error(cam_l, cam_r, rect,
-                         [(left.image_points[il], right.image_points[ir])])
-    result = _stereo_result(cal_l, cal_r, R, T, rect, epi, joint)
-    _single_image_gate(options.gate, result)
-    return result
-
-
-def calibrate_mono_trihedral(detection: Detection, target: Target, *,
-                             options: CalibrationOptions | None = None) -> MonoCalibration:
-    """Calibrate one camera from ONE image of a trihedral target (METHODS.md 4).
-
-    The pose (``rvecs[0]``, ``tvecs[0]``) maps the world frame of the trihedral vertex to
-    the camera. k1, k2 are estimated when the image holds at least 30 corners.
-
-    Args:
-        detection: the detection of the trihedral target.
-        target: the trihedral target.
-        options: model, fixed parameters and quality gate.
-
-    Returns:
-        The estimate, with one view.
-
-    Raises:
-        InputError: ``target`` is not the trihedral target.
-        QualityGateError: the RMS exceeds the enabled gate's ``max_rms_px``.
-    """
-    from calib_ros.calibration.trihedral import calibrate_trihedral
-
-    options = options or CalibrationOptions()
-    if target.name != "trihedral":
-        raise InputError(f"target {target.name!r} is not a trihedral target")
-    obj = target.points_for_ids(detection.point_ids)
-    labels = target.face_labels(detection.point_ids)
-    # Closed form and the paper's refinement (no distortion), then the user's mask.
-    cal = calibrate_trihedral(obj, detection.image_points, labels,
-                              image_size=detection.image_size, fix_skew=options.mask.fix_skew)
-    n_dist = distortion_size(options.model)
-    cam0 = CameraModel(detection.image_size, cal.camera.K, np.zeros(n_dist), options.model)
-    view = ViewData(obj, detection.image_points, matrix_to_rotvec(cal.R), cal.t)
-    fit = refine([cam0], [view], mask=_single_image_mask(options.mask, len(detection)))
-    result = _mono_result(fit, 0, [view], fit.rvecs, fit.tvecs, [detection.stamp_ns],
-                          "trihedral", 0)
-    _single_image_gate(options.gate, result)
-    return result
