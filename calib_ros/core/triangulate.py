@@ -305,6 +305,9 @@ class _Rig(NamedTuple):
     #: the cameras when any is a fisheye (``equidistant``): then the projection goes
     #: through :func:`calib_ros.core.camera.fisheye_distort`'s model camera by camera
     fisheye_cameras: tuple[CameraModel, ...] = ()
+    #: per camera (K, D) for cv2.projectPoints when every camera is a pinhole without skew
+    #: (see _residuals_and_jacobian_cv); empty otherwise
+    cv_cameras: tuple[tuple[FloatArray, FloatArray], ...] = ()
 
 
 def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Rig:
@@ -318,7 +321,38 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
                 K[:, 1, 2, None], k, bool(D[:, 5:].any()),
                 R, R.transpose(0, 2, 1), np.stack([t for _, t in poses])[:, None, :],
                 2.0 * k[1], 2.0 * k[2], 2.0 * k[3], 6.0 * k[2], 6.0 * k[3],
-                tuple(cameras) if any(c.is_fisheye for c in cameras) else ())
+                tuple(cameras) if any(c.is_fisheye for c in cameras) else (),
+                tuple((np.asarray(c.K, float), np.asarray(c.D, float)) for c in cameras)
+                if not any(c.is_fisheye or c.K[0, 1] != 0.0 or len(c.D) > 8 for c in cameras)
+                else ())
+
+
+_ZERO3 = np.zeros(3)
+
+
+def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray
+                               ) -> tuple[FloatArray, FloatArray]:
+    """:func:`_residuals_and_jacobian` by cv2.projectPoints, camera by camera.
+
+    The same lens model (OpenCV's, up to 8 coefficients, zero skew), and its Jacobian in
+    the camera-frame point (the tvec columns at rvec = 0), chained with R_k: one library
+    call per camera instead of some sixty small array operations, which on the tracker's
+    handful of points cost ten times more than the arithmetic. NaN where a point is at or
+    behind a camera, as in the hand-written version.
+    """
+    M, N = uv.shape[:2]
+    r = np.empty((M, N, 2))
+    J = np.empty((M, N, 2, 3))
+    for k, (K, D) in enumerate(rig.cv_cameras):
+        Xc = X @ rig.Rt[k] + rig.t[k]
+        proj, jac = cv2.projectPoints(Xc, _ZERO3, _ZERO3, K, D)
+        r[k] = proj.reshape(N, 2) - uv[k]
+        J[k] = jac[:, 3:6].reshape(N, 2, 3) @ rig.R[k]
+        behind = Xc[:, 2] <= 0
+        if behind.any():
+            r[k, behind] = np.nan
+            J[k, behind] = np.nan
+    return r, J
 
 
 def _per_camera_residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
@@ -363,6 +397,8 @@ def _residuals_and_jacobian(rig: _Rig, uv: FloatArray, X: FloatArray
     """
     if rig.fisheye_cameras:
         return _per_camera_residuals_and_jacobian(rig, uv, X)
+    if rig.cv_cameras:
+        return _residuals_and_jacobian_cv(rig, uv, X)
     Xc = X @ rig.Rt + rig.t  # (M, N, 3)
     z = Xc[..., 2]
     # 1 / NaN raises no floating-point flag, so no np.errstate context is needed here.

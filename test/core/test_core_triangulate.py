@@ -150,17 +150,32 @@ def test_fused_projection_matches_camera_model_and_jacobian_matches_finite_diffe
     rat = CameraModel((640, 480), K, [-0.2, 0.05, 0.001, 0.002, 0.01, 0.1, 0.01, 0.002],
                       "rational_polynomial")
     cams, poses = [LEFT, rat], POSES
-    rig = _stack_cameras(cams, poses)
     uv = np.stack(_project(cams, poses, X))
-    r, J = _residuals_and_jacobian(rig, np.zeros_like(uv), X)
-    assert np.max(np.abs(r - uv)) < 1e-10
-    h = 1e-6
-    for i in range(3):
-        dX = np.zeros(3)
-        dX[i] = h
-        rp, _ = _residuals_and_jacobian(rig, uv, X + dX)
-        rm, _ = _residuals_and_jacobian(rig, uv, X - dX)
-        assert np.allclose((rp - rm) / (2 * h), J[..., i], rtol=1e-6, atol=1e-4)
+    rig = _stack_cameras(cams, poses)
+    assert not rig.cv_cameras  # skew: the hand-written projection
+    K0 = K.copy()
+    K0[0, 1] = 0.0
+    cams0 = [CameraModel((640, 480), K0, c.D, c.distortion_model) for c in cams]
+    uv0 = np.stack(_project(cams0, poses, X))
+    cv_rig = _stack_cameras(cams0, poses)
+    assert cv_rig.cv_cameras  # zero skew: the cv2.projectPoints path
+    # the hand-written fused projection, and the cv2.projectPoints path of zero-skew rigs
+    for rig, uv in ((rig, uv), (cv_rig._replace(cv_cameras=()), uv0), (cv_rig, uv0)):
+        r, J = _residuals_and_jacobian(rig, np.zeros_like(uv), X)
+        assert np.max(np.abs(r - uv)) < 1e-10
+        h = 1e-6
+        for i in range(3):
+            dX = np.zeros(3)
+            dX[i] = h
+            rp, _ = _residuals_and_jacobian(rig, uv, X + dX)
+            rm, _ = _residuals_and_jacobian(rig, uv, X - dX)
+            assert np.allclose((rp - rm) / (2 * h), J[..., i], rtol=1e-6, atol=1e-4)
+    behind = X.copy()
+    behind[0, 2] = -1.0
+    uv = uv0
+    for rig in (cv_rig._replace(cv_cameras=()), cv_rig):
+        r, J = _residuals_and_jacobian(rig, uv, behind)
+        assert np.isnan(r[0, 0]).all() and np.isfinite(r[:, 1:]).all()
 
 
 def test_reused_triangulator_equals_the_step_by_step_pipeline() -> None:
