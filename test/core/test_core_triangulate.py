@@ -150,9 +150,9 @@ def test_fused_projection_matches_camera_model_and_jacobian_matches_finite_diffe
     rat = CameraModel((640, 480), K, [-0.2, 0.05, 0.001, 0.002, 0.01, 0.1, 0.01, 0.002],
                       "rational_polynomial")
     cams, poses = [LEFT, rat], POSES
-    uv = np.stack(_project(cams, poses, X))
-    rig = _stack_cameras(cams, poses)
-    assert not rig.cv_cameras  # skew: the hand-written projection
+    uv_s = np.stack(_project(cams, poses, X))
+    skew_rig = _stack_cameras(cams, poses)
+    assert not skew_rig.cv_cameras  # skew: the hand-written projection
     K0 = K.copy()
     K0[0, 1] = 0.0
     cams0 = [CameraModel((640, 480), K0, c.D, c.distortion_model) for c in cams]
@@ -160,7 +160,7 @@ def test_fused_projection_matches_camera_model_and_jacobian_matches_finite_diffe
     cv_rig = _stack_cameras(cams0, poses)
     assert cv_rig.cv_cameras  # zero skew: the cv2.projectPoints path
     # the hand-written fused projection, and the cv2.projectPoints path of zero-skew rigs
-    for rig, uv in ((rig, uv), (cv_rig._replace(cv_cameras=()), uv0), (cv_rig, uv0)):
+    for rig, uv in ((skew_rig, uv_s), (cv_rig._replace(cv_cameras=()), uv0), (cv_rig, uv0)):
         r, J = _residuals_and_jacobian(rig, np.zeros_like(uv), X)
         assert np.max(np.abs(r - uv)) < 1e-10
         h = 1e-6
