@@ -341,8 +341,10 @@ def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray
     behind a camera, as in the hand-written version.
     """
     M, N = uv.shape[:2]
-    r = np.empty((M, N, 2))
-    J = np.empty((M, N, 2, 3))
+    # point-major buffers, returned as camera-major views: _refine's per-point (N, 2 M)
+    # rows are then reshapes of the same memory instead of transposed copies
+    r = np.empty((N, M, 2)).transpose(1, 0, 2)
+    J = np.empty((N, M, 2, 3)).transpose(1, 0, 2, 3)
     for k, (K, D) in enumerate(rig.cv_cameras):
         Xc = X @ rig.Rt[k] + rig.t[k]
         proj, jac = cv2.projectPoints(Xc, _ZERO3, _ZERO3, K, D)
