@@ -9,10 +9,9 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import NotEnoughSamplesError
-from calib_ros.tracking.so3 import _angular_rates, _log_batch, _unwrap_rotvecs
+from calib_ros.tracking.so3 import _angular_rates_batch, _exp_batch, _log_batch, _unwrap_rotvecs
 
 FloatArray = NDArray[np.float64]
 
@@ -104,11 +103,8 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     value = coef[:, 0]
     rate = coef[:, 1] / h
     accel = 2.0 * coef[:, 2] / h**2
-    R = Rotation.from_rotvec(value[:, 3:]).as_matrix() @ R_ref
-    omega = np.empty((B, 3))
-    alpha = np.empty((B, 3))
-    for k in range(B):
-        omega[k], alpha[k] = _angular_rates(value[k, 3:], rate[k, 3:], accel[k, 3:])
+    R = _exp_batch(value[:, 3:]) @ R_ref
+    omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
     if n > p:
         res = np.einsum("mn,bnk->bmk", resid_op, Y)
         s2 = np.einsum("bij,bij->bj", res, res) / (n - p)  # (B, 6) residual variance

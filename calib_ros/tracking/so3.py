@@ -107,6 +107,50 @@ def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     return np.array(omega), np.array(alpha)
 
 
+def _cross_batch(u: FloatArray, v: FloatArray) -> FloatArray:
+    """Row-wise u x v of (n, 3) arrays (np.cross's axis handling costs more than this)."""
+    return u[:, _CYC1] * v[:, _CYC2] - u[:, _CYC2] * v[:, _CYC1]
+
+
+#: Cyclic index shifts of the cross product: (u x v)_i = u_{i+1} v_{i+2} - u_{i+2} v_{i+1}.
+_CYC1, _CYC2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+    """:func:`_angular_rates` of (n, 3) rows at once: (n, 3) omega and alpha.
+
+    The same coefficients and series thresholds as :func:`_jl_coefficients` and
+    :func:`_jl_rate_coefficients`, as arrays: one set of array operations for all the
+    bodies of a frame instead of one Python-float evaluation per body.
+    """
+    theta2 = np.einsum("ni,ni->n", phi, phi)
+    small6, small4 = theta2 < 1e-6, theta2 < 1e-4
+    t2 = np.where(small6, 1.0, theta2)  # no 0 / 0 where the series replaces the closed form
+    th = np.sqrt(t2)
+    s, c = np.sin(th), np.cos(th)
+    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
+    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
+    a_cl = (1.0 - c) / t2
+    b_cl = (th - s) / (t2 * th)
+    a = np.where(small6, a_ser, a_cl)[:, None]
+    b = np.where(small6, b_ser, b_cl)[:, None]
+    rb = np.where(small4, b_ser, b_cl)[:, None]
+    da = np.where(small4, -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
+                  (th * s - 2.0 * (1.0 - c)) / (t2 * t2))
+    db = np.where(small4, -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0,
+                  (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th))
+    p_d = _cross_batch(phi, phi_d)
+    pp_d = _cross_batch(phi, p_d)
+    p_dd = _cross_batch(phi, phi_dd)
+    pp_dd = _cross_batch(phi, p_dd)
+    omega = phi_d + a * p_d + b * pp_d
+    pd = np.einsum("ni,ni->n", phi, phi_d)
+    alpha = (phi_dd + a * p_dd + b * pp_dd + (da * pd)[:, None] * p_d
+             + (db * pd)[:, None] * pp_d + rb * _cross_batch(phi_d, p_d))
+    return omega, alpha
+
+
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
     """Make rotation vectors continuous (add 2 pi k along the axis) visiting ``order``.
 
@@ -148,6 +192,38 @@ def _log_batch(M: FloatArray) -> FloatArray:
     if near_pi.any():
         phi[near_pi] = Rotation.from_matrix(M[near_pi]).as_rotvec()
     return phi
+
+
+def _exp_batch(phi: FloatArray) -> FloatArray:
+    """(n, 3, 3) rotations of (n, 3) rotation vectors (SO(3) exp map, Rodrigues).
+
+    R = cos(theta) I + (sin(theta) / theta) phi^ + (2 sin^2(theta / 2) / theta^2) phi phi^T,
+    with the series of both coefficients near 0 (no cancellation: the half-angle form).
+    Written out for the same reason as :func:`_log_batch`: scipy's
+    ``Rotation.from_rotvec(...).as_matrix()`` costs more than the whole rest of a frame's
+    kinematics fit on a handful of bodies.
+    """
+    phi = np.asarray(phi, float).reshape(-1, 3)
+    theta2 = np.einsum("ni,ni->n", phi, phi)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)  # no 0 / 0 (no np.errstate context either)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+    half = np.sin(0.5 * safe) / safe
+    b = np.where(small, 0.5 - theta2 / 24.0, 2.0 * half * half)
+    R = (b[:, None, None] * phi[:, :, None]) * phi[:, None, :]
+    ap = a[:, None] * phi
+    c = np.cos(theta)
+    R[:, 0, 0] += c
+    R[:, 1, 1] += c
+    R[:, 2, 2] += c
+    R[:, 0, 1] -= ap[:, 2]
+    R[:, 1, 0] += ap[:, 2]
+    R[:, 0, 2] += ap[:, 1]
+    R[:, 2, 0] -= ap[:, 1]
+    R[:, 1, 2] -= ap[:, 0]
+    R[:, 2, 1] += ap[:, 0]
+    return R
 
 
 #: Index of vex(S) = [S21, S02, S10] in a (3, 3) matrix.

@@ -17,7 +17,7 @@ from calib_ros.tracking.kinematics import (
     left_jacobian_rate,
 )
 from calib_ros.tracking.local_poly import _fit_window
-from calib_ros.tracking.so3 import _angular_rates, _quaternion
+from calib_ros.tracking.so3 import _angular_rates, _angular_rates_batch, _exp_batch, _quaternion
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])
@@ -92,6 +92,22 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         assert np.allclose(omega, Jl @ phid, rtol=0, atol=1e-14)
         assert np.allclose(alpha, Jl @ phidd + left_jacobian_rate(phi, phid) @ phid, rtol=0,
                            atol=1e-14)
+    # the batched rates (the tracker's path) and the batched exp map, across the same
+    # thresholds, against the per-row forms and scipy
+    rows = []
+    for theta2 in (0.0, 1e-9, 5e-7, 2e-6, 5e-5, 2e-4, 0.3, 9.0):
+        phi = rng.normal(size=3)
+        rows.append(phi * np.sqrt(theta2) / np.linalg.norm(phi))
+    phis, phids, phidds = np.array(rows), rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
+    omegas, alphas = _angular_rates_batch(phis, phids, phidds)
+    for i in range(8):
+        omega, alpha = _angular_rates(phis[i], phids[i], phidds[i])
+        assert np.allclose(omegas[i], omega, rtol=0, atol=1e-14)
+        assert np.allclose(alphas[i], alpha, rtol=0, atol=1e-14)
+    vecs = np.concatenate([rng.normal(size=(20, 3)) * sc for sc in (1e-9, 1e-5, 1e-4, 0.1, 3.0)]
+                          + [np.zeros((1, 3)), np.array([[np.pi, 0.0, 0.0]])])
+    assert np.allclose(_exp_batch(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
+                       atol=1e-15)
     # Quaternion: every branch of Markley's choice (identity, 180 deg about x, y, z, random),
     # same sign as scipy; a matrix off orthonormal by 1e-8 takes scipy's orthogonalization.
     Rs = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
