@@ -33,7 +33,6 @@ The window fit is :mod:`calib_ros.tracking.local_poly`, the SO(3) helpers
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import islice
@@ -182,19 +181,30 @@ class KinematicsEstimator:
         self.min_samples = degree + 2 if min_samples is None else max(int(min_samples),
                                                                       degree + 1)
         self.max_gap_s = window_s / 4.0 if max_gap_s is None else float(max_gap_s)
-        self._stamps: deque[int] = deque(maxlen=max_samples)
-        self._R: deque[FloatArray] = deque(maxlen=max_samples)
-        self._t: deque[FloatArray] = deque(maxlen=max_samples)
+        self._history = _History(int(max_samples))
         self._last_q: FloatArray | None = None
 
+    @property
+    def _stamps(self) -> IntArray:
+        """(n,) stamps of the history (ns), oldest first (a view: read, don't keep)."""
+        return self._history.stamps
+
+    @property
+    def _R(self) -> FloatArray:
+        """(n, 3, 3) orientations of the history (a view)."""
+        return self._history.R
+
+    @property
+    def _t(self) -> FloatArray:
+        """(n, 3) positions of the history (a view)."""
+        return self._history.t
+
     def __len__(self) -> int:
-        return len(self._stamps)
+        return len(self._history)
 
     def clear(self) -> None:
         """Forget the history (e.g. after the body was lost)."""
-        self._stamps.clear()
-        self._R.clear()
-        self._t.clear()
+        self._history.clear()
         self._last_q = None
 
     def add(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
@@ -204,21 +214,17 @@ class KinematicsEstimator:
             InputError: a stamp not after the previous one, or a malformed pose.
         """
         stamp_ns = int(stamp_ns)
-        if self._stamps and stamp_ns <= self._stamps[-1]:
+        h = self._history
+        last = h.last_stamp()
+        if last is not None and stamp_ns <= last:
             raise InputError(f"stamp {stamp_ns} ns is not after the previous pose's "
-                             f"{self._stamps[-1]} ns; add poses in time order")
+                             f"{last} ns; add poses in time order")
         t = np.asarray(t, float).reshape(3)
         if not np.isfinite(t).all():
             raise InputError(f"position {t.tolist()} is not finite")
-        self._stamps.append(stamp_ns)
-        self._R.append(_as_matrix(R))
-        self._t.append(t)
+        h.append(stamp_ns, _as_matrix(R), t)
         # Drop history older than 4 windows (estimates are for recent times).
-        horizon = stamp_ns - int(4e9 * self.window_s)
-        while self._stamps[0] < horizon:
-            self._stamps.popleft()
-            self._R.popleft()
-            self._t.popleft()
+        h.drop_before(stamp_ns - int(4e9 * self.window_s))
 
     def estimate(self, stamp_ns: int | None = None) -> BodyKinematics:
         """Estimate at ``stamp_ns``: by default the latest pose (causal) or the latest time
@@ -228,9 +234,9 @@ class KinematicsEstimator:
             NotEnoughSamplesError: too few poses in the window, none near the query (body
                 lost), or (centered) none after the query time yet.
         """
-        if not self._stamps:
+        if not len(self._history):
             raise NotEnoughSamplesError("no poses yet")
-        stamps = np.fromiter(self._stamps, np.int64, len(self._stamps))
+        stamps = self._stamps
         if stamp_ns is None:
             stamp_ns = int(stamps[-1]) - (int(5e8 * self.window_s)
                                           if self.mode == "centered" else 0)
@@ -239,6 +245,66 @@ class KinematicsEstimator:
                          self._last_q)
         self._last_q = k.quaternion
         return k
+
+
+class _History:
+    """A body's pose history in preallocated arrays: the ring buffer of the estimator.
+
+    Appends write in place and every window is a contiguous slice (no per-frame copy of
+    a deque into arrays); when the arrays are full, the kept poses move to the front once
+    (capacity twice the bound: amortized one copy per pose).
+    """
+
+    def __init__(self, max_samples: int) -> None:
+        self.max_samples = max(int(max_samples), 1)
+        cap = 2 * self.max_samples
+        self._st = np.empty(cap, np.int64)
+        self._R = np.empty((cap, 3, 3))
+        self._t = np.empty((cap, 3))
+        self._a = 0  # rows [_a, _b) hold the history
+        self._b = 0
+
+    def __len__(self) -> int:
+        return self._b - self._a
+
+    def clear(self) -> None:
+        self._a = self._b = 0
+
+    def last_stamp(self) -> int | None:
+        return int(self._st[self._b - 1]) if self._b > self._a else None
+
+    def append(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
+        if self._b == len(self._st):  # full: the kept poses to the front
+            n = min(self._b - self._a, self.max_samples - 1)
+            a = self._b - n
+            self._st[:n] = self._st[a:self._b]
+            self._R[:n] = self._R[a:self._b]
+            self._t[:n] = self._t[a:self._b]
+            self._a, self._b = 0, n
+        b = self._b
+        self._st[b] = stamp_ns
+        self._R[b] = R
+        self._t[b] = t
+        self._b = b + 1
+        if self._b - self._a > self.max_samples:  # the bound (a deque's maxlen)
+            self._a = self._b - self.max_samples
+
+    def drop_before(self, horizon_ns: int) -> None:
+        """Forget the poses stamped before ``horizon_ns``."""
+        if self._b > self._a and self._st[self._a] < horizon_ns:
+            self._a += int(np.searchsorted(self._st[self._a:self._b], horizon_ns, "left"))
+
+    @property
+    def stamps(self) -> IntArray:
+        return self._st[self._a:self._b]
+
+    @property
+    def R(self) -> FloatArray:
+        return self._R[self._a:self._b]
+
+    @property
+    def t(self) -> FloatArray:
+        return self._t[self._a:self._b]
 
 
 def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatArray],
@@ -308,7 +374,7 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     groups: dict[tuple[bytes, float, int, str, int], list[tuple[int, int, int]]] = {}
     stamp_arrays = []
     for j, e in enumerate(estimators):
-        stamps = np.fromiter(e._stamps, np.int64, len(e._stamps))
+        stamps = e._stamps
         stamp_arrays.append(stamps)
         if not len(stamps):
             out[j] = NotEnoughSamplesError("no poses yet")

@@ -326,3 +326,25 @@ def test_not_enough_samples_and_lost_body_are_reported_not_extrapolated() -> Non
     traj = estimate_trajectory([0, 10**9, 2 * 10**9], np.tile(np.eye(3), (3, 1, 1)),
                                np.zeros((3, 3)), window_s=0.25)
     assert len(traj.stamps_ns) == 0 and len(traj.skipped) == 3
+
+
+def test_history_ring_buffer_keeps_what_a_bounded_deque_keeps() -> None:
+    """The estimator's preallocated history (appends in place, compaction when full, the
+    max_samples bound and the 4-window horizon) holds the poses a bounded deque would."""
+    from collections import deque
+
+    rng = np.random.default_rng(9)
+    est = KinematicsEstimator(window_s=0.25, max_samples=7)
+    ref: deque[tuple[int, np.ndarray]] = deque(maxlen=7)
+    stamp = 0
+    for i in range(60):
+        stamp += int(rng.choice([10**7, 3 * 10**8]))  # gaps beyond 4 windows now and then
+        t = rng.normal(size=3)
+        est.add(stamp, np.eye(3), t)
+        ref.append((stamp, t))
+        while ref[0][0] < stamp - 10**9:
+            ref.popleft()
+        assert est._stamps.tolist() == [s for s, _ in ref], i
+        assert np.array_equal(est._t, np.array([v for _, v in ref]))
+    est.clear()
+    assert len(est) == 0
