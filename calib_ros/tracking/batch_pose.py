@@ -231,7 +231,21 @@ class BatchReprojection:
         inlier = np.ones(len(body), bool)
         r2_max = r2_unit * s2[body]
         converged = np.zeros(B, bool)
-        for _ in range(4):  # fit; reject the worst observations beyond the circle, refit
+
+        def judged(res: FloatArray, J: FloatArray, step: FloatArray
+                   ) -> tuple[FloatArray, BoolArray]:
+            """Squared residuals after ``step`` (to first order) and the inlier set they
+            give: beyond the circle and near the body's worst (within 2x in distance) out;
+            an outlier drags the fit, so its neighbours' residuals grow too: they are
+            judged again after the refit without it."""
+            res = res + np.einsum("pkj,pj->pk", J, step[body])
+            r2 = np.einsum("pk,pk->p", res, res)
+            worst = np.zeros(B)
+            np.maximum.at(worst, body, np.where(inlier, r2, 0.0))
+            return r2, (r2 <= r2_max) | (inlier & (r2 < 0.25 * worst[body]))
+
+        for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
+            early: BoolArray | None = None
             w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
             # a body left with too few observations: kept solvable, reported inconsistent
             few = (np.bincount(body, weights=inlier, minlength=B) < 4)[:, None, None]
@@ -259,15 +273,22 @@ class BatchReprojection:
                     converged = np.minimum(lengths[-1], nxt) < 1e-4
                     if converged.all():
                         break
+                    if pass_ == 0 and it == 1:
+                        # Two steps from the start are within a few standard deviations
+                        # of the optimum: outliers are plain there, and a changed inlier
+                        # set ends this pass now instead of converging first on points
+                        # about to be rejected (the refit converges on the new set and
+                        # judges it again, so the stable-set rule below is unchanged).
+                        _, new = judged(res, J, step)
+                        if not np.array_equal(new, inlier):
+                            early = new
+                            break
+            if early is not None:
+                converged[:] = False
+                inlier = early
+                continue
             # the residuals after the last step, to first order in it
-            res = res + np.einsum("pkj,pj->pk", J, step[body])
-            r2 = np.einsum("pk,pk->p", res, res)
-            # beyond the circle and near the body's worst (within 2x in distance): an
-            # outlier drags the fit, so its neighbours' residuals grow too; they are
-            # judged again after the refit without it
-            worst = np.zeros(B)
-            np.maximum.at(worst, body, np.where(inlier, r2, 0.0))
-            new = (r2 <= r2_max) | (inlier & (r2 < 0.25 * worst[body]))
+            r2, new = judged(res, J, step)
             if np.array_equal(new, inlier):
                 break
             inlier = new
