@@ -556,6 +556,11 @@ def _undistort_init(camera: CameraModel, uv: FloatArray) -> FloatArray:
     """
     if camera.is_fisheye:  # eq. 1f inverted (rays beyond 90 degrees come out NaN)
         return camera.undistort_points(uv)
+    K = np.asarray(camera.K, float)
+    if K[0, 1] == 0.0:  # no skew: OpenCV applies K^-1 itself (one call per camera)
+        xy = cv2.undistortPoints(np.asarray(uv, float).reshape(-1, 1, 2), K,
+                                 np.asarray(camera.D), criteria=_UNDISTORT_CRITERIA)
+        return np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     xy_d = camera.pixels_to_normalized(uv)
     xy = cv2.undistortPoints(xy_d.reshape(-1, 1, 2), np.eye(3), np.asarray(camera.D),
                              criteria=_UNDISTORT_CRITERIA)
