@@ -17,7 +17,7 @@ from calib_ros.tracking.kinematics import (
     left_jacobian_rate,
 )
 from calib_ros.tracking.local_poly import _fit_window
-from calib_ros.tracking.so3 import _angular_rates, _quaternion
+from calib_ros.tracking.so3 import _angular_rates, _angular_rates_batch, _exp_batch, _quaternion
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])
@@ -92,6 +92,22 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         assert np.allclose(omega, Jl @ phid, rtol=0, atol=1e-14)
         assert np.allclose(alpha, Jl @ phidd + left_jacobian_rate(phi, phid) @ phid, rtol=0,
                            atol=1e-14)
+    # the batched rates (the tracker's path) and the batched exp map, across the same
+    # thresholds, against the per-row forms and scipy
+    rows = []
+    for theta2 in (0.0, 1e-9, 5e-7, 2e-6, 5e-5, 2e-4, 0.3, 9.0):
+        phi = rng.normal(size=3)
+        rows.append(phi * np.sqrt(theta2) / np.linalg.norm(phi))
+    phis, phids, phidds = np.array(rows), rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
+    omegas, alphas = _angular_rates_batch(phis, phids, phidds)
+    for i in range(8):
+        omega, alpha = _angular_rates(phis[i], phids[i], phidds[i])
+        assert np.allclose(omegas[i], omega, rtol=0, atol=1e-14)
+        assert np.allclose(alphas[i], alpha, rtol=0, atol=1e-14)
+    vecs = np.concatenate([rng.normal(size=(20, 3)) * sc for sc in (1e-9, 1e-5, 1e-4, 0.1, 3.0)]
+                          + [np.zeros((1, 3)), np.array([[np.pi, 0.0, 0.0]])])
+    assert np.allclose(_exp_batch(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
+                       atol=1e-15)
     # Quaternion: every branch of Markley's choice (identity, 180 deg about x, y, z, random),
     # same sign as scipy; a matrix off orthonormal by 1e-8 takes scipy's orthogonalization.
     Rs = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
@@ -310,3 +326,25 @@ def test_not_enough_samples_and_lost_body_are_reported_not_extrapolated() -> Non
     traj = estimate_trajectory([0, 10**9, 2 * 10**9], np.tile(np.eye(3), (3, 1, 1)),
                                np.zeros((3, 3)), window_s=0.25)
     assert len(traj.stamps_ns) == 0 and len(traj.skipped) == 3
+
+
+def test_history_ring_buffer_keeps_what_a_bounded_deque_keeps() -> None:
+    """The estimator's preallocated history (appends in place, compaction when full, the
+    max_samples bound and the 4-window horizon) holds the poses a bounded deque would."""
+    from collections import deque
+
+    rng = np.random.default_rng(9)
+    est = KinematicsEstimator(window_s=0.25, max_samples=7)
+    ref: deque[tuple[int, np.ndarray]] = deque(maxlen=7)
+    stamp = 0
+    for i in range(60):
+        stamp += int(rng.choice([10**7, 3 * 10**8]))  # gaps beyond 4 windows now and then
+        t = rng.normal(size=3)
+        est.add(stamp, np.eye(3), t)
+        ref.append((stamp, t))
+        while ref[0][0] < stamp - 10**9:
+            ref.popleft()
+        assert est._stamps.tolist() == [s for s, _ in ref], i
+        assert np.array_equal(est._t, np.array([v for _, v in ref]))
+    est.clear()
+    assert len(est) == 0
