@@ -52,15 +52,41 @@ LOCAL_SCALE_CAP = 3.0
 MIN_GROUP_CORNERS = 4
 
 
+def _group_medians(values: FloatArray, group: NDArray[np.intp],
+                   counts: NDArray[np.intp]) -> FloatArray:
+    """Median of ``values`` within each group, as :func:`numpy.median` gives it.
+
+    Args:
+        values: (V,) values.
+        group: (V,) group index 0..G-1 of each value.
+        counts: (G,) number of values per group (all > 0).
+
+    Returns:
+        (G,) medians.
+    """
+    ordered = values[np.lexsort((values, group))]
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    return 0.5 * (ordered[starts + (counts - 1) // 2] + ordered[starts + counts // 2])
+
+
 def _group_scales(residuals: FloatArray, groups: NDArray[np.int64]) -> FloatArray:
-    """Per row, :func:`_robust_sigma` of the rows sharing its group (0 in small groups)."""
-    out = np.zeros(len(residuals))
-    order = np.argsort(groups, kind="stable")
-    _, starts = np.unique(groups[order], return_index=True)
-    for idx in np.split(order, starts[1:]):
-        if len(idx) >= MIN_GROUP_CORNERS:
-            out[idx] = _robust_sigma(residuals[idx])
-    return out
+    """Per row, :func:`_robust_sigma` of the rows sharing its group (0 in small groups).
+
+    Vectorized (two sorts instead of one median pair per group): the same values as
+    ``_robust_sigma`` applied group by group.
+    """
+    if not len(groups):
+        return np.zeros(0)
+    rows = np.asarray(residuals, float).reshape(len(groups), -1)
+    per_row = rows.shape[1]
+    _, inverse, row_counts = np.unique(groups, return_inverse=True, return_counts=True)
+    group = np.repeat(inverse.ravel(), per_row)
+    counts = row_counts * per_row
+    values = rows.ravel()
+    med = _group_medians(values, group, counts)
+    mad = _group_medians(np.abs(values - med[group]), group, counts)
+    scale = np.where(row_counts >= MIN_GROUP_CORNERS, 1.4826 * mad, 0.0)
+    return scale[inverse.ravel()]
 
 
 def corner_scales(residuals: FloatArray, lengths: Sequence[int],
