@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import sys
 import threading
 import time
@@ -182,8 +183,10 @@ class _BodyOutputs:
 
 
 class TrackerNode(WorkerStatusNode):
-    """Live stereo rigid-body tracker (module docstring lists topics; parameters in
-    :class:`~calib_ros.ros.tracker_config.TrackerConfig`).
+    """Live stereo rigid-body tracker.
+
+    The module docstring lists the topics; the parameters are those of
+    :class:`~calib_ros.ros.tracker_config.TrackerConfig`.
 
     Args:
         node_name: node name (default ``tracker``).
@@ -231,7 +234,7 @@ class TrackerNode(WorkerStatusNode):
         # Image sizes are checked against the calibration, per pair, on the worker.
         self._ingest = StereoIngest(bad=self._bad, slop_ns=cfg.slop_ns,
                                     max_pending=cfg.max_pending,
-                                    submit=lambda pair: self._worker.submit(pair))
+                                    submit=self._submit)
         self._lock = threading.Lock()  # worker-written state read by the status timer
         self._tracked_frames = 0
         self._waiting = 0
@@ -264,15 +267,16 @@ class TrackerNode(WorkerStatusNode):
         for side, topic in enumerate((cfg.left_topic, cfg.right_topic)):
             if self.resolve_topic_name(topic).endswith("/compressed"):
                 self.create_subscription(CompressedImage, topic,
-                                         lambda m, s=side: self._on_compressed(s, m), IMAGE_QOS)
+                                         functools.partial(self._on_compressed, side),
+                                         IMAGE_QOS)
             else:
-                self.create_subscription(Image, topic, lambda m, s=side: self._on_image(s, m),
+                self.create_subscription(Image, topic, functools.partial(self._on_image, side),
                                          IMAGE_QOS)
         if cfg.use_camera_info:
-            for side, topic in (("left", cfg.left_camera_info_topic),
+            for name, topic in (("left", cfg.left_camera_info_topic),
                                 ("right", cfg.right_camera_info_topic)):
                 self.create_subscription(CameraInfo, topic,
-                                         lambda m, s=side: self._on_camera_info(s, m),
+                                         functools.partial(self._on_camera_info, name),
                                          LATCHED_QOS)
             self.create_subscription(TransformStamped, cfg.extrinsics_topic,
                                      self._on_extrinsics, LATCHED_QOS)
@@ -294,6 +298,10 @@ class TrackerNode(WorkerStatusNode):
     # ------------------------------------------------------------------ ingest (executor)
 
     @guarded_callback()
+    def _submit(self, pair: Pair[Frame]) -> None:
+        """Hand ``pair`` to the worker (it replaces, and counts as dropped, a waiting pair)."""
+        self._worker.submit(pair)
+
     def _on_image(self, side: int, msg: Image) -> None:
         self._ingest.on_image(side, msg)
 
@@ -327,11 +335,15 @@ class TrackerNode(WorkerStatusNode):
         self._maybe_install_calibration()
 
     def _maybe_install_calibration(self) -> None:
-        """Build a Tracker once both CameraInfos and the extrinsics are in, and again
-        whenever one of them changes (the worker swaps it in before its next frame)."""
+        """Build a Tracker once both CameraInfos and the extrinsics are in.
+
+        It is built again whenever one of them changes; the worker swaps it in before its
+        next frame. A CameraInfo or extrinsics message that does not make a calibration is
+        reported as a bad message and leaves the current Tracker in place.
+        """
         if len(self._infos) < 2 or self._extrinsics is None:
             return
-        try:  # a hostile latched CameraInfo must not end the node (issue 18)
+        try:  # a hostile latched CameraInfo must not end the node
             left = camera_info_from_msg(self._infos["left"], camera_name="left").camera
             right = camera_info_from_msg(self._infos["right"], camera_name="right").camera
             R, T = transform_to_extrinsics(self._extrinsics)
@@ -365,8 +377,14 @@ class TrackerNode(WorkerStatusNode):
             out.tracked_stamps.clear()
 
     def ready_for(self, published: int) -> bool:
-        """For a lock-step :class:`~calib_ros.ros.player.BagPlayer`: all ``published``
-        images were received and the worker has nothing left to do."""
+        """Whether a lock-step :class:`~calib_ros.ros.player.BagPlayer` may publish on.
+
+        Args:
+            published: images the player has published so far (both topics).
+
+        Returns:
+            True when all ``published`` images were received and the worker is idle.
+        """
         return self.images_received >= published and self._worker.idle
 
     @property
@@ -423,8 +441,16 @@ class TrackerNode(WorkerStatusNode):
 
     def _publish_views(self, result: FrameResult, gray_left: NDArray[np.uint8],
                        tracker: Tracker) -> None:
-        """tf of the bodies (and once the camera's), then the throttled annotated image
-        and markers when someone subscribes (worker thread)."""
+        """Publish the views of ``result`` (worker thread).
+
+        The bodies' tf (and once the camera's), then, when someone subscribes, the annotated
+        left image and the markers, throttled to ``annotate_rate_hz``.
+
+        Args:
+            result: the tracked frame.
+            gray_left: the left image (8-bit gray) the annotation is drawn on.
+            tracker: the tracker that produced ``result`` (camera and world frame).
+        """
         if self._tf_pub is not None and TFMessage is not None:
             transforms = body_transforms(result, self.config.body_frame_prefix)
             if transforms:
@@ -457,12 +483,14 @@ class TrackerNode(WorkerStatusNode):
         header = Header(stamp=ns_to_time(result.stamp_ns), frame_id=result.frame_id)
         for br, out in zip(result.bodies, self._outputs, strict=True):
             if br.tracked:
-                t, q = br.t_world_body, br.quaternion
+                t, q, C = br.t_world_body, br.quaternion, br.covariance
+                if t is None or q is None or C is None:
+                    raise InputError(f"body {br.name!r} is tracked but has no pose")
                 pose = Pose(position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
                             orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
                                                    w=float(q[3])))
                 out.pose.publish(PoseStamped(header=header, pose=pose))
-                cov = np.ascontiguousarray(br.covariance, float).reshape(36)
+                cov = np.ascontiguousarray(C, float).reshape(36)
                 out.pose_cov.publish(PoseWithCovarianceStamped(
                     header=header, pose=PoseWithCovariance(pose=pose, covariance=cov)))
                 out.poses_published += 1
@@ -521,8 +549,12 @@ class TrackerNode(WorkerStatusNode):
     # ------------------------------------------------------------------ status
 
     def status(self) -> TrackerStatus:
-        """What the node did so far (rate, latency and processing time over the last
-        ``status_period_s``)."""
+        """Summarize what the node did so far.
+
+        Returns:
+            The counts since the start; rate, latency and processing time over the last
+            ``status_period_s``.
+        """
         stats = self._ingest.synchronizer.stats
         horizon = time.monotonic() - self.config.status_period_s
         with self._lock:

@@ -76,20 +76,32 @@ class ArucoMarkerPattern:
 
     @cached_property
     def _texture(self) -> NDArray[np.uint8]:
-        return cv2.aruco.generateImageMarker(aruco_dictionary(self.dictionary),
-                                             int(self.marker_id), int(self.texture_px))
+        return np.asarray(cv2.aruco.generateImageMarker(
+            aruco_dictionary(self.dictionary), int(self.marker_id), int(self.texture_px)),
+            dtype=np.uint8)
 
     @property
     def points_2d(self) -> FloatArray:
+        """(4, 2) marker corners on the face (m), in OpenCV's ArUco corner order."""
         h = 0.5 * self.square
         return np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(a_min, a_max, b_min, b_max) of the marker and its white margin (m)."""
         h = 0.5 * self.square + (self.margin or 0.25 * self.square)
         return (-h, h, -h, h)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Reflectance in [0, 1] at face coordinates (a, b) (m); 1 (white) off the marker.
+
+        Args:
+            a: face coordinates to the right (m), any shape.
+            b: face coordinates down the marker (m), the shape of ``a``.
+
+        Returns:
+            The reflectance, the shape of ``a``.
+        """
         n = self.texture_px / self.square
         col = np.floor((a + 0.5 * self.square) * n).astype(np.int64)
         row = np.floor((b + 0.5 * self.square) * n).astype(np.int64)
@@ -111,14 +123,25 @@ class DotPattern:
 
     @property
     def points_2d(self) -> FloatArray:
+        """(1, 2) the disc centre on the face (m)."""
         return np.zeros((1, 2))
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(a_min, a_max, b_min, b_max) of the square plate (m)."""
         h = 0.5 * self.plate * self.square
         return (-h, h, -h, h)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Reflectance 0 or 1 at face coordinates (a, b) (m): the disc or the plate.
+
+        Args:
+            a: face coordinates (m), any shape.
+            b: face coordinates (m), the shape of ``a``.
+
+        Returns:
+            The reflectance, the shape of ``a`` (1 on the disc when ``polarity`` is bright).
+        """
         disc = (a * a + b * b) <= (0.5 * self.square) ** 2
         return np.where(disc, 1.0, 0.0) if self.polarity == "bright" else np.where(disc, 0.0, 1.0)
 
@@ -131,9 +154,13 @@ class BodyState:
     """Exact state of a body at one instant (world = left optical frame).
 
     Attributes:
-        R: (3, 3) body to world. position: (3,) body origin (m).
-        velocity (m/s), acceleration (m/s^2), angular_velocity (rad/s, world,
-        R_dot R^T = omega^), angular_acceleration (rad/s^2, world): each (3,).
+        R: (3, 3) rotation body to world.
+        position: (3,) body origin in the world (m).
+        velocity: (3,) velocity of the body origin (m/s).
+        acceleration: (3,) acceleration of the body origin (m/s^2).
+        angular_velocity: (3,) angular velocity in the world frame, R_dot R^T = omega^
+            (rad/s).
+        angular_acceleration: (3,) derivative of ``angular_velocity`` (rad/s^2, world).
     """
 
     R: FloatArray
@@ -147,12 +174,16 @@ class BodyState:
 class Motion(Protocol):
     """An analytic motion: the exact state at time t (s)."""
 
-    def state(self, t_s: float) -> BodyState: ...
+    def state(self, t_s: float) -> BodyState:
+        """The exact state at time ``t_s`` (s)."""
+        ...
 
-    def describe(self) -> dict[str, Any]: ...
+    def describe(self) -> dict[str, Any]:
+        """The motion's type and parameters as JSON-ready values (for the truth file)."""
+        ...
 
 
-def _unit(v: Sequence[float]) -> FloatArray:
+def _unit(v: Sequence[float] | FloatArray) -> FloatArray:
     a = np.asarray(v, float)
     return a / np.linalg.norm(a)
 
@@ -162,9 +193,13 @@ class PendulumMotion:
     """Rigid pendulum: theta(t) = amplitude sin(2 pi f t + phase) about ``axis`` through ``pivot``.
 
     Attributes:
-        pivot: (3,) m. axis: (3,) unit rotation axis. rest_position: (3,) body origin at
-        theta = 0 (m). R0: (3, 3) body orientation at theta = 0. amplitude_rad, frequency_hz,
-        phase_rad: the swing.
+        pivot: (3,) point on the rotation axis (m, world).
+        axis: (3,) unit rotation axis (world).
+        rest_position: (3,) body origin at theta = 0 (m, world).
+        R0: (3, 3) body orientation at theta = 0.
+        amplitude_rad: swing amplitude (rad).
+        frequency_hz: swing frequency (Hz).
+        phase_rad: swing phase at t = 0 (rad).
     """
 
     pivot: FloatArray
@@ -176,6 +211,7 @@ class PendulumMotion:
     phase_rad: float = 0.0
 
     def state(self, t_s: float) -> BodyState:
+        """The exact state at time ``t_s`` (s): pose and its first two derivatives."""
         w = 2 * np.pi * self.frequency_hz
         ph = w * t_s + self.phase_rad
         th = self.amplitude_rad * np.sin(ph)
@@ -189,6 +225,7 @@ class PendulumMotion:
                          np.cross(alpha, r) + np.cross(omega, np.cross(omega, r)), omega, alpha)
 
     def describe(self) -> dict[str, Any]:
+        """The motion's type and parameters as JSON-ready values (R0 as a rotation vector)."""
         return {"type": "pendulum", "pivot": self.pivot.tolist(), "axis": self.axis.tolist(),
                 "rest_position": self.rest_position.tolist(),
                 "rotvec0": matrix_to_rotvec(self.R0).tolist(),
@@ -201,9 +238,18 @@ class HelixMotion:
     """Body on a helix about the optical frame's y axis, wobbling about two axes.
 
     Attributes:
-        center: (3,) m. radius_m, rate_radps (angular rate around the helix), climb_mps
-        (upwards speed), phase_rad. R0: rest orientation. axis1, axis2: (3,) unit wobble
-        axes; amp1_rad, amp2_rad, freq1_hz, freq2_hz: wobble amplitudes and frequencies.
+        center: (3,) helix centre at t = 0 (m, world).
+        radius_m: helix radius (m).
+        rate_radps: angular rate around the helix (rad/s).
+        climb_mps: upwards speed (m/s, along -y).
+        R0: (3, 3) rest orientation.
+        axis1: (3,) unit axis of the first wobble (world).
+        axis2: (3,) unit axis of the second wobble (turned by the first).
+        amp1_rad: amplitude of the first wobble (rad).
+        amp2_rad: amplitude of the second wobble (rad).
+        freq1_hz: frequency of the first wobble (Hz).
+        freq2_hz: frequency of the second wobble (Hz).
+        phase_rad: angle around the helix at t = 0 (rad).
     """
 
     center: FloatArray
@@ -220,6 +266,7 @@ class HelixMotion:
     phase_rad: float = 0.0
 
     def state(self, t_s: float) -> BodyState:
+        """The exact state at time ``t_s`` (s): pose and its first two derivatives."""
         r, w, ph = self.radius_m, self.rate_radps, self.rate_radps * t_s + self.phase_rad
         p = self.center + np.array([r * np.cos(ph), -self.climb_mps * t_s, r * np.sin(ph)])
         v = np.array([-r * w * np.sin(ph), -self.climb_mps, r * w * np.cos(ph)])
@@ -239,6 +286,7 @@ class HelixMotion:
         return BodyState(A1 @ A2 @ self.R0, p, v, a, omega, alpha)
 
     def describe(self) -> dict[str, Any]:
+        """The motion's type and parameters as JSON-ready values (R0 as a rotation vector)."""
         return {"type": "helix", "center": self.center.tolist(), "radius_m": self.radius_m,
                 "rate_radps": self.rate_radps, "climb_mps": self.climb_mps,
                 "rotvec0": matrix_to_rotvec(self.R0).tolist(), "axis1": self.axis1.tolist(),
@@ -357,6 +405,8 @@ class TrackingScene:
     def target(self, index: int, camera: int) -> Target:
         """All markers of frame ``index`` as faces in the world frame, for camera 0/1."""
         centre = np.zeros(3) if camera == 0 else -self.rig.R.T @ self.rig.T
+        # Face.pattern (core.targets) is annotated with the board classes only; the renderer
+        # uses just the Pattern protocol, which ArucoMarkerPattern and DotPattern implement.
         faces = []
         n_markers = sum(len(b.markers) if b.kind == "aruco" else len(b.points)
                         for b in self.bodies)
@@ -373,9 +423,9 @@ class TrackingScene:
                         continue
                     R = s.R @ m.R_body_marker
                     t = s.R @ (m.position - body.origin_offset_m) + s.position
-                    faces.append(Face(ArucoMarkerPattern(body.dictionary, m.marker_id,  # type: ignore[arg-type]
-                                                         body.marker_size_m), R, t,
-                                      f"{body.name}/{m.marker_id}"))
+                    marker = ArucoMarkerPattern(body.dictionary, m.marker_id, body.marker_size_m)
+                    name = f"{body.name}/{m.marker_id}"
+                    faces.append(Face(marker, R, t, name))  # type: ignore[arg-type]  # Face.pattern: boards only
             else:
                 for k, p in enumerate(body.points):
                     j += 1
@@ -384,9 +434,9 @@ class TrackingScene:
                     X = s.R @ p + s.position
                     z = _unit(X - centre)  # the disc faces the camera (like a sphere)
                     x = _unit(np.cross([0.0, 1.0, 0.0], z))
-                    faces.append(Face(DotPattern(body.dot_diameter_m, body.polarity),  # type: ignore[arg-type]
-                                      np.column_stack([x, np.cross(z, x), z]), X,
-                                      f"{body.name}/{k}"))
+                    dot = DotPattern(body.dot_diameter_m, body.polarity)
+                    R_face = np.column_stack([x, np.cross(z, x), z])
+                    faces.append(Face(dot, R_face, X, f"{body.name}/{k}"))  # type: ignore[arg-type]  # Face.pattern: boards only
         return Target("tracking", tuple(faces))
 
     def render_frame(self, index: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
@@ -445,11 +495,20 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
 
     Args:
         markers: ``aruco`` (4 fiducials per body, DICT_4X4_50) or ``dots`` (4 dots per body).
-        n_frames: stereo frames. rate_hz: frame rate. seed: image noise seed.
+        n_frames: number of stereo frames (>= 1).
+        rate_hz: frame rate (Hz).
+        seed: seed of the image noise and of the hidden markers.
         n_bodies: 1-2 (a pendulum and a helix across the view) or 3-4 (a 2 x 2 grid).
         rig: the stereo rig (default :func:`calib_ros.synth.rig.default_rig`).
         options: render options (default: camera-like noise 1.5, blur 0.6).
         hidden_fraction: probability of hiding each marker from each camera per frame.
+
+    Returns:
+        The scene (rendered lazily, frame by frame).
+
+    Raises:
+        InputError: ``n_frames`` < 1, ``n_bodies`` outside 1 to 4, unknown ``markers``, a
+            non-positive ``rate_hz`` or ``hidden_fraction`` outside [0, 1).
     """
     from calib_ros.synth.rig import default_rig
 

@@ -198,15 +198,17 @@ def track_bag(bag: Path | str, *, calibration: Path | str | Calibration,
         bodies: a bodies.yaml path or the bodies.
         world: world frame (a world.yaml path or a WorldFrame); None: the left optical frame.
         mode: kinematics fit, ``centered`` (offline) or ``causal`` (as live).
-        window_s: kinematics window (s). degree: local polynomial degree (2 or 3). The
-            defaults (0.35 s, cubic) suit the centered offline fit at 30 Hz: on a symmetric
-            window the cubic's acceleration equals the quadratic's and its rates lose the
-            quadratic's truncation bias (``bench/bench_tracker_baseline.py`` prints both);
-            the live node's causal fit keeps 0.25 s, quadratic.
+        window_s: kinematics window (s). The defaults (0.35 s, cubic) suit the centered
+            offline fit at 30 Hz: on a symmetric window the cubic's acceleration equals the
+            quadratic's and its rates lose the quadratic's truncation bias
+            (``bench/bench_tracker_baseline.py`` prints both); the live node's causal fit
+            keeps 0.25 s, quadratic.
+        degree: local polynomial degree of the kinematics fit (2 or 3).
         sigma_px: pixel noise (px); None: estimated online (stereo).
         single_camera: left camera only (fiducial bodies by PnP).
-        left_topic, right_topic: image topics. slop_ms: stereo pairing tolerance (ms;
-            default half a frame).
+        left_topic: left image topic.
+        right_topic: right image topic.
+        slop_ms: stereo pairing tolerance (ms); None: half a frame.
         point: ``origin`` or ``center_of_mass`` (from the bodies file): the body point
             whose velocity and acceleration the export gives.
         gravity: (3,) gravity direction in the world frame; default the world file's.
@@ -373,10 +375,13 @@ def truth_errors(truth: Any, frames: Sequence[FrameResult], k: int,
         br, i = r.bodies[k], index.get(r.stamp_ns)
         if not br.tracked or i is None:
             continue
-        e = br.t_world_body - st["position"][i]
+        R, t, C = br.R_world_body, br.t_world_body, br.covariance
+        if R is None or t is None or C is None:
+            raise InputError(f"frame {r.stamp_ns}: body {br.name!r} is tracked but has no pose")
+        e = t - st["position"][i]
         pos.append(e)
-        nees.append(float(e @ np.linalg.solve(br.covariance[:3, :3], e)))
-        rot.append(rotation_angle(br.R_world_body @ st["R"][i].T))
+        nees.append(float(e @ np.linalg.solve(C[:3, :3], e)))
+        rot.append(rotation_angle(R @ st["R"][i].T))
     d: dict[str, Any] = {
         "position_rmse_m": _rmse(np.array(pos).reshape(-1, 3)),
         "rotation_rmse_deg": float(np.degrees(np.sqrt(np.mean(np.square(rot))))) if rot

@@ -200,7 +200,8 @@ def make_fiducial_body(name: str, markers: Sequence[FiducialMarker], *, dictiona
                          f"{dict_size - 1})")
     offset = np.zeros(3) if origin_offset_m is None else _vector(origin_offset_m,
                                                                  f"body {name!r} origin_offset")
-    pts, pids = [], []
+    pts: list[FloatArray] = []
+    pids: list[int] = []
     corners = marker_corners(marker_size_m)
     for m in markers:
         if point_mode == "corners":

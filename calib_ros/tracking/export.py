@@ -99,7 +99,8 @@ def pure_product(w: FloatArray, e: FloatArray) -> FloatArray:
     """Hamilton product [0, w] (x) e, row by row.
 
     Args:
-        w: (M, 3) vectors. e: (M, 4) quaternions, scalar first.
+        w: (M, 3) vectors.
+        e: (M, 4) quaternions, scalar first.
 
     Returns:
         (M, 4) scalar first: (-w . e_v, e0 w + w x e_v).
@@ -110,8 +111,16 @@ def pure_product(w: FloatArray, e: FloatArray) -> FloatArray:
 
 
 def euler_parameters(quaternions_xyzw: FloatArray) -> FloatArray:
-    """(M, 4) scalar-first Euler parameters of (M, 4) (x, y, z, w) quaternions, with each
-    row's sign chosen nearest the previous row (continuous through 180 degrees)."""
+    """Scalar-first Euler parameters of (x, y, z, w) quaternions, continuous in sign.
+
+    Each row's sign is chosen nearest the previous row (continuous through 180 degrees).
+
+    Args:
+        quaternions_xyzw: (M, 4) unit quaternions (x, y, z, w).
+
+    Returns:
+        (M, 4) Euler parameters (e0, e1, e2, e3), scalar first.
+    """
     q = np.asarray(quaternions_xyzw, float).reshape(-1, 4)
     e = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
     for i in range(1, len(e)):
@@ -180,10 +189,18 @@ def dynamics_export(traj: KinematicsTrajectory, *, point_body: FloatArray | None
 
 
 def rate_covariance(variances: FloatArray | None, kind: str) -> FloatArray:
-    """(36,) row-major 6x6 covariance of a geometry_msgs Twist (``kind='twist'``: linear
-    then angular velocity) or Accel (``'accel'``) from (6, 3) kinematics variances
-    (:data:`SIGMA_ROWS` order): diagonal; all zeros but element 0 = -1 (the ROS "unknown"
-    convention) when a variance is unknown.
+    """The (36,) row-major 6x6 covariance of a geometry_msgs Twist or Accel.
+
+    Diagonal: linear then angular variances; all zeros but element 0 = -1 (the ROS
+    "unknown" convention) when a variance is unknown.
+
+    Args:
+        variances: (6, 3) kinematics variances in :data:`SIGMA_ROWS` order, or None
+            (unknown).
+        kind: ``twist`` (velocities) or ``accel`` (accelerations).
+
+    Returns:
+        (36,) covariance, row-major.
     """
     rows = (2, 4) if kind == "twist" else (3, 5)
     d = np.full(6, np.nan) if variances is None else np.concatenate(

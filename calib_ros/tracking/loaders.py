@@ -48,9 +48,17 @@ def load_stereo_calibration(folder: Path | str
 
 
 def load_world_frame(path: Path | str) -> WorldFrame:
-    """A world frame YAML: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3):
-    the pose of the world in the left camera, x_left = R x_world + t; optional ``gravity``
-    (3 numbers: its direction in the world frame, any length).
+    """Load a world frame YAML file.
+
+    Keys: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3): the pose of
+    the world in the left camera, x_left = R x_world + t; optional ``gravity`` (3 numbers:
+    its direction in the world frame, any length).
+
+    Args:
+        path: the YAML file.
+
+    Returns:
+        The world frame.
 
     Raises:
         InputError: unreadable or malformed.

@@ -174,7 +174,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
     Args:
         image: grey or BGR image (uint8).
         polarity: ``bright`` (light dots on darker surroundings) or ``dark``.
-        min_area_px, max_area_px: accepted blob areas (px).
+        min_area_px: smallest accepted blob area (px).
+        max_area_px: largest accepted blob area (px).
         min_contrast: no dots when the brightest pixel is less than this above the median
             (an empty image gives no false dots).
         threshold: fixed grey level instead of the automatic one.
@@ -252,15 +253,18 @@ class StereoCandidates:
 
 
 class EpipolarMatcher:
-    """Pairs left and right points along epipolar lines (rectified rows), or, with a
-    fisheye (``equidistant``) camera, along epipolar curves: the test is then on the
-    unprojected unit rays (:meth:`CameraModel.unproject`, any angle, beyond 90 degrees too),
-    not on a rectified pinhole image, which loses every ray at or beyond its own 90 degrees
-    and stretches pixel errors by tan towards its edges.
+    """Pairs left and right points along epipolar lines (rectified rows) or curves.
+
+    With a fisheye (``equidistant``) camera the pairs are along epipolar curves: the test
+    is then on the unprojected unit rays (:meth:`CameraModel.unproject`, any angle, beyond
+    90 degrees too), not on a rectified pinhole image, which loses every ray at or beyond
+    its own 90 degrees and stretches pixel errors by tan towards its edges.
 
     Args:
-        left, right: camera models.
-        R, T: x_right = R x_left + T (m).
+        left: left camera model.
+        right: right camera model.
+        R: (3, 3) rotation of the stereo extrinsics, x_right = R x_left + T.
+        T: (3,) translation of the stereo extrinsics (m).
         tol_px: largest |y_left - y_right| after rectification (px).
         min_disparity_px: smallest disparity (px); points in front of the rig have a
             positive one (CALIB_ZERO_DISPARITY rectification).
@@ -425,7 +429,8 @@ def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArr
     Args:
         points: (P, 3) triangulated candidates (m).
         models: per body its (N_b, 3) model points (m).
-        left, right: (P,) left and right dot index of each candidate (a dot is used once).
+        left: (P,) left dot index of each candidate (a dot is used once).
+        right: (P,) right dot index of each candidate (a dot is used once).
         tol_m: tolerance on a distance (m): a number, or a (P, P) matrix per candidate pair
             (e.g. k sigma of the distance from the point covariances).
         min_points: a body needs at least this many labelled dots.

@@ -121,10 +121,11 @@ class MonocularTracker:
         ids = [m for m in body.marker_ids if m in seen]
         idx = np.searchsorted(det.ids, ids)
         if body.point_mode == "corners":
-            pids = np.concatenate([4 * m + np.arange(4) for m in ids]) if ids else []
+            pids = (np.concatenate([4 * m + np.arange(4, dtype=np.int64) for m in ids])
+                    if ids else np.zeros(0, np.int64))
             uv = det.corners[idx].reshape(-1, 2)
         else:
-            pids = np.array(ids)
+            pids = np.array(ids, dtype=np.int64)
             uv = det.centers[idx]
         rows = [self._row_of[k][int(p)] for p in pids]
         if len(rows) < 4:

@@ -83,16 +83,17 @@ def pose_from_points(camera: CameraModel, model_points: FloatArray, image_points
         return _monocular_pose(rvec, tvec, res, J, sigma_px, len(obj))
     K, D = _opencv_camera(camera)
     try:
-        ok, rvec, tvec = cv2.solvePnP(obj, img, K, D, flags=cv2.SOLVEPNP_SQPNP)
+        ok, rvec0, tvec0 = cv2.solvePnP(obj, img, K, D, flags=cv2.SOLVEPNP_SQPNP)
         if not ok:
             raise SolverError("PnP found no pose for these points")
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, D, rvec, tvec, criteria=crit)
-        proj, jac = cv2.projectPoints(obj, rvec, tvec, K, D)
+        rvec_lm, tvec_lm = cv2.solvePnPRefineLM(obj, img, K, D, rvec0, tvec0, criteria=crit)
+        proj, jac = cv2.projectPoints(obj, rvec_lm, tvec_lm, K, D)
     except cv2.error as err:
         raise SolverError(f"PnP failed: {err}") from err
-    res = proj.reshape(-1, 2) - img
-    return _monocular_pose(rvec, tvec, res, jac[:, :6], sigma_px, len(obj))
+    res = np.asarray(proj, dtype=float).reshape(-1, 2) - img
+    return _monocular_pose(np.asarray(rvec_lm, dtype=float), np.asarray(tvec_lm, dtype=float),
+                           res, np.asarray(jac, dtype=float)[:, :6], sigma_px, len(obj))
 
 
 def _fisheye_pnp(camera: CameraModel, obj: FloatArray, img: FloatArray
@@ -158,9 +159,13 @@ def points_on_plane(camera: CameraModel, R_cam_world: FloatArray, t_cam_world: F
 
     Args:
         camera: the camera (raw, distorted pixels).
-        R_cam_world, t_cam_world: the camera pose, x_cam = R x_world + t.
+        R_cam_world: (3, 3) camera orientation, x_cam = R_cam_world x_world + t_cam_world.
+        t_cam_world: (3,) camera translation (m).
         uv: (N, 2) pixels.
         plane: (4,) plane coefficients (A, B, C, D) in the world frame.
+
+    Returns:
+        (N, 3) world points (m).
     """
     xy = camera.undistort_points(np.asarray(uv, float))
     P = projection_matrix(np.eye(3), R_cam_world, t_cam_world)  # normalized camera

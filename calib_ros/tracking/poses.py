@@ -102,7 +102,7 @@ def _continuous(quats: list[FloatArray | None]) -> list[FloatArray | None]:
 
 
 def _smoothed_rows(track: BodyTrack) -> dict[int, list[str]]:
-    """stamp -> the formatted smoothed columns (x_m .. the last sigma)."""
+    """Map each stamp to its formatted smoothed columns (x_m .. the last sigma)."""
     ex = track.export
     if ex is None:
         return {}
@@ -122,8 +122,17 @@ def _smoothed_rows(track: BodyTrack) -> dict[int, list[str]]:
 
 
 def write_poses_csv(target: Path | str, run: TrackRun) -> list[Path]:
-    """One CSV per body (:data:`CSV_COLUMNS`): a ``.csv`` path names the file of a single
-    body, or ``<stem>_<body>.csv`` beside it for several; any other path is a folder.
+    """Write one CSV per body (:data:`CSV_COLUMNS`).
+
+    A ``.csv`` path names the file of a single body, or ``<stem>_<body>.csv`` beside it
+    for several; any other path is a folder.
+
+    Args:
+        target: the ``.csv`` file or the folder.
+        run: the tracking run.
+
+    Returns:
+        The files written, in body order.
 
     Raises:
         InputError: the folder cannot be created or a file cannot be written.
@@ -143,8 +152,12 @@ def write_poses_csv(target: Path | str, run: TrackRun) -> list[Path]:
             row = [str(r.stamp_ns), _fmt((r.stamp_ns - t0) * 1e-9), br.status]
             row += smooth.get(r.stamp_ns, empty)
             if br.tracked and q is not None:
-                row += [_fmt(v) for v in br.t_world_body] + [_fmt(v) for v in q]
-                row += [_fmt(v) for v in br.position_sigma_m]  # type: ignore[union-attr]
+                t, sigma = br.t_world_body, br.position_sigma_m
+                if t is None or sigma is None:
+                    raise InputError(f"frame {r.stamp_ns}: body {br.name!r} is tracked but "
+                                     "has no pose")
+                row += [_fmt(v) for v in t] + [_fmt(v) for v in q]
+                row += [_fmt(v) for v in sigma]
             else:
                 row += [""] * 10
             lines.append(row)
@@ -172,10 +185,10 @@ def _messages(run: TrackRun) -> Iterator[Any]:
     Point, Quat = ty["geometry_msgs/msg/Point"], ty["geometry_msgs/msg/Quaternion"]
     Vec = ty["geometry_msgs/msg/Vector3"]
     kin_at: dict[tuple[int, int], int] = {}
-    for k, tr in enumerate(run.tracks):
-        if tr.trajectory is not None:
-            for i, s in enumerate(tr.trajectory.stamps_ns):
-                kin_at[(k, int(s))] = i
+    for k, body_track in enumerate(run.tracks):
+        if body_track.trajectory is not None:
+            for j, s in enumerate(body_track.trajectory.stamps_ns):
+                kin_at[(k, int(s))] = j
     quats = [_continuous([r.bodies[k].quaternion for r in run.frames])
              for k in range(len(run.tracks))]
 
@@ -196,7 +209,10 @@ def _messages(run: TrackRun) -> Iterator[Any]:
             base = f"/tracker/{track.name}"
             q = quats[k][f]
             if br.tracked and q is not None:
-                pose = pose_msg(br.t_world_body, q)  # type: ignore[arg-type]
+                if br.t_world_body is None:
+                    raise InputError(f"frame {r.stamp_ns}: body {br.name!r} is tracked but "
+                                     "has no pose")
+                pose = pose_msg(br.t_world_body, q)
                 yield ser(ty["geometry_msgs/msg/PoseStamped"](header=header, pose=pose),
                           "geometry_msgs/msg/PoseStamped", f"{base}/pose", r.stamp_ns)
                 pwc = ty["geometry_msgs/msg/PoseWithCovariance"](

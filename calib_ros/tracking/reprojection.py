@@ -89,8 +89,11 @@ class ReprojectionPose:
 
 
 def _cross_rows(p: FloatArray, J: FloatArray) -> FloatArray:
-    """(N, 2, 3) rows p_i x J_ir: the product -J (p^) row by row (a (p^) = -(p x a)^T... so
-    -a (p^) = p x a), written out on components (np.cross costs more at this size)."""
+    """(N, 2, 3) rows p_i x J_ir: the product -J (p^) row by row.
+
+    a (p^) = -(p x a)^T, so -a (p^) = p x a; written out on components (np.cross costs more
+    at this size).
+    """
     px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
     ax, ay, az = J[:, :, 0], J[:, :, 1], J[:, :, 2]
     return np.stack([py * az - pz * ay, pz * ax - px * az, px * ay - py * ax], axis=2)
@@ -141,10 +144,10 @@ class StereoReprojection:
             proj, Jx = fisheye.project_jacobian(xc)
             res = proj - uv
         else:
-            proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
-                                          self._D[cam])
-            res = proj.reshape(-1, 2) - uv
-            Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
+            proj_cv, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
+                                             self._D[cam])
+            res = np.asarray(proj_cv, dtype=float).reshape(-1, 2) - uv
+            Jx = np.asarray(jac, dtype=float)[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
         if A is not None:
             Jx = Jx @ A  # d u / d x_left
         J = np.empty((len(X), 2, 6))
@@ -158,8 +161,11 @@ class StereoReprojection:
         """ML pose from ``obs`` starting at (R0, t0) (module docstring).
 
         Args:
-            obs: the body's observations. R0, t0: initial pose, x_left = R0 x_body + t0.
-            sigma_px: pixel noise (px). bias_px: detector bias floor (px).
+            obs: the body's observations.
+            R0: (3, 3) initial orientation, x_left = R0 x_body + t0.
+            t0: (3,) initial translation (m).
+            sigma_px: pixel noise (px).
+            bias_px: detector bias floor (px), added in quadrature to ``sigma_px``.
             k_sigma: rejection threshold (1-D equivalent sigmas; the 2-D circle is the
                 chi-square(2) quantile of the same tail probability).
             iterations: Gauss-Newton steps per pass (stops earlier on convergence).
@@ -200,7 +206,7 @@ class StereoReprojection:
         if n_in < 4:
             raise NotEnoughPointsError(f"{n_in} image points left after outlier rejection")
         try:
-            cov = np.linalg.inv(H) * s2
+            cov = np.asarray(np.linalg.inv(H) * s2, dtype=float)
         except np.linalg.LinAlgError as err:
             raise DegenerateGeometryError("the observations do not determine the pose") \
                 from err

@@ -83,6 +83,7 @@ class RigidFit:
 
     @property
     def n_inliers(self) -> int:
+        """Number of points used in the fit."""
         return int(self.inliers.sum())
 
     def transform(self, points_body: FloatArray) -> FloatArray:
@@ -210,8 +211,11 @@ def fit_rigid(model_points: FloatArray, measured: FloatArray, *,
 def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | None,
          inliers: BoolArray, max_iterations: int, dropped: tuple[int, ...] = (),
          *, strict: bool = True, info_all: FloatArray | None = None) -> RigidFit:
-    """The fit on the inliers; ``info_all``: inv(C) of all points when already computed
-    (fit_rigid_robust inverts once for all its trial fits)."""
+    """The fit on the inliers.
+
+    ``info_all`` is inv(C) of all points when already computed (fit_rigid_robust inverts
+    once for all its trial fits).
+    """
     n = int(inliers.sum())
     if n < 3:
         raise NotEnoughPointsError(
@@ -229,7 +233,7 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
     else:
         wi = np.ones(n) if w is None else w[inliers]
     R, t = _kabsch(xi, yi, wi)
-    if info is not None:
+    if info is not None and info_all is not None:  # both set together when C is given
         def cost(R: FloatArray, t: FloatArray) -> tuple[float, FloatArray, FloatArray]:
             """Mahalanobis cost, R x and the residuals (reused by the next iteration)."""
             Rx = xi @ R.T
@@ -287,7 +291,7 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
 def _information(C: FloatArray) -> FloatArray:
     """(N, 3, 3) inverses of the point covariances, with a clear error when singular."""
     try:
-        return np.linalg.inv(C)
+        return np.asarray(np.linalg.inv(C), dtype=float)
     except np.linalg.LinAlgError as err:
         raise InputError("a point covariance is singular; give positive definite "
                          "covariances") from err
@@ -312,7 +316,10 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
     fitted parameters), floored at ``sigma_floor_m`` so that noise-free data drop nothing.
 
     Args:
-        model_points, measured, weights, covariances: as :func:`fit_rigid`.
+        model_points: (N, 3) marker positions in the body frame (m).
+        measured: (N, 3) the same markers measured in the world frame (m), same order.
+        weights: (N,) relative weights (isotropic), as :func:`fit_rigid`.
+        covariances: (N, 3, 3) measurement covariances (m^2), as :func:`fit_rigid`.
         k_sigma: rejection threshold in (1-D equivalent) standard deviations.
         min_points: never drop below this many points (at least 3).
         sigma_floor_m: smallest residual scale without covariances (m).
@@ -337,6 +344,8 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
         fit = _fit(x, y, w, C, inliers, 20, tuple(dropped), info_all=info)
         n = int(inliers.sum())
         if C is not None:
+            if fit.normalized_residuals is None:
+                raise SolverError("the rigid fit returned no normalized residuals")
             d = fit.normalized_residuals
         else:
             dist = np.linalg.norm(fit.residuals_m, axis=1)
@@ -386,8 +395,10 @@ def _threshold(k_sigma: float) -> float:
 
 def _cost(fit: RigidFit, w: FloatArray | None, info: FloatArray | None,
           mask: BoolArray) -> float:
-    """Fit cost over the masked points: Mahalanobis chi^2 (``info`` = inv(C)), or the
-    weighted RSS."""
+    """Fit cost over the masked points.
+
+    The Mahalanobis chi^2 with ``info`` (= inv(C)), otherwise the weighted RSS.
+    """
     e = fit.residuals_m[mask]
     if info is not None:
         return float(np.einsum("ni,nij,nj->", e, info[mask], e))
