@@ -35,7 +35,11 @@ from calib_ros.tracking.poses import CSV_COLUMNS, write_poses_csv, write_poses_m
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``calib-ros track``."""
+    """Add the arguments of ``calib-ros track``.
+
+    Args:
+        p: the subcommand's parser.
+    """
     p.add_argument("--bag", type=Path, required=True, help="rosbag2 folder or bare .mcap")
     p.add_argument("--calibration", type=Path, required=True,
                    help="folder with left.yaml, right.yaml, stereo.yaml")
@@ -69,7 +73,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Track, write the outputs, print the summary."""
+    """Track, write the outputs, print the summary.
+
+    Args:
+        args: the parsed arguments of :func:`add_arguments`.
+
+    Returns:
+        The exit code, 0.
+
+    Raises:
+        InputError: ``--out`` exists without ``--force`` or its folder is missing; and
+            everything :func:`~calib_ros.tracking.api.track_bag` raises.
+    """
     if args.out is not None and args.out.exists() and not args.force:  # before tracking
         raise InputError(f"{args.out} exists; pass --force to replace it")
     if args.out is not None and args.out.suffix == ".mcap" and not args.out.parent.is_dir():
@@ -111,7 +126,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def add_synth_arguments(sub: Any) -> None:
-    """``calib-ros synth tracking`` (registered by ``calib_ros.cli.synth``)."""
+    """Add ``calib-ros synth tracking`` (registered by ``calib_ros.cli.synth``).
+
+    Args:
+        sub: the ``synth`` subparsers (``argparse`` ``add_subparsers`` result).
+    """
     from calib_ros.synth.tracking import MARKER_KINDS
 
     p = sub.add_parser("tracking", help="rigid bodies with markers on analytic trajectories",
@@ -131,7 +150,14 @@ def add_synth_arguments(sub: Any) -> None:
 
 
 def calibration_files(rig: Any) -> dict[str, str]:
-    """left.yaml, right.yaml, stereo.yaml of a synthetic rig, as the calibrator writes them."""
+    """left.yaml, right.yaml, stereo.yaml of a synthetic rig, as the calibrator writes them.
+
+    Args:
+        rig: the :class:`~calib_ros.synth.rig.StereoRig` (its exact cameras and extrinsics).
+
+    Returns:
+        File name to YAML text.
+    """
     from calib_ros.core.results import MonoCalibration, StereoCalibration
     from calib_ros.core.stereo import rectify
     from calib_ros.io.camera_yaml import camera_info_to_yaml, stereo_to_yaml
@@ -174,7 +200,19 @@ def calibration_files(rig: Any) -> dict[str, str]:
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    """Render the tracking bag; prints a one-line summary on stdout."""
+    """Render the tracking bag with its truth, bodies and calibration files.
+
+    Prints a one-line summary on stdout.
+
+    Args:
+        args: the parsed arguments of :func:`add_synth_arguments`.
+
+    Returns:
+        The exit code, 0.
+
+    Raises:
+        InputError: ``--out`` exists without ``--force``, or invalid scene options.
+    """
     import yaml
 
     from calib_ros.io.bags import write_image_bag

@@ -150,7 +150,15 @@ def _vector3(v: NDArray[np.float64]) -> Vector3:
 
 
 def points_to_cloud(points: NDArray[np.float64], header: Header) -> PointCloud2:
-    """(K, 3) points (m) as an unorganized PointCloud2 with float32 x, y, z."""
+    """(K, 3) points (m) as an unorganized PointCloud2 with float32 x, y, z.
+
+    Args:
+        points: (K, 3) points (m).
+        header: stamp and frame of the cloud.
+
+    Returns:
+        The cloud message (height 1, width K).
+    """
     xyz = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3), dtype="<f4")
     return PointCloud2(header=header, height=1, width=len(xyz), fields=_XYZ_FIELDS,
                        is_bigendian=False, point_step=12, row_step=12 * len(xyz),
@@ -585,7 +593,15 @@ class TrackerNode(WorkerStatusNode):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Console script ``tracker_node``: spin one TrackerNode until shut down."""
+    """Console script ``tracker_node``: spin one TrackerNode until shut down.
+
+    Args:
+        args: the command line, ROS arguments included (default ``sys.argv``).
+
+    Returns:
+        The exit code: 0 after ``--help`` or a shutdown by signal, that of a
+        configuration error otherwise.
+    """
     from calib_ros.ros.calibrator_config import parameter_help
     from calib_ros.ros.scripting import run_node_main
     from calib_ros.ros.tracker_config import _DESCRIPTIONS

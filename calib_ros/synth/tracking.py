@@ -175,7 +175,14 @@ class Motion(Protocol):
     """An analytic motion: the exact state at time t (s)."""
 
     def state(self, t_s: float) -> BodyState:
-        """The exact state at time ``t_s`` (s)."""
+        """The exact state at one instant.
+
+        Args:
+            t_s: time since the first frame (s).
+
+        Returns:
+            The pose and its first two derivatives.
+        """
         ...
 
     def describe(self) -> dict[str, Any]:
@@ -211,7 +218,14 @@ class PendulumMotion:
     phase_rad: float = 0.0
 
     def state(self, t_s: float) -> BodyState:
-        """The exact state at time ``t_s`` (s): pose and its first two derivatives."""
+        """The exact state at one instant.
+
+        Args:
+            t_s: time since the first frame (s).
+
+        Returns:
+            The pose and its first two derivatives.
+        """
         w = 2 * np.pi * self.frequency_hz
         ph = w * t_s + self.phase_rad
         th = self.amplitude_rad * np.sin(ph)
@@ -266,7 +280,14 @@ class HelixMotion:
     phase_rad: float = 0.0
 
     def state(self, t_s: float) -> BodyState:
-        """The exact state at time ``t_s`` (s): pose and its first two derivatives."""
+        """The exact state at one instant.
+
+        Args:
+            t_s: time since the first frame (s).
+
+        Returns:
+            The pose and its first two derivatives.
+        """
         r, w, ph = self.radius_m, self.rate_radps, self.rate_radps * t_s + self.phase_rad
         p = self.center + np.array([r * np.cos(ph), -self.climb_mps * t_s, r * np.sin(ph)])
         v = np.array([-r * w * np.sin(ph), -self.climb_mps, r * w * np.cos(ph)])
@@ -300,7 +321,18 @@ class HelixMotion:
 
 def fiducial_plate(name: str, first_id: int, *, size_m: float = 0.045,
                    spacing_m: float = 0.06, dictionary: str = DEFAULT_DICTIONARY) -> Body:
-    """A body with 4 fiducials on a shallow pyramid (tilted 15 degrees outwards, 1 cm relief)."""
+    """A body with 4 fiducials on a shallow pyramid (tilted 15 degrees outwards, 1 cm relief).
+
+    Args:
+        name: body name.
+        first_id: id of the first marker (the four take ``first_id`` .. ``first_id + 3``).
+        size_m: marker side (m).
+        spacing_m: distance between neighbouring marker centres (m).
+        dictionary: cv2.aruco dictionary name.
+
+    Returns:
+        The body (``center`` point mode).
+    """
     h = 0.5 * spacing_m
     markers = []
     for k, (sx, sy) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
@@ -317,7 +349,16 @@ _DOT_LAYOUT = np.array([[0.0, 0.0, 0.0], [0.118, 0.0, 0.0], [-0.016, 0.078, 0.0]
 
 
 def dot_wand(name: str, scale: float = 1.0, *, diameter_m: float = 0.014) -> Body:
-    """A body with 4 dots whose 6 distances differ by at least 17 mm x scale."""
+    """A body with 4 dots whose 6 distances differ by at least 17 mm x scale.
+
+    Args:
+        name: body name.
+        scale: size factor of the dot layout.
+        diameter_m: dot diameter (m).
+
+    Returns:
+        The body, its origin at the dots' centroid.
+    """
     pts = _DOT_LAYOUT * scale
     return make_dot_body(name, pts - pts.mean(axis=0), diameter_m=diameter_m)
 
@@ -346,7 +387,18 @@ def _layout(n_bodies: int) -> list[Motion]:
 
 
 def scene_bodies(markers: str, n_bodies: int) -> tuple[Body, ...]:
-    """The bodies of :func:`tracking_scene`: ``aruco`` plates or ``dots`` wands."""
+    """The bodies of :func:`tracking_scene`: ``aruco`` plates or ``dots`` wands.
+
+    Args:
+        markers: ``aruco`` or ``dots``.
+        n_bodies: number of bodies (1 to 4).
+
+    Returns:
+        The bodies, named ``pendulum``, ``helix``, ``pendulum2``, ``helix2`` in order.
+
+    Raises:
+        InputError: unknown ``markers``.
+    """
     names = ("pendulum", "helix", "pendulum2", "helix2")
     if markers == "aruco":
         return tuple(fiducial_plate(names[k], 4 * k) for k in range(n_bodies))
@@ -371,7 +423,8 @@ class TrackingScene:
         options: render options.
         seed: noise seed.
         rate_hz: frame rate.
-        left_stamps_ns, right_stamps_ns: (N,) header stamps (time 0 = the first left stamp).
+        left_stamps_ns: (N,) left header stamps (ns; time 0 = the first left stamp).
+        right_stamps_ns: (N,) right header stamps (ns).
         topics: {"left", "right"} image topics.
         hidden_fraction: probability that a marker is left out of one camera's image of a
             frame (an occlusion; drawn independently per frame, camera and marker from
@@ -395,15 +448,39 @@ class TrackingScene:
         return len(self.left_stamps_ns)
 
     def time_s(self, index: int) -> float:
-        """Time of frame ``index`` since the first frame (s)."""
+        """Time of frame ``index`` since the first frame (s).
+
+        Args:
+            index: frame index.
+
+        Returns:
+            The time (s), from the left stamps.
+        """
         return float(self.left_stamps_ns[index] - self.left_stamps_ns[0]) * 1e-9
 
     def state(self, index: int, body: int) -> BodyState:
-        """Exact state of body ``body`` at frame ``index``."""
+        """Exact state of a body at a frame.
+
+        Args:
+            index: frame index.
+            body: body index (in :attr:`bodies` order).
+
+        Returns:
+            The state at the frame's left stamp.
+        """
         return self.motions[body].state(self.time_s(index))
 
     def target(self, index: int, camera: int) -> Target:
-        """All markers of frame ``index`` as faces in the world frame, for camera 0/1."""
+        """All markers of a frame as faces in the world frame, for one camera.
+
+        Args:
+            index: frame index.
+            camera: 0 (left) or 1 (right): the dots face this camera, and the hidden
+                markers are drawn per camera.
+
+        Returns:
+            The target to render (markers hidden from this camera left out).
+        """
         centre = np.zeros(3) if camera == 0 else -self.rig.R.T @ self.rig.T
         # Face.pattern (core.targets) is annotated with the board classes only; the renderer
         # uses just the Pattern protocol, which ArucoMarkerPattern and DotPattern implement.
@@ -440,7 +517,14 @@ class TrackingScene:
         return Target("tracking", tuple(faces))
 
     def render_frame(self, index: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-        """Left and right images of frame ``index``."""
+        """Left and right images of a frame.
+
+        Args:
+            index: frame index.
+
+        Returns:
+            The left and right images (uint8).
+        """
         left = render_view(self.rig.left, self.target(index, 0), np.eye(3), np.zeros(3),
                            options=self.options, rng=frame_rng(self.seed, index, 0))
         right = render_view(self.rig.right, self.target(index, 1), self.rig.R, self.rig.T,

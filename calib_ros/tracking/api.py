@@ -64,8 +64,10 @@ class BodyTrack:
     """One body over a whole bag.
 
     Attributes:
-        name: body name. body: its model.
-        n_frames: stereo frames processed. n_tracked: frames where the body was posed.
+        name: body name.
+        body: its model.
+        n_frames: stereo frames processed.
+        n_tracked: frames where the body was posed.
         lost: (stamp_ns, reason) of every frame where it was lost.
         trajectory: smoothed kinematics (None: too few poses for a fit).
         export: the inverse-dynamics export of ``trajectory`` (None likewise).
@@ -93,8 +95,12 @@ class TrackRun:
     """Everything one ``track_bag`` call gave.
 
     Attributes:
-        bag: the bag tracked. frame_id: world frame of every quantity.
-        cameras: ``stereo`` or ``single``. mode, window_s, degree: the kinematics fit.
+        bag: the bag tracked.
+        frame_id: world frame of every quantity.
+        cameras: ``stereo`` or ``single``.
+        mode: kinematics fit, ``centered`` or ``causal``.
+        window_s: kinematics window (s).
+        degree: local polynomial degree of the kinematics fit.
         point: ``origin`` or ``center_of_mass`` (the point of the export's v_c, a_c).
         gravity: (3,) unit gravity direction in the world frame, or None.
         sigma_px: the pixel noise at the end of the run (px).
@@ -125,6 +131,12 @@ class TrackRun:
 
     def track(self, name: str) -> BodyTrack:
         """The track of the body called ``name``.
+
+        Args:
+            name: the body name.
+
+        Returns:
+            Its track.
 
         Raises:
             InputError: no such body.
@@ -363,6 +375,18 @@ def truth_errors(truth: Any, frames: Sequence[FrameResult], k: int,
     ``<key>_within_2_sigma``: the fraction of per-axis errors within 2 of the estimate's
     standard deviations (about 0.95 when the sigmas are honest). None where nothing to
     compare.
+
+    Args:
+        truth: the :class:`~calib_ros.io.truth.TrackingTruth` of the bag.
+        frames: the tracker's per-frame results.
+        k: index of the body in the frames' results.
+        track: the body's track (its name and smoothed kinematics).
+
+    Returns:
+        The errors by key; {} when the truth has no state for the body.
+
+    Raises:
+        InputError: a tracked frame result without a pose.
     """
     from calib_ros.core.rotation import rotation_angle
 

@@ -71,7 +71,14 @@ MAX_MARKERS_PER_BODY = 256
 
 
 def marker_corners(size_m: float) -> FloatArray:
-    """(4, 3) corners of a square marker of side ``size_m`` in its own frame (OpenCV order)."""
+    """(4, 3) corners of a square marker of side ``size_m`` in its own frame (OpenCV order).
+
+    Args:
+        size_m: marker side (m).
+
+    Returns:
+        (4, 3) corners (m), z = 0, centred on the marker.
+    """
     h = 0.5 * float(size_m)
     return np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
 
@@ -178,6 +185,18 @@ def make_fiducial_body(name: str, markers: Sequence[FiducialMarker], *, dictiona
                        origin_offset_m: FloatArray | None = None) -> Body:
     """A body carrying ArUco/AprilTag markers.
 
+    Args:
+        name: body name.
+        markers: the markers (unique ids of ``dictionary``).
+        dictionary: cv2.aruco dictionary name (``DICT_4X4_50``, ``4X4_50``...).
+        marker_size_m: side of the black square of every marker (m).
+        point_mode: ``center`` (one model point per marker, id = marker id) or ``corners``
+            (four per marker, id = 4 marker id + k in OpenCV corner order).
+        origin_offset_m: (3,) the body origin in the marker coordinates (m); None: zero.
+
+    Returns:
+        The body (model points relative to its origin).
+
     Raises:
         InputError: unknown dictionary, an id outside it, duplicate ids, a bad size or
             point mode, fewer than 3 non-collinear model points.
@@ -218,7 +237,17 @@ def make_fiducial_body(name: str, markers: Sequence[FiducialMarker], *, dictiona
 
 
 def aruco_dictionary_name(name: str) -> str:
-    """Canonical ``DICT_...`` spelling of a dictionary name (validated)."""
+    """Canonical ``DICT_...`` spelling of a dictionary name (validated).
+
+    Args:
+        name: dictionary name, with or without the ``DICT_`` prefix.
+
+    Returns:
+        The name with the ``DICT_`` prefix.
+
+    Raises:
+        InputError: not a cv2.aruco dictionary.
+    """
     aruco_dictionary(name)
     return name if name.startswith("DICT_") else f"DICT_{name}"
 
@@ -226,6 +255,16 @@ def aruco_dictionary_name(name: str) -> str:
 def make_dot_body(name: str, positions: FloatArray, *, diameter_m: float = 0.012,
                   polarity: str = "bright", origin_offset_m: FloatArray | None = None) -> Body:
     """A body carrying dot markers (ids 0..N-1 in order).
+
+    Args:
+        name: body name.
+        positions: (N, 3) dot centres in the marker coordinates (m).
+        diameter_m: dot diameter (m).
+        polarity: ``bright`` (light dots on a darker surround) or ``dark``.
+        origin_offset_m: (3,) the body origin in the marker coordinates (m); None: zero.
+
+    Returns:
+        The body (model points relative to its origin).
 
     Raises:
         InputError: fewer than 3 non-collinear dots, coincident dots, bad diameter/polarity.
@@ -257,6 +296,12 @@ def dot_distance_separation(body: Body) -> float:
 
     Dots are labelled by their distances; two nearly equal distances make the labelling
     ambiguous (a symmetric body: the tracker refuses it when this is below its tolerance).
+
+    Args:
+        body: the body (any kind; its model points).
+
+    Returns:
+        The smallest difference (m); inf with fewer than two distances.
     """
     p = body.points
     d = np.sort(np.linalg.norm(p[:, None] - p[None], axis=2)[np.triu_indices(len(p), 1)])
@@ -271,6 +316,13 @@ def _need(d: Mapping[str, Any], key: str, where: str) -> Any:
 
 def body_from_mapping(d: object, *, where: str = "body") -> Body:
     """One body from its mapping (see the module docstring).
+
+    Args:
+        d: the body's mapping, as read from YAML.
+        where: where it comes from, for the error messages.
+
+    Returns:
+        The validated body.
 
     Raises:
         InputError: missing keys, malformed values, or an invalid body (naming ``where``).
@@ -343,6 +395,9 @@ def _body_from_mapping(d: object, *, where: str) -> Body:
 def check_bodies(bodies: Sequence[Body]) -> None:
     """Checks across bodies: unique names, no fiducial id on two bodies of one dictionary.
 
+    Args:
+        bodies: the bodies tracked together.
+
     Raises:
         InputError: naming the clash.
     """
@@ -365,6 +420,13 @@ def check_bodies(bodies: Sequence[Body]) -> None:
 def bodies_from_mapping(data: object, *, source: str = "bodies") -> tuple[Body, ...]:
     """All bodies of a ``bodies.yaml`` mapping (``{bodies: [...]}``), validated.
 
+    Args:
+        data: the whole mapping, as read from YAML.
+        source: where it comes from (e.g. the file), for the error messages.
+
+    Returns:
+        The bodies, in file order.
+
     Raises:
         InputError: anything wrong, naming ``source`` and the body.
     """
@@ -381,7 +443,14 @@ def bodies_from_mapping(data: object, *, source: str = "bodies") -> tuple[Body, 
 
 
 def bodies_to_mapping(bodies: Sequence[Body]) -> dict[str, Any]:
-    """Inverse of :func:`bodies_from_mapping`."""
+    """Inverse of :func:`bodies_from_mapping`.
+
+    Args:
+        bodies: the bodies.
+
+    Returns:
+        ``{"version": 1, "bodies": [...]}``, ready for YAML.
+    """
     return {"version": 1, "bodies": [b.to_mapping() for b in bodies]}
 
 

@@ -53,16 +53,23 @@ class DynamicsExport:
 
     Attributes:
         stamps_ns: (M,) stamps of the estimates (ns).
-        positions: (M, 3) smoothed body origin (m). rotations: (M, 3, 3) body to world.
+        positions: (M, 3) smoothed body origin (m).
+        rotations: (M, 3, 3) rotations body to world.
         euler: (M, 4) Euler parameters e0..e3 (scalar first), sign-continuous.
-        euler_rates: (M, 4) de/dt (1/s). euler_accelerations: (M, 4) d2e/dt2 (1/s^2).
-        velocities, accelerations: (M, 3) of the body origin, world (m/s, m/s^2).
-        angular_velocities, angular_accelerations: (M, 3) world (rad/s, rad/s^2).
-        angular_velocities_body, angular_accelerations_body: (M, 3) body frame.
+        euler_rates: (M, 4) de/dt (1/s).
+        euler_accelerations: (M, 4) d2e/dt2 (1/s^2).
+        velocities: (M, 3) velocity of the body origin, world (m/s).
+        accelerations: (M, 3) acceleration of the body origin, world (m/s^2).
+        angular_velocities: (M, 3) angular velocity, world axes (rad/s).
+        angular_accelerations: (M, 3) angular acceleration, world axes (rad/s^2).
+        angular_velocities_body: (M, 3) angular velocity, body axes (rad/s).
+        angular_accelerations_body: (M, 3) angular acceleration, body axes (rad/s^2).
         point_body: (3,) the chosen point in the body frame (m).
         point_positions: (M, 3) the point in the world frame (m).
-        point_velocities, point_accelerations: (M, 3) of the point, world.
-        point_velocities_body, point_accelerations_body: (M, 3) of the point, body frame.
+        point_velocities: (M, 3) velocity of the point, world axes (m/s).
+        point_accelerations: (M, 3) acceleration of the point, world axes (m/s^2).
+        point_velocities_body: (M, 3) velocity of the point, body axes (m/s).
+        point_accelerations_body: (M, 3) acceleration of the point, body axes (m/s^2).
         gravity: (3,) unit gravity direction in the world frame, or None if not given.
         sigmas: standard deviations (M, 3) per world axis: ``position``, ``rotation``
             (rad, about the world axes), ``velocity``, ``acceleration``,
@@ -213,7 +220,15 @@ def rate_covariance(variances: FloatArray | None, kind: str) -> FloatArray:
 
 
 def body_frame_sigma(R: FloatArray, sigma_world: FloatArray) -> FloatArray:
-    """(M, 3) standard deviations of a body-frame vector R^T x from per-world-axis ones."""
+    """(M, 3) standard deviations of a body-frame vector R^T x from per-world-axis ones.
+
+    Args:
+        R: (M, 3, 3) rotations body to world.
+        sigma_world: (M, 3) standard deviations of x per world axis (independent axes).
+
+    Returns:
+        (M, 3) standard deviations per body axis, same units as ``sigma_world``.
+    """
     return np.sqrt(_to_body_variance(R, np.asarray(sigma_world, float) ** 2))
 
 

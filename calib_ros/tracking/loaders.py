@@ -19,6 +19,12 @@ FloatArray = NDArray[np.float64]
 def load_bodies(path: Path | str) -> tuple[Body, ...]:
     """Bodies of a ``bodies.yaml`` (strict YAML: duplicate keys are errors).
 
+    Args:
+        path: the ``bodies.yaml`` file.
+
+    Returns:
+        The validated bodies, in file order.
+
     Raises:
         InputError: unreadable file or invalid bodies (the message names file and body).
     """
@@ -31,6 +37,12 @@ def load_bodies(path: Path | str) -> tuple[Body, ...]:
 def load_stereo_calibration(folder: Path | str
                             ) -> tuple[CameraModel, CameraModel, FloatArray, FloatArray]:
     """(left, right, R, T) from ``left.yaml``, ``right.yaml``, ``stereo.yaml`` in ``folder``.
+
+    Args:
+        folder: the calibration folder, as the calibrator writes it.
+
+    Returns:
+        The left and right cameras and the extrinsics, x_right = R x_left + T (T in m).
 
     Raises:
         CalibrationFileError: a missing or malformed file.

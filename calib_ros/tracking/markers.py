@@ -117,7 +117,8 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
         FiducialDetections (empty when none).
 
     Raises:
-        InputError: unknown dictionary. ImageFormatError: unusable image.
+        InputError: unknown dictionary.
+        ImageFormatError: unusable image.
     """
     gray = _gray(image)
     try:
@@ -288,7 +289,15 @@ class EpipolarMatcher:
 
     def rectified(self, uv_left: FloatArray, uv_right: FloatArray
                   ) -> tuple[FloatArray, FloatArray]:
-        """(N, 2) and (M, 2) raw pixels to rectified pixels."""
+        """Raw pixels to rectified pixels.
+
+        Args:
+            uv_left: (N, 2) raw left pixels.
+            uv_right: (M, 2) raw right pixels.
+
+        Returns:
+            (N, 2) and (M, 2) rectified pixels.
+        """
         rl = rectify_points(self.left, self.rect.R1, self.rect.P1, np.reshape(uv_left, (-1, 2))) \
             if len(uv_left) else np.zeros((0, 2))
         rr = rectify_points(self.right, self.rect.R2, self.rect.P2,
@@ -299,6 +308,13 @@ class EpipolarMatcher:
         """Every left/right pair within the row tolerance and disparity range.
 
         Fisheye cameras: :meth:`ray_offsets` gives ``dy_px`` and ``disparity_px``.
+
+        Args:
+            uv_left: (N, 2) raw left pixels.
+            uv_right: (M, 2) raw right pixels.
+
+        Returns:
+            The candidate pairs (left and right indices, row offsets and disparities).
         """
         if self.on_rays:
             dy, disp = self.ray_offsets(uv_left, uv_right)

@@ -44,7 +44,8 @@ class MonocularTracker:
     second camera (they are labelled by 3-D distances).
 
     Args:
-        camera: the camera (raw, distorted images). bodies: fiducial bodies.
+        camera: the camera (raw, distorted images).
+        bodies: the fiducial bodies.
         options: :class:`~calib_ros.tracking.tracker.TrackerOptions` (``sigma_px`` None:
             ``initial_sigma_px``; one camera has no residual to estimate it from).
 
@@ -85,6 +86,14 @@ class MonocularTracker:
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic] | None = None) -> FrameResult:
         """Track the bodies in one image (``right_gray`` is ignored).
+
+        Args:
+            stamp_ns: the image stamp (ns).
+            left_gray: the camera's image (grey or BGR, uint8).
+            right_gray: ignored (the stereo tracker's signature).
+
+        Returns:
+            The frame's result (poses with ``single_camera=True``; no triangulated points).
 
         Raises:
             InputError: an image whose size differs from the calibration's.

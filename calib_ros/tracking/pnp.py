@@ -34,7 +34,8 @@ class MonocularPose:
     """Pose of a body seen by one camera.
 
     Attributes:
-        R_cam_body, t_cam_body: x_cam = R x_body + t (m).
+        R_cam_body: (3, 3) orientation, x_cam = R_cam_body x_body + t_cam_body.
+        t_cam_body: (3,) body origin in the camera frame (m).
         covariance: (6, 6) in (x, y, z, rot_x, rot_y, rot_z) order of the camera frame
             (translation of the body origin, small rotation about the camera axes).
         rms_px: RMS reprojection error (px).

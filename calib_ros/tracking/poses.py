@@ -253,6 +253,14 @@ def _messages(run: TrackRun) -> Iterator[Any]:
 def write_poses_mcap(out: Path | str, run: TrackRun, *, overwrite: bool = False) -> Path:
     """Write the run's messages: one bare MCAP file for ``*.mcap``, else a rosbag2 folder.
 
+    Args:
+        out: the ``.mcap`` file or the rosbag2 folder.
+        run: the tracking run.
+        overwrite: replace an existing ``out``.
+
+    Returns:
+        The file or folder written.
+
     Raises:
         InputError: ``out`` exists and not ``overwrite``, or cannot be written.
     """

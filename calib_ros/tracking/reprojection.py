@@ -44,9 +44,10 @@ class StereoObservations:
     """The 2-D observations of one body in one frame.
 
     Attributes:
-        model_left, uv_left: (N_l, 3) model points (body frame, m) seen in the left image
-            and their pixels (N_l, 2).
-        model_right, uv_right: the same for the right image.
+        model_left: (N_l, 3) model points seen in the left image (body frame, m).
+        uv_left: (N_l, 2) their left pixels.
+        model_right: (N_r, 3) model points seen in the right image (body frame, m).
+        uv_right: (N_r, 2) their right pixels.
     """
 
     model_left: FloatArray
@@ -65,11 +66,13 @@ class ReprojectionPose:
     """The ML pose of a body in the left camera frame.
 
     Attributes:
-        R, t: x_left = R x_body + t (m).
+        R: (3, 3) orientation, x_left = R x_body + t.
+        t: (3,) body origin in the left camera frame (m).
         covariance: (6, 6), order (x, y, z, rot_x, rot_y, rot_z) about the left axes.
         chi2: sum of squared normalized residuals over the inliers.
         dof: 2 x inliers - 6.
-        inliers_left, inliers_right: (N_l,), (N_r,) kept observations.
+        inliers_left: (N_l,) True for the kept left observations.
+        inliers_right: (N_r,) True for the kept right observations.
         rms_px: RMS reprojection error of the inliers (px).
     """
 
@@ -104,6 +107,15 @@ def rig_constants(left: CameraModel, right: CameraModel, R: FloatArray, T: Float
                              FloatArray, FloatArray]:
     """((K_left, K_right), (D_left, D_right), R, T) as ``cv2.projectPoints`` takes them.
 
+    Args:
+        left: left camera model.
+        right: right camera model.
+        R: stereo rotation, x_right = R x_left + T (reshaped to (3, 3)).
+        T: stereo translation (m, reshaped to (3,)).
+
+    Returns:
+        The float64 intrinsics, distortion vectors and extrinsics.
+
     Raises:
         DegenerateGeometryError: a camera model with skew (projectPoints has none).
     """
@@ -118,8 +130,10 @@ class StereoReprojection:
     """The rig's constant parts for :meth:`fit` (built once per tracker).
 
     Args:
-        left, right: camera models (raw, distorted pixels; zero skew).
-        R, T: x_right = R x_left + T.
+        left: left camera model (raw, distorted pixels; zero skew).
+        right: right camera model (raw, distorted pixels; zero skew).
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
     """
 
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,

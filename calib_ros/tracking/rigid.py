@@ -87,7 +87,14 @@ class RigidFit:
         return int(self.inliers.sum())
 
     def transform(self, points_body: FloatArray) -> FloatArray:
-        """(N, 3) body-frame points to world (m)."""
+        """Map body-frame points to the world frame.
+
+        Args:
+            points_body: (N, 3) points in the body frame (m).
+
+        Returns:
+            (N, 3) the same points in the world frame (m).
+        """
         return np.asarray(points_body, float) @ self.R_world_body.T + self.t_world_body
 
 
