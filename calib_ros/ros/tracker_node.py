@@ -166,7 +166,16 @@ def points_to_cloud(points: NDArray[np.float64], header: Header) -> PointCloud2:
 
 
 class _BodyOutputs:
-    """The publishers of one body and what was published on them."""
+    """The publishers of one body and what was published on them.
+
+    Args:
+        node: the node that owns the publishers.
+        prefix: topic prefix; the body's topics are ``<prefix>/<body name>/...``.
+        body: the body.
+
+    Raises:
+        InputError: the body name does not make a valid topic name.
+    """
 
     def __init__(self, node: Node, prefix: str, body: Body) -> None:
         base = f"{prefix}/{body.name}"

@@ -94,9 +94,9 @@ class ReprojectionPose:
 def _cross_rows(p: FloatArray, J: FloatArray) -> FloatArray:
     """(N, 2, 3) rows p_i x J_ir: the product -J (p^) row by row.
 
-    a (p^) = -(p x a)^T, so -a (p^) = p x a; written out on components (np.cross costs more
-    at this size).
+    a (p^) = -(p x a)^T, so -a (p^) = p x a.
     """
+    # Written out on components: np.cross costs more at this size.
     px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
     ax, ay, az = J[:, :, 0], J[:, :, 1], J[:, :, 2]
     return np.stack([py * az - pz * ay, pz * ax - px * az, px * ay - py * ax], axis=2)

@@ -6,9 +6,8 @@ the measured (triangulated) points:
 
 1. weighted Kabsch/Horn: centroids, the weighted cross-covariance H = sum w (x - x0)(y - y0)^T,
    its SVD H = U S V^T and R = V diag(1, 1, det(V U^T)) U^T (the det fix keeps a rotation,
-   never a reflection). Written here rather than with ``Rotation.align_vectors`` (which
-   does the same weighted Kabsch without the translation) because it is ~5x faster for a
-   handful of points; the tests check both agree.
+   never a reflection). The same weighted Kabsch as ``Rotation.align_vectors`` (which
+   has no translation); the tests check both agree.
 2. with per-point covariances (triangulated points are elongated along the viewing ray),
    Gauss-Newton on the Mahalanobis cost sum e_i^T C_i^-1 e_i, e_i = y_i - R x_i - t, over
    a pose perturbation R <- exp(rho^) R, t <- t + tau: the maximum-likelihood pose.
@@ -157,6 +156,8 @@ def _check_inputs(model_points: FloatArray, measured: FloatArray,
 
 def _kabsch(x: FloatArray, y: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Weighted Kabsch/Horn with the det fix; raises for collinear model points."""
+    # Written out rather than Rotation.align_vectors: several times faster for a handful
+    # of points.
     ws = w / w.sum()
     x0 = ws @ x
     y0 = ws @ y
