@@ -76,20 +76,32 @@ class ArucoMarkerPattern:
 
     @cached_property
     def _texture(self) -> NDArray[np.uint8]:
-        return cv2.aruco.generateImageMarker(aruco_dictionary(self.dictionary),
-                                             int(self.marker_id), int(self.texture_px))
+        return np.asarray(cv2.aruco.generateImageMarker(
+            aruco_dictionary(self.dictionary), int(self.marker_id), int(self.texture_px)),
+            dtype=np.uint8)
 
     @property
     def points_2d(self) -> FloatArray:
+        """(4, 2) marker corners on the face (m), in OpenCV's ArUco corner order."""
         h = 0.5 * self.square
         return np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(a_min, a_max, b_min, b_max) of the marker and its white margin (m)."""
         h = 0.5 * self.square + (self.margin or 0.25 * self.square)
         return (-h, h, -h, h)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Reflectance in [0, 1] at face coordinates (a, b) (m); 1 (white) off the marker.
+
+        Args:
+            a: face coordinates to the right (m), any shape.
+            b: face coordinates down the marker (m), the shape of ``a``.
+
+        Returns:
+            The reflectance, the shape of ``a``.
+        """
         n = self.texture_px / self.square
         col = np.floor((a + 0.5 * self.square) * n).astype(np.int64)
         row = np.floor((b + 0.5 * self.square) * n).astype(np.int64)
@@ -111,14 +123,25 @@ class DotPattern:
 
     @property
     def points_2d(self) -> FloatArray:
+        """(1, 2) the disc centre on the face (m)."""
         return np.zeros((1, 2))
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
+        """(a_min, a_max, b_min, b_max) of the square plate (m)."""
         h = 0.5 * self.plate * self.square
         return (-h, h, -h, h)
 
     def sample(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Reflectance 0 or 1 at face coordinates (a, b) (m): the disc or the plate.
+
+        Args:
+            a: face coordinates (m), any shape.
+            b: face coordinates (m), the shape of ``a``.
+
+        Returns:
+            The reflectance, the shape of ``a`` (1 on the disc when ``polarity`` is bright).
+        """
         disc = (a * a + b * b) <= (0.5 * self.square) ** 2
         return np.where(disc, 1.0, 0.0) if self.polarity == "bright" else np.where(disc, 0.0, 1.0)
 
@@ -131,9 +154,13 @@ class BodyState:
     """Exact state of a body at one instant (world = left optical frame).
 
     Attributes:
-        R: (3, 3) body to world. position: (3,) body origin (m).
-        velocity (m/s), acceleration (m/s^2), angular_velocity (rad/s, world,
-        R_dot R^T = omega^), angular_acceleration (rad/s^2, world): each (3,).
+        R: (3, 3) rotation body to world.
+        position: (3,) body origin in the world (m).
+        velocity: (3,) velocity of the body origin (m/s).
+        acceleration: (3,) acceleration of the body origin (m/s^2).
+        angular_velocity: (3,) angular velocity in the world frame, R_dot R^T = omega^
+            (rad/s).
+        angular_acceleration: (3,) derivative of ``angular_velocity`` (rad/s^2, world).
     """
 
     R: FloatArray
@@ -147,12 +174,23 @@ class BodyState:
 class Motion(Protocol):
     """An analytic motion: the exact state at time t (s)."""
 
-    def state(self, t_s: float) -> BodyState: ...
+    def state(self, t_s: float) -> BodyState:
+        """The exact state at one instant.
 
-    def describe(self) -> dict[str, Any]: ...
+        Args:
+            t_s: time since the first frame (s).
+
+        Returns:
+            The pose and its first two derivatives.
+        """
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """The motion's type and parameters as JSON-ready values (for the truth file)."""
+        ...
 
 
-def _unit(v: Sequence[float]) -> FloatArray:
+def _unit(v: Sequence[float] | FloatArray) -> FloatArray:
     a = np.asarray(v, float)
     return a / np.linalg.norm(a)
 
@@ -162,9 +200,13 @@ class PendulumMotion:
     """Rigid pendulum: theta(t) = amplitude sin(2 pi f t + phase) about ``axis`` through ``pivot``.
 
     Attributes:
-        pivot: (3,) m. axis: (3,) unit rotation axis. rest_position: (3,) body origin at
-        theta = 0 (m). R0: (3, 3) body orientation at theta = 0. amplitude_rad, frequency_hz,
-        phase_rad: the swing.
+        pivot: (3,) point on the rotation axis (m, world).
+        axis: (3,) unit rotation axis (world).
+        rest_position: (3,) body origin at theta = 0 (m, world).
+        R0: (3, 3) body orientation at theta = 0.
+        amplitude_rad: swing amplitude (rad).
+        frequency_hz: swing frequency (Hz).
+        phase_rad: swing phase at t = 0 (rad).
     """
 
     pivot: FloatArray
@@ -176,6 +218,14 @@ class PendulumMotion:
     phase_rad: float = 0.0
 
     def state(self, t_s: float) -> BodyState:
+        """The exact state at one instant.
+
+        Args:
+            t_s: time since the first frame (s).
+
+        Returns:
+            The pose and its first two derivatives.
+        """
         w = 2 * np.pi * self.frequency_hz
         ph = w * t_s + self.phase_rad
         th = self.amplitude_rad * np.sin(ph)
@@ -189,6 +239,7 @@ class PendulumMotion:
                          np.cross(alpha, r) + np.cross(omega, np.cross(omega, r)), omega, alpha)
 
     def describe(self) -> dict[str, Any]:
+        """The motion's type and parameters as JSON-ready values (R0 as a rotation vector)."""
         return {"type": "pendulum", "pivot": self.pivot.tolist(), "axis": self.axis.tolist(),
                 "rest_position": self.rest_position.tolist(),
                 "rotvec0": matrix_to_rotvec(self.R0).tolist(),
@@ -201,9 +252,18 @@ class HelixMotion:
     """Body on a helix about the optical frame's y axis, wobbling about two axes.
 
     Attributes:
-        center: (3,) m. radius_m, rate_radps (angular rate around the helix), climb_mps
-        (upwards speed), phase_rad. R0: rest orientation. axis1, axis2: (3,) unit wobble
-        axes; amp1_rad, amp2_rad, freq1_hz, freq2_hz: wobble amplitudes and frequencies.
+        center: (3,) helix centre at t = 0 (m, world).
+        radius_m: helix radius (m).
+        rate_radps: angular rate around the helix (rad/s).
+        climb_mps: upwards speed (m/s, along -y).
+        R0: (3, 3) rest orientation.
+        axis1: (3,) unit axis of the first wobble (world).
+        axis2: (3,) unit axis of the second wobble (turned by the first).
+        amp1_rad: amplitude of the first wobble (rad).
+        amp2_rad: amplitude of the second wobble (rad).
+        freq1_hz: frequency of the first wobble (Hz).
+        freq2_hz: frequency of the second wobble (Hz).
+        phase_rad: angle around the helix at t = 0 (rad).
     """
 
     center: FloatArray
@@ -220,6 +280,14 @@ class HelixMotion:
     phase_rad: float = 0.0
 
     def state(self, t_s: float) -> BodyState:
+        """The exact state at one instant.
+
+        Args:
+            t_s: time since the first frame (s).
+
+        Returns:
+            The pose and its first two derivatives.
+        """
         r, w, ph = self.radius_m, self.rate_radps, self.rate_radps * t_s + self.phase_rad
         p = self.center + np.array([r * np.cos(ph), -self.climb_mps * t_s, r * np.sin(ph)])
         v = np.array([-r * w * np.sin(ph), -self.climb_mps, r * w * np.cos(ph)])
@@ -239,6 +307,7 @@ class HelixMotion:
         return BodyState(A1 @ A2 @ self.R0, p, v, a, omega, alpha)
 
     def describe(self) -> dict[str, Any]:
+        """The motion's type and parameters as JSON-ready values (R0 as a rotation vector)."""
         return {"type": "helix", "center": self.center.tolist(), "radius_m": self.radius_m,
                 "rate_radps": self.rate_radps, "climb_mps": self.climb_mps,
                 "rotvec0": matrix_to_rotvec(self.R0).tolist(), "axis1": self.axis1.tolist(),
@@ -252,7 +321,18 @@ class HelixMotion:
 
 def fiducial_plate(name: str, first_id: int, *, size_m: float = 0.045,
                    spacing_m: float = 0.06, dictionary: str = DEFAULT_DICTIONARY) -> Body:
-    """A body with 4 fiducials on a shallow pyramid (tilted 15 degrees outwards, 1 cm relief)."""
+    """A body with 4 fiducials on a shallow pyramid (tilted 15 degrees outwards, 1 cm relief).
+
+    Args:
+        name: body name.
+        first_id: id of the first marker (the four take ``first_id`` .. ``first_id + 3``).
+        size_m: marker side (m).
+        spacing_m: distance between neighbouring marker centres (m).
+        dictionary: cv2.aruco dictionary name.
+
+    Returns:
+        The body (``center`` point mode).
+    """
     h = 0.5 * spacing_m
     markers = []
     for k, (sx, sy) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
@@ -269,7 +349,16 @@ _DOT_LAYOUT = np.array([[0.0, 0.0, 0.0], [0.118, 0.0, 0.0], [-0.016, 0.078, 0.0]
 
 
 def dot_wand(name: str, scale: float = 1.0, *, diameter_m: float = 0.014) -> Body:
-    """A body with 4 dots whose 6 distances differ by at least 17 mm x scale."""
+    """A body with 4 dots whose 6 distances differ by at least 17 mm x scale.
+
+    Args:
+        name: body name.
+        scale: size factor of the dot layout.
+        diameter_m: dot diameter (m).
+
+    Returns:
+        The body, its origin at the dots' centroid.
+    """
     pts = _DOT_LAYOUT * scale
     return make_dot_body(name, pts - pts.mean(axis=0), diameter_m=diameter_m)
 
@@ -298,7 +387,18 @@ def _layout(n_bodies: int) -> list[Motion]:
 
 
 def scene_bodies(markers: str, n_bodies: int) -> tuple[Body, ...]:
-    """The bodies of :func:`tracking_scene`: ``aruco`` plates or ``dots`` wands."""
+    """The bodies of :func:`tracking_scene`: ``aruco`` plates or ``dots`` wands.
+
+    Args:
+        markers: ``aruco`` or ``dots``.
+        n_bodies: number of bodies (1 to 4).
+
+    Returns:
+        The bodies, named ``pendulum``, ``helix``, ``pendulum2``, ``helix2`` in order.
+
+    Raises:
+        InputError: unknown ``markers``.
+    """
     names = ("pendulum", "helix", "pendulum2", "helix2")
     if markers == "aruco":
         return tuple(fiducial_plate(names[k], 4 * k) for k in range(n_bodies))
@@ -323,7 +423,8 @@ class TrackingScene:
         options: render options.
         seed: noise seed.
         rate_hz: frame rate.
-        left_stamps_ns, right_stamps_ns: (N,) header stamps (time 0 = the first left stamp).
+        left_stamps_ns: (N,) left header stamps (ns; time 0 = the first left stamp).
+        right_stamps_ns: (N,) right header stamps (ns).
         topics: {"left", "right"} image topics.
         hidden_fraction: probability that a marker is left out of one camera's image of a
             frame (an occlusion; drawn independently per frame, camera and marker from
@@ -347,16 +448,42 @@ class TrackingScene:
         return len(self.left_stamps_ns)
 
     def time_s(self, index: int) -> float:
-        """Time of frame ``index`` since the first frame (s)."""
+        """Time of frame ``index`` since the first frame (s).
+
+        Args:
+            index: frame index.
+
+        Returns:
+            The time (s), from the left stamps.
+        """
         return float(self.left_stamps_ns[index] - self.left_stamps_ns[0]) * 1e-9
 
     def state(self, index: int, body: int) -> BodyState:
-        """Exact state of body ``body`` at frame ``index``."""
+        """Exact state of a body at a frame.
+
+        Args:
+            index: frame index.
+            body: body index (in :attr:`bodies` order).
+
+        Returns:
+            The state at the frame's left stamp.
+        """
         return self.motions[body].state(self.time_s(index))
 
     def target(self, index: int, camera: int) -> Target:
-        """All markers of frame ``index`` as faces in the world frame, for camera 0/1."""
+        """All markers of a frame as faces in the world frame, for one camera.
+
+        Args:
+            index: frame index.
+            camera: 0 (left) or 1 (right): the dots face this camera, and the hidden
+                markers are drawn per camera.
+
+        Returns:
+            The target to render (markers hidden from this camera left out).
+        """
         centre = np.zeros(3) if camera == 0 else -self.rig.R.T @ self.rig.T
+        # Face.pattern (core.targets) is annotated with the board classes only; the renderer
+        # uses just the Pattern protocol, which ArucoMarkerPattern and DotPattern implement.
         faces = []
         n_markers = sum(len(b.markers) if b.kind == "aruco" else len(b.points)
                         for b in self.bodies)
@@ -373,9 +500,9 @@ class TrackingScene:
                         continue
                     R = s.R @ m.R_body_marker
                     t = s.R @ (m.position - body.origin_offset_m) + s.position
-                    faces.append(Face(ArucoMarkerPattern(body.dictionary, m.marker_id,  # type: ignore[arg-type]
-                                                         body.marker_size_m), R, t,
-                                      f"{body.name}/{m.marker_id}"))
+                    marker = ArucoMarkerPattern(body.dictionary, m.marker_id, body.marker_size_m)
+                    name = f"{body.name}/{m.marker_id}"
+                    faces.append(Face(marker, R, t, name))  # type: ignore[arg-type]  # Face.pattern: boards only
             else:
                 for k, p in enumerate(body.points):
                     j += 1
@@ -384,13 +511,20 @@ class TrackingScene:
                     X = s.R @ p + s.position
                     z = _unit(X - centre)  # the disc faces the camera (like a sphere)
                     x = _unit(np.cross([0.0, 1.0, 0.0], z))
-                    faces.append(Face(DotPattern(body.dot_diameter_m, body.polarity),  # type: ignore[arg-type]
-                                      np.column_stack([x, np.cross(z, x), z]), X,
-                                      f"{body.name}/{k}"))
+                    dot = DotPattern(body.dot_diameter_m, body.polarity)
+                    R_face = np.column_stack([x, np.cross(z, x), z])
+                    faces.append(Face(dot, R_face, X, f"{body.name}/{k}"))  # type: ignore[arg-type]  # Face.pattern: boards only
         return Target("tracking", tuple(faces))
 
     def render_frame(self, index: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-        """Left and right images of frame ``index``."""
+        """Left and right images of a frame.
+
+        Args:
+            index: frame index.
+
+        Returns:
+            The left and right images (uint8).
+        """
         left = render_view(self.rig.left, self.target(index, 0), np.eye(3), np.zeros(3),
                            options=self.options, rng=frame_rng(self.seed, index, 0))
         right = render_view(self.rig.right, self.target(index, 1), self.rig.R, self.rig.T,
@@ -445,11 +579,20 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
 
     Args:
         markers: ``aruco`` (4 fiducials per body, DICT_4X4_50) or ``dots`` (4 dots per body).
-        n_frames: stereo frames. rate_hz: frame rate. seed: image noise seed.
+        n_frames: number of stereo frames (>= 1).
+        rate_hz: frame rate (Hz).
+        seed: seed of the image noise and of the hidden markers.
         n_bodies: 1-2 (a pendulum and a helix across the view) or 3-4 (a 2 x 2 grid).
         rig: the stereo rig (default :func:`calib_ros.synth.rig.default_rig`).
         options: render options (default: camera-like noise 1.5, blur 0.6).
         hidden_fraction: probability of hiding each marker from each camera per frame.
+
+    Returns:
+        The scene (rendered lazily, frame by frame).
+
+    Raises:
+        InputError: ``n_frames`` < 1, ``n_bodies`` outside 1 to 4, unknown ``markers``, a
+            non-positive ``rate_hz`` or ``hidden_fraction`` outside [0, 1).
     """
     from calib_ros.synth.rig import default_rig
 

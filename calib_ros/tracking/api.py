@@ -64,8 +64,10 @@ class BodyTrack:
     """One body over a whole bag.
 
     Attributes:
-        name: body name. body: its model.
-        n_frames: stereo frames processed. n_tracked: frames where the body was posed.
+        name: body name.
+        body: its model.
+        n_frames: stereo frames processed.
+        n_tracked: frames where the body was posed.
         lost: (stamp_ns, reason) of every frame where it was lost.
         trajectory: smoothed kinematics (None: too few poses for a fit).
         export: the inverse-dynamics export of ``trajectory`` (None likewise).
@@ -93,8 +95,12 @@ class TrackRun:
     """Everything one ``track_bag`` call gave.
 
     Attributes:
-        bag: the bag tracked. frame_id: world frame of every quantity.
-        cameras: ``stereo`` or ``single``. mode, window_s, degree: the kinematics fit.
+        bag: the bag tracked.
+        frame_id: world frame of every quantity.
+        cameras: ``stereo`` or ``single``.
+        mode: kinematics fit, ``centered`` or ``causal``.
+        window_s: kinematics window (s).
+        degree: local polynomial degree of the kinematics fit.
         point: ``origin`` or ``center_of_mass`` (the point of the export's v_c, a_c).
         gravity: (3,) unit gravity direction in the world frame, or None.
         sigma_px: the pixel noise at the end of the run (px).
@@ -125,6 +131,12 @@ class TrackRun:
 
     def track(self, name: str) -> BodyTrack:
         """The track of the body called ``name``.
+
+        Args:
+            name: the body name.
+
+        Returns:
+            Its track.
 
         Raises:
             InputError: no such body.
@@ -198,15 +210,17 @@ def track_bag(bag: Path | str, *, calibration: Path | str | Calibration,
         bodies: a bodies.yaml path or the bodies.
         world: world frame (a world.yaml path or a WorldFrame); None: the left optical frame.
         mode: kinematics fit, ``centered`` (offline) or ``causal`` (as live).
-        window_s: kinematics window (s). degree: local polynomial degree (2 or 3). The
-            defaults (0.35 s, cubic) suit the centered offline fit at 30 Hz: on a symmetric
-            window the cubic's acceleration equals the quadratic's and its rates lose the
-            quadratic's truncation bias (``bench/bench_tracker_baseline.py`` prints both);
-            the live node's causal fit keeps 0.25 s, quadratic.
+        window_s: kinematics window (s). The defaults (0.35 s, cubic) suit the centered
+            offline fit at 30 Hz: on a symmetric window the cubic's acceleration equals the
+            quadratic's and its rates lose the quadratic's truncation bias
+            (``bench/bench_tracker_baseline.py`` prints both); the live node's causal fit
+            keeps 0.25 s, quadratic.
+        degree: local polynomial degree of the kinematics fit (2 or 3).
         sigma_px: pixel noise (px); None: estimated online (stereo).
         single_camera: left camera only (fiducial bodies by PnP).
-        left_topic, right_topic: image topics. slop_ms: stereo pairing tolerance (ms;
-            default half a frame).
+        left_topic: left image topic.
+        right_topic: right image topic.
+        slop_ms: stereo pairing tolerance (ms); None: half a frame.
         point: ``origin`` or ``center_of_mass`` (from the bodies file): the body point
             whose velocity and acceleration the export gives.
         gravity: (3,) gravity direction in the world frame; default the world file's.
@@ -361,6 +375,18 @@ def truth_errors(truth: Any, frames: Sequence[FrameResult], k: int,
     ``<key>_within_2_sigma``: the fraction of per-axis errors within 2 of the estimate's
     standard deviations (about 0.95 when the sigmas are honest). None where nothing to
     compare.
+
+    Args:
+        truth: the :class:`~calib_ros.io.truth.TrackingTruth` of the bag.
+        frames: the tracker's per-frame results.
+        k: index of the body in the frames' results.
+        track: the body's track (its name and smoothed kinematics).
+
+    Returns:
+        The errors by key; {} when the truth has no state for the body.
+
+    Raises:
+        InputError: a tracked frame result without a pose.
     """
     from calib_ros.core.rotation import rotation_angle
 
@@ -373,10 +399,13 @@ def truth_errors(truth: Any, frames: Sequence[FrameResult], k: int,
         br, i = r.bodies[k], index.get(r.stamp_ns)
         if not br.tracked or i is None:
             continue
-        e = br.t_world_body - st["position"][i]
+        R, t, C = br.R_world_body, br.t_world_body, br.covariance
+        if R is None or t is None or C is None:
+            raise InputError(f"frame {r.stamp_ns}: body {br.name!r} is tracked but has no pose")
+        e = t - st["position"][i]
         pos.append(e)
-        nees.append(float(e @ np.linalg.solve(br.covariance[:3, :3], e)))
-        rot.append(rotation_angle(br.R_world_body @ st["R"][i].T))
+        nees.append(float(e @ np.linalg.solve(C[:3, :3], e)))
+        rot.append(rotation_angle(R @ st["R"][i].T))
     d: dict[str, Any] = {
         "position_rmse_m": _rmse(np.array(pos).reshape(-1, 3)),
         "rotation_rmse_deg": float(np.degrees(np.sqrt(np.mean(np.square(rot))))) if rot

@@ -53,16 +53,23 @@ class DynamicsExport:
 
     Attributes:
         stamps_ns: (M,) stamps of the estimates (ns).
-        positions: (M, 3) smoothed body origin (m). rotations: (M, 3, 3) body to world.
+        positions: (M, 3) smoothed body origin (m).
+        rotations: (M, 3, 3) rotations body to world.
         euler: (M, 4) Euler parameters e0..e3 (scalar first), sign-continuous.
-        euler_rates: (M, 4) de/dt (1/s). euler_accelerations: (M, 4) d2e/dt2 (1/s^2).
-        velocities, accelerations: (M, 3) of the body origin, world (m/s, m/s^2).
-        angular_velocities, angular_accelerations: (M, 3) world (rad/s, rad/s^2).
-        angular_velocities_body, angular_accelerations_body: (M, 3) body frame.
+        euler_rates: (M, 4) de/dt (1/s).
+        euler_accelerations: (M, 4) d2e/dt2 (1/s^2).
+        velocities: (M, 3) velocity of the body origin, world (m/s).
+        accelerations: (M, 3) acceleration of the body origin, world (m/s^2).
+        angular_velocities: (M, 3) angular velocity, world axes (rad/s).
+        angular_accelerations: (M, 3) angular acceleration, world axes (rad/s^2).
+        angular_velocities_body: (M, 3) angular velocity, body axes (rad/s).
+        angular_accelerations_body: (M, 3) angular acceleration, body axes (rad/s^2).
         point_body: (3,) the chosen point in the body frame (m).
         point_positions: (M, 3) the point in the world frame (m).
-        point_velocities, point_accelerations: (M, 3) of the point, world.
-        point_velocities_body, point_accelerations_body: (M, 3) of the point, body frame.
+        point_velocities: (M, 3) velocity of the point, world axes (m/s).
+        point_accelerations: (M, 3) acceleration of the point, world axes (m/s^2).
+        point_velocities_body: (M, 3) velocity of the point, body axes (m/s).
+        point_accelerations_body: (M, 3) acceleration of the point, body axes (m/s^2).
         gravity: (3,) unit gravity direction in the world frame, or None if not given.
         sigmas: standard deviations (M, 3) per world axis: ``position``, ``rotation``
             (rad, about the world axes), ``velocity``, ``acceleration``,
@@ -99,7 +106,8 @@ def pure_product(w: FloatArray, e: FloatArray) -> FloatArray:
     """Hamilton product [0, w] (x) e, row by row.
 
     Args:
-        w: (M, 3) vectors. e: (M, 4) quaternions, scalar first.
+        w: (M, 3) vectors.
+        e: (M, 4) quaternions, scalar first.
 
     Returns:
         (M, 4) scalar first: (-w . e_v, e0 w + w x e_v).
@@ -110,8 +118,16 @@ def pure_product(w: FloatArray, e: FloatArray) -> FloatArray:
 
 
 def euler_parameters(quaternions_xyzw: FloatArray) -> FloatArray:
-    """(M, 4) scalar-first Euler parameters of (M, 4) (x, y, z, w) quaternions, with each
-    row's sign chosen nearest the previous row (continuous through 180 degrees)."""
+    """Scalar-first Euler parameters of (x, y, z, w) quaternions, continuous in sign.
+
+    Each row's sign is chosen nearest the previous row (continuous through 180 degrees).
+
+    Args:
+        quaternions_xyzw: (M, 4) unit quaternions (x, y, z, w).
+
+    Returns:
+        (M, 4) Euler parameters (e0, e1, e2, e3), scalar first.
+    """
     q = np.asarray(quaternions_xyzw, float).reshape(-1, 4)
     e = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
     for i in range(1, len(e)):
@@ -180,10 +196,18 @@ def dynamics_export(traj: KinematicsTrajectory, *, point_body: FloatArray | None
 
 
 def rate_covariance(variances: FloatArray | None, kind: str) -> FloatArray:
-    """(36,) row-major 6x6 covariance of a geometry_msgs Twist (``kind='twist'``: linear
-    then angular velocity) or Accel (``'accel'``) from (6, 3) kinematics variances
-    (:data:`SIGMA_ROWS` order): diagonal; all zeros but element 0 = -1 (the ROS "unknown"
-    convention) when a variance is unknown.
+    """The (36,) row-major 6x6 covariance of a geometry_msgs Twist or Accel.
+
+    Diagonal: linear then angular variances; all zeros but element 0 = -1 (the ROS
+    "unknown" convention) when a variance is unknown.
+
+    Args:
+        variances: (6, 3) kinematics variances in :data:`SIGMA_ROWS` order, or None
+            (unknown).
+        kind: ``twist`` (velocities) or ``accel`` (accelerations).
+
+    Returns:
+        (36,) covariance, row-major.
     """
     rows = (2, 4) if kind == "twist" else (3, 5)
     d = np.full(6, np.nan) if variances is None else np.concatenate(
@@ -196,7 +220,15 @@ def rate_covariance(variances: FloatArray | None, kind: str) -> FloatArray:
 
 
 def body_frame_sigma(R: FloatArray, sigma_world: FloatArray) -> FloatArray:
-    """(M, 3) standard deviations of a body-frame vector R^T x from per-world-axis ones."""
+    """(M, 3) standard deviations of a body-frame vector R^T x from per-world-axis ones.
+
+    Args:
+        R: (M, 3, 3) rotations body to world.
+        sigma_world: (M, 3) standard deviations of x per world axis (independent axes).
+
+    Returns:
+        (M, 3) standard deviations per body axis, same units as ``sigma_world``.
+    """
     return np.sqrt(_to_body_variance(R, np.asarray(sigma_world, float) ** 2))
 
 

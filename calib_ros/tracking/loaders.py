@@ -19,6 +19,12 @@ FloatArray = NDArray[np.float64]
 def load_bodies(path: Path | str) -> tuple[Body, ...]:
     """Bodies of a ``bodies.yaml`` (strict YAML: duplicate keys are errors).
 
+    Args:
+        path: the ``bodies.yaml`` file.
+
+    Returns:
+        The validated bodies, in file order.
+
     Raises:
         InputError: unreadable file or invalid bodies (the message names file and body).
     """
@@ -31,6 +37,12 @@ def load_bodies(path: Path | str) -> tuple[Body, ...]:
 def load_stereo_calibration(folder: Path | str
                             ) -> tuple[CameraModel, CameraModel, FloatArray, FloatArray]:
     """(left, right, R, T) from ``left.yaml``, ``right.yaml``, ``stereo.yaml`` in ``folder``.
+
+    Args:
+        folder: the calibration folder, as the calibrator writes it.
+
+    Returns:
+        The left and right cameras and the extrinsics, x_right = R x_left + T (T in m).
 
     Raises:
         CalibrationFileError: a missing or malformed file.
@@ -48,9 +60,17 @@ def load_stereo_calibration(folder: Path | str
 
 
 def load_world_frame(path: Path | str) -> WorldFrame:
-    """A world frame YAML: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3):
-    the pose of the world in the left camera, x_left = R x_world + t; optional ``gravity``
-    (3 numbers: its direction in the world frame, any length).
+    """Load a world frame YAML file.
+
+    Keys: ``frame_id``, ``t`` (3, m) and ``R`` (9, row-major) or ``rvec`` (3): the pose of
+    the world in the left camera, x_left = R x_world + t; optional ``gravity`` (3 numbers:
+    its direction in the world frame, any length).
+
+    Args:
+        path: the YAML file.
+
+    Returns:
+        The world frame.
 
     Raises:
         InputError: unreadable or malformed.

@@ -44,7 +44,8 @@ class MonocularTracker:
     second camera (they are labelled by 3-D distances).
 
     Args:
-        camera: the camera (raw, distorted images). bodies: fiducial bodies.
+        camera: the camera (raw, distorted images).
+        bodies: the fiducial bodies.
         options: :class:`~calib_ros.tracking.tracker.TrackerOptions` (``sigma_px`` None:
             ``initial_sigma_px``; one camera has no residual to estimate it from).
 
@@ -86,6 +87,14 @@ class MonocularTracker:
                 right_gray: NDArray[np.generic] | None = None) -> FrameResult:
         """Track the bodies in one image (``right_gray`` is ignored).
 
+        Args:
+            stamp_ns: the image stamp (ns).
+            left_gray: the camera's image (grey or BGR, uint8).
+            right_gray: ignored (the stereo tracker's signature).
+
+        Returns:
+            The frame's result (poses with ``single_camera=True``; no triangulated points).
+
         Raises:
             InputError: an image whose size differs from the calibration's.
         """
@@ -121,10 +130,11 @@ class MonocularTracker:
         ids = [m for m in body.marker_ids if m in seen]
         idx = np.searchsorted(det.ids, ids)
         if body.point_mode == "corners":
-            pids = np.concatenate([4 * m + np.arange(4) for m in ids]) if ids else []
+            pids = (np.concatenate([4 * m + np.arange(4, dtype=np.int64) for m in ids])
+                    if ids else np.zeros(0, np.int64))
             uv = det.corners[idx].reshape(-1, 2)
         else:
-            pids = np.array(ids)
+            pids = np.array(ids, dtype=np.int64)
             uv = det.centers[idx]
         rows = [self._row_of[k][int(p)] for p in pids]
         if len(rows) < 4:

@@ -44,9 +44,10 @@ class StereoObservations:
     """The 2-D observations of one body in one frame.
 
     Attributes:
-        model_left, uv_left: (N_l, 3) model points (body frame, m) seen in the left image
-            and their pixels (N_l, 2).
-        model_right, uv_right: the same for the right image.
+        model_left: (N_l, 3) model points seen in the left image (body frame, m).
+        uv_left: (N_l, 2) their left pixels.
+        model_right: (N_r, 3) model points seen in the right image (body frame, m).
+        uv_right: (N_r, 2) their right pixels.
     """
 
     model_left: FloatArray
@@ -65,11 +66,13 @@ class ReprojectionPose:
     """The ML pose of a body in the left camera frame.
 
     Attributes:
-        R, t: x_left = R x_body + t (m).
+        R: (3, 3) orientation, x_left = R x_body + t.
+        t: (3,) body origin in the left camera frame (m).
         covariance: (6, 6), order (x, y, z, rot_x, rot_y, rot_z) about the left axes.
         chi2: sum of squared normalized residuals over the inliers.
         dof: 2 x inliers - 6.
-        inliers_left, inliers_right: (N_l,), (N_r,) kept observations.
+        inliers_left: (N_l,) True for the kept left observations.
+        inliers_right: (N_r,) True for the kept right observations.
         rms_px: RMS reprojection error of the inliers (px).
     """
 
@@ -89,8 +92,11 @@ class ReprojectionPose:
 
 
 def _cross_rows(p: FloatArray, J: FloatArray) -> FloatArray:
-    """(N, 2, 3) rows p_i x J_ir: the product -J (p^) row by row (a (p^) = -(p x a)^T... so
-    -a (p^) = p x a), written out on components (np.cross costs more at this size)."""
+    """(N, 2, 3) rows p_i x J_ir: the product -J (p^) row by row.
+
+    a (p^) = -(p x a)^T, so -a (p^) = p x a.
+    """
+    # Written out on components: np.cross costs more at this size.
     px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
     ax, ay, az = J[:, :, 0], J[:, :, 1], J[:, :, 2]
     return np.stack([py * az - pz * ay, pz * ax - px * az, px * ay - py * ax], axis=2)
@@ -100,6 +106,15 @@ def rig_constants(left: CameraModel, right: CameraModel, R: FloatArray, T: Float
                   ) -> tuple[tuple[FloatArray, FloatArray], tuple[FloatArray, FloatArray],
                              FloatArray, FloatArray]:
     """((K_left, K_right), (D_left, D_right), R, T) as ``cv2.projectPoints`` takes them.
+
+    Args:
+        left: left camera model.
+        right: right camera model.
+        R: stereo rotation, x_right = R x_left + T (reshaped to (3, 3)).
+        T: stereo translation (m, reshaped to (3,)).
+
+    Returns:
+        The float64 intrinsics, distortion vectors and extrinsics.
 
     Raises:
         DegenerateGeometryError: a camera model with skew (projectPoints has none).
@@ -115,8 +130,10 @@ class StereoReprojection:
     """The rig's constant parts for :meth:`fit` (built once per tracker).
 
     Args:
-        left, right: camera models (raw, distorted pixels; zero skew).
-        R, T: x_right = R x_left + T.
+        left: left camera model (raw, distorted pixels; zero skew).
+        right: right camera model (raw, distorted pixels; zero skew).
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
     """
 
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
@@ -141,10 +158,10 @@ class StereoReprojection:
             proj, Jx = fisheye.project_jacobian(xc)
             res = proj - uv
         else:
-            proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
-                                          self._D[cam])
-            res = proj.reshape(-1, 2) - uv
-            Jx = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
+            proj_cv, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
+                                             self._D[cam])
+            res = np.asarray(proj_cv, dtype=float).reshape(-1, 2) - uv
+            Jx = np.asarray(jac, dtype=float)[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam
         if A is not None:
             Jx = Jx @ A  # d u / d x_left
         J = np.empty((len(X), 2, 6))
@@ -158,8 +175,11 @@ class StereoReprojection:
         """ML pose from ``obs`` starting at (R0, t0) (module docstring).
 
         Args:
-            obs: the body's observations. R0, t0: initial pose, x_left = R0 x_body + t0.
-            sigma_px: pixel noise (px). bias_px: detector bias floor (px).
+            obs: the body's observations.
+            R0: (3, 3) initial orientation, x_left = R0 x_body + t0.
+            t0: (3,) initial translation (m).
+            sigma_px: pixel noise (px).
+            bias_px: detector bias floor (px), added in quadrature to ``sigma_px``.
             k_sigma: rejection threshold (1-D equivalent sigmas; the 2-D circle is the
                 chi-square(2) quantile of the same tail probability).
             iterations: Gauss-Newton steps per pass (stops earlier on convergence).
@@ -200,7 +220,7 @@ class StereoReprojection:
         if n_in < 4:
             raise NotEnoughPointsError(f"{n_in} image points left after outlier rejection")
         try:
-            cov = np.linalg.inv(H) * s2
+            cov = np.asarray(np.linalg.inv(H) * s2, dtype=float)
         except np.linalg.LinAlgError as err:
             raise DegenerateGeometryError("the observations do not determine the pose") \
                 from err
