@@ -143,8 +143,16 @@ def _distortion_derivatives(xy: FloatArray, D: FloatArray) -> FloatArray:
 
 
 def _project(intr: FloatArray, Xc: FloatArray, fisheye: bool = False) -> FloatArray:
-    """Pixels of camera-frame points for an intrinsic vector [fx fy cx cy s D...]
-    (eq. 1, or eq. 1f when ``fisheye``)."""
+    """Project camera-frame points to pixels (METHODS.md eq. 1, or eq. 1f when ``fisheye``).
+
+    Args:
+        intr: intrinsic vector [fx fy cx cy s D...] (pixels; distortion coefficients).
+        Xc: points in the camera frame, N x 3 (target units).
+        fisheye: use the equidistant fisheye model for ``D`` instead of the pinhole one.
+
+    Returns:
+        Pixels, N x 2 (NaN or inf for points on the camera plane).
+    """
     if fisheye:
         d = _fisheye_jacobians(Xc, intr[5:], jacobians=False)[0]
     else:
@@ -457,7 +465,7 @@ def _whitened_run(problem: _Problem, xs: FloatArray, *, loss: str, f_scale_px: f
         def step(z: FloatArray) -> FloatArray:
             return Ps @ z
 
-        def jac(z: FloatArray) -> csr_matrix:  # type: ignore[misc]
+        def jac(z: FloatArray) -> csr_matrix:
             return problem.jacobian(xs + Ps @ z) @ Ps
 
     def fun(z: FloatArray) -> FloatArray:
@@ -491,7 +499,8 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
         views: camera 0 observations and initial poses, one per view.
         right_observations: stereo only: (view index, object points (N,3), image
             points (N,2)) of camera 1 for the views it saw.
-        rig_rvec0, rig_T0: initial camera 1 from camera 0 transform.
+        rig_rvec0: stereo only: initial rotation of camera 1 from camera 0 (Rodrigues, 3).
+        rig_T0: stereo only: initial translation of camera 1 from camera 0 (3, metres).
         mask: parameters held fixed (same for both cameras).
         loss: scipy loss ("linear", "huber", "soft_l1", "cauchy").
         f_scale_px: inlier scale of the robust loss (px).
@@ -517,7 +526,7 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
             "collect more views")
     rvecs0 = np.array([vd.rvec0 for vd in views], float).reshape(-1, 3)
     tvecs0 = np.array([vd.tvec0 for vd in views], float).reshape(-1, 3)
-    rig0 = np.concatenate([rig_rvec0, rig_T0]) if stereo else None  # type: ignore[list-item]
+    rig0 = np.concatenate([rig_rvec0, rig_T0]) if stereo else None
     x, J, nfev = _solve(problem, problem.pack(rig0, rvecs0, tvecs0), loss=loss,
                         f_scale_px=f_scale_px, max_nfev=max_nfev, covariance=covariance)
 
@@ -544,8 +553,8 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
     std_model = np.sqrt(np.clip(np.diag(cov_model), 0.0, None))
 
     cams = []
-    sig = []
-    sig_model = []
+    sig: list[dict[str, float]] = []
+    sig_model: list[dict[str, float]] = []
     cov_intr = []
     for c in range(problem.n_cam):
         full = problem.intrinsics(x, c)
@@ -579,7 +588,17 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
 
 def _named_covariance(cov: FloatArray, block: slice, names: Sequence[str],
                       equal_focal: bool) -> tuple[tuple[str, ...], FloatArray]:
-    """(names, covariance) of one camera's free intrinsics; fy duplicates fx when equal."""
+    """Return (names, covariance) of one camera's free intrinsics.
+
+    Args:
+        cov: the full parameter covariance.
+        block: the camera's free intrinsics in ``cov``.
+        names: their names, in order.
+        equal_focal: fy is tied to fx: a ``fy`` row and column duplicate fx's.
+
+    Returns:
+        The names (``fy`` appended when tied) and their covariance matrix.
+    """
     C = cov[block, block].copy()
     names = list(names)
     if equal_focal:  # fy = fx exactly: the same row and column
@@ -594,7 +613,21 @@ def refine_mono(camera0: CameraModel, views: Sequence[ViewData], *,
                 mask: ParameterMask = ParameterMask(), loss: str = "linear",
                 f_scale_px: float = 1.0, max_nfev: int = 100,
                 covariance: bool = True) -> BundleResult:
-    """Mono refinement: :func:`refine` with one camera."""
+    """Refine one camera: :func:`refine` with ``camera0`` alone.
+
+    Args:
+        camera0: the initial camera.
+        views: its observations and initial poses, one per view.
+        mask: parameters held fixed.
+        loss: scipy loss ("linear", "huber", "soft_l1", "cauchy").
+        f_scale_px: inlier scale of the robust loss (px).
+        max_nfev: function evaluation budget.
+        covariance: compute the parameter covariance.
+
+    Raises:
+        NotEnoughViewsError: no views, or fewer equations than parameters.
+        SolverError: the solver failed or diverged.
+    """
     if not views:
         raise NotEnoughViewsError("no views to refine")
     return refine([camera0], views, mask=mask, loss=loss, f_scale_px=f_scale_px,

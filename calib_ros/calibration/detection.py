@@ -406,7 +406,8 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     flags = _cv_flags(options)
     search = gray
     if scale < 1.0:
-        search = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        search = np.asarray(cv2.resize(gray, None, fx=scale, fy=scale,
+                                       interpolation=cv2.INTER_AREA), dtype=np.uint8)
     if retries_only:
         steps = [step for method in methods for step in THOROUGH_STEPS[method][1:]]
     else:

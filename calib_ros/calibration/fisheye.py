@@ -143,9 +143,24 @@ def initial_fisheye(image_size: tuple[int, int],
 
 def _view_pose(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray
                ) -> tuple[FloatArray, FloatArray]:
-    """Board pose of one view: of the homography's and IPPE's two candidates (a small or
-    distant board has two nearly equally good poses), the one whose fisheye reprojection
-    of all corners is best."""
+    """Return the board pose of one view: the candidate whose reprojection is best.
+
+    The candidates are the homography's pose and IPPE's two (a small or distant board
+    has two nearly equally good poses); the one whose fisheye reprojection of all corners
+    has the least mean squared error wins.
+
+    Args:
+        camera: the initial fisheye camera.
+        plane_xy: the board corners on the board plane, N x 2 (metres).
+        uv: their pixels, N x 2.
+
+    Returns:
+        (R, t): the board-to-camera rotation (3 x 3) and translation (3, metres).
+
+    Raises:
+        NotEnoughViewsError: fewer than 6 corners lie close enough to the optical axis
+            to initialize the pose.
+    """
     out = _view_homography(camera, plane_xy, uv)
     if out is None:
         raise NotEnoughViewsError(

@@ -226,159 +226,274 @@ def _process_segment(job: _Job, bag: BagWindows) -> _SegmentResult:
 
     The result depends on the window only (the detection hints start afresh in each
     segment), so any number of workers, in any order, gives the same calibration.
+
+    Args:
+        job: the window (``start_ns`` .. ``stop_ns``, log time) and every filter setting.
+        bag: the open bag holding ``job.topics``.
+
+    Returns:
+        One result per pair formed in the window, the frame counts and image sizes per
+        topic, the frames left unmatched and, when ``job.want_sample``, one image pair.
     """
-    from calib_ros.io.bag_reader import decode_image
+    return _SegmentWorker(job, bag).run()
 
-    hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
-    target = target_from_description(job.board)
-    frames: Counter[str] = Counter()
-    sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in job.topics}
-    sync: StereoSynchronizer[NDArray[np.uint8]] = StereoSynchronizer(slop_ns=job.slop_ns)
-    results: list[_PairResult] = []
-    last_thumb: tuple[int, NDArray[np.float32]] | None = None  # last still examined pair
-    last_stamp = -(1 << 62)  # stamp of the last pair run through the detector
-    due = -(1 << 62)  # pairs stamped before this are not examined
-    sample = None
 
-    prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
-    last_motion: tuple[int, NDArray[np.float32]] | None = None  # newest motion thumbnail
-    board_box: tuple[float, float, float, float] | None = None  # where the gate looks
+class _SegmentWorker:
+    """The state of one segment's read: pairing, the skip tests and the detection hints."""
 
-    def moving(stamp_ns: int, left: NDArray[np.uint8],
+    def __init__(self, job: _Job, bag: BagWindows) -> None:
+        self.job = job
+        self.bag = bag
+        self.hints = [DetectionHint(), DetectionHint()]  # what each camera's last detection says
+        self.target = target_from_description(job.board)
+        self.frames: Counter[str] = Counter()
+        self.sizes: dict[str, set[tuple[int, int]]] = {t: set() for t in job.topics}
+        self.sync: StereoSynchronizer[NDArray[np.uint8]] = StereoSynchronizer(slop_ns=job.slop_ns)
+        self.results: list[_PairResult] = []
+        self.last_thumb: tuple[int, NDArray[np.float32]] | None = None  # last still examined
+        self.last_stamp = -(1 << 62)  # stamp of the last pair run through the detector
+        self.due = -(1 << 62)  # pairs stamped before this are not examined
+        self.sample: tuple[NDArray[np.uint8], NDArray[np.uint8] | None] | None = None
+        self.prev: tuple[int, NDArray[np.uint8]] | None = None  # the preceding left frame
+        self.last_motion: tuple[int, NDArray[np.float32]] | None = None  # newest motion thumb
+        self.board_box: tuple[float, float, float, float] | None = None  # where the gate looks
+        self.need_neighbour = False  # set on skipping ahead in a fast stream
+        self.unmatched = 0
+        self.offset: int | None = None  # min(log time - stamp) seen
+        self.periods: list[int] = []  # recent left stamp steps
+        self.last_left: int | None = None
+
+    def moving(self, stamp_ns: int, left: NDArray[np.uint8],
                before: tuple[int, NDArray[np.uint8]] | None) -> bool:
-        nonlocal last_motion
+        """Whether the board area of ``left`` moved faster than the selector accepts.
+
+        Args:
+            stamp_ns: stamp of ``left``.
+            left: the left grey image, H x W uint8.
+            before: (stamp, image) of the preceding left frame, or None.
+
+        Returns:
+            False without a close predecessor (stills, a gap) or after skipping for
+            ``max_skip_ns``; otherwise whether the apparent motion, scaled to
+            :data:`REFERENCE_RATE_HZ`, exceeds ``max_motion_px``.
+        """
+        job = self.job
         if (before is None or before[1].shape != left.shape
                 or not 0 < stamp_ns - before[0] <= MOTION_GATE_MAX_GAP_NS
-                or stamp_ns - last_stamp >= job.max_skip_ns):
+                or stamp_ns - self.last_stamp >= job.max_skip_ns):
             return False  # no close predecessor (stills, a gap), or skipped too long
-        if last_motion is not None and last_motion[0] == before[0]:
-            then = last_motion[1]  # scanning consecutive frames: reuse the thumbnail
+        if self.last_motion is not None and self.last_motion[0] == before[0]:
+            then = self.last_motion[1]  # scanning consecutive frames: reuse the thumbnail
         else:
             then = motion_thumbnail(before[1])
         now = motion_thumbnail(left)
-        last_motion = (stamp_ns, now)
-        m = apparent_motion_px(now, then, left.shape[1], region=board_box)
+        self.last_motion = (stamp_ns, now)
+        m = apparent_motion_px(now, then, left.shape[1], region=self.board_box)
         return m * 1e9 / (REFERENCE_RATE_HZ * (stamp_ns - before[0])) > job.max_motion_px
 
-    def find(image: NDArray[np.uint8], cam: int, stamp_ns: int) -> Detection | None:
-        det, hints[cam] = detect_next(image, target, hints[cam], options=job.detector,
-                                      stamp_ns=stamp_ns)
+    def find(self, image: NDArray[np.uint8], cam: int, stamp_ns: int) -> Detection | None:
+        """Detect the board in camera ``cam``'s image, updating that camera's hint.
+
+        Args:
+            image: grey image, H x W uint8.
+            cam: 0 left, 1 right.
+            stamp_ns: the image's stamp, carried by the detection.
+
+        Returns:
+            The detection, or None when the board is not found.
+        """
+        det, self.hints[cam] = detect_next(image, self.target, self.hints[cam],
+                                           options=self.job.detector, stamp_ns=stamp_ns)
         return det
 
-    def handle(stamp_ns: int, left: NDArray[np.uint8], right: NDArray[np.uint8] | None) -> None:
-        nonlocal last_thumb, last_stamp, due, sample, prev, need_neighbour, board_box
-        if stamp_ns < last_stamp:  # the stamps went back (a clock reset): start afresh
-            last_stamp = due = -(1 << 62)
-            last_thumb = prev = None
-        before, prev = prev, (stamp_ns, left)
-        if stamp_ns < due or (need_neighbour and before is None):
+    def _skip_reason(self, stamp_ns: int, left: NDArray[np.uint8],
+                     before: tuple[int, NDArray[np.uint8]] | None,
+                     thumb: Callable[[], NDArray[np.float32]]) -> str | None:
+        """Why the pair stamped ``stamp_ns`` is not examined, cheapest test first.
+
+        Args:
+            stamp_ns: the pair's stamp.
+            left: its left grey image, H x W uint8.
+            before: (stamp, image) of the preceding left frame, or None.
+            thumb: the left image's thumbnail (computed only when the similarity test
+                runs).
+
+        Returns:
+            ``"interval"``, ``"moving"`` or ``"similar"``; None to run the detector.
+        """
+        job = self.job
+        if stamp_ns < self.due or (self.need_neighbour and before is None):
             # (after a skip ahead, the first pair read is the next one's neighbour only)
-            need_neighbour = False
-            results.append(_PairResult(stamp_ns, None, None, "interval"))
-            return
-        if job.skip_moving and moving(stamp_ns, left, before):
-            results.append(_PairResult(stamp_ns, None, None, "moving"))
-            due = stamp_ns + job.moving_stride_ns
-            return
-        thumb = thumbnail(left)
-        if (job.skip_similar and last_thumb is not None
-                and stamp_ns - last_thumb[0] < job.max_skip_ns
-                and similar_to_previous(thumb, last_thumb[1],
+            self.need_neighbour = False
+            return "interval"
+        if job.skip_moving and self.moving(stamp_ns, left, before):
+            self.due = stamp_ns + job.moving_stride_ns
+            return "moving"
+        last = self.last_thumb
+        if (job.skip_similar and last is not None
+                and stamp_ns - last[0] < job.max_skip_ns
+                and similar_to_previous(thumb(), last[1],
                                         max_mean_abs_diff=job.similar_gray_levels)):
-            results.append(_PairResult(stamp_ns, None, None, "similar"))
+            return "similar"
+        return None
+
+    def handle(self, stamp_ns: int, left: NDArray[np.uint8],
+               right: NDArray[np.uint8] | None) -> None:
+        """Run one pair through the skip tests and, if it passes, the detector.
+
+        Args:
+            stamp_ns: the pair's (left) stamp.
+            left: left grey image, H x W uint8.
+            right: right grey image, or None for mono.
+        """
+        job = self.job
+        if stamp_ns < self.last_stamp:  # the stamps went back (a clock reset): start afresh
+            self.last_stamp = self.due = -(1 << 62)
+            self.last_thumb = self.prev = None
+        before, self.prev = self.prev, (stamp_ns, left)
+        thumbs: list[NDArray[np.float32]] = []
+
+        def thumb() -> NDArray[np.float32]:
+            if not thumbs:
+                thumbs.append(thumbnail(left))
+            return thumbs[0]
+
+        skipped = self._skip_reason(stamp_ns, left, before, thumb)
+        if skipped is not None:
+            self.results.append(_PairResult(stamp_ns, None, None, skipped))
             return
-        last_stamp = stamp_ns
-        due = stamp_ns + job.min_interval_ns
-        dl = find(left, 0, stamp_ns)
+        self.last_stamp = stamp_ns
+        self.due = stamp_ns + job.min_interval_ns
+        dl = self.find(left, 0, stamp_ns)
         dr = None
         if right is not None and dl is not None:
-            dr = find(right, 1, stamp_ns)
+            dr = self.find(right, 1, stamp_ns)
         both = dl is not None and (right is None or dr is not None)
-        if job.want_sample and sample is None and both:
-            sample = (left.copy(), None if right is None else right.copy())
+        if job.want_sample and self.sample is None and both:
+            self.sample = (left.copy(), None if right is None else right.copy())
         moved = _track_back(left, before, dl) if dl is not None else None
         if dl is not None:
-            board_box = _grown_box(dl.image_points)
+            self.board_box = _grown_box(dl.image_points)
         if dl is None or not corner_motion_px(dl, moved) > job.max_motion_px:
             # Later pairs are compared with this one; not with a board the selector will
             # drop as moving (the first frame of a hold after a fast move would otherwise
             # hide the whole hold as "similar").
-            last_thumb = (stamp_ns, thumb)
-        results.append(_PairResult(stamp_ns, dl, dr, None, moved))
+            self.last_thumb = (stamp_ns, thumb())
+        self.results.append(_PairResult(stamp_ns, dl, dr, None, moved))
 
-    # Read the window; after each examined pair, skip ahead in log time to just before the
-    # next pair the interval allows (chunks in between are not even decompressed). Stamps
-    # map to log times by the smallest (log - stamp) offset seen, frames by the longest
-    # recent frame period; resuming two periods early brings back the preceding frame the
-    # motion tests compare with.
-    unmatched = 0
-    # Start a little early: the frame before the window is the first pair's neighbour for
-    # the motion tests (it is not paired or counted: the previous segment owns it).
-    start = max(job.start_ns - MOTION_GATE_MAX_GAP_NS, 0)
-    offset: int | None = None  # min(log time - stamp) seen
-    periods: list[int] = []  # recent left stamp steps
-    last_left: int | None = None
-    need_neighbour = False  # set on skipping ahead in a fast stream
-    chunks = bag.chunk_starts_ns
-    while True:
-        resume = None
-        for raw in bag.messages(start, job.stop_ns):
+    def _read(self, raw: Any) -> int | None:
+        """Count, decode and pair one message of the window; find where to skip ahead to.
+
+        Args:
+            raw: one bag message (``topic``, ``data``, ``msgtype``, ``log_time_ns``) at or
+                after the window's start.
+
+        Returns:
+            The log time to resume reading at when the next pair due is more than a frame
+            period away, else None (read on).
+        """
+        from calib_ros.io.bag_reader import decode_image
+
+        job = self.job
+        img = decode_image(raw.data, raw.msgtype)
+        stamp = raw.log_time_ns if job.log_time_stamps else img.stamp_ns
+        self.frames[raw.topic] += 1
+        self.sizes[raw.topic].add(img.image_size)
+        lag = raw.log_time_ns - stamp
+        self.offset = lag if self.offset is None else min(self.offset, lag)
+        if raw.topic == job.left_topic:
+            if self.last_left is not None and stamp > self.last_left:
+                self.periods = [*self.periods[-4:], stamp - self.last_left]
+            self.last_left = stamp
+        gray = to_gray8(img.array, img.encoding)
+        if job.right_topic is None:
+            self.handle(stamp, gray, None)
+        else:
+            add = self.sync.add_left if raw.topic == job.left_topic else self.sync.add_right
+            for pair in add(stamp, gray):
+                self.handle(pair.left_stamp_ns, pair.left, pair.right)
+        if self.periods and self.offset is not None:
+            period = max(self.periods)
+            due_log = self.due - 2 * period + self.offset
+            if due_log > raw.log_time_ns + period:
+                # When the pair due starts a chunk, resume there rather than in the
+                # chunk before (for its neighbour): the next pair is examined instead,
+                # one period later, and one chunk fewer is decompressed.
+                chunks = self.bag.chunk_starts_ns
+                k = bisect.bisect_right(chunks, self.due + self.offset) - 1
+                return max(due_log, chunks[k]) if k >= 0 else due_log
+        return None
+
+    def _read_window(self, start: int) -> int | None:
+        """Read from log time ``start`` until the window ends or a skip ahead is due.
+
+        Args:
+            start: log time to read from, ns.
+
+        Returns:
+            The log time to resume at, or None at the end of the window.
+        """
+        from calib_ros.io.bag_reader import decode_image
+
+        job = self.job
+        for raw in self.bag.messages(start, job.stop_ns):
             if raw.log_time_ns < job.start_ns:
                 if raw.topic == job.left_topic:
                     img = decode_image(raw.data, raw.msgtype)
                     stamp = raw.log_time_ns if job.log_time_stamps else img.stamp_ns
-                    prev = (stamp, to_gray8(img.array, img.encoding))
+                    self.prev = (stamp, to_gray8(img.array, img.encoding))
                 continue
-            img = decode_image(raw.data, raw.msgtype)
-            stamp = raw.log_time_ns if job.log_time_stamps else img.stamp_ns
-            frames[raw.topic] += 1
-            sizes[raw.topic].add(img.image_size)
-            lag = raw.log_time_ns - stamp
-            offset = lag if offset is None else min(offset, lag)
-            if raw.topic == job.left_topic:
-                if last_left is not None and stamp > last_left:
-                    periods = [*periods[-4:], stamp - last_left]
-                last_left = stamp
-            gray = to_gray8(img.array, img.encoding)
-            if job.right_topic is None:
-                handle(stamp, gray, None)
-            else:
-                add = sync.add_left if raw.topic == job.left_topic else sync.add_right
-                for pair in add(stamp, gray):
-                    handle(pair.left_stamp_ns, pair.left, pair.right)
-            if periods and offset is not None:
-                period = max(periods)
-                due_log = due - 2 * period + offset
-                if due_log > raw.log_time_ns + period:
-                    # When the pair due starts a chunk, resume there rather than in the
-                    # chunk before (for its neighbour): the next pair is examined instead,
-                    # one period later, and one chunk fewer is decompressed.
-                    k = bisect.bisect_right(chunks, due + offset) - 1
-                    resume = max(due_log, chunks[k]) if k >= 0 else due_log
-                    break
-        if resume is None:  # the end of the window
-            for pair in sync.flush():
-                handle(pair.left_stamp_ns, pair.left, pair.right)
-            break
-        # Frames read past the last pair are dropped with this synchronizer, not counted
-        # as unmatched: their partners were skipped, not lost.
-        st = sync.stats
-        unmatched += st.unmatched_left + st.unmatched_right
-        sync = StereoSynchronizer(slop_ns=job.slop_ns)
-        prev = last_left = None
-        need_neighbour = max(periods) <= MOTION_GATE_MAX_GAP_NS
-        if resume >= job.stop_ns:
-            break
-        start = resume
-    st = sync.stats
-    return _SegmentResult(tuple(results), dict(frames),
-                          {t: tuple(sorted(s)) for t, s in sizes.items()},
-                          unmatched + st.unmatched_left + st.unmatched_right, sample)
+            resume = self._read(raw)
+            if resume is not None:
+                return resume
+        return None
+
+    def run(self) -> _SegmentResult:
+        """Read the whole window and return what it gave (see :func:`_process_segment`)."""
+        # Read the window; after each examined pair, skip ahead in log time to just before
+        # the next pair the interval allows (chunks in between are not even decompressed).
+        # Stamps map to log times by the smallest (log - stamp) offset seen, frames by the
+        # longest recent frame period; resuming two periods early brings back the
+        # preceding frame the motion tests compare with.
+        job = self.job
+        # Start a little early: the frame before the window is the first pair's neighbour
+        # for the motion tests (it is not paired or counted: the previous segment owns it).
+        start = max(job.start_ns - MOTION_GATE_MAX_GAP_NS, 0)
+        while True:
+            resume = self._read_window(start)
+            if resume is None:  # the end of the window
+                for pair in self.sync.flush():
+                    self.handle(pair.left_stamp_ns, pair.left, pair.right)
+                break
+            # Frames read past the last pair are dropped with this synchronizer, not
+            # counted as unmatched: their partners were skipped, not lost.
+            st = self.sync.stats
+            self.unmatched += st.unmatched_left + st.unmatched_right
+            self.sync = StereoSynchronizer(slop_ns=job.slop_ns)
+            self.prev = self.last_left = None
+            self.need_neighbour = max(self.periods) <= MOTION_GATE_MAX_GAP_NS
+            if resume >= job.stop_ns:
+                break
+            start = resume
+        st = self.sync.stats
+        return _SegmentResult(tuple(self.results), dict(self.frames),
+                              {t: tuple(sorted(s)) for t, s in self.sizes.items()},
+                              self.unmatched + st.unmatched_left + st.unmatched_right,
+                              self.sample)
 
 
 def _grown_box(points: NDArray[np.float64]) -> tuple[float, float, float, float]:
-    """The corners' bounding box grown by half its size on each side: where the motion gate
-    looks next (the board moves between looks; motion elsewhere in view is not its own)."""
+    """Return the corners' bounding box grown by half its size (and 16 px) on each side.
+
+    That is where the motion gate looks next (the board moves between looks; motion
+    elsewhere in view is not its own).
+
+    Args:
+        points: image corners, N x 2 pixels.
+
+    Returns:
+        (x0, y0, x1, y1) in pixels.
+    """
     lo, hi = points.min(axis=0), points.max(axis=0)
     pad = 0.5 * (hi - lo) + 16.0
     return (float(lo[0] - pad[0]), float(lo[1] - pad[1]), float(hi[0] + pad[0]),
@@ -493,13 +608,7 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
     # the calibration.
     with BagWindows(p, verify_crcs=False) as bag:
         info = bag.info
-        for t in topics:
-            if t not in info.topics:
-                have = ", ".join(info.image_topics) or "none"
-                raise BagError(f"bag {p} has no topic {t!r}; its image topics are: {have}. "
-                               "Pass `left_topic` / `right_topic`")
-            if info.topics[t].count == 0:
-                raise BagError(f"topic {t!r} in bag {p} has no messages")
+        _check_topics(info, p, topics)
         slop, log_times = _estimate_slop(bag, topics[0])
         slop = options.slop_ns if options.slop_ns is not None else slop
     interval_ns = int(options.min_interval_s * 1e9)
@@ -529,36 +638,16 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         progress({"frames": 0, "boards": 0, "kept": 0, "coverage": 0.0, "segments": 0,
                   "segments_total": len(jobs)})
     for seg in _run_jobs(jobs, workers, prepare):
-        stats["frames"] += sum(seg.frames.values())
-        stats["unmatched_frames"] += seg.unmatched
-        for t, s in seg.sizes.items():
-            sizes[t].update(s)
-            if len(sizes[t]) > 1:
-                raise BagError(f"the image size of topic {t!r} changes within bag {p} "
-                               f"({sorted(sizes[t])}); calibrate each resolution separately")
+        _tally_segment(seg, p, stats, sizes, selector, stereo=stereo)
         if seg.sample is not None and sample is None:
             sample = seg.sample
-        for r in seg.results:
-            stats["pairs"] += 1
-            if r.skipped:
-                stats[f"skipped_{r.skipped}"] += 1
-                continue
-            stats["detected"] += 1
-            stats["boards_found"] += int(r.left is not None and (not stereo or r.right is not None))
-            selector.offer(r.left, r.right, previous=r.previous)
         done += 1
         if progress is not None:
             cov = selector.coverage().progress if selector.n_kept else (0.0,) * 4
             progress({"frames": stats["frames"], "boards": stats["boards_found"],
                       "kept": selector.n_kept, "coverage": min(cov), "segments": done,
                       "segments_total": len(jobs)})
-    size_l = next(iter(sizes[topics[0]]), None)
-    size_r = next(iter(sizes[topics[1]]), None) if stereo else None
-    if size_l is None or (stereo and size_r is None):
-        raise BagError(f"bag {p} holds no image on {', '.join(topics)}")
-    if stereo and size_l != size_r:
-        raise BagError(f"left images are {size_l[0]}x{size_l[1]} but right images are "
-                       f"{size_r[0]}x{size_r[1]}; both cameras must have one resolution")  # type: ignore[index]
+    size_l, size_r = _image_sizes(sizes, p, topics, stereo=stereo)
     if stereo and stats["pairs"] == 0:
         raise BagError(f"no left/right pair of bag {p} matches within the slop of "
                        f"{slop / 1e6:.1f} ms; check the topics or pass a larger `slop`")
@@ -578,6 +667,82 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
                           info.duration_ns / 1e9, slop, sample, selector.n_kept)
 
 
+def _check_topics(info: Any, p: Path, topics: Sequence[str]) -> None:
+    """Check that the bag holds each of ``topics`` with at least one message.
+
+    Args:
+        info: the bag's summary (:attr:`BagWindows.info`: ``topics``, ``image_topics``).
+        p: the bag's path (for the messages).
+        topics: the image topics to read.
+
+    Raises:
+        BagError: a topic is missing or empty.
+    """
+    for t in topics:
+        if t not in info.topics:
+            have = ", ".join(info.image_topics) or "none"
+            raise BagError(f"bag {p} has no topic {t!r}; its image topics are: {have}. "
+                           "Pass `left_topic` / `right_topic`")
+        if info.topics[t].count == 0:
+            raise BagError(f"topic {t!r} in bag {p} has no messages")
+
+
+def _tally_segment(seg: _SegmentResult, p: Path, stats: Counter[str],
+                   sizes: dict[str, set[tuple[int, int]]], selector: ViewSelector, *,
+                   stereo: bool) -> None:
+    """Add one segment's counts and sizes, and offer its examined pairs to the selector.
+
+    Args:
+        seg: the segment's result.
+        p: the bag's path (for the messages).
+        stats: running counts, updated in place.
+        sizes: image sizes seen per topic, updated in place.
+        selector: receives every examined pair, in stamp order.
+        stereo: whether a board needs the right image too to count as found.
+
+    Raises:
+        BagError: a topic's image size changes within the bag.
+    """
+    stats["frames"] += sum(seg.frames.values())
+    stats["unmatched_frames"] += seg.unmatched
+    for t, s in seg.sizes.items():
+        sizes[t].update(s)
+        if len(sizes[t]) > 1:
+            raise BagError(f"the image size of topic {t!r} changes within bag {p} "
+                           f"({sorted(sizes[t])}); calibrate each resolution separately")
+    for r in seg.results:
+        stats["pairs"] += 1
+        if r.skipped:
+            stats[f"skipped_{r.skipped}"] += 1
+            continue
+        stats["detected"] += 1
+        stats["boards_found"] += int(r.left is not None and (not stereo or r.right is not None))
+        selector.offer(r.left, r.right, previous=r.previous)
+
+
+def _image_sizes(sizes: dict[str, set[tuple[int, int]]], p: Path, topics: Sequence[str], *,
+                 stereo: bool) -> tuple[tuple[int, int], tuple[int, int] | None]:
+    """Return the (left, right) image size, (width, height) pixels; right None for mono.
+
+    Args:
+        sizes: the image sizes seen per topic (at most one each).
+        p: the bag's path (for the messages).
+        topics: the left topic, then the right one for stereo.
+        stereo: whether there is a right camera.
+
+    Raises:
+        BagError: a camera has no image, or the two cameras' sizes differ.
+    """
+    size_l = next(iter(sizes[topics[0]]), None)
+    size_r = next(iter(sizes[topics[1]]), None) if stereo else None
+    if size_l is None or (stereo and size_r is None):
+        raise BagError(f"bag {p} holds no image on {', '.join(topics)}")
+    if size_r is not None and size_l != size_r:
+        raise BagError(f"left images are {size_l[0]}x{size_l[1]} but right images are "
+                       f"{size_r[0]}x{size_r[1]}; both cameras must have one resolution")
+    return size_l, size_r
+
+
 def _describe(target: Target) -> str:
     d = target.describe()
     return f"{d['type']} {d['cols']}x{d['rows']} inner corners"
@@ -592,15 +757,27 @@ def collect_from_images(left_paths: Sequence[Path], right_paths: Sequence[Path] 
                         target: Target, *, detector: DetectorOptions | None = None,
                         max_views: int = 60,
                         progress: Callable[[int, int], None] | None = None) -> CollectedViews:
-    """The same selection from image files (pairs by sorted order).
+    """Select the views to calibrate with from image files (pairs by sorted order).
 
     Stills have no stamps: each detection's ``stamp_ns`` is the file's index (an order,
-    not a time), and the selector runs without its motion test (``stills=True``). The
-    default detector is thorough (:attr:`DetectorOptions.thorough`); the verdict of
-    every file is in ``CollectedViews.verdicts``. ``progress(done, total)`` is called as
-    pairs are detected (e.g. for a progress bar).
-    """
+    not a time), and the selector runs without its motion test (``stills=True``).
 
+    Args:
+        left_paths: left (or mono) image files, in pairing order.
+        right_paths: right image files, one per left file; None for mono.
+        target: the calibration target.
+        detector: detector options (default: thorough, :attr:`DetectorOptions.thorough`).
+        max_views: views used by the solve.
+        progress: called as ``progress(done, total)`` as pairs are detected (e.g. for a
+            progress bar).
+
+    Returns:
+        The selected views; the verdict of every file is in ``CollectedViews.verdicts``.
+
+    Raises:
+        InputError: no images, unequal left/right counts, or differing image sizes.
+        NotEnoughViewsError: the board was usable in no image (pair).
+    """
     detector = detector or DetectorOptions(thorough=True)
 
     if right_paths is not None and len(left_paths) != len(right_paths):

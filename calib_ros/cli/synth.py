@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,14 +21,14 @@ from tqdm import tqdm
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.targets import BOARD_TYPES, Target, make_target, target_from_description
-from calib_ros.io.bags import write_image_bag
+from calib_ros.io.bags import ImageRecord, write_image_bag
 from calib_ros.io.truth import load_yaml_mapping, write_truth
 from calib_ros.synth.render import ENCODINGS, RenderOptions
 from calib_ros.synth.rig import default_rig, fisheye_rig, rig_from_config
 from calib_ros.synth.trajectory import SEQUENCES
 
 #: Board defaults per type: (cols, rows, square m, extra).
-BOARD_DEFAULTS: dict[str, dict[str, object]] = {
+BOARD_DEFAULTS: dict[str, dict[str, int | float | str]] = {
     "chessboard": {"cols": 9, "rows": 6, "square": 0.03},
     "charuco": {"cols": 8, "rows": 5, "square": 0.04, "marker": 0.03,
                 "dictionary": "DICT_5X5_100"},
@@ -35,7 +36,11 @@ BOARD_DEFAULTS: dict[str, dict[str, object]] = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``calib-ros synth``: one sub-verb per scene kind."""
+    """Add the arguments of ``calib-ros synth``: one sub-verb per scene kind.
+
+    Args:
+        parser: the ``synth`` sub-command's parser.
+    """
     sub = parser.add_subparsers(dest="scene", metavar="SCENE")
     p = sub.add_parser("calibration", help="a stereo rig watching a moving board",
                        description="Render a stereo calibration bag with truth.yaml.")
@@ -76,6 +81,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _target(args: argparse.Namespace, config: dict[str, object]) -> Target:
+    """Build the board from ``--config``'s ``board`` and the command line's board options.
+
+    The file's board is used as given when no board option is on the command line;
+    otherwise the options override the file's values (for the same board type) or the
+    type's :data:`BOARD_DEFAULTS`.
+
+    Args:
+        args: parsed arguments (``board``, ``cols``, ``rows``, ``square``, ``config``).
+        config: the ``--config`` mapping (empty without one).
+
+    Raises:
+        InputError: a malformed ``board`` entry or an unknown board type.
+    """
     board_cfg = config.get("board")
     if board_cfg is not None and not isinstance(board_cfg, dict):
         raise InputError(f"'board' in {args.config} must be a mapping (type, cols, rows, square)")
@@ -93,13 +111,21 @@ def _target(args: argparse.Namespace, config: dict[str, object]) -> Target:
             d[key] = getattr(args, key)
     if args.square is not None and kind == "charuco" and "marker" in d:
         d["marker"] = 0.75 * float(args.square)
-    return make_target(kind, int(d["cols"]), int(d["rows"]), float(d["square"]),  # type: ignore[arg-type]
-                       marker=float(d.get("marker", 0.0)),  # type: ignore[arg-type]
+    return make_target(kind, int(d["cols"]), int(d["rows"]), float(d["square"]),
+                       marker=float(d.get("marker", 0.0)),
                        dictionary=str(d.get("dictionary", "DICT_5X5_100")))
 
 
 def _timing(pair_s: list[float]) -> str:
-    """First pair (builds the per-camera ray grids) and the median of the others."""
+    """Describe the render time per pair: the median, and the first pair apart.
+
+    Args:
+        pair_s: render seconds of each stereo pair, in order (the first builds the
+            per-camera ray grids).
+
+    Returns:
+        A phrase for the summary line.
+    """
     if len(pair_s) < 2:
         return f"{1e3 * sum(pair_s):.0f} ms per stereo pair"
     return (f"{1e3 * float(np.median(pair_s[1:])):.1f} ms per stereo pair "
@@ -107,7 +133,17 @@ def _timing(pair_s: list[float]) -> str:
 
 
 def run_calibration(args: argparse.Namespace) -> int:
-    """Render the bag; prints a one-line summary on stdout."""
+    """Render the calibration bag with its truth.yaml and print a one-line summary on stdout.
+
+    Args:
+        args: parsed ``calib-ros synth calibration`` arguments.
+
+    Returns:
+        The exit status (0).
+
+    Raises:
+        InputError: ``--out`` exists without ``--force``, or a malformed ``--config``.
+    """
     from calib_ros.synth.scenes import calibration_scene
 
     config = load_yaml_mapping(args.config) if args.config else {}
@@ -127,7 +163,7 @@ def run_calibration(args: argparse.Namespace) -> int:
                file=sys.stderr, disable=args.no_progress)
     pair_s: list[float] = []
 
-    def records():  # type: ignore[no-untyped-def]
+    def records() -> Iterator[ImageRecord]:
         it = scene.records()
         while True:
             t0 = time.perf_counter()
@@ -161,7 +197,14 @@ def run_calibration(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Dispatch ``calib-ros synth SCENE``."""
+    """Dispatch ``calib-ros synth SCENE``.
+
+    Args:
+        args: parsed ``calib-ros synth`` arguments.
+
+    Returns:
+        The scene command's exit status; 1 (after printing the help) without a scene.
+    """
     if getattr(args, "scene", None) == "calibration":
         return run_calibration(args)
     if getattr(args, "scene", None) == "tracking":

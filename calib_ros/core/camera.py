@@ -376,22 +376,27 @@ class CameraModel:
 
     @property
     def fx(self) -> float:
+        """Horizontal focal length, pixels (``K[0, 0]``)."""
         return float(self.K[0, 0])
 
     @property
     def fy(self) -> float:
+        """Vertical focal length, pixels (``K[1, 1]``)."""
         return float(self.K[1, 1])
 
     @property
     def cx(self) -> float:
+        """Principal point x, pixels (``K[0, 2]``)."""
         return float(self.K[0, 2])
 
     @property
     def cy(self) -> float:
+        """Principal point y, pixels (``K[1, 2]``)."""
         return float(self.K[1, 2])
 
     @property
     def skew(self) -> float:
+        """Skew, pixels (``K[0, 1]``; 0 for the usual sensor)."""
         return float(self.K[0, 1])
 
     def normalized_to_pixels(self, xy_d: FloatArray) -> FloatArray:
@@ -415,8 +420,10 @@ class CameraModel:
 
     @property
     def max_theta_rad(self) -> float:
-        """Largest angle to the optical axis the model images (rad): pi/2 for the
-        pinhole models, :func:`fisheye_max_theta` for ``equidistant``."""
+        """Largest angle to the optical axis the model images, radians.
+
+        pi/2 for the pinhole models, :func:`fisheye_max_theta` for ``equidistant``.
+        """
         return fisheye_max_theta(self.D) if self.is_fisheye else 0.5 * np.pi
 
     def project(self, points_cam: FloatArray) -> FloatArray:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, fields
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import cv2
 import numpy as np
@@ -135,7 +135,17 @@ def _camera_key(camera: CameraModel) -> tuple[object, ...]:
     return (camera.image_size, camera.K.tobytes(), camera.D.tobytes(), camera.distortion_model)
 
 
-def _remember(cache: dict, key: tuple[object, ...], value: object) -> None:  # type: ignore[type-arg]
+_V = TypeVar("_V")
+
+
+def _remember(cache: dict[tuple[object, ...], _V], key: tuple[object, ...], value: _V) -> None:
+    """Store ``value`` under ``key``, evicting the oldest entry when the cache is full.
+
+    Args:
+        cache: a render cache (at most ``_CACHE_SIZE`` entries, insertion order).
+        key: the entry's key (camera and sampling).
+        value: the entry.
+    """
     if len(cache) >= _CACHE_SIZE:
         cache.pop(next(iter(cache)))
     cache[key] = value
@@ -256,10 +266,23 @@ def _faces_in_camera(target: Target, R_cam_target: FloatArray,
 
 def _fisheye_window(camera: CameraModel, grid: _RayGrid, corners_cam: FloatArray,
                     S: int) -> tuple[slice, slice] | None:
-    """Sub-pixel window of a face seen by a fisheye: the bounding box of the projection of
-    its densely sampled outline (the projection maps the face's cone of rays onto the
-    region the outline's image encloses), plus a margin; all rows/cols when some outline
-    point is beyond the lens's range."""
+    """Return the sub-pixel window of a face seen by a fisheye.
+
+    The window is the bounding box of the projection of the face's densely sampled
+    outline (the projection maps the face's cone of rays onto the region the outline's
+    image encloses), plus a margin.
+
+    Args:
+        camera: the fisheye camera.
+        grid: its cached ray grid (sets the sub-pixel shape).
+        corners_cam: the face's four corners in the camera frame, 4 x 3 (metres), in
+            outline order.
+        S: supersampling factor (sub-pixels per pixel and axis).
+
+    Returns:
+        (rows, cols) slices of the sub-pixel grid; all rows/cols when some outline point is
+        beyond the lens's range; None when the window is empty.
+    """
     shape = grid.x.shape
     s = np.linspace(0.0, 1.0, 65)[:-1, None]
     outline = np.concatenate([(1 - s) * corners_cam[i] + s * corners_cam[(i + 1) % 4]
@@ -301,8 +324,19 @@ def _intersect(fc: _FaceInCamera, x: NDArray[np.floating], y: NDArray[np.floatin
                rz: NDArray[np.floating] | None = None,
                ) -> tuple[NDArray[np.floating], NDArray[np.floating], NDArray[np.floating],
                           NDArray[np.bool_]]:
-    """Face coordinates (a, b), depth z (m) and 'inside the printed area' for rays (x, y, 1)
-    (or rays (x, y, rz) of a fisheye: z is then the distance along the unit ray)."""
+    """Intersect rays with a face: face coordinates, depth and whether the print is hit.
+
+    Args:
+        fc: the face in the camera frame.
+        x: ray x (x/z of a pinhole ray, or of the unit ray of a fisheye).
+        y: ray y, same shape as ``x``.
+        rz: fisheye only: the unit ray's z, same shape; None for pinhole rays (x, y, 1).
+
+    Returns:
+        (a, b, z, inside): face coordinates (metres), depth (metres; for a fisheye the
+        distance along the unit ray) and whether the ray hits the printed area in front
+        of the camera, each of the shape of ``x``.
+    """
     G = fc.G
     # Element-wise (not a matmul) so the result does not depend on the BLAS build.
     if rz is None:
@@ -355,7 +389,8 @@ def render_radiance(camera: CameraModel, target: Target, R_cam_target: FloatArra
         d[hit] = z[hit]
         v = value[win]
         if fc.front:
-            refl = fc.face.pattern.sample(a[hit], b[hit])
+            refl = fc.face.pattern.sample(np.asarray(a[hit], dtype=np.float64),
+                                          np.asarray(b[hit], dtype=np.float64))
             v[hit] = lo + span * np.asarray(refl, np.float32)
         else:
             v[hit] = options.backside_level
@@ -387,8 +422,9 @@ def render_view(camera: CameraModel, target: Target, R_cam_target: FloatArray,
         raise InputError("render_view needs rng=np.random.default_rng(seed) when noise_sigma > 0")
     img = render_radiance(camera, target, R_cam_target, t_cam_target, options=options)
     if options.blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), float(options.blur_sigma_px),
-                               borderType=cv2.BORDER_REFLECT)
+        # (float32 in, float32 out: the stub's return type is any numeric array)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), float(options.blur_sigma_px),
+                                          borderType=cv2.BORDER_REFLECT), dtype=np.float32)
     if options.vignetting > 0:
         img = img * _vignetting(camera, float(options.vignetting))
     img = np.clip(img * np.float32(options.exposure), 0.0, 1.0)

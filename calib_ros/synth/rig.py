@@ -82,14 +82,16 @@ class StereoRig:
 
 def default_left_camera() -> CameraModel:
     """640 x 480, fx ~ 630 px, principal point a few px off centre, plumb_bob barrel."""
-    return CameraModel((640, 480), [[631.5, 0.0, 322.6], [0.0, 629.8, 237.4], [0.0, 0.0, 1.0]],
-                       [-0.252, 0.104, 0.00045, -0.00062, 0.0], "plumb_bob")
+    K = np.array([[631.5, 0.0, 322.6], [0.0, 629.8, 237.4], [0.0, 0.0, 1.0]], dtype=float)
+    D = np.array([-0.252, 0.104, 0.00045, -0.00062, 0.0], dtype=float)
+    return CameraModel((640, 480), K, D, "plumb_bob")
 
 
 def default_right_camera() -> CameraModel:
     """Like :func:`default_left_camera`, with slightly different numbers."""
-    return CameraModel((640, 480), [[626.2, 0.0, 317.1], [0.0, 625.1, 242.8], [0.0, 0.0, 1.0]],
-                       [-0.243, 0.095, -0.00038, 0.00051, 0.0], "plumb_bob")
+    K = np.array([[626.2, 0.0, 317.1], [0.0, 625.1, 242.8], [0.0, 0.0, 1.0]], dtype=float)
+    D = np.array([-0.243, 0.095, -0.00038, 0.00051, 0.0], dtype=float)
+    return CameraModel((640, 480), K, D, "plumb_bob")
 
 
 def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
@@ -119,9 +121,9 @@ def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
             f"in the image corners, beyond the model's range of {np.degrees(t_max):.0f} deg "
             "(theta_d must increase): use a smaller --fov")
     f = (w / 2) / float(_fisheye_poly(np.array(half), np.asarray(D, float))[0])
-    K = [[f, 0.0, (w - 1) / 2 + offset_px[0]], [0.0, 1.002 * f, (h - 1) / 2 + offset_px[1]],
-         [0.0, 0.0, 1.0]]
-    return CameraModel(image_size, K, D, "equidistant")
+    K = np.array([[f, 0.0, (w - 1) / 2 + offset_px[0]],
+                  [0.0, 1.002 * f, (h - 1) / 2 + offset_px[1]], [0.0, 0.0, 1.0]], dtype=float)
+    return CameraModel(image_size, K, np.asarray(D, dtype=float), "equidistant")
 
 
 def fisheye_rig(fov_deg: float, *, baseline_m: float = 0.12) -> StereoRig:
@@ -184,7 +186,7 @@ def rig_from_config(config: Mapping[str, object], *, base: StereoRig | None = No
             raise InputError(f"'stereo' must be a mapping with R and T, got {stereo!r}")
         try:
             if "R" not in stereo and "T" not in stereo and "baseline" in stereo:
-                R, T = stereo_extrinsics(baseline_m=float(stereo["baseline"]))  # type: ignore[arg-type]
+                R, T = stereo_extrinsics(baseline_m=float(stereo["baseline"]))
             if "R" in stereo:
                 R = np.array(stereo["R"], dtype=float).reshape(3, 3)
             if "T" in stereo:
