@@ -275,13 +275,25 @@ def _grid_spacing(grid: FloatArray) -> FloatArray:
 
 
 def adaptive_half_window(spacing_px: FloatArray | float, *, k: float = ADAPTIVE_K) -> IntArray:
-    """Sub-pixel half-window for a local corner spacing: clip(ceil(k d), 2, 11) px."""
+    """Return the sub-pixel half-window for a local corner spacing: clip(ceil(k d), 2, 11) px.
+
+    Args:
+        spacing_px: local corner spacing d, pixels (scalar or per corner).
+        k: the window per spacing.
+
+    Returns:
+        Half-window sizes, pixels, of the shape of ``spacing_px``.
+    """
     d = np.asarray(spacing_px, float)
     return np.clip(np.ceil(k * d), MIN_HALF_WINDOW, MAX_HALF_WINDOW).astype(np.int64)
 
 
 def ros_half_window(grid: FloatArray) -> int:
-    """ROS camera_calibration's rule: ceil(min corner spacing / 2) for the whole board."""
+    """Return ROS camera_calibration's half-window: ceil(min corner spacing / 2), whole board.
+
+    Args:
+        grid: the board's corners as a (rows, cols, 2) grid, pixels.
+    """
     return int(np.ceil(0.5 * np.nanmin(_grid_spacing(grid))))
 
 
@@ -585,11 +597,21 @@ def detect(image: np.ndarray, target: Target, *,
 def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
                 options: DetectorOptions = DetectorOptions(),
                 stamp_ns: int = 0) -> tuple[Detection | None, DetectionHint]:
-    """:func:`detect` on the next frame of a stream, with the hint of the previous one.
+    """Run :func:`detect` on the next frame of a stream, with the hint of the previous one.
+
+    Args:
+        image: the frame, grey or colour.
+        target: the calibration target.
+        hint: what the stream's last detection says (spacing, detector that worked).
+        options: detector options.
+        stamp_ns: the frame's stamp, carried by the detection.
 
     Returns:
         (the detection or None, the hint for the frame after: updated when the board
         was found, else unchanged but for ``found``, then False).
+
+    Raises:
+        InputError: a target with several chessboard faces (they cannot be told apart).
     """
     gray = as_gray(image)
     all_pts: list[FloatArray] = []
@@ -645,7 +667,14 @@ def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
 
 
 def corner_spacing_px(points: FloatArray) -> float:
-    """Median distance from each detected corner to its nearest neighbour, px (NaN if < 2)."""
+    """Return the median distance from each corner to its nearest neighbour, pixels.
+
+    Args:
+        points: (N, 2) corners, pixels.
+
+    Returns:
+        The median spacing; NaN for fewer than 2 corners.
+    """
     pts = np.asarray(points, float).reshape(-1, 2)
     if len(pts) < 2:
         return float("nan")

@@ -88,11 +88,14 @@ def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArra
 
 
 def fisheye_detector(options: DetectorOptions) -> DetectorOptions:
-    """Detector options for fisheye images: OpenCV's sector-based detector (sb).
+    """Return detector options for fisheye images: OpenCV's sector-based detector (sb).
 
-    Measured by ``bench/bench_fisheye.py`` (detection section) on rendered 150 and 190
-    degree lenses: the classic detector loses boards near the edge of the field and
-    mis-refines some strongly curved grids, sb finds them with truth-level accuracy.
+    On rendered 150 and 190 degree lenses (``bench/bench_fisheye.py``, detection
+    section) the classic detector loses boards near the edge of the field and mis-refines
+    some strongly curved grids; sb finds them with truth-level accuracy.
+
+    Args:
+        options: the options to start from (every other setting is kept).
     """
     return replace(options, method="sb")
 

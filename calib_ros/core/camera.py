@@ -77,7 +77,13 @@ class ParameterMask:
 
 
 def distortion_size(model: str) -> int:
-    """Number of coefficients of a distortion model name.
+    """Return the number of coefficients of a distortion model.
+
+    Args:
+        model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant``.
+
+    Returns:
+        The length of ``D`` for that model.
 
     Raises:
         InputError: for an unknown model name.
@@ -91,7 +97,13 @@ def distortion_size(model: str) -> int:
 
 
 def distortion_names(model: str) -> tuple[str, ...]:
-    """Names of a model's distortion coefficients, in the order of ``D``.
+    """Return the names of a model's distortion coefficients, in the order of ``D``.
+
+    Args:
+        model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant``.
+
+    Returns:
+        One name per coefficient (k1, k2, p1, ... or the fisheye's k1..k4).
 
     Raises:
         InputError: for an unknown model name.
@@ -400,14 +412,28 @@ class CameraModel:
         return float(self.K[0, 1])
 
     def normalized_to_pixels(self, xy_d: FloatArray) -> FloatArray:
-        """(N, 2) distorted normalized coordinates to pixels (applies K)."""
+        """Map distorted normalized coordinates to pixels (applies K).
+
+        Args:
+            xy_d: (..., 2) distorted normalized coordinates.
+
+        Returns:
+            (..., 2) pixels.
+        """
         K = self.K
         u = K[0, 0] * xy_d[..., 0] + K[0, 1] * xy_d[..., 1] + K[0, 2]
         v = K[1, 1] * xy_d[..., 1] + K[1, 2]
         return np.stack([u, v], axis=-1)
 
     def pixels_to_normalized(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to distorted normalized coordinates (applies K^-1)."""
+        """Map pixels to distorted normalized coordinates (applies K^-1).
+
+        Args:
+            uv: (..., 2) pixels.
+
+        Returns:
+            (..., 2) distorted normalized coordinates.
+        """
         K = self.K
         y = (uv[..., 1] - K[1, 2]) / K[1, 1]
         x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
@@ -476,15 +502,29 @@ class CameraModel:
 
     def project_world(self, R_cam_world: FloatArray, t_cam_world: FloatArray,
                       points_world: FloatArray) -> FloatArray:
-        """Project world points seen by a camera at pose (R, t): x_cam = R x_world + t."""
+        """Project world points seen by a camera at pose (R, t): x_cam = R x_world + t.
+
+        Args:
+            R_cam_world: (3, 3) rotation of the world in the camera frame.
+            t_cam_world: (3,) translation, metres.
+            points_world: (N, 3) points in the world frame, metres.
+
+        Returns:
+            (N, 2) pixels; NaN where :meth:`project` gives NaN.
+        """
         P = np.asarray(points_world, float) @ np.asarray(R_cam_world).T + np.asarray(t_cam_world)
         return self.project(P)
 
     def undistort_points(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to undistorted normalized coordinates (rays z = 1).
+        """Map pixels to undistorted normalized coordinates (rays z = 1).
 
-        NaN where the lens model is not invertible and, for a fisheye, for rays at or
-        beyond 90 degrees (they have no z = 1 point: use :meth:`unproject`).
+        Args:
+            uv: (N, 2) pixels.
+
+        Returns:
+            (N, 2) undistorted normalized coordinates; NaN where the lens model is not
+            invertible and, for a fisheye, for rays at or beyond 90 degrees (they have
+            no z = 1 point: use :meth:`unproject`).
         """
         uv = np.asarray(uv, float)
         if self.is_fisheye:
@@ -495,10 +535,16 @@ class CameraModel:
         return undistort_normalized(self.pixels_to_normalized(uv), self.D)
 
     def unproject(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to (N, 3) unit rays in the camera frame (inverse of :meth:`project`).
+        """Map pixels to unit rays in the camera frame (inverse of :meth:`project`).
 
         The one back-projection for every model: for a fisheye it returns rays beyond
-        90 degrees (Z < 0) too. NaN where the model is not invertible.
+        90 degrees (Z < 0) too.
+
+        Args:
+            uv: (N, 2) pixels.
+
+        Returns:
+            (N, 3) unit rays; NaN where the model is not invertible.
         """
         uv = np.asarray(uv, float)
         shape = uv.shape[:-1]
@@ -511,7 +557,15 @@ class CameraModel:
 
     def with_params(self, *, K: FloatArray | None = None,
                     D: FloatArray | None = None) -> CameraModel:
-        """Copy with another K and/or D."""
+        """Return a copy with another K and/or D (same image size and model).
+
+        Args:
+            K: the new (3, 3) camera matrix; None keeps this one's.
+            D: the new distortion coefficients; None keeps this one's.
+
+        Raises:
+            InputError: an invalid K or D (as for the constructor).
+        """
         return CameraModel(self.image_size, self.K if K is None else K,
                            self.D if D is None else D, self.distortion_model)
 

@@ -96,7 +96,13 @@ class RenderOptions:
     @classmethod
     def camera_like(cls, *, noise_sigma: float = 1.5, blur_sigma_px: float = 0.6,
                     encoding: str = "mono8") -> RenderOptions:
-        """Mild noise, slight defocus and vignetting: what a webcam-class camera gives."""
+        """Return options for what a webcam-class camera gives: mild noise, defocus, vignetting.
+
+        Args:
+            noise_sigma: Gaussian noise sigma, grey levels.
+            blur_sigma_px: defocus blur sigma, pixels.
+            encoding: ``mono8`` or ``bgr8``.
+        """
         return cls(noise_sigma=noise_sigma, blur_sigma_px=blur_sigma_px, vignetting=0.12,
                    encoding=encoding)
 
@@ -106,7 +112,14 @@ class RenderOptions:
 
     @classmethod
     def from_mapping(cls, d: object) -> RenderOptions:
-        """Inverse of :meth:`to_mapping`; unknown keys are an error."""
+        """Build options from :meth:`to_mapping`'s values (its inverse).
+
+        Args:
+            d: the ``render`` mapping of a truth.yaml (any subset of the fields).
+
+        Raises:
+            InputError: ``d`` is not a mapping, has unknown keys or invalid values.
+        """
         if not isinstance(d, dict):
             raise InputError(f"render options must be a mapping, got {d!r}")
         known = {f.name for f in fields(cls)}

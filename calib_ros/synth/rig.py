@@ -103,6 +103,12 @@ def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
     circle of that field spans the image width and is cut by the top and bottom edges
     (the corners see up to (diagonal / width) x fov / 2 off axis).
 
+    Args:
+        fov_deg: horizontal field of view, degrees.
+        image_size: (width, height), pixels.
+        D: the four equidistant coefficients k1..k4.
+        offset_px: principal point offset from the image centre, (x, y) pixels.
+
     Raises:
         InputError: a field outside (0, 360) degrees, or one the coefficients cannot image
             (the image corners beyond the model's theta_max).
@@ -127,7 +133,15 @@ def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
 
 
 def fisheye_rig(fov_deg: float, *, baseline_m: float = 0.12) -> StereoRig:
-    """Two fisheye cameras (:func:`fisheye_camera`, slightly different) ``baseline_m`` apart."""
+    """Return two fisheye cameras (:func:`fisheye_camera`, slightly different) side by side.
+
+    Args:
+        fov_deg: horizontal field of view of both cameras, degrees.
+        baseline_m: distance between the optical centres, metres (along +x of the left).
+
+    Raises:
+        InputError: an invalid field of view or baseline.
+    """
     left = fisheye_camera(fov_deg)
     right = fisheye_camera(fov_deg, D=(0.010, -0.005, 0.0012, -0.00015), offset_px=(-2.4, 1.7))
     R, T = stereo_extrinsics(baseline_m=baseline_m)
@@ -137,13 +151,20 @@ def fisheye_rig(fov_deg: float, *, baseline_m: float = 0.12) -> StereoRig:
 def stereo_extrinsics(*, baseline_m: float = 0.12,
                       rotvec_rad: tuple[float, float, float] = (0.004, -0.015, 0.006),
                       ) -> tuple[FloatArray, FloatArray]:
-    """R, T of a right camera at ``baseline_m`` along +x of the left optical frame.
+    """Return R, T of a right camera at ``baseline_m`` along +x of the left optical frame.
 
     The right centre is ``c = (baseline_m, 0, 0)`` in the left frame, so
     ``T = -R c`` (x_right = R x_left + T).
 
+    Args:
+        baseline_m: distance between the optical centres, metres.
+        rotvec_rad: rotation of the right camera from the left (rotation vector, rad).
+
     Returns:
         (R (3, 3), T (3,) in metres).
+
+    Raises:
+        InputError: a baseline that is not a positive length.
     """
     if not (np.isfinite(baseline_m) and baseline_m > 0):
         raise InputError(f"baseline must be a positive length in metres, got {baseline_m}")
@@ -158,12 +179,16 @@ def default_rig() -> StereoRig:
 
 
 def rig_from_config(config: Mapping[str, object], *, base: StereoRig | None = None) -> StereoRig:
-    """Rig from the ``left``, ``right`` and ``stereo`` keys of a rig YAML or a truth file.
+    """Build a rig from the ``left``, ``right`` and ``stereo`` keys of a rig YAML or truth file.
 
     Any subset of keys may be given (also within a camera, e.g. only ``K``); the
     rest comes from ``base`` (default: :func:`default_rig`). ``stereo`` takes ``R``
     (9 numbers, row-major) and ``T`` (3 numbers, m), or ``baseline`` alone (then R
     and T are those of :func:`stereo_extrinsics` with that baseline).
+
+    Args:
+        config: the YAML mapping.
+        base: the rig the missing keys come from (default: :func:`default_rig`).
 
     Raises:
         InputError: for malformed values, naming the key.
