@@ -100,12 +100,24 @@ class BundleResult:
 
 
 def _intrinsic_vector(camera: CameraModel) -> FloatArray:
+    """Return a camera's intrinsic vector [fx fy cx cy s D...] (pixels, then coefficients).
+
+    Args:
+        camera: the camera.
+    """
     K = camera.K
     return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], camera.D])
 
 
 def _rotations_and_derivatives(rvecs: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """(V, 3, 3) rotations and (V, 3, 3, 3) derivatives dR/d(rvec_i) (OpenCV's Rodrigues)."""
+    """Return rotations and their derivatives by the rotation vectors (OpenCV's Rodrigues).
+
+    Args:
+        rvecs: (V, 3) rotation vectors, rad.
+
+    Returns:
+        (V, 3, 3) rotations and (V, 3, 3, 3) derivatives, ``dR[v, i] = dR_v / d rvec_i``.
+    """
     V = len(rvecs)
     R = np.empty((V, 3, 3))
     dR = np.empty((V, 3, 3, 3))
@@ -117,7 +129,15 @@ def _rotations_and_derivatives(rvecs: FloatArray) -> tuple[FloatArray, FloatArra
 
 
 def _distortion_derivatives(xy: FloatArray, D: FloatArray) -> FloatArray:
-    """(N, 2, n) derivatives of the distorted normalized point by each coefficient of D."""
+    """Return the derivatives of the distorted normalized points by each coefficient of D.
+
+    Args:
+        xy: (N, 2) undistorted normalized points.
+        D: the n pinhole distortion coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6]]).
+
+    Returns:
+        (N, 2, n) derivatives.
+    """
     n = len(D)
     k = np.zeros(8)
     k[:n] = D
@@ -207,6 +227,14 @@ class _Problem:
         self._csr: tuple[IntArray, IntArray, IntArray] | None = None
 
     def pack(self, rig: FloatArray | None, rvecs: FloatArray, tvecs: FloatArray) -> FloatArray:
+        """Return the flat parameter vector of the initial cameras and the given poses.
+
+        Args:
+            rig: stereo only: (6,) camera 1 from camera 0, rotation vector then
+                translation (metres); None for mono.
+            rvecs: (V, 3) board rotation vectors in camera 0, rad.
+            tvecs: (V, 3) board translations in camera 0, metres.
+        """
         x = np.zeros(self.n_params)
         for c in range(self.n_cam):
             x[self.intr_slices[c]] = self.full0[c][self.free[c]]
@@ -216,6 +244,12 @@ class _Problem:
         return x
 
     def intrinsics(self, x: FloatArray, c: int) -> FloatArray:
+        """Return camera ``c``'s full intrinsic vector [fx fy cx cy s D...] at ``x``.
+
+        Args:
+            x: the flat parameter vector.
+            c: camera index (0, or 1 for the right camera).
+        """
         full = self.full0[c].copy()
         full[self.free[c]] = x[self.intr_slices[c]]
         if self.equal_focal:
@@ -223,10 +257,24 @@ class _Problem:
         return full
 
     def poses(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Return the views' (V, 3) rotation vectors and (V, 3) translations (views into x).
+
+        Args:
+            x: the flat parameter vector.
+        """
         p = x[self.pose_start:].reshape(self.n_views, 6)
         return p[:, :3], p[:, 3:]
 
     def camera_residuals(self, x: FloatArray, c: int) -> FloatArray:
+        """Return camera ``c``'s reprojection residuals, projected minus observed.
+
+        Args:
+            x: the flat parameter vector.
+            c: camera index.
+
+        Returns:
+            (N_c, 2) residuals, pixels.
+        """
         rv, tv = self.poses(x)
         R = rotvec_to_matrix(rv)
         t = tv
@@ -239,6 +287,11 @@ class _Problem:
         return _project(self.intrinsics(x, c), Xc, self.fisheye[c]) - self.img[c]
 
     def residuals(self, x: FloatArray) -> FloatArray:
+        """Return all cameras' residuals, flattened (camera 0's first), pixels.
+
+        Args:
+            x: the flat parameter vector.
+        """
         return np.concatenate([self.camera_residuals(x, c).ravel() for c in range(self.n_cam)])
 
     def jacobian(self, x: FloatArray) -> csr_matrix:
@@ -247,6 +300,9 @@ class _Problem:
         Hand-written (chain rule through the projection, the lens model and the pose
         compositions; dR/d(rvec) from OpenCV's Rodrigues) because scipy offers only finite
         differences; a test checks it against them.
+
+        Args:
+            x: the flat parameter vector.
         """
         rv, tv = self.poses(x)
         R, dR = _rotations_and_derivatives(rv)
@@ -341,12 +397,23 @@ class _Problem:
         return out
 
     def param_names(self, c: int) -> list[str]:
+        """Return the names of camera ``c``'s free intrinsics, in parameter order.
+
+        Args:
+            c: camera index.
+        """
         names = INTRINSIC_NAMES + self.names[c]
         return [names[i] for i in self.free[c]]
 
 
 def _block_preconditioner(J: csc_matrix, blocks: Sequence[slice]) -> csc_matrix:
-    """Block-diagonal P with P_b^T (J_b^T J_b) P_b = I for each parameter block."""
+    """Return the block-diagonal P with P_b^T (J_b^T J_b) P_b = I for each parameter block.
+
+    Args:
+        J: the (residuals x parameters) Jacobian.
+        blocks: the parameter blocks (empty ones are skipped); a block whose normal
+            matrix is singular is left unscaled.
+    """
     JtJ = (J.T @ J).tocsc()
     P = lil_matrix((J.shape[1], J.shape[1]))
     for b in blocks:
@@ -368,13 +435,19 @@ MAX_DENSE_PRECONDITIONER = 2000
 
 
 def _full_preconditioner(J: csr_matrix) -> FloatArray | None:
-    """Dense P with P^T (J^T J) P = I (Jacobi-scaled Cholesky), or None if J^T J is singular.
+    """Return the dense P with P^T (J^T J) P = I (Jacobi-scaled Cholesky).
 
     The normal matrix is first scaled to unit diagonal (its condition number then reflects
     the problem's correlations only, not the units of pixels, metres and radians), then
     factored L L^T; P = D L^-T. ``J P`` has orthonormal columns at the point J was taken,
     so LSMR solves each trust-region step there in a few iterations (block Jacobi leaves
     the coupling of the intrinsics with every view's pose to LSMR: about 100 iterations).
+
+    Args:
+        J: the (residuals x parameters) Jacobian.
+
+    Returns:
+        P, n x n; None when J^T J is singular or not finite.
     """
     JtJ = (J.T @ J).toarray()
     d = np.sqrt(np.diag(JtJ))
@@ -395,7 +468,22 @@ def _full_preconditioner(J: csr_matrix) -> FloatArray | None:
 
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
            max_nfev: int, covariance: bool) -> tuple[FloatArray, csr_matrix | None, int]:
-    """Run least_squares; return (x, sparse analytic Jacobian at x, nfev)."""
+    """Minimize the problem's residuals from ``x0`` in preconditioned stages.
+
+    Args:
+        problem: the bundle problem.
+        x0: the initial flat parameter vector.
+        loss: scipy loss name.
+        f_scale_px: inlier scale of the robust loss (px).
+        max_nfev: function evaluation budget over all stages.
+        covariance: also return the Jacobian at the solution.
+
+    Returns:
+        (x, the sparse analytic Jacobian at x or None without ``covariance``, nfev).
+
+    Raises:
+        SolverError: a non-finite start, a solver failure or divergence.
+    """
     r0 = problem.residuals(x0)
     if not np.isfinite(r0).all():
         raise SolverError("initial guess projects points behind the camera or to infinity; "
@@ -438,7 +526,21 @@ FIRST_STAGES_NFEV = (3, 3, 3, 3)
 
 def _whitened_run(problem: _Problem, xs: FloatArray, *, loss: str, f_scale_px: float,
                   max_nfev: int) -> tuple[FloatArray, int, bool]:
-    """One least_squares run in variables whitened at ``xs``: (x, nfev, converged)."""
+    """Run least_squares once in variables whitened at ``xs``.
+
+    Args:
+        problem: the bundle problem.
+        xs: the flat parameter vector the preconditioner is computed at (the start).
+        loss: scipy loss name.
+        f_scale_px: inlier scale of the robust loss (px).
+        max_nfev: function evaluation budget of this run.
+
+    Returns:
+        (x, nfev, whether least_squares converged).
+
+    Raises:
+        SolverError: least_squares failed.
+    """
     Js = problem.jacobian(xs)
     dense = (_full_preconditioner(Js) if problem.n_params <= MAX_DENSE_PRECONDITIONER
              else None)

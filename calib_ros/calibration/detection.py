@@ -197,7 +197,13 @@ class _CvFlags:
 
 
 def _cv_flags(options: DetectorOptions) -> _CvFlags:
-    """The one place where options become OpenCV bit flags (one per search step)."""
+    """Turn detector options into OpenCV bit flags, one set per search step.
+
+    The one place where options become flags.
+
+    Args:
+        options: detector options (``sb_accuracy`` is used).
+    """
     acc = cv2.CALIB_CB_ACCURACY if options.sb_accuracy else 0
     full = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     return _CvFlags(classic=full | cv2.CALIB_CB_FAST_CHECK,
@@ -321,7 +327,16 @@ def refine_corners(gray: NDArray[np.uint8], points: FloatArray,
 
 def _refine_grid(gray: NDArray[np.uint8], grid: FloatArray,
                  options: DetectorOptions) -> FloatArray:
-    """Refine the detected corners of an (R, C, 2) grid (NaN = missing) in place order."""
+    """Refine the detected corners of a grid, keeping their order.
+
+    Args:
+        gray: (H, W) uint8 image.
+        grid: (R, C, 2) corners, pixels, NaN where missing (left NaN).
+        options: detector options (``subpix_window``: a fixed half-window or adaptive).
+
+    Returns:
+        (R, C, 2) refined corners (a new array).
+    """
     flat = grid.reshape(-1, 2)
     ok = np.isfinite(flat).all(axis=1)
     if isinstance(options.subpix_window, str):
@@ -339,7 +354,15 @@ def _refine_grid(gray: NDArray[np.uint8], grid: FloatArray,
 
 
 def _bilinear(gray: NDArray[np.uint8], pts: FloatArray) -> FloatArray:
-    """Image values at (N, 2) sub-pixel positions (bilinear, border replicated)."""
+    """Sample image values at sub-pixel positions (bilinear, border replicated).
+
+    Args:
+        gray: (H, W) uint8 image.
+        pts: (N, 2) positions, pixels.
+
+    Returns:
+        (N,) values, float64.
+    """
     p = np.asarray(pts, np.float32).reshape(1, -1, 2)
     vals = cv2.remap(gray, p[..., 0], p[..., 1], cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
@@ -347,7 +370,16 @@ def _bilinear(gray: NDArray[np.uint8], pts: FloatArray) -> FloatArray:
 
 
 def _canonical_grid(gray: NDArray[np.uint8], grid: FloatArray) -> FloatArray:
-    """Put an (R, C, 2) chessboard grid from OpenCV into the target's canonical order."""
+    """Put a chessboard grid from OpenCV into the target's canonical order.
+
+    Args:
+        gray: (H, W) uint8 image (its squares' colours settle the 180 degree ambiguity
+            when cols + rows is odd).
+        grid: (R, C, 2) corners, pixels, in OpenCV's order.
+
+    Returns:
+        (R, C, 2) corners in canonical order.
+    """
     rows, cols = grid.shape[:2]
     ax_c = (grid[:, -1] - grid[:, 0]).mean(axis=0)
     ax_r = (grid[-1] - grid[0]).mean(axis=0)
@@ -409,10 +441,18 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                      retries_only: bool = False) -> tuple[FloatArray, str] | None:
     """Run the OpenCV detector(s) in order on ``gray`` downscaled by ``scale``.
 
-    ``retries_only``: only the thorough steps after each method's fast one (those of
-    :data:`THOROUGH_STEPS` but the first), whatever ``options.thorough``.
+    Args:
+        gray: (H, W) uint8 image.
+        pattern: the chessboard.
+        options: detector options (``thorough`` selects the search steps).
+        scale: downscaling factor of the search, <= 1.
+        methods: the detectors to run, in order (``classic``, ``sb``).
+        retries_only: only the thorough steps after each method's fast one (those of
+            :data:`THOROUGH_STEPS` but the first), whatever ``options.thorough``.
 
-    Returns ((N, 2) corners in full-resolution pixels, the detector that found them).
+    Returns:
+        ((N, 2) corners in full-resolution pixels, the detector that found them:
+        ``coarse`` when ``scale`` < 1, else ``classic`` or ``sb``), or None.
     """
     size = (pattern.cols, pattern.rows)
     flags = _cv_flags(options)
@@ -445,7 +485,20 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
 def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                        options: DetectorOptions, hint: DetectionHint,
                        ) -> tuple[FloatArray, str] | None:
-    """((cols * rows, 2) refined corners in canonical id order, detector used), or None."""
+    """Find and refine a chessboard, cheapest search first (see :class:`DetectionHint`).
+
+    Args:
+        gray: (H, W) uint8 image.
+        pattern: the chessboard.
+        options: detector options.
+        hint: what the stream's last detection says.
+
+    Returns:
+        ((cols * rows, 2) refined corners in canonical id order, detector used), or None.
+
+    Raises:
+        InputError: a square board (cols == rows), whose ids are ambiguous.
+    """
     if pattern.cols == pattern.rows:
         raise InputError(
             f"a square {pattern.cols} x {pattern.rows} chessboard is ambiguous by 90 degrees, "
@@ -486,7 +539,20 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
 def _refined_grid(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                   options: DetectorOptions, corners: FloatArray,
                   method: str) -> tuple[FloatArray, str] | None:
-    """Refined corners in canonical order, or None when the grid fails the cross-ratio test."""
+    """Refine a found grid and put it in canonical order.
+
+    Args:
+        gray: (H, W) uint8 image.
+        pattern: the chessboard.
+        options: detector options (``sb_subpix``, ``max_cross_ratio_error``).
+        corners: (cols * rows, 2) corners as found, pixels.
+        method: the detector that found them (``sb`` grids are refined only with
+            ``sb_subpix``).
+
+    Returns:
+        ((cols * rows, 2) corners, ``method``), or None when the grid fails the
+        cross-ratio test.
+    """
     grid = corners.reshape(pattern.rows, pattern.cols, 2)
     if method != "sb" or options.sb_subpix:
         grid = _refine_grid(gray, grid, options)
@@ -538,6 +604,12 @@ def grid_cross_ratio_error(grid: FloatArray) -> float:
 
 @lru_cache(maxsize=32)
 def _charuco_detector(pattern: CharucoPattern, min_markers: int) -> cv2.aruco.CharucoDetector:
+    """Return the (cached) OpenCV ChArUco detector of a board, sub-pixel marker corners.
+
+    Args:
+        pattern: the ChArUco board.
+        min_markers: markers needed around a chessboard corner to interpolate it.
+    """
     cparams = cv2.aruco.CharucoParameters()
     cparams.minMarkers = min_markers
     dparams = cv2.aruco.DetectorParameters()
@@ -550,7 +622,20 @@ def _charuco_detector(pattern: CharucoPattern, min_markers: int) -> cv2.aruco.Ch
 
 def _detect_charuco(gray: NDArray[np.uint8], pattern: CharucoPattern,
                     options: DetectorOptions) -> tuple[FloatArray, IntArray] | None:
-    """((N, 2) corners, (N,) local ids) of one ChArUco board, or None."""
+    """Detect one ChArUco board.
+
+    Args:
+        gray: (H, W) uint8 image.
+        pattern: the ChArUco board.
+        options: detector options (``charuco_min_markers``, ``min_charuco_corners``).
+
+    Returns:
+        ((N, 2) corners, pixels, (N,) ids local to the board), or None when fewer than
+        ``min_charuco_corners`` are found.
+
+    Raises:
+        InputError: OpenCV rejects the image.
+    """
     detector = _charuco_detector(pattern, options.charuco_min_markers)
     try:
         corners, ids, _, _ = detector.detectBoard(gray)
@@ -648,11 +733,17 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
 
 
 def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
-    """(distance to, index of) each point's nearest other point; (N, 2) points, N >= 2.
+    """Find each point's nearest other point.
 
     Brute force in blocks of rows: a board has tens to a few thousand corners, for which
     this beats building a k-d tree, and it keeps scipy.spatial (0.14 s to import by
     ``python -X importtime``) out of the detection workers' start-up.
+
+    Args:
+        pts: (N, 2) points, N >= 2.
+
+    Returns:
+        (N,) distances to, and (N,) indices of, the nearest other point.
     """
     n = len(pts)
     dist = np.empty(n)

@@ -39,6 +39,12 @@ MAX_INIT_THETA_DEG = 75.0
 
 
 def _camera(f: float, image_size: tuple[int, int]) -> CameraModel:
+    """Return the undistorted equidistant camera of focal ``f``, principal point centred.
+
+    Args:
+        f: focal length, pixels (fx = fy).
+        image_size: (width, height), pixels.
+    """
     w, h = image_size
     K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
     return CameraModel(image_size, K, np.zeros(4), EQUIDISTANT)
@@ -46,9 +52,17 @@ def _camera(f: float, image_size: tuple[int, int]) -> CameraModel:
 
 def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray,
                      rays: FloatArray | None = None) -> tuple[FloatArray, float, int] | None:
-    """(H plane -> z = 1, sum of squared pixel residuals, points used), or None.
+    """Fit the homography from the board plane to z = 1 of one view's near-axis corners.
 
-    ``rays``: the unit rays of ``uv`` when already computed (``camera.unproject(uv)``).
+    Args:
+        camera: the fisheye camera the corners are unprojected with.
+        plane_xy: (N, 2) corners on the board plane, metres.
+        uv: (N, 2) their pixels.
+        rays: the unit rays of ``uv`` when already computed (``camera.unproject(uv)``).
+
+    Returns:
+        (H plane -> z = 1, sum of squared pixel residuals, points used); None with fewer
+        than 6 usable corners, a failed fit, or a board straddling the camera plane.
     """
     if rays is None:
         rays = camera.unproject(uv)
@@ -72,7 +86,17 @@ def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray,
 
 def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArray, FloatArray]]
           ) -> float:
-    """Mean squared pixel residual of the per-view homographies on z = 1 for focal f."""
+    """Return the mean squared pixel residual of the per-view homographies for focal ``f``.
+
+    Args:
+        f: the focal length tried, pixels.
+        image_size: (width, height), pixels.
+        views: per view, (N, 2) plane corners (metres) and (N, 2) pixels.
+
+    Returns:
+        The mean over all corners used; inf when too few corners fit (fewer than 6 per
+        two views on average).
+    """
     camera = _camera(f, image_size)
     sq = 0.0
     n = 0

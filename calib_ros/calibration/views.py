@@ -208,7 +208,11 @@ _WORKER_BAGS: dict[tuple[str, tuple[str, ...]], BagWindows] = {}
 
 
 def _segment_in_worker(job: _Job) -> _SegmentResult:
-    """Pool entry point: :func:`_process_segment` on this process's open bag."""
+    """Run :func:`_process_segment` on this process's open bag (the pool's entry point).
+
+    Args:
+        job: the segment; its bag is opened on first use and kept open for the next jobs.
+    """
     from calib_ros.io.bag_reader import BagWindows
 
     key = (job.path, job.topics)
@@ -502,10 +506,19 @@ def _grown_box(points: NDArray[np.float64]) -> tuple[float, float, float, float]
 
 def _track_back(gray: NDArray[np.uint8], before: tuple[int, NDArray[np.uint8]] | None,
                 det: Detection) -> Detection | None:
-    """The detection's corners followed into the preceding frame (pyramidal Lucas-Kanade).
+    """Follow the detection's corners into the preceding frame (pyramidal Lucas-Kanade).
 
     A cheap stand-in for detecting the neighbour: the selector's motion test compares
     the two (board moving fast = motion blur and stereo de-synchronization).
+
+    Args:
+        gray: the detection's (H, W) uint8 image.
+        before: (stamp, image) of the preceding frame, or None.
+        det: the detection in ``gray``.
+
+    Returns:
+        The corners tracked (stamped ``before``'s stamp), or None without a preceding
+        frame of the same size or with fewer than 4 corners tracked.
     """
     if before is None or before[1].shape != gray.shape:
         return None
@@ -521,16 +534,33 @@ def _track_back(gray: NDArray[np.uint8], before: tuple[int, NDArray[np.uint8]] |
 
 
 def _segments(start_ns: int, end_ns: int, segment_ns: int) -> list[tuple[int, int]]:
+    """Split the log times start_ns..end_ns (inclusive) into windows of ``segment_ns``.
+
+    Args:
+        start_ns: first log time, ns.
+        end_ns: last log time, ns.
+        segment_ns: window length, ns (> 0).
+
+    Returns:
+        Half-open (start, stop) windows covering the range, at least one.
+    """
     n = max(1, int(np.ceil((end_ns + 1 - start_ns) / segment_ns)))
     edges = [start_ns + k * segment_ns for k in range(n)] + [end_ns + 1]
     return list(itertools.pairwise(edges))
 
 
 def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
-    """(pairing tolerance, whether to use log times) from the first frames of ``topic``.
+    """Estimate the pairing tolerance from the first frames of ``topic``.
 
     Header stamps that do not advance (a driver that leaves them 0) cannot pair or time
     frames: the bag's log times (receive times) then stand in for them.
+
+    Args:
+        bag: the open bag.
+        topic: the left image topic (its first 16 frames are read).
+
+    Returns:
+        (pairing tolerance in ns, whether to use log times instead of header stamps).
     """
     from calib_ros.io.bag_reader import decode_image
 
@@ -552,6 +582,16 @@ def _estimate_slop(bag: BagWindows, topic: str) -> tuple[int, bool]:
 
 def _run_jobs(jobs: Sequence[_Job], workers: int,
               prepare: Callable[[], object] | None = None) -> Iterator[_SegmentResult]:
+    """Run the segment jobs, in this process or a process pool; yield results in job order.
+
+    Args:
+        jobs: the segments (all of one bag).
+        workers: processes; 1 (or a single job) reads in this process.
+        prepare: called once after the workers have started.
+
+    Raises:
+        CalibError: a worker process died.
+    """
     from calib_ros.io.bag_reader import BagWindows
 
     if workers <= 1 or len(jobs) == 1:
@@ -744,11 +784,21 @@ def _image_sizes(sizes: dict[str, set[tuple[int, int]]], p: Path, topics: Sequen
 
 
 def _describe(target: Target) -> str:
+    """Describe a target for messages, e.g. ``chessboard 9x6 inner corners``.
+
+    Args:
+        target: the target.
+    """
     d = target.describe()
     return f"{d['type']} {d['cols']}x{d['rows']} inner corners"
 
 
 def _drop_summary(selector: ViewSelector) -> str:
+    """Summarize the selector's drop counts for messages (``none offered`` without any).
+
+    Args:
+        selector: the selector.
+    """
     parts = [f"{n} {r.value}" for r, n in selector.counts().items() if n]
     return ", ".join(parts) or "none offered"
 

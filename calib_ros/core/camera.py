@@ -113,7 +113,11 @@ def distortion_names(model: str) -> tuple[str, ...]:
 
 
 def _full_coefficients(D: FloatArray) -> FloatArray:
-    """Pad a distortion vector to the 8 rational_polynomial coefficients."""
+    """Pad a distortion vector to the 8 rational_polynomial coefficients.
+
+    Args:
+        D: plumb_bob or rational_polynomial coefficients (at most 8 are used).
+    """
     out = np.zeros(8)
     out[: min(len(D), 8)] = D[:8]
     return out
@@ -142,7 +146,15 @@ def distort(xy: FloatArray, D: FloatArray) -> FloatArray:
 
 
 def _distort_jacobian(xy: FloatArray, D: FloatArray) -> FloatArray:
-    """(N, 2, 2) Jacobian of :func:`distort` with respect to (x, y)."""
+    """Return the Jacobian of :func:`distort` with respect to (x, y).
+
+    Args:
+        xy: (N, 2) undistorted normalized coordinates.
+        D: plumb_bob or rational_polynomial coefficients.
+
+    Returns:
+        (N, 2, 2) Jacobians.
+    """
     k1, k2, p1, p2, k3, k4, k5, k6 = _full_coefficients(np.asarray(D, float))
     x = xy[..., 0]
     y = xy[..., 1]
@@ -196,7 +208,12 @@ def undistort_normalized(xy_d: FloatArray, D: FloatArray, *, iterations: int = 2
 
 
 def _fisheye_poly(theta: FloatArray, D: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """theta_d(theta) of eq. 1f and its derivative d theta_d / d theta."""
+    """Return theta_d(theta) of METHODS.md eq. 1f and its derivative d theta_d / d theta.
+
+    Args:
+        theta: angles to the optical axis, rad.
+        D: the equidistant coefficients k1..k4.
+    """
     k1, k2, k3, k4 = (float(v) for v in np.asarray(D, float)[:4])
     t2 = theta * theta
     theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
@@ -243,13 +260,21 @@ def fisheye_distort(points_cam: FloatArray, D: FloatArray) -> FloatArray:
 
 def _fisheye_jacobians(points_cam: FloatArray, D: FloatArray, *, jacobians: bool = True
                        ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """x_d of eq. 1f, d x_d / d X (N, 2, 3) and d x_d / d (k1..k4) (N, 2, 4).
+    """Return x_d of METHODS.md eq. 1f and its Jacobians by the point and by k1..k4.
 
     Hand-written chain rule (OpenCV's fisheye Jacobians exclude skew-free ray angles
     beyond 90 degrees). With g = theta_d / r, x_d = g (X, Y) and
     d g / d(X, Y) = (X, Y) h, h = theta_d' Z / (r^2 rho^2) - theta_d / r^3,
     d g / d Z = -theta_d' / rho^2 (rho^2 = r^2 + Z^2); near the axis (r < 1e-6 rho)
     the series g = 1/Z + (k1 - 1/3) r^2 / Z^3 gives h = 2 (k1 - 1/3) / Z^3.
+
+    Args:
+        points_cam: (N, 3) points in the camera frame (any direction).
+        D: the equidistant coefficients k1..k4.
+        jacobians: compute the two Jacobians (else they are empty arrays).
+
+    Returns:
+        x_d (N, 2), d x_d / d X (N, 2, 3) and d x_d / d (k1..k4) (N, 2, 4).
     """
     P = np.asarray(points_cam, float).reshape(-1, 3)
     D = np.asarray(D, float)

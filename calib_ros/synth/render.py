@@ -145,6 +145,11 @@ _CACHE_SIZE = 8
 
 
 def _camera_key(camera: CameraModel) -> tuple[object, ...]:
+    """Return the render caches' key of a camera (image size, K, D, model).
+
+    Args:
+        camera: the camera.
+    """
     return (camera.image_size, camera.K.tobytes(), camera.D.tobytes(), camera.distortion_model)
 
 
@@ -165,6 +170,16 @@ def _remember(cache: dict[tuple[object, ...], _V], key: tuple[object, ...], valu
 
 
 def _ray_grid(camera: CameraModel, S: int) -> _RayGrid:
+    """Return the (cached) rays of every sub-pixel sample of a camera.
+
+    Args:
+        camera: the camera.
+        S: supersampling factor (S x S "n-rooks" samples per pixel).
+
+    Returns:
+        The (H*S, W*S) ray grid; pinhole grids carry the per-tile ray bounds, fisheye
+        grids unit rays (``z`` set) instead.
+    """
     key = (*_camera_key(camera), S)
     grid = _RAY_CACHE.get(key)
     if grid is not None:
@@ -209,10 +224,18 @@ def _ray_grid(camera: CameraModel, S: int) -> _RayGrid:
 
 
 def _background(camera: CameraModel, options: RenderOptions, S: int) -> NDArray[np.float32]:
-    """(H*S, W*S) background radiance: a far wall with a few smooth sinusoidal blotches.
+    """Return the (cached) background radiance: a far wall with smooth sinusoidal blotches.
 
     It is a function of the ray direction, so the left and right cameras see (almost)
     the same wall, and the same wall in every frame.
+
+    Args:
+        camera: the camera.
+        options: render options (``background_level``, ``_texture`` and ``_seed``).
+        S: supersampling factor.
+
+    Returns:
+        (H*S, W*S) float32 radiance.
     """
     key = (*_camera_key(camera), S, options.background_level, options.background_texture,
            options.background_seed, "bg")
@@ -234,7 +257,16 @@ def _background(camera: CameraModel, options: RenderOptions, S: int) -> NDArray[
 
 
 def _vignetting(camera: CameraModel, strength: float) -> NDArray[np.float32]:
-    """(H, W) gain 1 - strength * (d / d_corner)^2, d = distance to the principal point (px)."""
+    """Return the (cached) vignetting gain 1 - strength * (d / d_corner)^2.
+
+    Args:
+        camera: the camera (d is the distance to its principal point, pixels; d_corner
+            that of the farthest image corner).
+        strength: brightness loss at that corner, fraction.
+
+    Returns:
+        (H, W) float32 gain.
+    """
     key = (*_camera_key(camera), strength, "vig")
     gain = _PIXEL_CACHE.get(key)
     if gain is not None:
@@ -260,6 +292,13 @@ class _FaceInCamera(NamedTuple):
 
 def _faces_in_camera(target: Target, R_cam_target: FloatArray,
                      t_cam_target: FloatArray) -> list[_FaceInCamera]:
+    """Place the target's faces in the camera frame; edge-on faces are left out.
+
+    Args:
+        target: the target.
+        R_cam_target: (3, 3) rotation, ``x_cam = R x_target + t``.
+        t_cam_target: (3,) translation, metres.
+    """
     out = []
     for face in target.faces:
         R = R_cam_target @ np.asarray(face.R_target_face, float)
@@ -314,7 +353,16 @@ def _fisheye_window(camera: CameraModel, grid: _RayGrid, corners_cam: FloatArray
 
 
 def _window(grid: _RayGrid, corners_cam: FloatArray) -> tuple[slice, slice] | None:
-    """Sub-pixel rows/cols whose rays may hit a face (conservative), None when none can."""
+    """Return the sub-pixel rows/cols whose pinhole rays may hit a face (conservative).
+
+    Args:
+        grid: the camera's ray grid (with its tile bounds).
+        corners_cam: (4, 3) corners of the face's printed area, camera frame, metres.
+
+    Returns:
+        (rows, cols) slices; all rows/cols when the face crosses the camera plane; None
+        when no ray can hit it.
+    """
     z = corners_cam[:, 2]
     shape = grid.x.shape
     if np.all(z <= 0):
