@@ -261,10 +261,13 @@ def as_gray(image: np.ndarray) -> NDArray[np.uint8]:
 
 
 def _grid_spacing(grid: FloatArray) -> FloatArray:
-    """(R, C) distance of each corner to its nearest detected grid neighbour (px, NaN if none).
+    """Return each corner's distance to its nearest detected grid neighbour.
 
     Args:
         grid: (R, C, 2) corner pixels, NaN where a corner was not detected.
+
+    Returns:
+        (R, C) distances, pixels; NaN for a corner without a detected neighbour.
     """
     rows, cols = grid.shape[:2]
     d = np.full((rows, cols, 4), np.nan)
@@ -305,7 +308,9 @@ def ros_half_window(grid: FloatArray) -> int:
 
 def refine_corners(gray: NDArray[np.uint8], points: FloatArray,
                    half_windows: IntArray | int) -> FloatArray:
-    """``cv2.cornerSubPix`` with a per-corner half-window (one call per distinct size).
+    """Refine corners by ``cv2.cornerSubPix`` with a per-corner half-window.
+
+    One call per distinct window size.
 
     Args:
         gray: (H, W) uint8 image.

@@ -81,7 +81,10 @@ class StereoRig:
 
 
 def default_left_camera() -> CameraModel:
-    """640 x 480, fx ~ 630 px, principal point a few px off centre, plumb_bob barrel."""
+    """Return the default left camera: 640 x 480, fx ~ 630 px, plumb_bob barrel distortion.
+
+    Its principal point is a few pixels off centre.
+    """
     K = np.array([[631.5, 0.0, 322.6], [0.0, 629.8, 237.4], [0.0, 0.0, 1.0]], dtype=float)
     D = np.array([-0.252, 0.104, 0.00045, -0.00062, 0.0], dtype=float)
     return CameraModel((640, 480), K, D, "plumb_bob")
