@@ -39,6 +39,12 @@ MAX_INIT_THETA_DEG = 75.0
 
 
 def _camera(f: float, image_size: tuple[int, int]) -> CameraModel:
+    """Return the undistorted equidistant camera of focal ``f``, principal point centred.
+
+    Args:
+        f: focal length, pixels (fx = fy).
+        image_size: (width, height), pixels.
+    """
     w, h = image_size
     K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
     return CameraModel(image_size, K, np.zeros(4), EQUIDISTANT)
@@ -46,9 +52,17 @@ def _camera(f: float, image_size: tuple[int, int]) -> CameraModel:
 
 def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray,
                      rays: FloatArray | None = None) -> tuple[FloatArray, float, int] | None:
-    """(H plane -> z = 1, sum of squared pixel residuals, points used), or None.
+    """Fit the homography from the board plane to z = 1 of one view's near-axis corners.
 
-    ``rays``: the unit rays of ``uv`` when already computed (``camera.unproject(uv)``).
+    Args:
+        camera: the fisheye camera the corners are unprojected with.
+        plane_xy: (N, 2) corners on the board plane, metres.
+        uv: (N, 2) their pixels.
+        rays: the unit rays of ``uv`` when already computed (``camera.unproject(uv)``).
+
+    Returns:
+        (H plane -> z = 1, sum of squared pixel residuals, points used); None with fewer
+        than 6 usable corners, a failed fit, or a board straddling the camera plane.
     """
     if rays is None:
         rays = camera.unproject(uv)
@@ -72,7 +86,17 @@ def _view_homography(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray,
 
 def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArray, FloatArray]]
           ) -> float:
-    """Mean squared pixel residual of the per-view homographies on z = 1 for focal f."""
+    """Return the mean squared pixel residual of the per-view homographies for focal ``f``.
+
+    Args:
+        f: the focal length tried, pixels.
+        image_size: (width, height), pixels.
+        views: per view, (N, 2) plane corners (metres) and (N, 2) pixels.
+
+    Returns:
+        The mean over all corners used; inf when too few corners fit (fewer than 6 per
+        two views on average).
+    """
     camera = _camera(f, image_size)
     sq = 0.0
     n = 0
@@ -88,11 +112,14 @@ def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArra
 
 
 def fisheye_detector(options: DetectorOptions) -> DetectorOptions:
-    """Detector options for fisheye images: OpenCV's sector-based detector (sb).
+    """Return detector options for fisheye images: OpenCV's sector-based detector (sb).
 
-    Measured by ``bench/bench_fisheye.py`` (detection section) on rendered 150 and 190
-    degree lenses: the classic detector loses boards near the edge of the field and
-    mis-refines some strongly curved grids, sb finds them with truth-level accuracy.
+    On rendered 150 and 190 degree lenses (``bench/bench_fisheye.py``, detection
+    section) the classic detector loses boards near the edge of the field and mis-refines
+    some strongly curved grids; sb finds them with truth-level accuracy.
+
+    Args:
+        options: the options to start from (every other setting is kept).
     """
     return replace(options, method="sb")
 
@@ -143,9 +170,24 @@ def initial_fisheye(image_size: tuple[int, int],
 
 def _view_pose(camera: CameraModel, plane_xy: FloatArray, uv: FloatArray
                ) -> tuple[FloatArray, FloatArray]:
-    """Board pose of one view: of the homography's and IPPE's two candidates (a small or
-    distant board has two nearly equally good poses), the one whose fisheye reprojection
-    of all corners is best."""
+    """Return the board pose of one view: the candidate whose reprojection is best.
+
+    The candidates are the homography's pose and IPPE's two (a small or distant board
+    has two nearly equally good poses); the one whose fisheye reprojection of all corners
+    has the least mean squared error wins.
+
+    Args:
+        camera: the initial fisheye camera.
+        plane_xy: the board corners on the board plane, N x 2 (metres).
+        uv: their pixels, N x 2.
+
+    Returns:
+        (R, t): the board-to-camera rotation (3 x 3) and translation (3, metres).
+
+    Raises:
+        NotEnoughViewsError: fewer than 6 corners lie close enough to the optical axis
+            to initialize the pose.
+    """
     out = _view_homography(camera, plane_xy, uv)
     if out is None:
         raise NotEnoughViewsError(

@@ -77,7 +77,13 @@ class ParameterMask:
 
 
 def distortion_size(model: str) -> int:
-    """Number of coefficients of a distortion model name.
+    """Return the number of coefficients of a distortion model.
+
+    Args:
+        model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant``.
+
+    Returns:
+        The length of ``D`` for that model.
 
     Raises:
         InputError: for an unknown model name.
@@ -91,7 +97,13 @@ def distortion_size(model: str) -> int:
 
 
 def distortion_names(model: str) -> tuple[str, ...]:
-    """Names of a model's distortion coefficients, in the order of ``D``.
+    """Return the names of a model's distortion coefficients, in the order of ``D``.
+
+    Args:
+        model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant``.
+
+    Returns:
+        One name per coefficient (k1, k2, p1, ... or the fisheye's k1..k4).
 
     Raises:
         InputError: for an unknown model name.
@@ -101,7 +113,11 @@ def distortion_names(model: str) -> tuple[str, ...]:
 
 
 def _full_coefficients(D: FloatArray) -> FloatArray:
-    """Pad a distortion vector to the 8 rational_polynomial coefficients."""
+    """Pad a distortion vector to the 8 rational_polynomial coefficients.
+
+    Args:
+        D: plumb_bob or rational_polynomial coefficients (at most 8 are used).
+    """
     out = np.zeros(8)
     out[: min(len(D), 8)] = D[:8]
     return out
@@ -130,7 +146,15 @@ def distort(xy: FloatArray, D: FloatArray) -> FloatArray:
 
 
 def _distort_jacobian(xy: FloatArray, D: FloatArray) -> FloatArray:
-    """(N, 2, 2) Jacobian of :func:`distort` with respect to (x, y)."""
+    """Return the Jacobian of :func:`distort` with respect to (x, y).
+
+    Args:
+        xy: (N, 2) undistorted normalized coordinates.
+        D: plumb_bob or rational_polynomial coefficients.
+
+    Returns:
+        (N, 2, 2) Jacobians.
+    """
     k1, k2, p1, p2, k3, k4, k5, k6 = _full_coefficients(np.asarray(D, float))
     x = xy[..., 0]
     y = xy[..., 1]
@@ -184,7 +208,12 @@ def undistort_normalized(xy_d: FloatArray, D: FloatArray, *, iterations: int = 2
 
 
 def _fisheye_poly(theta: FloatArray, D: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """theta_d(theta) of eq. 1f and its derivative d theta_d / d theta."""
+    """Return theta_d(theta) of METHODS.md eq. 1f and its derivative d theta_d / d theta.
+
+    Args:
+        theta: angles to the optical axis, rad.
+        D: the equidistant coefficients k1..k4.
+    """
     k1, k2, k3, k4 = (float(v) for v in np.asarray(D, float)[:4])
     t2 = theta * theta
     theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
@@ -231,13 +260,21 @@ def fisheye_distort(points_cam: FloatArray, D: FloatArray) -> FloatArray:
 
 def _fisheye_jacobians(points_cam: FloatArray, D: FloatArray, *, jacobians: bool = True
                        ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """x_d of eq. 1f, d x_d / d X (N, 2, 3) and d x_d / d (k1..k4) (N, 2, 4).
+    """Return x_d of METHODS.md eq. 1f and its Jacobians by the point and by k1..k4.
 
     Hand-written chain rule (OpenCV's fisheye Jacobians exclude skew-free ray angles
     beyond 90 degrees). With g = theta_d / r, x_d = g (X, Y) and
     d g / d(X, Y) = (X, Y) h, h = theta_d' Z / (r^2 rho^2) - theta_d / r^3,
     d g / d Z = -theta_d' / rho^2 (rho^2 = r^2 + Z^2); near the axis (r < 1e-6 rho)
     the series g = 1/Z + (k1 - 1/3) r^2 / Z^3 gives h = 2 (k1 - 1/3) / Z^3.
+
+    Args:
+        points_cam: (N, 3) points in the camera frame (any direction).
+        D: the equidistant coefficients k1..k4.
+        jacobians: compute the two Jacobians (else they are empty arrays).
+
+    Returns:
+        x_d (N, 2), d x_d / d X (N, 2, 3) and d x_d / d (k1..k4) (N, 2, 4).
     """
     P = np.asarray(points_cam, float).reshape(-1, 3)
     D = np.asarray(D, float)
@@ -376,33 +413,52 @@ class CameraModel:
 
     @property
     def fx(self) -> float:
+        """Horizontal focal length, pixels (``K[0, 0]``)."""
         return float(self.K[0, 0])
 
     @property
     def fy(self) -> float:
+        """Vertical focal length, pixels (``K[1, 1]``)."""
         return float(self.K[1, 1])
 
     @property
     def cx(self) -> float:
+        """Principal point x, pixels (``K[0, 2]``)."""
         return float(self.K[0, 2])
 
     @property
     def cy(self) -> float:
+        """Principal point y, pixels (``K[1, 2]``)."""
         return float(self.K[1, 2])
 
     @property
     def skew(self) -> float:
+        """Skew, pixels (``K[0, 1]``; 0 for the usual sensor)."""
         return float(self.K[0, 1])
 
     def normalized_to_pixels(self, xy_d: FloatArray) -> FloatArray:
-        """(N, 2) distorted normalized coordinates to pixels (applies K)."""
+        """Map distorted normalized coordinates to pixels (applies K).
+
+        Args:
+            xy_d: (..., 2) distorted normalized coordinates.
+
+        Returns:
+            (..., 2) pixels.
+        """
         K = self.K
         u = K[0, 0] * xy_d[..., 0] + K[0, 1] * xy_d[..., 1] + K[0, 2]
         v = K[1, 1] * xy_d[..., 1] + K[1, 2]
         return np.stack([u, v], axis=-1)
 
     def pixels_to_normalized(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to distorted normalized coordinates (applies K^-1)."""
+        """Map pixels to distorted normalized coordinates (applies K^-1).
+
+        Args:
+            uv: (..., 2) pixels.
+
+        Returns:
+            (..., 2) distorted normalized coordinates.
+        """
         K = self.K
         y = (uv[..., 1] - K[1, 2]) / K[1, 1]
         x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
@@ -415,8 +471,10 @@ class CameraModel:
 
     @property
     def max_theta_rad(self) -> float:
-        """Largest angle to the optical axis the model images (rad): pi/2 for the
-        pinhole models, :func:`fisheye_max_theta` for ``equidistant``."""
+        """Largest angle to the optical axis the model images, radians.
+
+        pi/2 for the pinhole models, :func:`fisheye_max_theta` for ``equidistant``.
+        """
         return fisheye_max_theta(self.D) if self.is_fisheye else 0.5 * np.pi
 
     def project(self, points_cam: FloatArray) -> FloatArray:
@@ -469,15 +527,29 @@ class CameraModel:
 
     def project_world(self, R_cam_world: FloatArray, t_cam_world: FloatArray,
                       points_world: FloatArray) -> FloatArray:
-        """Project world points seen by a camera at pose (R, t): x_cam = R x_world + t."""
+        """Project world points seen by a camera at pose (R, t): x_cam = R x_world + t.
+
+        Args:
+            R_cam_world: (3, 3) rotation of the world in the camera frame.
+            t_cam_world: (3,) translation, metres.
+            points_world: (N, 3) points in the world frame, metres.
+
+        Returns:
+            (N, 2) pixels; NaN where :meth:`project` gives NaN.
+        """
         P = np.asarray(points_world, float) @ np.asarray(R_cam_world).T + np.asarray(t_cam_world)
         return self.project(P)
 
     def undistort_points(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to undistorted normalized coordinates (rays z = 1).
+        """Map pixels to undistorted normalized coordinates (rays z = 1).
 
-        NaN where the lens model is not invertible and, for a fisheye, for rays at or
-        beyond 90 degrees (they have no z = 1 point: use :meth:`unproject`).
+        Args:
+            uv: (N, 2) pixels.
+
+        Returns:
+            (N, 2) undistorted normalized coordinates; NaN where the lens model is not
+            invertible and, for a fisheye, for rays at or beyond 90 degrees (they have
+            no z = 1 point: use :meth:`unproject`).
         """
         uv = np.asarray(uv, float)
         if self.is_fisheye:
@@ -488,10 +560,16 @@ class CameraModel:
         return undistort_normalized(self.pixels_to_normalized(uv), self.D)
 
     def unproject(self, uv: FloatArray) -> FloatArray:
-        """(N, 2) pixels to (N, 3) unit rays in the camera frame (inverse of :meth:`project`).
+        """Map pixels to unit rays in the camera frame (inverse of :meth:`project`).
 
         The one back-projection for every model: for a fisheye it returns rays beyond
-        90 degrees (Z < 0) too. NaN where the model is not invertible.
+        90 degrees (Z < 0) too.
+
+        Args:
+            uv: (N, 2) pixels.
+
+        Returns:
+            (N, 3) unit rays; NaN where the model is not invertible.
         """
         uv = np.asarray(uv, float)
         shape = uv.shape[:-1]
@@ -504,7 +582,15 @@ class CameraModel:
 
     def with_params(self, *, K: FloatArray | None = None,
                     D: FloatArray | None = None) -> CameraModel:
-        """Copy with another K and/or D."""
+        """Return a copy with another K and/or D (same image size and model).
+
+        Args:
+            K: the new (3, 3) camera matrix; None keeps this one's.
+            D: the new distortion coefficients; None keeps this one's.
+
+        Raises:
+            InputError: an invalid K or D (as for the constructor).
+        """
         return CameraModel(self.image_size, self.K if K is None else K,
                            self.D if D is None else D, self.distortion_model)
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, fields
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import cv2
 import numpy as np
@@ -96,7 +96,13 @@ class RenderOptions:
     @classmethod
     def camera_like(cls, *, noise_sigma: float = 1.5, blur_sigma_px: float = 0.6,
                     encoding: str = "mono8") -> RenderOptions:
-        """Mild noise, slight defocus and vignetting: what a webcam-class camera gives."""
+        """Return options for what a webcam-class camera gives: mild noise, defocus, vignetting.
+
+        Args:
+            noise_sigma: Gaussian noise sigma, grey levels.
+            blur_sigma_px: defocus blur sigma, pixels.
+            encoding: ``mono8`` or ``bgr8``.
+        """
         return cls(noise_sigma=noise_sigma, blur_sigma_px=blur_sigma_px, vignetting=0.12,
                    encoding=encoding)
 
@@ -106,7 +112,14 @@ class RenderOptions:
 
     @classmethod
     def from_mapping(cls, d: object) -> RenderOptions:
-        """Inverse of :meth:`to_mapping`; unknown keys are an error."""
+        """Build options from :meth:`to_mapping`'s values (its inverse).
+
+        Args:
+            d: the ``render`` mapping of a truth.yaml (any subset of the fields).
+
+        Raises:
+            InputError: ``d`` is not a mapping, has unknown keys or invalid values.
+        """
         if not isinstance(d, dict):
             raise InputError(f"render options must be a mapping, got {d!r}")
         known = {f.name for f in fields(cls)}
@@ -132,16 +145,41 @@ _CACHE_SIZE = 8
 
 
 def _camera_key(camera: CameraModel) -> tuple[object, ...]:
+    """Return the render caches' key of a camera (image size, K, D, model).
+
+    Args:
+        camera: the camera.
+    """
     return (camera.image_size, camera.K.tobytes(), camera.D.tobytes(), camera.distortion_model)
 
 
-def _remember(cache: dict, key: tuple[object, ...], value: object) -> None:  # type: ignore[type-arg]
+_V = TypeVar("_V")
+
+
+def _remember(cache: dict[tuple[object, ...], _V], key: tuple[object, ...], value: _V) -> None:
+    """Store ``value`` under ``key``, evicting the oldest entry when the cache is full.
+
+    Args:
+        cache: a render cache (at most ``_CACHE_SIZE`` entries, insertion order).
+        key: the entry's key (camera and sampling).
+        value: the entry.
+    """
     if len(cache) >= _CACHE_SIZE:
         cache.pop(next(iter(cache)))
     cache[key] = value
 
 
 def _ray_grid(camera: CameraModel, S: int) -> _RayGrid:
+    """Return the (cached) rays of every sub-pixel sample of a camera.
+
+    Args:
+        camera: the camera.
+        S: supersampling factor (S x S "n-rooks" samples per pixel).
+
+    Returns:
+        The (H*S, W*S) ray grid; pinhole grids carry the per-tile ray bounds, fisheye
+        grids unit rays (``z`` set) instead.
+    """
     key = (*_camera_key(camera), S)
     grid = _RAY_CACHE.get(key)
     if grid is not None:
@@ -186,10 +224,18 @@ def _ray_grid(camera: CameraModel, S: int) -> _RayGrid:
 
 
 def _background(camera: CameraModel, options: RenderOptions, S: int) -> NDArray[np.float32]:
-    """(H*S, W*S) background radiance: a far wall with a few smooth sinusoidal blotches.
+    """Return the (cached) background radiance: a far wall with smooth sinusoidal blotches.
 
     It is a function of the ray direction, so the left and right cameras see (almost)
     the same wall, and the same wall in every frame.
+
+    Args:
+        camera: the camera.
+        options: render options (``background_level``, ``_texture`` and ``_seed``).
+        S: supersampling factor.
+
+    Returns:
+        (H*S, W*S) float32 radiance.
     """
     key = (*_camera_key(camera), S, options.background_level, options.background_texture,
            options.background_seed, "bg")
@@ -211,7 +257,16 @@ def _background(camera: CameraModel, options: RenderOptions, S: int) -> NDArray[
 
 
 def _vignetting(camera: CameraModel, strength: float) -> NDArray[np.float32]:
-    """(H, W) gain 1 - strength * (d / d_corner)^2, d = distance to the principal point (px)."""
+    """Return the (cached) vignetting gain 1 - strength * (d / d_corner)^2.
+
+    Args:
+        camera: the camera (d is the distance to its principal point, pixels; d_corner
+            that of the farthest image corner).
+        strength: brightness loss at that corner, fraction.
+
+    Returns:
+        (H, W) float32 gain.
+    """
     key = (*_camera_key(camera), strength, "vig")
     gain = _PIXEL_CACHE.get(key)
     if gain is not None:
@@ -237,6 +292,13 @@ class _FaceInCamera(NamedTuple):
 
 def _faces_in_camera(target: Target, R_cam_target: FloatArray,
                      t_cam_target: FloatArray) -> list[_FaceInCamera]:
+    """Place the target's faces in the camera frame; edge-on faces are left out.
+
+    Args:
+        target: the target.
+        R_cam_target: (3, 3) rotation, ``x_cam = R x_target + t``.
+        t_cam_target: (3,) translation, metres.
+    """
     out = []
     for face in target.faces:
         R = R_cam_target @ np.asarray(face.R_target_face, float)
@@ -256,10 +318,23 @@ def _faces_in_camera(target: Target, R_cam_target: FloatArray,
 
 def _fisheye_window(camera: CameraModel, grid: _RayGrid, corners_cam: FloatArray,
                     S: int) -> tuple[slice, slice] | None:
-    """Sub-pixel window of a face seen by a fisheye: the bounding box of the projection of
-    its densely sampled outline (the projection maps the face's cone of rays onto the
-    region the outline's image encloses), plus a margin; all rows/cols when some outline
-    point is beyond the lens's range."""
+    """Return the sub-pixel window of a face seen by a fisheye.
+
+    The window is the bounding box of the projection of the face's densely sampled
+    outline (the projection maps the face's cone of rays onto the region the outline's
+    image encloses), plus a margin.
+
+    Args:
+        camera: the fisheye camera.
+        grid: its cached ray grid (sets the sub-pixel shape).
+        corners_cam: the face's four corners in the camera frame, 4 x 3 (metres), in
+            outline order.
+        S: supersampling factor (sub-pixels per pixel and axis).
+
+    Returns:
+        (rows, cols) slices of the sub-pixel grid; all rows/cols when some outline point is
+        beyond the lens's range; None when the window is empty.
+    """
     shape = grid.x.shape
     s = np.linspace(0.0, 1.0, 65)[:-1, None]
     outline = np.concatenate([(1 - s) * corners_cam[i] + s * corners_cam[(i + 1) % 4]
@@ -278,7 +353,16 @@ def _fisheye_window(camera: CameraModel, grid: _RayGrid, corners_cam: FloatArray
 
 
 def _window(grid: _RayGrid, corners_cam: FloatArray) -> tuple[slice, slice] | None:
-    """Sub-pixel rows/cols whose rays may hit a face (conservative), None when none can."""
+    """Return the sub-pixel rows/cols whose pinhole rays may hit a face (conservative).
+
+    Args:
+        grid: the camera's ray grid (with its tile bounds).
+        corners_cam: (4, 3) corners of the face's printed area, camera frame, metres.
+
+    Returns:
+        (rows, cols) slices; all rows/cols when the face crosses the camera plane; None
+        when no ray can hit it.
+    """
     z = corners_cam[:, 2]
     shape = grid.x.shape
     if np.all(z <= 0):
@@ -301,8 +385,19 @@ def _intersect(fc: _FaceInCamera, x: NDArray[np.floating], y: NDArray[np.floatin
                rz: NDArray[np.floating] | None = None,
                ) -> tuple[NDArray[np.floating], NDArray[np.floating], NDArray[np.floating],
                           NDArray[np.bool_]]:
-    """Face coordinates (a, b), depth z (m) and 'inside the printed area' for rays (x, y, 1)
-    (or rays (x, y, rz) of a fisheye: z is then the distance along the unit ray)."""
+    """Intersect rays with a face: face coordinates, depth and whether the print is hit.
+
+    Args:
+        fc: the face in the camera frame.
+        x: ray x (x/z of a pinhole ray, or of the unit ray of a fisheye).
+        y: ray y, same shape as ``x``.
+        rz: fisheye only: the unit ray's z, same shape; None for pinhole rays (x, y, 1).
+
+    Returns:
+        (a, b, z, inside): face coordinates (metres), depth (metres; for a fisheye the
+        distance along the unit ray) and whether the ray hits the printed area in front
+        of the camera, each of the shape of ``x``.
+    """
     G = fc.G
     # Element-wise (not a matmul) so the result does not depend on the BLAS build.
     if rz is None:
@@ -355,7 +450,8 @@ def render_radiance(camera: CameraModel, target: Target, R_cam_target: FloatArra
         d[hit] = z[hit]
         v = value[win]
         if fc.front:
-            refl = fc.face.pattern.sample(a[hit], b[hit])
+            refl = fc.face.pattern.sample(np.asarray(a[hit], dtype=np.float64),
+                                          np.asarray(b[hit], dtype=np.float64))
             v[hit] = lo + span * np.asarray(refl, np.float32)
         else:
             v[hit] = options.backside_level
@@ -387,8 +483,9 @@ def render_view(camera: CameraModel, target: Target, R_cam_target: FloatArray,
         raise InputError("render_view needs rng=np.random.default_rng(seed) when noise_sigma > 0")
     img = render_radiance(camera, target, R_cam_target, t_cam_target, options=options)
     if options.blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), float(options.blur_sigma_px),
-                               borderType=cv2.BORDER_REFLECT)
+        # (float32 in, float32 out: the stub's return type is any numeric array)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), float(options.blur_sigma_px),
+                                          borderType=cv2.BORDER_REFLECT), dtype=np.float32)
     if options.vignetting > 0:
         img = img * _vignetting(camera, float(options.vignetting))
     img = np.clip(img * np.float32(options.exposure), 0.0, 1.0)

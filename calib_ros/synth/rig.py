@@ -81,15 +81,20 @@ class StereoRig:
 
 
 def default_left_camera() -> CameraModel:
-    """640 x 480, fx ~ 630 px, principal point a few px off centre, plumb_bob barrel."""
-    return CameraModel((640, 480), [[631.5, 0.0, 322.6], [0.0, 629.8, 237.4], [0.0, 0.0, 1.0]],
-                       [-0.252, 0.104, 0.00045, -0.00062, 0.0], "plumb_bob")
+    """Return the default left camera: 640 x 480, fx ~ 630 px, plumb_bob barrel distortion.
+
+    Its principal point is a few pixels off centre.
+    """
+    K = np.array([[631.5, 0.0, 322.6], [0.0, 629.8, 237.4], [0.0, 0.0, 1.0]], dtype=float)
+    D = np.array([-0.252, 0.104, 0.00045, -0.00062, 0.0], dtype=float)
+    return CameraModel((640, 480), K, D, "plumb_bob")
 
 
 def default_right_camera() -> CameraModel:
     """Like :func:`default_left_camera`, with slightly different numbers."""
-    return CameraModel((640, 480), [[626.2, 0.0, 317.1], [0.0, 625.1, 242.8], [0.0, 0.0, 1.0]],
-                       [-0.243, 0.095, -0.00038, 0.00051, 0.0], "plumb_bob")
+    K = np.array([[626.2, 0.0, 317.1], [0.0, 625.1, 242.8], [0.0, 0.0, 1.0]], dtype=float)
+    D = np.array([-0.243, 0.095, -0.00038, 0.00051, 0.0], dtype=float)
+    return CameraModel((640, 480), K, D, "plumb_bob")
 
 
 def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
@@ -100,6 +105,12 @@ def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
     The focal is f = (w / 2) / theta_d(fov / 2) (METHODS.md eq. 1f), so the lens's image
     circle of that field spans the image width and is cut by the top and bottom edges
     (the corners see up to (diagonal / width) x fov / 2 off axis).
+
+    Args:
+        fov_deg: horizontal field of view, degrees.
+        image_size: (width, height), pixels.
+        D: the four equidistant coefficients k1..k4.
+        offset_px: principal point offset from the image centre, (x, y) pixels.
 
     Raises:
         InputError: a field outside (0, 360) degrees, or one the coefficients cannot image
@@ -119,13 +130,21 @@ def fisheye_camera(fov_deg: float, *, image_size: tuple[int, int] = (640, 480),
             f"in the image corners, beyond the model's range of {np.degrees(t_max):.0f} deg "
             "(theta_d must increase): use a smaller --fov")
     f = (w / 2) / float(_fisheye_poly(np.array(half), np.asarray(D, float))[0])
-    K = [[f, 0.0, (w - 1) / 2 + offset_px[0]], [0.0, 1.002 * f, (h - 1) / 2 + offset_px[1]],
-         [0.0, 0.0, 1.0]]
-    return CameraModel(image_size, K, D, "equidistant")
+    K = np.array([[f, 0.0, (w - 1) / 2 + offset_px[0]],
+                  [0.0, 1.002 * f, (h - 1) / 2 + offset_px[1]], [0.0, 0.0, 1.0]], dtype=float)
+    return CameraModel(image_size, K, np.asarray(D, dtype=float), "equidistant")
 
 
 def fisheye_rig(fov_deg: float, *, baseline_m: float = 0.12) -> StereoRig:
-    """Two fisheye cameras (:func:`fisheye_camera`, slightly different) ``baseline_m`` apart."""
+    """Return two fisheye cameras (:func:`fisheye_camera`, slightly different) side by side.
+
+    Args:
+        fov_deg: horizontal field of view of both cameras, degrees.
+        baseline_m: distance between the optical centres, metres (along +x of the left).
+
+    Raises:
+        InputError: an invalid field of view or baseline.
+    """
     left = fisheye_camera(fov_deg)
     right = fisheye_camera(fov_deg, D=(0.010, -0.005, 0.0012, -0.00015), offset_px=(-2.4, 1.7))
     R, T = stereo_extrinsics(baseline_m=baseline_m)
@@ -135,13 +154,20 @@ def fisheye_rig(fov_deg: float, *, baseline_m: float = 0.12) -> StereoRig:
 def stereo_extrinsics(*, baseline_m: float = 0.12,
                       rotvec_rad: tuple[float, float, float] = (0.004, -0.015, 0.006),
                       ) -> tuple[FloatArray, FloatArray]:
-    """R, T of a right camera at ``baseline_m`` along +x of the left optical frame.
+    """Return R, T of a right camera at ``baseline_m`` along +x of the left optical frame.
 
     The right centre is ``c = (baseline_m, 0, 0)`` in the left frame, so
     ``T = -R c`` (x_right = R x_left + T).
 
+    Args:
+        baseline_m: distance between the optical centres, metres.
+        rotvec_rad: rotation of the right camera from the left (rotation vector, rad).
+
     Returns:
         (R (3, 3), T (3,) in metres).
+
+    Raises:
+        InputError: a baseline that is not a positive length.
     """
     if not (np.isfinite(baseline_m) and baseline_m > 0):
         raise InputError(f"baseline must be a positive length in metres, got {baseline_m}")
@@ -156,12 +182,16 @@ def default_rig() -> StereoRig:
 
 
 def rig_from_config(config: Mapping[str, object], *, base: StereoRig | None = None) -> StereoRig:
-    """Rig from the ``left``, ``right`` and ``stereo`` keys of a rig YAML or a truth file.
+    """Build a rig from the ``left``, ``right`` and ``stereo`` keys of a rig YAML or truth file.
 
     Any subset of keys may be given (also within a camera, e.g. only ``K``); the
     rest comes from ``base`` (default: :func:`default_rig`). ``stereo`` takes ``R``
     (9 numbers, row-major) and ``T`` (3 numbers, m), or ``baseline`` alone (then R
     and T are those of :func:`stereo_extrinsics` with that baseline).
+
+    Args:
+        config: the YAML mapping.
+        base: the rig the missing keys come from (default: :func:`default_rig`).
 
     Raises:
         InputError: for malformed values, naming the key.
@@ -184,7 +214,7 @@ def rig_from_config(config: Mapping[str, object], *, base: StereoRig | None = No
             raise InputError(f"'stereo' must be a mapping with R and T, got {stereo!r}")
         try:
             if "R" not in stereo and "T" not in stereo and "baseline" in stereo:
-                R, T = stereo_extrinsics(baseline_m=float(stereo["baseline"]))  # type: ignore[arg-type]
+                R, T = stereo_extrinsics(baseline_m=float(stereo["baseline"]))
             if "R" in stereo:
                 R = np.array(stereo["R"], dtype=float).reshape(3, 3)
             if "T" in stereo:
