@@ -166,8 +166,21 @@ class BatchReprojection:
     def _terms(self, model: FloatArray, uv: FloatArray, inward: FloatArray, n_left: int,
                body: IntArray, R: FloatArray, t: FloatArray, beta: FloatArray
                ) -> tuple[FloatArray, FloatArray]:
-        """(P, 2) residuals and (P, 2, 7) Jacobians in (dt, dtheta, beta) of every
-        observation (rows [0, n_left) of the left camera, the others of the right one)."""
+        """Residuals and Jacobians of every observation at the current poses.
+
+        Args:
+            model: (P, 3) model points (body frames, m).
+            uv: (P, 2) observed pixels.
+            inward: (P, 2) unit inward directions of the corners (zero for centres).
+            n_left: rows [0, n_left) are of the left camera, the others of the right one.
+            body: (P,) body index of each row.
+            R: (B, 3, 3) body rotations, x_left = R x_body + t.
+            t: (B, 3) body translations (m).
+            beta: (B,) corner insets (px).
+
+        Returns:
+            (P, 2) residuals (px) and (P, 2, 7) Jacobians in (dt, dtheta, beta).
+        """
         # R_b X for every row: X times every body's R^T side by side, then each row's block
         RX = (model @ R.transpose(0, 2, 1).transpose(1, 0, 2).reshape(3, -1)).reshape(
             len(model), -1, 3)[self._rows(len(model)), body]
@@ -203,7 +216,8 @@ class BatchReprojection:
                 (zero for observations without the inset, e.g. marker centres).
             body: (P,) body index 0..B-1 of each row; at least 4 rows per body.
             n_left: rows of the left camera.
-            R0, t0: (B, 3, 3), (B, 3) starting poses, x_left = R0 x_body + t0.
+            R0: (B, 3, 3) starting rotations, x_left = R0 x_body + t0.
+            t0: (B, 3) starting translations (m).
             s2: (B,) noise variance s^2 = sigma^2 + b^2 of each body's observations (px^2).
             r2_unit: squared radius of the k-sigma circle of one observation in units of
                 s^2 (the chi-square(2) quantile of the k-sigma tail).
@@ -234,10 +248,12 @@ class BatchReprojection:
 
         def judged(res: FloatArray, J: FloatArray, step: FloatArray
                    ) -> tuple[FloatArray, BoolArray]:
-            """Squared residuals after ``step`` (to first order) and the inlier set they
-            give: beyond the circle and near the body's worst (within 2x in distance) out;
-            an outlier drags the fit, so its neighbours' residuals grow too: they are
-            judged again after the refit without it."""
+            """Squared residuals after ``step`` (to first order) and the inlier set they give.
+
+            Beyond the circle and near the body's worst (within 2x in distance) out; an
+            outlier drags the fit, so its neighbours' residuals grow too: they are judged
+            again after the refit without it.
+            """
             res = res + np.einsum("pkj,pj->pk", J, step[body])
             r2 = np.einsum("pk,pk->p", res, res)
             worst = np.zeros(B)

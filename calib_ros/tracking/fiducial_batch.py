@@ -35,9 +35,11 @@ _RESTART_NS = 200_000_000
 
 
 class BatchedFiducials:
-    """The batched fiducial path (module docstring); a base class of the tracker, whose
-    ``__init__`` sets the attributes declared here and then calls
-    :meth:`_init_fiducial_tables`."""
+    """The batched fiducial path (module docstring), a base class of the tracker.
+
+    The tracker's ``__init__`` sets the attributes declared here and then calls
+    :meth:`_init_fiducial_tables`.
+    """
 
     bodies: tuple[Body, ...]
     options: TrackerOptions
@@ -55,8 +57,11 @@ class BatchedFiducials:
     _chi2_limit: dict[int, float]
 
     def _init_fiducial_tables(self) -> None:
-        """Per dictionary, arrays indexed by marker id: owning body (-1: none), model
-        corners (4, 3) and centre (3,) in the body frame; per body, model row by point id."""
+        """Build the lookup tables of the batched path.
+
+        Per dictionary, arrays indexed by marker id: owning body (-1: none), model corners
+        (4, 3) and centre (3,) in the body frame; per body, model row by point id.
+        """
         o = self.options
         self._fid_tab: dict[str, tuple[IntArray, FloatArray, FloatArray]] = {}
         for d in self._dictionaries:
@@ -91,77 +96,32 @@ class BatchedFiducials:
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                    centers: dict[tuple[str, int], FloatArray], X: FloatArray,
                    body_of: IntArray, pid: IntArray, stamp_ns: int) -> dict[int, BodyResult]:
-        """The reprojection ML pose (eq. 20, with the corner inset of
-        :mod:`calib_ros.tracking.batch_pose`) of every fiducial body, all at once: started
-        from the batched Kabsch fit of its triangulated points (3 or more), else from its
-        pose of a moment ago. Only consistent poses are returned (the inlier set stable,
-        the chi-square plausible, the position determined); the other bodies go through
-        the robust per-body path."""
+        """The reprojection ML pose of every fiducial body, all at once.
+
+        Eq. 20 with the corner inset of :mod:`calib_ros.tracking.batch_pose`: each body is
+        started from the batched Kabsch fit of its triangulated points (3 or more), else
+        from its pose of a moment ago. Only consistent poses are returned (the inlier set
+        stable, the chi-square plausible, the position determined); the other bodies go
+        through the robust per-body path.
+
+        Args:
+            fid: per dictionary, the (left, right) fiducial detections.
+            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+            X: (K, 3) triangulated points, world frame (m).
+            body_of: (K,) body index of each point (-1: unlabelled).
+            pid: (K,) model point id of each point within its body.
+            stamp_ns: the frame's stamp (ns), to age the previous poses.
+
+        Returns:
+            Body index -> tracked BodyResult (world frame), for the consistent bodies only.
+        """
         o = self.options
         nb = len(self.bodies)
-        R0 = np.zeros((nb, 3, 3))
-        t0 = np.zeros((nb, 3))
-        has_start = np.zeros(nb, bool)
-        rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
-        rows = rows[np.argsort(body_of[rows], kind="stable")]
-        kb = body_of[rows]
-        model_tri = np.empty((len(rows), 3))
-        if len(rows):
-            ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
-            for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
-                model_tri[a0:a0 + n] = self.bodies[k].points[
-                    self._pid_row[k][pid[rows[a0:a0 + n]]]]
-            good = n_tri >= 3
-            if good.any():
-                keep_rows = np.repeat(good, n_tri)
-                starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
-                Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
-                                                 starts)
-                if o.world is not None:  # the fit is in the left camera frame
-                    Rk = self._R_wl.T @ Rk
-                    tk = (tk - self._t_wl) @ self._R_wl
-                kg = ks[good][spread_ok]
-                R0[kg], t0[kg] = Rk[spread_ok], tk[spread_ok]
-                has_start[kg] = True
-        for k, last in enumerate(self._last_pose):
-            if not has_start[k] and last is not None and self._is_fiducial[k] and \
-                    0 <= stamp_ns - last[0] <= _RESTART_NS:
-                R0[k], t0[k] = last[1], last[2]
-                has_start[k] = True
+        R0, t0, has_start, rows, kb, model_tri = self._batch_starts(X, body_of, pid, stamp_ns)
         if not has_start.any():
             return {}
-        # every image point of those bodies in either camera
-        models, uvs, inward, sides, owners, pids = [], [], [], [], [], []
-        for d, dets in fid.items():
-            owner, corner_tab, centre_tab = self._fid_tab[d]
-            for side, det in enumerate(dets):
-                if not len(det):
-                    continue
-                own = owner[det.ids]
-                sel = own >= 0
-                sel[sel] = has_start[own[sel]]
-                if not sel.any():
-                    continue
-                use_c = self._obs_corners[own[sel]]
-                ids = det.ids[sel]
-                centres = centers[(d, side)][sel]
-                if use_c.any():
-                    c = det.corners[sel][use_c]  # (m, 4, 2)
-                    dirs = centres[use_c][:, None, :] - c
-                    dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
-                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
-                    uvs.append(c.reshape(-1, 2))
-                    inward.append(dirs.reshape(-1, 2))
-                    owners.append(np.repeat(own[sel][use_c], 4))
-                    pids.append((4 * ids[use_c, None] + np.arange(4)).reshape(-1))
-                    sides.append(np.full(4 * int(use_c.sum()), side))
-                if not use_c.all():
-                    models.append(centre_tab[ids[~use_c]])
-                    uvs.append(centres[~use_c])
-                    inward.append(np.zeros((int((~use_c).sum()), 2)))
-                    owners.append(own[sel][~use_c])
-                    pids.append(ids[~use_c])
-                    sides.append(np.full(int((~use_c).sum()), side))
+        models, uvs, inward, sides, owners, pids = self._batch_observations(
+            fid, centers, has_start)
         if not owners:
             return {}
         obs_owner = np.concatenate(owners)
@@ -225,11 +185,127 @@ class BatchedFiducials:
         self._gate_s = self.clock() - t_gate
         return out
 
+    def _batch_starts(self, X: FloatArray, body_of: IntArray, pid: IntArray, stamp_ns: int
+                      ) -> tuple[FloatArray, FloatArray, BoolArray, IntArray, IntArray,
+                                 FloatArray]:
+        """Start poses of the batched fit, one per body (left camera frame).
+
+        A fiducial body with 3 or more triangulated points (and enough spread) starts from
+        their batched Kabsch fit, else from its pose of a moment ago (``_RESTART_NS``).
+
+        Args:
+            X: (K, 3) triangulated points, world frame (m).
+            body_of: (K,) body index of each point (-1: unlabelled).
+            pid: (K,) model point id of each point within its body.
+            stamp_ns: the frame's stamp (ns).
+
+        Returns:
+            ``(R0, t0, has_start, rows, kb, model_tri)``: (B, 3, 3) rotations and (B, 3)
+            translations (m) of the starts, (B,) which bodies have one, the rows of ``X``
+            on fiducial bodies sorted by body, their body indices and their (N, 3) model
+            points (body frame, m).
+        """
+        o = self.options
+        nb = len(self.bodies)
+        R0 = np.zeros((nb, 3, 3))
+        t0 = np.zeros((nb, 3))
+        has_start = np.zeros(nb, bool)
+        rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
+        rows = rows[np.argsort(body_of[rows], kind="stable")]
+        kb = body_of[rows]
+        model_tri = np.empty((len(rows), 3))
+        if len(rows):
+            ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
+            for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
+                model_tri[a0:a0 + n] = self.bodies[k].points[
+                    self._pid_row[k][pid[rows[a0:a0 + n]]]]
+            good = n_tri >= 3
+            if good.any():
+                keep_rows = np.repeat(good, n_tri)
+                starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
+                Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
+                                                 starts)
+                if o.world is not None:  # the fit is in the left camera frame
+                    Rk = self._R_wl.T @ Rk
+                    tk = (tk - self._t_wl) @ self._R_wl
+                kg = ks[good][spread_ok]
+                R0[kg], t0[kg] = Rk[spread_ok], tk[spread_ok]
+                has_start[kg] = True
+        for k, last in enumerate(self._last_pose):
+            if not has_start[k] and last is not None and self._is_fiducial[k] and \
+                    0 <= stamp_ns - last[0] <= _RESTART_NS:
+                R0[k], t0[k] = last[1], last[2]
+                has_start[k] = True
+        return R0, t0, has_start, rows, kb, model_tri
+
+    def _batch_observations(
+            self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
+            centers: dict[tuple[str, int], FloatArray], has_start: BoolArray
+    ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[IntArray],
+               list[IntArray], list[IntArray]]:
+        """Every image point, in either camera, of the bodies that have a start.
+
+        Args:
+            fid: per dictionary, the (left, right) fiducial detections.
+            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+            has_start: (B,) which bodies have a start pose.
+
+        Returns:
+            ``(models, uvs, inward, sides, owners, pids)``, lists of blocks: model points
+            (body frame, m), pixels, unit inward directions of corners (zero for centres),
+            camera (0 left, 1 right), owning body and point id of each observation.
+        """
+        models: list[FloatArray] = []
+        uvs: list[FloatArray] = []
+        inward: list[FloatArray] = []
+        sides: list[IntArray] = []
+        owners: list[IntArray] = []
+        pids: list[IntArray] = []
+        for d, dets in fid.items():
+            owner, corner_tab, centre_tab = self._fid_tab[d]
+            for side, det in enumerate(dets):
+                if not len(det):
+                    continue
+                own = owner[det.ids]
+                sel = own >= 0
+                sel[sel] = has_start[own[sel]]
+                if not sel.any():
+                    continue
+                use_c = self._obs_corners[own[sel]]
+                ids = det.ids[sel]
+                centres = centers[(d, side)][sel]
+                if use_c.any():
+                    c = det.corners[sel][use_c]  # (m, 4, 2)
+                    dirs = centres[use_c][:, None, :] - c
+                    dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
+                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
+                    uvs.append(c.reshape(-1, 2))
+                    inward.append(dirs.reshape(-1, 2))
+                    owners.append(np.repeat(own[sel][use_c], 4))
+                    pids.append((4 * ids[use_c, None] + np.arange(4)).reshape(-1))
+                    sides.append(np.full(4 * int(use_c.sum()), side))
+                if not use_c.all():
+                    models.append(centre_tab[ids[~use_c]])
+                    uvs.append(centres[~use_c])
+                    inward.append(np.zeros((int((~use_c).sum()), 2)))
+                    owners.append(own[sel][~use_c])
+                    pids.append(ids[~use_c])
+                    sides.append(np.full(int((~use_c).sum()), side))
+        return models, uvs, inward, sides, owners, pids
+
     def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
                              ) -> None:
-        """Online estimate of the corner noise sigma_c from the batched fits' residuals
-        (rss / dof over the frame's consistent corner bodies), pooled over frames like the
-        pixel noise (module docstring): the corners' noise model s^2 = sigma_c^2."""
+        """Update the online estimate of the corner noise sigma_c from the batched fits.
+
+        rss / dof over the frame's consistent corner bodies, pooled over frames like the
+        pixel noise (tracker module docstring): the corners' noise model s^2 = sigma_c^2.
+        No-op when ``TrackerOptions.sigma_px`` fixes the noise.
+
+        Args:
+            fit: the frame's batched fit (one row per fitted body).
+            s2: (J,) noise variance each body was fitted with (px^2).
+            corners: (J,) which bodies are observed by their corners.
+        """
         if self.options.sigma_px is not None:
             return
         use = fit.consistent & corners & (fit.dof > 0)
@@ -243,6 +319,14 @@ class BatchedFiducials:
         self._corner_weight = w + dof
 
     def _chi2_max(self, dof: int) -> float:
+        """Chi-square limit of the consistency gate, cached per ``dof``.
+
+        Args:
+            dof: degrees of freedom (> 0).
+
+        Returns:
+            The (1 - consistency_p) quantile of chi2(dof).
+        """
         v = self._chi2_limit.get(dof)
         if v is None:
             v = float(chi2.ppf(1.0 - self.options.consistency_p, dof))

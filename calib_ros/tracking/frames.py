@@ -140,9 +140,12 @@ class TrackerOptions:
 
 @dataclass(frozen=True, slots=True)
 class StageTimings:
-    """Time of each stage of one frame (ms; wall time unless :attr:`Tracker.clock` says
-    otherwise): ``fitting_ms`` the pose estimation, ``gate_ms`` the consistency gate of the
-    batched poses (chi-square, position sigma, the results built)."""
+    """Time of each stage of one frame (ms).
+
+    Wall time unless :attr:`Tracker.clock` says otherwise: ``fitting_ms`` the pose
+    estimation, ``gate_ms`` the consistency gate of the batched poses (chi-square, position
+    sigma, the results built).
+    """
 
     detection_ms: float = 0.0
     matching_ms: float = 0.0
@@ -226,7 +229,21 @@ class BodyResult:
 
     @property
     def tracked(self) -> bool:
+        """Whether the body was posed in this frame (status ``tracked``)."""
         return self.status == TRACKED
+
+    def pose(self) -> tuple[FloatArray, FloatArray]:
+        """The pose of a tracked body, x_world = R x_body + t.
+
+        Returns:
+            ``(R_world_body, t_world_body)``: (3, 3) rotation and (3,) translation (m).
+
+        Raises:
+            InputError: the result has no pose (a lost body).
+        """
+        if self.R_world_body is None or self.t_world_body is None:
+            raise InputError(f"body {self.name!r} has no pose (status {self.status!r})")
+        return self.R_world_body, self.t_world_body
 
     @property
     def quaternion(self) -> FloatArray | None:
@@ -270,6 +287,12 @@ class FrameResult:
     def body(self, name: str) -> BodyResult:
         """The result of the body called ``name``.
 
+        Args:
+            name: the body's name (as in the tracker's bodies).
+
+        Returns:
+            That body's BodyResult.
+
         Raises:
             InputError: no such body.
         """
@@ -280,6 +303,7 @@ class FrameResult:
 
     @property
     def n_tracked(self) -> int:
+        """The number of bodies tracked in this frame."""
         return sum(b.tracked for b in self.bodies)
 
 

@@ -227,8 +227,14 @@ class KinematicsEstimator:
         h.drop_before(stamp_ns - int(4e9 * self.window_s))
 
     def estimate(self, stamp_ns: int | None = None) -> BodyKinematics:
-        """Estimate at ``stamp_ns``: by default the latest pose (causal) or the latest time
-        whose centered window is complete (centered: latest - window_s / 2).
+        """Estimate the kinematics at ``stamp_ns``.
+
+        Args:
+            stamp_ns: query time (ns); by default the latest pose (causal) or the latest
+                time whose centered window is complete (centered: latest - window_s / 2).
+
+        Returns:
+            BodyKinematics at that time, world frame.
 
         Raises:
             NotEnoughSamplesError: too few poses in the window, none near the query (body
@@ -307,7 +313,8 @@ class _History:
         return self._t[self._a:self._b]
 
 
-def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatArray],
+def _estimate_at(stamps: IntArray, Rs: FloatArray | Sequence[FloatArray],
+                 ts: FloatArray | Sequence[FloatArray],
                  stamp_ns: int, window_s: float, degree: int, mode: str, min_samples: int,
                  max_gap_s: float, last_q: FloatArray | None) -> BodyKinematics:
     i0, i1 = _window_bounds(stamps, stamp_ns, window_s, mode, max_gap_s)
@@ -407,9 +414,20 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     return out
 
 
-def _window(items: Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
-    """items[i0:i1] stacked: a slice of an array (trajectory), or the estimator's deque read
-    once from its start (islice; indexing a deque element by element costs more)."""
+def _window(items: FloatArray | Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
+    """Stack ``items[i0:i1]``.
+
+    A slice of an array (trajectory), or the estimator's deque read once from its start
+    (islice; indexing a deque element by element costs more).
+
+    Args:
+        items: (N, ...) array, or a sequence of N arrays of one shape.
+        i0: first row.
+        i1: one past the last row.
+
+    Returns:
+        (i1 - i0, ...) array.
+    """
     if isinstance(items, np.ndarray):
         return items[i0:i1]
     return np.array(list(islice(items, i0, i1)))
@@ -426,7 +444,12 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
         stamps_ns: (N,) strictly increasing stamps (ns).
         Rs: (N, 3, 3) orientations (body to world) or (N, 4) quaternions (x, y, z, w).
         ts: (N, 3) positions (m).
-        window_s, degree, mode, min_samples, max_gap_s: as :class:`KinematicsEstimator`.
+        window_s: window length (s), as :class:`KinematicsEstimator`.
+        degree: polynomial degree, as :class:`KinematicsEstimator`.
+        mode: ``"causal"`` or ``"centered"``, as :class:`KinematicsEstimator`.
+        min_samples: fewest samples of a fit (default degree + 2), as the estimator's.
+        max_gap_s: largest gap between samples (s; default window_s / 4), as the
+            estimator's.
         query_stamps_ns: where to estimate (default: at every pose's stamp).
 
     Returns:
@@ -484,9 +507,15 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     design factor, which stays its own).
 
     Args:
-        stamps: (M,) estimate stamps (ns). var: (M, 6, 3). s2: (M, 2, 6) residual
-            variances and rate biases (:attr:`BodyKinematics.residual_variances`); the
-            bias terms stay each estimate's own.
+        stamps: (M,) estimate stamps (ns), increasing.
+        var: (M, 6, 3) variances of the estimates (:attr:`BodyKinematics.variances`).
+        s2: (M, 3, 6) residual variances and rate biases
+            (:attr:`BodyKinematics.residual_variances`); the bias terms stay each
+            estimate's own.
+        window_s: half-width of the pooling interval (s).
+
+    Returns:
+        (M, 6, 3) variances with the pooled residual variance.
     """
     if not len(stamps):
         return var

@@ -1,6 +1,8 @@
-"""The local polynomial fit of a kinematics window (METHODS.md section 7): value, rate and
-acceleration of position and orientation with their variances, for one body or several
-bodies on the same stamps (the estimator's docstring in :mod:`calib_ros.tracking.kinematics`).
+"""The local polynomial fit of a kinematics window (METHODS.md section 7).
+
+Value, rate and acceleration of position and orientation with their variances, for one body
+or several bodies on the same stamps (the estimator's docstring in
+:mod:`calib_ros.tracking.kinematics`).
 """
 
 from __future__ import annotations
@@ -59,8 +61,12 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     """Local polynomial fits of B bodies' windows on the same stamps, at once.
 
     Args:
-        t_s: (n,) sample times (s). Rs: (B, n, 3, 3) orientations. ts: (B, n, 3) positions.
-        t_query_s: time of the estimate (s). degree, min_samples: as the estimator.
+        t_s: (n,) sample times (s).
+        Rs: (B, n, 3, 3) orientations (body to world).
+        ts: (B, n, 3) positions (m).
+        t_query_s: time of the estimate (s).
+        degree: polynomial degree, as the estimator's.
+        min_samples: fewest samples of a fit, as the estimator's.
 
     Returns:
         (B, ...) arrays: position (3), R (3, 3), v, a, omega, alpha (3), variances (6, 3)

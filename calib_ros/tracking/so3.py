@@ -1,5 +1,7 @@
-"""SO(3) helpers of the kinematics (METHODS.md section 7): the left Jacobian and its rate,
-angular rates from rotation-vector derivatives, the batched log map, quaternions.
+"""SO(3) helpers of the kinematics (METHODS.md section 7).
+
+The left Jacobian and its rate, angular rates from rotation-vector derivatives, the batched
+log map, quaternions.
 
 J_l(phi) = I + a(theta) phi^ + b(theta) phi^2, a = (1 - cos theta) / theta^2,
 b = (theta - sin theta) / theta^3 (hand-written: scipy has no SO(3) Jacobians);
@@ -80,15 +82,15 @@ def _cross(u: Vec3, v: Vec3) -> Vec3:
 
 def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
                    ) -> tuple[FloatArray, FloatArray]:
-    """omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l) phi_dot.
+    """Angular rates omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l) phi_dot.
 
     The same coefficients as :func:`left_jacobian` and :func:`left_jacobian_rate`, applied
     as cross products (phi^ v = phi x v) on Python floats: saves the ~15 us of building
     and multiplying five small numpy matrices per estimate (the tracker's per-frame path).
     """
-    p: Vec3 = tuple(phi.tolist())  # type: ignore[assignment]
-    pdot: Vec3 = tuple(phi_d.tolist())  # type: ignore[assignment]
-    pdd: Vec3 = tuple(phi_dd.tolist())  # type: ignore[assignment]
+    p: Vec3 = tuple(phi.tolist())
+    pdot: Vec3 = tuple(phi_d.tolist())
+    pdd: Vec3 = tuple(phi_dd.tolist())
     theta2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
     a, b = _jl_coefficients(theta2)
     p_d = _cross(p, pdot)

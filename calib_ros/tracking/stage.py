@@ -25,7 +25,8 @@ class KinematicsStage:
     (step 5 of the module docstring).
 
     Args:
-        n_bodies: bodies tracked. options: the tracker's options (window_s, degree, mode).
+        n_bodies: bodies tracked.
+        options: the tracker's options (window_s, degree, mode).
     """
 
     def __init__(self, n_bodies: int, options: TrackerOptions) -> None:
@@ -42,8 +43,18 @@ class KinematicsStage:
         self._frame_stamps.clear()
 
     def step(self, stamp_ns: int, fits: Sequence[BodyResult]) -> list[BodyResult]:
-        """The frame's body results (tracker order) with their kinematics attached (the
-        bodies' fits done together where their windows agree: ``estimate_many``)."""
+        """Attach the kinematics to the frame's body results.
+
+        The bodies' fits are done together where their windows agree (``estimate_many``).
+
+        Args:
+            stamp_ns: the frame's stamp (ns).
+            fits: the frame's body results, in the tracker's body order.
+
+        Returns:
+            The same results (tracker order) with their kinematics, or the reason there
+            are none.
+        """
         if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
             self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
         self._frame_stamps.append(stamp_ns)
@@ -53,11 +64,12 @@ class KinematicsStage:
         for k, r in enumerate(fits):
             est = self._estimators[k]
             if r.tracked:
+                R, t = r.pose()
                 try:
-                    est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+                    est.add(stamp_ns, R, t)
                 except InputError:
                     est.clear()  # time went backwards (bag loop, clock reset): start over
-                    est.add(stamp_ns, r.R_world_body, r.t_world_body)  # type: ignore[arg-type]
+                    est.add(stamp_ns, R, t)
             elif self.options.mode == "causal":
                 out[k] = _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
                 continue
@@ -66,7 +78,7 @@ class KinematicsStage:
                                           f"{self.options.window_s / 2:g} s old yet")
                 continue
             todo.append(k)
-        if todo:
+        if todo and query is not None:  # (todo is empty without a query)
             kins = estimate_many([self._estimators[k] for k in todo], query)
             for k, kin in zip(todo, kins, strict=True):
                 out[k] = _with_kinematics(fits[k], None, str(kin)) \
@@ -75,8 +87,17 @@ class KinematicsStage:
         return out
 
     def _query_stamp(self, stamp_ns: int) -> int | None:
-        """Time of this frame's kinematics: the frame itself (causal), or the newest frame at
-        least window_s / 2 older (centered), so every estimate is stamped with an image time."""
+        """Time of this frame's kinematics, an image time.
+
+        The frame itself (causal), or the newest frame at least window_s / 2 older
+        (centered).
+
+        Args:
+            stamp_ns: the frame's stamp (ns).
+
+        Returns:
+            The query stamp (ns), or None while no frame is old enough (centered).
+        """
         if self.options.mode == "causal":
             return stamp_ns
         limit = stamp_ns - int(5e8 * self.options.window_s)
@@ -87,6 +108,7 @@ class KinematicsStage:
 
 
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
+    """A copy of ``r`` with ``kin`` as its kinematics and ``reason`` as their reason."""
     return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
                       r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
 

@@ -97,7 +97,11 @@ from calib_ros.tracking.markers import (
     label_dots,
 )
 from calib_ros.tracking.pnp import pose_from_points
-from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
+from calib_ros.tracking.reprojection import (
+    ReprojectionPose,
+    StereoObservations,
+    StereoReprojection,
+)
 from calib_ros.tracking.rigid import fit_rigid_robust
 from calib_ros.tracking.stage import KinematicsStage
 
@@ -124,6 +128,16 @@ class _Points:
 
     def add(self, uv_l: FloatArray, uv_r: FloatArray, body: IntArray, pid: IntArray,
             dot_l: IntArray | None = None, dot_r: IntArray | None = None) -> None:
+        """Append N matched points.
+
+        Args:
+            uv_l: (N, 2) left pixels.
+            uv_r: (N, 2) right pixels.
+            body: (N,) body index of each point (-1: a dot candidate).
+            pid: (N,) model point id within the body (-1: unlabelled).
+            dot_l: (N,) left dot keys of dot candidates (default: -1, none).
+            dot_r: (N,) right dot keys of dot candidates (default: -1, none).
+        """
         n = len(uv_l)
         self.uv_l.append(np.reshape(uv_l, (-1, 2)))
         self.uv_r.append(np.reshape(uv_r, (-1, 2)))
@@ -132,7 +146,14 @@ class _Points:
         self.dot_l.append(np.full(n, -1, np.int64) if dot_l is None else dot_l)
         self.dot_r.append(np.full(n, -1, np.int64) if dot_r is None else dot_r)
 
-    def stacked(self) -> tuple[FloatArray, ...]:
+    def stacked(self) -> tuple[FloatArray, FloatArray, IntArray, IntArray, IntArray, IntArray]:
+        """All points added so far, concatenated.
+
+        Returns:
+            ``(uv_l, uv_r, body, pid, dot_l, dot_r)``: (N, 2) left and right pixels, (N,)
+            body index (-1: dot candidate), point id (-1: unlabelled) and the left and
+            right dot keys (-1: not a dot candidate).
+        """
         if not self.uv_l:
             z = np.zeros(0, np.int64)
             return np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z
@@ -241,7 +262,8 @@ class Tracker(BatchedFiducials):
 
         Args:
             stamp_ns: the pair's stamp (left image header stamp, ns).
-            left_gray, right_gray: (H, W) grey images (uint8; BGR and uint16 are converted).
+            left_gray: (H, W) left grey image (uint8; BGR and uint16 are converted).
+            right_gray: (H, W) right grey image, the same size and formats.
 
         Returns:
             FrameResult; bodies that cannot be posed are ``lost`` with a reason.
@@ -290,11 +312,10 @@ class Tracker(BatchedFiducials):
         fast = self._fit_batch(fid, centers, X, body_of, pid, int(stamp_ns)) \
             if self._batch is not None else {}
         for k, b in enumerate(self.bodies):
-            r = fast.get(k)  # type: ignore[assignment]
-            if r is not None:  # the batched ML pose: consistent, nothing to reject
-                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
-                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
-                fits.append((k, r))
+            r_fast = fast.get(k)
+            if r_fast is not None:  # the batched ML pose: consistent, nothing to reject
+                self._remember(k, int(stamp_ns), r_fast)
+                fits.append((k, r_fast))
                 continue
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
@@ -306,8 +327,7 @@ class Tracker(BatchedFiducials):
                 r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r,
                                            int(stamp_ns))
             elif self._reprojection is not None and r.tracked:
-                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
-                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
+                self._remember(k, int(stamp_ns), r)
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = clock()
@@ -325,6 +345,17 @@ class Tracker(BatchedFiducials):
                            self.sigma_px, timings, counters)
 
     # ------------------------------------------------------------------ stages
+
+    def _remember(self, k: int, stamp_ns: int, r: BodyResult) -> None:
+        """Keep body ``k``'s tracked pose (left camera frame) as a start for later frames.
+
+        Args:
+            k: body index.
+            stamp_ns: the frame's stamp (ns).
+            r: the body's tracked result (world frame).
+        """
+        R, t = r.pose()
+        self._last_pose[k] = (stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                          centers: dict[tuple[str, int], FloatArray], acc: _Points,
@@ -352,10 +383,10 @@ class Tracker(BatchedFiducials):
                 continue
             il = np.searchsorted(L.ids, both)
             ir = np.searchsorted(R.ids, both)
-            k = self._fid_tab[d][0][both]
-            corner = self._point_corners[k]
+            owner = self._fid_tab[d][0][both]
+            corner = self._point_corners[owner]
             if not corner.any():  # every marker at its centre: one point each
-                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], k, both)
+                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], owner, both)
                 continue
             # corners (4 points) or the centre (1 point) per marker, in id order
             n = np.where(corner, 4, 1)
@@ -371,7 +402,7 @@ class Tracker(BatchedFiducials):
             uv_l[m_rows] = centers[(d, 0)][il[~corner]]
             uv_r[m_rows] = centers[(d, 1)][ir[~corner]]
             pid[m_rows] = both[~corner]
-            acc.add(uv_l, uv_r, np.repeat(k, n), pid)
+            acc.add(uv_l, uv_r, np.repeat(owner, n), pid)
         return n_l, n_r, only_l, only_r, unknown
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
@@ -440,8 +471,17 @@ class Tracker(BatchedFiducials):
 
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
-        """Model points, pixels and point ids of body ``k``'s fiducials in one image
-        (``centers``: ``det.centers``, computed once per frame)."""
+        """Model points, pixels and point ids of body ``k``'s fiducials in one image.
+
+        Args:
+            k: body index.
+            body: that body.
+            det: the fiducial detections of one image.
+            centers: ``det.centers`` (computed once per frame, px).
+
+        Returns:
+            (N, 3) model points (body frame, m), their (N, 2) pixels and (N,) point ids.
+        """
         seen = set(det.ids.tolist())
         ids = [m for m in body.marker_ids if m in seen]
         if not ids:
@@ -458,7 +498,16 @@ class Tracker(BatchedFiducials):
 
     def _corner_observations(self, k: int, body: Body, det: FiducialDetections
                              ) -> tuple[FloatArray, FloatArray, IntArray]:
-        """Model corners, their pixels and ids 4 m + c of body ``k``'s markers in one image."""
+        """Model corners, their pixels and ids 4 m + c of body ``k``'s markers in one image.
+
+        Args:
+            k: body index.
+            body: that body.
+            det: the fiducial detections of one image.
+
+        Returns:
+            (N, 3) model corners (body frame, m), their (N, 2) pixels and (N,) ids.
+        """
         seen = set(det.ids.tolist())
         ids = [m for m in body.marker_ids if m in seen]
         if not ids:
@@ -471,9 +520,23 @@ class Tracker(BatchedFiducials):
                           centers: dict[tuple[str, int], FloatArray],
                           fid: tuple[FiducialDetections, FiducialDetections],
                           tri: BodyResult, stamp_ns: int) -> BodyResult:
-        """The ML pose on every image point (``pose_fit='reprojection'``), started from
-        the triangulated fit ``tri`` when it succeeded, else from a one-camera PnP (4
-        points in one image), else from the body's pose of a moment ago."""
+        """The ML pose of body ``k`` on every image point (``pose_fit='reprojection'``).
+
+        Started from the triangulated fit ``tri`` when it succeeded, else from a one-camera
+        PnP (4 points in one image), else from the body's pose of a moment ago.
+
+        Args:
+            k: body index.
+            body: that body (a fiducial body).
+            centers: per (dictionary, side 0/1), the frame's marker centres (px).
+            fid: the (left, right) detections of the body's dictionary.
+            tri: the body's result of the per-body rigid fit (tracked or lost).
+            stamp_ns: the frame's stamp (ns).
+
+        Returns:
+            The tracked pose (world frame) with its 6x6 covariance, ``tri`` when there is
+            nothing to start from, or a lost result with the reason.
+        """
         o = self.options
         assert self._reprojection is not None
         Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
@@ -493,45 +556,10 @@ class Tracker(BatchedFiducials):
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = self.sigma_px
-        starts: list[tuple[FloatArray, FloatArray, float | None]] = []
-        last = self._last_pose[k]
-        if tri.tracked:
-            starts.append((self._R_wl.T @ tri.R_world_body,
-                           self._R_wl.T @ (tri.t_world_body - self._t_wl),
-                           max(5.0 * np.hypot(sigma, bias), 1.0)))
-        else:
-            # Without a triangulated fit, several starts, the best fit kept: the pose of a
-            # moment ago (Gauss-Newton's basin is wide) and a PnP on the corners of the
-            # body's markers in each image (one marker's corners are planar-ambiguous).
-            if last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
-                starts.append((last[1], last[2], None))
-            for side in (0, 1):
-                model, uv, _ = self._corner_observations(k, body, fid[side])
-                if not len(model):
-                    continue
-                try:
-                    pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
-                                           sigma_px=sigma)
-                except CalibError:
-                    continue
-                R0, t0 = pnp.R_cam_body, pnp.t_cam_body
-                if side == 1:
-                    R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
-                starts.append((R0, t0, None))
+        starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
-        fit = None
-        error = ""
-        for R0, t0, screen in starts:
-            try:
-                f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
-                                           k_sigma=o.k_sigma, screen_px=screen)
-            except CalibError as err:
-                error = str(err)
-                continue
-            # fewer rejected points first, then the smaller chi-square
-            if fit is None or (f.n_inliers, -f.chi2) > (fit.n_inliers, -fit.chi2):
-                fit = f
+        fit, error = self._best_reprojection_fit(obs, starts, sigma, bias)
         if fit is None:
             return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
@@ -552,6 +580,89 @@ class Tracker(BatchedFiducials):
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)
+
+    def _reprojection_starts(self, k: int, body: Body,
+                             fid: tuple[FiducialDetections, FiducialDetections],
+                             tri: BodyResult, stamp_ns: int, sigma: float, bias: float
+                             ) -> list[tuple[FloatArray, FloatArray, float | None]]:
+        """Start poses of the per-body reprojection fit (left camera frame).
+
+        The triangulated fit when it succeeded (with a screen for gross outliers); without
+        it, several starts, the best fit kept: the pose of a moment ago (Gauss-Newton's
+        basin is wide) and a PnP on the corners of the body's markers in each image (one
+        marker's corners are planar-ambiguous).
+
+        Args:
+            k: body index.
+            body: that body.
+            fid: the (left, right) detections of the body's dictionary.
+            tri: the body's result of the per-body rigid fit.
+            stamp_ns: the frame's stamp (ns).
+            sigma: the pixel noise (px).
+            bias: the noise model's bias floor (px).
+
+        Returns:
+            ``(R0, t0, screen_px)`` per start (screen_px None: no screen); maybe empty.
+        """
+        starts: list[tuple[FloatArray, FloatArray, float | None]] = []
+        last = self._last_pose[k]
+        if tri.tracked:
+            R_tri, t_tri = tri.pose()
+            starts.append((self._R_wl.T @ R_tri, self._R_wl.T @ (t_tri - self._t_wl),
+                           max(5.0 * np.hypot(sigma, bias), 1.0)))
+        else:
+            # Without a triangulated fit, several starts, the best fit kept: the pose of a
+            # moment ago (Gauss-Newton's basin is wide) and a PnP on the corners of the
+            # body's markers in each image (one marker's corners are planar-ambiguous).
+            if last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
+                starts.append((last[1], last[2], None))
+            for side in (0, 1):
+                model, uv, _ = self._corner_observations(k, body, fid[side])
+                if not len(model):
+                    continue
+                try:
+                    pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
+                                           sigma_px=sigma)
+                except CalibError:
+                    continue
+                R0, t0 = pnp.R_cam_body, pnp.t_cam_body
+                if side == 1:
+                    R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
+                starts.append((R0, t0, None))
+        return starts
+
+    def _best_reprojection_fit(self, obs: StereoObservations,
+                               starts: list[tuple[FloatArray, FloatArray, float | None]],
+                               sigma: float, bias: float
+                               ) -> tuple[ReprojectionPose | None, str]:
+        """The best per-body reprojection fit over ``starts``.
+
+        Fewer rejected points first, then the smaller chi-square.
+
+        Args:
+            obs: the body's observations in both images.
+            starts: ``(R0, t0, screen_px)`` per start (:meth:`_reprojection_starts`).
+            sigma: the pixel noise (px).
+            bias: the noise model's bias floor (px).
+
+        Returns:
+            The best fit (None when every start failed) and the last failure's message.
+        """
+        o = self.options
+        assert self._reprojection is not None
+        fit: ReprojectionPose | None = None
+        error = ""
+        for R0, t0, screen in starts:
+            try:
+                f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
+                                           k_sigma=o.k_sigma, screen_px=screen)
+            except CalibError as err:
+                error = str(err)
+                continue
+            # fewer rejected points first, then the smaller chi-square
+            if fit is None or (f.n_inliers, -f.chi2) > (fit.n_inliers, -fit.chi2):
+                fit = f
+        return fit, error
 
     def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
                   one_camera: list[str]) -> BodyResult:
