@@ -134,6 +134,12 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     The retraction of the Gauss-Newton updates: a rotation for any w, equal to exp(w^) to
     second order (so the steps keep the left-multiplicative Jacobian), and in closed form
     I + 2 (c^ + c^2) / (1 + |c|^2) (hand-written: no library takes a batch in one call).
+
+    Args:
+        w: (B, 3) rotation vectors (rad).
+
+    Returns:
+        (B, 3, 3) rotation matrices.
     """
     c = 0.5 * w
     C = (c @ _HAT).reshape(-1, 3, 3)

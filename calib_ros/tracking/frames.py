@@ -308,7 +308,15 @@ class FrameResult:
 
 
 def left_to_world(world: WorldFrame | None) -> tuple[FloatArray, FloatArray]:
-    """(R, t) with x_world = R x_left + t (the identity without a world frame)."""
+    """The transform from the left optical frame to the world frame.
+
+    Args:
+        world: the world frame's pose in the left camera, or None (the left optical frame).
+
+    Returns:
+        ``(R, t)``, (3, 3) and (3,) (m), with x_world = R x_left + t (the identity
+        without a world frame).
+    """
     if world is None:
         return np.eye(3), np.zeros(3)
     R = world.R_left_world.T

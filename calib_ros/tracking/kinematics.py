@@ -208,7 +208,12 @@ class KinematicsEstimator:
         self._last_q = None
 
     def add(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
-        """Append a pose: orientation as (3, 3) matrix or (x, y, z, w) quaternion, t in m.
+        """Append a pose of the body.
+
+        Args:
+            stamp_ns: the pose's stamp (ns), after the previous one.
+            R: orientation (body to world), a (3, 3) matrix or an (x, y, z, w) quaternion.
+            t: (3,) position (m).
 
         Raises:
             InputError: a stamp not after the previous one, or a malformed pose.
@@ -296,7 +301,11 @@ class _History:
             self._a = self._b - self.max_samples
 
     def drop_before(self, horizon_ns: int) -> None:
-        """Forget the poses stamped before ``horizon_ns``."""
+        """Forget the poses stamped before ``horizon_ns``.
+
+        Args:
+            horizon_ns: oldest stamp kept (ns).
+        """
         if self._b > self._a and self._st[self._a] < horizon_ns:
             self._a += int(np.searchsorted(self._st[self._a:self._b], horizon_ns, "left"))
 
@@ -372,6 +381,10 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     Bodies whose windows hold the same stamps (bodies tracked in the same frames, the
     usual case) and the same options are fitted together (:func:`_fit_windows`), one
     set of array operations for all; the result is the same as one estimate per body.
+
+    Args:
+        estimators: the bodies' estimators.
+        stamp_ns: the query time of every estimate (ns).
 
     Returns:
         Per estimator, its BodyKinematics or the NotEnoughSamplesError it would raise.

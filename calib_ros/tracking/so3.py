@@ -52,7 +52,14 @@ def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
 
 
 def left_jacobian(phi: FloatArray) -> FloatArray:
-    """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^)."""
+    """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^).
+
+    Args:
+        phi: (3,) rotation vector (rad).
+
+    Returns:
+        (3, 3) J_l(phi).
+    """
     a, b = _jl_coefficients(float(phi @ phi))
     P = _hat(phi)
     return np.eye(3) + a * P + b * (P @ P)
@@ -65,6 +72,13 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
             + b (phi_dot^ phi^ + phi^ phi_dot^),
     a'/theta = (theta sin theta - 2 (1 - cos theta)) / theta^4,
     b'/theta = (theta (1 - cos theta) - 3 (theta - sin theta)) / theta^5.
+
+    Args:
+        phi: (3,) rotation vector (rad).
+        phi_dot: (3,) its time derivative (rad/s).
+
+    Returns:
+        (3, 3) dJ_l/dt (1/s).
     """
     a, b, da, db = _jl_rate_coefficients(float(phi @ phi))
     P = _hat(phi)

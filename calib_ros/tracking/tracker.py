@@ -360,6 +360,18 @@ class Tracker(BatchedFiducials):
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                          centers: dict[tuple[str, int], FloatArray], acc: _Points,
                          one_camera: dict[int, list[str]]) -> tuple[int, ...]:
+        """Match the fiducials of both images by id and add their points to ``acc``.
+
+        Args:
+            fid: per dictionary, the (left, right) fiducial detections.
+            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+            acc: the frame's point accumulator (appended to).
+            one_camera: body index -> markers seen in one camera only (filled in).
+
+        Returns:
+            ``(n_left, n_right, only_left, only_right, unknown)``: markers detected in each
+            image, of a body but seen in one image only, and of no body.
+        """
         n_l = n_r = only_l = only_r = unknown = 0
         for d, (L, R) in fid.items():
             n_l += len(L)
@@ -407,6 +419,15 @@ class Tracker(BatchedFiducials):
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
                     acc: _Points) -> int:
+        """Add every epipolar candidate pair of dots to ``acc`` (labelled later).
+
+        Args:
+            dots: per polarity, the (left, right) dot detections.
+            acc: the frame's point accumulator (appended to).
+
+        Returns:
+            The number of candidate pairs.
+        """
         if self._matcher is None:
             return 0
         n = 0
@@ -666,6 +687,19 @@ class Tracker(BatchedFiducials):
 
     def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
                   one_camera: list[str]) -> BodyResult:
+        """The per-body robust rigid fit of body ``k``'s triangulated points, then the gate.
+
+        Args:
+            k: body index.
+            body: that body.
+            X: (N, 3) its triangulated points, world frame (m).
+            C: (N, 3, 3) their covariances (m^2).
+            pid: (N,) their model point ids.
+            one_camera: the body's markers seen in one camera only (for the reason).
+
+        Returns:
+            The tracked pose with its 6x6 covariance, or a lost result with the reason.
+        """
         o = self.options
         n_min = 3
         if len(X) < n_min:
