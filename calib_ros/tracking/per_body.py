@@ -1,0 +1,317 @@
+"""The tracker's per-body path: a body the batched fit leaves in doubt, and dot bodies.
+
+:class:`PerBodyFits` is the part of :class:`~calib_ros.tracking.tracker.Tracker` (a base
+class) that poses one body at a time (step 4 of the tracker's module docstring): the ML
+rigid fit of its triangulated points with outlier rejection
+(``tracking.rigid.fit_rigid_robust``) and its 6x6 covariance, then for fiducials the
+per-body reprojection fit (``tracking.reprojection``, METHODS.md eq. 20 without the corner
+inset), each followed by the consistency gate (the chi-square plausible, the position sigma
+bounded): an inconsistent or undetermined pose is reported as *lost* with the reason.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
+from calib_ros.tracking.bodies import Body
+from calib_ros.tracking.fiducial_batch import _RESTART_NS
+from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
+from calib_ros.tracking.markers import FiducialDetections
+from calib_ros.tracking.pnp import pose_from_points
+from calib_ros.tracking.reprojection import (
+    ReprojectionPose,
+    StereoObservations,
+    StereoReprojection,
+)
+from calib_ros.tracking.rigid import fit_rigid_robust
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Bias floor of refined fiducial corners (px) in the per-body reprojection fit (which has
+#: no inset parameter): the inward bias measured on rendered 28-px markers
+#: (tracking.bodies module docstring).
+_CORNER_BIAS_PX = 0.2
+
+
+class PerBodyFits:
+    """The per-body path (module docstring), a base class of the tracker.
+
+    The tracker's ``__init__`` sets the attributes declared here.
+    """
+
+    bodies: tuple[Body, ...]
+    options: TrackerOptions
+    left: CameraModel
+    right: CameraModel
+    R: FloatArray
+    T: FloatArray
+    _R_wl: FloatArray
+    _t_wl: FloatArray
+    _row_of: list[dict[int, int]]
+    _corner_model: list[dict[int, FloatArray]]
+    _last_pose: list[tuple[int, FloatArray, FloatArray] | None]
+    _reprojection: StereoReprojection | None
+    _sigma2: float
+    _chi2_max: Callable[[int], float]
+
+    def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
+                      ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Model points, pixels and point ids of body ``k``'s fiducials in one image.
+
+        Args:
+            k: body index.
+            body: that body.
+            det: the fiducial detections of one image.
+            centers: ``det.centers`` (computed once per frame, px).
+
+        Returns:
+            (N, 3) model points (body frame, m), their (N, 2) pixels and (N,) point ids.
+        """
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
+        idx = np.searchsorted(det.ids, ids)
+        if body.point_mode == "corners":
+            pids = (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
+            uv = det.corners[idx].reshape(-1, 2)
+        else:
+            pids = np.asarray(ids, np.int64)
+            uv = centers[idx]
+        rows = [self._row_of[k][int(p)] for p in pids]
+        return body.points[rows], uv, pids
+
+    def _corner_observations(self, k: int, body: Body, det: FiducialDetections
+                             ) -> tuple[FloatArray, FloatArray, IntArray]:
+        """Model corners, their pixels and ids 4 m + c of body ``k``'s markers in one image.
+
+        Args:
+            k: body index.
+            body: that body.
+            det: the fiducial detections of one image.
+
+        Returns:
+            (N, 3) model corners (body frame, m), their (N, 2) pixels and (N,) ids.
+        """
+        seen = set(det.ids.tolist())
+        ids = [m for m in body.marker_ids if m in seen]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
+        model = np.concatenate([self._corner_model[k][m] for m in ids])
+        uv = det.corners[np.searchsorted(det.ids, ids)].reshape(-1, 2)
+        return model, uv, (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
+
+    def _fit_reprojection(self, k: int, body: Body,
+                          centers: dict[tuple[str, int], FloatArray],
+                          fid: tuple[FiducialDetections, FiducialDetections],
+                          tri: BodyResult, stamp_ns: int) -> BodyResult:
+        """The ML pose of body ``k`` on every image point (``pose_fit='reprojection'``).
+
+        Started from the triangulated fit ``tri`` when it succeeded, else from a one-camera
+        PnP (4 points in one image), else from the body's pose of a moment ago.
+
+        Args:
+            k: body index.
+            body: that body (a fiducial body).
+            centers: per (dictionary, side 0/1), the frame's marker centres (px).
+            fid: the (left, right) detections of the body's dictionary.
+            tri: the body's result of the per-body rigid fit (tracked or lost).
+            stamp_ns: the frame's stamp (ns).
+
+        Returns:
+            The tracked pose (world frame) with its 6x6 covariance, ``tri`` when there is
+            nothing to start from, or a lost result with the reason.
+        """
+        o = self.options
+        assert self._reprojection is not None
+        Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
+        Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
+        obs = StereoObservations(Xl, uvl, Xr, uvr)
+        bias = o.bias_floor_px
+        if body.point_mode == "center" and obs.n < 6:
+            # Few markers in view: their corners (4 per marker) constrain the pose where
+            # the centres cannot; corners carry the refined-corner bias (module docstring
+            # of tracking.bodies), which this fit has no parameter for (the batched one
+            # has), so the noise model's floor rises to _CORNER_BIAS_PX.
+            cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
+            obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
+            pl, pr = cl[2], cr[2]
+            bias = max(bias, _CORNER_BIAS_PX)
+        if obs.n < 4:
+            return tri if not tri.tracked else BodyResult(
+                body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
+        sigma = float(np.sqrt(self._sigma2))  # Tracker.sigma_px
+        starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
+        if not starts:
+            return tri
+        fit, error = self._best_reprojection_fit(obs, starts, sigma, bias)
+        if fit is None:
+            return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
+        if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
+            return BodyResult(body.name, LOST,
+                              f"inconsistent fit: reprojection chi-square {fit.chi2:.1f} for "
+                              f"{fit.dof} degrees of freedom (p < {o.consistency_p:g}); wrong "
+                              "calibration or marker matching?")
+        B = np.zeros((6, 6))
+        B[:3, :3] = B[3:, 3:] = self._R_wl
+        cov = B @ fit.covariance @ B.T
+        sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
+        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
+                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
+        rejected = tuple(sorted({int(p) for p in np.concatenate(
+            [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
+        self._last_pose[k] = (stamp_ns, fit.R, fit.t)
+        return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
+                          self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
+                          tri.rms_m, fit.chi2)
+
+    def _reprojection_starts(self, k: int, body: Body,
+                             fid: tuple[FiducialDetections, FiducialDetections],
+                             tri: BodyResult, stamp_ns: int, sigma: float, bias: float
+                             ) -> list[tuple[FloatArray, FloatArray, float | None]]:
+        """Start poses of the per-body reprojection fit (left camera frame).
+
+        The triangulated fit when it succeeded (with a screen for gross outliers); without
+        it, several starts, the best fit kept: the pose of a moment ago (Gauss-Newton's
+        basin is wide) and a PnP on the corners of the body's markers in each image (one
+        marker's corners are planar-ambiguous).
+
+        Args:
+            k: body index.
+            body: that body.
+            fid: the (left, right) detections of the body's dictionary.
+            tri: the body's result of the per-body rigid fit.
+            stamp_ns: the frame's stamp (ns).
+            sigma: the pixel noise (px).
+            bias: the noise model's bias floor (px).
+
+        Returns:
+            ``(R0, t0, screen_px)`` per start (screen_px None: no screen); maybe empty.
+        """
+        starts: list[tuple[FloatArray, FloatArray, float | None]] = []
+        last = self._last_pose[k]
+        if tri.tracked:
+            R_tri, t_tri = tri.pose()
+            starts.append((self._R_wl.T @ R_tri, self._R_wl.T @ (t_tri - self._t_wl),
+                           max(5.0 * np.hypot(sigma, bias), 1.0)))
+        else:
+            # Without a triangulated fit, several starts, the best fit kept: the pose of a
+            # moment ago (Gauss-Newton's basin is wide) and a PnP on the corners of the
+            # body's markers in each image (one marker's corners are planar-ambiguous).
+            if last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
+                starts.append((last[1], last[2], None))
+            for side in (0, 1):
+                model, uv, _ = self._corner_observations(k, body, fid[side])
+                if not len(model):
+                    continue
+                try:
+                    pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
+                                           sigma_px=sigma)
+                except CalibError:
+                    continue
+                R0, t0 = pnp.R_cam_body, pnp.t_cam_body
+                if side == 1:
+                    R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
+                starts.append((R0, t0, None))
+        return starts
+
+    def _best_reprojection_fit(self, obs: StereoObservations,
+                               starts: list[tuple[FloatArray, FloatArray, float | None]],
+                               sigma: float, bias: float
+                               ) -> tuple[ReprojectionPose | None, str]:
+        """The best per-body reprojection fit over ``starts``.
+
+        Fewer rejected points first, then the smaller chi-square.
+
+        Args:
+            obs: the body's observations in both images.
+            starts: ``(R0, t0, screen_px)`` per start (:meth:`_reprojection_starts`).
+            sigma: the pixel noise (px).
+            bias: the noise model's bias floor (px).
+
+        Returns:
+            The best fit (None when every start failed) and the last failure's message.
+        """
+        o = self.options
+        assert self._reprojection is not None
+        fit: ReprojectionPose | None = None
+        error = ""
+        for R0, t0, screen in starts:
+            try:
+                f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
+                                           k_sigma=o.k_sigma, screen_px=screen)
+            except CalibError as err:
+                error = str(err)
+                continue
+            # fewer rejected points first, then the smaller chi-square
+            if fit is None or (f.n_inliers, -f.chi2) > (fit.n_inliers, -fit.chi2):
+                fit = f
+        return fit, error
+
+    def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
+                  one_camera: list[str]) -> BodyResult:
+        """The per-body robust rigid fit of body ``k``'s triangulated points, then the gate.
+
+        Args:
+            k: body index.
+            body: that body.
+            X: (N, 3) its triangulated points, world frame (m).
+            C: (N, 3, 3) their covariances (m^2).
+            pid: (N,) their model point ids.
+            one_camera: the body's markers seen in one camera only (for the reason).
+
+        Returns:
+            The tracked pose with its 6x6 covariance, or a lost result with the reason.
+        """
+        o = self.options
+        n_min = 3
+        if len(X) < n_min:
+            parts = [f"{len(X)} of {len(body)} points seen in both cameras ({n_min} needed)"]
+            if one_camera:
+                parts.append(f"markers seen in one camera only: {', '.join(one_camera)}")
+            return BodyResult(body.name, LOST, "; ".join(parts))
+        rows = np.array([self._row_of[k][int(p)] for p in pid])
+        model = body.points[rows]
+        try:
+            fit = fit_rigid_robust(model, X, covariances=C, k_sigma=o.k_sigma)
+        except (NotEnoughPointsError, DegenerateGeometryError) as err:
+            return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
+        except CalibError as err:  # solver failure: never a pose
+            return BodyResult(body.name, LOST, f"fit failed: {err}")
+        d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
+        # The noise model with the detector's bias floor (reprojection mode, fiducials):
+        # s^2 = sigma^2 + b^2 instead of sigma^2, for the gate and the covariance alike.
+        inflate = self._bias_factor(body)
+        chi = float(np.sum(d[fit.inliers] ** 2)) / inflate
+        dof = 3 * fit.n_inliers - 6
+        if dof > 0 and chi > self._chi2_max(dof):
+            return BodyResult(body.name, LOST,
+                              f"inconsistent fit: chi-square {chi:.1f} for {dof} degrees of "
+                              f"freedom (p < {o.consistency_p:g}); wrong calibration or "
+                              "marker matching?")
+        sig = np.sqrt(np.max(np.linalg.eigvalsh(fit.covariance[:3, :3])))
+        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
+            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
+                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
+        rejected = tuple(int(pid[i]) for i in fit.dropped)
+        return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
+                          fit.covariance * inflate, fit.n_inliers, rejected, fit.rms_m, chi)
+
+    def _bias_factor(self, body: Body) -> float:
+        """(sigma^2 + b^2) / sigma^2 of a fiducial body in reprojection mode, else 1."""
+        if self._reprojection is None or body.kind != "aruco":
+            return 1.0
+        b = self.options.bias_floor_px
+        if body.point_mode == "corners":
+            b = max(b, _CORNER_BIAS_PX)
+        return 1.0 + b**2 / self._sigma2
+
+
+__all__ = ["PerBodyFits"]
