@@ -151,8 +151,10 @@ class BatchReprojection:
     """The rig's constant parts for :meth:`fit` (built once per tracker).
 
     Args:
-        left, right: camera models (raw, distorted pixels; zero skew).
-        R, T: x_right = R x_left + T (m).
+        left: left camera model (raw, distorted pixels; zero skew).
+        right: right camera model (raw, distorted pixels; zero skew).
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
 
     Raises:
         DegenerateGeometryError: a camera model with skew.

@@ -71,14 +71,16 @@ class TrackerOptions:
             inconsistent: the body is reported lost.
         max_position_sigma_m: a pose whose largest position sigma exceeds this is
             undetermined: reported lost.
-        window_s, degree, mode: kinematics estimator (``causal`` live, ``centered``
-            delayed by window_s / 2).
+        window_s: kinematics window length (s).
+        degree: degree of the kinematics window's polynomial fit.
+        mode: kinematics mode: ``causal`` (live) or ``centered`` (delayed by window_s / 2).
         epipolar_tol_px: dot matching tolerance on rectified rows (px).
         min_depth_m: nearest working depth (bounds the dot disparity search).
         dot_distance_tol_m: floor of the distance tolerance when labelling dots (m); the
             tolerance is the larger of this and k_sigma sigmas of each distance.
         refine_win_px: fiducial corner refinement half window (px).
-        dot_min_area_px, dot_max_area_px: accepted dot blob areas (px).
+        dot_min_area_px: smallest accepted dot blob area (px).
+        dot_max_area_px: largest accepted dot blob area (px).
         world: world frame (None: the left optical frame).
         left_frame_id: name of the left optical frame (the default world frame).
         pose_fit: fiducial bodies: ``reprojection`` (default: the ML pose on every image
@@ -166,10 +168,13 @@ class FrameCounters:
     """What one frame saw.
 
     Attributes:
-        fiducials_left, fiducials_right: fiducials detected per image (all dictionaries).
-        fiducials_left_only, fiducials_right_only: body markers seen in one camera only.
+        fiducials_left: fiducials detected in the left image (all dictionaries).
+        fiducials_right: fiducials detected in the right image (all dictionaries).
+        fiducials_left_only: body markers seen in the left camera only.
+        fiducials_right_only: body markers seen in the right camera only.
         fiducials_unknown: detected ids that belong to no body.
-        dots_left, dots_right: dots detected per image.
+        dots_left: dots detected in the left image.
+        dots_right: dots detected in the right image.
         dot_candidates: epipolar-compatible left/right dot pairs.
         points_triangulated: points triangulated (fiducial points + dot candidates).
         points_rejected: points rejected (degenerate rays, reprojection error above k

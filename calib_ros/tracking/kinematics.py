@@ -114,10 +114,13 @@ class KinematicsTrajectory:
 
     Attributes:
         stamps_ns: (M,) stamps of the estimates made.
-        positions, velocities, accelerations: (M, 3) m, m/s, m/s^2.
+        positions: (M, 3) body origins (m).
+        velocities: (M, 3) m/s.
+        accelerations: (M, 3) m/s^2.
         rotations: (M, 3, 3) body to world.
         quaternions: (M, 4) (x, y, z, w), sign-continuous.
-        angular_velocities, angular_accelerations: (M, 3) world frame, rad/s, rad/s^2.
+        angular_velocities: (M, 3) world frame, rad/s.
+        angular_accelerations: (M, 3) world frame, rad/s^2.
         n_samples: (M,) poses used per estimate.
         skipped: (stamp_ns, reason) of the query stamps where no estimate was possible.
         variances: (M, 6, 3) as :attr:`BodyKinematics.variances`, the residual variance

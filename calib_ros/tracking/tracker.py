@@ -151,8 +151,10 @@ class Tracker(BatchedFiducials, PerBodyFits):
     """Stereo rigid-body tracker (see the module docstring).
 
     Args:
-        left, right: camera models (raw, distorted images).
-        R, T: stereo extrinsics, x_right = R x_left + T (m).
+        left: left camera model (raw, distorted images).
+        right: right camera model (raw, distorted images).
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
         bodies: the bodies to track (unique names and fiducial ids).
         options: :class:`TrackerOptions`.
 
