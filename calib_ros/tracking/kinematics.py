@@ -434,7 +434,7 @@ def _window(items: FloatArray | Sequence[FloatArray], i0: int, i1: int) -> Float
     """Stack ``items[i0:i1]``.
 
     A slice of an array (trajectory), or the estimator's deque read once from its start
-    (islice; indexing a deque element by element costs more).
+    (islice).
 
     Args:
         items: (N, ...) array, or a sequence of N arrays of one shape.
@@ -446,6 +446,7 @@ def _window(items: FloatArray | Sequence[FloatArray], i0: int, i1: int) -> Float
     """
     if isinstance(items, np.ndarray):
         return items[i0:i1]
+    # islice: indexing a deque element by element costs more
     return np.array(list(islice(items, i0, i1)))
 
 

@@ -24,10 +24,17 @@ def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, Fl
 
     The design matrix V_ij = (tau_i / h)^j depends only on the time offsets tau (s) of
     the window's stamps from the query, which repeat frame after frame at a steady frame
-    rate: caching saves building V and its SVD (lstsq) per body and frame. Returns
-    (V^+, h, ratio, g): the pseudo-inverse (degree + 1, n), the scale h = max |tau|, the
-    ratio of the smallest to the largest singular value of V and g = diag((V^T V)^-1)
-    (degree + 1,), the coefficient variances per unit residual variance.
+    rate (so V and its SVD are built once per pattern, not per body and frame).
+
+    Args:
+        tau_bytes: the (n,) float64 time offsets tau (s), as bytes (the cache key).
+        degree: polynomial degree.
+
+    Returns:
+        ``(V^+, h, ratio, g)``: the pseudo-inverse (degree + 1, n), the scale
+        h = max |tau| (s), the ratio of the smallest to the largest singular value of V
+        and g = diag((V^T V)^-1) (degree + 1,), the coefficient variances per unit
+        residual variance.
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     h = float(np.max(np.abs(tau)))

@@ -99,9 +99,19 @@ def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     """Angular rates omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l) phi_dot.
 
     The same coefficients as :func:`left_jacobian` and :func:`left_jacobian_rate`, applied
-    as cross products (phi^ v = phi x v) on Python floats: saves the ~15 us of building
-    and multiplying five small numpy matrices per estimate (the tracker's per-frame path).
+    as cross products (phi^ v = phi x v) on Python floats.
+
+    Args:
+        phi: (3,) rotation vector (rad).
+        phi_d: (3,) its first time derivative (rad/s).
+        phi_dd: (3,) its second time derivative (rad/s^2).
+
+    Returns:
+        ``(omega, alpha)``: (3,) angular velocity (rad/s) and acceleration (rad/s^2),
+        world frame.
     """
+    # Python floats rather than five small numpy matrices per estimate (~15 us saved on
+    # the tracker's per-frame path).
     p: Vec3 = tuple(phi.tolist())
     pdot: Vec3 = tuple(phi_d.tolist())
     pdd: Vec3 = tuple(phi_dd.tolist())
@@ -124,7 +134,8 @@ def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
 
 
 def _cross_batch(u: FloatArray, v: FloatArray) -> FloatArray:
-    """Row-wise u x v of (n, 3) arrays (np.cross's axis handling costs more than this)."""
+    """Row-wise u x v of (n, 3) arrays."""
+    # (np.cross's axis handling costs more than this)
     return u[:, _CYC1] * v[:, _CYC2] - u[:, _CYC2] * v[:, _CYC1]
 
 
@@ -191,9 +202,16 @@ def _log_batch(M: FloatArray) -> FloatArray:
 
     Closed form theta / (2 sin theta) vex(M - M^T), with its series near 0; the rare
     rotations within 1e-3 rad of 180 degrees (where the closed form loses digits) go to
-    scipy. Written out because scipy's validating conversion dominated the per-frame cost
-    of the tracker's kinematics.
+    scipy.
+
+    Args:
+        M: (n, 3, 3) rotation matrices.
+
+    Returns:
+        (n, 3) rotation vectors (rad), |phi| <= pi.
     """
+    # Written out: scipy's validating conversion dominated the per-frame cost of the
+    # tracker's kinematics.
     tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
     theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
     # vex(M - M^T) by one fancy index (saves a stack of three differences).
@@ -215,10 +233,15 @@ def _exp_batch(phi: FloatArray) -> FloatArray:
 
     R = cos(theta) I + (sin(theta) / theta) phi^ + (2 sin^2(theta / 2) / theta^2) phi phi^T,
     with the series of both coefficients near 0 (no cancellation: the half-angle form).
-    Written out for the same reason as :func:`_log_batch`: scipy's
-    ``Rotation.from_rotvec(...).as_matrix()`` costs more than the whole rest of a frame's
-    kinematics fit on a handful of bodies.
+
+    Args:
+        phi: (n, 3) rotation vectors (rad).
+
+    Returns:
+        (n, 3, 3) rotation matrices.
     """
+    # Written out as _log_batch: scipy's Rotation.from_rotvec(...).as_matrix() costs more
+    # than the whole rest of a frame's kinematics fit on a handful of bodies.
     phi = np.asarray(phi, float).reshape(-1, 3)
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
@@ -247,7 +270,8 @@ _VEX_ROWS, _VEX_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
 
 
 def _det3(a: FloatArray) -> float:
-    """Determinant of a (3, 3) matrix by the rule of Sarrus (a third of np.linalg.det's cost)."""
+    """Determinant of a (3, 3) matrix by the rule of Sarrus."""
+    # (a third of np.linalg.det's cost on one small matrix)
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = a.tolist()
     return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
 
@@ -271,9 +295,15 @@ def _quaternion(R: FloatArray) -> FloatArray:
 
     The same algorithm (Markley 2008: the largest of the diagonal and the trace picks the
     formula; the same sign) on Python floats, for a matrix orthonormal to 1e-13 (scipy
-    then skips its orthogonalization too); any other goes to scipy. Saves ~25 us of
-    scipy's validation per estimate.
+    then skips its orthogonalization too); any other goes to scipy.
+
+    Args:
+        R: (3, 3) rotation matrix.
+
+    Returns:
+        (4,) unit quaternion (x, y, z, w).
     """
+    # Python floats: saves ~25 us of scipy's validation per estimate.
     m = R.tolist()
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
     for i in range(3):
