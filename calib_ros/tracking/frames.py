@@ -71,14 +71,16 @@ class TrackerOptions:
             inconsistent: the body is reported lost.
         max_position_sigma_m: a pose whose largest position sigma exceeds this is
             undetermined: reported lost.
-        window_s, degree, mode: kinematics estimator (``causal`` live, ``centered``
-            delayed by window_s / 2).
+        window_s: kinematics window length (s).
+        degree: degree of the kinematics window's polynomial fit.
+        mode: kinematics mode: ``causal`` (live) or ``centered`` (delayed by window_s / 2).
         epipolar_tol_px: dot matching tolerance on rectified rows (px).
         min_depth_m: nearest working depth (bounds the dot disparity search).
         dot_distance_tol_m: floor of the distance tolerance when labelling dots (m); the
             tolerance is the larger of this and k_sigma sigmas of each distance.
         refine_win_px: fiducial corner refinement half window (px).
-        dot_min_area_px, dot_max_area_px: accepted dot blob areas (px).
+        dot_min_area_px: smallest accepted dot blob area (px).
+        dot_max_area_px: largest accepted dot blob area (px).
         world: world frame (None: the left optical frame).
         left_frame_id: name of the left optical frame (the default world frame).
         pose_fit: fiducial bodies: ``reprojection`` (default: the ML pose on every image
@@ -140,9 +142,12 @@ class TrackerOptions:
 
 @dataclass(frozen=True, slots=True)
 class StageTimings:
-    """Time of each stage of one frame (ms; wall time unless :attr:`Tracker.clock` says
-    otherwise): ``fitting_ms`` the pose estimation, ``gate_ms`` the consistency gate of the
-    batched poses (chi-square, position sigma, the results built)."""
+    """Time of each stage of one frame (ms).
+
+    Wall time unless :attr:`Tracker.clock` says otherwise: ``fitting_ms`` the pose
+    estimation, ``gate_ms`` the consistency gate of the batched poses (chi-square, position
+    sigma, the results built).
+    """
 
     detection_ms: float = 0.0
     matching_ms: float = 0.0
@@ -163,10 +168,13 @@ class FrameCounters:
     """What one frame saw.
 
     Attributes:
-        fiducials_left, fiducials_right: fiducials detected per image (all dictionaries).
-        fiducials_left_only, fiducials_right_only: body markers seen in one camera only.
+        fiducials_left: fiducials detected in the left image (all dictionaries).
+        fiducials_right: fiducials detected in the right image (all dictionaries).
+        fiducials_left_only: body markers seen in the left camera only.
+        fiducials_right_only: body markers seen in the right camera only.
         fiducials_unknown: detected ids that belong to no body.
-        dots_left, dots_right: dots detected per image.
+        dots_left: dots detected in the left image.
+        dots_right: dots detected in the right image.
         dot_candidates: epipolar-compatible left/right dot pairs.
         points_triangulated: points triangulated (fiducial points + dot candidates).
         points_rejected: points rejected (degenerate rays, reprojection error above k
@@ -226,7 +234,21 @@ class BodyResult:
 
     @property
     def tracked(self) -> bool:
+        """Whether the body was posed in this frame (status ``tracked``)."""
         return self.status == TRACKED
+
+    def pose(self) -> tuple[FloatArray, FloatArray]:
+        """The pose of a tracked body, x_world = R x_body + t.
+
+        Returns:
+            ``(R_world_body, t_world_body)``: (3, 3) rotation and (3,) translation (m).
+
+        Raises:
+            InputError: the result has no pose (a lost body).
+        """
+        if self.R_world_body is None or self.t_world_body is None:
+            raise InputError(f"body {self.name!r} has no pose (status {self.status!r})")
+        return self.R_world_body, self.t_world_body
 
     @property
     def quaternion(self) -> FloatArray | None:
@@ -270,6 +292,12 @@ class FrameResult:
     def body(self, name: str) -> BodyResult:
         """The result of the body called ``name``.
 
+        Args:
+            name: the body's name (as in the tracker's bodies).
+
+        Returns:
+            That body's BodyResult.
+
         Raises:
             InputError: no such body.
         """
@@ -280,11 +308,20 @@ class FrameResult:
 
     @property
     def n_tracked(self) -> int:
+        """The number of bodies tracked in this frame."""
         return sum(b.tracked for b in self.bodies)
 
 
 def left_to_world(world: WorldFrame | None) -> tuple[FloatArray, FloatArray]:
-    """(R, t) with x_world = R x_left + t (the identity without a world frame)."""
+    """The transform from the left optical frame to the world frame.
+
+    Args:
+        world: the world frame's pose in the left camera, or None (the left optical frame).
+
+    Returns:
+        ``(R, t)``, (3, 3) and (3,) (m), with x_world = R x_left + t (the identity
+        without a world frame).
+    """
     if world is None:
         return np.eye(3), np.zeros(3)
     R = world.R_left_world.T

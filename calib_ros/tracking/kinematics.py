@@ -114,10 +114,13 @@ class KinematicsTrajectory:
 
     Attributes:
         stamps_ns: (M,) stamps of the estimates made.
-        positions, velocities, accelerations: (M, 3) m, m/s, m/s^2.
+        positions: (M, 3) body origins (m).
+        velocities: (M, 3) m/s.
+        accelerations: (M, 3) m/s^2.
         rotations: (M, 3, 3) body to world.
         quaternions: (M, 4) (x, y, z, w), sign-continuous.
-        angular_velocities, angular_accelerations: (M, 3) world frame, rad/s, rad/s^2.
+        angular_velocities: (M, 3) world frame, rad/s.
+        angular_accelerations: (M, 3) world frame, rad/s^2.
         n_samples: (M,) poses used per estimate.
         skipped: (stamp_ns, reason) of the query stamps where no estimate was possible.
         variances: (M, 6, 3) as :attr:`BodyKinematics.variances`, the residual variance
@@ -208,7 +211,12 @@ class KinematicsEstimator:
         self._last_q = None
 
     def add(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
-        """Append a pose: orientation as (3, 3) matrix or (x, y, z, w) quaternion, t in m.
+        """Append a pose of the body.
+
+        Args:
+            stamp_ns: the pose's stamp (ns), after the previous one.
+            R: orientation (body to world), a (3, 3) matrix or an (x, y, z, w) quaternion.
+            t: (3,) position (m).
 
         Raises:
             InputError: a stamp not after the previous one, or a malformed pose.
@@ -227,8 +235,14 @@ class KinematicsEstimator:
         h.drop_before(stamp_ns - int(4e9 * self.window_s))
 
     def estimate(self, stamp_ns: int | None = None) -> BodyKinematics:
-        """Estimate at ``stamp_ns``: by default the latest pose (causal) or the latest time
-        whose centered window is complete (centered: latest - window_s / 2).
+        """Estimate the kinematics at ``stamp_ns``.
+
+        Args:
+            stamp_ns: query time (ns); by default the latest pose (causal) or the latest
+                time whose centered window is complete (centered: latest - window_s / 2).
+
+        Returns:
+            BodyKinematics at that time, world frame.
 
         Raises:
             NotEnoughSamplesError: too few poses in the window, none near the query (body
@@ -290,7 +304,11 @@ class _History:
             self._a = self._b - self.max_samples
 
     def drop_before(self, horizon_ns: int) -> None:
-        """Forget the poses stamped before ``horizon_ns``."""
+        """Forget the poses stamped before ``horizon_ns``.
+
+        Args:
+            horizon_ns: oldest stamp kept (ns).
+        """
         if self._b > self._a and self._st[self._a] < horizon_ns:
             self._a += int(np.searchsorted(self._st[self._a:self._b], horizon_ns, "left"))
 
@@ -307,7 +325,8 @@ class _History:
         return self._t[self._a:self._b]
 
 
-def _estimate_at(stamps: IntArray, Rs: Sequence[FloatArray], ts: Sequence[FloatArray],
+def _estimate_at(stamps: IntArray, Rs: FloatArray | Sequence[FloatArray],
+                 ts: FloatArray | Sequence[FloatArray],
                  stamp_ns: int, window_s: float, degree: int, mode: str, min_samples: int,
                  max_gap_s: float, last_q: FloatArray | None) -> BodyKinematics:
     i0, i1 = _window_bounds(stamps, stamp_ns, window_s, mode, max_gap_s)
@@ -366,6 +385,10 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     usual case) and the same options are fitted together (:func:`_fit_windows`), one
     set of array operations for all; the result is the same as one estimate per body.
 
+    Args:
+        estimators: the bodies' estimators.
+        stamp_ns: the query time of every estimate (ns).
+
     Returns:
         Per estimator, its BodyKinematics or the NotEnoughSamplesError it would raise.
     """
@@ -407,11 +430,23 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     return out
 
 
-def _window(items: Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
-    """items[i0:i1] stacked: a slice of an array (trajectory), or the estimator's deque read
-    once from its start (islice; indexing a deque element by element costs more)."""
+def _window(items: FloatArray | Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
+    """Stack ``items[i0:i1]``.
+
+    A slice of an array (trajectory), or the estimator's deque read once from its start
+    (islice).
+
+    Args:
+        items: (N, ...) array, or a sequence of N arrays of one shape.
+        i0: first row.
+        i1: one past the last row.
+
+    Returns:
+        (i1 - i0, ...) array.
+    """
     if isinstance(items, np.ndarray):
         return items[i0:i1]
+    # islice: indexing a deque element by element costs more
     return np.array(list(islice(items, i0, i1)))
 
 
@@ -426,7 +461,12 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
         stamps_ns: (N,) strictly increasing stamps (ns).
         Rs: (N, 3, 3) orientations (body to world) or (N, 4) quaternions (x, y, z, w).
         ts: (N, 3) positions (m).
-        window_s, degree, mode, min_samples, max_gap_s: as :class:`KinematicsEstimator`.
+        window_s: window length (s), as :class:`KinematicsEstimator`.
+        degree: polynomial degree, as :class:`KinematicsEstimator`.
+        mode: ``"causal"`` or ``"centered"``, as :class:`KinematicsEstimator`.
+        min_samples: fewest samples of a fit (default degree + 2), as the estimator's.
+        max_gap_s: largest gap between samples (s; default window_s / 4), as the
+            estimator's.
         query_stamps_ns: where to estimate (default: at every pose's stamp).
 
     Returns:
@@ -484,9 +524,15 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     design factor, which stays its own).
 
     Args:
-        stamps: (M,) estimate stamps (ns). var: (M, 6, 3). s2: (M, 2, 6) residual
-            variances and rate biases (:attr:`BodyKinematics.residual_variances`); the
-            bias terms stay each estimate's own.
+        stamps: (M,) estimate stamps (ns), increasing.
+        var: (M, 6, 3) variances of the estimates (:attr:`BodyKinematics.variances`).
+        s2: (M, 3, 6) residual variances and rate biases
+            (:attr:`BodyKinematics.residual_variances`); the bias terms stay each
+            estimate's own.
+        window_s: half-width of the pooling interval (s).
+
+    Returns:
+        (M, 6, 3) variances with the pooled residual variance.
     """
     if not len(stamps):
         return var

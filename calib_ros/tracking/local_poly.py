@@ -1,6 +1,8 @@
-"""The local polynomial fit of a kinematics window (METHODS.md section 7): value, rate and
-acceleration of position and orientation with their variances, for one body or several
-bodies on the same stamps (the estimator's docstring in :mod:`calib_ros.tracking.kinematics`).
+"""The local polynomial fit of a kinematics window (METHODS.md section 7).
+
+Value, rate and acceleration of position and orientation with their variances, for one body
+or several bodies on the same stamps (the estimator's docstring in
+:mod:`calib_ros.tracking.kinematics`).
 """
 
 from __future__ import annotations
@@ -22,10 +24,17 @@ def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, Fl
 
     The design matrix V_ij = (tau_i / h)^j depends only on the time offsets tau (s) of
     the window's stamps from the query, which repeat frame after frame at a steady frame
-    rate: caching saves building V and its SVD (lstsq) per body and frame. Returns
-    (V^+, h, ratio, g): the pseudo-inverse (degree + 1, n), the scale h = max |tau|, the
-    ratio of the smallest to the largest singular value of V and g = diag((V^T V)^-1)
-    (degree + 1,), the coefficient variances per unit residual variance.
+    rate (so V and its SVD are built once per pattern, not per body and frame).
+
+    Args:
+        tau_bytes: the (n,) float64 time offsets tau (s), as bytes (the cache key).
+        degree: polynomial degree.
+
+    Returns:
+        ``(V^+, h, ratio, g)``: the pseudo-inverse (degree + 1, n), the scale
+        h = max |tau| (s), the ratio of the smallest to the largest singular value of V
+        and g = diag((V^T V)^-1) (degree + 1,), the coefficient variances per unit
+        residual variance.
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     h = float(np.max(np.abs(tau)))
@@ -59,8 +68,12 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     """Local polynomial fits of B bodies' windows on the same stamps, at once.
 
     Args:
-        t_s: (n,) sample times (s). Rs: (B, n, 3, 3) orientations. ts: (B, n, 3) positions.
-        t_query_s: time of the estimate (s). degree, min_samples: as the estimator.
+        t_s: (n,) sample times (s).
+        Rs: (B, n, 3, 3) orientations (body to world).
+        ts: (B, n, 3) positions (m).
+        t_query_s: time of the estimate (s).
+        degree: polynomial degree, as the estimator's.
+        min_samples: fewest samples of a fit, as the estimator's.
 
     Returns:
         (B, ...) arrays: position (3), R (3, 3), v, a, omega, alpha (3), variances (6, 3)

@@ -35,7 +35,9 @@ the pose covariances) use the current estimate. The batched fit's corner noise h
 own online estimate, from its residuals (``BatchedFiducials._update_corner_noise``).
 
 The data classes live in :mod:`calib_ros.tracking.frames`, the file loaders in
-:mod:`calib_ros.tracking.loaders`; both are re-exported here.
+:mod:`calib_ros.tracking.loaders` (both re-exported here); the batched fiducial path in
+:mod:`calib_ros.tracking.fiducial_batch`, the per-body path in
+:mod:`calib_ros.tracking.per_body` (the tracker's base classes).
 
 Frames: points and poses are in the world frame: the left optical frame, or a world
 frame given by its pose in the left camera (:class:`WorldFrame`, e.g. the trihedral
@@ -51,12 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.errors import (
-    CalibError,
-    DegenerateGeometryError,
-    InputError,
-    NotEnoughPointsError,
-)
+from calib_ros.core.errors import InputError
 from calib_ros.core.triangulate import stereo_triangulator
 from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.bodies import (
@@ -68,7 +65,6 @@ from calib_ros.tracking.bodies import (
 from calib_ros.tracking.fiducial_batch import (
     _NOISE_MEMORY,
     _NOISE_PRIOR,
-    _RESTART_NS,
     BatchedFiducials,
 )
 from calib_ros.tracking.frames import (
@@ -96,19 +92,13 @@ from calib_ros.tracking.markers import (
     detect_fiducials,
     label_dots,
 )
-from calib_ros.tracking.pnp import pose_from_points
-from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
-from calib_ros.tracking.rigid import fit_rigid_robust
+from calib_ros.tracking.per_body import _CORNER_BIAS_PX, PerBodyFits
+from calib_ros.tracking.reprojection import StereoReprojection
 from calib_ros.tracking.stage import KinematicsStage
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
-
-#: Bias floor of refined fiducial corners (px) in the per-body reprojection fit (which has
-#: no inset parameter): the inward bias measured on rendered 28-px markers
-#: (tracking.bodies module docstring).
-_CORNER_BIAS_PX = 0.2
 
 
 class _Points:
@@ -124,6 +114,16 @@ class _Points:
 
     def add(self, uv_l: FloatArray, uv_r: FloatArray, body: IntArray, pid: IntArray,
             dot_l: IntArray | None = None, dot_r: IntArray | None = None) -> None:
+        """Append N matched points.
+
+        Args:
+            uv_l: (N, 2) left pixels.
+            uv_r: (N, 2) right pixels.
+            body: (N,) body index of each point (-1: a dot candidate).
+            pid: (N,) model point id within the body (-1: unlabelled).
+            dot_l: (N,) left dot keys of dot candidates (default: -1, none).
+            dot_r: (N,) right dot keys of dot candidates (default: -1, none).
+        """
         n = len(uv_l)
         self.uv_l.append(np.reshape(uv_l, (-1, 2)))
         self.uv_r.append(np.reshape(uv_r, (-1, 2)))
@@ -132,7 +132,14 @@ class _Points:
         self.dot_l.append(np.full(n, -1, np.int64) if dot_l is None else dot_l)
         self.dot_r.append(np.full(n, -1, np.int64) if dot_r is None else dot_r)
 
-    def stacked(self) -> tuple[FloatArray, ...]:
+    def stacked(self) -> tuple[FloatArray, FloatArray, IntArray, IntArray, IntArray, IntArray]:
+        """All points added so far, concatenated.
+
+        Returns:
+            ``(uv_l, uv_r, body, pid, dot_l, dot_r)``: (N, 2) left and right pixels, (N,)
+            body index (-1: dot candidate), point id (-1: unlabelled) and the left and
+            right dot keys (-1: not a dot candidate).
+        """
         if not self.uv_l:
             z = np.zeros(0, np.int64)
             return np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z
@@ -140,12 +147,14 @@ class _Points:
                 np.concatenate(self.pid), np.concatenate(self.dot_l), np.concatenate(self.dot_r))
 
 
-class Tracker(BatchedFiducials):
+class Tracker(BatchedFiducials, PerBodyFits):
     """Stereo rigid-body tracker (see the module docstring).
 
     Args:
-        left, right: camera models (raw, distorted images).
-        R, T: stereo extrinsics, x_right = R x_left + T (m).
+        left: left camera model (raw, distorted images).
+        right: right camera model (raw, distorted images).
+        R: (3, 3) stereo rotation, x_right = R x_left + T.
+        T: (3,) stereo translation (m).
         bodies: the bodies to track (unique names and fiducial ids).
         options: :class:`TrackerOptions`.
 
@@ -241,7 +250,8 @@ class Tracker(BatchedFiducials):
 
         Args:
             stamp_ns: the pair's stamp (left image header stamp, ns).
-            left_gray, right_gray: (H, W) grey images (uint8; BGR and uint16 are converted).
+            left_gray: (H, W) left grey image (uint8; BGR and uint16 are converted).
+            right_gray: (H, W) right grey image, the same size and formats.
 
         Returns:
             FrameResult; bodies that cannot be posed are ``lost`` with a reason.
@@ -290,11 +300,10 @@ class Tracker(BatchedFiducials):
         fast = self._fit_batch(fid, centers, X, body_of, pid, int(stamp_ns)) \
             if self._batch is not None else {}
         for k, b in enumerate(self.bodies):
-            r = fast.get(k)  # type: ignore[assignment]
-            if r is not None:  # the batched ML pose: consistent, nothing to reject
-                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
-                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
-                fits.append((k, r))
+            r_fast = fast.get(k)
+            if r_fast is not None:  # the batched ML pose: consistent, nothing to reject
+                self._remember(k, int(stamp_ns), r_fast)
+                fits.append((k, r_fast))
                 continue
             sel = np.flatnonzero(body_of == k)
             r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
@@ -306,8 +315,7 @@ class Tracker(BatchedFiducials):
                 r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r,
                                            int(stamp_ns))
             elif self._reprojection is not None and r.tracked:
-                self._last_pose[k] = (int(stamp_ns), self._R_wl.T @ r.R_world_body,
-                                      self._R_wl.T @ (r.t_world_body - self._t_wl))
+                self._remember(k, int(stamp_ns), r)
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = clock()
@@ -326,9 +334,32 @@ class Tracker(BatchedFiducials):
 
     # ------------------------------------------------------------------ stages
 
+    def _remember(self, k: int, stamp_ns: int, r: BodyResult) -> None:
+        """Keep body ``k``'s tracked pose (left camera frame) as a start for later frames.
+
+        Args:
+            k: body index.
+            stamp_ns: the frame's stamp (ns).
+            r: the body's tracked result (world frame).
+        """
+        R, t = r.pose()
+        self._last_pose[k] = (stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
+
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                          centers: dict[tuple[str, int], FloatArray], acc: _Points,
                          one_camera: dict[int, list[str]]) -> tuple[int, ...]:
+        """Match the fiducials of both images by id and add their points to ``acc``.
+
+        Args:
+            fid: per dictionary, the (left, right) fiducial detections.
+            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+            acc: the frame's point accumulator (appended to).
+            one_camera: body index -> markers seen in one camera only (filled in).
+
+        Returns:
+            ``(n_left, n_right, only_left, only_right, unknown)``: markers detected in each
+            image, of a body but seen in one image only, and of no body.
+        """
         n_l = n_r = only_l = only_r = unknown = 0
         for d, (L, R) in fid.items():
             n_l += len(L)
@@ -352,10 +383,10 @@ class Tracker(BatchedFiducials):
                 continue
             il = np.searchsorted(L.ids, both)
             ir = np.searchsorted(R.ids, both)
-            k = self._fid_tab[d][0][both]
-            corner = self._point_corners[k]
+            owner = self._fid_tab[d][0][both]
+            corner = self._point_corners[owner]
             if not corner.any():  # every marker at its centre: one point each
-                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], k, both)
+                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], owner, both)
                 continue
             # corners (4 points) or the centre (1 point) per marker, in id order
             n = np.where(corner, 4, 1)
@@ -371,11 +402,20 @@ class Tracker(BatchedFiducials):
             uv_l[m_rows] = centers[(d, 0)][il[~corner]]
             uv_r[m_rows] = centers[(d, 1)][ir[~corner]]
             pid[m_rows] = both[~corner]
-            acc.add(uv_l, uv_r, np.repeat(k, n), pid)
+            acc.add(uv_l, uv_r, np.repeat(owner, n), pid)
         return n_l, n_r, only_l, only_r, unknown
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
                     acc: _Points) -> int:
+        """Add every epipolar candidate pair of dots to ``acc`` (labelled later).
+
+        Args:
+            dots: per polarity, the (left, right) dot detections.
+            acc: the frame's point accumulator (appended to).
+
+        Returns:
+            The number of candidate pairs.
+        """
         if self._matcher is None:
             return 0
         n = 0
@@ -438,165 +478,6 @@ class Tracker(BatchedFiducials):
             pid[rows] = self.bodies[self._dot_bodies[lab.body_index]].point_ids[lab.model_index]
         return int((body_of[cand] == -1).sum())
 
-    def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
-                      ) -> tuple[FloatArray, FloatArray, IntArray]:
-        """Model points, pixels and point ids of body ``k``'s fiducials in one image
-        (``centers``: ``det.centers``, computed once per frame)."""
-        seen = set(det.ids.tolist())
-        ids = [m for m in body.marker_ids if m in seen]
-        if not ids:
-            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
-        idx = np.searchsorted(det.ids, ids)
-        if body.point_mode == "corners":
-            pids = (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
-            uv = det.corners[idx].reshape(-1, 2)
-        else:
-            pids = np.asarray(ids, np.int64)
-            uv = centers[idx]
-        rows = [self._row_of[k][int(p)] for p in pids]
-        return body.points[rows], uv, pids
-
-    def _corner_observations(self, k: int, body: Body, det: FiducialDetections
-                             ) -> tuple[FloatArray, FloatArray, IntArray]:
-        """Model corners, their pixels and ids 4 m + c of body ``k``'s markers in one image."""
-        seen = set(det.ids.tolist())
-        ids = [m for m in body.marker_ids if m in seen]
-        if not ids:
-            return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int64)
-        model = np.concatenate([self._corner_model[k][m] for m in ids])
-        uv = det.corners[np.searchsorted(det.ids, ids)].reshape(-1, 2)
-        return model, uv, (4 * np.asarray(ids)[:, None] + np.arange(4)).reshape(-1)
-
-    def _fit_reprojection(self, k: int, body: Body,
-                          centers: dict[tuple[str, int], FloatArray],
-                          fid: tuple[FiducialDetections, FiducialDetections],
-                          tri: BodyResult, stamp_ns: int) -> BodyResult:
-        """The ML pose on every image point (``pose_fit='reprojection'``), started from
-        the triangulated fit ``tri`` when it succeeded, else from a one-camera PnP (4
-        points in one image), else from the body's pose of a moment ago."""
-        o = self.options
-        assert self._reprojection is not None
-        Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
-        Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
-        obs = StereoObservations(Xl, uvl, Xr, uvr)
-        bias = o.bias_floor_px
-        if body.point_mode == "center" and obs.n < 6:
-            # Few markers in view: their corners (4 per marker) constrain the pose where
-            # the centres cannot; corners carry the refined-corner bias (module docstring
-            # of tracking.bodies), which this fit has no parameter for (the batched one
-            # has), so the noise model's floor rises to _CORNER_BIAS_PX.
-            cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
-            obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
-            pl, pr = cl[2], cr[2]
-            bias = max(bias, _CORNER_BIAS_PX)
-        if obs.n < 4:
-            return tri if not tri.tracked else BodyResult(
-                body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
-        sigma = self.sigma_px
-        starts: list[tuple[FloatArray, FloatArray, float | None]] = []
-        last = self._last_pose[k]
-        if tri.tracked:
-            starts.append((self._R_wl.T @ tri.R_world_body,
-                           self._R_wl.T @ (tri.t_world_body - self._t_wl),
-                           max(5.0 * np.hypot(sigma, bias), 1.0)))
-        else:
-            # Without a triangulated fit, several starts, the best fit kept: the pose of a
-            # moment ago (Gauss-Newton's basin is wide) and a PnP on the corners of the
-            # body's markers in each image (one marker's corners are planar-ambiguous).
-            if last is not None and 0 <= stamp_ns - last[0] <= _RESTART_NS:
-                starts.append((last[1], last[2], None))
-            for side in (0, 1):
-                model, uv, _ = self._corner_observations(k, body, fid[side])
-                if not len(model):
-                    continue
-                try:
-                    pnp = pose_from_points(self.left if side == 0 else self.right, model, uv,
-                                           sigma_px=sigma)
-                except CalibError:
-                    continue
-                R0, t0 = pnp.R_cam_body, pnp.t_cam_body
-                if side == 1:
-                    R0, t0 = self.R.T @ R0, self.R.T @ (t0 - self.T)
-                starts.append((R0, t0, None))
-        if not starts:
-            return tri
-        fit = None
-        error = ""
-        for R0, t0, screen in starts:
-            try:
-                f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
-                                           k_sigma=o.k_sigma, screen_px=screen)
-            except CalibError as err:
-                error = str(err)
-                continue
-            # fewer rejected points first, then the smaller chi-square
-            if fit is None or (f.n_inliers, -f.chi2) > (fit.n_inliers, -fit.chi2):
-                fit = f
-        if fit is None:
-            return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
-        if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
-            return BodyResult(body.name, LOST,
-                              f"inconsistent fit: reprojection chi-square {fit.chi2:.1f} for "
-                              f"{fit.dof} degrees of freedom (p < {o.consistency_p:g}); wrong "
-                              "calibration or marker matching?")
-        B = np.zeros((6, 6))
-        B[:3, :3] = B[3:, 3:] = self._R_wl
-        cov = B @ fit.covariance @ B.T
-        sig = np.sqrt(np.max(np.linalg.eigvalsh(cov[:3, :3])))
-        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
-            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
-                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
-        rejected = tuple(sorted({int(p) for p in np.concatenate(
-            [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
-        self._last_pose[k] = (stamp_ns, fit.R, fit.t)
-        return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
-                          self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
-                          tri.rms_m, fit.chi2)
-
-    def _fit_body(self, k: int, body: Body, X: FloatArray, C: FloatArray, pid: IntArray,
-                  one_camera: list[str]) -> BodyResult:
-        o = self.options
-        n_min = 3
-        if len(X) < n_min:
-            parts = [f"{len(X)} of {len(body)} points seen in both cameras ({n_min} needed)"]
-            if one_camera:
-                parts.append(f"markers seen in one camera only: {', '.join(one_camera)}")
-            return BodyResult(body.name, LOST, "; ".join(parts))
-        rows = np.array([self._row_of[k][int(p)] for p in pid])
-        model = body.points[rows]
-        try:
-            fit = fit_rigid_robust(model, X, covariances=C, k_sigma=o.k_sigma)
-        except (NotEnoughPointsError, DegenerateGeometryError) as err:
-            return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
-        except CalibError as err:  # solver failure: never a pose
-            return BodyResult(body.name, LOST, f"fit failed: {err}")
-        d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
-        # The noise model with the detector's bias floor (reprojection mode, fiducials):
-        # s^2 = sigma^2 + b^2 instead of sigma^2, for the gate and the covariance alike.
-        inflate = self._bias_factor(body)
-        chi = float(np.sum(d[fit.inliers] ** 2)) / inflate
-        dof = 3 * fit.n_inliers - 6
-        if dof > 0 and chi > self._chi2_max(dof):
-            return BodyResult(body.name, LOST,
-                              f"inconsistent fit: chi-square {chi:.1f} for {dof} degrees of "
-                              f"freedom (p < {o.consistency_p:g}); wrong calibration or "
-                              "marker matching?")
-        sig = np.sqrt(np.max(np.linalg.eigvalsh(fit.covariance[:3, :3])))
-        if not np.isfinite(sig) or sig > o.max_position_sigma_m:
-            return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
-                              f"{sig:.3g} m > {o.max_position_sigma_m} m")
-        rejected = tuple(int(pid[i]) for i in fit.dropped)
-        return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
-                          fit.covariance * inflate, fit.n_inliers, rejected, fit.rms_m, chi)
-
-    def _bias_factor(self, body: Body) -> float:
-        """(sigma^2 + b^2) / sigma^2 of a fiducial body in reprojection mode, else 1."""
-        if self._reprojection is None or body.kind != "aruco":
-            return 1.0
-        b = self.options.bias_floor_px
-        if body.point_mode == "corners":
-            b = max(b, _CORNER_BIAS_PX)
-        return 1.0 + b**2 / self._sigma2
 
 __all__ = [
     "DEFAULT_FRAME_ID",
