@@ -19,7 +19,8 @@ baseline: markers matched by id, centres undistorted and triangulated by
 detection beside it.
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 24]``
-(about a minute, mostly rendering).
+(about a minute, mostly rendering); ``--fisheye 150 190`` runs 640x480 equidistant rigs
+instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it).
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ import cv2
 import numpy as np
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.synth.rig import StereoRig, default_rig, stereo_extrinsics
-from calib_ros.synth.tracking import tracking_scene
+from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig, stereo_extrinsics
+from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
 from calib_ros.tracking.markers import detect_fiducials
 from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
@@ -92,8 +93,10 @@ def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
     return float(np.median(times))
 
 
-def run(markers: str, rig: StereoRig, n_frames: int) -> None:
-    scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig)
+def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
+        spread: float = 1.0) -> None:
+    scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
+                           distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
                       options=TrackerOptions(mode="causal"))
@@ -131,7 +134,7 @@ def run(markers: str, rig: StereoRig, n_frames: int) -> None:
     print("      position NEES per body (goal 2 to 4.5; 3 = honest): "
           + ", ".join(f"{np.mean(v):.2f}" for v in nees) + "; inside the 95 % ellipsoid: "
           + ", ".join(f"{np.mean(np.array(v) <= CHI2_3_95):.2f}" for v in nees))
-    if markers == "aruco":
+    if markers == "aruco" and not rig.left.is_fisheye:
         base = kabsch_ms(rig, scene.bodies, frames)
         beyond = med.sum() - med[0]
         print(f"      beyond detection: ours {beyond:.2f} ms, Kabsch baseline {base:.2f} ms "
@@ -141,8 +144,18 @@ def run(markers: str, rig: StereoRig, n_frames: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
+                        help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
+                             "fields of view (deg), the scene placed as `calib-ros synth "
+                             "tracking --lens equidistant` places it")
     args = parser.parse_args()
     for markers in ("aruco", "dots"):
+        if args.fisheye:
+            for fov in args.fisheye:
+                print(f"fisheye {fov:g} deg:", end=" ")
+                run(markers, fisheye_rig(fov), args.frames, distance_m=FISHEYE_DISTANCE_M,
+                    spread=FISHEYE_SPREAD)
+            continue
         for rig in (default_rig(), rig_720p()):
             run(markers, rig, args.frames)
 

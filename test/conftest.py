@@ -32,7 +32,7 @@ def repo_root() -> Path:
 #: Whole-process or end-to-end test files: marked ``slow`` (the fast loop skips them).
 _SLOW_FILES = {"test_ros_crossprocess.py", "test_ros_readme.py", "test_ros_example.py",
                "test_ros_entry.py",
-               "test_api.py", "test_cli_fisheye.py",
+               "test_api.py", "test_cli_fisheye.py", "test_tracking_fisheye_scene.py",
                "test_types.py"}  # mypy: about 60 s with a cold cache on a loaded machine
 
 

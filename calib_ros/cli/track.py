@@ -145,6 +145,17 @@ def add_synth_arguments(sub: Any) -> None:
                    help="number of bodies (default 2: a pendulum and a helix)")
     p.add_argument("--noise", type=float, default=1.5, help="image noise sigma (grey levels)")
     p.add_argument("--blur", type=float, default=0.6, help="defocus blur sigma (px)")
+    p.add_argument("--lens", choices=("pinhole", "equidistant"), default="pinhole",
+                   help="pinhole (plumb_bob USB stereo, default) or equidistant (fisheye rig)")
+    p.add_argument("--fov", type=float, default=150.0,
+                   help="horizontal field of view of --lens equidistant in degrees "
+                        "(default 150)")
+    p.add_argument("--distance", type=float, default=None,
+                   help="depth of the scene in m (default 1.0; 0.45 for --lens equidistant, "
+                        "whose focal is short)")
+    p.add_argument("--spread", type=float, default=None,
+                   help="lateral factor on the bodies' positions (default 1; 1.5 for --lens "
+                        "equidistant: bodies towards the edge of the field)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
@@ -217,19 +228,24 @@ def run_synth(args: argparse.Namespace) -> int:
 
     from calib_ros.io.bags import write_image_bag
     from calib_ros.synth.render import RenderOptions
-    from calib_ros.synth.tracking import tracking_scene
+    from calib_ros.synth.rig import default_rig, fisheye_rig
+    from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
     from calib_ros.tracking.bodies import bodies_to_mapping
 
     if args.out.exists() and not args.force:
         raise InputError(f"{args.out} exists; pass --force to replace it")
     options = RenderOptions(noise_sigma=args.noise, blur_sigma_px=args.blur, vignetting=0.12)
+    fisheye = args.lens == "equidistant"
     scene = tracking_scene(
         markers=args.markers,
         n_frames=args.frames,
         rate_hz=args.rate,
         seed=args.seed,
         n_bodies=args.bodies,
+        rig=fisheye_rig(args.fov) if fisheye else default_rig(),
         options=options,
+        distance_m=args.distance or (FISHEYE_DISTANCE_M if fisheye else 1.0),
+        spread=args.spread or (FISHEYE_SPREAD if fisheye else 1.0),
     )
     extra = {
         "truth.yaml": yaml.safe_dump(

@@ -363,26 +363,46 @@ def dot_wand(name: str, scale: float = 1.0, *, diameter_m: float = 0.014) -> Bod
     return make_dot_body(name, pts - pts.mean(axis=0), diameter_m=diameter_m)
 
 
-def _layout(n_bodies: int) -> list[Motion]:
-    """Motions: a wide pendulum and helix for 1-2 bodies, a 2x2 grid of compact ones for 3-4."""
+#: Placement of the tracking scene for ``--lens equidistant`` (its focal is ~2.5x shorter
+#: than the pinhole rig's): closer, and spread towards the edge of the field.
+FISHEYE_DISTANCE_M = 0.45
+FISHEYE_SPREAD = 1.5
+
+
+def _layout(n_bodies: int, *, distance_m: float = 1.0, spread: float = 1.0) -> list[Motion]:
+    """Motions: a wide pendulum and helix for 1-2 bodies, a 2x2 grid of compact ones for 3-4.
+
+    Args:
+        n_bodies: number of bodies (1 to 4).
+        distance_m: the scene's depth (m): every position and path length is scaled by
+            ``distance_m`` / 1 m (the layout is designed at 1 m), angles are unchanged.
+        spread: lateral factor on top (x and y of every pivot, rest position and centre):
+            > 1 spreads the bodies towards the edge of a wide field.
+    """
     R0 = np.eye(3)
+    s = float(distance_m)
+    lateral = np.array([s * spread, s * spread, s])
+
+    def at(x: float, y: float, z: float) -> FloatArray:
+        return lateral * np.array([x, y, z])
+
     if n_bodies <= 2:
         motions: list[Motion] = [
-            PendulumMotion(np.array([-0.2, -0.42, 1.0]), _unit([0.25, 0.0, 1.0]),
-                           np.array([-0.2, 0.0, 1.0]), R0, 0.38, 0.7, 0.3),
-            HelixMotion(np.array([0.2, 0.05, 1.05]), 0.07, 2 * np.pi * 0.45, 0.05, R0,
+            PendulumMotion(at(-0.2, -0.42, 1.0), _unit([0.25, 0.0, 1.0]),
+                           at(-0.2, 0.0, 1.0), R0, 0.38, 0.7, 0.3),
+            HelixMotion(at(0.2, 0.05, 1.05), 0.07 * s, 2 * np.pi * 0.45, 0.05 * s, R0,
                         _unit([0.0, 1.0, 0.0]), _unit([1.0, 0.0, 0.2]), 0.35, 0.25, 0.6, 0.9),
         ]
         return motions[:n_bodies]
     motions = []
     for k, (x, y) in enumerate(((-0.21, -0.15), (0.21, -0.15), (-0.21, 0.15), (0.21, 0.15))):
         if k % 2 == 0:
-            motions.append(PendulumMotion(np.array([x, y - 0.3, 1.0]), _unit([0.2, 0.1, 1.0]),
-                                          np.array([x, y, 1.0]), R0, 0.16, 0.8, k * 0.5))
+            motions.append(PendulumMotion(at(x, y - 0.3, 1.0), _unit([0.2, 0.1, 1.0]),
+                                          at(x, y, 1.0), R0, 0.16, 0.8, k * 0.5))
         else:
-            motions.append(HelixMotion(np.array([x, y + 0.03, 1.0]), 0.04, 2 * np.pi * 0.5,
-                                       0.03, R0, _unit([0.0, 1.0, 0.0]), _unit([1.0, 0.0, 0.0]),
-                                       0.3, 0.2, 0.7, 1.1, k * 0.4))
+            motions.append(HelixMotion(at(x, y + 0.03, 1.0), 0.04 * s, 2 * np.pi * 0.5,
+                                       0.03 * s, R0, _unit([0.0, 1.0, 0.0]),
+                                       _unit([1.0, 0.0, 0.0]), 0.3, 0.2, 0.7, 1.1, k * 0.4))
     return motions[:n_bodies]
 
 
@@ -574,7 +594,8 @@ class TrackingScene:
 def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float = 30.0,
                    seed: int = 0, n_bodies: int = 2, rig: StereoRig | None = None,
                    options: RenderOptions | None = None,
-                   hidden_fraction: float = 0.0) -> TrackingScene:
+                   hidden_fraction: float = 0.0, distance_m: float = 1.0,
+                   spread: float = 1.0) -> TrackingScene:
     """A tracking sequence: ``n_bodies`` (1 to 4) bodies, pendulums and helices.
 
     Args:
@@ -586,13 +607,18 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
         rig: the stereo rig (default :func:`calib_ros.synth.rig.default_rig`).
         options: render options (default: camera-like noise 1.5, blur 0.6).
         hidden_fraction: probability of hiding each marker from each camera per frame.
+        distance_m: depth of the scene (m, default 1): positions and path lengths scale
+            with it, e.g. closer for the short focal of a fisheye rig.
+        spread: lateral factor on the bodies' positions (default 1; > 1 towards the edge
+            of a wide field).
 
     Returns:
         The scene (rendered lazily, frame by frame).
 
     Raises:
         InputError: ``n_frames`` < 1, ``n_bodies`` outside 1 to 4, unknown ``markers``, a
-            non-positive ``rate_hz`` or ``hidden_fraction`` outside [0, 1).
+            non-positive ``rate_hz``, ``hidden_fraction`` outside [0, 1) or a non-positive
+            ``distance_m`` or ``spread``.
     """
     from calib_ros.synth.rig import default_rig
 
@@ -605,12 +631,17 @@ def tracking_scene(*, markers: str = "aruco", n_frames: int = 30, rate_hz: float
     opts = options or RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6, vignetting=0.12)
     if not 0.0 <= hidden_fraction < 1.0:
         raise InputError(f"hidden_fraction must be in [0, 1), got {hidden_fraction}")
-    return TrackingScene(rig or default_rig(), bodies, tuple(_layout(n_bodies)), markers, opts,
+    if not (distance_m > 0 and spread > 0):
+        raise InputError(f"distance_m and spread must be positive, got {distance_m}, {spread}")
+    motions = _layout(n_bodies, distance_m=distance_m, spread=spread)
+    return TrackingScene(rig or default_rig(), bodies, tuple(motions), markers, opts,
                          int(seed), float(rate_hz), left, right,
                          hidden_fraction=float(hidden_fraction))
 
 
 __all__ = [
+    "FISHEYE_DISTANCE_M",
+    "FISHEYE_SPREAD",
     "MARKER_KINDS",
     "ArucoMarkerPattern",
     "BodyState",

@@ -85,6 +85,29 @@ class FiducialDetections:
         c = np.cross(d1, d2)
         return c[:, :2] / c[:, 2:3]
 
+    def centers_for(self, camera: CameraModel) -> FloatArray:
+        """(M, 2) marker centres for ``camera``'s lens model (px).
+
+        A fisheye (``equidistant``) images a straight diagonal as a curve, so the
+        intersection of the image diagonals is not the image of the centre (a bias that
+        grows off axis); the diagonals are intersected on the unit sphere instead: the
+        centre's ray is (r0 x r2) x (r1 x r3) of the corners' rays r_i (the planes through
+        the camera centre and each diagonal), projected back through the model. Other
+        models: :attr:`centers`.
+
+        Args:
+            camera: the camera that took the image.
+
+        Returns:
+            (M, 2) centres (px).
+        """
+        if not camera.is_fisheye or not len(self.ids):
+            return self.centers
+        r = camera.unproject(self.corners.reshape(-1, 2)).reshape(-1, 4, 3)
+        c = np.cross(np.cross(r[:, 0], r[:, 2]), np.cross(r[:, 1], r[:, 3]))
+        c *= np.sign(np.einsum("mi,mi->m", c, r.sum(axis=1)))[:, None]
+        return camera.project(c)
+
     def __len__(self) -> int:
         return len(self.ids)
 

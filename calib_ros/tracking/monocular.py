@@ -135,7 +135,7 @@ class MonocularTracker:
             uv = det.corners[idx].reshape(-1, 2)
         else:
             pids = np.array(ids, dtype=np.int64)
-            uv = det.centers[idx]
+            uv = det.centers_for(self.camera)[idx]
         rows = [self._row_of[k][int(p)] for p in pids]
         if len(rows) < 4:
             return BodyResult(body.name, LOST, f"single camera: {len(rows)} of {len(body)} "

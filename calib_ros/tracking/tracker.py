@@ -281,8 +281,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         t1 = clock()
         acc = _Points()
         one_camera: dict[int, list[str]] = {}
-        # marker centres once per frame (FiducialDetections.centers computes them)
-        centers = {(d, side): det.centers for d, dets in fid.items()
+        # marker centres once per frame, through each camera's lens model
+        cams = (self.left, self.right)
+        centers = {(d, side): det.centers_for(cams[side]) for d, dets in fid.items()
                    for side, det in enumerate(dets)}
         counts = self._match_fiducials(fid, centers, acc, one_camera)
         n_cand = self._match_dots(dots, acc)

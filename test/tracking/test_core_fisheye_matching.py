@@ -135,3 +135,25 @@ def test_stereo_reprojection_pose_of_a_body_through_fisheye_cameras() -> None:
         assert np.linalg.norm(pose.t - t) < 0.03
         chi2.append(d @ np.linalg.solve(pose.covariance, d))
     assert 3.0 < np.mean(chi2) < 10.0, np.mean(chi2)
+
+
+def test_fiducial_centres_through_a_fisheye_are_the_image_of_the_marker_centre() -> None:
+    from calib_ros.core.rotation import rotvec_to_matrix
+    from calib_ros.tracking.markers import FiducialDetections
+
+    cam = fisheye_rig(190).left
+    rng = np.random.default_rng(8)
+    half = 0.0225 * np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    corners, centres = [], []
+    for c in _points(rng, 30, 85.0):
+        R = rotvec_to_matrix(rng.normal(0, 0.4, 3))
+        corners.append(cam.project(c + half @ R.T))
+        centres.append(cam.project(c[None])[0])
+    det = FiducialDetections(np.arange(30), np.array(corners))
+    truth = np.array(centres)
+    np.testing.assert_allclose(det.centers_for(cam), truth, atol=1e-7)
+    # the image diagonals' intersection is not the centre's image on a fisheye
+    assert np.max(np.linalg.norm(det.centers - truth, axis=1)) > 0.05
+    # pinhole models: the projective intersection, unchanged
+    pin = default_rig().left
+    assert np.array_equal(det.centers_for(pin), det.centers)
