@@ -31,6 +31,8 @@ RUNS: list[tuple[str, str, list[str]]] = [
     ("tracker_baseline", "bench_tracker_baseline.py", ["--frames", "45"]),
     ("fast_paths", "bench_fast_paths.py", []),
     ("tracker", "bench_tracker.py", []),
+    ("tracker_fisheye", "bench_tracker.py", ["--fisheye", "150", "190"]),
+    ("fiducial_corners", "bench_fiducial_corners.py", []),
     ("tracker_math", "bench_tracker_math.py", []),
     ("node", "bench_node.py", []),
     ("tracker_node", "bench_tracker_node.py", []),
