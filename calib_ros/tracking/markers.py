@@ -420,8 +420,15 @@ class DotLabelling:
 
 def _best_assignment(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
                      left: IntArray, right: IntArray, available: NDArray[np.bool_],
-                     min_points: int, max_nodes: int) -> tuple[list[tuple[int, int]], float]:
-    """Interpretation tree: model point k -> candidate i or none, distances within tol."""
+                     min_points: int, max_nodes: int
+                     ) -> tuple[list[tuple[int, int]], float, bool]:
+    """Interpretation tree: model point k -> candidate i or none, distances within tol.
+
+    Returns:
+        ``(assignment, rms, complete)``: the (model point, candidate) pairs of the best
+        assignment, the RMS of its distance mismatches, and whether the search was
+        exhaustive (False when the ``max_nodes`` budget cut it short).
+    """
     N = len(D_model)
     best: list[tuple[int, int]] = []
     best_key = (0, -np.inf)
@@ -454,7 +461,7 @@ def _best_assignment(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
     rec(0, [], 0.0)
     n_pairs = len(best) * (len(best) - 1) / 2
     rms = float(np.sqrt(-best_key[1] / n_pairs)) if n_pairs else 0.0
-    return best, rms
+    return best, rms, nodes <= max_nodes
 
 
 def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArray,
@@ -488,11 +495,20 @@ def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArr
     todo = list(range(len(models)))
     out: list[DotLabelling] = []
     D_models = [np.linalg.norm(m[:, None] - m[None], axis=2) for m in models]
+    # A body's exhaustive best assignment stays its best while all its candidates remain
+    # available (taking candidates away only shrinks the search space, and the depth-first
+    # order that breaks ties is unchanged): it is searched again only when another body
+    # took one of them.
+    cache: dict[int, tuple[list[tuple[int, int]], float, bool]] = {}
     while todo and available.sum() >= min_points:
         results = []
         for b in todo:
-            assign, rms = _best_assignment(D_models[b], D_meas, tol, left, right, available,
-                                           min_points, max_nodes)
+            hit = cache.get(b)
+            if hit is None or not hit[2] or not all(available[i] for _, i in hit[0]):
+                hit = _best_assignment(D_models[b], D_meas, tol, left, right, available,
+                                       min_points, max_nodes)
+                cache[b] = hit
+            assign, rms, _ = hit
             if assign:
                 results.append(((-len(assign), rms), b, assign, rms))
         if not results:
