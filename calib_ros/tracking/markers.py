@@ -79,11 +79,15 @@ class FiducialDetections:
         """
         if not len(self.ids):
             return np.zeros((0, 2))
-        h = np.concatenate([self.corners, np.ones((*self.corners.shape[:2], 1))], axis=2)
-        d1 = np.cross(h[:, 0], h[:, 2])
-        d2 = np.cross(h[:, 1], h[:, 3])
-        c = np.cross(d1, d2)
-        return c[:, :2] / c[:, 2:3]
+        # the lines through opposite corners and their crossing, in homogeneous
+        # coordinates (cross products written out: np.cross costs more on (M, 3) arrays)
+        q = self.corners
+        x0, y0, x1, y1 = q[:, 0, 0], q[:, 0, 1], q[:, 1, 0], q[:, 1, 1]
+        x2, y2, x3, y3 = q[:, 2, 0], q[:, 2, 1], q[:, 3, 0], q[:, 3, 1]
+        a1, b1, c1 = y0 - y2, x2 - x0, x0 * y2 - y0 * x2  # (x0, y0, 1) x (x2, y2, 1)
+        a2, b2, c2 = y1 - y3, x3 - x1, x1 * y3 - y1 * x3
+        w = a1 * b2 - b1 * a2
+        return np.column_stack([(b1 * c2 - c1 * b2) / w, (c1 * a2 - a1 * c2) / w])
 
     def centers_for(self, camera: CameraModel) -> FloatArray:
         """(M, 2) marker centres for ``camera``'s lens model (px).
