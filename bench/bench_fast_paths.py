@@ -40,12 +40,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_offline import bag_path  # noqa: E402
 
 from calib_ros.calibration import detection as det  # noqa: E402
+from calib_ros.calibration.segments import _track_back  # noqa: E402
 from calib_ros.calibration.selection import (  # noqa: E402
     apparent_motion_px,
     corner_motion_px,
     motion_thumbnail,
 )
-from calib_ros.calibration.views import _track_back  # noqa: E402
 from calib_ros.io.bags import decode_image, iter_raw  # noqa: E402
 from calib_ros.io.truth import read_truth  # noqa: E402
 

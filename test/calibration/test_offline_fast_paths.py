@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
 import calib_ros.calibration.calibrate as calibrate_module
+import calib_ros.calibration.segments as bag_segments
 import calib_ros.calibration.views as offline
 from calib_ros.calibration import detection as det
 from calib_ros.calibration.calibrate import (
@@ -45,8 +46,9 @@ from calib_ros.calibration.detection import (
     detect,
     detect_next,
 )
+from calib_ros.calibration.segments import MOTION_GATE_MAX_GAP_NS
 from calib_ros.calibration.selection import apparent_motion_px, motion_thumbnail
-from calib_ros.calibration.views import MOTION_GATE_MAX_GAP_NS, OfflineOptions, collect_views
+from calib_ros.calibration.views import OfflineOptions, collect_views
 from calib_ros.core.errors import BagError, InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import chessboard
@@ -528,17 +530,17 @@ def moving_bag(tmp_path_factory: pytest.TempPathFactory) -> MovingBag:
     return MovingBag(path, n, hold, motion, uv, left)
 
 
-def _record_segments(monkeypatch: pytest.MonkeyPatch) -> list[offline._SegmentResult]:
+def _record_segments(monkeypatch: pytest.MonkeyPatch) -> list[bag_segments.SegmentResult]:
     """Keep what the in-process worker returns for each segment."""
-    got: list[offline._SegmentResult] = []
-    original = offline._process_segment
+    got: list[bag_segments.SegmentResult] = []
+    original = bag_segments._process_segment
 
-    def process(job: offline._Job, bag: BagWindows) -> offline._SegmentResult:
+    def process(job: bag_segments.SegmentJob, bag: BagWindows) -> bag_segments.SegmentResult:
         out = original(job, bag)
         got.append(out)
         return out
 
-    monkeypatch.setattr(offline, "_process_segment", process)
+    monkeypatch.setattr(bag_segments, "_process_segment", process)
     return got
 
 
@@ -974,7 +976,7 @@ def test_after_a_skip_ahead_every_examined_pair_has_its_neighbour(
     with BagWindows(path) as bag:
         chunks, info = bag.chunk_starts_ns, bag.info
     assert (len(chunks) > 20) == (storage == "mcap")  # 2 frames per chunk
-    jobs = offline._segments(info.start_ns, info.end_ns, int(segment_s * 1e9))
+    jobs = bag_segments.segment_windows(info.start_ns, info.end_ns, int(segment_s * 1e9))
     assert len(segments) == len(jobs) == (1 if segment_s == 2.0 else 4)
     stamps = moving_bag.stamps  # = log times in this bag
     period = int(np.diff(stamps).max())
@@ -1205,7 +1207,7 @@ def test_the_motion_gate_ignores_exposure_changes_and_motion_away_from_the_board
     base = motion_thumbnail(img)
     found = detect(img, board)
     assert found is not None
-    box = offline._grown_box(found.image_points)
+    box = bag_segments._grown_box(found.image_points)
     # Exposure: a gain is taken out (x 1.3 saturates the white squares: not a pure gain,
     # which the board's region still absorbs; the whole image read 0.77 px at 1.2 m).
     for gain, region, limit in ((1.1, None, 0.1), (1.3, box, 0.3)):

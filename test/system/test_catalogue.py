@@ -929,7 +929,7 @@ def _killed_worker(job: Any) -> Any:
 
 def test_a_killed_detection_worker_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                capsys: pytest.CaptureFixture[str]) -> None:
-    import calib_ros.calibration.views as views
+    import calib_ros.calibration.segments as segments
 
     msgs = []
     for k in range(4):  # 4 pairs 2.5 s apart: several segments of work for the pool
@@ -937,7 +937,7 @@ def test_a_killed_detection_worker_is_one_line(tmp_path: Path, monkeypatch: pyte
         msgs += [image_raw(LEFT, stamp), image_raw(RIGHT, stamp)]
     bag = write_messages_bag(tmp_path / "long", msgs)
 
-    monkeypatch.setattr(views, "_segment_in_worker", _killed_worker)  # inherited by fork
+    monkeypatch.setattr(segments, "_segment_in_worker", _killed_worker)  # inherited by fork
     code, _out, err = cli(["calibrate", "--bag", str(bag), *BOARD, "--workers", "2",
                            "--no-progress", "--no-report"], capsys)
     assert_error(code, err, 1, "worker process died", "--workers 1")
