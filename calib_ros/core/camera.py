@@ -18,6 +18,7 @@ is a vectorized Newton iteration for the same reason.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -234,6 +235,12 @@ def fisheye_max_theta(D: FloatArray) -> float:
         theta_max in (0, pi] (rad).
     """
     k1, k2, k3, k4 = (float(v) for v in np.asarray(D, float)[:4])
+    return _max_theta(k1, k2, k3, k4)
+
+
+@lru_cache(maxsize=256)
+def _max_theta(k1: float, k2: float, k3: float, k4: float) -> float:
+    """:func:`fisheye_max_theta` of the coefficients (cached: every projection asks)."""
     coeffs = np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0])  # in u = theta^2, highest first
     nz = np.flatnonzero(np.abs(coeffs) > 0)
     roots = np.roots(coeffs[nz[0]:]) if nz[0] < 4 else np.array([])

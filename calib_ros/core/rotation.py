@@ -50,6 +50,16 @@ def skew(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def skew_rows(v: FloatArray) -> FloatArray:
+    """(N, 3, 3) skew matrices of (N, 3) vectors (:func:`skew` row by row)."""
+    v = np.asarray(v, float).reshape(-1, 3)
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
 def vex(S: FloatArray) -> FloatArray:
     """Inverse of :func:`skew`: [S32, S13, S21]."""
     return np.array([S[2, 1], S[0, 2], S[1, 0]])
@@ -146,5 +156,6 @@ __all__ = [
     "rotation_angle",
     "rotvec_to_matrix",
     "skew",
+    "skew_rows",
     "vex",
 ]

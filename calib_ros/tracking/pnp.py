@@ -22,7 +22,8 @@ from scipy.optimize import least_squares
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError, SolverError
-from calib_ros.core.rotation import rotvec_to_matrix
+from calib_ros.core.information import covariance_from_information
+from calib_ros.core.rotation import rotvec_to_matrix, skew_rows
 from calib_ros.core.triangulate import intersect_plane, projection_matrix
 from calib_ros.tracking.kinematics import left_jacobian
 
@@ -126,8 +127,16 @@ def _fisheye_pnp(camera: CameraModel, obj: FloatArray, img: FloatArray
         r = (uv - img).ravel()
         return np.where(np.isfinite(r), r, 1e3)
 
+    def jac(p: FloatArray) -> FloatArray:
+        # d(R(p) x + t) = -[R x]^ J_l(p) dp + dt, through the model's point Jacobian
+        Rx = obj @ rotvec_to_matrix(p[:3]).T
+        _, Jp = camera.project_jacobian(Rx + p[3:])
+        J = np.concatenate([-np.einsum("nij,njk->nik", Jp, skew_rows(Rx)) @ left_jacobian(p[:3]),
+                            Jp], axis=2).reshape(-1, 6)
+        return np.where(np.isfinite(J), J, 0.0)
+
     sol = least_squares(fun, np.r_[np.ravel(rvec0), np.ravel(tvec0)], method="lm",
-                        jac="3-point", xtol=1e-12, ftol=1e-12)
+                        jac=jac, xtol=1e-12, ftol=1e-12)
     if not sol.success or not np.isfinite(sol.x).all():
         raise SolverError(f"fisheye PnP refinement failed: {sol.message}")
     return sol.x[:3], sol.x[3:], sol.fun.reshape(-1, 2), sol.jac
@@ -138,10 +147,7 @@ def _monocular_pose(rvec: FloatArray, tvec: FloatArray, res: FloatArray, J: Floa
     """The pose and its covariance from the residuals and d(u, v)/d(rvec, tvec) (2N, 6)."""
     rvec = np.asarray(rvec, float).reshape(3, 1)
     tvec = np.asarray(tvec, float).reshape(3, 1)
-    try:
-        cov_rt = np.linalg.inv(J.T @ J) * sigma_px**2
-    except np.linalg.LinAlgError as err:
-        raise DegenerateGeometryError("the points do not determine the pose") from err
+    cov_rt = covariance_from_information(J.T @ J, sigma_px**2, what="the pose")
     R = rotvec_to_matrix(rvec.ravel())
     # (rvec, tvec) -> (t, small rotation about the camera axes): the rotation part maps by
     # the left Jacobian of SO(3); near the solution d(rot) ~ J_l(rvec) d(rvec).

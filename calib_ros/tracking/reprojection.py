@@ -34,6 +34,7 @@ from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError
+from calib_ros.core.information import covariance_from_information
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -219,11 +220,7 @@ class StereoReprojection:
         n_in = sum(int(k.sum()) for k in keep)
         if n_in < 4:
             raise NotEnoughPointsError(f"{n_in} image points left after outlier rejection")
-        try:
-            cov = np.asarray(np.linalg.inv(H) * s2, dtype=float)
-        except np.linalg.LinAlgError as err:
-            raise DegenerateGeometryError("the observations do not determine the pose") \
-                from err
+        cov = covariance_from_information(H, s2, what="the pose")
         rr = np.concatenate([r[k] for r, k in zip(res, keep, strict=True)])
         chi = float(np.sum(rr**2) / s2)
         return ReprojectionPose(R, t, cov, chi, 2 * n_in - 6, keep[0], keep[1],

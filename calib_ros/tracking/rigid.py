@@ -37,7 +37,7 @@ from calib_ros.core.errors import (
     NotEnoughPointsError,
     SolverError,
 )
-from calib_ros.core.rotation import matrix_to_quaternion
+from calib_ros.core.rotation import matrix_to_quaternion, skew_rows
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -97,22 +97,13 @@ class RigidFit:
         return np.asarray(points_body, float) @ self.R_world_body.T + self.t_world_body
 
 
-def _skew_rows(v: FloatArray) -> FloatArray:
-    """(N, 3, 3) skew matrices of (N, 3) vectors."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
-    return S
-
-
 def _jacobian_basis() -> tuple[FloatArray, FloatArray]:
     """(3, 18) map and (18,) offset with (Rx @ map + offset).reshape(N, 3, 6) = [-I | Rx^].
 
     The Jacobian of e = y - R x - t in (tau, rho) in two numpy calls instead of building
     and concatenating blocks (exact: every entry is one +-1 times a coordinate plus zeros).
     """
-    S = _skew_rows(np.eye(3))  # S[k] = skew(e_k), skew(v) = sum_k v_k S[k]
+    S = skew_rows(np.eye(3))  # S[k] = skew(e_k), skew(v) = sum_k v_k S[k]
     basis = np.zeros((3, 3, 6))
     basis[:, :, 3:] = S
     offset = np.zeros((3, 6))

@@ -18,14 +18,10 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import InputError
+from calib_ros.core.rotation import skew
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-
-
-def _hat(v: FloatArray) -> FloatArray:
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def _jl_coefficients(theta2: float) -> tuple[float, float]:
@@ -61,7 +57,7 @@ def left_jacobian(phi: FloatArray) -> FloatArray:
         (3, 3) J_l(phi).
     """
     a, b = _jl_coefficients(float(phi @ phi))
-    P = _hat(phi)
+    P = skew(phi)
     return np.eye(3) + a * P + b * (P @ P)
 
 
@@ -81,8 +77,8 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
         (3, 3) dJ_l/dt (1/s).
     """
     a, b, da, db = _jl_rate_coefficients(float(phi @ phi))
-    P = _hat(phi)
-    Pd = _hat(phi_dot)
+    P = skew(phi)
+    Pd = skew(phi_dot)
     pd = float(phi @ phi_dot)
     return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
 

@@ -157,3 +157,28 @@ def test_fiducial_centres_through_a_fisheye_are_the_image_of_the_marker_centre()
     # pinhole models: the projective intersection, unchanged
     pin = default_rig().left
     assert np.array_equal(det.centers_for(pin), det.centers)
+
+
+def test_fisheye_pnp_jacobian_is_the_derivative_of_its_residuals() -> None:
+    from calib_ros.core.rotation import rotvec_to_matrix
+    from calib_ros.tracking.pnp import _fisheye_pnp
+
+    cam = fisheye_rig(190).left
+    body = np.array([[0, 0, 0], [0.08, 0, 0], [0.08, 0.06, 0], [0, 0.06, 0],
+                     [0.04, 0.03, 0.03]], float)
+    a = np.radians(70.0)
+    t = 0.6 * np.array([np.sin(a), 0.05, np.cos(a)])
+    R = rotvec_to_matrix(np.array([0.2, -0.3 - a, 0.1]))
+    uv = cam.project(body @ R.T + t) + np.random.default_rng(3).normal(0, 0.3, (5, 2))
+    rvec, tvec, res, J = _fisheye_pnp(cam, body, uv)
+    p0, h = np.r_[rvec, tvec], 1e-6
+    num = np.empty_like(J)
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        f = [(cam.project(body @ rotvec_to_matrix(p[:3]).T + p[3:]) - uv).ravel()
+             for p in (p0 + d, p0 - d)]
+        num[:, k] = (f[0] - f[1]) / (2 * h)
+    np.testing.assert_allclose(J, num, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(res.ravel(), (cam.project(body @ rotvec_to_matrix(rvec).T
+                                                         + tvec) - uv).ravel(), atol=1e-9)

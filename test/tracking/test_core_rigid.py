@@ -7,8 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
-from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
-from calib_ros.tracking.rigid import _jacobian, _skew_rows, fit_rigid, fit_rigid_robust
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix, skew_rows
+from calib_ros.tracking.rigid import _jacobian, fit_rigid, fit_rigid_robust
 
 BODY = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.01], [0.0, 0.09, -0.02], [0.05, 0.04, 0.08],
                  [-0.07, 0.03, 0.02], [0.03, -0.08, 0.05], [0.1, 0.1, 0.0], [-0.05, -0.05, -0.05]])
@@ -68,7 +68,7 @@ def test_fast_jacobian_and_single_inversion_change_nothing() -> None:
     Rx = rng.normal(size=(5, 3))
     J = _jacobian(Rx)
     assert np.array_equal(J[:, :, :3], np.broadcast_to(-np.eye(3), (5, 3, 3)))
-    assert np.array_equal(J[:, :, 3:], _skew_rows(Rx))
+    assert np.array_equal(J[:, :, 3:], skew_rows(Rx))
     assert np.allclose(J[:, :, 3:] @ np.array([1.0, 2.0, 3.0]),
                        np.cross(Rx, [1.0, 2.0, 3.0]), rtol=0, atol=1e-15)
     C = _ray_covariances(rng, 8)
