@@ -29,7 +29,7 @@
     min_views: 15
     max_views: 40
     auto_retry_views: 5          # new views before another automatic attempt
-    max_motion_px: 2.0           # drop views moving faster (px per frame at 30 Hz)
+    max_motion_px: 2.0           # drop views moving faster (px per frame at 30 Hz, 640 px wide; x width/640 beyond)
     min_sharpness: 0.1           # drop blurred views (0 = off)
     # Quality gate.
     gate_max_rms_px: 1.0

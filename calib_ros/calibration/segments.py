@@ -33,6 +33,7 @@ from calib_ros.calibration.selection import (
     REFERENCE_RATE_HZ,
     apparent_motion_px,
     corner_motion_px,
+    motion_limit_px,
     motion_thumbnail,
     similar_to_previous,
     thumbnail,
@@ -224,7 +225,8 @@ class _SegmentWorker:
         now = motion_thumbnail(left)
         self.last_motion = (stamp_ns, now)
         m = apparent_motion_px(now, then, left.shape[1], region=self.board_box)
-        return m * 1e9 / (REFERENCE_RATE_HZ * (stamp_ns - before[0])) > job.max_motion_px
+        return (m * 1e9 / (REFERENCE_RATE_HZ * (stamp_ns - before[0]))
+                > motion_limit_px(job.max_motion_px, left.shape[1]))
 
     def find(self, image: NDArray[np.uint8], cam: int, stamp_ns: int) -> Detection | None:
         """Detect the board in camera ``cam``'s image, updating that camera's hint.
@@ -309,7 +311,8 @@ class _SegmentWorker:
         moved = _track_back(left, before, dl) if dl is not None else None
         if dl is not None:
             self.board_box = _grown_box(dl.image_points)
-        if dl is None or not corner_motion_px(dl, moved) > job.max_motion_px:
+        if dl is None or not (corner_motion_px(dl, moved)
+                              > motion_limit_px(job.max_motion_px, dl.image_size[0])):
             # Later pairs are compared with this one; not with a board the selector will
             # drop as moving (the first frame of a hold after a fast move would otherwise
             # hide the whole hold as "similar").

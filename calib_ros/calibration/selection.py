@@ -46,6 +46,26 @@ FloatArray = NDArray[np.float64]
 #: Motion is expressed per frame at this rate when both stamps are known.
 REFERENCE_RATE_HZ = 30.0
 
+#: Motion limits are given for images this wide (px); wider ones scale them.
+REFERENCE_WIDTH_PX = 640
+
+
+def motion_limit_px(max_motion_px: float, image_width: int) -> float:
+    """The motion limit for an image ``image_width`` pixels wide (px per frame at 30 Hz).
+
+    ``max_motion_px`` is given for a 640-px-wide image; a wider one (whose pixels are
+    smaller for the same field of view: the same board motion moves its corners over
+    more pixels) allows proportionally more, a narrower one the same.
+
+    Args:
+        max_motion_px: the limit for a 640-px-wide image.
+        image_width: the image's width (px).
+
+    Returns:
+        The limit for this image (px per frame at 30 Hz).
+    """
+    return float(max_motion_px) * max(1.0, image_width / REFERENCE_WIDTH_PX)
+
 #: Corner displacement between neighbouring frames above this fraction of the image
 #: diagonal is treated as a cut in the stream, not as motion.
 CUT_FRACTION = 0.15
@@ -140,7 +160,8 @@ class ViewSelector:
         min_sharpness: drop views whose ``sharpness`` (1/px) is lower; 0.1 is a Gaussian
             blur of about 4 px (NaN sharpness is not judged).
         max_motion_px: drop views whose corners moved more than this (px per frame at 30
-            Hz) since the neighbouring frame.
+            Hz, for a 640-px-wide image: :func:`motion_limit_px`) since the neighbouring
+            frame.
         novelty: L1 distance in (x, y, size, skew) below which a view may be a duplicate
             (ROS uses 0.2 as its only test; here the corners must also be close).
         novelty_px: mean corner distance (px) below which a view close in measures is a
@@ -273,7 +294,8 @@ class ViewSelector:
         if any(np.isfinite(s) and s < self.min_sharpness for s in sharp):
             return self._drop(index, DropReason.BLURRED, m_left)
         motion = float("nan") if self.stills else self._motion(left, prev)
-        if np.isfinite(motion) and motion > self.max_motion_px:
+        if np.isfinite(motion) and motion > motion_limit_px(self.max_motion_px,
+                                                             left.image_size[0]):
             return self._drop(index, DropReason.MOVING, m_left, motion)
         feats = [m_left.as_array()]
         cells = [grid_cells(left, grid=self.grid).ravel()]
@@ -471,11 +493,13 @@ def apparent_motion_px(thumb: np.ndarray, previous: np.ndarray, image_width: int
 __all__ = [
     "MOTION_THUMB_WIDTH",
     "REFERENCE_RATE_HZ",
+    "REFERENCE_WIDTH_PX",
     "DropReason",
     "Verdict",
     "ViewSelector",
     "apparent_motion_px",
     "corner_motion_px",
+    "motion_limit_px",
     "motion_thumbnail",
     "similar_to_previous",
     "thumbnail",

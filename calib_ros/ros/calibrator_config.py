@@ -53,7 +53,8 @@ class CalibratorConfig:
         min_views, max_views: views needed before solving / kept at most.
         auto_retry_views: new views needed before another automatic attempt.
         max_motion_px: drop views whose corners moved more than this since the previous
-            frame (px per frame at 30 Hz; motion blur, unsynchronized cameras).
+            frame (px per frame at 30 Hz for a 640-px-wide image, scaled up for wider
+            ones; motion blur, unsynchronized cameras).
         min_sharpness: drop views less sharp than this (1/px; see core.detection).
         gate_max_rms_px, gate_max_epipolar_px: quality-gate thresholds, px.
         gate_min_tilt_deg: the most tilted view must be tilted this much, deg.

@@ -134,3 +134,26 @@ def test_stills_are_never_dropped_as_moving() -> None:
         assert b.kept and np.isnan(b.motion_px)
         assert k == 0 or a.reason is DropReason.MOVING
     assert stills.n_kept == 4 and stills.counts()[DropReason.MOVING] == 0
+
+
+def test_the_motion_limit_is_for_640_px_wide_images_and_scales_with_width() -> None:
+    from calib_ros.calibration.selection import motion_limit_px
+
+    assert motion_limit_px(2.0, 640) == 2.0 and motion_limit_px(2.0, 320) == 2.0
+    assert motion_limit_px(2.0, 1280) == 4.0 and motion_limit_px(2.0, 1920) == 6.0
+
+    def moved(width: int, dx_px: float) -> DropReason | None:
+        # the same corners in a wider image: a 3 px step between 30 Hz frames
+        h = width * 3 // 4
+        sel = ViewSelector(BOARD, max_motion_px=2.0)
+        a = view(stamp_ns=FRAME_NS)
+        pts = a.image_points * (width / 640)
+        first = Detection(pts, a.point_ids, (width, h), sharpness=0.4, stamp_ns=FRAME_NS)
+        second = Detection(pts + [dx_px, 0.0], a.point_ids, (width, h), sharpness=0.4,
+                           stamp_ns=2 * FRAME_NS)
+        sel.offer(first, None)
+        return sel.offer(second, None).reason
+
+    assert moved(640, 3.0) is DropReason.MOVING
+    assert moved(1280, 3.0) is not DropReason.MOVING
+    assert moved(1280, 5.0) is DropReason.MOVING
