@@ -149,7 +149,7 @@ def test_the_motion_limit_is_for_640_px_wide_images_and_scales_with_width() -> N
         a = view(stamp_ns=FRAME_NS)
         pts = a.image_points * (width / 640)
         first = Detection(pts, a.point_ids, (width, h), sharpness=0.4, stamp_ns=FRAME_NS)
-        second = Detection(pts + [dx_px, 0.0], a.point_ids, (width, h), sharpness=0.4,
+        second = Detection(pts + np.array([dx_px, 0.0]), a.point_ids, (width, h), sharpness=0.4,
                            stamp_ns=2 * FRAME_NS)
         sel.offer(first, None)
         return sel.offer(second, None).reason

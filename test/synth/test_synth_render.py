@@ -233,3 +233,21 @@ def test_truth_file_round_trip_is_exact_and_errors_are_clear(tmp_path: Path) -> 
         read_truth(path)
     with pytest.raises(InputError, match="K must have 9"):
         rig_from_config({"left": {"K": [1, 2, 3]}})
+
+
+def test_tracking_scene_placement_scales_positions_not_angles() -> None:
+    from calib_ros.synth.tracking import tracking_scene
+
+    base = tracking_scene(n_frames=3, n_bodies=2)
+    near = tracking_scene(n_frames=3, n_bodies=2, distance_m=0.5)
+    wide = tracking_scene(n_frames=3, n_bodies=2, distance_m=0.5, spread=2.0)
+    for k in range(2):
+        a, b, c = (s.state(2, k) for s in (base, near, wide))
+        np.testing.assert_allclose(b.position, 0.5 * a.position, atol=1e-12)
+        np.testing.assert_allclose(b.velocity, 0.5 * a.velocity, atol=1e-12)
+        np.testing.assert_allclose(b.angular_velocity, a.angular_velocity, atol=1e-12)
+        np.testing.assert_allclose(b.R, a.R, atol=1e-12)
+        assert abs(c.position[0]) > 1.5 * abs(b.position[0])  # further off the axis
+    for bad in ({"distance_m": 0.0}, {"spread": -1.0}):
+        with pytest.raises(InputError, match="distance_m and spread"):
+            tracking_scene(n_frames=3, **bad)
