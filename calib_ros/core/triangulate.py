@@ -128,7 +128,7 @@ def _stack_pixels(uv_list: Sequence[FloatArray]) -> FloatArray:
     if len(n) != 1:
         raise InputError(f"each camera must give the same points in the same order; got "
                          f"{[len(u) for u in uv]} points per camera")
-    uv_arr = np.stack(uv)
+    uv_arr = np.array(uv)  # (np.stack's checks cost more; the shapes are checked above)
     if not np.isfinite(uv_arr).all():
         bad = np.flatnonzero(~np.isfinite(uv_arr).all(axis=(0, 2)))
         raise InputError(f"pixel coordinates of points {bad[:10].tolist()} are not finite "
@@ -308,6 +308,9 @@ class _Rig(NamedTuple):
     #: per camera (K, D) for cv2.projectPoints when every camera is a pinhole without skew
     #: (see _residuals_and_jacobian_cv); empty otherwise
     cv_cameras: tuple[tuple[FloatArray, FloatArray], ...] = ()
+    #: per camera, whether its pose is exactly (I, 0) (the stereo rig's left camera): its
+    #: camera-frame point is X itself and the chain rule through R_k the identity
+    identity_pose: tuple[bool, ...] = ()
 
 
 def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Rig:
@@ -324,10 +327,12 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
                 tuple(cameras) if any(c.is_fisheye for c in cameras) else (),
                 tuple((np.asarray(c.K, float), np.asarray(c.D, float)) for c in cameras)
                 if not any(c.is_fisheye or c.K[0, 1] != 0.0 or len(c.D) > 8 for c in cameras)
-                else ())
+                else (),
+                tuple(bool(np.array_equal(R, np.eye(3)) and not np.any(t)) for R, t in poses))
 
 
 _ZERO3 = np.zeros(3)
+_EYE3 = np.eye(3)
 
 
 def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray
@@ -346,12 +351,15 @@ def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray
     r = np.empty((N, M, 2)).transpose(1, 0, 2)
     J = np.empty((N, M, 2, 3)).transpose(1, 0, 2, 3)
     for k, (K, D) in enumerate(rig.cv_cameras):
-        Xc = X @ rig.Rt[k] + rig.t[k]
+        # (X @ I + 0 and J @ I would give the same bits: skipped for an identity pose)
+        ident = rig.identity_pose[k]
+        Xc = X if ident else X @ rig.Rt[k] + rig.t[k]
         proj, jac = cv2.projectPoints(Xc, _ZERO3, _ZERO3, K, D)
         r[k] = proj.reshape(N, 2) - uv[k]
-        J[k] = jac[:, 3:6].reshape(N, 2, 3) @ rig.R[k]
-        behind = Xc[:, 2] <= 0
-        if behind.any():
+        J[k] = jac[:, 3:6].reshape(N, 2, 3) if ident else \
+            jac[:, 3:6].reshape(N, 2, 3) @ rig.R[k]
+        if not Xc[:, 2].min() > 0:  # (NaN: not behind, as the comparison below says)
+            behind = Xc[:, 2] <= 0
             r[k, behind] = np.nan
             J[k, behind] = np.nan
     return r, J
@@ -489,7 +497,7 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
     """
     M, N = uv.shape[:2]
     # Unit weights (the tracker's sigma_px = 1) leave r and J as they are: skip the products.
-    unit = bool(np.all(w == 1.0))
+    unit = w.tolist() == [1.0] * M
 
     def evaluate(X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         r, J = _residuals_and_jacobian(rig, uv, X)
@@ -509,8 +517,8 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
     JT = Jw.transpose(0, 2, 1)
     H = JT @ Jw
     g = (JT @ f[..., None])[..., 0]
-    mu = 1e-6 * np.max(np.einsum("nii->ni", H), axis=1)
-    eye = np.eye(3)
+    mu = 1e-6 * H.diagonal(0, 1, 2).max(axis=1)
+    eye = _EYE3
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 (reported below)
         h = -np.linalg.solve(H + mu[:, None, None] * eye, g[..., None])[..., 0]
@@ -533,10 +541,10 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
         # deviations (h^T H h is the step's squared Mahalanobis length), or below xtol.
         step2 = np.einsum("ni,nij,nj->n", h, H, h)
         small = step2 <= step_tol**2
-        if np.all(small):  # the common exit: the xtol test below cannot change it
+        if small.all():  # the common exit: the xtol test below cannot change it
             break
         small |= np.linalg.norm(h, axis=1) <= xtol * (np.linalg.norm(X, axis=1) + xtol)
-        if np.all(small):
+        if small.all():
             break
     covariance = np.linalg.inv(H)
     rms = np.sqrt(np.einsum("kni,kni->n", r, r) / M)
@@ -591,6 +599,7 @@ class Triangulator:
         self._P_inv = np.linalg.inv(self.P[:, :, :3])
         self._blocks = _linear_blocks(self.P)
         self._rig = _stack_cameras(self.cameras, self.poses)
+        self._weights: dict[float, FloatArray] = {}  # 1 / sigma per camera, by scalar sigma
 
     def __call__(self, uv_list: Sequence[FloatArray], *,
                  sigma_px: float | Sequence[float] = 0.5,
@@ -599,7 +608,7 @@ class Triangulator:
         """Triangulate: as :func:`triangulate_points` with this rig's cameras and poses."""
         _check_counts(len(self.P), len(uv_list))
         uv = _stack_pixels(uv_list)
-        undist = np.stack([_undistort_init(c, u) for c, u in zip(self.cameras, uv, strict=True)])
+        undist = np.array([_undistort_init(c, u) for c, u in zip(self.cameras, uv, strict=True)])
         N = uv.shape[1]
         par = _parallax(self.P, undist, self._P_inv)
         if not drop_degenerate:
@@ -617,12 +626,23 @@ class Triangulator:
                     "(wrong correspondence?); drop them or pass drop_degenerate=True")
             idx, X0 = idx[in_front], X0[in_front]
             every = False
-        w = 1.0 / _sigmas(sigma_px, len(self.P))  # whitening per camera
+        w = self._whitening(sigma_px)
         refined = _refine(self._rig, uv if every else uv[:, idx], X0, w, 20, 1e-3, 1e-12)
         dropped = () if every else tuple(int(i) for i in np.setdiff1d(np.arange(N), idx))
         return TriangulatedPoints(refined.points, refined.covariance,
                                   refined.reprojection_rms_px, idx, dropped,
                                   refined.iterations)
+
+    def _whitening(self, sigma_px: float | Sequence[float]) -> FloatArray:
+        """(M,) whitening weights 1 / sigma per camera (checked), kept per scalar sigma."""
+        if not isinstance(sigma_px, float | int):
+            return 1.0 / _sigmas(sigma_px, len(self.P))
+        w = self._weights.get(sigma_px)
+        if w is None:
+            w = 1.0 / _sigmas(sigma_px, len(self.P))
+            w.setflags(write=False)
+            self._weights[sigma_px] = w
+        return w
 
 
 def triangulate_points(cameras: Sequence[CameraModel], poses: Sequence[Pose],

@@ -30,6 +30,7 @@ other doubt is reported inconsistent and left to the robust per-body path of the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -108,24 +109,70 @@ def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
         R (B, 3, 3), t (B, 3) with measured ~ R model + t, and ok (B,): False where the
         model points are collinear (rotation undetermined).
     """
-    w = np.ones(len(model)) if weights is None else np.asarray(weights, float)
-    wsum = np.add.reduceat(w, starts)
-    x0 = np.add.reduceat(model * w[:, None], starts) / wsum[:, None]
-    y0 = np.add.reduceat(measured * w[:, None], starts) / wsum[:, None]
     counts = np.diff(np.append(starts, len(model)))
-    xc = model - np.repeat(x0, counts, axis=0)
+    if weights is None:  # unit weights: every product by w would be exact, so none is formed
+        wsum = counts.astype(float)
+        x0 = np.add.reduceat(model, starts) / wsum[:, None]
+        y0 = np.add.reduceat(measured, starts) / wsum[:, None]
+        xc = model - np.repeat(x0, counts, axis=0)
+        xw = xc
+        # the model points' spread depends on the model points only: kept per pattern
+        ok = _spread_ok(np.ascontiguousarray(model, float).tobytes(),
+                        np.asarray(starts, np.int64).tobytes())
+    else:
+        w = np.asarray(weights, float)
+        wsum = np.add.reduceat(w, starts)
+        x0 = np.add.reduceat(model * w[:, None], starts) / wsum[:, None]
+        y0 = np.add.reduceat(measured * w[:, None], starts) / wsum[:, None]
+        xc = model - np.repeat(x0, counts, axis=0)
+        xw = xc * w[:, None]
+        ok = _spread_of(xw, xc, starts)
     yc = measured - np.repeat(y0, counts, axis=0)
-    H = np.add.reduceat((xc * w[:, None])[:, :, None] * yc[:, None, :], starts)
-    S = np.add.reduceat((xc * w[:, None])[:, :, None] * xc[:, None, :], starts)
-    ev = np.linalg.eigvalsh(S)  # ascending: the spread of the model points
-    ok = ev[:, 1] > (_SPREAD_RATIO**2) * np.maximum(ev[:, 2], 1e-300)
+    H = np.add.reduceat(xw[:, :, None] * yc[:, None, :], starts)
     U, _, Vt = np.linalg.svd(H)
     V = Vt.transpose(0, 2, 1)
-    d = np.sign(np.linalg.det(V) * np.linalg.det(U))
-    V[:, :, 2] *= d[:, None]  # diag(1, 1, det(V U^T)): a rotation, never a reflection
-    R = V @ U.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    R = V @ Ut
+    # det(V) det(U) = det(V U^T) = +-1: its sign by the rule of Sarrus (np.linalg.det's
+    # two batched calls cost more than all the rest); a reflection gets diag(1, 1, -1)
+    flip = _det3_batch(R) < 0
+    if flip.any():
+        V[flip, :, 2] *= -1.0
+        R = V @ Ut
     t = y0 - np.einsum("bij,bj->bi", R, x0)
     return R, t, ok
+
+
+def _det3_batch(A: FloatArray) -> FloatArray:
+    """(B,) determinants of (B, 3, 3) matrices by the rule of Sarrus."""
+    a, b, c = A[:, 0], A[:, 1], A[:, 2]
+    return (a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
+            - a[:, 1] * (b[:, 0] * c[:, 2] - b[:, 2] * c[:, 0])
+            + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]))
+
+
+def _spread_of(xw: FloatArray, xc: FloatArray, starts: IntArray) -> BoolArray:
+    """(B,) whether each body's centred model points are not collinear (kabsch_batch)."""
+    S = np.add.reduceat(xw[:, :, None] * xc[:, None, :], starts)
+    ev = np.linalg.eigvalsh(S)  # ascending: the spread of the model points
+    ok: BoolArray = ev[:, 1] > (_SPREAD_RATIO**2) * np.maximum(ev[:, 2], 1e-300)
+    return ok
+
+
+@lru_cache(maxsize=64)
+def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
+    """:func:`_spread_of` at unit weights, cached per model-point pattern (the arrays' bytes).
+
+    A tracker sees the same markers frame after frame: the spread test is then done once.
+    """
+    model = np.frombuffer(model_bytes, np.float64).reshape(-1, 3)
+    starts = np.frombuffer(starts_bytes, np.int64)
+    counts = np.diff(np.append(starts, len(model)))
+    x0 = np.add.reduceat(model, starts) / counts.astype(float)[:, None]
+    xc = model - np.repeat(x0, counts, axis=0)
+    ok = _spread_of(xc, xc, starts)
+    ok.setflags(write=False)
+    return ok
 
 
 def cayley_batch(w: FloatArray) -> FloatArray:

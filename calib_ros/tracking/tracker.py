@@ -101,6 +101,16 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
+def _median(v: FloatArray) -> float:
+    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
+    # (np.median's generality costs ten times the sort on a frame's few points)
+    s = np.sort(v).tolist()
+    n = len(s)
+    if s[-1] != s[-1]:  # NaN sorts last
+        return float("nan")
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+
+
 class _Points:
     """Per-frame accumulator of matched 2-D points before triangulation."""
 
@@ -440,8 +450,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         rms = tri.reprojection_rms_px
         if o.sigma_px is None and len(rms):
             # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
-            s2 = float(np.median(2.0 * rms**2) / CHI2_1_MEDIAN)
-            s2 = float(np.clip(s2, 0.02**2, 5.0**2))
+            s2 = _median(2.0 * rms**2) / CHI2_1_MEDIAN
+            s2 = min(max(s2, 0.02**2), 5.0**2)  # (NaN passes, as np.clip lets it)
             # Running mean weighted by points, forgetting beyond ~_NOISE_MEMORY points.
             n = float(len(rms))
             w = min(self._sigma2_weight, max(_NOISE_MEMORY - n, 0.0))
