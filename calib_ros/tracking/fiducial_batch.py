@@ -34,6 +34,23 @@ _NOISE_MEMORY = 400.0
 _RESTART_NS = 200_000_000
 
 
+_ARANGE4 = np.arange(4)
+
+
+def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
+    """np.unique(sorted_ids, return_index=True, return_counts=True) of a sorted array."""
+    # (np.unique's generality costs more than this on a frame's few bodies)
+    values: list[int] = []
+    first: list[int] = []
+    for i, v in enumerate(sorted_ids.tolist()):
+        if not values or v != values[-1]:
+            values.append(v)
+            first.append(i)
+    starts = np.array(first, np.int64)
+    return (np.array(values, np.int64), starts,
+            np.diff(np.append(starts, len(sorted_ids))))
+
+
 class BatchedFiducials:
     """The batched fiducial path (module docstring), a base class of the tracker.
 
@@ -134,20 +151,24 @@ class BatchedFiducials:
         obs_body = slot[obs_owner]
         slot_of = np.append(slot, -1)  # body_of -1 (unlabelled) maps to -1
         right = np.concatenate(sides)
-        order = np.flatnonzero(obs_body >= 0)
-        order = order[np.argsort(right[order], kind="stable")]  # left rows, then right
-        obs_body = obs_body[order]
+        model_p, uv_p = np.concatenate(models), np.concatenate(uvs)
+        inward_p, out_pid = np.concatenate(inward), np.concatenate(pids)
+        n_left = int(np.count_nonzero(right == 0))
+        # left rows, then right; every observation's body fitted and the blocks already in
+        # that order (one dictionary): the arrays as they are (the same rows)
+        if not (obs_body.min() >= 0 and right[:n_left].max(initial=0) == 0):
+            order = np.flatnonzero(obs_body >= 0)
+            order = order[np.argsort(right[order], kind="stable")]
+            obs_body, model_p, uv_p = obs_body[order], model_p[order], uv_p[order]
+            inward_p, out_pid = inward_p[order], out_pid[order]
+            n_left = int(np.count_nonzero(right[order] == 0))
         s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
         s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
         assert self._batch is not None
-        fit = self._batch.fit(np.concatenate(models)[order], np.concatenate(uvs)[order],
-                              np.concatenate(inward)[order], obs_body,
-                              int(np.count_nonzero(right[order] == 0)), R0[ks], t0[ks],
+        fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0[ks], t0[ks],
                               s2=s2_b, r2_unit=self._r2_unit)
-        out_pid = np.concatenate(pids)[order]
         t_gate = self.clock()
         self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
-        n_left = int(np.count_nonzero(right[order] == 0))
         seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
         seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
         out: dict[int, BodyResult] = {}
@@ -215,7 +236,7 @@ class BatchedFiducials:
         kb = body_of[rows]
         model_tri = np.empty((len(rows), 3))
         if len(rows):
-            ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
+            ks, first, n_tri = _runs(kb)
             for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
                 model_tri[a0:a0 + n] = self.bodies[k].points[
                     self._pid_row[k][pid[rows[a0:a0 + n]]]]
@@ -277,12 +298,14 @@ class BatchedFiducials:
                 if use_c.any():
                     c = det.corners[sel][use_c]  # (m, 4, 2)
                     dirs = centres[use_c][:, None, :] - c
-                    dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
+                    # np.linalg.norm's own arithmetic, without its dispatch
+                    dirs /= np.maximum(np.sqrt(np.add.reduce(dirs * dirs, axis=2,
+                                                             keepdims=True)), 1e-9)
                     models.append(corner_tab[ids[use_c]].reshape(-1, 3))
                     uvs.append(c.reshape(-1, 2))
                     inward.append(dirs.reshape(-1, 2))
                     owners.append(np.repeat(own[sel][use_c], 4))
-                    pids.append((4 * ids[use_c, None] + np.arange(4)).reshape(-1))
+                    pids.append((4 * ids[use_c, None] + _ARANGE4).reshape(-1))
                     sides.append(np.full(4 * int(use_c.sum()), side))
                 if not use_c.all():
                     models.append(centre_tab[ids[~use_c]])
@@ -313,7 +336,7 @@ class BatchedFiducials:
             return
         dof = float(fit.dof[use].sum())
         s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
-        s2_hat = float(np.clip(s2_hat, 0.02**2, 5.0**2))
+        s2_hat = min(max(s2_hat, 0.02**2), 5.0**2)  # (np.clip's value, NaN passing)
         w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))
         self._corner_s2 = (w * self._corner_s2 + dof * s2_hat) / (w + dof)
         self._corner_weight = w + dof

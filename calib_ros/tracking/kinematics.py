@@ -338,6 +338,12 @@ def _estimate_at(stamps: IntArray, Rs: FloatArray | Sequence[FloatArray],
                           omega, alpha, i1 - i0, mode, var, s2)
 
 
+def _no_pose_near(stamp_ns: int, max_gap_s: float) -> NotEnoughSamplesError:
+    return NotEnoughSamplesError(
+        f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet seen); "
+        "not extrapolating")
+
+
 def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
                    max_gap_s: float) -> tuple[int, int]:
     """Rows [i0, i1) of the window of an estimate at ``stamp_ns`` (class docstring).
@@ -347,9 +353,13 @@ def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
     """
     w_ns = round(window_s * 1e9)
     if mode == "causal":
-        lo, hi = stamp_ns - w_ns, stamp_ns
-    else:
-        lo, hi = stamp_ns - w_ns // 2, stamp_ns + w_ns // 2
+        i0 = int(np.searchsorted(stamps, stamp_ns - w_ns, "left"))
+        i1 = int(np.searchsorted(stamps, stamp_ns, "right"))
+        # the window's stamps are sorted and none after the query: the nearest is the last
+        if i1 == i0 or stamp_ns - int(stamps[i1 - 1]) > max_gap_s * 1e9:
+            raise _no_pose_near(stamp_ns, max_gap_s)
+        return i0, i1
+    lo, hi = stamp_ns - w_ns // 2, stamp_ns + w_ns // 2
     i0 = int(np.searchsorted(stamps, lo, "left"))
     i1 = int(np.searchsorted(stamps, hi, "right"))
     sel = stamps[i0:i1]
@@ -362,9 +372,7 @@ def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
             i1 = int(np.searchsorted(stamps, stamp_ns + 3 * w_ns // 4, "right"))
         sel = stamps[i0:i1]
     if len(sel) == 0 or np.min(np.abs(sel - stamp_ns)) > max_gap_s * 1e9:
-        raise NotEnoughSamplesError(
-            f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet "
-            "seen); not extrapolating")
+        raise _no_pose_near(stamp_ns, max_gap_s)
     if mode == "centered" and not (sel[0] <= stamp_ns - w_ns // 8
                                    and sel[-1] >= stamp_ns + w_ns // 8):
         # A lopsided "centered" fit extrapolates (larger bias); say so rather than guess.
@@ -412,8 +420,9 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     for (_, _, degree, mode, min_samples), members in groups.items():
         j0, i0, i1 = members[0]
         t_s = (stamp_arrays[j0][i0:i1] - int(stamp_ns)).astype(float) * 1e-9
-        Rs = np.stack([_window(estimators[j]._R, a, b) for j, a, b in members])
-        ts = np.stack([_window(estimators[j]._t, a, b) for j, a, b in members])
+        # (np.array of the equal-shaped windows: np.stack's checks cost more)
+        Rs = np.array([_window(estimators[j]._R, a, b) for j, a, b in members])
+        ts = np.array([_window(estimators[j]._t, a, b) for j, a, b in members])
         try:
             fits = _fit_windows(t_s, Rs, ts, 0.0, degree, min_samples)
         except NotEnoughSamplesError as err:

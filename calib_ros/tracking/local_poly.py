@@ -108,7 +108,7 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     phi = _log_batch((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
                      ).reshape(B, n, 3)
     far = np.max(np.einsum("bij,bij->bi", phi, phi), axis=1) > (0.75 * np.pi) ** 2
-    for k in np.flatnonzero(far):  # rare: > 135 deg from the reference
+    for k in np.flatnonzero(far) if far.any() else ():  # rare: > 135 deg from the reference
         phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, n))
         phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
     Y = np.concatenate([ts, phi], axis=2)  # (B, n, 6)

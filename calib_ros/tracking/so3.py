@@ -21,6 +21,7 @@ from calib_ros.core.errors import InputError
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 
 def _hat(v: FloatArray) -> FloatArray:
@@ -153,20 +154,7 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     """
     theta2 = np.einsum("ni,ni->n", phi, phi)
     small6, small4 = theta2 < 1e-6, theta2 < 1e-4
-    t2 = np.where(small6, 1.0, theta2)  # no 0 / 0 where the series replaces the closed form
-    th = np.sqrt(t2)
-    s, c = np.sin(th), np.cos(th)
-    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
-    a_cl = (1.0 - c) / t2
-    b_cl = (th - s) / (t2 * th)
-    a = np.where(small6, a_ser, a_cl)[:, None]
-    b = np.where(small6, b_ser, b_cl)[:, None]
-    rb = np.where(small4, b_ser, b_cl)[:, None]
-    da = np.where(small4, -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
-                  (th * s - 2.0 * (1.0 - c)) / (t2 * t2))
-    db = np.where(small4, -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0,
-                  (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th))
+    a, b, rb, da, db = _rate_coefficients(theta2, small6, small4)
     p_d = _cross_batch(phi, phi_d)
     pp_d = _cross_batch(phi, p_d)
     p_dd = _cross_batch(phi, phi_dd)
@@ -176,6 +164,39 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     alpha = (phi_dd + a * p_dd + b * pp_dd + (da * pd)[:, None] * p_d
              + (db * pd)[:, None] * pp_d + rb * _cross_batch(phi_d, p_d))
     return omega, alpha
+
+
+def _rate_coefficients(theta2: FloatArray, small6: BoolArray, small4: BoolArray
+                       ) -> tuple[FloatArray, ...]:
+    """a, b (series below theta^2 = 1e-6), rb = b, a'/theta, b'/theta (below 1e-4), as arrays.
+
+    The coefficients of :func:`_angular_rates_batch`: a, b and rb as (n, 1) columns, da and
+    db as (n,). Where every row takes the series (the usual case: phi is the offset from
+    the sample nearest the query) or every row the closed form, only that one is
+    evaluated (np.where would pick the same values).
+    """
+    if small6.all():  # then small4 too
+        a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
+        b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
+        return (a_ser[:, None], b_ser[:, None], b_ser[:, None],
+                -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
+                -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0)
+    closed = not small4.any()  # then not small6 either
+    t2 = theta2 if closed else np.where(small6, 1.0, theta2)  # no 0 / 0 under the series
+    th = np.sqrt(t2)
+    s, c = np.sin(th), np.cos(th)
+    a_cl = (1.0 - c) / t2
+    b_cl = (th - s) / (t2 * th)
+    da_cl = (th * s - 2.0 * (1.0 - c)) / (t2 * t2)
+    db_cl = (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th)
+    if closed:
+        return a_cl[:, None], b_cl[:, None], b_cl[:, None], da_cl, db_cl
+    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
+    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
+    return (np.where(small6, a_ser, a_cl)[:, None], np.where(small6, b_ser, b_cl)[:, None],
+            np.where(small4, b_ser, b_cl)[:, None],
+            np.where(small4, -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0, da_cl),
+            np.where(small4, -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0, db_cl))
 
 
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
@@ -246,10 +267,14 @@ def _exp_batch(phi: FloatArray) -> FloatArray:
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)  # no 0 / 0 (no np.errstate context either)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    half = np.sin(0.5 * safe) / safe
-    b = np.where(small, 0.5 - theta2 / 24.0, 2.0 * half * half)
+    if small.all():  # the series only (np.where would pick them; the usual case: a small offset)
+        a = 1.0 - theta2 / 6.0
+        b = 0.5 - theta2 / 24.0
+    else:
+        safe = np.where(small, 1.0, theta)  # no 0 / 0 (no np.errstate context either)
+        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+        half = np.sin(0.5 * safe) / safe
+        b = np.where(small, 0.5 - theta2 / 24.0, 2.0 * half * half)
     R = (b[:, None, None] * phi[:, :, None]) * phi[:, None, :]
     ap = a[:, None] * phi
     c = np.cos(theta)
