@@ -146,5 +146,6 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     var[:, 4] = s2[:, 3:] * g[1] / h**2 + b2[:, 3:]
     var[:, 3] = s2[:, :3] * 4.0 * g[2] / h**4 + c2[:, :3]
     var[:, 5] = s2[:, 3:] * 4.0 * g[2] / h**4 + c2[:, 3:]
-    return (value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var,
-            np.stack([s2, b2, c2], axis=1))
+    s2_b2_c2 = np.empty((B, 3, 6))  # (np.stack's checks cost more than the copies)
+    s2_b2_c2[:, 0], s2_b2_c2[:, 1], s2_b2_c2[:, 2] = s2, b2, c2
+    return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2

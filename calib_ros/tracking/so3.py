@@ -171,32 +171,39 @@ def _rate_coefficients(theta2: FloatArray, small6: BoolArray, small4: BoolArray
     """a, b (series below theta^2 = 1e-6), rb = b, a'/theta, b'/theta (below 1e-4), as arrays.
 
     The coefficients of :func:`_angular_rates_batch`: a, b and rb as (n, 1) columns, da and
-    db as (n,). Where every row takes the series (the usual case: phi is the offset from
-    the sample nearest the query) or every row the closed form, only that one is
-    evaluated (np.where would pick the same values).
+    db as (n,). A coefficient that every row takes from its series (or every row from its
+    closed form) is evaluated that way only: np.where would pick the same values.
     """
-    if small6.all():  # then small4 too
-        a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-        b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
-        return (a_ser[:, None], b_ser[:, None], b_ser[:, None],
-                -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
-                -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0)
-    closed = not small4.any()  # then not small6 either
-    t2 = theta2 if closed else np.where(small6, 1.0, theta2)  # no 0 / 0 under the series
-    th = np.sqrt(t2)
-    s, c = np.sin(th), np.cos(th)
-    a_cl = (1.0 - c) / t2
-    b_cl = (th - s) / (t2 * th)
-    da_cl = (th * s - 2.0 * (1.0 - c)) / (t2 * t2)
-    db_cl = (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th)
-    if closed:
-        return a_cl[:, None], b_cl[:, None], b_cl[:, None], da_cl, db_cl
-    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
-    return (np.where(small6, a_ser, a_cl)[:, None], np.where(small6, b_ser, b_cl)[:, None],
-            np.where(small4, b_ser, b_cl)[:, None],
-            np.where(small4, -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0, da_cl),
-            np.where(small4, -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0, db_cl))
+    all6, any6 = bool(small6.all()), bool(small6.any())
+    all4, any4 = bool(small4.all()), bool(small4.any())
+    closed: list[FloatArray] = []
+
+    def closed_forms() -> list[FloatArray]:
+        if not closed:
+            t2 = np.where(small6, 1.0, theta2) if any6 else theta2  # no 0 / 0 under a series
+            th = np.sqrt(t2)
+            s, c = np.sin(th), np.cos(th)
+            closed.extend(((1.0 - c) / t2, (th - s) / (t2 * th),
+                           (th * s - 2.0 * (1.0 - c)) / (t2 * t2),
+                           (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th)))
+        return closed
+
+    def pick(small: BoolArray, every: bool, some: bool, series: FloatArray | None,
+             i: int) -> FloatArray:
+        if every:
+            assert series is not None
+            return series
+        cl = closed_forms()[i]
+        return cl if not some else np.where(small, series, cl)
+
+    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0 if any6 else None
+    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0 if any4 else None
+    da_ser = -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0 if any4 else None
+    db_ser = -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0 if any4 else None
+    return (pick(small6, all6, any6, a_ser, 0)[:, None],
+            pick(small6, all6, any6, b_ser, 1)[:, None],
+            pick(small4, all4, any4, b_ser, 1)[:, None],
+            pick(small4, all4, any4, da_ser, 2), pick(small4, all4, any4, db_ser, 3))
 
 
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
@@ -234,7 +241,8 @@ def _log_batch(M: FloatArray) -> FloatArray:
     # Written out: scipy's validating conversion dominated the per-frame cost of the
     # tracker's kinematics.
     tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
-    theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+    # np.clip's value by two ufuncs (its dispatch costs more on a few rows)
+    theta = np.arccos(np.minimum(np.maximum(0.5 * (tr - 1.0), -1.0), 1.0))
     # vex(M - M^T) by one fancy index (saves a stack of three differences).
     v = (M - M.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]
     small = theta < 1e-4
@@ -267,7 +275,11 @@ def _exp_batch(phi: FloatArray) -> FloatArray:
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
-    if small.all():  # the series only (np.where would pick them; the usual case: a small offset)
+    if not small.any():  # the closed forms only (np.where would pick them)
+        a = np.sin(theta) / theta
+        half = np.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    elif small.all():  # the series only
         a = 1.0 - theta2 / 6.0
         b = 0.5 - theta2 / 24.0
     else:
