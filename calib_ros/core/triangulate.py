@@ -356,8 +356,8 @@ def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray
         Xc = X if ident else X @ rig.Rt[k] + rig.t[k]
         proj, jac = cv2.projectPoints(Xc, _ZERO3, _ZERO3, K, D)
         r[k] = proj.reshape(N, 2) - uv[k]
-        J[k] = jac[:, 3:6].reshape(N, 2, 3) if ident else \
-            jac[:, 3:6].reshape(N, 2, 3) @ rig.R[k]
+        # one (2N, 3) @ (3, 3) product (a third of the broadcast one's cost, the same bits)
+        J[k] = (jac[:, 3:6] if ident else jac[:, 3:6] @ rig.R[k]).reshape(N, 2, 3)
         if not Xc[:, 2].min() > 0:  # (NaN: not behind, as the comparison below says)
             behind = Xc[:, 2] <= 0
             r[k, behind] = np.nan
@@ -507,8 +507,8 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
         return r, f, Jw
 
     r, f, Jw = evaluate(X)
-    behind = np.flatnonzero(~np.isfinite(f).all(axis=1))
-    if len(behind):
+    if not np.isfinite(f).all():
+        behind = np.flatnonzero(~np.isfinite(f).all(axis=1))
         raise DegenerateGeometryError(
             f"initial points {behind[:10].tolist()} are at or behind a camera (wrong "
             "correspondence?); drop them before refining"
@@ -528,10 +528,12 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
         ok = np.isfinite(cost_try) & (cost_try <= cost)
         if ok.all():
             X, r, f, Jw, cost = X_try, r_try, f_try, Jw_try, cost_try
-        else:
-            X, f, Jw, cost = X.copy(), f.copy(), Jw.copy(), cost.copy()
-            r = r.copy()
-            X[ok], f[ok], Jw[ok], cost[ok] = X_try[ok], f_try[ok], Jw_try[ok], cost_try[ok]
+        else:  # the accepted steps' rows (np.where: the same values as masked copies)
+            X = np.where(ok[:, None], X_try, X)
+            f = np.where(ok[:, None], f_try, f)
+            Jw = np.where(ok[:, None, None], Jw_try, Jw)
+            cost = np.where(ok, cost_try, cost)
+            r = r.copy()  # (C order, as the rms below sums it)
             r[:, ok] = r_try[:, ok]
         JT = Jw.transpose(0, 2, 1)
         H = JT @ Jw

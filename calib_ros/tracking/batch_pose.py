@@ -53,6 +53,7 @@ def _hat_basis() -> FloatArray:
 
 
 _HAT = _hat_basis()
+_EYE3, _EYE7 = np.eye(3), np.eye(7)
 _HAT_T = _HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
@@ -191,7 +192,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     c = 0.5 * w
     C = (c @ _HAT).reshape(-1, 3, 3)
     k = 2.0 / (1.0 + np.einsum("bi,bi->b", c, c))
-    return np.eye(3) + k[:, None, None] * (C + C @ C)
+    return _EYE3 + k[:, None, None] * (C + C @ C)
 
 
 class BatchReprojection:
@@ -250,8 +251,10 @@ class BatchReprojection:
             proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
                                           self._D[cam])
             res[sl] = proj.reshape(-1, 2) - uv[sl]
-            j = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam (tvec columns at rvec = 0)
-            Jx[sl] = j if cam == 0 else j @ self._R  # d u / d x_left
+            j = jac[:, 3:6]  # d u / d x_cam (tvec columns at rvec = 0), 2 rows per point
+            # d u / d x_left; one (2n, 3) @ (3, 3) product (a third of the broadcast one's
+            # cost, the same bits)
+            Jx[sl] = (j if cam == 0 else j @ self._R).reshape(-1, 2, 3)
         # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
         J[:, :, 3:6] = Jx @ (RX @ _HAT_T).reshape(-1, 3, 3)
         J[:, :, 6] = inward
@@ -320,7 +323,7 @@ class BatchReprojection:
             w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
             # a body left with too few observations: kept solvable, reported inconsistent
             few = (np.bincount(body, weights=inlier, minlength=B) < 4)[:, None, None]
-            prior_p = prior + few * np.eye(7)
+            prior_p = prior + few * _EYE7
             lengths: list[FloatArray] = []
             for it in range(iterations):
                 res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
