@@ -104,6 +104,10 @@ class BatchedFiducials:
             table = np.full(int(b.point_ids.max()) + 1 if len(b.point_ids) else 1, -1, np.int64)
             table[b.point_ids] = np.arange(len(b.point_ids))
             self._pid_row.append(table)
+        # model point (body frame) by (body, point id): one lookup for a frame's points
+        self._model_of = np.zeros((len(self.bodies), max(len(t) for t in self._pid_row), 3))
+        for k, b in enumerate(self.bodies):
+            self._model_of[k, b.point_ids] = b.points
         self._r2_unit = float(chi2.isf(2.0 * chi2.sf(o.k_sigma**2, 1), 2))
         # The batched fit's floor: the corner inset is a parameter there and the corner
         # noise sigma_c is estimated from the same residuals, any floor included (adding
@@ -195,10 +199,12 @@ class BatchedFiducials:
                                       minlength=len(ks))
                           / np.maximum(np.bincount(j_row[there], minlength=len(ks)), 1))
         bad = np.flatnonzero(~fit.inliers)
+        rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
+        for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
+            rejected_of.setdefault(j, set()).add(p)
         for j in np.flatnonzero(ok).tolist():
             k = int(ks[j])
-            rejected = tuple(sorted({int(p) for p in out_pid[bad[obs_body[bad] == j]]})) \
-                if len(bad) else ()
+            rejected = tuple(sorted(rejected_of.get(j, ())))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
                                 int(fit.n_obs[j]), rejected, float(rms[j]),
                                 float(fit.chi2[j]),
@@ -234,18 +240,18 @@ class BatchedFiducials:
         rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
         rows = rows[np.argsort(body_of[rows], kind="stable")]
         kb = body_of[rows]
-        model_tri = np.empty((len(rows), 3))
+        model_tri = self._model_of[kb, pid[rows]]
         if len(rows):
             ks, first, n_tri = _runs(kb)
-            for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
-                model_tri[a0:a0 + n] = self.bodies[k].points[
-                    self._pid_row[k][pid[rows[a0:a0 + n]]]]
             good = n_tri >= 3
-            if good.any():
+            if good.all():  # (every row kept: the arrays as they are)
+                Rk, tk, spread_ok = kabsch_batch(model_tri, X[rows], first)
+            elif good.any():
                 keep_rows = np.repeat(good, n_tri)
                 starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
                 Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
                                                  starts)
+            if good.any():
                 if o.world is not None:  # the fit is in the left camera frame
                     Rk = self._R_wl.T @ Rk
                     tk = (tk - self._t_wl) @ self._R_wl

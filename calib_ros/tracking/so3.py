@@ -190,11 +190,12 @@ def _rate_coefficients(theta2: FloatArray, small6: BoolArray, small4: BoolArray
 
     def pick(small: BoolArray, every: bool, some: bool, series: FloatArray | None,
              i: int) -> FloatArray:
-        if every:
-            assert series is not None
-            return series
-        cl = closed_forms()[i]
-        return cl if not some else np.where(small, series, cl)
+        cl = None if every else closed_forms()[i]
+        if not some:
+            assert cl is not None
+            return cl
+        assert series is not None  # (some rows take the series: it was evaluated)
+        return series if cl is None else np.where(small, series, cl)
 
     a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0 if any6 else None
     b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0 if any4 else None

@@ -301,8 +301,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
         X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r)
         t3 = clock()
-        body_of, pid = body_of[keep_rows], pid[keep_rows]
-        dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
+        if len(keep_rows) < len(body_of):  # (all kept: rows 0..N-1, the arrays as they are)
+            body_of, pid = body_of[keep_rows], pid[keep_rows]
+            dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
         unlabelled = self._label(X, C, body_of, pid, dot_l, dot_r)
         t3b = clock()
         results: list[BodyResult] = []
@@ -354,6 +355,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
             r: the body's tracked result (world frame).
         """
         R, t = r.pose()
+        if self.options.world is None:  # (the identity transform would change no bit)
+            self._last_pose[k] = (stamp_ns, R, t)
+            return
         self._last_pose[k] = (stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
@@ -459,9 +463,12 @@ class Tracker(BatchedFiducials, PerBodyFits):
             self._sigma2_weight = w + n
         sigma = np.sqrt(self._sigma2)
         ok = np.sqrt(2.0) * rms <= o.k_sigma * sigma
-        rows = tri.indices[ok]
-        X = tri.points[ok]
-        C = self._sigma2 * tri.covariance[ok]
+        if ok.all():  # (nothing rejected: the arrays as they are)
+            rows, X, C = tri.indices, tri.points, self._sigma2 * tri.covariance
+        else:
+            rows = tri.indices[ok]
+            X = tri.points[ok]
+            C = self._sigma2 * tri.covariance[ok]
         if self.options.world is not None:  # (the identity transform would change no bit)
             X = X @ self._R_wl.T + self._t_wl
             C = self._R_wl @ C @ self._R_wl.T
