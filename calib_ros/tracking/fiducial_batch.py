@@ -288,36 +288,42 @@ class BatchedFiducials:
         sides: list[IntArray] = []
         owners: list[IntArray] = []
         pids: list[IntArray] = []
+        started = np.append(has_start, False)  # owner -1 (no body) picks the False
         for d, dets in fid.items():
             owner, corner_tab, centre_tab = self._fid_tab[d]
             for side, det in enumerate(dets):
                 if not len(det):
                     continue
                 own = owner[det.ids]
-                sel = own >= 0
-                sel[sel] = has_start[own[sel]]
-                if not sel.any():
+                sel = started[own]
+                every = bool(sel.all())  # (then the arrays as they are: the same rows)
+                if not every and not sel.any():
                     continue
-                use_c = self._obs_corners[own[sel]]
-                ids = det.ids[sel]
-                centres = centers[(d, side)][sel]
-                if use_c.any():
-                    c = det.corners[sel][use_c]  # (m, 4, 2)
-                    dirs = centres[use_c][:, None, :] - c
+                if not every:
+                    own = own[sel]
+                ids = det.ids if every else det.ids[sel]
+                centres = centers[(d, side)] if every else centers[(d, side)][sel]
+                corners = det.corners if every else det.corners[sel]
+                use_c = self._obs_corners[own]
+                all_c = bool(use_c.all())
+                if all_c or use_c.any():
+                    c = corners if all_c else corners[use_c]  # (m, 4, 2)
+                    idc = ids if all_c else ids[use_c]
+                    dirs = (centres if all_c else centres[use_c])[:, None, :] - c
                     # np.linalg.norm's own arithmetic, without its dispatch
                     dirs /= np.maximum(np.sqrt(np.add.reduce(dirs * dirs, axis=2,
                                                              keepdims=True)), 1e-9)
-                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
+                    models.append(corner_tab[idc].reshape(-1, 3))
                     uvs.append(c.reshape(-1, 2))
                     inward.append(dirs.reshape(-1, 2))
-                    owners.append(np.repeat(own[sel][use_c], 4))
-                    pids.append((4 * ids[use_c, None] + _ARANGE4).reshape(-1))
-                    sides.append(np.full(4 * int(use_c.sum()), side))
-                if not use_c.all():
+                    owners.append(np.repeat(own if all_c else own[use_c], 4))
+                    pids.append((4 * idc[:, None] + _ARANGE4).reshape(-1))
+                    sides.append(np.full(4 * len(idc), side))
+                if not all_c:
                     models.append(centre_tab[ids[~use_c]])
                     uvs.append(centres[~use_c])
                     inward.append(np.zeros((int((~use_c).sum()), 2)))
-                    owners.append(own[sel][~use_c])
+                    owners.append(own[~use_c])
                     pids.append(ids[~use_c])
                     sides.append(np.full(int((~use_c).sum()), side))
         return models, uvs, inward, sides, owners, pids
