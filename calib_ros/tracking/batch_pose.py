@@ -290,10 +290,10 @@ class BatchReprojection:
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)
         counts = np.bincount(body, minlength=B)
-        # one-hot rows of the residual vector (2 per observation) per body: the per-body
-        # normal equations J_b^T J_b and J_b^T r_b as one matrix product each
-        onehot = np.zeros((len(body), B))
-        onehot[self._rows(len(body)), body] = 1.0
+        # the residual vector's rows (2 per observation) in their body's block of M: the
+        # per-body normal equations J_b^T J_b and J_b^T r_b as one matrix product each
+        M_rows = np.zeros((2 * len(body), B, 7))
+        rows2, body2 = self._rows(2 * len(body)), np.repeat(body, 2)
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
         has_inset = np.bincount(body, weights=np.abs(inward).sum(axis=1), minlength=B) > 0
@@ -320,7 +320,7 @@ class BatchReprojection:
 
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
-            w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
+            inlier2 = np.repeat(inlier, 2)[:, None]  # per residual row
             # a body left with too few observations: kept solvable, reported inconsistent
             few = (np.bincount(body, weights=inlier, minlength=B) < 4)[:, None, None]
             prior_p = prior + few * _EYE7
@@ -328,7 +328,11 @@ class BatchReprojection:
             for it in range(iterations):
                 res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
                 Jf = J.reshape(-1, 7)
-                M = (w * Jf[:, None, :]).reshape(len(Jf), 7 * B).T  # (7B, 2P)
+                # (7B, 2P): each residual row's Jacobian in its body's block, zero elsewhere
+                # and for outliers (the block rows written in place: half the cost of a
+                # broadcast product with the one-hot weights, the same values)
+                M_rows[rows2, body2] = Jf * inlier2
+                M = M_rows.reshape(len(Jf), 7 * B).T
                 H = (M @ Jf).reshape(B, 7, 7) + prior_p
                 g = (M @ res.reshape(-1)).reshape(B, 7)
                 try:
