@@ -134,22 +134,14 @@ def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
     V = Vt.transpose(0, 2, 1)
     Ut = U.transpose(0, 2, 1)
     R = V @ Ut
-    # det(V) det(U) = det(V U^T) = +-1: its sign by the rule of Sarrus (np.linalg.det's
-    # two batched calls cost more than all the rest); a reflection gets diag(1, 1, -1)
-    flip = _det3_batch(R) < 0
+    # det(V) det(U) = det(V U^T) = +-1: one determinant instead of two; a reflection gets
+    # diag(1, 1, -1)
+    flip = np.linalg.det(R) < 0
     if flip.any():
         V[flip, :, 2] *= -1.0
         R = V @ Ut
     t = y0 - np.einsum("bij,bj->bi", R, x0)
     return R, t, ok
-
-
-def _det3_batch(A: FloatArray) -> FloatArray:
-    """(B,) determinants of (B, 3, 3) matrices by the rule of Sarrus."""
-    a, b, c = A[:, 0], A[:, 1], A[:, 2]
-    return (a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
-            - a[:, 1] * (b[:, 0] * c[:, 2] - b[:, 2] * c[:, 0])
-            + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]))
 
 
 def _spread_of(xw: FloatArray, xc: FloatArray, starts: IntArray) -> BoolArray:
