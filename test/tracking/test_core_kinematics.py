@@ -104,6 +104,22 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         omega, alpha = _angular_rates(phis[i], phids[i], phidds[i])
         assert np.allclose(omegas[i], omega, rtol=0, atol=1e-14)
         assert np.allclose(alphas[i], alpha, rtol=0, atol=1e-14)
+    # batches whose rows all take the same branch of each coefficient (the batched path
+    # then evaluates only that branch): below 1e-6, between 1e-6 and 1e-4, above 1e-4
+    for lo, hi in ((0.0, 1e-6), (1e-6, 1e-4), (1e-4, 9.0), (0.0, 9.0)):
+        theta2 = rng.uniform(lo, hi, 6)
+        phis = rng.normal(size=(6, 3))
+        phis *= np.sqrt(theta2 / np.einsum("ni,ni->n", phis, phis))[:, None]
+        phids, phidds = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+        omegas, alphas = _angular_rates_batch(phis, phids, phidds)
+        for i in range(6):
+            omega, alpha = _angular_rates(phis[i], phids[i], phidds[i])
+            assert np.allclose(omegas[i], omega, rtol=0, atol=1e-14)
+            assert np.allclose(alphas[i], alpha, rtol=0, atol=1e-14)
+    for sc in (1e-9, 1e-5, 0.1, 3.0):  # the exp map with every row on one side of 1e-4
+        vecs = rng.normal(size=(5, 3)) * sc
+        assert np.allclose(_exp_batch(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
+                           atol=1e-15)
     vecs = np.concatenate([rng.normal(size=(20, 3)) * sc for sc in (1e-9, 1e-5, 1e-4, 0.1, 3.0)]
                           + [np.zeros((1, 3)), np.array([[np.pi, 0.0, 0.0]])])
     assert np.allclose(_exp_batch(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,

@@ -81,6 +81,37 @@ def test_kabsch_batch_is_the_rigid_fit_of_each_body() -> None:
     assert not ok[0]
 
 
+def test_kabsch_batch_matches_scipy_with_weights_and_near_reflections() -> None:
+    """Each body's R is scipy's weighted Kabsch (align_vectors) of the centred points, a
+    proper rotation even where the best orthogonal fit is a reflection (mirrored data);
+    unit weights and no weights give the same bits (the spread test is cached)."""
+    rng = np.random.default_rng(23)
+    n = [4, 3, 6, 5]
+    model = [rng.normal(0, 0.05, (k, 3)) for k in n]
+    R, t = _poses(rng, len(n))
+    mirror = np.diag([1.0, 1.0, -1.0])
+    meas = [m @ (mirror if b % 2 else np.eye(3)) @ R[b].T + t[b]
+            + rng.normal(0, 2e-3, m.shape) for b, m in enumerate(model)]
+    starts = np.concatenate([[0], np.cumsum(n)[:-1]])
+    X, Y = np.concatenate(model), np.concatenate(meas)
+    w = rng.uniform(0.5, 2.0, len(X))
+    for weights in (None, w):
+        Rb, tb, ok = kabsch_batch(X, Y, starts, weights)
+        assert ok.all()
+        for b in range(len(n)):
+            sl = slice(starts[b], starts[b] + n[b])
+            wb = np.ones(n[b]) if weights is None else weights[sl]
+            x0 = np.average(X[sl], axis=0, weights=wb)
+            y0 = np.average(Y[sl], axis=0, weights=wb)
+            ref, _ = Rotation.align_vectors(Y[sl] - y0, X[sl] - x0, weights=wb)
+            np.testing.assert_allclose(Rb[b], ref.as_matrix(), atol=1e-9)
+            assert np.isclose(np.linalg.det(Rb[b]), 1.0)
+            np.testing.assert_allclose(tb[b], y0 - Rb[b] @ x0, atol=1e-12)
+    for a, b in zip(kabsch_batch(X, Y, starts), kabsch_batch(X, Y, starts, np.ones(len(X))),
+                    strict=True):
+        assert np.array_equal(a, b)
+
+
 def test_cayley_retraction_is_a_rotation_equal_to_exp_to_second_order() -> None:
     rng = np.random.default_rng(22)
     for scale in (1e-2, 1e-3):

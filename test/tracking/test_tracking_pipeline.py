@@ -30,6 +30,7 @@ from calib_ros.tracking.tracker import (
     Tracker,
     TrackerOptions,
     WorldFrame,
+    _median,
     load_bodies,
     load_stereo_calibration,
 )
@@ -320,3 +321,12 @@ def test_ambiguous_dot_body_is_refused(dots_scene) -> None:
                                                [0, 0.1, 0.0]]))
     with pytest.raises(InputError, match="cannot be told apart"):
         _tracker(scene, [square])
+
+
+def test_noise_median_is_numpys() -> None:
+    """The pixel-noise estimate's median (a sort) is np.median's value, NaN included."""
+    rng = np.random.default_rng(31)
+    for n in range(1, 30):
+        v = rng.gamma(1.0, 0.1, n)
+        assert _median(v) == float(np.median(v))
+    assert np.isnan(_median(np.array([0.1, np.nan, 0.2])))
