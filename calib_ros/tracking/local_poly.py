@@ -140,12 +140,12 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
             b2 = (both_hi[1] @ Y / h_hi - rate) ** 2
         else:
             c2 = (2.0 * (both_hi[2] @ Y) / h_hi**2 - accel) ** 2
+    # rows (position, rotation) of each quantity at once: s2 as (B, 2, 3) blocks
     var = np.empty((B, 6, 3))
-    var[:, 0], var[:, 1] = s2[:, :3] * g[0], s2[:, 3:] * g[0]
-    var[:, 2] = s2[:, :3] * g[1] / h**2 + b2[:, :3]
-    var[:, 4] = s2[:, 3:] * g[1] / h**2 + b2[:, 3:]
-    var[:, 3] = s2[:, :3] * 4.0 * g[2] / h**4 + c2[:, :3]
-    var[:, 5] = s2[:, 3:] * 4.0 * g[2] / h**4 + c2[:, 3:]
+    s2_pr = s2.reshape(B, 2, 3)
+    var[:, 0:2] = s2_pr * g[0]
+    var[:, 2::2] = s2_pr * g[1] / h**2 + b2.reshape(B, 2, 3)  # velocity, angular velocity
+    var[:, 3::2] = s2_pr * 4.0 * g[2] / h**4 + c2.reshape(B, 2, 3)  # the accelerations
     s2_b2_c2 = np.empty((B, 3, 6))  # (np.stack's checks cost more than the copies)
     s2_b2_c2[:, 0], s2_b2_c2[:, 1], s2_b2_c2[:, 2] = s2, b2, c2
     return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2

@@ -155,10 +155,12 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     theta2 = np.einsum("ni,ni->n", phi, phi)
     small6, small4 = theta2 < 1e-6, theta2 < 1e-4
     a, b, rb, da, db = _rate_coefficients(theta2, small6, small4)
-    p_d = _cross_batch(phi, phi_d)
-    pp_d = _cross_batch(phi, p_d)
-    p_dd = _cross_batch(phi, phi_dd)
-    pp_dd = _cross_batch(phi, p_dd)
+    # phi's shifted columns once for its four cross products
+    u1, u2 = phi[:, _CYC1], phi[:, _CYC2]
+    p_d = u1 * phi_d[:, _CYC2] - u2 * phi_d[:, _CYC1]
+    pp_d = u1 * p_d[:, _CYC2] - u2 * p_d[:, _CYC1]
+    p_dd = u1 * phi_dd[:, _CYC2] - u2 * phi_dd[:, _CYC1]
+    pp_dd = u1 * p_dd[:, _CYC2] - u2 * p_dd[:, _CYC1]
     omega = phi_d + a * p_d + b * pp_d
     pd = np.einsum("ni,ni->n", phi, phi_d)
     alpha = (phi_dd + a * p_dd + b * pp_dd + (da * pd)[:, None] * p_d
