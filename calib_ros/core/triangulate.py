@@ -239,7 +239,7 @@ def _linear(P: FloatArray, uv: FloatArray,
     b = np.empty((N, 3 * M))
     b[:] = b0
     # Column equilibration (exact: the solution is unscaled afterwards), then batched QR.
-    scale = np.linalg.norm(A, axis=1, keepdims=True)
+    scale = _norms(A, 1, keepdims=True)
     Q, Rq = np.linalg.qr(A / scale)
     x = np.linalg.solve(Rq, np.einsum("nji,nj->ni", Q, b)[..., None])[..., 0]
     return x[:, :3] / scale[:, 0, :3]
@@ -332,6 +332,13 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
 
 
 _ZERO3 = np.zeros(3)
+
+
+def _norms(a: FloatArray, axis: int, *, keepdims: bool = False) -> FloatArray:
+    """np.linalg.norm(a, axis=axis) of a real array: its arithmetic without its dispatch."""
+    # (the dispatch costs more than the arithmetic on a frame's few points)
+    out: FloatArray = np.sqrt(np.add.reduce(a * a, axis=axis, keepdims=keepdims))
+    return out
 _EYE3 = np.eye(3)
 
 
@@ -545,7 +552,7 @@ def _refine(rig: _Rig, uv: FloatArray, X: FloatArray, w: FloatArray, max_iterati
         small = step2 <= step_tol**2
         if small.all():  # the common exit: the xtol test below cannot change it
             break
-        small |= np.linalg.norm(h, axis=1) <= xtol * (np.linalg.norm(X, axis=1) + xtol)
+        small |= _norms(h, 1) <= xtol * (_norms(X, 1) + xtol)
         if small.all():
             break
     covariance = np.linalg.inv(H)
