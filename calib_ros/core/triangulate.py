@@ -337,7 +337,9 @@ _ZERO3 = np.zeros(3)
 def _norms(a: FloatArray, axis: int, *, keepdims: bool = False) -> FloatArray:
     """np.linalg.norm(a, axis=axis) of a real array: its arithmetic without its dispatch."""
     # (the dispatch costs more than the arithmetic on a frame's few points)
-    out: FloatArray = np.sqrt(np.add.reduce(a * a, axis=axis, keepdims=keepdims))
+    s = np.add.reduce(a * a, axis=axis, keepdims=True) if keepdims else \
+        np.add.reduce(a * a, axis=axis)
+    out: FloatArray = np.sqrt(s)
     return out
 _EYE3 = np.eye(3)
 
