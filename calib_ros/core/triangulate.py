@@ -367,7 +367,7 @@ def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray
         r[k] = proj.reshape(N, 2) - uv[k]
         # one (2N, 3) @ (3, 3) product (a third of the broadcast one's cost, the same bits)
         J[k] = (jac[:, 3:6] if ident else jac[:, 3:6] @ rig.R[k]).reshape(N, 2, 3)
-        if not Xc[:, 2].min() > 0:  # (NaN: not behind, as the comparison below says)
+        if N and not Xc[:, 2].min() > 0:  # (NaN: not behind, as the comparison below says)
             behind = Xc[:, 2] <= 0
             r[k, behind] = np.nan
             J[k, behind] = np.nan

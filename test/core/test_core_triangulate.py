@@ -299,3 +299,15 @@ def test_plane_intersection_is_exact_and_refuses_parallel_rays() -> None:
         intersect_plane(P0, np.array([[320.0, 240.0]]), np.array([0, 0, 1.0, 1.0]))
     with pytest.raises(InputError, match="no normal"):
         intersect_plane(P0, np.array([[320.0, 240.0]]), np.zeros(4))
+
+
+def test_kept_triangulator_with_no_point_left() -> None:
+    """No input point, or every one dropped (behind the cameras): empty results, no error."""
+    tri = stereo_triangulator(LEFT, RIGHT, R_LR, T_LR)
+    empty = tri([np.zeros((0, 2)), np.zeros((0, 2))], drop_degenerate=True)
+    assert len(empty) == 0 and empty.points.shape == (0, 3) and empty.dropped == ()
+    X = _points(np.random.default_rng(3), 2)
+    uv_l, uv_r = _project([LEFT, RIGHT], POSES, X)
+    uv_r += np.array([150.0, 0.0])  # both behind the cameras
+    gone = tri([uv_l, uv_r], drop_degenerate=True)
+    assert len(gone) == 0 and gone.dropped == (0, 1)
