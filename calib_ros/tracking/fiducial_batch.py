@@ -193,11 +193,14 @@ class BatchedFiducials:
         if len(rows):
             j_row = slot_of[kb]
             there = j_row >= 0
-            e = X[rows[there]] - np.einsum("nij,nj->ni", R_w[j_row[there]],
-                                           model_tri[there]) - t_w[j_row[there]]
-            rms = np.sqrt(np.bincount(j_row[there], weights=np.sum(e**2, axis=1),
+            if there.all():  # (every row's body fitted: the arrays as they are)
+                Xr, mr = X[rows], model_tri
+            else:
+                Xr, mr, j_row = X[rows[there]], model_tri[there], j_row[there]
+            e = Xr - np.einsum("nij,nj->ni", R_w[j_row], mr) - t_w[j_row]
+            rms = np.sqrt(np.bincount(j_row, weights=np.sum(e**2, axis=1),
                                       minlength=len(ks))
-                          / np.maximum(np.bincount(j_row[there], minlength=len(ks)), 1))
+                          / np.maximum(np.bincount(j_row, minlength=len(ks)), 1))
         bad = np.flatnonzero(~fit.inliers)
         rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
         for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
