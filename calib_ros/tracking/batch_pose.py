@@ -30,6 +30,7 @@ other doubt is reported inconsistent and left to the robust per-body path of the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -52,6 +53,7 @@ def _hat_basis() -> FloatArray:
 
 
 _HAT = _hat_basis()
+_EYE3, _EYE7 = np.eye(3), np.eye(7)
 _HAT_T = _HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
@@ -108,24 +110,62 @@ def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
         R (B, 3, 3), t (B, 3) with measured ~ R model + t, and ok (B,): False where the
         model points are collinear (rotation undetermined).
     """
-    w = np.ones(len(model)) if weights is None else np.asarray(weights, float)
-    wsum = np.add.reduceat(w, starts)
-    x0 = np.add.reduceat(model * w[:, None], starts) / wsum[:, None]
-    y0 = np.add.reduceat(measured * w[:, None], starts) / wsum[:, None]
     counts = np.diff(np.append(starts, len(model)))
-    xc = model - np.repeat(x0, counts, axis=0)
+    if weights is None:  # unit weights: every product by w would be exact, so none is formed
+        wsum = counts.astype(float)
+        x0 = np.add.reduceat(model, starts) / wsum[:, None]
+        y0 = np.add.reduceat(measured, starts) / wsum[:, None]
+        xc = model - np.repeat(x0, counts, axis=0)
+        xw = xc
+        # the model points' spread depends on the model points only: kept per pattern
+        ok = _spread_ok(np.ascontiguousarray(model, float).tobytes(),
+                        np.asarray(starts, np.int64).tobytes())
+    else:
+        w = np.asarray(weights, float)
+        wsum = np.add.reduceat(w, starts)
+        x0 = np.add.reduceat(model * w[:, None], starts) / wsum[:, None]
+        y0 = np.add.reduceat(measured * w[:, None], starts) / wsum[:, None]
+        xc = model - np.repeat(x0, counts, axis=0)
+        xw = xc * w[:, None]
+        ok = _spread_of(xw, xc, starts)
     yc = measured - np.repeat(y0, counts, axis=0)
-    H = np.add.reduceat((xc * w[:, None])[:, :, None] * yc[:, None, :], starts)
-    S = np.add.reduceat((xc * w[:, None])[:, :, None] * xc[:, None, :], starts)
-    ev = np.linalg.eigvalsh(S)  # ascending: the spread of the model points
-    ok = ev[:, 1] > (_SPREAD_RATIO**2) * np.maximum(ev[:, 2], 1e-300)
+    H = np.add.reduceat(xw[:, :, None] * yc[:, None, :], starts)
     U, _, Vt = np.linalg.svd(H)
     V = Vt.transpose(0, 2, 1)
-    d = np.sign(np.linalg.det(V) * np.linalg.det(U))
-    V[:, :, 2] *= d[:, None]  # diag(1, 1, det(V U^T)): a rotation, never a reflection
-    R = V @ U.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    R = V @ Ut
+    # det(V) det(U) = det(V U^T) = +-1: one determinant instead of two; a reflection gets
+    # diag(1, 1, -1)
+    flip = np.linalg.det(R) < 0
+    if flip.any():
+        V[flip, :, 2] *= -1.0
+        R = V @ Ut
     t = y0 - np.einsum("bij,bj->bi", R, x0)
     return R, t, ok
+
+
+def _spread_of(xw: FloatArray, xc: FloatArray, starts: IntArray) -> BoolArray:
+    """(B,) whether each body's centred model points are not collinear (kabsch_batch)."""
+    S = np.add.reduceat(xw[:, :, None] * xc[:, None, :], starts)
+    ev = np.linalg.eigvalsh(S)  # ascending: the spread of the model points
+    ok: BoolArray = ev[:, 1] > (_SPREAD_RATIO**2) * np.maximum(ev[:, 2], 1e-300)
+    return ok
+
+
+@lru_cache(maxsize=64)
+def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
+    """:func:`_spread_of` at unit weights, cached per model-point pattern (the arrays' bytes).
+
+    A tracker sees the same markers frame after frame: the spread test is then done once.
+    """
+    model = np.frombuffer(model_bytes, np.float64).reshape(-1, 3)
+    starts = np.frombuffer(starts_bytes, np.int64)
+    counts = np.diff(np.append(starts, len(model)))
+    x0 = np.add.reduceat(model, starts) / counts.astype(float)[:, None]
+    xc = model - np.repeat(x0, counts, axis=0)
+    ok = _spread_of(xc, xc, starts)
+    ok.setflags(write=False)
+    return ok
 
 
 def cayley_batch(w: FloatArray) -> FloatArray:
@@ -144,7 +184,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     c = 0.5 * w
     C = (c @ _HAT).reshape(-1, 3, 3)
     k = 2.0 / (1.0 + np.einsum("bi,bi->b", c, c))
-    return np.eye(3) + k[:, None, None] * (C + C @ C)
+    return _EYE3 + k[:, None, None] * (C + C @ C)
 
 
 class BatchReprojection:
@@ -203,8 +243,10 @@ class BatchReprojection:
             proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
                                           self._D[cam])
             res[sl] = proj.reshape(-1, 2) - uv[sl]
-            j = jac[:, 3:6].reshape(-1, 2, 3)  # d u / d x_cam (tvec columns at rvec = 0)
-            Jx[sl] = j if cam == 0 else j @ self._R  # d u / d x_left
+            j = jac[:, 3:6]  # d u / d x_cam (tvec columns at rvec = 0), 2 rows per point
+            # d u / d x_left; one (2n, 3) @ (3, 3) product (a third of the broadcast one's
+            # cost, the same bits)
+            Jx[sl] = (j if cam == 0 else j @ self._R).reshape(-1, 2, 3)
         # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
         J[:, :, 3:6] = Jx @ (RX @ _HAT_T).reshape(-1, 3, 3)
         J[:, :, 6] = inward
@@ -240,10 +282,10 @@ class BatchReprojection:
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)
         counts = np.bincount(body, minlength=B)
-        # one-hot rows of the residual vector (2 per observation) per body: the per-body
-        # normal equations J_b^T J_b and J_b^T r_b as one matrix product each
-        onehot = np.zeros((len(body), B))
-        onehot[self._rows(len(body)), body] = 1.0
+        # the residual vector's rows (2 per observation) in their body's block of M: the
+        # per-body normal equations J_b^T J_b and J_b^T r_b as one matrix product each
+        M_rows = np.zeros((2 * len(body), B, 7))
+        rows2, body2 = self._rows(2 * len(body)), np.repeat(body, 2)
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
         has_inset = np.bincount(body, weights=np.abs(inward).sum(axis=1), minlength=B) > 0
@@ -270,15 +312,19 @@ class BatchReprojection:
 
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
-            w = np.repeat(onehot * inlier[:, None], 2, axis=0)[:, :, None]
+            inlier2 = np.repeat(inlier, 2)[:, None]  # per residual row
             # a body left with too few observations: kept solvable, reported inconsistent
             few = (np.bincount(body, weights=inlier, minlength=B) < 4)[:, None, None]
-            prior_p = prior + few * np.eye(7)
+            prior_p = prior + few * _EYE7
             lengths: list[FloatArray] = []
             for it in range(iterations):
                 res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
                 Jf = J.reshape(-1, 7)
-                M = (w * Jf[:, None, :]).reshape(len(Jf), 7 * B).T  # (7B, 2P)
+                # (7B, 2P): each residual row's Jacobian in its body's block, zero elsewhere
+                # and for outliers (the block rows written in place: half the cost of a
+                # broadcast product with the one-hot weights, the same values)
+                M_rows[rows2, body2] = Jf * inlier2
+                M = M_rows.reshape(len(Jf), 7 * B).T
                 H = (M @ Jf).reshape(B, 7, 7) + prior_p
                 g = (M @ res.reshape(-1)).reshape(B, 7)
                 try:

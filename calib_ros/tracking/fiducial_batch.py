@@ -34,6 +34,23 @@ _NOISE_MEMORY = 400.0
 _RESTART_NS = 200_000_000
 
 
+_ARANGE4 = np.arange(4)
+
+
+def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
+    """np.unique(sorted_ids, return_index=True, return_counts=True) of a sorted array."""
+    # (np.unique's generality costs more than this on a frame's few bodies)
+    values: list[int] = []
+    first: list[int] = []
+    for i, v in enumerate(sorted_ids.tolist()):
+        if not values or v != values[-1]:
+            values.append(v)
+            first.append(i)
+    starts = np.array(first, np.int64)
+    return (np.array(values, np.int64), starts,
+            np.diff(np.append(starts, len(sorted_ids))))
+
+
 class BatchedFiducials:
     """The batched fiducial path (module docstring), a base class of the tracker.
 
@@ -87,6 +104,10 @@ class BatchedFiducials:
             table = np.full(int(b.point_ids.max()) + 1 if len(b.point_ids) else 1, -1, np.int64)
             table[b.point_ids] = np.arange(len(b.point_ids))
             self._pid_row.append(table)
+        # model point (body frame) by (body, point id): one lookup for a frame's points
+        self._model_of = np.zeros((len(self.bodies), max(len(t) for t in self._pid_row), 3))
+        for k, b in enumerate(self.bodies):
+            self._model_of[k, b.point_ids] = b.points
         self._r2_unit = float(chi2.isf(2.0 * chi2.sf(o.k_sigma**2, 1), 2))
         # The batched fit's floor: the corner inset is a parameter there and the corner
         # noise sigma_c is estimated from the same residuals, any floor included (adding
@@ -134,20 +155,24 @@ class BatchedFiducials:
         obs_body = slot[obs_owner]
         slot_of = np.append(slot, -1)  # body_of -1 (unlabelled) maps to -1
         right = np.concatenate(sides)
-        order = np.flatnonzero(obs_body >= 0)
-        order = order[np.argsort(right[order], kind="stable")]  # left rows, then right
-        obs_body = obs_body[order]
+        model_p, uv_p = np.concatenate(models), np.concatenate(uvs)
+        inward_p, out_pid = np.concatenate(inward), np.concatenate(pids)
+        n_left = int(np.count_nonzero(right == 0))
+        # left rows, then right; every observation's body fitted and the blocks already in
+        # that order (one dictionary): the arrays as they are (the same rows)
+        if not (obs_body.min() >= 0 and right[:n_left].max(initial=0) == 0):
+            order = np.flatnonzero(obs_body >= 0)
+            order = order[np.argsort(right[order], kind="stable")]
+            obs_body, model_p, uv_p = obs_body[order], model_p[order], uv_p[order]
+            inward_p, out_pid = inward_p[order], out_pid[order]
+            n_left = int(np.count_nonzero(right[order] == 0))
         s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
         s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
         assert self._batch is not None
-        fit = self._batch.fit(np.concatenate(models)[order], np.concatenate(uvs)[order],
-                              np.concatenate(inward)[order], obs_body,
-                              int(np.count_nonzero(right[order] == 0)), R0[ks], t0[ks],
+        fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0[ks], t0[ks],
                               s2=s2_b, r2_unit=self._r2_unit)
-        out_pid = np.concatenate(pids)[order]
         t_gate = self.clock()
         self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
-        n_left = int(np.count_nonzero(right[order] == 0))
         seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
         seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
         out: dict[int, BodyResult] = {}
@@ -168,16 +193,21 @@ class BatchedFiducials:
         if len(rows):
             j_row = slot_of[kb]
             there = j_row >= 0
-            e = X[rows[there]] - np.einsum("nij,nj->ni", R_w[j_row[there]],
-                                           model_tri[there]) - t_w[j_row[there]]
-            rms = np.sqrt(np.bincount(j_row[there], weights=np.sum(e**2, axis=1),
+            if there.all():  # (every row's body fitted: the arrays as they are)
+                Xr, mr = X[rows], model_tri
+            else:
+                Xr, mr, j_row = X[rows[there]], model_tri[there], j_row[there]
+            e = Xr - np.einsum("nij,nj->ni", R_w[j_row], mr) - t_w[j_row]
+            rms = np.sqrt(np.bincount(j_row, weights=np.sum(e**2, axis=1),
                                       minlength=len(ks))
-                          / np.maximum(np.bincount(j_row[there], minlength=len(ks)), 1))
+                          / np.maximum(np.bincount(j_row, minlength=len(ks)), 1))
         bad = np.flatnonzero(~fit.inliers)
+        rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
+        for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
+            rejected_of.setdefault(j, set()).add(p)
         for j in np.flatnonzero(ok).tolist():
             k = int(ks[j])
-            rejected = tuple(sorted({int(p) for p in out_pid[bad[obs_body[bad] == j]]})) \
-                if len(bad) else ()
+            rejected = tuple(sorted(rejected_of.get(j, ())))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
                                 int(fit.n_obs[j]), rejected, float(rms[j]),
                                 float(fit.chi2[j]),
@@ -213,18 +243,18 @@ class BatchedFiducials:
         rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
         rows = rows[np.argsort(body_of[rows], kind="stable")]
         kb = body_of[rows]
-        model_tri = np.empty((len(rows), 3))
+        model_tri = self._model_of[kb, pid[rows]]
         if len(rows):
-            ks, first, n_tri = np.unique(kb, return_index=True, return_counts=True)
-            for k, a0, n in zip(ks.tolist(), first.tolist(), n_tri.tolist(), strict=True):
-                model_tri[a0:a0 + n] = self.bodies[k].points[
-                    self._pid_row[k][pid[rows[a0:a0 + n]]]]
+            ks, first, n_tri = _runs(kb)
             good = n_tri >= 3
-            if good.any():
+            if good.all():  # (every row kept: the arrays as they are)
+                Rk, tk, spread_ok = kabsch_batch(model_tri, X[rows], first)
+            elif good.any():
                 keep_rows = np.repeat(good, n_tri)
                 starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
                 Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
                                                  starts)
+            if good.any():
                 if o.world is not None:  # the fit is in the left camera frame
                     Rk = self._R_wl.T @ Rk
                     tk = (tk - self._t_wl) @ self._R_wl
@@ -261,34 +291,42 @@ class BatchedFiducials:
         sides: list[IntArray] = []
         owners: list[IntArray] = []
         pids: list[IntArray] = []
+        started = np.append(has_start, False)  # owner -1 (no body) picks the False
         for d, dets in fid.items():
             owner, corner_tab, centre_tab = self._fid_tab[d]
             for side, det in enumerate(dets):
                 if not len(det):
                     continue
                 own = owner[det.ids]
-                sel = own >= 0
-                sel[sel] = has_start[own[sel]]
-                if not sel.any():
+                sel = started[own]
+                every = bool(sel.all())  # (then the arrays as they are: the same rows)
+                if not every and not sel.any():
                     continue
-                use_c = self._obs_corners[own[sel]]
-                ids = det.ids[sel]
-                centres = centers[(d, side)][sel]
-                if use_c.any():
-                    c = det.corners[sel][use_c]  # (m, 4, 2)
-                    dirs = centres[use_c][:, None, :] - c
-                    dirs /= np.maximum(np.linalg.norm(dirs, axis=2, keepdims=True), 1e-9)
-                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
+                if not every:
+                    own = own[sel]
+                ids = det.ids if every else det.ids[sel]
+                centres = centers[(d, side)] if every else centers[(d, side)][sel]
+                corners = det.corners if every else det.corners[sel]
+                use_c = self._obs_corners[own]
+                all_c = bool(use_c.all())
+                if all_c or use_c.any():
+                    c = corners if all_c else corners[use_c]  # (m, 4, 2)
+                    idc = ids if all_c else ids[use_c]
+                    dirs = (centres if all_c else centres[use_c])[:, None, :] - c
+                    # np.linalg.norm's own arithmetic, without its dispatch
+                    dirs /= np.maximum(np.sqrt(np.add.reduce(dirs * dirs, axis=2,
+                                                             keepdims=True)), 1e-9)
+                    models.append(corner_tab[idc].reshape(-1, 3))
                     uvs.append(c.reshape(-1, 2))
                     inward.append(dirs.reshape(-1, 2))
-                    owners.append(np.repeat(own[sel][use_c], 4))
-                    pids.append((4 * ids[use_c, None] + np.arange(4)).reshape(-1))
-                    sides.append(np.full(4 * int(use_c.sum()), side))
-                if not use_c.all():
+                    owners.append(np.repeat(own if all_c else own[use_c], 4))
+                    pids.append((4 * idc[:, None] + _ARANGE4).reshape(-1))
+                    sides.append(np.full(4 * len(idc), side))
+                if not all_c:
                     models.append(centre_tab[ids[~use_c]])
                     uvs.append(centres[~use_c])
                     inward.append(np.zeros((int((~use_c).sum()), 2)))
-                    owners.append(own[sel][~use_c])
+                    owners.append(own[~use_c])
                     pids.append(ids[~use_c])
                     sides.append(np.full(int((~use_c).sum()), side))
         return models, uvs, inward, sides, owners, pids
@@ -313,7 +351,7 @@ class BatchedFiducials:
             return
         dof = float(fit.dof[use].sum())
         s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
-        s2_hat = float(np.clip(s2_hat, 0.02**2, 5.0**2))
+        s2_hat = min(max(s2_hat, 0.02**2), 5.0**2)  # (np.clip's value, NaN passing)
         w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))
         self._corner_s2 = (w * self._corner_s2 + dof * s2_hat) / (w + dof)
         self._corner_weight = w + dof

@@ -22,6 +22,7 @@ from calib_ros.core.rotation import skew
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 
 def _jl_coefficients(theta2: float) -> tuple[float, float]:
@@ -149,29 +150,59 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     """
     theta2 = np.einsum("ni,ni->n", phi, phi)
     small6, small4 = theta2 < 1e-6, theta2 < 1e-4
-    t2 = np.where(small6, 1.0, theta2)  # no 0 / 0 where the series replaces the closed form
-    th = np.sqrt(t2)
-    s, c = np.sin(th), np.cos(th)
-    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0
-    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0
-    a_cl = (1.0 - c) / t2
-    b_cl = (th - s) / (t2 * th)
-    a = np.where(small6, a_ser, a_cl)[:, None]
-    b = np.where(small6, b_ser, b_cl)[:, None]
-    rb = np.where(small4, b_ser, b_cl)[:, None]
-    da = np.where(small4, -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0,
-                  (th * s - 2.0 * (1.0 - c)) / (t2 * t2))
-    db = np.where(small4, -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0,
-                  (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th))
-    p_d = _cross_batch(phi, phi_d)
-    pp_d = _cross_batch(phi, p_d)
-    p_dd = _cross_batch(phi, phi_dd)
-    pp_dd = _cross_batch(phi, p_dd)
+    a, b, rb, da, db = _rate_coefficients(theta2, small6, small4)
+    # phi's shifted columns once for its four cross products
+    u1, u2 = phi[:, _CYC1], phi[:, _CYC2]
+    p_d = u1 * phi_d[:, _CYC2] - u2 * phi_d[:, _CYC1]
+    pp_d = u1 * p_d[:, _CYC2] - u2 * p_d[:, _CYC1]
+    p_dd = u1 * phi_dd[:, _CYC2] - u2 * phi_dd[:, _CYC1]
+    pp_dd = u1 * p_dd[:, _CYC2] - u2 * p_dd[:, _CYC1]
     omega = phi_d + a * p_d + b * pp_d
     pd = np.einsum("ni,ni->n", phi, phi_d)
     alpha = (phi_dd + a * p_dd + b * pp_dd + (da * pd)[:, None] * p_d
              + (db * pd)[:, None] * pp_d + rb * _cross_batch(phi_d, p_d))
     return omega, alpha
+
+
+def _rate_coefficients(theta2: FloatArray, small6: BoolArray, small4: BoolArray
+                       ) -> tuple[FloatArray, ...]:
+    """a, b (series below theta^2 = 1e-6), rb = b, a'/theta, b'/theta (below 1e-4), as arrays.
+
+    The coefficients of :func:`_angular_rates_batch`: a, b and rb as (n, 1) columns, da and
+    db as (n,). A coefficient that every row takes from its series (or every row from its
+    closed form) is evaluated that way only: np.where would pick the same values.
+    """
+    all6, any6 = bool(small6.all()), bool(small6.any())
+    all4, any4 = bool(small4.all()), bool(small4.any())
+    closed: list[FloatArray] = []
+
+    def closed_forms() -> list[FloatArray]:
+        if not closed:
+            t2 = np.where(small6, 1.0, theta2) if any6 else theta2  # no 0 / 0 under a series
+            th = np.sqrt(t2)
+            s, c = np.sin(th), np.cos(th)
+            closed.extend(((1.0 - c) / t2, (th - s) / (t2 * th),
+                           (th * s - 2.0 * (1.0 - c)) / (t2 * t2),
+                           (th * (1.0 - c) - 3.0 * (th - s)) / (t2 * t2 * th)))
+        return closed
+
+    def pick(small: BoolArray, every: bool, some: bool, series: FloatArray | None,
+             i: int) -> FloatArray:
+        cl = None if every else closed_forms()[i]
+        if not some:
+            assert cl is not None
+            return cl
+        assert series is not None  # (some rows take the series: it was evaluated)
+        return series if cl is None else np.where(small, series, cl)
+
+    a_ser = 0.5 - theta2 / 24.0 + theta2**2 / 720.0 if any6 else None
+    b_ser = 1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0 if any4 else None
+    da_ser = -1.0 / 12.0 + theta2 / 180.0 - theta2**2 / 6720.0 if any4 else None
+    db_ser = -1.0 / 60.0 + theta2 / 1260.0 - theta2**2 / 60480.0 if any4 else None
+    return (pick(small6, all6, any6, a_ser, 0)[:, None],
+            pick(small6, all6, any6, b_ser, 1)[:, None],
+            pick(small4, all4, any4, b_ser, 1)[:, None],
+            pick(small4, all4, any4, da_ser, 2), pick(small4, all4, any4, db_ser, 3))
 
 
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
@@ -209,7 +240,8 @@ def _log_batch(M: FloatArray) -> FloatArray:
     # Written out: scipy's validating conversion dominated the per-frame cost of the
     # tracker's kinematics.
     tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
-    theta = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+    # np.clip's value by two ufuncs (its dispatch costs more on a few rows)
+    theta = np.arccos(np.minimum(np.maximum(0.5 * (tr - 1.0), -1.0), 1.0))
     # vex(M - M^T) by one fancy index (saves a stack of three differences).
     v = (M - M.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]
     small = theta < 1e-4
@@ -242,10 +274,18 @@ def _exp_batch(phi: FloatArray) -> FloatArray:
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)  # no 0 / 0 (no np.errstate context either)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    half = np.sin(0.5 * safe) / safe
-    b = np.where(small, 0.5 - theta2 / 24.0, 2.0 * half * half)
+    if not small.any():  # the closed forms only (np.where would pick them)
+        a = np.sin(theta) / theta
+        half = np.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    elif small.all():  # the series only
+        a = 1.0 - theta2 / 6.0
+        b = 0.5 - theta2 / 24.0
+    else:
+        safe = np.where(small, 1.0, theta)  # no 0 / 0 (no np.errstate context either)
+        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+        half = np.sin(0.5 * safe) / safe
+        b = np.where(small, 0.5 - theta2 / 24.0, 2.0 * half * half)
     R = (b[:, None, None] * phi[:, :, None]) * phi[:, None, :]
     ap = a[:, None] * phi
     c = np.cos(theta)

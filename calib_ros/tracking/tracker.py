@@ -101,6 +101,16 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
+def _median(v: FloatArray) -> float:
+    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
+    # (np.median's generality costs ten times the sort on a frame's few points)
+    s = np.sort(v).tolist()
+    n = len(s)
+    if s[-1] != s[-1]:  # NaN sorts last
+        return float("nan")
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+
+
 class _Points:
     """Per-frame accumulator of matched 2-D points before triangulation."""
 
@@ -291,8 +301,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
         X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r)
         t3 = clock()
-        body_of, pid = body_of[keep_rows], pid[keep_rows]
-        dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
+        if len(keep_rows) < len(body_of):  # (all kept: rows 0..N-1, the arrays as they are)
+            body_of, pid = body_of[keep_rows], pid[keep_rows]
+            dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
         unlabelled = self._label(X, C, body_of, pid, dot_l, dot_r)
         t3b = clock()
         results: list[BodyResult] = []
@@ -344,6 +355,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
             r: the body's tracked result (world frame).
         """
         R, t = r.pose()
+        if self.options.world is None:  # (the identity transform would change no bit)
+            self._last_pose[k] = (stamp_ns, R, t)
+            return
         self._last_pose[k] = (stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
@@ -440,8 +454,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         rms = tri.reprojection_rms_px
         if o.sigma_px is None and len(rms):
             # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
-            s2 = float(np.median(2.0 * rms**2) / CHI2_1_MEDIAN)
-            s2 = float(np.clip(s2, 0.02**2, 5.0**2))
+            s2 = _median(2.0 * rms**2) / CHI2_1_MEDIAN
+            s2 = min(max(s2, 0.02**2), 5.0**2)  # (NaN passes, as np.clip lets it)
             # Running mean weighted by points, forgetting beyond ~_NOISE_MEMORY points.
             n = float(len(rms))
             w = min(self._sigma2_weight, max(_NOISE_MEMORY - n, 0.0))
@@ -449,9 +463,12 @@ class Tracker(BatchedFiducials, PerBodyFits):
             self._sigma2_weight = w + n
         sigma = np.sqrt(self._sigma2)
         ok = np.sqrt(2.0) * rms <= o.k_sigma * sigma
-        rows = tri.indices[ok]
-        X = tri.points[ok]
-        C = self._sigma2 * tri.covariance[ok]
+        if ok.all():  # (nothing rejected: the arrays as they are)
+            rows, X, C = tri.indices, tri.points, self._sigma2 * tri.covariance
+        else:
+            rows = tri.indices[ok]
+            X = tri.points[ok]
+            C = self._sigma2 * tri.covariance[ok]
         if self.options.world is not None:  # (the identity transform would change no bit)
             X = X @ self._R_wl.T + self._t_wl
             C = self._R_wl @ C @ self._R_wl.T
