@@ -438,6 +438,28 @@ def _best_assignment(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
     best_key = (0, -np.inf)
     nodes = 0
     cand = np.flatnonzero(available)
+    C = len(cand)
+    # Candidate sets as Python-int bitsets over positions in ``cand`` (bit c: cand[c]),
+    # written by hand because each tree node intersects a few of them: fits[k, j][i] is
+    # the set whose distance to candidate i matches model distance (k, j), apart[i] the
+    # candidates sharing neither dot with candidate i (built once per search).
+    sub_d = D_meas[np.ix_(cand, cand)]
+    sub_tol = tol[np.ix_(cand, cand)]
+    packed = np.packbits(np.abs(sub_d[None, None] - D_model[:, :, None, None]) <= sub_tol,
+                         axis=-1, bitorder="little")
+    apart_rows = np.packbits((left[cand][:, None] != left[cand][None])
+                             & (right[cand][:, None] != right[cand][None]),
+                             axis=-1, bitorder="little")
+    apart = [int.from_bytes(row.tobytes(), "little") for row in apart_rows]
+    fits: dict[tuple[int, int, int], int] = {}
+
+    def fit(k: int, j: int, c: int) -> int:
+        b = fits.get((k, j, c))
+        if b is None:
+            b = fits[(k, j, c)] = int.from_bytes(packed[k, j, c].tobytes(), "little")
+        return b
+
+    everyone = (1 << C) - 1
 
     def rec(k: int, assigned: list[tuple[int, int]], sse: float) -> None:
         nonlocal best, best_key, nodes
@@ -449,15 +471,17 @@ def _best_assignment(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
         if k == N:
             key = (len(assigned), -sse)
             if len(assigned) >= min_points and key > best_key:
-                best, best_key = list(assigned), key
+                best, best_key = [(j, int(cand[c])) for j, c in assigned], key
             return
-        ok = np.ones(len(cand), bool)
-        for (j, i) in assigned:
-            ok &= np.abs(D_meas[i, cand] - D_model[k, j]) <= tol[i, cand]
-            ok &= (left[cand] != left[i]) & (right[cand] != right[i])
-        for i in cand[ok]:
-            e = sum((D_meas[i, m] - D_model[k, j]) ** 2 for (j, m) in assigned)
-            assigned.append((k, int(i)))
+        ok = everyone
+        for (j, c) in assigned:
+            ok &= fit(k, j, c) & apart[c]
+        while ok:  # the set bits, lowest (smallest candidate index) first
+            low = ok & -ok
+            ok ^= low
+            c = low.bit_length() - 1
+            e = sum((sub_d[c, m] - D_model[k, j]) ** 2 for (j, m) in assigned)
+            assigned.append((k, c))
             rec(k + 1, assigned, sse + e)
             assigned.pop()
         rec(k + 1, assigned, sse)  # model point k not seen
