@@ -34,10 +34,26 @@ def covariance_from_information(H: FloatArray, scale: float = 1.0, *,
             times its largest): the observations do not determine ``what``.
     """
     H = np.asarray(H, float)
-    w = np.linalg.eigvalsh(H) if np.isfinite(H).all() else np.array([np.nan])
-    if not (np.isfinite(w).all() and w[0] > MIN_RELATIVE_EIGENVALUE * w[-1] > 0):
+    if not determined(H):
         raise DegenerateGeometryError(f"the observations do not determine {what}")
     return np.asarray(np.linalg.inv(H) * scale, dtype=float)
 
 
-__all__ = ["MIN_RELATIVE_EIGENVALUE", "covariance_from_information"]
+def determined(H: FloatArray) -> NDArray[np.bool_]:
+    """Which of a stack of information matrices determine their parameters.
+
+    The test of :func:`covariance_from_information`, one answer per matrix.
+
+    Args:
+        H: (..., n, n) symmetric information matrices.
+
+    Returns:
+        (...) True where ``H`` is finite and positive definite to working precision.
+    """
+    H = np.asarray(H, float)
+    finite = np.asarray(np.isfinite(H).all(axis=(-2, -1)))
+    w = np.linalg.eigvalsh(np.where(finite[..., None, None], H, 0.0))
+    return finite & (w[..., 0] > MIN_RELATIVE_EIGENVALUE * w[..., -1]) & (w[..., -1] > 0)
+
+
+__all__ = ["MIN_RELATIVE_EIGENVALUE", "covariance_from_information", "determined"]

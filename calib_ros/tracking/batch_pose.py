@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.information import determined
 from calib_ros.tracking.reprojection import rig_constants
 
 FloatArray = NDArray[np.float64]
@@ -365,10 +366,9 @@ class BatchReprojection:
         n_in = np.bincount(body, weights=inlier, minlength=B).astype(np.int64)
         rss = np.bincount(body, weights=r2 * inlier, minlength=B)
         stable = np.bincount(body, weights=inlier != (r2 <= r2_max), minlength=B) == 0
-        det = np.linalg.det(H)
-        # at most a quarter of a body's observations rejected (else: the robust path)
-        ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & \
-            np.isfinite(det) & (det > 0)
+        # at most a quarter of a body's observations rejected (else: the robust path), and
+        # a pose (with its inset) that the observations determine
+        ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
         cov = np.full((B, 6, 6), np.nan)
         if ok.any():  # the pose block of the inverse: beta marginalized out
             cov[ok] = np.linalg.inv(H[ok])[:, :6, :6] * s2[ok, None, None]

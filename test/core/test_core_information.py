@@ -32,3 +32,15 @@ def test_undetermined_parameters_are_refused_by_name(case: str) -> None:
         H = np.zeros((6, 6))
     with pytest.raises(DegenerateGeometryError, match="do not determine the pose"):
         covariance_from_information(H, 1.0, what="the pose")
+
+
+def test_determined_answers_per_matrix_of_a_stack() -> None:
+    from calib_ros.core.information import determined
+
+    rng = np.random.default_rng(2)
+    J = rng.normal(size=(4, 10, 7))
+    J[1, :, 6] = J[1, :, 5]  # rank-deficient
+    H = np.einsum("bki,bkj->bij", J, J)
+    H[2, 0, 0] = np.inf
+    assert determined(H).tolist() == [True, False, False, True]
+    assert bool(determined(H[0])) and not bool(determined(H[1]))
