@@ -69,6 +69,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from calib_ros.calibration.subpix_curvature import curvature_bias
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import CharucoPattern, ChessboardPattern, Target
@@ -123,6 +124,10 @@ class DetectorOptions:
         subpix_window: ``"adaptive"`` (half-window follows the local square size, see the
             module docstring) or a fixed half-window in px (>= 1).
         sb_subpix: also run ``cornerSubPix`` after the sb detector.
+        subpix_curvature: after ``cornerSubPix``, remove its pull towards the convex side
+            of curved grid lines (:mod:`calib_ros.calibration.subpix_curvature`; fisheye
+            images, see :func:`~calib_ros.calibration.fisheye.fisheye_detector`). No
+            change on straight lines; about 1 ms per 2 corners on curved ones.
         sb_accuracy: pass ``CALIB_CB_ACCURACY`` to the sb detector (slower, finer).
         coarse_scale: search on the image resized by this factor (0 < s <= 1, e.g. 0.5
             for 30 Hz bags), then refine at full resolution; when the coarse search finds
@@ -152,6 +157,7 @@ class DetectorOptions:
     method: str = "auto"
     subpix_window: str | int = "adaptive"
     sb_subpix: bool = True
+    subpix_curvature: bool = False
     sb_accuracy: bool = False
     coarse_scale: float = 1.0
     max_cross_ratio_error: float = 0.1
@@ -337,7 +343,8 @@ def _refine_grid(gray: NDArray[np.uint8], grid: FloatArray,
     Args:
         gray: (H, W) uint8 image.
         grid: (R, C, 2) corners, pixels, NaN where missing (left NaN).
-        options: detector options (``subpix_window``: a fixed half-window or adaptive).
+        options: detector options (``subpix_window``: a fixed half-window or adaptive;
+            ``subpix_curvature``).
 
     Returns:
         (R, C, 2) refined corners (a new array).
@@ -352,7 +359,11 @@ def _refine_grid(gray: NDArray[np.uint8], grid: FloatArray,
         hw = np.full(len(flat), int(options.subpix_window))
     out = flat.copy()
     out[ok] = refine_corners(gray, flat[ok], hw[ok])
-    return out.reshape(grid.shape)
+    refined = out.reshape(grid.shape)
+    if options.subpix_curvature:
+        refined = refined - curvature_bias(refined, hw.reshape(grid.shape[:2]),
+                                           SUBPIX_CRITERIA)
+    return refined
 
 
 # --------------------------------------------------------------------------- canonical order

@@ -112,16 +112,19 @@ def _cost(f: float, image_size: tuple[int, int], views: Sequence[tuple[FloatArra
 
 
 def fisheye_detector(options: DetectorOptions) -> DetectorOptions:
-    """Return detector options for fisheye images: OpenCV's sector-based detector (sb).
+    """Return detector options for fisheye images: sb, with the curvature correction.
 
-    On rendered 150 and 190 degree lenses (``bench/bench_fisheye.py``, detection
-    section) the classic detector loses boards near the edge of the field and mis-refines
-    some strongly curved grids; sb finds them with truth-level accuracy.
+    OpenCV's sector-based detector (sb): on rendered 150 and 190 degree lenses
+    (``bench/bench_fisheye.py``, detection section) the classic detector loses boards
+    near the edge of the field and mis-refines some strongly curved grids; sb finds them
+    with truth-level accuracy. ``subpix_curvature``: the grid lines of a fisheye image
+    are curved, and ``cornerSubPix`` alone pulls every corner outwards by ~0.012 px on
+    average, which biases the focal length (:mod:`calib_ros.calibration.subpix_curvature`).
 
     Args:
         options: the options to start from (every other setting is kept).
     """
-    return replace(options, method="sb")
+    return replace(options, method="sb", subpix_curvature=True)
 
 
 def initial_fisheye(image_size: tuple[int, int],
