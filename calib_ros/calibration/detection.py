@@ -126,8 +126,9 @@ class DetectorOptions:
         sb_subpix: also run ``cornerSubPix`` after the sb detector.
         subpix_curvature: after ``cornerSubPix``, remove its pull towards the convex side
             of curved grid lines (:mod:`calib_ros.calibration.subpix_curvature`; fisheye
-            images, see :func:`~calib_ros.calibration.fisheye.fisheye_detector`). No
-            change on straight lines; about 1 ms per 2 corners on curved ones.
+            images, see :func:`~calib_ros.calibration.fisheye.fisheye_detector`); on
+            straight lines only the corners' noise is left to correct. 30 to 45 ms per
+            9 x 6 board.
         sb_accuracy: pass ``CALIB_CB_ACCURACY`` to the sb detector (slower, finer).
         coarse_scale: search on the image resized by this factor (0 < s <= 1, e.g. 0.5
             for 30 Hz bags), then refine at full resolution; when the coarse search finds

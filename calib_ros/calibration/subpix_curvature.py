@@ -17,7 +17,8 @@ window are refined by the same ``cornerSubPix`` call, one with the grid lines' t
 and curvatures (from the detected grid: the second difference of three consecutive
 corners along each line), one with the straight tangents; their difference is the
 curvature's share of the refinement error (the pixel-grid effects common to both cancel).
-Straight lines (a pinhole without distortion) give no correction.
+On straight lines (a pinhole without distortion) the correction is only what the
+corners' noise puts into their second differences (none for an exact grid).
 """
 
 from __future__ import annotations
