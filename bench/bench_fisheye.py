@@ -1,17 +1,26 @@
 """Fisheye (equidistant) calibration on rendered 150 and 190 degree lenses, beside OpenCV.
 
 Run: ``.venv/bin/python bench/bench_fisheye.py [--fov 150,190] [--seeds 10] [--frames 24]
-[--folds 5] [--noise 1.0] [--no-heldout] [--real DIR:GLOB:COLSxROWS:SQUARE ...]``
+[--folds 5] [--noise 1.0] [--supersample 8] [--no-heldout] [--no-curvature]
+[--real DIR:GLOB:COLSxROWS:SQUARE ...]``
 
 For each field of view (``calib_ros.synth.rig.fisheye_camera``: the image circle of that
 horizontal field spans the 640-px width, so it is cut by the top and bottom edges) and each
 seed, a still sequence of the 9 x 6 chessboard (``calibration_scene`` ``good`` keyframes,
 boards facing the camera up to the edge of the field) is rendered for the left camera
-(supersampled ray casting, blur 0.6 px, noise ``--noise`` grey levels) and measured:
+(ray casting with ``--supersample`` x ``--supersample`` samples per pixel, blur 0.6 px,
+noise ``--noise`` grey levels) and measured. The default 8 samples per side keep the
+render's own sampling error below the detector's: at 3 (``RenderOptions``' default) the
+detected corners' RMS error is 0.051 instead of 0.035 px (median per view, 150 degrees),
+and that extra, deterministic error biases the focal length of the 150 degree lens by
+about one sigma (``bench/bench_fisheye_corners.py``).
 
-1. Detection: ``findChessboardCorners`` (classic) and ``findChessboardCornersSB`` (sb),
-   both through ``calib_ros.calibration.detection.detect``: boards found, and the RMS
-   distance of their corners to the true projections (``visible_corners``).
+1. Detection: ``findChessboardCorners`` (classic) and ``findChessboardCornersSB`` (sb, as
+   ``fisheye_detector`` sets it up: with ``cornerSubPix`` and its curvature correction,
+   ``subpix_curvature``; ``--no-curvature`` turns the correction off), both through
+   ``calib_ros.calibration.detection.detect``: boards found, the RMS distance of their
+   corners to the true projections (``visible_corners``) and the mean radial component
+   of their errors (outwards from the principal point).
 2. Our calibration (``calibrate_mono``, ``model="equidistant"``, k1..k4 free, no guess,
    the gate off) on the sb detections: |error| / sigma of fx, fy, cx, cy, k1..k4 against
    truth; the fraction of them <= 2 over all seeds (the issue asks >= 90 % over >= 10 seeds)
@@ -37,7 +46,7 @@ boards facing the camera up to the edge of the field) is rendered for the left c
    image_pipeline (``camera_calibration_fisheye/fiseye_cal_reference/{mono,stereo}``,
    8 x 6 chessboard), extracted with ``git show`` to ``~/.cache/calib_ros_real``.
 
-Not a test; about 4 minutes for the rendered defaults on one core.
+Not a test; with ``--no-heldout`` about 8 minutes per lens on one core.
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -78,10 +88,11 @@ def _params(cam: CameraModel) -> dict[str, float]:
     return dict(zip(PARAMS, (cam.fx, cam.fy, cam.cx, cam.cy, *cam.D), strict=True))
 
 
-def render_set(fov: float, seed: int, frames: int, noise: float):  # type: ignore[no-untyped-def]
+def render_set(fov: float, seed: int, frames: int, noise: float,  # type: ignore[no-untyped-def]
+               supersample: int = 3):
     """(camera, images, truths): left-camera stills of a fisheye calibration scene."""
     rig = fisheye_rig(fov)
-    options = RenderOptions(noise_sigma=noise, blur_sigma_px=0.6)
+    options = RenderOptions(noise_sigma=noise, blur_sigma_px=0.6, supersample=supersample)
     scene = calibration_scene(rig, BOARD, n_frames=frames, rate_hz=1.0, seed=seed,
                               options=options)
     images, truths = [], []
@@ -274,7 +285,13 @@ def main() -> int:
     ap.add_argument("--real", action="append", default=[], metavar="DIR:PATTERN:COLSxROWS:SQUARE",
                     help="also (or, with --fov '', only) measure a folder of real fisheye "
                          "images; repeatable")
+    ap.add_argument("--supersample", type=int, default=8,
+                    help="render samples per pixel side (RenderOptions.supersample)")
+    ap.add_argument("--no-curvature", action="store_true",
+                    help="sb detections without the curvature correction (subpix_curvature)")
     args = ap.parse_args()
+    if args.no_curvature:
+        DETECTORS["sb"] = replace(DETECTORS["sb"], subpix_curvature=False)
     for spec in args.real:
         real_set(spec, args.folds)
     for fov in (float(v) for v in args.fov.split(",") if v.strip()):
@@ -287,7 +304,8 @@ def main() -> int:
         ho_rows = []
         beyond90 = 0
         for seed in range(args.seeds):
-            cam, images, truths = render_set(fov, seed, args.frames, args.noise)
+            cam, images, truths = render_set(fov, seed, args.frames, args.noise,
+                                             args.supersample)
             sb = None
             for method in DETECTORS:
                 found, rms, radial = detection_errors(images, truths, method, cam)
