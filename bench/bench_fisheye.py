@@ -239,7 +239,8 @@ def real_set(spec: str, folds: int) -> None:
     files = sorted(Path(folder).expanduser().glob(pattern))
     if not files:
         raise SystemExit(f"--real: no file matches {pattern!r} in {folder}")
-    options = fisheye_detector(DetectorOptions(thorough=True))
+    options = replace(fisheye_detector(DetectorOptions(thorough=True)),
+                      subpix_curvature=DETECTORS["sb"].subpix_curvature)
     t0 = time.perf_counter()
     dets = []
     for f in files:
