@@ -69,7 +69,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.calibration.subpix_curvature import curvature_bias
 from calib_ros.core.errors import InputError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import CharucoPattern, ChessboardPattern, Target
@@ -362,6 +361,9 @@ def _refine_grid(gray: NDArray[np.uint8], grid: FloatArray,
     out[ok] = refine_corners(gray, flat[ok], hw[ok])
     refined = out.reshape(grid.shape)
     if options.subpix_curvature:
+        # (imported here: it needs scipy, which a bag's start-up does not load)
+        from calib_ros.calibration.subpix_curvature import curvature_bias
+
         refined = refined - curvature_bias(refined, hw.reshape(grid.shape[:2]),
                                            SUBPIX_CRITERIA)
     return refined

@@ -94,3 +94,15 @@ def test_import_is_light_and_leaves_blas_alone() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()
     assert out == ["False", "False"]
+
+
+def test_the_bag_path_reads_its_first_frame_before_scipy_loads() -> None:
+    # the solver's imports (scipy) run while the detection workers read the bag
+    # (calibrate_bag's `prepare`), so the modules of the reading path must not need it
+    code = ("import sys; import calib_ros.cli.main, calib_ros.calibration.api, "
+            "calib_ros.calibration.views, calib_ros.calibration.segments, "
+            "calib_ros.calibration.detection, calib_ros.io.bag_reader; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'matplotlib'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]"
