@@ -244,8 +244,9 @@ def run_synth(args: argparse.Namespace) -> int:
         n_bodies=args.bodies,
         rig=fisheye_rig(args.fov) if fisheye else default_rig(),
         options=options,
-        distance_m=args.distance or (FISHEYE_DISTANCE_M if fisheye else 1.0),
-        spread=args.spread or (FISHEYE_SPREAD if fisheye else 1.0),
+        distance_m=(FISHEYE_DISTANCE_M if fisheye else 1.0) if args.distance is None
+        else args.distance,
+        spread=(FISHEYE_SPREAD if fisheye else 1.0) if args.spread is None else args.spread,
     )
     extra = {
         "truth.yaml": yaml.safe_dump(

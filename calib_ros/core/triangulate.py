@@ -332,16 +332,16 @@ def _stack_cameras(cameras: Sequence[CameraModel], poses: Sequence[Pose]) -> _Ri
 
 
 _ZERO3 = np.zeros(3)
+_EYE3 = np.eye(3)
 
 
 def _norms(a: FloatArray, axis: int, *, keepdims: bool = False) -> FloatArray:
     """np.linalg.norm(a, axis=axis) of a real array: its arithmetic without its dispatch."""
     # (the dispatch costs more than the arithmetic on a frame's few points)
-    s = np.add.reduce(a * a, axis=axis, keepdims=True) if keepdims else \
-        np.add.reduce(a * a, axis=axis)
+    sq = a * a  # (np.add.reduce's keepdims=True is a separate overload for the type checker)
+    s = np.add.reduce(sq, axis=axis, keepdims=True) if keepdims else np.add.reduce(sq, axis=axis)
     out: FloatArray = np.sqrt(s)
     return out
-_EYE3 = np.eye(3)
 
 
 def _residuals_and_jacobian_cv(rig: _Rig, uv: FloatArray, X: FloatArray

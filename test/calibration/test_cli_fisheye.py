@@ -37,15 +37,20 @@ def fisheye_run(tmp_path_factory):
     return tmp, bag, code, json.loads(buf.getvalue())
 
 
-def test_rendered_190_degree_stereo_bag_calibrates_to_truth(fisheye_run) -> None:
-    tmp, _bag, code, res = fisheye_run
-    assert code == 0, res
+def _assert_within_truth(res: dict) -> None:
+    """Every lens parameter within 3 sigma of the truth, baseline < 0.2 %, epipolar < 0.1 px."""
     err = res["truth_errors"]
     for side in ("left", "right"):
         for name in ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"):
             assert abs(err[side][name]["error_sigmas"]) < 3.0, (side, name, err[side][name])
     assert abs(err["baseline"]["error"]) < 0.002 * 0.12
     assert res["stereo"]["epipolar_px"] < 0.1
+
+
+def test_rendered_190_degree_stereo_bag_calibrates_to_truth(fisheye_run) -> None:
+    tmp, _bag, code, res = fisheye_run
+    assert code == 0, res
+    _assert_within_truth(res)
     left = yaml.safe_load((tmp / "calib" / "left.yaml").read_text())
     assert left["distortion_model"] == "equidistant"
     assert left["distortion_coefficients"]["cols"] == 4
@@ -109,9 +114,4 @@ def test_committed_fisheye_sample_bag_calibrates_to_its_truth(tmp_path, capsys) 
     assert code == 0, res
     truth = yaml.safe_load((bag / "truth.yaml").read_text())
     assert truth["left"]["distortion_model"] == "equidistant"
-    err = res["truth_errors"]
-    for side in ("left", "right"):
-        for name in ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"):
-            assert abs(err[side][name]["error_sigmas"]) < 3.0, (side, name, err[side][name])
-    assert abs(err["baseline"]["error"]) < 0.002 * 0.12
-    assert res["stereo"]["epipolar_px"] < 0.1
+    _assert_within_truth(res)
