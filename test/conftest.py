@@ -15,6 +15,15 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # a
     os.environ.setdefault(_var, "1")
 # One domain per test process (ids above 232 fail); tests that spawn a second process pass it on.
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+# pytest-xdist workers inherit the controller's environment, domain included: each worker
+# gets its own, derived from the controller's pid (the workers' parent) and the worker's
+# index, so no two workers of one run share a domain (node tests would see each other's
+# topics) and concurrent runs rarely do.
+if (_worker := os.environ.get("PYTEST_XDIST_WORKER")) is not None:
+    _count = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    _slots = max(1, 132 // _count)
+    os.environ["ROS_DOMAIN_ID"] = str(
+        100 + _count * (os.getppid() % _slots) + int(_worker.removeprefix("gw")) % _count)
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_shm.xml"))
 
 
