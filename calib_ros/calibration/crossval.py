@@ -8,8 +8,10 @@ rejection), so they always look better than the calibration is. Here (METHODS.md
   are fitted on the other ``k - 1`` folds, and the held-out views are scored:
 
   * reprojection error: each held-out board pose is fitted with the fold's intrinsics
-    fixed (``cv2.solvePnP``, iterative: homography start + Levenberg-Marquardt), and the
-    RMS of the corner residuals over all held-out corners (both cameras) is reported;
+    fixed (``cv2.solvePnP``, iterative: homography start + Levenberg-Marquardt; a fisheye
+    camera's pose by least squares through its own model, as ``cv2.solvePnP`` knows only
+    the pinhole models), and the RMS of the corner residuals over all held-out corners
+    (both cameras) is reported;
   * epipolar error (stereo): the held-out pairs are rectified with the fold's rig, and the
     mean over pairs of the per-pair RMS of y_left - y_right is reported, ROS
     camera_calibration's definition (:func:`calib_ros.core.stereo.epipolar_error`).
@@ -172,9 +174,40 @@ def fold_indices(n_views: int, folds: int) -> list[NDArray[np.int64]]:
 # --------------------------------------------------------------------------- scoring
 
 
+def _fisheye_pose_residuals(camera: CameraModel, object_points: FloatArray,
+                            image_points: FloatArray) -> FloatArray:
+    """(N, 2) residuals of one fisheye view after fitting its pose with the camera fixed.
+
+    Hand-written: ``cv2.solvePnP`` knows only OpenCV's pinhole distortion models (it would
+    read k1..k4 as k1, k2, p1, p2). The start is the fisheye initialization's pose of the
+    calibrated camera (:func:`calib_ros.calibration.fisheye._view_pose`: homography of the
+    near-axis rays on z = 1, or IPPE), then ``scipy.optimize.least_squares`` on the pixel
+    residuals of :meth:`CameraModel.project` (eq. 1f) over all corners.
+    """
+    from scipy.optimize import least_squares
+
+    from calib_ros.calibration.fisheye import _view_pose
+
+    obj = np.asarray(object_points, float).reshape(-1, 3)
+    img = np.asarray(image_points, float).reshape(-1, 2)
+    try:
+        R0, t0 = _view_pose(camera, obj[:, :2], img)
+    except CalibError:
+        return np.full((len(obj), 2), np.nan)
+
+    def fun(p: FloatArray) -> FloatArray:
+        r = (camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:]) - img).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
+
+    sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
+    return camera.project_world(rotvec_to_matrix(sol.x[:3]), sol.x[3:], obj) - img
+
+
 def _pose_residuals(camera: CameraModel, object_points: FloatArray,
                     image_points: FloatArray) -> FloatArray:
     """(N, 2) residuals of one view after fitting its pose with the intrinsics fixed."""
+    if camera.is_fisheye:
+        return _fisheye_pose_residuals(camera, object_points, image_points)
     obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(image_points, np.float64).reshape(-1, 1, 2)
     try:
@@ -192,7 +225,8 @@ def held_out_reprojection(camera: CameraModel, detections: Sequence[Detection],
                           target: Target) -> FloatArray:
     """(M, 2) corner residuals of views the camera was not fitted on (METHODS.md eq. 9.1).
 
-    Each view's board pose is fitted by ``cv2.solvePnP`` with the camera fixed.
+    Each view's board pose is fitted by ``cv2.solvePnP`` with the camera fixed (a fisheye
+    camera's by :func:`_fisheye_pose_residuals`).
 
     Args:
         camera: the fitted camera.
