@@ -19,7 +19,7 @@ import importlib
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -52,6 +52,7 @@ from calib_ros.core.targets import Target
 
 if TYPE_CHECKING:
     from calib_ros.calibration.calibrate import CalibrationOptions
+    from calib_ros.calibration.model_choice import ModelChoice
 
 ProgressCallback = Callable[[dict[str, float]], None]
 
@@ -299,9 +300,14 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
 
     settings = settings or SolveSettings()
     views, target = collected.views, collected.target
+    choice = None
+    t1 = time.perf_counter()
+    if settings.model == "auto":
+        choice = _choose_model(views, target, settings)
+        settings = replace(settings, model=choice.model)
+    t_choice = time.perf_counter() - t1
     options = settings.options()
     stereo = views.image_size_right is not None
-    t1 = time.perf_counter()
     refused: QualityGateError | None = None
     result: Calibration
     try:
@@ -316,7 +322,7 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
         if not isinstance(err.result, (StereoCalibration, MonoCalibration)):
             raise
         refused, result = err, err.result
-    t_solve = time.perf_counter() - t1
+    t_solve = time.perf_counter() - t1 - t_choice
     warnings: tuple[str, ...] = ()
     if isinstance(result, StereoCalibration) and target.name != "trihedral":
         from calib_ros.calibration.rig_check import check_rig
@@ -339,11 +345,25 @@ def solve(collected: CollectedInput, settings: SolveSettings | None = None) -> C
               "total": collected.elapsed_s + time.perf_counter() - t1}
     if cross_validation is not None:
         timing["cross_validation"] = t_cv
+    if choice is not None:
+        timing["model_choice"] = t_choice
     return CalibrationRun(result=result, views=views, target=target, source=collected.source,
                           measures=measures, refused=refused, truth_errors=errors,
                           timing_s=timing, settings=settings, advice=advice,
                           cross_validation=cross_validation,
-                          image_paths=collected.image_paths, warnings=warnings)
+                          image_paths=collected.image_paths, warnings=warnings,
+                          model_choice=choice)
+
+
+def _choose_model(views: CollectedViews, target: Target,
+                  settings: SolveSettings) -> ModelChoice:
+    """``model="auto"``: the model for these views (a trihedral's one image: plumb_bob)."""
+    from calib_ros.calibration.model_choice import ModelChoice, choose_model
+
+    if target.name == "trihedral":
+        return ModelChoice("plumb_bob", "trihedral target: one image, no model comparison "
+                           "(give --model for another)", float("nan"), float("nan"))
+    return choose_model(detections_of(views), target, robust=settings.robust)
 
 
 def _cross_validate(views: CollectedViews, target: Target, result: Calibration,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +25,9 @@ from calib_ros.calibration.selection import ViewSelector
 from calib_ros.core.observations import Detection
 from calib_ros.core.results import StereoCalibration
 from calib_ros.core.targets import Target
+
+if TYPE_CHECKING:
+    from calib_ros.calibration.model_choice import ModelChoice
 
 StereoView = tuple[Detection, Detection]
 
@@ -105,12 +109,18 @@ class ViewCollector:
         self.min_views = int(min_views)
         self.max_views = int(max_views)
         self._lock = threading.Lock()
+        #: with ``model="auto"``: the choice of the last :meth:`solve`
+        self.model_choice: ModelChoice | None = None
         self.reset()
 
     @staticmethod
     def options_from(*, model: str, robust: bool, gate: QualityGate) -> CalibrationOptions:
-        """CalibrationOptions for the node's parameters (a fisheye estimates all of k1..k4)."""
-        if model == "equidistant":
+        """CalibrationOptions for the node's parameters (a fisheye estimates all of k1..k4).
+
+        ``model="auto"`` is kept as it is: :meth:`solve` chooses the model from the views
+        (:func:`calib_ros.calibration.model_choice.choose_model`).
+        """
+        if model in ("equidistant", "auto"):
             from calib_ros.core.camera import ParameterMask
 
             return CalibrationOptions(model=model, robust=robust, gate=gate,
@@ -203,9 +213,17 @@ class ViewCollector:
         Raises:
             RefusedError: too few views, degenerate geometry, or the quality gate.
         """
-        return calibrate_stereo(
-            self.views() if views is None else list(views), self.target, options=self.options
-        )
+        views = self.views() if views is None else list(views)
+        options = self.options
+        if options.model == "auto":
+            from calib_ros.calibration.model_choice import choose_model
+
+            choice = choose_model([[a for a, _ in views], [b for _, b in views]], self.target,
+                                  robust=options.robust)
+            self.model_choice = choice
+            options = self.options_from(model=choice.model, robust=options.robust,
+                                        gate=options.gate)
+        return calibrate_stereo(views, self.target, options=options)
 
     def reset(self) -> None:
         """Forget every view."""

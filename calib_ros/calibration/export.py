@@ -138,6 +138,8 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
         written.append(save_session)
     if out is not None and run.accepted:
         provenance = {"board": target.describe(), "model": run.settings.model,
+                      **({"model_choice": run.model_choice.reason}
+                         if run.model_choice is not None else {}),
                       "views": len(views.pairs), "rms_px": round(result.rms_px, 5),
                       "source": run.source, "quality_gate": gate_state(run)}
         if isinstance(result, StereoCalibration):
@@ -161,6 +163,8 @@ def write_run(run: CalibrationRun, *, out: Path | None = None, report: Path | No
                    "thresholds": gate_thresholds(run.measures, run.settings.gate)}
         summary = {"source": run.source, "stats": views.stats,
                    "truth_errors": run.truth_errors,
+                   "model_choice": (run.model_choice.to_json()
+                                    if run.model_choice is not None else None),
                    "timing_s": {k: round(v, 3) for k, v in run.timing_s.items()},
                    "version": __version__}
         files, images = _view_files(run)
@@ -301,6 +305,8 @@ def run_json(run: CalibrationRun) -> dict[str, Any]:
         out["image_verdicts"] = list(run.views.verdicts)
     if run.cross_validation is not None:
         out["cross_validation"] = run.cross_validation
+    if run.model_choice is not None:
+        out["model_choice"] = run.model_choice.to_json()
     if run.truth_errors is not None:
         out["truth_errors"] = run.truth_errors
     if run.target.name == "trihedral":  # the camera in the lab frame of the trihedral vertex

@@ -16,12 +16,13 @@ from calib_ros.calibration.detection import DetectorOptions
 from calib_ros.calibration.gate import QualityGate
 from calib_ros.calibration.views import CollectedViews
 from calib_ros.core.camera import ParameterMask
-from calib_ros.core.errors import QualityGateError
+from calib_ros.core.errors import InputError, QualityGateError
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.targets import Target
 
 if TYPE_CHECKING:
     from calib_ros.calibration.calibrate import CalibrationOptions
+    from calib_ros.calibration.model_choice import ModelChoice
 
 Calibration = StereoCalibration | MonoCalibration
 
@@ -32,7 +33,9 @@ class SolveSettings:
 
     Attributes:
         model: ``plumb_bob``, ``rational_polynomial`` or ``equidistant`` (fisheye), the
-            REP 104 names.
+            REP 104 names, or ``auto``: chosen from the views
+            (:func:`calib_ros.calibration.model_choice.choose_model`; the run's
+            ``model_choice`` says which and why, its ``settings`` hold the chosen name).
         fix: distortion coefficients held at 0 (None: ``k3`` for plumb_bob, none for the
             others).
         free_skew: estimate the skew (default held at 0).
@@ -61,8 +64,16 @@ class SolveSettings:
     cross_validation: bool | None = None
 
     def options(self) -> CalibrationOptions:
-        """The engine's options (imports the solver)."""
+        """The engine's options (imports the solver).
+
+        Raises:
+            InputError: ``model`` is ``auto`` (choose it first: :func:`with_model`).
+        """
         from calib_ros.calibration.calibrate import CalibrationOptions
+
+        if self.model == "auto":
+            raise InputError("model 'auto' must be resolved to a model before solving "
+                             "(calib_ros.calibration.model_choice.choose_model)")
 
         fix = self.fix if self.fix is not None else (
             ("k3",) if self.model == "plumb_bob" else ())
@@ -86,7 +97,9 @@ class SolveSettings:
         """
         options = DetectorOptions(thorough=True) if stills else DetectorOptions(
             coarse_scale=0.5)
-        if self.model == "equidistant":
+        # auto detects as for a fisheye: sb finds the boards at a fisheye's edge, and on
+        # straight grid lines the curvature correction leaves only the corners' noise
+        if self.model in ("equidistant", "auto"):
             from calib_ros.calibration.fisheye import fisheye_detector
             return fisheye_detector(options)
         return options
@@ -115,6 +128,8 @@ class CalibrationRun:
             by the views' ``stamp_ns``; None for bags and sessions.
         warnings: what looks implausible but is not refused (e.g. a baseline of 8 m, a
             square given in millimetres).
+        model_choice: with ``model="auto"``: the model chosen and why (``settings.model``
+            is the chosen one); None otherwise.
     """
 
     result: Calibration
@@ -130,6 +145,7 @@ class CalibrationRun:
     cross_validation: dict[str, Any] | None = None
     image_paths: tuple[tuple[Path, Path | None], ...] | None = None
     warnings: tuple[str, ...] = ()
+    model_choice: ModelChoice | None = None
 
     @property
     def accepted(self) -> bool:

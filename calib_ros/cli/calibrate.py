@@ -80,9 +80,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--method", choices=("zhang", "vanishing"), default="zhang",
                    help="zhang: full calibration (trihedral boards: one image is enough); "
                    "vanishing: report the Caprile-Torre intrinsics estimate of chessboard views")
-    m.add_argument("--model", choices=("plumb_bob", "rational_polynomial", "equidistant"),
+    m.add_argument("--model", choices=("plumb_bob", "rational_polynomial", "equidistant", "auto"),
                    default="plumb_bob",
-                   help="lens model (equidistant: fisheye / wide-angle beyond ~120 deg, k1..k4)")
+                   help="lens model (equidistant: fisheye / wide-angle beyond ~120 deg, k1..k4; "
+                   "auto: chosen from the views by their field of view and k-fold held-out "
+                   "error, the reason printed and in --json's model_choice)")
     m.add_argument("--fix", nargs="*", default=None, metavar="COEF",
                    help="distortion coefficients held at 0 "
                    f"(default: k3 for plumb_bob; names {DISTORTION_NAMES})")
@@ -297,6 +299,8 @@ def _print_summary(run: CalibrationRun, timing: dict[str, float]) -> None:
     for v in views.verdicts:  # image inputs: every file not used, with the reason
         if v["verdict"] != "used":
             line(f"  not used: {' + '.join(v['files'])}: {v['verdict']}")
+    if run.model_choice is not None:
+        line(f"model auto: {run.model_choice.model} ({run.model_choice.reason})")
     cams = [("left", result.left), ("right", result.right)] if isinstance(
         result, StereoCalibration) else [("camera", result)]
     for name, cal in cams:

@@ -21,7 +21,7 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.targets import BOARD_TYPES
 from calib_ros.io.camera_yaml import check_camera_name
 
-MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
+MODELS = ("plumb_bob", "rational_polynomial", "equidistant", "auto")
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -37,7 +37,8 @@ class CalibratorConfig:
         board, cols, rows, square, marker, dictionary: the target (as ``calib-ros
             calibrate``: inner corners, square and marker side in metres).
         model: distortion model, ``plumb_bob``, ``rational_polynomial`` or ``equidistant``
-            (fisheye).
+            (fisheye), or ``auto`` (chosen at each solve from the views, logged with the
+            reason: :func:`calib_ros.calibration.model_choice.choose_model`).
         robust: robust fit: soft-L1 loss, outliers dropped and reported, then least
             squares on the inliers.
         detector: chessboard detector ``auto``, ``classic`` or ``sb``.
@@ -218,7 +219,8 @@ _DESCRIPTIONS = {
     "square": "square side, m",
     "marker": "ChArUco marker side, m",
     "dictionary": "ChArUco ArUco dictionary name",
-    "model": "distortion model: plumb_bob, rational_polynomial or equidistant (fisheye)",
+    "model": "distortion model: plumb_bob, rational_polynomial, equidistant (fisheye) or "
+             "auto (chosen from the views at each solve)",
     "slop": "largest left/right stamp difference of a pair, s (0 = exact)",
     "auto_calibrate": "solve when coverage suffices; keep collecting if the gate refuses",
     "output_dir": "folder for the save service (YAML files and session)",

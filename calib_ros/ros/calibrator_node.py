@@ -362,6 +362,10 @@ class CalibratorNode(WorkerStatusNode):
             with self._result_lock:
                 self._pending_result = result
                 self._pending_views = views
+        if self.collector.model_choice is not None:
+            self.get_logger().info(f"{source} calibration: model auto chose "
+                                   f"{self.collector.model_choice.model} "
+                                   f"({self.collector.model_choice.reason})")
         self.get_logger().info(
             f"{source} calibration from {len(views)} views: RMS {result.rms_px:.3f} px, "
             f"epipolar {result.epipolar_px:.3f} px, baseline {result.baseline_m:.4f} m")
