@@ -104,14 +104,22 @@ def test_tracking_with_a_fisheye_yaml_of_5_coefficients_is_refused(fisheye_run, 
     assert not out.exists()
 
 
-def test_committed_fisheye_sample_bag_calibrates_to_its_truth(tmp_path, capsys) -> None:
-    """bags/fisheye_chessboard (bags/generate.sh: 10 stereo stills, 150 deg lens)."""
+def test_committed_fisheye_sample_bag_calibrates_to_its_truth_with_model_auto(tmp_path,
+                                                                              capsys) -> None:
+    """bags/fisheye_chessboard (bags/generate.sh: 10 stereo stills, 150 deg lens): ``--model
+    auto`` chooses equidistant from the field of view, says why, and reaches the truth (the
+    190 degree bag above tests ``--model equidistant`` given)."""
     bag = ROOT / "bags" / "fisheye_chessboard"
     code = main(["calibrate", "--no-progress", "--workers", "2", "--bag", str(bag),
-                 "--model", "equidistant", "--out", str(tmp_path / "calib"), "--no-report",
+                 "--model", "auto", "--out", str(tmp_path / "calib"), "--no-report",
                  "--json", "--compare-truth"])
     res = json.loads(capsys.readouterr().out)
     assert code == 0, res
     truth = yaml.safe_load((bag / "truth.yaml").read_text())
     assert truth["left"]["distortion_model"] == "equidistant"
+    choice = res["model_choice"]
+    assert choice["model"] == "equidistant" and "fisheye" in choice["reason"]
+    assert abs(2 * choice["half_field_deg"] - 150.0) < 3.0
+    left = yaml.safe_load((tmp_path / "calib" / "left.yaml").read_text())
+    assert left["distortion_model"] == "equidistant"
     _assert_within_truth(res)
