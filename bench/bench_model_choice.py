@@ -40,6 +40,7 @@ AUTO = SolveSettings(model="auto")
 def _line(name: str, views: int, choice: ModelChoice, cpu_s: float, truth: str = "") -> str:
     held = ", ".join(f"{m} {v:.4f}" for m, v in choice.held_out_px.items()) or "-"
     mark = "" if not truth else (" (right)" if choice.model == truth else f" (WRONG: {truth})")
+    # "deg across": twice the larger angle of the image's left/right edge rays to the axis
     return (f"  {name}: {views} views -> {choice.model}{mark}; {2 * choice.half_field_deg:.0f} "
             f"deg across, corners to {choice.max_corner_deg:.0f} deg; held-out px: {held}; "
             f"{cpu_s:.1f} s CPU")

@@ -57,8 +57,10 @@ class ModelChoice:
     Attributes:
         model: the chosen REP 104 name.
         reason: one sentence saying why.
-        half_field_deg: half field across the image width (deg), from the equidistant fit
-            (the wider camera of a rig).
+        half_field_deg: the larger angle to the optical axis (deg) of the rays of the
+            image's left and right edge pixels on the principal point's row, from the
+            equidistant fit (the wider camera of a rig); twice it is the field across the
+            width when the principal point is centred.
         max_corner_deg: largest angle of a detected corner to the optical axis (deg).
         held_out_px: k-fold held-out reprojection RMS (px) of every model compared (empty
             when the field decided); NaN for a model whose fit failed.
@@ -100,7 +102,7 @@ def _angles_deg(camera: CameraModel, uv: np.ndarray) -> np.ndarray:
 
 
 def field_of(camera: CameraModel, detections: Sequence[Detection]) -> tuple[float, float]:
-    """(half field across the width, largest corner angle), deg, of a calibrated camera.
+    """(larger angle of the left/right edge rays, largest corner angle) to the axis, deg.
 
     Args:
         camera: the camera (an equidistant fit: it images beyond 90 degrees).
@@ -160,29 +162,31 @@ def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
     top = max(f[1] for f in fields)
     if half > PINHOLE_MAX_HALF_FIELD_DEG or top > PINHOLE_MAX_CORNER_DEG:
         return ModelChoice("equidistant", (
-            f"fisheye: {2 * half:.0f} deg across the width, corners up to {top:.0f} deg off "
-            f"the axis (a pinhole model stops short of 90 deg; equidistant beyond "
-            f"{2 * PINHOLE_MAX_HALF_FIELD_DEG:.0f} deg across)"), half, top)
+            f"fisheye: the image's left/right edge {half:.0f} deg off the axis, corners up to "
+            f"{top:.0f} deg (a pinhole model stops short of 90 deg; equidistant beyond "
+            f"{PINHOLE_MAX_HALF_FIELD_DEG:.0f} deg)"), half, top)
     n = min(len(d) for d in cameras)
     k = min(folds, n)
     while k >= 2 and n - -(-n // k) < 3:
         k -= 1
     if k < 2:
         return ModelChoice("plumb_bob", (
-            f"{2 * half:.0f} deg across the width: a pinhole lens; {n} views are too few to "
+            f"the image's left/right edge {half:.0f} deg off the axis: a pinhole lens; {n} "
+            "views are too few to "
             "compare the models out of sample"), half, top)
     held = {m: _held_out(cameras, target, m, k, robust,
                          fisheye if m == "equidistant" else None) for m in CANDIDATES}
     finite = [v for v in held.values() if np.isfinite(v)]
     if not finite:
         return ModelChoice("plumb_bob", (
-            f"{2 * half:.0f} deg across the width; no model could be cross-validated"),
+            f"the image's edge {half:.0f} deg off the axis; no model could be cross-validated"),
             half, top, held, k)
     best = min(finite)
     chosen = next(m for m in CANDIDATES if np.isfinite(held[m]) and PARSIMONY * held[m] <= best)
     figures = ", ".join(f"{m} {v:.4f}" for m, v in held.items())
     return ModelChoice(chosen, (
-        f"{2 * half:.0f} deg across the width; {k}-fold held-out RMS (px): {figures}; "
+        f"the image's left/right edge {half:.0f} deg off the axis; {k}-fold held-out RMS "
+        f"(px): {figures}; "
         f"{chosen}: the fewest terms within {100 * (1 / PARSIMONY - 1):.0f} % of the best"),
         half, top, held, k)
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _scenes import stereo_views
+from test_core_fisheye import BOARD, _stereo_pairs, fisheye_views
 
 from calib_ros.calibration.api import SolveSettings, run_json, solve
 from calib_ros.calibration.calibrate import QualityGate
@@ -16,9 +18,6 @@ from calib_ros.calibration.run import CollectedInput
 from calib_ros.calibration.views import CollectedViews
 from calib_ros.core.errors import InputError
 from calib_ros.synth.rig import fisheye_camera, fisheye_rig
-
-from test_core_fisheye import BOARD, _stereo_pairs, fisheye_views
-from _scenes import stereo_views
 
 
 @pytest.mark.parametrize("fov", [150.0, 190.0])
