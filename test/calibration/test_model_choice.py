@@ -11,7 +11,7 @@ from _scenes import stereo_views
 from test_core_fisheye import BOARD, _stereo_pairs, fisheye_views
 
 from calib_ros.calibration.api import SolveSettings, run_json, solve
-from calib_ros.calibration.calibrate import QualityGate
+from calib_ros.calibration.calibrate import QualityGate, calibrate_mono
 from calib_ros.calibration.collector import ViewCollector
 from calib_ros.calibration.model_choice import choose_model
 from calib_ros.calibration.run import CollectedInput
@@ -62,3 +62,16 @@ def test_the_calibrator_node_accepts_auto_and_its_collector_chooses_at_each_solv
     assert collector.model_choice is not None and collector.model_choice.model == "equidistant"
     assert result.left.camera.distortion_model == "equidistant"
     assert len(result.left.camera.D) == 4
+
+
+def test_held_out_views_of_a_fisheye_are_scored_through_its_own_model() -> None:
+    """cv2.solvePnP read an equidistant camera's k1..k4 as plumb_bob's k1, k2, p1, p2 (25 px
+    held-out on bags/fisheye_chessboard); the fisheye pose fit gives the noise level."""
+    from calib_ros.calibration.crossval import cross_validate_mono
+    from calib_ros.calibration.model_choice import candidate_options
+
+    views = fisheye_views(fisheye_camera(170.0), 6, n=10)  # 0.1 px noise per coordinate
+    options = candidate_options("equidistant")
+    full = calibrate_mono(views, BOARD, options=options)
+    cv = cross_validate_mono(views, BOARD, full, options=options, folds=5, halves=False)
+    assert 0.1 < cv.reprojection_px < 0.25, cv
