@@ -146,9 +146,10 @@ class DetectorOptions:
             default: the markers' edges (a gap of (square - marker) / 2 from the corner)
             enter that window and pulled corners 0.5 px off in tests; OpenCV's own
             per-corner refinement is kept.
-        thorough: when the fast searches fail, retry with the fuller flag combinations
-            of :data:`THOROUGH_STEPS` (the classic detector without FAST_CHECK, SB with
-            flags 0, SB EXHAUSTIVE). For stills (image folders), where every board counts;
+        thorough: search with the fuller flag combinations of :data:`THOROUGH_STEPS`
+            instead of the fast ones (the classic detector without FAST_CHECK; SB
+            EXHAUSTIVE after it; for method ``sb``, SB with NORMALIZE_IMAGE, flags 0, then
+            EXHAUSTIVE). For stills (image folders), where every board counts;
             streams keep it off: on a frame without a board the fuller searches cost tens
             of times the FAST_CHECK rejection (``bench/bench_real.py --flags`` prints the
             time of each step), and a stream has the neighbouring frames.
@@ -219,19 +220,31 @@ def _cv_flags(options: DetectorOptions) -> _CvFlags:
                     sb_exhaustive=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE | acc)
 
 
-#: Search steps of each method, in order, when ``DetectorOptions.thorough`` (stills). The
-#: first step of each is the stream fast path; the others run only when it fails.
-#: ``classic`` = ADAPTIVE_THRESH | NORMALIZE_IMAGE | FAST_CHECK, ``classic_full`` the same
-#: without FAST_CHECK, ``sb`` = SB with NORMALIZE_IMAGE, ``sb_plain`` = SB with flags 0,
-#: ``sb_exhaustive`` = SB with EXHAUSTIVE | NORMALIZE_IMAGE (``CALIB_CB_ACCURACY`` added to
-#: the SB steps with ``sb_accuracy``). Which flags find which real board is printed by
-#: ``bench/bench_real.py --flags`` (the shared real set: FAST_CHECK loses a dark
-#: low-contrast board that the classic detector without it finds; SB with NORMALIZE_IMAGE
-#: or flags 0 loses one that the classic detector and SB EXHAUSTIVE | NORMALIZE find).
+#: Search steps of each method, in order, when ``DetectorOptions.thorough`` (stills) and the
+#: method is the first one tried; a stream's fast step of each method is the method itself
+#: (``classic`` = ADAPTIVE_THRESH | NORMALIZE_IMAGE | FAST_CHECK, ``sb`` = SB with
+#: NORMALIZE_IMAGE), and the steps here but that one are its retry once it lost its board.
+#: ``classic_full`` = the classic detector without FAST_CHECK, ``sb_plain`` = SB with flags
+#: 0, ``sb_exhaustive`` = SB with EXHAUSTIVE | NORMALIZE_IMAGE (``CALIB_CB_ACCURACY`` added
+#: to the SB steps with ``sb_accuracy``). Which flags find which real board, and their time
+#: per image, is printed by ``bench/bench_real.py --flags`` (the shared real set: FAST_CHECK
+#: loses a dark low-contrast board that the classic detector without it finds; SB with
+#: NORMALIZE_IMAGE or flags 0 loses one that the classic detector and SB EXHAUSTIVE |
+#: NORMALIZE find). A thorough classic search has no FAST_CHECK step: FAST_CHECK only
+#: rejects an image early, so whenever it finds a board the search without it finds the
+#: same corners (bit-identical on the 58 boards of the set both find), and it cost more per
+#: image than the search it precedes (``--flags``: 26.0 vs 20.1 ms). A method tried after
+#: the first one failed (SB after the classic detector, method ``auto``) runs only its last,
+#: fullest step (:data:`FALLBACK_STEPS`): SB EXHAUSTIVE | NORMALIZE_IMAGE runs SB's
+#: NORMALIZE_IMAGE search with more tests, found every board that SB with NORMALIZE_IMAGE or
+#: flags 0 found on the set and one more at about their cost per image (224 vs 203 and 202
+#: ms), so the two steps before it tripled the cost of an image without a findable board.
 THOROUGH_STEPS: dict[str, tuple[str, ...]] = {
-    "classic": ("classic", "classic_full"),
+    "classic": ("classic_full",),
     "sb": ("sb", "sb_plain", "sb_exhaustive"),
 }
+#: The one step of each method when it is tried after another one failed (thorough search).
+FALLBACK_STEPS: dict[str, str] = {method: steps[-1] for method, steps in THOROUGH_STEPS.items()}
 
 
 def as_gray(image: np.ndarray) -> NDArray[np.uint8]:
@@ -466,8 +479,8 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         options: detector options (``thorough`` selects the search steps).
         scale: downscaling factor of the search, <= 1.
         methods: the detectors to run, in order (``classic``, ``sb``).
-        retries_only: only the thorough steps after each method's fast one (those of
-            :data:`THOROUGH_STEPS` but the first), whatever ``options.thorough``.
+        retries_only: only each method's retry steps (those of :data:`THOROUGH_STEPS`
+            but its fast one), whatever ``options.thorough``.
 
     Returns:
         ((N, 2) corners in full-resolution pixels, the detector that found them:
@@ -480,10 +493,11 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         search = np.asarray(cv2.resize(gray, None, fx=scale, fy=scale,
                                        interpolation=cv2.INTER_AREA), dtype=np.uint8)
     if retries_only:
-        steps = [step for method in methods for step in THOROUGH_STEPS[method][1:]]
+        steps = [step for method in methods for step in THOROUGH_STEPS[method] if step != method]
+    elif options.thorough:
+        steps = [*THOROUGH_STEPS[methods[0]], *(FALLBACK_STEPS[m] for m in methods[1:])]
     else:
-        steps = [step for method in methods
-                 for step in (THOROUGH_STEPS[method] if options.thorough else (method,))]
+        steps = list(methods)
     first = methods[0] if retries_only else (steps[0] if steps else "")
     for step in steps:
         if step.startswith("classic"):
@@ -838,6 +852,7 @@ def sharpness(gray: np.ndarray, points: FloatArray) -> float:
 __all__ = [
     "ADAPTIVE_K",
     "CROSS_RATIO_SPACING_PX",
+    "FALLBACK_STEPS",
     "MAX_HALF_WINDOW",
     "METHODS",
     "MIN_COARSE_SPACING_PX",

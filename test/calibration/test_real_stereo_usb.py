@@ -98,11 +98,38 @@ def test_a_stream_finds_the_dark_board_after_a_frame_with_the_board() -> None:
         assert n == 59, method  # leftPic07: no OpenCV detector finds it
 
 
-def test_a_board_no_opencv_detector_finds_is_not_invented() -> None:
+def test_a_board_no_opencv_detector_finds_is_not_invented(monkeypatch) -> None:
     # leftPic07: no flag combination of either OpenCV detector finds it (bench_real --flags).
     g = gray("leftPic07.jpg")
     assert not cv2.findChessboardCorners(g, (8, 11))[0]
+    # The stills' search tries each detector's fullest flags once, nothing before them
+    # (FAST_CHECK, SB with NORMALIZE_IMAGE or flags 0 find no board that these miss).
+    tried = []
+
+    def spy(name: str):
+        real = getattr(cv2, name)
+
+        def find(img, size, flags):
+            tried.append((name, flags))
+            return real(img, size, flags=flags)
+        return find
+
+    for name in ("findChessboardCorners", "findChessboardCornersSB"):
+        monkeypatch.setattr(det.cv2, name, spy(name))
     assert det.detect(g, BOARD, options=det.DetectorOptions(thorough=True)) is None
+    assert tried == [("findChessboardCorners", FAST & ~cv2.CALIB_CB_FAST_CHECK),
+                     ("findChessboardCornersSB",
+                      cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE)]
+
+
+def test_the_stills_search_finds_the_corners_of_the_fast_search() -> None:
+    # Without FAST_CHECK the classic detector finds the same corners whenever it finds a
+    # board with it (FAST_CHECK only rejects early): dropping that step changes no corner.
+    for name in ("leftPic01.jpg", "rightPic05.jpg", "leftPic23.jpg"):
+        fast = det.detect(gray(name), BOARD, options=det.DetectorOptions())
+        still = det.detect(gray(name), BOARD, options=det.DetectorOptions(thorough=True))
+        assert fast is not None and still is not None
+        assert np.array_equal(fast.image_points, still.image_points)
 
 
 # ----------------------------------------------------------------------------- end to end
