@@ -1,10 +1,11 @@
 """A small job as a user runs it: a folder of 13 real stereo pairs against a plain OpenCV script.
 
-Run: ``.venv/bin/python bench/bench_folder.py [--pairs 13] [--repeat 3]``
+Run: ``.venv/bin/python bench/bench_folder.py [--pairs 13] [--repeat 3] [--code DIR ...]``
 
 On the first ``--pairs`` pairs of the in-repo real set ``test/data/real/stereo_usb_640x480``
 (640 x 480 JPEG, chessboard 8 x 11 inner corners, 12 mm), each a whole process, wall clock
-from spawn to exit, the fastest of ``--repeat`` runs of each, interleaved in one run:
+from spawn to exit and CPU time (user + system, ``os.wait4``), the fastest of ``--repeat``
+runs of each, interleaved in one run:
 
 1. ``calib-ros calibrate --left-images 'L/*.jpg' --right-images 'R/*.jpg' --board chessboard
    --cols 8 --rows 11 --square 0.012 --out TMP --json`` (default options: report on);
@@ -12,11 +13,19 @@ from spawn to exit, the fastest of ``--repeat`` runs of each, interleaved in one
 3. ``bench/opencv_stereo.py``: findChessboardCorners + cornerSubPix (11, 11) +
    calibrateCamera x2 + stereoCalibrate on the same files.
 
-Printed: the times, ours/OpenCV ratios (targets of issue 16: <= 1.0 without the report,
-<= 1.5 with it), the report's cost, calibrate's own split, and both results against the
-published calibration of the set (all 29 complete pairs, test/data/real/.../PROVENANCE.txt):
-fx, fy, cx, cy per camera and the baseline. A quality-gate refusal (exit 2) still carries
-its result and is reported as such. Not a test.
+Every command runs once untimed first, and all run with Python's bytecode cache on (in a
+temporary ``PYTHONPYCACHEPREFIX``, whatever ``PYTHONDONTWRITEBYTECODE`` says): an installed
+package has its ``.pyc`` files, and compiling calib_ros's sources on every start would be
+timed otherwise. ``--code DIR`` (repeatable): also time 1 and 2 with the calib_ros of
+another checkout (e.g. ``git archive BASE | tar -x -C DIR``), run from DIR, in the same
+interleaved run: before/after ratios on the same load.
+
+Printed: the times, ours/OpenCV ratios of wall and CPU time (targets of issue 16: wall
+<= 1.0 without the report, <= 1.5 with it), the report's cost, calibrate's own split (its
+start-up before the first frame is the wall time minus its in-process total), and both
+results against the published calibration of the set (all 29 complete pairs,
+test/data/real/.../PROVENANCE.txt): fx, fy, cx, cy per camera and the baseline. A
+quality-gate refusal (exit 2) still carries its result and is reported as such. Not a test.
 """
 
 from __future__ import annotations
@@ -40,12 +49,12 @@ PUBLISHED = {"L": (387.125, 388.166, 324.902, 236.331), "R": (387.165, 388.222, 
              "baseline_mm": 49.30}
 
 
-def run(cmd: list[str]) -> tuple[float, dict[str, Any], int]:
+def run(cmd: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, dict[str, Any], int]:
     """Wall time, the JSON printed and the exit code of one whole process; its CPU time
     (user + system, ``os.wait4``) is stored in the JSON as ``_cpu_s``."""
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=err)
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err)
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
         code = os.waitstatus_to_exitcode(status)
@@ -80,12 +89,19 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--pairs", type=int, default=13)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--code", type=Path, action="append", default=[], metavar="DIR",
+                   help="another checkout whose calib_ros is timed too (run from DIR)")
     args = p.parse_args()
     if not IMAGES.is_dir():
         raise SystemExit(f"{IMAGES} missing: mkdir -p test/data/real && cp -r "
                          "/work/shared/real/stereo_usb_640x480 test/data/real/")
+    for code in args.code:
+        if not (code / "calib_ros" / "__main__.py").is_file():
+            raise SystemExit(f"--code {code}: no calib_ros package there")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPYCACHEPREFIX"] = str(folder / "pycache")
         for side, prefix in (("L", "leftPic"), ("R", "rightPic")):
             (folder / side).mkdir()
             for i in range(1, args.pairs + 1):
@@ -94,42 +110,56 @@ def main() -> int:
         ours = [sys.executable, "-m", "calib_ros", "calibrate", "--left-images", lg,
                 "--right-images", rg, "--board", "chessboard", "--cols", "8", "--rows", "11",
                 "--square", "0.012", "--json"]
-        cmds = {"calibrate (report)": [*ours, "--out", str(folder / "o1")],
-                "calibrate --no-report": [*ours, "--out", str(folder / "o2"), "--no-report"],
-                "plain OpenCV script": [sys.executable, str(ROOT / "bench" / "opencv_stereo.py"),
-                                        lg, rg, "8", "11", "0.012"]}
+        cmds: dict[str, tuple[list[str], Path]] = {}
+        for k, (label, root) in enumerate([("", ROOT)] + [(f" [{c}]", c.resolve())
+                                                          for c in args.code]):
+            cmds[f"calibrate (report){label}"] = ([*ours, "--out", str(folder / f"o{k}")], root)
+            cmds[f"calibrate --no-report{label}"] = (
+                [*ours, "--out", str(folder / f"n{k}"), "--no-report"], root)
+        cmds["plain OpenCV script"] = ([sys.executable, str(ROOT / "bench" / "opencv_stereo.py"),
+                                        lg, rg, "8", "11", "0.012"], ROOT)
+        for cmd, cwd in cmds.values():  # untimed: fills the bytecode and file caches
+            run(cmd, cwd, env)
         best: dict[str, tuple[float, dict[str, Any], int]] = {}
         walls: dict[str, list[float]] = {k: [] for k in cmds}
+        cpus: dict[str, list[float]] = {k: [] for k in cmds}
         for _ in range(max(1, args.repeat)):
-            for name, cmd in cmds.items():
-                r = run(cmd)
+            for name, (cmd, cwd) in cmds.items():
+                r = run(cmd, cwd, env)
                 walls[name].append(r[0])
+                cpus[name].append(r[1]["_cpu_s"])
                 if name not in best or r[0] < best[name][0]:
                     best[name] = r
     cv_wall = best["plain OpenCV script"][0]
+    cv_cpu = min(cpus["plain OpenCV script"])
     print(f"\n{args.pairs} real stereo pairs 640x480 (test/data/real/stereo_usb_640x480), "
-          f"fastest of {args.repeat} whole processes each")
+          f"fastest of {args.repeat} whole processes each (CPU: the least of the runs)")
     keys = ["L fx", "L fy", "L cx", "L cy", "R fx", "R fy", "R cx", "R cy", "baseline_mm"]
-    print(f"{'':24s}{'wall (s)':>10s}{'x OpenCV':>10s}{'CPU (s)':>9s}"
+    width = max(24, *(len(k) + 2 for k in best))
+    print(f"{'':{width}s}{'wall (s)':>10s}{'x OpenCV':>10s}{'CPU (s)':>9s}{'x OpenCV':>10s}"
           + "".join(f"{k:>12s}" for k in keys)
           + "   (|diff| to the published result, px / mm)")
     for name, (wall, res, code) in best.items():
         err = errors(res)
-        print(f"{name:24s}{wall:10.2f}{wall / cv_wall:10.2f}{res['_cpu_s']:9.2f}"
+        cpu = min(cpus[name])
+        print(f"{name:{width}s}{wall:10.2f}{wall / cv_wall:10.2f}{cpu:9.2f}{cpu / cv_cpu:10.2f}"
               + "".join(f"{err[k]:12.3f}" for k in keys)
               + ("   exit 2: refused by the gate" if code == 2 else ""))
-    rep, norep = best["calibrate (report)"][0], best["calibrate --no-report"][0]
-    t = best["calibrate --no-report"][1]["timing_s"]
-    print(f"report cost: {rep - norep:+.2f} s (whole processes; target <= 0.25 s)")
-    print(f"calibrate --no-report split: detect {t['detect']:.2f} s, solve {t['solve']:.2f} s, "
-          f"total {t['total']:.2f} s in-process (+{norep - t['total']:.2f} s interpreter start "
-          f"and imports); views used {best['calibrate --no-report'][1].get('views_used')}, "
-          f"OpenCV pairs {best['plain OpenCV script'][1]['pairs']}")
     print("walls: " + "; ".join(f"{k} " + ", ".join(f"{w:.2f}" for w in v)
                                 for k, v in walls.items()))
-    print(f"targets (issue 16): --no-report <= 1.0x OpenCV: {norep / cv_wall:.2f}x -> "
-          f"{'met' if norep <= cv_wall else 'NOT met'}; with the report <= 1.5x: "
-          f"{rep / cv_wall:.2f}x -> {'met' if rep <= 1.5 * cv_wall else 'NOT met'}")
+    for k, label in enumerate([""] + [f" [{c}]" for c in args.code]):
+        rep, norep = best[f"calibrate (report){label}"][0], best[f"calibrate --no-report{label}"][0]
+        t = best[f"calibrate --no-report{label}"][1]["timing_s"]
+        split = ", ".join(f"{n} {v:.2f} s" for n, v in t.items() if n != "total")
+        print(f"{'this checkout' if not k else label.strip()}: report cost {rep - norep:+.2f} s "
+              f"(whole processes; target <= 0.25 s); --no-report split: {split}, total "
+              f"{t['total']:.2f} s in-process (+{norep - t['total']:.2f} s start-up: "
+              f"interpreter and imports before the first frame); views used "
+              f"{best[f'calibrate --no-report{label}'][1].get('views_used')}, OpenCV pairs "
+              f"{best['plain OpenCV script'][1]['pairs']}")
+        print(f"  targets (issue 16): --no-report <= 1.0x OpenCV: {norep / cv_wall:.2f}x -> "
+              f"{'met' if norep <= cv_wall else 'NOT met'}; with the report <= 1.5x: "
+              f"{rep / cv_wall:.2f}x -> {'met' if rep <= 1.5 * cv_wall else 'NOT met'}")
     return 0
 
 

@@ -30,7 +30,7 @@ rejection), so they always look better than the calibration is. Here (METHODS.md
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeGuard
 
@@ -246,37 +246,90 @@ def _rms(residuals: FloatArray) -> float:
 # --------------------------------------------------------------------------- fold fits
 
 
-def _kept(residuals: Sequence[FloatArray], detections: Sequence[Detection],
-          options: CalibrationOptions) -> list[NDArray[np.bool_]]:
-    """The pipeline's outlier rule (:func:`calib_ros.calibration.calibrate.inlier_masks`)."""
-    return inlier_masks(residuals, [d.point_ids for d in detections], options)
+@dataclass(frozen=True, slots=True)
+class _Start:
+    """One camera's views as the full fit left them: what every fold fit starts from.
+
+    Computed once per cross-validation (the folds and the halves share it).
+
+    Attributes:
+        objects: per view, the board points of its detected ids (m).
+        images: per view, its detected corners (px).
+        ids: per view, its board point ids.
+        rvecs: per view, the full fit's board pose (rotation vector; left camera or mono).
+        tvecs: per view, the full fit's board translation (m; left camera or mono).
+        residuals: per view, the full fit's projection minus the corners (px), for the
+            outlier rule of the robust mode; None without it.
+    """
+
+    objects: tuple[FloatArray, ...]
+    images: tuple[FloatArray, ...]
+    ids: tuple[NDArray[np.int64], ...]
+    rvecs: tuple[FloatArray, ...]
+    tvecs: tuple[FloatArray, ...]
+    residuals: tuple[FloatArray, ...] | None
 
 
-def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArray[np.int64],
-                     target: Target, full: StereoCalibration, options: CalibrationOptions, *,
-                     covariance: bool = False) -> BundleResult:
-    """Warm-started joint refinement on the training views (rig in ``rig_rvec, rig_T``)."""
-    cl, cr = full.left.camera, full.right.camera
+def _start(camera: CameraModel, detections: Sequence[Detection], target: Target,
+           R: FloatArray, t: FloatArray, robust: bool) -> _Start:
+    """The full fit's views of one camera with board poses ``R`` (V, 3, 3), ``t`` (V, 3)."""
+    objects = tuple(target.points_for_ids(d.point_ids) for d in detections)
+    residuals = None
+    if robust:
+        residuals = tuple(camera.project_world(R[i], t[i], o) - d.image_points
+                          for i, (o, d) in enumerate(zip(objects, detections, strict=True)))
+    return _Start(objects, tuple(d.image_points for d in detections),
+                  tuple(d.point_ids for d in detections),
+                  tuple(matrix_to_rotvec(R[i]) for i in range(len(detections))),
+                  tuple(t[i] for i in range(len(detections))), residuals)
+
+
+def _mono_start(detections: Sequence[Detection], target: Target, full: MonoCalibration,
+                robust: bool) -> _Start:
+    """The warm start of a mono calibration's folds."""
+    return _start(full.camera, detections, target, rotvec_to_matrix(full.rvecs),
+                  np.asarray(full.tvecs), robust)
+
+
+def _stereo_start(pairs: Sequence[tuple[Detection, Detection]], target: Target,
+                  full: StereoCalibration, robust: bool) -> tuple[_Start, _Start]:
+    """The warm start of a stereo calibration's folds: (left, right).
+
+    The right camera's board poses are the left ones through the rig (only its residuals
+    are used).
+    """
     Rl = rotvec_to_matrix(full.left.rvecs)
     tl = np.asarray(full.left.tvecs)
-    items = []
-    for i in train:
-        dl, dr = pairs[i]
-        ol, or_ = target.points_for_ids(dl.point_ids), target.points_for_ids(dr.point_ids)
-        Rr, tr = full.R @ Rl[i], full.R @ tl[i] + full.T
-        items.append((dl, dr, ol, or_, Rl[i], tl[i], Rr, tr))
-    keep_l = [np.ones(len(it[0]), bool) for it in items]
-    keep_r = [np.ones(len(it[1]), bool) for it in items]
-    if options.robust:
-        keep_l = _kept([cl.project_world(it[4], it[5], it[2]) - it[0].image_points
-                        for it in items], [it[0] for it in items], options)
-        keep_r = _kept([cr.project_world(it[6], it[7], it[3]) - it[1].image_points
-                        for it in items], [it[1] for it in items], options)
-    views = [ViewData(it[2][m], it[0].image_points[m], matrix_to_rotvec(it[4]), it[5])
-             for it, m in zip(items, keep_l, strict=True)]
-    right = [(v, it[3][m], it[1].image_points[m])
-             for v, (it, m) in enumerate(zip(items, keep_r, strict=True))]
-    fit = refine([cl, cr], views, right_observations=right,
+    Rr = np.stack([full.R @ R for R in Rl]) if len(Rl) else Rl
+    tr = np.stack([full.R @ t + full.T for t in tl]) if len(tl) else tl
+    return (_start(full.left.camera, [p[0] for p in pairs], target, Rl, tl, robust),
+            _start(full.right.camera, [p[1] for p in pairs], target, Rr, tr, robust))
+
+
+def _kept(start: _Start, train: NDArray[np.int64],
+          options: CalibrationOptions) -> list[NDArray[np.bool_]]:
+    """Per training view, the corners the pipeline's outlier rule keeps.
+
+    :func:`calib_ros.calibration.calibrate.inlier_masks` on the training views; all of
+    them without the robust mode.
+    """
+    if start.residuals is None:
+        return [np.ones(len(start.ids[i]), bool) for i in train]
+    return inlier_masks([start.residuals[i] for i in train], [start.ids[i] for i in train],
+                        options)
+
+
+def _fit_fold_stereo(starts: tuple[_Start, _Start], train: NDArray[np.int64],
+                     full: StereoCalibration, options: CalibrationOptions, *,
+                     covariance: bool = False) -> BundleResult:
+    """Warm-started joint refinement on the training views (rig in ``rig_rvec, rig_T``)."""
+    left, right = starts
+    views = [ViewData(left.objects[i][m], left.images[i][m], left.rvecs[i], left.tvecs[i])
+             for i, m in zip(train, _kept(left, train, options), strict=True)]
+    right_obs = [(v, right.objects[i][m], right.images[i][m])
+                 for v, (i, m) in enumerate(zip(train, _kept(right, train, options),
+                                                strict=True))]
+    fit = refine([full.left.camera, full.right.camera], views, right_observations=right_obs,
                  rig_rvec0=matrix_to_rotvec(full.R), rig_T0=np.asarray(full.T, float),
                  mask=options.mask, max_nfev=FOLD_MAX_NFEV, covariance=covariance)
     if fit.rig_rvec is None or fit.rig_T is None or fit.cov_rig is None:
@@ -284,22 +337,12 @@ def _fit_fold_stereo(pairs: Sequence[tuple[Detection, Detection]], train: NDArra
     return fit
 
 
-def _fit_fold_mono(detections: Sequence[Detection], train: NDArray[np.int64], target: Target,
-                   full: MonoCalibration, options: CalibrationOptions, *,
-                   covariance: bool = False) -> BundleResult:
+def _fit_fold_mono(start: _Start, train: NDArray[np.int64], full: MonoCalibration,
+                   options: CalibrationOptions, *, covariance: bool = False) -> BundleResult:
     """Warm-started refinement of one camera on the training views ``train``."""
-    cam = full.camera
-    R = rotvec_to_matrix(full.rvecs)
-    t = np.asarray(full.tvecs)
-    objs = [target.points_for_ids(detections[i].point_ids) for i in train]
-    masks = [np.ones(len(o), bool) for o in objs]
-    if options.robust:
-        masks = _kept([cam.project_world(R[i], t[i], o) - detections[i].image_points
-                       for i, o in zip(train, objs, strict=True)],
-                      [detections[i] for i in train], options)
-    views = [ViewData(o[m], detections[i].image_points[m], matrix_to_rotvec(R[i]), t[i])
-             for i, o, m in zip(train, objs, masks, strict=True)]
-    return refine([cam], views, mask=options.mask, max_nfev=FOLD_MAX_NFEV,
+    views = [ViewData(start.objects[i][m], start.images[i][m], start.rvecs[i], start.tvecs[i])
+             for i, m in zip(train, _kept(start, train, options), strict=True)]
+    return refine([full.camera], views, mask=options.mask, max_nfev=FOLD_MAX_NFEV,
                   covariance=covariance)
 
 
@@ -371,9 +414,10 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
     fold_rep: list[float] = []
     fold_epi: list[float] = []
     n = len(pairs)
+    starts = _stereo_start(pairs, target, full, options.robust)
     for test in fold_indices(n, folds):
         train = np.setdiff1d(np.arange(n), test)
-        fit = _fit_fold_stereo(pairs, train, target, full, options)
+        fit = _fit_fold_stereo(starts, train, full, options)
         cl, cr = fit.cameras
         R, T = _rig(fit)
         held = [scored[i] for i in test]
@@ -387,7 +431,7 @@ def cross_validate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: 
     epis = np.concatenate(all_epi)
     check = None
     if halves and n >= 2 * MIN_VIEWS_PER_HALF:
-        check = halves_check(pairs, target, full, options=options)
+        check = _halves(n, lambda half: _half_values_stereo(starts, half, full, options))
     return CrossValidation(folds, _rms(np.concatenate(all_res)),
                            float(np.mean(epis)) if len(epis) else float("nan"),
                            tuple(fold_rep), tuple(fold_epi), check)
@@ -427,15 +471,16 @@ def cross_validate_mono(detections: Sequence[Detection], target: Target,
     n = len(detections)
     all_res: list[FloatArray] = []
     fold_rep: list[float] = []
+    start = _mono_start(detections, target, full, options.robust)
     for test in fold_indices(n, folds):
         train = np.setdiff1d(np.arange(n), test)
-        cam = _fit_fold_mono(detections, train, target, full, options).cameras[0]
+        cam = _fit_fold_mono(start, train, full, options).cameras[0]
         res = held_out_reprojection(cam, [scored[i] for i in test], target)
         all_res.append(res)
         fold_rep.append(_rms(res))
     check = None
     if halves and n >= 2 * MIN_VIEWS_PER_HALF:
-        check = halves_check(detections, target, full, options=options)
+        check = _halves(n, lambda half: _half_values_mono(start, half, full, options))
     return CrossValidation(folds, _rms(np.concatenate(all_res)), None, tuple(fold_rep), (),
                            check)
 
@@ -466,11 +511,11 @@ def _are_detections(views: Sequence[tuple[Detection, Detection]] | Sequence[Dete
     return all(isinstance(v, Detection) for v in views)
 
 
-def _half_values_stereo(pairs: Sequence[tuple[Detection, Detection]], half: NDArray[np.int64],
-                        target: Target, full: StereoCalibration,
+def _half_values_stereo(starts: tuple[_Start, _Start], half: NDArray[np.int64],
+                        full: StereoCalibration,
                         options: CalibrationOptions) -> dict[str, tuple[float, float]]:
     """(value, sigma) of fx, fy, cx, cy of both cameras and the baseline, fitted on ``half``."""
-    fit = _fit_fold_stereo(pairs, half, target, full, options, covariance=True)
+    fit = _fit_fold_stereo(starts, half, full, options, covariance=True)
     T = _rig(fit)[1]
     if fit.cov_rig is None:
         raise CalibError("the halves' stereo refinement returned no rig covariance")
@@ -481,11 +526,10 @@ def _half_values_stereo(pairs: Sequence[tuple[Detection, Detection]], half: NDAr
                          float(np.sqrt(u @ fit.cov_rig[3:, 3:] @ u)))}
 
 
-def _half_values_mono(detections: Sequence[Detection], half: NDArray[np.int64],
-                      target: Target, full: MonoCalibration,
+def _half_values_mono(start: _Start, half: NDArray[np.int64], full: MonoCalibration,
                       options: CalibrationOptions) -> dict[str, tuple[float, float]]:
     """(value, sigma) of fx, fy, cx, cy of one camera, fitted on the views ``half``."""
-    fit = _fit_fold_mono(detections, half, target, full, options, covariance=True)
+    fit = _fit_fold_mono(start, half, full, options, covariance=True)
     return _camera_values(fit.cameras[0], fit.sigma[0], "")
 
 
@@ -517,17 +561,24 @@ def halves_check(views: Sequence[tuple[Detection, Detection]] | Sequence[Detecti
     if n < 2 * MIN_VIEWS_PER_HALF:
         raise InputError(f"{n} views are too few for a halves check (need "
                          f"{2 * MIN_VIEWS_PER_HALF})")
-    halves = [np.arange(0, n, 2), np.arange(1, n, 2)]
     if isinstance(full, StereoCalibration):
         if not _are_pairs(views):
             raise InputError("a stereo calibration's halves check needs its (left, right) "
                              "pairs")
-        values = [_half_values_stereo(views, half, target, full, options) for half in halves]
-    else:
-        if not _are_detections(views):
-            raise InputError("a mono calibration's halves check needs its detections, not "
-                             "pairs")
-        values = [_half_values_mono(views, half, target, full, options) for half in halves]
+        starts = _stereo_start(views, target, full, options.robust)
+        return _halves(n, lambda half: _half_values_stereo(starts, half, full, options))
+    if not _are_detections(views):
+        raise InputError("a mono calibration's halves check needs its detections, not "
+                         "pairs")
+    start = _mono_start(views, target, full, options.robust)
+    return _halves(n, lambda half: _half_values_mono(start, half, full, options))
+
+
+def _halves(n: int, values_of: Callable[[NDArray[np.int64]], dict[str, tuple[float, float]]]
+            ) -> HalvesCheck:
+    """The halves check of ``n`` views (eq. 9.3): ``values_of(half)`` fits one half."""
+    halves = [np.arange(0, n, 2), np.arange(1, n, 2)]
+    values = [values_of(half) for half in halves]
     z = {}
     for name, (a, sa) in values[0].items():
         b, sb = values[1][name]

@@ -44,13 +44,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.calibration.detection import DetectorOptions, detect
-from calib_ros.calibration.segments import (
-    SegmentJob,
-    SegmentResult,
-    estimate_slop,
-    run_segments,
-    segment_windows,
-)
 from calib_ros.calibration.selection import (
     DropReason,
     Verdict,
@@ -62,7 +55,7 @@ from calib_ros.core.targets import Target
 from calib_ros.io.images import read_image_file
 
 if TYPE_CHECKING:
-    pass
+    from calib_ros.calibration.segments import SegmentResult
 
 _log = logging.getLogger(__name__)
 
@@ -171,7 +164,14 @@ def collect_views(path: str | Path, target: Target, *, options: OfflineOptions |
         BagError: unreadable bag, missing topics, size mismatches.
         NotEnoughViewsError: the board was never found in both images.
     """
-    # (the bag libraries are imported here, not by the module: image folders never need them)
+    # (the bag libraries and the process pool are imported here, not by the module: image
+    # folders never need them)
+    from calib_ros.calibration.segments import (
+        SegmentJob,
+        estimate_slop,
+        run_segments,
+        segment_windows,
+    )
     from calib_ros.io.bag_reader import BagWindows
 
     options = options or OfflineOptions()
