@@ -9,7 +9,8 @@ runs of each, interleaved in one run:
 
 1. ``calib-ros calibrate --left-images 'L/*.jpg' --right-images 'R/*.jpg' --board chessboard
    --cols 8 --rows 11 --square 0.012 --out TMP --json`` (default options: report on);
-2. the same with ``--no-report``;
+2. the same with ``--no-report`` (and with ``--no-report --no-cross-validation``: what the
+   default out-of-sample figures cost);
 3. ``bench/opencv_stereo.py``: findChessboardCorners + cornerSubPix (11, 11) +
    calibrateCamera x2 + stereoCalibrate on the same files.
 
@@ -22,7 +23,9 @@ interleaved run: before/after ratios on the same load.
 
 Printed: the times, ours/OpenCV ratios of wall and CPU time (targets of issue 16: wall
 <= 1.0 without the report, <= 1.5 with it), the report's cost, calibrate's own split (its
-start-up before the first frame is the wall time minus its in-process total), and both
+start-up before the first frame is the wall time minus its in-process total; it is also
+timed alone, as ``python -c "import calib_ros.cli.main, calib_ros.cli.calibrate"`` beside
+``python -c "import numpy, cv2"``, the script's own start), and both
 results against the published calibration of the set (all 29 complete pairs,
 test/data/real/.../PROVENANCE.txt): fx, fy, cx, cy per camera and the baseline. A
 quality-gate refusal (exit 2) still carries its result and is reported as such. Not a test.
@@ -116,8 +119,21 @@ def main() -> int:
             cmds[f"calibrate (report){label}"] = ([*ours, "--out", str(folder / f"o{k}")], root)
             cmds[f"calibrate --no-report{label}"] = (
                 [*ours, "--out", str(folder / f"n{k}"), "--no-report"], root)
+            if not k:  # what the default cross-validation costs (this checkout only)
+                cmds["calibrate --no-report --no-cross-validation"] = (
+                    [*ours, "--out", str(folder / "c"), "--no-report", "--no-cross-validation"],
+                    root)
         cmds["plain OpenCV script"] = ([sys.executable, str(ROOT / "bench" / "opencv_stereo.py"),
                                         lg, rg, "8", "11", "0.012"], ROOT)
+        # Start-up alone, as whole processes: what calibrate imports before its first frame
+        # (the verb's module, as ``calib-ros calibrate`` loads it), and the script's imports.
+        startup = "import calib_ros.cli.main, calib_ros.cli.calibrate; print('{}')"
+        for k, root in enumerate([ROOT] + [c.resolve() for c in args.code]):
+            label = "" if not k else f" [{args.code[k - 1]}]"
+            cmds[f"start-up: calibrate's imports{label}"] = ([sys.executable, "-c", startup],
+                                                              root)
+        cmds["start-up: import numpy, cv2"] = ([sys.executable, "-c",
+                                                 "import numpy, cv2; print('{}')"], ROOT)
         for cmd, cwd in cmds.values():  # untimed: fills the bytecode and file caches
             run(cmd, cwd, env)
         best: dict[str, tuple[float, dict[str, Any], int]] = {}
@@ -130,6 +146,13 @@ def main() -> int:
                 cpus[name].append(r[1]["_cpu_s"])
                 if name not in best or r[0] < best[name][0]:
                     best[name] = r
+    print_results(args, best, walls, cpus)
+    return 0
+
+
+def print_results(args: argparse.Namespace, best: dict[str, tuple[float, dict[str, Any], int]],
+                  walls: dict[str, list[float]], cpus: dict[str, list[float]]) -> None:
+    """Print the table, the start-up, the splits and the verdicts of one run."""
     cv_wall = best["plain OpenCV script"][0]
     cv_cpu = min(cpus["plain OpenCV script"])
     print(f"\n{args.pairs} real stereo pairs 640x480 (test/data/real/stereo_usb_640x480), "
@@ -140,13 +163,18 @@ def main() -> int:
           + "".join(f"{k:>12s}" for k in keys)
           + "   (|diff| to the published result, px / mm)")
     for name, (wall, res, code) in best.items():
+        if name.startswith("start-up"):
+            continue
         err = errors(res)
         cpu = min(cpus[name])
         print(f"{name:{width}s}{wall:10.2f}{wall / cv_wall:10.2f}{cpu:9.2f}{cpu / cv_cpu:10.2f}"
               + "".join(f"{err[k]:12.3f}" for k in keys)
               + ("   exit 2: refused by the gate" if code == 2 else ""))
     print("walls: " + "; ".join(f"{k} " + ", ".join(f"{w:.2f}" for w in v)
-                                for k, v in walls.items()))
+                                for k, v in walls.items() if not k.startswith("start-up")))
+    print("start-up, whole processes `python -c` (wall / CPU, s): " + "; ".join(
+        f"{k.removeprefix('start-up: ')} {best[k][0]:.3f} / {min(cpus[k]):.3f}"
+        for k in best if k.startswith("start-up")))
     for k, label in enumerate([""] + [f" [{c}]" for c in args.code]):
         rep, norep = best[f"calibrate (report){label}"][0], best[f"calibrate --no-report{label}"][0]
         t = best[f"calibrate --no-report{label}"][1]["timing_s"]
@@ -160,7 +188,6 @@ def main() -> int:
         print(f"  targets (issue 16): --no-report <= 1.0x OpenCV: {norep / cv_wall:.2f}x -> "
               f"{'met' if norep <= cv_wall else 'NOT met'}; with the report <= 1.5x: "
               f"{rep / cv_wall:.2f}x -> {'met' if rep <= 1.5 * cv_wall else 'NOT met'}")
-    return 0
 
 
 if __name__ == "__main__":
