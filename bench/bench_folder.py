@@ -25,7 +25,9 @@ Printed: the times, ours/OpenCV ratios of wall and CPU time (targets of issue 16
 <= 1.0 without the report, <= 1.5 with it), the report's cost, calibrate's own split (its
 start-up before the first frame is the wall time minus its in-process total; it is also
 timed alone, as ``python -c "import calib_ros.cli.main, calib_ros.cli.calibrate"`` beside
-``python -c "import numpy, cv2"``, the script's own start), and both
+``python -c "import numpy, cv2"``, the script's own start, and with ``scipy.optimize``,
+which the solver imports while the images are detected, and ``scipy.sparse.linalg``, the
+part of it that ``least_squares`` itself needs), and both
 results against the published calibration of the set (all 29 complete pairs,
 test/data/real/.../PROVENANCE.txt): fx, fy, cx, cy per camera and the baseline. A
 quality-gate refusal (exit 2) still carries its result and is reported as such. Not a test.
@@ -132,8 +134,12 @@ def main() -> int:
             label = "" if not k else f" [{args.code[k - 1]}]"
             cmds[f"start-up: calibrate's imports{label}"] = ([sys.executable, "-c", startup],
                                                               root)
-        cmds["start-up: import numpy, cv2"] = ([sys.executable, "-c",
-                                                 "import numpy, cv2; print('{}')"], ROOT)
+        for mods in ("numpy, cv2", "numpy, cv2, scipy.sparse.linalg",
+                     "numpy, cv2, scipy.optimize"):
+            # scipy.optimize: what the solver imports (while the images are detected);
+            # scipy.sparse.linalg: the part of it least_squares itself uses
+            cmds[f"start-up: import {mods}"] = ([sys.executable, "-c",
+                                                  f"import {mods}; print('{{}}')"], ROOT)
         for cmd, cwd in cmds.values():  # untimed: fills the bytecode and file caches
             run(cmd, cwd, env)
         best: dict[str, tuple[float, dict[str, Any], int]] = {}
