@@ -45,6 +45,7 @@ from calib_ros.calibration.calibrate import CalibrationOptions, inlier_masks
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, InputError
 from calib_ros.core.observations import Detection
+from calib_ros.core.pose import refine_pose
 from calib_ros.core.results import MonoCalibration, StereoCalibration
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.stereo import epipolar_error, rectify
@@ -178,14 +179,12 @@ def _fisheye_pose_residuals(camera: CameraModel, object_points: FloatArray,
                             image_points: FloatArray) -> FloatArray:
     """(N, 2) residuals of one fisheye view after fitting its pose with the camera fixed.
 
-    Hand-written: ``cv2.solvePnP`` knows only OpenCV's pinhole distortion models (it would
-    read k1..k4 as k1, k2, p1, p2). The start is the fisheye initialization's pose of the
-    calibrated camera (:func:`calib_ros.calibration.fisheye._view_pose`: homography of the
-    near-axis rays on z = 1, or IPPE), then ``scipy.optimize.least_squares`` on the pixel
-    residuals of :meth:`CameraModel.project` (eq. 1f) over all corners.
+    ``cv2.solvePnP`` knows only OpenCV's pinhole distortion models (it would read k1..k4
+    as k1, k2, p1, p2). The start is the fisheye initialization's pose of the calibrated
+    camera (:func:`calib_ros.calibration.fisheye._view_pose`: homography of the near-axis
+    rays on z = 1, or IPPE), then :func:`calib_ros.core.pose.refine_pose` through the
+    camera's own model (eq. 1f) over all corners.
     """
-    from scipy.optimize import least_squares
-
     from calib_ros.calibration.fisheye import _view_pose
 
     obj = np.asarray(object_points, float).reshape(-1, 3)
@@ -194,13 +193,8 @@ def _fisheye_pose_residuals(camera: CameraModel, object_points: FloatArray,
         R0, t0 = _view_pose(camera, obj[:, :2], img)
     except CalibError:
         return np.full((len(obj), 2), np.nan)
-
-    def fun(p: FloatArray) -> FloatArray:
-        r = (camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:]) - img).ravel()
-        return np.where(np.isfinite(r), r, 1e3)
-
-    sol = least_squares(fun, np.r_[matrix_to_rotvec(R0), t0], method="lm")
-    return camera.project_world(rotvec_to_matrix(sol.x[:3]), sol.x[3:], obj) - img
+    fit = refine_pose(camera, obj, img, matrix_to_rotvec(R0), t0)
+    return camera.project_world(rotvec_to_matrix(fit.rvec), fit.tvec, obj) - img
 
 
 def _pose_residuals(camera: CameraModel, object_points: FloatArray,

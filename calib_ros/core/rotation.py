@@ -18,6 +18,7 @@ pay at start-up (and ``calib-ros calibrate --bag`` pays while its detection work
 
 from __future__ import annotations
 
+import math
 from functools import cache
 from typing import TYPE_CHECKING
 
@@ -143,11 +144,41 @@ def rotation_angle(R: FloatArray) -> float:
     return float(np.linalg.norm(matrix_to_rotvec(R)))
 
 
+# SO(3)'s left Jacobian (hand-written: scipy has no SO(3) Jacobians):
+# J_l(phi) = I + a(theta) phi^ + b(theta) phi^2, a = (1 - cos theta) / theta^2,
+# b = (theta - sin theta) / theta^3 (METHODS.md section 7).
+
+
+def left_jacobian_coefficients(theta2: float) -> tuple[float, float]:
+    """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6)."""
+    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
+        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0)
+    theta = math.sqrt(theta2)
+    return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+
+
+def left_jacobian(phi: FloatArray) -> FloatArray:
+    """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^).
+
+    Args:
+        phi: (3,) rotation vector (rad).
+
+    Returns:
+        (3, 3) J_l(phi).
+    """
+    a, b = left_jacobian_coefficients(float(phi @ phi))
+    P = skew(phi)
+    return np.eye(3) + a * P + b * (P @ P)
+
+
 __all__ = [
     "GIBBS_MAX_ANGLE_RAD",
     "average_rotations",
     "average_rotations_gibbs",
     "gibbs_to_matrix",
+    "left_jacobian",
+    "left_jacobian_coefficients",
     "matrix_to_gibbs",
     "matrix_to_quaternion",
     "matrix_to_rotvec",

@@ -18,14 +18,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError, SolverError
 from calib_ros.core.information import covariance_from_information
-from calib_ros.core.rotation import rotvec_to_matrix, skew_rows
+from calib_ros.core.pose import refine_pose
+from calib_ros.core.rotation import left_jacobian, rotvec_to_matrix
 from calib_ros.core.triangulate import intersect_plane, projection_matrix
-from calib_ros.tracking.kinematics import left_jacobian
 
 FloatArray = NDArray[np.float64]
 
@@ -105,8 +104,8 @@ def _fisheye_pnp(camera: CameraModel, obj: FloatArray, img: FloatArray
     OpenCV's PnP knows only its pinhole distortion models, so: SQPnP on the unit rays of
     the pixels (:meth:`CameraModel.unproject`, METHODS.md eq. 1f inverted) brought to the
     plane z = 1 (rays within 89 degrees of the axis; at least 4), then the maximum-
-    likelihood pose by ``scipy.optimize.least_squares`` on the pixel residuals of
-    :meth:`CameraModel.project` over all points (beyond 90 degrees too).
+    likelihood pose by :func:`calib_ros.core.pose.refine_pose` over all points (beyond 90
+    degrees too).
     """
     rays = camera.unproject(img)
     use = np.isfinite(rays).all(axis=1) & (rays[:, 2] > np.cos(np.radians(89.0)))
@@ -122,24 +121,10 @@ def _fisheye_pnp(camera: CameraModel, obj: FloatArray, img: FloatArray
     if not ok:
         raise SolverError("PnP found no pose for these points")
 
-    def fun(p: FloatArray) -> FloatArray:
-        uv = camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:])
-        r = (uv - img).ravel()
-        return np.where(np.isfinite(r), r, 1e3)
-
-    def jac(p: FloatArray) -> FloatArray:
-        # d(R(p) x + t) = -[R x]^ J_l(p) dp + dt, through the model's point Jacobian
-        Rx = obj @ rotvec_to_matrix(p[:3]).T
-        _, Jp = camera.project_jacobian(Rx + p[3:])
-        J = np.concatenate([-np.einsum("nij,njk->nik", Jp, skew_rows(Rx)) @ left_jacobian(p[:3]),
-                            Jp], axis=2).reshape(-1, 6)
-        return np.where(np.isfinite(J), J, 0.0)
-
-    sol = least_squares(fun, np.r_[np.ravel(rvec0), np.ravel(tvec0)], method="lm",
-                        jac=jac, xtol=1e-12, ftol=1e-12)
-    if not sol.success or not np.isfinite(sol.x).all():
-        raise SolverError(f"fisheye PnP refinement failed: {sol.message}")
-    return sol.x[:3], sol.x[3:], sol.fun.reshape(-1, 2), sol.jac
+    fit = refine_pose(camera, obj, img, np.ravel(rvec0), np.ravel(tvec0))
+    if not fit.converged:
+        raise SolverError(f"fisheye PnP refinement failed: {fit.message}")
+    return fit.rvec, fit.tvec, fit.residuals, fit.jacobian
 
 
 def _monocular_pose(rvec: FloatArray, tvec: FloatArray, res: FloatArray, J: FloatArray,

@@ -18,20 +18,11 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import InputError
-from calib_ros.core.rotation import skew
+from calib_ros.core.rotation import left_jacobian, left_jacobian_coefficients, skew
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
-
-
-def _jl_coefficients(theta2: float) -> tuple[float, float]:
-    """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6)."""
-    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
-        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
-                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0)
-    theta = math.sqrt(theta2)
-    return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
 
 
 def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
@@ -46,20 +37,6 @@ def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
     return ((1.0 - c) / theta2, (theta - s) / (theta2 * theta),
             (theta * s - 2.0 * (1.0 - c)) / theta2**2,
             (theta * (1.0 - c) - 3.0 * (theta - s)) / (theta2**2 * theta))
-
-
-def left_jacobian(phi: FloatArray) -> FloatArray:
-    """(3, 3) left Jacobian of SO(3): d/dt exp(phi^) = (J_l(phi) phi_dot)^ exp(phi^).
-
-    Args:
-        phi: (3,) rotation vector (rad).
-
-    Returns:
-        (3, 3) J_l(phi).
-    """
-    a, b = _jl_coefficients(float(phi @ phi))
-    P = skew(phi)
-    return np.eye(3) + a * P + b * (P @ P)
 
 
 def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
@@ -113,7 +90,7 @@ def _angular_rates(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     pdot: Vec3 = tuple(phi_d.tolist())
     pdd: Vec3 = tuple(phi_dd.tolist())
     theta2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
-    a, b = _jl_coefficients(theta2)
+    a, b = left_jacobian_coefficients(theta2)
     p_d = _cross(p, pdot)
     pp_d = _cross(p, p_d)
     p_dd = _cross(p, pdd)
@@ -144,7 +121,7 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
                          ) -> tuple[FloatArray, FloatArray]:
     """:func:`_angular_rates` of (n, 3) rows at once: (n, 3) omega and alpha.
 
-    The same coefficients and series thresholds as :func:`_jl_coefficients` and
+    The same coefficients and series thresholds as :func:`left_jacobian_coefficients` and
     :func:`_jl_rate_coefficients`, as arrays: one set of array operations for all the
     bodies of a frame instead of one Python-float evaluation per body.
     """

@@ -1,0 +1,85 @@
+"""The maximum-likelihood pose of known points seen by one camera, through its own model.
+
+OpenCV's ``solvePnP`` / ``solvePnPRefineLM`` know only its pinhole distortion models (they
+would read an equidistant camera's k1..k4 as k1, k2, p1, p2), so for other models the pose
+is refined here: ``scipy.optimize.least_squares`` (Levenberg-Marquardt) on the pixel
+residuals of :meth:`CameraModel.project` (METHODS.md eq. 1f for the fisheye model) with the
+analytic Jacobian d(R(p) x + t) = -[R x]^ J_l(p) dp + dt through the model's point
+Jacobian. The start comes from the caller (SQPnP on unit rays, a board homography).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import left_jacobian, rotvec_to_matrix, skew_rows
+
+FloatArray = NDArray[np.float64]
+
+#: Residual (px) that stands in for a point the model cannot image at a trial pose.
+INVALID_RESIDUAL_PX = 1e3
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PoseFit:
+    """A refined pose, x_cam = R(rvec) x + tvec.
+
+    Attributes:
+        rvec, tvec: (3,) rotation vector and translation.
+        residuals: (N, 2) projection - observation, px (:data:`INVALID_RESIDUAL_PX` for a
+            point the model cannot image).
+        jacobian: (2N, 6) d(u, v)/d(rvec, tvec) at the solution.
+        converged: whether the solver reported success with a finite pose.
+        message: the solver's message.
+    """
+
+    rvec: FloatArray
+    tvec: FloatArray
+    residuals: FloatArray
+    jacobian: FloatArray
+    converged: bool
+    message: str
+
+
+def refine_pose(camera: CameraModel, object_points: FloatArray, image_points: FloatArray,
+                rvec0: FloatArray, tvec0: FloatArray) -> PoseFit:
+    """Refine a pose by least squares on the reprojection error (camera fixed).
+
+    Args:
+        camera: the camera (raw, distorted pixels), any model.
+        object_points: (N, 3) points in the object frame.
+        image_points: (N, 2) their pixels.
+        rvec0: (3,) the start's rotation vector.
+        tvec0: (3,) the start's translation.
+
+    Returns:
+        The refined pose (check ``converged``).
+    """
+    from scipy.optimize import least_squares  # imported when a pose is refined
+
+    obj = np.asarray(object_points, float).reshape(-1, 3)
+    img = np.asarray(image_points, float).reshape(-1, 2)
+
+    def fun(p: FloatArray) -> FloatArray:
+        r = (camera.project(obj @ rotvec_to_matrix(p[:3]).T + p[3:]) - img).ravel()
+        return np.where(np.isfinite(r), r, INVALID_RESIDUAL_PX)
+
+    def jac(p: FloatArray) -> FloatArray:
+        Rx = obj @ rotvec_to_matrix(p[:3]).T
+        _, Jp = camera.project_jacobian(Rx + p[3:])
+        J = np.concatenate([-np.einsum("nij,njk->nik", Jp, skew_rows(Rx)) @ left_jacobian(p[:3]),
+                            Jp], axis=2).reshape(-1, 6)
+        return np.where(np.isfinite(J), J, 0.0)
+
+    sol = least_squares(fun, np.r_[np.ravel(rvec0), np.ravel(tvec0)], method="lm",
+                        jac=jac, xtol=1e-12, ftol=1e-12)
+    ok = bool(sol.success) and bool(np.isfinite(sol.x).all())
+    return PoseFit(sol.x[:3].copy(), sol.x[3:].copy(), sol.fun.reshape(-1, 2), sol.jac, ok,
+                   str(sol.message))
+
+
+__all__ = ["INVALID_RESIDUAL_PX", "PoseFit", "refine_pose"]
