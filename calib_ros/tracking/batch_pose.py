@@ -54,12 +54,14 @@ def _hat_basis() -> FloatArray:
 
 
 _HAT = _hat_basis()
-_EYE3, _EYE7 = np.eye(3), np.eye(7)
+_EYE2, _EYE3, _EYE7 = np.eye(2), np.eye(3), np.eye(7)
 _HAT_T = _HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
 _SPREAD_RATIO = 1e-3
+#: Undistortion of the observations (:meth:`BatchReprojection.observations`).
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -204,6 +206,8 @@ class BatchReprojection:
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
                  T: FloatArray) -> None:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
+        tx, ty, tz = self._T
+        self._E = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]]) @ self._R
         self._zero = np.zeros(3)
         self._arange = np.arange(0)
 
@@ -212,47 +216,123 @@ class BatchReprojection:
             self._arange = np.arange(2 * n)
         return self._arange[:n]
 
-    def _terms(self, model: FloatArray, uv: FloatArray, inward: FloatArray, n_left: int,
-               body: IntArray, R: FloatArray, t: FloatArray, beta: FloatArray
-               ) -> tuple[FloatArray, FloatArray]:
-        """Residuals and Jacobians of every observation at the current poses.
+    def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
+        """The observed pixels as undistorted normalized points and their lens Jacobians.
+
+        Each pixel u is undistorted once per frame (cv2.undistortPoints to 1e-10, then one
+        Newton step on cv2.projectPoints' exact model), and the fit's residual is
+        linearized in the lens model there: pi(x) - u ~ A (x_n - n), A = d u / d x_n at the
+        observed point (METHODS.md eq. 20c). The error of that linearization is
+        |pi''| |x_n - n|^2, below 1e-5 px for residuals of a few pixels on the rigs the
+        batched fit serves (pinhole lenses), and every Gauss-Newton step is then a pinhole
+        projection instead of a full lens model with its Jacobian.
 
         Args:
-            model: (P, 3) model points (body frames, m).
-            uv: (P, 2) observed pixels.
-            inward: (P, 2) unit inward directions of the corners (zero for centres).
-            n_left: rows [0, n_left) are of the left camera, the others of the right one.
-            body: (P,) body index of each row.
+            uv: (P, 2) observed pixels: rows [0, n_left) of the left camera, the others
+                of the right one.
+            n_left: rows of the left camera.
+
+        Returns:
+            (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
+        """
+        n = np.empty((len(uv), 2))
+        A = np.empty((len(uv), 2, 2))
+        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, len(uv)))):
+            if sl.stop <= sl.start:
+                continue
+            xy = cv2.undistortPoints(np.ascontiguousarray(uv[sl]).reshape(-1, 1, 2),
+                                     self._K[cam], self._D[cam],
+                                     criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+            X1 = np.empty((len(xy), 3))
+            X1[:, :2], X1[:, 2] = xy, 1.0
+            proj, jac = cv2.projectPoints(X1, self._zero, self._zero, self._K[cam],
+                                          self._D[cam])
+            # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
+            a = jac[:, 3:5].reshape(-1, 2, 2)
+            d = uv[sl] - proj.reshape(-1, 2)
+            # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
+            det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+            n[sl, 0] = xy[:, 0] + (a[:, 1, 1] * d[:, 0] - a[:, 0, 1] * d[:, 1]) / det
+            n[sl, 1] = xy[:, 1] + (a[:, 0, 0] * d[:, 1] - a[:, 1, 0] * d[:, 0]) / det
+            A[sl] = a
+        return n, A
+
+    def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray) -> FloatArray:
+        """Per matched pair, the squared pixel error of its ML stereo triangulation.
+
+        To first order (the Sampson error, METHODS.md eq. 3b): with n the undistorted
+        normalized points, A their lens Jacobians (:meth:`observations`) and E = [T]x R,
+        f = n_r^T E n_l and the error f^2 / (|A_l^-T g_l|^2 + |A_r^-T g_r|^2),
+        g_l = (E^T n_r)_xy, g_r = (E n_l)_xy: the sum over both images of the squared
+        residuals of the ML point, without triangulating it (the tracker's noise estimate
+        and point screen, 2 rms^2 of :func:`calib_ros.core.triangulate.refine_points`).
+
+        Args:
+            uv_left: (N, 2) left pixels.
+            uv_right: (N, 2) right pixels of the same points.
+
+        Returns:
+            (N,) squared errors (px^2).
+        """
+        n, A = self.observations(np.concatenate([uv_left, uv_right]), len(uv_left))
+        N = len(uv_left)
+        h = np.ones((2 * N, 3))
+        h[:, :2] = n
+        hl, hr = h[:N], h[N:]
+        Enl = hl @ self._E.T
+        f = np.einsum("ni,ni->n", hr, Enl)
+        g = np.concatenate([hr @ self._E, Enl])[:, :2]
+        # A^-T g by Cramer's rule (2 x 2, written out), its squared norm per image
+        a, b, c, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+        det = a * d - b * c
+        v0 = (d * g[:, 0] - c * g[:, 1]) / det
+        v1 = (a * g[:, 1] - b * g[:, 0]) / det
+        q = v0 * v0 + v1 * v1
+        out: FloatArray = f * f / (q[:N] + q[N:])
+        return out
+
+    def _terms(self, model: FloatArray, obs: tuple[FloatArray, FloatArray, FloatArray],
+               R: FloatArray, t: FloatArray, beta: FloatArray,
+               J: FloatArray) -> FloatArray:
+        """Residuals and Jacobians of every observation at the current poses (eq. 20c).
+
+        Every array is in the fit's padded layout: (B, 2, Q) rows per body and camera (the
+        body's observations in that camera, then padding rows that weigh nothing).
+
+        Args:
+            model: (B, 2, Q, 3) model points (body frames, m).
+            obs: the (B, 2, Q, 2) undistorted normalized observations n, their
+                (B, 2, Q, 2, 2) lens Jacobians A (:meth:`observations`) and the products
+                A n.
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B,) corner insets (px).
+            J: (B, 2, Q, 2, 7) the Jacobians in (dt, dtheta, beta), overwritten but for the
+                beta column (the unit inward directions of the corners, zero for centres).
 
         Returns:
-            (P, 2) residuals (px) and (P, 2, 7) Jacobians in (dt, dtheta, beta).
+            (B, 2, Q, 2) residuals (px), A (x_n - n) + beta d.
         """
-        # R_b X for every row: X times every body's R^T side by side, then each row's block
-        RX = (model @ R.transpose(0, 2, 1).transpose(1, 0, 2).reshape(3, -1)).reshape(
-            len(model), -1, 3)[self._rows(len(model)), body]
-        xl = RX + t[body]
-        res = np.empty((len(model), 2))
-        J = np.empty((len(model), 2, 7))
-        Jx = J[:, :, :3]
-        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, len(model)))):
-            if sl.stop <= sl.start:
-                continue
-            xc = xl[sl] if cam == 0 else xl[sl] @ self._R.T + self._T
-            proj, jac = cv2.projectPoints(xc, self._zero, self._zero, self._K[cam],
-                                          self._D[cam])
-            res[sl] = proj.reshape(-1, 2) - uv[sl]
-            j = jac[:, 3:6]  # d u / d x_cam (tvec columns at rvec = 0), 2 rows per point
-            # d u / d x_left; one (2n, 3) @ (3, 3) product (a third of the broadcast one's
-            # cost, the same bits)
-            Jx[sl] = (j if cam == 0 else j @ self._R).reshape(-1, 2, 3)
+        _, A, An = obs
+        B, _, Q = model.shape[:3]
+        RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
+        xc = RX + t[:, None, None, :]
+        xc[:, 1] = xc[:, 1] @ self._R.T + self._T
+        iz = 1.0 / xc[..., 2:3]
+        xy = xc[..., :2] * iz
+        Axy = np.einsum("...ij,...j->...i", A, xy)
+        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A)
+        Jx = np.empty((B, 2, Q, 2, 3))
+        np.multiply(A, iz[..., None], out=Jx[..., :2])
+        np.multiply(Axy, -iz, out=Jx[..., 2])
+        # d x_right / d x_left = R (one (n, 3) @ (3, 3) product)
+        Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
+        J[..., :3] = Jx
         # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
-        J[:, :, 3:6] = Jx @ (RX @ _HAT_T).reshape(-1, 3, 3)
-        J[:, :, 6] = inward
-        res += beta[body, None] * inward
-        return res, J
+        np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
+        res: FloatArray = Axy - An
+        res += beta[:, None, None, None] * J[..., 6]
+        return res
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -281,67 +361,93 @@ class BatchReprojection:
             below 0.01 standard deviations).
         """
         B = len(R0)
+        P = len(body)
         s2 = np.asarray(s2, float).reshape(B)
         counts = np.bincount(body, minlength=B)
-        # the residual vector's rows (2 per observation) in their body's block of M: the
-        # per-body normal equations J_b^T J_b and J_b^T r_b as one matrix product each
-        M_rows = np.zeros((2 * len(body), B, 7))
-        rows2, body2 = self._rows(2 * len(body)), np.repeat(body, 2)
+        # The padded layout: body b's observations in camera c in rows [0, n) of its block
+        # (b, c) of Q rows (stable order), padding after them; the per-body normal
+        # equations are then one batched (7, 4Q) @ (4Q, 7) product.
+        cam = (self._rows(P) >= n_left).astype(np.int64)
+        block = 2 * body + cam
+        n_block = np.bincount(block, minlength=2 * B)
+        Q = int(n_block.max())
+        order = np.argsort(block, kind="stable")
+        first = np.concatenate([[0], np.cumsum(n_block)[:-1]])
+        slot = np.empty(P, np.int64)
+        slot[order] = block[order] * Q + (self._rows(P) - first[block[order]])
+        n_obs, A = self.observations(uv, n_left)
+        shape = (B, 2, Q)
+        pad = np.zeros((2 * B * Q, 2))
+        pad[slot] = n_obs
+        n_pad = pad.reshape(*shape, 2)
+        A_pad = np.zeros((2 * B * Q, 2, 2))
+        A_pad[:, 0, 0] = A_pad[:, 1, 1] = 1.0
+        A_pad[slot] = A
+        A_pad = A_pad.reshape(*shape, 2, 2)
+        obs = (n_pad, A_pad, np.einsum("...ij,...j->...i", A_pad, n_pad))
+        model_pad = np.zeros((2 * B * Q, 3))
+        model_pad[:, 2] = 1.0  # padding rows: a point in front of the camera
+        model_pad[slot] = model
+        model_pad = model_pad.reshape(*shape, 3)
+        J = np.zeros((2 * B * Q, 2, 7))
+        J[slot, :, 6] = inward
+        J = J.reshape(*shape, 2, 7)
+        real = np.zeros(2 * B * Q, bool)
+        real[slot] = True
+        real = real.reshape(B, 2 * Q)
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
-        has_inset = np.bincount(body, weights=np.abs(inward).sum(axis=1), minlength=B) > 0
+        has_inset = np.abs(J[..., 6]).sum(axis=(1, 2, 3)) > 0
         prior[~has_inset, 6, 6] = 1e6
         R, t = np.array(R0, float), np.array(t0, float)
         beta = np.zeros(B)
-        inlier = np.ones(len(body), bool)
-        r2_max = r2_unit * s2[body]
+        inlier = real.copy()
+        r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
 
-        def judged(res: FloatArray, J: FloatArray, step: FloatArray
-                   ) -> tuple[FloatArray, BoolArray]:
+        def judged(res: FloatArray, step: FloatArray) -> tuple[FloatArray, BoolArray]:
             """Squared residuals after ``step`` (to first order) and the inlier set they give.
 
             Beyond the circle and near the body's worst (within 2x in distance) out; an
             outlier drags the fit, so its neighbours' residuals grow too: they are judged
             again after the refit without it.
             """
-            res = res + np.einsum("pkj,pj->pk", J, step[body])
-            r2 = np.einsum("pk,pk->p", res, res)
-            worst = np.zeros(B)
-            np.maximum.at(worst, body, np.where(inlier, r2, 0.0))
-            return r2, (r2 <= r2_max) | (inlier & (r2 < 0.25 * worst[body]))
+            res = res + (J @ step[:, None, None, :, None])[..., 0]
+            r2 = np.einsum("bcqk,bcqk->bcq", res, res).reshape(B, 2 * Q)
+            worst = np.max(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
+            return r2, real & ((r2 <= r2_max) | (inlier & (r2 < 0.25 * worst)))
 
+        contraction: FloatArray | None = None  # of the last two steps of the pass before
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
-            inlier2 = np.repeat(inlier, 2)[:, None]  # per residual row
+            w = inlier.reshape(*shape, 1, 1).astype(float)  # outliers, padding weigh nothing
             # a body left with too few observations: kept solvable, reported inconsistent
-            few = (np.bincount(body, weights=inlier, minlength=B) < 4)[:, None, None]
+            few = (inlier.sum(axis=1) < 4)[:, None, None]
             prior_p = prior + few * _EYE7
             lengths: list[FloatArray] = []
             for it in range(iterations):
-                res, J = self._terms(model, uv, inward, n_left, body, R, t, beta)
-                Jf = J.reshape(-1, 7)
-                # (7B, 2P): each residual row's Jacobian in its body's block, zero elsewhere
-                # and for outliers (the block rows written in place: half the cost of a
-                # broadcast product with the one-hot weights, the same values)
-                M_rows[rows2, body2] = Jf * inlier2
-                M = M_rows.reshape(len(Jf), 7 * B).T
-                H = (M @ Jf).reshape(B, 7, 7) + prior_p
-                g = (M @ res.reshape(-1)).reshape(B, 7)
+                res = self._terms(model_pad, obs, R, t, beta, J)
+                Jw = (J * w).reshape(B, 4 * Q, 7).transpose(0, 2, 1)
+                H = Jw @ J.reshape(B, 4 * Q, 7) + prior_p
+                g = (Jw @ res.reshape(B, 4 * Q, 1))[..., 0]
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
-                    return _inconsistent(R, t, counts, inlier)
+                    return _inconsistent(R, t, counts, inlier.reshape(-1)[slot])
                 t = t + step[:, :3]
                 R = cayley_batch(step[:, 3:6]) @ R
                 beta = beta + step[:, 6]
-                # squared step length in standard deviations: step^T H step / s^2;
-                # converged: the next step, predicted from the contraction of the last
-                # two (L_next ~ L_last^2 / L_before), below 0.01 standard deviations
-                lengths.append(np.einsum("bi,bij,bj->b", step, H, step) / s2)
-                if it:
-                    nxt = lengths[-1] ** 2 / np.maximum(lengths[-2], 1e-300)
-                    converged = np.minimum(lengths[-1], nxt) < 1e-4
+                # squared step length in standard deviations: step^T H step / s^2 (= -g^T
+                # step, as H step = -g); converged: the next step, predicted from the
+                # contraction of the last two (L_next ~ L_last^2 / L_before), below 0.01
+                # standard deviations
+                lengths.append(-np.einsum("bi,bi->b", g, step) / s2)
+                if it or contraction is not None:
+                    # (a refit after rejections: the contraction of the pass before, the
+                    # same problem less a few observations)
+                    rate = lengths[-1] / np.maximum(lengths[-2], 1e-300) if it else \
+                        contraction
+                    converged = np.minimum(lengths[-1], lengths[-1] * rate) < 1e-4
                     if converged.all():
                         break
                     if pass_ == 0 and it == 1:
@@ -350,7 +456,7 @@ class BatchReprojection:
                         # set ends this pass now instead of converging first on points
                         # about to be rejected (the refit converges on the new set and
                         # judges it again, so the stable-set rule below is unchanged).
-                        _, new = judged(res, J, step)
+                        _, new = judged(res, step)
                         if not np.array_equal(new, inlier):
                             early = new
                             break
@@ -358,14 +464,16 @@ class BatchReprojection:
                 converged[:] = False
                 inlier = early
                 continue
+            if len(lengths) > 1:
+                contraction = np.minimum(lengths[-1] / np.maximum(lengths[-2], 1e-300), 1.0)
             # the residuals after the last step, to first order in it
-            r2, new = judged(res, J, step)
+            r2, new = judged(res, step)
             if np.array_equal(new, inlier):
                 break
             inlier = new
-        n_in = np.bincount(body, weights=inlier, minlength=B).astype(np.int64)
-        rss = np.bincount(body, weights=r2 * inlier, minlength=B)
-        stable = np.bincount(body, weights=inlier != (r2 <= r2_max), minlength=B) == 0
+        n_in = inlier.sum(axis=1)
+        rss = np.sum(r2 * inlier, axis=1)
+        stable = ~np.any(real & (inlier != (r2 <= r2_max)), axis=1)
         # at most a quarter of a body's observations rejected (else: the robust path), and
         # a pose (with its inset) that the observations determine
         ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
@@ -374,7 +482,8 @@ class BatchReprojection:
             cov[ok] = np.linalg.inv(H[ok])[:, :6, :6] * s2[ok, None, None]
         dof = 2 * n_in - 6 - has_inset
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
-                          np.sqrt(rss / np.maximum(n_in, 1)), inlier, beta)
+                          np.sqrt(rss / np.maximum(n_in, 1)),
+                          inlier.reshape(-1)[slot], beta)
 
 
 def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,

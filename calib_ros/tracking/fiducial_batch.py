@@ -17,11 +17,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from calib_ros.core.camera import CameraModel
 from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
+from calib_ros.tracking.so3 import _exp_batch, _log_batch
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -30,8 +32,10 @@ BoolArray = NDArray[np.bool_]
 #: Online noise estimates: weight of the initial value and memory, in points.
 _NOISE_PRIOR = 4.0
 _NOISE_MEMORY = 400.0
-#: A body's pose this recent (ns) may start its fit when nothing else gives a start.
+#: A body's pose this recent (ns) starts its fit (extrapolated, :meth:`_predicted_starts`).
 _RESTART_NS = 200_000_000
+#: Extrapolate a start at most this many times the interval of the last two poses.
+_MAX_EXTRAPOLATION = 2.0
 
 
 _ARANGE4 = np.arange(4)
@@ -60,10 +64,12 @@ class BatchedFiducials:
 
     bodies: tuple[Body, ...]
     options: TrackerOptions
+    left: CameraModel
     clock: Callable[[], float]
     _dictionaries: list[str]
     _corner_model: list[dict[int, FloatArray]]
     _last_pose: list[tuple[int, FloatArray, FloatArray] | None]
+    _prev_pose: list[tuple[int, FloatArray, FloatArray] | None]
     _R_wl: FloatArray
     _t_wl: FloatArray
     _batch: BatchReprojection | None
@@ -113,32 +119,35 @@ class BatchedFiducials:
         # noise sigma_c is estimated from the same residuals, any floor included (adding
         # b^2 would count it twice); marker centres keep the pixel noise and b^2.
         self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
+        self._focal_px = 0.5 * (self.left.fx + self.left.fy)
+        self._prev_pose = [None] * len(self.bodies)
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                   centers: dict[tuple[str, int], FloatArray], X: FloatArray,
-                   body_of: IntArray, pid: IntArray, stamp_ns: int) -> dict[int, BodyResult]:
+                   centers: dict[tuple[str, int], FloatArray],
+                   tri: Callable[[], tuple[FloatArray, IntArray, IntArray]],
+                   pred: tuple[FloatArray, FloatArray, BoolArray]) -> dict[int, BodyResult]:
         """The reprojection ML pose of every fiducial body, all at once.
 
         Eq. 20 with the corner inset of :mod:`calib_ros.tracking.batch_pose`: each body is
-        started from the batched Kabsch fit of its triangulated points (3 or more), else
-        from its pose of a moment ago. Only consistent poses are returned (the inlier set
-        stable, the chi-square plausible, the position determined); the other bodies go
-        through the robust per-body path.
+        started from its pose of a moment ago extrapolated to this frame, else from the
+        batched Kabsch fit of its triangulated points (3 or more). Only consistent poses
+        are returned (the inlier set stable, the chi-square plausible, the position
+        determined); the other bodies go through the robust per-body path.
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
-            X: (K, 3) triangulated points, world frame (m).
-            body_of: (K,) body index of each point (-1: unlabelled).
-            pid: (K,) model point id of each point within its body.
-            stamp_ns: the frame's stamp (ns), to age the previous poses.
+            tri: the frame's triangulated points on demand (only for the Kabsch starts):
+                (K, 3) points, world frame (m), their (K,) body indices (-1: unlabelled)
+                and (K,) model point ids within their bodies.
+            pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
             Body index -> tracked BodyResult (world frame), for the consistent bodies only.
         """
         o = self.options
         nb = len(self.bodies)
-        R0, t0, has_start, rows, kb, model_tri = self._batch_starts(X, body_of, pid, stamp_ns)
+        R0, t0, has_start = self._batch_starts(tri, pred)
         if not has_start.any():
             return {}
         models, uvs, inward, sides, owners, pids = self._batch_observations(
@@ -153,7 +162,6 @@ class BatchedFiducials:
         slot = np.full(nb, -1, np.int64)
         slot[ks] = np.arange(len(ks))
         obs_body = slot[obs_owner]
-        slot_of = np.append(slot, -1)  # body_of -1 (unlabelled) maps to -1
         right = np.concatenate(sides)
         model_p, uv_p = np.concatenate(models), np.concatenate(uvs)
         inward_p, out_pid = np.concatenate(inward), np.concatenate(pids)
@@ -188,19 +196,8 @@ class BatchedFiducials:
             Bw = np.zeros((6, 6))
             Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
             R_w, t_w, cov = self._R_wl @ R_w, t_w @ self._R_wl.T + self._t_wl, Bw @ cov @ Bw.T
-        # RMS of the triangulated points about the fitted model (m), per body
-        rms = np.zeros(len(ks))
-        if len(rows):
-            j_row = slot_of[kb]
-            there = j_row >= 0
-            if there.all():  # (every row's body fitted: the arrays as they are)
-                Xr, mr = X[rows], model_tri
-            else:
-                Xr, mr, j_row = X[rows[there]], model_tri[there], j_row[there]
-            e = Xr - np.einsum("nij,nj->ni", R_w[j_row], mr) - t_w[j_row]
-            rms = np.sqrt(np.bincount(j_row, weights=np.sum(e**2, axis=1),
-                                      minlength=len(ks))
-                          / np.maximum(np.bincount(j_row, minlength=len(ks)), 1))
+        # RMS of the fit's residuals in metres: the reprojection RMS at the body's depth
+        rms = fit.rms_px * fit.t[:, 2] / self._focal_px
         bad = np.flatnonzero(~fit.inliers)
         rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
         for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
@@ -215,58 +212,120 @@ class BatchedFiducials:
         self._gate_s = self.clock() - t_gate
         return out
 
-    def _batch_starts(self, X: FloatArray, body_of: IntArray, pid: IntArray, stamp_ns: int
-                      ) -> tuple[FloatArray, FloatArray, BoolArray, IntArray, IntArray,
-                                 FloatArray]:
-        """Start poses of the batched fit, one per body (left camera frame).
+    def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
+        """Keep body ``k``'s tracked pose (left camera frame) as a start for later frames.
 
-        A fiducial body with 3 or more triangulated points (and enough spread) starts from
-        their batched Kabsch fit, else from its pose of a moment ago (``_RESTART_NS``).
+        The previous one is kept too: the next start extrapolates both (constant velocity).
 
         Args:
-            X: (K, 3) triangulated points, world frame (m).
-            body_of: (K,) body index of each point (-1: unlabelled).
-            pid: (K,) model point id of each point within its body.
+            k: body index.
+            stamp_ns: the frame's stamp (ns).
+            R: (3, 3) rotation, x_left = R x_body + t.
+            t: (3,) translation (m).
+        """
+        self._prev_pose[k] = self._last_pose[k]
+        self._last_pose[k] = (stamp_ns, R, t)
+
+    def _predicted_starts(self, stamp_ns: int) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Each fiducial body's pose at ``stamp_ns`` from its last two (left camera frame).
+
+        Constant velocity (rotation rate and velocity) from the two latest poses when both
+        are recent (``_RESTART_NS``), else the latest pose; none when that is older.
+
+        Args:
             stamp_ns: the frame's stamp (ns).
 
         Returns:
-            ``(R0, t0, has_start, rows, kb, model_tri)``: (B, 3, 3) rotations and (B, 3)
-            translations (m) of the starts, (B,) which bodies have one, the rows of ``X``
-            on fiducial bodies sorted by body, their body indices and their (N, 3) model
-            points (body frame, m).
+            ``(R, t, has)``: (B, 3, 3), (B, 3) and which bodies have a prediction.
+        """
+        nb = len(self.bodies)
+        R = np.zeros((nb, 3, 3))
+        t = np.zeros((nb, 3))
+        has = np.zeros(nb, bool)
+        moving: list[tuple[int, float]] = []
+        for k, last in enumerate(self._last_pose):
+            if last is None or not self._is_fiducial[k] or \
+                    not 0 <= stamp_ns - last[0] <= _RESTART_NS:
+                continue
+            R[k], t[k] = last[1], last[2]
+            has[k] = True
+            prev = self._prev_pose[k]
+            if prev is not None and 0 < last[0] - prev[0] <= _RESTART_NS:
+                ratio = (stamp_ns - last[0]) / (last[0] - prev[0])
+                if ratio <= _MAX_EXTRAPOLATION:
+                    moving.append((k, ratio))
+        if moving:
+            ks = np.array([k for k, _ in moving])
+            ratio = np.array([r for _, r in moving])
+            R_prev = np.array([self._prev_pose[k][1] for k in ks.tolist()])  # type: ignore[index]
+            t_prev = np.array([self._prev_pose[k][2] for k in ks.tolist()])  # type: ignore[index]
+            # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
+            phi = _log_batch(R[ks] @ R_prev.transpose(0, 2, 1))
+            R[ks] = _exp_batch(phi * ratio[:, None]) @ R[ks]
+            t[ks] = t[ks] + (t[ks] - t_prev) * ratio[:, None]
+        return R, t, has
+
+    def _needs_kabsch(self, has: BoolArray, body_of: IntArray) -> bool:
+        """Whether a fiducial body without a predicted start has 3 points in both cameras.
+
+        Args:
+            has: (B,) which bodies have a predicted start (:meth:`_predicted_starts`).
+            body_of: (K,) body index of each matched point (-1: unlabelled).
+
+        Returns:
+            True when :meth:`_batch_starts` will triangulate (a Kabsch start).
+        """
+        need = self._is_fiducial[:-1] & ~has
+        if not need.any():
+            return False
+        n = np.bincount(body_of[body_of >= 0], minlength=len(self.bodies))
+        return bool(np.any(n[need] >= 3))
+
+    def _batch_starts(self, tri: Callable[[], tuple[FloatArray, IntArray, IntArray]],
+                      pred: tuple[FloatArray, FloatArray, BoolArray]
+                      ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Start poses of the batched fit, one per body (left camera frame).
+
+        A fiducial body tracked a moment ago starts from its pose extrapolated to this
+        frame (:meth:`_predicted_starts`: Gauss-Newton then converges in two or three
+        steps); another with 3 or more triangulated points (and enough spread) from their
+        batched Kabsch fit (the points triangulated only then).
+
+        Args:
+            tri: the frame's triangulated points on demand: (K, 3) points, world frame
+                (m), their (K,) body indices (-1: unlabelled) and model point ids.
+            pred: the predicted starts (:meth:`_predicted_starts`).
+
+        Returns:
+            ``(R0, t0, has_start)``: (B, 3, 3) rotations and (B, 3) translations (m) of
+            the starts, (B,) which bodies have one.
         """
         o = self.options
-        nb = len(self.bodies)
-        R0 = np.zeros((nb, 3, 3))
-        t0 = np.zeros((nb, 3))
-        has_start = np.zeros(nb, bool)
-        rows = np.flatnonzero(self._is_fiducial[body_of])  # body_of -1 picks the False
+        R0, t0, has_start = (a.copy() for a in pred)
+        need = self._is_fiducial[:-1] & ~has_start
+        if not need.any():
+            return R0, t0, has_start
+        X, body_of, pid = tri()
+        rows = np.flatnonzero(np.append(need, False)[body_of])  # body_of -1 picks False
+        if not len(rows):
+            return R0, t0, has_start
         rows = rows[np.argsort(body_of[rows], kind="stable")]
         kb = body_of[rows]
         model_tri = self._model_of[kb, pid[rows]]
-        if len(rows):
-            ks, first, n_tri = _runs(kb)
-            good = n_tri >= 3
-            if good.all():  # (every row kept: the arrays as they are)
-                Rk, tk, spread_ok = kabsch_batch(model_tri, X[rows], first)
-            elif good.any():
-                keep_rows = np.repeat(good, n_tri)
-                starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
-                Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]],
-                                                 starts)
-            if good.any():
-                if o.world is not None:  # the fit is in the left camera frame
-                    Rk = self._R_wl.T @ Rk
-                    tk = (tk - self._t_wl) @ self._R_wl
-                kg = ks[good][spread_ok]
-                R0[kg], t0[kg] = Rk[spread_ok], tk[spread_ok]
-                has_start[kg] = True
-        for k, last in enumerate(self._last_pose):
-            if not has_start[k] and last is not None and self._is_fiducial[k] and \
-                    0 <= stamp_ns - last[0] <= _RESTART_NS:
-                R0[k], t0[k] = last[1], last[2]
-                has_start[k] = True
-        return R0, t0, has_start, rows, kb, model_tri
+        ks, first, n_tri = _runs(kb)
+        good = n_tri >= 3
+        if not good.any():
+            return R0, t0, has_start
+        keep_rows = np.repeat(good, n_tri)
+        starts = np.concatenate([[0], np.cumsum(n_tri[good])[:-1]])
+        Rk, tk, spread_ok = kabsch_batch(model_tri[keep_rows], X[rows[keep_rows]], starts)
+        if o.world is not None:  # the fit is in the left camera frame
+            Rk = self._R_wl.T @ Rk
+            tk = (tk - self._t_wl) @ self._R_wl
+        kg = ks[good][spread_ok]
+        R0[kg], t0[kg] = Rk[spread_ok], tk[spread_ok]
+        has_start[kg] = True
+        return R0, t0, has_start
 
     def _batch_observations(
             self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],

@@ -6,6 +6,7 @@ records over numpy arrays, no pipeline logic (METHODS.md section 7).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -261,6 +262,36 @@ class BodyResult:
         return None if self.covariance is None else np.sqrt(np.diag(self.covariance)[:3])
 
 
+#: The arrays of a frame's point cloud: points (K, 3), covariances (K, 3, 3), body index
+#: (K,) and point id (K,).
+Cloud = tuple[FloatArray, FloatArray, IntArray, IntArray]
+
+
+class PointCloud:
+    """A frame's triangulated points: given, or computed when first read.
+
+    The batched reprojection fit poses fiducial bodies from the image points directly;
+    their triangulated points are then an output only (the node's point cloud, a
+    viewer), triangulated by whoever reads them first, once.
+
+    Args:
+        cloud: the arrays (:data:`Cloud`), or a function computing them.
+    """
+
+    __slots__ = ("_cloud", "_make")
+
+    def __init__(self, cloud: Cloud | Callable[[], Cloud]) -> None:
+        self._cloud: Cloud | None = None if callable(cloud) else cloud
+        self._make: Callable[[], Cloud] | None = cloud if callable(cloud) else None
+
+    def get(self) -> Cloud:
+        """The arrays (computed on the first call)."""
+        if self._cloud is None:
+            assert self._make is not None
+            self._cloud, self._make = self._make(), None
+        return self._cloud
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class FrameResult:
     """Everything one stereo frame gave.
@@ -269,10 +300,8 @@ class FrameResult:
         stamp_ns: the left image stamp (exposure time), ns.
         frame_id: world frame of every pose, point and kinematic quantity.
         bodies: one BodyResult per body, in the tracker's body order.
-        points: (K, 3) accepted triangulated points, world frame (m).
-        point_covariances: (K, 3, 3) their covariances (m^2).
-        point_body: (K,) body index of each point (-1: an unlabelled dot candidate).
-        point_ids: (K,) model point id within its body (-1 when unlabelled).
+        cloud: the accepted triangulated points (:attr:`points` and the following
+            properties), triangulated when first read where the poses did not need them.
         sigma_px: pixel noise used for the covariances (px).
         timings: per-stage wall times.
         counters: detections, rejections.
@@ -281,13 +310,30 @@ class FrameResult:
     stamp_ns: int
     frame_id: str
     bodies: tuple[BodyResult, ...]
-    points: FloatArray
-    point_covariances: FloatArray
-    point_body: IntArray
-    point_ids: IntArray
+    cloud: PointCloud
     sigma_px: float
     timings: StageTimings
     counters: FrameCounters
+
+    @property
+    def points(self) -> FloatArray:
+        """(K, 3) accepted triangulated points, world frame (m)."""
+        return self.cloud.get()[0]
+
+    @property
+    def point_covariances(self) -> FloatArray:
+        """(K, 3, 3) their covariances (m^2)."""
+        return self.cloud.get()[1]
+
+    @property
+    def point_body(self) -> IntArray:
+        """(K,) body index of each point (-1: an unlabelled dot candidate)."""
+        return self.cloud.get()[2]
+
+    @property
+    def point_ids(self) -> IntArray:
+        """(K,) model point id within its body (-1 when unlabelled)."""
+        return self.cloud.get()[3]
 
     def body(self, name: str) -> BodyResult:
         """The result of the body called ``name``.
@@ -333,6 +379,7 @@ __all__ = [
     "FIDUCIAL_OBSERVATIONS",
     "LOST",
     "POSE_FITS",
+    "PointCloud",
     "TRACKED",
     "BodyResult",
     "FrameCounters",

@@ -24,6 +24,7 @@ from calib_ros.tracking.tracker import (
     BodyResult,
     FrameCounters,
     FrameResult,
+    PointCloud,
     KinematicsStage,
     StageTimings,
     TrackerOptions,
@@ -118,9 +119,10 @@ class MonocularTracker:
         counters = FrameCounters(fiducials_left=n, fiducials_left_only=n)
         timings = StageTimings(detection_ms=1e3 * (t1 - t0), fitting_ms=1e3 * (t2 - t1),
                                kinematics_ms=1e3 * (t3 - t2))
-        return FrameResult(int(stamp_ns), self.frame_id, results, np.zeros((0, 3)),
-                           np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                           sigma, timings, counters)
+        cloud = PointCloud((np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64),
+                            np.zeros(0, np.int64)))
+        return FrameResult(int(stamp_ns), self.frame_id, results, cloud, sigma, timings,
+                           counters)
 
     def _fit(self, k: int, body: Body, fid: dict[str, FiducialDetections],
              sigma: float) -> BodyResult:

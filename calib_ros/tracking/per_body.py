@@ -59,6 +59,7 @@ class PerBodyFits:
     _reprojection: StereoReprojection | None
     _sigma2: float
     _chi2_max: Callable[[int], float]
+    _keep_pose: Callable[[int, int, FloatArray, FloatArray], None]
 
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -167,7 +168,7 @@ class PerBodyFits:
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(sorted({int(p) for p in np.concatenate(
             [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
-        self._last_pose[k] = (stamp_ns, fit.R, fit.t)
+        self._keep_pose(k, stamp_ns, fit.R, fit.t)
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)

@@ -46,8 +46,10 @@ vertex found by calibration). Every result states its ``frame_id``.
 
 from __future__ import annotations
 
+import operator
 import time
 from collections.abc import Callable, Sequence
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -76,6 +78,7 @@ from calib_ros.tracking.frames import (
     BodyResult,
     FrameCounters,
     FrameResult,
+    PointCloud,
     StageTimings,
     TrackerOptions,
     WorldFrame,
@@ -99,6 +102,7 @@ from calib_ros.tracking.stage import KinematicsStage
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+_T = TypeVar("_T")
 
 
 def _median(v: FloatArray) -> float:
@@ -155,6 +159,22 @@ class _Points:
             return np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z
         return (np.concatenate(self.uv_l), np.concatenate(self.uv_r), np.concatenate(self.body),
                 np.concatenate(self.pid), np.concatenate(self.dot_l), np.concatenate(self.dot_r))
+
+
+class _Lazy(Generic[_T]):
+    """A value computed on the first :meth:`get`, then kept."""
+
+    __slots__ = ("_make", "_value")
+
+    def __init__(self, make: Callable[[], _T]) -> None:
+        self._make: Callable[[], _T] | None = make
+        self._value: _T | None = None
+
+    def get(self) -> _T:
+        """The value (computed on the first call)."""
+        if self._make is not None:
+            self._value, self._make = self._make(), None
+        return self._value  # type: ignore[return-value]
 
 
 class Tracker(BatchedFiducials, PerBodyFits):
@@ -232,6 +252,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._corner_weight = _NOISE_PRIOR
         self._kin = KinematicsStage(len(self.bodies), o)
         self._chi2_limit: dict[int, float] = {}
+        self._k2 = o.k_sigma**2
         #: Clock of the stage timings (s): wall time by default; a bench on a shared
         #: machine may set ``time.thread_time`` (CPU time of the calling thread).
         self.clock: Callable[[], float] = time.perf_counter
@@ -253,6 +274,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
         self._kin.reset()
         self._last_pose = [None] * len(self.bodies)
+        self._prev_pose = [None] * len(self.bodies)
 
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic]) -> FrameResult:
@@ -298,40 +320,49 @@ class Tracker(BatchedFiducials, PerBodyFits):
         counts = self._match_fiducials(fid, centers, acc, one_camera)
         n_cand = self._match_dots(dots, acc)
         t2 = clock()
+        stamp = int(stamp_ns)
         uv_l, uv_r, body_of, pid, dot_l, dot_r = acc.stacked()
-        X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r)
+        pred = self._predicted_starts(stamp) if self._batch is not None else None
+        # The points are triangulated now where a pose needs them (dot bodies, a Kabsch
+        # start), else when first read (FrameResult.cloud) or a body needs the per-body path.
+        sse = self._screen(uv_l, uv_r)
+        s2 = self._sigma2
+        cloud = _Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2))
+        n_rejected = 0 if sse is None else int(np.count_nonzero(~(sse <= self._k2 * s2)))
+        if pred is None or self._dot_bodies or self._needs_kabsch(pred[2], body_of):
+            n_rejected = cloud.get()[4]
         t3 = clock()
-        if len(keep_rows) < len(body_of):  # (all kept: rows 0..N-1, the arrays as they are)
-            body_of, pid = body_of[keep_rows], pid[keep_rows]
-            dot_l, dot_r = dot_l[keep_rows], dot_r[keep_rows]
-        unlabelled = self._label(X, C, body_of, pid, dot_l, dot_r)
+        unlabelled = cloud.get()[5] if self._dot_bodies else 0
         t3b = clock()
-        results: list[BodyResult] = []
         fits: list[tuple[int, BodyResult]] = []
         self._gate_s = 0.0
-        fast = self._fit_batch(fid, centers, X, body_of, pid, int(stamp_ns)) \
-            if self._batch is not None else {}
+        fast = {} if pred is None else self._fit_batch(
+            fid, centers, lambda: operator.itemgetter(0, 2, 3)(cloud.get()), pred)
         for k, b in enumerate(self.bodies):
             r_fast = fast.get(k)
             if r_fast is not None:  # the batched ML pose: consistent, nothing to reject
-                self._remember(k, int(stamp_ns), r_fast)
+                self._remember(k, stamp, r_fast)
                 fits.append((k, r_fast))
                 continue
-            sel = np.flatnonzero(body_of == k)
-            r = self._fit_body(k, b, X[sel], C[sel], pid[sel], one_camera.get(k, []))
+            if np.any(body_of == k):
+                X, C, bk, pk = cloud.get()[:4]
+                sel = np.flatnonzero(bk == k)
+                Xk, Ck, pid_k = X[sel], C[sel], pk[sel]
+            else:  # (nothing of it seen in both cameras: nothing to triangulate)
+                Xk, Ck, pid_k = np.zeros((0, 3)), np.zeros((0, 3, 3)), pid[:0]
+            r = self._fit_body(k, b, Xk, Ck, pid_k, one_camera.get(k, []))
             # The reprojection fit where it adds information: markers seen by one camera
             # only, or too few in both for the rigid fit. With every seen marker in both
             # images the rigid fit of the ML-triangulated points is the same estimate.
             if self._reprojection is not None and b.kind == "aruco" and \
                     (not r.tracked or k in one_camera):
-                r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r,
-                                           int(stamp_ns))
+                r = self._fit_reprojection(k, b, centers, fid[b.dictionary], r, stamp)
             elif self._reprojection is not None and r.tracked:
-                self._remember(k, int(stamp_ns), r)
+                self._remember(k, stamp, r)
             n_rejected += len(r.rejected_ids)
             fits.append((k, r))
         t4 = clock()
-        results.extend(self._kin.step(int(stamp_ns), [r for _, r in fits]))
+        results = self._kin.step(stamp, [r for _, r in fits])
         t5 = clock()
         counters = FrameCounters(
             counts[0], counts[1], counts[2], counts[3], counts[4],
@@ -341,8 +372,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         timings = StageTimings(1e3 * (t1 - t0), 1e3 * ((t2 - t1) + (t3b - t3)),
                                1e3 * (t3 - t2), 1e3 * (t4 - t3b - gate), 1e3 * (t5 - t4),
                                1e3 * gate)
-        return FrameResult(int(stamp_ns), self.frame_id, tuple(results), X, C, body_of, pid,
-                           self.sigma_px, timings, counters)
+        return FrameResult(stamp, self.frame_id, tuple(results),
+                           PointCloud(lambda: cloud.get()[:4]), self.sigma_px, timings,
+                           counters)
 
     # ------------------------------------------------------------------ stages
 
@@ -356,9 +388,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         """
         R, t = r.pose()
         if self.options.world is None:  # (the identity transform would change no bit)
-            self._last_pose[k] = (stamp_ns, R, t)
+            self._keep_pose(k, stamp_ns, R, t)
             return
-        self._last_pose[k] = (stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
+        self._keep_pose(k, stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                          centers: dict[tuple[str, int], FloatArray], acc: _Points,
@@ -444,31 +476,89 @@ class Tracker(BatchedFiducials, PerBodyFits):
             n += len(cand)
         return n
 
-    def _triangulate(self, uv_l: FloatArray, uv_r: FloatArray
-                     ) -> tuple[FloatArray, FloatArray, IntArray, int]:
-        """ML points (world frame), covariances, kept input rows, number rejected."""
-        o = self.options
+    def _screen(self, uv_l: FloatArray, uv_r: FloatArray) -> FloatArray | None:
+        """The matched points' epipolar errors and the pixel noise estimate they give.
+
+        Pinhole rigs (the batched fit's): the first-order ML error of each pair
+        (``BatchReprojection.epipolar_sse``, 2 rms^2 of its triangulation), without
+        triangulating; the noise estimate is updated from it (module docstring). Other
+        rigs: None (:meth:`_triangulate` estimates from the triangulation's residuals).
+
+        Args:
+            uv_l: (N, 2) left pixels.
+            uv_r: (N, 2) right pixels of the same points.
+
+        Returns:
+            (N,) squared errors (px^2), or None.
+        """
+        if self._batch is None:
+            return None
+        sse = self._batch.epipolar_sse(uv_l, uv_r) if len(uv_l) else np.zeros(0)
+        if self.options.sigma_px is None and len(sse):
+            self._update_sigma(sse)
+        return sse
+
+    def _update_sigma(self, sse: FloatArray) -> None:
+        """The online pixel noise estimate from a frame's (N,) errors 2 rms^2 (px^2)."""
+        # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
+        s2 = _median(sse) / CHI2_1_MEDIAN
+        s2 = min(max(s2, 0.02**2), 5.0**2)  # (NaN passes, as np.clip lets it)
+        # Running mean weighted by points, forgetting beyond ~_NOISE_MEMORY points.
+        n = float(len(sse))
+        w = min(self._sigma2_weight, max(_NOISE_MEMORY - n, 0.0))
+        self._sigma2 = (w * self._sigma2 + n * s2) / (w + n)
+        self._sigma2_weight = w + n
+
+    def _points(self, uv_l: FloatArray, uv_r: FloatArray, body_of: IntArray, pid: IntArray,
+                dot_l: IntArray, dot_r: IntArray, sse: FloatArray | None, sigma2: float
+                ) -> tuple[FloatArray, FloatArray, IntArray, IntArray, int, int]:
+        """The frame's triangulated points (step 3 of the module docstring).
+
+        Args:
+            uv_l: (N, 2) left pixels of the matched points.
+            uv_r: (N, 2) right pixels.
+            body_of: (N,) body index of each (-1: a dot candidate); not modified.
+            pid: (N,) model point id (-1: unlabelled); not modified.
+            dot_l: (N,) left dot keys (-1: not a dot candidate).
+            dot_r: (N,) right dot keys.
+            sse: (N,) epipolar errors (:meth:`_screen`) or None.
+            sigma2: the pixel noise variance of the frame (px^2).
+
+        Returns:
+            ``(X, C, body_of, pid, n_rejected, n_unlabelled)``: the accepted points (world
+            frame, m), their covariances (m^2), body indices and point ids (dot candidates
+            labelled), the points rejected and the dot candidates left unlabelled.
+        """
+        X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r, sse, sigma2)
+        body_of, pid = body_of[keep_rows], pid[keep_rows]  # (copies: labelled in place)
+        unlabelled = self._label(X, C, body_of, pid, dot_l[keep_rows], dot_r[keep_rows])
+        return X, C, body_of, pid, n_rejected, unlabelled
+
+    def _triangulate(self, uv_l: FloatArray, uv_r: FloatArray, sse: FloatArray | None,
+                     sigma2: float) -> tuple[FloatArray, FloatArray, IntArray, int]:
+        """ML points (world frame), covariances, kept input rows, number rejected.
+
+        Points whose error 2 rms^2 (``sse``, else the triangulation's) exceeds k^2 sigma^2
+        are rejected; without ``sse`` the noise estimate is updated from the
+        triangulation's residuals first (then ``sigma2`` is ignored).
+        """
         if not len(uv_l):
             return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64), 0
         tri = self._triangulator([uv_l, uv_r], sigma_px=1.0, drop_degenerate=True)
-        rms = tri.reprojection_rms_px
-        if o.sigma_px is None and len(rms):
-            # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
-            s2 = _median(2.0 * rms**2) / CHI2_1_MEDIAN
-            s2 = min(max(s2, 0.02**2), 5.0**2)  # (NaN passes, as np.clip lets it)
-            # Running mean weighted by points, forgetting beyond ~_NOISE_MEMORY points.
-            n = float(len(rms))
-            w = min(self._sigma2_weight, max(_NOISE_MEMORY - n, 0.0))
-            self._sigma2 = (w * self._sigma2 + n * s2) / (w + n)
-            self._sigma2_weight = w + n
-        sigma = np.sqrt(self._sigma2)
-        ok = np.sqrt(2.0) * rms <= o.k_sigma * sigma
+        if sse is None:
+            sse = 2.0 * tri.reprojection_rms_px**2
+            if self.options.sigma_px is None and len(sse):
+                self._update_sigma(sse)
+            sigma2 = self._sigma2
+        else:
+            sse = sse[tri.indices]
+        ok = sse <= self._k2 * sigma2
         if ok.all():  # (nothing rejected: the arrays as they are)
-            rows, X, C = tri.indices, tri.points, self._sigma2 * tri.covariance
+            rows, X, C = tri.indices, tri.points, sigma2 * tri.covariance
         else:
             rows = tri.indices[ok]
             X = tri.points[ok]
-            C = self._sigma2 * tri.covariance[ok]
+            C = sigma2 * tri.covariance[ok]
         if self.options.world is not None:  # (the identity transform would change no bit)
             X = X @ self._R_wl.T + self._t_wl
             C = self._R_wl @ C @ self._R_wl.T
@@ -507,6 +597,7 @@ __all__ = [
     "FrameCounters",
     "FrameResult",
     "KinematicsStage",
+    "PointCloud",
     "StageTimings",
     "Tracker",
     "TrackerOptions",
