@@ -171,6 +171,40 @@ def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
     return ok
 
 
+@lru_cache(maxsize=64)
+def _layout(body_bytes: bytes, n_left: int, B: int) -> tuple[IntArray, int, BoolArray]:
+    """The padded layout of :meth:`BatchReprojection.fit`, cached per observation pattern.
+
+    A tracker sees the same markers frame after frame: the layout is then built once.
+
+    Args:
+        body_bytes: the (P,) int64 body index of each observation, as bytes (the key).
+        n_left: observations [0, n_left) are of the left camera, the others of the right.
+        B: number of bodies.
+
+    Returns:
+        ``(slot, Q, real)``: each observation's row in the (B, 2, Q) layout (flattened;
+        stable order within each block), the block length Q and the (B, 2Q) mask of the
+        rows that hold an observation.
+    """
+    body = np.frombuffer(body_bytes, np.int64)
+    P = len(body)
+    rows = np.arange(P)
+    block = 2 * body + (rows >= n_left)
+    n_block = np.bincount(block, minlength=2 * B)
+    Q = int(n_block.max())
+    order = np.argsort(block, kind="stable")
+    first = np.concatenate([[0], np.cumsum(n_block)[:-1]])
+    slot = np.empty(P, np.int64)
+    slot[order] = block[order] * Q + (rows - first[block[order]])
+    real = np.zeros(2 * B * Q, bool)
+    real[slot] = True
+    real = real.reshape(B, 2 * Q)
+    slot.setflags(write=False)
+    real.setflags(write=False)
+    return slot, Q, real
+
+
 def cayley_batch(w: FloatArray) -> FloatArray:
     """(B, 3, 3) rotations of (B, 3) vectors by the Cayley map (I - c^)^-1 (I + c^), c = w/2.
 
@@ -364,17 +398,10 @@ class BatchReprojection:
         P = len(body)
         s2 = np.asarray(s2, float).reshape(B)
         counts = np.bincount(body, minlength=B)
-        # The padded layout: body b's observations in camera c in rows [0, n) of its block
-        # (b, c) of Q rows (stable order), padding after them; the per-body normal
+        # The padded layout (_layout): body b's observations in camera c in rows [0, n)
+        # of its block (b, c) of Q rows, padding after them; the per-body normal
         # equations are then one batched (7, 4Q) @ (4Q, 7) product.
-        cam = (self._rows(P) >= n_left).astype(np.int64)
-        block = 2 * body + cam
-        n_block = np.bincount(block, minlength=2 * B)
-        Q = int(n_block.max())
-        order = np.argsort(block, kind="stable")
-        first = np.concatenate([[0], np.cumsum(n_block)[:-1]])
-        slot = np.empty(P, np.int64)
-        slot[order] = block[order] * Q + (self._rows(P) - first[block[order]])
+        slot, Q, real0 = _layout(np.ascontiguousarray(body, np.int64).tobytes(), n_left, B)
         n_obs, A = self.observations(uv, n_left)
         shape = (B, 2, Q)
         pad = np.zeros((2 * B * Q, 2))
@@ -392,9 +419,7 @@ class BatchReprojection:
         J = np.zeros((2 * B * Q, 2, 7))
         J[slot, :, 6] = inward
         J = J.reshape(*shape, 2, 7)
-        real = np.zeros(2 * B * Q, bool)
-        real[slot] = True
-        real = real.reshape(B, 2 * Q)
+        real = real0
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
         has_inset = np.abs(J[..., 6]).sum(axis=(1, 2, 3)) > 0

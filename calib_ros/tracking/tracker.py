@@ -344,7 +344,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
                 self._remember(k, stamp, r_fast)
                 fits.append((k, r_fast))
                 continue
-            if np.any(body_of == k):
+            if b.kind == "dots" or np.any(body_of == k):  # (dots: labelled in the cloud)
                 X, C, bk, pk = cloud.get()[:4]
                 sel = np.flatnonzero(bk == k)
                 Xk, Ck, pid_k = X[sel], C[sel], pk[sel]
