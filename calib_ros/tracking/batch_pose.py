@@ -197,9 +197,9 @@ def _layout(body_bytes: bytes, n_left: int, B: int) -> tuple[IntArray, int, Bool
     first = np.concatenate([[0], np.cumsum(n_block)[:-1]])
     slot = np.empty(P, np.int64)
     slot[order] = block[order] * Q + (rows - first[block[order]])
-    real = np.zeros(2 * B * Q, bool)
-    real[slot] = True
-    real = real.reshape(B, 2 * Q)
+    flat = np.zeros(2 * B * Q, bool)
+    flat[slot] = True
+    real: BoolArray = flat.reshape(B, 2 * Q)
     slot.setflags(write=False)
     real.setflags(write=False)
     return slot, Q, real
@@ -395,7 +395,6 @@ class BatchReprojection:
             below 0.01 standard deviations).
         """
         B = len(R0)
-        P = len(body)
         s2 = np.asarray(s2, float).reshape(B)
         counts = np.bincount(body, minlength=B)
         # The padded layout (_layout): body b's observations in camera c in rows [0, n)
@@ -412,13 +411,13 @@ class BatchReprojection:
         A_pad[slot] = A
         A_pad = A_pad.reshape(*shape, 2, 2)
         obs = (n_pad, A_pad, np.einsum("...ij,...j->...i", A_pad, n_pad))
-        model_pad = np.zeros((2 * B * Q, 3))
-        model_pad[:, 2] = 1.0  # padding rows: a point in front of the camera
-        model_pad[slot] = model
-        model_pad = model_pad.reshape(*shape, 3)
-        J = np.zeros((2 * B * Q, 2, 7))
-        J[slot, :, 6] = inward
-        J = J.reshape(*shape, 2, 7)
+        model_flat = np.zeros((2 * B * Q, 3))
+        model_flat[:, 2] = 1.0  # padding rows: a point in front of the camera
+        model_flat[slot] = model
+        model_pad = model_flat.reshape(*shape, 3)
+        J_flat = np.zeros((2 * B * Q, 2, 7))
+        J_flat[slot, :, 6] = inward
+        J = J_flat.reshape(*shape, 2, 7)
         real = real0
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
@@ -470,8 +469,8 @@ class BatchReprojection:
                 if it or contraction is not None:
                     # (a refit after rejections: the contraction of the pass before, the
                     # same problem less a few observations)
-                    rate = lengths[-1] / np.maximum(lengths[-2], 1e-300) if it else \
-                        contraction
+                    rate = lengths[-1] / np.maximum(lengths[-2], 1e-300) if it or \
+                        contraction is None else contraction
                     converged = np.minimum(lengths[-1], lengths[-1] * rate) < 1e-4
                     if converged.all():
                         break

@@ -242,7 +242,7 @@ class BatchedFiducials:
         R = np.zeros((nb, 3, 3))
         t = np.zeros((nb, 3))
         has = np.zeros(nb, bool)
-        moving: list[tuple[int, float]] = []
+        moving: list[tuple[int, float, FloatArray, FloatArray]] = []  # k, ratio, R, t before
         for k, last in enumerate(self._last_pose):
             if last is None or not self._is_fiducial[k] or \
                     not 0 <= stamp_ns - last[0] <= _RESTART_NS:
@@ -251,14 +251,14 @@ class BatchedFiducials:
             has[k] = True
             prev = self._prev_pose[k]
             if prev is not None and 0 < last[0] - prev[0] <= _RESTART_NS:
-                ratio = (stamp_ns - last[0]) / (last[0] - prev[0])
-                if ratio <= _MAX_EXTRAPOLATION:
-                    moving.append((k, ratio))
+                r = (stamp_ns - last[0]) / (last[0] - prev[0])
+                if r <= _MAX_EXTRAPOLATION:
+                    moving.append((k, r, prev[1], prev[2]))
         if moving:
-            ks = np.array([k for k, _ in moving])
-            ratio = np.array([r for _, r in moving])
-            R_prev = np.array([self._prev_pose[k][1] for k in ks.tolist()])  # type: ignore[index]
-            t_prev = np.array([self._prev_pose[k][2] for k in ks.tolist()])  # type: ignore[index]
+            ks = np.array([m[0] for m in moving])
+            ratio = np.array([m[1] for m in moving])
+            R_prev = np.array([m[2] for m in moving])
+            t_prev = np.array([m[3] for m in moving])
             # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
             phi = _log_batch(R[ks] @ R_prev.transpose(0, 2, 1))
             R[ks] = _exp_batch(phi * ratio[:, None]) @ R[ks]
@@ -312,7 +312,7 @@ class BatchedFiducials:
         rows = rows[np.argsort(body_of[rows], kind="stable")]
         kb = body_of[rows]
         model_tri = self._model_of[kb, pid[rows]]
-        ks, first, n_tri = _runs(kb)
+        ks, _, n_tri = _runs(kb)
         good = n_tri >= 3
         if not good.any():
             return R0, t0, has_start
