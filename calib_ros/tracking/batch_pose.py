@@ -3,14 +3,18 @@
 The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection` (METHODS.md
 section 7, eq. 20: the pose minimizing the reprojection error of every observed model
 point of either camera), for all bodies of a frame together: the observations of every
-body are one (P, ...) array, the per-body normal equations one matrix product (one-hot
-rows) and the 7x7 solves one batched ``np.linalg.solve``. Start: the weighted Kabsch/Horn
-fit of the body's triangulated points (tracking.rigid's step 1, batched over bodies) or
-its pose of a moment ago; then Gauss-Newton on the left-multiplicative update
-x = cay(dtheta) R X + t + dt (the Cayley map: a rotation equal to exp(dtheta^) to second
-order). Hand-written rather than scipy.optimize.least_squares: two or three 7x7 steps per
-body from a start within a few standard deviations, where least_squares' set-up per call
-(one per body and frame) would cost more than the whole frame's budget.
+body are one padded (B, 2, Q, ...) array (per body and camera), the per-body normal
+equations one batched matrix product and the 7x7 solves one batched ``np.linalg.solve``.
+Each observation is undistorted once and the lens linearized there (eq. 20c), so every
+step projects through a pinhole with its analytic Jacobian. Start (the tracker's): the
+body's pose of the frame before, extrapolated, or the weighted Kabsch/Horn fit of its
+triangulated points (tracking.rigid's step 1, batched over bodies); then Gauss-Newton on
+the left-multiplicative update x = cay(dtheta) R X + t + dt (the Cayley map: a rotation
+equal to exp(dtheta^) to second order), stopped when the next step is predicted below
+0.01 standard deviations. Hand-written rather than scipy.optimize.least_squares: two or
+three 7x7 steps per body from a start within a few standard deviations, where
+least_squares' set-up per call (one per body and frame) would cost more than the whole
+frame's budget.
 
 Corner inset: refined fiducial corners are biased towards their marker's centre (about
 0.2 px on small rendered markers, the same in both cameras), which the rigid model cannot
@@ -392,7 +396,8 @@ class BatchReprojection:
         Returns:
             BatchPoses; H is that of the last evaluation, before the last step, the
             residuals those after it to first order (converged: the next step predicted
-            below 0.01 standard deviations).
+            below 0.01 standard deviations from the contraction of the last two, or, for
+            a refit after rejections, of the pass before).
         """
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)

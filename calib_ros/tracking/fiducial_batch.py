@@ -2,8 +2,9 @@
 
 :class:`BatchedFiducials` is the part of :class:`~calib_ros.tracking.tracker.Tracker`
 (its base class) that gathers each fiducial body's image points in both cameras (corners
-by default, :attr:`TrackerOptions.fiducial_observations`), starts each body from the
-batched Kabsch fit of its triangulated points or its pose of a moment ago, runs the
+by default, :attr:`TrackerOptions.fiducial_observations`), starts each body from its pose
+of the frame before extrapolated at constant velocity (or, seen anew, the batched Kabsch
+fit of its triangulated points: the only case that triangulates), runs the
 batched reprojection fit (:mod:`calib_ros.tracking.batch_pose`, METHODS.md section 7,
 eq. 20 with the corner inset, eq. 20b), estimates the corner noise online and gates the
 results.

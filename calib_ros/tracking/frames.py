@@ -178,8 +178,8 @@ class FrameCounters:
         dots_right: dots detected in the right image.
         dot_candidates: epipolar-compatible left/right dot pairs.
         points_triangulated: points triangulated (fiducial points + dot candidates).
-        points_rejected: points rejected (degenerate rays, reprojection error above k
-            sigma, rigid-fit outliers).
+        points_rejected: points rejected (reprojection error above k sigma, rigid-fit
+            outliers, and degenerate rays in the frames whose points a pose needed).
         dots_unlabelled: dot candidates assigned to no body (ghost pairs, stray blobs).
     """
 
@@ -210,7 +210,8 @@ class BodyResult:
             geometry_msgs/PoseWithCovariance (m, rad; rotation about the fixed world axes).
         n_points: model points used in the fit.
         rejected_ids: model point ids rejected as outliers by the fit.
-        rms_m: RMS of the fit residuals (m), 0 when lost.
+        rms_m: RMS of the fit residuals (m), 0 when lost (a reprojection fit: its RMS
+            pixel residual at the body's depth, rms_px z / f).
         chi2: the fit's chi-square (Mahalanobis, over the inliers), 0 when lost.
         kinematics: velocities and accelerations (world frame) or None; in centered mode
             they are for ``kinematics.stamp_ns``: the newest earlier frame at least

@@ -11,7 +11,10 @@ call it, so live and offline results are the same. Per frame (METHODS.md section
 3. triangulation: all points at once (``core.triangulate.stereo_triangulator``: eq. 3 then
    the ML refinement, per-point covariance from the pixel noise); points whose
    reprojection error exceeds k sigma are rejected; dot candidates are then labelled to
-   bodies by their inter-marker distances (``core.markers.label_dots``);
+   bodies by their inter-marker distances (``core.markers.label_dots``). Done when a pose
+   needs the points (dot bodies, a fiducial body seen anew, the per-body path), else
+   when :attr:`FrameResult.points` is first read: on pinhole rigs the noise estimate and
+   the point screen come from the first-order epipolar errors (METHODS.md eq. 3b);
 4. fitting: fiducial bodies (``pose_fit='reprojection'``, the default) all at once by
    the batched ML pose on every image point of either camera, corners with their inset
    (:mod:`calib_ros.tracking.fiducial_batch`, :mod:`calib_ros.tracking.batch_pose`,
@@ -30,7 +33,8 @@ call it, so live and offline results are the same. Per frame (METHODS.md section
 Pixel noise: ``TrackerOptions.sigma_px`` fixes it; by default (None) it is estimated
 online from the triangulation residuals. With two cameras the ML point leaves one degree of
 freedom per point (the distance to the epipolar line): 2 rms^2 / sigma^2 ~ chi2(1), so
-sigma^2 ~ median(2 rms^2) / 0.455, smoothed over frames. The point covariances (and so
+sigma^2 ~ median(2 rms^2) / 0.455, smoothed over frames (2 rms^2 from eq. 3b on pinhole
+rigs, without triangulating). The point covariances (and so
 the pose covariances) use the current estimate. The batched fit's corner noise has its
 own online estimate, from its residuals (``BatchedFiducials._update_corner_noise``).
 

@@ -217,3 +217,38 @@ def test_tracker_poses_every_body_in_one_batch_from_its_corners(rendered: tuple)
     assert len(calls) == len(frames) and all(len(c.R) == 2 for c in calls)
     assert 0.05 < np.median([c.inset_px for c in calls]) < 0.5
     assert r.timings.gate_ms >= 0 and r.timings.total_ms >= r.timings.fitting_ms
+
+
+def test_epipolar_error_is_the_triangulation_residual_without_triangulating() -> None:
+    # eq. 3b: the first-order ML error of a stereo pair, 2 rms^2 of the refined point
+    from calib_ros.core.triangulate import triangulate_stereo
+
+    rng = np.random.default_rng(7)
+    X = np.column_stack([rng.uniform(-0.4, 0.4, 60), rng.uniform(-0.3, 0.3, 60),
+                         rng.uniform(0.6, 1.5, 60)])
+    uv_l = RIG.left.project(X) + rng.normal(0, 0.3, (60, 2))
+    uv_r = RIG.right.project(X @ RIG.R.T + RIG.T) + rng.normal(0, 0.3, (60, 2))
+    sse = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).epipolar_sse(uv_l, uv_r)
+    tri = triangulate_stereo(RIG.left, RIG.right, RIG.R, RIG.T, uv_l, uv_r, sigma_px=1.0)
+    np.testing.assert_allclose(sse, 2.0 * tri.reprojection_rms_px**2, rtol=1e-3, atol=1e-9)
+
+
+def test_tracker_triangulates_on_demand_what_the_eager_path_gives(rendered: tuple) -> None:
+    # warm-started bodies need no triangulated point: the frame's cloud is triangulated
+    # when read, the same points as a tracker that needs them (dot-free, pinhole rig)
+    scene, frames = rendered
+    rig = scene.rig
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
+    results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
+    last = results[-1]
+    assert last.cloud._cloud is None  # not triangulated yet (warm starts)
+    X, C = last.points, last.point_covariances
+    assert last.cloud._cloud is not None and len(X) == len(last.point_body) > 0
+    for k, b in enumerate(last.bodies):
+        sel = last.point_body == k
+        # the triangulated centres lie on the fitted pose's model points (within noise)
+        R, t = b.pose()
+        rows = [list(scene.bodies[k].point_ids).index(p) for p in last.point_ids[sel]]
+        model = scene.bodies[k].points[rows] @ R.T + t
+        d = np.linalg.norm(X[sel] - model, axis=1)
+        assert d.max() < 5 * np.sqrt(np.trace(C[sel], axis1=1, axis2=2)).max()
