@@ -10,7 +10,9 @@ standard deviations, a Cramer-Rao-style bound for the ML fit at the estimated pi
 Times are CPU time of the tracking thread (``time.thread_time``: on a shared machine other
 processes do not count; run with ``OPENBLAS_NUM_THREADS=1`` for one core). Stages: pose is
 the ML pose (the batched reprojection fit, and the per-body robust path where needed), gate
-the consistency gate of the batched poses. It prints the position NEES per body and the
+the consistency gate of the batched poses; triangulation for ArUco bodies is the epipolar
+screen and noise estimate and the start poses (the points are triangulated only for a body
+seen anew or read from the result, which this bench does not). It prints the position NEES per body and the
 share inside the 95 % ellipsoid.
 
 For ArUco bodies it also times, on the same frames and detections, a plain Kabsch

@@ -64,8 +64,6 @@ _HAT_T = _HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
 _SPREAD_RATIO = 1e-3
-#: Undistortion of the observations (:meth:`BatchReprojection.observations`).
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -257,8 +255,9 @@ class BatchReprojection:
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.
 
-        Each pixel u is undistorted once per frame (cv2.undistortPoints to 1e-10, then one
-        Newton step on cv2.projectPoints' exact model), and the fit's residual is
+        Each pixel u is undistorted once per frame (cv2.undistortPoints' five fixed-point
+        iterations, 3e-3 px on the default rig's corners, then one Newton step on
+        cv2.projectPoints' exact model: 7e-9 px), and the fit's residual is
         linearized in the lens model there: pi(x) - u ~ A (x_n - n), A = d u / d x_n at the
         observed point (METHODS.md eq. 20c). The error of that linearization is
         |pi''| |x_n - n|^2, below 1e-5 px for residuals of a few pixels on the rigs the
@@ -279,8 +278,7 @@ class BatchReprojection:
             if sl.stop <= sl.start:
                 continue
             xy = cv2.undistortPoints(np.ascontiguousarray(uv[sl]).reshape(-1, 1, 2),
-                                     self._K[cam], self._D[cam],
-                                     criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+                                     self._K[cam], self._D[cam]).reshape(-1, 2)
             X1 = np.empty((len(xy), 3))
             X1[:, :2], X1[:, 2] = xy, 1.0
             proj, jac = cv2.projectPoints(X1, self._zero, self._zero, self._K[cam],
