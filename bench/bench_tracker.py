@@ -12,8 +12,8 @@ processes do not count; run with ``OPENBLAS_NUM_THREADS=1`` for one core). Stage
 the ML pose (the batched reprojection fit, and the per-body robust path where needed), gate
 the consistency gate of the batched poses; triangulation for ArUco bodies is the epipolar
 screen and noise estimate and the start poses (the points are triangulated only for a body
-seen anew or read from the result, which this bench does not). It prints the position NEES per body and the
-share inside the 95 % ellipsoid.
+seen anew or read from the result, which this bench does not). It prints the position NEES
+per body and the share inside the 95 % ellipsoid.
 
 For ArUco bodies it also times, on the same frames and detections, a plain Kabsch
 baseline: markers matched by id, centres undistorted and triangulated by

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,6 +19,7 @@ from calib_ros.tracking.kinematics import MODES, BodyKinematics
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+T = TypeVar("T")
 
 TRACKED = "tracked"
 LOST = "lost"
@@ -268,29 +270,34 @@ class BodyResult:
 Cloud = tuple[FloatArray, FloatArray, IntArray, IntArray]
 
 
-class PointCloud:
-    """A frame's triangulated points: given, or computed when first read.
+class Lazy(Generic[T]):
+    """A value computed on the first :meth:`get`, then kept.
 
-    The batched reprojection fit poses fiducial bodies from the image points directly;
-    their triangulated points are then an output only (the node's point cloud, a
-    viewer), triangulated by whoever reads them first, once.
+    A frame's triangulated points (:attr:`FrameResult.cloud`): the batched reprojection
+    fit poses fiducial bodies from the image points directly, so their triangulated points
+    are an output only (the node's point cloud, a viewer), triangulated by whoever reads
+    them first, once.
 
     Args:
-        cloud: the arrays (:data:`Cloud`), or a function computing them.
+        make: computes the value (called once, on the first :meth:`get`).
     """
 
-    __slots__ = ("_cloud", "_make")
+    __slots__ = ("_make", "_value")
 
-    def __init__(self, cloud: Cloud | Callable[[], Cloud]) -> None:
-        self._cloud: Cloud | None = None if callable(cloud) else cloud
-        self._make: Callable[[], Cloud] | None = cloud if callable(cloud) else None
+    def __init__(self, make: Callable[[], T]) -> None:
+        self._make: Callable[[], T] | None = make
+        self._value: T | None = None
 
-    def get(self) -> Cloud:
-        """The arrays (computed on the first call)."""
-        if self._cloud is None:
-            assert self._make is not None
-            self._cloud, self._make = self._make(), None
-        return self._cloud
+    @property
+    def ready(self) -> bool:
+        """Whether the value has been computed."""
+        return self._make is None
+
+    def get(self) -> T:
+        """The value (computed on the first call)."""
+        if self._make is not None:
+            self._value, self._make = self._make(), None
+        return self._value  # type: ignore[return-value]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -311,7 +318,7 @@ class FrameResult:
     stamp_ns: int
     frame_id: str
     bodies: tuple[BodyResult, ...]
-    cloud: PointCloud
+    cloud: Lazy[Cloud]
     sigma_px: float
     timings: StageTimings
     counters: FrameCounters
@@ -384,7 +391,7 @@ __all__ = [
     "BodyResult",
     "FrameCounters",
     "FrameResult",
-    "PointCloud",
+    "Lazy",
     "StageTimings",
     "TrackerOptions",
     "WorldFrame",

@@ -25,7 +25,7 @@ from calib_ros.tracking.tracker import (
     FrameCounters,
     FrameResult,
     KinematicsStage,
-    PointCloud,
+    Lazy,
     StageTimings,
     TrackerOptions,
     left_to_world,
@@ -119,8 +119,8 @@ class MonocularTracker:
         counters = FrameCounters(fiducials_left=n, fiducials_left_only=n)
         timings = StageTimings(detection_ms=1e3 * (t1 - t0), fitting_ms=1e3 * (t2 - t1),
                                kinematics_ms=1e3 * (t3 - t2))
-        cloud = PointCloud((np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64),
-                            np.zeros(0, np.int64)))
+        cloud = Lazy(lambda: (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64),
+                              np.zeros(0, np.int64)))
         return FrameResult(int(stamp_ns), self.frame_id, results, cloud, sigma, timings,
                            counters)
 

@@ -53,7 +53,6 @@ from __future__ import annotations
 import operator
 import time
 from collections.abc import Callable, Sequence
-from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -82,7 +81,7 @@ from calib_ros.tracking.frames import (
     BodyResult,
     FrameCounters,
     FrameResult,
-    PointCloud,
+    Lazy,
     StageTimings,
     TrackerOptions,
     WorldFrame,
@@ -106,7 +105,6 @@ from calib_ros.tracking.stage import KinematicsStage
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
-_T = TypeVar("_T")
 
 
 def _median(v: FloatArray) -> float:
@@ -163,22 +161,6 @@ class _Points:
             return np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z
         return (np.concatenate(self.uv_l), np.concatenate(self.uv_r), np.concatenate(self.body),
                 np.concatenate(self.pid), np.concatenate(self.dot_l), np.concatenate(self.dot_r))
-
-
-class _Lazy(Generic[_T]):
-    """A value computed on the first :meth:`get`, then kept."""
-
-    __slots__ = ("_make", "_value")
-
-    def __init__(self, make: Callable[[], _T]) -> None:
-        self._make: Callable[[], _T] | None = make
-        self._value: _T | None = None
-
-    def get(self) -> _T:
-        """The value (computed on the first call)."""
-        if self._make is not None:
-            self._value, self._make = self._make(), None
-        return self._value  # type: ignore[return-value]
 
 
 class Tracker(BatchedFiducials, PerBodyFits):
@@ -331,7 +313,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         # start), else when first read (FrameResult.cloud) or a body needs the per-body path.
         sse = self._screen(uv_l, uv_r)
         s2 = self._sigma2
-        cloud = _Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2))
+        cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2))
         n_rejected = 0 if sse is None else int(np.count_nonzero(~(sse <= self._k2 * s2)))
         if pred is None or self._dot_bodies or self._needs_kabsch(pred[2], body_of):
             n_rejected = cloud.get()[4]
@@ -377,7 +359,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
                                1e3 * (t3 - t2), 1e3 * (t4 - t3b - gate), 1e3 * (t5 - t4),
                                1e3 * gate)
         return FrameResult(stamp, self.frame_id, tuple(results),
-                           PointCloud(lambda: cloud.get()[:4]), self.sigma_px, timings,
+                           Lazy(lambda: cloud.get()[:4]), self.sigma_px, timings,
                            counters)
 
     # ------------------------------------------------------------------ stages
@@ -601,7 +583,7 @@ __all__ = [
     "FrameCounters",
     "FrameResult",
     "KinematicsStage",
-    "PointCloud",
+    "Lazy",
     "StageTimings",
     "Tracker",
     "TrackerOptions",

@@ -241,9 +241,9 @@ def test_tracker_triangulates_on_demand_what_the_eager_path_gives(rendered: tupl
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
     results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
     last = results[-1]
-    assert last.cloud._cloud is None  # not triangulated yet (warm starts)
+    assert not last.cloud.ready  # not triangulated yet (warm starts)
     X, C = last.points, last.point_covariances
-    assert last.cloud._cloud is not None and len(X) == len(last.point_body) > 0
+    assert last.cloud.ready and len(X) == len(last.point_body) > 0
     for k, b in enumerate(last.bodies):
         sel = last.point_body == k
         # the triangulated centres lie on the fitted pose's model points (within noise)
