@@ -432,8 +432,9 @@ class BatchReprojection:
         r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
 
-        def judged(res: FloatArray, step: FloatArray) -> tuple[FloatArray, BoolArray]:
-            """Squared residuals after ``step`` (to first order) and the inlier set they give.
+        def judged(res: FloatArray, step: FloatArray
+                   ) -> tuple[FloatArray, BoolArray, FloatArray]:
+            """Residuals after ``step`` to first order: squared, the inlier set, themselves.
 
             Beyond the circle and near the body's worst (within 2x in distance) out; an
             outlier drags the fit, so its neighbours' residuals grow too: they are judged
@@ -442,9 +443,13 @@ class BatchReprojection:
             res = res + (J @ step[:, None, None, :, None])[..., 0]
             r2 = np.einsum("bcqk,bcqk->bcq", res, res).reshape(B, 2 * Q)
             worst = np.max(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
-            return r2, real & ((r2 <= r2_max) | (inlier & (r2 < 0.25 * worst)))
+            return r2, real & ((r2 <= r2_max) | (inlier & (r2 < 0.25 * worst))), res
 
         contraction: FloatArray | None = None  # of the last two steps of the pass before
+        # A refit's first step from the residuals after the last step to first order and
+        # the Jacobian of the evaluation before it (one step of the converged pass behind:
+        # a difference of second order in that step, below 1e-6 standard deviations)
+        linear: FloatArray | None = None
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             w = inlier.reshape(*shape, 1, 1).astype(float)  # outliers, padding weigh nothing
@@ -452,8 +457,13 @@ class BatchReprojection:
             few = (inlier.sum(axis=1) < 4)[:, None, None]
             prior_p = prior + few * _EYE7
             lengths: list[FloatArray] = []
+            fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
-                res = self._terms(model_pad, obs, R, t, beta, J)
+                if it or linear is None:
+                    res = self._terms(model_pad, obs, R, t, beta, J)
+                    fresh = True
+                else:
+                    res = linear
                 Jw = (J * w).reshape(B, 4 * Q, 7).transpose(0, 2, 1)
                 H = Jw @ J.reshape(B, 4 * Q, 7) + prior_p
                 g = (Jw @ res.reshape(B, 4 * Q, 1))[..., 0]
@@ -483,7 +493,7 @@ class BatchReprojection:
                         # set ends this pass now instead of converging first on points
                         # about to be rejected (the refit converges on the new set and
                         # judges it again, so the stable-set rule below is unchanged).
-                        _, new = judged(res, step)
+                        _, new, _ = judged(res, step)
                         if not np.array_equal(new, inlier):
                             early = new
                             break
@@ -494,10 +504,12 @@ class BatchReprojection:
             if len(lengths) > 1:
                 contraction = np.minimum(lengths[-1] / np.maximum(lengths[-2], 1e-300), 1.0)
             # the residuals after the last step, to first order in it
-            r2, new = judged(res, step)
+            r2, new, res_after = judged(res, step)
             if np.array_equal(new, inlier):
                 break
             inlier = new
+            # (once: a refit's refit evaluates the terms again)
+            linear = res_after if contraction is not None and fresh else None
         n_in = inlier.sum(axis=1)
         rss = np.sum(r2 * inlier, axis=1)
         stable = ~np.any(real & (inlier != (r2 <= r2_max)), axis=1)
