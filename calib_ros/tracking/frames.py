@@ -6,7 +6,9 @@ records over numpy arrays, no pipeline logic (METHODS.md section 7).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +19,7 @@ from calib_ros.tracking.kinematics import MODES, BodyKinematics
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+T = TypeVar("T")
 
 TRACKED = "tracked"
 LOST = "lost"
@@ -177,8 +180,8 @@ class FrameCounters:
         dots_right: dots detected in the right image.
         dot_candidates: epipolar-compatible left/right dot pairs.
         points_triangulated: points triangulated (fiducial points + dot candidates).
-        points_rejected: points rejected (degenerate rays, reprojection error above k
-            sigma, rigid-fit outliers).
+        points_rejected: points rejected (reprojection error above k sigma, rigid-fit
+            outliers, and degenerate rays in the frames whose points a pose needed).
         dots_unlabelled: dot candidates assigned to no body (ghost pairs, stray blobs).
     """
 
@@ -209,7 +212,8 @@ class BodyResult:
             geometry_msgs/PoseWithCovariance (m, rad; rotation about the fixed world axes).
         n_points: model points used in the fit.
         rejected_ids: model point ids rejected as outliers by the fit.
-        rms_m: RMS of the fit residuals (m), 0 when lost.
+        rms_m: RMS of the fit residuals (m), 0 when lost (a reprojection fit: its RMS
+            pixel residual at the body's depth, rms_px z / f).
         chi2: the fit's chi-square (Mahalanobis, over the inliers), 0 when lost.
         kinematics: velocities and accelerations (world frame) or None; in centered mode
             they are for ``kinematics.stamp_ns``: the newest earlier frame at least
@@ -261,6 +265,41 @@ class BodyResult:
         return None if self.covariance is None else np.sqrt(np.diag(self.covariance)[:3])
 
 
+#: The arrays of a frame's point cloud: points (K, 3), covariances (K, 3, 3), body index
+#: (K,) and point id (K,).
+Cloud = tuple[FloatArray, FloatArray, IntArray, IntArray]
+
+
+class Lazy(Generic[T]):
+    """A value computed on the first :meth:`get`, then kept.
+
+    A frame's triangulated points (:attr:`FrameResult.cloud`): the batched reprojection
+    fit poses fiducial bodies from the image points directly, so their triangulated points
+    are an output only (the node's point cloud, a viewer), triangulated by whoever reads
+    them first, once.
+
+    Args:
+        make: computes the value (called once, on the first :meth:`get`).
+    """
+
+    __slots__ = ("_make", "_value")
+
+    def __init__(self, make: Callable[[], T]) -> None:
+        self._make: Callable[[], T] | None = make
+        self._value: T | None = None
+
+    @property
+    def ready(self) -> bool:
+        """Whether the value has been computed."""
+        return self._make is None
+
+    def get(self) -> T:
+        """The value (computed on the first call)."""
+        if self._make is not None:
+            self._value, self._make = self._make(), None
+        return self._value  # type: ignore[return-value]
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class FrameResult:
     """Everything one stereo frame gave.
@@ -269,10 +308,8 @@ class FrameResult:
         stamp_ns: the left image stamp (exposure time), ns.
         frame_id: world frame of every pose, point and kinematic quantity.
         bodies: one BodyResult per body, in the tracker's body order.
-        points: (K, 3) accepted triangulated points, world frame (m).
-        point_covariances: (K, 3, 3) their covariances (m^2).
-        point_body: (K,) body index of each point (-1: an unlabelled dot candidate).
-        point_ids: (K,) model point id within its body (-1 when unlabelled).
+        cloud: the accepted triangulated points (:attr:`points` and the following
+            properties), triangulated when first read where the poses did not need them.
         sigma_px: pixel noise used for the covariances (px).
         timings: per-stage wall times.
         counters: detections, rejections.
@@ -281,13 +318,30 @@ class FrameResult:
     stamp_ns: int
     frame_id: str
     bodies: tuple[BodyResult, ...]
-    points: FloatArray
-    point_covariances: FloatArray
-    point_body: IntArray
-    point_ids: IntArray
+    cloud: Lazy[Cloud]
     sigma_px: float
     timings: StageTimings
     counters: FrameCounters
+
+    @property
+    def points(self) -> FloatArray:
+        """(K, 3) accepted triangulated points, world frame (m)."""
+        return self.cloud.get()[0]
+
+    @property
+    def point_covariances(self) -> FloatArray:
+        """(K, 3, 3) their covariances (m^2)."""
+        return self.cloud.get()[1]
+
+    @property
+    def point_body(self) -> IntArray:
+        """(K,) body index of each point (-1: an unlabelled dot candidate)."""
+        return self.cloud.get()[2]
+
+    @property
+    def point_ids(self) -> IntArray:
+        """(K,) model point id within its body (-1 when unlabelled)."""
+        return self.cloud.get()[3]
 
     def body(self, name: str) -> BodyResult:
         """The result of the body called ``name``.
@@ -337,6 +391,7 @@ __all__ = [
     "BodyResult",
     "FrameCounters",
     "FrameResult",
+    "Lazy",
     "StageTimings",
     "TrackerOptions",
     "WorldFrame",
