@@ -19,9 +19,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, lil_matrix
-from scipy.sparse.linalg import LinearOperator
+from scipy.linalg import cho_factor, cho_solve
+from scipy.sparse import coo_matrix, csr_matrix
 
 from calib_ros.core.camera import (
     EQUIDISTANT,
@@ -162,6 +161,23 @@ def _distortion_derivatives(xy: FloatArray, D: FloatArray) -> FloatArray:
     return out[:, :, :n]
 
 
+def _times_k(fx: float, fy: float, s: float, A: FloatArray) -> FloatArray:
+    """Return [[fx, s], [0, fy]] @ A_n for each (2, k) A_n of (N, 2, k) A.
+
+    Written out: numpy's batched matmul of tiny matrices costs more than these products.
+    """
+    out = np.empty_like(A)
+    out[:, 0] = fx * A[:, 0] + s * A[:, 1]
+    out[:, 1] = fy * A[:, 1]
+    return out
+
+
+def _bmm(A: FloatArray, B: FloatArray) -> FloatArray:
+    """Return A_n @ B_n for (N, 2, 3) A and (N, 3, k) B, written out (see :func:`_times_k`)."""
+    return (A[:, :, 0, None] * B[:, None, 0] + A[:, :, 1, None] * B[:, None, 1]
+            + A[:, :, 2, None] * B[:, None, 2])
+
+
 def _project(intr: FloatArray, Xc: FloatArray, fisheye: bool = False) -> FloatArray:
     """Project camera-frame points to pixels (METHODS.md eq. 1, or eq. 1f when ``fisheye``).
 
@@ -182,6 +198,21 @@ def _project(intr: FloatArray, Xc: FloatArray, fisheye: bool = False) -> FloatAr
     u = intr[0] * d[:, 0] + intr[4] * d[:, 1] + intr[2]
     v = intr[1] * d[:, 1] + intr[3]
     return np.column_stack([u, v])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CameraBlocks:
+    """The nonzero blocks of one camera's Jacobian rows (2 rows per observation).
+
+    Attributes:
+        intr: (N, 2, k) derivatives by the camera's free intrinsics.
+        pose: (N, 2, 6) derivatives by the observation's view pose (rvec, tvec).
+        rig: (N, 2, 6) derivatives by the rig (rvec, T): camera 1 only, else None.
+    """
+
+    intr: FloatArray
+    pose: FloatArray
+    rig: FloatArray | None
 
 
 class _Problem:
@@ -222,9 +253,19 @@ class _Problem:
         self.pose_start = start
         self.n_params = start + 6 * n_views
         self.n_res = [2 * len(v) for v in self.view_idx]
-        # The Jacobian's sparsity is fixed: its CSR index arrays and the order that puts
-        # the values of :meth:`jacobian` into them are built on the first call.
         self._csr: tuple[IntArray, IntArray, IntArray] | None = None
+        # Per camera, the slot of each observation in a (V, L) layout of the views padded
+        # to the longest one L (:func:`_normal_equations` sums by view in one batched
+        # product there): (L, slot v * L + rank within the view).
+        self.padding: list[tuple[int, IntArray]] = []
+        for v in self.view_idx:
+            counts = np.bincount(v, minlength=n_views)
+            order = np.argsort(v, kind="stable")
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            rank = np.empty(len(v), np.int64)
+            rank[order] = np.arange(len(v)) - starts[v[order]]
+            L = int(counts.max()) if len(v) else 0
+            self.padding.append((L, v * L + rank))
 
     def pack(self, rig: FloatArray | None, rvecs: FloatArray, tvecs: FloatArray) -> FloatArray:
         """Return the flat parameter vector of the initial cameras and the given poses.
@@ -294,15 +335,21 @@ class _Problem:
         """
         return np.concatenate([self.camera_residuals(x, c).ravel() for c in range(self.n_cam)])
 
-    def jacobian(self, x: FloatArray) -> csr_matrix:
-        """Analytic sparse Jacobian of :meth:`residuals` (2 rows per observation).
+    def camera_blocks(self, x: FloatArray) -> list[CameraBlocks]:
+        """Analytic Jacobian of :meth:`residuals`, as dense blocks per camera.
 
         Hand-written (chain rule through the projection, the lens model and the pose
         compositions; dR/d(rvec) from OpenCV's Rodrigues) because scipy offers only finite
-        differences; a test checks it against them.
+        differences; a test checks it against them. The Jacobian is sparse by blocks: an
+        observation's two rows depend only on its camera's intrinsics, its view's pose and
+        (camera 1) the rig; :meth:`jacobian` scatters these blocks into a sparse matrix,
+        :func:`_normal_equations` sums them into the normal matrix's blocks directly.
 
         Args:
             x: the flat parameter vector.
+
+        Returns:
+            One :class:`CameraBlocks` per camera.
         """
         rv, tv = self.poses(x)
         R, dR = _rotations_and_derivatives(rv)
@@ -310,51 +357,34 @@ class _Problem:
             rig = x[self.rig_slice]
             Rr_all, dRr_all = _rotations_and_derivatives(rig[None, :3])
             Rr, dRr, Tr = Rr_all[0], dRr_all[0], rig[3:]
-        rows: list[IntArray] = []
-        cols: list[IntArray] = []
-        vals: list[FloatArray] = []
-        row0 = 0
-
-        def put(block: FloatArray, col: IntArray) -> None:
-            # block: (N, 2, m) derivatives; col: (N, m) or (m,) column indices
-            N, _, m = block.shape
-            r = row0 + 2 * np.arange(N)[:, None, None] + np.arange(2)[None, :, None]
-            c = np.broadcast_to(col if col.ndim == 2 else col[None, :], (N, m))[:, None, :]
-            vals.append(block.ravel())
-            if self._csr is None:
-                rows.append(np.broadcast_to(r, block.shape).ravel())
-                cols.append(np.broadcast_to(c, block.shape).ravel())
-
+        out = []
         for c in range(self.n_cam):
             vi = self.view_idx[c]
             X = self.obj[c]
             Y = np.einsum("nij,nj->ni", R[vi], X) + tv[vi]
-            dY_dw = np.einsum("nirc,nc->nri", dR[vi], X)  # (N, 3, 3): d Y_r / d w_i
-            if c == 1:
-                Xc = Y @ Rr.T + Tr
-                dX_dw = Rr @ dY_dw  # (N, 3, 3)
-                dX_dt = np.broadcast_to(Rr, (len(vi), 3, 3))
-                dX_dwr = (Y @ dRr.reshape(9, 3).T).reshape(-1, 3, 3).transpose(0, 2, 1)
-            else:
-                Xc = Y
-                dX_dw = dY_dw
-                dX_dt = np.broadcast_to(np.eye(3), (len(vi), 3, 3))
+            # d X_c / d w_i = M_i X with M_i = dR_i (camera 0) or R_rig dR_i (camera 1),
+            # one (3, 3, 3) per view, gathered per observation: (N, 3 (i), 3 (r))
+            M = dR if c == 0 else np.einsum("rs,visc->virc", Rr, dR)
+            dX_dw = np.swapaxes((M.reshape(-1, 9, 3)[vi] @ X[:, :, None]).reshape(-1, 3, 3),
+                                1, 2)
+            Xc = Y if c == 0 else Y @ Rr.T + Tr
             intr = self.intrinsics(x, c)
             fx, fy, s = intr[0], intr[1], intr[4]
-            Kc = np.array([[fx, s], [0.0, fy]])
             if self.fisheye[c]:  # eq. 1f: x_d and its derivatives straight from X
                 xd, dxd_dX, dxd_dD = _fisheye_jacobians(Xc, intr[5:])
-                duv_dX = Kc @ dxd_dX
+                duv_dX = _times_k(fx, fy, s, dxd_dX)
             else:
                 Z = Xc[:, 2]
                 xy = Xc[:, :2] / Z[:, None]
-                dxy_dX = np.zeros((len(vi), 2, 3))
-                dxy_dX[:, 0, 0] = 1.0 / Z
-                dxy_dX[:, 1, 1] = 1.0 / Z
-                dxy_dX[:, :, 2] = -xy / Z[:, None]
                 xd = distort(xy, intr[5:])
-                duv_dxy = Kc @ _distort_jacobian(xy, intr[5:])
-                duv_dX = duv_dxy @ dxy_dX
+                duv_dxy = _times_k(fx, fy, s, _distort_jacobian(xy, intr[5:]))
+                # d xy / d X = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]]
+                iz = (1.0 / Z)[:, None]
+                duv_dX = np.empty((len(vi), 2, 3))
+                duv_dX[:, :, 0] = duv_dxy[:, :, 0] * iz
+                duv_dX[:, :, 1] = duv_dxy[:, :, 1] * iz
+                duv_dX[:, :, 2] = -(duv_dxy[:, :, 0] * xy[:, :1] + duv_dxy[:, :, 1] * xy[:, 1:]
+                                    ) * iz
                 dxd_dD = _distortion_derivatives(xy, intr[5:])
             # intrinsics [fx, fy, cx, cy, s, D...]
             n_d = len(intr) - 5
@@ -364,21 +394,60 @@ class _Problem:
             dI[:, 0, 2] = 1.0
             dI[:, 1, 3] = 1.0
             dI[:, 0, 4] = xd[:, 1]
-            dI[:, :, 5:] = Kc @ dxd_dD
+            dI[:, :, 5:] = _times_k(fx, fy, s, dxd_dD)
             if self.equal_focal:
                 dI[:, :, 0] += dI[:, :, 1]
-            free = self.free[c]
-            if free:
-                put(dI[:, :, free], np.arange(self.intr_slices[c].start,
-                                              self.intr_slices[c].stop))
-            pose_cols = self.pose_start + 6 * vi[:, None] + np.arange(6)[None, :]
-            put(np.concatenate([duv_dX @ dX_dw, duv_dX @ dX_dt], axis=2), pose_cols)
+            pose = np.empty((len(vi), 2, 6))
+            pose[:, :, :3] = _bmm(duv_dX, dX_dw)
+            pose[:, :, 3:] = duv_dX if c == 0 else duv_dX @ Rr  # d X_c / d t = I or R_rig
+            rig_block = None
             if c == 1:
-                rig_cols = np.arange(self.rig_slice.start, self.rig_slice.stop)
-                put(np.concatenate([duv_dX @ dX_dwr, duv_dX], axis=2), rig_cols)
-            row0 += self.n_res[c]
-        shape = (row0, self.n_params)
+                dX_dwr = (Y @ dRr.reshape(9, 3).T).reshape(-1, 3, 3).transpose(0, 2, 1)
+                rig_block = np.concatenate([_bmm(duv_dX, dX_dwr), duv_dX], axis=2)
+            out.append(CameraBlocks(intr=dI[:, :, self.free[c]], pose=pose, rig=rig_block))
+        return out
+
+    def global_columns(self, c: int) -> IntArray:
+        """Columns of camera ``c``'s non-pose parameters: its free intrinsics, then the rig.
+
+        Args:
+            c: camera index (camera 1 also depends on the rig).
+        """
+        cols = np.arange(self.intr_slices[c].start, self.intr_slices[c].stop)
+        if c == 1:
+            cols = np.r_[cols, np.arange(self.rig_slice.start, self.rig_slice.stop)]
+        return cols
+
+    def jacobian(self, x: FloatArray,
+                 blocks: Sequence[CameraBlocks] | None = None) -> csr_matrix:
+        """Analytic sparse Jacobian of :meth:`residuals` (2 rows per observation).
+
+        Args:
+            x: the flat parameter vector.
+            blocks: :meth:`camera_blocks` at ``x`` when already computed.
+        """
+        blocks = self.camera_blocks(x) if blocks is None else blocks
+        vals = []
+        for b in blocks:
+            dense = [b.intr, b.pose] if b.rig is None else [b.intr, b.rig, b.pose]
+            vals.append(np.concatenate(dense, axis=2).ravel())
+        shape = (sum(self.n_res), self.n_params)
         if self._csr is None:
+            # The sparsity is fixed: its CSR index arrays and the order that puts the
+            # blocks' values into them are built on the first call.
+            rows, cols = [], []
+            row0 = 0
+            for c in range(self.n_cam):
+                vi = self.view_idx[c]
+                N = len(vi)
+                g = self.global_columns(c)
+                col = np.concatenate([np.broadcast_to(g, (N, len(g))),
+                                      self.pose_start + 6 * vi[:, None] + np.arange(6)], axis=1)
+                m = col.shape[1]
+                rows.append(np.broadcast_to(row0 + 2 * np.arange(N)[:, None, None]
+                                            + np.arange(2)[None, :, None], (N, 2, m)).ravel())
+                cols.append(np.broadcast_to(col[:, None, :], (N, 2, m)).ravel())
+                row0 += self.n_res[c]
             r_all, c_all = np.concatenate(rows), np.concatenate(cols)
             order = coo_matrix((np.arange(len(r_all), dtype=float), (r_all, c_all)),
                                shape=shape).tocsr()
@@ -388,13 +457,6 @@ class _Problem:
             self._csr = (order.data.astype(np.int64), order.indices, order.indptr)
         perm, indices, indptr = self._csr
         return csr_matrix((np.concatenate(vals)[perm], indices, indptr), shape=shape)
-
-    def blocks(self) -> list[slice]:
-        """Parameter blocks: intrinsics per camera, the rig, one pose per view."""
-        out = [*self.intr_slices, self.rig_slice]
-        out += [slice(self.pose_start + 6 * v, self.pose_start + 6 * v + 6)
-                for v in range(self.n_views)]
-        return out
 
     def param_names(self, c: int) -> list[str]:
         """Return the names of camera ``c``'s free intrinsics, in parameter order.
@@ -406,182 +468,264 @@ class _Problem:
         return [names[i] for i in self.free[c]]
 
 
-def _block_preconditioner(J: csc_matrix, blocks: Sequence[slice]) -> csc_matrix:
-    """Return the block-diagonal P with P_b^T (J_b^T J_b) P_b = I for each parameter block.
+def _loss(name: str, r: FloatArray, f_scale: float) -> tuple[float, FloatArray]:
+    """Return the robust cost of residuals and the weights of its Gauss-Newton model.
+
+    The losses of ``scipy.optimize.least_squares`` (same names, same cost
+    0.5 f^2 sum rho(z), z = (r / f)^2, per residual coordinate); the weights are
+    rho'(z), so that J^T W r is the cost's exact gradient (iteratively reweighted
+    least squares).
 
     Args:
-        J: the (residuals x parameters) Jacobian.
-        blocks: the parameter blocks (empty ones are skipped); a block whose normal
-            matrix is singular is left unscaled.
-    """
-    JtJ = (J.T @ J).tocsc()
-    P = lil_matrix((J.shape[1], J.shape[1]))
-    for b in blocks:
-        if b.stop <= b.start:
-            continue
-        H = JtJ[b, b].toarray()
-        H += np.eye(len(H)) * (1e-12 * max(np.trace(H), 1e-300) + 1e-300)
-        try:
-            L = np.linalg.cholesky(H)
-            P[b, b] = np.linalg.inv(L).T
-        except np.linalg.LinAlgError:  # a parameter without effect: leave it unscaled
-            P[b, b] = np.eye(len(H))
-    return P.tocsc()
-
-
-#: Largest parameter count for which the trust-region steps are whitened by the full
-#: Cholesky factor of J^T J (a dense n x n matrix); larger problems keep block Jacobi.
-MAX_DENSE_PRECONDITIONER = 2000
-
-
-def _full_preconditioner(J: csr_matrix) -> FloatArray | None:
-    """Return the dense P with P^T (J^T J) P = I (Jacobi-scaled Cholesky).
-
-    The normal matrix is first scaled to unit diagonal (its condition number then reflects
-    the problem's correlations only, not the units of pixels, metres and radians), then
-    factored L L^T; P = D L^-T. ``J P`` has orthonormal columns at the point J was taken,
-    so LSMR solves each trust-region step there in a few iterations (block Jacobi leaves
-    the coupling of the intrinsics with every view's pose to LSMR: about 100 iterations).
-
-    Args:
-        J: the (residuals x parameters) Jacobian.
+        name: ``linear``, ``huber``, ``soft_l1`` or ``cauchy``.
+        r: residuals (any shape), px.
+        f_scale: inlier scale f (px).
 
     Returns:
-        P, n x n; None when J^T J is singular or not finite.
+        (cost, weights of the shape of ``r``).
+
+    Raises:
+        InputError: an unknown loss name.
     """
-    JtJ = (J.T @ J).toarray()
-    d = np.sqrt(np.diag(JtJ))
-    if not (np.isfinite(JtJ).all() and (d > 0).all()):
-        return None
-    inv_d = 1.0 / d
-    H = JtJ * inv_d[:, None] * inv_d[None, :]
-    H[np.diag_indices_from(H)] += 1e-10
+    if name == "linear":
+        return 0.5 * float(np.sum(r * r)), np.ones_like(r)
+    z = (r / f_scale) ** 2
+    if name == "soft_l1":
+        t = np.sqrt(1.0 + z)
+        rho, w = 2.0 * (t - 1.0), 1.0 / t
+    elif name == "huber":
+        big = z > 1.0
+        sz = np.sqrt(np.where(big, z, 1.0))
+        rho, w = np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0)
+    elif name == "cauchy":
+        rho, w = np.log1p(z), 1.0 / (1.0 + z)
+    else:
+        raise InputError(f"unknown loss {name!r}; use linear, huber, soft_l1 or cauchy")
+    return 0.5 * f_scale**2 * float(np.sum(rho)), w
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _NormalEquations:
+    """The normal equations H dx = -g of a Gauss-Newton step, by blocks.
+
+    ``g`` (global) are the parameters shared by views: intrinsics and rig, the first
+    ``problem.pose_start`` entries of x; ``p`` the views' poses (6 each). H's pose-pose
+    part is block diagonal: one 6 x 6 block per view.
+
+    Attributes:
+        Hgg: (n_g, n_g) global-global block.
+        Hgp: (V, n_g, 6) global-pose blocks, one per view.
+        Hpp: (V, 6, 6) pose-pose blocks, one per view.
+        gg: (n_g,) gradient by the global parameters.
+        gp: (V, 6) gradient by each view's pose.
+    """
+
+    Hgg: FloatArray
+    Hgp: FloatArray
+    Hpp: FloatArray
+    gg: FloatArray
+    gp: FloatArray
+
+    def diagonal(self) -> FloatArray:
+        """Return the diagonal of H in parameter order (global, then the poses)."""
+        return np.concatenate([np.diag(self.Hgg), np.diagonal(self.Hpp, axis1=1,
+                                                                 axis2=2).ravel()])
+
+    def gradient(self) -> FloatArray:
+        """Return the gradient g in parameter order."""
+        return np.concatenate([self.gg, self.gp.ravel()])
+
+
+def _normal_equations(problem: _Problem, blocks: Sequence[CameraBlocks],
+                      residuals: Sequence[FloatArray],
+                      weights: Sequence[FloatArray]) -> _NormalEquations:
+    """Sum J^T W J and J^T W r by blocks from the Jacobian's dense blocks.
+
+    Args:
+        problem: the bundle problem.
+        blocks: per camera, its Jacobian blocks (:meth:`_Problem.camera_blocks`).
+        residuals: per camera, (N_c, 2) residuals, px.
+        weights: per camera, (N_c, 2) weights of the residuals (:func:`_loss`).
+    """
+    ng, V = problem.pose_start, problem.n_views
+    Hgg = np.zeros((ng, ng))
+    Hgp = np.zeros((V, ng, 6))
+    Hpp = np.zeros((V, 6, 6))
+    gg = np.zeros(ng)
+    gp = np.zeros((V, 6))
+    for c, b in enumerate(blocks):
+        L, slot = problem.padding[c]
+        if not L:
+            continue
+        cols = problem.global_columns(c)
+        m = len(cols)
+        parts = [b.intr, b.pose] if b.rig is None else [b.intr, b.rig, b.pose]
+        k = m + 6
+        # rows [J_global | J_pose] and residuals, per view, padded with zero rows
+        Jv = np.zeros((V * L, 2, k))
+        Jv[slot] = np.concatenate(parts, axis=2)
+        Jv = Jv.reshape(V, 2 * L, k)
+        wr = np.zeros((V * L, 2, 2))
+        wr[slot, :, 0] = weights[c]
+        wr[slot, :, 1] = weights[c] * residuals[c]
+        wr = wr.reshape(V, 2 * L, 2)
+        wJt = np.swapaxes(Jv * wr[:, :, :1], 1, 2)  # (V, k, 2 L)
+        G = wJt @ Jv  # (V, k, k): each view's J_v^T W J_v
+        gv = (np.swapaxes(Jv, 1, 2) @ wr[:, :, 1:])[:, :, 0]  # (V, k): J_v^T W r_v
+        Hgg[np.ix_(cols, cols)] += G[:, :m, :m].sum(axis=0)
+        Hgp[:, cols, :] += G[:, :m, m:]
+        Hpp += G[:, m:, m:]
+        gg[cols] += gv[:, :m].sum(axis=0)
+        gp += gv[:, m:]
+    return _NormalEquations(Hgg, Hgp, Hpp, gg, gp)
+
+
+def _schur_step(ne: _NormalEquations, damping: FloatArray) -> FloatArray | None:
+    """Solve (H + diag(damping)) dx = -g by the Schur complement on the view poses.
+
+    The poses are eliminated view by view (6 x 6 inverses), leaving the reduced system
+    S dg = b of the global parameters (METHODS.md section 8: the classic bundle-adjustment
+    reduction); the poses follow by back-substitution. Cost linear in the views instead of
+    cubic in all parameters.
+
+    Args:
+        ne: the normal equations.
+        damping: (n,) added to H's diagonal, parameter order.
+
+    Returns:
+        dx, parameter order; None when the damped system is not positive definite.
+    """
+    ng, V = len(ne.gg), len(ne.gp)
+    Hpp = ne.Hpp.copy()
+    idx = np.arange(6)
+    Hpp[:, idx, idx] += damping[ng:].reshape(V, 6)
     try:
-        L = np.linalg.cholesky(H)
+        Hpp_inv = np.linalg.inv(Hpp)
     except np.linalg.LinAlgError:
         return None
-    Linv = np.linalg.inv(L)
-    if not np.isfinite(Linv).all():
-        return None
-    return inv_d[:, None] * Linv.T
+    Y = ne.Hgp @ Hpp_inv  # (V, n_g, 6): Hgp_v Hpp_v^-1
+    S = ne.Hgg - np.tensordot(Y, ne.Hgp, axes=([0, 2], [0, 2]))
+    S[np.diag_indices(ng)] += damping[:ng]
+    b = np.tensordot(Y, ne.gp, axes=([0, 2], [0, 1])) - ne.gg
+    dg = np.zeros(0)
+    if ng:
+        d = np.sqrt(np.abs(np.diag(S)))
+        if not (np.isfinite(S).all() and (d > 0).all()):
+            return None
+        try:  # Jacobi-scaled: pixels, metres and radians apart, S is badly scaled
+            factor = cho_factor(S / d[:, None] / d[None, :])
+        except np.linalg.LinAlgError:
+            return None
+        dg = cho_solve(factor, b / d) / d
+    rhs = -(ne.gp + np.einsum("vij,i->vj", ne.Hgp, dg))
+    dp = np.einsum("vij,vj->vi", Hpp_inv, rhs)
+    return np.concatenate([dg, dp.ravel()])
+
+
+#: Convergence of :func:`_solve`: the Gauss-Newton step is shorter than this many standard
+#: deviations of the estimate (its Mahalanobis length), or (noise-free data) the step is
+#: shorter than XTOL relative to the parameters, in the scaling of H's diagonal.
+STEP_TOL_SIGMA = 1e-4
+XTOL = 1e-10
+MU0 = 1e-6
+MU_DOWN = 0.1
 
 
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
            max_nfev: int, covariance: bool) -> tuple[FloatArray, csr_matrix | None, int]:
-    """Minimize the problem's residuals from ``x0`` in preconditioned stages.
+    """Minimize the problem's (robust) cost from ``x0``: Levenberg-Marquardt, Schur steps.
+
+    Hand-written rather than ``scipy.optimize.least_squares`` because the latter sees
+    the Jacobian as a generic sparse matrix: its trust-region steps are either dense
+    (SVD of the full Jacobian) or iterative (LSMR, which needs a preconditioner that
+    scipy does not take: our whitening in stages cost a Cholesky of the dense normal
+    matrix per stage and about twice the evaluations). Here each step sums the
+    normal matrix by blocks and solves it by the Schur complement on the view poses
+    (:func:`_schur_step`), with Marquardt's damping scaled by the largest diagonal of H
+    seen so far (MINPACK's scaling) and Nielsen's update of the damping; robust losses
+    by reweighting (:func:`_loss`). ``bench/bench_solve.py`` prints the time, the
+    evaluations and the errors against the truth; a test checks the optimum against
+    ``least_squares``'.
 
     Args:
         problem: the bundle problem.
         x0: the initial flat parameter vector.
         loss: scipy loss name.
         f_scale_px: inlier scale of the robust loss (px).
-        max_nfev: function evaluation budget over all stages.
+        max_nfev: function evaluation budget.
         covariance: also return the Jacobian at the solution.
 
     Returns:
         (x, the sparse analytic Jacobian at x or None without ``covariance``, nfev).
 
     Raises:
-        SolverError: a non-finite start, a solver failure or divergence.
+        SolverError: a non-finite start or divergence.
     """
-    r0 = problem.residuals(x0)
-    if not np.isfinite(r0).all():
+    res = [problem.camera_residuals(x0, c) for c in range(problem.n_cam)]
+    if not all(np.isfinite(r).all() for r in res):
         raise SolverError("initial guess projects points behind the camera or to infinity; "
                           "the closed-form initialization failed for some views")
-    # Preconditioning (our own; scipy's LSMR takes no preconditioner): solve for z with
-    # x = x_s + P z, P a fixed invertible change of variables (the minimizer is the same)
-    # with P^T (J^T J) P = I at x_s: the full Cholesky factor for problems of up to
-    # MAX_DENSE_PRECONDITIONER parameters (J P is applied as a sparse product and a small
-    # dense one, never formed), else block Jacobi (intrinsics of each camera, the rig,
-    # each view's pose). The whitened Jacobian is far better conditioned, so each
-    # trust-region step needs few LSMR iterations. The closed-form start is rough (zero
-    # distortion, Zhang's intrinsics): as J drifts from J(x_s) the whitening fades and
-    # LSMR needs 50-130 iterations a step, so the first stages are short and restart from
-    # where they stopped with P refreshed there (FIRST_STAGES_NFEV); the last stage runs
-    # to convergence. ``bench/bench_solve.py`` prints the time and the solves' nfev.
-    # Scaled so that a unit step in z is ~1000 noise sigmas: the trust region starts at
-    # radius 1 in z and would otherwise creep up from a noise-sized first step.
+
+    def cost_of(r: Sequence[FloatArray]) -> tuple[float, list[FloatArray]]:
+        out = [_loss(loss, rc, f_scale_px) for rc in r]
+        return sum(c for c, _ in out), [w for _, w in out]
+
     x = x0
-    nfev = 0
-    stages = list(FIRST_STAGES_NFEV)
-    while True:
-        budget = max_nfev - nfev
-        stage = min(stages.pop(0), budget) if stages else budget
-        x, n_used, converged = _whitened_run(problem, x, loss=loss, f_scale_px=f_scale_px,
-                                             max_nfev=stage)
-        nfev += n_used
-        if converged or nfev >= max_nfev:
-            break
+    cost, weights = cost_of(res)
+    nfev = 1
+    blocks = problem.camera_blocks(x)
+    ne = _normal_equations(problem, blocks, res, weights)
+    scale = np.maximum(ne.diagonal(), 1e-300)
+    mu, nu = MU0, 2.0
+    fresh = True  # ``blocks`` were taken at x
+    # Converged when the Gauss-Newton step's decrease 0.5 dx^T H dx is at most that of a
+    # step of STEP_TOL_SIGMA standard deviations of the estimate (noise variance
+    # 2 cost / dof; the noise-free case ends on the step length or the damping).
+    dof = max(sum(problem.n_res) - problem.n_params, 1)
+    while nfev < max_nfev:
+        damping = mu * scale
+        dx = _schur_step(ne, damping)
+        if dx is None or not np.isfinite(dx).all():
+            mu, nu = mu * nu, nu * 2.0
+            if mu > 1e20:
+                break
+            continue
+        g = ne.gradient()
+        predicted = 0.5 * float(dx @ (damping * dx - g))
+        stop = STEP_TOL_SIGMA**2 * cost / dof
+        if predicted <= stop:  # converged at x (J is at x) if so undamped too:
+            gn = _schur_step(ne, np.zeros_like(damping))
+            if gn is not None and -0.5 * float(gn @ g) <= stop:
+                break
+        x_new = x + dx
+        res_new = [problem.camera_residuals(x_new, c) for c in range(problem.n_cam)]
+        nfev += 1
+        finite = all(np.isfinite(r).all() for r in res_new)
+        cost_new, weights_new = cost_of(res_new) if finite else (np.inf, [])
+        xs = np.sqrt(scale)
+        small_step = np.linalg.norm(xs * dx) <= XTOL * (XTOL + np.linalg.norm(xs * x))
+        if cost_new < cost:
+            gain = (cost - cost_new) / predicted if predicted > 0 else 0.0
+            converged = small_step
+            x, res, weights, cost = x_new, res_new, weights_new, cost_new
+            fresh = False
+            mu *= max(MU_DOWN, 1.0 - (2.0 * gain - 1.0) ** 3)
+            nu = 2.0
+            if converged:
+                break
+            blocks = problem.camera_blocks(x)
+            fresh = True
+            ne = _normal_equations(problem, blocks, res, weights)
+            scale = np.maximum(scale, ne.diagonal())
+        else:
+            mu, nu = mu * nu, nu * 2.0
+            if small_step or mu > 1e20:  # no decrease within rounding: at the minimum
+                break
     if not np.isfinite(x).all():
         raise SolverError("bundle adjustment diverged to non-finite parameters")
     if not covariance:
         return x, None, nfev
-    return x, problem.jacobian(x), nfev
-
-
-#: Evaluation budgets of the first least_squares stages of :func:`_solve`, each of which
-#: refreshes the preconditioner where the previous one stopped; the last runs to the end.
-FIRST_STAGES_NFEV = (3, 3, 3, 3)
-
-
-def _whitened_run(problem: _Problem, xs: FloatArray, *, loss: str, f_scale_px: float,
-                  max_nfev: int) -> tuple[FloatArray, int, bool]:
-    """Run least_squares once in variables whitened at ``xs``.
-
-    Args:
-        problem: the bundle problem.
-        xs: the flat parameter vector the preconditioner is computed at (the start).
-        loss: scipy loss name.
-        f_scale_px: inlier scale of the robust loss (px).
-        max_nfev: function evaluation budget of this run.
-
-    Returns:
-        (x, nfev, whether least_squares converged).
-
-    Raises:
-        SolverError: least_squares failed.
-    """
-    Js = problem.jacobian(xs)
-    dense = (_full_preconditioner(Js) if problem.n_params <= MAX_DENSE_PRECONDITIONER
-             else None)
-    n = problem.n_params
-    if dense is not None:
-        Pd = dense * 1e3
-        PdT = np.ascontiguousarray(Pd.T)
-
-        def step(z: FloatArray) -> FloatArray:
-            return Pd @ z
-
-        def jac(z: FloatArray) -> LinearOperator:
-            Jz = Js if not z.any() else problem.jacobian(xs + Pd @ z)
-            JzT = Jz.T  # (CSC: its products need no conversion)
-            return LinearOperator(
-                Jz.shape, dtype=float,
-                matvec=lambda v: Jz @ (Pd @ np.ravel(v)),
-                rmatvec=lambda u: PdT @ (JzT @ np.ravel(u)),
-                matmat=lambda V: Jz @ (Pd @ V),
-                rmatmat=lambda U: PdT @ (JzT @ U))
-    else:
-        Ps = _block_preconditioner(Js, problem.blocks()) * 1e3
-
-        def step(z: FloatArray) -> FloatArray:
-            return Ps @ z
-
-        def jac(z: FloatArray) -> csr_matrix:
-            return problem.jacobian(xs + Ps @ z) @ Ps
-
-    def fun(z: FloatArray) -> FloatArray:
-        return problem.residuals(xs + step(z))
-
-    try:
-        sol = least_squares(fun, np.zeros(n), jac=jac, method="trf", tr_solver="lsmr",
-                            tr_options={"regularize": False, "atol": 1e-12, "btol": 1e-12,
-                                        "maxiter": 2 * n},
-                            x_scale=1.0, loss=loss, f_scale=f_scale_px, max_nfev=max_nfev,
-                            xtol=1e-10, ftol=1e-10, gtol=1e-10)
-    except (ValueError, np.linalg.LinAlgError) as err:
-        raise SolverError(f"bundle adjustment failed: {err}") from err
-    return xs + step(sol.x), int(sol.nfev), bool(sol.status > 0)
+    return x, problem.jacobian(x, blocks if fresh else None), nfev
 
 
 def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,

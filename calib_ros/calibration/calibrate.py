@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from calib_ros.calibration.bundle import BundleResult, ViewData, refine
 from calib_ros.calibration.gate import QualityGate
-from calib_ros.calibration.homography import fit_homography
+from calib_ros.calibration.homography import dlt_homographies
 from calib_ros.calibration.outliers import (
     _has_outliers,
     _merge_mask,
@@ -41,7 +41,7 @@ from calib_ros.calibration.verdict import (
     max_tilt_deg,
     projection_sigma,
 )
-from calib_ros.calibration.zhang import extrinsics_from_homography, intrinsics_from_homographies
+from calib_ros.calibration.zhang import extrinsics_from_homographies, intrinsics_from_homographies
 from calib_ros.core.camera import (
     EQUIDISTANT,
     CameraModel,
@@ -197,26 +197,24 @@ def _build_views(detections: Sequence[Detection], target: Target,
     if model == EQUIDISTANT and K is None:
         return _build_fisheye_views(detections, target, image_size)
     obj = []
-    hs = []
     for d in detections:
         if len(d) < MIN_POINTS_PER_VIEW:
             raise NotEnoughViewsError(
                 f"a view has {len(d)} corners; at least {MIN_POINTS_PER_VIEW} are needed")
-        o = target.points_for_ids(d.point_ids)
-        obj.append(o)
-        # The normalized DLT alone (METHODS.md 2 without its refinement): these homographies
-        # only seed Zhang's closed form, which the bundle adjustment then refines by
-        # maximum likelihood: refining each H first (an LM run per view) moves the seed a
-        # little and the bundle's optimum not at all.
-        hs.append(fit_homography(o[:, :2], d.image_points, refine=False).H)
+        obj.append(target.points_for_ids(d.point_ids))
+    # The normalized DLT alone (METHODS.md 2 without its refinement): these homographies
+    # only seed Zhang's closed form, which the bundle adjustment then refines by maximum
+    # likelihood: refining each H first (an LM run per view) moves the seed a little and
+    # the bundle's optimum not at all.
+    hs = list(dlt_homographies([o[:, :2] for o in obj], [d.image_points for d in detections]))
     method = "given"
     if K is None:
         grids = chessboard_grids(detections, target) if target.name == "chessboard" else []
         K, method = _initial_intrinsics(hs, image_size, mask, grids=grids)
-    views = []
-    for d, o, H in zip(detections, obj, hs, strict=True):
-        R, t = extrinsics_from_homography(K, H)
-        views.append(ViewData(o, d.image_points, matrix_to_rotvec(R), t))
+    Rs, ts = extrinsics_from_homographies(K, np.array(hs))
+    rvecs = matrix_to_rotvec(Rs)
+    views = [ViewData(o, d.image_points, rv, t)
+             for d, o, rv, t in zip(detections, obj, rvecs, ts, strict=True)]
     return views, K, method
 
 
@@ -394,8 +392,9 @@ def calibrate_mono(detections: Sequence[Detection], target: Target, *,
     b = fit.bundle
     cal = _mono_result(b, 0, fit.views, b.rvecs, b.tvecs, [d.stamp_ns for d in detections],
                        fit.init_method, fit.n_outliers)
-    _gate(options.gate, cameras=[("camera", cal)], detections=[detections], target=target,
-          epipolar_px=None, result=cal)
+    if options.gate.enabled:  # (its measures are not kept: a disabled gate only costs)
+        _gate(options.gate, cameras=[("camera", cal)], detections=[detections], target=target,
+              epipolar_px=None, result=cal)
     return cal
 
 
@@ -475,8 +474,9 @@ def calibrate_stereo(pairs: Sequence[tuple[Detection, Detection]], target: Targe
         common.append((dl.image_points[ml_][il], dr.image_points[mr_][ir]))
     epi = epipolar_error(cam_l, cam_r, rect, common)
     result = _stereo_result(cal_l, cal_r, R, T, rect, epi, joint)
-    _gate(options.gate, cameras=[("left", cal_l), ("right", cal_r)], detections=[left, right],
-          target=target, epipolar_px=epi.mean_px, result=result)
+    if options.gate.enabled:  # (its measures are not kept: a disabled gate only costs)
+        _gate(options.gate, cameras=[("left", cal_l), ("right", cal_r)],
+              detections=[left, right], target=target, epipolar_px=epi.mean_px, result=result)
     return result
 
 

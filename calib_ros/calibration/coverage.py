@@ -68,18 +68,23 @@ class ViewMeasures:
 
 
 def _largest_rectangle(cr: NDArray[np.int64]) -> tuple[int, int, int, int] | None:
-    """Largest grid rectangle (c0, r0, c1, r1) whose four corners are all in ``cr`` (M, 2)."""
-    occ = np.zeros((int(cr[:, 1].max()) + 1, int(cr[:, 0].max()) + 1), bool)
-    occ[cr[:, 1], cr[:, 0]] = True
+    """Largest grid rectangle whose four corners are all in ``cr`` (M, 2) (column, row).
+
+    Returns:
+        The rows of ``cr`` at its corners (c0, r0), (c1, r0), (c1, r1), (c0, r1) (ul, ur,
+        dr, dl), or None when no rectangle has all four.
+    """
+    at = np.full((int(cr[:, 1].max()) + 1, int(cr[:, 0].max()) + 1), -1, np.int64)
+    at[cr[:, 1], cr[:, 0]] = np.arange(len(cr))  # the row of cr at each grid node, or -1
     c0, c1 = cr[:, 0][:, None], cr[:, 0][None, :]
     r0, r1 = cr[:, 1][:, None], cr[:, 1][None, :]
     ok = (c1 > c0) & (r1 > r0)
-    ok &= occ[r1 * ok, c0 * ok] & occ[r0 * ok, c1 * ok]  # other two corners present
+    ok &= (at[r1 * ok, c0 * ok] >= 0) & (at[r0 * ok, c1 * ok] >= 0)  # other two corners
     if not ok.any():
         return None
     area = np.where(ok, (c1 - c0) * (r1 - r0), -1)
     i, j = np.unravel_index(int(np.argmax(area)), area.shape)
-    return int(cr[i, 0]), int(cr[i, 1]), int(cr[j, 0]), int(cr[j, 1])
+    return (int(i), int(at[cr[i, 1], cr[j, 0]]), int(j), int(at[cr[j, 1], cr[i, 0]]))
 
 
 def outer_corners(detection: Detection, target: Target) -> FloatArray:
@@ -121,10 +126,7 @@ def outer_corners(detection: Detection, target: Target) -> FloatArray:
     if rect is None:  # collinear ids: the rotated bounding box of the points
         box = cv2.boxPoints(cv2.minAreaRect(pts.astype(np.float32))).astype(float)
         return box
-    c0, r0, c1, r1 = rect
-    where = {(int(c), int(r)): k for k, (c, r) in enumerate(cr)}
-    return np.array([pts[where[(c0, r0)]], pts[where[(c1, r0)]], pts[where[(c1, r1)]],
-                     pts[where[(c0, r1)]]])
+    return pts[list(rect)]
 
 
 def _quad_area(q: FloatArray) -> float:

@@ -7,6 +7,7 @@ Levenberg-Marquardt (``least_squares(method="lm")``).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,20 +34,31 @@ class Homography:
 
 def hartley_normalization(points: FloatArray) -> FloatArray:
     """(3, 3) similarity moving (N, 2) points to zero mean, mean distance sqrt(2)."""
-    mean = points.mean(axis=0)
-    dist = np.linalg.norm(points - mean, axis=1).mean()
-    if not dist > 0:
+    return _hartley_normalizations(np.asarray(points, float)[None])[0]
+
+
+def _hartley_normalizations(points: FloatArray) -> FloatArray:
+    """:func:`hartley_normalization` of each of (B, N, 2) point sets: (B, 3, 3)."""
+    mean = points.mean(axis=1)
+    dist = np.linalg.norm(points - mean[:, None], axis=2).mean(axis=1)
+    if not (dist > 0).all():
         raise DegenerateGeometryError("all points coincide; a homography needs spread points")
     s = np.sqrt(2.0) / dist
-    if not (np.isfinite(s) and np.isfinite(mean).all()):
-        raise DegenerateGeometryError(f"the points span {dist:g} (coordinates too small or "
+    if not (np.isfinite(s).all() and np.isfinite(mean).all()):
+        bad = float(dist[~(np.isfinite(s) & np.isfinite(mean).all(axis=1))][0])
+        raise DegenerateGeometryError(f"the points span {bad:g} (coordinates too small or "
                                       "too large to normalize); give them in pixels")
-    return np.array([[s, 0.0, -s * mean[0]], [0.0, s, -s * mean[1]], [0.0, 0.0, 1.0]])
+    T = np.zeros((len(points), 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = s
+    T[:, :2, 2] = -s[:, None] * mean
+    T[:, 2, 2] = 1.0
+    return T
 
 
 def _apply(H: FloatArray, xy: FloatArray) -> FloatArray:
-    p = xy @ H[:, :2].T + H[:, 2]
-    return p[:, :2] / p[:, 2:3]
+    """Map (..., N, 2) points by (..., 3, 3) homographies."""
+    p = xy @ np.swapaxes(H[..., :, :2], -1, -2) + H[..., None, :, 2]
+    return p[..., :2] / p[..., 2:3]
 
 
 def dlt_homography(plane_xy: FloatArray, image_uv: FloatArray) -> FloatArray:
@@ -59,30 +71,55 @@ def dlt_homography(plane_xy: FloatArray, image_uv: FloatArray) -> FloatArray:
     Returns:
         (3, 3) homography with ||H||_F = 1.
     """
-    plane_xy = np.asarray(plane_xy, float)
-    image_uv = np.asarray(image_uv, float)
-    n = len(plane_xy)
-    if n < 4 or len(image_uv) != n:
-        raise NotEnoughViewsError(f"a homography needs at least 4 point pairs, got {n}")
-    Tw = hartley_normalization(plane_xy)
-    Ti = hartley_normalization(image_uv)
+    return dlt_homographies([plane_xy], [image_uv])[0]
+
+
+def dlt_homographies(plane_xy: Sequence[FloatArray],
+                     image_uv: Sequence[FloatArray]) -> FloatArray:
+    """:func:`dlt_homography` of several views; views of as many points in one batch.
+
+    Args:
+        plane_xy: per view, (N_v, 2) points on the target plane (m), N_v >= 4.
+        image_uv: per view, (N_v, 2) their images (px).
+
+    Returns:
+        (V, 3, 3) homographies with ||H||_F = 1.
+    """
+    xy = [np.asarray(p, float) for p in plane_xy]
+    uv = [np.asarray(u, float) for u in image_uv]
+    out = np.empty((len(xy), 3, 3))
+    sizes = np.array([len(p) for p in xy])
+    for n in np.unique(sizes):
+        idx = np.flatnonzero(sizes == n)
+        if n < 4 or any(len(uv[i]) != n for i in idx):
+            raise NotEnoughViewsError(f"a homography needs at least 4 point pairs, got {n}")
+        out[idx] = _dlt_batch(np.stack([xy[i] for i in idx]), np.stack([uv[i] for i in idx]))
+    return out
+
+
+def _dlt_batch(plane_xy: FloatArray, image_uv: FloatArray) -> FloatArray:
+    """Normalized DLT of (B, N, 2) plane points and their (B, N, 2) images: (B, 3, 3)."""
+    B, n = plane_xy.shape[:2]
+    Tw = _hartley_normalizations(plane_xy)
+    Ti = _hartley_normalizations(image_uv)
     X = _apply(Tw, plane_xy)
     u = _apply(Ti, image_uv)
-    L = np.zeros((2 * n, 9))
-    L[0::2, 0:2] = -X
-    L[0::2, 2] = -1.0
-    L[0::2, 6:8] = u[:, :1] * X
-    L[0::2, 8] = u[:, 0]
-    L[1::2, 3:5] = -X
-    L[1::2, 5] = -1.0
-    L[1::2, 6:8] = u[:, 1:2] * X
-    L[1::2, 8] = u[:, 1]
+    L = np.zeros((B, 2 * n, 9))
+    L[:, 0::2, 0:2] = -X
+    L[:, 0::2, 2] = -1.0
+    L[:, 0::2, 6:8] = u[:, :, :1] * X
+    L[:, 0::2, 8] = u[:, :, 0]
+    L[:, 1::2, 3:5] = -X
+    L[:, 1::2, 5] = -1.0
+    L[:, 1::2, 6:8] = u[:, :, 1:2] * X
+    L[:, 1::2, 8] = u[:, :, 1]
     _, sv, Vt = np.linalg.svd(L, full_matrices=False)
-    if sv[-2] < 1e-12 * sv[0]:
+    if (sv[:, -2] < 1e-12 * sv[:, 0]).any():
         raise DegenerateGeometryError("points are collinear; the homography is undetermined")
-    Hn = Vt[-1].reshape(3, 3)
+    Hn = Vt[:, -1].reshape(B, 3, 3)
     H = np.linalg.inv(Ti) @ Hn @ Tw
-    return _normalize(H)
+    H = H / np.linalg.norm(H, axis=(1, 2))[:, None, None]
+    return np.where(H[:, 2:3, 2:3] < 0, -H, H)
 
 
 def _normalize(H: FloatArray) -> FloatArray:
@@ -135,4 +172,5 @@ def fit_homography(plane_xy: FloatArray, image_uv: FloatArray, *,
     return Homography(H0, float(np.sqrt(np.mean(np.sum(err**2, axis=1)))))
 
 
-__all__ = ["Homography", "dlt_homography", "fit_homography", "hartley_normalization"]
+__all__ = ["Homography", "dlt_homographies", "dlt_homography", "fit_homography",
+           "hartley_normalization"]

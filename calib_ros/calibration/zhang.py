@@ -125,28 +125,43 @@ def intrinsics_from_homographies(homographies: Sequence[FloatArray], *,
     return K / K[2, 2]
 
 
-def extrinsics_from_homography(K: FloatArray, H: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Pose of the target plane: r1 = e K^-1 h1, r2 = e K^-1 h2, r3 = r1 x r2, t = e K^-1 h3.
+def extrinsics_from_homographies(K: FloatArray, Hs: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Poses of the target plane in each view: r1 = e K^-1 h1, r2 = e K^-1 h2, r3 = r1 x r2.
 
-    e is the mean of 1/||K^-1 h1|| and 1/||K^-1 h2||; the sign of H is chosen so the
-    target is in front of the camera (t_z > 0); R is orthonormalized by SVD.
+    e is the mean of 1/||K^-1 h1|| and 1/||K^-1 h2||, t = e K^-1 h3; the sign of H is chosen
+    so the target is in front of the camera (t_z > 0); R is orthonormalized by SVD (all views
+    in one batched call).
+
+    Args:
+        K: (3, 3) camera matrix.
+        Hs: (V, 3, 3) plane-to-pixel homographies.
+
+    Returns:
+        (R_cam_target (V, 3, 3), t_cam_target (V, 3)) with x_cam = R x_target + t.
+    """
+    M = np.linalg.inv(K) @ np.asarray(Hs, float).reshape(-1, 3, 3)  # columns k1, k2, k3
+    k1, k2, k3 = M[:, :, 0], M[:, :, 1], M[:, :, 2]
+    e = 0.5 * (1.0 / np.linalg.norm(k1, axis=1) + 1.0 / np.linalg.norm(k2, axis=1))
+    e = np.where(e * k3[:, 2] < 0, -e, e)[:, None]
+    r1 = e * k1
+    r2 = e * k2
+    R = orthonormalize(np.stack([r1, r2, np.cross(r1, r2)], axis=2))
+    return R, e * k3
+
+
+def extrinsics_from_homography(K: FloatArray, H: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Pose of the target plane in one view (:func:`extrinsics_from_homographies`).
 
     Returns:
         (R_cam_target (3, 3), t_cam_target (3,)) with x_cam = R x_target + t.
     """
-    Kinv = np.linalg.inv(K)
-    k1, k2, k3 = (Kinv @ np.asarray(H, float)).T
-    e = 0.5 * (1.0 / np.linalg.norm(k1) + 1.0 / np.linalg.norm(k2))
-    if (e * k3)[2] < 0:
-        e = -e
-    r1 = e * k1
-    r2 = e * k2
-    R = orthonormalize(np.column_stack([r1, r2, np.cross(r1, r2)]))
-    return R, e * k3
+    R, t = extrinsics_from_homographies(K, np.asarray(H, float)[None])
+    return R[0], t[0]
 
 
 __all__ = [
     "constraint_rows",
+    "extrinsics_from_homographies",
     "extrinsics_from_homography",
     "intrinsics_from_b",
     "intrinsics_from_homographies",

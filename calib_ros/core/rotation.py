@@ -118,10 +118,11 @@ def matrix_to_gibbs(R: FloatArray) -> FloatArray:
 
 
 def orthonormalize(M: FloatArray) -> FloatArray:
-    """Nearest rotation matrix to M (SVD: U V^T with det = +1)."""
+    """Nearest rotation matrix to M (SVD: U V^T with det = +1); (..., 3, 3) stacks too."""
     U, _, Vt = np.linalg.svd(np.asarray(M, float))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    U = U.copy()
+    U[..., :, 2] *= np.sign(np.linalg.det(U @ Vt))[..., None]
+    return U @ Vt
 
 
 def average_rotations(Rs: FloatArray, weights: FloatArray | None = None) -> FloatArray:

@@ -61,37 +61,49 @@ def _zhang_started_problem(n: int = 12) -> tuple[B._Problem, np.ndarray]:
     return problem, x
 
 
-def test_the_full_preconditioner_whitens_the_normal_matrix() -> None:
+def test_the_schur_step_solves_the_damped_normal_equations() -> None:
     problem, x = _zhang_started_problem()
-    J = problem.jacobian(x)
-    P = B._full_preconditioner(J)
-    assert P is not None
-    Pd = np.asarray(P)
-    assert np.allclose(np.tril(Pd, -1), 0.0)  # upper triangular
-    JP = J @ Pd
-    assert np.linalg.cond(J.toarray()) > 1e4  # pixels, metres and radians: badly scaled
-    assert np.linalg.cond(JP) < 1.001  # orthonormal columns up to the tiny ridge
-    # A parameter without effect (a zero column): no factor, block Jacobi takes over.
-    J0 = J.tolil()
-    J0[:, 0] = 0.0
-    assert B._full_preconditioner(J0.tocsr()) is None
+    res = [problem.camera_residuals(x, 0)]
+    _, w = B._loss("soft_l1", res[0], 0.5)
+    ne = B._normal_equations(problem, problem.camera_blocks(x), res, [w])
+    J = problem.jacobian(x).toarray()
+    W = w.ravel()
+    H = J.T @ (W[:, None] * J)
+    g = J.T @ (W * res[0].ravel())
+    assert np.allclose(ne.gradient(), g, rtol=1e-12, atol=1e-12 * np.abs(g).max())
+    assert np.allclose(ne.diagonal(), np.diag(H), rtol=1e-12)
+    damping = 1e-3 * np.diag(H)
+    dx = B._schur_step(ne, damping)
+    assert dx is not None
+    expected = np.linalg.solve(H + np.diag(damping), -g)
+    assert np.abs(dx - expected).max() < 1e-9 * np.abs(expected).max()
 
 
-def test_staged_restarts_reach_the_optimum_of_one_long_run(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("loss", ["linear", "soft_l1"])
+def test_the_schur_lm_reaches_the_optimum_of_least_squares(loss: str) -> None:
+    from scipy.optimize import least_squares
+
     problem, x0 = _zhang_started_problem()
-    staged, _, n_staged = B._solve(problem, x0, loss="linear", f_scale_px=1.0, max_nfev=100,
-                                   covariance=False)
-    monkeypatch.setattr(B, "FIRST_STAGES_NFEV", ())  # one least_squares run, one whitening
-    single, _, n_single = B._solve(problem, x0, loss="linear", f_scale_px=1.0, max_nfev=100,
-                                   covariance=False)
-    cost = [float(np.sum(problem.residuals(v) ** 2)) for v in (staged, single)]
+    ours, _, nfev = B._solve(problem, x0, loss=loss, f_scale_px=0.5, max_nfev=100,
+                             covariance=False)
+    # the reference: scipy's dense solvers (MINPACK's LM, or the exact trust region for
+    # a robust loss) on the dense Jacobian, run to the end
+    ref = least_squares(problem.residuals, x0, jac=lambda x: problem.jacobian(x).toarray(),
+                        method="lm" if loss == "linear" else "trf", x_scale="jac", loss=loss,
+                        f_scale=0.5, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    cost = [B._loss(loss, problem.residuals(v), 0.5)[0] for v in (ours, ref.x)]
     assert cost[0] == pytest.approx(cost[1], rel=1e-9)
     intr = problem.intr_slices[0]
-    assert np.allclose(staged[intr], single[intr], rtol=1e-6, atol=1e-6)  # (sigmas ~1e-3)
-    # ... and that of the block-Jacobi preconditioner (the path of large problems)
-    monkeypatch.setattr(B, "MAX_DENSE_PRECONDITIONER", 0)
-    block, _, _ = B._solve(problem, x0, loss="linear", f_scale_px=1.0, max_nfev=100,
-                           covariance=False)
-    assert np.allclose(staged[intr], block[intr], rtol=1e-6, atol=1e-6)
-    assert n_staged <= 100 and n_single <= 100
+    assert np.allclose(ours[intr], ref.x[intr], rtol=1e-6, atol=1e-6)  # (sigmas ~1e-3)
+    assert nfev <= 20
+
+
+def test_the_losses_are_scipys() -> None:
+    from scipy.optimize._lsq.least_squares import construct_loss_function
+
+    r = np.linspace(-5.0, 5.0, 41)
+    for name in ("huber", "soft_l1", "cauchy"):
+        loss = construct_loss_function(len(r), name, 0.7)
+        cost, w = B._loss(name, r, 0.7)
+        assert cost == pytest.approx(loss(r, cost_only=True), rel=1e-12)
+        assert np.allclose(w, loss(r)[1], rtol=1e-12)  # rho'(z): the reweighting
