@@ -518,6 +518,7 @@ class _NormalEquations:
         Hpp: (V, 6, 6) pose-pose blocks, one per view.
         gg: (n_g,) gradient by the global parameters.
         gp: (V, 6) gradient by each view's pose.
+        gg_view: (V, n_g) each view's share of ``gg``.
     """
 
     Hgg: FloatArray
@@ -525,6 +526,26 @@ class _NormalEquations:
     Hpp: FloatArray
     gg: FloatArray
     gp: FloatArray
+    gg_view: FloatArray
+
+    def dense(self) -> FloatArray:
+        """Return H as a dense (n, n) matrix, parameter order."""
+        ng, V = len(self.gg), len(self.gp)
+        H = np.zeros((ng + 6 * V, ng + 6 * V))
+        H[:ng, :ng] = self.Hgg
+        H[:ng, ng:] = self.Hgp.transpose(1, 0, 2).reshape(ng, 6 * V)
+        H[ng:, :ng] = H[:ng, ng:].T
+        for v in range(V):
+            H[ng + 6 * v:ng + 6 * v + 6, ng + 6 * v:ng + 6 * v + 6] = self.Hpp[v]
+        return H
+
+    def scores(self) -> FloatArray:
+        """Return the (n, V) per-view gradients J_v^T W r_v (a view moves its own pose only)."""
+        ng, V = len(self.gg), len(self.gp)
+        G = np.zeros((ng + 6 * V, V))
+        G[:ng] = self.gg_view.T
+        G[ng + np.arange(6 * V), np.repeat(np.arange(V), 6)] = self.gp.ravel()
+        return G
 
     def diagonal(self) -> FloatArray:
         """Return the diagonal of H in parameter order (global, then the poses)."""
@@ -551,7 +572,7 @@ def _normal_equations(problem: _Problem, blocks: Sequence[CameraBlocks],
     Hgg = np.zeros((ng, ng))
     Hgp = np.zeros((V, ng, 6))
     Hpp = np.zeros((V, 6, 6))
-    gg = np.zeros(ng)
+    gg_view = np.zeros((V, ng))
     gp = np.zeros((V, 6))
     for c, b in enumerate(blocks):
         L, slot = problem.padding[c]
@@ -575,9 +596,9 @@ def _normal_equations(problem: _Problem, blocks: Sequence[CameraBlocks],
         Hgg[np.ix_(cols, cols)] += G[:, :m, :m].sum(axis=0)
         Hgp[:, cols, :] += G[:, :m, m:]
         Hpp += G[:, m:, m:]
-        gg[cols] += gv[:, :m].sum(axis=0)
+        gg_view[:, cols] += gv[:, :m]
         gp += gv[:, m:]
-    return _NormalEquations(Hgg, Hgp, Hpp, gg, gp)
+    return _NormalEquations(Hgg, Hgp, Hpp, gg_view.sum(axis=0), gp, gg_view)
 
 
 def _schur_step(ne: _NormalEquations, damping: FloatArray) -> FloatArray | None:
@@ -632,7 +653,7 @@ MU_DOWN = 0.1
 
 
 def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
-           max_nfev: int, covariance: bool) -> tuple[FloatArray, csr_matrix | None, int]:
+           max_nfev: int, covariance: bool) -> tuple[FloatArray, _NormalEquations | None, int]:
     """Minimize the problem's (robust) cost from ``x0``: Levenberg-Marquardt, Schur steps.
 
     Hand-written rather than ``scipy.optimize.least_squares`` because the latter sees
@@ -653,10 +674,11 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
         loss: scipy loss name.
         f_scale_px: inlier scale of the robust loss (px).
         max_nfev: function evaluation budget.
-        covariance: also return the Jacobian at the solution.
+        covariance: also return the normal equations of least squares at the solution.
 
     Returns:
-        (x, the sparse analytic Jacobian at x or None without ``covariance``, nfev).
+        (x, the least-squares normal equations at x (J^T J and the per-view scores; None
+        without ``covariance``), nfev).
 
     Raises:
         SolverError: a non-finite start or divergence.
@@ -725,7 +747,11 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
         raise SolverError("bundle adjustment diverged to non-finite parameters")
     if not covariance:
         return x, None, nfev
-    return x, problem.jacobian(x, blocks if fresh else None), nfev
+    if not fresh:
+        blocks = problem.camera_blocks(x)
+    if not fresh or loss != "linear":  # the covariance's are the plain least-squares ones
+        ne = _normal_equations(problem, blocks, res, [np.ones_like(r) for r in res])
+    return x, ne, nfev
 
 
 def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
@@ -773,28 +799,26 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
     rvecs0 = np.array([vd.rvec0 for vd in views], float).reshape(-1, 3)
     tvecs0 = np.array([vd.tvec0 for vd in views], float).reshape(-1, 3)
     rig0 = np.concatenate([rig_rvec0, rig_T0]) if stereo else None
-    x, J, nfev = _solve(problem, problem.pack(rig0, rvecs0, tvecs0), loss=loss,
-                        f_scale_px=f_scale_px, max_nfev=max_nfev, covariance=covariance)
+    x, ne, nfev = _solve(problem, problem.pack(rig0, rvecs0, tvecs0), loss=loss,
+                         f_scale_px=f_scale_px, max_nfev=max_nfev, covariance=covariance)
 
     res = [problem.camera_residuals(x, c) for c in range(problem.n_cam)]
     sq = float(sum(np.sum(r**2) for r in res))
     dof = max(n_res - problem.n_params, 1)
     sigma2 = sq / dof
-    if J is None:
+    if ne is None:
         cov_model = np.full((problem.n_params, problem.n_params), np.nan)
         cov = cov_model
     else:
-        from calib_ros.calibration.uncertainty import view_clustered_covariance
+        from calib_ros.calibration.uncertainty import clustered_covariance
 
-        JtJ = (J.T @ J).toarray()
+        JtJ = ne.dense()
         try:
             cov_model = np.linalg.inv(JtJ) * sigma2
         except np.linalg.LinAlgError:
             cov_model = np.linalg.pinv(JtJ) * sigma2
         # The reported covariance: robust to errors shared within a view (METHODS.md 11.2).
-        rows_view = np.concatenate([np.repeat(v, 2) for v in problem.view_idx])
-        cov = view_clustered_covariance(J, np.concatenate([r.ravel() for r in res]),
-                                        rows_view, problem.n_views, cov_model)
+        cov = clustered_covariance(ne.scores(), sq, n_res, cov_model)
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))  # NaN stays NaN
     std_model = np.sqrt(np.clip(np.diag(cov_model), 0.0, None))
 

@@ -232,21 +232,45 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
         fewer than 2 views or no more residuals than parameters.
     """
     M, n = jacobian.shape
-    Cm = np.asarray(covariance_model, float)
     if n_clusters < 2 or M <= n:
-        return Cm.copy()
+        return np.asarray(covariance_model, float).copy()
     J = csr_matrix(jacobian)
     r = np.asarray(residuals, float).ravel()
     S = csr_matrix((np.ones(M), (np.arange(M), np.asarray(clusters, np.int64))),
                    shape=(M, n_clusters))
     G = np.asarray((J.multiply(r[:, None]).T @ S).todense())  # (n, V) scores g_v
-    s2 = float(r @ r) / (M - n)
+    return clustered_covariance(G, float(r @ r), M, covariance_model,
+                                pseudo_views=pseudo_views)
+
+
+def clustered_covariance(scores: FloatArray, sum_sq: float, n_residuals: int,
+                         covariance_model: FloatArray, *,
+                         pseudo_views: float = PSEUDO_VIEWS) -> FloatArray:
+    """Eq. 11.2 from the per-view scores (:func:`view_clustered_covariance`'s core).
+
+    Args:
+        scores: (n, V) per-view scores g_v = J_v^T r_v.
+        sum_sq: |r|^2 over all residuals (px^2).
+        n_residuals: M, the number of residuals.
+        covariance_model: (n, n) model covariance sigma^2 (J^T J)^-1, sigma^2 = |r|^2 / (M - n).
+        pseudo_views: k of eq. 11.2 (>= 0).
+
+    Returns:
+        (n, n) covariance of eq. 11.2; ``covariance_model`` itself when there are fewer
+        than 2 views or no more residuals than parameters.
+    """
+    n, V = scores.shape
+    M = n_residuals
+    Cm = np.asarray(covariance_model, float)
+    if V < 2 or M <= n:
+        return Cm.copy()
+    s2 = sum_sq / (M - n)
     if not s2 > 0:
         return Cm.copy()
     Hi = Cm / s2  # H^-1, as C_m = sigma^2 H^-1 with sigma^2 = |r|^2 / (M - n)
-    B = Hi @ G
-    Cs = (B @ B.T) * (n_clusters / (n_clusters - 1) * M / (M - n))
-    C = (n_clusters * Cs + pseudo_views * Cm) / (n_clusters + pseudo_views)
+    B = Hi @ scores
+    Cs = (B @ B.T) * (V / (V - 1) * M / (M - n))
+    C = (V * Cs + pseudo_views * Cm) / (V + pseudo_views)
     return 0.5 * (C + C.T)
 
 
@@ -254,6 +278,7 @@ __all__ = [
     "PARAMETER_NAMES",
     "PSEUDO_VIEWS",
     "ProjectionSigma",
+    "clustered_covariance",
     "intrinsics_vector",
     "projection_jacobian",
     "projection_sigma_grid",
