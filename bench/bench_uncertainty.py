@@ -71,7 +71,7 @@ _solve = bundle._solve
 
 def _capturing_solve(problem, x0, **kw):  # type: ignore[no-untyped-def]
     out = _solve(problem, x0, **kw)
-    _CAPTURED.append((problem, out[0], out[1]))
+    _CAPTURED.append((problem, out[0], problem.jacobian(out[0]) if out[1] is not None else None))
     return out
 
 

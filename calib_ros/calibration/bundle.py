@@ -3,12 +3,12 @@
 One problem class serves the mono and the stereo case: camera 0 sees the target at
 pose (rvec_v, tvec_v) per view; camera 1 (stereo) sees it through the rig
 transform x_1 = R_rig x_0 + T_rig. All intrinsics, distortion, view poses and the
-rig are refined jointly with ``scipy.optimize.least_squares`` (trust-region
-reflective, adaptive damping — not the fixed-mu LM of the thesis), on a flat
-parameter vector with a residual vectorized over all observations. The Jacobian is
-analytic and sparse (each view's pose touches only that view's residuals; the
-intrinsics of a camera only its residuals); the trust-region steps are solved by LSMR
-on the block-Jacobi preconditioned Jacobian, so a fit takes 4-8 evaluations.
+rig are refined jointly on a flat parameter vector with a residual vectorized over all
+observations. The Jacobian is analytic and sparse by blocks (each view's pose touches
+only that view's residuals; the intrinsics of a camera only its residuals), so the
+solver is a Levenberg-Marquardt of our own whose steps eliminate the view poses by the
+Schur complement (METHODS.md eq. 8.1; why not ``scipy.optimize.least_squares``: see
+:func:`_solve`); a fit from the closed-form start takes 5-8 evaluations.
 """
 
 from __future__ import annotations
@@ -605,7 +605,7 @@ def _schur_step(ne: _NormalEquations, damping: FloatArray) -> FloatArray | None:
     """Solve (H + diag(damping)) dx = -g by the Schur complement on the view poses.
 
     The poses are eliminated view by view (6 x 6 inverses), leaving the reduced system
-    S dg = b of the global parameters (METHODS.md section 8: the classic bundle-adjustment
+    S dg = b of the global parameters (METHODS.md eq. 8.1: the classic bundle-adjustment
     reduction); the poses follow by back-substitution. Cost linear in the views instead of
     cubic in all parameters.
 
@@ -643,11 +643,15 @@ def _schur_step(ne: _NormalEquations, damping: FloatArray) -> FloatArray | None:
     return np.concatenate([dg, dp.ravel()])
 
 
-#: Convergence of :func:`_solve`: the Gauss-Newton step is shorter than this many standard
-#: deviations of the estimate (its Mahalanobis length), or (noise-free data) the step is
-#: shorter than XTOL relative to the parameters, in the scaling of H's diagonal.
+#: Convergence of :func:`_solve` (METHODS.md eq. 8.2): the Gauss-Newton step is shorter
+#: than this many standard deviations of the estimate (its Mahalanobis length), or
+#: (noise-free data) the step is shorter than XTOL relative to the parameters, in the
+#: scaling of H's diagonal.
 STEP_TOL_SIGMA = 1e-4
 XTOL = 1e-10
+#: Initial Marquardt damping, relative to H's diagonal, and the largest decrease of the
+#: damping after a successful step (Nielsen's rule otherwise): from the closed-form start
+#: (bench/bench_solve.py) 1e-6 and 0.1 take 5-7 evaluations per fit, 1e-3 and 1/3 10-14.
 MU0 = 1e-6
 MU_DOWN = 0.1
 
@@ -660,7 +664,8 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
     the Jacobian as a generic sparse matrix: its trust-region steps are either dense
     (SVD of the full Jacobian) or iterative (LSMR, which needs a preconditioner that
     scipy does not take: our whitening in stages cost a Cholesky of the dense normal
-    matrix per stage and about twice the evaluations). Here each step sums the
+    matrix per stage and about twice the evaluations; ``bench/bench_solve.py``: 0.68 s of
+    CPU for the 40-view stereo calibration with it, 0.15 s with this). Here each step sums the
     normal matrix by blocks and solves it by the Schur complement on the view poses
     (:func:`_schur_step`), with Marquardt's damping scaled by the largest diagonal of H
     seen so far (MINPACK's scaling) and Nielsen's update of the damping; robust losses
@@ -697,7 +702,8 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
     nfev = 1
     blocks = problem.camera_blocks(x)
     ne = _normal_equations(problem, blocks, res, weights)
-    scale = np.maximum(ne.diagonal(), 1e-300)
+    diagonal = ne.diagonal()
+    scale = np.where(diagonal > 0, diagonal, 1.0)  # (a parameter without effect: 1)
     mu, nu = MU0, 2.0
     fresh = True  # ``blocks`` were taken at x
     # Converged when the Gauss-Newton step's decrease 0.5 dx^T H dx is at most that of a
@@ -715,8 +721,8 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
         g = ne.gradient()
         predicted = 0.5 * float(dx @ (damping * dx - g))
         stop = STEP_TOL_SIGMA**2 * cost / dof
-        if predicted <= stop:  # converged at x (J is at x) if so undamped too:
-            gn = _schur_step(ne, np.zeros_like(damping))
+        if predicted <= stop:  # converged at x (J is at x) if so (nearly) undamped too:
+            gn = _schur_step(ne, 1e-12 * scale)
             if gn is not None and -0.5 * float(gn @ g) <= stop:
                 break
         x_new = x + dx

@@ -244,7 +244,7 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
 
 
 def clustered_covariance(scores: FloatArray, sum_sq: float, n_residuals: int,
-                         covariance_model: FloatArray, *,
+                         covariance_model: NDArray[np.floating], *,
                          pseudo_views: float = PSEUDO_VIEWS) -> FloatArray:
     """Eq. 11.2 from the per-view scores (:func:`view_clustered_covariance`'s core).
 
