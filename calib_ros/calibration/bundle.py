@@ -15,12 +15,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor, cho_solve
-from scipy.sparse import coo_matrix, csr_matrix
 
 from calib_ros.core.camera import (
     EQUIDISTANT,
@@ -34,6 +33,9 @@ from calib_ros.core.camera import (
 )
 from calib_ros.core.errors import InputError, NotEnoughViewsError, SolverError
 from calib_ros.core.rotation import rotvec_to_matrix
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -422,10 +424,15 @@ class _Problem:
                  blocks: Sequence[CameraBlocks] | None = None) -> csr_matrix:
         """Analytic sparse Jacobian of :meth:`residuals` (2 rows per observation).
 
+        The solver does not use it (:func:`_normal_equations` sums the blocks): tests
+        and benches do, so scipy.sparse is imported here only.
+
         Args:
             x: the flat parameter vector.
             blocks: :meth:`camera_blocks` at ``x`` when already computed.
         """
+        from scipy.sparse import coo_matrix, csr_matrix
+
         blocks = self.camera_blocks(x) if blocks is None else blocks
         vals = []
         for b in blocks:
@@ -634,10 +641,10 @@ def _schur_step(ne: _NormalEquations, damping: FloatArray) -> FloatArray | None:
         if not (np.isfinite(S).all() and (d > 0).all()):
             return None
         try:  # Jacobi-scaled: pixels, metres and radians apart, S is badly scaled
-            factor = cho_factor(S / d[:, None] / d[None, :])
+            L = np.linalg.cholesky(S / d[:, None] / d[None, :])
         except np.linalg.LinAlgError:
             return None
-        dg = cho_solve(factor, b / d) / d
+        dg = np.linalg.solve(L.T, np.linalg.solve(L, b / d)) / d
     rhs = -(ne.gp + np.einsum("vij,i->vj", ne.Hgp, dg))
     dp = np.einsum("vij,vj->vi", Hpp_inv, rhs)
     return np.concatenate([dg, dp.ravel()])

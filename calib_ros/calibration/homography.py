@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughViewsError
 
@@ -140,6 +139,10 @@ def fit_homography(plane_xy: FloatArray, image_uv: FloatArray, *,
     image_uv = np.asarray(image_uv, float)
     H0 = dlt_homography(plane_xy, image_uv)
     if refine and len(plane_xy) > 4:
+        # (imported here: the calibration's closed form needs the DLT only, and
+        # scipy.optimize costs ~0.1-0.3 s to import)
+        from scipy.optimize import least_squares
+
         # Optimize in normalized coordinates so the 9 entries have similar scales.
         Tw = hartley_normalization(plane_xy)
         Ti = hartley_normalization(image_uv)

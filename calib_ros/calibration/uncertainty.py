@@ -24,10 +24,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import csr_matrix
 
 from calib_ros.calibration.bundle import _distortion_derivatives, _intrinsic_vector
 from calib_ros.core.camera import (
@@ -39,6 +39,9 @@ from calib_ros.core.camera import (
     distortion_names,
 )
 from calib_ros.core.errors import InputError
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -231,6 +234,8 @@ def view_clustered_covariance(jacobian: csr_matrix, residuals: FloatArray,
         (n, n) covariance C of eq. 11.2; ``covariance_model`` itself when there are
         fewer than 2 views or no more residuals than parameters.
     """
+    from scipy.sparse import csr_matrix
+
     M, n = jacobian.shape
     if n_clusters < 2 or M <= n:
         return np.asarray(covariance_model, float).copy()
