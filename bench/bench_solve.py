@@ -1,6 +1,7 @@
 """The stereo solve alone: ``calibrate_stereo`` on 40 detected pairs against OpenCV's solver.
 
-Run: ``.venv/bin/python bench/bench_solve.py [--seeds 0 1 2] [--frames 40] [--repeat 5]``.
+Run: ``.venv/bin/python bench/bench_solve.py [--seeds 0 1 2] [--frames 40] [--repeat 5]
+[--stages]``.
 
 Each seed's bag is the one of ``bench_calibration.py`` (``calib-ros synth calibration
 --frames 40 --rate 1``, stills, rendered once into ``bench/_data/``). Our detector finds
@@ -17,7 +18,10 @@ time of each (and ours/OpenCV) and its CPU time (``time.process_time``: steadier
 time on a shared machine; all threads of the process), the sum of |error| of
 fx, fy, cx, cy of both cameras, |baseline error| and the rotation error against the
 truth, RMS; then the medians over seeds and the verdict on issue 16's target (the
-40-view solve <= 0.3 s). Not a test.
+40-view solve <= 0.3 s). Each seed's timed runs follow one untimed run (lazy imports).
+``--stages``: the CPU time of each stage (closed form, bundle
+adjustments and the solver's parts, outlier checks, epipolar error, gate) per run of the
+last seed (the timers add a little). Not a test.
 """
 
 from __future__ import annotations
@@ -67,6 +71,53 @@ def _counted_solves() -> list[int]:
     return log
 
 
+#: ``--stages``: (label, module, attribute) of the timed stages; nested ones are indented
+#: (their time is part of the stage above). Absent attributes (other versions of the code,
+#: e.g. the one before issue 16's third pass) are skipped.
+STAGES = (
+    ("closed form (homographies, Zhang, poses)", "calibrate", "_build_views"),
+    ("bundle adjustments (refine)", "calibrate", "refine"),
+    ("  solver (_solve)", "bundle", "_solve"),
+    ("    residuals", "bundle", "_Problem.camera_residuals"),
+    ("    Jacobian as a sparse matrix", "bundle", "_Problem.jacobian"),
+    ("    Jacobian blocks", "bundle", "_Problem.camera_blocks"),
+    ("    normal equations by view", "bundle", "_normal_equations"),
+    ("    Schur steps", "bundle", "_schur_step"),
+    ("    dense preconditioners", "bundle", "_full_preconditioner"),
+    ("outlier checks (eq. 12.1)", "calibrate", "_outlier_masks"),
+    ("outlier check of the LS fits", "calibrate", "_has_outliers"),
+    ("epipolar error", "calibrate", "epipolar_error"),
+    ("quality gate (disabled here: not run, or run and discarded)", "calibrate", "_gate"),
+)
+
+
+def _timed_stages() -> dict[str, list[float]]:
+    """Wrap the :data:`STAGES` to add up their CPU time (``time.process_time``) per label."""
+    import calib_ros.calibration.calibrate as calibrate
+
+    modules = {"calibrate": calibrate, "bundle": bundle}
+    spent: dict[str, list[float]] = {}
+    for label, module, attr in STAGES:
+        owner: object = modules[module]
+        *path, name = attr.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        inner = getattr(owner, name, None)
+        if inner is None:
+            continue
+        spent[label] = []
+
+        def timed(*a, _inner=inner, _log=spent[label], **k):  # type: ignore[no-untyped-def]
+            t0 = time.process_time()
+            try:
+                return _inner(*a, **k)
+            finally:
+                _log.append(time.process_time() - t0)
+
+        setattr(owner, name, timed)
+    return spent
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -75,8 +126,11 @@ def main() -> int:
     p.add_argument("--noise", type=float, default=1.5)
     p.add_argument("--blur", type=float, default=0.6)
     p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--stages", action="store_true",
+                   help="also the CPU time of each stage of calibrate_stereo (the last seed)")
     args = p.parse_args()
     solves = _counted_solves()
+    stages = _timed_stages() if args.stages else {}
     rows = []
     for seed in args.seeds:
         frames = load_frames(bag_for_seed(seed, args))
@@ -85,6 +139,9 @@ def main() -> int:
         size = frames.images[0][0].shape[::-1]
         t_ours, t_cv, c_ours, c_cv, nfev = [], [], [], [], []
         sol = sol_cv = None
+        solve_ours(det.pairs, target)  # once untimed: the first run imports scipy's Rotation
+        for log in stages.values():
+            log.clear()
         for _ in range(args.repeat):
             solves.clear()
             t0, c0 = time.perf_counter(), time.process_time()
@@ -111,6 +168,12 @@ def main() -> int:
               f"{m['intrinsics_sum']:12.3f}{mc['intrinsics_sum']:7.3f}{m['baseline_mm']:9.4f}"
               f"{mc['baseline_mm']:8.4f}{m['rotation_deg']:9.4f}{mc['rotation_deg']:8.4f}"
               f"{m['rms_px']:8.4f}")
+    if stages:
+        n = args.repeat
+        print(f"stages of calibrate_stereo, seed {rows[-1][0]}: CPU s per run (mean of {n}; "
+              f"indented: part of the line above); total {statistics.mean(c_ours):.3f}")
+        for label, log in stages.items():
+            print(f"  {label:60s} {len(log) / n:5.1f} calls  {sum(log) / n:.4f}")
     med = statistics.median(r[2] for r in rows)
     med_cv = statistics.median(r[3] for r in rows)
     cpu = statistics.median(r[7] for r in rows)

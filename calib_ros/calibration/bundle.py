@@ -658,7 +658,8 @@ STEP_TOL_SIGMA = 1e-4
 XTOL = 1e-10
 #: Initial Marquardt damping, relative to H's diagonal, and the largest decrease of the
 #: damping after a successful step (Nielsen's rule otherwise): from the closed-form start
-#: (bench/bench_solve.py) 1e-6 and 0.1 take 5-7 evaluations per fit, 1e-3 and 1/3 10-14.
+#: 1e-6 and 0.1 take 4-7 evaluations per fit (bench/bench_solve.py prints them), fewer than
+#: the textbook 1e-3 and 1/3.
 MU0 = 1e-6
 MU_DOWN = 0.1
 
