@@ -8,7 +8,7 @@ observations. The Jacobian is analytic and sparse by blocks (each view's pose to
 only that view's residuals; the intrinsics of a camera only its residuals), so the
 solver is a Levenberg-Marquardt of our own whose steps eliminate the view poses by the
 Schur complement (METHODS.md eq. 8.1; why not ``scipy.optimize.least_squares``: see
-:func:`_solve`); a fit from the closed-form start takes 5-8 evaluations.
+:func:`_solve`); a fit from the closed-form start takes 4-7 evaluations.
 """
 
 from __future__ import annotations
@@ -672,8 +672,8 @@ def _solve(problem: _Problem, x0: FloatArray, *, loss: str, f_scale_px: float,
     the Jacobian as a generic sparse matrix: its trust-region steps are either dense
     (SVD of the full Jacobian) or iterative (LSMR, which needs a preconditioner that
     scipy does not take: our whitening in stages cost a Cholesky of the dense normal
-    matrix per stage and about twice the evaluations; ``bench/bench_solve.py``: 0.68 s of
-    CPU for the 40-view stereo calibration with it, 0.15 s with this). Here each step sums the
+    matrix per stage and 1.5 times the evaluations; ``bench/bench_solve.py``: 0.47 s for
+    the 40-view stereo calibration with it, 0.13 s with this). Here each step sums the
     normal matrix by blocks and solves it by the Schur complement on the view poses
     (:func:`_schur_step`), with Marquardt's damping scaled by the largest diagonal of H
     seen so far (MINPACK's scaling) and Nielsen's update of the damping; robust losses
