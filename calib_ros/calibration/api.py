@@ -96,9 +96,7 @@ def _paths(images: str | Sequence[str | Path]) -> list[Path]:
 
 
 def _import_solver() -> None:
-    importlib.import_module("calib_ros.calibration.calibrate")
-    # the solver itself needs no scipy at import; its rotation vectors do (scipy's Rotation)
-    importlib.import_module("scipy.spatial.transform")
+    importlib.import_module("calib_ros.calibration.calibrate")  # no scipy: numpy and cv2
 
 
 def _warm(prepare: Callable[[], object] | None) -> None:

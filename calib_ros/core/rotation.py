@@ -2,8 +2,9 @@
 
 Rotation vectors, Gibbs (Rodrigues) parameters, unit quaternions, and rotation averaging.
 
-Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
-(well kept, vectorized). Gibbs parameters are not in scipy and are written here:
+Rotation vectors come from OpenCV's Rodrigues (one vector) and numpy (stacks, and the
+inverse: see :func:`matrix_to_rotvec`), quaternions from ``scipy.spatial.transform.Rotation``.
+Gibbs parameters are not in scipy and are written here:
 
     A = I + 2 / (1 + g^T g) (g~ + g~ g~)
     g = vex(A - A^T) / (1 + trace(A))      (the printed source divides by trace(A): wrong)
@@ -11,9 +12,9 @@ Rotation vectors and quaternions come from ``scipy.spatial.transform.Rotation``
 Gibbs parameters are singular at 180 degrees: :func:`matrix_to_gibbs` raises
 rather than returning NaN or huge values.
 
-scipy's ``Rotation`` is imported on first use: ``scipy.spatial.transform`` takes about
-0.13 s to import (``python -X importtime``), which every command-line verb would otherwise
-pay at start-up (and ``calib-ros calibrate --bag`` pays while its detection workers run).
+scipy's ``Rotation`` (quaternions) is imported on first use: ``scipy.spatial.transform``
+takes 0.2-0.3 s to import (``python -X importtime``: it loads ``scipy.spatial`` and
+``scipy.sparse``), which every command-line verb would otherwise pay at start-up.
 """
 
 from __future__ import annotations
@@ -70,17 +71,66 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     """(..., 3) rotation vectors (axis * angle, rad) to (..., 3, 3) matrices.
 
     A single vector goes through OpenCV's Rodrigues (about 20x cheaper than scipy's
-    validating constructor, which dominated small per-frame fits); batches through scipy.
+    validating constructor, which dominated small per-frame fits); a stack through
+    Rodrigues' formula R = I + (sin t / t) r^ + ((1 - cos t) / t^2) r^2 in numpy (scipy's
+    ``Rotation`` is not used: importing it loads ``scipy.spatial`` and ``scipy.sparse``,
+    0.2-0.3 s that the calibration would pay at start-up).
     """
     r = np.asarray(rotvec, float)
     if r.shape == (3,):
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
-    return _rotation().from_rotvec(r).as_matrix()
+    flat = r.reshape(-1, 3)
+    t2 = np.einsum("ni,ni->n", flat, flat)
+    t = np.sqrt(t2)
+    small = t2 < 1e-12  # series: truncation below 1e-24 relative
+    safe_t = np.where(small, 1.0, t)
+    a = np.where(small, 1.0 - t2 / 6.0, np.sin(safe_t) / safe_t)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe_t)) / np.where(small, 1.0, t2))
+    K = skew_rows(flat)
+    out = np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    return out.reshape(*r.shape[:-1], 3, 3)
+
+
+def _unit_quaternions(f: FloatArray) -> FloatArray:
+    """(N, 4) unit quaternions (x, y, z, w), w >= 0, of (N, 3, 3) rotation matrices.
+
+    Each from its largest of the four diagonal candidates (w from the trace, or x, y, z
+    from a diagonal entry): accurate at every angle, 180 degrees included; a matrix that is
+    not exactly orthonormal gives its normalized candidate (as scipy does).
+    """
+    r00, r01, r02 = f[:, 0, 0], f[:, 0, 1], f[:, 0, 2]
+    r10, r11, r12 = f[:, 1, 0], f[:, 1, 1], f[:, 1, 2]
+    r20, r21, r22 = f[:, 2, 0], f[:, 2, 1], f[:, 2, 2]
+    tr = r00 + r11 + r22
+    # (x, y, z, w) candidates, each exact; the one with the largest leading term is used
+    cands = np.stack([
+        np.stack([1.0 - tr + 2.0 * r00, r10 + r01, r20 + r02, r21 - r12], axis=1),
+        np.stack([r01 + r10, 1.0 - tr + 2.0 * r11, r21 + r12, r02 - r20], axis=1),
+        np.stack([r02 + r20, r12 + r21, 1.0 - tr + 2.0 * r22, r10 - r01], axis=1),
+        np.stack([r21 - r12, r02 - r20, r10 - r01, 1.0 + tr], axis=1)], axis=1)
+    choice = np.argmax(np.stack([r00, r11, r22, tr], axis=1), axis=1)
+    q = cands[np.arange(len(f)), choice]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return q
 
 
 def matrix_to_rotvec(R: FloatArray) -> FloatArray:
-    """(..., 3, 3) rotation matrices to (..., 3) rotation vectors."""
-    return _rotation().from_matrix(np.asarray(R, float)).as_rotvec()
+    """(..., 3, 3) rotation matrices to (..., 3) rotation vectors.
+
+    Through the unit quaternion of each matrix (:func:`_unit_quaternions`), then
+    2 atan2(|v|, w) v / |v|. Hand-written in
+    numpy: OpenCV's Rodrigues loses precision near 180 degrees (4e-6 rad at pi - 3e-6,
+    where board poses often are) and scipy's ``Rotation`` costs 0.2-0.3 s to import.
+    """
+    M = np.asarray(R, float)
+    q = _unit_quaternions(M.reshape(-1, 3, 3))
+    v, w = q[:, :3], q[:, 3]
+    s = np.linalg.norm(v, axis=1)
+    tiny = s < 1e-12  # angle / s -> 2 / w (w ~ 1 there)
+    scale = np.where(tiny, 2.0 / np.where(tiny, w, 1.0),
+                     2.0 * np.arctan2(s, w) / np.where(tiny, 1.0, s))
+    return (v * scale[:, None]).reshape(*M.shape[:-2], 3)
 
 
 def matrix_to_quaternion(R: FloatArray) -> FloatArray:
@@ -127,8 +177,19 @@ def orthonormalize(M: FloatArray) -> FloatArray:
 
 
 def average_rotations(Rs: FloatArray, weights: FloatArray | None = None) -> FloatArray:
-    """Robust mean of (N, 3, 3) rotations: Markley's quaternion average (scipy)."""
-    return _rotation().from_matrix(np.asarray(Rs, float)).mean(weights=weights).as_matrix()
+    """Robust mean of (N, 3, 3) rotations: Markley's quaternion average.
+
+    The eigenvector of the largest eigenvalue of sum_i w_i q_i q_i^T (the same as scipy's
+    ``Rotation.mean``, in numpy so that the calibration does not import scipy).
+    """
+    q = _unit_quaternions(np.asarray(Rs, float).reshape(-1, 3, 3))
+    w = np.ones(len(q)) if weights is None else np.asarray(weights, float).ravel()
+    _, vecs = np.linalg.eigh((q * w[:, None]).T @ q)
+    x, y, z, s = vecs[:, -1]
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * s), 2 * (x * z + y * s)],
+        [2 * (x * y + z * s), 1 - 2 * (x * x + z * z), 2 * (y * z - x * s)],
+        [2 * (x * z - y * s), 2 * (y * z + x * s), 1 - 2 * (x * x + y * y)]])
 
 
 def average_rotations_gibbs(Rs: FloatArray) -> FloatArray:

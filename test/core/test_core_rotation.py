@@ -55,6 +55,29 @@ def test_rotvec_and_quaternion_round_trip_at_every_angle(angle: float) -> None:
         assert min(np.abs(q - q_expected).max(), np.abs(q + q_expected).max()) < TOL
 
 
+def test_stacks_convert_as_single_rotations_and_as_scipy_does() -> None:
+    """Stacks (numpy Rodrigues, quaternion-based inverse) against one-by-one and scipy."""
+    from scipy.spatial.transform import Rotation
+
+    angles = _angles()
+    rv = (_axes(len(angles) * 4, seed=3).reshape(len(angles), 4, 3) * angles[:, None, None])
+    R = rotvec_to_matrix(rv)
+    assert R.shape == (len(angles), 4, 3, 3)
+    flat = rv.reshape(-1, 3)
+    np.testing.assert_allclose(R.reshape(-1, 3, 3), Rotation.from_rotvec(flat).as_matrix(),
+                               rtol=0, atol=TOL)
+    for r, m in zip(flat, R.reshape(-1, 3, 3), strict=True):
+        assert np.abs(rotvec_to_matrix(r) - m).max() < TOL
+    back = matrix_to_rotvec(R)
+    assert back.shape == (len(angles), 4, 3)
+    for got, want, m in zip(back.reshape(-1, 3), flat, R.reshape(-1, 3, 3), strict=True):
+        assert _same_rotvec(got, want) < TOL
+        assert _same_rotvec(got, matrix_to_rotvec(m)) < TOL
+    # a slightly non-orthonormal matrix: the rotation of its normalized quaternion, as scipy
+    noisy = R[10, 0] + 1e-9 * np.random.default_rng(0).normal(size=(3, 3))
+    assert _same_rotvec(matrix_to_rotvec(noisy), Rotation.from_matrix(noisy).as_rotvec()) < 1e-8
+
+
 @pytest.mark.parametrize("angle", [a for a in _angles() if a < np.radians(170)])
 def test_gibbs_round_trips_and_equals_tan_half_angle(angle: float) -> None:
     for axis in _axes(5, seed=7):

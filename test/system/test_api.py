@@ -96,6 +96,26 @@ def test_import_is_light_and_leaves_blas_alone() -> None:
     assert out == ["False", "False"]
 
 
+def test_a_pinhole_stereo_calibration_never_imports_scipy(repo_root: Path,
+                                                          tmp_path: Path) -> None:
+    # scipy.optimize or scipy.spatial cost 0.3-0.6 s of start-up, more than a small job's
+    # detection: the default pinhole pipeline (closed form, bundle, covariance, the
+    # cross-validation and halves of a folder, the YAML files) runs on numpy and OpenCV
+    images = repo_root / "test" / "data" / "real" / "stereo_usb_640x480" / "images"
+    args = ["calibrate", "--left-images", str(images / "leftPic0*.jpg"),
+            "--right-images", str(images / "rightPic0*.jpg"), "--board", "chessboard",
+            "--cols", "8", "--rows", "11", "--square", "0.012", "--no-report",
+            "--workers", "1", "--out", str(tmp_path / "out")]
+    code = ("import sys; from calib_ros.cli.main import main; "
+            f"code = main({args!r}); "
+            "print(code, sorted(m for m in sys.modules if m.split('.')[0] == 'scipy')[:5])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "0 []", out.stdout[-2000:]
+    assert (tmp_path / "out" / "stereo.yaml").exists()
+
+
 def test_the_bag_path_reads_its_first_frame_before_scipy_loads() -> None:
     # the solver's imports (scipy) run while the detection workers read the bag
     # (calibrate_bag's `prepare`), so the modules of the reading path must not need it
