@@ -8,8 +8,9 @@ Bag, image folders or saved session in, a :class:`CalibrationRun` out.
 arguments, and every error is a :class:`~calib_ros.core.errors.CalibError` whose message
 names the keyword argument to change.
 
-The solver (scipy) is imported while the bag's detection workers run (``prepare``), so
-its import costs no wall time on the bag path.
+The solver's modules (numpy and OpenCV only, no scipy for the pinhole models) are imported
+while the bag's detection workers run (``prepare``), so their import costs no wall time on
+the bag path.
 """
 
 from __future__ import annotations
@@ -156,7 +157,7 @@ def collect_images(left: str | Sequence[str | Path],
     t0 = time.perf_counter()
     left_paths = _paths(left)
     right_paths = _paths(right) if right is not None else None
-    # Decoding and detection release the GIL: the solver (scipy) is imported meanwhile.
+    # Decoding and detection release the GIL: the solver's modules are imported meanwhile.
     warm = threading.Thread(target=_warm, args=(prepare,), daemon=True)
     warm.start()
     try:

@@ -9,7 +9,7 @@ skew is advice with remedies, never a refusal.
 
 Kept apart from :mod:`calib_ros.calibration.calibrate` (which evaluates the gate and re-exports
 :class:`QualityGate`) so that command-line defaults can be read without importing the
-solver (scipy), which ``calib-ros calibrate --bag`` imports while its detection workers run.
+solver, which ``calib-ros calibrate --bag`` imports while its detection workers run.
 """
 
 from __future__ import annotations
