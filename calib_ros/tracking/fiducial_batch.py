@@ -125,7 +125,7 @@ class BatchedFiducials:
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                    centers: dict[tuple[str, int], FloatArray],
-                   tri: Callable[[], tuple[FloatArray, IntArray, IntArray]],
+                   tri: Callable[[], tuple[FloatArray, IntArray, IntArray]] | None,
                    pred: tuple[FloatArray, FloatArray, BoolArray]) -> dict[int, BodyResult]:
         """The reprojection ML pose of every fiducial body, all at once.
 
@@ -140,7 +140,8 @@ class BatchedFiducials:
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
             tri: the frame's triangulated points on demand (only for the Kabsch starts):
                 (K, 3) points, world frame (m), their (K,) body indices (-1: unlabelled)
-                and (K,) model point ids within their bodies.
+                and (K,) model point ids within their bodies; None when no body can have
+                a Kabsch start (:meth:`_needs_kabsch` False).
             pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
@@ -282,7 +283,7 @@ class BatchedFiducials:
         n = np.bincount(body_of[body_of >= 0], minlength=len(self.bodies))
         return bool(np.any(n[need] >= 3))
 
-    def _batch_starts(self, tri: Callable[[], tuple[FloatArray, IntArray, IntArray]],
+    def _batch_starts(self, tri: Callable[[], tuple[FloatArray, IntArray, IntArray]] | None,
                       pred: tuple[FloatArray, FloatArray, BoolArray]
                       ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Start poses of the batched fit, one per body (left camera frame).
@@ -294,7 +295,9 @@ class BatchedFiducials:
 
         Args:
             tri: the frame's triangulated points on demand: (K, 3) points, world frame
-                (m), their (K,) body indices (-1: unlabelled) and model point ids.
+                (m), their (K,) body indices (-1: unlabelled) and model point ids; None:
+                no Kabsch start is possible (no body without a prediction has 3 matched
+                points), nothing is triangulated.
             pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
@@ -304,7 +307,7 @@ class BatchedFiducials:
         o = self.options
         R0, t0, has_start = (a.copy() for a in pred)
         need = self._is_fiducial[:-1] & ~has_start
-        if not need.any():
+        if tri is None or not need.any():
             return R0, t0, has_start
         X, body_of, pid = tri()
         rows = np.flatnonzero(np.append(need, False)[body_of])  # body_of -1 picks False

@@ -315,7 +315,10 @@ class Tracker(BatchedFiducials, PerBodyFits):
         s2 = self._sigma2
         cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2))
         n_rejected = 0 if sse is None else int(np.count_nonzero(~(sse <= self._k2 * s2)))
-        if pred is None or self._dot_bodies or self._needs_kabsch(pred[2], body_of):
+        # (a body without a predicted start and without 3 matched points, e.g. out of
+        # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
+        kabsch = pred is not None and self._needs_kabsch(pred[2], body_of)
+        if pred is None or self._dot_bodies or kabsch:
             n_rejected = cloud.get()[4]
         t3 = clock()
         unlabelled = cloud.get()[5] if self._dot_bodies else 0
@@ -323,7 +326,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         fits: list[tuple[int, BodyResult]] = []
         self._gate_s = 0.0
         fast = {} if pred is None else self._fit_batch(
-            fid, centers, lambda: operator.itemgetter(0, 2, 3)(cloud.get()), pred)
+            fid, centers, (lambda: operator.itemgetter(0, 2, 3)(cloud.get())) if kabsch
+            else None, pred)
         for k, b in enumerate(self.bodies):
             r_fast = fast.get(k)
             if r_fast is not None:  # the batched ML pose: consistent, nothing to reject

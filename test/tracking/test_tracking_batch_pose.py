@@ -252,3 +252,30 @@ def test_tracker_triangulates_on_demand_what_the_eager_path_gives(rendered: tupl
         model = scene.bodies[k].points[rows] @ R.T + t
         d = np.linalg.norm(X[sel] - model, axis=1)
         assert d.max() < 5 * np.sqrt(np.trace(C[sel], axis1=1, axis2=2)).max()
+
+
+def test_a_body_out_of_view_triangulates_nothing(rendered: tuple) -> None:
+    # A configured fiducial body that is never seen has no predicted start and no points
+    # for a Kabsch one: it must not make the tracker triangulate every frame.
+    from calib_ros.tracking.bodies import FiducialMarker, make_fiducial_body
+
+    scene, frames = rendered
+    rig = scene.rig
+    b0 = scene.bodies[0]
+    ghost = make_fiducial_body(
+        "ghost", [FiducialMarker(40 + i, m.position, m.R_body_marker)
+                  for i, m in enumerate(b0.markers)],
+        dictionary=b0.dictionary, marker_size_m=b0.marker_size_m)
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, (*scene.bodies, ghost))
+    calls = []
+    triangulate = tracker._triangulator
+
+    def counting(*a: object, **k: object):
+        calls.append(1)
+        return triangulate(*a, **k)  # type: ignore[arg-type]
+
+    tracker._triangulator = counting  # type: ignore[method-assign,assignment]
+    results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
+    assert [b.tracked for b in results[-1].bodies] == [True, True, False]
+    assert len(calls) == 1  # the first frame's Kabsch starts only
+    assert not results[-1].cloud.ready
