@@ -67,7 +67,10 @@ class SolveSettings:
         """The engine's options (imports the solver).
 
         Raises:
-            InputError: ``model`` is ``auto`` (choose it first: :func:`with_model`).
+            InputError: ``model`` is ``auto`` (choose it first:
+                :func:`calib_ros.calibration.model_choice.choose_model`, then
+                ``dataclasses.replace(settings, model=choice.model)``, as
+                :func:`calib_ros.calibration.api.solve` does).
         """
         from calib_ros.calibration.calibrate import CalibrationOptions
 
