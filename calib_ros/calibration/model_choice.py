@@ -158,8 +158,10 @@ def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
     fisheye = [calibrate_mono(d, target, options=candidate_options("equidistant", robust=robust))
                for d in cameras]
     fields = [field_of(f.camera, d) for f, d in zip(fisheye, cameras, strict=True)]
-    half = max(f[0] for f in fields)
-    top = max(f[1] for f in fields)
+    # the wider camera; a NaN (edge rays the fit cannot invert) must not hide the other's
+    # field (Python's max keeps a leading NaN)
+    half = max((f[0] for f in fields if np.isfinite(f[0])), default=float("nan"))
+    top = max((f[1] for f in fields if np.isfinite(f[1])), default=float("nan"))
     if half > PINHOLE_MAX_HALF_FIELD_DEG or top > PINHOLE_MAX_CORNER_DEG:
         return ModelChoice("equidistant", (
             f"fisheye: the image's left/right edge {half:.0f} deg off the axis, corners up to "

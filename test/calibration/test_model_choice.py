@@ -75,3 +75,22 @@ def test_held_out_views_of_a_fisheye_are_scored_through_its_own_model() -> None:
     full = calibrate_mono(views, BOARD, options=options)
     cv = cross_validate_mono(views, BOARD, full, options=options, folds=5, halves=False)
     assert 0.1 < cv.reprojection_px < 0.25, cv
+
+
+def test_a_rig_camera_without_a_field_does_not_hide_the_other_ones(monkeypatch) -> None:
+    # field_of gives NaN where the equidistant fit cannot invert the edge rays (its
+    # polynomial past the corners): the rig's field is then the other camera's.
+    from calib_ros.calibration import model_choice
+
+    views = fisheye_views(fisheye_camera(150.0), 4, n=10)
+    real = model_choice.field_of
+    calls: list[int] = []
+
+    def first_unknown(camera, detections):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return (float("nan"), float("nan")) if len(calls) == 1 else real(camera, detections)
+
+    monkeypatch.setattr(model_choice, "field_of", first_unknown)
+    choice = choose_model([views, views], BOARD)
+    assert choice.model == "equidistant" and choice.held_out_px == {}, choice
+    assert abs(2 * choice.half_field_deg - 150.0) < 3.0
