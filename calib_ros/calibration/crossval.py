@@ -228,7 +228,7 @@ def held_out_reprojection(camera: CameraModel, detections: Sequence[Detection],
         target: the planar target.
 
     Returns:
-        (M, 2) observed minus projected corners of all scored views, px (NaN rows for a
+        (M, 2) projected minus observed corners of all scored views, px (NaN rows for a
         view whose pose fit fails).
 
     Raises:
