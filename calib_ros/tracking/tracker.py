@@ -362,9 +362,11 @@ class Tracker(BatchedFiducials, PerBodyFits):
         timings = StageTimings(1e3 * (t1 - t0), 1e3 * ((t2 - t1) + (t3b - t3)),
                                1e3 * (t3 - t2), 1e3 * (t4 - t3b - gate), 1e3 * (t5 - t4),
                                1e3 * gate)
-        return FrameResult(stamp, self.frame_id, tuple(results),
-                           Lazy(lambda: cloud.get()[:4]), self.sigma_px, timings,
-                           counters)
+        points = Lazy(lambda: cloud.get()[:4])
+        if cloud.ready:  # (triangulated for a pose: the result's cloud says it is ready)
+            points.get()
+        return FrameResult(stamp, self.frame_id, tuple(results), points, self.sigma_px,
+                           timings, counters)
 
     # ------------------------------------------------------------------ stages
 

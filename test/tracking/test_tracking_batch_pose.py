@@ -278,4 +278,5 @@ def test_a_body_out_of_view_triangulates_nothing(rendered: tuple) -> None:
     results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
     assert [b.tracked for b in results[-1].bodies] == [True, True, False]
     assert len(calls) == 1  # the first frame's Kabsch starts only
-    assert not results[-1].cloud.ready
+    # the result's cloud says whether the frame triangulated its points
+    assert results[0].cloud.ready and not results[-1].cloud.ready
