@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 import time
 from pathlib import Path
@@ -43,6 +42,7 @@ from calib_ros.core.errors import CalibError, InputError
 from calib_ros.core.results import StereoCalibration
 from calib_ros.core.targets import BOARD_TYPES, Target, make_target
 from calib_ros.io.camera_yaml import check_camera_name
+from calib_ros.io.json_text import json_text
 
 _GATE = QualityGate()
 
@@ -280,7 +280,7 @@ def _vanishing(args: argparse.Namespace, views: CollectedViews, target: Target) 
         for name, e in estimates.items():
             out[name] = {"f_px": e.f_px, "u0": e.u0, "v0": e.v0, "K": list(e.K),
                          "images": e.images, "fixed_principal_point": e.fixed_principal_point}
-        print(json.dumps(out))
+        print(json_text(out))
         return 0
     for name, e in estimates.items():
         print(f"{name}: f {e.f_px:.2f} px, principal point ({e.u0:.2f}, {e.v0:.2f}) "
@@ -360,7 +360,7 @@ def run(args: argparse.Namespace) -> int:
     except CalibError as err:
         if args.json:  # stdout still carries one JSON object
             message = cli_message(str(err))
-            print(json.dumps({"error": message, "exit_code": err.exit_code,
+            print(json_text({"error": message, "exit_code": err.exit_code,
                               "reasons": [cli_message(r) for r in getattr(err, "reasons", ())]
                               or [message],
                               "measures": getattr(err, "measures", {})}, default=float))
@@ -408,6 +408,6 @@ def _run(args: argparse.Namespace) -> int:
         out = run_json(calibration)
         out["timing_s"] = timing
         out["written"] = [str(w) for w in written]
-        print(json.dumps(out, default=float))
+        print(json_text(out))
     return calibration.refused.exit_code if calibration.refused is not None else 0
 

@@ -12,7 +12,6 @@ with ``--json``, exactly one JSON object) on stdout.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 from pathlib import Path
@@ -26,6 +25,7 @@ from calib_ros.core.errors import InputError
 from calib_ros.core.results import CameraInfoData
 from calib_ros.io.atomic import atomic_write_text
 from calib_ros.io.camera_yaml import camera_info_to_yaml, check_camera_name
+from calib_ros.io.json_text import json_text
 from calib_ros.io.points_csv import check_trihedral_labels, read_points_csv
 
 _LOG = logging.getLogger(__name__)
@@ -150,9 +150,9 @@ def run(args: argparse.Namespace) -> int:
     provenance = {"method": result.method, "source": str(args.file),
                   "rms_px": f"{result.rms_px:.4f}"}
     atomic_write_text(out / "camera.yaml", camera_info_to_yaml(info, provenance=provenance))
-    atomic_write_text(out / "calibration.json", json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(out / "calibration.json", json_text(payload, indent=2) + "\n")
     if args.json:
-        print(json.dumps(payload))
+        print(json_text(payload))
     else:
         print(_summary(result))
         print(f"wrote {out / 'camera.yaml'} and {out / 'calibration.json'}")

@@ -18,7 +18,6 @@ bodies, no synchronized pairs, missing topics).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Iterator
@@ -29,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from calib_ros.core.errors import InputError
+from calib_ros.io.json_text import json_text
 from calib_ros.tracking.api import DEFAULT_LEFT_TOPIC, DEFAULT_RIGHT_TOPIC, POINTS, track_bag
 from calib_ros.tracking.kinematics import MODES
 from calib_ros.tracking.poses import CSV_COLUMNS, write_poses_csv, write_poses_mcap
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     summary = result.summary()
     summary["outputs"] = files
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json_text(summary, indent=2))
     else:
         for name, d in summary["bodies"].items():
             line = f"{name}: tracked {d['tracked']}/{d['frames']} frames"
