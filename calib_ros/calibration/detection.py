@@ -196,6 +196,7 @@ class DetectorOptions:
 
 @dataclass(frozen=True, slots=True)
 class _CvFlags:
+    coarse: int
     classic: int
     sb: int
     classic_full: int
@@ -213,7 +214,15 @@ def _cv_flags(options: DetectorOptions) -> _CvFlags:
     """
     acc = cv2.CALIB_CB_ACCURACY if options.sb_accuracy else 0
     full = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    return _CvFlags(classic=full | cv2.CALIB_CB_FAST_CHECK,
+    # The coarse (downscaled) search is a speed path only, and a failed one is followed by
+    # the full-resolution search: FAST_CHECK alone, without the adaptive threshold and
+    # normalization. On boards too small or tilted for the half-size image those grind
+    # through every threshold and dilation before failing (about 300 ms a frame at 640 x
+    # 360), and they found no board there that the plain search missed:
+    # ``bench/bench_offline.py --durations 20 60 --resolution 1280x720``, detection of the
+    # 60 s bag 6.7 -> 4.3 s with the same views and errors against the truth.
+    return _CvFlags(coarse=cv2.CALIB_CB_FAST_CHECK,
+                    classic=full | cv2.CALIB_CB_FAST_CHECK,
                     sb=cv2.CALIB_CB_NORMALIZE_IMAGE | acc,
                     classic_full=full,
                     sb_plain=acc,
@@ -501,7 +510,8 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     first = methods[0] if retries_only else (steps[0] if steps else "")
     for step in steps:
         if step.startswith("classic"):
-            found, corners = cv2.findChessboardCorners(search, size, flags=getattr(flags, step))
+            found, corners = cv2.findChessboardCorners(
+                search, size, flags=flags.coarse if scale < 1.0 else getattr(flags, step))
         else:
             found, corners = cv2.findChessboardCornersSB(search, size,
                                                          flags=getattr(flags, step))
