@@ -469,17 +469,19 @@ class DetectionHint:
 
     spacing_px: float | None = None
     method: str | None = None
-    #: the previous frame of the stream had the board: when the fast searches fail on
-    #: this one, the thorough steps (:data:`THOROUGH_STEPS`) are retried once, since the
-    #: board is most likely still there (a dark or low-contrast frame); after a miss it
-    #: is False, so a stream without the board pays the fast rejection only.
+    #: the previous frame of the stream had the board: the full-resolution search of this
+    #: one runs the stills' thorough steps (:data:`THOROUGH_STEPS`: the classic detector
+    #: without FAST_CHECK, then SB EXHAUSTIVE), since the board is most likely still
+    #: there: FAST_CHECK finds no board the search without it misses and doubles the
+    #: time of a search that finds one (2.6 vs 6.4 ms, 43 vs 150 ms on frames of
+    #: bench_offline's 1280 x 720 bag), and it loses dark low-contrast boards. After a
+    #: miss it is False, so a stream without the board pays the fast rejection only.
     found: bool = False
 
 
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                      options: DetectorOptions, *, scale: float = 1.0,
-                     methods: tuple[str, ...],
-                     retries_only: bool = False) -> tuple[FloatArray, str] | None:
+                     methods: tuple[str, ...]) -> tuple[FloatArray, str] | None:
     """Run the OpenCV detector(s) in order on ``gray`` downscaled by ``scale``.
 
     Args:
@@ -488,8 +490,6 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         options: detector options (``thorough`` selects the search steps).
         scale: downscaling factor of the search, <= 1.
         methods: the detectors to run, in order (``classic``, ``sb``).
-        retries_only: only each method's retry steps (those of :data:`THOROUGH_STEPS`
-            but its fast one), whatever ``options.thorough``.
 
     Returns:
         ((N, 2) corners in full-resolution pixels, the detector that found them:
@@ -501,13 +501,11 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     if scale < 1.0:
         search = np.asarray(cv2.resize(gray, None, fx=scale, fy=scale,
                                        interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    if retries_only:
-        steps = [step for method in methods for step in THOROUGH_STEPS[method] if step != method]
-    elif options.thorough:
+    if options.thorough:
         steps = [*THOROUGH_STEPS[methods[0]], *(FALLBACK_STEPS[m] for m in methods[1:])]
     else:
         steps = list(methods)
-    first = methods[0] if retries_only else (steps[0] if steps else "")
+    first = steps[0] if steps else ""
     for step in steps:
         if step.startswith("classic"):
             found, corners = cv2.findChessboardCorners(
@@ -564,10 +562,11 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         found = _find_chessboard(gray, pattern, replace(options, thorough=False), scale=s,
                                  methods=("classic",))
     if found is None:
-        found = _find_chessboard(gray, pattern, options, methods=full)
-    if found is None and hint.found and not options.thorough:
-        # The stream's board just vanished: the thorough retry, once (see DetectionHint).
-        found = _find_chessboard(gray, pattern, options, methods=full, retries_only=True)
+        # After a look that had the board this one most likely has it too: the stills'
+        # thorough steps (see DetectionHint.found); otherwise the fast ones.
+        found = _find_chessboard(gray, pattern,
+                                 replace(options, thorough=options.thorough or hint.found),
+                                 methods=full)
     if found is None:
         return None
     refined = _refined_grid(gray, pattern, options, *found)

@@ -229,24 +229,22 @@ class SearchLog:
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
         self.calls: list[tuple[float, tuple[str, ...], bool]] = []
-        self.retries = 0  # thorough retries of a stream that just lost its board
+        self.thorough = 0  # full-resolution searches with the stills' thorough steps
         original = det._find_chessboard
 
         def find(gray: NDArray[np.uint8], pattern: det.ChessboardPattern,
                  options: DetectorOptions, *, scale: float = 1.0,
-                 methods: tuple[str, ...], retries_only: bool = False,
-                 ) -> tuple[NDArray[np.float64], str] | None:
-            out = original(gray, pattern, options, scale=scale, methods=methods,
-                           retries_only=retries_only)
+                 methods: tuple[str, ...]) -> tuple[NDArray[np.float64], str] | None:
+            out = original(gray, pattern, options, scale=scale, methods=methods)
             self.calls.append((float(scale), tuple(methods), out is not None))
-            self.retries += retries_only
+            self.thorough += options.thorough
             return out
 
         monkeypatch.setattr(det, "_find_chessboard", find)
 
     def clear(self) -> None:
         self.calls.clear()
-        self.retries = 0
+        self.thorough = 0
 
     @property
     def coarse_tried(self) -> bool:
@@ -364,21 +362,29 @@ def test_the_hint_is_unchanged_when_the_board_is_absent(hint: DetectionHint) -> 
         assert after == hint
 
 
-def test_a_stream_retries_thoroughly_once_when_it_loses_the_board(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_stream_searches_thoroughly_after_a_look_with_the_board(
+        near_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
     R, t = board_pose((0.0, 0.0, 0.0), (3.0, 0.0, 1.0))  # far outside the view
     empty = render_view(CAMERA, BOARD, R, t, options=RenderOptions(noise_sigma=1.0),
                         rng=np.random.default_rng(1))
     log = SearchLog(monkeypatch)
     hint = DetectionHint(20.0, "classic", found=True)  # the previous frame had the board
     found, after = detect_next(empty, BOARD, hint)
-    assert found is None and log.retries == 1  # the board just vanished: one retry
+    assert found is None and log.thorough == 1  # the board just vanished: thorough, once
     assert after == DetectionHint(20.0, "classic", found=False)
     log.clear()
     for _ in range(3):  # the board stays away: the fast rejection only
         found, after = detect_next(empty, BOARD, after)
-        assert found is None and log.retries == 0
+        assert found is None and log.thorough == 0
     assert after.found is False
+    # With the board there: the same corners as the fast search finds, found thoroughly
+    log.clear()
+    fast, _ = detect_next(near_board.image, BOARD, DetectionHint(20.0, "classic"))
+    assert log.thorough == 0
+    again, kept = detect_next(near_board.image, BOARD, DetectionHint(20.0, "classic",
+                                                                     found=True))
+    assert log.thorough == 1 and fast is not None and again is not None and kept.found
+    np.testing.assert_array_equal(again.image_points, fast.image_points)
 
 
 # --------------------------------------------------------------------------- BagWindows
