@@ -194,6 +194,8 @@ def _fisheye_pose_residuals(camera: CameraModel, object_points: FloatArray,
     except CalibError:
         return np.full((len(obj), 2), np.nan)
     fit = refine_pose(camera, obj, img, matrix_to_rotvec(R0), t0)
+    if not fit.converged:  # as a failed cv2.solvePnP: the view is not scored
+        return np.full((len(obj), 2), np.nan)
     return camera.project_world(rotvec_to_matrix(fit.rvec), fit.tvec, obj) - img
 
 
