@@ -743,6 +743,7 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
     gray = as_gray(image)
     all_pts: list[FloatArray] = []
     all_ids: list[IntArray] = []
+    nearest: IntArray | None = None
     for face in target.faces:
         pattern = face.pattern
         if isinstance(pattern, ChessboardPattern):
@@ -756,7 +757,10 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
                 hint = replace(hint, found=False)
                 continue
             pts, method = found
-            hint = DetectionHint(corner_spacing_px(pts),
+            # (a chessboard target has this one face: its corners' nearest neighbours serve
+            # the hint's spacing and the sharpness below)
+            nn_dist, nearest = _nearest_neighbours(pts)
+            hint = DetectionHint(float(np.median(nn_dist)),
                                  hint.method if method == "coarse" else method, found=True)
             ids = np.arange(len(pts), dtype=np.int64)
         else:
@@ -771,7 +775,8 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
     pts = np.concatenate(all_pts)
     ids = np.concatenate(all_ids)
     h, w = gray.shape
-    return Detection(pts, ids, (w, h), sharpness=sharpness(gray, pts), stamp_ns=stamp_ns), hint
+    sharp = sharpness(gray, pts) if nearest is None else _sharpness(gray, pts, nearest)
+    return Detection(pts, ids, (w, h), sharpness=sharp, stamp_ns=stamp_ns), hint
 
 
 def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
@@ -814,6 +819,70 @@ def corner_spacing_px(points: FloatArray) -> float:
     return float(np.median(_nearest_neighbours(pts)[0]))
 
 
+def _percentiles_u8(roi: NDArray[np.uint8], q: tuple[float, ...]) -> FloatArray:
+    """``np.percentile(roi.astype(np.float32), q)`` (linear method), bit for bit, from a histogram.
+
+    On uint8 data the sorted values are the histogram's cumulative counts: the two order
+    statistics around each virtual index ``(n - 1) q / 100`` come from ``cv2.calcHist``
+    (exact counts below 2**24 pixels) instead of numpy's partition of a float copy, and
+    the interpolation repeats numpy's ``_lerp`` (float32 neighbours, float64 weights,
+    ``b - (b - a)(1 - t)`` from t = 0.5 on) so the figures do not change by one ulp.
+    Hand-written because neither numpy nor OpenCV offers percentiles from a histogram.
+
+    Args:
+        roi: (H, W) uint8 values, at least one, fewer than 2**24 (any strides).
+        q: percentiles, 0..100.
+
+    Returns:
+        (len(q),) percentiles, float64.
+    """
+    n = roi.size
+    hist = cv2.calcHist([roi], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    cum = np.cumsum(hist)
+    virtual = (n - 1) * np.true_divide(np.asarray(q, float), 100)
+    below = np.floor(virtual)
+    above = np.minimum(below + 1, n - 1)
+    a = np.searchsorted(cum, below.astype(np.int64), side="right").astype(np.float32)
+    b = np.searchsorted(cum, above.astype(np.int64), side="right").astype(np.float32)
+    t = virtual - below
+    diff = b - a
+    out = np.add(a, diff * t)
+    np.subtract(b, diff * (1 - t), out=out, where=t >= 0.5)
+    return out
+
+
+def _sharpness(img: NDArray[np.uint8], pts: FloatArray, nearest: IntArray) -> float:
+    """:func:`sharpness` of corners whose nearest neighbours are known.
+
+    Args:
+        img: (H, W) uint8 image.
+        pts: (N, 2) corners, px, N >= 2.
+        nearest: (N,) index of each corner's nearest other corner
+            (:func:`_nearest_neighbours`).
+    """
+    h, w = img.shape
+    lo = np.floor(pts.min(axis=0)).astype(int) - 2
+    hi = np.ceil(pts.max(axis=0)).astype(int) + 3
+    x0, y0 = max(lo[0], 0), max(lo[1], 0)
+    x1, y1 = min(hi[0], w), min(hi[1], h)
+    roi = img[y0:y1, x0:x1]
+    if roi.shape[0] < 3 or roi.shape[1] < 3:
+        return float("nan")
+    p5, p95 = _percentiles_u8(roi, (5, 95))
+    contrast = float(p95 - p5)
+    if contrast <= 1.0:
+        return float("nan")
+    # (the Sobel sums of uint8 values are integers, exact in float32: the same gradients
+    # as from a float32 copy of the region)
+    gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    mag = cv2.magnitude(gx, gy)
+    mid = 0.5 * (pts + pts[nearest]) - np.array([x0, y0], float)
+    p = mid.astype(np.float32).reshape(1, -1, 2)
+    vals = cv2.remap(mag, p[..., 0], p[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return float(np.median(vals) / contrast)
+
+
 def sharpness(gray: np.ndarray, points: FloatArray) -> float:
     """Focus measure of the board region: steepest edge slope over contrast, 1/px.
 
@@ -836,26 +905,7 @@ def sharpness(gray: np.ndarray, points: FloatArray) -> float:
     pts = np.asarray(points, float).reshape(-1, 2)
     if len(pts) < 2:
         return float("nan")
-    h, w = img.shape
-    lo = np.floor(pts.min(axis=0)).astype(int) - 2
-    hi = np.ceil(pts.max(axis=0)).astype(int) + 3
-    x0, y0 = max(lo[0], 0), max(lo[1], 0)
-    x1, y1 = min(hi[0], w), min(hi[1], h)
-    roi = img[y0:y1, x0:x1].astype(np.float32)
-    if roi.shape[0] < 3 or roi.shape[1] < 3:
-        return float("nan")
-    p5, p95 = np.percentile(roi, [5, 95])
-    contrast = float(p95 - p5)
-    if contrast <= 1.0:
-        return float("nan")
-    gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    mag = cv2.magnitude(gx, gy)
-    _, nn = _nearest_neighbours(pts)
-    mid = 0.5 * (pts + pts[nn]) - np.array([x0, y0], float)
-    p = mid.astype(np.float32).reshape(1, -1, 2)
-    vals = cv2.remap(mag, p[..., 0], p[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return float(np.median(vals) / contrast)
+    return _sharpness(img, pts, _nearest_neighbours(pts)[1])
 
 
 __all__ = [
