@@ -297,17 +297,16 @@ def _grid_spacing(grid: FloatArray) -> FloatArray:
     Returns:
         (R, C) distances, pixels; NaN for a corner without a detected neighbour.
     """
-    rows, cols = grid.shape[:2]
-    d = np.full((rows, cols, 4), np.nan)
     dh = np.linalg.norm(np.diff(grid, axis=1), axis=2)  # (R, C-1)
     dv = np.linalg.norm(np.diff(grid, axis=0), axis=2)  # (R-1, C)
-    d[:, :-1, 0] = dh
-    d[:, 1:, 1] = dh
-    d[:-1, :, 2] = dv
-    d[1:, :, 3] = dv
-    with np.errstate(all="ignore"):
-        all_nan = np.isnan(d).all(axis=2)
-        out = np.where(all_nan, np.nan, np.nanmin(np.where(np.isnan(d), np.inf, d), axis=2))
+    # The least of the (up to) four neighbour distances; fmin skips a NaN (a missing
+    # neighbour), and a corner left at +inf has none.
+    out = np.full(grid.shape[:2], np.inf)
+    np.fmin(out[:, :-1], dh, out=out[:, :-1])
+    np.fmin(out[:, 1:], dh, out=out[:, 1:])
+    np.fmin(out[:-1], dv, out=out[:-1])
+    np.fmin(out[1:], dv, out=out[1:])
+    out[np.isinf(out)] = np.nan
     return out
 
 
@@ -350,7 +349,13 @@ def refine_corners(gray: NDArray[np.uint8], points: FloatArray,
     """
     pts = np.asarray(points, np.float32).reshape(-1, 2).copy()
     hw = np.broadcast_to(np.asarray(half_windows, np.int64), (len(pts),))
-    for w in np.unique(hw):
+    sizes = np.unique(hw)
+    if len(sizes) == 1:  # one window for all (each corner is refined on its own)
+        block = pts.reshape(-1, 1, 2)
+        w = int(sizes[0])
+        cv2.cornerSubPix(gray, block, (w, w), (-1, -1), SUBPIX_CRITERIA)
+        return pts.astype(np.float64)
+    for w in sizes:
         sel = np.flatnonzero(hw == w)
         block = np.ascontiguousarray(pts[sel].reshape(-1, 1, 2))
         cv2.cornerSubPix(gray, block, (int(w), int(w)), (-1, -1), SUBPIX_CRITERIA)
@@ -375,13 +380,19 @@ def _refine_grid(gray: NDArray[np.uint8], grid: FloatArray,
     ok = np.isfinite(flat).all(axis=1)
     if isinstance(options.subpix_window, str):
         spacing = _grid_spacing(grid).ravel()
-        med = np.nanmedian(spacing) if np.isfinite(spacing).any() else 2.0 / ADAPTIVE_K
-        hw = adaptive_half_window(np.where(np.isfinite(spacing), spacing, med))
+        known = np.isfinite(spacing)
+        if not known.all():  # corners without a detected neighbour: the median spacing
+            med = np.nanmedian(spacing) if known.any() else 2.0 / ADAPTIVE_K
+            spacing = np.where(known, spacing, med)
+        hw = adaptive_half_window(spacing)
     else:
         hw = np.full(len(flat), int(options.subpix_window))
-    out = flat.copy()
-    out[ok] = refine_corners(gray, flat[ok], hw[ok])
-    refined = out.reshape(grid.shape)
+    if ok.all():  # a whole grid (chessboards): no selection
+        refined = refine_corners(gray, flat, hw).reshape(grid.shape)
+    else:
+        out = flat.copy()
+        out[ok] = refine_corners(gray, flat[ok], hw[ok])
+        refined = out.reshape(grid.shape)
     if options.subpix_curvature:
         # (imported here: it needs scipy, which a bag's start-up does not load)
         from calib_ros.calibration.subpix_curvature import curvature_bias
@@ -410,6 +421,18 @@ def _bilinear(gray: NDArray[np.uint8], pts: FloatArray) -> FloatArray:
     return vals.reshape(-1).astype(np.float64)
 
 
+@lru_cache(maxsize=32)
+def _square_colours(rows: int, cols: int) -> tuple[IntArray, IntArray]:
+    """Flat indices of the white and of the black inner squares of a rows x cols corner grid.
+
+    Square ``(i, j)`` (column i, row j; row-major over the (rows - 1) x (cols - 1)
+    squares) is black iff ``i + j`` is even (``targets.py``).
+    """
+    i, j = np.meshgrid(np.arange(cols - 1), np.arange(rows - 1))
+    black = ((i + j) % 2 == 0).ravel()
+    return np.flatnonzero(~black), np.flatnonzero(black)
+
+
 def _canonical_grid(gray: NDArray[np.uint8], grid: FloatArray) -> FloatArray:
     """Put a chessboard grid from OpenCV into the target's canonical order.
 
@@ -428,10 +451,9 @@ def _canonical_grid(gray: NDArray[np.uint8], grid: FloatArray) -> FloatArray:
         grid = grid[:, ::-1]
     if (cols + rows) % 2 == 1:
         centres = 0.25 * (grid[:-1, :-1] + grid[1:, :-1] + grid[:-1, 1:] + grid[1:, 1:])
-        i, j = np.meshgrid(np.arange(cols - 1), np.arange(rows - 1))
-        black = (i + j) % 2 == 0
-        vals = _bilinear(gray, centres.reshape(-1, 2)).reshape(rows - 1, cols - 1)
-        score = vals[~black].mean() - vals[black].mean()
+        white, black = _square_colours(rows, cols)
+        vals = _bilinear(gray, centres.reshape(-1, 2))
+        score = vals[white].mean() - vals[black].mean()
         if score < 0:
             grid = grid[::-1, ::-1]
         _log.debug("chessboard colour check: white - black = %.1f grey levels", abs(score))
@@ -627,18 +649,26 @@ def grid_cross_ratio_error(grid: FloatArray) -> float:
     """
     g = np.asarray(grid, float)
 
-    def err(a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray) -> float:
-        if a.size == 0:
+    def step(a: FloatArray, b: FloatArray) -> FloatArray:
+        # |a - b| per point: np.linalg.norm's sqrt(x^2 + y^2), bit for bit, without its
+        # overhead (this runs on every detection)
+        d = a - b
+        return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+
+    def err(g: FloatArray) -> float:
+        # runs of 4 along axis 1: a, b, c, d = g[:, k], ..., g[:, k + 3]; the distances
+        # one, two and three corners apart give AC = two[k], BD = two[k + 1], BC =
+        # one[k + 1], AD = three[k]
+        if g.shape[1] < 4 or g.shape[0] == 0:
             return 0.0
-        n = np.linalg.norm
+        one, two, three = step(g[:, 1:], g[:, :-1]), step(g[:, 2:], g[:, :-2]), step(
+            g[:, 3:], g[:, :-3])
         with np.errstate(divide="ignore", invalid="ignore"):
-            cr = n(a - c, axis=-1) * n(b - d, axis=-1) / (n(b - c, axis=-1) * n(a - d, axis=-1))
+            cr = two[:, :-1] * two[:, 1:] / (one[:, 1:-1] * three)
         dev = np.abs(cr - 4.0 / 3.0)
         return float(np.max(np.where(np.isfinite(dev), dev, np.inf)))
 
-    rows = err(g[:, :-3], g[:, 1:-2], g[:, 2:-1], g[:, 3:]) if g.shape[1] >= 4 else 0.0
-    cols = err(g[:-3], g[1:-2], g[2:-1], g[3:]) if g.shape[0] >= 4 else 0.0
-    return max(rows, cols)
+    return max(err(g), err(g.swapaxes(0, 1)))
 
 
 # --------------------------------------------------------------------------- charuco
@@ -795,12 +825,17 @@ def _nearest_neighbours(pts: FloatArray) -> tuple[FloatArray, IntArray]:
     n = len(pts)
     dist = np.empty(n)
     idx = np.empty(n, np.int64)
+    u, v = pts[:, 0], pts[:, 1]
     for a in range(0, n, 512):
-        block = pts[a:a + 512]
-        d2 = ((block[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2)
-        d2[np.arange(len(block)), np.arange(a, a + len(block))] = np.inf
-        idx[a:a + len(block)] = np.argmin(d2, axis=1)
-        dist[a:a + len(block)] = np.sqrt(d2[np.arange(len(block)), idx[a:a + len(block)]])
+        b = min(a + 512, n)
+        du = u[a:b, None] - u[None, :]
+        dv = v[a:b, None] - v[None, :]
+        d2 = du * du + dv * dv
+        rows = np.arange(b - a)
+        d2[rows, rows + a] = np.inf
+        near = np.argmin(d2, axis=1)
+        idx[a:b] = near
+        dist[a:b] = np.sqrt(d2[rows, near])
     return dist, idx
 
 
