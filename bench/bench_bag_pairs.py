@@ -7,7 +7,9 @@ Runs :func:`calib_ros.calibration.views.collect_views` with ``workers=1`` (every
 in this thread, default options, the 9 x 6 board of 30 mm) on a bag (default: bench_offline's
 cached 20 s 640 x 480 render, ``~/.cache/calib_ros_bench/offline_d20_r30_s0``; run
 ``bench/bench_offline.py`` once to render it) ``--repeat`` times and prints the median
-thread CPU time (``time.thread_time``), the examined pairs, the CPU per examined pair, and
+thread CPU time (``time.thread_time``), the examined pairs, the CPU per examined pair, the
+part of it spent outside OpenCV's chessboard detectors (``findChessboardCorners`` and
+``findChessboardCornersSB``, timed by wrapping them: the part this code controls), and
 a SHA-256 digest of every segment result (each pair's stamp, skip reason, the corners,
 ids and sharpness of both detections and the tracked-back corners, bit for bit) and of
 the selected views. Two checkouts print the same digest iff they give bit-identical
@@ -30,6 +32,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 import calib_ros
@@ -52,8 +55,37 @@ def _feed(h: Any, det: Detection | None) -> None:
     h.update(repr((det.image_size, det.stamp_ns)).encode())
 
 
-def run_once(bag: Path) -> tuple[float, int, str, str]:
-    """One collect_views run: (thread CPU s, examined pairs, pairs digest, views digest)."""
+class _DetectorClock:
+    """Wraps OpenCV's chessboard detectors to add up their thread CPU time."""
+
+    NAMES = ("findChessboardCorners", "findChessboardCornersSB")
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self.originals = {name: getattr(cv2, name) for name in self.NAMES}
+
+    def __enter__(self) -> _DetectorClock:
+        for name, fn in self.originals.items():
+            setattr(cv2, name, self._timed(fn))
+        return self
+
+    def _timed(self, fn: Any) -> Any:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.thread_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds += time.thread_time() - t0
+        return timed
+
+    def __exit__(self, *exc: object) -> None:
+        for name, fn in self.originals.items():
+            setattr(cv2, name, fn)
+
+
+def run_once(bag: Path) -> tuple[float, float, int, str, str]:
+    """One collect_views run: (thread CPU s, of it in the detectors, examined pairs, pairs
+    digest, views digest)."""
     results: list[segments.SegmentResult] = []
     original = segments.run_segments
 
@@ -64,9 +96,10 @@ def run_once(bag: Path) -> tuple[float, int, str, str]:
 
     segments.run_segments = recording
     try:
-        c0 = time.thread_time()
-        views = collect_views(bag, chessboard(9, 6, 0.03), options=OfflineOptions(workers=1))
-        cpu = time.thread_time() - c0
+        with _DetectorClock() as clock:
+            c0 = time.thread_time()
+            views = collect_views(bag, chessboard(9, 6, 0.03), options=OfflineOptions(workers=1))
+            cpu = time.thread_time() - c0
     finally:
         segments.run_segments = original
     hp, hv = hashlib.sha256(), hashlib.sha256()
@@ -82,7 +115,7 @@ def run_once(bag: Path) -> tuple[float, int, str, str]:
         _feed(hv, left)
         _feed(hv, right)
     hv.update(repr(sorted(views.stats.items())).encode())
-    return cpu, examined, hp.hexdigest()[:16], hv.hexdigest()[:16]
+    return cpu, clock.seconds, examined, hp.hexdigest()[:16], hv.hexdigest()[:16]
 
 
 def main() -> int:
@@ -98,11 +131,14 @@ def main() -> int:
     run_once(args.bag)  # warm-up: imports, page cache
     runs = [run_once(args.bag) for _ in range(args.repeat)]
     cpu = statistics.median(r[0] for r in runs)
-    examined = runs[0][1]
-    digests = {r[2:] for r in runs}
-    print(f"bag {args.bag.name}: {examined} pairs examined; thread CPU median {cpu:.3f} s "
-          f"of {args.repeat} (min {min(r[0] for r in runs):.3f}), "
-          f"{1e3 * cpu / max(examined, 1):.2f} ms per examined pair")
+    outside = statistics.median(r[0] - r[1] for r in runs)
+    examined = max(runs[0][2], 1)
+    digests = {r[3:] for r in runs}
+    print(f"bag {args.bag.name}: {runs[0][2]} pairs examined; thread CPU median of "
+          f"{args.repeat}: {cpu:.3f} s (min {min(r[0] for r in runs):.3f}), "
+          f"{1e3 * cpu / examined:.2f} ms per examined pair; outside the chessboard "
+          f"detectors {outside:.3f} s (min {min(r[0] - r[1] for r in runs):.3f}), "
+          f"{1e3 * outside / examined:.2f} ms per examined pair")
     for pairs, chosen in sorted(digests):
         print(f"digest: segment results {pairs}, selected views {chosen}")
     if args.profile:
