@@ -89,6 +89,81 @@ _rosbags_mcap.DECOMPRESSORS.update({"": _plain_bounded, "zstd": _zstd_bounded,
                                     "lz4": _lz4_bounded})
 _DECOMPRESS = {"": _plain_bounded, "zstd": _zstd_bounded, "lz4": _lz4_bounded}
 
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_messages(chunk: Any, channel_map: dict[int, Any], start: int, stop: int,
+                    bio: Any) -> Any:
+    """Read one chunk as rosbags' ``storage_mcap.msgsrc`` (0.11.9) does, with less overhead.
+
+    Yields a chunk's sentinel (its start time, offset 0), then the messages of
+    ``channel_map``'s channels with ``start <= log time < stop``, sorted by log time, as
+    rosbags' ``Msg`` (log time, chunk offset, connection, bytes). rosbags parses each
+    record of the decompressed chunk through a BytesIO and copies every message's bytes
+    twice (a record, then its payload); this reads the headers in place
+    (``struct.unpack_from`` on the chunk) and copies a wanted payload once (about 0.1 ms
+    per 640 x 480 frame: ``bench/bench_bag_pairs.py``). Decompression (this module's
+    bounded table) and the chunk CRC check are rosbags' own calls, unchanged.
+    Hand-written: neither rosbags nor the mcap library has a cheaper chunk reader that
+    keeps rosbags' connections.
+    """
+    rb = _rosbags_mcap
+    yield rb.Msg(chunk.message_start_time, 0, None, None)
+    bio.seek(chunk.chunk_start_offset + 9 + 24)
+    crc = rb.deserialize_uint32(rb.read_exact(bio, 4))[0]
+    bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+    compressed = rb.read_exact(bio, chunk.compressed_size)
+    raw = memoryview(rb.decompress(compressed, chunk.compression, chunk.uncompressed_size,
+                                   crc))
+    end = chunk.uncompressed_size
+    pos = 0
+    messages = []
+    while pos < end:
+        if pos + _RECORD_HEAD.size > end:
+            raise rb.ReaderError(f"Truncated record at offset {pos} of the chunk at "
+                                 f"{chunk.chunk_start_offset}.")
+        op, size = _RECORD_HEAD.unpack_from(raw, pos)
+        body = pos + _RECORD_HEAD.size
+        pos = body + size
+        if pos > end:
+            raise rb.ReaderError(f"Truncated record at offset {body} of the chunk at "
+                                 f"{chunk.chunk_start_offset}: expected {size} bytes, got "
+                                 f"{end - body}.")
+        if op != 0x05:
+            continue
+        if size < _MESSAGE_HEAD.size:
+            raise rb.ReaderError(f"Truncated message record at offset {body} of the chunk at "
+                                 f"{chunk.chunk_start_offset}.")
+        channel_id, _, log_time, _ = _MESSAGE_HEAD.unpack_from(raw, body)
+        if start <= log_time < stop and channel_id in channel_map:
+            messages.append(rb.Msg(log_time, chunk.chunk_start_offset, channel_map[channel_id],
+                                   bytes(raw[body + _MESSAGE_HEAD.size:pos])))
+    yield from sorted(messages, key=lambda x: x.timestamp)
+
+
+def _same_msgsrc() -> bool:
+    """Whether rosbags' chunk reader is the one :func:`_chunk_messages` replaces."""
+    import inspect
+
+    rb = _rosbags_mcap
+    try:
+        params = list(inspect.signature(rb.msgsrc).parameters)
+        fields = rb.Msg._fields
+    except (AttributeError, TypeError, ValueError):
+        return False
+    return (params == ["chunk", "channel_map", "start", "stop", "bio"]
+            and fields == ("timestamp", "offset", "connection", "data")
+            and all(hasattr(rb, n) for n in ("read_exact", "deserialize_uint32", "decompress",
+                                             "ReaderError")))
+
+
+# McapReader.messages reads each chunk through the module's ``msgsrc``; another rosbags
+# version keeps its own.
+_ROSBAGS_MSGSRC = _rosbags_mcap.msgsrc  # (kept for the test that compares the two)
+if _same_msgsrc():
+    _rosbags_mcap.msgsrc = _chunk_messages
+
 
 def _mcap_summary(file: Path) -> Any:
     """The summary section of an MCAP file, or None when the mcap library cannot read it."""

@@ -211,6 +211,42 @@ def test_sharpness_is_lower_for_blurred_renders():
     assert blurred < 0.6 * soft
 
 
+def test_sharpness_percentiles_from_the_histogram_are_numpys_bit_for_bit():
+    """The histogram percentiles equal np.percentile of the float32 region (and its Sobel)."""
+    rng = np.random.default_rng(3)
+    for k in range(300):
+        h, w = (int(v) for v in rng.integers(3, 300, 2))
+        values = [rng.integers(0, 256, (h, w)), rng.integers(100, 103, (h, w)),
+                  rng.random((h, w)) ** 3 * 255][k % 3]
+        frame = np.zeros((h + 4, w + 6), np.uint8)
+        frame[2:2 + h, 3:3 + w] = values
+        roi = frame[2:2 + h, 3:3 + w]  # a strided view, as in sharpness
+        ref = np.percentile(roi.astype(np.float32), [5, 95])
+        assert det._percentiles_u8(roi, (5, 95)).tobytes() == ref.tobytes()
+        for dx, dy in ((1, 0), (0, 1)):
+            assert (cv2.Sobel(roi, cv2.CV_32F, dx, dy, ksize=3, scale=0.125).tobytes()
+                    == cv2.Sobel(roi.astype(np.float32), cv2.CV_32F, dx, dy, ksize=3,
+                                 scale=0.125).tobytes())
+
+
+def test_cross_ratio_error_matches_the_four_point_formula():
+    """grid_cross_ratio_error is (AC BD) / (BC AD) - 4/3 over every run, bit for bit."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        rows, cols = (int(v) for v in rng.integers(1, 10, 2))
+        u, v = np.meshgrid(np.arange(cols), np.arange(rows))
+        grid = np.stack([u, v], -1) * rng.uniform(3, 60) + rng.normal(0, 0.3, (rows, cols, 2))
+        worst = 0.0
+        for g in (grid, grid.swapaxes(0, 1)):
+            for r in range(g.shape[0]):
+                for c in range(g.shape[1] - 3):
+                    a, b, cc, d = g[r, c:c + 4]
+                    n = np.linalg.norm
+                    cr = n(a - cc) * n(b - d) / (n(b - cc) * n(a - d))
+                    worst = max(worst, float(abs(cr - 4.0 / 3.0)))
+        assert det.grid_cross_ratio_error(grid) == worst
+
+
 def bench_pose(distance, tilt_deg, rng):
     """bench/bench_subpix_window.py's board_pose: random tilt axis and roll."""
     ax = rng.normal(size=2)
