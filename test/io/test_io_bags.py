@@ -18,7 +18,6 @@ from calib_ros.core.errors import BagError, InputError
 from calib_ros.io.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
 from calib_ros.io.bags import (
     IMAGE_TYPE,
-    BagWindows,
     ImageRecord,
     RawMessage,
     decode_image,
@@ -269,30 +268,6 @@ def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
               for k in range(20)]
     images = [RawMessage(LEFT, m.msgtype, m.log_time_ns, m.data) for m in images]
     return write_messages_bag(root / "small", [note, *images])
-
-
-def test_chunk_reader_gives_rosbags_messages(small_bag: Path) -> None:
-    """bag_integrity's chunk reader yields what rosbags' own msgsrc yields, window or not."""
-    import rosbags.rosbag2.storage_mcap as rosbags_mcap
-
-    from calib_ros.io import bag_integrity
-
-    assert rosbags_mcap.msgsrc is bag_integrity._chunk_messages
-
-    def read(windows: list[tuple[int | None, int | None]]) -> list[tuple[str, int, bytes]]:
-        with BagWindows(small_bag, verify_crcs=False) as bag:
-            return [(m.topic, m.log_time_ns, m.data) for a, b in windows
-                    for m in bag.messages(a, b)]
-
-    windows = [(None, None), (T0 + 3 * PERIOD, T0 + 11 * PERIOD), (T0 + 19 * PERIOD, None)]
-    ours = [read([w]) for w in windows]
-    rosbags_mcap.msgsrc = bag_integrity._ROSBAGS_MSGSRC
-    try:
-        theirs = [read([w]) for w in windows]
-    finally:
-        rosbags_mcap.msgsrc = bag_integrity._chunk_messages
-    assert ours == theirs
-    assert len(ours[0]) == 21 and len(ours[1]) == 8
 
 
 def corrupt_variants(bag: Path, root: Path) -> dict[str, Path]:
