@@ -420,8 +420,7 @@ class _Problem:
             cols = np.r_[cols, np.arange(self.rig_slice.start, self.rig_slice.stop)]
         return cols
 
-    def jacobian(self, x: FloatArray,
-                 blocks: Sequence[CameraBlocks] | None = None) -> csr_matrix:
+    def jacobian(self, x: FloatArray) -> csr_matrix:
         """Analytic sparse Jacobian of :meth:`residuals` (2 rows per observation).
 
         The solver does not use it (:func:`_normal_equations` sums the blocks): tests
@@ -429,13 +428,11 @@ class _Problem:
 
         Args:
             x: the flat parameter vector.
-            blocks: :meth:`camera_blocks` at ``x`` when already computed.
         """
         from scipy.sparse import coo_matrix, csr_matrix
 
-        blocks = self.camera_blocks(x) if blocks is None else blocks
         vals = []
-        for b in blocks:
+        for b in self.camera_blocks(x):
             dense = [b.intr, b.pose] if b.rig is None else [b.intr, b.rig, b.pose]
             vals.append(np.concatenate(dense, axis=2).ravel())
         shape = (sum(self.n_res), self.n_params)
@@ -777,8 +774,8 @@ def refine(cameras: Sequence[CameraModel], views: Sequence[ViewData], *,
     """Jointly refine intrinsics, distortion, view poses (and the stereo rig).
 
     Minimizes sum ||m_ij - proj(K, D, R_i, t_i, M_j)||^2 (METHODS.md section 3,
-    maximum likelihood) with an adaptive-damping trust-region solver and the analytic
-    sparse Jacobian (:meth:`_Problem.jacobian`).
+    maximum likelihood) by Levenberg-Marquardt with Schur-complement steps on the view
+    poses (:func:`_solve`, METHODS.md eq. 8.1) over the analytic Jacobian's blocks.
 
     Args:
         cameras: initial camera 0 (and camera 1 for stereo).

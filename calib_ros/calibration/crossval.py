@@ -150,6 +150,22 @@ def default_folds(n_views: int) -> int:
     return DEFAULT_FOLDS if n_views >= MIN_VIEWS_DEFAULT else 0
 
 
+def max_folds(n_views: int, folds: int) -> int:
+    """The most folds, at most ``folds``, that keep 3 training views in every fold.
+
+    0 or 1 means ``n_views`` cannot be cross-validated.
+    """
+    k = min(folds, n_views)
+    while k >= 2 and not _trains_enough(n_views, k):
+        k -= 1
+    return k
+
+
+def _trains_enough(n_views: int, folds: int) -> bool:
+    """Whether every fold of :func:`fold_indices` keeps at least 3 views to fit."""
+    return n_views - -(-n_views // folds) >= 3
+
+
 def fold_indices(n_views: int, folds: int) -> list[NDArray[np.int64]]:
     """Assign views to folds: view ``i`` is held out in fold ``i mod folds``.
 
@@ -165,7 +181,7 @@ def fold_indices(n_views: int, folds: int) -> list[NDArray[np.int64]]:
     """
     if folds < 2:
         raise InputError(f"cross-validation needs at least 2 folds, got {folds}")
-    if n_views - -(-n_views // folds) < 3:
+    if not _trains_enough(n_views, folds):
         raise InputError(f"{n_views} views cannot be cross-validated with {folds} folds (each "
                          "fold must keep at least 3 views to fit); use fewer folds or "
                          "--no-cross-validation")
@@ -630,4 +646,5 @@ __all__ = [
     "halves_check",
     "held_out_epipolar",
     "held_out_reprojection",
+    "max_folds",
 ]

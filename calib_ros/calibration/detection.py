@@ -229,10 +229,11 @@ def _cv_flags(options: DetectorOptions) -> _CvFlags:
                     sb_exhaustive=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE | acc)
 
 
-#: Search steps of each method, in order, when ``DetectorOptions.thorough`` (stills) and the
-#: method is the first one tried; a stream's fast step of each method is the method itself
+#: Search steps of each method, in order, when ``DetectorOptions.thorough`` (stills, and a
+#: stream's look after one that had the board: :class:`DetectionHint`) and the method is the
+#: first one tried; otherwise a stream's step of each method is the method itself
 #: (``classic`` = ADAPTIVE_THRESH | NORMALIZE_IMAGE | FAST_CHECK, ``sb`` = SB with
-#: NORMALIZE_IMAGE), and the steps here but that one are its retry once it lost its board.
+#: NORMALIZE_IMAGE).
 #: ``classic_full`` = the classic detector without FAST_CHECK, ``sb_plain`` = SB with flags
 #: 0, ``sb_exhaustive`` = SB with EXHAUSTIVE | NORMALIZE_IMAGE (``CALIB_CB_ACCURACY`` added
 #: to the SB steps with ``sb_accuracy``). Which flags find which real board, and their time
@@ -527,7 +528,6 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         steps = [*THOROUGH_STEPS[methods[0]], *(FALLBACK_STEPS[m] for m in methods[1:])]
     else:
         steps = list(methods)
-    first = steps[0] if steps else ""
     for step in steps:
         if step.startswith("classic"):
             found, corners = cv2.findChessboardCorners(
@@ -539,7 +539,7 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
             pts = np.asarray(corners, float).reshape(-1, 2)
             if scale < 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / s
                 return (pts + 0.5) / scale - 0.5, "coarse"
-            if step != first:
+            if step != steps[0]:
                 _log.debug("chessboard found by the %s search step", step)
             return pts, "classic" if step.startswith("classic") else "sb"
     return None

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from calib_ros.calibration.calibrate import CalibrationOptions, QualityGate, calibrate_mono
-from calib_ros.calibration.crossval import DEFAULT_FOLDS, cross_validate_mono
+from calib_ros.calibration.crossval import DEFAULT_FOLDS, cross_validate_mono, max_folds
 from calib_ros.core.camera import CameraModel, ParameterMask
 from calib_ros.core.errors import CalibError
 from calib_ros.core.observations import Detection
@@ -168,9 +168,7 @@ def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
             f"{top:.0f} deg (a pinhole model stops short of 90 deg; equidistant beyond "
             f"{PINHOLE_MAX_HALF_FIELD_DEG:.0f} deg)"), half, top)
     n = min(len(d) for d in cameras)
-    k = min(folds, n)
-    while k >= 2 and n - -(-n // k) < 3:
-        k -= 1
+    k = max_folds(n, folds)
     if k < 2:
         return ModelChoice("plumb_bob", (
             f"the image's left/right edge {half:.0f} deg off the axis: a pinhole lens; {n} "

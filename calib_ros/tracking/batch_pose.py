@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.information import determined
+from calib_ros.core.rotation import skew
 from calib_ros.tracking.reprojection import rig_constants
 
 FloatArray = NDArray[np.float64]
@@ -242,15 +243,8 @@ class BatchReprojection:
     def __init__(self, left: CameraModel, right: CameraModel, R: FloatArray,
                  T: FloatArray) -> None:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
-        tx, ty, tz = self._T
-        self._E = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]]) @ self._R
+        self._E = skew(self._T) @ self._R
         self._zero = np.zeros(3)
-        self._arange = np.arange(0)
-
-    def _rows(self, n: int) -> IntArray:
-        if len(self._arange) < n:
-            self._arange = np.arange(2 * n)
-        return self._arange[:n]
 
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.

@@ -42,8 +42,8 @@ _MAX_EXTRAPOLATION = 2.0
 _ARANGE4 = np.arange(4)
 
 
-def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
-    """np.unique(sorted_ids, return_index=True, return_counts=True) of a sorted array."""
+def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
+    """np.unique(sorted_ids, return_counts=True) of a sorted array."""
     # (np.unique's generality costs more than this on a frame's few bodies)
     values: list[int] = []
     first: list[int] = []
@@ -51,9 +51,8 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
         if not values or v != values[-1]:
             values.append(v)
             first.append(i)
-    starts = np.array(first, np.int64)
-    return (np.array(values, np.int64), starts,
-            np.diff(np.append(starts, len(sorted_ids))))
+    return (np.array(values, np.int64),
+            np.diff(np.append(np.array(first, np.int64), len(sorted_ids))))
 
 
 class BatchedFiducials:
@@ -316,7 +315,7 @@ class BatchedFiducials:
         rows = rows[np.argsort(body_of[rows], kind="stable")]
         kb = body_of[rows]
         model_tri = self._model_of[kb, pid[rows]]
-        ks, _, n_tri = _runs(kb)
+        ks, n_tri = _runs(kb)
         good = n_tri >= 3
         if not good.any():
             return R0, t0, has_start

@@ -243,7 +243,16 @@ def test_tracker_triangulates_on_demand_what_the_eager_path_gives(rendered: tupl
     last = results[-1]
     assert not last.cloud.ready  # not triangulated yet (warm starts)
     X, C = last.points, last.point_covariances
-    assert last.cloud.ready and len(X) == len(last.point_body) > 0
+    assert len(X) == len(last.point_body) > 0
+    # the eager path: a tracker that triangulates inside every frame (Kabsch starts asked)
+    eager = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
+    eager._needs_kabsch = lambda *a: True  # type: ignore[method-assign]
+    ref = [eager.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)][-1]
+    assert ref.cloud.ready  # triangulated in the frame
+    np.testing.assert_array_equal(X, ref.points)
+    np.testing.assert_array_equal(C, ref.point_covariances)
+    np.testing.assert_array_equal(last.point_body, ref.point_body)
+    np.testing.assert_array_equal(last.point_ids, ref.point_ids)
     for k, b in enumerate(last.bodies):
         sel = last.point_body == k
         # the triangulated centres lie on the fitted pose's model points (within noise)
