@@ -75,9 +75,10 @@ def _load_truth(bag: Path | None, board: Target | None,
         raise InputError("`compare_truth` needs a truth.yaml in or beside the bag")
     if path is None or not (compare_truth or board is None):
         return None
-    # A synthetic bag's truth.yaml holds every frame's corners (MBs): read once, when used.
-    from calib_ros.io.truth import load_yaml_mapping
-    return load_yaml_mapping(path)
+    # A synthetic bag's truth.yaml holds every frame's corners (MBs): read once, when
+    # used, and only what comes before them.
+    from calib_ros.io.truth import load_truth_header
+    return load_truth_header(path)
 
 
 def _board(board: Target | None, truth: Mapping[str, Any] | None) -> Target:

@@ -31,7 +31,9 @@ def truth_errors(result: Calibration, truth_mapping: Mapping[str, Any]) -> dict[
     """Errors of a result against a synthetic bag's truth.yaml (value and in sigmas)."""
     from calib_ros.io.truth import truth_from_mapping
 
-    truth = truth_from_mapping(dict(truth_mapping))
+    # the cameras and the stereo pose are all it needs: a header without the per-frame
+    # list (io.truth.load_truth_header) will do
+    truth = truth_from_mapping({"frames": [], **truth_mapping})
 
     def cam_err(cal: MonoCalibration, true: Any) -> dict[str, Any]:
         est = cal.camera

@@ -154,9 +154,9 @@ def _target(args: argparse.Namespace) -> Target | None:
         return None
     known: dict[str, Any] = {}
     if truth is not None and not _board_complete(args):
-        from calib_ros.io.truth import load_yaml_mapping
+        from calib_ros.io.truth import load_truth_header
 
-        known = dict(load_yaml_mapping(truth).get("board") or {})
+        known = dict(load_truth_header(truth).get("board") or {})
     board = args.board or str(known.get("type", "chessboard"))
     if known.get("type", board) != board:
         known = {}

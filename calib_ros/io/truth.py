@@ -23,6 +23,7 @@ visible corners, pixel (0, 0) = centre of the top-left pixel. The ``left``,
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +37,7 @@ from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import rotvec_to_matrix
 from calib_ros.core.targets import Target, target_from_description
-from calib_ros.io.yaml_util import load_yaml_file
+from calib_ros.io.yaml_util import load_yaml_file, load_yaml_text, read_yaml_text
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -318,6 +319,35 @@ def load_yaml_mapping(path: Path | str) -> dict[str, Any]:
     return data
 
 
+#: A top-level key at the start of a line (not an item, an indented line or a comment).
+_TOP_KEY = re.compile(r"^[^\s#\-][^\n]*:", re.MULTILINE)
+
+
+def load_truth_header(path: Path | str) -> dict[str, Any]:
+    """A truth.yaml's mapping without its ``frames`` list: cameras, stereo, board, render.
+
+    A long render's truth.yaml holds every frame's corners (3.4 MB for 20 s at 30 Hz, 3 s
+    to parse); calibration reads only the keys before ``frames``. When ``frames`` is the
+    last top-level key (as :func:`write_truth` writes it), only the text before it is
+    parsed; otherwise the whole file is. ``frames`` is then absent from the result.
+
+    Raises:
+        InputError: missing/unreadable file, invalid YAML, or not a mapping.
+    """
+    p = Path(path)
+    text = read_yaml_text(p)
+    start = re.search(r"^frames:", text, re.MULTILINE)
+    if start is not None:
+        line_end = text.find("\n", start.start())
+        if line_end >= 0 and _TOP_KEY.search(text, line_end + 1) is None:
+            text = text[:start.start()]
+    data = load_yaml_text(text, source=str(p))
+    if not isinstance(data, dict):
+        raise InputError(f"{p} must hold a YAML mapping, got {type(data).__name__}")
+    data.pop("frames", None)
+    return data
+
+
 def read_truth(path: Path | str) -> Truth:
     """Read a truth.yaml (a file, or a bag folder holding one).
 
@@ -395,6 +425,7 @@ __all__ = [
     "Truth",
     "camera_from_mapping",
     "camera_to_mapping",
+    "load_truth_header",
     "load_yaml_mapping",
     "read_truth",
     "tracking_truth_from_mapping",

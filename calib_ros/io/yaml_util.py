@@ -90,6 +90,15 @@ def load_yaml_text(text: str, *, source: str = "<text>",
 
 def load_yaml_file(path: str | Path, *, error: type[InputError] = InputError) -> Any:
     """Read and parse a YAML file (see :func:`load_yaml_text`); regular files only."""
+    return load_yaml_text(read_yaml_text(path, error=error), source=str(path), error=error)
+
+
+def read_yaml_text(path: str | Path, *, error: type[InputError] = InputError) -> str:
+    """The text of a YAML file, unparsed: a regular file within :data:`MAX_YAML_BYTES`.
+
+    Raises:
+        InputError (or ``error``): missing, not a regular file, too large or unreadable.
+    """
     p = Path(path)
     if not p.exists():
         raise error(f"{p}: no such file")
@@ -103,7 +112,7 @@ def load_yaml_file(path: str | Path, *, error: type[InputError] = InputError) ->
         raise error(f"{p}: no such file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise error(f"{p}: cannot read ({err})") from None
-    return load_yaml_text(text, source=str(p), error=error)
+    return text
 
 
-__all__ = ["MAX_YAML_BYTES", "load_yaml_file", "load_yaml_text"]
+__all__ = ["MAX_YAML_BYTES", "load_yaml_file", "load_yaml_text", "read_yaml_text"]

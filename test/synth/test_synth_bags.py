@@ -98,3 +98,20 @@ def test_bag_corners_detected_by_opencv_match_truth(bag: tuple[str, Path]) -> No
     d = np.concatenate(errors)
     # measured: median 0.058-0.069 px, max 0.14-0.22 px (noise 0.5, blur 0.6)
     assert np.median(d) < 0.15 and d.max() < 0.3, (np.median(d), d.max())
+
+
+def test_truth_header_is_the_mapping_without_frames(bag: tuple[str, Path],
+                                                    tmp_path: Path) -> None:
+    """load_truth_header parses only the text before ``frames`` and gives the same keys."""
+    from calib_ros.io.truth import load_truth_header, load_yaml_mapping
+
+    path = bag[1] / "truth.yaml"
+    full = load_yaml_mapping(path)
+    assert full["frames"]
+    header = load_truth_header(path)
+    assert header == {k: v for k, v in full.items() if k != "frames"}
+    # a key after the frames (a hand-edited file): the whole file is parsed
+    edited = tmp_path / "truth.yaml"
+    edited.write_text(path.read_text() + "note: hand-edited\n")
+    assert load_truth_header(edited)["note"] == "hand-edited"
+    assert "frames" not in load_truth_header(edited)
