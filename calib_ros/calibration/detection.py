@@ -101,6 +101,18 @@ MIN_COARSE_SPACING_PX = 10.0
 #: findChessboardCornersSB found all in 18.1 ms; on larger boards it found all in 2.2 ms.
 SB_FIRST_MAX_SPACING_PX = 12.0
 
+#: The sector-based detector's second opinion on a classic grid the cross-ratio test
+#: refused searches first a crop around that grid's corners (they lie on the board), grown
+#: by this many of its largest corner spacings on every side (the board's outer squares),
+#: then the whole image when the crop has no board. Its cost grows with the area searched:
+#: 10-19 ms instead of 74-95 ms on the refused grids of bench_offline's 20 s bag, and after
+#: ``cornerSubPix`` the same corners within 0.025 px. (A crop around a stream's last board,
+#: for the sector-based detector tried first on small boards, was tried too: 10 of its 11
+#: crops missed on bench_offline's bags, the board having moved between the looks.)
+SB_CROP_MARGIN_SPACINGS = 2.5
+#: A crop larger than this fraction of the image is not worth it: the whole image is searched.
+SB_CROP_MAX_AREA = 0.5
+
 #: Corner spacing, px, down to which ``DetectorOptions.max_cross_ratio_error`` applies as
 #: is; closer corners scale it by this / spacing (noisy renders of far boards, corners 3.5-6
 #: px apart, exceed 0.1 while within 1 px of the truth:
@@ -502,6 +514,46 @@ class DetectionHint:
     found: bool = False
 
 
+def _board_box(pts: FloatArray, pattern: ChessboardPattern,
+               ) -> tuple[float, float, float, float, float]:
+    """(x0, y0, x1, y1, largest corner spacing) of a grid's corners, px."""
+    grid = pts.reshape(pattern.rows, pattern.cols, 2)
+    spacing = float(np.nanmax(_grid_spacing(grid)))
+    lo, hi = np.nanmin(pts, axis=0), np.nanmax(pts, axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), spacing
+
+
+def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
+                  options: DetectorOptions, box: tuple[float, float, float, float, float],
+                  ) -> FloatArray | None:
+    """The sector-based detector on a crop of ``gray`` around ``box`` (see
+    :data:`SB_CROP_MARGIN_SPACINGS`); None when the crop is too large or has no board.
+
+    Args:
+        gray: (H, W) uint8 image.
+        pattern: the chessboard.
+        options: detector options (``sb_accuracy``).
+        box: (x0, y0, x1, y1, spacing) where the board is, px (:func:`_board_box`).
+
+    Returns:
+        (N, 2) corners in full-image pixels, or None.
+    """
+    x0, y0, x1, y1, spacing = box
+    margin = SB_CROP_MARGIN_SPACINGS * spacing
+    h, w = gray.shape
+    c0, r0 = max(int(x0 - margin), 0), max(int(y0 - margin), 0)
+    c1, r1 = min(int(np.ceil(x1 + margin)) + 1, w), min(int(np.ceil(y1 + margin)) + 1, h)
+    if not (np.isfinite(margin) and c1 > c0 and r1 > r0) or (
+            (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h):
+        return None
+    found, corners = cv2.findChessboardCornersSB(
+        np.ascontiguousarray(gray[r0:r1, c0:c1]), (pattern.cols, pattern.rows),
+        flags=_cv_flags(options).sb)
+    if not found or corners is None:
+        return None
+    return np.asarray(corners, float).reshape(-1, 2) + (c0, r0)
+
+
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                      options: DetectorOptions, *, scale: float = 1.0,
                      methods: tuple[str, ...]) -> tuple[FloatArray, str] | None:
@@ -595,7 +647,9 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     if refined is None and found[1] != "sb" and options.method == "auto":
         # A mis-assembled classic grid: the sector-based detector, which finds the
         # board by its squares' corners as a whole, is the second opinion.
-        again = _find_chessboard(gray, pattern, options, methods=("sb",))
+        near = _find_sb_near(gray, pattern, options, _board_box(found[0], pattern))
+        again = (near, "sb") if near is not None else _find_chessboard(
+            gray, pattern, options, methods=("sb",))
         refined = None if again is None else _refined_grid(gray, pattern, options, *again)
     return refined
 
@@ -951,6 +1005,7 @@ __all__ = [
     "METHODS",
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
+    "SB_CROP_MARGIN_SPACINGS",
     "SB_FIRST_MAX_SPACING_PX",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",

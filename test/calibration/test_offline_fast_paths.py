@@ -875,6 +875,41 @@ def test_a_misassembled_classic_grid_gets_the_sb_second_opinion(
     assert np.abs(off.image_points - near_board.uv).max() > 10.0
 
 
+def test_the_second_opinion_searches_a_crop_around_the_refused_grid_first(
+    far_board: Rendered, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The sector-based detector runs on a crop around the refused grid (cheaper: its cost
+    grows with the area), with the corners the whole image gives, and on the whole image
+    only when the crop has no board."""
+    wrong = _misassembled(far_board.uv.reshape(6, 9, 2), "rows")
+    monkeypatch.setattr(det.cv2, "findChessboardCorners", FakeFinder(wrong))
+    real_sb = det.cv2.findChessboardCornersSB
+    shapes: list[tuple[int, ...]] = []
+
+    def sb(image: NDArray[np.uint8], pattern_size: tuple[int, int],
+           flags: int = 0) -> tuple[bool, NDArray[np.float32]]:
+        shapes.append(image.shape)
+        return real_sb(image, pattern_size, flags=flags)
+
+    monkeypatch.setattr(det.cv2, "findChessboardCornersSB", sb)
+    found = detect(far_board.image, BOARD)
+    assert found is not None and len(shapes) == 1
+    h, w = far_board.image.shape
+    assert shapes[0][0] * shapes[0][1] <= det.SB_CROP_MAX_AREA * h * w
+    whole = detect(far_board.image, BOARD, options=DetectorOptions(method="sb"))
+    assert whole is not None and shapes[1] == (h, w)
+    assert np.abs(found.image_points - whole.image_points).max() < 0.03
+    assert np.abs(found.image_points - far_board.uv).max() < 0.1
+    # a crop without the board (the refused grid elsewhere): then the whole image
+    elsewhere = wrong + (0.9 * w - wrong[..., 0].max(), 0.0)  # moved right, off the board
+    assert elsewhere[..., 0].min() > far_board.uv[:, 0].max() + 3 * 14
+    shapes.clear()
+    monkeypatch.setattr(det.cv2, "findChessboardCorners", FakeFinder(elsewhere))
+    again = detect(far_board.image, BOARD)
+    assert again is not None and [s == (h, w) for s in shapes] == [False, True]
+    np.testing.assert_array_equal(again.image_points, whole.image_points)
+
+
 def test_without_a_good_second_opinion_the_board_is_not_found(
     near_board: Rendered, monkeypatch: pytest.MonkeyPatch
 ) -> None:
