@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_offline import bag_path  # noqa: E402
+from bench_offline import RIGS, bag_path  # noqa: E402
 
 from calib_ros.calibration import detection as det  # noqa: E402
 from calib_ros.calibration.segments import _track_back  # noqa: E402
@@ -157,7 +157,9 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--rate", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resolution", choices=sorted(RIGS), default="640x480")
     args = ap.parse_args()
+    args.render_seconds = args.duration  # bench_offline's bag: one render, never repeated
     bag = bag_path(args)
     target = read_truth(bag / "truth.yaml").target()
     lefts: list[tuple[int, np.ndarray]] = []

@@ -365,7 +365,8 @@ def _choose_model(views: CollectedViews, target: Target,
     if target.name == "trihedral":
         return ModelChoice("plumb_bob", "trihedral target: one image, no model comparison "
                            "(give --model for another)", float("nan"), float("nan"))
-    return choose_model(detections_of(views), target, robust=settings.robust)
+    return choose_model(detections_of(views), target,
+                        options_for=lambda m: replace(settings, model=m).options())
 
 
 def _cross_validate(views: CollectedViews, target: Target, result: Calibration,

@@ -219,7 +219,8 @@ class ViewCollector:
             from calib_ros.calibration.model_choice import choose_model
 
             choice = choose_model([[a for a, _ in views], [b for _, b in views]], self.target,
-                                  robust=options.robust)
+                                  options_for=lambda m: self.options_from(
+                                      model=m, robust=options.robust, gate=options.gate))
             self.model_choice = choice
             options = self.options_from(model=choice.model, robust=options.robust,
                                         gate=options.gate)

@@ -526,8 +526,9 @@ def _board_box(pts: FloatArray, pattern: ChessboardPattern,
 def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
                   options: DetectorOptions, box: tuple[float, float, float, float, float],
                   ) -> FloatArray | None:
-    """The sector-based detector on a crop of ``gray`` around ``box`` (see
-    :data:`SB_CROP_MARGIN_SPACINGS`); None when the crop is too large or has no board.
+    """The sector-based detector on a crop of ``gray`` around ``box``.
+
+    See :data:`SB_CROP_MARGIN_SPACINGS`; None when the crop is too large or has no board.
 
     Args:
         gray: (H, W) uint8 image.
@@ -551,7 +552,7 @@ def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         flags=_cv_flags(options).sb)
     if not found or corners is None:
         return None
-    return np.asarray(corners, float).reshape(-1, 2) + (c0, r0)
+    return np.asarray(corners, float).reshape(-1, 2) + np.array([c0, r0], float)
 
 
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,

@@ -9,7 +9,8 @@
    :data:`PINHOLE_MAX_HALF_FIELD_DEG` across the width, or with a corner beyond
    :data:`PINHOLE_MAX_CORNER_DEG`, ``equidistant`` is chosen without comparison.
 2. **Held-out error.** Otherwise plumb_bob (k3 held at 0, as ``--model plumb_bob``) and
-   rational_polynomial are fitted too, and each of the three is k-fold cross-validated
+   rational_polynomial are fitted too (every candidate with the final solve's settings:
+   ``--fix``, ``--free-skew``, ``--equal-focal``), and each of the three is k-fold cross-validated
    (:func:`calib_ros.calibration.crossval.cross_validate_mono`, held-out corners with each
    held-out pose refitted, METHODS.md eq. 9.1). The simplest model, in the order
    plumb_bob (4 distortion terms), equidistant (4), rational_polynomial (8), whose held-out
@@ -23,8 +24,9 @@ test alone (plumb_bob for a narrow lens).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -81,8 +83,14 @@ class ModelChoice:
                 "held_out_px": dict(self.held_out_px), "folds": self.folds}
 
 
+#: How a candidate model's fit is set up: model name -> the final solve's options for it.
+OptionsFor = Callable[[str], CalibrationOptions]
+
+
 def candidate_options(model: str, *, robust: bool = True) -> CalibrationOptions:
-    """The options a candidate is fitted with: ``--model MODEL``'s mask, the gate off.
+    """The default options of a candidate, the quality gate off.
+
+    ``--model MODEL``'s mask: k3 held at 0 for plumb_bob, every term of the others free.
 
     Args:
         model: a REP 104 model name.
@@ -91,6 +99,11 @@ def candidate_options(model: str, *, robust: bool = True) -> CalibrationOptions:
     fix = ("k3",) if model == "plumb_bob" else ()
     return CalibrationOptions(model=model, mask=ParameterMask(fix_distortion=fix),
                               robust=robust, gate=QualityGate(enabled=False))
+
+
+def _candidate(options_for: OptionsFor, model: str) -> CalibrationOptions:
+    """A candidate's options: the final solve's for that model, the quality gate off."""
+    return replace(options_for(model), gate=QualityGate(enabled=False))
 
 
 def _angles_deg(camera: CameraModel, uv: np.ndarray) -> np.ndarray:
@@ -117,12 +130,13 @@ def field_of(camera: CameraModel, detections: Sequence[Detection]) -> tuple[floa
 
 
 def _held_out(cameras: Sequence[Sequence[Detection]], target: Target, model: str,
-              folds: int, robust: bool, fits: Sequence[MonoCalibration] | None = None) -> float:
+              folds: int, options_for: OptionsFor,
+              fits: Sequence[MonoCalibration] | None = None) -> float:
     """Pooled k-fold held-out RMS (px) of ``model`` over the cameras' views; NaN on failure.
 
     ``fits``: the model's fits of all views of each camera, when already made.
     """
-    options = candidate_options(model, robust=robust)
+    options = _candidate(options_for, model)
     sq, n = 0.0, 0
     for i, dets in enumerate(cameras):
         try:
@@ -139,14 +153,19 @@ def _held_out(cameras: Sequence[Sequence[Detection]], target: Target, model: str
 
 
 def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
-                 robust: bool = True, folds: int = DEFAULT_FOLDS) -> ModelChoice:
+                 robust: bool = True, folds: int = DEFAULT_FOLDS,
+                 options_for: OptionsFor | None = None) -> ModelChoice:
     """Choose plumb_bob, rational_polynomial or equidistant for the views of a camera or rig.
 
     Args:
         cameras: per camera (one, or left and right), its detections.
         target: the planar target.
-        robust: robust fits (as the final solve).
+        robust: robust fits (as the final solve), when ``options_for`` is not given.
         folds: k of the held-out comparison (fewer when there are few views).
+        options_for: the final solve's options for a model (the user's held coefficients,
+            skew and focal settings; a held coefficient a model lacks is ignored, as in the
+            final solve); every candidate is fitted with them, the quality gate off.
+            Default: :func:`candidate_options`.
 
     Returns:
         The choice with its figures.
@@ -155,7 +174,9 @@ def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
         NotEnoughViewsError, SolverError: the equidistant fit failed (no calibration is
             possible from these views).
     """
-    fisheye = [calibrate_mono(d, target, options=candidate_options("equidistant", robust=robust))
+    if options_for is None:
+        options_for = partial(candidate_options, robust=robust)
+    fisheye = [calibrate_mono(d, target, options=_candidate(options_for, "equidistant"))
                for d in cameras]
     fields = [field_of(f.camera, d) for f, d in zip(fisheye, cameras, strict=True)]
     # the wider camera; a NaN (edge rays the fit cannot invert) must not hide the other's
@@ -174,7 +195,7 @@ def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
             f"the image's left/right edge {half:.0f} deg off the axis: a pinhole lens; {n} "
             "views are too few to "
             "compare the models out of sample"), half, top)
-    held = {m: _held_out(cameras, target, m, k, robust,
+    held = {m: _held_out(cameras, target, m, k, options_for,
                          fisheye if m == "equidistant" else None) for m in CANDIDATES}
     finite = [v for v in held.values() if np.isfinite(v)]
     if not finite:
@@ -191,5 +212,5 @@ def choose_model(cameras: Sequence[Sequence[Detection]], target: Target, *,
         half, top, held, k)
 
 
-__all__ = ["AUTO", "CANDIDATES", "ModelChoice", "candidate_options", "choose_model",
-           "field_of"]
+__all__ = ["AUTO", "CANDIDATES", "ModelChoice", "OptionsFor", "candidate_options",
+           "choose_model", "field_of"]

@@ -49,6 +49,34 @@ def test_a_normal_lens_chooses_plumb_bob_through_the_api_and_records_why() -> No
         SolveSettings(model="auto").options()  # never solved unresolved
 
 
+def test_every_candidate_is_fitted_with_the_users_settings(monkeypatch) -> None:
+    """--model auto --fix p1 p2 --equal-focal: the comparison fits each model as the final
+    solve would (held coefficients, one focal length), with the quality gate off."""
+    import calib_ros.calibration.model_choice as mc
+
+    seen: list[tuple[str, tuple[str, ...], bool, bool]] = []
+
+    def record(fit):
+        def wrapped(*args, options, **kw):
+            seen.append((options.model, options.mask.fix_distortion, options.mask.equal_focal,
+                         options.gate.enabled))
+            return fit(*args, options=options, **kw)
+        return wrapped
+
+    monkeypatch.setattr(mc, "calibrate_mono", record(mc.calibrate_mono))
+    monkeypatch.setattr(mc, "cross_validate_mono", record(mc.cross_validate_mono))
+    left = [a for a, _ in stereo_views(7, n=12)]
+    views = CollectedViews(tuple((d, None) for d in left), {}, left[0].image_size, None,
+                           0.0, 0, None, len(left))
+    run = solve(CollectedInput(views=views, target=BOARD, source={}),
+                SolveSettings(model="auto", fix=("p1", "p2"), equal_focal=True,
+                              cross_validation=False))
+    assert {m for m, *_ in seen} == {"plumb_bob", "equidistant", "rational_polynomial"}
+    assert all(tuple(rest) == (("p1", "p2"), True, False) for _, *rest in seen), seen
+    camera = run.result.camera  # type: ignore[union-attr]
+    assert camera.fx == camera.fy and camera.D[2] == camera.D[3] == 0.0
+
+
 def test_the_calibrator_node_accepts_auto_and_its_collector_chooses_at_each_solve() -> None:
     from calib_ros.ros.calibrator_config import CalibratorConfig
 

@@ -901,7 +901,7 @@ def test_the_second_opinion_searches_a_crop_around_the_refused_grid_first(
     assert np.abs(found.image_points - whole.image_points).max() < 0.03
     assert np.abs(found.image_points - far_board.uv).max() < 0.1
     # a crop without the board (the refused grid elsewhere): then the whole image
-    elsewhere = wrong + (0.9 * w - wrong[..., 0].max(), 0.0)  # moved right, off the board
+    elsewhere = wrong + np.array([0.9 * w - wrong[..., 0].max(), 0.0])  # right, off the board
     assert elsewhere[..., 0].min() > far_board.uv[:, 0].max() + 3 * 14
     shapes.clear()
     monkeypatch.setattr(det.cv2, "findChessboardCorners", FakeFinder(elsewhere))
