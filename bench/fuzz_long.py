@@ -19,7 +19,8 @@ from pathlib import Path
 
 from hypothesis import HealthCheck, Phase, given, seed, settings
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "test"))
+_TEST = Path(__file__).resolve().parent.parent / "test"
+sys.path[:0] = [str(_TEST / "system"), str(_TEST)]  # test_fuzz.py and the helpers it imports
 
 import test_fuzz  # the registry of properties (path set above)
 
