@@ -14,7 +14,7 @@ prints, for every constant the docstrings of ``calib_ros/calibration/selection.p
 2. OpenCV's classic detector on the half-resolution image, by the board's corner spacing
    (full resolution): how often it finds the board (``MIN_COARSE_SPACING_PX``).
 3. Classic vs sector-based (``findChessboardCornersSB``) detectors at full resolution, on
-   boards with corners closer than ``SB_FIRST_MAX_SPACING_PX`` and farther: found counts,
+   boards with corners closer than 12 px (``SMALL_SPACING_PX``) and farther: found counts,
    mean time, mean time of the classic detector's failures.
 4. ``grid_cross_ratio_error`` of refined classic grids that agree with the sector-based
    detector (within 1 px) and of those that do not (``max_cross_ratio_error``).
@@ -48,6 +48,9 @@ from calib_ros.calibration.selection import (  # noqa: E402
 )
 from calib_ros.io.bags import decode_image, iter_raw  # noqa: E402
 from calib_ros.io.truth import read_truth  # noqa: E402
+
+#: Corner spacing (px) below which part 3 calls a board small.
+SMALL_SPACING_PX = 12.0
 
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
 
@@ -115,7 +118,7 @@ def classic_vs_sb(images: list[np.ndarray], target: object) -> None:
         t = time.perf_counter()
         ok_c = cv2.findChessboardCorners(im, size, flags=flags.classic)[0]
         t_c = time.perf_counter() - t
-        key = "small" if spacing < det.SB_FIRST_MAX_SPACING_PX else "large"
+        key = "small" if spacing < SMALL_SPACING_PX else "large"
         groups[key].append((bool(ok_c), t_c, ok_s, t_s))
     print("3. full resolution, boards the sector-based detector finds:")
     for key, rows in groups.items():
@@ -125,7 +128,7 @@ def classic_vs_sb(images: list[np.ndarray], target: object) -> None:
         fail = r[:, 0] == 0
         fail_ms = f"{1e3 * r[fail, 1].mean():.1f}" if fail.any() else "-"
         print(f"   {key} (spacing {'<' if key == 'small' else '>='} "
-              f"{det.SB_FIRST_MAX_SPACING_PX:g} px), {len(r)} images: classic finds "
+              f"{SMALL_SPACING_PX:g} px), {len(r)} images: classic finds "
               f"{int(r[:, 0].sum())} in {1e3 * r[:, 1].mean():.1f} ms mean (its failures "
               f"{fail_ms} ms), sb {1e3 * r[:, 3].mean():.1f} ms mean")
 

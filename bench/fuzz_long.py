@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, Phase, given, seed, settings
 _TEST = Path(__file__).resolve().parent.parent / "test"
 sys.path[:0] = [str(_TEST / "system"), str(_TEST)]  # test_fuzz.py and the helpers it imports
 
-import test_fuzz  # the registry of properties (path set above)
+import test_fuzz  # noqa: E402  (the registry of properties; path set above)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -94,12 +94,6 @@ MAX_HALF_WINDOW = 11
 #: half resolution) on.
 MIN_COARSE_SPACING_PX = 10.0
 
-#: A stream whose last board was found by the sector-based detector (after the classic one
-#: failed) tries it first while the board's corners stay closer than this, px.
-#: ``bench/bench_fast_paths.py``: on boards below 12 px the classic detector found 104 of
-#: 156 in 18.9 ms on average (its failures took 52 ms; single ones up to 200 ms) where
-#: findChessboardCornersSB found all in 18.1 ms; on larger boards it found all in 2.2 ms.
-SB_FIRST_MAX_SPACING_PX = 12.0
 
 #: The sector-based detector's second opinion on a classic grid the cross-ratio test
 #: refused searches first a crop around that grid's corners (they lie on the board), grown
@@ -494,12 +488,14 @@ class DetectionHint:
             Below :data:`MIN_COARSE_SPACING_PX` at the coarse scale, the coarse search
             is skipped (it would fail on squares that small).
         method: the OpenCV detector that last found the board at full resolution
-            (``"classic"`` or ``"sb"``). After ``"sb"`` (the classic one had failed) the
-            sector-based detector is tried first while the board stays small
-            (:data:`SB_FIRST_MAX_SPACING_PX`): on small tilted boards the classic detector
-            can grind for 200 ms before failing where ``findChessboardCornersSB``
-            succeeds in 18 ms (``bench/bench_fast_paths.py``), and such frames come in
-            runs.
+            (``"classic"`` or ``"sb"``); informative only. The classic detector always
+            runs first: trying the sector-based one first on small boards after it had
+            found one (an earlier rule) cost more than it saved in whole runs,
+            since on the still frames a stream examines the classic search (no FAST_CHECK
+            after a look with the board) found those boards in 3-8 ms where the
+            sector-based search takes 45-100 ms at 640 x 480 and 230-290 ms at 1280 x 720:
+            ``calibrate --workers 1`` CPU on bench_offline's bags, 60 s 1280 x 720 7.7 ->
+            6.0 s, 180 s 640 x 480 5.2 -> 4.7 s, the same views kept.
     """
 
     spacing_px: float | None = None
@@ -622,9 +618,6 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
             "cols != rows and cols + rows odd (e.g. 9 x 6)"
         )
     full = {"classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[options.method]
-    if (hint.method == "sb" and options.method == "auto" and hint.spacing_px is not None
-            and hint.spacing_px < SB_FIRST_MAX_SPACING_PX):
-        full = ("sb", "classic")
     s = options.coarse_scale
     if hint.spacing_px is not None and hint.spacing_px * s < MIN_COARSE_SPACING_PX:
         s = 1.0  # a small board: the coarse search would fail, go straight to full size
@@ -1007,7 +1000,6 @@ __all__ = [
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
     "SB_CROP_MARGIN_SPACINGS",
-    "SB_FIRST_MAX_SPACING_PX",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",
     "DetectionHint",

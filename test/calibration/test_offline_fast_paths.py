@@ -39,7 +39,6 @@ from calib_ros.calibration.calibrate import (
 )
 from calib_ros.calibration.detection import (
     MIN_COARSE_SPACING_PX,
-    SB_FIRST_MAX_SPACING_PX,
     DetectionHint,
     DetectorOptions,
     corner_spacing_px,
@@ -316,12 +315,10 @@ def test_method_hint_orders_the_full_size_detectors(near_board: Rendered,
     log = SearchLog(monkeypatch)
     cases = [(DetectorOptions(), DetectionHint(), ("classic", "sb"), "classic"),
              (DetectorOptions(), DetectionHint(method="classic"), ("classic", "sb"), "classic"),
-             # sb first only after an sb success on a small board ...
-             (DetectorOptions(), DetectionHint(spacing_px=SB_FIRST_MAX_SPACING_PX - 0.5,
-                                               method="sb"), ("sb", "classic"), "sb"),
-             # ... and classic first again once the board is large, or its size unknown
-             (DetectorOptions(), DetectionHint(spacing_px=SB_FIRST_MAX_SPACING_PX,
-                                               method="sb"), ("classic", "sb"), "classic"),
+             # classic first even after an sb success on a small board (see
+             # DetectionHint.method)
+             (DetectorOptions(), DetectionHint(spacing_px=8.0, method="sb"), ("classic", "sb"),
+              "classic"),
              (DetectorOptions(), DetectionHint(method="sb"), ("classic", "sb"), "classic"),
              (DetectorOptions(method="classic"), DetectionHint(method="sb"), ("classic",),
               "classic"),
