@@ -100,9 +100,9 @@ MIN_COARSE_SPACING_PX = 10.0
 #: by this many of its largest corner spacings on every side (the board's outer squares),
 #: then the whole image when the crop has no board. Its cost grows with the area searched:
 #: 10-19 ms instead of 74-95 ms on the refused grids of bench_offline's 20 s bag, and after
-#: ``cornerSubPix`` the same corners within 0.025 px. (A crop around a stream's last board,
-#: for the sector-based detector tried first on small boards, was tried too: 10 of its 11
-#: crops missed on bench_offline's bags, the board having moved between the looks.)
+#: ``cornerSubPix`` the same corners within 0.025 px. (A crop around a stream's last board
+#: was tried too: 10 of its 11 crops missed on bench_offline's bags, the board having moved
+#: between the looks.)
 SB_CROP_MARGIN_SPACINGS = 2.5
 #: A crop larger than this fraction of the image is not worth it: the whole image is searched.
 SB_CROP_MAX_AREA = 0.5
