@@ -95,6 +95,15 @@ MAX_HALF_WINDOW = 11
 MIN_COARSE_SPACING_PX = 10.0
 
 
+#: In a stream, after a look without the board whose fast searches failed and the
+#: sector-based detector ran on the whole image too, the next such looks skip the latter for
+#: this long (ns of stamps) and end after the fast searches: on a frame without a board it is
+#: almost all of the look's cost (a 640 x 480 frame: 44 ms of 45; a look that finds the
+#: board: 4 ms), while a board that the fast searches miss (their FAST_CHECK rejects some:
+#: 3 frames of bench_offline's 1280 x 720 bag) is still looked for once a second, and at
+#: once after any look that had the board (then the thorough steps run).
+SB_PROBE_INTERVAL_NS = 1_000_000_000
+
 #: The sector-based detector's second opinion on a classic grid the cross-ratio test
 #: refused searches first a crop around that grid's corners (they lie on the board), grown
 #: by this many of its largest corner spacings on every side (the board's outer squares),
@@ -508,6 +517,9 @@ class DetectionHint:
     #: bench_offline's 1280 x 720 bag), and it loses dark low-contrast boards. After a
     #: miss it is False, so a stream without the board pays the fast rejection only.
     found: bool = False
+    #: stamp of the last look without the board on which the sector-based detector ran on
+    #: the whole image (:data:`SB_PROBE_INTERVAL_NS`); None: none yet.
+    sb_probe_ns: int | None = None
 
 
 def _board_box(pts: FloatArray, pattern: ChessboardPattern,
@@ -594,9 +606,21 @@ def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     return None
 
 
+def sb_probe_due(hint: DetectionHint, options: DetectorOptions, stamp_ns: int) -> bool:
+    """Whether a look of a stream may end with the sector-based search on the whole image.
+
+    Always for stills (``thorough``), after a look that had the board, for the first look
+    and when the stamps went back; otherwise when the last such search on a look without
+    the board is :data:`SB_PROBE_INTERVAL_NS` old.
+    """
+    last = hint.sb_probe_ns
+    return (options.thorough or hint.found or last is None or stamp_ns < last
+            or stamp_ns - last >= SB_PROBE_INTERVAL_NS)
+
+
 def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
-                       options: DetectorOptions, hint: DetectionHint,
-                       ) -> tuple[FloatArray, str] | None:
+                       options: DetectorOptions, hint: DetectionHint, *,
+                       sb_fallback: bool = True) -> tuple[FloatArray, str] | None:
     """Find and refine a chessboard, cheapest search first (see :class:`DetectionHint`).
 
     Args:
@@ -604,6 +628,8 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         pattern: the chessboard.
         options: detector options.
         hint: what the stream's last detection says.
+        sb_fallback: with method ``auto``, end with the sector-based detector on the whole
+            image when the classic one finds nothing (:func:`sb_probe_due`).
 
     Returns:
         ((cols * rows, 2) refined corners in canonical id order, detector used), or None.
@@ -617,7 +643,8 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
             "so its corner ids cannot be made consistent between views; use a board with "
             "cols != rows and cols + rows odd (e.g. 9 x 6)"
         )
-    full = {"classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[options.method]
+    full = {"classic": ("classic",), "sb": ("sb",),
+            "auto": ("classic", "sb") if sb_fallback else ("classic",)}[options.method]
     s = options.coarse_scale
     if hint.spacing_px is not None and hint.spacing_px * s < MIN_COARSE_SPACING_PX:
         s = 1.0  # a small board: the coarse search would fail, go straight to full size
@@ -830,16 +857,19 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
                     f"target {target.name!r} has {len(target.faces)} chessboard faces, which a "
                     "detector cannot tell apart; use ChArUco faces with disjoint marker ids"
                 )
-            found = _detect_chessboard(gray, pattern, options, hint)
+            probe = sb_probe_due(hint, options, stamp_ns)
+            found = _detect_chessboard(gray, pattern, options, hint, sb_fallback=probe)
             if found is None:
-                hint = replace(hint, found=False)
+                hint = replace(hint, found=False,
+                               sb_probe_ns=stamp_ns if probe else hint.sb_probe_ns)
                 continue
             pts, method = found
             # (a chessboard target has this one face: its corners' nearest neighbours serve
             # the hint's spacing and the sharpness below)
             nn_dist, nearest = _nearest_neighbours(pts)
             hint = DetectionHint(float(np.median(nn_dist)),
-                                 hint.method if method == "coarse" else method, found=True)
+                                 hint.method if method == "coarse" else method, found=True,
+                                 sb_probe_ns=hint.sb_probe_ns)
             ids = np.arange(len(pts), dtype=np.int64)
         else:
             charuco = _detect_charuco(gray, pattern, options)
@@ -1000,6 +1030,7 @@ __all__ = [
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
     "SB_CROP_MARGIN_SPACINGS",
+    "SB_PROBE_INTERVAL_NS",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",
     "DetectionHint",
@@ -1012,5 +1043,6 @@ __all__ = [
     "grid_cross_ratio_error",
     "refine_corners",
     "ros_half_window",
+    "sb_probe_due",
     "sharpness",
 ]

@@ -15,7 +15,7 @@ import bisect
 import dataclasses
 import itertools
 from collections.abc import Collection, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import _scenes
@@ -349,14 +349,47 @@ def test_a_small_board_skips_the_coarse_search_from_the_second_frame(
 @pytest.mark.parametrize("hint", [DetectionHint(), DetectionHint(20.0, "sb"),
                                   DetectionHint(3.0, "classic")])
 def test_the_hint_is_unchanged_when_the_board_is_absent(hint: DetectionHint) -> None:
-    R, t = board_pose((0.0, 0.0, 0.0), (3.0, 0.0, 1.0))  # far outside the view
-    empty = render_view(CAMERA, BOARD, R, t, options=RenderOptions(noise_sigma=1.0),
-                        rng=np.random.default_rng(1))
+    """...but for the stamp of the sector-based search that ran (SB_PROBE_INTERVAL_NS)."""
     for coarse in (1.0, 0.5):
-        found, after = detect_next(empty, BOARD, hint,
+        found, after = detect_next(_empty_view(), BOARD, hint, stamp_ns=7,
                                    options=DetectorOptions(coarse_scale=coarse))
         assert found is None
-        assert after == hint
+        assert after == replace(hint, sb_probe_ns=7)
+
+
+def _empty_view() -> NDArray[np.uint8]:
+    R, t = board_pose((0.0, 0.0, 0.0), (3.0, 0.0, 1.0))  # far outside the view
+    return render_view(CAMERA, BOARD, R, t, options=RenderOptions(noise_sigma=1.0),
+                       rng=np.random.default_rng(1))
+
+
+def test_a_stream_without_the_board_runs_the_sector_based_search_once_a_second(
+        near_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Looks 0.2 s apart: on frames without the board the whole-image sector-based search
+    (nearly all of a board-less look's cost) runs at the first look and then once per
+    SB_PROBE_INTERVAL_NS; after a look with the board at once (the thorough steps)."""
+    log = SearchLog(monkeypatch)
+    empty, hint, period = _empty_view(), DetectionHint(), 200_000_000
+    probes = []
+    for k in range(11):  # 0 .. 2 s
+        log.clear()
+        found, hint = detect_next(empty, BOARD, hint, stamp_ns=k * period,
+                                  options=DetectorOptions(coarse_scale=0.5))
+        assert found is None
+        probes.append("sb" in {m for methods in log.full_methods for m in methods})
+    assert [k for k, p in enumerate(probes) if p] == [
+        k for k in range(11) if k * period % det.SB_PROBE_INTERVAL_NS == 0]
+    found, hint = detect_next(near_board.image, BOARD, hint, stamp_ns=11 * period)
+    assert found is not None and hint.found
+    log.clear()
+    detect_next(empty, BOARD, hint, stamp_ns=12 * period)
+    assert log.full_methods == [("classic", "sb")] and log.thorough == 1
+    # stills always run it
+    assert det.sb_probe_due(hint, DetectorOptions(thorough=True), 12 * period + 1)
+    assert not det.sb_probe_due(replace(hint, found=False, sb_probe_ns=12 * period),
+                                DetectorOptions(), 13 * period)
+    assert det.sb_probe_due(replace(hint, found=False, sb_probe_ns=12 * period),
+                            DetectorOptions(), 11 * period)  # the stamps went back
 
 
 def test_a_stream_searches_thoroughly_after_a_look_with_the_board(
@@ -368,7 +401,7 @@ def test_a_stream_searches_thoroughly_after_a_look_with_the_board(
     hint = DetectionHint(20.0, "classic", found=True)  # the previous frame had the board
     found, after = detect_next(empty, BOARD, hint)
     assert found is None and log.thorough == 1  # the board just vanished: thorough, once
-    assert after == DetectionHint(20.0, "classic", found=False)
+    assert after == DetectionHint(20.0, "classic", found=False, sb_probe_ns=0)
     log.clear()
     for _ in range(3):  # the board stays away: the fast rejection only
         found, after = detect_next(empty, BOARD, after)
@@ -918,7 +951,7 @@ def test_without_a_good_second_opinion_the_board_is_not_found(
     assert detect(near_board.image, BOARD) is None
     hint = DetectionHint(20.0, "classic")
     found, after = detect_next(near_board.image, BOARD, hint)
-    assert found is None and after == hint
+    assert found is None and after == replace(hint, sb_probe_ns=0)
     # The sector-based detector's grid passes the same test: mis-assembled, it is refused.
     sb = FakeFinder(wrong)
     monkeypatch.setattr(det.cv2, "findChessboardCornersSB", sb)
