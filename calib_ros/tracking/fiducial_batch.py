@@ -23,16 +23,19 @@ from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
-from calib_ros.tracking.markers import FiducialDetections
+from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections
 from calib_ros.tracking.so3 import _exp_batch, _log_batch
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-#: Online noise estimates: weight of the initial value and memory, in points.
+#: Online noise estimates: weight of the initial value and memory, in points (METHODS.md
+#: section 7a: the initial value stands in for missing data only, never beside data).
 _NOISE_PRIOR = 4.0
 _NOISE_MEMORY = 400.0
+#: Bounds of an online pixel-noise variance (px^2).
+_S2_BOUNDS = (0.005**2, 5.0**2)
 #: A body's pose this recent (ns) starts its fit (extrapolated, :meth:`_predicted_starts`).
 _RESTART_NS = 200_000_000
 #: Extrapolate a start at most this many times the interval of the last two poses.
@@ -55,6 +58,60 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
             np.diff(np.append(np.array(first, np.int64), len(sorted_ids))))
 
 
+def _median(v: FloatArray) -> float:
+    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
+    # (np.median's generality costs ten times the sort on a frame's few points)
+    s = np.sort(v).tolist()
+    n = len(s)
+    if s[-1] != s[-1]:  # NaN sorts last
+        return float("nan")
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+
+
+class PixelNoise:
+    """The online pixel-noise variance from epipolar errors (METHODS.md eq. 3c).
+
+    A pool of the last ``_NOISE_MEMORY`` errors 2 rms^2 (px^2, one degree of freedom each:
+    2 rms^2 / sigma^2 ~ chi2(1)); the estimate is median(pool) / median(chi2(1)). A frame's
+    errors above k^2 times the larger of the pooled and the frame's own estimate are left
+    out (dot candidates that pair two different dots, gross outliers: the point screen's
+    rule). The initial value stands in for the missing points until the pool holds
+    ``_NOISE_PRIOR`` of them, then counts no more (a mean of variances would carry a
+    0.3 px start over hundreds of 0.03 px points).
+
+    Args:
+        initial_s2: the initial variance (px^2).
+        k2: the screen's k_sigma^2.
+    """
+
+    def __init__(self, initial_s2: float, k2: float) -> None:
+        self.s2 = float(initial_s2)
+        self._initial = float(initial_s2) * CHI2_1_MEDIAN
+        self._k2 = float(k2)
+        self._pool = np.empty(int(_NOISE_MEMORY))
+        self._n = 0  # errors pooled so far (the ring buffer's write count)
+
+    def update(self, sse: FloatArray) -> float:
+        """Pool a frame's (N,) errors 2 rms^2 (px^2); returns the new variance (px^2)."""
+        s = np.sort(sse[np.isfinite(sse)])  # (a degenerate point's NaN says nothing)
+        frame = s[len(s) // 2] / CHI2_1_MEDIAN if len(s) else self.s2
+        s = s[: int(np.searchsorted(s, self._k2 * max(self.s2, frame), "right"))]
+        cap = len(self._pool)
+        if len(s) >= cap:
+            self._pool[:] = s[-cap:]
+        elif len(s):
+            at = (self._n + np.arange(len(s))) % cap
+            self._pool[at] = s
+        self._n += len(s)
+        kept = self._pool[: min(self._n, cap)]
+        if len(kept) < _NOISE_PRIOR:
+            kept = np.concatenate([kept, np.full(int(_NOISE_PRIOR) - len(kept),
+                                                 self._initial)])
+        s2 = _median(kept) / CHI2_1_MEDIAN
+        self.s2 = min(max(s2, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (NaN passes, as np.clip)
+        return self.s2
+
+
 class BatchedFiducials:
     """The batched fiducial path (module docstring), a base class of the tracker.
 
@@ -75,6 +132,8 @@ class BatchedFiducials:
     _batch: BatchReprojection | None
     _sigma2: float
     _corner_s2: float
+    _corner_prior: float
+    _corner_mean: float
     _corner_weight: float
     _gate_s: float
     _chi2_limit: dict[int, float]
@@ -397,9 +456,11 @@ class BatchedFiducials:
                              ) -> None:
         """Update the online estimate of the corner noise sigma_c from the batched fits.
 
-        rss / dof over the frame's consistent corner bodies, pooled over frames like the
-        pixel noise (tracker module docstring): the corners' noise model s^2 = sigma_c^2.
-        No-op when ``TrackerOptions.sigma_px`` fixes the noise.
+        rss / dof over the frame's consistent corner bodies, a running mean over about
+        ``_NOISE_MEMORY`` degrees of freedom: the corners' noise model s^2 = sigma_c^2
+        (METHODS.md eq. 20d). The initial value (``_corner_prior``) stands in
+        for missing data until ``_NOISE_PRIOR`` degrees of freedom are pooled, then counts
+        no more. No-op when ``TrackerOptions.sigma_px`` fixes the noise.
 
         Args:
             fit: the frame's batched fit (one row per fitted body).
@@ -413,10 +474,15 @@ class BatchedFiducials:
             return
         dof = float(fit.dof[use].sum())
         s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
-        s2_hat = min(max(s2_hat, 0.02**2), 5.0**2)  # (np.clip's value, NaN passing)
-        w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))
-        self._corner_s2 = (w * self._corner_s2 + dof * s2_hat) / (w + dof)
+        s2_hat = min(max(s2_hat, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (np.clip's, NaN passing)
+        w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))  # data only
+        self._corner_mean = (w * self._corner_mean + dof * s2_hat) / (w + dof)
         self._corner_weight = w + dof
+        if self._corner_weight >= _NOISE_PRIOR:
+            self._corner_s2 = self._corner_mean
+        else:  # (the initial value fills in for the missing degrees of freedom)
+            self._corner_s2 = (self._corner_weight * self._corner_mean + (
+                _NOISE_PRIOR - self._corner_weight) * self._corner_prior) / _NOISE_PRIOR
 
     def _chi2_max(self, dof: int) -> float:
         """Chi-square limit of the consistency gate, cached per ``dof``.
@@ -434,4 +500,4 @@ class BatchedFiducials:
         return v
 
 
-__all__ = ["BatchedFiducials"]
+__all__ = ["BatchedFiducials", "PixelNoise"]

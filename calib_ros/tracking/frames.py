@@ -93,7 +93,10 @@ class TrackerOptions:
             floor) or ``triangulation`` (the rigid fit of the points seen by both cameras
             only, pixel noise only). Dot bodies always triangulate.
         bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
-            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate).
+            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate) of fiducial centres.
+        dot_bias_floor_px: the same floor of dot centroids in the noise model of their
+            triangulated points: the part of their error the epipolar noise estimate cannot
+            see (shared by the two images and by a body's dots; METHODS.md section 7a).
         fiducial_observations: image points of the reprojection fit: ``corners`` (default:
             the four corners of every fiducial, whatever the body's ``points``; they
             constrain the orientation better than the centres) or ``model`` (the body's
@@ -119,6 +122,7 @@ class TrackerOptions:
     pose_fit: str = "reprojection"
     bias_floor_px: float = 0.05
     fiducial_observations: str = "corners"
+    dot_bias_floor_px: float = 0.01
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
@@ -134,8 +138,10 @@ class TrackerOptions:
         if self.fiducial_observations not in FIDUCIAL_OBSERVATIONS:
             raise InputError(f"fiducial_observations must be one of {FIDUCIAL_OBSERVATIONS}, "
                              f"got {self.fiducial_observations!r}")
-        if not (np.isfinite(self.bias_floor_px) and self.bias_floor_px >= 0):
-            raise InputError(f"bias_floor_px must be >= 0 px, got {self.bias_floor_px}")
+        for name in ("bias_floor_px", "dot_bias_floor_px"):
+            b = getattr(self, name)
+            if not (np.isfinite(b) and b >= 0):
+                raise InputError(f"{name} must be >= 0 px, got {b}")
 
     @property
     def frame_id(self) -> str:

@@ -20,40 +20,53 @@ FloatArray = NDArray[np.float64]
 
 @lru_cache(maxsize=64)
 def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, FloatArray]:
-    """Least-squares operator of the window's polynomial fit, cached per stamp pattern.
+    """Least-squares operators of the window's polynomial fit, cached per stamp pattern.
 
     The design matrix V_ij = (tau_i / h)^j depends only on the time offsets tau (s) of
     the window's stamps from the query, which repeat frame after frame at a steady frame
     rate (so V and its SVD are built once per pattern, not per body and frame).
+
+    Two fits share V: the uniform one (rates and values) and the one weighted by the
+    Epanechnikov kernel w_i = 1 - (tau_i / H)^2 (accelerations, METHODS.md eq. 21), H
+    half a mean sample spacing beyond the farthest sample, so every sample has a weight.
 
     Args:
         tau_bytes: the (n,) float64 time offsets tau (s), as bytes (the cache key).
         degree: polynomial degree.
 
     Returns:
-        ``(V^+, h, ratio, g)``: the pseudo-inverse (degree + 1, n), the scale
-        h = max |tau| (s), the ratio of the smallest to the largest singular value of V
-        and g = diag((V^T V)^-1) (degree + 1,), the coefficient variances per unit
-        residual variance.
+        ``(ops, h, ratio, g)``: the operators stacked, (2 (degree + 1) + n, n): the
+        pseudo-inverse V^+, the residual maker I - V V^+ and the weighted fit's
+        (V^T W V)^-1 V^T W; the scale h = max |tau| (s); the ratio of the smallest to the
+        largest singular value of V; g (2, degree + 1), the coefficient variances per unit
+        residual variance of each fit: diag((V^T V)^-1) and the weighted fit's row sums
+        of squares (its noise is not weighted by W: uniform, as the residuals say).
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     h = float(np.max(np.abs(tau)))
-    zero = np.zeros((degree + 1, len(tau)))
+    p = degree + 1
+    zero = np.zeros((2 * p + len(tau), len(tau)))
     if not h > 0:
-        return zero, h, 0.0, np.zeros(degree + 1)
-    V = (tau / h)[:, None] ** np.arange(degree + 1)[None, :]
+        return zero, h, 0.0, np.zeros((2, p))
+    u = tau / h
+    V = u[:, None] ** np.arange(p)[None, :]
     U, sv, Wt = np.linalg.svd(V, full_matrices=False)
     ratio = float(sv[-1] / sv[0])
     if not ratio > 0:
-        return zero, h, ratio, np.zeros(degree + 1)
+        return zero, h, ratio, np.zeros((2, p))
     pinv = (Wt.T / sv) @ U.T
-    g = np.sum(pinv**2, axis=1)  # diag(V^+ V^+T) = diag((V^T V)^-1)
-    # The residual maker I - V V^+ rides along in pinv's cache slot: stacked below it.
     resid = np.eye(len(tau)) - V @ pinv
-    both = np.concatenate([pinv, resid])
-    both.setflags(write=False)
+    # Epanechnikov weights (hand-written: scipy's savgol_filter is uniform and needs
+    # regular stamps); H / h = 1 + half the mean spacing, in units of h
+    H = 1.0 + (u.max() - u.min()) / (2.0 * max(len(u) - 1, 1))
+    w = 1.0 - (u / H) ** 2
+    VW = V.T * w
+    pinv_w = np.linalg.lstsq(VW @ V, VW, rcond=None)[0]
+    ops = np.concatenate([pinv, resid, pinv_w])
+    g = np.stack([np.sum(pinv**2, axis=1), np.sum(pinv_w**2, axis=1)])
+    ops.setflags(write=False)
     g.setflags(write=False)
-    return both, h, ratio, g
+    return ops, h, ratio, g
 
 
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
@@ -92,9 +105,10 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
             "widen window_s, lower the degree, or wait for more frames")
     tau = np.ascontiguousarray(t_s - t_query_s, dtype=np.float64)
     key = tau.tobytes()
-    both, h, ratio, g = _design(key, degree)
+    ops, h, ratio, g2 = _design(key, degree)
     p = degree + 1
-    pinv, resid_op = both[:p], both[p:]
+    pinv, resid_op, accel_op = ops[:p], ops[p:p + n], ops[p + n:]
+    g, g_w = g2
     if not h > 0:
         raise NotEnoughSamplesError("all poses in the window have the same stamp")
     # rank < degree + 1 (lstsq's rcond) implies a ratio below 1e-6 for any practical n.
@@ -115,7 +129,8 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     coef = np.einsum("pn,bnk->bpk", pinv, Y)  # lstsq of V coef = Y, without its SVD
     value = coef[:, 0]
     rate = coef[:, 1] / h
-    accel = 2.0 * coef[:, 2] / h**2
+    # the accelerations from the kernel-weighted fit (METHODS.md eq. 21)
+    accel = 2.0 * np.einsum("n,bnk->bk", accel_op[2], Y) / h**2
     R = _exp_batch(value[:, 3:]) @ R_ref
     omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
     if n > p:
@@ -133,19 +148,19 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
                       (degree + 2 if degree % 2 == 0 else degree + 1, 2)):
         if n <= hi + 1:
             continue
-        both_hi, h_hi, ratio_hi, _ = _design(key, hi)
+        ops_hi, h_hi, ratio_hi, _ = _design(key, hi)
         if ratio_hi < 1e-6:
             continue
         if which == 1:
-            b2 = (both_hi[1] @ Y / h_hi - rate) ** 2
-        else:
-            c2 = (2.0 * (both_hi[2] @ Y) / h_hi**2 - accel) ** 2
+            b2 = (ops_hi[1] @ Y / h_hi - rate) ** 2
+        else:  # (the weighted fits, as the accelerations)
+            c2 = (2.0 * (ops_hi[hi + 1 + n + 2] @ Y) / h_hi**2 - accel) ** 2
     # rows (position, rotation) of each quantity at once: s2 as (B, 2, 3) blocks
     var = np.empty((B, 6, 3))
     s2_pr = s2.reshape(B, 2, 3)
     var[:, 0:2] = s2_pr * g[0]
     var[:, 2::2] = s2_pr * g[1] / h**2 + b2.reshape(B, 2, 3)  # velocity, angular velocity
-    var[:, 3::2] = s2_pr * 4.0 * g[2] / h**4 + c2.reshape(B, 2, 3)  # the accelerations
+    var[:, 3::2] = s2_pr * 4.0 * g_w[2] / h**4 + c2.reshape(B, 2, 3)  # the accelerations
     s2_b2_c2 = np.empty((B, 3, 6))  # (np.stack's checks cost more than the copies)
     s2_b2_c2[:, 0], s2_b2_c2[:, 1], s2_b2_c2[:, 2] = s2, b2, c2
     return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2

@@ -280,17 +280,18 @@ class PerBodyFits:
             return BodyResult(body.name, LOST, "; ".join(parts))
         rows = np.array([self._row_of[k][int(p)] for p in pid])
         model = body.points[rows]
+        # The noise model with the detector's bias floor: s^2 = sigma^2 + b^2 instead of
+        # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
+        # section 7a; the triangulated covariances scale with the pixel variance).
+        inflate = self._bias_factor(body)
         try:
-            fit = fit_rigid_robust(model, X, covariances=C, k_sigma=o.k_sigma)
+            fit = fit_rigid_robust(model, X, covariances=C * inflate, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
             return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
         except CalibError as err:  # solver failure: never a pose
             return BodyResult(body.name, LOST, f"fit failed: {err}")
         d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
-        # The noise model with the detector's bias floor (reprojection mode, fiducials):
-        # s^2 = sigma^2 + b^2 instead of sigma^2, for the gate and the covariance alike.
-        inflate = self._bias_factor(body)
-        chi = float(np.sum(d[fit.inliers] ** 2)) / inflate
+        chi = float(np.sum(d[fit.inliers] ** 2))
         dof = 3 * fit.n_inliers - 6
         if dof > 0 and chi > self._chi2_max(dof):
             return BodyResult(body.name, LOST,
@@ -303,16 +304,22 @@ class PerBodyFits:
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(int(pid[i]) for i in fit.dropped)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
-                          fit.covariance * inflate, fit.n_inliers, rejected, fit.rms_m, chi)
+                          fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
 
     def _bias_factor(self, body: Body) -> float:
-        """(sigma^2 + b^2) / sigma^2 of a fiducial body in reprojection mode, else 1."""
-        if self._reprojection is None or body.kind != "aruco":
-            return 1.0
+        """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""
+        return 1.0 + self._floor_px(body) ** 2 / self._sigma2
+
+    def _floor_px(self, body: Body) -> float:
+        """The detector's bias floor b (px) of the body's points (METHODS.md section 7a).
+
+        ``dot_bias_floor_px`` for dots, ``bias_floor_px`` for fiducial centres, at least
+        ``_CORNER_BIAS_PX`` for fiducial corners.
+        """
+        if body.kind == "dots":
+            return self.options.dot_bias_floor_px
         b = self.options.bias_floor_px
-        if body.point_mode == "corners":
-            b = max(b, _CORNER_BIAS_PX)
-        return 1.0 + b**2 / self._sigma2
+        return max(b, _CORNER_BIAS_PX) if body.point_mode == "corners" else b
 
 
 __all__ = ["PerBodyFits"]

@@ -67,11 +67,7 @@ from calib_ros.tracking.bodies import (
     dot_distance_separation,
     marker_corners,
 )
-from calib_ros.tracking.fiducial_batch import (
-    _NOISE_MEMORY,
-    _NOISE_PRIOR,
-    BatchedFiducials,
-)
+from calib_ros.tracking.fiducial_batch import BatchedFiducials, PixelNoise
 from calib_ros.tracking.frames import (
     DEFAULT_FRAME_ID,
     FIDUCIAL_OBSERVATIONS,
@@ -89,7 +85,6 @@ from calib_ros.tracking.frames import (
 )
 from calib_ros.tracking.loaders import load_bodies, load_stereo_calibration, load_world_frame
 from calib_ros.tracking.markers import (
-    CHI2_1_MEDIAN,
     DotDetections,
     EpipolarMatcher,
     FiducialDetections,
@@ -105,16 +100,6 @@ from calib_ros.tracking.stage import KinematicsStage
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
-
-
-def _median(v: FloatArray) -> float:
-    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
-    # (np.median's generality costs ten times the sort on a frame's few points)
-    s = np.sort(v).tolist()
-    n = len(s)
-    if s[-1] != s[-1]:  # NaN sorts last
-        return float("nan")
-    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
 
 
 class _Points:
@@ -232,13 +217,16 @@ class Tracker(BatchedFiducials, PerBodyFits):
             if self._reprojection is not None and pinhole else None
         self._init_fiducial_tables()
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
-        self._sigma2_weight = _NOISE_PRIOR
+        self._k2 = o.k_sigma**2
+        self._noise = PixelNoise(self._sigma2, self._k2)
+        # the point screen's floor: the largest of the bodies' (METHODS.md section 7a)
+        self._screen_b2 = max(self._floor_px(b) for b in self.bodies) ** 2 \
+            if self.bodies else 0.0
         # corner noise of the batched reprojection fit (its own online estimate)
-        self._corner_s2 = self._sigma2 + _CORNER_BIAS_PX**2
-        self._corner_weight = _NOISE_PRIOR
+        self._corner_s2 = self._corner_prior = self._sigma2 + _CORNER_BIAS_PX**2
+        self._corner_mean = self._corner_weight = 0.0
         self._kin = KinematicsStage(len(self.bodies), o)
         self._chi2_limit: dict[int, float] = {}
-        self._k2 = o.k_sigma**2
         #: Clock of the stage timings (s): wall time by default; a bench on a shared
         #: machine may set ``time.thread_time`` (CPU time of the calling thread).
         self.clock: Callable[[], float] = time.perf_counter
@@ -314,7 +302,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         sse = self._screen(uv_l, uv_r)
         s2 = self._sigma2
         cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2))
-        n_rejected = 0 if sse is None else int(np.count_nonzero(~(sse <= self._k2 * s2)))
+        n_rejected = 0 if sse is None else \
+            int(np.count_nonzero(~(sse <= self._k2 * (s2 + self._screen_b2))))
         # (a body without a predicted start and without 3 matched points, e.g. out of
         # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
         kabsch = pred is not None and self._needs_kabsch(pred[2], body_of)
@@ -492,14 +481,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
 
     def _update_sigma(self, sse: FloatArray) -> None:
         """The online pixel noise estimate from a frame's (N,) errors 2 rms^2 (px^2)."""
-        # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1) (module docstring).
-        s2 = _median(sse) / CHI2_1_MEDIAN
-        s2 = min(max(s2, 0.02**2), 5.0**2)  # (NaN passes, as np.clip lets it)
-        # Running mean weighted by points, forgetting beyond ~_NOISE_MEMORY points.
-        n = float(len(sse))
-        w = min(self._sigma2_weight, max(_NOISE_MEMORY - n, 0.0))
-        self._sigma2 = (w * self._sigma2 + n * s2) / (w + n)
-        self._sigma2_weight = w + n
+        # One degree of freedom per point: 2 rms^2 / sigma^2 ~ chi2(1), pooled over frames
+        # (fiducial_batch.PixelNoise, METHODS.md eq. 3c).
+        self._sigma2 = self._noise.update(sse)
 
     def _points(self, uv_l: FloatArray, uv_r: FloatArray, body_of: IntArray, pid: IntArray,
                 dot_l: IntArray, dot_r: IntArray, sse: FloatArray | None, sigma2: float
@@ -544,7 +528,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
             sigma2 = self._sigma2
         else:
             sse = sse[tri.indices]
-        ok = sse <= self._k2 * sigma2
+        ok = sse <= self._k2 * (sigma2 + self._screen_b2)
         if ok.all():  # (nothing rejected: the arrays as they are)
             rows, X, C = tri.indices, tri.points, sigma2 * tri.covariance
         else:

@@ -24,13 +24,13 @@ from calib_ros.synth.tracking import (
     tracking_scene,
 )
 from calib_ros.tracking.bodies import make_fiducial_body
+from calib_ros.tracking.fiducial_batch import _median
 from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.tracker import (
     FrameResult,
     Tracker,
     TrackerOptions,
     WorldFrame,
-    _median,
     load_bodies,
     load_stereo_calibration,
 )

@@ -1,0 +1,185 @@
+"""What the tracker's noise model rests on: detection errors against the truth, per marker type.
+
+Renders the tracking scenes of ``bench_tracker.py`` (4 bodies, ArUco plates or dot wands,
+640x480 and 1280x720) and compares every detection with the projection of its true model
+point, per camera (METHODS.md section 7a). Per marker type (dot centroids, ArUco corners,
+ArUco centres) it prints, in px per image axis:
+
+- ``rms``: the total error;
+- ``inset``: for corners, the mean error along the inward direction (the corner inset
+  beta of eq. 20b) and the rms about it;
+- ``epipolar``: the pixel noise the tracker's estimate would give (eq. 3c on the true pairs
+  only: median(2 rms^2) / median(chi2(1)) over the epipolar errors of eq. 3b), and the same
+  over every epipolar candidate pair of dots (ghost pairs of two different dots included),
+  untrimmed and trimmed at k = 3 sigma as ``PixelNoise`` trims;
+- ``common``: the part of the error shared by the two images of a point,
+  cov(e_left, e_right) per axis (its square root), which the epipolar errors cannot see
+  (they see e_left - e_right); ``persistent``: the rms over points of each point's mean
+  error over the frames (a bias that stays with the point);
+- ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
+  seeds (the part that the image noise makes; the rest is a bias of the geometry).
+
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--frames 24]
+[--seeds 0]`` (about a minute per 24 frames of each scene, rendering).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from bench_tracker import rig_720p
+from calib_ros.synth.rig import StereoRig, default_rig
+from calib_ros.synth.tracking import tracking_scene
+from calib_ros.tracking.batch_pose import BatchReprojection
+from calib_ros.tracking.bodies import marker_corners
+from calib_ros.tracking.markers import (
+    CHI2_1_MEDIAN,
+    EpipolarMatcher,
+    detect_dots,
+    detect_fiducials,
+)
+
+K_SIGMA = 3.0
+
+
+def _errors(markers: str, rig: StereoRig, n: int, seed: int
+            ) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
+    """Per (frame, point, camera) the detection error and the inward unit vector (corners).
+
+    Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
+    (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
+    """
+    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed)
+    batch = BatchReprojection(rig.left, rig.right, rig.R, rig.T)
+    matcher = EpipolarMatcher(rig.left, rig.right, rig.R, rig.T, tol_px=2.0,
+                              max_disparity_px=7.5 * rig.left.fx * np.linalg.norm(rig.T))
+    poses = ((np.eye(3), np.zeros(3)), (rig.R, rig.T))
+    out: dict[tuple, list] = {}
+    sse_true, sse_cand = [], []
+    for i in range(n):
+        images = scene.render_frame(i)
+        found: list[dict[tuple, np.ndarray]] = [{}, {}]
+        dots = []
+        for c, (img, cam) in enumerate(zip(images, (rig.left, rig.right), strict=True)):
+            Rc, Tc = poses[c]
+            if markers == "dots":
+                D = detect_dots(img).centers
+                dots.append(D)
+            else:
+                det = detect_fiducials(img, "DICT_4X4_50")
+                cen = det.centers_for(cam)
+            for k, b in enumerate(scene.bodies):
+                s = scene.state(i, k)
+                if markers == "dots":
+                    uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
+                    for j, u in enumerate(uv):
+                        d = np.linalg.norm(D - u, axis=1)
+                        if len(d) and d.min() < 1.0:
+                            found[c][(k, j, "dot")] = D[d.argmin()]
+                            out[(i, k, j, "dot", c)] = (D[d.argmin()] - u, None)
+                    continue
+                for m in b.markers:
+                    w = np.flatnonzero(det.ids == m.marker_id)
+                    if not len(w):
+                        continue
+                    centre = m.position - b.origin_offset_m
+                    X = np.vstack([marker_corners(b.marker_size_m) @ m.R_body_marker.T
+                                   + centre, centre])
+                    uv = cam.project((X @ s.R.T + s.position) @ Rc.T + Tc)
+                    obs = np.vstack([det.corners[w[0]], cen[w[0]]])
+                    for j in range(5):
+                        kind = "centre" if j == 4 else "corner"
+                        inward = uv[4] - uv[j]
+                        inward = inward / np.linalg.norm(inward) if j < 4 else None
+                        out[(i, k, (m.marker_id, j), kind, c)] = (obs[j] - uv[j], inward)
+                        found[c][(k, (m.marker_id, j), kind)] = obs[j]
+        both = [key for key in found[0] if key in found[1] and key[2] != "corner"]
+        if both:
+            sse_true.append(batch.epipolar_sse(np.array([found[0][q] for q in both]),
+                                               np.array([found[1][q] for q in both])))
+        if markers == "dots":
+            cand = matcher.candidates(dots[0], dots[1])
+            sse_cand.append(batch.epipolar_sse(dots[0][cand.left], dots[1][cand.right]))
+    return out, sse_true, sse_cand
+
+
+def _sigma(sse: np.ndarray, trim: bool = False) -> float:
+    s2 = np.median(sse) / CHI2_1_MEDIAN
+    if trim:
+        s2 = np.median(sse[sse <= K_SIGMA**2 * s2]) / CHI2_1_MEDIAN
+    return float(np.sqrt(s2))
+
+
+def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
+    out, sse_true, sse_cand = _errors(markers, rig, n, 1)
+    w, h = rig.left.image_size
+    kinds = ("dot",) if markers == "dots" else ("corner", "centre")
+    for kind in kinds:
+        keys = [q for q in out if q[3] == kind]
+        e = np.array([out[q][0] for q in keys])
+        line = f"{markers:5s} {w}x{h} {kind:6s}: {len(e)} detections, rms {_rms(e):.4f} px"
+        if kind == "corner":
+            d = np.array([out[q][1] for q in keys])
+            along = np.einsum("ij,ij->i", e, d)
+            line += (f"; inset {along.mean():.4f} px, rms about it "
+                     f"{_rms(e - along.mean() * d):.4f} px")
+        pairs = [(out[q][0], out[q[:4] + (1,)][0]) for q in keys
+                 if q[4] == 0 and q[:4] + (1,) in out]
+        if kind == "corner":  # the inset is modelled: its mean out of the common part
+            pairs = [(a - b_in, c - b_in) for (a, c), b_in in zip(pairs, [
+                along.mean() * out[q][1] for q in keys if q[4] == 0 and q[:4] + (1,) in out],
+                strict=True)]
+        L = np.array([p[0] for p in pairs])
+        R = np.array([p[1] for p in pairs])
+        cov = np.mean((L - L.mean(0)) * (R - R.mean(0)), axis=0)
+        common = np.sqrt(np.maximum(cov, 0.0))
+        per_point: dict[tuple, list] = {}
+        for q in keys:
+            per_point.setdefault(q[1:], []).append(out[q][0])
+        persistent = np.array([np.mean(v, axis=0) for v in per_point.values() if len(v) > 1])
+        line += (f"; common (x, y) {common[0]:.4f} {common[1]:.4f} px "
+                 f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
+                 f"persistent {_rms(persistent):.4f} px")
+        print(line)
+    if sse_true:
+        st = np.concatenate(sse_true)
+        msg = f"      epipolar noise estimate: true pairs {_sigma(st):.4f} px"
+        if sse_cand:
+            sc = np.concatenate(sse_cand)
+            msg += (f"; every candidate pair ({len(sc)} for {len(st)} true) {_sigma(sc):.4f} "
+                    f"px, trimmed at {K_SIGMA:g} sigma {_sigma(sc, True):.4f} px")
+        print(msg)
+    if n_seeds:
+        spread = []
+        frames = min(n, 4)
+        runs = [_errors(markers, rig, frames, 100 + s)[0] for s in range(n_seeds)]
+        for q in runs[0]:
+            v = [r[q][0] for r in runs if q in r]
+            if len(v) == n_seeds:
+                spread.append(np.array(v) - np.mean(v, axis=0))
+        s = np.concatenate(spread)
+        print(f"      white (image noise) part: {_rms(s) * np.sqrt(n_seeds / (n_seeds - 1)):.4f}"
+              f" px ({n_seeds} seeds x {frames} frames)")
+
+
+def _rms(e: np.ndarray) -> float:
+    """RMS per image axis of (N, 2) errors."""
+    return float(np.sqrt(np.mean(np.square(e))))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--seeds", type=int, default=0,
+                        help="also render the first 4 frames with this many noise seeds")
+    parser.add_argument("--markers", nargs="+", default=["dots", "aruco"])
+    args = parser.parse_args()
+    for markers in args.markers:
+        for rig in (default_rig(), rig_720p()):
+            report(markers, rig, args.frames, args.seeds)
+
+
+if __name__ == "__main__":
+    main()
