@@ -15,12 +15,15 @@ ArUco centres) it prints, in px per image axis:
 - ``common``: the part of the error shared by the two images of a point,
   cov(e_left, e_right) per axis (its square root), which the epipolar errors cannot see
   (they see e_left - e_right); ``persistent``: the rms over points of each point's mean
-  error over the frames (a bias that stays with the point);
+  error over the frames (a bias that stays with the point; for corners, the inset
+  included); ``within body``: the mean correlation of the errors of two points of one
+  body in one image (dots: a part common to the body's dots);
 - ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
   seeds (the part that the image noise makes; the rest is a bias of the geometry).
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--frames 24]
-[--seeds 0]`` (about a minute per 24 frames of each scene, rendering).
+[--seeds 0]`` (about a minute per 24 frames of each scene, rendering). The scenes use noise
+seed 1 (``bench_tracker.py`` renders seed 0), the ``--seeds`` renders seeds 100 on.
 """
 
 from __future__ import annotations
@@ -28,8 +31,8 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-
 from bench_tracker import rig_720p
+
 from calib_ros.synth.rig import StereoRig, default_rig
 from calib_ros.synth.tracking import tracking_scene
 from calib_ros.tracking.batch_pose import BatchReprojection
@@ -125,11 +128,11 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
             along = np.einsum("ij,ij->i", e, d)
             line += (f"; inset {along.mean():.4f} px, rms about it "
                      f"{_rms(e - along.mean() * d):.4f} px")
-        pairs = [(out[q][0], out[q[:4] + (1,)][0]) for q in keys
-                 if q[4] == 0 and q[:4] + (1,) in out]
+        pairs = [(out[q][0], out[(*q[:4], 1)][0]) for q in keys
+                 if q[4] == 0 and (*q[:4], 1) in out]
         if kind == "corner":  # the inset is modelled: its mean out of the common part
             pairs = [(a - b_in, c - b_in) for (a, c), b_in in zip(pairs, [
-                along.mean() * out[q][1] for q in keys if q[4] == 0 and q[:4] + (1,) in out],
+                along.mean() * out[q][1] for q in keys if q[4] == 0 and (*q[:4], 1) in out],
                 strict=True)]
         L = np.array([p[0] for p in pairs])
         R = np.array([p[1] for p in pairs])
@@ -139,9 +142,14 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
         for q in keys:
             per_point.setdefault(q[1:], []).append(out[q][0])
         persistent = np.array([np.mean(v, axis=0) for v in per_point.values() if len(v) > 1])
+        groups: dict[tuple, list] = {}
+        for q in keys:
+            groups.setdefault((q[0], q[1], q[4]), []).append(out[q][0])
+        prods = [a * b for g in groups.values() for i, a in enumerate(g) for b in g[i + 1:]]
+        within = np.mean(prods, axis=0) / np.mean(np.square(e), axis=0)
         line += (f"; common (x, y) {common[0]:.4f} {common[1]:.4f} px "
                  f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
-                 f"persistent {_rms(persistent):.4f} px")
+                 f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
         print(line)
     if sse_true:
         st = np.concatenate(sse_true)

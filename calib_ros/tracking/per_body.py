@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.tracking.bodies import Body
-from calib_ros.tracking.fiducial_batch import _RESTART_NS
+from calib_ros.tracking.fiducial_batch import _NOISE_MEMORY, _RESTART_NS
 from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
 from calib_ros.tracking.pnp import pose_from_points
@@ -60,6 +60,10 @@ class PerBodyFits:
     _sigma2: float
     _chi2_max: Callable[[int], float]
     _keep_pose: Callable[[int, int, FloatArray, FloatArray], None]
+    #: The per-body reprojection fits' pooled residual variance (px^2) and its degrees of
+    #: freedom (METHODS.md eq. 20e; 0: none yet).
+    _reproj_s2: float = 0.0
+    _reproj_dof: float = 0.0
 
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -148,6 +152,8 @@ class PerBodyFits:
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = float(np.sqrt(self._sigma2))  # Tracker.sigma_px
+        # the floor estimated online: at least what the fits' residuals say (eq. 20e)
+        bias = float(np.sqrt(max(bias**2, self._reproj_s2 - self._sigma2)))
         starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
@@ -169,9 +175,25 @@ class PerBodyFits:
         rejected = tuple(sorted({int(p) for p in np.concatenate(
             [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
         self._keep_pose(k, stamp_ns, fit.R, fit.t)
+        if fit.dof > 0 and self.options.sigma_px is None:
+            self._pool_reprojection(fit.chi2 * (sigma**2 + bias**2), fit.dof)
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)
+
+    def _pool_reprojection(self, rss: float, dof: int) -> None:
+        """Pool a consistent per-body reprojection fit's residuals (METHODS.md eq. 20e).
+
+        A running mean of rss / dof over about ``_NOISE_MEMORY`` degrees of freedom, as the
+        batched fit's corner noise (eq. 20d).
+
+        Args:
+            rss: the fit's sum of squared pixel residuals (px^2).
+            dof: its degrees of freedom.
+        """
+        w = min(self._reproj_dof, max(_NOISE_MEMORY - dof, 0.0))
+        self._reproj_s2 = (w * self._reproj_s2 + rss) / (w + dof)
+        self._reproj_dof = w + dof
 
     def _reprojection_starts(self, k: int, body: Body,
                              fid: tuple[FiducialDetections, FiducialDetections],

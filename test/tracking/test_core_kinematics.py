@@ -145,7 +145,12 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         coef = np.linalg.lstsq(V, ts7, rcond=None)[0]
         assert np.allclose(p, coef[0], rtol=0, atol=1e-13)
         assert np.allclose(v, coef[1] / 0.2, rtol=0, atol=1e-12)
-        assert np.allclose(a, 2 * coef[2] / 0.04, rtol=0, atol=1e-11)
+        # accelerations: the Epanechnikov-weighted fit (METHODS.md eq. 21), by weighted lstsq
+        u = t_s / 0.2
+        sw = np.sqrt(1.0 - (u / (1.0 + 1.0 / (2 * 6))) ** 2)[:, None]
+        coef_w = np.linalg.lstsq(V * sw, ts7 * sw, rcond=None)[0]
+        assert np.allclose(a, 2 * coef_w[2] / 0.04, rtol=0, atol=1e-10)
+        P_w = np.linalg.pinv(V * sw) * sw.T  # the weighted fit's operator on the samples
         # variances: residual variance x diag((V^T V)^-1), scaled to rate and acceleration
         rss = np.sum((ts7 - V @ coef) ** 2, axis=0) / (7 - 3)
         np.testing.assert_allclose(s2[:3], rss, rtol=1e-10)
@@ -156,9 +161,11 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         bias2 = (coef3[1] / 0.2 - coef[1] / 0.2) ** 2  # rate bias: vs one degree more
         np.testing.assert_allclose(s2b[1][:3], bias2, rtol=1e-8)
         np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + bias2, rtol=1e-9)
-        coef4 = np.linalg.lstsq((t_s / 0.2)[:, None] ** np.arange(5), ts7, rcond=None)[0]
-        abias2 = (2 * coef4[2] / 0.04 - 2 * coef[2] / 0.04) ** 2  # vs the next even degree
-        np.testing.assert_allclose(var[3], rss * 4 * g[2] / 0.2**4 + abias2, rtol=1e-8)
+        V4 = (t_s / 0.2)[:, None] ** np.arange(5)
+        coef4 = np.linalg.lstsq(V4 * sw, ts7 * sw, rcond=None)[0]
+        abias2 = (2 * coef4[2] / 0.04 - 2 * coef_w[2] / 0.04) ** 2  # vs the next even degree
+        g_w = np.sum(P_w[2] ** 2)  # uniform noise through the weighted operator
+        np.testing.assert_allclose(var[3], rss * 4 * g_w / 0.2**4 + abias2, rtol=1e-8)
     with pytest.raises(NotEnoughSamplesError, match="too clustered"):
         _fit_window(np.array([-0.2, -0.2 + 1e-9, -0.2 + 2e-9, 0.0]), Rs7[:4], ts7[:4], 0.0,
                     3, 4)

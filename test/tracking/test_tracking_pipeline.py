@@ -171,7 +171,8 @@ def test_world_frame_moves_poses_and_is_named(dots_scene) -> None:
 def test_per_frame_fast_paths_publish_what_the_plain_calls_give(dots_scene) -> None:
     """The tracker's kept triangulator and its skipped identity world transform change no
     bit: an identity WorldFrame gives the same points and poses as none; each published
-    pose is fit_rigid_robust on the frame's own points, bit for bit."""
+    pose is fit_rigid_robust on the frame's own points (their covariances with the bias
+    floor), bit for bit."""
     from calib_ros.tracking.rigid import fit_rigid_robust
 
     scene, frames = dots_scene
@@ -189,8 +190,10 @@ def test_per_frame_fast_paths_publish_what_the_plain_calls_give(dots_scene) -> N
             sel = np.flatnonzero(a.point_body == k)
             body = scene.bodies[k]
             rows = [list(body.point_ids).index(p) for p in a.point_ids[sel]]
+            # (the noise model s^2 = sigma^2 + b^2 of the body's points, METHODS.md 7a)
             fit = fit_rigid_robust(body.points[rows], a.points[sel],
-                                   covariances=a.point_covariances[sel])
+                                   covariances=a.point_covariances[sel]
+                                   * plain._bias_factor(body))
             assert np.array_equal(fit.R_world_body, ra.R_world_body)
             assert np.array_equal(fit.t_world_body, ra.t_world_body)
             assert np.array_equal(fit.covariance, ra.covariance)
