@@ -33,8 +33,8 @@ call it, so live and offline results are the same. Per frame (METHODS.md section
 Pixel noise: ``TrackerOptions.sigma_px`` fixes it; by default (None) it is estimated
 online from the triangulation residuals. With two cameras the ML point leaves one degree of
 freedom per point (the distance to the epipolar line): 2 rms^2 / sigma^2 ~ chi2(1), so
-sigma^2 ~ median(2 rms^2) / 0.455, smoothed over frames (2 rms^2 from eq. 3b on pinhole
-rigs, without triangulating). The point covariances (and so
+sigma^2 ~ median(2 rms^2) / 0.455 over the last 400 points, ghost pairs trimmed (METHODS.md
+eq. 3c; 2 rms^2 from eq. 3b on pinhole rigs, without triangulating). The point covariances (and so
 the pose covariances) use the current estimate. The batched fit's corner noise has its
 own online estimate, from its residuals (``BatchedFiducials._update_corner_noise``).
 
@@ -514,9 +514,10 @@ class Tracker(BatchedFiducials, PerBodyFits):
                      sigma2: float) -> tuple[FloatArray, FloatArray, IntArray, int]:
         """ML points (world frame), covariances, kept input rows, number rejected.
 
-        Points whose error 2 rms^2 (``sse``, else the triangulation's) exceeds k^2 sigma^2
-        are rejected; without ``sse`` the noise estimate is updated from the
-        triangulation's residuals first (then ``sigma2`` is ignored).
+        Points whose error 2 rms^2 (``sse``, else the triangulation's) exceeds
+        k^2 (sigma^2 + b^2) are rejected (b the bias floor, METHODS.md eq. 3d); without
+        ``sse`` the noise estimate is updated from the triangulation's residuals first
+        (then ``sigma2`` is ignored).
         """
         if not len(uv_l):
             return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64), 0
