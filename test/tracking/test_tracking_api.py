@@ -39,7 +39,7 @@ def test_track_bag_returns_the_run_with_errors_against_the_truth(run: TrackRun) 
         assert t.n_kinematics >= 26  # centered: all but the first and last frame or two
         assert e["position_rmse_m"] < 0.0015 and e["rotation_rmse_deg"] < 0.6
         # honest per-frame covariance: NEES near 3, most errors inside the 95 % ellipsoid
-        assert 1.0 < e["position_nees"] < 6.0 and e["position_inside_95"] >= 0.8
+        assert 1.8 < e["position_nees"] < 4.5 and e["position_inside_95"] >= 0.9
         # honest derivative sigmas (rate sigmas include the truncation bias)
         for key in ("velocity_rmse_mps", "angular_velocity_rmse_radps", "accel_rmse_mps2",
                     "angular_accel_rmse_radps2"):

@@ -24,7 +24,7 @@ from calib_ros.synth.tracking import (
     tracking_scene,
 )
 from calib_ros.tracking.bodies import make_fiducial_body
-from calib_ros.tracking.fiducial_batch import _median
+from calib_ros.tracking.fiducial_batch import PixelNoise, _median
 from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.tracker import (
     FrameResult,
@@ -324,6 +324,40 @@ def test_ambiguous_dot_body_is_refused(dots_scene) -> None:
                                                [0, 0.1, 0.0]]))
     with pytest.raises(InputError, match="cannot be told apart"):
         _tracker(scene, [square])
+
+
+def test_dot_covariance_is_honest(dots_scene) -> None:
+    """Dot bodies' position NEES near 3 from the first frame on (METHODS.md section 7a):
+    the pooled, trimmed noise estimate with the dot floor (the running mean from a 0.3 px
+    start gave NEES 0.4-0.5 on this scene)."""
+    scene, frames = dots_scene
+    tracker = _tracker(scene)
+    results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
+    for k in range(len(scene.bodies)):
+        nees = []
+        for i, r in enumerate(results):
+            b = r.bodies[k]
+            assert b.tracked
+            e = b.t_world_body - scene.state(i, k).position
+            nees.append(float(e @ np.linalg.solve(b.covariance[:3, :3], e)))
+        assert 2.0 < np.mean(nees) < 4.5, (k, nees)
+        assert np.mean(np.array(nees) <= 7.8147) >= 0.9, (k, nees)  # chi2(3) 95 %
+
+
+def test_pixel_noise_ignores_ghost_pairs_and_forgets_its_start() -> None:
+    """PixelNoise (eq. 3c): 20 % of pairs joining two different dots (errors up to 2 px)
+    do not raise the estimate, and the 0.3 px start does not linger beside the data."""
+    rng = np.random.default_rng(5)
+    sigma = 0.03
+    noise = PixelNoise(0.3**2, 9.0)
+    for _ in range(5):
+        sse = np.concatenate([sigma**2 * rng.chisquare(1, 40), rng.uniform(0, 4.0, 10)])
+        s2 = noise.update(sse)
+    assert abs(np.sqrt(s2) / sigma - 1) < 0.1
+    first = PixelNoise(0.3**2, 9.0).update(sigma**2 * rng.chisquare(1, 40))
+    assert abs(np.sqrt(first) / sigma - 1) < 0.25  # one frame: the start is gone
+    few = PixelNoise(0.3**2, 9.0).update(np.array([sigma**2]))  # 1 point: the start holds
+    assert few == 0.3**2
 
 
 def test_noise_median_is_numpys() -> None:
