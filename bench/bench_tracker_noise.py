@@ -17,7 +17,10 @@ ArUco centres) it prints, in px per image axis:
   (they see e_left - e_right); ``persistent``: the rms over points of each point's mean
   error over the frames (a bias that stays with the point; for corners, the inset
   included); ``within body``: the mean correlation of the errors of two points of one
-  body in one image (dots: a part common to the body's dots);
+  body in one image (dots: a part common to the body's dots); for corners ``twist``: the
+  rms over (frame, body, camera) of the mean tangential error of the body's corners (the
+  inward direction turned +90 degrees: a common turn of every marker about its centre),
+  beside what independent errors would give;
 - ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
   seeds (the part that the image noise makes; the rest is a bias of the geometry).
 
@@ -147,6 +150,16 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
             groups.setdefault((q[0], q[1], q[4]), []).append(out[q][0])
         prods = [a * b for g in groups.values() for i, a in enumerate(g) for b in g[i + 1:]]
         within = np.mean(prods, axis=0) / np.mean(np.square(e), axis=0)
+        if kind == "corner":
+            turns: dict[tuple, list] = {}
+            for q in keys:
+                d = out[q][1]
+                turns.setdefault((q[0], q[1], q[4]), []).append(
+                    out[q][0] @ np.array([-d[1], d[0]]))
+            tw = np.array([np.mean(v) for v in turns.values()])
+            iid = np.sqrt(np.mean(np.concatenate([np.square(v) for v in turns.values()]))
+                          / np.mean([len(v) for v in turns.values()]))
+            line += f"; twist {np.sqrt(np.mean(tw**2)):.4f} px (independent: {iid:.4f})"
         line += (f"; common (x, y) {common[0]:.4f} {common[1]:.4f} px "
                  f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
