@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.tracking.bodies import Body
-from calib_ros.tracking.fiducial_batch import _RESTART_NS
+from calib_ros.tracking.fiducial_batch import _NOISE_MEMORY, _RESTART_NS
 from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
 from calib_ros.tracking.pnp import pose_from_points
@@ -60,6 +60,10 @@ class PerBodyFits:
     _sigma2: float
     _chi2_max: Callable[[int], float]
     _keep_pose: Callable[[int, int, FloatArray, FloatArray], None]
+    #: The per-body reprojection fits' pooled residual variance (px^2) and its degrees of
+    #: freedom (METHODS.md eq. 20e; 0: none yet).
+    _reproj_s2: float = 0.0
+    _reproj_dof: float = 0.0
 
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -148,6 +152,8 @@ class PerBodyFits:
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = float(np.sqrt(self._sigma2))  # Tracker.sigma_px
+        # the floor estimated online: at least what the fits' residuals say (eq. 20e)
+        bias = float(np.sqrt(max(bias**2, self._reproj_s2 - self._sigma2)))
         starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
@@ -169,9 +175,25 @@ class PerBodyFits:
         rejected = tuple(sorted({int(p) for p in np.concatenate(
             [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
         self._keep_pose(k, stamp_ns, fit.R, fit.t)
+        if fit.dof > 0 and self.options.sigma_px is None:
+            self._pool_reprojection(fit.chi2 * (sigma**2 + bias**2), fit.dof)
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)
+
+    def _pool_reprojection(self, rss: float, dof: int) -> None:
+        """Pool a consistent per-body reprojection fit's residuals (METHODS.md eq. 20e).
+
+        A running mean of rss / dof over about ``_NOISE_MEMORY`` degrees of freedom, as the
+        batched fit's corner noise (eq. 20d).
+
+        Args:
+            rss: the fit's sum of squared pixel residuals (px^2).
+            dof: its degrees of freedom.
+        """
+        w = min(self._reproj_dof, max(_NOISE_MEMORY - dof, 0.0))
+        self._reproj_s2 = (w * self._reproj_s2 + rss) / (w + dof)
+        self._reproj_dof = w + dof
 
     def _reprojection_starts(self, k: int, body: Body,
                              fid: tuple[FiducialDetections, FiducialDetections],
@@ -280,17 +302,18 @@ class PerBodyFits:
             return BodyResult(body.name, LOST, "; ".join(parts))
         rows = np.array([self._row_of[k][int(p)] for p in pid])
         model = body.points[rows]
+        # The noise model with the detector's bias floor: s^2 = sigma^2 + b^2 instead of
+        # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
+        # section 7a; the triangulated covariances scale with the pixel variance).
+        inflate = self._bias_factor(body)
         try:
-            fit = fit_rigid_robust(model, X, covariances=C, k_sigma=o.k_sigma)
+            fit = fit_rigid_robust(model, X, covariances=C * inflate, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
             return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
         except CalibError as err:  # solver failure: never a pose
             return BodyResult(body.name, LOST, f"fit failed: {err}")
         d = np.asarray(fit.normalized_residuals)  # always set by fit_rigid_robust
-        # The noise model with the detector's bias floor (reprojection mode, fiducials):
-        # s^2 = sigma^2 + b^2 instead of sigma^2, for the gate and the covariance alike.
-        inflate = self._bias_factor(body)
-        chi = float(np.sum(d[fit.inliers] ** 2)) / inflate
+        chi = float(np.sum(d[fit.inliers] ** 2))
         dof = 3 * fit.n_inliers - 6
         if dof > 0 and chi > self._chi2_max(dof):
             return BodyResult(body.name, LOST,
@@ -303,16 +326,22 @@ class PerBodyFits:
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(int(pid[i]) for i in fit.dropped)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
-                          fit.covariance * inflate, fit.n_inliers, rejected, fit.rms_m, chi)
+                          fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
 
     def _bias_factor(self, body: Body) -> float:
-        """(sigma^2 + b^2) / sigma^2 of a fiducial body in reprojection mode, else 1."""
-        if self._reprojection is None or body.kind != "aruco":
-            return 1.0
+        """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""
+        return 1.0 + self._floor_px(body) ** 2 / self._sigma2
+
+    def _floor_px(self, body: Body) -> float:
+        """The detector's bias floor b (px) of the body's points (METHODS.md section 7a).
+
+        ``dot_bias_floor_px`` for dots, ``bias_floor_px`` for fiducial centres, at least
+        ``_CORNER_BIAS_PX`` for fiducial corners.
+        """
+        if body.kind == "dots":
+            return self.options.dot_bias_floor_px
         b = self.options.bias_floor_px
-        if body.point_mode == "corners":
-            b = max(b, _CORNER_BIAS_PX)
-        return 1.0 + b**2 / self._sigma2
+        return max(b, _CORNER_BIAS_PX) if body.point_mode == "corners" else b
 
 
 __all__ = ["PerBodyFits"]
