@@ -22,7 +22,8 @@ detection beside it.
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 24]``
 (about a minute, mostly rendering); ``--fisheye 150 190`` runs 640x480 equidistant rigs
-instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it).
+instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it);
+``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor.
 """
 
 from __future__ import annotations
@@ -96,12 +97,13 @@ def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
 
 
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
-        spread: float = 1.0) -> None:
+        spread: float = 1.0, dot_bias_floor_px: float | None = None) -> None:
     scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
                            distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
-                      options=TrackerOptions(mode="causal"))
+                      options=TrackerOptions(mode="causal") if dot_bias_floor_px is None
+                      else TrackerOptions(mode="causal", dot_bias_floor_px=dot_bias_floor_px))
     tracker.clock = time.thread_time  # CPU time of this thread: other processes don't count
     times, err2, pred2, tracked = [], [], [], 0
     nees: list[list[float]] = [[] for _ in scene.bodies]
@@ -150,16 +152,19 @@ def main() -> None:
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), the scene placed as `calib-ros synth "
                              "tracking --lens equidistant` places it")
+    parser.add_argument("--dot-bias-floor", type=float, default=None, metavar="PX",
+                        help="TrackerOptions.dot_bias_floor_px (default: the tracker's)")
+    parser.add_argument("--markers", nargs="+", default=["aruco", "dots"])
     args = parser.parse_args()
-    for markers in ("aruco", "dots"):
+    for markers in args.markers:
         if args.fisheye:
             for fov in args.fisheye:
                 print(f"fisheye {fov:g} deg:", end=" ")
                 run(markers, fisheye_rig(fov), args.frames, distance_m=FISHEYE_DISTANCE_M,
-                    spread=FISHEYE_SPREAD)
+                    spread=FISHEYE_SPREAD, dot_bias_floor_px=args.dot_bias_floor)
             continue
         for rig in (default_rig(), rig_720p()):
-            run(markers, rig, args.frames)
+            run(markers, rig, args.frames, dot_bias_floor_px=args.dot_bias_floor)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,11 @@ ArUco centres) it prints, in px per image axis:
   body in one image (dots: a part common to the body's dots); for corners ``twist``: the
   rms over (frame, body, camera) of the mean tangential error of the body's corners (the
   inward direction turned +90 degrees: a common turn of every marker about its centre),
-  beside what independent errors would give;
+  beside what independent errors would give; for dots ``outward mean``: the mean error
+  along the direction away from the principal point (vignetting pulls inward), and
+  ``phase bias``: the largest mean error over 8 bins of the true point's sub-pixel
+  position (per axis; a bias of the sampling, shared in y by a point's two images on a
+  rig with horizontal rows);
 - ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
   seeds (the part that the image noise makes; the rest is a bias of the geometry).
 
@@ -84,7 +88,7 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int
                         d = np.linalg.norm(D - u, axis=1)
                         if len(d) and d.min() < 1.0:
                             found[c][(k, j, "dot")] = D[d.argmin()]
-                            out[(i, k, j, "dot", c)] = (D[d.argmin()] - u, None)
+                            out[(i, k, j, "dot", c)] = (D[d.argmin()] - u, u)
                     continue
                 for m in b.markers:
                     w = np.flatnonzero(det.ids == m.marker_id)
@@ -160,6 +164,17 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
             iid = np.sqrt(np.mean(np.concatenate([np.square(v) for v in turns.values()]))
                           / np.mean([len(v) for v in turns.values()]))
             line += f"; twist {np.sqrt(np.mean(tw**2)):.4f} px (independent: {iid:.4f})"
+        if kind == "dot":  # the vignetting's pull and the sub-pixel phase's (module doc)
+            cams = (rig.left, rig.right)
+            u = np.array([out[q][1] for q in keys])
+            out_dir = u - np.array([[cams[q[4]].cx, cams[q[4]].cy] for q in keys])
+            out_dir /= np.linalg.norm(out_dir, axis=1, keepdims=True)
+            phase = u - np.rint(u)
+            bins = np.clip(((phase + 0.5) * 8).astype(int), 0, 7)
+            lock = max(abs(e[bins[:, a] == b_, a].mean()) for a in (0, 1) for b_ in range(8)
+                       if (bins[:, a] == b_).any())
+            line += (f"; outward mean {np.einsum('ij,ij->i', e, out_dir).mean():+.4f} px, "
+                     f"phase bias {lock:.4f} px")
         line += (f"; common (x, y) {common[0]:.4f} {common[1]:.4f} px "
                  f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")

@@ -224,7 +224,7 @@ def _plane_fits(m: FloatArray, dX: FloatArray, dY: FloatArray, V: FloatArray
     return p, ok
 
 
-def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.int32], label: IntArray,
+def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: IntArray,
                  start: FloatArray, radius: FloatArray, *, n_iter: int = 3) -> FloatArray:
     """Windowed centroids of the background-free, gain-flattened dots (METHODS.md eq. 3e).
 
@@ -335,7 +335,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
         t = float(threshold)
     mask = (gray > t).astype(np.uint8)
     _, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    x, y, w, h, area = (stats[1:, i].astype(np.int64) for i in range(5))
+    w, h, area = (stats[1:, i].astype(np.int64)
+                  for i in (cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT, cv2.CC_STAT_AREA))
     keep = (min_area_px <= area) & (area <= max_area_px) & (area >= min_fill * w * h)
     keep &= np.maximum(w, h) <= max_aspect * np.minimum(w, h)
     k = np.flatnonzero(keep)
@@ -344,7 +345,7 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
     if not len(k):
         return DotDetections(np.zeros((0, 2)), np.zeros(0), t)
     a = area[k].astype(np.float64)
-    c = _dot_centres(gray, labels, k + 1, centroids[1:][k].astype(np.float64),
+    c = _dot_centres(gray, np.asarray(labels), k + 1, centroids[1:][k].astype(np.float64),
                      np.sqrt(a / np.pi))
     order = np.lexsort((c[:, 0], c[:, 1]))
     return DotDetections(c[order], a[order], t)
