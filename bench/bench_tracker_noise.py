@@ -29,8 +29,10 @@ ArUco centres) it prints, in px per image axis:
   seeds (the part that the image noise makes; the rest is a bias of the geometry).
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--frames 24]
-[--seeds 0]`` (about a minute per 24 frames of each scene, rendering). The scenes use noise
-seed 1 (``bench_tracker.py`` renders seed 0), the ``--seeds`` renders seeds 100 on.
+[--seeds 0] [--supersample 3]`` (about a minute per 24 frames of each scene, rendering;
+``--supersample 8``: the renderer's own sampling error mostly gone, 7x the time). The
+scenes use noise seed 1 (``bench_tracker.py`` renders seed 0), the ``--seeds`` renders
+seeds 100 on.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import argparse
 import numpy as np
 from bench_tracker import rig_720p
 
+from calib_ros.synth.render import RenderOptions
 from calib_ros.synth.rig import StereoRig, default_rig
 from calib_ros.synth.tracking import tracking_scene
 from calib_ros.tracking.batch_pose import BatchReprojection
@@ -54,14 +57,16 @@ from calib_ros.tracking.markers import (
 K_SIGMA = 3.0
 
 
-def _errors(markers: str, rig: StereoRig, n: int, seed: int
+def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3
             ) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
     """Per (frame, point, camera) the detection error and the inward unit vector (corners).
 
     Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
     (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
     """
-    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed)
+    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed,
+                           options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
+                                                 vignetting=0.12, supersample=supersample))
     batch = BatchReprojection(rig.left, rig.right, rig.R, rig.T)
     matcher = EpipolarMatcher(rig.left, rig.right, rig.R, rig.T, tol_px=2.0,
                               max_disparity_px=7.5 * rig.left.fx * np.linalg.norm(rig.T))
@@ -122,8 +127,8 @@ def _sigma(sse: np.ndarray, trim: bool = False) -> float:
     return float(np.sqrt(s2))
 
 
-def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
-    out, sse_true, sse_cand = _errors(markers, rig, n, 1)
+def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3) -> None:
+    out, sse_true, sse_cand = _errors(markers, rig, n, 1, supersample)
     w, h = rig.left.image_size
     kinds = ("dot",) if markers == "dots" else ("corner", "centre")
     for kind in kinds:
@@ -190,7 +195,7 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int) -> None:
     if n_seeds:
         spread = []
         frames = min(n, 4)
-        runs = [_errors(markers, rig, frames, 100 + s)[0] for s in range(n_seeds)]
+        runs = [_errors(markers, rig, frames, 100 + s, supersample)[0] for s in range(n_seeds)]
         for q in runs[0]:
             v = [r[q][0] for r in runs if q in r]
             if len(v) == n_seeds:
@@ -211,10 +216,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=0,
                         help="also render the first 4 frames with this many noise seeds")
     parser.add_argument("--markers", nargs="+", default=["dots", "aruco"])
+    parser.add_argument("--supersample", type=int, default=3,
+                        help="render samples per pixel side (the scenes' default 3)")
     args = parser.parse_args()
     for markers in args.markers:
         for rig in (default_rig(), rig_720p()):
-            report(markers, rig, args.frames, args.seeds)
+            report(markers, rig, args.frames, args.seeds, args.supersample)
 
 
 if __name__ == "__main__":

@@ -191,7 +191,7 @@ class DotDetections:
 
 #: Dots whose interior (pixels at least 1 px inside the threshold contour) has fewer pixels
 #: than this get no gain slope (eq. 3e): on the 7-px dots of the 640x480 bench scenes its
-#: noise (0.006 px) costs more than the vignetting bias it removes (0.002 px).
+#: noise costs more than the vignetting bias it removes.
 DOT_GAIN_MIN_PIXELS = 50
 
 
@@ -225,22 +225,23 @@ def _plane_fits(m: FloatArray, dX: FloatArray, dY: FloatArray, V: FloatArray
 
 
 def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: IntArray,
-                 start: FloatArray, radius: FloatArray, *, n_iter: int = 3) -> FloatArray:
+                 start: FloatArray, extent: FloatArray, *, n_iter: int = 3) -> FloatArray:
     """Windowed centroids of the background-free, gain-flattened dots (METHODS.md eq. 3e).
 
     Per dot, on the pixels of a patch that belong to no other blob: the background level
-    B, the mean of the annulus r + 1.5 to r + 2.5 px about the start (r: the radius of the
-    thresholded area), is removed (a fitted background plane: 0.005 px more noise on the
-    bench scenes); the dot's relative gain slope g (vignetting, uneven light), fitted as a
-    plane on the interior (pixels within r - 1), is divided out when
-    the interior has :data:`DOT_GAIN_MIN_PIXELS` pixels; the centre is then the fixed
-    point of the centroid of V = (I - B) / (1 + g . dx) under a soft disc window
-    W = clip(r + 2 - |x - c|, 0, 1) centred on it (``n_iter`` steps from ``start``).
-    A window symmetric about the centre makes it unbiased for a symmetric dot whatever
-    the left-over background level, and V keeps the whole edge profile: the (I - t)
-    weights over the bounding box, cut at the threshold t, moved the centroid by up to
-    0.015 px with the dot's sub-pixel phase (the same in both images of a point on a
-    rectified rig's rows) and the vignetting's slope pulled it towards the image centre.
+    B, the mean of the annulus R + 1.5 to R + 2.5 px about the start (R: the outer radius
+    of the thresholded area, ``r_out``), is removed (a fitted background plane was
+    noisier on the bench scenes); the dot's relative gain slope g (vignetting, uneven
+    light), fitted as a plane on the interior (pixels within r - 1, r = ``r_in``), is
+    divided out when the interior has :data:`DOT_GAIN_MIN_PIXELS` pixels; the centre is
+    then the fixed point of the centroid of V = (I - B) / (1 + g . dx) under a soft disc
+    window W = clip(R + 2 - |x - c|, 0, 1) centred on it (``n_iter`` steps from
+    ``start``). A window symmetric about the centre makes it unbiased for a symmetric dot
+    whatever the left-over background level, and V keeps the whole edge profile: the
+    (I - t) weights over the bounding box, cut at the threshold t, biased the centroid
+    with the dot's sub-pixel phase (the same in both images of a point on a rig with
+    horizontal rows) and the vignetting's slope pulled it towards the image centre
+    (METHODS.md section 7a).
 
     Hand-written, batched over the dots of each patch size (OpenCV's moments are per
     image and have neither window nor planes).
@@ -250,7 +251,7 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
         labels: (H, W) connected-component labels of the thresholded image.
         label: (N,) each dot's label.
         start: (N, 2) starting centres (px).
-        radius: (N,) radius of each dot's thresholded area (px).
+        extent: (N,) half the larger side of each dot's bounding box (px).
         n_iter: window steps.
 
     Returns:
@@ -258,7 +259,7 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
     """
     out = np.empty_like(start)
     h_img, w_img = gray.shape
-    half = np.ceil(radius + 3.0).astype(np.int64)
+    half = np.ceil(extent + 3.0).astype(np.int64)
     for h in np.unique(half):
         sel = np.flatnonzero(half == h)
         off = np.arange(-h, h + 1)
@@ -271,12 +272,23 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
         ok = (X == Xc) & (Y == Yc) & ((lab == 0) | (lab == label[sel, None, None]))
         Ip = gray[Yc, Xc].astype(np.float64)
         cx, cy = start[sel, 0], start[sel, 1]
-        r = radius[sel, None, None]
         dX, dY = X - cx[:, None, None], Y - cy[:, None, None]
+        own = lab == label[sel, None, None]
+        # R: the half major axis of the thresholded blob from its second moments (an
+        # ellipse's variance along it is R^2 / 4, plus 1/12 from the pixels)
+        n = own.sum((1, 2))
+        mx, my = (own * dX).sum((1, 2)) / n, (own * dY).sum((1, 2)) / n
+        sxx = (own * dX * dX).sum((1, 2)) / n - mx * mx
+        syy = (own * dY * dY).sum((1, 2)) / n - my * my
+        sxy = (own * dX * dY).sum((1, 2)) / n - mx * my
+        lam = 0.5 * (sxx + syy) + np.sqrt(0.25 * (sxx - syy) ** 2 + sxy * sxy)
+        ro = (2.0 * np.sqrt(np.maximum(lam - 1.0 / 12.0, 0.0)))[:, None, None]
         d2 = dX * dX + dY * dY
-        ring = ok & (d2 >= (r + 1.5) ** 2) & (d2 <= (r + 2.5) ** 2)
+        ring = ok & (d2 >= (ro + 1.5) ** 2) & (d2 <= (ro + 2.5) ** 2)
         V = Ip - ((Ip * ring).sum((1, 2)) / np.maximum(ring.sum((1, 2)), 1))[:, None, None]
-        inner = (ok & (d2 <= np.maximum(r - 1.0, 0.0) ** 2)).astype(np.float64)
+        inner = np.zeros(own.shape)  # the interior: the blob less its edge pixels
+        inner[:, 1:-1, 1:-1] = (own[:, 1:-1, 1:-1] & own[:, :-2, 1:-1] & own[:, 2:, 1:-1]
+                                & own[:, 1:-1, :-2] & own[:, 1:-1, 2:])
         p, fitted = _plane_fits(inner, dX, dY, V)
         fitted &= inner.sum((1, 2)) >= DOT_GAIN_MIN_PIXELS
         fitted &= p[:, 0] > 0
@@ -284,7 +296,7 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
         V = V * ok / (1.0 + g[:, 0, None, None] * dX + g[:, 1, None, None] * dY)
         for _ in range(n_iter):
             dX, dY = X - cx[:, None, None], Y - cy[:, None, None]
-            w = V * np.clip(r + 2.0 - np.sqrt(dX * dX + dY * dY), 0.0, 1.0)
+            w = V * np.clip(ro + 2.0 - np.sqrt(dX * dX + dY * dY), 0.0, 1.0)
             s = w.sum((1, 2))
             cx, cy = (w * X).sum((1, 2)) / s, (w * Y).sum((1, 2)) / s
         out[sel, 0], out[sel, 1] = cx, cy
@@ -346,7 +358,7 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
         return DotDetections(np.zeros((0, 2)), np.zeros(0), t)
     a = area[k].astype(np.float64)
     c = _dot_centres(gray, np.asarray(labels), k + 1, centroids[1:][k].astype(np.float64),
-                     np.sqrt(a / np.pi))
+                     0.5 * np.maximum(w[k], h[k]))
     order = np.lexsort((c[:, 0], c[:, 1]))
     return DotDetections(c[order], a[order], t)
 

@@ -18,6 +18,7 @@ from calib_ros.core.rotation import rotation_angle
 from calib_ros.io.bags import read_stereo
 from calib_ros.io.truth import tracking_truth_from_mapping
 from calib_ros.io.yaml_util import load_yaml_file
+from calib_ros.synth.render import RenderOptions
 from calib_ros.synth.tracking import (
     HelixMotion,
     PendulumMotion,
@@ -52,7 +53,13 @@ def sample(bags_dir: Path) -> tuple:
 
 @pytest.fixture(scope="module")
 def dots_scene() -> tuple:
-    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3)
+    # 6 x 6 samples per pixel: with the renderer's default 3 x 3 the dot centres' error on
+    # this scene is mostly the sampling's (0.016 px RMS, 0.004 px with 8 x 8), shared by a
+    # point's two images in y and at times by a body's dots, which no detector removes and
+    # a camera's pixels do not make (METHODS.md section 7a)
+    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3,
+                           options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
+                                                 vignetting=0.12, supersample=6))
     frames = [scene.render_frame(i) for i in range(len(scene))]
     return scene, frames
 
