@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -65,6 +66,37 @@ def test_dot_centroids_are_subpixel(dots_frame) -> None:
     assert len(det) == len(truth) == 8
     d = np.linalg.norm(det.centers[:, None] - truth[None], axis=2).min(axis=1)
     assert d.max() < 0.2  # measured 0.01 to 0.08 px
+
+
+def _disc_image(cx: float, cy: float, a: float, b: float, angle: float,
+                slope: float) -> np.ndarray:
+    """An anti-aliased ellipse (8 x 8 samples per pixel) on black, blurred, with a gain slope."""
+    S, H, W = 8, 60, 80
+    ys, xs = (np.mgrid[0:H * S, 0:W * S] + 0.5) / S - 0.5
+    c, s = np.cos(angle), np.sin(angle)
+    u, v = (xs - cx) * c + (ys - cy) * s, -(xs - cx) * s + (ys - cy) * c
+    cover = ((u / a) ** 2 + (v / b) ** 2 <= 1).reshape(H, S, W, S).mean(axis=(1, 3))
+    img = cv2.GaussianBlur(20.0 + 200.0 * cover, (0, 0), 0.6)
+    yy, xx = np.mgrid[0:H, 0:W]
+    img *= 1.0 + slope * (xx - cx) + 0.5 * slope * (yy - cy)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_dot_centres_hold_under_a_gain_slope_and_tilt() -> None:
+    """Eq. 3e: discs and tilted discs (ellipses up to 2:1), with and without a gain slope of
+    0.4 %/px (vignetting, uneven light), at random sub-pixel positions (the intensity-weighted
+    centroid over the bounding box: 0.07 px RMS, 0.19 px at worst; eq. 3e 0.015 / 0.036)."""
+    rng = np.random.default_rng(0)
+    err = []
+    for a, b, slope in ((4, 4, 0.0), (4, 4, 0.004), (8, 8, 0.004), (8, 4, 0.004),
+                        (9, 4.5, 0.0), (3, 3, 0.004)):
+        for _ in range(6):
+            cx, cy = 40 + rng.random(), 30 + rng.random()
+            det = detect_dots(_disc_image(cx, cy, a, b, rng.random() * np.pi, slope))
+            assert len(det) == 1
+            err.append(det.centers[0] - [cx, cy])
+    assert np.sqrt(np.mean(np.square(err))) < 0.025
+    assert np.abs(err).max() < 0.06
 
 
 def test_dark_dots_are_found_with_dark_polarity() -> None:
