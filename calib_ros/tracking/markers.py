@@ -195,45 +195,17 @@ class DotDetections:
 DOT_GAIN_MIN_PIXELS = 50
 
 
-def _plane_fits(m: FloatArray, dX: FloatArray, dY: FloatArray, V: FloatArray
-                ) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Least-squares planes V ~ p0 + p1 dX + p2 dY of many patches at once.
-
-    Hand-written (3x3 normal equations per patch, solved batched): the patches are tiny
-    and many, a call of ``np.linalg.lstsq`` per patch costs more than the centroids.
-
-    Args:
-        m: (N, h, w) pixel weights (0 or 1: the pixels fitted).
-        dX: (N, h, w) pixel x offsets from the patch's centre (px).
-        dY: (N, h, w) pixel y offsets (px).
-        V: (N, h, w) values.
-
-    Returns:
-        ``(p, ok)``: (N, 3) coefficients (0 where not fitted) and (N,) whether a patch had
-        at least 6 pixels (fitted).
-    """
-    mx, my = m * dX, m * dY
-    s = (m, mx, my)
-    M = np.stack([np.stack([(a * b).sum((1, 2)) for b in (np.ones_like(m), dX, dY)], -1)
-                  for a in s], -2)
-    rhs = np.stack([(a * V).sum((1, 2)) for a in s], -1)
-    ok = m.sum((1, 2)) >= 6
-    p = np.zeros((len(m), 3))
-    if ok.any():
-        p[ok] = np.linalg.solve(M[ok], rhs[ok][..., None])[..., 0]
-    return p, ok
-
-
 def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: IntArray,
-                 start: FloatArray, extent: FloatArray, *, n_iter: int = 3) -> FloatArray:
+                 start: FloatArray, extent: FloatArray, *, n_iter: int = 2) -> FloatArray:
     """Windowed centroids of the background-free, gain-flattened dots (METHODS.md eq. 3e).
 
     Per dot, on the pixels of a patch that belong to no other blob: the background level
-    B, the mean of the annulus R + 1.5 to R + 2.5 px about the start (R: the outer radius
-    of the thresholded area, ``r_out``), is removed (a fitted background plane was
-    noisier on the bench scenes); the dot's relative gain slope g (vignetting, uneven
-    light), fitted as a plane on the interior (pixels within r - 1, r = ``r_in``), is
-    divided out when the interior has :data:`DOT_GAIN_MIN_PIXELS` pixels; the centre is
+    B, the mean of the annulus R + 1.5 to R + 2.5 px about the start (R: the thresholded
+    blob's half major axis from its second moments, so that a tilted disc is windowed
+    whole), is removed (a fitted background plane was noisier on the bench scenes); the
+    dot's relative gain slope g (vignetting, uneven light), fitted as a plane on the
+    blob less its edge pixels, is divided out when they are at least
+    :data:`DOT_GAIN_MIN_PIXELS`; the centre is
     then the fixed point of the centroid of V = (I - B) / (1 + g . dx) under a soft disc
     window W = clip(R + 2 - |x - c|, 0, 1) centred on it (``n_iter`` steps from
     ``start``). A window symmetric about the centre makes it unbiased for a symmetric dot
@@ -259,7 +231,7 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
     """
     out = np.empty_like(start)
     h_img, w_img = gray.shape
-    half = np.ceil(extent + 3.0).astype(np.int64)
+    half = 2 * np.ceil(0.5 * (extent + 3.0)).astype(np.int64)  # even: fewer patch sizes
     for h in np.unique(half):
         sel = np.flatnonzero(half == h)
         off = np.arange(-h, h + 1)
@@ -286,14 +258,26 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
         d2 = dX * dX + dY * dY
         ring = ok & (d2 >= (ro + 1.5) ** 2) & (d2 <= (ro + 2.5) ** 2)
         V = Ip - ((Ip * ring).sum((1, 2)) / np.maximum(ring.sum((1, 2)), 1))[:, None, None]
-        inner = np.zeros(own.shape)  # the interior: the blob less its edge pixels
+        inner = np.zeros(own.shape, bool)  # the interior: the blob less its edge pixels
         inner[:, 1:-1, 1:-1] = (own[:, 1:-1, 1:-1] & own[:, :-2, 1:-1] & own[:, 2:, 1:-1]
                                 & own[:, 1:-1, :-2] & own[:, 1:-1, 2:])
-        p, fitted = _plane_fits(inner, dX, dY, V)
-        fitted &= inner.sum((1, 2)) >= DOT_GAIN_MIN_PIXELS
-        fitted &= p[:, 0] > 0
-        g = np.where(fitted[:, None], p[:, 1:] / np.where(fitted, p[:, 0], 1.0)[:, None], 0.0)
-        V = V * ok / (1.0 + g[:, 0, None, None] * dX + g[:, 1, None, None] * dY)
+        V *= ok
+        big = inner.sum((1, 2)) >= DOT_GAIN_MIN_PIXELS
+        if big.any():
+            # the gain plane V ~ p0 + p1 dx + p2 dy on the interior: its normal equations,
+            # solved batched (hand-written: one lstsq per dot costs more than the centroid)
+            m, x, y, v = inner[big], dX[big], dY[big], V[big]
+            mx, my = m * x, m * y
+            sx, sy = mx.sum((1, 2)), my.sum((1, 2))
+            sxy = (mx * y).sum((1, 2))
+            M = np.stack([np.stack([m.sum((1, 2)), sx, sy], -1),
+                          np.stack([sx, (mx * x).sum((1, 2)), sxy], -1),
+                          np.stack([sy, sxy, (my * y).sum((1, 2))], -1)], -2)
+            rhs = np.stack([(m * v).sum((1, 2)), (mx * v).sum((1, 2)), (my * v).sum((1, 2))],
+                           -1)
+            p = np.linalg.solve(M, rhs[..., None])[..., 0]
+            g = np.where(p[:, :1] > 0, p[:, 1:] / np.where(p[:, :1] > 0, p[:, :1], 1.0), 0.0)
+            V[big] /= 1.0 + g[:, 0, None, None] * x + g[:, 1, None, None] * y
         for _ in range(n_iter):
             dX, dY = X - cx[:, None, None], Y - cy[:, None, None]
             w = V * np.clip(ro + 2.0 - np.sqrt(dX * dX + dY * dY), 0.0, 1.0)
@@ -345,7 +329,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
         t = 0.5 * (med + peak)
     else:
         t = float(threshold)
-    mask = (gray > t).astype(np.uint8)
+    # (gray > t: for 8-bit images OpenCV compares with floor(t), the same test)
+    mask = cv2.threshold(gray, t, 1, cv2.THRESH_BINARY)[1]
     _, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
     w, h, area = (stats[1:, i].astype(np.int64)
                   for i in (cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT, cv2.CC_STAT_AREA))
