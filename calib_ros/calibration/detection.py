@@ -502,9 +502,10 @@ class DetectionHint:
             found one (an earlier rule) cost more than it saved in whole runs,
             since on the still frames a stream examines the classic search (no FAST_CHECK
             after a look with the board) found those boards in 3-8 ms where the
-            sector-based search takes 45-100 ms at 640 x 480 and 230-290 ms at 1280 x 720:
-            ``calibrate --workers 1`` CPU on bench_offline's bags, 60 s 1280 x 720 7.7 ->
-            6.0 s, 180 s 640 x 480 5.2 -> 4.7 s, the same views kept.
+            sector-based search takes 45-100 ms at 640 x 480 and 230-290 ms at 1280 x 720.
+            With the crop of :data:`SB_CROP_MARGIN_SPACINGS`, ``bench/bench_bag_pairs.py
+            --bag`` on bench_offline's 60 s 1280 x 720 bag: thread CPU 5.79 -> 5.22 s, on its
+            180 s 640 x 480 bag 4.45 -> 3.92 s, with as many pairs examined and views kept.
     """
 
     spacing_px: float | None = None
