@@ -18,8 +18,12 @@ prints, for every constant the docstrings of ``calib_ros/calibration/selection.p
    mean time, mean time of the classic detector's failures.
 4. ``grid_cross_ratio_error`` of refined classic grids that agree with the sector-based
    detector (within 1 px) and of those that do not (``max_cross_ratio_error``).
+5. On every image whose classic grid the cross-ratio test refuses, the sector-based
+   second opinion on the whole image and on the crop around that grid
+   (``SB_CROP_MARGIN_SPACINGS``): mean time of each and the largest difference of their
+   refined corners.
 
-Every frame of both cameras is used for 2-4 (every other frame for 4). Not a test.
+Every frame of both cameras is used for 2-5 (every other frame for 4). Not a test.
 """
 
 from __future__ import annotations
@@ -155,6 +159,41 @@ def cross_ratios(images: list[np.ndarray], target: object) -> None:
           f"(limit {det.DetectorOptions().max_cross_ratio_error:g})")
 
 
+def second_opinion_crop(images: list[np.ndarray], target: object) -> None:
+    """5. The sector-based second opinion on refused classic grids: whole image vs crop."""
+    pattern = target.faces[0].pattern  # type: ignore[attr-defined]
+    opts = det.DetectorOptions()
+    size = (pattern.cols, pattern.rows)
+    rows = []
+    for im in images:
+        found, corners = cv2.findChessboardCorners(im, size, flags=det._cv_flags(opts).classic)
+        if not found or det._refined_grid(im, pattern, opts, np.asarray(corners, float).reshape(
+                -1, 2), "classic") is not None:
+            continue
+        raw = np.asarray(corners, float).reshape(-1, 2)
+        t0 = time.perf_counter()
+        ok, whole = cv2.findChessboardCornersSB(im, size, flags=det._cv_flags(opts).sb)
+        t1 = time.perf_counter()
+        near = det._find_sb_near(im, pattern, opts, det._board_box(raw, pattern))
+        t2 = time.perf_counter()
+        if not ok or near is None:
+            rows.append((t1 - t0, t2 - t1, float("nan")))
+            continue
+        a = det._refined_grid(im, pattern, opts, np.asarray(whole, float).reshape(-1, 2), "sb")
+        b = det._refined_grid(im, pattern, opts, near, "sb")
+        diff = float("nan") if a is None or b is None else float(np.abs(a[0] - b[0]).max())
+        rows.append((t1 - t0, t2 - t1, diff))
+    if not rows:
+        print("5. second opinion: no classic grid refused")
+        return
+    t_whole, t_crop, diffs = (np.array(c) for c in zip(*rows, strict=True))
+    print(f"5. second opinion on {len(rows)} refused classic grids: sector-based search on the "
+          f"whole image {1e3 * np.mean(t_whole):.1f} ms mean, on the crop around the grid "
+          f"{1e3 * np.mean(t_crop):.1f} ms; refined corners of the two differ by at most "
+          f"{np.nanmax(diffs) if np.isfinite(diffs).any() else float('nan'):.3f} px "
+          f"({int(np.isnan(diffs).sum())} with one of them not found)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
@@ -177,6 +216,7 @@ def main() -> None:
     coarse_by_spacing(images, target)
     classic_vs_sb(images, target)
     cross_ratios(images, target)
+    second_opinion_crop(images, target)
 
 
 if __name__ == "__main__":
