@@ -3,7 +3,9 @@
 Rotation vectors, Gibbs (Rodrigues) parameters, unit quaternions, and rotation averaging.
 
 Rotation vectors come from OpenCV's Rodrigues (one vector) and numpy (stacks, and the
-inverse: see :func:`matrix_to_rotvec`), quaternions from ``scipy.spatial.transform.Rotation``.
+inverse: see :func:`matrix_to_rotvec`), quaternions from numpy (scipy's algorithm; scipy's
+``Rotation`` for matrices that are not orthonormal and the inverse). These are the one
+implementation of each map: the tracker's kinematics and pose fits use them too.
 Gibbs parameters are not in scipy and are written here:
 
     A = I + 2 / (1 + g^T g) (g~ + g~ g~)
@@ -52,14 +54,28 @@ def skew(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def _hat_basis() -> FloatArray:
+    """(3, 9) B with (v @ B).reshape(3, 3) = v~ (the skew matrix of v) for rows v."""
+    B = np.zeros((3, 3, 3))
+    B[0, 2, 1], B[0, 1, 2] = 1.0, -1.0
+    B[1, 0, 2], B[1, 2, 0] = 1.0, -1.0
+    B[2, 1, 0], B[2, 0, 1] = 1.0, -1.0
+    return B.reshape(3, 9)
+
+
+#: (3, 9) basis of the skew matrices: (v @ HAT).reshape(-1, 3, 3) = v~ row by row.
+HAT = _hat_basis()
+HAT.setflags(write=False)
+
+
 def skew_rows(v: FloatArray) -> FloatArray:
-    """(N, 3, 3) skew matrices of (N, 3) vectors (:func:`skew` row by row)."""
-    v = np.asarray(v, float).reshape(-1, 3)
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
-    return S
+    """(N, 3, 3) skew matrices of (N, 3) vectors (:func:`skew` row by row).
+
+    One product with the basis :data:`HAT` (exact: each entry is one vector component
+    times 1 or -1, the others times 0).
+    """
+    out: FloatArray = (np.asarray(v, float).reshape(-1, 3) @ HAT).reshape(-1, 3, 3)
+    return out
 
 
 def vex(S: FloatArray) -> FloatArray:
@@ -68,27 +84,45 @@ def vex(S: FloatArray) -> FloatArray:
 
 
 def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
-    """(..., 3) rotation vectors (axis * angle, rad) to (..., 3, 3) matrices.
+    """(..., 3) rotation vectors (axis * angle, rad) to (..., 3, 3) matrices (SO(3) exp).
 
     A single vector goes through OpenCV's Rodrigues (about 20x cheaper than scipy's
     validating constructor, which dominated small per-frame fits); a stack through
-    Rodrigues' formula R = I + (sin t / t) r^ + ((1 - cos t) / t^2) r^2 in numpy (scipy's
-    ``Rotation`` is not used: importing it loads ``scipy.spatial`` and ``scipy.sparse``,
-    0.2-0.3 s that the calibration would pay at start-up).
+    Rodrigues' formula in its half-angle form in numpy,
+    R = cos t I + (sin t / t) r~ + (2 sin^2(t / 2) / t^2) r r^T, with the series of both
+    coefficients below t = 1e-4 (no cancellation). scipy's ``Rotation`` is not used:
+    importing it loads ``scipy.spatial`` and ``scipy.sparse``, 0.2-0.3 s that the
+    calibration would pay at start-up, and its validation costs more than the tracker's
+    whole kinematics fit of a frame.
     """
     r = np.asarray(rotvec, float)
     if r.shape == (3,):
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
-    flat = r.reshape(-1, 3)
-    t2 = np.einsum("ni,ni->n", flat, flat)
-    t = np.sqrt(t2)
-    small = t2 < 1e-12  # series: truncation below 1e-24 relative
-    safe_t = np.where(small, 1.0, t)
-    a = np.where(small, 1.0 - t2 / 6.0, np.sin(safe_t) / safe_t)
-    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe_t)) / np.where(small, 1.0, t2))
-    K = skew_rows(flat)
-    out = np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
-    return out.reshape(*r.shape[:-1], 3, 3)
+    phi = r.reshape(-1, 3)
+    theta2 = np.einsum("ni,ni->n", phi, phi)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    if not small.any():  # the closed forms only (np.where would pick them)
+        a = np.sin(theta) / theta
+        half = np.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    elif small.all():  # the series only
+        a = 1.0 - theta2 / 6.0
+        b = 0.5 - theta2 / 24.0
+    else:
+        safe = np.where(small, 1.0, theta)  # no 0 / 0 (no np.errstate context either)
+        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
+        half = np.sin(0.5 * safe) / safe
+        b = np.where(small, 0.5 - theta2 / 24.0, 2.0 * half * half)
+    R = (b[:, None] * phi)[:, :, None] * phi[:, None, :]
+    R += ((a[:, None] * phi) @ HAT).reshape(-1, 3, 3)
+    R += np.cos(theta)[:, None, None] * _EYE3
+    return R.reshape(*r.shape[:-1], 3, 3)
+
+
+_EYE3 = np.eye(3)
+#: Index of vex(S) = [S21, S02, S10] in a (3, 3) matrix.
+_VEX_ROWS, _VEX_COLS = np.array([2, 0, 1]), np.array([1, 2, 0])
 
 
 def _unit_quaternions(f: FloatArray) -> FloatArray:
@@ -116,26 +150,70 @@ def _unit_quaternions(f: FloatArray) -> FloatArray:
 
 
 def matrix_to_rotvec(R: FloatArray) -> FloatArray:
-    """(..., 3, 3) rotation matrices to (..., 3) rotation vectors.
+    """(..., 3, 3) rotation matrices to (..., 3) rotation vectors (SO(3) log), |r| <= pi.
 
-    Through the unit quaternion of each matrix (:func:`_unit_quaternions`), then
-    2 atan2(|v|, w) v / |v|. Hand-written in
-    numpy: OpenCV's Rodrigues loses precision near 180 degrees (4e-6 rad at pi - 3e-6,
-    where board poses often are) and scipy's ``Rotation`` costs 0.2-0.3 s to import.
+    The closed form theta / (2 sin theta) vex(R - R^T), theta = arccos((tr R - 1) / 2),
+    with its series below theta = 1e-4 (a few ulps: the arccos' error eps / sin theta
+    enters k = theta / (2 sin theta) as eps (sin - theta cos) / (theta sin^2), below 3 eps
+    up to 2.5 rad); beyond 2.5 rad (where it grows as 1 / sin^2) through the unit
+    quaternion of the matrix (:func:`_unit_quaternions`), 2 atan2(|v|, w) v / |v|.
+    Hand-written in numpy: OpenCV's Rodrigues loses precision near 180 degrees (4e-6 rad
+    at pi - 3e-6, where board poses often are) and scipy's ``Rotation`` costs 0.2-0.3 s
+    to import and more than the tracker's kinematics fit of a frame to validate.
     """
     M = np.asarray(R, float)
-    q = _unit_quaternions(M.reshape(-1, 3, 3))
-    v, w = q[:, :3], q[:, 3]
-    s = np.linalg.norm(v, axis=1)
-    tiny = s < 1e-12  # angle / s -> 2 / w (w ~ 1 there)
-    scale = np.where(tiny, 2.0 / np.where(tiny, w, 1.0),
-                     2.0 * np.arctan2(s, w) / np.where(tiny, 1.0, s))
-    return (v * scale[:, None]).reshape(*M.shape[:-2], 3)
+    f = M.reshape(-1, 3, 3)
+    tr = f[:, 0, 0] + f[:, 1, 1] + f[:, 2, 2]
+    # np.clip's value by two ufuncs (its dispatch costs more on a few rows)
+    theta = np.arccos(np.minimum(np.maximum(0.5 * (tr - 1.0), -1.0), 1.0))
+    v = (f - f.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]  # vex(R - R^T) (one index)
+    small = theta < 1e-4
+    # sin(theta) replaced by 1 where the series is used: no 0 / 0, so no np.errstate
+    k = np.where(small, 0.5 + theta**2 / 12.0,
+                 theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
+    phi = v * k[:, None]
+    near_pi = theta > 2.5
+    if near_pi.any():
+        q = _unit_quaternions(f[near_pi])
+        s = np.linalg.norm(q[:, :3], axis=1)
+        phi[near_pi] = q[:, :3] * (2.0 * np.arctan2(s, q[:, 3]) / s)[:, None]
+    return phi.reshape(*M.shape[:-2], 3)
 
 
 def matrix_to_quaternion(R: FloatArray) -> FloatArray:
-    """Rotation matrix to unit quaternion (x, y, z, w), w >= 0 (ROS order)."""
-    return _rotation().from_matrix(np.asarray(R, float)).as_quat(canonical=True)
+    """Rotation matrix (3, 3) to unit quaternion (x, y, z, w), w >= 0 (ROS order).
+
+    Scipy's algorithm (Markley 2008: the largest of the diagonal and the trace picks the
+    formula) on Python floats for a matrix orthonormal to 1e-13 (scipy then skips its
+    orthogonalization too); any other goes to scipy. A stack (..., 3, 3) goes through
+    :func:`_unit_quaternions`.
+    """
+    M = np.asarray(R, float)
+    if M.shape != (3, 3):
+        return _unit_quaternions(M.reshape(-1, 3, 3)).reshape(*M.shape[:-2], 4)
+    # Python floats: saves ~25 us of scipy's validation per pose (the tracker's per frame)
+    m = M.tolist()
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    for i in range(3):
+        for j in range(i, 3):
+            g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
+            if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
+                return _rotation().from_matrix(M).as_quat(canonical=True)
+    tr = m00 + m11 + m22
+    decision = [m00, m11, m22, tr]
+    choice = decision.index(max(decision))
+    if choice == 0:
+        q = [1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12]
+    elif choice == 1:
+        q = [m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20]
+    elif choice == 2:
+        q = [m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01]
+    else:
+        q = [m21 - m12, m02 - m20, m10 - m01, 1.0 + tr]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[3] < 0:
+        norm = -norm
+    return np.array(q) / norm
 
 
 def quaternion_to_matrix(q: FloatArray) -> FloatArray:
@@ -236,6 +314,7 @@ def left_jacobian(phi: FloatArray) -> FloatArray:
 
 __all__ = [
     "GIBBS_MAX_ANGLE_RAD",
+    "HAT",
     "average_rotations",
     "average_rotations_gibbs",
     "gibbs_to_matrix",

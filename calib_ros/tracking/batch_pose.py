@@ -175,7 +175,8 @@ def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
 
 
 @lru_cache(maxsize=64)
-def _layout(body_bytes: bytes, n_left: int, B: int) -> tuple[IntArray, int, BoolArray]:
+def _layout(body_bytes: bytes, n_left: int, B: int
+            ) -> tuple[IntArray, int, BoolArray, IntArray]:
     """The padded layout of :meth:`BatchReprojection.fit`, cached per observation pattern.
 
     A tracker sees the same markers frame after frame: the layout is then built once.
@@ -186,9 +187,9 @@ def _layout(body_bytes: bytes, n_left: int, B: int) -> tuple[IntArray, int, Bool
         B: number of bodies.
 
     Returns:
-        ``(slot, Q, real)``: each observation's row in the (B, 2, Q) layout (flattened;
-        stable order within each block), the block length Q and the (B, 2Q) mask of the
-        rows that hold an observation.
+        ``(slot, Q, real, counts)``: each observation's row in the (B, 2, Q) layout
+        (flattened; stable order within each block), the block length Q, the (B, 2Q) mask
+        of the rows that hold an observation and the (B,) observations per body.
     """
     body = np.frombuffer(body_bytes, np.int64)
     P = len(body)
@@ -203,9 +204,10 @@ def _layout(body_bytes: bytes, n_left: int, B: int) -> tuple[IntArray, int, Bool
     flat = np.zeros(2 * B * Q, bool)
     flat[slot] = True
     real: BoolArray = flat.reshape(B, 2 * Q)
-    slot.setflags(write=False)
-    real.setflags(write=False)
-    return slot, Q, real
+    counts = np.bincount(body, minlength=B)
+    for a in (slot, real, counts):
+        a.setflags(write=False)
+    return slot, Q, real, counts
 
 
 def cayley_batch(w: FloatArray) -> FloatArray:
@@ -246,17 +248,45 @@ class BatchReprojection:
         self._E = skew(self._T) @ self._R
         self._zero = np.zeros(3)
 
-    def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
-        """The observed pixels as undistorted normalized points and their lens Jacobians.
+    def undistort(self, cam: int, uv: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Observed pixels of one camera as undistorted normalized points and lens Jacobians.
 
-        Each pixel u is undistorted once per frame (cv2.undistortPoints' five fixed-point
-        iterations, 3e-3 px on the default rig's corners, then one Newton step on
-        cv2.projectPoints' exact model: 7e-9 px), and the fit's residual is
-        linearized in the lens model there: pi(x) - u ~ A (x_n - n), A = d u / d x_n at the
-        observed point (METHODS.md eq. 20c). The error of that linearization is
-        |pi''| |x_n - n|^2, below 1e-5 px for residuals of a few pixels on the rigs the
-        batched fit serves (pinhole lenses), and every Gauss-Newton step is then a pinhole
-        projection instead of a full lens model with its Jacobian.
+        Each pixel u is undistorted (cv2.undistortPoints' five fixed-point iterations,
+        3e-3 px on the default rig's corners, then one Newton step on cv2.projectPoints'
+        exact model: 7e-9 px), and the fit's residual is linearized in the lens model
+        there: pi(x) - u ~ A (x_n - n), A = d u / d x_n at the observed point (METHODS.md
+        eq. 20c). The error of that linearization is |pi''| |x_n - n|^2, below 1e-5 px for
+        residuals of a few pixels on the rigs the batched fit serves (pinhole lenses), and
+        every Gauss-Newton step is then a pinhole projection instead of a full lens model
+        with its Jacobian. Each point on its own: a frame's points are undistorted together,
+        once (the tracker's epipolar screen and batched fit read the same rows).
+
+        Args:
+            cam: 0 left, 1 right.
+            uv: (N, 2) observed pixels of that camera.
+
+        Returns:
+            (N, 2) undistorted normalized points n and (N, 2, 2) Jacobians A (px).
+        """
+        if not len(uv):
+            return np.zeros((0, 2)), np.zeros((0, 2, 2))
+        xy = cv2.undistortPoints(np.ascontiguousarray(uv).reshape(-1, 1, 2),
+                                 self._K[cam], self._D[cam]).reshape(-1, 2)
+        X1 = np.empty((len(xy), 3))
+        X1[:, :2], X1[:, 2] = xy, 1.0
+        proj, jac = cv2.projectPoints(X1, self._zero, self._zero, self._K[cam], self._D[cam])
+        # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
+        A = np.asarray(jac[:, 3:5], np.float64).reshape(-1, 2, 2)
+        d = uv - proj.reshape(-1, 2)
+        # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        n = np.empty((len(uv), 2))
+        n[:, 0] = xy[:, 0] + (A[:, 1, 1] * d[:, 0] - A[:, 0, 1] * d[:, 1]) / det
+        n[:, 1] = xy[:, 1] + (A[:, 0, 0] * d[:, 1] - A[:, 1, 0] * d[:, 0]) / det
+        return n, A
+
+    def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
+        """:meth:`undistort` of the rows of both cameras.
 
         Args:
             uv: (P, 2) observed pixels: rows [0, n_left) of the left camera, the others
@@ -266,28 +296,12 @@ class BatchReprojection:
         Returns:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
         """
-        n = np.empty((len(uv), 2))
-        A = np.empty((len(uv), 2, 2))
-        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, len(uv)))):
-            if sl.stop <= sl.start:
-                continue
-            xy = cv2.undistortPoints(np.ascontiguousarray(uv[sl]).reshape(-1, 1, 2),
-                                     self._K[cam], self._D[cam]).reshape(-1, 2)
-            X1 = np.empty((len(xy), 3))
-            X1[:, :2], X1[:, 2] = xy, 1.0
-            proj, jac = cv2.projectPoints(X1, self._zero, self._zero, self._K[cam],
-                                          self._D[cam])
-            # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
-            a = jac[:, 3:5].reshape(-1, 2, 2)
-            d = uv[sl] - proj.reshape(-1, 2)
-            # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
-            det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
-            n[sl, 0] = xy[:, 0] + (a[:, 1, 1] * d[:, 0] - a[:, 0, 1] * d[:, 1]) / det
-            n[sl, 1] = xy[:, 1] + (a[:, 0, 0] * d[:, 1] - a[:, 1, 0] * d[:, 0]) / det
-            A[sl] = a
-        return n, A
+        n_l, A_l = self.undistort(0, uv[:n_left])
+        n_r, A_r = self.undistort(1, uv[n_left:])
+        return np.concatenate([n_l, n_r]), np.concatenate([A_l, A_r])
 
-    def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray) -> FloatArray:
+    def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
+                     undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
         """Per matched pair, the squared pixel error of its ML stereo triangulation.
 
         To first order (the Sampson error, METHODS.md eq. 3b): with n the undistorted
@@ -300,12 +314,15 @@ class BatchReprojection:
         Args:
             uv_left: (N, 2) left pixels.
             uv_right: (N, 2) right pixels of the same points.
+            undistorted: :meth:`observations` of the 2N rows (left, then right) when
+                already computed; None: computed here.
 
         Returns:
             (N,) squared errors (px^2).
         """
-        n, A = self.observations(np.concatenate([uv_left, uv_right]), len(uv_left))
         N = len(uv_left)
+        n, A = self.observations(np.concatenate([uv_left, uv_right]), N) \
+            if undistorted is None else undistorted
         h = np.ones((2 * N, 3))
         h[:, :2] = n
         hl, hr = h[:N], h[N:]
@@ -321,52 +338,54 @@ class BatchReprojection:
         out: FloatArray = f * f / (q[:N] + q[N:])
         return out
 
-    def _terms(self, model: FloatArray, obs: tuple[FloatArray, FloatArray, FloatArray],
+    def _terms(self, model: FloatArray, A: FloatArray, An: FloatArray, inset: FloatArray,
                R: FloatArray, t: FloatArray, beta: FloatArray,
                J: FloatArray) -> FloatArray:
         """Residuals and Jacobians of every observation at the current poses (eq. 20c).
 
         Every array is in the fit's padded layout: (B, 2, Q) rows per body and camera (the
-        body's observations in that camera, then padding rows that weigh nothing).
+        body's observations in that camera, then padding rows whose A is zero: residual
+        and Jacobian exactly zero, so they weigh nothing).
 
         Args:
             model: (B, 2, Q, 3) model points (body frames, m).
-            obs: the (B, 2, Q, 2) undistorted normalized observations n, their
-                (B, 2, Q, 2, 2) lens Jacobians A (:meth:`observations`) and the products
-                A n.
+            A: (B, 2, Q, 2, 2) lens Jacobians of the observations (:meth:`observations`).
+            An: (B, 2, Q, 2) the products A n with the undistorted observations n.
+            inset: (B, 2, Q, 2) unit inward directions of the corners (zero for centres).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B,) corner insets (px).
             J: (B, 2, Q, 2, 7) the Jacobians in (dt, dtheta, beta), overwritten but for the
-                beta column (the unit inward directions of the corners, zero for centres).
+                beta column (``inset``).
 
         Returns:
             (B, 2, Q, 2) residuals (px), A (x_n - n) + beta d.
         """
-        _, A, An = obs
         B, _, Q = model.shape[:3]
         RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
         xc = RX + t[:, None, None, :]
         xc[:, 1] = xc[:, 1] @ self._R.T + self._T
         iz = 1.0 / xc[..., 2:3]
         xy = xc[..., :2] * iz
-        Axy = np.einsum("...ij,...j->...i", A, xy)
-        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A)
-        Jx = np.empty((B, 2, Q, 2, 3))
+        # A x_n and d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the
+        # lens' A), written out over the 2 x 2 A (cheaper than einsum / matmul on tiny rows)
+        A0, A1 = A[..., 0], A[..., 1]  # columns of A: (B, 2, Q, 2)
+        Jx = J[..., :3]
         np.multiply(A, iz[..., None], out=Jx[..., :2])
+        Axy = A0 * xy[..., 0:1] + A1 * xy[..., 1:2]
         np.multiply(Axy, -iz, out=Jx[..., 2])
         # d x_right / d x_left = R (one (n, 3) @ (3, 3) product)
         Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
-        J[..., :3] = Jx
         # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
         np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
         res: FloatArray = Axy - An
-        res += beta[:, None, None, None] * J[..., 6]
+        res += beta[:, None, None, None] * inset
         return res
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
-            iterations: int = 6) -> BatchPoses:
+            iterations: int = 6,
+            undistorted: tuple[FloatArray, FloatArray] | None = None) -> BatchPoses:
         """Eq. 20 for every body from (R0, t0) (module docstring).
 
         Args:
@@ -384,6 +403,8 @@ class BatchReprojection:
                 s^2 (the chi-square(2) quantile of the k-sigma tail).
             iterations: Gauss-Newton steps per pass at most (at least 2; from a start
                 within a few standard deviations two are enough).
+            undistorted: ``uv`` already undistorted, :meth:`observations` of it (the
+                tracker's, once per frame for every point); None: undistorted here.
 
         Returns:
             BatchPoses; H is that of the last evaluation, before the last step, the
@@ -393,32 +414,33 @@ class BatchReprojection:
         """
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)
-        counts = np.bincount(body, minlength=B)
         # The padded layout (_layout): body b's observations in camera c in rows [0, n)
         # of its block (b, c) of Q rows, padding after them; the per-body normal
         # equations are then one batched (7, 4Q) @ (4Q, 7) product.
-        slot, Q, real0 = _layout(np.ascontiguousarray(body, np.int64).tobytes(), n_left, B)
-        n_obs, A = self.observations(uv, n_left)
-        shape = (B, 2, Q)
-        pad = np.zeros((2 * B * Q, 2))
-        pad[slot] = n_obs
-        n_pad = pad.reshape(*shape, 2)
-        A_pad = np.zeros((2 * B * Q, 2, 2))
-        A_pad[:, 0, 0] = A_pad[:, 1, 1] = 1.0
-        A_pad[slot] = A
-        A_pad = A_pad.reshape(*shape, 2, 2)
-        obs = (n_pad, A_pad, np.einsum("...ij,...j->...i", A_pad, n_pad))
-        model_flat = np.zeros((2 * B * Q, 3))
-        model_flat[:, 2] = 1.0  # padding rows: a point in front of the camera
-        model_flat[slot] = model
-        model_pad = model_flat.reshape(*shape, 3)
-        J_flat = np.zeros((2 * B * Q, 2, 7))
-        J_flat[slot, :, 6] = inward
-        J = J_flat.reshape(*shape, 2, 7)
+        slot, Q, real0, counts = _layout(np.ascontiguousarray(body, np.int64).tobytes(),
+                                         n_left, B)
+        n_obs, A = self.observations(uv, n_left) if undistorted is None else undistorted
+        # one padded (2BQ, 13) block: n (2), A (4), A n (2), model (3), inward (2);
+        # padding rows all zero (A = 0: residuals and Jacobians exactly zero) but for a
+        # model point in front of the camera (z = 1)
+        flat = np.zeros((2 * B * Q, 13))
+        flat[:, 10] = 1.0
+        rows = np.empty((len(uv), 13))
+        rows[:, 0:2] = n_obs
+        rows[:, 2:6] = A.reshape(-1, 4)
+        rows[:, 6:8] = (A @ n_obs[:, :, None])[:, :, 0]
+        rows[:, 8:11] = model
+        rows[:, 11:13] = inward
+        flat[slot] = rows
+        pad = flat.reshape(B, 2, Q, 13)
+        A_pad = pad[..., 2:6].reshape(B, 2, Q, 2, 2)
+        An, model_pad, inset = pad[..., 6:8], pad[..., 8:11], pad[..., 11:13]
+        J = np.empty((B, 2, Q, 2, 7))
+        J[..., 6] = inset
+        has_inset = inset.any(axis=(1, 2, 3))
         real = real0
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
-        has_inset = np.abs(J[..., 6]).sum(axis=(1, 2, 3)) > 0
         prior[~has_inset, 6, 6] = 1e6
         R, t = np.array(R0, float), np.array(t0, float)
         beta = np.zeros(B)
@@ -444,22 +466,24 @@ class BatchReprojection:
         # the Jacobian of the evaluation before it (one step of the converged pass behind:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
+        J2 = J.reshape(B, 4 * Q, 7)
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
-            w = inlier.reshape(*shape, 1, 1).astype(float)  # outliers, padding weigh nothing
+            # outliers weigh nothing (padding rows are zero already)
+            w = None if pass_ == 0 else inlier.reshape(B, 2, Q, 1, 1).astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
-            few = (inlier.sum(axis=1) < 4)[:, None, None]
-            prior_p = prior + few * _EYE7
+            few = inlier.sum(axis=1) < 4 if pass_ else counts < 4
+            prior_p = prior + few[:, None, None] * _EYE7 if few.any() else prior
             lengths: list[FloatArray] = []
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
                 if it or linear is None:
-                    res = self._terms(model_pad, obs, R, t, beta, J)
+                    res = self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
                     fresh = True
                 else:
                     res = linear
-                Jw = (J * w).reshape(B, 4 * Q, 7).transpose(0, 2, 1)
-                H = Jw @ J.reshape(B, 4 * Q, 7) + prior_p
+                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, 7)).transpose(0, 2, 1)
+                H = Jw @ J2 + prior_p
                 g = (Jw @ res.reshape(B, 4 * Q, 1))[..., 0]
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]

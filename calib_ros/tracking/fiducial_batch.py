@@ -19,12 +19,12 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
-from calib_ros.tracking.so3 import _exp_batch, _log_batch
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -40,6 +40,9 @@ _MAX_EXTRAPOLATION = 2.0
 
 
 _ARANGE4 = np.arange(4)
+#: The bodies of a Kabsch start and the frame's triangulated points on demand: (K, 3)
+#: points (world frame, m), their (K,) body indices and model point ids.
+_KabschStarts = tuple[BoolArray, Callable[[], tuple[FloatArray, IntArray, IntArray]]]
 
 
 def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
@@ -53,6 +56,18 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
             first.append(i)
     return (np.array(values, np.int64),
             np.diff(np.append(np.array(first, np.int64), len(sorted_ids))))
+
+
+def _corner_centre_rows(n: FloatArray, A: FloatArray, M: int
+                        ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The corners and centres of :meth:`BatchedFiducials._undistorted`'s rows (views).
+
+    Returns:
+        (M, 4, 2) corners, (M, 4, 2, 2) their lens Jacobians, (M, 2) centres, (M, 2, 2)
+        theirs.
+    """
+    return (n[:4 * M].reshape(M, 4, 2), A[:4 * M].reshape(M, 4, 2, 2), n[4 * M:],
+            A[4 * M:])
 
 
 class BatchedFiducials:
@@ -124,7 +139,8 @@ class BatchedFiducials:
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                    centers: dict[tuple[str, int], FloatArray],
-                   tri: Callable[[], tuple[FloatArray, IntArray, IntArray]] | None,
+                   und: dict[tuple[str, int], tuple[FloatArray, FloatArray]],
+                   kabsch: _KabschStarts | None,
                    pred: tuple[FloatArray, FloatArray, BoolArray]) -> dict[int, BodyResult]:
         """The reprojection ML pose of every fiducial body, all at once.
 
@@ -137,10 +153,10 @@ class BatchedFiducials:
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
-            tri: the frame's triangulated points on demand (only for the Kabsch starts):
-                (K, 3) points, world frame (m), their (K,) body indices (-1: unlabelled)
-                and (K,) model point ids within their bodies; None when no body can have
-                a Kabsch start (:meth:`_needs_kabsch` False).
+            und: per (dictionary, side), their corners and centres undistorted
+                (:meth:`_undistorted`).
+            kabsch: the bodies that get a Kabsch start and the frame's triangulated points
+                on demand (:meth:`_batch_starts`); None when no body can have one.
             pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
@@ -148,11 +164,11 @@ class BatchedFiducials:
         """
         o = self.options
         nb = len(self.bodies)
-        R0, t0, has_start = self._batch_starts(tri, pred)
+        R0, t0, has_start = self._batch_starts(kabsch, pred)
         if not has_start.any():
             return {}
-        models, uvs, inward, sides, owners, pids = self._batch_observations(
-            fid, centers, has_start)
+        models, uvs, inward, sides, owners, pids, ns, As = self._batch_observations(
+            fid, centers, has_start, und)
         if not owners:
             return {}
         obs_owner = np.concatenate(owners)
@@ -166,6 +182,7 @@ class BatchedFiducials:
         right = np.concatenate(sides)
         model_p, uv_p = np.concatenate(models), np.concatenate(uvs)
         inward_p, out_pid = np.concatenate(inward), np.concatenate(pids)
+        n_p, A_p = np.concatenate(ns), np.concatenate(As)
         n_left = int(np.count_nonzero(right == 0))
         # left rows, then right; every observation's body fitted and the blocks already in
         # that order (one dictionary): the arrays as they are (the same rows)
@@ -173,13 +190,14 @@ class BatchedFiducials:
             order = np.flatnonzero(obs_body >= 0)
             order = order[np.argsort(right[order], kind="stable")]
             obs_body, model_p, uv_p = obs_body[order], model_p[order], uv_p[order]
+            n_p, A_p = n_p[order], A_p[order]
             inward_p, out_pid = inward_p[order], out_pid[order]
             n_left = int(np.count_nonzero(right[order] == 0))
         s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
         s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
         assert self._batch is not None
         fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0[ks], t0[ks],
-                              s2=s2_b, r2_unit=self._r2_unit)
+                              s2=s2_b, r2_unit=self._r2_unit, undistorted=(n_p, A_p))
         t_gate = self.clock()
         self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
         seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
@@ -211,6 +229,30 @@ class BatchedFiducials:
                                 float(fit.chi2[j]),
                                 single_camera=not (seen_left[j] and seen_right[j]))
         self._gate_s = self.clock() - t_gate
+        return out
+
+    def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
+                     centers: dict[tuple[str, int], FloatArray]
+                     ) -> dict[tuple[str, int], tuple[FloatArray, FloatArray]]:
+        """Every fiducial point of the frame undistorted once (both uses read it).
+
+        The epipolar screen (marker centres or corners matched in both cameras) and the
+        batched fit (every corner or centre of a started body) take their rows from it.
+
+        Args:
+            fid: per dictionary, the (left, right) fiducial detections.
+            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+
+        Returns:
+            Per (dictionary, side), :meth:`BatchReprojection.observations` of the 4M
+            corners (marker i's corner j at row 4 i + j) then the M centres.
+        """
+        assert self._batch is not None
+        out = {}
+        for d, dets in fid.items():
+            for side, det in enumerate(dets):
+                uv = np.concatenate([det.corners.reshape(-1, 2), centers[(d, side)]])
+                out[(d, side)] = self._batch.undistort(side, uv)
         return out
 
     def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
@@ -261,28 +303,30 @@ class BatchedFiducials:
             R_prev = np.array([m[2] for m in moving])
             t_prev = np.array([m[3] for m in moving])
             # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
-            phi = _log_batch(R[ks] @ R_prev.transpose(0, 2, 1))
-            R[ks] = _exp_batch(phi * ratio[:, None]) @ R[ks]
+            phi = matrix_to_rotvec(R[ks] @ R_prev.transpose(0, 2, 1))
+            R[ks] = rotvec_to_matrix(phi * ratio[:, None]) @ R[ks]
             t[ks] = t[ks] + (t[ks] - t_prev) * ratio[:, None]
         return R, t, has
 
-    def _needs_kabsch(self, has: BoolArray, body_of: IntArray) -> bool:
-        """Whether a fiducial body without a predicted start has 3 points in both cameras.
+    def _kabsch_bodies(self, has: BoolArray, body_of: IntArray) -> BoolArray | None:
+        """The fiducial bodies without a predicted start that have 3 points in both cameras.
+
+        The one decision of a Kabsch start (:meth:`_batch_starts` triangulates for them).
 
         Args:
             has: (B,) which bodies have a predicted start (:meth:`_predicted_starts`).
             body_of: (K,) body index of each matched point (-1: unlabelled).
 
         Returns:
-            True when :meth:`_batch_starts` will triangulate (a Kabsch start).
+            (B,) those bodies, or None when there are none (nothing to triangulate).
         """
         need = self._is_fiducial[:-1] & ~has
         if not need.any():
-            return False
-        n = np.bincount(body_of[body_of >= 0], minlength=len(self.bodies))
-        return bool(np.any(n[need] >= 3))
+            return None
+        need &= np.bincount(body_of[body_of >= 0], minlength=len(self.bodies)) >= 3
+        return need if need.any() else None
 
-    def _batch_starts(self, tri: Callable[[], tuple[FloatArray, IntArray, IntArray]] | None,
+    def _batch_starts(self, kabsch: _KabschStarts | None,
                       pred: tuple[FloatArray, FloatArray, BoolArray]
                       ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Start poses of the batched fit, one per body (left camera frame).
@@ -293,10 +337,10 @@ class BatchedFiducials:
         batched Kabsch fit (the points triangulated only then).
 
         Args:
-            tri: the frame's triangulated points on demand: (K, 3) points, world frame
-                (m), their (K,) body indices (-1: unlabelled) and model point ids; None:
-                no Kabsch start is possible (no body without a prediction has 3 matched
-                points), nothing is triangulated.
+            kabsch: the bodies that get a Kabsch start (:meth:`_kabsch_bodies`) and the
+                frame's triangulated points on demand: (K, 3) points, world frame (m),
+                their (K,) body indices (-1: unlabelled) and model point ids; None: no
+                Kabsch start is possible, nothing is triangulated.
             pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
@@ -305,9 +349,9 @@ class BatchedFiducials:
         """
         o = self.options
         R0, t0, has_start = (a.copy() for a in pred)
-        need = self._is_fiducial[:-1] & ~has_start
-        if tri is None or not need.any():
+        if kabsch is None:
             return R0, t0, has_start
+        need, tri = kabsch
         X, body_of, pid = tri()
         rows = np.flatnonzero(np.append(need, False)[body_of])  # body_of -1 picks False
         if not len(rows):
@@ -332,22 +376,28 @@ class BatchedFiducials:
 
     def _batch_observations(
             self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-            centers: dict[tuple[str, int], FloatArray], has_start: BoolArray
+            centers: dict[tuple[str, int], FloatArray], has_start: BoolArray,
+            und: dict[tuple[str, int], tuple[FloatArray, FloatArray]]
     ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[IntArray],
-               list[IntArray], list[IntArray]]:
+               list[IntArray], list[IntArray], list[FloatArray], list[FloatArray]]:
         """Every image point, in either camera, of the bodies that have a start.
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
             has_start: (B,) which bodies have a start pose.
+            und: per (dictionary, side), the detections' points undistorted once for the
+                frame (:meth:`_undistorted`).
 
         Returns:
-            ``(models, uvs, inward, sides, owners, pids)``, lists of blocks: model points
-            (body frame, m), pixels, unit inward directions of corners (zero for centres),
-            camera (0 left, 1 right), owning body and point id of each observation.
+            ``(models, uvs, inward, sides, owners, pids, ns, As)``, lists of blocks: model
+            points (body frame, m), pixels, unit inward directions of corners (zero for
+            centres), camera (0 left, 1 right), owning body and point id of each
+            observation, and its undistorted point and lens Jacobian.
         """
         models: list[FloatArray] = []
+        ns: list[FloatArray] = []
+        As: list[FloatArray] = []
         uvs: list[FloatArray] = []
         inward: list[FloatArray] = []
         sides: list[IntArray] = []
@@ -369,10 +419,15 @@ class BatchedFiducials:
                 ids = det.ids if every else det.ids[sel]
                 centres = centers[(d, side)] if every else centers[(d, side)][sel]
                 corners = det.corners if every else det.corners[sel]
+                n_c, A_c, n_m, A_m = _corner_centre_rows(*und[(d, side)], len(det))
+                if not every:
+                    n_c, A_c, n_m, A_m = n_c[sel], A_c[sel], n_m[sel], A_m[sel]
                 use_c = self._obs_corners[own]
                 all_c = bool(use_c.all())
                 if all_c or use_c.any():
                     c = corners if all_c else corners[use_c]  # (m, 4, 2)
+                    ns.append((n_c if all_c else n_c[use_c]).reshape(-1, 2))
+                    As.append((A_c if all_c else A_c[use_c]).reshape(-1, 2, 2))
                     idc = ids if all_c else ids[use_c]
                     dirs = (centres if all_c else centres[use_c])[:, None, :] - c
                     # np.linalg.norm's own arithmetic, without its dispatch
@@ -385,13 +440,15 @@ class BatchedFiducials:
                     pids.append((4 * idc[:, None] + _ARANGE4).reshape(-1))
                     sides.append(np.full(4 * len(idc), side))
                 if not all_c:
+                    ns.append(n_m[~use_c])
+                    As.append(A_m[~use_c])
                     models.append(centre_tab[ids[~use_c]])
                     uvs.append(centres[~use_c])
                     inward.append(np.zeros((int((~use_c).sum()), 2)))
                     owners.append(own[~use_c])
                     pids.append(ids[~use_c])
                     sides.append(np.full(int((~use_c).sum()), side))
-        return models, uvs, inward, sides, owners, pids
+        return models, uvs, inward, sides, owners, pids, ns, As
 
     def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
                              ) -> None:

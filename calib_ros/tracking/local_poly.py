@@ -13,7 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import NotEnoughSamplesError
-from calib_ros.tracking.so3 import _angular_rates_batch, _exp_batch, _log_batch, _unwrap_rotvecs
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from calib_ros.tracking.so3 import _angular_rates_batch, _unwrap_rotvecs
 
 FloatArray = NDArray[np.float64]
 
@@ -105,7 +106,7 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     B = len(Rs)
     ref = int(np.argmin(np.abs(tau)))
     R_ref = Rs[:, ref]  # (B, 3, 3)
-    phi = _log_batch((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
+    phi = matrix_to_rotvec((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
                      ).reshape(B, n, 3)
     far = np.max(np.einsum("bij,bij->bi", phi, phi), axis=1) > (0.75 * np.pi) ** 2
     for k in np.flatnonzero(far) if far.any() else ():  # rare: > 135 deg from the reference
@@ -116,7 +117,7 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     value = coef[:, 0]
     rate = coef[:, 1] / h
     accel = 2.0 * coef[:, 2] / h**2
-    R = _exp_batch(value[:, 3:]) @ R_ref
+    R = rotvec_to_matrix(value[:, 3:]) @ R_ref
     omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
     if n > p:
         res = np.einsum("mn,bnk->bmk", resid_op, Y)

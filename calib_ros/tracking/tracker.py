@@ -79,6 +79,7 @@ from calib_ros.tracking.frames import (
     POSE_FITS,
     TRACKED,
     BodyResult,
+    Cloud,
     FrameCounters,
     FrameResult,
     Lazy,
@@ -107,6 +108,14 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
+def _rows(und: dict[tuple[str, int], tuple[FloatArray, FloatArray]], d: str,
+          rows_l: IntArray, rows_r: IntArray
+          ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Rows of dictionary ``d``'s undistorted points: left n, A, right n, A."""
+    (n_l, A_l), (n_r, A_r) = und[(d, 0)], und[(d, 1)]
+    return n_l[rows_l], A_l[rows_l], n_r[rows_r], A_r[rows_r]
+
+
 def _median(v: FloatArray) -> float:
     """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
     # (np.median's generality costs ten times the sort on a frame's few points)
@@ -115,6 +124,16 @@ def _median(v: FloatArray) -> float:
     if s[-1] != s[-1]:  # NaN sorts last
         return float("nan")
     return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+
+
+class _CloudTally:
+    """What a frame's triangulation counted (set when the lazy cloud is computed)."""
+
+    __slots__ = ("rejected", "unlabelled")
+
+    def __init__(self) -> None:
+        self.rejected = 0
+        self.unlabelled = 0
 
 
 class _Points:
@@ -127,9 +146,13 @@ class _Points:
         self.pid: list[IntArray] = []
         self.dot_l: list[IntArray] = []  # dot candidates: global left/right dot keys
         self.dot_r: list[IntArray] = []
+        # undistorted points and lens Jacobians (left, right) of each block, if known
+        self.und: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None] = []
 
     def add(self, uv_l: FloatArray, uv_r: FloatArray, body: IntArray, pid: IntArray,
-            dot_l: IntArray | None = None, dot_r: IntArray | None = None) -> None:
+            dot_l: IntArray | None = None, dot_r: IntArray | None = None,
+            und: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+            ) -> None:
         """Append N matched points.
 
         Args:
@@ -139,6 +162,7 @@ class _Points:
             pid: (N,) model point id within the body (-1: unlabelled).
             dot_l: (N,) left dot keys of dot candidates (default: -1, none).
             dot_r: (N,) right dot keys of dot candidates (default: -1, none).
+            und: the points undistorted (left n, A, right n, A), or None.
         """
         n = len(uv_l)
         self.uv_l.append(np.reshape(uv_l, (-1, 2)))
@@ -147,6 +171,18 @@ class _Points:
         self.pid.append(np.asarray(pid, np.int64).reshape(n))
         self.dot_l.append(np.full(n, -1, np.int64) if dot_l is None else dot_l)
         self.dot_r.append(np.full(n, -1, np.int64) if dot_r is None else dot_r)
+        self.und.append(und)
+
+    def undistorted(self) -> tuple[FloatArray, FloatArray] | None:
+        """The stacked points undistorted, left rows then right, or None.
+
+        ``BatchReprojection.observations`` of them; None unless every block came with them.
+        """
+        if not self.und or any(u is None for u in self.und):
+            return None
+        blocks = [u for u in self.und if u is not None]
+        return (np.concatenate([u[0] for u in blocks] + [u[2] for u in blocks]),
+                np.concatenate([u[1] for u in blocks] + [u[3] for u in blocks]))
 
     def stacked(self) -> tuple[FloatArray, FloatArray, IntArray, IntArray, IntArray, IntArray]:
         """All points added so far, concatenated.
@@ -303,7 +339,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         cams = (self.left, self.right)
         centers = {(d, side): det.centers_for(cams[side]) for d, dets in fid.items()
                    for side, det in enumerate(dets)}
-        counts = self._match_fiducials(fid, centers, acc, one_camera)
+        # every fiducial point undistorted once (the epipolar screen and the batched fit)
+        und = self._undistorted(fid, centers) if self._batch is not None else None
+        counts = self._match_fiducials(fid, centers, und, acc, one_camera)
         n_cand = self._match_dots(dots, acc)
         t2 = clock()
         stamp = int(stamp_ns)
@@ -311,23 +349,26 @@ class Tracker(BatchedFiducials, PerBodyFits):
         pred = self._predicted_starts(stamp) if self._batch is not None else None
         # The points are triangulated now where a pose needs them (dot bodies, a Kabsch
         # start), else when first read (FrameResult.cloud) or a body needs the per-body path.
-        sse = self._screen(uv_l, uv_r)
+        sse = self._screen(uv_l, uv_r, acc.undistorted())
         s2 = self._sigma2
-        cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2))
+        tally = _CloudTally()
+        cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2,
+                                          tally))
         n_rejected = 0 if sse is None else int(np.count_nonzero(~(sse <= self._k2 * s2)))
         # (a body without a predicted start and without 3 matched points, e.g. out of
         # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
-        kabsch = pred is not None and self._needs_kabsch(pred[2], body_of)
-        if pred is None or self._dot_bodies or kabsch:
-            n_rejected = cloud.get()[4]
+        kabsch = None if pred is None else self._kabsch_bodies(pred[2], body_of)
+        if pred is None or self._dot_bodies or kabsch is not None:
+            cloud.get()
+            n_rejected = tally.rejected
         t3 = clock()
-        unlabelled = cloud.get()[5] if self._dot_bodies else 0
+        unlabelled = tally.unlabelled if self._dot_bodies else 0
         t3b = clock()
         fits: list[tuple[int, BodyResult]] = []
         self._gate_s = 0.0
-        fast = {} if pred is None else self._fit_batch(
-            fid, centers, (lambda: operator.itemgetter(0, 2, 3)(cloud.get())) if kabsch
-            else None, pred)
+        fast = {} if pred is None or und is None else self._fit_batch(
+            fid, centers, und, None if kabsch is None else
+            (kabsch, lambda: operator.itemgetter(0, 2, 3)(cloud.get())), pred)
         for k, b in enumerate(self.bodies):
             r_fast = fast.get(k)
             if r_fast is not None:  # the batched ML pose: consistent, nothing to reject
@@ -335,7 +376,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
                 fits.append((k, r_fast))
                 continue
             if b.kind == "dots" or np.any(body_of == k):  # (dots: labelled in the cloud)
-                X, C, bk, pk = cloud.get()[:4]
+                X, C, bk, pk = cloud.get()
                 sel = np.flatnonzero(bk == k)
                 Xk, Ck, pid_k = X[sel], C[sel], pk[sel]
             else:  # (nothing of it seen in both cameras: nothing to triangulate)
@@ -362,10 +403,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         timings = StageTimings(1e3 * (t1 - t0), 1e3 * ((t2 - t1) + (t3b - t3)),
                                1e3 * (t3 - t2), 1e3 * (t4 - t3b - gate), 1e3 * (t5 - t4),
                                1e3 * gate)
-        points = Lazy(lambda: cloud.get()[:4])
-        if cloud.ready:  # (triangulated for a pose: the result's cloud says it is ready)
-            points.get()
-        return FrameResult(stamp, self.frame_id, tuple(results), points, self.sigma_px,
+        return FrameResult(stamp, self.frame_id, tuple(results), cloud, self.sigma_px,
                            timings, counters)
 
     # ------------------------------------------------------------------ stages
@@ -385,13 +423,16 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._keep_pose(k, stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                         centers: dict[tuple[str, int], FloatArray], acc: _Points,
-                         one_camera: dict[int, list[str]]) -> tuple[int, ...]:
+                         centers: dict[tuple[str, int], FloatArray],
+                         und: dict[tuple[str, int], tuple[FloatArray, FloatArray]] | None,
+                         acc: _Points, one_camera: dict[int, list[str]]) -> tuple[int, ...]:
         """Match the fiducials of both images by id and add their points to ``acc``.
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+            und: per (dictionary, side), their corners and centres undistorted
+                (``BatchedFiducials._undistorted``), or None.
             acc: the frame's point accumulator (appended to).
             one_camera: body index -> markers seen in one camera only (filled in).
 
@@ -425,7 +466,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
             owner = self._fid_tab[d][0][both]
             corner = self._point_corners[owner]
             if not corner.any():  # every marker at its centre: one point each
-                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], owner, both)
+                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], owner, both,
+                        und=None if und is None else
+                        _rows(und, d, 4 * len(L) + il, 4 * len(R) + ir))
                 continue
             # corners (4 points) or the centre (1 point) per marker, in id order
             n = np.where(corner, 4, 1)
@@ -441,7 +484,17 @@ class Tracker(BatchedFiducials, PerBodyFits):
             uv_l[m_rows] = centers[(d, 0)][il[~corner]]
             uv_r[m_rows] = centers[(d, 1)][ir[~corner]]
             pid[m_rows] = both[~corner]
-            acc.add(uv_l, uv_r, np.repeat(owner, n), pid)
+            if und is None:
+                acc.add(uv_l, uv_r, np.repeat(owner, n), pid)
+                continue
+            # the same rows of the undistorted corners (4 i + j) and centres (4 M + i)
+            src_l = np.empty(len(uv_l), np.int64)
+            src_r = np.empty(len(uv_l), np.int64)
+            src_l[c_rows] = (4 * il[corner, None] + np.arange(4)).reshape(-1)
+            src_r[c_rows] = (4 * ir[corner, None] + np.arange(4)).reshape(-1)
+            src_l[m_rows] = 4 * len(L) + il[~corner]
+            src_r[m_rows] = 4 * len(R) + ir[~corner]
+            acc.add(uv_l, uv_r, np.repeat(owner, n), pid, und=_rows(und, d, src_l, src_r))
         return n_l, n_r, only_l, only_r, unknown
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
@@ -468,7 +521,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
             n += len(cand)
         return n
 
-    def _screen(self, uv_l: FloatArray, uv_r: FloatArray) -> FloatArray | None:
+    def _screen(self, uv_l: FloatArray, uv_r: FloatArray,
+                und: tuple[FloatArray, FloatArray] | None) -> FloatArray | None:
         """The matched points' epipolar errors and the pixel noise estimate they give.
 
         Pinhole rigs (the batched fit's): the first-order ML error of each pair
@@ -479,13 +533,15 @@ class Tracker(BatchedFiducials, PerBodyFits):
         Args:
             uv_l: (N, 2) left pixels.
             uv_r: (N, 2) right pixels of the same points.
+            und: those points undistorted (left rows, then right), or None.
 
         Returns:
             (N,) squared errors (px^2), or None.
         """
         if self._batch is None:
             return None
-        sse = self._batch.epipolar_sse(uv_l, uv_r) if len(uv_l) else np.zeros(0)
+        sse = self._batch.epipolar_sse(uv_l, uv_r, undistorted=und) if len(uv_l) \
+            else np.zeros(0)
         if self.options.sigma_px is None and len(sse):
             self._update_sigma(sse)
         return sse
@@ -502,8 +558,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._sigma2_weight = w + n
 
     def _points(self, uv_l: FloatArray, uv_r: FloatArray, body_of: IntArray, pid: IntArray,
-                dot_l: IntArray, dot_r: IntArray, sse: FloatArray | None, sigma2: float
-                ) -> tuple[FloatArray, FloatArray, IntArray, IntArray, int, int]:
+                dot_l: IntArray, dot_r: IntArray, sse: FloatArray | None, sigma2: float,
+                tally: _CloudTally) -> Cloud:
         """The frame's triangulated points (step 3 of the module docstring).
 
         Args:
@@ -515,16 +571,17 @@ class Tracker(BatchedFiducials, PerBodyFits):
             dot_r: (N,) right dot keys.
             sse: (N,) epipolar errors (:meth:`_screen`) or None.
             sigma2: the pixel noise variance of the frame (px^2).
+            tally: receives the points rejected and the dot candidates left unlabelled.
 
         Returns:
-            ``(X, C, body_of, pid, n_rejected, n_unlabelled)``: the accepted points (world
-            frame, m), their covariances (m^2), body indices and point ids (dot candidates
-            labelled), the points rejected and the dot candidates left unlabelled.
+            ``(X, C, body_of, pid)``: the accepted points (world frame, m), their
+            covariances (m^2), body indices and point ids (dot candidates labelled).
         """
-        X, C, keep_rows, n_rejected = self._triangulate(uv_l, uv_r, sse, sigma2)
+        X, C, keep_rows, tally.rejected = self._triangulate(uv_l, uv_r, sse, sigma2)
         body_of, pid = body_of[keep_rows], pid[keep_rows]  # (copies: labelled in place)
-        unlabelled = self._label(X, C, body_of, pid, dot_l[keep_rows], dot_r[keep_rows])
-        return X, C, body_of, pid, n_rejected, unlabelled
+        tally.unlabelled = self._label(X, C, body_of, pid, dot_l[keep_rows],
+                                       dot_r[keep_rows])
+        return X, C, body_of, pid
 
     def _triangulate(self, uv_l: FloatArray, uv_r: FloatArray, sse: FloatArray | None,
                      sigma2: float) -> tuple[FloatArray, FloatArray, IntArray, int]:

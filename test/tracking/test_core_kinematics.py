@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
-from calib_ros.core.rotation import rotvec_to_matrix
+from calib_ros.core.rotation import matrix_to_quaternion, rotvec_to_matrix
 from calib_ros.tracking.kinematics import (
     KinematicsEstimator,
     estimate_trajectory,
@@ -17,7 +17,7 @@ from calib_ros.tracking.kinematics import (
     left_jacobian_rate,
 )
 from calib_ros.tracking.local_poly import _fit_window
-from calib_ros.tracking.so3 import _angular_rates, _angular_rates_batch, _exp_batch, _quaternion
+from calib_ros.tracking.so3 import _angular_rates_batch
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])
@@ -82,57 +82,44 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
     give the reference forms' results to rounding."""
     rng = np.random.default_rng(5)
     # omega, alpha as cross products vs the left Jacobian and its rate, on both sides of
-    # both series thresholds (theta^2 = 1e-6 and 1e-4).
-    for theta2 in (0.0, 1e-9, 5e-7, 2e-6, 5e-5, 2e-4, 0.3, 9.0):
-        phi = rng.normal(size=3)
-        phi *= np.sqrt(theta2) / np.linalg.norm(phi)
-        phid, phidd = rng.normal(size=3), rng.normal(size=3)
-        omega, alpha = _angular_rates(phi, phid, phidd)
+    # both series thresholds (theta^2 = 1e-6 and 1e-4), one row at a time and in batches
+    # mixing the thresholds
+    def reference(phi: np.ndarray, phid: np.ndarray, phidd: np.ndarray) -> tuple:
         Jl = left_jacobian(phi)
-        assert np.allclose(omega, Jl @ phid, rtol=0, atol=1e-14)
-        assert np.allclose(alpha, Jl @ phidd + left_jacobian_rate(phi, phid) @ phid, rtol=0,
-                           atol=1e-14)
-    # the batched rates (the tracker's path) and the batched exp map, across the same
-    # thresholds, against the per-row forms and scipy
+        return Jl @ phid, Jl @ phidd + left_jacobian_rate(phi, phid) @ phid
+
     rows = []
     for theta2 in (0.0, 1e-9, 5e-7, 2e-6, 5e-5, 2e-4, 0.3, 9.0):
         phi = rng.normal(size=3)
-        rows.append(phi * np.sqrt(theta2) / np.linalg.norm(phi))
+        rows.append(phi * np.sqrt(theta2) / max(np.linalg.norm(phi), 1e-300))
     phis, phids, phidds = np.array(rows), rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
     omegas, alphas = _angular_rates_batch(phis, phids, phidds)
     for i in range(8):
-        omega, alpha = _angular_rates(phis[i], phids[i], phidds[i])
-        assert np.allclose(omegas[i], omega, rtol=0, atol=1e-14)
-        assert np.allclose(alphas[i], alpha, rtol=0, atol=1e-14)
-    # batches whose rows all take the same branch of each coefficient (the batched path
-    # then evaluates only that branch): below 1e-6, between 1e-6 and 1e-4, above 1e-4
-    for lo, hi in ((0.0, 1e-6), (1e-6, 1e-4), (1e-4, 9.0), (0.0, 9.0)):
-        theta2 = rng.uniform(lo, hi, 6)
-        phis = rng.normal(size=(6, 3))
-        phis *= np.sqrt(theta2 / np.einsum("ni,ni->n", phis, phis))[:, None]
-        phids, phidds = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
-        omegas, alphas = _angular_rates_batch(phis, phids, phidds)
-        for i in range(6):
-            omega, alpha = _angular_rates(phis[i], phids[i], phidds[i])
-            assert np.allclose(omegas[i], omega, rtol=0, atol=1e-14)
-            assert np.allclose(alphas[i], alpha, rtol=0, atol=1e-14)
+        omega, alpha = reference(phis[i], phids[i], phidds[i])
+        one = _angular_rates_batch(phis[i:i + 1], phids[i:i + 1], phidds[i:i + 1])
+        for got in ((omegas[i], alphas[i]), (one[0][0], one[1][0])):
+            assert np.allclose(got[0], omega, rtol=0, atol=1e-14)
+            assert np.allclose(got[1], alpha, rtol=0, atol=1e-14)
     for sc in (1e-9, 1e-5, 0.1, 3.0):  # the exp map with every row on one side of 1e-4
         vecs = rng.normal(size=(5, 3)) * sc
-        assert np.allclose(_exp_batch(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
+        assert np.allclose(rotvec_to_matrix(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
                            atol=1e-15)
     vecs = np.concatenate([rng.normal(size=(20, 3)) * sc for sc in (1e-9, 1e-5, 1e-4, 0.1, 3.0)]
                           + [np.zeros((1, 3)), np.array([[np.pi, 0.0, 0.0]])])
-    assert np.allclose(_exp_batch(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
+    assert np.allclose(rotvec_to_matrix(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
                        atol=1e-15)
     # Quaternion: every branch of Markley's choice (identity, 180 deg about x, y, z, random),
-    # same sign as scipy; a matrix off orthonormal by 1e-8 takes scipy's orthogonalization.
+    # w >= 0 as scipy's canonical form; a matrix off orthonormal by 1e-8 takes scipy's
+    # orthogonalization.
     Rs = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
           np.diag([-1.0, -1.0, 1.0]), *Rotation.random(200, random_state=6).as_matrix()]
     for R in Rs:
-        assert np.allclose(_quaternion(R), Rotation.from_matrix(R).as_quat(), rtol=0,
+        assert np.allclose(matrix_to_quaternion(R), Rotation.from_matrix(R).as_quat(canonical=True),
+                           rtol=0,
                            atol=1e-15)
     skewed = Rs[-1] + 1e-8 * rng.normal(size=(3, 3))
-    assert np.allclose(_quaternion(skewed), Rotation.from_matrix(skewed).as_quat(), rtol=0,
+    assert np.allclose(matrix_to_quaternion(skewed),
+                       Rotation.from_matrix(skewed).as_quat(canonical=True), rtol=0,
                        atol=1e-15)
     # The cached least-squares operator vs lstsq, with a repeated stamp pattern (cache hit).
     t_s = np.array([-0.2, -0.166, -0.133, -0.1, -0.066, -0.033, 0.0])

@@ -246,7 +246,7 @@ def test_tracker_triangulates_on_demand_what_the_eager_path_gives(rendered: tupl
     assert len(X) == len(last.point_body) > 0
     # the eager path: a tracker that triangulates inside every frame (Kabsch starts asked)
     eager = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
-    eager._needs_kabsch = lambda *a: True  # type: ignore[method-assign]
+    eager._kabsch_bodies = lambda has, body_of: np.zeros(len(has), bool)  # type: ignore[method-assign]
     ref = [eager.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)][-1]
     assert ref.cloud.ready  # triangulated in the frame
     np.testing.assert_array_equal(X, ref.points)
