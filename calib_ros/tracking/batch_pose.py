@@ -339,9 +339,8 @@ class BatchReprojection:
         return out
 
     def _terms(self, model: FloatArray, A: FloatArray, An: FloatArray, inset: FloatArray,
-               R: FloatArray, t: FloatArray, beta: FloatArray,
-               J: FloatArray) -> FloatArray:
-        """Residuals and Jacobians of every observation at the current poses (eq. 20c).
+               R: FloatArray, t: FloatArray, beta: FloatArray, J: FloatArray) -> None:
+        """Jacobians and residuals of every observation at the current poses (eq. 20c).
 
         Every array is in the fit's padded layout: (B, 2, Q) rows per body and camera (the
         body's observations in that camera, then padding rows whose A is zero: residual
@@ -355,11 +354,11 @@ class BatchReprojection:
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B,) corner insets (px).
-            J: (B, 2, Q, 2, 7) the Jacobians in (dt, dtheta, beta), overwritten but for the
-                beta column (``inset``).
-
-        Returns:
-            (B, 2, Q, 2) residuals (px), A (x_n - n) + beta d.
+            J: (B, 2, Q, 2, 8) the Jacobians in (dt, dtheta, beta) and, as an eighth
+                column, the residuals A (x_n - n) + beta d (px): overwritten but for the
+                beta column (``inset``). (The residuals beside the Jacobian: one product
+                J^T J gives the normal equations' H and g, and one J [step, 1] the
+                residuals after a step, to first order.)
         """
         B, _, Q = model.shape[:3]
         RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
@@ -378,9 +377,8 @@ class BatchReprojection:
         Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
         # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
         np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
-        res: FloatArray = Axy - An
+        res = np.subtract(Axy, An, out=J[..., 7])
         res += beta[:, None, None, None] * inset
-        return res
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -435,7 +433,7 @@ class BatchReprojection:
         pad = flat.reshape(B, 2, Q, 13)
         A_pad = pad[..., 2:6].reshape(B, 2, Q, 2, 2)
         An, model_pad, inset = pad[..., 6:8], pad[..., 8:11], pad[..., 11:13]
-        J = np.empty((B, 2, Q, 2, 7))
+        J = np.empty((B, 2, Q, 2, 8))  # Jacobian columns (7), residual (1): _terms
         J[..., 6] = inset
         has_inset = inset.any(axis=(1, 2, 3))
         real = real0
@@ -448,15 +446,16 @@ class BatchReprojection:
         r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
 
-        def judged(res: FloatArray, step: FloatArray
-                   ) -> tuple[FloatArray, BoolArray, FloatArray]:
+        def judged(step: FloatArray) -> tuple[FloatArray, BoolArray, FloatArray]:
             """Residuals after ``step`` to first order: squared, the inlier set, themselves.
+
+            (Of the terms in ``J``: the Jacobian and residuals of the last evaluation.)
 
             Beyond the circle and near the body's worst (within 2x in distance) out; an
             outlier drags the fit, so its neighbours' residuals grow too: they are judged
             again after the refit without it.
             """
-            res = res + (J @ step[:, None, None, :, None])[..., 0]
+            res = (J @ np.append(step, one, axis=1)[:, None, None, :, None])[..., 0]
             r2 = np.einsum("bcqk,bcqk->bcq", res, res).reshape(B, 2 * Q)
             worst = np.max(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
             return r2, real & ((r2 <= r2_max) | (inlier & (r2 < 0.25 * worst))), res
@@ -466,7 +465,8 @@ class BatchReprojection:
         # the Jacobian of the evaluation before it (one step of the converged pass behind:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
-        J2 = J.reshape(B, 4 * Q, 7)
+        J2 = J.reshape(B, 4 * Q, 8)
+        one = np.ones((B, 1))
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             # outliers weigh nothing (padding rows are zero already)
@@ -478,13 +478,14 @@ class BatchReprojection:
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
                 if it or linear is None:
-                    res = self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
+                    self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
                     fresh = True
                 else:
-                    res = linear
-                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, 7)).transpose(0, 2, 1)
-                H = Jw @ J2 + prior_p
-                g = (Jw @ res.reshape(B, 4 * Q, 1))[..., 0]
+                    J[..., 7] = linear
+                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, 8)).transpose(0, 2, 1)
+                M = Jw @ J2  # [[H, g], [g^T, rss]] less the prior
+                H = M[:, :7, :7] + prior_p
+                g = M[:, :7, 7]
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
@@ -511,7 +512,7 @@ class BatchReprojection:
                         # set ends this pass now instead of converging first on points
                         # about to be rejected (the refit converges on the new set and
                         # judges it again, so the stable-set rule below is unchanged).
-                        _, new, _ = judged(res, step)
+                        _, new, _ = judged(step)
                         if not np.array_equal(new, inlier):
                             early = new
                             break
@@ -522,7 +523,7 @@ class BatchReprojection:
             if len(lengths) > 1:
                 contraction = np.minimum(lengths[-1] / np.maximum(lengths[-2], 1e-300), 1.0)
             # the residuals after the last step, to first order in it
-            r2, new, res_after = judged(res, step)
+            r2, new, res_after = judged(step)
             if np.array_equal(new, inlier):
                 break
             inlier = new
