@@ -42,25 +42,15 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.information import determined
-from calib_ros.core.rotation import skew
+from calib_ros.core.rotation import HAT, skew
 from calib_ros.tracking.reprojection import rig_constants
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-def _hat_basis() -> FloatArray:
-    """(3, 9) B with (v @ B).reshape(3, 3) = v^ (the skew matrix of v) for rows v."""
-    B = np.zeros((3, 3, 3))
-    B[0, 2, 1], B[0, 1, 2] = 1.0, -1.0
-    B[1, 0, 2], B[1, 2, 0] = 1.0, -1.0
-    B[2, 1, 0], B[2, 0, 1] = 1.0, -1.0
-    return B.reshape(3, 9)
-
-
-_HAT = _hat_basis()
 _EYE2, _EYE3, _EYE7 = np.eye(2), np.eye(3), np.eye(7)
-_HAT_T = _HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
+_HAT_T = HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -224,7 +214,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
         (B, 3, 3) rotation matrices.
     """
     c = 0.5 * w
-    C = (c @ _HAT).reshape(-1, 3, 3)
+    C = (c @ HAT).reshape(-1, 3, 3)
     k = 2.0 / (1.0 + np.einsum("bi,bi->b", c, c))
     return _EYE3 + k[:, None, None] * (C + C @ C)
 
@@ -248,8 +238,8 @@ class BatchReprojection:
         self._E = skew(self._T) @ self._R
         self._zero = np.zeros(3)
 
-    def undistort(self, cam: int, uv: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Observed pixels of one camera as undistorted normalized points and lens Jacobians.
+    def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
+        """The observed pixels as undistorted normalized points and their lens Jacobians.
 
         Each pixel u is undistorted (cv2.undistortPoints' five fixed-point iterations,
         3e-3 px on the default rig's corners, then one Newton step on cv2.projectPoints'
@@ -262,33 +252,6 @@ class BatchReprojection:
         once (the tracker's epipolar screen and batched fit read the same rows).
 
         Args:
-            cam: 0 left, 1 right.
-            uv: (N, 2) observed pixels of that camera.
-
-        Returns:
-            (N, 2) undistorted normalized points n and (N, 2, 2) Jacobians A (px).
-        """
-        if not len(uv):
-            return np.zeros((0, 2)), np.zeros((0, 2, 2))
-        xy = cv2.undistortPoints(np.ascontiguousarray(uv).reshape(-1, 1, 2),
-                                 self._K[cam], self._D[cam]).reshape(-1, 2)
-        X1 = np.empty((len(xy), 3))
-        X1[:, :2], X1[:, 2] = xy, 1.0
-        proj, jac = cv2.projectPoints(X1, self._zero, self._zero, self._K[cam], self._D[cam])
-        # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
-        A = np.asarray(jac[:, 3:5], np.float64).reshape(-1, 2, 2)
-        d = uv - proj.reshape(-1, 2)
-        # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
-        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
-        n = np.empty((len(uv), 2))
-        n[:, 0] = xy[:, 0] + (A[:, 1, 1] * d[:, 0] - A[:, 0, 1] * d[:, 1]) / det
-        n[:, 1] = xy[:, 1] + (A[:, 0, 0] * d[:, 1] - A[:, 1, 0] * d[:, 0]) / det
-        return n, A
-
-    def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
-        """:meth:`undistort` of the rows of both cameras.
-
-        Args:
             uv: (P, 2) observed pixels: rows [0, n_left) of the left camera, the others
                 of the right one.
             n_left: rows of the left camera.
@@ -296,9 +259,31 @@ class BatchReprojection:
         Returns:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
         """
-        n_l, A_l = self.undistort(0, uv[:n_left])
-        n_r, A_r = self.undistort(1, uv[n_left:])
-        return np.concatenate([n_l, n_r]), np.concatenate([A_l, A_r])
+        P = len(uv)
+        xy = np.empty((P, 2))
+        proj = np.empty((P, 2))
+        A = np.empty((P, 2, 2))
+        X1 = np.ones((P, 3))
+        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, P))):
+            if sl.stop <= sl.start:
+                continue
+            xy[sl] = cv2.undistortPoints(np.ascontiguousarray(uv[sl]).reshape(-1, 1, 2),
+                                         self._K[cam], self._D[cam]).reshape(-1, 2)
+            X1[sl, :2] = xy[sl]
+            p, jac = cv2.projectPoints(X1[sl], self._zero, self._zero, self._K[cam],
+                                       self._D[cam])
+            proj[sl] = p.reshape(-1, 2)
+            # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
+            A[sl] = jac[:, 3:5].reshape(-1, 2, 2)
+        d = uv - proj
+        # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
+        a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+        d0, d1 = d[:, 0], d[:, 1]
+        det = a00 * a11 - a01 * a10
+        n = np.empty((P, 2))
+        n[:, 0] = xy[:, 0] + (a11 * d0 - a01 * d1) / det
+        n[:, 1] = xy[:, 1] + (a00 * d1 - a10 * d0) / det
+        return n, A
 
     def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
                      undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:

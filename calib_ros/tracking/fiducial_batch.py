@@ -221,13 +221,16 @@ class BatchedFiducials:
         rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
         for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
             rejected_of.setdefault(j, set()).add(p)
+        # (Python lists of the per-body values: one conversion each, not one per body)
+        n_obs, rms_l, chi2_l = fit.n_obs.tolist(), rms.tolist(), fit.chi2.tolist()
+        both = (seen_left.astype(bool) & seen_right.astype(bool)).tolist()
+        ks_l = ks.tolist()
         for j in np.flatnonzero(ok).tolist():
-            k = int(ks[j])
+            k = ks_l[j]
             rejected = tuple(sorted(rejected_of.get(j, ())))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
-                                int(fit.n_obs[j]), rejected, float(rms[j]),
-                                float(fit.chi2[j]),
-                                single_camera=not (seen_left[j] and seen_right[j]))
+                                n_obs[j], rejected, rms_l[j], chi2_l[j],
+                                single_camera=not both[j])
         self._gate_s = self.clock() - t_gate
         return out
 
@@ -248,11 +251,16 @@ class BatchedFiducials:
             corners (marker i's corner j at row 4 i + j) then the M centres.
         """
         assert self._batch is not None
+        keys = [(d, side) for side in (0, 1) for d in fid]  # left blocks, then right
+        blocks = [(fid[d][side].corners.reshape(-1, 2), centers[(d, side)]) for d, side in keys]
+        sizes = [len(c) + len(m) for c, m in blocks]
+        n_left = sum(sizes[:len(fid)])
+        n, A = self._batch.observations(np.concatenate([x for b in blocks for x in b]), n_left)
         out = {}
-        for d, dets in fid.items():
-            for side, det in enumerate(dets):
-                uv = np.concatenate([det.corners.reshape(-1, 2), centers[(d, side)]])
-                out[(d, side)] = self._batch.undistort(side, uv)
+        first = 0
+        for key, size in zip(keys, sizes, strict=True):
+            out[key] = (n[first:first + size], A[first:first + size])
+            first += size
         return out
 
     def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
