@@ -215,7 +215,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     """
     c = 0.5 * w
     C = (c @ HAT).reshape(-1, 3, 3)
-    k = 2.0 / (1.0 + np.einsum("bi,bi->b", c, c))
+    k = 2.0 / (1.0 + np.add.reduce(c * c, axis=1))
     return _EYE3 + k[:, None, None] * (C + C @ C)
 
 
@@ -440,9 +440,12 @@ class BatchReprojection:
             outlier drags the fit, so its neighbours' residuals grow too: they are judged
             again after the refit without it.
             """
-            res = (J @ np.append(step, one, axis=1)[:, None, None, :, None])[..., 0]
+            step1[:, :7] = step
+            res = (J @ step1[:, None, None, :, None])[..., 0]
             r2 = np.einsum("bcqk,bcqk->bcq", res, res).reshape(B, 2 * Q)
-            worst = np.max(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
+            # (the ufuncs' own reductions: np.max's and ndarray.sum's wrappers cost more on
+            # these few rows than the arithmetic)
+            worst = np.maximum.reduce(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
             return r2, real & ((r2 <= r2_max) | (inlier & (r2 < 0.25 * worst))), res
 
         contraction: FloatArray | None = None  # of the last two steps of the pass before
@@ -451,13 +454,13 @@ class BatchReprojection:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
         J2 = J.reshape(B, 4 * Q, 8)
-        one = np.ones((B, 1))
+        step1 = np.ones((B, 8))  # [step, 1]: J's columns times it, the residual after it
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             # outliers weigh nothing (padding rows are zero already)
             w = None if pass_ == 0 else inlier.reshape(B, 2, Q, 1, 1).astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
-            few = inlier.sum(axis=1) < 4 if pass_ else counts < 4
+            few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
             prior_p = prior + few[:, None, None] * _EYE7 if few.any() else prior
             lengths: list[FloatArray] = []
             fresh = linear is None  # this pass evaluates the terms
@@ -482,7 +485,7 @@ class BatchReprojection:
                 # step, as H step = -g); converged: the next step, predicted from the
                 # contraction of the last two (L_next ~ L_last^2 / L_before), below 0.01
                 # standard deviations
-                lengths.append(-np.einsum("bi,bi->b", g, step) / s2)
+                lengths.append(-np.add.reduce(g * step, axis=1) / s2)
                 if it or contraction is not None:
                     # (a refit after rejections: the contraction of the pass before, the
                     # same problem less a few observations)
@@ -498,7 +501,7 @@ class BatchReprojection:
                         # about to be rejected (the refit converges on the new set and
                         # judges it again, so the stable-set rule below is unchanged).
                         _, new, _ = judged(step)
-                        if not np.array_equal(new, inlier):
+                        if (new != inlier).any():
                             early = new
                             break
             if early is not None:
@@ -509,12 +512,12 @@ class BatchReprojection:
                 contraction = np.minimum(lengths[-1] / np.maximum(lengths[-2], 1e-300), 1.0)
             # the residuals after the last step, to first order in it
             r2, new, res_after = judged(step)
-            if np.array_equal(new, inlier):
+            if not (new != inlier).any():
                 break
             inlier = new
             # (once: a refit's refit evaluates the terms again)
             linear = res_after if contraction is not None and fresh else None
-        n_in = inlier.sum(axis=1)
+        n_in = np.count_nonzero(inlier, axis=1)
         rss = np.sum(r2 * inlier, axis=1)
         stable = ~np.any(real & (inlier != (r2 <= r2_max)), axis=1)
         # at most a quarter of a body's observations rejected (else: the robust path), and
