@@ -222,14 +222,14 @@ class BatchedFiducials:
         for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
             rejected_of.setdefault(j, set()).add(p)
         # (Python lists of the per-body values: one conversion each, not one per body)
-        n_obs, rms_l, chi2_l = fit.n_obs.tolist(), rms.tolist(), fit.chi2.tolist()
+        n_in, rms_l, chi2_l = fit.n_obs.tolist(), rms.tolist(), fit.chi2.tolist()
         both = (seen_left.astype(bool) & seen_right.astype(bool)).tolist()
         ks_l = ks.tolist()
         for j in np.flatnonzero(ok).tolist():
             k = ks_l[j]
             rejected = tuple(sorted(rejected_of.get(j, ())))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
-                                n_obs[j], rejected, rms_l[j], chi2_l[j],
+                                n_in[j], rejected, rms_l[j], chi2_l[j],
                                 single_camera=not both[j])
         self._gate_s = self.clock() - t_gate
         return out
