@@ -180,25 +180,19 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     return phi.reshape(*M.shape[:-2], 3)
 
 
-def matrix_to_quaternion(R: FloatArray) -> FloatArray:
-    """Rotation matrix (3, 3) to unit quaternion (x, y, z, w), w >= 0 (ROS order).
+def _markley(m: list[list[float]]) -> list[float] | None:
+    """Unit quaternion (x, y, z, w), w >= 0, of a (3, 3) matrix given as nested lists.
 
     Scipy's algorithm (Markley 2008: the largest of the diagonal and the trace picks the
-    formula) on Python floats for a matrix orthonormal to 1e-13 (scipy then skips its
-    orthogonalization too); any other goes to scipy. A stack (..., 3, 3) goes through
-    :func:`_unit_quaternions`.
+    formula) on Python floats, for a matrix orthonormal to 1e-13 (scipy then skips its
+    orthogonalization too); None for any other.
     """
-    M = np.asarray(R, float)
-    if M.shape != (3, 3):
-        return _unit_quaternions(M.reshape(-1, 3, 3)).reshape(*M.shape[:-2], 4)
-    # Python floats: saves ~25 us of scipy's validation per pose (the tracker's per frame)
-    m = M.tolist()
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
     for i in range(3):
         for j in range(i, 3):
             g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
             if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
-                return _rotation().from_matrix(M).as_quat(canonical=True)
+                return None
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
     tr = m00 + m11 + m22
     decision = [m00, m11, m22, tr]
     choice = decision.index(max(decision))
@@ -213,7 +207,33 @@ def matrix_to_quaternion(R: FloatArray) -> FloatArray:
     norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if q[3] < 0:
         norm = -norm
-    return np.array(q) / norm
+    return [v / norm for v in q]
+
+
+def matrix_to_quaternion(R: FloatArray, *, near: FloatArray | None = None) -> FloatArray:
+    """Rotation matrix (3, 3) to unit quaternion (x, y, z, w), w >= 0 (ROS order).
+
+    :func:`_markley` on Python floats (saves ~25 us of scipy's validation per pose: the
+    tracker's per frame); a matrix that is not orthonormal to 1e-13 goes to scipy. A stack
+    (..., 3, 3) goes through :func:`_unit_quaternions`.
+
+    Args:
+        R: (3, 3) rotation matrix, or a (..., 3, 3) stack.
+        near: (4,) a quaternion (one matrix only): the sign is then the one whose dot
+            product with it is not negative (a continuous quaternion along a trajectory)
+            instead of w >= 0.
+    """
+    M = np.asarray(R, float)
+    if M.shape != (3, 3):
+        return _unit_quaternions(M.reshape(-1, 3, 3)).reshape(*M.shape[:-2], 4)
+    q = _markley(M.tolist())
+    if q is None:
+        q = _rotation().from_matrix(M).as_quat(canonical=True).tolist()
+    if near is not None:
+        p = near.tolist()
+        if q[0] * p[0] + q[1] * p[1] + q[2] * p[2] + q[3] * p[3] < 0:
+            q = [-v for v in q]
+    return np.array(q)
 
 
 def quaternion_to_matrix(q: FloatArray) -> FloatArray:

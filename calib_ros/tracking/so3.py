@@ -149,10 +149,7 @@ def _as_matrix(R_or_q: FloatArray) -> FloatArray:
 
 def _continuous_quaternion(R: FloatArray, previous: FloatArray | None) -> FloatArray:
     """R's unit quaternion (x, y, z, w) of the sign nearest ``previous`` (w >= 0 without)."""
-    q = matrix_to_quaternion(R)
-    if previous is not None and q @ previous < 0:
-        q = -q
-    return q
+    return matrix_to_quaternion(R, near=previous)
 
 
 __all__ = ["left_jacobian", "left_jacobian_rate"]

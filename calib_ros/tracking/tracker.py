@@ -195,6 +195,9 @@ class _Points:
         if not self.uv_l:
             z = np.zeros(0, np.int64)
             return np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z
+        if len(self.uv_l) == 1:  # one block (one dictionary, no dots): the arrays themselves
+            return (self.uv_l[0], self.uv_r[0], self.body[0], self.pid[0], self.dot_l[0],
+                    self.dot_r[0])
         return (np.concatenate(self.uv_l), np.concatenate(self.uv_r), np.concatenate(self.body),
                 np.concatenate(self.pid), np.concatenate(self.dot_l), np.concatenate(self.dot_r))
 
