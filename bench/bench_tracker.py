@@ -22,12 +22,20 @@ detection beside it.
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 24]``
 (about a minute, mostly rendering); ``--fisheye 150 190`` runs 640x480 equidistant rigs
-instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it).
+instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it);
+``--profile`` profiles the ArUco 640x480 case beyond detection (cProfile over one more
+pass with the detections of the timed pass reused) and prints the function calls per
+frame, the numpy ones among them (numpy's Python functions, its C functions and array
+methods; arithmetic operators on arrays are not function calls, so not counted) and
+the functions taking the most time.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
+import pstats
 import time
 
 import cv2
@@ -36,6 +44,7 @@ import numpy as np
 from calib_ros.core.camera import CameraModel
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig, stereo_extrinsics
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
+from calib_ros.tracking import tracker as tracker_module
 from calib_ros.tracking.markers import detect_fiducials
 from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
@@ -95,8 +104,46 @@ def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
     return float(np.median(times))
 
 
+def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) -> None:
+    """Print the calls per frame beyond detection and the costliest functions (``--profile``).
+
+    One more pass of ``frames`` under cProfile, the fiducial detections of each image
+    computed before it (``tracker.detect_fiducials`` replaced by a lookup for the pass).
+    """
+    o = tracker.options
+    cache = {}
+    for left, right in frames:
+        for img in (left, right):
+            for d in tracker._dictionaries:
+                cache[(id(img), d)] = detect_fiducials(img, d, refine_win_px=o.refine_win_px)
+    real = tracker_module.detect_fiducials
+    tracker_module.detect_fiducials = lambda img, d, **_: cache[(id(img), d)]
+    tracker.reset()
+    prof = cProfile.Profile()
+    try:
+        prof.enable()
+        for (left, right), stamp in zip(frames, stamps, strict=True):
+            tracker.process(stamp, left, right)
+        prof.disable()
+    finally:
+        tracker_module.detect_fiducials = real
+    stats = pstats.Stats(prof)
+    n = len(frames)
+    # numpy's Python functions (its path) and its C functions and methods (their names)
+    numpy_calls = sum(v[1] for (path, _, name), v in stats.stats.items()  # type: ignore[attr-defined]
+                      if "numpy" in path or "numpy" in name)
+    total = stats.total_calls  # type: ignore[attr-defined]
+    print(f"      profile beyond detection: {total / n:.0f} function calls per frame, "
+          f"{numpy_calls / n:.0f} of numpy (cProfile; array operators not counted)")
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(12)
+    for line in out.getvalue().splitlines():
+        if line.strip() and ("/" in line or "{" in line) and "ncalls" not in line:
+            print("        " + line.strip())
+
+
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
-        spread: float = 1.0) -> None:
+        spread: float = 1.0, profile: bool = False) -> None:
     scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
                            distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
@@ -141,6 +188,9 @@ def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
         beyond = med.sum() - med[0]
         print(f"      beyond detection: ours {beyond:.2f} ms, Kabsch baseline {base:.2f} ms "
               f"(ratio {beyond / base:.1f}x; goal <= 1.5 ms)")
+        if profile and (w, h) == (640, 480):
+            profile_beyond_detection(tracker, frames, [int(s) + 2 * 10**10
+                                                       for s in scene.left_stamps_ns[:n_frames]])
 
 
 def main() -> None:
@@ -150,6 +200,8 @@ def main() -> None:
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), the scene placed as `calib-ros synth "
                              "tracking --lens equidistant` places it")
+    parser.add_argument("--profile", action="store_true",
+                        help="profile the ArUco 640x480 case beyond detection (docstring)")
     args = parser.parse_args()
     for markers in ("aruco", "dots"):
         if args.fisheye:
@@ -159,7 +211,7 @@ def main() -> None:
                     spread=FISHEYE_SPREAD)
             continue
         for rig in (default_rig(), rig_720p()):
-            run(markers, rig, args.frames)
+            run(markers, rig, args.frames, profile=args.profile)
 
 
 if __name__ == "__main__":
