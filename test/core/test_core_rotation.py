@@ -128,3 +128,20 @@ def test_rotation_angle_and_averages_of_nearby_rotations_agree() -> None:
     assert rotation_angle(Rq.T @ Rg) < 5e-4
     assert rotation_angle(Rq.T @ base) < 0.02
     assert abs(rotation_angle(rotvec_to_matrix(np.array([0, 0, 2.5]))) - 2.5) < TOL
+
+
+def test_quaternion_near_the_previous_one_is_continuous_through_180_degrees() -> None:
+    # w >= 0 flips the sign where the angle passes 180 degrees; near= keeps the sign of
+    # the previous quaternion (the kinematics' continuous quaternion), the same rotation
+    axis = _axes(1, seed=7)[0]
+    prev = None
+    for angle in np.linspace(0.0, 2.0 * np.pi, 73):
+        R = rotvec_to_matrix(axis * angle)
+        q = matrix_to_quaternion(R, near=prev)
+        canonical = matrix_to_quaternion(R)
+        assert canonical[3] >= 0
+        assert np.allclose(q, canonical, atol=1e-15) or np.allclose(q, -canonical, atol=1e-15)
+        if prev is not None:
+            assert np.linalg.norm(q - prev) < 0.05  # 5 deg steps: |dq| = 2 sin(1.25 deg)
+        prev = q
+    assert prev is not None and prev[3] < 0  # a full turn: -q of the start
