@@ -26,8 +26,9 @@ instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` pla
 ``--profile`` profiles the ArUco 640x480 case beyond detection (cProfile over one more
 pass with the detections of the timed pass reused) and prints the function calls per
 frame, the numpy ones among them (numpy's Python functions, its C functions and array
-methods; arithmetic operators on arrays are not function calls, so not counted) and
-the functions taking the most time.
+methods; arithmetic operators on arrays are not function calls, so not counted), the
+functions taking the most time, and from one more pass without the profiler the CPU per
+frame of the main parts (each timed around its calls).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import cProfile
 import io
 import pstats
 import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -45,7 +47,9 @@ from calib_ros.core.camera import CameraModel
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig, stereo_extrinsics
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
 from calib_ros.tracking import tracker as tracker_module
+from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.markers import detect_fiducials
+from calib_ros.tracking.stage import KinematicsStage
 from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 STAGES = ("detection", "matching", "triangulation", "pose", "gate", "kinematics")
@@ -140,6 +144,38 @@ def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) 
     for line in out.getvalue().splitlines():
         if line.strip() and ("/" in line or "{" in line) and "ncalls" not in line:
             print("        " + line.strip())
+    # CPU per frame of the main parts, without the profiler: each wrapped in a timer
+    spent: dict[str, float] = {}
+    parts = [(BatchReprojection, "fit"), (Tracker, "_fit_batch"), (Tracker, "_undistorted"),
+             (Tracker, "_predicted_starts"), (Tracker, "_screen"),
+             (Tracker, "_match_fiducials"), (KinematicsStage, "step")]
+    saved = [(owner, name, owner.__dict__.get(name)) for owner, name in parts]
+
+    def timed(f: Callable[..., object], label: str) -> Callable[..., object]:
+        def g(*a: object, **k: object) -> object:
+            t0 = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.thread_time() - t0
+        return g
+
+    try:
+        for owner, name in parts:
+            setattr(owner, name, timed(getattr(owner, name), f"{owner.__name__}.{name}"))
+        tracker_module.detect_fiducials = lambda img, d, **_: cache[(id(img), d)]
+        tracker.reset()
+        for (left, right), stamp in zip(frames, stamps, strict=True):
+            tracker.process(stamp + 10**10, left, right)
+    finally:
+        tracker_module.detect_fiducials = real
+        for owner, name, f in saved:
+            if f is None:
+                delattr(owner, name)
+            else:
+                setattr(owner, name, f)
+    print("      CPU per frame (thread_time around each; nested ones inside their callers): "
+          + ", ".join(f"{k} {1e3 * v / n:.3f}" for k, v in spent.items()) + " ms")
 
 
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
