@@ -108,8 +108,9 @@ SB_PROBE_INTERVAL_NS = 1_000_000_000
 #: refused searches first a crop around that grid's corners (they lie on the board), grown
 #: by this many of its largest corner spacings on every side (the board's outer squares),
 #: then the whole image when the crop has no board. Its cost grows with the area searched:
-#: 10-19 ms instead of 74-95 ms on the refused grids of bench_offline's 20 s bag, and after
-#: ``cornerSubPix`` the same corners within 0.025 px. (A crop around a stream's last board
+#: ``bench/bench_fast_paths.py`` (part 5, the refused grids of bench_offline's 20 s bag)
+#: 21.6 instead of 41.8 ms mean, and after ``cornerSubPix`` the same corners within
+#: 0.026 px. (A crop around a stream's last board
 #: was tried too: 10 of its 11 crops missed on bench_offline's bags, the board having moved
 #: between the looks.)
 SB_CROP_MARGIN_SPACINGS = 2.5
