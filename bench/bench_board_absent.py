@@ -51,6 +51,18 @@ from calib_ros.io.bag_writer import write_messages_bag  # noqa: E402
 from calib_ros.io.truth import read_truth  # noqa: E402
 
 
+def blur_board(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``image`` with the board's area (corners ``uv``' box grown by 2 squares) blurred away."""
+    # 2 squares: twice the median distance of consecutive corners (a row's)
+    grow = 2.0 * float(np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1)))
+    lo = np.floor(uv.min(axis=0) - grow).astype(int).clip(0)
+    hi = np.ceil(uv.max(axis=0) + grow).astype(int)
+    out = image.copy()
+    blur = cv2.GaussianBlur(image, (0, 0), 25)
+    out[lo[1]:hi[1], lo[0]:hi[0]] = blur[lo[1]:hi[1], lo[0]:hi[0]]
+    return out
+
+
 def absent_copy(bag: Path, absent_s: float) -> Path:
     """``bag`` with the board blurred away in [S, 2S), [3S, 4S), ... (cached)."""
     out = bag.parent / f"{bag.name}_absent{absent_s:g}"
@@ -78,15 +90,8 @@ def absent_copy(bag: Path, absent_s: float) -> Path:
             n = a.size
             if raw.data[-n:] != a.tobytes():
                 raise SystemExit("the image data is not the CDR's tail; cannot patch it")
-            # grown by 2 squares: the median distance of consecutive corners (a row's)
-            grow = 2.0 * float(np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1)))
-            lo = np.floor(uv.min(axis=0) - grow).astype(int).clip(0)
-            hi = np.ceil(uv.max(axis=0) + grow).astype(int)
-            patched = a.copy()
-            blur = cv2.GaussianBlur(a, (0, 0), 25)
-            patched[lo[1]:hi[1], lo[0]:hi[0]] = blur[lo[1]:hi[1], lo[0]:hi[0]]
             yield RawMessage(raw.topic, raw.msgtype, raw.log_time_ns,
-                             raw.data[:-n] + patched.tobytes())
+                             raw.data[:-n] + blur_board(a, uv).tobytes())
 
     write_messages_bag(out, messages(), overwrite=True,
                        extra_files={"truth.yaml": (bag / "truth.yaml").read_bytes()})

@@ -22,6 +22,10 @@ prints, for every constant the docstrings of ``calib_ros/calibration/selection.p
    second opinion on the whole image and on the crop around that grid
    (``SB_CROP_MARGIN_SPACINGS``): mean time of each and the largest difference of their
    refined corners.
+6. A stream's look (``detect_next``, coarse search at half size) at left frames, and at the
+   same frames with the board blurred away (``bench_board_absent.blur_board``), the latter
+   with and without the whole-image sector-based search (``SB_PROBE_INTERVAL_NS``): mean
+   CPU time of each.
 
 Every frame of both cameras is used for 2-5 (every other frame for 4). Not a test.
 """
@@ -194,6 +198,38 @@ def second_opinion_crop(images: list[np.ndarray], target: object) -> None:
           f"({int(np.isnan(diffs).sum())} with one of them not found)")
 
 
+def board_less_looks(bag: Path, target: object, n: int = 30) -> None:
+    """6. A stream's look at a frame without the board, with and without the whole-image
+    sector-based search (``SB_PROBE_INTERVAL_NS``), against a look at the frame itself."""
+    from bench_board_absent import blur_board
+
+    truth = read_truth(bag / "truth.yaml")
+    opts = det.DetectorOptions(coarse_scale=0.5)
+    times: dict[str, list[float]] = {"with the board": [], "without, sb": [],
+                                     "without, no sb": []}
+    for f, (_, img) in zip(truth.frames[::20][:n], _lefts(bag)[::20][:n], strict=False):
+        if len(f.left.uv) < 2:
+            continue
+        empty = blur_board(img, f.left.uv)
+        for name, image, hint in (("with the board", img, det.DetectionHint()),
+                                  ("without, sb", empty, det.DetectionHint()),
+                                  ("without, no sb", empty, det.DetectionHint(sb_probe_ns=0))):
+            t0 = time.process_time()
+            det.detect_next(image, target, hint, options=opts,  # type: ignore[arg-type]
+                            stamp_ns=1)
+            times[name].append(time.process_time() - t0)
+    print(f"6. a stream's look at {len(times['with the board'])} left frames, CPU: " + ", ".join(
+        f"{k} {1e3 * float(np.mean(v)):.1f} ms" for k, v in times.items()))
+
+
+def _lefts(bag: Path) -> list[tuple[int, np.ndarray]]:
+    out = []
+    for raw in iter_raw(bag, [LEFT]):
+        img = decode_image(raw.data, raw.msgtype)
+        out.append((img.stamp_ns, img.array))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
@@ -217,6 +253,7 @@ def main() -> None:
     classic_vs_sb(images, target)
     cross_ratios(images, target)
     second_opinion_crop(images, target)
+    board_less_looks(bag, target)
 
 
 if __name__ == "__main__":
