@@ -101,8 +101,8 @@ MIN_COARSE_SPACING_PX = 10.0
 #: most of the look's cost (``bench/bench_fast_paths.py`` part 6, 640 x 480 frames of the
 #: bench bag with the board blurred away: 37.9 ms a look with it, 6.7 ms without; 9.3 ms a
 #: look at the frames with the board), while a board that the fast searches miss (their
-#: FAST_CHECK rejects some: 3 frames of bench_offline's 1280 x 720 bag) is still looked for
-#: once a second, and at once after any look that had the board (the thorough steps).
+#: FAST_CHECK rejects some boards) is still looked for once a second, and at once after any
+#: look that had the board (the thorough steps).
 SB_PROBE_INTERVAL_NS = 1_000_000_000
 
 #: The sector-based detector's second opinion on a classic grid the cross-ratio test
