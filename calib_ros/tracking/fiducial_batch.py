@@ -93,9 +93,12 @@ class PixelNoise:
 
     def update(self, sse: FloatArray) -> float:
         """Pool a frame's (N,) errors 2 rms^2 (px^2); returns the new variance (px^2)."""
-        s = np.sort(sse[np.isfinite(sse)])  # (a degenerate point's NaN says nothing)
-        frame = s[len(s) // 2] / CHI2_1_MEDIAN if len(s) else self.s2
-        s = s[: int(np.searchsorted(s, self._k2 * max(self.s2, frame), "right"))]
+        v = sse[np.isfinite(sse)]  # (a degenerate point's NaN says nothing)
+        frame = float(np.sort(v)[len(v) // 2]) / CHI2_1_MEDIAN if len(v) else self.s2
+        # in the frame's order, not sorted: the ring buffer overwrites the oldest values
+        # first, so a sorted frame would leave its largest ones in the pool (and a frame
+        # of more than the pool its largest ``_NOISE_MEMORY``): the median biased up
+        s = v[v <= self._k2 * max(self.s2, frame)]
         cap = len(self._pool)
         if len(s) >= cap:
             self._pool[:] = s[-cap:]

@@ -360,6 +360,21 @@ def test_pixel_noise_ignores_ghost_pairs_and_forgets_its_start() -> None:
     assert few == 0.3**2
 
 
+def test_pixel_noise_pool_is_unbiased_for_any_frame_size() -> None:
+    """The pool keeps the last 400 errors whatever their size: frames of 150 or 600
+    points (a partly overwritten frame, a frame larger than the pool) give the variance
+    within 5 % (a frame pooled in sorted order kept its largest errors: +28 % / +103 %)."""
+    rng = np.random.default_rng(11)
+    for n in (150, 600):
+        est = []
+        for _ in range(40):
+            noise = PixelNoise(1.0, 9.0)
+            for _ in range(6):
+                s2 = noise.update(rng.chisquare(1, n))
+            est.append(s2)
+        assert abs(np.median(est) - 1.0) < 0.05, (n, np.median(est))
+
+
 def test_noise_median_is_numpys() -> None:
     """The pixel-noise estimate's median (a sort) is np.median's value, NaN included."""
     rng = np.random.default_rng(31)
