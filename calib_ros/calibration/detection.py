@@ -490,7 +490,9 @@ class DetectionHint:
     """What the last detection in a stream of one camera says about the next frame.
 
     A speed hint for :func:`detect_next`: a wrong one costs time, never the board (every
-    search of the options still runs when the preferred ones fail).
+    search of the options still runs when the preferred ones fail), but for the
+    whole-image sector-based search of a stream's look without the board, which runs at
+    most once per :data:`SB_PROBE_INTERVAL_NS` of stamps (``sb_probe_ns``).
 
     Attributes:
         spacing_px: corner spacing of the last detection (:func:`corner_spacing_px`).
@@ -610,11 +612,12 @@ def sb_probe_due(hint: DetectionHint, options: DetectorOptions, stamp_ns: int) -
     """Whether a look of a stream may end with the sector-based search on the whole image.
 
     Always for stills (``thorough``), after a look that had the board, for the first look
-    and when the stamps went back; otherwise when the last such search on a look without
-    the board is :data:`SB_PROBE_INTERVAL_NS` old.
+    and when the stamps did not advance (went back, or a caller without stamps: every
+    look stamped 0, whose time cannot be told); otherwise when the last such search on a
+    look without the board is :data:`SB_PROBE_INTERVAL_NS` old.
     """
     last = hint.sb_probe_ns
-    return (options.thorough or hint.found or last is None or stamp_ns < last
+    return (options.thorough or hint.found or last is None or stamp_ns <= last
             or stamp_ns - last >= SB_PROBE_INTERVAL_NS)
 
 
@@ -836,11 +839,14 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
         target: the calibration target.
         hint: what the stream's last detection says (spacing, detector that worked).
         options: detector options.
-        stamp_ns: the frame's stamp, carried by the detection.
+        stamp_ns: the frame's stamp, carried by the detection; it also spaces the
+            sector-based searches of looks without the board (:func:`sb_probe_due`: a
+            stream left at 0 runs them at every such look).
 
     Returns:
         (the detection or None, the hint for the frame after: updated when the board
-        was found, else unchanged but for ``found``, then False).
+        was found, else unchanged but for ``found``, then False, and ``sb_probe_ns``,
+        then ``stamp_ns`` if the whole-image sector-based search ran).
 
     Raises:
         InputError: a target with several chessboard faces (they cannot be told apart).

@@ -390,6 +390,13 @@ def test_a_stream_without_the_board_runs_the_sector_based_search_once_a_second(
                                 DetectorOptions(), 13 * period)
     assert det.sb_probe_due(replace(hint, found=False, sb_probe_ns=12 * period),
                             DetectorOptions(), 11 * period)  # the stamps went back
+    # a stream without stamps (all 0: bench_real's chained stream) cannot be spaced in
+    # time: every look without the board ends with the whole-image search, as before
+    hint = DetectionHint()
+    for _ in range(3):
+        log.clear()
+        found, hint = detect_next(empty, BOARD, hint, options=DetectorOptions(coarse_scale=0.5))
+        assert found is None and "sb" in {m for methods in log.full_methods for m in methods}
 
 
 def test_a_stream_searches_thoroughly_after_a_look_with_the_board(
