@@ -75,9 +75,10 @@ class PixelNoise:
     2 rms^2 / sigma^2 ~ chi2(1)); the estimate is median(pool) / median(chi2(1)). A frame's
     errors above k^2 times the larger of the pooled and the frame's own estimate are left
     out (dot candidates that pair two different dots, gross outliers: the point screen's
-    rule). The initial value stands in for the missing points until the pool holds
-    ``_NOISE_PRIOR`` of them, then counts no more (a mean of variances would carry a
-    0.3 px start over hundreds of 0.03 px points).
+    rule, without its bias floor, which the epipolar errors do not see). The initial
+    value stands in for the missing points until the pool holds ``_NOISE_PRIOR`` of them,
+    then counts no more (a mean of variances would carry a 0.3 px start over hundreds of
+    0.03 px points).
 
     Args:
         initial_s2: the initial variance (px^2).

@@ -91,9 +91,12 @@ class TrackerOptions:
             is seen by one camera only or the rigid fit fails; started from the rigid fit,
             the pose of a moment ago or a one-camera PnP; the noise model has the bias
             floor) or ``triangulation`` (the rigid fit of the points seen by both cameras
-            only, pixel noise only). Dot bodies always triangulate.
-        bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
-            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate) of fiducial centres.
+            only; its points' covariances have the bias floor too). Dot bodies always
+            triangulate.
+        bias_floor_px: the detector's bias floor b (px) of fiducial centres in the noise
+            model s^2 = sigma_px^2 + b^2 (covariance, outlier test and chi-square gate of
+            the reprojection fit and of the triangulated rigid fit; at least 0.2 px for
+            corners; METHODS.md eq. 3d).
         dot_bias_floor_px: the same floor of dot centroids in the noise model of their
             triangulated points: the part of their error the epipolar noise estimate cannot
             see (shared by the two images and by a body's dots; METHODS.md section 7a).
