@@ -551,11 +551,12 @@ def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     """
     x0, y0, x1, y1, spacing = box
     margin = SB_CROP_MARGIN_SPACINGS * spacing
+    if not np.isfinite([x0, y0, x1, y1, margin]).all():  # (int() of a NaN raises)
+        return None
     h, w = gray.shape
     c0, r0 = max(int(x0 - margin), 0), max(int(y0 - margin), 0)
     c1, r1 = min(int(np.ceil(x1 + margin)) + 1, w), min(int(np.ceil(y1 + margin)) + 1, h)
-    if not (np.isfinite(margin) and c1 > c0 and r1 > r0) or (
-            (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h):
+    if not (c1 > c0 and r1 > r0) or (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h:
         return None
     found, corners = cv2.findChessboardCornersSB(
         np.ascontiguousarray(gray[r0:r1, c0:c1]), (pattern.cols, pattern.rows),
@@ -1036,6 +1037,7 @@ __all__ = [
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
     "SB_CROP_MARGIN_SPACINGS",
+    "SB_CROP_MAX_AREA",
     "SB_PROBE_INTERVAL_NS",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",
