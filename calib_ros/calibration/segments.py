@@ -21,7 +21,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -304,6 +304,11 @@ class _SegmentWorker:
         dl = self.find(left, 0, stamp_ns)
         dr = None
         if right is not None and dl is not None:
+            # The right image is searched only when the left one has the board: it is no
+            # look without the board, so the whole-image sector-based search may end it
+            # whatever its hint's last one (detection.SB_PROBE_INTERVAL_NS spares looks
+            # that most likely have no board, not this pair's).
+            self.hints[1] = replace(self.hints[1], sb_probe_ns=None)
             dr = self.find(right, 1, stamp_ns)
         both = dl is not None and (right is None or dr is not None)
         if job.want_sample and self.sample is None and both:

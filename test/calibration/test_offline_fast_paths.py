@@ -48,7 +48,7 @@ from calib_ros.calibration.detection import (
 from calib_ros.calibration.segments import MOTION_GATE_MAX_GAP_NS
 from calib_ros.calibration.selection import apparent_motion_px, motion_thumbnail
 from calib_ros.calibration.views import OfflineOptions, collect_views
-from calib_ros.core.errors import BagError, InputError
+from calib_ros.core.errors import BagError, InputError, NotEnoughViewsError
 from calib_ros.core.observations import Detection
 from calib_ros.core.targets import chessboard
 from calib_ros.io.bags import (
@@ -585,6 +585,44 @@ def _record_segments(monkeypatch: pytest.MonkeyPatch) -> list[bag_segments.Segme
 
     monkeypatch.setattr(bag_segments, "_process_segment", process)
     return got
+
+
+def test_the_right_image_of_a_pair_whose_left_has_the_board_gets_every_search(
+    moving_bag: MovingBag, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The right image is searched only after the left one had the board, so the stream's
+    once-a-second spacing of the whole-image sector-based search (SB_PROBE_INTERVAL_NS)
+    does not apply to it: with its classic and sector-based searches failing, every right
+    look still ends with the latter (with the spacing: the first one only)."""
+    cam = {"now": 0}
+    sb_right: list[int] = []
+    real_classic, real_sb = det.cv2.findChessboardCorners, det.cv2.findChessboardCornersSB
+    original_find = bag_segments._SegmentWorker.find
+
+    def find(self: bag_segments._SegmentWorker, image: NDArray[np.uint8], c: int,
+             stamp_ns: int) -> Detection | None:
+        cam["now"] = c
+        return original_find(self, image, c, stamp_ns)
+
+    def classic(image: NDArray[np.uint8], size: tuple[int, int], flags: int = 0) -> object:
+        return (False, None) if cam["now"] == 1 else real_classic(image, size, flags=flags)
+
+    def sb(image: NDArray[np.uint8], size: tuple[int, int], flags: int = 0) -> object:
+        if cam["now"] == 1:
+            sb_right.append(image.shape[1])
+            return False, None
+        return real_sb(image, size, flags=flags)
+
+    monkeypatch.setattr(bag_segments._SegmentWorker, "find", find)
+    monkeypatch.setattr(det.cv2, "findChessboardCorners", classic)
+    monkeypatch.setattr(det.cv2, "findChessboardCornersSB", sb)
+    segments = _record_segments(monkeypatch)
+    with pytest.raises(NotEnoughViewsError, match="one camera only"):  # no right board
+        collect_views(moving_bag.path, BOARD, options=OfflineOptions(skip_moving=False,
+                                                                     skip_similar=False))
+    looks = [r for seg in segments for r in seg.results if r.left is not None]
+    assert len(looks) >= 3 and all(r.right is None for r in looks)
+    assert len(sb_right) == len(looks)
 
 
 def _holds_of(bag: MovingBag, views: offline.CollectedViews) -> list[int | None]:
