@@ -492,7 +492,9 @@ class DetectionHint:
     """What the last detection in a stream of one camera says about the next frame.
 
     A speed hint for :func:`detect_next`: a wrong one costs time, never the board (every
-    search of the options still runs when the preferred ones fail).
+    search of the options still runs when the preferred ones fail), but for the
+    whole-image sector-based search of a stream's look without the board, which runs at
+    most once per :data:`SB_PROBE_INTERVAL_NS` of stamps (``sb_probe_ns``).
 
     Attributes:
         spacing_px: corner spacing of the last detection (:func:`corner_spacing_px`).
@@ -552,11 +554,12 @@ def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     """
     x0, y0, x1, y1, spacing = box
     margin = SB_CROP_MARGIN_SPACINGS * spacing
+    if not np.isfinite([x0, y0, x1, y1, margin]).all():  # (int() of a NaN raises)
+        return None
     h, w = gray.shape
     c0, r0 = max(int(x0 - margin), 0), max(int(y0 - margin), 0)
     c1, r1 = min(int(np.ceil(x1 + margin)) + 1, w), min(int(np.ceil(y1 + margin)) + 1, h)
-    if not (np.isfinite(margin) and c1 > c0 and r1 > r0) or (
-            (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h):
+    if not (c1 > c0 and r1 > r0) or (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h:
         return None
     found, corners = cv2.findChessboardCornersSB(
         np.ascontiguousarray(gray[r0:r1, c0:c1]), (pattern.cols, pattern.rows),
@@ -613,11 +616,12 @@ def sb_probe_due(hint: DetectionHint, options: DetectorOptions, stamp_ns: int) -
     """Whether a look of a stream may end with the sector-based search on the whole image.
 
     Always for stills (``thorough``), after a look that had the board, for the first look
-    and when the stamps went back; otherwise when the last such search on a look without
-    the board is :data:`SB_PROBE_INTERVAL_NS` old.
+    and when the stamps did not advance (went back, or a caller without stamps: every
+    look stamped 0, whose time cannot be told); otherwise when the last such search on a
+    look without the board is :data:`SB_PROBE_INTERVAL_NS` old.
     """
     last = hint.sb_probe_ns
-    return (options.thorough or hint.found or last is None or stamp_ns < last
+    return (options.thorough or hint.found or last is None or stamp_ns <= last
             or stamp_ns - last >= SB_PROBE_INTERVAL_NS)
 
 
@@ -839,11 +843,14 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
         target: the calibration target.
         hint: what the stream's last detection says (spacing, detector that worked).
         options: detector options.
-        stamp_ns: the frame's stamp, carried by the detection.
+        stamp_ns: the frame's stamp, carried by the detection; it also spaces the
+            sector-based searches of looks without the board (:func:`sb_probe_due`: a
+            stream left at 0 runs them at every such look).
 
     Returns:
         (the detection or None, the hint for the frame after: updated when the board
-        was found, else unchanged but for ``found``, then False).
+        was found, else unchanged but for ``found``, then False, and ``sb_probe_ns``,
+        then ``stamp_ns`` if the whole-image sector-based search ran).
 
     Raises:
         InputError: a target with several chessboard faces (they cannot be told apart).
@@ -1033,6 +1040,7 @@ __all__ = [
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
     "SB_CROP_MARGIN_SPACINGS",
+    "SB_CROP_MAX_AREA",
     "SB_PROBE_INTERVAL_NS",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",
