@@ -39,7 +39,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_offline import (  # noqa: E402
-    RIGS,
     bag_path,
     ours_metrics,
     read_truth_board,
@@ -118,8 +117,10 @@ def run(bag: Path, code: Path) -> dict[str, Any]:
     if code_rc not in (0, 2):
         raise SystemExit(f"calibrate ({code}) exited {code_rc} on {bag}")
     res: dict[str, Any] = json.loads(out)
-    res.update(_wall_s=wall, _cpu_s=usage.ru_utime + usage.ru_stime, _maxrss_mb=0.0,
-               _tree_rss_mb=0.0)
+    # (ours_metrics reads the memory keys too: the largest process's peak, from wait4; the
+    # tree's sum is not sampled here)
+    res.update(_wall_s=wall, _cpu_s=usage.ru_utime + usage.ru_stime,
+               _maxrss_mb=usage.ru_maxrss / 1024, _tree_rss_mb=float("nan"))
     return res
 
 
@@ -131,7 +132,6 @@ def main() -> int:
     args = ap.parse_args()
     bench_args = argparse.Namespace(duration=20.0, rate=30.0, seed=0, resolution="640x480",
                                     render_seconds=20.0)
-    assert bench_args.resolution in RIGS
     bag = bag_path(bench_args)
     bags = [bag, absent_copy(bag, args.absent_s)]
     codes = [ROOT, *[c.resolve() for c in args.code]]
