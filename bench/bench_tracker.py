@@ -119,7 +119,9 @@ def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) 
     for left, right in frames:
         for img in (left, right):
             for d in tracker._dictionaries:
-                cache[(id(img), d)] = detect_fiducials(img, d, refine_win_px=o.refine_win_px)
+                cache[(id(img), d)] = detect_fiducials(
+                    img, d, refine_win_px=o.refine_win_px,
+                    camera=tracker.left if img is left else tracker.right)
     real = tracker_module.detect_fiducials
     tracker_module.detect_fiducials = lambda img, d, **_: cache[(id(img), d)]
     tracker.reset()

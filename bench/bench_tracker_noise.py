@@ -36,8 +36,8 @@ import argparse
 import numpy as np
 from bench_tracker import rig_720p
 
-from calib_ros.synth.rig import StereoRig, default_rig
-from calib_ros.synth.tracking import tracking_scene
+from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig
+from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
 from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.bodies import marker_corners
 from calib_ros.tracking.markers import (
@@ -57,7 +57,9 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int
     Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
     (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
     """
-    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed)
+    fisheye = rig.left.is_fisheye
+    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed,
+                           **_placement(rig))
     batch = BatchReprojection(rig.left, rig.right, rig.R, rig.T)
     matcher = EpipolarMatcher(rig.left, rig.right, rig.R, rig.T, tol_px=2.0,
                               max_disparity_px=7.5 * rig.left.fx * np.linalg.norm(rig.T))
@@ -74,7 +76,7 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int
                 D = detect_dots(img).centers
                 dots.append(D)
             else:
-                det = detect_fiducials(img, "DICT_4X4_50")
+                det = detect_fiducials(img, "DICT_4X4_50", camera=cam)
                 cen = det.centers_for(cam)
             for k, b in enumerate(scene.bodies):
                 s = scene.state(i, k)
@@ -101,6 +103,8 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int
                         inward = inward / np.linalg.norm(inward) if j < 4 else None
                         out[(i, k, (m.marker_id, j), kind, c)] = (obs[j] - uv[j], inward)
                         found[c][(k, (m.marker_id, j), kind)] = obs[j]
+        if fisheye:  # (eq. 3b's first-order error is written for pinhole lenses)
+            continue
         both = [key for key in found[0] if key in found[1] and key[2] != "corner"]
         if both:
             sse_true.append(batch.epipolar_sse(np.array([found[0][q] for q in both]),
@@ -109,6 +113,13 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int
             cand = matcher.candidates(dots[0], dots[1])
             sse_cand.append(batch.epipolar_sse(dots[0][cand.left], dots[1][cand.right]))
     return out, sse_true, sse_cand
+
+
+def _placement(rig: StereoRig) -> dict[str, float]:
+    """The scene's placement for ``rig``: ``bench_tracker.py``'s for fisheye rigs."""
+    if rig.left.is_fisheye:
+        return {"distance_m": FISHEYE_DISTANCE_M, "spread": FISHEYE_SPREAD}
+    return {}
 
 
 def _sigma(sse: np.ndarray, trim: bool = False) -> float:
@@ -196,9 +207,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=0,
                         help="also render the first 4 frames with this many noise seeds")
     parser.add_argument("--markers", nargs="+", default=["dots", "aruco"])
+    parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
+                        help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
+                             "fields of view (deg), placed as bench_tracker.py --fisheye")
     args = parser.parse_args()
+    rigs = [(f"fisheye {f:g} deg: ", fisheye_rig(f)) for f in args.fisheye] or \
+        [("", default_rig()), ("", rig_720p())]
     for markers in args.markers:
-        for rig in (default_rig(), rig_720p()):
+        for label, rig in rigs:
+            print(label, end="")
             report(markers, rig, args.frames, args.seeds)
 
 

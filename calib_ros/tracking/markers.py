@@ -17,7 +17,7 @@ Two kinds of markers:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -131,14 +131,20 @@ def _aruco_detector(dictionary: str, refine_win_px: int) -> cv2.aruco.ArucoDetec
 
 
 def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
-                     refine_win_px: int = 3) -> FiducialDetections:
+                     refine_win_px: int = 3,
+                     camera: CameraModel | None = None) -> FiducialDetections:
     """Detect ArUco/AprilTag markers of one dictionary with sub-pixel corners.
+
+    With a fisheye ``camera`` the corners are refined again on a frontal view of each
+    marker's frame (:func:`refine_in_marker_frame`, METHODS.md section 7a).
 
     Args:
         image: (H, W) grey or (H, W, 3) BGR image, uint8 (uint16 is shifted to 8 bits).
         dictionary: cv2.aruco dictionary name (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``...).
         refine_win_px: half size of the corner refinement window (px); keep it below the
             marker's cell size in pixels.
+        camera: the camera that took the image; only a fisheye (``equidistant``) one
+            changes the result (None: the image's corners as OpenCV refines them).
 
     Returns:
         FiducialDetections (empty when none).
@@ -160,7 +166,149 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
     dup = tuple(int(i) for i in uniq[counts > 1])
     keep = ~np.isin(ids_a, dup)
     order = np.argsort(ids_a[keep], kind="stable")
-    return FiducialDetections(ids_a[keep][order], c[keep][order], dup)
+    c = c[keep][order]
+    if camera is not None and camera.is_fisheye and len(c):
+        cells = int(aruco_dictionary(dictionary).markerSize) + 2  # (a 1-cell black border)
+        c = refine_in_marker_frame(gray, c, cells, camera)
+    return FiducialDetections(ids_a[keep][order], c, dup)
+
+
+#: Criteria of the corner refinement (cornerRefinementMaxIterations, ...MinAccuracy).
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 0.005)
+#: A marker's corners on the unit square, OpenCV's order.
+_SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+
+
+def _frontal_map(corners: FloatArray, camera: CameraModel, side: FloatArray
+                 ) -> Callable[[FloatArray], FloatArray]:
+    """The map from each marker's frontal view (px) to the image (px), through the lens.
+
+    The frontal view of marker m: the virtual pinhole camera looking along its centre
+    ray (unit focal), then the homography of its corners onto the square of side
+    ``side[m]`` px.
+
+    Args:
+        corners: (M, 4, 2) corners (px).
+        camera: the camera.
+        side: (M,) the frontal squares' sides (px).
+
+    Returns:
+        A function (M, N, 2) frontal points -> (M, N, 2) pixels.
+    """
+    M = len(corners)
+    rays = camera.unproject(corners.reshape(-1, 2)).reshape(M, 4, 3)
+    z = rays.sum(axis=1)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    a = np.where(np.abs(z[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    B = np.stack([x, np.cross(z, x), z], axis=1)  # rows: the virtual camera's axes
+    v = rays @ B.transpose(0, 2, 1)
+    p = (v[..., :2] / v[..., 2:3]).astype(np.float32)
+    sq = (_SQUARE[None] * side[:, None, None]).astype(np.float32)
+    H = np.stack([cv2.getPerspectiveTransform(sq[m], p[m]) for m in range(M)])
+    # (a homography's scale is free, its sign too: made positive at the marker's centre,
+    # so that the rays point forwards)
+    H *= np.sign(H[:, 2, 0] * side / 2 + H[:, 2, 1] * side / 2 + H[:, 2, 2])[:, None, None]
+    Gt = (B.transpose(0, 2, 1) @ H).transpose(0, 2, 1)
+
+    def to_image(front: FloatArray) -> FloatArray:
+        h = np.concatenate([front, np.ones((*front.shape[:-1], 1))], axis=-1)
+        return camera.project((h @ Gt).reshape(-1, 3)).reshape(front.shape)
+
+    return to_image
+
+
+def _local_quadratic(to_image: Callable[[FloatArray], FloatArray], side: FloatArray,
+                     step: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Second-order expansions of a frontal-to-image map at each corner of each marker.
+
+    Central differences on a 3 x 3 stencil of spacing ``step`` (frontal px) about the
+    corners of the squares of side ``side`` (M,): image = c + J d + Q . (dx^2, dx dy, dy^2)
+    for a frontal offset d.
+
+    Returns:
+        ``(c, J, Q)``: (M, 4, 2) pixels of the corners, (M, 4, 2, 2) Jacobians and
+        (M, 4, 3, 2) second-order coefficients.
+    """
+    M = len(side)
+    g = np.array([-step, 0.0, step])
+    st = np.stack(np.meshgrid(g, g), axis=-1).reshape(9, 2)  # (x, y), y slowest
+    front = _SQUARE[None, :, None] * side[:, None, None, None] + st  # (M, 4, 9, 2)
+    f = to_image(front.reshape(M, 36, 2)).reshape(M, 4, 3, 3, 2)  # [.., y, x, :]
+    c = f[:, :, 1, 1]
+    jx = (f[:, :, 1, 2] - f[:, :, 1, 0]) / (2 * step)
+    jy = (f[:, :, 2, 1] - f[:, :, 0, 1]) / (2 * step)
+    qxx = (f[:, :, 1, 2] - 2 * c + f[:, :, 1, 0]) / (2 * step**2)
+    qyy = (f[:, :, 2, 1] - 2 * c + f[:, :, 0, 1]) / (2 * step**2)
+    qxy = (f[:, :, 2, 2] - f[:, :, 0, 2] - f[:, :, 2, 0] + f[:, :, 0, 0]) / (4 * step**2)
+    return c, np.stack([jx, jy], axis=-1), np.stack([qxx, qxy, qyy], axis=2)
+
+
+def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: int,
+                           camera: CameraModel) -> FloatArray:
+    """Corners of fiducials refined with windows shaped to each marker (METHODS.md 7a).
+
+    ``cv2.cornerSubPix`` refines a corner over a square window of the image. Where a
+    marker is seen obliquely and squeezed by a fisheye lens (off axis), that window
+    reaches across the marker's white margin (1.5 cells in the rendered scenes) to the
+    plate's edge and pulls the corner outwards (centres 0.5 px off 35-50 degrees off
+    axis, ``bench/bench_tracker_noise.py --fisheye 150``; not the edges' curvature: the
+    same square window on a locally undistorted view gives the same errors). Here the
+    window is a square of the marker's own frame: each corner's neighbourhood is
+    resampled (``cv2.remap``, bicubic) from a frontal view of the marker (the virtual
+    pinhole camera looking along its centre ray, then the homography of its four
+    corners onto a square with as many pixels per cell as the marker's longest side
+    has, so the image is never shrunk), and ``cornerSubPix`` runs there with a half
+    window of one cell, OpenCV's own rule (``relativeCornerRefinmentWinSize`` 1.0)
+    applied where cells are square: the window stays inside the margin. Its condition
+    (every gradient orthogonal to the way to the corner) is unchanged by an affine map
+    of the image, so this is ``cornerSubPix`` on the image with the window shaped to
+    the marker. The frontal-to-image map about each corner is its second-order
+    expansion (central differences on a stencil of half the tile: as good as mapping
+    every pixel through the lens, on the scenes measured, for less), the same both ways. The
+    corners are on tiles of one mosaic: one remap, and one ``cornerSubPix`` call per
+    window size. A corner that leaves its tile keeps its input.
+
+    Args:
+        gray: the (H, W) grey image.
+        corners: (M, 4, 2) the markers' corners (px), OpenCV's order.
+        cells: cells across a marker, its black border included (markerSize + 2).
+        camera: the camera that took the image.
+
+    Returns:
+        (M, 4, 2) refined corners (px).
+    """
+    M = len(corners)
+    c = np.asarray(corners, float)
+    # frontal px per cell: the longest side's
+    cell = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).max(axis=1) / cells
+    win = np.maximum(np.rint(cell), 1).astype(int)
+    h = int(win.max()) + 3  # tile half size: the window, cornerSubPix's border, a move
+    c0, J, Q = _local_quadratic(_frontal_map(c, camera, cells * cell), cells * cell, h / 2)
+    T = 2 * h + 1
+    g = np.arange(T, dtype=float) - h
+    off = np.stack(np.meshgrid(g, g), axis=-1).reshape(T * T, 2)  # (x, y), row by row
+    sq = np.column_stack([off[:, 0] ** 2, off[:, 0] * off[:, 1], off[:, 1] ** 2])
+    src = c0[:, :, None, :] + off @ J.transpose(0, 1, 3, 2) + sq @ Q  # (M, 4, T T, 2)
+    # the mosaic: tile (m, k) at columns (4 m + k) T .. + T
+    maps = src.reshape(M, 4, T, T, 2).transpose(2, 0, 1, 3, 4).reshape(T, 4 * M * T, 2)
+    maps = maps.astype(np.float32)
+    mosaic = cv2.remap(gray, maps[..., 0], maps[..., 1], cv2.INTER_CUBIC,
+                       borderMode=cv2.BORDER_REPLICATE)
+    start = np.column_stack([np.arange(4 * M) * T + h, np.full(4 * M, h)]).astype(np.float32)
+    done = start.copy()
+    per_corner = np.repeat(win, 4)
+    for w in np.unique(win):
+        sel = np.flatnonzero(per_corner == w)
+        pts = start[sel].reshape(-1, 1, 2).copy()
+        cv2.cornerSubPix(mosaic, pts, (int(w), int(w)), (-1, -1), _SUBPIX_CRITERIA)
+        done[sel] = pts.reshape(-1, 2)
+    moved = (done - start).astype(float).reshape(M, 4, 2)
+    inside = np.all(np.abs(moved) <= (h - 1 - win)[:, None, None], axis=2)
+    d2 = np.stack([moved[..., 0] ** 2, moved[..., 0] * moved[..., 1], moved[..., 1] ** 2], -1)
+    out = c0 + (J @ moved[..., None])[..., 0] + (d2[..., None, :] @ Q)[..., 0, :]
+    return np.where((inside & np.isfinite(out).all(axis=2))[..., None], out, c)
 
 
 # ----------------------------------------------------------------------------- dots
@@ -561,4 +709,5 @@ __all__ = [
     "detect_dots",
     "detect_fiducials",
     "label_dots",
+    "refine_in_marker_frame",
 ]

@@ -107,7 +107,7 @@ class MonocularTracker:
                 f"image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
                 f"{self.camera.image_size[0]}x{self.camera.image_size[1]}; use the calibration "
                 "of this camera at this resolution")
-        fid = {d: detect_fiducials(g, d, refine_win_px=o.refine_win_px)
+        fid = {d: detect_fiducials(g, d, refine_win_px=o.refine_win_px, camera=self.camera)
                for d in self._dictionaries}
         t1 = time.perf_counter()
         sigma = self.sigma_px

@@ -315,8 +315,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
                     f"{side} image is {g.shape[1]}x{g.shape[0]} but the calibration is for "
                     f"{cam.image_size[0]}x{cam.image_size[1]}; use the calibration of this "
                     "camera at this resolution")
-        fid = {d: (detect_fiducials(gl, d, refine_win_px=o.refine_win_px),
-                   detect_fiducials(gr, d, refine_win_px=o.refine_win_px))
+        fid = {d: (detect_fiducials(gl, d, refine_win_px=o.refine_win_px, camera=self.left),
+                   detect_fiducials(gr, d, refine_win_px=o.refine_win_px, camera=self.right))
                for d in self._dictionaries}
         dots = {p: (detect_dots(gl, polarity=p, min_area_px=o.dot_min_area_px,
                                 max_area_px=o.dot_max_area_px),
