@@ -119,6 +119,9 @@ class FiducialDetections:
 @lru_cache(maxsize=16)
 def _aruco_detector(dictionary: str, refine_win_px: int) -> cv2.aruco.ArucoDetector:
     params = cv2.aruco.DetectorParameters()
+    if refine_win_px == 0:  # the contour's corners (refined by the caller)
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = int(refine_win_px)
     # OpenCV >= 4.8 caps the window at relativeCornerRefinmentWinSize x the marker's cell
@@ -135,16 +138,18 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
                      camera: CameraModel | None = None) -> FiducialDetections:
     """Detect ArUco/AprilTag markers of one dictionary with sub-pixel corners.
 
-    With a fisheye ``camera`` the corners are refined again on a frontal view of each
-    marker's frame (:func:`refine_in_marker_frame`, METHODS.md section 7a).
+    With a fisheye ``camera`` OpenCV's corners of the marker's contour are refined in each
+    marker's frame (:func:`refine_in_marker_frame`, METHODS.md section 7a) instead of by
+    OpenCV's square windows in the image.
 
     Args:
         image: (H, W) grey or (H, W, 3) BGR image, uint8 (uint16 is shifted to 8 bits).
         dictionary: cv2.aruco dictionary name (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``...).
         refine_win_px: half size of the corner refinement window (px); keep it below the
-            marker's cell size in pixels.
+            marker's cell size in pixels (not used with a fisheye ``camera``: the window
+            is then a fraction of each marker's cell).
         camera: the camera that took the image; only a fisheye (``equidistant``) one
-            changes the result (None: the image's corners as OpenCV refines them).
+            changes the result (None: the corners as OpenCV refines them).
 
     Returns:
         FiducialDetections (empty when none).
@@ -154,8 +159,10 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
         ImageFormatError: unusable image.
     """
     gray = _gray(image)
+    fisheye = camera is not None and camera.is_fisheye
     try:
-        corners, ids, _ = _aruco_detector(dictionary, int(refine_win_px)).detectMarkers(gray)
+        corners, ids, _ = _aruco_detector(dictionary, 0 if fisheye else int(refine_win_px)
+                                          ).detectMarkers(gray)
     except cv2.error as err:
         raise InputError(f"ArUco detection failed on a {gray.shape} image: {err}") from err
     if ids is None or len(ids) == 0:
@@ -167,7 +174,8 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
     keep = ~np.isin(ids_a, dup)
     order = np.argsort(ids_a[keep], kind="stable")
     c = c[keep][order]
-    if camera is not None and camera.is_fisheye and len(c):
+    if fisheye and len(c):
+        assert camera is not None
         cells = int(aruco_dictionary(dictionary).markerSize) + 2  # (a 1-cell black border)
         c = refine_in_marker_frame(gray, c, cells, camera)
     return FiducialDetections(ids_a[keep][order], c, dup)
@@ -175,6 +183,11 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
 
 #: Criteria of the corner refinement (cornerRefinementMaxIterations, ...MinAccuracy).
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 0.005)
+#: Half window of the corner refinement in a marker's frame (cells): a little under one
+#: cell, so that the window stays clear of a neighbouring marker where the nearer one of
+#: a plate's markers hides part of the other's margin (oblique views of the rendered
+#: plates, 190-degree rig: with a whole cell some corners slide onto the neighbour).
+_WINDOW_CELLS = 0.85
 #: A marker's corners on the unit square, OpenCV's order.
 _SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 
@@ -251,24 +264,23 @@ def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: 
 
     ``cv2.cornerSubPix`` refines a corner over a square window of the image. Where a
     marker is seen obliquely and squeezed by a fisheye lens (off axis), that window
-    reaches across the marker's white margin (1.5 cells in the rendered scenes) to the
-    plate's edge and pulls the corner outwards (centres 0.5 px off 35-50 degrees off
-    axis, ``bench/bench_tracker_noise.py --fisheye 150``; not the edges' curvature: the
-    same square window on a locally undistorted view gives the same errors). Here the
-    window is a square of the marker's own frame: each corner's neighbourhood is
-    resampled (``cv2.remap``, bicubic) from a frontal view of the marker (the virtual
-    pinhole camera looking along its centre ray, then the homography of its four
-    corners onto a square with as many pixels per cell as the marker's longest side
-    has, so the image is never shrunk), and ``cornerSubPix`` runs there with a half
-    window of one cell, OpenCV's own rule (``relativeCornerRefinmentWinSize`` 1.0)
-    applied where cells are square: the window stays inside the margin. Its condition
-    (every gradient orthogonal to the way to the corner) is unchanged by an affine map
-    of the image, so this is ``cornerSubPix`` on the image with the window shaped to
-    the marker. The frontal-to-image map about each corner is its second-order
-    expansion (central differences on a stencil of half the tile: as good as mapping
-    every pixel through the lens, on the scenes measured, for less), the same both ways. The
-    corners are on tiles of one mosaic: one remap, and one ``cornerSubPix`` call per
-    window size. A corner that leaves its tile keeps its input.
+    reaches across the marker's white margin to the plate's edge or a neighbouring
+    marker and pulls the corner away (``bench/bench_tracker_noise.py --fisheye 150 190``;
+    not the edges' curvature: the same square window on a locally undistorted view does
+    no better). Here the window is a square of the marker's own frame: each corner's
+    neighbourhood is resampled (``cv2.remap``, bicubic) from a frontal view of the
+    marker (the virtual pinhole camera looking along its centre ray, then the homography
+    of its four corners onto a square with as many pixels per cell as the marker's
+    longest side has, so the image is never shrunk), and ``cornerSubPix`` runs there
+    with a half window of ``_WINDOW_CELLS`` cells (OpenCV's own rule,
+    ``relativeCornerRefinmentWinSize``, applied where cells are square), which stays
+    inside the margin. Its condition (every gradient orthogonal to the way to the
+    corner) is unchanged by an affine map of the image, so this is ``cornerSubPix`` on
+    the image with the window shaped to the marker. The frontal-to-image map about each
+    corner is its second-order expansion (central differences on a stencil of half the
+    tile, which did as well as mapping every pixel through the lens, for less), the same
+    both ways. The corners are on tiles of one mosaic: one remap, and one
+    ``cornerSubPix`` call per window size. A corner that leaves its tile keeps its input.
 
     Args:
         gray: the (H, W) grey image.
@@ -283,7 +295,7 @@ def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: 
     c = np.asarray(corners, float)
     # frontal px per cell: the longest side's
     cell = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).max(axis=1) / cells
-    win = np.maximum(np.rint(cell), 1).astype(int)
+    win = np.maximum(np.rint(_WINDOW_CELLS * cell), 1).astype(int)
     h = int(win.max()) + 3  # tile half size: the window, cornerSubPix's border, a move
     c0, J, Q = _local_quadratic(_frontal_map(c, camera, cells * cell), cells * cell, h / 2)
     T = 2 * h + 1
