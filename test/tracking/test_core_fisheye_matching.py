@@ -182,3 +182,40 @@ def test_fisheye_pnp_jacobian_is_the_derivative_of_its_residuals() -> None:
     np.testing.assert_allclose(J, num, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(res.ravel(), (cam.project(body @ rotvec_to_matrix(rvec).T
                                                          + tvec) - uv).ravel(), atol=1e-9)
+
+
+def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_windows() -> None:
+    from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
+    from calib_ros.tracking.bodies import marker_corners
+    from calib_ros.tracking.markers import detect_fiducials
+
+    rig = fisheye_rig(150)
+    scene = tracking_scene(markers="aruco", n_frames=3, n_bodies=4, rig=rig, seed=5,
+                           distance_m=FISHEYE_DISTANCE_M, spread=FISHEYE_SPREAD)
+    err: dict[bool, list[np.ndarray]] = {False: [], True: []}
+    for i, c in ((0, 0), (0, 1), (2, 0), (2, 1)):
+        img, cam = scene.render_frame(i)[c], (rig.left, rig.right)[c]
+        Rc, Tc = (np.eye(3), np.zeros(3)) if c == 0 else (rig.R, rig.T)
+        for framed in (False, True):
+            det = detect_fiducials(img, "DICT_4X4_50", camera=cam if framed else None)
+            centres = det.centers_for(cam)
+            for k, b in enumerate(scene.bodies):
+                s = scene.state(i, k)
+                for m in b.markers:
+                    w = np.flatnonzero(det.ids == m.marker_id)
+                    if not len(w):
+                        continue
+                    centre = m.position - b.origin_offset_m
+                    X = np.vstack([marker_corners(b.marker_size_m) @ m.R_body_marker.T
+                                   + centre, centre])
+                    uv = cam.project((X @ s.R.T + s.position) @ Rc.T + Tc)
+                    err[framed].append(centres[w[0]] - uv[4])
+    raw, framed = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
+    assert len(err[True]) == len(err[False]) >= 30
+    # measured: 0.163 px with OpenCV's square windows, 0.128 px in the marker's frame
+    assert framed < 0.15 and framed < 0.85 * raw, (raw, framed)
+    # pinhole cameras: OpenCV's corners, unchanged
+    img, _ = scene.render_frame(0)
+    plain = detect_fiducials(img, "DICT_4X4_50")
+    assert np.array_equal(detect_fiducials(img, "DICT_4X4_50",
+                                           camera=default_rig().left).corners, plain.corners)
