@@ -4,7 +4,9 @@ Renders the 4-body ArUco tracking scene (``tracking_scene``) on a 640x480 rig, d
 the markers (``detect_fiducials``), and compares each marker centre with the projection of
 the true 3-D centre: radial (outwards positive) and tangential error per ring of distance
 from the principal point, for the image-diagonal centre (``FiducialDetections.centers``)
-and the lens-model centre (``centers_for``). Rigs: ``pinhole`` (the default rig, scene at
+and the lens-model centre (``centers_for``), and on fisheye rigs the lens-model centre of
+the corners refined in each marker's frame (``detect_fiducials(..., camera=)``, as the
+tracker detects them; ``marker frame``). Rigs: ``pinhole`` (the default rig, scene at
 1 m), ``fisheye:FOV`` (``fisheye_rig``, the scene placed as ``calib-ros synth tracking
 --lens equidistant`` places it), ``pinhole-short:FOV`` (a distortion-free pinhole with the
 fisheye's K, same placement: the lens without its distortion).
@@ -49,6 +51,8 @@ def run(spec: str, n_frames: int, clean: bool) -> None:
     scene = tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=rig,
                            options=opts, distance_m=distance, spread=spread)
     errs: dict[str, list[np.ndarray]] = {"diagonals": [], "lens model": []}
+    if rig.left.is_fisheye:
+        errs["marker frame"] = []
     radial_dir, radius, size = [], [], []
     for i in range(n_frames):
         images = scene.render_frame(i)
@@ -56,15 +60,20 @@ def run(spec: str, n_frames: int, clean: bool) -> None:
                                (rig.right, images[1], rig.R, rig.T)):
             det = detect_fiducials(img, scene.bodies[0].dictionary)
             c_diag, c_model = det.centers, det.centers_for(cam)
+            framed = detect_fiducials(img, scene.bodies[0].dictionary, camera=cam)
+            c_framed = {int(m): c for m, c in zip(framed.ids, framed.centers_for(cam),
+                                                   strict=True)}
             for k, body in enumerate(scene.bodies):
                 s = scene.state(i, k)
                 for j, mid in enumerate(body.marker_ids):
                     hit = np.flatnonzero(det.ids == mid)
-                    if not len(hit):
+                    if not len(hit) or (cam.is_fisheye and int(mid) not in c_framed):
                         continue
                     uv = cam.project((R @ (s.R @ body.points[j] + s.position) + T)[None])[0]
                     errs["diagonals"].append(c_diag[hit[0]] - uv)
                     errs["lens model"].append(c_model[hit[0]] - uv)
+                    if cam.is_fisheye:
+                        errs["marker frame"].append(c_framed[int(mid)] - uv)
                     d = uv - (cam.cx, cam.cy)
                     radius.append(np.linalg.norm(d))
                     radial_dir.append(d / max(radius[-1], 1e-9))
