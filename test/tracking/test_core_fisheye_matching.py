@@ -186,7 +186,6 @@ def test_fisheye_pnp_jacobian_is_the_derivative_of_its_residuals() -> None:
 
 def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_windows() -> None:
     from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
-    from calib_ros.tracking.bodies import marker_corners
     from calib_ros.tracking.markers import detect_fiducials
 
     rig = fisheye_rig(150)
@@ -199,21 +198,17 @@ def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_window
         for framed in (False, True):
             det = detect_fiducials(img, "DICT_4X4_50", camera=cam if framed else None)
             centres = det.centers_for(cam)
-            for k, b in enumerate(scene.bodies):
+            for k, b in enumerate(scene.bodies):  # (centre points: one per marker)
                 s = scene.state(i, k)
-                for m in b.markers:
-                    w = np.flatnonzero(det.ids == m.marker_id)
-                    if not len(w):
-                        continue
-                    centre = m.position - b.origin_offset_m
-                    X = np.vstack([marker_corners(b.marker_size_m) @ m.R_body_marker.T
-                                   + centre, centre])
-                    uv = cam.project((X @ s.R.T + s.position) @ Rc.T + Tc)
-                    err[framed].append(centres[w[0]] - uv[4])
-    raw, framed = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
+                uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
+                for j, mid in enumerate(b.marker_ids):
+                    w = np.flatnonzero(det.ids == mid)
+                    if len(w):
+                        err[framed].append(centres[w[0]] - uv[j])
+    rms_raw, rms_framed = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
     assert len(err[True]) == len(err[False]) >= 30
     # measured: 0.163 px with OpenCV's square windows, 0.128 px in the marker's frame
-    assert framed < 0.15 and framed < 0.85 * raw, (raw, framed)
+    assert rms_framed < 0.15 and rms_framed < 0.85 * rms_raw, (rms_raw, rms_framed)
     # pinhole cameras: OpenCV's corners, unchanged
     img, _ = scene.render_frame(0)
     plain = detect_fiducials(img, "DICT_4X4_50")
