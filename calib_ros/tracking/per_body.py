@@ -60,10 +60,10 @@ class PerBodyFits:
     _sigma2: float
     _chi2_max: Callable[[int], float]
     _keep_pose: Callable[[int, int, FloatArray, FloatArray], None]
-    #: The per-body reprojection fits' pooled residual variance (px^2) and its degrees of
-    #: freedom (METHODS.md eq. 20e; 0: none yet).
-    _reproj_s2: float = 0.0
-    _reproj_dof: float = 0.0
+    #: Per body index, the pooled residual variance (px^2) of its consistent per-body fits
+    #: (reprojection and rigid) and its degrees of freedom (METHODS.md eq. 20e; the
+    #: tracker's ``__init__`` sets it empty: none yet).
+    _reproj_pool: dict[int, tuple[float, float]]
 
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -153,7 +153,7 @@ class PerBodyFits:
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = float(np.sqrt(self._sigma2))  # Tracker.sigma_px
         # the floor estimated online: at least what the fits' residuals say (eq. 20e)
-        bias = float(np.sqrt(max(bias**2, self._reproj_s2 - self._sigma2)))
+        bias = float(np.sqrt(max(bias**2, self._pooled_s2(k) - self._sigma2)))
         starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
@@ -176,24 +176,31 @@ class PerBodyFits:
             [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
         self._keep_pose(k, stamp_ns, fit.R, fit.t)
         if fit.dof > 0 and self.options.sigma_px is None:
-            self._pool_reprojection(fit.chi2 * (sigma**2 + bias**2), fit.dof)
+            self._pool_reprojection(k, fit.chi2 * (sigma**2 + bias**2), fit.dof)
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)
 
-    def _pool_reprojection(self, rss: float, dof: int) -> None:
-        """Pool a consistent per-body reprojection fit's residuals (METHODS.md eq. 20e).
+    def _pooled_s2(self, k: int | None) -> float:
+        """Body ``k``'s pooled residual variance (px^2; 0 before any fit, or for None)."""
+        return 0.0 if k is None else self._reproj_pool.get(k, (0.0, 0.0))[0]
+
+    def _pool_reprojection(self, k: int, rss: float, dof: int) -> None:
+        """Pool a consistent per-body fit's residuals into body ``k``'s (METHODS.md eq. 20e).
 
         A running mean of rss / dof over about ``_NOISE_MEMORY`` degrees of freedom, as the
-        batched fit's corner noise (eq. 20d).
+        batched fit's corner noise (eq. 20d), one per body: the bias floor differs between
+        bodies (e.g. how obliquely and how far off a fisheye's axis their markers are seen).
 
         Args:
-            rss: the fit's sum of squared pixel residuals (px^2).
+            k: body index.
+            rss: the fit's sum of squared pixel residuals (px^2; a rigid fit's chi-square
+                times the variance its point covariances were scaled to).
             dof: its degrees of freedom.
         """
-        w = min(self._reproj_dof, max(_NOISE_MEMORY - dof, 0.0))
-        self._reproj_s2 = (w * self._reproj_s2 + rss) / (w + dof)
-        self._reproj_dof = w + dof
+        s2, n = self._reproj_pool.get(k, (0.0, 0.0))
+        w = min(n, max(_NOISE_MEMORY - dof, 0.0))
+        self._reproj_pool[k] = ((w * s2 + rss) / (w + dof), w + dof)
 
     def _reprojection_starts(self, k: int, body: Body,
                              fid: tuple[FiducialDetections, FiducialDetections],
@@ -305,7 +312,7 @@ class PerBodyFits:
         # The noise model with the detector's bias floor: s^2 = sigma^2 + b^2 instead of
         # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
         # section 7a; the triangulated covariances scale with the pixel variance).
-        inflate = self._bias_factor(body)
+        inflate = self._bias_factor(body, k)
         try:
             fit = fit_rigid_robust(model, X, covariances=C * inflate, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
@@ -325,22 +332,28 @@ class PerBodyFits:
             return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(int(pid[i]) for i in fit.dropped)
+        if body.kind != "dots" and dof > 0 and o.sigma_px is None:
+            # its residuals in px^2 (the covariances scaled to sigma^2 + b^2) into the body's
+            # floor (eq. 20e): they see the part of the markers' bias that differs between
+            # markers, which the epipolar noise estimate cannot
+            self._pool_reprojection(k, chi * self._sigma2 * inflate, dof)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
                           fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
 
-    def _bias_factor(self, body: Body) -> float:
+    def _bias_factor(self, body: Body, k: int | None = None) -> float:
         """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""
-        return 1.0 + self._floor_px(body) ** 2 / self._sigma2
+        return 1.0 + self._floor_px(body, k) ** 2 / self._sigma2
 
-    def _floor_px(self, body: Body) -> float:
+    def _floor_px(self, body: Body, k: int | None = None) -> float:
         """The detector's bias floor b (px) of the body's points (METHODS.md section 7a).
 
-        ``dot_bias_floor_px`` for dots, ``bias_floor_px`` for fiducial centres, at least
-        ``_CORNER_BIAS_PX`` for fiducial corners.
+        ``dot_bias_floor_px`` for dots; for fiducials ``bias_floor_px``, raised to what
+        body ``k``'s per-body fits' residuals say (eq. 20e; None: not raised), and at least
+        ``_CORNER_BIAS_PX`` for corners.
         """
         if body.kind == "dots":
             return self.options.dot_bias_floor_px
-        b = self.options.bias_floor_px
+        b = float(np.sqrt(max(self.options.bias_floor_px**2, self._pooled_s2(k) - self._sigma2)))
         return max(b, _CORNER_BIAS_PX) if body.point_mode == "corners" else b
 
 

@@ -256,6 +256,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
             if self._reprojection is not None and pinhole else None
         self._init_fiducial_tables()
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
+        self._reproj_pool = {}  # the per-body fits' residuals per body (PerBodyFits)
         self._k2 = o.k_sigma**2
         self._noise = PixelNoise(self._sigma2, self._k2)
         # the point screen's floor: the largest of the bodies' (METHODS.md section 7a)
