@@ -93,7 +93,9 @@ class TrackerOptions:
             floor) or ``triangulation`` (the rigid fit of the points seen by both cameras
             only, pixel noise only). Dot bodies always triangulate.
         bias_floor_px: the detector's bias floor b (px) in the reprojection noise model
-            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate) of fiducial centres.
+            s^2 = sigma_px^2 + b^2 (covariance and chi-square gate) of fiducial centres;
+            the per-body path raises it per body to what its fits' residuals say
+            (METHODS.md eq. 20e).
         dot_bias_floor_px: the same floor of dot centroids in the noise model of their
             triangulated points: the part of their error the epipolar noise estimate cannot
             see (shared by the two images and by a body's dots; METHODS.md section 7a).
