@@ -96,7 +96,8 @@ class TrackerOptions:
         bias_floor_px: the detector's bias floor b (px) of fiducial centres in the noise
             model s^2 = sigma_px^2 + b^2 (covariance, outlier test and chi-square gate of
             the reprojection fit and of the triangulated rigid fit; at least 0.2 px for
-            corners; METHODS.md eq. 3d).
+            corners; METHODS.md eq. 3d); the per-body path raises it per body to what its
+            fits' residuals say (METHODS.md eq. 20e).
         dot_bias_floor_px: the same floor of dot centroids in the noise model of their
             triangulated points: the part of their error the epipolar noise estimate cannot
             see (shared by the two images and by a body's dots; METHODS.md section 7a).
