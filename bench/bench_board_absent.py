@@ -39,7 +39,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_offline import (  # noqa: E402
-    RIGS,
     bag_path,
     ours_metrics,
     read_truth_board,
@@ -49,6 +48,18 @@ from bench_offline import (  # noqa: E402
 from calib_ros.io.bag_reader import RawMessage, decode_image, iter_raw  # noqa: E402
 from calib_ros.io.bag_writer import write_messages_bag  # noqa: E402
 from calib_ros.io.truth import read_truth  # noqa: E402
+
+
+def blur_board(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``image`` with the board's area (corners ``uv``' box grown by 2 squares) blurred away."""
+    # 2 squares: twice the median distance of consecutive corners (a row's)
+    grow = 2.0 * float(np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1)))
+    lo = np.floor(uv.min(axis=0) - grow).astype(int).clip(0)
+    hi = np.ceil(uv.max(axis=0) + grow).astype(int)
+    out = image.copy()
+    blur = cv2.GaussianBlur(image, (0, 0), 25)
+    out[lo[1]:hi[1], lo[0]:hi[0]] = blur[lo[1]:hi[1], lo[0]:hi[0]]
+    return out
 
 
 def absent_copy(bag: Path, absent_s: float) -> Path:
@@ -78,15 +89,8 @@ def absent_copy(bag: Path, absent_s: float) -> Path:
             n = a.size
             if raw.data[-n:] != a.tobytes():
                 raise SystemExit("the image data is not the CDR's tail; cannot patch it")
-            # grown by 2 squares: the median distance of consecutive corners (a row's)
-            grow = 2.0 * float(np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1)))
-            lo = np.floor(uv.min(axis=0) - grow).astype(int).clip(0)
-            hi = np.ceil(uv.max(axis=0) + grow).astype(int)
-            patched = a.copy()
-            blur = cv2.GaussianBlur(a, (0, 0), 25)
-            patched[lo[1]:hi[1], lo[0]:hi[0]] = blur[lo[1]:hi[1], lo[0]:hi[0]]
             yield RawMessage(raw.topic, raw.msgtype, raw.log_time_ns,
-                             raw.data[:-n] + patched.tobytes())
+                             raw.data[:-n] + blur_board(a, uv).tobytes())
 
     write_messages_bag(out, messages(), overwrite=True,
                        extra_files={"truth.yaml": (bag / "truth.yaml").read_bytes()})
@@ -113,8 +117,10 @@ def run(bag: Path, code: Path) -> dict[str, Any]:
     if code_rc not in (0, 2):
         raise SystemExit(f"calibrate ({code}) exited {code_rc} on {bag}")
     res: dict[str, Any] = json.loads(out)
-    res.update(_wall_s=wall, _cpu_s=usage.ru_utime + usage.ru_stime, _maxrss_mb=0.0,
-               _tree_rss_mb=0.0)
+    # (ours_metrics reads the memory keys too: the largest process's peak, from wait4; the
+    # tree's sum is not sampled here)
+    res.update(_wall_s=wall, _cpu_s=usage.ru_utime + usage.ru_stime,
+               _maxrss_mb=usage.ru_maxrss / 1024, _tree_rss_mb=float("nan"))
     return res
 
 
@@ -126,7 +132,6 @@ def main() -> int:
     args = ap.parse_args()
     bench_args = argparse.Namespace(duration=20.0, rate=30.0, seed=0, resolution="640x480",
                                     render_seconds=20.0)
-    assert bench_args.resolution in RIGS
     bag = bag_path(bench_args)
     bags = [bag, absent_copy(bag, args.absent_s)]
     codes = [ROOT, *[c.resolve() for c in args.code]]

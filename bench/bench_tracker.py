@@ -23,13 +23,23 @@ detection beside it.
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 24]``
 (about a minute, mostly rendering); ``--fisheye 150 190`` runs 640x480 equidistant rigs
 instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it);
+``--profile`` profiles the ArUco 640x480 case beyond detection (cProfile over one more
+pass with the detections of the timed pass reused) and prints the function calls per
+frame, the numpy ones among them (numpy's Python functions, its C functions and array
+methods; arithmetic operators on arrays are not function calls, so not counted), the
+functions taking the most time, and from one more pass without the profiler the CPU per
+frame of the main parts (each timed around its calls).
 ``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
+import pstats
 import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -37,7 +47,10 @@ import numpy as np
 from calib_ros.core.camera import CameraModel
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig, stereo_extrinsics
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
+from calib_ros.tracking import tracker as tracker_module
+from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.markers import detect_fiducials
+from calib_ros.tracking.stage import KinematicsStage
 from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 STAGES = ("detection", "matching", "triangulation", "pose", "gate", "kinematics")
@@ -96,8 +109,81 @@ def kabsch_ms(rig: StereoRig, bodies: tuple, frames: list) -> float:
     return float(np.median(times))
 
 
+def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) -> None:
+    """Print the calls per frame beyond detection and the costliest functions (``--profile``).
+
+    One more pass of ``frames`` under cProfile, the fiducial detections of each image
+    computed before it (``tracker.detect_fiducials`` replaced by a lookup for the pass).
+    """
+    o = tracker.options
+    cache = {}
+    for left, right in frames:
+        for img in (left, right):
+            for d in tracker._dictionaries:
+                cache[(id(img), d)] = detect_fiducials(
+                    img, d, refine_win_px=o.refine_win_px,
+                    camera=tracker.left if img is left else tracker.right)
+    real = tracker_module.detect_fiducials
+    tracker_module.detect_fiducials = lambda img, d, **_: cache[(id(img), d)]
+    tracker.reset()
+    prof = cProfile.Profile()
+    try:
+        prof.enable()
+        for (left, right), stamp in zip(frames, stamps, strict=True):
+            tracker.process(stamp, left, right)
+        prof.disable()
+    finally:
+        tracker_module.detect_fiducials = real
+    stats = pstats.Stats(prof)
+    n = len(frames)
+    # numpy's Python functions (its path) and its C functions and methods (their names)
+    numpy_calls = sum(v[1] for (path, _, name), v in stats.stats.items()  # type: ignore[attr-defined]
+                      if "numpy" in path or "numpy" in name)
+    total = stats.total_calls  # type: ignore[attr-defined]
+    print(f"      profile beyond detection: {total / n:.0f} function calls per frame, "
+          f"{numpy_calls / n:.0f} of numpy (cProfile; array operators not counted)")
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(12)
+    for line in out.getvalue().splitlines():
+        if line.strip() and ("/" in line or "{" in line) and "ncalls" not in line:
+            print("        " + line.strip())
+    # CPU per frame of the main parts, without the profiler: each wrapped in a timer
+    spent: dict[str, float] = {}
+    parts = [(BatchReprojection, "fit"), (Tracker, "_fit_batch"), (Tracker, "_undistorted"),
+             (Tracker, "_predicted_starts"), (Tracker, "_screen"),
+             (Tracker, "_match_fiducials"), (KinematicsStage, "step")]
+    saved = [(owner, name, owner.__dict__.get(name)) for owner, name in parts]
+
+    def timed(f: Callable[..., object], label: str) -> Callable[..., object]:
+        def g(*a: object, **k: object) -> object:
+            t0 = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.thread_time() - t0
+        return g
+
+    try:
+        for owner, name in parts:
+            setattr(owner, name, timed(getattr(owner, name), f"{owner.__name__}.{name}"))
+        tracker_module.detect_fiducials = lambda img, d, **_: cache[(id(img), d)]
+        tracker.reset()
+        for (left, right), stamp in zip(frames, stamps, strict=True):
+            tracker.process(stamp + 10**10, left, right)
+    finally:
+        tracker_module.detect_fiducials = real
+        for owner, name, f in saved:
+            if f is None:
+                delattr(owner, name)
+            else:
+                setattr(owner, name, f)
+    print("      CPU per frame (thread_time around each; nested ones inside their callers): "
+          + ", ".join(f"{k} {1e3 * v / n:.3f}" for k, v in spent.items()) + " ms")
+
+
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
-        spread: float = 1.0, dot_bias_floor_px: float | None = None) -> None:
+        spread: float = 1.0, profile: bool = False,
+        dot_bias_floor_px: float | None = None) -> None:
     scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
                            distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
@@ -143,6 +229,9 @@ def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
         beyond = med.sum() - med[0]
         print(f"      beyond detection: ours {beyond:.2f} ms, Kabsch baseline {base:.2f} ms "
               f"(ratio {beyond / base:.1f}x; goal <= 1.5 ms)")
+        if profile and (w, h) == (640, 480):
+            profile_beyond_detection(tracker, frames, [int(s) + 2 * 10**10
+                                                       for s in scene.left_stamps_ns[:n_frames]])
 
 
 def main() -> None:
@@ -155,6 +244,8 @@ def main() -> None:
     parser.add_argument("--dot-bias-floor", type=float, default=None, metavar="PX",
                         help="TrackerOptions.dot_bias_floor_px (default: the tracker's)")
     parser.add_argument("--markers", nargs="+", default=["aruco", "dots"])
+    parser.add_argument("--profile", action="store_true",
+                        help="profile the ArUco 640x480 case beyond detection (docstring)")
     args = parser.parse_args()
     for markers in args.markers:
         if args.fisheye:
@@ -164,7 +255,8 @@ def main() -> None:
                     spread=FISHEYE_SPREAD, dot_bias_floor_px=args.dot_bias_floor)
             continue
         for rig in (default_rig(), rig_720p()):
-            run(markers, rig, args.frames, dot_bias_floor_px=args.dot_bias_floor)
+            run(markers, rig, args.frames, profile=args.profile,
+                dot_bias_floor_px=args.dot_bias_floor)
 
 
 if __name__ == "__main__":

@@ -98,18 +98,20 @@ MIN_COARSE_SPACING_PX = 10.0
 #: In a stream, after a look without the board whose fast searches failed and the
 #: sector-based detector ran on the whole image too, the next such looks skip the latter for
 #: this long (ns of stamps) and end after the fast searches: on a frame without a board it is
-#: almost all of the look's cost (a 640 x 480 frame: 44 ms of 45; a look that finds the
-#: board: 4 ms), while a board that the fast searches miss (their FAST_CHECK rejects some:
-#: 3 frames of bench_offline's 1280 x 720 bag) is still looked for once a second, and at
-#: once after any look that had the board (then the thorough steps run).
+#: most of the look's cost (``bench/bench_fast_paths.py`` part 6, 640 x 480 frames of the
+#: bench bag with the board blurred away: 37.9 ms a look with it, 6.7 ms without; 9.3 ms a
+#: look at the frames with the board), while a board that the fast searches miss (their
+#: FAST_CHECK rejects some boards) is still looked for once a second, and at once after any
+#: look that had the board (the thorough steps).
 SB_PROBE_INTERVAL_NS = 1_000_000_000
 
 #: The sector-based detector's second opinion on a classic grid the cross-ratio test
 #: refused searches first a crop around that grid's corners (they lie on the board), grown
 #: by this many of its largest corner spacings on every side (the board's outer squares),
 #: then the whole image when the crop has no board. Its cost grows with the area searched:
-#: 10-19 ms instead of 74-95 ms on the refused grids of bench_offline's 20 s bag, and after
-#: ``cornerSubPix`` the same corners within 0.025 px. (A crop around a stream's last board
+#: ``bench/bench_fast_paths.py`` (part 5, the refused grids of bench_offline's 20 s bag)
+#: 21.6 instead of 41.8 ms mean, and after ``cornerSubPix`` the same corners within
+#: 0.026 px. (A crop around a stream's last board
 #: was tried too: 10 of its 11 crops missed on bench_offline's bags, the board having moved
 #: between the looks.)
 SB_CROP_MARGIN_SPACINGS = 2.5
@@ -490,7 +492,9 @@ class DetectionHint:
     """What the last detection in a stream of one camera says about the next frame.
 
     A speed hint for :func:`detect_next`: a wrong one costs time, never the board (every
-    search of the options still runs when the preferred ones fail).
+    search of the options still runs when the preferred ones fail), but for the
+    whole-image sector-based search of a stream's look without the board, which runs at
+    most once per :data:`SB_PROBE_INTERVAL_NS` of stamps (``sb_probe_ns``).
 
     Attributes:
         spacing_px: corner spacing of the last detection (:func:`corner_spacing_px`).
@@ -502,9 +506,10 @@ class DetectionHint:
             found one (an earlier rule) cost more than it saved in whole runs,
             since on the still frames a stream examines the classic search (no FAST_CHECK
             after a look with the board) found those boards in 3-8 ms where the
-            sector-based search takes 45-100 ms at 640 x 480 and 230-290 ms at 1280 x 720:
-            ``calibrate --workers 1`` CPU on bench_offline's bags, 60 s 1280 x 720 7.7 ->
-            6.0 s, 180 s 640 x 480 5.2 -> 4.7 s, the same views kept.
+            sector-based search takes 45-100 ms at 640 x 480 and 230-290 ms at 1280 x 720.
+            With the crop of :data:`SB_CROP_MARGIN_SPACINGS`, ``bench/bench_bag_pairs.py
+            --bag`` on bench_offline's 60 s 1280 x 720 bag: thread CPU 5.79 -> 5.22 s, on its
+            180 s 640 x 480 bag 4.45 -> 3.92 s, with as many pairs examined and views kept.
     """
 
     spacing_px: float | None = None
@@ -549,11 +554,12 @@ def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     """
     x0, y0, x1, y1, spacing = box
     margin = SB_CROP_MARGIN_SPACINGS * spacing
+    if not np.isfinite([x0, y0, x1, y1, margin]).all():  # (int() of a NaN raises)
+        return None
     h, w = gray.shape
     c0, r0 = max(int(x0 - margin), 0), max(int(y0 - margin), 0)
     c1, r1 = min(int(np.ceil(x1 + margin)) + 1, w), min(int(np.ceil(y1 + margin)) + 1, h)
-    if not (np.isfinite(margin) and c1 > c0 and r1 > r0) or (
-            (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h):
+    if not (c1 > c0 and r1 > r0) or (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h:
         return None
     found, corners = cv2.findChessboardCornersSB(
         np.ascontiguousarray(gray[r0:r1, c0:c1]), (pattern.cols, pattern.rows),
@@ -610,11 +616,12 @@ def sb_probe_due(hint: DetectionHint, options: DetectorOptions, stamp_ns: int) -
     """Whether a look of a stream may end with the sector-based search on the whole image.
 
     Always for stills (``thorough``), after a look that had the board, for the first look
-    and when the stamps went back; otherwise when the last such search on a look without
-    the board is :data:`SB_PROBE_INTERVAL_NS` old.
+    and when the stamps did not advance (went back, or a caller without stamps: every
+    look stamped 0, whose time cannot be told); otherwise when the last such search on a
+    look without the board is :data:`SB_PROBE_INTERVAL_NS` old.
     """
     last = hint.sb_probe_ns
-    return (options.thorough or hint.found or last is None or stamp_ns < last
+    return (options.thorough or hint.found or last is None or stamp_ns <= last
             or stamp_ns - last >= SB_PROBE_INTERVAL_NS)
 
 
@@ -836,11 +843,14 @@ def detect_next(image: np.ndarray, target: Target, hint: DetectionHint, *,
         target: the calibration target.
         hint: what the stream's last detection says (spacing, detector that worked).
         options: detector options.
-        stamp_ns: the frame's stamp, carried by the detection.
+        stamp_ns: the frame's stamp, carried by the detection; it also spaces the
+            sector-based searches of looks without the board (:func:`sb_probe_due`: a
+            stream left at 0 runs them at every such look).
 
     Returns:
         (the detection or None, the hint for the frame after: updated when the board
-        was found, else unchanged but for ``found``, then False).
+        was found, else unchanged but for ``found``, then False, and ``sb_probe_ns``,
+        then ``stamp_ns`` if the whole-image sector-based search ran).
 
     Raises:
         InputError: a target with several chessboard faces (they cannot be told apart).
@@ -1030,6 +1040,7 @@ __all__ = [
     "MIN_COARSE_SPACING_PX",
     "MIN_HALF_WINDOW",
     "SB_CROP_MARGIN_SPACINGS",
+    "SB_CROP_MAX_AREA",
     "SB_PROBE_INTERVAL_NS",
     "SUBPIX_CRITERIA",
     "THOROUGH_STEPS",

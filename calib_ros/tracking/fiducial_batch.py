@@ -19,12 +19,12 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections
-from calib_ros.tracking.so3 import _exp_batch, _log_batch
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -43,6 +43,9 @@ _MAX_EXTRAPOLATION = 2.0
 
 
 _ARANGE4 = np.arange(4)
+#: The bodies of a Kabsch start and the frame's triangulated points on demand: (K, 3)
+#: points (world frame, m), their (K,) body indices and model point ids.
+_KabschStarts = tuple[BoolArray, Callable[[], tuple[FloatArray, IntArray, IntArray]]]
 
 
 def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
@@ -75,9 +78,10 @@ class PixelNoise:
     2 rms^2 / sigma^2 ~ chi2(1)); the estimate is median(pool) / median(chi2(1)). A frame's
     errors above k^2 times the larger of the pooled and the frame's own estimate are left
     out (dot candidates that pair two different dots, gross outliers: the point screen's
-    rule). The initial value stands in for the missing points until the pool holds
-    ``_NOISE_PRIOR`` of them, then counts no more (a mean of variances would carry a
-    0.3 px start over hundreds of 0.03 px points).
+    rule, without its bias floor, which the epipolar errors do not see). The initial
+    value stands in for the missing points until the pool holds ``_NOISE_PRIOR`` of them,
+    then counts no more (a mean of variances would carry a 0.3 px start over hundreds of
+    0.03 px points).
 
     Args:
         initial_s2: the initial variance (px^2).
@@ -93,9 +97,12 @@ class PixelNoise:
 
     def update(self, sse: FloatArray) -> float:
         """Pool a frame's (N,) errors 2 rms^2 (px^2); returns the new variance (px^2)."""
-        s = np.sort(sse[np.isfinite(sse)])  # (a degenerate point's NaN says nothing)
-        frame = s[len(s) // 2] / CHI2_1_MEDIAN if len(s) else self.s2
-        s = s[: int(np.searchsorted(s, self._k2 * max(self.s2, frame), "right"))]
+        v = sse[np.isfinite(sse)]  # (a degenerate point's NaN says nothing)
+        frame = float(np.sort(v)[len(v) // 2]) / CHI2_1_MEDIAN if len(v) else self.s2
+        # in the frame's order, not sorted: the ring buffer overwrites the oldest values
+        # first, so a sorted frame would leave its largest ones in the pool (and a frame
+        # of more than the pool its largest ``_NOISE_MEMORY``): the median biased up
+        s = v[v <= self._k2 * max(self.s2, frame)]
         cap = len(self._pool)
         if len(s) >= cap:
             self._pool[:] = s[-cap:]
@@ -110,6 +117,18 @@ class PixelNoise:
         s2 = _median(kept) / CHI2_1_MEDIAN
         self.s2 = min(max(s2, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (NaN passes, as np.clip)
         return self.s2
+
+
+def _corner_centre_rows(n: FloatArray, A: FloatArray, M: int
+                        ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The corners and centres of :meth:`BatchedFiducials._undistorted`'s rows (views).
+
+    Returns:
+        (M, 4, 2) corners, (M, 4, 2, 2) their lens Jacobians, (M, 2) centres, (M, 2, 2)
+        theirs.
+    """
+    return (n[:4 * M].reshape(M, 4, 2), A[:4 * M].reshape(M, 4, 2, 2), n[4 * M:],
+            A[4 * M:])
 
 
 class BatchedFiducials:
@@ -183,7 +202,8 @@ class BatchedFiducials:
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
                    centers: dict[tuple[str, int], FloatArray],
-                   tri: Callable[[], tuple[FloatArray, IntArray, IntArray]] | None,
+                   und: dict[tuple[str, int], tuple[FloatArray, FloatArray]],
+                   kabsch: _KabschStarts | None,
                    pred: tuple[FloatArray, FloatArray, BoolArray]) -> dict[int, BodyResult]:
         """The reprojection ML pose of every fiducial body, all at once.
 
@@ -196,10 +216,10 @@ class BatchedFiducials:
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
-            tri: the frame's triangulated points on demand (only for the Kabsch starts):
-                (K, 3) points, world frame (m), their (K,) body indices (-1: unlabelled)
-                and (K,) model point ids within their bodies; None when no body can have
-                a Kabsch start (:meth:`_needs_kabsch` False).
+            und: per (dictionary, side), their corners and centres undistorted
+                (:meth:`_undistorted`).
+            kabsch: the bodies that get a Kabsch start and the frame's triangulated points
+                on demand (:meth:`_batch_starts`); None when no body can have one.
             pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
@@ -207,11 +227,11 @@ class BatchedFiducials:
         """
         o = self.options
         nb = len(self.bodies)
-        R0, t0, has_start = self._batch_starts(tri, pred)
+        R0, t0, has_start = self._batch_starts(kabsch, pred)
         if not has_start.any():
             return {}
-        models, uvs, inward, sides, owners, pids = self._batch_observations(
-            fid, centers, has_start)
+        models, uvs, inward, sides, owners, pids, ns, As = self._batch_observations(
+            fid, centers, has_start, und)
         if not owners:
             return {}
         obs_owner = np.concatenate(owners)
@@ -225,6 +245,7 @@ class BatchedFiducials:
         right = np.concatenate(sides)
         model_p, uv_p = np.concatenate(models), np.concatenate(uvs)
         inward_p, out_pid = np.concatenate(inward), np.concatenate(pids)
+        n_p, A_p = np.concatenate(ns), np.concatenate(As)
         n_left = int(np.count_nonzero(right == 0))
         # left rows, then right; every observation's body fitted and the blocks already in
         # that order (one dictionary): the arrays as they are (the same rows)
@@ -232,13 +253,14 @@ class BatchedFiducials:
             order = np.flatnonzero(obs_body >= 0)
             order = order[np.argsort(right[order], kind="stable")]
             obs_body, model_p, uv_p = obs_body[order], model_p[order], uv_p[order]
+            n_p, A_p = n_p[order], A_p[order]
             inward_p, out_pid = inward_p[order], out_pid[order]
             n_left = int(np.count_nonzero(right[order] == 0))
         s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
         s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
         assert self._batch is not None
         fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0[ks], t0[ks],
-                              s2=s2_b, r2_unit=self._r2_unit)
+                              s2=s2_b, r2_unit=self._r2_unit, undistorted=(n_p, A_p))
         t_gate = self.clock()
         self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
         seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
@@ -262,14 +284,46 @@ class BatchedFiducials:
         rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
         for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
             rejected_of.setdefault(j, set()).add(p)
+        # (Python lists of the per-body values: one conversion each, not one per body)
+        n_in, rms_l, chi2_l = fit.n_obs.tolist(), rms.tolist(), fit.chi2.tolist()
+        both = (seen_left.astype(bool) & seen_right.astype(bool)).tolist()
+        ks_l = ks.tolist()
         for j in np.flatnonzero(ok).tolist():
-            k = int(ks[j])
+            k = ks_l[j]
             rejected = tuple(sorted(rejected_of.get(j, ())))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
-                                int(fit.n_obs[j]), rejected, float(rms[j]),
-                                float(fit.chi2[j]),
-                                single_camera=not (seen_left[j] and seen_right[j]))
+                                n_in[j], rejected, rms_l[j], chi2_l[j],
+                                single_camera=not both[j])
         self._gate_s = self.clock() - t_gate
+        return out
+
+    def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
+                     centers: dict[tuple[str, int], FloatArray]
+                     ) -> dict[tuple[str, int], tuple[FloatArray, FloatArray]]:
+        """Every fiducial point of the frame undistorted once (both uses read it).
+
+        The epipolar screen (marker centres or corners matched in both cameras) and the
+        batched fit (every corner or centre of a started body) take their rows from it.
+
+        Args:
+            fid: per dictionary, the (left, right) fiducial detections.
+            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
+
+        Returns:
+            Per (dictionary, side), :meth:`BatchReprojection.observations` of the 4M
+            corners (marker i's corner j at row 4 i + j) then the M centres.
+        """
+        assert self._batch is not None
+        keys = [(d, side) for side in (0, 1) for d in fid]  # left blocks, then right
+        blocks = [(fid[d][side].corners.reshape(-1, 2), centers[(d, side)]) for d, side in keys]
+        sizes = [len(c) + len(m) for c, m in blocks]
+        n_left = sum(sizes[:len(fid)])
+        n, A = self._batch.observations(np.concatenate([x for b in blocks for x in b]), n_left)
+        out = {}
+        first = 0
+        for key, size in zip(keys, sizes, strict=True):
+            out[key] = (n[first:first + size], A[first:first + size])
+            first += size
         return out
 
     def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
@@ -320,28 +374,30 @@ class BatchedFiducials:
             R_prev = np.array([m[2] for m in moving])
             t_prev = np.array([m[3] for m in moving])
             # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
-            phi = _log_batch(R[ks] @ R_prev.transpose(0, 2, 1))
-            R[ks] = _exp_batch(phi * ratio[:, None]) @ R[ks]
+            phi = matrix_to_rotvec(R[ks] @ R_prev.transpose(0, 2, 1))
+            R[ks] = rotvec_to_matrix(phi * ratio[:, None]) @ R[ks]
             t[ks] = t[ks] + (t[ks] - t_prev) * ratio[:, None]
         return R, t, has
 
-    def _needs_kabsch(self, has: BoolArray, body_of: IntArray) -> bool:
-        """Whether a fiducial body without a predicted start has 3 points in both cameras.
+    def _kabsch_bodies(self, has: BoolArray, body_of: IntArray) -> BoolArray | None:
+        """The fiducial bodies without a predicted start that have 3 points in both cameras.
+
+        The one decision of a Kabsch start (:meth:`_batch_starts` triangulates for them).
 
         Args:
             has: (B,) which bodies have a predicted start (:meth:`_predicted_starts`).
             body_of: (K,) body index of each matched point (-1: unlabelled).
 
         Returns:
-            True when :meth:`_batch_starts` will triangulate (a Kabsch start).
+            (B,) those bodies, or None when there are none (nothing to triangulate).
         """
         need = self._is_fiducial[:-1] & ~has
         if not need.any():
-            return False
-        n = np.bincount(body_of[body_of >= 0], minlength=len(self.bodies))
-        return bool(np.any(n[need] >= 3))
+            return None
+        need &= np.bincount(body_of[body_of >= 0], minlength=len(self.bodies)) >= 3
+        return need if need.any() else None
 
-    def _batch_starts(self, tri: Callable[[], tuple[FloatArray, IntArray, IntArray]] | None,
+    def _batch_starts(self, kabsch: _KabschStarts | None,
                       pred: tuple[FloatArray, FloatArray, BoolArray]
                       ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Start poses of the batched fit, one per body (left camera frame).
@@ -352,10 +408,10 @@ class BatchedFiducials:
         batched Kabsch fit (the points triangulated only then).
 
         Args:
-            tri: the frame's triangulated points on demand: (K, 3) points, world frame
-                (m), their (K,) body indices (-1: unlabelled) and model point ids; None:
-                no Kabsch start is possible (no body without a prediction has 3 matched
-                points), nothing is triangulated.
+            kabsch: the bodies that get a Kabsch start (:meth:`_kabsch_bodies`) and the
+                frame's triangulated points on demand: (K, 3) points, world frame (m),
+                their (K,) body indices (-1: unlabelled) and model point ids; None: no
+                Kabsch start is possible, nothing is triangulated.
             pred: the predicted starts (:meth:`_predicted_starts`).
 
         Returns:
@@ -364,9 +420,9 @@ class BatchedFiducials:
         """
         o = self.options
         R0, t0, has_start = (a.copy() for a in pred)
-        need = self._is_fiducial[:-1] & ~has_start
-        if tri is None or not need.any():
+        if kabsch is None:
             return R0, t0, has_start
+        need, tri = kabsch
         X, body_of, pid = tri()
         rows = np.flatnonzero(np.append(need, False)[body_of])  # body_of -1 picks False
         if not len(rows):
@@ -391,22 +447,28 @@ class BatchedFiducials:
 
     def _batch_observations(
             self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-            centers: dict[tuple[str, int], FloatArray], has_start: BoolArray
+            centers: dict[tuple[str, int], FloatArray], has_start: BoolArray,
+            und: dict[tuple[str, int], tuple[FloatArray, FloatArray]]
     ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[IntArray],
-               list[IntArray], list[IntArray]]:
+               list[IntArray], list[IntArray], list[FloatArray], list[FloatArray]]:
         """Every image point, in either camera, of the bodies that have a start.
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
             has_start: (B,) which bodies have a start pose.
+            und: per (dictionary, side), the detections' points undistorted once for the
+                frame (:meth:`_undistorted`).
 
         Returns:
-            ``(models, uvs, inward, sides, owners, pids)``, lists of blocks: model points
-            (body frame, m), pixels, unit inward directions of corners (zero for centres),
-            camera (0 left, 1 right), owning body and point id of each observation.
+            ``(models, uvs, inward, sides, owners, pids, ns, As)``, lists of blocks: model
+            points (body frame, m), pixels, unit inward directions of corners (zero for
+            centres), camera (0 left, 1 right), owning body and point id of each
+            observation, and its undistorted point and lens Jacobian.
         """
         models: list[FloatArray] = []
+        ns: list[FloatArray] = []
+        As: list[FloatArray] = []
         uvs: list[FloatArray] = []
         inward: list[FloatArray] = []
         sides: list[IntArray] = []
@@ -428,10 +490,15 @@ class BatchedFiducials:
                 ids = det.ids if every else det.ids[sel]
                 centres = centers[(d, side)] if every else centers[(d, side)][sel]
                 corners = det.corners if every else det.corners[sel]
+                n_c, A_c, n_m, A_m = _corner_centre_rows(*und[(d, side)], len(det))
+                if not every:
+                    n_c, A_c, n_m, A_m = n_c[sel], A_c[sel], n_m[sel], A_m[sel]
                 use_c = self._obs_corners[own]
                 all_c = bool(use_c.all())
                 if all_c or use_c.any():
                     c = corners if all_c else corners[use_c]  # (m, 4, 2)
+                    ns.append((n_c if all_c else n_c[use_c]).reshape(-1, 2))
+                    As.append((A_c if all_c else A_c[use_c]).reshape(-1, 2, 2))
                     idc = ids if all_c else ids[use_c]
                     dirs = (centres if all_c else centres[use_c])[:, None, :] - c
                     # np.linalg.norm's own arithmetic, without its dispatch
@@ -444,13 +511,15 @@ class BatchedFiducials:
                     pids.append((4 * idc[:, None] + _ARANGE4).reshape(-1))
                     sides.append(np.full(4 * len(idc), side))
                 if not all_c:
+                    ns.append(n_m[~use_c])
+                    As.append(A_m[~use_c])
                     models.append(centre_tab[ids[~use_c]])
                     uvs.append(centres[~use_c])
                     inward.append(np.zeros((int((~use_c).sum()), 2)))
                     owners.append(own[~use_c])
                     pids.append(ids[~use_c])
                     sides.append(np.full(int((~use_c).sum()), side))
-        return models, uvs, inward, sides, owners, pids
+        return models, uvs, inward, sides, owners, pids, ns, As
 
     def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
                              ) -> None:
