@@ -126,7 +126,7 @@ class TrackerOptions:
     pose_fit: str = "reprojection"
     bias_floor_px: float = 0.05
     fiducial_observations: str = "corners"
-    dot_bias_floor_px: float = 0.002
+    dot_bias_floor_px: float = 0.0025
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
