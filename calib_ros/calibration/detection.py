@@ -111,9 +111,9 @@ SB_PROBE_INTERVAL_NS = 1_000_000_000
 #: then the whole image when the crop has no board. Its cost grows with the area searched:
 #: ``bench/bench_fast_paths.py`` (part 5, the refused grids of bench_offline's 20 s bag)
 #: 21.6 instead of 41.8 ms mean, and after ``cornerSubPix`` the same corners within
-#: 0.026 px. (A crop around a stream's last board
-#: was tried too: 10 of its 11 crops missed on bench_offline's bags, the board having moved
-#: between the looks.)
+#: 0.026 px. (A crop around a stream's last board was tried too, in a probe no bench
+#: keeps: most of its crops missed on bench_offline's bags, the board having moved between
+#: the looks.)
 SB_CROP_MARGIN_SPACINGS = 2.5
 #: A crop larger than this fraction of the image is not worth it: the whole image is searched.
 SB_CROP_MAX_AREA = 0.5
