@@ -55,7 +55,7 @@ from calib_ros.calibration.selection import (  # noqa: E402
     motion_thumbnail,
 )
 from calib_ros.io.bags import decode_image, iter_raw  # noqa: E402
-from calib_ros.io.truth import read_truth  # noqa: E402
+from calib_ros.io.truth import Truth, read_truth  # noqa: E402
 
 #: Corner spacing (px) below which part 3 calls a board small.
 SMALL_SPACING_PX = 12.0
@@ -178,7 +178,7 @@ def second_opinion_crop(images: list[np.ndarray], target: object) -> None:
         t0 = time.perf_counter()
         ok, whole = cv2.findChessboardCornersSB(im, size, flags=det._cv_flags(opts).sb)
         t1 = time.perf_counter()
-        near = det._find_sb_near(im, pattern, opts, det._board_box(raw, pattern))
+        near = det._find_sb_near(im, pattern, opts, raw)
         t2 = time.perf_counter()
         if not ok or near is None:
             rows.append((t1 - t0, t2 - t1, float("nan")))
@@ -198,16 +198,16 @@ def second_opinion_crop(images: list[np.ndarray], target: object) -> None:
           f"({int(np.isnan(diffs).sum())} with one of them not found)")
 
 
-def board_less_looks(bag: Path, target: object, n: int = 30) -> None:
+def board_less_looks(lefts: list[tuple[int, np.ndarray]], truth: Truth, n: int = 30) -> None:
     """6. A stream's look at a frame without the board, with and without the whole-image
     sector-based search (``SB_PROBE_INTERVAL_NS``), against a look at the frame itself."""
     from bench_board_absent import blur_board
 
-    truth = read_truth(bag / "truth.yaml")
+    target = truth.target()
     opts = det.DetectorOptions(coarse_scale=0.5)
     times: dict[str, list[float]] = {"with the board": [], "without, sb": [],
                                      "without, no sb": []}
-    for f, (_, img) in zip(truth.frames[::20][:n], _lefts(bag)[::20][:n], strict=False):
+    for f, (_, img) in zip(truth.frames[::20][:n], lefts[::20][:n], strict=False):
         if len(f.left.uv) < 2:
             continue
         empty = blur_board(img, f.left.uv)
@@ -222,14 +222,6 @@ def board_less_looks(bag: Path, target: object, n: int = 30) -> None:
         f"{k} {1e3 * float(np.mean(v)):.1f} ms" for k, v in times.items()))
 
 
-def _lefts(bag: Path) -> list[tuple[int, np.ndarray]]:
-    out = []
-    for raw in iter_raw(bag, [LEFT]):
-        img = decode_image(raw.data, raw.msgtype)
-        out.append((img.stamp_ns, img.array))
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
@@ -239,7 +231,8 @@ def main() -> None:
     args = ap.parse_args()
     args.render_seconds = args.duration  # bench_offline's bag: one render, never repeated
     bag = bag_path(args)
-    target = read_truth(bag / "truth.yaml").target()
+    truth = read_truth(bag / "truth.yaml")
+    target = truth.target()
     lefts: list[tuple[int, np.ndarray]] = []
     images: list[np.ndarray] = []
     for raw in iter_raw(bag, [LEFT, RIGHT]):
@@ -253,7 +246,7 @@ def main() -> None:
     classic_vs_sb(images, target)
     cross_ratios(images, target)
     second_opinion_crop(images, target)
-    board_less_looks(bag, target)
+    board_less_looks(lefts, truth)
 
 
 if __name__ == "__main__":

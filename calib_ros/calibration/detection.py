@@ -503,13 +503,14 @@ class DetectionHint:
         method: the OpenCV detector that last found the board at full resolution
             (``"classic"`` or ``"sb"``); informative only. The classic detector always
             runs first: trying the sector-based one first on small boards after it had
-            found one (an earlier rule) cost more than it saved in whole runs,
-            since on the still frames a stream examines the classic search (no FAST_CHECK
-            after a look with the board) found those boards in 3-8 ms where the
-            sector-based search takes 45-100 ms at 640 x 480 and 230-290 ms at 1280 x 720.
-            With the crop of :data:`SB_CROP_MARGIN_SPACINGS`, ``bench/bench_bag_pairs.py
-            --bag`` on bench_offline's 60 s 1280 x 720 bag: thread CPU 5.79 -> 5.22 s, on its
-            180 s 640 x 480 bag 4.45 -> 3.92 s, with as many pairs examined and views kept.
+            found one (an earlier rule) cost more than it saved in whole runs, since on
+            the still frames a stream examines the classic search (no FAST_CHECK after a
+            look with the board) finds those boards at a fraction of the sector-based
+            search's cost (``bench/bench_fast_paths.py`` part 3 compares the two on the
+            bench bag's small boards). With the crop of :data:`SB_CROP_MARGIN_SPACINGS`,
+            ``bench/bench_bag_pairs.py --bag`` on bench_offline's 60 s 1280 x 720 bag:
+            thread CPU 5.79 -> 5.22 s, on its 180 s 640 x 480 bag 4.45 -> 3.92 s, with as
+            many pairs examined and views kept.
     """
 
     spacing_px: float | None = None
@@ -527,19 +528,9 @@ class DetectionHint:
     sb_probe_ns: int | None = None
 
 
-def _board_box(pts: FloatArray, pattern: ChessboardPattern,
-               ) -> tuple[float, float, float, float, float]:
-    """(x0, y0, x1, y1, largest corner spacing) of a grid's corners, px."""
-    grid = pts.reshape(pattern.rows, pattern.cols, 2)
-    spacing = float(np.nanmax(_grid_spacing(grid)))
-    lo, hi = np.nanmin(pts, axis=0), np.nanmax(pts, axis=0)
-    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), spacing
-
-
 def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
-                  options: DetectorOptions, box: tuple[float, float, float, float, float],
-                  ) -> FloatArray | None:
-    """The sector-based detector on a crop of ``gray`` around ``box``.
+                  options: DetectorOptions, corners: FloatArray) -> FloatArray | None:
+    """The sector-based detector on a crop of ``gray`` around a grid's ``corners``.
 
     See :data:`SB_CROP_MARGIN_SPACINGS`; None when the crop is too large or has no board.
 
@@ -547,26 +538,29 @@ def _find_sb_near(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         gray: (H, W) uint8 image.
         pattern: the chessboard.
         options: detector options (``sb_accuracy``).
-        box: (x0, y0, x1, y1, spacing) where the board is, px (:func:`_board_box`).
+        corners: (cols * rows, 2) corners of a grid on the board (e.g. one the cross-ratio
+            test refused), px.
 
     Returns:
         (N, 2) corners in full-image pixels, or None.
     """
-    x0, y0, x1, y1, spacing = box
-    margin = SB_CROP_MARGIN_SPACINGS * spacing
-    if not np.isfinite([x0, y0, x1, y1, margin]).all():  # (int() of a NaN raises)
+    spacings = _grid_spacing(corners.reshape(pattern.rows, pattern.cols, 2))
+    seen = corners[np.isfinite(corners).all(axis=1)]
+    if not (len(seen) and np.isfinite(spacings).any()):  # no box to place (int(NaN) raises)
         return None
+    (x0, y0), (x1, y1) = seen.min(axis=0), seen.max(axis=0)
+    margin = SB_CROP_MARGIN_SPACINGS * float(np.nanmax(spacings))
     h, w = gray.shape
     c0, r0 = max(int(x0 - margin), 0), max(int(y0 - margin), 0)
     c1, r1 = min(int(np.ceil(x1 + margin)) + 1, w), min(int(np.ceil(y1 + margin)) + 1, h)
     if not (c1 > c0 and r1 > r0) or (c1 - c0) * (r1 - r0) > SB_CROP_MAX_AREA * w * h:
         return None
-    found, corners = cv2.findChessboardCornersSB(
+    found, sb = cv2.findChessboardCornersSB(
         np.ascontiguousarray(gray[r0:r1, c0:c1]), (pattern.cols, pattern.rows),
         flags=_cv_flags(options).sb)
-    if not found or corners is None:
+    if not found or sb is None:
         return None
-    return np.asarray(corners, float).reshape(-1, 2) + np.array([c0, r0], float)
+    return np.asarray(sb, float).reshape(-1, 2) + np.array([c0, r0], float)
 
 
 def _find_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
@@ -675,7 +669,7 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
     if refined is None and found[1] != "sb" and options.method == "auto":
         # A mis-assembled classic grid: the sector-based detector, which finds the
         # board by its squares' corners as a whole, is the second opinion.
-        near = _find_sb_near(gray, pattern, options, _board_box(found[0], pattern))
+        near = _find_sb_near(gray, pattern, options, found[0])
         again = (near, "sb") if near is not None else _find_chessboard(
             gray, pattern, options, methods=("sb",))
         refined = None if again is None else _refined_grid(gray, pattern, options, *again)

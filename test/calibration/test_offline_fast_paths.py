@@ -985,17 +985,27 @@ def test_the_second_opinion_searches_a_crop_around_the_refused_grid_first(
     np.testing.assert_array_equal(again.image_points, whole.image_points)
 
 
-def test_the_crop_search_declines_a_box_it_cannot_place() -> None:
-    """A box with a NaN (a grid without finite spacing) or larger than SB_CROP_MAX_AREA of
-    the image: no crop (None, the whole image is searched), never an error."""
+def test_the_crop_search_declines_a_box_it_cannot_place(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Corners without a finite spacing or box (NaN), or a box larger than SB_CROP_MAX_AREA
+    of the image: no crop (None, the whole image is searched), never an error."""
     from calib_ros.core.targets import ChessboardPattern
 
+    def no_search(*args: object, **kw: object) -> None:
+        raise AssertionError("no crop should be searched")
+
+    monkeypatch.setattr(det.cv2, "findChessboardCornersSB", no_search)
     gray = np.zeros((480, 640), np.uint8)
     pattern, options = ChessboardPattern(9, 6, 0.025), DetectorOptions()
-    nan = float("nan")
-    assert det._find_sb_near(gray, pattern, options, (100.0, 100.0, 200.0, 180.0, nan)) is None
-    assert det._find_sb_near(gray, pattern, options, (nan, 100.0, 200.0, 180.0, 10.0)) is None
-    assert det._find_sb_near(gray, pattern, options, (50.0, 50.0, 600.0, 430.0, 10.0)) is None
+    u, v = np.meshgrid(np.arange(9.0), np.arange(6.0))
+
+    def grid(x0: float, y0: float, step: float) -> NDArray[np.float64]:
+        return np.stack([x0 + step * u, y0 + step * v], axis=-1).reshape(-1, 2)
+
+    isolated = np.full((54, 2), np.nan)  # two corners, no neighbour of either: no spacing
+    isolated[[0, 53]] = [[100.0, 100.0], [200.0, 180.0]]
+    assert det._find_sb_near(gray, pattern, options, isolated) is None
+    assert det._find_sb_near(gray, pattern, options, np.full((54, 2), np.nan)) is None
+    assert det._find_sb_near(gray, pattern, options, grid(50.0, 50.0, 65.0)) is None
 
 
 def test_without_a_good_second_opinion_the_board_is_not_found(
