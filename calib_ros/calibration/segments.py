@@ -153,7 +153,9 @@ def _segment_in_worker(job: SegmentJob) -> SegmentResult:
         for old in _WORKER_BAGS.values():
             old.close()
         _WORKER_BAGS.clear()
-        bag = _WORKER_BAGS[key] = BagWindows(job.path, job.topics, verify_crcs=False)
+        # A forked worker reads its parent's check of the chunk index (done just before).
+        bag = _WORKER_BAGS[key] = BagWindows(job.path, job.topics, verify_crcs=False,
+                                             reuse_index_check=True)
     return _process_segment(job, bag)
 
 
@@ -536,7 +538,8 @@ def run_segments(jobs: Sequence[SegmentJob], workers: int,
     if workers <= 1 or len(jobs) == 1:
         if prepare is not None:
             prepare()
-        with BagWindows(jobs[0].path, jobs[0].topics, verify_crcs=False) as bag:
+        with BagWindows(jobs[0].path, jobs[0].topics, verify_crcs=False,
+                        reuse_index_check=True) as bag:
             for job in jobs:
                 yield _process_segment(job, bag)
         return

@@ -99,15 +99,36 @@ def _mcap_summary(file: Path) -> Any:
         return None
 
 
-def _check_chunk_index(file: Path) -> list[int]:
+#: Chunk starts of the files checked in this process, by (path, size, mtime). A forked
+#: detection worker inherits the table its parent filled moments before and reads it
+#: (``reuse``) instead of parsing the summary again; any other open checks afresh (a
+#: file rewritten in place within the file system's time resolution keeps its key).
+_CHECKED_INDEX: dict[tuple[str, int, int], list[int]] = {}
+
+
+def _check_chunk_index(file: Path, *, reuse: bool = False) -> list[int]:
     """Refuse chunks that claim sizes beyond :data:`MAX_CHUNK_BYTES` or outside the file.
 
-    Returns the log time of each chunk's first message (empty without a chunk index).
+    Args:
+        file: an .mcap file.
+        reuse: take the result of an earlier check of the same (path, size, mtime)
+            from :data:`_CHECKED_INDEX` when there is one.
+
+    Returns:
+        The log time of each chunk's first message (empty without a chunk index).
     """
+    st = file.stat()
+    key = (str(file.resolve()), st.st_size, st.st_mtime_ns)
+    if not (reuse and key in _CHECKED_INDEX):
+        _CHECKED_INDEX[key] = _checked_chunk_starts(file, st.st_size)
+    return list(_CHECKED_INDEX[key])
+
+
+def _checked_chunk_starts(file: Path, size: int) -> list[int]:
+    """:func:`_check_chunk_index` without the table."""
     summary = _mcap_summary(file)
     if summary is None:
         return []
-    size = file.stat().st_size
     for ci in summary.chunk_indexes:
         if ci.uncompressed_size > MAX_CHUNK_BYTES:
             raise BagError(f"bag {file}: the chunk at offset {ci.chunk_start_offset} claims "

@@ -255,13 +255,14 @@ def _corrupt(path: Path, err: BaseException) -> BagError:
 class _Reader:
     """AnyReader opened on a resolved path, with errors turned into BagError."""
 
-    def __init__(self, path: Path | str, *, verify_crcs: bool = True) -> None:
+    def __init__(self, path: Path | str, *, verify_crcs: bool = True,
+                 reuse_index_check: bool = False) -> None:
         self.given = Path(path)
         self.resolved = _resolve(path)
         starts: list[int] = []
         for file in _storage_files(self.resolved):
             if file.suffix == ".mcap":
-                starts += _check_chunk_index(file)
+                starts += _check_chunk_index(file, reuse=reuse_index_check)
                 if verify_crcs:
                     verify_mcap_crcs(file)
         self.chunk_starts_ns = tuple(sorted(starts))
@@ -381,15 +382,19 @@ class BagWindows:
         topics: topics to read (all when None).
         verify_crcs: check the whole-file data CRC on opening (a window read of a bag
             that :func:`open_bag` verified skips it; chunk CRCs are always checked).
+        reuse_index_check: take this process's earlier check of the chunk index of an
+            unchanged file (a forked worker's copy of its parent's check) instead of
+            parsing the summary again.
 
     Raises:
         BagError: bad path, a topic not in the bag, or corrupt data.
     """
 
     def __init__(self, path: Path | str, topics: Collection[str] | None = None, *,
-                 verify_crcs: bool = True) -> None:
+                 verify_crcs: bool = True, reuse_index_check: bool = False) -> None:
         self.path = Path(path)
-        self._opened = _Reader(path, verify_crcs=verify_crcs)
+        self._opened = _Reader(path, verify_crcs=verify_crcs,
+                               reuse_index_check=reuse_index_check)
         self._reader = self._opened.__enter__()
         self.chunk_starts_ns = self._opened.chunk_starts_ns
         try:

@@ -384,3 +384,29 @@ def test_info_subprocess_exits_1_without_traceback(small_bag: Path, tmp_path: Pa
                           capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 1
     assert proc.stderr.startswith("error: cannot read bag") and "Traceback" not in proc.stderr
+
+
+def test_a_worker_reuses_the_chunk_index_check_only_when_asked(
+        small_bag: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A forked detection worker takes its parent's check of the chunk index (the
+    ``reuse_index_check`` of BagWindows); every other open parses and checks it again,
+    so a file changed in place is checked anew."""
+    import calib_ros.io.bag_integrity as integrity
+    from calib_ros.io.bag_reader import BagWindows
+
+    calls: list[Path] = []
+    real = integrity._checked_chunk_starts
+
+    def counted(file: Path, size: int) -> list[int]:
+        calls.append(file)
+        return real(file, size)
+
+    monkeypatch.setattr(integrity, "_checked_chunk_starts", counted)
+    with BagWindows(small_bag) as bag:
+        starts = bag.chunk_starts_ns
+    with BagWindows(small_bag, reuse_index_check=True) as bag:
+        assert bag.chunk_starts_ns == starts and len(starts) > 0
+    assert len(calls) == 1  # the second open read the table
+    with BagWindows(small_bag) as bag:
+        assert bag.chunk_starts_ns == starts
+    assert len(calls) == 2  # without reuse it is checked again
