@@ -26,6 +26,9 @@ prints, for every constant the docstrings of ``calib_ros/calibration/selection.p
    same frames with the board blurred away (``bench_board_absent.blur_board``), the latter
    with and without the whole-image sector-based search (``SB_PROBE_INTERVAL_NS``): mean
    CPU time of each.
+7. The thorough classic search (no FAST_CHECK: a stream's look after one that had the
+   board) against the sector-based one, by the board's corner spacing (every third
+   image): found counts, mean and largest time (``SB_FIRST_SPACING_PX``).
 
 Every frame of both cameras is used for 2-5 (every other frame for 4). Not a test.
 """
@@ -222,6 +225,38 @@ def board_less_looks(lefts: list[tuple[int, np.ndarray]], truth: Truth, n: int =
         f"{k} {1e3 * float(np.mean(v)):.1f} ms" for k, v in times.items()))
 
 
+def thorough_by_spacing(images: list[np.ndarray], target: object) -> None:
+    """7. The classic search without FAST_CHECK vs the sector-based one, by spacing."""
+    pattern = target.faces[0].pattern  # type: ignore[attr-defined]
+    size = (pattern.cols, pattern.rows)
+    flags = det._cv_flags(det.DetectorOptions())
+    bins = [(0, 8), (8, 10), (10, 12), (12, 16), (16, 20), (20, 1e9)]
+    rows: dict[tuple[float, float], list[tuple[bool, float, bool, float]]] = {b: [] for b in bins}
+    for im in images[::3]:
+        t = time.process_time()
+        ok_s, c = cv2.findChessboardCornersSB(im, size, flags=flags.sb)
+        t_s = time.process_time() - t
+        if not ok_s:
+            continue
+        spacing = det.corner_spacing_px(np.asarray(c, float).reshape(-1, 2))
+        t = time.process_time()
+        ok_c = cv2.findChessboardCorners(im, size, flags=flags.classic_full)[0]
+        t_c = time.process_time() - t
+        for b in bins:
+            if b[0] <= spacing < b[1]:
+                rows[b].append((bool(ok_c), t_c, True, t_s))
+    print("7. full resolution, boards the sector-based detector finds, by corner spacing: "
+          "the classic search without FAST_CHECK vs the sector-based one (CPU)")
+    for (lo, hi), r in rows.items():
+        if not r:
+            continue
+        a = np.array(r, float)
+        label = f"{lo:.0f}-{hi:.0f} px" if hi < 1e9 else f">= {lo:.0f} px"
+        print(f"   {label:>9s}, {len(a):3d} images: classic finds {int(a[:, 0].sum()):3d} in "
+              f"{1e3 * a[:, 1].mean():6.1f} ms mean, {1e3 * a[:, 1].max():7.1f} max; sb "
+              f"{1e3 * a[:, 3].mean():5.1f} ms mean, {1e3 * a[:, 3].max():6.1f} max")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
@@ -247,6 +282,7 @@ def main() -> None:
     cross_ratios(images, target)
     second_opinion_crop(images, target)
     board_less_looks(lefts, truth)
+    thorough_by_spacing(images, target)
 
 
 if __name__ == "__main__":
