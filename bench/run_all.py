@@ -30,6 +30,7 @@ RUNS: list[tuple[str, str, list[str]]] = [
     ("fisheye", "bench_fisheye.py", []),
     ("tracker_baseline", "bench_tracker_baseline.py", ["--frames", "45"]),
     ("fast_paths", "bench_fast_paths.py", []),
+    ("look_interval", "bench_look_interval.py", ["--profile"]),
     ("tracker", "bench_tracker.py", []),
     ("tracker_fisheye", "bench_tracker.py", ["--fisheye", "150", "190"]),
     ("fiducial_corners", "bench_fiducial_corners.py", []),
