@@ -12,8 +12,8 @@ processes do not count; run with ``OPENBLAS_NUM_THREADS=1`` for one core). Stage
 the ML pose (the batched reprojection fit, and the per-body robust path where needed), gate
 the consistency gate of the batched poses; triangulation for ArUco bodies is the epipolar
 screen and noise estimate and the start poses (the points are triangulated only for a body
-seen anew or read from the result, which this bench does not). It prints the position NEES
-per body and the share inside the 95 % ellipsoid.
+seen anew or read from the result, which this bench does not). It prints the position and
+rotation NEES per body and the shares inside the 95 % ellipsoids.
 
 For ArUco bodies it also times, on the same frames and detections, a plain Kabsch
 baseline: markers matched by id, centres undistorted and triangulated by
@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import matrix_to_rotvec
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig, stereo_extrinsics
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
 from calib_ros.tracking import tracker as tracker_module
@@ -55,6 +56,19 @@ from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 STAGES = ("detection", "matching", "triangulation", "pose", "gate", "kinematics")
 CHI2_3_95 = 7.814727903251178  # scipy.stats.chi2.ppf(0.95, 3)
+
+
+def pose_nees(R: np.ndarray, t: np.ndarray, cov: np.ndarray, R_true: np.ndarray,
+              t_true: np.ndarray) -> tuple[float, float]:
+    """Position and rotation NEES of a pose against the truth (chi2(3) each if honest).
+
+    The rotation error is the rotation vector of R_true R^T (about the fixed world axes,
+    the covariance's convention: BodyResult.covariance).
+    """
+    e = t - t_true
+    w = matrix_to_rotvec(R_true @ R.T)
+    return (float(e @ np.linalg.solve(cov[:3, :3], e)),
+            float(w @ np.linalg.solve(cov[3:, 3:], w)))
 
 
 def rig_720p() -> StereoRig:
@@ -193,6 +207,7 @@ def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
     tracker.clock = time.thread_time  # CPU time of this thread: other processes don't count
     times, err2, pred2, tracked = [], [], [], 0
     nees: list[list[float]] = [[] for _ in scene.bodies]
+    rot_nees: list[list[float]] = [[] for _ in scene.bodies]
     for rep in range(2):  # the first pass warms caches; the second is timed
         tracker.reset()
         for i, (left, right) in enumerate(frames):
@@ -209,7 +224,11 @@ def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
                     e = b.t_world_body - scene.state(i, k).position
                     err2.append(np.sum(e**2))
                     pred2.append(np.trace(b.covariance[:3, :3]))
-                    nees[k].append(float(e @ np.linalg.solve(b.covariance[:3, :3], e)))
+                    s = scene.state(i, k)
+                    n_pos, n_rot = pose_nees(b.R_world_body, b.t_world_body, b.covariance,
+                                             s.R, s.position)
+                    nees[k].append(n_pos)
+                    rot_nees[k].append(n_rot)
     med = np.median(np.array(times), axis=0)
     w, h = rig.left.image_size
     split = ", ".join(f"{s} {v:.3f}" for s, v in zip(STAGES, med, strict=True))
@@ -224,6 +243,9 @@ def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
     print("      position NEES per body (goal 2 to 4.5; 3 = honest): "
           + ", ".join(f"{np.mean(v):.2f}" for v in nees) + "; inside the 95 % ellipsoid: "
           + ", ".join(f"{np.mean(np.array(v) <= CHI2_3_95):.2f}" for v in nees))
+    print("      rotation NEES per body: " + ", ".join(f"{np.mean(v):.2f}" for v in rot_nees)
+          + "; inside the 95 % ellipsoid: "
+          + ", ".join(f"{np.mean(np.array(v) <= CHI2_3_95):.2f}" for v in rot_nees))
     if markers == "aruco" and not rig.left.is_fisheye:
         base = kabsch_ms(rig, scene.bodies, frames)
         beyond = med.sum() - med[0]

@@ -16,7 +16,9 @@ camera's image with probability 0.3, per frame), and runs on the same frames:
 
 Prints per scene and body: frames tracked, frames with velocities, position RMSE (mm),
 rotation RMSE (deg), angular velocity and acceleration RMSE, position NEES and the fraction
-inside the 95 % ellipsoid, and the fraction of angular-rate errors within 2 sigma; then the
+inside the 95 % ellipsoid, the same of the rotation (``rot_nees``, ``rot_in95``: its error
+about the world axes against the covariance's rotation block), and the fraction of
+angular-rate errors within 2 sigma; then the
 ratios ours / baseline. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
 keeps the frames between runs.
 
@@ -29,6 +31,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from bench_tracker import pose_nees
 from scipy.signal import savgol_filter
 from scipy.stats import chi2
 
@@ -116,11 +119,16 @@ def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool,
         pos = [results[i].bodies[k].t_world_body - scene.state(i, k).position for i in tr_idx]
         rot = [rotation_angle(results[i].bodies[k].R_world_body @ scene.state(i, k).R.T)
                for i in tr_idx]
-        nees = [float(e @ np.linalg.solve(results[i].bodies[k].covariance[:3, :3], e))
-                for e, i in zip(pos, tr_idx, strict=True)]
+        both = np.array([pose_nees(b.R_world_body, b.t_world_body, b.covariance, s.R,
+                                   s.position)
+                         for b, s in ((results[i].bodies[k], scene.state(i, k))
+                                      for i in tr_idx)]).reshape(-1, 2)
+        nees, rot_nees = both[:, 0], both[:, 1]
         d = {"tracked": len(tr_idx) / len(results), "position_mm": 1e3 * _rmse(np.array(pos)),
              "rotation_deg": float(np.degrees(np.sqrt(np.mean(np.square(rot))))),
-             "nees": float(np.mean(nees)), "in95": float(np.mean(np.array(nees) <= CHI2_95))}
+             "nees": float(np.mean(nees)), "in95": float(np.mean(nees <= CHI2_95)),
+             "rot_nees": float(np.mean(rot_nees)),
+             "rot_in95": float(np.mean(rot_nees <= CHI2_95))}
         if savgol:
             st = stamps_all[tr_idx]
             R = np.array([results[i].bodies[k].R_world_body for i in tr_idx])
@@ -155,7 +163,7 @@ def main() -> None:
     if args.cache is not None:
         args.cache.mkdir(parents=True, exist_ok=True)
     keys = ("tracked", "with_velocity", "position_mm", "rotation_deg", "omega", "alpha",
-            "nees", "in95", "omega_2s", "alpha_2s")
+            "nees", "in95", "rot_nees", "rot_in95", "omega_2s", "alpha_2s")
     print(f"{'scene':22s} {'body':9s} {'method':13s} " + " ".join(f"{k:>9s}" for k in keys))
     for seed in args.seeds:
         for hidden in (0.0, 0.3):

@@ -259,9 +259,12 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._reproj_pool = {}  # the per-body fits' residuals per body (PerBodyFits)
         self._k2 = o.k_sigma**2
         self._noise = PixelNoise(self._sigma2, self._k2)
-        # the point screen's floor: the largest of the bodies' (METHODS.md section 7a)
-        self._screen_b2 = max(self._floor_px(b) for b in self.bodies) ** 2 \
-            if self.bodies else 0.0
+        # the point screen's floor b^2 per body (METHODS.md eq. 3d), indexed by a point's
+        # body; the last entry, which body index -1 picks, the dot candidates' (unlabelled
+        # when screened): a body's points are screened with its own floor, not the
+        # largest (a corner body's 0.2 px would screen the 0.0025 px dots several times looser)
+        self._screen_b2 = np.array([self._floor_px(b) ** 2 for b in self.bodies] + [
+            max((self._floor_px(self.bodies[k]) ** 2 for k in self._dot_bodies), default=0.0)])
         # corner noise of the batched reprojection fit (its own online estimate)
         self._corner_s2 = self._corner_prior = self._sigma2 + _CORNER_BIAS_PX**2
         self._corner_mean = self._corner_weight = 0.0
@@ -347,7 +350,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2,
                                           tally))
         n_rejected = 0 if sse is None else \
-            int(np.count_nonzero(~(sse <= self._k2 * (s2 + self._screen_b2))))
+            int(np.count_nonzero(~(sse <= self._k2 * (s2 + self._screen_b2[body_of]))))
         # (a body without a predicted start and without 3 matched points, e.g. out of
         # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
         kabsch = None if pred is None else self._kabsch_bodies(pred[2], body_of)
@@ -565,20 +568,22 @@ class Tracker(BatchedFiducials, PerBodyFits):
             ``(X, C, body_of, pid)``: the accepted points (world frame, m), their
             covariances (m^2), body indices and point ids (dot candidates labelled).
         """
-        X, C, keep_rows, tally.rejected = self._triangulate(uv_l, uv_r, sse, sigma2)
+        X, C, keep_rows, tally.rejected = self._triangulate(uv_l, uv_r, body_of, sse, sigma2)
         body_of, pid = body_of[keep_rows], pid[keep_rows]  # (copies: labelled in place)
         tally.unlabelled = self._label(X, C, body_of, pid, dot_l[keep_rows],
                                        dot_r[keep_rows])
         return X, C, body_of, pid
 
-    def _triangulate(self, uv_l: FloatArray, uv_r: FloatArray, sse: FloatArray | None,
-                     sigma2: float) -> tuple[FloatArray, FloatArray, IntArray, int]:
+    def _triangulate(self, uv_l: FloatArray, uv_r: FloatArray, body_of: IntArray,
+                     sse: FloatArray | None, sigma2: float
+                     ) -> tuple[FloatArray, FloatArray, IntArray, int]:
         """ML points (world frame), covariances, kept input rows, number rejected.
 
         Points whose error 2 rms^2 (``sse``, else the triangulation's) exceeds
-        k^2 (sigma^2 + b^2) are rejected (b the bias floor, METHODS.md eq. 3d); without
-        ``sse`` the noise estimate is updated from the triangulation's residuals first
-        (then ``sigma2`` is ignored).
+        k^2 (sigma^2 + b^2) are rejected (b the bias floor of the point's body, METHODS.md
+        eq. 3d; of the dot bodies for a dot candidate, ``body_of`` -1); without ``sse``
+        the noise estimate is updated from the triangulation's residuals first (then
+        ``sigma2`` is ignored).
         """
         if not len(uv_l):
             return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64), 0
@@ -590,7 +595,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
             sigma2 = self._sigma2
         else:
             sse = sse[tri.indices]
-        ok = sse <= self._k2 * (sigma2 + self._screen_b2)
+        ok = sse <= self._k2 * (sigma2 + self._screen_b2[body_of[tri.indices]])
         if ok.all():  # (nothing rejected: the arrays as they are)
             rows, X, C = tri.indices, tri.points, sigma2 * tri.covariance
         else:

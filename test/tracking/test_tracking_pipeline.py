@@ -351,6 +351,40 @@ def test_dot_covariance_is_honest(dots_scene) -> None:
         assert np.mean(np.array(nees) <= 7.8147) >= 0.9, (k, nees)  # chi2(3) 95 %
 
 
+def test_point_screen_uses_each_bodys_own_floor(dots_scene) -> None:
+    """The point screen (2 rms^2 <= k^2 (sigma^2 + b^2), METHODS.md eq. 3d) takes b of the
+    point's own body: a dot moved 0.5 px across the epipolar line in one image is refused
+    with or without an ArUco body observed by its corners (b = 0.2 px) in the tracker (with
+    the largest floor over the bodies it passed: 9 (sigma^2 + 0.2^2) > 0.5^2 / 2)."""
+    import cv2
+
+    from calib_ros.tracking.markers import detect_dots
+
+    scene, frames = dots_scene
+    plate = tracking_scene(markers="aruco", n_frames=1, n_bodies=1).bodies[0]
+    plate = make_fiducial_body("plate", plate.markers, dictionary=plate.dictionary,
+                               marker_size_m=plate.marker_size_m, point_mode="corners")
+    left, right = frames[4]
+    # one right-image dot moved 0.5 px down (sub-pixel, by resampling a patch around it)
+    x, y = np.rint(detect_dots(right).centers[0]).astype(int)
+    moved = right.copy()
+    patch = np.ascontiguousarray(right[y - 12:y + 13, x - 12:x + 13])
+    shift = np.float32([[1, 0, 0], [0, 1, 0.5]])
+    moved[y - 8:y + 9, x - 8:x + 9] = cv2.warpAffine(
+        patch, shift, patch.shape[::-1], flags=cv2.INTER_CUBIC,
+        borderMode=cv2.BORDER_REFLECT)[4:21, 4:21]
+    for bodies in (scene.bodies, (*scene.bodies, plate)):
+        tracker = _tracker(scene, bodies)
+        for i in range(4):
+            tracker.process(int(scene.left_stamps_ns[i]), *frames[i])
+        clean = tracker.process(int(scene.left_stamps_ns[4]), left, right)
+        assert np.count_nonzero(clean.point_body >= 0) == 8
+        # the moved dot screened out before the cloud (not only a rigid-fit outlier)
+        r = tracker.process(int(scene.left_stamps_ns[4]) + 1, left, moved)
+        assert np.count_nonzero(r.point_body >= 0) == 7, len(bodies)
+        assert all(b.tracked for b in r.bodies[:2])
+
+
 def test_pixel_noise_ignores_ghost_pairs_and_forgets_its_start() -> None:
     """PixelNoise (eq. 3c): 20 % of pairs joining two different dots (errors up to 2 px)
     do not raise the estimate, and the 0.3 px start does not linger beside the data."""
