@@ -104,13 +104,15 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
                     centre = m.position - b.origin_offset_m
                     X = np.vstack([marker_corners(b.marker_size_m) @ m.R_body_marker.T
                                    + centre, centre])
-                    uv = cam.project((X @ s.R.T + s.position) @ Rc.T + Tc)
+                    Xc = (X @ s.R.T + s.position) @ Rc.T + Tc
+                    uv = cam.project(Xc)
                     obs = np.vstack([det.corners[w[0]], cen[w[0]]])
+                    geom = _marker_geometry(cam, Xc, uv, Rc @ s.R @ m.R_body_marker[:, 2])
                     for j in range(5):
                         kind = "centre" if j == 4 else "corner"
                         inward = uv[4] - uv[j]
                         inward = inward / np.linalg.norm(inward) if j < 4 else None
-                        out[(i, k, (m.marker_id, j), kind, c)] = (obs[j] - uv[j], inward)
+                        out[(i, k, (m.marker_id, j), kind, c)] = (obs[j] - uv[j], inward, geom)
                         found[c][(k, (m.marker_id, j), kind)] = obs[j]
         if fisheye:  # (eq. 3b's first-order error is written for pinhole lenses)
             continue
@@ -122,6 +124,32 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
             cand = matcher.candidates(dots[0], dots[1])
             sse_cand.append(batch.epipolar_sse(dots[0][cand.left], dots[1][cand.right]))
     return out, sse_true, sse_cand
+
+
+def _marker_geometry(cam, Xc: np.ndarray, uv: np.ndarray, normal: np.ndarray
+                     ) -> tuple[float, float, float]:
+    """How a marker appears: (size px, slant deg, radius px) (``by`` lines of the report).
+
+    Size: the square root of its true image quad's area; slant: the angle between its
+    normal and the ray to its centre; radius: its centre's distance from the principal
+    point.
+    """
+    d1, d2 = uv[2] - uv[0], uv[3] - uv[1]
+    size = float(np.sqrt(0.5 * abs(d1[0] * d2[1] - d1[1] * d2[0])))
+    ray = Xc[4] / np.linalg.norm(Xc[4])
+    slant = float(np.degrees(np.arccos(min(abs(ray @ normal), 1.0))))
+    return size, slant, float(np.hypot(uv[4, 0] - cam.cx, uv[4, 1] - cam.cy))
+
+
+def _by_geometry(e: np.ndarray, geom: np.ndarray) -> str:
+    """RMS of (N, 2) errors in thirds of each of the (N, 3) geometry columns."""
+    parts = []
+    for j, name in enumerate(("size", "slant", "radius")):
+        edges = np.quantile(geom[:, j], [0, 1 / 3, 2 / 3, 1])
+        bins = np.clip(np.searchsorted(edges, geom[:, j], side="right") - 1, 0, 2)
+        parts.append(f"{name} " + ", ".join(
+            f"{edges[b]:.0f}-{edges[b + 1]:.0f}: {_rms(e[bins == b]):.3f}" for b in range(3)))
+    return "; ".join(parts)
 
 
 def _placement(rig: StereoRig) -> dict[str, float]:
@@ -195,6 +223,10 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
                  f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
         print(line)
+        if kind != "dot":
+            print(f"      {kind} rms by thirds of marker size (px), slant (deg), radius from "
+                  f"the principal point (px): "
+                  + _by_geometry(e, np.array([out[q][2] for q in keys])))
     if sse_true:
         st = np.concatenate(sse_true)
         msg = f"      epipolar noise estimate: true pairs {_sigma(st):.4f} px"

@@ -4,7 +4,7 @@ The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection`
 section 7, eq. 20: the pose minimizing the reprojection error of every observed model
 point of either camera), for all bodies of a frame together: the observations of every
 body are one padded (B, 2, Q, ...) array (per body and camera), the per-body normal
-equations one batched matrix product and the 7x7 solves one batched ``np.linalg.solve``.
+equations one batched matrix product and the 8x8 solves one batched ``np.linalg.solve``.
 Each observation is undistorted once and the lens linearized there (eq. 20c), so every
 step projects through a pinhole with its analytic Jacobian. Start (the tracker's): the
 body's pose of the frame before, extrapolated, or the weighted Kabsch/Horn fit of its
@@ -12,7 +12,7 @@ triangulated points (tracking.rigid's step 1, batched over bodies); then Gauss-N
 the left-multiplicative update x = cay(dtheta) R X + t + dt (the Cayley map: a rotation
 equal to exp(dtheta^) to second order), stopped when the next step is predicted below
 0.01 standard deviations. Hand-written rather than scipy.optimize.least_squares: two or
-three 7x7 steps per body from a start within a few standard deviations, where
+three 8x8 steps per body from a start within a few standard deviations, where
 least_squares' set-up per call (one per body and frame) would cost more than the whole
 frame's budget.
 
@@ -22,7 +22,11 @@ absorb except by moving the body away (a millimetre-level depth bias at 1 m). Th
 a corner observation therefore has one more parameter per body, the inset beta (px):
 u = pi_c(R X + t) + beta d, d the unit image direction from the observed corner towards
 its marker's observed centre (the intersection of the diagonals, where the inset cancels);
-beta is estimated with the pose and marginalized out of its covariance.
+beta is estimated with the pose and marginalized out of its covariance. Likewise the
+corners' twist gamma (px), a common turn of every corner of the body about its marker's
+centre, along d turned +90 degrees (u = pi_c(R X + t) + beta d + gamma d'; METHODS.md eq.
+20f): the refined corners of markers seen at the same in-image angle turn together, and
+without gamma the pose turns about the viewing axis instead.
 
 Outliers: observations beyond the k-sigma circle of their body's noise and near its worst
 are rejected and the fit repeated, until every inlier is inside and every rejected one
@@ -49,7 +53,13 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-_EYE2, _EYE3, _EYE7 = np.eye(2), np.eye(3), np.eye(7)
+#: Parameters per body: translation (3), rotation (3), corner inset beta and twist gamma.
+_NP = 8
+#: Prior sigma of the corners' twist gamma (px): of the order of the inset (0.2 px), well
+#: above the twists measured (METHODS.md section 7a); it decides only for a body seen by
+#: one marker, whose twist and turn about the marker's normal are otherwise one.
+_TWIST_PRIOR_PX = 0.2
+_EYE2, _EYE3, _EYE_NP = np.eye(2), np.eye(3), np.eye(_NP)
 _HAT_T = HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
@@ -77,6 +87,8 @@ class BatchPoses:
         rms_px: (B,) RMS reprojection error of the inliers (px).
         inliers: (P,) observations kept (outside the k-sigma circle: rejected).
         inset_px: (B,) the estimated inward bias beta of the body's corners (px).
+        twist_px: (B,) the estimated common twist gamma of the body's corners about their
+            markers' centres (px, along the inward direction turned +90 degrees).
     """
 
     R: FloatArray
@@ -89,6 +101,7 @@ class BatchPoses:
     rms_px: FloatArray
     inliers: BoolArray
     inset_px: FloatArray
+    twist_px: FloatArray
 
 
 def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
@@ -338,10 +351,10 @@ class BatchReprojection:
             inset: (B, 2, Q, 2) unit inward directions of the corners (zero for centres).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
-            beta: (B,) corner insets (px).
-            J: (B, 2, Q, 2, 8) the Jacobians in (dt, dtheta, beta) and, as an eighth
-                column, the residuals A (x_n - n) + beta d (px): overwritten but for the
-                beta column (``inset``). (The residuals beside the Jacobian: one product
+            beta: (B, 2) corner insets and twists (px).
+            J: (B, 2, Q, 2, 9) the Jacobians in (dt, dtheta, beta, gamma) and, as a ninth
+                column, the residuals A (x_n - n) + beta d + gamma d' (px): overwritten but
+                for the beta and gamma columns (``inset`` d and its turn d'). (The residuals beside the Jacobian: one product
                 J^T J gives the normal equations' H and g, and one J [step, 1] the
                 residuals after a step, to first order.)
         """
@@ -362,8 +375,9 @@ class BatchReprojection:
         Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
         # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
         np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
-        res = np.subtract(Axy, An, out=J[..., 7])
-        res += beta[:, None, None, None] * inset
+        res = np.subtract(Axy, An, out=J[..., _NP])
+        res += beta[:, None, None, None, 0] * inset
+        res += beta[:, None, None, None, 1] * J[..., 7]
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -418,15 +432,20 @@ class BatchReprojection:
         pad = flat.reshape(B, 2, Q, 13)
         A_pad = pad[..., 2:6].reshape(B, 2, Q, 2, 2)
         An, model_pad, inset = pad[..., 6:8], pad[..., 8:11], pad[..., 11:13]
-        J = np.empty((B, 2, Q, 2, 8))  # Jacobian columns (7), residual (1): _terms
+        J = np.empty((B, 2, Q, 2, _NP + 1))  # Jacobian columns (8), residual (1): _terms
         J[..., 6] = inset
+        J[..., 0, 7] = -inset[..., 1]  # d' = d turned +90 degrees: the twist's direction
+        J[..., 1, 7] = inset[..., 0]
         has_inset = inset.any(axis=(1, 2, 3))
         real = real0
-        # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
-        prior = np.zeros((B, 7, 7))
-        prior[~has_inset, 6, 6] = 1e6
+        # bodies without inset observations: a prior pins beta and gamma at 0 (1e-3 px);
+        # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
+        # J^T J), which the data outweigh whenever two markers are seen
+        prior = np.zeros((B, _NP, _NP))
+        prior[~has_inset, 6, 6] = prior[~has_inset, 7, 7] = 1e6
+        prior[has_inset, 7, 7] = s2[has_inset] / _TWIST_PRIOR_PX**2
         R, t = np.array(R0, float), np.array(t0, float)
-        beta = np.zeros(B)
+        beta = np.zeros((B, 2))
         inlier = real.copy()
         r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
@@ -440,7 +459,7 @@ class BatchReprojection:
             outlier drags the fit, so its neighbours' residuals grow too: they are judged
             again after the refit without it.
             """
-            step1[:, :7] = step
+            step1[:, :_NP] = step
             res = (J @ step1[:, None, None, :, None])[..., 0]
             r2 = np.einsum("bcqk,bcqk->bcq", res, res).reshape(B, 2 * Q)
             # (the ufuncs' own reductions: np.max's and ndarray.sum's wrappers cost more on
@@ -453,15 +472,15 @@ class BatchReprojection:
         # the Jacobian of the evaluation before it (one step of the converged pass behind:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
-        J2 = J.reshape(B, 4 * Q, 8)
-        step1 = np.ones((B, 8))  # [step, 1]: J's columns times it, the residual after it
+        J2 = J.reshape(B, 4 * Q, _NP + 1)
+        step1 = np.ones((B, _NP + 1))  # [step, 1]: J's columns times it, the residual after it
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             # outliers weigh nothing (padding rows are zero already)
             w = None if pass_ == 0 else inlier.reshape(B, 2, Q, 1, 1).astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
             few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
-            prior_p = prior + few[:, None, None] * _EYE7 if few.any() else prior
+            prior_p = prior + few[:, None, None] * _EYE_NP if few.any() else prior
             lengths: list[FloatArray] = []
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
@@ -469,18 +488,19 @@ class BatchReprojection:
                     self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
                     fresh = True
                 else:
-                    J[..., 7] = linear
-                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, 8)).transpose(0, 2, 1)
+                    J[..., _NP] = linear
+                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, _NP + 1)
+                      ).transpose(0, 2, 1)
                 M = Jw @ J2  # [[H, g], [g^T, rss]] less the prior
-                H = M[:, :7, :7] + prior_p
-                g = M[:, :7, 7]
+                H = M[:, :_NP, :_NP] + prior_p
+                g = M[:, :_NP, _NP]
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
                     return _inconsistent(R, t, counts, inlier.reshape(-1)[slot])
                 t = t + step[:, :3]
                 R = cayley_batch(step[:, 3:6]) @ R
-                beta = beta + step[:, 6]
+                beta = beta + step[:, 6:8]
                 # squared step length in standard deviations: step^T H step / s^2 (= -g^T
                 # step, as H step = -g); converged: the next step, predicted from the
                 # contraction of the last two (L_next ~ L_last^2 / L_before), below 0.01
@@ -524,12 +544,12 @@ class BatchReprojection:
         # a pose (with its inset) that the observations determine
         ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
         cov = np.full((B, 6, 6), np.nan)
-        if ok.any():  # the pose block of the inverse: beta marginalized out
+        if ok.any():  # the pose block of the inverse: beta and gamma marginalized out
             cov[ok] = np.linalg.inv(H[ok])[:, :6, :6] * s2[ok, None, None]
-        dof = 2 * n_in - 6 - has_inset
+        dof = 2 * n_in - 6 - 2 * has_inset
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
-                          inlier.reshape(-1)[slot], beta)
+                          inlier.reshape(-1)[slot], beta[:, 0], beta[:, 1])
 
 
 def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
@@ -537,8 +557,8 @@ def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
     """Every body left to the robust path (a singular system somewhere in the batch)."""
     B = len(counts)
     return BatchPoses(R, t, np.full((B, 6, 6), np.nan), np.full(B, np.nan), counts,
-                      2 * counts - 7, np.zeros(B, bool), np.full(B, np.nan), inlier,
-                      np.zeros(B))
+                      2 * counts - 8, np.zeros(B, bool), np.full(B, np.nan), inlier,
+                      np.zeros(B), np.zeros(B))
 
 
 __all__ = ["BatchPoses", "BatchReprojection", "cayley_batch", "kabsch_batch"]

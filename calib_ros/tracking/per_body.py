@@ -37,6 +37,11 @@ IntArray = NDArray[np.int64]
 #: no inset parameter): the inward bias measured on rendered 28-px markers
 #: (tracking.bodies module docstring).
 _CORNER_BIAS_PX = 0.2
+#: Growth of a fiducial centre's error with its marker's slant on a fisheye rig (px): the
+#: marker-frame refinement's error per image axis is sqrt(s^2 + (c tan^2 theta)^2), theta
+#: the angle between the marker's normal and the ray to its centre (METHODS.md eq. 3f;
+#: ``bench/bench_tracker_noise.py --fisheye 150 190 --markers aruco``).
+_SLANT_PX = 0.14
 
 
 class PerBodyFits:
@@ -311,10 +316,13 @@ class PerBodyFits:
         model = body.points[rows]
         # The noise model with the detector's bias floor: s^2 = sigma^2 + b^2 instead of
         # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
-        # section 7a; the triangulated covariances scale with the pixel variance).
+        # section 7a; the triangulated covariances scale with the pixel variance), and on
+        # a fisheye rig each marker's slant term (eq. 3f)
         inflate = self._bias_factor(body, k)
+        slant = self._slant_variance(k, body, pid) if self.left.is_fisheye else None
+        scale = inflate if slant is None else (inflate + slant / self._sigma2)[:, None, None]
         try:
-            fit = fit_rigid_robust(model, X, covariances=C * inflate, k_sigma=o.k_sigma)
+            fit = fit_rigid_robust(model, X, covariances=C * scale, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
             return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
         except CalibError as err:  # solver failure: never a pose
@@ -339,6 +347,34 @@ class PerBodyFits:
             self._pool_reprojection(k, chi * self._sigma2 * inflate, dof)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
                           fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
+
+    def _slant_variance(self, k: int, body: Body, pid: IntArray) -> FloatArray | None:
+        """(N,) the slant terms (c tan^2 theta)^2 of body ``k``'s points (px^2, eq. 3f).
+
+        theta from the body's pose of a moment ago (left camera frame, ``_RESTART_NS``)
+        for each point's marker, its two images' terms averaged (a triangulated point's
+        covariance weighs them alike); None without a recent pose or for dots.
+
+        Args:
+            k: body index.
+            body: that body.
+            pid: (N,) the points' model ids (marker ids, or 4 id + corner for corners).
+        """
+        last = self._last_pose[k]
+        if body.kind == "dots" or last is None:
+            return None
+        _, R, t = last
+        mids = (pid // 4) if body.point_mode == "corners" else pid
+        corners = np.array([self._corner_model[k][int(m)] for m in mids])  # (N, 4, 3)
+        centre = corners.mean(axis=1) @ R.T + t
+        normal = np.cross(corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]) @ R.T
+        out = np.zeros(len(pid))
+        for ray, n in ((centre, normal), (centre @ self.R.T + self.T, normal @ self.R.T)):
+            cos2 = np.einsum("ij,ij->i", ray, n) ** 2 / (
+                np.einsum("ij,ij->i", ray, ray) * np.einsum("ij,ij->i", n, n))
+            tan2 = (1.0 - cos2) / np.maximum(cos2, 1e-6)
+            out += 0.5 * (_SLANT_PX * tan2) ** 2
+        return out
 
     def _bias_factor(self, body: Body, k: int | None = None) -> float:
         """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""

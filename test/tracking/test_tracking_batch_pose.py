@@ -30,9 +30,10 @@ def _poses(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _observe(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, sigma: float,
-             inset: float) -> tuple[np.ndarray, ...]:
+             inset: float, twist: float = 0.0) -> tuple[np.ndarray, ...]:
     """Corner observations of B bodies in both cameras, left rows first, with each corner
-    moved ``inset`` px towards its marker's centre and Gaussian noise ``sigma`` px."""
+    moved ``inset`` px towards its marker's centre, ``twist`` px across (that direction
+    turned +90 degrees) and Gaussian noise ``sigma`` px."""
     models, uvs, dirs, bodies, right = [], [], [], [], []
     for cam in (0, 1):
         camera = RIG.left if cam == 0 else RIG.right
@@ -45,7 +46,8 @@ def _observe(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, sigma: floa
             uc = camera.project(c)
             d = uc[:, None, :] - uv
             d /= np.linalg.norm(d, axis=2, keepdims=True)
-            obs = uv + inset * d + rng.normal(0, sigma, uv.shape)
+            turn = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+            obs = uv + inset * d + twist * turn + rng.normal(0, sigma, uv.shape)
             models.append(CORNERS.reshape(-1, 3))
             uvs.append(obs.reshape(-1, 2))
             dirs.append(d.reshape(-1, 2))
@@ -133,7 +135,7 @@ def test_batch_fit_recovers_pose_and_inset_with_an_honest_covariance() -> None:
     fit = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).fit(
         model, uv, dirs, body, n_left, R0, t0, s2=np.full(B, sigma**2), r2_unit=30.0)
     assert fit.consistent.all() and fit.inliers.all()
-    assert np.all(fit.dof == 2 * 24 - 7)
+    assert np.all(fit.dof == 2 * 24 - 8)  # 6 pose parameters, the inset and the twist
     # the inset is estimated (unbiased over the bodies), not absorbed into the depth
     assert abs(np.mean(fit.inset_px) - inset) < 0.01
     dR = fit.R @ R.transpose(0, 2, 1)
@@ -142,7 +144,36 @@ def test_batch_fit_recovers_pose_and_inset_with_an_honest_covariance() -> None:
     # 6 degrees of freedom: mean NEES 6 (+- 3 standard errors of B samples)
     assert abs(np.mean(nees) - 6.0) < 3 * np.sqrt(12 / B)
     # chi-square of the residuals: mean dof
-    assert abs(np.mean(fit.chi2) / 41 - 1.0) < 3 * np.sqrt(2 / (41 * B))
+    assert abs(np.mean(fit.chi2) / 40 - 1.0) < 3 * np.sqrt(2 / (40 * B))
+
+
+def test_a_common_twist_of_the_corners_is_estimated_not_a_turn_of_the_body() -> None:
+    """Every corner turned 0.1 px about its marker's centre (METHODS.md eq. 20f, the turn
+    the pendulum's corners share): gamma recovers it and the rotation stays honest (its
+    NEES near 3); the pose without gamma turns instead, its rotation NEES many times 3."""
+    rng = np.random.default_rng(26)
+    B, sigma, twist = 200, 0.05, 0.1
+    R, t = _poses(rng, B)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, sigma, 0.2, twist)
+    R0, t0 = _start(R, t, rng)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    fit = batch.fit(model, uv, dirs, body, n_left, R0, t0, s2=np.full(B, sigma**2),
+                    r2_unit=30.0)
+    assert fit.consistent.all()
+    assert abs(np.mean(fit.twist_px) - twist) < 0.01
+    w = Rotation.from_matrix(fit.R @ R.transpose(0, 2, 1)).as_rotvec()
+    nees = np.einsum("bi,bi->b", w, np.linalg.solve(fit.covariance[:, 3:, 3:],
+                                                     w[:, :, None])[:, :, 0])
+    assert abs(np.mean(nees) - 3.0) < 3 * np.sqrt(6 / B)
+    # the model without inset and twist (both pinned: no inward directions) on corners
+    # turned alike but not inset: the fitted body turns instead
+    model, uv, dirs, body, n_left = _observe(R, t, rng, sigma, 0.0, twist)
+    stiff = batch.fit(model, uv, np.zeros_like(dirs), body, n_left, R0, t0,
+                      s2=np.full(B, sigma**2), r2_unit=30.0)
+    w = Rotation.from_matrix(stiff.R @ R.transpose(0, 2, 1)).as_rotvec()
+    nees = np.einsum("bi,bi->b", w, np.linalg.solve(stiff.covariance[:, 3:, 3:],
+                                                     w[:, :, None])[:, :, 0])
+    assert np.mean(nees) > 10.0
 
 
 def test_without_inset_the_batch_fit_is_the_per_body_fit() -> None:
