@@ -32,7 +32,9 @@ Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--f
 [--seeds 0] [--supersample 3]`` (about a minute per 24 frames of each scene, rendering;
 ``--supersample 8``: the renderer's own sampling error mostly gone, 7x the time). The
 scenes use noise seed 1 (``bench_tracker.py`` renders seed 0), the ``--seeds`` renders
-seeds 100 on.
+seeds 100 on. ``--baseline-scene 1101``: the pendulum + helix scene of
+``bench_tracker_baseline.py`` with that seed instead (the corners' twist per body: the
+pendulum turns about a nearly optical axis, METHODS.md eq. 20f).
 """
 
 from __future__ import annotations
@@ -57,15 +59,15 @@ from calib_ros.tracking.markers import (
 K_SIGMA = 3.0
 
 
-def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3
-            ) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
+def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3,
+            n_bodies: int = 4) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
     """Per (frame, point, camera) the detection error and the inward unit vector (corners).
 
     Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
     (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
     """
     fisheye = rig.left.is_fisheye
-    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed,
+    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=n_bodies, rig=rig, seed=seed,
                            options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
                                                  vignetting=0.12, supersample=supersample),
                            **_placement(rig))
@@ -166,8 +168,9 @@ def _sigma(sse: np.ndarray, trim: bool = False) -> float:
     return float(np.sqrt(s2))
 
 
-def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3) -> None:
-    out, sse_true, sse_cand = _errors(markers, rig, n, 1, supersample)
+def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3,
+           seed: int = 1, n_bodies: int = 4) -> None:
+    out, sse_true, sse_cand = _errors(markers, rig, n, seed, supersample, n_bodies)
     w, h = rig.left.image_size
     kinds = ("dot",) if markers == "dots" else ("corner", "centre")
     for kind in kinds:
@@ -207,7 +210,10 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
             tw = np.array([np.mean(v) for v in turns.values()])
             iid = np.sqrt(np.mean(np.concatenate([np.square(v) for v in turns.values()]))
                           / np.mean([len(v) for v in turns.values()]))
-            line += f"; twist {np.sqrt(np.mean(tw**2)):.4f} px (independent: {iid:.4f})"
+            per_body = [np.sqrt(np.mean([np.mean(v) ** 2 for q, v in turns.items()
+                                         if q[1] == k])) for k in range(n_bodies)]
+            line += (f"; twist {np.sqrt(np.mean(tw**2)):.4f} px (independent: {iid:.4f}; "
+                     f"per body {', '.join(f'{v:.4f}' for v in per_body)})")
         if kind == "dot":  # the vignetting's pull and the sub-pixel phase's (module doc)
             cams = (rig.left, rig.right)
             u = np.array([out[q][1] for q in keys])
@@ -238,7 +244,8 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
     if n_seeds:
         spread = []
         frames = min(n, 4)
-        runs = [_errors(markers, rig, frames, 100 + s, supersample)[0] for s in range(n_seeds)]
+        runs = [_errors(markers, rig, frames, 100 + s, supersample, n_bodies)[0]
+                for s in range(n_seeds)]
         for q in runs[0]:
             v = [r[q][0] for r in runs if q in r]
             if len(v) == n_seeds:
@@ -264,12 +271,19 @@ def main() -> None:
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), placed as bench_tracker.py --fisheye")
+    parser.add_argument("--baseline-scene", type=int, default=None, metavar="SEED",
+                        help="instead, the 2-body pendulum + helix scene of "
+                             "bench_tracker_baseline.py with this seed, default rig")
     args = parser.parse_args()
     rigs = [(f"fisheye {f:g} deg: ", fisheye_rig(f)) for f in args.fisheye] or \
         [("", default_rig()), ("", rig_720p())]
     for markers in args.markers:
         for label, rig in rigs:
             print(label, end="")
+            if args.baseline_scene is not None:
+                report(markers, default_rig(), args.frames, args.seeds, args.supersample,
+                       args.baseline_scene, 2)
+                break
             report(markers, rig, args.frames, args.seeds, args.supersample)
 
 

@@ -354,9 +354,10 @@ class BatchReprojection:
             beta: (B, 2) corner insets and twists (px).
             J: (B, 2, Q, 2, 9) the Jacobians in (dt, dtheta, beta, gamma) and, as a ninth
                 column, the residuals A (x_n - n) + beta d + gamma d' (px): overwritten but
-                for the beta and gamma columns (``inset`` d and its turn d'). (The residuals beside the Jacobian: one product
-                J^T J gives the normal equations' H and g, and one J [step, 1] the
-                residuals after a step, to first order.)
+                for the beta and gamma columns (``inset`` d and its turn d'). (The
+                residuals beside the Jacobian: one product J^T J gives the normal
+                equations' H and g, and one J [step, 1] the residuals after a step, to
+                first order.)
         """
         B, _, Q = model.shape[:3]
         RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
