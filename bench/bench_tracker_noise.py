@@ -19,12 +19,19 @@ ArUco centres) it prints, in px per image axis:
   included); ``within body``: the mean correlation of the errors of two points of one
   body in one image (dots: a part common to the body's dots); for corners ``twist``: the
   rms over (frame, body, camera) of the mean tangential error of the body's corners (the
-  inward direction turned +90 degrees: a common turn of every marker about its centre),
-  beside what independent errors would give; for dots ``outward mean``: the mean error
+  inward direction turned +90 degrees: a common turn of every marker about its centre,
+  the twist of METHODS.md eq. 20f), beside what independent errors would give, and per
+  body; for dots ``outward mean``: the mean error
   along the direction away from the principal point (vignetting pulls inward), and
   ``phase bias``: the largest mean error over 8 bins of the true point's sub-pixel
   position (per axis; a bias of the sampling, shared in y by a point's two images on a
   rig with horizontal rows);
+- for ArUco corners and centres, the rms by thirds of how each marker appears: its size
+  (the square root of its image quad's area), its slant (the angle between its normal and
+  the ray to its centre) and its centre's distance from the principal point; for centres
+  the four (body, marker, camera) series with the largest rms, with the frames they are
+  seen in, their mean error and mean slant (a marker seen in few frames is a marginal
+  detection: at the edge of view or partly hidden);
 - ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
   seeds (the part that the image noise makes; the rest is a bias of the geometry).
 
@@ -154,6 +161,26 @@ def _by_geometry(e: np.ndarray, geom: np.ndarray) -> str:
     return "; ".join(parts)
 
 
+def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarray,
+                    n: int) -> str:
+    """The rms by marker geometry; for centres the 4 (body, marker, camera) series of the
+    largest rms error too."""
+    line = (f"      {kind} rms by thirds of marker size (px), slant (deg), radius from the "
+            f"principal point (px): " + _by_geometry(e, geom))
+    if kind != "centre":
+        return line
+    series: dict[tuple, list[int]] = {}
+    for i, q in enumerate(keys):
+        series.setdefault((q[1], q[2][0], q[4]), []).append(i)
+    worst = sorted(series.items(), key=lambda kv: -_rms(e[kv[1]]))[:4]
+    return line + "\n" + (
+        f"      worst centres (body, marker, camera: frames seen of {n}, rms, mean error, "
+            "mean slant): " + "; ".join(
+                f"{b} {m} {c}: {len(ix)}, {_rms(e[ix]):.3f} px, "
+                f"({e[ix, 0].mean():+.3f}, {e[ix, 1].mean():+.3f}) px, "
+                f"{geom[ix, 1].mean():.0f} deg" for (b, m, c), ix in worst))
+
+
 def _placement(rig: StereoRig) -> dict[str, float]:
     """The scene's placement for ``rig``: ``bench_tracker.py``'s for fisheye rigs."""
     if rig.left.is_fisheye:
@@ -230,9 +257,7 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
         print(line)
         if kind != "dot":
-            print(f"      {kind} rms by thirds of marker size (px), slant (deg), radius from "
-                  f"the principal point (px): "
-                  + _by_geometry(e, np.array([out[q][2] for q in keys])))
+            print(_geometry_lines(kind, keys, e, np.array([out[q][2] for q in keys]), n))
     if sse_true:
         st = np.concatenate(sse_true)
         msg = f"      epipolar noise estimate: true pairs {_sigma(st):.4f} px"

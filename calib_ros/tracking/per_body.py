@@ -37,11 +37,6 @@ IntArray = NDArray[np.int64]
 #: no inset parameter): the inward bias measured on rendered 28-px markers
 #: (tracking.bodies module docstring).
 _CORNER_BIAS_PX = 0.2
-#: Growth of a fiducial centre's error with its marker's slant on a fisheye rig (px): the
-#: marker-frame refinement's error per image axis is sqrt(s^2 + (c tan^2 theta)^2), theta
-#: the angle between the marker's normal and the ray to its centre (METHODS.md eq. 3f;
-#: ``bench/bench_tracker_noise.py --fisheye 150 190 --markers aruco``).
-_SLANT_PX = 0.14
 
 
 class PerBodyFits:
@@ -144,7 +139,6 @@ class PerBodyFits:
         Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
         obs = StereoObservations(Xl, uvl, Xr, uvr)
         bias = o.bias_floor_px
-        corner_obs = body.point_mode == "corners"
         if body.point_mode == "center" and obs.n < 6:
             # Few markers in view: their corners (4 per marker) constrain the pose where
             # the centres cannot; corners carry the refined-corner bias (module docstring
@@ -154,7 +148,6 @@ class PerBodyFits:
             obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
             pl, pr = cl[2], cr[2]
             bias = max(bias, _CORNER_BIAS_PX)
-            corner_obs = True
         if obs.n < 4:
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
@@ -164,12 +157,7 @@ class PerBodyFits:
         starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
-        extra = None
-        if self.left.is_fisheye:  # each marker's slant term, per camera (eq. 3f)
-            sl, sr = (self._slant_variance(k, p // 4 if corner_obs else p) for p in (pl, pr))
-            if sl is not None and sr is not None:
-                extra = (sl[:, 0], sr[:, 1])
-        fit, error = self._best_reprojection_fit(obs, starts, sigma, bias, extra)
+        fit, error = self._best_reprojection_fit(obs, starts, sigma, bias)
         if fit is None:
             return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
@@ -266,8 +254,7 @@ class PerBodyFits:
 
     def _best_reprojection_fit(self, obs: StereoObservations,
                                starts: list[tuple[FloatArray, FloatArray, float | None]],
-                               sigma: float, bias: float,
-                               extra: tuple[FloatArray, FloatArray] | None = None
+                               sigma: float, bias: float
                                ) -> tuple[ReprojectionPose | None, str]:
         """The best per-body reprojection fit over ``starts``.
 
@@ -278,8 +265,6 @@ class PerBodyFits:
             starts: ``(R0, t0, screen_px)`` per start (:meth:`_reprojection_starts`).
             sigma: the pixel noise (px).
             bias: the noise model's bias floor (px).
-            extra: per observation (left, right), variances added to its noise (px^2;
-                ``StereoReprojection.fit``'s ``extra_px2``).
 
         Returns:
             The best fit (None when every start failed) and the last failure's message.
@@ -291,8 +276,7 @@ class PerBodyFits:
         for R0, t0, screen in starts:
             try:
                 f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
-                                           k_sigma=o.k_sigma, screen_px=screen,
-                                           extra_px2=extra)
+                                           k_sigma=o.k_sigma, screen_px=screen)
             except CalibError as err:
                 error = str(err)
                 continue
@@ -327,17 +311,10 @@ class PerBodyFits:
         model = body.points[rows]
         # The noise model with the detector's bias floor: s^2 = sigma^2 + b^2 instead of
         # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
-        # section 7a; the triangulated covariances scale with the pixel variance), and on
-        # a fisheye rig each marker's slant term (eq. 3f)
+        # section 7a; the triangulated covariances scale with the pixel variance).
         inflate = self._bias_factor(body, k)
-        slant = self._slant_variance(
-            k, pid // 4 if body.point_mode == "corners" else pid) \
-            if self.left.is_fisheye and body.kind != "dots" else None
-        # (a triangulated point's covariance weighs its two images alike: their mean)
-        scale = inflate if slant is None else \
-            (inflate + slant.mean(axis=1) / self._sigma2)[:, None, None]
         try:
-            fit = fit_rigid_robust(model, X, covariances=C * scale, k_sigma=o.k_sigma)
+            fit = fit_rigid_robust(model, X, covariances=C * inflate, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
             return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
         except CalibError as err:  # solver failure: never a pose
@@ -362,32 +339,6 @@ class PerBodyFits:
             self._pool_reprojection(k, chi * self._sigma2 * inflate, dof)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
                           fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
-
-    def _slant_variance(self, k: int, marker_ids: IntArray) -> FloatArray | None:
-        """(N, 2) the slant terms (c tan^2 theta)^2 of body ``k``'s points (px^2, eq. 3f).
-
-        Per point and camera (left, right), theta from the body's last pose (left camera
-        frame) for the point's marker; None without a pose.
-
-        Args:
-            k: body index (a fiducial body).
-            marker_ids: (N,) the marker of each point.
-        """
-        last = self._last_pose[k]
-        if last is None:
-            return None
-        _, R, t = last
-        corners = np.array([self._corner_model[k][int(m)] for m in marker_ids])  # (N, 4, 3)
-        centre = corners.mean(axis=1) @ R.T + t
-        normal = np.cross(corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 1]) @ R.T
-        out = np.zeros((len(marker_ids), 2))
-        for c, (ray, n) in enumerate(((centre, normal),
-                                      (centre @ self.R.T + self.T, normal @ self.R.T))):
-            cos2 = np.einsum("ij,ij->i", ray, n) ** 2 / (
-                np.einsum("ij,ij->i", ray, ray) * np.einsum("ij,ij->i", n, n))
-            tan2 = (1.0 - cos2) / np.maximum(cos2, 1e-6)
-            out[:, c] = (_SLANT_PX * tan2) ** 2
-        return out
 
     def _bias_factor(self, body: Body, k: int | None = None) -> float:
         """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""

@@ -172,8 +172,7 @@ class StereoReprojection:
 
     def fit(self, obs: StereoObservations, R0: FloatArray, t0: FloatArray, *,
             sigma_px: float, bias_px: float = 0.0, k_sigma: float = 3.0,
-            iterations: int = 8, screen_px: float | None = None,
-            extra_px2: tuple[FloatArray, FloatArray] | None = None) -> ReprojectionPose:
+            iterations: int = 8, screen_px: float | None = None) -> ReprojectionPose:
         """ML pose from ``obs`` starting at (R0, t0) (module docstring).
 
         Args:
@@ -189,10 +188,6 @@ class StereoReprojection:
                 triangulated in both cameras, robust to outliers), image points farther
                 than this from their projection at the start are left out from the first
                 pass (an outlier can otherwise pull a pose of few points onto itself).
-            extra_px2: per observation (left, right), a variance (px^2) added to
-                s^2 = sigma_px^2 + bias_px^2 (e.g. a marker's slant term on a fisheye,
-                METHODS.md eq. 3f): each residual weighed by 1 / (s^2 + extra), for the
-                fit, the outlier test, the chi-square and the covariance alike.
 
         Raises:
             NotEnoughPointsError: fewer than 4 image points (8 equations for 6 unknowns).
@@ -205,10 +200,7 @@ class StereoReprojection:
         if unit is None:  # the chi-square(2) quantile of the k-sigma tail, once per k
             unit = float(chi2.isf(2.0 * chi2.sf(k_sigma**2, 1), 2))
             self._r2_unit[k_sigma] = unit
-        var = [np.full(len(obs.uv_left), s2), np.full(len(obs.uv_right), s2)] \
-            if extra_px2 is None else [s2 + np.asarray(v, float) for v in extra_px2]
-        w = None if extra_px2 is None else [s2 / v for v in var]  # (1 where extra is 0)
-        r2_max = [unit * v for v in var]
+        r2_max = unit * s2
         keep = [np.ones(len(obs.uv_left), bool), np.ones(len(obs.uv_right), bool)]
         data = [(obs.model_left, obs.uv_left), (obs.model_right, obs.uv_right)]
         R, t = np.array(R0, float), np.array(t0, float)
@@ -218,8 +210,8 @@ class StereoReprojection:
             if sum(int(k.sum()) for k in near) >= 4:
                 keep = near
         for _ in range(3):  # fit, reject, refit (until the inlier set is stable)
-            R, t, H, res = self._gauss_newton(data, keep, R, t, iterations, w)
-            new = [np.sum(r**2, axis=1) <= m for r, m in zip(res, r2_max, strict=True)]
+            R, t, H, res = self._gauss_newton(data, keep, R, t, iterations)
+            new = [np.sum(r**2, axis=1) <= r2_max for r in res]
             if all(np.array_equal(a, b) for a, b in zip(new, keep, strict=True)):
                 break
             if sum(int(k.sum()) for k in new) < 4:
@@ -230,19 +222,15 @@ class StereoReprojection:
             raise NotEnoughPointsError(f"{n_in} image points left after outlier rejection")
         cov = covariance_from_information(H, s2, what="the pose")
         rr = np.concatenate([r[k] for r, k in zip(res, keep, strict=True)])
-        chi = float(np.sum(np.concatenate([np.sum(r[k] ** 2, axis=1) / v[k] for r, k, v in
-                                           zip(res, keep, var, strict=True)])))
+        chi = float(np.sum(rr**2) / s2)
         return ReprojectionPose(R, t, cov, chi, 2 * n_in - 6, keep[0], keep[1],
                                 float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))))
 
     def _gauss_newton(self, data: Sequence[tuple[FloatArray, FloatArray]],
                       keep: Sequence[BoolArray], R: FloatArray, t: FloatArray,
-                      iterations: int, weights: Sequence[FloatArray] | None = None
-                      ) -> tuple[FloatArray, FloatArray, FloatArray, list[FloatArray]]:
-        """Steps on the kept points; returns R, t, J^T W J there and all residuals.
-
-        ``weights``: per camera, each observation's weight s^2 / var (None: all 1).
-        """
+                      iterations: int) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                list[FloatArray]]:
+        """Steps on the kept points; returns R, t, J^T J there and all residuals."""
         for it in range(iterations + 1):
             H = np.zeros((6, 6))
             g = np.zeros(6)
@@ -254,13 +242,8 @@ class StereoReprojection:
                 res, J = self._camera_terms(cam, X, uv, R, t)
                 res_all.append(res)
                 Jk = J[k].reshape(-1, 6)
-                if weights is None:
-                    H += Jk.T @ Jk
-                    g += Jk.T @ res[k].reshape(-1)
-                else:
-                    Jw = Jk * np.repeat(weights[cam][k], 2)[:, None]
-                    H += Jw.T @ Jk
-                    g += Jw.T @ res[k].reshape(-1)
+                H += Jk.T @ Jk
+                g += Jk.T @ res[k].reshape(-1)
             if it == iterations:
                 break
             try:
