@@ -28,7 +28,8 @@ ArUco centres) it prints, in px per image axis:
   rig with horizontal rows);
 - for ArUco corners and centres, the rms by thirds of how each marker appears: its size
   (the square root of its image quad's area), its slant (the angle between its normal and
-  the ray to its centre) and its centre's distance from the principal point; for centres
+  the ray to its centre), its centre's distance from the principal point and its
+  clearance (how near another marker's image or the border is, in cells); for centres
   the four (body, marker, camera) series with the largest rms, with the frames they are
   seen in, their mean error and mean slant (a marker seen in few frames is a marginal
   detection: at the edge of view or partly hidden);
@@ -48,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 
+import cv2
 import numpy as np
 from bench_tracker import rig_720p
 
@@ -116,7 +118,8 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
                     Xc = (X @ s.R.T + s.position) @ Rc.T + Tc
                     uv = cam.project(Xc)
                     obs = np.vstack([det.corners[w[0]], cen[w[0]]])
-                    geom = _marker_geometry(cam, Xc, uv, Rc @ s.R @ m.R_body_marker[:, 2])
+                    geom = (*_marker_geometry(cam, Xc, uv, Rc @ s.R @ m.R_body_marker[:, 2]),
+                            _clearance(det.corners, w[0], img.shape))
                     for j in range(5):
                         kind = "centre" if j == 4 else "corner"
                         inward = uv[4] - uv[j]
@@ -150,14 +153,35 @@ def _marker_geometry(cam, Xc: np.ndarray, uv: np.ndarray, normal: np.ndarray
     return size, slant, float(np.hypot(uv[4, 0] - cam.cx, uv[4, 1] - cam.cy))
 
 
+def _clearance(corners: np.ndarray, i: int, shape: tuple[int, ...]) -> float:
+    """How far detected marker ``i``'s quad is from the others' and the image border, in
+    cells of the marker (its mean side / 6: a 4x4 marker with its black border): the
+    nearest of its corners to another quad or the border, and of another's corners to it."""
+    q = corners[i].astype(np.float32)
+    cell = float(np.mean(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1))) / 6.0
+    h, w = shape[:2]
+    d = float(min(q[:, 0].min(), q[:, 1].min(), w - 1 - q[:, 0].max(), h - 1 - q[:, 1].max()))
+    for j, other in enumerate(corners):
+        if j == i:
+            continue
+        o = other.astype(np.float32)
+        for a, b in ((q, o), (o, q)):
+            for p in a:
+                d = min(d, -cv2.pointPolygonTest(b.reshape(-1, 1, 2), (float(p[0]), float(p[1])),
+                                                 True))
+    return d / cell
+
+
 def _by_geometry(e: np.ndarray, geom: np.ndarray) -> str:
-    """RMS of (N, 2) errors in thirds of each of the (N, 3) geometry columns."""
+    """RMS of (N, 2) errors in thirds of each of the (N, 4) geometry columns."""
     parts = []
-    for j, name in enumerate(("size", "slant", "radius")):
+    for j, name in enumerate(("size", "slant", "radius", "clearance")):
+        digits = 1 if name == "clearance" else 0
         edges = np.quantile(geom[:, j], [0, 1 / 3, 2 / 3, 1])
         bins = np.clip(np.searchsorted(edges, geom[:, j], side="right") - 1, 0, 2)
         parts.append(f"{name} " + ", ".join(
-            f"{edges[b]:.0f}-{edges[b + 1]:.0f}: {_rms(e[bins == b]):.3f}" for b in range(3)))
+            f"{edges[b]:.{digits}f}-{edges[b + 1]:.{digits}f}: {_rms(e[bins == b]):.3f}"
+            for b in range(3)))
     return "; ".join(parts)
 
 
@@ -166,7 +190,7 @@ def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarra
     """The rms by marker geometry; for centres the 4 (body, marker, camera) series of the
     largest rms error too."""
     line = (f"      {kind} rms by thirds of marker size (px), slant (deg), radius from the "
-            f"principal point (px): " + _by_geometry(e, geom))
+            f"principal point (px), clearance (cells): " + _by_geometry(e, geom))
     if kind != "centre":
         return line
     series: dict[tuple, list[int]] = {}
@@ -178,7 +202,8 @@ def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarra
             "mean slant): " + "; ".join(
                 f"{b} {m} {c}: {len(ix)}, {_rms(e[ix]):.3f} px, "
                 f"({e[ix, 0].mean():+.3f}, {e[ix, 1].mean():+.3f}) px, "
-                f"{geom[ix, 1].mean():.0f} deg" for (b, m, c), ix in worst))
+                f"{geom[ix, 1].mean():.0f} deg, clearance {geom[ix, 3].min():.1f} cells"
+                for (b, m, c), ix in worst))
 
 
 def _placement(rig: StereoRig) -> dict[str, float]:
