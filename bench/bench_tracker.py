@@ -29,7 +29,8 @@ frame, the numpy ones among them (numpy's Python functions, its C functions and 
 methods; arithmetic operators on arrays are not function calls, so not counted), the
 functions taking the most time, and from one more pass without the profiler the CPU per
 frame of the main parts (each timed around its calls).
-``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor.
+``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor,
+``--dot-disc-offset`` the dot centroids moved to the image of the disc's centre (eq. 3f).
 """
 
 from __future__ import annotations
@@ -183,13 +184,14 @@ def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) 
 
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
         spread: float = 1.0, profile: bool = False,
-        dot_bias_floor_px: float | None = None) -> None:
+        dot_bias_floor_px: float | None = None, dot_disc_offset: bool = False) -> None:
     scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
                            distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
+    floor = {} if dot_bias_floor_px is None else {"dot_bias_floor_px": dot_bias_floor_px}
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
-                      options=TrackerOptions(mode="causal") if dot_bias_floor_px is None
-                      else TrackerOptions(mode="causal", dot_bias_floor_px=dot_bias_floor_px))
+                      options=TrackerOptions(mode="causal", dot_disc_offset=dot_disc_offset,
+                                             **floor))
     tracker.clock = time.thread_time  # CPU time of this thread: other processes don't count
     times, err2, pred2, tracked = [], [], [], 0
     nees: list[list[float]] = [[] for _ in scene.bodies]
@@ -243,6 +245,8 @@ def main() -> None:
                              "tracking --lens equidistant` places it")
     parser.add_argument("--dot-bias-floor", type=float, default=None, metavar="PX",
                         help="TrackerOptions.dot_bias_floor_px (default: the tracker's)")
+    parser.add_argument("--dot-disc-offset", action="store_true",
+                        help="TrackerOptions.dot_disc_offset (METHODS.md eq. 3f)")
     parser.add_argument("--markers", nargs="+", default=["aruco", "dots"])
     parser.add_argument("--profile", action="store_true",
                         help="profile the ArUco 640x480 case beyond detection (docstring)")
@@ -252,11 +256,12 @@ def main() -> None:
             for fov in args.fisheye:
                 print(f"fisheye {fov:g} deg:", end=" ")
                 run(markers, fisheye_rig(fov), args.frames, distance_m=FISHEYE_DISTANCE_M,
-                    spread=FISHEYE_SPREAD, dot_bias_floor_px=args.dot_bias_floor)
+                    spread=FISHEYE_SPREAD, dot_bias_floor_px=args.dot_bias_floor,
+                    dot_disc_offset=args.dot_disc_offset)
             continue
         for rig in (default_rig(), rig_720p()):
             run(markers, rig, args.frames, profile=args.profile,
-                dot_bias_floor_px=args.dot_bias_floor)
+                dot_bias_floor_px=args.dot_bias_floor, dot_disc_offset=args.dot_disc_offset)
 
 
 if __name__ == "__main__":

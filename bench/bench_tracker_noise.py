@@ -42,6 +42,7 @@ import argparse
 import numpy as np
 from bench_tracker import rig_720p
 
+from calib_ros.core.camera import CameraModel
 from calib_ros.synth.render import RenderOptions
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
@@ -55,12 +56,18 @@ from calib_ros.tracking.markers import (
 )
 
 K_SIGMA = 3.0
+#: a dot whose nearest other dot's image is closer than this many diameters (centre to
+#: centre) is "crowded" (the plates are 1.7 diameters wide: their surrounds overlap)
+NEAR_DIAMETERS = 2.5
 
 
-def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3
+def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3,
+            disc_offset: bool = False
             ) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
     """Per (frame, point, camera) the detection error and the inward unit vector (corners).
 
+    Dots are detected as the tracker detects them by default (centroids), with
+    ``disc_offset`` moved to the image of the disc's centre (``detect_dots(camera=)``, eq. 3f).
     Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
     (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
     """
@@ -82,20 +89,31 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
         for c, (img, cam) in enumerate(zip(images, (rig.left, rig.right), strict=True)):
             Rc, Tc = poses[c]
             if markers == "dots":
-                D = detect_dots(img).centers
+                det_dots = detect_dots(img, camera=cam if disc_offset else None)
+                D, areas = det_dots.centers, det_dots.areas_px
                 dots.append(D)
             else:
                 det = detect_fiducials(img, "DICT_4X4_50", camera=cam)
                 cen = det.centers_for(cam)
+            if markers == "dots":  # every dot's true image, for the neighbour distances
+                every = np.vstack([cam.project((b.points @ scene.state(i, k).R.T
+                                                + scene.state(i, k).position) @ Rc.T + Tc)
+                                   for k, b in enumerate(scene.bodies)])
             for k, b in enumerate(scene.bodies):
                 s = scene.state(i, k)
                 if markers == "dots":
-                    uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
+                    Xc = (b.points @ s.R.T + s.position) @ Rc.T + Tc
+                    uv = cam.project(Xc)
                     for j, u in enumerate(uv):
                         d = np.linalg.norm(D - u, axis=1)
                         if len(d) and d.min() < 1.0:
                             found[c][(k, j, "dot")] = D[d.argmin()]
-                            out[(i, k, j, "dot", c)] = (D[d.argmin()] - u, u)
+                            gaps = np.linalg.norm(every - u, axis=1)
+                            gap = np.sort(gaps)[1] / (2 * np.sqrt(areas[d.argmin()] / np.pi))
+                            theta = np.degrees(np.arctan2(np.hypot(*Xc[j, :2]), Xc[j, 2]))
+                            out[(i, k, j, "dot", c)] = (
+                                D[d.argmin()] - u, u,
+                                (gap, theta, _disc_offset(cam, Xc[j], b.dot_diameter_m)))
                     continue
                 for m in b.markers:
                     w = np.flatnonzero(det.ids == m.marker_id)
@@ -124,6 +142,35 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
     return out, sse_true, sse_cand
 
 
+def _disc_offset(cam: CameraModel, X: np.ndarray, diameter_m: float) -> np.ndarray:
+    """(2,) the centroid of a disc's image minus the image of its centre (px).
+
+    The disc at ``X`` (camera frame, m) faces the camera (as the scenes render dots); its
+    image's centroid is the mean of the projections of a 41 x 41 grid on the disc, each
+    weighted by the image area of its cell (the determinant of the projection's Jacobian,
+    by central differences): the geometric offset of a centroid from the centre's image
+    (perspective and lens, the second-order term of the projection across the dot).
+    """
+    n = X / np.linalg.norm(X)
+    e1 = np.cross(n, [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    r = 0.5 * diameter_m
+    g = np.linspace(-r, r, 41)
+    a, b = (v.ravel() for v in np.meshgrid(g, g))
+    inside = a * a + b * b <= r * r
+    a, b = a[inside], b[inside]
+    h = 1e-3 * r
+
+    def proj(da: float, db: float) -> np.ndarray:
+        return cam.project(X + np.outer(a + da, e1) + np.outer(b + db, e2))
+
+    Ja = (proj(h, 0) - proj(-h, 0)) / (2 * h)
+    Jb = (proj(0, h) - proj(0, -h)) / (2 * h)
+    w = np.abs(Ja[:, 0] * Jb[:, 1] - Ja[:, 1] * Jb[:, 0])
+    return (w[:, None] * proj(0, 0)).sum(0) / w.sum() - cam.project(X[None])[0]
+
+
 def _placement(rig: StereoRig) -> dict[str, float]:
     """The scene's placement for ``rig``: ``bench_tracker.py``'s for fisheye rigs."""
     if rig.left.is_fisheye:
@@ -138,8 +185,9 @@ def _sigma(sse: np.ndarray, trim: bool = False) -> float:
     return float(np.sqrt(s2))
 
 
-def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3) -> None:
-    out, sse_true, sse_cand = _errors(markers, rig, n, 1, supersample)
+def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3,
+           disc_offset: bool = False) -> None:
+    out, sse_true, sse_cand = _errors(markers, rig, n, 1, supersample, disc_offset)
     w, h = rig.left.image_size
     kinds = ("dot",) if markers == "dots" else ("corner", "centre")
     for kind in kinds:
@@ -191,6 +239,22 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
                        if (bins[:, a] == b_).any())
             line += (f"; outward mean {np.einsum('ij,ij->i', e, out_dir).mean():+.4f} px, "
                      f"phase bias {lock:.4f} px")
+            extra = np.array([out[q][2][:2] for q in keys])
+            geo = np.array([out[q][2][2] for q in keys])
+            gap, theta = extra[:, 0], extra[:, 1]
+            near = gap < NEAR_DIAMETERS
+            line += (f"\n      geometry: centroid of a disc's image vs its centre's image rms "
+                     f"{_rms(geo):.4f} px (max {np.abs(geo).max():.4f}; "
+                     + ("removed by eq. 3f" if disc_offset else "in the errors") + ") by off-axis "
+                     "angle: " + ", ".join(
+                         f"{lo}-{hi} deg {_rms(e[m]):.4f} px (geometry {_rms(geo[m]):.4f},"
+                         f" n {m.sum()})" for lo, hi in ((0, 30), (30, 60), (60, 100))
+                         if (m := (theta >= lo) & (theta < hi)).any())
+                     + f"\n      neighbours: {near.sum()} of {len(e)} detections have another "
+                     f"dot's image within {NEAR_DIAMETERS:g} diameters: rms "
+                     + (f"{_rms(e[near]):.4f} px (max {np.abs(e[near]).max():.3f})"
+                        if near.any() else "-")
+                     + f", the others {_rms(e[~near]):.4f} px (max {np.abs(e[~near]).max():.3f})")
         line += (f"; common (x, y) {common[0]:.4f} {common[1]:.4f} px "
                  f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
@@ -206,7 +270,8 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
     if n_seeds:
         spread = []
         frames = min(n, 4)
-        runs = [_errors(markers, rig, frames, 100 + s, supersample)[0] for s in range(n_seeds)]
+        runs = [_errors(markers, rig, frames, 100 + s, supersample, disc_offset)[0]
+                for s in range(n_seeds)]
         for q in runs[0]:
             v = [r[q][0] for r in runs if q in r]
             if len(v) == n_seeds:
@@ -229,6 +294,8 @@ def main() -> None:
     parser.add_argument("--markers", nargs="+", default=["dots", "aruco"])
     parser.add_argument("--supersample", type=int, default=3,
                         help="render samples per pixel side (the scenes' default 3)")
+    parser.add_argument("--dot-disc-offset", action="store_true",
+                        help="dot centroids moved to the image of the disc's centre (eq. 3f)")
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), placed as bench_tracker.py --fisheye")
@@ -238,7 +305,8 @@ def main() -> None:
     for markers in args.markers:
         for label, rig in rigs:
             print(label, end="")
-            report(markers, rig, args.frames, args.seeds, args.supersample)
+            report(markers, rig, args.frames, args.seeds, args.supersample,
+                   args.dot_disc_offset)
 
 
 if __name__ == "__main__":

@@ -50,6 +50,12 @@ class RenderOptions:
 
     Attributes:
         supersample: sub-pixel samples per pixel side (S x S samples, area-averaged).
+        jitter_seed: None (default): every pixel takes the same S x S "n-rooks" sample
+            pattern; an integer: each pixel its own multi-jittered pattern (one sample per
+            stratum and per row and column of the S^2 x S^2 sub-grid, placed at random
+            within them), drawn once per camera from this seed. The fixed pattern's
+            coverage errors repeat with an edge's sub-pixel phase, which the two images of
+            a point share in y; the jittered ones are independent from pixel to pixel.
         blur_sigma_px: Gaussian defocus blur, standard deviation in pixels (0 = off).
         noise_sigma: additive Gaussian noise, standard deviation in grey levels (0..255).
         exposure: multiplies the radiance before the gamma curve.
@@ -65,6 +71,7 @@ class RenderOptions:
     """
 
     supersample: int = 3
+    jitter_seed: int | None = None
     blur_sigma_px: float = 0.0
     noise_sigma: float = 0.0
     exposure: float = 1.0
@@ -82,6 +89,10 @@ class RenderOptions:
         if not 1 <= int(self.supersample) <= 8:
             raise InputError(f"supersample must be 1 to 8 samples per pixel side, "
                              f"got {self.supersample}")
+        if self.jitter_seed is not None and not (isinstance(self.jitter_seed, int)
+                                                 and self.jitter_seed >= 0):
+            raise InputError(f"jitter_seed must be None or an integer >= 0, "
+                             f"got {self.jitter_seed!r}")
         for name in ("blur_sigma_px", "noise_sigma", "vignetting", "background_texture"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
@@ -169,34 +180,69 @@ def _remember(cache: dict[tuple[object, ...], _V], key: tuple[object, ...], valu
     cache[key] = value
 
 
-def _ray_grid(camera: CameraModel, S: int) -> _RayGrid:
+def _sample_offsets(S: int, h: int, w: int, jitter_seed: int | None
+                    ) -> tuple[FloatArray, FloatArray]:
+    """Return the sub-pixel sample offsets (from the pixel centre) of every pixel.
+
+    Sample (i, j) (row i, column j of the S x S strata) of pixel (u, v) sits at
+    u - 0.5 + (j S + p + e) / S^2, v - 0.5 + (i S + q + f) / S^2 (pixel (0, 0) is the centre
+    of the top-left pixel). Without a seed p = i, q = j and e = f = 0.5: one sample per
+    stratum of the pixel's unit square and all S^2 samples on distinct columns and rows
+    ("n-rooks"), the same in every pixel. A regular grid would see an axis-aligned edge in
+    only S steps (edge positions quantized to 1 / S px, which biases sub-pixel corners by up
+    to 1 / (2 S) px); n-rooks resolves it in S^2 steps. With a seed, p (for each column j a
+    permutation of 0..S-1 over i), q (for each row i one over j) and e, f (uniform in
+    [0, 1)) are drawn per pixel: multi-jittered sampling (Chiu, Shirley and Wang 1994),
+    still one sample per stratum, row and column, its coverage errors no longer repeating
+    from pixel to pixel.
+
+    Args:
+        S: supersampling factor.
+        h: image height (px).
+        w: image width (px).
+        jitter_seed: None for the fixed n-rooks pattern, else the seed of the jitter.
+
+    Returns:
+        (dx, dy), each (h, S, w, S): the offsets of sample (i, j) of pixel (v, u) at
+        [v, i, u, j] (the row-major (h*S, w*S) sub-pixel layout).
+    """
+    i, j = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
+    if jitter_seed is None:
+        dx = (j * S + i + 0.5) / S**2 - 0.5  # (S, S) offsets of sample (i, j)
+        dy = (i * S + j + 0.5) / S**2 - 0.5
+        shape = (h, S, w, S)
+        return (np.broadcast_to(dx[None, :, None, :], shape),
+                np.broadcast_to(dy[None, :, None, :], shape))
+    rng = np.random.default_rng([int(jitter_seed), S, h, w])
+    ranks = np.broadcast_to(np.arange(S), (h, w, S, S))
+    p = rng.permuted(ranks, axis=-1).swapaxes(-1, -2)  # p[..., i, j]: a permutation over i
+    q = rng.permuted(ranks, axis=-1)  # q[..., i, j]: a permutation over j
+    e, f = rng.random((2, h, w, S, S))
+    dx = (j * S + p + e) / S**2 - 0.5  # (h, w, S, S)
+    dy = (i * S + q + f) / S**2 - 0.5
+    return dx.transpose(0, 2, 1, 3), dy.transpose(0, 2, 1, 3)
+
+
+def _ray_grid(camera: CameraModel, S: int, jitter_seed: int | None = None) -> _RayGrid:
     """Return the (cached) rays of every sub-pixel sample of a camera.
 
     Args:
         camera: the camera.
-        S: supersampling factor (S x S "n-rooks" samples per pixel).
+        S: supersampling factor (S x S samples per pixel, :func:`_sample_offsets`).
+        jitter_seed: :attr:`RenderOptions.jitter_seed`.
 
     Returns:
         The (H*S, W*S) ray grid; pinhole grids carry the per-tile ray bounds, fisheye
         grids unit rays (``z`` set) instead.
     """
-    key = (*_camera_key(camera), S)
+    key = (*_camera_key(camera), S, jitter_seed)
     grid = _RAY_CACHE.get(key)
     if grid is not None:
         return grid
     w, h = camera.image_size
-    # Sample (i, j) (row i, column j of the S x S strata) of pixel (u, v) sits at
-    # u - 0.5 + (j S + i + 0.5) / S^2, v - 0.5 + (i S + j + 0.5) / S^2: one sample per
-    # stratum of the pixel's unit square (pixel (0, 0) is the centre of the top-left pixel),
-    # and all S^2 samples on distinct columns and rows ("n-rooks"). A regular grid would see
-    # an axis-aligned edge in only S steps (edge positions quantized to 1 / S px, which biases
-    # sub-pixel corners by up to 1 / (2 S) px); n-rooks resolves it in S^2 steps.
-    i, j = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
-    dx = (j * S + i + 0.5) / S**2 - 0.5  # (S, S) offsets of sample (i, j)
-    dy = (i * S + j + 0.5) / S**2 - 0.5
-    U = np.arange(w, dtype=float)[None, None, :, None] + dx[None, :, None, :]
-    V = np.arange(h, dtype=float)[:, None, None, None] + dy[None, :, None, :]
-    U, V = np.broadcast_arrays(U, V)  # (h, S, w, S): row-major (h*S, w*S) sub-pixel layout
+    dx, dy = _sample_offsets(S, h, w, jitter_seed)
+    U = np.arange(w, dtype=float)[None, None, :, None] + dx
+    V = np.arange(h, dtype=float)[:, None, None, None] + dy
     if camera.is_fisheye:  # unit rays (METHODS.md eq. 1f inverted), any direction
         rays = camera.unproject(np.stack([U.ravel(), V.ravel()], axis=1)).astype(np.float32)
         grid = _RayGrid(rays[:, 0].reshape(h * S, w * S), rays[:, 1].reshape(h * S, w * S),
@@ -237,12 +283,12 @@ def _background(camera: CameraModel, options: RenderOptions, S: int) -> NDArray[
     Returns:
         (H*S, W*S) float32 radiance.
     """
-    key = (*_camera_key(camera), S, options.background_level, options.background_texture,
-           options.background_seed, "bg")
+    key = (*_camera_key(camera), S, options.jitter_seed, options.background_level,
+           options.background_texture, options.background_seed, "bg")
     bg = _PIXEL_CACHE.get(key)
     if bg is not None:
         return bg
-    grid = _ray_grid(camera, S)
+    grid = _ray_grid(camera, S, options.jitter_seed)
     rs = np.random.default_rng(options.background_seed)
     x = np.nan_to_num(grid.x.astype(np.float64))
     y = np.nan_to_num(grid.y.astype(np.float64))
@@ -430,7 +476,7 @@ def render_radiance(camera: CameraModel, target: Target, R_cam_target: FloatArra
         (H, W) float32 radiance.
     """
     S = int(options.supersample)
-    grid = _ray_grid(camera, S)
+    grid = _ray_grid(camera, S, options.jitter_seed)
     value = _background(camera, options, S).copy()
     depth = np.full(value.shape, np.inf, dtype=np.float32)
     R = np.asarray(R_cam_target, float).reshape(3, 3)

@@ -447,10 +447,65 @@ def _dot_centres(gray: NDArray[np.uint8], labels: NDArray[np.integer], label: In
     return out
 
 
+def disc_image_offset(camera: CameraModel, uv: FloatArray, area_px: FloatArray) -> FloatArray:
+    """The centroid of a round marker's image minus the image of its centre (METHODS eq. 3f).
+
+    A disc facing the camera (or a sphere: its outline is the same cone of rays) of angular
+    radius beta is imaged as a region whose centroid is not the image of its centre: the
+    projection's second-order term across the dot (perspective: f beta^2 sec^2(a) tan(a)
+    outward for a pinhole at a off the axis; the lens distortion's curvature). Per dot, the
+    outline of a cone of small half-angle rho0 about the ray of ``uv`` is projected (48
+    points), its polygon's area A0 and centroid offset g0 taken (shoelace formula); the cone
+    of the dot's area ``area_px`` has rho^2 = rho0^2 area / A0, and the offset, second order
+    in rho, is g0 area / A0. Hand-written: OpenCV has no lens-aware region centroid.
+
+    Args:
+        camera: the camera of the image.
+        uv: (N, 2) dot centroids (px).
+        area_px: (N,) their image areas (px^2).
+
+    Returns:
+        (N, 2) offsets (px) to subtract from the centroids; 0 where a ray, area or
+        projection is not finite.
+    """
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if camera.is_fisheye:
+        n = camera.unproject(uv)
+    else:  # (OpenCV's few iterations: the offset varies slowly, a ray near the dot's will do)
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.D).reshape(-1, 2)
+        n = np.column_stack([xy, np.ones(len(xy))])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ok = np.isfinite(n).all(axis=1) & np.isfinite(area_px) & (area_px > 0)
+    out = np.zeros_like(uv)
+    if not ok.any():
+        return out
+    n = n[ok]
+    e1 = np.cross(n, np.where(np.abs(n[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]]))
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(n, e1)
+    rho0 = 1e-3
+    t = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    ring = n[:, None] + rho0 * (np.cos(t)[None, :, None] * e1[:, None]
+                                + np.sin(t)[None, :, None] * e2[:, None])
+    q = camera.project(ring.reshape(-1, 3)).reshape(len(n), len(t), 2)
+    c = camera.project(n)
+    x, y = q[..., 0] - c[:, None, 0], q[..., 1] - c[:, None, 1]  # about the centre's image
+    x1, y1 = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    cross = x * y1 - x1 * y
+    A0 = 0.5 * cross.sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g0 = np.stack([((x + x1) * cross).sum(1), ((y + y1) * cross).sum(1)], -1) \
+            / (6 * A0[:, None])
+        g = g0 * (area_px[ok] / np.abs(A0))[:, None]
+    out[ok] = np.where(np.isfinite(g), g, 0.0)
+    return out
+
+
 def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
                 min_area_px: int = 6, max_area_px: int = 5000, min_contrast: float = 40.0,
                 threshold: float | None = None, min_fill: float = 0.45,
-                max_aspect: float = 2.5, max_dots: int = 200) -> DotDetections:
+                max_aspect: float = 2.5, max_dots: int = 200,
+                camera: CameraModel | None = None) -> DotDetections:
     """Bright (or dark) round blobs with sub-pixel centres.
 
     The threshold (default) is halfway between the image's median grey level (the scene)
@@ -472,6 +527,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
         max_aspect: largest bounding-box aspect ratio.
         max_dots: more accepted blobs than this means a noise-like image (no dots are
             returned, ``overflow`` is set): matching them would be quadratic in their number.
+        camera: the image's camera: each centroid is then moved to the image of the dot's
+            centre (:func:`disc_image_offset`, METHODS.md eq. 3f); None: the centroids.
 
     Returns:
         DotDetections sorted by row then column.
@@ -504,6 +561,8 @@ def detect_dots(image: NDArray[np.generic], *, polarity: str = "bright",
     a = area[k].astype(np.float64)
     c = _dot_centres(gray, np.asarray(labels), k + 1, centroids[1:][k].astype(np.float64),
                      0.5 * np.maximum(w[k], h[k]))
+    if camera is not None:
+        c = c - disc_image_offset(camera, c, a)
     order = np.lexsort((c[:, 0], c[:, 1]))
     return DotDetections(c[order], a[order], t)
 
@@ -811,6 +870,7 @@ __all__ = [
     "StereoCandidates",
     "detect_dots",
     "detect_fiducials",
+    "disc_image_offset",
     "label_dots",
     "refine_in_marker_frame",
 ]

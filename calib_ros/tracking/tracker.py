@@ -319,10 +319,13 @@ class Tracker(BatchedFiducials, PerBodyFits):
         fid = {d: (detect_fiducials(gl, d, refine_win_px=o.refine_win_px, camera=self.left),
                    detect_fiducials(gr, d, refine_win_px=o.refine_win_px, camera=self.right))
                for d in self._dictionaries}
+        disc = o.dot_disc_offset
         dots = {p: (detect_dots(gl, polarity=p, min_area_px=o.dot_min_area_px,
-                                max_area_px=o.dot_max_area_px),
+                                max_area_px=o.dot_max_area_px,
+                                camera=self.left if disc else None),
                     detect_dots(gr, polarity=p, min_area_px=o.dot_min_area_px,
-                                max_area_px=o.dot_max_area_px))
+                                max_area_px=o.dot_max_area_px,
+                                camera=self.right if disc else None))
                 for p in self._polarities}
         t1 = clock()
         acc = _Points()
