@@ -23,11 +23,17 @@ sampling it prints, px per image axis:
 Samplings: ``n-rooks S`` is the fixed pattern of every pixel (``RenderOptions(
 supersample=S)``), ``jittered S`` a multi-jittered pattern per pixel (``jitter_seed=0``).
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_dot_render.py`` (about 2 min).
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_dot_render.py`` (about 10 min on a
+busy machine). ``--test-scene 4 6 4j1`` instead tracks the 2-body dot scene of
+``test/tracking/test_tracking_pipeline.py`` (seed 3, 16 frames) rendered with each sampling
+(``S`` n-rooks, ``SjK`` multi-jittered with seed K; ``--dot-disc-offset``: METHODS.md eq.
+3f) and prints per body what its ``test_dot_covariance_is_honest`` asserts (mean position
+NEES in (2, 4.5), >= 90 % of the frames inside the 95 % ellipsoid) and the frames outside.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import cv2
@@ -38,6 +44,7 @@ from calib_ros.core.targets import Face, Target
 from calib_ros.synth.render import RenderOptions, render_radiance
 from calib_ros.synth.tracking import DotPattern, tracking_scene
 from calib_ros.tracking.markers import _dot_centres
+from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 SIZE = 64
 F_PX = 800.0
@@ -109,7 +116,40 @@ def _render_ms(options: RenderOptions) -> float:
     return float(np.median(times))
 
 
+def track_test_scene(sampling: str, disc_offset: bool) -> None:
+    """Track the test's 2-body dot scene rendered with ``sampling`` (``S`` or ``SjK``)."""
+    S, _, seed = sampling.partition("j")
+    opts = RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6, vignetting=0.12,
+                         supersample=int(S), jitter_seed=int(seed) if seed else None)
+    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3, options=opts)
+    rig = scene.rig
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
+                      options=TrackerOptions(dot_disc_offset=disc_offset))
+    nees: list[list[float]] = [[] for _ in scene.bodies]
+    for i in range(len(scene)):
+        r = tracker.process(int(scene.left_stamps_ns[i]), *scene.render_frame(i))
+        for k, b in enumerate(r.bodies):
+            e = b.t_world_body - scene.state(i, k).position if b.tracked else np.full(3, np.inf)
+            nees[k].append(float(e @ np.linalg.solve(b.covariance[:3, :3], e))
+                           if b.tracked else np.inf)
+    parts = []
+    for k, v in enumerate(nees):
+        a = np.array(v)
+        out = ", ".join(f"frame {i} {x:.1f}" for i, x in enumerate(a) if x > 7.8147)
+        parts.append(f"body {k} NEES {a.mean():.2f}, inside {np.mean(a <= 7.8147):.2f}"
+                     + (f" (outside: {out})" if out else ""))
+    print(f"test scene, {sampling}{' + eq. 3f' if disc_offset else ''}: " + "; ".join(parts))
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--test-scene", nargs="+", default=[], metavar="SAMPLING")
+    parser.add_argument("--dot-disc-offset", action="store_true")
+    args = parser.parse_args()
+    if args.test_scene:
+        for sampling in args.test_scene:
+            track_test_scene(sampling, args.dot_disc_offset)
+        return
     cam = _camera()
     places = _places(np.random.default_rng(7))
     base = RenderOptions(blur_sigma_px=0.6, background_texture=0.0)

@@ -251,3 +251,33 @@ def test_tracking_scene_placement_scales_positions_not_angles() -> None:
     for bad in ({"distance_m": 0.0}, {"spread": -1.0}):
         with pytest.raises(InputError, match="distance_m and spread"):
             tracking_scene(n_frames=3, **bad)
+
+
+def test_jittered_sampling_keeps_one_sample_per_stratum_row_and_column() -> None:
+    """RenderOptions.jitter_seed: multi-jittered samples, drawn per pixel, reproducible."""
+    from calib_ros.synth.render import _sample_offsets
+
+    S = 3
+    fixed = _sample_offsets(S, 2, 3, None)
+    for seed in (0, 5):
+        dx, dy = _sample_offsets(S, 2, 3, seed)
+        assert dx.shape == (2, S, 3, S)
+        for v in range(2):
+            for u in range(3):
+                x, y = dx[v, :, u, :] + 0.5, dy[v, :, u, :] + 0.5  # [i, j] in the unit square
+                i, j = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
+                assert np.array_equal(np.floor(x * S), j) and np.array_equal(np.floor(y * S), i)
+                assert sorted(np.floor(x * S * S).astype(int).ravel()) == list(range(S * S))
+                assert sorted(np.floor(y * S * S).astype(int).ravel()) == list(range(S * S))
+        assert not np.allclose(dx[0, :, 0, :], dx[0, :, 1, :])  # per pixel, not one pattern
+        assert not np.allclose(dx, fixed[0])
+    np.testing.assert_array_equal(_sample_offsets(S, 2, 3, 5)[0], _sample_offsets(S, 2, 3, 5)[0])
+    cam = CameraModel((64, 48), [[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    R, t = np.eye(3), np.array([-0.1, -0.07, 0.5])
+    a = render_radiance(cam, BOARD, R, t, options=RenderOptions(jitter_seed=1))
+    b = render_radiance(cam, BOARD, R, t, options=RenderOptions(jitter_seed=1))
+    c = render_radiance(cam, BOARD, R, t, options=RenderOptions())
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert abs(float(a.mean()) - float(c.mean())) < 0.01
+    with pytest.raises(InputError):
+        RenderOptions(jitter_seed=-1)

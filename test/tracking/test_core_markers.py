@@ -150,3 +150,27 @@ def test_clean_render_corner_refinement_is_subpixel() -> None:
         X = marker_corners(body.marker_size_m) @ m.R_body_marker.T + m.position
         uv = scene.rig.left.project((X - body.origin_offset_m) @ s.R.T + s.position)
         assert np.abs(det.corners[k] - uv).max() < 0.5  # refined corners, biased inwards
+
+
+def test_disc_image_offset_is_the_pinhole_second_order_term() -> None:
+    """eq. 3f on a distortion-free pinhole: a disc facing the camera at alpha off the axis,
+    imaged with area A, has its image's centroid A sin(alpha) / (pi f) px outward (METHODS.md
+    section 7a), and none on the axis; detect_dots(camera=) subtracts it."""
+    from calib_ros.core.camera import CameraModel
+    from calib_ros.tracking.markers import disc_image_offset
+
+    f = 600.0
+    cam = CameraModel((640, 480), [[f, 0, 320.0], [0, f, 240.0], [0, 0, 1]])
+    alpha = np.radians([0.0, 10.0, 25.0])
+    uv = np.column_stack([320.0 + f * np.tan(alpha), np.full(3, 240.0)])
+    g = disc_image_offset(cam, uv, np.full(3, 150.0))
+    np.testing.assert_allclose(g[:, 0], 150.0 * np.sin(alpha) / (np.pi * f), rtol=0.01,
+                               atol=1e-9)
+    np.testing.assert_allclose(g[:, 1], 0.0, atol=1e-9)
+    img = np.full((480, 640), 40, np.uint8)
+    cv2.circle(img, (560, 240), 7, 220, -1)
+    plain, moved = detect_dots(img), detect_dots(img, camera=cam)
+    np.testing.assert_allclose(plain.centers - moved.centers,
+                               disc_image_offset(cam, plain.centers, plain.areas_px),
+                               atol=1e-12)
+    assert 0.02 < (plain.centers - moved.centers)[0, 0] < 0.04  # A sin(alpha) / (pi f), outward
