@@ -105,7 +105,7 @@ class TrackerOptions:
             (``detect_dots(camera=)``, METHODS.md eq. 3f: the perspective and lens offset of a
             round marker's image, 0.0014 / 0.0028 px rms on the 640x480 / 1280x720 bench
             scenes). Off by default (section 7a: it meets the NEES goal on the 1280x720
-            bench scene and fails it on the 2-body test scene).
+            bench scene and misses it on the 2-body test scene).
         fiducial_observations: image points of the reprojection fit: ``corners`` (default:
             the four corners of every fiducial, whatever the body's ``points``; they
             constrain the orientation better than the centres) or ``model`` (the body's

@@ -53,13 +53,15 @@ def sample(bags_dir: Path) -> tuple:
 
 @pytest.fixture(scope="module")
 def dots_scene() -> tuple:
-    # 6 x 6 samples per pixel: with the renderer's default 3 x 3 the dot centres' error on
-    # this scene is mostly the sampling's (0.016 px RMS, 0.004 px with 8 x 8), shared by a
-    # point's two images in y and at times by a body's dots, which no detector removes and
-    # a camera's pixels do not make (METHODS.md section 7a)
+    # 4 x 4 samples per pixel: with the renderer's default 3 x 3 the dot centres' error on
+    # this scene is mostly the sampling's, shared by a point's two images in y and at times
+    # by a body's dots, which no detector removes and a camera's pixels do not make; 4 x 4
+    # halves it (0.0146 -> 0.0069 px for 7-px dots, 6 x 6 0.0055) and this scene's dot NEES
+    # test passes as at 6 x 6 (`bench/bench_dot_render.py --test-scene 4 6`, METHODS.md
+    # section 7a)
     scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3,
                            options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
-                                                 vignetting=0.12, supersample=6))
+                                                 vignetting=0.12, supersample=4))
     frames = [scene.render_frame(i) for i in range(len(scene))]
     return scene, frames
 
