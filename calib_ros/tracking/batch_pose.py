@@ -518,14 +518,17 @@ class BatchReprojection:
             # (once: a refit's refit evaluates the terms again)
             linear = res_after if contraction is not None and fresh else None
         n_in = np.count_nonzero(inlier, axis=1)
-        rss = np.sum(r2 * inlier, axis=1)
-        stable = ~np.any(real & (inlier != (r2 <= r2_max)), axis=1)
+        # (the ufuncs' and arrays' own reductions: cheaper than np.sum's, np.any's wrappers)
+        rss = np.add.reduce(r2 * inlier, axis=1)
+        stable = ~(real & (inlier != (r2 <= r2_max))).any(axis=1)
         # at most a quarter of a body's observations rejected (else: the robust path), and
         # a pose (with its inset) that the observations determine
         ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
-        cov = np.full((B, 6, 6), np.nan)
-        if ok.any():  # the pose block of the inverse: beta marginalized out
-            cov[ok] = np.linalg.inv(H[ok])[:, :6, :6] * s2[ok, None, None]
+        # the pose block of the inverse: beta marginalized out (every body's H was solved
+        # above, so each is invertible; one inverse of the stack, the others then NaN)
+        cov = np.linalg.inv(H)[:, :6, :6] * s2[:, None, None]
+        if not ok.all():
+            cov[~ok] = np.nan
         dof = 2 * n_in - 6 - has_inset
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),

@@ -185,6 +185,7 @@ class KinematicsEstimator:
                                                                       degree + 1)
         self.max_gap_s = window_s / 4.0 if max_gap_s is None else float(max_gap_s)
         self._history = _History(int(max_samples))
+        self._horizon_ns = int(4e9 * self.window_s)
         self._last_q: FloatArray | None = None
 
     @property
@@ -221,18 +222,28 @@ class KinematicsEstimator:
         Raises:
             InputError: a stamp not after the previous one, or a malformed pose.
         """
-        stamp_ns = int(stamp_ns)
+        t = np.asarray(t, float).reshape(3)
+        if not np.isfinite(t).all():
+            raise InputError(f"position {t.tolist()} is not finite")
+        self._append(int(stamp_ns), _as_matrix(R), t)
+
+    def _append(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
+        """:meth:`add` of a pose known to be valid: (3, 3) rotation, finite (3,) position.
+
+        (The tracker's kinematics stage: its poses come from its fits; the checks of
+        :meth:`add` would cost more than the append.)
+
+        Raises:
+            InputError: a stamp not after the previous one.
+        """
         h = self._history
         last = h.last_stamp()
         if last is not None and stamp_ns <= last:
             raise InputError(f"stamp {stamp_ns} ns is not after the previous pose's "
                              f"{last} ns; add poses in time order")
-        t = np.asarray(t, float).reshape(3)
-        if not np.isfinite(t).all():
-            raise InputError(f"position {t.tolist()} is not finite")
-        h.append(stamp_ns, _as_matrix(R), t)
+        h.append(stamp_ns, R, t)
         # Drop history older than 4 windows (estimates are for recent times).
-        h.drop_before(stamp_ns - int(4e9 * self.window_s))
+        h.drop_before(stamp_ns - self._horizon_ns)
 
     def estimate(self, stamp_ns: int | None = None) -> BodyKinematics:
         """Estimate the kinematics at ``stamp_ns``.
@@ -429,9 +440,10 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
             for j, _, _ in members:
                 out[j] = err
             continue
-        for m, (j, a, b) in enumerate(members):
+        # (the rows of the fit's arrays by iteration: cheaper than indexing each)
+        for (j, a, b), (p, R, v, acc, omega, alpha, var, s2) in zip(members, zip(*fits),
+                                                                     strict=True):
             e = estimators[j]
-            p, R, v, acc, omega, alpha, var, s2 = (f[m] for f in fits)
             k = BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, e._last_q), v,
                                acc, omega, alpha, b - a, mode, var, s2)
             e._last_q = k.quaternion

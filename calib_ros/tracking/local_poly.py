@@ -7,6 +7,7 @@ or several bodies on the same stamps (the estimator's docstring in
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -70,6 +71,71 @@ def _design(tau_bytes: bytes, degree: int) -> tuple[FloatArray, float, float, Fl
     return ops, h, ratio, g
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class _Plan:
+    """Everything of a window's fit that depends on its stamps only (:func:`_plan`).
+
+    Attributes:
+        ops: (k, n) the linear operators on the samples Y (n, 6), stacked: value, rate (/ h),
+            acceleration (the kernel-weighted fit's, 2 c2 / h^2), the rate's and the
+            acceleration's truncation-bias differences (the higher-degree fit's less this
+            one's; zero rows when the window is too small for it), then the residual maker
+            I - V V^+ (n rows, only when n > degree + 1). One product ops @ Y gives them all.
+        h: max |tau| (s); 0: every stamp the same.
+        ratio: smallest to largest singular value of V.
+        gain: (3,) coefficient variances per unit residual variance of the value, the rate
+            and the acceleration (diag((V^T V)^-1)[0], [1] / h^2, the weighted fit's
+            4 g_w[2] / h^4).
+        ref: the sample nearest the query (argmin |tau|).
+    """
+
+    ops: FloatArray
+    h: float
+    ratio: float
+    gain: FloatArray
+    ref: int
+
+
+@lru_cache(maxsize=64)
+def _plan(tau_bytes: bytes, degree: int) -> _Plan:
+    """The fit's operators of one stamp pattern (:class:`_Plan`), cached like :func:`_design`.
+
+    Folding the fits' operators into one matrix (their scales and the bias differences
+    included) leaves one product per frame instead of six, and a few hundred numpy calls
+    fewer per second of tracking; the arithmetic order changes (1e-16 relative).
+    """
+    tau = np.frombuffer(tau_bytes, np.float64)
+    n = len(tau)
+    p = degree + 1
+    ops, h, ratio, g = _design(tau_bytes, degree)
+    if not (h > 0 and ratio > 0):
+        return _Plan(ops, h, ratio, np.zeros(3), 0)
+    rows = [ops[0], ops[1] / h, 2.0 * ops[p + n + 2] / h**2, np.zeros(n), np.zeros(n)]
+    # the truncation biases: the next odd degree for the rate, the next even one for the
+    # acceleration (the weighted fits, as the accelerations), where the window has room
+    for hi, which in ((degree + 1 if degree % 2 == 0 else degree + 2, 3),
+                      (degree + 2 if degree % 2 == 0 else degree + 1, 4)):
+        if n <= hi + 1:
+            continue
+        ops_hi, h_hi, ratio_hi, _ = _design(tau_bytes, hi)
+        if ratio_hi < 1e-6:
+            continue
+        rows[which] = ops_hi[1] / h_hi - rows[1] if which == 3 else \
+            2.0 * ops_hi[hi + 1 + n + 2] / h_hi**2 - rows[2]
+    if n > p:
+        rows.extend(ops[p:p + n])
+    out = np.array(rows)
+    gain = np.array([g[0, 0], g[0, 1] / h**2, 4.0 * g[1, 2] / h**4])
+    out.setflags(write=False)
+    gain.setflags(write=False)
+    return _Plan(out, h, ratio, gain, int(np.argmin(np.abs(tau))))
+
+
+#: Rows (quantity, component) of BodyKinematics.variances in the (2, 3) blocks of a fit:
+#: position, rotation, velocity, acceleration, angular velocity, angular acceleration.
+_VAR_BLOCK, _VAR_TERM = np.array([0, 1, 0, 0, 1, 1]), np.array([0, 0, 1, 2, 1, 2])
+
+
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
     """Local polynomial fit of one window: :func:`_fit_windows` for one body."""
@@ -104,64 +170,46 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         raise NotEnoughSamplesError(
             f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
             "widen window_s, lower the degree, or wait for more frames")
-    tau = np.ascontiguousarray(t_s - t_query_s, dtype=np.float64)
-    key = tau.tobytes()
-    ops, h, ratio, g2 = _design(key, degree)
     p = degree + 1
-    pinv, resid_op, accel_op = ops[:p], ops[p:p + n], ops[p + n:]
-    g, g_w = g2
-    if not h > 0:
+    tau = np.ascontiguousarray(t_s - t_query_s if t_query_s else t_s, dtype=np.float64)
+    plan = _plan(tau.tobytes(), degree)
+    if not plan.h > 0:
         raise NotEnoughSamplesError("all poses in the window have the same stamp")
     # rank < degree + 1 (lstsq's rcond) implies a ratio below 1e-6 for any practical n.
-    if ratio < 1e-6:
+    if plan.ratio < 1e-6:
         raise NotEnoughSamplesError(
             f"the {n} stamps in the window do not determine a degree-{degree} polynomial "
             "(too clustered); widen window_s or lower the degree")
     B = len(Rs)
-    ref = int(np.argmin(np.abs(tau)))
+    ref = plan.ref
     R_ref = Rs[:, ref]  # (B, 3, 3)
     phi = matrix_to_rotvec((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
-                     ).reshape(B, n, 3)
+                           ).reshape(B, n, 3)
     far = np.max(np.einsum("bij,bij->bi", phi, phi), axis=1) > (0.75 * np.pi) ** 2
     for k in np.flatnonzero(far) if far.any() else ():  # rare: > 135 deg from the reference
         phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, n))
         phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
     Y = np.concatenate([ts, phi], axis=2)  # (B, n, 6)
-    coef = np.einsum("pn,bnk->bpk", pinv, Y)  # lstsq of V coef = Y, without its SVD
-    value = coef[:, 0]
-    rate = coef[:, 1] / h
-    # the accelerations from the kernel-weighted fit (METHODS.md eq. 21)
-    accel = 2.0 * np.einsum("n,bnk->bk", accel_op[2], Y) / h**2
+    # value, rate, acceleration (the kernel-weighted fit, METHODS.md eq. 21), the two
+    # truncation-bias differences and the residuals: one product (_Plan.ops)
+    Z = plan.ops @ Y  # (B, k, 6)
+    value, rate, accel = Z[:, 0], Z[:, 1], Z[:, 2]
     R = rotvec_to_matrix(value[:, 3:]) @ R_ref
     omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
-    if n > p:
-        res = np.einsum("mn,bnk->bmk", resid_op, Y)
-        s2 = np.einsum("bij,bij->bj", res, res) / (n - p)  # (B, 6) residual variance
-    else:
-        s2 = np.full((B, 6), np.nan)
-    # Truncation bias (the first neglected term, which the residual variance does not
-    # show): estimated by the difference with a fit of higher degree whose extra term
-    # reaches the quantity (odd terms bias the rate, even ones the acceleration on a
-    # near-symmetric window), its square added to the variance.
-    b2 = np.zeros((B, 6))
-    c2 = np.zeros((B, 6))
-    for hi, which in ((degree + 1 if degree % 2 == 0 else degree + 2, 1),
-                      (degree + 2 if degree % 2 == 0 else degree + 1, 2)):
-        if n <= hi + 1:
-            continue
-        ops_hi, h_hi, ratio_hi, _ = _design(key, hi)
-        if ratio_hi < 1e-6:
-            continue
-        if which == 1:
-            b2 = (ops_hi[1] @ Y / h_hi - rate) ** 2
-        else:  # (the weighted fits, as the accelerations)
-            c2 = (2.0 * (ops_hi[hi + 1 + n + 2] @ Y) / h_hi**2 - accel) ** 2
-    # rows (position, rotation) of each quantity at once: s2 as (B, 2, 3) blocks
-    var = np.empty((B, 6, 3))
-    s2_pr = s2.reshape(B, 2, 3)
-    var[:, 0:2] = s2_pr * g[0]
-    var[:, 2::2] = s2_pr * g[1] / h**2 + b2.reshape(B, 2, 3)  # velocity, angular velocity
-    var[:, 3::2] = s2_pr * 4.0 * g_w[2] / h**4 + c2.reshape(B, 2, 3)  # the accelerations
+    # s2 (residual variance) and the squared truncation biases (the first neglected term,
+    # which the residual variance does not show: the difference with a fit of higher
+    # degree whose extra term reaches the quantity; odd terms bias the rate, even ones
+    # the acceleration on a near-symmetric window), each (B, 6)
     s2_b2_c2 = np.empty((B, 3, 6))  # (np.stack's checks cost more than the copies)
-    s2_b2_c2[:, 0], s2_b2_c2[:, 1], s2_b2_c2[:, 2] = s2, b2, c2
+    if n > p:
+        res = Z[:, 5:]
+        s2_b2_c2[:, 0] = np.einsum("bij,bij->bj", res, res) / (n - p)
+    else:
+        s2_b2_c2[:, 0] = np.nan
+    np.square(Z[:, 3:5], out=s2_b2_c2[:, 1:])
+    # variances per (position / rotation) block and term (value, rate, acceleration):
+    # s2 x the term's gain, plus the term's squared bias, then in BodyKinematics' rows
+    blocks = s2_b2_c2[:, 0].reshape(B, 2, 1, 3) * plan.gain[:, None]
+    blocks[:, :, 1:] += s2_b2_c2[:, 1:].reshape(B, 2, 2, 3).transpose(0, 2, 1, 3)
+    var = blocks[:, _VAR_BLOCK, _VAR_TERM]
     return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2

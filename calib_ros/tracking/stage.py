@@ -55,6 +55,7 @@ class KinematicsStage:
             The same results (tracker order) with their kinematics, or the reason there
             are none.
         """
+        stamp_ns = int(stamp_ns)
         if self._frame_stamps and stamp_ns < self._frame_stamps[-1]:
             self._frame_stamps.clear()  # time went backwards (bag loop, clock reset)
         self._frame_stamps.append(stamp_ns)
@@ -64,12 +65,13 @@ class KinematicsStage:
         for k, r in enumerate(fits):
             est = self._estimators[k]
             if r.tracked:
+                # (a tracked result's pose: a rotation and a finite position, from a fit)
                 R, t = r.pose()
                 try:
-                    est.add(stamp_ns, R, t)
+                    est._append(stamp_ns, R, t)
                 except InputError:
                     est.clear()  # time went backwards (bag loop, clock reset): start over
-                    est.add(stamp_ns, R, t)
+                    est._append(stamp_ns, R, t)
             elif self.options.mode == "causal":
                 out[k] = _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
                 continue
