@@ -168,9 +168,11 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     theta = np.arccos(np.minimum(np.maximum(0.5 * (tr - 1.0), -1.0), 1.0))
     v = (f - f.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]  # vex(R - R^T) (one index)
     small = theta < 1e-4
-    # sin(theta) replaced by 1 where the series is used: no 0 / 0, so no np.errstate
-    k = np.where(small, 0.5 + theta**2 / 12.0,
-                 theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
+    if not small.any():  # the closed form only (np.where would pick it: the same values)
+        k = theta / (2.0 * np.sin(theta))
+    else:  # sin(theta) replaced by 1 where the series is used: no 0 / 0, no np.errstate
+        k = np.where(small, 0.5 + theta**2 / 12.0,
+                     theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
     phi = v * k[:, None]
     near_pi = theta > 2.5
     if near_pi.any():

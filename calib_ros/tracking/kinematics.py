@@ -441,8 +441,8 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
                 out[j] = err
             continue
         # (the rows of the fit's arrays by iteration: cheaper than indexing each)
-        for (j, a, b), (p, R, v, acc, omega, alpha, var, s2) in zip(members, zip(*fits),
-                                                                     strict=True):
+        rows = zip(*fits, strict=True)
+        for (j, a, b), (p, R, v, acc, omega, alpha, var, s2) in zip(members, rows, strict=True):
             e = estimators[j]
             k = BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, e._last_q), v,
                                acc, omega, alpha, b - a, mode, var, s2)
