@@ -50,6 +50,7 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 _EYE2, _EYE3, _EYE7 = np.eye(2), np.eye(3), np.eye(7)
+_HAT_T = HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -322,32 +323,25 @@ class BatchReprojection:
         out: FloatArray = f * f / (q[:N] + q[N:])
         return out
 
-    def _terms(self, model: FloatArray, pad: FloatArray, R: FloatArray, t: FloatArray,
-               beta: FloatArray, J: FloatArray) -> None:
+    def _terms(self, model: FloatArray, A: FloatArray, An: FloatArray, inset: FloatArray,
+               R: FloatArray, t: FloatArray, beta: FloatArray, J: FloatArray) -> None:
         """Jacobians and residuals of every observation at the current poses (eq. 20c).
 
         Every array is in the fit's padded layout: (B, 2, Q) rows per body and camera (the
         body's observations in that camera, then padding rows whose A is zero: residual
         and Jacobian exactly zero, so they weigh nothing).
 
-        Written component by component on (B, 2, Q) arrays: an operation broadcasting over
-        trailing axes of length 2 or 3 runs numpy's inner loop once per row (a few
-        elements each), which costs more than the arithmetic; each product here is one
-        loop over every row (and the rotation columns are cross products, not a stack of
-        3 x 3 matrix products).
-
         Args:
-            model: (B, 2, Q, 3) model points (body frames, m), contiguous.
-            pad: (B, 2, Q, 13) the observations' block of :meth:`fit`: columns 2-5 the lens
-                Jacobian A (:meth:`observations`; a00, a01, a10, a11), 6-7 the products
-                A n with the undistorted observations n, 11-12 the unit inward directions
-                d of the corners (zero for centres).
+            model: (B, 2, Q, 3) model points (body frames, m).
+            A: (B, 2, Q, 2, 2) lens Jacobians of the observations (:meth:`observations`).
+            An: (B, 2, Q, 2) the products A n with the undistorted observations n.
+            inset: (B, 2, Q, 2) unit inward directions of the corners (zero for centres).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B,) corner insets (px).
             J: (B, 2, Q, 2, 8) the Jacobians in (dt, dtheta, beta) and, as an eighth
                 column, the residuals A (x_n - n) + beta d (px): overwritten but for the
-                beta column (d). (The residuals beside the Jacobian: one product
+                beta column (``inset``). (The residuals beside the Jacobian: one product
                 J^T J gives the normal equations' H and g, and one J [step, 1] the
                 residuals after a step, to first order.)
         """
@@ -355,28 +349,21 @@ class BatchReprojection:
         RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
         xc = RX + t[:, None, None, :]
         xc[:, 1] = xc[:, 1] @ self._R.T + self._T
-        iz = 1.0 / xc[..., 2]
-        x, y = xc[..., 0] * iz, xc[..., 1] * iz
-        miz = -iz
-        b = beta[:, None, None]
-        for r in (0, 1):  # the rows of A: d u_r / d x_cam = A_r [I, -x_n] / z
-            a0, a1, Jr = pad[..., 2 + 2 * r], pad[..., 3 + 2 * r], J[..., r, :]
-            np.multiply(a0, iz, out=Jr[..., 0])
-            np.multiply(a1, iz, out=Jr[..., 1])
-            axy = a0 * x + a1 * y  # (A x_n)_r
-            np.multiply(axy, miz, out=Jr[..., 2])
-            res = np.subtract(axy, pad[..., 6 + r], out=Jr[..., 7])
-            res += b * pad[..., 11 + r]
+        iz = 1.0 / xc[..., 2:3]
+        xy = xc[..., :2] * iz
+        # A x_n and d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the
+        # lens' A), written out over the 2 x 2 A (cheaper than einsum / matmul on tiny rows)
+        A0, A1 = A[..., 0], A[..., 1]  # columns of A: (B, 2, Q, 2)
+        Jx = J[..., :3]
+        np.multiply(A, iz[..., None], out=Jx[..., :2])
+        Axy = A0 * xy[..., 0:1] + A1 * xy[..., 1:2]
+        np.multiply(Axy, -iz, out=Jx[..., 2])
         # d x_right / d x_left = R (one (n, 3) @ (3, 3) product)
-        J[:, 1, ..., :3] = (J[:, 1, ..., :3].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
-        # d u / d dtheta = -Jx (R X)^: row by row the cross product (R X) x (Jx row)
-        r0, r1, r2 = RX[..., 0], RX[..., 1], RX[..., 2]
-        for r in (0, 1):
-            Jr = J[..., r, :]
-            j0, j1, j2 = Jr[..., 0], Jr[..., 1], Jr[..., 2]
-            np.subtract(r1 * j2, r2 * j1, out=Jr[..., 3])
-            np.subtract(r2 * j0, r0 * j2, out=Jr[..., 4])
-            np.subtract(r0 * j1, r1 * j0, out=Jr[..., 5])
+        Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
+        # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
+        np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
+        res = np.subtract(Axy, An, out=J[..., 7])
+        res += beta[:, None, None, None] * inset
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -429,7 +416,8 @@ class BatchReprojection:
         rows[:, 11:13] = inward
         flat[slot] = rows
         pad = flat.reshape(B, 2, Q, 13)
-        model_pad, inset = np.ascontiguousarray(pad[..., 8:11]), pad[..., 11:13]
+        A_pad = pad[..., 2:6].reshape(B, 2, Q, 2, 2)
+        An, model_pad, inset = pad[..., 6:8], pad[..., 8:11], pad[..., 11:13]
         J = np.empty((B, 2, Q, 2, 8))  # Jacobian columns (7), residual (1): _terms
         J[..., 6] = inset
         has_inset = inset.any(axis=(1, 2, 3))
@@ -472,7 +460,9 @@ class BatchReprojection:
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             # outliers weigh nothing (padding rows are zero already)
-            w = None if pass_ == 0 else inlier.reshape(B, 2, Q, 1, 1).astype(float)
+            # (per row of J^T: a weight broadcast over J's trailing (2, 8) axes would run
+            # numpy's inner loop once per observation)
+            w = None if pass_ == 0 else np.repeat(inlier, 2, axis=1)[:, None, :].astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
             few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
             prior_p = prior + few[:, None, None] * _EYE7 if few.any() else prior
@@ -480,11 +470,11 @@ class BatchReprojection:
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
                 if it or linear is None:
-                    self._terms(model_pad, pad, R, t, beta, J)
+                    self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
                     fresh = True
                 else:
                     J[..., 7] = linear
-                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, 8)).transpose(0, 2, 1)
+                Jw = J2.transpose(0, 2, 1) if w is None else J2.transpose(0, 2, 1) * w
                 M = Jw @ J2  # [[H, g], [g^T, rss]] less the prior
                 H = M[:, :7, :7] + prior_p
                 g = M[:, :7, 7]
