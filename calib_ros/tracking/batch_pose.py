@@ -50,7 +50,6 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 _EYE2, _EYE3, _EYE7 = np.eye(2), np.eye(3), np.eye(7)
-_HAT_T = HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -323,47 +322,55 @@ class BatchReprojection:
         out: FloatArray = f * f / (q[:N] + q[N:])
         return out
 
-    def _terms(self, model: FloatArray, A: FloatArray, An: FloatArray, inset: FloatArray,
+    def _terms(self, model: FloatArray, AT: FloatArray, An: FloatArray, inset: FloatArray,
                R: FloatArray, t: FloatArray, beta: FloatArray, J: FloatArray) -> None:
         """Jacobians and residuals of every observation at the current poses (eq. 20c).
 
-        Every array is in the fit's padded layout: (B, 2, Q) rows per body and camera (the
-        body's observations in that camera, then padding rows whose A is zero: residual
-        and Jacobian exactly zero, so they weigh nothing).
+        Every array is in the fit's padded layout, component-major: per body, each
+        component a row of 2Q observations (the body's in the left camera in [0, Q), in
+        the right one in [Q, 2Q), padding after each camera's: A zero, so residual and
+        Jacobian are exactly zero and weigh nothing). (Component-major: every operation
+        is then a loop over whole rows; one that broadcasts over trailing axes of 2 or 3
+        entries runs numpy's inner loop per observation, which costs more than its
+        arithmetic.)
 
         Args:
-            model: (B, 2, Q, 3) model points (body frames, m).
-            A: (B, 2, Q, 2, 2) lens Jacobians of the observations (:meth:`observations`).
-            An: (B, 2, Q, 2) the products A n with the undistorted observations n.
-            inset: (B, 2, Q, 2) unit inward directions of the corners (zero for centres).
+            model: (B, 3, 2Q) model points (body frames, m).
+            AT: (B, 2, 2, 2Q) lens Jacobians of the observations (:meth:`observations`),
+                transposed: AT[b, k, r] = A_rk.
+            An: (B, 2, 2Q) the products A n with the undistorted observations n.
+            inset: (B, 2, 2Q) unit inward directions of the corners (zero for centres).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B,) corner insets (px).
-            J: (B, 2, Q, 2, 8) the Jacobians in (dt, dtheta, beta) and, as an eighth
-                column, the residuals A (x_n - n) + beta d (px): overwritten but for the
-                beta column (``inset``). (The residuals beside the Jacobian: one product
-                J^T J gives the normal equations' H and g, and one J [step, 1] the
-                residuals after a step, to first order.)
+            J: (B, 8, 2, 2Q) per column and image axis r, the Jacobians in
+                (dt, dtheta, beta) and, as the eighth column, the residuals
+                A (x_n - n) + beta d (px): overwritten but for the beta column
+                (``inset``). (The residuals beside the Jacobian: one product J J^T of
+                its (B, 8, 4Q) view gives the normal equations' H and g, and one
+                [step, 1] J the residuals after a step, to first order.)
         """
-        B, _, Q = model.shape[:3]
-        RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
-        xc = RX + t[:, None, None, :]
-        xc[:, 1] = xc[:, 1] @ self._R.T + self._T
-        iz = 1.0 / xc[..., 2:3]
-        xy = xc[..., :2] * iz
-        # A x_n and d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the
-        # lens' A), written out over the 2 x 2 A (cheaper than einsum / matmul on tiny rows)
-        A0, A1 = A[..., 0], A[..., 1]  # columns of A: (B, 2, Q, 2)
-        Jx = J[..., :3]
-        np.multiply(A, iz[..., None], out=Jx[..., :2])
-        Axy = A0 * xy[..., 0:1] + A1 * xy[..., 1:2]
-        np.multiply(Axy, -iz, out=Jx[..., 2])
-        # d x_right / d x_left = R (one (n, 3) @ (3, 3) product)
-        Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
-        # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
-        np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
-        res = np.subtract(Axy, An, out=J[..., 7])
-        res += beta[:, None, None, None] * inset
+        Q = model.shape[2] // 2
+        RX = R @ model  # (B, 3, 2Q), left camera frame
+        xc = RX + t[:, :, None]
+        xc[:, :, Q:] = self._R @ xc[:, :, Q:] + self._T[:, None]
+        iz = 1.0 / xc[:, 2:3]
+        xy = xc[:, :2] * iz
+        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A)
+        np.multiply(AT, iz[:, None], out=J[:, 0:2])
+        Axy = AT[:, 0] * xy[:, 0:1] + AT[:, 1] * xy[:, 1:2]  # A x_n: (B, 2, 2Q)
+        np.multiply(Axy, -iz, out=J[:, 2])
+        # d x_right / d x_left = R: column m of the right camera's sum_k J_k R_km
+        right = J[:, 0:3, :, Q:]
+        right[...] = (self._R.T @ right.reshape(len(J), 3, -1)).reshape(right.shape)
+        # d u / d dtheta = -Jx (R X)^: for each image axis the cross product (R X) x Jx
+        r0, r1, r2 = RX[:, 0:1], RX[:, 1:2], RX[:, 2:3]
+        j0, j1, j2 = J[:, 0], J[:, 1], J[:, 2]
+        np.subtract(r1 * j2, r2 * j1, out=J[:, 3])
+        np.subtract(r2 * j0, r0 * j2, out=J[:, 4])
+        np.subtract(r0 * j1, r1 * j0, out=J[:, 5])
+        res = np.subtract(Axy, An, out=J[:, 7])
+        res += beta[:, None, None] * inset
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -397,30 +404,30 @@ class BatchReprojection:
         """
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)
-        # The padded layout (_layout): body b's observations in camera c in rows [0, n)
-        # of its block (b, c) of Q rows, padding after them; the per-body normal
-        # equations are then one batched (7, 4Q) @ (4Q, 7) product.
+        # The padded layout (_layout): body b's observations in camera c in columns
+        # [c Q, c Q + n) of its (13, 2Q) block, padding after them; the per-body normal
+        # equations are then one batched (8, 4Q) @ (4Q, 8) product.
         slot, Q, real0, counts = _layout(np.ascontiguousarray(body, np.int64).tobytes(),
                                          n_left, B)
         n_obs, A = self.observations(uv, n_left) if undistorted is None else undistorted
-        # one padded (2BQ, 13) block: n (2), A (4), A n (2), model (3), inward (2);
-        # padding rows all zero (A = 0: residuals and Jacobians exactly zero) but for a
-        # model point in front of the camera (z = 1)
-        flat = np.zeros((2 * B * Q, 13))
-        flat[:, 10] = 1.0
+        # one padded (B, 13, 2Q) block, component-major (_terms): n (2), A transposed (4:
+        # a00, a10, a01, a11), A n (2), model (3), inward (2); padding all zero (A = 0:
+        # residuals and Jacobians exactly zero) but for a model point in front of the
+        # camera (z = 1)
+        block = np.zeros((B, 13, 2 * Q))
+        block[:, 10] = 1.0
         rows = np.empty((len(uv), 13))
         rows[:, 0:2] = n_obs
-        rows[:, 2:6] = A.reshape(-1, 4)
+        rows[:, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
         rows[:, 6:8] = (A @ n_obs[:, :, None])[:, :, 0]
         rows[:, 8:11] = model
         rows[:, 11:13] = inward
-        flat[slot] = rows
-        pad = flat.reshape(B, 2, Q, 13)
-        A_pad = pad[..., 2:6].reshape(B, 2, Q, 2, 2)
-        An, model_pad, inset = pad[..., 6:8], pad[..., 8:11], pad[..., 11:13]
-        J = np.empty((B, 2, Q, 2, 8))  # Jacobian columns (7), residual (1): _terms
-        J[..., 6] = inset
-        has_inset = inset.any(axis=(1, 2, 3))
+        block[slot // (2 * Q), :, slot % (2 * Q)] = rows
+        AT = block[:, 2:6].reshape(B, 2, 2, 2 * Q)
+        An, model_pad, inset = block[:, 6:8], block[:, 8:11], block[:, 11:13]
+        J = np.empty((B, 8, 2, 2 * Q))  # Jacobian columns (7), residual (1): _terms
+        J[:, 6] = inset
+        has_inset = inset.any(axis=(1, 2))
         real = real0
         # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
         prior = np.zeros((B, 7, 7))
@@ -442,9 +449,8 @@ class BatchReprojection:
             """
             step1[:, :7] = step
             # (one matrix-vector product per body, not one per row)
-            res = (J2 @ step1[:, :, None]).reshape(B, 2, Q, 2)
-            r0, r1 = res[..., 0], res[..., 1]
-            r2 = (r0 * r0 + r1 * r1).reshape(B, 2 * Q)
+            res = (step1[:, None, :] @ J2).reshape(B, 2, 2 * Q)
+            r2 = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1]
             # (the ufuncs' own reductions: np.max's and ndarray.sum's wrappers cost more on
             # these few rows than the arithmetic)
             worst = np.maximum.reduce(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
@@ -455,14 +461,13 @@ class BatchReprojection:
         # the Jacobian of the evaluation before it (one step of the converged pass behind:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
-        J2 = J.reshape(B, 4 * Q, 8)
+        J2 = J.reshape(B, 8, 4 * Q)
         step1 = np.ones((B, 8))  # [step, 1]: J's columns times it, the residual after it
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
-            # outliers weigh nothing (padding rows are zero already)
-            # (per row of J^T: a weight broadcast over J's trailing (2, 8) axes would run
-            # numpy's inner loop once per observation)
-            w = None if pass_ == 0 else np.repeat(inlier, 2, axis=1)[:, None, :].astype(float)
+            # outliers weigh nothing (padding rows are zero already): a weight per
+            # observation and image axis (J2's columns: axis-major)
+            w = None if pass_ == 0 else np.tile(inlier, 2)[:, None, :].astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
             few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
             prior_p = prior + few[:, None, None] * _EYE7 if few.any() else prior
@@ -470,12 +475,12 @@ class BatchReprojection:
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
                 if it or linear is None:
-                    self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
+                    self._terms(model_pad, AT, An, inset, R, t, beta, J)
                     fresh = True
                 else:
-                    J[..., 7] = linear
-                Jw = J2.transpose(0, 2, 1) if w is None else J2.transpose(0, 2, 1) * w
-                M = Jw @ J2  # [[H, g], [g^T, rss]] less the prior
+                    J[:, 7] = linear
+                M = (J2 if w is None else J2 * w) @ J2.transpose(0, 2, 1)
+                # (M: [[H, g], [g^T, rss]] less the prior)
                 H = M[:, :7, :7] + prior_p
                 g = M[:, :7, 7]
                 try:
