@@ -99,6 +99,8 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     if r.shape == (3,):
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     phi = r.reshape(-1, 3)
+    if len(phi) <= _FEW_ROWS:
+        return np.array(_rotvecs_to_matrices(phi.tolist())).reshape(*r.shape[:-1], 3, 3)
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
@@ -118,6 +120,35 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     R += ((a[:, None] * phi) @ HAT).reshape(-1, 3, 3)
     R += np.cos(theta)[:, None, None] * _EYE3
     return R.reshape(*r.shape[:-1], 3, 3)
+
+
+#: Stacks of at most this many rows are mapped on Python floats: a few microseconds a
+#: row against some twenty numpy calls for the stack (the tracker's few bodies a frame).
+_FEW_ROWS = 8
+
+
+def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]]:
+    """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
+
+    The same operations in the same order as the numpy path (the same values), for the
+    few rows where numpy's per-call cost exceeds the arithmetic.
+    """
+    out = []
+    for x, y, z in rows:
+        theta2 = x * x + y * y + z * z
+        theta = math.sqrt(theta2)
+        if theta < 1e-4:
+            a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+        else:
+            a = math.sin(theta) / theta
+            half = math.sin(0.5 * theta) / theta
+            b = 2.0 * half * half
+        c = math.cos(theta)
+        bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
+        out.append([[bx * x + c, bx * y - az, bx * z + ay],
+                    [by * x + az, by * y + c, by * z - ax],
+                    [bz * x - ay, bz * y + ax, bz * z + c]])
+    return out
 
 
 _EYE3 = np.eye(3)
@@ -163,6 +194,10 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     """
     M = np.asarray(R, float)
     f = M.reshape(-1, 3, 3)
+    if len(f) <= _FEW_ROWS:
+        few = _matrices_to_rotvecs(f.tolist())
+        if few is not None:
+            return np.array(few).reshape(*M.shape[:-2], 3)
     tr = f[:, 0, 0] + f[:, 1, 1] + f[:, 2, 2]
     # np.clip's value by two ufuncs (its dispatch costs more on a few rows)
     theta = np.arccos(np.minimum(np.maximum(0.5 * (tr - 1.0), -1.0), 1.0))
@@ -180,6 +215,23 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
         s = np.linalg.norm(q[:, :3], axis=1)
         phi[near_pi] = q[:, :3] * (2.0 * np.arctan2(s, q[:, 3]) / s)[:, None]
     return phi.reshape(*M.shape[:-2], 3)
+
+
+def _matrices_to_rotvecs(mats: list[list[list[float]]]) -> list[list[float]] | None:
+    """:func:`matrix_to_rotvec`'s closed form on Python floats, matrix by matrix.
+
+    The same operations in the same order as the numpy path (the same values), for the
+    few matrices where numpy's per-call cost exceeds the arithmetic (:data:`_FEW_ROWS`);
+    None when one is beyond 2.5 rad (the quaternion path's: numpy then does the stack).
+    """
+    out = []
+    for (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) in mats:
+        theta = math.acos(min(max(0.5 * (f00 + f11 + f22 - 1.0), -1.0), 1.0))
+        if theta > 2.5:
+            return None
+        k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
+        out.append([(f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k])
+    return out
 
 
 def _markley(m: list[list[float]]) -> list[float] | None:
