@@ -321,7 +321,7 @@ class _History:
             horizon_ns: oldest stamp kept (ns).
         """
         if self._b > self._a and self._st[self._a] < horizon_ns:
-            self._a += int(np.searchsorted(self._st[self._a:self._b], horizon_ns, "left"))
+            self._a += int(self._st[self._a:self._b].searchsorted(horizon_ns, "left"))
 
     @property
     def stamps(self) -> IntArray:
@@ -363,24 +363,27 @@ def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
         NotEnoughSamplesError: no pose near the query, or a lopsided centered window.
     """
     w_ns = round(window_s * 1e9)
+    # (the arrays' own searchsorted: np.searchsorted's wrapper costs as much again)
     if mode == "causal":
-        i0 = int(np.searchsorted(stamps, stamp_ns - w_ns, "left"))
-        i1 = int(np.searchsorted(stamps, stamp_ns, "right"))
+        i0 = int(stamps.searchsorted(stamp_ns - w_ns, "left"))
+        # (a query at or after the latest pose, the tracker's: every pose is before it)
+        i1 = len(stamps) if len(stamps) and int(stamps[-1]) <= stamp_ns else \
+            int(stamps.searchsorted(stamp_ns, "right"))
         # the window's stamps are sorted and none after the query: the nearest is the last
         if i1 == i0 or stamp_ns - int(stamps[i1 - 1]) > max_gap_s * 1e9:
             raise _no_pose_near(stamp_ns, max_gap_s)
         return i0, i1
     lo, hi = stamp_ns - w_ns // 2, stamp_ns + w_ns // 2
-    i0 = int(np.searchsorted(stamps, lo, "left"))
-    i1 = int(np.searchsorted(stamps, hi, "right"))
+    i0 = int(stamps.searchsorted(lo, "left"))
+    i1 = int(stamps.searchsorted(hi, "right"))
     sel = stamps[i0:i1]
     if mode == "centered" and len(sel):
         # A gap on one side: that side of the window stretches to 3/4 window_s, so a
         # window straddling a short occlusion still has poses past it.
         if sel[0] > stamp_ns - w_ns // 8:
-            i0 = int(np.searchsorted(stamps, stamp_ns - 3 * w_ns // 4, "left"))
+            i0 = int(stamps.searchsorted(stamp_ns - 3 * w_ns // 4, "left"))
         if sel[-1] < stamp_ns + w_ns // 8:
-            i1 = int(np.searchsorted(stamps, stamp_ns + 3 * w_ns // 4, "right"))
+            i1 = int(stamps.searchsorted(stamp_ns + 3 * w_ns // 4, "right"))
         sel = stamps[i0:i1]
     if len(sel) == 0 or np.min(np.abs(sel - stamp_ns)) > max_gap_s * 1e9:
         raise _no_pose_near(stamp_ns, max_gap_s)
@@ -415,6 +418,7 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
         len(estimators)
     groups: dict[tuple[bytes, float, int, str, int], list[tuple[int, int, int]]] = {}
     stamp_arrays = []
+    stamp_ns = int(stamp_ns)
     for j, e in enumerate(estimators):
         stamps = e._stamps
         stamp_arrays.append(stamps)
@@ -422,7 +426,7 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
             out[j] = NotEnoughSamplesError("no poses yet")
             continue
         try:
-            i0, i1 = _window_bounds(stamps, int(stamp_ns), e.window_s, e.mode, e.max_gap_s)
+            i0, i1 = _window_bounds(stamps, stamp_ns, e.window_s, e.mode, e.max_gap_s)
         except NotEnoughSamplesError as err:
             out[j] = err
             continue
@@ -430,10 +434,10 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
         groups.setdefault(key, []).append((j, i0, i1))
     for (_, _, degree, mode, min_samples), members in groups.items():
         j0, i0, i1 = members[0]
-        t_s = (stamp_arrays[j0][i0:i1] - int(stamp_ns)).astype(float) * 1e-9
+        t_s = (stamp_arrays[j0][i0:i1] - stamp_ns).astype(float) * 1e-9
         # (np.array of the equal-shaped windows: np.stack's checks cost more)
-        Rs = np.array([_window(estimators[j]._R, a, b) for j, a, b in members])
-        ts = np.array([_window(estimators[j]._t, a, b) for j, a, b in members])
+        Rs = np.array([estimators[j]._R[a:b] for j, a, b in members])
+        ts = np.array([estimators[j]._t[a:b] for j, a, b in members])
         try:
             fits = _fit_windows(t_s, Rs, ts, 0.0, degree, min_samples)
         except NotEnoughSamplesError as err:
@@ -444,7 +448,7 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
         rows = zip(*fits, strict=True)
         for (j, a, b), (p, R, v, acc, omega, alpha, var, s2) in zip(members, rows, strict=True):
             e = estimators[j]
-            k = BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, e._last_q), v,
+            k = BodyKinematics(stamp_ns, p, R, _continuous_quaternion(R, e._last_q), v,
                                acc, omega, alpha, b - a, mode, var, s2)
             e._last_q = k.quaternion
             out[j] = k
