@@ -90,7 +90,8 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     validating constructor, which dominated small per-frame fits); a stack through
     Rodrigues' formula in its half-angle form in numpy,
     R = cos t I + (sin t / t) r~ + (2 sin^2(t / 2) / t^2) r r^T, with the series of both
-    coefficients below t = 1e-4 (no cancellation). scipy's ``Rotation`` is not used:
+    coefficients below t = 1e-4 (no cancellation; a stack of up to :data:`_FEW_ROWS` rows
+    on Python floats, the same formula). scipy's ``Rotation`` is not used:
     importing it loads ``scipy.spatial`` and ``scipy.sparse``, 0.2-0.3 s that the
     calibration would pay at start-up, and its validation costs more than the tracker's
     whole kinematics fit of a frame.
@@ -130,8 +131,9 @@ _FEW_ROWS = 8
 def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]]:
     """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
 
-    The same operations in the same order as the numpy path (the same values), for the
-    few rows where numpy's per-call cost exceeds the arithmetic.
+    The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
+    squares in another order), for the few rows where numpy's per-call cost exceeds the
+    arithmetic.
     """
     out = []
     for x, y, z in rows:
@@ -186,8 +188,9 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     The closed form theta / (2 sin theta) vex(R - R^T), theta = arccos((tr R - 1) / 2),
     with its series below theta = 1e-4 (a few ulps: the arccos' error eps / sin theta
     enters k = theta / (2 sin theta) as eps (sin - theta cos) / (theta sin^2), below 3 eps
-    up to 2.5 rad); beyond 2.5 rad (where it grows as 1 / sin^2) through the unit
-    quaternion of the matrix (:func:`_unit_quaternions`), 2 atan2(|v|, w) v / |v|.
+    up to 2.5 rad; up to :data:`_FEW_ROWS` matrices on Python floats); beyond 2.5 rad
+    (where it grows as 1 / sin^2) through the unit quaternion of the matrix
+    (:func:`_unit_quaternions`), 2 atan2(|v|, w) v / |v|.
     Hand-written in numpy: OpenCV's Rodrigues loses precision near 180 degrees (4e-6 rad
     at pi - 3e-6, where board poses often are) and scipy's ``Rotation`` costs 0.2-0.3 s
     to import and more than the tracker's kinematics fit of a frame to validate.
@@ -220,9 +223,9 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
 def _matrices_to_rotvecs(mats: list[list[list[float]]]) -> list[list[float]] | None:
     """:func:`matrix_to_rotvec`'s closed form on Python floats, matrix by matrix.
 
-    The same operations in the same order as the numpy path (the same values), for the
-    few matrices where numpy's per-call cost exceeds the arithmetic (:data:`_FEW_ROWS`);
-    None when one is beyond 2.5 rad (the quaternion path's: numpy then does the stack).
+    The numpy path's closed form (its values to rounding), for the few matrices where
+    numpy's per-call cost exceeds the arithmetic (:data:`_FEW_ROWS`); None when one is
+    beyond 2.5 rad (the quaternion path's: numpy then does the stack).
     """
     out = []
     for (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) in mats:

@@ -80,6 +80,25 @@ def test_stacks_convert_as_single_rotations_and_as_scipy_does() -> None:
     assert _same_rotvec(matrix_to_rotvec(noisy), Rotation.from_matrix(noisy).as_rotvec()) < 1e-8
 
 
+def test_small_stacks_on_python_floats_give_the_numpy_stacks_values() -> None:
+    """Stacks of up to 8 rows (the tracker's bodies) take Python floats: the same values."""
+    # (to rounding: numpy's einsum may sum the squares in another order)
+    from calib_ros.core import rotation
+
+    angles = _angles()
+    rv = _axes(len(angles), seed=5) * angles[:, None]
+    for rows in (rv[:8], rv[-8:], rv[8:16], rv[:1]):
+        small_R, small_phi = rotvec_to_matrix(rows), matrix_to_rotvec(rotvec_to_matrix(rows))
+        assert small_R.shape == (len(rows), 3, 3) and small_phi.shape == (len(rows), 3)
+        few, rotation._FEW_ROWS = rotation._FEW_ROWS, 0  # the numpy path
+        try:
+            np.testing.assert_allclose(small_R, rotvec_to_matrix(rows), rtol=0, atol=1e-14)
+            np.testing.assert_allclose(small_phi, matrix_to_rotvec(rotvec_to_matrix(rows)),
+                                       rtol=0, atol=1e-14)
+        finally:
+            rotation._FEW_ROWS = few
+
+
 @pytest.mark.parametrize("angle", [a for a in _angles() if a < np.radians(170)])
 def test_gibbs_round_trips_and_equals_tan_half_angle(angle: float) -> None:
     for axis in _axes(5, seed=7):
