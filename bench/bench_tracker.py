@@ -30,6 +30,14 @@ methods; arithmetic operators on arrays are not function calls, so not counted),
 functions taking the most time, and from one more pass without the profiler the CPU per
 frame of the main parts (each timed around its calls).
 ``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor.
+
+``--code DIR [DIR ...] [--rounds 6]`` compares checkouts on a loaded machine: it renders the
+ArUco 640x480 scene once, then runs this checkout and each DIR (another checkout's package
+on ``PYTHONPATH``, this script's worker) one after the other, ``--rounds`` times in
+alternating order, each process timing 8 passes of the frames beyond detection (the
+stages' CPU, detections computed before) and the Kabsch baseline, and prints per code the
+medians over rounds of its beyond-detection time, of the Kabsch time and of their ratio, and
+the median ratio of this checkout's time to each other's in the same round.
 """
 
 from __future__ import annotations
@@ -37,9 +45,15 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
+import json
+import os
 import pstats
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -234,6 +248,71 @@ def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
                                                        for s in scene.left_stamps_ns[:n_frames]])
 
 
+def worker(frames_file: str, n_frames: int, passes: int) -> None:
+    """``--worker``: this process's code timed on the frames in ``frames_file`` (JSON out).
+
+    Beyond detection per frame (the stages' CPU less detection, median over the frames
+    of a pass, detections computed before the passes), per pass, and the Kabsch baseline's
+    median: what ``--code`` compares.
+    """
+    rig = default_rig()
+    scene = tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=rig)
+    with np.load(frames_file) as z:
+        frames = list(zip(z["left"], z["right"], strict=True))
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
+                      options=TrackerOptions(mode="causal"))
+    tracker.clock = time.thread_time
+    o = tracker.options
+    cache = {(side, i, d): detect_fiducials(img, d, refine_win_px=o.refine_win_px,
+                                            camera=tracker.right if side else tracker.left)
+             for i, pair in enumerate(frames) for side, img in enumerate(pair)
+             for d in tracker._dictionaries}
+    key = {id(img): (side, i) for i, pair in enumerate(frames) for side, img in enumerate(pair)}
+    tracker_module.detect_fiducials = lambda img, d, **_: cache[(*key[id(img)], d)]
+    out = []
+    for rep in range(passes + 1):  # the first pass warms caches
+        tracker.reset()
+        beyond = []
+        for i, (left, right) in enumerate(frames):
+            t = tracker.process(int(scene.left_stamps_ns[i]) + rep * 10**10, left, right).timings
+            beyond.append(t.matching_ms + t.triangulation_ms + t.fitting_ms + t.gate_ms
+                          + t.kinematics_ms)
+        if rep:
+            out.append(float(np.median(beyond)))
+    print(json.dumps({"beyond": out, "kabsch": kabsch_ms(rig, scene.bodies, frames)}))
+
+
+def compare_codes(codes: list[Path], n_frames: int, rounds: int) -> None:
+    """``--code``: this checkout and the others, interleaved (module docstring)."""
+    here = Path(__file__).resolve().parents[1]
+    codes = [here, *[c.resolve() for c in codes]]
+    scene = tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=default_rig())
+    frames = [scene.render_frame(i) for i in range(n_frames)]
+    res: dict[Path, list[dict[str, list[float] | float]]] = {c: [] for c in codes}
+    with tempfile.TemporaryDirectory() as tmp:
+        frames_file = str(Path(tmp) / "frames.npz")
+        np.savez(frames_file, left=np.array([f[0] for f in frames]),
+                 right=np.array([f[1] for f in frames]))
+        for r in range(rounds):
+            for code in (codes if r % 2 == 0 else codes[::-1]):
+                env = dict(os.environ, PYTHONPATH=str(code), OPENBLAS_NUM_THREADS="1")
+                proc = subprocess.run(
+                    [sys.executable, __file__, "--worker", frames_file, "--frames",
+                     str(n_frames)], cwd=code, env=env, capture_output=True, text=True,
+                    check=True)
+                res[code].append(json.loads(proc.stdout.splitlines()[-1]))
+    ours = {c: np.array([float(np.median(v["beyond"])) for v in res[c]]) for c in codes}
+    kab = {c: np.array([float(v["kabsch"]) for v in res[c]]) for c in codes}  # type: ignore[arg-type]
+    print(f"aruco 640x480, 4 bodies x 4 markers, {rounds} rounds interleaved, ms per frame "
+          "beyond detection (median of 8 passes per process; medians over rounds):")
+    for c in codes:
+        line = (f"  {c!s:<40} ours {np.median(ours[c]):.2f}, Kabsch {np.median(kab[c]):.2f} "
+                f"(ratio {np.median(ours[c] / kab[c]):.1f}x)")
+        if c != here:
+            line += f"; this checkout / it: {np.median(ours[here] / ours[c]):.2f}"
+        print(line)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=24)
@@ -246,7 +325,17 @@ def main() -> None:
     parser.add_argument("--markers", nargs="+", default=["aruco", "dots"])
     parser.add_argument("--profile", action="store_true",
                         help="profile the ArUco 640x480 case beyond detection (docstring)")
+    parser.add_argument("--code", type=Path, nargs="+", default=[], metavar="DIR",
+                        help="compare this checkout with these (module docstring)")
+    parser.add_argument("--rounds", type=int, default=6)
+    parser.add_argument("--worker", metavar="FRAMES", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.worker:
+        worker(args.worker, args.frames, 8)
+        return
+    if args.code:
+        compare_codes(args.code, args.frames, args.rounds)
+        return
     for markers in args.markers:
         if args.fisheye:
             for fov in args.fisheye:
