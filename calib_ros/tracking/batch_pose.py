@@ -419,7 +419,7 @@ class BatchReprojection:
         rows = np.empty((len(uv), 13))
         rows[:, 0:2] = n_obs
         rows[:, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
-        rows[:, 6:8] = (A @ n_obs[:, :, None])[:, :, 0]
+        rows[:, 6:8] = np.einsum("pij,pj->pi", A, n_obs)  # (not P stacked 2 x 2 products)
         rows[:, 8:11] = model
         rows[:, 11:13] = inward
         block[slot // (2 * Q), :, slot % (2 * Q)] = rows

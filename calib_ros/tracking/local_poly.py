@@ -183,8 +183,9 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     B = len(Rs)
     ref = plan.ref
     R_ref = Rs[:, ref]  # (B, 3, 3)
-    phi = matrix_to_rotvec((Rs @ R_ref[:, None].transpose(0, 1, 3, 2)).reshape(-1, 3, 3)
-                           ).reshape(B, n, 3)
+    # R_i R_ref^T: one (3n, 3) @ (3, 3) product per body (not n products of 3 x 3)
+    phi = matrix_to_rotvec((Rs.reshape(B, 3 * n, 3) @ R_ref.transpose(0, 2, 1)
+                            ).reshape(-1, 3, 3)).reshape(B, n, 3)
     far = np.einsum("bij,bij->bi", phi, phi).max(axis=1) > (0.75 * np.pi) ** 2
     for k in np.flatnonzero(far) if far.any() else ():  # rare: > 135 deg from the reference
         phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, n))

@@ -150,8 +150,9 @@ class _Points:
             und: the points undistorted (left n, A, right n, A), or None.
         """
         n = len(uv_l)
-        self.uv_l.append(np.reshape(uv_l, (-1, 2)))
-        self.uv_r.append(np.reshape(uv_r, (-1, 2)))
+        # (np.asarray(...).reshape: np.reshape's wrapper costs as much again)
+        self.uv_l.append(np.asarray(uv_l).reshape(-1, 2))
+        self.uv_r.append(np.asarray(uv_r).reshape(-1, 2))
         self.body.append(np.asarray(body, np.int64).reshape(n))
         self.pid.append(np.asarray(pid, np.int64).reshape(n))
         self.dot_l.append(np.full(n, -1, np.int64) if dot_l is None else dot_l)
