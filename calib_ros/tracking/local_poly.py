@@ -101,8 +101,8 @@ def _plan(tau_bytes: bytes, degree: int) -> _Plan:
     """The fit's operators of one stamp pattern (:class:`_Plan`), cached like :func:`_design`.
 
     Folding the fits' operators into one matrix (their scales and the bias differences
-    included) leaves one product per frame instead of six, and a few hundred numpy calls
-    fewer per second of tracking; the arithmetic order changes (1e-16 relative).
+    included) leaves one product per window fit instead of six and the scalings done once
+    per pattern; only the rounding changes (the order of the arithmetic).
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     n = len(tau)
