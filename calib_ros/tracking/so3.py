@@ -92,7 +92,8 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
                    for t2 in theta2]).reshape(-1, 5)
     a, b, rb = co[:, 0:1, None], co[:, 1:2, None], co[:, 2:3]
     P = skew_rows(phi).transpose(0, 2, 1)  # v @ P = phi x v, row by row
-    X = np.stack([phi_d, phi_dd], axis=1)  # (n, 2, 3)
+    X = np.empty((len(phi), 2, 3))  # (n, 2, 3): (np.stack's checks cost more than copies)
+    X[:, 0], X[:, 1] = phi_d, phi_dd
     pX = X @ P  # phi x phi_dot, phi x phi_ddot
     ppX = pX @ P
     jl = X + a * pX + b * ppX  # J_l phi_dot = omega, J_l phi_ddot
