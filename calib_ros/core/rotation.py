@@ -244,12 +244,15 @@ def _markley(m: list[list[float]]) -> list[float] | None:
     formula) on Python floats, for a matrix orthonormal to 1e-13 (scipy then skips its
     orthogonalization too); None for any other.
     """
-    for i in range(3):
-        for j in range(i, 3):
-            g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
-            if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
-                return None
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    # the rows' Gram matrix against the identity (written out: the loops cost more)
+    if (abs(m00 * m00 + m01 * m01 + m02 * m02 - 1.0) > 1e-13
+            or abs(m00 * m10 + m01 * m11 + m02 * m12) > 1e-13
+            or abs(m00 * m20 + m01 * m21 + m02 * m22) > 1e-13
+            or abs(m10 * m10 + m11 * m11 + m12 * m12 - 1.0) > 1e-13
+            or abs(m10 * m20 + m11 * m21 + m12 * m22) > 1e-13
+            or abs(m20 * m20 + m21 * m21 + m22 * m22 - 1.0) > 1e-13):
+        return None
     tr = m00 + m11 + m22
     decision = [m00, m11, m22, tr]
     choice = decision.index(max(decision))

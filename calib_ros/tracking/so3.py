@@ -24,7 +24,6 @@ from calib_ros.core.rotation import (
     matrix_to_quaternion,
     quaternion_to_matrix,
     skew,
-    skew_rows,
 )
 
 FloatArray = NDArray[np.float64]
@@ -73,9 +72,10 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
     """Angular rates of (n, 3) rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
 
     The coefficients of :func:`left_jacobian` (a, b: series below theta^2 = 1e-6) and of
-    :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4) per row on
-    Python floats (a few rows: cheaper than the array branches), applied as cross products
-    (phi^ v = phi x v): phi x [phi_dot, phi_ddot] and phi x (phi x [...]) at once.
+    :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4), applied as cross
+    products (phi^ v = phi x v). On Python floats, row by row: the rows are the tracker's
+    bodies (a few), where some twenty numpy calls on (n, 3) arrays cost three times the
+    arithmetic written out.
 
     Args:
         phi: (n, 3) rotation vectors (rad).
@@ -86,25 +86,29 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
         ``(omega, alpha)``: (n, 3) angular velocities (rad/s) and accelerations
         (rad/s^2), world frame.
     """
-    theta2 = np.einsum("ni,ni->n", phi, phi).tolist()
-    # columns a, b (left_jacobian), b, a'/theta, b'/theta (left_jacobian_rate)
-    co = np.array([left_jacobian_coefficients(t2) + _jl_rate_coefficients(t2)[1:]
-                   for t2 in theta2]).reshape(-1, 5)
-    a, b, rb = co[:, 0:1, None], co[:, 1:2, None], co[:, 2:3]
-    P = skew_rows(phi).transpose(0, 2, 1)  # v @ P = phi x v, row by row
-    X = np.empty((len(phi), 2, 3))  # (n, 2, 3): (np.stack's checks cost more than copies)
-    X[:, 0], X[:, 1] = phi_d, phi_dd
-    pX = X @ P  # phi x phi_dot, phi x phi_ddot
-    ppX = pX @ P
-    jl = X + a * pX + b * ppX  # J_l phi_dot = omega, J_l phi_ddot
-    p_d, pp_d = pX[:, 0], ppX[:, 0]
-    # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
-    #   + b phi_dot x (phi x v), v = phi_dot, pd = phi . phi_dot: the terms a phi_dot x v
-    #   and b phi x (phi_dot x v) of left_jacobian_rate vanish for v = phi_dot.
-    pd = np.einsum("ni,ni->n", phi, phi_d)[:, None]
-    d_p_d = (p_d[:, None, :] @ skew_rows(phi_d))[:, 0]  # -(phi_d x p_d), row by row
-    alpha = jl[:, 1] + (co[:, 3:4] * pd) * p_d + (co[:, 4:5] * pd) * pp_d - rb * d_p_d
-    return jl[:, 0], alpha
+    omega, alpha = [], []
+    rows = zip(np.asarray(phi).reshape(-1, 3).tolist(), np.asarray(phi_d).reshape(-1, 3).tolist(),
+               np.asarray(phi_dd).reshape(-1, 3).tolist(), strict=True)
+    for (x, y, z), (u0, u1, u2), (w0, w1, w2) in rows:
+        t2 = x * x + y * y + z * z
+        a, b = left_jacobian_coefficients(t2)
+        _, rb, da, db = _jl_rate_coefficients(t2)
+        # c = phi x phi_dot, e = phi x c, f = phi x phi_ddot, g = phi x f
+        c0, c1, c2 = y * u2 - z * u1, z * u0 - x * u2, x * u1 - y * u0
+        e0, e1, e2 = y * c2 - z * c1, z * c0 - x * c2, x * c1 - y * c0
+        f0, f1, f2 = y * w2 - z * w1, z * w0 - x * w2, x * w1 - y * w0
+        g0, g1, g2 = y * f2 - z * f1, z * f0 - x * f2, x * f1 - y * f0
+        # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
+        #   + b phi_dot x (phi x v), v = phi_dot, pd = phi . phi_dot: the terms a phi_dot x v
+        #   and b phi x (phi_dot x v) of left_jacobian_rate vanish for v = phi_dot.
+        pd = x * u0 + y * u1 + z * u2
+        ka, kb = da * pd, db * pd
+        h0, h1, h2 = u1 * c2 - u2 * c1, u2 * c0 - u0 * c2, u0 * c1 - u1 * c0  # phi_dot x c
+        omega.append([u0 + a * c0 + b * e0, u1 + a * c1 + b * e1, u2 + a * c2 + b * e2])
+        alpha.append([w0 + a * f0 + b * g0 + ka * c0 + kb * e0 + rb * h0,
+                      w1 + a * f1 + b * g1 + ka * c1 + kb * e1 + rb * h1,
+                      w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2])
+    return np.array(omega).reshape(-1, 3), np.array(alpha).reshape(-1, 3)
 
 
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
