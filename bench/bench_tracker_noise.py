@@ -19,12 +19,20 @@ ArUco centres) it prints, in px per image axis:
   included); ``within body``: the mean correlation of the errors of two points of one
   body in one image (dots: a part common to the body's dots); for corners ``twist``: the
   rms over (frame, body, camera) of the mean tangential error of the body's corners (the
-  inward direction turned +90 degrees: a common turn of every marker about its centre),
-  beside what independent errors would give; for dots ``outward mean``: the mean error
+  inward direction turned +90 degrees: a common turn of every marker about its centre,
+  the twist of METHODS.md eq. 20f), beside what independent errors would give, and per
+  body; for dots ``outward mean``: the mean error
   along the direction away from the principal point (vignetting pulls inward), and
   ``phase bias``: the largest mean error over 8 bins of the true point's sub-pixel
   position (per axis; a bias of the sampling, shared in y by a point's two images on a
   rig with horizontal rows);
+- for ArUco corners and centres, the rms by thirds of how each marker appears: its size
+  (the square root of its image quad's area), its slant (the angle between its normal and
+  the ray to its centre), its centre's distance from the principal point and its
+  clearance (how near another marker's image or the border is, in cells); for centres
+  the four (body, marker, camera) series with the largest rms, with the frames they are
+  seen in, their mean error and mean slant (a marker seen in few frames is a marginal
+  detection: at the edge of view or partly hidden);
 - ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
   seeds (the part that the image noise makes; the rest is a bias of the geometry).
 
@@ -32,13 +40,16 @@ Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--f
 [--seeds 0] [--supersample 3]`` (about a minute per 24 frames of each scene, rendering;
 ``--supersample 8``: the renderer's own sampling error mostly gone, 7x the time). The
 scenes use noise seed 1 (``bench_tracker.py`` renders seed 0), the ``--seeds`` renders
-seeds 100 on.
+seeds 100 on. ``--baseline-scene 1101``: the pendulum + helix scene of
+``bench_tracker_baseline.py`` with that seed instead (the corners' twist per body: the
+pendulum turns about a nearly optical axis, METHODS.md eq. 20f).
 """
 
 from __future__ import annotations
 
 import argparse
 
+import cv2
 import numpy as np
 from bench_tracker import rig_720p
 
@@ -57,15 +68,15 @@ from calib_ros.tracking.markers import (
 K_SIGMA = 3.0
 
 
-def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3
-            ) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
+def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3,
+            n_bodies: int = 4) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
     """Per (frame, point, camera) the detection error and the inward unit vector (corners).
 
     Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
     (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
     """
     fisheye = rig.left.is_fisheye
-    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=4, rig=rig, seed=seed,
+    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=n_bodies, rig=rig, seed=seed,
                            options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
                                                  vignetting=0.12, supersample=supersample),
                            **_placement(rig))
@@ -104,13 +115,16 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
                     centre = m.position - b.origin_offset_m
                     X = np.vstack([marker_corners(b.marker_size_m) @ m.R_body_marker.T
                                    + centre, centre])
-                    uv = cam.project((X @ s.R.T + s.position) @ Rc.T + Tc)
+                    Xc = (X @ s.R.T + s.position) @ Rc.T + Tc
+                    uv = cam.project(Xc)
                     obs = np.vstack([det.corners[w[0]], cen[w[0]]])
+                    geom = (*_marker_geometry(cam, Xc, uv, Rc @ s.R @ m.R_body_marker[:, 2]),
+                            _clearance(det.corners, w[0], img.shape))
                     for j in range(5):
                         kind = "centre" if j == 4 else "corner"
                         inward = uv[4] - uv[j]
                         inward = inward / np.linalg.norm(inward) if j < 4 else None
-                        out[(i, k, (m.marker_id, j), kind, c)] = (obs[j] - uv[j], inward)
+                        out[(i, k, (m.marker_id, j), kind, c)] = (obs[j] - uv[j], inward, geom)
                         found[c][(k, (m.marker_id, j), kind)] = obs[j]
         if fisheye:  # (eq. 3b's first-order error is written for pinhole lenses)
             continue
@@ -122,6 +136,74 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
             cand = matcher.candidates(dots[0], dots[1])
             sse_cand.append(batch.epipolar_sse(dots[0][cand.left], dots[1][cand.right]))
     return out, sse_true, sse_cand
+
+
+def _marker_geometry(cam, Xc: np.ndarray, uv: np.ndarray, normal: np.ndarray
+                     ) -> tuple[float, float, float]:
+    """How a marker appears: (size px, slant deg, radius px) (``by`` lines of the report).
+
+    Size: the square root of its true image quad's area; slant: the angle between its
+    normal and the ray to its centre; radius: its centre's distance from the principal
+    point.
+    """
+    d1, d2 = uv[2] - uv[0], uv[3] - uv[1]
+    size = float(np.sqrt(0.5 * abs(d1[0] * d2[1] - d1[1] * d2[0])))
+    ray = Xc[4] / np.linalg.norm(Xc[4])
+    slant = float(np.degrees(np.arccos(min(abs(ray @ normal), 1.0))))
+    return size, slant, float(np.hypot(uv[4, 0] - cam.cx, uv[4, 1] - cam.cy))
+
+
+def _clearance(corners: np.ndarray, i: int, shape: tuple[int, ...]) -> float:
+    """How far detected marker ``i``'s quad is from the others' and the image border, in
+    cells of the marker (its mean side / 6: a 4x4 marker with its black border): the
+    nearest of its corners to another quad or the border, and of another's corners to it."""
+    q = corners[i].astype(np.float32)
+    cell = float(np.mean(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1))) / 6.0
+    h, w = shape[:2]
+    d = float(min(q[:, 0].min(), q[:, 1].min(), w - 1 - q[:, 0].max(), h - 1 - q[:, 1].max()))
+    for j, other in enumerate(corners):
+        if j == i:
+            continue
+        o = other.astype(np.float32)
+        for a, b in ((q, o), (o, q)):
+            for p in a:
+                d = min(d, -cv2.pointPolygonTest(b.reshape(-1, 1, 2), (float(p[0]), float(p[1])),
+                                                 True))
+    return d / cell
+
+
+def _by_geometry(e: np.ndarray, geom: np.ndarray) -> str:
+    """RMS of (N, 2) errors in thirds of each of the (N, 4) geometry columns."""
+    parts = []
+    for j, name in enumerate(("size", "slant", "radius", "clearance")):
+        digits = 1 if name == "clearance" else 0
+        edges = np.quantile(geom[:, j], [0, 1 / 3, 2 / 3, 1])
+        bins = np.clip(np.searchsorted(edges, geom[:, j], side="right") - 1, 0, 2)
+        parts.append(f"{name} " + ", ".join(
+            f"{edges[b]:.{digits}f}-{edges[b + 1]:.{digits}f}: {_rms(e[bins == b]):.3f}"
+            for b in range(3)))
+    return "; ".join(parts)
+
+
+def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarray,
+                    n: int) -> str:
+    """The rms by marker geometry; for centres the 4 (body, marker, camera) series of the
+    largest rms error too."""
+    line = (f"      {kind} rms by thirds of marker size (px), slant (deg), radius from the "
+            f"principal point (px), clearance (cells): " + _by_geometry(e, geom))
+    if kind != "centre":
+        return line
+    series: dict[tuple, list[int]] = {}
+    for i, q in enumerate(keys):
+        series.setdefault((q[1], q[2][0], q[4]), []).append(i)
+    worst = sorted(series.items(), key=lambda kv: -_rms(e[kv[1]]))[:4]
+    return line + "\n" + (
+        f"      worst centres (body, marker, camera: frames seen of {n}, rms, mean error, "
+            "mean slant): " + "; ".join(
+                f"{b} {m} {c}: {len(ix)}, {_rms(e[ix]):.3f} px, "
+                f"({e[ix, 0].mean():+.3f}, {e[ix, 1].mean():+.3f}) px, "
+                f"{geom[ix, 1].mean():.0f} deg, clearance {geom[ix, 3].min():.1f} cells"
+                for (b, m, c), ix in worst))
 
 
 def _placement(rig: StereoRig) -> dict[str, float]:
@@ -138,8 +220,9 @@ def _sigma(sse: np.ndarray, trim: bool = False) -> float:
     return float(np.sqrt(s2))
 
 
-def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3) -> None:
-    out, sse_true, sse_cand = _errors(markers, rig, n, 1, supersample)
+def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3,
+           seed: int = 1, n_bodies: int = 4) -> None:
+    out, sse_true, sse_cand = _errors(markers, rig, n, seed, supersample, n_bodies)
     w, h = rig.left.image_size
     kinds = ("dot",) if markers == "dots" else ("corner", "centre")
     for kind in kinds:
@@ -179,7 +262,10 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
             tw = np.array([np.mean(v) for v in turns.values()])
             iid = np.sqrt(np.mean(np.concatenate([np.square(v) for v in turns.values()]))
                           / np.mean([len(v) for v in turns.values()]))
-            line += f"; twist {np.sqrt(np.mean(tw**2)):.4f} px (independent: {iid:.4f})"
+            per_body = [np.sqrt(np.mean([np.mean(v) ** 2 for q, v in turns.items()
+                                         if q[1] == k])) for k in range(n_bodies)]
+            line += (f"; twist {np.sqrt(np.mean(tw**2)):.4f} px (independent: {iid:.4f}; "
+                     f"per body {', '.join(f'{v:.4f}' for v in per_body)})")
         if kind == "dot":  # the vignetting's pull and the sub-pixel phase's (module doc)
             cams = (rig.left, rig.right)
             u = np.array([out[q][1] for q in keys])
@@ -195,6 +281,8 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
                  f"(correlation {np.mean(cov / np.sqrt(np.var(L, 0) * np.var(R, 0))):.2f}); "
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
         print(line)
+        if kind != "dot":
+            print(_geometry_lines(kind, keys, e, np.array([out[q][2] for q in keys]), n))
     if sse_true:
         st = np.concatenate(sse_true)
         msg = f"      epipolar noise estimate: true pairs {_sigma(st):.4f} px"
@@ -206,7 +294,8 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
     if n_seeds:
         spread = []
         frames = min(n, 4)
-        runs = [_errors(markers, rig, frames, 100 + s, supersample)[0] for s in range(n_seeds)]
+        runs = [_errors(markers, rig, frames, 100 + s, supersample, n_bodies)[0]
+                for s in range(n_seeds)]
         for q in runs[0]:
             v = [r[q][0] for r in runs if q in r]
             if len(v) == n_seeds:
@@ -232,12 +321,19 @@ def main() -> None:
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), placed as bench_tracker.py --fisheye")
+    parser.add_argument("--baseline-scene", type=int, default=None, metavar="SEED",
+                        help="instead, the 2-body pendulum + helix scene of "
+                             "bench_tracker_baseline.py with this seed, default rig")
     args = parser.parse_args()
     rigs = [(f"fisheye {f:g} deg: ", fisheye_rig(f)) for f in args.fisheye] or \
         [("", default_rig()), ("", rig_720p())]
     for markers in args.markers:
         for label, rig in rigs:
             print(label, end="")
+            if args.baseline_scene is not None:
+                report(markers, default_rig(), args.frames, args.seeds, args.supersample,
+                       args.baseline_scene, 2)
+                break
             report(markers, rig, args.frames, args.seeds, args.supersample)
 
 

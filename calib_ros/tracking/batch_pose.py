@@ -5,7 +5,7 @@ section 7, eq. 20: the pose minimizing the reprojection error of every observed 
 point of either camera), for all bodies of a frame together: the observations of every
 body are one padded (B, ..., 2Q) array (per body, its Q rows per camera; component-major,
 so that every array operation is one loop over whole rows), the per-body normal equations
-one batched matrix product and the 7x7 solves one batched ``np.linalg.solve``.
+one batched matrix product and the 8x8 solves one batched ``np.linalg.solve``.
 Each observation is undistorted once and the lens linearized there (eq. 20c), so every
 step projects through a pinhole with its analytic Jacobian. Start (the tracker's): the
 body's pose of the frame before, extrapolated, or the weighted Kabsch/Horn fit of its
@@ -13,7 +13,7 @@ triangulated points (tracking.rigid's step 1, batched over bodies); then Gauss-N
 the left-multiplicative update x = cay(dtheta) R X + t + dt (the Cayley map: a rotation
 equal to exp(dtheta^) to second order), stopped when the next step is predicted below
 0.01 standard deviations. Hand-written rather than scipy.optimize.least_squares: two or
-three 7x7 steps per body from a start within a few standard deviations, where
+three 8x8 steps per body from a start within a few standard deviations, where
 least_squares' set-up per call (one per body and frame) would cost more than the whole
 frame's budget.
 
@@ -23,7 +23,11 @@ absorb except by moving the body away (a millimetre-level depth bias at 1 m). Th
 a corner observation therefore has one more parameter per body, the inset beta (px):
 u = pi_c(R X + t) + beta d, d the unit image direction from the observed corner towards
 its marker's observed centre (the intersection of the diagonals, where the inset cancels);
-beta is estimated with the pose and marginalized out of its covariance.
+beta is estimated with the pose and marginalized out of its covariance. Likewise the
+corners' twist gamma (px), a common turn of every corner of the body about its marker's
+centre, along d turned +90 degrees (u = pi_c(R X + t) + beta d + gamma d'; METHODS.md eq.
+20f): the refined corners of markers seen at the same in-image angle turn together, and
+without gamma the pose turns about the viewing axis instead.
 
 Outliers: observations beyond the k-sigma circle of their body's noise and near its worst
 are rejected and the fit repeated, until every inlier is inside and every rejected one
@@ -50,7 +54,13 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-_EYE2, _EYE3, _EYE7 = np.eye(2), np.eye(3), np.eye(7)
+#: Parameters per body: translation (3), rotation (3), corner inset beta and twist gamma.
+_NP = 8
+#: Prior sigma of the corners' twist gamma (px): of the order of the inset (0.2 px), well
+#: above the twists measured (METHODS.md section 7a); it decides only for a body seen by
+#: one marker, whose twist and turn about the marker's normal are otherwise one.
+_TWIST_PRIOR_PX = 0.2
+_EYE2, _EYE3, _EYE_NP = np.eye(2), np.eye(3), np.eye(_NP)
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -77,6 +87,8 @@ class BatchPoses:
         rms_px: (B,) RMS reprojection error of the inliers (px).
         inliers: (P,) observations kept (outside the k-sigma circle: rejected).
         inset_px: (B,) the estimated inward bias beta of the body's corners (px).
+        twist_px: (B,) the estimated common twist gamma of the body's corners about their
+            markers' centres (px, along the inward direction turned +90 degrees).
     """
 
     R: FloatArray
@@ -89,6 +101,7 @@ class BatchPoses:
     rms_px: FloatArray
     inliers: BoolArray
     inset_px: FloatArray
+    twist_px: FloatArray
 
 
 def kabsch_batch(model: FloatArray, measured: FloatArray, starts: IntArray,
@@ -343,13 +356,14 @@ class BatchReprojection:
             inset: (B, 2, 2Q) unit inward directions of the corners (zero for centres).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
-            beta: (B,) corner insets (px).
-            J: (B, 8, 2, 2Q) per column and image axis r, the Jacobians in
-                (dt, dtheta, beta) and, as the eighth column, the residuals
-                A (x_n - n) + beta d (px): overwritten but for the beta column
-                (``inset``). (The residuals beside the Jacobian: one product J J^T of
-                its (B, 8, 4Q) view gives the normal equations' H and g, and one
-                [step, 1] J the residuals after a step, to first order.)
+            beta: (B, 2) corner insets and twists (px).
+            J: (B, 9, 2, 2Q) per column and image axis r, the Jacobians in
+                (dt, dtheta, beta, gamma) and, as the ninth column, the residuals
+                A (x_n - n) + beta d + gamma d' (px): overwritten but for the beta and
+                gamma columns (``inset`` d and its turn d'). (The residuals beside the
+                Jacobian: one product J J^T of its (B, 9, 4Q) view gives the normal
+                equations' H and g, and one [step, 1] J the residuals after a step, to
+                first order.)
         """
         Q = model.shape[2] // 2
         RX = R @ model  # (B, 3, 2Q), left camera frame
@@ -370,8 +384,9 @@ class BatchReprojection:
         np.subtract(r1 * j2, r2 * j1, out=J[:, 3])
         np.subtract(r2 * j0, r0 * j2, out=J[:, 4])
         np.subtract(r0 * j1, r1 * j0, out=J[:, 5])
-        res = np.subtract(Axy, An, out=J[:, 7])
-        res += beta[:, None, None] * inset
+        res = np.subtract(Axy, An, out=J[:, _NP])
+        res += beta[:, 0, None, None] * inset
+        res += beta[:, 1, None, None] * J[:, 7]
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -407,7 +422,7 @@ class BatchReprojection:
         s2 = np.asarray(s2, float).reshape(B)
         # The padded layout (_layout): body b's observations in camera c in columns
         # [c Q, c Q + n) of its (13, 2Q) block, padding after them; the per-body normal
-        # equations are then one batched (8, 4Q) @ (4Q, 8) product.
+        # equations are then one batched (9, 4Q) @ (4Q, 9) product.
         slot, Q, real0, counts = _layout(np.ascontiguousarray(body, np.int64).tobytes(),
                                          n_left, B)
         n_obs, A = self.observations(uv, n_left) if undistorted is None else undistorted
@@ -426,15 +441,20 @@ class BatchReprojection:
         block[slot // (2 * Q), :, slot % (2 * Q)] = rows
         AT = block[:, 2:6].reshape(B, 2, 2, 2 * Q)
         An, model_pad, inset = block[:, 6:8], block[:, 8:11], block[:, 11:13]
-        J = np.empty((B, 8, 2, 2 * Q))  # Jacobian columns (7), residual (1): _terms
+        J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1): _terms
         J[:, 6] = inset
+        J[:, 7, 0] = -inset[:, 1]  # d' = d turned +90 degrees: the twist's direction
+        J[:, 7, 1] = inset[:, 0]
         has_inset = inset.any(axis=(1, 2))
         real = real0
-        # bodies without inset observations: a prior pins beta at 0 (1e-3 px)
-        prior = np.zeros((B, 7, 7))
-        prior[~has_inset, 6, 6] = 1e6
+        # bodies without inset observations: a prior pins beta and gamma at 0 (1e-3 px);
+        # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
+        # J^T J), which the data outweigh whenever two markers are seen
+        prior = np.zeros((B, _NP, _NP))
+        prior[~has_inset, 6, 6] = prior[~has_inset, 7, 7] = 1e6
+        prior[has_inset, 7, 7] = s2[has_inset] / _TWIST_PRIOR_PX**2
         R, t = np.array(R0, float), np.array(t0, float)
-        beta = np.zeros(B)
+        beta = np.zeros((B, 2))
         inlier = real.copy()
         r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
@@ -448,7 +468,7 @@ class BatchReprojection:
             outlier drags the fit, so its neighbours' residuals grow too: they are judged
             again after the refit without it.
             """
-            step1[:, :7] = step
+            step1[:, :_NP] = step
             # (one matrix-vector product per body, not one per row)
             res = (step1[:, None, :] @ J2).reshape(B, 2, 2 * Q)
             r2 = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1]
@@ -462,8 +482,8 @@ class BatchReprojection:
         # the Jacobian of the evaluation before it (one step of the converged pass behind:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
-        J2 = J.reshape(B, 8, 4 * Q)
-        step1 = np.ones((B, 8))  # [step, 1]: J's columns times it, the residual after it
+        J2 = J.reshape(B, _NP + 1, 4 * Q)
+        step1 = np.ones((B, _NP + 1))  # [step, 1]: J's columns times it, the residual after it
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             # outliers weigh nothing (padding rows are zero already): a weight per
@@ -471,7 +491,7 @@ class BatchReprojection:
             w = None if pass_ == 0 else np.tile(inlier, 2)[:, None, :].astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
             few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
-            prior_p = prior + few[:, None, None] * _EYE7 if few.any() else prior
+            prior_p = prior + few[:, None, None] * _EYE_NP if few.any() else prior
             lengths: list[FloatArray] = []
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
@@ -479,18 +499,18 @@ class BatchReprojection:
                     self._terms(model_pad, AT, An, inset, R, t, beta, J)
                     fresh = True
                 else:
-                    J[:, 7] = linear
+                    J[:, _NP] = linear
                 M = (J2 if w is None else J2 * w) @ J2.transpose(0, 2, 1)
                 # (M: [[H, g], [g^T, rss]] less the prior)
-                H = M[:, :7, :7] + prior_p
-                g = M[:, :7, 7]
+                H = M[:, :_NP, :_NP] + prior_p
+                g = M[:, :_NP, _NP]
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
                     return _inconsistent(R, t, counts, inlier.reshape(-1)[slot])
                 t = t + step[:, :3]
                 R = cayley_batch(step[:, 3:6]) @ R
-                beta = beta + step[:, 6]
+                beta = beta + step[:, 6:8]
                 # squared step length in standard deviations: step^T H step / s^2 (= -g^T
                 # step, as H step = -g); converged: the next step, predicted from the
                 # contraction of the last two (L_next ~ L_last^2 / L_before), below 0.01
@@ -534,15 +554,16 @@ class BatchReprojection:
         # at most a quarter of a body's observations rejected (else: the robust path), and
         # a pose (with its inset) that the observations determine
         ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
-        # the pose block of the inverse: beta marginalized out (every body's H was solved
-        # above, so each is invertible; one inverse of the stack, the others then NaN)
+        # the pose block of the inverse: beta and gamma marginalized out (every body's H
+        # was solved above, so each is invertible; one inverse of the stack, the others
+        # then NaN)
         cov = np.linalg.inv(H)[:, :6, :6] * s2[:, None, None]
         if not ok.all():
             cov[~ok] = np.nan
-        dof = 2 * n_in - 6 - has_inset
+        dof = 2 * n_in - 6 - 2 * has_inset
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
-                          inlier.reshape(-1)[slot], beta)
+                          inlier.reshape(-1)[slot], beta[:, 0], beta[:, 1])
 
 
 def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
@@ -550,8 +571,8 @@ def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
     """Every body left to the robust path (a singular system somewhere in the batch)."""
     B = len(counts)
     return BatchPoses(R, t, np.full((B, 6, 6), np.nan), np.full(B, np.nan), counts,
-                      2 * counts - 7, np.zeros(B, bool), np.full(B, np.nan), inlier,
-                      np.zeros(B))
+                      2 * counts - 8, np.zeros(B, bool), np.full(B, np.nan), inlier,
+                      np.zeros(B), np.zeros(B))
 
 
 __all__ = ["BatchPoses", "BatchReprojection", "cayley_batch", "kabsch_batch"]
