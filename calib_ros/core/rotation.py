@@ -90,7 +90,8 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     validating constructor, which dominated small per-frame fits); a stack through
     Rodrigues' formula in its half-angle form in numpy,
     R = cos t I + (sin t / t) r~ + (2 sin^2(t / 2) / t^2) r r^T, with the series of both
-    coefficients below t = 1e-4 (no cancellation). scipy's ``Rotation`` is not used:
+    coefficients below t = 1e-4 (no cancellation; a stack of up to :data:`_FEW_ROWS` rows
+    on Python floats, the same formula). scipy's ``Rotation`` is not used:
     importing it loads ``scipy.spatial`` and ``scipy.sparse``, 0.2-0.3 s that the
     calibration would pay at start-up, and its validation costs more than the tracker's
     whole kinematics fit of a frame.
@@ -99,6 +100,8 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     if r.shape == (3,):
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     phi = r.reshape(-1, 3)
+    if len(phi) <= _FEW_ROWS:
+        return np.array(_rotvecs_to_matrices(phi.tolist())).reshape(*r.shape[:-1], 3, 3)
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
@@ -118,6 +121,36 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
     R += ((a[:, None] * phi) @ HAT).reshape(-1, 3, 3)
     R += np.cos(theta)[:, None, None] * _EYE3
     return R.reshape(*r.shape[:-1], 3, 3)
+
+
+#: Stacks of at most this many rows are mapped on Python floats: a few microseconds a
+#: row against some twenty numpy calls for the stack (the tracker's few bodies a frame).
+_FEW_ROWS = 8
+
+
+def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]]:
+    """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
+
+    The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
+    squares in another order), for the few rows where numpy's per-call cost exceeds the
+    arithmetic.
+    """
+    out = []
+    for x, y, z in rows:
+        theta2 = x * x + y * y + z * z
+        theta = math.sqrt(theta2)
+        if theta < 1e-4:
+            a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+        else:
+            a = math.sin(theta) / theta
+            half = math.sin(0.5 * theta) / theta
+            b = 2.0 * half * half
+        c = math.cos(theta)
+        bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
+        out.append([[bx * x + c, bx * y - az, bx * z + ay],
+                    [by * x + az, by * y + c, by * z - ax],
+                    [bz * x - ay, bz * y + ax, bz * z + c]])
+    return out
 
 
 _EYE3 = np.eye(3)
@@ -155,22 +188,29 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     The closed form theta / (2 sin theta) vex(R - R^T), theta = arccos((tr R - 1) / 2),
     with its series below theta = 1e-4 (a few ulps: the arccos' error eps / sin theta
     enters k = theta / (2 sin theta) as eps (sin - theta cos) / (theta sin^2), below 3 eps
-    up to 2.5 rad); beyond 2.5 rad (where it grows as 1 / sin^2) through the unit
-    quaternion of the matrix (:func:`_unit_quaternions`), 2 atan2(|v|, w) v / |v|.
+    up to 2.5 rad; up to :data:`_FEW_ROWS` matrices on Python floats); beyond 2.5 rad
+    (where it grows as 1 / sin^2) through the unit quaternion of the matrix
+    (:func:`_unit_quaternions`), 2 atan2(|v|, w) v / |v|.
     Hand-written in numpy: OpenCV's Rodrigues loses precision near 180 degrees (4e-6 rad
     at pi - 3e-6, where board poses often are) and scipy's ``Rotation`` costs 0.2-0.3 s
     to import and more than the tracker's kinematics fit of a frame to validate.
     """
     M = np.asarray(R, float)
     f = M.reshape(-1, 3, 3)
+    if len(f) <= _FEW_ROWS:
+        few = _matrices_to_rotvecs(f.tolist())
+        if few is not None:
+            return np.array(few).reshape(*M.shape[:-2], 3)
     tr = f[:, 0, 0] + f[:, 1, 1] + f[:, 2, 2]
     # np.clip's value by two ufuncs (its dispatch costs more on a few rows)
     theta = np.arccos(np.minimum(np.maximum(0.5 * (tr - 1.0), -1.0), 1.0))
     v = (f - f.transpose(0, 2, 1))[:, _VEX_ROWS, _VEX_COLS]  # vex(R - R^T) (one index)
     small = theta < 1e-4
-    # sin(theta) replaced by 1 where the series is used: no 0 / 0, so no np.errstate
-    k = np.where(small, 0.5 + theta**2 / 12.0,
-                 theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
+    if not small.any():  # the closed form only (np.where would pick it: the same values)
+        k = theta / (2.0 * np.sin(theta))
+    else:  # sin(theta) replaced by 1 where the series is used: no 0 / 0, no np.errstate
+        k = np.where(small, 0.5 + theta**2 / 12.0,
+                     theta / (2.0 * np.where(small, 1.0, np.sin(theta))))
     phi = v * k[:, None]
     near_pi = theta > 2.5
     if near_pi.any():
@@ -180,6 +220,23 @@ def matrix_to_rotvec(R: FloatArray) -> FloatArray:
     return phi.reshape(*M.shape[:-2], 3)
 
 
+def _matrices_to_rotvecs(mats: list[list[list[float]]]) -> list[list[float]] | None:
+    """:func:`matrix_to_rotvec`'s closed form on Python floats, matrix by matrix.
+
+    The numpy path's closed form (its values to rounding), for the few matrices where
+    numpy's per-call cost exceeds the arithmetic (:data:`_FEW_ROWS`); None when one is
+    beyond 2.5 rad (the quaternion path's: numpy then does the stack).
+    """
+    out = []
+    for (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) in mats:
+        theta = math.acos(min(max(0.5 * (f00 + f11 + f22 - 1.0), -1.0), 1.0))
+        if theta > 2.5:
+            return None
+        k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
+        out.append([(f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k])
+    return out
+
+
 def _markley(m: list[list[float]]) -> list[float] | None:
     """Unit quaternion (x, y, z, w), w >= 0, of a (3, 3) matrix given as nested lists.
 
@@ -187,12 +244,15 @@ def _markley(m: list[list[float]]) -> list[float] | None:
     formula) on Python floats, for a matrix orthonormal to 1e-13 (scipy then skips its
     orthogonalization too); None for any other.
     """
-    for i in range(3):
-        for j in range(i, 3):
-            g = m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
-            if abs(g - (1.0 if i == j else 0.0)) > 1e-13:
-                return None
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    # the rows' Gram matrix against the identity (written out: the loops cost more)
+    if (abs(m00 * m00 + m01 * m01 + m02 * m02 - 1.0) > 1e-13
+            or abs(m00 * m10 + m01 * m11 + m02 * m12) > 1e-13
+            or abs(m00 * m20 + m01 * m21 + m02 * m22) > 1e-13
+            or abs(m10 * m10 + m11 * m11 + m12 * m12 - 1.0) > 1e-13
+            or abs(m10 * m20 + m11 * m21 + m12 * m22) > 1e-13
+            or abs(m20 * m20 + m21 * m21 + m22 * m22 - 1.0) > 1e-13):
+        return None
     tr = m00 + m11 + m22
     decision = [m00, m11, m22, tr]
     choice = decision.index(max(decision))

@@ -3,8 +3,9 @@
 The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection` (METHODS.md
 section 7, eq. 20: the pose minimizing the reprojection error of every observed model
 point of either camera), for all bodies of a frame together: the observations of every
-body are one padded (B, 2, Q, ...) array (per body and camera), the per-body normal
-equations one batched matrix product and the 8x8 solves one batched ``np.linalg.solve``.
+body are one padded (B, ..., 2Q) array (per body, its Q rows per camera; component-major,
+so that every array operation is one loop over whole rows), the per-body normal equations
+one batched matrix product and the 8x8 solves one batched ``np.linalg.solve``.
 Each observation is undistorted once and the lens linearized there (eq. 20c), so every
 step projects through a pinhole with its analytic Jacobian. Start (the tracker's): the
 body's pose of the frame before, extrapolated, or the weighted Kabsch/Horn fit of its
@@ -60,7 +61,6 @@ _NP = 8
 #: one marker, whose twist and turn about the marker's normal are otherwise one.
 _TWIST_PRIOR_PX = 0.2
 _EYE2, _EYE3, _EYE_NP = np.eye(2), np.eye(3), np.eye(_NP)
-_HAT_T = HAT.reshape(3, 3, 3).transpose(0, 2, 1).reshape(3, 9)  # (v @ _HAT_T) = (v^)^T
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -336,49 +336,57 @@ class BatchReprojection:
         out: FloatArray = f * f / (q[:N] + q[N:])
         return out
 
-    def _terms(self, model: FloatArray, A: FloatArray, An: FloatArray, inset: FloatArray,
+    def _terms(self, model: FloatArray, AT: FloatArray, An: FloatArray, inset: FloatArray,
                R: FloatArray, t: FloatArray, beta: FloatArray, J: FloatArray) -> None:
         """Jacobians and residuals of every observation at the current poses (eq. 20c).
 
-        Every array is in the fit's padded layout: (B, 2, Q) rows per body and camera (the
-        body's observations in that camera, then padding rows whose A is zero: residual
-        and Jacobian exactly zero, so they weigh nothing).
+        Every array is in the fit's padded layout, component-major: per body, each
+        component a row of 2Q observations (the body's in the left camera in [0, Q), in
+        the right one in [Q, 2Q), padding after each camera's: A zero, so residual and
+        Jacobian are exactly zero and weigh nothing). (Component-major: every operation
+        is then a loop over whole rows; one that broadcasts over trailing axes of 2 or 3
+        entries runs numpy's inner loop per observation, which costs more than its
+        arithmetic.)
 
         Args:
-            model: (B, 2, Q, 3) model points (body frames, m).
-            A: (B, 2, Q, 2, 2) lens Jacobians of the observations (:meth:`observations`).
-            An: (B, 2, Q, 2) the products A n with the undistorted observations n.
-            inset: (B, 2, Q, 2) unit inward directions of the corners (zero for centres).
+            model: (B, 3, 2Q) model points (body frames, m).
+            AT: (B, 2, 2, 2Q) lens Jacobians of the observations (:meth:`observations`),
+                transposed: AT[b, k, r] = A_rk.
+            An: (B, 2, 2Q) the products A n with the undistorted observations n.
+            inset: (B, 2, 2Q) unit inward directions of the corners (zero for centres).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B, 2) corner insets and twists (px).
-            J: (B, 2, Q, 2, 9) the Jacobians in (dt, dtheta, beta, gamma) and, as a ninth
-                column, the residuals A (x_n - n) + beta d + gamma d' (px): overwritten but
-                for the beta and gamma columns (``inset`` d and its turn d'). (The
-                residuals beside the Jacobian: one product J^T J gives the normal
-                equations' H and g, and one J [step, 1] the residuals after a step, to
+            J: (B, 9, 2, 2Q) per column and image axis r, the Jacobians in
+                (dt, dtheta, beta, gamma) and, as the ninth column, the residuals
+                A (x_n - n) + beta d + gamma d' (px): overwritten but for the beta and
+                gamma columns (``inset`` d and its turn d'). (The residuals beside the
+                Jacobian: one product J J^T of its (B, 9, 4Q) view gives the normal
+                equations' H and g, and one [step, 1] J the residuals after a step, to
                 first order.)
         """
-        B, _, Q = model.shape[:3]
-        RX = (model.reshape(B, 2 * Q, 3) @ R.transpose(0, 2, 1)).reshape(B, 2, Q, 3)
-        xc = RX + t[:, None, None, :]
-        xc[:, 1] = xc[:, 1] @ self._R.T + self._T
-        iz = 1.0 / xc[..., 2:3]
-        xy = xc[..., :2] * iz
-        # A x_n and d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the
-        # lens' A), written out over the 2 x 2 A (cheaper than einsum / matmul on tiny rows)
-        A0, A1 = A[..., 0], A[..., 1]  # columns of A: (B, 2, Q, 2)
-        Jx = J[..., :3]
-        np.multiply(A, iz[..., None], out=Jx[..., :2])
-        Axy = A0 * xy[..., 0:1] + A1 * xy[..., 1:2]
-        np.multiply(Axy, -iz, out=Jx[..., 2])
-        # d x_right / d x_left = R (one (n, 3) @ (3, 3) product)
-        Jx[:, 1] = (Jx[:, 1].reshape(-1, 3) @ self._R).reshape(B, Q, 2, 3)
-        # d u / d dtheta = -Jx (R X)^ = Jx ((R X)^)^T
-        np.matmul(Jx, (RX @ _HAT_T).reshape(B, 2, Q, 3, 3), out=J[..., 3:6])
-        res = np.subtract(Axy, An, out=J[..., _NP])
-        res += beta[:, None, None, None, 0] * inset
-        res += beta[:, None, None, None, 1] * J[..., 7]
+        Q = model.shape[2] // 2
+        RX = R @ model  # (B, 3, 2Q), left camera frame
+        xc = RX + t[:, :, None]
+        xc[:, :, Q:] = self._R @ xc[:, :, Q:] + self._T[:, None]
+        iz = 1.0 / xc[:, 2:3]
+        xy = xc[:, :2] * iz
+        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A)
+        np.multiply(AT, iz[:, None], out=J[:, 0:2])
+        Axy = AT[:, 0] * xy[:, 0:1] + AT[:, 1] * xy[:, 1:2]  # A x_n: (B, 2, 2Q)
+        np.multiply(Axy, -iz, out=J[:, 2])
+        # d x_right / d x_left = R: column m of the right camera's sum_k J_k R_km
+        right = J[:, 0:3, :, Q:]
+        right[...] = (self._R.T @ right.reshape(len(J), 3, -1)).reshape(right.shape)
+        # d u / d dtheta = -Jx (R X)^: for each image axis the cross product (R X) x Jx
+        r0, r1, r2 = RX[:, 0:1], RX[:, 1:2], RX[:, 2:3]
+        j0, j1, j2 = J[:, 0], J[:, 1], J[:, 2]
+        np.subtract(r1 * j2, r2 * j1, out=J[:, 3])
+        np.subtract(r2 * j0, r0 * j2, out=J[:, 4])
+        np.subtract(r0 * j1, r1 * j0, out=J[:, 5])
+        res = np.subtract(Axy, An, out=J[:, _NP])
+        res += beta[:, 0, None, None] * inset
+        res += beta[:, 1, None, None] * J[:, 7]
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -412,32 +420,32 @@ class BatchReprojection:
         """
         B = len(R0)
         s2 = np.asarray(s2, float).reshape(B)
-        # The padded layout (_layout): body b's observations in camera c in rows [0, n)
-        # of its block (b, c) of Q rows, padding after them; the per-body normal
-        # equations are then one batched (7, 4Q) @ (4Q, 7) product.
+        # The padded layout (_layout): body b's observations in camera c in columns
+        # [c Q, c Q + n) of its (13, 2Q) block, padding after them; the per-body normal
+        # equations are then one batched (9, 4Q) @ (4Q, 9) product.
         slot, Q, real0, counts = _layout(np.ascontiguousarray(body, np.int64).tobytes(),
                                          n_left, B)
         n_obs, A = self.observations(uv, n_left) if undistorted is None else undistorted
-        # one padded (2BQ, 13) block: n (2), A (4), A n (2), model (3), inward (2);
-        # padding rows all zero (A = 0: residuals and Jacobians exactly zero) but for a
-        # model point in front of the camera (z = 1)
-        flat = np.zeros((2 * B * Q, 13))
-        flat[:, 10] = 1.0
+        # one padded (B, 13, 2Q) block, component-major (_terms): n (2), A transposed (4:
+        # a00, a10, a01, a11), A n (2), model (3), inward (2); padding all zero (A = 0:
+        # residuals and Jacobians exactly zero) but for a model point in front of the
+        # camera (z = 1)
+        block = np.zeros((B, 13, 2 * Q))
+        block[:, 10] = 1.0
         rows = np.empty((len(uv), 13))
         rows[:, 0:2] = n_obs
-        rows[:, 2:6] = A.reshape(-1, 4)
-        rows[:, 6:8] = (A @ n_obs[:, :, None])[:, :, 0]
+        rows[:, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
+        rows[:, 6:8] = np.einsum("pij,pj->pi", A, n_obs)  # (not P stacked 2 x 2 products)
         rows[:, 8:11] = model
         rows[:, 11:13] = inward
-        flat[slot] = rows
-        pad = flat.reshape(B, 2, Q, 13)
-        A_pad = pad[..., 2:6].reshape(B, 2, Q, 2, 2)
-        An, model_pad, inset = pad[..., 6:8], pad[..., 8:11], pad[..., 11:13]
-        J = np.empty((B, 2, Q, 2, _NP + 1))  # Jacobian columns (8), residual (1): _terms
-        J[..., 6] = inset
-        J[..., 0, 7] = -inset[..., 1]  # d' = d turned +90 degrees: the twist's direction
-        J[..., 1, 7] = inset[..., 0]
-        has_inset = inset.any(axis=(1, 2, 3))
+        block[slot // (2 * Q), :, slot % (2 * Q)] = rows
+        AT = block[:, 2:6].reshape(B, 2, 2, 2 * Q)
+        An, model_pad, inset = block[:, 6:8], block[:, 8:11], block[:, 11:13]
+        J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1): _terms
+        J[:, 6] = inset
+        J[:, 7, 0] = -inset[:, 1]  # d' = d turned +90 degrees: the twist's direction
+        J[:, 7, 1] = inset[:, 0]
+        has_inset = inset.any(axis=(1, 2))
         real = real0
         # bodies without inset observations: a prior pins beta and gamma at 0 (1e-3 px);
         # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
@@ -461,8 +469,9 @@ class BatchReprojection:
             again after the refit without it.
             """
             step1[:, :_NP] = step
-            res = (J @ step1[:, None, None, :, None])[..., 0]
-            r2 = np.einsum("bcqk,bcqk->bcq", res, res).reshape(B, 2 * Q)
+            # (one matrix-vector product per body, not one per row)
+            res = (step1[:, None, :] @ J2).reshape(B, 2, 2 * Q)
+            r2 = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1]
             # (the ufuncs' own reductions: np.max's and ndarray.sum's wrappers cost more on
             # these few rows than the arithmetic)
             worst = np.maximum.reduce(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
@@ -473,12 +482,13 @@ class BatchReprojection:
         # the Jacobian of the evaluation before it (one step of the converged pass behind:
         # a difference of second order in that step, below 1e-6 standard deviations)
         linear: FloatArray | None = None
-        J2 = J.reshape(B, 4 * Q, _NP + 1)
+        J2 = J.reshape(B, _NP + 1, 4 * Q)
         step1 = np.ones((B, _NP + 1))  # [step, 1]: J's columns times it, the residual after it
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
-            # outliers weigh nothing (padding rows are zero already)
-            w = None if pass_ == 0 else inlier.reshape(B, 2, Q, 1, 1).astype(float)
+            # outliers weigh nothing (padding rows are zero already): a weight per
+            # observation and image axis (J2's columns: axis-major)
+            w = None if pass_ == 0 else np.tile(inlier, 2)[:, None, :].astype(float)
             # a body left with too few observations: kept solvable, reported inconsistent
             few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
             prior_p = prior + few[:, None, None] * _EYE_NP if few.any() else prior
@@ -486,13 +496,12 @@ class BatchReprojection:
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
                 if it or linear is None:
-                    self._terms(model_pad, A_pad, An, inset, R, t, beta, J)
+                    self._terms(model_pad, AT, An, inset, R, t, beta, J)
                     fresh = True
                 else:
-                    J[..., _NP] = linear
-                Jw = (J2 if w is None else (J * w).reshape(B, 4 * Q, _NP + 1)
-                      ).transpose(0, 2, 1)
-                M = Jw @ J2  # [[H, g], [g^T, rss]] less the prior
+                    J[:, _NP] = linear
+                M = (J2 if w is None else J2 * w) @ J2.transpose(0, 2, 1)
+                # (M: [[H, g], [g^T, rss]] less the prior)
                 H = M[:, :_NP, :_NP] + prior_p
                 g = M[:, :_NP, _NP]
                 try:
@@ -539,14 +548,18 @@ class BatchReprojection:
             # (once: a refit's refit evaluates the terms again)
             linear = res_after if contraction is not None and fresh else None
         n_in = np.count_nonzero(inlier, axis=1)
-        rss = np.sum(r2 * inlier, axis=1)
-        stable = ~np.any(real & (inlier != (r2 <= r2_max)), axis=1)
+        # (the ufuncs' and arrays' own reductions: cheaper than np.sum's, np.any's wrappers)
+        rss = np.add.reduce(r2 * inlier, axis=1)
+        stable = ~(real & (inlier != (r2 <= r2_max))).any(axis=1)
         # at most a quarter of a body's observations rejected (else: the robust path), and
         # a pose (with its inset) that the observations determine
         ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
-        cov = np.full((B, 6, 6), np.nan)
-        if ok.any():  # the pose block of the inverse: beta and gamma marginalized out
-            cov[ok] = np.linalg.inv(H[ok])[:, :6, :6] * s2[ok, None, None]
+        # the pose block of the inverse: beta and gamma marginalized out (every body's H
+        # was solved above, so each is invertible; one inverse of the stack, the others
+        # then NaN)
+        cov = np.linalg.inv(H)[:, :6, :6] * s2[:, None, None]
+        if not ok.all():
+            cov[~ok] = np.nan
         dof = 2 * n_in - 6 - 2 * has_inset
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
