@@ -28,7 +28,7 @@ prints, for every constant the docstrings of ``calib_ros/calibration/selection.p
    CPU time of each.
 7. The thorough classic search (no FAST_CHECK: a stream's look after one that had the
    board) against the sector-based one, by the board's corner spacing (every third
-   image): found counts, mean and largest time (``SB_FIRST_SPACING_PX``).
+   image): found counts, mean and largest time (``THOROUGH_MIN_SPACING_PX``).
 
 Every frame of both cameras is used for 2-5 (every other frame for 4). Not a test.
 """

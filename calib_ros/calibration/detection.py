@@ -118,13 +118,15 @@ SB_CROP_MARGIN_SPACINGS = 2.5
 #: A crop larger than this fraction of the image is not worth it: the whole image is searched.
 SB_CROP_MAX_AREA = 0.5
 #: In a stream, after a look that had a board with corners closer than this (px, full
-#: resolution), the full-resolution search starts with the sector-based detector and ends
-#: with the fast classic one, instead of the thorough classic search (no FAST_CHECK) first:
-#: on small boards the latter grinds through its thresholds and dilations, up to a second
-#: a frame, and still misses some that the sector-based one finds in tens of ms
-#: (``bench/bench_fast_paths.py`` part 7, the classic search without FAST_CHECK against the
-#: sector-based one by the board's corner spacing, and ``bench/bench_look_interval.py``).
-SB_FIRST_SPACING_PX = 10.0
+#: resolution), the full-resolution search keeps the fast steps (the classic detector with
+#: FAST_CHECK, then the sector-based one) instead of the thorough classic search (no
+#: FAST_CHECK) that follows a look with the board: on small boards the latter grinds
+#: through its thresholds and dilations, up to a second a frame, and still misses some
+#: that the sector-based one finds in tens of ms (``bench/bench_fast_paths.py`` part 7, by
+#: the board's corner spacing). On bench_offline's 20 s bag read with looks 0.1 s apart,
+#: where such frames come up (``bench/bench_look_interval.py``): 3.1 -> 1.5 s of CPU, the
+#: same views and errors; at the default 0.2 s unchanged.
+THOROUGH_MIN_SPACING_PX = 10.0
 
 #: Corner spacing, px, down to which ``DetectorOptions.max_cross_ratio_error`` applies as
 #: is; closer corners scale it by this / spacing (noisy renders of far boards, corners 3.5-6
@@ -509,10 +511,9 @@ class DetectionHint:
             Below :data:`MIN_COARSE_SPACING_PX` at the coarse scale, the coarse search
             is skipped (it would fail on squares that small).
         method: the OpenCV detector that last found the board at full resolution
-            (``"classic"`` or ``"sb"``); informative only. The classic detector runs
-            first but on small boards (``found`` and :data:`SB_FIRST_SPACING_PX`): trying
-            the sector-based one first after it had found a board (an earlier rule) cost
-            more than it saved in whole runs, since on
+            (``"classic"`` or ``"sb"``); informative only. The classic detector always
+            runs first: trying the sector-based one first after it had found a board (an
+            earlier rule) cost more than it saved in whole runs, since on
             the still frames a stream examines the classic search (no FAST_CHECK after a
             look with the board) finds those boards at a fraction of the sector-based
             search's cost (``bench/bench_fast_paths.py`` part 3 compares the two on the
@@ -529,10 +530,10 @@ class DetectionHint:
     #: without FAST_CHECK, then SB EXHAUSTIVE), since the board is most likely still
     #: there: FAST_CHECK finds no board the search without it misses and doubles the
     #: time of a search that finds one (2.6 vs 6.4 ms, 43 vs 150 ms on frames of
-    #: bench_offline's 1280 x 720 bag), and it loses dark low-contrast boards; but on a
-    #: board smaller than :data:`SB_FIRST_SPACING_PX` the sector-based search runs first,
-    #: then the fast classic one. After a miss it is False, so a stream without the board
-    #: pays the fast rejection only.
+    #: bench_offline's 1280 x 720 bag), and it loses dark low-contrast boards; but after a
+    #: board smaller than :data:`THOROUGH_MIN_SPACING_PX` the fast steps run (the thorough
+    #: classic search grinds on small boards). After a miss it is False, so a stream
+    #: without the board pays the fast rejection only.
     found: bool = False
     #: stamp of the last look without the board on which the sector-based detector ran on
     #: the whole image (:data:`SB_PROBE_INTERVAL_NS`); None: none yet.
@@ -630,14 +631,14 @@ def sb_probe_due(hint: DetectionHint, options: DetectorOptions, stamp_ns: int) -
             or stamp_ns - last >= SB_PROBE_INTERVAL_NS)
 
 
-def _sb_first(options: DetectorOptions, hint: DetectionHint) -> bool:
-    """Whether a stream's full-resolution search starts with the sector-based detector.
+def _small_board_hint(options: DetectorOptions, hint: DetectionHint) -> bool:
+    """Whether a stream's look after one with the board keeps the fast steps.
 
-    After a look that had a board smaller than :data:`SB_FIRST_SPACING_PX` (method
+    After a look that had a board smaller than :data:`THOROUGH_MIN_SPACING_PX` (method
     ``auto``; stills, whose looks have no predecessor, keep their thorough steps).
     """
     return (options.method == "auto" and not options.thorough and hint.found
-            and hint.spacing_px is not None and hint.spacing_px < SB_FIRST_SPACING_PX)
+            and hint.spacing_px is not None and hint.spacing_px < THOROUGH_MIN_SPACING_PX)
 
 
 def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
@@ -678,10 +679,10 @@ def _detect_chessboard(gray: NDArray[np.uint8], pattern: ChessboardPattern,
         # speed-up, never a loss of views.
         found = _find_chessboard(gray, pattern, replace(options, thorough=False), scale=s,
                                  methods=("classic",))
-    if found is None and _sb_first(options, hint):
-        # A small board in the stream's last look: the sector-based search, then the fast
-        # classic one (not the thorough classic search: SB_FIRST_SPACING_PX).
-        found = _find_chessboard(gray, pattern, options, methods=("sb", "classic"))
+    if found is None and _small_board_hint(options, hint):
+        # A small board in the stream's last look: the fast classic search, then the
+        # sector-based one (not the thorough classic search: THOROUGH_MIN_SPACING_PX).
+        found = _find_chessboard(gray, pattern, options, methods=("classic", "sb"))
     elif found is None:
         # After a look that had the board this one most likely has it too: the stills'
         # thorough steps (see DetectionHint.found); otherwise the fast ones.
@@ -1060,9 +1061,9 @@ __all__ = [
     "MIN_HALF_WINDOW",
     "SB_CROP_MARGIN_SPACINGS",
     "SB_CROP_MAX_AREA",
-    "SB_FIRST_SPACING_PX",
     "SB_PROBE_INTERVAL_NS",
     "SUBPIX_CRITERIA",
+    "THOROUGH_MIN_SPACING_PX",
     "THOROUGH_STEPS",
     "DetectionHint",
     "DetectorOptions",

@@ -346,12 +346,12 @@ def test_a_small_board_skips_the_coarse_search_from_the_second_frame(
     assert hint2 == hint
 
 
-def test_after_a_small_board_a_stream_searches_with_the_sector_based_detector_first(
+def test_after_a_small_board_a_stream_keeps_the_fast_searches(
         far_board: Rendered, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Below SB_FIRST_SPACING_PX the thorough classic search (no FAST_CHECK) grinds, up
-    to a second a frame (bench_fast_paths.py part 7): after a look that had such a board
-    the sector-based search runs first, then the fast classic one; the corners are as
-    good. Larger boards keep the thorough classic steps, stills all of theirs."""
+    """Below THOROUGH_MIN_SPACING_PX the thorough classic search (no FAST_CHECK) grinds, up
+    to a second a frame (bench_fast_paths.py part 7): after a look that had such a board a
+    stream keeps the fast steps (classic with FAST_CHECK, then sector-based); the corners
+    are as good. Larger boards get the thorough classic steps, stills all of theirs."""
     R, t = board_pose((10.0, 10.0, -5.0), (0.0, 0.0, 2.0))
     image = render_view(CAMERA, BOARD, R, t, options=RenderOptions(blur_sigma_px=0.6),
                         rng=np.random.default_rng(0))
@@ -359,11 +359,11 @@ def test_after_a_small_board_a_stream_searches_with_the_sector_based_detector_fi
     options = DetectorOptions(coarse_scale=0.5)
     first, hint = detect_next(image, BOARD, DetectionHint(), options=options)
     assert first is not None and hint.found and hint.spacing_px is not None
-    assert hint.spacing_px < det.SB_FIRST_SPACING_PX
+    assert hint.spacing_px < det.THOROUGH_MIN_SPACING_PX
     log = SearchLog(monkeypatch)
     second, _ = detect_next(image, BOARD, hint, options=options)
     assert second is not None
-    assert log.full_methods == [("sb", "classic")] and log.thorough == 0
+    assert log.full_methods == [("classic", "sb")] and log.thorough == 0
     uv = dict(zip(truth.ids.tolist(), truth.uv, strict=True))
     err = [np.linalg.norm(p - uv[int(i)]) for i, p in zip(second.point_ids, second.image_points,
                                                             strict=True)]
@@ -371,7 +371,7 @@ def test_after_a_small_board_a_stream_searches_with_the_sector_based_detector_fi
     assert float(np.sqrt(np.mean(np.square(err)))) < 0.1
     # a board of about 13 px: the thorough classic steps
     _, big_hint = detect_next(far_board.image, BOARD, DetectionHint(), options=options)
-    assert big_hint.found and big_hint.spacing_px >= det.SB_FIRST_SPACING_PX  # type: ignore
+    assert big_hint.found and big_hint.spacing_px >= det.THOROUGH_MIN_SPACING_PX  # type: ignore
     log.clear()
     assert detect_next(far_board.image, BOARD, big_hint, options=options)[0] is not None
     assert log.full_methods == [("classic", "sb")] and log.thorough == 1
