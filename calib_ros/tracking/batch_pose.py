@@ -504,6 +504,10 @@ class BatchReprojection:
                 # (M: [[H, g], [g^T, rss]] less the prior)
                 H = M[:, :_NP, :_NP] + prior_p
                 g = M[:, :_NP, _NP]
+                # the twist prior's own gradient (it pulls gamma towards 0: without it
+                # the prior only damps each step, and a one-marker body's twist drifts
+                # along its turn about the marker's normal, step after step)
+                g[:, 7] += prior[:, 7, 7] * beta[:, 1]
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:

@@ -176,6 +176,29 @@ def test_a_common_twist_of_the_corners_is_estimated_not_a_turn_of_the_body() -> 
     assert np.mean(nees) > 10.0
 
 
+def test_one_marker_the_twist_prior_holds_gamma() -> None:
+    """A body seen by one marker (METHODS.md eq. 20f): its twist and its turn about the
+    marker's normal are one, and the prior N(0, 0.2^2 px^2) decides. The fit converges to
+    that posterior's optimum: the same twist however many steps it may take (a prior that
+    only damped the steps let gamma drift along the turn, step after step, and the fit
+    not converge)."""
+    rng = np.random.default_rng(5)
+    B, sigma = 50, 0.05
+    R, t = _poses(rng, B)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, sigma, 0.2)
+    keep = np.arange(len(uv)) % 12 < 4  # the first marker's corners alone
+    n_one = int(np.count_nonzero(keep[:n_left]))
+    R0, t0 = _start(R, t, rng)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    fits = [batch.fit(model[keep], uv[keep], dirs[keep], body[keep], n_one, R0, t0,
+                      s2=np.full(B, sigma**2), r2_unit=30.0, iterations=it)
+            for it in (6, 30)]
+    assert all(f.consistent.all() for f in fits)
+    assert np.allclose(fits[0].twist_px, fits[1].twist_px, atol=1e-6)
+    # the true twist is 0: the prior's shrinkage keeps the estimates within it
+    assert np.sqrt(np.mean(fits[0].twist_px**2)) < 0.2
+
+
 def test_without_inset_the_batch_fit_is_the_per_body_fit() -> None:
     rng = np.random.default_rng(24)
     R, t = _poses(rng, 4)
