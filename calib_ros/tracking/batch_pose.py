@@ -79,7 +79,8 @@ class BatchPoses:
             solution).
         n_obs: (B,) inlier image points per body.
         dof: (B,) degrees of freedom of the chi-square: 2 n_obs - 6, less one for the
-            inset of a body observed by its corners.
+            inset of a body observed by its corners and one for its twist where the data
+            rather than its prior determine it (two markers or more; METHODS.md eq. 20f).
         consistent: (B,) the inlier set stable (every inlier within the k-sigma circle,
             every rejected observation outside it), at most a quarter of the body's
             observations rejected, the normal equations well determined and the steps
@@ -561,10 +562,15 @@ class BatchReprojection:
         # the pose block of the inverse: beta and gamma marginalized out (every body's H
         # was solved above, so each is invertible; one inverse of the stack, the others
         # then NaN)
-        cov = np.linalg.inv(H)[:, :6, :6] * s2[:, None, None]
+        H_inv = np.linalg.inv(H)
+        cov = H_inv[:, :6, :6] * s2[:, None, None]
         if not ok.all():
             cov[~ok] = np.nan
-        dof = 2 * n_in - 6 - 2 * has_inset
+        # degrees of freedom: the pose, the inset, and the twist as far as the data (not
+        # its prior) determine it, 1 - P (H^-1)_77 rounded: 1 with two markers or more, 0
+        # with one, where the prior alone fixes twist-or-turn (METHODS.md eq. 20f)
+        twist_share = 1.0 - prior[:, 7, 7] * H_inv[:, 7, 7]
+        dof = 2 * n_in - 6 - has_inset - (has_inset & (twist_share > 0.5))
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
                           inlier.reshape(-1)[slot], beta[:, 0], beta[:, 1])

@@ -199,6 +199,24 @@ def test_one_marker_the_twist_prior_holds_gamma() -> None:
     assert np.sqrt(np.mean(fits[0].twist_px**2)) < 0.2
 
 
+def test_one_marker_the_chi_square_has_one_more_degree_of_freedom() -> None:
+    """With one marker the prior, not the data, fixes twist-or-turn (METHODS.md eq. 20f):
+    the residuals keep 2N - 7 degrees of freedom (mean chi-square), with two 2N - 8."""
+    rng = np.random.default_rng(7)
+    B, sigma = 400, 0.05
+    R, t = _poses(rng, B)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, sigma, 0.2)
+    R0, t0 = _start(R, t, rng)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    for markers, dof in ((1, 2 * 8 - 7), (2, 2 * 16 - 8)):
+        keep = np.arange(len(uv)) % 12 < 4 * markers
+        fit = batch.fit(model[keep], uv[keep], dirs[keep], body[keep],
+                        int(np.count_nonzero(keep[:n_left])), R0, t0,
+                        s2=np.full(B, sigma**2), r2_unit=30.0)
+        assert fit.consistent.all() and np.all(fit.dof == dof)
+        assert abs(np.mean(fit.chi2) / dof - 1.0) < 3 * np.sqrt(2 / (dof * B))
+
+
 def test_without_inset_the_batch_fit_is_the_per_body_fit() -> None:
     rng = np.random.default_rng(24)
     R, t = _poses(rng, 4)
