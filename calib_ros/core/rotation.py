@@ -101,7 +101,9 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     phi = r.reshape(-1, 3)
     if len(phi) <= _FEW_ROWS:
-        return np.array(_rotvecs_to_matrices(phi.tolist())).reshape(*r.shape[:-1], 3, 3)
+        few = _rotvecs_to_matrices(phi.tolist())
+        if few is not None:
+            return np.array(few).reshape(*r.shape[:-1], 3, 3)
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
@@ -128,16 +130,19 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
 _FEW_ROWS = 8
 
 
-def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]]:
+def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]] | None:
     """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
 
     The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
     squares in another order), for the few rows where numpy's per-call cost exceeds the
-    arithmetic.
+    arithmetic; None when a row is not finite (``math.sin`` raises on an infinite angle:
+    numpy then does the stack, NaN for that row as before).
     """
     out = []
     for x, y, z in rows:
         theta2 = x * x + y * y + z * z
+        if not math.isfinite(theta2):
+            return None
         theta = math.sqrt(theta2)
         if theta < 1e-4:
             a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0

@@ -99,6 +99,16 @@ def test_small_stacks_on_python_floats_give_the_numpy_stacks_values() -> None:
             rotation._FEW_ROWS = few
 
 
+def test_small_stacks_with_a_non_finite_row_give_nan_as_the_numpy_stacks() -> None:
+    """A diverged rotation vector in a small stack: NaN in its row, as in the numpy path
+    (the Python floats' math.sin would raise on an infinite angle)."""
+    rows = np.array([[0.1, 0.2, 0.3], [np.inf, 0.0, 0.0], [np.nan, 0.0, 0.0]])
+    with np.errstate(invalid="ignore"):
+        R = rotvec_to_matrix(rows)
+    assert R.shape == (3, 3, 3) and np.isnan(R[1:]).any(axis=(1, 2)).all()
+    np.testing.assert_allclose(R[0], rotvec_to_matrix(rows[0]), atol=1e-15)
+
+
 @pytest.mark.parametrize("angle", [a for a in _angles() if a < np.radians(170)])
 def test_gibbs_round_trips_and_equals_tan_half_angle(angle: float) -> None:
     for axis in _axes(5, seed=7):
