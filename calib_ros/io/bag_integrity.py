@@ -104,6 +104,9 @@ def _mcap_summary(file: Path) -> Any:
 #: (``reuse``) instead of parsing the summary again; any other open checks afresh (a
 #: file rewritten in place within the file system's time resolution keeps its key).
 _CHECKED_INDEX: dict[tuple[str, int, int], list[int]] = {}
+#: Files remembered at most (the table is emptied when full: only a worker forked just
+#: after its parent's check needs an entry).
+_CHECKED_INDEX_MAX = 32
 
 
 def _check_chunk_index(file: Path, *, reuse: bool = False) -> list[int]:
@@ -120,7 +123,10 @@ def _check_chunk_index(file: Path, *, reuse: bool = False) -> list[int]:
     st = file.stat()
     key = (str(file.resolve()), st.st_size, st.st_mtime_ns)
     if not (reuse and key in _CHECKED_INDEX):
-        _CHECKED_INDEX[key] = _checked_chunk_starts(file, st.st_size)
+        starts = _checked_chunk_starts(file, st.st_size)
+        if len(_CHECKED_INDEX) >= _CHECKED_INDEX_MAX:  # a long-lived process (bag player)
+            _CHECKED_INDEX.clear()
+        _CHECKED_INDEX[key] = starts
     return list(_CHECKED_INDEX[key])
 
 
