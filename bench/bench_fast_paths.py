@@ -39,6 +39,7 @@ import argparse
 import itertools
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -114,23 +115,35 @@ def coarse_by_spacing(images: list[np.ndarray], target: object) -> None:
             print(f"   {label:>9s}: found {hit} of {n} ({100 * hit / n:.0f} %)")
 
 
+def _sb_then_classic(im: np.ndarray, size: tuple[int, int], classic_flags: int,
+                     clock: Callable[[], float] = time.perf_counter
+                     ) -> tuple[float, bool, float, float] | None:
+    """(corner spacing, classic found, classic s, sb s) of one image, None when the
+    sector-based detector (NORMALIZE_IMAGE) finds no board there (parts 3 and 7)."""
+    flags = det._cv_flags(det.DetectorOptions())
+    t = clock()
+    ok_s, c = cv2.findChessboardCornersSB(im, size, flags=flags.sb)
+    t_s = clock() - t
+    if not ok_s:
+        return None
+    spacing = det.corner_spacing_px(np.asarray(c, float).reshape(-1, 2))
+    t = clock()
+    ok_c = cv2.findChessboardCorners(im, size, flags=classic_flags)[0]
+    return spacing, bool(ok_c), clock() - t, t_s
+
+
 def classic_vs_sb(images: list[np.ndarray], target: object) -> None:
     pattern = target.faces[0].pattern  # type: ignore[attr-defined]
     size = (pattern.cols, pattern.rows)
     flags = det._cv_flags(det.DetectorOptions())
     groups: dict[str, list[tuple[bool, float, bool, float]]] = {"small": [], "large": []}
     for im in images:
-        t = time.perf_counter()
-        ok_s, c = cv2.findChessboardCornersSB(im, size, flags=flags.sb)
-        t_s = time.perf_counter() - t
-        if not ok_s:
+        got = _sb_then_classic(im, size, flags.classic)
+        if got is None:
             continue
-        spacing = det.corner_spacing_px(np.asarray(c, float).reshape(-1, 2))
-        t = time.perf_counter()
-        ok_c = cv2.findChessboardCorners(im, size, flags=flags.classic)[0]
-        t_c = time.perf_counter() - t
+        spacing, ok_c, t_c, t_s = got
         key = "small" if spacing < SMALL_SPACING_PX else "large"
-        groups[key].append((bool(ok_c), t_c, ok_s, t_s))
+        groups[key].append((ok_c, t_c, True, t_s))
     print("3. full resolution, boards the sector-based detector finds:")
     for key, rows in groups.items():
         if not rows:
@@ -233,18 +246,13 @@ def thorough_by_spacing(images: list[np.ndarray], target: object) -> None:
     bins = [(0, 8), (8, 10), (10, 12), (12, 16), (16, 20), (20, 1e9)]
     rows: dict[tuple[float, float], list[tuple[bool, float, bool, float]]] = {b: [] for b in bins}
     for im in images[::3]:
-        t = time.process_time()
-        ok_s, c = cv2.findChessboardCornersSB(im, size, flags=flags.sb)
-        t_s = time.process_time() - t
-        if not ok_s:
+        got = _sb_then_classic(im, size, flags.classic_full, time.process_time)
+        if got is None:
             continue
-        spacing = det.corner_spacing_px(np.asarray(c, float).reshape(-1, 2))
-        t = time.process_time()
-        ok_c = cv2.findChessboardCorners(im, size, flags=flags.classic_full)[0]
-        t_c = time.process_time() - t
+        spacing, ok_c, t_c, t_s = got
         for b in bins:
             if b[0] <= spacing < b[1]:
-                rows[b].append((bool(ok_c), t_c, True, t_s))
+                rows[b].append((ok_c, t_c, True, t_s))
     print("7. full resolution, boards the sector-based detector finds, by corner spacing: "
           "the classic search without FAST_CHECK vs the sector-based one (CPU)")
     for (lo, hi), r in rows.items():
