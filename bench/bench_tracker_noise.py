@@ -54,6 +54,7 @@ import numpy as np
 from bench_tracker import rig_720p
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import perpendicular_axes
 from calib_ros.synth.render import RenderOptions
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
@@ -234,9 +235,7 @@ def _disc_offset(cam: CameraModel, X: np.ndarray, diameter_m: float) -> np.ndarr
     (perspective and lens, the second-order term of the projection across the dot).
     """
     n = X / np.linalg.norm(X)
-    e1 = np.cross(n, [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
+    e1, e2 = perpendicular_axes(n)
     r = 0.5 * diameter_m
     g = np.linspace(-r, r, 41)
     a, b = (v.ravel() for v in np.meshgrid(g, g))

@@ -331,6 +331,25 @@ def matrix_to_gibbs(R: FloatArray) -> FloatArray:
     return vex(R - R.T) / (1.0 + np.trace(R))
 
 
+def perpendicular_axes(n: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Two unit axes completing unit vectors ``n`` to right-handed frames (x, y, n).
+
+    x = a x n normalized, with a the y axis, or the x axis where n is within about 26 deg
+    of the y axis (so the cross product never vanishes); y = n x x.
+
+    Args:
+        n: (..., 3) unit vectors.
+
+    Returns:
+        (x, y), each (..., 3).
+    """
+    n = np.asarray(n, float)
+    a = np.where(np.abs(n[..., 1:2]) < 0.9, [0.0, 1.0, 0.0], [1.0, 0.0, 0.0])
+    x = np.cross(a, n)
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    return x, np.cross(n, x)
+
+
 def orthonormalize(M: FloatArray) -> FloatArray:
     """Nearest rotation matrix to M (SVD: U V^T with det = +1); (..., 3, 3) stacks too."""
     U, _, Vt = np.linalg.svd(np.asarray(M, float))
@@ -409,6 +428,7 @@ __all__ = [
     "matrix_to_quaternion",
     "matrix_to_rotvec",
     "orthonormalize",
+    "perpendicular_axes",
     "quaternion_to_matrix",
     "rotation_angle",
     "rotvec_to_matrix",

@@ -71,6 +71,23 @@ def _median(v: FloatArray) -> float:
     return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
 
 
+def forgetting_mean(mean: float, weight: float, total: float, dof: float
+                    ) -> tuple[float, float]:
+    """A running mean of per-degree-of-freedom values over about ``_NOISE_MEMORY`` of them.
+
+    Args:
+        mean: the mean so far (0 with none).
+        weight: the degrees of freedom it holds (0: none).
+        total: the new data's sum (e.g. a fit's residual sum of squares).
+        dof: its degrees of freedom (> 0).
+
+    Returns:
+        The new (mean, weight): older data weigh at most ``_NOISE_MEMORY - dof``.
+    """
+    w = min(weight, max(_NOISE_MEMORY - dof, 0.0))
+    return (w * mean + total) / (w + dof), w + dof
+
+
 class PixelNoise:
     """The online pixel-noise variance from epipolar errors (METHODS.md eq. 3c).
 
@@ -544,9 +561,8 @@ class BatchedFiducials:
         dof = float(fit.dof[use].sum())
         s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
         s2_hat = min(max(s2_hat, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (np.clip's, NaN passing)
-        w = min(self._corner_weight, max(_NOISE_MEMORY - dof, 0.0))  # data only
-        self._corner_mean = (w * self._corner_mean + dof * s2_hat) / (w + dof)
-        self._corner_weight = w + dof
+        self._corner_mean, self._corner_weight = forgetting_mean(  # data only
+            self._corner_mean, self._corner_weight, dof * s2_hat, dof)
         if self._corner_weight >= _NOISE_PRIOR:
             self._corner_s2 = self._corner_mean
         else:  # (the initial value fills in for the missing degrees of freedom)
@@ -569,4 +585,4 @@ class BatchedFiducials:
         return v
 
 
-__all__ = ["BatchedFiducials", "PixelNoise"]
+__all__ = ["BatchedFiducials", "PixelNoise", "forgetting_mean"]

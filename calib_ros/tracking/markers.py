@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import ImageFormatError, InputError
+from calib_ros.core.rotation import perpendicular_axes
 from calib_ros.core.stereo import rectify, rectify_points
 from calib_ros.core.targets import aruco_dictionary
 
@@ -213,10 +214,8 @@ def _frontal_map(corners: FloatArray, camera: CameraModel, side: FloatArray
     rays = camera.unproject(corners.reshape(-1, 2)).reshape(M, 4, 3)
     z = rays.sum(axis=1)
     z /= np.linalg.norm(z, axis=1, keepdims=True)
-    a = np.where(np.abs(z[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
-    x = np.cross(a, z)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    B = np.stack([x, np.cross(z, x), z], axis=1)  # rows: the virtual camera's axes
+    x, y = perpendicular_axes(z)
+    B = np.stack([x, y, z], axis=1)  # rows: the virtual camera's axes
     v = rays @ B.transpose(0, 2, 1)
     p = (v[..., :2] / v[..., 2:3]).astype(np.float32)
     sq = (_SQUARE[None] * side[:, None, None]).astype(np.float32)
@@ -480,9 +479,7 @@ def disc_image_offset(camera: CameraModel, uv: FloatArray, area_px: FloatArray) 
     if not ok.any():
         return out
     n = n[ok]
-    e1 = np.cross(n, np.where(np.abs(n[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]]))
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(n, e1)
+    e1, e2 = perpendicular_axes(n)
     rho0 = 1e-3
     t = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
     ring = n[:, None] + rho0 * (np.cos(t)[None, :, None] * e1[:, None]

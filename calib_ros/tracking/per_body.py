@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.tracking.bodies import Body
-from calib_ros.tracking.fiducial_batch import _NOISE_MEMORY, _RESTART_NS
+from calib_ros.tracking.fiducial_batch import _RESTART_NS, forgetting_mean
 from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
 from calib_ros.tracking.pnp import pose_from_points
@@ -138,7 +138,8 @@ class PerBodyFits:
         Xl, uvl, pl = self._observations(k, body, fid[0], centers[(body.dictionary, 0)])
         Xr, uvr, pr = self._observations(k, body, fid[1], centers[(body.dictionary, 1)])
         obs = StereoObservations(Xl, uvl, Xr, uvr)
-        bias = o.bias_floor_px
+        # the floor estimated online: at least what the fits' residuals say (eq. 20e)
+        bias = self._raised_floor_px(o.bias_floor_px, k)
         if body.point_mode == "center" and obs.n < 6:
             # Few markers in view: their corners (4 per marker) constrain the pose where
             # the centres cannot; corners carry the refined-corner bias (module docstring
@@ -152,8 +153,6 @@ class PerBodyFits:
             return tri if not tri.tracked else BodyResult(
                 body.name, LOST, f"{obs.n} image points of {body.name} (4 needed)")
         sigma = float(np.sqrt(self._sigma2))  # Tracker.sigma_px
-        # the floor estimated online: at least what the fits' residuals say (eq. 20e)
-        bias = float(np.sqrt(max(bias**2, self._pooled_s2(k) - self._sigma2)))
         starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
@@ -198,9 +197,7 @@ class PerBodyFits:
                 times the variance its point covariances were scaled to).
             dof: its degrees of freedom.
         """
-        s2, n = self._reproj_pool.get(k, (0.0, 0.0))
-        w = min(n, max(_NOISE_MEMORY - dof, 0.0))
-        self._reproj_pool[k] = ((w * s2 + rss) / (w + dof), w + dof)
+        self._reproj_pool[k] = forgetting_mean(*self._reproj_pool.get(k, (0.0, 0.0)), rss, dof)
 
     def _reprojection_starts(self, k: int, body: Body,
                              fid: tuple[FiducialDetections, FiducialDetections],
@@ -353,8 +350,12 @@ class PerBodyFits:
         """
         if body.kind == "dots":
             return self.options.dot_bias_floor_px
-        b = float(np.sqrt(max(self.options.bias_floor_px**2, self._pooled_s2(k) - self._sigma2)))
+        b = self._raised_floor_px(self.options.bias_floor_px, k)
         return max(b, _CORNER_BIAS_PX) if body.point_mode == "corners" else b
+
+    def _raised_floor_px(self, b: float, k: int | None) -> float:
+        """The floor ``b`` (px) raised to what body ``k``'s fits' residuals say (eq. 20e)."""
+        return float(np.sqrt(max(b**2, self._pooled_s2(k) - self._sigma2)))
 
 
 __all__ = ["PerBodyFits"]
