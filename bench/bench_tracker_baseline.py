@@ -17,12 +17,18 @@ camera's image with probability 0.3, per frame), and runs on the same frames:
 Prints per scene and body: frames tracked, frames with velocities, position RMSE (mm),
 rotation RMSE (deg), angular velocity and acceleration RMSE, position NEES and the fraction
 inside the 95 % ellipsoid, the same of the rotation (``rot_nees``, ``rot_in95``: its error
-about the world axes against the covariance's rotation block), and the fraction of
-angular-rate errors within 2 sigma; then the
-ratios ours / baseline. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
+about the world axes against the covariance's rotation block), and for the angular velocity
+and acceleration, the velocity and the acceleration the fraction of errors (per axis) within
+2 sigma (``*_2s``) and the RMS of error / sigma (``*_z``: 1 when honest, below 1 when the
+sigmas are too large); then the ratios ours / baseline. ``--split`` prints, for ``ours``,
+each derivative's error split into the noise and the local fit's truncation bias (the same
+fit on the true poses at the same stamps), the bias term of the sigmas against the true
+bias, and the noise's RMS error / sigma with the noise from the poses' covariances (the
+default, METHODS.md eq. 21c) and from the windows' residual variances. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
 keeps the frames between runs.
 
-Run: ``.venv/bin/python bench/bench_tracker_baseline.py [--frames 60] [--cache /tmp/bt]``.
+Run: ``.venv/bin/python bench/bench_tracker_baseline.py [--frames 60] [--cache /tmp/bt]
+[--seeds 1101 1102] [--split]``.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from scipy.stats import chi2
 from calib_ros.core.rotation import matrix_to_quaternion, rotation_angle
 from calib_ros.synth.tracking import TrackingScene, tracking_scene
 from calib_ros.tracking.api import _trajectories
+from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.export import euler_parameters
 from calib_ros.tracking.tracker import FrameResult, Tracker, TrackerOptions
 
@@ -146,12 +153,90 @@ def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool,
         d["with_velocity"] = len(idx) / len(results)
         d["omega"] = _rmse(w - tw)
         d["alpha"] = _rmse(a - ta)
-        d["omega_2s"] = float(np.mean(np.abs(w - tw) <= 2 * sig_w)) if sig_w is not None \
-            else float("nan")
-        d["alpha_2s"] = float(np.mean(np.abs(a - ta) <= 2 * sig_a)) if sig_a is not None \
-            else float("nan")
+        errors = {"omega": (w - tw, sig_w), "alpha": (a - ta, sig_a)}
+        if not savgol:
+            errors["v"] = (tr.velocities - np.array(
+                [scene.state(i, k).velocity for i in idx]).reshape(-1, 3), tr.sigmas[:, 2])
+            errors["a"] = (tr.accelerations - np.array(
+                [scene.state(i, k).acceleration for i in idx]).reshape(-1, 3), tr.sigmas[:, 3])
+        for key in ("omega", "alpha", "v", "a"):
+            e, sig = errors.get(key, (None, None))
+            d[f"{key}_2s"], d[f"{key}_z"] = _honesty(e, sig)
         rows.append(d)
     return rows
+
+
+def _honesty(e: np.ndarray | None, sig: np.ndarray | None) -> tuple[float, float]:
+    """(fraction of |e| <= 2 sigma, RMS of e / sigma) per axis; NaN without sigmas."""
+    if e is None or sig is None or not len(e):
+        return float("nan"), float("nan")
+    return float(np.mean(np.abs(e) <= 2 * sig)), float(np.sqrt(np.mean((e / sig) ** 2)))
+
+
+def split_errors(scene: TrackingScene, results: list[FrameResult], *, window_s: float = 0.35,
+                 degree: int = 3) -> list[str]:
+    """Per body and derivative, the error split into noise and truncation bias (``--split``).
+
+    The truncation bias is the same fit on the true poses at the tracked stamps (noise
+    free); the noise part is the rest. Lines: RMS of the error, of the true bias, of the
+    noise; RMS of the sigmas' bias term (eq. 21b: squared bias and its estimate's variance);
+    RMS noise / noise sigma with the noise from the poses' covariances (eq. 21c) and from
+    the windows' pooled residual variances; the per-frame rotation error's lag-1
+    autocorrelation (mean over the axes), which the residual variance cannot see.
+    """
+    from calib_ros.core.rotation import matrix_to_rotvec
+    from calib_ros.tracking.kinematics import _estimate_at
+
+    lines = []
+    stamps_all = np.asarray(scene.left_stamps_ns)
+    for k, body in enumerate(scene.bodies):
+        tr_idx = [i for i, r in enumerate(results) if r.bodies[k].tracked]
+        st = stamps_all[tr_idx]
+        R = np.array([results[i].bodies[k].R_world_body for i in tr_idx])
+        t = np.array([results[i].bodies[k].t_world_body for i in tr_idx])
+        C = np.array([results[i].bodies[k].covariance for i in tr_idx])
+        Rt = np.array([scene.state(i, k).R for i in tr_idx])
+        tt = np.array([scene.state(i, k).position for i in tr_idx])
+        opts = {"window_s": window_s, "degree": degree, "mode": "centered"}
+        cov = estimate_trajectory(st, R, t, covariances=C, query_stamps_ns=stamps_all, **opts)
+        res = estimate_trajectory(st, R, t, query_stamps_ns=cov.stamps_ns, **opts)
+        clean = estimate_trajectory(st, Rt, tt, query_stamps_ns=cov.stamps_ns, **opts)
+        diag = np.diagonal(C, axis1=1, axis2=2)
+
+        def bias_terms(sample_var: np.ndarray | None) -> np.ndarray:
+            """(M, 3, 6) the estimates' residual variances and bias terms."""
+            return np.array([_estimate_at(st, R, t, int(q), window_s, degree, "centered",
+                                          degree + 2, window_s / 4, None, sample_var)
+                             .residual_variances for q in cov.stamps_ns])
+
+        b_cov, b_res = bias_terms(diag), bias_terms(None)
+        idx = np.searchsorted(stamps_all, cov.stamps_ns)
+        w = np.array([matrix_to_rotvec(a @ b.T) for a, b in zip(R, Rt, strict=True)])
+        ac1 = np.mean([np.corrcoef(w[:-1, j], w[1:, j])[0, 1] for j in range(3)])
+        for name, field, row, sl, truth in (
+                ("omega", "angular_velocities", 4, (1, slice(3, 6)), "angular_velocity"),
+                ("alpha", "angular_accelerations", 5, (2, slice(3, 6)),
+                 "angular_acceleration"),
+                ("v", "velocities", 2, (1, slice(0, 3)), "velocity"),
+                ("a", "accelerations", 3, (2, slice(0, 3)), "acceleration")):
+            true = np.array([getattr(scene.state(i, k), truth) for i in idx])
+            e = getattr(cov, field) - true
+            bias = getattr(clean, field) - true
+            noise = e - bias
+            b2 = b_cov[:, sl[0], sl[1]]
+            n_cov = cov.variances[:, row] - b2
+            n_res = res.variances[:, row] - b_res[:, sl[0], sl[1]]
+            lines.append(
+                f"{body.name:9s} {name:5s} rms error {_rms(e):.4f} = truncation bias "
+                f"{_rms(bias):.4f} (+) noise {_rms(noise):.4f}; bias term (eq. 21b) "
+                f"{np.sqrt(np.mean(b2)):.4f}; noise / sigma rms: from covariances "
+                f"{_rms(noise / np.sqrt(n_cov)):.2f}, from residuals "
+                f"{_rms(noise / np.sqrt(n_res)):.2f}; rotation error lag-1 corr {ac1:.2f}")
+    return lines
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def main() -> None:
@@ -159,11 +244,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--cache", type=Path, help="folder keeping rendered frames")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    parser.add_argument("--split", action="store_true",
+                        help="the derivatives' errors split into noise and truncation bias")
     args = parser.parse_args()
     if args.cache is not None:
         args.cache.mkdir(parents=True, exist_ok=True)
     keys = ("tracked", "with_velocity", "position_mm", "rotation_deg", "omega", "alpha",
-            "nees", "in95", "rot_nees", "rot_in95", "omega_2s", "alpha_2s")
+            "nees", "in95", "rot_nees", "rot_in95", "omega_2s", "alpha_2s", "v_2s", "a_2s",
+            "omega_z", "alpha_z", "v_z", "a_z")
     print(f"{'scene':22s} {'body':9s} {'method':13s} " + " ".join(f"{k:>9s}" for k in keys))
     for seed in args.seeds:
         for hidden in (0.0, 0.3):
@@ -186,6 +274,9 @@ def main() -> None:
                 print(f"{name:22s} {body.name:9s} {'ratios':13s} ours/baseline omega "
                       f"{o['omega'] / b['omega']:.2f} alpha {o['alpha'] / b['alpha']:.2f}; "
                       f"ours/today alpha {o['alpha'] / t['alpha']:.2f}")
+            if args.split:
+                for line in split_errors(scene, res["ours"]):
+                    print(f"{name:22s} split {line}")
 
 
 if __name__ == "__main__":

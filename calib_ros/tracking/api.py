@@ -329,8 +329,11 @@ def _trajectories(frames: Sequence[FrameResult], bodies: Sequence[Body], *, mode
             continue
         Rs = np.array([r.bodies[k].R_world_body for r in tracked])
         ts = np.array([r.bodies[k].t_world_body for r in tracked])
+        covs = [r.bodies[k].covariance for r in tracked]
+        # the derivatives' noise from the poses' covariances (METHODS.md eq. 21c)
+        C = None if any(c is None for c in covs) else np.array(covs)
         tr = estimate_trajectory(stamps, Rs, ts, window_s=window_s, degree=degree, mode=mode,
-                                 query_stamps_ns=queries)
+                                 query_stamps_ns=queries, covariances=C)
         out.append(tr if len(tr.stamps_ns) else None)
     return out
 

@@ -73,15 +73,18 @@ class BodyKinematics:
         mode: ``causal`` or ``centered``.
         variances: (6, 3) variances of position (m^2), rotation (rad^2, small rotation
             about the world axes), velocity, acceleration, angular velocity and angular
-            acceleration, per world axis: the least-squares coefficient variances of the
-            window fit, sigma_j^2 (V^T V)^-1, with sigma_j^2 the residual variance of
-            component j (RSS / (n - degree - 1)); NaN where n = degree + 1 (no residual).
+            acceleration, per world axis (METHODS.md eqs. 21b, 21c): the noise through
+            the window fit's operators, from the poses' covariances where they were
+            given (sum_i P_i^2 C_i,jj), else from the window's residual variance
+            sigma_j^2 (RSS / (n - degree - 1); NaN where n = degree + 1), plus for the
+            rates and accelerations their squared truncation bias and its estimate's
+            variance.
         residual_variances: (3, 6): row 0 those sigma_j^2 (position x, y, z in m^2,
             rotation vector x, y, z in rad^2); rows 1 and 2 the squared truncation biases
-            of the rates and of the accelerations, estimated by the difference with a fit
-            of higher degree (the next odd degree for rates, the next even one for
-            accelerations; 0 when the window is too small for it), added to the rate and
-            acceleration variances.
+            of the rates and of the accelerations with their estimate's variance (eq.
+            21b: the first two neglected terms of the fit, from a pilot fit of degree + 2
+            over twice the window; 0 when the pilot samples do not determine it), added
+            to the rate and acceleration variances.
     """
 
     stamp_ns: int
@@ -123,9 +126,10 @@ class KinematicsTrajectory:
         angular_accelerations: (M, 3) world frame, rad/s^2.
         n_samples: (M,) poses used per estimate.
         skipped: (stamp_ns, reason) of the query stamps where no estimate was possible.
-        variances: (M, 6, 3) as :attr:`BodyKinematics.variances`, the residual variance
-            pooled over the estimates within one window of each (more degrees of freedom
-            than one window gives, for the same noise level).
+        variances: (M, 6, 3) as :attr:`BodyKinematics.variances`: from the poses'
+            covariances where they were given, else with the residual variance pooled
+            over the estimates within one window of each (more degrees of freedom than
+            one window gives, for the same noise level).
     """
 
     stamps_ns: IntArray
@@ -211,13 +215,18 @@ class KinematicsEstimator:
         self._history.clear()
         self._last_q = None
 
-    def add(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
+    def add(self, stamp_ns: int, R: FloatArray, t: FloatArray,
+            covariance: FloatArray | None = None) -> None:
         """Append a pose of the body.
 
         Args:
             stamp_ns: the pose's stamp (ns), after the previous one.
             R: orientation (body to world), a (3, 3) matrix or an (x, y, z, w) quaternion.
             t: (3,) position (m).
+            covariance: (6, 6) the pose's covariance, position (m) then rotation (rad,
+                about the world axes), as :attr:`~calib_ros.tracking.frames.BodyResult.
+                covariance`; its diagonal gives the derivatives' noise variances (METHODS.md
+                eq. 21c) where every pose of a fit has one, else their residual variance.
 
         Raises:
             InputError: a stamp not after the previous one, or a malformed pose.
@@ -225,13 +234,16 @@ class KinematicsEstimator:
         t = np.asarray(t, float).reshape(3)
         if not np.isfinite(t).all():
             raise InputError(f"position {t.tolist()} is not finite")
-        self._append(int(stamp_ns), _as_matrix(R), t)
+        var = None if covariance is None else _pose_variances(covariance)
+        self._append(int(stamp_ns), _as_matrix(R), t, var)
 
-    def _append(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
+    def _append(self, stamp_ns: int, R: FloatArray, t: FloatArray,
+                var: FloatArray | None = None) -> None:
         """:meth:`add` of a pose known to be valid: (3, 3) rotation, finite (3,) position.
 
         (The tracker's kinematics stage: its poses come from its fits; the checks of
-        :meth:`add` would cost more than the append.)
+        :meth:`add` would cost more than the append.) ``var``: the (6,) diagonal of the
+        pose's covariance, or None.
 
         Raises:
             InputError: a stamp not after the previous one.
@@ -241,7 +253,7 @@ class KinematicsEstimator:
         if last is not None and stamp_ns <= last:
             raise InputError(f"stamp {stamp_ns} ns is not after the previous pose's "
                              f"{last} ns; add poses in time order")
-        h.append(stamp_ns, R, t)
+        h.append(stamp_ns, R, t, var)
         # Drop history older than 4 windows (estimates are for recent times).
         h.drop_before(stamp_ns - self._horizon_ns)
 
@@ -267,7 +279,7 @@ class KinematicsEstimator:
                                           if self.mode == "centered" else 0)
         k = _estimate_at(stamps, self._R, self._t, int(stamp_ns), self.window_s,
                          self.degree, self.mode, self.min_samples, self.max_gap_s,
-                         self._last_q)
+                         self._last_q, self._history.var)
         self._last_q = k.quaternion
         return k
 
@@ -286,6 +298,7 @@ class _History:
         self._st = np.empty(cap, np.int64)
         self._R = np.empty((cap, 3, 3))
         self._t = np.empty((cap, 3))
+        self._var = np.empty((cap, 6))  # pose variances (NaN: none given)
         self._a = 0  # rows [_a, _b) hold the history
         self._b = 0
 
@@ -298,18 +311,21 @@ class _History:
     def last_stamp(self) -> int | None:
         return int(self._st[self._b - 1]) if self._b > self._a else None
 
-    def append(self, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
+    def append(self, stamp_ns: int, R: FloatArray, t: FloatArray,
+               var: FloatArray | None) -> None:
         if self._b == len(self._st):  # full: the kept poses to the front
             n = min(self._b - self._a, self.max_samples - 1)
             a = self._b - n
             self._st[:n] = self._st[a:self._b]
             self._R[:n] = self._R[a:self._b]
             self._t[:n] = self._t[a:self._b]
+            self._var[:n] = self._var[a:self._b]
             self._a, self._b = 0, n
         b = self._b
         self._st[b] = stamp_ns
         self._R[b] = R
         self._t[b] = t
+        self._var[b] = np.nan if var is None else var
         self._b = b + 1
         if self._b - self._a > self.max_samples:  # the bound (a deque's maxlen)
             self._a = self._b - self.max_samples
@@ -335,18 +351,62 @@ class _History:
     def t(self) -> FloatArray:
         return self._t[self._a:self._b]
 
+    @property
+    def var(self) -> FloatArray:
+        return self._var[self._a:self._b]
+
 
 def _estimate_at(stamps: IntArray, Rs: FloatArray | Sequence[FloatArray],
                  ts: FloatArray | Sequence[FloatArray],
                  stamp_ns: int, window_s: float, degree: int, mode: str, min_samples: int,
-                 max_gap_s: float, last_q: FloatArray | None) -> BodyKinematics:
+                 max_gap_s: float, last_q: FloatArray | None,
+                 sample_var: FloatArray | None = None) -> BodyKinematics:
     i0, i1 = _window_bounds(stamps, stamp_ns, window_s, mode, max_gap_s)
-    t_s = (stamps[i0:i1] - stamp_ns).astype(float) * 1e-9
-    R_win, t_win = _window(Rs, i0, i1), _window(ts, i0, i1)
-    p, R, v, a, omega, alpha, var, s2 = _fit_window(t_s, R_win, t_win, 0.0, degree,
-                                                    min_samples)
+    j0, j1 = _pilot_bounds(stamps, stamp_ns, window_s, mode, i0, i1)
+    t_s = (stamps[j0:j1] - stamp_ns).astype(float) * 1e-9
+    R_win, t_win = _window(Rs, j0, j1), _window(ts, j0, j1)
+    p, R, v, a, omega, alpha, var, s2 = _fit_window(
+        t_s, R_win, t_win, 0.0, degree, min_samples, (i0 - j0, i1 - j0),
+        _known(sample_var, j0, j1))
     return BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, last_q), v, a,
                           omega, alpha, i1 - i0, mode, var, s2)
+
+
+def _known(sample_var: FloatArray | None, j0: int, j1: int) -> FloatArray | None:
+    """Rows [j0, j1) of the poses' variances, or None unless every one is known."""
+    if sample_var is None:
+        return None
+    v = sample_var[j0:j1]
+    return v if np.isfinite(v).all() else None
+
+
+def _pose_variances(covariance: FloatArray) -> FloatArray:
+    """(6,) the diagonal of a (6, 6) pose covariance, checked.
+
+    Raises:
+        InputError: not a (6, 6) covariance with a finite, non-negative diagonal.
+    """
+    c = np.asarray(covariance, float)
+    d = np.diagonal(c).copy() if c.shape == (6, 6) else None
+    if d is None or not (np.isfinite(d).all() and (d >= 0).all()):
+        raise InputError(f"a pose covariance must be (6, 6) with a finite, non-negative "
+                         f"diagonal, got shape {c.shape}")
+    return d
+
+
+def _pilot_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str, i0: int,
+                  i1: int) -> tuple[int, int]:
+    """Rows [j0, j1) of the pilot fit of the truncation bias (METHODS.md eq. 21b).
+
+    Twice the window: the poses within window_s of the query (centered) or within
+    2 window_s before it (causal), and at least the window's rows [i0, i1).
+    """
+    w_ns = round(window_s * 1e9)
+    lo, hi = (stamp_ns - w_ns, stamp_ns + w_ns) if mode == "centered" else \
+        (stamp_ns - 2 * w_ns, stamp_ns)
+    j0 = min(i0, int(stamps.searchsorted(lo, "left")))
+    j1 = max(i1, int(stamps.searchsorted(hi, "right")))
+    return j0, j1
 
 
 def _no_pose_near(stamp_ns: int, max_gap_s: float) -> NotEnoughSamplesError:
@@ -416,7 +476,8 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     """
     out: list[BodyKinematics | NotEnoughSamplesError] = [NotEnoughSamplesError("")] * \
         len(estimators)
-    groups: dict[tuple[bytes, float, int, str, int], list[tuple[int, int, int]]] = {}
+    groups: dict[tuple[bytes, int, int, float, int, str, int, bool],
+                 list[tuple[int, int, int]]] = {}
     stamp_arrays = []
     stamp_ns = int(stamp_ns)
     for j, e in enumerate(estimators):
@@ -430,26 +491,33 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
         except NotEnoughSamplesError as err:
             out[j] = err
             continue
-        key = (stamps[i0:i1].tobytes(), e.window_s, e.degree, e.mode, e.min_samples)
-        groups.setdefault(key, []).append((j, i0, i1))
-    for (_, _, degree, mode, min_samples), members in groups.items():
-        j0, i0, i1 = members[0]
-        t_s = (stamp_arrays[j0][i0:i1] - stamp_ns).astype(float) * 1e-9
+        # the pilot's rows (eq. 21b) hold the window's: members share both
+        p0, p1 = _pilot_bounds(stamps, stamp_ns, e.window_s, e.mode, i0, i1)
+        known = _known(e._history.var, p0, p1) is not None
+        key = (stamps[p0:p1].tobytes(), i0 - p0, i1 - p0, e.window_s, e.degree, e.mode,
+               e.min_samples, known)
+        groups.setdefault(key, []).append((j, p0, p1))
+    for (_, a0, a1, _, degree, mode, min_samples, known), members in groups.items():
+        j0, p0, p1 = members[0]
+        t_s = (stamp_arrays[j0][p0:p1] - stamp_ns).astype(float) * 1e-9
         # (np.array of the equal-shaped windows: np.stack's checks cost more)
         Rs = np.array([estimators[j]._R[a:b] for j, a, b in members])
         ts = np.array([estimators[j]._t[a:b] for j, a, b in members])
+        var = np.array([estimators[j]._history.var[a:b] for j, a, b in members]) \
+            if known else None
         try:
-            fits = _fit_windows(t_s, Rs, ts, 0.0, degree, min_samples)
+            fits = _fit_windows(t_s, Rs, ts, 0.0, degree, min_samples, (a0, a1), var)
         except NotEnoughSamplesError as err:
             for j, _, _ in members:
                 out[j] = err
             continue
         # (the rows of the fit's arrays by iteration: cheaper than indexing each)
         rows = zip(*fits, strict=True)
-        for (j, a, b), (p, R, v, acc, omega, alpha, var, s2) in zip(members, rows, strict=True):
+        for j, (p, R, v, acc, omega, alpha, var_k, s2) in zip(
+                (m[0] for m in members), rows, strict=True):
             e = estimators[j]
             k = BodyKinematics(stamp_ns, p, R, _continuous_quaternion(R, e._last_q), v,
-                               acc, omega, alpha, b - a, mode, var, s2)
+                               acc, omega, alpha, a1 - a0, mode, var_k, s2)
             e._last_q = k.quaternion
             out[j] = k
     return out
@@ -479,7 +547,8 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
                         *, window_s: float = 0.25, degree: int = 2, mode: str = "centered",
                         query_stamps_ns: Sequence[int] | IntArray | None = None,
                         min_samples: int | None = None,
-                        max_gap_s: float | None = None) -> KinematicsTrajectory:
+                        max_gap_s: float | None = None,
+                        covariances: FloatArray | None = None) -> KinematicsTrajectory:
     """Offline kinematics of a whole pose history (the same fit as the estimator).
 
     Args:
@@ -493,6 +562,10 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
         max_gap_s: largest gap between samples (s; default window_s / 4), as the
             estimator's.
         query_stamps_ns: where to estimate (default: at every pose's stamp).
+        covariances: (N, 6, 6) the poses' covariances (position in m, rotation in rad
+            about the world axes, as :attr:`~calib_ros.tracking.frames.BodyResult.
+            covariance`): the derivatives' noise variances from them (METHODS.md eq. 21c);
+            None: from the windows' pooled residual variances.
 
     Returns:
         KinematicsTrajectory; query stamps without an estimate are listed in ``skipped``
@@ -510,6 +583,13 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
     if np.any(np.diff(stamps) <= 0):
         raise InputError("stamps_ns must be strictly increasing; sort the poses and drop "
                          "duplicates")
+    sample_var = None
+    if covariances is not None:
+        C = np.asarray(covariances, float)
+        if C.shape != (len(stamps), 6, 6):
+            raise InputError(f"need one (6, 6) covariance per pose ({len(stamps)}), got "
+                             f"{C.shape}")
+        sample_var = np.array([_pose_variances(c) for c in C]).reshape(-1, 6)
     queries = stamps if query_stamps_ns is None else np.asarray(query_stamps_ns, np.int64)
     min_samples = degree + 2 if min_samples is None else max(int(min_samples), degree + 1)
     max_gap_s = window_s / 4.0 if max_gap_s is None else float(max_gap_s)
@@ -519,7 +599,7 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
     for q in queries:
         try:
             k = _estimate_at(stamps, Rs, ts, int(q), window_s, degree, mode, min_samples,
-                             max_gap_s, last_q)
+                             max_gap_s, last_q, sample_var)
         except NotEnoughSamplesError as err:
             skipped.append((int(q), str(err)))
             continue
@@ -530,13 +610,15 @@ def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts:
         return np.array([getattr(k, name) for k in out]).reshape(len(out), *shape)
 
     out_stamps = np.array([k.stamp_ns for k in out], np.int64)
+    var = col("variances", (6, 3))
+    if sample_var is None:  # from residual variances: pooled (the poses' own are not)
+        var = _pooled_variances(out_stamps, var, col("residual_variances", (3, 6)),
+                                window_s)
     return KinematicsTrajectory(
         out_stamps, col("position", (3,)), col("R", (3, 3)),
         col("quaternion", (4,)), col("velocity", (3,)), col("acceleration", (3,)),
         col("angular_velocity", (3,)), col("angular_acceleration", (3,)),
-        np.array([k.n_samples for k in out], np.int64), tuple(skipped),
-        _pooled_variances(out_stamps, col("variances", (6, 3)),
-                          col("residual_variances", (3, 6)), window_s))
+        np.array([k.n_samples for k in out], np.int64), tuple(skipped), var)
 
 
 def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
@@ -551,7 +633,7 @@ def _pooled_variances(stamps: IntArray, var: FloatArray, s2: FloatArray,
     Args:
         stamps: (M,) estimate stamps (ns), increasing.
         var: (M, 6, 3) variances of the estimates (:attr:`BodyKinematics.variances`).
-        s2: (M, 3, 6) residual variances and rate biases
+        s2: (M, 3, 6) residual variances and the bias terms
             (:attr:`BodyKinematics.residual_variances`); the bias terms stay each
             estimate's own.
         window_s: half-width of the pooling interval (s).

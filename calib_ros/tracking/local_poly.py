@@ -77,9 +77,7 @@ class _Plan:
 
     Attributes:
         ops: (k, n) the linear operators on the samples Y (n, 6), stacked: value, rate (/ h),
-            acceleration (the kernel-weighted fit's, 2 c2 / h^2), the rate's and the
-            acceleration's truncation-bias differences (the higher-degree fit's less this
-            one's; zero rows when the window is too small for it), then the residual maker
+            acceleration (the kernel-weighted fit's, 2 c2 / h^2), then the residual maker
             I - V V^+ (n rows, only when n > degree + 1). One product ops @ Y gives them all.
         h: max |tau| (s); 0: every stamp the same.
         ratio: smallest to largest singular value of V.
@@ -100,9 +98,9 @@ class _Plan:
 def _plan(tau_bytes: bytes, degree: int) -> _Plan:
     """The fit's operators of one stamp pattern (:class:`_Plan`), cached like :func:`_design`.
 
-    Folding the fits' operators into one matrix (their scales and the bias differences
-    included) leaves one product per window fit instead of six and the scalings done once
-    per pattern; only the rounding changes (the order of the arithmetic).
+    Folding the fits' operators into one matrix (their scales included) leaves one product
+    per window fit instead of several and the scalings done once per pattern; only the
+    rounding changes (the order of the arithmetic).
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     n = len(tau)
@@ -110,18 +108,7 @@ def _plan(tau_bytes: bytes, degree: int) -> _Plan:
     ops, h, ratio, g = _design(tau_bytes, degree)
     if not (h > 0 and ratio > 0):
         return _Plan(ops, h, ratio, np.zeros(3), 0)
-    rows = [ops[0], ops[1] / h, 2.0 * ops[p + n + 2] / h**2, np.zeros(n), np.zeros(n)]
-    # the truncation biases: the next odd degree for the rate, the next even one for the
-    # acceleration (the weighted fits, as the accelerations), where the window has room
-    for hi, which in ((degree + 1 if degree % 2 == 0 else degree + 2, 3),
-                      (degree + 2 if degree % 2 == 0 else degree + 1, 4)):
-        if n <= hi + 1:
-            continue
-        ops_hi, h_hi, ratio_hi, _ = _design(tau_bytes, hi)
-        if ratio_hi < 1e-6:
-            continue
-        rows[which] = ops_hi[1] / h_hi - rows[1] if which == 3 else \
-            2.0 * ops_hi[hi + 1 + n + 2] / h_hi**2 - rows[2]
+    rows = [ops[0], ops[1] / h, 2.0 * ops[p + n + 2] / h**2]
     if n > p:
         rows.extend(ops[p:p + n])
     out = np.array(rows)
@@ -131,29 +118,83 @@ def _plan(tau_bytes: bytes, degree: int) -> _Plan:
     return _Plan(out, h, ratio, gain, int(np.argmin(np.abs(tau))))
 
 
+@lru_cache(maxsize=64)
+def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> FloatArray:
+    """Operators of the truncation biases of the window's rate and acceleration (eq. 21b).
+
+    The window's fit of degree p reproduces polynomials of degree p exactly; its rate and
+    acceleration operators r (rows of :func:`_plan`) turn the first two neglected terms
+    c_{p+1} tau^{p+1} + c_{p+2} tau^{p+2} of the signal into the biases
+
+        b = c_{p+1} sum_i r_i tau_i^{p+1} + c_{p+2} sum_i r_i tau_i^{p+2},
+
+    with the coefficients c_k from a pilot fit of degree p + 2 over the pilot samples (the
+    window and its neighbours: twice the window, :func:`~calib_ros.tracking.kinematics.
+    _pilot_bounds`), whose wider span estimates them with far less noise than the window
+    itself could (the plug-in estimate of a local polynomial's bias, Fan and Gijbels 1996,
+    section 4.2). The bias is linear in the samples, so b = G Y with G (2, N) cached here.
+
+    Args:
+        tau_bytes: the (N,) float64 offsets (s) of the pilot samples from the query, as
+            bytes (the cache key).
+        start: the window's first row among the pilot samples.
+        stop: one past the window's last row.
+        degree: the window fit's degree p.
+
+    Returns:
+        G (2, N): the rate's and the acceleration's bias operators; zero rows when the
+        pilot samples do not determine a degree-(p + 2) fit (too few or too clustered).
+    """
+    tau = np.frombuffer(tau_bytes, np.float64)
+    zero = np.zeros((2, len(tau)))
+    hi = degree + 2
+    if len(tau) < hi + 2:  # one residual degree of freedom at least
+        return zero
+    ops_p, h_p, ratio_p, _ = _design(tau_bytes, hi)
+    win = np.ascontiguousarray(tau[start:stop])
+    plan = _plan(win.tobytes(), degree)
+    if not (h_p > 0 and ratio_p >= 1e-6 and plan.h > 0 and plan.ratio >= 1e-6):
+        return zero
+    k = np.arange(degree + 1, hi + 1)
+    coef = ops_p[k] / h_p ** k[:, None]  # (2, N): c_{p+1}, c_{p+2} (s^-k)
+    moments = plan.ops[1:3] @ win[:, None] ** k[None, :]  # (2, 2)
+    G = moments @ coef
+    G.setflags(write=False)
+    return G
+
+
 #: Rows (quantity, component) of BodyKinematics.variances in the (2, 3) blocks of a fit:
 #: position, rotation, velocity, acceleration, angular velocity, angular acceleration.
 _VAR_BLOCK, _VAR_TERM = np.array([0, 1, 0, 0, 1, 1]), np.array([0, 0, 1, 2, 1, 2])
 
 
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
-                degree: int, min_samples: int) -> tuple[FloatArray, ...]:
+                degree: int, min_samples: int, span: tuple[int, int] | None = None,
+                sample_var: FloatArray | None = None) -> tuple[FloatArray, ...]:
     """Local polynomial fit of one window: :func:`_fit_windows` for one body."""
-    out = _fit_windows(t_s, Rs[None], ts[None], t_query_s, degree, min_samples)
+    out = _fit_windows(t_s, Rs[None], ts[None], t_query_s, degree, min_samples, span,
+                       None if sample_var is None else sample_var[None])
     return tuple(o[0] for o in out)
 
 
 def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
-                 degree: int, min_samples: int) -> tuple[FloatArray, ...]:
+                 degree: int, min_samples: int, span: tuple[int, int] | None = None,
+                 sample_var: FloatArray | None = None) -> tuple[FloatArray, ...]:
     """Local polynomial fits of B bodies' windows on the same stamps, at once.
 
     Args:
-        t_s: (n,) sample times (s).
-        Rs: (B, n, 3, 3) orientations (body to world).
-        ts: (B, n, 3) positions (m).
+        t_s: (N,) sample times (s): the pilot samples (the window and its neighbours,
+            :func:`_bias_operator`).
+        Rs: (B, N, 3, 3) orientations (body to world).
+        ts: (B, N, 3) positions (m).
         t_query_s: time of the estimate (s).
         degree: polynomial degree, as the estimator's.
         min_samples: fewest samples of a fit, as the estimator's.
+        span: the window's rows ``(start, stop)`` among the N samples (default all: the
+            pilot is the window itself).
+        sample_var: (B, N, 6) variances of each sample's position (m^2) and rotation
+            (rad^2, about the world axes), the diagonals of the poses' covariances; None:
+            the window's residual variance stands for every sample's (METHODS.md eq. 21c).
 
     Returns:
         (B, ...) arrays: position (3), R (3, 3), v, a, omega, alpha (3), variances (6, 3)
@@ -165,13 +206,15 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     Raises:
         NotEnoughSamplesError: too few samples, or stamps that do not determine the fit.
     """
-    n = len(t_s)
+    start, stop = (0, len(t_s)) if span is None else span
+    n = stop - start
     if n < min_samples:
         raise NotEnoughSamplesError(
             f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
             "widen window_s, lower the degree, or wait for more frames")
     p = degree + 1
-    tau = np.ascontiguousarray(t_s - t_query_s if t_query_s else t_s, dtype=np.float64)
+    tau_all = np.ascontiguousarray(t_s - t_query_s if t_query_s else t_s, dtype=np.float64)
+    tau = np.ascontiguousarray(tau_all[start:stop])
     plan = _plan(tau.tobytes(), degree)
     if not plan.h > 0:
         raise NotEnoughSamplesError("all poses in the window have the same stamp")
@@ -180,37 +223,45 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         raise NotEnoughSamplesError(
             f"the {n} stamps in the window do not determine a degree-{degree} polynomial "
             "(too clustered); widen window_s or lower the degree")
-    B = len(Rs)
-    ref = plan.ref
+    B, N = len(Rs), len(t_s)
+    ref = start + plan.ref
     R_ref = Rs[:, ref]  # (B, 3, 3)
-    # R_i R_ref^T: one (3n, 3) @ (3, 3) product per body (not n products of 3 x 3)
-    phi = matrix_to_rotvec((Rs.reshape(B, 3 * n, 3) @ R_ref.transpose(0, 2, 1)
-                            ).reshape(-1, 3, 3)).reshape(B, n, 3)
+    # R_i R_ref^T: one (3N, 3) @ (3, 3) product per body (not N products of 3 x 3)
+    phi = matrix_to_rotvec((Rs.reshape(B, 3 * N, 3) @ R_ref.transpose(0, 2, 1)
+                            ).reshape(-1, 3, 3)).reshape(B, N, 3)
     far = np.einsum("bij,bij->bi", phi, phi).max(axis=1) > (0.75 * np.pi) ** 2
     for k in np.flatnonzero(far) if far.any() else ():  # rare: > 135 deg from the reference
-        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, n))
+        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, N))
         phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
-    Y = np.concatenate([ts, phi], axis=2)  # (B, n, 6)
-    # value, rate, acceleration (the kernel-weighted fit, METHODS.md eq. 21), the two
-    # truncation-bias differences and the residuals: one product (_Plan.ops)
+    Y_all = np.concatenate([ts, phi], axis=2)  # (B, N, 6)
+    Y = Y_all[:, start:stop]
+    # value, rate, acceleration (the kernel-weighted fit, METHODS.md eq. 21) and the
+    # residuals: one product (_Plan.ops)
     Z = plan.ops @ Y  # (B, k, 6)
     value, rate, accel = Z[:, 0], Z[:, 1], Z[:, 2]
     R = rotvec_to_matrix(value[:, 3:]) @ R_ref
     omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
-    # s2 (residual variance) and the squared truncation biases (the first neglected term,
-    # which the residual variance does not show: the difference with a fit of higher
-    # degree whose extra term reaches the quantity; odd terms bias the rate, even ones
-    # the acceleration on a near-symmetric window), each (B, 6)
-    s2_b2_c2 = np.empty((B, 3, 6))  # (np.stack's checks cost more than the copies)
+    # s2 (residual variance) and the rate's and acceleration's squared truncation biases
+    # with their estimate's variance (eq. 21b: the pilot's next two terms, which the
+    # residual variance does not show), each (B, 6)
+    s2_b2_c2 = np.empty((B, 3, 6))
     if n > p:
-        res = Z[:, 5:]
+        res = Z[:, 3:]
         s2_b2_c2[:, 0] = np.einsum("bij,bij->bj", res, res) / (n - p)
     else:
         s2_b2_c2[:, 0] = np.nan
-    np.square(Z[:, 3:5], out=s2_b2_c2[:, 1:])
-    # variances per (position / rotation) block and term (value, rate, acceleration):
-    # s2 x the term's gain, plus the term's squared bias, then in BodyKinematics' rows
-    blocks = s2_b2_c2[:, 0].reshape(B, 2, 1, 3) * plan.gain[:, None]
-    blocks[:, :, 1:] += s2_b2_c2[:, 1:].reshape(B, 2, 2, 3).transpose(0, 2, 1, 3)
+    G = _bias_operator(tau_all.tobytes(), start, stop, degree)
+    bias = G @ Y_all  # (B, 2, 6)
+    # noise variances of value, rate, acceleration (B, 3, 6) and of the bias estimate
+    if sample_var is None:  # eq. 21c: every sample's variance the window's s2
+        noise = s2_b2_c2[:, :1] * plan.gain[None, :, None]
+        bias_var = s2_b2_c2[:, :1] * np.sum(G**2, axis=1)[None, :, None]
+    else:  # eq. 21c: the poses' own variances through the linear operators
+        noise = np.einsum("ki,bij->bkj", np.square(plan.ops[:3]), sample_var[:, start:stop])
+        bias_var = np.einsum("ki,bij->bkj", np.square(G), sample_var)
+    s2_b2_c2[:, 1:] = np.square(bias) + bias_var
+    noise[:, 1:] += s2_b2_c2[:, 1:]
+    # in BodyKinematics' rows: (B, block (position / rotation), term, component)
+    blocks = noise.reshape(B, 3, 2, 3).transpose(0, 2, 1, 3)
     var = blocks[:, _VAR_BLOCK, _VAR_TERM]
     return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2
