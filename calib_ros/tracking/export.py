@@ -20,7 +20,8 @@ the pose history) this module derives:
       v_c = v + omega x r,    a_c = a + alpha x r + omega x (omega x r)
 
   in the world frame and in the body frame (R^T v_c, R^T a_c);
-- per-sample standard deviations: those of the fit (``KinematicsTrajectory.variances``)
+- per-sample standard deviations: those of the fit (``KinematicsTrajectory.variances``:
+  noise and truncation bias, METHODS.md eqs. 21b, 21c)
   and, for the point, v_c and a_c propagated from v, omega (a, alpha) with the
   per-axis variances taken as independent: var(omega x r)_i = sum_j (r^)_ij^2 var(omega_j)
   (the omega x (omega x r) term's uncertainty is second order and left out).
@@ -74,7 +75,8 @@ class DynamicsExport:
         sigmas: standard deviations (M, 3) per world axis: ``position``, ``rotation``
             (rad, about the world axes), ``velocity``, ``acceleration``,
             ``angular_velocity``, ``angular_acceleration``, ``point_velocity``,
-            ``point_acceleration`` (NaN where the fit left no residual).
+            ``point_acceleration`` (NaN where unknown: no pose covariances and no
+            residual left by the fit).
     """
 
     stamps_ns: IntArray

@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 
+import numpy as np
+
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
 from calib_ros.tracking.frames import BodyResult, TrackerOptions
 from calib_ros.tracking.kinematics import BodyKinematics, KinematicsEstimator, estimate_many
@@ -67,11 +69,13 @@ class KinematicsStage:
             if r.tracked:
                 # (a tracked result's pose: a rotation and a finite position, from a fit)
                 R, t = r.pose()
+                # the pose's variances: the derivatives' noise (METHODS.md eq. 21c)
+                var = None if r.covariance is None else np.diagonal(r.covariance).copy()
                 try:
-                    est._append(stamp_ns, R, t)
+                    est._append(stamp_ns, R, t, var)
                 except InputError:
                     est.clear()  # time went backwards (bag loop, clock reset): start over
-                    est._append(stamp_ns, R, t)
+                    est._append(stamp_ns, R, t, var)
             elif self.options.mode == "causal":
                 out[k] = _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
                 continue

@@ -143,19 +143,59 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         np.testing.assert_allclose(s2[:3], rss, rtol=1e-10)
         g = np.diag(np.linalg.inv(V.T @ V))
         np.testing.assert_allclose(var[0], rss * g[0], rtol=1e-9)
-        coef3 = np.linalg.lstsq((t_s / 0.2)[:, None] ** np.arange(4), ts7,
-                                rcond=None)[0]
-        bias2 = (coef3[1] / 0.2 - coef[1] / 0.2) ** 2  # rate bias: vs one degree more
-        np.testing.assert_allclose(s2b[1][:3], bias2, rtol=1e-8)
-        np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + bias2, rtol=1e-9)
-        V4 = (t_s / 0.2)[:, None] ** np.arange(5)
-        coef4 = np.linalg.lstsq(V4 * sw, ts7 * sw, rcond=None)[0]
-        abias2 = (2 * coef4[2] / 0.04 - 2 * coef_w[2] / 0.04) ** 2  # vs the next even degree
+        # truncation biases (METHODS.md eq. 21b): the pilot (here the window itself) of
+        # degree 4 gives c3, c4; the rate and acceleration operators turn c3 tau^3 + c4 tau^4
+        # into the biases, added squared with their estimate's variance (s2 sum G^2)
+        V5 = (t_s / 0.2)[:, None] ** np.arange(5)
+        P5 = np.linalg.pinv(V5)[3:] / 0.2 ** np.arange(3, 5)[:, None]  # c3, c4 operators
+        moments = np.stack([np.linalg.pinv(V)[1] / 0.2, 2 * P_w[2] / 0.04]) @ \
+            t_s[:, None] ** np.arange(3, 5)
+        G = moments @ P5
+        b2 = (G @ ts7) ** 2 + rss * np.sum(G**2, axis=1)[:, None]
+        np.testing.assert_allclose(s2b[1][:3], b2[0], rtol=1e-8)
+        np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + b2[0], rtol=1e-8)
         g_w = np.sum(P_w[2] ** 2)  # uniform noise through the weighted operator
-        np.testing.assert_allclose(var[3], rss * 4 * g_w / 0.2**4 + abias2, rtol=1e-8)
+        np.testing.assert_allclose(var[3], rss * 4 * g_w / 0.2**4 + b2[1], rtol=1e-8)
     with pytest.raises(NotEnoughSamplesError, match="too clustered"):
         _fit_window(np.array([-0.2, -0.2 + 1e-9, -0.2 + 2e-9, 0.0]), Rs7[:4], ts7[:4], 0.0,
                     3, 4)
+
+
+def test_truncation_bias_term_is_the_closed_form_bias_of_a_polynomial_signal() -> None:
+    """METHODS.md eq. 21b on signals one and two degrees above a quadratic fit's.
+
+    A degree-2 fit on the equispaced window tau_i = i dt (i = -m..m) turns the cubic
+    c3 (t_q + tau)^3 into a rate biased by c3 dt^2 (3 m^2 + 3 m - 1) / 5 (the uniform
+    fit's sum tau^4 / sum tau^2, the quadratic term does not leak on a symmetric window),
+    and the quartic c4 (t_q + tau)^4 into an acceleration biased by 2 c4 (M0 M6 - M2 M4) /
+    (M0 M4 - M2^2), M_k = sum w_i tau_i^k with the Epanechnikov weights of eq. 21. The
+    pilot (degree 4, twice the window) reproduces both signals, so with noise-free poses of
+    zero variance the sigmas of the rate and the acceleration are exactly those biases,
+    and so are the errors.
+    """
+    dt, m, c3, c4 = 0.05, 2, 0.7, -0.3
+    st = np.arange(0, 41) * int(dt * 1e9)
+    t = st * 1e-9
+    Rs = np.tile(np.eye(3), (len(t), 1, 1))
+    zero_cov = np.zeros((len(t), 6, 6))
+    # the window of 0.25 s holds i = -2..2 (m = 2); the pilot, +-0.25 s, i = -5..5
+    tau = np.arange(-m, m + 1) * dt
+    rate_bias = c3 * dt**2 * (3 * m**2 + 3 * m - 1) / 5
+    np.testing.assert_allclose(rate_bias, c3 * np.sum(tau**4) / np.sum(tau**2), rtol=1e-12)
+    H = (m + 0.5) * dt  # eq. 21: max |tau| plus half the mean spacing
+    M = [np.sum((1 - (tau / H) ** 2) * tau**k) for k in range(7)]
+    acc_bias = 2 * c4 * (M[0] * M[6] - M[2] * M[4]) / (M[0] * M[4] - M[2] ** 2)
+    for signal, row, bias, exact, field in (
+            (c3 * t**3, 2, rate_bias, 3 * c3 * t**2, "velocities"),
+            (c4 * t**4, 3, acc_bias, 12 * c4 * t**2, "accelerations")):
+        ts = np.zeros((len(t), 3))
+        ts[:, 0] = signal
+        traj = estimate_trajectory(st, Rs, ts, window_s=0.25, degree=2, mode="centered",
+                                   covariances=zero_cov)
+        inner = (traj.stamps_ns >= st[5]) & (traj.stamps_ns <= st[-6])  # full pilots
+        np.testing.assert_allclose(traj.sigmas[inner, row, 0], abs(bias), rtol=1e-6)
+        err = getattr(traj, field)[inner, 0] - exact[np.searchsorted(st, traj.stamps_ns[inner])]
+        np.testing.assert_allclose(err, bias, rtol=1e-6, atol=1e-9)
 
 
 def test_noise_free_pendulum_on_helix_matches_analytic_derivatives() -> None:
