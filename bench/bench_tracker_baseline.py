@@ -145,6 +145,8 @@ def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool,
             sig_w = sig_a = None
         else:
             tr = trajs[k]
+            if tr is None:  # too few tracked frames for any estimate
+                tr = estimate_trajectory([], np.zeros((0, 3, 3)), np.zeros((0, 3)))
             idx = np.searchsorted(stamps_all, tr.stamps_ns)
             w, a = tr.angular_velocities, tr.angular_accelerations
             sig_w, sig_a = tr.sigmas[:, 4], tr.sigmas[:, 5]
@@ -179,7 +181,7 @@ def split_errors(scene: TrackingScene, results: list[FrameResult], *, window_s: 
 
     The truncation bias is the same fit on the true poses at the tracked stamps (noise
     free); the noise part is the rest. Lines: RMS of the error, of the true bias, of the
-    noise; RMS of the sigmas' bias term (eq. 21b: squared bias and its estimate's variance);
+    noise; RMS of the sigmas' bias term (eq. 21b);
     RMS noise / noise sigma with the noise from the poses' covariances (eq. 21c) and from
     the windows' pooled residual variances; the per-frame rotation error's lag-1
     autocorrelation (mean over the axes), which the residual variance cannot see.

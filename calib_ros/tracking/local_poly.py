@@ -123,16 +123,21 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> Floa
     """Operators of the truncation biases of the window's rate and acceleration (eq. 21b).
 
     The window's fit of degree p reproduces polynomials of degree p exactly; its rate and
-    acceleration operators r (rows of :func:`_plan`) turn the first two neglected terms
-    c_{p+1} tau^{p+1} + c_{p+2} tau^{p+2} of the signal into the biases
+    acceleration operators r (rows of :func:`_plan`) turn the terms it neglects,
+    c_k tau^k for k > p, into the biases
 
-        b = c_{p+1} sum_i r_i tau_i^{p+1} + c_{p+2} sum_i r_i tau_i^{p+2},
+        b = sum_{k = p+1}^{p+4} c_k sum_i r_i tau_i^k,
 
-    with the coefficients c_k from a pilot fit of degree p + 2 over the pilot samples (the
-    window and its neighbours: twice the window, :func:`~calib_ros.tracking.kinematics.
+    with the coefficients c_k from a pilot fit of degree p + 4 over the pilot samples (the
+    window and its neighbours, twice the window: :func:`~calib_ros.tracking.kinematics.
     _pilot_bounds`), whose wider span estimates them with far less noise than the window
     itself could (the plug-in estimate of a local polynomial's bias, Fan and Gijbels 1996,
-    section 4.2). The bias is linear in the samples, so b = G Y with G (2, N) cached here.
+    chapter 4). Four terms: on a near-symmetric window odd powers bias the rate and even
+    ones the acceleration, and a pilot's highest coefficient of a parity absorbs the next
+    one of that parity, so each derivative gets its leading term and the first
+    correction. Where the pilot samples do not determine degree p + 4, degree p + 2 (the
+    leading terms alone). The bias is linear in the samples, so b = G Y with G (2, N)
+    cached here.
 
     Args:
         tau_bytes: the (N,) float64 offsets (s) of the pilot samples from the query, as
@@ -143,24 +148,25 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> Floa
 
     Returns:
         G (2, N): the rate's and the acceleration's bias operators; zero rows when the
-        pilot samples do not determine a degree-(p + 2) fit (too few or too clustered).
+        pilot samples do not determine a degree-(p + 2) fit either (too few or too
+        clustered).
     """
     tau = np.frombuffer(tau_bytes, np.float64)
-    zero = np.zeros((2, len(tau)))
-    hi = degree + 2
-    if len(tau) < hi + 2:  # one residual degree of freedom at least
-        return zero
-    ops_p, h_p, ratio_p, _ = _design(tau_bytes, hi)
     win = np.ascontiguousarray(tau[start:stop])
     plan = _plan(win.tobytes(), degree)
-    if not (h_p > 0 and ratio_p >= 1e-6 and plan.h > 0 and plan.ratio >= 1e-6):
-        return zero
-    k = np.arange(degree + 1, hi + 1)
-    coef = ops_p[k] / h_p ** k[:, None]  # (2, N): c_{p+1}, c_{p+2} (s^-k)
-    moments = plan.ops[1:3] @ win[:, None] ** k[None, :]  # (2, 2)
-    G = moments @ coef
-    G.setflags(write=False)
-    return G
+    for hi in (degree + 4, degree + 2):
+        if len(tau) < hi + 2 or not (plan.h > 0 and plan.ratio >= 1e-6):
+            continue  # (one residual degree of freedom at least)
+        ops_p, h_p, ratio_p, _ = _design(tau_bytes, hi)
+        if not (h_p > 0 and ratio_p >= 1e-6):
+            continue
+        k = np.arange(degree + 1, hi + 1)
+        coef = ops_p[k] / h_p ** k[:, None]  # (hi - p, N): c_{p+1} .. c_hi (s^-k)
+        moments = plan.ops[1:3] @ win[:, None] ** k[None, :]  # (2, hi - p)
+        G = moments @ coef
+        G.setflags(write=False)
+        return G
+    return np.zeros((2, len(tau)))
 
 
 #: Rows (quantity, component) of BodyKinematics.variances in the (2, 3) blocks of a fit:
@@ -242,24 +248,22 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     R = rotvec_to_matrix(value[:, 3:]) @ R_ref
     omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
     # s2 (residual variance) and the rate's and acceleration's squared truncation biases
-    # with their estimate's variance (eq. 21b: the pilot's next two terms, which the
-    # residual variance does not show), each (B, 6)
+    # (eq. 21b: the terms the fit neglects, from the pilot; the residual variance does not
+    # show them), each (B, 6)
     s2_b2_c2 = np.empty((B, 3, 6))
     if n > p:
         res = Z[:, 3:]
         s2_b2_c2[:, 0] = np.einsum("bij,bij->bj", res, res) / (n - p)
     else:
         s2_b2_c2[:, 0] = np.nan
-    G = _bias_operator(tau_all.tobytes(), start, stop, degree)
-    bias = G @ Y_all  # (B, 2, 6)
-    # noise variances of value, rate, acceleration (B, 3, 6) and of the bias estimate
-    if sample_var is None:  # eq. 21c: every sample's variance the window's s2
+    # (the squared estimate alone: its mean is b^2 plus the estimate's own variance)
+    np.square(_bias_operator(tau_all.tobytes(), start, stop, degree) @ Y_all,
+              out=s2_b2_c2[:, 1:])
+    # noise variances of value, rate, acceleration (B, 3, 6), eq. 21c
+    if sample_var is None:  # every sample's variance the window's s2
         noise = s2_b2_c2[:, :1] * plan.gain[None, :, None]
-        bias_var = s2_b2_c2[:, :1] * np.sum(G**2, axis=1)[None, :, None]
-    else:  # eq. 21c: the poses' own variances through the linear operators
+    else:  # the poses' own variances through the linear operators
         noise = np.einsum("ki,bij->bkj", np.square(plan.ops[:3]), sample_var[:, start:stop])
-        bias_var = np.einsum("ki,bij->bkj", np.square(G), sample_var)
-    s2_b2_c2[:, 1:] = np.square(bias) + bias_var
     noise[:, 1:] += s2_b2_c2[:, 1:]
     # in BodyKinematics' rows: (B, block (position / rotation), term, component)
     blocks = noise.reshape(B, 3, 2, 3).transpose(0, 2, 1, 3)

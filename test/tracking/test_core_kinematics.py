@@ -143,15 +143,15 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         np.testing.assert_allclose(s2[:3], rss, rtol=1e-10)
         g = np.diag(np.linalg.inv(V.T @ V))
         np.testing.assert_allclose(var[0], rss * g[0], rtol=1e-9)
-        # truncation biases (METHODS.md eq. 21b): the pilot (here the window itself) of
-        # degree 4 gives c3, c4; the rate and acceleration operators turn c3 tau^3 + c4 tau^4
-        # into the biases, added squared with their estimate's variance (s2 sum G^2)
+        # truncation biases (METHODS.md eq. 21b): the pilot (here the window itself; 7
+        # samples do not determine degree 2 + 4, so degree 2 + 2) gives c3, c4; the rate
+        # and acceleration operators turn c3 tau^3 + c4 tau^4 into the biases, added squared
         V5 = (t_s / 0.2)[:, None] ** np.arange(5)
         P5 = np.linalg.pinv(V5)[3:] / 0.2 ** np.arange(3, 5)[:, None]  # c3, c4 operators
         moments = np.stack([np.linalg.pinv(V)[1] / 0.2, 2 * P_w[2] / 0.04]) @ \
             t_s[:, None] ** np.arange(3, 5)
         G = moments @ P5
-        b2 = (G @ ts7) ** 2 + rss * np.sum(G**2, axis=1)[:, None]
+        b2 = (G @ ts7) ** 2
         np.testing.assert_allclose(s2b[1][:3], b2[0], rtol=1e-8)
         np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + b2[0], rtol=1e-8)
         g_w = np.sum(P_w[2] ** 2)  # uniform noise through the weighted operator
@@ -169,7 +169,7 @@ def test_truncation_bias_term_is_the_closed_form_bias_of_a_polynomial_signal() -
     fit's sum tau^4 / sum tau^2, the quadratic term does not leak on a symmetric window),
     and the quartic c4 (t_q + tau)^4 into an acceleration biased by 2 c4 (M0 M6 - M2 M4) /
     (M0 M4 - M2^2), M_k = sum w_i tau_i^k with the Epanechnikov weights of eq. 21. The
-    pilot (degree 4, twice the window) reproduces both signals, so with noise-free poses of
+    pilot (degree 6, twice the window) reproduces both signals, so with noise-free poses of
     zero variance the sigmas of the rate and the acceleration are exactly those biases,
     and so are the errors.
     """
