@@ -24,11 +24,13 @@ sigmas are too large); then the ratios ours / baseline. ``--split`` prints, for 
 each derivative's error split into the noise and the local fit's truncation bias (the same
 fit on the true poses at the same stamps), the bias term of the sigmas against the true
 bias, and the noise's RMS error / sigma with the noise from the poses' covariances (the
-default, METHODS.md eq. 21c) and from the windows' residual variances. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
+default, METHODS.md eq. 21c) and from the windows' residual variances. ``--live`` adds
+``ours live``: the same poses with the tracker's live kinematics options (TrackerOptions:
+causal, 0.25 s, quadratic), whose every estimate is at its window's end. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
 keeps the frames between runs.
 
 Run: ``.venv/bin/python bench/bench_tracker_baseline.py [--frames 60] [--cache /tmp/bt]
-[--seeds 1101 1102] [--split]``.
+[--seeds 1101 1102] [--split] [--live]``.
 """
 
 from __future__ import annotations
@@ -115,11 +117,12 @@ def _rmse(e: np.ndarray) -> float:
 
 
 def evaluate(scene: TrackingScene, results: list[FrameResult], *, savgol: bool,
-             window_s: float = 0.35, degree: int = 3) -> list[dict[str, float]]:
+             window_s: float = 0.35, degree: int = 3, mode: str = "centered"
+             ) -> list[dict[str, float]]:
     rows = []
     stamps_all = np.asarray(scene.left_stamps_ns)
     if not savgol:
-        trajs = _trajectories(results, scene.bodies, mode="centered", window_s=window_s,
+        trajs = _trajectories(results, scene.bodies, mode=mode, window_s=window_s,
                               degree=degree)
     for k in range(len(scene.bodies)):
         tr_idx = [i for i, r in enumerate(results) if r.bodies[k].tracked]
@@ -246,6 +249,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--cache", type=Path, help="folder keeping rendered frames")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    parser.add_argument("--live", action="store_true",
+                        help="also ours with the tracker's live kinematics (TrackerOptions)")
     parser.add_argument("--split", action="store_true",
                         help="the derivatives' errors split into noise and truncation bias")
     args = parser.parse_args()
@@ -267,6 +272,11 @@ def main() -> None:
                      "triangulation": evaluate(scene, res["triangulation"], savgol=False,
                                                window_s=0.25, degree=2),
                      "baseline": evaluate(scene, res["triangulation"], savgol=True)}
+            if args.live:  # the tracker's live kinematics options on the same poses
+                live = TrackerOptions()
+                table["ours live"] = evaluate(scene, res["ours"], savgol=False,
+                                              window_s=live.window_s, degree=live.degree,
+                                              mode=live.mode)
             name = f"seed {seed}, {int(100 * hidden)}% hidden"
             for k, body in enumerate(scene.bodies):
                 for m, rows in table.items():
