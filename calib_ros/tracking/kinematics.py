@@ -77,13 +77,14 @@ class BodyKinematics:
             the window fit's operators, from the poses' covariances where they were
             given (sum_i P_i^2 C_i,jj), else from the window's residual variance
             sigma_j^2 (RSS / (n - degree - 1); NaN where n = degree + 1), plus for the
-            rates and accelerations their squared truncation bias.
+            rates and accelerations their squared truncation bias (at least the
+            variance of its estimate).
         residual_variances: (3, 6): row 0 those sigma_j^2 (position x, y, z in m^2,
             rotation vector x, y, z in rad^2); rows 1 and 2 the squared truncation biases
             of the rates and of the accelerations (eq. 21b: the four terms the fit
-            neglects first, from a pilot fit of degree + 4 over twice the window; 0 when
-            the pilot samples do not determine it), added to the rate and acceleration
-            variances.
+            neglects first, from a pilot fit of degree + 4 over twice the window, at
+            least the variance of that estimate; 0 when the pilot samples do not
+            determine it), added to the rate and acceleration variances.
     """
 
     stamp_ns: int

@@ -256,14 +256,20 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         s2_b2_c2[:, 0] = np.einsum("bij,bij->bj", res, res) / (n - p)
     else:
         s2_b2_c2[:, 0] = np.nan
-    # (the squared estimate alone: its mean is b^2 plus the estimate's own variance)
-    np.square(_bias_operator(tau_all.tobytes(), start, stop, degree) @ Y_all,
-              out=s2_b2_c2[:, 1:])
-    # noise variances of value, rate, acceleration (B, 3, 6), eq. 21c
-    if sample_var is None:  # every sample's variance the window's s2
+    G = _bias_operator(tau_all.tobytes(), start, stop, degree)
+    np.square(G @ Y_all, out=s2_b2_c2[:, 1:])
+    # noise variances of value, rate, acceleration (B, 3, 6) and of the bias estimate
+    # (B, 2, 6), eq. 21c: the poses' own variances through the linear operators, or every
+    # sample's variance the window's s2
+    if sample_var is None:
         noise = s2_b2_c2[:, :1] * plan.gain[None, :, None]
-    else:  # the poses' own variances through the linear operators
+        bias_var = s2_b2_c2[:, :1] * np.sum(np.square(G), axis=1)[None, :, None]
+    else:
         noise = np.einsum("ki,bij->bkj", np.square(plan.ops[:3]), sample_var[:, start:stop])
+        bias_var = np.einsum("ki,bij->bkj", np.square(G), sample_var)
+    # the bias term: the squared estimate, at least the estimate's own variance (a bias
+    # not above its estimate's noise is known only to that size; eq. 21b)
+    np.maximum(s2_b2_c2[:, 1:], bias_var, out=s2_b2_c2[:, 1:])
     noise[:, 1:] += s2_b2_c2[:, 1:]
     # in BodyKinematics' rows: (B, block (position / rotation), term, component)
     blocks = noise.reshape(B, 3, 2, 3).transpose(0, 2, 1, 3)

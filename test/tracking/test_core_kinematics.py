@@ -146,12 +146,13 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         # truncation biases (METHODS.md eq. 21b): the pilot (here the window itself; 7
         # samples do not determine degree 2 + 4, so degree 2 + 2) gives c3, c4; the rate
         # and acceleration operators turn c3 tau^3 + c4 tau^4 into the biases, added squared
+        # (at least the estimate's variance s2 sum G^2)
         V5 = (t_s / 0.2)[:, None] ** np.arange(5)
         P5 = np.linalg.pinv(V5)[3:] / 0.2 ** np.arange(3, 5)[:, None]  # c3, c4 operators
         moments = np.stack([np.linalg.pinv(V)[1] / 0.2, 2 * P_w[2] / 0.04]) @ \
             t_s[:, None] ** np.arange(3, 5)
         G = moments @ P5
-        b2 = (G @ ts7) ** 2
+        b2 = np.maximum((G @ ts7) ** 2, rss * np.sum(G**2, axis=1)[:, None])
         np.testing.assert_allclose(s2b[1][:3], b2[0], rtol=1e-8)
         np.testing.assert_allclose(var[2], rss * g[1] / 0.2**2 + b2[0], rtol=1e-8)
         g_w = np.sum(P_w[2] ** 2)  # uniform noise through the weighted operator
