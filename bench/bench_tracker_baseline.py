@@ -26,8 +26,8 @@ fit on the true poses at the same stamps), the bias term of the sigmas against t
 bias, and the noise's RMS error / sigma with the noise from the poses' covariances (the
 default, METHODS.md eq. 21c) and from the windows' residual variances. ``--live`` adds
 ``ours live``: the same poses with the tracker's live kinematics options (TrackerOptions:
-causal, 0.25 s, quadratic), whose every estimate is at its window's end. Rendering is the slow part (about 2 s a frame): ``--cache DIR``
-keeps the frames between runs.
+causal, 0.25 s, quadratic), whose every estimate is at its window's end. Rendering is the
+slow part (about 2 s a frame): ``--cache DIR`` keeps the frames between runs.
 
 Run: ``.venv/bin/python bench/bench_tracker_baseline.py [--frames 60] [--cache /tmp/bt]
 [--seeds 1101 1102] [--split] [--live]``.
@@ -46,8 +46,8 @@ from scipy.stats import chi2
 from calib_ros.core.rotation import matrix_to_quaternion, rotation_angle
 from calib_ros.synth.tracking import TrackingScene, tracking_scene
 from calib_ros.tracking.api import _trajectories
-from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.export import euler_parameters
+from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.tracker import FrameResult, Tracker, TrackerOptions
 
 SEEDS = (1101, 1102)
@@ -206,15 +206,11 @@ def split_errors(scene: TrackingScene, results: list[FrameResult], *, window_s: 
         cov = estimate_trajectory(st, R, t, covariances=C, query_stamps_ns=stamps_all, **opts)
         res = estimate_trajectory(st, R, t, query_stamps_ns=cov.stamps_ns, **opts)
         clean = estimate_trajectory(st, Rt, tt, query_stamps_ns=cov.stamps_ns, **opts)
-        diag = np.diagonal(C, axis1=1, axis2=2)
-
-        def bias_terms(sample_var: np.ndarray | None) -> np.ndarray:
-            """(M, 3, 6) the estimates' residual variances and bias terms."""
-            return np.array([_estimate_at(st, R, t, int(q), window_s, degree, "centered",
-                                          degree + 2, window_s / 4, None, sample_var)
-                             .residual_variances for q in cov.stamps_ns])
-
-        b_cov, b_res = bias_terms(diag), bias_terms(None)
+        # (M, 3, 6) the estimates' residual variances and bias terms, each noise source
+        b_cov, b_res = (np.array([_estimate_at(st, R, t, int(q), window_s, degree, "centered",
+                                               degree + 2, window_s / 4, None, sample_var)
+                                  .residual_variances for q in cov.stamps_ns])
+                        for sample_var in (np.diagonal(C, axis1=1, axis2=2), None))
         idx = np.searchsorted(stamps_all, cov.stamps_ns)
         w = np.array([matrix_to_rotvec(a @ b.T) for a, b in zip(R, Rt, strict=True)])
         ac1 = np.mean([np.corrcoef(w[:-1, j], w[1:, j])[0, 1] for j in range(3)])
