@@ -38,6 +38,7 @@ import time
 
 import cv2
 import numpy as np
+from bench_tracker import CHI2_3_95
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.targets import Face, Target
@@ -116,12 +117,19 @@ def _render_ms(options: RenderOptions) -> float:
     return float(np.median(times))
 
 
-def track_test_scene(sampling: str, disc_offset: bool) -> None:
-    """Track the test's 2-body dot scene rendered with ``sampling`` (``S`` or ``SjK``)."""
-    S, _, seed = sampling.partition("j")
+def track_test_scene(sampling: str, disc_offset: bool, n_frames: int = 16,
+                     seed: int = 3) -> None:
+    """Track the test's 2-body dot scene rendered with ``sampling`` (``S`` or ``SjK``).
+
+    With more than 16 frames it also prints, per body, the range of the mean NEES and of
+    the share inside over the consecutive 16-frame blocks (what the test would see on
+    each stretch of a longer scene: the spread of a 16-frame figure).
+    """
+    S, _, jitter = sampling.partition("j")
     opts = RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6, vignetting=0.12,
-                         supersample=int(S), jitter_seed=int(seed) if seed else None)
-    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3, options=opts)
+                         supersample=int(S), jitter_seed=int(jitter) if jitter else None)
+    scene = tracking_scene(markers="dots", n_frames=n_frames, n_bodies=2, seed=seed,
+                           options=opts)
     rig = scene.rig
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
                       options=TrackerOptions(dot_disc_offset=disc_offset))
@@ -135,20 +143,32 @@ def track_test_scene(sampling: str, disc_offset: bool) -> None:
     parts = []
     for k, v in enumerate(nees):
         a = np.array(v)
-        out = ", ".join(f"frame {i} {x:.1f}" for i, x in enumerate(a) if x > 7.8147)
-        parts.append(f"body {k} NEES {a.mean():.2f}, inside {np.mean(a <= 7.8147):.2f}"
-                     + (f" (outside: {out})" if out else ""))
-    print(f"test scene, {sampling}{' + eq. 3f' if disc_offset else ''}: " + "; ".join(parts))
+        part = f"body {k} NEES {a.mean():.2f}, inside {np.mean(a <= CHI2_3_95):.2f}"
+        if n_frames > 16:
+            blocks = a[:n_frames // 16 * 16].reshape(-1, 16)
+            m, inside = blocks.mean(1), np.mean(blocks <= CHI2_3_95, axis=1)
+            part += (f" ({len(blocks)} blocks of 16: NEES {m.min():.2f}-{m.max():.2f}, "
+                     f"inside {inside.min():.2f}-{inside.max():.2f})")
+        else:
+            out = ", ".join(f"frame {i} {x:.1f}" for i, x in enumerate(a) if x > CHI2_3_95)
+            part += f" (outside: {out})" if out else ""
+        parts.append(part)
+    print(f"test scene, {sampling}{' + eq. 3f' if disc_offset else ''}, seed {seed}, "
+          f"{n_frames} frames: " + "; ".join(parts), flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--test-scene", nargs="+", default=[], metavar="SAMPLING")
     parser.add_argument("--dot-disc-offset", action="store_true")
+    parser.add_argument("--frames", type=int, default=16, help="--test-scene's frames")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[3],
+                        help="--test-scene's seeds (image noise)")
     args = parser.parse_args()
     if args.test_scene:
-        for sampling in args.test_scene:
-            track_test_scene(sampling, args.dot_disc_offset)
+        for seed in args.seeds:
+            for sampling in args.test_scene:
+                track_test_scene(sampling, args.dot_disc_offset, args.frames, seed)
         return
     cam = _camera()
     places = _places(np.random.default_rng(7))

@@ -64,6 +64,8 @@ class PerBodyFits:
     #: (reprojection and rigid) and its degrees of freedom (METHODS.md eq. 20e; the
     #: tracker's ``__init__`` sets it empty: none yet).
     _reproj_pool: dict[int, tuple[float, float]]
+    #: The point screen's floor b^2 per body index (px^2; METHODS.md eq. 3d, the tracker's).
+    _screen_b2: FloatArray
 
     def _observations(self, k: int, body: Body, det: FiducialDetections, centers: FloatArray
                       ) -> tuple[FloatArray, FloatArray, IntArray]:
@@ -190,6 +192,7 @@ class PerBodyFits:
         A running mean of rss / dof over about ``_NOISE_MEMORY`` degrees of freedom, as the
         batched fit's corner noise (eq. 20d), one per body: the bias floor differs between
         bodies (e.g. how obliquely and how far off a fisheye's axis their markers are seen).
+        The point screen's floor of the body (eq. 3d) follows the raised floor.
 
         Args:
             k: body index.
@@ -198,6 +201,9 @@ class PerBodyFits:
             dof: its degrees of freedom.
         """
         self._reproj_pool[k] = forgetting_mean(*self._reproj_pool.get(k, (0.0, 0.0)), rss, dof)
+        # the body's points are screened with the floor its fits now use (from the next
+        # frame on: at this frame's sigma^2)
+        self._screen_b2[k] = self._floor_px(self.bodies[k], k) ** 2
 
     def _reprojection_starts(self, k: int, body: Body,
                              fid: tuple[FiducialDetections, FiducialDetections],

@@ -263,7 +263,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         # the point screen's floor b^2 per body (METHODS.md eq. 3d), indexed by a point's
         # body; the last entry, which body index -1 picks, the dot candidates' (unlabelled
         # when screened): a body's points are screened with its own floor, not the
-        # largest (a corner body's 0.2 px would screen the 0.0025 px dots several times looser)
+        # largest (a corner body's 0.2 px would screen the 0.0025 px dots several times
+        # looser), raised as its per-body fits raise it (eq. 20e: _pool_reprojection)
         self._screen_b2 = np.array([self._floor_px(b) ** 2 for b in self.bodies] + [
             max((self._floor_px(self.bodies[k]) ** 2 for k in self._dot_bodies), default=0.0)])
         # corner noise of the batched reprojection fit (its own online estimate)

@@ -387,6 +387,25 @@ def test_point_screen_uses_each_bodys_own_floor(dots_scene) -> None:
         assert all(b.tracked for b in r.bodies[:2])
 
 
+def test_point_screen_follows_a_bodys_raised_floor() -> None:
+    """The point screen (METHODS.md eq. 3d) takes the floor a body's per-body fits raised
+    (eq. 20e, as its fits do): a pair of the body's whose error passes k^2 (sigma^2 + b_k^2)
+    but not the starting floor's is refused before the raise and kept after it (the screen
+    took the floor once, at start-up)."""
+    scene = tracking_scene(markers="aruco", n_frames=1, n_bodies=1)
+    tracker = _tracker(scene, sigma_px=0.03)
+    rig, body = scene.rig, tracker.bodies[0]
+    X = scene.state(0, 0).position[None]
+    uv_l, uv_r = rig.left.project(X), rig.right.project(X @ rig.R.T + rig.T)
+    s2, b_raised = tracker._sigma2, 0.3
+    sse = np.array([0.5 * tracker._k2 * (s2 + b_raised**2)])  # above the 0.05 px floor's
+    assert tracker._floor_px(body, 0) == pytest.approx(0.05)
+    assert tracker._triangulate(uv_l, uv_r, np.zeros(1, np.int64), sse, s2)[3] == 1
+    tracker._pool_reprojection(0, 20 * (s2 + b_raised**2), 20)  # the body's fits' residuals
+    assert tracker._floor_px(body, 0) == pytest.approx(b_raised)
+    assert tracker._triangulate(uv_l, uv_r, np.zeros(1, np.int64), sse, s2)[3] == 0
+
+
 def test_pixel_noise_ignores_ghost_pairs_and_forgets_its_start() -> None:
     """PixelNoise (eq. 3c): 20 % of pairs joining two different dots (errors up to 2 px)
     do not raise the estimate, and the 0.3 px start does not linger beside the data."""
