@@ -25,10 +25,15 @@ supersample=S)``), ``jittered S`` a multi-jittered pattern per pixel (``jitter_s
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_dot_render.py`` (about 10 min on a
 busy machine). ``--test-scene 4 6 4j1`` instead tracks the 2-body dot scene of
-``test/tracking/test_tracking_pipeline.py`` (seed 3, 16 frames) rendered with each sampling
-(``S`` n-rooks, ``SjK`` multi-jittered with seed K; ``--dot-disc-offset``: METHODS.md eq.
-3f) and prints per body what its ``test_dot_covariance_is_honest`` asserts (mean position
-NEES in (2, 4.5), >= 90 % of the frames inside the 95 % ellipsoid) and the frames outside.
+``test/tracking/test_tracking_pipeline.py`` (seed 3, 64 frames) rendered with each sampling
+(``S`` n-rooks, ``SjK`` multi-jittered with seed K; the tracker's default dot centres,
+METHODS.md eq. 3f, ``--no-dot-disc-offset``: the plain centroids) and prints per body what
+its ``test_dot_covariance_is_honest`` asserts (mean position NEES in (2, 4.5), >= 90 % of
+the frames inside the 95 % ellipsoid); ``--frames N`` (default 64, the test's; with 16 or
+fewer it lists the frames outside) and ``--seeds`` (default 3, the test's)
+render the scene longer or with other noise, and beyond 16 frames it prints the range of
+those figures over consecutive 16-, 32- and 64-frame blocks (the spread of a shorter
+test's figure).
 """
 
 from __future__ import annotations
@@ -117,13 +122,14 @@ def _render_ms(options: RenderOptions) -> float:
     return float(np.median(times))
 
 
-def track_test_scene(sampling: str, disc_offset: bool, n_frames: int = 16,
+def track_test_scene(sampling: str, disc_offset: bool, n_frames: int = 64,
                      seed: int = 3) -> None:
     """Track the test's 2-body dot scene rendered with ``sampling`` (``S`` or ``SjK``).
 
     With more than 16 frames it also prints, per body, the range of the mean NEES and of
-    the share inside over the consecutive 16-frame blocks (what the test would see on
-    each stretch of a longer scene: the spread of a 16-frame figure).
+    the share inside over consecutive blocks of 16, 32 and 64 frames (what a test of that
+    many frames would see on each stretch of a longer scene: the spread of its figure;
+    the first block is the test scene of that length).
     """
     S, _, jitter = sampling.partition("j")
     opts = RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6, vignetting=0.12,
@@ -145,23 +151,30 @@ def track_test_scene(sampling: str, disc_offset: bool, n_frames: int = 16,
         a = np.array(v)
         part = f"body {k} NEES {a.mean():.2f}, inside {np.mean(a <= CHI2_3_95):.2f}"
         if n_frames > 16:
-            blocks = a[:n_frames // 16 * 16].reshape(-1, 16)
-            m, inside = blocks.mean(1), np.mean(blocks <= CHI2_3_95, axis=1)
-            part += (f" ({len(blocks)} blocks of 16: NEES {m.min():.2f}-{m.max():.2f}, "
-                     f"inside {inside.min():.2f}-{inside.max():.2f})")
+            for size in (16, 32, 64):
+                if n_frames < 2 * size:
+                    break
+                blocks = a[:n_frames // size * size].reshape(-1, size)
+                m, inside = blocks.mean(1), np.mean(blocks <= CHI2_3_95, axis=1)
+                part += (f"; {len(blocks)} blocks of {size}: NEES {m.min():.2f}-{m.max():.2f} "
+                         f"(first {m[0]:.2f}), inside {inside.min():.2f}-{inside.max():.2f} "
+                         f"(first {inside[0]:.2f})")
         else:
             out = ", ".join(f"frame {i} {x:.1f}" for i, x in enumerate(a) if x > CHI2_3_95)
             part += f" (outside: {out})" if out else ""
         parts.append(part)
     print(f"test scene, {sampling}{' + eq. 3f' if disc_offset else ''}, seed {seed}, "
-          f"{n_frames} frames: " + "; ".join(parts), flush=True)
+          f"{n_frames} frames:\n  " + "\n  ".join(parts), flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--test-scene", nargs="+", default=[], metavar="SAMPLING")
-    parser.add_argument("--dot-disc-offset", action="store_true")
-    parser.add_argument("--frames", type=int, default=16, help="--test-scene's frames")
+    parser.add_argument("--dot-disc-offset", action=argparse.BooleanOptionalAction,
+                        default=TrackerOptions().dot_disc_offset,
+                        help="TrackerOptions.dot_disc_offset (METHODS.md eq. 3f; default: "
+                             "the tracker's, on)")
+    parser.add_argument("--frames", type=int, default=64, help="--test-scene's frames")
     parser.add_argument("--seeds", type=int, nargs="+", default=[3],
                         help="--test-scene's seeds (image noise)")
     args = parser.parse_args()

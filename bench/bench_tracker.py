@@ -30,7 +30,8 @@ methods; arithmetic operators on arrays are not function calls, so not counted),
 functions taking the most time, and from one more pass without the profiler the CPU per
 frame of the main parts (each timed around its calls).
 ``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor,
-``--dot-disc-offset`` the dot centroids moved to the image of the disc's centre (eq. 3f).
+``--no-dot-disc-offset`` the plain dot centroids (the tracker moves them to the image of
+the disc's centre by default, eq. 3f).
 
 ``--code DIR [DIR ...] [--rounds 6]`` compares checkouts on a loaded machine: it renders the
 ArUco 640x480 scene once, then runs this checkout and each DIR (another checkout's package
@@ -71,6 +72,13 @@ from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 STAGES = ("detection", "matching", "triangulation", "pose", "gate", "kinematics")
 CHI2_3_95 = 7.814727903251178  # scipy.stats.chi2.ppf(0.95, 3)
+#: Frames per scene of the accuracy runs: with an honest covariance, each frame falls
+#: outside the 95 % ellipsoid with probability 0.05, so a body's share inside is binomial;
+#: the share falls under the issue's 90 % for 12 % of honest bodies at 24 frames, 0.7 % at
+#: 120 (bench/README.md).
+ACCURACY_FRAMES = 120
+#: Frames of the ``--code`` timing comparison (the times are medians over frames: few do).
+SPEED_FRAMES = 24
 
 
 def pose_nees(R: np.ndarray, t: np.ndarray, cov: np.ndarray, R_true: np.ndarray,
@@ -212,7 +220,7 @@ def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) 
 
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
         spread: float = 1.0, profile: bool = False,
-        dot_bias_floor_px: float | None = None, dot_disc_offset: bool = False) -> None:
+        dot_bias_floor_px: float | None = None, dot_disc_offset: bool = True) -> None:
     scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
                            distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
@@ -339,15 +347,19 @@ def compare_codes(codes: list[Path], n_frames: int, rounds: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--frames", type=int, default=None,
+                        help=f"frames per scene (default {ACCURACY_FRAMES}; --code: "
+                             f"{SPEED_FRAMES})")
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), the scene placed as `calib-ros synth "
                              "tracking --lens equidistant` places it")
     parser.add_argument("--dot-bias-floor", type=float, default=None, metavar="PX",
                         help="TrackerOptions.dot_bias_floor_px (default: the tracker's)")
-    parser.add_argument("--dot-disc-offset", action="store_true",
-                        help="TrackerOptions.dot_disc_offset (METHODS.md eq. 3f)")
+    parser.add_argument("--dot-disc-offset", action=argparse.BooleanOptionalAction,
+                        default=TrackerOptions().dot_disc_offset,
+                        help="TrackerOptions.dot_disc_offset (METHODS.md eq. 3f; default: "
+                             "the tracker's, on)")
     parser.add_argument("--markers", nargs="+", default=["aruco", "dots"])
     parser.add_argument("--profile", action="store_true",
                         help="profile the ArUco 640x480 case beyond detection (docstring)")
@@ -360,18 +372,19 @@ def main() -> None:
         worker(args.worker, args.frames, 8)
         return
     if args.code:
-        compare_codes(args.code, args.frames, args.rounds)
+        compare_codes(args.code, args.frames or SPEED_FRAMES, args.rounds)
         return
+    n_frames = args.frames or ACCURACY_FRAMES
     for markers in args.markers:
         if args.fisheye:
             for fov in args.fisheye:
                 print(f"fisheye {fov:g} deg:", end=" ")
-                run(markers, fisheye_rig(fov), args.frames, distance_m=FISHEYE_DISTANCE_M,
+                run(markers, fisheye_rig(fov), n_frames, distance_m=FISHEYE_DISTANCE_M,
                     spread=FISHEYE_SPREAD, dot_bias_floor_px=args.dot_bias_floor,
                     dot_disc_offset=args.dot_disc_offset)
             continue
         for rig in (default_rig(), rig_720p()):
-            run(markers, rig, args.frames, profile=args.profile,
+            run(markers, rig, n_frames, profile=args.profile,
                 dot_bias_floor_px=args.dot_bias_floor, dot_disc_offset=args.dot_disc_offset)
 
 

@@ -104,8 +104,8 @@ class TrackerOptions:
         dot_disc_offset: move each dot centroid to the image of the disc's centre
             (``detect_dots(camera=)``, METHODS.md eq. 3f: the perspective and lens offset of a
             round marker's image, 0.0014 / 0.0028 px rms on the 640x480 / 1280x720 bench
-            scenes). Off by default (section 7a: it meets the NEES goal on the 1280x720
-            bench scene and misses it on the 2-body test scene).
+            scenes; a real camera's image has it). On by default (section 7a: without it the
+            1280x720 bench scene's dot NEES is 3.5-3.7); False: the plain centroids.
         fiducial_observations: image points of the reprojection fit: ``corners`` (default:
             the four corners of every fiducial, whatever the body's ``points``; they
             constrain the orientation better than the centres) or ``model`` (the body's
@@ -132,7 +132,7 @@ class TrackerOptions:
     bias_floor_px: float = 0.05
     fiducial_observations: str = "corners"
     dot_bias_floor_px: float = 0.0025
-    dot_disc_offset: bool = False
+    dot_disc_offset: bool = True
 
     def __post_init__(self) -> None:
         if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):

@@ -56,10 +56,13 @@ def dots_scene() -> tuple:
     # 4 x 4 samples per pixel: with the renderer's default 3 x 3 the dot centres' error on
     # this scene is mostly the sampling's, shared by a point's two images in y and at times
     # by a body's dots, which no detector removes and a camera's pixels do not make; 4 x 4
-    # halves it (0.0146 -> 0.0069 px for 7-px dots, 6 x 6 0.0055) and this scene's dot NEES
-    # test passes as at 6 x 6 (`bench/bench_dot_render.py --test-scene 4 6`, METHODS.md
-    # section 7a)
-    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3,
+    # halves it (0.0146 -> 0.0069 px for 7-px dots, 8 x 8 0.0050; over 128 frames the dot
+    # NEES is 2.6-2.8 at 4 x 4 and at 8 x 8, 3.4-3.8 at 3 x 3). 64 frames: the mean NEES
+    # and the share inside of 16 frames are mostly chance (1.4-5.0 and 75-100 % over the
+    # 16-frame stretches of a 128-frame scene whose figures are 2.6-2.9 and 94-98 %), so
+    # a test of 16 could not tell an honest covariance from a wrong one (METHODS.md
+    # section 7a; `bench/bench_dot_render.py --test-scene 4 8 --frames 128`)
+    scene = tracking_scene(markers="dots", n_frames=64, n_bodies=2, seed=3,
                            options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
                                                  vignetting=0.12, supersample=4))
     frames = [scene.render_frame(i) for i in range(len(scene))]
@@ -337,8 +340,10 @@ def test_ambiguous_dot_body_is_refused(dots_scene) -> None:
 
 def test_dot_covariance_is_honest(dots_scene) -> None:
     """Dot bodies' position NEES near 3 from the first frame on (METHODS.md section 7a):
-    the pooled, trimmed noise estimate with the dot floor (the running mean from a 0.3 px
-    start gave NEES 0.4-0.5 on this scene)."""
+    the pooled, trimmed noise estimate with the dot floor and the centroids moved to the
+    disc centres' images (eq. 3f; the running mean from a 0.3 px start gave NEES 0.4-0.5
+    on this scene). Over 64 frames: with independent frames an exactly right covariance
+    has under 90 % inside in 4 % of scenes, against 19 % over 16 frames."""
     scene, frames = dots_scene
     tracker = _tracker(scene)
     results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
