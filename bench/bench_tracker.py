@@ -20,9 +20,11 @@ baseline: markers matched by id, centres undistorted and triangulated by
 ``cv2.triangulatePoints``, one SVD (Kabsch) fit per body; it prints our time beyond
 detection beside it.
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 24]``
-(about a minute, mostly rendering); ``--fisheye 150 190`` runs 640x480 equidistant rigs
-instead (the scene placed as ``calib-ros synth tracking --lens equidistant`` places it);
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker.py [--frames 120]``
+(120 frames a scene by default, enough for the share inside the 95 % ellipsoid to mean
+something: bench/README.md; several minutes, mostly rendering); ``--fisheye 150 190``
+runs 640x480 equidistant rigs instead (the scene placed as ``calib-ros synth tracking
+--lens equidistant`` places it);
 ``--profile`` profiles the ArUco 640x480 case beyond detection (cProfile over one more
 pass with the detections of the timed pass reused) and prints the function calls per
 frame, the numpy ones among them (numpy's Python functions, its C functions and array

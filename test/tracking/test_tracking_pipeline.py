@@ -161,9 +161,15 @@ def test_dots_are_matched_labelled_and_posed(dots_scene) -> None:
         assert all(r.bodies[k].tracked for r in results)
         true = np.array([scene.state(i, k).position for i in range(len(scene))])
         assert np.all(_z_rms(results, k, true) < 1.5)
-    labelled = results[-1].point_body >= 0
-    assert labelled.sum() == 8  # 2 bodies x 4 dots; ghost pairs, if any, stay unlabelled
-    assert results[-1].counters.dots_unlabelled == int((~labelled).sum())
+    # 2 bodies x 4 dots; a candidate pair is labelled, refused by the epipolar screen (the
+    # ghost pairs joining two dots; k = 3 also refuses 0.3 % of true pairs: one of the 512
+    # here, frame 63) or left unlabelled
+    labelled = np.array([np.count_nonzero(r.point_body >= 0) for r in results])
+    assert labelled.max() == 8 and np.count_nonzero(labelled < 8) <= 2, labelled
+    for r, n in zip(results, labelled, strict=True):
+        c = r.counters
+        assert n + c.points_rejected + c.dots_unlabelled == c.dot_candidates
+        assert c.dots_unlabelled == np.count_nonzero(r.point_body < 0)
 
 
 def test_world_frame_moves_poses_and_is_named(dots_scene) -> None:
