@@ -105,7 +105,8 @@ class TrackerOptions:
             (``detect_dots(camera=)``, METHODS.md eq. 3f: the perspective and lens offset of a
             round marker's image, 0.0014 / 0.0028 px rms on the 640x480 / 1280x720 bench
             scenes; a real camera's image has it). On by default (section 7a: without it the
-            1280x720 bench scene's dot NEES is 3.5-3.7); False: the plain centroids.
+            1280x720 bench scene's dot bodies are optimistic, NEES 3.2-4.4, one 84 % inside
+            the 95 % ellipsoid); False: the plain centroids.
         fiducial_observations: image points of the reprojection fit: ``corners`` (default:
             the four corners of every fiducial, whatever the body's ``points``; they
             constrain the orientation better than the centres) or ``model`` (the body's
