@@ -57,9 +57,9 @@ def dots_scene() -> tuple:
     # this scene is mostly the sampling's, shared by a point's two images in y and at times
     # by a body's dots, which no detector removes and a camera's pixels do not make; 4 x 4
     # halves it (0.0146 -> 0.0069 px for 7-px dots, 8 x 8 0.0050; over 128 frames the dot
-    # NEES is 2.6-2.8 at 4 x 4 and at 8 x 8, 3.4-3.8 at 3 x 3). 64 frames: the mean NEES
+    # NEES is 2.5-2.9 at 4 x 4 and at 8 x 8, 3.2-3.8 at 3 x 3). 64 frames: the mean NEES
     # and the share inside of 16 frames are mostly chance (1.4-5.0 and 75-100 % over the
-    # 16-frame stretches of a 128-frame scene whose figures are 2.6-2.9 and 94-98 %), so
+    # 16-frame stretches of a 128-frame scene whose figures are 2.5-2.9 and 94-98 %), so
     # a test of 16 could not tell an honest covariance from a wrong one (METHODS.md
     # section 7a; `bench/bench_dot_render.py --test-scene 4 8 --frames 128`)
     scene = tracking_scene(markers="dots", n_frames=64, n_bodies=2, seed=3,
