@@ -56,10 +56,13 @@ def dots_scene() -> tuple:
     # 4 x 4 samples per pixel: with the renderer's default 3 x 3 the dot centres' error on
     # this scene is mostly the sampling's, shared by a point's two images in y and at times
     # by a body's dots, which no detector removes and a camera's pixels do not make; 4 x 4
-    # halves it (0.0146 -> 0.0069 px for 7-px dots, 6 x 6 0.0055) and this scene's dot NEES
-    # test passes as at 6 x 6 (`bench/bench_dot_render.py --test-scene 4 6`, METHODS.md
-    # section 7a)
-    scene = tracking_scene(markers="dots", n_frames=16, n_bodies=2, seed=3,
+    # halves it (0.0146 -> 0.0069 px for 7-px dots, 8 x 8 0.0050; over 128 frames the dot
+    # NEES is 2.5-2.9 at 4 x 4 and at 8 x 8, 3.2-3.8 at 3 x 3). 64 frames: the mean NEES
+    # and the share inside of 16 frames are mostly chance (1.4-5.0 and 75-100 % over the
+    # 16-frame stretches of a 128-frame scene whose figures are 2.5-2.9 and 94-98 %), so
+    # a test of 16 could not tell an honest covariance from a wrong one (METHODS.md
+    # section 7a; `bench/bench_dot_render.py --test-scene 4 8 --frames 128`)
+    scene = tracking_scene(markers="dots", n_frames=64, n_bodies=2, seed=3,
                            options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
                                                  vignetting=0.12, supersample=4))
     frames = [scene.render_frame(i) for i in range(len(scene))]
@@ -158,9 +161,15 @@ def test_dots_are_matched_labelled_and_posed(dots_scene) -> None:
         assert all(r.bodies[k].tracked for r in results)
         true = np.array([scene.state(i, k).position for i in range(len(scene))])
         assert np.all(_z_rms(results, k, true) < 1.5)
-    labelled = results[-1].point_body >= 0
-    assert labelled.sum() == 8  # 2 bodies x 4 dots; ghost pairs, if any, stay unlabelled
-    assert results[-1].counters.dots_unlabelled == int((~labelled).sum())
+    # 2 bodies x 4 dots; a candidate pair is labelled, refused by the epipolar screen (the
+    # ghost pairs joining two dots; k = 3 also refuses 0.3 % of true pairs: one of the 512
+    # here, frame 63) or left unlabelled
+    labelled = np.array([np.count_nonzero(r.point_body >= 0) for r in results])
+    assert labelled.max() == 8 and np.count_nonzero(labelled < 8) <= 2, labelled
+    for r, n in zip(results, labelled, strict=True):
+        c = r.counters
+        assert n + c.points_rejected + c.dots_unlabelled == c.dot_candidates
+        assert c.dots_unlabelled == np.count_nonzero(r.point_body < 0)
 
 
 def test_world_frame_moves_poses_and_is_named(dots_scene) -> None:
@@ -337,8 +346,10 @@ def test_ambiguous_dot_body_is_refused(dots_scene) -> None:
 
 def test_dot_covariance_is_honest(dots_scene) -> None:
     """Dot bodies' position NEES near 3 from the first frame on (METHODS.md section 7a):
-    the pooled, trimmed noise estimate with the dot floor (the running mean from a 0.3 px
-    start gave NEES 0.4-0.5 on this scene)."""
+    the pooled, trimmed noise estimate with the dot floor and the centroids moved to the
+    disc centres' images (eq. 3f; the running mean from a 0.3 px start gave NEES 0.4-0.5
+    on this scene). Over 64 frames: with independent frames an exactly right covariance
+    has under 90 % inside in 4 % of scenes, against 19 % over 16 frames."""
     scene, frames = dots_scene
     tracker = _tracker(scene)
     results = [tracker.process(int(scene.left_stamps_ns[i]), *f) for i, f in enumerate(frames)]
@@ -385,6 +396,25 @@ def test_point_screen_uses_each_bodys_own_floor(dots_scene) -> None:
         r = tracker.process(int(scene.left_stamps_ns[4]) + 1, left, moved)
         assert np.count_nonzero(r.point_body >= 0) == 7, len(bodies)
         assert all(b.tracked for b in r.bodies[:2])
+
+
+def test_point_screen_follows_a_bodys_raised_floor() -> None:
+    """The point screen (METHODS.md eq. 3d) takes the floor a body's per-body fits raised
+    (eq. 20e, as its fits do): a pair of the body's whose error passes k^2 (sigma^2 + b_k^2)
+    but not the starting floor's is refused before the raise and kept after it (the screen
+    took the floor once, at start-up)."""
+    scene = tracking_scene(markers="aruco", n_frames=1, n_bodies=1)
+    tracker = _tracker(scene, sigma_px=0.03)
+    rig, body = scene.rig, tracker.bodies[0]
+    X = scene.state(0, 0).position[None]
+    uv_l, uv_r = rig.left.project(X), rig.right.project(X @ rig.R.T + rig.T)
+    s2, b_raised = tracker._sigma2, 0.3
+    sse = np.array([0.5 * tracker._k2 * (s2 + b_raised**2)])  # above the 0.05 px floor's
+    assert tracker._floor_px(body, 0) == pytest.approx(0.05)
+    assert tracker._triangulate(uv_l, uv_r, np.zeros(1, np.int64), sse, s2)[3] == 1
+    tracker._pool_reprojection(0, 20 * (s2 + b_raised**2), 20)  # the body's fits' residuals
+    assert tracker._floor_px(body, 0) == pytest.approx(b_raised)
+    assert tracker._triangulate(uv_l, uv_r, np.zeros(1, np.int64), sse, s2)[3] == 0
 
 
 def test_pixel_noise_ignores_ghost_pairs_and_forgets_its_start() -> None:
