@@ -179,7 +179,7 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
     if fisheye and len(c):
         assert camera is not None
         cells = int(aruco_dictionary(dictionary).markerSize) + 2  # (a 1-cell black border)
-        c = refine_in_marker_frame(gray, c, cells, camera)
+        c = square_corners(refine_in_marker_frame(gray, c, cells, camera), camera)
     return FiducialDetections(ids_a[keep][order], c, dup)
 
 
@@ -321,6 +321,78 @@ def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: 
     d2 = np.stack([moved[..., 0] ** 2, moved[..., 0] * moved[..., 1], moved[..., 1] ** 2], -1)
     out = c0 + (J @ moved[..., None])[..., 0] + (d2[..., None, :] @ Q)[..., 0, :]
     return np.where((inside & np.isfinite(out).all(axis=2))[..., None], out, c)
+
+
+def square_defect(corners: FloatArray, camera: CameraModel) -> FloatArray:
+    """How far each quad of corners is from the image of a square (METHODS.md eq. 20g).
+
+    The corners' rays r_i meet the marker's plane at lambda_i r_i; a planar square's
+    corners are a parallelogram (its diagonals bisect each other), lambda_0 r_0 + lambda_2
+    r_2 = lambda_1 r_1 + lambda_3 r_3, which fixes the lambdas up to a common scale (the
+    null vector of a 3 x 4 matrix). Of that parallelogram's sides a, b the square has
+    a . b = 0 and |a| = |b|. Any size and pose of the square, any lens: the inset of refined
+    corners (a smaller square) leaves both at 0.
+
+    Args:
+        corners: (M, 4, 2) corners (px), OpenCV's order.
+        camera: the camera that took the image.
+
+    Returns:
+        (M, 2) the cosine of the angle between the sides and 2 (|a| - |b|) / (|a| + |b|).
+    """
+    M = len(corners)
+    r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(M, 4, 3)
+    A = np.stack([r[:, 0], -r[:, 1], r[:, 2], -r[:, 3]], axis=2)  # (M, 3, 4)
+    lam = np.linalg.svd(A)[2][:, -1, :]
+    X = lam[..., None] * r  # (the common sign of lam cancels in both measures)
+    a, b = X[:, 1] - X[:, 0], X[:, 3] - X[:, 0]
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    return np.column_stack([np.einsum("mi,mi->m", a, b) / (na * nb), 2 * (na - nb) / (na + nb)])
+
+
+#: Step of the central differences of :func:`square_defect` (px).
+_DEFECT_STEP_PX = 0.01
+
+
+def square_corners(corners: FloatArray, camera: CameraModel) -> FloatArray:
+    """Corners moved the least to the image of a square (METHODS.md eq. 20g).
+
+    A fiducial's four corners are the image of a square of unknown size and pose: two
+    constraints (:func:`square_defect` = 0) that independent refinements of the corners do
+    not keep. Where a neighbouring face of the plate hides part of a marker's corner (a
+    plate's relief seen obliquely), that corner's refinement slides along an edge and the
+    diagonals' intersection moves with it (``bench/bench_tracker_noise.py --fisheye 150
+    190``, ``square defect`` line). One Gauss-Newton step of the constrained least squares
+    min |d|^2 subject to defect(c + d) = 0, d = -Q^T (Q Q^T)^-1 defect(c) with Q the
+    defect's (2, 8) Jacobian (central differences: hand-written, OpenCV has no such fit),
+    removes the part of the corners' error that breaks the square; the inset, which keeps
+    a square, stays (the tracker's fits model it).
+
+    Args:
+        corners: (M, 4, 2) corners (px), OpenCV's order.
+        camera: the camera that took the image.
+
+    Returns:
+        (M, 4, 2) the corners moved (px); a quad whose step is not finite keeps its input.
+    """
+    c = np.asarray(corners, float)
+    M = len(c)
+    if not M:
+        return c
+    h = _DEFECT_STEP_PX
+    step = h * np.eye(8).reshape(8, 4, 2)
+    probe = c[:, None, None] + np.stack([step, -step])[None]  # (M, 2, 8, 4, 2)
+    f = square_defect(probe.reshape(-1, 4, 2), camera).reshape(M, 2, 8, 2)
+    Q = ((f[:, 0] - f[:, 1]) / (2 * h)).transpose(0, 2, 1)  # (M, 2, 8)
+    v = square_defect(c, camera)
+    G = Q @ Q.transpose(0, 2, 1)
+    with np.errstate(invalid="ignore", divide="ignore"):  # (the 2 x 2 inverse written out)
+        w = np.stack([G[:, 1, 1] * v[:, 0] - G[:, 0, 1] * v[:, 1],
+                      G[:, 0, 0] * v[:, 1] - G[:, 1, 0] * v[:, 0]], axis=1) / (
+            G[:, 0, 0] * G[:, 1, 1] - G[:, 0, 1] * G[:, 1, 0])[:, None]
+    d = -np.einsum("mij,mi->mj", Q, w).reshape(M, 4, 2)
+    ok = np.isfinite(d).all(axis=(1, 2))
+    return np.where(ok[:, None, None], c + np.where(ok[:, None, None], d, 0.0), c)
 
 
 # ----------------------------------------------------------------------------- dots
@@ -870,4 +942,6 @@ __all__ = [
     "disc_image_offset",
     "label_dots",
     "refine_in_marker_frame",
+    "square_corners",
+    "square_defect",
 ]
