@@ -323,6 +323,21 @@ def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: 
     return np.where((inside & np.isfinite(out).all(axis=2))[..., None], out, c)
 
 
+def _square_defect_of_rays(r: FloatArray) -> FloatArray:
+    """:func:`square_defect` of (M, 4, 3) corner rays (any lengths: the lambdas absorb them)."""
+    # the null vector of the 3 x 4 matrix [r0, -r1, r2, -r3]: its signed 3 x 3 minors
+    # (triple products; the common sign and scale of the lambdas cancel in both measures)
+    r0, r1, r2, r3 = r[:, 0], -r[:, 1], r[:, 2], -r[:, 3]
+    c23 = np.cross(r2, r3)
+    c01 = np.cross(r0, r1)
+    lam = np.stack([np.einsum("mi,mi->m", r1, c23), -np.einsum("mi,mi->m", r0, c23),
+                    np.einsum("mi,mi->m", c01, r3), -np.einsum("mi,mi->m", c01, r2)], axis=1)
+    X = lam[..., None] * r
+    a, b = X[:, 1] - X[:, 0], X[:, 3] - X[:, 0]
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    return np.column_stack([np.einsum("mi,mi->m", a, b) / (na * nb), 2 * (na - nb) / (na + nb)])
+
+
 def square_defect(corners: FloatArray, camera: CameraModel) -> FloatArray:
     """How far each quad of corners is from the image of a square (METHODS.md eq. 20g).
 
@@ -342,15 +357,10 @@ def square_defect(corners: FloatArray, camera: CameraModel) -> FloatArray:
     """
     M = len(corners)
     r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(M, 4, 3)
-    A = np.stack([r[:, 0], -r[:, 1], r[:, 2], -r[:, 3]], axis=2)  # (M, 3, 4)
-    lam = np.linalg.svd(A)[2][:, -1, :]
-    X = lam[..., None] * r  # (the common sign of lam cancels in both measures)
-    a, b = X[:, 1] - X[:, 0], X[:, 3] - X[:, 0]
-    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-    return np.column_stack([np.einsum("mi,mi->m", a, b) / (na * nb), 2 * (na - nb) / (na + nb)])
+    return _square_defect_of_rays(r)
 
 
-#: Step of the central differences of :func:`square_defect` (px).
+#: Step of the central differences of the corners' rays and of the square defect (px).
 _DEFECT_STEP_PX = 0.01
 
 
@@ -364,9 +374,11 @@ def square_corners(corners: FloatArray, camera: CameraModel) -> FloatArray:
     diagonals' intersection moves with it (``bench/bench_tracker_noise.py --fisheye 150
     190``, ``square defect`` line). One Gauss-Newton step of the constrained least squares
     min |d|^2 subject to defect(c + d) = 0, d = -Q^T (Q Q^T)^-1 defect(c) with Q the
-    defect's (2, 8) Jacobian (central differences: hand-written, OpenCV has no such fit),
-    removes the part of the corners' error that breaks the square; the inset, which keeps
-    a square, stays (the tracker's fits model it).
+    defect's (2, 8) Jacobian, removes the part of the corners' error that breaks the
+    square; the inset, which keeps a square, stays (the tracker's fits model it).
+    Hand-written (OpenCV has no such fit): Q by central differences, the rays' through
+    one unprojection of the corners and their offsets, the defect's on the rays (a
+    corner's ray moved along its derivative; the defect is the same for any ray length).
 
     Args:
         corners: (M, 4, 2) corners (px), OpenCV's order.
@@ -380,11 +392,19 @@ def square_corners(corners: FloatArray, camera: CameraModel) -> FloatArray:
     if not M:
         return c
     h = _DEFECT_STEP_PX
-    step = h * np.eye(8).reshape(8, 4, 2)
-    probe = c[:, None, None] + np.stack([step, -step])[None]  # (M, 2, 8, 4, 2)
-    f = square_defect(probe.reshape(-1, 4, 2), camera).reshape(M, 2, 8, 2)
+    offsets = np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+    rays = camera.unproject((c[:, :, None] + offsets).reshape(-1, 2)).reshape(M, 4, 5, 3)
+    r = rays[:, :, 0]
+    dr = np.stack([rays[:, :, 1] - rays[:, :, 2], rays[:, :, 3] - rays[:, :, 4]], axis=2) / 2
+    # the 8 coordinates' probes (+h and -h): corner j's ray moved by +-h d r_j / d u_a
+    step = np.zeros((M, 4, 2, 4, 3))
+    for j in range(4):
+        step[:, j, :, j] = dr[:, j]
+    step = step.reshape(M, 8, 4, 3)  # [m, 2 j + a]: corner j's ray, pixel axis a
+    probe = r[:, None, None] + np.stack([step, -step], axis=1)  # (M, 2, 8, 4, 3)
+    f = _square_defect_of_rays(probe.reshape(-1, 4, 3)).reshape(M, 2, 8, 2)
     Q = ((f[:, 0] - f[:, 1]) / (2 * h)).transpose(0, 2, 1)  # (M, 2, 8)
-    v = square_defect(c, camera)
+    v = _square_defect_of_rays(r)
     G = Q @ Q.transpose(0, 2, 1)
     with np.errstate(invalid="ignore", divide="ignore"):  # (the 2 x 2 inverse written out)
         w = np.stack([G[:, 1, 1] * v[:, 0] - G[:, 0, 1] * v[:, 1],
