@@ -48,6 +48,7 @@ pendulum turns about a nearly optical axis, METHODS.md eq. 20f).
 from __future__ import annotations
 
 import argparse
+import itertools
 
 import cv2
 import numpy as np
@@ -55,16 +56,21 @@ from bench_tracker import rig_720p
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.rotation import perpendicular_axes
-from calib_ros.synth.render import RenderOptions
+from calib_ros.core.targets import Target
+from calib_ros.synth.render import RenderOptions, render_view
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig
+from calib_ros.synth.scenes import frame_rng
 from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
 from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.bodies import marker_corners
 from calib_ros.tracking.markers import (
     CHI2_1_MEDIAN,
     EpipolarMatcher,
+    FiducialDetections,
     detect_dots,
     detect_fiducials,
+    diagonal_centers,
+    square_centers,
 )
 
 K_SIGMA = 3.0
@@ -107,6 +113,7 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
             else:
                 det = detect_fiducials(img, "DICT_4X4_50", camera=cam)
                 cen = det.centers_for(cam)
+                move, raw_cen = _diagonal(cam, det, cen)
             if markers == "dots":  # every dot's true image, for the neighbour distances
                 every = np.vstack([cam.project((b.points @ scene.state(i, k).R.T
                                                 + scene.state(i, k).position) @ Rc.T + Tc)
@@ -139,6 +146,7 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
                     obs = np.vstack([det.corners[w[0]], cen[w[0]]])
                     geom = (*_marker_geometry(cam, Xc, uv, Rc @ s.R @ m.R_body_marker[:, 2]),
                             _clearance(det.corners, w[0], img.shape))
+                    geom = (*geom, float(move[w[0]]), *(raw_cen[w[0]] - uv[4]))
                     for j in range(5):
                         kind = "centre" if j == 4 else "corner"
                         inward = uv[4] - uv[j]
@@ -205,13 +213,15 @@ def _by_geometry(e: np.ndarray, geom: np.ndarray) -> str:
 
 
 def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarray,
-                    n: int) -> str:
+                    n: int, fisheye: bool) -> str:
     """The rms by marker geometry; for centres the 4 (body, marker, camera) series of the
-    largest rms error too."""
+    largest rms error too, and on a fisheye the square fit's line (:func:`_square_fit_line`)."""
     line = (f"      {kind} rms by thirds of marker size (px), slant (deg), radius from the "
-            f"principal point (px), clearance (cells): " + _by_geometry(e, geom))
+            f"principal point (px), clearance (cells): " + _by_geometry(e, geom[:, :4]))
     if kind != "centre":
         return line
+    if fisheye:
+        line += "\n" + _square_fit_line(e, geom)
     series: dict[tuple, list[int]] = {}
     for i, q in enumerate(keys):
         series.setdefault((q[1], q[2][0], q[4]), []).append(i)
@@ -223,6 +233,72 @@ def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarra
                 f"({e[ix, 0].mean():+.3f}, {e[ix, 1].mean():+.3f}) px, "
                 f"{geom[ix, 1].mean():.0f} deg, clearance {geom[ix, 3].min():.1f} cells"
                 for (b, m, c), ix in worst))
+
+
+def _diagonal(cam: CameraModel, det: FiducialDetections, cen: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Per marker of ``det`` the centre as the diagonals' intersection (on the sphere) and
+    its distance (px) from ``cen``, the fitted square's (METHODS.md eq. 20g; fisheye only:
+    on pinhole cameras ``cen`` and 0)."""
+    if not cam.is_fisheye or not len(det):
+        return np.zeros(len(det)), cen
+    diag = diagonal_centers(det.corners, cam)
+    return np.linalg.norm(diag - cen, axis=1), diag
+
+
+def _square_fit_line(e: np.ndarray, geom: np.ndarray) -> str:
+    """Fisheye centres: the diagonals' intersection against the fitted square's (METHODS.md
+    eq. 20g), by how far apart the two are.
+
+    ``geom`` columns 4-6: that distance (px) and the diagonals' centre's error (2,).
+    """
+    move, before = geom[:, 4], geom[:, 5:7]
+    edges = (0.0, 0.05, 0.1, 0.2, np.inf)
+    return ("      square fit (eq. 20g): centre rms as the diagonals' intersection "
+            f"{_rms(before):.4f} px, the fitted square's {_rms(e):.4f} px; by their distance "
+            "(px): " + ", ".join(
+                f"{lo:g}-{hi:g}: {m.sum()} centres, {_rms(before[m]):.3f} -> {_rms(e[m]):.3f}"
+                for lo, hi in itertools.pairwise(edges)
+                if (m := (move >= lo) & (move < hi)).any()))
+
+
+def alone_report(rig: StereoRig, n: int, seed: int = 1) -> None:
+    """``--alone N``: ArUco centres of the first ``n`` frames, each marker in its scene and
+    rendered alone (the other faces, its plate's neighbours included, left out), centres as
+    the diagonals' intersection and as the fitted square's (eq. 20g): what the neighbouring
+    faces' occlusion costs."""
+    scene = tracking_scene(markers="aruco", n_frames=n, n_bodies=4, rig=rig, seed=seed,
+                           options=RenderOptions(noise_sigma=1.5, blur_sigma_px=0.6,
+                                                 vignetting=0.12), **_placement(rig))
+    poses = ((np.eye(3), np.zeros(3)), (rig.R, rig.T))
+    err: dict[tuple[str, bool], list[np.ndarray]] = {}
+    for i in range(n):
+        for c, img in enumerate(scene.render_frame(i)):
+            cam, (Rc, Tc) = (rig.left, rig.right)[c], poses[c]
+            target = scene.target(i, c)
+            full = detect_fiducials(img, "DICT_4X4_50", camera=cam)
+            for k, b in enumerate(scene.bodies):
+                s = scene.state(i, k)
+                uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
+                for j, m in enumerate(b.marker_ids):
+                    if m not in full.ids:
+                        continue
+                    face = tuple(f for f in target.faces if f.name == f"{b.name}/{m}")
+                    one = render_view(cam, Target("alone", face), Rc, Tc,
+                                      options=scene.options, rng=frame_rng(seed, i, c))
+                    single = detect_fiducials(one, "DICT_4X4_50", camera=cam)
+                    if m not in single.ids:
+                        continue
+                    for label, det in (("scene", full), ("alone", single)):
+                        q = det.corners[det.ids == m]
+                        for fit, centre in ((False, diagonal_centers(q, cam)),
+                                            (True, square_centers(q, cam))):
+                            err.setdefault((label, fit), []).append(centre[0] - uv[j])
+    r = {key: _rms(np.array(v)) for key, v in err.items()}
+    print(f"      markers alone ({n} frames, {len(err[('alone', True)])} centres): rms in the "
+          f"scene / rendered alone: diagonals' intersection {r[('scene', False)]:.4f} / "
+          f"{r[('alone', False)]:.4f} px, fitted square {r[('scene', True)]:.4f} / "
+          f"{r[('alone', True)]:.4f} px")
 
 
 def _disc_offset(cam: CameraModel, X: np.ndarray, diameter_m: float) -> np.ndarray:
@@ -345,7 +421,8 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
                  f"persistent {_rms(persistent):.4f} px; within body {np.mean(within):.2f}")
         print(line)
         if kind != "dot":
-            print(_geometry_lines(kind, keys, e, np.array([out[q][2] for q in keys]), n))
+            print(_geometry_lines(kind, keys, e, np.array([out[q][2] for q in keys]), n,
+                                  rig.left.is_fisheye))
     if sse_true:
         st = np.concatenate(sse_true)
         msg = f"      epipolar noise estimate: true pairs {_sigma(st):.4f} px"
@@ -386,6 +463,9 @@ def main() -> None:
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], metavar="FOV",
                         help="instead of the pinhole rigs, 640x480 equidistant rigs of these "
                              "fields of view (deg), placed as bench_tracker.py --fisheye")
+    parser.add_argument("--alone", type=int, default=0, metavar="FRAMES",
+                        help="fisheye ArUco: also each marker of the first FRAMES frames "
+                             "rendered alone (its neighbours' occlusion; eq. 20g)")
     parser.add_argument("--baseline-scene", type=int, default=None, metavar="SEED",
                         help="instead, the 2-body pendulum + helix scene of "
                              "bench_tracker_baseline.py with this seed, default rig")
@@ -401,6 +481,8 @@ def main() -> None:
                 break
             report(markers, rig, args.frames, args.seeds, args.supersample,
                    disc_offset=args.dot_disc_offset)
+            if args.alone and markers == "aruco" and rig.left.is_fisheye:
+                alone_report(rig, args.alone)
 
 
 if __name__ == "__main__":

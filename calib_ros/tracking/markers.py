@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import ImageFormatError, InputError
-from calib_ros.core.rotation import perpendicular_axes
+from calib_ros.core.rotation import orthonormalize, perpendicular_axes, rotvec_to_matrix, skew_rows
 from calib_ros.core.stereo import rectify, rectify_points
 from calib_ros.core.targets import aruco_dictionary
 
@@ -94,12 +94,9 @@ class FiducialDetections:
     def centers_for(self, camera: CameraModel) -> FloatArray:
         """(M, 2) marker centres for ``camera``'s lens model (px).
 
-        A fisheye (``equidistant``) images a straight diagonal as a curve, so the
-        intersection of the image diagonals is not the image of the centre (a bias that
-        grows off axis); the diagonals are intersected on the unit sphere instead: the
-        centre's ray is (r0 x r2) x (r1 x r3) of the corners' rays r_i (the planes through
-        the camera centre and each diagonal), projected back through the model. Other
-        models: :attr:`centers`.
+        A fisheye (``equidistant``): the centre of the square fitted to the four corners
+        by least squares (:func:`square_centers`, METHODS.md eq. 20g). Other models:
+        :attr:`centers`.
 
         Args:
             camera: the camera that took the image.
@@ -109,10 +106,7 @@ class FiducialDetections:
         """
         if not camera.is_fisheye or not len(self.ids):
             return self.centers
-        r = camera.unproject(self.corners.reshape(-1, 2)).reshape(-1, 4, 3)
-        c = np.cross(np.cross(r[:, 0], r[:, 2]), np.cross(r[:, 1], r[:, 3]))
-        c *= np.sign(np.einsum("mi,mi->m", c, r.sum(axis=1)))[:, None]
-        return camera.project(c)
+        return square_centers(self.corners, camera)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -179,7 +173,7 @@ def detect_fiducials(image: NDArray[np.generic], dictionary: str, *,
     if fisheye and len(c):
         assert camera is not None
         cells = int(aruco_dictionary(dictionary).markerSize) + 2  # (a 1-cell black border)
-        c = square_corners(refine_in_marker_frame(gray, c, cells, camera), camera)
+        c = refine_in_marker_frame(gray, c, cells, camera)
     return FiducialDetections(ids_a[keep][order], c, dup)
 
 
@@ -323,96 +317,131 @@ def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: 
     return np.where((inside & np.isfinite(out).all(axis=2))[..., None], out, c)
 
 
-def _square_defect_of_rays(r: FloatArray) -> FloatArray:
-    """:func:`square_defect` of (M, 4, 3) corner rays (any lengths: the lambdas absorb them)."""
-    # the null vector of the 3 x 4 matrix [r0, -r1, r2, -r3]: its signed 3 x 3 minors
-    # (triple products; the common sign and scale of the lambdas cancel in both measures)
-    r0, r1, r2, r3 = r[:, 0], -r[:, 1], r[:, 2], -r[:, 3]
-    c23 = np.cross(r2, r3)
-    c01 = np.cross(r0, r1)
-    lam = np.stack([np.einsum("mi,mi->m", r1, c23), -np.einsum("mi,mi->m", r0, c23),
-                    np.einsum("mi,mi->m", c01, r3), -np.einsum("mi,mi->m", c01, r2)], axis=1)
-    X = lam[..., None] * r
-    a, b = X[:, 1] - X[:, 0], X[:, 3] - X[:, 0]
-    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-    return np.column_stack([np.einsum("mi,mi->m", a, b) / (na * nb), 2 * (na - nb) / (na + nb)])
+def diagonal_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
+    """(M, 2) the intersections of each quad's diagonals on the unit sphere (px).
 
-
-def square_defect(corners: FloatArray, camera: CameraModel) -> FloatArray:
-    """How far each quad of corners is from the image of a square (METHODS.md eq. 20g).
-
-    The corners' rays r_i meet the marker's plane at lambda_i r_i; a planar square's
-    corners are a parallelogram (its diagonals bisect each other), lambda_0 r_0 + lambda_2
-    r_2 = lambda_1 r_1 + lambda_3 r_3, which fixes the lambdas up to a common scale (the
-    null vector of a 3 x 4 matrix). Of that parallelogram's sides a, b the square has
-    a . b = 0 and |a| = |b|. Any size and pose of the square, any lens: the inset of refined
-    corners (a smaller square) leaves both at 0.
+    A fisheye images a straight diagonal as a curve, so the intersection of the image
+    diagonals is not the image of the centre; on the sphere it is: the centre's ray is
+    (r0 x r2) x (r1 x r3) of the corners' rays r_i (the planes through the camera centre
+    and each diagonal), projected back through the model. Exact for exact corners, but
+    every corner's error moves it (:func:`square_centers`).
 
     Args:
         corners: (M, 4, 2) corners (px), OpenCV's order.
         camera: the camera that took the image.
 
     Returns:
-        (M, 2) the cosine of the angle between the sides and 2 (|a| - |b|) / (|a| + |b|).
+        (M, 2) centres (px).
     """
-    M = len(corners)
-    r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(M, 4, 3)
-    return _square_defect_of_rays(r)
+    r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
+    return camera.project(_diagonal_rays(r))
 
 
-#: Step of the central differences of the corners' rays and of the square defect (px).
-_DEFECT_STEP_PX = 0.01
+def _diagonal_rays(r: FloatArray) -> FloatArray:
+    """(M, 3) rays of the diagonals' intersection of (M, 4, 3) corner rays (forwards)."""
+    c = np.cross(np.cross(r[:, 0], r[:, 2]), np.cross(r[:, 1], r[:, 3]))
+    return c * np.sign(np.einsum("mi,mi->m", c, r.sum(axis=1)))[:, None]
 
 
-def square_corners(corners: FloatArray, camera: CameraModel) -> FloatArray:
-    """Corners moved the least to the image of a square (METHODS.md eq. 20g).
+#: The unit square's corners about its centre (marker frame, OpenCV's order, y down), z = 0.
+_UNIT_SQUARE = np.column_stack([_SQUARE - 0.5, np.zeros(4)])
+#: Step of the central differences of the lens's Jacobian at a marker's centre ray.
+_JACOBIAN_STEP = 1e-4
+#: Gauss-Newton steps of the square fit (from the homography's pose, it converges in 2-3).
+_SQUARE_FIT_STEPS = 4
 
-    A fiducial's four corners are the image of a square of unknown size and pose: two
-    constraints (:func:`square_defect` = 0) that independent refinements of the corners do
-    not keep. Where a neighbouring face of the plate hides part of a marker's corner (a
-    plate's relief seen obliquely), that corner's refinement slides along an edge and the
-    diagonals' intersection moves with it (``bench/bench_tracker_noise.py --fisheye 150
-    190``, ``square defect`` line). One Gauss-Newton step of the constrained least squares
-    min |d|^2 subject to defect(c + d) = 0, d = -Q^T (Q Q^T)^-1 defect(c) with Q the
-    defect's (2, 8) Jacobian, removes the part of the corners' error that breaks the
-    square; the inset, which keeps a square, stays (the tracker's fits model it).
-    Hand-written (OpenCV has no such fit): Q by central differences, the rays' through
-    one unprojection of the corners and their offsets, the defect's on the rays (a
-    corner's ray moved along its derivative; the defect is the same for any ray length).
+
+def _pose_of_square(p: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Poses of unit squares imaged exactly at (M, 4, 2) pinhole points ``p`` (unit focal).
+
+    The 4-point homography (an 8 x 8 solve per quad), then r1, r2, t from its columns as
+    Zhang's closed form takes them (METHODS.md section 3, K = I; R orthonormalized).
+
+    Returns:
+        (R (M, 3, 3), t (M, 3)).
+    """
+    M = len(p)
+    s = _UNIT_SQUARE[:, :2]
+    L = np.zeros((M, 8, 8))
+    x, y = p[..., 0], p[..., 1]
+    L[:, 0::2, 0:2] = s
+    L[:, 0::2, 2] = 1.0
+    L[:, 1::2, 3:5] = s
+    L[:, 1::2, 5] = 1.0
+    L[:, 0::2, 6:8] = -x[..., None] * s
+    L[:, 1::2, 6:8] = -y[..., None] * s
+    h = np.linalg.solve(L, p.reshape(M, 8, 1))[..., 0]
+    H = np.concatenate([h, np.ones((M, 1))], axis=1).reshape(M, 3, 3)
+    h1, h2, h3 = H[:, :, 0], H[:, :, 1], H[:, :, 2]
+    e = 0.5 * (1.0 / np.linalg.norm(h1, axis=1) + 1.0 / np.linalg.norm(h2, axis=1))
+    e = np.where(e * h3[:, 2] < 0, -e, e)[:, None]
+    R = orthonormalize(np.stack([e * h1, e * h2, np.cross(e * h1, e * h2)], axis=2))
+    return R, e * h3
+
+
+def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
+    """(M, 2) centres of the squares fitted to each marker's corners (METHODS.md eq. 20g).
+
+    The diagonals' intersection (:func:`diagonal_centers`) is exact for exact corners, but
+    it follows every corner's error: where a neighbouring face of the plate hides part of a
+    marker's corner (a plate's relief seen obliquely), the refined corner slides along an
+    edge by up to a pixel and the centre moves with it (``bench/bench_tracker_noise.py
+    --fisheye 150 190 --alone 2``). Here the four corners are fitted by least squares with
+    the image of a square of unit side (6 parameters for 8 coordinates; its size is the
+    depth's gauge, so the refined corners' inset, a smaller square, does not move its
+    centre), and the centre is that square's. Per marker, in the virtual pinhole camera
+    along its mean corner ray, with the residuals in pixels through the lens's Jacobian A at
+    that ray: r_j = A (p(R s_j + t) - p_j), started from the pose of the corners' exact
+    homography, Gauss-Newton on R (left-multiplied) and t. Hand-written and batched over
+    the markers (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` and an LM refinement, one
+    marker a call, costs about a millisecond per image of 16 markers more); a marker whose
+    fit is not finite or not in front keeps the diagonals' intersection.
 
     Args:
         corners: (M, 4, 2) corners (px), OpenCV's order.
         camera: the camera that took the image.
 
     Returns:
-        (M, 4, 2) the corners moved (px); a quad whose step is not finite keeps its input.
+        (M, 2) centres (px).
     """
-    c = np.asarray(corners, float)
-    M = len(c)
-    if not M:
-        return c
-    h = _DEFECT_STEP_PX
-    offsets = np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
-    rays = camera.unproject((c[:, :, None] + offsets).reshape(-1, 2)).reshape(M, 4, 5, 3)
-    r = rays[:, :, 0]
-    dr = np.stack([rays[:, :, 1] - rays[:, :, 2], rays[:, :, 3] - rays[:, :, 4]], axis=2) / 2
-    # the 8 coordinates' probes (+h and -h): corner j's ray moved by +-h d r_j / d u_a
-    step = np.zeros((M, 4, 2, 4, 3))
-    for j in range(4):
-        step[:, j, :, j] = dr[:, j]
-    step = step.reshape(M, 8, 4, 3)  # [m, 2 j + a]: corner j's ray, pixel axis a
-    probe = r[:, None, None] + np.stack([step, -step], axis=1)  # (M, 2, 8, 4, 3)
-    f = _square_defect_of_rays(probe.reshape(-1, 4, 3)).reshape(M, 2, 8, 2)
-    Q = ((f[:, 0] - f[:, 1]) / (2 * h)).transpose(0, 2, 1)  # (M, 2, 8)
-    v = _square_defect_of_rays(r)
-    G = Q @ Q.transpose(0, 2, 1)
-    with np.errstate(invalid="ignore", divide="ignore"):  # (the 2 x 2 inverse written out)
-        w = np.stack([G[:, 1, 1] * v[:, 0] - G[:, 0, 1] * v[:, 1],
-                      G[:, 0, 0] * v[:, 1] - G[:, 1, 0] * v[:, 0]], axis=1) / (
-            G[:, 0, 0] * G[:, 1, 1] - G[:, 0, 1] * G[:, 1, 0])[:, None]
-    d = -np.einsum("mij,mi->mj", Q, w).reshape(M, 4, 2)
-    ok = np.isfinite(d).all(axis=(1, 2))
-    return np.where(ok[:, None, None], c + np.where(ok[:, None, None], d, 0.0), c)
+    r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
+    z = r.sum(axis=1)
+    ok = np.isfinite(z).all(axis=1)
+    rays = _diagonal_rays(r)  # (where the fit fails)
+    if not ok.any():
+        return camera.project(rays)
+    r, z = r[ok], z[ok]
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    x, y = perpendicular_axes(z)
+    B = np.stack([x, y, z], axis=1)  # rows: the virtual camera's axes
+    v = r @ B.transpose(0, 2, 1)
+    p = v[..., :2] / v[..., 2:3]  # (M, 4, 2) the virtual camera's normalized coordinates
+    d = _JACOBIAN_STEP
+    probe = np.array([[d, 0.0, 1.0], [-d, 0.0, 1.0], [0.0, d, 1.0], [0.0, -d, 1.0]])
+    f = camera.project((probe @ B).reshape(-1, 3)).reshape(-1, 4, 2)
+    A = np.stack([f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]], axis=2) / (2 * d)  # (M, 2, 2)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        R, t = _pose_of_square(p)
+        for _ in range(_SQUARE_FIT_STEPS):
+            RS = _UNIT_SQUARE @ R.transpose(0, 2, 1)  # (M, 4, 3)
+            X = RS + t[:, None]
+            iz = 1.0 / X[..., 2]
+            dp = np.zeros((*X.shape[:2], 2, 3))  # d p / d X
+            dp[..., 0, 0] = dp[..., 1, 1] = iz
+            dp[..., :, 2] = -X[..., :2] * (iz**2)[..., None]
+            # d X / d (rotation, translation): -[R s_j]x and I
+            dX = np.concatenate([-skew_rows(RS.reshape(-1, 3)).reshape(*RS.shape, 3),
+                                 np.broadcast_to(np.eye(3), (*RS.shape, 3))], axis=3)
+            J = (A[:, None] @ dp @ dX).reshape(-1, 8, 6)
+            res = (A[:, None] @ (X[..., :2] * iz[..., None] - p)[..., None]).reshape(-1, 8)
+            step = np.linalg.solve(J.transpose(0, 2, 1) @ J,
+                                   -np.einsum("mki,mk->mi", J, res)[..., None])[..., 0]
+            R = rotvec_to_matrix(step[:, :3]) @ R
+            t = t + step[:, 3:]
+        fitted = np.einsum("mji,mj->mi", B, t)
+    good = np.isfinite(fitted).all(axis=1) & (t[:, 2] > 0)
+    rays[np.flatnonzero(ok)[good]] = fitted[good]
+    return camera.project(rays)
 
 
 # ----------------------------------------------------------------------------- dots
@@ -959,9 +988,9 @@ __all__ = [
     "StereoCandidates",
     "detect_dots",
     "detect_fiducials",
+    "diagonal_centers",
     "disc_image_offset",
     "label_dots",
     "refine_in_marker_frame",
-    "square_corners",
-    "square_defect",
+    "square_centers",
 ]
