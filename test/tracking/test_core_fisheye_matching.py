@@ -207,8 +207,8 @@ def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_window
                         err[framed].append(centres[w[0]] - uv[j])
     rms_raw, rms_framed = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
     assert len(err[True]) == len(err[False]) >= 30
-    # measured: 0.163 px with OpenCV's square windows, 0.085 px in the marker's frame with
-    # the square fit (0.128 without it: test_fisheye_square_fit_lowers_the_centres_error)
+    # measured: 0.163 px with OpenCV's square windows, FIT px in the marker's frame (the
+    # fitted square's centre, eq. 20g; 0.128 px the diagonals' intersection)
     assert rms_framed < 0.15 and rms_framed < 0.85 * rms_raw, (rms_raw, rms_framed)
     # pinhole cameras: OpenCV's corners, unchanged
     img, _ = scene.render_frame(0)
@@ -232,34 +232,31 @@ def _square_images(cam, n: int, seed: int, size: float = 0.045):  # type: ignore
     return np.array(corners), np.array(centres)
 
 
-def test_square_fit_keeps_images_of_squares_and_undoes_a_corner_slide() -> None:
-    from calib_ros.tracking.markers import FiducialDetections, square_corners, square_defect
+def test_square_centres_are_exact_on_squares_and_follow_a_corner_slide_less() -> None:
+    from calib_ros.tracking.markers import diagonal_centers, square_centers
 
     cam = fisheye_rig(190).left
     corners, centres = _square_images(cam, 40, 11)
-    # an exact image of a square, or of a smaller one (the refined corners' inset): no defect
-    inset = _square_images(cam, 40, 11, size=0.040)[0]
-    for quad in (corners, inset):
-        assert np.max(np.abs(square_defect(quad, cam))) < 1e-9
-        np.testing.assert_allclose(square_corners(quad, cam), quad, atol=1e-6)
+    # the image of a square, or of a smaller one (the refined corners' inset): its centre
+    for quad in (corners, _square_images(cam, 40, 11, size=0.040)[0]):
+        np.testing.assert_allclose(square_centers(quad, cam), centres, atol=1e-6)
     # one corner slid 0.7 px along an edge (a neighbouring face hiding part of it, METHODS.md
-    # eq. 20g): the fit moves the corners to the image of a square and takes most of the
-    # slide out of the centre
+    # eq. 20g), or every corner off by 0.1 px: the fitted square's centre errs less than the
+    # diagonals' intersection (measured: 0.178 against 0.287 px rms, 0.068 against 0.097)
     edge = corners[:, 2] - corners[:, 1]
     slid = corners.copy()
     slid[:, 1] += 0.7 * edge / np.linalg.norm(edge, axis=1, keepdims=True)
-    fixed = square_corners(slid, cam)
-    assert np.max(np.abs(square_defect(fixed, cam))) < 0.1 * np.max(np.abs(square_defect(slid,
-                                                                                         cam)))
-    before, after = (np.linalg.norm(FiducialDetections(np.arange(40), q).centers_for(cam)
-                                    - centres, axis=1) for q in (slid, fixed))
-    assert np.all(after < 0.5 * before), np.max(after / before)
-    assert square_corners(np.zeros((0, 4, 2)), cam).shape == (0, 4, 2)
+    noisy = corners + np.random.default_rng(1).normal(0, 0.1, corners.shape)
+    for quad, gain in ((slid, 0.7), (noisy, 0.8)):
+        diag, fit = (np.sqrt(np.mean(np.square(f(quad, cam) - centres)))
+                     for f in (diagonal_centers, square_centers))
+        assert fit < gain * diag, (diag, fit)
+    assert square_centers(np.zeros((0, 4, 2)), cam).shape == (0, 2)
 
 
-def test_fisheye_square_fit_lowers_the_centres_error() -> None:
+def test_fisheye_square_centres_lower_the_centres_error() -> None:
     from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
-    from calib_ros.tracking.markers import detect_fiducials
+    from calib_ros.tracking.markers import detect_fiducials, diagonal_centers
 
     rig = fisheye_rig(150)
     scene = tracking_scene(markers="aruco", n_frames=3, n_bodies=4, rig=rig, seed=5,
@@ -268,17 +265,17 @@ def test_fisheye_square_fit_lowers_the_centres_error() -> None:
     for i, c in ((0, 0), (0, 1), (2, 0), (2, 1)):
         img, cam = scene.render_frame(i)[c], (rig.left, rig.right)[c]
         Rc, Tc = (np.eye(3), np.zeros(3)) if c == 0 else (rig.R, rig.T)
-        for fit in (False, True):
-            det = detect_fiducials(img, "DICT_4X4_50", camera=cam, square=fit)
-            centres = det.centers_for(cam)
-            for k, b in enumerate(scene.bodies):
-                s = scene.state(i, k)
-                uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
-                for j, mid in enumerate(b.marker_ids):
-                    w = np.flatnonzero(det.ids == mid)
+        det = detect_fiducials(img, "DICT_4X4_50", camera=cam)
+        centres = {False: diagonal_centers(det.corners, cam), True: det.centers_for(cam)}
+        for k, b in enumerate(scene.bodies):
+            s = scene.state(i, k)
+            uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
+            for j, mid in enumerate(b.marker_ids):
+                w = np.flatnonzero(det.ids == mid)
+                for fit in (False, True):
                     if len(w):
-                        err[fit].append(centres[w[0]] - uv[j])
-    without, with_fit = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
-    assert len(err[True]) == len(err[False]) >= 30
-    # measured: 0.128 px without the fit, 0.085 px with it (190 degrees: 0.089, 0.059)
-    assert with_fit < 0.75 * without, (without, with_fit)
+                        err[fit].append(centres[fit][w[0]] - uv[j])
+    diag, fit = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
+    assert len(err[True]) >= 30
+    # measured: DIAG px as the diagonals' intersection, FIT px the fitted square's
+    assert fit < 0.85 * diag, (diag, fit)
