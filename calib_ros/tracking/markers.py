@@ -385,7 +385,7 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     The diagonals' intersection (:func:`diagonal_centers`) is exact for exact corners, but
     it follows every corner's error: where a neighbouring face of the plate hides part of a
     marker's corner (a plate's relief seen obliquely), the refined corner slides along an
-    edge by up to a pixel and the centre moves with it (``bench/bench_tracker_noise.py
+    edge and the centre moves with it (``bench/bench_tracker_noise.py
     --fisheye 150 190 --alone 2``). Here the four corners are fitted by least squares with
     the image of a square of unit side (6 parameters for 8 coordinates; its size is the
     depth's gauge, so the refined corners' inset, a smaller square, does not move its
@@ -393,9 +393,9 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     along its mean corner ray, with the residuals in pixels through the lens's Jacobian A at
     that ray: r_j = A (p(R s_j + t) - p_j), started from the pose of the corners' exact
     homography, Gauss-Newton on R (left-multiplied) and t. Hand-written and batched over
-    the markers (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` and an LM refinement, one
-    marker a call, costs about a millisecond per image of 16 markers more); a marker whose
-    fit is not finite or not in front keeps the diagonals' intersection.
+    the markers (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` and ``solvePnPRefineLM``
+    give the same centres but take two calls per marker, several times the CPU); a marker
+    whose fit is not finite or not in front keeps the diagonals' intersection.
 
     Args:
         corners: (M, 4, 2) corners (px), OpenCV's order.
@@ -407,7 +407,7 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
     z = r.sum(axis=1)
     ok = np.isfinite(z).all(axis=1)
-    rays = _diagonal_rays(r)  # (where the fit fails)
+    rays = _diagonal_rays(r)  # (kept where the fit fails)
     if not ok.any():
         return camera.project(rays)
     r, z = r[ok], z[ok]
@@ -420,6 +420,29 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     probe = np.array([[d, 0.0, 1.0], [-d, 0.0, 1.0], [0.0, d, 1.0], [0.0, -d, 1.0]])
     f = camera.project((probe @ B).reshape(-1, 3)).reshape(-1, 4, 2)
     A = np.stack([f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]], axis=2) / (2 * d)  # (M, 2, 2)
+    try:
+        t = _fit_squares(p, A)
+    except np.linalg.LinAlgError:  # a degenerate quad (a singular system) in the batch
+        return camera.project(rays)
+    with np.errstate(invalid="ignore"):
+        fitted = np.einsum("mji,mj->mi", B, t)
+        good = np.isfinite(fitted).all(axis=1) & (t[:, 2] > 0)
+    rays[np.flatnonzero(ok)[good]] = fitted[good]
+    return camera.project(rays)
+
+
+def _fit_squares(p: FloatArray, A: FloatArray) -> FloatArray:
+    """Centres of the unit squares fitted to pinhole points (METHODS.md eq. 20g).
+
+    Gauss-Newton from :func:`_pose_of_square` on ``p`` (M, 4, 2), the residuals in pixels
+    through the (M, 2, 2) lens Jacobians ``A``.
+
+    Returns:
+        (M, 3) the squares' centres t (the virtual cameras' frames).
+
+    Raises:
+        numpy.linalg.LinAlgError: a singular system (a degenerate quad).
+    """
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         R, t = _pose_of_square(p)
         for _ in range(_SQUARE_FIT_STEPS):
@@ -438,10 +461,7 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
                                    -np.einsum("mki,mk->mi", J, res)[..., None])[..., 0]
             R = rotvec_to_matrix(step[:, :3]) @ R
             t = t + step[:, 3:]
-        fitted = np.einsum("mji,mj->mi", B, t)
-    good = np.isfinite(fitted).all(axis=1) & (t[:, 2] > 0)
-    rays[np.flatnonzero(ok)[good]] = fitted[good]
-    return camera.project(rays)
+    return t
 
 
 # ----------------------------------------------------------------------------- dots
