@@ -394,7 +394,7 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     that ray: r_j = A (p(R s_j + t) - p_j), started from the pose of the corners' exact
     homography, Gauss-Newton on R (left-multiplied) and t. Hand-written and batched over
     the markers (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` and ``solvePnPRefineLM``
-    give the same centres but take two calls per marker, several times the CPU); a marker
+    do this fit two calls per marker, several times the CPU); a marker
     whose fit is not finite or not in front keeps the diagonals' intersection.
 
     Args:
