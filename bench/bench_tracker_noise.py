@@ -34,7 +34,13 @@ ArUco centres) it prints, in px per image axis:
   seen in, their mean error and mean slant (a marker seen in few frames is a marginal
   detection: at the edge of view or partly hidden);
 - ``white``: with ``--seeds S``, the rms spread of the same frames rendered with S noise
-  seeds (the part that the image noise makes; the rest is a bias of the geometry).
+  seeds (the part that the image noise makes; the rest is a bias of the geometry);
+- on fisheye rigs, ``square fit``: the centres as the diagonals' intersection (on the
+  sphere, ``markers.diagonal_centers``) against the fitted square's (``centers_for``,
+  METHODS.md eq. 20g), in bins of how far apart the two are; with ``--alone N``, the
+  ArUco centres of the first N frames, each marker also rendered alone (the other faces,
+  its plate's neighbours included, left out), both centres: the part of the error that
+  the neighbouring faces' occlusion makes.
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--frames 24]
 [--seeds 0] [--supersample 3]`` (about a minute per 24 frames of each scene, rendering;
