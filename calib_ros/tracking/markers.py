@@ -324,17 +324,11 @@ def diagonal_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     diagonals is not the image of the centre; on the sphere it is: the centre's ray is
     (r0 x r2) x (r1 x r3) of the corners' rays r_i (the planes through the camera centre
     and each diagonal), projected back through the model. Exact for exact corners, but
-    every corner's error moves it (:func:`square_centers`).
-
-    Args:
-        corners: (M, 4, 2) corners (px), OpenCV's order.
-        camera: the camera that took the image.
-
-    Returns:
-        (M, 2) centres (px).
+    every corner's error moves it (:func:`square_centers`, which takes the same arguments
+    and returns the same (M, 2) pixels).
     """
-    r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
-    return camera.project(_diagonal_rays(r))
+    rays = camera.unproject(np.asarray(corners, float).reshape(-1, 2))
+    return camera.project(_diagonal_rays(rays.reshape(-1, 4, 3)))
 
 
 def _diagonal_rays(r: FloatArray) -> FloatArray:

@@ -186,18 +186,20 @@ def test_fisheye_pnp_jacobian_is_the_derivative_of_its_residuals() -> None:
 
 def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_windows() -> None:
     from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
-    from calib_ros.tracking.markers import detect_fiducials
+    from calib_ros.tracking.markers import detect_fiducials, diagonal_centers
 
     rig = fisheye_rig(150)
     scene = tracking_scene(markers="aruco", n_frames=3, n_bodies=4, rig=rig, seed=5,
                            distance_m=FISHEYE_DISTANCE_M, spread=FISHEYE_SPREAD)
     err: dict[bool, list[np.ndarray]] = {False: [], True: []}
+    diagonal: list[np.ndarray] = []  # the framed corners' diagonals' crossing (before 20g)
     for i, c in ((0, 0), (0, 1), (2, 0), (2, 1)):
         img, cam = scene.render_frame(i)[c], (rig.left, rig.right)[c]
         Rc, Tc = (np.eye(3), np.zeros(3)) if c == 0 else (rig.R, rig.T)
         for framed in (False, True):
             det = detect_fiducials(img, "DICT_4X4_50", camera=cam if framed else None)
             centres = det.centers_for(cam)
+            crossing = diagonal_centers(det.corners, cam)
             for k, b in enumerate(scene.bodies):  # (centre points: one per marker)
                 s = scene.state(i, k)
                 uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
@@ -205,11 +207,15 @@ def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_window
                     w = np.flatnonzero(det.ids == mid)
                     if len(w):
                         err[framed].append(centres[w[0]] - uv[j])
-    rms_raw, rms_framed = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
+                        if framed:
+                            diagonal.append(crossing[w[0]] - uv[j])
+    rms_raw, rms_framed, rms_crossing = (np.sqrt(np.mean(np.square(e)))
+                                         for e in (err[False], err[True], diagonal))
     assert len(err[True]) == len(err[False]) >= 30
-    # measured: 0.163 px with OpenCV's square windows, FIT px in the marker's frame (the
-    # fitted square's centre, eq. 20g; 0.128 px the diagonals' intersection)
+    # measured with the diagonals' crossing: 0.163 px with OpenCV's square windows, 0.128 px
+    # in the marker's frame; there 0.071 px with the fitted square's centre (eq. 20g)
     assert rms_framed < 0.15 and rms_framed < 0.85 * rms_raw, (rms_raw, rms_framed)
+    assert rms_framed < 0.75 * rms_crossing, (rms_crossing, rms_framed)
     # pinhole cameras: OpenCV's corners, unchanged
     img, _ = scene.render_frame(0)
     plain = detect_fiducials(img, "DICT_4X4_50")
@@ -252,30 +258,3 @@ def test_square_centres_are_exact_on_squares_and_follow_a_corner_slide_less() ->
                      for f in (diagonal_centers, square_centers))
         assert fit < gain * diag, (diag, fit)
     assert square_centers(np.zeros((0, 4, 2)), cam).shape == (0, 2)
-
-
-def test_fisheye_square_centres_lower_the_centres_error() -> None:
-    from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
-    from calib_ros.tracking.markers import detect_fiducials, diagonal_centers
-
-    rig = fisheye_rig(150)
-    scene = tracking_scene(markers="aruco", n_frames=3, n_bodies=4, rig=rig, seed=5,
-                           distance_m=FISHEYE_DISTANCE_M, spread=FISHEYE_SPREAD)
-    err: dict[bool, list[np.ndarray]] = {False: [], True: []}
-    for i, c in ((0, 0), (0, 1), (2, 0), (2, 1)):
-        img, cam = scene.render_frame(i)[c], (rig.left, rig.right)[c]
-        Rc, Tc = (np.eye(3), np.zeros(3)) if c == 0 else (rig.R, rig.T)
-        det = detect_fiducials(img, "DICT_4X4_50", camera=cam)
-        centres = {False: diagonal_centers(det.corners, cam), True: det.centers_for(cam)}
-        for k, b in enumerate(scene.bodies):
-            s = scene.state(i, k)
-            uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
-            for j, mid in enumerate(b.marker_ids):
-                w = np.flatnonzero(det.ids == mid)
-                for fit in (False, True):
-                    if len(w):
-                        err[fit].append(centres[fit][w[0]] - uv[j])
-    diag, fit = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
-    assert len(err[True]) >= 30
-    # measured: DIAG px as the diagonals' intersection, FIT px the fitted square's
-    assert fit < 0.85 * diag, (diag, fit)
