@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import ImageFormatError, InputError
-from calib_ros.core.rotation import perpendicular_axes
+from calib_ros.core.rotation import orthonormalize, perpendicular_axes, rotvec_to_matrix, skew_rows
 from calib_ros.core.stereo import rectify, rectify_points
 from calib_ros.core.targets import aruco_dictionary
 
@@ -94,12 +94,9 @@ class FiducialDetections:
     def centers_for(self, camera: CameraModel) -> FloatArray:
         """(M, 2) marker centres for ``camera``'s lens model (px).
 
-        A fisheye (``equidistant``) images a straight diagonal as a curve, so the
-        intersection of the image diagonals is not the image of the centre (a bias that
-        grows off axis); the diagonals are intersected on the unit sphere instead: the
-        centre's ray is (r0 x r2) x (r1 x r3) of the corners' rays r_i (the planes through
-        the camera centre and each diagonal), projected back through the model. Other
-        models: :attr:`centers`.
+        A fisheye (``equidistant``): the centre of the square fitted to the four corners
+        by least squares (:func:`square_centers`, METHODS.md eq. 20g). Other models:
+        :attr:`centers`.
 
         Args:
             camera: the camera that took the image.
@@ -109,10 +106,7 @@ class FiducialDetections:
         """
         if not camera.is_fisheye or not len(self.ids):
             return self.centers
-        r = camera.unproject(self.corners.reshape(-1, 2)).reshape(-1, 4, 3)
-        c = np.cross(np.cross(r[:, 0], r[:, 2]), np.cross(r[:, 1], r[:, 3]))
-        c *= np.sign(np.einsum("mi,mi->m", c, r.sum(axis=1)))[:, None]
-        return camera.project(c)
+        return square_centers(self.corners, camera)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -321,6 +315,147 @@ def refine_in_marker_frame(gray: NDArray[np.uint8], corners: FloatArray, cells: 
     d2 = np.stack([moved[..., 0] ** 2, moved[..., 0] * moved[..., 1], moved[..., 1] ** 2], -1)
     out = c0 + (J @ moved[..., None])[..., 0] + (d2[..., None, :] @ Q)[..., 0, :]
     return np.where((inside & np.isfinite(out).all(axis=2))[..., None], out, c)
+
+
+def diagonal_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
+    """(M, 2) the intersections of each quad's diagonals on the unit sphere (px).
+
+    A fisheye images a straight diagonal as a curve, so the intersection of the image
+    diagonals is not the image of the centre; on the sphere it is: the centre's ray is
+    (r0 x r2) x (r1 x r3) of the corners' rays r_i (the planes through the camera centre
+    and each diagonal), projected back through the model. Exact for exact corners, but
+    every corner's error moves it (:func:`square_centers`, which takes the same arguments
+    and returns the same (M, 2) pixels).
+    """
+    rays = camera.unproject(np.asarray(corners, float).reshape(-1, 2))
+    return camera.project(_diagonal_rays(rays.reshape(-1, 4, 3)))
+
+
+def _diagonal_rays(r: FloatArray) -> FloatArray:
+    """(M, 3) rays of the diagonals' intersection of (M, 4, 3) corner rays (forwards)."""
+    c = np.cross(np.cross(r[:, 0], r[:, 2]), np.cross(r[:, 1], r[:, 3]))
+    return c * np.sign(np.einsum("mi,mi->m", c, r.sum(axis=1)))[:, None]
+
+
+#: The unit square's corners about its centre (marker frame, OpenCV's order, y down), z = 0.
+_UNIT_SQUARE = np.column_stack([_SQUARE - 0.5, np.zeros(4)])
+#: Step of the central differences of the lens's Jacobian at a marker's centre ray.
+_JACOBIAN_STEP = 1e-4
+#: Gauss-Newton steps of the square fit (from the homography's pose, it converges in 2-3).
+_SQUARE_FIT_STEPS = 4
+
+
+def _pose_of_square(p: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Poses of unit squares imaged exactly at (M, 4, 2) pinhole points ``p`` (unit focal).
+
+    The 4-point homography (an 8 x 8 solve per quad), then r1, r2, t from its columns as
+    Zhang's closed form takes them (METHODS.md section 3, K = I; R orthonormalized).
+
+    Returns:
+        (R (M, 3, 3), t (M, 3)).
+    """
+    M = len(p)
+    s = _UNIT_SQUARE[:, :2]
+    L = np.zeros((M, 8, 8))
+    x, y = p[..., 0], p[..., 1]
+    L[:, 0::2, 0:2] = s
+    L[:, 0::2, 2] = 1.0
+    L[:, 1::2, 3:5] = s
+    L[:, 1::2, 5] = 1.0
+    L[:, 0::2, 6:8] = -x[..., None] * s
+    L[:, 1::2, 6:8] = -y[..., None] * s
+    h = np.linalg.solve(L, p.reshape(M, 8, 1))[..., 0]
+    H = np.concatenate([h, np.ones((M, 1))], axis=1).reshape(M, 3, 3)
+    h1, h2, h3 = H[:, :, 0], H[:, :, 1], H[:, :, 2]
+    e = 0.5 * (1.0 / np.linalg.norm(h1, axis=1) + 1.0 / np.linalg.norm(h2, axis=1))
+    e = np.where(e * h3[:, 2] < 0, -e, e)[:, None]
+    R = orthonormalize(np.stack([e * h1, e * h2, np.cross(e * h1, e * h2)], axis=2))
+    return R, e * h3
+
+
+def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
+    """(M, 2) centres of the squares fitted to each marker's corners (METHODS.md eq. 20g).
+
+    The diagonals' intersection (:func:`diagonal_centers`) is exact for exact corners, but
+    it follows every corner's error: where a neighbouring face of the plate hides part of a
+    marker's corner (a plate's relief seen obliquely), the refined corner slides along an
+    edge and the centre moves with it (``bench/bench_tracker_noise.py
+    --fisheye 150 190 --alone 2``). Here the four corners are fitted by least squares with
+    the image of a square of unit side (6 parameters for 8 coordinates; its size is the
+    depth's gauge, so the refined corners' inset, a smaller square, does not move its
+    centre), and the centre is that square's. Per marker, in the virtual pinhole camera
+    along its mean corner ray, with the residuals in pixels through the lens's Jacobian A at
+    that ray: r_j = A (p(R s_j + t) - p_j), started from the pose of the corners' exact
+    homography, Gauss-Newton on R (left-multiplied) and t. Hand-written and batched over
+    the markers (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE`` and ``solvePnPRefineLM``
+    do this fit two calls per marker, several times the CPU); a marker
+    whose fit is not finite or not in front keeps the diagonals' intersection.
+
+    Args:
+        corners: (M, 4, 2) corners (px), OpenCV's order.
+        camera: the camera that took the image.
+
+    Returns:
+        (M, 2) centres (px).
+    """
+    r = camera.unproject(np.asarray(corners, float).reshape(-1, 2)).reshape(-1, 4, 3)
+    z = r.sum(axis=1)
+    ok = np.isfinite(z).all(axis=1)
+    rays = _diagonal_rays(r)  # (kept where the fit fails)
+    if not ok.any():
+        return camera.project(rays)
+    r, z = r[ok], z[ok]
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    x, y = perpendicular_axes(z)
+    B = np.stack([x, y, z], axis=1)  # rows: the virtual camera's axes
+    v = r @ B.transpose(0, 2, 1)
+    p = v[..., :2] / v[..., 2:3]  # (M, 4, 2) the virtual camera's normalized coordinates
+    d = _JACOBIAN_STEP
+    probe = np.array([[d, 0.0, 1.0], [-d, 0.0, 1.0], [0.0, d, 1.0], [0.0, -d, 1.0]])
+    f = camera.project((probe @ B).reshape(-1, 3)).reshape(-1, 4, 2)
+    A = np.stack([f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]], axis=2) / (2 * d)  # (M, 2, 2)
+    try:
+        t = _fit_squares(p, A)
+    except np.linalg.LinAlgError:  # a degenerate quad (a singular system) in the batch
+        return camera.project(rays)
+    with np.errstate(invalid="ignore"):
+        fitted = np.einsum("mji,mj->mi", B, t)
+        good = np.isfinite(fitted).all(axis=1) & (t[:, 2] > 0)
+    rays[np.flatnonzero(ok)[good]] = fitted[good]
+    return camera.project(rays)
+
+
+def _fit_squares(p: FloatArray, A: FloatArray) -> FloatArray:
+    """Centres of the unit squares fitted to pinhole points (METHODS.md eq. 20g).
+
+    Gauss-Newton from :func:`_pose_of_square` on ``p`` (M, 4, 2), the residuals in pixels
+    through the (M, 2, 2) lens Jacobians ``A``.
+
+    Returns:
+        (M, 3) the squares' centres t (the virtual cameras' frames).
+
+    Raises:
+        numpy.linalg.LinAlgError: a singular system (a degenerate quad).
+    """
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        R, t = _pose_of_square(p)
+        for _ in range(_SQUARE_FIT_STEPS):
+            RS = _UNIT_SQUARE @ R.transpose(0, 2, 1)  # (M, 4, 3)
+            X = RS + t[:, None]
+            iz = 1.0 / X[..., 2]
+            dp = np.zeros((*X.shape[:2], 2, 3))  # d p / d X
+            dp[..., 0, 0] = dp[..., 1, 1] = iz
+            dp[..., :, 2] = -X[..., :2] * (iz**2)[..., None]
+            # d X / d (rotation, translation): -[R s_j]x and I
+            dX = np.concatenate([-skew_rows(RS.reshape(-1, 3)).reshape(*RS.shape, 3),
+                                 np.broadcast_to(np.eye(3), (*RS.shape, 3))], axis=3)
+            J = (A[:, None] @ dp @ dX).reshape(-1, 8, 6)
+            res = (A[:, None] @ (X[..., :2] * iz[..., None] - p)[..., None]).reshape(-1, 8)
+            step = np.linalg.solve(J.transpose(0, 2, 1) @ J,
+                                   -np.einsum("mki,mk->mi", J, res)[..., None])[..., 0]
+            R = rotvec_to_matrix(step[:, :3]) @ R
+            t = t + step[:, 3:]
+    return t
 
 
 # ----------------------------------------------------------------------------- dots
@@ -867,7 +1002,9 @@ __all__ = [
     "StereoCandidates",
     "detect_dots",
     "detect_fiducials",
+    "diagonal_centers",
     "disc_image_offset",
     "label_dots",
     "refine_in_marker_frame",
+    "square_centers",
 ]

@@ -186,18 +186,20 @@ def test_fisheye_pnp_jacobian_is_the_derivative_of_its_residuals() -> None:
 
 def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_windows() -> None:
     from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
-    from calib_ros.tracking.markers import detect_fiducials
+    from calib_ros.tracking.markers import detect_fiducials, diagonal_centers
 
     rig = fisheye_rig(150)
     scene = tracking_scene(markers="aruco", n_frames=3, n_bodies=4, rig=rig, seed=5,
                            distance_m=FISHEYE_DISTANCE_M, spread=FISHEYE_SPREAD)
     err: dict[bool, list[np.ndarray]] = {False: [], True: []}
+    diagonal: list[np.ndarray] = []  # the framed corners' diagonals' crossing (before 20g)
     for i, c in ((0, 0), (0, 1), (2, 0), (2, 1)):
         img, cam = scene.render_frame(i)[c], (rig.left, rig.right)[c]
         Rc, Tc = (np.eye(3), np.zeros(3)) if c == 0 else (rig.R, rig.T)
         for framed in (False, True):
             det = detect_fiducials(img, "DICT_4X4_50", camera=cam if framed else None)
             centres = det.centers_for(cam)
+            crossing = diagonal_centers(det.corners, cam)
             for k, b in enumerate(scene.bodies):  # (centre points: one per marker)
                 s = scene.state(i, k)
                 uv = cam.project((b.points @ s.R.T + s.position) @ Rc.T + Tc)
@@ -205,12 +207,54 @@ def test_fisheye_fiducial_corners_refined_in_the_marker_frame_beat_square_window
                     w = np.flatnonzero(det.ids == mid)
                     if len(w):
                         err[framed].append(centres[w[0]] - uv[j])
-    rms_raw, rms_framed = (np.sqrt(np.mean(np.square(err[f]))) for f in (False, True))
+                        if framed:
+                            diagonal.append(crossing[w[0]] - uv[j])
+    rms_raw, rms_framed, rms_crossing = (np.sqrt(np.mean(np.square(e)))
+                                         for e in (err[False], err[True], diagonal))
     assert len(err[True]) == len(err[False]) >= 30
-    # measured: 0.163 px with OpenCV's square windows, 0.128 px in the marker's frame
+    # measured with the diagonals' crossing: 0.163 px with OpenCV's square windows, 0.128 px
+    # in the marker's frame; there 0.071 px with the fitted square's centre (eq. 20g)
     assert rms_framed < 0.15 and rms_framed < 0.85 * rms_raw, (rms_raw, rms_framed)
+    assert rms_framed < 0.75 * rms_crossing, (rms_crossing, rms_framed)
     # pinhole cameras: OpenCV's corners, unchanged
     img, _ = scene.render_frame(0)
     plain = detect_fiducials(img, "DICT_4X4_50")
     assert np.array_equal(detect_fiducials(img, "DICT_4X4_50",
                                            camera=default_rig().left).corners, plain.corners)
+
+
+def _square_images(cam, n: int, seed: int, size: float = 0.045):  # type: ignore[no-untyped-def]
+    """(n, 4, 2) images of squares of side ``size`` (m) up to 80 degrees off the axis, any
+    turn, and (n, 2) their centres' images."""
+    from calib_ros.core.rotation import rotvec_to_matrix
+
+    rng = np.random.default_rng(seed)
+    half = 0.5 * size * np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    corners, centres = [], []
+    for c in _points(rng, n, 80.0):
+        R = rotvec_to_matrix(rng.normal(0, 0.4, 3))
+        corners.append(cam.project(c + half @ R.T))
+        centres.append(cam.project(c[None])[0])
+    return np.array(corners), np.array(centres)
+
+
+def test_square_centres_are_exact_on_squares_and_follow_a_corner_slide_less() -> None:
+    from calib_ros.tracking.markers import diagonal_centers, square_centers
+
+    cam = fisheye_rig(190).left
+    corners, centres = _square_images(cam, 40, 11)
+    # the image of a square, or of a smaller one (the refined corners' inset): its centre
+    for quad in (corners, _square_images(cam, 40, 11, size=0.040)[0]):
+        np.testing.assert_allclose(square_centers(quad, cam), centres, atol=1e-6)
+    # one corner slid 0.7 px along an edge (a neighbouring face hiding part of it, METHODS.md
+    # eq. 20g), or every corner off by 0.1 px: the fitted square's centre errs less than the
+    # diagonals' intersection (measured: 0.178 against 0.287 px rms, 0.068 against 0.097)
+    edge = corners[:, 2] - corners[:, 1]
+    slid = corners.copy()
+    slid[:, 1] += 0.7 * edge / np.linalg.norm(edge, axis=1, keepdims=True)
+    noisy = corners + np.random.default_rng(1).normal(0, 0.1, corners.shape)
+    for quad, gain in ((slid, 0.7), (noisy, 0.8)):
+        diag, fit = (np.sqrt(np.mean(np.square(f(quad, cam) - centres)))
+                     for f in (diagonal_centers, square_centers))
+        assert fit < gain * diag, (diag, fit)
+    assert square_centers(np.zeros((0, 4, 2)), cam).shape == (0, 2)
