@@ -38,6 +38,7 @@ other doubt is reported inconsistent and left to the robust per-body path of the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -47,7 +48,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.information import determined
-from calib_ros.core.rotation import HAT, skew
+from calib_ros.core.rotation import _FEW_ROWS, HAT, skew
 from calib_ros.tracking.reprojection import rig_constants
 
 FloatArray = NDArray[np.float64]
@@ -180,7 +181,7 @@ def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
 
 @lru_cache(maxsize=64)
 def _layout(body_bytes: bytes, n_left: int, B: int
-            ) -> tuple[IntArray, int, BoolArray, IntArray]:
+            ) -> tuple[tuple[IntArray, IntArray], int, BoolArray, IntArray]:
     """The padded layout of :meth:`BatchReprojection.fit`, cached per observation pattern.
 
     A tracker sees the same markers frame after frame: the layout is then built once.
@@ -191,9 +192,10 @@ def _layout(body_bytes: bytes, n_left: int, B: int
         B: number of bodies.
 
     Returns:
-        ``(slot, Q, real, counts)``: each observation's row in the (B, 2, Q) layout
-        (flattened; stable order within each block), the block length Q, the (B, 2Q) mask
-        of the rows that hold an observation and the (B,) observations per body.
+        ``(slot, Q, real, counts)``: each observation's place in the (B, 2Q) layout, as
+        its body's and its column's index (stable order within each camera's block), the
+        block length Q, the (B, 2Q) mask of the places that hold an observation and the
+        (B,) observations per body.
     """
     body = np.frombuffer(body_bytes, np.int64)
     P = len(body)
@@ -209,9 +211,10 @@ def _layout(body_bytes: bytes, n_left: int, B: int
     flat[slot] = True
     real: BoolArray = flat.reshape(B, 2 * Q)
     counts = np.bincount(body, minlength=B)
-    for a in (slot, real, counts):
+    where = (slot // (2 * Q), slot % (2 * Q))
+    for a in (*where, real, counts):
         a.setflags(write=False)
-    return slot, Q, real, counts
+    return where, Q, real, counts
 
 
 def cayley_batch(w: FloatArray) -> FloatArray:
@@ -227,10 +230,35 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     Returns:
         (B, 3, 3) rotation matrices.
     """
+    if len(w) <= _FEW_ROWS:
+        few = _cayley_rows(w.tolist())
+        if few is not None:
+            return np.array(few)
     c = 0.5 * w
     C = (c @ HAT).reshape(-1, 3, 3)
     k = 2.0 / (1.0 + np.add.reduce(c * c, axis=1))
     return _EYE3 + k[:, None, None] * (C + C @ C)
+
+
+def _cayley_rows(rows: list[list[float]]) -> list[list[list[float]]] | None:
+    """:func:`cayley_batch` on Python floats, row by row (None: a row not finite).
+
+    The same map, written out with c^2 = c c^T - |c|^2 I (its values to rounding, 1e-16),
+    for the few rows of a frame's bodies, where numpy's per-call cost exceeds the
+    arithmetic (as :func:`calib_ros.core.rotation.rotvec_to_matrix` does for few rows).
+    """
+    out = []
+    for wx, wy, wz in rows:
+        x, y, z = 0.5 * wx, 0.5 * wy, 0.5 * wz
+        s = x * x + y * y + z * z
+        if not math.isfinite(s):
+            return None
+        k = 2.0 / (1.0 + s)
+        xy, xz, yz = x * y, x * z, y * z
+        out.append([[1.0 + k * (x * x - s), k * (xy - z), k * (xz + y)],
+                    [k * (xy + z), 1.0 + k * (y * y - s), k * (yz - x)],
+                    [k * (xz - y), k * (yz + x), 1.0 + k * (z * z - s)]])
+    return out
 
 
 class BatchReprojection:
@@ -436,12 +464,14 @@ class BatchReprojection:
         rows = np.empty((len(uv), 13))
         rows[:, 0:2] = n_obs
         rows[:, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
-        rows[:, 6:8] = np.einsum("pij,pj->pi", A, n_obs)  # (not P stacked 2 x 2 products)
         rows[:, 8:11] = model
         rows[:, 11:13] = inward
-        block[slot // (2 * Q), :, slot % (2 * Q)] = rows
+        block[slot[0], :, slot[1]] = rows
         AT = block[:, 2:6].reshape(B, 2, 2, 2 * Q)
         An, model_pad, inset = block[:, 6:8], block[:, 8:11], block[:, 11:13]
+        # A n on the padded rows, component-major (not P stacked 2 x 2 products)
+        np.multiply(AT[:, 0], block[:, 0:1], out=An)
+        An += AT[:, 1] * block[:, 1:2]
         J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1): _terms
         J[:, 6] = inset
         J[:, 7, 0] = -inset[:, 1]  # d' = d turned +90 degrees: the twist's direction
@@ -452,8 +482,8 @@ class BatchReprojection:
         # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
         # J^T J), which the data outweigh whenever two markers are seen
         prior = np.zeros((B, _NP, _NP))
-        prior[~has_inset, 6, 6] = prior[~has_inset, 7, 7] = 1e6
-        prior[has_inset, 7, 7] = s2[has_inset] / _TWIST_PRIOR_PX**2
+        prior[:, 6, 6] = np.where(has_inset, 0.0, 1e6)
+        prior[:, 7, 7] = np.where(has_inset, s2 / _TWIST_PRIOR_PX**2, 1e6)
         R, t = np.array(R0, float), np.array(t0, float)
         beta = np.zeros((B, 2))
         inlier = real.copy()
@@ -488,10 +518,10 @@ class BatchReprojection:
         for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
             early: BoolArray | None = None
             # outliers weigh nothing (padding rows are zero already): a weight per
-            # observation and image axis (J2's columns: axis-major)
-            w = None if pass_ == 0 else np.tile(inlier, 2)[:, None, :].astype(float)
+            # observation, the same for both image axes
+            w = None if pass_ == 0 else inlier[:, None, None, :]
             # a body left with too few observations: kept solvable, reported inconsistent
-            few = np.count_nonzero(inlier, axis=1) < 4 if pass_ else counts < 4
+            few = np.add.reduce(inlier, axis=1) < 4 if pass_ else counts < 4
             prior_p = prior + few[:, None, None] * _EYE_NP if few.any() else prior
             lengths: list[FloatArray] = []
             fresh = linear is None  # this pass evaluates the terms
@@ -501,7 +531,7 @@ class BatchReprojection:
                     fresh = True
                 else:
                     J[:, _NP] = linear
-                M = (J2 if w is None else J2 * w) @ J2.transpose(0, 2, 1)
+                M = (J2 if w is None else (J * w).reshape(J2.shape)) @ J2.transpose(0, 2, 1)
                 # (M: [[H, g], [g^T, rss]] less the prior)
                 H = M[:, :_NP, :_NP] + prior_p
                 g = M[:, :_NP, _NP]
@@ -512,7 +542,7 @@ class BatchReprojection:
                 try:
                     step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
-                    return _inconsistent(R, t, counts, inlier.reshape(-1)[slot])
+                    return _inconsistent(R, t, counts, inlier[slot])
                 t = t + step[:, :3]
                 R = cayley_batch(step[:, 3:6]) @ R
                 beta = beta + step[:, 6:8]
@@ -573,7 +603,7 @@ class BatchReprojection:
         dof = 2 * n_in - 6 - has_inset - (has_inset & (twist_share > 0.5))
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
-                          inlier.reshape(-1)[slot], beta[:, 0], beta[:, 1])
+                          inlier[slot], beta[:, 0], beta[:, 1])
 
 
 def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
