@@ -39,12 +39,19 @@ alternating order, each process timing 8 passes of the frames beyond detection (
 stages' CPU, detections computed before) and the Kabsch baseline, and prints per code the
 medians over rounds of its beyond-detection time, of the Kabsch time and of their ratio, and
 the median ratio of this checkout's time to each other's in the same round.
+``--same-process`` runs every checkout in this one process instead (each checkout's package
+imported in turn, its own tracker, detections and scene objects), passes alternating
+between them: a pass is some 60 ms, so the load of a shared machine, which changes over
+seconds, weighs nearly alike on both sides of each ratio (printed: the median of the
+per-pass ratios with their quartiles, and the largest difference of the tracked positions,
+m, between the checkouts).
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import importlib
 import io
 import json
 import os
@@ -55,6 +62,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import cv2
 import numpy as np
@@ -337,6 +345,72 @@ def compare_codes(codes: list[Path], n_frames: int, rounds: int) -> None:
         print(line)
 
 
+def _checkout_modules(code: Path) -> tuple[ModuleType, ModuleType, ModuleType]:
+    """The tracker, rig and scene modules of the checkout at ``code`` (its own package copy)."""
+    for name in [m for m in sys.modules if m == "calib_ros" or m.startswith("calib_ros.")]:
+        del sys.modules[name]
+    sys.path.insert(0, str(code))
+    try:
+        return (importlib.import_module("calib_ros.tracking.tracker"),
+                importlib.import_module("calib_ros.synth.rig"),
+                importlib.import_module("calib_ros.synth.tracking"))
+    finally:
+        sys.path.pop(0)
+
+
+def compare_same_process(codes: list[Path], n_frames: int, rounds: int) -> None:
+    """``--code ... --same-process``: the checkouts in this process, passes alternated."""
+    here = Path(__file__).resolve().parents[1]
+    codes = [here, *[c.resolve() for c in codes]]
+    scene = tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=default_rig())
+    frames = [scene.render_frame(i) for i in range(n_frames)]
+    key = {id(img): (side, i) for i, pair in enumerate(frames) for side, img in enumerate(pair)}
+    runs = []
+    for code in codes:
+        tm, rig_mod, scene_mod = _checkout_modules(code)
+        rig = rig_mod.default_rig()
+        sc = scene_mod.tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=rig)
+        tracker = tm.Tracker(rig.left, rig.right, rig.R, rig.T, sc.bodies,
+                             options=tm.TrackerOptions(mode="causal"))
+        tracker.clock = time.thread_time
+        o = tracker.options
+        cache = {(side, i, d): tm.detect_fiducials(img, d, refine_win_px=o.refine_win_px,
+                                                   camera=tracker.right if side else tracker.left)
+                 for i, pair in enumerate(frames) for side, img in enumerate(pair)
+                 for d in tracker._dictionaries}
+        tm.detect_fiducials = lambda img, d, _c=cache, **_: _c[(*key[id(img)], d)]
+        runs.append((tracker, [int(s) for s in sc.left_stamps_ns[:n_frames]]))
+    times: list[list[float]] = [[] for _ in codes]
+    positions: list[list[np.ndarray]] = [[] for _ in codes]
+    for r in range(rounds + 1):  # round 0 warms caches
+        for j in (range(len(codes)) if r % 2 else range(len(codes))[::-1]):
+            tracker, stamps = runs[j]
+            tracker.reset()
+            beyond = []
+            for (left, right), stamp in zip(frames, stamps, strict=True):
+                res = tracker.process(stamp + r * 10**10, left, right)
+                t = res.timings
+                beyond.append(t.matching_ms + t.triangulation_ms + t.fitting_ms + t.gate_ms
+                              + t.kinematics_ms)
+                if r == 1:
+                    positions[j] += [b.t_world_body if b.tracked else np.full(3, np.nan)
+                                     for b in res.bodies]
+            if r:
+                times[j].append(float(np.median(beyond)))
+    ms = [np.array(v) for v in times]
+    print(f"aruco 640x480, 4 bodies x 4 markers, {rounds} passes each in one process, "
+          "alternated, ms per frame beyond detection (median per pass; medians over passes):")
+    for j, c in enumerate(codes):
+        line = f"  {c!s:<40} {np.median(ms[j]):.2f}"
+        if j:
+            q = ms[0] / ms[j]
+            diff = float(np.nanmax(np.abs(np.array(positions[0]) - np.array(positions[j]))))
+            line += (f"; this checkout / it: {np.median(q):.3f} (quartiles "
+                     f"{np.percentile(q, 25):.3f}-{np.percentile(q, 75):.3f}); tracked "
+                     f"positions differ by {diff:.1e} m at most")
+        print(line)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=24)
@@ -354,10 +428,15 @@ def main() -> None:
     parser.add_argument("--code", type=Path, nargs="+", default=[], metavar="DIR",
                         help="compare this checkout with these (module docstring)")
     parser.add_argument("--rounds", type=int, default=6)
+    parser.add_argument("--same-process", action="store_true",
+                        help="with --code: every checkout in this process (docstring)")
     parser.add_argument("--worker", metavar="FRAMES", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         worker(args.worker, args.frames, 8)
+        return
+    if args.code and args.same_process:
+        compare_same_process(args.code, args.frames, args.rounds)
         return
     if args.code:
         compare_codes(args.code, args.frames, args.rounds)
