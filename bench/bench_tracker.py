@@ -450,7 +450,7 @@ def main() -> None:
         worker(args.worker, args.frames, 8)
         return
     if args.code and args.same_process:
-        compare_same_process(args.code, args.frames, args.rounds)
+        compare_same_process(args.code, args.frames or SPEED_FRAMES, args.rounds)
         return
     if args.code:
         compare_codes(args.code, args.frames or SPEED_FRAMES, args.rounds)
