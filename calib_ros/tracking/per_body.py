@@ -28,7 +28,7 @@ from calib_ros.tracking.reprojection import (
     StereoObservations,
     StereoReprojection,
 )
-from calib_ros.tracking.rigid import fit_rigid_robust
+from calib_ros.tracking.rigid import fit_rigid_robust, point_shift_terms
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -64,6 +64,9 @@ class PerBodyFits:
     #: (reprojection and rigid) and its degrees of freedom (METHODS.md eq. 20e; the
     #: tracker's ``__init__`` sets it empty: none yet).
     _reproj_pool: dict[int, tuple[float, float]]
+    #: Per body index, the moment estimate of its marker-level shared variance (METHODS.md
+    #: eq. 20h): running means of its numerator and denominator and their weight (dof).
+    _tau_pool: dict[int, tuple[float, float, float]]
     #: The point screen's floor b^2 per body index (px^2; METHODS.md eq. 3d, the tracker's).
     _screen_b2: FloatArray
 
@@ -142,6 +145,7 @@ class PerBodyFits:
         obs = StereoObservations(Xl, uvl, Xr, uvr)
         # the floor estimated online: at least what the fits' residuals say (eq. 20e)
         bias = self._raised_floor_px(o.bias_floor_px, k)
+        corners = body.point_mode == "corners"
         if body.point_mode == "center" and obs.n < 6:
             # Few markers in view: their corners (4 per marker) constrain the pose where
             # the centres cannot; corners carry the refined-corner bias (module docstring
@@ -150,6 +154,7 @@ class PerBodyFits:
             cl, cr = (self._corner_observations(k, body, fid[s]) for s in (0, 1))
             obs = StereoObservations(cl[0], cl[1], cr[0], cr[1])
             pl, pr = cl[2], cr[2]
+            corners = True
             bias = max(bias, _CORNER_BIAS_PX)
         if obs.n < 4:
             return tri if not tri.tracked else BodyResult(
@@ -158,7 +163,11 @@ class PerBodyFits:
         starts = self._reprojection_starts(k, body, fid, tri, stamp_ns, sigma, bias)
         if not starts:
             return tri
-        fit, error = self._best_reprojection_fit(obs, starts, sigma, bias)
+        # the marker-level shared error (eq. 20h): each point's marker (a corner's: 4 m + c)
+        shared = self._shares_marker_error(body)
+        groups = None if not shared else (pl // 4, pr // 4) if corners else (pl, pr)
+        fit, error = self._best_reprojection_fit(obs, starts, sigma, bias,
+                                                 self._marker_var_m2(k), groups)
         if fit is None:
             return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
@@ -257,7 +266,8 @@ class PerBodyFits:
 
     def _best_reprojection_fit(self, obs: StereoObservations,
                                starts: list[tuple[FloatArray, FloatArray, float | None]],
-                               sigma: float, bias: float
+                               sigma: float, bias: float, marker_var_m2: float = 0.0,
+                               markers: tuple[IntArray, IntArray] | None = None
                                ) -> tuple[ReprojectionPose | None, str]:
         """The best per-body reprojection fit over ``starts``.
 
@@ -268,6 +278,8 @@ class PerBodyFits:
             starts: ``(R0, t0, screen_px)`` per start (:meth:`_reprojection_starts`).
             sigma: the pixel noise (px).
             bias: the noise model's bias floor (px).
+            marker_var_m2: the marker-level shared variance tau^2 (m^2; eq. 20h).
+            markers: the (left, right) marker of each observation.
 
         Returns:
             The best fit (None when every start failed) and the last failure's message.
@@ -279,7 +291,8 @@ class PerBodyFits:
         for R0, t0, screen in starts:
             try:
                 f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
-                                           k_sigma=o.k_sigma, screen_px=screen)
+                                           k_sigma=o.k_sigma, screen_px=screen,
+                                           marker_var_m2=marker_var_m2, markers=markers)
             except CalibError as err:
                 error = str(err)
                 continue
@@ -316,8 +329,13 @@ class PerBodyFits:
         # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
         # section 7a; the triangulated covariances scale with the pixel variance).
         inflate = self._bias_factor(body, k)
+        shared = self._shares_marker_error(body)
+        if shared:
+            # the marker term stands in for eq. 20e's raise on this fit (eq. 20h)
+            inflate = self._bias_factor(body, None)
+        Ck = C * inflate
         try:
-            fit = fit_rigid_robust(model, X, covariances=C * inflate, k_sigma=o.k_sigma)
+            fit = fit_rigid_robust(model, X, covariances=Ck, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
             return BodyResult(body.name, LOST, f"inconsistent fit: {err}")
         except CalibError as err:  # solver failure: never a pose
@@ -335,13 +353,52 @@ class PerBodyFits:
             return BodyResult(body.name, LOST, f"pose undetermined: position sigma "
                               f"{sig:.3g} m > {o.max_position_sigma_m} m")
         rejected = tuple(int(pid[i]) for i in fit.dropped)
-        if body.kind != "dots" and dof > 0 and o.sigma_px is None:
+        cov = fit.covariance
+        if shared:
+            # the marker-level error shared by both images (eq. 20h): a 3-D shift of each
+            # marker's centre, variance tau_k^2 per axis, in the covariance (a sandwich:
+            # the weights, and so the pose, are eq. 20e's)
+            trace, S = point_shift_terms(model, fit, Ck)
+            # tau^2: the larger of the body's pooled estimate and this frame's own
+            tau2 = max(self._marker_var_m2(k),
+                       (chi - dof) / trace if dof > 0 and trace > 0 else 0.0)
+            cov = cov + tau2 * (cov @ S @ cov)
+            if dof > 0 and o.sigma_px is None:
+                # what the residuals see of the shifts, beyond the pixel noise in the weights
+                self._pool_marker_error(k, chi - dof, trace, dof)
+        elif body.kind != "dots" and dof > 0 and o.sigma_px is None:
             # its residuals in px^2 (the covariances scaled to sigma^2 + b^2) into the body's
             # floor (eq. 20e): they see the part of the markers' bias that differs between
             # markers, which the epipolar noise estimate cannot
             self._pool_reprojection(k, chi * self._sigma2 * inflate, dof)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
-                          fit.covariance, fit.n_inliers, rejected, fit.rms_m, chi)
+                          cov, fit.n_inliers, rejected, fit.rms_m, chi)
+
+    def _shares_marker_error(self, body: Body) -> bool:
+        """Whether ``body``'s per-body fits model a marker-level shared error (eq. 20h).
+
+        Fiducial centres on a fisheye rig (the fitted squares of eq. 20g, where a
+        neighbouring face hides a corner in both images); pinhole rigs keep eq. 20e.
+        """
+        return body.kind != "dots" and body.point_mode == "center" and \
+            (self.left.is_fisheye or self.right.is_fisheye)
+
+    def _marker_var_m2(self, k: int) -> float:
+        """Body ``k``'s marker-level shared variance tau_k^2 (m^2 per axis; eq. 20h)."""
+        num, den, _ = self._tau_pool.get(k, (0.0, 0.0, 0.0))
+        return max(num / den, 0.0) if den > 0.0 else 0.0
+
+    def _pool_marker_error(self, k: int, excess: float, trace: float, dof: int) -> None:
+        """Pool one fit into body ``k``'s moment estimate of tau_k^2 (METHODS.md eq. 20h).
+
+        E[chi^2 - dof] = tau^2 tr(W M): the excesses and the traces, each a running mean
+        over about ``_NOISE_MEMORY`` degrees of freedom (eq. 20d's forgetting); tau_k^2 is
+        their ratio.
+        """
+        num, den, w = self._tau_pool.get(k, (0.0, 0.0, 0.0))
+        num, _ = forgetting_mean(num, w, excess, dof)
+        den, w = forgetting_mean(den, w, trace, dof)
+        self._tau_pool[k] = (num, den, w)
 
     def _bias_factor(self, body: Body, k: int | None = None) -> float:
         """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""

@@ -172,7 +172,10 @@ class StereoReprojection:
 
     def fit(self, obs: StereoObservations, R0: FloatArray, t0: FloatArray, *,
             sigma_px: float, bias_px: float = 0.0, k_sigma: float = 3.0,
-            iterations: int = 8, screen_px: float | None = None) -> ReprojectionPose:
+            iterations: int = 8, screen_px: float | None = None,
+            marker_var_m2: float = 0.0,
+            markers: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
+            ) -> ReprojectionPose:
         """ML pose from ``obs`` starting at (R0, t0) (module docstring).
 
         Args:
@@ -188,6 +191,12 @@ class StereoReprojection:
                 triangulated in both cameras, robust to outliers), image points farther
                 than this from their projection at the start are left out from the first
                 pass (an outlier can otherwise pull a pose of few points onto itself).
+            marker_var_m2: tau^2 (m^2 per axis) of a marker-level error shared by its
+                image points in both images (METHODS.md eq. 20h; the body's pooled
+                estimate), with ``markers`` only.
+            markers: the (N_l,) and (N_r,) marker of each observation; with it, the shared
+                error's term is added to the covariance (a sandwich: the pose is the same),
+                with tau^2 the larger of ``marker_var_m2`` and the fit's own estimate.
 
         Raises:
             NotEnoughPointsError: fewer than 4 image points (8 equations for 6 unknowns).
@@ -223,8 +232,48 @@ class StereoReprojection:
         cov = covariance_from_information(H, s2, what="the pose")
         rr = np.concatenate([r[k] for r, k in zip(res, keep, strict=True)])
         chi = float(np.sum(rr**2) / s2)
+        if markers is not None:
+            # the marker-level shared error (eq. 20h): tau^2 the larger of the given one and
+            # this fit's own moment estimate, (chi^2 - dof) / tr(W M G G^T)
+            term, trace = self._shared_marker_term(data, keep, markers, R, t, cov / s2)
+            dof = 2 * n_in - 6
+            tau2 = max(marker_var_m2, (chi - dof) * s2 / trace if dof > 0 and trace > 0
+                       else 0.0)
+            cov = cov + tau2 * term
         return ReprojectionPose(R, t, cov, chi, 2 * n_in - 6, keep[0], keep[1],
                                 float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))))
+
+    def _shared_marker_term(self, data: Sequence[tuple[FloatArray, FloatArray]],
+                            keep: Sequence[BoolArray],
+                            markers: tuple[NDArray[np.int64], NDArray[np.int64]],
+                            R: FloatArray, t: FloatArray, H_inv: FloatArray
+                            ) -> tuple[FloatArray, float]:
+        """The shared marker error's covariance per unit tau^2, and tr(M G G^T) (eq. 20h).
+
+        G_m: the kept observations' Jacobian with respect to a shift of marker m's centre
+        (the left camera frame: the translation block of J), J_m their pose Jacobian,
+        A_m = J_m^T G_m: the pose's covariance grows by tau^2 H^-1 (sum_m A_m A_m^T) H^-1,
+        and the residuals' sum of squares by tau^2 tr(M G G^T) in expectation,
+        tr(M G G^T) = sum_m (|G_m|_F^2 - tr(H^-1 A_m A_m^T)), M = I - J H^-1 J^T.
+
+        Returns:
+            The (6, 6) term H^-1 (sum_m A_m A_m^T) H^-1 and tr(M G G^T) (px^2 / m^2).
+        """
+        A: dict[int, FloatArray] = {}
+        gg = 0.0
+        for cam, ((X, uv), k, ids) in enumerate(zip(data, keep, markers, strict=True)):
+            if not k.any():
+                continue
+            _, J = self._camera_terms(cam, X[k], uv[k], R, t)
+            gg += float(np.sum(J[:, :, :3] ** 2))
+            per_obs = J.transpose(0, 2, 1) @ J[:, :, :3]  # (n, 6, 3) J_i^T G_i
+            for m, a in zip(ids[k].tolist(), per_obs, strict=True):
+                A[m] = A[m] + a if m in A else a
+        if not A:
+            return np.zeros((6, 6)), 0.0
+        Am = np.stack(list(A.values()))  # (M, 6, 3)
+        Q = np.add.reduce(Am @ Am.transpose(0, 2, 1), axis=0)
+        return H_inv @ Q @ H_inv, gg - float(np.sum(H_inv * Q))
 
     def _gauss_newton(self, data: Sequence[tuple[FloatArray, FloatArray]],
                       keep: Sequence[BoolArray], R: FloatArray, t: FloatArray,

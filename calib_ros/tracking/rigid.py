@@ -386,6 +386,32 @@ def fit_rigid_robust(model_points: FloatArray, measured: FloatArray, *,
         dropped.append(worst)
 
 
+def point_shift_terms(model_points: FloatArray, fit: RigidFit, covariances: FloatArray
+                      ) -> tuple[float, FloatArray]:
+    """What extra independent point shifts do to a covariance-weighted rigid fit (eq. 20h).
+
+    With each inlier shifted by an extra isotropic error of variance tau^2 (m^2 per axis),
+    independent between points and left out of the weights W (the inverse point
+    covariances the fit weighted with), the pose's covariance becomes the sandwich
+    cov + tau^2 cov S cov, S = sum_i J_i^T W_i^2 J_i, and the fit's chi-square rises in
+    expectation by tau^2 tr(W M), M = I - J cov J^T W the fit's residual maker:
+    tr(W M) = sum_i tr(W_i) - tr(cov S) (the pose absorbs the rest).
+
+    Args:
+        model_points: (N, 3) model points of the fit (body frame, m).
+        fit: the fit (covariance-weighted) of those points.
+        covariances: (N, 3, 3) the point covariances it was given (m^2).
+
+    Returns:
+        tr(W M) over the inliers (1 / m^2) and the (6, 6) S.
+    """
+    x = np.asarray(model_points, float)[fit.inliers]
+    W = _information(np.asarray(covariances, float)[fit.inliers])
+    WJ = W @ _jacobian(x @ fit.R_world_body.T)
+    S = np.add.reduce(WJ.transpose(0, 2, 1) @ WJ, axis=0)
+    return float(np.trace(W, axis1=1, axis2=2).sum() - np.sum(fit.covariance * S)), S
+
+
 @lru_cache(maxsize=32)
 def _threshold(k_sigma: float) -> float:
     """3-D Mahalanobis radius with the tail probability of a 1-D k-sigma deviation."""
@@ -410,4 +436,5 @@ __all__ = [
     "RigidFit",
     "fit_rigid",
     "fit_rigid_robust",
+    "point_shift_terms",
 ]
