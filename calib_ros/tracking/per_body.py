@@ -357,7 +357,7 @@ class PerBodyFits:
         if shared:
             # the marker-level error shared by both images (eq. 20h): a 3-D shift of each
             # marker's centre, variance tau_k^2 per axis, in the covariance (a sandwich:
-            # the weights, and so the pose, are eq. 20e's)
+            # the weights are the pixel noise's, sigma^2 + b^2 with the detector's floor)
             trace, S = point_shift_terms(model, fit, Ck)
             # tau^2: the larger of the body's pooled estimate and this frame's own
             tau2 = max(self._marker_var_m2(k),

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix, skew_rows
-from calib_ros.tracking.rigid import _jacobian, fit_rigid, fit_rigid_robust
+from calib_ros.tracking.rigid import _jacobian, fit_rigid, fit_rigid_robust, point_shift_terms
 
 BODY = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.01], [0.0, 0.09, -0.02], [0.05, 0.04, 0.08],
                  [-0.07, 0.03, 0.02], [0.03, -0.08, 0.05], [0.1, 0.1, 0.0], [-0.05, -0.05, -0.05]])
@@ -167,3 +167,30 @@ def test_degenerate_and_too_few_points_are_refused() -> None:
         fit_rigid(BODY, BODY[:5])
     with pytest.raises(InputError, match="weights or covariances"):
         fit_rigid(BODY, BODY, weights=np.ones(8), covariances=np.tile(np.eye(3), (8, 1, 1)))
+
+
+def test_independent_point_shifts_are_covered_by_the_sandwich_and_seen_by_the_moments() -> None:
+    """METHODS.md eq. 20h: each point shifted by an extra N(0, tau^2 I) left out of the
+    weights. The fit's covariance alone is far too small; cov + tau^2 cov S cov covers the
+    error (6-dof NEES 6), and the chi-square's mean excess over dof is tau^2 tr(W M)."""
+    rng = np.random.default_rng(12)
+    tau = 2e-3
+    Y = BODY @ R_TRUE.T + T_TRUE
+    with_term, without, excess, trace = [], [], [], []
+    for _ in range(400):
+        C = _ray_covariances(rng, len(BODY))
+        y = _noisy(rng, Y, C) + rng.normal(0, tau, Y.shape)
+        fit = fit_rigid(BODY, y, covariances=C)
+        tr, S = point_shift_terms(BODY, fit, C)
+        cov = fit.covariance + tau**2 * (fit.covariance @ S @ fit.covariance)
+        e = np.concatenate([fit.t_world_body - T_TRUE,
+                            matrix_to_rotvec(fit.R_world_body @ R_TRUE.T)])
+        with_term.append(e @ np.linalg.solve(cov, e))
+        without.append(e @ np.linalg.solve(fit.covariance, e))
+        assert fit.normalized_residuals is not None
+        excess.append(np.sum(fit.normalized_residuals**2) - (3 * len(BODY) - 6))
+        trace.append(tr)
+    # mean NEES 6 within 3 standard errors of 400 samples
+    assert abs(np.mean(with_term) - 6.0) < 3 * np.sqrt(12 / 400)
+    assert np.mean(without) > 12.0
+    assert np.mean(excess) / np.mean(trace) == pytest.approx(tau**2, rel=0.15)

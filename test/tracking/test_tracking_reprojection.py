@@ -66,6 +66,34 @@ def test_markers_seen_by_one_camera_count_and_a_bias_floor_widens_the_covariance
         _fit(StereoObservations(MODEL[:2], uvl[:2], MODEL[3:], uvr), sigma_px=0.1)
 
 
+def test_a_marker_shift_shared_by_both_images_is_covered_by_the_marker_term() -> None:
+    """METHODS.md eq. 20h: each marker's centre shifted in 3-D (N(0, tau^2 I), the same
+    shift in both images) on top of the pixel noise. The pixel model's covariance does not
+    cover it; the marker term (known tau^2) does: 6-dof NEES about 6."""
+    rng = np.random.default_rng(8)
+    model = np.vstack([MODEL, [[0.0, 0.045, 0.005], [0.045, 0.0, -0.005]]])
+    ids = np.arange(len(model))
+    sigma, tau = 0.05, 5e-4
+    nees: dict[str, list[float]] = {"pixels": [], "marker term": []}
+    f = StereoReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    for _ in range(300):
+        x = model @ R_TRUE.T + T_TRUE + rng.normal(0, tau, model.shape)
+        uvl = RIG.left.project(x) + rng.normal(0, sigma, (len(x), 2))
+        uvr = RIG.right.project(x @ RIG.R.T + RIG.T) + rng.normal(0, sigma, (len(x), 2))
+        obs = StereoObservations(model, uvl, model, uvr)
+        for name, kw in (("pixels", {}),
+                         ("marker term", {"marker_var_m2": tau**2, "markers": (ids, ids)})):
+            fit = f.fit(obs, R_TRUE, T_TRUE, sigma_px=sigma, k_sigma=10.0, **kw)
+            dR = fit.R @ R_TRUE.T
+            rv = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2
+            e = np.concatenate([fit.t - T_TRUE, rv])
+            nees[name].append(float(e @ np.linalg.solve(fit.covariance, e)))
+    assert np.mean(nees["pixels"]) > 100.0
+    # honest: 6 (standard error 0.2 for 300 samples; the fit's own estimate of tau^2,
+    # used where larger, lowers it a little)
+    assert 5.0 < np.mean(nees["marker term"]) < 7.0
+
+
 def test_a_mislabelled_marker_is_rejected() -> None:
     rng = np.random.default_rng(6)
     uvl = _project(0, MODEL) + rng.normal(0, 0.2, (4, 2))
