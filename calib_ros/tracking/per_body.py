@@ -7,6 +7,8 @@ rigid fit of its triangulated points with outlier rejection
 per-body reprojection fit (``tracking.reprojection``, METHODS.md eq. 20 without the corner
 inset), each followed by the consistency gate (the chi-square plausible, the position sigma
 bounded): an inconsistent or undetermined pose is reported as *lost* with the reason.
+On fisheye rigs the covariances of fiducial centre bodies hold a marker-level error shared
+by both images, estimated per body from the rigid fits' residuals (METHODS.md eq. 20h).
 """
 
 from __future__ import annotations
