@@ -416,8 +416,13 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     A = np.stack([f[:, 0] - f[:, 1], f[:, 2] - f[:, 3]], axis=2) / (2 * d)  # (M, 2, 2)
     try:
         t = _fit_squares(p, A)
-    except np.linalg.LinAlgError:  # a degenerate quad (a singular system) in the batch
-        return camera.project(rays)
+    except np.linalg.LinAlgError:  # a degenerate quad (a singular system) in the batch:
+        t = np.full((len(p), 3), np.nan)  # one by one, so that only it is left out
+        for m in range(len(p)):
+            try:
+                t[m] = _fit_squares(p[m:m + 1], A[m:m + 1])[0]
+            except np.linalg.LinAlgError:
+                continue
     with np.errstate(invalid="ignore"):
         fitted = np.einsum("mji,mj->mi", B, t)
         good = np.isfinite(fitted).all(axis=1) & (t[:, 2] > 0)

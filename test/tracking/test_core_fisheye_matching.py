@@ -258,3 +258,18 @@ def test_square_centres_are_exact_on_squares_and_follow_a_corner_slide_less() ->
                      for f in (diagonal_centers, square_centers))
         assert fit < gain * diag, (diag, fit)
     assert square_centers(np.zeros((0, 4, 2)), cam).shape == (0, 2)
+
+
+def test_a_degenerate_quad_does_not_change_the_other_markers_square_centres() -> None:
+    """A quad with repeated corners makes its homography's system singular; the other
+    markers of the image keep their fitted squares (METHODS.md eq. 20g), not the
+    diagonals' crossing."""
+    from calib_ros.tracking.markers import square_centers
+
+    cam = fisheye_rig(190).left
+    corners, _ = _square_images(cam, 5, 11)
+    noisy = corners + np.random.default_rng(1).normal(0, 0.1, corners.shape)
+    alone = square_centers(noisy, cam)
+    bad = noisy.copy()
+    bad[0, 1], bad[0, 3] = bad[0, 0], bad[0, 2]  # two pairs of equal corners
+    np.testing.assert_allclose(square_centers(bad, cam)[1:], alone[1:], atol=1e-9)
