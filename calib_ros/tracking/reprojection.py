@@ -259,7 +259,8 @@ class StereoReprojection:
         tr(M G G^T) = sum_m (|G_m|_F^2 - tr(H^-1 A_m A_m^T)), M = I - J H^-1 J^T.
 
         Returns:
-            The (6, 6) term H^-1 (sum_m A_m A_m^T) H^-1 and tr(M G G^T) (px^2 / m^2).
+            The (6, 6) term H^-1 (sum_m A_m A_m^T) H^-1 and tr(M G G^T) (px^2 / m^2; 0
+            when it is at rounding level: one marker).
         """
         A: dict[int, FloatArray] = {}
         gg = 0.0
@@ -275,7 +276,10 @@ class StereoReprojection:
             return np.zeros((6, 6)), 0.0
         Am = np.stack(list(A.values()))  # (M, 6, 3)
         Q = np.add.reduce(Am @ Am.transpose(0, 2, 1), axis=0)
-        return H_inv @ Q @ H_inv, gg - float(np.sum(H_inv * Q))
+        trace = gg - float(np.sum(H_inv * Q))
+        # one marker: the pose absorbs its whole shift, tr = 0 but for rounding (1e-16 gg),
+        # whose sign and size would otherwise make the fit's own tau^2 any number
+        return H_inv @ Q @ H_inv, trace if trace > 1e-9 * gg else 0.0
 
     def _gauss_newton(self, data: Sequence[tuple[FloatArray, FloatArray]],
                       keep: Sequence[BoolArray], R: FloatArray, t: FloatArray,

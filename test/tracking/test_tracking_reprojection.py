@@ -94,6 +94,24 @@ def test_a_marker_shift_shared_by_both_images_is_covered_by_the_marker_term() ->
     assert 5.0 < np.mean(nees["marker term"]) < 7.0
 
 
+def test_one_marker_s_shared_shift_is_the_translation_s_alone() -> None:
+    """METHODS.md eq. 20h with one marker (its four corners in both images): the pose
+    absorbs the whole shift (tr(M G G^T) = 0, rounding aside), so the residuals cannot
+    estimate tau^2 and the term adds the given tau^2 to the translation's variances."""
+    tau = 5e-4
+    one = np.zeros(4, np.int64)
+    f = StereoReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        obs = StereoObservations(MODEL, _project(0, MODEL) + rng.normal(0, 0.05, (4, 2)),
+                                 MODEL, _project(1, MODEL) + rng.normal(0, 0.05, (4, 2)))
+        base = f.fit(obs, R_TRUE, T_TRUE, sigma_px=0.05)
+        fit = f.fit(obs, R_TRUE, T_TRUE, sigma_px=0.05, marker_var_m2=tau**2,
+                    markers=(one, one))
+        np.testing.assert_allclose(np.diag(fit.covariance)[:3],
+                                   np.diag(base.covariance)[:3] + tau**2, rtol=1e-6)
+
+
 def test_a_mislabelled_marker_is_rejected() -> None:
     rng = np.random.default_rng(6)
     uvl = _project(0, MODEL) + rng.normal(0, 0.2, (4, 2))
