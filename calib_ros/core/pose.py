@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.rotation import left_jacobian, rotvec_to_matrix, skew_rows
+from calib_ros.core.rotation import left_jacobian, orthonormalize, rotvec_to_matrix, skew_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -82,4 +82,31 @@ def refine_pose(camera: CameraModel, object_points: FloatArray, image_points: Fl
                    str(sol.message))
 
 
-__all__ = ["INVALID_RESIDUAL_PX", "PoseFit", "refine_pose"]
+def extrinsics_from_homographies(K: FloatArray, Hs: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Poses of the target plane in each view: r1 = e K^-1 h1, r2 = e K^-1 h2, r3 = r1 x r2.
+
+    Zhang's closed form (METHODS.md section 3; ``calibration.zhang`` re-exports it, and the
+    trackers' fitted squares of eq. 20g start from it with K = I).
+
+    e is the mean of 1/||K^-1 h1|| and 1/||K^-1 h2||, t = e K^-1 h3; the sign of H is chosen
+    so the target is in front of the camera (t_z > 0); R is orthonormalized by SVD (all views
+    in one batched call).
+
+    Args:
+        K: (3, 3) camera matrix.
+        Hs: (V, 3, 3) plane-to-pixel homographies.
+
+    Returns:
+        (R_cam_target (V, 3, 3), t_cam_target (V, 3)) with x_cam = R x_target + t.
+    """
+    M = np.linalg.inv(K) @ np.asarray(Hs, float).reshape(-1, 3, 3)  # columns k1, k2, k3
+    k1, k2, k3 = M[:, :, 0], M[:, :, 1], M[:, :, 2]
+    e = 0.5 * (1.0 / np.linalg.norm(k1, axis=1) + 1.0 / np.linalg.norm(k2, axis=1))
+    e = np.where(e * k3[:, 2] < 0, -e, e)[:, None]
+    r1 = e * k1
+    r2 = e * k2
+    R = orthonormalize(np.stack([r1, r2, np.cross(r1, r2)], axis=2))
+    return R, e * k3
+
+
+__all__ = ["INVALID_RESIDUAL_PX", "PoseFit", "extrinsics_from_homographies", "refine_pose"]

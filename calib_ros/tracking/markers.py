@@ -28,7 +28,8 @@ from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import ImageFormatError, InputError
-from calib_ros.core.rotation import orthonormalize, perpendicular_axes, rotvec_to_matrix, skew_rows
+from calib_ros.core.pose import extrinsics_from_homographies
+from calib_ros.core.rotation import perpendicular_axes, rotvec_to_matrix, skew_rows
 from calib_ros.core.stereo import rectify, rectify_points
 from calib_ros.core.targets import aruco_dictionary
 
@@ -188,6 +189,24 @@ _WINDOW_CELLS = 0.85
 _SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 
 
+def _virtual_views(rays: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Each marker's virtual pinhole camera, looking along its mean corner ray.
+
+    Args:
+        rays: (M, 4, 3) the corners' rays.
+
+    Returns:
+        B (M, 3, 3), rows the virtual camera's axes (z the mean ray), and p (M, 4, 2) the
+        corners' normalized coordinates in it (unit focal).
+    """
+    z = rays.sum(axis=1)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    x, y = perpendicular_axes(z)
+    B = np.stack([x, y, z], axis=1)
+    v = rays @ B.transpose(0, 2, 1)
+    return B, v[..., :2] / v[..., 2:3]
+
+
 def _frontal_map(corners: FloatArray, camera: CameraModel, side: FloatArray
                  ) -> Callable[[FloatArray], FloatArray]:
     """The map from each marker's frontal view (px) to the image (px), through the lens.
@@ -206,12 +225,8 @@ def _frontal_map(corners: FloatArray, camera: CameraModel, side: FloatArray
     """
     M = len(corners)
     rays = camera.unproject(corners.reshape(-1, 2)).reshape(M, 4, 3)
-    z = rays.sum(axis=1)
-    z /= np.linalg.norm(z, axis=1, keepdims=True)
-    x, y = perpendicular_axes(z)
-    B = np.stack([x, y, z], axis=1)  # rows: the virtual camera's axes
-    v = rays @ B.transpose(0, 2, 1)
-    p = (v[..., :2] / v[..., 2:3]).astype(np.float32)
+    B, p = _virtual_views(rays)
+    p = p.astype(np.float32)
     sq = (_SQUARE[None] * side[:, None, None]).astype(np.float32)
     H = np.stack([cv2.getPerspectiveTransform(sq[m], p[m]) for m in range(M)])
     # (a homography's scale is free, its sign too: made positive at the marker's centre,
@@ -339,6 +354,8 @@ def _diagonal_rays(r: FloatArray) -> FloatArray:
 
 #: The unit square's corners about its centre (marker frame, OpenCV's order, y down), z = 0.
 _UNIT_SQUARE = np.column_stack([_SQUARE - 0.5, np.zeros(4)])
+#: K of the unit-focal virtual camera (the closed-form pose of a square's homography).
+_EYE3 = np.eye(3)
 #: Step of the central differences of the lens's Jacobian at a marker's centre ray.
 _JACOBIAN_STEP = 1e-4
 #: Gauss-Newton steps of the square fit (from the homography's pose, it converges in 2-3).
@@ -348,8 +365,8 @@ _SQUARE_FIT_STEPS = 4
 def _pose_of_square(p: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Poses of unit squares imaged exactly at (M, 4, 2) pinhole points ``p`` (unit focal).
 
-    The 4-point homography (an 8 x 8 solve per quad), then r1, r2, t from its columns as
-    Zhang's closed form takes them (METHODS.md section 3, K = I; R orthonormalized).
+    The 4-point homography (an 8 x 8 solve per quad), then r1, r2, t from its columns by
+    Zhang's closed form (:func:`~calib_ros.core.pose.extrinsics_from_homographies`, K = I).
 
     Returns:
         (R (M, 3, 3), t (M, 3)).
@@ -366,11 +383,7 @@ def _pose_of_square(p: FloatArray) -> tuple[FloatArray, FloatArray]:
     L[:, 1::2, 6:8] = -y[..., None] * s
     h = np.linalg.solve(L, p.reshape(M, 8, 1))[..., 0]
     H = np.concatenate([h, np.ones((M, 1))], axis=1).reshape(M, 3, 3)
-    h1, h2, h3 = H[:, :, 0], H[:, :, 1], H[:, :, 2]
-    e = 0.5 * (1.0 / np.linalg.norm(h1, axis=1) + 1.0 / np.linalg.norm(h2, axis=1))
-    e = np.where(e * h3[:, 2] < 0, -e, e)[:, None]
-    R = orthonormalize(np.stack([e * h1, e * h2, np.cross(e * h1, e * h2)], axis=2))
-    return R, e * h3
+    return extrinsics_from_homographies(_EYE3, H)
 
 
 def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
@@ -404,12 +417,7 @@ def square_centers(corners: FloatArray, camera: CameraModel) -> FloatArray:
     rays = _diagonal_rays(r)  # (kept where the fit fails)
     if not ok.any():
         return camera.project(rays)
-    r, z = r[ok], z[ok]
-    z /= np.linalg.norm(z, axis=1, keepdims=True)
-    x, y = perpendicular_axes(z)
-    B = np.stack([x, y, z], axis=1)  # rows: the virtual camera's axes
-    v = r @ B.transpose(0, 2, 1)
-    p = v[..., :2] / v[..., 2:3]  # (M, 4, 2) the virtual camera's normalized coordinates
+    B, p = _virtual_views(r[ok])
     d = _JACOBIAN_STEP
     probe = np.array([[d, 0.0, 1.0], [-d, 0.0, 1.0], [0.0, d, 1.0], [0.0, -d, 1.0]])
     f = camera.project((probe @ B).reshape(-1, 3)).reshape(-1, 4, 2)

@@ -111,7 +111,10 @@ class MonocularTracker:
                for d in self._dictionaries}
         t1 = time.perf_counter()
         sigma = self.sigma_px
-        fits = [self._fit(k, body, fid, sigma) for k, body in enumerate(self.bodies)]
+        # (the centres once per frame: on a fisheye each is a fitted square, eq. 20g)
+        centers = {d: fid[d].centers_for(self.camera)
+                   for d in {b.dictionary for b in self.bodies if b.point_mode != "corners"}}
+        fits = [self._fit(k, body, fid, centers, sigma) for k, body in enumerate(self.bodies)]
         t2 = time.perf_counter()
         results = tuple(self._kin.step(int(stamp_ns), fits))
         t3 = time.perf_counter()
@@ -125,7 +128,7 @@ class MonocularTracker:
                            counters)
 
     def _fit(self, k: int, body: Body, fid: dict[str, FiducialDetections],
-             sigma: float) -> BodyResult:
+             centers: dict[str, FloatArray], sigma: float) -> BodyResult:
         o = self.options
         det = fid[body.dictionary]
         seen = set(det.ids.tolist())
@@ -137,7 +140,7 @@ class MonocularTracker:
             uv = det.corners[idx].reshape(-1, 2)
         else:
             pids = np.array(ids, dtype=np.int64)
-            uv = det.centers_for(self.camera)[idx]
+            uv = centers[body.dictionary][idx]
         rows = [self._row_of[k][int(p)] for p in pids]
         if len(rows) < 4:
             return BodyResult(body.name, LOST, f"single camera: {len(rows)} of {len(body)} "

@@ -30,7 +30,7 @@ from calib_ros.tracking.reprojection import (
     StereoObservations,
     StereoReprojection,
 )
-from calib_ros.tracking.rigid import fit_rigid_robust, point_shift_terms
+from calib_ros.tracking.rigid import fit_rigid_robust, point_shift_terms, shift_variance
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -330,11 +330,9 @@ class PerBodyFits:
         # The noise model with the detector's bias floor: s^2 = sigma^2 + b^2 instead of
         # sigma^2, for the outlier test, the gate and the covariance alike (METHODS.md
         # section 7a; the triangulated covariances scale with the pixel variance).
-        inflate = self._bias_factor(body, k)
+        # (a marker-level shared error, eq. 20h, stands in for eq. 20e's raise on this fit)
         shared = self._shares_marker_error(body)
-        if shared:
-            # the marker term stands in for eq. 20e's raise on this fit (eq. 20h)
-            inflate = self._bias_factor(body, None)
+        inflate = self._bias_factor(body, None if shared else k)
         Ck = C * inflate
         try:
             fit = fit_rigid_robust(model, X, covariances=Ck, k_sigma=o.k_sigma)
@@ -362,8 +360,7 @@ class PerBodyFits:
             # the weights are the pixel noise's, sigma^2 + b^2 with the detector's floor)
             trace, S = point_shift_terms(model, fit, Ck)
             # tau^2: the larger of the body's pooled estimate and this frame's own
-            tau2 = max(self._marker_var_m2(k),
-                       (chi - dof) / trace if dof > 0 and trace > 0 else 0.0)
+            tau2 = shift_variance(self._marker_var_m2(k), chi, dof, trace)
             cov = cov + tau2 * (cov @ S @ cov)
             if dof > 0 and o.sigma_px is None:
                 # what the residuals see of the shifts, beyond the pixel noise in the weights

@@ -37,6 +37,7 @@ from scipy.stats import chi2
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.core.information import covariance_from_information
+from calib_ros.tracking.rigid import shift_variance
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -221,7 +222,7 @@ class StereoReprojection:
             if sum(int(k.sum()) for k in near) >= 4:
                 keep = near
         for _ in range(3):  # fit, reject, refit (until the inlier set is stable)
-            R, t, H, res = self._gauss_newton(data, keep, R, t, iterations)
+            R, t, H, res, jac = self._gauss_newton(data, keep, R, t, iterations)
             new = [np.sum(r**2, axis=1) <= r2_max for r in res]
             if all(np.array_equal(a, b) for a, b in zip(new, keep, strict=True)):
                 break
@@ -237,19 +238,17 @@ class StereoReprojection:
         if markers is not None:
             # the marker-level shared error (eq. 20h): tau^2 the larger of the given one and
             # this fit's own moment estimate, (chi^2 - dof) / tr(W M G G^T)
-            term, trace = self._shared_marker_term(data, keep, markers, R, t, cov / s2)
+            term, trace = self._shared_marker_term(jac, keep, markers, cov / s2)
             dof = 2 * n_in - 6
-            tau2 = max(marker_var_m2, (chi - dof) * s2 / trace if dof > 0 and trace > 0
-                       else 0.0)
+            tau2 = shift_variance(marker_var_m2, chi, dof, trace, s2)
             cov = cov + tau2 * term
         return ReprojectionPose(R, t, cov, chi, 2 * n_in - 6, keep[0], keep[1],
                                 float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))))
 
-    def _shared_marker_term(self, data: Sequence[tuple[FloatArray, FloatArray]],
-                            keep: Sequence[BoolArray],
+    @staticmethod
+    def _shared_marker_term(jac: Sequence[FloatArray], keep: Sequence[BoolArray],
                             markers: tuple[NDArray[np.int64], NDArray[np.int64]],
-                            R: FloatArray, t: FloatArray, H_inv: FloatArray
-                            ) -> tuple[FloatArray, float]:
+                            H_inv: FloatArray) -> tuple[FloatArray, float]:
         """The shared marker error's covariance per unit tau^2, and tr(M G G^T) (eq. 20h).
 
         G_m: the kept observations' Jacobian with respect to a shift of marker m's centre
@@ -264,10 +263,10 @@ class StereoReprojection:
         """
         A: dict[int, FloatArray] = {}
         gg = 0.0
-        for cam, ((X, uv), k, ids) in enumerate(zip(data, keep, markers, strict=True)):
+        for J_all, k, ids in zip(jac, keep, markers, strict=True):
             if not k.any():
                 continue
-            _, J = self._camera_terms(cam, X[k], uv[k], R, t)
+            J = J_all[k]  # (the fit's last Jacobian, (n, 2, 6), at the solution)
             gg += float(np.sum(J[:, :, :3] ** 2))
             per_obs = J.transpose(0, 2, 1) @ J[:, :, :3]  # (n, 6, 3) J_i^T G_i
             for m, a in zip(ids[k].tolist(), per_obs, strict=True):
@@ -284,18 +283,20 @@ class StereoReprojection:
     def _gauss_newton(self, data: Sequence[tuple[FloatArray, FloatArray]],
                       keep: Sequence[BoolArray], R: FloatArray, t: FloatArray,
                       iterations: int) -> tuple[FloatArray, FloatArray, FloatArray,
-                                                list[FloatArray]]:
-        """Steps on the kept points; returns R, t, J^T J there and all residuals."""
+                                                list[FloatArray], list[FloatArray]]:
+        """Steps on the kept points; returns R, t, J^T J there, all residuals and Jacobians."""
         for it in range(iterations + 1):
             H = np.zeros((6, 6))
             g = np.zeros(6)
-            res_all = []
+            res_all, jac_all = [], []
             for cam, ((X, uv), k) in enumerate(zip(data, keep, strict=True)):
                 if not len(X):
                     res_all.append(np.zeros((0, 2)))
+                    jac_all.append(np.zeros((0, 2, 6)))
                     continue
                 res, J = self._camera_terms(cam, X, uv, R, t)
                 res_all.append(res)
+                jac_all.append(J)
                 Jk = J[k].reshape(-1, 6)
                 H += Jk.T @ Jk
                 g += Jk.T @ res[k].reshape(-1)
@@ -310,7 +311,7 @@ class StereoReprojection:
             R = cv2.Rodrigues(np.ascontiguousarray(step[3:]))[0] @ R
             if np.abs(step).max() < 1e-8:  # m and rad: far below any sigma
                 iterations = it + 1  # one more pass for H and residuals at the solution
-        return R, t, H, res_all
+        return R, t, H, res_all, jac_all
 
 
 __all__ = ["ReprojectionPose", "StereoObservations", "StereoReprojection"]

@@ -412,6 +412,18 @@ def point_shift_terms(model_points: FloatArray, fit: RigidFit, covariances: Floa
     return float(np.trace(W, axis1=1, axis2=2).sum() - np.sum(fit.covariance * S)), S
 
 
+def shift_variance(pooled: float, chi2_value: float, dof: int, trace: float,
+                   scale: float = 1.0) -> float:
+    """tau^2 of METHODS.md eq. 20h: the larger of a body's pooled estimate and a fit's own.
+
+    The fit's own moment estimate is (chi^2 - dof) scale / tr(W M) (``scale``: the pixel
+    variance its chi-square was normalized by, where the trace is in px^2 / m^2); none
+    without residual degrees of freedom or a positive trace.
+    """
+    own = (chi2_value - dof) * scale / trace if dof > 0 and trace > 0 else 0.0
+    return max(pooled, own)
+
+
 @lru_cache(maxsize=32)
 def _threshold(k_sigma: float) -> float:
     """3-D Mahalanobis radius with the tail probability of a 1-D k-sigma deviation."""
@@ -437,4 +449,5 @@ __all__ = [
     "fit_rigid",
     "fit_rigid_robust",
     "point_shift_terms",
+    "shift_variance",
 ]
