@@ -46,6 +46,7 @@ from calib_ros.tracking.local_poly import _fit_window, _fit_windows
 from calib_ros.tracking.so3 import (
     _as_matrix,
     _continuous_quaternion,
+    _continuous_quaternions,
     left_jacobian,
     left_jacobian_rate,
 )
@@ -284,6 +285,35 @@ class KinematicsEstimator:
         return k
 
 
+class _JointStorage:
+    """The arrays of several bodies' histories side by side (row k: body k's).
+
+    The estimators of :func:`joint_estimators`: while every append is one of all of them
+    at once (:func:`append_all`), their histories hold the same stamps in the same columns
+    (``in_step``), so the windows of all of them are one view and one set of bounds
+    (:func:`estimate_many`) and one frame's poses one write per array.
+
+    Attributes:
+        st: (B, cap) stamps (ns).
+        R: (B, cap, 3, 3) orientations.
+        t: (B, cap, 3) positions (m).
+        var: (B, cap, 6) pose variances (NaN: none given).
+        members: the B estimators, row order.
+        in_step: every history is as the first one (the same stamps in the same columns);
+            cleared by any append or clear of one history alone.
+    """
+
+    __slots__ = ("R", "in_step", "members", "st", "t", "var")
+
+    def __init__(self, n: int, cap: int) -> None:
+        self.st = np.empty((n, cap), np.int64)
+        self.R = np.empty((n, cap, 3, 3))
+        self.t = np.empty((n, cap, 3))
+        self.var = np.empty((n, cap, 6))
+        self.members: tuple[KinematicsEstimator, ...] = ()
+        self.in_step = True
+
+
 class _History:
     """A body's pose history in preallocated arrays: the ring buffer of the estimator.
 
@@ -292,13 +322,21 @@ class _History:
     (capacity twice the bound: amortized one copy per pose).
     """
 
-    def __init__(self, max_samples: int) -> None:
+    def __init__(self, max_samples: int, joint: _JointStorage | None = None,
+                 row: int = 0) -> None:
         self.max_samples = max(int(max_samples), 1)
         cap = 2 * self.max_samples
-        self._st = np.empty(cap, np.int64)
-        self._R = np.empty((cap, 3, 3))
-        self._t = np.empty((cap, 3))
-        self._var = np.empty((cap, 6))  # pose variances (NaN: none given)
+        #: the joint arrays this history is row ``row`` of (:func:`joint_estimators`), or
+        #: None (its own arrays)
+        self.joint = joint if joint is not None and joint.st.shape[1] == cap else None
+        if self.joint is not None:
+            j = self.joint
+            self._st, self._R, self._t, self._var = j.st[row], j.R[row], j.t[row], j.var[row]
+        else:
+            self._st = np.empty(cap, np.int64)
+            self._R = np.empty((cap, 3, 3))
+            self._t = np.empty((cap, 3))
+            self._var = np.empty((cap, 6))  # pose variances (NaN: none given)
         self._a = 0  # rows [_a, _b) hold the history
         self._b = 0
 
@@ -307,6 +345,8 @@ class _History:
 
     def clear(self) -> None:
         self._a = self._b = 0
+        if self.joint is not None:
+            self.joint.in_step = False
 
     def last_stamp(self) -> int | None:
         return int(self._st[self._b - 1]) if self._b > self._a else None
@@ -314,21 +354,29 @@ class _History:
     def append(self, stamp_ns: int, R: FloatArray, t: FloatArray,
                var: FloatArray | None) -> None:
         if self._b == len(self._st):  # full: the kept poses to the front
-            n = min(self._b - self._a, self.max_samples - 1)
-            a = self._b - n
-            self._st[:n] = self._st[a:self._b]
-            self._R[:n] = self._R[a:self._b]
-            self._t[:n] = self._t[a:self._b]
-            self._var[:n] = self._var[a:self._b]
-            self._a, self._b = 0, n
+            self._a = self._b - min(self._b - self._a, self.max_samples - 1)
+            self.move_to_front()
         b = self._b
         self._st[b] = stamp_ns
         self._R[b] = R
         self._t[b] = t
         self._var[b] = np.nan if var is None else var
         self._b = b + 1
+        if self.joint is not None:
+            self.joint.in_step = False
         if self._b - self._a > self.max_samples:  # the bound (a deque's maxlen)
             self._a = self._b - self.max_samples
+
+    def move_to_front(self) -> None:
+        """Move the poses to rows [0, n) (the arrays' other rows are free)."""
+        a, b = self._a, self._b
+        if a:
+            n = b - a
+            self._st[:n] = self._st[a:b]
+            self._R[:n] = self._R[a:b]
+            self._t[:n] = self._t[a:b]
+            self._var[:n] = self._var[a:b]
+            self._a, self._b = 0, n
 
     def drop_before(self, horizon_ns: int) -> None:
         """Forget the poses stamped before ``horizon_ns``.
@@ -354,6 +402,109 @@ class _History:
     @property
     def var(self) -> FloatArray:
         return self._var[self._a:self._b]
+
+
+
+def joint_estimators(n: int, *, window_s: float, degree: int, mode: str,
+                     max_samples: int = 512) -> list[KinematicsEstimator]:
+    """``n`` estimators of the same options whose histories are rows of joint arrays.
+
+    (The tracker's kinematics stage: its bodies are mostly tracked in the same frames;
+    :func:`append_all` then appends to all at once and :func:`estimate_many` fits them
+    from views of the joint arrays. Each estimator still works alone.)
+
+    Args:
+        n: number of bodies.
+        window_s: window length (s), as :class:`KinematicsEstimator`.
+        degree: polynomial degree, as :class:`KinematicsEstimator`.
+        mode: ``causal`` or ``centered``, as :class:`KinematicsEstimator`.
+        max_samples: bound of each history, as :class:`KinematicsEstimator`.
+
+    Returns:
+        The estimators, row order.
+    """
+    out = [KinematicsEstimator(window_s=window_s, degree=degree, mode=mode,
+                               max_samples=max_samples) for _ in range(n)]
+    if out:
+        joint = _JointStorage(n, 2 * out[0]._history.max_samples)
+        joint.members = tuple(out)
+        for k, e in enumerate(out):
+            e._history = _History(max_samples, joint, k)
+    return out
+
+
+def _in_step(estimators: Sequence[KinematicsEstimator]) -> _JointStorage | None:
+    """The joint storage of ``estimators`` if they are its members, in order and in step."""
+    j = estimators[0]._history.joint if estimators else None
+    return j if j is not None and j.in_step and tuple(estimators) == j.members else None
+
+
+def append_all(estimators: Sequence[KinematicsEstimator], stamp_ns: int,
+               Rs: Sequence[FloatArray], ts: Sequence[FloatArray],
+               covariances: Sequence[FloatArray]) -> bool:
+    """:meth:`KinematicsEstimator._append` of one pose per estimator at one stamp, at once.
+
+    Done when the estimators are those of :func:`joint_estimators`, in their order, their
+    histories in step (or holding the same stamps: they are then moved to the same
+    columns, once) and the stamp after their last one: the poses are one write per array
+    and the history's bounds are found once, leaving each history as its
+    :meth:`~KinematicsEstimator._append` would. Otherwise nothing is done (False: the
+    caller appends one by one).
+
+    Args:
+        estimators: the estimators.
+        stamp_ns: the poses' stamp (ns).
+        Rs: per estimator, its (3, 3) rotation.
+        ts: per estimator, its finite (3,) position (m).
+        covariances: per estimator, the (6, 6) covariance of its pose (its diagonal is
+            kept, as :meth:`KinematicsEstimator.add`'s).
+
+    Returns:
+        Whether the poses were appended.
+    """
+    j = estimators[0]._history.joint if estimators else None
+    if j is None or tuple(estimators) != j.members:
+        return False
+    hs = [e._history for e in estimators]
+    h0 = hs[0]
+    if not j.in_step:
+        if not _line_up(hs):
+            return False
+        j.in_step = True
+    a, b = h0._a, h0._b
+    if b == len(h0._st) or (b > a and not stamp_ns > int(h0._st[b - 1])):
+        return False  # (full, or time went backwards: one by one)
+    j.st[:, b] = stamp_ns
+    j.R[:, b] = Rs
+    j.t[:, b] = ts
+    j.var[:, b] = [np.diagonal(c) for c in covariances]
+    b += 1
+    # the bound (a deque's maxlen) and the horizon of 4 windows (KinematicsEstimator._append)
+    if b - a > h0.max_samples:
+        a = b - h0.max_samples
+    horizon = stamp_ns - estimators[0]._horizon_ns
+    if h0._st[a] < horizon:
+        a += int(h0._st[a:b].searchsorted(horizon, "left"))
+    for h in hs:
+        h._a, h._b = a, b
+    return True
+
+
+def _line_up(hs: list[_History]) -> bool:
+    """Put histories that hold the same stamps in the same columns (True), or say they don't.
+
+    Histories of bodies tracked in different frames (one was lost a moment) hold the same
+    stamps again once the gap is older than their horizon, but in other columns; they are
+    moved to the front (as a full history is), once.
+    """
+    raw = hs[0].stamps.tobytes()
+    if any(h.stamps.tobytes() != raw for h in hs[1:]):
+        return False
+    a, b = hs[0]._a, hs[0]._b
+    if any(h._a != a or h._b != b for h in hs[1:]):
+        for h in hs:
+            h.move_to_front()
+    return True
 
 
 def _estimate_at(stamps: IntArray, Rs: FloatArray | Sequence[FloatArray],
@@ -466,6 +617,9 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     Bodies whose windows hold the same stamps (bodies tracked in the same frames, the
     usual case) and the same options are fitted together (:func:`_fit_windows`), one
     set of array operations for all; the result is the same as one estimate per body.
+    The estimators of :func:`joint_estimators` in step (:func:`append_all`) are one such
+    group found without looking at the bodies one by one: one set of bounds, and their
+    windows views of the joint arrays.
 
     Args:
         estimators: the bodies' estimators.
@@ -474,52 +628,124 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     Returns:
         Per estimator, its BodyKinematics or the NotEnoughSamplesError it would raise.
     """
+    stamp_ns = int(stamp_ns)
+    j = _in_step(estimators)
+    if j is not None:
+        kins = _estimate_in_step(estimators, j, stamp_ns)
+        if kins is not None:
+            return kins
     out: list[BodyKinematics | NotEnoughSamplesError] = [NotEnoughSamplesError("")] * \
         len(estimators)
     groups: dict[tuple[bytes, int, int, float, int, str, int, bool],
                  list[tuple[int, int, int]]] = {}
-    stamp_arrays = []
-    stamp_ns = int(stamp_ns)
-    for j, e in enumerate(estimators):
-        stamps = e._stamps
-        stamp_arrays.append(stamps)
+    # The bounds are a function of the stamps and the options: an estimator whose history
+    # holds the same stamps as the previous one's (bodies tracked in the same frames) takes
+    # its bounds (one comparison of bytes instead of the searches).
+    prev: tuple[bytes, tuple[float, str, float, int, int],
+                tuple[int, int, int, int] | NotEnoughSamplesError] | None = None
+    for k, e in enumerate(estimators):
+        h = e._history
+        stamps = h.stamps
         if not len(stamps):
-            out[j] = NotEnoughSamplesError("no poses yet")
+            out[k] = NotEnoughSamplesError("no poses yet")
             continue
-        try:
-            i0, i1 = _window_bounds(stamps, stamp_ns, e.window_s, e.mode, e.max_gap_s)
-        except NotEnoughSamplesError as err:
-            out[j] = err
+        raw = stamps.tobytes()
+        opts = (e.window_s, e.mode, e.max_gap_s, e.degree, e.min_samples)
+        if prev is not None and prev[0] == raw and prev[1] == opts:
+            bounds = prev[2]
+        else:
+            bounds = _bounds(stamps, stamp_ns, e)
+            prev = (raw, opts, bounds)
+        if isinstance(bounds, NotEnoughSamplesError):
+            out[k] = bounds
             continue
-        # the pilot's rows (eq. 21b) hold the window's: members share both
-        p0, p1 = _pilot_bounds(stamps, stamp_ns, e.window_s, e.mode, i0, i1)
-        known = _known(e._history.var, p0, p1) is not None
-        key = (stamps[p0:p1].tobytes(), i0 - p0, i1 - p0, e.window_s, e.degree, e.mode,
-               e.min_samples, known)
-        groups.setdefault(key, []).append((j, p0, p1))
-    for (_, a0, a1, _, degree, mode, min_samples, known), members in groups.items():
-        j0, p0, p1 = members[0]
-        t_s = (stamp_arrays[j0][p0:p1] - stamp_ns).astype(float) * 1e-9
+        i0, i1, p0, p1 = bounds
+        key = (raw[8 * p0:8 * p1], i0 - p0, i1 - p0, e.window_s, e.degree, e.mode,
+               e.min_samples, _known(h.var, p0, p1) is not None)
+        groups.setdefault(key, []).append((k, p0, p1))
+    # (a group's options are its first estimator's: the key holds them)
+    for (raw_pilot, a0, a1, _, _, _, _, known), members in groups.items():
+        t_s = (np.frombuffer(raw_pilot, np.int64) - stamp_ns).astype(float) * 1e-9
         # (np.array of the equal-shaped windows: np.stack's checks cost more)
-        Rs = np.array([estimators[j]._R[a:b] for j, a, b in members])
-        ts = np.array([estimators[j]._t[a:b] for j, a, b in members])
-        var = np.array([estimators[j]._history.var[a:b] for j, a, b in members]) \
+        Rs = np.array([estimators[k]._R[a:b] for k, a, b in members])
+        ts = np.array([estimators[k]._t[a:b] for k, a, b in members])
+        var = np.array([estimators[k]._history.var[a:b] for k, a, b in members]) \
             if known else None
-        try:
-            fits = _fit_windows(t_s, Rs, ts, 0.0, degree, min_samples, (a0, a1), var)
-        except NotEnoughSamplesError as err:
-            for j, _, _ in members:
-                out[j] = err
-            continue
-        # (the rows of the fit's arrays by iteration: cheaper than indexing each)
-        rows = zip(*fits, strict=True)
-        for j, (p, R, v, acc, omega, alpha, var_k, s2) in zip(
-                (m[0] for m in members), rows, strict=True):
-            e = estimators[j]
-            k = BodyKinematics(stamp_ns, p, R, _continuous_quaternion(R, e._last_q), v,
-                               acc, omega, alpha, a1 - a0, mode, var_k, s2)
-            e._last_q = k.quaternion
-            out[j] = k
+        group = [estimators[k] for k, _, _ in members]
+        kins = _fitted(group, t_s, Rs, ts, var, (a0, a1), stamp_ns)
+        for (k, _, _), kin in zip(members, kins, strict=True):
+            out[k] = kin
+    return out
+
+
+def _bounds(stamps: IntArray, stamp_ns: int, e: KinematicsEstimator
+            ) -> tuple[int, int, int, int] | NotEnoughSamplesError:
+    """``(i0, i1, j0, j1)``: the rows of the window and of its pilot, or why there are none."""
+    try:
+        i0, i1 = _window_bounds(stamps, stamp_ns, e.window_s, e.mode, e.max_gap_s)
+    except NotEnoughSamplesError as err:
+        return err
+    # the pilot's rows (eq. 21b) hold the window's: bodies of one fit share both
+    return (i0, i1, *_pilot_bounds(stamps, stamp_ns, e.window_s, e.mode, i0, i1))
+
+
+def _estimate_in_step(estimators: Sequence[KinematicsEstimator], j: _JointStorage,
+                      stamp_ns: int) -> list[BodyKinematics | NotEnoughSamplesError] | None:
+    """:func:`estimate_many` of the members of ``j`` in step: one fit from views of ``j``.
+
+    Returns:
+        As :func:`estimate_many`; None where the bodies' variances are not all known
+        (the general path then groups them).
+    """
+    e0 = estimators[0]
+    h0 = e0._history
+    stamps = h0.stamps
+    if not len(stamps):
+        return [NotEnoughSamplesError("no poses yet") for _ in estimators]
+    bounds = _bounds(stamps, stamp_ns, e0)
+    if isinstance(bounds, NotEnoughSamplesError):
+        return [bounds] * len(estimators)
+    i0, i1, p0, p1 = bounds
+    c0, c1 = h0._a + p0, h0._a + p1
+    var = j.var[:, c0:c1]
+    if not np.isfinite(var).all():
+        return None
+    t_s = (stamps[p0:p1] - stamp_ns).astype(float) * 1e-9
+    return _fitted(estimators, t_s, j.R[:, c0:c1], j.t[:, c0:c1], var, (i0 - p0, i1 - p0),
+                   stamp_ns)
+
+
+def _fitted(estimators: Sequence[KinematicsEstimator], t_s: FloatArray, Rs: FloatArray,
+            ts: FloatArray, var: FloatArray | None, span: tuple[int, int], stamp_ns: int
+            ) -> list[BodyKinematics | NotEnoughSamplesError]:
+    """The window fits of bodies on the same stamps (:func:`_fit_windows`) as their results.
+
+    Args:
+        estimators: the bodies' estimators (their options are the first one's).
+        t_s: (N,) the pilot samples' offsets from the query (s).
+        Rs: (B, N, 3, 3) orientations.
+        ts: (B, N, 3) positions (m).
+        var: (B, N, 6) pose variances, or None.
+        span: the window's rows among the N.
+        stamp_ns: the query (ns).
+
+    Returns:
+        Per body, its BodyKinematics (the estimator's quaternion sign kept), or the error.
+    """
+    e0 = estimators[0]
+    try:
+        fits = _fit_windows(t_s, Rs, ts, 0.0, e0.degree, e0.min_samples, span, var)
+    except NotEnoughSamplesError as err:
+        return [err] * len(estimators)
+    n, mode = span[1] - span[0], e0.mode
+    qs = _continuous_quaternions(fits[1], [e._last_q for e in estimators])
+    out: list[BodyKinematics | NotEnoughSamplesError] = []
+    # (the rows of the fit's arrays by iteration: cheaper than indexing each)
+    for e, q, (p, R, v, acc, omega, alpha, var_k, s2) in zip(
+            estimators, qs, zip(*fits, strict=True), strict=True):
+        out.append(BodyKinematics(stamp_ns, p, R, q, v, acc, omega, alpha, n, mode, var_k,
+                                  s2))
+        e._last_q = q
     return out
 
 

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import (
+    _markley,
     left_jacobian,
     left_jacobian_coefficients,
     matrix_to_quaternion,
@@ -155,6 +156,28 @@ def _as_matrix(R_or_q: FloatArray) -> FloatArray:
 def _continuous_quaternion(R: FloatArray, previous: FloatArray | None) -> FloatArray:
     """R's unit quaternion (x, y, z, w) of the sign nearest ``previous`` (w >= 0 without)."""
     return matrix_to_quaternion(R, near=previous)
+
+
+def _continuous_quaternions(R: FloatArray, previous: list[FloatArray | None]
+                            ) -> list[FloatArray]:
+    """:func:`_continuous_quaternion` of each of (B, 3, 3) rotations, its own ``previous``.
+
+    (The stack read once as floats: :func:`~calib_ros.core.rotation._markley` per matrix,
+    matrix_to_quaternion's own, which it falls back to for a matrix not orthonormal to
+    1e-13.)
+    """
+    out = []
+    for m, mat, p in zip(R.tolist(), R, previous, strict=True):
+        q = _markley(m)
+        if q is None:
+            out.append(matrix_to_quaternion(mat, near=p))
+            continue
+        if p is not None:
+            p0, p1, p2, p3 = p.tolist()
+            if q[0] * p0 + q[1] * p1 + q[2] * p2 + q[3] * p3 < 0:
+                q = [-v for v in q]
+        out.append(np.array(q))
+    return out
 
 
 __all__ = ["left_jacobian", "left_jacobian_rate"]

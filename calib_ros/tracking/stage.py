@@ -11,10 +11,18 @@ from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
-from calib_ros.tracking.frames import BodyResult, TrackerOptions
-from calib_ros.tracking.kinematics import BodyKinematics, KinematicsEstimator, estimate_many
+from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
+from calib_ros.tracking.kinematics import (
+    BodyKinematics,
+    append_all,
+    estimate_many,
+    joint_estimators,
+)
+
+FloatArray = NDArray[np.float64]
 
 #: Frame stamps kept for the centered-mode query (covers window_s / 2 at up to 2 kHz x 1 s).
 _STAMP_MEMORY = 1024
@@ -33,9 +41,10 @@ class KinematicsStage:
 
     def __init__(self, n_bodies: int, options: TrackerOptions) -> None:
         self.options = options
-        self._estimators = [KinematicsEstimator(window_s=options.window_s,
-                                                degree=options.degree, mode=options.mode)
-                            for _ in range(n_bodies)]
+        # (histories side by side: bodies tracked in the same frames are appended and
+        # fitted as one, append_all and estimate_many)
+        self._estimators = joint_estimators(n_bodies, window_s=options.window_s,
+                                            degree=options.degree, mode=options.mode)
         self._frame_stamps: deque[int] = deque(maxlen=_STAMP_MEMORY)
 
     def reset(self) -> None:
@@ -64,7 +73,18 @@ class KinematicsStage:
         query = self._query_stamp(stamp_ns)
         out = list(fits)
         todo: list[int] = []
-        for k, r in enumerate(fits):
+        # every body tracked, with a covariance: their poses at once where their histories
+        # are in step (append_all), else one by one below
+        every = _every_pose(fits)
+        if every is not None and append_all(self._estimators, stamp_ns, *every):
+            fits_to_append: Sequence[BodyResult] = ()
+            todo = list(range(len(fits))) if query is not None else []
+        else:
+            fits_to_append = fits
+        if query is None and not fits_to_append:
+            out = [_with_kinematics(r, None, f"centered: no frame "
+                                    f"{self.options.window_s / 2:g} s old yet") for r in fits]
+        for k, r in enumerate(fits_to_append):
             est = self._estimators[k]
             if r.tracked:
                 # (a tracked result's pose: a rotation and a finite position, from a fit)
@@ -111,6 +131,20 @@ class KinematicsStage:
             if s <= limit:
                 return s
         return None
+
+
+def _every_pose(fits: Sequence[BodyResult]
+                ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]] | None:
+    """The rotations, positions and covariances of the results, if every one has them."""
+    Rs, ts, covs = [], [], []
+    for r in fits:
+        R, t, c = r.R_world_body, r.t_world_body, r.covariance
+        if r.status != TRACKED or R is None or t is None or c is None:
+            return None
+        Rs.append(R)
+        ts.append(t)
+        covs.append(c)
+    return (Rs, ts, covs) if fits else None
 
 
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:

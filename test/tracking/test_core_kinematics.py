@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -399,3 +400,73 @@ def test_history_ring_buffer_keeps_what_a_bounded_deque_keeps() -> None:
         assert np.array_equal(est._t, np.array([v for _, v in ref]))
     est.clear()
     assert len(est) == 0
+
+
+@pytest.mark.parametrize("mode", ["causal", "centered"])
+def test_stage_of_joint_histories_gives_each_body_its_own_estimate(mode: str) -> None:
+    """The kinematics stage (joint histories appended and fitted at once while the bodies
+    are tracked in the same frames, one by one otherwise: append_all, estimate_many) gives
+    every body what its own estimator gives it: bodies lost for a frame, a covariance
+    missing or not finite, time going back, equal stamps, histories that fill up."""
+    from calib_ros.tracking.frames import BodyResult, TrackerOptions
+    from calib_ros.tracking.stage import KinematicsStage
+
+    rng = np.random.default_rng(23)
+    n_bodies, window_s = 3, 0.25
+    stage = KinematicsStage(n_bodies, TrackerOptions(mode=mode, window_s=window_s))
+    refs = [KinematicsEstimator(window_s=window_s, mode=mode) for _ in range(n_bodies)]
+    frames: deque[int] = deque(maxlen=1024)
+    stamp, n_joint = 0, 0
+    for i in range(900):  # (past the histories' 1024 columns: they fill up and move)
+        step = 33_333_333 if i != 400 else -2 * 10**9  # time goes back once
+        stamp = stamp + step if i != 600 else stamp  # and a stamp repeats once
+        if frames and stamp < frames[-1]:
+            frames.clear()
+        frames.append(stamp)
+        t = stamp * 1e-9
+        fits = []
+        for k in range(n_bodies):
+            lost = (i % 97 == k * 5) or (k == 2 and 200 <= i < 230)
+            R = rotvec_to_matrix([0.4 * np.sin(t + k), 0.2 * t, -0.3 + 0.1 * k])
+            pos = np.array([np.cos(t + k), np.sin(2 * t), 0.1 * k * t]) + \
+                rng.normal(0, 1e-4, 3)
+            cov = np.diag(rng.uniform(1e-9, 2e-8, 6))
+            if i % 131 == k:
+                cov = None
+            elif i % 149 == k:
+                cov[4, 4] = np.inf
+            fits.append(BodyResult(f"b{k}", "lost" if lost else "tracked", "",
+                                   None if lost else R, None if lost else pos, cov, 4))
+        out = stage.step(stamp, fits)
+        joint = stage._estimators[0]._history.joint
+        n_joint += joint is not None and joint.in_step
+        # what each body's own estimator gives
+        query = stamp if mode == "causal" else next(
+            (s for s in reversed(frames) if s <= stamp - int(5e8 * window_s)), None)
+        for k, (r, res) in enumerate(zip(fits, out, strict=True)):
+            e = refs[k]
+            if r.tracked:
+                if len(e) and stamp <= e._stamps[-1]:
+                    e.clear()
+                e.add(stamp, r.R_world_body, r.t_world_body, r.covariance
+                      if r.covariance is not None and np.isfinite(r.covariance).all()
+                      else None)
+                if r.covariance is not None and not np.isfinite(r.covariance).all():
+                    e._history._var[e._history._b - 1] = np.diagonal(r.covariance)
+            kin = res.kinematics
+            if (mode == "causal" and not r.tracked) or query is None:
+                assert kin is None
+                continue
+            try:
+                want = e.estimate(query)
+            except NotEnoughSamplesError as err:
+                assert kin is None and res.kinematics_reason == str(err), (i, k)
+                continue
+            assert kin is not None, (i, k, res.kinematics_reason)
+            for name in ("position", "R", "quaternion", "velocity", "acceleration",
+                         "angular_velocity", "angular_acceleration", "variances",
+                         "residual_variances"):
+                assert np.array_equal(getattr(kin, name), getattr(want, name),
+                                      equal_nan=True), (i, k, name)
+            assert (kin.stamp_ns, kin.n_samples) == (want.stamp_ns, want.n_samples)
+    assert n_joint > 300  # (the joint path did many frames)
