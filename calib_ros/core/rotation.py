@@ -130,15 +130,16 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
 _FEW_ROWS = 8
 
 
-def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]] | None:
+def _rotvecs_to_matrices(rows: list[list[float]]) -> list[float] | None:
     """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
 
     The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
     squares in another order), for the few rows where numpy's per-call cost exceeds the
-    arithmetic; None when a row is not finite (``math.sin`` raises on an infinite angle:
-    numpy then does the stack, NaN for that row as before).
+    arithmetic; the matrices' entries in one flat list, row-major (an array of a flat list
+    costs a third of one of nested lists); None when a row is not finite (``math.sin``
+    raises on an infinite angle: numpy then does the stack, NaN for that row as before).
     """
-    out = []
+    out: list[float] = []
     for x, y, z in rows:
         theta2 = x * x + y * y + z * z
         if not math.isfinite(theta2):
@@ -152,9 +153,9 @@ def _rotvecs_to_matrices(rows: list[list[float]]) -> list[list[list[float]]] | N
             b = 2.0 * half * half
         c = math.cos(theta)
         bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
-        out.append([[bx * x + c, bx * y - az, bx * z + ay],
-                    [by * x + az, by * y + c, by * z - ax],
-                    [bz * x - ay, bz * y + ax, bz * z + c]])
+        out += (bx * x + c, bx * y - az, bx * z + ay,
+                by * x + az, by * y + c, by * z - ax,
+                bz * x - ay, bz * y + ax, bz * z + c)
     return out
 
 

@@ -33,6 +33,7 @@ The window fit is :mod:`calib_ros.tracking.local_poly`, the SO(3) helpers
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import islice
@@ -477,7 +478,7 @@ def append_all(estimators: Sequence[KinematicsEstimator], stamp_ns: int,
     j.st[:, b] = stamp_ns
     j.R[:, b] = Rs
     j.t[:, b] = ts
-    j.var[:, b] = [np.diagonal(c) for c in covariances]
+    j.var[:, b] = [c.diagonal() for c in covariances]
     b += 1
     # the bound (a deque's maxlen) and the horizon of 4 windows (KinematicsEstimator._append)
     if b - a > h0.max_samples:
@@ -708,7 +709,7 @@ def _estimate_in_step(estimators: Sequence[KinematicsEstimator], j: _JointStorag
     i0, i1, p0, p1 = bounds
     c0, c1 = h0._a + p0, h0._a + p1
     var = j.var[:, c0:c1]
-    if not np.isfinite(var).all():
+    if not math.isfinite(var.sum()):  # (a finite sum: every variance is finite)
         return None
     t_s = (stamps[p0:p1] - stamp_ns).astype(float) * 1e-9
     return _fitted(estimators, t_s, j.R[:, c0:c1], j.t[:, c0:c1], var, (i0 - p0, i1 - p0),

@@ -14,8 +14,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import NotEnoughSamplesError
-from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
-from calib_ros.tracking.so3 import _angular_rates_batch, _unwrap_rotvecs
+from calib_ros.core.rotation import (
+    _FEW_ROWS,
+    _rotvecs_to_matrices,
+    matrix_to_rotvec,
+    rotvec_to_matrix,
+)
+from calib_ros.tracking.so3 import _angular_rates_rows, _unwrap_rotvecs
 
 FloatArray = NDArray[np.float64]
 
@@ -169,9 +174,67 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> Floa
     return np.zeros((2, len(tau)))
 
 
-#: Rows (quantity, component) of BodyKinematics.variances in the (2, 3) blocks of a fit:
-#: position, rotation, velocity, acceleration, angular velocity, angular acceleration.
-_VAR_BLOCK, _VAR_TERM = np.array([0, 1, 0, 0, 1, 1]), np.array([0, 0, 1, 2, 1, 2])
+#: Where BodyKinematics.variances (quantity, component) are in a fit's (term, 6) noise
+#: rows: position, rotation, velocity, acceleration, angular velocity, angular
+#: acceleration are terms (value, rate, acceleration) 0, 0, 1, 2, 1, 2 of blocks
+#: (position, rotation) 0, 1, 0, 0, 1, 1; index term x 6 + block x 3 + component.
+_VAR_INDEX = (6 * np.array([0, 0, 1, 2, 1, 2]) + 3 * np.array([0, 1, 0, 0, 1, 1]))[:, None] \
+    + np.arange(3)
+#: A rotation vector none of whose components exceeds this is within 135 degrees
+#: (|phi| <= sqrt(3) max |phi_j|), so not unwrapped (a margin of 1e-9 over rounding).
+_FAR_COMPONENT = 0.75 * np.pi / np.sqrt(3.0) * (1.0 - 1e-9)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Chain:
+    """Every operator of one window fit with its pilot (:func:`_chain`): a function of the stamps.
+
+    Attributes:
+        plan: the window's :class:`_Plan`.
+        G: (2, N) the truncation-bias operators of the rate and the acceleration over the
+            pilot samples (:func:`_bias_operator`).
+        squares: (5, N) the squares of the value, rate and acceleration rows of
+            ``plan.ops`` (zero outside the window) and of G: the poses' variances through
+            them (eq. 21c; the biases' estimates, eq. 21b), one product.
+        gain: (5,) the variances of those five per unit residual variance (``plan.gain``
+            and the row sums of the squares of G).
+    """
+
+    plan: _Plan
+    G: FloatArray
+    squares: FloatArray
+    gain: FloatArray
+
+
+@lru_cache(maxsize=64)
+def _chain(tau_bytes: bytes, start: int, stop: int, degree: int) -> _Chain:
+    """The operators of a window fit and its pilot, cached per stamp pattern.
+
+    At a steady frame rate the offsets of the pilot samples from the query repeat frame
+    after frame (a few patterns: the stamps' rounding), so one lookup per fit replaces the
+    per-frame work of :func:`_plan` and :func:`_bias_operator` (their lookups, the
+    window's bytes) and the squares of their operators (eqs. 21b, 21c).
+
+    Args:
+        tau_bytes: the (N,) float64 offsets (s) of the pilot samples from the query, as
+            bytes (the cache key).
+        start: the window's first row among the pilot samples.
+        stop: one past the window's last row.
+        degree: the window fit's degree.
+
+    Returns:
+        The :class:`_Chain`.
+    """
+    tau = np.frombuffer(tau_bytes, np.float64)
+    plan = _plan(np.ascontiguousarray(tau[start:stop]).tobytes(), degree)
+    G = _bias_operator(tau_bytes, start, stop, degree)
+    squares = np.zeros((5, len(tau)))
+    squares[:3, start:stop] = np.square(plan.ops[:3])
+    squares[3:] = np.square(G)
+    gain = np.concatenate([plan.gain, np.sum(squares[3:], axis=1)])
+    for a in (squares, gain):
+        a.setflags(write=False)
+    return _Chain(plan, G, squares, gain)
 
 
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
@@ -220,8 +283,8 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
             "widen window_s, lower the degree, or wait for more frames")
     p = degree + 1
     tau_all = np.ascontiguousarray(t_s - t_query_s if t_query_s else t_s, dtype=np.float64)
-    tau = np.ascontiguousarray(tau_all[start:stop])
-    plan = _plan(tau.tobytes(), degree)
+    chain = _chain(tau_all.tobytes(), start, stop, degree)
+    plan = chain.plan
     if not plan.h > 0:
         raise NotEnoughSamplesError("all poses in the window have the same stamp")
     # rank < degree + 1 (lstsq's rcond) implies a ratio below 1e-6 for any practical n.
@@ -235,43 +298,46 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
     # R_i R_ref^T: one (3N, 3) @ (3, 3) product per body (not N products of 3 x 3)
     phi = matrix_to_rotvec((Rs.reshape(B, 3 * N, 3) @ R_ref.transpose(0, 2, 1)
                             ).reshape(-1, 3, 3)).reshape(B, N, 3)
-    far = np.einsum("bij,bij->bi", phi, phi).max(axis=1) > (0.75 * np.pi) ** 2
-    for k in np.flatnonzero(far) if far.any() else ():  # rare: > 135 deg from the reference
-        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, N))
-        phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
+    # (|phi| <= sqrt(3) max |phi_j|: the exact test only where that bound exceeds 135 deg)
+    if float(np.abs(phi).max()) > _FAR_COMPONENT:
+        far = np.einsum("bij,bij->bi", phi, phi).max(axis=1) > (0.75 * np.pi) ** 2
+        for k in np.flatnonzero(far):  # rare: > 135 deg from the reference
+            phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, N))
+            phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
     Y_all = np.concatenate([ts, phi], axis=2)  # (B, N, 6)
-    Y = Y_all[:, start:stop]
     # value, rate, acceleration (the kernel-weighted fit, METHODS.md eq. 21) and the
-    # residuals: one product (_Plan.ops)
-    Z = plan.ops @ Y  # (B, k, 6)
+    # residuals: one product (_Plan.ops; the pilot's columns apart: zeros there would
+    # change the sums' rounding)
+    Z = plan.ops @ Y_all[:, start:stop]  # (B, k, 6)
     value, rate, accel = Z[:, 0], Z[:, 1], Z[:, 2]
-    R = rotvec_to_matrix(value[:, 3:]) @ R_ref
-    omega, alpha = _angular_rates_batch(value[:, 3:], rate[:, 3:], accel[:, 3:])
-    # s2 (residual variance) and the rate's and acceleration's squared truncation biases
-    # (eq. 21b: the terms the fit neglects, from the pilot; the residual variance does not
-    # show them), each (B, 6)
+    # the rotation vector's value, rate and acceleration as floats once: the exp map
+    # (rotvec_to_matrix's few rows) and the angular rates of the bodies, written out
+    rot = Z[:, :3, 3:].tolist()  # (B, 3, 3)
+    exp = _rotvecs_to_matrices([r[0] for r in rot]) if B <= _FEW_ROWS else None
+    R = (rotvec_to_matrix(value[:, 3:]) if exp is None else
+         np.array(exp).reshape(B, 3, 3)) @ R_ref
+    omega, alpha = _angular_rates_rows(rot)
+    # s2 (residual variance) and the rate's and acceleration's squared truncation biases,
+    # each (B, 6)
     s2_b2_c2 = np.empty((B, 3, 6))
     if n > p:
         res = Z[:, 3:]
         s2_b2_c2[:, 0] = np.einsum("bij,bij->bj", res, res) / (n - p)
     else:
         s2_b2_c2[:, 0] = np.nan
-    G = _bias_operator(tau_all.tobytes(), start, stop, degree)
-    np.square(G @ Y_all, out=s2_b2_c2[:, 1:])
-    # noise variances of value, rate, acceleration (B, 3, 6) and of the bias estimate
-    # (B, 2, 6), eq. 21c: the poses' own variances through the linear operators, or every
-    # sample's variance the window's s2
-    if sample_var is None:
-        noise = s2_b2_c2[:, :1] * plan.gain[None, :, None]
-        bias_var = s2_b2_c2[:, :1] * np.sum(np.square(G), axis=1)[None, :, None]
-    else:
-        noise = np.einsum("ki,bij->bkj", np.square(plan.ops[:3]), sample_var[:, start:stop])
-        bias_var = np.einsum("ki,bij->bkj", np.square(G), sample_var)
+    # (eq. 21b: the terms the fit neglects, from the pilot; the residual variance does
+    # not show them)
+    bias2 = np.square(chain.G @ Y_all, out=s2_b2_c2[:, 1:])
+    # noise variances of value, rate, acceleration and of the bias estimates (B, 5, 6),
+    # eq. 21c: the poses' own variances through the linear operators, or every sample's
+    # variance the window's s2
+    # (einsum's sums, as before: a matmul would change the rounding)
+    noise = s2_b2_c2[:, :1] * chain.gain[:, None] if sample_var is None else \
+        np.einsum("ki,bij->bkj", chain.squares, sample_var)
     # the bias term: the squared estimate, at least the estimate's own variance (a bias
     # not above its estimate's noise is known only to that size; eq. 21b)
-    np.maximum(s2_b2_c2[:, 1:], bias_var, out=s2_b2_c2[:, 1:])
-    noise[:, 1:] += s2_b2_c2[:, 1:]
-    # in BodyKinematics' rows: (B, block (position / rotation), term, component)
-    blocks = noise.reshape(B, 3, 2, 3).transpose(0, 2, 1, 3)
-    var = blocks[:, _VAR_BLOCK, _VAR_TERM]
+    np.maximum(bias2, noise[:, 3:], out=bias2)
+    noise[:, 1:3] += bias2
+    # in BodyKinematics' rows (quantity, component): one gather of (B, term, block x 3)
+    var = noise.reshape(B, 30)[:, _VAR_INDEX]
     return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2

@@ -13,6 +13,7 @@ frame, R_dot R^T = omega^).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,11 +73,7 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
                          ) -> tuple[FloatArray, FloatArray]:
     """Angular rates of (n, 3) rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
 
-    The coefficients of :func:`left_jacobian` (a, b: series below theta^2 = 1e-6) and of
-    :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4), applied as cross
-    products (phi^ v = phi x v). On Python floats, row by row: the rows are the tracker's
-    bodies (a few), where some twenty numpy calls on (n, 3) arrays cost three times the
-    arithmetic written out.
+    :func:`_angular_rates_rows` of the rows.
 
     Args:
         phi: (n, 3) rotation vectors (rad).
@@ -87,9 +84,31 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
         ``(omega, alpha)``: (n, 3) angular velocities (rad/s) and accelerations
         (rad/s^2), world frame.
     """
-    omega, alpha = [], []
     rows = zip(np.asarray(phi).reshape(-1, 3).tolist(), np.asarray(phi_d).reshape(-1, 3).tolist(),
                np.asarray(phi_dd).reshape(-1, 3).tolist(), strict=True)
+    return _angular_rates_rows(rows)
+
+
+def _angular_rates_rows(rows: Iterable[Sequence[Sequence[float]]]
+                        ) -> tuple[FloatArray, FloatArray]:
+    """:func:`_angular_rates_batch` of rows ``(phi, phi_dot, phi_ddot)`` given as floats.
+
+    The coefficients of :func:`left_jacobian` (a, b: series below theta^2 = 1e-6) and of
+    :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4), applied as cross
+    products (phi^ v = phi x v). On Python floats, row by row: the rows are the tracker's
+    bodies (a few), where some twenty numpy calls on (n, 3) arrays cost three times the
+    arithmetic written out.
+
+    Args:
+        rows: per row, its phi (rad), phi_dot (rad/s) and phi_ddot (rad/s^2), 3 floats
+            each.
+
+    Returns:
+        ``(omega, alpha)``: (n, 3) angular velocities (rad/s) and accelerations
+        (rad/s^2), world frame.
+    """
+    out: list[float] = []  # omega's rows, then alpha's (one array of a flat list)
+    alpha: list[float] = []
     for (x, y, z), (u0, u1, u2), (w0, w1, w2) in rows:
         t2 = x * x + y * y + z * z
         a, b = left_jacobian_coefficients(t2)
@@ -105,11 +124,12 @@ def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
         pd = x * u0 + y * u1 + z * u2
         ka, kb = da * pd, db * pd
         h0, h1, h2 = u1 * c2 - u2 * c1, u2 * c0 - u0 * c2, u0 * c1 - u1 * c0  # phi_dot x c
-        omega.append([u0 + a * c0 + b * e0, u1 + a * c1 + b * e1, u2 + a * c2 + b * e2])
-        alpha.append([w0 + a * f0 + b * g0 + ka * c0 + kb * e0 + rb * h0,
-                      w1 + a * f1 + b * g1 + ka * c1 + kb * e1 + rb * h1,
-                      w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2])
-    return np.array(omega).reshape(-1, 3), np.array(alpha).reshape(-1, 3)
+        out += (u0 + a * c0 + b * e0, u1 + a * c1 + b * e1, u2 + a * c2 + b * e2)
+        alpha += (w0 + a * f0 + b * g0 + ka * c0 + kb * e0 + rb * h0,
+                  w1 + a * f1 + b * g1 + ka * c1 + kb * e1 + rb * h1,
+                  w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2)
+    both = np.array(out + alpha).reshape(2, -1, 3)
+    return both[0], both[1]
 
 
 def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
@@ -166,18 +186,17 @@ def _continuous_quaternions(R: FloatArray, previous: list[FloatArray | None]
     matrix_to_quaternion's own, which it falls back to for a matrix not orthonormal to
     1e-13.)
     """
-    out = []
+    flat: list[float] = []
     for m, mat, p in zip(R.tolist(), R, previous, strict=True):
         q = _markley(m)
         if q is None:
-            out.append(matrix_to_quaternion(mat, near=p))
-            continue
-        if p is not None:
+            q = matrix_to_quaternion(mat, near=p).tolist()
+        elif p is not None:
             p0, p1, p2, p3 = p.tolist()
             if q[0] * p0 + q[1] * p1 + q[2] * p2 + q[3] * p3 < 0:
                 q = [-v for v in q]
-        out.append(np.array(q))
-    return out
+        flat += q
+    return list(np.array(flat).reshape(-1, 4))  # (one array: its rows)
 
 
 __all__ = ["left_jacobian", "left_jacobian_rate"]
