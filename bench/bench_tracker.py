@@ -47,7 +47,7 @@ imported in turn, its own tracker, detections and scene objects), passes alterna
 between them: a pass is some 60 ms, so the load of a shared machine, which changes over
 seconds, weighs nearly alike on both sides of each ratio (printed: the median of the
 per-pass ratios with their quartiles, and the largest difference of the tracked positions,
-m, between the checkouts).
+m, between the checkouts; then the same of the kinematics stage alone).
 """
 
 from __future__ import annotations
@@ -391,23 +391,27 @@ def compare_same_process(codes: list[Path], n_frames: int, rounds: int) -> None:
         tm.detect_fiducials = lambda img, d, _c=cache, **_: _c[(*key[id(img)], d)]
         runs.append((tracker, [int(s) for s in sc.left_stamps_ns[:n_frames]]))
     times: list[list[float]] = [[] for _ in codes]
+    kin_times: list[list[float]] = [[] for _ in codes]  # the kinematics stage alone
     positions: list[list[np.ndarray]] = [[] for _ in codes]
     for r in range(rounds + 1):  # round 0 warms caches
         for j in (range(len(codes)) if r % 2 else range(len(codes))[::-1]):
             tracker, stamps = runs[j]
             tracker.reset()
-            beyond = []
+            beyond, kin = [], []
             for (left, right), stamp in zip(frames, stamps, strict=True):
                 res = tracker.process(stamp + r * 10**10, left, right)
                 t = res.timings
                 beyond.append(t.matching_ms + t.triangulation_ms + t.fitting_ms + t.gate_ms
                               + t.kinematics_ms)
+                kin.append(t.kinematics_ms)
                 if r == 1:
                     positions[j] += [b.t_world_body if b.tracked else np.full(3, np.nan)
                                      for b in res.bodies]
             if r:
                 times[j].append(float(np.median(beyond)))
+                kin_times[j].append(float(np.median(kin)))
     ms = [np.array(v) for v in times]
+    kms = [np.array(v) for v in kin_times]
     print(f"aruco 640x480, 4 bodies x 4 markers, {rounds} passes each in one process, "
           "alternated, ms per frame beyond detection (median per pass; medians over passes):")
     for j, c in enumerate(codes):
@@ -418,6 +422,13 @@ def compare_same_process(codes: list[Path], n_frames: int, rounds: int) -> None:
             line += (f"; this checkout / it: {np.median(q):.3f} (quartiles "
                      f"{np.percentile(q, 25):.3f}-{np.percentile(q, 75):.3f}); tracked "
                      f"positions differ by {diff:.1e} m at most")
+        print(line)
+    for j, c in enumerate(codes):  # the kinematics stage alone (StageTimings.kinematics_ms)
+        line = f"    kinematics stage {c!s:<23} {np.median(kms[j]):.3f}"
+        if j:
+            q = kms[0] / kms[j]
+            line += (f"; this checkout / it: {np.median(q):.3f} (quartiles "
+                     f"{np.percentile(q, 25):.3f}-{np.percentile(q, 75):.3f})")
         print(line)
 
 
