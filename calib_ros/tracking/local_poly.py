@@ -124,7 +124,8 @@ def _plan(tau_bytes: bytes, degree: int) -> _Plan:
 
 
 @lru_cache(maxsize=64)
-def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> FloatArray:
+def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int
+                   ) -> FloatArray | None:
     """Operators of the truncation biases of the window's rate and acceleration (eq. 21b).
 
     The window's fit of degree p reproduces polynomials of degree p exactly; its rate and
@@ -152,9 +153,9 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> Floa
         degree: the window fit's degree p.
 
     Returns:
-        G (2, N): the rate's and the acceleration's bias operators; zero rows when the
-        pilot samples do not determine a degree-(p + 2) fit either (too few or too
-        clustered).
+        G (2, N): the rate's and the acceleration's bias operators; None when the pilot
+        samples do not determine a degree-(p + 2) fit either (too few or too clustered):
+        the bias is then unknown, not zero (the fit gives no derivatives, eq. 21b).
     """
     tau = np.frombuffer(tau_bytes, np.float64)
     win = np.ascontiguousarray(tau[start:stop])
@@ -171,7 +172,7 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int) -> Floa
         G = moments @ coef
         G.setflags(write=False)
         return G
-    return np.zeros((2, len(tau)))
+    return None
 
 
 #: Where BodyKinematics.variances (quantity, component) are in a fit's (term, 6) noise
@@ -192,7 +193,8 @@ class _Chain:
     Attributes:
         plan: the window's :class:`_Plan`.
         G: (2, N) the truncation-bias operators of the rate and the acceleration over the
-            pilot samples (:func:`_bias_operator`).
+            pilot samples (:func:`_bias_operator`); None where the pilot does not
+            determine them.
         squares: (5, N) the squares of the value, rate and acceleration rows of
             ``plan.ops`` (zero outside the window) and of G: the poses' variances through
             them (eq. 21c; the biases' estimates, eq. 21b), one product.
@@ -201,7 +203,7 @@ class _Chain:
     """
 
     plan: _Plan
-    G: FloatArray
+    G: FloatArray | None
     squares: FloatArray
     gain: FloatArray
 
@@ -230,7 +232,8 @@ def _chain(tau_bytes: bytes, start: int, stop: int, degree: int) -> _Chain:
     G = _bias_operator(tau_bytes, start, stop, degree)
     squares = np.zeros((5, len(tau)))
     squares[:3, start:stop] = np.square(plan.ops[:3])
-    squares[3:] = np.square(G)
+    if G is not None:
+        squares[3:] = np.square(G)
     gain = np.concatenate([plan.gain, np.sum(squares[3:], axis=1)])
     for a in (squares, gain):
         a.setflags(write=False)
@@ -292,6 +295,12 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         raise NotEnoughSamplesError(
             f"the {n} stamps in the window do not determine a degree-{degree} polynomial "
             "(too clustered); widen window_s or lower the degree")
+    if chain.G is None:  # eq. 21b: a bias the pilot cannot bound is unknown, not zero
+        raise NotEnoughSamplesError(
+            f"{len(t_s)} poses around the window, {degree + 4} needed to bound a "
+            f"degree-{degree} fit's truncation bias (eq. 21b); wait for more frames or "
+            "widen window_s")
+    G = chain.G
     B, N = len(Rs), len(t_s)
     ref = start + plan.ref
     R_ref = Rs[:, ref]  # (B, 3, 3)
@@ -327,7 +336,7 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         s2_b2_c2[:, 0] = np.nan
     # (eq. 21b: the terms the fit neglects, from the pilot; the residual variance does
     # not show them)
-    bias2 = np.square(chain.G @ Y_all, out=s2_b2_c2[:, 1:])
+    bias2 = np.square(G @ Y_all, out=s2_b2_c2[:, 1:])
     # noise variances of value, rate, acceleration and of the bias estimates (B, 5, 6),
     # eq. 21c: the poses' own variances through the linear operators, or every sample's
     # variance the window's s2

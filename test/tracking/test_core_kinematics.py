@@ -470,3 +470,33 @@ def test_stage_of_joint_histories_gives_each_body_its_own_estimate(mode: str) ->
                                       equal_nan=True), (i, k, name)
             assert (kin.stamp_ns, kin.n_samples) == (want.stamp_ns, want.n_samples)
     assert n_joint > 300  # (the joint path did many frames)
+
+
+def test_live_estimates_start_when_the_pilot_bounds_their_bias() -> None:
+    """METHODS.md eq. 21b at a causal start: no derivatives the pilot cannot bound.
+
+    A quartic motion, noise-free poses of zero variance: every estimate the causal
+    estimator gives errs by its truncation bias alone, which its sigma must hold. With 4
+    or 5 poses the pilot (degree p + 2 = 4, one residual degree of freedom) is not
+    determined; the bias was then taken as zero and the acceleration sigma was 0 against
+    an error of c4 tau^2 terms. Now the first estimate comes with the sixth pose.
+    """
+    c3, c4, dt = 0.4, -2.0, 1.0 / 30.0
+    k = KinematicsEstimator(window_s=0.25, degree=2, mode="causal")
+    first = None
+    for j in range(12):
+        tj = j * dt
+        k.add(round(tj * 1e9), np.eye(3), np.array([c3 * tj**3 + c4 * tj**4, 0.0, 0.0]),
+              covariance=np.zeros((6, 6)))
+        try:
+            est = k.estimate()
+        except NotEnoughSamplesError as e:
+            assert first is None, f"estimate refused after one was given: {e}"
+            continue
+        first = j if first is None else first
+        sig = np.sqrt(est.variances)
+        err_v = est.velocity[0] - (3 * c3 * tj**2 + 4 * c4 * tj**3)
+        err_a = est.acceleration[0] - (6 * c3 * tj + 12 * c4 * tj**2)
+        assert abs(err_v) <= sig[2, 0] * (1 + 1e-6) + 1e-12, (j, err_v, sig[2, 0])
+        assert abs(err_a) <= sig[3, 0] * (1 + 1e-6) + 1e-12, (j, err_a, sig[3, 0])
+    assert first == 5
