@@ -275,7 +275,9 @@ def test_causal_twist_and_accel_come_with_each_pose_after_warmup(
     for body in BODIES:
         q = [_stamp(t) for t in causal.out.twist[body]]
         poses = [_stamp(p) for p in causal.out.pose[body]]
-        assert q == poses[len(poses) - len(q):] and len(q) >= 26  # no delay: the same frames
+        # no delay: the same frames, from the sixth pose on (the pilot of eq. 21b bounds the
+        # bias of a degree-2 fit from degree + 4 poses)
+        assert q == poses[len(poses) - len(q):] and len(q) >= 25
     _check_kinematics(causal, truth, "causal")
 
 
