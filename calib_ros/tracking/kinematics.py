@@ -173,7 +173,8 @@ class KinematicsEstimator:
         window_s: window length (s); 0.2 to 0.4 s suits 30 Hz tracking of human motion.
         degree: polynomial degree (2: velocity and acceleration; 3: less bias, more noise).
         mode: ``causal`` (live, no delay) or ``centered`` (delay window_s / 2).
-        min_samples: poses needed in a window (default degree + 2).
+        min_samples: poses needed in a window (default degree + 2; the bias bound of
+            METHODS.md eq. 21b needs degree + 4 poses within its pilot span besides).
         max_gap_s: refuse an estimate when no pose lies within this time of the query
             (a lost body is reported, not extrapolated); default window_s / 4.
         max_samples: bound of the history (poses older than 4 window_s are dropped too,
