@@ -586,13 +586,14 @@ class BatchReprojection:
         # (the ufuncs' and arrays' own reductions: cheaper than np.sum's, np.any's wrappers)
         rss = np.add.reduce(r2 * inlier, axis=1)
         stable = ~(real & (inlier != (r2 <= r2_max))).any(axis=1)
-        # at most a quarter of a body's observations rejected (else: the robust path), and
-        # a pose (with its inset) that the observations determine
-        ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & determined(H)
         # the pose block of the inverse: beta and gamma marginalized out (every body's H
         # was solved above, so each is invertible; one inverse of the stack, the others
         # then NaN)
         H_inv = np.linalg.inv(H)
+        # at most a quarter of a body's observations rejected (else: the robust path), and
+        # a pose (with its inset) that the observations determine
+        ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & \
+            _gram_determined(H, H_inv)
         cov = H_inv[:, :6, :6] * s2[:, None, None]
         if not ok.all():
             cov[~ok] = np.nan
@@ -604,6 +605,35 @@ class BatchReprojection:
         return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
                           inlier[slot], beta[:, 0], beta[:, 1])
+
+
+def _gram_determined(H: FloatArray, H_inv: FloatArray) -> BoolArray:
+    """:func:`calib_ros.core.information.determined` of normal matrices, mostly without eigenvalues.
+
+    ``H`` is a computed J^T J plus a non-negative diagonal prior (a Gram matrix: its
+    eigenvalues are those of a positive semi-definite matrix to within gamma_n tr(H),
+    gamma_n = n eps ~ 1e-14 for n = 4Q observation rows), ``H_inv`` its computed
+    inverse. For a symmetric matrix every |eigenvalue| lies in [1 / ||H^-1||_F, ||H||_F],
+    so ||H||_F ||H^-1||_F < 1e10 bounds the condition number by 1e10 (the inverse's own
+    error, cond eps ~ 1e-6, is then far inside the margin to determined's 1e12) and every
+    eigenvalue away from zero by more than gamma_n tr(H) <= gamma_n sqrt(n) ||H||_F: none
+    is negative, and determined's answer is True. The matrices without that certificate
+    (or not finite: their norms are not finite) get determined's own test. The same
+    answers, without an eigendecomposition of the stack on every frame.
+
+    Args:
+        H: (B, n, n) normal matrices of the fit.
+        H_inv: (B, n, n) their inverses (``np.linalg.inv``).
+
+    Returns:
+        (B,) determined(H).
+    """
+    # (einsum: the Frobenius norms squared, one call each)
+    sure: BoolArray = np.einsum("bij,bij->b", H, H) * np.einsum("bij,bij->b", H_inv, H_inv) \
+        < 1e20
+    if sure.all():
+        return sure
+    return determined(H)
 
 
 def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,

@@ -285,11 +285,17 @@ class BatchedFiducials:
         out: dict[int, BodyResult] = {}
         dof = fit.dof
         chi_max = np.array([self._chi2_max(int(d)) if d > 0 else np.inf for d in dof.tolist()])
-        # the largest position sigma (rotation-invariant: the left frame's will do)
-        sig = np.sqrt(np.linalg.eigvalsh(np.where(fit.consistent[:, None, None],
-                                                  fit.covariance[:, :3, :3], 1.0))[:, 2])
-        ok = fit.consistent & (fit.chi2 <= chi_max) & np.isfinite(sig) & \
-            (sig <= o.max_position_sigma_m)
+        # the largest position sigma bounded (rotation-invariant: the left frame's will do):
+        # the largest eigenvalue is at most the trace (a covariance: positive definite),
+        # so a trace inside the bound (less a margin for rounding) decides without the
+        # eigenvalues; the others are decided by them
+        ok = fit.consistent & (fit.chi2 <= chi_max)
+        pos = fit.covariance[:, :3, :3]
+        sure = np.einsum("bii->b", pos) <= (1.0 - 1e-9) * o.max_position_sigma_m**2
+        if (sure != fit.consistent).any():
+            sig = np.sqrt(np.linalg.eigvalsh(np.where(fit.consistent[:, None, None], pos,
+                                                      1.0))[:, 2])
+            ok &= np.isfinite(sig) & (sig <= o.max_position_sigma_m)
         R_w, t_w, cov = fit.R, fit.t, fit.covariance
         if o.world is not None:
             Bw = np.zeros((6, 6))
