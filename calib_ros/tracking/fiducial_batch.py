@@ -13,6 +13,7 @@ results.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -136,16 +137,60 @@ class PixelNoise:
         return self.s2
 
 
-def _corner_centre_rows(n: FloatArray, A: FloatArray, M: int
-                        ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """The corners and centres of :meth:`BatchedFiducials._undistorted`'s rows (views).
+@dataclass(frozen=True, slots=True, eq=False)
+class FramePoints:
+    """Every fiducial point of a frame, undistorted once (:meth:`BatchedFiducials._undistorted`).
 
-    Returns:
-        (M, 4, 2) corners, (M, 4, 2, 2) their lens Jacobians, (M, 2) centres, (M, 2, 2)
-        theirs.
+    Rows: per (dictionary, side) block (left blocks first), the 4M corners of its M
+    markers (marker i's corner j at row 4 i + j of the block) then their M centres.
+
+    Attributes:
+        uv: (P, 2) the pixels (corners as detected, centres for the camera's lens).
+        n: (P, 2) undistorted normalized points (:meth:`BatchReprojection.observations`).
+        A: (P, 2, 2) their lens Jacobians (px).
+        first: (dictionary, side 0/1) -> the block's first row.
     """
-    return (n[:4 * M].reshape(M, 4, 2), A[:4 * M].reshape(M, 4, 2, 2), n[4 * M:],
-            A[4 * M:])
+
+    uv: FloatArray
+    n: FloatArray
+    A: FloatArray
+    first: dict[tuple[str, int], int]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Observations:
+    """Which rows of a frame's :class:`FramePoints` the batched fit observes, and whose.
+
+    The same for every frame with the same markers seen and the same bodies started
+    (:meth:`BatchedFiducials._observation_pattern`, kept per pattern): left rows first,
+    only the bodies fitted.
+
+    Attributes:
+        rows: (P,) rows of the observations.
+        centre_rows: (P,) per corner its marker's centre row (the inward direction), per
+            centre its own row (no direction).
+        model: (P, 3) model points (body frame, m).
+        body: (P,) index of the observation's body among ``ks``.
+        pid: (P,) its point id (4 id + j for corner j, the id for a centre).
+        n_left: observations of the left camera.
+        ks: (J,) the bodies fitted (4 observations or more and a start).
+        corners: (J,) which of them are observed by their corners.
+        bias2: (J,) their bias floor b^2 in the fit's noise (px^2).
+    """
+
+    rows: IntArray
+    centre_rows: IntArray
+    model: FloatArray
+    body: IntArray
+    pid: IntArray
+    n_left: int
+    ks: IntArray
+    corners: BoolArray
+    bias2: FloatArray
+
+
+#: Observation patterns kept at most (a frame's markers seen and bodies started).
+_PATTERNS = 64
 
 
 class BatchedFiducials:
@@ -216,11 +261,10 @@ class BatchedFiducials:
         self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
         self._focal_px = 0.5 * (self.left.fx + self.left.fy)
         self._prev_pose = [None] * len(self.bodies)
+        self._patterns: dict[tuple[bytes, ...], _Observations] = {}
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                   centers: dict[tuple[str, int], FloatArray],
-                   und: dict[tuple[str, int], tuple[FloatArray, FloatArray]],
-                   kabsch: _KabschStarts | None,
+                   und: FramePoints, kabsch: _KabschStarts | None,
                    pred: tuple[FloatArray, FloatArray, BoolArray]) -> dict[int, BodyResult]:
         """The reprojection ML pose of every fiducial body, all at once.
 
@@ -232,9 +276,7 @@ class BatchedFiducials:
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
-            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
-            und: per (dictionary, side), their corners and centres undistorted
-                (:meth:`_undistorted`).
+            und: their corners and centres undistorted (:meth:`_undistorted`).
             kabsch: the bodies that get a Kabsch start and the frame's triangulated points
                 on demand (:meth:`_batch_starts`); None when no body can have one.
             pred: the predicted starts (:meth:`_predicted_starts`).
@@ -243,43 +285,40 @@ class BatchedFiducials:
             Body index -> tracked BodyResult (world frame), for the consistent bodies only.
         """
         o = self.options
-        nb = len(self.bodies)
         R0, t0, has_start = self._batch_starts(kabsch, pred)
         if not has_start.any():
             return {}
-        models, uvs, inward, sides, owners, pids, ns, As = self._batch_observations(
-            fid, centers, has_start, und)
-        if not owners:
-            return {}
-        obs_owner = np.concatenate(owners)
-        n_obs = np.bincount(obs_owner, minlength=nb)
-        ks = np.flatnonzero(has_start & (n_obs >= 4))
+        # which rows are observed, and whose: the same frame after frame (kept per pattern)
+        key = (has_start.tobytes(), *(det.ids.tobytes() for dets in fid.values()
+                                      for det in dets))
+        pattern = self._patterns.get(key)
+        if pattern is None:
+            if len(self._patterns) >= _PATTERNS:
+                self._patterns.clear()
+            pattern = self._patterns[key] = self._observation_pattern(fid, has_start, und)
+        ks = pattern.ks
         if not len(ks):
             return {}
-        slot = np.full(nb, -1, np.int64)
-        slot[ks] = np.arange(len(ks))
-        obs_body = slot[obs_owner]
-        right = np.concatenate(sides)
-        model_p, uv_p = np.concatenate(models), np.concatenate(uvs)
-        inward_p, out_pid = np.concatenate(inward), np.concatenate(pids)
-        n_p, A_p = np.concatenate(ns), np.concatenate(As)
-        n_left = int(np.count_nonzero(right == 0))
-        # left rows, then right; every observation's body fitted and the blocks already in
-        # that order (one dictionary): the arrays as they are (the same rows)
-        if not (obs_body.min() >= 0 and right[:n_left].max(initial=0) == 0):
-            order = np.flatnonzero(obs_body >= 0)
-            order = order[np.argsort(right[order], kind="stable")]
-            obs_body, model_p, uv_p = obs_body[order], model_p[order], uv_p[order]
-            n_p, A_p = n_p[order], A_p[order]
-            inward_p, out_pid = inward_p[order], out_pid[order]
-            n_left = int(np.count_nonzero(right[order] == 0))
+        obs_body, out_pid, n_left = pattern.body, pattern.pid, pattern.n_left
+        rows = pattern.rows
+        # (np.take: the same rows, cheaper than fancy indexing)
+        uv_p, n_p, A_p = (np.take(a, rows, axis=0) for a in (und.uv, und.n, und.A))
+        # unit image directions from each corner towards its marker's centre (zero for
+        # centres: their own row); np.linalg.norm's own arithmetic, without its dispatch
+        inward_p = np.take(und.uv, pattern.centre_rows, axis=0) - uv_p
+        inward_p /= np.maximum(np.sqrt(np.add.reduce(inward_p * inward_p, axis=1,
+                                                     keepdims=True)), 1e-9)
+        model_p = pattern.model
         s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
-        s2_b = np.where(self._obs_corners[ks], s2, self._sigma2) + self._bias2[ks]
+        corners_k = pattern.corners
+        s2_b = np.where(corners_k, s2, self._sigma2) + pattern.bias2
+        if len(ks) < len(self.bodies):  # (every body fitted: the arrays as they are)
+            R0, t0 = R0[ks], t0[ks]
         assert self._batch is not None
-        fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0[ks], t0[ks],
+        fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0, t0,
                               s2=s2_b, r2_unit=self._r2_unit, undistorted=(n_p, A_p))
         t_gate = self.clock()
-        self._update_corner_noise(fit, s2_b, self._obs_corners[ks])
+        self._update_corner_noise(fit, s2_b, corners_k)
         seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
         seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
         out: dict[int, BodyResult] = {}
@@ -321,8 +360,7 @@ class BatchedFiducials:
         return out
 
     def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                     centers: dict[tuple[str, int], FloatArray]
-                     ) -> dict[tuple[str, int], tuple[FloatArray, FloatArray]]:
+                     centers: dict[tuple[str, int], FloatArray]) -> FramePoints:
         """Every fiducial point of the frame undistorted once (both uses read it).
 
         The epipolar screen (marker centres or corners matched in both cameras) and the
@@ -333,21 +371,21 @@ class BatchedFiducials:
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
 
         Returns:
-            Per (dictionary, side), :meth:`BatchReprojection.observations` of the 4M
-            corners (marker i's corner j at row 4 i + j) then the M centres.
+            The points, :meth:`BatchReprojection.observations` of them and the first row
+            of each (dictionary, side) block (:class:`FramePoints`).
         """
         assert self._batch is not None
         keys = [(d, side) for side in (0, 1) for d in fid]  # left blocks, then right
         blocks = [(fid[d][side].corners.reshape(-1, 2), centers[(d, side)]) for d, side in keys]
-        sizes = [len(c) + len(m) for c, m in blocks]
-        n_left = sum(sizes[:len(fid)])
-        n, A = self._batch.observations(np.concatenate([x for b in blocks for x in b]), n_left)
-        out = {}
-        first = 0
-        for key, size in zip(keys, sizes, strict=True):
-            out[key] = (n[first:first + size], A[first:first + size])
-            first += size
-        return out
+        first = {}
+        at = 0
+        for key, (c, m) in zip(keys, blocks, strict=True):
+            first[key] = at
+            at += len(c) + len(m)
+        n_left = first[keys[len(fid)]] if len(keys) > len(fid) else at
+        uv = np.concatenate([x for b in blocks for x in b])
+        n, A = self._batch.observations(uv, n_left)
+        return FramePoints(uv, n, A, first)
 
     def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
         """Keep body ``k``'s tracked pose (left camera frame) as a start for later frames.
@@ -442,9 +480,9 @@ class BatchedFiducials:
             the starts, (B,) which bodies have one.
         """
         o = self.options
+        if kabsch is None:  # (the predictions themselves: made for this frame, not kept)
+            return pred
         R0, t0, has_start = (a.copy() for a in pred)
-        if kabsch is None:
-            return R0, t0, has_start
         need, tri = kabsch
         X, body_of, pid = tri()
         rows = np.flatnonzero(np.append(need, False)[body_of])  # body_of -1 picks False
@@ -468,32 +506,27 @@ class BatchedFiducials:
         has_start[kg] = True
         return R0, t0, has_start
 
-    def _batch_observations(
+    def _observation_pattern(
             self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-            centers: dict[tuple[str, int], FloatArray], has_start: BoolArray,
-            und: dict[tuple[str, int], tuple[FloatArray, FloatArray]]
-    ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[IntArray],
-               list[IntArray], list[IntArray], list[FloatArray], list[FloatArray]]:
-        """Every image point, in either camera, of the bodies that have a start.
+            has_start: BoolArray, und: FramePoints) -> _Observations:
+        """Every image point, in either camera, of the bodies that are fitted.
+
+        A body is fitted when it has a start and 4 observations or more; its corners are
+        observed, or its marker centres (:attr:`TrackerOptions.fiducial_observations`).
+        Depends on the markers seen and the bodies started only (kept per pattern by
+        :meth:`_fit_batch`).
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
-            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
             has_start: (B,) which bodies have a start pose.
-            und: per (dictionary, side), the detections' points undistorted once for the
-                frame (:meth:`_undistorted`).
+            und: the frame's points (:meth:`_undistorted`; only its block rows are read).
 
         Returns:
-            ``(models, uvs, inward, sides, owners, pids, ns, As)``, lists of blocks: model
-            points (body frame, m), pixels, unit inward directions of corners (zero for
-            centres), camera (0 left, 1 right), owning body and point id of each
-            observation, and its undistorted point and lens Jacobian.
+            The observed rows, left camera first, with their bodies and model points.
         """
+        rows: list[IntArray] = []
+        centre_rows: list[IntArray] = []
         models: list[FloatArray] = []
-        ns: list[FloatArray] = []
-        As: list[FloatArray] = []
-        uvs: list[FloatArray] = []
-        inward: list[FloatArray] = []
         sides: list[IntArray] = []
         owners: list[IntArray] = []
         pids: list[IntArray] = []
@@ -501,48 +534,51 @@ class BatchedFiducials:
         for d, dets in fid.items():
             owner, corner_tab, centre_tab = self._fid_tab[d]
             for side, det in enumerate(dets):
-                if not len(det):
+                M = len(det)
+                idx = np.flatnonzero(started[owner[det.ids]]) if M else np.zeros(0, np.int64)
+                if not len(idx):
                     continue
-                own = owner[det.ids]
-                sel = started[own]
-                every = bool(sel.all())  # (then the arrays as they are: the same rows)
-                if not every and not sel.any():
-                    continue
-                if not every:
-                    own = own[sel]
-                ids = det.ids if every else det.ids[sel]
-                centres = centers[(d, side)] if every else centers[(d, side)][sel]
-                corners = det.corners if every else det.corners[sel]
-                n_c, A_c, n_m, A_m = _corner_centre_rows(*und[(d, side)], len(det))
-                if not every:
-                    n_c, A_c, n_m, A_m = n_c[sel], A_c[sel], n_m[sel], A_m[sel]
+                ids, own = det.ids[idx], owner[det.ids[idx]]
+                at = und.first[(d, side)]
                 use_c = self._obs_corners[own]
-                all_c = bool(use_c.all())
-                if all_c or use_c.any():
-                    c = corners if all_c else corners[use_c]  # (m, 4, 2)
-                    ns.append((n_c if all_c else n_c[use_c]).reshape(-1, 2))
-                    As.append((A_c if all_c else A_c[use_c]).reshape(-1, 2, 2))
-                    idc = ids if all_c else ids[use_c]
-                    dirs = (centres if all_c else centres[use_c])[:, None, :] - c
-                    # np.linalg.norm's own arithmetic, without its dispatch
-                    dirs /= np.maximum(np.sqrt(np.add.reduce(dirs * dirs, axis=2,
-                                                             keepdims=True)), 1e-9)
-                    models.append(corner_tab[idc].reshape(-1, 3))
-                    uvs.append(c.reshape(-1, 2))
-                    inward.append(dirs.reshape(-1, 2))
-                    owners.append(np.repeat(own if all_c else own[use_c], 4))
-                    pids.append((4 * idc[:, None] + _ARANGE4).reshape(-1))
-                    sides.append(np.full(4 * len(idc), side))
-                if not all_c:
-                    ns.append(n_m[~use_c])
-                    As.append(A_m[~use_c])
+                ic, im = idx[use_c], idx[~use_c]
+                if len(ic):  # corner j of marker i: row 4 i + j; its centre: row 4 M + i
+                    rows.append((at + 4 * ic[:, None] + _ARANGE4).reshape(-1))
+                    centre_rows.append(np.repeat(at + 4 * M + ic, 4))
+                    models.append(corner_tab[ids[use_c]].reshape(-1, 3))
+                    owners.append(np.repeat(own[use_c], 4))
+                    pids.append((4 * ids[use_c][:, None] + _ARANGE4).reshape(-1))
+                    sides.append(np.full(4 * len(ic), side))
+                if len(im):
+                    rows.append(at + 4 * M + im)
+                    centre_rows.append(at + 4 * M + im)
                     models.append(centre_tab[ids[~use_c]])
-                    uvs.append(centres[~use_c])
-                    inward.append(np.zeros((int((~use_c).sum()), 2)))
                     owners.append(own[~use_c])
                     pids.append(ids[~use_c])
-                    sides.append(np.full(int((~use_c).sum()), side))
-        return models, uvs, inward, sides, owners, pids, ns, As
+                    sides.append(np.full(len(im), side))
+        if not owners:
+            return _Observations(*(np.zeros(0, np.int64),) * 2, np.zeros((0, 3)),
+                                 *(np.zeros(0, np.int64),) * 2, 0, np.zeros(0, np.int64),
+                                 np.zeros(0, bool), np.zeros(0))
+        obs_owner = np.concatenate(owners)
+        nb = len(self.bodies)
+        ks = np.flatnonzero(has_start & (np.bincount(obs_owner, minlength=nb) >= 4))
+        slot = np.full(nb, -1, np.int64)
+        slot[ks] = np.arange(len(ks))
+        obs_body = slot[obs_owner]
+        right = np.concatenate(sides)
+        # the fitted bodies' observations, left rows then right (stable)
+        order = np.flatnonzero(obs_body >= 0)
+        order = order[np.argsort(right[order], kind="stable")]
+        out = _Observations(np.concatenate(rows)[order], np.concatenate(centre_rows)[order],
+                            np.concatenate(models)[order], obs_body[order],
+                            np.concatenate(pids)[order],
+                            int(np.count_nonzero(right[order] == 0)), ks,
+                            self._obs_corners[ks], self._bias2[ks])
+        for a in (out.rows, out.centre_rows, out.model, out.body, out.pid, out.ks,
+                  out.corners, out.bias2):
+            a.setflags(write=False)
+        return out
 
     def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
                              ) -> None:
@@ -591,4 +627,4 @@ class BatchedFiducials:
         return v
 
 
-__all__ = ["BatchedFiducials", "PixelNoise", "forgetting_mean"]
+__all__ = ["BatchedFiducials", "FramePoints", "PixelNoise", "forgetting_mean"]

@@ -53,6 +53,7 @@ from __future__ import annotations
 import operator
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,7 +68,7 @@ from calib_ros.tracking.bodies import (
     dot_distance_separation,
     marker_corners,
 )
-from calib_ros.tracking.fiducial_batch import BatchedFiducials, PixelNoise
+from calib_ros.tracking.fiducial_batch import _PATTERNS, BatchedFiducials, FramePoints, PixelNoise
 from calib_ros.tracking.frames import (
     DEFAULT_FRAME_ID,
     FIDUCIAL_OBSERVATIONS,
@@ -103,14 +104,6 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
-def _rows(und: dict[tuple[str, int], tuple[FloatArray, FloatArray]], d: str,
-          rows_l: IntArray, rows_r: IntArray
-          ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Rows of dictionary ``d``'s undistorted points: left n, A, right n, A."""
-    (n_l, A_l), (n_r, A_r) = und[(d, 0)], und[(d, 1)]
-    return n_l[rows_l], A_l[rows_l], n_r[rows_r], A_r[rows_r]
-
-
 class _CloudTally:
     """What a frame's triangulation counted (set when the lazy cloud is computed)."""
 
@@ -119,6 +112,34 @@ class _CloudTally:
     def __init__(self) -> None:
         self.rejected = 0
         self.unlabelled = 0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Matches:
+    """One dictionary's markers matched by id between the images (``Tracker._match_ids``).
+
+    The same for every frame with the same marker ids in each image (kept per pattern).
+
+    Attributes:
+        rows_left: (N,) rows of the matched points in the left image's block of corners
+            then centres (corner j of marker i at 4 i + j, its centre at 4 M + i).
+        rows_right: (N,) the same in the right image's block.
+        body: (N,) body index of each point.
+        pid: (N,) model point id (4 id + j for a corner, the marker id for a centre).
+        only_left: markers of a body seen in the left image only.
+        only_right: in the right image only.
+        unknown: markers of no body.
+        one_camera: (body index, "id (side)") of each marker seen in one image only.
+    """
+
+    rows_left: IntArray
+    rows_right: IntArray
+    body: IntArray
+    pid: IntArray
+    only_left: int
+    only_right: int
+    unknown: int
+    one_camera: tuple[tuple[int, str], ...]
 
 
 class _Points:
@@ -234,6 +255,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
             for mid in b.marker_ids:
                 self._fid_owner[(b.dictionary, mid)] = k
         self._row_of = [{int(p): i for i, p in enumerate(b.point_ids)} for b in self.bodies]
+        self._matches: dict[tuple[str, bytes, bytes], _Matches] = {}  # (_match_fiducials)
         # The rig's constant matrices once, not per frame (triangulate_stereo's bits).
         self._triangulator = stereo_triangulator(left, right, self.R, self.T)
         baseline = float(np.linalg.norm(self.T))
@@ -356,7 +378,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2,
                                           tally))
         n_rejected = 0 if sse is None else \
-            int(np.count_nonzero(~(sse <= self._k2 * (s2 + self._screen_b2[body_of]))))
+            int(np.count_nonzero(~(sse <= self._k2 * (s2 + np.take(self._screen_b2, body_of)))))
         # (a body without a predicted start and without 3 matched points, e.g. out of
         # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
         kabsch = None if pred is None else self._kabsch_bodies(pred[2], body_of)
@@ -369,7 +391,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         fits: list[tuple[int, BodyResult]] = []
         self._gate_s = 0.0
         fast = {} if pred is None or und is None else self._fit_batch(
-            fid, centers, und, None if kabsch is None else
+            fid, und, None if kabsch is None else
             (kabsch, lambda: operator.itemgetter(0, 2, 3)(cloud.get())), pred)
         for k, b in enumerate(self.bodies):
             r_fast = fast.get(k)
@@ -425,16 +447,15 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._keep_pose(k, stamp_ns, self._R_wl.T @ R, self._R_wl.T @ (t - self._t_wl))
 
     def _match_fiducials(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                         centers: dict[tuple[str, int], FloatArray],
-                         und: dict[tuple[str, int], tuple[FloatArray, FloatArray]] | None,
+                         centers: dict[tuple[str, int], FloatArray], und: FramePoints | None,
                          acc: _Points, one_camera: dict[int, list[str]]) -> tuple[int, ...]:
         """Match the fiducials of both images by id and add their points to ``acc``.
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
             centers: per (dictionary, side 0/1), the marker centres of those detections (px).
-            und: per (dictionary, side), their corners and centres undistorted
-                (``BatchedFiducials._undistorted``), or None.
+            und: their corners and centres undistorted (``BatchedFiducials._undistorted``),
+                or None.
             acc: the frame's point accumulator (appended to).
             one_camera: body index -> markers seen in one camera only (filled in).
 
@@ -444,60 +465,88 @@ class Tracker(BatchedFiducials, PerBodyFits):
         """
         n_l = n_r = only_l = only_r = unknown = 0
         for d, (L, R) in fid.items():
+            key = (d, L.ids.tobytes(), R.ids.tobytes())
+            m = self._matches.get(key)
+            if m is None:  # (the same markers frame after frame: matched once)
+                if len(self._matches) >= _PATTERNS:
+                    self._matches.clear()
+                m = self._matches[key] = self._match_ids(d, L, R)
             n_l += len(L)
             n_r += len(R)
-            ids_l, ids_r = set(L.ids.tolist()), set(R.ids.tolist())
-            for side, only in (("left", ids_l - ids_r), ("right", ids_r - ids_l)):
-                for mid in sorted(only):
-                    k = self._fid_owner.get((d, mid))
-                    if k is None:
-                        unknown += 1
-                        continue
-                    one_camera.setdefault(k, []).append(f"{mid} ({side})")
-                    if side == "left":
-                        only_l += 1
-                    else:
-                        only_r += 1
-            unknown += sum(1 for mid in ids_l & ids_r if (d, mid) not in self._fid_owner)
-            both = np.array(sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner),
-                            np.int64)
-            if not len(both):
+            only_l += m.only_left
+            only_r += m.only_right
+            unknown += m.unknown
+            for k, label in m.one_camera:
+                one_camera.setdefault(k, []).append(label)
+            if not len(m.pid):
                 continue
-            il = np.searchsorted(L.ids, both)
-            ir = np.searchsorted(R.ids, both)
-            owner = self._fid_tab[d][0][both]
-            corner = self._point_corners[owner]
-            if not corner.any():  # every marker at its centre: one point each
-                acc.add(centers[(d, 0)][il], centers[(d, 1)][ir], owner, both,
-                        und=None if und is None else
-                        _rows(und, d, 4 * len(L) + il, 4 * len(R) + ir))
-                continue
-            # corners (4 points) or the centre (1 point) per marker, in id order
-            n = np.where(corner, 4, 1)
-            first = np.concatenate([[0], np.cumsum(n)[:-1]])
-            uv_l = np.empty((int(n.sum()), 2))
-            uv_r = np.empty_like(uv_l)
-            pid = np.empty(len(uv_l), np.int64)
-            c_rows = (first[corner, None] + np.arange(4)).reshape(-1)
-            uv_l[c_rows] = L.corners[il[corner]].reshape(-1, 2)
-            uv_r[c_rows] = R.corners[ir[corner]].reshape(-1, 2)
-            pid[c_rows] = (4 * both[corner, None] + np.arange(4)).reshape(-1)
-            m_rows = first[~corner]
-            uv_l[m_rows] = centers[(d, 0)][il[~corner]]
-            uv_r[m_rows] = centers[(d, 1)][ir[~corner]]
-            pid[m_rows] = both[~corner]
             if und is None:
-                acc.add(uv_l, uv_r, np.repeat(owner, n), pid)
+                uv_l = np.concatenate([L.corners.reshape(-1, 2), centers[(d, 0)]])[m.rows_left]
+                uv_r = np.concatenate([R.corners.reshape(-1, 2), centers[(d, 1)]])[m.rows_right]
+                acc.add(uv_l, uv_r, m.body, m.pid)
                 continue
-            # the same rows of the undistorted corners (4 i + j) and centres (4 M + i)
-            src_l = np.empty(len(uv_l), np.int64)
-            src_r = np.empty(len(uv_l), np.int64)
-            src_l[c_rows] = (4 * il[corner, None] + np.arange(4)).reshape(-1)
-            src_r[c_rows] = (4 * ir[corner, None] + np.arange(4)).reshape(-1)
-            src_l[m_rows] = 4 * len(L) + il[~corner]
-            src_r[m_rows] = 4 * len(R) + ir[~corner]
-            acc.add(uv_l, uv_r, np.repeat(owner, n), pid, und=_rows(und, d, src_l, src_r))
+            # both images' rows in one gather each (np.take: cheaper than fancy indexing)
+            N = len(m.pid)
+            rows = np.concatenate([m.rows_left + und.first[(d, 0)],
+                                   m.rows_right + und.first[(d, 1)]])
+            uv, n, A = (np.take(a, rows, axis=0) for a in (und.uv, und.n, und.A))
+            acc.add(uv[:N], uv[N:], m.body, m.pid, und=(n[:N], A[:N], n[N:], A[N:]))
         return n_l, n_r, only_l, only_r, unknown
+
+    def _match_ids(self, d: str, L: FiducialDetections, R: FiducialDetections) -> _Matches:
+        """Dictionary ``d``'s markers of both images matched by id (:class:`_Matches`).
+
+        Args:
+            d: the dictionary.
+            L: its left detections.
+            R: its right detections.
+
+        Returns:
+            The matched points' rows, bodies and ids, and the markers seen in one image.
+        """
+        only = {"left": 0, "right": 0}
+        unknown = 0
+        one: list[tuple[int, str]] = []
+        ids_l, ids_r = set(L.ids.tolist()), set(R.ids.tolist())
+        for side, ids in (("left", ids_l - ids_r), ("right", ids_r - ids_l)):
+            for mid in sorted(ids):
+                k = self._fid_owner.get((d, mid))
+                if k is None:
+                    unknown += 1
+                    continue
+                one.append((k, f"{mid} ({side})"))
+                only[side] += 1
+        unknown += sum(1 for mid in ids_l & ids_r if (d, mid) not in self._fid_owner)
+        both = np.array(sorted(mid for mid in ids_l & ids_r if (d, mid) in self._fid_owner),
+                        np.int64)
+        if not len(both):
+            return _Matches(both, both, both, both, only["left"], only["right"], unknown,
+                            tuple(one))
+        il = np.searchsorted(L.ids, both)
+        ir = np.searchsorted(R.ids, both)
+        owner = self._fid_tab[d][0][both]
+        corner = self._point_corners[owner]
+        # corners (4 points) or the centre (1 point) per marker, in id order: the rows of
+        # the block of corners (4 i + j) then centres (4 M + i)
+        n = np.where(corner, 4, 1)
+        first = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+        size = int(n.sum())
+        src_l = np.empty(size, np.int64)
+        src_r = np.empty(size, np.int64)
+        pid = np.empty(size, np.int64)
+        c_rows = (first[corner, None] + np.arange(4)).reshape(-1)
+        src_l[c_rows] = (4 * il[corner, None] + np.arange(4)).reshape(-1)
+        src_r[c_rows] = (4 * ir[corner, None] + np.arange(4)).reshape(-1)
+        pid[c_rows] = (4 * both[corner, None] + np.arange(4)).reshape(-1)
+        m_rows = first[~corner]
+        src_l[m_rows] = 4 * len(L) + il[~corner]
+        src_r[m_rows] = 4 * len(R) + ir[~corner]
+        pid[m_rows] = both[~corner]
+        out = _Matches(src_l, src_r, np.repeat(owner, n), pid, only["left"], only["right"],
+                       unknown, tuple(one))
+        for a in (out.rows_left, out.rows_right, out.body, out.pid):
+            a.setflags(write=False)
+        return out
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
                     acc: _Points) -> int:
