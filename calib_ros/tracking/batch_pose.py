@@ -62,6 +62,10 @@ _NP = 8
 #: one marker, whose twist and turn about the marker's normal are otherwise one.
 _TWIST_PRIOR_PX = 0.2
 _EYE2, _EYE3, _EYE_NP = np.eye(2), np.eye(3), np.eye(_NP)
+#: A padding row of :meth:`BatchReprojection.fit`'s block: zero but for the model's z = 1.
+_PADDING = np.zeros(13)
+_PADDING[10] = 1.0
+_PADDING.setflags(write=False)
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -181,7 +185,7 @@ def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
 
 @lru_cache(maxsize=64)
 def _layout(body_bytes: bytes, n_left: int, B: int
-            ) -> tuple[tuple[IntArray, IntArray], int, BoolArray, IntArray]:
+            ) -> tuple[IntArray, IntArray, int, BoolArray, IntArray]:
     """The padded layout of :meth:`BatchReprojection.fit`, cached per observation pattern.
 
     A tracker sees the same markers frame after frame: the layout is then built once.
@@ -192,10 +196,11 @@ def _layout(body_bytes: bytes, n_left: int, B: int
         B: number of bodies.
 
     Returns:
-        ``(slot, Q, real, counts)``: each observation's place in the (B, 2Q) layout, as
-        its body's and its column's index (stable order within each camera's block), the
-        block length Q, the (B, 2Q) mask of the places that hold an observation and the
-        (B,) observations per body.
+        ``(gather, slot, Q, real, counts)``: per place of the (2, B, Q) layout (camera,
+        body, column) the observation it holds (P: none, padding), stable order within
+        each camera's block; each observation's place in the flattened (B, 2Q) layout
+        (body, camera-major column); the block length Q, the (B, 2Q) mask of the places
+        that hold an observation and the (B,) observations per body.
     """
     body = np.frombuffer(body_bytes, np.int64)
     P = len(body)
@@ -211,10 +216,11 @@ def _layout(body_bytes: bytes, n_left: int, B: int
     flat[slot] = True
     real: BoolArray = flat.reshape(B, 2 * Q)
     counts = np.bincount(body, minlength=B)
-    where = (slot // (2 * Q), slot % (2 * Q))
-    for a in (*where, real, counts):
+    gather = np.full(2 * B * Q, P, np.int64)
+    gather[((slot // Q) % 2) * (B * Q) + (slot // (2 * Q)) * Q + slot % Q] = rows
+    for a in (gather, slot, real, counts):
         a.setflags(write=False)
-    return where, Q, real, counts
+    return gather, slot, Q, real, counts
 
 
 def cayley_batch(w: FloatArray) -> FloatArray:
@@ -259,6 +265,61 @@ def _cayley_rows(rows: list[list[float]]) -> list[list[list[float]]] | None:
                     [k * (xy + z), 1.0 + k * (y * y - s), k * (yz - x)],
                     [k * (xz - y), k * (yz + x), 1.0 + k * (z * z - s)]])
     return out
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Padded:
+    """The observations of :meth:`BatchReprojection.fit`, padded (:func:`_padded`).
+
+    Layout (component, camera, body, column): per component one (2, B, Q) slab, the
+    body's observations in each camera in columns [0, n), padding after them.
+
+    Attributes:
+        Q: columns per camera and body.
+        AT: (2, 2, 2, B, Q) lens Jacobians, transposed: AT[k, r] = A_rk.
+        An: (2, 2, B, Q) the products A n with the undistorted observations n.
+        inset: (2, 2, B, Q) unit inward directions of the corners (zero for centres).
+        model: (B, 3, 2Q) model points (body frames, m; padding z = 1), per body the
+            left camera's columns then the right one's (the operand of R X).
+        S: (11, 2, 2, B, Q) the work rows of :meth:`BatchReprojection._terms` per image
+            axis r: cyclic copies y, z of the translation Jacobian, the Jacobians in (dt,
+            dtheta, beta, gamma) and the residuals; the beta and gamma rows (d and d',
+            d turned +90 degrees) set here.
+        RX: (5, 2, B, Q) work rows of ``_terms``: R X, rows y, z, x, y, z.
+    """
+
+    Q: int
+    AT: FloatArray
+    An: FloatArray
+    inset: FloatArray
+    model: FloatArray
+    S: FloatArray
+    RX: FloatArray
+
+
+def _padded(block: FloatArray) -> _Padded:
+    """The padded observations of a (13, 2, B, Q) block: n, A^T, (A n), model, inward.
+
+    Args:
+        block: (13, 2, B, Q) per component n (2), A transposed (4: a00, a10, a01, a11),
+            space for A n (2, filled here), model point (3), inward direction (2).
+
+    Returns:
+        :class:`_Padded` (views of ``block`` but for ``model`` and ``S``).
+    """
+    _, _, B, Q = block.shape
+    AT = block[2:6].reshape(2, 2, 2, B, Q)
+    An = block[6:8]
+    # A n on the padded rows, component-major (not P stacked 2 x 2 products)
+    np.multiply(AT[0], block[0], out=An)
+    An += AT[1] * block[1]
+    inset = block[11:13]
+    S = np.empty((_NP + 3, 2, 2, B, Q))
+    S[8] = inset
+    S[9, 0] = -inset[1]  # d' = d turned +90 degrees: the twist's direction
+    S[9, 1] = inset[0]
+    model = np.ascontiguousarray(block[8:11].transpose(2, 0, 1, 3)).reshape(B, 3, 2 * Q)
+    return _Padded(Q, AT, An, inset, model, S, np.empty((5, 2, B, Q)))
 
 
 class BatchReprojection:
@@ -365,57 +426,58 @@ class BatchReprojection:
         out: FloatArray = f * f / (q[:N] + q[N:])
         return out
 
-    def _terms(self, model: FloatArray, AT: FloatArray, An: FloatArray, inset: FloatArray,
-               R: FloatArray, t: FloatArray, beta: FloatArray, J: FloatArray) -> None:
+    def _terms(self, pad: _Padded, R: FloatArray, t: FloatArray, beta: FloatArray,
+               J: FloatArray) -> None:
         """Jacobians and residuals of every observation at the current poses (eq. 20c).
 
-        Every array is in the fit's padded layout, component-major: per body, each
-        component a row of 2Q observations (the body's in the left camera in [0, Q), in
-        the right one in [Q, 2Q), padding after each camera's: A zero, so residual and
-        Jacobian are exactly zero and weigh nothing). (Component-major: every operation
-        is then a loop over whole rows; one that broadcasts over trailing axes of 2 or 3
-        entries runs numpy's inner loop per observation, which costs more than its
-        arithmetic.)
+        Computed in the padded (component, camera, body, column) layout of ``pad``:
+        every component one contiguous slab over all bodies and both cameras, so that
+        each operation is one loop over whole rows (padding: A zero, so residual and
+        Jacobian are exactly zero and weigh nothing); then written to ``J`` in the
+        per-body layout of the normal equations.
 
         Args:
-            model: (B, 3, 2Q) model points (body frames, m).
-            AT: (B, 2, 2, 2Q) lens Jacobians of the observations (:meth:`observations`),
-                transposed: AT[b, k, r] = A_rk.
-            An: (B, 2, 2Q) the products A n with the undistorted observations n.
-            inset: (B, 2, 2Q) unit inward directions of the corners (zero for centres).
+            pad: the fit's padded observations (:class:`_Padded`).
             R: (B, 3, 3) body rotations, x_left = R x_body + t.
             t: (B, 3) body translations (m).
             beta: (B, 2) corner insets and twists (px).
-            J: (B, 9, 2, 2Q) per column and image axis r, the Jacobians in
+            J: (B, 9, 2, 2Q) out: per column and image axis r, the Jacobians in
                 (dt, dtheta, beta, gamma) and, as the ninth column, the residuals
-                A (x_n - n) + beta d + gamma d' (px): overwritten but for the beta and
-                gamma columns (``inset`` d and its turn d'). (The residuals beside the
-                Jacobian: one product J J^T of its (B, 9, 4Q) view gives the normal
-                equations' H and g, and one [step, 1] J the residuals after a step, to
-                first order.)
+                A (x_n - n) + beta d + gamma d' (px); per body the left camera's
+                observations in [0, Q), the right one's in [Q, 2Q). (The residuals
+                beside the Jacobian: one product J J^T of its (B, 9, 4Q) view gives the
+                normal equations' H and g, and one [step, 1] J the residuals after a
+                step, to first order.)
         """
-        Q = model.shape[2] // 2
-        RX = R @ model  # (B, 3, 2Q), left camera frame
-        xc = RX + t[:, :, None]
-        xc[:, :, Q:] = self._R @ xc[:, :, Q:] + self._T[:, None]
-        iz = 1.0 / xc[:, 2:3]
-        xy = xc[:, :2] * iz
-        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A)
-        np.multiply(AT, iz[:, None], out=J[:, 0:2])
-        Axy = AT[:, 0] * xy[:, 0:1] + AT[:, 1] * xy[:, 1:2]  # A x_n: (B, 2, 2Q)
-        np.multiply(Axy, -iz, out=J[:, 2])
-        # d x_right / d x_left = R: column m of the right camera's sum_k J_k R_km
-        right = J[:, 0:3, :, Q:]
-        right[...] = (self._R.T @ right.reshape(len(J), 3, -1)).reshape(right.shape)
-        # d u / d dtheta = -Jx (R X)^: for each image axis the cross product (R X) x Jx
-        r0, r1, r2 = RX[:, 0:1], RX[:, 1:2], RX[:, 2:3]
-        j0, j1, j2 = J[:, 0], J[:, 1], J[:, 2]
-        np.subtract(r1 * j2, r2 * j1, out=J[:, 3])
-        np.subtract(r2 * j0, r0 * j2, out=J[:, 4])
-        np.subtract(r0 * j1, r1 * j0, out=J[:, 5])
-        res = np.subtract(Axy, An, out=J[:, _NP])
-        res += beta[:, 0, None, None] * inset
-        res += beta[:, 1, None, None] * J[:, 7]
+        B, Q, S, RX = len(R), pad.Q, pad.S, pad.RX
+        # R X in the left camera frame (per body one product), in the padded layout, its
+        # rows in the cyclic order y, z, x, y, z (R X itself from the third)
+        RX[2:5] = (R @ pad.model).reshape(B, 3, 2, Q).transpose(1, 2, 0, 3)
+        RX[0:2] = RX[3:5]
+        xc = RX[2:5] + t.T[:, None, :, None]
+        xr = xc[:, 1].reshape(3, B * Q)  # (the right camera's: a view)
+        np.add(self._R @ xr, self._T[:, None], out=xr)
+        iz = 1.0 / xc[2]
+        xy = xc[:2] * iz
+        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A), in
+        # rows 2-4 of S (x, y, z)
+        np.multiply(pad.AT, iz, out=S[2:4])
+        Axy = pad.AT[0] * xy[0] + pad.AT[1] * xy[1]  # A x_n: (2, 2, B, Q)
+        np.multiply(Axy, -iz, out=S[4])
+        # d x_right / d x_left = R: column m of the right camera's sum_k J_k R_km (per
+        # image axis one product over every body)
+        right = S[2:5, :, 1].transpose(1, 0, 2, 3).reshape(2, 3, B * Q)  # (a view)
+        right[...] = self._R.T @ right
+        # d u / d dtheta = -Jx (R X)^: for each image axis the cross product (R X) x Jx,
+        # component m = r_(m+1) j_(m+2) - r_(m+2) j_(m+1) (indices mod 3): all three from
+        # slices of the cyclic sequences (S's rows 0-4: y, z, x, y, z)
+        S[0:2] = S[3:5]
+        RXr = RX[:, None]  # (over both image axes)
+        np.subtract(RXr[0:3] * S[1:4], RXr[1:4] * S[0:3], out=S[5:8])
+        res = np.subtract(Axy, pad.An, out=S[10])
+        res += beta[:, 0, None] * S[8]
+        res += beta[:, 1, None] * S[9]
+        J.reshape(B, _NP + 1, 2, 2, Q)[...] = S[2:].transpose(3, 0, 1, 2, 4)
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -452,31 +514,25 @@ class BatchReprojection:
         # The padded layout (_layout): body b's observations in camera c in columns
         # [c Q, c Q + n) of its (13, 2Q) block, padding after them; the per-body normal
         # equations are then one batched (9, 4Q) @ (4Q, 9) product.
-        slot, Q, real0, counts = _layout(np.ascontiguousarray(body, np.int64).tobytes(),
-                                         n_left, B)
+        gather, slot, Q, real0, counts = _layout(
+            np.ascontiguousarray(body, np.int64).tobytes(), n_left, B)
         n_obs, A = self.observations(uv, n_left) if undistorted is None else undistorted
-        # one padded (B, 13, 2Q) block, component-major (_terms): n (2), A transposed (4:
-        # a00, a10, a01, a11), A n (2), model (3), inward (2); padding all zero (A = 0:
+        # one padded (13, 2, B, Q) block (_Padded): n (2), A transposed (4: a00, a10, a01,
+        # a11), A n (2), model (3), inward (2); padding (the last row) all zero (A = 0:
         # residuals and Jacobians exactly zero) but for a model point in front of the
-        # camera (z = 1)
-        block = np.zeros((B, 13, 2 * Q))
-        block[:, 10] = 1.0
-        rows = np.empty((len(uv), 13))
-        rows[:, 0:2] = n_obs
-        rows[:, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
-        rows[:, 8:11] = model
-        rows[:, 11:13] = inward
-        block[slot[0], :, slot[1]] = rows
-        AT = block[:, 2:6].reshape(B, 2, 2, 2 * Q)
-        An, model_pad, inset = block[:, 6:8], block[:, 8:11], block[:, 11:13]
-        # A n on the padded rows, component-major (not P stacked 2 x 2 products)
-        np.multiply(AT[:, 0], block[:, 0:1], out=An)
-        An += AT[:, 1] * block[:, 1:2]
-        J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1): _terms
-        J[:, 6] = inset
-        J[:, 7, 0] = -inset[:, 1]  # d' = d turned +90 degrees: the twist's direction
-        J[:, 7, 1] = inset[:, 0]
-        has_inset = inset.any(axis=(1, 2))
+        # camera (z = 1); gathered in the padded order (np.take), then component-major
+        P = len(uv)
+        rows = np.empty((P + 1, 13))
+        rows[:P, 0:2] = n_obs
+        rows[:P, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
+        rows[:P, 8:11] = model
+        rows[:P, 11:13] = inward
+        rows[P] = _PADDING
+        block = np.ascontiguousarray(np.take(rows, gather, axis=0).T).reshape(13, 2, B, Q)
+        pad = _padded(block)
+        J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1)
+        inset = pad.inset
+        has_inset = np.logical_or.reduce(inset, axis=(0, 1, 3))
         real = real0
         # bodies without inset observations: a prior pins beta and gamma at 0 (1e-3 px);
         # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
@@ -484,8 +540,13 @@ class BatchReprojection:
         prior = np.zeros((B, _NP, _NP))
         prior[:, 6, 6] = np.where(has_inset, 0.0, 1e6)
         prior[:, 7, 7] = np.where(has_inset, s2 / _TWIST_PRIOR_PX**2, 1e6)
-        R, t = np.array(R0, float), np.array(t0, float)
-        beta = np.zeros((B, 2))
+        R = np.array(R0, float)
+        # translation, (unused: the rotation is R), inset and twist: one update adds the
+        # whole step; t and beta are views of it
+        x = np.zeros((B, _NP))
+        x[:, :3] = t0
+        t, beta = x[:, :3], x[:, 6:8]
+        twist_prior = prior[:, 7, 7].copy()
         inlier = real.copy()
         r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
@@ -527,30 +588,31 @@ class BatchReprojection:
             fresh = linear is None  # this pass evaluates the terms
             for it in range(iterations):
                 if it or linear is None:
-                    self._terms(model_pad, AT, An, inset, R, t, beta, J)
+                    self._terms(pad, R, t, beta, J)
                     fresh = True
                 else:
                     J[:, _NP] = linear
                 M = (J2 if w is None else (J * w).reshape(J2.shape)) @ J2.transpose(0, 2, 1)
                 # (M: [[H, g], [g^T, rss]] less the prior)
                 H = M[:, :_NP, :_NP] + prior_p
-                g = M[:, :_NP, _NP]
+                # -g: the step solves H step = -g (negation is exact: the same bits as
+                # the negated solution)
+                ng = np.negative(M[:, :_NP, _NP])
                 # the twist prior's own gradient (it pulls gamma towards 0: without it
                 # the prior only damps each step, and a one-marker body's twist drifts
                 # along its turn about the marker's normal, step after step)
-                g[:, 7] += prior[:, 7, 7] * beta[:, 1]
+                ng[:, 7] -= twist_prior * beta[:, 1]
                 try:
-                    step = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
+                    step = np.linalg.solve(H, ng[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:
-                    return _inconsistent(R, t, counts, inlier[slot])
-                t = t + step[:, :3]
+                    return _inconsistent(R, t.copy(), counts, np.take(inlier, slot))
+                x += step  # (t and beta)
                 R = cayley_batch(step[:, 3:6]) @ R
-                beta = beta + step[:, 6:8]
                 # squared step length in standard deviations: step^T H step / s^2 (= -g^T
                 # step, as H step = -g); converged: the next step, predicted from the
                 # contraction of the last two (L_next ~ L_last^2 / L_before), below 0.01
                 # standard deviations
-                lengths.append(-np.add.reduce(g * step, axis=1) / s2)
+                lengths.append(np.add.reduce(ng * step, axis=1) / s2)
                 if it or contraction is not None:
                     # (a refit after rejections: the contraction of the pass before, the
                     # same problem less a few observations)
@@ -582,7 +644,7 @@ class BatchReprojection:
             inlier = new
             # (once: a refit's refit evaluates the terms again)
             linear = res_after if contraction is not None and fresh else None
-        n_in = np.count_nonzero(inlier, axis=1)
+        n_in = np.add.reduce(inlier, axis=1)  # (np.count_nonzero's count, without its wrapper)
         # (the ufuncs' and arrays' own reductions: cheaper than np.sum's, np.any's wrappers)
         rss = np.add.reduce(r2 * inlier, axis=1)
         stable = ~(real & (inlier != (r2 <= r2_max))).any(axis=1)
@@ -600,11 +662,11 @@ class BatchReprojection:
         # degrees of freedom: the pose, the inset, and the twist as far as the data (not
         # its prior) determine it, 1 - P (H^-1)_77 rounded: 1 with two markers or more, 0
         # with one, where the prior alone fixes twist-or-turn (METHODS.md eq. 20f)
-        twist_share = 1.0 - prior[:, 7, 7] * H_inv[:, 7, 7]
+        twist_share = 1.0 - twist_prior * H_inv[:, 7, 7]
         dof = 2 * n_in - 6 - has_inset - (has_inset & (twist_share > 0.5))
-        return BatchPoses(R, t, cov, rss / s2, n_in, dof, ok,
+        return BatchPoses(R, t.copy(), cov, rss / s2, n_in, dof, ok,
                           np.sqrt(rss / np.maximum(n_in, 1)),
-                          inlier[slot], beta[:, 0], beta[:, 1])
+                          np.take(inlier, slot), beta[:, 0], beta[:, 1])
 
 
 def _gram_determined(H: FloatArray, H_inv: FloatArray) -> BoolArray:
