@@ -3,9 +3,10 @@
 The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection` (METHODS.md
 section 7, eq. 20: the pose minimizing the reprojection error of every observed model
 point of either camera), for all bodies of a frame together: the observations of every
-body are one padded (B, ..., 2Q) array (per body, its Q rows per camera; component-major,
-so that every array operation is one loop over whole rows), the per-body normal equations
-one batched matrix product and the 8x8 solves one batched ``np.linalg.solve``.
+body are one padded (..., 2, B, Q) array (per camera and body Q columns; each component
+one contiguous slab, so that every array operation is one loop over whole rows), the
+per-body normal equations one batched matrix product and the 8x8 solves one batched
+``np.linalg.solve``.
 Each observation is undistorted once and the lens linearized there (eq. 20c), so every
 step projects through a pinhole with its analytic Jacobian. Start (the tracker's): the
 body's pose of the frame before, extrapolated, or the weighted Kabsch/Horn fit of its
