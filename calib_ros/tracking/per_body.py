@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.tracking.bodies import Body
-from calib_ros.tracking.fiducial_batch import _RESTART_NS, forgetting_mean
+from calib_ros.tracking.fiducial_batch import _NOISE_MEMORY, _NOISE_PRIOR, _RESTART_NS, forgetting_mean
 from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
 from calib_ros.tracking.pnp import pose_from_points
@@ -30,7 +30,12 @@ from calib_ros.tracking.reprojection import (
     StereoObservations,
     StereoReprojection,
 )
-from calib_ros.tracking.rigid import fit_rigid_robust, point_shift_terms, shift_variance
+from calib_ros.tracking.rigid import (
+    fit_rigid_robust,
+    point_shift_terms,
+    point_variance_terms,
+    shift_variance,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -69,6 +74,11 @@ class PerBodyFits:
     #: Per body index, the moment estimate of its marker-level shared variance (METHODS.md
     #: eq. 20h): running means of its numerator and denominator and their weight (dof).
     _tau_pool: dict[int, tuple[float, float, float]]
+    #: Per body index, the pooled moments of its points' own pixel variances in each image
+    #: (METHODS.md eq. 20i): sums of F (4n, 4n) and q (4n,) over its n model points x 2
+    #: images x 2 axes, their weight (dof), and the (n, 2, 2) variances they give (px^2;
+    #: NaN: not seen).
+    _var_pool: dict[int, tuple[FloatArray, FloatArray, float, FloatArray]]
     #: The point screen's floor b^2 per body index (px^2; METHODS.md eq. 3d, the tracker's).
     _screen_b2: FloatArray
 
@@ -168,8 +178,13 @@ class PerBodyFits:
         # the marker-level shared error (eq. 20h): each point's marker (a corner's: 4 m + c)
         shared = self._shares_marker_error(body)
         groups = None if not shared else (pl // 4, pr // 4) if corners else (pl, pr)
+        # each centre with its marker's own pixel variance (eq. 20i; not the corners)
+        variances = None if not shared or corners else tuple(
+            self._point_variances(k, np.array([self._row_of[k][int(p)] for p in ids],
+                                              np.int64))[:, side]
+            for side, ids in enumerate((pl, pr)))
         fit, error = self._best_reprojection_fit(obs, starts, sigma, bias,
-                                                 self._marker_var_m2(k), groups)
+                                                 self._marker_var_m2(k), groups, variances)
         if fit is None:
             return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
@@ -188,7 +203,9 @@ class PerBodyFits:
             [pl[~fit.inliers_left], pr[~fit.inliers_right]])}))
         self._keep_pose(k, stamp_ns, fit.R, fit.t)
         if fit.dof > 0 and self.options.sigma_px is None:
-            self._pool_reprojection(k, fit.chi2 * (sigma**2 + bias**2), fit.dof)
+            # (the sum of squared pixel residuals: with variances, not chi^2 s^2)
+            self._pool_reprojection(k, fit.chi2 * (sigma**2 + bias**2) if variances is None
+                                    else fit.rms_px**2 * fit.n_inliers, fit.dof)
         return BodyResult(body.name, TRACKED, "", self._R_wl @ fit.R,
                           self._R_wl @ fit.t + self._t_wl, cov, fit.n_inliers, rejected,
                           tri.rms_m, fit.chi2)
@@ -269,7 +286,8 @@ class PerBodyFits:
     def _best_reprojection_fit(self, obs: StereoObservations,
                                starts: list[tuple[FloatArray, FloatArray, float | None]],
                                sigma: float, bias: float, marker_var_m2: float = 0.0,
-                               markers: tuple[IntArray, IntArray] | None = None
+                               markers: tuple[IntArray, IntArray] | None = None,
+                               variances: tuple[FloatArray, FloatArray] | None = None
                                ) -> tuple[ReprojectionPose | None, str]:
         """The best per-body reprojection fit over ``starts``.
 
@@ -282,6 +300,7 @@ class PerBodyFits:
             bias: the noise model's bias floor (px).
             marker_var_m2: the marker-level shared variance tau^2 (m^2; eq. 20h).
             markers: the (left, right) marker of each observation.
+            variances: the (left, right) pixel variance of each observation (px^2; eq. 20i).
 
         Returns:
             The best fit (None when every start failed) and the last failure's message.
@@ -294,7 +313,8 @@ class PerBodyFits:
             try:
                 f = self._reprojection.fit(obs, R0, t0, sigma_px=sigma, bias_px=bias,
                                            k_sigma=o.k_sigma, screen_px=screen,
-                                           marker_var_m2=marker_var_m2, markers=markers)
+                                           marker_var_m2=marker_var_m2, markers=markers,
+                                           variances=variances)
             except CalibError as err:
                 error = str(err)
                 continue
@@ -332,8 +352,13 @@ class PerBodyFits:
         # section 7a; the triangulated covariances scale with the pixel variance).
         # (a marker-level shared error, eq. 20h, stands in for eq. 20e's raise on this fit)
         shared = self._shares_marker_error(body)
-        inflate = self._bias_factor(body, None if shared else k)
-        Ck = C * inflate
+        if shared:
+            # each point with its own pixel variance in each image (eq. 20i), pooled over
+            # the body's fits
+            unit = self._image_unit_covariances(X)
+            Ck = np.einsum("nc,ncij->nij", self._point_variances(k, rows).reshape(-1, 4), unit)
+        else:
+            Ck = C * self._bias_factor(body, k)
         try:
             fit = fit_rigid_robust(model, X, covariances=Ck, k_sigma=o.k_sigma)
         except (NotEnoughPointsError, DegenerateGeometryError) as err:
@@ -365,11 +390,13 @@ class PerBodyFits:
             if dof > 0 and o.sigma_px is None:
                 # what the residuals see of the shifts, beyond the pixel noise in the weights
                 self._pool_marker_error(k, chi - dof, trace, dof)
+                self._pool_point_variances(k, rows[fit.inliers],
+                                           *point_variance_terms(model, fit, Ck, unit), dof)
         elif body.kind != "dots" and dof > 0 and o.sigma_px is None:
             # its residuals in px^2 (the covariances scaled to sigma^2 + b^2) into the body's
             # floor (eq. 20e): they see the part of the markers' bias that differs between
             # markers, which the epipolar noise estimate cannot
-            self._pool_reprojection(k, chi * self._sigma2 * inflate, dof)
+            self._pool_reprojection(k, chi * self._sigma2 * self._bias_factor(body, k), dof)
         return BodyResult(body.name, TRACKED, "", fit.R_world_body, fit.t_world_body,
                           cov, fit.n_inliers, rejected, fit.rms_m, chi)
 
@@ -398,6 +425,83 @@ class PerBodyFits:
         num, _ = forgetting_mean(num, w, excess, dof)
         den, w = forgetting_mean(den, w, trace, dof)
         self._tau_pool[k] = (num, den, w)
+
+    def _image_unit_covariances(self, X: FloatArray) -> FloatArray:
+        """(N, 4, 3, 3) what each image axis's pixel noise does to triangulated points.
+
+        METHODS.md eq. 20i: per unit pixel variance of the left image's x, y and the right
+        image's x, y, at the world points ``X``: N^-1 p^T p N^-1, p = d u / d X the row of
+        the projection's Jacobian P_c of that image axis and N = P_0^T P_0 + P_1^T P_1 (the
+        triangulation weighs all four alike; their sum is its covariance per unit variance).
+        """
+        x_l = (X - self._t_wl) @ self._R_wl  # the left camera frame
+        P0 = self.left.project_jacobian(x_l)[1] @ self._R_wl.T
+        P1 = self.right.project_jacobian(x_l @ self.R.T + self.T)[1] @ (self.R @ self._R_wl.T)
+        P = np.concatenate([P0, P1], axis=1)  # (N, 4, 3): rows left x, y, right x, y
+        Ninv = np.linalg.inv(P.transpose(0, 2, 1) @ P)
+        K = P @ Ninv  # (N, 4, 3): each row's p N^-1
+        return K[:, :, :, None] * K[:, :, None, :]
+
+    def _point_variances(self, k: int, rows: IntArray) -> FloatArray:
+        """(N, 2, 2) pixel variances (px^2) of body ``k``'s points ``rows``: image, axis.
+
+        The pooled estimate of :meth:`_pool_point_variances` (METHODS.md eq. 20i); sigma^2 +
+        b^2 with the detector's floor b for a point not seen yet, and at least sigma^2 (the
+        images' white noise, which the epipolar estimate measures).
+        """
+        v0 = self._sigma2 + self.options.bias_floor_px**2
+        pool = self._var_pool.get(k)
+        v = np.full((len(rows), 2, 2), v0) if pool is None else pool[3][rows]
+        return np.maximum(np.where(np.isfinite(v), v, v0), self._sigma2)
+
+    def _pool_point_variances(self, k: int, rows: IntArray, q: FloatArray, F: FloatArray,
+                              dof: int) -> None:
+        """Pool a rigid fit's moments into body ``k``'s point variances (METHODS.md eq. 20i).
+
+        Sums of q and F (:func:`~calib_ros.tracking.rigid.point_variance_terms`) per model
+        point, image and image axis, forgotten as eq. 20d's running means (about ``_NOISE_MEMORY``
+        degrees of freedom); the variances v solve (F + p I) v = q + p v0, v >= sigma^2,
+        with a prior of p = ``_NOISE_PRIOR`` / v0^2 (as many degrees of freedom) on
+        v0 = sigma^2 + b^2 (the detector's floor) for each. Hand-written active set (a few
+        unknowns per body; the bound holds at sigma^2 those the residuals do not lift).
+
+        Args:
+            k: body index.
+            rows: (n,) the fit's inliers' model point rows.
+            q: (n, 4) the fit's statistics.
+            F: (n, 4, n, 4) their coefficients.
+            dof: the fit's degrees of freedom.
+        """
+        m = 4 * len(self.bodies[k].points)
+        F_sum, q_sum, w, v_last = self._var_pool.get(k, (np.zeros((m, m)), np.zeros(m), 0.0,
+                                                          None))
+        keep = min(w, max(_NOISE_MEMORY - dof, 0.0)) / w if w > 0 else 0.0
+        F_sum, q_sum = F_sum * keep, q_sum * keep
+        idx = (4 * rows[:, None] + np.arange(4)).reshape(-1)
+        F_sum[np.ix_(idx, idx)] += F.reshape(len(idx), len(idx))
+        q_sum[idx] += q.reshape(-1)
+        seen = np.flatnonzero(np.diag(F_sum) > 0)
+        v0 = self._sigma2 + self.options.bias_floor_px**2
+        # the prior's weight: _NOISE_PRIOR degrees of freedom at the variances the fits
+        # weighed with (F scales as their inverse square)
+        v_w = np.full(m, v0) if v_last is None else v_last.reshape(-1)
+        v_w = np.maximum(np.where(np.isfinite(v_w), v_w, v0), self._sigma2)[seen]
+        lhs = F_sum[np.ix_(seen, seen)] + np.diag(_NOISE_PRIOR / v_w**2)
+        rhs = q_sum[seen] + _NOISE_PRIOR * v0 / v_w**2
+        free = np.ones(len(seen), bool)
+        sol = np.full(len(seen), self._sigma2)
+        for _ in range(len(seen)):
+            # the free points' variances with the bounded ones held at sigma^2
+            sol[free] = np.linalg.solve(lhs[np.ix_(free, free)],
+                                        rhs[free] - lhs[np.ix_(free, ~free)] @ sol[~free])
+            low = free & (sol < self._sigma2)
+            if not low.any():
+                break
+            free &= ~low
+            sol[~free] = self._sigma2
+        v = np.full(m, np.nan)
+        v[seen] = sol
+        self._var_pool[k] = (F_sum, q_sum, keep * w + dof, v.reshape(-1, 2, 2))
 
     def _bias_factor(self, body: Body, k: int | None = None) -> float:
         """(sigma^2 + b^2) / sigma^2 of the body's points, b = :meth:`_floor_px`."""

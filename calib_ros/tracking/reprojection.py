@@ -177,7 +177,8 @@ class StereoReprojection:
             sigma_px: float, bias_px: float = 0.0, k_sigma: float = 3.0,
             iterations: int = 8, screen_px: float | None = None,
             marker_var_m2: float = 0.0,
-            markers: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None
+            markers: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+            variances: tuple[FloatArray, FloatArray] | None = None
             ) -> ReprojectionPose:
         """ML pose from ``obs`` starting at (R0, t0) (module docstring).
 
@@ -200,6 +201,10 @@ class StereoReprojection:
             markers: the (N_l,) and (N_r,) marker of each observation; with it, the shared
                 error's term is added to the covariance (a sandwich: the pose is the same),
                 with tau^2 the larger of ``marker_var_m2`` and the fit's own estimate.
+            variances: the (N_l, 2) and (N_r, 2) pixel variances of each observation per
+                image axis (px^2, METHODS.md eq. 20i) instead of sigma_px^2 + bias_px^2 for
+                all: the weights, the rejection test (on the whitened residual), the
+                chi-square and the covariance use them.
 
         Raises:
             NotEnoughPointsError: fewer than 4 image points (8 equations for 6 unknowns).
@@ -213,6 +218,9 @@ class StereoReprojection:
             unit = float(chi2.isf(2.0 * chi2.sf(k_sigma**2, 1), 2))
             self._r2_unit[k_sigma] = unit
         r2_max = unit * s2
+        # each observation's weight relative to s^2 (eq. 20i), as a factor on its residual
+        root_w = None if variances is None else \
+            [np.sqrt(s2 / np.asarray(v, float)).reshape(-1, 2) for v in variances]
         keep = [np.ones(len(obs.uv_left), bool), np.ones(len(obs.uv_right), bool)]
         data = [(obs.model_left, obs.uv_left), (obs.model_right, obs.uv_right)]
         R, t = np.array(R0, float), np.array(t0, float)
@@ -222,7 +230,10 @@ class StereoReprojection:
             if sum(int(k.sum()) for k in near) >= 4:
                 keep = near
         for _ in range(3):  # fit, reject, refit (until the inlier set is stable)
-            R, t, H, res, jac = self._gauss_newton(data, keep, R, t, iterations)
+            R, t, H, res, jac = self._gauss_newton(data, keep, R, t, iterations, root_w)
+            if root_w is not None:  # (whitened: the weights' residuals and Jacobians)
+                res = [r * w for r, w in zip(res, root_w, strict=True)]
+                jac = [j * w[:, :, None] for j, w in zip(jac, root_w, strict=True)]
             new = [np.sum(r**2, axis=1) <= r2_max for r in res]
             if all(np.array_equal(a, b) for a, b in zip(new, keep, strict=True)):
                 break
@@ -242,6 +253,8 @@ class StereoReprojection:
             dof = 2 * n_in - 6
             tau2 = shift_variance(marker_var_m2, chi, dof, trace, s2)
             cov = cov + tau2 * term
+        if root_w is not None:  # the rms in pixels, not whitened
+            rr = rr / np.concatenate([w[k] for w, k in zip(root_w, keep, strict=True)])
         return ReprojectionPose(R, t, cov, chi, 2 * n_in - 6, keep[0], keep[1],
                                 float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))))
 
@@ -282,9 +295,15 @@ class StereoReprojection:
 
     def _gauss_newton(self, data: Sequence[tuple[FloatArray, FloatArray]],
                       keep: Sequence[BoolArray], R: FloatArray, t: FloatArray,
-                      iterations: int) -> tuple[FloatArray, FloatArray, FloatArray,
-                                                list[FloatArray], list[FloatArray]]:
-        """Steps on the kept points; returns R, t, J^T J there, all residuals and Jacobians."""
+                      iterations: int, root_w: Sequence[FloatArray] | None = None
+                      ) -> tuple[FloatArray, FloatArray, FloatArray,
+                                 list[FloatArray], list[FloatArray]]:
+        """Steps on the kept points; returns R, t, J^T J there, all residuals and Jacobians.
+
+        ``root_w``: per camera, (n, 2) each observation's factors on its residual and
+        Jacobian rows (the square roots of their relative weights; None: all 1). H is of the weighted terms;
+        the residuals and Jacobians returned are not weighted.
+        """
         for it in range(iterations + 1):
             H = np.zeros((6, 6))
             g = np.zeros(6)
@@ -297,9 +316,12 @@ class StereoReprojection:
                 res, J = self._camera_terms(cam, X, uv, R, t)
                 res_all.append(res)
                 jac_all.append(J)
-                Jk = J[k].reshape(-1, 6)
+                Jk, rk = J[k], res[k]
+                if root_w is not None:
+                    Jk, rk = Jk * root_w[cam][k][:, :, None], rk * root_w[cam][k]
+                Jk = Jk.reshape(-1, 6)
                 H += Jk.T @ Jk
-                g += Jk.T @ res[k].reshape(-1)
+                g += Jk.T @ rk.reshape(-1)
             if it == iterations:
                 break
             try:

@@ -412,6 +412,43 @@ def point_shift_terms(model_points: FloatArray, fit: RigidFit, covariances: Floa
     return float(np.trace(W, axis1=1, axis2=2).sum() - np.sum(fit.covariance * S)), S
 
 
+def point_variance_terms(model_points: FloatArray, fit: RigidFit, covariances: FloatArray,
+                         unit_covariances: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Moments of a covariance-weighted rigid fit's residuals for its points' own variances.
+
+    METHODS.md eq. 20i: point j's error is N(0, sum_c v_jc U_jc), the U_jc given
+    (``unit_covariances``: e.g. what each image's pixel noise does to a triangulated point,
+    per unit pixel variance) and the v_jc unknown scalars. With the fit's weights W (the
+    inverse point covariances it was given), its covariance H^-1 and
+    P = W - W J H^-1 J^T W (so that W e = P epsilon for the residuals e = y - R x - t), the
+    statistics q_ic = (W_i e_i)^T U_ic (W_i e_i) have the expectations
+    sum_jd F_icjd v_jd, F_icjd = tr(P_ij U_jd P_ji U_ic): a linear system in the v (the
+    moment estimator known as MINQUE; a point's error spills into the others' residuals
+    through P, which the F account for).
+
+    Args:
+        model_points: (N, 3) model points of the fit (body frame, m).
+        fit: the fit (covariance-weighted) of those points.
+        covariances: (N, 3, 3) the point covariances it was given (m^2).
+        unit_covariances: (N, m, 3, 3) the U_jc (m^2 per unit v).
+
+    Returns:
+        q (n, m) and F (n, m, n, m) over the n inliers, in their order.
+    """
+    inl = fit.inliers
+    x = np.asarray(model_points, float)[inl]
+    W = _information(np.asarray(covariances, float)[inl])
+    WJ = W @ _jacobian(x @ fit.R_world_body.T)  # (n, 3, 6)
+    P = -np.einsum("iak,kl,jbl->iajb", WJ, fit.covariance, WJ)
+    n = len(x)
+    P[np.arange(n), :, np.arange(n), :] += W
+    U = np.asarray(unit_covariances, float)[inl]
+    We = np.einsum("iab,ib->ia", W, fit.residuals_m[inl])
+    q = np.einsum("ia,icab,ib->ic", We, U, We)
+    F = np.einsum("iajb,jdbe,jeif,icfa->icjd", P, U, P, U, optimize=True)
+    return q, F
+
+
 def shift_variance(pooled: float, chi2_value: float, dof: int, trace: float,
                    scale: float = 1.0) -> float:
     """tau^2 of METHODS.md eq. 20h: the larger of a body's pooled estimate and a fit's own.
@@ -449,5 +486,6 @@ __all__ = [
     "fit_rigid",
     "fit_rigid_robust",
     "point_shift_terms",
+    "point_variance_terms",
     "shift_variance",
 ]

@@ -259,6 +259,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._sigma2 = (o.sigma_px if o.sigma_px is not None else o.initial_sigma_px) ** 2
         self._reproj_pool = {}  # the per-body fits' residuals per body (PerBodyFits)
         self._tau_pool = {}  # their marker-level shared variance per body (eq. 20h)
+        self._var_pool = {}  # their points' own pixel variances per body (eq. 20i)
         self._k2 = o.k_sigma**2
         self._noise = PixelNoise(self._sigma2, self._k2)
         # the point screen's floor b^2 per body (METHODS.md eq. 3d), indexed by a point's
