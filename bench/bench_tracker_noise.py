@@ -66,7 +66,12 @@ from calib_ros.core.targets import Target
 from calib_ros.synth.render import RenderOptions, render_view
 from calib_ros.synth.rig import StereoRig, default_rig, fisheye_rig
 from calib_ros.synth.scenes import frame_rng
-from calib_ros.synth.tracking import FISHEYE_DISTANCE_M, FISHEYE_SPREAD, tracking_scene
+from calib_ros.synth.tracking import (
+    FISHEYE_DISTANCE_M,
+    FISHEYE_SPREAD,
+    TrackingScene,
+    tracking_scene,
+)
 from calib_ros.tracking.batch_pose import BatchReprojection
 from calib_ros.tracking.bodies import marker_corners
 from calib_ros.tracking.markers import (
@@ -78,6 +83,7 @@ from calib_ros.tracking.markers import (
     diagonal_centers,
     square_centers,
 )
+from calib_ros.tracking.tracker import Tracker, TrackerOptions
 
 K_SIGMA = 3.0
 #: a dot whose nearest other dot's image is closer than this many diameters (centre to
@@ -86,12 +92,13 @@ NEAR_DIAMETERS = 2.5
 
 
 def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 3,
-            n_bodies: int = 4, disc_offset: bool = False
+            n_bodies: int = 4, disc_offset: bool = False, tracker: Tracker | None = None
             ) -> tuple[dict[tuple, list], list[np.ndarray], list[np.ndarray]]:
     """Per (frame, point, camera) the detection error and the inward unit vector (corners).
 
     Dots are detected as the tracker detects them by default (centroids), with
     ``disc_offset`` moved to the image of the disc's centre (``detect_dots(camera=)``, eq. 3f).
+    A ``tracker`` (of the scene's bodies) is given every frame (its noise model's estimates).
     Returns the errors by key (frame, body, point, kind, camera) -> (error (2,), inward
     (2,) or None), the epipolar errors of the true pairs and of every dot candidate pair.
     """
@@ -107,7 +114,7 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
     out: dict[tuple, list] = {}
     sse_true, sse_cand = [], []
     for i in range(n):
-        images = scene.render_frame(i)
+        images = _frame(scene, i, tracker)
         found: list[dict[tuple, np.ndarray]] = [{}, {}]
         dots = []
         for c, (img, cam) in enumerate(zip(images, (rig.left, rig.right), strict=True)):
@@ -171,6 +178,27 @@ def _errors(markers: str, rig: StereoRig, n: int, seed: int, supersample: int = 
     return out, sse_true, sse_cand
 
 
+def _frame(scene: TrackingScene, i: int, tracker: Tracker | None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Frame ``i``'s images, given to ``tracker`` first when there is one."""
+    images = scene.render_frame(i)
+    if tracker is not None:
+        tracker.process(int(scene.left_stamps_ns[i]), *images)
+    return images
+
+
+def _noise_model_tracker(markers: str, rig: StereoRig, n: int, seed: int, n_bodies: int
+                         ) -> Tracker | None:
+    """On fisheye rigs' ArUco scenes, a tracker of the scene's bodies (whose per-point noise
+    model, METHODS.md eq. 20i, :func:`_per_marker_lines` prints); else None."""
+    if not (rig.left.is_fisheye and markers == "aruco"):
+        return None
+    scene = tracking_scene(markers=markers, n_frames=n, n_bodies=n_bodies, rig=rig,
+                           seed=seed, **_placement(rig))
+    return Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
+                   options=TrackerOptions(mode="causal"))
+
+
 def _marker_geometry(cam, Xc: np.ndarray, uv: np.ndarray, normal: np.ndarray
                      ) -> tuple[float, float, float]:
     """How a marker appears: (size px, slant deg, radius px) (``by`` lines of the report).
@@ -219,15 +247,19 @@ def _by_geometry(e: np.ndarray, geom: np.ndarray) -> str:
 
 
 def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarray,
-                    n: int, fisheye: bool) -> str:
+                    n: int, fisheye: bool,
+                    model: tuple[dict[tuple, list], Tracker | None] = ({}, None)) -> str:
     """The rms by marker geometry; for centres the 4 (body, marker, camera) series of the
-    largest rms error too, and on a fisheye the square fit's line (:func:`_square_fit_line`)."""
+    largest rms error too, on a fisheye the square fit's line (:func:`_square_fit_line`),
+    and with a tracker in ``model`` (the errors, the tracker) :func:`_per_marker_lines`."""
     line = (f"      {kind} rms by thirds of marker size (px), slant (deg), radius from the "
             f"principal point (px), clearance (cells): " + _by_geometry(e, geom[:, :4]))
     if kind != "centre":
         return line
     if fisheye:
         line += "\n" + _square_fit_line(e, geom)
+    if model[1] is not None:
+        line += "\n" + _per_marker_lines(*model)
     series: dict[tuple, list[int]] = {}
     for i, q in enumerate(keys):
         series.setdefault((q[1], q[2][0], q[4]), []).append(i)
@@ -239,6 +271,34 @@ def _geometry_lines(kind: str, keys: list[tuple], e: np.ndarray, geom: np.ndarra
                 f"({e[ix, 0].mean():+.3f}, {e[ix, 1].mean():+.3f}) px, "
                 f"{geom[ix, 1].mean():.0f} deg, clearance {geom[ix, 3].min():.1f} cells"
                 for (b, m, c), ix in worst))
+
+
+def _per_marker_lines(out: dict[tuple, list], tracker: Tracker) -> str:
+    """Per body, each marker's centre error per image and axis against the noise model.
+
+    The rms of the error in x and y of each (marker, camera) series (px), beside the
+    tracker's estimate of that series' noise after the last frame (METHODS.md eq. 20i;
+    sigma^2 + b^2 before its estimate: the pixel noise and the detector's floor alone).
+    """
+    floor = float(np.hypot(tracker.sigma_px, tracker.options.bias_floor_px))
+    lines = [f"      per marker (fisheye centres, eq. 20i): rms x, y (px) / the tracker's "
+             f"noise model (sigma {tracker.sigma_px:.3f}, with the floor {floor:.3f} px)"]
+    for k, body in enumerate(tracker.bodies):
+        sd = tracker.point_pixel_sd(k)
+        parts = []
+        for m in body.marker_ids:
+            row = list(body.point_ids).index(m)
+            for c in (0, 1):
+                e = np.array([v[0] for q, v in out.items()
+                              if q[1] == k and q[2] == (m, 4) and q[4] == c])
+                if not len(e):
+                    continue
+                r = np.sqrt(np.mean(e**2, axis=0))
+                model = "-" if sd is None or not np.isfinite(sd[row, c]).all() else \
+                    f"{sd[row, c, 0]:.3f} {sd[row, c, 1]:.3f}"
+                parts.append(f"{m}{'LR'[c]} ({len(e)}) {r[0]:.3f} {r[1]:.3f} / {model}")
+        lines.append(f"        body {k}: " + "; ".join(parts))
+    return "\n".join(lines)
 
 
 def _diagonal(cam: CameraModel, det: FiducialDetections, cen: np.ndarray
@@ -350,8 +410,9 @@ def _sigma(sse: np.ndarray, trim: bool = False) -> float:
 
 def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int = 3,
            seed: int = 1, n_bodies: int = 4, disc_offset: bool = False) -> None:
+    tracker = _noise_model_tracker(markers, rig, n, seed, n_bodies)
     out, sse_true, sse_cand = _errors(markers, rig, n, seed, supersample, n_bodies,
-                                      disc_offset)
+                                      disc_offset, tracker)
     w, h = rig.left.image_size
     kinds = ("dot",) if markers == "dots" else ("corner", "centre")
     for kind in kinds:
@@ -428,7 +489,7 @@ def report(markers: str, rig: StereoRig, n: int, n_seeds: int, supersample: int 
         print(line)
         if kind != "dot":
             print(_geometry_lines(kind, keys, e, np.array([out[q][2] for q in keys]), n,
-                                  rig.left.is_fisheye))
+                                  rig.left.is_fisheye, (out, tracker)))
     if sse_true:
         st = np.concatenate(sse_true)
         msg = f"      epipolar noise estimate: true pairs {_sigma(st):.4f} px"

@@ -21,7 +21,12 @@ from numpy.typing import NDArray
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.tracking.bodies import Body
-from calib_ros.tracking.fiducial_batch import _NOISE_MEMORY, _NOISE_PRIOR, _RESTART_NS, forgetting_mean
+from calib_ros.tracking.fiducial_batch import (
+    _NOISE_MEMORY,
+    _NOISE_PRIOR,
+    _RESTART_NS,
+    forgetting_mean,
+)
 from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
 from calib_ros.tracking.pnp import pose_from_points
@@ -179,10 +184,12 @@ class PerBodyFits:
         shared = self._shares_marker_error(body)
         groups = None if not shared else (pl // 4, pr // 4) if corners else (pl, pr)
         # each centre with its marker's own pixel variance (eq. 20i; not the corners)
-        variances = None if not shared or corners else tuple(
-            self._point_variances(k, np.array([self._row_of[k][int(p)] for p in ids],
-                                              np.int64))[:, side]
-            for side, ids in enumerate((pl, pr)))
+        variances = None
+        if shared and not corners:
+            v_l, v_r = (self._point_variances(k, np.array([self._row_of[k][int(p)] for p in ids],
+                                                          np.int64))[:, side]
+                        for side, ids in enumerate((pl, pr)))
+            variances = (v_l, v_r)
         fit, error = self._best_reprojection_fit(obs, starts, sigma, bias,
                                                  self._marker_var_m2(k), groups, variances)
         if fit is None:
@@ -425,6 +432,15 @@ class PerBodyFits:
         num, _ = forgetting_mean(num, w, excess, dof)
         den, w = forgetting_mean(den, w, trace, dof)
         self._tau_pool[k] = (num, den, w)
+
+    def point_pixel_sd(self, k: int) -> FloatArray | None:
+        """(n, 2, 2) body ``k``'s points' pixel noise (px; point, image, axis; eq. 20i).
+
+        The per-point noise model of fisheye rigs' fiducial centres (None before any fit of
+        body ``k``, or elsewhere; NaN for a point not seen yet).
+        """
+        pool = self._var_pool.get(k)
+        return None if pool is None else np.sqrt(pool[3])
 
     def _image_unit_covariances(self, X: FloatArray) -> FloatArray:
         """(N, 4, 3, 3) what each image axis's pixel noise does to triangulated points.

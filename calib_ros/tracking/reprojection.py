@@ -301,8 +301,8 @@ class StereoReprojection:
         """Steps on the kept points; returns R, t, J^T J there, all residuals and Jacobians.
 
         ``root_w``: per camera, (n, 2) each observation's factors on its residual and
-        Jacobian rows (the square roots of their relative weights; None: all 1). H is of the weighted terms;
-        the residuals and Jacobians returned are not weighted.
+        Jacobian rows (the square roots of their relative weights; None: all 1). H is of
+        the weighted terms; the residuals and Jacobians returned are not weighted.
         """
         for it in range(iterations + 1):
             H = np.zeros((6, 6))

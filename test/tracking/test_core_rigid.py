@@ -8,7 +8,13 @@ from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import DegenerateGeometryError, InputError, NotEnoughPointsError
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix, skew_rows
-from calib_ros.tracking.rigid import _jacobian, fit_rigid, fit_rigid_robust, point_shift_terms
+from calib_ros.tracking.rigid import (
+    _jacobian,
+    fit_rigid,
+    fit_rigid_robust,
+    point_shift_terms,
+    point_variance_terms,
+)
 
 BODY = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.01], [0.0, 0.09, -0.02], [0.05, 0.04, 0.08],
                  [-0.07, 0.03, 0.02], [0.03, -0.08, 0.05], [0.1, 0.1, 0.0], [-0.05, -0.05, -0.05]])
@@ -194,3 +200,37 @@ def test_independent_point_shifts_are_covered_by_the_sandwich_and_seen_by_the_mo
     assert abs(np.mean(with_term) - 6.0) < 3 * np.sqrt(12 / 400)
     assert np.mean(without) > 12.0
     assert np.mean(excess) / np.mean(trace) == pytest.approx(tau**2, rel=0.15)
+
+
+def test_each_point_s_own_variance_per_image_axis_is_recovered_by_the_moments() -> None:
+    """METHODS.md eq. 20i: triangulated points whose error is sum_c v_c U_c over 4 image
+    axes (left x, y, right x, y; U_c the rank-one effect of one axis), one axis of one
+    point 9 times as noisy as the rest (a marginal detection in one image). A single
+    variance for every point cannot tell which; the pooled moments q = F v do (MINQUE),
+    with the fits weighted by a wrong (uniform) model, as the tracker's first frames are."""
+    rng = np.random.default_rng(21)
+    n = len(BODY)
+    v_true = np.ones((n, 4))
+    v_true[3, 2] = 9.0
+    Y = BODY @ R_TRUE.T + T_TRUE
+    q_sum, F_sum = np.zeros(4 * n), np.zeros((4 * n, 4 * n))
+    for _ in range(600):
+        # each image axis moves the point along its own direction (1 mm per unit), the
+        # four directions about the viewing ray as a stereo pair's are
+        d = np.array([[1.0, 0, 0.3], [0, 1.0, 0], [1.0, 0, -0.3], [0, 1.0, 0.05]])
+        d = d + rng.normal(0, 0.05, (n, 4, 3))
+        U = 1e-6 * d[..., :, None] * d[..., None, :]  # (n, 4, 3, 3)
+        C = np.einsum("nc,ncij->nij", v_true, U)
+        y = _noisy(rng, Y, C)
+        Cw = U.sum(axis=1)  # the weights: every axis at variance 1
+        fit = fit_rigid(BODY, y, covariances=Cw)
+        q, F = point_variance_terms(BODY, fit, Cw, U)
+        q_sum += q.reshape(-1)
+        F_sum += F.reshape(4 * n, 4 * n)
+        # the statistics at the weights' own variances add up to the degrees of freedom
+        assert np.sum(F.reshape(4 * n, 4 * n)) == pytest.approx(3 * n - 6, rel=1e-9)
+    v = np.linalg.solve(F_sum, q_sum).reshape(n, 4)
+    assert v[3, 2] == pytest.approx(9.0, rel=0.2)
+    others = np.delete(v.reshape(-1), 4 * 3 + 2)
+    assert np.max(others) < 3.0  # (the axes along nearly the same direction: less sure)
+    assert np.mean(others) == pytest.approx(1.0, abs=0.1)

@@ -94,6 +94,40 @@ def test_a_marker_shift_shared_by_both_images_is_covered_by_the_marker_term() ->
     assert 5.0 < np.mean(nees["marker term"]) < 7.0
 
 
+def test_each_observation_s_own_variance_weighs_it_and_covers_its_error() -> None:
+    """METHODS.md eq. 20i: one marker's right image off by 0.5 px RMS in x (a marginal
+    detection), the rest 0.05 px. With one variance for all the pose follows that image and
+    its covariance does not cover the error; with each observation's own variances per
+    image axis the fit weighs it down: NEES about 6 and a smaller error."""
+    rng = np.random.default_rng(9)
+    model = np.vstack([MODEL, [[0.0, 0.045, 0.005], [0.045, 0.0, -0.005]]])
+    n = len(model)
+    var_r = np.full((n, 2), 0.05**2)
+    var_r[2, 0] = 0.5**2
+    var_l = np.full((n, 2), 0.05**2)
+    f = StereoReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    nees: dict[str, list[float]] = {"one": [], "own": []}
+    err: dict[str, list[float]] = {"one": [], "own": []}
+    for _ in range(300):
+        x = model @ R_TRUE.T + T_TRUE
+        uvl = RIG.left.project(x) + rng.normal(size=(n, 2)) * np.sqrt(var_l)
+        uvr = RIG.right.project(x @ RIG.R.T + RIG.T) + rng.normal(size=(n, 2)) * np.sqrt(var_r)
+        obs = StereoObservations(model, uvl, model, uvr)
+        for name, kw in (("one", {}), ("own", {"variances": (var_l, var_r)})):
+            fit = f.fit(obs, R_TRUE, T_TRUE, sigma_px=0.05, k_sigma=10.0, **kw)
+            dR = fit.R @ R_TRUE.T
+            rv = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2
+            e = np.concatenate([fit.t - T_TRUE, rv])
+            nees[name].append(float(e @ np.linalg.solve(fit.covariance, e)))
+            err[name].append(float(np.linalg.norm(fit.t - T_TRUE)))
+    assert np.mean(nees["one"]) > 12.0
+    assert abs(np.mean(nees["own"]) - 6.0) < 3 * np.sqrt(12 / 300)
+    assert np.sqrt(np.mean(np.square(err["own"]))) < 0.8 * np.sqrt(np.mean(np.square(err["one"])))
+    # the chi-square is the whitened one: dof on average
+    fit = f.fit(obs, R_TRUE, T_TRUE, sigma_px=0.05, variances=(var_l, var_r))
+    assert fit.rms_px > 0.0
+
+
 def test_one_marker_s_shared_shift_is_the_translation_s_alone() -> None:
     """METHODS.md eq. 20h with one marker (its four corners in both images): the pose
     absorbs the whole shift (tr(M G G^T) = 0, rounding aside), so the residuals cannot
