@@ -192,6 +192,13 @@ class PerBodyFits:
             variances = (v_l, v_r)
         fit, error = self._best_reprojection_fit(obs, starts, sigma, bias,
                                                  self._marker_var_m2(k), groups, variances)
+        if variances is not None and (fit is None or (
+                fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof))):
+            # the points' variances are estimates of their past: where this frame's
+            # observations refute them, the body's one floor (eq. 20e) decides, as before
+            variances = None
+            fit, error = self._best_reprojection_fit(obs, starts, sigma, bias,
+                                                     self._marker_var_m2(k), groups)
         if fit is None:
             return BodyResult(body.name, LOST, f"inconsistent fit: {error}")
         if fit.dof > 0 and fit.chi2 > self._chi2_max(fit.dof):
