@@ -454,10 +454,13 @@ def shift_variance(pooled: float, chi2_value: float, dof: int, trace: float,
     """tau^2 of METHODS.md eq. 20h: the larger of a body's pooled estimate and a fit's own.
 
     The fit's own moment estimate is (chi^2 - dof) scale / tr(W M) (``scale``: the pixel
-    variance its chi-square was normalized by, where the trace is in px^2 / m^2); none
-    without residual degrees of freedom or a positive trace.
+    variance its chi-square was normalized by, where the trace is in px^2 / m^2), counted
+    where the excess chi^2 - dof exceeds its own standard deviation sqrt(2 dof) (eq. 20i:
+    the larger of two estimates otherwise picks the noise's upper half); none without
+    residual degrees of freedom or a positive trace.
     """
-    own = (chi2_value - dof) * scale / trace if dof > 0 and trace > 0 else 0.0
+    significant = dof > 0 and chi2_value - dof > np.sqrt(2.0 * dof)
+    own = (chi2_value - dof) * scale / trace if significant and trace > 0 else 0.0
     return max(pooled, own)
 
 
