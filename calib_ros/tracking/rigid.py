@@ -445,7 +445,10 @@ def point_variance_terms(model_points: FloatArray, fit: RigidFit, covariances: F
     U = np.asarray(unit_covariances, float)[inl]
     We = np.einsum("iab,ib->ia", W, fit.residuals_m[inl])
     q = np.einsum("ia,icab,ib->ic", We, U, We)
-    F = np.einsum("iajb,jdbe,jeif,icfa->icjd", P, U, P, U, optimize=True)
+    # F_icjd = tr(X_ijd X_jic) with X_ijd = P_ij U_jd (two plain einsums: a fifth of the
+    # CPU of one four-operand einsum with its path optimization)
+    X = np.einsum("iajb,jdbe->ijdae", P, U)
+    F = np.einsum("ijdae,jicea->icjd", X, X)
     return q, F
 
 
