@@ -41,6 +41,9 @@ ArUco centres) it prints, in px per image axis:
   ArUco centres of the first N frames, each marker also rendered alone (the other faces,
   its plate's neighbours included, left out), both centres: the part of the error that
   the neighbouring faces' occlusion makes.
+- on fisheye rigs' ArUco scenes, ``per marker``: per body each marker's centre error (rms
+  in x and y) in each image, beside the noise the tracker (given the same frames)
+  estimates for it (METHODS.md eq. 20i), and its one-floor model sqrt(sigma^2 + b^2).
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_tracker_noise.py [--frames 24]
 [--seeds 0] [--supersample 3]`` (about a minute per 24 frames of each scene, rendering;

@@ -8,7 +8,9 @@ per-body reprojection fit (``tracking.reprojection``, METHODS.md eq. 20 without 
 inset), each followed by the consistency gate (the chi-square plausible, the position sigma
 bounded): an inconsistent or undetermined pose is reported as *lost* with the reason.
 On fisheye rigs the covariances of fiducial centre bodies hold a marker-level error shared
-by both images, estimated per body from the rigid fits' residuals (METHODS.md eq. 20h).
+by both images, estimated per body from the rigid fits' residuals (METHODS.md eq. 20h), and
+each centre has its own pixel variance per image and axis, estimated from the same residuals
+(eq. 20i), in both fits' weights.
 """
 
 from __future__ import annotations
@@ -482,11 +484,13 @@ class PerBodyFits:
         """Pool a rigid fit's moments into body ``k``'s point variances (METHODS.md eq. 20i).
 
         Sums of q and F (:func:`~calib_ros.tracking.rigid.point_variance_terms`) per model
-        point, image and image axis, forgotten as eq. 20d's running means (about ``_NOISE_MEMORY``
-        degrees of freedom); the variances v solve (F + p I) v = q + p v0, v >= sigma^2,
-        with a prior of p = ``_NOISE_PRIOR`` / v0^2 (as many degrees of freedom) on
-        v0 = sigma^2 + b^2 (the detector's floor) for each. Hand-written active set (a few
-        unknowns per body; the bound holds at sigma^2 those the residuals do not lift).
+        point, image and image axis, forgotten as eq. 20d's running means (about
+        ``_NOISE_MEMORY`` degrees of freedom); the variances v solve
+        (F + diag p) v = q + p v0, v >= sigma^2, with a prior of ``_NOISE_PRIOR`` degrees of
+        freedom on v0 = sigma^2 + b^2 (the detector's floor) for each, p = ``_NOISE_PRIOR``
+        / v_w^2 at the variances v_w the fits weighed with (F scales as their inverse
+        square). Hand-written active set (a few unknowns per body; the bound holds at
+        sigma^2 those the residuals do not lift).
 
         Args:
             k: body index.

@@ -21,7 +21,9 @@ mislabelled marker, a reflection).
 Covariance: s^2 (J^T J)^-1 in (dt, dtheta) order, i.e. (x, y, z, rot_x, rot_y, rot_z)
 of geometry_msgs/PoseWithCovariance about the left camera's axes; given each observation's
 marker, plus the sandwich term of a marker-level error shared by that marker's image points
-in both images (METHODS.md eq. 20h: fisheye rigs' fiducial centres).
+in both images (METHODS.md eq. 20h: fisheye rigs' fiducial centres). Given each
+observation's own variances per image axis (eq. 20i), they replace s^2: the residuals and
+Jacobian rows are whitened.
 """
 
 from __future__ import annotations
