@@ -416,17 +416,19 @@ def test_stage_of_joint_histories_gives_each_body_its_own_estimate(mode: str) ->
     stage = KinematicsStage(n_bodies, TrackerOptions(mode=mode, window_s=window_s))
     refs = [KinematicsEstimator(window_s=window_s, mode=mode) for _ in range(n_bodies)]
     frames: deque[int] = deque(maxlen=1024)
-    stamp, n_joint = 0, 0
-    for i in range(900):  # (past the histories' 1024 columns: they fill up and move)
-        step = 33_333_333 if i != 400 else -2 * 10**9  # time goes back once
-        stamp = stamp + step if i != 600 else stamp  # and a stamp repeats once
+    stamp, n_joint, n_full = 0, 0, 0
+    # (past the histories' 1024 columns after the last loss, which lines them up at the
+    # front, and before time goes back, which clears them: they fill up and move)
+    for i in range(1550):
+        step = 33_333_333 if i != 1450 else -2 * 10**9  # time goes back once
+        stamp = stamp + step if i != 1500 else stamp  # and a stamp repeats once
         if frames and stamp < frames[-1]:
             frames.clear()
         frames.append(stamp)
         t = stamp * 1e-9
         fits = []
         for k in range(n_bodies):
-            lost = (i % 97 == k * 5) or (k == 2 and 200 <= i < 230)
+            lost = (i < 400 and i % 97 == k * 5) or (k == 2 and 200 <= i < 230)
             R = rotvec_to_matrix([0.4 * np.sin(t + k), 0.2 * t, -0.3 + 0.1 * k])
             pos = np.array([np.cos(t + k), np.sin(2 * t), 0.1 * k * t]) + \
                 rng.normal(0, 1e-4, 3)
@@ -437,6 +439,7 @@ def test_stage_of_joint_histories_gives_each_body_its_own_estimate(mode: str) ->
                 cov[4, 4] = np.inf
             fits.append(BodyResult(f"b{k}", "lost" if lost else "tracked", "",
                                    None if lost else R, None if lost else pos, cov, 4))
+        n_full += any(e._history._b == len(e._history._st) for e in stage._estimators)
         out = stage.step(stamp, fits)
         joint = stage._estimators[0]._history.joint
         n_joint += joint is not None and joint.in_step
@@ -470,6 +473,7 @@ def test_stage_of_joint_histories_gives_each_body_its_own_estimate(mode: str) ->
                                       equal_nan=True), (i, k, name)
             assert (kin.stamp_ns, kin.n_samples) == (want.stamp_ns, want.n_samples)
     assert n_joint > 300  # (the joint path did many frames)
+    assert n_full > 0  # (and histories filled up)
 
 
 def test_live_estimates_start_when_the_pilot_bounds_their_bias() -> None:
