@@ -123,9 +123,16 @@ def test_each_observation_s_own_variance_weighs_it_and_covers_its_error() -> Non
     assert np.mean(nees["one"]) > 12.0
     assert abs(np.mean(nees["own"]) - 6.0) < 3 * np.sqrt(12 / 300)
     assert np.sqrt(np.mean(np.square(err["own"]))) < 0.8 * np.sqrt(np.mean(np.square(err["one"])))
-    # the chi-square is the whitened one: dof on average
+    # the chi-square is the whitened one (each residual over its own variance), the rms
+    # the residuals' own in pixels (not whitened)
     fit = f.fit(obs, R_TRUE, T_TRUE, sigma_px=0.05, variances=(var_l, var_r))
-    assert fit.rms_px > 0.0
+    x = model @ fit.R.T + fit.t
+    res = [RIG.left.project(x) - uvl, RIG.right.project(x @ RIG.R.T + RIG.T) - uvr]
+    kept = [(r[k], v[k]) for r, v, k in zip(res, (var_l, var_r),
+                                             (fit.inliers_left, fit.inliers_right), strict=True)]
+    assert fit.chi2 == pytest.approx(sum(float(np.sum(r**2 / v)) for r, v in kept), rel=1e-6)
+    rr = np.concatenate([r for r, _ in kept])
+    assert fit.rms_px == pytest.approx(float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))), rel=1e-6)
 
 
 def test_one_marker_s_shared_shift_is_the_translation_s_alone() -> None:
