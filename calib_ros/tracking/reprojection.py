@@ -233,9 +233,6 @@ class StereoReprojection:
                 keep = near
         for _ in range(3):  # fit, reject, refit (until the inlier set is stable)
             R, t, H, res, jac = self._gauss_newton(data, keep, R, t, iterations, root_w)
-            if root_w is not None:  # (whitened: the weights' residuals and Jacobians)
-                res = [r * w for r, w in zip(res, root_w, strict=True)]
-                jac = [j * w[:, :, None] for j, w in zip(jac, root_w, strict=True)]
             new = [np.sum(r**2, axis=1) <= r2_max for r in res]
             if all(np.array_equal(a, b) for a, b in zip(new, keep, strict=True)):
                 break
@@ -303,8 +300,8 @@ class StereoReprojection:
         """Steps on the kept points; returns R, t, J^T J there, all residuals and Jacobians.
 
         ``root_w``: per camera, (n, 2) each observation's factors on its residual and
-        Jacobian rows (the square roots of their relative weights; None: all 1). H is of
-        the weighted terms; the residuals and Jacobians returned are not weighted.
+        Jacobian rows (the square roots of their relative weights; None: all 1). H and
+        the residuals and Jacobians returned are of the weighted (whitened) terms.
         """
         for it in range(iterations + 1):
             H = np.zeros((6, 6))
@@ -316,14 +313,13 @@ class StereoReprojection:
                     jac_all.append(np.zeros((0, 2, 6)))
                     continue
                 res, J = self._camera_terms(cam, X, uv, R, t)
+                if root_w is not None:  # whitened once: the steps, the test and the term
+                    res, J = res * root_w[cam], J * root_w[cam][:, :, None]
                 res_all.append(res)
                 jac_all.append(J)
-                Jk, rk = J[k], res[k]
-                if root_w is not None:
-                    Jk, rk = Jk * root_w[cam][k][:, :, None], rk * root_w[cam][k]
-                Jk = Jk.reshape(-1, 6)
+                Jk = J[k].reshape(-1, 6)
                 H += Jk.T @ Jk
-                g += Jk.T @ rk.reshape(-1)
+                g += Jk.T @ res[k].reshape(-1)
             if it == iterations:
                 break
             try:
