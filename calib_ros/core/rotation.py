@@ -292,14 +292,27 @@ def matrix_to_quaternion(R: FloatArray, *, near: FloatArray | None = None) -> Fl
     M = np.asarray(R, float)
     if M.shape != (3, 3):
         return _unit_quaternions(M.reshape(-1, 3, 3)).reshape(*M.shape[:-2], 4)
-    q = _markley(M.tolist())
+    return np.array(_quaternion_floats(M.tolist(), None if near is None else near.tolist()))
+
+
+def _quaternion_floats(m: list[list[float]], near: list[float] | None) -> list[float]:
+    """:func:`matrix_to_quaternion` of one matrix given as nested lists, as 4 floats.
+
+    (Its arithmetic, for callers that hold the matrix as floats already: a stack read
+    once with ``tolist``.)
+
+    Args:
+        m: (3, 3) rotation matrix, rows as lists.
+        near: (x, y, z, w) the quaternion whose sign to keep (dot product not negative),
+            or None (w >= 0).
+    """
+    q = _markley(m)
     if q is None:
-        q = _rotation().from_matrix(M).as_quat(canonical=True).tolist()
+        q = _rotation().from_matrix(np.array(m)).as_quat(canonical=True).tolist()
     if near is not None:
-        p = near.tolist()
-        if q[0] * p[0] + q[1] * p[1] + q[2] * p[2] + q[3] * p[3] < 0:
+        if q[0] * near[0] + q[1] * near[1] + q[2] * near[2] + q[3] * near[3] < 0:
             q = [-v for v in q]
-    return np.array(q)
+    return q
 
 
 def quaternion_to_matrix(q: FloatArray) -> FloatArray:

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import (
-    _markley,
+    _quaternion_floats,
     left_jacobian,
     left_jacobian_coefficients,
     matrix_to_quaternion,
@@ -182,20 +182,12 @@ def _continuous_quaternions(R: FloatArray, previous: list[FloatArray | None]
                             ) -> list[FloatArray]:
     """:func:`_continuous_quaternion` of each of (B, 3, 3) rotations, its own ``previous``.
 
-    (The stack read once as floats: :func:`~calib_ros.core.rotation._markley` per matrix,
-    matrix_to_quaternion's own, which it falls back to for a matrix not orthonormal to
-    1e-13.)
+    (The stack read once as floats, then matrix_to_quaternion's arithmetic per matrix:
+    :func:`~calib_ros.core.rotation._quaternion_floats`.)
     """
     flat: list[float] = []
-    for m, mat, p in zip(R.tolist(), R, previous, strict=True):
-        q = _markley(m)
-        if q is None:
-            q = matrix_to_quaternion(mat, near=p).tolist()
-        elif p is not None:
-            p0, p1, p2, p3 = p.tolist()
-            if q[0] * p0 + q[1] * p1 + q[2] * p2 + q[3] * p3 < 0:
-                q = [-v for v in q]
-        flat += q
+    for m, p in zip(R.tolist(), previous, strict=True):
+        flat += _quaternion_floats(m, None if p is None else p.tolist())
     return list(np.array(flat).reshape(-1, 4))  # (one array: its rows)
 
 
