@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -189,8 +190,34 @@ class _Observations:
     bias2: FloatArray
 
 
-#: Observation patterns kept at most (a frame's markers seen and bodies started).
+#: Observation patterns kept at most per cache (:func:`per_pattern`).
 _PATTERNS = 64
+
+_K = TypeVar("_K")
+_V = TypeVar("_V")
+
+
+def per_pattern(cache: dict[_K, _V], key: _K, make: Callable[..., _V], *args: Any) -> _V:
+    """The value ``cache`` keeps for ``key``, else ``make(*args)``, kept.
+
+    The tracker's per-frame caches of what depends on the markers seen only (the same
+    frame after frame): at most :data:`_PATTERNS` kept, all dropped when full.
+
+    Args:
+        cache: the cache (a tracker's own: its values depend on its bodies).
+        key: the pattern (bytes of the markers' ids, the bodies started).
+        make: the value, computed once per pattern.
+        *args: the arguments of ``make``.
+
+    Returns:
+        The kept value.
+    """
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= _PATTERNS:
+            cache.clear()
+        value = cache[key] = make(*args)
+    return value
 
 
 class BatchedFiducials:
@@ -291,11 +318,8 @@ class BatchedFiducials:
         # which rows are observed, and whose: the same frame after frame (kept per pattern)
         key = (has_start.tobytes(), *(det.ids.tobytes() for dets in fid.values()
                                       for det in dets))
-        pattern = self._patterns.get(key)
-        if pattern is None:
-            if len(self._patterns) >= _PATTERNS:
-                self._patterns.clear()
-            pattern = self._patterns[key] = self._observation_pattern(fid, has_start, und)
+        pattern = per_pattern(self._patterns, key, self._observation_pattern, fid, has_start,
+                              und)
         ks = pattern.ks
         if not len(ks):
             return {}
@@ -627,4 +651,4 @@ class BatchedFiducials:
         return v
 
 
-__all__ = ["BatchedFiducials", "FramePoints", "PixelNoise", "forgetting_mean"]
+__all__ = ["BatchedFiducials", "FramePoints", "PixelNoise", "forgetting_mean", "per_pattern"]

@@ -68,7 +68,12 @@ from calib_ros.tracking.bodies import (
     dot_distance_separation,
     marker_corners,
 )
-from calib_ros.tracking.fiducial_batch import _PATTERNS, BatchedFiducials, FramePoints, PixelNoise
+from calib_ros.tracking.fiducial_batch import (
+    BatchedFiducials,
+    FramePoints,
+    PixelNoise,
+    per_pattern,
+)
 from calib_ros.tracking.frames import (
     DEFAULT_FRAME_ID,
     FIDUCIAL_OBSERVATIONS,
@@ -467,11 +472,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         n_l = n_r = only_l = only_r = unknown = 0
         for d, (L, R) in fid.items():
             key = (d, L.ids.tobytes(), R.ids.tobytes())
-            m = self._matches.get(key)
-            if m is None:  # (the same markers frame after frame: matched once)
-                if len(self._matches) >= _PATTERNS:
-                    self._matches.clear()
-                m = self._matches[key] = self._match_ids(d, L, R)
+            # (the same markers frame after frame: matched once)
+            m = per_pattern(self._matches, key, self._match_ids, d, L, R)
             n_l += len(L)
             n_r += len(R)
             only_l += m.only_left
