@@ -69,29 +69,9 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
     return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
 
 
-def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
-                         ) -> tuple[FloatArray, FloatArray]:
-    """Angular rates of (n, 3) rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
-
-    :func:`_angular_rates_rows` of the rows.
-
-    Args:
-        phi: (n, 3) rotation vectors (rad).
-        phi_d: (n, 3) their first time derivatives (rad/s).
-        phi_dd: (n, 3) their second time derivatives (rad/s^2).
-
-    Returns:
-        ``(omega, alpha)``: (n, 3) angular velocities (rad/s) and accelerations
-        (rad/s^2), world frame.
-    """
-    rows = zip(np.asarray(phi).reshape(-1, 3).tolist(), np.asarray(phi_d).reshape(-1, 3).tolist(),
-               np.asarray(phi_dd).reshape(-1, 3).tolist(), strict=True)
-    return _angular_rates_rows(rows)
-
-
 def _angular_rates_rows(rows: Iterable[Sequence[Sequence[float]]]
                         ) -> tuple[FloatArray, FloatArray]:
-    """:func:`_angular_rates_batch` of rows ``(phi, phi_dot, phi_ddot)`` given as floats.
+    """Angular rates of rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
 
     The coefficients of :func:`left_jacobian` (a, b: series below theta^2 = 1e-6) and of
     :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4), applied as cross

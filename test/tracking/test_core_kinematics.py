@@ -18,7 +18,7 @@ from calib_ros.tracking.kinematics import (
     left_jacobian_rate,
 )
 from calib_ros.tracking.local_poly import _fit_window
-from calib_ros.tracking.so3 import _angular_rates_batch
+from calib_ros.tracking.so3 import _angular_rates_rows
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])
@@ -94,10 +94,11 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         phi = rng.normal(size=3)
         rows.append(phi * np.sqrt(theta2) / max(np.linalg.norm(phi), 1e-300))
     phis, phids, phidds = np.array(rows), rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
-    omegas, alphas = _angular_rates_batch(phis, phids, phidds)
+    omegas, alphas = _angular_rates_rows(zip(phis.tolist(), phids.tolist(), phidds.tolist(),
+                                             strict=True))
     for i in range(8):
         omega, alpha = reference(phis[i], phids[i], phidds[i])
-        one = _angular_rates_batch(phis[i:i + 1], phids[i:i + 1], phidds[i:i + 1])
+        one = _angular_rates_rows([(phis[i].tolist(), phids[i].tolist(), phidds[i].tolist())])
         for got in ((omegas[i], alphas[i]), (one[0][0], one[1][0])):
             assert np.allclose(got[0], omega, rtol=0, atol=1e-14)
             assert np.allclose(got[1], alpha, rtol=0, atol=1e-14)
