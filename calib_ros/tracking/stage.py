@@ -76,26 +76,11 @@ class KinematicsStage:
         # every body tracked, with a covariance: their poses at once where their histories
         # are in step (append_all), else one by one below
         every = _every_pose(fits)
-        if every is not None and append_all(self._estimators, stamp_ns, *every):
-            fits_to_append: Sequence[BodyResult] = ()
-            todo = list(range(len(fits))) if query is not None else []
-        else:
-            fits_to_append = fits
-        if query is None and not fits_to_append:
-            out = [_with_kinematics(r, None, f"centered: no frame "
-                                    f"{self.options.window_s / 2:g} s old yet") for r in fits]
-        for k, r in enumerate(fits_to_append):
-            est = self._estimators[k]
+        appended = every is not None and append_all(self._estimators, stamp_ns, *every)
+        for k, r in enumerate(fits):
             if r.tracked:
-                # (a tracked result's pose: a rotation and a finite position, from a fit)
-                R, t = r.pose()
-                # the pose's variances: the derivatives' noise (METHODS.md eq. 21c)
-                var = None if r.covariance is None else np.diagonal(r.covariance).copy()
-                try:
-                    est._append(stamp_ns, R, t, var)
-                except InputError:
-                    est.clear()  # time went backwards (bag loop, clock reset): start over
-                    est._append(stamp_ns, R, t, var)
+                if not appended:
+                    self._append(k, stamp_ns, r)
             elif self.options.mode == "causal":
                 out[k] = _with_kinematics(r, None, "body lost: no kinematics (not extrapolated)")
                 continue
@@ -111,6 +96,19 @@ class KinematicsStage:
                     if isinstance(kin, NotEnoughSamplesError) else \
                     _with_kinematics(fits[k], kin, "")
         return out
+
+    def _append(self, k: int, stamp_ns: int, r: BodyResult) -> None:
+        """Append body ``k``'s tracked pose to its history, alone."""
+        # (a tracked result's pose: a rotation and a finite position, from a fit)
+        R, t = r.pose()
+        # the pose's variances: the derivatives' noise (METHODS.md eq. 21c)
+        var = None if r.covariance is None else np.diagonal(r.covariance).copy()
+        est = self._estimators[k]
+        try:
+            est._append(stamp_ns, R, t, var)
+        except InputError:
+            est.clear()  # time went backwards (bag loop, clock reset): start over
+            est._append(stamp_ns, R, t, var)
 
     def _query_stamp(self, stamp_ns: int) -> int | None:
         """Time of this frame's kinematics, an image time.
