@@ -279,7 +279,6 @@ class _Padded:
         Q: columns per camera and body.
         AT: (2, 2, 2, B, Q) lens Jacobians, transposed: AT[k, r] = A_rk.
         An: (2, 2, B, Q) the products A n with the undistorted observations n.
-        inset: (2, 2, B, Q) unit inward directions of the corners (zero for centres).
         model: (B, 3, 2Q) model points (body frames, m; padding z = 1), per body the
             left camera's columns then the right one's (the operand of R X).
         S: (11, 2, 2, B, Q) the work rows of :meth:`BatchReprojection._terms` per image
@@ -292,7 +291,6 @@ class _Padded:
     Q: int
     AT: FloatArray
     An: FloatArray
-    inset: FloatArray
     model: FloatArray
     S: FloatArray
     RX: FloatArray
@@ -320,7 +318,7 @@ def _padded(block: FloatArray) -> _Padded:
     S[9, 0] = -inset[1]  # d' = d turned +90 degrees: the twist's direction
     S[9, 1] = inset[0]
     model = np.ascontiguousarray(block[8:11].transpose(2, 0, 1, 3)).reshape(B, 3, 2 * Q)
-    return _Padded(Q, AT, An, inset, model, S, np.empty((5, 2, B, Q)))
+    return _Padded(Q, AT, An, model, S, np.empty((5, 2, B, Q)))
 
 
 class BatchReprojection:
@@ -532,22 +530,21 @@ class BatchReprojection:
         block = np.ascontiguousarray(np.take(rows, gather, axis=0).T).reshape(13, 2, B, Q)
         pad = _padded(block)
         J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1)
-        inset = pad.inset
-        has_inset = np.logical_or.reduce(inset, axis=(0, 1, 3))
+        has_inset = np.logical_or.reduce(pad.S[8], axis=(0, 1, 3))  # (S[8]: the inward d)
         real = real0
         # bodies without inset observations: a prior pins beta and gamma at 0 (1e-3 px);
         # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
         # J^T J), which the data outweigh whenever two markers are seen
         prior = np.zeros((B, _NP, _NP))
         prior[:, 6, 6] = np.where(has_inset, 0.0, 1e6)
-        prior[:, 7, 7] = np.where(has_inset, s2 / _TWIST_PRIOR_PX**2, 1e6)
+        twist_prior = np.where(has_inset, s2 / _TWIST_PRIOR_PX**2, 1e6)
+        prior[:, 7, 7] = twist_prior
         R = np.array(R0, float)
         # translation, (unused: the rotation is R), inset and twist: one update adds the
         # whole step; t and beta are views of it
         x = np.zeros((B, _NP))
         x[:, :3] = t0
         t, beta = x[:, :3], x[:, 6:8]
-        twist_prior = prior[:, 7, 7].copy()
         inlier = real.copy()
         r2_max = r2_unit * s2[:, None]
         converged = np.zeros(B, bool)
