@@ -366,7 +366,11 @@ class _History:
         self._b = b + 1
         if self.joint is not None:
             self.joint.in_step = False
-        if self._b - self._a > self.max_samples:  # the bound (a deque's maxlen)
+        self.bound()
+
+    def bound(self) -> None:
+        """Keep the newest ``max_samples`` poses at most (a deque's maxlen)."""
+        if self._b - self._a > self.max_samples:
             self._a = self._b - self.max_samples
 
     def move_to_front(self) -> None:
@@ -404,7 +408,6 @@ class _History:
     @property
     def var(self) -> FloatArray:
         return self._var[self._a:self._b]
-
 
 
 def joint_estimators(n: int, *, window_s: float, degree: int, mode: str,
@@ -480,15 +483,13 @@ def append_all(estimators: Sequence[KinematicsEstimator], stamp_ns: int,
     j.R[:, b] = Rs
     j.t[:, b] = ts
     j.var[:, b] = [c.diagonal() for c in covariances]
-    b += 1
-    # the bound (a deque's maxlen) and the horizon of 4 windows (KinematicsEstimator._append)
-    if b - a > h0.max_samples:
-        a = b - h0.max_samples
-    horizon = stamp_ns - estimators[0]._horizon_ns
-    if h0._st[a] < horizon:
-        a += int(h0._st[a:b].searchsorted(horizon, "left"))
-    for h in hs:
-        h._a, h._b = a, b
+    # the first history's bounds as KinematicsEstimator._append leaves them (the bound,
+    # the horizon of 4 windows), the others' the same
+    h0._b = b + 1
+    h0.bound()
+    h0.drop_before(stamp_ns - estimators[0]._horizon_ns)
+    for h in hs[1:]:
+        h._a, h._b = h0._a, h0._b
     return True
 
 
