@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import (
-    _markley,
+    _quaternion_floats,
     left_jacobian,
     left_jacobian_coefficients,
     matrix_to_quaternion,
@@ -69,29 +69,9 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
     return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
 
 
-def _angular_rates_batch(phi: FloatArray, phi_d: FloatArray, phi_dd: FloatArray
-                         ) -> tuple[FloatArray, FloatArray]:
-    """Angular rates of (n, 3) rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
-
-    :func:`_angular_rates_rows` of the rows.
-
-    Args:
-        phi: (n, 3) rotation vectors (rad).
-        phi_d: (n, 3) their first time derivatives (rad/s).
-        phi_dd: (n, 3) their second time derivatives (rad/s^2).
-
-    Returns:
-        ``(omega, alpha)``: (n, 3) angular velocities (rad/s) and accelerations
-        (rad/s^2), world frame.
-    """
-    rows = zip(np.asarray(phi).reshape(-1, 3).tolist(), np.asarray(phi_d).reshape(-1, 3).tolist(),
-               np.asarray(phi_dd).reshape(-1, 3).tolist(), strict=True)
-    return _angular_rates_rows(rows)
-
-
 def _angular_rates_rows(rows: Iterable[Sequence[Sequence[float]]]
                         ) -> tuple[FloatArray, FloatArray]:
-    """:func:`_angular_rates_batch` of rows ``(phi, phi_dot, phi_ddot)`` given as floats.
+    """Angular rates of rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
 
     The coefficients of :func:`left_jacobian` (a, b: series below theta^2 = 1e-6) and of
     :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4), applied as cross
@@ -182,20 +162,12 @@ def _continuous_quaternions(R: FloatArray, previous: list[FloatArray | None]
                             ) -> list[FloatArray]:
     """:func:`_continuous_quaternion` of each of (B, 3, 3) rotations, its own ``previous``.
 
-    (The stack read once as floats: :func:`~calib_ros.core.rotation._markley` per matrix,
-    matrix_to_quaternion's own, which it falls back to for a matrix not orthonormal to
-    1e-13.)
+    (The stack read once as floats, then matrix_to_quaternion's arithmetic per matrix:
+    :func:`~calib_ros.core.rotation._quaternion_floats`.)
     """
     flat: list[float] = []
-    for m, mat, p in zip(R.tolist(), R, previous, strict=True):
-        q = _markley(m)
-        if q is None:
-            q = matrix_to_quaternion(mat, near=p).tolist()
-        elif p is not None:
-            p0, p1, p2, p3 = p.tolist()
-            if q[0] * p0 + q[1] * p1 + q[2] * p2 + q[3] * p3 < 0:
-                q = [-v for v in q]
-        flat += q
+    for m, p in zip(R.tolist(), previous, strict=True):
+        flat += _quaternion_floats(m, None if p is None else p.tolist())
     return list(np.array(flat).reshape(-1, 4))  # (one array: its rows)
 
 
