@@ -86,8 +86,17 @@ def forgetting_mean(mean: float, weight: float, total: float, dof: float
     Returns:
         The new (mean, weight): older data weigh at most ``_NOISE_MEMORY - dof``.
     """
-    w = min(weight, max(_NOISE_MEMORY - dof, 0.0))
+    w = forgotten_weight(weight, dof)
     return (w * mean + total) / (w + dof), w + dof
+
+
+def forgotten_weight(weight: float, dof: float) -> float:
+    """What ``weight`` degrees of freedom of older data keep beside ``dof`` new ones.
+
+    The forgetting of :func:`forgetting_mean` (older data weigh at most
+    ``_NOISE_MEMORY - dof``), for pools of sums rather than means.
+    """
+    return min(weight, max(_NOISE_MEMORY - dof, 0.0))
 
 
 class PixelNoise:
@@ -651,4 +660,5 @@ class BatchedFiducials:
         return v
 
 
-__all__ = ["BatchedFiducials", "FramePoints", "PixelNoise", "forgetting_mean", "per_pattern"]
+__all__ = ["BatchedFiducials", "FramePoints", "PixelNoise", "forgetting_mean", "forgotten_weight",
+           "per_pattern"]

@@ -24,10 +24,10 @@ from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import CalibError, DegenerateGeometryError, NotEnoughPointsError
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.fiducial_batch import (
-    _NOISE_MEMORY,
     _NOISE_PRIOR,
     _RESTART_NS,
     forgetting_mean,
+    forgotten_weight,
 )
 from calib_ros.tracking.frames import LOST, TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import FiducialDetections
@@ -502,7 +502,7 @@ class PerBodyFits:
         m = 4 * len(self.bodies[k].points)
         F_sum, q_sum, w, v_last = self._var_pool.get(k, (np.zeros((m, m)), np.zeros(m), 0.0,
                                                           None))
-        keep = min(w, max(_NOISE_MEMORY - dof, 0.0)) / w if w > 0 else 0.0
+        keep = forgotten_weight(w, dof) / w if w > 0 else 0.0
         F_sum, q_sum = F_sum * keep, q_sum * keep
         idx = (4 * rows[:, None] + np.arange(4)).reshape(-1)
         F_sum[np.ix_(idx, idx)] += F.reshape(len(idx), len(idx))
