@@ -19,6 +19,7 @@ setup(
     python_requires=">=3.10",
     install_requires=[
         "numpy",
+        "numba",  # compiles the tracker's per-frame kernels (hand-written loops)
         "scipy",
         "opencv-python-headless",
         "PyYAML",
@@ -48,7 +49,7 @@ setup(
             "colcon-library-path",
         ],
     },
-    zip_safe=True,
+    zip_safe=False,
     maintainer="calib_ros developers",
     maintainer_email="calib_ros@example.org",
     description="Stereo calibration and rigid-body tracking for ROS 2.",

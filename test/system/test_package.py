@@ -39,7 +39,7 @@ def test_package_xml_is_format_3_ament_python_and_matches_setup_py() -> None:
     execs = {d.name for d in pkg.exec_depends}
     for dep in ("rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "std_srvs", "tf2_msgs",
                 "visualization_msgs", "diagnostic_msgs", "python3-numpy", "python3-scipy",
-                "python3-opencv", "python3-zstandard", "python3-lz4"):
+                "python3-opencv", "python3-zstandard", "python3-lz4", "python3-numba"):
         assert dep in execs, dep
     # Every ROS interface package the code imports is a dependency, and no unused one is.
     imported = set()
