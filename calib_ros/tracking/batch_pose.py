@@ -45,11 +45,12 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.information import determined
-from calib_ros.core.rotation import _FEW_ROWS, HAT, skew
+from calib_ros.core.rotation import skew
 from calib_ros.tracking.reprojection import rig_constants
 
 FloatArray = NDArray[np.float64]
@@ -62,11 +63,6 @@ _NP = 8
 #: above the twists measured (METHODS.md section 7a); it decides only for a body seen by
 #: one marker, whose twist and turn about the marker's normal are otherwise one.
 _TWIST_PRIOR_PX = 0.2
-_EYE2, _EYE3, _EYE_NP = np.eye(2), np.eye(3), np.eye(_NP)
-#: A padding row of :meth:`BatchReprojection.fit`'s block: zero but for the model's z = 1.
-_PADDING = np.zeros(13)
-_PADDING[10] = 1.0
-_PADDING.setflags(write=False)
 
 #: Smallest ratio of the second to the first singular value of a body's centred
 #: triangulated points for the Kabsch start (collinear points: left to the robust path).
@@ -184,52 +180,13 @@ def _spread_ok(model_bytes: bytes, starts_bytes: bytes) -> BoolArray:
     return ok
 
 
-@lru_cache(maxsize=64)
-def _layout(body_bytes: bytes, n_left: int, B: int
-            ) -> tuple[IntArray, IntArray, int, BoolArray, IntArray]:
-    """The padded layout of :meth:`BatchReprojection.fit`, cached per observation pattern.
-
-    A tracker sees the same markers frame after frame: the layout is then built once.
-
-    Args:
-        body_bytes: the (P,) int64 body index of each observation, as bytes (the key).
-        n_left: observations [0, n_left) are of the left camera, the others of the right.
-        B: number of bodies.
-
-    Returns:
-        ``(gather, slot, Q, real, counts)``: per place of the (2, B, Q) layout (camera,
-        body, column) the observation it holds (P: none, padding), stable order within
-        each camera's block; each observation's place in the flattened (B, 2Q) layout
-        (body, camera-major column); the block length Q, the (B, 2Q) mask of the places
-        that hold an observation and the (B,) observations per body.
-    """
-    body = np.frombuffer(body_bytes, np.int64)
-    P = len(body)
-    rows = np.arange(P)
-    block = 2 * body + (rows >= n_left)
-    n_block = np.bincount(block, minlength=2 * B)
-    Q = int(n_block.max())
-    order = np.argsort(block, kind="stable")
-    first = np.concatenate([[0], np.cumsum(n_block)[:-1]])
-    slot = np.empty(P, np.int64)
-    slot[order] = block[order] * Q + (rows - first[block[order]])
-    flat = np.zeros(2 * B * Q, bool)
-    flat[slot] = True
-    real: BoolArray = flat.reshape(B, 2 * Q)
-    counts = np.bincount(body, minlength=B)
-    gather = np.full(2 * B * Q, P, np.int64)
-    gather[((slot // Q) % 2) * (B * Q) + (slot // (2 * Q)) * Q + slot % Q] = rows
-    for a in (gather, slot, real, counts):
-        a.setflags(write=False)
-    return gather, slot, Q, real, counts
-
-
 def cayley_batch(w: FloatArray) -> FloatArray:
     """(B, 3, 3) rotations of (B, 3) vectors by the Cayley map (I - c^)^-1 (I + c^), c = w/2.
 
     The retraction of the Gauss-Newton updates: a rotation for any w, equal to exp(w^) to
     second order (so the steps keep the left-multiplicative Jacobian), and in closed form
-    I + 2 (c^ + c^2) / (1 + |c|^2) (hand-written: no library takes a batch in one call).
+    I + 2 (c^ + c^2) / (1 + |c|^2) (hand-written, :func:`_cayley_into`: the fit's kernel
+    updates each body with it).
 
     Args:
         w: (B, 3) rotation vectors (rad).
@@ -237,88 +194,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     Returns:
         (B, 3, 3) rotation matrices.
     """
-    if len(w) <= _FEW_ROWS:
-        few = _cayley_rows(w.tolist())
-        if few is not None:
-            return np.array(few)
-    c = 0.5 * w
-    C = (c @ HAT).reshape(-1, 3, 3)
-    k = 2.0 / (1.0 + np.add.reduce(c * c, axis=1))
-    return _EYE3 + k[:, None, None] * (C + C @ C)
-
-
-def _cayley_rows(rows: list[list[float]]) -> list[list[list[float]]] | None:
-    """:func:`cayley_batch` on Python floats, row by row (None: a row not finite).
-
-    The same map, written out with c^2 = c c^T - |c|^2 I (its values to rounding, 1e-16),
-    for the few rows of a frame's bodies, where numpy's per-call cost exceeds the
-    arithmetic (as :func:`calib_ros.core.rotation.rotvec_to_matrix` does for few rows).
-    """
-    out = []
-    for wx, wy, wz in rows:
-        x, y, z = 0.5 * wx, 0.5 * wy, 0.5 * wz
-        s = x * x + y * y + z * z
-        if not math.isfinite(s):
-            return None
-        k = 2.0 / (1.0 + s)
-        xy, xz, yz = x * y, x * z, y * z
-        out.append([[1.0 + k * (x * x - s), k * (xy - z), k * (xz + y)],
-                    [k * (xy + z), 1.0 + k * (y * y - s), k * (yz - x)],
-                    [k * (xz - y), k * (yz + x), 1.0 + k * (z * z - s)]])
-    return out
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class _Padded:
-    """The observations of :meth:`BatchReprojection.fit`, padded (:func:`_padded`).
-
-    Layout (component, camera, body, column): per component one (2, B, Q) slab, the
-    body's observations in each camera in columns [0, n), padding after them.
-
-    Attributes:
-        Q: columns per camera and body.
-        AT: (2, 2, 2, B, Q) lens Jacobians, transposed: AT[k, r] = A_rk.
-        An: (2, 2, B, Q) the products A n with the undistorted observations n.
-        model: (B, 3, 2Q) model points (body frames, m; padding z = 1), per body the
-            left camera's columns then the right one's (the operand of R X).
-        S: (11, 2, 2, B, Q) the work rows of :meth:`BatchReprojection._terms` per image
-            axis r: cyclic copies y, z of the translation Jacobian, the Jacobians in (dt,
-            dtheta, beta, gamma) and the residuals; the beta and gamma rows (d and d',
-            d turned +90 degrees) set here.
-        RX: (5, 2, B, Q) work rows of ``_terms``: R X, rows y, z, x, y, z.
-    """
-
-    Q: int
-    AT: FloatArray
-    An: FloatArray
-    model: FloatArray
-    S: FloatArray
-    RX: FloatArray
-
-
-def _padded(block: FloatArray) -> _Padded:
-    """The padded observations of a (13, 2, B, Q) block: n, A^T, (A n), model, inward.
-
-    Args:
-        block: (13, 2, B, Q) per component n (2), A transposed (4: a00, a10, a01, a11),
-            space for A n (2, filled here), model point (3), inward direction (2).
-
-    Returns:
-        :class:`_Padded` (views of ``block`` but for ``model`` and ``S``).
-    """
-    _, _, B, Q = block.shape
-    AT = block[2:6].reshape(2, 2, 2, B, Q)
-    An = block[6:8]
-    # A n on the padded rows, component-major (not P stacked 2 x 2 products)
-    np.multiply(AT[0], block[0], out=An)
-    An += AT[1] * block[1]
-    inset = block[11:13]
-    S = np.empty((_NP + 3, 2, 2, B, Q))
-    S[8] = inset
-    S[9, 0] = -inset[1]  # d' = d turned +90 degrees: the twist's direction
-    S[9, 1] = inset[0]
-    model = np.ascontiguousarray(block[8:11].transpose(2, 0, 1, 3)).reshape(B, 3, 2 * Q)
-    return _Padded(Q, AT, An, model, S, np.empty((5, 2, B, Q)))
+    return _cayley_kernel(np.ascontiguousarray(w, float).reshape(-1, 3))
 
 
 class BatchReprojection:
@@ -339,6 +215,8 @@ class BatchReprojection:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
         self._E = skew(self._T) @ self._R
         self._zero = np.zeros(3)
+        # (the fit's kernel takes C-contiguous arrays)
+        self._Rc, self._Tc = np.ascontiguousarray(self._R), np.ascontiguousarray(self._T)
 
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.
@@ -425,59 +303,6 @@ class BatchReprojection:
         out: FloatArray = f * f / (q[:N] + q[N:])
         return out
 
-    def _terms(self, pad: _Padded, R: FloatArray, t: FloatArray, beta: FloatArray,
-               J: FloatArray) -> None:
-        """Jacobians and residuals of every observation at the current poses (eq. 20c).
-
-        Computed in the padded (component, camera, body, column) layout of ``pad``:
-        every component one contiguous slab over all bodies and both cameras, so that
-        each operation is one loop over whole rows (padding: A zero, so residual and
-        Jacobian are exactly zero and weigh nothing); then written to ``J`` in the
-        per-body layout of the normal equations.
-
-        Args:
-            pad: the fit's padded observations (:class:`_Padded`).
-            R: (B, 3, 3) body rotations, x_left = R x_body + t.
-            t: (B, 3) body translations (m).
-            beta: (B, 2) corner insets and twists (px).
-            J: (B, 9, 2, 2Q) out: per column and image axis r, the Jacobians in
-                (dt, dtheta, beta, gamma) and, as the ninth column, the residuals
-                A (x_n - n) + beta d + gamma d' (px); per body the left camera's
-                observations in [0, Q), the right one's in [Q, 2Q). (The residuals
-                beside the Jacobian: one product J J^T of its (B, 9, 4Q) view gives the
-                normal equations' H and g, and one [step, 1] J the residuals after a
-                step, to first order.)
-        """
-        B, Q, S, RX = len(R), pad.Q, pad.S, pad.RX
-        # R X in the left camera frame (per body one product), in the padded layout, its
-        # rows in the cyclic order y, z, x, y, z (R X itself from the third)
-        RX[2:5] = (R @ pad.model).reshape(B, 3, 2, Q).transpose(1, 2, 0, 3)
-        RX[0:2] = RX[3:5]
-        xc = RX[2:5] + t.T[:, None, :, None]
-        xr = xc[:, 1].reshape(3, B * Q)  # (the right camera's: a view)
-        np.add(self._R @ xr, self._T[:, None], out=xr)
-        iz = 1.0 / xc[2]
-        xy = xc[:2] * iz
-        # d u / d x_cam = A [I, -x_n] / z (the pinhole's Jacobian, then the lens' A), in
-        # rows 2-4 of S (x, y, z)
-        np.multiply(pad.AT, iz, out=S[2:4])
-        Axy = pad.AT[0] * xy[0] + pad.AT[1] * xy[1]  # A x_n: (2, 2, B, Q)
-        np.multiply(Axy, -iz, out=S[4])
-        # d x_right / d x_left = R: column m of the right camera's sum_k J_k R_km (per
-        # image axis one product over every body)
-        right = S[2:5, :, 1].transpose(1, 0, 2, 3).reshape(2, 3, B * Q)  # (a view)
-        right[...] = self._R.T @ right
-        # d u / d dtheta = -Jx (R X)^: for each image axis the cross product (R X) x Jx,
-        # component m = r_(m+1) j_(m+2) - r_(m+2) j_(m+1) (indices mod 3): all three from
-        # slices of the cyclic sequences (S's rows 0-4: y, z, x, y, z)
-        S[0:2] = S[3:5]
-        RXr = RX[:, None]  # (over both image axes)
-        np.subtract(RXr[0:3] * S[1:4], RXr[1:4] * S[0:3], out=S[5:8])
-        res = np.subtract(Axy, pad.An, out=S[10])
-        res += beta[:, 0, None] * S[8]
-        res += beta[:, 1, None] * S[9]
-        J.reshape(B, _NP + 1, 2, 2, Q)[...] = S[2:].transpose(3, 0, 1, 2, 4)
-
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
             iterations: int = 6,
@@ -506,203 +331,516 @@ class BatchReprojection:
             BatchPoses; H is that of the last evaluation, before the last step, the
             residuals those after it to first order (converged: the next step predicted
             below 0.01 standard deviations from the contraction of the last two, or, for
-            a refit after rejections, of the pass before).
+            a refit after rejections, of the pass before). Each body is fitted on its own
+            (its steps, passes and convergence do not depend on the other bodies); a body
+            whose normal matrix is not positive definite is reported inconsistent.
         """
         B = len(R0)
-        s2 = np.asarray(s2, float).reshape(B)
-        # The padded layout (_layout): body b's observations in camera c in columns
-        # [c Q, c Q + n) of its (13, 2Q) block, padding after them; the per-body normal
-        # equations are then one batched (9, 4Q) @ (4Q, 9) product.
-        gather, slot, Q, real0, counts = _layout(
-            np.ascontiguousarray(body, np.int64).tobytes(), n_left, B)
-        n_obs, A = self.observations(uv, n_left) if undistorted is None else undistorted
-        # one padded (13, 2, B, Q) block (_Padded): n (2), A transposed (4: a00, a10, a01,
-        # a11), A n (2), model (3), inward (2); padding (the last row) all zero (A = 0:
-        # residuals and Jacobians exactly zero) but for a model point in front of the
-        # camera (z = 1); gathered in the padded order (np.take), then component-major
-        P = len(uv)
-        rows = np.empty((P + 1, 13))
-        rows[:P, 0:2] = n_obs
-        rows[:P, 2:6] = A.transpose(0, 2, 1).reshape(-1, 4)
-        rows[:P, 8:11] = model
-        rows[:P, 11:13] = inward
-        rows[P] = _PADDING
-        block = np.ascontiguousarray(np.take(rows, gather, axis=0).T).reshape(13, 2, B, Q)
-        pad = _padded(block)
-        J = np.empty((B, _NP + 1, 2, 2 * Q))  # Jacobian columns (8), residual (1)
-        has_inset = np.logical_or.reduce(pad.S[8], axis=(0, 1, 3))  # (S[8]: the inward d)
-        real = real0
+        n, A = self.observations(uv, n_left) if undistorted is None else undistorted
+        c = np.ascontiguousarray
+        R, t, cov, chi2, n_in, dof, ok, rms, inliers, inset, twist, H, doubt = _fit_kernel(
+            c(model, float), c(n, float), c(A, float), c(inward, float), c(body, np.int64),
+            n_left, c(R0, float), c(t0, float), c(np.asarray(s2, float).reshape(B)),
+            float(r2_unit), iterations, self._Rc, self._Tc)
+        if doubt.any():  # (the norms' certificate did not decide: the eigenvalues do)
+            idx = np.flatnonzero(doubt)
+            sure = determined(H[idx])
+            ok[idx] = sure
+            cov[idx[~sure]] = np.nan
+        return BatchPoses(R, t, cov, chi2, n_in, dof, ok, rms, inliers, inset, twist)
+
+
+# ---------------------------------------------------------------- the compiled fit
+#
+# Hand-written loops compiled by numba (the module docstring): a frame fits a few bodies of
+# a few dozen observations each, where numpy's cost per call (some microseconds, hundreds of
+# calls a frame) was many times the arithmetic. Explicit signatures (compiled at import,
+# cached in __pycache__), no fastmath (IEEE results), one core.
+
+#: Input arrays of the kernels: read only, C-contiguous (writable arrays match too).
+_IN1F = "Array(float64, 1, 'C', readonly=True)"
+_IN2F = "Array(float64, 2, 'C', readonly=True)"
+_IN3F = "Array(float64, 3, 'C', readonly=True)"
+_IN1I = "Array(int64, 1, 'C', readonly=True)"
+
+
+@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True)
+def _cayley_into(wx: float, wy: float, wz: float, C: FloatArray) -> None:
+    """C = cay(w) = (I - c^)^-1 (I + c^), c = w / 2: I + 2 (c^ + c^2) / (1 + |c|^2).
+
+    Written out with c^2 = c c^T - |c|^2 I (:func:`cayley_batch`).
+    """
+    x, y, z = 0.5 * wx, 0.5 * wy, 0.5 * wz
+    s = x * x + y * y + z * z
+    k = 2.0 / (1.0 + s)
+    xy, xz, yz = x * y, x * z, y * z
+    C[0, 0] = 1.0 + k * (x * x - s)
+    C[0, 1] = k * (xy - z)
+    C[0, 2] = k * (xz + y)
+    C[1, 0] = k * (xy + z)
+    C[1, 1] = 1.0 + k * (y * y - s)
+    C[1, 2] = k * (yz - x)
+    C[2, 0] = k * (xz - y)
+    C[2, 1] = k * (yz + x)
+    C[2, 2] = 1.0 + k * (z * z - s)
+
+
+@njit("float64[:, :, ::1](" + _IN2F + ")", cache=True, nogil=True)
+def _cayley_kernel(w: FloatArray) -> FloatArray:
+    """(B, 3, 3) Cayley rotations of (B, 3) vectors (:func:`cayley_batch`)."""
+    out = np.empty((w.shape[0], 3, 3))
+    for b in range(w.shape[0]):
+        _cayley_into(w[b, 0], w[b, 1], w[b, 2], out[b])
+    return out
+
+
+@njit("boolean(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _cholesky(H: FloatArray, L: FloatArray) -> bool:
+    """L L^T = H (lower triangle of L; H symmetric, its lower triangle read).
+
+    Hand-written: an 8 x 8 factor per body and step, where a LAPACK call's set-up per body
+    would cost more than the factor. False where a pivot is not positive (or not finite):
+    H not positive definite to working precision.
+    """
+    n = H.shape[0]
+    for j in range(n):
+        s = H[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    return True
+
+
+@njit("void(float64[:, ::1], float64[::1], float64[::1])", cache=True, nogil=True)
+def _cholesky_solve(L: FloatArray, b: FloatArray, x: FloatArray) -> None:
+    """Solve L L^T x = b: forward, then back substitution."""
+    n = L.shape[0]
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@njit("void(float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _cholesky_inverse(L: FloatArray, W: FloatArray, Hinv: FloatArray) -> None:
+    """Hinv = (L L^T)^-1 = L^-T L^-1 (W: work, L^-1 in its lower triangle)."""
+    n = L.shape[0]
+    for j in range(n):
+        W[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * W[k, j]
+            W[i, j] = s / L[i, i]
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(i, n):
+                s += W[k, i] * W[k, j]
+            Hinv[i, j] = s
+            Hinv[j, i] = s
+
+
+@njit("float64(float64, float64)", cache=True, nogil=True)
+def _max_nan(a: float, b: float) -> float:
+    """np.maximum of two floats (NaN if either is)."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@njit("float64(float64, float64)", cache=True, nogil=True)
+def _min_nan(a: float, b: float) -> float:
+    """np.minimum of two floats (NaN if either is)."""
+    if a != a or b != b:
+        return math.nan
+    return a if a <= b else b
+
+
+@njit("void(" + ", ".join([_IN2F, _IN3F, _IN2F, _IN2F, _IN1I, "int64", "int64", "int64",
+                          "float64[:, ::1]", "float64[::1]", "float64", "float64",
+                          _IN2F, _IN1F, "float64[:, :, ::1]"]) + ")",
+      cache=True, nogil=True)
+def _terms_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: FloatArray,
+                  order: IntArray, f0: int, f1: int, n_left: int, R: FloatArray,
+                  t: FloatArray, beta: float, gamma: float, Rs: FloatArray, Ts: FloatArray,
+                  J: FloatArray) -> None:
+    """Jacobians and residuals of one body's observations at its pose (eq. 20c, 20f).
+
+    Rows ``order[f0:f1]`` of the observations; J[j, r] (j = f0..f1-1, image axis r) gets
+    the Jacobian in (dt, dtheta, beta, gamma) of the left-multiplicative update
+    x = cay(dtheta) R X + t + dt, and as its ninth entry the residual
+    A (p(x) - n) + beta d + gamma d' (px); d' = d turned +90 degrees.
+    """
+    for j in range(f0, f1):
+        i = order[j]
+        X0, X1, X2 = model[i, 0], model[i, 1], model[i, 2]
+        # R X (left camera frame), then the point in the observing camera
+        r0 = R[0, 0] * X0 + R[0, 1] * X1 + R[0, 2] * X2
+        r1 = R[1, 0] * X0 + R[1, 1] * X1 + R[1, 2] * X2
+        r2 = R[2, 0] * X0 + R[2, 1] * X1 + R[2, 2] * X2
+        x, y, z = r0 + t[0], r1 + t[1], r2 + t[2]
+        right = i >= n_left
+        if right:
+            x, y, z = (Rs[0, 0] * x + Rs[0, 1] * y + Rs[0, 2] * z + Ts[0],
+                       Rs[1, 0] * x + Rs[1, 1] * y + Rs[1, 2] * z + Ts[1],
+                       Rs[2, 0] * x + Rs[2, 1] * y + Rs[2, 2] * z + Ts[2])
+        iz = 1.0 / z
+        xn, yn = x * iz, y * iz
+        d0, d1 = inward[i, 0], inward[i, 1]
+        for r in range(2):
+            a0, a1 = A[i, r, 0], A[i, r, 1]
+            axy = a0 * xn + a1 * yn
+            # d u_r / d x_cam = A_r [I, -x_n] / z (the pinhole's Jacobian, then the lens')
+            j0, j1, j2 = a0 * iz, a1 * iz, -axy * iz
+            if right:  # d x_right / d x_left = Rs
+                j0, j1, j2 = (j0 * Rs[0, 0] + j1 * Rs[1, 0] + j2 * Rs[2, 0],
+                              j0 * Rs[0, 1] + j1 * Rs[1, 1] + j2 * Rs[2, 1],
+                              j0 * Rs[0, 2] + j1 * Rs[1, 2] + j2 * Rs[2, 2])
+            Jr = J[j, r]
+            Jr[0], Jr[1], Jr[2] = j0, j1, j2
+            # d u / d dtheta = -Jx (R X)^ = (R X) x Jx
+            Jr[3] = r1 * j2 - r2 * j1
+            Jr[4] = r2 * j0 - r0 * j2
+            Jr[5] = r0 * j1 - r1 * j0
+            dr = d0 if r == 0 else d1
+            dpr = -d1 if r == 0 else d0
+            Jr[6], Jr[7] = dr, dpr
+            Jr[8] = (axy - An[i, r]) + beta * dr + gamma * dpr
+
+
+@njit("boolean(float64[:, :, ::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
+      "float64[:, ::1], int64, int64, float64)", cache=True, nogil=True)
+def _judge_kernel(J: FloatArray, step: FloatArray, inlier: BoolArray, new: BoolArray,
+                  r2: FloatArray, after: FloatArray, f0: int, f1: int, r2_max: float) -> bool:
+    """One body's inlier set judged on its residuals after ``step``, to first order.
+
+    (J: the Jacobian and residuals of the last evaluation.) Beyond the k-sigma circle and
+    near the body's worst (within 2x in distance) out; an outlier drags the fit, so its
+    neighbours' residuals grow too: they are judged again after the refit without it.
+    Writes the residuals after the step (``after``), their squares (``r2``) and the new
+    set (``new``); returns whether it differs from ``inlier``.
+    """
+    worst = 0.0
+    for j in range(f0, f1):
+        for r in range(2):
+            s = J[j, r, 8]
+            for a in range(8):
+                s += J[j, r, a] * step[a]
+            after[j, r] = s
+        v = after[j, 0] * after[j, 0] + after[j, 1] * after[j, 1]
+        r2[j] = v
+        if inlier[j] and (v > worst or v != v):  # (np.maximum's: NaN wins)
+            worst = v
+    changed = False
+    for j in range(f0, f1):
+        keep = r2[j] <= r2_max or (inlier[j] and r2[j] < 0.25 * worst)
+        new[j] = keep
+        changed |= keep != inlier[j]
+    return changed
+
+@njit("boolean(float64[:, :, ::1], boolean[::1], int64, int64, float64[::1], float64, "
+      "float64, float64[::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
+      "float64[::1])", cache=True, nogil=True)
+def _step_kernel(J: FloatArray, inlier: BoolArray, f0: int, f1: int, prior: FloatArray,
+                 twist_prior: float, s2: float, x: FloatArray, R: FloatArray, H: FloatArray,
+                 L: FloatArray, work: FloatArray) -> bool:
+    """One Gauss-Newton step of one body from the terms in ``J`` (eq. 20, 20f).
+
+    The normal equations of the inliers (rows ``f0:f1`` of ``J``) with the diagonal
+    ``prior`` and the twist prior's own gradient, solved by :func:`_cholesky`; the step
+    updates ``x`` (translation, -, inset, twist) and ``R`` (left-multiplied by its Cayley
+    rotation). Writes H and its factor L; ``work[0]`` gets the squared step length in
+    standard deviations, step^T H step / s^2 (= -g^T step, as H step = -g).
+
+    Returns:
+        False where H is not positive definite (no step taken).
+    """
+    M = np.zeros((_NP + 1, _NP + 1))  # [[H, g], [g^T, rss]] less the prior (upper triangle)
+    for j in range(f0, f1):
+        if not inlier[j]:
+            continue
+        for r in range(2):
+            v = J[j, r]
+            for a in range(_NP + 1):
+                va = v[a]
+                for c in range(a, _NP + 1):
+                    M[a, c] += va * v[c]
+    ng = np.empty(_NP)  # -g: the step solves H step = -g
+    for a in range(_NP):
+        for c in range(a):
+            H[a, c] = H[c, a] = M[c, a]
+        H[a, a] = M[a, a] + prior[a]
+        ng[a] = -M[a, _NP]
+    # the twist prior's own gradient (it pulls gamma towards 0: without it the prior only
+    # damps each step, and a one-marker body's twist drifts along its turn about the
+    # marker's normal, step after step)
+    ng[7] -= twist_prior * x[7]
+    if not _cholesky(H, L):
+        return False
+    step = np.empty(_NP)
+    _cholesky_solve(L, ng, step)
+    length = 0.0
+    for a in range(_NP):
+        length += ng[a] * step[a]
+    work[0] = length / s2
+    for a in (0, 1, 2, 6, 7):  # translation, inset and twist
+        x[a] += step[a]
+    C = np.empty((3, 3))
+    _cayley_into(step[3], step[4], step[5], C)
+    Rn = np.empty((3, 3))
+    for a in range(3):
+        for c in range(3):
+            Rn[a, c] = C[a, 0] * R[0, c] + C[a, 1] * R[1, c] + C[a, 2] * R[2, c]
+    R[:, :] = Rn
+    work[1:1 + _NP] = step
+    return True
+
+
+_BODY_SIGNATURE = (
+    "int64(" + ", ".join([_IN2F, _IN3F, _IN2F, _IN2F, _IN1I, "int64", "int64", "int64",
+                          "float64", "float64", "float64", "float64", "int64",
+                          _IN2F, _IN1F, "float64[::1]", "float64[:, ::1]",
+                          "float64[:, :, ::1]", "float64[:, ::1]", "float64[::1]",
+                          "boolean[::1]", "float64[:, ::1]", "float64[:, ::1]"]) + ")")
+
+
+@njit(_BODY_SIGNATURE, cache=True, nogil=True)
+def _body_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: FloatArray,
+                 order: IntArray, f0: int, f1: int, n_left: int, s2: float, r2_max: float,
+                 prior_beta: float, twist_prior: float, iterations: int, Rs: FloatArray,
+                 Ts: FloatArray, x: FloatArray, R: FloatArray, J: FloatArray,
+                 after: FloatArray, r2: FloatArray, inlier: BoolArray, H: FloatArray,
+                 L: FloatArray) -> int:
+    """Gauss-Newton of one body from (R, x) with its outlier passes (eq. 20, 20c, 20f).
+
+    Fit; reject the observations beyond the k-sigma circle and near the worst; refit,
+    until the inlier set is stable (at most 4 passes). Updates R, x (translation, -,
+    inset, twist), the inlier set, the squared residuals after the last step (``r2``)
+    and the last H with its factor L; J and ``after`` are work rows.
+
+    Returns:
+        1 converged, 0 not, -1 H not positive definite (the body left to the robust path).
+    """
+    new = np.empty(len(inlier), np.bool_)
+    work = np.empty(1 + _NP)  # the step's squared length, the step
+    prior = np.empty(_NP)
+    count = f1 - f0
+    converged = False
+    # the contraction of the last two steps of the pass before (a refit's rate)
+    contraction, has_contraction = 0.0, False
+    # A refit's first step from the residuals after the last step to first order and the
+    # Jacobian of the evaluation before it (one step of the converged pass behind: a
+    # difference of second order in that step, below 1e-6 standard deviations)
+    linear = False
+    for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
+        n_in = np.count_nonzero(inlier[f0:f1])
+        # a body left with too few observations: kept solvable, reported inconsistent
+        prior[:] = 1.0 if (n_in if pass_ else count) < 4 else 0.0
+        prior[6] += prior_beta
+        prior[7] += twist_prior
+        last = before = 0.0  # squared lengths of the last two steps (standard deviations)
+        n_steps = 0
+        fresh = not linear  # this pass evaluates the terms
+        early = False
+        for it in range(iterations):
+            if it or not linear:
+                _terms_kernel(model, A, An, inward, order, f0, f1, n_left, R, x[:3], x[6],
+                              x[7], Rs, Ts, J)
+                fresh = True
+            else:
+                J[f0:f1, :, _NP] = after[f0:f1]
+            if not _step_kernel(J, inlier, f0, f1, prior, twist_prior, s2, x, R, H, L, work):
+                return -1
+            # converged: the next step, predicted from the contraction of the last two
+            # (L_next ~ L_last^2 / L_before), below 0.01 standard deviations (a refit
+            # after rejections, at its first step: the contraction of the pass before,
+            # the same problem less a few observations)
+            before, last = last, work[0]
+            n_steps += 1
+            if it or has_contraction:
+                rate = last / _max_nan(before, 1e-300) if it else contraction
+                converged = _min_nan(last, last * rate) < 1e-4
+                if converged:
+                    break
+                # Two steps from the start are within a few standard deviations of the
+                # optimum: outliers are plain there, and a changed inlier set ends this
+                # pass now instead of converging first on points about to be rejected
+                # (the refit converges on the new set and judges it again, so the
+                # stable-set rule is unchanged).
+                early = pass_ == 0 and it == 1 and _judge_kernel(
+                    J, work[1:], inlier, new, r2, after, f0, f1, r2_max)
+                if early:
+                    break
+        if early:
+            converged = False
+            inlier[f0:f1] = new[f0:f1]
+            continue
+        if n_steps > 1:
+            contraction = _min_nan(last / _max_nan(before, 1e-300), 1.0)
+            has_contraction = True
+        # the residuals after the last step, to first order in it
+        if not _judge_kernel(J, work[1:], inlier, new, r2, after, f0, f1, r2_max):
+            break
+        inlier[f0:f1] = new[f0:f1]
+        # (once: a refit's refit evaluates the terms again)
+        linear = has_contraction and fresh
+    return 1 if converged else 0
+
+
+@njit("void(boolean[::1], float64[::1], int64, int64, float64, float64, float64, boolean, "
+      "boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], int64[::1], "
+      "boolean[::1])", cache=True, nogil=True)
+def _finish_kernel(inlier: BoolArray, r2: FloatArray, f0: int, f1: int, r2_max: float,
+                   s2: float, twist_prior: float, has_inset: bool, converged: bool,
+                   H: FloatArray, L: FloatArray, cov: FloatArray, stats: FloatArray,
+                   counts: IntArray, flags: BoolArray) -> None:
+    """One fitted body's covariance, chi-square, RMS, counts and consistency (eq. 20f).
+
+    ``H`` is the last normal matrix, ``L`` its Cholesky factor. Writes cov (6, 6: NaN
+    unless consistent or in doubt), stats (chi2, rms_px), counts (n_obs, dof) and flags
+    (consistent, doubt: determinacy undecided by the certificate).
+    """
+    n_in = 0
+    rss = 0.0
+    stable = True  # every inlier within the k-sigma circle, every rejected one outside
+    for j in range(f0, f1):
+        n_in += inlier[j]
+        rss += r2[j] * inlier[j]
+        stable &= inlier[j] == (r2[j] <= r2_max)
+    # the pose block of the inverse: beta and gamma marginalized out
+    H_inv = np.empty((_NP, _NP))
+    _cholesky_inverse(L, np.zeros((_NP, _NP)), H_inv)
+    # determined (core.information.determined) certified by the norms: every |eigenvalue|
+    # of a symmetric matrix lies in [1 / ||H^-1||_F, ||H||_F], and H is a Gram matrix plus
+    # a non-negative prior (its eigenvalues those of a positive semi-definite matrix to
+    # within n eps tr(H), n the observation rows): a product of the norms below 1e10 bounds
+    # the condition number by 1e10 (the inverse's own error, cond eps ~ 1e-6, far inside
+    # the margin to determined's 1e12) and every eigenvalue away from zero by more than
+    # n eps tr(H) <= n eps sqrt(8) ||H||_F: determined is True
+    h2 = i2 = 0.0
+    for a in range(_NP):
+        for c in range(_NP):
+            h2 += H[a, c] * H[a, c]
+            i2 += H_inv[a, c] * H_inv[a, c]
+    # at most a quarter of a body's observations rejected (else: the robust path), and a
+    # pose (with its inset) that the observations determine
+    rest = converged and stable and 4 * n_in >= 3 * (f1 - f0) and n_in >= 4
+    flags[0] = rest and h2 * i2 < 1e20
+    flags[1] = rest and not flags[0]
+    if rest:
+        for a in range(6):
+            for c in range(6):
+                cov[a, c] = H_inv[a, c] * s2
+    # degrees of freedom: the pose, the inset, and the twist as far as the data (not its
+    # prior) determine it, 1 - P (H^-1)_77 rounded: 1 with two markers or more, 0 with
+    # one, where the prior alone fixes twist-or-turn (METHODS.md eq. 20f)
+    twist_share = 1.0 - twist_prior * H_inv[7, 7]
+    counts[0] = n_in
+    counts[1] = 2 * n_in - 6 - has_inset - (has_inset and twist_share > 0.5)
+    stats[0] = rss / s2
+    stats[1] = math.sqrt(rss / max(n_in, 1))
+
+
+
+_FIT_SIGNATURE = (
+    "Tuple((float64[:, :, ::1], float64[:, ::1], float64[:, :, ::1], float64[::1], "
+    "int64[::1], int64[::1], boolean[::1], float64[::1], boolean[::1], float64[::1], "
+    "float64[::1], float64[:, :, ::1], boolean[::1]))("
+    + ", ".join([_IN2F, _IN2F, _IN3F, _IN2F, _IN1I, "int64", _IN3F, _IN2F, _IN1F, "float64",
+                 "int64", _IN2F, _IN1F]) + ")")
+
+
+@njit(_FIT_SIGNATURE, cache=True, nogil=True)
+def _fit_kernel(model: FloatArray, n: FloatArray, A: FloatArray, inward: FloatArray,
+                body: IntArray, n_left: int, R0: FloatArray, t0: FloatArray, s2: FloatArray,
+                r2_unit: float, iterations: int, Rs: FloatArray, Ts: FloatArray
+                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray,
+                           IntArray, BoolArray, FloatArray, BoolArray, FloatArray,
+                           FloatArray, FloatArray, BoolArray]:
+    """Eq. 20 with eq. 20c and 20f for every body (:meth:`BatchReprojection.fit`).
+
+    Each body on its own (:func:`_body_kernel`), then its marginalized covariance,
+    chi-square, degrees of freedom and consistency. Hand-written loops (numpy's cost per
+    call on a frame's few rows, the module docstring).
+
+    Returns:
+        R, t, covariance, chi2, n_obs, dof, consistent, rms_px, inliers, inset, twist as
+        :class:`BatchPoses` has them, then each body's last normal matrix H (B, 8, 8)
+        and ``doubt`` (B,): bodies consistent in every respect but the determinacy, which
+        the certificate (:func:`_finish_kernel`) did not decide (their covariance kept;
+        :meth:`~BatchReprojection.fit` asks :func:`~calib_ros.core.information.determined`).
+    """
+    P, B = body.shape[0], R0.shape[0]
+    # each body's observations, in their order (a counting sort)
+    first = np.zeros(B + 1, np.int64)
+    for i in range(P):
+        first[body[i] + 1] += 1
+    for b in range(B):
+        first[b + 1] += first[b]
+    order = np.empty(P, np.int64)
+    fill = first[:B].copy()
+    for i in range(P):
+        order[fill[body[i]]] = i
+        fill[body[i]] += 1
+    An = np.empty((P, 2))  # A n, the lens-linearized observation (eq. 20c)
+    for i in range(P):
+        for r in range(2):
+            An[i, r] = A[i, r, 0] * n[i, 0] + A[i, r, 1] * n[i, 1]
+    R_out = np.empty((B, 3, 3))
+    x_out = np.zeros((B, _NP))  # translation, (unused: the rotation is R), inset, twist
+    cov = np.full((B, 6, 6), np.nan)
+    stats = np.full((B, 2), np.nan)  # chi2, rms_px
+    counts = np.empty((B, 2), np.int64)  # n_obs, dof
+    flags = np.zeros((B, 2), np.bool_)  # consistent, doubt
+    inliers = np.empty(P, np.bool_)
+    H = np.empty((B, _NP, _NP))
+    # work arrays, per observation in ``order``
+    J = np.empty((P, 2, _NP + 1))  # Jacobian in (dt, dtheta, beta, gamma), residual
+    after = np.empty((P, 2))  # residuals after the last step, to first order
+    r2 = np.zeros(P)
+    inlier = np.ones(P, np.bool_)
+    L = np.zeros((_NP, _NP))
+    for b in range(B):
+        f0, f1 = first[b], first[b + 1]
+        has_inset = False
+        for j in range(f0, f1):
+            has_inset |= inward[order[j], 0] != 0.0 or inward[order[j], 1] != 0.0
         # bodies without inset observations: a prior pins beta and gamma at 0 (1e-3 px);
         # the others' twist has the prior N(0, _TWIST_PRIOR_PX^2) (in units of s^2: H is
         # J^T J), which the data outweigh whenever two markers are seen
-        prior = np.zeros((B, _NP, _NP))
-        prior[:, 6, 6] = np.where(has_inset, 0.0, 1e6)
-        twist_prior = np.where(has_inset, s2 / _TWIST_PRIOR_PX**2, 1e6)
-        prior[:, 7, 7] = twist_prior
-        R = np.array(R0, float)
-        # translation, (unused: the rotation is R), inset and twist: one update adds the
-        # whole step; t and beta are views of it
-        x = np.zeros((B, _NP))
-        x[:, :3] = t0
-        t, beta = x[:, :3], x[:, 6:8]
-        inlier = real.copy()
-        r2_max = r2_unit * s2[:, None]
-        converged = np.zeros(B, bool)
-
-        def judged(step: FloatArray) -> tuple[FloatArray, BoolArray, FloatArray]:
-            """Residuals after ``step`` to first order: squared, the inlier set, themselves.
-
-            (Of the terms in ``J``: the Jacobian and residuals of the last evaluation.)
-
-            Beyond the circle and near the body's worst (within 2x in distance) out; an
-            outlier drags the fit, so its neighbours' residuals grow too: they are judged
-            again after the refit without it.
-            """
-            step1[:, :_NP] = step
-            # (one matrix-vector product per body, not one per row)
-            res = (step1[:, None, :] @ J2).reshape(B, 2, 2 * Q)
-            r2 = res[:, 0] * res[:, 0] + res[:, 1] * res[:, 1]
-            # (the ufuncs' own reductions: np.max's and ndarray.sum's wrappers cost more on
-            # these few rows than the arithmetic)
-            worst = np.maximum.reduce(np.where(inlier, r2, 0.0), axis=1, keepdims=True)
-            return r2, real & ((r2 <= r2_max) | (inlier & (r2 < 0.25 * worst))), res
-
-        contraction: FloatArray | None = None  # of the last two steps of the pass before
-        # A refit's first step from the residuals after the last step to first order and
-        # the Jacobian of the evaluation before it (one step of the converged pass behind:
-        # a difference of second order in that step, below 1e-6 standard deviations)
-        linear: FloatArray | None = None
-        J2 = J.reshape(B, _NP + 1, 4 * Q)
-        step1 = np.ones((B, _NP + 1))  # [step, 1]: J's columns times it, the residual after it
-        for pass_ in range(4):  # fit; reject the worst observations beyond the circle, refit
-            early: BoolArray | None = None
-            # outliers weigh nothing (padding rows are zero already): a weight per
-            # observation, the same for both image axes
-            w = None if pass_ == 0 else inlier[:, None, None, :]
-            # a body left with too few observations: kept solvable, reported inconsistent
-            few = np.add.reduce(inlier, axis=1) < 4 if pass_ else counts < 4
-            prior_p = prior + few[:, None, None] * _EYE_NP if few.any() else prior
-            lengths: list[FloatArray] = []
-            fresh = linear is None  # this pass evaluates the terms
-            for it in range(iterations):
-                if it or linear is None:
-                    self._terms(pad, R, t, beta, J)
-                    fresh = True
-                else:
-                    J[:, _NP] = linear
-                M = (J2 if w is None else (J * w).reshape(J2.shape)) @ J2.transpose(0, 2, 1)
-                # (M: [[H, g], [g^T, rss]] less the prior)
-                H = M[:, :_NP, :_NP] + prior_p
-                # -g: the step solves H step = -g (negation is exact: the same bits as
-                # the negated solution)
-                ng = np.negative(M[:, :_NP, _NP])
-                # the twist prior's own gradient (it pulls gamma towards 0: without it
-                # the prior only damps each step, and a one-marker body's twist drifts
-                # along its turn about the marker's normal, step after step)
-                ng[:, 7] -= twist_prior * beta[:, 1]
-                try:
-                    step = np.linalg.solve(H, ng[:, :, None])[:, :, 0]
-                except np.linalg.LinAlgError:
-                    return _inconsistent(R, t.copy(), counts, np.take(inlier, slot))
-                x += step  # (t and beta)
-                R = cayley_batch(step[:, 3:6]) @ R
-                # squared step length in standard deviations: step^T H step / s^2 (= -g^T
-                # step, as H step = -g); converged: the next step, predicted from the
-                # contraction of the last two (L_next ~ L_last^2 / L_before), below 0.01
-                # standard deviations
-                lengths.append(np.add.reduce(ng * step, axis=1) / s2)
-                if it or contraction is not None:
-                    # (a refit after rejections: the contraction of the pass before, the
-                    # same problem less a few observations)
-                    rate = lengths[-1] / np.maximum(lengths[-2], 1e-300) if it or \
-                        contraction is None else contraction
-                    converged = np.minimum(lengths[-1], lengths[-1] * rate) < 1e-4
-                    if converged.all():
-                        break
-                    if pass_ == 0 and it == 1:
-                        # Two steps from the start are within a few standard deviations
-                        # of the optimum: outliers are plain there, and a changed inlier
-                        # set ends this pass now instead of converging first on points
-                        # about to be rejected (the refit converges on the new set and
-                        # judges it again, so the stable-set rule below is unchanged).
-                        _, new, _ = judged(step)
-                        if (new != inlier).any():
-                            early = new
-                            break
-            if early is not None:
-                converged[:] = False
-                inlier = early
-                continue
-            if len(lengths) > 1:
-                contraction = np.minimum(lengths[-1] / np.maximum(lengths[-2], 1e-300), 1.0)
-            # the residuals after the last step, to first order in it
-            r2, new, res_after = judged(step)
-            if not (new != inlier).any():
-                break
-            inlier = new
-            # (once: a refit's refit evaluates the terms again)
-            linear = res_after if contraction is not None and fresh else None
-        n_in = np.add.reduce(inlier, axis=1)  # (np.count_nonzero's count, without its wrapper)
-        # (the ufuncs' and arrays' own reductions: cheaper than np.sum's, np.any's wrappers)
-        rss = np.add.reduce(r2 * inlier, axis=1)
-        stable = ~(real & (inlier != (r2 <= r2_max))).any(axis=1)
-        # the pose block of the inverse: beta and gamma marginalized out (every body's H
-        # was solved above, so each is invertible; one inverse of the stack, the others
-        # then NaN)
-        H_inv = np.linalg.inv(H)
-        # at most a quarter of a body's observations rejected (else: the robust path), and
-        # a pose (with its inset) that the observations determine
-        ok = converged & stable & (4 * n_in >= 3 * counts) & (n_in >= 4) & \
-            _gram_determined(H, H_inv)
-        cov = H_inv[:, :6, :6] * s2[:, None, None]
-        if not ok.all():
-            cov[~ok] = np.nan
-        # degrees of freedom: the pose, the inset, and the twist as far as the data (not
-        # its prior) determine it, 1 - P (H^-1)_77 rounded: 1 with two markers or more, 0
-        # with one, where the prior alone fixes twist-or-turn (METHODS.md eq. 20f)
-        twist_share = 1.0 - twist_prior * H_inv[:, 7, 7]
-        dof = 2 * n_in - 6 - has_inset - (has_inset & (twist_share > 0.5))
-        return BatchPoses(R, t.copy(), cov, rss / s2, n_in, dof, ok,
-                          np.sqrt(rss / np.maximum(n_in, 1)),
-                          np.take(inlier, slot), beta[:, 0], beta[:, 1])
-
-
-def _gram_determined(H: FloatArray, H_inv: FloatArray) -> BoolArray:
-    """:func:`calib_ros.core.information.determined` of normal matrices, mostly without eigenvalues.
-
-    ``H`` is a computed J^T J plus a non-negative diagonal prior (a Gram matrix: its
-    eigenvalues are those of a positive semi-definite matrix to within gamma_n tr(H),
-    gamma_n = n eps ~ 1e-14 for n = 4Q observation rows), ``H_inv`` its computed
-    inverse. For a symmetric matrix every |eigenvalue| lies in [1 / ||H^-1||_F, ||H||_F],
-    so ||H||_F ||H^-1||_F < 1e10 bounds the condition number by 1e10 (the inverse's own
-    error, cond eps ~ 1e-6, is then far inside the margin to determined's 1e12) and every
-    eigenvalue away from zero by more than gamma_n tr(H) <= gamma_n sqrt(n) ||H||_F: none
-    is negative, and determined's answer is True. The matrices without that certificate
-    (or not finite: their norms are not finite) get determined's own test. The same
-    answers, without an eigendecomposition of the stack on every frame.
-
-    Args:
-        H: (B, n, n) normal matrices of the fit.
-        H_inv: (B, n, n) their inverses (``np.linalg.inv``).
-
-    Returns:
-        (B,) determined(H).
-    """
-    # (einsum: the Frobenius norms squared, one call each)
-    sure: BoolArray = np.einsum("bij,bij->b", H, H) * np.einsum("bij,bij->b", H_inv, H_inv) \
-        < 1e20
-    if sure.all():
-        return sure
-    return determined(H)
-
-
-def _inconsistent(R: FloatArray, t: FloatArray, counts: IntArray,
-                  inlier: BoolArray) -> BatchPoses:
-    """Every body left to the robust path (a singular system somewhere in the batch)."""
-    B = len(counts)
-    return BatchPoses(R, t, np.full((B, 6, 6), np.nan), np.full(B, np.nan), counts,
-                      2 * counts - 8, np.zeros(B, bool), np.full(B, np.nan), inlier,
-                      np.zeros(B), np.zeros(B))
+        twist_prior = s2[b] / _TWIST_PRIOR_PX**2 if has_inset else 1e6
+        R_out[b] = R0[b]
+        x_out[b, :3] = t0[b]
+        status = _body_kernel(model, A, An, inward, order, f0, f1, n_left, s2[b],
+                              r2_unit * s2[b], 0.0 if has_inset else 1e6, twist_prior,
+                              iterations, Rs, Ts, x_out[b], R_out[b], J, after, r2, inlier,
+                              H[b], L)
+        for j in range(f0, f1):
+            inliers[order[j]] = inlier[j]
+        if status < 0:  # (H not positive definite: left to the robust path)
+            x_out[b, 6:] = 0.0
+            counts[b, 0], counts[b, 1] = f1 - f0, 2 * (f1 - f0) - 8
+            continue
+        _finish_kernel(inlier, r2, f0, f1, r2_unit * s2[b], s2[b], twist_prior, has_inset,
+                       status == 1, H[b], L, cov[b], stats[b], counts[b], flags[b])
+    return (R_out, x_out[:, :3].copy(), cov, stats[:, 0].copy(), counts[:, 0].copy(),
+            counts[:, 1].copy(), flags[:, 0].copy(), stats[:, 1].copy(), inliers,
+            x_out[:, 6].copy(), x_out[:, 7].copy(), H, flags[:, 1].copy())
 
 
 __all__ = ["BatchPoses", "BatchReprojection", "cayley_batch", "kabsch_batch"]
