@@ -12,18 +12,20 @@ results.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import aruco_dictionary
-from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
+from calib_ros.tracking.batch_pose import BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
 from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections
@@ -333,62 +335,50 @@ class BatchedFiducials:
         if not len(ks):
             return {}
         obs_body, out_pid, n_left = pattern.body, pattern.pid, pattern.n_left
-        rows = pattern.rows
-        # (np.take: the same rows, cheaper than fancy indexing)
-        uv_p, n_p, A_p = (np.take(a, rows, axis=0) for a in (und.uv, und.n, und.A))
-        # unit image directions from each corner towards its marker's centre (zero for
-        # centres: their own row); np.linalg.norm's own arithmetic, without its dispatch
-        inward_p = np.take(und.uv, pattern.centre_rows, axis=0) - uv_p
-        inward_p /= np.maximum(np.sqrt(np.add.reduce(inward_p * inward_p, axis=1,
-                                                     keepdims=True)), 1e-9)
-        model_p = pattern.model
+        # the observed rows, with each corner's unit image direction towards its marker's
+        # centre (zero for centres: their own row)
+        uv_p, n_p, A_p, inward_p = _gather_kernel(und.uv, und.n, und.A, pattern.rows,
+                                                  pattern.centre_rows)
         s2 = self._corner_s2 if self._obs_corners.any() else self._sigma2
         corners_k = pattern.corners
         s2_b = np.where(corners_k, s2, self._sigma2) + pattern.bias2
         if len(ks) < len(self.bodies):  # (every body fitted: the arrays as they are)
             R0, t0 = R0[ks], t0[ks]
         assert self._batch is not None
-        fit = self._batch.fit(model_p, uv_p, inward_p, obs_body, n_left, R0, t0,
+        fit = self._batch.fit(pattern.model, uv_p, inward_p, obs_body, n_left, R0, t0,
                               s2=s2_b, r2_unit=self._r2_unit, undistorted=(n_p, A_p))
         t_gate = self.clock()
-        self._update_corner_noise(fit, s2_b, corners_k)
-        seen_left = np.bincount(obs_body[:n_left][fit.inliers[:n_left]], minlength=len(ks))
-        seen_right = np.bincount(obs_body[n_left:][fit.inliers[n_left:]], minlength=len(ks))
-        out: dict[int, BodyResult] = {}
-        dof = fit.dof
-        chi_max = np.array([self._chi2_max(int(d)) if d > 0 else np.inf for d in dof.tolist()])
-        # the largest position sigma bounded (rotation-invariant: the left frame's will do):
-        # the largest eigenvalue is at most the trace (a covariance: positive definite),
-        # so a trace inside the bound (less a margin for rounding) decides without the
-        # eigenvalues; the others are decided by them
-        ok = fit.consistent & (fit.chi2 <= chi_max)
-        pos = fit.covariance[:, :3, :3]
-        sure = np.einsum("bii->b", pos) <= (1.0 - 1e-9) * o.max_position_sigma_m**2
-        if (sure != fit.consistent).any():
-            sig = np.sqrt(np.linalg.eigvalsh(np.where(fit.consistent[:, None, None], pos,
-                                                      1.0))[:, 2])
-            ok &= np.isfinite(sig) & (sig <= o.max_position_sigma_m)
+        chi_max = np.array([self._chi2_max(d) if d > 0 else np.inf for d in fit.dof.tolist()])
+        ok, single, unsure, rms, dof_sum, rss_sum = _gate_kernel(
+            fit.consistent, fit.chi2, fit.dof, fit.covariance, fit.t, fit.rms_px, fit.inliers,
+            obs_body, n_left, chi_max, o.max_position_sigma_m**2, self._focal_px, corners_k,
+            s2_b)
+        if dof_sum > 0:
+            self._update_corner_noise(dof_sum, rss_sum)
+        if unsure.any():  # (the trace did not decide: the largest eigenvalue does)
+            idx = np.flatnonzero(unsure)
+            sig = np.sqrt(np.linalg.eigvalsh(fit.covariance[idx, :3, :3])[:, 2])
+            ok[idx] = np.isfinite(sig) & (sig <= o.max_position_sigma_m)
         R_w, t_w, cov = fit.R, fit.t, fit.covariance
         if o.world is not None:
             Bw = np.zeros((6, 6))
             Bw[:3, :3] = Bw[3:, 3:] = self._R_wl
             R_w, t_w, cov = self._R_wl @ R_w, t_w @ self._R_wl.T + self._t_wl, Bw @ cov @ Bw.T
-        # RMS of the fit's residuals in metres: the reprojection RMS at the body's depth
-        rms = fit.rms_px * fit.t[:, 2] / self._focal_px
-        bad = np.flatnonzero(~fit.inliers)
         rejected_of: dict[int, set[int]] = {}  # fitted body -> its rejected point ids
-        for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
-            rejected_of.setdefault(j, set()).add(p)
+        if not fit.inliers.all():
+            bad = np.flatnonzero(~fit.inliers)
+            for j, p in zip(obs_body[bad].tolist(), out_pid[bad].tolist(), strict=True):
+                rejected_of.setdefault(j, set()).add(p)
         # (Python lists of the per-body values: one conversion each, not one per body)
         n_in, rms_l, chi2_l = fit.n_obs.tolist(), rms.tolist(), fit.chi2.tolist()
-        both = (seen_left.astype(bool) & seen_right.astype(bool)).tolist()
-        ks_l = ks.tolist()
+        single_l, ks_l = single.tolist(), ks.tolist()
+        out: dict[int, BodyResult] = {}
         for j in np.flatnonzero(ok).tolist():
             k = ks_l[j]
             rejected = tuple(sorted(rejected_of.get(j, ())))
             out[k] = BodyResult(self.bodies[k].name, TRACKED, "", R_w[j], t_w[j], cov[j],
                                 n_in[j], rejected, rms_l[j], chi2_l[j],
-                                single_camera=not both[j])
+                                single_camera=single_l[j])
         self._gate_s = self.clock() - t_gate
         return out
 
@@ -613,28 +603,22 @@ class BatchedFiducials:
             a.setflags(write=False)
         return out
 
-    def _update_corner_noise(self, fit: BatchPoses, s2: FloatArray, corners: BoolArray
-                             ) -> None:
+    def _update_corner_noise(self, dof: float, rss: float) -> None:
         """Update the online estimate of the corner noise sigma_c from the batched fits.
 
-        rss / dof over the frame's consistent corner bodies, a running mean over about
-        ``_NOISE_MEMORY`` degrees of freedom: the corners' noise model s^2 = sigma_c^2
-        (METHODS.md eq. 20d). The initial value (``_corner_prior``) stands in
-        for missing data until ``_NOISE_PRIOR`` degrees of freedom are pooled, then counts
-        no more. No-op when ``TrackerOptions.sigma_px`` fixes the noise.
+        rss / dof over the frame's consistent corner bodies (:func:`_gate_kernel`), a
+        running mean over about ``_NOISE_MEMORY`` degrees of freedom: the corners' noise
+        model s^2 = sigma_c^2 (METHODS.md eq. 20d). The initial value (``_corner_prior``)
+        stands in for missing data until ``_NOISE_PRIOR`` degrees of freedom are pooled,
+        then counts no more. No-op when ``TrackerOptions.sigma_px`` fixes the noise.
 
         Args:
-            fit: the frame's batched fit (one row per fitted body).
-            s2: (J,) noise variance each body was fitted with (px^2).
-            corners: (J,) which bodies are observed by their corners.
+            dof: the frame's degrees of freedom of those bodies (> 0).
+            rss: their residual sum of squares (px^2).
         """
         if self.options.sigma_px is not None:
             return
-        use = fit.consistent & corners & (fit.dof > 0)
-        if not use.any():
-            return
-        dof = float(fit.dof[use].sum())
-        s2_hat = float(np.sum(fit.chi2[use] * s2[use]) / dof)  # chi2 = rss / s2
+        s2_hat = rss / dof
         s2_hat = min(max(s2_hat, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (np.clip's, NaN passing)
         self._corner_mean, self._corner_weight = forgetting_mean(  # data only
             self._corner_mean, self._corner_weight, dof * s2_hat, dof)
@@ -658,6 +642,119 @@ class BatchedFiducials:
             v = float(chi2.ppf(1.0 - self.options.consistency_p, dof))
             self._chi2_limit[dof] = v
         return v
+
+
+# ------------------------------------------------------------- compiled kernels
+#
+# Hand-written loops compiled by numba: the gathering before the batched fit and the gate
+# after it, a few dozen rows a frame, where numpy's cost per call (some microseconds, a
+# few dozen calls) was many times the arithmetic. Explicit signatures (compiled at import,
+# cached in __pycache__), no fastmath, one core; the frame's points in any layout.
+
+_ANY2F = "Array(float64, 2, 'A', readonly=True)"
+_ANY3F = "Array(float64, 3, 'A', readonly=True)"
+_IN1I = "Array(int64, 1, 'C', readonly=True)"
+_IN1B = "Array(boolean, 1, 'C', readonly=True)"
+_IN1F = "Array(float64, 1, 'C', readonly=True)"
+
+
+@njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1]))("
+      + ", ".join([_ANY2F, _ANY2F, _ANY3F, _IN1I, _IN1I]) + ")", cache=True, nogil=True)
+def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows: IntArray,
+                   centre_rows: IntArray
+                   ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The batched fit's observations from a frame's points (:class:`FramePoints`).
+
+    Args:
+        uv: (N, 2) the frame's pixels.
+        n: (N, 2) their undistorted normalized points.
+        A: (N, 2, 2) their lens Jacobians (px).
+        rows: (P,) the rows observed.
+        centre_rows: (P,) each one's marker centre row (its own for a centre).
+
+    Returns:
+        (P, 2) pixels, (P, 2) undistorted points, (P, 2, 2) Jacobians of ``rows``, and
+        (P, 2) unit image directions from each corner towards its marker's centre (zero
+        for centres: METHODS.md eq. 20b's d).
+    """
+    P = rows.shape[0]
+    uv_p = np.empty((P, 2))
+    n_p = np.empty((P, 2))
+    A_p = np.empty((P, 2, 2))
+    inward = np.empty((P, 2))
+    for i in range(P):
+        r, c = rows[i], centre_rows[i]
+        for a in range(2):
+            uv_p[i, a] = uv[r, a]
+            n_p[i, a] = n[r, a]
+            A_p[i, a, 0] = A[r, a, 0]
+            A_p[i, a, 1] = A[r, a, 1]
+        d0, d1 = uv[c, 0] - uv[r, 0], uv[c, 1] - uv[r, 1]
+        norm = max(math.sqrt(d0 * d0 + d1 * d1), 1e-9)
+        inward[i, 0], inward[i, 1] = d0 / norm, d1 / norm
+    return uv_p, n_p, A_p, inward
+
+
+@njit("Tuple((boolean[::1], boolean[::1], boolean[::1], float64[::1], float64, float64))("
+      + ", ".join([_IN1B, _IN1F, _IN1I, "Array(float64, 3, 'C', readonly=True)",
+                   "Array(float64, 2, 'A', readonly=True)", _IN1F, _IN1B, _IN1I, "int64",
+                   _IN1F, "float64", "float64", _IN1B, _IN1F]) + ")", cache=True, nogil=True)
+def _gate_kernel(consistent: BoolArray, chi_square: FloatArray, dof: IntArray, cov: FloatArray,
+                 t: FloatArray, rms_px: FloatArray, inliers: BoolArray, body: IntArray,
+                 n_left: int, chi_max: FloatArray, max_var: float, focal_px: float,
+                 corners: BoolArray, s2: FloatArray
+                 ) -> tuple[BoolArray, BoolArray, BoolArray, FloatArray, float, float]:
+    """The consistency gate of the batched poses and the corner noise's data (eq. 20d).
+
+    A pose passes when consistent, its chi-square within ``chi_max`` and its largest
+    position sigma within the bound: the largest eigenvalue is at most the trace (a
+    covariance: positive definite), so a trace inside the bound (less a margin for
+    rounding) decides without the eigenvalues; the others are ``unsure`` (the caller's
+    eigenvalues decide).
+
+    Args:
+        consistent: (B,) the fit's consistency (:class:`~calib_ros.tracking.batch_pose.BatchPoses`).
+        chi_square: (B,) its chi-square.
+        dof: (B,) its degrees of freedom.
+        cov: (B, 6, 6) its covariance (left camera frame; NaN where inconsistent).
+        t: (B, 3) its translations (left camera frame, m).
+        rms_px: (B,) its RMS reprojection error (px).
+        inliers: (P,) its inlier observations.
+        body: (P,) each observation's body.
+        n_left: observations of the left camera (the first ones).
+        chi_max: (B,) chi-square limit per body (inf: none).
+        max_var: the largest position variance allowed (m^2).
+        focal_px: the left camera's focal length (px).
+        corners: (B,) bodies observed by their corners.
+        s2: (B,) the noise variance each body was fitted with (px^2).
+
+    Returns:
+        ``(ok, single_camera, unsure, rms_m, dof, rss)``: passed, inliers in one camera
+        only, the trace not deciding, the RMS residual at the body's depth (rms_px z / f,
+        m); the degrees of freedom and residual sum of squares (px^2) of the consistent
+        corner bodies (the corner noise estimate's data).
+    """
+    B = chi_square.shape[0]
+    seen = np.zeros((B, 2), np.bool_)
+    for i in range(body.shape[0]):
+        if inliers[i]:
+            seen[body[i], 1 if i >= n_left else 0] = True
+    ok = np.empty(B, np.bool_)
+    single = np.empty(B, np.bool_)
+    unsure = np.zeros(B, np.bool_)
+    rms_m = np.empty(B)
+    n_dof = 0
+    rss = 0.0
+    for b in range(B):
+        ok[b] = consistent[b] and chi_square[b] <= chi_max[b]
+        trace = cov[b, 0, 0] + cov[b, 1, 1] + cov[b, 2, 2]
+        unsure[b] = ok[b] and not trace <= (1.0 - 1e-9) * max_var
+        single[b] = not (seen[b, 0] and seen[b, 1])
+        rms_m[b] = rms_px[b] * t[b, 2] / focal_px
+        if consistent[b] and corners[b] and dof[b] > 0:
+            n_dof += dof[b]
+            rss += chi_square[b] * s2[b]  # (chi2 = rss / s2)
+    return ok, single, unsure, rms_m, float(n_dof), rss
 
 
 __all__ = ["BatchedFiducials", "FramePoints", "PixelNoise", "forgetting_mean", "forgotten_weight",
