@@ -361,3 +361,88 @@ def test_a_body_out_of_view_triangulates_nothing(rendered: tuple) -> None:
     assert len(calls) == 1  # the first frame's Kabsch starts only
     # the result's cloud says whether the frame triangulated its points
     assert results[0].cloud.ready and not results[-1].cloud.ready
+
+
+def test_each_body_is_fitted_on_its_own() -> None:
+    """The batch is a loop over bodies (batch_pose's kernel): a body's pose, covariance,
+    inliers and verdict do not depend on the other bodies of the frame, bit for bit."""
+    rng = np.random.default_rng(27)
+    B = 5
+    R, t = _poses(rng, B)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.1, 0.2)
+    uv[7] += [3.0, 2.0]  # (one body refits after a rejection, the others need not)
+    R0, t0 = _start(R, t, rng)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    s2 = np.full(B, 0.01)
+    fit = batch.fit(model, uv, dirs, body, n_left, R0, t0, s2=s2, r2_unit=13.8)
+    assert not fit.inliers[7] and fit.consistent.all()
+    for b in range(B):
+        rows = np.flatnonzero(body == b)
+        one = batch.fit(model[rows], uv[rows], dirs[rows], np.zeros(len(rows), np.int64),
+                        int(np.count_nonzero(rows < n_left)), R0[b:b + 1], t0[b:b + 1],
+                        s2=s2[b:b + 1], r2_unit=13.8)
+        for name in ("R", "t", "covariance", "chi2", "n_obs", "dof", "consistent", "rms_px",
+                     "inset_px", "twist_px"):
+            np.testing.assert_array_equal(getattr(one, name)[0], getattr(fit, name)[b])
+        np.testing.assert_array_equal(one.inliers, fit.inliers[rows])
+
+
+def test_an_undetermined_body_is_refused_without_its_neighbours() -> None:
+    """A body whose observations do not determine its pose (every model point the same:
+    its turn about that point is free) is left to the robust path, with a NaN covariance;
+    the other bodies of the batch are posed as without it."""
+    rng = np.random.default_rng(28)
+    R, t = _poses(rng, 3)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.1, 0.0)
+    same = body == 1
+    model[same] = CORNERS[0, 0]
+    for cam, camera in ((0, RIG.left), (1, RIG.right)):
+        rows = np.flatnonzero(same & ((np.arange(len(uv)) >= n_left) == bool(cam)))
+        x = CORNERS[0, 0] @ R[1].T + t[1]
+        x = x @ RIG.R.T + RIG.T if cam else x
+        uv[rows] = camera.project(x[None]) + rng.normal(0, 0.1, (len(rows), 2))
+    R0, t0 = _start(R, t, rng)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    zero = np.zeros_like(dirs)
+    fit = batch.fit(model, uv, zero, body, n_left, R0, t0, s2=np.full(3, 0.01), r2_unit=13.8)
+    assert fit.consistent.tolist() == [True, False, True]
+    assert np.isnan(fit.covariance[1]).all() and np.isfinite(fit.covariance[[0, 2]]).all()
+    keep = ~same
+    others = batch.fit(model[keep], uv[keep], zero[keep], np.where(body[keep] == 2, 1, 0),
+                       int(np.count_nonzero(keep[:n_left])), R0[[0, 2]], t0[[0, 2]],
+                       s2=np.full(2, 0.01), r2_unit=13.8)
+    np.testing.assert_array_equal(others.t, fit.t[[0, 2]])
+    np.testing.assert_array_equal(others.covariance, fit.covariance[[0, 2]])
+
+
+def test_determinacy_the_norms_leave_open_is_decided_by_the_eigenvalues(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """One-marker bodies at a tiny noise: the twist prior (s^2 / 0.2^2) is H's smallest
+    eigenvalue, the bound ||H||_F ||H^-1||_F < 1e10 does not certify determined's answer,
+    and the fit asks core.information.determined itself (its answer kept, with the
+    covariance)."""
+    from calib_ros.core.information import determined
+    from calib_ros.tracking import batch_pose
+
+    rng = np.random.default_rng(29)
+    B, s2 = 6, 1e-6
+    R, t = _poses(rng, B)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 1e-5, 0.2)
+    keep = np.arange(len(uv)) % 12 < 4  # the first marker's corners alone
+    R0, t0 = _start(R, t, rng)
+    kernel_out = []
+    kernel = batch_pose._fit_kernel
+
+    def spying(*a: object):
+        out = kernel(*a)
+        kernel_out.append(out)
+        return out
+
+    monkeypatch.setattr(batch_pose, "_fit_kernel", spying)
+    fit = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).fit(
+        model[keep], uv[keep], dirs[keep], body[keep], int(np.count_nonzero(keep[:n_left])),
+        R0, t0, s2=np.full(B, s2), r2_unit=30.0, iterations=30)
+    H, doubt = kernel_out[0][-2:]
+    assert doubt.any()
+    np.testing.assert_array_equal(fit.consistent[doubt], determined(H[doubt]))
+    assert fit.consistent.all() and np.isfinite(fit.covariance).all()
