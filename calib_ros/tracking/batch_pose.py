@@ -1,12 +1,10 @@
-"""ML poses of many fiducial bodies at once: every body of a frame in one set of array calls.
+"""ML poses of many fiducial bodies at once: every body of a frame in one compiled call.
 
 The same estimate as :class:`calib_ros.tracking.reprojection.StereoReprojection` (METHODS.md
 section 7, eq. 20: the pose minimizing the reprojection error of every observed model
-point of either camera), for all bodies of a frame together: the observations of every
-body are one padded (..., 2, B, Q) array (per camera and body Q columns; each component
-one contiguous slab, so that every array operation is one loop over whole rows), the
-per-body normal equations one batched matrix product and the 8x8 solves one batched
-``np.linalg.solve``.
+point of either camera), for all bodies of a frame in one call of a numba kernel
+(:func:`_fit_kernel`), each body fitted on its own: its steps, outlier passes and
+convergence do not depend on the other bodies of the frame.
 Each observation is undistorted once and the lens linearized there (eq. 20c), so every
 step projects through a pinhole with its analytic Jacobian. Start (the tracker's): the
 body's pose of the frame before, extrapolated, or the weighted Kabsch/Horn fit of its
@@ -16,7 +14,14 @@ equal to exp(dtheta^) to second order), stopped when the next step is predicted 
 0.01 standard deviations. Hand-written rather than scipy.optimize.least_squares: two or
 three 8x8 steps per body from a start within a few standard deviations, where
 least_squares' set-up per call (one per body and frame) would cost more than the whole
-frame's budget.
+frame's budget. Compiled loops rather than numpy: a frame holds a few bodies of a few
+dozen observations, where numpy's cost per call (some microseconds, some 500 calls a
+frame in the array version this replaces) was ten times the arithmetic; the 8x8 normal
+equations are solved by a hand-written Cholesky factorization (a LAPACK call's set-up per
+body and step would cost more than the factor), whose failure (H not positive definite)
+leaves the body to the robust path, and the determinacy test of
+:func:`calib_ros.core.information.determined` is certified from the factor's inverse
+(``_finish_kernel``), asking determined itself only where the bound does not decide.
 
 Corner inset: refined fiducial corners are biased towards their marker's centre (about
 0.2 px on small rendered markers, the same in both cameras), which the rigid model cannot
@@ -565,7 +570,8 @@ def _step_kernel(J: FloatArray, inlier: BoolArray, f0: int, f1: int, prior: Floa
     ``prior`` and the twist prior's own gradient, solved by :func:`_cholesky`; the step
     updates ``x`` (translation, -, inset, twist) and ``R`` (left-multiplied by its Cayley
     rotation). Writes H and its factor L; ``work[0]`` gets the squared step length in
-    standard deviations, step^T H step / s^2 (= -g^T step, as H step = -g).
+    standard deviations, step^T H step / s^2 (= -g^T step, as H step = -g), ``work[1:]``
+    the step.
 
     Returns:
         False where H is not positive definite (no step taken).

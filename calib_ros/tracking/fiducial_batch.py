@@ -7,7 +7,7 @@ of the frame before extrapolated at constant velocity (or, seen anew, the batche
 fit of its triangulated points: the only case that triangulates), runs the
 batched reprojection fit (:mod:`calib_ros.tracking.batch_pose`, METHODS.md section 7,
 eq. 20 with the corner inset, eq. 20b), estimates the corner noise online and gates the
-results.
+results (the gathering of the fit's rows and the gate: compiled kernels, as the fit).
 """
 
 from __future__ import annotations
