@@ -795,6 +795,8 @@ def _fit_kernel(model: FloatArray, n: FloatArray, A: FloatArray, inward: FloatAr
     # each body's observations, in their order (a counting sort)
     first = np.zeros(B + 1, np.int64)
     for i in range(P):
+        if not 0 <= body[i] < B:  # (the loops below index by it, unchecked)
+            raise ValueError("a body index outside 0..B-1")
         first[body[i] + 1] += 1
     for b in range(B):
         first[b + 1] += first[b]

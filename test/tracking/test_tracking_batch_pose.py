@@ -446,3 +446,12 @@ def test_determinacy_the_norms_leave_open_is_decided_by_the_eigenvalues(
     assert doubt.any()
     np.testing.assert_array_equal(fit.consistent[doubt], determined(H[doubt]))
     assert fit.consistent.all() and np.isfinite(fit.covariance).all()
+
+
+def test_a_body_index_beyond_the_starts_is_an_error() -> None:
+    rng = np.random.default_rng(30)
+    R, t = _poses(rng, 2)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.1, 0.2)
+    with pytest.raises(ValueError, match="body index"):
+        BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T).fit(
+            model, uv, dirs, body, n_left, R[:1], t[:1], s2=np.full(1, 0.01), r2_unit=13.8)
