@@ -43,11 +43,11 @@ import math
 from dataclasses import dataclass
 from functools import lru_cache
 
-import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel
+from calib_ros.core.camera import CameraModel, _full_coefficients
 from calib_ros.core.information import determined
 from calib_ros.core.rotation import _FEW_ROWS, HAT, skew
 from calib_ros.tracking.reprojection import rig_constants
@@ -321,6 +321,118 @@ def _padded(block: FloatArray) -> _Padded:
     return _Padded(Q, AT, An, model, S, np.empty((5, 2, B, Q)))
 
 
+@njit("UniTuple(float64, 6)(float64, float64, float64, float64, float64, float64, "
+      "float64[::1])", cache=True, nogil=True)
+def _lens_pixel_kernel(x: float, y: float, fx: float, fy: float, cx: float, cy: float,
+                       k: FloatArray) -> tuple[float, float, float, float, float, float]:
+    """Pixel (u, v) of the normalized point (x, y) and d(u, v) / d(x, y) (a00, a01, a10, a11).
+
+    The pinhole lens of METHODS.md section 1 (OpenCV's rational model, zero skew; ``k`` the
+    8 coefficients k1, k2, p1, p2, k3, k4, k5, k6), in cv2.projectPoints' order of
+    operations. Hand-written: a kernel's call per point instead of cv2.projectPoints' per
+    camera, whose full Jacobian (every intrinsic and distortion coefficient) costs more
+    than the frame's whole undistortion (tested against cv2 to 1e-9 px over the image).
+    """
+    k1, k2, p1, p2, k3, k4, k5, k6 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7]
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    a1 = 2 * x * y
+    a2 = r2 + 2 * x * x
+    a3 = r2 + 2 * y * y
+    cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
+    icdist2 = 1.0 / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+    radial = cdist * icdist2
+    xd = x * cdist * icdist2 + p1 * a1 + p2 * a2
+    yd = y * cdist * icdist2 + p1 * a3 + p2 * a1
+    # d radial / d r2, then d(xd, yd) / d(x, y)
+    dradial = (k1 + 2 * k2 * r2 + 3 * k3 * r4) * icdist2 \
+        - cdist * icdist2 * icdist2 * (k4 + 2 * k5 * r2 + 3 * k6 * r4)
+    dxx = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+    dxy = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+    dyy = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+    return xd * fx + cx, yd * fy + cy, fx * dxx, fx * dxy, fy * dxy, fy * dyy
+
+
+@njit("Tuple((float64[:, ::1], float64[:, :, ::1]))(float64[:, ::1], int64, float64[:, ::1], "
+      "float64[:, ::1])", cache=True, nogil=True)
+def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+    """:meth:`BatchReprojection.observations`: n and A of every pixel (METHODS.md eq. 20c).
+
+    cv2.undistortPoints' algorithm (its default five fixed-point iterations, OpenCV's order
+    of operations), then one Newton step on the exact lens model
+    (:func:`_lens_pixel_kernel`). Hand-written loops: numpy's and OpenCV's per-call cost
+    on a frame's few rows exceeds the arithmetic.
+
+    Args:
+        uv: (P, 2) pixels, rows [0, n_left) of the left camera.
+        n_left: rows of the left camera.
+        lens: (2, 4) fx, fy, cx, cy per camera.
+        D: (2, 8) distortion coefficients per camera.
+
+    Returns:
+        (P, 2) undistorted normalized points and (P, 2, 2) lens Jacobians (px).
+    """
+    P = uv.shape[0]
+    n = np.empty((P, 2))
+    A = np.empty((P, 2, 2))
+    for i in range(P):
+        c = 0 if i < n_left else 1
+        fx, fy, cx, cy = lens[c, 0], lens[c, 1], lens[c, 2], lens[c, 3]
+        k = D[c]
+        u, v = uv[i, 0], uv[i, 1]
+        x0 = (u - cx) * (1.0 / fx)
+        y0 = (v - cy) * (1.0 / fy)
+        x, y = x0, y0
+        for _ in range(5):
+            r2 = x * x + y * y
+            icdist = (1 + ((k[7] * r2 + k[6]) * r2 + k[5]) * r2) / \
+                (1 + ((k[4] * r2 + k[1]) * r2 + k[0]) * r2)
+            if icdist < 0:  # (OpenCV's guard: the start kept)
+                x, y = x0, y0
+                break
+            delta_x = 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x)
+            delta_y = k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y
+            x = (x0 - delta_x) * icdist
+            y = (y0 - delta_y) * icdist
+        pu, pv, a00, a01, a10, a11 = _lens_pixel_kernel(x, y, fx, fy, cx, cy, k)
+        # one Newton step: A^-1 (u - pi(x)) by Cramer's rule
+        d0, d1 = u - pu, v - pv
+        det = a00 * a11 - a01 * a10
+        n[i, 0] = x + (a11 * d0 - a01 * d1) / det
+        n[i, 1] = y + (a00 * d1 - a10 * d0) / det
+        A[i, 0, 0], A[i, 0, 1], A[i, 1, 0], A[i, 1, 1] = a00, a01, a10, a11
+    return n, A
+
+
+@njit("float64[::1](float64[:, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
+      cache=True, nogil=True)
+def _epipolar_kernel(n: FloatArray, A: FloatArray, N: int, E: FloatArray) -> FloatArray:
+    """:meth:`BatchReprojection.epipolar_sse` of the 2N rows (left, then right): eq. 3b.
+
+    Hand-written loops: numpy's per-call cost on a frame's few rows exceeds the arithmetic.
+    """
+    out = np.empty(N)
+    for i in range(N):
+        xl, yl, xr, yr = n[i, 0], n[i, 1], n[N + i, 0], n[N + i, 1]
+        e0 = E[0, 0] * xl + E[0, 1] * yl + E[0, 2]  # E n_l: g_r, and f = n_r^T E n_l
+        e1 = E[1, 0] * xl + E[1, 1] * yl + E[1, 2]
+        e2 = E[2, 0] * xl + E[2, 1] * yl + E[2, 2]
+        f = xr * e0 + yr * e1 + e2
+        g0 = xr * E[0, 0] + yr * E[1, 0] + E[2, 0]  # E^T n_r: g_l
+        g1 = xr * E[0, 1] + yr * E[1, 1] + E[2, 1]
+        q = 0.0
+        for j, h0, h1 in ((i, g0, g1), (N + i, e0, e1)):  # |A^-T g|^2 by Cramer's rule
+            a, b, c, d = A[j, 0, 0], A[j, 0, 1], A[j, 1, 0], A[j, 1, 1]
+            det = a * d - b * c
+            v0 = (d * h0 - c * h1) / det
+            v1 = (a * h1 - b * h0) / det
+            q += v0 * v0 + v1 * v1
+        out[i] = f * f / q
+    return out
+
+
 class BatchReprojection:
     """The rig's constant parts for :meth:`fit` (built once per tracker).
 
@@ -338,7 +450,9 @@ class BatchReprojection:
                  T: FloatArray) -> None:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
         self._E = skew(self._T) @ self._R
-        self._zero = np.zeros(3)
+        # the lenses for the kernels: (fx, fy, cx, cy) and the 8 coefficients per camera
+        self._lens = np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]] for K in self._K])
+        self._D8 = np.array([_full_coefficients(D) for D in self._D])
 
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.
@@ -351,7 +465,8 @@ class BatchReprojection:
         residuals of a few pixels on the rigs the batched fit serves (pinhole lenses), and
         every Gauss-Newton step is then a pinhole projection instead of a full lens model
         with its Jacobian. Each point on its own: a frame's points are undistorted together,
-        once (the tracker's epipolar screen and batched fit read the same rows).
+        once (the tracker's epipolar screen and batched fit read the same rows). One
+        compiled kernel (:func:`_observations_kernel`).
 
         Args:
             uv: (P, 2) observed pixels: rows [0, n_left) of the left camera, the others
@@ -361,31 +476,8 @@ class BatchReprojection:
         Returns:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
         """
-        P = len(uv)
-        xy = np.empty((P, 2))
-        proj = np.empty((P, 2))
-        A = np.empty((P, 2, 2))
-        X1 = np.ones((P, 3))
-        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, P))):
-            if sl.stop <= sl.start:
-                continue
-            xy[sl] = cv2.undistortPoints(np.ascontiguousarray(uv[sl]).reshape(-1, 1, 2),
-                                         self._K[cam], self._D[cam]).reshape(-1, 2)
-            X1[sl, :2] = xy[sl]
-            p, jac = cv2.projectPoints(X1[sl], self._zero, self._zero, self._K[cam],
-                                       self._D[cam])
-            proj[sl] = p.reshape(-1, 2)
-            # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
-            A[sl] = jac[:, 3:5].reshape(-1, 2, 2)
-        d = uv - proj
-        # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
-        a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-        d0, d1 = d[:, 0], d[:, 1]
-        det = a00 * a11 - a01 * a10
-        n = np.empty((P, 2))
-        n[:, 0] = xy[:, 0] + (a11 * d0 - a01 * d1) / det
-        n[:, 1] = xy[:, 1] + (a00 * d1 - a10 * d0) / det
-        return n, A
+        return _observations_kernel(np.ascontiguousarray(uv, np.float64), int(n_left),
+                                    self._lens, self._D8)
 
     def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
                      undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
@@ -397,6 +489,7 @@ class BatchReprojection:
         g_l = (E^T n_r)_xy, g_r = (E n_l)_xy: the sum over both images of the squared
         residuals of the ML point, without triangulating it (the tracker's noise estimate
         and point screen, 2 rms^2 of :func:`calib_ros.core.triangulate.refine_points`).
+        One compiled kernel (:func:`_epipolar_kernel`).
 
         Args:
             uv_left: (N, 2) left pixels.
@@ -410,20 +503,8 @@ class BatchReprojection:
         N = len(uv_left)
         n, A = self.observations(np.concatenate([uv_left, uv_right]), N) \
             if undistorted is None else undistorted
-        h = np.ones((2 * N, 3))
-        h[:, :2] = n
-        hl, hr = h[:N], h[N:]
-        Enl = hl @ self._E.T
-        f = np.einsum("ni,ni->n", hr, Enl)
-        g = np.concatenate([hr @ self._E, Enl])[:, :2]
-        # A^-T g by Cramer's rule (2 x 2, written out), its squared norm per image
-        a, b, c, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-        det = a * d - b * c
-        v0 = (d * g[:, 0] - c * g[:, 1]) / det
-        v1 = (a * g[:, 1] - b * g[:, 0]) / det
-        q = v0 * v0 + v1 * v1
-        out: FloatArray = f * f / (q[:N] + q[N:])
-        return out
+        return _epipolar_kernel(np.ascontiguousarray(n, np.float64),
+                                np.ascontiguousarray(A, np.float64), N, self._E)
 
     def _terms(self, pad: _Padded, R: FloatArray, t: FloatArray, beta: FloatArray,
                J: FloatArray) -> None:

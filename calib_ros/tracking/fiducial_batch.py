@@ -12,16 +12,17 @@ results.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
 from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
 from calib_ros.tracking.bodies import Body
@@ -63,14 +64,72 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
             np.diff(np.append(np.array(first, np.int64), len(sorted_ids))))
 
 
-def _median(v: FloatArray) -> float:
-    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
-    # (np.median's generality costs ten times the sort on a frame's few points)
-    s = np.sort(v).tolist()
+@njit("float64(float64[::1])", cache=True, nogil=True)
+def _median_kernel(v: FloatArray) -> float:
+    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN).
+
+    A sort and the middle value(s); compiled (numba) for :func:`_pixel_noise_kernel`.
+    """
+    s = np.sort(v)
     n = len(s)
     if s[-1] != s[-1]:  # NaN sorts last
-        return float("nan")
+        return np.nan
     return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+
+
+@njit("Tuple((float64, int64))(float64[::1], float64[::1], int64, float64, float64, float64, "
+      "float64, float64, float64)", cache=True, nogil=True)
+def _pixel_noise_kernel(sse: FloatArray, pool: FloatArray, count: int, s2: float,
+                        initial: float, k2: float, prior: float, lo: float, hi: float
+                        ) -> tuple[float, int]:
+    """:meth:`PixelNoise.update`: a frame's errors pooled, the new variance (METHODS.md eq. 3c).
+
+    Args:
+        sse: (N,) the frame's errors 2 rms^2 (px^2).
+        pool: the ring buffer of the last errors (written in place).
+        count: errors pooled so far (the ring buffer's write count).
+        s2: the variance so far (px^2).
+        initial: the initial value's error (its variance times median(chi2(1))).
+        k2: the trim's k^2.
+        prior: how many errors the initial value stands in for at most.
+        lo: smallest variance (px^2).
+        hi: largest variance (px^2).
+
+    Returns:
+        ``(s2, count)``: the new variance and write count.
+
+    Hand-written loops: numpy's per-call cost on a frame's few points exceeds the
+    arithmetic. The Python rules kept: max(s2, frame) and the clip let NaN through.
+    """
+    finite = np.empty(len(sse))
+    m = 0
+    for e in sse:  # (a degenerate point's NaN says nothing)
+        if np.isfinite(e):
+            finite[m] = e
+            m += 1
+    v = finite[:m]
+    frame = np.sort(v)[m // 2] / CHI2_1_MEDIAN if m else s2
+    # in the frame's order, not sorted: the ring buffer overwrites the oldest values
+    # first, so a sorted frame would leave its largest ones in the pool (and a frame
+    # of more than the pool its largest ones): the median biased up
+    limit = k2 * (frame if frame > s2 else s2)
+    kept = v[v <= limit]
+    cap = len(pool)
+    if len(kept) >= cap:
+        pool[:] = kept[len(kept) - cap:]
+    else:
+        for j in range(len(kept)):
+            pool[(count + j) % cap] = kept[j]
+    count += len(kept)
+    full = min(count, cap)
+    n_prior = int(prior) - full if full < prior else 0
+    values = np.empty(full + n_prior)
+    values[:full] = pool[:full]
+    values[full:] = initial
+    out = _median_kernel(values) / CHI2_1_MEDIAN
+    out = lo if lo > out else out  # (Python's max and min: NaN passes, as np.clip)
+    out = hi if hi < out else out
+    return out, count
 
 
 def forgetting_mean(mean: float, weight: float, total: float, dof: float
@@ -125,25 +184,10 @@ class PixelNoise:
 
     def update(self, sse: FloatArray) -> float:
         """Pool a frame's (N,) errors 2 rms^2 (px^2); returns the new variance (px^2)."""
-        v = sse[np.isfinite(sse)]  # (a degenerate point's NaN says nothing)
-        frame = float(np.sort(v)[len(v) // 2]) / CHI2_1_MEDIAN if len(v) else self.s2
-        # in the frame's order, not sorted: the ring buffer overwrites the oldest values
-        # first, so a sorted frame would leave its largest ones in the pool (and a frame
-        # of more than the pool its largest ``_NOISE_MEMORY``): the median biased up
-        s = v[v <= self._k2 * max(self.s2, frame)]
-        cap = len(self._pool)
-        if len(s) >= cap:
-            self._pool[:] = s[-cap:]
-        elif len(s):
-            at = (self._n + np.arange(len(s))) % cap
-            self._pool[at] = s
-        self._n += len(s)
-        kept = self._pool[: min(self._n, cap)]
-        if len(kept) < _NOISE_PRIOR:
-            kept = np.concatenate([kept, np.full(int(_NOISE_PRIOR) - len(kept),
-                                                 self._initial)])
-        s2 = _median(kept) / CHI2_1_MEDIAN
-        self.s2 = min(max(s2, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (NaN passes, as np.clip)
+        self.s2, n = _pixel_noise_kernel(
+            np.ascontiguousarray(sse, np.float64), self._pool, self._n, self.s2,
+            self._initial, self._k2, _NOISE_PRIOR, _S2_BOUNDS[0], _S2_BOUNDS[1])
+        self._n = n
         return self.s2
 
 
@@ -229,6 +273,112 @@ def per_pattern(cache: dict[_K, _V], key: _K, make: Callable[..., _V], *args: An
     return value
 
 
+@njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _relative_rotvec_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
+    """log(Ra Rb^T) (rad): :func:`calib_ros.core.rotation.matrix_to_rotvec` of one product.
+
+    Its closed form (series below 1e-4 rad) and, beyond 2.5 rad, its unit quaternion path
+    (the largest of the four diagonal candidates), written out for one matrix.
+    """
+    f = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            f[i, j] = Ra[i, 0] * Rb[j, 0] + Ra[i, 1] * Rb[j, 1] + Ra[i, 2] * Rb[j, 2]
+    tr = f[0, 0] + f[1, 1] + f[2, 2]
+    c = 0.5 * (tr - 1.0)
+    c = -1.0 if -1.0 > c else c  # (Python's max and min: NaN passes)
+    c = 1.0 if 1.0 < c else c
+    theta = math.acos(c)
+    if theta > 2.5:
+        cands = np.array([
+            [1.0 - tr + 2.0 * f[0, 0], f[1, 0] + f[0, 1], f[2, 0] + f[0, 2], f[2, 1] - f[1, 2]],
+            [f[0, 1] + f[1, 0], 1.0 - tr + 2.0 * f[1, 1], f[2, 1] + f[1, 2], f[0, 2] - f[2, 0]],
+            [f[0, 2] + f[2, 0], f[1, 2] + f[2, 1], 1.0 - tr + 2.0 * f[2, 2], f[1, 0] - f[0, 1]],
+            [f[2, 1] - f[1, 2], f[0, 2] - f[2, 0], f[1, 0] - f[0, 1], 1.0 + tr]])
+        choice = np.argmax(np.array([f[0, 0], f[1, 1], f[2, 2], tr]))
+        q = cands[choice] / math.sqrt(np.sum(cands[choice] * cands[choice]))
+        if q[3] < 0:
+            q = -q
+        s = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+        k = 2.0 * math.atan2(s, q[3]) / s
+        return q[0] * k, q[1] * k, q[2] * k
+    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
+    return (f[2, 1] - f[1, 2]) * k, (f[0, 2] - f[2, 0]) * k, (f[1, 0] - f[0, 1]) * k
+
+
+@njit("void(float64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True,
+      nogil=True)
+def _rotate_by_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
+    """out = exp(r) R, r = (x, y, z) (rad): :func:`calib_ros.core.rotation.rotvec_to_matrix`.
+
+    Rodrigues' formula in its half-angle form (series below 1e-4 rad), the core's stack
+    formula, written out for one vector.
+    """
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
+    if theta < 1e-4:
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        a = math.sin(theta) / theta
+        half = math.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    c = math.cos(theta)
+    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
+    E = ((bx * x + c, bx * y - az, bx * z + ay),
+         (by * x + az, by * y + c, by * z - ax),
+         (bz * x - ay, bz * y + ax, bz * z + c))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = E[i][0] * R[0, j] + E[i][1] * R[1, j] + E[i][2] * R[2, j]
+
+
+@njit("Tuple((float64[:, :, ::1], float64[:, ::1], boolean[::1]))(int64, boolean[:, ::1], "
+      "int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], boolean[::1], int64, float64)",
+      cache=True, nogil=True)
+def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: FloatArray,
+                             t: FloatArray, fiducial: BoolArray, restart_ns: int,
+                             max_ratio: float) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """:meth:`BatchedFiducials._predicted_starts` from the kept poses (METHODS.md eq. 20c's start).
+
+    Args:
+        stamp: the frame's stamp (ns).
+        kept: (B, 2) whether each body's last (0) and previous (1) poses are kept.
+        ns: (B, 2) their stamps (ns).
+        R: (B, 2, 3, 3) their rotations (left camera frame).
+        t: (B, 2, 3) their translations (m).
+        fiducial: (B,) which bodies are fiducial bodies.
+        restart_ns: a pose this recent starts a fit.
+        max_ratio: extrapolate at most this many times the interval of the last two.
+
+    Returns:
+        ``(R, t, has)``: (B, 3, 3), (B, 3) and which bodies have a prediction.
+
+    Hand-written loops: numpy's per-call cost on a frame's few bodies exceeds the
+    arithmetic.
+    """
+    B = len(fiducial)
+    R0 = np.zeros((B, 3, 3))
+    t0 = np.zeros((B, 3))
+    has = np.zeros(B, np.bool_)
+    for k in range(B):
+        age = stamp - ns[k, 0]
+        if not kept[k, 0] or not fiducial[k] or not 0 <= age <= restart_ns:
+            continue
+        has[k] = True
+        interval = ns[k, 0] - ns[k, 1]
+        ratio = age / interval if kept[k, 1] and 0 < interval <= restart_ns else np.inf
+        if ratio > max_ratio:  # the latest pose itself
+            R0[k] = R[k, 0]
+            t0[k] = t[k, 0]
+            continue
+        # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
+        x, y, z = _relative_rotvec_kernel(R[k, 0], R[k, 1])
+        _rotate_by_kernel(x * ratio, y * ratio, z * ratio, R[k, 0], R0[k])
+        for i in range(3):
+            t0[k, i] = t[k, 0, i] + (t[k, 0, i] - t[k, 1, i]) * ratio
+    return R0, t0, has
+
+
 class BatchedFiducials:
     """The batched fiducial path (module docstring), a base class of the tracker.
 
@@ -242,8 +392,6 @@ class BatchedFiducials:
     clock: Callable[[], float]
     _dictionaries: list[str]
     _corner_model: list[dict[int, FloatArray]]
-    _last_pose: list[tuple[int, FloatArray, FloatArray] | None]
-    _prev_pose: list[tuple[int, FloatArray, FloatArray] | None]
     _R_wl: FloatArray
     _t_wl: FloatArray
     _batch: BatchReprojection | None
@@ -296,7 +444,7 @@ class BatchedFiducials:
         # b^2 would count it twice); marker centres keep the pixel noise and b^2.
         self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
         self._focal_px = 0.5 * (self.left.fx + self.left.fy)
-        self._prev_pose = [None] * len(self.bodies)
+        self._forget_poses()
         self._patterns: dict[tuple[bytes, ...], _Observations] = {}
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
@@ -431,8 +579,26 @@ class BatchedFiducials:
             R: (3, 3) rotation, x_left = R x_body + t.
             t: (3,) translation (m).
         """
-        self._prev_pose[k] = self._last_pose[k]
-        self._last_pose[k] = (stamp_ns, R, t)
+        for a in (self._pose_kept, self._pose_ns, self._pose_R, self._pose_t):
+            a[k, 1] = a[k, 0]
+        self._pose_kept[k, 0] = True
+        self._pose_ns[k, 0] = stamp_ns
+        self._pose_R[k, 0] = R
+        self._pose_t[k, 0] = t
+
+    def _last_pose(self, k: int) -> tuple[int, FloatArray, FloatArray] | None:
+        """Body ``k``'s last kept pose ``(stamp_ns, R, t)`` (left camera frame), or None."""
+        if not self._pose_kept[k, 0]:
+            return None
+        return int(self._pose_ns[k, 0]), self._pose_R[k, 0].copy(), self._pose_t[k, 0].copy()
+
+    def _forget_poses(self) -> None:
+        """Forget every kept pose (:meth:`_keep_pose`; a tracker's reset)."""
+        nb = len(self.bodies)
+        self._pose_kept = np.zeros((nb, 2), bool)  # last (0) and previous (1) pose kept
+        self._pose_ns = np.zeros((nb, 2), np.int64)  # their stamps (ns)
+        self._pose_R = np.zeros((nb, 2, 3, 3))  # their rotations, left camera
+        self._pose_t = np.zeros((nb, 2, 3))  # their translations (m)
 
     def _predicted_starts(self, stamp_ns: int) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Each fiducial body's pose at ``stamp_ns`` from its last two (left camera frame).
@@ -446,32 +612,9 @@ class BatchedFiducials:
         Returns:
             ``(R, t, has)``: (B, 3, 3), (B, 3) and which bodies have a prediction.
         """
-        nb = len(self.bodies)
-        R = np.zeros((nb, 3, 3))
-        t = np.zeros((nb, 3))
-        has = np.zeros(nb, bool)
-        moving: list[tuple[int, float, FloatArray, FloatArray]] = []  # k, ratio, R, t before
-        for k, last in enumerate(self._last_pose):
-            if last is None or not self._is_fiducial[k] or \
-                    not 0 <= stamp_ns - last[0] <= _RESTART_NS:
-                continue
-            R[k], t[k] = last[1], last[2]
-            has[k] = True
-            prev = self._prev_pose[k]
-            if prev is not None and 0 < last[0] - prev[0] <= _RESTART_NS:
-                r = (stamp_ns - last[0]) / (last[0] - prev[0])
-                if r <= _MAX_EXTRAPOLATION:
-                    moving.append((k, r, prev[1], prev[2]))
-        if moving:
-            ks = np.array([m[0] for m in moving])
-            ratio = np.array([m[1] for m in moving])
-            R_prev = np.array([m[2] for m in moving])
-            t_prev = np.array([m[3] for m in moving])
-            # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
-            phi = matrix_to_rotvec(R[ks] @ R_prev.transpose(0, 2, 1))
-            R[ks] = rotvec_to_matrix(phi * ratio[:, None]) @ R[ks]
-            t[ks] = t[ks] + (t[ks] - t_prev) * ratio[:, None]
-        return R, t, has
+        return _predicted_starts_kernel(int(stamp_ns), self._pose_kept, self._pose_ns,
+                                        self._pose_R, self._pose_t, self._is_fiducial[:-1],
+                                        _RESTART_NS, _MAX_EXTRAPOLATION)
 
     def _kabsch_bodies(self, has: BoolArray, body_of: IntArray) -> BoolArray | None:
         """The fiducial bodies without a predicted start that have 3 points in both cameras.

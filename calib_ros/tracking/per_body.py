@@ -69,7 +69,7 @@ class PerBodyFits:
     _t_wl: FloatArray
     _row_of: list[dict[int, int]]
     _corner_model: list[dict[int, FloatArray]]
-    _last_pose: list[tuple[int, FloatArray, FloatArray] | None]
+    _last_pose: Callable[[int], tuple[int, FloatArray, FloatArray] | None]
     _reprojection: StereoReprojection | None
     _sigma2: float
     _chi2_max: Callable[[int], float]
@@ -273,7 +273,7 @@ class PerBodyFits:
             ``(R0, t0, screen_px)`` per start (screen_px None: no screen); maybe empty.
         """
         starts: list[tuple[FloatArray, FloatArray, float | None]] = []
-        last = self._last_pose[k]
+        last = self._last_pose(k)
         if tri.tracked:
             R_tri, t_tri = tri.pose()
             starts.append((self._R_wl.T @ R_tri, self._R_wl.T @ (t_tri - self._t_wl),

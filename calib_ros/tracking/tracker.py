@@ -272,8 +272,6 @@ class Tracker(BatchedFiducials, PerBodyFits):
         self._corner_model = [{m.marker_id: marker_corners(b.marker_size_m) @ m.R_body_marker.T
                                + m.position - b.origin_offset_m for m in b.markers}
                               for b in self.bodies]
-        self._last_pose: list[tuple[int, FloatArray, FloatArray] | None] = \
-            [None] * len(self.bodies)
         self._reprojection = StereoReprojection(left, right, self.R, self.T) \
             if o.pose_fit == "reprojection" and any(b.kind == "aruco" for b in self.bodies) \
             else None
@@ -321,8 +319,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
     def reset(self) -> None:
         """Forget the pose histories (e.g. when a bag loops or time jumps back)."""
         self._kin.reset()
-        self._last_pose = [None] * len(self.bodies)
-        self._prev_pose = [None] * len(self.bodies)
+        self._forget_poses()
 
     def process(self, stamp_ns: int, left_gray: NDArray[np.generic],
                 right_gray: NDArray[np.generic]) -> FrameResult:

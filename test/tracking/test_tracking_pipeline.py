@@ -25,7 +25,7 @@ from calib_ros.synth.tracking import (
     tracking_scene,
 )
 from calib_ros.tracking.bodies import make_fiducial_body
-from calib_ros.tracking.fiducial_batch import PixelNoise, _median
+from calib_ros.tracking.fiducial_batch import PixelNoise, _median_kernel
 from calib_ros.tracking.kinematics import estimate_trajectory
 from calib_ros.tracking.tracker import (
     FrameResult,
@@ -453,5 +453,5 @@ def test_noise_median_is_numpys() -> None:
     rng = np.random.default_rng(31)
     for n in range(1, 30):
         v = rng.gamma(1.0, 0.1, n)
-        assert _median(v) == float(np.median(v))
-    assert np.isnan(_median(np.array([0.1, np.nan, 0.2])))
+        assert _median_kernel(v) == float(np.median(v))
+    assert np.isnan(_median_kernel(np.array([0.1, np.nan, 0.2])))
