@@ -354,16 +354,73 @@ def _lens_pixel_kernel(x: float, y: float, fx: float, fy: float, cx: float, cy: 
     return xd * fx + cx, yd * fy + cy, fx * dxx, fx * dxy, fy * dxy, fy * dyy
 
 
+@njit("void(float64[:, ::1], int64, int64, float64[::1], float64[::1], float64[:, ::1], "
+      "float64[:, :, ::1])", cache=True, nogil=True)
+def _undistort_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray, k: FloatArray,
+                      n: FloatArray, A: FloatArray) -> None:
+    """Rows [start, stop) of one camera: undistorted normalized points n, lens Jacobians A.
+
+    cv2.undistortPoints' algorithm (its default five fixed-point iterations, OpenCV's order
+    of operations: the same values), then one Newton step on the exact lens model
+    (:func:`_lens_pixel_kernel`); METHODS.md eq. 20c. Each iteration a loop over the rows
+    (independent: the processor overlaps them, where one row's chain of divisions would
+    wait on itself).
+
+    Args:
+        uv: (P, 2) pixels.
+        start: the camera's first row.
+        stop: the row after its last.
+        lens: (4,) fx, fy, cx, cy of the camera.
+        k: (8,) its distortion coefficients.
+        n: (P, 2) out: the rows' undistorted normalized points.
+        A: (P, 2, 2) out: their lens Jacobians (px).
+    """
+    fx, fy, cx, cy = lens[0], lens[1], lens[2], lens[3]
+    ifx, ify = 1.0 / fx, 1.0 / fy
+    m = stop - start
+    x0 = np.empty(m)
+    y0 = np.empty(m)
+    x = np.empty(m)
+    y = np.empty(m)
+    stopped = np.zeros(m, np.bool_)
+    for i in range(m):
+        x0[i] = x[i] = (uv[start + i, 0] - cx) * ifx
+        y0[i] = y[i] = (uv[start + i, 1] - cy) * ify
+    for _ in range(5):
+        for i in range(m):
+            if stopped[i]:
+                continue
+            xi, yi = x[i], y[i]
+            r2 = xi * xi + yi * yi
+            icdist = (1 + ((k[7] * r2 + k[6]) * r2 + k[5]) * r2) / \
+                (1 + ((k[4] * r2 + k[1]) * r2 + k[0]) * r2)
+            if icdist < 0:  # (OpenCV's guard: the start kept)
+                x[i], y[i] = x0[i], y0[i]
+                stopped[i] = True
+                continue
+            delta_x = 2 * k[2] * xi * yi + k[3] * (r2 + 2 * xi * xi)
+            delta_y = k[2] * (r2 + 2 * yi * yi) + 2 * k[3] * xi * yi
+            x[i] = (x0[i] - delta_x) * icdist
+            y[i] = (y0[i] - delta_y) * icdist
+    for i in range(m):
+        r = start + i
+        pu, pv, a00, a01, a10, a11 = _lens_pixel_kernel(x[i], y[i], fx, fy, cx, cy, k)
+        # one Newton step: A^-1 (u - pi(x)) by Cramer's rule
+        d0, d1 = uv[r, 0] - pu, uv[r, 1] - pv
+        det = a00 * a11 - a01 * a10
+        n[r, 0] = x[i] + (a11 * d0 - a01 * d1) / det
+        n[r, 1] = y[i] + (a00 * d1 - a10 * d0) / det
+        A[r, 0, 0], A[r, 0, 1], A[r, 1, 0], A[r, 1, 1] = a00, a01, a10, a11
+
+
 @njit("Tuple((float64[:, ::1], float64[:, :, ::1]))(float64[:, ::1], int64, float64[:, ::1], "
       "float64[:, ::1])", cache=True, nogil=True)
 def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: FloatArray
                          ) -> tuple[FloatArray, FloatArray]:
-    """:meth:`BatchReprojection.observations`: n and A of every pixel (METHODS.md eq. 20c).
+    """:meth:`BatchReprojection.observations`: :func:`_undistort_kernel` of both cameras' rows.
 
-    cv2.undistortPoints' algorithm (its default five fixed-point iterations, OpenCV's order
-    of operations), then one Newton step on the exact lens model
-    (:func:`_lens_pixel_kernel`). Hand-written loops: numpy's and OpenCV's per-call cost
-    on a frame's few rows exceeds the arithmetic.
+    Hand-written loops: numpy's and OpenCV's per-call cost on a frame's few rows exceeds
+    the arithmetic.
 
     Args:
         uv: (P, 2) pixels, rows [0, n_left) of the left camera.
@@ -377,32 +434,8 @@ def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: Float
     P = uv.shape[0]
     n = np.empty((P, 2))
     A = np.empty((P, 2, 2))
-    for i in range(P):
-        c = 0 if i < n_left else 1
-        fx, fy, cx, cy = lens[c, 0], lens[c, 1], lens[c, 2], lens[c, 3]
-        k = D[c]
-        u, v = uv[i, 0], uv[i, 1]
-        x0 = (u - cx) * (1.0 / fx)
-        y0 = (v - cy) * (1.0 / fy)
-        x, y = x0, y0
-        for _ in range(5):
-            r2 = x * x + y * y
-            icdist = (1 + ((k[7] * r2 + k[6]) * r2 + k[5]) * r2) / \
-                (1 + ((k[4] * r2 + k[1]) * r2 + k[0]) * r2)
-            if icdist < 0:  # (OpenCV's guard: the start kept)
-                x, y = x0, y0
-                break
-            delta_x = 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x)
-            delta_y = k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y
-            x = (x0 - delta_x) * icdist
-            y = (y0 - delta_y) * icdist
-        pu, pv, a00, a01, a10, a11 = _lens_pixel_kernel(x, y, fx, fy, cx, cy, k)
-        # one Newton step: A^-1 (u - pi(x)) by Cramer's rule
-        d0, d1 = u - pu, v - pv
-        det = a00 * a11 - a01 * a10
-        n[i, 0] = x + (a11 * d0 - a01 * d1) / det
-        n[i, 1] = y + (a00 * d1 - a10 * d0) / det
-        A[i, 0, 0], A[i, 0, 1], A[i, 1, 0], A[i, 1, 1] = a00, a01, a10, a11
+    _undistort_kernel(uv, 0, n_left, lens[0], D[0], n, A)
+    _undistort_kernel(uv, n_left, P, lens[1], D[1], n, A)
     return n, A
 
 
@@ -450,9 +483,10 @@ class BatchReprojection:
                  T: FloatArray) -> None:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
         self._E = skew(self._T) @ self._R
-        # the lenses for the kernels: (fx, fy, cx, cy) and the 8 coefficients per camera
-        self._lens = np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]] for K in self._K])
-        self._D8 = np.array([_full_coefficients(D) for D in self._D])
+        #: The lenses as the kernels take them (:func:`_undistort_kernel`): (2, 4) fx, fy,
+        #: cx, cy and (2, 8) distortion coefficients per camera.
+        self.lens = np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]] for K in self._K])
+        self.distortion = np.array([_full_coefficients(D) for D in self._D])
 
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.
@@ -477,7 +511,7 @@ class BatchReprojection:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
         """
         return _observations_kernel(np.ascontiguousarray(uv, np.float64), int(n_left),
-                                    self._lens, self._D8)
+                                    self.lens, self.distortion)
 
     def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
                      undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:

@@ -24,10 +24,15 @@ from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
 from calib_ros.core.targets import aruco_dictionary
-from calib_ros.tracking.batch_pose import BatchPoses, BatchReprojection, kabsch_batch
+from calib_ros.tracking.batch_pose import (
+    BatchPoses,
+    BatchReprojection,
+    _undistort_kernel,
+    kabsch_batch,
+)
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
-from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections
+from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections, _crossing_kernel
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -68,13 +73,13 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
 def _median_kernel(v: FloatArray) -> float:
     """np.median of a non-empty 1-D array, the same value (NaN if any is NaN).
 
-    A sort and the middle value(s); compiled (numba) for :func:`_pixel_noise_kernel`.
+    Numba's np.median (a selection, not a sort: a fifth of the sort's cost on the 400
+    pooled errors), for :func:`_pixel_noise_kernel`.
     """
-    s = np.sort(v)
-    n = len(s)
-    if s[-1] != s[-1]:  # NaN sorts last
-        return np.nan
-    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+    for x in v:
+        if x != x:
+            return np.nan
+    return np.median(v)
 
 
 @njit("Tuple((float64, int64))(float64[::1], float64[::1], int64, float64, float64, float64, "
@@ -203,12 +208,15 @@ class FramePoints:
         n: (P, 2) undistorted normalized points (:meth:`BatchReprojection.observations`).
         A: (P, 2, 2) their lens Jacobians (px).
         first: (dictionary, side 0/1) -> the block's first row.
+        centers: (dictionary, side 0/1) -> the block's (M, 2) marker centres (views of
+            ``uv``).
     """
 
     uv: FloatArray
     n: FloatArray
     A: FloatArray
     first: dict[tuple[str, int], int]
+    centers: dict[tuple[str, int], FloatArray]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -273,6 +281,50 @@ def per_pattern(cache: dict[_K, _V], key: _K, make: Callable[..., _V], *args: An
     return value
 
 
+@njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, :, ::1]))(float64[:, :, ::1], "
+      "int64[::1], int64, float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _frame_points_kernel(corners: FloatArray, counts: IntArray, n_left_blocks: int,
+                         lens: FloatArray, D: FloatArray
+                         ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:meth:`BatchedFiducials._undistorted`'s rows: the pixels, n and A (METHODS.md eq. 20c).
+
+    Per block (the left camera's first) its markers' 4 M corners then their M centres
+    (the diagonals' crossings, ``markers._crossing_kernel``), each undistorted with its
+    lens Jacobian (``batch_pose._undistort_kernel``). Hand-written loops: numpy's and
+    OpenCV's per-call cost on a frame's few markers exceeds the arithmetic.
+
+    Args:
+        corners: (M_all, 4, 2) every block's marker corners, block after block (px).
+        counts: (blocks,) markers per block.
+        n_left_blocks: the first blocks, of the left camera.
+        lens: (2, 4) fx, fy, cx, cy per camera.
+        D: (2, 8) distortion coefficients per camera.
+
+    Returns:
+        (P, 2) pixels, (P, 2) undistorted normalized points and (P, 2, 2) lens Jacobians
+        (px), P = 5 M_all.
+    """
+    P = 5 * corners.shape[0]
+    uv = np.empty((P, 2))
+    n = np.empty((P, 2))
+    A = np.empty((P, 2, 2))
+    row = 0
+    marker = 0
+    for b in range(len(counts)):
+        M = counts[b]
+        for i in range(marker, marker + M):  # corner j of marker i: row 4 i + j
+            for j in range(4):
+                uv[row, 0], uv[row, 1] = corners[i, j, 0], corners[i, j, 1]
+                row += 1
+        for i in range(marker, marker + M):  # then the centres
+            uv[row, 0], uv[row, 1] = _crossing_kernel(corners, i)
+            row += 1
+        c = 0 if b < n_left_blocks else 1
+        _undistort_kernel(uv, row - 5 * M, row, lens[c], D[c], n, A)
+        marker += M
+    return uv, n, A
+
+
 @njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
 def _relative_rotvec_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
     """log(Ra Rb^T) (rad): :func:`calib_ros.core.rotation.matrix_to_rotvec` of one product.
@@ -309,7 +361,7 @@ def _relative_rotvec_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, floa
 @njit("void(float64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True,
       nogil=True)
 def _rotate_by_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
-    """out = exp(r) R, r = (x, y, z) (rad): :func:`calib_ros.core.rotation.rotvec_to_matrix`.
+    """The rotation exp(r) R written to ``out``, r = (x, y, z) (rad) (core.rotation's exp).
 
     Rodrigues' formula in its half-angle form (series below 1e-4 rad), the core's stack
     formula, written out for one vector.
@@ -377,6 +429,27 @@ def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: Float
         for i in range(3):
             t0[k, i] = t[k, 0, i] + (t[k, 0, i] - t[k, 1, i]) * ratio
     return R0, t0, has
+
+
+@njit("Tuple((boolean[::1], boolean))(boolean[::1], boolean[::1], int64[::1])", cache=True,
+      nogil=True)
+def _kabsch_bodies_kernel(fiducial: BoolArray, has: BoolArray, body_of: IntArray
+                          ) -> tuple[BoolArray, bool]:
+    """:meth:`BatchedFiducials._kabsch_bodies`: (B,) the bodies, and whether there is one.
+
+    Hand-written loops: numpy's per-call cost on a frame's few bodies exceeds the counting.
+    """
+    B = len(has)
+    seen = np.zeros(B, np.int64)
+    for k in body_of:
+        if k >= 0:
+            seen[k] += 1
+    need = np.empty(B, np.bool_)
+    some = False
+    for k in range(B):
+        need[k] = fiducial[k] and not has[k] and seen[k] >= 3
+        some = some or need[k]
+    return need, some
 
 
 class BatchedFiducials:
@@ -540,33 +613,38 @@ class BatchedFiducials:
         self._gate_s = self.clock() - t_gate
         return out
 
-    def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                     centers: dict[tuple[str, int], FloatArray]) -> FramePoints:
-        """Every fiducial point of the frame undistorted once (both uses read it).
+    def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]]
+                     ) -> FramePoints:
+        """Every fiducial point of the frame, marker centres included, undistorted once.
 
         The epipolar screen (marker centres or corners matched in both cameras) and the
         batched fit (every corner or centre of a started body) take their rows from it.
+        Pinhole rigs only (the batched fit's): the centres are the diagonals' crossings
+        (``FiducialDetections.centers``, what ``centers_for`` gives a pinhole camera).
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
-            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
 
         Returns:
-            The points, :meth:`BatchReprojection.observations` of them and the first row
-            of each (dictionary, side) block (:class:`FramePoints`).
+            The points, :meth:`BatchReprojection.observations` of them, the first row of
+            each (dictionary, side) block and its centres (:class:`FramePoints`).
         """
         assert self._batch is not None
         keys = [(d, side) for side in (0, 1) for d in fid]  # left blocks, then right
-        blocks = [(fid[d][side].corners.reshape(-1, 2), centers[(d, side)]) for d, side in keys]
+        dets = [fid[d][side] for d, side in keys]
+        counts = [len(det) for det in dets]
+        corners = [np.asarray(det.corners, np.float64).reshape(-1, 4, 2) for det in dets]
+        uv, n, A = _frame_points_kernel(
+            np.concatenate(corners) if len(corners) > 1 else np.ascontiguousarray(corners[0]),
+            np.array(counts, np.int64), len(fid), self._batch.lens, self._batch.distortion)
         first = {}
+        centers = {}
         at = 0
-        for key, (c, m) in zip(keys, blocks, strict=True):
+        for key, m in zip(keys, counts, strict=True):
             first[key] = at
-            at += len(c) + len(m)
-        n_left = first[keys[len(fid)]] if len(keys) > len(fid) else at
-        uv = np.concatenate([x for b in blocks for x in b])
-        n, A = self._batch.observations(uv, n_left)
-        return FramePoints(uv, n, A, first)
+            centers[key] = uv[at + 4 * m:at + 5 * m]
+            at += 5 * m
+        return FramePoints(uv, n, A, first, centers)
 
     def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
         """Keep body ``k``'s tracked pose (left camera frame) as a start for later frames.
@@ -628,11 +706,8 @@ class BatchedFiducials:
         Returns:
             (B,) those bodies, or None when there are none (nothing to triangulate).
         """
-        need = self._is_fiducial[:-1] & ~has
-        if not need.any():
-            return None
-        need &= np.bincount(body_of[body_of >= 0], minlength=len(self.bodies)) >= 3
-        return need if need.any() else None
+        need, some = _kabsch_bodies_kernel(self._is_fiducial, has, body_of)
+        return need if some else None
 
     def _batch_starts(self, kabsch: _KabschStarts | None,
                       pred: tuple[FloatArray, FloatArray, BoolArray]

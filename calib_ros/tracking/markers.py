@@ -58,25 +58,31 @@ def _gray(image: NDArray[np.generic]) -> NDArray[np.uint8]:
 # ----------------------------------------------------------------------------- fiducials
 
 
-@njit("float64[:, ::1](float64[:, :, ::1])", cache=True, nogil=True)
-def _centers_kernel(q: FloatArray) -> FloatArray:
-    """(M, 2) intersections of the diagonals of (M, 4, 2) marker corners (px).
+@njit("UniTuple(float64, 2)(float64[:, :, ::1], int64)", cache=True, nogil=True)
+def _crossing_kernel(q: FloatArray, i: int) -> tuple[float, float]:
+    """The intersection of the diagonals of marker ``i``'s corners ``q[i]`` (4, 2) (px).
 
     The lines through opposite corners and their crossing in homogeneous coordinates
     ((x0, y0, 1) x (x2, y2, 1) and (x1, y1, 1) x (x3, y3, 1), cross products written out).
+    """
+    x0, y0, x1, y1 = q[i, 0, 0], q[i, 0, 1], q[i, 1, 0], q[i, 1, 1]
+    x2, y2, x3, y3 = q[i, 2, 0], q[i, 2, 1], q[i, 3, 0], q[i, 3, 1]
+    a1, b1, c1 = y0 - y2, x2 - x0, x0 * y2 - y0 * x2
+    a2, b2, c2 = y1 - y3, x3 - x1, x1 * y3 - y1 * x3
+    w = a1 * b2 - b1 * a2
+    return (b1 * c2 - c1 * b2) / w, (c1 * a2 - a1 * c2) / w
+
+
+@njit("float64[:, ::1](float64[:, :, ::1])", cache=True, nogil=True)
+def _centers_kernel(q: FloatArray) -> FloatArray:
+    """(M, 2) marker centres of (M, 4, 2) corners (:func:`_crossing_kernel` of each).
+
     Hand-written loops: numpy's per-call cost on a frame's few markers exceeds the
     arithmetic.
     """
-    M = q.shape[0]
-    out = np.empty((M, 2))
-    for i in range(M):
-        x0, y0, x1, y1 = q[i, 0, 0], q[i, 0, 1], q[i, 1, 0], q[i, 1, 1]
-        x2, y2, x3, y3 = q[i, 2, 0], q[i, 2, 1], q[i, 3, 0], q[i, 3, 1]
-        a1, b1, c1 = y0 - y2, x2 - x0, x0 * y2 - y0 * x2
-        a2, b2, c2 = y1 - y3, x3 - x1, x1 * y3 - y1 * x3
-        w = a1 * b2 - b1 * a2
-        out[i, 0] = (b1 * c2 - c1 * b2) / w
-        out[i, 1] = (c1 * a2 - a1 * c2) / w
+    out = np.empty((q.shape[0], 2))
+    for i in range(q.shape[0]):
+        out[i, 0], out[i, 1] = _crossing_kernel(q, i)
     return out
 
 

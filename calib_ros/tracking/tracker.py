@@ -56,6 +56,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.camera import CameraModel
@@ -109,6 +110,72 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 
+@njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1]))("
+      "float64[:, ::1], float64[:, ::1], float64[:, :, ::1], int64[::1], int64[::1], int64, "
+      "int64)", cache=True, nogil=True)
+def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows_left: IntArray,
+                   rows_right: IntArray, first_left: int, first_right: int
+                   ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The matched points' rows of a frame's :class:`FramePoints` (``Tracker._match_fiducials``).
+
+    Args:
+        uv: (P, 2) the frame's pixels.
+        n: (P, 2) their undistorted normalized points.
+        A: (P, 2, 2) their lens Jacobians.
+        rows_left: (N,) the matched points' rows in the left block.
+        rows_right: (N,) in the right block.
+        first_left: the left block's first row.
+        first_right: the right block's.
+
+    Returns:
+        ``(uv_l, uv_r, n, A)``: (N, 2) left and right pixels, (2N, 2) n and (2N, 2, 2) A
+        of the left rows then the right ones.
+
+    Hand-written loops: numpy's per-call cost on a frame's few rows exceeds the copying.
+    """
+    N = len(rows_left)
+    uv_l = np.empty((N, 2))
+    uv_r = np.empty((N, 2))
+    n_out = np.empty((2 * N, 2))
+    A_out = np.empty((2 * N, 2, 2))
+    for i in range(N):
+        rl, rr = rows_left[i] + first_left, rows_right[i] + first_right
+        uv_l[i] = uv[rl]
+        uv_r[i] = uv[rr]
+        n_out[i] = n[rl]
+        n_out[N + i] = n[rr]
+        A_out[i] = A[rl]
+        A_out[N + i] = A[rr]
+    return uv_l, uv_r, n_out, A_out
+
+
+@njit("boolean[::1](float64[::1], int64[::1], float64[::1], float64, float64)", cache=True,
+      nogil=True)
+def _screen_kernel(sse: FloatArray, body_of: IntArray, b2: FloatArray, sigma2: float,
+                   k2: float) -> BoolArray:
+    """The point screen (METHODS.md eq. 3d): which points' errors 2 rms^2 are within k^2 (sigma^2 + b^2).
+
+    Args:
+        sse: (N,) the points' errors 2 rms^2 (px^2; NaN: rejected).
+        body_of: (N,) their body indices (-1: a dot candidate, the last floor).
+        b2: (B + 1,) the floors b^2 per body, the dot candidates' last (px^2).
+        sigma2: the pixel noise variance (px^2).
+        k2: k_sigma^2.
+
+    Returns:
+        (N,) the points kept.
+
+    Hand-written loops: numpy's per-call cost on a frame's few points exceeds the
+    arithmetic.
+    """
+    ok = np.empty(len(sse), np.bool_)
+    last = len(b2) - 1
+    for i in range(len(sse)):
+        k = body_of[i]
+        ok[i] = sse[i] <= k2 * (sigma2 + b2[k if k >= 0 else last])
+    return ok
+
+
 class _CloudTally:
     """What a frame's triangulation counted (set when the lazy cloud is computed)."""
 
@@ -157,13 +224,13 @@ class _Points:
         self.pid: list[IntArray] = []
         self.dot_l: list[IntArray] = []  # dot candidates: global left/right dot keys
         self.dot_r: list[IntArray] = []
-        # undistorted points and lens Jacobians (left, right) of each block, if known
-        self.und: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None] = []
+        # undistorted points and lens Jacobians of each block (left rows, then right), if
+        # known
+        self.und: list[tuple[FloatArray, FloatArray] | None] = []
 
     def add(self, uv_l: FloatArray, uv_r: FloatArray, body: IntArray, pid: IntArray,
             dot_l: IntArray | None = None, dot_r: IntArray | None = None,
-            und: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
-            ) -> None:
+            und: tuple[FloatArray, FloatArray] | None = None) -> None:
         """Append N matched points.
 
         Args:
@@ -173,7 +240,8 @@ class _Points:
             pid: (N,) model point id within the body (-1: unlabelled).
             dot_l: (N,) left dot keys of dot candidates (default: -1, none).
             dot_r: (N,) right dot keys of dot candidates (default: -1, none).
-            und: the points undistorted (left n, A, right n, A), or None.
+            und: the points undistorted, (2N, 2) n and (2N, 2, 2) A of the left rows
+                then the right ones (``BatchReprojection.observations``), or None.
         """
         n = len(uv_l)
         # (np.asarray(...).reshape: np.reshape's wrapper costs as much again)
@@ -192,9 +260,12 @@ class _Points:
         """
         if not self.und or any(u is None for u in self.und):
             return None
-        blocks = [u for u in self.und if u is not None]
-        return (np.concatenate([u[0] for u in blocks] + [u[2] for u in blocks]),
-                np.concatenate([u[1] for u in blocks] + [u[3] for u in blocks]))
+        blocks = [(u, len(uv)) for u, uv in zip(self.und, self.uv_l, strict=True)
+                  if u is not None]
+        if len(blocks) == 1:  # (one block: its arrays themselves)
+            return blocks[0][0]
+        return (np.concatenate([u[0][:N] for u, N in blocks] + [u[0][N:] for u, N in blocks]),
+                np.concatenate([u[1][:N] for u, N in blocks] + [u[1][N:] for u, N in blocks]))
 
     def stacked(self) -> tuple[FloatArray, FloatArray, IntArray, IntArray, IntArray, IntArray]:
         """All points added so far, concatenated.
@@ -361,12 +432,17 @@ class Tracker(BatchedFiducials, PerBodyFits):
         t1 = clock()
         acc = _Points()
         one_camera: dict[int, list[str]] = {}
-        # marker centres once per frame, through each camera's lens model
-        cams = (self.left, self.right)
-        centers = {(d, side): det.centers_for(cams[side]) for d, dets in fid.items()
-                   for side, det in enumerate(dets)}
-        # every fiducial point undistorted once (the epipolar screen and the batched fit)
-        und = self._undistorted(fid, centers) if self._batch is not None else None
+        # every fiducial point, marker centres included, undistorted once (the epipolar
+        # screen and the batched fit); else the marker centres once per frame, through
+        # each camera's lens model
+        if self._batch is not None:
+            und: FramePoints | None = self._undistorted(fid)
+            centers = und.centers
+        else:
+            und = None
+            cams = (self.left, self.right)
+            centers = {(d, side): det.centers_for(cams[side]) for d, dets in fid.items()
+                       for side, det in enumerate(dets)}
         counts = self._match_fiducials(fid, centers, und, acc, one_camera)
         n_cand = self._match_dots(dots, acc)
         t2 = clock()
@@ -381,7 +457,8 @@ class Tracker(BatchedFiducials, PerBodyFits):
         cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2,
                                           tally))
         n_rejected = 0 if sse is None else \
-            int(np.count_nonzero(~(sse <= self._k2 * (s2 + np.take(self._screen_b2, body_of)))))
+            len(sse) - int(np.count_nonzero(_screen_kernel(sse, body_of, self._screen_b2, s2,
+                                                           self._k2)))
         # (a body without a predicted start and without 3 matched points, e.g. out of
         # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
         kabsch = None if pred is None else self._kabsch_bodies(pred[2], body_of)
@@ -485,12 +562,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
                 uv_r = np.concatenate([R.corners.reshape(-1, 2), centers[(d, 1)]])[m.rows_right]
                 acc.add(uv_l, uv_r, m.body, m.pid)
                 continue
-            # both images' rows in one gather each (np.take: cheaper than fancy indexing)
-            N = len(m.pid)
-            rows = np.concatenate([m.rows_left + und.first[(d, 0)],
-                                   m.rows_right + und.first[(d, 1)]])
-            uv, n, A = (np.take(a, rows, axis=0) for a in (und.uv, und.n, und.A))
-            acc.add(uv[:N], uv[N:], m.body, m.pid, und=(n[:N], A[:N], n[N:], A[N:]))
+            uv_l, uv_r, n, A = _gather_kernel(und.uv, und.n, und.A, m.rows_left, m.rows_right,
+                                              und.first[(d, 0)], und.first[(d, 1)])
+            acc.add(uv_l, uv_r, m.body, m.pid, und=(n, A))
         return n_l, n_r, only_l, only_r, unknown
 
     def _match_ids(self, d: str, L: FiducialDetections, R: FiducialDetections) -> _Matches:
@@ -542,11 +616,9 @@ class Tracker(BatchedFiducials, PerBodyFits):
         src_l[m_rows] = 4 * len(L) + il[~corner]
         src_r[m_rows] = 4 * len(R) + ir[~corner]
         pid[m_rows] = both[~corner]
-        out = _Matches(src_l, src_r, np.repeat(owner, n), pid, only["left"], only["right"],
-                       unknown, tuple(one))
-        for a in (out.rows_left, out.rows_right, out.body, out.pid):
-            a.setflags(write=False)
-        return out
+        # (kept per pattern and never modified; writeable: the kernels take them so)
+        return _Matches(src_l, src_r, np.repeat(owner, n), pid, only["left"], only["right"],
+                        unknown, tuple(one))
 
     def _match_dots(self, dots: dict[str, tuple[DotDetections, DotDetections]],
                     acc: _Points) -> int:
@@ -650,7 +722,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
             sigma2 = self._sigma2
         else:
             sse = sse[tri.indices]
-        ok = sse <= self._k2 * (sigma2 + self._screen_b2[body_of[tri.indices]])
+        ok = _screen_kernel(sse, body_of[tri.indices], self._screen_b2, sigma2, self._k2)
         if ok.all():  # (nothing rejected: the arrays as they are)
             rows, X, C = tri.indices, tri.points, sigma2 * tri.covariance
         else:
