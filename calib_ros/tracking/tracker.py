@@ -153,7 +153,7 @@ def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows_left: IntA
       nogil=True)
 def _screen_kernel(sse: FloatArray, body_of: IntArray, b2: FloatArray, sigma2: float,
                    k2: float) -> BoolArray:
-    """The point screen (METHODS.md eq. 3d): which points' errors 2 rms^2 are within k^2 (sigma^2 + b^2).
+    """The point screen (METHODS.md eq. 3d): the points with 2 rms^2 <= k^2 (sigma^2 + b^2).
 
     Args:
         sse: (N,) the points' errors 2 rms^2 (px^2; NaN: rejected).
@@ -435,11 +435,10 @@ class Tracker(BatchedFiducials, PerBodyFits):
         # every fiducial point, marker centres included, undistorted once (the epipolar
         # screen and the batched fit); else the marker centres once per frame, through
         # each camera's lens model
-        if self._batch is not None:
-            und: FramePoints | None = self._undistorted(fid)
+        und = self._undistorted(fid) if self._batch is not None else None
+        if und is not None:
             centers = und.centers
         else:
-            und = None
             cams = (self.left, self.right)
             centers = {(d, side): det.centers_for(cams[side]) for d, dets in fid.items()
                        for side, det in enumerate(dets)}
