@@ -384,6 +384,25 @@ def _rotate_by_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArr
             out[i, j] = E[i][0] * R[0, j] + E[i][1] * R[1, j] + E[i][2] * R[2, j]
 
 
+@njit("void(boolean[:, ::1], int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], int64, "
+      "int64, float64[:, ::1], float64[::1])", cache=True, nogil=True)
+def _keep_pose_kernel(kept: BoolArray, ns: IntArray, R: FloatArray, t: FloatArray, k: int,
+                      stamp: int, R_k: FloatArray, t_k: FloatArray) -> None:
+    """:meth:`BatchedFiducials._keep_pose`: body ``k``'s last pose becomes its previous one.
+
+    (The arrays of :func:`_predicted_starts_kernel`, written in place; one call instead of
+    eight numpy item assignments.)
+    """
+    kept[k, 1] = kept[k, 0]
+    ns[k, 1] = ns[k, 0]
+    R[k, 1] = R[k, 0]
+    t[k, 1] = t[k, 0]
+    kept[k, 0] = True
+    ns[k, 0] = stamp
+    R[k, 0] = R_k
+    t[k, 0] = t_k
+
+
 @njit("Tuple((float64[:, :, ::1], float64[:, ::1], boolean[::1]))(int64, boolean[:, ::1], "
       "int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], boolean[::1], int64, float64)",
       cache=True, nogil=True)
@@ -657,12 +676,9 @@ class BatchedFiducials:
             R: (3, 3) rotation, x_left = R x_body + t.
             t: (3,) translation (m).
         """
-        for a in (self._pose_kept, self._pose_ns, self._pose_R, self._pose_t):
-            a[k, 1] = a[k, 0]
-        self._pose_kept[k, 0] = True
-        self._pose_ns[k, 0] = stamp_ns
-        self._pose_R[k, 0] = R
-        self._pose_t[k, 0] = t
+        _keep_pose_kernel(self._pose_kept, self._pose_ns, self._pose_R, self._pose_t, k,
+                          int(stamp_ns), np.ascontiguousarray(R, np.float64),
+                          np.ascontiguousarray(t, np.float64))
 
     def _last_pose(self, k: int) -> tuple[int, FloatArray, FloatArray] | None:
         """Body ``k``'s last kept pose ``(stamp_ns, R, t)`` (left camera frame), or None."""
