@@ -4,13 +4,20 @@ tracker's batched path on rendered frames."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.synth.rig import default_rig
 from calib_ros.synth.tracking import tracking_scene
-from calib_ros.tracking.batch_pose import BatchReprojection, cayley_batch, kabsch_batch
+from calib_ros.core.camera import CameraModel
+from calib_ros.tracking.batch_pose import (
+    BatchReprojection,
+    _lens_pixel_kernel,
+    cayley_batch,
+    kabsch_batch,
+)
 from calib_ros.tracking.bodies import marker_corners
 from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
 from calib_ros.tracking.rigid import fit_rigid
@@ -361,3 +368,47 @@ def test_a_body_out_of_view_triangulates_nothing(rendered: tuple) -> None:
     assert len(calls) == 1  # the first frame's Kabsch starts only
     # the result's cloud says whether the frame triangulated its points
     assert results[0].cloud.ready and not results[-1].cloud.ready
+
+
+def _cv2_observations(K: np.ndarray, D: np.ndarray, uv: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference of the hand-written lens model: cv2.undistortPoints (its default
+    criteria), cv2.projectPoints there (pixel and d u / d (x, y)) and one Newton step."""
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+    X1 = np.column_stack([xy, np.ones(len(xy))])
+    proj, jac = cv2.projectPoints(X1, np.zeros(3), np.zeros(3), K, D)
+    A = jac[:, 3:5].reshape(-1, 2, 2)
+    d = uv - proj.reshape(-1, 2)
+    n = xy + np.linalg.solve(A, d[:, :, None])[:, :, 0]
+    return n, A, proj.reshape(-1, 2)
+
+
+@pytest.mark.parametrize("model", ["plumb_bob", "rational_polynomial"])
+def test_the_hand_written_lens_model_is_opencvs_over_the_image(model: str) -> None:
+    """The compiled lens model (batch_pose._lens_pixel_kernel, _undistort_kernel) against
+    cv2.projectPoints and cv2.undistortPoints over the whole image: pixels, Jacobians and
+    undistorted points to 1e-9 px, on the default rig and a strong rational lens."""
+    cams = [RIG.left, RIG.right]
+    if model == "rational_polynomial":
+        cams = [CameraModel(c.image_size, c.K, [-0.35, 0.15, 6e-4, -4e-4, -0.02, 0.05, 0.01,
+                                                0.002], "rational_polynomial")
+                for c in cams]
+    batch = BatchReprojection(cams[0], cams[1], RIG.R, RIG.T)
+    w, h = cams[0].image_size
+    u, v = np.meshgrid(np.linspace(0, w, 33), np.linspace(0, h, 25))
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    n, A = batch.observations(np.concatenate([uv, uv[::-1]]), len(uv))
+    for c, rows, pix in ((0, slice(0, len(uv)), uv), (1, slice(len(uv), None), uv[::-1])):
+        K, D = np.asarray(cams[c].K, float), np.asarray(cams[c].D, float)
+        n_cv, A_cv, _ = _cv2_observations(K, D, pix)
+        fx = K[0, 0]
+        assert np.abs(n[rows] - n_cv).max() * fx < 1e-9
+        assert np.abs(A[rows] - A_cv).max() < 1e-9
+        # the model itself, at the undistorted points: cv2.projectPoints' pixels
+        X1 = np.column_stack([n[rows], np.ones(len(uv))])
+        proj, jac = cv2.projectPoints(X1, np.zeros(3), np.zeros(3), K, D)
+        mine = np.array([_lens_pixel_kernel(x, y, *batch.lens[c], batch.distortion[c])
+                         for x, y in n[rows]])
+        assert np.abs(mine[:, :2] - proj.reshape(-1, 2)).max() < 1e-9
+        assert np.abs(mine[:, 2:].reshape(-1, 2, 2) - jac[:, 3:5].reshape(-1, 2, 2)).max() \
+            < 1e-9
