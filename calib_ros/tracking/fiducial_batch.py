@@ -450,25 +450,24 @@ def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: Float
     return R0, t0, has
 
 
-@njit("Tuple((boolean[::1], boolean))(boolean[::1], boolean[::1], int64[::1])", cache=True,
-      nogil=True)
-def _kabsch_bodies_kernel(fiducial: BoolArray, has: BoolArray, body_of: IntArray
-                          ) -> tuple[BoolArray, bool]:
-    """:meth:`BatchedFiducials._kabsch_bodies`: (B,) the bodies, and whether there is one.
+@njit("boolean(boolean[::1], boolean[::1], int64[::1], boolean[::1])", cache=True, nogil=True)
+def _kabsch_bodies_kernel(fiducial: BoolArray, has: BoolArray, body_of: IntArray,
+                          need: BoolArray) -> bool:
+    """:meth:`BatchedFiducials._kabsch_bodies`: the (B,) bodies into ``need``; is there one.
 
-    Hand-written loops: numpy's per-call cost on a frame's few bodies exceeds the counting.
+    Hand-written loops: numpy's per-call cost on a frame's few bodies exceeds the counting
+    (and the out array: a returned one costs more to hand back than the loops).
     """
     B = len(has)
     seen = np.zeros(B, np.int64)
     for k in body_of:
         if k >= 0:
             seen[k] += 1
-    need = np.empty(B, np.bool_)
     some = False
     for k in range(B):
         need[k] = fiducial[k] and not has[k] and seen[k] >= 3
         some = some or need[k]
-    return need, some
+    return some
 
 
 class BatchedFiducials:
@@ -722,8 +721,8 @@ class BatchedFiducials:
         Returns:
             (B,) those bodies, or None when there are none (nothing to triangulate).
         """
-        need, some = _kabsch_bodies_kernel(self._is_fiducial, has, body_of)
-        return need if some else None
+        need = np.empty(len(has), bool)
+        return need if _kabsch_bodies_kernel(self._is_fiducial, has, body_of, need) else None
 
     def _batch_starts(self, kabsch: _KabschStarts | None,
                       pred: tuple[FloatArray, FloatArray, BoolArray]

@@ -149,10 +149,10 @@ def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows_left: IntA
     return uv_l, uv_r, n_out, A_out
 
 
-@njit("boolean[::1](float64[::1], int64[::1], float64[::1], float64, float64)", cache=True,
-      nogil=True)
+@njit("int64(float64[::1], int64[::1], float64[::1], float64, float64, boolean[::1])",
+      cache=True, nogil=True)
 def _screen_kernel(sse: FloatArray, body_of: IntArray, b2: FloatArray, sigma2: float,
-                   k2: float) -> BoolArray:
+                   k2: float, ok: BoolArray) -> int:
     """The point screen (METHODS.md eq. 3d): the points with 2 rms^2 <= k^2 (sigma^2 + b^2).
 
     Args:
@@ -161,19 +161,21 @@ def _screen_kernel(sse: FloatArray, body_of: IntArray, b2: FloatArray, sigma2: f
         b2: (B + 1,) the floors b^2 per body, the dot candidates' last (px^2).
         sigma2: the pixel noise variance (px^2).
         k2: k_sigma^2.
+        ok: (N,) out: the points kept.
 
     Returns:
-        (N,) the points kept.
+        The number rejected.
 
     Hand-written loops: numpy's per-call cost on a frame's few points exceeds the
-    arithmetic.
+    arithmetic (and the out array: a returned one costs more to hand back than the loop).
     """
-    ok = np.empty(len(sse), np.bool_)
     last = len(b2) - 1
+    rejected = 0
     for i in range(len(sse)):
         k = body_of[i]
         ok[i] = sse[i] <= k2 * (sigma2 + b2[k if k >= 0 else last])
-    return ok
+        rejected += not ok[i]
+    return rejected
 
 
 class _CloudTally:
@@ -456,8 +458,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         cloud = Lazy(lambda: self._points(uv_l, uv_r, body_of, pid, dot_l, dot_r, sse, s2,
                                           tally))
         n_rejected = 0 if sse is None else \
-            len(sse) - int(np.count_nonzero(_screen_kernel(sse, body_of, self._screen_b2, s2,
-                                                           self._k2)))
+            _screen_kernel(sse, body_of, self._screen_b2, s2, self._k2, np.empty(len(sse), bool))
         # (a body without a predicted start and without 3 matched points, e.g. out of
         # view, gets no Kabsch start from the cloud either: nothing to triangulate for it)
         kabsch = None if pred is None else self._kabsch_bodies(pred[2], body_of)
@@ -721,8 +722,10 @@ class Tracker(BatchedFiducials, PerBodyFits):
             sigma2 = self._sigma2
         else:
             sse = sse[tri.indices]
-        ok = _screen_kernel(sse, body_of[tri.indices], self._screen_b2, sigma2, self._k2)
-        if ok.all():  # (nothing rejected: the arrays as they are)
+        ok = np.empty(len(sse), bool)
+        screened_out = _screen_kernel(sse, body_of[tri.indices], self._screen_b2, sigma2,
+                                      self._k2, ok)
+        if not screened_out:  # (nothing rejected: the arrays as they are)
             rows, X, C = tri.indices, tri.points, sigma2 * tri.covariance
         else:
             rows = tri.indices[ok]
@@ -731,7 +734,7 @@ class Tracker(BatchedFiducials, PerBodyFits):
         if self.options.world is not None:  # (the identity transform would change no bit)
             X = X @ self._R_wl.T + self._t_wl
             C = self._R_wl @ C @ self._R_wl.T
-        rejected = len(tri.dropped) + int((~ok).sum())
+        rejected = len(tri.dropped) + screened_out
         return X, C, rows, rejected
 
     def _label(self, X: FloatArray, C: FloatArray, body_of: IntArray, pid: IntArray,
