@@ -11,13 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from calib_ros.synth.rig import default_rig
 from calib_ros.synth.tracking import tracking_scene
-from calib_ros.core.camera import CameraModel
-from calib_ros.tracking.batch_pose import (
-    BatchReprojection,
-    _lens_pixel_kernel,
-    cayley_batch,
-    kabsch_batch,
-)
+from calib_ros.core.camera import CameraModel, _lens_pixel_kernel
+from calib_ros.tracking.batch_pose import BatchReprojection, cayley_batch, kabsch_batch
 from calib_ros.tracking.bodies import marker_corners
 from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
 from calib_ros.tracking.rigid import fit_rigid
@@ -385,7 +380,7 @@ def _cv2_observations(K: np.ndarray, D: np.ndarray, uv: np.ndarray
 
 @pytest.mark.parametrize("model", ["plumb_bob", "rational_polynomial"])
 def test_the_hand_written_lens_model_is_opencvs_over_the_image(model: str) -> None:
-    """The compiled lens model (batch_pose._lens_pixel_kernel, _undistort_kernel) against
+    """The compiled lens model (core.camera's kernels, batch_pose._undistort_kernel) against
     cv2.projectPoints and cv2.undistortPoints over the whole image: pixels, Jacobians and
     undistorted points to 1e-9 px, on the default rig and a strong rational lens."""
     cams = [RIG.left, RIG.right]
