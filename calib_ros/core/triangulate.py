@@ -38,15 +38,22 @@ x_cam = R_cam_world x_world + t_cam_world; pixels in OpenCV convention; metres.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel
+from calib_ros.core.camera import (
+    CameraModel,
+    _full_coefficients,
+    _lens_pixel_kernel,
+    _undistort_points_kernel,
+)
 from calib_ros.core.errors import DegenerateGeometryError, InputError
 
 FloatArray = NDArray[np.float64]
@@ -586,6 +593,309 @@ def _undistort_init(camera: CameraModel, uv: FloatArray) -> FloatArray:
     return np.asarray(xy, dtype=np.float64).reshape(-1, 2)
 
 
+@njit("void(float64[:, ::1], float64[::1])", cache=True, nogil=True)
+def _solve3_kernel(H: FloatArray, b: FloatArray) -> None:
+    """Solve the (3, 3) system H x = b in place (``b`` becomes x; ``H`` its LU factors).
+
+    Gaussian elimination with partial pivoting (LAPACK's getrf/getrs order: multipliers
+    by the pivot's reciprocal), for :func:`_triangulate_kernel`'s per-point steps.
+    """
+    for j in range(3):
+        p = j
+        for i in range(j + 1, 3):
+            if abs(H[i, j]) > abs(H[p, j]):
+                p = i
+        if p != j:
+            for c in range(3):
+                H[j, c], H[p, c] = H[p, c], H[j, c]
+            b[j], b[p] = b[p], b[j]
+        inv = 1.0 / H[j, j]
+        for i in range(j + 1, 3):
+            H[i, j] *= inv
+            for c in range(j + 1, 3):
+                H[i, c] -= H[i, j] * H[j, c]
+            b[i] -= H[i, j] * b[j]
+    for j in range(2, -1, -1):
+        for c in range(j + 1, 3):
+            b[j] -= H[j, c] * b[c]
+        b[j] /= H[j, j]
+
+
+@njit("boolean(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
+      "float64[:, ::1], float64[::1], int64, float64[::1], float64[::1], float64[:, ::1], "
+      "float64[:, ::1])", cache=True, nogil=True)
+def _reprojection_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
+                         t: FloatArray, w: FloatArray, i: int, X: FloatArray, f: FloatArray,
+                         J: FloatArray, r: FloatArray) -> bool:
+    """Point ``i``'s whitened residuals ``f`` (2M,) and Jacobian ``J`` (2M, 3) at ``X``.
+
+    :func:`_residuals_and_jacobian_cv`'s model for one point (cv2.projectPoints' lens,
+    ``core.camera._lens_pixel_kernel``, chained with R_k) and its raw residuals ``r``
+    (M, 2); NaN where the point is at or behind a camera. Returns whether all are finite.
+    """
+    M = uv.shape[0]
+    finite = True
+    for c in range(M):
+        Xc0 = R[c, 0, 0] * X[0] + R[c, 0, 1] * X[1] + R[c, 0, 2] * X[2] + t[c, 0]
+        Xc1 = R[c, 1, 0] * X[0] + R[c, 1, 1] * X[1] + R[c, 1, 2] * X[2] + t[c, 1]
+        Xc2 = R[c, 2, 0] * X[0] + R[c, 2, 1] * X[1] + R[c, 2, 2] * X[2] + t[c, 2]
+        if Xc2 <= 0:
+            for a in range(2):
+                r[c, a] = f[2 * c + a] = np.nan
+                J[2 * c + a, :] = np.nan
+            finite = False
+            continue
+        iz = 1.0 / Xc2
+        x, y = Xc0 * iz, Xc1 * iz
+        pu, pv, a00, a01, a10, a11 = _lens_pixel_kernel(x, y, lens[c, 0], lens[c, 1],
+                                                        lens[c, 2], lens[c, 3], D[c])
+        r[c, 0], r[c, 1] = pu - uv[c, i, 0], pv - uv[c, i, 1]
+        # d u / d X_c = A [[1, 0, -x], [0, 1, -y]] / z, then d X_c / d X = R_k
+        g0 = (a00 * iz, a01 * iz, -(a00 * x + a01 * y) * iz)
+        g1 = (a10 * iz, a11 * iz, -(a10 * x + a11 * y) * iz)
+        for m in range(3):
+            J[2 * c, m] = w[c] * (g0[0] * R[c, 0, m] + g0[1] * R[c, 1, m] + g0[2] * R[c, 2, m])
+            J[2 * c + 1, m] = w[c] * (g1[0] * R[c, 0, m] + g1[1] * R[c, 1, m]
+                                      + g1[2] * R[c, 2, m])
+        f[2 * c], f[2 * c + 1] = w[c] * r[c, 0], w[c] * r[c, 1]
+        finite = finite and math.isfinite(f[2 * c]) and math.isfinite(f[2 * c + 1])
+    return finite
+
+
+@njit("void(float64[:, ::1], float64[::1], float64[:, ::1], float64[::1])", cache=True,
+      nogil=True)
+def _normal_kernel(J: FloatArray, f: FloatArray, H: FloatArray, g: FloatArray) -> None:
+    """H = J^T J (3, 3) and g = J^T f (3,) of one point."""
+    for a in range(3):
+        g[a] = 0.0
+        for b in range(3):
+            H[a, b] = 0.0
+        for k in range(J.shape[0]):
+            g[a] += J[k, a] * f[k]
+            for b in range(3):
+                H[a, b] += J[k, a] * J[k, b]
+
+
+@njit("int64(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
+      "float64[:, ::1], float64[:, :, ::1], float64[::1], float64, int64, float64, float64, "
+      "float64[:, ::1], float64[:, :, ::1], float64[::1], int64[::1], float64[::1])",
+      cache=True, nogil=True)
+def _triangulate_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
+                        t: FloatArray, P_inv: FloatArray, w: FloatArray, min_parallax: float,
+                        max_iterations: int, step_tol: float, xtol: float, X_out: FloatArray,
+                        C_out: FloatArray, rms_out: FloatArray, status: IntArray,
+                        parallax: FloatArray) -> int:
+    """:meth:`Triangulator.__call__` on pinhole cameras without skew (OpenCV's lens model).
+
+    Per point: the initial undistortion (cv2.undistortPoints, 20 steps or 1e-10 px,
+    ``core.camera._undistort_points_kernel``), the ray parallax (:func:`_parallax`),
+    eq. 3 in normalized coordinates by Householder least squares after column
+    equilibration (:func:`_linear`), the in-front test, then :func:`_refine`'s
+    Levenberg-Marquardt over the kept points together (the same steps, damping and
+    stopping rule: every point's last step below ``step_tol`` standard deviations or
+    ``xtol``), the covariance (J^T J)^-1 and the RMS reprojection error (METHODS.md
+    section 7, eq. 3; section 8). Hand-written loops: numpy's per-call cost on a frame's
+    few points (some hundred calls per triangulation) exceeds the arithmetic.
+
+    Args:
+        uv: (M, N, 2) raw pixels.
+        lens: (M, 4) fx, fy, cx, cy.
+        D: (M, 8) distortion coefficients.
+        R: (M, 3, 3) camera rotations, x_cam = R x + t.
+        t: (M, 3) translations (m).
+        P_inv: (M, 3, 3) inverses of R (the rays' matrices).
+        w: (M,) whitening weights 1 / sigma.
+        min_parallax: points with rays closer to parallel are degenerate (rad).
+        max_iterations: Levenberg-Marquardt iterations at most.
+        step_tol: the step tolerance (standard deviations).
+        xtol: the relative step tolerance (m).
+        X_out: (N, 3) out: the points (rows of kept points only).
+        C_out: (N, 3, 3) out: their covariances (J^T J)^-1 (whitened units).
+        rms_out: (N,) out: their RMS reprojection errors (px).
+        status: (N,) out: 0 kept, 1 degenerate parallax, 2 behind a camera, 3 an initial
+            residual not finite.
+        parallax: (N,) out: the largest ray angle (rad).
+
+    Returns:
+        The Levenberg-Marquardt iterations done, -1 when an initial residual is not
+        finite (status 3).
+    """
+    M, N = uv.shape[0], uv.shape[1]
+    nx = np.empty((M, N))
+    ny = np.empty((M, N))
+    for c in range(M):
+        _undistort_points_kernel(uv[c], 0, N, lens[c], D[c], 20, 1e-10, nx[c], ny[c])
+    d = np.empty((M, 3))
+    nc = 3 + M
+    A = np.empty((3 * M, nc))
+    b = np.empty(3 * M)
+    scale = np.empty(nc)
+    v = np.empty(3 * M)
+    sol = np.empty(nc)
+    keep = np.empty(N, np.int64)
+    K = 0
+    for i in range(N):
+        best = 0.0  # the largest pairwise ray angle (np.maximum: NaN passes)
+        for c in range(M):
+            for j in range(3):
+                d[c, j] = nx[c, i] * P_inv[c, j, 0] + ny[c, i] * P_inv[c, j, 1] + P_inv[c, j, 2]
+            norm = math.sqrt(d[c, 0] * d[c, 0] + d[c, 1] * d[c, 1] + d[c, 2] * d[c, 2])
+            for j in range(3):
+                d[c, j] /= norm
+        for a in range(M):
+            for c in range(a + 1, M):
+                x0 = d[a, 1] * d[c, 2] - d[a, 2] * d[c, 1]
+                x1 = d[a, 2] * d[c, 0] - d[a, 0] * d[c, 2]
+                x2 = d[a, 0] * d[c, 1] - d[a, 1] * d[c, 0]
+                ang = math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2),
+                                 abs(d[a, 0] * d[c, 0] + d[a, 1] * d[c, 1] + d[a, 2] * d[c, 2]))
+                if best == best and (ang != ang or ang > best):  # (NaN stays)
+                    best = ang
+        parallax[i] = best
+        if not best >= min_parallax:
+            status[i] = 1
+            continue
+        # eq. 3: rows c_k n_k - R_k r = t_k, columns equilibrated, Householder QR
+        A[:] = 0.0
+        for c in range(M):
+            for j in range(3):
+                for m in range(3):
+                    A[3 * c + j, m] = -R[c, j, m]
+                b[3 * c + j] = t[c, j]
+            A[3 * c, 3 + c], A[3 * c + 1, 3 + c], A[3 * c + 2, 3 + c] = nx[c, i], ny[c, i], 1.0
+        for m in range(nc):
+            sq = 0.0
+            for j in range(3 * M):
+                sq += A[j, m] * A[j, m]
+            scale[m] = math.sqrt(sq)
+            for j in range(3 * M):
+                A[j, m] /= scale[m]
+        for m in range(nc):
+            sq = 0.0
+            for j in range(m, 3 * M):
+                sq += A[j, m] * A[j, m]
+            alpha = -math.sqrt(sq) if A[m, m] > 0 else math.sqrt(sq)
+            vv = 0.0
+            for j in range(m, 3 * M):
+                v[j] = A[j, m]
+            v[m] -= alpha
+            for j in range(m, 3 * M):
+                vv += v[j] * v[j]
+            if vv == 0.0:
+                continue
+            for col in range(m, nc):
+                dot = 0.0
+                for j in range(m, 3 * M):
+                    dot += v[j] * A[j, col]
+                tau = 2.0 * dot / vv
+                for j in range(m, 3 * M):
+                    A[j, col] -= tau * v[j]
+            dot = 0.0
+            for j in range(m, 3 * M):
+                dot += v[j] * b[j]
+            tau = 2.0 * dot / vv
+            for j in range(m, 3 * M):
+                b[j] -= tau * v[j]
+        for m in range(nc - 1, -1, -1):
+            acc = b[m]
+            for col in range(m + 1, nc):
+                acc -= A[m, col] * sol[col]
+            sol[m] = acc / A[m, m]
+        for j in range(3):
+            X_out[i, j] = sol[j] / scale[j]
+        front = True
+        for c in range(M):
+            front = front and (X_out[i, 0] * R[c, 2, 0] + X_out[i, 1] * R[c, 2, 1]
+                               + X_out[i, 2] * R[c, 2, 2] + t[c, 2]) > 0
+        if not front:
+            status[i] = 2
+            continue
+        status[i] = 0
+        keep[K] = i
+        K += 1
+    # Levenberg-Marquardt over the kept points together (_refine's steps and stopping)
+    f = np.empty((K, 2 * M))
+    J = np.empty((K, 2 * M, 3))
+    r = np.empty((K, M, 2))
+    H = np.empty((K, 3, 3))
+    g = np.empty((K, 3))
+    cost = np.empty(K)
+    mu = np.empty(K)
+    X = np.empty((K, 3))
+    X_try = np.empty(3)
+    f_try = np.empty(2 * M)
+    J_try = np.empty((2 * M, 3))
+    r_try = np.empty((M, 2))
+    Hd = np.empty((3, 3))
+    h = np.empty(3)
+    finite = True
+    for p in range(K):
+        X[p] = X_out[keep[p]]
+        if not _reprojection_kernel(uv, lens, D, R, t, w, keep[p], X[p], f[p], J[p], r[p]):
+            status[keep[p]] = 3
+            finite = False
+            continue
+        cost[p] = 0.0
+        for k in range(2 * M):
+            cost[p] += f[p, k] * f[p, k]
+        _normal_kernel(J[p], f[p], H[p], g[p])
+        mu[p] = 1e-6 * max(H[p, 0, 0], H[p, 1, 1], H[p, 2, 2])
+    if not finite:
+        return -1
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 (returned)
+        done = True
+        for p in range(K):
+            Hd[:] = H[p]
+            for a in range(3):
+                Hd[a, a] += mu[p]
+                h[a] = -g[p, a]
+            _solve3_kernel(Hd, h)
+            for a in range(3):
+                X_try[a] = X[p, a] + h[a]
+            _reprojection_kernel(uv, lens, D, R, t, w, keep[p], X_try, f_try, J_try, r_try)
+            c_try = 0.0
+            for k in range(2 * M):
+                c_try += f_try[k] * f_try[k]
+            ok = math.isfinite(c_try) and c_try <= cost[p]
+            if ok:
+                X[p] = X_try
+                f[p] = f_try
+                J[p] = J_try
+                r[p] = r_try
+                cost[p] = c_try
+                _normal_kernel(J[p], f[p], H[p], g[p])
+                mu[p] = mu[p] / 3.0
+            else:
+                mu[p] = mu[p] * 4.0
+            step2 = 0.0
+            for a in range(3):
+                for c in range(3):
+                    step2 += h[a] * H[p, a, c] * h[c]
+            if step2 <= step_tol * step_tol:
+                continue
+            hn = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+            xn = math.sqrt(X[p, 0] * X[p, 0] + X[p, 1] * X[p, 1] + X[p, 2] * X[p, 2])
+            if not hn <= xtol * (xn + xtol):
+                done = False
+        if done:
+            break
+    for p in range(K):
+        i = keep[p]
+        X_out[i] = X[p]
+        for c in range(3):  # the covariance (J^T J)^-1, column by column
+            Hd[:] = H[p]
+            h[:] = 0.0
+            h[c] = 1.0
+            _solve3_kernel(Hd, h)
+            C_out[i, :, c] = h
+        ss = 0.0
+        for c in range(M):
+            ss += r[p, c, 0] * r[p, c, 0] + r[p, c, 1] * r[p, c, 1]
+        rms_out[i] = math.sqrt(ss / M)
+    return iterations
+
+
 class Triangulator:
     """:func:`triangulate_points` for fixed cameras and poses, the per-rig work done once.
 
@@ -611,6 +921,13 @@ class Triangulator:
         self._blocks = _linear_blocks(self.P)
         self._rig = _stack_cameras(self.cameras, self.poses)
         self._weights: dict[float, FloatArray] = {}  # 1 / sigma per camera, by scalar sigma
+        # pinhole cameras without skew (OpenCV's lens model): the compiled path
+        # (_triangulate_kernel), its arrays once
+        self._compiled = (
+            np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in self.cameras]),
+            np.array([_full_coefficients(c.D) for c in self.cameras]),
+            np.ascontiguousarray(self.P[:, :, :3]), np.ascontiguousarray(self.P[:, :, 3]),
+            np.ascontiguousarray(self._P_inv)) if self._rig.cv_cameras else None
 
     def __call__(self, uv_list: Sequence[FloatArray], *,
                  sigma_px: float | Sequence[float] = 0.5,
@@ -619,6 +936,9 @@ class Triangulator:
         """Triangulate: as :func:`triangulate_points` with this rig's cameras and poses."""
         _check_counts(len(self.P), len(uv_list))
         uv = _stack_pixels(uv_list)
+        if self._compiled is not None:
+            return self._triangulated(uv, self._whitening(sigma_px), min_parallax_rad,
+                                      drop_degenerate)
         undist = np.array([_undistort_init(c, u) for c, u in zip(self.cameras, uv, strict=True)])
         N = uv.shape[1]
         par = _parallax(self.P, undist, self._P_inv)
@@ -644,15 +964,51 @@ class Triangulator:
                                   refined.reprojection_rms_px, idx, dropped,
                                   refined.iterations)
 
+    def _triangulated(self, uv: FloatArray, w: FloatArray, min_parallax_rad: float,
+                      drop_degenerate: bool) -> TriangulatedPoints:
+        """:meth:`__call__` by the compiled kernel (:func:`_triangulate_kernel`).
+
+        The same steps and refusals as the numpy path (fisheye or skewed cameras).
+
+        Args:
+            uv: (M, N, 2) checked raw pixels.
+            w: (M,) whitening weights 1 / sigma.
+            min_parallax_rad: as :func:`triangulate_points`.
+            drop_degenerate: as :func:`triangulate_points`.
+        """
+        assert self._compiled is not None
+        M, N = uv.shape[:2]
+        X, C, rms = np.empty((N, 3)), np.empty((N, 3, 3)), np.empty(N)
+        status, par = np.empty(N, np.int64), np.empty(N)
+        iterations = _triangulate_kernel(np.ascontiguousarray(uv), *self._compiled, w,
+                                         float(min_parallax_rad), 20, 1e-3, 1e-12, X, C, rms,
+                                         status, par)
+        if not drop_degenerate:
+            _refuse_degenerate(par, min_parallax_rad)
+            behind = np.flatnonzero(status == 2)
+            if len(behind):
+                raise DegenerateGeometryError(
+                    f"points {behind[:10].tolist()} triangulate at or behind a camera "
+                    "(wrong correspondence?); drop them or pass drop_degenerate=True")
+        if iterations < 0:
+            behind = np.flatnonzero(status == 3)
+            raise DegenerateGeometryError(
+                f"initial points {behind[:10].tolist()} are at or behind a camera (wrong "
+                "correspondence?); drop them before refining")
+        idx = np.flatnonzero(status == 0)
+        if len(idx) == N:  # (nothing dropped: the arrays as they are)
+            return TriangulatedPoints(X, C, rms, idx, (), iterations)
+        return TriangulatedPoints(X[idx], C[idx], rms[idx], idx,
+                                  tuple(np.flatnonzero(status != 0).tolist()), iterations)
+
     def _whitening(self, sigma_px: float | Sequence[float]) -> FloatArray:
         """(M,) whitening weights 1 / sigma per camera (checked), kept per scalar sigma."""
         if not isinstance(sigma_px, float | int):
             return 1.0 / _sigmas(sigma_px, len(self.P))
         w = self._weights.get(sigma_px)
         if w is None:
-            w = 1.0 / _sigmas(sigma_px, len(self.P))
-            w.setflags(write=False)
-            self._weights[sigma_px] = w
+            w = 1.0 / _sigmas(sigma_px, len(self.P))  # (never modified; writeable: the
+            self._weights[sigma_px] = w               # kernel takes it so)
         return w
 
 
