@@ -676,6 +676,244 @@ def _normal_kernel(J: FloatArray, f: FloatArray, H: FloatArray, g: FloatArray) -
                 H[a, b] += J[k, a] * J[k, b]
 
 
+@njit("float64(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
+      cache=True, nogil=True)
+def _parallax_kernel(nx: FloatArray, ny: FloatArray, P_inv: FloatArray, i: int,
+                     d: FloatArray) -> float:
+    """Point ``i``'s largest pairwise ray angle (rad; NaN passes): :func:`_parallax`.
+
+    Args:
+        nx: (M, N) undistorted normalized x per camera.
+        ny: (M, N) y.
+        P_inv: (M, 3, 3) the rays' matrices.
+        i: the point.
+        d: (M, 3) scratch: the rays.
+    """
+    M = nx.shape[0]
+    for c in range(M):
+        for j in range(3):
+            d[c, j] = nx[c, i] * P_inv[c, j, 0] + ny[c, i] * P_inv[c, j, 1] + P_inv[c, j, 2]
+        norm = math.sqrt(d[c, 0] * d[c, 0] + d[c, 1] * d[c, 1] + d[c, 2] * d[c, 2])
+        for j in range(3):
+            d[c, j] /= norm
+    best = 0.0
+    for a in range(M):
+        for c in range(a + 1, M):
+            x0 = d[a, 1] * d[c, 2] - d[a, 2] * d[c, 1]
+            x1 = d[a, 2] * d[c, 0] - d[a, 0] * d[c, 2]
+            x2 = d[a, 0] * d[c, 1] - d[a, 1] * d[c, 0]
+            ang = math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2),
+                             abs(d[a, 0] * d[c, 0] + d[a, 1] * d[c, 1] + d[a, 2] * d[c, 2]))
+            if best == best and (ang != ang or ang > best):  # (np.maximum: NaN stays)
+                best = ang
+    return best
+
+
+@njit("void(float64[:, ::1], float64[::1], float64[::1], float64[::1])", cache=True,
+      nogil=True)
+def _least_squares_kernel(A: FloatArray, b: FloatArray, x: FloatArray, v: FloatArray) -> None:
+    """The least-squares solution ``x`` of A x = b by Householder QR (``A``, ``b`` overwritten).
+
+    ``v``: (rows,) scratch (the reflector).
+    """
+    n_rows, n_cols = A.shape
+    for m in range(n_cols):
+        sq = 0.0
+        for j in range(m, n_rows):
+            sq += A[j, m] * A[j, m]
+        alpha = -math.sqrt(sq) if A[m, m] > 0 else math.sqrt(sq)
+        vv = 0.0
+        for j in range(m, n_rows):
+            v[j] = A[j, m]
+        v[m] -= alpha
+        for j in range(m, n_rows):
+            vv += v[j] * v[j]
+        if vv == 0.0:
+            continue
+        for col in range(m, n_cols):
+            dot = 0.0
+            for j in range(m, n_rows):
+                dot += v[j] * A[j, col]
+            tau = 2.0 * dot / vv
+            for j in range(m, n_rows):
+                A[j, col] -= tau * v[j]
+        dot = 0.0
+        for j in range(m, n_rows):
+            dot += v[j] * b[j]
+        tau = 2.0 * dot / vv
+        for j in range(m, n_rows):
+            b[j] -= tau * v[j]
+    for m in range(n_cols - 1, -1, -1):
+        acc = b[m]
+        for col in range(m + 1, n_cols):
+            acc -= A[m, col] * x[col]
+        x[m] = acc / A[m, m]
+
+
+@njit("void(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1], int64, "
+      "float64[::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _linear_kernel(nx: FloatArray, ny: FloatArray, R: FloatArray, t: FloatArray, i: int,
+                   X: FloatArray, A: FloatArray, work: FloatArray) -> None:
+    """Point ``i`` by eq. 3 in normalized coordinates into ``X`` (3,): :func:`_linear`.
+
+    Rows c_k n_k - R_k r = t_k, the columns equilibrated (exact: unscaled afterwards),
+    solved by Householder least squares. ``A``: (3M, 3 + M) and ``work``: (4, 3M)
+    scratch.
+    """
+    M = nx.shape[0]
+    nc = 3 + M
+    b, scale, sol, v = work[0], work[1], work[2], work[3]
+    A[:] = 0.0
+    for c in range(M):
+        for j in range(3):
+            for m in range(3):
+                A[3 * c + j, m] = -R[c, j, m]
+            b[3 * c + j] = t[c, j]
+        A[3 * c, 3 + c], A[3 * c + 1, 3 + c], A[3 * c + 2, 3 + c] = nx[c, i], ny[c, i], 1.0
+    for m in range(nc):
+        sq = 0.0
+        for j in range(3 * M):
+            sq += A[j, m] * A[j, m]
+        scale[m] = math.sqrt(sq)
+        for j in range(3 * M):
+            A[j, m] /= scale[m]
+    _least_squares_kernel(A, b, sol, v)
+    for j in range(3):
+        X[j] = sol[j] / scale[j]
+
+
+@njit("boolean(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
+      "float64[:, ::1], float64[::1], int64, float64[::1], float64[::1], float64[:, ::1], "
+      "float64[:, ::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], "
+      "float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _lm_step_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
+                    t: FloatArray, w: FloatArray, i: int, X: FloatArray, f: FloatArray,
+                    J: FloatArray, r: FloatArray, cost: FloatArray, H: FloatArray,
+                    state: FloatArray, work: FloatArray, J_try: FloatArray,
+                    r_try: FloatArray) -> bool:
+    """One Levenberg-Marquardt step of point ``i`` (:func:`_refine`'s), its state in place.
+
+    Args:
+        uv: (M, N, 2) raw pixels.
+        lens: (M, 4) fx, fy, cx, cy.
+        D: (M, 8) distortion coefficients.
+        R: (M, 3, 3) camera rotations.
+        t: (M, 3) translations (m).
+        w: (M,) whitening weights.
+        i: the point.
+        X: (3,) its estimate.
+        f: (2M,) its whitened residuals there.
+        J: (2M, 3) their Jacobian.
+        r: (M, 2) its raw residuals (px).
+        cost: (1,) f^T f.
+        H: (3, 3) J^T J.
+        state: (6,) the gradient J^T f (3), the damping mu, xtol and step_tol.
+        work: (15 + 2M,) scratch.
+        J_try: (2M, 3) scratch.
+        r_try: (M, 2) scratch.
+
+    Returns:
+        Whether the step is below ``step_tol`` standard deviations or ``xtol``.
+    """
+    M = uv.shape[0]
+    Hd = work[:9].reshape((3, 3))
+    h, X_try, f_try = work[9:12], work[12:15], work[15:15 + 2 * M]
+    Hd[:] = H
+    for a in range(3):
+        Hd[a, a] += state[3]
+        h[a] = -state[a]
+    _solve3_kernel(Hd, h)
+    for a in range(3):
+        X_try[a] = X[a] + h[a]
+    _reprojection_kernel(uv, lens, D, R, t, w, i, X_try, f_try, J_try, r_try)
+    c_try = 0.0
+    for k in range(2 * M):
+        c_try += f_try[k] * f_try[k]
+    if math.isfinite(c_try) and c_try <= cost[0]:
+        X[:] = X_try
+        f[:] = f_try
+        J[:] = J_try
+        r[:] = r_try
+        cost[0] = c_try
+        _normal_kernel(J, f, H, state[:3])
+        state[3] /= 3.0
+    else:
+        state[3] *= 4.0
+    step2 = 0.0
+    for a in range(3):
+        for c in range(3):
+            step2 += h[a] * H[a, c] * h[c]
+    if step2 <= state[5] * state[5]:
+        return True
+    hn = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+    xn = math.sqrt(X[0] * X[0] + X[1] * X[1] + X[2] * X[2])
+    return hn <= state[4] * (xn + state[4])
+
+
+@njit("int64(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
+      "float64[:, ::1], float64[::1], int64[::1], int64, float64, float64, float64[:, ::1], "
+      "float64[:, :, ::1], float64[::1], int64[::1])", cache=True, nogil=True)
+def _refine_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
+                   t: FloatArray, w: FloatArray, keep: IntArray, max_iterations: int,
+                   step_tol: float, xtol: float, X_out: FloatArray, C_out: FloatArray,
+                   rms_out: FloatArray, status: IntArray) -> int:
+    """:func:`_refine` of the points ``keep`` from ``X_out``, all together (its stopping rule).
+
+    Every point steps (:func:`_lm_step_kernel`) until every last step is small; then the
+    covariance (J^T J)^-1 and the RMS reprojection error. Returns the iterations done, -1
+    when an initial residual is not finite (those points' status set to 3).
+    """
+    M, K = uv.shape[0], len(keep)
+    X = np.empty((K, 3))
+    f = np.empty((K, 2 * M))
+    J = np.empty((K, 2 * M, 3))
+    r = np.empty((K, M, 2))
+    H = np.empty((K, 3, 3))
+    cost = np.empty((K, 1))
+    state = np.empty((K, 6))  # g (3), mu, xtol, step_tol
+    work = np.empty(15 + 2 * M)  # (_lm_step_kernel's scratch)
+    J_try = np.empty((2 * M, 3))
+    r_try = np.empty((M, 2))
+    finite = True
+    for p in range(K):
+        X[p] = X_out[keep[p]]
+        if not _reprojection_kernel(uv, lens, D, R, t, w, keep[p], X[p], f[p], J[p], r[p]):
+            status[keep[p]] = 3
+            finite = False
+            continue
+        cost[p, 0] = 0.0
+        for k in range(2 * M):
+            cost[p, 0] += f[p, k] * f[p, k]
+        _normal_kernel(J[p], f[p], H[p], state[p, :3])
+        state[p, 3] = 1e-6 * max(H[p, 0, 0], H[p, 1, 1], H[p, 2, 2])
+        state[p, 4], state[p, 5] = xtol, step_tol
+    if not finite:
+        return -1
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 (returned)
+        done = True
+        for p in range(K):
+            done &= _lm_step_kernel(uv, lens, D, R, t, w, keep[p], X[p], f[p], J[p], r[p],
+                                    cost[p], H[p], state[p], work, J_try, r_try)
+        if done:
+            break
+    e = np.empty(3)
+    for p in range(K):
+        i = keep[p]
+        X_out[i] = X[p]
+        for c in range(3):  # the covariance (J^T J)^-1, column by column
+            Hd = H[p].copy()
+            e[:] = 0.0
+            e[c] = 1.0
+            _solve3_kernel(Hd, e)
+            C_out[i, :, c] = e
+        ss = 0.0
+        for c in range(M):
+            ss += r[p, c, 0] * r[p, c, 0] + r[p, c, 1] * r[p, c, 1]
+        rms_out[i] = math.sqrt(ss / M)
+    return iterations
+
+
 @njit("int64(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
       "float64[:, ::1], float64[:, :, ::1], float64[::1], float64, int64, float64, float64, "
       "float64[:, ::1], float64[:, :, ::1], float64[::1], int64[::1], float64[::1])",
@@ -688,14 +926,13 @@ def _triangulate_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: Floa
     """:meth:`Triangulator.__call__` on pinhole cameras without skew (OpenCV's lens model).
 
     Per point: the initial undistortion (cv2.undistortPoints, 20 steps or 1e-10 px,
-    ``core.camera._undistort_points_kernel``), the ray parallax (:func:`_parallax`),
-    eq. 3 in normalized coordinates by Householder least squares after column
-    equilibration (:func:`_linear`), the in-front test, then :func:`_refine`'s
-    Levenberg-Marquardt over the kept points together (the same steps, damping and
-    stopping rule: every point's last step below ``step_tol`` standard deviations or
-    ``xtol``), the covariance (J^T J)^-1 and the RMS reprojection error (METHODS.md
-    section 7, eq. 3; section 8). Hand-written loops: numpy's per-call cost on a frame's
-    few points (some hundred calls per triangulation) exceeds the arithmetic.
+    ``core.camera._undistort_points_kernel``), the ray parallax (:func:`_parallax_kernel`),
+    eq. 3 in normalized coordinates (:func:`_linear_kernel`), the in-front test, then
+    :func:`_refine`'s Levenberg-Marquardt over the kept points together
+    (:func:`_refine_kernel`: the same steps, damping and stopping rule), the covariance
+    (J^T J)^-1 and the RMS reprojection error (METHODS.md section 7, eq. 3; section 8).
+    Hand-written loops: numpy's per-call cost on a frame's few points (some hundred calls
+    per triangulation) exceeds the arithmetic.
 
     Args:
         uv: (M, N, 2) raw pixels.
@@ -725,175 +962,27 @@ def _triangulate_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: Floa
     ny = np.empty((M, N))
     for c in range(M):
         _undistort_points_kernel(uv[c], 0, N, lens[c], D[c], 20, 1e-10, nx[c], ny[c])
-    d = np.empty((M, 3))
-    nc = 3 + M
-    A = np.empty((3 * M, nc))
-    b = np.empty(3 * M)
-    scale = np.empty(nc)
-    v = np.empty(3 * M)
-    sol = np.empty(nc)
     keep = np.empty(N, np.int64)
+    d = np.empty((M, 3))  # (the kernels' scratch)
+    A = np.empty((3 * M, 3 + M))
+    work = np.empty((4, 3 * M))
     K = 0
     for i in range(N):
-        best = 0.0  # the largest pairwise ray angle (np.maximum: NaN passes)
-        for c in range(M):
-            for j in range(3):
-                d[c, j] = nx[c, i] * P_inv[c, j, 0] + ny[c, i] * P_inv[c, j, 1] + P_inv[c, j, 2]
-            norm = math.sqrt(d[c, 0] * d[c, 0] + d[c, 1] * d[c, 1] + d[c, 2] * d[c, 2])
-            for j in range(3):
-                d[c, j] /= norm
-        for a in range(M):
-            for c in range(a + 1, M):
-                x0 = d[a, 1] * d[c, 2] - d[a, 2] * d[c, 1]
-                x1 = d[a, 2] * d[c, 0] - d[a, 0] * d[c, 2]
-                x2 = d[a, 0] * d[c, 1] - d[a, 1] * d[c, 0]
-                ang = math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2),
-                                 abs(d[a, 0] * d[c, 0] + d[a, 1] * d[c, 1] + d[a, 2] * d[c, 2]))
-                if best == best and (ang != ang or ang > best):  # (NaN stays)
-                    best = ang
-        parallax[i] = best
-        if not best >= min_parallax:
-            status[i] = 1
+        parallax[i] = _parallax_kernel(nx, ny, P_inv, i, d)
+        status[i] = 1
+        if not parallax[i] >= min_parallax:
             continue
-        # eq. 3: rows c_k n_k - R_k r = t_k, columns equilibrated, Householder QR
-        A[:] = 0.0
-        for c in range(M):
-            for j in range(3):
-                for m in range(3):
-                    A[3 * c + j, m] = -R[c, j, m]
-                b[3 * c + j] = t[c, j]
-            A[3 * c, 3 + c], A[3 * c + 1, 3 + c], A[3 * c + 2, 3 + c] = nx[c, i], ny[c, i], 1.0
-        for m in range(nc):
-            sq = 0.0
-            for j in range(3 * M):
-                sq += A[j, m] * A[j, m]
-            scale[m] = math.sqrt(sq)
-            for j in range(3 * M):
-                A[j, m] /= scale[m]
-        for m in range(nc):
-            sq = 0.0
-            for j in range(m, 3 * M):
-                sq += A[j, m] * A[j, m]
-            alpha = -math.sqrt(sq) if A[m, m] > 0 else math.sqrt(sq)
-            vv = 0.0
-            for j in range(m, 3 * M):
-                v[j] = A[j, m]
-            v[m] -= alpha
-            for j in range(m, 3 * M):
-                vv += v[j] * v[j]
-            if vv == 0.0:
-                continue
-            for col in range(m, nc):
-                dot = 0.0
-                for j in range(m, 3 * M):
-                    dot += v[j] * A[j, col]
-                tau = 2.0 * dot / vv
-                for j in range(m, 3 * M):
-                    A[j, col] -= tau * v[j]
-            dot = 0.0
-            for j in range(m, 3 * M):
-                dot += v[j] * b[j]
-            tau = 2.0 * dot / vv
-            for j in range(m, 3 * M):
-                b[j] -= tau * v[j]
-        for m in range(nc - 1, -1, -1):
-            acc = b[m]
-            for col in range(m + 1, nc):
-                acc -= A[m, col] * sol[col]
-            sol[m] = acc / A[m, m]
-        for j in range(3):
-            X_out[i, j] = sol[j] / scale[j]
-        front = True
-        for c in range(M):
-            front = front and (X_out[i, 0] * R[c, 2, 0] + X_out[i, 1] * R[c, 2, 1]
-                               + X_out[i, 2] * R[c, 2, 2] + t[c, 2]) > 0
-        if not front:
-            status[i] = 2
-            continue
+        _linear_kernel(nx, ny, R, t, i, X_out[i], A, work)
         status[i] = 0
-        keep[K] = i
-        K += 1
-    # Levenberg-Marquardt over the kept points together (_refine's steps and stopping)
-    f = np.empty((K, 2 * M))
-    J = np.empty((K, 2 * M, 3))
-    r = np.empty((K, M, 2))
-    H = np.empty((K, 3, 3))
-    g = np.empty((K, 3))
-    cost = np.empty(K)
-    mu = np.empty(K)
-    X = np.empty((K, 3))
-    X_try = np.empty(3)
-    f_try = np.empty(2 * M)
-    J_try = np.empty((2 * M, 3))
-    r_try = np.empty((M, 2))
-    Hd = np.empty((3, 3))
-    h = np.empty(3)
-    finite = True
-    for p in range(K):
-        X[p] = X_out[keep[p]]
-        if not _reprojection_kernel(uv, lens, D, R, t, w, keep[p], X[p], f[p], J[p], r[p]):
-            status[keep[p]] = 3
-            finite = False
-            continue
-        cost[p] = 0.0
-        for k in range(2 * M):
-            cost[p] += f[p, k] * f[p, k]
-        _normal_kernel(J[p], f[p], H[p], g[p])
-        mu[p] = 1e-6 * max(H[p, 0, 0], H[p, 1, 1], H[p, 2, 2])
-    if not finite:
-        return -1
-    iterations = 0
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 (returned)
-        done = True
-        for p in range(K):
-            Hd[:] = H[p]
-            for a in range(3):
-                Hd[a, a] += mu[p]
-                h[a] = -g[p, a]
-            _solve3_kernel(Hd, h)
-            for a in range(3):
-                X_try[a] = X[p, a] + h[a]
-            _reprojection_kernel(uv, lens, D, R, t, w, keep[p], X_try, f_try, J_try, r_try)
-            c_try = 0.0
-            for k in range(2 * M):
-                c_try += f_try[k] * f_try[k]
-            ok = math.isfinite(c_try) and c_try <= cost[p]
-            if ok:
-                X[p] = X_try
-                f[p] = f_try
-                J[p] = J_try
-                r[p] = r_try
-                cost[p] = c_try
-                _normal_kernel(J[p], f[p], H[p], g[p])
-                mu[p] = mu[p] / 3.0
-            else:
-                mu[p] = mu[p] * 4.0
-            step2 = 0.0
-            for a in range(3):
-                for c in range(3):
-                    step2 += h[a] * H[p, a, c] * h[c]
-            if step2 <= step_tol * step_tol:
-                continue
-            hn = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
-            xn = math.sqrt(X[p, 0] * X[p, 0] + X[p, 1] * X[p, 1] + X[p, 2] * X[p, 2])
-            if not hn <= xtol * (xn + xtol):
-                done = False
-        if done:
-            break
-    for p in range(K):
-        i = keep[p]
-        X_out[i] = X[p]
-        for c in range(3):  # the covariance (J^T J)^-1, column by column
-            Hd[:] = H[p]
-            h[:] = 0.0
-            h[c] = 1.0
-            _solve3_kernel(Hd, h)
-            C_out[i, :, c] = h
-        ss = 0.0
         for c in range(M):
-            ss += r[p, c, 0] * r[p, c, 0] + r[p, c, 1] * r[p, c, 1]
-        rms_out[i] = math.sqrt(ss / M)
-    return iterations
+            if not (X_out[i, 0] * R[c, 2, 0] + X_out[i, 1] * R[c, 2, 1]
+                    + X_out[i, 2] * R[c, 2, 2] + t[c, 2]) > 0:
+                status[i] = 2
+        if status[i] == 0:
+            keep[K] = i
+            K += 1
+    return _refine_kernel(uv, lens, D, R, t, w, keep[:K], max_iterations, step_tol, xtol,
+                          X_out, C_out, rms_out, status)
 
 
 class Triangulator:
@@ -977,7 +1066,7 @@ class Triangulator:
             drop_degenerate: as :func:`triangulate_points`.
         """
         assert self._compiled is not None
-        M, N = uv.shape[:2]
+        N = uv.shape[1]
         X, C, rms = np.empty((N, 3)), np.empty((N, 3, 3)), np.empty(N)
         status, par = np.empty(N, np.int64), np.empty(N)
         iterations = _triangulate_kernel(np.ascontiguousarray(uv), *self._compiled, w,

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from calib_ros.core.camera import CameraModel, _lens_pixel_kernel
 from calib_ros.synth.rig import default_rig
 from calib_ros.synth.tracking import tracking_scene
-from calib_ros.core.camera import CameraModel, _lens_pixel_kernel
 from calib_ros.tracking.batch_pose import BatchReprojection, cayley_batch, kabsch_batch
 from calib_ros.tracking.bodies import marker_corners
 from calib_ros.tracking.reprojection import StereoObservations, StereoReprojection
