@@ -13,6 +13,12 @@ The projection is written here in numpy (not ``cv2.projectPoints``) because the
 model carries a skew term that OpenCV ignores, and because the bundle adjustment
 and the renderer need it vectorized over many views; the inverse (undistortion)
 is a vectorized Newton iteration for the same reason.
+
+For the tracker's per-frame kernels (numba, a frame's few points) the pinhole lens
+without skew is also written as compiled scalar code: :func:`_lens_pixel_kernel`
+(cv2.projectPoints' pixel and d u / d (x, y)) and :func:`_undistort_points_kernel`
+(cv2.undistortPoints' fixed-point iteration), both OpenCV's order of operations and
+tested against it to 1e-9 px over the image.
 """
 
 from __future__ import annotations

@@ -28,7 +28,10 @@ Three steps, each usable on its own:
    projection including lens distortion, and the covariance (J^T J)^-1 sigma^2 at the
    optimum (first order, from the cameras' pixel noise).
 3. :func:`triangulate_points` / :func:`triangulate_stereo`: undistort, check the ray
-   geometry, linear estimate, refinement.
+   geometry, linear estimate, refinement. On pinhole cameras without skew
+   (:class:`Triangulator`, the tracker's every frame) the three steps run as one compiled
+   kernel (numba, :func:`_triangulate_kernel`: the same steps, damping and stopping rule,
+   some hundred numpy calls a call fewer); fisheye or skewed cameras take the numpy path.
 
 Single camera on a known plane: :func:`intersect_plane` (the plane row appended to eq. 3).
 
