@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import DegenerateGeometryError
@@ -101,9 +102,9 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     phi = r.reshape(-1, 3)
     if len(phi) <= _FEW_ROWS:
-        few = _rotvecs_to_matrices(phi.tolist())
-        if few is not None:
-            return np.array(few).reshape(*r.shape[:-1], 3, 3)
+        out = np.empty((len(phi), 3, 3))
+        if _exp_rows_kernel(np.ascontiguousarray(phi), out):
+            return out.reshape(*r.shape[:-1], 3, 3)
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
@@ -131,32 +132,99 @@ _FEW_ROWS = 8
 
 
 def _rotvecs_to_matrices(rows: list[list[float]]) -> list[float] | None:
-    """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
+    """:func:`rotvec_to_matrix`'s stack formula of a few rows given as lists (:func:`_exp_kernel`).
 
     The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
     squares in another order), for the few rows where numpy's per-call cost exceeds the
-    arithmetic; the matrices' entries in one flat list, row-major (an array of a flat list
-    costs a third of one of nested lists); None when a row is not finite (``math.sin``
-    raises on an infinite angle: numpy then does the stack, NaN for that row as before).
+    arithmetic; the matrices' entries in one flat list, row-major; None when a row is not
+    finite (numpy then does the stack, NaN for that row as before).
     """
-    out: list[float] = []
-    for x, y, z in rows:
-        theta2 = x * x + y * y + z * z
-        if not math.isfinite(theta2):
-            return None
-        theta = math.sqrt(theta2)
-        if theta < 1e-4:
-            a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
-        else:
-            a = math.sin(theta) / theta
-            half = math.sin(0.5 * theta) / theta
-            b = 2.0 * half * half
-        c = math.cos(theta)
-        bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
-        out += (bx * x + c, bx * y - az, bx * z + ay,
-                by * x + az, by * y + c, by * z - ax,
-                bz * x - ay, bz * y + ax, bz * z + c)
-    return out
+    phi = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    out = np.empty((len(phi), 3, 3))
+    if not _exp_rows_kernel(phi, out):
+        return None
+    flat: list[float] = out.ravel().tolist()
+    return flat
+
+
+@njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _log_of_product_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
+    """log(Ra Rb^T) (rad): :func:`matrix_to_rotvec` of one product, compiled (numba).
+
+    Its closed form (series below 1e-4 rad) and, beyond 2.5 rad, its unit quaternion path
+    (the largest of the four diagonal candidates), written out for one matrix, for the
+    tracker's per-frame kernels (its predicted starts).
+    """
+    f = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            f[i, j] = Ra[i, 0] * Rb[j, 0] + Ra[i, 1] * Rb[j, 1] + Ra[i, 2] * Rb[j, 2]
+    tr = f[0, 0] + f[1, 1] + f[2, 2]
+    c = 0.5 * (tr - 1.0)
+    c = -1.0 if -1.0 > c else c  # (Python's max and min: NaN passes)
+    c = 1.0 if 1.0 < c else c
+    theta = math.acos(c)
+    if theta > 2.5:
+        cands = np.array([
+            [1.0 - tr + 2.0 * f[0, 0], f[1, 0] + f[0, 1], f[2, 0] + f[0, 2], f[2, 1] - f[1, 2]],
+            [f[0, 1] + f[1, 0], 1.0 - tr + 2.0 * f[1, 1], f[2, 1] + f[1, 2], f[0, 2] - f[2, 0]],
+            [f[0, 2] + f[2, 0], f[1, 2] + f[2, 1], 1.0 - tr + 2.0 * f[2, 2], f[1, 0] - f[0, 1]],
+            [f[2, 1] - f[1, 2], f[0, 2] - f[2, 0], f[1, 0] - f[0, 1], 1.0 + tr]])
+        choice = np.argmax(np.array([f[0, 0], f[1, 1], f[2, 2], tr]))
+        q = cands[choice] / math.sqrt(np.sum(cands[choice] * cands[choice]))
+        if q[3] < 0:
+            q = -q
+        s = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+        k = 2.0 * math.atan2(s, q[3]) / s
+        return q[0] * k, q[1] * k, q[2] * k
+    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
+    return (f[2, 1] - f[1, 2]) * k, (f[0, 2] - f[2, 0]) * k, (f[1, 0] - f[0, 1]) * k
+
+
+@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True)
+def _exp_kernel(x: float, y: float, z: float, out: FloatArray) -> None:
+    """exp(r^) into ``out`` (3, 3), r = (x, y, z) (rad): :func:`rotvec_to_matrix`'s stack formula.
+
+    Rodrigues' formula in its half-angle form, R = cos t I + (sin t / t) r~ +
+    (2 sin^2(t / 2) / t^2) r r^T, with the series of both coefficients below t = 1e-4,
+    compiled (numba): the few rows of a frame (:func:`_rotvecs_to_matrices`) and the
+    tracker's per-frame kernels.
+    """
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
+    if theta < 1e-4:
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        a = math.sin(theta) / theta
+        half = math.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    c = math.cos(theta)
+    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
+    out[0, 0], out[0, 1], out[0, 2] = bx * x + c, bx * y - az, bx * z + ay
+    out[1, 0], out[1, 1], out[1, 2] = by * x + az, by * y + c, by * z - ax
+    out[2, 0], out[2, 1], out[2, 2] = bz * x - ay, bz * y + ax, bz * z + c
+
+
+@njit("boolean(float64[:, ::1], float64[:, :, ::1])", cache=True, nogil=True)
+def _exp_rows_kernel(phi: FloatArray, out: FloatArray) -> bool:
+    """:func:`_exp_kernel` of each (N, 3) row into ``out`` (N, 3, 3); False if one is not finite."""
+    for i in range(phi.shape[0]):
+        x, y, z = phi[i, 0], phi[i, 1], phi[i, 2]
+        if not math.isfinite(x * x + y * y + z * z):
+            return False
+        _exp_kernel(x, y, z, out[i])
+    return True
+
+
+@njit("void(float64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True,
+      nogil=True)
+def _exp_times_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
+    """exp(r^) R into ``out`` (3, 3), r = (x, y, z) (rad) (:func:`_exp_kernel`, then R)."""
+    E = np.empty((3, 3))
+    _exp_kernel(x, y, z, E)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = E[i, 0] * R[0, j] + E[i, 1] * R[1, j] + E[i, 2] * R[2, j]
 
 
 _EYE3 = np.eye(3)

@@ -12,7 +12,6 @@ results.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -23,6 +22,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.rotation import _exp_times_kernel, _log_of_product_kernel
 from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import (
     BatchPoses,
@@ -325,65 +325,6 @@ def _frame_points_kernel(corners: FloatArray, counts: IntArray, n_left_blocks: i
     return uv, n, A
 
 
-@njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
-def _relative_rotvec_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
-    """log(Ra Rb^T) (rad): :func:`calib_ros.core.rotation.matrix_to_rotvec` of one product.
-
-    Its closed form (series below 1e-4 rad) and, beyond 2.5 rad, its unit quaternion path
-    (the largest of the four diagonal candidates), written out for one matrix.
-    """
-    f = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            f[i, j] = Ra[i, 0] * Rb[j, 0] + Ra[i, 1] * Rb[j, 1] + Ra[i, 2] * Rb[j, 2]
-    tr = f[0, 0] + f[1, 1] + f[2, 2]
-    c = 0.5 * (tr - 1.0)
-    c = -1.0 if -1.0 > c else c  # (Python's max and min: NaN passes)
-    c = 1.0 if 1.0 < c else c
-    theta = math.acos(c)
-    if theta > 2.5:
-        cands = np.array([
-            [1.0 - tr + 2.0 * f[0, 0], f[1, 0] + f[0, 1], f[2, 0] + f[0, 2], f[2, 1] - f[1, 2]],
-            [f[0, 1] + f[1, 0], 1.0 - tr + 2.0 * f[1, 1], f[2, 1] + f[1, 2], f[0, 2] - f[2, 0]],
-            [f[0, 2] + f[2, 0], f[1, 2] + f[2, 1], 1.0 - tr + 2.0 * f[2, 2], f[1, 0] - f[0, 1]],
-            [f[2, 1] - f[1, 2], f[0, 2] - f[2, 0], f[1, 0] - f[0, 1], 1.0 + tr]])
-        choice = np.argmax(np.array([f[0, 0], f[1, 1], f[2, 2], tr]))
-        q = cands[choice] / math.sqrt(np.sum(cands[choice] * cands[choice]))
-        if q[3] < 0:
-            q = -q
-        s = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
-        k = 2.0 * math.atan2(s, q[3]) / s
-        return q[0] * k, q[1] * k, q[2] * k
-    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
-    return (f[2, 1] - f[1, 2]) * k, (f[0, 2] - f[2, 0]) * k, (f[1, 0] - f[0, 1]) * k
-
-
-@njit("void(float64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True,
-      nogil=True)
-def _rotate_by_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
-    """The rotation exp(r) R written to ``out``, r = (x, y, z) (rad) (core.rotation's exp).
-
-    Rodrigues' formula in its half-angle form (series below 1e-4 rad), the core's stack
-    formula, written out for one vector.
-    """
-    theta2 = x * x + y * y + z * z
-    theta = math.sqrt(theta2)
-    if theta < 1e-4:
-        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
-    else:
-        a = math.sin(theta) / theta
-        half = math.sin(0.5 * theta) / theta
-        b = 2.0 * half * half
-    c = math.cos(theta)
-    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
-    E = ((bx * x + c, bx * y - az, bx * z + ay),
-         (by * x + az, by * y + c, by * z - ax),
-         (bz * x - ay, bz * y + ax, bz * z + c))
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = E[i][0] * R[0, j] + E[i][1] * R[1, j] + E[i][2] * R[2, j]
-
-
 @njit("void(boolean[:, ::1], int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], int64, "
       "int64, float64[:, ::1], float64[::1])", cache=True, nogil=True)
 def _keep_pose_kernel(kept: BoolArray, ns: IntArray, R: FloatArray, t: FloatArray, k: int,
@@ -443,8 +384,8 @@ def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: Float
             t0[k] = t[k, 0]
             continue
         # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
-        x, y, z = _relative_rotvec_kernel(R[k, 0], R[k, 1])
-        _rotate_by_kernel(x * ratio, y * ratio, z * ratio, R[k, 0], R0[k])
+        x, y, z = _log_of_product_kernel(R[k, 0], R[k, 1])
+        _exp_times_kernel(x * ratio, y * ratio, z * ratio, R[k, 0], R0[k])
         for i in range(3):
             t0[k, i] = t[k, 0, i] + (t[k, 0, i] - t[k, 1, i]) * ratio
     return R0, t0, has
