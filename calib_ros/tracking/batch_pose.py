@@ -48,12 +48,16 @@ import math
 from dataclasses import dataclass
 from functools import lru_cache
 
-import cv2
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel
+from calib_ros.core.camera import (
+    CameraModel,
+    _full_coefficients,
+    _lens_pixel_kernel,
+    _undistort_points_kernel,
+)
 from calib_ros.core.information import determined
 from calib_ros.core.rotation import skew
 from calib_ros.tracking.reprojection import rig_constants
@@ -202,6 +206,94 @@ def cayley_batch(w: FloatArray) -> FloatArray:
     return _cayley_kernel(np.ascontiguousarray(w, float).reshape(-1, 3))
 
 
+@njit("void(float64[:, ::1], int64, int64, float64[::1], float64[::1], float64[:, ::1], "
+      "float64[:, :, ::1])", cache=True, nogil=True)
+def _undistort_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray, k: FloatArray,
+                      n: FloatArray, A: FloatArray) -> None:
+    """Rows [start, stop) of one camera: undistorted normalized points n, lens Jacobians A.
+
+    cv2.undistortPoints' default five fixed-point iterations
+    (``core.camera._undistort_points_kernel``), then one Newton step on the exact lens
+    model (``core.camera._lens_pixel_kernel``); METHODS.md eq. 20c.
+
+    Args:
+        uv: (P, 2) pixels.
+        start: the camera's first row.
+        stop: the row after its last.
+        lens: (4,) fx, fy, cx, cy of the camera.
+        k: (8,) its distortion coefficients.
+        n: (P, 2) out: the rows' undistorted normalized points.
+        A: (P, 2, 2) out: their lens Jacobians (px).
+    """
+    fx, fy, cx, cy = lens[0], lens[1], lens[2], lens[3]
+    m = stop - start
+    x = np.empty(m)
+    y = np.empty(m)
+    _undistort_points_kernel(uv, start, stop, lens, k, 5, 0.0, x, y)
+    for i in range(m):
+        r = start + i
+        pu, pv, a00, a01, a10, a11 = _lens_pixel_kernel(x[i], y[i], fx, fy, cx, cy, k)
+        # one Newton step: A^-1 (u - pi(x)) by Cramer's rule
+        d0, d1 = uv[r, 0] - pu, uv[r, 1] - pv
+        det = a00 * a11 - a01 * a10
+        n[r, 0] = x[i] + (a11 * d0 - a01 * d1) / det
+        n[r, 1] = y[i] + (a00 * d1 - a10 * d0) / det
+        A[r, 0, 0], A[r, 0, 1], A[r, 1, 0], A[r, 1, 1] = a00, a01, a10, a11
+
+
+@njit("Tuple((float64[:, ::1], float64[:, :, ::1]))(float64[:, ::1], int64, float64[:, ::1], "
+      "float64[:, ::1])", cache=True, nogil=True)
+def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+    """:meth:`BatchReprojection.observations`: :func:`_undistort_kernel` of both cameras' rows.
+
+    Hand-written loops: numpy's and OpenCV's per-call cost on a frame's few rows exceeds
+    the arithmetic.
+
+    Args:
+        uv: (P, 2) pixels, rows [0, n_left) of the left camera.
+        n_left: rows of the left camera.
+        lens: (2, 4) fx, fy, cx, cy per camera.
+        D: (2, 8) distortion coefficients per camera.
+
+    Returns:
+        (P, 2) undistorted normalized points and (P, 2, 2) lens Jacobians (px).
+    """
+    P = uv.shape[0]
+    n = np.empty((P, 2))
+    A = np.empty((P, 2, 2))
+    _undistort_kernel(uv, 0, n_left, lens[0], D[0], n, A)
+    _undistort_kernel(uv, n_left, P, lens[1], D[1], n, A)
+    return n, A
+
+
+@njit("float64[::1](float64[:, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
+      cache=True, nogil=True)
+def _epipolar_kernel(n: FloatArray, A: FloatArray, N: int, E: FloatArray) -> FloatArray:
+    """:meth:`BatchReprojection.epipolar_sse` of the 2N rows (left, then right): eq. 3b.
+
+    Hand-written loops: numpy's per-call cost on a frame's few rows exceeds the arithmetic.
+    """
+    out = np.empty(N)
+    for i in range(N):
+        xl, yl, xr, yr = n[i, 0], n[i, 1], n[N + i, 0], n[N + i, 1]
+        e0 = E[0, 0] * xl + E[0, 1] * yl + E[0, 2]  # E n_l: g_r, and f = n_r^T E n_l
+        e1 = E[1, 0] * xl + E[1, 1] * yl + E[1, 2]
+        e2 = E[2, 0] * xl + E[2, 1] * yl + E[2, 2]
+        f = xr * e0 + yr * e1 + e2
+        g0 = xr * E[0, 0] + yr * E[1, 0] + E[2, 0]  # E^T n_r: g_l
+        g1 = xr * E[0, 1] + yr * E[1, 1] + E[2, 1]
+        q = 0.0
+        for j, h0, h1 in ((i, g0, g1), (N + i, e0, e1)):  # |A^-T g|^2 by Cramer's rule
+            a, b, c, d = A[j, 0, 0], A[j, 0, 1], A[j, 1, 0], A[j, 1, 1]
+            det = a * d - b * c
+            v0 = (d * h0 - c * h1) / det
+            v1 = (a * h1 - b * h0) / det
+            q += v0 * v0 + v1 * v1
+        out[i] = f * f / q
+    return out
+
+
 class BatchReprojection:
     """The rig's constant parts for :meth:`fit` (built once per tracker).
 
@@ -219,9 +311,12 @@ class BatchReprojection:
                  T: FloatArray) -> None:
         self._K, self._D, self._R, self._T = rig_constants(left, right, R, T)
         self._E = skew(self._T) @ self._R
-        self._zero = np.zeros(3)
         # (the fit's kernel takes C-contiguous arrays)
         self._Rc, self._Tc = np.ascontiguousarray(self._R), np.ascontiguousarray(self._T)
+        #: The lenses as the kernels take them (:func:`_undistort_kernel`): (2, 4) fx, fy,
+        #: cx, cy and (2, 8) distortion coefficients per camera.
+        self.lens = np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]] for K in self._K])
+        self.distortion = np.array([_full_coefficients(D) for D in self._D])
 
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.
@@ -234,7 +329,8 @@ class BatchReprojection:
         residuals of a few pixels on the rigs the batched fit serves (pinhole lenses), and
         every Gauss-Newton step is then a pinhole projection instead of a full lens model
         with its Jacobian. Each point on its own: a frame's points are undistorted together,
-        once (the tracker's epipolar screen and batched fit read the same rows).
+        once (the tracker's epipolar screen and batched fit read the same rows). One
+        compiled kernel (:func:`_observations_kernel`).
 
         Args:
             uv: (P, 2) observed pixels: rows [0, n_left) of the left camera, the others
@@ -244,31 +340,8 @@ class BatchReprojection:
         Returns:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
         """
-        P = len(uv)
-        xy = np.empty((P, 2))
-        proj = np.empty((P, 2))
-        A = np.empty((P, 2, 2))
-        X1 = np.ones((P, 3))
-        for cam, sl in ((0, slice(0, n_left)), (1, slice(n_left, P))):
-            if sl.stop <= sl.start:
-                continue
-            xy[sl] = cv2.undistortPoints(np.ascontiguousarray(uv[sl]).reshape(-1, 1, 2),
-                                         self._K[cam], self._D[cam]).reshape(-1, 2)
-            X1[sl, :2] = xy[sl]
-            p, jac = cv2.projectPoints(X1[sl], self._zero, self._zero, self._K[cam],
-                                       self._D[cam])
-            proj[sl] = p.reshape(-1, 2)
-            # d u / d (x, y) at z = 1: the tvec columns' first two, 2 rows per point
-            A[sl] = jac[:, 3:5].reshape(-1, 2, 2)
-        d = uv - proj
-        # one Newton step: A^-1 d by Cramer's rule (2 x 2, written out)
-        a00, a01, a10, a11 = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-        d0, d1 = d[:, 0], d[:, 1]
-        det = a00 * a11 - a01 * a10
-        n = np.empty((P, 2))
-        n[:, 0] = xy[:, 0] + (a11 * d0 - a01 * d1) / det
-        n[:, 1] = xy[:, 1] + (a00 * d1 - a10 * d0) / det
-        return n, A
+        return _observations_kernel(np.ascontiguousarray(uv, np.float64), int(n_left),
+                                    self.lens, self.distortion)
 
     def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
                      undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
@@ -280,6 +353,7 @@ class BatchReprojection:
         g_l = (E^T n_r)_xy, g_r = (E n_l)_xy: the sum over both images of the squared
         residuals of the ML point, without triangulating it (the tracker's noise estimate
         and point screen, 2 rms^2 of :func:`calib_ros.core.triangulate.refine_points`).
+        One compiled kernel (:func:`_epipolar_kernel`).
 
         Args:
             uv_left: (N, 2) left pixels.
@@ -293,20 +367,8 @@ class BatchReprojection:
         N = len(uv_left)
         n, A = self.observations(np.concatenate([uv_left, uv_right]), N) \
             if undistorted is None else undistorted
-        h = np.ones((2 * N, 3))
-        h[:, :2] = n
-        hl, hr = h[:N], h[N:]
-        Enl = hl @ self._E.T
-        f = np.einsum("ni,ni->n", hr, Enl)
-        g = np.concatenate([hr @ self._E, Enl])[:, :2]
-        # A^-T g by Cramer's rule (2 x 2, written out), its squared norm per image
-        a, b, c, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
-        det = a * d - b * c
-        v0 = (d * g[:, 0] - c * g[:, 1]) / det
-        v1 = (a * g[:, 1] - b * g[:, 0]) / det
-        q = v0 * v0 + v1 * v1
-        out: FloatArray = f * f / (q[:N] + q[N:])
-        return out
+        return _epipolar_kernel(np.ascontiguousarray(n, np.float64),
+                                np.ascontiguousarray(A, np.float64), N, self._E)
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,

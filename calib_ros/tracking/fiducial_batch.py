@@ -23,12 +23,16 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.rotation import matrix_to_rotvec, rotvec_to_matrix
+from calib_ros.core.rotation import _exp_times_kernel, _log_of_product_kernel
 from calib_ros.core.targets import aruco_dictionary
-from calib_ros.tracking.batch_pose import BatchReprojection, kabsch_batch
+from calib_ros.tracking.batch_pose import (
+    BatchReprojection,
+    _undistort_kernel,
+    kabsch_batch,
+)
 from calib_ros.tracking.bodies import Body
 from calib_ros.tracking.frames import TRACKED, BodyResult, TrackerOptions
-from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections
+from calib_ros.tracking.markers import CHI2_1_MEDIAN, FiducialDetections, _crossing_kernel
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -65,14 +69,72 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
             np.diff(np.append(np.array(first, np.int64), len(sorted_ids))))
 
 
-def _median(v: FloatArray) -> float:
-    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN)."""
-    # (np.median's generality costs ten times the sort on a frame's few points)
-    s = np.sort(v).tolist()
-    n = len(s)
-    if s[-1] != s[-1]:  # NaN sorts last
-        return float("nan")
-    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
+@njit("float64(float64[::1])", cache=True, nogil=True)
+def _median_kernel(v: FloatArray) -> float:
+    """np.median of a non-empty 1-D array, the same value (NaN if any is NaN).
+
+    Numba's np.median (a selection, not a sort: a fifth of the sort's cost on the 400
+    pooled errors), for :func:`_pixel_noise_kernel`.
+    """
+    for x in v:
+        if x != x:
+            return np.nan
+    return np.median(v)
+
+
+@njit("Tuple((float64, int64))(float64[::1], float64[::1], int64, float64, float64, float64, "
+      "float64, float64, float64)", cache=True, nogil=True)
+def _pixel_noise_kernel(sse: FloatArray, pool: FloatArray, count: int, s2: float,
+                        initial: float, k2: float, prior: float, lo: float, hi: float
+                        ) -> tuple[float, int]:
+    """:meth:`PixelNoise.update`: a frame's errors pooled, the new variance (METHODS.md eq. 3c).
+
+    Args:
+        sse: (N,) the frame's errors 2 rms^2 (px^2).
+        pool: the ring buffer of the last errors (written in place).
+        count: errors pooled so far (the ring buffer's write count).
+        s2: the variance so far (px^2).
+        initial: the initial value's error (its variance times median(chi2(1))).
+        k2: the trim's k^2.
+        prior: how many errors the initial value stands in for at most.
+        lo: smallest variance (px^2).
+        hi: largest variance (px^2).
+
+    Returns:
+        ``(s2, count)``: the new variance and write count.
+
+    Hand-written loops: numpy's per-call cost on a frame's few points exceeds the
+    arithmetic. The Python rules kept: max(s2, frame) and the clip let NaN through.
+    """
+    finite = np.empty(len(sse))
+    m = 0
+    for e in sse:  # (a degenerate point's NaN says nothing)
+        if np.isfinite(e):
+            finite[m] = e
+            m += 1
+    v = finite[:m]
+    frame = np.sort(v)[m // 2] / CHI2_1_MEDIAN if m else s2
+    # in the frame's order, not sorted: the ring buffer overwrites the oldest values
+    # first, so a sorted frame would leave its largest ones in the pool (and a frame
+    # of more than the pool its largest ones): the median biased up
+    limit = k2 * (frame if frame > s2 else s2)
+    kept = v[v <= limit]
+    cap = len(pool)
+    if len(kept) >= cap:
+        pool[:] = kept[len(kept) - cap:]
+    else:
+        for j in range(len(kept)):
+            pool[(count + j) % cap] = kept[j]
+    count += len(kept)
+    full = min(count, cap)
+    n_prior = int(prior) - full if full < prior else 0
+    values = np.empty(full + n_prior)
+    values[:full] = pool[:full]
+    values[full:] = initial
+    out = _median_kernel(values) / CHI2_1_MEDIAN
+    out = lo if lo > out else out  # (Python's max and min: NaN passes, as np.clip)
+    out = hi if hi < out else out
+    return out, count
 
 
 def forgetting_mean(mean: float, weight: float, total: float, dof: float
@@ -127,25 +189,10 @@ class PixelNoise:
 
     def update(self, sse: FloatArray) -> float:
         """Pool a frame's (N,) errors 2 rms^2 (px^2); returns the new variance (px^2)."""
-        v = sse[np.isfinite(sse)]  # (a degenerate point's NaN says nothing)
-        frame = float(np.sort(v)[len(v) // 2]) / CHI2_1_MEDIAN if len(v) else self.s2
-        # in the frame's order, not sorted: the ring buffer overwrites the oldest values
-        # first, so a sorted frame would leave its largest ones in the pool (and a frame
-        # of more than the pool its largest ``_NOISE_MEMORY``): the median biased up
-        s = v[v <= self._k2 * max(self.s2, frame)]
-        cap = len(self._pool)
-        if len(s) >= cap:
-            self._pool[:] = s[-cap:]
-        elif len(s):
-            at = (self._n + np.arange(len(s))) % cap
-            self._pool[at] = s
-        self._n += len(s)
-        kept = self._pool[: min(self._n, cap)]
-        if len(kept) < _NOISE_PRIOR:
-            kept = np.concatenate([kept, np.full(int(_NOISE_PRIOR) - len(kept),
-                                                 self._initial)])
-        s2 = _median(kept) / CHI2_1_MEDIAN
-        self.s2 = min(max(s2, _S2_BOUNDS[0]), _S2_BOUNDS[1])  # (NaN passes, as np.clip)
+        self.s2, n = _pixel_noise_kernel(
+            np.ascontiguousarray(sse, np.float64), self._pool, self._n, self.s2,
+            self._initial, self._k2, _NOISE_PRIOR, _S2_BOUNDS[0], _S2_BOUNDS[1])
+        self._n = n
         return self.s2
 
 
@@ -161,12 +208,15 @@ class FramePoints:
         n: (P, 2) undistorted normalized points (:meth:`BatchReprojection.observations`).
         A: (P, 2, 2) their lens Jacobians (px).
         first: (dictionary, side 0/1) -> the block's first row.
+        centers: (dictionary, side 0/1) -> the block's (M, 2) marker centres (views of
+            ``uv``).
     """
 
     uv: FloatArray
     n: FloatArray
     A: FloatArray
     first: dict[tuple[str, int], int]
+    centers: dict[tuple[str, int], FloatArray]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -231,6 +281,136 @@ def per_pattern(cache: dict[_K, _V], key: _K, make: Callable[..., _V], *args: An
     return value
 
 
+@njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, :, ::1]))(float64[:, :, ::1], "
+      "int64[::1], int64, float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def _frame_points_kernel(corners: FloatArray, counts: IntArray, n_left_blocks: int,
+                         lens: FloatArray, D: FloatArray
+                         ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:meth:`BatchedFiducials._undistorted`'s rows: the pixels, n and A (METHODS.md eq. 20c).
+
+    Per block (the left camera's first) its markers' 4 M corners then their M centres
+    (the diagonals' crossings, ``markers._crossing_kernel``), each undistorted with its
+    lens Jacobian (``batch_pose._undistort_kernel``). Hand-written loops: numpy's and
+    OpenCV's per-call cost on a frame's few markers exceeds the arithmetic.
+
+    Args:
+        corners: (M_all, 4, 2) every block's marker corners, block after block (px).
+        counts: (blocks,) markers per block.
+        n_left_blocks: the first blocks, of the left camera.
+        lens: (2, 4) fx, fy, cx, cy per camera.
+        D: (2, 8) distortion coefficients per camera.
+
+    Returns:
+        (P, 2) pixels, (P, 2) undistorted normalized points and (P, 2, 2) lens Jacobians
+        (px), P = 5 M_all.
+    """
+    P = 5 * corners.shape[0]
+    uv = np.empty((P, 2))
+    n = np.empty((P, 2))
+    A = np.empty((P, 2, 2))
+    row = 0
+    marker = 0
+    for b in range(len(counts)):
+        M = counts[b]
+        for i in range(marker, marker + M):  # corner j of marker i: row 4 i + j
+            for j in range(4):
+                uv[row, 0], uv[row, 1] = corners[i, j, 0], corners[i, j, 1]
+                row += 1
+        for i in range(marker, marker + M):  # then the centres
+            uv[row, 0], uv[row, 1] = _crossing_kernel(corners, i)
+            row += 1
+        c = 0 if b < n_left_blocks else 1
+        _undistort_kernel(uv, row - 5 * M, row, lens[c], D[c], n, A)
+        marker += M
+    return uv, n, A
+
+
+@njit("void(boolean[:, ::1], int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], int64, "
+      "int64, float64[:, ::1], float64[::1])", cache=True, nogil=True)
+def _keep_pose_kernel(kept: BoolArray, ns: IntArray, R: FloatArray, t: FloatArray, k: int,
+                      stamp: int, R_k: FloatArray, t_k: FloatArray) -> None:
+    """:meth:`BatchedFiducials._keep_pose`: body ``k``'s last pose becomes its previous one.
+
+    (The arrays of :func:`_predicted_starts_kernel`, written in place; one call instead of
+    eight numpy item assignments.)
+    """
+    kept[k, 1] = kept[k, 0]
+    ns[k, 1] = ns[k, 0]
+    R[k, 1] = R[k, 0]
+    t[k, 1] = t[k, 0]
+    kept[k, 0] = True
+    ns[k, 0] = stamp
+    R[k, 0] = R_k
+    t[k, 0] = t_k
+
+
+@njit("Tuple((float64[:, :, ::1], float64[:, ::1], boolean[::1]))(int64, boolean[:, ::1], "
+      "int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], boolean[::1], int64, float64)",
+      cache=True, nogil=True)
+def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: FloatArray,
+                             t: FloatArray, fiducial: BoolArray, restart_ns: int,
+                             max_ratio: float) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """:meth:`BatchedFiducials._predicted_starts` from the kept poses (METHODS.md eq. 20c's start).
+
+    Args:
+        stamp: the frame's stamp (ns).
+        kept: (B, 2) whether each body's last (0) and previous (1) poses are kept.
+        ns: (B, 2) their stamps (ns).
+        R: (B, 2, 3, 3) their rotations (left camera frame).
+        t: (B, 2, 3) their translations (m).
+        fiducial: (B,) which bodies are fiducial bodies.
+        restart_ns: a pose this recent starts a fit.
+        max_ratio: extrapolate at most this many times the interval of the last two.
+
+    Returns:
+        ``(R, t, has)``: (B, 3, 3), (B, 3) and which bodies have a prediction.
+
+    Hand-written loops: numpy's per-call cost on a frame's few bodies exceeds the
+    arithmetic.
+    """
+    B = len(fiducial)
+    R0 = np.zeros((B, 3, 3))
+    t0 = np.zeros((B, 3))
+    has = np.zeros(B, np.bool_)
+    for k in range(B):
+        age = stamp - ns[k, 0]
+        if not kept[k, 0] or not fiducial[k] or not 0 <= age <= restart_ns:
+            continue
+        has[k] = True
+        interval = ns[k, 0] - ns[k, 1]
+        ratio = age / interval if kept[k, 1] and 0 < interval <= restart_ns else np.inf
+        if ratio > max_ratio:  # the latest pose itself
+            R0[k] = R[k, 0]
+            t0[k] = t[k, 0]
+            continue
+        # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
+        x, y, z = _log_of_product_kernel(R[k, 0], R[k, 1])
+        _exp_times_kernel(x * ratio, y * ratio, z * ratio, R[k, 0], R0[k])
+        for i in range(3):
+            t0[k, i] = t[k, 0, i] + (t[k, 0, i] - t[k, 1, i]) * ratio
+    return R0, t0, has
+
+
+@njit("boolean(boolean[::1], boolean[::1], int64[::1], boolean[::1])", cache=True, nogil=True)
+def _kabsch_bodies_kernel(fiducial: BoolArray, has: BoolArray, body_of: IntArray,
+                          need: BoolArray) -> bool:
+    """:meth:`BatchedFiducials._kabsch_bodies`: the (B,) bodies into ``need``; is there one.
+
+    Hand-written loops: numpy's per-call cost on a frame's few bodies exceeds the counting
+    (and the out array: a returned one costs more to hand back than the loops).
+    """
+    B = len(has)
+    seen = np.zeros(B, np.int64)
+    for k in body_of:
+        if k >= 0:
+            seen[k] += 1
+    some = False
+    for k in range(B):
+        need[k] = fiducial[k] and not has[k] and seen[k] >= 3
+        some = some or need[k]
+    return some
+
+
 class BatchedFiducials:
     """The batched fiducial path (module docstring), a base class of the tracker.
 
@@ -244,8 +424,6 @@ class BatchedFiducials:
     clock: Callable[[], float]
     _dictionaries: list[str]
     _corner_model: list[dict[int, FloatArray]]
-    _last_pose: list[tuple[int, FloatArray, FloatArray] | None]
-    _prev_pose: list[tuple[int, FloatArray, FloatArray] | None]
     _R_wl: FloatArray
     _t_wl: FloatArray
     _batch: BatchReprojection | None
@@ -298,7 +476,7 @@ class BatchedFiducials:
         # b^2 would count it twice); marker centres keep the pixel noise and b^2.
         self._bias2 = np.where(np.append(self._obs_corners, False), 0.0, o.bias_floor_px**2)
         self._focal_px = 0.5 * (self.left.fx + self.left.fy)
-        self._prev_pose = [None] * len(self.bodies)
+        self._forget_poses()
         self._patterns: dict[tuple[bytes, ...], _Observations] = {}
 
     def _fit_batch(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
@@ -382,33 +560,38 @@ class BatchedFiducials:
         self._gate_s = self.clock() - t_gate
         return out
 
-    def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]],
-                     centers: dict[tuple[str, int], FloatArray]) -> FramePoints:
-        """Every fiducial point of the frame undistorted once (both uses read it).
+    def _undistorted(self, fid: dict[str, tuple[FiducialDetections, FiducialDetections]]
+                     ) -> FramePoints:
+        """Every fiducial point of the frame, marker centres included, undistorted once.
 
         The epipolar screen (marker centres or corners matched in both cameras) and the
         batched fit (every corner or centre of a started body) take their rows from it.
+        Pinhole rigs only (the batched fit's): the centres are the diagonals' crossings
+        (``FiducialDetections.centers``, what ``centers_for`` gives a pinhole camera).
 
         Args:
             fid: per dictionary, the (left, right) fiducial detections.
-            centers: per (dictionary, side 0/1), the marker centres of those detections (px).
 
         Returns:
-            The points, :meth:`BatchReprojection.observations` of them and the first row
-            of each (dictionary, side) block (:class:`FramePoints`).
+            The points, :meth:`BatchReprojection.observations` of them, the first row of
+            each (dictionary, side) block and its centres (:class:`FramePoints`).
         """
         assert self._batch is not None
         keys = [(d, side) for side in (0, 1) for d in fid]  # left blocks, then right
-        blocks = [(fid[d][side].corners.reshape(-1, 2), centers[(d, side)]) for d, side in keys]
+        dets = [fid[d][side] for d, side in keys]
+        counts = [len(det) for det in dets]
+        corners = [np.asarray(det.corners, np.float64).reshape(-1, 4, 2) for det in dets]
+        uv, n, A = _frame_points_kernel(
+            np.concatenate(corners) if len(corners) > 1 else np.ascontiguousarray(corners[0]),
+            np.array(counts, np.int64), len(fid), self._batch.lens, self._batch.distortion)
         first = {}
+        centers = {}
         at = 0
-        for key, (c, m) in zip(keys, blocks, strict=True):
+        for key, m in zip(keys, counts, strict=True):
             first[key] = at
-            at += len(c) + len(m)
-        n_left = first[keys[len(fid)]] if len(keys) > len(fid) else at
-        uv = np.concatenate([x for b in blocks for x in b])
-        n, A = self._batch.observations(uv, n_left)
-        return FramePoints(uv, n, A, first)
+            centers[key] = uv[at + 4 * m:at + 5 * m]
+            at += 5 * m
+        return FramePoints(uv, n, A, first, centers)
 
     def _keep_pose(self, k: int, stamp_ns: int, R: FloatArray, t: FloatArray) -> None:
         """Keep body ``k``'s tracked pose (left camera frame) as a start for later frames.
@@ -421,8 +604,23 @@ class BatchedFiducials:
             R: (3, 3) rotation, x_left = R x_body + t.
             t: (3,) translation (m).
         """
-        self._prev_pose[k] = self._last_pose[k]
-        self._last_pose[k] = (stamp_ns, R, t)
+        _keep_pose_kernel(self._pose_kept, self._pose_ns, self._pose_R, self._pose_t, k,
+                          int(stamp_ns), np.ascontiguousarray(R, np.float64),
+                          np.ascontiguousarray(t, np.float64))
+
+    def _last_pose(self, k: int) -> tuple[int, FloatArray, FloatArray] | None:
+        """Body ``k``'s last kept pose ``(stamp_ns, R, t)`` (left camera frame), or None."""
+        if not self._pose_kept[k, 0]:
+            return None
+        return int(self._pose_ns[k, 0]), self._pose_R[k, 0].copy(), self._pose_t[k, 0].copy()
+
+    def _forget_poses(self) -> None:
+        """Forget every kept pose (:meth:`_keep_pose`; a tracker's reset)."""
+        nb = len(self.bodies)
+        self._pose_kept = np.zeros((nb, 2), bool)  # last (0) and previous (1) pose kept
+        self._pose_ns = np.zeros((nb, 2), np.int64)  # their stamps (ns)
+        self._pose_R = np.zeros((nb, 2, 3, 3))  # their rotations, left camera
+        self._pose_t = np.zeros((nb, 2, 3))  # their translations (m)
 
     def _predicted_starts(self, stamp_ns: int) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Each fiducial body's pose at ``stamp_ns`` from its last two (left camera frame).
@@ -436,32 +634,9 @@ class BatchedFiducials:
         Returns:
             ``(R, t, has)``: (B, 3, 3), (B, 3) and which bodies have a prediction.
         """
-        nb = len(self.bodies)
-        R = np.zeros((nb, 3, 3))
-        t = np.zeros((nb, 3))
-        has = np.zeros(nb, bool)
-        moving: list[tuple[int, float, FloatArray, FloatArray]] = []  # k, ratio, R, t before
-        for k, last in enumerate(self._last_pose):
-            if last is None or not self._is_fiducial[k] or \
-                    not 0 <= stamp_ns - last[0] <= _RESTART_NS:
-                continue
-            R[k], t[k] = last[1], last[2]
-            has[k] = True
-            prev = self._prev_pose[k]
-            if prev is not None and 0 < last[0] - prev[0] <= _RESTART_NS:
-                r = (stamp_ns - last[0]) / (last[0] - prev[0])
-                if r <= _MAX_EXTRAPOLATION:
-                    moving.append((k, r, prev[1], prev[2]))
-        if moving:
-            ks = np.array([m[0] for m in moving])
-            ratio = np.array([m[1] for m in moving])
-            R_prev = np.array([m[2] for m in moving])
-            t_prev = np.array([m[3] for m in moving])
-            # R_last = exp(phi) R_prev: phi scaled by the time ratio beyond R_last
-            phi = matrix_to_rotvec(R[ks] @ R_prev.transpose(0, 2, 1))
-            R[ks] = rotvec_to_matrix(phi * ratio[:, None]) @ R[ks]
-            t[ks] = t[ks] + (t[ks] - t_prev) * ratio[:, None]
-        return R, t, has
+        return _predicted_starts_kernel(int(stamp_ns), self._pose_kept, self._pose_ns,
+                                        self._pose_R, self._pose_t, self._is_fiducial[:-1],
+                                        _RESTART_NS, _MAX_EXTRAPOLATION)
 
     def _kabsch_bodies(self, has: BoolArray, body_of: IntArray) -> BoolArray | None:
         """The fiducial bodies without a predicted start that have 3 points in both cameras.
@@ -475,11 +650,8 @@ class BatchedFiducials:
         Returns:
             (B,) those bodies, or None when there are none (nothing to triangulate).
         """
-        need = self._is_fiducial[:-1] & ~has
-        if not need.any():
-            return None
-        need &= np.bincount(body_of[body_of >= 0], minlength=len(self.bodies)) >= 3
-        return need if need.any() else None
+        need = np.empty(len(has), bool)
+        return need if _kabsch_bodies_kernel(self._is_fiducial, has, body_of, need) else None
 
     def _batch_starts(self, kabsch: _KabschStarts | None,
                       pred: tuple[FloatArray, FloatArray, BoolArray]
