@@ -33,24 +33,17 @@ The window fit is :mod:`calib_ros.tracking.local_poly`, the SO(3) helpers
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from itertools import islice
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.errors import InputError, NotEnoughSamplesError
 from calib_ros.tracking.local_poly import _fit_window, _fit_windows
-from calib_ros.tracking.so3 import (
-    _as_matrix,
-    _continuous_quaternion,
-    _continuous_quaternions,
-    left_jacobian,
-    left_jacobian_rate,
-)
+from calib_ros.tracking.so3 import _as_matrix, left_jacobian, left_jacobian_rate
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -193,7 +186,6 @@ class KinematicsEstimator:
         self.max_gap_s = window_s / 4.0 if max_gap_s is None else float(max_gap_s)
         self._history = _History(int(max_samples))
         self._horizon_ns = int(4e9 * self.window_s)
-        self._last_q: FloatArray | None = None
 
     @property
     def _stamps(self) -> IntArray:
@@ -216,7 +208,6 @@ class KinematicsEstimator:
     def clear(self) -> None:
         """Forget the history (e.g. after the body was lost)."""
         self._history.clear()
-        self._last_q = None
 
     def add(self, stamp_ns: int, R: FloatArray, t: FloatArray,
             covariance: FloatArray | None = None) -> None:
@@ -237,16 +228,18 @@ class KinematicsEstimator:
         t = np.asarray(t, float).reshape(3)
         if not np.isfinite(t).all():
             raise InputError(f"position {t.tolist()} is not finite")
-        var = None if covariance is None else _pose_variances(covariance)
-        self._append(int(stamp_ns), _as_matrix(R), t, var)
+        if covariance is not None:
+            _pose_variances(covariance)  # (checked)
+            covariance = np.asarray(covariance, float)
+        self._append(int(stamp_ns), _as_matrix(R), t, covariance)
 
     def _append(self, stamp_ns: int, R: FloatArray, t: FloatArray,
-                var: FloatArray | None = None) -> None:
+                covariance: FloatArray | None = None) -> None:
         """:meth:`add` of a pose known to be valid: (3, 3) rotation, finite (3,) position.
 
         (The tracker's kinematics stage: its poses come from its fits; the checks of
-        :meth:`add` would cost more than the append.) ``var``: the (6,) diagonal of the
-        pose's covariance, or None.
+        :meth:`add` would cost more than the append.) ``covariance``: the pose's (6, 6)
+        float64 covariance (its diagonal is kept), or None.
 
         Raises:
             InputError: a stamp not after the previous one.
@@ -256,9 +249,8 @@ class KinematicsEstimator:
         if last is not None and stamp_ns <= last:
             raise InputError(f"stamp {stamp_ns} ns is not after the previous pose's "
                              f"{last} ns; add poses in time order")
-        h.append(stamp_ns, R, t, var)
-        # Drop history older than 4 windows (estimates are for recent times).
-        h.drop_before(stamp_ns - self._horizon_ns)
+        # (history older than 4 windows is dropped: estimates are for recent times)
+        h.append(stamp_ns, R, t, covariance, stamp_ns - self._horizon_ns)
 
     def estimate(self, stamp_ns: int | None = None) -> BodyKinematics:
         """Estimate the kinematics at ``stamp_ns``.
@@ -280,10 +272,11 @@ class KinematicsEstimator:
         if stamp_ns is None:
             stamp_ns = int(stamps[-1]) - (int(5e8 * self.window_s)
                                           if self.mode == "centered" else 0)
+        h = self._history
         k = _estimate_at(stamps, self._R, self._t, int(stamp_ns), self.window_s,
-                         self.degree, self.mode, self.min_samples, self.max_gap_s,
-                         self._last_q, self._history.var)
-        self._last_q = k.quaternion
+                         self.degree, self.mode, self.min_samples, self.max_gap_s, h.q,
+                         h.var)
+        h.q[:] = k.quaternion
         return k
 
 
@@ -300,18 +293,21 @@ class _JointStorage:
         R: (B, cap, 3, 3) orientations.
         t: (B, cap, 3) positions (m).
         var: (B, cap, 6) pose variances (NaN: none given).
+        q: (B, 4) each body's last estimated quaternion (NaN: none), whose sign the next
+            keeps.
         members: the B estimators, row order.
         in_step: every history is as the first one (the same stamps in the same columns);
             cleared by any append or clear of one history alone.
     """
 
-    __slots__ = ("R", "in_step", "members", "st", "t", "var")
+    __slots__ = ("R", "in_step", "members", "q", "st", "t", "var")
 
     def __init__(self, n: int, cap: int) -> None:
         self.st = np.empty((n, cap), np.int64)
         self.R = np.empty((n, cap, 3, 3))
         self.t = np.empty((n, cap, 3))
         self.var = np.empty((n, cap, 6))
+        self.q = np.full((n, 4), np.nan)
         self.members: tuple[KinematicsEstimator, ...] = ()
         self.in_step = True
 
@@ -321,7 +317,8 @@ class _History:
 
     Appends write in place and every window is a contiguous slice (no per-frame copy of
     a deque into arrays); when the arrays are full, the kept poses move to the front once
-    (capacity twice the bound: amortized one copy per pose).
+    (capacity twice the bound: amortized one copy per pose). ``q``: the (4,) quaternion of
+    the last estimate from it (NaN: none), whose sign the next keeps.
     """
 
     def __init__(self, max_samples: int, joint: _JointStorage | None = None,
@@ -334,11 +331,13 @@ class _History:
         if self.joint is not None:
             j = self.joint
             self._st, self._R, self._t, self._var = j.st[row], j.R[row], j.t[row], j.var[row]
+            self.q = j.q[row]
         else:
             self._st = np.empty(cap, np.int64)
             self._R = np.empty((cap, 3, 3))
             self._t = np.empty((cap, 3))
             self._var = np.empty((cap, 6))  # pose variances (NaN: none given)
+            self.q = np.full(4, np.nan)
         self._a = 0  # rows [_a, _b) hold the history
         self._b = 0
 
@@ -347,6 +346,7 @@ class _History:
 
     def clear(self) -> None:
         self._a = self._b = 0
+        self.q[:] = np.nan
         if self.joint is not None:
             self.joint.in_step = False
 
@@ -354,24 +354,26 @@ class _History:
         return int(self._st[self._b - 1]) if self._b > self._a else None
 
     def append(self, stamp_ns: int, R: FloatArray, t: FloatArray,
-               var: FloatArray | None) -> None:
+               covariance: FloatArray | None, horizon_ns: int) -> None:
+        """Append a pose (:func:`_append_kernel`).
+
+        Args:
+            stamp_ns: its stamp (ns), after the last one.
+            R: (3, 3) float64 orientation.
+            t: (3,) float64 position (m).
+            covariance: (6, 6) float64 covariance (its diagonal is kept), or None.
+            horizon_ns: the oldest stamp kept (ns).
+        """
         if self._b == len(self._st):  # full: the kept poses to the front
             self._a = self._b - min(self._b - self._a, self.max_samples - 1)
             self.move_to_front()
-        b = self._b
-        self._st[b] = stamp_ns
-        self._R[b] = R
-        self._t[b] = t
-        self._var[b] = np.nan if var is None else var
-        self._b = b + 1
+        self._a, self._b = _append_kernel(
+            self._st[None], self._R[None], self._t[None], self._var[None], self._a,
+            self._b, stamp_ns, R[None], t[None],
+            _NO_COVARIANCE if covariance is None else covariance[None], self.max_samples,
+            horizon_ns)
         if self.joint is not None:
             self.joint.in_step = False
-        self.bound()
-
-    def bound(self) -> None:
-        """Keep the newest ``max_samples`` poses at most (a deque's maxlen)."""
-        if self._b - self._a > self.max_samples:
-            self._a = self._b - self.max_samples
 
     def move_to_front(self) -> None:
         """Move the poses to rows [0, n) (the arrays' other rows are free)."""
@@ -383,15 +385,6 @@ class _History:
             self._t[:n] = self._t[a:b]
             self._var[:n] = self._var[a:b]
             self._a, self._b = 0, n
-
-    def drop_before(self, horizon_ns: int) -> None:
-        """Forget the poses stamped before ``horizon_ns``.
-
-        Args:
-            horizon_ns: oldest stamp kept (ns).
-        """
-        if self._b > self._a and self._st[self._a] < horizon_ns:
-            self._a += int(self._st[self._a:self._b].searchsorted(horizon_ns, "left"))
 
     @property
     def stamps(self) -> IntArray:
@@ -479,18 +472,66 @@ def append_all(estimators: Sequence[KinematicsEstimator], stamp_ns: int,
     a, b = h0._a, h0._b
     if b == len(h0._st) or (b > a and not stamp_ns > int(h0._st[b - 1])):
         return False  # (full, or time went backwards: one by one)
-    j.st[:, b] = stamp_ns
-    j.R[:, b] = Rs
-    j.t[:, b] = ts
-    j.var[:, b] = [c.diagonal() for c in covariances]
-    # the first history's bounds as KinematicsEstimator._append leaves them (the bound,
-    # the horizon of 4 windows), the others' the same
-    h0._b = b + 1
-    h0.bound()
-    h0.drop_before(stamp_ns - estimators[0]._horizon_ns)
-    for h in hs[1:]:
-        h._a, h._b = h0._a, h0._b
+    # the bounds as KinematicsEstimator._append leaves them (the bound, the horizon of 4
+    # windows), the same for all
+    a, b = _append_kernel(j.st, j.R, j.t, j.var, a, b, stamp_ns, np.array(Rs), np.array(ts),
+                          np.array(covariances), h0.max_samples,
+                          stamp_ns - estimators[0]._horizon_ns)
+    for h in hs:
+        h._a, h._b = a, b
     return True
+
+
+#: No covariance given (:func:`_append_kernel`'s: a NaN diagonal).
+_NO_COVARIANCE = np.full((1, 6, 6), np.nan)
+
+
+@njit("UniTuple(int64, 2)(int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], "
+      "float64[:, :, ::1], int64, int64, int64, Array(float64, 3, 'A', readonly=True), "
+      "Array(float64, 2, 'A', readonly=True), Array(float64, 3, 'A', readonly=True), int64, "
+      "int64)", cache=True, nogil=True)
+def _append_kernel(st: IntArray, R: FloatArray, t: FloatArray, var: FloatArray, a: int,
+                   b: int, stamp_ns: int, R_new: FloatArray, t_new: FloatArray,
+                   cov_new: FloatArray, max_samples: int, horizon_ns: int
+                   ) -> tuple[int, int]:
+    """Append one pose per history at column ``b`` of their arrays; their new bounds.
+
+    The histories' rows [a, b) hold their poses (the same columns for all: one history,
+    or the joint arrays of histories in step); the pose is written at b, the newest
+    ``max_samples`` are kept (a deque's maxlen) and those stamped before ``horizon_ns``
+    dropped. Loops on floats, compiled: a frame's few poses, where numpy's per-call cost
+    (a write per array and a search) exceeded the work.
+
+    Args:
+        st: (B, cap) stamps (ns).
+        R: (B, cap, 3, 3) orientations.
+        t: (B, cap, 3) positions (m).
+        var: (B, cap, 6) pose variances (the covariances' diagonals; NaN: none given).
+        a: the first row held.
+        b: one past the last (< cap).
+        stamp_ns: the new poses' stamp (ns), after the last one.
+        R_new: (B, 3, 3) their orientations.
+        t_new: (B, 3) their positions (m).
+        cov_new: (B, 6, 6) their covariances (NaN: none given).
+        max_samples: the most poses kept.
+        horizon_ns: the oldest stamp kept (ns).
+
+    Returns:
+        ``(a, b)``: the rows held after the append.
+    """
+    for k in range(st.shape[0]):
+        st[k, b] = stamp_ns
+        for i in range(3):
+            t[k, b, i] = t_new[k, i]
+            for j in range(3):
+                R[k, b, i, j] = R_new[k, i, j]
+        for i in range(6):
+            var[k, b, i] = cov_new[k, i, i]
+    b += 1
+    a = max(a, b - max_samples)
+    if st[0, a] < horizon_ns:
+        a += int(np.searchsorted(st[0, a:b], horizon_ns, side="left"))
+    return a, b
 
 
 def _line_up(hs: list[_History]) -> bool:
@@ -510,28 +551,39 @@ def _line_up(hs: list[_History]) -> bool:
     return True
 
 
-def _estimate_at(stamps: IntArray, Rs: FloatArray | Sequence[FloatArray],
-                 ts: FloatArray | Sequence[FloatArray],
-                 stamp_ns: int, window_s: float, degree: int, mode: str, min_samples: int,
+def _estimate_at(stamps: IntArray, Rs: FloatArray, ts: FloatArray, stamp_ns: int,
+                 window_s: float, degree: int, mode: str, min_samples: int,
                  max_gap_s: float, last_q: FloatArray | None,
                  sample_var: FloatArray | None = None) -> BodyKinematics:
-    i0, i1 = _window_bounds(stamps, stamp_ns, window_s, mode, max_gap_s)
-    j0, j1 = _pilot_bounds(stamps, stamp_ns, window_s, mode, i0, i1)
-    t_s = (stamps[j0:j1] - stamp_ns).astype(float) * 1e-9
-    R_win, t_win = _window(Rs, j0, j1), _window(ts, j0, j1)
-    p, R, v, a, omega, alpha, var, s2 = _fit_window(
-        t_s, R_win, t_win, 0.0, degree, min_samples, (i0 - j0, i1 - j0),
-        _known(sample_var, j0, j1))
-    return BodyKinematics(int(stamp_ns), p, R, _continuous_quaternion(R, last_q), v, a,
-                          omega, alpha, i1 - i0, mode, var, s2)
+    """One body's estimate at ``stamp_ns`` from its history (arrays of N poses).
+
+    Args:
+        stamps: (N,) stamps (ns), increasing.
+        Rs: (N, 3, 3) orientations.
+        ts: (N, 3) positions (m).
+        stamp_ns: the query (ns).
+        window_s: the window (s), as :class:`KinematicsEstimator`.
+        degree: polynomial degree.
+        mode: ``causal`` or ``centered``.
+        min_samples: fewest poses of a window.
+        max_gap_s: farthest pose from the query (s).
+        last_q: the previous estimate's quaternion (its sign kept), or None.
+        sample_var: (N, 6) the poses' variances (NaN: none), or None.
+
+    Raises:
+        NotEnoughSamplesError: as :meth:`KinematicsEstimator.estimate`.
+    """
+    i0, i1, j0, j1 = _rows(stamps, stamp_ns, window_s, mode, max_gap_s)
+    t_s = _offsets_s(stamps[j0:j1], stamp_ns)
+    p, R, q, v, a, omega, alpha, var, s2 = _fit_window(
+        t_s, Rs[j0:j1], ts[j0:j1], 0.0, degree, min_samples, (i0 - j0, i1 - j0),
+        None if sample_var is None else sample_var[j0:j1], last_q)
+    return BodyKinematics(int(stamp_ns), p, R, q, v, a, omega, alpha, i1 - i0, mode, var, s2)
 
 
-def _known(sample_var: FloatArray | None, j0: int, j1: int) -> FloatArray | None:
-    """Rows [j0, j1) of the poses' variances, or None unless every one is known."""
-    if sample_var is None:
-        return None
-    v = sample_var[j0:j1]
-    return v if np.isfinite(v).all() else None
+def _offsets_s(stamps: IntArray, stamp_ns: int) -> FloatArray:
+    """(N,) the offsets of ``stamps`` (ns) from ``stamp_ns``, in seconds."""
+    return np.multiply(stamps - stamp_ns, 1e-9, dtype=np.float64)
 
 
 def _pose_variances(covariance: FloatArray) -> FloatArray:
@@ -548,61 +600,80 @@ def _pose_variances(covariance: FloatArray) -> FloatArray:
     return d
 
 
-def _pilot_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str, i0: int,
-                  i1: int) -> tuple[int, int]:
-    """Rows [j0, j1) of the pilot fit of the truncation bias (METHODS.md eq. 21b).
+@njit("UniTuple(int64, 5)(Array(int64, 1, 'A', readonly=True), int64, int64, boolean, "
+      "float64)", cache=True, nogil=True)
+def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
+                 max_gap_ns: float) -> tuple[int, int, int, int, int]:
+    """The rows of the window of an estimate at ``stamp_ns`` and of its pilot (eq. 21b).
 
-    Twice the window: the poses within window_s of the query (centered) or within
-    2 window_s before it (causal), and at least the window's rows [i0, i1).
+    The window (the class docstring): [t_q - W, t_q] (causal) or [t_q - W/2, t_q + W/2]
+    (centered; a side with no pose beyond W/8 of t_q stretches to 3W/4); the pilot twice
+    the window: the poses within W of the query (centered) or within 2 W before it
+    (causal), and at least the window's rows. Binary searches and a scan of the window,
+    compiled: a frame's few bounds, where numpy's per-call cost (some eight searches and
+    array operations) exceeded the work.
+
+    Args:
+        stamps: (N,) the history's stamps (ns), increasing.
+        stamp_ns: the query (ns).
+        w_ns: the window W (ns).
+        centered: the mode is ``centered`` (else causal).
+        max_gap_ns: the farthest the nearest pose may be from the query (ns).
+
+    Returns:
+        ``(status, i0, i1, j0, j1)``: status 0 (rows [i0, i1) the window's, [j0, j1) the
+        pilot's), 1 (no pose within max_gap_ns of the query) or 2 (a lopsided centered
+        window: no pose beyond W/8 on one side).
     """
-    w_ns = round(window_s * 1e9)
-    lo, hi = (stamp_ns - w_ns, stamp_ns + w_ns) if mode == "centered" else \
-        (stamp_ns - 2 * w_ns, stamp_ns)
-    j0 = min(i0, int(stamps.searchsorted(lo, "left")))
-    j1 = max(i1, int(stamps.searchsorted(hi, "right")))
-    return j0, j1
+    n = len(stamps)
+    if not centered:
+        i0 = int(np.searchsorted(stamps, stamp_ns - w_ns, side="left"))
+        # (a query at or after the latest pose, the tracker's: every pose is before it)
+        i1 = n if n and stamps[n - 1] <= stamp_ns else \
+            int(np.searchsorted(stamps, stamp_ns, side="right"))
+        # the window's stamps are sorted and none after the query: the nearest is the last
+        if i1 == i0 or stamp_ns - stamps[i1 - 1] > max_gap_ns:
+            return 1, 0, 0, 0, 0
+        lo, hi = stamp_ns - 2 * w_ns, stamp_ns
+    else:
+        i0 = int(np.searchsorted(stamps, stamp_ns - w_ns // 2, side="left"))
+        i1 = int(np.searchsorted(stamps, stamp_ns + w_ns // 2, side="right"))
+        if i1 > i0:
+            # A gap on one side: that side of the window stretches to 3/4 window_s, so a
+            # window straddling a short occlusion still has poses past it.
+            if stamps[i0] > stamp_ns - w_ns // 8:
+                i0 = int(np.searchsorted(stamps, stamp_ns - 3 * w_ns // 4, side="left"))
+            if stamps[i1 - 1] < stamp_ns + w_ns // 8:
+                i1 = int(np.searchsorted(stamps, stamp_ns + 3 * w_ns // 4, side="right"))
+        if i1 == i0:
+            return 1, 0, 0, 0, 0
+        nearest = abs(stamps[i0] - stamp_ns)
+        for i in range(i0 + 1, i1):
+            nearest = min(nearest, abs(stamps[i] - stamp_ns))
+        if nearest > max_gap_ns:
+            return 1, 0, 0, 0, 0
+        if not (stamps[i0] <= stamp_ns - w_ns // 8 and stamps[i1 - 1] >= stamp_ns + w_ns // 8):
+            return 2, 0, 0, 0, 0
+        lo, hi = stamp_ns - w_ns, stamp_ns + w_ns
+    j0 = min(i0, int(np.searchsorted(stamps, lo, side="left")))
+    j1 = max(i1, int(np.searchsorted(stamps, hi, side="right")))
+    return 0, i0, i1, j0, j1
 
 
-def _no_pose_near(stamp_ns: int, max_gap_s: float) -> NotEnoughSamplesError:
-    return NotEnoughSamplesError(
-        f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet seen); "
-        "not extrapolating")
-
-
-def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
-                   max_gap_s: float) -> tuple[int, int]:
-    """Rows [i0, i1) of the window of an estimate at ``stamp_ns`` (class docstring).
+def _rows(stamps: IntArray, stamp_ns: int, window_s: float, mode: str, max_gap_s: float
+          ) -> tuple[int, int, int, int]:
+    """``(i0, i1, j0, j1)``: the rows of the window and of its pilot (:func:`_rows_kernel`).
 
     Raises:
         NotEnoughSamplesError: no pose near the query, or a lopsided centered window.
     """
-    w_ns = round(window_s * 1e9)
-    # (the arrays' own searchsorted: np.searchsorted's wrapper costs as much again)
-    if mode == "causal":
-        i0 = int(stamps.searchsorted(stamp_ns - w_ns, "left"))
-        # (a query at or after the latest pose, the tracker's: every pose is before it)
-        i1 = len(stamps) if len(stamps) and int(stamps[-1]) <= stamp_ns else \
-            int(stamps.searchsorted(stamp_ns, "right"))
-        # the window's stamps are sorted and none after the query: the nearest is the last
-        if i1 == i0 or stamp_ns - int(stamps[i1 - 1]) > max_gap_s * 1e9:
-            raise _no_pose_near(stamp_ns, max_gap_s)
-        return i0, i1
-    lo, hi = stamp_ns - w_ns // 2, stamp_ns + w_ns // 2
-    i0 = int(stamps.searchsorted(lo, "left"))
-    i1 = int(stamps.searchsorted(hi, "right"))
-    sel = stamps[i0:i1]
-    if mode == "centered" and len(sel):
-        # A gap on one side: that side of the window stretches to 3/4 window_s, so a
-        # window straddling a short occlusion still has poses past it.
-        if sel[0] > stamp_ns - w_ns // 8:
-            i0 = int(stamps.searchsorted(stamp_ns - 3 * w_ns // 4, "left"))
-        if sel[-1] < stamp_ns + w_ns // 8:
-            i1 = int(stamps.searchsorted(stamp_ns + 3 * w_ns // 4, "right"))
-        sel = stamps[i0:i1]
-    if len(sel) == 0 or np.min(np.abs(sel - stamp_ns)) > max_gap_s * 1e9:
-        raise _no_pose_near(stamp_ns, max_gap_s)
-    if mode == "centered" and not (sel[0] <= stamp_ns - w_ns // 8
-                                   and sel[-1] >= stamp_ns + w_ns // 8):
+    status, i0, i1, j0, j1 = _rows_kernel(stamps, stamp_ns, round(window_s * 1e9),
+                                          mode == "centered", max_gap_s * 1e9)
+    if status == 1:
+        raise NotEnoughSamplesError(
+            f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet seen); "
+            "not extrapolating")
+    if status == 2:
         # A lopsided "centered" fit extrapolates (larger bias); say so rather than guess.
         # A gap inside the window is fine: the fit uses the samples there are, and its
         # variances grow as the samples thin out.
@@ -610,7 +681,7 @@ def _window_bounds(stamps: IntArray, stamp_ns: int, window_s: float, mode: str,
             f"centered window at {stamp_ns} ns needs poses at least window_s / 8 on both "
             f"sides of it (start/end of the data, or a gap); wait {window_s / 2:.3f} s or "
             "use mode='causal'")
-    return i0, i1
+    return i0, i1, j0, j1
 
 
 def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
@@ -619,7 +690,7 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
 
     Bodies whose windows hold the same stamps (bodies tracked in the same frames, the
     usual case) and the same options are fitted together (:func:`_fit_windows`), one
-    set of array operations for all; the result is the same as one estimate per body.
+    kernel call for all; the result is the same as one estimate per body.
     The estimators of :func:`joint_estimators` in step (:func:`append_all`) are one such
     group found without looking at the bodies one by one: one set of bounds, and their
     windows views of the joint arrays.
@@ -634,21 +705,17 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
     stamp_ns = int(stamp_ns)
     j = _in_step(estimators)
     if j is not None:
-        kins = _estimate_in_step(estimators, j, stamp_ns)
-        if kins is not None:
-            return kins
+        return _estimate_in_step(estimators, j, stamp_ns)
     out: list[BodyKinematics | NotEnoughSamplesError] = [NotEnoughSamplesError("")] * \
         len(estimators)
-    groups: dict[tuple[bytes, int, int, float, int, str, int, bool],
-                 list[tuple[int, int, int]]] = {}
+    groups: dict[tuple[bytes, int, int, float, int, str, int], list[tuple[int, int, int]]] = {}
     # The bounds are a function of the stamps and the options: an estimator whose history
     # holds the same stamps as the previous one's (bodies tracked in the same frames) takes
     # its bounds (one comparison of bytes instead of the searches).
     prev: tuple[bytes, tuple[float, str, float, int, int],
                 tuple[int, int, int, int] | NotEnoughSamplesError] | None = None
     for k, e in enumerate(estimators):
-        h = e._history
-        stamps = h.stamps
+        stamps = e._history.stamps
         if not len(stamps):
             out[k] = NotEnoughSamplesError("no poses yet")
             continue
@@ -664,42 +731,36 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
             continue
         i0, i1, p0, p1 = bounds
         key = (raw[8 * p0:8 * p1], i0 - p0, i1 - p0, e.window_s, e.degree, e.mode,
-               e.min_samples, _known(h.var, p0, p1) is not None)
+               e.min_samples)
         groups.setdefault(key, []).append((k, p0, p1))
     # (a group's options are its first estimator's: the key holds them)
-    for (raw_pilot, a0, a1, _, _, _, _, known), members in groups.items():
-        t_s = (np.frombuffer(raw_pilot, np.int64) - stamp_ns).astype(float) * 1e-9
+    for (raw_pilot, a0, a1, *_), members in groups.items():
+        t_s = _offsets_s(np.frombuffer(raw_pilot, np.int64), stamp_ns)
         # (np.array of the equal-shaped windows: np.stack's checks cost more)
         Rs = np.array([estimators[k]._R[a:b] for k, a, b in members])
         ts = np.array([estimators[k]._t[a:b] for k, a, b in members])
-        var = np.array([estimators[k]._history.var[a:b] for k, a, b in members]) \
-            if known else None
+        var = np.array([estimators[k]._history.var[a:b] for k, a, b in members])
         group = [estimators[k] for k, _, _ in members]
-        kins = _fitted(group, t_s, Rs, ts, var, (a0, a1), stamp_ns)
-        for (k, _, _), kin in zip(members, kins, strict=True):
+        previous = np.array([e._history.q for e in group])
+        kins = _fitted(group, t_s, Rs, ts, var, (a0, a1), stamp_ns, previous)
+        for (k, _, _), kin, q in zip(members, kins, previous, strict=True):
             out[k] = kin
+            estimators[k]._history.q[:] = q
     return out
 
 
 def _bounds(stamps: IntArray, stamp_ns: int, e: KinematicsEstimator
             ) -> tuple[int, int, int, int] | NotEnoughSamplesError:
-    """``(i0, i1, j0, j1)``: the rows of the window and of its pilot, or why there are none."""
+    """:func:`_rows` of an estimator's options, or why there are none."""
     try:
-        i0, i1 = _window_bounds(stamps, stamp_ns, e.window_s, e.mode, e.max_gap_s)
+        return _rows(stamps, stamp_ns, e.window_s, e.mode, e.max_gap_s)
     except NotEnoughSamplesError as err:
         return err
-    # the pilot's rows (eq. 21b) hold the window's: bodies of one fit share both
-    return (i0, i1, *_pilot_bounds(stamps, stamp_ns, e.window_s, e.mode, i0, i1))
 
 
 def _estimate_in_step(estimators: Sequence[KinematicsEstimator], j: _JointStorage,
-                      stamp_ns: int) -> list[BodyKinematics | NotEnoughSamplesError] | None:
-    """:func:`estimate_many` of the members of ``j`` in step: one fit from views of ``j``.
-
-    Returns:
-        As :func:`estimate_many`; None where the bodies' variances are not all known
-        (the general path then groups them).
-    """
+                      stamp_ns: int) -> list[BodyKinematics | NotEnoughSamplesError]:
+    """:func:`estimate_many` of the members of ``j`` in step: one fit from views of ``j``."""
     e0 = estimators[0]
     h0 = e0._history
     stamps = h0.stamps
@@ -710,17 +771,14 @@ def _estimate_in_step(estimators: Sequence[KinematicsEstimator], j: _JointStorag
         return [bounds] * len(estimators)
     i0, i1, p0, p1 = bounds
     c0, c1 = h0._a + p0, h0._a + p1
-    var = j.var[:, c0:c1]
-    if not math.isfinite(var.sum()):  # (a finite sum: every variance is finite)
-        return None
-    t_s = (stamps[p0:p1] - stamp_ns).astype(float) * 1e-9
-    return _fitted(estimators, t_s, j.R[:, c0:c1], j.t[:, c0:c1], var, (i0 - p0, i1 - p0),
-                   stamp_ns)
+    t_s = _offsets_s(stamps[p0:p1], stamp_ns)
+    return _fitted(estimators, t_s, j.R[:, c0:c1], j.t[:, c0:c1], j.var[:, c0:c1],
+                   (i0 - p0, i1 - p0), stamp_ns, j.q)
 
 
 def _fitted(estimators: Sequence[KinematicsEstimator], t_s: FloatArray, Rs: FloatArray,
-            ts: FloatArray, var: FloatArray | None, span: tuple[int, int], stamp_ns: int
-            ) -> list[BodyKinematics | NotEnoughSamplesError]:
+            ts: FloatArray, var: FloatArray, span: tuple[int, int], stamp_ns: int,
+            previous: FloatArray) -> list[BodyKinematics | NotEnoughSamplesError]:
     """The window fits of bodies on the same stamps (:func:`_fit_windows`) as their results.
 
     Args:
@@ -728,48 +786,25 @@ def _fitted(estimators: Sequence[KinematicsEstimator], t_s: FloatArray, Rs: Floa
         t_s: (N,) the pilot samples' offsets from the query (s).
         Rs: (B, N, 3, 3) orientations.
         ts: (B, N, 3) positions (m).
-        var: (B, N, 6) pose variances, or None.
+        var: (B, N, 6) pose variances (NaN: none given).
         span: the window's rows among the N.
         stamp_ns: the query (ns).
+        previous: (B, 4) the bodies' last quaternions (NaN: none), whose signs the new
+            ones keep; updated in place to the new ones.
 
     Returns:
-        Per body, its BodyKinematics (the estimator's quaternion sign kept), or the error.
+        Per body, its BodyKinematics, or the error.
     """
     e0 = estimators[0]
     try:
-        fits = _fit_windows(t_s, Rs, ts, 0.0, e0.degree, e0.min_samples, span, var)
+        fits = _fit_windows(t_s, Rs, ts, 0.0, e0.degree, e0.min_samples, span, var, previous)
     except NotEnoughSamplesError as err:
         return [err] * len(estimators)
+    previous[:] = fits[2]
     n, mode = span[1] - span[0], e0.mode
-    qs = _continuous_quaternions(fits[1], [e._last_q for e in estimators])
-    out: list[BodyKinematics | NotEnoughSamplesError] = []
     # (the rows of the fit's arrays by iteration: cheaper than indexing each)
-    for e, q, (p, R, v, acc, omega, alpha, var_k, s2) in zip(
-            estimators, qs, zip(*fits, strict=True), strict=True):
-        out.append(BodyKinematics(stamp_ns, p, R, q, v, acc, omega, alpha, n, mode, var_k,
-                                  s2))
-        e._last_q = q
-    return out
-
-
-def _window(items: FloatArray | Sequence[FloatArray], i0: int, i1: int) -> FloatArray:
-    """Stack ``items[i0:i1]``.
-
-    A slice of an array (trajectory), or the estimator's deque read once from its start
-    (islice).
-
-    Args:
-        items: (N, ...) array, or a sequence of N arrays of one shape.
-        i0: first row.
-        i1: one past the last row.
-
-    Returns:
-        (i1 - i0, ...) array.
-    """
-    if isinstance(items, np.ndarray):
-        return items[i0:i1]
-    # islice: indexing a deque element by element costs more
-    return np.array(list(islice(items, i0, i1)))
+    return [BodyKinematics(stamp_ns, p, R, q, v, acc, omega, alpha, n, mode, var_k, s2)
+            for p, R, q, v, acc, omega, alpha, var_k, s2 in zip(*fits, strict=True)]
 
 
 def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts: FloatArray,

@@ -7,20 +7,23 @@ or several bodies on the same stamps (the estimator's docstring in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import NotEnoughSamplesError
-from calib_ros.core.rotation import (
-    _FEW_ROWS,
-    _rotvecs_to_matrices,
-    matrix_to_rotvec,
-    rotvec_to_matrix,
+from calib_ros.core.rotation import matrix_to_quaternion
+from calib_ros.tracking.so3 import (
+    _angular_rates_kernel,
+    _exp_kernel,
+    _log_kernel,
+    _quaternion_kernel,
+    _unwrap_kernel,
 )
-from calib_ros.tracking.so3 import _angular_rates_rows, _unwrap_rotvecs
 
 FloatArray = NDArray[np.float64]
 
@@ -175,17 +178,6 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int
     return None
 
 
-#: Where BodyKinematics.variances (quantity, component) are in a fit's (term, 6) noise
-#: rows: position, rotation, velocity, acceleration, angular velocity, angular
-#: acceleration are terms (value, rate, acceleration) 0, 0, 1, 2, 1, 2 of blocks
-#: (position, rotation) 0, 1, 0, 0, 1, 1; index term x 6 + block x 3 + component.
-_VAR_INDEX = (6 * np.array([0, 0, 1, 2, 1, 2]) + 3 * np.array([0, 1, 0, 0, 1, 1]))[:, None] \
-    + np.arange(3)
-#: A rotation vector none of whose components exceeds this is within 135 degrees
-#: (|phi| <= sqrt(3) max |phi_j|), so not unwrapped (a margin of 1e-9 over rounding).
-_FAR_COMPONENT = 0.75 * np.pi / np.sqrt(3.0) * (1.0 - 1e-9)
-
-
 @dataclass(frozen=True, slots=True, eq=False)
 class _Chain:
     """Every operator of one window fit with its pilot (:func:`_chain`): a function of the stamps.
@@ -240,18 +232,287 @@ def _chain(tau_bytes: bytes, start: int, stop: int, degree: int) -> _Chain:
     return _Chain(plan, G, squares, gain)
 
 
+#: The columns of a body's row of :func:`_fit_windows_kernel`'s output: position (3),
+#: R (9, row-major), quaternion (4), velocity, acceleration, angular velocity and
+#: acceleration (3 each), variances (6, 3) and residual variances (3, 6), row-major.
+_COLUMNS = {"p": slice(0, 3), "R": slice(3, 12), "q": slice(12, 16), "v": slice(16, 19),
+            "a": slice(19, 22), "omega": slice(22, 25), "alpha": slice(25, 28),
+            "var": slice(28, 46), "s2": slice(46, 64)}
+_WIDTH = 64
+#: Where BodyKinematics.variances' rows (position, rotation, velocity, acceleration,
+#: angular velocity, angular acceleration) are in a fit's (term, 6) noise rows: terms
+#: (value, rate, acceleration) and blocks (position, rotation).
+_VAR_TERM = np.array([0, 0, 1, 2, 1, 2])
+_VAR_BLOCK = np.array([0, 1, 0, 0, 1, 1])
+#: Squared angle beyond which a window's rotation vectors are unwrapped (135 degrees).
+_FAR2 = (0.75 * np.pi) ** 2
+#: No sample variances (:func:`_fit_windows_kernel`'s ``var``), no previous quaternion.
+_NO_VARIANCES = np.empty((1, 0, 6))
+_NO_QUATERNION = np.full(4, np.nan)
+
+
+def _ro(ndim: int, layout: str = "A") -> str:
+    """A read-only float64 array type of a numba signature (mutable arrays match it too)."""
+    return f"Array(float64, {ndim}, '{layout}', readonly=True)"
+
+
+@njit(f"void({_ro(3)}, {_ro(2)}, int64, float64[:, ::1])", cache=True, nogil=True)
+def _samples_kernel(Rs: FloatArray, ts: FloatArray, ref: int, Y: FloatArray) -> None:
+    """One body's samples y_i = (position, phi_i), phi_i = log(R_i R_ref^T) (section 7).
+
+    The rotation vectors relative to the reference (the sample nearest the query), made
+    continuous (:func:`~calib_ros.tracking.so3._unwrap_kernel`) where one is beyond 135
+    degrees. Loops on floats, compiled (the window fit's, :func:`_fit_windows_kernel`).
+
+    Args:
+        Rs: (N, 3, 3) orientations (body to world).
+        ts: (N, 3) positions (m).
+        ref: the reference's row.
+        Y: (N, 6) written: the samples.
+    """
+    N = Rs.shape[0]
+    Rr = Rs[ref]
+    phi = np.empty((N, 3))
+    far = False
+    for i in range(N):
+        Ri = Rs[i]
+        # R_i R_ref^T, row-major
+        m0 = Ri[0, 0] * Rr[0, 0] + Ri[0, 1] * Rr[0, 1] + Ri[0, 2] * Rr[0, 2]
+        m1 = Ri[0, 0] * Rr[1, 0] + Ri[0, 1] * Rr[1, 1] + Ri[0, 2] * Rr[1, 2]
+        m2 = Ri[0, 0] * Rr[2, 0] + Ri[0, 1] * Rr[2, 1] + Ri[0, 2] * Rr[2, 2]
+        m3 = Ri[1, 0] * Rr[0, 0] + Ri[1, 1] * Rr[0, 1] + Ri[1, 2] * Rr[0, 2]
+        m4 = Ri[1, 0] * Rr[1, 0] + Ri[1, 1] * Rr[1, 1] + Ri[1, 2] * Rr[1, 2]
+        m5 = Ri[1, 0] * Rr[2, 0] + Ri[1, 1] * Rr[2, 1] + Ri[1, 2] * Rr[2, 2]
+        m6 = Ri[2, 0] * Rr[0, 0] + Ri[2, 1] * Rr[0, 1] + Ri[2, 2] * Rr[0, 2]
+        m7 = Ri[2, 0] * Rr[1, 0] + Ri[2, 1] * Rr[1, 1] + Ri[2, 2] * Rr[1, 2]
+        m8 = Ri[2, 0] * Rr[2, 0] + Ri[2, 1] * Rr[2, 1] + Ri[2, 2] * Rr[2, 2]
+        x, y, z = _log_kernel(m0, m1, m2, m3, m4, m5, m6, m7, m8)
+        phi[i, 0], phi[i, 1], phi[i, 2] = x, y, z
+        far = far or x * x + y * y + z * z > _FAR2
+    if far:  # rare: > 135 deg from the reference
+        _unwrap_kernel(phi, ref, N - 1)
+        _unwrap_kernel(phi, ref, 0)
+    for i in range(N):
+        for j in range(3):
+            Y[i, j] = ts[i, j]
+            Y[i, 3 + j] = phi[i, j]
+
+
+@njit(f"boolean({_ro(2)}, {_ro(2)}, {_ro(1)}, float64[::1])", cache=True, nogil=True)
+def _pose_kernel(Rr: FloatArray, Z: FloatArray, previous_q: FloatArray,
+                 out: FloatArray) -> bool:
+    """Position, orientation, quaternion, rates of one body from its fit (section 7).
+
+    R = exp(phi0^) R_ref, its unit quaternion of the sign nearest the previous one (w >= 0
+    without), omega = J_l(phi0) phi0_dot and alpha = J_l phi0_ddot + J_l' phi0_dot; on
+    floats, compiled (:func:`_fit_windows_kernel`'s).
+
+    Args:
+        Rr: (3, 3) the reference rotation R_ref.
+        Z: (3, 6) value, rate and acceleration of (position, rotation vector).
+        previous_q: (4,) the previous quaternion (NaN: none).
+        out: (64,) the body's row of :data:`_COLUMNS`, written but for the variances.
+
+    Returns:
+        Whether R is orthonormal to 1e-13 (else its quaternion is Markley's normalized
+        candidate, not scipy's of the orthogonalized matrix).
+    """
+    for k in range(3):
+        out[k] = Z[0, k]
+        out[16 + k] = Z[1, k]
+        out[19 + k] = Z[2, k]
+    rates = _angular_rates_kernel(Z[0, 3], Z[0, 4], Z[0, 5], Z[1, 3], Z[1, 4], Z[1, 5],
+                                  Z[2, 3], Z[2, 4], Z[2, 5])
+    for k in range(6):
+        out[22 + k] = rates[k]
+    e = _exp_kernel(Z[0, 3], Z[0, 4], Z[0, 5])
+    for j in range(3):
+        for k in range(3):
+            out[3 + 3 * j + k] = (e[3 * j] * Rr[0, k] + e[3 * j + 1] * Rr[1, k]
+                                  + e[3 * j + 2] * Rr[2, k])
+    R = out[3:12]
+    qx, qy, qz, qw = _quaternion_kernel(R[0], R[1], R[2], R[3], R[4], R[5], R[6], R[7], R[8])
+    p = previous_q
+    if qx * p[0] + qy * p[1] + qz * p[2] + qw * p[3] < 0:  # (NaN: no previous, w >= 0)
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    out[12], out[13], out[14], out[15] = qx, qy, qz, qw
+    orthonormal = True
+    for j in range(3):  # the rows' Gram matrix against the identity
+        for k in range(j, 3):
+            g = R[3 * j] * R[3 * k] + R[3 * j + 1] * R[3 * k + 1] + R[3 * j + 2] * R[3 * k + 2]
+            orthonormal = orthonormal and not abs(g - (1.0 if j == k else 0.0)) > 1e-13
+    return orthonormal
+
+
+@njit(f"void({_ro(2)}, int64, int64, int64, {_ro(2, 'C')}, {_ro(2, 'C')}, float64[:, ::1], "
+      "float64[::1], float64[:, ::1])", cache=True, nogil=True)
+def _linear_kernel(Y: FloatArray, start: int, stop: int, p: int, ops: FloatArray,
+                   G: FloatArray, Z: FloatArray, s2: FloatArray, bias: FloatArray) -> None:
+    """The linear part of one body's window fit (METHODS.md eqs. 21, 21b).
+
+    Value, rate and acceleration of the window's rows through the plan's operators (the
+    acceleration the kernel-weighted fit's, eq. 21), the residual variance s^2 (RSS /
+    (n - p), NaN where n = p) and the truncation biases b = G y. Loops on floats,
+    compiled (:func:`_fit_windows_kernel`'s); each sum in the order of its samples, the
+    columns inner.
+
+    Args:
+        Y: (N, 6) the samples (position, rotation vector).
+        start: the window's first row among the N.
+        stop: one past its last row.
+        p: degree + 1.
+        ops: the plan's operators (:class:`_Plan`).
+        G: (2, N) the truncation-bias operators (:func:`_bias_operator`).
+        Z: (3, 6) written: value, rate, acceleration.
+        s2: (6,) written: the residual variances.
+        bias: (2, 6) written: the rate's and the acceleration's bias estimates.
+    """
+    n = stop - start
+    Z[:] = 0.0
+    for r in range(n):
+        for t in range(3):
+            w = ops[t, r]
+            for j in range(6):
+                Z[t, j] += w * Y[start + r, j]
+    if n > p:
+        s2[:] = 0.0
+        e = np.empty(6)
+        for r in range(n):
+            e[:] = 0.0
+            for c in range(n):
+                w = ops[3 + r, c]
+                for j in range(6):
+                    e[j] += w * Y[start + c, j]
+            for j in range(6):
+                s2[j] += e[j] * e[j]
+        for j in range(6):
+            s2[j] /= n - p
+    else:
+        s2[:] = np.nan
+    bias[:] = 0.0
+    for i in range(Y.shape[0]):
+        for t in range(2):
+            w = G[t, i]
+            for j in range(6):
+                bias[t, j] += w * Y[i, j]
+
+
+@njit(f"void({_ro(2)}, {_ro(2, 'C')}, {_ro(1, 'C')}, {_ro(1)}, {_ro(2)}, float64[::1])",
+      cache=True, nogil=True)
+def _variances_kernel(var: FloatArray, squares: FloatArray, gain: FloatArray,
+                      s2: FloatArray, bias: FloatArray, out: FloatArray) -> None:
+    """One body's variances of its window fit (METHODS.md eqs. 21b, 21c).
+
+    The noise of value, rate, acceleration and of the bias estimates: sum_i P_i^2 v_i from
+    the poses' variances where they are all finite, else s^2 sum_i P_i^2 (eq. 21c); the
+    squared bias estimates, at least their own noise (NaN kept), added to the rates' and
+    accelerations' (eq. 21b). Loops on floats, compiled (:func:`_fit_windows_kernel`'s).
+
+    Args:
+        var: (N, 6) the poses' variances (NaN: none), or an empty array (none given).
+        squares: (5, N) :attr:`_Chain.squares`.
+        gain: (5,) :attr:`_Chain.gain`.
+        s2: (6,) the residual variances.
+        bias: (2, 6) the rate's and the acceleration's bias estimates.
+        out: (64,) the body's row of :data:`_COLUMNS`: its variances and residual
+            variances written.
+    """
+    N = squares.shape[1]
+    known = var.shape[0] == N
+    for i in range(var.shape[0]):
+        for j in range(6):
+            known = known and math.isfinite(var[i, j])
+    noise = np.empty((5, 6))
+    if known:  # eq. 21c: the poses' own variances through the operators
+        noise[:] = 0.0
+        for i in range(N):
+            for q in range(5):
+                w = squares[q, i]
+                for j in range(6):
+                    noise[q, j] += w * var[i, j]
+    else:  # or the residual variance for each
+        for q in range(5):
+            for j in range(6):
+                noise[q, j] = s2[j] * gain[q]
+    for j in range(6):
+        out[46 + j] = s2[j]
+        # eq. 21b: the squared bias estimate, at least its own variance (NaN kept)
+        for t in range(2):
+            b2, floor = bias[t, j] * bias[t, j], noise[3 + t, j]
+            b2 = np.nan if math.isnan(b2) or math.isnan(floor) else max(b2, floor)
+            out[52 + 6 * t + j] = b2
+            noise[1 + t, j] += b2
+    for qq in range(6):  # BodyKinematics.variances' rows
+        for c in range(3):
+            out[28 + 3 * qq + c] = noise[_VAR_TERM[qq], 3 * _VAR_BLOCK[qq] + c]
+
+
+@njit(f"int64({_ro(4)}, {_ro(3)}, {_ro(3)}, int64, int64, int64, int64, {_ro(2, 'C')}, "
+      f"{_ro(2, 'C')}, {_ro(2, 'C')}, {_ro(1, 'C')}, {_ro(2)}, float64[:, ::1])",
+      cache=True, nogil=True)
+def _fit_windows_kernel(Rs: FloatArray, ts: FloatArray, var: FloatArray, start: int,
+                        stop: int, ref: int, p: int, ops: FloatArray, G: FloatArray,
+                        squares: FloatArray, gain: FloatArray, previous: FloatArray,
+                        out: FloatArray) -> int:
+    """The window fits of B bodies on the same stamps (METHODS.md eqs. 21, 21b, 21c).
+
+    Per body: the samples y_i = (position, phi_i) (:func:`_samples_kernel`), the fit's
+    linear part (:func:`_linear_kernel`), its variances (:func:`_variances_kernel`), its
+    pose, quaternion and angular rates (:func:`_pose_kernel`). Hand-written loops,
+    compiled: numpy's per-call cost on a frame's few rows (some forty calls on arrays of a
+    few bodies and a dozen samples) exceeded the arithmetic many times.
+
+    Args:
+        Rs: (B, N, 3, 3) orientations of the pilot samples (body to world).
+        ts: (B, N, 3) positions (m).
+        var: (B, N, 6) the poses' variances (position m^2, rotation rad^2; NaN: none),
+            or :data:`_NO_VARIANCES` (none given).
+        start: the window's first row among the N.
+        stop: one past its last row.
+        ref: the row of the reference rotation (the sample nearest the query).
+        p: degree + 1.
+        ops: the plan's operators (:class:`_Plan`): value, rate, acceleration rows and
+            (n > p) the residual maker, over the window's rows.
+        G: (2, N) the truncation-bias operators (:func:`_bias_operator`).
+        squares: (5, N) :attr:`_Chain.squares`.
+        gain: (5,) :attr:`_Chain.gain`.
+        previous: (B, 4) each body's previous quaternion (NaN: none).
+        out: (B, 64) written: the results in the columns of :data:`_COLUMNS`.
+
+    Returns:
+        The number of fitted rotations not orthonormal to 1e-13 (their quaternions are
+        then Markley's normalized candidate, not scipy's of the orthogonalized matrix).
+    """
+    B, N = Rs.shape[0], Rs.shape[1]
+    Y = np.empty((N, 6))
+    Z = np.empty((3, 6))  # value, rate, acceleration
+    s2 = np.empty(6)
+    bias = np.empty((2, 6))
+    odd = 0
+    for b in range(B):
+        _samples_kernel(Rs[b], ts[b], ref, Y)
+        _linear_kernel(Y, start, stop, p, ops, G, Z, s2, bias)
+        _variances_kernel(var[b] if var.shape[0] == B else var[0], squares, gain, s2, bias,
+                          out[b])
+        odd += 0 if _pose_kernel(Rs[b, ref], Z, previous[b], out[b]) else 1
+    return odd
+
+
 def _fit_window(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
                 degree: int, min_samples: int, span: tuple[int, int] | None = None,
-                sample_var: FloatArray | None = None) -> tuple[FloatArray, ...]:
+                sample_var: FloatArray | None = None, previous: FloatArray | None = None
+                ) -> tuple[FloatArray, ...]:
     """Local polynomial fit of one window: :func:`_fit_windows` for one body."""
     out = _fit_windows(t_s, Rs[None], ts[None], t_query_s, degree, min_samples, span,
-                       None if sample_var is None else sample_var[None])
+                       None if sample_var is None else sample_var[None],
+                       None if previous is None else previous[None])
     return tuple(o[0] for o in out)
 
 
 def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: float,
                  degree: int, min_samples: int, span: tuple[int, int] | None = None,
-                 sample_var: FloatArray | None = None) -> tuple[FloatArray, ...]:
+                 sample_var: FloatArray | None = None, previous: FloatArray | None = None
+                 ) -> tuple[FloatArray, ...]:
     """Local polynomial fits of B bodies' windows on the same stamps, at once.
 
     Args:
@@ -265,15 +526,18 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         span: the window's rows ``(start, stop)`` among the N samples (default all: the
             pilot is the window itself).
         sample_var: (B, N, 6) variances of each sample's position (m^2) and rotation
-            (rad^2, about the world axes), the diagonals of the poses' covariances; None:
-            the window's residual variance stands for every sample's (METHODS.md eq. 21c).
+            (rad^2, about the world axes), the diagonals of the poses' covariances; None,
+            or a body with one not finite: the window's residual variance stands for
+            every sample's (METHODS.md eq. 21c).
+        previous: (B, 4) each body's previous quaternion (x, y, z, w; a row of NaN: none),
+            whose sign the fitted one keeps; None: w >= 0.
 
     Returns:
-        (B, ...) arrays: position (3), R (3, 3), v, a, omega, alpha (3), variances (6, 3)
-        and residual variances (3, 6), as :attr:`BodyKinematics.variances` and
-        :attr:`BodyKinematics.residual_variances`. The variances' rotation rows take
-        J_l(phi0) ~ I (phi0 is the offset from the sample nearest the query: one frame's
-        rotation at most), so rates of phi stand for omega and alpha in their uncertainty.
+        (B, ...) arrays: position (3), R (3, 3), quaternion (4), v, a, omega, alpha (3),
+        variances (6, 3) and residual variances (3, 6), as :class:`BodyKinematics`' fields
+        (views of one array). The variances' rotation rows take J_l(phi0) ~ I (phi0 is the
+        offset from the sample nearest the query: one frame's rotation at most), so rates
+        of phi stand for omega and alpha in their uncertainty.
 
     Raises:
         NotEnoughSamplesError: too few samples, or stamps that do not determine the fit.
@@ -284,7 +548,6 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
         raise NotEnoughSamplesError(
             f"{n} poses in the window, {min_samples} needed for a degree-{degree} fit; "
             "widen window_s, lower the degree, or wait for more frames")
-    p = degree + 1
     tau_all = np.ascontiguousarray(t_s - t_query_s if t_query_s else t_s, dtype=np.float64)
     chain = _chain(tau_all.tobytes(), start, stop, degree)
     plan = chain.plan
@@ -300,53 +563,19 @@ def _fit_windows(t_s: FloatArray, Rs: FloatArray, ts: FloatArray, t_query_s: flo
             f"{len(t_s)} poses around the window, {degree + 4} needed to bound a "
             f"degree-{degree} fit's truncation bias (eq. 21b); wait for more frames or "
             "widen window_s")
-    G = chain.G
-    B, N = len(Rs), len(t_s)
-    ref = start + plan.ref
-    R_ref = Rs[:, ref]  # (B, 3, 3)
-    # R_i R_ref^T: one (3N, 3) @ (3, 3) product per body (not N products of 3 x 3)
-    phi = matrix_to_rotvec((Rs.reshape(B, 3 * N, 3) @ R_ref.transpose(0, 2, 1)
-                            ).reshape(-1, 3, 3)).reshape(B, N, 3)
-    # (|phi| <= sqrt(3) max |phi_j|: the exact test only where that bound exceeds 135 deg)
-    if float(np.abs(phi).max()) > _FAR_COMPONENT:
-        far = np.einsum("bij,bij->bi", phi, phi).max(axis=1) > (0.75 * np.pi) ** 2
-        for k in np.flatnonzero(far):  # rare: > 135 deg from the reference
-            phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, N))
-            phi[k] = _unwrap_rotvecs(phi[k], np.arange(ref, -1, -1))
-    Y_all = np.concatenate([ts, phi], axis=2)  # (B, N, 6)
-    # value, rate, acceleration (the kernel-weighted fit, METHODS.md eq. 21) and the
-    # residuals: one product (_Plan.ops; the pilot's columns apart: zeros there would
-    # change the sums' rounding)
-    Z = plan.ops @ Y_all[:, start:stop]  # (B, k, 6)
-    value, rate, accel = Z[:, 0], Z[:, 1], Z[:, 2]
-    # the rotation vector's value, rate and acceleration as floats once: the exp map
-    # (rotvec_to_matrix's few rows) and the angular rates of the bodies, written out
-    rot = Z[:, :3, 3:].tolist()  # (B, 3, 3)
-    exp = _rotvecs_to_matrices([r[0] for r in rot]) if B <= _FEW_ROWS else None
-    R = (rotvec_to_matrix(value[:, 3:]) if exp is None else
-         np.array(exp).reshape(B, 3, 3)) @ R_ref
-    omega, alpha = _angular_rates_rows(rot)
-    # s2 (residual variance) and the rate's and acceleration's squared truncation biases,
-    # each (B, 6)
-    s2_b2_c2 = np.empty((B, 3, 6))
-    if n > p:
-        res = Z[:, 3:]
-        s2_b2_c2[:, 0] = np.einsum("bij,bij->bj", res, res) / (n - p)
-    else:
-        s2_b2_c2[:, 0] = np.nan
-    # (eq. 21b: the terms the fit neglects, from the pilot; the residual variance does
-    # not show them)
-    bias2 = np.square(G @ Y_all, out=s2_b2_c2[:, 1:])
-    # noise variances of value, rate, acceleration and of the bias estimates (B, 5, 6),
-    # eq. 21c: the poses' own variances through the linear operators, or every sample's
-    # variance the window's s2
-    # (einsum's sums, as before: a matmul would change the rounding)
-    noise = s2_b2_c2[:, :1] * chain.gain[:, None] if sample_var is None else \
-        np.einsum("ki,bij->bkj", chain.squares, sample_var)
-    # the bias term: the squared estimate, at least the estimate's own variance (a bias
-    # not above its estimate's noise is known only to that size; eq. 21b)
-    np.maximum(bias2, noise[:, 3:], out=bias2)
-    noise[:, 1:3] += bias2
-    # in BodyKinematics' rows (quantity, component): one gather of (B, term, block x 3)
-    var = noise.reshape(B, 30)[:, _VAR_INDEX]
-    return value[:, :3], R, rate[:, :3], accel[:, :3], omega, alpha, var, s2_b2_c2
+    B = len(Rs)
+    if previous is None:
+        previous = np.broadcast_to(_NO_QUATERNION, (B, 4))
+    out = np.empty((B, _WIDTH))
+    odd = _fit_windows_kernel(Rs, ts, _NO_VARIANCES if sample_var is None else sample_var,
+                              start, stop, start + plan.ref, degree + 1, plan.ops, chain.G,
+                              chain.squares, chain.gain, previous, out)
+    c = _COLUMNS
+    R, q = out[:, c["R"]].reshape(B, 3, 3), out[:, c["q"]]
+    if odd:  # a rotation not orthonormal to 1e-13 (the poses' own): scipy's quaternion
+        for k in range(B):
+            near = previous[k] if np.isfinite(previous[k]).all() else None
+            q[k] = matrix_to_quaternion(R[k], near=near)
+    return (out[:, c["p"]], R, q, out[:, c["v"]], out[:, c["a"]], out[:, c["omega"]],
+            out[:, c["alpha"]], out[:, c["var"]].reshape(B, 6, 3),
+            out[:, c["s2"]].reshape(B, 3, 6))

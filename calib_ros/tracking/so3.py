@@ -1,39 +1,57 @@
 """SO(3) helpers of the kinematics (METHODS.md section 7).
 
 The left Jacobian's rate, angular rates from rotation-vector derivatives, continuous
-quaternions (the exp and log maps and quaternions themselves are
-:mod:`calib_ros.core.rotation`'s).
+rotation vectors and quaternions, and the exp and log maps and quaternions of one matrix
+as compiled kernels for the window fit's (:mod:`calib_ros.tracking.local_poly`; the array
+versions are :mod:`calib_ros.core.rotation`'s).
 
 J_l(phi) = I + a(theta) phi^ + b(theta) phi^2, a = (1 - cos theta) / theta^2,
 b = (theta - sin theta) / theta^3 (hand-written: scipy has no SO(3) Jacobians);
 omega = J_l(phi) phi_dot and alpha = J_l(phi) phi_ddot + (d/dt J_l(phi)) phi_dot (world
 frame, R_dot R^T = omega^).
+
+The kernels are hand-written loops on floats, compiled by numba: they serve the window fit,
+where numpy's per-call cost on a frame's few rows exceeds the arithmetic many times.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import (
-    _quaternion_floats,
     left_jacobian,
-    left_jacobian_coefficients,
-    matrix_to_quaternion,
     quaternion_to_matrix,
     skew,
 )
 
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
+
+#: Signatures of the kernels on floats: 3 and 9 floats (a vector, a row-major matrix).
+_F3 = ", ".join(["float64"] * 3)
+_F9 = ", ".join(["float64"] * 9)
 
 
-def _jl_rate_coefficients(theta2: float) -> tuple[float, float, float, float]:
+@njit("UniTuple(float64, 2)(float64)", cache=True, nogil=True)
+def _jl_coefficients_kernel(theta2: float) -> tuple[float, float]:
+    """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6).
+
+    :func:`calib_ros.core.rotation.left_jacobian_coefficients` compiled, for the angular
+    rates kernel (a compiled kernel cannot call the Python one).
+    """
+    if theta2 < 1e-6:  # series (truncation < 1e-13 relative)
+        return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
+                1.0 / 6.0 - theta2 / 120.0 + theta2**2 / 5040.0)
+    theta = math.sqrt(theta2)
+    return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+
+
+@njit("UniTuple(float64, 4)(float64)", cache=True, nogil=True)
+def _jl_rate_coefficients_kernel(theta2: float) -> tuple[float, float, float, float]:
     """a, b, a'/theta, b'/theta of :func:`left_jacobian_rate` (series below theta^2 = 1e-4)."""
     if theta2 < 1e-4:  # series: the closed forms cancel catastrophically near 0
         return (0.5 - theta2 / 24.0 + theta2**2 / 720.0,
@@ -62,73 +80,145 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
     Returns:
         (3, 3) dJ_l/dt (1/s).
     """
-    a, b, da, db = _jl_rate_coefficients(float(phi @ phi))
+    a, b, da, db = _jl_rate_coefficients_kernel(float(phi @ phi))
     P = skew(phi)
     Pd = skew(phi_dot)
     pd = float(phi @ phi_dot)
     return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
 
 
-def _angular_rates_rows(rows: Iterable[Sequence[Sequence[float]]]
-                        ) -> tuple[FloatArray, FloatArray]:
-    """Angular rates of rows: omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot.
+@njit(f"UniTuple(float64, 6)({_F9})", cache=True, nogil=True)
+def _angular_rates_kernel(x: float, y: float, z: float, u0: float, u1: float, u2: float,
+                          w0: float, w1: float, w2: float) -> tuple[float, ...]:
+    """Angular rates omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot (world).
 
     The coefficients of :func:`left_jacobian` (a, b: series below theta^2 = 1e-6) and of
     :func:`left_jacobian_rate` (b, a'/theta, b'/theta: series below 1e-4), applied as cross
-    products (phi^ v = phi x v). On Python floats, row by row: the rows are the tracker's
-    bodies (a few), where some twenty numpy calls on (n, 3) arrays cost three times the
-    arithmetic written out.
+    products (phi^ v = phi x v): hand-written on floats (the window fit's bodies, a few a
+    frame, where numpy's per-call cost on (n, 3) arrays exceeds the arithmetic).
 
     Args:
-        rows: per row, its phi (rad), phi_dot (rad/s) and phi_ddot (rad/s^2), 3 floats
-            each.
+        x: phi's first component (rad).
+        y: phi's second component (rad).
+        z: phi's third component (rad).
+        u0: phi_dot's first component (rad/s).
+        u1: phi_dot's second component (rad/s).
+        u2: phi_dot's third component (rad/s).
+        w0: phi_ddot's first component (rad/s^2).
+        w1: phi_ddot's second component (rad/s^2).
+        w2: phi_ddot's third component (rad/s^2).
 
     Returns:
-        ``(omega, alpha)``: (n, 3) angular velocities (rad/s) and accelerations
-        (rad/s^2), world frame.
+        omega (rad/s) then alpha (rad/s^2), 3 floats each.
     """
-    out: list[float] = []  # omega's rows, then alpha's (one array of a flat list)
-    alpha: list[float] = []
-    for (x, y, z), (u0, u1, u2), (w0, w1, w2) in rows:
-        t2 = x * x + y * y + z * z
-        a, b = left_jacobian_coefficients(t2)
-        _, rb, da, db = _jl_rate_coefficients(t2)
-        # c = phi x phi_dot, e = phi x c, f = phi x phi_ddot, g = phi x f
-        c0, c1, c2 = y * u2 - z * u1, z * u0 - x * u2, x * u1 - y * u0
-        e0, e1, e2 = y * c2 - z * c1, z * c0 - x * c2, x * c1 - y * c0
-        f0, f1, f2 = y * w2 - z * w1, z * w0 - x * w2, x * w1 - y * w0
-        g0, g1, g2 = y * f2 - z * f1, z * f0 - x * f2, x * f1 - y * f0
-        # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
-        #   + b phi_dot x (phi x v), v = phi_dot, pd = phi . phi_dot: the terms a phi_dot x v
-        #   and b phi x (phi_dot x v) of left_jacobian_rate vanish for v = phi_dot.
-        pd = x * u0 + y * u1 + z * u2
-        ka, kb = da * pd, db * pd
-        h0, h1, h2 = u1 * c2 - u2 * c1, u2 * c0 - u0 * c2, u0 * c1 - u1 * c0  # phi_dot x c
-        out += (u0 + a * c0 + b * e0, u1 + a * c1 + b * e1, u2 + a * c2 + b * e2)
-        alpha += (w0 + a * f0 + b * g0 + ka * c0 + kb * e0 + rb * h0,
-                  w1 + a * f1 + b * g1 + ka * c1 + kb * e1 + rb * h1,
-                  w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2)
-    both = np.array(out + alpha).reshape(2, -1, 3)
-    return both[0], both[1]
+    t2 = x * x + y * y + z * z
+    a, b = _jl_coefficients_kernel(t2)
+    _, rb, da, db = _jl_rate_coefficients_kernel(t2)
+    # c = phi x phi_dot, e = phi x c, f = phi x phi_ddot, g = phi x f
+    c0, c1, c2 = y * u2 - z * u1, z * u0 - x * u2, x * u1 - y * u0
+    e0, e1, e2 = y * c2 - z * c1, z * c0 - x * c2, x * c1 - y * c0
+    f0, f1, f2 = y * w2 - z * w1, z * w0 - x * w2, x * w1 - y * w0
+    g0, g1, g2 = y * f2 - z * f1, z * f0 - x * f2, x * f1 - y * f0
+    # (d/dt J_l) phi_dot = (a'/theta) pd phi x v + (b'/theta) pd phi x (phi x v)
+    #   + b phi_dot x (phi x v), v = phi_dot, pd = phi . phi_dot: the terms a phi_dot x v
+    #   and b phi x (phi_dot x v) of left_jacobian_rate vanish for v = phi_dot.
+    pd = x * u0 + y * u1 + z * u2
+    ka, kb = da * pd, db * pd
+    h0, h1, h2 = u1 * c2 - u2 * c1, u2 * c0 - u0 * c2, u0 * c1 - u1 * c0  # phi_dot x c
+    return (u0 + a * c0 + b * e0, u1 + a * c1 + b * e1, u2 + a * c2 + b * e2,
+            w0 + a * f0 + b * g0 + ka * c0 + kb * e0 + rb * h0,
+            w1 + a * f1 + b * g1 + ka * c1 + kb * e1 + rb * h1,
+            w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2)
 
 
-def _unwrap_rotvecs(phi: FloatArray, order: IntArray) -> FloatArray:
-    """Make rotation vectors continuous (add 2 pi k along the axis) visiting ``order``.
+@njit(f"UniTuple(float64, 9)({_F3})", cache=True, nogil=True)
+def _exp_kernel(x: float, y: float, z: float) -> tuple[float, ...]:
+    """The rotation matrix exp(phi^) of a rotation vector, row-major (METHODS.md section 7).
+
+    :func:`calib_ros.core.rotation.rotvec_to_matrix`'s formula (Rodrigues, its series below
+    theta = 1e-4) on floats, for the window fit's kernel.
+    """
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
+    if theta < 1e-4:
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        a = math.sin(theta) / theta
+        half = math.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    c = math.cos(theta)
+    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
+    return (bx * x + c, bx * y - az, bx * z + ay,
+            by * x + az, by * y + c, by * z - ax,
+            bz * x - ay, bz * y + ax, bz * z + c)
+
+
+@njit(f"UniTuple(float64, 4)({_F9})", cache=True, nogil=True)
+def _quaternion_kernel(m00: float, m01: float, m02: float, m10: float, m11: float,
+                       m12: float, m20: float, m21: float, m22: float) -> tuple[float, ...]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given row-major.
+
+    Markley's algorithm (the largest of the diagonal and the trace picks the formula), as
+    :func:`calib_ros.core.rotation.matrix_to_quaternion` on an orthonormal matrix; a matrix
+    that is not orthonormal gives its normalized candidate.
+    """
+    tr = m00 + m11 + m22
+    if m00 >= m11 and m00 >= m22 and m00 >= tr:  # (the first largest, as argmax)
+        q0, q1, q2, q3 = 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12
+    elif m11 >= m22 and m11 >= tr:
+        q0, q1, q2, q3 = m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20
+    elif m22 >= tr:
+        q0, q1, q2, q3 = m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01
+    else:
+        q0, q1, q2, q3 = m21 - m12, m02 - m20, m10 - m01, 1.0 + tr
+    norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    if q3 < 0:
+        norm = -norm
+    return q0 / norm, q1 / norm, q2 / norm, q3 / norm
+
+
+@njit(f"UniTuple(float64, 3)({_F9})", cache=True, nogil=True)
+def _log_kernel(f00: float, f01: float, f02: float, f10: float, f11: float, f12: float,
+                f20: float, f21: float, f22: float) -> tuple[float, float, float]:
+    """The rotation vector (SO(3) log, |phi| <= pi) of a rotation matrix given row-major.
+
+    :func:`calib_ros.core.rotation.matrix_to_rotvec`'s method on floats: the closed form
+    theta / (2 sin theta) vex(R - R^T) (its series below theta = 1e-4), beyond 2.5 rad
+    through the unit quaternion, 2 atan2(|v|, w) v / |v|.
+    """
+    theta = math.acos(min(max(0.5 * (f00 + f11 + f22 - 1.0), -1.0), 1.0))
+    if theta > 2.5:
+        x, y, z, w = _quaternion_kernel(f00, f01, f02, f10, f11, f12, f20, f21, f22)
+        s = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 * math.atan2(s, w) / s
+        return x * k, y * k, z * k
+    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
+    return (f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k
+
+
+@njit("void(float64[:, ::1], int64, int64)", cache=True, nogil=True)
+def _unwrap_kernel(phi: FloatArray, first: int, last: int) -> None:
+    """Make rotation vectors continuous (add 2 pi k along the axis) from row first to last.
 
     The log map returns angles in [0, pi]; a body turning through 180 degrees relative to
-    the reference would jump from +pi to -pi. Each rotation vector is replaced by the
-    equivalent one (phi (1 + 2 pi k / |phi|)) nearest its predecessor.
+    the reference would jump from +pi to -pi. Each rotation vector of rows first + 1 ..
+    last (inclusive, either direction) is replaced, in place, by the equivalent one
+    (phi (1 + 2 pi k / |phi|), k = -1, 0, 1) nearest its predecessor. A loop on floats:
+    a window's rows, rare (beyond 135 degrees from the reference).
     """
-    out = phi.copy()
-    prev = out[order[0]]
-    for i in order[1:]:
-        theta = np.linalg.norm(out[i])
+    step = 1 if last >= first else -1
+    for i in range(first + step, last + step, step):
+        x, y, z = phi[i, 0], phi[i, 1], phi[i, 2]
+        theta = math.sqrt(x * x + y * y + z * z)
         if theta > 1e-12:
-            axis = out[i] / theta
-            cands = [axis * (theta + 2.0 * np.pi * k) for k in (-1, 0, 1)]
-            out[i] = min(cands, key=lambda c: float(np.sum((c - prev) ** 2)))
-        prev = out[i]
-    return out
+            best, pick = np.inf, 0.0
+            for k in (-1.0, 0.0, 1.0):  # (the first nearest, as min)
+                s = (theta + 2.0 * np.pi * k) / theta
+                d = ((x * s - phi[i - step, 0]) ** 2 + (y * s - phi[i - step, 1]) ** 2
+                     + (z * s - phi[i - step, 2]) ** 2)
+                if d < best:
+                    best, pick = d, s
+            phi[i, 0], phi[i, 1], phi[i, 2] = x * pick, y * pick, z * pick
 
 
 def _det3(a: FloatArray) -> float:
@@ -151,24 +241,6 @@ def _as_matrix(R_or_q: FloatArray) -> FloatArray:
                              f"w) quaternion, got det {np.linalg.det(a):.6g}")
         return a
     raise InputError(f"orientation must be (3, 3) or a (4,) quaternion, got shape {a.shape}")
-
-
-def _continuous_quaternion(R: FloatArray, previous: FloatArray | None) -> FloatArray:
-    """R's unit quaternion (x, y, z, w) of the sign nearest ``previous`` (w >= 0 without)."""
-    return matrix_to_quaternion(R, near=previous)
-
-
-def _continuous_quaternions(R: FloatArray, previous: list[FloatArray | None]
-                            ) -> list[FloatArray]:
-    """:func:`_continuous_quaternion` of each of (B, 3, 3) rotations, its own ``previous``.
-
-    (The stack read once as floats, then matrix_to_quaternion's arithmetic per matrix:
-    :func:`~calib_ros.core.rotation._quaternion_floats`.)
-    """
-    flat: list[float] = []
-    for m, p in zip(R.tolist(), previous, strict=True):
-        flat += _quaternion_floats(m, None if p is None else p.tolist())
-    return list(np.array(flat).reshape(-1, 4))  # (one array: its rows)
 
 
 __all__ = ["left_jacobian", "left_jacobian_rate"]

@@ -101,14 +101,13 @@ class KinematicsStage:
         """Append body ``k``'s tracked pose to its history, alone."""
         # (a tracked result's pose: a rotation and a finite position, from a fit)
         R, t = r.pose()
-        # the pose's variances: the derivatives' noise (METHODS.md eq. 21c)
-        var = None if r.covariance is None else np.diagonal(r.covariance).copy()
+        # (the covariance's diagonal: the derivatives' noise, METHODS.md eq. 21c)
         est = self._estimators[k]
         try:
-            est._append(stamp_ns, R, t, var)
+            est._append(stamp_ns, R, t, r.covariance)
         except InputError:
             est.clear()  # time went backwards (bag loop, clock reset): start over
-            est._append(stamp_ns, R, t, var)
+            est._append(stamp_ns, R, t, r.covariance)
 
     def _query_stamp(self, stamp_ns: int) -> int | None:
         """Time of this frame's kinematics, an image time.

@@ -18,7 +18,7 @@ from calib_ros.tracking.kinematics import (
     left_jacobian_rate,
 )
 from calib_ros.tracking.local_poly import _fit_window
-from calib_ros.tracking.so3 import _angular_rates_rows
+from calib_ros.tracking.so3 import _angular_rates_kernel
 
 AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
 R0 = rotvec_to_matrix([0.3, -0.2, 0.5])
@@ -83,7 +83,7 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
     give the reference forms' results to rounding."""
     rng = np.random.default_rng(5)
     # omega, alpha as cross products vs the left Jacobian and its rate, on both sides of
-    # both series thresholds (theta^2 = 1e-6 and 1e-4), one row at a time and in batches
+    # both series thresholds (theta^2 = 1e-6 and 1e-4), the compiled kernel row by row
     # mixing the thresholds
     def reference(phi: np.ndarray, phid: np.ndarray, phidd: np.ndarray) -> tuple:
         Jl = left_jacobian(phi)
@@ -94,14 +94,11 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
         phi = rng.normal(size=3)
         rows.append(phi * np.sqrt(theta2) / max(np.linalg.norm(phi), 1e-300))
     phis, phids, phidds = np.array(rows), rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
-    omegas, alphas = _angular_rates_rows(zip(phis.tolist(), phids.tolist(), phidds.tolist(),
-                                             strict=True))
     for i in range(8):
         omega, alpha = reference(phis[i], phids[i], phidds[i])
-        one = _angular_rates_rows([(phis[i].tolist(), phids[i].tolist(), phidds[i].tolist())])
-        for got in ((omegas[i], alphas[i]), (one[0][0], one[1][0])):
-            assert np.allclose(got[0], omega, rtol=0, atol=1e-14)
-            assert np.allclose(got[1], alpha, rtol=0, atol=1e-14)
+        got = np.array(_angular_rates_kernel(*phis[i], *phids[i], *phidds[i]))
+        assert np.allclose(got[:3], omega, rtol=0, atol=1e-14)
+        assert np.allclose(got[3:], alpha, rtol=0, atol=1e-14)
     for sc in (1e-9, 1e-5, 0.1, 3.0):  # the exp map with every row on one side of 1e-4
         vecs = rng.normal(size=(5, 3)) * sc
         assert np.allclose(rotvec_to_matrix(vecs), Rotation.from_rotvec(vecs).as_matrix(), rtol=0,
@@ -128,7 +125,7 @@ def test_fast_paths_equal_the_matrix_and_scipy_forms() -> None:
     Rs7 = Rotation.from_rotvec(np.outer(t_s, [1.0, -2.0, 0.5])).as_matrix()
     ts7 = rng.normal(size=(7, 3))
     for _ in range(2):
-        p, _, v, a, _, _, var, s2b = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
+        p, _, _, v, a, _, _, var, s2b = _fit_window(t_s, Rs7, ts7, 0.0, 2, 4)
         s2 = s2b[0]
         V = (t_s / 0.2)[:, None] ** np.arange(3)
         coef = np.linalg.lstsq(V, ts7, rcond=None)[0]
