@@ -34,7 +34,7 @@ The window fit is :mod:`calib_ros.tracking.local_poly`, the SO(3) helpers
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numba import njit
@@ -104,6 +104,41 @@ class BodyKinematics:
     def angular_acceleration_body(self) -> FloatArray:
         """(3,) angular acceleration in the body frame, R^T alpha (rad/s^2)."""
         return self.R.T @ self.angular_acceleration
+
+
+#: BodyKinematics' field setters in field order (its slots' descriptors: :func:`_kinematics`).
+_KINEMATICS_SETTERS = tuple(getattr(BodyKinematics, f.name).__set__
+                            for f in fields(BodyKinematics))
+
+
+def _kinematics(stamp_ns: int, position: FloatArray, R: FloatArray, quaternion: FloatArray,
+                velocity: FloatArray, acceleration: FloatArray, angular_velocity: FloatArray,
+                angular_acceleration: FloatArray, n_samples: int, mode: str,
+                variances: FloatArray, residual_variances: FloatArray) -> BodyKinematics:
+    """``BodyKinematics(...)`` (its arguments), the fields set through the slots' descriptors.
+
+    A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``, twice
+    the cost of the slots' own setters (some 1.5 us more for these twelve fields; the
+    tracker's kinematics stage makes one per body and frame). The class has no
+    ``__post_init__``; ``test_core_kinematics`` checks both constructions agree.
+    """
+    k = object.__new__(BodyKinematics)
+    (set_stamp, set_position, set_R, set_quaternion, set_velocity, set_acceleration,
+     set_angular_velocity, set_angular_acceleration, set_n, set_mode, set_variances,
+     set_residual_variances) = _KINEMATICS_SETTERS
+    set_stamp(k, stamp_ns)
+    set_position(k, position)
+    set_R(k, R)
+    set_quaternion(k, quaternion)
+    set_velocity(k, velocity)
+    set_acceleration(k, acceleration)
+    set_angular_velocity(k, angular_velocity)
+    set_angular_acceleration(k, angular_acceleration)
+    set_n(k, n_samples)
+    set_mode(k, mode)
+    set_variances(k, variances)
+    set_residual_variances(k, residual_variances)
+    return k
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -578,7 +613,7 @@ def _estimate_at(stamps: IntArray, Rs: FloatArray, ts: FloatArray, stamp_ns: int
     p, R, q, v, a, omega, alpha, var, s2 = _fit_window(
         t_s, Rs[j0:j1], ts[j0:j1], 0.0, degree, min_samples, (i0 - j0, i1 - j0),
         None if sample_var is None else sample_var[j0:j1], last_q)
-    return BodyKinematics(int(stamp_ns), p, R, q, v, a, omega, alpha, i1 - i0, mode, var, s2)
+    return _kinematics(int(stamp_ns), p, R, q, v, a, omega, alpha, i1 - i0, mode, var, s2)
 
 
 def _offsets_s(stamps: IntArray, stamp_ns: int) -> FloatArray:
@@ -803,7 +838,7 @@ def _fitted(estimators: Sequence[KinematicsEstimator], t_s: FloatArray, Rs: Floa
     previous[:] = fits[2]
     n, mode = span[1] - span[0], e0.mode
     # (the rows of the fit's arrays by iteration: cheaper than indexing each)
-    return [BodyKinematics(stamp_ns, p, R, q, v, acc, omega, alpha, n, mode, var_k, s2)
+    return [_kinematics(stamp_ns, p, R, q, v, acc, omega, alpha, n, mode, var_k, s2)
             for p, R, q, v, acc, omega, alpha, var_k, s2 in zip(*fits, strict=True)]
 
 

@@ -2,7 +2,9 @@
 
 Value, rate and acceleration of position and orientation with their variances, for one body
 or several bodies on the same stamps (the estimator's docstring in
-:mod:`calib_ros.tracking.kinematics`).
+:mod:`calib_ros.tracking.kinematics`). The operators of a stamp pattern are built once in
+numpy and cached (:func:`_chain`); the per-frame fit is compiled loops (numba,
+:func:`_fit_windows_kernel`).
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -144,10 +145,36 @@ def _every_pose(fits: Sequence[BodyResult]
     return (Rs, ts, covs) if fits else None
 
 
+#: BodyResult's field setters in field order (its slots' descriptors: _with_kinematics).
+_RESULT_SETTERS = tuple(getattr(BodyResult, f.name).__set__ for f in fields(BodyResult))
+
+
 def _with_kinematics(r: BodyResult, kin: BodyKinematics | None, reason: str) -> BodyResult:
-    """A copy of ``r`` with ``kin`` as its kinematics and ``reason`` as their reason."""
-    return BodyResult(r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
-                      r.n_points, r.rejected_ids, r.rms_m, r.chi2, kin, reason, r.single_camera)
+    """A copy of ``r`` with ``kin`` as its kinematics and ``reason`` as their reason.
+
+    (The fields set through BodyResult's slots' descriptors: a frozen dataclass's
+    ``__init__`` sets each through ``object.__setattr__``, twice the cost, some 1.5 us
+    more for its thirteen, once per body and frame. It has no ``__post_init__``; the
+    stage's test checks the copy against the constructor's.)
+    """
+    out = object.__new__(BodyResult)
+    (set_name, set_status, set_reason, set_R, set_t, set_covariance, set_n_points,
+     set_rejected_ids, set_rms, set_chi2, set_kinematics, set_kinematics_reason,
+     set_single_camera) = _RESULT_SETTERS
+    set_name(out, r.name)
+    set_status(out, r.status)
+    set_reason(out, r.reason)
+    set_R(out, r.R_world_body)
+    set_t(out, r.t_world_body)
+    set_covariance(out, r.covariance)
+    set_n_points(out, r.n_points)
+    set_rejected_ids(out, r.rejected_ids)
+    set_rms(out, r.rms_m)
+    set_chi2(out, r.chi2)
+    set_kinematics(out, kin)
+    set_kinematics_reason(out, reason)
+    set_single_camera(out, r.single_camera)
+    return out
 
 
 __all__ = ["KinematicsStage"]

@@ -474,6 +474,32 @@ def test_stage_of_joint_histories_gives_each_body_its_own_estimate(mode: str) ->
     assert n_full > 0  # (and histories filled up)
 
 
+def test_fast_constructions_equal_the_dataclass_constructors() -> None:
+    """The stage's results built through the slots' setters (kinematics._kinematics,
+    stage._with_kinematics) are what the frozen dataclasses' constructors build, and stay
+    frozen (neither class has a __post_init__ those would skip)."""
+    from dataclasses import FrozenInstanceError, fields
+
+    from calib_ros.tracking.frames import BodyResult
+    from calib_ros.tracking.kinematics import BodyKinematics, _kinematics
+    from calib_ros.tracking.stage import _with_kinematics
+
+    a = [np.full(3, float(i)) for i in range(10)]
+    values = (7, a[0], np.eye(3), a[1], a[2], a[3], a[4], a[5], 9, "causal", a[6], a[7])
+    fast, slow = _kinematics(*values), BodyKinematics(*values)
+    r = BodyResult("b", "tracked", "", np.eye(3), a[8], np.eye(6), 4, (2,), 1e-4, 3.5,
+                   None, "", True)
+    copy, want = _with_kinematics(r, fast, "why"), BodyResult(
+        r.name, r.status, r.reason, r.R_world_body, r.t_world_body, r.covariance,
+        r.n_points, r.rejected_ids, r.rms_m, r.chi2, fast, "why", r.single_camera)
+    for got, ref in ((fast, slow), (copy, want)):
+        assert not hasattr(type(got), "__post_init__")
+        for f in fields(got):
+            assert getattr(got, f.name) is getattr(ref, f.name), f.name
+        with pytest.raises(FrozenInstanceError):
+            setattr(got, fields(got)[0].name, None)
+
+
 def test_live_estimates_start_when_the_pilot_bounds_their_bias() -> None:
     """METHODS.md eq. 21b at a causal start: no derivatives the pilot cannot bound.
 
