@@ -608,17 +608,11 @@ def _estimate_at(stamps: IntArray, Rs: FloatArray, ts: FloatArray, stamp_ns: int
     Raises:
         NotEnoughSamplesError: as :meth:`KinematicsEstimator.estimate`.
     """
-    i0, i1, j0, j1 = _rows(stamps, stamp_ns, window_s, mode, max_gap_s)
-    t_s = _offsets_s(stamps[j0:j1], stamp_ns)
+    i0, i1, j0, j1, t_s = _rows(stamps, stamp_ns, window_s, mode, max_gap_s)
     p, R, q, v, a, omega, alpha, var, s2 = _fit_window(
         t_s, Rs[j0:j1], ts[j0:j1], 0.0, degree, min_samples, (i0 - j0, i1 - j0),
         None if sample_var is None else sample_var[j0:j1], last_q)
     return _kinematics(int(stamp_ns), p, R, q, v, a, omega, alpha, i1 - i0, mode, var, s2)
-
-
-def _offsets_s(stamps: IntArray, stamp_ns: int) -> FloatArray:
-    """(N,) the offsets of ``stamps`` (ns) from ``stamp_ns``, in seconds."""
-    return np.multiply(stamps - stamp_ns, 1e-9, dtype=np.float64)
 
 
 def _pose_variances(covariance: FloatArray) -> FloatArray:
@@ -635,10 +629,10 @@ def _pose_variances(covariance: FloatArray) -> FloatArray:
     return d
 
 
-@njit("UniTuple(int64, 5)(Array(int64, 1, 'A', readonly=True), int64, int64, boolean, "
-      "float64)", cache=True, nogil=True)
+@njit("Tuple((int64, int64, int64, int64, int64, float64[::1]))(Array(int64, 1, 'A', "
+      "readonly=True), int64, int64, boolean, float64)", cache=True, nogil=True)
 def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
-                 max_gap_ns: float) -> tuple[int, int, int, int, int]:
+                 max_gap_ns: float) -> tuple[int, int, int, int, int, FloatArray]:
     """The rows of the window of an estimate at ``stamp_ns`` and of its pilot (eq. 21b).
 
     The window (the class docstring): [t_q - W, t_q] (causal) or [t_q - W/2, t_q + W/2]
@@ -646,7 +640,7 @@ def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
     the window: the poses within W of the query (centered) or within 2 W before it
     (causal), and at least the window's rows. Binary searches and a scan of the window,
     compiled: a frame's few bounds, where numpy's per-call cost (some eight searches and
-    array operations) exceeded the work.
+    array operations) exceeded the work. With the pilot samples' offsets from the query.
 
     Args:
         stamps: (N,) the history's stamps (ns), increasing.
@@ -656,10 +650,12 @@ def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
         max_gap_ns: the farthest the nearest pose may be from the query (ns).
 
     Returns:
-        ``(status, i0, i1, j0, j1)``: status 0 (rows [i0, i1) the window's, [j0, j1) the
-        pilot's), 1 (no pose within max_gap_ns of the query) or 2 (a lopsided centered
-        window: no pose beyond W/8 on one side).
+        ``(status, i0, i1, j0, j1, t_s)``: status 0 (rows [i0, i1) the window's, [j0, j1)
+        the pilot's, t_s (j1 - j0,) their offsets from the query in seconds), 1 (no pose
+        within max_gap_ns of the query) or 2 (a lopsided centered window: no pose beyond
+        W/8 on one side).
     """
+    none = np.empty(0)
     n = len(stamps)
     if not centered:
         i0 = int(np.searchsorted(stamps, stamp_ns - w_ns, side="left"))
@@ -668,7 +664,7 @@ def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
             int(np.searchsorted(stamps, stamp_ns, side="right"))
         # the window's stamps are sorted and none after the query: the nearest is the last
         if i1 == i0 or stamp_ns - stamps[i1 - 1] > max_gap_ns:
-            return 1, 0, 0, 0, 0
+            return 1, 0, 0, 0, 0, none
         lo, hi = stamp_ns - 2 * w_ns, stamp_ns
     else:
         i0 = int(np.searchsorted(stamps, stamp_ns - w_ns // 2, side="left"))
@@ -681,29 +677,34 @@ def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
             if stamps[i1 - 1] < stamp_ns + w_ns // 8:
                 i1 = int(np.searchsorted(stamps, stamp_ns + 3 * w_ns // 4, side="right"))
         if i1 == i0:
-            return 1, 0, 0, 0, 0
+            return 1, 0, 0, 0, 0, none
         nearest = abs(stamps[i0] - stamp_ns)
         for i in range(i0 + 1, i1):
             nearest = min(nearest, abs(stamps[i] - stamp_ns))
         if nearest > max_gap_ns:
-            return 1, 0, 0, 0, 0
+            return 1, 0, 0, 0, 0, none
         if not (stamps[i0] <= stamp_ns - w_ns // 8 and stamps[i1 - 1] >= stamp_ns + w_ns // 8):
-            return 2, 0, 0, 0, 0
+            return 2, 0, 0, 0, 0, none
         lo, hi = stamp_ns - w_ns, stamp_ns + w_ns
     j0 = min(i0, int(np.searchsorted(stamps, lo, side="left")))
     j1 = max(i1, int(np.searchsorted(stamps, hi, side="right")))
-    return 0, i0, i1, j0, j1
+    t_s = np.empty(j1 - j0)
+    for i in range(j0, j1):
+        t_s[i - j0] = (stamps[i] - stamp_ns) * 1e-9
+    return 0, i0, i1, j0, j1, t_s
 
 
 def _rows(stamps: IntArray, stamp_ns: int, window_s: float, mode: str, max_gap_s: float
-          ) -> tuple[int, int, int, int]:
-    """``(i0, i1, j0, j1)``: the rows of the window and of its pilot (:func:`_rows_kernel`).
+          ) -> tuple[int, int, int, int, FloatArray]:
+    """``(i0, i1, j0, j1, t_s)``: the window's and the pilot's rows, the pilot's offsets (s).
+
+    (:func:`_rows_kernel`.)
 
     Raises:
         NotEnoughSamplesError: no pose near the query, or a lopsided centered window.
     """
-    status, i0, i1, j0, j1 = _rows_kernel(stamps, stamp_ns, round(window_s * 1e9),
-                                          mode == "centered", max_gap_s * 1e9)
+    status, i0, i1, j0, j1, t_s = _rows_kernel(stamps, stamp_ns, round(window_s * 1e9),
+                                               mode == "centered", max_gap_s * 1e9)
     if status == 1:
         raise NotEnoughSamplesError(
             f"no pose within {max_gap_s:.3f} s of {stamp_ns} ns (body lost or not yet seen); "
@@ -716,7 +717,7 @@ def _rows(stamps: IntArray, stamp_ns: int, window_s: float, mode: str, max_gap_s
             f"centered window at {stamp_ns} ns needs poses at least window_s / 8 on both "
             f"sides of it (start/end of the data, or a gap); wait {window_s / 2:.3f} s or "
             "use mode='causal'")
-    return i0, i1, j0, j1
+    return i0, i1, j0, j1, t_s
 
 
 def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
@@ -743,12 +744,13 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
         return _estimate_in_step(estimators, j, stamp_ns)
     out: list[BodyKinematics | NotEnoughSamplesError] = [NotEnoughSamplesError("")] * \
         len(estimators)
-    groups: dict[tuple[bytes, int, int, float, int, str, int], list[tuple[int, int, int]]] = {}
+    groups: dict[tuple[bytes, int, int, float, int, str, int],
+                 tuple[FloatArray, list[tuple[int, int, int]]]] = {}
     # The bounds are a function of the stamps and the options: an estimator whose history
     # holds the same stamps as the previous one's (bodies tracked in the same frames) takes
     # its bounds (one comparison of bytes instead of the searches).
     prev: tuple[bytes, tuple[float, str, float, int, int],
-                tuple[int, int, int, int] | NotEnoughSamplesError] | None = None
+                tuple[int, int, int, int, FloatArray] | NotEnoughSamplesError] | None = None
     for k, e in enumerate(estimators):
         stamps = e._history.stamps
         if not len(stamps):
@@ -764,13 +766,13 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
         if isinstance(bounds, NotEnoughSamplesError):
             out[k] = bounds
             continue
-        i0, i1, p0, p1 = bounds
+        i0, i1, p0, p1, t_s = bounds
         key = (raw[8 * p0:8 * p1], i0 - p0, i1 - p0, e.window_s, e.degree, e.mode,
                e.min_samples)
-        groups.setdefault(key, []).append((k, p0, p1))
-    # (a group's options are its first estimator's: the key holds them)
-    for (raw_pilot, a0, a1, *_), members in groups.items():
-        t_s = _offsets_s(np.frombuffer(raw_pilot, np.int64), stamp_ns)
+        groups.setdefault(key, (t_s, []))[1].append((k, p0, p1))
+    # (a group's options are its first estimator's: the key holds them; its pilot's offsets
+    # its first member's)
+    for (_, a0, a1, *_), (t_s, members) in groups.items():
         # (np.array of the equal-shaped windows: np.stack's checks cost more)
         Rs = np.array([estimators[k]._R[a:b] for k, a, b in members])
         ts = np.array([estimators[k]._t[a:b] for k, a, b in members])
@@ -785,7 +787,7 @@ def estimate_many(estimators: Sequence[KinematicsEstimator], stamp_ns: int
 
 
 def _bounds(stamps: IntArray, stamp_ns: int, e: KinematicsEstimator
-            ) -> tuple[int, int, int, int] | NotEnoughSamplesError:
+            ) -> tuple[int, int, int, int, FloatArray] | NotEnoughSamplesError:
     """:func:`_rows` of an estimator's options, or why there are none."""
     try:
         return _rows(stamps, stamp_ns, e.window_s, e.mode, e.max_gap_s)
@@ -804,9 +806,8 @@ def _estimate_in_step(estimators: Sequence[KinematicsEstimator], j: _JointStorag
     bounds = _bounds(stamps, stamp_ns, e0)
     if isinstance(bounds, NotEnoughSamplesError):
         return [bounds] * len(estimators)
-    i0, i1, p0, p1 = bounds
+    i0, i1, p0, p1, t_s = bounds
     c0, c1 = h0._a + p0, h0._a + p1
-    t_s = _offsets_s(stamps[p0:p1], stamp_ns)
     return _fitted(estimators, t_s, j.R[:, c0:c1], j.t[:, c0:c1], j.var[:, c0:c1],
                    (i0 - p0, i1 - p0), stamp_ns, j.q)
 
@@ -837,9 +838,10 @@ def _fitted(estimators: Sequence[KinematicsEstimator], t_s: FloatArray, Rs: Floa
         return [err] * len(estimators)
     previous[:] = fits[2]
     n, mode = span[1] - span[0], e0.mode
-    # (the rows of the fit's arrays by iteration: cheaper than indexing each)
+    # (the rows of the fit's arrays by iteration: cheaper than indexing each; zip not strict:
+    # its check of the arrays' ends, one StopIteration each, doubles its cost)
     return [_kinematics(stamp_ns, p, R, q, v, acc, omega, alpha, n, mode, var_k, s2)
-            for p, R, q, v, acc, omega, alpha, var_k, s2 in zip(*fits, strict=True)]
+            for p, R, q, v, acc, omega, alpha, var_k, s2 in zip(*fits, strict=False)]
 
 
 def estimate_trajectory(stamps_ns: Sequence[int] | IntArray, Rs: FloatArray, ts: FloatArray,
