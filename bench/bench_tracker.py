@@ -31,7 +31,9 @@ frame, the numpy ones among them (numpy's Python functions, its C functions and 
 methods; arithmetic operators on arrays are not function calls, so not counted), the
 functions taking the most time, and from one more pass without the profiler the CPU per
 frame of the main parts (each timed around its calls).
-``--markers dots`` runs one marker type, ``--dot-bias-floor 0.003`` another dot bias floor,
+``--mode centered`` runs the pinhole scenes and ``--same-process`` with the centered
+kinematics (default causal, as live). ``--markers dots`` runs one marker type,
+``--dot-bias-floor 0.003`` another dot bias floor,
 ``--no-dot-disc-offset`` the plain dot centroids (the tracker moves them to the image of
 the disc's centre by default, eq. 3f).
 
@@ -229,14 +231,14 @@ def profile_beyond_detection(tracker: Tracker, frames: list, stamps: list[int]) 
 
 
 def run(markers: str, rig: StereoRig, n_frames: int, *, distance_m: float = 1.0,
-        spread: float = 1.0, profile: bool = False,
+        spread: float = 1.0, profile: bool = False, mode: str = "causal",
         dot_bias_floor_px: float | None = None, dot_disc_offset: bool = True) -> None:
     scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig,
                            distance_m=distance_m, spread=spread)
     frames = [scene.render_frame(i) for i in range(n_frames)]
     floor = {} if dot_bias_floor_px is None else {"dot_bias_floor_px": dot_bias_floor_px}
     tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies,
-                      options=TrackerOptions(mode="causal", dot_disc_offset=dot_disc_offset,
+                      options=TrackerOptions(mode=mode, dot_disc_offset=dot_disc_offset,
                                              **floor))
     tracker.clock = time.thread_time  # CPU time of this thread: other processes don't count
     times, err2, pred2, tracked = [], [], [], 0
@@ -368,7 +370,8 @@ def _checkout_modules(code: Path) -> tuple[ModuleType, ModuleType, ModuleType]:
         sys.path.pop(0)
 
 
-def compare_same_process(codes: list[Path], n_frames: int, rounds: int) -> None:
+def compare_same_process(codes: list[Path], n_frames: int, rounds: int,
+                         mode: str = "causal") -> None:
     """``--code ... --same-process``: the checkouts in this process, passes alternated."""
     here = Path(__file__).resolve().parents[1]
     codes = [here, *[c.resolve() for c in codes]]
@@ -381,7 +384,7 @@ def compare_same_process(codes: list[Path], n_frames: int, rounds: int) -> None:
         rig = rig_mod.default_rig()
         sc = scene_mod.tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=rig)
         tracker = tm.Tracker(rig.left, rig.right, rig.R, rig.T, sc.bodies,
-                             options=tm.TrackerOptions(mode="causal"))
+                             options=tm.TrackerOptions(mode=mode))
         tracker.clock = time.thread_time
         o = tracker.options
         cache = {(side, i, d): tm.detect_fiducials(img, d, refine_win_px=o.refine_win_px,
@@ -455,13 +458,16 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--same-process", action="store_true",
                         help="with --code: every checkout in this process (docstring)")
+    parser.add_argument("--mode", choices=("causal", "centered"), default="causal",
+                        help="the kinematics mode (TrackerOptions.mode; default causal, as "
+                             "live) of the ArUco pinhole runs and --same-process")
     parser.add_argument("--worker", metavar="FRAMES", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         worker(args.worker, args.frames, 8)
         return
     if args.code and args.same_process:
-        compare_same_process(args.code, args.frames or SPEED_FRAMES, args.rounds)
+        compare_same_process(args.code, args.frames or SPEED_FRAMES, args.rounds, args.mode)
         return
     if args.code:
         compare_codes(args.code, args.frames or SPEED_FRAMES, args.rounds)
@@ -476,7 +482,7 @@ def main() -> None:
                     dot_disc_offset=args.dot_disc_offset)
             continue
         for rig in (default_rig(), rig_720p()):
-            run(markers, rig, n_frames, profile=args.profile,
+            run(markers, rig, n_frames, profile=args.profile, mode=args.mode,
                 dot_bias_floor_px=args.dot_bias_floor, dot_disc_offset=args.dot_disc_offset)
 
 
