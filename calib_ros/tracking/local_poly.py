@@ -141,7 +141,7 @@ def _bias_operator(tau_bytes: bytes, start: int, stop: int, degree: int
 
     with the coefficients c_k from a pilot fit of degree p + 4 over the pilot samples (the
     window and its neighbours, twice the window: :func:`~calib_ros.tracking.kinematics.
-    _pilot_bounds`), whose wider span estimates them with far less noise than the window
+    _rows_kernel`), whose wider span estimates them with far less noise than the window
     itself could (the plug-in estimate of a local polynomial's bias, Fan and Gijbels 1996,
     chapter 4). Four terms: on a near-symmetric window odd powers bias the rate and even
     ones the acceleration, and a pilot's highest coefficient of a parity absorbs the next
