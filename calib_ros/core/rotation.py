@@ -37,6 +37,10 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
+#: Signatures of the kernels on floats: 3 and 9 floats (a vector, a row-major matrix).
+_F3 = ", ".join(["float64"] * 3)
+_F9 = ", ".join(["float64"] * 9)
+
 #: Beyond this rotation angle (rad) Gibbs parameters are refused (tan(theta/2) > ~1e4).
 GIBBS_MAX_ANGLE_RAD = np.pi - 2e-4
 
@@ -147,6 +151,72 @@ def _rotvecs_to_matrices(rows: list[list[float]]) -> list[float] | None:
     return flat
 
 
+@njit(f"UniTuple(float64, 9)({_F3})", cache=True, nogil=True)
+def _exp_kernel(x: float, y: float, z: float) -> tuple[float, ...]:
+    """The rotation matrix exp(phi^) of a rotation vector, row-major (METHODS.md section 7).
+
+    :func:`rotvec_to_matrix`'s stack formula (Rodrigues in its half-angle form, the series of
+    both coefficients below theta = 1e-4) on floats, compiled (numba): the few rows of a frame
+    (:func:`_rotvecs_to_matrices`) and the tracker's per-frame kernels.
+    """
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
+    if theta < 1e-4:
+        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
+    else:
+        a = math.sin(theta) / theta
+        half = math.sin(0.5 * theta) / theta
+        b = 2.0 * half * half
+    c = math.cos(theta)
+    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
+    return (bx * x + c, bx * y - az, bx * z + ay,
+            by * x + az, by * y + c, by * z - ax,
+            bz * x - ay, bz * y + ax, bz * z + c)
+
+
+@njit(f"UniTuple(float64, 4)({_F9})", cache=True, nogil=True)
+def _quaternion_kernel(m00: float, m01: float, m02: float, m10: float, m11: float,
+                       m12: float, m20: float, m21: float, m22: float) -> tuple[float, ...]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given row-major.
+
+    Markley's algorithm (the largest of the diagonal and the trace picks the formula), as
+    :func:`matrix_to_quaternion` on an orthonormal matrix; a matrix
+    that is not orthonormal gives its normalized candidate.
+    """
+    tr = m00 + m11 + m22
+    if m00 >= m11 and m00 >= m22 and m00 >= tr:  # (the first largest, as argmax)
+        q0, q1, q2, q3 = 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12
+    elif m11 >= m22 and m11 >= tr:
+        q0, q1, q2, q3 = m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20
+    elif m22 >= tr:
+        q0, q1, q2, q3 = m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01
+    else:
+        q0, q1, q2, q3 = m21 - m12, m02 - m20, m10 - m01, 1.0 + tr
+    norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    if q3 < 0:
+        norm = -norm
+    return q0 / norm, q1 / norm, q2 / norm, q3 / norm
+
+
+@njit(f"UniTuple(float64, 3)({_F9})", cache=True, nogil=True)
+def _log_kernel(f00: float, f01: float, f02: float, f10: float, f11: float, f12: float,
+                f20: float, f21: float, f22: float) -> tuple[float, float, float]:
+    """The rotation vector (SO(3) log, |phi| <= pi) of a rotation matrix given row-major.
+
+    :func:`matrix_to_rotvec`'s method on floats: the closed form
+    theta / (2 sin theta) vex(R - R^T) (its series below theta = 1e-4), beyond 2.5 rad
+    through the unit quaternion, 2 atan2(|v|, w) v / |v|.
+    """
+    theta = math.acos(min(max(0.5 * (f00 + f11 + f22 - 1.0), -1.0), 1.0))
+    if theta > 2.5:
+        x, y, z, w = _quaternion_kernel(f00, f01, f02, f10, f11, f12, f20, f21, f22)
+        s = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 * math.atan2(s, w) / s
+        return x * k, y * k, z * k
+    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
+    return (f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k
+
+
 @njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
 def _log_of_product_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
     """log(Ra Rb^T) (rad): :func:`matrix_to_rotvec` of one product, compiled (numba).
@@ -159,50 +229,8 @@ def _log_of_product_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float
     for i in range(3):
         for j in range(3):
             f[i, j] = Ra[i, 0] * Rb[j, 0] + Ra[i, 1] * Rb[j, 1] + Ra[i, 2] * Rb[j, 2]
-    tr = f[0, 0] + f[1, 1] + f[2, 2]
-    c = 0.5 * (tr - 1.0)
-    c = -1.0 if -1.0 > c else c  # (Python's max and min: NaN passes)
-    c = 1.0 if 1.0 < c else c
-    theta = math.acos(c)
-    if theta > 2.5:
-        cands = np.array([
-            [1.0 - tr + 2.0 * f[0, 0], f[1, 0] + f[0, 1], f[2, 0] + f[0, 2], f[2, 1] - f[1, 2]],
-            [f[0, 1] + f[1, 0], 1.0 - tr + 2.0 * f[1, 1], f[2, 1] + f[1, 2], f[0, 2] - f[2, 0]],
-            [f[0, 2] + f[2, 0], f[1, 2] + f[2, 1], 1.0 - tr + 2.0 * f[2, 2], f[1, 0] - f[0, 1]],
-            [f[2, 1] - f[1, 2], f[0, 2] - f[2, 0], f[1, 0] - f[0, 1], 1.0 + tr]])
-        choice = np.argmax(np.array([f[0, 0], f[1, 1], f[2, 2], tr]))
-        q = cands[choice] / math.sqrt(np.sum(cands[choice] * cands[choice]))
-        if q[3] < 0:
-            q = -q
-        s = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
-        k = 2.0 * math.atan2(s, q[3]) / s
-        return q[0] * k, q[1] * k, q[2] * k
-    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
-    return (f[2, 1] - f[1, 2]) * k, (f[0, 2] - f[2, 0]) * k, (f[1, 0] - f[0, 1]) * k
-
-
-@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True)
-def _exp_kernel(x: float, y: float, z: float, out: FloatArray) -> None:
-    """exp(r^) into ``out`` (3, 3), r = (x, y, z) (rad): :func:`rotvec_to_matrix`'s stack formula.
-
-    Rodrigues' formula in its half-angle form, R = cos t I + (sin t / t) r~ +
-    (2 sin^2(t / 2) / t^2) r r^T, with the series of both coefficients below t = 1e-4,
-    compiled (numba): the few rows of a frame (:func:`_rotvecs_to_matrices`) and the
-    tracker's per-frame kernels.
-    """
-    theta2 = x * x + y * y + z * z
-    theta = math.sqrt(theta2)
-    if theta < 1e-4:
-        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
-    else:
-        a = math.sin(theta) / theta
-        half = math.sin(0.5 * theta) / theta
-        b = 2.0 * half * half
-    c = math.cos(theta)
-    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
-    out[0, 0], out[0, 1], out[0, 2] = bx * x + c, bx * y - az, bx * z + ay
-    out[1, 0], out[1, 1], out[1, 2] = by * x + az, by * y + c, by * z - ax
-    out[2, 0], out[2, 1], out[2, 2] = bz * x - ay, bz * y + ax, bz * z + c
+    return _log_kernel(f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1],
+                       f[2, 2])
 
 
 @njit("boolean(float64[:, ::1], float64[:, :, ::1])", cache=True, nogil=True)
@@ -212,7 +240,8 @@ def _exp_rows_kernel(phi: FloatArray, out: FloatArray) -> bool:
         x, y, z = phi[i, 0], phi[i, 1], phi[i, 2]
         if not math.isfinite(x * x + y * y + z * z):
             return False
-        _exp_kernel(x, y, z, out[i])
+        (out[i, 0, 0], out[i, 0, 1], out[i, 0, 2], out[i, 1, 0], out[i, 1, 1], out[i, 1, 2],
+         out[i, 2, 0], out[i, 2, 1], out[i, 2, 2]) = _exp_kernel(x, y, z)
     return True
 
 
@@ -220,11 +249,10 @@ def _exp_rows_kernel(phi: FloatArray, out: FloatArray) -> bool:
       nogil=True)
 def _exp_times_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
     """exp(r^) R into ``out`` (3, 3), r = (x, y, z) (rad) (:func:`_exp_kernel`, then R)."""
-    E = np.empty((3, 3))
-    _exp_kernel(x, y, z, E)
+    e = _exp_kernel(x, y, z)
     for i in range(3):
         for j in range(3):
-            out[i, j] = E[i, 0] * R[0, j] + E[i, 1] * R[1, j] + E[i, 2] * R[2, j]
+            out[i, j] = e[3 * i] * R[0, j] + e[3 * i + 1] * R[1, j] + e[3 * i + 2] * R[2, j]
 
 
 _EYE3 = np.eye(3)

@@ -1,9 +1,9 @@
 """SO(3) helpers of the kinematics (METHODS.md section 7).
 
 The left Jacobian's rate, angular rates from rotation-vector derivatives, continuous
-rotation vectors and quaternions, and the exp and log maps and quaternions of one matrix
-as compiled kernels for the window fit's (:mod:`calib_ros.tracking.local_poly`; the array
-versions are :mod:`calib_ros.core.rotation`'s).
+rotation vectors and quaternions, as compiled kernels for the window fit's
+(:mod:`calib_ros.tracking.local_poly`; the exp and log maps and quaternions of one matrix
+on floats are :mod:`calib_ros.core.rotation`'s kernels).
 
 J_l(phi) = I + a(theta) phi^ + b(theta) phi^2, a = (1 - cos theta) / theta^2,
 b = (theta - sin theta) / theta^3 (hand-written: scipy has no SO(3) Jacobians);
@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import (
+    _F9,
     left_jacobian,
     quaternion_to_matrix,
     skew,
@@ -31,9 +32,6 @@ from calib_ros.core.rotation import (
 
 FloatArray = NDArray[np.float64]
 
-#: Signatures of the kernels on floats: 3 and 9 floats (a vector, a row-major matrix).
-_F3 = ", ".join(["float64"] * 3)
-_F9 = ", ".join(["float64"] * 9)
 
 
 @njit("UniTuple(float64, 2)(float64)", cache=True, nogil=True)
@@ -129,71 +127,6 @@ def _angular_rates_kernel(x: float, y: float, z: float, u0: float, u1: float, u2
             w0 + a * f0 + b * g0 + ka * c0 + kb * e0 + rb * h0,
             w1 + a * f1 + b * g1 + ka * c1 + kb * e1 + rb * h1,
             w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2)
-
-
-@njit(f"UniTuple(float64, 9)({_F3})", cache=True, nogil=True)
-def _exp_kernel(x: float, y: float, z: float) -> tuple[float, ...]:
-    """The rotation matrix exp(phi^) of a rotation vector, row-major (METHODS.md section 7).
-
-    :func:`calib_ros.core.rotation.rotvec_to_matrix`'s formula (Rodrigues, its series below
-    theta = 1e-4) on floats, for the window fit's kernel.
-    """
-    theta2 = x * x + y * y + z * z
-    theta = math.sqrt(theta2)
-    if theta < 1e-4:
-        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0
-    else:
-        a = math.sin(theta) / theta
-        half = math.sin(0.5 * theta) / theta
-        b = 2.0 * half * half
-    c = math.cos(theta)
-    bx, by, bz, ax, ay, az = b * x, b * y, b * z, a * x, a * y, a * z
-    return (bx * x + c, bx * y - az, bx * z + ay,
-            by * x + az, by * y + c, by * z - ax,
-            bz * x - ay, bz * y + ax, bz * z + c)
-
-
-@njit(f"UniTuple(float64, 4)({_F9})", cache=True, nogil=True)
-def _quaternion_kernel(m00: float, m01: float, m02: float, m10: float, m11: float,
-                       m12: float, m20: float, m21: float, m22: float) -> tuple[float, ...]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given row-major.
-
-    Markley's algorithm (the largest of the diagonal and the trace picks the formula), as
-    :func:`calib_ros.core.rotation.matrix_to_quaternion` on an orthonormal matrix; a matrix
-    that is not orthonormal gives its normalized candidate.
-    """
-    tr = m00 + m11 + m22
-    if m00 >= m11 and m00 >= m22 and m00 >= tr:  # (the first largest, as argmax)
-        q0, q1, q2, q3 = 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12
-    elif m11 >= m22 and m11 >= tr:
-        q0, q1, q2, q3 = m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20
-    elif m22 >= tr:
-        q0, q1, q2, q3 = m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01
-    else:
-        q0, q1, q2, q3 = m21 - m12, m02 - m20, m10 - m01, 1.0 + tr
-    norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-    if q3 < 0:
-        norm = -norm
-    return q0 / norm, q1 / norm, q2 / norm, q3 / norm
-
-
-@njit(f"UniTuple(float64, 3)({_F9})", cache=True, nogil=True)
-def _log_kernel(f00: float, f01: float, f02: float, f10: float, f11: float, f12: float,
-                f20: float, f21: float, f22: float) -> tuple[float, float, float]:
-    """The rotation vector (SO(3) log, |phi| <= pi) of a rotation matrix given row-major.
-
-    :func:`calib_ros.core.rotation.matrix_to_rotvec`'s method on floats: the closed form
-    theta / (2 sin theta) vex(R - R^T) (its series below theta = 1e-4), beyond 2.5 rad
-    through the unit quaternion, 2 atan2(|v|, w) v / |v|.
-    """
-    theta = math.acos(min(max(0.5 * (f00 + f11 + f22 - 1.0), -1.0), 1.0))
-    if theta > 2.5:
-        x, y, z, w = _quaternion_kernel(f00, f01, f02, f10, f11, f12, f20, f21, f22)
-        s = math.sqrt(x * x + y * y + z * z)
-        k = 2.0 * math.atan2(s, w) / s
-        return x * k, y * k, z * k
-    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
-    return (f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k
 
 
 @njit("void(float64[:, ::1], int64, int64)", cache=True, nogil=True)
