@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import DegenerateGeometryError
@@ -36,10 +35,6 @@ if TYPE_CHECKING:
     from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
-
-#: Signatures of the kernels on floats: 3 and 9 floats (a vector, a row-major matrix).
-_F3 = ", ".join(["float64"] * 3)
-_F9 = ", ".join(["float64"] * 9)
 
 #: Beyond this rotation angle (rad) Gibbs parameters are refused (tan(theta/2) > ~1e4).
 GIBBS_MAX_ANGLE_RAD = np.pi - 2e-4
@@ -106,9 +101,9 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
         return np.asarray(cv2.Rodrigues(np.ascontiguousarray(r))[0], dtype=np.float64)
     phi = r.reshape(-1, 3)
     if len(phi) <= _FEW_ROWS:
-        out = np.empty((len(phi), 3, 3))
-        if _exp_rows_kernel(np.ascontiguousarray(phi), out):
-            return out.reshape(*r.shape[:-1], 3, 3)
+        few = _rotvecs_to_matrices(phi.tolist())
+        if few is not None:
+            return np.array(few).reshape(*r.shape[:-1], 3, 3)
     theta2 = np.einsum("ni,ni->n", phi, phi)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
@@ -135,29 +130,13 @@ def rotvec_to_matrix(rotvec: FloatArray) -> FloatArray:
 _FEW_ROWS = 8
 
 
-def _rotvecs_to_matrices(rows: list[list[float]]) -> list[float] | None:
-    """:func:`rotvec_to_matrix`'s stack formula of a few rows given as lists (:func:`_exp_kernel`).
+def _exp_of_floats(x: float, y: float, z: float) -> tuple[float, ...]:
+    """exp(r^) of r = (x, y, z) (rad) on floats, row-major: :func:`rotvec_to_matrix`'s formula.
 
-    The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
-    squares in another order), for the few rows where numpy's per-call cost exceeds the
-    arithmetic; the matrices' entries in one flat list, row-major; None when a row is not
-    finite (numpy then does the stack, NaN for that row as before).
-    """
-    phi = np.array(rows, dtype=np.float64).reshape(-1, 3)
-    out = np.empty((len(phi), 3, 3))
-    if not _exp_rows_kernel(phi, out):
-        return None
-    flat: list[float] = out.ravel().tolist()
-    return flat
-
-
-@njit(f"UniTuple(float64, 9)({_F3})", cache=True, nogil=True)
-def _exp_kernel(x: float, y: float, z: float) -> tuple[float, ...]:
-    """The rotation matrix exp(phi^) of a rotation vector, row-major (METHODS.md section 7).
-
-    :func:`rotvec_to_matrix`'s stack formula (Rodrigues in its half-angle form, the series of
-    both coefficients below theta = 1e-4) on floats, compiled (numba): the few rows of a frame
-    (:func:`_rotvecs_to_matrices`) and the tracker's per-frame kernels.
+    Rodrigues' formula in its half-angle form, R = cos t I + (sin t / t) r~ +
+    (2 sin^2(t / 2) / t^2) r r^T, with the series of both coefficients below t = 1e-4. Plain
+    Python, so that calibration imports no numba; the tracker's per-frame kernels compile
+    this same function (:mod:`calib_ros.core.rotation_kernels`).
     """
     theta2 = x * x + y * y + z * z
     theta = math.sqrt(theta2)
@@ -174,85 +153,21 @@ def _exp_kernel(x: float, y: float, z: float) -> tuple[float, ...]:
             bz * x - ay, bz * y + ax, bz * z + c)
 
 
-@njit(f"UniTuple(float64, 4)({_F9})", cache=True, nogil=True)
-def _quaternion_kernel(m00: float, m01: float, m02: float, m10: float, m11: float,
-                       m12: float, m20: float, m21: float, m22: float) -> tuple[float, ...]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given row-major.
+def _rotvecs_to_matrices(rows: list[list[float]]) -> list[float] | None:
+    """:func:`rotvec_to_matrix`'s stack formula on Python floats, row by row.
 
-    Markley's algorithm (the largest of the diagonal and the trace picks the formula), as
-    :func:`matrix_to_quaternion` on an orthonormal matrix; a matrix
-    that is not orthonormal gives its normalized candidate.
+    The numpy path's formula (its values to rounding, 1e-15: numpy's einsum may sum the
+    squares in another order), for the few rows where numpy's per-call cost exceeds the
+    arithmetic; the matrices' entries in one flat list, row-major (an array of a flat list
+    costs a third of one of nested lists); None when a row is not finite (``math.sin``
+    raises on an infinite angle: numpy then does the stack, NaN for that row as before).
     """
-    tr = m00 + m11 + m22
-    if m00 >= m11 and m00 >= m22 and m00 >= tr:  # (the first largest, as argmax)
-        q0, q1, q2, q3 = 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12
-    elif m11 >= m22 and m11 >= tr:
-        q0, q1, q2, q3 = m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20
-    elif m22 >= tr:
-        q0, q1, q2, q3 = m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22, m10 - m01
-    else:
-        q0, q1, q2, q3 = m21 - m12, m02 - m20, m10 - m01, 1.0 + tr
-    norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-    if q3 < 0:
-        norm = -norm
-    return q0 / norm, q1 / norm, q2 / norm, q3 / norm
-
-
-@njit(f"UniTuple(float64, 3)({_F9})", cache=True, nogil=True)
-def _log_kernel(f00: float, f01: float, f02: float, f10: float, f11: float, f12: float,
-                f20: float, f21: float, f22: float) -> tuple[float, float, float]:
-    """The rotation vector (SO(3) log, |phi| <= pi) of a rotation matrix given row-major.
-
-    :func:`matrix_to_rotvec`'s method on floats: the closed form
-    theta / (2 sin theta) vex(R - R^T) (its series below theta = 1e-4), beyond 2.5 rad
-    through the unit quaternion, 2 atan2(|v|, w) v / |v|.
-    """
-    theta = math.acos(min(max(0.5 * (f00 + f11 + f22 - 1.0), -1.0), 1.0))
-    if theta > 2.5:
-        x, y, z, w = _quaternion_kernel(f00, f01, f02, f10, f11, f12, f20, f21, f22)
-        s = math.sqrt(x * x + y * y + z * z)
-        k = 2.0 * math.atan2(s, w) / s
-        return x * k, y * k, z * k
-    k = 0.5 + theta**2 / 12.0 if theta < 1e-4 else theta / (2.0 * math.sin(theta))
-    return (f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k
-
-
-@njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
-def _log_of_product_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
-    """log(Ra Rb^T) (rad): :func:`matrix_to_rotvec` of one product, compiled (numba).
-
-    Its closed form (series below 1e-4 rad) and, beyond 2.5 rad, its unit quaternion path
-    (the largest of the four diagonal candidates), written out for one matrix, for the
-    tracker's per-frame kernels (its predicted starts).
-    """
-    f = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            f[i, j] = Ra[i, 0] * Rb[j, 0] + Ra[i, 1] * Rb[j, 1] + Ra[i, 2] * Rb[j, 2]
-    return _log_kernel(f[0, 0], f[0, 1], f[0, 2], f[1, 0], f[1, 1], f[1, 2], f[2, 0], f[2, 1],
-                       f[2, 2])
-
-
-@njit("boolean(float64[:, ::1], float64[:, :, ::1])", cache=True, nogil=True)
-def _exp_rows_kernel(phi: FloatArray, out: FloatArray) -> bool:
-    """:func:`_exp_kernel` of each (N, 3) row into ``out`` (N, 3, 3); False if one is not finite."""
-    for i in range(phi.shape[0]):
-        x, y, z = phi[i, 0], phi[i, 1], phi[i, 2]
+    out: list[float] = []
+    for x, y, z in rows:
         if not math.isfinite(x * x + y * y + z * z):
-            return False
-        (out[i, 0, 0], out[i, 0, 1], out[i, 0, 2], out[i, 1, 0], out[i, 1, 1], out[i, 1, 2],
-         out[i, 2, 0], out[i, 2, 1], out[i, 2, 2]) = _exp_kernel(x, y, z)
-    return True
-
-
-@njit("void(float64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True,
-      nogil=True)
-def _exp_times_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
-    """exp(r^) R into ``out`` (3, 3), r = (x, y, z) (rad) (:func:`_exp_kernel`, then R)."""
-    e = _exp_kernel(x, y, z)
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = e[3 * i] * R[0, j] + e[3 * i + 1] * R[1, j] + e[3 * i + 2] * R[2, j]
+            return None
+        out += _exp_of_floats(x, y, z)
+    return out
 
 
 _EYE3 = np.eye(3)

@@ -52,13 +52,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import (
-    CameraModel,
-    _full_coefficients,
-    _lens_pixel_kernel,
-    _undistort_points_kernel,
-)
+from calib_ros.core.camera import CameraModel, _full_coefficients
 from calib_ros.core.information import determined
+from calib_ros.core.pinhole_kernels import _lens_pixel_kernel, _undistort_points_kernel
 from calib_ros.core.rotation import skew
 from calib_ros.tracking.reprojection import rig_constants
 

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from calib_ros.core.camera import CameraModel
-from calib_ros.core.rotation import _exp_times_kernel, _log_of_product_kernel
+from calib_ros.core.rotation_kernels import _exp_times_kernel, _log_of_product_kernel
 from calib_ros.core.targets import aruco_dictionary
 from calib_ros.tracking.batch_pose import (
     BatchReprojection,

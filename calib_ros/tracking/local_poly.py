@@ -18,12 +18,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 from calib_ros.core.errors import NotEnoughSamplesError
-from calib_ros.core.rotation import (
-    _exp_kernel,
-    _log_kernel,
-    _quaternion_kernel,
-    matrix_to_quaternion,
-)
+from calib_ros.core.rotation import matrix_to_quaternion
+from calib_ros.core.rotation_kernels import _exp_kernel, _log_kernel, _quaternion_kernel
 from calib_ros.tracking.so3 import _angular_rates_kernel, _unwrap_kernel
 
 FloatArray = NDArray[np.float64]

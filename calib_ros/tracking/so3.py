@@ -24,11 +24,11 @@ from numpy.typing import NDArray
 
 from calib_ros.core.errors import InputError
 from calib_ros.core.rotation import (
-    _F9,
     left_jacobian,
     quaternion_to_matrix,
     skew,
 )
+from calib_ros.core.rotation_kernels import _F9
 
 FloatArray = NDArray[np.float64]
 

@@ -99,6 +99,8 @@ def test_import_is_light_and_leaves_blas_alone() -> None:
 def test_a_pinhole_stereo_calibration_never_imports_scipy(repo_root: Path,
                                                           tmp_path: Path) -> None:
     # scipy.optimize or scipy.spatial cost 0.3-0.6 s of start-up, more than a small job's
+    # (and numba, the tracker's compiler, 0.3 s plus its kernels' cache loads; it imports
+    # scipy itself)
     # detection: the default pinhole pipeline (closed form, bundle, covariance, the
     # cross-validation and halves of a folder, the YAML files) runs on numpy and OpenCV
     images = repo_root / "test" / "data" / "real" / "stereo_usb_640x480" / "images"
@@ -108,7 +110,8 @@ def test_a_pinhole_stereo_calibration_never_imports_scipy(repo_root: Path,
             "--workers", "1", "--out", str(tmp_path / "out")]
     code = ("import sys; from calib_ros.cli.main import main; "
             f"code = main({args!r}); "
-            "print(code, sorted(m for m in sys.modules if m.split('.')[0] == 'scipy')[:5])")
+            "print(code, sorted(m for m in sys.modules if m.split('.')[0] in ('scipy', 'numba'))"
+            "[:5])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=False)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -122,7 +125,8 @@ def test_the_bag_path_reads_its_first_frame_before_scipy_loads() -> None:
     code = ("import sys; import calib_ros.cli.main, calib_ros.calibration.api, "
             "calib_ros.calibration.views, calib_ros.calibration.segments, "
             "calib_ros.calibration.detection, calib_ros.io.bag_reader; "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'matplotlib'}))")
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'matplotlib', "
+            "'numba'}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "[]"

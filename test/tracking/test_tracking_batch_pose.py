@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib_ros.core.camera import CameraModel, _lens_pixel_kernel
+from calib_ros.core.camera import CameraModel
+from calib_ros.core.pinhole_kernels import _lens_pixel_kernel
 from calib_ros.synth.rig import default_rig
 from calib_ros.synth.tracking import tracking_scene
 from calib_ros.tracking.batch_pose import BatchReprojection, cayley_batch, kabsch_batch
