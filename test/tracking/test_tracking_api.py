@@ -186,3 +186,18 @@ def test_track_bag_example_runs_without_ros(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     assert "pendulum: tracked 30/30" in res.stdout and "position RMSE" in res.stdout
     assert (tmp_path / "helix.csv").is_file()
+
+
+def test_the_first_start_after_an_install_says_it_compiles(tmp_path: Path) -> None:
+    # numba's cache for this Python beside the package: silent; none (a fresh install, or a
+    # cache of another Python only): the warning that a minute of compiling follows
+    from calib_ros.tracking import _compile_pending
+
+    assert _compile_pending(tmp_path)  # no __pycache__ yet
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    (cache / "batch_pose._fit_kernel-10.py39.nbi").write_bytes(b"")  # another Python's
+    assert _compile_pending(tmp_path)
+    tag = f"py{sys.version_info[0]}{sys.version_info[1]}"
+    (cache / f"batch_pose._fit_kernel-10.{tag}.nbi").write_bytes(b"")
+    assert not _compile_pending(tmp_path)
