@@ -898,74 +898,154 @@ class DotLabelling:
     rms_m: float
 
 
+@njit("int64(float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], int64[::1], "
+      "int64[::1], int64, int64[::1], int64[::1], int64, int64, int64)", cache=True, nogil=True)
+def _next_candidate_kernel(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
+                           left: IntArray, right: IntArray, cand: IntArray, C: int,
+                           ak: IntArray, am: IntArray, n: int, k: int, c: int) -> int:
+    """The first candidate position from ``c`` that model point ``k`` may take.
+
+    One node's children in :func:`_best_assignment_kernel`: a candidate fits when its
+    distance to each of the ``n`` assigned ones (model points ``ak``, candidate positions
+    ``am`` into ``cand``) is within ``tol`` of the model's and it shares neither dot with
+    them. Hand-written loops: a kernel's helper (see there).
+
+    Returns:
+        The position (``c`` itself when ``c >= C``; ``C``: none left).
+    """
+    while c < C:
+        i = cand[c]
+        ok = True
+        for q in range(n):
+            m = cand[am[q]]
+            if (left[m] == left[i] or right[m] == right[i]
+                    or not abs(D_meas[m, i] - D_model[k, ak[q]]) <= tol[m, i]):
+                ok = False
+                break
+        if ok:
+            return c
+        c += 1
+    return c
+
+
+@njit("Tuple((int64, float64, boolean))(float64[:, ::1], float64[:, ::1], float64[:, ::1], "
+      "int64[::1], int64[::1], int64[::1], int64, int64, int64[::1], int64[::1])",
+      cache=True, nogil=True)
+def _best_assignment_kernel(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
+                            left: IntArray, right: IntArray, cand: IntArray,
+                            min_points: int, max_nodes: int, best_model: IntArray,
+                            best_point: IntArray) -> tuple[int, float, bool]:
+    """Interpretation tree: model point k -> candidate i or none, distances within tol.
+
+    The labelling of METHODS.md section 7 (dots told apart by their inter-marker
+    distances): depth first over the model points, each given every available candidate
+    (lowest index first) whose distance to each candidate already assigned matches the
+    model distance (``|D_meas - D_model| <= tol``) and that shares neither dot with them,
+    then none; the best assignment has the most points, then the smallest sum of squared
+    distance mismatches (the first found on a tie). Hand-written loops with an explicit
+    stack in place of the recursion of Python bitsets it replaced (a body's search visits
+    some fifty nodes a frame, each a few operations: the interpreter's cost was all of it).
+
+    Args:
+        D_model: (N, N) model distances (m).
+        D_meas: (P, P) measured candidate distances (m).
+        tol: (P, P) tolerance per candidate pair (m).
+        left: (P,) left dot of each candidate.
+        right: (P,) right dot of each candidate.
+        cand: the candidates that may be assigned, ascending.
+        min_points: fewest assigned points of an accepted assignment.
+        max_nodes: search budget (nodes).
+        best_model: (N,) out: the model points of the best assignment (first ``count``).
+        best_point: (N,) out: their candidates, same order.
+
+    Returns:
+        ``(count, sse, complete)``: the best assignment's size (0: none), its sum of
+        squared distance mismatches, and whether the search was exhaustive (False when
+        the ``max_nodes`` budget cut it short).
+    """
+    N = D_model.shape[0]
+    C = cand.shape[0]
+    ak = np.empty(N, np.int64)  # the assigned (model point, candidate position) pairs
+    am = np.empty(N, np.int64)
+    nxt = np.zeros(N + 1, np.int64)  # per level: next candidate position; C: none; C + 1: done
+    took = np.zeros(N + 1, np.bool_)  # per level: its child assigned a candidate
+    sse_at = np.zeros(N + 2)
+    best_n = 0
+    best_neg = -np.inf  # -(sum of squares) of the best, as the Python key (count, -sse)
+    nodes = 0
+    n = 0
+    k = 0
+    entering = True
+    while True:
+        if entering:  # a node at level k with n assigned and sse_at[k]
+            nodes += 1
+            if nodes > max_nodes:
+                return best_n, -best_neg, False
+            if n + (N - k) < max(min_points, best_n):
+                entering = False  # cannot beat the best (or reach min_points)
+            elif k == N:
+                neg = -sse_at[k]
+                if n >= min_points and (n > best_n or (n == best_n and neg > best_neg)):
+                    best_n, best_neg = n, neg
+                    for q in range(n):
+                        best_model[q] = ak[q]
+                        best_point[q] = cand[am[q]]
+                entering = False
+            else:
+                nxt[k] = 0
+        if not entering:  # back to the parent
+            k -= 1
+            if k < 0:
+                break
+            if took[k]:
+                n -= 1
+        # resume level k: its next child
+        c = _next_candidate_kernel(D_model, D_meas, tol, left, right, cand, C, ak, am, n, k,
+                                   nxt[k])
+        if c < C:
+            e = 0.0
+            for q in range(n):
+                d = D_meas[cand[c], cand[am[q]]] - D_model[k, ak[q]]
+                e += d * d
+            nxt[k] = c + 1
+            took[k] = True
+            ak[n] = k
+            am[n] = c
+            n += 1
+            sse_at[k + 1] = sse_at[k] + e
+            k += 1
+            entering = True
+        elif c == C:
+            nxt[k] = C + 1  # model point k not seen
+            took[k] = False
+            sse_at[k + 1] = sse_at[k]
+            k += 1
+            entering = True
+        else:
+            entering = False
+    return best_n, -best_neg, nodes <= max_nodes
+
+
 def _best_assignment(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
                      left: IntArray, right: IntArray, available: NDArray[np.bool_],
                      min_points: int, max_nodes: int
-                     ) -> tuple[list[tuple[int, int]], float, bool]:
-    """Interpretation tree: model point k -> candidate i or none, distances within tol.
+                     ) -> tuple[IntArray, IntArray, float, bool]:
+    """The best assignment of one body (:func:`_best_assignment_kernel`).
 
     Returns:
-        ``(assignment, rms, complete)``: the (model point, candidate) pairs of the best
-        assignment, the RMS of its distance mismatches, and whether the search was
-        exhaustive (False when the ``max_nodes`` budget cut it short).
+        ``(model_index, point_index, rms, complete)``: the best assignment's model points
+        and candidates, the RMS of its distance mismatches (0 with fewer than two points),
+        and whether the search was exhaustive.
     """
     N = len(D_model)
-    best: list[tuple[int, int]] = []
-    best_key = (0, -np.inf)
-    nodes = 0
-    cand = np.flatnonzero(available)
-    C = len(cand)
-    # Candidate sets as Python-int bitsets over positions in ``cand`` (bit c: cand[c]),
-    # written by hand because each tree node intersects a few of them: fits[k, j][i] is
-    # the set whose distance to candidate i matches model distance (k, j), apart[i] the
-    # candidates sharing neither dot with candidate i (built once per search).
-    sub_d = D_meas[np.ix_(cand, cand)]
-    sub_tol = tol[np.ix_(cand, cand)]
-    packed = np.packbits(np.abs(sub_d[None, None] - D_model[:, :, None, None]) <= sub_tol,
-                         axis=-1, bitorder="little")
-    apart_rows = np.packbits((left[cand][:, None] != left[cand][None])
-                             & (right[cand][:, None] != right[cand][None]),
-                             axis=-1, bitorder="little")
-    apart = [int.from_bytes(row.tobytes(), "little") for row in apart_rows]
-    fits: dict[tuple[int, int, int], int] = {}
-
-    def fit(k: int, j: int, c: int) -> int:
-        b = fits.get((k, j, c))
-        if b is None:
-            b = fits[(k, j, c)] = int.from_bytes(packed[k, j, c].tobytes(), "little")
-        return b
-
-    everyone = (1 << C) - 1
-
-    def rec(k: int, assigned: list[tuple[int, int]], sse: float) -> None:
-        nonlocal best, best_key, nodes
-        nodes += 1
-        if nodes > max_nodes:
-            return
-        if len(assigned) + (N - k) < max(min_points, best_key[0]):
-            return  # cannot beat the best (or reach min_points)
-        if k == N:
-            key = (len(assigned), -sse)
-            if len(assigned) >= min_points and key > best_key:
-                best, best_key = [(j, int(cand[c])) for j, c in assigned], key
-            return
-        ok = everyone
-        for (j, c) in assigned:
-            ok &= fit(k, j, c) & apart[c]
-        while ok:  # the set bits, lowest (smallest candidate index) first
-            low = ok & -ok
-            ok ^= low
-            c = low.bit_length() - 1
-            e = sum((sub_d[c, m] - D_model[k, j]) ** 2 for (j, m) in assigned)
-            assigned.append((k, c))
-            rec(k + 1, assigned, sse + e)
-            assigned.pop()
-        rec(k + 1, assigned, sse)  # model point k not seen
-
-    rec(0, [], 0.0)
-    n_pairs = len(best) * (len(best) - 1) / 2
-    rms = float(np.sqrt(-best_key[1] / n_pairs)) if n_pairs else 0.0
-    return best, rms, nodes <= max_nodes
+    mi = np.empty(N, np.int64)
+    pi = np.empty(N, np.int64)
+    count, sse, complete = _best_assignment_kernel(
+        np.ascontiguousarray(D_model, float), D_meas, tol, left, right, np.flatnonzero(available),
+        min_points, max_nodes, mi, pi)
+    n_pairs = count * (count - 1) / 2
+    rms = float(np.sqrt(sse / n_pairs)) if n_pairs else 0.0
+    return mi[:count], pi[:count], rms, complete
 
 
 def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArray,
@@ -992,10 +1072,10 @@ def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArr
     P = len(points)
     pts = np.asarray(points, float).reshape(-1, 3)
     D_meas = np.linalg.norm(pts[:, None] - pts[None], axis=2) if P else np.zeros((0, 0))
-    tol = np.broadcast_to(np.asarray(tol_m, float), (P, P))
+    tol = np.broadcast_to(np.asarray(tol_m, float), (P, P)).copy()  # C order, writable
     available = np.ones(P, bool)
-    left = np.asarray(left, np.int64)
-    right = np.asarray(right, np.int64)
+    left = np.ascontiguousarray(left, np.int64)
+    right = np.ascontiguousarray(right, np.int64)
     todo = list(range(len(models)))
     out: list[DotLabelling] = []
     D_models = [np.linalg.norm(m[:, None] - m[None], axis=2) for m in models]
@@ -1003,23 +1083,21 @@ def label_dots(points: FloatArray, models: Sequence[FloatArray], *, left: IntArr
     # available (taking candidates away only shrinks the search space, and the depth-first
     # order that breaks ties is unchanged): it is searched again only when another body
     # took one of them.
-    cache: dict[int, tuple[list[tuple[int, int]], float, bool]] = {}
+    cache: dict[int, tuple[IntArray, IntArray, float, bool]] = {}
     while todo and available.sum() >= min_points:
         results = []
         for b in todo:
             hit = cache.get(b)
-            if hit is None or not hit[2] or not all(available[i] for _, i in hit[0]):
+            if hit is None or not hit[3] or not available[hit[1]].all():
                 hit = _best_assignment(D_models[b], D_meas, tol, left, right, available,
                                        min_points, max_nodes)
                 cache[b] = hit
-            assign, rms, _ = hit
-            if assign:
-                results.append(((-len(assign), rms), b, assign, rms))
+            mi, pi, rms, _ = hit
+            if len(mi):
+                results.append(((-len(mi), rms), b, mi, pi, rms))
         if not results:
             break
-        _, b, assign, rms = min(results, key=lambda r: r[0])
-        mi = np.array([k for k, _ in assign], np.int64)
-        pi = np.array([i for _, i in assign], np.int64)
+        _, b, mi, pi, rms = min(results, key=lambda r: r[0])
         out.append(DotLabelling(b, mi, pi, rms))
         todo.remove(b)
         used_l, used_r = set(left[pi].tolist()), set(right[pi].tolist())
