@@ -49,7 +49,8 @@ imported in turn, its own tracker, detections and scene objects), passes alterna
 between them: a pass is some 60 ms, so the load of a shared machine, which changes over
 seconds, weighs nearly alike on both sides of each ratio (printed: the median of the
 per-pass ratios with their quartiles, and the largest difference of the tracked positions,
-m, between the checkouts; then the same of the kinematics stage alone).
+m, between the checkouts; then the same of the kinematics stage alone). With
+``--markers dots`` (the first of ``--markers``) it times the dot scene instead.
 """
 
 from __future__ import annotations
@@ -370,19 +371,35 @@ def _checkout_modules(code: Path) -> tuple[ModuleType, ModuleType, ModuleType]:
         sys.path.pop(0)
 
 
+def _memoized_dots(detect: Callable[..., object]) -> Callable[..., object]:
+    """``detect_dots`` remembering its detections by image content and polarity.
+
+    The dots' detections of ``--same-process`` (computed on a checkout's first pass, the
+    warm-up, then looked up; inside the detection stage, which the comparison leaves out).
+    """
+    seen: dict[tuple[bytes, object], object] = {}
+
+    def lookup(img: np.ndarray, **kw: object) -> object:
+        k = (img.tobytes(), kw.get("polarity"))
+        if k not in seen:
+            seen[k] = detect(img, **kw)
+        return seen[k]
+    return lookup
+
+
 def compare_same_process(codes: list[Path], n_frames: int, rounds: int,
-                         mode: str = "causal") -> None:
+                         mode: str = "causal", markers: str = "aruco") -> None:
     """``--code ... --same-process``: the checkouts in this process, passes alternated."""
     here = Path(__file__).resolve().parents[1]
     codes = [here, *[c.resolve() for c in codes]]
-    scene = tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=default_rig())
+    scene = tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=default_rig())
     frames = [scene.render_frame(i) for i in range(n_frames)]
     key = {id(img): (side, i) for i, pair in enumerate(frames) for side, img in enumerate(pair)}
     runs = []
     for code in codes:
         tm, rig_mod, scene_mod = _checkout_modules(code)
         rig = rig_mod.default_rig()
-        sc = scene_mod.tracking_scene(markers="aruco", n_frames=n_frames, n_bodies=4, rig=rig)
+        sc = scene_mod.tracking_scene(markers=markers, n_frames=n_frames, n_bodies=4, rig=rig)
         tracker = tm.Tracker(rig.left, rig.right, rig.R, rig.T, sc.bodies,
                              options=tm.TrackerOptions(mode=mode))
         tracker.clock = time.thread_time
@@ -392,6 +409,7 @@ def compare_same_process(codes: list[Path], n_frames: int, rounds: int,
                  for i, pair in enumerate(frames) for side, img in enumerate(pair)
                  for d in tracker._dictionaries}
         tm.detect_fiducials = lambda img, d, _c=cache, **_: _c[(*key[id(img)], d)]
+        tm.detect_dots = _memoized_dots(tm.detect_dots)
         runs.append((tracker, [int(s) for s in sc.left_stamps_ns[:n_frames]]))
     times: list[list[float]] = [[] for _ in codes]
     kin_times: list[list[float]] = [[] for _ in codes]  # the kinematics stage alone
@@ -415,7 +433,7 @@ def compare_same_process(codes: list[Path], n_frames: int, rounds: int,
                 kin_times[j].append(float(np.median(kin)))
     ms = [np.array(v) for v in times]
     kms = [np.array(v) for v in kin_times]
-    print(f"aruco 640x480, 4 bodies x 4 markers, {rounds} passes each in one process, "
+    print(f"{markers} 640x480, 4 bodies x 4 markers, {rounds} passes each in one process, "
           "alternated, ms per frame beyond detection (median per pass; medians over passes):")
     for j, c in enumerate(codes):
         line = f"  {c!s:<40} {np.median(ms[j]):.2f}"
@@ -467,7 +485,8 @@ def main() -> None:
         worker(args.worker, args.frames, 8)
         return
     if args.code and args.same_process:
-        compare_same_process(args.code, args.frames or SPEED_FRAMES, args.rounds, args.mode)
+        compare_same_process(args.code, args.frames or SPEED_FRAMES, args.rounds, args.mode,
+                             args.markers[0])
         return
     if args.code:
         compare_codes(args.code, args.frames or SPEED_FRAMES, args.rounds)
