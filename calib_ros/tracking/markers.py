@@ -27,8 +27,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel
+from calib_ros.core.camera import CameraModel, _full_coefficients
 from calib_ros.core.errors import ImageFormatError, InputError
+from calib_ros.core.pinhole_kernels import _lens_pixel_kernel
 from calib_ros.core.pose import extrinsics_from_homographies
 from calib_ros.core.rotation import perpendicular_axes, rotvec_to_matrix, skew_rows
 from calib_ros.core.stereo import rectify, rectify_points
@@ -756,6 +757,60 @@ class StereoCandidates:
         return len(self.left)
 
 
+@njit("float64[:, ::1](float64[:, ::1], float64[::1], float64[::1], float64[:, ::1], "
+      "float64[:, ::1])", cache=True, nogil=True)
+def _rectified_kernel(uv: FloatArray, lens: FloatArray, k: FloatArray, R_rect: FloatArray,
+                      P3: FloatArray) -> FloatArray:
+    """Raw pixels of one zero-skew pinhole camera to rectified pixels (:meth:`rectified`).
+
+    ``core.stereo.rectify_points``, compiled: the lens model inverted by Newton's method on
+    the pixel (``core.camera.undistort_normalized``'s iteration: at most 20 steps, none once
+    the residual is below 1e-14 in normalized units; NaN where it is not invertible, a
+    residual above 1e-9), the ray [x, y, 1] turned by ``R_rect`` and projected by
+    ``P3`` (METHODS.md section 1; the lens by ``_lens_pixel_kernel``). Hand-written loops:
+    numpy's per-call cost on a frame's few dots exceeded the arithmetic.
+
+    Args:
+        uv: (N, 2) raw pixels.
+        lens: (4,) fx, fy, cx, cy.
+        k: (8,) distortion coefficients.
+        R_rect: (3, 3) rectifying rotation.
+        P3: (3, 3) the rectified projection's first three columns.
+
+    Returns:
+        (N, 2) rectified pixels; NaN where the lens is not invertible or the ray is at or
+        behind the rectified camera's plane.
+    """
+    fx, fy, cx, cy = lens[0], lens[1], lens[2], lens[3]
+    out = np.empty((uv.shape[0], 2))
+    for i in range(uv.shape[0]):
+        u, v = uv[i, 0], uv[i, 1]
+        x, y = (u - cx) / fx, (v - cy) / fy
+        for _ in range(20):
+            pu, pv, a00, a01, a10, a11 = _lens_pixel_kernel(x, y, fx, fy, cx, cy, k)
+            d0, d1 = u - pu, v - pv
+            if abs(d0) < 1e-14 * fx and abs(d1) < 1e-14 * fy:
+                break
+            det = a00 * a11 - a01 * a10  # A^-1 (u - pi(x)) by Cramer's rule
+            x += (a11 * d0 - a01 * d1) / det
+            y += (a00 * d1 - a10 * d0) / det
+        pu, pv, _, _, _, _ = _lens_pixel_kernel(x, y, fx, fy, cx, cy, k)
+        if not (abs(u - pu) <= 1e-9 * fx and abs(v - pv) <= 1e-9 * fy):
+            out[i, 0] = out[i, 1] = np.nan
+            continue
+        r0 = R_rect[0, 0] * x + R_rect[0, 1] * y + R_rect[0, 2]
+        r1 = R_rect[1, 0] * x + R_rect[1, 1] * y + R_rect[1, 2]
+        r2 = R_rect[2, 0] * x + R_rect[2, 1] * y + R_rect[2, 2]
+        p0 = P3[0, 0] * r0 + P3[0, 1] * r1 + P3[0, 2] * r2
+        p1 = P3[1, 0] * r0 + P3[1, 1] * r1 + P3[1, 2] * r2
+        p2 = P3[2, 0] * r0 + P3[2, 1] * r1 + P3[2, 2] * r2
+        if p2 > 0:
+            out[i, 0], out[i, 1] = p0 / p2, p1 / p2
+        else:
+            out[i, 0] = out[i, 1] = np.nan
+    return out
+
+
 class EpipolarMatcher:
     """Pairs left and right points along epipolar lines (rectified rows) or curves.
 
@@ -786,6 +841,14 @@ class EpipolarMatcher:
         self.R = np.asarray(R, float).reshape(3, 3)
         self.T = np.asarray(T, float).reshape(3)
         self.on_rays = left.is_fisheye or right.is_fisheye
+        # the zero-skew pinholes' rectification compiled (_rectified_kernel); a skewed one
+        # keeps core.stereo.rectify_points
+        self._compiled = not self.on_rays and left.skew == 0.0 and right.skew == 0.0
+        self._lens = [(np.array([c.fx, c.fy, c.cx, c.cy], float),
+                       _full_coefficients(np.asarray(c.D, float)), np.ascontiguousarray(Rr, float),
+                       np.ascontiguousarray(np.asarray(Pr, float)[:, :3]))
+                      for c, Rr, Pr in ((left, self.rect.R1, self.rect.P1),
+                                        (right, self.rect.R2, self.rect.P2))]
         self.tol_px = float(tol_px)
         self.min_disparity_px = float(min_disparity_px)
         self.max_disparity_px = None if max_disparity_px is None else float(max_disparity_px)
@@ -801,6 +864,11 @@ class EpipolarMatcher:
         Returns:
             (N, 2) and (M, 2) rectified pixels.
         """
+        if self._compiled:
+            return (_rectified_kernel(np.ascontiguousarray(uv_left, float).reshape(-1, 2),
+                                      *self._lens[0]),
+                    _rectified_kernel(np.ascontiguousarray(uv_right, float).reshape(-1, 2),
+                                      *self._lens[1]))
         rl = rectify_points(self.left, self.rect.R1, self.rect.P1, np.reshape(uv_left, (-1, 2))) \
             if len(uv_left) else np.zeros((0, 2))
         rr = rectify_points(self.right, self.rect.R2, self.rect.P2,
