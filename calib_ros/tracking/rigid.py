@@ -26,8 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.stats import chi2, norm
 
@@ -38,6 +38,7 @@ from calib_ros.core.errors import (
     SolverError,
 )
 from calib_ros.core.rotation import matrix_to_quaternion, skew_rows
+from calib_ros.core.rotation_kernels import _exp_times_kernel
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -233,38 +234,12 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
         wi = np.ones(n) if w is None else w[inliers]
     R, t = _kabsch(xi, yi, wi)
     if info is not None and info_all is not None:  # both set together when C is given
-        def cost(R: FloatArray, t: FloatArray) -> tuple[float, FloatArray, FloatArray]:
-            """Mahalanobis cost, R x and the residuals (reused by the next iteration)."""
-            Rx = xi @ R.T
-            e = yi - Rx - t
-            return float(np.einsum("ni,nij,nj->", e, info, e)), Rx, e
-
-        # Gauss-Newton with step halving (the residuals can be large while outliers are in).
-        f, Rx, e = cost(R, t)
-        step2 = np.inf
-        for _ in range(max_iterations):
-            J = _jacobian(Rx)
-            JtW = J.transpose(0, 2, 1) @ info
-            # np.add.reduce is np.sum without its dispatch layer (same sums, same order: the
-            # accept/reject test below compares costs that differ at rounding level near the
-            # minimum, so this loop must reproduce its arithmetic exactly).
-            A = np.add.reduce(JtW @ J, axis=0)
-            g = np.add.reduce(JtW @ e[..., None], axis=0)[:, 0]
-            step = -np.linalg.solve(A, g)
-            step2 = float(step @ A @ step)  # squared step length in standard deviations
-            for _ in range(30):
-                # cv2.Rodrigues: rotvec_to_matrix's own single-vector path, minus its checks.
-                R_new, t_new = cv2.Rodrigues(step[3:])[0] @ R, t + step[:3]
-                f_new, Rx_new, e_new = cost(R_new, t_new)
-                if f_new <= f:
-                    break
-                step = step / 2.0
-            else:
-                break  # no decrease along the Gauss-Newton direction: at the minimum
-            R, t, f, Rx, e = R_new, t_new, f_new, Rx_new, e_new
-            if step2 < 1e-8:  # a step of 1e-4 standard deviations: converged
-                break
-        else:
+        R, t = np.ascontiguousarray(R), np.ascontiguousarray(t)
+        step2, exhausted = _gauss_newton_kernel(np.ascontiguousarray(xi), np.ascontiguousarray(yi),
+                                                np.ascontiguousarray(info), R, t, max_iterations)
+        Rx = xi @ R.T
+        e = yi - Rx - t
+        if exhausted:
             if strict and step2 > 1e-2:
                 raise SolverError(f"rigid fit did not converge in {max_iterations} iterations "
                                   f"(last step {np.sqrt(step2):.3g} sigma); check the points")
@@ -285,6 +260,100 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
         normalized = np.linalg.norm(residuals, axis=1) / sigma
     rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
     return RigidFit(R, t, rms, residuals, cov, inliers.copy(), dropped, normalized)
+
+
+@njit("float64(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1], "
+      "float64[::1])", cache=True, nogil=True)
+def _mahalanobis_kernel(x: FloatArray, y: FloatArray, info: FloatArray, R: FloatArray,
+                        t: FloatArray) -> float:
+    """sum_i e_i^T W_i e_i, e_i = y_i - R x_i - t: the cost of :func:`_gauss_newton_kernel`."""
+    f = 0.0
+    for n in range(x.shape[0]):
+        e = np.empty(3)
+        for i in range(3):
+            e[i] = y[n, i] - (R[i, 0] * x[n, 0] + R[i, 1] * x[n, 1] + R[i, 2] * x[n, 2]) - t[i]
+        for i in range(3):
+            f += e[i] * (info[n, i, 0] * e[0] + info[n, i, 1] * e[1] + info[n, i, 2] * e[2])
+    return f
+
+
+@njit("Tuple((float64, boolean))(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
+      "float64[:, ::1], float64[::1], int64)", cache=True, nogil=True)
+def _gauss_newton_kernel(x: FloatArray, y: FloatArray, info: FloatArray, R: FloatArray,
+                         t: FloatArray, max_iterations: int) -> tuple[float, bool]:
+    """Covariance-weighted rigid fit by Gauss-Newton with step halving, R and t in place.
+
+    METHODS.md section 7: minimizes sum_i e_i^T W_i e_i, e_i = y_i - R x_i - t, W_i the
+    inverse point covariances, over the left perturbation (tau, rho) of (t, R) with the
+    Jacobian [-I | (R x_i)^]; a step is halved (30 times at most) until the cost does not
+    rise, and none that lowers it ends the search (at the minimum); converged when the
+    squared step in standard deviations, step^T A step, is below 1e-8. Hand-written loops:
+    numpy's per-call cost on a body's few points exceeded the arithmetic many times.
+
+    Args:
+        x: (N, 3) model points (m).
+        y: (N, 3) measured points (m).
+        info: (N, 3, 3) their inverse covariances (1 / m^2).
+        R: (3, 3) in/out: the start rotation, then the fit's.
+        t: (3,) in/out: the start translation (m), then the fit's.
+        max_iterations: Gauss-Newton steps at most.
+
+    Returns:
+        ``(step2, exhausted)``: the last step's step^T A step, and whether all
+        ``max_iterations`` steps were taken without converging.
+    """
+    N = x.shape[0]
+    f = _mahalanobis_kernel(x, y, info, R, t)
+    step2 = np.inf
+    R_new = np.empty((3, 3))
+    t_new = np.empty(3)
+    J = np.empty((3, 6))
+    e = np.empty(3)
+    for _ in range(max_iterations):
+        A = np.zeros((6, 6))
+        g = np.zeros(6)
+        for n in range(N):
+            rx = np.empty(3)
+            for i in range(3):
+                rx[i] = R[i, 0] * x[n, 0] + R[i, 1] * x[n, 1] + R[i, 2] * x[n, 2]
+                e[i] = y[n, i] - rx[i] - t[i]
+            J[:, :] = 0.0
+            for i in range(3):
+                J[i, i] = -1.0
+            J[0, 4], J[0, 5] = -rx[2], rx[1]  # (R x)^
+            J[1, 3], J[1, 5] = rx[2], -rx[0]
+            J[2, 3], J[2, 4] = -rx[1], rx[0]
+            for a in range(6):
+                wa = np.empty(3)  # (J^T W)[a, :]
+                for j in range(3):
+                    wa[j] = J[0, a] * info[n, 0, j] + J[1, a] * info[n, 1, j] \
+                        + J[2, a] * info[n, 2, j]
+                g[a] += wa[0] * e[0] + wa[1] * e[1] + wa[2] * e[2]
+                for b in range(6):
+                    A[a, b] += wa[0] * J[0, b] + wa[1] * J[1, b] + wa[2] * J[2, b]
+        step = -np.linalg.solve(A, g)
+        step2 = 0.0
+        for a in range(6):
+            for b in range(6):
+                step2 += step[a] * A[a, b] * step[b]
+        decreased = False
+        for _ in range(30):
+            _exp_times_kernel(step[3], step[4], step[5], R, R_new)
+            for i in range(3):
+                t_new[i] = t[i] + step[i]
+            f_new = _mahalanobis_kernel(x, y, info, R_new, t_new)
+            if f_new <= f:
+                decreased = True
+                break
+            step = step / 2.0
+        if not decreased:
+            return step2, False  # no decrease along the Gauss-Newton direction: at the minimum
+        R[:, :] = R_new
+        t[:] = t_new
+        f = f_new
+        if step2 < 1e-8:  # a step of 1e-4 standard deviations: converged
+            return step2, False
+    return step2, True
 
 
 def _information(C: FloatArray) -> FloatArray:
