@@ -21,7 +21,7 @@ FloatArray = NDArray[np.float64]
 
 
 @njit("UniTuple(float64, 6)(float64, float64, float64, float64, float64, float64, "
-      "float64[::1])", cache=True, nogil=True)
+      "float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _lens_pixel_kernel(x: float, y: float, fx: float, fy: float, cx: float, cy: float,
                        k: FloatArray) -> tuple[float, float, float, float, float, float]:
     """Pixel (u, v) of the normalized point (x, y) and d(u, v) / d(x, y) (a00, a01, a10, a11).
@@ -55,7 +55,7 @@ def _lens_pixel_kernel(x: float, y: float, fx: float, fy: float, cx: float, cy: 
 
 
 @njit("void(float64[:, ::1], int64, int64, float64[::1], float64[::1], int64, float64, "
-      "float64[::1], float64[::1])", cache=True, nogil=True)
+      "float64[::1], float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _undistort_points_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray,
                              k: FloatArray, iterations: int, eps: float, x: FloatArray,
                              y: FloatArray) -> None:

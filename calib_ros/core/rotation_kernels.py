@@ -25,10 +25,11 @@ _F3 = ", ".join(["float64"] * 3)
 _F9 = ", ".join(["float64"] * 9)
 
 #: :func:`calib_ros.core.rotation._exp_of_floats` compiled: exp(r^), row-major.
-_exp_kernel = njit(f"UniTuple(float64, 9)({_F3})", cache=True, nogil=True)(_exp_of_floats)
+_exp_kernel = njit(f"UniTuple(float64, 9)({_F3})", cache=True, nogil=True,
+                   error_model="numpy")(_exp_of_floats)
 
 
-@njit(f"UniTuple(float64, 4)({_F9})", cache=True, nogil=True)
+@njit(f"UniTuple(float64, 4)({_F9})", cache=True, nogil=True, error_model="numpy")
 def _quaternion_kernel(m00: float, m01: float, m02: float, m10: float, m11: float,
                        m12: float, m20: float, m21: float, m22: float) -> tuple[float, ...]:
     """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given row-major.
@@ -52,7 +53,7 @@ def _quaternion_kernel(m00: float, m01: float, m02: float, m10: float, m11: floa
     return q0 / norm, q1 / norm, q2 / norm, q3 / norm
 
 
-@njit(f"UniTuple(float64, 3)({_F9})", cache=True, nogil=True)
+@njit(f"UniTuple(float64, 3)({_F9})", cache=True, nogil=True, error_model="numpy")
 def _log_kernel(f00: float, f01: float, f02: float, f10: float, f11: float, f12: float,
                 f20: float, f21: float, f22: float) -> tuple[float, float, float]:
     """The rotation vector (SO(3) log, |phi| <= pi) of a rotation matrix given row-major.
@@ -71,7 +72,8 @@ def _log_kernel(f00: float, f01: float, f02: float, f10: float, f11: float, f12:
     return (f21 - f12) * k, (f02 - f20) * k, (f10 - f01) * k
 
 
-@njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+@njit("UniTuple(float64, 3)(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _log_of_product_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float, float]:
     """log(Ra Rb^T) (rad): :func:`~calib_ros.core.rotation.matrix_to_rotvec` of one product.
 

@@ -23,7 +23,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
-@njit("void(float64[:, ::1], float64[::1])", cache=True, nogil=True)
+@njit("void(float64[:, ::1], float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _solve3_kernel(H: FloatArray, b: FloatArray) -> None:
     """Solve the (3, 3) system H x = b in place (``b`` becomes x; ``H`` its LU factors).
 
@@ -53,7 +53,7 @@ def _solve3_kernel(H: FloatArray, b: FloatArray) -> None:
 
 @njit("boolean(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
       "float64[:, ::1], float64[::1], int64, float64[::1], float64[::1], float64[:, ::1], "
-      "float64[:, ::1])", cache=True, nogil=True)
+      "float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _reprojection_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
                          t: FloatArray, w: FloatArray, i: int, X: FloatArray, f: FloatArray,
                          J: FloatArray, r: FloatArray) -> bool:
@@ -107,7 +107,7 @@ def _normal_kernel(J: FloatArray, f: FloatArray, H: FloatArray, g: FloatArray) -
 
 
 @njit("float64(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _parallax_kernel(nx: FloatArray, ny: FloatArray, P_inv: FloatArray, i: int,
                      d: FloatArray) -> float:
     """Point ``i``'s largest pairwise ray angle (rad; NaN passes): :func:`_parallax`.
@@ -181,7 +181,8 @@ def _least_squares_kernel(A: FloatArray, b: FloatArray, x: FloatArray, v: FloatA
 
 
 @njit("void(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1], int64, "
-      "float64[::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+      "float64[::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _linear_kernel(nx: FloatArray, ny: FloatArray, R: FloatArray, t: FloatArray, i: int,
                    X: FloatArray, A: FloatArray, work: FloatArray) -> None:
     """Point ``i`` by eq. 3 in normalized coordinates into ``X`` (3,): :func:`_linear`.
@@ -215,7 +216,7 @@ def _linear_kernel(nx: FloatArray, ny: FloatArray, R: FloatArray, t: FloatArray,
 @njit("boolean(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
       "float64[:, ::1], float64[::1], int64, float64[::1], float64[::1], float64[:, ::1], "
       "float64[:, ::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], "
-      "float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+      "float64[:, ::1], float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _lm_step_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
                     t: FloatArray, w: FloatArray, i: int, X: FloatArray, f: FloatArray,
                     J: FloatArray, r: FloatArray, cost: FloatArray, H: FloatArray,
@@ -282,7 +283,7 @@ def _lm_step_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArr
 
 @njit("int64(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
       "float64[:, ::1], float64[::1], int64[::1], int64, float64, float64, float64[:, ::1], "
-      "float64[:, :, ::1], float64[::1], int64[::1])", cache=True, nogil=True)
+      "float64[:, :, ::1], float64[::1], int64[::1])", cache=True, nogil=True, error_model="numpy")
 def _refine_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
                    t: FloatArray, w: FloatArray, keep: IntArray, max_iterations: int,
                    step_tol: float, xtol: float, X_out: FloatArray, C_out: FloatArray,
@@ -347,7 +348,7 @@ def _refine_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArra
 @njit("int64(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
       "float64[:, ::1], float64[:, :, ::1], float64[::1], float64, int64, float64, float64, "
       "float64[:, ::1], float64[:, :, ::1], float64[::1], int64[::1], float64[::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _triangulate_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: FloatArray,
                         t: FloatArray, P_inv: FloatArray, w: FloatArray, min_parallax: float,
                         max_iterations: int, step_tol: float, xtol: float, X_out: FloatArray,

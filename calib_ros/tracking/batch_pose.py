@@ -203,7 +203,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
 
 
 @njit("void(float64[:, ::1], int64, int64, float64[::1], float64[::1], float64[:, ::1], "
-      "float64[:, :, ::1])", cache=True, nogil=True)
+      "float64[:, :, ::1])", cache=True, nogil=True, error_model="numpy")
 def _undistort_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray, k: FloatArray,
                       n: FloatArray, A: FloatArray) -> None:
     """Rows [start, stop) of one camera: undistorted normalized points n, lens Jacobians A.
@@ -238,7 +238,7 @@ def _undistort_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray, k
 
 
 @njit("Tuple((float64[:, ::1], float64[:, :, ::1]))(float64[:, ::1], int64, float64[:, ::1], "
-      "float64[:, ::1])", cache=True, nogil=True)
+      "float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: FloatArray
                          ) -> tuple[FloatArray, FloatArray]:
     """:meth:`BatchReprojection.observations`: :func:`_undistort_kernel` of both cameras' rows.
@@ -264,7 +264,7 @@ def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: Float
 
 
 @njit("float64[::1](float64[:, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _epipolar_kernel(n: FloatArray, A: FloatArray, N: int, E: FloatArray) -> FloatArray:
     """:meth:`BatchReprojection.epipolar_sse` of the 2N rows (left, then right): eq. 3b.
 
@@ -427,7 +427,8 @@ _IN3F = "Array(float64, 3, 'C', readonly=True)"
 _IN1I = "Array(int64, 1, 'C', readonly=True)"
 
 
-@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True)
+@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _cayley_into(wx: float, wy: float, wz: float, C: FloatArray) -> None:
     """C = cay(w) = (I - c^)^-1 (I + c^), c = w / 2: I + 2 (c^ + c^2) / (1 + |c|^2).
 
@@ -448,7 +449,7 @@ def _cayley_into(wx: float, wy: float, wz: float, C: FloatArray) -> None:
     C[2, 2] = 1.0 + k * (z * z - s)
 
 
-@njit("float64[:, :, ::1](" + _IN2F + ")", cache=True, nogil=True)
+@njit("float64[:, :, ::1](" + _IN2F + ")", cache=True, nogil=True, error_model="numpy")
 def _cayley_kernel(w: FloatArray) -> FloatArray:
     """(B, 3, 3) Cayley rotations of (B, 3) vectors (:func:`cayley_batch`)."""
     out = np.empty((w.shape[0], 3, 3))
@@ -457,7 +458,7 @@ def _cayley_kernel(w: FloatArray) -> FloatArray:
     return out
 
 
-@njit("boolean(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+@njit("boolean(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _cholesky(H: FloatArray, L: FloatArray) -> bool:
     """L L^T = H (lower triangle of L; H symmetric, its lower triangle read).
 
@@ -482,7 +483,8 @@ def _cholesky(H: FloatArray, L: FloatArray) -> bool:
     return True
 
 
-@njit("void(float64[:, ::1], float64[::1], float64[::1])", cache=True, nogil=True)
+@njit("void(float64[:, ::1], float64[::1], float64[::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _cholesky_solve(L: FloatArray, b: FloatArray, x: FloatArray) -> None:
     """Solve L L^T x = b: forward, then back substitution."""
     n = L.shape[0]
@@ -498,7 +500,8 @@ def _cholesky_solve(L: FloatArray, b: FloatArray, x: FloatArray) -> None:
         x[i] = s / L[i, i]
 
 
-@njit("void(float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+@njit("void(float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _cholesky_inverse(L: FloatArray, W: FloatArray, Hinv: FloatArray) -> None:
     """Hinv = (L L^T)^-1 = L^-T L^-1 (W: work, L^-1 in its lower triangle)."""
     n = L.shape[0]
@@ -518,7 +521,7 @@ def _cholesky_inverse(L: FloatArray, W: FloatArray, Hinv: FloatArray) -> None:
             Hinv[j, i] = s
 
 
-@njit("float64(float64, float64)", cache=True, nogil=True)
+@njit("float64(float64, float64)", cache=True, nogil=True, error_model="numpy")
 def _max_nan(a: float, b: float) -> float:
     """np.maximum of two floats (NaN if either is)."""
     if a != a or b != b:
@@ -526,7 +529,7 @@ def _max_nan(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit("float64(float64, float64)", cache=True, nogil=True)
+@njit("float64(float64, float64)", cache=True, nogil=True, error_model="numpy")
 def _min_nan(a: float, b: float) -> float:
     """np.minimum of two floats (NaN if either is)."""
     if a != a or b != b:
@@ -537,7 +540,7 @@ def _min_nan(a: float, b: float) -> float:
 @njit("void(" + ", ".join([_IN2F, _IN3F, _IN2F, _IN2F, _IN1I, "int64", "int64", "int64",
                           "float64[:, ::1]", "float64[::1]", "float64", "float64",
                           _IN2F, _IN1F, "float64[:, :, ::1]"]) + ")",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _terms_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: FloatArray,
                   order: IntArray, f0: int, f1: int, n_left: int, R: FloatArray,
                   t: FloatArray, beta: float, gamma: float, Rs: FloatArray, Ts: FloatArray,
@@ -587,7 +590,7 @@ def _terms_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: Floa
 
 
 @njit("boolean(float64[:, :, ::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
-      "float64[:, ::1], int64, int64, float64)", cache=True, nogil=True)
+      "float64[:, ::1], int64, int64, float64)", cache=True, nogil=True, error_model="numpy")
 def _judge_kernel(J: FloatArray, step: FloatArray, inlier: BoolArray, new: BoolArray,
                   r2: FloatArray, after: FloatArray, f0: int, f1: int, r2_max: float) -> bool:
     """One body's inlier set judged on its residuals after ``step``, to first order.
@@ -618,7 +621,7 @@ def _judge_kernel(J: FloatArray, step: FloatArray, inlier: BoolArray, new: BoolA
 
 @njit("boolean(float64[:, :, ::1], boolean[::1], int64, int64, float64[::1], float64, "
       "float64, float64[::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
-      "float64[::1])", cache=True, nogil=True)
+      "float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _step_kernel(J: FloatArray, inlier: BoolArray, f0: int, f1: int, prior: FloatArray,
                  twist_prior: float, s2: float, x: FloatArray, R: FloatArray, H: FloatArray,
                  L: FloatArray, work: FloatArray) -> bool:
@@ -683,7 +686,7 @@ _BODY_SIGNATURE = (
                           "boolean[::1]", "float64[:, ::1]", "float64[:, ::1]"]) + ")")
 
 
-@njit(_BODY_SIGNATURE, cache=True, nogil=True)
+@njit(_BODY_SIGNATURE, cache=True, nogil=True, error_model="numpy")
 def _body_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: FloatArray,
                  order: IntArray, f0: int, f1: int, n_left: int, s2: float, r2_max: float,
                  prior_beta: float, twist_prior: float, iterations: int, Rs: FloatArray,
@@ -768,7 +771,7 @@ def _body_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: Float
 
 @njit("void(boolean[::1], float64[::1], int64, int64, float64, float64, float64, boolean, "
       "boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], int64[::1], "
-      "boolean[::1])", cache=True, nogil=True)
+      "boolean[::1])", cache=True, nogil=True, error_model="numpy")
 def _finish_kernel(inlier: BoolArray, r2: FloatArray, f0: int, f1: int, r2_max: float,
                    s2: float, twist_prior: float, has_inset: bool, converged: bool,
                    H: FloatArray, L: FloatArray, cov: FloatArray, stats: FloatArray,
@@ -829,7 +832,7 @@ _FIT_SIGNATURE = (
                  "int64", _IN2F, _IN1F]) + ")")
 
 
-@njit(_FIT_SIGNATURE, cache=True, nogil=True)
+@njit(_FIT_SIGNATURE, cache=True, nogil=True, error_model="numpy")
 def _fit_kernel(model: FloatArray, n: FloatArray, A: FloatArray, inward: FloatArray,
                 body: IntArray, n_left: int, R0: FloatArray, t0: FloatArray, s2: FloatArray,
                 r2_unit: float, iterations: int, Rs: FloatArray, Ts: FloatArray

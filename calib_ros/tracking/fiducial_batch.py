@@ -69,7 +69,7 @@ def _runs(sorted_ids: IntArray) -> tuple[IntArray, IntArray]:
             np.diff(np.append(np.array(first, np.int64), len(sorted_ids))))
 
 
-@njit("float64(float64[::1])", cache=True, nogil=True)
+@njit("float64(float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _median_kernel(v: FloatArray) -> float:
     """np.median of a non-empty 1-D array, the same value (NaN if any is NaN).
 
@@ -83,7 +83,7 @@ def _median_kernel(v: FloatArray) -> float:
 
 
 @njit("Tuple((float64, int64))(float64[::1], float64[::1], int64, float64, float64, float64, "
-      "float64, float64, float64)", cache=True, nogil=True)
+      "float64, float64, float64)", cache=True, nogil=True, error_model="numpy")
 def _pixel_noise_kernel(sse: FloatArray, pool: FloatArray, count: int, s2: float,
                         initial: float, k2: float, prior: float, lo: float, hi: float
                         ) -> tuple[float, int]:
@@ -282,7 +282,8 @@ def per_pattern(cache: dict[_K, _V], key: _K, make: Callable[..., _V], *args: An
 
 
 @njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, :, ::1]))(float64[:, :, ::1], "
-      "int64[::1], int64, float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+      "int64[::1], int64, float64[:, ::1], float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _frame_points_kernel(corners: FloatArray, counts: IntArray, n_left_blocks: int,
                          lens: FloatArray, D: FloatArray
                          ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -326,7 +327,7 @@ def _frame_points_kernel(corners: FloatArray, counts: IntArray, n_left_blocks: i
 
 
 @njit("void(boolean[:, ::1], int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], int64, "
-      "int64, float64[:, ::1], float64[::1])", cache=True, nogil=True)
+      "int64, float64[:, ::1], float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _keep_pose_kernel(kept: BoolArray, ns: IntArray, R: FloatArray, t: FloatArray, k: int,
                       stamp: int, R_k: FloatArray, t_k: FloatArray) -> None:
     """:meth:`BatchedFiducials._keep_pose`: body ``k``'s last pose becomes its previous one.
@@ -346,7 +347,7 @@ def _keep_pose_kernel(kept: BoolArray, ns: IntArray, R: FloatArray, t: FloatArra
 
 @njit("Tuple((float64[:, :, ::1], float64[:, ::1], boolean[::1]))(int64, boolean[:, ::1], "
       "int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], boolean[::1], int64, float64)",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: FloatArray,
                              t: FloatArray, fiducial: BoolArray, restart_ns: int,
                              max_ratio: float) -> tuple[FloatArray, FloatArray, BoolArray]:
@@ -391,7 +392,8 @@ def _predicted_starts_kernel(stamp: int, kept: BoolArray, ns: IntArray, R: Float
     return R0, t0, has
 
 
-@njit("boolean(boolean[::1], boolean[::1], int64[::1], boolean[::1])", cache=True, nogil=True)
+@njit("boolean(boolean[::1], boolean[::1], int64[::1], boolean[::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _kabsch_bodies_kernel(fiducial: BoolArray, has: BoolArray, body_of: IntArray,
                           need: BoolArray) -> bool:
     """:meth:`BatchedFiducials._kabsch_bodies`: the (B,) bodies into ``need``; is there one.
@@ -831,7 +833,8 @@ _IN1F = "Array(float64, 1, 'C', readonly=True)"
 
 
 @njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1]))("
-      + ", ".join([_ANY2F, _ANY2F, _ANY3F, _IN1I, _IN1I]) + ")", cache=True, nogil=True)
+      + ", ".join([_ANY2F, _ANY2F, _ANY3F, _IN1I, _IN1I]) + ")", cache=True, nogil=True,
+      error_model="numpy")
 def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows: IntArray,
                    centre_rows: IntArray
                    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -870,7 +873,8 @@ def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows: IntArray,
 @njit("Tuple((boolean[::1], boolean[::1], boolean[::1], float64[::1], float64, float64))("
       + ", ".join([_IN1B, _IN1F, _IN1I, "Array(float64, 3, 'C', readonly=True)",
                    "Array(float64, 2, 'A', readonly=True)", _IN1F, _IN1B, _IN1I, "int64",
-                   _IN1F, "float64", "float64", _IN1B, _IN1F]) + ")", cache=True, nogil=True)
+                   _IN1F, "float64", "float64", _IN1B, _IN1F]) + ")", cache=True, nogil=True,
+      error_model="numpy")
 def _gate_kernel(consistent: BoolArray, chi_square: FloatArray, dof: IntArray, cov: FloatArray,
                  t: FloatArray, rms_px: FloatArray, inliers: BoolArray, body: IntArray,
                  n_left: int, chi_max: FloatArray, max_var: float, focal_px: float,

@@ -524,7 +524,7 @@ _NO_COVARIANCE = np.full((1, 6, 6), np.nan)
 @njit("UniTuple(int64, 2)(int64[:, ::1], float64[:, :, :, ::1], float64[:, :, ::1], "
       "float64[:, :, ::1], int64, int64, int64, Array(float64, 3, 'A', readonly=True), "
       "Array(float64, 2, 'A', readonly=True), Array(float64, 3, 'A', readonly=True), int64, "
-      "int64)", cache=True, nogil=True)
+      "int64)", cache=True, nogil=True, error_model="numpy")
 def _append_kernel(st: IntArray, R: FloatArray, t: FloatArray, var: FloatArray, a: int,
                    b: int, stamp_ns: int, R_new: FloatArray, t_new: FloatArray,
                    cov_new: FloatArray, max_samples: int, horizon_ns: int
@@ -630,7 +630,8 @@ def _pose_variances(covariance: FloatArray) -> FloatArray:
 
 
 @njit("Tuple((int64, int64, int64, int64, int64, float64[::1]))(Array(int64, 1, 'A', "
-      "readonly=True), int64, int64, boolean, float64)", cache=True, nogil=True)
+      "readonly=True), int64, int64, boolean, float64)", cache=True, nogil=True,
+      error_model="numpy")
 def _rows_kernel(stamps: IntArray, stamp_ns: int, w_ns: int, centered: bool,
                  max_gap_ns: float) -> tuple[int, int, int, int, int, FloatArray]:
     """The rows of the window of an estimate at ``stamp_ns`` and of its pilot (eq. 21b).

@@ -253,7 +253,8 @@ def _ro(ndim: int, layout: str = "A") -> str:
     return f"Array(float64, {ndim}, '{layout}', readonly=True)"
 
 
-@njit(f"void({_ro(3)}, {_ro(2)}, int64, float64[:, ::1])", cache=True, nogil=True)
+@njit(f"void({_ro(3)}, {_ro(2)}, int64, float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _samples_kernel(Rs: FloatArray, ts: FloatArray, ref: int, Y: FloatArray) -> None:
     """One body's samples y_i = (position, phi_i), phi_i = log(R_i R_ref^T) (section 7).
 
@@ -295,7 +296,8 @@ def _samples_kernel(Rs: FloatArray, ts: FloatArray, ref: int, Y: FloatArray) -> 
             Y[i, 3 + j] = phi[i, j]
 
 
-@njit(f"boolean({_ro(2)}, {_ro(2)}, {_ro(1)}, float64[::1])", cache=True, nogil=True)
+@njit(f"boolean({_ro(2)}, {_ro(2)}, {_ro(1)}, float64[::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _pose_kernel(Rr: FloatArray, Z: FloatArray, previous_q: FloatArray,
                  out: FloatArray) -> bool:
     """Position, orientation, quaternion, rates of one body from its fit (section 7).
@@ -342,7 +344,7 @@ def _pose_kernel(Rr: FloatArray, Z: FloatArray, previous_q: FloatArray,
 
 
 @njit(f"void({_ro(2)}, int64, int64, int64, {_ro(2, 'C')}, {_ro(2, 'C')}, float64[:, ::1], "
-      "float64[::1], float64[:, ::1])", cache=True, nogil=True)
+      "float64[::1], float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _linear_kernel(Y: FloatArray, start: int, stop: int, p: int, ops: FloatArray,
                    G: FloatArray, Z: FloatArray, s2: FloatArray, bias: FloatArray) -> None:
     """The linear part of one body's window fit (METHODS.md eqs. 21, 21b).
@@ -395,7 +397,7 @@ def _linear_kernel(Y: FloatArray, start: int, stop: int, p: int, ops: FloatArray
 
 
 @njit(f"void({_ro(2)}, {_ro(2, 'C')}, {_ro(1, 'C')}, {_ro(1)}, {_ro(2)}, float64[::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _variances_kernel(var: FloatArray, squares: FloatArray, gain: FloatArray,
                       s2: FloatArray, bias: FloatArray, out: FloatArray) -> None:
     """One body's variances of its window fit (METHODS.md eqs. 21b, 21c).
@@ -446,7 +448,7 @@ def _variances_kernel(var: FloatArray, squares: FloatArray, gain: FloatArray,
 
 @njit(f"int64({_ro(4)}, {_ro(3)}, {_ro(3)}, int64, int64, int64, int64, {_ro(2, 'C')}, "
       f"{_ro(2, 'C')}, {_ro(2, 'C')}, {_ro(1, 'C')}, {_ro(2)}, float64[:, ::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _fit_windows_kernel(Rs: FloatArray, ts: FloatArray, var: FloatArray, start: int,
                         stop: int, ref: int, p: int, ops: FloatArray, G: FloatArray,
                         squares: FloatArray, gain: FloatArray, previous: FloatArray,

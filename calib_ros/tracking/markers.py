@@ -58,7 +58,8 @@ def _gray(image: NDArray[np.generic]) -> NDArray[np.uint8]:
 # ----------------------------------------------------------------------------- fiducials
 
 
-@njit("UniTuple(float64, 2)(float64[:, :, ::1], int64)", cache=True, nogil=True)
+@njit("UniTuple(float64, 2)(float64[:, :, ::1], int64)", cache=True, nogil=True,
+      error_model="numpy")
 def _crossing_kernel(q: FloatArray, i: int) -> tuple[float, float]:
     """The intersection of the diagonals of marker ``i``'s corners ``q[i]`` (4, 2) (px).
 
@@ -73,7 +74,7 @@ def _crossing_kernel(q: FloatArray, i: int) -> tuple[float, float]:
     return (b1 * c2 - c1 * b2) / w, (c1 * a2 - a1 * c2) / w
 
 
-@njit("float64[:, ::1](float64[:, :, ::1])", cache=True, nogil=True)
+@njit("float64[:, ::1](float64[:, :, ::1])", cache=True, nogil=True, error_model="numpy")
 def _centers_kernel(q: FloatArray) -> FloatArray:
     """(M, 2) marker centres of (M, 4, 2) corners (:func:`_crossing_kernel` of each).
 

@@ -34,7 +34,7 @@ FloatArray = NDArray[np.float64]
 
 
 
-@njit("UniTuple(float64, 2)(float64)", cache=True, nogil=True)
+@njit("UniTuple(float64, 2)(float64)", cache=True, nogil=True, error_model="numpy")
 def _jl_coefficients_kernel(theta2: float) -> tuple[float, float]:
     """a(theta), b(theta) of J_l = I + a phi^ + b phi^2 (series below theta^2 = 1e-6).
 
@@ -48,7 +48,7 @@ def _jl_coefficients_kernel(theta2: float) -> tuple[float, float]:
     return (1.0 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
 
 
-@njit("UniTuple(float64, 4)(float64)", cache=True, nogil=True)
+@njit("UniTuple(float64, 4)(float64)", cache=True, nogil=True, error_model="numpy")
 def _jl_rate_coefficients_kernel(theta2: float) -> tuple[float, float, float, float]:
     """a, b, a'/theta, b'/theta of :func:`left_jacobian_rate` (series below theta^2 = 1e-4)."""
     if theta2 < 1e-4:  # series: the closed forms cancel catastrophically near 0
@@ -85,7 +85,7 @@ def left_jacobian_rate(phi: FloatArray, phi_dot: FloatArray) -> FloatArray:
     return da * pd * P + a * Pd + db * pd * (P @ P) + b * (Pd @ P + P @ Pd)
 
 
-@njit(f"UniTuple(float64, 6)({_F9})", cache=True, nogil=True)
+@njit(f"UniTuple(float64, 6)({_F9})", cache=True, nogil=True, error_model="numpy")
 def _angular_rates_kernel(x: float, y: float, z: float, u0: float, u1: float, u2: float,
                           w0: float, w1: float, w2: float) -> tuple[float, ...]:
     """Angular rates omega = J_l(phi) phi_dot, alpha = J_l phi_ddot + J_l' phi_dot (world).
@@ -129,7 +129,7 @@ def _angular_rates_kernel(x: float, y: float, z: float, u0: float, u1: float, u2
             w2 + a * f2 + b * g2 + ka * c2 + kb * e2 + rb * h2)
 
 
-@njit("void(float64[:, ::1], int64, int64)", cache=True, nogil=True)
+@njit("void(float64[:, ::1], int64, int64)", cache=True, nogil=True, error_model="numpy")
 def _unwrap_kernel(phi: FloatArray, first: int, last: int) -> None:
     """Make rotation vectors continuous (add 2 pi k along the axis) from row first to last.
 

@@ -112,7 +112,7 @@ BoolArray = NDArray[np.bool_]
 
 @njit("Tuple((float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1]))("
       "float64[:, ::1], float64[:, ::1], float64[:, :, ::1], int64[::1], int64[::1], int64, "
-      "int64)", cache=True, nogil=True)
+      "int64)", cache=True, nogil=True, error_model="numpy")
 def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows_left: IntArray,
                    rows_right: IntArray, first_left: int, first_right: int
                    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -150,7 +150,7 @@ def _gather_kernel(uv: FloatArray, n: FloatArray, A: FloatArray, rows_left: IntA
 
 
 @njit("int64(float64[::1], int64[::1], float64[::1], float64, float64, boolean[::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _screen_kernel(sse: FloatArray, body_of: IntArray, b2: FloatArray, sigma2: float,
                    k2: float, ok: BoolArray) -> int:
     """The point screen (METHODS.md eq. 3d): the points with 2 rms^2 <= k^2 (sigma^2 + b^2).

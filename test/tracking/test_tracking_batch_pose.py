@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import InputError
 from calib_ros.core.pinhole_kernels import _lens_pixel_kernel
 from calib_ros.synth.rig import default_rig
 from calib_ros.synth.tracking import tracking_scene
@@ -500,3 +501,28 @@ def test_the_hand_written_lens_model_is_opencvs_over_the_image(model: str) -> No
         assert np.abs(mine[:, :2] - proj.reshape(-1, 2)).max() < 1e-9
         assert np.abs(mine[:, 2:].reshape(-1, 2, 2) - jac[:, 3:5].reshape(-1, 2, 2)).max() \
             < 1e-9
+
+
+def test_a_degenerate_marker_is_an_input_error_not_a_division_by_zero(
+        rendered: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A detected quad with its four corners at one pixel (a bad refinement): its centre is
+    0/0 and the frame is refused with InputError, as the numpy version did; the kernels
+    divide as numpy does (error_model="numpy": inf/NaN, never ZeroDivisionError)."""
+    from calib_ros.tracking import tracker as tracker_module
+    from calib_ros.tracking.markers import FiducialDetections, _centers_kernel
+
+    scene, frames = rendered
+    rig = scene.rig
+    real = tracker_module.detect_fiducials
+
+    def collapsed(*a: object, **k: object) -> FiducialDetections:
+        det = real(*a, **k)  # type: ignore[arg-type]
+        corners = det.corners.copy()
+        corners[0] = corners[0, 0]
+        return FiducialDetections(det.ids, corners, det.duplicates)
+
+    monkeypatch.setattr(tracker_module, "detect_fiducials", collapsed)
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
+    with pytest.raises(InputError, match="not finite"):
+        tracker.process(int(scene.left_stamps_ns[0]), *frames[0])
+    assert np.isnan(_centers_kernel(np.ones((1, 4, 2)))).all()
