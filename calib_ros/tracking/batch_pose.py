@@ -335,9 +335,16 @@ class BatchReprojection:
 
         Returns:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
+
+        Raises:
+            ValueError: ``uv`` not (P, 2) or ``n_left`` outside 0..P.
         """
-        return _observations_kernel(np.ascontiguousarray(uv, np.float64), int(n_left),
-                                    self.lens, self.distortion)
+        uv = np.ascontiguousarray(uv, np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2 or not 0 <= n_left <= len(uv):
+            # (the kernel writes rows [0, n_left) unchecked)
+            raise ValueError(f"observations of (P, 2) pixels with 0 <= n_left <= P, not "
+                             f"{uv.shape} and n_left {n_left}")
+        return _observations_kernel(uv, int(n_left), self.lens, self.distortion)
 
     def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
                      undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
@@ -359,12 +366,20 @@ class BatchReprojection:
 
         Returns:
             (N,) squared errors (px^2).
+
+        Raises:
+            ValueError: shapes that do not agree.
         """
         N = len(uv_left)
+        if len(uv_right) != N:
+            raise ValueError(f"{N} left pixels but {len(uv_right)} right ones")
         n, A = self.observations(np.concatenate([uv_left, uv_right]), N) \
             if undistorted is None else undistorted
-        return _epipolar_kernel(np.ascontiguousarray(n, np.float64),
-                                np.ascontiguousarray(A, np.float64), N, self._E)
+        n = np.ascontiguousarray(n, np.float64)
+        A = np.ascontiguousarray(A, np.float64)
+        if n.shape != (2 * N, 2) or A.shape != (2 * N, 2, 2):  # (the kernel reads 2N rows)
+            raise ValueError(f"undistorted rows {n.shape}, {A.shape} for {N} pairs")
+        return _epipolar_kernel(n, A, N, self._E)
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -397,10 +412,23 @@ class BatchReprojection:
             a refit after rejections, of the pass before). Each body is fitted on its own
             (its steps, passes and convergence do not depend on the other bodies); a body
             whose normal matrix is not positive definite is reported inconsistent.
+
+        Raises:
+            ValueError: shapes that do not agree with ``body`` and ``R0``, ``n_left``
+                outside 0..P, ``iterations`` below 1, or a body index outside 0..B-1.
         """
         B = len(R0)
         n, A = self.observations(uv, n_left) if undistorted is None else undistorted
         c = np.ascontiguousarray
+        P = len(body)
+        # the kernel's loops index every array by row and body unchecked (it checks the
+        # body indices themselves)
+        shapes = (np.shape(model), np.shape(n), np.shape(A), np.shape(inward), np.shape(R0),
+                  np.shape(t0), np.ndim(body))
+        if shapes != ((P, 3), (P, 2), (P, 2, 2), (P, 2), (B, 3, 3), (B, 3), 1) \
+                or not 0 <= n_left <= P or iterations < 1:
+            raise ValueError(f"fit of {P} rows and {B} bodies: shapes {shapes[:-1]}, "
+                             f"n_left {n_left}, iterations {iterations}")
         R, t, cov, chi2, n_in, dof, ok, rms, inliers, inset, twist, H, doubt = _fit_kernel(
             c(model, float), c(n, float), c(A, float), c(inward, float), c(body, np.int64),
             n_left, c(R0, float), c(t0, float), c(np.asarray(s2, float).reshape(B)),

@@ -526,3 +526,26 @@ def test_a_degenerate_marker_is_an_input_error_not_a_division_by_zero(
     with pytest.raises(InputError, match="not finite"):
         tracker.process(int(scene.left_stamps_ns[0]), *frames[0])
     assert np.isnan(_centers_kernel(np.ones((1, 4, 2)))).all()
+
+
+def test_arrays_that_disagree_with_the_rows_or_bodies_are_an_error() -> None:
+    """The kernels index by row and body without bounds checks: fit, observations and
+    epipolar_sse refuse shapes that do not agree (before, a short t0 or model was read
+    past its end and n_left > P written past n's)."""
+    rng = np.random.default_rng(31)
+    R, t = _poses(rng, 2)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.1, 0.2)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    kw = {"s2": np.full(2, 0.01), "r2_unit": 13.8}
+    good = batch.fit(model, uv, dirs, body, n_left, R, t, **kw)
+    assert good.consistent.all()
+    for bad in ({"t0": t[:1]}, {"model": model[:-1]}, {"inward": dirs[:-3]},
+                {"n_left": len(uv) + 1}, {"iterations": 0}):
+        args = {"model": model, "uv": uv, "inward": dirs, "body": body, "n_left": n_left,
+                "R0": R, "t0": t} | bad
+        with pytest.raises(ValueError):
+            batch.fit(**args, **kw)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="n_left"):
+        batch.observations(uv, len(uv) + 1)
+    with pytest.raises(ValueError):
+        batch.epipolar_sse(uv[:4], uv[4:8], undistorted=batch.observations(uv[:6], 3))
