@@ -144,12 +144,12 @@ def _unwrap_kernel(phi: FloatArray, first: int, last: int) -> None:
         x, y, z = phi[i, 0], phi[i, 1], phi[i, 2]
         theta = math.sqrt(x * x + y * y + z * z)
         if theta > 1e-12:
-            best, pick = np.inf, 0.0
-            for k in (-1.0, 0.0, 1.0):  # (the first nearest, as min)
+            best, pick = np.inf, math.nan
+            for k in (-1.0, 0.0, 1.0):  # (the first nearest, as min: the first if NaN)
                 s = (theta + 2.0 * np.pi * k) / theta
                 d = ((x * s - phi[i - step, 0]) ** 2 + (y * s - phi[i - step, 1]) ** 2
                      + (z * s - phi[i - step, 2]) ** 2)
-                if d < best:
+                if d < best or pick != pick:
                     best, pick = d, s
             phi[i, 0], phi[i, 1], phi[i, 2] = x * pick, y * pick, z * pick
 

@@ -528,3 +528,13 @@ def test_live_estimates_start_when_the_pilot_bounds_their_bias() -> None:
         assert abs(err_v) <= sig[2, 0] * (1 + 1e-6) + 1e-12, (j, err_v, sig[2, 0])
         assert abs(err_a) <= sig[3, 0] * (1 + 1e-6) + 1e-12, (j, err_a, sig[3, 0])
     assert first == 5
+
+
+def test_unwrap_after_a_nan_row_keeps_the_first_candidate_as_min_did() -> None:
+    """so3._unwrap_kernel: a NaN predecessor compares with no candidate; 6edf102's min()
+    then kept the first one (k = -1), never a zero rotation vector passing for identity."""
+    from calib_ros.tracking.so3 import _unwrap_kernel
+
+    phi = np.array([[np.nan, 0.0, 0.0], [0.0, 0.0, 3.0]])
+    _unwrap_kernel(phi, 0, 1)
+    np.testing.assert_allclose(phi[1], [0.0, 0.0, 3.0 - 2.0 * np.pi])
