@@ -109,10 +109,16 @@ class FiducialDetections:
         The projective image of the centre (exact for a planar square without lens
         distortion, whose effect over one marker is negligible); the inward bias of
         refined L-shaped corners cancels along each diagonal.
+
+        Raises:
+            ValueError: corners not (M, 4, 2).
         """
         if not len(self.ids):
             return np.zeros((0, 2))
-        return _centers_kernel(np.ascontiguousarray(self.corners, np.float64))
+        q = np.ascontiguousarray(self.corners, np.float64)
+        if q.shape[1:] != (4, 2):  # (the kernel reads four corners of each unchecked)
+            raise ValueError(f"marker corners must be (M, 4, 2), got {q.shape}")
+        return _centers_kernel(q)
 
     def centers_for(self, camera: CameraModel) -> FloatArray:
         """(M, 2) marker centres for ``camera``'s lens model (px).

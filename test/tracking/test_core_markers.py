@@ -174,3 +174,13 @@ def test_disc_image_offset_is_the_pinhole_second_order_term() -> None:
                                disc_image_offset(cam, plain.centers, plain.areas_px),
                                atol=1e-12)
     assert 0.02 < (plain.centers - moved.centers)[0, 0] < 0.04  # A sin(alpha) / (pi f), outward
+
+
+def test_centres_of_corners_not_four_per_marker_are_an_error() -> None:
+    """FiducialDetections.centers: the compiled crossing reads four corners per marker
+    without bounds checks; three are refused (numpy's indexing raised, the kernel read
+    past the array)."""
+    from calib_ros.tracking.markers import FiducialDetections
+
+    with pytest.raises(ValueError, match="4, 2"):
+        _ = FiducialDetections(np.array([1, 2]), np.zeros((2, 3, 2))).centers
