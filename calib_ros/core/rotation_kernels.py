@@ -90,7 +90,7 @@ def _log_of_product_kernel(Ra: FloatArray, Rb: FloatArray) -> tuple[float, float
 
 
 @njit("void(float64, float64, float64, float64[:, ::1], float64[:, ::1])", cache=True,
-      nogil=True)
+      nogil=True, error_model="numpy")
 def _exp_times_kernel(x: float, y: float, z: float, R: FloatArray, out: FloatArray) -> None:
     """exp(r^) R into ``out`` (3, 3), r = (x, y, z) (rad) (:func:`_exp_kernel`, then R)."""
     e = _exp_kernel(x, y, z)

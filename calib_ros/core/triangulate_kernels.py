@@ -93,7 +93,7 @@ def _reprojection_kernel(uv: FloatArray, lens: FloatArray, D: FloatArray, R: Flo
 
 
 @njit("void(float64[:, ::1], float64[::1], float64[:, ::1], float64[::1])", cache=True,
-      nogil=True)
+      nogil=True, error_model="numpy")
 def _normal_kernel(J: FloatArray, f: FloatArray, H: FloatArray, g: FloatArray) -> None:
     """H = J^T J (3, 3) and g = J^T f (3,) of one point."""
     for a in range(3):
@@ -140,7 +140,7 @@ def _parallax_kernel(nx: FloatArray, ny: FloatArray, P_inv: FloatArray, i: int,
 
 
 @njit("void(float64[:, ::1], float64[::1], float64[::1], float64[::1])", cache=True,
-      nogil=True)
+      nogil=True, error_model="numpy")
 def _least_squares_kernel(A: FloatArray, b: FloatArray, x: FloatArray, v: FloatArray) -> None:
     """The least-squares solution ``x`` of A x = b by Householder QR (``A``, ``b`` overwritten).
 

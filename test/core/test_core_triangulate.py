@@ -311,3 +311,18 @@ def test_kept_triangulator_with_no_point_left() -> None:
     uv_r += np.array([150.0, 0.0])  # both behind the cameras
     gone = tri([uv_l, uv_r], drop_degenerate=True)
     assert len(gone) == 0 and gone.dropped == (0, 1)
+
+
+def test_the_compiled_kernels_divide_as_numpy_does() -> None:
+    """Every kernel is compiled with error_model="numpy": a zero pivot of the triangulator's
+    least squares gives inf/NaN (refused downstream as the numpy path's), not a
+    ZeroDivisionError out of a tracker's frame; the exp-times kernel likewise."""
+    from calib_ros.core.rotation_kernels import _exp_times_kernel
+    from calib_ros.core.triangulate_kernels import _least_squares_kernel
+
+    x = np.empty(2)
+    _least_squares_kernel(np.zeros((3, 2)), np.zeros(3), x, np.empty(3))
+    assert np.isnan(x).all()
+    out = np.empty((3, 3))
+    _exp_times_kernel(np.nan, 0.0, 0.0, np.eye(3), out)
+    assert np.isnan(out).any()
