@@ -420,18 +420,18 @@ class BatchReprojection:
         B = len(R0)
         n, A = self.observations(uv, n_left) if undistorted is None else undistorted
         c = np.ascontiguousarray
-        P = len(body)
+        arrays = (c(model, float), c(n, float), c(A, float), c(inward, float),
+                  c(body, np.int64), c(R0, float), c(t0, float))
         # the kernel's loops index every array by row and body unchecked (it checks the
         # body indices themselves)
-        shapes = (np.shape(model), np.shape(n), np.shape(A), np.shape(inward), np.shape(R0),
-                  np.shape(t0), np.ndim(body))
-        if shapes != ((P, 3), (P, 2), (P, 2, 2), (P, 2), (B, 3, 3), (B, 3), 1) \
+        P = len(arrays[4])
+        shapes = tuple(a.shape for a in arrays)
+        if shapes != ((P, 3), (P, 2), (P, 2, 2), (P, 2), (P,), (B, 3, 3), (B, 3)) \
                 or not 0 <= n_left <= P or iterations < 1:
-            raise ValueError(f"fit of {P} rows and {B} bodies: shapes {shapes[:-1]}, "
+            raise ValueError(f"fit of {P} rows and {B} bodies: shapes {shapes}, "
                              f"n_left {n_left}, iterations {iterations}")
         R, t, cov, chi2, n_in, dof, ok, rms, inliers, inset, twist, H, doubt = _fit_kernel(
-            c(model, float), c(n, float), c(A, float), c(inward, float), c(body, np.int64),
-            n_left, c(R0, float), c(t0, float), c(np.asarray(s2, float).reshape(B)),
+            *arrays[:5], n_left, *arrays[5:], c(np.asarray(s2, float).reshape(B)),
             float(r2_unit), iterations, self._Rc, self._Tc)
         if doubt.any():  # (the norms' certificate did not decide: the eigenvalues do)
             idx = np.flatnonzero(doubt)
