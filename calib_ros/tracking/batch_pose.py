@@ -203,7 +203,7 @@ def cayley_batch(w: FloatArray) -> FloatArray:
 
 
 @njit("void(float64[:, ::1], int64, int64, float64[::1], float64[::1], float64[:, ::1], "
-      "float64[:, :, ::1])", cache=True, nogil=True)
+      "float64[:, :, ::1])", cache=True, nogil=True, error_model="numpy")
 def _undistort_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray, k: FloatArray,
                       n: FloatArray, A: FloatArray) -> None:
     """Rows [start, stop) of one camera: undistorted normalized points n, lens Jacobians A.
@@ -238,7 +238,7 @@ def _undistort_kernel(uv: FloatArray, start: int, stop: int, lens: FloatArray, k
 
 
 @njit("Tuple((float64[:, ::1], float64[:, :, ::1]))(float64[:, ::1], int64, float64[:, ::1], "
-      "float64[:, ::1])", cache=True, nogil=True)
+      "float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: FloatArray
                          ) -> tuple[FloatArray, FloatArray]:
     """:meth:`BatchReprojection.observations`: :func:`_undistort_kernel` of both cameras' rows.
@@ -264,7 +264,7 @@ def _observations_kernel(uv: FloatArray, n_left: int, lens: FloatArray, D: Float
 
 
 @njit("float64[::1](float64[:, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _epipolar_kernel(n: FloatArray, A: FloatArray, N: int, E: FloatArray) -> FloatArray:
     """:meth:`BatchReprojection.epipolar_sse` of the 2N rows (left, then right): eq. 3b.
 
@@ -335,9 +335,16 @@ class BatchReprojection:
 
         Returns:
             (P, 2) undistorted normalized points n and (P, 2, 2) Jacobians A (px).
+
+        Raises:
+            ValueError: ``uv`` not (P, 2) or ``n_left`` outside 0..P.
         """
-        return _observations_kernel(np.ascontiguousarray(uv, np.float64), int(n_left),
-                                    self.lens, self.distortion)
+        uv = np.ascontiguousarray(uv, np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2 or not 0 <= n_left <= len(uv):
+            # (the kernel writes rows [0, n_left) unchecked)
+            raise ValueError(f"observations of (P, 2) pixels with 0 <= n_left <= P, not "
+                             f"{uv.shape} and n_left {n_left}")
+        return _observations_kernel(uv, int(n_left), self.lens, self.distortion)
 
     def epipolar_sse(self, uv_left: FloatArray, uv_right: FloatArray, *,
                      undistorted: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
@@ -359,12 +366,20 @@ class BatchReprojection:
 
         Returns:
             (N,) squared errors (px^2).
+
+        Raises:
+            ValueError: shapes that do not agree.
         """
         N = len(uv_left)
+        if len(uv_right) != N:
+            raise ValueError(f"{N} left pixels but {len(uv_right)} right ones")
         n, A = self.observations(np.concatenate([uv_left, uv_right]), N) \
             if undistorted is None else undistorted
-        return _epipolar_kernel(np.ascontiguousarray(n, np.float64),
-                                np.ascontiguousarray(A, np.float64), N, self._E)
+        n = np.ascontiguousarray(n, np.float64)
+        A = np.ascontiguousarray(A, np.float64)
+        if n.shape != (2 * N, 2) or A.shape != (2 * N, 2, 2):  # (the kernel reads 2N rows)
+            raise ValueError(f"undistorted rows {n.shape}, {A.shape} for {N} pairs")
+        return _epipolar_kernel(n, A, N, self._E)
 
     def fit(self, model: FloatArray, uv: FloatArray, inward: FloatArray, body: IntArray,
             n_left: int, R0: FloatArray, t0: FloatArray, *, s2: FloatArray, r2_unit: float,
@@ -397,13 +412,26 @@ class BatchReprojection:
             a refit after rejections, of the pass before). Each body is fitted on its own
             (its steps, passes and convergence do not depend on the other bodies); a body
             whose normal matrix is not positive definite is reported inconsistent.
+
+        Raises:
+            ValueError: shapes that do not agree with ``body`` and ``R0``, ``n_left``
+                outside 0..P, ``iterations`` below 1, or a body index outside 0..B-1.
         """
         B = len(R0)
         n, A = self.observations(uv, n_left) if undistorted is None else undistorted
         c = np.ascontiguousarray
+        arrays = (c(model, float), c(n, float), c(A, float), c(inward, float),
+                  c(body, np.int64), c(R0, float), c(t0, float))
+        # the kernel's loops index every array by row and body unchecked (it checks the
+        # body indices themselves)
+        P = len(arrays[4])
+        shapes = tuple(a.shape for a in arrays)
+        if shapes != ((P, 3), (P, 2), (P, 2, 2), (P, 2), (P,), (B, 3, 3), (B, 3)) \
+                or not 0 <= n_left <= P or iterations < 1:
+            raise ValueError(f"fit of {P} rows and {B} bodies: shapes {shapes}, "
+                             f"n_left {n_left}, iterations {iterations}")
         R, t, cov, chi2, n_in, dof, ok, rms, inliers, inset, twist, H, doubt = _fit_kernel(
-            c(model, float), c(n, float), c(A, float), c(inward, float), c(body, np.int64),
-            n_left, c(R0, float), c(t0, float), c(np.asarray(s2, float).reshape(B)),
+            *arrays[:5], n_left, *arrays[5:], c(np.asarray(s2, float).reshape(B)),
             float(r2_unit), iterations, self._Rc, self._Tc)
         if doubt.any():  # (the norms' certificate did not decide: the eigenvalues do)
             idx = np.flatnonzero(doubt)
@@ -427,7 +455,8 @@ _IN3F = "Array(float64, 3, 'C', readonly=True)"
 _IN1I = "Array(int64, 1, 'C', readonly=True)"
 
 
-@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True)
+@njit("void(float64, float64, float64, float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _cayley_into(wx: float, wy: float, wz: float, C: FloatArray) -> None:
     """C = cay(w) = (I - c^)^-1 (I + c^), c = w / 2: I + 2 (c^ + c^2) / (1 + |c|^2).
 
@@ -448,7 +477,7 @@ def _cayley_into(wx: float, wy: float, wz: float, C: FloatArray) -> None:
     C[2, 2] = 1.0 + k * (z * z - s)
 
 
-@njit("float64[:, :, ::1](" + _IN2F + ")", cache=True, nogil=True)
+@njit("float64[:, :, ::1](" + _IN2F + ")", cache=True, nogil=True, error_model="numpy")
 def _cayley_kernel(w: FloatArray) -> FloatArray:
     """(B, 3, 3) Cayley rotations of (B, 3) vectors (:func:`cayley_batch`)."""
     out = np.empty((w.shape[0], 3, 3))
@@ -457,7 +486,7 @@ def _cayley_kernel(w: FloatArray) -> FloatArray:
     return out
 
 
-@njit("boolean(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+@njit("boolean(float64[:, ::1], float64[:, ::1])", cache=True, nogil=True, error_model="numpy")
 def _cholesky(H: FloatArray, L: FloatArray) -> bool:
     """L L^T = H (lower triangle of L; H symmetric, its lower triangle read).
 
@@ -482,7 +511,8 @@ def _cholesky(H: FloatArray, L: FloatArray) -> bool:
     return True
 
 
-@njit("void(float64[:, ::1], float64[::1], float64[::1])", cache=True, nogil=True)
+@njit("void(float64[:, ::1], float64[::1], float64[::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _cholesky_solve(L: FloatArray, b: FloatArray, x: FloatArray) -> None:
     """Solve L L^T x = b: forward, then back substitution."""
     n = L.shape[0]
@@ -498,7 +528,8 @@ def _cholesky_solve(L: FloatArray, b: FloatArray, x: FloatArray) -> None:
         x[i] = s / L[i, i]
 
 
-@njit("void(float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+@njit("void(float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _cholesky_inverse(L: FloatArray, W: FloatArray, Hinv: FloatArray) -> None:
     """Hinv = (L L^T)^-1 = L^-T L^-1 (W: work, L^-1 in its lower triangle)."""
     n = L.shape[0]
@@ -518,7 +549,7 @@ def _cholesky_inverse(L: FloatArray, W: FloatArray, Hinv: FloatArray) -> None:
             Hinv[j, i] = s
 
 
-@njit("float64(float64, float64)", cache=True, nogil=True)
+@njit("float64(float64, float64)", cache=True, nogil=True, error_model="numpy")
 def _max_nan(a: float, b: float) -> float:
     """np.maximum of two floats (NaN if either is)."""
     if a != a or b != b:
@@ -526,7 +557,7 @@ def _max_nan(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit("float64(float64, float64)", cache=True, nogil=True)
+@njit("float64(float64, float64)", cache=True, nogil=True, error_model="numpy")
 def _min_nan(a: float, b: float) -> float:
     """np.minimum of two floats (NaN if either is)."""
     if a != a or b != b:
@@ -537,7 +568,7 @@ def _min_nan(a: float, b: float) -> float:
 @njit("void(" + ", ".join([_IN2F, _IN3F, _IN2F, _IN2F, _IN1I, "int64", "int64", "int64",
                           "float64[:, ::1]", "float64[::1]", "float64", "float64",
                           _IN2F, _IN1F, "float64[:, :, ::1]"]) + ")",
-      cache=True, nogil=True)
+      cache=True, nogil=True, error_model="numpy")
 def _terms_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: FloatArray,
                   order: IntArray, f0: int, f1: int, n_left: int, R: FloatArray,
                   t: FloatArray, beta: float, gamma: float, Rs: FloatArray, Ts: FloatArray,
@@ -587,7 +618,7 @@ def _terms_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: Floa
 
 
 @njit("boolean(float64[:, :, ::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
-      "float64[:, ::1], int64, int64, float64)", cache=True, nogil=True)
+      "float64[:, ::1], int64, int64, float64)", cache=True, nogil=True, error_model="numpy")
 def _judge_kernel(J: FloatArray, step: FloatArray, inlier: BoolArray, new: BoolArray,
                   r2: FloatArray, after: FloatArray, f0: int, f1: int, r2_max: float) -> bool:
     """One body's inlier set judged on its residuals after ``step``, to first order.
@@ -618,7 +649,7 @@ def _judge_kernel(J: FloatArray, step: FloatArray, inlier: BoolArray, new: BoolA
 
 @njit("boolean(float64[:, :, ::1], boolean[::1], int64, int64, float64[::1], float64, "
       "float64, float64[::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], "
-      "float64[::1])", cache=True, nogil=True)
+      "float64[::1])", cache=True, nogil=True, error_model="numpy")
 def _step_kernel(J: FloatArray, inlier: BoolArray, f0: int, f1: int, prior: FloatArray,
                  twist_prior: float, s2: float, x: FloatArray, R: FloatArray, H: FloatArray,
                  L: FloatArray, work: FloatArray) -> bool:
@@ -683,7 +714,7 @@ _BODY_SIGNATURE = (
                           "boolean[::1]", "float64[:, ::1]", "float64[:, ::1]"]) + ")")
 
 
-@njit(_BODY_SIGNATURE, cache=True, nogil=True)
+@njit(_BODY_SIGNATURE, cache=True, nogil=True, error_model="numpy")
 def _body_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: FloatArray,
                  order: IntArray, f0: int, f1: int, n_left: int, s2: float, r2_max: float,
                  prior_beta: float, twist_prior: float, iterations: int, Rs: FloatArray,
@@ -768,7 +799,7 @@ def _body_kernel(model: FloatArray, A: FloatArray, An: FloatArray, inward: Float
 
 @njit("void(boolean[::1], float64[::1], int64, int64, float64, float64, float64, boolean, "
       "boolean, float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1], int64[::1], "
-      "boolean[::1])", cache=True, nogil=True)
+      "boolean[::1])", cache=True, nogil=True, error_model="numpy")
 def _finish_kernel(inlier: BoolArray, r2: FloatArray, f0: int, f1: int, r2_max: float,
                    s2: float, twist_prior: float, has_inset: bool, converged: bool,
                    H: FloatArray, L: FloatArray, cov: FloatArray, stats: FloatArray,
@@ -829,7 +860,7 @@ _FIT_SIGNATURE = (
                  "int64", _IN2F, _IN1F]) + ")")
 
 
-@njit(_FIT_SIGNATURE, cache=True, nogil=True)
+@njit(_FIT_SIGNATURE, cache=True, nogil=True, error_model="numpy")
 def _fit_kernel(model: FloatArray, n: FloatArray, A: FloatArray, inward: FloatArray,
                 body: IntArray, n_left: int, R0: FloatArray, t0: FloatArray, s2: FloatArray,
                 r2_unit: float, iterations: int, Rs: FloatArray, Ts: FloatArray

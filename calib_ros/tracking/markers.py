@@ -59,7 +59,8 @@ def _gray(image: NDArray[np.generic]) -> NDArray[np.uint8]:
 # ----------------------------------------------------------------------------- fiducials
 
 
-@njit("UniTuple(float64, 2)(float64[:, :, ::1], int64)", cache=True, nogil=True)
+@njit("UniTuple(float64, 2)(float64[:, :, ::1], int64)", cache=True, nogil=True,
+      error_model="numpy")
 def _crossing_kernel(q: FloatArray, i: int) -> tuple[float, float]:
     """The intersection of the diagonals of marker ``i``'s corners ``q[i]`` (4, 2) (px).
 
@@ -74,7 +75,7 @@ def _crossing_kernel(q: FloatArray, i: int) -> tuple[float, float]:
     return (b1 * c2 - c1 * b2) / w, (c1 * a2 - a1 * c2) / w
 
 
-@njit("float64[:, ::1](float64[:, :, ::1])", cache=True, nogil=True)
+@njit("float64[:, ::1](float64[:, :, ::1])", cache=True, nogil=True, error_model="numpy")
 def _centers_kernel(q: FloatArray) -> FloatArray:
     """(M, 2) marker centres of (M, 4, 2) corners (:func:`_crossing_kernel` of each).
 
@@ -109,10 +110,16 @@ class FiducialDetections:
         The projective image of the centre (exact for a planar square without lens
         distortion, whose effect over one marker is negligible); the inward bias of
         refined L-shaped corners cancels along each diagonal.
+
+        Raises:
+            ValueError: corners not (M, 4, 2).
         """
         if not len(self.ids):
             return np.zeros((0, 2))
-        return _centers_kernel(np.ascontiguousarray(self.corners, np.float64))
+        q = np.ascontiguousarray(self.corners, np.float64)
+        if q.shape[1:] != (4, 2):  # (the kernel reads four corners of each unchecked)
+            raise ValueError(f"marker corners must be (M, 4, 2), got {q.shape}")
+        return _centers_kernel(q)
 
     def centers_for(self, camera: CameraModel) -> FloatArray:
         """(M, 2) marker centres for ``camera``'s lens model (px).
@@ -758,7 +765,8 @@ class StereoCandidates:
 
 
 @njit("float64[:, ::1](float64[:, ::1], float64[::1], float64[::1], float64[:, ::1], "
-      "float64[:, ::1])", cache=True, nogil=True)
+      "float64[:, ::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _rectified_kernel(uv: FloatArray, lens: FloatArray, k: FloatArray, R_rect: FloatArray,
                       P3: FloatArray) -> FloatArray:
     """Raw pixels of one zero-skew pinhole camera to rectified pixels (:meth:`rectified`).
@@ -967,7 +975,8 @@ class DotLabelling:
 
 
 @njit("int64(float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], int64[::1], "
-      "int64[::1], int64, int64[::1], int64[::1], int64, int64, int64)", cache=True, nogil=True)
+      "int64[::1], int64, int64[::1], int64[::1], int64, int64, int64)", cache=True,
+      nogil=True, error_model="numpy")
 def _next_candidate_kernel(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
                            left: IntArray, right: IntArray, cand: IntArray, C: int,
                            ak: IntArray, am: IntArray, n: int, k: int, c: int) -> int:
@@ -998,7 +1007,8 @@ def _next_candidate_kernel(D_model: FloatArray, D_meas: FloatArray, tol: FloatAr
 
 @njit("Tuple((int64, float64, boolean))(float64[:, ::1], float64[:, ::1], float64[:, ::1], "
       "int64[::1], int64[::1], int64[::1], int64, int64, int64[::1], int64[::1])",
-      cache=True, nogil=True)
+      cache=True, nogil=True,
+      error_model="numpy")
 def _best_assignment_kernel(D_model: FloatArray, D_meas: FloatArray, tol: FloatArray,
                             left: IntArray, right: IntArray, cand: IntArray,
                             min_points: int, max_nodes: int, best_model: IntArray,

@@ -263,7 +263,8 @@ def _fit(x: FloatArray, y: FloatArray, w: FloatArray | None, C: FloatArray | Non
 
 
 @njit("float64(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1], "
-      "float64[::1])", cache=True, nogil=True)
+      "float64[::1])", cache=True, nogil=True,
+      error_model="numpy")
 def _mahalanobis_kernel(x: FloatArray, y: FloatArray, info: FloatArray, R: FloatArray,
                         t: FloatArray) -> float:
     """sum_i e_i^T W_i e_i, e_i = y_i - R x_i - t: the cost of :func:`_gauss_newton_kernel`."""
@@ -278,7 +279,8 @@ def _mahalanobis_kernel(x: FloatArray, y: FloatArray, info: FloatArray, R: Float
 
 
 @njit("Tuple((float64, boolean))(float64[:, ::1], float64[:, ::1], float64[:, :, ::1], "
-      "float64[:, ::1], float64[::1], int64)", cache=True, nogil=True)
+      "float64[:, ::1], float64[::1], int64)", cache=True, nogil=True,
+      error_model="numpy")
 def _gauss_newton_kernel(x: FloatArray, y: FloatArray, info: FloatArray, R: FloatArray,
                          t: FloatArray, max_iterations: int) -> tuple[float, bool]:
     """Covariance-weighted rigid fit by Gauss-Newton with step halving, R and t in place.

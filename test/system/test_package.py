@@ -156,3 +156,30 @@ def test_import_graph_points_down_only() -> None:
                 if n.startswith("calib_ros.") and n.split(".")[1] not in ({pkg} | _LAYERS[pkg]):
                     bad.append(f"{path.relative_to(ROOT)} imports {n}")
     assert not bad, "\n".join(bad)
+
+
+def test_every_compiled_kernel_follows_the_conventions() -> None:
+    # docs/ARCHITECTURE.md "Compiled kernels": cached, without the GIL, and dividing as numpy
+    # does (numba's default raises ZeroDivisionError where numpy gives inf/NaN: a degenerate
+    # marker out of a node's frame); a kernel added without them fails here
+    import importlib
+    import pkgutil
+
+    from numba.core.caching import NullCache
+    from numba.core.registry import CPUDispatcher
+
+    import calib_ros
+
+    kernels = {}
+    for info in pkgutil.walk_packages(calib_ros.__path__, "calib_ros."):
+        if info.name.startswith("calib_ros.ros") or info.name.endswith("__main__"):
+            continue  # (the nodes need rclpy; __main__ runs the CLI)
+        module = importlib.import_module(info.name)
+        for name, value in vars(module).items():
+            if isinstance(value, CPUDispatcher):
+                kernels[f"{value.py_func.__module__}.{name}"] = (
+                    value.targetoptions, not isinstance(value._cache, NullCache))
+    assert len(kernels) > 50, sorted(kernels)
+    wrong = {k: o for k, (o, cached) in kernels.items()
+             if o.get("error_model") != "numpy" or not cached or not o.get("nogil")}
+    assert wrong == {}, wrong

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib_ros.core.camera import CameraModel
+from calib_ros.core.errors import InputError
 from calib_ros.core.pinhole_kernels import _lens_pixel_kernel
 from calib_ros.synth.rig import default_rig
 from calib_ros.synth.tracking import tracking_scene
@@ -500,3 +501,51 @@ def test_the_hand_written_lens_model_is_opencvs_over_the_image(model: str) -> No
         assert np.abs(mine[:, :2] - proj.reshape(-1, 2)).max() < 1e-9
         assert np.abs(mine[:, 2:].reshape(-1, 2, 2) - jac[:, 3:5].reshape(-1, 2, 2)).max() \
             < 1e-9
+
+
+def test_a_degenerate_marker_is_an_input_error_not_a_division_by_zero(
+        rendered: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A detected quad with its four corners at one pixel (a bad refinement): its centre is
+    0/0 and the frame is refused with InputError, as the numpy version did; the kernels
+    divide as numpy does (error_model="numpy": inf/NaN, never ZeroDivisionError)."""
+    from calib_ros.tracking import tracker as tracker_module
+    from calib_ros.tracking.markers import FiducialDetections, _centers_kernel
+
+    scene, frames = rendered
+    rig = scene.rig
+    real = tracker_module.detect_fiducials
+
+    def collapsed(*a: object, **k: object) -> FiducialDetections:
+        det = real(*a, **k)  # type: ignore[arg-type]
+        corners = det.corners.copy()
+        corners[0] = corners[0, 0]
+        return FiducialDetections(det.ids, corners, det.duplicates)
+
+    monkeypatch.setattr(tracker_module, "detect_fiducials", collapsed)
+    tracker = Tracker(rig.left, rig.right, rig.R, rig.T, scene.bodies)
+    with pytest.raises(InputError, match="not finite"):
+        tracker.process(int(scene.left_stamps_ns[0]), *frames[0])
+    assert np.isnan(_centers_kernel(np.ones((1, 4, 2)))).all()
+
+
+def test_arrays_that_disagree_with_the_rows_or_bodies_are_an_error() -> None:
+    """The kernels index by row and body without bounds checks: fit, observations and
+    epipolar_sse refuse shapes that do not agree (before, a short t0 or model was read
+    past its end and n_left > P written past n's)."""
+    rng = np.random.default_rng(31)
+    R, t = _poses(rng, 2)
+    model, uv, dirs, body, n_left = _observe(R, t, rng, 0.1, 0.2)
+    batch = BatchReprojection(RIG.left, RIG.right, RIG.R, RIG.T)
+    kw = {"s2": np.full(2, 0.01), "r2_unit": 13.8}
+    good = batch.fit(model, uv, dirs, body, n_left, R, t, **kw)
+    assert good.consistent.all()
+    for bad in ({"t0": t[:1]}, {"model": model[:-1]}, {"inward": dirs[:-3]},
+                {"n_left": len(uv) + 1}, {"iterations": 0}):
+        args = {"model": model, "uv": uv, "inward": dirs, "body": body, "n_left": n_left,
+                "R0": R, "t0": t} | bad
+        with pytest.raises(ValueError):
+            batch.fit(**args, **kw)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="n_left"):
+        batch.observations(uv, len(uv) + 1)
+    with pytest.raises(ValueError):
+        batch.epipolar_sse(uv[:4], uv[4:8], undistorted=batch.observations(uv[:6], 3))
