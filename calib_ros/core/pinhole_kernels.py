@@ -12,12 +12,26 @@ arithmetic; a module of its own so that calibration, which imports
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from calib_ros.core.camera import CameraModel, _full_coefficients
+
 FloatArray = NDArray[np.float64]
+
+
+def lens_arrays(cameras: Sequence[CameraModel]) -> tuple[FloatArray, FloatArray]:
+    """The cameras' lenses as the kernels take them: (M, 4) fx, fy, cx, cy and (M, 8) k.
+
+    ``k`` is OpenCV's rational model's k1, k2, p1, p2, k3, k4, k5, k6 (zeros beyond the
+    camera's own coefficients); the cameras are zero-skew pinholes.
+    """
+    lens = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cameras], float)
+    k = np.array([_full_coefficients(np.asarray(c.D, float)) for c in cameras])
+    return lens, k
 
 
 @njit("UniTuple(float64, 6)(float64, float64, float64, float64, float64, float64, "

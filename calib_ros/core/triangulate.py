@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel, _full_coefficients
+from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import DegenerateGeometryError, InputError
 
 FloatArray = NDArray[np.float64]
@@ -619,15 +619,15 @@ class Triangulator:
         # pinhole cameras without skew (OpenCV's lens model): the compiled path
         # (triangulate_kernels, imported here: calibration never builds a Triangulator and
         # so never imports numba), its arrays once
+        self._compiled: tuple[FloatArray, ...] | None = None
         if self._rig.cv_cameras:
+            from calib_ros.core.pinhole_kernels import lens_arrays
             from calib_ros.core.triangulate_kernels import _triangulate_kernel
 
             self._kernel = _triangulate_kernel
-        self._compiled = (
-            np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in self.cameras]),
-            np.array([_full_coefficients(c.D) for c in self.cameras]),
-            np.ascontiguousarray(self.P[:, :, :3]), np.ascontiguousarray(self.P[:, :, 3]),
-            np.ascontiguousarray(self._P_inv)) if self._rig.cv_cameras else None
+            self._compiled = (*lens_arrays(self.cameras), np.ascontiguousarray(self.P[:, :, :3]),
+                              np.ascontiguousarray(self.P[:, :, 3]),
+                              np.ascontiguousarray(self._P_inv))
 
     def __call__(self, uv_list: Sequence[FloatArray], *,
                  sigma_px: float | Sequence[float] = 0.5,
@@ -680,7 +680,8 @@ class Triangulator:
         N = uv.shape[1]
         X, C, rms = np.empty((N, 3)), np.empty((N, 3, 3)), np.empty(N)
         status, par = np.empty(N, np.int64), np.empty(N)
-        iterations = self._kernel(np.ascontiguousarray(uv), *self._compiled, w,
+        lens, k, R, t, P_inv = self._compiled
+        iterations = self._kernel(np.ascontiguousarray(uv), lens, k, R, t, P_inv, w,
                                   float(min_parallax_rad), 20, 1e-3, 1e-12, X, C, rms, status,
                                   par)
         if not drop_degenerate:

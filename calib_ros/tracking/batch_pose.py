@@ -52,9 +52,13 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel, _full_coefficients
+from calib_ros.core.camera import CameraModel
 from calib_ros.core.information import determined
-from calib_ros.core.pinhole_kernels import _lens_pixel_kernel, _undistort_points_kernel
+from calib_ros.core.pinhole_kernels import (
+    _lens_pixel_kernel,
+    _undistort_points_kernel,
+    lens_arrays,
+)
 from calib_ros.core.rotation import skew
 from calib_ros.tracking.reprojection import rig_constants
 
@@ -311,8 +315,7 @@ class BatchReprojection:
         self._Rc, self._Tc = np.ascontiguousarray(self._R), np.ascontiguousarray(self._T)
         #: The lenses as the kernels take them (:func:`_undistort_kernel`): (2, 4) fx, fy,
         #: cx, cy and (2, 8) distortion coefficients per camera.
-        self.lens = np.array([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]] for K in self._K])
-        self.distortion = np.array([_full_coefficients(D) for D in self._D])
+        self.lens, self.distortion = lens_arrays((left, right))
 
     def observations(self, uv: FloatArray, n_left: int) -> tuple[FloatArray, FloatArray]:
         """The observed pixels as undistorted normalized points and their lens Jacobians.

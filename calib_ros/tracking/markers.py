@@ -27,9 +27,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from calib_ros.core.camera import CameraModel, _full_coefficients
+from calib_ros.core.camera import CameraModel
 from calib_ros.core.errors import ImageFormatError, InputError
-from calib_ros.core.pinhole_kernels import _lens_pixel_kernel
+from calib_ros.core.pinhole_kernels import _lens_pixel_kernel, lens_arrays
 from calib_ros.core.pose import extrinsics_from_homographies
 from calib_ros.core.rotation import perpendicular_axes, rotvec_to_matrix, skew_rows
 from calib_ros.core.stereo import rectify, rectify_points
@@ -852,11 +852,11 @@ class EpipolarMatcher:
         # the zero-skew pinholes' rectification compiled (_rectified_kernel); a skewed one
         # keeps core.stereo.rectify_points
         self._compiled = not self.on_rays and left.skew == 0.0 and right.skew == 0.0
-        self._lens = [(np.array([c.fx, c.fy, c.cx, c.cy], float),
-                       _full_coefficients(np.asarray(c.D, float)), np.ascontiguousarray(Rr, float),
+        lens, k = lens_arrays((left, right))
+        self._lens = [(lens[i], k[i], np.ascontiguousarray(Rr, float),
                        np.ascontiguousarray(np.asarray(Pr, float)[:, :3]))
-                      for c, Rr, Pr in ((left, self.rect.R1, self.rect.P1),
-                                        (right, self.rect.R2, self.rect.P2))]
+                      for i, Rr, Pr in ((0, self.rect.R1, self.rect.P1),
+                                        (1, self.rect.R2, self.rect.P2))]
         self.tol_px = float(tol_px)
         self.min_disparity_px = float(min_disparity_px)
         self.max_disparity_px = None if max_disparity_px is None else float(max_disparity_px)
